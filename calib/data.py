@@ -11,8 +11,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,8 +19,6 @@ import numpy as np
 from calib.errors import DataError
 from calib.robot import Robot
 
-# Direction columns per measurement kind, in residual order.
-DIRECTION_AXES = {"P": (), "PZ": ("z",), "T": ("x", "y", "z")}
 UNIT_TOLERANCE = 1e-4  # |norm - 1| allowed for a measured direction (CSV rounding)
 
 
@@ -53,7 +49,7 @@ class Measurements:
     def n_poses(self) -> int:
         return self.q.shape[0]
 
-    def subset(self, mask: np.ndarray) -> "Measurements":
+    def subset(self, mask: np.ndarray) -> Measurements:
         """The poses selected by a boolean mask or index array."""
         return Measurements(
             q=self.q[mask],
@@ -77,7 +73,7 @@ def validate(data: Measurements, robot: Robot) -> None:
     rows = data.rows if data.rows is not None else np.arange(2, data.n_poses + 2)
     if data.q.ndim != 2 or data.q.shape[1] != h:
         raise DataError(f"{src}: expected {h} joint columns q1..q{h}, got shape {data.q.shape}")
-    nd = len(DIRECTION_AXES[robot.measurement.kind])
+    nd = len(robot.measurement.kind.axes)
     if data.directions.shape[1:] != (nd, 3):
         raise DataError(
             f"{src}: measurement kind {robot.measurement.kind} needs {nd} direction(s) per pose, "
@@ -103,7 +99,7 @@ def validate(data: Measurements, robot: Robot) -> None:
         bad = np.abs(norms - 1.0) > UNIT_TOLERANCE
         if bad.any():
             r, a = np.unravel_index(np.argmax(bad), bad.shape)
-            axis = DIRECTION_AXES[robot.measurement.kind][a]
+            axis = robot.measurement.kind.axes[a]
             raise DataError(
                 f"{src}, row {rows[r]}, columns {axis}x,{axis}y,{axis}z: direction has norm {norms[r, a]:.6g}; "
                 f"expected a unit vector (within {UNIT_TOLERANCE})"
@@ -150,7 +146,7 @@ def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measur
         raise DataError(f"{source}: empty file; expected a header row") from None
     h = robot.n_joints
     kind = robot.measurement.kind
-    axes = DIRECTION_AXES[kind]
+    axes = kind.axes
     required = [f"q{i}" for i in range(1, h + 1)] + ["px", "py", "pz"]
     required += [f"{a}{c}" for a in axes for c in "xyz"]
     col = {name: k for k, name in enumerate(header)}
@@ -215,7 +211,7 @@ def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measur
 def measurements_to_csv(data: Measurements, robot: Robot, extra: dict[str, np.ndarray] | None = None) -> str:
     """Serialize measurements in the CSV contract (shortest exact float repr)."""
     h = robot.n_joints
-    axes = DIRECTION_AXES[robot.measurement.kind]
+    axes = robot.measurement.kind.axes
     header = [f"q{i}" for i in range(1, h + 1)]
     cols = [data.q[:, i] for i in range(h)]
     if data.tau is not None:
@@ -242,30 +238,3 @@ def _fmt(value) -> str:
     if isinstance(value, str):
         return value
     return repr(float(value))
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write a file under a temporary name in the same folder, then rename it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        # mkstemp creates the file 0600; give it the mode a plain open() would have
-        # (the existing file's, else 0666 minus the umask).
-        try:
-            mode = path.stat().st_mode & 0o7777
-        except OSError:
-            umask = os.umask(0o022)
-            os.umask(umask)
-            mode = 0o666 & ~umask
-        os.chmod(tmp, mode)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        try:
-            os.replace(tmp, path)
-        except OSError as err:  # name the target, not the temporary file
-            raise OSError(err.errno, err.strerror, str(path)) from None
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

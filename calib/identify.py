@@ -139,7 +139,7 @@ def select_fixed(
 ) -> tuple[tuple[str, ...], IdentifiabilityReport | None]:
     """The parameters held at nominal, and the identifiability report behind ``auto``."""
     layout = model.layout
-    fixed = list(layout.scenario_fixed(options.params) if options.params else ())
+    fixed = list(layout.parameter_set_fixed(options.params) if options.params else ())
     report = None
     if isinstance(options.fix, tuple):
         layout.indices(options.fix)  # validates names
@@ -176,7 +176,7 @@ def calibrate(
     model = CalibrationModel(robot, data)
     layout = model.layout
     # Checked before the automatic fixes too: they resolve dependencies, not missing data.
-    pre_fixed = set(layout.scenario_fixed(options.params) if options.params else ())
+    pre_fixed = set(layout.parameter_set_fixed(options.params) if options.params else ())
     if isinstance(options.fix, tuple):
         pre_fixed |= set(options.fix)
     _check_equations(data, robot.measurement.effective_dimension, layout.n - len(pre_fixed))

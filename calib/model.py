@@ -94,11 +94,11 @@ class CalibrationModel:
         self.kind = robot.measurement.kind
         self.nd = data.directions.shape[1]
         # Which columns of the tool rotation are measured: T -> x, y, z; PZ -> z.
-        self._axis_cols = {0: [], 1: [2], 3: [0, 1, 2]}[self.nd]
+        self._axis_cols = list(robot.measurement.kind.axis_columns)
         s = np.array([robot.measurement.sigma_p] * 3 + [robot.measurement.sigma_z] * (3 * self.nd))
         self.sigma = np.tile(s, data.n_poses)  # (m,)
         self._y = np.concatenate([data.p[:, None, :], data.directions], axis=1).reshape(-1)
-        self.n_kin = self.layout.n - 6
+        self.n_kin = self.layout.n_kin
         # Constant halves of the registration moment M = sum_i w_i a_i b_i^T (5.40):
         # weighted, centered measured points followed by weighted measured axes.
         m = robot.measurement

@@ -10,6 +10,7 @@ The full vector is always laid out in this order.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +20,7 @@ from calib.errors import ParameterError
 from calib.robot import Robot
 
 CT_NAMES = ("ct_x", "ct_y", "ct_z", "ct_r1", "ct_r2", "ct_r3")
-SCENARIOS = ("ct", "ct+dh", "ct+dh+c")
+PARAMETER_SETS = ("ct", "ct+dh", "ct+dh+c")  # Table 6.3
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,7 @@ class ParameterLayout:
     joint_of: tuple[int, ...]
 
     @classmethod
-    def for_robot(cls, robot: Robot) -> "ParameterLayout":
+    def for_robot(cls, robot: Robot) -> ParameterLayout:
         names, kinds, joint_of = [], [], []
         for i, j in enumerate(robot.joints, start=1):
             entries = [("d", "length"), ("theta", "angle"), ("a", "length"), ("alpha", "angle")]
@@ -61,7 +62,38 @@ class ParameterLayout:
 
     @property
     def n(self) -> int:
+        """Number of parameters."""
         return len(self.names)
+
+    @property
+    def n_kin(self) -> int:
+        """Number of kinematic parameters (DH/EDH and C): everything before CT."""
+        return self.n - len(CT_NAMES)
+
+    @property
+    def kinematic(self) -> slice:
+        """The DH/EDH and compliance block: what :func:`calib.kinematics.tool_poses` takes."""
+        return slice(0, self.n_kin)
+
+    @property
+    def dh(self) -> slice:
+        """The DH/EDH block."""
+        return slice(0, self.n_kin - self.n_compliance)
+
+    @property
+    def n_compliance(self) -> int:
+        """Number of compliance parameters C_i."""
+        return sum(k == "compliance" for k in self.kinds)
+
+    @property
+    def compliance(self) -> slice:
+        """The C_i block (one per compliant joint, in joint order)."""
+        return slice(self.n_kin - self.n_compliance, self.n_kin)
+
+    @property
+    def ct(self) -> slice:
+        """The CT block: ``ct_x ct_y ct_z ct_r1 ct_r2 ct_r3``."""
+        return slice(self.n_kin, self.n)
 
     @property
     def index(self) -> dict[str, int]:
@@ -69,7 +101,55 @@ class ParameterLayout:
 
     @property
     def ct_indices(self) -> np.ndarray:
-        return np.arange(self.n - 6, self.n)
+        return np.arange(self.n_kin, self.n)
+
+    def nominal(self, robot: Robot, T_cmm_base: np.ndarray | None = None) -> np.ndarray:
+        """The full parameter vector at the robot file's nominal values.
+
+        Args:
+            robot: The robot this layout belongs to.
+            T_cmm_base: CT transform to encode in the CT slots; identity if None.
+
+        Returns:
+            Parameter vector, shape (n,), SI units.
+        """
+        values: list[float] = []
+        for j in robot.joints:
+            values += [j.d, j.theta, j.a, j.alpha]
+            if j.b is not None and j.beta is not None:  # extended last link
+                values += [j.b, j.beta]
+        values += [j.C for j in robot.joints if j.compliance]
+        beta = np.empty(self.n)
+        beta[self.kinematic] = values
+        beta[self.ct] = ct_from_transform(np.eye(4) if T_cmm_base is None else T_cmm_base, robot.measurement.euler)
+        return beta
+
+    def extract(self, beta: np.ndarray, names) -> np.ndarray:
+        """The values of ``names`` in a full vector, shape (len(names),)."""
+        return np.asarray(beta)[self.indices(names)]
+
+    def embed(self, base: np.ndarray, names) -> Callable[[np.ndarray], np.ndarray]:
+        """x -> a copy of ``base`` with x written at the positions of ``names``.
+
+        Args:
+            base: Full (or kinematic-block) vector holding the values of everything else.
+            names: Parameter names or vector positions that x fills, in x's order.
+        """
+        idx = self._positions(names)
+        base = np.array(base, dtype=float)
+
+        def assemble(x: np.ndarray) -> np.ndarray:
+            b = base.copy()
+            b[idx] = x
+            return b
+
+        return assemble
+
+    def _positions(self, names) -> np.ndarray:
+        arr = np.asarray(names)
+        if arr.dtype.kind in "iu":
+            return arr.astype(int)
+        return self.indices(list(names))
 
     def indices(self, names) -> np.ndarray:
         """Vector positions of the given names.
@@ -94,36 +174,22 @@ class ParameterLayout:
         kind = robot.joints[i - 1].kind
         return (kind == "revolute" and name == f"theta{i}") or (kind == "prismatic" and name == f"d{i}")
 
-    def scenario_fixed(self, scenario: str) -> tuple[str, ...]:
-        """Names held at nominal by a Table 6.3 scenario ("ct", "ct+dh", "ct+dh+c")."""
-        if scenario not in SCENARIOS:
-            raise ParameterError(f"unknown parameter set '{scenario}'; expected one of {', '.join(SCENARIOS)}")
-        if scenario == "ct":
-            return tuple(n for n, k in zip(self.names, self.kinds) if not k.startswith("ct_"))
-        if scenario == "ct+dh":
-            return tuple(n for n, k in zip(self.names, self.kinds) if k == "compliance")
+    def parameter_set_fixed(self, parameter_set: str) -> tuple[str, ...]:
+        """Names held at nominal by a Table 6.3 parameter set ("ct", "ct+dh", "ct+dh+c")."""
+        if parameter_set not in PARAMETER_SETS:
+            raise ParameterError(
+                f"unknown parameter set '{parameter_set}'; expected one of {', '.join(PARAMETER_SETS)}"
+            )
+        if parameter_set == "ct":
+            return tuple(n for n, k in zip(self.names, self.kinds, strict=True) if not k.startswith("ct_"))
+        if parameter_set == "ct+dh":
+            return tuple(n for n, k in zip(self.names, self.kinds, strict=True) if k == "compliance")
         return ()
 
 
 def nominal_vector(robot: Robot, T_cmm_base: np.ndarray | None = None) -> np.ndarray:
-    """The full parameter vector at the robot file's nominal values.
-
-    Args:
-        robot: The robot.
-        T_cmm_base: CT transform to encode in the CT slots; identity if None.
-
-    Returns:
-        Parameter vector, shape (n,), SI units.
-    """
-    values = []
-    for j in robot.joints:
-        values += [j.d, j.theta, j.a, j.alpha]
-        if j.extended:
-            values += [j.b, j.beta]
-    values += [j.C for j in robot.joints if j.compliance]
-    T = np.eye(4) if T_cmm_base is None else T_cmm_base
-    values += list(ct_from_transform(T, robot.measurement.euler))
-    return np.array(values, dtype=float)
+    """The full parameter vector at the robot file's nominal values (:meth:`ParameterLayout.nominal`)."""
+    return ParameterLayout.for_robot(robot).nominal(robot, T_cmm_base)
 
 
 def ct_from_transform(T_cmm_base: np.ndarray, euler: str) -> np.ndarray:

@@ -10,6 +10,7 @@ import math
 import tomllib
 import warnings
 from dataclasses import dataclass, field, replace
+from enum import StrEnum
 from functools import cached_property
 from pathlib import Path
 
@@ -19,9 +20,33 @@ from scipy.spatial.transform import Rotation
 from calib.errors import CalibError, RobotFileError
 
 JOINT_KINDS = ("revolute", "prismatic")
-MEASUREMENT_KINDS = ("P", "PZ", "T")
-# Effective dimension r of one measurement (Table 5.3).
-EFFECTIVE_DIMENSION = {"P": 3, "PZ": 5, "T": 6}
+FILE_FORMAT = 1  # optional top-level ``format = 1``; checked when present
+
+
+class MeasurementKind(StrEnum):
+    """What a device measures of the tool frame (Table 5.3); the value is the file's string."""
+
+    P = "P"
+    PZ = "PZ"
+    T = "T"
+
+    @property
+    def axes(self) -> tuple[str, ...]:
+        """The measured tool axes in residual and CSV order ("x", "y", "z")."""
+        return {"P": (), "PZ": ("z",), "T": ("x", "y", "z")}[self.value]
+
+    @property
+    def axis_columns(self) -> tuple[int, ...]:
+        """The columns of the tool rotation those axes are."""
+        return tuple("xyz".index(a) for a in self.axes)
+
+    @property
+    def effective_dimension(self) -> int:
+        """Effective dimension r of one measurement (Table 5.3): independent equations per pose."""
+        return {"P": 3, "PZ": 5, "T": 6}[self.value]
+
+
+MEASUREMENT_KINDS = tuple(k.value for k in MeasurementKind)
 
 
 @dataclass(frozen=True)
@@ -66,20 +91,24 @@ class MeasurementSpec:
     """What the coordinate measuring device measures and how precisely (Table 5.3).
 
     Attributes:
-        kind: "P" (position), "PZ" (position and tool z axis) or "T" (full pose).
+        kind: P (position), PZ (position and tool z axis) or T (full pose); a plain
+            string is converted.
         sigma_p: Position noise, 1 sigma per axis [m].
         sigma_z: Direction noise, 1 sigma per component [rad].
         euler: Euler sequence of the CT rotation R_S (5.14), scipy convention.
     """
 
-    kind: str = "P"
+    kind: MeasurementKind = MeasurementKind.P
     sigma_p: float = 2.0e-5
     sigma_z: float = 6.1e-4
     euler: str = "ZYX"
 
+    def __post_init__(self):
+        object.__setattr__(self, "kind", MeasurementKind(self.kind))
+
     @property
     def effective_dimension(self) -> int:
-        return EFFECTIVE_DIMENSION[self.kind]
+        return self.kind.effective_dimension
 
 
 @dataclass(frozen=True)
@@ -106,7 +135,7 @@ class Robot:
         """T_flange_tool of every tool, shape (n_tools, 4, 4)."""
         return np.stack([t.T_flange_tool for t in self.tools])
 
-    def with_measurement(self, **changes) -> "Robot":
+    def with_measurement(self, **changes) -> Robot:
         """A copy with some measurement settings changed."""
         return replace(self, measurement=replace(self.measurement, **changes))
 
@@ -176,7 +205,7 @@ def _unknown_keys(table: dict, allowed: set[str], where: str) -> None:
 _JOINT_KEYS = {"kind", "d", "theta", "a", "alpha", "limits", "compliance", "C", "b", "beta"}
 _TOOL_KEYS = {"name", "xyz", "rpy"}
 _MEAS_KEYS = {"kind", "sigma_p", "sigma_z", "euler"}
-_TOP_KEYS = {"name", "convention", "joint", "tool", "measurement"}
+_TOP_KEYS = {"format", "name", "convention", "joint", "tool", "measurement"}
 
 
 def _parse_joint(table: dict, index: int, n_joints: int) -> Joint:
@@ -233,6 +262,7 @@ def robot_from_dict(data: dict, source: str = "robot.toml") -> Robot:
 
 def _robot_from_dict(data: dict) -> Robot:
     _unknown_keys(data, _TOP_KEYS, "top level")
+    check_file_format(data, RobotFileError)
     name = data.get("name", "robot")
     if not isinstance(name, str):
         raise RobotFileError(f"name: expected a string, got {name!r}")
@@ -247,7 +277,7 @@ def _robot_from_dict(data: dict) -> Robot:
     tools_raw = data.get("tool", [{"name": "flange", "xyz": [0.0, 0.0, 0.0], "rpy": [0.0, 0.0, 0.0]}])
     if not isinstance(tools_raw, list) or not tools_raw:
         raise RobotFileError("tool: expected a list of [[tool]] tables")
-    tools = []
+    tools: list[Tool] = []
     for i, t in enumerate(tools_raw):
         where = f"tool[{i}]"
         if not isinstance(t, dict):
@@ -294,6 +324,12 @@ def load_robot(path: str | Path) -> Robot:
     return robot_from_dict(read_toml(path, RobotFileError), source=str(path))
 
 
+def check_file_format(data: dict, error: type[CalibError]) -> None:
+    """An optional top-level ``format`` must be the version this release reads."""
+    if "format" in data and (isinstance(data["format"], bool) or data["format"] != FILE_FORMAT):
+        raise error(f"format: this fkcal reads format = {FILE_FORMAT}, got {data['format']!r}")
+
+
 def read_toml(path: Path, error: type[CalibError]) -> dict:
     """Parse a TOML file, turning every way it can fail into one line of ``error``."""
     try:
@@ -329,7 +365,8 @@ def _toml_float(value) -> str:
 def robot_to_toml(robot: Robot) -> str:
     """Serialize a robot back to the ``robot.toml`` format (exact float repr)."""
     num = _toml_float
-    lines = [f"name = {_toml_string(robot.name)}", f"convention = {_toml_string(robot.convention)}", ""]
+    lines = [f"format = {FILE_FORMAT}", f"name = {_toml_string(robot.name)}",
+             f"convention = {_toml_string(robot.convention)}", ""]
     for j in robot.joints:
         lines.append("[[joint]]")
         lines.append(f"kind = {_toml_string(j.kind)}")

@@ -12,7 +12,7 @@ from calib.identify import CalibrationOptions, calibrate, initial_parameters
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout
 from calib.robot import load_robot
-from sim.simulate import SimulateOptions, simulate
+from sim.studies.simulate import SimulateOptions, simulate
 
 
 @pytest.fixture(scope="module")

@@ -3,13 +3,13 @@ noise within the reported sigma, scheme agreement, efficiency (CRB) and robustne
 
 import numpy as np
 import pytest
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
 
 from calib.bench import BENCH_FIXED, bench_problem
 from calib.identify import CalibrationOptions, calibrate
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout, nominal_vector
 from calib.solvers import SolverOptions
-from conftest import perturbed_truth, random_configs, random_robot, synthesize
 
 TIGHT = SolverOptions(eps_f=1e-15, eps_beta=1e-15, eps_g=0.0, max_iterations=100)
 

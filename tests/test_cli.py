@@ -2,7 +2,7 @@
 
 Exit codes: 0 success; 2 bad input (ONE line on stderr naming the file, row or key);
 3 the solver did not converge (result.json still written, with converged: false).
-Most tests call calib.cli.main in-process; Python warnings raised meanwhile are
+Most tests call fkcal.cli.main in-process; Python warnings raised meanwhile are
 counted as stderr lines, since the installed ``fkcal`` prints them there.
 """
 
@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 
 from calib.bench import bench_problem
-from calib.cli import main
 from calib.data import measurements_to_csv
 from calib.parameters import ParameterLayout
 from calib.robot import robot_to_toml
+from fkcal.cli import main
 
 BENCH_FIXED = ["d1", "theta1", "d2"]
 N_CAL = 162  # 18 configurations x 3 tools x 3 payloads; the other 9 configurations validate

@@ -28,6 +28,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
 from scipy.linalg import solve_triangular
 
 from calib.errors import ParameterError
@@ -36,7 +37,6 @@ from calib.identify import initial_parameters
 from calib.model import CalibrationModel, euler_axes
 from calib.parameters import CT_NAMES
 from calib.robot import Joint, MeasurementSpec, Robot, Tool, transform_from_xyz_rpy
-from conftest import perturbed_truth, random_configs, random_robot, synthesize
 
 N_POSES = 40
 BASE_TRANSLATION = frozenset({"d1", "ct_x", "ct_y", "ct_z"})

@@ -3,12 +3,12 @@ central finite differences (relative 1e-6)."""
 
 import numpy as np
 import pytest
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
 
 from calib.kinematics import flange_transforms, tool_poses
 from calib.model import CalibrationModel, euler_axes
 from calib.parameters import ParameterLayout, nominal_vector
 from calib.robot import Joint, MeasurementSpec, Robot, Tool
-from conftest import perturbed_truth, random_configs, random_robot, synthesize
 
 EULER = [a + b + c for a in "XYZ" for b in "XYZ" for c in "XYZ" if a != b and b != c]
 EULER_ALL = EULER + [s.lower() for s in EULER]

@@ -5,17 +5,17 @@ import json
 import math
 
 import numpy as np
-import pytest
 
-from calib.cli import main
 from calib.data import load_measurements
 from calib.identify import CalibrationOptions, calibrate
 from calib.metrics import angle_between
-from calib.oct import localize
+from calib.oct import localize, save_volume
 from calib.robot import load_robot
-from sim.oct import save_npz, tool_pose
-from sim.oct_device import OCTDevice, precision_test
-from sim.simulate import SimulateOptions, simulate
+from fkcal.cli import main
+from sim.devices.oct import OCTDevice
+from sim.devices.oct_render import tool_pose
+from sim.studies.precision import precision_test
+from sim.studies.simulate import SimulateOptions, simulate
 
 
 def test_precision_test_meets_the_thesis_figures():
@@ -60,8 +60,8 @@ def test_localize_cli(tmp_path, capsys):
     device = OCTDevice()
     T = tool_pose(np.array(device.settings.center_m), math.radians(70.0))
     vol = device.scan(T, np.random.default_rng(0))
-    path = save_npz(tmp_path / "scan.npz", {"volume": vol.volume, "spacing_m": vol.spacing_m,
-                                            "origin_m": vol.origin_m, "axes": np.asarray(vol.axes)})
+    path = tmp_path / "scan.npz"
+    save_volume(path, vol)
     assert main(["localize", str(path), "--png", str(tmp_path / "b.png"), "--json", str(tmp_path / "l.json"),
                  "--tip-model", "hemisphere"]) == 0
     out = capsys.readouterr().out

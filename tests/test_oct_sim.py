@@ -1,4 +1,4 @@
-"""The synthetic OCT (sim/oct.py) and the I/A tip meshes (sim/oct_tool.py)."""
+"""The synthetic OCT (sim/devices/oct_render.py) and the I/A tip meshes (sim/devices/oct_tool.py)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from sim.oct import AXES, OCTSettings, OCTSimError, bscan_png, gray_level, render_volume, save_npz, tool_pose
-from sim.oct_tool import IA_TIP, TIPS, IATip, ToolGeometryError, ia_tip_mesh, load_tip
+from calib.oct import OCTVolume, VolumeError, save_volume
+from calib.oct.volume import DEFAULT_AXES as AXES
+from sim.devices.oct_render import OCTSettings, OCTSimError, bscan_png, gray_level, render_volume, tool_pose
+from sim.devices.oct_tool import IA_TIP, TIPS, IATip, ToolGeometryError, ia_tip_mesh, load_tip
 
 CENTER = (0.0, 0.0, 0.008)
 # small rasters at the device's depth sampling (5.86 um) and near its lateral pitch
@@ -217,13 +219,13 @@ def test_output_layout_dtype_and_geometry(tip_mesh):
     s = SMALL
     v = render_volume(tip_mesh, tool_pose(CENTER, math.radians(67)), s, np.random.default_rng(0))
     assert v.volume.dtype == np.uint8 and v.volume.shape == s.shape and v.volume.flags.c_contiguous
-    arrays = v.arrays()
-    assert set(arrays) == {"volume", "spacing_m", "origin_m", "axes"}
+    assert isinstance(v, OCTVolume)  # the one volume type (calib.oct)
+    arrays = {"volume": v.volume, "spacing_m": v.spacing_m, "origin_m": v.origin_m, "axes": v.axes}
     assert arrays["spacing_m"].dtype == np.float64 and arrays["spacing_m"].shape == (3,)
     assert arrays["origin_m"].dtype == np.float64 and arrays["origin_m"].shape == (3,)
     assert arrays["axes"].dtype == np.int64 and tuple(arrays["axes"]) == AXES
     # the raster is centred on center_m and spans field_m x depth_m
-    corners = v.sample_positions_m(np.array([[0, 0, 0], np.array(s.shape) - 1]))
+    corners = v.to_m(np.array([[0, 0, 0], np.array(s.shape) - 1]))
     np.testing.assert_allclose(corners.mean(axis=0), CENTER, atol=1e-12)
     extent = np.array([s.field_m[1], s.field_m[0], s.depth_m])  # x, y, z
     n_xyz = np.array(s.shape)[[1, 0, 2]]
@@ -246,14 +248,16 @@ def test_full_size_volume_fits_64_mib(tip_mesh):
 
 def test_save_npz_round_trip(tip_mesh, tmp_path):
     v = render_volume(tip_mesh, tool_pose(CENTER, math.radians(67)), TINY, np.random.default_rng(0))
-    path = save_npz(tmp_path / "scan.npz", v)
+    path = tmp_path / "scan.npz"
+    save_volume(path, v)
     with np.load(path, allow_pickle=False) as f:
-        for key, arr in v.arrays().items():
+        for key in ("volume", "spacing_m", "origin_m", "axes"):
+            arr = getattr(v, key)
             np.testing.assert_array_equal(f[key], arr)
             assert f[key].dtype == arr.dtype
     assert [p.name for p in tmp_path.iterdir()] == ["scan.npz"]  # no temporary left
-    with pytest.raises(OCTSimError, match="objects"):
-        save_npz(tmp_path / "bad.npz", {"volume": np.array([None])})
+    with pytest.raises(VolumeError, match="OCTVolume"):
+        save_volume(tmp_path / "bad.npz", {"volume": np.array([None])})
     assert not (tmp_path / "bad.npz").exists()
 
 

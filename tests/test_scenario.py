@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from calib.cli import main
+from fkcal.cli import main
 
 
 @pytest.fixture(scope="module")

@@ -23,18 +23,17 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-import sim.build
-from calib.cli import main
+import sim.world.build
 from calib.errors import CalibError, RobotFileError
 from calib.ik import solve_ik
 from calib.kinematics import tool_poses
 from calib.robot import Tool, load_robot, transform_from_xyz_rpy
-from sim.build import DEVICE_GROUP, ROBOT_GROUP, SceneModel, build_spec
-from sim.devices import ideal_pz_reading, tracker_reading
-from sim.simulate import SCENES_DIR, SimulateOptions, load_scene, scene_xml, simulate
-from sim.simulator import Simulator
-from sim.statics import equilibrium, set_payload
-from sim.world import Unmodeled, WorldFileError, load_world
+from fkcal.cli import main
+from sim.studies.simulate import SCENES_DIR, SimulateOptions, load_scene, scene_xml, simulate
+from sim.world import Simulator, Unmodeled, WorldFileError, load_world
+from sim.world.build import DEVICE_GROUP, ROBOT_GROUP, SceneModel, build_spec
+from sim.world.simulator import site_view
+from sim.world.statics import equilibrium, set_payload
 
 SCENES = ("ar607", "iriss")
 OUTPUTS = ("robot.toml", "calibration.csv", "validation.csv", "registration.csv", "truth.json", "scene.xml",
@@ -314,10 +313,8 @@ def test_tracker_acceptance_is_a_half_angle_about_the_site_z_axis(ar607):
                 continue
             wide = dataclasses.replace(world.device, acceptance_rad=angle + 0.01)
             narrow = dataclasses.replace(world.device, acceptance_rad=angle - 0.01)
-            r_narrow = tracker_reading(sim.scene, sim.data, narrow, sim.T_cmm_world, sim.scene.site_ids[t],
-                                       np.random.default_rng(0))
-            r_wide = tracker_reading(sim.scene, sim.data, wide, sim.T_cmm_world, sim.scene.site_ids[t],
-                                     np.random.default_rng(0))
+            r_narrow = narrow.reading(sim.view(t), np.random.default_rng(0))
+            r_wide = wide.reading(sim.view(t), np.random.default_rng(0))
             assert r_narrow.rejected == "acceptance angle"
             assert r_wide.rejected in ("", "line of sight")
             n_tested += 1
@@ -325,14 +322,14 @@ def test_tracker_acceptance_is_a_half_angle_about_the_site_z_axis(ar607):
 
 
 def _scene_with_box(monkeypatch, center_world: np.ndarray, group: int) -> None:
-    """Make sim.build.compile_scene add a 0.2 m box at center_world in the given group."""
+    """Make sim.world.build.compile_scene add a 0.2 m box at center_world in the given group."""
     def patched(*args, **kwargs):
         spec = build_spec(*args, **kwargs)  # the unpatched function, imported above
         spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.1, 0.1, 0.1], pos=center_world.tolist(),
                                 group=group, contype=0, conaffinity=0)
         return spec
 
-    monkeypatch.setattr(sim.build, "build_spec", patched)
+    monkeypatch.setattr(sim.world.build, "build_spec", patched)
 
 
 def test_tracker_line_of_sight(ar607, monkeypatch):
@@ -360,7 +357,7 @@ def test_tracker_line_of_sight(ar607, monkeypatch):
     data = mujoco.MjData(model)
     data.qpos[:] = clear.data.qpos
     mujoco.mj_forward(model, data)
-    reading = tracker_reading(scene, data, world.device, world.T_cmm_base, s.site_ids[0], np.random.default_rng(0))
+    reading = world.device.reading(site_view(scene, data, s.site_ids[0], world.T_cmm_base), np.random.default_rng(0))
     assert reading.rejected == "line of sight"
     # ... while a box of the device's group (like the tracker's own body) does not.
     _scene_with_box(monkeypatch, middle, DEVICE_GROUP)
@@ -423,7 +420,7 @@ def test_ideal_pz_noise_statistics():
     rng = np.random.default_rng(10)
     dp, angles, z_err = [], [], []
     for _ in range(n):
-        reading = ideal_pz_reading(sim.scene, sim.data, device, sim.T_cmm_world, sim.scene.site_ids[0], rng)
+        reading = device.reading(sim.view(0), rng)
         assert abs(np.linalg.norm(reading.z) - 1.0) < 1e-12
         dp.append(reading.p - p_true)
         z_err.append(reading.z - z_true)
@@ -449,8 +446,8 @@ BUDGET = {"measure": 5000, "solve_ik": 500}
 
 
 def _simulate(options: SimulateOptions, out: Path, scenes: Path):
-    """sim.simulate.simulate, failing instead of hanging past BUDGET."""
-    import sim.experiment
+    """sim.studies.simulate.simulate, failing instead of hanging past BUDGET."""
+    import sim.studies.experiment
 
     calls = dict.fromkeys(BUDGET, 0)
 
@@ -464,7 +461,7 @@ def _simulate(options: SimulateOptions, out: Path, scenes: Path):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(Simulator, "measure", counted("measure", Simulator.measure))
-        mp.setattr(sim.experiment, "solve_ik", counted("solve_ik", sim.experiment.solve_ik))
+        mp.setattr(sim.studies.experiment, "solve_ik", counted("solve_ik", sim.studies.experiment.solve_ik))
         return simulate(options, out, scenes_dir=scenes)
 
 
@@ -746,7 +743,7 @@ def test_cli_simulate_usage_error(tmp_path, capsys):
 @pytest.mark.parametrize("scene", SCENES)
 def test_committed_scene_xml_is_current_and_loads(scene, capfd):
     path = SCENES_DIR / scene / "scene.xml"
-    assert path.read_text() == scene_xml(scene), f"{path} is stale: regenerate it with sim.simulate.scene_xml"
+    assert path.read_text() == scene_xml(scene), f"{path} is stale: regenerate it with sim.studies.simulate.scene_xml"
     capfd.readouterr()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -775,16 +772,16 @@ def test_experiment_gives_up_instead_of_hanging_and_names_missing_settings(tmp_p
     import dataclasses
 
     from calib.robot import load_robot
-    from sim.experiment import ExperimentError, run_experiment
+    from sim.studies.experiment import ExperimentError, run_experiment
     from sim.world import load_world
 
     robot = load_robot("scenes/ar607/robot.toml")
     world = load_world("scenes/ar607/world.toml", robot)
     blind = dataclasses.replace(world, device=dataclasses.replace(world.device, acceptance_rad=0.0))
-    settings = dict(world.experiment, n_registration=2)
+    settings = dataclasses.replace(world.experiment, n_registration=2)
     with pytest.raises(ExperimentError, match="gave up after .* rejected candidate poses .*acceptance angle"):
         run_experiment("ar607", robot, blind, np.random.default_rng(0), settings)
-    settings = dict(world.experiment)
+    settings = {f.name: getattr(world.experiment, f.name) for f in dataclasses.fields(world.experiment)}
     del settings["radius_m"]
     with pytest.raises(ExperimentError, match=r"\[experiment\]: missing key 'radius_m'"):
         run_experiment("ar607", robot, world, np.random.default_rng(0), settings)

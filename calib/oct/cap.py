@@ -55,7 +55,9 @@ def hemisphere_tip(
             raise LocalizationError(f"hemisphere tip: {int(cap.sum())} cap points (< {MIN_CAP_POINTS})")
         tc, rc = t[cap], radial[cap]
         # Distance-like residual: (normalized radius - 1) scaled back to metres.
-        fit = least_squares(lambda s: (np.hypot((tc - s[0]) / c, rc / radius) - 1.0) * radius, [s0],
-                            loss="soft_l1", f_scale=10e-6)
+        def residual(s, tc=tc, rc=rc):
+            return (np.hypot((tc - s[0]) / c, rc / radius) - 1.0) * radius
+
+        fit = least_squares(residual, [s0], loss="soft_l1", f_scale=10e-6)
         s0 = float(fit.x[0])
     return axis_point + (s0 + c) * axis, int(cap.sum())

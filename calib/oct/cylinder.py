@@ -141,7 +141,7 @@ class CylinderFrame:
     fixed_radius: bool
 
     @classmethod
-    def around(cls, a0: np.ndarray, fixed_radius: bool) -> "CylinderFrame":
+    def around(cls, a0: np.ndarray, fixed_radius: bool) -> CylinderFrame:
         """The frame of unit axis ``a0``, with e1 built from its smallest component."""
         helper = np.eye(3)[int(np.argmin(np.abs(a0)))]
         e1 = np.cross(a0, helper)

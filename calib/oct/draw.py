@@ -8,13 +8,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from calib.io import atomic_write_bytes
 from calib.oct.localize import Localization
 from calib.oct.surface import SurfaceOptions, extract_surface
 from calib.oct.volume import OCTVolume
 
 
 def bscan_overlay_png(vol: OCTVolume, loc: Localization, path: str | os.PathLike,
-                      surface: SurfaceOptions = SurfaceOptions()) -> Path:
+                      surface: SurfaceOptions | None = None) -> Path:
     """Write the B-scan nearest the tip (depth down, A-lines across) with the surface
     points of that B-scan in green, the fitted axis in red and the tip as a yellow dot.
 
@@ -25,7 +26,7 @@ def bscan_overlay_png(vol: OCTVolume, loc: Localization, path: str | os.PathLike
     if loc.detected:
         b = int(np.clip(np.rint(vol.to_index(loc.tip_m[None])[0, 0]), 0, vol.shape[0] - 1))
     img = cv2.cvtColor(np.ascontiguousarray(vol.volume[b].T), cv2.COLOR_GRAY2BGR)  # (n_z, n_a)
-    cloud = extract_surface(vol, surface)
+    cloud = extract_surface(vol, surface or SurfaceOptions())
     on = cloud.index[:, 0] == b
     for _, a, k in np.rint(cloud.index[on]).astype(int):
         cv2.circle(img, (int(a), int(k)), 1, (0, 200, 0), -1)
@@ -38,14 +39,14 @@ def bscan_overlay_png(vol: OCTVolume, loc: Localization, path: str | os.PathLike
 
 
 def write_png(path: str | os.PathLike, img: np.ndarray) -> Path:
-    """Write an image as PNG atomically (temporary name, then rename).
+    """Write an image as PNG atomically (:func:`calib.io.atomic_write_bytes`).
 
     Raises:
-        OSError: OpenCV could not write the file.
+        OSError: OpenCV could not encode the image, or the file could not be written.
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    if not cv2.imwrite(str(tmp), img):
-        raise OSError(f"{path}: could not write the PNG")
-    os.replace(tmp, path)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise OSError(f"{path}: could not encode the PNG")
+    atomic_write_bytes(path, buf.tobytes())
     return path

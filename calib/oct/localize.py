@@ -11,12 +11,14 @@ A volume without a tool is a reported non-detection, not an exception.
 
 from __future__ import annotations
 
+from typing import Any
+
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from calib.oct.cap import hemisphere_tip
 from calib.oct.bbox import BoxOptions, bounding_box
+from calib.oct.cap import hemisphere_tip
 from calib.oct.cylinder import CylinderOptions, fit_cylinder
 from calib.oct.errors import LocalizationError
 from calib.oct.split import split_shaft
@@ -145,7 +147,7 @@ def localize(vol: OCTVolume, options: LocalizationOptions = LocalizationOptions(
     if n_surface < o.min_points:
         reason = f"sparse cloud: {n_surface} surface points (< {o.min_points})"
         return Localization(False, reason=reason, n_surface=n_surface)
-    counts = dict(n_surface=n_surface)
+    counts: dict[str, Any] = dict(n_surface=n_surface)
     try:
         box = bounding_box(cloud.points_m, o.box)
         pts, idx = cloud.points_m[box.inliers], cloud.index[box.inliers]

@@ -117,7 +117,7 @@ def extract_surface(vol: OCTVolume, options: SurfaceOptions = SurfaceOptions()) 
     n_removed = 0
     for i in range(vol.shape[0]):
         b = blur(vol.volume[i])
-        mask = cv2.compare(b, float(thr), cv2.CMP_GT)
+        mask = cv2.compare(b, float(thr), cv2.CMP_GT)  # type: ignore[call-overload]  # scalar src2 is valid
         if cv2.countNonZero(mask) == 0:
             continue
         a_hit, k_hit, removed = _first_returns(mask, options.min_component_area, options.bridge_depth)

@@ -8,8 +8,8 @@ import time
 
 import numpy as np
 
-from sim.simulate import SimulateOptions, load_scene, simulate
-from sim.simulator import Simulator
+from sim.studies.simulate import SimulateOptions, load_scene, simulate
+from sim.world import Simulator
 
 
 def run_sim_bench(seed: int = 0, n_statics: int = 500) -> dict:
@@ -19,7 +19,7 @@ def run_sim_bench(seed: int = 0, n_statics: int = 500) -> dict:
     sim = Simulator(robot, world, np.random.default_rng(seed))
     rng = np.random.default_rng(seed + 1)
     lo, hi = robot.joint_limits.T
-    times, iterations = [], []
+    times = []
     for _ in range(n_statics):
         q = rng.uniform(lo, hi)
         w = float(rng.choice(world.payload_weights_n))

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 
 from calib.errors import CalibError
-from sim.build import SceneModel
+from sim.world.build import SceneModel
 
 TOLERANCE = 1e-12  # rad or m
 MAX_ITERATIONS = 200

@@ -10,6 +10,7 @@ parameterization.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -17,8 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import CalibError
-from calib.parameters import ParameterLayout, ct_from_transform, nominal_vector, transform_from_ct
-from calib.robot import Robot, read_toml
+from calib.parameters import ParameterLayout, transform_from_ct
+from calib.robot import Robot, check_file_format, read_toml
+from sim.devices import Device, IdealPZ, Tracker
+from sim.world.settings import ExperimentError, ExperimentSettings, parse_experiment
 
 
 class WorldFileError(CalibError):
@@ -43,26 +46,6 @@ class Link:
 
 
 @dataclass(frozen=True)
-class Tracker:
-    """A laser tracker (P type), AT901-class: noise in spherical coordinates."""
-
-    range_sigma_m: float = 5e-6
-    range_sigma_per_m: float = 0.15e-6
-    transverse_sigma_m: float = 7.5e-6
-    transverse_sigma_per_m: float = 3e-6
-    acceptance_rad: float = math.radians(30.0)
-    smr_radius_m: float = 0.0191 / 2
-
-
-@dataclass(frozen=True)
-class IdealPZ:
-    """An ideal PZ device: tool tip and axis with Gaussian noise (7.1.1)."""
-
-    sigma_p: float = 15e-6
-    sigma_z: float = math.radians(0.035)
-
-
-@dataclass(frozen=True)
 class Unmodeled:
     """Error sources the calibration model does not contain.
 
@@ -80,7 +63,7 @@ class Unmodeled:
     torque_gain_sigma: float = 0.0
 
     @classmethod
-    def none(cls, n_joints: int) -> "Unmodeled":
+    def none(cls, n_joints: int) -> Unmodeled:
         return cls(np.zeros(n_joints), np.ones(n_joints))
 
 
@@ -100,7 +83,7 @@ class World:
         gravity: [m/s^2], world frame = robot base frame.
         unmodeled: Unmodeled error sources ("default"); ``Unmodeled.none`` removes them.
         random_sigma: Parameter kind -> 1-sigma of deviations drawn by ``--truth random``.
-        experiment: Settings of the scene's experiment (:mod:`sim.experiment`).
+        experiment: Settings of the scene's experiment (:mod:`sim.world.settings`), or None.
         tool_shaft: (length, radius) of an instrument shaft along -z of the flange, or None.
         cartridges: Exchangeable tool cartridges: name -> deviations of the links they
             carry, replacing every deviation of those joints (7.2).
@@ -113,14 +96,14 @@ class World:
     compliance: np.ndarray
     canonical: tuple[str, ...]
     T_cmm_base: np.ndarray
-    device: Tracker | IdealPZ
+    device: Device
     links: tuple[Link, ...]
     payload_weights_n: tuple[float, ...]
     payload_xyz: np.ndarray
     gravity: np.ndarray
     unmodeled: Unmodeled
     random_sigma: dict[str, float] = field(default_factory=dict)
-    experiment: dict = field(default_factory=dict)
+    experiment: ExperimentSettings | None = None
     tool_shaft: tuple[float, float] | None = None  # (length, radius) [m] of a shaft behind the flange
     cartridges: dict[str, dict[str, float]] = field(default_factory=dict)
     tool_mesh: str | None = None  # STL in the scene's assets/ folder, shown at the flange
@@ -129,17 +112,16 @@ class World:
     def true_parameters(self, robot: Robot) -> np.ndarray:
         """The full true parameter vector (kinematics, C, CT) in the robot's layout."""
         layout = ParameterLayout.for_robot(robot)
-        beta = nominal_vector(robot)
+        beta = layout.nominal(robot, self.T_cmm_base)
         idx = layout.index
         for name, dev in self.deviations.items():
             beta[idx[name]] += dev
         for i, j in enumerate(robot.joints, start=1):
             if j.compliance:
                 beta[idx[f"C{i}"]] = self.compliance[i - 1]
-        beta[-6:] = ct_from_transform(self.T_cmm_base, robot.measurement.euler)
         return beta
 
-    def with_random_truth(self, robot: Robot, rng: np.random.Generator) -> "World":
+    def with_random_truth(self, robot: Robot, rng: np.random.Generator) -> World:
         """Deviations drawn with the magnitudes of ``random_sigma`` (``--truth random``)."""
         layout = ParameterLayout.for_robot(robot)
         devs = {}
@@ -153,16 +135,18 @@ class World:
                     comp[i] = float(comp[i] * np.exp(rng.normal(0.0, self.random_sigma["compliance"])))
         return replace(self, deviations=devs, compliance=comp)
 
-    def with_cartridge(self, name: str) -> "World":
+    def with_cartridge(self, name: str, robot: Robot) -> World:
         """The world after a tool exchange: the cartridge's links replace the current ones."""
         if name not in self.cartridges:
             raise WorldFileError(f"unknown cartridge '{name}'; the world defines {sorted(self.cartridges) or 'none'}")
         cart = self.cartridges[name]
-        joints = {int("".join(c for c in n if c.isdigit())) for n in cart}
-        kept = {n: v for n, v in self.deviations.items() if int("".join(c for c in n if c.isdigit())) not in joints}
+        layout = ParameterLayout.for_robot(robot)
+        joint = dict(zip(layout.names, layout.joint_of, strict=True))
+        joints = {joint[n] for n in cart}
+        kept = {n: v for n, v in self.deviations.items() if joint[n] not in joints}
         return replace(self, deviations={**kept, **cart})
 
-    def without_unmodeled(self, robot: Robot) -> "World":
+    def without_unmodeled(self, robot: Robot) -> World:
         return replace(self, unmodeled=Unmodeled.none(robot.n_joints))
 
 
@@ -209,8 +193,9 @@ def world_from_dict(data: dict, robot: Robot, source: str = "world.toml") -> Wor
 
 
 def _world_from_dict(data: dict, robot: Robot) -> World:
-    _check_keys(data, {"gravity", "truth", "canonical", "compliance", "device", "link", "payload", "unmodeled",
-                       "random_sigma", "experiment", "tool_shaft", "cartridge", "tool_mesh"}, "top level")
+    _check_keys(data, {"format", "gravity", "truth", "canonical", "compliance", "device", "link", "payload",
+                       "unmodeled", "random_sigma", "experiment", "tool_shaft", "cartridge", "tool_mesh"}, "top level")
+    check_file_format(data, WorldFileError)
     h = robot.n_joints
     layout = ParameterLayout.for_robot(robot)
     kin_names = [n for n, k in zip(layout.names, layout.kinds) if k in ("length", "angle")]
@@ -218,7 +203,7 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
     if not isinstance(truth, dict):
         raise WorldFileError("truth: expected a table of deviations by parameter name")
     deviations = {}
-    for name, value in truth.items():
+    for name in truth:
         if name not in kin_names:
             raise WorldFileError(f"truth.{name}: not a DH parameter of this robot; expected one of {kin_names}")
         deviations[name] = _num(truth, name, "truth")
@@ -246,6 +231,7 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
     if not isinstance(dev, dict):
         raise WorldFileError("device: missing [device] table")
     kind = dev.get("kind")
+    device: Device
     if kind == "tracker":
         _check_keys(dev, {"kind", "xyz", "euler_angles", "range_sigma_m", "range_sigma_per_m", "transverse_sigma_m",
                           "transverse_sigma_per_m", "acceptance_deg", "smr_radius_m"}, "device")
@@ -264,6 +250,9 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         device = IdealPZ(_num(dev, "sigma_p", "device", d.sigma_p), _num(dev, "sigma_z", "device", d.sigma_z))
     else:
         raise WorldFileError(f"device.kind: unknown device {kind!r}; expected 'tracker' or 'ideal-pz'")
+    for f in dataclasses.fields(device):
+        if getattr(device, f.name) < 0:
+            raise WorldFileError(f"device.{f.name}: expected a value >= 0, got {getattr(device, f.name)}")
     ct = np.concatenate([_vec(dev, "xyz", "device", 3), _vec(dev, "euler_angles", "device", 3)])
     T_cmm_base = transform_from_ct(ct, robot.measurement.euler)
 
@@ -323,11 +312,20 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         gravity=gravity,
         unmodeled=unmodeled,
         random_sigma=random_sigma,
-        experiment=dict(data.get("experiment", {})),
+        experiment=_experiment(data.get("experiment"), h),
         tool_shaft=_shaft(data.get("tool_shaft")),
         cartridges=_cartridges(data.get("cartridge", {}), kin_names, canonical),
         tool_mesh=_mesh_name(data.get("tool_mesh")),
     )
+
+
+def _experiment(table, n_joints: int) -> ExperimentSettings | None:
+    if table is None:
+        return None
+    try:
+        return parse_experiment(table, n_joints)
+    except ExperimentError as err:  # world_from_dict prefixes the file name
+        raise WorldFileError(str(err).replace("world.toml [experiment]", "experiment", 1)) from None
 
 
 def _mesh_name(value) -> str | None:

@@ -8,7 +8,6 @@ from __future__ import annotations
 import base64
 import html
 import io
-import json
 from pathlib import Path
 
 import matplotlib
@@ -17,7 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from calib.data import atomic_write_text  # noqa: E402
+from calib.io import atomic_write_bytes, atomic_write_text, json_text  # noqa: E402
 from calib.units import to_display, unit_of  # noqa: E402
 
 PARAM_LABEL = {"ct": "CT", "ct+dh": "CT+DH", "ct+dh+c": "CT+DH+C"}
@@ -131,8 +130,15 @@ def markdown(summary: dict, figures: dict[str, str]) -> str:
     for name, e in summary["parameters"].items():
         kind = e["kind"]
         base = 0.0 if kind.startswith("ct_") else e["nominal"]
-        show = lambda v: "–" if v is None else f"{to_display(kind, v - base):.4f}"  # noqa: E731
-        std = "fixed" if e["fixed"] else f"{to_display(kind, e['std']):.4f}"
+        def show(v, kind=kind, base=base):
+            return "–" if v is None else f"{to_display(kind, v - base):.4f}"
+
+        if e["fixed"]:
+            std = "fixed"
+        elif e["std"] is None or not np.isfinite(e["std"]):
+            std = "unidentifiable"
+        else:
+            std = f"{to_display(kind, e['std']):.4f}"
         z = f"{e['z']:+.2f}" if "z" in e else ""
         lines.append(f"| {name} | {unit_of(kind)} | {show(e['true'])} | {show(e['identified'])} | {std} | {z} | "
                      f"{show(e.get('thesis'))} |")
@@ -206,13 +212,10 @@ def write_report(summary: dict, out: str | Path) -> Path:
             "scenarios": scenario_figure(summary)}
     names = {}
     for key, data in pngs.items():
-        path = out / f"figure_{key}.png"
-        tmp = path.with_suffix(".png.tmp")
-        tmp.write_bytes(data)
-        tmp.replace(path)
+        path = atomic_write_bytes(out / f"figure_{key}.png", data)
         names[key] = path.name
     atomic_write_text(out / "report.md", markdown(summary, names))
     embedded = {k: "data:image/png;base64," + base64.b64encode(v).decode() for k, v in pngs.items()}
     atomic_write_text(out / "report.html", _html(markdown(summary, embedded)))
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    atomic_write_text(out / "summary.json", json_text("summary", summary, sort_keys=True))
     return out / "report.html"

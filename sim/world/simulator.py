@@ -13,10 +13,10 @@ import mujoco
 import numpy as np
 
 from calib.robot import Robot
-from sim.build import SceneModel, compile_scene
-from sim.devices import Reading, ideal_pz_reading, tracker_reading
-from sim.statics import equilibrium, set_payload
-from sim.world import IdealPZ, Tracker, World
+from sim.devices import Reading, SiteView
+from sim.world.build import ROBOT_GROUP, SceneModel, compile_scene
+from sim.world.statics import equilibrium, set_payload
+from sim.world.world import World
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,7 @@ class Simulator:
         self.data = mujoco.MjData(self.scene.model)
         self.T_cmm_world = world.T_cmm_base  # world frame = base frame
         self.gravity = float(np.linalg.norm(world.gravity))
-        self.n_scans = 0
+        self.n_readings = 0
 
     def transmission_error(self, q: np.ndarray) -> np.ndarray:
         """Cyclic encoder-to-link error e(q) = A sin(n q) per joint [rad or m]."""
@@ -71,21 +71,13 @@ class Simulator:
         """Measure tool site ``tool`` at encoder values q with a payload [N]."""
         q = np.asarray(q, dtype=float)
         q_link, tau = self.pose(q, payload_n)
-        site = self.scene.site_ids[tool]
-        device = self.world.device
-        if isinstance(device, Tracker):
-            reading = tracker_reading(self.scene, self.data, device, self.T_cmm_world, site, self.rng)
-        elif isinstance(device, IdealPZ):
-            reading = ideal_pz_reading(self.scene, self.data, device, self.T_cmm_world, site, self.rng)
-        elif hasattr(device, "reading"):  # a device that images the tool (sim.oct_device.OCTDevice)
-            p, R = self.site_pose_in_cmm(tool)
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = R, p
-            self.n_scans += 1
-            reading = device.reading(T, self.rng, name=f"scan{self.n_scans:04d}")
-        else:  # pragma: no cover - World validates the kind
-            raise TypeError(device)
+        self.n_readings += 1
+        reading = self.world.device.reading(self.view(tool, name=f"scan{self.n_readings:04d}"), self.rng)
         return PoseMeasurement(q, tau * self.torque_gain, q_link, reading)
+
+    def view(self, tool: int, name: str = "") -> SiteView:
+        """What a device sees of tool site ``tool`` at the current state."""
+        return site_view(self.scene, self.data, self.scene.site_ids[tool], self.T_cmm_world, name)
 
     def site_pose_in_cmm(self, tool: int) -> tuple[np.ndarray, np.ndarray]:
         """True pose of a tool site in {m} at the current state (no noise)."""
@@ -93,3 +85,30 @@ class Simulator:
         R = self.T_cmm_world[:3, :3]
         p = R @ self.data.site_xpos[site] + self.T_cmm_world[:3, 3]
         return p, R @ self.data.site_xmat[site].reshape(3, 3)
+
+
+def site_view(scene: SceneModel, data: mujoco.MjData, site: int, T_cmm_world: np.ndarray, name: str = "") -> SiteView:
+    """The :class:`SiteView` of a site at the state in ``data`` (positions computed).
+
+    Args:
+        scene: The compiled scene.
+        data: Its state, after ``mj_forward`` or the static equilibrium.
+        site: MuJoCo site id.
+        T_cmm_world: Device frame from world frame, shape (4, 4).
+        name: Label of the reading.
+    """
+    T_cmm_site = np.eye(4)
+    R, t = T_cmm_world[:3, :3], T_cmm_world[:3, 3]
+    T_cmm_site[:3, :3] = R @ data.site_xmat[site].reshape(3, 3)
+    T_cmm_site[:3, 3] = R @ data.site_xpos[site] + t
+    T_world_cmm = np.linalg.inv(T_cmm_world)
+    groups = np.zeros(6, dtype=np.uint8)
+    groups[ROBOT_GROUP] = 1
+
+    def ray_distance(start_m: np.ndarray, direction_m: np.ndarray) -> float:
+        Rw, tw = T_world_cmm[:3, :3], T_world_cmm[:3, 3]
+        geom = np.array([-1], dtype=np.int32)
+        hit = mujoco.mj_ray(scene.model, data, Rw @ start_m + tw, Rw @ direction_m, groups, 1, -1, geom)
+        return float(hit) if hit >= 0 else float("inf")
+
+    return SiteView(T_cmm_site, T_cmm_world, ray_distance, name)

@@ -8,7 +8,6 @@ byte-identical files.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
 from importlib import metadata
 from pathlib import Path
@@ -16,16 +15,18 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from calib.data import atomic_write_text, measurements_to_csv
+from calib.data import measurements_to_csv
 from calib.errors import CalibError
+from calib.io import atomic_write_bytes, atomic_write_text, json_text
 from calib.parameters import ParameterLayout
 from calib.robot import Robot, load_robot, robot_to_toml
-from sim.experiment import Experiment, run_experiment
-from sim.simulator import Simulator
-from sim.world import IdealPZ, World, load_world
+from scenes import SCENES, scenes_dir
+from sim.devices import IdealPZ
+from sim.studies.experiment import Experiment, run_experiment
+from sim.world import CubeExperiment, Simulator, World, load_world
+from sim.world.settings import with_overrides
 
-SCENES = ("ar607", "iriss")
-SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
+SCENES_DIR = scenes_dir()
 CMMS = {"ar607": ("tracker", "ideal-pz"), "iriss": ("ideal-pz", "oct")}
 
 
@@ -59,14 +60,15 @@ def load_scene(options: SimulateOptions, scenes_dir: Path = SCENES_DIR) -> tuple
     if options.truth == "random":
         world = world.with_random_truth(robot, rng)
     if options.cartridge is not None:
-        world = world.with_cartridge(options.cartridge)
+        world = world.with_cartridge(options.cartridge, robot)
     if options.unmodeled == "none":
         world = world.without_unmodeled(robot)
     if options.cmm == "oct":
-        from sim.oct import OCTSettings
-        from sim.oct_device import FIELD_M, OCTDevice
+        from sim.devices.oct import FIELD_M, OCTDevice
+        from sim.devices.oct_render import OCTSettings
 
-        center = tuple(world.experiment.get("cube_center_m", OCTSettings().center_m))
+        exp = world.experiment
+        center = exp.cube_center_m if isinstance(exp, CubeExperiment) else OCTSettings().center_m
         tool = "ia_tip_exchanged" if options.cartridge == "exchanged" else "ia_tip"
         world = replace(world, device=OCTDevice(settings=OCTSettings(center_m=center, field_m=FIELD_M), tool=tool))
     if options.cmm == "ideal-pz" and not isinstance(world.device, IdealPZ):
@@ -91,9 +93,14 @@ def simulate(
     if options.keep_volumes:
         if options.cmm != "oct":
             raise CalibError("--keep-volumes needs --cmm oct")
+        from sim.devices.oct import OCTDevice
+
+        assert isinstance(world.device, OCTDevice)  # load_scene put it there for --cmm oct
         world = replace(world, device=replace(world.device, keep_volumes=Path(out) / "volumes"))
     rng = np.random.default_rng([options.seed, 0])
-    settings = {**world.experiment, **(experiment_overrides or {})}
+    if world.experiment is None:
+        raise CalibError(f"scene {options.scene}: world.toml has no [experiment] table")
+    settings = with_overrides(world.experiment, experiment_overrides)
     sim, exp = run_experiment(options.scene, robot, world, rng, settings)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -103,15 +110,11 @@ def simulate(
         if data is not None:
             atomic_write_text(out / f"{name}.csv",
                               measurements_to_csv(data, robot, extra={"payload_n": exp.payload_n[name]}))
-    atomic_write_text(out / "truth.json", _json(truth_json(robot, sim)))
-    if world.tool_mesh is not None:  # scene.xml refers to assets/<mesh>
-        mesh = (world.assets_dir / world.tool_mesh).read_bytes()
-        (out / "assets").mkdir(exist_ok=True)
-        tmp = out / "assets" / f".{world.tool_mesh}.tmp"
-        tmp.write_bytes(mesh)
-        tmp.replace(out / "assets" / world.tool_mesh)
+    atomic_write_text(out / "truth.json", json_text("truth", truth_json(robot, sim), sort_keys=True))
+    if world.tool_mesh is not None and world.assets_dir is not None:  # scene.xml refers to assets/<mesh>
+        atomic_write_bytes(out / "assets" / world.tool_mesh, (world.assets_dir / world.tool_mesh).read_bytes())
     atomic_write_text(out / "scene.xml", sim.scene.spec.to_xml())
-    atomic_write_text(out / "manifest.json", _json(manifest_json(options, robot, exp)))
+    atomic_write_text(out / "manifest.json", json_text("manifest", manifest_json(options, robot, exp), sort_keys=True))
     return sim, exp
 
 
@@ -142,10 +145,6 @@ def manifest_json(options: SimulateOptions, robot: Robot, exp: Experiment) -> di
         "rejected": exp.rejected,
         "T_cmm_base_registration_estimate": exp.T_cmm_base_estimate.tolist(),
     }
-
-
-def _json(obj) -> str:
-    return json.dumps(obj, indent=1, sort_keys=True) + "\n"
 
 
 def scene_xml(scene: str, scenes_dir: Path = SCENES_DIR) -> str:

@@ -9,8 +9,9 @@ every number in one summary (``summary.json``) that the report is rendered from.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -20,7 +21,7 @@ from calib.identify import CalibrationOptions, CalibrationResult, calibrate, ini
 from calib.metrics import position_errors
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout
-from sim.simulate import SimulateOptions, simulate
+from sim.studies.simulate import SCENES_DIR, SimulateOptions, simulate
 
 REFERENCE = Path(__file__).with_name("thesis_reference.toml")
 PARAM_SETS = ("ct", "ct+dh", "ct+dh+c")
@@ -48,10 +49,8 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
     out = Path(out)
     steps = tqdm(total=6, desc="scenario ar607", unit="step", leave=False, disable=None)
     sim_options = SimulateOptions("ar607", seed=options.seed, unmodeled=options.unmodeled)
-    kwargs = {} if scenes_dir is None else {"scenes_dir": scenes_dir}
-    if options.quick:
-        kwargs["experiment_overrides"] = QUICK
-    sim, exp = simulate(sim_options, out / "data", **kwargs)
+    sim, exp = simulate(sim_options, out / "data", scenes_dir=scenes_dir or SCENES_DIR,
+                        experiment_overrides=QUICK if options.quick else None)
     robot = sim.robot
     steps.update()
     ref = load_reference()
@@ -72,7 +71,7 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
 
     # 5. Nested versus generic on the same data, and robustness to the CT guess.
     generic = calibrate(robot, cal, CalibrationOptions(scheme="generic", fix=full.fixed), val)
-    good = beta0[-6:]
+    good = beta0[layout.ct]
     guesses = {
         "good": good,
         "bad": good + np.array([1e-3, 0.0, 0.0, np.radians(10.0), 0.0, 0.0]),  # Figure 6.6b
@@ -83,7 +82,7 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
         # The good guess is the default (registration at nominal): that run is `generic`.
         g = generic if name == "good" else calibrate(
             robot, cal, CalibrationOptions(scheme="generic", fix=full.fixed, ct_guess=guess))
-        same = bool(np.max(np.abs(g.beta[:-6] - full.beta[:-6])) < 1e-6)
+        same = bool(np.max(np.abs(g.beta[layout.kinematic] - full.beta[layout.kinematic])) < 1e-6)
         robustness[name] = {
             "ct_guess": guess.tolist(),
             "nested_iterations": full.iterations,
@@ -119,7 +118,7 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
     thesis = ref["table_6_1"]
     nominal = full.nominal
     for k, name in enumerate(layout.names):
-        entry = {
+        entry: dict[str, Any] = {
             "kind": layout.kinds[k],
             "nominal": float(nominal[k]),
             "true": float(truth[k]),
@@ -147,10 +146,11 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
     rel = np.abs(full.beta - generic.beta) / scale
     nvg["max_difference_in_sigma"] = float(np.max(rel))
     summary = {
+        "scenario": "ar607",
         "seed": options.seed,
         "quick": options.quick,
         "unmodeled": options.unmodeled,
-        "counts": {"registration": exp.registration.n_poses, "calibration": cal.n_poses, "validation": val.n_poses},
+        "counts": {"registration": exp.registration.n_poses if exp.registration else 0, "calibration": cal.n_poses, "validation": val.n_poses},
         "rejected": exp.rejected,
         "unidentifiable": list(report.suggested_fixed),
         "identifiability": report.to_json(),

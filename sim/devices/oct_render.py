@@ -29,17 +29,15 @@ so its return is weak and spread in depth, and it covers few A-lines.
 Only the samples near a surface are computed in floating point; the rest of the volume
 is detection noise drawn as bytes and mapped through a table to its exact 8-bit
 distribution, so a 256 x 256 x 1024 scan holds 64 MiB plus small work buffers.
-``python -m sim.oct`` times a full-size render.
+``python -m sim.devices.oct_render`` times a full-size render.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import tempfile
 import warnings
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -48,8 +46,8 @@ import trimesh
 
 from calib.errors import CalibError
 from calib.oct.draw import write_png
+from calib.oct.volume import DEFAULT_AXES, OCTVolume, save_volume
 
-AXES = (1, 0, 2)  # B-scans along y, A-lines along x, depth along z of {m}
 _FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
 _CREASE_COS = math.cos(math.radians(30.0))  # beyond this, interpolated normals are not trusted
 _LINES_PER_CHUNK = 2048
@@ -150,35 +148,6 @@ class OCTSettings:
         return math.pi * w0**2 / self.wavelength_m
 
 
-@dataclass(frozen=True)
-class SyntheticVolume:
-    """One rendered V-scan in the layout of docs/oct-volume-format.md.
-
-    Attributes:
-        volume: uint8, (n_b, n_a, n_z), 8-bit log-scaled intensity.
-        spacing_m: (3,) sample spacing along (B-scan, A-line, depth) [m].
-        origin_m: (3,) position of sample (0, 0, 0) in {m} [m].
-        axes: (3,) int64, the {m} axis each index runs along: (1, 0, 2).
-    """
-
-    volume: np.ndarray
-    spacing_m: np.ndarray
-    origin_m: np.ndarray
-    axes: np.ndarray = field(default_factory=lambda: np.array(AXES, dtype=np.int64))
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The contract's keys and arrays (what :func:`save_npz` writes)."""
-        return {"volume": self.volume, "spacing_m": self.spacing_m, "origin_m": self.origin_m, "axes": self.axes}
-
-    def sample_positions_m(self, index: np.ndarray) -> np.ndarray:
-        """Positions in {m} of samples (i, j, k), shape (..., 3) -> (..., 3) [m]."""
-        index = np.asarray(index, dtype=float)
-        p = np.broadcast_to(self.origin_m, index.shape).copy()
-        for col, axis in enumerate(self.axes):
-            p[..., axis] += index[..., col] * self.spacing_m[col]
-        return p
-
-
 def gray_level(db: float | np.ndarray, settings: OCTSettings) -> np.ndarray:
     """The 8-bit value of an intensity given in dB above the mean noise."""
     lo, hi = settings.display_db
@@ -196,7 +165,7 @@ def tool_pose(tip_m, phi_rad: float, psi_rad: float = 0.0, roll_rad: float = 0.0
     with the lens axis (7.5), turned by ``psi_rad`` about it.
 
     The tool axis (shaft -> tip) is z_t = (sin phi cos psi, sin phi sin psi, cos phi);
-    at ``roll_rad`` = 0 the tool x axis (where the port of :mod:`sim.oct_tool` faces)
+    at ``roll_rad`` = 0 the tool x axis (where the port of :mod:`sim.devices.oct_tool` faces)
     points as much towards the lens (-z of {m}) as it can.
 
     Returns:
@@ -285,11 +254,11 @@ def render_volume(
     settings: OCTSettings | None = None,
     rng: np.random.Generator | None = None,
     background: trimesh.Trimesh | None = None,
-) -> SyntheticVolume:
+) -> OCTVolume:
     """Render one V-scan of a tool.
 
     Args:
-        mesh_tool: Tool surface in the tool frame [m] (:func:`sim.oct_tool.ia_tip_mesh`).
+        mesh_tool: Tool surface in the tool frame [m] (:func:`sim.devices.oct_tool.ia_tip_mesh`).
         T_cmm_tool: Pose of the tool in the device frame {m}, shape (4, 4).
         settings: Scan and image formation; default :class:`OCTSettings`.
         rng: Source of speckle and noise; the same seed gives the same volume.
@@ -411,50 +380,21 @@ def render_volume(
         ok = (kk >= 0) & (kk < n_z)
         lin = ((ci * n_a + cj) * n_z)[:, None] + kk
         flat[lin[ok]] = _gray_from_intensity(intensity[ok], s)
-    return SyntheticVolume(volume=vol, spacing_m=s.spacing_m, origin_m=origin)
-
-
-def save_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray] | SyntheticVolume) -> Path:
-    """Write arrays with ``numpy.savez_compressed`` (no pickles), atomically.
-
-    The file appears complete or not at all: it is written to a temporary file in the
-    same folder and renamed over ``path``.
-    """
-    if isinstance(arrays, SyntheticVolume):
-        arrays = arrays.arrays()
-    path = Path(path)
-    data = {k: np.asarray(v) for k, v in arrays.items()}
-    bad = [k for k, v in data.items() if v.dtype.hasobject]
-    if bad:
-        raise OCTSimError(f"{path}: arrays {', '.join(bad)} hold Python objects; only plain arrays can be saved")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return OCTVolume(volume=vol, spacing_m=s.spacing_m, origin_m=origin, axes=np.array(DEFAULT_AXES))
 
 
 def bscan_png(volume, index: int, path: str | os.PathLike, physical_aspect: bool = True) -> Path:
     """Write B-scan ``index`` as a PNG: depth down, A-lines across.
 
     Args:
-        volume: A :class:`SyntheticVolume`, a mapping with the contract's keys, or the
-            uint8 array (n_b, n_a, n_z) itself.
+        volume: An :class:`calib.oct.OCTVolume`, or the uint8 array (n_b, n_a, n_z) itself.
         index: B-scan index (0 <= index < n_b).
         path: Output file (.png).
         physical_aspect: Stretch the A-line direction so a pixel is as wide as it is
             deep in metres (needs the spacing, so not for a bare array).
     """
-    if isinstance(volume, SyntheticVolume):
-        volume = volume.arrays()
-    if isinstance(volume, Mapping):
-        vol, spacing = np.asarray(volume["volume"]), volume.get("spacing_m")
+    if isinstance(volume, OCTVolume):
+        vol, spacing = volume.volume, volume.spacing_m
     else:
         vol, spacing = np.asarray(volume), None
     if vol.ndim != 3 or vol.dtype != np.uint8:
@@ -473,9 +413,9 @@ def _main(argv: list[str] | None = None) -> None:
     import argparse
     import time
 
-    from sim.oct_tool import IA_TIP, ia_tip_mesh
+    from sim.devices.oct_tool import IA_TIP, ia_tip_mesh
 
-    ap = argparse.ArgumentParser(prog="python -m sim.oct", description=_main.__doc__)
+    ap = argparse.ArgumentParser(prog="python -m sim.devices.oct_render", description=_main.__doc__)
     ap.add_argument("--phi-deg", type=float, default=67.0, help="tool axis to lens axis angle")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--out", type=Path, help="folder for bscan.png and volume.npz")
@@ -495,7 +435,8 @@ def _main(argv: list[str] | None = None) -> None:
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         print(bscan_png(v, s.shape[0] // 2, args.out / "bscan.png"))
-        print(save_npz(args.out / "volume.npz", v))
+        save_volume(args.out / "volume.npz", v)
+        print(args.out / "volume.npz")
 
 
 if __name__ == "__main__":

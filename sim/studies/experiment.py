@@ -17,14 +17,13 @@ import numpy as np
 from tqdm import tqdm
 
 from calib.data import Measurements
-from calib.errors import CalibError
 from calib.ik import solve_ik
 from calib.kinematics import tool_poses
-from calib.parameters import nominal_vector
+from calib.parameters import ParameterLayout
 from calib.registration import register
 from calib.robot import Robot
-from sim.simulator import Simulator
-from sim.world import World
+from sim.world import CubeExperiment, ExperimentError, Simulator, TrackerSectorExperiment, World, parse_experiment
+from sim.world.settings import ExperimentSettings
 
 
 @dataclass
@@ -83,17 +82,6 @@ def _experiment(cal: Dataset, val: Dataset, reg: Dataset, rejected: dict, T_est:
 MAX_REJECTIONS_PER_POSE = 50  # a world that rejects more is broken, not unlucky
 
 
-class ExperimentError(CalibError):
-    """The experiment cannot find the poses it needs, or its settings are incomplete."""
-
-
-class _Settings(dict):
-    """The ``[experiment]`` table; a missing key is a one-line error naming it."""
-
-    def __missing__(self, key):
-        raise ExperimentError(f"world.toml [experiment]: missing key '{key}'")
-
-
 def _check_budget(rejected: Counter, needed: int, phase: str) -> None:
     if sum(rejected.values()) > MAX_REJECTIONS_PER_POSE * needed + 100:
         raise ExperimentError(
@@ -112,17 +100,20 @@ def _random_q(robot: Robot, rng: np.random.Generator, shrink: float = 1.0) -> np
     return rng.uniform(mid - half, mid + half)
 
 
-def ar607_experiment(robot: Robot, sim: Simulator, rng: np.random.Generator, settings: dict) -> Experiment:
+def ar607_experiment(
+    robot: Robot, sim: Simulator, rng: np.random.Generator, settings: TrackerSectorExperiment
+) -> Experiment:
     """The chapter 6 experiment (6.1)."""
     payloads = sim.world.payload_weights_n
     n_tools = len(robot.tools)
-    beta_nom = nominal_vector(robot)[:-6]
-    rejected = {"registration": Counter(), "calibration": Counter(), "validation": Counter()}
+    layout = ParameterLayout.for_robot(robot)
+    beta_nom = layout.nominal(robot)[layout.kinematic]
+    rejected: dict[str, Counter[str]] = {"registration": Counter(), "calibration": Counter(), "validation": Counter()}
     # 1. Registration: jog to random poses until 8 are seen; register with nominal DH, C = 0.
     reg = Dataset()
-    with _progress(settings["n_registration"], "registration") as bar:
-        while len(reg.q) < settings["n_registration"]:
-            _check_budget(rejected["registration"], settings["n_registration"], "registration")
+    with _progress(settings.n_registration, "registration") as bar:
+        while len(reg.q) < settings.n_registration:
+            _check_budget(rejected["registration"], settings.n_registration, "registration")
             q = _random_q(robot, rng, 0.6)
             meas = sim.measure(q, 0, 0.0)
             if meas.reading.rejected:
@@ -135,7 +126,7 @@ def ar607_experiment(robot: Robot, sim: Simulator, rng: np.random.Generator, set
     T_est = register(reg_data.p, nominal_points, sigma_p=robot.measurement.sigma_p).T_cmm_base
     tracker_in_base = np.linalg.inv(T_est)[:3, 3]
 
-    def phase(name: str, n_configs: int) -> tuple[Dataset, list]:
+    def phase(name: str, n_configs: int) -> Dataset:
         ds = Dataset()
         with _progress(n_configs * n_tools * len(payloads), name) as bar:
             while len(set(ds.config)) < n_configs:
@@ -166,34 +157,37 @@ def ar607_experiment(robot: Robot, sim: Simulator, rng: np.random.Generator, set
                 bar.update(len(rows))
         return ds
 
-    cal = phase("calibration", settings["n_calibration_configs"])
-    val = phase("validation", settings["n_validation_configs"])
+    cal = phase("calibration", settings.n_calibration_configs)
+    val = phase("validation", settings.n_validation_configs)
     return _experiment(cal, val, reg, rejected, T_est)
 
 
-def _workspace_point(rng: np.random.Generator, settings: dict, tracker_in_base: np.ndarray) -> np.ndarray:
+def _workspace_point(
+    rng: np.random.Generator, settings: TrackerSectorExperiment, tracker_in_base: np.ndarray
+) -> np.ndarray:
     """A point in the cylindrical workspace sector that faces the tracker (base frame)."""
-    r = rng.uniform(*settings["radius_m"])
+    r = rng.uniform(*settings.radius_m)
     heading = np.arctan2(tracker_in_base[1], tracker_in_base[0])
-    phi = heading + rng.uniform(-1, 1) * np.radians(settings["sector_deg"]) / 2
-    return np.array([r * np.cos(phi), r * np.sin(phi), rng.uniform(*settings["height_m"])])
+    phi = heading + rng.uniform(-1, 1) * np.radians(settings.sector_deg) / 2
+    return np.array([r * np.cos(phi), r * np.sin(phi), rng.uniform(*settings.height_m)])
 
 
-def iriss_experiment(robot: Robot, sim: Simulator, rng: np.random.Generator, settings: dict) -> Experiment:
+def iriss_experiment(robot: Robot, sim: Simulator, rng: np.random.Generator, settings: CubeExperiment) -> Experiment:
     """The chapter 7 experiment (7.1.3) with a PZ device."""
-    beta_nom = nominal_vector(robot)[:-6]
-    rejected = {"registration": Counter(), "calibration": Counter(), "validation": Counter()}
-    center = np.array(settings["cube_center_m"])
-    half = settings["cube_size_m"] / 2
-    cos_th = np.cos(np.radians(settings["phi_th_deg"]))
+    layout = ParameterLayout.for_robot(robot)
+    beta_nom = layout.nominal(robot)[layout.kinematic]
+    rejected: dict[str, Counter[str]] = {"registration": Counter(), "calibration": Counter(), "validation": Counter()}
+    center = np.array(settings.cube_center_m)
+    half = settings.cube_size_m / 2
+    cos_th = np.cos(np.radians(settings.phi_th_deg))
     # 1. Registration: the operator jogs the tool into view; 8 readings, nominal DH.
-    view = np.array(settings["view_half_m"])
+    view = np.array(settings.view_half_m)
     reg = Dataset()
     q_view = _jog_into_view(robot, sim, center)
-    with _progress(settings["n_registration"], "registration") as bar:
-        while len(reg.q) < settings["n_registration"]:
-            _check_budget(rejected["registration"], settings["n_registration"], "registration")
-            q = q_view + rng.normal(0.0, settings["jog_sigma"], robot.n_joints)
+    with _progress(settings.n_registration, "registration") as bar:
+        while len(reg.q) < settings.n_registration:
+            _check_budget(rejected["registration"], settings.n_registration, "registration")
+            q = q_view + rng.normal(0.0, settings.jog_sigma, robot.n_joints)
             meas = sim.measure(q, 0)
             if meas.reading.rejected:
                 rejected["registration"][meas.reading.rejected] += 1
@@ -234,8 +228,8 @@ def iriss_experiment(robot: Robot, sim: Simulator, rng: np.random.Generator, set
                 bar.update()
         return ds
 
-    cal = phase("calibration", settings["n_calibration"])
-    val = phase("validation", settings["n_validation"])
+    cal = phase("calibration", settings.n_calibration)
+    val = phase("validation", settings.n_validation)
     return _experiment(cal, val, reg, rejected, T_est)
 
 
@@ -244,13 +238,29 @@ def _jog_into_view(robot: Robot, sim: Simulator, center_m: np.ndarray) -> np.nda
     by jogging while watching the device (the only use of the truth in pose planning)."""
     T_base_cmm = np.linalg.inv(sim.world.T_cmm_base)
     target = T_base_cmm[:3, :3] @ center_m + T_base_cmm[:3, 3]
-    ik = solve_ik(robot, sim.beta_true[:-6], target, tool=0, n_starts=16, rng=np.random.default_rng(0))
+    beta_kin = sim.beta_true[ParameterLayout.for_robot(robot).kinematic]
+    ik = solve_ik(robot, beta_kin, target, tool=0, n_starts=16, rng=np.random.default_rng(0))
     return ik.q
 
 
-def run_experiment(scene: str, robot: Robot, world: World, rng: np.random.Generator, settings: dict) -> tuple:
-    """Build the simulator and run the scene's experiment; returns (Simulator, Experiment)."""
-    settings = _Settings(settings)
+def run_experiment(
+    scene: str, robot: Robot, world: World, rng: np.random.Generator, settings: ExperimentSettings | dict
+) -> tuple[Simulator, Experiment]:
+    """Build the simulator and run the scene's experiment; returns (Simulator, Experiment).
+
+    Args:
+        scene: "ar607" (tracker sector, 6.1) or "iriss" (cube, 7.1.3).
+        settings: Typed settings, or an ``[experiment]`` table to parse.
+
+    Raises:
+        ExperimentError: settings that do not fit the scene's experiment, or a world that
+            rejects nearly every candidate pose.
+    """
+    if isinstance(settings, dict):
+        settings = parse_experiment(settings, robot.n_joints)
     sim = Simulator(robot, world, rng)
-    experiment = {"ar607": ar607_experiment, "iriss": iriss_experiment}[scene]
-    return sim, experiment(robot, sim, rng, settings)
+    if scene == "ar607" and isinstance(settings, TrackerSectorExperiment):
+        return sim, ar607_experiment(robot, sim, rng, settings)
+    if scene == "iriss" and isinstance(settings, CubeExperiment):
+        return sim, iriss_experiment(robot, sim, rng, settings)
+    raise ExperimentError(f"scene {scene} cannot run a {type(settings).__name__}")

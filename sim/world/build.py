@@ -5,7 +5,7 @@ Bodies are the true DH frames: body ``link{i}_link`` sits at the constant part
 ``joint{i}_joint`` turns (or slides) about the parent's z axis, expressed in the child's
 coordinates, so that MuJoCo's kinematics composes ``Rz(q) A_i`` exactly as (5.7) -- but
 with its own code. Compliant joints are joint springs: stiffness 1/C and ``springref`` the
-motor-side (encoder) angle, set per pose by :mod:`sim.statics`. Tools are sites on the
+motor-side (encoder) angle, set per pose by :mod:`sim.world.statics`. Tools are sites on the
 flange, the payload a body welded to it whose mass is set per pose, the measuring device
 a site in the world. World frame = robot base frame.
 """
@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from calib.parameters import ParameterLayout
 from calib.robot import Robot
-from sim.world import World
+from sim.world.world import World
 
 ROBOT_GROUP = 1  # geoms that occlude the line of sight
 DEVICE_GROUP = 2
@@ -107,7 +107,7 @@ def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools
                               group=ROBOT_GROUP, rgba=[0.95, 0.55, 0.1, 1], contype=0, conaffinity=0)
         parent = body
     flange = parent
-    if world.tool_mesh is not None:
+    if world.tool_mesh is not None and world.assets_dir is not None:
         # Mesh paths stay relative ("assets/<file>") so that scene.xml is portable.
         spec.modelfiledir = str(world.assets_dir.parent)
         spec.meshdir = "assets"

@@ -10,7 +10,7 @@ ray entering it meets the far wall of the lumen, not a painted patch.
 No boolean engine is needed: the surface is built directly as one closed,
 consistently wound triangle mesh (sphere topology: outer skin, port wall, lumen), with
 structured grids on the surfaces of revolution and an O-grid around each end of the
-port. ``python -m sim.oct_tool`` rewrites the STL files in ``scenes/iriss/assets/``;
+port. ``python -m sim.devices.oct_tool`` rewrites the STL files in ``scenes/iriss/assets/``;
 sources of every dimension are in that folder's README.
 """
 
@@ -24,8 +24,10 @@ import numpy as np
 import trimesh
 
 from calib.errors import CalibError
+from calib.io import atomic_write_bytes
+from scenes import scene_dir
 
-ASSETS_DIR = Path(__file__).resolve().parent.parent / "scenes" / "iriss" / "assets"
+ASSETS_DIR = scene_dir("iriss") / "assets"
 
 
 class ToolGeometryError(CalibError):
@@ -199,10 +201,10 @@ def _surface(
     i1 = (ii + 1) % nt
     bld.add_faces(_quads(grid[kk, ii], grid[kk, i1], grid[kk + 1, i1], grid[kk + 1, ii]))
     # closed end and back disc
-    pole = bld.add_vertices([0.0, 0.0, z_equator + cap])[0]
+    pole = bld.add_vertices(np.array([0.0, 0.0, z_equator + cap]))[0]
     top = grid[-1]
     bld.add_faces(np.stack([top, np.roll(top, -1), np.full(nt, pole)], -1))
-    centre = bld.add_vertices([0.0, 0.0, z_back])[0]
+    centre = bld.add_vertices(np.array([0.0, 0.0, z_back]))[0]
     bottom = grid[0]
     bld.add_faces(np.stack([np.full(nt, centre), np.roll(bottom, -1), bottom], -1))
     # the patch boundary, counterclockwise in (theta, z) = seen from outside
@@ -280,11 +282,9 @@ def write_meshes(directory: Path = ASSETS_DIR) -> list[Path]:
     directory.mkdir(parents=True, exist_ok=True)
     paths = []
     for tip in TIPS.values():
-        path = directory / f"{tip.name}.stl"
-        tmp = path.with_suffix(".stl.tmp")
-        tmp.write_bytes(ia_tip_mesh(tip).export(file_type="stl"))
-        tmp.replace(path)
-        paths.append(path)
+        data = ia_tip_mesh(tip).export(file_type="stl")
+        assert isinstance(data, bytes)  # trimesh's binary STL
+        paths.append(atomic_write_bytes(directory / f"{tip.name}.stl", data))
     return paths
 
 

@@ -1,0 +1,120 @@
+"""The one file writer: atomic, never replacing a link or a special file, JSON that says what it is.
+
+Every file fkcal writes goes through :func:`atomic_write`: the content is written to a
+temporary file in the target's folder, flushed, and renamed over the target, so a reader
+(or a killed process) sees the old file or the new one, never a part. Two exceptions keep
+a user's data safe:
+
+* a symbolic link is written through: the file it points to is replaced, the link stays;
+* an existing path that is not a regular file (a FIFO, ``/dev/null``, a terminal) is
+  written to directly, without a rename that would replace the special file by a plain one.
+
+Every JSON document carries ``"format": "fkcal.<kind>/<version>"`` as its first key.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+FORMAT_VERSION = 1
+
+
+def _mode_for(path: Path) -> int:
+    """The permission bits a plain ``open()`` would give: the existing file's, else 0666 & ~umask."""
+    try:
+        return path.stat().st_mode & 0o7777
+    except OSError:
+        umask = os.umask(0o022)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], object]) -> Path:
+    """Write a file atomically through a callback that writes bytes to an open file.
+
+    Args:
+        path: Target file. A symlink is followed (its target is replaced); an existing
+            non-regular file is written in place.
+        write: Called once with a binary file object.
+
+    Returns:
+        The path written (as given).
+
+    Raises:
+        OSError: the folder is not writable; the error names ``path``.
+    """
+    given = Path(path)
+    target = Path(os.path.realpath(given)) if given.is_symlink() else given
+    try:
+        st = os.stat(target)
+    except FileNotFoundError:
+        st = None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        with open(target, "wb") as fh:  # a device or FIFO: never replace it
+            write(fh)
+        return given
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        os.chmod(tmp, _mode_for(target))
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        try:
+            os.replace(tmp, target)
+        except OSError as err:  # name the target, not the temporary file
+            raise OSError(err.errno, err.strerror, str(given)) from None
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return given
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write bytes atomically (see :func:`atomic_write`)."""
+    return atomic_write(path, lambda fh: fh.write(data))
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write UTF-8 text atomically (see :func:`atomic_write`).
+
+    Raises:
+        TypeError: ``text`` is not a string.
+    """
+    if not isinstance(text, str):
+        raise TypeError(f"atomic_write_text needs str, got {type(text).__name__}")
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def json_document(kind: str, payload: dict[str, Any], version: int = FORMAT_VERSION) -> dict[str, Any]:
+    """``payload`` with ``"format": "fkcal.<kind>/<version>"`` as its first key."""
+    return {"format": f"fkcal.{kind}/{version}", **{k: v for k, v in payload.items() if k != "format"}}
+
+
+def json_text(kind: str, payload: dict[str, Any], sort_keys: bool = False) -> str:
+    """The JSON text of :func:`json_document` (non-finite floats become ``null``)."""
+    return json.dumps(_finite(json_document(kind, payload)), indent=1, sort_keys=sort_keys, allow_nan=False) + "\n"
+
+
+def write_json(path: str | os.PathLike, kind: str, payload: dict[str, Any], sort_keys: bool = False) -> Path:
+    """Write a JSON document of ``kind`` atomically."""
+    return atomic_write_text(path, json_text(kind, payload, sort_keys))
+
+
+def _finite(obj: Any) -> Any:
+    """JSON has no inf or NaN: write them as null (an unidentifiable sigma is ``null``)."""
+    if isinstance(obj, float):
+        return obj if obj == obj and obj not in (float("inf"), float("-inf")) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj

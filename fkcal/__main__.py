@@ -1,0 +1,7 @@
+"""``python -m fkcal``: the command line."""
+
+import sys
+
+from fkcal.cli import main
+
+sys.exit(main())

@@ -1,0 +1,62 @@
+"""The ``fkcal`` command line: one module per command group, this one dispatches.
+
+Exit codes: 0 success; 2 bad input (one line on stderr naming the file, row or key);
+3 the solver did not converge or stopped where a local minimum is suspected (the result
+is still written, with ``converged: false``); 130 interrupted (Ctrl-C).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from fkcal import __version__
+from fkcal.cli import bench, calibrate, oct, simulate
+from fkcal.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, Parser
+
+COMMAND_GROUPS = (calibrate, simulate, oct, bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of every sub-command."""
+    parser = Parser(prog="fkcal", description="Forward-kinematics calibration of serial robots.")
+    parser.add_argument("--version", action="version", version=f"fkcal {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for group in COMMAND_GROUPS:
+        group.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one command; return its exit code (never raises for bad input)."""
+    from calib.errors import CalibError, RegistrationError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("fkcal: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except RegistrationError as err:  # the data cannot fix T_cmm_base: name the data file
+        where = f"{args.data}: " if getattr(args, "data", None) else ""
+        print(f"fkcal: error: {where}{err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except CalibError as err:
+        print(f"fkcal: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as err:
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"fkcal: error: {where}{err.strerror or err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as err:  # a bug: one line, unless debugging
+        if os.environ.get("FKCAL_DEBUG"):
+            raise
+        print(f"fkcal: internal error ({type(err).__name__}: {err}); rerun with FKCAL_DEBUG=1 for a traceback",
+              file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,207 @@
+"""``fkcal calibrate`` and ``fkcal identifiability``: the calibration library's commands."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from calib.data import load_measurements
+from calib.identifiability import analyze
+from calib.identify import CalibrationOptions, CalibrationResult, calibrate, initial_parameters, select_fixed
+from calib.model import CalibrationModel
+from calib.parameters import PARAMETER_SETS, ParameterLayout
+from calib.robot import load_robot
+from calib.solvers import SolverOptions
+from calib.units import format_table, to_display, unit_of
+from fkcal.cli.common import (
+    EXIT_NOT_CONVERGED,
+    UsageError,
+    check_outputs,
+    console,
+    floats,
+    positive_float,
+    positive_int,
+    write_output_json,
+)
+
+
+def fix_option(text: str) -> str | tuple[str, ...]:
+    """``--fix``: auto, none, or a comma-separated list of names."""
+    if text in ("auto", "none"):
+        return text
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise UsageError("--fix: expected auto, none or a comma-separated list of parameter names")
+    return names
+
+
+def bias_option(text: str | None) -> dict[str, float] | None:
+    """``--bias NAME=BOUND,...`` [SI] for the variance-bias test (3.50)."""
+    if text is None:
+        return None
+    out = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise UsageError(f"--bias: expected NAME=BOUND,... in SI units, got {item!r}") from None
+        if not sep or not np.isfinite(out[name.strip()]) or out[name.strip()] < 0:
+            raise UsageError(f"--bias: expected NAME=BOUND with a finite bound >= 0, got {item!r}")
+    return out
+
+
+def parameter_table(result: CalibrationResult, layout: ParameterLayout) -> str:
+    """Identified deviations from nominal in the thesis' units (Tables 6.1, 6.2)."""
+    rows = []
+    for name, kind in zip(layout.names, layout.kinds, strict=True):
+        k = layout.index[name]
+        value, nominal = result.beta[k], result.nominal[k]
+        unit = unit_of(kind)
+        if kind.startswith("ct_"):
+            shown, label = to_display(kind, value), "value"
+        else:
+            shown, label = to_display(kind, value - nominal), "deviation"
+        std = result.std.get(name)
+        digits = 6 if unit == "m" else 4
+        if name in result.fixed:
+            sigma = "fixed"
+        elif std is None or not np.isfinite(std):
+            sigma = "unidentifiable"
+        else:
+            sigma = f"{to_display(kind, std):.{digits}f}"
+        rows.append([name, label, f"{shown:.{digits}f}", sigma, unit])
+    return format_table(["param", "", "identified", "1 sigma", "unit"], rows)
+
+
+def residual_table(result: CalibrationResult) -> str:
+    """Residual errors in mm and deg (Tables 6.3, 7.3)."""
+    rows = []
+    for which, m in result.residuals.items():
+        row = [which, str(m["n"]), f"{m['position_rms_m'] * 1e3:.4f}", f"{m['position_max_m'] * 1e3:.4f}",
+               f"{m['position_std_m'] * 1e3:.4f}"]
+        if "direction_rms_rad" in m:
+            row += [f"{np.rad2deg(m['direction_rms_rad']):.4f}", f"{np.rad2deg(m['direction_max_rad']):.4f}"]
+        rows.append(row)
+    header = ["points", "n", "rms mm", "max mm", "std mm"]
+    if any("direction_rms_rad" in m for m in result.residuals.values()):
+        header += ["rms deg", "max deg"]
+    return format_table(header, rows)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    check_outputs({"--out": args.out}, [args.robot, args.data, args.validate])
+    out = console(args.out)
+    robot = load_robot(args.robot)
+    data = load_measurements(args.data, robot)
+    validation = load_measurements(args.validate, robot) if args.validate else None
+    options = CalibrationOptions(
+        scheme=args.scheme,
+        params=args.params,
+        fix=fix_option(args.fix),
+        ct_guess=None if args.ct_guess is None else np.array(floats(args.ct_guess, 6, "--ct-guess")),
+        jacobian=args.jacobian,
+        solver=SolverOptions(method=args.solver, damping=args.damping, eps_f=args.eps_f,
+                             max_iterations=args.max_iterations),
+    )
+    result = calibrate(robot, data, options, validation)
+    layout = ParameterLayout.for_robot(robot)
+    print(f"robot {robot.name}: {data.n_poses} poses, measurement {robot.measurement.kind}, "
+          f"scheme {result.scheme}, {len(result.free)} free parameters", file=out)
+    if result.fixed:
+        print("fixed at nominal: " + ", ".join(result.fixed), file=out)
+    print(file=out)
+    print(parameter_table(result, layout), file=out)
+    print(file=out)
+    print(residual_table(result), file=out)
+    print(file=out)
+    print(f"{result.iterations} iterations, {result.time_s * 1e3:.1f} ms ({result.status}); "
+          f"variance factor {result.variance_factor:.3g}", file=out)
+    for warning in result.warnings:
+        print(f"warning: {warning}", file=out)
+    if args.out:
+        write_output_json(args.out, "result", result.to_json())
+        print(f"wrote {args.out}", file=out)
+    if not result.converged:
+        print(f"fkcal: the solver did not converge ({result.status}); the result is not a calibration",
+              file=sys.stderr)
+        return EXIT_NOT_CONVERGED
+    return 0
+
+
+def cmd_identifiability(args: argparse.Namespace) -> int:
+    check_outputs({"--json": args.json}, [args.robot, args.data])
+    out = console(args.json)
+    robot = load_robot(args.robot)
+    data = load_measurements(args.data, robot)
+    model = CalibrationModel(robot, data)
+    beta0 = initial_parameters(model)
+    layout = model.layout
+    fixed, _ = select_fixed(model, beta0, CalibrationOptions(params=args.params, fix="none"))
+    free = [n for n in layout.names if n not in fixed]
+    joint_sigma = None
+    if args.joint_sigma is not None:
+        joint_sigma = np.array(floats(args.joint_sigma, robot.n_joints, "--joint-sigma"))
+        if np.any(joint_sigma < 0) or np.any(joint_sigma > 1.0):
+            raise UsageError(f"--joint-sigma: expected {robot.n_joints} encoder noise levels in [0, 1] rad or m, "
+                             f"got {args.joint_sigma!r}")
+    report = analyze(model, beta0, free, joint_sigma=joint_sigma, bias_bounds=bias_option(args.bias))
+    print(f"robot {robot.name}: {data.n_poses} poses, measurement {robot.measurement.kind}, "
+          f"{len(free)} parameters analysed", file=out)
+    for name, cause in report.redundant.items():
+        print(f"redundant  {name}: {cause}", file=out)
+    for g in report.dependent:
+        print(f"dependent  {{{', '.join(g.names)}}} (nullity {g.nullity}): {g.cause}; fix {', '.join(g.fixed) or '-'}",
+              file=out)
+    for text in report.unresolved:
+        print(f"unresolved {{{text}}}: only CT parameters could be fixed, which is never done automatically", file=out)
+    for note in report.notes:
+        print(f"note: {note}", file=out)
+    print("suggested fixed: " + (", ".join(report.suggested_fixed) or "none"), file=out)
+    s = report.singular_values
+    if s.size:
+        print(f"scaled-Jacobian singular values: max {s[0]:.4g}, min {s[-1]:.4g}", file=out)
+    worst = sorted(report.scaled_crb.items(), key=lambda kv: -kv[1])[:5]
+    if worst:
+        print("largest scaled CRB (3.39): " + ", ".join(f"{n} {v:.3g}" for n, v in worst), file=out)
+    if report.variance_bias is not None:
+        vb = report.variance_bias
+        verdict = "lowers" if vb.fix_lowers_mse else "is not shown to lower"
+        print(f"variance-bias (3.50): fixing {', '.join(vb.names)} {verdict} every MSE (value {vb.value:.3g})",
+              file=out)
+    if args.json:
+        write_output_json(args.json, "identifiability", report.to_json())
+        print(f"wrote {args.json}", file=out)
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``calibrate`` and ``identifiability`` to the sub-command parsers."""
+    c = sub.add_parser("calibrate", help="identify DH, compliance and CT parameters from measured data")
+    c.add_argument("--robot", required=True, help="robot.toml")
+    c.add_argument("--data", required=True, help="calibration measurements (CSV)")
+    c.add_argument("--validate", help="validation measurements (CSV)")
+    c.add_argument("--scheme", choices=["nested", "generic"], default="nested")
+    c.add_argument("--params", choices=list(PARAMETER_SETS), default=None,
+                   help="parameter set of Table 6.3 (default: every parameter the robot file defines)")
+    c.add_argument("--fix", default="auto", help="auto | none | NAME,NAME,... held at nominal")
+    c.add_argument("--ct-guess", help="generic scheme: initial CT X,Y,Z,R1,R2,R3 [m, rad]")
+    c.add_argument("--solver", choices=["lm", "gn", "scipy"], default="lm")
+    c.add_argument("--damping", choices=["marquardt", "identity"], default="marquardt",
+                   help="LM damping: lambda*diag(J^T J) (2.37) or lambda*I (2.27)")
+    c.add_argument("--jacobian", choices=["exact", "fd"], default="exact")
+    c.add_argument("--eps-f", type=positive_float, default=1e-9, help="error-change tolerance (2.26)")
+    c.add_argument("--max-iterations", type=positive_int, default=200)
+    c.add_argument("--out", help="write result.json here (- for stdout)")
+    c.set_defaults(func=cmd_calibrate)
+
+    i = sub.add_parser("identifiability", help="find unidentifiable parameters (chapter 3)")
+    i.add_argument("--robot", required=True)
+    i.add_argument("--data", required=True, help="measured or designed poses (CSV)")
+    i.add_argument("--params", choices=list(PARAMETER_SETS), default=None)
+    i.add_argument("--joint-sigma", help="encoder noise per joint q1..qh [rad or m], for V_e (3.3)")
+    i.add_argument("--bias", help="variance-bias test (3.50): NAME=BOUND,... [SI]")
+    i.add_argument("--json", help="write the report here (- for stdout)")
+    i.set_defaults(func=cmd_identifiability)

@@ -1,0 +1,135 @@
+"""What every command shares: the parser, option types, exit codes and the safe output writer."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from calib.errors import CalibError
+
+EXIT_BAD_INPUT = 2
+EXIT_NOT_CONVERGED = 3
+EXIT_INTERRUPTED = 130
+
+
+class UsageError(CalibError):
+    """A command-line value that does not parse, or an output that would replace an input."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with the house rule: a usage error is one line on stderr, exit code 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def seed(text: str) -> int:
+    """argparse type: a seed, an integer >= 0 (what ``numpy.random.default_rng`` takes)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return value
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def floats(text: str, n: int, what: str) -> list[float]:
+    """``n`` comma-separated finite numbers.
+
+    Raises:
+        UsageError: naming the option ``what``.
+    """
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UsageError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        raise UsageError(f"{what}: expected {n} comma-separated finite numbers, got {text!r}")
+    return values
+
+
+def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike | None]) -> None:
+    """Refuse an output path that is one of the command's inputs (never lose a user's data).
+
+    Args:
+        outputs: Option name -> path (None or "-" are skipped).
+        inputs: The files the command reads.
+
+    Raises:
+        UsageError: an output resolves to an input.
+    """
+    resolved = {}
+    for p in inputs:
+        if p is not None and str(p) != "-":
+            resolved[os.path.realpath(p)] = str(p)
+    for option, path in outputs.items():
+        if path is None or path == "-":
+            continue
+        real = os.path.realpath(path)
+        if real in resolved:
+            raise UsageError(f"{option} {path}: is the input {resolved[real]}; choose another output file")
+
+
+def write_output_json(path: str, kind: str, payload: dict[str, Any]) -> None:
+    """Write a JSON document (``"format": "fkcal.<kind>/1"``) to a file, or to stdout for ``-``."""
+    from calib.io import json_text, write_json
+
+    if path == "-":
+        sys.stdout.write(json_text(kind, payload))
+        return
+    write_json(path, kind, payload)
+
+
+def console(*outputs: str | None):
+    """Where the human-readable text goes: stderr when a JSON output is stdout (``-``)."""
+    return sys.stderr if "-" in outputs else sys.stdout
+
+
+def existing_file(path: str | Path, option: str) -> Path:
+    """The path of an input file, checked to exist.
+
+    Raises:
+        UsageError: naming the option.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"{option} {path}: no such file")
+    return p

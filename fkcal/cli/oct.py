@@ -1,0 +1,81 @@
+"""``fkcal localize`` and ``fkcal oct-precision``: OCT tool localization (thesis 5.4, 7.1.1)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+
+from fkcal.cli.common import UsageError, check_outputs, console, seed, write_output_json
+
+
+def cmd_localize(args: argparse.Namespace) -> int:
+    from calib.oct import LocalizationOptions, load_volume, localize
+
+    check_outputs({"--png": args.png, "--json": args.json}, [args.scan])
+    out = console(args.json)
+    vol = load_volume(args.scan)
+    loc = localize(vol, LocalizationOptions(tip_model=args.tip_model))
+    if loc.detected:
+        tip = ", ".join(f"{v * 1e3:.4f}" for v in loc.tip_m)
+        axis = ", ".join(f"{v:.6f}" for v in loc.axis_m)
+        print(f"{args.scan}: tip [{tip}] mm, axis [{axis}] in the device frame ({args.tip_model} tip model)", file=out)
+        print(f"quality: {loc.n_surface} surface points, {loc.n_shaft} on the shaft, radius "
+              f"{loc.radius_m * 1e3:.4f} mm, cylinder fit rms {loc.rms_m * 1e6:.1f} um"
+              + (f"; POOR: {loc.reason}" if loc.poor else ""), file=out)
+    else:
+        print(f"{args.scan}: no tool detected ({loc.reason})", file=out)
+    if args.png:
+        from calib.oct.draw import bscan_overlay_png
+
+        print(f"wrote {bscan_overlay_png(vol, loc, args.png)}", file=out)
+    if args.json:
+        write_output_json(args.json, "localization", loc.to_dict())
+    return 0
+
+
+def cmd_oct_precision(args: argparse.Namespace) -> int:
+    from calib.oct import LocalizationOptions
+    from sim.devices.oct import OCTDevice
+    from sim.studies.precision import precision_test
+
+    if args.n < 2:
+        raise UsageError("--n: expected at least 2 scans")
+    if not (math.isfinite(args.phi_deg) and 0 <= args.phi_deg <= 90):
+        raise UsageError(f"--phi-deg: expected an angle in [0, 90] deg, got {args.phi_deg}")
+    out = console(args.json)
+    device = OCTDevice(localization=LocalizationOptions(tip_model=args.tip_model))
+    result = precision_test(n=args.n, seed=args.seed, phi_deg=args.phi_deg, device=device)
+    for res in (result, result["other_tip_model"]):
+        model = res.get("tip_model", args.tip_model)
+        if res["n"] == 0:
+            print(f"{model}: no detection in {res['n_scans']} scans", file=out)
+            continue
+        print(f"{model} tip model, {res['n']}/{res['n_scans']} scans at {args.phi_deg:g} deg: scatter rms tip "
+              f"{res['tip_scatter_rms_m'] * 1e6:.1f} um, axis {np.rad2deg(res['axis_scatter_rms_rad']):.4f} deg; "
+              f"bias tip {res['tip_bias_m'] * 1e6:.1f} um ({res['tip_bias_along_axis_m'] * 1e6:+.1f} along the "
+              f"axis), axis {np.rad2deg(res['axis_bias_rad']):.4f} deg (thesis 7.1.1: 15 um, 0.035 deg scatter)",
+              file=out)
+    if args.json:
+        write_output_json(args.json, "oct-precision", result)
+        print(f"wrote {args.json}", file=out)
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``localize`` and ``oct-precision`` to the sub-command parsers."""
+    lo = sub.add_parser("localize", help="tool tip and axis from an OCT volume scan (thesis 5.4)")
+    lo.add_argument("scan", help="volume .npz (docs/oct-volume-format.md)")
+    lo.add_argument("--png", help="draw the B-scan through the tip with the surface and the fitted axis")
+    lo.add_argument("--tip-model", choices=["thesis", "hemisphere"], default="thesis")
+    lo.add_argument("--json", help="write the localization here (- for stdout)")
+    lo.set_defaults(func=cmd_localize)
+
+    op = sub.add_parser("oct-precision", help="the OCT precision test of 7.1.1 on synthetic scans")
+    op.add_argument("--n", type=int, default=30)
+    op.add_argument("--seed", type=seed, default=0)
+    op.add_argument("--phi-deg", type=float, default=67.0, help="tool axis angle to the lens axis")
+    op.add_argument("--tip-model", choices=["thesis", "hemisphere"], default="hemisphere")
+    op.add_argument("--json", help="write the figures here (- for stdout)")
+    op.set_defaults(func=cmd_oct_precision)

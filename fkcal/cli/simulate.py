@@ -1,0 +1,73 @@
+"""``fkcal simulate`` and ``fkcal scenario``: the MuJoCo bench's commands (MuJoCo imported on use)."""
+
+from __future__ import annotations
+
+import argparse
+
+from calib.units import format_table
+from fkcal.cli.common import seed
+from scenes import SCENES
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from sim.studies.simulate import SimulateOptions, simulate
+
+    options = SimulateOptions(scene=args.scene, seed=args.seed, truth=args.truth, unmodeled=args.unmodeled,
+                              cmm=args.cmm, cartridge=args.cartridge, keep_volumes=args.keep_volumes)
+    _, exp = simulate(options, args.out)
+    counts = ", ".join(f"{getattr(exp, n).n_poses} {n}" for n in ("registration", "calibration", "validation"))
+    rejected = sum(sum(v.values()) for v in exp.rejected.values())
+    print(f"simulated {args.scene} (seed {args.seed}, truth {args.truth}, unmodeled {args.unmodeled}): {counts} "
+          f"poses; {rejected} candidate poses rejected (see manifest.json)")
+    print(f"wrote {args.out}/")
+    return 0
+
+
+def cmd_scenario(args: argparse.Namespace) -> int:
+    from sim.studies.report import write_report
+    from sim.studies.scenario import ScenarioOptions, run_scenario
+
+    summary = run_scenario(ScenarioOptions(seed=args.seed, quick=args.quick, unmodeled=args.unmodeled), args.out)
+    path = write_report(summary, args.out)
+    rows = []
+    for p in ("ct", "ct+dh", "ct+dh+c"):
+        t = summary["table_6_3"][p]
+        by = summary["validation_by_payload"][p]
+        rows.append([p, f"{t['calibration']['position_rms_m'] * 1e3:.3f}",
+                     f"{t['validation']['position_rms_m'] * 1e3:.3f}"]
+                    + [f"{v['position_rms_m'] * 1e3:.3f}" for v in by.values()])
+    weights = list(summary["validation_by_payload"]["ct"])
+    print(f"AR-607 scenario (seed {args.seed}{', quick' if args.quick else ''}): unidentifiable "
+          f"{', '.join(summary['unidentifiable'])}; {summary['n_identified']} parameters identified")
+    print(format_table(["parameters", "cal rms mm", "val rms mm"] + [f"val {w} N" for w in weights], rows))
+    nvg = summary["nested_vs_generic"]
+    rob = summary["robustness"]
+    print(f"nested {nvg['nested']['iterations']} vs generic {nvg['generic']['iterations']} iterations "
+          f"(CT = 0: generic {rob['very_bad']['generic_iterations']}, at optimum "
+          f"{rob['very_bad']['generic_reached_optimum']}); max parameter difference "
+          f"{nvg['max_abs_param_difference']:.1e}")
+    print(f"report: {path}")
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``simulate`` and ``scenario`` to the sub-command parsers."""
+    s = sub.add_parser("simulate", help="simulate a scene's calibration experiment in MuJoCo")
+    s.add_argument("scene", choices=list(SCENES))
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--seed", type=seed, default=0)
+    s.add_argument("--truth", choices=["table", "random"], default="table")
+    s.add_argument("--unmodeled", choices=["default", "none"], default="default")
+    s.add_argument("--cmm", choices=["tracker", "ideal-pz", "oct"], default=None,
+                   help="measuring device (default: the scene's: tracker for ar607, ideal-pz for iriss)")
+    s.add_argument("--keep-volumes", action="store_true", help="with --cmm oct: keep every scan in OUT/volumes/")
+    s.add_argument("--cartridge", help="iriss: simulate after a tool exchange to this cartridge (e.g. exchanged)")
+    s.set_defaults(func=cmd_simulate)
+
+    sc = sub.add_parser("scenario", help="reproduce the thesis' chapter 6 in the simulator, with a report")
+    sc.add_argument("robot", choices=["ar607"])
+    sc.add_argument("--out", required=True, help="output folder")
+    sc.add_argument("--seed", type=seed, default=0)
+    sc.add_argument("--quick", action="store_true", help="a smaller run (for tests)")
+    sc.add_argument("--unmodeled", choices=["default", "none"], default="default")
+    sc.set_defaults(func=cmd_scenario)

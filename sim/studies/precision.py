@@ -1,0 +1,69 @@
+"""The OCT precision test of thesis 7.1.1: repeated scans of a fixed tool with fresh noise."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from calib.metrics import angle_between
+from calib.oct import localize
+from sim.devices.oct import OCTDevice
+from sim.devices.oct_render import tool_pose
+
+
+def precision_test(n: int = 30, seed: int = 0, phi_deg: float = 67.0, device: OCTDevice | None = None) -> dict:
+    """Thesis 7.1.1: ``n`` scans of a fixed tool with fresh noise.
+
+    The tool tip sits at the scan centre with its axis ``phi_deg`` from the lens axis
+    (the IRISS cube's typical angle). Scatter is about the mean of the n estimates;
+    bias compares that mean with the true tip (the apex of the mesh) and axis. The
+    same scans are also localized with the other tip model, for comparison.
+
+    Returns:
+        ``tip_scatter_rms_m``, ``axis_scatter_rms_rad``, ``tip_bias_m``,
+        ``axis_bias_rad``, ``n`` (detected scans), ``n_scans``, ``tip_model``, the tip bias
+        split along and across the axis, and ``other_tip_model`` with the same figures.
+    """
+    device = device or OCTDevice()
+    other = replace(device.localization, tip_model="thesis" if device.localization.tip_model != "thesis"
+                    else "hemisphere")
+    rng = np.random.default_rng(seed)
+    T = tool_pose(np.array(device.settings.center_m), math.radians(phi_deg), psi_rad=math.radians(30.0))
+    results: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {device.localization.tip_model: [],
+                                                                 other.tip_model: []}
+    for _ in range(n):
+        vol = device.scan(T, rng)
+        for options in (device.localization, other):
+            loc = localize(vol, options)
+            if loc.detected:
+                results[options.tip_model].append((loc.tip_m, loc.axis_m))
+    out = _scatter(results[device.localization.tip_model], T, n, phi_deg)
+    out["tip_model"] = device.localization.tip_model
+    out["other_tip_model"] = {"tip_model": other.tip_model, **_scatter(results[other.tip_model], T, n, phi_deg)}
+    return out
+
+
+def _scatter(found: list, T: np.ndarray, n: int, phi_deg: float) -> dict:
+    true_tip, true_axis = T[:3, 3], T[:3, 2]
+    if not found:
+        return {"n": 0, "n_scans": n, "phi_deg": phi_deg}
+    tips = np.array([f[0] for f in found])
+    axes = np.array([f[1] for f in found])
+    mean_tip = tips.mean(axis=0)
+    mean_axis = axes.mean(axis=0)
+    mean_axis /= np.linalg.norm(mean_axis)
+    bias = mean_tip - true_tip
+    along = float(bias @ true_axis)
+    return {
+        "n": int(len(tips)),
+        "n_scans": n,
+        "phi_deg": phi_deg,
+        "tip_scatter_rms_m": float(np.sqrt(np.mean(np.sum((tips - mean_tip) ** 2, axis=1)))),
+        "axis_scatter_rms_rad": float(np.sqrt(np.mean(angle_between(axes, mean_axis[None]) ** 2))),
+        "tip_bias_m": float(np.linalg.norm(bias)),
+        "tip_bias_along_axis_m": along,
+        "tip_bias_across_axis_m": float(np.linalg.norm(bias - along * true_axis)),
+        "axis_bias_rad": float(angle_between(mean_axis, true_axis)),
+    }
