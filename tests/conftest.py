@@ -63,11 +63,10 @@ def synthesize(
 ) -> Measurements:
     """Measurements generated with calib's own model (for library unit tests only)."""
     layout = ParameterLayout.for_robot(robot)
-    n_kin = layout.n - 6
-    T = transform_from_ct(beta_true[n_kin:], robot.measurement.euler)
-    poses = tool_poses(robot, beta_true[:n_kin], q, tau, tool)
+    T = transform_from_ct(beta_true[layout.ct], robot.measurement.euler)
+    poses = tool_poses(robot, beta_true[layout.kinematic], q, tau, tool)
     p = poses.p @ T[:3, :3].T + T[:3, 3]
-    cols = {"P": [], "PZ": [2], "T": [0, 1, 2]}[robot.measurement.kind]
+    cols = list(robot.measurement.kind.axis_columns)
     dirs = np.swapaxes((T[:3, :3] @ poses.R)[:, :, cols], 1, 2)
     if noise:
         m = robot.measurement
@@ -95,7 +94,7 @@ def perturbed_truth(robot: Robot, rng: np.random.Generator, scale: float = 1.0) 
             beta[k] += scale * rng.normal(0, np.deg2rad(0.1))
         elif kind == "compliance":
             beta[k] += scale * rng.uniform(0, 1e-4)
-    beta[-6:] = [2.6, 2.0, -0.5, 0.4, -0.3, 0.2]
+    beta[layout.ct] = [2.6, 2.0, -0.5, 0.4, -0.3, 0.2]
     return beta
 
 

@@ -44,8 +44,8 @@ def test_noise_free_recovery_is_exact(rng, kinds, kind, n_tools, euler, scheme):
     data = synthesize(robot, truth, *_inputs(robot, rng, 50, n_tools))
     res = calibrate(robot, data, CalibrationOptions(scheme=scheme, fix=fixed, solver=TIGHT))
     assert res.converged, res.status
-    n_kin = ParameterLayout.for_robot(robot).n - 6
-    np.testing.assert_allclose(res.beta[:n_kin], truth[:n_kin], rtol=0, atol=1e-9)
+    kin = ParameterLayout.for_robot(robot).kinematic
+    np.testing.assert_allclose(res.beta[kin], truth[kin], rtol=0, atol=1e-9)
     model = CalibrationModel(robot, data)
     np.testing.assert_allclose(res.T_cmm_base, model.predict(truth).T_cmm_base, atol=1e-9)
 
@@ -120,7 +120,8 @@ def test_nested_is_robust_to_a_zero_ct_guess(seed):
     zero = calibrate(robot, data, CalibrationOptions(scheme="generic", fix=BENCH_FIXED, ct_guess=np.zeros(6)))
     assert nested.converged and good.converged
     assert nested.iterations <= good.iterations
-    np.testing.assert_allclose(good.beta[:-6], nested.beta[:-6], atol=1e-8)
+    kin = ParameterLayout.for_robot(robot).kinematic
+    np.testing.assert_allclose(good.beta[kin], nested.beta[kin], atol=1e-8)
     at_optimum = zero.solve.cost <= nested.solve.cost * (1 + 1e-9)
     assert zero.iterations >= 5 * nested.iterations or not at_optimum
     if not at_optimum:

@@ -165,8 +165,13 @@ def test_identified_parameters_match_truth(default_result, problem):
     assert r["std"]["a2"] < 1e-5  # and the sigmas are those of a real calibration (< 10 um)
 
 
-# Solvers and schemes agree; --eps-f 1e-12 so that every run stops at the optimum to
-# well below 1e-6 sigma (at the default 1e-9 they differ by a few 1e-6 sigma).
+# Solvers and schemes agree to what the stopping rule guarantees. A stop by the
+# error-change rule (2.26) at relative change eps_f leaves a cost excess over the optimum
+# of about 2 eps_f S for a superlinearly converging run, and at most 2 eps_f S rho/(1-rho)
+# for one converging linearly at rate rho (lambda*I damping in badly scaled directions);
+# rho <= 0.99 gives a factor 100. A cost excess dS bounds every parameter's distance from
+# the optimum in sigma units by sqrt(dS) (delta^T C^-1 delta >= delta_i^2 / C_ii, C the
+# covariance at variance factor ~1), and two runs differ by at most the sum of theirs.
 @pytest.mark.parametrize(
     "options",
     [["--solver", "gn"], ["--solver", "scipy"], ["--scheme", "generic", "--jacobian", "fd"], ["--scheme", "generic"],
@@ -181,8 +186,11 @@ def test_solvers_and_schemes_agree(problem, tmp_path, capsys, options, reference
     assert r["scheme"] == ("generic" if "generic" in options else "nested")
     ref = reference_tight
     assert r["fixed"] == ref["fixed"]
+    eps_f = 1e-12
+    excess = [2 * eps_f * c * 100 for c in (r["final_cost"], ref["final_cost"])]
+    bound = sum(math.sqrt(e) for e in excess)  # sigma units
     for n, s in ref["std"].items():
-        assert abs(_wrapped(n, r["params"][n], ref["params"][n])) <= 1e-6 * s, n
+        assert abs(_wrapped(n, r["params"][n], ref["params"][n])) <= bound * s, n
 
 
 @pytest.fixture(scope="module")

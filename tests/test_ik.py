@@ -11,13 +11,13 @@ from conftest import random_configs, random_robot
 from calib.errors import CalibError, DataError, ParameterError
 from calib.ik import IKResult, ik_residuals, solve_ik, solve_ik_many
 from calib.kinematics import tool_poses
-from calib.parameters import nominal_vector
+from calib.parameters import ParameterLayout, nominal_vector
 from calib.robot import Robot, transform_from_xyz_rpy
 
 
 def _beta_kin(robot: Robot, rng: np.random.Generator) -> np.ndarray:
     """Nominal kinematic parameters with small deviations (a 'calibrated' model)."""
-    beta = nominal_vector(robot)[:-6]
+    beta = nominal_vector(robot)[ParameterLayout.for_robot(robot).kinematic]
     return beta + rng.normal(0, 1e-3, beta.shape)
 
 

@@ -75,7 +75,7 @@ def reference_fk(robot, beta_kin, q, tau):
 @pytest.mark.parametrize("extended", [True, False])
 def test_fk_matches_thesis_matrices(rng, kinds, extended):
     robot = random_robot(rng, kinds=kinds, extended=extended)
-    beta = perturbed_truth(robot, rng)[:-6]
+    beta = perturbed_truth(robot, rng)[ParameterLayout.for_robot(robot).kinematic]
     q = random_configs(robot, rng, 7)
     tau = rng.uniform(-40, 40, q.shape)
     T = flange_transforms(robot, beta, q, tau)
@@ -192,7 +192,7 @@ def test_free_column_selection(rng):
 @pytest.mark.parametrize("kinds", ["RRRRRR", "RRPR"])
 def test_joint_twists_match_finite_differences(rng, kinds):
     robot = random_robot(rng, kinds=kinds, kind="T")
-    beta = perturbed_truth(robot, rng)[:-6]
+    beta = perturbed_truth(robot, rng)[ParameterLayout.for_robot(robot).kinematic]
     q = random_configs(robot, rng, 5)
     tau = rng.uniform(-30, 30, q.shape)
     tool = rng.integers(0, 3, 5)
@@ -212,7 +212,7 @@ def test_joint_twists_match_finite_differences(rng, kinds):
 def test_compliance_is_rotation_by_C_tau(rng):
     """Q = Rz(q + C tau) (5.18): a torque acts like the equivalent joint offset."""
     robot = random_robot(rng, kinds="RRR")
-    beta = nominal_vector(robot)[:-6]
+    beta = nominal_vector(robot)[ParameterLayout.for_robot(robot).kinematic]
     layout = ParameterLayout.for_robot(robot)
     q = random_configs(robot, rng, 4)
     tau = rng.uniform(-50, 50, q.shape)

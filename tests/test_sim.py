@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 import sim.world.build
 from calib.errors import CalibError, RobotFileError
 from calib.ik import solve_ik
+from calib.parameters import ParameterLayout
 from calib.kinematics import tool_poses
 from calib.robot import Tool, load_robot, transform_from_xyz_rpy
 from fkcal.cli import main
@@ -83,7 +84,7 @@ def _facing_pose(robot, sim: Simulator, away: bool = False) -> np.ndarray:
     target = np.array([0.5 * math.cos(heading), 0.5 * math.sin(heading), 0.4])
     axis = tracker - target
     axis = np.array([0.0, 0.0, -1.0]) if away else axis / np.linalg.norm(axis)
-    ik = solve_ik(robot, sim.beta_true[:-6], target, target_z=axis, tool=0, n_starts=8, rng=0)
+    ik = solve_ik(robot, sim.beta_true[ParameterLayout.for_robot(robot).kinematic], target, target_z=axis, tool=0, n_starts=8, rng=0)
     assert ik.success
     return ik.q
 
@@ -114,7 +115,7 @@ def test_mujoco_matches_calib_kinematics_nominal_world(scene):
     tilted = Tool("tilted", transform_from_xyz_rpy([0.02, -0.03, 0.05], [0.4, -0.7, 1.1]))
     robot = dataclasses.replace(robot, tools=robot.tools + (tilted,))
     sim = Simulator(robot, _ideal_world(robot, world), np.random.default_rng(0))
-    beta_kin = sim.beta_true[:-6]
+    beta_kin = sim.beta_true[ParameterLayout.for_robot(robot).kinematic]
     rng = np.random.default_rng(11)
     for q in _random_q(robot, rng, 50):
         q_link, _ = sim.pose(q)
@@ -135,8 +136,8 @@ def test_mujoco_matches_calib_kinematics_true_deviations(scene):
     sim = Simulator(robot, world, np.random.default_rng(5))
     true_robot = dataclasses.replace(
         robot, tools=tuple(Tool(t.name, sim.T_flange_tools[k]) for k, t in enumerate(robot.tools)))
-    beta_kin = sim.beta_true[:-6]
-    beta_nom = dataclasses.replace(world, deviations={}).true_parameters(robot)[:-6]
+    beta_kin = sim.beta_true[ParameterLayout.for_robot(robot).kinematic]
+    beta_nom = dataclasses.replace(world, deviations={}).true_parameters(robot)[ParameterLayout.for_robot(robot).kinematic]
     assert np.any(beta_kin != beta_nom)
     un = world.unmodeled
     rng = np.random.default_rng(12)
