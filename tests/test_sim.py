@@ -525,12 +525,18 @@ def test_simulate_is_deterministic(reduced, tmp_path, scene):
         assert exp.calibration.n_poses == 6 and exp.validation.n_poses == 6
 
 
-def test_simulate_writes_atomically(reduced, tmp_path, monkeypatch):
+def test_simulate_writes_the_set_whole_or_not_at_all(reduced, tmp_path, monkeypatch):
+    """A data set is written whole or not at all: never a mix of two runs (a killed or
+    failed run leaves the older set complete), never into a non-empty folder unless
+    forced, and then replaced as a whole."""
     scenes, runs = reduced
     reference = _read_all(runs["ar607"])
     out = tmp_path / "out"
     _simulate(SimulateOptions(scene="ar607", seed=1), out, scenes)  # an older complete data set
     older = _read_all(out)
+    with pytest.raises(CalibError, match=r"not empty; use --force"):
+        _simulate(SimulateOptions(scene="ar607", seed=0), out, scenes)
+    assert _read_all(out) == older
     real_replace = os.replace
     calls = []
 
@@ -542,25 +548,22 @@ def test_simulate_writes_atomically(reduced, tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "replace", failing_replace)
     with pytest.raises(OSError) as err:
-        _simulate(SimulateOptions(scene="ar607", seed=0), out, scenes)
+        simulate(SimulateOptions(scene="ar607", seed=0), out, scenes_dir=scenes, force=True)
     monkeypatch.setattr(os, "replace", real_replace)
-    assert err.value.filename == str(out / calls[2])  # names the target, not the temporary file
-    after = _read_all(out)
-    assert sorted(after) == sorted(OUTPUTS)  # no temporary files left behind
-    for name, content in after.items():
-        # Every file is one complete version: the new one if its rename happened, else the old.
-        assert content == (reference[name] if name in calls[:2] else older[name]), name
-    assert after[calls[0]] == reference[calls[0]] and after[calls[2]] == older[calls[2]]
-    # Into an empty folder: the files before the failure are complete, the rest absent.
+    assert err.value.filename.endswith(calls[2])  # names the file, not the temporary one
+    assert _read_all(out) == older  # the older set, complete and unmixed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no staging folder left
+    # Into a fresh folder: nothing at all.
     monkeypatch.setattr(os, "replace", failing_replace)
     calls.clear()
     with pytest.raises(OSError):
-        _simulate(SimulateOptions(scene="ar607", seed=0), tmp_path / "empty", scenes)
+        _simulate(SimulateOptions(scene="ar607", seed=0), tmp_path / "fresh", scenes)
     monkeypatch.setattr(os, "replace", real_replace)
-    fresh = _read_all(tmp_path / "empty")
-    assert sorted(fresh) == sorted(calls[:2])
-    for name, content in fresh.items():
-        assert content == reference[name]
+    assert not (tmp_path / "fresh").exists()
+    # Forced: replaced as a whole by the new set.
+    simulate(SimulateOptions(scene="ar607", seed=0), out, scenes_dir=scenes, force=True)
+    assert _read_all(out) == reference
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
 
 # ------------------------------------------------- 8. bad world and robot files

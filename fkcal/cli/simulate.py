@@ -14,7 +14,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     options = SimulateOptions(scene=args.scene, seed=args.seed, truth=args.truth, unmodeled=args.unmodeled,
                               cmm=args.cmm, cartridge=args.cartridge, keep_volumes=args.keep_volumes)
-    _, exp = simulate(options, args.out)
+    _, exp = simulate(options, args.out, force=args.force)
     counts = ", ".join(f"{getattr(exp, n).n_poses} {n}" for n in ("registration", "calibration", "validation"))
     rejected = sum(sum(v.values()) for v in exp.rejected.values())
     print(f"simulated {args.scene} (seed {args.seed}, truth {args.truth}, unmodeled {args.unmodeled}): {counts} "
@@ -24,11 +24,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_scenario(args: argparse.Namespace) -> int:
-    from sim.studies.report import write_report
-    from sim.studies.scenario import ScenarioOptions, run_scenario
+    from sim.studies.scenario import ScenarioOptions, scenario_study
 
-    summary = run_scenario(ScenarioOptions(seed=args.seed, quick=args.quick, unmodeled=args.unmodeled), args.out)
-    path = write_report(summary, args.out)
+    options = ScenarioOptions(seed=args.seed, quick=args.quick, unmodeled=args.unmodeled)
+    summary, path = scenario_study(options, args.out, force=args.force)
     rows = []
     for p in ("ct", "ct+dh", "ct+dh+c"):
         t = summary["table_6_3"][p]
@@ -62,6 +61,7 @@ def register(sub) -> None:
                    help="measuring device (default: the scene's: tracker for ar607, ideal-pz for iriss)")
     s.add_argument("--keep-volumes", action="store_true", help="with --cmm oct: keep every scan in OUT/volumes/")
     s.add_argument("--cartridge", help="iriss: simulate after a tool exchange to this cartridge (e.g. exchanged)")
+    s.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
     s.set_defaults(func=cmd_simulate)
 
     sc = sub.add_parser("scenario", help="reproduce the thesis' chapter 6 in the simulator, with a report")
@@ -70,4 +70,5 @@ def register(sub) -> None:
     sc.add_argument("--seed", type=seed, default=0)
     sc.add_argument("--quick", action="store_true", help="a smaller run (for tests)")
     sc.add_argument("--unmodeled", choices=["default", "none"], default="default")
+    sc.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
     sc.set_defaults(func=cmd_scenario)

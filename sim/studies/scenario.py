@@ -21,6 +21,7 @@ from calib.identify import CalibrationOptions, CalibrationResult, calibrate, ini
 from calib.metrics import position_errors
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout
+from sim.studies.output import check_output_folder, staged_folder
 from sim.studies.simulate import SCENES_DIR, SimulateOptions, simulate
 
 REFERENCE = Path(__file__).with_name("thesis_reference.toml")
@@ -42,6 +43,26 @@ def load_reference() -> dict:
 
 def _history(res: CalibrationResult) -> list[float]:
     return [res.solve.initial_cost] + [h.cost for h in res.solve.history]
+
+
+def scenario_study(
+    options: ScenarioOptions, out: str | Path, scenes_dir: Path | None = None, force: bool = False
+) -> tuple[dict, Path]:
+    """Run the scenario and write the whole report folder, whole or not at all.
+
+    Returns:
+        The summary and the path of ``report.html`` (in ``out``).
+
+    Raises:
+        OutputError: ``out`` is not empty and ``force`` is not set (checked first).
+    """
+    from sim.studies.report import write_report
+
+    check_output_folder(out, force)
+    with staged_folder(out, force) as stage:
+        summary = run_scenario(options, stage, scenes_dir)
+        write_report(summary, stage)
+    return summary, Path(out) / "report.html"
 
 
 def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | None = None) -> dict:

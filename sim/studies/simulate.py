@@ -2,7 +2,8 @@
 
 Writes ``robot.toml`` (nominal), ``calibration.csv``, ``validation.csv``,
 ``registration.csv``, ``truth.json``, ``scene.xml`` (the true world) and
-``manifest.json``; each atomically (temporary name, then rename). The same seed gives
+``manifest.json`` (last: it marks a complete set), all into a staging folder that is
+renamed into place at the end (:mod:`sim.studies.output`). The same seed gives
 byte-identical files.
 """
 
@@ -23,6 +24,7 @@ from calib.robot import Robot, load_robot, robot_to_toml
 from scenes import SCENES, scenes_dir
 from sim.devices import IdealPZ
 from sim.studies.experiment import Experiment, run_experiment
+from sim.studies.output import check_output_folder, staged_folder
 from sim.world import CubeExperiment, Simulator, World, load_world
 from sim.world.settings import with_overrides
 
@@ -78,17 +80,33 @@ def load_scene(options: SimulateOptions, scenes_dir: Path = SCENES_DIR) -> tuple
 
 
 def simulate(
-    options: SimulateOptions, out: str | Path, scenes_dir: Path = SCENES_DIR, experiment_overrides: dict | None = None
+    options: SimulateOptions,
+    out: str | Path,
+    scenes_dir: Path = SCENES_DIR,
+    experiment_overrides: dict | None = None,
+    force: bool = False,
 ) -> tuple[Simulator, Experiment]:
-    """Run the experiment and write the data set into ``out``.
+    """Run the experiment and write the data set into ``out``, whole or not at all.
 
     Args:
         options: Scene, seed, truth, unmodeled errors, device.
-        out: Output folder (created).
+        out: Output folder: absent or empty, or replaced as a whole with ``force``.
         scenes_dir: Where the scene folders are.
         experiment_overrides: Settings replacing the world's ``[experiment]`` entries
             (e.g. fewer configurations for a quick run).
+        force: Replace an existing non-empty ``out``.
+
+    Raises:
+        OutputError: ``out`` is not empty and ``force`` is not set (checked before simulating).
     """
+    check_output_folder(out, force)
+    with staged_folder(out, force) as stage:
+        return _simulate_into(options, stage, scenes_dir, experiment_overrides)
+
+
+def _simulate_into(
+    options: SimulateOptions, out: Path, scenes_dir: Path, experiment_overrides: dict | None
+) -> tuple[Simulator, Experiment]:
     robot, world = load_scene(options, scenes_dir)
     if options.keep_volumes:
         if options.cmm != "oct":
@@ -102,8 +120,6 @@ def simulate(
         raise CalibError(f"scene {options.scene}: world.toml has no [experiment] table")
     settings = with_overrides(world.experiment, experiment_overrides)
     sim, exp = run_experiment(options.scene, robot, world, rng, settings)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "robot.toml", robot_to_toml(robot))
     for name in ("calibration", "validation", "registration"):
         data = getattr(exp, name)
