@@ -7,31 +7,96 @@ analysis finds unidentifiable (3.4, 5.3). CT parameters are never fixed automati
 zero offsets (theta of a revolute joint, d of a prismatic joint) free where the group
 allows, and otherwise fix the member earliest in the chain.
 
-Uncertainty: cov = s^2 (J^T J)^-1 with the whitened Jacobian of the generic scheme at
-the optimum and the variance factor s^2 = S / (N r - n) (r from Table 5.3); the
-a-priori covariance (J^T J)^-1 is the CRB (3.2) at the estimate.
+Re-analysis at the estimate (``fix="auto"``, ``refree=True``): the first analysis runs at
+nominal, where symmetries of the design (zero wrist offsets, exactly parallel axes) can
+make parameters dependent that the real robot's geometry separates. After the first
+solve the analysis is repeated at the estimate; a parameter the first analysis fixed as
+a member of a dependent group is freed again when, at the estimate, (a) it is no longer
+in a dependent group, (b) its scaled CRB (3.39) is below :data:`SCALED_CRB_WARNING`, and
+(c) the variance-bias test (3.50) says fixing it would *not* lower the MSE, with the bias
+bound B = |linearized deviation of the parameter from nominal| (one Gauss-Newton step
+from the first estimate with the parameter free). With a single parameter, (3.50)'s value
+equals the linearized drop of the cost S from freeing it, so (c) reads "freeing it lowers
+S by more than the variance factor", the drop noise alone gives on average (chi-square
+with one degree of freedom, scaled by s^2). Then the problem is solved again, from the
+first estimate.
+
+Uncertainty: cov = s^2 (J^T J)^+ with the whitened Jacobian of the generic scheme at the
+optimum and the variance factor s^2 = S / (N r - n) (r from Table 5.3); the a-priori
+covariance (J^T J)^+ is the CRB (3.2) at the estimate. The inverse is rank revealing: on
+the scaled Jacobian J_s = J D^-1 (3.32, 3.34) a singular value below
+``TOL_SINGULAR sigma_1`` (1e-9, the rule of :mod:`calib.identifiability`) spans the null
+space; a parameter with a component in it (3.43, ``TOL_VECTOR``) has an infinite CRB
+(3.40): its ``std`` and ``std_apriori`` are ``inf`` (JSON ``null``), its covariance row and
+column NaN with ``inf`` on the diagonal, and a warning names it and its group. A zero
+Jacobian column (redundant parameter) is treated the same way. The other parameters
+are estimable functions; their covariance is that of the pseudo-inverse, which for an
+estimable parameter equals the one any identifying constraint (such as fixing a member
+of each group) gives.
+
+Conditioning: the scaled CRB (3.39) is CRB(beta_i) / CRB_ind(beta_i) >= 1, the factor by
+which estimating the other parameters inflates a parameter's variance. See
+:data:`SCALED_CRB_WARNING` for the warning threshold.
+
+Local minimum: see :data:`LOCAL_MINIMUM_P` and :data:`LOCAL_MINIMUM_FACTOR`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.stats import chi2
 
 from calib.data import Measurements
-from calib.errors import InsufficientDataError, ParameterError
-from calib.identifiability import IdentifiabilityReport, analyze
+from calib.errors import DataError, InsufficientDataError, ParameterError
+from calib.identifiability import TOL_REDUNDANT, TOL_SINGULAR, TOL_VECTOR, IdentifiabilityReport, analyze
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
 from calib.parameters import ct_from_transform, nominal_vector
 from calib.robot import Robot
-from calib.solvers import SolveResult, SolverOptions, solve
+from calib.solvers import SolveResult, SolverOptions, Status, solve
 
 SCHEMES = ("nested", "generic")
 # A variance factor S / (N r - n) this far above 1 cannot come from the stated noise.
 VARIANCE_FACTOR_WARNING = 100.0
 JACOBIANS = ("exact", "fd")
+SCALED_CRB_WARNING = 1e6
+"""Warn when a free parameter's scaled CRB (3.39) exceeds this.
+
+The scaled CRB is the variance inflation factor 1 / (1 - R^2) of the parameter's
+whitened Jacobian column against the others (3.39 >= 1): 1e6 means the column lies
+within asin(1e-3) = 0.06 deg of the span of the others, and the parameter's sigma is
+1000 times what the same data would give with every other parameter known. A model
+error of a given size moves such a parameter by that factor more than it moves a
+well-separated one, so its estimate is no longer trustworthy even when its sigma looks
+acceptable. Measured (fix=auto, 60 random poses, 15 random 4-6 joint robots with P,
+PZ and T devices, and the AR-607-like bench of calib.bench): the largest scaled CRB is
+41-8.7e3 (bench: 71); 60 poses jittered by 1e-4 rad around one configuration give
+2e8-2e10. 1e6 leaves a factor > 100 to each side.
+"""
+LOCAL_MINIMUM_P = 1e-6
+"""Upper-tail level of the chi-square test of the final cost S against N r - n dof."""
+LOCAL_MINIMUM_FACTOR = 1e4
+"""The variance factor s^2 = S / (N r - n) above which a rejected chi-square test is
+called a local minimum rather than model error.
+
+With the stated noise S is chi-square with N r - n degrees of freedom, so any real data
+set fails the test at p < 1e-6 once its unmodeled errors exceed the noise a little; an
+honest fit of real data with model error legitimately has s^2 of 10-100 (residual rms
+3-10 times the device noise), and up to ~1e3 for a loosely stated sigma. A local
+minimum of the generic scheme from CT = 0 leaves residuals of 0.1 m on a 20 um device:
+s^2 ~ 1e7. 1e4 (residual rms 100 times the stated device noise) lies between the two
+on a log scale, a factor 100 from each. A run whose stop is a stopping rule and whose
+s^2 exceeds both bounds gets ``local_minimum_suspected``, ``converged = False``.
+The generic scheme is also flagged when the closed-form registration at its final
+kinematic parameters lowers the cost by more than max(1, 1e-6 S): then CT is provably
+not at its optimum, whatever the noise.
+"""
+JOINT_SIGMA_MAX = 1.0
+"""Largest accepted encoder noise [rad or m]: the first-order propagation V_e = V_y +
+J_x V_x J_x^T (2.10) is meaningless for joint errors of a radian (sin 1 = 0.84)."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +113,8 @@ class CalibrationOptions:
         solver: Solver options.
         joint_sigma: Encoder noise per joint [rad or m] for V_e in the identifiability
             analysis, or None.
+        refree: With ``fix="auto"``, re-analyse identifiability at the first estimate and
+            free what only the nominal's symmetry made dependent (module docs).
     """
 
     scheme: str = "nested"
@@ -57,6 +124,7 @@ class CalibrationOptions:
     jacobian: str = "exact"
     solver: SolverOptions = field(default_factory=SolverOptions)
     joint_sigma: np.ndarray | None = None
+    refree: bool = True
 
     def __post_init__(self):
         if self.scheme not in SCHEMES:
@@ -69,13 +137,183 @@ class CalibrationOptions:
             raise ParameterError("ct_guess: expected 6 numbers X,Y,Z,R1,R2,R3 [m, rad]")
 
 
+def check_joint_sigma(joint_sigma, robot: Robot) -> np.ndarray | None:
+    """Validate an encoder-noise vector for :func:`calib.identifiability.analyze`.
+
+    Args:
+        joint_sigma: One noise value per joint [rad or m], or None.
+        robot: The robot (number and kinds of joints).
+
+    Returns:
+        The values as a float array of shape (h,), or None.
+
+    Raises:
+        ParameterError: wrong length, or a value that is not finite, negative, or above
+            :data:`JOINT_SIGMA_MAX`.
+    """
+    if joint_sigma is None:
+        return None
+    values = np.asarray(joint_sigma, dtype=float).reshape(-1)
+    h = robot.n_joints
+    if values.size != h:
+        raise ParameterError(f"joint sigma: expected {h} values (one per joint), got {values.size}")
+    for i, v in enumerate(values, start=1):
+        unit = "m" if robot.joints[i - 1].kind == "prismatic" else "rad"
+        if not (math.isfinite(v) and 0.0 <= v <= JOINT_SIGMA_MAX):
+            raise ParameterError(
+                f"joint sigma of joint {i}: expected a finite value in [0, {JOINT_SIGMA_MAX:g}] {unit}, got {v:g}"
+            )
+    return values
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """Covariance of the free parameters and the conditioning of the scaled Jacobian.
+
+    Attributes:
+        covariance: s^2 (J^T J)^+, shape (k, k) [SI]; NaN rows/columns (inf diagonal)
+            for parameters in the null space.
+        std, std_apriori: 1-sigma a posteriori and a priori (CRB) per free name [SI],
+            ``inf`` for parameters in the null space.
+        scaled_crb: CRB of the scaled parameter (3.39) per free name, ``inf`` in the null space.
+        condition_number: sigma_1 / sigma_k of J_s (3.34), ``inf`` if rank deficient.
+        groups: Null-space groups: names coupled by the null space (3.43).
+        rank: Numerical rank of J_s; the degrees of freedom are N r - rank.
+        dof: N r - rank.
+        variance_factor: S / dof, NaN when dof <= 0.
+    """
+
+    covariance: np.ndarray
+    std: dict[str, float]
+    std_apriori: dict[str, float]
+    scaled_crb: dict[str, float]
+    condition_number: float
+    groups: tuple[tuple[str, ...], ...]
+    rank: int
+    dof: int
+    variance_factor: float
+
+    @property
+    def unidentifiable(self) -> tuple[str, ...]:
+        return tuple(n for n, s in self.std_apriori.items() if not math.isfinite(s))
+
+
+def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -> Uncertainty:
+    """Rank-revealing covariance of the free parameters (module docs).
+
+    Args:
+        J: Whitened model Jacobian of the free parameters, shape (m, k).
+        names: Their names, length k.
+        cost: Final cost S = r^T r (whitened).
+        n_eq: Number of independent equations N r (Table 5.3).
+
+    The variance factor is S / (N r - rank): a direction the data cannot see uses no
+    degree of freedom, so ``--fix none`` and an identifying ``--fix`` give the same sigma
+    to the estimable parameters. With no degrees of freedom the a-posteriori covariance
+    is the a-priori one.
+    """
+    k = J.shape[1]
+    norms = np.linalg.norm(J, axis=0)
+    zero = norms <= TOL_REDUNDANT * max(norms.max(initial=0.0), np.finfo(float).tiny)
+    keep = np.flatnonzero(~zero)
+    cov0 = np.full((k, k), np.nan)
+    in_null = zero.copy()
+    groups: list[tuple[str, ...]] = [(names[u],) for u in np.flatnonzero(zero)]
+    cond = math.inf
+    rank = 0
+    if keep.size:
+        Js = J[:, keep] / norms[keep]
+        _, S, Vt = np.linalg.svd(Js, full_matrices=False)
+        V = Vt.T
+        rank_ok = S >= TOL_SINGULAR * S[0]
+        rank = int(rank_ok.sum())
+        null = np.flatnonzero(~rank_ok)
+        Vr, Sr = V[:, rank_ok], S[rank_ok]
+        inv_s = (Vr / Sr**2) @ Vr.T  # (J_s^T J_s)^+ (3.40)
+        flagged = []
+        for u in range(keep.size):
+            for v in null:
+                if V[u, v] ** 2 > TOL_VECTOR * max(np.max(V[:, v] ** 2), np.max(V[u, :] ** 2)):  # (3.43)
+                    flagged.append(u)
+                    break
+        Vn = V[:, null]
+        P = Vn @ Vn.T
+        for comp in _coupled(flagged, P):
+            groups.append(tuple(names[keep[u]] for u in comp))
+        in_null[keep[flagged]] = True
+        cond = math.inf if (zero.any() or null.size) else float(S[0] / S[-1])
+        d = norms[keep]
+        cov0[np.ix_(keep, keep)] = inv_s / d[:, None] / d[None, :]
+        scaled = np.diag(inv_s)
+    bad = np.flatnonzero(in_null)
+    cov0[bad, :] = np.nan
+    cov0[:, bad] = np.nan
+    cov0[bad, bad] = np.inf
+    dof = n_eq - rank
+    variance_factor = float(cost / dof) if dof > 0 else float("nan")
+    factor = variance_factor if dof > 0 else 1.0
+    cov = cov0 * factor
+    std_apriori, std, scaled_crb = {}, {}, {}
+    for u, name in enumerate(names):
+        if in_null[u]:
+            std_apriori[name] = std[name] = scaled_crb[name] = math.inf
+            continue
+        std_apriori[name] = float(np.sqrt(cov0[u, u]))
+        std[name] = float(np.sqrt(cov[u, u]))
+        scaled_crb[name] = float(scaled[np.searchsorted(keep, u)])
+    return Uncertainty(cov, std, std_apriori, scaled_crb, cond, tuple(groups), rank, dof, variance_factor)
+
+
+def _coupled(flagged: list[int], P: np.ndarray) -> list[list[int]]:
+    """Connected components of the flagged columns under null-space coupling P."""
+    remaining, out = list(flagged), []
+    while remaining:
+        stack, comp = [remaining.pop(0)], []
+        while stack:
+            u = stack.pop()
+            comp.append(u)
+            for v in list(remaining):
+                if P[u, v] ** 2 > TOL_VECTOR * P[u, u] * P[v, v]:
+                    remaining.remove(v)
+                    stack.append(v)
+        out.append(sorted(comp))
+    return out
+
+
+def _finite_or_none(value):
+    """JSON has no inf/NaN: map them to null."""
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 @dataclass(frozen=True)
 class CalibrationResult:
-    """Outcome of :func:`calibrate` (serialized as ``result.json``)."""
+    """Outcome of :func:`calibrate` (serialized as ``result.json``).
+
+    Attributes:
+        code: Machine-readable status; ``.value`` is JSON's ``status``.
+        status: The same for people, with details (what the CLI prints).
+        std, std_apriori: 1-sigma per free parameter [SI]; ``inf`` (JSON null) for a
+            parameter the data cannot determine (in the null space of J).
+        conditioning: ``scaled_crb_max`` (largest finite scaled CRB, 3.39),
+            ``scaled_crb_worst`` (its parameter), ``condition_number`` of J_s (inf if
+            singular), ``unidentifiable`` (names with infinite sigma), ``groups``.
+        identifiability: The analysis at nominal behind ``fix="auto"``.
+        identifiability_at_estimate: The re-analysis at the first estimate, or None.
+        refreed: Parameters the re-analysis freed (solved a second time).
+        iterations: Solver iterations (of the last solve); 0 when the solver had nothing
+            to iterate on (CT alone in the nested scheme: closed form).
+        n_iterated: Number of parameters the solver iterated on (nested: the kinematic ones).
+    """
 
     scheme: str
     measurement: str
-    converged: bool
+    code: Status
     status: str
     iterations: int
     time_s: float
@@ -94,27 +332,47 @@ class CalibrationResult:
     solve: SolveResult
     identifiability: IdentifiabilityReport | None = None
     warnings: tuple[str, ...] = ()
+    conditioning: dict = field(default_factory=dict)
+    identifiability_at_estimate: IdentifiabilityReport | None = None
+    refreed: tuple[str, ...] = ()
+    n_iterated: int = 0
+    chi2_p: float = float("nan")
+
+    @property
+    def converged(self) -> bool:
+        """A stopping rule was met and no local minimum is suspected (from :attr:`code`)."""
+        return self.code.converged
+
+    @property
+    def n_free(self) -> int:
+        """Number of estimated parameters (CT included, also when solved in closed form)."""
+        return len(self.free)
 
     @property
     def params(self) -> dict[str, float]:
-        return {n: float(v) for n, v in zip(self.names, self.beta)}
+        return {n: float(v) for n, v in zip(self.names, self.beta, strict=True)}
 
     def to_json(self) -> dict:
-        return {
+        out = {
             "scheme": self.scheme,
             "measurement": self.measurement,
             "converged": self.converged,
-            "status": self.solve.status,
+            "status": self.code.value,
+            "status_message": self.status,
             "iterations": self.iterations,
+            "n_free": self.n_free,
+            "n_iterated": self.n_iterated,
             "time_s": self.time_s,
             "jacobian_time_s": self.jacobian_time_s,
             "params": self.params,
-            "nominal": {n: float(v) for n, v in zip(self.names, self.nominal)},
+            "nominal": {n: float(v) for n, v in zip(self.names, self.nominal, strict=True)},
             "fixed": list(self.fixed),
             "free": list(self.free),
             "std": self.std,
             "std_apriori": self.std_apriori,
             "variance_factor": self.variance_factor,
+            "chi2_p": self.chi2_p,
+            "conditioning": self.conditioning,
             "covariance": self.covariance.tolist(),
             "T_cmm_base": self.T_cmm_base.tolist(),
             "residuals": self.residuals,
@@ -122,8 +380,13 @@ class CalibrationResult:
             "final_cost": self.solve.cost,
             "history": [h.to_json() for h in self.solve.history],
             "identifiability": None if self.identifiability is None else self.identifiability.to_json(),
+            "identifiability_at_estimate": None
+            if self.identifiability_at_estimate is None
+            else self.identifiability_at_estimate.to_json(),
+            "refreed": list(self.refreed),
             "warnings": list(self.warnings),
         }
+        return _finite_or_none(out)
 
 
 def initial_parameters(model: CalibrationModel) -> np.ndarray:
@@ -146,9 +409,144 @@ def select_fixed(
         fixed += [n for n in options.fix if n not in fixed]
     elif options.fix == "auto":
         free = [n for n in layout.names if n not in fixed]
-        report = analyze(model, beta0, free, joint_sigma=options.joint_sigma)
+        joint_sigma = check_joint_sigma(options.joint_sigma, model.robot)
+        report = analyze(model, beta0, free, joint_sigma=joint_sigma)
         fixed += [n for n in report.suggested_fixed if n not in fixed]
     return tuple(n for n in layout.names if n in fixed), report
+
+
+@dataclass(frozen=True)
+class _Solved:
+    beta: np.ndarray
+    sol: SolveResult
+    n_iterated: int
+
+
+def _solve_once(
+    model: CalibrationModel, start: np.ndarray, free_idx: np.ndarray, options: CalibrationOptions
+) -> _Solved:
+    """One solve of the selected scheme from the full vector ``start`` (fixed entries kept)."""
+    if options.scheme == "generic":
+        x0 = start[free_idx]
+        assemble = _embedding(start, free_idx)
+        fun = lambda x: model.residual(assemble(x))  # noqa: E731
+        if options.jacobian == "exact":
+            fun_jac = lambda x: model.jacobian(assemble(x), free_idx)  # noqa: E731
+        else:
+            fun_jac = lambda x: _fd(model, fun, x)  # noqa: E731
+        sol = solve(fun, fun_jac, x0, options.solver, trial_jacobian=options.jacobian == "exact")
+        return _Solved(assemble(sol.x), sol, int(free_idx.size))
+    kin_free = free_idx[free_idx < model.n_kin]
+    beta_kin0 = start[: model.n_kin]
+    assemble_kin = _embedding(beta_kin0, kin_free)
+    fun = lambda x: model.reduced_residual(assemble_kin(x))  # noqa: E731
+    if options.jacobian == "exact":
+        fun_jac = lambda x: model.reduced_jacobian(assemble_kin(x), kin_free)[:2]  # noqa: E731
+    else:
+        fun_jac = lambda x: _fd(model, fun, x)  # noqa: E731
+    sol = solve(fun, fun_jac, beta_kin0[kin_free], options.solver, trial_jacobian=options.jacobian == "exact")
+    if kin_free.size == 0:
+        # One true statement: the CT parameters are free, but solved in closed form.
+        n_ct = int(np.sum(free_idx >= model.n_kin))
+        sol = replace(
+            sol,
+            status=f"no kinematic parameters free: the {n_ct} CT parameters are solved in closed form "
+            "by the registration (5.42), 0 iterations",
+        )
+    beta = start.copy()
+    beta[: model.n_kin] = assemble_kin(sol.x)
+    reg = model.register(beta[: model.n_kin])
+    beta[model.n_kin :] = ct_from_transform(reg.T_cmm_base, model.robot.measurement.euler)
+    return _Solved(beta, sol, int(kin_free.size))
+
+
+def _local_minimum(
+    model: CalibrationModel, solved: _Solved, dof: int, scheme: str
+) -> tuple[bool, float, str]:
+    """The local-minimum test (module docs): (suspected, chi-square p, reason)."""
+    S = solved.sol.cost
+    p = float(chi2.sf(S, dof)) if dof > 0 else float("nan")
+    if not solved.sol.converged:
+        return False, p, ""
+    if dof > 0 and p < LOCAL_MINIMUM_P and S / dof > LOCAL_MINIMUM_FACTOR:
+        return True, p, (
+            f"the final cost is implausible for the stated noise: variance factor {S / dof:.3g} > "
+            f"{LOCAL_MINIMUM_FACTOR:g} and chi-square p = {p:.2g} < {LOCAL_MINIMUM_P:g} ({dof} dof)"
+        )
+    if scheme == "generic":
+        r = model.reduced_residual(solved.beta[: model.n_kin])
+        S_reg = float(r @ r)
+        if S - S_reg > max(1.0, 1e-6 * S):
+            return True, p, (
+                f"the registration at the final kinematic parameters lowers the cost from {S:.6g} to {S_reg:.6g}: "
+                "CT is not at its optimum"
+            )
+    return False, p, ""
+
+
+def _linear_deviation(J: np.ndarray, r: np.ndarray, cols: list[int], cand: int) -> tuple[float, float]:
+    """Gauss-Newton deviation of column ``cand`` when freed next to ``cols``, and the cost drop.
+
+    Returns (delta [SI], linearized drop of S).
+    """
+    j2 = J[:, cand]
+    if cols:
+        Q, _ = np.linalg.qr(J[:, cols])
+        j2 = j2 - Q @ (Q.T @ j2)
+    nn = float(j2 @ j2)
+    if nn <= 0.0:
+        return 0.0, 0.0
+    delta = float(j2 @ r) / nn
+    return delta, delta**2 * nn
+
+
+def _reanalyze(
+    model: CalibrationModel,
+    first: _Solved,
+    fixed: tuple[str, ...],
+    report: IdentifiabilityReport,
+    options: CalibrationOptions,
+    variance_factor: float,
+    nominal: np.ndarray,
+) -> tuple[IdentifiabilityReport | None, tuple[str, ...], list[str]]:
+    """Identifiability again at the first estimate; which symmetry-fixed parameters to free."""
+    layout = model.layout
+    group_fixed = [n for g in report.dependent for n in g.fixed]
+    if not group_fixed:
+        return None, (), []
+    free = [n for n in layout.names if n not in fixed]
+    candidates = [n for n in group_fixed if n in fixed]
+    joint_sigma = check_joint_sigma(options.joint_sigma, model.robot)
+    analysed = [n for n in layout.names if n in free or n in candidates]
+    at_est = analyze(model, first.beta, analysed, joint_sigma=joint_sigma)
+    still = set(at_est.unidentifiable)
+    idx = layout.index
+    r, J = model.jacobian(first.beta)  # whitened, all columns
+    free_cols = [idx[n] for n in free]
+    notes, refreed = [], []
+    s2 = max(variance_factor, 1.0) if math.isfinite(variance_factor) else 1.0
+    for n in candidates:
+        if n in still:
+            continue
+        # Scaled CRB (3.39) with only this candidate freed.
+        Js = J[:, free_cols + [idx[n]]]
+        Js = Js / np.linalg.norm(Js, axis=0)
+        sv = np.linalg.svd(Js, compute_uv=False)
+        if sv[-1] < TOL_SINGULAR * sv[0]:
+            continue
+        scrb = float(np.linalg.inv(Js.T @ Js)[-1, -1])
+        delta, drop = _linear_deviation(J, r, free_cols, idx[n])
+        b = abs(float(first.beta[idx[n]] + delta - nominal[idx[n]]))
+        vb = analyze(model, first.beta, free + [n], joint_sigma=joint_sigma, bias_bounds={n: b}).variance_bias
+        vb_value = vb.value if vb is not None else 0.0
+        if scrb < SCALED_CRB_WARNING and vb_value > s2:
+            refreed.append(n)
+            notes.append(
+                f"{n} freed again: fixed at nominal as a member of a dependent group, but identifiable at the "
+                f"estimate (scaled CRB {scrb:.3g} < {SCALED_CRB_WARNING:g}; variance-bias test (3.50) "
+                f"{vb_value:.3g} > {s2:.3g}: fixing it would not lower the MSE)"
+            )
+    return at_est, tuple(n for n in layout.names if n in refreed), notes
 
 
 def calibrate(
@@ -166,15 +564,32 @@ def calibrate(
         validation: Optional validation measurements for the residual table.
 
     Returns:
-        The result; ``converged`` False means no stopping rule was met.
+        The result; ``converged`` False means no stopping rule was met, or a local
+        minimum is suspected (``code`` tells which).
 
     Raises:
         InsufficientDataError: fewer equations than free parameters (4.10).
         RegistrationError: the data cannot fix T_cmm_base.
-        ParameterError: an unknown name, or CT fixed with the nested scheme.
+        ParameterError: an unknown name, CT fixed with the nested scheme, or a bad
+            joint sigma.
+        DataError: ``params="ct+dh+c"`` asked for a compliant robot with data without
+            torque columns.
     """
     model = CalibrationModel(robot, data)
     layout = model.layout
+    check_joint_sigma(options.joint_sigma, robot)
+    warnings = []
+    compliant = [n for n, k in zip(layout.names, layout.kinds, strict=True) if k == "compliance"]
+    if compliant and data.tau is None:
+        if options.params == "ct+dh+c":
+            raise DataError(
+                f"{data.source}: no torque columns tau1..tau{robot.n_joints}, but --params ct+dh+c asks for the "
+                f"compliance of joints {', '.join(compliant)}; add the torques or use --params ct+dh"
+            )
+        warnings.append(
+            f"{data.source} has no torque columns tau1..tau{robot.n_joints}: the compliance parameters "
+            f"{', '.join(compliant)} cannot act and are not identified (the robot file declares them)"
+        )
     # Checked before the automatic fixes too: they resolve dependencies, not missing data.
     pre_fixed = set(layout.scenario_fixed(options.params) if options.params else ())
     if isinstance(options.fix, tuple):
@@ -188,51 +603,80 @@ def calibrate(
     r_eff = robot.measurement.effective_dimension
     n_eq = data.n_poses * r_eff
     _check_equations(data, r_eff, len(free))
-    if options.scheme == "generic":
-        if options.ct_guess is not None:
-            beta0[model.n_kin :] = options.ct_guess
-        x0 = beta0[free_idx]
-        assemble = _embedding(beta0, free_idx)
-        fun = lambda x: model.residual(assemble(x))  # noqa: E731
-        if options.jacobian == "exact":
-            fun_jac = lambda x: model.jacobian(assemble(x), free_idx)  # noqa: E731
-        else:
-            fun_jac = lambda x: _fd(model, fun, x)  # noqa: E731
-        sol = solve(fun, fun_jac, x0, options.solver, trial_jacobian=options.jacobian == "exact")
-        beta = assemble(sol.x)
-    else:
+    if options.scheme == "nested":
         ct_fixed = [n for n in fixed if n.startswith("ct_")]
         if ct_fixed:
             raise ParameterError(
                 f"the nested scheme solves CT in closed form and cannot hold '{ct_fixed[0]}' fixed; "
                 "use the generic scheme"
             )
-        kin_free = free_idx[free_idx < model.n_kin]
-        beta_kin0 = beta0[: model.n_kin]
-        assemble_kin = _embedding(beta_kin0, kin_free)
-        fun = lambda x: model.reduced_residual(assemble_kin(x))  # noqa: E731
-        if options.jacobian == "exact":
-            fun_jac = lambda x: model.reduced_jacobian(assemble_kin(x), kin_free)[:2]  # noqa: E731
-        else:
-            fun_jac = lambda x: _fd(model, fun, x)  # noqa: E731
-        sol = solve(fun, fun_jac, beta_kin0[kin_free], options.solver, trial_jacobian=options.jacobian == "exact")
-        beta = beta0.copy()
-        beta[: model.n_kin] = assemble_kin(sol.x)
-        reg = model.register(beta[: model.n_kin])
-        beta[model.n_kin :] = ct_from_transform(reg.T_cmm_base, robot.measurement.euler)
+    start = beta0.copy()
+    if options.scheme == "generic" and options.ct_guess is not None:
+        start[model.n_kin :] = options.ct_guess
+    solved = _solve_once(model, start, free_idx, options)
+    dof = n_eq - len(free)
+    at_est, refreed = None, ()
+    if options.fix == "auto" and options.refree and report is not None and solved.sol.converged:
+        vf1 = float(solved.sol.cost / dof) if dof > 0 else float("nan")
+        at_est, refreed, notes = _reanalyze(model, solved, fixed, report, options, vf1, nominal)
+        if refreed:
+            fixed = tuple(n for n in fixed if n not in refreed)
+            free = tuple(n for n in layout.names if n not in fixed)
+            free_idx = layout.indices(free)
+            _check_equations(data, r_eff, len(free))
+            dof = n_eq - len(free)
+            second = _solve_once(model, solved.beta, free_idx, options)
+            first_time, first_jac = solved.sol.time_s, solved.sol.jacobian_time_s
+            solved = replace(
+                second,
+                sol=replace(
+                    second.sol,
+                    time_s=second.sol.time_s + first_time,
+                    jacobian_time_s=second.sol.jacobian_time_s + first_jac,
+                ),
+            )
+            warnings += notes
+    beta, sol = solved.beta, solved.sol
     pred = model.predict(beta)
     _, J = model.jacobian(beta, free_idx)
-    cov_apriori = _inverse(J.T @ J)
-    dof = n_eq - len(free)
-    variance_factor = float(sol.cost / dof) if dof > 0 else float("nan")
-    cov = cov_apriori * (variance_factor if dof > 0 else 1.0)
-    std = {n: float(np.sqrt(max(cov[k, k], 0.0))) for k, n in enumerate(free)}
-    std_apriori = {n: float(np.sqrt(max(cov_apriori[k, k], 0.0))) for k, n in enumerate(free)}
-    warnings = []
-    if dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING:
+    unc = uncertainty(J, free, sol.cost, n_eq)
+    dof, variance_factor = unc.dof, unc.variance_factor
+    code, status = sol.code, sol.status
+    suspected, p, reason = _local_minimum(model, solved, dof, options.scheme)
+    if suspected:
+        code, status = Status.LOCAL_MINIMUM_SUSPECTED, f"local minimum suspected after {sol.status}: {reason}"
+        warnings.append(
+            f"local minimum suspected: {reason}. The nested scheme (CT in closed form) or the generic scheme "
+            "from the registration-based CT guess (the default: no --ct-guess) avoids it"
+        )
+    elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING:
         warnings.append(
             f"residuals are far above the noise model (variance factor {variance_factor:.3g}): a local minimum "
             "(try the nested scheme or a better CT guess), sigma_p/sigma_z too small, or unmodeled errors"
+        )
+    if unc.unidentifiable:
+        groups = "; ".join("{" + ", ".join(g) + "}" for g in unc.groups)
+        warnings.append(
+            f"the data cannot determine {', '.join(unc.unidentifiable)} (singular covariance: std = inf); "
+            f"dependent groups {groups}; fix one member per group (--fix auto does) or measure more varied poses"
+        )
+    finite = {n: v for n, v in unc.scaled_crb.items() if math.isfinite(v)}
+    worst = max(finite, key=finite.get) if finite else None
+    conditioning = {
+        "scaled_crb_max": finite[worst] if worst else None,
+        "scaled_crb_worst": worst,
+        "condition_number": unc.condition_number,
+        "scaled_crb": unc.scaled_crb,
+        "threshold": SCALED_CRB_WARNING,
+        "unidentifiable": list(unc.unidentifiable),
+        "groups": [list(g) for g in unc.groups],
+    }
+    ill = sorted((n for n, v in finite.items() if v > SCALED_CRB_WARNING), key=lambda n: -finite[n])
+    if ill:
+        warnings.append(
+            f"ill-conditioned: scaled CRB (3.39) of {', '.join(f'{n} {finite[n]:.3g}' for n in ill[:5])}"
+            f"{' ...' if len(ill) > 5 else ''} exceeds {SCALED_CRB_WARNING:g} (condition number "
+            f"{unc.condition_number:.3g}): their estimates are unreliable; fix them, or measure more spread poses"
         )
     if report is not None and report.unresolved:
         warnings.append("unresolved dependent groups (only CT could be fixed): " + "; ".join(report.unresolved))
@@ -243,8 +687,8 @@ def calibrate(
     return CalibrationResult(
         scheme=options.scheme,
         measurement=robot.measurement.kind,
-        converged=sol.converged,
-        status=sol.status,
+        code=code,
+        status=status,
         iterations=sol.iterations,
         time_s=sol.time_s,
         jacobian_time_s=sol.jacobian_time_s,
@@ -253,15 +697,20 @@ def calibrate(
         nominal=nominal,
         fixed=fixed,
         free=free,
-        std=std,
-        std_apriori=std_apriori,
-        covariance=cov,
+        std=unc.std,
+        std_apriori=unc.std_apriori,
+        covariance=unc.covariance,
         variance_factor=variance_factor,
         T_cmm_base=pred.T_cmm_base,
         residuals=residuals,
         solve=sol,
         identifiability=report,
         warnings=tuple(warnings),
+        conditioning=conditioning,
+        identifiability_at_estimate=at_est,
+        refreed=refreed,
+        n_iterated=solved.n_iterated,
+        chi2_p=p,
     )
 
 
@@ -288,14 +737,3 @@ def _check_equations(data: Measurements, r_eff: int, n_free: int) -> None:
 
 def _fd(model: CalibrationModel, fun, x: np.ndarray):
     return model.fd_jacobian(fun, x, np.arange(x.size))
-
-
-def _inverse(A: np.ndarray) -> np.ndarray:
-    """Inverse of J^T J on a unit-diagonal scaling; pseudo-inverse if singular."""
-    d = np.sqrt(np.where(np.diag(A) > 0, np.diag(A), 1.0))
-    As = A / d[:, None] / d[None, :]
-    try:
-        inv = np.linalg.inv(As)
-    except np.linalg.LinAlgError:
-        inv = np.linalg.pinv(As)
-    return inv / d[:, None] / d[None, :]

@@ -20,8 +20,9 @@ moves, which can walk uphill. Accepted steps halve lambda, as there.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
+from enum import Enum
 
 import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
@@ -32,6 +33,61 @@ from calib.errors import CalibError
 METHODS = ("lm", "gn", "scipy")
 DAMPINGS = ("marquardt", "identity")
 LAMBDA_MAX = 1e16  # beyond this the LM step is zero to working precision
+# Eigenvalues of the unit-diagonal J^T J below this fraction of the largest are rounding
+# (n eps ~ 1e-14 for n ~ 50): singular values of J_s below 3e-7 sigma_1 carry no information.
+NULL_EIGENVALUE = 1e-13
+# A Jacobian column shorter than this fraction of the longest is rounding (the
+# redundancy rule of calib.identifiability, 3.3.1).
+REDUNDANT_COLUMN = 1e-9
+
+
+class Status(Enum):
+    """Why a solve ended. ``.value`` is what ``result.json`` writes as ``status``.
+
+    The values are the strings result.json carried before the enum existed, where one
+    existed; ``LOCAL_MINIMUM_SUSPECTED`` is set by :func:`calib.identify.calibrate`, not
+    by the solver. :attr:`converged` tells which members count as a converged run.
+    """
+
+    GRADIENT = "gradient (2.24)"
+    STEP_SIZE = "step size (2.25)"
+    ERROR_CHANGE = "error change (2.26)"
+    PRECISION_FLOOR = "no further decrease: cost at working precision"
+    NO_FREE_PARAMETERS = "no free parameters"
+    MAX_ITERATIONS = "maximum iterations reached"
+    DIVERGED = "diverged (non-finite cost)"
+    STALLED = "stalled: no step lowers the cost"
+    FAILED = "solver failed"
+    LOCAL_MINIMUM_SUSPECTED = "local_minimum_suspected"
+
+    @property
+    def converged(self) -> bool:
+        """True for the stopping rules (2.24)-(2.26), the precision floor and an empty problem."""
+        return self in _CONVERGED
+
+    @property
+    def message(self) -> str:
+        """One sentence for people: what ended the run."""
+        return _MESSAGES[self]
+
+
+_CONVERGED = frozenset(
+    {Status.GRADIENT, Status.STEP_SIZE, Status.ERROR_CHANGE, Status.PRECISION_FLOOR, Status.NO_FREE_PARAMETERS}
+)
+_MESSAGES = {
+    Status.GRADIENT: "gradient (2.24): first-order optimality ||2 J^T r|| < eps_g",
+    Status.STEP_SIZE: "step size (2.25): relative step below eps_beta",
+    Status.ERROR_CHANGE: "error change (2.26): relative change of ||r|| below eps_f",
+    Status.PRECISION_FLOOR: "no further decrease: cost at working precision",
+    Status.NO_FREE_PARAMETERS: "no free parameters",
+    Status.MAX_ITERATIONS: "maximum iterations reached",
+    Status.DIVERGED: "diverged (non-finite cost)",
+    Status.STALLED: "stalled: no step lowers the cost",
+    Status.FAILED: "solver failed",
+    Status.LOCAL_MINIMUM_SUSPECTED: (
+        "local minimum suspected: a stopping rule was met, but the final cost is implausible for the noise model"
+    ),
+}
 
 
 @dataclass(frozen=True)
@@ -90,8 +146,8 @@ class SolveResult:
 
     Attributes:
         x: Final parameters.
-        converged: Whether a stopping rule was met.
-        status: Which rule ended the run, or why it failed.
+        code: Which rule ended the run, or why it failed (its ``.value`` goes to JSON).
+        status: The same for people, with details (e.g. "maximum of 200 iterations reached").
         iterations: Number of iterations (trial steps).
         initial_cost, cost: S at the start and at x.
         time_s: Wall time of the whole solve [s].
@@ -103,7 +159,7 @@ class SolveResult:
     """
 
     x: np.ndarray
-    converged: bool
+    code: Status
     status: str
     iterations: int
     initial_cost: float
@@ -113,6 +169,11 @@ class SolveResult:
     n_jacobian: int
     history: tuple[IterationLog, ...] = field(default=())
     setup_time_s: float = 0.0
+
+    @property
+    def converged(self) -> bool:
+        """Whether a stopping rule was met (derived from :attr:`code`)."""
+        return self.code.converged
 
     @property
     def time_per_iteration_s(self) -> float:
@@ -125,15 +186,38 @@ JacobianFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 def _solve_damped(A: np.ndarray, g: np.ndarray, lam: float, damping: str) -> np.ndarray:
-    """Solve (A + lam D) dx = g with D = diag(A) or I, on a unit-diagonal scaling of A."""
+    """Solve (A + lam D) dx = g with D = diag(A) or I, on a unit-diagonal scaling of A.
+
+    The right-hand side is first projected off the numerical null space of the scaled A
+    (eigenvalues below ``NULL_EIGENVALUE * max``): in exact arithmetic g = J^T r has no
+    component there, and the rounding that gives it one would otherwise be divided by a
+    lambda that halves every accepted step, walking the parameters along an
+    unidentifiable direction without bound (d1 = 3e7 m with ``--fix none``). Full-rank
+    problems are unaffected.
+    """
     diag = np.diag(A).copy()
-    scale = np.sqrt(np.where(diag > 0, diag, 1.0))
+    # A column at rounding level (a parameter the residual does not depend on, such as d1
+    # in the nested scheme, whose effect the registration absorbs) would be normalized to
+    # unit length and stepped along as if informative: hold it instead.
+    dead = diag <= REDUNDANT_COLUMN**2 * max(diag.max(initial=0.0), np.finfo(float).tiny)
+    if dead.any():
+        dx = np.zeros_like(g)
+        live = np.flatnonzero(~dead)
+        if live.size:
+            dx[live] = _solve_damped(A[np.ix_(live, live)], g[live], lam, damping)
+        return dx
+    scale = np.sqrt(diag)
     As = A / scale[:, None] / scale[None, :]
+    gs = g / scale
+    w, Q = np.linalg.eigh(As)
+    null = w < NULL_EIGENVALUE * max(w.max(), np.finfo(float).tiny)
+    if null.any():
+        Qn = Q[:, null]
+        gs = gs - Qn @ (Qn.T @ gs)
     if damping == "marquardt":
         As = As + lam * np.eye(A.shape[0])
     else:
         As = As + lam * np.diag(1.0 / scale**2)
-    gs = g / scale
     try:
         ys = cho_solve(cho_factor(As), gs)
     except LinAlgError:
@@ -171,7 +255,8 @@ def solve(
     if x.size == 0:
         r = fun(x)
         S = float(r @ r)
-        return SolveResult(x, True, "no free parameters", 0, S, S, time.perf_counter() - t0, 0.0, 0)
+        return SolveResult(x, Status.NO_FREE_PARAMETERS, Status.NO_FREE_PARAMETERS.message, 0, S, S,
+                           time.perf_counter() - t0, 0.0, 0)
     tj = time.perf_counter()
     r, J = fun_jac(x)
     jac_time += time.perf_counter() - tj
@@ -184,10 +269,10 @@ def solve(
     lam = options.lambda0
     if options.damping == "identity":
         lam *= float(np.max(np.diag(A)))
-    status, converged = f"maximum of {options.max_iterations} iterations reached", False
+    code, status = Status.MAX_ITERATIONS, f"maximum of {options.max_iterations} iterations reached"
     for _ in range(options.max_iterations):
         if np.linalg.norm(2.0 * g) < options.eps_g:  # (2.24)
-            status, converged = "gradient (2.24)", True
+            code = Status.GRADIENT
             break
         if options.method == "gn":
             dx = np.linalg.lstsq(J, r, rcond=None)[0]  # (2.22)
@@ -222,26 +307,46 @@ def solve(
             lam = lam * 2.0
         history.append(IterationLog(S, lam_used, float(np.linalg.norm(dx)), time.perf_counter() - t0, accept))
         if not np.isfinite(S):
-            status, converged = "diverged (non-finite cost)", False
+            code = Status.DIVERGED
             break
         if accept:
             if abs(norm_new - norm_old) < options.eps_f * norm_old:  # (2.26)
-                status, converged = "error change (2.26)", True
+                code = Status.ERROR_CHANGE
                 break
             if np.max(np.abs(dx) / np.maximum(np.abs(x), 1.0)) < options.eps_beta:  # (2.25)
-                status, converged = "step size (2.25)", True
+                code = Status.STEP_SIZE
                 break
         elif lam > LAMBDA_MAX:
             floor = abs(S_trial - S) <= 1e-12 * max(S, np.finfo(float).tiny)
-            status = "no further decrease: cost at working precision" if floor else "stalled: no step lowers the cost"
-            converged = floor
+            code = Status.PRECISION_FLOOR if floor else Status.STALLED
             break
+    if code is not Status.MAX_ITERATIONS:
+        status = code.value
     return SolveResult(
-        x, converged, status, len(history), S0, S, time.perf_counter() - t0, jac_time, n_jac, tuple(history), setup
+        x, code, status, len(history), S0, S, time.perf_counter() - t0, jac_time, n_jac, tuple(history), setup
     )
 
 
+# scipy least_squares status -> ours (scipy docs: -1 improper input, 0 max_nfev reached,
+# 1 gtol, 2 ftol, 3 xtol, 4 ftol and xtol).
+_SCIPY_STATUS = {
+    -1: Status.FAILED,
+    0: Status.MAX_ITERATIONS,
+    1: Status.GRADIENT,
+    2: Status.ERROR_CHANGE,
+    3: Status.STEP_SIZE,
+    4: Status.ERROR_CHANGE,
+}
+
+
 def _solve_scipy(fun: ResidualFn, fun_jac: JacobianFn, x0: np.ndarray, options: SolverOptions) -> SolveResult:
+    """scipy's least_squares with our tolerances; ``max_iterations`` bounds the residual evaluations.
+
+    least_squares counts function evaluations, not iterations; every iteration evaluates
+    the residual at least once, so ``max_nfev = max_iterations`` guarantees at most
+    ``max_iterations`` iterations (Jacobian evaluations), and hitting it is reported as
+    :attr:`Status.MAX_ITERATIONS`, not converged.
+    """
     t0 = time.perf_counter()
     jac_time = [0.0]
 
@@ -254,7 +359,8 @@ def _solve_scipy(fun: ResidualFn, fun_jac: JacobianFn, x0: np.ndarray, options: 
     r0 = fun(np.asarray(x0, dtype=float))
     S0 = float(r0 @ r0)
     if np.size(x0) == 0:
-        return SolveResult(np.asarray(x0, float), True, "no free parameters", 0, S0, S0, 0.0, 0.0, 0)
+        return SolveResult(np.asarray(x0, float), Status.NO_FREE_PARAMETERS, Status.NO_FREE_PARAMETERS.value,
+                           0, S0, S0, 0.0, 0.0, 0)
     method = "lm" if r0.size >= np.size(x0) else "trf"
     res = least_squares(
         fun,
@@ -265,17 +371,21 @@ def _solve_scipy(fun: ResidualFn, fun_jac: JacobianFn, x0: np.ndarray, options: 
         ftol=options.eps_f,
         xtol=max(options.eps_beta, np.finfo(float).eps),
         gtol=max(options.eps_g, np.finfo(float).eps),
-        max_nfev=options.max_iterations * (np.size(x0) + 1),
+        max_nfev=options.max_iterations,
     )
     S = float(res.fun @ res.fun)
+    code = _SCIPY_STATUS.get(int(res.status), Status.FAILED)
+    if not np.isfinite(S):
+        code = Status.DIVERGED
+    n_jac = int(res.njev) if res.njev is not None else int(res.nfev)
     return SolveResult(
         res.x,
-        bool(res.status > 0),
+        code,
         f"scipy least_squares ({method}): {res.message}",
-        int(res.njev) if res.njev is not None else int(res.nfev),
+        n_jac,
         S0,
         S,
         time.perf_counter() - t0,
         jac_time[0],
-        int(res.njev) if res.njev is not None else 0,
+        n_jac,
     )
