@@ -3,7 +3,9 @@
 One row per measured pose (README, "Measurement CSV"): ``q1..qh``; optional
 ``tau1..tauh``; optional ``tool`` (int, default 0); ``px,py,pz`` (tool point in the
 measuring device frame {m} [m]); for PZ and T also ``zx,zy,zz`` (tool z axis in {m});
-for T also ``xx,xy,xz,yx,yy,yz``. Extra columns are ignored.
+for T also ``xx,xy,xz,yx,yy,yz`` (x, y, z must form a rotation: orthonormal within
+:data:`UNIT_TOLERANCE`, right-handed, z = x cross y within :data:`FRAME_TOLERANCE`).
+Extra columns are ignored.
 """
 
 from __future__ import annotations
@@ -24,6 +26,11 @@ from calib.robot import Robot
 # Direction columns per measurement kind, in residual order.
 DIRECTION_AXES = {"P": (), "PZ": ("z",), "T": ("x", "y", "z")}
 UNIT_TOLERANCE = 1e-4  # |norm - 1| allowed for a measured direction (CSV rounding)
+# |z - x cross y| allowed for a T-type row. With each norm within UNIT_TOLERANCE of 1 and
+# each dot product within UNIT_TOLERANCE of 0, x cross y differs from the unit normal by
+# at most ~2 UNIT_TOLERANCE and z from it by ~2 more: 4 UNIT_TOLERANCE admits every
+# rounded rotation and rejects a left-handed frame (gap 2) or z = x (gap sqrt(3)).
+FRAME_TOLERANCE = 4 * UNIT_TOLERANCE
 
 
 @dataclass(frozen=True)
@@ -53,7 +60,7 @@ class Measurements:
     def n_poses(self) -> int:
         return self.q.shape[0]
 
-    def subset(self, mask: np.ndarray) -> "Measurements":
+    def subset(self, mask: np.ndarray) -> Measurements:
         """The poses selected by a boolean mask or index array."""
         return Measurements(
             q=self.q[mask],
@@ -109,11 +116,27 @@ def validate(data: Measurements, robot: Robot) -> None:
                 f"expected a unit vector (within {UNIT_TOLERANCE})"
             )
     if nd == 3:
-        dots = np.abs(np.einsum("ni,ni->n", data.directions[:, 0], data.directions[:, 1]))
-        bad = dots > UNIT_TOLERANCE
+        x, y, z = data.directions[:, 0], data.directions[:, 1], data.directions[:, 2]
+        for (u, v), (nu, nv) in zip(
+            ((x, y), (x, z), (y, z)), (("x", "y"), ("x", "z"), ("y", "z")), strict=True
+        ):
+            dots = np.abs(np.einsum("ni,ni->n", u, v))
+            bad = dots > UNIT_TOLERANCE
+            if bad.any():
+                r = np.argmax(bad)
+                raise DataError(
+                    f"{src}, row {rows[r]}: tool {nu} and {nv} axes are not orthogonal ({nu}.{nv} = {dots[r]:.3g})"
+                )
+        # Unit and orthogonal leaves z = +-(x cross y); a left-handed frame (det -1) is the minus sign.
+        gap = np.linalg.norm(z - np.cross(x, y), axis=1)
+        bad = gap > FRAME_TOLERANCE
         if bad.any():
             r = np.argmax(bad)
-            raise DataError(f"{src}, row {rows[r]}: tool x and y axes are not orthogonal (x.y = {dots[r]:.3g})")
+            det = float(np.linalg.det(np.stack([x[r], y[r], z[r]], axis=1)))
+            raise DataError(
+                f"{src}, row {rows[r]}: tool axes x, y, z are not a right-handed frame (det {det:.3g}, "
+                f"|z - x cross y| = {gap[r]:.3g}); expected z = x cross y within {FRAME_TOLERANCE:g}"
+            )
     lo, hi = robot.joint_limits.T
     slack = 1e-6
     bad = (data.q < lo - slack) | (data.q > hi + slack)
@@ -160,14 +183,18 @@ def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measur
         raise DataError(f"{source}: column '{twice[0]}' appears {header.count(twice[0])} times in the header")
     missing = [c for c in required if c not in col]
     if missing:
-        raise DataError(f"{source}: missing column '{missing[0]}'; measurement kind {kind} with {h} joints needs {required}")
+        raise DataError(
+            f"{source}: missing column '{missing[0]}'; measurement kind {kind} with {h} joints needs {required}"
+        )
     extra_q = sorted(n for n in col if n.startswith("q") and n[1:].isdigit() and int(n[1:]) > h)
     if extra_q:
         raise DataError(f"{source}: column '{extra_q[0]}' but the robot file has only {h} joints")
     tau_cols = [f"tau{i}" for i in range(1, h + 1)]
     has_tau = [c in col for c in tau_cols]
     if any(has_tau) and not all(has_tau):
-        raise DataError(f"{source}: missing column '{tau_cols[has_tau.index(False)]}'; give all of tau1..tau{h} or none")
+        raise DataError(
+            f"{source}: missing column '{tau_cols[has_tau.index(False)]}'; give all of tau1..tau{h} or none"
+        )
     extra_tau = sorted(n for n in col if n.startswith("tau") and n[3:].isdigit() and int(n[3:]) > h)
     if extra_tau:
         raise DataError(f"{source}: column '{extra_tau[0]}' but the robot file has only {h} joints")
@@ -193,7 +220,9 @@ def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measur
             try:
                 t = int(cell)
             except ValueError:
-                raise DataError(f"{source}, row {line_no}, column tool: expected an integer index, got {cell!r}") from None
+                raise DataError(
+                    f"{source}, row {line_no}, column tool: expected an integer index, got {cell!r}"
+                ) from None
         else:
             t = 0
         values.append(vals)

@@ -1,0 +1,229 @@
+"""Honest answers (issue 13 items 1, 2, 3, 6, 7): no finite sigma for what the data
+cannot determine, a warning for ill-conditioned designs, no "converged" for a local
+minimum, re-analysis at the estimate, and no silent model changes."""
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
+
+from calib.bench import BENCH_FIXED, bench_problem
+from calib.data import Measurements, parse_measurements
+from calib.errors import DataError, ParameterError
+from calib.identify import (
+    LOCAL_MINIMUM_FACTOR,
+    SCALED_CRB_WARNING,
+    CalibrationOptions,
+    calibrate,
+    check_joint_sigma,
+)
+from calib.parameters import ParameterLayout
+from calib.solvers import SolverOptions, Status
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return bench_problem(0)
+
+
+@pytest.fixture(scope="module")
+def auto_result(bench):
+    robot, data, _ = bench
+    return calibrate(robot, data, CalibrationOptions())
+
+
+# ----------------------------------------------------------------- item 1: singular covariance
+def test_fix_none_gives_infinite_sigma_to_the_base_group(bench, auto_result):
+    """AR-607-like data with nothing fixed: d1 and theta1 slide/turn with the base frame
+    (5.3.3), so their CRB is infinite (3.40); d2 is nearly dependent on d3 (parallel
+    axes, 5.3.1; alpha2 of the truth 0.2 deg off zero) and must be flagged too."""
+    robot, data, _ = bench
+    res = calibrate(robot, data, CalibrationOptions(fix="none"))
+    assert res.converged, res.status
+    for name in ("d1", "theta1"):
+        assert res.std[name] == math.inf and res.std_apriori[name] == math.inf
+    # d2: infinite, or finite and flagged ill-conditioned with a sigma of metres.
+    assert res.std["d2"] == math.inf or res.conditioning["scaled_crb"]["d2"] > SCALED_CRB_WARNING
+    assert any("d2" in w and "ill-conditioned" in w for w in res.warnings) or res.std["d2"] == math.inf
+    text = next(w for w in res.warnings if "cannot determine" in w)
+    assert "d1" in text and "theta1" in text and "{d1, ct_x, ct_y, ct_z}" in text and "theta1, ct_r1" in text
+    # Never an exactly-zero sigma for a free parameter (the old pseudo-inverse gave them).
+    assert all(s > 0 for s in res.std_apriori.values())
+    # The estimate does not run off along the null direction (d1 = 3e7 m before).
+    layout = ParameterLayout.for_robot(robot)
+    assert res.beta[layout.index["d1"]] == pytest.approx(res.nominal[layout.index["d1"]], abs=1e-9)
+    out = json.loads(json.dumps(res.to_json(), allow_nan=False))
+    assert out["std"]["d1"] is None and out["std_apriori"]["theta1"] is None
+    assert out["conditioning"]["condition_number"] is None  # singular
+    k = res.free.index("d1")
+    assert all(v is None for v in out["covariance"][k])
+    assert set(out["conditioning"]["unidentifiable"]) >= {"d1", "theta1"}
+
+
+def test_identifiable_sigma_does_not_depend_on_how_the_null_space_is_removed(bench, auto_result):
+    """Fixing only d2 leaves {d1, theta1} with CT in the null space. The kinematic
+    parameters are estimable functions: their estimate and sigma equal those of the
+    fix=auto run (which fixes d1, theta1, d2) to rounding, since the degrees of freedom
+    count the rank, not the free names."""
+    robot, data, _ = bench
+    res = calibrate(robot, data, CalibrationOptions(fix=("d2",)))
+    a = auto_result
+    kin = [n for n in a.free if not n.startswith("ct_")]
+    for n in kin:
+        assert math.isfinite(res.std[n])
+        assert res.std[n] == pytest.approx(a.std[n], rel=1e-9), n
+        assert abs(res.params[n] - a.params[n]) < 1e-6 * a.std[n], n
+    assert res.variance_factor == pytest.approx(a.variance_factor, rel=1e-9)
+
+
+# ----------------------------------------------------------------- item 2: conditioning
+def _jittered(robot, truth, rng, n=60, eps=1e-4):
+    q0 = 0.5 * random_configs(robot, rng, 1)
+    q = q0 + rng.normal(0, eps, (n, robot.n_joints))
+    return synthesize(robot, truth, q, rng.uniform(-40, 40, q.shape), rng.integers(0, len(robot.tools), n), rng,
+                      noise=True)
+
+
+def test_jittered_poses_trigger_the_conditioning_warning(bench):
+    robot, _, truth = bench
+    rng = np.random.default_rng(5)
+    res = calibrate(robot, _jittered(robot, truth, rng))
+    c = res.to_json()["conditioning"]
+    assert c["scaled_crb_max"] > SCALED_CRB_WARNING and c["scaled_crb_worst"] in res.free
+    assert c["condition_number"] > 1e3
+    text = next(w for w in res.warnings if w.startswith("ill-conditioned"))
+    assert "fix them, or measure more spread poses" in text and c["scaled_crb_worst"] in text
+
+
+def test_spread_poses_do_not_trigger_it(auto_result):
+    c = auto_result.to_json()["conditioning"]
+    assert 1.0 <= c["scaled_crb_max"] < SCALED_CRB_WARNING / 100  # 3.39: >= 1
+    assert 1.0 <= c["condition_number"] < 1e3
+    assert not any("ill-conditioned" in w for w in auto_result.warnings)
+
+
+# ----------------------------------------------------------------- item 3: local minimum
+def test_generic_from_zero_ct_is_a_suspected_local_minimum(bench):
+    robot, data, _ = bench
+    res = calibrate(robot, data, CalibrationOptions(scheme="generic", fix=BENCH_FIXED, ct_guess=np.zeros(6)))
+    assert res.solve.converged  # a stopping rule was met ...
+    assert res.code is Status.LOCAL_MINIMUM_SUSPECTED and not res.converged  # ... but it is no calibration
+    assert res.variance_factor > LOCAL_MINIMUM_FACTOR and res.chi2_p < 1e-6
+    assert res.to_json()["status"] == "local_minimum_suspected" and res.to_json()["converged"] is False
+    assert any("nested scheme" in w and "registration" in w for w in res.warnings)
+
+
+@pytest.mark.parametrize("scheme", ["nested", "generic"])
+def test_normal_runs_are_not_flagged(bench, scheme):
+    robot, data, _ = bench
+    res = calibrate(robot, data, CalibrationOptions(scheme=scheme))
+    assert res.converged and res.code is not Status.LOCAL_MINIMUM_SUSPECTED
+
+
+def test_model_error_of_ten_times_the_noise_is_not_a_local_minimum(bench):
+    """Stated sigma_p 10x too small: variance factor ~100, as real data with model error
+    can have. The chi-square test rejects, but the fit is honest: not flagged."""
+    robot, data, _ = bench
+    small = robot.with_measurement(sigma_p=robot.measurement.sigma_p / 10)
+    res = calibrate(small, data, CalibrationOptions())
+    assert 50 < res.variance_factor < 200 and res.chi2_p < 1e-6
+    assert res.converged and res.code is not Status.LOCAL_MINIMUM_SUSPECTED
+
+
+# ----------------------------------------------------------------- item 6: re-analysis at the estimate
+def test_parameter_fixed_by_the_nominal_symmetry_is_freed_at_the_estimate():
+    """Nominal alpha4 = 0 makes joints 4 and 5 parallel, {d4, d5} dependent at nominal
+    (5.3.1), so fix=auto fixes d4. The truth has alpha4 = 0.1 rad and d4 4 mm off:
+    at the estimate d4 is identifiable and freeing it lowers the MSE (3.50)."""
+    rng = np.random.default_rng(100)
+    robot = random_robot(rng, kinds="RRRRR", extended=False, kind="P", n_tools=3)
+    joints = list(robot.joints)
+    joints[3] = dataclasses.replace(joints[3], alpha=0.0)
+    robot = dataclasses.replace(robot, joints=tuple(joints))
+    layout = ParameterLayout.for_robot(robot)
+    truth = perturbed_truth(robot, rng)
+    truth[layout.index["alpha4"]] = 0.1
+    truth[layout.index["d4"]] += 0.004
+    q, qv = random_configs(robot, rng, 60), random_configs(robot, rng, 60)
+    data = synthesize(robot, truth, q, rng.uniform(-40, 40, q.shape), rng.integers(0, 3, 60), rng, noise=True)
+    val = synthesize(robot, truth, qv, rng.uniform(-40, 40, qv.shape), rng.integers(0, 3, 60), rng, noise=True)
+    before = calibrate(robot, data, CalibrationOptions(refree=False), val)
+    after = calibrate(robot, data, CalibrationOptions(), val)
+    assert "d4" in before.fixed and "d4" in before.identifiability.suggested_fixed
+    assert after.refreed == ("d4",) and "d4" in after.free
+    k = layout.index["d4"]
+    assert abs(after.beta[k] - truth[k]) < 4 * after.std["d4"]
+    assert after.residuals["validation"]["position_rms_m"] < 0.9 * before.residuals["validation"]["position_rms_m"]
+    out = after.to_json()
+    assert out["refreed"] == ["d4"] and out["identifiability_at_estimate"] is not None
+    assert "d4" in out["identifiability"]["suggested_fixed"]  # the first analysis is kept
+    assert any(w.startswith("d4 freed again") for w in after.warnings)
+
+
+def test_structural_dependencies_stay_fixed(auto_result):
+    """The bench's base frame {d1, theta1} and near-parallel d2 are not freed again."""
+    assert auto_result.refreed == () and {"d1", "theta1", "d2"} <= set(auto_result.fixed)
+
+
+# ----------------------------------------------------------------- item 7: silent model changes
+def _without_tau(data):
+    return Measurements(data.q, None, data.tool, data.p, data.directions, source="cal.csv")
+
+
+def test_compliant_robot_without_torques_warns_naming_the_file(bench):
+    robot, data, _ = bench
+    res = calibrate(robot, _without_tau(data))
+    assert any(w.startswith("cal.csv has no torque columns") and "C2" in w for w in res.warnings)
+    with pytest.raises(DataError, match=r"^cal\.csv: no torque columns tau1\.\.tau6, but --params ct\+dh\+c"):
+        calibrate(robot, _without_tau(data), CalibrationOptions(params="ct+dh+c"))
+
+
+def test_ct_only_is_one_true_statement(bench):
+    robot, data, _ = bench
+    res = calibrate(robot, data, CalibrationOptions(params="ct"))
+    assert res.n_free == 6 and res.iterations == 0 and res.n_iterated == 0
+    assert res.code is Status.NO_FREE_PARAMETERS and res.converged
+    assert "6 CT parameters are solved in closed form" in res.status
+    out = res.to_json()
+    assert out["n_free"] == 6 and out["iterations"] == 0
+
+
+def test_scipy_backend_honours_max_iterations(bench):
+    robot, data, _ = bench
+    res = calibrate(robot, data, CalibrationOptions(solver=SolverOptions(method="scipy", max_iterations=2)))
+    assert res.code is Status.MAX_ITERATIONS and not res.converged and res.iterations <= 2
+
+
+@pytest.mark.parametrize("sigma", [1e300, -1e-3, float("nan"), 2.0])
+def test_joint_sigma_out_of_range_is_rejected(bench, sigma):
+    robot, data, _ = bench
+    js = np.full(robot.n_joints, 1e-5)
+    js[2] = sigma
+    with pytest.raises(ParameterError, match=r"^joint sigma of joint 3: expected a finite value in \[0, 1\] rad"):
+        calibrate(robot, data, CalibrationOptions(joint_sigma=js))
+    with pytest.raises(ParameterError, match="joint sigma: expected 6 values"):
+        check_joint_sigma(np.ones(3) * 1e-5, robot)
+    np.testing.assert_array_equal(check_joint_sigma(np.full(6, 1e-5), robot), np.full(6, 1e-5))
+
+
+def _t_csv(rows):
+    header = "q1,q2,q3,q4,px,py,pz,zx,zy,zz,xx,xy,xz,yx,yy,yz"
+    return header + "\n" + "\n".join(",".join(repr(float(v)) for v in r) for r in rows) + "\n"
+
+
+@pytest.mark.parametrize(
+    "z,what",
+    [((1.0, 0.0, 0.0), r"tool x and z axes are not orthogonal \(x\.z = 1\)"),  # z = x
+     ((0.0, 0.0, -1.0), r"tool axes x, y, z are not a right-handed frame \(det -1, ")],  # left-handed
+)
+def test_t_rows_must_be_rotations(z, what):
+    rng = np.random.default_rng(1)
+    robot = random_robot(rng, kinds="RRRR", kind="T", n_tools=1, compliance=False, extended=False)
+    good = [0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 3.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+    bad = good[:7] + list(z) + good[10:]
+    parse_measurements(_t_csv([good, good]), robot, source="t.csv")
+    with pytest.raises(DataError, match=r"^t\.csv, row 3: " + what):
+        parse_measurements(_t_csv([good, bad]), robot, source="t.csv")
