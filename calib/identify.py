@@ -451,7 +451,7 @@ def _solve_once(
         sol = replace(
             sol,
             status=f"no kinematic parameters free: the {n_ct} CT parameters are solved in closed form "
-            "by the registration (5.42), 0 iterations",
+            "by the registration (5.42)",
         )
     beta = start.copy()
     beta[: model.n_kin] = assemble_kin(sol.x)
