@@ -518,7 +518,8 @@ def _reanalyze(
     candidates = [n for n in group_fixed if n in fixed]
     joint_sigma = check_joint_sigma(options.joint_sigma, model.robot)
     analysed = [n for n in layout.names if n in free or n in candidates]
-    at_est = analyze(model, first.beta, analysed, joint_sigma=joint_sigma)
+    with np.errstate(invalid="ignore"):  # a near-singular CRB at the estimate is NaN in the report, not a warning
+        at_est = analyze(model, first.beta, analysed, joint_sigma=joint_sigma)
     still = set(at_est.unidentifiable)
     idx = layout.index
     r, J = model.jacobian(first.beta)  # whitened, all columns
@@ -535,11 +536,14 @@ def _reanalyze(
         if sv[-1] < TOL_SINGULAR * sv[0]:
             continue
         scrb = float(np.linalg.inv(Js.T @ Js)[-1, -1])
-        delta, drop = _linear_deviation(J, r, free_cols, idx[n])
+        if not scrb < SCALED_CRB_WARNING:
+            continue
+        delta, _ = _linear_deviation(J, r, free_cols, idx[n])
         b = abs(float(first.beta[idx[n]] + delta - nominal[idx[n]]))
-        vb = analyze(model, first.beta, free + [n], joint_sigma=joint_sigma, bias_bounds={n: b}).variance_bias
+        with np.errstate(invalid="ignore"):  # analyze's CRB of a near-singular set: only (3.50) is used here
+            vb = analyze(model, first.beta, free + [n], joint_sigma=joint_sigma, bias_bounds={n: b}).variance_bias
         vb_value = vb.value if vb is not None else 0.0
-        if scrb < SCALED_CRB_WARNING and vb_value > s2:
+        if vb_value > s2:
             refreed.append(n)
             notes.append(
                 f"{n} freed again: fixed at nominal as a member of a dependent group, but identifiable at the "
@@ -616,7 +620,13 @@ def calibrate(
     solved = _solve_once(model, start, free_idx, options)
     dof = n_eq - len(free)
     at_est, refreed = None, ()
-    if options.fix == "auto" and options.refree and report is not None and solved.sol.converged:
+    if (
+        options.fix == "auto"
+        and options.refree
+        and report is not None
+        and solved.sol.converged
+        and not _local_minimum(model, solved, dof, options.scheme)[0]  # no re-analysis at a local minimum
+    ):
         vf1 = float(solved.sol.cost / dof) if dof > 0 else float("nan")
         at_est, refreed, notes = _reanalyze(model, solved, fixed, report, options, vf1, nominal)
         if refreed:
