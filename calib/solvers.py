@@ -33,9 +33,6 @@ from calib.errors import CalibError
 METHODS = ("lm", "gn", "scipy")
 DAMPINGS = ("marquardt", "identity")
 LAMBDA_MAX = 1e16  # beyond this the LM step is zero to working precision
-# Eigenvalues of the unit-diagonal J^T J below this fraction of the largest are rounding
-# (n eps ~ 1e-14 for n ~ 50): singular values of J_s below 3e-7 sigma_1 carry no information.
-NULL_EIGENVALUE = 1e-13
 # A Jacobian column shorter than this fraction of the longest is rounding (the
 # redundancy rule of calib.identifiability, 3.3.1).
 REDUNDANT_COLUMN = 1e-9
@@ -188,12 +185,11 @@ JacobianFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 def _solve_damped(A: np.ndarray, g: np.ndarray, lam: float, damping: str) -> np.ndarray:
     """Solve (A + lam D) dx = g with D = diag(A) or I, on a unit-diagonal scaling of A.
 
-    The right-hand side is first projected off the numerical null space of the scaled A
-    (eigenvalues below ``NULL_EIGENVALUE * max``): in exact arithmetic g = J^T r has no
-    component there, and the rounding that gives it one would otherwise be divided by a
-    lambda that halves every accepted step, walking the parameters along an
-    unidentifiable direction without bound (d1 = 3e7 m with ``--fix none``). Full-rank
-    problems are unaffected.
+    Columns at rounding level (diag(A) below ``REDUNDANT_COLUMN^2 max diag(A)``) get a
+    zero step: the unit-diagonal scaling would otherwise blow their rounding up to unit
+    length and walk the parameter without bound (d1 = 3e7 m, theta1 = 1e9 rad with
+    ``--fix none`` in the nested scheme, where the registration absorbs both). Problems
+    without such columns are unaffected.
     """
     diag = np.diag(A).copy()
     # A column at rounding level (a parameter the residual does not depend on, such as d1
@@ -209,11 +205,6 @@ def _solve_damped(A: np.ndarray, g: np.ndarray, lam: float, damping: str) -> np.
     scale = np.sqrt(diag)
     As = A / scale[:, None] / scale[None, :]
     gs = g / scale
-    w, Q = np.linalg.eigh(As)
-    null = w < NULL_EIGENVALUE * max(w.max(), np.finfo(float).tiny)
-    if null.any():
-        Qn = Q[:, null]
-        gs = gs - Qn @ (Qn.T @ gs)
     if damping == "marquardt":
         As = As + lam * np.eye(A.shape[0])
     else:
