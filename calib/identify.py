@@ -619,7 +619,8 @@ def calibrate(
         start[model.n_kin :] = options.ct_guess
     solved = _solve_once(model, start, free_idx, options)
     dof = n_eq - len(free)
-    at_est, refreed = None, ()
+    at_est: IdentifiabilityReport | None = None
+    refreed: tuple[str, ...] = ()
     if (
         options.fix == "auto"
         and options.refree
@@ -671,7 +672,7 @@ def calibrate(
             f"dependent groups {groups}; fix one member per group (--fix auto does) or measure more varied poses"
         )
     finite = {n: v for n, v in unc.scaled_crb.items() if math.isfinite(v)}
-    worst = max(finite, key=finite.get) if finite else None
+    worst = max(finite, key=lambda n: finite[n]) if finite else None
     conditioning = {
         "scaled_crb_max": finite[worst] if worst else None,
         "scaled_crb_worst": worst,
