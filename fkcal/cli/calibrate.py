@@ -9,11 +9,18 @@ import numpy as np
 
 from calib.data import load_measurements
 from calib.identifiability import analyze
-from calib.identify import CalibrationOptions, CalibrationResult, calibrate, initial_parameters, select_fixed
+from calib.identify import (
+    CalibrationOptions,
+    CalibrationResult,
+    calibrate,
+    check_joint_sigma,
+    initial_parameters,
+    select_fixed,
+)
 from calib.model import CalibrationModel
 from calib.parameters import PARAMETER_SETS, ParameterLayout
 from calib.robot import load_robot
-from calib.solvers import SolverOptions
+from calib.solvers import SolverOptions, Status
 from calib.units import format_table, to_display, unit_of
 from fkcal.cli.common import (
     EXIT_NOT_CONVERGED,
@@ -119,11 +126,20 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     print(file=out)
     print(f"{result.iterations} iterations, {result.time_s * 1e3:.1f} ms ({result.status}); "
           f"variance factor {result.variance_factor:.3g}", file=out)
+    c = result.conditioning
+    if c.get("scaled_crb_max") is not None:
+        cond = c.get("condition_number")
+        print(f"conditioning: largest scaled CRB (3.39) {c['scaled_crb_max']:.3g} ({c.get('scaled_crb_worst')}), "
+              f"condition number {'singular' if cond is None else f'{cond:.3g}'}", file=out)
     for warning in result.warnings:
         print(f"warning: {warning}", file=out)
     if args.out:
         write_output_json(args.out, "result", result.to_json())
         print(f"wrote {args.out}", file=out)
+    if result.code is Status.LOCAL_MINIMUM_SUSPECTED:
+        print(f"fkcal: local minimum suspected ({result.status}); the result is not a calibration",
+              file=sys.stderr)
+        return EXIT_NOT_CONVERGED
     if not result.converged:
         print(f"fkcal: the solver did not converge ({result.status}); the result is not a calibration",
               file=sys.stderr)
@@ -143,10 +159,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     free = [n for n in layout.names if n not in fixed]
     joint_sigma = None
     if args.joint_sigma is not None:
-        joint_sigma = np.array(floats(args.joint_sigma, robot.n_joints, "--joint-sigma"))
-        if np.any(joint_sigma < 0) or np.any(joint_sigma > 1.0):
-            raise UsageError(f"--joint-sigma: expected {robot.n_joints} encoder noise levels in [0, 1] rad or m, "
-                             f"got {args.joint_sigma!r}")
+        joint_sigma = check_joint_sigma(np.array(floats(args.joint_sigma, robot.n_joints, "--joint-sigma")), robot)
     report = analyze(model, beta0, free, joint_sigma=joint_sigma, bias_bounds=bias_option(args.bias))
     print(f"robot {robot.name}: {data.n_poses} poses, measurement {robot.measurement.kind}, "
           f"{len(free)} parameters analysed", file=out)

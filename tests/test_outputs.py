@@ -1,0 +1,99 @@
+"""Never lose a user's data: outputs never replace inputs, links or special files."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from calib.bench import bench_problem
+from calib.data import measurements_to_csv
+from calib.io import atomic_write_text, write_json
+from calib.robot import robot_to_toml
+from fkcal.cli import main
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    robot, data, _ = bench_problem(0)
+    d = tmp_path_factory.mktemp("outputs")
+    (d / "robot.toml").write_text(robot_to_toml(robot))
+    (d / "cal.csv").write_text(measurements_to_csv(data.subset(np.arange(120)), robot))
+    return d
+
+
+@pytest.mark.parametrize("which", ["robot.toml", "cal.csv"])
+def test_output_naming_an_input_is_refused(files, tmp_path, capsys, which):
+    before = (files / which).read_bytes()
+    link = tmp_path / "alias"
+    link.symlink_to(files / which)  # the same file under another name
+    for target in (files / which, link):
+        code = main(["calibrate", "--robot", str(files / "robot.toml"), "--data", str(files / "cal.csv"),
+                     "--out", str(target)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and "is the input" in err[0], err
+        assert (files / which).read_bytes() == before
+
+
+def test_identifiability_json_naming_its_data_is_refused(files, capsys):
+    before = (files / "cal.csv").read_bytes()
+    assert main(["identifiability", "--robot", str(files / "robot.toml"), "--data", str(files / "cal.csv"),
+                 "--json", str(files / "cal.csv")]) == 2
+    assert "is the input" in capsys.readouterr().err
+    assert (files / "cal.csv").read_bytes() == before
+
+
+def test_dash_writes_the_json_to_stdout_and_the_text_to_stderr(files, capsys):
+    assert main(["calibrate", "--robot", str(files / "robot.toml"), "--data", str(files / "cal.csv"),
+                 "--out", "-"]) == 0
+    captured = capsys.readouterr()
+    result = json.loads(captured.out)
+    assert result["format"] == "fkcal.result/1" and result["converged"] is True
+    assert "free parameters" in captured.err
+    assert not os.path.exists("-")
+
+
+def test_a_symlink_is_written_through_not_replaced(tmp_path):
+    target = tmp_path / "real.json"
+    target.write_text("old\n")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    atomic_write_text(link, "new\n")
+    assert link.is_symlink() and os.readlink(link) == str(target)
+    assert target.read_text() == "new\n"
+
+
+def test_special_files_are_written_in_place(tmp_path):
+    atomic_write_text("/dev/null", "discarded\n")
+    assert os.path.exists("/dev/null") and not os.path.isfile("/dev/null")  # still the device
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    r = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        write_json(fifo, "test", {"a": 1})
+        data = os.read(r, 1000)
+    finally:
+        os.close(r)
+    assert json.loads(data) == {"format": "fkcal.test/1", "a": 1}
+    assert fifo.is_fifo()
+
+
+def test_json_documents_say_what_they_are_and_have_no_nan(tmp_path):
+    path = write_json(tmp_path / "x.json", "result", {"std": {"d1": float("inf"), "a1": 1e-3}, "v": float("nan")})
+    text = path.read_text()
+    doc = json.loads(text)
+    assert list(doc)[0] == "format" and doc["format"] == "fkcal.result/1"
+    assert doc["std"] == {"d1": None, "a1": 1e-3} and doc["v"] is None
+    assert "NaN" not in text and "Infinity" not in text
+
+
+def test_simulate_refuses_a_non_empty_folder(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine\n")
+    assert main(["simulate", "ar607", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not empty; use --force" in err[0]
+    assert (out / "notes.txt").read_text() == "mine\n"
