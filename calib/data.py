@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import DataError
+from calib.robot import MAX_ABS
 from calib.robot import Robot
 
 UNIT_TOLERANCE = 1e-4  # |norm - 1| allowed for a measured direction (CSV rounding)
@@ -93,6 +94,10 @@ def validate(data: Measurements, robot: Robot) -> None:
         bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1)
         if bad.any():
             raise DataError(f"{src}, row {rows[np.argmax(bad)]}: non-finite value in {name}")
+        big = (np.abs(arr.reshape(arr.shape[0], -1)) > MAX_ABS).any(axis=1)
+        if big.any():
+            raise DataError(f"{src}, row {rows[np.argmax(big)]}: a value in {name} is not a plausible SI value "
+                            f"(|x| <= {MAX_ABS:g})")
     n_tools = len(robot.tools)
     bad = (data.tool < 0) | (data.tool >= n_tools)
     if bad.any():

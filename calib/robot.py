@@ -21,6 +21,14 @@ from calib.errors import CalibError, RobotFileError
 
 JOINT_KINDS = ("revolute", "prismatic")
 FILE_FORMAT = 1  # optional top-level ``format = 1``; checked when present
+# Plausibility bounds: no robot dimension, angle, limit or compliance in SI units comes
+# near 1e6, and beyond it the squared weights of the residuals overflow.
+MAX_ABS = 1e6
+# Noise levels: below 1e-12 the weights 1/sigma^2 overflow with any real residual; above
+# 1 m or pi rad a device measures nothing.
+SIGMA_MIN = 1e-12
+SIGMA_P_MAX = 1.0
+SIGMA_Z_MAX = math.pi
 
 
 class MeasurementKind(StrEnum):
@@ -179,6 +187,8 @@ def _number(table: dict, key: str, where: str, default=None) -> float:
         raise RobotFileError(f"{where}.{key}: expected a number, got {value!r}")
     if not math.isfinite(value):
         raise RobotFileError(f"{where}.{key}: expected a finite number, got {value!r}")
+    if abs(value) > MAX_ABS:
+        raise RobotFileError(f"{where}.{key}: {value!r} is not a plausible SI value (|x| <= {MAX_ABS:g})")
     return float(value)
 
 
@@ -192,6 +202,8 @@ def _vector(table: dict, key: str, where: str, length: int) -> list[float]:
     for v in value:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise RobotFileError(f"{where}.{key}: expected finite numbers, got {value!r}")
+        if abs(v) > MAX_ABS:
+            raise RobotFileError(f"{where}.{key}: {v!r} is not a plausible SI value (|x| <= {MAX_ABS:g})")
         out.append(float(v))
     return out
 
@@ -301,9 +313,11 @@ def _robot_from_dict(data: dict) -> Robot:
         raise RobotFileError(f"measurement.kind: unknown kind {kind!r}; expected one of {list(MEASUREMENT_KINDS)}")
     sigma_p = _number(m, "sigma_p", "measurement", default=2.0e-5)
     sigma_z = _number(m, "sigma_z", "measurement", default=6.1e-4)
-    for key, val in (("sigma_p", sigma_p), ("sigma_z", sigma_z)):
+    for key, val, hi in (("sigma_p", sigma_p, SIGMA_P_MAX), ("sigma_z", sigma_z, SIGMA_Z_MAX)):
         if val <= 0:
             raise RobotFileError(f"measurement.{key}: expected a positive noise level, got {val}")
+        if not SIGMA_MIN <= val <= hi:
+            raise RobotFileError(f"measurement.{key}: expected a noise level in [{SIGMA_MIN:g}, {hi:g}], got {val}")
     euler = check_euler_sequence(m.get("euler", "ZYX"), "measurement.euler")
     return Robot(
         name=name,

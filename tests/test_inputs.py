@@ -79,6 +79,13 @@ def _both(*mutations):
 
 # (id, mutation of BENCH_ROBOT, regex the message must match after "r.toml: ")
 ROBOT_CASES = [
+    ("d-1e300", _set(("joint", 0, "d"), 1e300), r"joint\[0\]\.d: 1e\+300 is not a plausible SI value"),
+    ("limits-1e300", _set(("joint", 1, "limits"), [-1e300, 1e300]), r"joint\[1\]\.limits: -1e\+300 is not a plausible"),
+    ("sigma_p-1e300", _set(("measurement", "sigma_p"), 1e300), r"measurement\.sigma_p: 1e\+300 is not a plausible"),
+    ("sigma_p-1e-300", _set(("measurement", "sigma_p"), 1e-300),
+     r"measurement\.sigma_p: expected a noise level in \[1e-12, 1\], got 1e-300$"),
+    ("sigma_z-negative", _set(("measurement", "sigma_z"), -1e-3), r"measurement\.sigma_z: expected a positive noise level, got -0\.001$"),
+    ("format-2", _set(("format",), 2), r"format: this fkcal reads format = 1, got 2$"),
     ("joint-kind-unknown", _set(("joint", 2, "kind"), "helical"),
      r"joint\[2\]\.kind: unknown joint kind 'helical'; expected one of \['revolute', 'prismatic'\]$"),
     ("joint-kind-missing", _pop(("joint", 2, "kind")), r"joint\[2\]\.kind: unknown joint kind None; expected one of"),
@@ -282,6 +289,8 @@ def _csv_kind(bench, kind, n=6):
 
 
 CSV_CASES = [
+    ("px-1e300", lambda t: set_cell(t, 4, "px", "1e300"), r"row 4: a value in p is not a plausible SI value"),
+    ("tau2-1e300", lambda t: set_cell(t, 3, "tau2", "-1e300"), r"row 3: a value in tau is not a plausible SI value"),
     ("missing-q3", lambda t: drop_column(t, "q3"),
      r"missing column 'q3'; measurement kind P with 6 joints needs \['q1', 'q2', 'q3', 'q4', 'q5', 'q6', 'px', 'py', 'pz'\]$"),
     ("missing-q1", lambda t: drop_column(t, "q1"), r"missing column 'q1'"),
