@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tomllib
 
 import numpy as np
 
@@ -190,6 +191,25 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from calib.export import calibrated_robot_toml
+    from calib.io import atomic_write_text
+    from calib.prior import load_prior
+    from calib.robot import robot_from_dict
+
+    check_outputs({"--out": args.out}, [args.result, args.robot])
+    robot = load_robot(args.robot)
+    prior = load_prior(args.result, robot)
+    text = calibrated_robot_toml(robot, prior)
+    robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
+    if args.out == "-":
+        sys.stdout.write(text)
+        return 0
+    atomic_write_text(args.out, text)
+    print(f"wrote {args.out} (robot '{robot.name}' with the DH/EDH and C values of {args.result})")
+    return 0
+
+
 def register(sub) -> None:
     """Add ``calibrate`` and ``identifiability`` to the sub-command parsers."""
     c = sub.add_parser("calibrate", help="identify DH, compliance and CT parameters from measured data")
@@ -218,3 +238,9 @@ def register(sub) -> None:
     i.add_argument("--bias", help="variance-bias test (3.50): NAME=BOUND,... [SI]")
     i.add_argument("--json", help="write the report here (- for stdout)")
     i.set_defaults(func=cmd_identifiability)
+
+    e = sub.add_parser("export", help="the calibrated robot file from a result.json")
+    e.add_argument("result", help="result.json of fkcal calibrate")
+    e.add_argument("--robot", required=True, help="the robot.toml it was calibrated from")
+    e.add_argument("--out", required=True, help="calibrated robot.toml (- for stdout)")
+    e.set_defaults(func=cmd_export)

@@ -1,0 +1,50 @@
+"""The calibrated robot file: a result's identified DH/EDH and C values in ``robot.toml`` form.
+
+The output is the robot file the calibration started from with every kinematic and
+compliance parameter replaced by the result's value (tools, limits and the measurement
+spec unchanged), and a header saying where it came from, so that a partial calibration,
+a design (``--prior``) or a validation can start from it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+from calib.parameters import ParameterLayout
+from calib.prior import Prior
+from calib.robot import Robot, robot_to_toml
+
+
+def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
+    """``robot`` with the prior's DH/EDH and C values.
+
+    Args:
+        robot: The robot file the result was calibrated from.
+        prior: The result (:func:`calib.prior.load_prior`).
+    """
+    layout = ParameterLayout.for_robot(robot)
+    value = dict(zip(layout.names, prior.beta, strict=True))
+    joints = []
+    for i, j in enumerate(robot.joints, start=1):
+        changes = {k: float(value[f"{k}{i}"]) for k in ("d", "theta", "a", "alpha")}
+        if j.extended:
+            changes |= {"b": float(value[f"b{i}"]), "beta": float(value[f"beta{i}"])}
+        if j.compliance:
+            changes["C"] = float(value[f"C{i}"])
+        joints.append(replace(j, **changes))
+    return replace(robot, joints=tuple(joints))
+
+
+def calibrated_robot_toml(robot: Robot, prior: Prior) -> str:
+    """The text of the calibrated ``robot.toml``, with a provenance header."""
+    layout = ParameterLayout.for_robot(robot)
+    ct = ", ".join(f"{n} = {float(v)!r}" for n, v in zip(layout.names[layout.ct], prior.beta[layout.ct], strict=True))
+    header = [
+        f"# Calibrated by fkcal from {prior.source} (robot '{robot.name}').",
+        f"# Identified: {', '.join(n for n in prior.free if not n.startswith('ct_')) or 'none'}.",
+        f"# The device pose of that calibration (not part of a robot file): {ct}",
+        "# T_cmm_base = " + json.dumps(prior.T_cmm_base.tolist()),
+        "",
+    ]
+    return "\n".join(header) + robot_to_toml(calibrated_robot(robot, prior))

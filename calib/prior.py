@@ -1,0 +1,110 @@
+"""A previous calibration as the starting point of the next one: ``result.json`` read back.
+
+Used by partial calibration (thesis 7.2: after a tool exchange only the last links are
+re-identified, CT and the first links held at the previous result's values), by design
+around a calibrated model, and by :mod:`calib.export` (the calibrated robot file).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from calib.errors import CalibError
+from calib.parameters import ParameterLayout
+from calib.robot import Robot
+
+RESULT_FORMAT = "fkcal.result/1"
+
+
+class PriorError(CalibError):
+    """A result file that cannot serve as a prior for this robot."""
+
+
+@dataclass(frozen=True)
+class Prior:
+    """A previous calibration in a robot's parameter layout.
+
+    Attributes:
+        beta: Every parameter's value, layout order, shape (n,) [SI].
+        free: The names that result estimated.
+        covariance: Their a-posteriori covariance, shape (len(free), len(free)) [SI];
+            NaN rows/columns for what it could not determine.
+        T_cmm_base: The result's device-to-base transform, shape (4, 4).
+        source: The file it came from.
+    """
+
+    beta: np.ndarray
+    free: tuple[str, ...]
+    covariance: np.ndarray
+    T_cmm_base: np.ndarray
+    source: str
+
+    def covariance_of(self, names: list[str] | tuple[str, ...]) -> np.ndarray:
+        """Covariance of ``names`` (zero for those the result held fixed), shape (k, k)."""
+        pos = {n: i for i, n in enumerate(self.free)}
+        out = np.zeros((len(names), len(names)))
+        for a, na in enumerate(names):
+            for b, nb in enumerate(names):
+                if na in pos and nb in pos:
+                    out[a, b] = self.covariance[pos[na], pos[nb]]
+        return out
+
+
+def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
+    """Read a ``result.json`` written by ``fkcal calibrate`` for ``robot``.
+
+    Raises:
+        PriorError: not JSON, another format, or parameters that do not match the robot
+            (one line naming the file and the key).
+    """
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PriorError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise PriorError(f"{path}: not a result.json ({' '.join(str(err).split())})") from None
+    if not isinstance(doc, dict):
+        raise PriorError(f"{path}: not a result.json (expected a JSON object)")
+    fmt = doc.get("format", RESULT_FORMAT)  # results written before formats were stamped have none
+    if fmt != RESULT_FORMAT:
+        raise PriorError(f"{path}: format {fmt!r}; expected {RESULT_FORMAT!r} (a result of fkcal calibrate)")
+    layout = ParameterLayout.for_robot(robot)
+    params = doc.get("params")
+    if not isinstance(params, dict):
+        raise PriorError(f"{path}: missing key 'params'")
+    missing = [n for n in layout.names if n not in params]
+    if missing:
+        raise PriorError(f"{path}: params has no '{missing[0]}'; the result is not of this robot "
+                         f"(it needs {', '.join(layout.names)})")
+    extra = sorted(set(params) - set(layout.names))
+    if extra:
+        raise PriorError(f"{path}: params has '{extra[0]}', which this robot does not have")
+    beta = np.empty(layout.n)
+    for k, n in enumerate(layout.names):
+        v = params[n]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise PriorError(f"{path}: params.{n}: expected a finite number, got {v!r}")
+        beta[k] = v
+    free = doc.get("free", [])
+    if not isinstance(free, list) or any(n not in layout.index for n in free):
+        raise PriorError(f"{path}: free: expected a list of this robot's parameter names")
+    cov_raw = doc.get("covariance", [])
+    try:
+        cov = np.array([[np.nan if x is None else float(x) for x in row] for row in cov_raw], dtype=float)
+    except (TypeError, ValueError):
+        raise PriorError(f"{path}: covariance: expected a matrix of numbers (null for undetermined)") from None
+    if cov.size == 0:
+        cov = np.zeros((len(free), len(free)))
+    if cov.shape != (len(free), len(free)):
+        raise PriorError(f"{path}: covariance has shape {cov.shape}, expected {len(free)} x {len(free)} (free)")
+    T = np.array(doc.get("T_cmm_base", np.eye(4).tolist()), dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise PriorError(f"{path}: T_cmm_base: expected a finite 4 x 4 matrix")
+    return Prior(beta, tuple(free), cov, T, str(path))

@@ -1,0 +1,70 @@
+"""fkcal export: the calibrated robot file reproduces the calibrated model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from calib.bench import bench_problem
+from calib.data import measurements_to_csv
+from calib.export import calibrated_robot
+from calib.kinematics import tool_poses
+from calib.parameters import ParameterLayout
+from calib.prior import PriorError, load_prior
+from calib.robot import load_robot, robot_to_toml
+from fkcal.cli import main
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    robot, data, _ = bench_problem(1)
+    d = tmp_path_factory.mktemp("export")
+    (d / "robot.toml").write_text(robot_to_toml(robot))
+    (d / "cal.csv").write_text(measurements_to_csv(data, robot))
+    assert main(["calibrate", "--robot", str(d / "robot.toml"), "--data", str(d / "cal.csv"),
+                 "--out", str(d / "result.json")]) == 0
+    return d
+
+
+def test_exported_robot_reproduces_the_calibrated_kinematics(calibrated, capsys):
+    d = calibrated
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--out",
+                 str(d / "calibrated.toml")]) == 0
+    robot = load_robot(d / "robot.toml")
+    exported = load_robot(d / "calibrated.toml")
+    result = json.loads((d / "result.json").read_text())
+    layout = ParameterLayout.for_robot(robot)
+    beta = np.array([result["params"][n] for n in layout.names])
+    rng = np.random.default_rng(0)
+    lo, hi = robot.joint_limits.T
+    q = rng.uniform(lo, hi, (50, robot.n_joints))
+    tau = rng.normal(0, 20, q.shape)
+    tool = rng.integers(0, len(robot.tools), 50)
+    a = tool_poses(robot, beta[layout.kinematic], q, tau, tool)
+    b = tool_poses(exported, ParameterLayout.for_robot(exported).nominal(exported)[layout.kinematic], q, tau, tool)
+    np.testing.assert_allclose(b.p, a.p, atol=1e-12)
+    np.testing.assert_allclose(b.R, a.R, atol=1e-12)
+    text = (d / "calibrated.toml").read_text()
+    assert text.startswith("# Calibrated by fkcal from") and "T_cmm_base" in text
+
+
+def test_calibrated_robot_changes_only_kinematics(calibrated):
+    robot = load_robot(calibrated / "robot.toml")
+    out = calibrated_robot(robot, load_prior(calibrated / "result.json", robot))
+    assert out.tools == robot.tools and out.measurement == robot.measurement
+    assert [j.limits for j in out.joints] == [j.limits for j in robot.joints]
+
+
+def test_a_result_of_another_robot_is_refused(calibrated, tmp_path, capsys):
+    doc = json.loads((calibrated / "result.json").read_text())
+    del doc["params"]["beta6"]
+    (tmp_path / "r.json").write_text(json.dumps(doc))
+    assert main(["export", str(tmp_path / "r.json"), "--robot", str(calibrated / "robot.toml"),
+                 "--out", str(tmp_path / "x.toml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "params has no 'beta6'" in err[0]
+    (tmp_path / "s.json").write_text(json.dumps({"format": "fkcal.summary/1"}))
+    with pytest.raises(PriorError, match="format 'fkcal.summary/1'"):
+        load_prior(tmp_path / "s.json", load_robot(calibrated / "robot.toml"))
