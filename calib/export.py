@@ -36,15 +36,33 @@ def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
     return replace(robot, joints=tuple(joints))
 
 
-def calibrated_robot_toml(robot: Robot, prior: Prior) -> str:
-    """The text of the calibrated ``robot.toml``, with a provenance header."""
+def provenance(robot: Robot, prior: Prior) -> list[str]:
+    """The lines (without comment markers) saying where a calibrated model came from."""
     layout = ParameterLayout.for_robot(robot)
     ct = ", ".join(f"{n} = {float(v)!r}" for n, v in zip(layout.names[layout.ct], prior.beta[layout.ct], strict=True))
-    header = [
-        f"# Calibrated by fkcal from {prior.source} (robot '{robot.name}').",
-        f"# Identified: {', '.join(n for n in prior.free if not n.startswith('ct_')) or 'none'}.",
-        f"# The device pose of that calibration (not part of a robot file): {ct}",
-        "# T_cmm_base = " + json.dumps(prior.T_cmm_base.tolist()),
-        "",
+    return [
+        f"Calibrated by fkcal from {prior.source} (robot '{robot.name}').",
+        f"Identified: {', '.join(n for n in prior.free if not n.startswith('ct_')) or 'none'}.",
+        f"The device pose of that calibration (not part of a robot file): {ct}",
+        "T_cmm_base = " + json.dumps(prior.T_cmm_base.tolist()),
     ]
+
+
+def calibrated_robot_toml(robot: Robot, prior: Prior) -> str:
+    """The text of the calibrated ``robot.toml``, with a provenance header."""
+    header = [f"# {line}" for line in provenance(robot, prior)] + [""]
     return "\n".join(header) + robot_to_toml(calibrated_robot(robot, prior))
+
+
+def calibrated_robot_urdf(robot: Robot, prior: Prior) -> str:
+    """The calibrated robot as URDF (rigid: URDF has no compliance), with provenance comments."""
+    from calib.urdf_export import robot_to_urdf
+
+    return robot_to_urdf(calibrated_robot(robot, prior), provenance(robot, prior))
+
+
+def calibrated_robot_mjcf(robot: Robot, prior: Prior) -> str:
+    """The calibrated robot as MJCF (compliance as joint springs), with provenance comments."""
+    from calib.mjcf_export import robot_to_mjcf
+
+    return robot_to_mjcf(calibrated_robot(robot, prior), provenance(robot, prior))

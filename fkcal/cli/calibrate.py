@@ -191,22 +191,41 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     return 0
 
 
+EXPORT_FORMATS = ("toml", "urdf", "mjcf")
+
+
 def cmd_export(args: argparse.Namespace) -> int:
-    from calib.export import calibrated_robot_toml
+    from calib.export import calibrated_robot_mjcf, calibrated_robot_toml, calibrated_robot_urdf
     from calib.io import atomic_write_text
     from calib.prior import load_prior
     from calib.robot import robot_from_dict
 
     check_outputs({"--out": args.out}, [args.result, args.robot])
+    out = console(args.out)
     robot = load_robot(args.robot)
     prior = load_prior(args.result, robot)
-    text = calibrated_robot_toml(robot, prior)
-    robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
+    if args.format == "toml":
+        text = calibrated_robot_toml(robot, prior)
+        robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
+        what = f"robot '{robot.name}' with the DH/EDH and C values of {args.result}"
+    elif args.format == "urdf":
+        text = calibrated_robot_urdf(robot, prior)
+        what = f"URDF of robot '{robot.name}' with the DH/EDH values of {args.result}, tools as fixed links"
+    else:
+        import mujoco
+
+        text = calibrated_robot_mjcf(robot, prior)
+        mujoco.MjModel.from_xml_string(text)  # what we write compiles
+        what = (f"MJCF of robot '{robot.name}' with the DH/EDH values of {args.result}, tools as sites, "
+                "compliance as joint springs (stiffness = 1/C), placeholder inertials")
     if args.out == "-":
         sys.stdout.write(text)
-        return 0
-    atomic_write_text(args.out, text)
-    print(f"wrote {args.out} (robot '{robot.name}' with the DH/EDH and C values of {args.result})")
+    else:
+        atomic_write_text(args.out, text)
+        print(f"wrote {args.out} ({what})", file=out)
+    if args.format == "urdf" and any(j.compliance for j in robot.joints):
+        print("note: URDF cannot carry joint compliance; the URDF is the rigid calibrated model "
+              "(C is in a comment; use --format mjcf or toml for the compliant model)", file=sys.stderr)
     return 0
 
 
@@ -239,8 +258,11 @@ def register(sub) -> None:
     i.add_argument("--json", help="write the report here (- for stdout)")
     i.set_defaults(func=cmd_identifiability)
 
-    e = sub.add_parser("export", help="the calibrated robot file from a result.json")
+    e = sub.add_parser("export", help="the calibrated robot (robot.toml, URDF or MJCF) from a result.json")
     e.add_argument("result", help="result.json of fkcal calibrate")
     e.add_argument("--robot", required=True, help="the robot.toml it was calibrated from")
-    e.add_argument("--out", required=True, help="calibrated robot.toml (- for stdout)")
+    e.add_argument("--format", choices=EXPORT_FORMATS, default="toml",
+                   help="toml: calibrated robot.toml (default); urdf: rigid kinematics, tools as fixed links; "
+                        "mjcf: MuJoCo model, compliance as joint stiffness 1/C")
+    e.add_argument("--out", required=True, help="output file (- for stdout)")
     e.set_defaults(func=cmd_export)

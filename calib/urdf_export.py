@@ -1,0 +1,88 @@
+"""The calibrated robot as URDF: joint origins (xyz/rpy) that reproduce the calibrated FK.
+
+Frames: link ``base`` is DH frame 0 (the frame of the CT transform), ``link{i}`` is the
+frame that joint i moves (frame i-1 after Q_i), ``flange`` is frame h, and every tool is
+a link on a fixed joint from the flange. Joint i's origin is A_{i-1} of
+:mod:`calib.frames` (identity for joint 1) and its axis is z, so at every q
+
+    T_base_tool(q) = Q_1(q_1) A_1 Q_2(q_2) ... Q_h(q_h) A_h T_flange_tool,
+
+the rigid calibrated model. URDF has no joint compliance: C is written in a comment only.
+"""
+
+from __future__ import annotations
+
+import re
+import xml.etree.ElementTree as ET
+
+import numpy as np
+
+from calib.frames import fmt, link_fixed_transforms, rpy_of
+from calib.robot import Robot
+
+COMPLIANCE_NOTE = (
+    "URDF cannot carry joint compliance: this is the rigid calibrated model (link angle = encoder value); "
+    "the identified C [rad/(N m)] is listed here for reference only"
+)
+
+
+def _origin(parent: ET.Element, T: np.ndarray) -> None:
+    ET.SubElement(parent, "origin", xyz=fmt(T[:3, 3]), rpy=fmt(rpy_of(T[:3, :3])))
+
+
+def link_names(robot: Robot) -> dict[str, str]:
+    """Link name of every tool (the tool name, prefixed ``tool_`` if it collides with a chain link)."""
+    reserved = {"base", "flange"} | {f"link{i}" for i in range(1, robot.n_joints + 1)}
+    out = {}
+    for t in robot.tools:
+        name = re.sub(r"[^A-Za-z0-9_.-]", "_", t.name) or "tool"
+        if name in reserved or name in out.values():
+            name = f"tool_{name}"
+        out[t.name] = name
+    return out
+
+
+def robot_to_urdf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str:
+    """URDF text of a robot's kinematics at its file's values.
+
+    Args:
+        robot: The (calibrated) robot; every tool becomes a fixed link on the flange.
+        header: Comment lines written at the top (provenance).
+
+    Returns:
+        The URDF document (UTF-8 text). Joint limits are the robot file's; effort and
+        velocity limits are unknown to fkcal and written as 0.
+    """
+    root = ET.Element("robot", name=robot.name)
+    for line in header:
+        root.append(ET.Comment(f" {line} "))
+    compliant = [(i, j.C) for i, j in enumerate(robot.joints, start=1) if j.compliance]
+    if compliant:
+        root.append(ET.Comment(f" {COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant) + " "))
+    ET.SubElement(root, "link", name="base")
+    A = link_fixed_transforms(robot)
+    parent = "base"
+    for i, joint in enumerate(robot.joints, start=1):
+        el = ET.SubElement(root, "joint", name=f"joint{i}", type=joint.kind)
+        ET.SubElement(el, "parent", link=parent)
+        ET.SubElement(el, "child", link=f"link{i}")
+        _origin(el, np.eye(4) if i == 1 else A[i - 2])
+        ET.SubElement(el, "axis", xyz="0 0 1")
+        ET.SubElement(el, "limit", lower=repr(float(joint.limits[0])), upper=repr(float(joint.limits[1])),
+                      effort="0", velocity="0")
+        ET.SubElement(root, "link", name=f"link{i}")
+        parent = f"link{i}"
+    el = ET.SubElement(root, "joint", name="flange_joint", type="fixed")
+    ET.SubElement(el, "parent", link=parent)
+    ET.SubElement(el, "child", link="flange")
+    _origin(el, A[-1])
+    ET.SubElement(root, "link", name="flange")
+    names = link_names(robot)
+    for tool in robot.tools:
+        el = ET.SubElement(root, "joint", name=f"{names[tool.name]}_joint", type="fixed")
+        ET.SubElement(el, "parent", link="flange")
+        ET.SubElement(el, "child", link=names[tool.name])
+        _origin(el, tool.T_flange_tool)
+        ET.SubElement(root, "link", name=names[tool.name])
+    ET.indent(root, space="  ")
+    return '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
