@@ -1,0 +1,162 @@
+"""Validation of a calibrated model on data from another set-up (the device moved, tools re-mounted).
+
+The calibrated robot file gives the kinematics (DH/EDH and C at its values); the device
+transform of the new set-up is re-registered in closed form (thesis 5.5.2, the nested
+scheme's inner step), and with ``refit="ct+tools"`` the tool frames used by the data are
+re-fitted too, each evaluation registering CT in closed form (nested least squares over
+the tool offsets only). The residuals are those of ``result.json`` (``residual_metrics``).
+
+What ``ct+tools`` re-fits per tool: the position in the flange frame always; for PZ data
+also the tilt of the tool z axis (rotations about the tool x and y axes; the rotation
+about z is invisible to a PZ device and kept at the model's value); for T data the full
+rotation. Tools the data never uses keep the model's values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from calib.data import Measurements, validate
+from calib.errors import ParameterError
+from calib.frames import rpy_of
+from calib.kinematics import tool_poses
+from calib.metrics import residual_metrics
+from calib.model import Prediction
+from calib.parameters import CT_NAMES, ParameterLayout, ct_from_transform
+from calib.registration import register
+from calib.robot import Robot, Tool
+
+REFIT_CHOICES = ("ct", "ct+tools")
+VALIDATION_FORMAT = "validation"  # JSON "format": "fkcal.validation/1"
+
+
+@dataclass(frozen=True)
+class Validation:
+    """A calibrated model checked on one data set.
+
+    Attributes:
+        refit: "ct" or "ct+tools".
+        metrics: ``residual_metrics`` of the data (the keys of result.json's residuals).
+        T_cmm_base: Re-registered device transform, shape (4, 4).
+        tools: The tools after the re-fit (the model's when not re-fitted).
+        refitted_tools: Names of the tools re-fitted.
+        tool_shift_m: Per re-fitted tool, |change of the tool point| [m].
+        tool_rotation_rad: Per re-fitted tool, angle of the rotation change [rad].
+        errors_m: Position error per pose, shape (N,) [m].
+    """
+
+    refit: str
+    metrics: dict
+    T_cmm_base: np.ndarray
+    tools: tuple[Tool, ...]
+    refitted_tools: tuple[str, ...]
+    tool_shift_m: dict[str, float]
+    tool_rotation_rad: dict[str, float]
+    errors_m: np.ndarray
+
+    def to_json(self, robot: Robot, model: str = "", data: str = "") -> dict:
+        """The ``fkcal.validation/1`` payload (``"format"`` is stamped by calib.io)."""
+        ct = ct_from_transform(self.T_cmm_base, robot.measurement.euler)
+        return {
+            "model": model,
+            "data": data,
+            "refit": self.refit,
+            "measurement": str(robot.measurement.kind),
+            "residuals": {"validation": self.metrics},
+            "T_cmm_base": self.T_cmm_base.tolist(),
+            "ct": dict(zip(CT_NAMES, (float(v) for v in ct), strict=True)),
+            "euler": robot.measurement.euler,
+            "tools": [
+                {
+                    "name": t.name,
+                    "xyz": [float(v) for v in t.T_flange_tool[:3, 3]],
+                    "rpy": [float(v) for v in rpy_of(t.T_flange_tool[:3, :3])],
+                    "refitted": t.name in self.refitted_tools,
+                    "shift_m": self.tool_shift_m.get(t.name, 0.0),
+                    "rotation_rad": self.tool_rotation_rad.get(t.name, 0.0),
+                }
+                for t in self.tools
+            ],
+            "position_errors_m": [float(e) for e in self.errors_m],
+        }
+
+
+def _predict(robot: Robot, beta_kin: np.ndarray, data: Measurements) -> tuple[Prediction, np.ndarray]:
+    """Closed-form registration and the prediction in {m}; also the whitened residual."""
+    m = robot.measurement
+    cols = list(m.kind.axis_columns)
+    poses = tool_poses(robot, beta_kin, data.q, data.tau, data.tool)
+    u_b = np.swapaxes(poses.R[:, :, cols], 1, 2)  # (N, nd, 3)
+    reg = register(data.p, poses.p, data.directions, u_b, m.sigma_p, m.sigma_z)
+    R, t = reg.T_cmm_base[:3, :3], reg.T_cmm_base[:3, 3]
+    pred = Prediction(poses.p @ R.T + t, u_b @ R.T, reg.T_cmm_base)
+    r = np.concatenate([((data.p - pred.p) / m.sigma_p).ravel(),
+                        ((data.directions - pred.directions) / m.sigma_z).ravel()])
+    return pred, r
+
+
+def _tool_increment(kind: str) -> int:
+    """Rotation parameters re-fitted per tool: none (P), tilt x, y (PZ), all three (T)."""
+    return {"P": 0, "PZ": 2, "T": 3}[kind]
+
+
+def _apply(T: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """T_flange_tool moved by x = (dx, dy, dz [m, flange frame], rotation vector [rad, tool frame])."""
+    out = T.copy()
+    out[:3, 3] = T[:3, 3] + x[:3]
+    if x.size > 3:
+        rv = np.zeros(3)
+        rv[: x.size - 3] = x[3:]
+        out[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(rv).as_matrix()
+    return out
+
+
+def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Validation:
+    """Residuals of a calibrated robot on a data set, CT (and optionally tools) re-fitted.
+
+    Args:
+        robot: The calibrated robot (its file's values are the model).
+        data: Measurements from the new set-up.
+        refit: "ct" (closed-form registration) or "ct+tools".
+
+    Returns:
+        The validation.
+
+    Raises:
+        ParameterError: an unknown ``refit``.
+        RegistrationError: the data cannot fix T_cmm_base.
+    """
+    if refit not in REFIT_CHOICES:
+        raise ParameterError(f"refit: unknown choice {refit!r}; expected one of {', '.join(REFIT_CHOICES)}")
+    validate(data, robot)
+    beta_kin = ParameterLayout.for_robot(robot).nominal(robot)[: ParameterLayout.for_robot(robot).n_kin]
+    tools = robot.tools
+    shifts: dict[str, float] = {}
+    rotations: dict[str, float] = {}
+    used: tuple[str, ...] = ()
+    if refit == "ct+tools":
+        used_idx = sorted(set(int(t) for t in data.tool))
+        used = tuple(tools[k].name for k in used_idx)
+        n_per = 3 + _tool_increment(str(robot.measurement.kind))
+
+        def moved(x: np.ndarray) -> Robot:
+            new = list(tools)
+            for n, k in enumerate(used_idx):
+                new[k] = Tool(tools[k].name, _apply(tools[k].T_flange_tool, x[n * n_per : (n + 1) * n_per]))
+            return replace(robot, tools=tuple(new))
+
+        sol = least_squares(lambda x: _predict(moved(x), beta_kin, data)[1], np.zeros(n_per * len(used_idx)),
+                            method="lm", x_scale="jac", ftol=1e-15, xtol=1e-15, gtol=1e-15)
+        robot = moved(sol.x)
+        for k in used_idx:
+            a, b = tools[k].T_flange_tool, robot.tools[k].T_flange_tool
+            shifts[tools[k].name] = float(np.linalg.norm(b[:3, 3] - a[:3, 3]))
+            rotations[tools[k].name] = float(Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude())
+        tools = robot.tools
+    pred, _ = _predict(robot, beta_kin, data)
+    errors = np.linalg.norm(data.p - pred.p, axis=1)
+    return Validation(refit, residual_metrics(pred, data), pred.T_cmm_base, tools, used, shifts, rotations, errors)

@@ -1,0 +1,124 @@
+"""fkcal validate: a calibrated model on data from another device pose equals an independent re-registration."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calib.bench import bench_problem
+from calib.data import Measurements, measurements_to_csv
+from calib.export import calibrated_robot
+from calib.kinematics import tool_poses
+from calib.metrics import residual_metrics
+from calib.model import Prediction
+from calib.parameters import ParameterLayout
+from calib.prior import Prior
+from calib.registration import register
+from calib.robot import Tool, robot_to_toml
+from fkcal.cli import main
+
+TOL = 1e-9  # the acceptance (relative on the residual figures, absolute on T_cmm_base)
+MOVED = np.array([[0.0, -1.0, 0.0, -1.2], [1.0, 0.0, 0.0, 3.1], [0.0, 0.0, 1.0, 0.4], [0.0, 0.0, 0.0, 1.0]])
+
+
+def second_setup(robot, beta_kin, T_cmm_base, seed, kind="P", tools=None):
+    """Measurements of ``robot`` at beta_kin seen from another device pose (calib's own kinematics, seeded noise)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = robot.joint_limits.T
+    n = 60
+    q = rng.uniform(0.6 * lo, 0.6 * hi, (n, robot.n_joints))
+    tau = rng.normal(0, 15, q.shape)
+    tool = rng.integers(0, len(robot.tools), n)
+    truth = robot if tools is None else replace(robot, tools=tools)
+    poses = tool_poses(truth, beta_kin, q, tau, tool)
+    R, t = T_cmm_base[:3, :3], T_cmm_base[:3, 3]
+    m = robot.measurement
+    p = poses.p @ R.T + t + rng.normal(0, m.sigma_p, (n, 3))
+    if kind == "PZ":
+        z = poses.R[:, :, 2] @ R.T + rng.normal(0, m.sigma_z / np.sqrt(2), (n, 3))
+        directions = (z / np.linalg.norm(z, axis=1, keepdims=True))[:, None, :]
+    else:
+        directions = np.zeros((n, 0, 3))
+    return Measurements(q, tau, tool, p, directions, source="second set-up")
+
+
+@pytest.fixture(scope="module", params=["P", "PZ"])
+def setup(request, tmp_path_factory):
+    """A 'calibrated' robot (the bench's truth written as a robot file) and a second data set."""
+    kind = request.param
+    nominal, _, beta = bench_problem(3)
+    nominal = nominal.with_measurement(kind=kind)
+    layout = ParameterLayout.for_robot(nominal)
+    model = calibrated_robot(nominal, Prior(beta, (), np.zeros((0, 0)), np.eye(4), "truth"))
+    d = tmp_path_factory.mktemp(f"validate_{kind}")
+    (d / "calibrated.toml").write_text(robot_to_toml(model))
+    data = second_setup(nominal, beta[layout.kinematic], MOVED, 4, kind)
+    (d / "other.csv").write_text(measurements_to_csv(data, nominal))
+    return d, nominal, beta[layout.kinematic], data
+
+
+def independent(robot, beta_kin, data):
+    """Residual metrics after calib.registration.register, without fkcal validate."""
+    m = robot.measurement
+    poses = tool_poses(robot, beta_kin, data.q, data.tau, data.tool)
+    u_b = poses.R[:, :, 2][:, None, :] if data.directions.shape[1] else np.zeros((data.n_poses, 0, 3))
+    reg = register(data.p, poses.p, data.directions, u_b, m.sigma_p, m.sigma_z)
+    R, t = reg.T_cmm_base[:3, :3], reg.T_cmm_base[:3, 3]
+    return residual_metrics(Prediction(poses.p @ R.T + t, u_b @ R.T, reg.T_cmm_base), data), reg.T_cmm_base
+
+
+def test_validate_refit_ct_equals_an_independent_registration(setup, capsys):
+    d, robot, beta_kin, data = setup
+    assert main(["validate", "--model", str(d / "calibrated.toml"), "--data", str(d / "other.csv"),
+                 "--refit", "ct", "--out", str(d / "v.json")]) == 0
+    assert "validation 60 points" in capsys.readouterr().out
+    doc = json.loads((d / "v.json").read_text())
+    assert doc["format"] == "fkcal.validation/1" and doc["refit"] == "ct"
+    got = doc["residuals"]["validation"]
+    want, T = independent(robot, beta_kin, data)
+    assert set(got) == set(want)
+    for key, value in want.items():
+        assert got[key] == pytest.approx(value, rel=TOL, abs=0), key
+    np.testing.assert_allclose(np.array(doc["T_cmm_base"]), T, atol=TOL, rtol=0)
+    # The device really moved, and the re-registration found where: noise-level agreement with the truth.
+    np.testing.assert_allclose(np.array(doc["T_cmm_base"])[:3, 3], MOVED[:3, 3], atol=1e-4)
+    assert got["position_rms_m"] < 3 * np.sqrt(3) * robot.measurement.sigma_p
+
+
+def test_validate_refits_moved_tools(setup, tmp_path):
+    d, robot, beta_kin, _ = setup
+    rng = np.random.default_rng(5)
+    tools = []
+    for t in robot.tools:  # each SMR re-mounted 0.5 mm off (and, for PZ, tilted 0.3 deg)
+        T = t.T_flange_tool.copy()
+        T[:3, 3] += rng.normal(0, 1, 3) / np.sqrt(3) * 5e-4
+        if robot.measurement.kind == "PZ":
+            T[:3, :3] = T[:3, :3] @ Rotation.from_rotvec([np.deg2rad(0.3), 0, 0]).as_matrix()
+        tools.append(Tool(t.name, T))
+    data = second_setup(robot, beta_kin, MOVED, 6, str(robot.measurement.kind), tuple(tools))
+    (tmp_path / "moved.csv").write_text(measurements_to_csv(data, robot))
+    results = {}
+    for refit in ("ct", "ct+tools"):
+        out = tmp_path / f"{refit}.json"
+        assert main(["validate", "--model", str(d / "calibrated.toml"), "--data", str(tmp_path / "moved.csv"),
+                     "--refit", refit, "--out", str(out)]) == 0
+        results[refit] = json.loads(out.read_text())
+    noise = np.sqrt(3) * robot.measurement.sigma_p
+    assert results["ct"]["residuals"]["validation"]["position_rms_m"] > 5 * noise  # the tools did move
+    assert results["ct+tools"]["residuals"]["validation"]["position_rms_m"] < 1.5 * noise
+    for got, true in zip(results["ct+tools"]["tools"], tools, strict=True):
+        assert got["refitted"]
+        np.testing.assert_allclose(got["xyz"], true.T_flange_tool[:3, 3], atol=5e-5)
+
+
+def test_validate_refuses_an_unknown_refit_and_a_missing_model(setup, capsys):
+    d, *_ = setup
+    assert main(["validate", "--model", str(d / "nope.toml"), "--data", str(d / "other.csv")]) == 2
+    assert "--model" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["validate", "--model", str(d / "calibrated.toml"), "--data", str(d / "other.csv"), "--refit", "dh"])
+    assert exc.value.code == 2
