@@ -120,3 +120,121 @@ def test_export_toml_is_still_the_default(calibrated):
     assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"),
                  "--out", str(d / "calibrated.toml")]) == 0
     assert (d / "calibrated.toml").read_text().startswith("# Calibrated by fkcal from")
+
+
+# ---------------------------------------------------------------- import-urdf
+
+def _joint(name, kind, parent, child, xyz, rpy="0 0 0", axis="0 0 1", limits=(-3.0, 3.0)):
+    limit = "" if kind in ("fixed", "continuous") else (
+        f'<limit lower="{limits[0]}" upper="{limits[1]}" effort="100" velocity="1"/>')
+    ax = "" if kind == "fixed" else f'<axis xyz="{axis}"/>'
+    return (f'<joint name="{name}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>'
+            f'<origin xyz="{xyz}" rpy="{rpy}"/>{ax}{limit}</joint>')
+
+
+def _urdf(name, joints):
+    links = sorted({j.split('link="')[1].split('"')[0] for j in joints}
+                   | {j.split('link="')[2].split('"')[0] for j in joints})
+    body = "".join(f'<link name="{ln}"/>' for ln in links) + "".join(joints)
+    return f'<?xml version="1.0"?><robot name="{name}">{body}</robot>'
+
+
+PI = np.pi
+HALF = "1.570796327"  # as in ur_description
+# UR10e: the joint origins and axes of ur_description's default kinematics (no download: written here).
+UR10E = _urdf("ur10e", [
+    _joint("base_link-base_link_inertia", "fixed", "base_link", "base_link_inertia", "0 0 0", f"0 0 {PI!r}"),
+    _joint("shoulder_pan_joint", "revolute", "base_link_inertia", "shoulder_link", "0 0 0.1807",
+           limits=(-2 * PI, 2 * PI)),
+    _joint("shoulder_lift_joint", "revolute", "shoulder_link", "upper_arm_link", "0 0 0", f"{HALF} 0 0",
+           limits=(-2 * PI, 2 * PI)),
+    _joint("elbow_joint", "revolute", "upper_arm_link", "forearm_link", "-0.6127 0 0", limits=(-PI, PI)),
+    _joint("wrist_1_joint", "revolute", "forearm_link", "wrist_1_link", "-0.57155 0 0.17415",
+           limits=(-2 * PI, 2 * PI)),
+    _joint("wrist_2_joint", "revolute", "wrist_1_link", "wrist_2_link", "0 -0.11985 -2.458164590756244e-11",
+           f"{HALF} 0 0", limits=(-2 * PI, 2 * PI)),
+    _joint("wrist_3_joint", "revolute", "wrist_2_link", "wrist_3_link", "0 0.11655 -2.390480459346185e-11",
+           f"1.570796326589793 {PI!r} {PI!r}", limits=(-2 * PI, 2 * PI)),
+    _joint("wrist_3-flange", "fixed", "wrist_3_link", "flange", "0 0 0", f"0 {-PI / 2!r} {-PI / 2!r}"),
+    _joint("flange-tool0", "fixed", "flange", "tool0", "0 0 0", f"{PI / 2!r} 0 {PI / 2!r}"),
+])
+# A robot with a fixed, rotated base, a prismatic joint on a tilted axis, non-z axes, a parallel and a
+# coincident pair of axes and two tool links.
+ODD = _urdf("odd", [
+    _joint("mount", "fixed", "world", "base", "0.1 0.2 0.3", "0.1 0.2 0.3"),
+    _joint("j1", "revolute", "base", "l1", "0 0 0.4", limits=(-2.5, 2.5)),
+    _joint("j2", "prismatic", "l1", "l2", "0.1 0 0", "0 0.3 0", "0.6 0 0.8", limits=(-0.2, 0.3)),
+    _joint("j3", "revolute", "l2", "l3", "0 0.05 0.2", axis="0 1 0", limits=(-2.0, 2.0)),
+    _joint("j4", "revolute", "l3", "l4", "0.3 0 0", axis="0 1 0", limits=(-2.0, 2.0)),  # parallel to j3
+    _joint("j5", "continuous", "l4", "l5", "0 0 0", axis="1 0 0"),
+    _joint("j6", "revolute", "l5", "l6", "0.1 0 0", "0 0 0", "1 0 0", limits=(-1.0, 1.5)),  # coincident with j5
+    _joint("tip_joint", "fixed", "l6", "tip", "0.05 0.02 0.1", "0.2 -0.1 0.4"),
+    _joint("pen_joint", "fixed", "tip", "pen", "0 0 0.15", "0 0.5 0"),
+])
+
+
+@pytest.mark.parametrize("case", [
+    ("ur10e", UR10E, "base_link", "tool0", {"tool0": "tool0", "flange": "flange"}),
+    ("odd", ODD, "world", "tip", {"tip": "tip", "pen": "pen"}),
+])
+def test_imported_robot_reproduces_the_urdf_fk(case, tmp_path, capsys):
+
+    name, text, base, tip, tools = case
+    (tmp_path / "r.urdf").write_text(text)
+    argv = ["import-urdf", str(tmp_path / "r.urdf"), "--base", base, "--tip", tip, "--out", str(tmp_path / "r.toml")]
+    for tname, link in tools.items():
+        argv += ["--tool", f"{tname}={link}"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "FK check against the URDF" in printed and "--ct-guess" in printed
+    robot = load_robot(tmp_path / "r.toml")
+    assert [t.name for t in robot.tools] == list(tools)
+    content = (tmp_path / "r.toml").read_text()
+    ct = [float(v) for v in content.split("--ct-guess ")[1].split("\n")[0].split(",")]
+    from calib.parameters import transform_from_ct
+
+    T0 = transform_from_ct(np.array(ct), robot.measurement.euler)  # the CT prior from the file's comment
+    model = pin.buildModelFromXML(text)
+    # Joint limits carried over (the continuous j5 gets [-2 pi, 2 pi]).
+    lo, hi = robot.joint_limits.T
+    cont = [k for k, jn in enumerate(model.names[1:]) if model.joints[k + 1].nq == 2]
+    q = random_joints(robot, 60, 3)
+    if not cont:
+        np.testing.assert_array_equal(lo, model.lowerPositionLimit)
+        np.testing.assert_array_equal(hi, model.upperPositionLimit)
+        q_pin = q
+    else:  # pinocchio's continuous joint is (cos, sin)
+        q_pin = np.concatenate([np.column_stack([np.cos(q[:, k]), np.sin(q[:, k])]) if k in cont else q[:, [k]]
+                                for k in range(q.shape[1])], axis=1)
+    fk = pinocchio_fk(text, list(tools.values()), q_pin, base=base)
+    beta = ParameterLayout.for_robot(robot).nominal(robot)[: ParameterLayout.for_robot(robot).n_kin]
+    for k in range(len(tools)):
+        poses = tool_poses(robot, beta, q, None, np.full(len(q), k))
+        p = poses.p @ T0[:3, :3].T + T0[:3, 3]
+        R = T0[:3, :3] @ poses.R
+        np.testing.assert_allclose(p, fk[:, k, :3, 3], atol=TOL, rtol=0)
+        assert rotation_angle(R, fk[:, k, :3, :3]).max() < TOL
+    if name == "ur10e":  # the published DH table, recovered up to the sign conventions of the construction
+        assert "parallel" in printed
+        np.testing.assert_allclose([j.d for j in robot.joints][:1], [0.1807], atol=1e-9)
+        np.testing.assert_allclose(sorted(abs(j.a) for j in robot.joints)[-2:], [0.57155, 0.6127], atol=1e-9)
+    else:
+        assert "parallel" in printed and "coincident" in printed and "continuous" in printed
+        assert robot.joints[1].kind == "prismatic"
+        np.testing.assert_array_equal(robot.joint_limits[1], [-0.2, 0.3])
+        np.testing.assert_allclose(robot.joint_limits[4], [-2 * PI, 2 * PI])
+
+
+def test_import_urdf_errors_name_the_link(tmp_path, capsys):
+    (tmp_path / "r.urdf").write_text(ODD)
+    assert main(["import-urdf", str(tmp_path / "r.urdf"), "--base", "world", "--tip", "nope",
+                 "--out", str(tmp_path / "r.toml")]) == 2
+    assert "'nope' is not a link" in capsys.readouterr().err
+    assert main(["import-urdf", str(tmp_path / "r.urdf"), "--base", "world", "--tip", "tip", "--tool", "x=l3",
+                 "--out", str(tmp_path / "r.toml")]) == 2
+    assert "not rigidly attached after the last joint" in capsys.readouterr().err
+    (tmp_path / "bad.urdf").write_text("<robot><link")
+    assert main(["import-urdf", str(tmp_path / "bad.urdf"), "--base", "a", "--tip", "b",
+                 "--out", str(tmp_path / "r.toml")]) == 2
+    assert "not a readable URDF" in capsys.readouterr().err
+    assert not (tmp_path / "r.toml").exists()

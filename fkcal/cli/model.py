@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
+from calib.errors import CalibError
 from calib.robot import load_robot
-from fkcal.cli.common import check_outputs, console, existing_file, write_output_json
+from fkcal.cli.common import UsageError, check_outputs, console, existing_file, write_output_json
+
+
+class UrdfCheckError(CalibError):
+    """The imported robot file does not reproduce the URDF's FK (nothing is written)."""
 
 
 def _residual_line(m: dict) -> str:
@@ -45,9 +51,134 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return 0
 
 
+FK_CHECK_SAMPLES = 200
+FK_CHECK_TOL = 1e-9  # m and rad
+
+
+def tool_option(items: list[str] | None) -> dict[str, str]:
+    """``--tool NAME=LINK`` (repeatable) as {name: link}."""
+    out: dict[str, str] = {}
+    for item in items or []:
+        name, sep, link = item.partition("=")
+        if not sep or not name.strip() or not link.strip():
+            raise UsageError(f"--tool: expected NAME=LINK, got {item!r}")
+        if name.strip() in out:
+            raise UsageError(f"--tool: tool name {name.strip()!r} given twice")
+        out[name.strip()] = link.strip()
+    return out
+
+
+def compliance_option(text: str) -> tuple[int, ...] | str:
+    """``--compliance``: none, all (every revolute joint) or 1-based joint numbers J,J,..."""
+    if text in ("none", "all"):
+        return text
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--compliance: expected none, all or joint numbers like 2,3,4; got {text!r}") from None
+
+
+def cmd_import_urdf(args: argparse.Namespace) -> int:
+    import tomllib
+
+    from calib.io import atomic_write_text
+    from calib.kinematics import tool_poses
+    from calib.parameters import ParameterLayout, ct_from_transform
+    from calib.robot import MeasurementSpec, robot_from_dict, robot_to_toml
+    from calib.urdf_import import import_urdf, urdf_fk
+
+    check_outputs({"--out": args.out}, [args.urdf])
+    out = console(args.out)
+    existing_file(args.urdf, "urdf")
+    comp = compliance_option(args.compliance)
+    tools = tool_option(args.tool)
+    first = import_urdf(args.urdf, args.base, args.tip, tools, name=args.name, extended=args.extended,
+                        measurement=MeasurementSpec(kind=args.measurement))
+    if comp == "all":
+        comp = tuple(i for i, j in enumerate(first.robot.joints, start=1) if j.kind == "revolute")
+    elif comp == "none":
+        comp = ()
+    imp = first if not comp else import_urdf(args.urdf, args.base, args.tip, tools, name=args.name,
+                                             extended=args.extended, compliance=comp,
+                                             measurement=MeasurementSpec(kind=args.measurement))
+    euler = imp.robot.measurement.euler
+    ct = ct_from_transform(imp.T_base_frame0, euler)
+    ct_text = ",".join(repr(float(v)) for v in ct)
+    header = [
+        f"# Imported by fkcal import-urdf from {args.urdf}: chain {args.base} -> {args.tip}, "
+        f"joints q1..q{len(imp.joint_names)} = {', '.join(imp.joint_names)}.",
+        f"# Fixed base transform T_{args.base}_frame0 (URDF base link -> DH frame 0) = "
+        + str([[float(v) for v in row] for row in imp.T_base_frame0]),
+        f"# If the device frame is the URDF base link, the CT prior is: --ct-guess {ct_text}",
+        *[f"# {note}" for note in imp.notes],
+        "",
+    ]
+    text = "\n".join(header) + robot_to_toml(imp.robot)
+    robot = robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
+    # The check: FK of the written robot file against yourdfpy's FK of the URDF.
+    rng = np.random.default_rng(0)
+    lo, hi = robot.joint_limits.T
+    q = rng.uniform(lo, hi, (FK_CHECK_SAMPLES, robot.n_joints))
+    links = list(tools.values()) or [args.tip]
+    ref = urdf_fk(args.urdf, args.base, links, imp.joint_names, q)
+    beta = ParameterLayout.for_robot(robot).nominal(robot)[: ParameterLayout.for_robot(robot).n_kin]
+    err_p = err_r = 0.0
+    for k in range(len(robot.tools)):
+        poses = tool_poses(robot, beta, q, None, np.full(len(q), k))
+        p = poses.p @ imp.T_base_frame0[:3, :3].T + imp.T_base_frame0[:3, 3]
+        R = imp.T_base_frame0[:3, :3] @ poses.R
+        err_p = max(err_p, float(np.abs(p - ref[:, k, :3, 3]).max()))
+        dR = np.linalg.norm(R - ref[:, k, :3, :3], axis=(1, 2)) / np.sqrt(8)
+        err_r = max(err_r, float((2 * np.arcsin(np.clip(dR, 0, 1))).max()))
+    print(f"robot {robot.name}: {robot.n_joints} joints ({', '.join(j.kind for j in robot.joints)}) from "
+          f"{args.urdf}, {args.base} -> {args.tip}", file=out)
+    rows = [[f"{i}", name, j.kind, f"{j.d:.6f}", f"{np.rad2deg(j.theta):.4f}", f"{j.a:.6f}",
+             f"{np.rad2deg(j.alpha):.4f}", f"[{j.limits[0]:.4g}, {j.limits[1]:.4g}]"]
+            for i, (name, j) in enumerate(zip(imp.joint_names, robot.joints, strict=True), start=1)]
+    from calib.units import format_table
+
+    print(format_table(["i", "URDF joint", "kind", "d m", "theta deg", "a m", "alpha deg", "limits"], rows),
+          file=out)
+    for note in imp.notes:
+        print(f"note: {note}", file=out)
+    print(f"tools: {', '.join(t.name for t in robot.tools)} (the links after the last joint)", file=out)
+    print(f"fixed base transform {args.base} -> DH frame 0: translation "
+          f"{', '.join(f'{v:.6f}' for v in ct[:3])} m, rotation ({euler}) "
+          f"{', '.join(f'{np.rad2deg(v):.4f}' for v in ct[3:])} deg", file=out)
+    print(f"  the CT prior when the device frame is {args.base}: --ct-guess {ct_text}", file=out)
+    print(f"FK check against the URDF (yourdfpy, {FK_CHECK_SAMPLES} random joint values): "
+          f"max position error {err_p:.2e} m, max rotation error {err_r:.2e} rad", file=out)
+    if not (err_p <= FK_CHECK_TOL and err_r <= FK_CHECK_TOL):
+        raise UrdfCheckError(f"{args.urdf}: the imported robot's FK differs from the URDF's by {err_p:.3g} m / "
+                             f"{err_r:.3g} rad (> {FK_CHECK_TOL:g}); not written")
+    if args.out == "-":
+        sys.stdout.write(text)
+    else:
+        atomic_write_text(args.out, text)
+        print(f"wrote {args.out}", file=out)
+    return 0
+
+
 def register(sub) -> None:
     """Add ``import-urdf``, ``validate`` and ``compensate`` to the sub-command parsers."""
     from calib.validate import REFIT_CHOICES
+
+    u = sub.add_parser("import-urdf", help="a robot.toml from a URDF chain (common-normal DH construction)")
+    u.add_argument("urdf", help="the URDF file (meshes are not loaded)")
+    u.add_argument("--base", required=True, help="the base link (the DH chain starts at its first moving joint)")
+    u.add_argument("--tip", required=True, help="the link at the end of the chain")
+    u.add_argument("--tool", action="append", metavar="NAME=LINK",
+                   help="a tool frame: a link rigidly attached after the last joint (repeatable; "
+                        "default: one tool at --tip)")
+    u.add_argument("--name", help="robot name (default: the URDF's)")
+    u.add_argument("--extended", action="store_true",
+                   help="give the last joint extended-DH b = beta = 0 (5.12), for calibration (default: off)")
+    u.add_argument("--compliance", default="none",
+                   help="compliant revolute joints: none (default), all, or joint numbers like 2,3,4")
+    u.add_argument("--measurement", choices=["P", "PZ", "T"], default="P",
+                   help="measurement kind of the device (default P; noise levels at the robot file's defaults)")
+    u.add_argument("--out", required=True, help="robot.toml to write (- for stdout)")
+    u.set_defaults(func=cmd_import_urdf)
 
     v = sub.add_parser("validate", help="check a calibrated model on data from another set-up (CT re-registered)")
     v.add_argument("--model", required=True, help="calibrated robot.toml (fkcal export)")

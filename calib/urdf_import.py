@@ -1,0 +1,326 @@
+"""A serial chain of a URDF as a DH robot file, by the common-normal construction (docs/urdf.md).
+
+The URDF is parsed with yourdfpy. The chain from ``base`` to ``tip`` is put in its zero
+configuration, which gives every moving joint's axis as a line in the base link's frame
+(a point and the unit direction, the joint's positive sense). DH frame i-1 has its z
+along joint i's axis (README: ``Q_i = Rz(q_i)`` or ``Tz(q_i)`` acts about/along z_{i-1}),
+so the frames are built joint by joint:
+
+* frame 0: z_0 on joint 1's axis, origin at the foot of the perpendicular from the base
+  link's origin (a prismatic first axis is moved through that origin), x_0 the base
+  link's x projected onto the plane normal to z_0 (its y if x is along z_0);
+* frame i (i < h): x_i along the common normal of axes i and i+1, sign chosen so that
+  |theta_i| <= pi/2; origin where the normal meets axis i+1. ``d_i`` and ``a_i`` are the
+  (signed) distances along z_{i-1} and x_i, ``theta_i`` and ``alpha_i`` the angles about
+  them. Parallel axes have no unique normal: the one through frame i-1's origin is chosen
+  (``d_i = 0``); coincident axes have none: ``x_i = x_{i-1}``, ``d_i = a_i = 0``. Both are
+  reported;
+* frame h (the flange): origin on joint h's axis at the foot of the perpendicular from
+  the tip link's origin, x_h the tip link's x projected (``a_h = alpha_h = 0``).
+
+At q = 0 every DH frame equals the URDF frame it was built from and every joint moves
+about/along the same line, so the two FKs are equal at every q (product of exponentials).
+What lies before joint 1 is the fixed base transform T_base_link_frame0: the CT prior
+when the device frame is the URDF base link. What lies after joint h are the tools.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.errors import CalibError
+from calib.robot import Joint, MeasurementSpec, Robot, Tool
+
+PARALLEL_TOL = 1e-9  # |z_{i-1} x z_i| below this: parallel axes [-]
+DISTANCE_TOL = 1e-12  # axes closer than this intersect / coincide [m]
+CONTINUOUS_LIMITS = (-2 * math.pi, 2 * math.pi)  # a continuous joint's limits in the robot file [rad]
+
+
+class UrdfError(CalibError):
+    """A URDF that cannot be read, or a chain that is not a serial revolute/prismatic chain."""
+
+
+@dataclass(frozen=True)
+class ChainJoint:
+    """A moving joint of the chain at q = 0, in the base link's frame.
+
+    Attributes:
+        name: The URDF joint name.
+        kind: "revolute" or "prismatic" (continuous joints are revolute).
+        point: A point on the joint axis, shape (3,) [m].
+        axis: The unit axis direction (positive q), shape (3,).
+        limits: (lower, upper) [rad or m].
+        continuous: The URDF joint was continuous (limits set to CONTINUOUS_LIMITS).
+    """
+
+    name: str
+    kind: str
+    point: np.ndarray
+    axis: np.ndarray
+    limits: tuple[float, float]
+    continuous: bool = False
+
+
+@dataclass(frozen=True)
+class ImportedRobot:
+    """The result of :func:`import_urdf`.
+
+    Attributes:
+        robot: The robot file's content.
+        T_base_frame0: The fixed base transform, URDF base link -> DH frame 0, shape (4, 4):
+            the CT prior if the device frame is the base link.
+        notes: One line per choice made (parallel, coincident axes, continuous joints).
+        joint_names: The URDF names of the moving joints, q1..qh.
+        chain: The moving joints at q = 0.
+    """
+
+    robot: Robot
+    T_base_frame0: np.ndarray
+    notes: tuple[str, ...]
+    joint_names: tuple[str, ...]
+    chain: tuple[ChainJoint, ...]
+
+
+def _load(path):
+    try:
+        import yourdfpy
+    except ImportError:  # pragma: no cover - yourdfpy is a dependency
+        raise UrdfError("import-urdf needs yourdfpy: pip install yourdfpy") from None
+    try:
+        return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
+                                  build_collision_scene_graph=False, load_collision_meshes=False)
+    except FileNotFoundError:
+        raise UrdfError(f"{path}: file not found") from None
+    except Exception as err:  # lxml and yourdfpy raise many kinds: one line naming the file
+        raise UrdfError(f"{path}: not a readable URDF ({type(err).__name__}: {' '.join(str(err).split())})") from None
+
+
+def _path(urdf, base: str, link: str, source: str) -> list:
+    """The URDF joints from ``base`` to ``link``, in order."""
+    links = {lk.name for lk in urdf.robot.links}
+    for name, option in ((base, "--base"), (link, "link")):
+        if name not in links:
+            raise UrdfError(f"{source}: {option} {name!r} is not a link of this URDF; "
+                            f"links: {', '.join(sorted(links))}")
+    parent_joint = {j.child: j for j in urdf.robot.joints}
+    out = []
+    cur = link
+    while cur != base:
+        if cur not in parent_joint:
+            raise UrdfError(f"{source}: link {link!r} is not below --base {base!r} in the URDF tree")
+        j = parent_joint[cur]
+        out.append(j)
+        cur = j.parent
+    return out[::-1]
+
+
+def _walk(joints, source: str) -> tuple[np.ndarray, list[ChainJoint]]:
+    """T_base_link at q = 0 and the moving joints on a path."""
+    F = np.eye(4)
+    moving = []
+    for j in joints:
+        if j.mimic is not None:
+            raise UrdfError(f"{source}: joint {j.name!r} mimics another; fkcal needs independent joints")
+        if j.type not in ("fixed", "revolute", "continuous", "prismatic"):
+            raise UrdfError(f"{source}: joint {j.name!r} is {j.type!r}; expected revolute, continuous, prismatic "
+                            "or fixed joints")
+        F = F @ (np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float))
+        if j.type == "fixed":
+            continue
+        axis = np.array([1.0, 0.0, 0.0] if j.axis is None else j.axis, dtype=float)
+        if not np.linalg.norm(axis) > 0:
+            raise UrdfError(f"{source}: joint {j.name!r} has a zero axis")
+        axis = F[:3, :3] @ (axis / np.linalg.norm(axis))
+        continuous = j.type == "continuous"
+        if continuous:
+            limits = CONTINUOUS_LIMITS
+        else:
+            if j.limit is None or j.limit.lower is None or j.limit.upper is None:
+                raise UrdfError(f"{source}: joint {j.name!r} has no <limit lower upper>")
+            limits = (float(j.limit.lower), float(j.limit.upper))
+            if not limits[0] < limits[1]:
+                raise UrdfError(f"{source}: joint {j.name!r}: lower limit {limits[0]} must be below upper {limits[1]}")
+        kind = "prismatic" if j.type == "prismatic" else "revolute"
+        moving.append(ChainJoint(j.name, kind, F[:3, 3].copy(), axis / np.linalg.norm(axis), limits, continuous))
+    return F, moving
+
+
+def _frame(o: np.ndarray, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, o
+    return T
+
+
+def _unit_perp(v: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+    """v projected onto the plane normal to z and normalized; None if v is along z."""
+    p = v - (v @ z) * z
+    n = np.linalg.norm(p)
+    return None if n < PARALLEL_TOL else p / n
+
+
+def _angle(a: np.ndarray, b: np.ndarray, about: np.ndarray) -> float:
+    """Signed angle from a to b about the unit axis ``about`` (a, b normal to it) [rad]."""
+    return math.atan2(float(np.cross(a, b) @ about), float(a @ b))
+
+
+def dh_from_axes(chain: list[ChainJoint], T_tip: np.ndarray) -> tuple[np.ndarray, list[tuple], list[str]]:
+    """The common-normal construction: frame 0 and (d, theta, a, alpha) per joint.
+
+    Args:
+        chain: The moving joints at q = 0 in the base link's frame.
+        T_tip: T_base_tip at q = 0, shape (4, 4); the flange is placed from it.
+
+    Returns:
+        T_base_frame0 (4, 4); per joint (d, theta, a, alpha) [m, rad, m, rad]; the notes.
+    """
+    notes = []
+    z = chain[0].axis
+    if chain[0].kind == "prismatic":
+        o = np.zeros(3)  # a prismatic axis has no position: through the base origin
+    else:
+        o = chain[0].point - (chain[0].point @ z) * z
+    x = _unit_perp(np.array([1.0, 0.0, 0.0]), z)
+    if x is None:
+        x = _unit_perp(np.array([0.0, 1.0, 0.0]), z)
+    T0 = _frame(o, x, z)
+    params = []
+    for i in range(len(chain)):
+        if i + 1 < len(chain):
+            w, p = chain[i + 1].axis, chain[i + 1].point
+            n = np.cross(z, w)
+            s = np.linalg.norm(n)
+            r = p - o
+            if s > PARALLEL_TOL:
+                n = n / s
+                d = float(np.cross(r, w) @ n * s / s**2)  # t1 of the closest points
+                x_new = n if n @ x >= 0 else -n
+                a = float((r - d * z) @ x_new)  # the offset along the normal, signed
+            else:
+                d = 0.0
+                perp = r - (r @ z) * z
+                if np.linalg.norm(perp) > DISTANCE_TOL:
+                    u = perp / np.linalg.norm(perp)
+                    x_new = u if u @ x >= 0 else -u
+                    a = float(perp @ x_new)
+                    notes.append(f"joints {i + 1} and {i + 2} ({chain[i].name}, {chain[i + 1].name}) are parallel: "
+                                 f"the common normal through frame {i}'s origin was chosen (d{i + 1} = 0)")
+                else:
+                    x_new, a = x, 0.0
+                    notes.append(f"joints {i + 1} and {i + 2} ({chain[i].name}, {chain[i + 1].name}) are coincident: "
+                                 f"x{i + 1} = x{i}, d{i + 1} = a{i + 1} = 0 were chosen")
+            x_new = x_new - (x_new @ z) * z
+            x_new /= np.linalg.norm(x_new)
+            theta = _angle(x, x_new, z)
+            alpha = _angle(z, w, x_new)
+        else:  # the flange: on the last axis, facing the tip link's x
+            a, alpha = 0.0, 0.0
+            d = float((T_tip[:3, 3] - o) @ z)
+            x_tip = _unit_perp(T_tip[:3, 0], z)
+            x_new = x if x_tip is None else x_tip
+            theta = _angle(x, x_new, z)
+        params.append((d, theta, a, alpha))
+        # Propagate exactly as the DH chain does: frame i = frame i-1 Tz(d) Rz(theta) Tx(a) Rx(alpha).
+        c, sn = math.cos(theta), math.sin(theta)
+        y = np.cross(z, x)
+        x_r = c * x + sn * y
+        y_r = c * y - sn * x
+        o = o + d * z + a * x_r
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        x, z = x_r, ca * z - sa * y_r
+    return T0, params, notes
+
+
+def import_urdf(
+    path,
+    base: str,
+    tip: str,
+    tools: dict[str, str] | None = None,
+    *,
+    name: str | None = None,
+    extended: bool = False,
+    compliance: tuple[int, ...] = (),
+    measurement: MeasurementSpec | None = None,
+) -> ImportedRobot:
+    """Convert the chain ``base`` -> ``tip`` of a URDF to a DH robot.
+
+    Args:
+        path: The URDF file.
+        base: The link the robot base is (the DH chain starts at its first moving joint).
+        tip: The link at the end of the chain; its frame is the default tool.
+        tools: Tool name -> link rigidly attached after the last moving joint; None or
+            empty: one tool, named after ``tip``, at the tip link.
+        name: Robot name (default: the URDF's).
+        extended: Give the last joint extended-DH b = beta = 0 (5.12), for calibration.
+        compliance: 1-based indices of revolute joints to model as compliant (C = 0).
+        measurement: The device; default P with the robot file's default noise.
+
+    Returns:
+        The imported robot, the fixed base transform and the construction's notes.
+
+    Raises:
+        UrdfError: unreadable file, unknown links, a non-serial path, unsupported joints.
+    """
+    source = str(path)
+    urdf = _load(path)
+    chain_path = _path(urdf, base, tip, source)
+    T_tip, chain = _walk(chain_path, source)
+    if not chain:
+        raise UrdfError(f"{source}: no moving joint between {base!r} and {tip!r}")
+    T0, params, notes = dh_from_axes(chain, T_tip)
+    joints = []
+    for i, (cj, (d, theta, a, alpha)) in enumerate(zip(chain, params, strict=True), start=1):
+        if cj.continuous:
+            notes.append(f"joint {i} ({cj.name}) is continuous: limits set to [-2 pi, 2 pi]")
+        comp = i in compliance
+        if comp and cj.kind != "revolute":
+            raise UrdfError(f"--compliance: joint {i} ({cj.name}) is prismatic; only revolute joints are compliant")
+        last = i == len(chain)
+        joints.append(Joint(cj.kind, d, theta, a, alpha, cj.limits, compliance=comp,
+                            b=0.0 if (extended and last) else None, beta=0.0 if (extended and last) else None))
+    bad = [i for i in compliance if not 1 <= i <= len(chain)]
+    if bad:
+        raise UrdfError(f"--compliance: joint {bad[0]} does not exist; the chain has {len(chain)} joints")
+    robot = Robot(name or urdf.robot.name or "robot", tuple(joints), (Tool("flange", np.eye(4)),),
+                  measurement or MeasurementSpec())
+    from calib.kinematics import flange_transforms
+    from calib.parameters import ParameterLayout
+
+    beta = ParameterLayout.for_robot(robot).nominal(robot)[: ParameterLayout.for_robot(robot).n_kin]
+    T_frame0_flange = flange_transforms(robot, beta, np.zeros((1, len(chain))))[0]
+    T_base_flange = T0 @ T_frame0_flange
+    tool_links = tools or {tip: tip}
+    names = [cj.name for cj in chain]
+    out_tools = []
+    for tname, link in tool_links.items():
+        T_link, moving = _walk(_path(urdf, base, link, source), source)
+        if [m.name for m in moving] != names:
+            raise UrdfError(f"{source}: tool link {link!r} is not rigidly attached after the last joint "
+                            f"({names[-1]}) of the chain {base!r} -> {tip!r}")
+        out_tools.append(Tool(tname, np.linalg.solve(T_base_flange, T_link)))
+    robot = Robot(robot.name, robot.joints, tuple(out_tools), robot.measurement)
+    return ImportedRobot(robot, T0, tuple(notes), tuple(names), tuple(chain))
+
+
+def urdf_fk(path, base: str, links: list[str], joint_names: tuple[str, ...], q: np.ndarray) -> np.ndarray:
+    """T_base_link by yourdfpy's own FK at each q, shape (N, len(links), 4, 4).
+
+    Args:
+        path: The URDF file.
+        base: The base link.
+        links: The links wanted.
+        joint_names: The URDF names of q's columns.
+        q: Joint values, shape (N, h) [rad or m].
+    """
+    import yourdfpy
+
+    urdf = yourdfpy.URDF.load(str(path), build_scene_graph=True, load_meshes=False,
+                              build_collision_scene_graph=False, load_collision_meshes=False)
+    out = np.empty((q.shape[0], len(links), 4, 4))
+    for k, qk in enumerate(q):
+        urdf.update_cfg(dict(zip(joint_names, qk, strict=True)))
+        for n, link in enumerate(links):
+            out[k, n] = urdf.get_transform(frame_to=link, frame_from=base)
+    return out
