@@ -9,7 +9,16 @@ import numpy as np
 
 from calib.errors import CalibError
 from calib.robot import load_robot
-from fkcal.cli.common import UsageError, check_outputs, console, existing_file, write_output_json
+from fkcal.cli.common import (
+    UsageError,
+    check_outputs,
+    console,
+    existing_file,
+    positive_float,
+    positive_int,
+    seed,
+    write_output_json,
+)
 
 
 class UrdfCheckError(CalibError):
@@ -159,8 +168,44 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compensate(args: argparse.Namespace) -> int:
+    from calib.compensate import compensate, compensation_csv, load_targets
+    from calib.io import atomic_write_text
+
+    check_outputs({"--out": args.out}, [args.model, args.nominal, args.targets])
+    out = console(args.out)
+    existing_file(args.model, "--model")
+    existing_file(args.nominal, "--nominal")
+    model = load_robot(args.model)
+    nominal = load_robot(args.nominal)
+    targets = load_targets(args.targets, nominal)
+    comp = compensate(model, nominal, targets, args.match, n_starts=args.starts, seed=args.seed,
+                      position_tol=args.position_tol, angle_tol=args.angle_tol)
+    what = "joint values of the nominal model" if targets.kind == "joints" else "Cartesian poses (base frame)"
+    print(f"{targets.n} targets ({what}) from {args.targets}; matched: {comp.match}; "
+          f"calibrated model {args.model}", file=out)
+    if comp.uncompensated_error_m is not None:
+        e = comp.uncompensated_error_m
+        print(f"uncompensated (nominal joint values on the calibrated model): tool position error rms "
+              f"{np.sqrt(np.mean(e**2)) * 1e3:.4f} mm, max {e.max() * 1e3:.4f} mm", file=out)
+    print(f"compensated: IK reached {int(comp.success.sum())}/{targets.n}; residual max "
+          f"{comp.position_error_m.max():.3g} m, {comp.angle_error_rad.max():.3g} rad", file=out)
+    failed = np.flatnonzero(~comp.success)
+    if failed.size:
+        print(f"warning: IK missed its tolerance at target row(s) {', '.join(str(r + 2) for r in failed[:10])}"
+              f"{' ...' if failed.size > 10 else ''} (see the success column)", file=sys.stderr)
+    text = compensation_csv(comp, targets)
+    if args.out == "-":
+        sys.stdout.write(text)
+    else:
+        atomic_write_text(args.out, text)
+        print(f"wrote {args.out}", file=out)
+    return 0
+
+
 def register(sub) -> None:
     """Add ``import-urdf``, ``validate`` and ``compensate`` to the sub-command parsers."""
+    from calib.compensate import MATCH_CHOICES
     from calib.validate import REFIT_CHOICES
 
     u = sub.add_parser("import-urdf", help="a robot.toml from a URDF chain (common-normal DH construction)")
@@ -188,3 +233,19 @@ def register(sub) -> None:
                         "(position; PZ adds the z-axis tilt, T the full rotation)")
     v.add_argument("--out", help="write the validation JSON (fkcal.validation/1) here (- for stdout)")
     v.set_defaults(func=cmd_validate)
+
+    c = sub.add_parser("compensate", help="joint values on the calibrated model that reach the nominal targets")
+    c.add_argument("--model", required=True, help="calibrated robot.toml (fkcal export)")
+    c.add_argument("--nominal", required=True, help="the nominal robot.toml the controller runs")
+    c.add_argument("--targets", required=True,
+                   help="CSV: q1..qh (nominal joint values) or px,py,pz [zx,zy,zz [xx,xy,xz]] (base frame); "
+                        "optional tau1..tauh, tool")
+    c.add_argument("--match", choices=MATCH_CHOICES, default="auto",
+                   help="joint targets: reach the nominal tool point (P), point and z axis (PZ) or full pose (T); "
+                        "auto: T with >= 6 joints, PZ with 5, else P (default auto)")
+    c.add_argument("--starts", type=positive_int, default=8, help="IK starts per target (default 8)")
+    c.add_argument("--seed", type=seed, default=0, help="seed of the random IK starts (default 0)")
+    c.add_argument("--position-tol", type=positive_float, default=1e-9, help="IK success tolerance [m] (default 1e-9)")
+    c.add_argument("--angle-tol", type=positive_float, default=1e-9, help="IK success tolerance [rad] (default 1e-9)")
+    c.add_argument("--out", required=True, help="joints CSV to write (- for stdout)")
+    c.set_defaults(func=cmd_compensate)

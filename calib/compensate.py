@@ -1,0 +1,283 @@
+"""Compensation: joint values on the calibrated model that reach what the nominal model would.
+
+A robot controller runs the nominal kinematics: commanding q_nom it believes the tool is
+at ``T_nom(q_nom)``. The calibrated model says where it really goes. Compensation solves
+inverse kinematics on the calibrated model (:func:`calib.ik.solve_ik`) for the targets,
+so the compensated command q_cal puts the real tool where the nominal model meant it
+to be. Targets are either joint values of the nominal model (the pose the nominal model
+would reach is computed, with its own compliance if torques are given) or Cartesian tool
+poses in the base frame. Joint torques, when given, enter the calibrated model's
+compliance (``q + C tau``, 5.17), so the solved q is the encoder value to command.
+
+Targets CSV (one row per target, a header row, SI units): ``q1..qh`` (joint targets) or
+``px,py,pz`` (Cartesian, base frame [m]) with optional ``zx,zy,zz`` (tool z axis: a
+position + axis target) and ``xx,xy,xz`` (with z: a full-pose target); optional
+``tau1..tauh`` [N m or N] and ``tool`` (index into the robot file's tools, default 0).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from calib.errors import DataError, RobotFileError
+from calib.ik import solve_ik_many
+from calib.kinematics import tool_poses
+from calib.parameters import ParameterLayout
+from calib.robot import Robot
+
+MATCH_CHOICES = ("auto", "P", "PZ", "T")
+
+
+@dataclass(frozen=True)
+class Targets:
+    """Compensation targets.
+
+    Attributes:
+        kind: "joints" (nominal joint values) or "poses" (Cartesian, base frame).
+        tool: Tool index per target, shape (N,).
+        q: Nominal joint values, shape (N, h) [rad or m], or None.
+        tau: Joint torques, shape (N, h) [N m or N], or None.
+        p: Target tool points, shape (N, 3) [m] ("poses"), or None.
+        z: Target tool z axes, shape (N, 3), or None.
+        x: Target tool x axes, shape (N, 3), or None (with z: full pose).
+        source: Where they came from.
+    """
+
+    kind: str
+    tool: np.ndarray
+    q: np.ndarray | None = None
+    tau: np.ndarray | None = None
+    p: np.ndarray | None = None
+    z: np.ndarray | None = None
+    x: np.ndarray | None = None
+    source: str = "<memory>"
+
+    @property
+    def n(self) -> int:
+        return self.tool.shape[0]
+
+
+@dataclass(frozen=True)
+class Compensation:
+    """Compensated joint values.
+
+    Attributes:
+        q: Joint values on the calibrated model, shape (N, h) [rad or m].
+        success: IK met its tolerances, shape (N,).
+        position_error_m: IK residual: calibrated-model tool point vs target, shape (N,) [m].
+        angle_error_rad: IK residual of the tool axis / rotation, shape (N,) [rad].
+        match: What was matched per target: "P", "PZ" or "T".
+        uncompensated_error_m: For joint targets, |p_cal(q_nom) - p_nom(q_nom)|, the error
+            the compensation removes, shape (N,) [m]; None for Cartesian targets.
+    """
+
+    q: np.ndarray
+    success: np.ndarray
+    position_error_m: np.ndarray
+    angle_error_rad: np.ndarray
+    match: str
+    uncompensated_error_m: np.ndarray | None
+
+
+def _numbers(row, cols, col, source, line):
+    out = []
+    for name in cols:
+        cell = row[col[name]].strip()
+        try:
+            v = float(cell)
+        except ValueError:
+            raise DataError(f"{source}, row {line}, column {name}: expected a number, got {cell!r}") from None
+        if not math.isfinite(v):
+            raise DataError(f"{source}, row {line}, column {name}: expected a finite number, got {cell!r}")
+        out.append(v)
+    return out
+
+
+def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
+    """Parse a targets CSV (module docstring) for a robot.
+
+    Raises:
+        DataError: naming the file, row and column.
+    """
+    reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")))
+    try:
+        header = [c.strip() for c in next(reader)]
+    except StopIteration:
+        raise DataError(f"{source}: empty file; expected a header row") from None
+    col = {name: k for k, name in enumerate(header)}
+    h = robot.n_joints
+    groups = {
+        "q": [f"q{i}" for i in range(1, h + 1)],
+        "tau": [f"tau{i}" for i in range(1, h + 1)],
+        "p": ["px", "py", "pz"],
+        "z": ["zx", "zy", "zz"],
+        "x": ["xx", "xy", "xz"],
+    }
+    present = {}
+    for g, cols in groups.items():
+        have = [c in col for c in cols]
+        if any(have) and not all(have):
+            raise DataError(f"{source}: missing column '{cols[have.index(False)]}'; give all of {','.join(cols)} "
+                            "or none")
+        present[g] = all(have)
+    if present["q"] == present["p"]:
+        raise DataError(f"{source}: expected either joint targets q1..q{h} (of the nominal model) or Cartesian "
+                        "targets px,py,pz (base frame), and not both")
+    if present["q"] and (present["z"] or present["x"]):
+        raise DataError(f"{source}: columns zx.. / xx.. belong to Cartesian targets, not to joint targets q1..q{h}")
+    if present["x"] and not present["z"]:
+        raise DataError(f"{source}: a full-pose target needs zx,zy,zz with xx,xy,xz")
+    values: dict[str, list] = {g: [] for g in groups}
+    tools = []
+    n_rows = 0
+    for line, row in enumerate(reader, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(header):
+            raise DataError(f"{source}, row {line}: {len(row)} fields, header has {len(header)}")
+        for g, cols in groups.items():
+            if present[g]:
+                values[g].append(_numbers(row, cols, col, source, line))
+        if "tool" in col:
+            cell = row[col["tool"]].strip()
+            try:
+                t = int(cell)
+            except ValueError:
+                raise DataError(f"{source}, row {line}, column tool: expected an integer index, got {cell!r}") from None
+            if not 0 <= t < len(robot.tools):
+                raise DataError(f"{source}, row {line}, column tool: index {t} out of range; the robot file "
+                                f"defines {len(robot.tools)} tool(s), indexed 0..{len(robot.tools) - 1}")
+        else:
+            t = 0
+        tools.append(t)
+        n_rows += 1
+    if not n_rows:
+        raise DataError(f"{source}: no data rows")
+    arr = {g: np.array(v, dtype=float) if present[g] else None for g, v in values.items()}
+    for g in ("z", "x"):
+        if arr[g] is not None:
+            norm = np.linalg.norm(arr[g], axis=1)
+            bad = np.abs(norm - 1) > 1e-6
+            if bad.any():
+                raise DataError(f"{source}, row {int(np.argmax(bad)) + 2}, columns {g}x,{g}y,{g}z: norm "
+                                f"{norm[np.argmax(bad)]:.9g}; expected a unit vector")
+    if arr["x"] is not None:
+        dots = np.abs(np.einsum("ni,ni->n", arr["x"], arr["z"]))
+        if (dots > 1e-6).any():
+            raise DataError(f"{source}, row {int(np.argmax(dots)) + 2}: tool x and z axes are not orthogonal")
+    if arr["q"] is not None:
+        lo, hi = robot.joint_limits.T
+        bad = (arr["q"] < lo) | (arr["q"] > hi)
+        if bad.any():
+            r, j = np.unravel_index(np.argmax(bad), bad.shape)
+            raise DataError(f"{source}, row {r + 2}, column q{j + 1}: {arr['q'][r, j]:.6g} outside the nominal "
+                            f"joint limits [{lo[j]:.6g}, {hi[j]:.6g}]")
+    return Targets("joints" if present["q"] else "poses", np.array(tools, dtype=int), arr["q"], arr["tau"],
+                   arr["p"], arr["z"], arr["x"], source)
+
+
+def load_targets(path: str | Path, robot: Robot) -> Targets:
+    """Read a targets CSV.
+
+    Raises:
+        DataError: missing or malformed file.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"{path}: cannot read ({err})") from None
+    return parse_targets(text, robot, str(path))
+
+
+def _beta_kin(robot: Robot) -> np.ndarray:
+    layout = ParameterLayout.for_robot(robot)
+    return layout.nominal(robot)[layout.kinematic]
+
+
+def compensate(model: Robot, nominal: Robot, targets: Targets, match: str = "auto", *, n_starts: int = 8,
+               seed: int = 0, position_tol: float = 1e-9, angle_tol: float = 1e-9) -> Compensation:
+    """Joint values on the calibrated ``model`` that reach the targets.
+
+    Args:
+        model: The calibrated robot (its file's values).
+        nominal: The nominal robot the targets' joint values belong to (same joints and tools).
+        targets: Joint or Cartesian targets.
+        match: For joint targets, what of the nominal pose to reach: "P" (tool point),
+            "PZ" (and tool z axis), "T" (full pose) or "auto" (T with >= 6 joints, PZ with
+            5, else P). Cartesian targets match what they give.
+        n_starts: IK starts (the nominal joint values are the first for joint targets).
+        seed: Seed of the random IK starts.
+        position_tol, angle_tol: IK success tolerances [m, rad].
+
+    Returns:
+        The compensated joint values with IK's success flag and residuals per target.
+
+    Raises:
+        RobotFileError: the two robot files do not have the same joints and tools.
+    """
+    h = model.n_joints
+    if nominal.n_joints != h or [j.kind for j in nominal.joints] != [j.kind for j in model.joints]:
+        raise RobotFileError(f"--nominal: {h} joints of kinds {[j.kind for j in model.joints]} expected "
+                             f"(the calibrated model's), got {[j.kind for j in nominal.joints]}")
+    if len(nominal.tools) != len(model.tools):
+        raise RobotFileError(f"--nominal: {len(model.tools)} tools expected (the calibrated model's), "
+                             f"got {len(nominal.tools)}")
+    if match not in MATCH_CHOICES:
+        raise DataError(f"match: unknown choice {match!r}; expected one of {', '.join(MATCH_CHOICES)}")
+    beta = _beta_kin(model)
+    uncompensated = None
+    q0 = None
+    if targets.kind == "joints":
+        kind = match if match != "auto" else ("T" if h >= 6 else "PZ" if h == 5 else "P")
+        want = tool_poses(nominal, _beta_kin(nominal), targets.q, targets.tau, targets.tool)
+        p, z, R = want.p, want.R[:, :, 2] if kind == "PZ" else None, want.R if kind == "T" else None
+        q0 = targets.q
+        got = tool_poses(model, beta, targets.q, targets.tau, targets.tool)
+        uncompensated = np.linalg.norm(got.p - want.p, axis=1)
+    else:
+        p = targets.p
+        kind = "T" if targets.x is not None else "PZ" if targets.z is not None else "P"
+        z = targets.z if kind == "PZ" else None
+        R = None
+        if kind == "T":
+            x, zz = targets.x, targets.z
+            R = np.stack([x, np.cross(zz, x), zz], axis=2)
+    results = solve_ik_many(model, beta, p, z, R, tool=targets.tool, tau=targets.tau, q0=q0, rng=seed,
+                            n_starts=n_starts, position_tol=position_tol, angle_tol=angle_tol)
+    return Compensation(
+        q=np.array([r.q for r in results]).reshape(targets.n, h),
+        success=np.array([r.success for r in results], dtype=bool),
+        position_error_m=np.array([r.position_error_m for r in results]),
+        angle_error_rad=np.array([r.angle_error_rad for r in results]),
+        match=kind,
+        uncompensated_error_m=uncompensated,
+    )
+
+
+def compensation_csv(comp: Compensation, targets: Targets) -> str:
+    """The joints CSV: q1..qh [tau1..tauh] tool success position_error_m angle_error_rad [uncompensated_error_m]."""
+    h = comp.q.shape[1]
+    header = [f"q{i}" for i in range(1, h + 1)]
+    cols = [comp.q[:, i] for i in range(h)]
+    if targets.tau is not None:
+        header += [f"tau{i}" for i in range(1, h + 1)]
+        cols += [targets.tau[:, i] for i in range(h)]
+    header += ["tool", "success", "position_error_m", "angle_error_rad"]
+    cols += [targets.tool, comp.success.astype(int), comp.position_error_m, comp.angle_error_rad]
+    if comp.uncompensated_error_m is not None:
+        header.append("uncompensated_error_m")
+        cols.append(comp.uncompensated_error_m)
+    lines = [",".join(header)]
+    for r in range(comp.q.shape[0]):
+        lines.append(",".join(str(int(c[r])) if np.asarray(c).dtype.kind in "iub" else repr(float(c[r]))
+                              for c in cols))
+    return "\n".join(lines) + "\n"

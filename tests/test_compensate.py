@@ -1,0 +1,143 @@
+"""fkcal compensate: joint values on the calibrated model that reach what the nominal model would."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calib.bench import bench_problem
+from calib.data import measurements_to_csv
+from calib.export import calibrated_robot
+from calib.kinematics import tool_poses
+from calib.parameters import ParameterLayout
+from calib.prior import Prior
+from calib.robot import load_robot, robot_to_toml
+from fkcal.cli import main
+
+REACH_TOL = 1e-6  # m: the acceptance for the compensated joints on the true robot
+
+
+def read_csv(path):
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    rows = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+    return {name: rows[:, k] for k, name in enumerate(header)}
+
+
+def beta_kin(robot):
+    layout = ParameterLayout.for_robot(robot)
+    return layout.nominal(robot)[layout.kinematic]
+
+
+@pytest.fixture(scope="module")
+def robots(tmp_path_factory):
+    """The bench's nominal robot and its 'true' (perturbed, compliant) robot as the calibrated model."""
+    nominal, _, beta = bench_problem(7)
+    true = calibrated_robot(nominal, Prior(beta, (), np.zeros((0, 0)), np.eye(4), "truth"))
+    d = tmp_path_factory.mktemp("compensate")
+    (d / "robot.toml").write_text(robot_to_toml(nominal))
+    (d / "true.toml").write_text(robot_to_toml(true))
+    return d, load_robot(d / "robot.toml"), load_robot(d / "true.toml")
+
+
+def joint_targets(robot, n, seed):
+    rng = np.random.default_rng(seed)
+    lo, hi = robot.joint_limits.T
+    q = rng.uniform(0.5 * lo, 0.5 * hi, (n, robot.n_joints))
+    tau = rng.normal(0, 20, q.shape)
+    tool = rng.integers(0, len(robot.tools), n)
+    return q, tau, tool
+
+
+def write_targets(path, columns):
+    names = list(columns)
+    rows = zip(*(columns[n] for n in names), strict=True)
+    cell = lambda v: str(int(v)) if isinstance(v, np.integer) else repr(float(v))  # noqa: E731
+    path.write_text(",".join(names) + "\n" + "\n".join(",".join(cell(v) for v in r) for r in rows) + "\n")
+
+
+def test_compensated_joints_reach_the_nominal_targets_on_the_true_robot(robots, capsys):
+    d, nominal, true = robots
+    q, tau, tool = joint_targets(nominal, 12, 0)
+    cols = {f"q{i + 1}": q[:, i] for i in range(6)} | {f"tau{i + 1}": tau[:, i] for i in range(6)} | {"tool": tool}
+    write_targets(d / "targets.csv", cols)
+    assert main(["compensate", "--model", str(d / "true.toml"), "--nominal", str(d / "robot.toml"),
+                 "--targets", str(d / "targets.csv"), "--out", str(d / "joints.csv")]) == 0
+    assert "IK reached 12/12" in capsys.readouterr().out
+    out = read_csv(d / "joints.csv")
+    q_comp = np.column_stack([out[f"q{i + 1}"] for i in range(6)])
+    assert out["success"].all()
+    want = tool_poses(nominal, beta_kin(nominal), q, tau, tool)
+    reached = tool_poses(true, beta_kin(true), q_comp, tau, tool)  # the real robot, with its compliance
+    uncompensated = tool_poses(true, beta_kin(true), q, tau, tool)
+    before = np.linalg.norm(uncompensated.p - want.p, axis=1)
+    after = np.linalg.norm(reached.p - want.p, axis=1)
+    assert before.min() > 3e-4  # the uncalibrated error: ~mm
+    assert after.max() < REACH_TOL
+    np.testing.assert_allclose(out["uncompensated_error_m"], before, rtol=1e-9)
+    # Full pose matched (6 joints): the tool axes too.
+    assert np.abs(reached.R - want.R).max() < 1e-6
+
+
+def test_cartesian_targets(robots, tmp_path):
+    d, nominal, true = robots
+    q, _, tool = joint_targets(nominal, 6, 1)
+    want = tool_poses(nominal, beta_kin(nominal), q, None, tool)
+    for kind in ("P", "PZ", "T"):
+        cols = {"px": want.p[:, 0], "py": want.p[:, 1], "pz": want.p[:, 2], "tool": tool}
+        if kind in ("PZ", "T"):
+            cols |= {f"z{c}": want.R[:, k, 2] for k, c in enumerate("xyz")}
+        if kind == "T":
+            cols |= {f"x{c}": want.R[:, k, 0] for k, c in enumerate("xyz")}
+        write_targets(tmp_path / f"{kind}.csv", cols)
+        assert main(["compensate", "--model", str(d / "true.toml"), "--nominal", str(d / "robot.toml"),
+                     "--targets", str(tmp_path / f"{kind}.csv"), "--out", str(tmp_path / f"{kind}_q.csv")]) == 0
+        out = read_csv(tmp_path / f"{kind}_q.csv")
+        q_comp = np.column_stack([out[f"q{i + 1}"] for i in range(6)])
+        reached = tool_poses(true, beta_kin(true), q_comp, None, tool)
+        assert out["success"].all(), kind
+        assert np.linalg.norm(reached.p - want.p, axis=1).max() < REACH_TOL, kind
+        if kind != "P":
+            assert np.abs(reached.R[:, :, 2] - want.R[:, :, 2]).max() < 1e-6, kind
+        if kind == "T":
+            assert np.abs(reached.R - want.R).max() < 1e-6
+
+
+def test_compensation_with_a_real_calibration_reaches_the_validation_level(robots, tmp_path):
+    """The AR-607-size bench: calibrate, export, compensate; the true robot then errs at the calibration's level."""
+    _, nominal, _ = robots
+    robot, data, beta = bench_problem(7)
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    (tmp_path / "cal.csv").write_text(measurements_to_csv(data, robot))
+    assert main(["calibrate", "--robot", str(tmp_path / "robot.toml"), "--data", str(tmp_path / "cal.csv"),
+                 "--out", str(tmp_path / "result.json")]) == 0
+    assert main(["export", str(tmp_path / "result.json"), "--robot", str(tmp_path / "robot.toml"),
+                 "--out", str(tmp_path / "calibrated.toml")]) == 0
+    q, tau, tool = joint_targets(robot, 12, 2)
+    cols = {f"q{i + 1}": q[:, i] for i in range(6)} | {f"tau{i + 1}": tau[:, i] for i in range(6)} | {"tool": tool}
+    write_targets(tmp_path / "targets.csv", cols)
+    assert main(["compensate", "--model", str(tmp_path / "calibrated.toml"), "--nominal",
+                 str(tmp_path / "robot.toml"), "--targets", str(tmp_path / "targets.csv"),
+                 "--out", str(tmp_path / "joints.csv")]) == 0
+    out = read_csv(tmp_path / "joints.csv")
+    q_comp = np.column_stack([out[f"q{i + 1}"] for i in range(6)])
+    layout = ParameterLayout.for_robot(robot)
+    want = tool_poses(robot, beta_kin(robot), q, tau, tool).p
+    before = np.linalg.norm(tool_poses(robot, beta[layout.kinematic], q, tau, tool).p - want, axis=1)
+    after = np.linalg.norm(tool_poses(robot, beta[layout.kinematic], q_comp, tau, tool).p - want, axis=1)
+    # The truth's base frame is the calibration's only up to the fixed d1, theta1, d2 (held at nominal, as
+    # in the bench): the residual is the calibration error, 20 um noise on 243 points -> tens of um at most.
+    assert np.sqrt(np.mean(before**2)) > 1e-3 and after.max() < 1e-4
+
+
+def test_targets_errors(robots, tmp_path, capsys):
+    d, *_ = robots
+    (tmp_path / "t.csv").write_text("q1,q2,px,py,pz\n0,0,0,0,0\n")
+    assert main(["compensate", "--model", str(d / "true.toml"), "--nominal", str(d / "robot.toml"),
+                 "--targets", str(tmp_path / "t.csv"), "--out", str(tmp_path / "j.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "missing column 'q3'" in err
+    (tmp_path / "t.csv").write_text("px,py,pz,zx,zy,zz\n0.5,0,0.5,0,0,2\n")
+    assert main(["compensate", "--model", str(d / "true.toml"), "--nominal", str(d / "robot.toml"),
+                 "--targets", str(tmp_path / "t.csv"), "--out", str(tmp_path / "j.csv")]) == 2
+    assert "expected a unit vector" in capsys.readouterr().err
