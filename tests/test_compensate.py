@@ -141,3 +141,17 @@ def test_targets_errors(robots, tmp_path, capsys):
     assert main(["compensate", "--model", str(d / "true.toml"), "--nominal", str(d / "robot.toml"),
                  "--targets", str(tmp_path / "t.csv"), "--out", str(tmp_path / "j.csv")]) == 2
     assert "expected a unit vector" in capsys.readouterr().err
+
+
+def test_the_api_example_in_docs_runs(tmp_path, monkeypatch, capsys):
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).parent.parent / "docs" / "api.md").read_text()
+    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "docs/api.md", "exec"), {})
+    out = capsys.readouterr().out
+    assert "True ('d1', 'theta1', 'd2')" in out and "[ True  True]" in out
+    for name in ("result.json", "calibrated.toml", "calibrated.urdf", "calibrated.xml"):
+        assert (tmp_path / name).is_file()

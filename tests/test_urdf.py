@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 
+import mujoco
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from calib.bench import bench_problem
@@ -13,9 +15,6 @@ from calib.kinematics import tool_poses
 from calib.parameters import ParameterLayout
 from calib.robot import load_robot, robot_to_toml
 from fkcal.cli import main
-
-pin = pytest.importorskip("pinocchio")
-mujoco = pytest.importorskip("mujoco")
 
 TOL = 1e-9  # m and rad: the acceptance
 
@@ -178,7 +177,6 @@ ODD = _urdf("odd", [
     ("odd", ODD, "world", "tip", {"tip": "tip", "pen": "pen"}),
 ])
 def test_imported_robot_reproduces_the_urdf_fk(case, tmp_path, capsys):
-
     name, text, base, tip, tools = case
     (tmp_path / "r.urdf").write_text(text)
     argv = ["import-urdf", str(tmp_path / "r.urdf"), "--base", base, "--tip", tip, "--out", str(tmp_path / "r.toml")]
