@@ -236,3 +236,48 @@ def test_import_urdf_errors_name_the_link(tmp_path, capsys):
                  "--out", str(tmp_path / "r.toml")]) == 2
     assert "not a readable URDF" in capsys.readouterr().err
     assert not (tmp_path / "r.toml").exists()
+
+
+# The UR10e's published DH table, written by hand (exact pi/2 where the URDF has 1.570796327).
+UR10E_DH = {"name": "ur10e-dh", "joint": [
+    {"kind": "revolute", "d": 0.1807, "theta": 0.0, "a": 0.0, "alpha": PI / 2, "limits": [-6.28, 6.28]},
+    {"kind": "revolute", "d": 0.0, "theta": 0.0, "a": -0.6127, "alpha": 0.0, "limits": [-6.28, 6.28]},
+    {"kind": "revolute", "d": 0.0, "theta": 0.0, "a": -0.57155, "alpha": 0.0, "limits": [-3.14, 3.14]},
+    {"kind": "revolute", "d": 0.17415, "theta": 0.0, "a": 0.0, "alpha": PI / 2, "limits": [-6.28, 6.28]},
+    {"kind": "revolute", "d": 0.11985, "theta": 0.0, "a": 0.0, "alpha": -PI / 2, "limits": [-6.28, 6.28]},
+    {"kind": "revolute", "d": 0.11655, "theta": 0.0, "a": 0.0, "alpha": 0.0, "limits": [-6.28, 6.28]}]}
+
+
+def test_calibrating_with_the_imported_ur10e_equals_the_hand_written_robot(tmp_path):
+    """Same data, two robot files of the same robot: the same calibrated residuals (1e-6 relative)."""
+    from dataclasses import replace
+
+    from calib.data import Measurements
+    from calib.identify import calibrate
+    from calib.parameters import transform_from_ct
+    from calib.robot import Tool, robot_from_dict, transform_from_xyz_rpy
+    from calib.urdf_import import import_urdf
+
+    (tmp_path / "ur10e.urdf").write_text(UR10E)
+    imported = import_urdf(tmp_path / "ur10e.urdf", "base_link", "tool0").robot
+    smrs = [Tool(n, transform_from_xyz_rpy(xyz, [0, 0, 0]))
+            for n, xyz in (("a", [0.05, 0, 0.03]), ("b", [-0.03, 0.04, 0.02]), ("c", [-0.02, -0.05, 0.06]))]
+    hand = replace(robot_from_dict(UR10E_DH), tools=tuple(smrs))
+    # The imported flange is tool0 up to T_flange_tool0; the SMRs sit on tool0 in both files.
+    T_f0 = imported.tools[0].T_flange_tool
+    imported = replace(imported, tools=tuple(Tool(t.name, T_f0 @ t.T_flange_tool) for t in smrs))
+    rng = np.random.default_rng(0)
+    layout = ParameterLayout.for_robot(hand)
+    beta = layout.nominal(hand)
+    for k, kind in enumerate(layout.kinds):  # the true robot: the hand-written one, perturbed
+        beta[k] += {"length": rng.normal(0, 4e-4), "angle": rng.normal(0, np.deg2rad(0.2))}.get(kind, 0.0)
+    T = transform_from_ct(np.array([1.5, -0.4, 0.2, 0.3, -0.2, 0.1]), "ZYX")
+    n = 80
+    q = rng.uniform(-2.5, 2.5, (n, 6))
+    tool = np.arange(n) % 3
+    p = tool_poses(hand, beta[layout.kinematic], q, None, tool).p @ T[:3, :3].T + T[:3, 3]
+    data = Measurements(q, None, tool, p + rng.normal(0, 2e-5, (n, 3)), np.zeros((n, 0, 3)))
+    a, b = calibrate(hand, data), calibrate(imported, data)
+    assert a.converged and b.converged
+    for key in ("position_rms_m", "position_max_m", "position_std_m"):
+        assert b.residuals["calibration"][key] == pytest.approx(a.residuals["calibration"][key], rel=1e-6)
