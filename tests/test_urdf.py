@@ -112,6 +112,16 @@ def test_exported_mjcf_reproduces_the_calibrated_model_and_its_springs(calibrate
         ref = tool_poses(robot, beta_kin, q, None, np.full(len(q), k))
         np.testing.assert_allclose(p, ref.p, atol=TOL, rtol=0)
         assert rotation_angle(R, ref.R).max() < TOL
+    # The springs are fkcal's compliance: with qpos_spring = encoder q and the link at q + C tau, the
+    # passive torque -k (qpos - qpos_spring) is -tau, the load's torque held at static equilibrium.
+    tau = np.random.default_rng(2).normal(0, 20, robot.n_joints)
+    Cv = np.array([C.get(f"C{i}", 0.0) for i in range(1, robot.n_joints + 1)])
+    m.qpos_spring[:] = q[0]
+    data.qpos[:] = q[0] + Cv * tau
+    data.qvel[:] = 0
+    mujoco.mj_forward(m, data)
+    compliant = Cv > 0
+    np.testing.assert_allclose(data.qfrc_passive[compliant], -tau[compliant], rtol=1e-9)
 
 
 def test_export_toml_is_still_the_default(calibrated):
