@@ -161,13 +161,14 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
         raise DataError(f"{source}: no data rows")
     arr = {g: np.array(v, dtype=float) if present[g] else None for g, v in values.items()}
     for g in ("z", "x"):
-        if arr[g] is not None:
-            norm = np.linalg.norm(arr[g], axis=1)
+        axis = arr[g]
+        if axis is not None:
+            norm = np.linalg.norm(axis, axis=1)
             bad = np.abs(norm - 1) > 1e-6
             if bad.any():
                 raise DataError(f"{source}, row {int(np.argmax(bad)) + 2}, columns {g}x,{g}y,{g}z: norm "
                                 f"{norm[np.argmax(bad)]:.9g}; expected a unit vector")
-    if arr["x"] is not None:
+    if arr["x"] is not None and arr["z"] is not None:
         dots = np.abs(np.einsum("ni,ni->n", arr["x"], arr["z"]))
         if (dots > 1e-6).any():
             raise DataError(f"{source}, row {int(np.argmax(dots)) + 2}: tool x and z axes are not orthogonal")
@@ -236,21 +237,23 @@ def compensate(model: Robot, nominal: Robot, targets: Targets, match: str = "aut
     beta = _beta_kin(model)
     uncompensated = None
     q0 = None
-    if targets.kind == "joints":
+    if targets.q is not None:  # joint targets
         kind = match if match != "auto" else ("T" if h >= 6 else "PZ" if h == 5 else "P")
         want = tool_poses(nominal, _beta_kin(nominal), targets.q, targets.tau, targets.tool)
         p, z, R = want.p, want.R[:, :, 2] if kind == "PZ" else None, want.R if kind == "T" else None
         q0 = targets.q
         got = tool_poses(model, beta, targets.q, targets.tau, targets.tool)
         uncompensated = np.linalg.norm(got.p - want.p, axis=1)
-    else:
+    elif targets.p is not None:
         p = targets.p
         kind = "T" if targets.x is not None else "PZ" if targets.z is not None else "P"
         z = targets.z if kind == "PZ" else None
         R = None
-        if kind == "T":
+        if kind == "T" and targets.x is not None and targets.z is not None:
             x, zz = targets.x, targets.z
             R = np.stack([x, np.cross(zz, x), zz], axis=2)
+    else:
+        raise DataError(f"{targets.source}: targets with neither joint values nor tool points")
     results = solve_ik_many(model, beta, p, z, R, tool=targets.tool, tau=targets.tau, q0=q0, rng=seed,
                             n_starts=n_starts, position_tol=position_tol, angle_tol=angle_tol)
     return Compensation(

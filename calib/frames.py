@@ -54,7 +54,7 @@ def trans(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> np.ndarray:
 def link_fixed_transform(joint: Joint) -> np.ndarray:
     """A_i = Tz(d) Rz(theta) Tx(a) Rx(alpha) [Ty(b) Ry(beta)] of one joint, shape (4, 4)."""
     A = trans(z=joint.d) @ rot_z(joint.theta) @ trans(x=joint.a) @ rot_x(joint.alpha)
-    if joint.extended:
+    if joint.b is not None and joint.beta is not None:  # extended last link
         A = A @ trans(y=joint.b) @ rot_y(joint.beta)
     return A
 

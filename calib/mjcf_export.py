@@ -70,7 +70,7 @@ def robot_to_mjcf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
         }
         if joint.compliance and joint.C > 0:
             attrs["stiffness"] = repr(1.0 / joint.C)
-        ET.SubElement(body, "joint", **attrs)
+        ET.SubElement(body, "joint", attrs)
         ET.SubElement(body, "inertial", pos="0 0 0", mass=repr(PLACEHOLDER_MASS),
                       diaginertia=fmt([PLACEHOLDER_INERTIA] * 3))
     flange = ET.SubElement(body, "body", name="flange")

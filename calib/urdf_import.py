@@ -154,11 +154,14 @@ def _frame(o: np.ndarray, x: np.ndarray, z: np.ndarray) -> np.ndarray:
     return T
 
 
-def _unit_perp(v: np.ndarray, z: np.ndarray) -> np.ndarray | None:
-    """v projected onto the plane normal to z and normalized; None if v is along z."""
+def _unit_perp(v: np.ndarray, z: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """v projected onto the plane normal to z and normalized; ``fallback`` (so treated) if v is along z."""
     p = v - (v @ z) * z
     n = np.linalg.norm(p)
-    return None if n < PARALLEL_TOL else p / n
+    if n >= PARALLEL_TOL:
+        return p / n
+    p = fallback - (fallback @ z) * z
+    return p / np.linalg.norm(p)
 
 
 def _angle(a: np.ndarray, b: np.ndarray, about: np.ndarray) -> float:
@@ -182,9 +185,7 @@ def dh_from_axes(chain: list[ChainJoint], T_tip: np.ndarray) -> tuple[np.ndarray
         o = np.zeros(3)  # a prismatic axis has no position: through the base origin
     else:
         o = chain[0].point - (chain[0].point @ z) * z
-    x = _unit_perp(np.array([1.0, 0.0, 0.0]), z)
-    if x is None:
-        x = _unit_perp(np.array([0.0, 1.0, 0.0]), z)
+    x = _unit_perp(np.array([1.0, 0.0, 0.0]), z, np.array([0.0, 1.0, 0.0]))
     T0 = _frame(o, x, z)
     params = []
     for i in range(len(chain)):
@@ -218,8 +219,7 @@ def dh_from_axes(chain: list[ChainJoint], T_tip: np.ndarray) -> tuple[np.ndarray
         else:  # the flange: on the last axis, facing the tip link's x
             a, alpha = 0.0, 0.0
             d = float((T_tip[:3, 3] - o) @ z)
-            x_tip = _unit_perp(T_tip[:3, 0], z)
-            x_new = x if x_tip is None else x_tip
+            x_new = _unit_perp(T_tip[:3, 0], z, x)  # x_{h-1} if the tip's x is along the axis
             theta = _angle(x, x_new, z)
         params.append((d, theta, a, alpha))
         # Propagate exactly as the DH chain does: frame i = frame i-1 Tz(d) Rz(theta) Tx(a) Rx(alpha).

@@ -99,14 +99,14 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
     check_outputs({"--out": args.out}, [args.urdf])
     out = console(args.out)
     existing_file(args.urdf, "urdf")
-    comp = compliance_option(args.compliance)
+    choice = compliance_option(args.compliance)
     tools = tool_option(args.tool)
     first = import_urdf(args.urdf, args.base, args.tip, tools, name=args.name, extended=args.extended,
                         measurement=MeasurementSpec(kind=args.measurement))
-    if comp == "all":
+    if choice == "all":
         comp = tuple(i for i, j in enumerate(first.robot.joints, start=1) if j.kind == "revolute")
-    elif comp == "none":
-        comp = ()
+    else:
+        comp = () if isinstance(choice, str) else choice
     imp = first if not comp else import_urdf(args.urdf, args.base, args.tip, tools, name=args.name,
                                              extended=args.extended, compliance=comp,
                                              measurement=MeasurementSpec(kind=args.measurement))
