@@ -182,9 +182,21 @@ ODD = _urdf("odd", [
 ])
 
 
+# A prismatic first joint on a tilted axis, an anti-parallel pair (alpha = pi) and a tip on the last axis.
+LINEAR = _urdf("linear", [
+    _joint("rail", "prismatic", "floor", "carriage", "0.2 0.1 0.05", "0 0 0.4", "1 0 0", limits=(0.0, 1.5)),
+    _joint("turn", "revolute", "carriage", "arm", "0 0 0.3", "0.2 0 0", "0 0 1", limits=(-3.0, 3.0)),
+    _joint("flip", "revolute", "arm", "forearm", "0.4 0 0", "0 0 0", "0 0 -1", limits=(-3.0, 3.0)),  # anti-parallel
+    _joint("wrist", "revolute", "forearm", "hand", "0.25 0.03 -0.1", "0 1.2 0", "0 1 0", limits=(-2.0, 2.0)),
+    _joint("hand_tcp", "fixed", "hand", "tcp", "0 0.2 0", "-1.5707963267948966 0 0"),
+])
+
+
 @pytest.mark.parametrize("case", [
     ("ur10e", UR10E, "base_link", "tool0", {"tool0": "tool0", "flange": "flange"}),
     ("odd", ODD, "world", "tip", {"tip": "tip", "pen": "pen"}),
+    ("odd-from-mount", ODD, "base", "tip", {"pen": "pen"}),  # --base below the URDF root
+    ("linear", LINEAR, "floor", "tcp", {"tcp": "tcp"}),
 ])
 def test_imported_robot_reproduces_the_urdf_fk(case, tmp_path, capsys):
     name, text, base, tip, tools = case
@@ -226,6 +238,9 @@ def test_imported_robot_reproduces_the_urdf_fk(case, tmp_path, capsys):
         assert "parallel" in printed
         np.testing.assert_allclose([j.d for j in robot.joints][:1], [0.1807], atol=1e-9)
         np.testing.assert_allclose(sorted(abs(j.a) for j in robot.joints)[-2:], [0.57155, 0.6127], atol=1e-9)
+    elif name == "linear":
+        assert robot.joints[0].kind == "prismatic" and "parallel" in printed
+        np.testing.assert_allclose(abs(robot.joints[1].alpha), PI, atol=1e-12)  # the anti-parallel pair
     else:
         assert "parallel" in printed and "coincident" in printed and "continuous" in printed
         assert robot.joints[1].kind == "prismatic"
