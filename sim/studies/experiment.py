@@ -37,8 +37,15 @@ class Dataset:
     z: list = field(default_factory=list)
     payload_n: list = field(default_factory=list)
     config: list = field(default_factory=list)
+    p_true: list = field(default_factory=list)
+    R_true: list = field(default_factory=list)
 
-    def add(self, meas, tool: int, payload_n: float, config: int) -> None:
+    def add(self, meas, tool: int, payload_n: float, config: int,
+            truth: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Record a measured pose; ``truth`` is the site's true (p [m], R) in {m}, if kept."""
+        if truth is not None:
+            self.p_true.append(truth[0])
+            self.R_true.append(truth[1])
         self.q.append(meas.q)
         self.tau.append(meas.tau)
         self.tool.append(tool)
@@ -172,65 +179,128 @@ def _workspace_point(
     return np.array([r * np.cos(phi), r * np.sin(phi), rng.uniform(*settings.height_m)])
 
 
-def iriss_experiment(robot: Robot, sim: Simulator, rng: np.random.Generator, settings: CubeExperiment) -> Experiment:
-    """The chapter 7 experiment (7.1.3) with a PZ device."""
-    layout = ParameterLayout.for_robot(robot)
-    beta_nom = layout.nominal(robot)[layout.kinematic]
-    rejected: dict[str, Counter[str]] = {"registration": Counter(), "calibration": Counter(), "validation": Counter()}
-    center = np.array(settings.cube_center_m)
-    half = settings.cube_size_m / 2
-    cos_th = np.cos(np.radians(settings.phi_th_deg))
-    # 1. Registration: the operator jogs the tool into view; 8 readings, nominal DH.
-    view = np.array(settings.view_half_m)
-    reg = Dataset()
-    q_view = _jog_into_view(robot, sim, center)
-    with _progress(settings.n_registration, "registration") as bar:
-        while len(reg.q) < settings.n_registration:
-            _check_budget(rejected["registration"], settings.n_registration, "registration")
-            q = q_view + rng.normal(0.0, settings.jog_sigma, robot.n_joints)
-            meas = sim.measure(q, 0)
-            if meas.reading.rejected:
-                rejected["registration"][meas.reading.rejected] += 1
-                continue
-            if np.any(np.abs(meas.reading.p - center) > view):
-                rejected["registration"]["outside the field of view"] += 1
-                continue
-            reg.add(meas, 0, 0.0, len(reg.q))
-            bar.update()
-    reg_data = reg.measurements("registration.csv")
-    nominal = tool_poses(robot, beta_nom, reg_data.q, None, reg_data.tool)
-    m = robot.measurement
-    T_est = register(reg_data.p, nominal.p, reg_data.directions, nominal.R[:, None, :, 2], m.sigma_p,
-                     m.sigma_z).T_cmm_base
-    T_base_cmm_est = np.linalg.inv(T_est)
+class CubeCell:
+    """The IRISS cell of 7.1.3, step by step: registration, random points in the cube,
+    and measurement of given poses (designed ones), all in one simulated world.
 
-    def phase(name: str, n: int) -> Dataset:
+    Args:
+        robot: Nominal robot (what the user knows: poses are planned with it).
+        sim: The true world.
+        rng: Candidate draws (and, through ``sim``, the measurement noise).
+        settings: The cube experiment.
+    """
+
+    def __init__(self, robot: Robot, sim: Simulator, rng: np.random.Generator, settings: CubeExperiment):
+        self.robot, self.sim, self.rng, self.settings = robot, sim, rng, settings
+        layout = ParameterLayout.for_robot(robot)
+        self.beta_nom = layout.nominal(robot)[layout.kinematic]
+        self.rejected: dict[str, Counter[str]] = {}
+        self.center = np.array(settings.cube_center_m)
+        self.T_est: np.ndarray | None = None
+
+    def _counter(self, name: str) -> Counter[str]:
+        return self.rejected.setdefault(name, Counter())
+
+    def register(self) -> Dataset:
+        """The operator jogs the tool into view; 8 readings, registered with nominal DH."""
+        robot, sim, rng, settings = self.robot, self.sim, self.rng, self.settings
+        rejected = self._counter("registration")
+        view = np.array(settings.view_half_m)
+        reg = Dataset()
+        q_view = _jog_into_view(robot, sim, self.center)
+        with _progress(settings.n_registration, "registration") as bar:
+            while len(reg.q) < settings.n_registration:
+                _check_budget(rejected, settings.n_registration, "registration")
+                q = q_view + rng.normal(0.0, settings.jog_sigma, robot.n_joints)
+                meas = sim.measure(q, 0)
+                if meas.reading.rejected:
+                    rejected[meas.reading.rejected] += 1
+                    continue
+                if np.any(np.abs(meas.reading.p - self.center) > view):
+                    rejected["outside the field of view"] += 1
+                    continue
+                reg.add(meas, 0, 0.0, len(reg.q))
+                bar.update()
+        reg_data = reg.measurements("registration.csv")
+        nominal = tool_poses(robot, self.beta_nom, reg_data.q, None, reg_data.tool)
+        m = robot.measurement
+        self.T_est = register(reg_data.p, nominal.p, reg_data.directions, nominal.R[:, None, :, 2], m.sigma_p,
+                              m.sigma_z).T_cmm_base
+        return reg
+
+    def random_points(self, name: str, n: int) -> Dataset:
+        """``n`` measured points: tip uniform in the cube, phi >= phi_th (7.5), by IK at nominal."""
+        if self.T_est is None:
+            raise ExperimentError("register before measuring: the cube is in the device frame")
+        robot, rng, settings = self.robot, self.rng, self.settings
+        T_est, T_base_cmm_est = self.T_est, np.linalg.inv(self.T_est)
+        half = settings.cube_size_m / 2
+        cos_th = np.cos(np.radians(settings.phi_th_deg))
+        rejected = self._counter(name)
         ds = Dataset()
         with _progress(n, name) as bar:
             while len(ds.q) < n:
-                _check_budget(rejected[name], n, name)
-                tip_m = center + rng.uniform(-half, half, 3)
+                _check_budget(rejected, n, name)
+                tip_m = self.center + rng.uniform(-half, half, 3)
                 tip_b = T_base_cmm_est[:3, :3] @ tip_m + T_base_cmm_est[:3, 3]
                 q0 = _random_q(robot, rng)
-                ik = solve_ik(robot, beta_nom, tip_b, tool=0, q0=q0, n_starts=4, rng=rng)
+                ik = solve_ik(robot, self.beta_nom, tip_b, tool=0, q0=q0, n_starts=4, rng=rng)
                 if not ik.success:
-                    rejected[name]["inverse kinematics"] += 1
+                    rejected["inverse kinematics"] += 1
                     continue
-                z_model = T_est[:3, :3] @ tool_poses(robot, beta_nom, ik.q[None], None, np.zeros(1, int)).R[0, :, 2]
+                z_model = T_est[:3, :3] @ tool_poses(robot, self.beta_nom, ik.q[None], None,
+                                                     np.zeros(1, int)).R[0, :, 2]
                 if z_model[2] > cos_th:  # (7.5): the tool axis too close to the lens axis
-                    rejected[name]["tool axis angle below phi_th"] += 1
+                    rejected["tool axis angle below phi_th"] += 1
                     continue
-                meas = sim.measure(ik.q, 0)
+                meas = self.sim.measure(ik.q, 0)
                 if meas.reading.rejected:
-                    rejected[name][meas.reading.rejected] += 1
+                    rejected[meas.reading.rejected] += 1
                     continue
-                ds.add(meas, 0, 0.0, len(ds.q))
+                ds.add(meas, 0, 0.0, len(ds.q), truth=self.sim.site_pose_in_cmm(0))
                 bar.update()
         return ds
 
-    cal = phase("calibration", settings.n_calibration)
-    val = phase("validation", settings.n_validation)
-    return _experiment(cal, val, reg, rejected, T_est)
+    def measure_poses(self, name: str, q: np.ndarray, tool: np.ndarray, payload_n: np.ndarray | None = None) -> Dataset:
+        """Measure given poses (a design); a pose the device cannot see is dropped and counted."""
+        return measure_poses(self.sim, q, tool, payload_n, self._counter(name))
+
+
+def measure_poses(
+    sim: Simulator, q: np.ndarray, tool: np.ndarray, payload_n: np.ndarray | None, rejected: Counter[str]
+) -> Dataset:
+    """Measure the poses (q, tool, payload) in the true world, in order.
+
+    Args:
+        sim: The simulated world.
+        q: Encoder values, shape (N, h).
+        tool: Tool index per pose, shape (N,).
+        payload_n: Payload per pose [N], shape (N,), or None for none.
+        rejected: Counts of the reasons poses could not be measured (updated).
+
+    Returns:
+        The measured poses (config = the pose's row in the input), with their true tool poses.
+    """
+    ds = Dataset()
+    payload = np.zeros(len(q)) if payload_n is None else np.asarray(payload_n, dtype=float)
+    for k, (qk, tk, wk) in enumerate(zip(np.asarray(q, dtype=float), tool, payload, strict=True)):
+        meas = sim.measure(qk, int(tk), float(wk))
+        if meas.reading.rejected:
+            rejected[meas.reading.rejected] += 1
+            continue
+        ds.add(meas, int(tk), float(wk), k, truth=sim.site_pose_in_cmm(int(tk)))
+    return ds
+
+
+def iriss_experiment(robot: Robot, sim: Simulator, rng: np.random.Generator, settings: CubeExperiment) -> Experiment:
+    """The chapter 7 experiment (7.1.3) with a PZ device."""
+    cell = CubeCell(robot, sim, rng, settings)
+    reg = cell.register()
+    cal = cell.random_points("calibration", settings.n_calibration)
+    val = cell.random_points("validation", settings.n_validation)
+    rejected = {k: cell.rejected.get(k, Counter()) for k in ("registration", "calibration", "validation")}
+    assert cell.T_est is not None
+    return _experiment(cal, val, reg, rejected, cell.T_est)
 
 
 def _jog_into_view(robot: Robot, sim: Simulator, center_m: np.ndarray) -> np.ndarray:
