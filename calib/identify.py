@@ -26,7 +26,9 @@ from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
 from calib.parameters import ct_from_transform, nominal_vector
 from calib.robot import Robot
-from calib.solvers import SolveResult, SolverOptions, solve
+from calib.robust import check_loss, robust_solve
+from calib.solvers import SolveResult, SolverOptions
+from calib.uncertainty import CrossValidation, Refit, diagnose
 
 SCHEMES = ("nested", "generic")
 # A variance factor S / (N r - n) this far above 1 cannot come from the stated noise.
@@ -48,6 +50,11 @@ class CalibrationOptions:
         solver: Solver options.
         joint_sigma: Encoder noise per joint [rad or m] for V_e in the identifiability
             analysis, or None.
+        loss: "linear" (least squares), "huber", "cauchy" or "soft_l1": a robust loss
+            on each pose's whitened residual norm, by IRLS (calib/robust.py).
+        bootstrap: Bootstrap replicates over configurations for ``std_bootstrap`` (0: none).
+        cv: Folds of the leave-configurations-out cross-validation (0: none, else >= 2).
+        seed: Seed of the bootstrap resampling and the fold assignment.
     """
 
     scheme: str = "nested"
@@ -57,8 +64,19 @@ class CalibrationOptions:
     jacobian: str = "exact"
     solver: SolverOptions = field(default_factory=SolverOptions)
     joint_sigma: np.ndarray | None = None
+    loss: str = "linear"
+    bootstrap: int = 0
+    cv: int = 0
+    seed: int = 0
 
     def __post_init__(self):
+        check_loss(self.loss)
+        for key in ("bootstrap", "cv", "seed"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ParameterError(f"{key}: expected a non-negative integer, got {value!r}")
+        if self.bootstrap == 1 or self.cv == 1:
+            raise ParameterError("bootstrap and cv need at least 2 (replicates, folds), or 0 for none")
         if self.scheme not in SCHEMES:
             raise ParameterError(f"unknown scheme '{self.scheme}'; expected one of {', '.join(SCHEMES)}")
         if self.jacobian not in JACOBIANS:
@@ -94,6 +112,12 @@ class CalibrationResult:
     solve: SolveResult
     identifiability: IdentifiabilityReport | None = None
     warnings: tuple[str, ...] = ()
+    std_sandwich: dict[str, float] = field(default_factory=dict)
+    std_bootstrap: dict[str, float] | None = None
+    cross_validation: CrossValidation | None = None
+    rows: tuple[dict, ...] = ()
+    outliers: tuple[int, ...] = ()
+    loss: str = "linear"
 
     @property
     def params(self) -> dict[str, float]:
@@ -123,6 +147,12 @@ class CalibrationResult:
             "history": [h.to_json() for h in self.solve.history],
             "identifiability": None if self.identifiability is None else self.identifiability.to_json(),
             "warnings": list(self.warnings),
+            "loss": self.loss,
+            "std_sandwich": self.std_sandwich,
+            "std_bootstrap": self.std_bootstrap,
+            "cross_validation": None if self.cross_validation is None else self.cross_validation.to_json(),
+            "rows": list(self.rows),
+            "outliers": list(self.outliers),
         }
 
 
@@ -198,7 +228,9 @@ def calibrate(
             fun_jac = lambda x: model.jacobian(assemble(x), free_idx)  # noqa: E731
         else:
             fun_jac = lambda x: _fd(model, fun, x)  # noqa: E731
-        sol = solve(fun, fun_jac, x0, options.solver, trial_jacobian=options.jacobian == "exact")
+        robust = robust_solve(fun, fun_jac, x0, options.solver, options.jacobian == "exact", options.loss,
+                              data.n_poses, r_eff)
+        sol = robust.solve
         beta = assemble(sol.x)
     else:
         ct_fixed = [n for n in fixed if n.startswith("ct_")]
@@ -215,7 +247,9 @@ def calibrate(
             fun_jac = lambda x: model.reduced_jacobian(assemble_kin(x), kin_free)[:2]  # noqa: E731
         else:
             fun_jac = lambda x: _fd(model, fun, x)  # noqa: E731
-        sol = solve(fun, fun_jac, beta_kin0[kin_free], options.solver, trial_jacobian=options.jacobian == "exact")
+        robust = robust_solve(fun, fun_jac, beta_kin0[kin_free], options.solver, options.jacobian == "exact",
+                              options.loss, data.n_poses, r_eff)
+        sol = robust.solve
         beta = beta0.copy()
         beta[: model.n_kin] = assemble_kin(sol.x)
         reg = model.register(beta[: model.n_kin])
@@ -236,6 +270,11 @@ def calibrate(
         )
     if report is not None and report.unresolved:
         warnings.append("unresolved dependent groups (only CT could be fixed): " + "; ".join(report.unresolved))
+    if not robust.settled:
+        warnings.append(f"robust loss {options.loss}: the IRLS weights did not settle")
+    spec = Refit(robot, free_idx, options.scheme, options.jacobian, options.solver, options.loss)
+    diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed)
+    warnings += diag.warnings
     residuals = {"calibration": residual_metrics(pred, data)}
     if validation is not None:
         vmodel = CalibrationModel(robot, validation)
@@ -262,6 +301,12 @@ def calibrate(
         solve=sol,
         identifiability=report,
         warnings=tuple(warnings),
+        std_sandwich=diag.std_sandwich,
+        std_bootstrap=diag.std_bootstrap,
+        cross_validation=diag.cross_validation,
+        rows=diag.rows,
+        outliers=diag.outliers,
+        loss=options.loss,
     )
 
 

@@ -1,0 +1,256 @@
+"""Outliers: robust losses by IRLS, per-pose standardized residuals, outlier flags.
+
+See docs/uncertainty-robust.md for the formulas and the constants.
+
+All quantities here are in *whitened* units: the model's residual is already
+``r = (y - f) / sigma`` (calib/model.py), so a pose block ``r_i`` (3 rows for P, 6 for
+PZ, 12 for T) has ``E ||r_i||^2 = r_eff`` (Table 5.3: 3, 5, 6) under the stated noise.
+The loss acts on the per-pose norm ``s_i = ||r_i||``, so a blunder in one coordinate of
+a pose takes the whole pose down with it, which is what one wrong device reading is.
+
+Robust loss (IRLS). Minimize ``sum_i rho(s_i)``. Its stationarity condition
+``sum_i w(s_i) J_i^T r_i = 0`` with ``w(s) = rho'(s) / s`` is that of a weighted least-
+squares problem, so we solve a sequence of weighted problems with the *same* solver and
+exact Jacobians: rows of pose i are multiplied by ``sqrt(w_i)`` (residual and Jacobian),
+the weights are recomputed from the new estimate between solves, until they settle.
+The first solve is the plain least-squares one (w = 1); a redescending loss (Cauchy)
+starts from the Huber solution, since it has local minima.
+
+Threshold ``k = sqrt(chi2_{r_eff}.ppf(0.99))`` (3.37 for P, 3.88 for PZ, 4.10 for T): the
+99 % point of a clean pose's norm ``s_i``, so 99 % of clean poses keep weight 1 under
+Huber (efficiency near least squares), while a 2 mm blunder at sigma_p = 20 um
+(s = 100) gets weight 0.03 and a 20 mm one 0.003.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy import stats
+
+from calib.errors import ParameterError
+from calib.solvers import SolveResult, SolverOptions, solve
+
+LOSSES = ("linear", "huber", "cauchy", "soft_l1")
+THRESHOLD_QUANTILE = 0.99  # Huber/Cauchy/soft-l1 scale: this quantile of a clean pose's norm
+OUTLIER_K = 8.0  # flag t_i > median(t) + OUTLIER_K * MAD(t); docs/uncertainty-robust.md
+WEIGHT_TOL = 1e-6  # weights settled: max |w_new - w_old| below this
+MAX_REWEIGHTINGS = 100
+
+
+def check_loss(loss: str) -> None:
+    """Raise ParameterError unless ``loss`` is one of :data:`LOSSES`."""
+    if loss not in LOSSES:
+        raise ParameterError(f"unknown loss '{loss}'; expected one of {', '.join(LOSSES)}")
+
+
+def threshold(r_eff: int) -> float:
+    """Loss scale k in whitened units: the 99 % point of a clean pose's norm ``||r_i||``.
+
+    Args:
+        r_eff: Effective equations per pose (Table 5.3: P 3, PZ 5, T 6).
+
+    Returns:
+        k [whitened units, i.e. multiples of sigma].
+    """
+    return float(np.sqrt(stats.chi2.ppf(THRESHOLD_QUANTILE, r_eff)))
+
+
+def loss_weights(s: np.ndarray, loss: str, k: float) -> np.ndarray:
+    """IRLS weights w(s) = rho'(s)/s of the per-pose norms.
+
+    ``rho`` (with z = s^2/k^2): linear s^2; huber s^2 for s <= k else 2 k s - k^2;
+    cauchy k^2 log(1 + z); soft_l1 2 k^2 (sqrt(1 + z) - 1).
+
+    Args:
+        s: Per-pose whitened residual norms, shape (N,).
+        loss: One of :data:`LOSSES`.
+        k: Scale [whitened units].
+
+    Returns:
+        Weights in (0, 1], shape (N,).
+    """
+    check_loss(loss)
+    s = np.asarray(s, dtype=float)
+    if loss == "linear":
+        return np.ones_like(s)
+    if loss == "huber":
+        return np.where(s <= k, 1.0, k / np.maximum(s, k))
+    z = (s / k) ** 2
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z)
+    return 1.0 / np.sqrt(1.0 + z)  # soft_l1
+
+
+def pose_norms(r: np.ndarray, block: int) -> np.ndarray:
+    """Per-pose norm of a pose-major whitened residual, shape (N,)."""
+    return np.linalg.norm(np.asarray(r).reshape(-1, block), axis=1)
+
+
+def weighted(fun, fun_jac, w: np.ndarray, block: int):
+    """Residual and Jacobian callables with the rows of pose i scaled by sqrt(w_i).
+
+    Args:
+        fun: x -> r, shape (m,).
+        fun_jac: x -> (r, J) (J of shape (m, n)); any further returned items are dropped.
+        w: Per-pose weights, shape (N,) with N = m / block.
+        block: Rows per pose.
+
+    Returns:
+        (fun_w, fun_jac_w) with the exact Jacobian of the weighted residual.
+    """
+    sw = np.repeat(np.sqrt(w), block)
+
+    def fun_w(x):
+        return sw * fun(x)
+
+    def fun_jac_w(x):
+        out = fun_jac(x)
+        return sw * out[0], sw[:, None] * out[1]
+
+    return fun_w, fun_jac_w
+
+
+@dataclass(frozen=True)
+class RobustSolve:
+    """Outcome of :func:`robust_solve`.
+
+    Attributes:
+        solve: The combined solve: x and cost of the last weighted solve (cost is the
+            weighted S = sum_i w_i ||r_i||^2), iterations/times/history summed over all
+            solves, initial cost and status from the first and last solve.
+        weights: Final per-pose weights, shape (N,) (ones for the linear loss).
+        reweightings: Number of weighted solves after the least-squares one.
+        settled: Whether the weights settled (max change < WEIGHT_TOL).
+        k: Loss scale [whitened units].
+    """
+
+    solve: SolveResult
+    weights: np.ndarray
+    reweightings: int
+    settled: bool
+    k: float
+
+
+def robust_solve(
+    fun,
+    fun_jac,
+    x0: np.ndarray,
+    options: SolverOptions,
+    trial_jacobian: bool,
+    loss: str,
+    n_poses: int,
+    r_eff: int,
+) -> RobustSolve:
+    """Minimize sum_i rho(||r_i(x)||) by IRLS around :func:`calib.solvers.solve`.
+
+    Args:
+        fun, fun_jac: Whitened residual and (r, J) callables as for :func:`solve`.
+        x0: Initial parameters, shape (n,).
+        options: Solver options (used for every weighted solve).
+        trial_jacobian: As for :func:`solve`.
+        loss: One of :data:`LOSSES`; "linear" is exactly one :func:`solve` call.
+        n_poses: Number of poses N; the residual has m = N * block rows, pose-major.
+        r_eff: Effective equations per pose (sets k, :func:`threshold`).
+
+    Returns:
+        The :class:`RobustSolve`.
+    """
+    check_loss(loss)
+    k = threshold(r_eff)
+    sol = solve(fun, fun_jac, x0, options, trial_jacobian=trial_jacobian)
+    if loss == "linear" or sol.x.size == 0:
+        return RobustSolve(sol, np.ones(n_poses), 0, True, k)
+    first = sol
+    block = fun(sol.x).size // n_poses
+    parts = [sol]
+    x = sol.x
+    w = np.ones(n_poses)
+    settled = False
+    count = 0
+    stages = ("huber", loss) if loss == "cauchy" else (loss,)
+    for stage in stages:
+        settled = False
+        for _ in range(MAX_REWEIGHTINGS):
+            w_new = loss_weights(pose_norms(fun(x), block), stage, k)
+            if np.max(np.abs(w_new - w)) < WEIGHT_TOL:
+                settled = True
+                break
+            w = w_new
+            fw, fjw = weighted(fun, fun_jac, w, block)
+            sol = solve(fw, fjw, x, options, trial_jacobian=trial_jacobian)
+            parts.append(sol)
+            x = sol.x
+            count += 1
+    combined = replace(
+        sol,
+        iterations=sum(p.iterations for p in parts),
+        initial_cost=first.initial_cost,
+        time_s=sum(p.time_s for p in parts),
+        jacobian_time_s=sum(p.jacobian_time_s for p in parts),
+        n_jacobian=sum(p.n_jacobian for p in parts),
+        history=tuple(h for p in parts for h in p.history),
+        setup_time_s=first.setup_time_s,
+    )
+    return RobustSolve(combined, w, count, settled, k)
+
+
+def standardized_residuals(
+    r: np.ndarray, J: np.ndarray, block: int, r_eff: int, weights: np.ndarray | None = None
+) -> np.ndarray:
+    """Per-pose standardized residual t_i = ||r_i|| / sqrt(r_eff - w_i tr(J_i A^-1 J_i^T)).
+
+    ``A = sum_i w_i J_i^T J_i``; ``w_i tr(J_i A^-1 J_i^T)`` is the pose's leverage (the
+    trace of its diagonal block of the hat matrix), so under the noise model
+    ``E ||r_i||^2 = r_eff - leverage`` (linearized) and a clean pose has t_i of about 1
+    (t_i^2 is roughly chi2_{r_eff} / r_eff). The block analogue of r_i / sqrt(1 - h_ii).
+
+    Args:
+        r: Whitened residual at the optimum (unweighted), shape (m,).
+        J: Whitened model Jacobian of the free parameters (generic scheme), shape (m, n).
+        block: Rows per pose.
+        r_eff: Effective equations per pose.
+        weights: Per-pose IRLS weights, shape (N,), or None (all 1).
+
+    Returns:
+        t, shape (N,) [dimensionless].
+    """
+    N = r.size // block
+    w = np.ones(N) if weights is None else np.asarray(weights, dtype=float)
+    sw = np.repeat(np.sqrt(w), block)
+    Jw = sw[:, None] * J
+    A_inv = scaled_inverse(Jw.T @ Jw)
+    lev = np.einsum("ij,jk,ik->i", Jw, A_inv, Jw).reshape(N, block).sum(axis=1)
+    denom = np.maximum(r_eff - lev, 1e-3 * r_eff)
+    return pose_norms(r, block) / np.sqrt(denom)
+
+
+def flag_outliers(t: np.ndarray, k: float = OUTLIER_K) -> np.ndarray:
+    """Poses whose standardized residual exceeds median + k MAD (MAD unscaled).
+
+    With k = 8 a clean pose is flagged with probability 5e-6 (P), 2e-6 (PZ, T) under
+    the noise model (docs/uncertainty-robust.md).
+
+    Args:
+        t: Standardized residuals, shape (N,).
+        k: Multiple of the median absolute deviation.
+
+    Returns:
+        Boolean mask, shape (N,).
+    """
+    t = np.asarray(t, dtype=float)
+    med = float(np.median(t))
+    mad = float(np.median(np.abs(t - med)))
+    return t > med + k * mad
+
+
+def scaled_inverse(A: np.ndarray) -> np.ndarray:
+    """Inverse of a normal matrix on a unit-diagonal scaling; pseudo-inverse if singular."""
+    d = np.sqrt(np.where(np.diag(A) > 0, np.diag(A), 1.0))
+    As = A / d[:, None] / d[None, :]
+    try:
+        inv = np.linalg.inv(As)
+    except np.linalg.LinAlgError:
+        inv = np.linalg.pinv(As, rcond=1e-12, hermitian=True)
+    return inv / d[:, None] / d[None, :]

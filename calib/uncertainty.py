@@ -1,0 +1,390 @@
+"""Uncertainty under model error: sandwich covariance, bootstrap, cross-validation.
+
+See docs/uncertainty-robust.md for the formulas, the groupings and what none of these
+can cover (the bias an unmodeled error puts into a parameter).
+
+* :func:`sandwich_covariance` -- (3.26) with whitened residuals, the "meat"
+  ``J^T W V_e W J`` estimated from the residuals themselves, clustered by configuration;
+* :func:`bootstrap_std` -- resample whole configurations with replacement, re-solve;
+* :func:`cross_validate` -- leave-configurations-out K-fold prediction error with the
+  calibrated CT and kinematics (what a user gets at poses not used for calibration).
+
+A *configuration* is a set of rows with identical joint values q (several tools or
+payloads measured at one pose of the arm): their errors share the unmodeled part, so
+they are resampled, held out and clustered together.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.data import Measurements
+from calib.errors import CalibError, ParameterError
+from calib.metrics import direction_errors, position_errors
+from calib.model import CalibrationModel
+from calib.parameters import ct_from_transform
+from calib.robot import Robot
+from calib.robust import OUTLIER_K, flag_outliers, robust_solve, scaled_inverse, standardized_residuals
+from calib.solvers import SolverOptions
+
+
+def configurations(q: np.ndarray) -> np.ndarray:
+    """Configuration label of each row: rows with identical joint values share one.
+
+    Args:
+        q: Joint values, shape (N, h).
+
+    Returns:
+        Labels 0..G-1 in order of first appearance, shape (N,).
+    """
+    _, first, inverse = np.unique(np.asarray(q), axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(first)  # relabel by first appearance: stable, data-order labels
+    relabel = np.empty_like(order)
+    relabel[order] = np.arange(order.size)
+    return relabel[inverse]
+
+
+def sandwich_covariance(
+    r: np.ndarray, J: np.ndarray, groups: np.ndarray, block: int, weights: np.ndarray | None = None
+) -> np.ndarray:
+    """Sandwich covariance (3.26) for whitened residuals, clustered by configuration.
+
+    With W = I in whitened units, (3.26) is ``A^-1 B A^-1`` with ``A = J^T J`` and
+    ``B = J^T V_e J``. V_e is estimated from the residuals at the optimum, one block per
+    configuration c (errors of rows sharing q may be correlated):
+    ``B = sum_c J_c^T rt_c rt_c^T J_c`` with ``rt_c = (I - H_cc)^(-1/2) r_c`` and
+    ``H_cc = J_c A^-1 J_c^T`` (the leverage correction, CR2): for an exact model and
+    whitened noise Cov(r_c) = (I - H)_cc, so E[B] = A and E[cov] = A^-1, the CRB.
+    IRLS weights enter as sqrt(w) on the rows of r and J (the M-estimator sandwich).
+
+    Args:
+        r: Whitened residual at the optimum, shape (m,).
+        J: Whitened model Jacobian of the free parameters, shape (m, n).
+        groups: Configuration label per pose, shape (N,), N = m / block.
+        block: Rows per pose.
+        weights: Per-pose IRLS weights, shape (N,), or None.
+
+    Returns:
+        Covariance of the free parameters, shape (n, n) [parameter units squared].
+    """
+    N = r.size // block
+    sw = np.repeat(np.sqrt(np.ones(N) if weights is None else np.asarray(weights, float)), block)
+    rw, Jw = sw * r, sw[:, None] * J
+    A_inv = scaled_inverse(Jw.T @ Jw)
+    row_group = np.repeat(np.asarray(groups), block)
+    B = np.zeros_like(A_inv)
+    for c in np.unique(row_group):
+        rows = row_group == c
+        Jc, rc = Jw[rows], rw[rows]
+        H = Jc @ A_inv @ Jc.T
+        lam, V = np.linalg.eigh(np.eye(rows.sum()) - H)
+        # A cluster that alone determines a direction (I - H singular) gets no correction there.
+        lam = np.where(lam > 1e-6, lam, 1.0)
+        rt = V @ ((V.T @ rc) / np.sqrt(lam))
+        g = Jc.T @ rt
+        B += np.outer(g, g)
+    return A_inv @ B @ A_inv
+
+
+@dataclass(frozen=True)
+class Refit:
+    """What a re-solve needs besides the data (see :func:`refit`).
+
+    Attributes:
+        robot: The robot.
+        free_idx: Indices of the free parameters in the full vector, shape (n,).
+        scheme: "nested" or "generic".
+        jacobian: "exact" or "fd".
+        solver: Solver options.
+        loss: Robust loss name (calib.robust.LOSSES).
+    """
+
+    robot: Robot
+    free_idx: np.ndarray
+    scheme: str
+    jacobian: str
+    solver: SolverOptions
+    loss: str = "linear"
+
+
+def refit(spec: Refit, data: Measurements, beta_start: np.ndarray) -> np.ndarray:
+    """Re-solve the calibration on ``data`` from ``beta_start`` with the same free set.
+
+    The same scheme, Jacobian, solver and loss as the original solve (both schemes keep
+    their exact Jacobians; the nested scheme re-registers CT in closed form).
+
+    Args:
+        spec: Scheme and free set.
+        data: Measurements (a resample or a training fold).
+        beta_start: Full parameter vector to start from (the estimate), shape (n_all,).
+
+    Returns:
+        The re-estimated full parameter vector, shape (n_all,).
+
+    Raises:
+        CalibError: the solve did not converge (or the data cannot fix the parameters).
+    """
+    model = CalibrationModel(spec.robot, data)
+    r_eff = spec.robot.measurement.effective_dimension
+    free_idx = spec.free_idx
+    if spec.scheme == "generic":
+        idx = free_idx
+        base = beta_start.copy()
+        fun = lambda x: model.residual(_put(base, idx, x))  # noqa: E731
+        jac = lambda x: model.jacobian(_put(base, idx, x), idx)  # noqa: E731
+    else:
+        idx = free_idx[free_idx < model.n_kin]
+        base = beta_start[: model.n_kin].copy()
+        fun = lambda x: model.reduced_residual(_put(base, idx, x))  # noqa: E731
+        jac = lambda x: model.reduced_jacobian(_put(base, idx, x), idx)[:2]  # noqa: E731
+    if spec.jacobian == "fd":
+        jac = lambda x: model.fd_jacobian(fun, x, np.arange(x.size))  # noqa: E731
+    rs = robust_solve(fun, jac, base[idx], spec.solver, spec.jacobian == "exact", spec.loss, data.n_poses, r_eff)
+    if not rs.solve.converged:
+        raise CalibError(f"re-solve did not converge: {rs.solve.status}")
+    if spec.scheme == "generic":
+        return _put(base, idx, rs.solve.x)
+    beta = beta_start.copy()
+    beta[: model.n_kin] = _put(base, idx, rs.solve.x)
+    reg = model.register(beta[: model.n_kin])
+    beta[model.n_kin :] = ct_from_transform(reg.T_cmm_base, spec.robot.measurement.euler)
+    return beta
+
+
+def _put(base: np.ndarray, idx: np.ndarray, x: np.ndarray) -> np.ndarray:
+    b = base.copy()
+    b[idx] = x
+    return b
+
+
+def _rows_of(groups: np.ndarray) -> list[np.ndarray]:
+    return [np.flatnonzero(groups == c) for c in range(int(groups.max()) + 1)]
+
+
+@dataclass(frozen=True)
+class Bootstrap:
+    """Bootstrap over configurations.
+
+    Attributes:
+        std: Per free parameter, std of the K replicates (ddof = 1), shape (n,).
+        replicates: Re-estimates of the free parameters, shape (K_ok, n).
+        failed: Replicates whose re-solve failed (not in ``replicates``).
+    """
+
+    std: np.ndarray
+    replicates: np.ndarray
+    failed: int
+
+
+def bootstrap_std(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng: np.random.Generator) -> Bootstrap:
+    """Std of the estimate by resampling whole configurations with replacement.
+
+    Each replicate draws G configurations (G = number in the data) with replacement,
+    keeps all rows of each drawn configuration, and re-solves from the estimate.
+
+    Args:
+        spec: Scheme and free set of the original solve.
+        data: Calibration measurements.
+        beta: The estimate (full vector), shape (n_all,).
+        K: Number of replicates (>= 2).
+        rng: Seeded generator.
+
+    Returns:
+        The :class:`Bootstrap`.
+    """
+    if K < 2:
+        raise ParameterError(f"bootstrap: need at least 2 replicates, got {K}")
+    rows = _rows_of(configurations(data.q))
+    G = len(rows)
+    reps, failed = [], 0
+    for _ in range(K):
+        pick = rng.integers(0, G, G)
+        idx = np.concatenate([rows[c] for c in pick])
+        try:
+            reps.append(refit(spec, data.subset(idx), beta)[spec.free_idx])
+        except (CalibError, np.linalg.LinAlgError):
+            failed += 1
+    reps_arr = np.array(reps).reshape(len(reps), spec.free_idx.size)
+    std = reps_arr.std(axis=0, ddof=1) if len(reps) >= 2 else np.full(spec.free_idx.size, np.nan)
+    return Bootstrap(std, reps_arr, failed)
+
+
+def fold_labels(data: Measurements, K: int, rng: np.random.Generator) -> np.ndarray:
+    """Fold (0..K-1) of each row: configurations shuffled, then dealt round-robin.
+
+    Rows sharing joint values are always in one fold; fold sizes (in configurations)
+    differ by at most one.
+
+    Args:
+        data: Measurements.
+        K: Number of folds, 2 <= K <= number of configurations.
+        rng: Seeded generator.
+
+    Returns:
+        Fold per row, shape (N,).
+    """
+    groups = configurations(data.q)
+    G = int(groups.max()) + 1
+    if not 2 <= K <= G:
+        raise ParameterError(f"cv: need 2 <= K <= {G} (the number of distinct configurations), got {K}")
+    fold_of = np.empty(G, dtype=int)
+    fold_of[rng.permutation(G)] = np.arange(G) % K
+    return fold_of[groups]
+
+
+@dataclass(frozen=True)
+class CrossValidation:
+    """Leave-configurations-out K-fold prediction error.
+
+    Attributes:
+        position_rms_m: rms over all held-out rows of |p_measured - p_model| [m].
+        direction_rms_rad: rms tool z-axis angle over held-out rows [rad] (PZ/T), else None.
+        folds: K.
+        fold_position_rms_m: Per fold, the held-out position rms [m], shape (K,).
+        failed: Folds whose training solve failed (their rows are not scored).
+    """
+
+    position_rms_m: float
+    direction_rms_rad: float | None
+    folds: int
+    fold_position_rms_m: tuple[float, ...]
+    failed: int
+
+    def to_json(self) -> dict:
+        return {
+            "position_rms_m": self.position_rms_m,
+            "direction_rms_rad": self.direction_rms_rad,
+            "folds": self.folds,
+            "fold_position_rms_m": list(self.fold_position_rms_m),
+            "failed_folds": self.failed,
+        }
+
+
+def cross_validate(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng: np.random.Generator):
+    """K-fold cross-validation over configurations.
+
+    Each fold is predicted with the CT and kinematics calibrated on the other K-1 folds
+    (re-solved from the full-data estimate with the same free set): no registration to
+    the held-out rows, so the number is the error a user sees at unseen poses.
+
+    Args:
+        spec: Scheme and free set of the original solve.
+        data: Calibration measurements.
+        beta: The estimate (full vector), the starting point of each fold's solve.
+        K: Number of folds.
+        rng: Seeded generator (fold assignment).
+
+    Returns:
+        The :class:`CrossValidation`.
+    """
+    folds = fold_labels(data, K, rng)
+    pos, ang, per_fold, failed = [], [], [], 0
+    for f in range(K):
+        test = folds == f
+        try:
+            beta_f = refit(spec, data.subset(~test), beta)
+        except (CalibError, np.linalg.LinAlgError):
+            failed += 1
+            continue
+        held = data.subset(test)
+        pred = CalibrationModel(spec.robot, held).predict(beta_f)
+        e = position_errors(pred, held)
+        pos.append(e)
+        per_fold.append(float(np.sqrt(np.mean(e**2))))
+        if held.directions.shape[1]:
+            ang.append(direction_errors(pred, held))
+    if not pos:
+        raise CalibError("cross-validation: every fold's training solve failed")
+    e = np.concatenate(pos)
+    direction = float(np.sqrt(np.mean(np.concatenate(ang) ** 2))) if ang else None
+    return CrossValidation(float(np.sqrt(np.mean(e**2))), direction, K, tuple(per_fold), failed)
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """The outputs of :func:`diagnose` (result.json keys in parentheses).
+
+    Attributes:
+        std_sandwich: Sandwich std per free parameter (``std_sandwich``).
+        std_bootstrap: Bootstrap std per free parameter, or None (``std_bootstrap``).
+        cross_validation: Or None (``cross_validation``).
+        rows: Per calibration row: line, residual_norm_m, standardized_residual,
+            weight (``rows``).
+        outliers: File lines of the flagged rows (``outliers``).
+        warnings: Messages for the result's warnings.
+    """
+
+    std_sandwich: dict[str, float]
+    std_bootstrap: dict[str, float] | None
+    cross_validation: CrossValidation | None
+    rows: tuple[dict, ...]
+    outliers: tuple[int, ...]
+    warnings: tuple[str, ...]
+
+
+def diagnose(
+    spec: Refit,
+    data: Measurements,
+    beta: np.ndarray,
+    names: tuple[str, ...],
+    weights: np.ndarray | None = None,
+    bootstrap: int = 0,
+    cv: int = 0,
+    seed: int = 0,
+) -> Diagnostics:
+    """Everything of issue 13 items 4-5 after a solve, from the generic scheme's Jacobian.
+
+    Args:
+        spec: Scheme and free set of the solve.
+        data: Calibration measurements.
+        beta: The estimate (full vector), shape (n_all,).
+        names: Names of the free parameters, in ``spec.free_idx`` order.
+        weights: Final IRLS weights per pose, shape (N,), or None (least squares).
+        bootstrap: Replicates (0: none).
+        cv: Folds (0: none).
+        seed: Seed; the bootstrap and CV draw from independent child streams of it.
+
+    Returns:
+        The :class:`Diagnostics`.
+    """
+    model = CalibrationModel(spec.robot, data)
+    N = data.n_poses
+    block = model.m // N
+    r_eff = spec.robot.measurement.effective_dimension
+    r, J = model.jacobian(beta, spec.free_idx)
+    groups = configurations(data.q)
+    cov = sandwich_covariance(r, J, groups, block, weights)
+    std_sandwich = {n: float(np.sqrt(max(cov[k, k], 0.0))) for k, n in enumerate(names)}
+    t = standardized_residuals(r, J, block, r_eff, weights)
+    flagged = flag_outliers(t)
+    lines = data.rows if data.rows is not None else np.arange(2, N + 2)
+    e = position_errors(model.predict(beta), data)
+    w = np.ones(N) if weights is None else np.asarray(weights, float)
+    rows = tuple(
+        {"line": int(ln), "residual_norm_m": float(ek), "standardized_residual": float(tk), "weight": float(wk)}
+        for ln, ek, tk, wk in zip(lines, e, t, w, strict=True)
+    )
+    outliers = tuple(int(ln) for ln in lines[flagged])
+    warnings = []
+    if outliers:
+        shown = ", ".join(str(x) for x in outliers[:20]) + (" ..." if len(outliers) > 20 else "")
+        warnings.append(
+            f"{len(outliers)} outlier row(s) in {data.source} (standardized residual above median + "
+            f"{OUTLIER_K:g} MAD), file line(s) {shown}: check them, or use --loss huber"
+        )
+    boot_rng, cv_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
+    std_boot = None
+    if bootstrap:
+        b = bootstrap_std(spec, data, beta, bootstrap, boot_rng)
+        std_boot = {n: float(s) for n, s in zip(names, b.std, strict=True)}
+        if b.failed:
+            warnings.append(f"bootstrap: {b.failed} of {bootstrap} replicates failed to converge and were dropped")
+    cvr = None
+    if cv:
+        cvr = cross_validate(spec, data, beta, cv, cv_rng)
+        if cvr.failed:
+            warnings.append(f"cross-validation: {cvr.failed} of {cv} folds failed to converge and were not scored")
+    return Diagnostics(std_sandwich, std_boot, cvr, rows, outliers, tuple(warnings))
