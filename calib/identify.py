@@ -28,7 +28,7 @@ from calib.parameters import ct_from_transform, nominal_vector
 from calib.robot import Robot
 from calib.robust import check_loss, robust_solve
 from calib.solvers import SolveResult, SolverOptions
-from calib.uncertainty import CrossValidation, Refit, diagnose
+from calib.uncertainty import CrossValidation, Refit, diagnose, scheme_callables
 
 SCHEMES = ("nested", "generic")
 # A variance factor S / (N r - n) this far above 1 cannot come from the stated noise.
@@ -247,12 +247,16 @@ def calibrate(
             fun_jac = lambda x: model.reduced_jacobian(assemble_kin(x), kin_free)[:2]  # noqa: E731
         else:
             fun_jac = lambda x: _fd(model, fun, x)  # noqa: E731
+        spec = Refit(robot, free_idx, options.scheme, options.jacobian, options.solver, options.loss)
+        reweighted = lambda w: scheme_callables(spec, data, beta_kin0, kin_free, w)  # noqa: E731
         robust = robust_solve(fun, fun_jac, beta_kin0[kin_free], options.solver, options.jacobian == "exact",
-                              options.loss, data.n_poses, r_eff)
+                              options.loss, data.n_poses, r_eff, reweighted)
         sol = robust.solve
         beta = beta0.copy()
         beta[: model.n_kin] = assemble_kin(sol.x)
-        reg = model.register(beta[: model.n_kin])
+        reg = (model if robust.pose_weights is None else CalibrationModel(robot, data, robust.pose_weights)).register(
+            beta[: model.n_kin]
+        )
         beta[model.n_kin :] = ct_from_transform(reg.T_cmm_base, robot.measurement.euler)
     pred = model.predict(beta)
     _, J = model.jacobian(beta, free_idx)

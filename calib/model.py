@@ -84,9 +84,12 @@ class CalibrationModel:
     Args:
         robot: Robot description.
         data: Measurements (validated against the robot here).
+        pose_weights: Optional weight per pose, shape (N,), for the nested scheme's
+            registration (the robust loss's IRLS, calib/robust.py): CT then minimizes
+            sum_i w_i ||r_i||^2. None: all 1 (the arithmetic is then unchanged).
     """
 
-    def __init__(self, robot: Robot, data: Measurements):
+    def __init__(self, robot: Robot, data: Measurements, pose_weights: np.ndarray | None = None):
         validate(data, robot)
         self.robot = robot
         self.data = data
@@ -102,10 +105,13 @@ class CalibrationModel:
         # Constant halves of the registration moment M = sum_i w_i a_i b_i^T (5.40):
         # weighted, centered measured points followed by weighted measured axes.
         m = robot.measurement
-        self._p_m_mean = data.p.mean(axis=0)
+        self._w = None if pose_weights is None else np.asarray(pose_weights, dtype=float)
+        self._p_m_mean = data.p.mean(axis=0) if self._w is None else self._wmean(data.p)
         self._a_weighted = np.concatenate(
             [(data.p - self._p_m_mean) / m.sigma_p**2, data.directions.reshape(data.n_poses * self.nd, 3) / m.sigma_z**2]
         )
+        if self._w is not None:  # rows: N points, then N * nd axes (pose-major)
+            self._a_weighted *= np.concatenate([self._w, np.repeat(self._w, self.nd)])[:, None]
 
     @property
     def m(self) -> int:
@@ -176,7 +182,7 @@ class CalibrationModel:
     def register(self, beta_kin: np.ndarray, poses: ToolPoses | None = None) -> Registration:
         """Closed-form T_cmm_base for given kinematic parameters (5.28, 5.42)."""
         poses = self.poses(beta_kin) if poses is None else poses
-        p_b_mean = poses.p.mean(axis=0)
+        p_b_mean = poses.p.mean(axis=0) if self._w is None else self._wmean(poses.p)
         b = poses.p - p_b_mean
         if self.nd:
             b = np.concatenate([b, self._axes(poses.R).reshape(-1, 3)])
@@ -235,11 +241,16 @@ class CalibrationModel:
         g = np.stack([G[1, :, 2] - G[2, :, 1], G[2, :, 0] - G[0, :, 2], G[0, :, 1] - G[1, :, 0]])
         dphi = np.linalg.solve(reg.H, g)  # (3, k)
         J = np.empty((N, 1 + self.nd, 3, k))
-        J[:, 0] = dp - dp.mean(axis=0) - (_skew_rows(pc_m) @ dphi).reshape(N, 3, k)
+        dp_mean = dp.mean(axis=0) if self._w is None else self._wmean(dp)
+        J[:, 0] = dp - dp_mean - (_skew_rows(pc_m) @ dphi).reshape(N, 3, k)
         for a in range(self.nd):
             J[:, 1 + a] = blocks[1 + a] - (_skew_rows(u_m[:, a]) @ dphi).reshape(N, 3, k)
         J = J.reshape(self.m, k) / self.sigma[:, None]
         return r, J, reg
+
+    def _wmean(self, x: np.ndarray) -> np.ndarray:
+        """Pose-weighted mean over the first axis."""
+        return np.tensordot(self._w, x, axes=(0, 0)) / self._w.sum()
 
     # --------------------------------------------------- finite differences
     @staticmethod

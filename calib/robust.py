@@ -132,6 +132,11 @@ class RobustSolve:
     settled: bool
     k: float
 
+    @property
+    def pose_weights(self) -> np.ndarray | None:
+        """The weights, or None when no reweighting happened (plain least squares)."""
+        return None if self.reweightings == 0 else self.weights
+
 
 def robust_solve(
     fun,
@@ -142,6 +147,7 @@ def robust_solve(
     loss: str,
     n_poses: int,
     r_eff: int,
+    reweighted=None,
 ) -> RobustSolve:
     """Minimize sum_i rho(||r_i(x)||) by IRLS around :func:`calib.solvers.solve`.
 
@@ -153,6 +159,10 @@ def robust_solve(
         loss: One of :data:`LOSSES`; "linear" is exactly one :func:`solve` call.
         n_poses: Number of poses N; the residual has m = N * block rows, pose-major.
         r_eff: Effective equations per pose (sets k, :func:`threshold`).
+        reweighted: Optional ``w -> (fun, fun_jac)``: the unweighted residual callables of a
+            model whose closed-form parts depend on the weights (the nested scheme's
+            registration, ``CalibrationModel(..., pose_weights=w)``). None: ``fun``,
+            ``fun_jac`` do not depend on the weights (generic scheme).
 
     Returns:
         The :class:`RobustSolve`.
@@ -170,15 +180,18 @@ def robust_solve(
     settled = False
     count = 0
     stages = ("huber", loss) if loss == "cauchy" else (loss,)
+    base_fun, base_jac = fun, fun_jac
     for stage in stages:
         settled = False
         for _ in range(MAX_REWEIGHTINGS):
-            w_new = loss_weights(pose_norms(fun(x), block), stage, k)
+            w_new = loss_weights(pose_norms(base_fun(x), block), stage, k)
             if np.max(np.abs(w_new - w)) < WEIGHT_TOL:
                 settled = True
                 break
             w = w_new
-            fw, fjw = weighted(fun, fun_jac, w, block)
+            if reweighted is not None:
+                base_fun, base_jac = reweighted(w)
+            fw, fjw = weighted(base_fun, base_jac, w, block)
             sol = solve(fw, fjw, x, options, trial_jacobian=trial_jacobian)
             parts.append(sol)
             x = sol.x

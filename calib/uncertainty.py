@@ -127,31 +127,53 @@ def refit(spec: Refit, data: Measurements, beta_start: np.ndarray) -> np.ndarray
     Raises:
         CalibError: the solve did not converge (or the data cannot fix the parameters).
     """
-    model = CalibrationModel(spec.robot, data)
     r_eff = spec.robot.measurement.effective_dimension
     free_idx = spec.free_idx
+    n_kin = beta_start.size - 6
     if spec.scheme == "generic":
-        idx = free_idx
-        base = beta_start.copy()
-        fun = lambda x: model.residual(_put(base, idx, x))  # noqa: E731
-        jac = lambda x: model.jacobian(_put(base, idx, x), idx)  # noqa: E731
+        idx, base = free_idx, beta_start.copy()
     else:
-        idx = free_idx[free_idx < model.n_kin]
-        base = beta_start[: model.n_kin].copy()
-        fun = lambda x: model.reduced_residual(_put(base, idx, x))  # noqa: E731
-        jac = lambda x: model.reduced_jacobian(_put(base, idx, x), idx)[:2]  # noqa: E731
-    if spec.jacobian == "fd":
-        jac = lambda x: model.fd_jacobian(fun, x, np.arange(x.size))  # noqa: E731
-    rs = robust_solve(fun, jac, base[idx], spec.solver, spec.jacobian == "exact", spec.loss, data.n_poses, r_eff)
+        idx, base = free_idx[free_idx < n_kin], beta_start[:n_kin].copy()
+    fun, jac = scheme_callables(spec, data, base, idx)
+    reweighted = None
+    if spec.scheme == "nested":
+        reweighted = lambda w: scheme_callables(spec, data, base, idx, w)  # noqa: E731
+    rs = robust_solve(fun, jac, base[idx], spec.solver, spec.jacobian == "exact", spec.loss, data.n_poses, r_eff,
+                      reweighted)
     if not rs.solve.converged:
         raise CalibError(f"re-solve did not converge: {rs.solve.status}")
     if spec.scheme == "generic":
         return _put(base, idx, rs.solve.x)
     beta = beta_start.copy()
-    beta[: model.n_kin] = _put(base, idx, rs.solve.x)
-    reg = model.register(beta[: model.n_kin])
-    beta[model.n_kin :] = ct_from_transform(reg.T_cmm_base, spec.robot.measurement.euler)
+    beta[:n_kin] = _put(base, idx, rs.solve.x)
+    reg = CalibrationModel(spec.robot, data, rs.pose_weights).register(beta[:n_kin])
+    beta[n_kin:] = ct_from_transform(reg.T_cmm_base, spec.robot.measurement.euler)
     return beta
+
+
+def scheme_callables(spec: Refit, data: Measurements, base: np.ndarray, idx: np.ndarray, weights=None):
+    """Whitened residual and (r, J) callables of the free parameters x of one scheme.
+
+    Args:
+        spec: Scheme and Jacobian kind.
+        data: Measurements.
+        base: Full vector (generic) or kinematic vector (nested) that x is written into.
+        idx: Indices of x in ``base``.
+        weights: Per-pose weights for the nested scheme's registration, or None.
+
+    Returns:
+        (fun, fun_jac): x -> r and x -> (r, J), J = -dr/dx.
+    """
+    model = CalibrationModel(spec.robot, data, weights)
+    if spec.scheme == "generic":
+        fun = lambda x: model.residual(_put(base, idx, x))  # noqa: E731
+        jac = lambda x: model.jacobian(_put(base, idx, x), idx)  # noqa: E731
+    else:
+        fun = lambda x: model.reduced_residual(_put(base, idx, x))  # noqa: E731
+        jac = lambda x: model.reduced_jacobian(_put(base, idx, x), idx)[:2]  # noqa: E731
+    if spec.jacobian == "fd":
+        jac = lambda x: model.fd_jacobian(fun, x, np.arange(x.size))  # noqa: E731
+    return fun, jac
 
 
 def _put(base: np.ndarray, idx: np.ndarray, x: np.ndarray) -> np.ndarray:
