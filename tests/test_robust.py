@@ -1,0 +1,199 @@
+"""Robust loss (IRLS), per-pose standardized residuals and outlier flags (issue 13, item 5).
+
+docs/uncertainty-robust.md has the formulas and constants. The blunder tests use the
+bench robot with 60 configurations x 9 rows = 540 P-type poses (tests/worlds.py), 1 %
+of them (5 rows) moved by 20 mm or 2 mm in a random direction.
+"""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from calib.identify import CalibrationOptions, calibrate
+from calib.model import CalibrationModel
+from calib.robust import (
+    LOSSES,
+    OUTLIER_K,
+    flag_outliers,
+    loss_weights,
+    standardized_residuals,
+    threshold,
+)
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
+from worlds import FIXED, make_world
+
+
+def test_loss_weights_and_threshold():
+    k = threshold(3)
+    assert k == pytest.approx(np.sqrt(stats.chi2.ppf(0.99, 3)))
+    s = np.array([0.0, 0.5 * k, k, 2 * k, 1000.0])
+    np.testing.assert_array_equal(loss_weights(s, "linear", k), 1.0)
+    np.testing.assert_allclose(loss_weights(s, "huber", k), [1, 1, 1, 0.5, k / 1000.0])
+    np.testing.assert_allclose(loss_weights(s, "cauchy", k), 1 / (1 + (s / k) ** 2))
+    np.testing.assert_allclose(loss_weights(s, "soft_l1", k), 1 / np.sqrt(1 + (s / k) ** 2))
+    for loss in LOSSES:  # non-increasing in s, 1 at 0
+        w = loss_weights(np.linspace(0, 50, 200), loss, k)
+        assert w[0] == 1.0 and np.all(np.diff(w) <= 0)
+    with pytest.raises(Exception, match="unknown loss"):
+        CalibrationOptions(loss="l2")
+
+
+def _blundered(seed, magnitude, unmodeled=False, n_configs=60):
+    world = make_world(seed, unmodeled)
+    rng = np.random.default_rng(300 + seed)
+    data, val = world.measure(rng, n_configs), world.measure(rng, 60)
+    # A CSV with a comment line skipped: file lines are not row index + 2.
+    data = replace(data, rows=np.arange(3, data.n_poses + 3))
+    n_bad = round(0.01 * data.n_poses)
+    bad = rng.choice(data.n_poses, n_bad, replace=False)
+    u = rng.normal(size=(n_bad, 3))
+    p = data.p.copy()
+    p[bad] += magnitude * u / np.linalg.norm(u, axis=1, keepdims=True)
+    return world, data, replace(data, p=p), val, sorted(int(x) for x in data.rows[bad])
+
+
+def _val(res):
+    return res.residuals["validation"]["position_rms_m"]
+
+
+@pytest.mark.parametrize("magnitude", [0.02, 0.002])
+@pytest.mark.parametrize("unmodeled", [False, True])
+def test_huber_survives_blunders_and_flags_exactly_them(magnitude, unmodeled):
+    """1 % x 20 mm (2 mm) blunders: Huber's validation error within 10 % of the clean
+    least-squares run, and the flagged rows are exactly the blundered ones. The linear
+    loss is hurt (what makes this test fail if the loss were silently linear) and still
+    flags them."""
+    world, clean, dirty, val, bad_lines = _blundered(1, magnitude, unmodeled)
+    ref = calibrate(world.robot, clean, CalibrationOptions(fix=FIXED), validation=val)
+    huber = calibrate(world.robot, dirty, CalibrationOptions(fix=FIXED, loss="huber"), validation=val)
+    linear = calibrate(world.robot, dirty, CalibrationOptions(fix=FIXED), validation=val)
+    assert huber.converged and huber.loss == "huber"
+    assert _val(huber) <= 1.10 * _val(ref), (_val(huber), _val(ref))
+    assert sorted(huber.outliers) == bad_lines
+    assert any("outlier" in w and str(bad_lines[0]) in w for w in huber.warnings)
+    assert _val(linear) > 1.10 * _val(ref)  # 20 mm: ~6x; 2 mm: ~1.15x
+    assert set(bad_lines) <= set(linear.outliers)
+    weights = {r["line"]: r["weight"] for r in huber.rows}
+    assert max(weights[ln] for ln in bad_lines) < 0.05  # k / s = 3.37 / 100 at 2 mm
+    assert ref.outliers == ()
+
+
+@pytest.mark.parametrize("loss", ["cauchy", "soft_l1"])
+@pytest.mark.parametrize("scheme", ["nested", "generic"])
+def test_other_losses_and_both_schemes_reach_the_same_robust_optimum(loss, scheme):
+    world, clean, dirty, val, bad_lines = _blundered(2, 0.02)
+    ref = calibrate(world.robot, clean, CalibrationOptions(fix=FIXED), validation=val)
+    res = calibrate(world.robot, dirty, CalibrationOptions(scheme=scheme, fix=FIXED, loss=loss), validation=val)
+    assert _val(res) <= 1.10 * _val(ref)
+    assert sorted(res.outliers) == bad_lines
+    other = calibrate(world.robot, dirty, CalibrationOptions(scheme="generic" if scheme == "nested" else "nested",
+                                                             fix=FIXED, loss=loss))
+    std = np.array([res.std[n] for n in res.free])
+    idx = [res.names.index(n) for n in res.free]
+    # One M-estimator, two parametrizations: far below the estimate's own uncertainty.
+    assert np.max(np.abs(res.beta[idx] - other.beta[idx]) / std) < 1e-3
+
+
+def test_irls_solution_is_stationary_for_the_robust_objective():
+    """At the IRLS fixed point sum_i w(s_i) J_i^T r_i = 0 (the M-estimator's equation),
+    in the generic scheme's full Jacobian, for the nested scheme's solution too."""
+    world, _, dirty, _, _ = _blundered(3, 0.02)
+    res = calibrate(world.robot, dirty, CalibrationOptions(fix=FIXED, loss="huber"))
+    model = CalibrationModel(world.robot, dirty)
+    idx = np.array([res.names.index(n) for n in res.free])
+    r, J = model.jacobian(res.beta, idx)
+    w = np.repeat([row["weight"] for row in res.rows], 3)
+    g = J.T @ (w * r)
+    # Scale: the gradient one clean pose's 1-sigma residual would give per parameter.
+    scale = np.sqrt(np.sum(w[:, None] * J**2, axis=0))
+    assert np.max(np.abs(g) / scale) < 1e-3
+    lin = calibrate(world.robot, dirty, CalibrationOptions(fix=FIXED))
+    g_lin = J.T @ (w * model.residual(lin.beta))
+    assert np.max(np.abs(g_lin) / scale) > 1.0  # the least-squares optimum is not one
+
+
+@pytest.mark.parametrize("kind,n_tools", [("PZ", 2), ("T", 1)])
+def test_weighted_nested_jacobian_matches_finite_differences(kind, n_tools):
+    """The pose-weighted registration's implicit derivative (directions weighted too)."""
+    rng = np.random.default_rng(11)
+    robot = random_robot(rng, kinds="RRRRR", kind=kind, n_tools=n_tools)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 30)
+    data = synthesize(robot, truth, q, rng.uniform(-40, 40, q.shape), rng.integers(0, n_tools, 30), rng, noise=True)
+    w = rng.uniform(0.01, 1.0, 30)
+    model = CalibrationModel(robot, data, pose_weights=w)
+    beta_kin = truth[: model.n_kin] + rng.normal(0, 1e-4, model.n_kin)
+    free = np.arange(model.n_kin)
+    _, J, _ = model.reduced_jacobian(beta_kin, free)
+    h = 1e-7
+    J_fd = np.empty_like(J)
+    for j in free:
+        b1, b0 = beta_kin.copy(), beta_kin.copy()
+        b1[j] += h
+        b0[j] -= h
+        J_fd[:, j] = (model.reduced_residual(b0) - model.reduced_residual(b1)) / (2 * h)
+    # Per-column scale; columns of the registration's null space (d1, theta1: zero up to
+    # rounding) are left out.
+    scale = np.max(np.abs(J), axis=0)
+    live = scale > 1e-6 * scale.max()
+    J, J_fd, scale = J[:, live], J_fd[:, live], scale[live]
+    assert np.max(np.abs(J - J_fd) / scale) < 1e-6
+    # The weights matter: the unweighted Jacobian differs.
+    _, J1, _ = CalibrationModel(robot, data).reduced_jacobian(beta_kin, free)
+    assert np.max(np.abs(J1[:, live] - J) / scale) > 1e-3
+
+
+def test_standardized_residuals_have_unit_mean_square_on_clean_data():
+    """E t_i^2 = 1 with the leverage correction: the mean of N values of chi2_3/3 has
+    standard error sqrt(2 / (3 N)); 4 of them bound the test. Without the leverage term
+    the mean square is (N r - n) / (N r) low: here 36/540 = 2.2 %, about 3.5 of them."""
+    world = make_world(4, False)
+    data = world.measure(np.random.default_rng(4), 60)
+    res = calibrate(world.robot, data, CalibrationOptions(fix=FIXED))
+    t = np.array([r["standardized_residual"] for r in res.rows])
+    se = np.sqrt(2 / (3 * t.size))
+    assert abs(np.mean(t**2) - 1) < 4 * se
+    model = CalibrationModel(world.robot, data)
+    idx = np.array([res.names.index(n) for n in res.free])
+    r, J = model.jacobian(res.beta, idx)
+    t_direct = standardized_residuals(r, J, 3, 3)
+    np.testing.assert_allclose(t, t_direct)
+    assert np.mean(np.sum(r.reshape(-1, 3) ** 2, axis=1) / 3) < np.mean(t**2)  # leverage raises it
+    e = np.array([row["residual_norm_m"] for row in res.rows])
+    np.testing.assert_allclose(e, np.linalg.norm(r.reshape(-1, 3), axis=1) * world.robot.measurement.sigma_p)
+
+
+def test_clean_runs_flag_nothing():
+    """Documented: k = 8 flags a clean pose with probability 5e-6 (P, chi2_3); over these
+    5 x 540 poses the expected count is 0.014, so none may be flagged. With unmodeled
+    errors (default amplitudes) the distribution of t changes, but smoothly: still none."""
+    for seed in range(5):
+        world = make_world(seed, unmodeled=seed % 2 == 1)
+        data = world.measure(np.random.default_rng(50 + seed), 60)
+        res = calibrate(world.robot, data, CalibrationOptions(fix=FIXED))
+        assert res.outliers == (), (seed, res.outliers)
+        assert not any("outlier" in w for w in res.warnings)
+
+
+def test_flag_rule_constant():
+    rng = np.random.default_rng(0)
+    t = np.sqrt(rng.chisquare(3, 10000) / 3)  # expected false flags: 10000 x 5e-6 = 0.05
+    p_false = stats.chi2.sf(3 * (np.median(t) + OUTLIER_K * np.median(np.abs(t - np.median(t)))) ** 2, 3)
+    assert p_false < 1e-5
+    t[[5, 17]] = 20.0
+    assert np.flatnonzero(flag_outliers(t)).tolist() == [5, 17]
+
+
+def test_result_json_keys():
+    world, _, dirty, _, bad_lines = _blundered(5, 0.02)
+    res = calibrate(world.robot, dirty, CalibrationOptions(fix=FIXED, loss="huber"))
+    out = json.loads(json.dumps(res.to_json()))
+    assert out["loss"] == "huber"
+    assert out["outliers"] == sorted(out["outliers"]) and sorted(out["outliers"]) == bad_lines
+    assert [r["line"] for r in out["rows"]] == dirty.rows.tolist()
+    assert set(out["rows"][0]) == {"line", "residual_norm_m", "standardized_residual", "weight"}
+    assert out["std_bootstrap"] is None and out["cross_validation"] is None
+    assert set(out["std_sandwich"]) == set(res.free)

@@ -1,0 +1,190 @@
+"""Uncertainty under model error (issue 13, item 4): sandwich covariance (3.26),
+bootstrap over configurations, leave-configurations-out cross-validation.
+
+Worlds: the AR-607-size bench robot measured by calib's own model (tests/worlds.py),
+9 rows (3 tools x 3 payloads) per configuration, optionally with the unmodeled errors of
+scenes/ar607 (cyclic transmission error, tool-mount offsets); ``amplitude_scale`` 3
+makes the model error dominate the noise. Tolerances are derived in each docstring.
+"""
+
+import numpy as np
+import pytest
+
+from calib.identify import CalibrationOptions, calibrate
+from calib.model import CalibrationModel
+from calib.robust import scaled_inverse
+from calib.uncertainty import configurations, fold_labels, sandwich_covariance
+from worlds import FIXED, make_world
+
+
+def _free_kin(res):
+    names = [n for n in res.free if not n.startswith("ct_")]
+    return names, np.array([res.names.index(n) for n in names])
+
+
+def test_configurations_and_folds_keep_rows_sharing_q_together():
+    world = make_world(0, False)
+    data = world.measure(np.random.default_rng(1), 23)
+    groups = configurations(data.q)
+    assert groups.max() + 1 == 23 and np.array_equal(groups, np.repeat(np.arange(23), 9))
+    shuffled = data.subset(np.random.default_rng(2).permutation(data.n_poses))
+    g = configurations(shuffled.q)
+    for c in range(23):  # a label is exactly the rows with one q
+        assert np.all(shuffled.q[g == c] == shuffled.q[g == c][0])
+    folds = fold_labels(shuffled, 5, np.random.default_rng(3))
+    for c in range(23):
+        assert np.unique(folds[g == c]).size == 1
+    sizes = np.bincount(folds) // 9
+    assert sorted(sizes) == [4, 4, 5, 5, 5]
+    np.testing.assert_array_equal(folds, fold_labels(shuffled, 5, np.random.default_rng(3)))
+    assert not np.array_equal(folds, fold_labels(shuffled, 5, np.random.default_rng(4)))
+    with pytest.raises(Exception, match="cv"):
+        fold_labels(shuffled, 24, np.random.default_rng(3))
+
+
+def test_sandwich_equals_crb_when_the_model_is_exact():
+    """Exact model, Gaussian noise at the stated sigma: E[sandwich] = CRB (the leverage-
+    corrected meat is unbiased, calib/uncertainty.py). Its sampling error per parameter
+    j: the meat is a sum over configurations c of squares of Gaussians with variances
+    v_cj = (A^-1 J_c^T J_c A^-1)_jj, so the relative sd of the variance is
+    sqrt(2 sum_c v_cj^2) / sum_c v_cj = sqrt(2 / G_eff,j), half that for the std; 4 of
+    them (plus 2 % for linearization) bound each parameter's ratio."""
+    world = make_world(1, False)
+    data = world.measure(np.random.default_rng(10), 120)
+    res = calibrate(world.robot, data, CalibrationOptions(fix=FIXED))
+    idx = np.array([res.names.index(n) for n in res.free])
+    _, J = CalibrationModel(world.robot, data).jacobian(res.beta, idx)
+    A_inv = scaled_inverse(J.T @ J)
+    rows = np.repeat(configurations(data.q), 3)
+    v = np.array([np.diag(A_inv @ J[rows == c].T @ J[rows == c] @ A_inv) for c in np.unique(rows)])
+    g_eff = v.sum(0) ** 2 / (v**2).sum(0)
+    tol = 4 * 0.5 * np.sqrt(2 / g_eff) + 0.02
+    ratio = np.array([res.std_sandwich[n] / res.std_apriori[n] for n in res.free])
+    assert np.all(np.abs(ratio - 1) < tol), dict(zip(res.free, np.round(ratio, 3), strict=True))
+    assert abs(np.median(ratio) - 1) < 0.1
+
+
+def _monte_carlo(world, experiments, options):
+    """Calibrate on each data set; returns estimates and the sandwich/apriori/posteriori stds."""
+    est, sw, ap, post = [], [], [], []
+    for data in experiments:
+        res = calibrate(world.robot, data, options)
+        names, idx = _free_kin(res)
+        est.append(res.beta[idx])
+        sw.append([res.std_sandwich[n] for n in names])
+        ap.append([res.std_apriori[n] for n in names])
+        post.append([res.std[n] for n in names])
+    rms = lambda s: np.sqrt(np.mean(np.square(s), axis=0))  # noqa: E731
+    return np.std(est, axis=0, ddof=1), rms(sw), rms(ap), rms(post), names
+
+
+M_MC = 150
+# The Monte-Carlo std of M estimates has relative sd 1/sqrt(2 (M - 1)) = 5.8 %; 4 of
+# them plus 5 % (finite-G bias of a sandwich from 40 configurations, linearization).
+TOL_MC = 4 / np.sqrt(2 * (M_MC - 1)) + 0.05
+
+
+def test_sandwich_tracks_the_spread_of_the_estimate_under_unmodeled_error():
+    """Unmodeled errors 3x the AR-607 defaults: over M fresh experiments (new
+    configurations, new noise, one world), the rms sandwich std matches the Monte-Carlo
+    std of the estimate; the CRB sigma (stated noise) and the a-posteriori sigma do not:
+    they cover the noise only (issue 13: 'sigma overconfident under model error')."""
+    world = make_world(0, True, amplitude_scale=3.0)
+    rng = np.random.default_rng(5)
+    mc, sw, ap, post, names = _monte_carlo(world, (world.measure(rng, 40) for _ in range(M_MC)),
+                                           CalibrationOptions(fix=FIXED))
+    ratio = sw / mc
+    assert np.all(np.abs(ratio - 1) < TOL_MC), dict(zip(names, np.round(ratio, 2), strict=True))
+    assert abs(np.median(ratio) - 1) < 0.1
+    assert np.median(ap / mc) < 0.5 and np.median(post / mc) < 0.75
+    assert np.all(sw > ap)
+
+
+def test_sandwich_tracks_heteroscedastic_noise():
+    """Fixed configurations, fresh noise 3x the stated sigma on half of them: the
+    sandwich follows the Monte-Carlo std (same tolerance as above); the CRB sigma,
+    computed from the stated sigma, is about half of it."""
+    world = make_world(2, False)
+    G = 40
+    base = world.measure(np.random.default_rng(11), G, noise_scale=0.0)
+    scale = np.repeat(np.where(np.arange(G) < G // 2, 3.0, 1.0), 9)[:, None]
+    rng = np.random.default_rng(6)
+    sigma = world.robot.measurement.sigma_p
+    experiments = (base.__class__(base.q, base.tau, base.tool, base.p + scale * rng.normal(0, sigma, base.p.shape),
+                                  base.directions, base.source, base.rows) for _ in range(M_MC))
+    mc, sw, ap, _, names = _monte_carlo(world, experiments, CalibrationOptions(fix=FIXED))
+    ratio = sw / mc
+    assert np.all(np.abs(ratio - 1) < TOL_MC), dict(zip(names, np.round(ratio, 2), strict=True))
+    assert np.all(sw > 1.5 * ap)
+
+
+def test_bootstrap_std_matches_monte_carlo_and_sandwich():
+    """Model-exact world, 40 fixed configurations. Monte-Carlo std over M = 150 fresh
+    noise draws vs the bootstrap (K = 200 replicates over configurations) of one data
+    set. Relative sd of the comparison: 1/sqrt(2K) (bootstrap replicates) + 1/sqrt(2(M-1))
+    (Monte Carlo) + the data set's own sampling error of a std, 1/sqrt(2 G_eff) with
+    G_eff <= 40 configurations (as for the sandwich): per parameter the bound is 4 sd
+    of the quadrature sum, the median over parameters within 15 %. Against the sandwich
+    of the same data set the data-set error cancels: 4/sqrt(2K) + 10 % (the bootstrap
+    re-solves the nonlinear problem; the sandwich is its linearization)."""
+    world = make_world(3, False)
+    G, K = 40, 200
+    base = world.measure(np.random.default_rng(12), G, noise_scale=0.0)
+    rng = np.random.default_rng(7)
+    sigma = world.robot.measurement.sigma_p
+    fresh = lambda: base.__class__(base.q, base.tau, base.tool, base.p + rng.normal(0, sigma, base.p.shape),  # noqa: E731
+                                   base.directions, base.source, base.rows)
+    mc, _, _, _, names = _monte_carlo(world, (fresh() for _ in range(M_MC)), CalibrationOptions(fix=FIXED))
+    res = calibrate(world.robot, fresh(), CalibrationOptions(fix=FIXED, bootstrap=K, seed=1))
+    boot = np.array([res.std_bootstrap[n] for n in names])
+    sw = np.array([res.std_sandwich[n] for n in names])
+    ratio = boot / mc
+    tol = 4 * np.sqrt(1 / (2 * K) + 1 / (2 * (M_MC - 1)) + 1 / (2 * G))
+    assert np.all(np.abs(ratio - 1) < tol), dict(zip(names, np.round(ratio, 2), strict=True))
+    assert abs(np.median(ratio) - 1) < 0.15
+    assert np.all(np.abs(boot / sw - 1) < 4 / np.sqrt(2 * K) + 0.10), np.round(boot / sw, 2)
+
+
+def test_bootstrap_resamples_configurations_not_rows():
+    """Under model error the 9 rows of a configuration share their unmodeled error: a
+    row bootstrap would treat them as independent and shrink the std by up to sqrt(9).
+    The configuration bootstrap matches the sandwich (clustered the same way) within the
+    bootstrap's 4/sqrt(2K) + 10 %, and exceeds the a-posteriori sigma."""
+    world = make_world(0, True, amplitude_scale=3.0)
+    res = calibrate(world.robot, world.measure(np.random.default_rng(8), 40),
+                    CalibrationOptions(fix=FIXED, bootstrap=100, seed=3))
+    names, _ = _free_kin(res)
+    boot = np.array([res.std_bootstrap[n] for n in names])
+    sw = np.array([res.std_sandwich[n] for n in names])
+    post = np.array([res.std[n] for n in names])
+    assert np.all(np.abs(boot / sw - 1) < 4 / np.sqrt(200) + 0.10), np.round(boot / sw, 2)
+    assert np.median(boot / post) > 1.3
+
+
+def test_same_seed_same_numbers():
+    world = make_world(4, True)
+    data = world.measure(np.random.default_rng(9), 30)
+    opts = dict(fix=FIXED, bootstrap=20, cv=4)
+    a = calibrate(world.robot, data, CalibrationOptions(**opts, seed=5)).to_json()
+    b = calibrate(world.robot, data, CalibrationOptions(**opts, seed=5)).to_json()
+    c = calibrate(world.robot, data, CalibrationOptions(**opts, seed=6)).to_json()
+    for key in ("std_bootstrap", "cross_validation", "std_sandwich", "rows"):
+        assert a[key] == b[key]
+    assert a["std_bootstrap"] != c["std_bootstrap"] and a["cross_validation"] != c["cross_validation"]
+    assert a["cross_validation"]["folds"] == 4
+
+
+@pytest.mark.parametrize("unmodeled", [True, False])
+def test_cross_validation_predicts_the_validation_error(unmodeled):
+    """5-fold leave-configurations-out CV on 40 configurations vs the rms on 60 fresh
+    configurations from the same world: within +-25 % for every seed (issue 13)."""
+    ratios = []
+    for seed in range(5):
+        world = make_world(seed, unmodeled)
+        rng = np.random.default_rng(100 + seed)
+        data, val = world.measure(rng, 40), world.measure(rng, 60)
+        res = calibrate(world.robot, data, CalibrationOptions(fix=FIXED, cv=5, seed=seed), validation=val)
+        cv = res.cross_validation
+        assert cv.folds == 5 and cv.failed == 0 and cv.direction_rms_rad is None
+        ratios.append(cv.position_rms_m / res.residuals["validation"]["position_rms_m"])
+    assert np.all(np.abs(np.array(ratios) - 1) < 0.25), np.round(ratios, 3)
