@@ -10,7 +10,9 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
 from scipy import stats
+from worlds import FIXED, make_world
 
 from calib.identify import CalibrationOptions, calibrate
 from calib.model import CalibrationModel
@@ -22,8 +24,6 @@ from calib.robust import (
     standardized_residuals,
     threshold,
 )
-from conftest import perturbed_truth, random_configs, random_robot, synthesize
-from worlds import FIXED, make_world
 
 
 def test_loss_weights_and_threshold():

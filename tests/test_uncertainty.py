@@ -9,12 +9,12 @@ makes the model error dominate the noise. Tolerances are derived in each docstri
 
 import numpy as np
 import pytest
+from worlds import FIXED, make_world
 
 from calib.identify import CalibrationOptions, calibrate
 from calib.model import CalibrationModel
 from calib.robust import scaled_inverse
-from calib.uncertainty import configurations, fold_labels, sandwich_covariance
-from worlds import FIXED, make_world
+from calib.uncertainty import configurations, fold_labels
 
 
 def _free_kin(res):
