@@ -9,12 +9,16 @@ makes the model error dominate the noise. Tolerances are derived in each docstri
 
 import numpy as np
 import pytest
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
 from worlds import FIXED, make_world
 
+from calib.errors import ParameterError
 from calib.identify import CalibrationOptions, calibrate
+from calib.metrics import direction_errors, position_errors
 from calib.model import CalibrationModel
 from calib.robust import scaled_inverse
-from calib.uncertainty import configurations, fold_labels
+from calib.solvers import SolverOptions
+from calib.uncertainty import Refit, configurations, cross_validate, fold_labels
 
 
 def _free_kin(res):
@@ -188,3 +192,34 @@ def test_cross_validation_predicts_the_validation_error(unmodeled):
         assert cv.folds == 5 and cv.failed == 0 and cv.direction_rms_rad is None
         ratios.append(cv.position_rms_m / res.residuals["validation"]["position_rms_m"])
     assert np.all(np.abs(np.array(ratios) - 1) < 0.25), np.round(ratios, 3)
+
+
+def test_each_fold_is_scored_with_its_own_training_calibration():
+    """A PZ robot, one row per configuration: fold f's held-out rows are predicted with
+    the CT and kinematics of a full calibration (from nominal, as a user would run it)
+    on the other folds, not re-registered to the held-out rows; direction rms reported."""
+    rng = np.random.default_rng(21)
+    robot = random_robot(rng, kinds="RRRRR", kind="PZ", n_tools=2)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 60)
+    data = synthesize(robot, truth, q, rng.uniform(-40, 40, q.shape), rng.integers(0, 2, 60), rng, noise=True)
+    res = calibrate(robot, data)
+    spec = Refit(robot, np.array([res.names.index(n) for n in res.free]), "nested", "exact", SolverOptions())
+    cv = cross_validate(spec, data, res.beta, 4, np.random.default_rng(0))
+    folds = fold_labels(data, 4, np.random.default_rng(0))
+    pos, ang = [], []
+    for f in range(4):
+        train, held = data.subset(folds != f), data.subset(folds == f)
+        user = calibrate(robot, train, CalibrationOptions(fix=res.fixed))
+        pred = CalibrationModel(robot, held).predict(user.beta)
+        pos.append(position_errors(pred, held))
+        ang.append(direction_errors(pred, held))
+        assert cv.fold_position_rms_m[f] == pytest.approx(np.sqrt(np.mean(pos[-1] ** 2)), rel=1e-6)
+    assert cv.position_rms_m == pytest.approx(np.sqrt(np.mean(np.concatenate(pos) ** 2)), rel=1e-6)
+    assert cv.direction_rms_rad == pytest.approx(np.sqrt(np.mean(np.concatenate(ang) ** 2)), rel=1e-6)
+
+
+def test_options_are_checked():
+    for bad in (dict(bootstrap=-1), dict(cv=1), dict(bootstrap=1), dict(seed=-3), dict(cv=2.5), dict(bootstrap=True)):
+        with pytest.raises(ParameterError):
+            CalibrationOptions(**bad)
