@@ -24,6 +24,7 @@ Huber (efficiency near least squares), while a 2 mm blunder at sigma_p = 20 um
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -45,6 +46,7 @@ def check_loss(loss: str) -> None:
         raise ParameterError(f"unknown loss '{loss}'; expected one of {', '.join(LOSSES)}")
 
 
+@functools.cache
 def threshold(r_eff: int) -> float:
     """Loss scale k in whitened units: the 99 % point of a clean pose's norm ``||r_i||``.
 
@@ -234,7 +236,7 @@ def standardized_residuals(
     sw = np.repeat(np.sqrt(w), block)
     Jw = sw[:, None] * J
     A_inv = scaled_inverse(Jw.T @ Jw)
-    lev = np.einsum("ij,jk,ik->i", Jw, A_inv, Jw).reshape(N, block).sum(axis=1)
+    lev = ((Jw @ A_inv) * Jw).sum(axis=1).reshape(N, block).sum(axis=1)
     denom = np.maximum(r_eff - lev, 1e-3 * r_eff)
     return pose_norms(r, block) / np.sqrt(denom)
 

@@ -74,18 +74,23 @@ def sandwich_covariance(
     sw = np.repeat(np.sqrt(np.ones(N) if weights is None else np.asarray(weights, float)), block)
     rw, Jw = sw * r, sw[:, None] * J
     A_inv = scaled_inverse(Jw.T @ Jw)
+    JA = Jw @ A_inv
     row_group = np.repeat(np.asarray(groups), block)
+    order = np.argsort(row_group, kind="stable")
+    sizes = np.bincount(row_group)
+    sizes = sizes[sizes > 0]
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     B = np.zeros_like(A_inv)
-    for c in np.unique(row_group):
-        rows = row_group == c
-        Jc, rc = Jw[rows], rw[rows]
-        H = Jc @ A_inv @ Jc.T
-        lam, V = np.linalg.eigh(np.eye(rows.sum()) - H)
+    # Clusters of equal size in one batch: (I - H_cc) for all of them, one eigh call.
+    for size in np.unique(sizes):
+        rows = order[(starts[sizes == size][:, None] + np.arange(size)).ravel()].reshape(-1, size)
+        Jc, JAc, rc = Jw[rows], JA[rows], rw[rows]  # (Gs, size, n), (Gs, size)
+        lam, V = np.linalg.eigh(np.eye(size) - JAc @ np.swapaxes(Jc, 1, 2))
         # A cluster that alone determines a direction (I - H singular) gets no correction there.
         lam = np.where(lam > 1e-6, lam, 1.0)
-        rt = V @ ((V.T @ rc) / np.sqrt(lam))
-        g = Jc.T @ rt
-        B += np.outer(g, g)
+        rt = np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
+        g = np.einsum("gij,gi->gj", Jc, rt)  # (Gs, n)
+        B += g.T @ g
     return A_inv @ B @ A_inv
 
 
