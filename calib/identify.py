@@ -28,7 +28,7 @@ from calib.parameters import ct_from_transform, nominal_vector
 from calib.robot import Robot
 from calib.robust import check_loss, robust_solve
 from calib.solvers import SolveResult, SolverOptions
-from calib.uncertainty import CrossValidation, Refit, diagnose, scheme_callables
+from calib.uncertainty import CrossValidation, Refit, diagnose, json_std, scheme_callables
 
 SCHEMES = ("nested", "generic")
 # A variance factor S / (N r - n) this far above 1 cannot come from the stated noise.
@@ -148,8 +148,8 @@ class CalibrationResult:
             "identifiability": None if self.identifiability is None else self.identifiability.to_json(),
             "warnings": list(self.warnings),
             "loss": self.loss,
-            "std_sandwich": self.std_sandwich,
-            "std_bootstrap": self.std_bootstrap,
+            "std_sandwich": json_std(self.std_sandwich),
+            "std_bootstrap": json_std(self.std_bootstrap),
             "cross_validation": None if self.cross_validation is None else self.cross_validation.to_json(),
             "rows": list(self.rows),
             "outliers": list(self.outliers),

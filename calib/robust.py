@@ -260,12 +260,39 @@ def flag_outliers(t: np.ndarray, k: float = OUTLIER_K) -> np.ndarray:
     return t > med + k * mad
 
 
+NULL_EIGENVALUE = 1e-12  # eigenvalue of the unit-diagonal normal matrix treated as zero
+NULL_SHARE = 1e-3  # a parameter whose squared share in the null space exceeds this is unidentifiable
+
+
 def scaled_inverse(A: np.ndarray) -> np.ndarray:
-    """Inverse of a normal matrix on a unit-diagonal scaling; pseudo-inverse if singular."""
-    d = np.sqrt(np.where(np.diag(A) > 0, np.diag(A), 1.0))
-    As = A / d[:, None] / d[None, :]
-    try:
-        inv = np.linalg.inv(As)
-    except np.linalg.LinAlgError:
-        inv = np.linalg.pinv(As, rcond=1e-12, hermitian=True)
+    """Rank-revealing (pseudo-)inverse of a normal matrix J^T J, on a unit-diagonal scaling.
+
+    Eigenvalues of the scaled matrix below NULL_EIGENVALUE x the largest are dropped
+    (Moore-Penrose); see :func:`null_parameters` for which parameters that concerns.
+    """
+    d, lam, V = _scaled_eig(A)
+    keep = lam > NULL_EIGENVALUE * max(lam.max(initial=0.0), np.finfo(float).tiny)
+    inv = (V[:, keep] / lam[keep]) @ V[:, keep].T
     return inv / d[:, None] / d[None, :]
+
+
+def null_parameters(A: np.ndarray) -> np.ndarray:
+    """Mask of the parameters with a share in the numerical null space of J^T J.
+
+    Their variance is unbounded: report std = inf (JSON null), not the pseudo-inverse's.
+
+    Args:
+        A: Normal matrix, shape (n, n).
+
+    Returns:
+        Boolean mask, shape (n,).
+    """
+    _, lam, V = _scaled_eig(A)
+    null = lam <= NULL_EIGENVALUE * max(lam.max(initial=0.0), np.finfo(float).tiny)
+    return (V[:, null] ** 2).sum(axis=1) > NULL_SHARE
+
+
+def _scaled_eig(A: np.ndarray):
+    d = np.sqrt(np.where(np.diag(A) > 0, np.diag(A), 1.0))
+    lam, V = np.linalg.eigh(A / d[:, None] / d[None, :])
+    return d, lam, V

@@ -16,6 +16,7 @@ they are resampled, held out and clustered together.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +27,14 @@ from calib.metrics import direction_errors, position_errors
 from calib.model import CalibrationModel
 from calib.parameters import ct_from_transform
 from calib.robot import Robot
-from calib.robust import OUTLIER_K, flag_outliers, robust_solve, scaled_inverse, standardized_residuals
+from calib.robust import (
+    OUTLIER_K,
+    flag_outliers,
+    null_parameters,
+    robust_solve,
+    scaled_inverse,
+    standardized_residuals,
+)
 from calib.solvers import SolverOptions
 
 
@@ -330,13 +338,20 @@ def cross_validate(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rn
     return CrossValidation(float(np.sqrt(np.mean(e**2))), direction, K, tuple(per_fold), failed)
 
 
+def json_std(std: dict[str, float] | None) -> dict[str, float | None] | None:
+    """A std dict for JSON: inf (a parameter in the null space) becomes null."""
+    return None if std is None else {n: (v if math.isfinite(v) else None) for n, v in std.items()}
+
+
 @dataclass(frozen=True)
 class Diagnostics:
     """The outputs of :func:`diagnose` (result.json keys in parentheses).
 
     Attributes:
-        std_sandwich: Sandwich std per free parameter (``std_sandwich``).
-        std_bootstrap: Bootstrap std per free parameter, or None (``std_bootstrap``).
+        std_sandwich: Sandwich std per free parameter (``std_sandwich``); inf for a
+            parameter in the null space of J (JSON null).
+        std_bootstrap: Bootstrap std per free parameter, or None (``std_bootstrap``);
+            inf as for the sandwich.
         cross_validation: Or None (``cross_validation``).
         rows: Per calibration row: line, residual_norm_m, standardized_residual,
             weight (``rows``).
@@ -384,7 +399,9 @@ def diagnose(
     r, J = model.jacobian(beta, spec.free_idx)
     groups = configurations(data.q)
     cov = sandwich_covariance(r, J, groups, block, weights)
-    std_sandwich = {n: float(np.sqrt(max(cov[k, k], 0.0))) for k, n in enumerate(names)}
+    w_rows = np.repeat(np.ones(N) if weights is None else np.asarray(weights, float), block)
+    null = null_parameters(J.T @ (w_rows[:, None] * J))  # unbounded variance: inf (JSON null)
+    std_sandwich = {n: math.inf if null[k] else float(np.sqrt(max(cov[k, k], 0.0))) for k, n in enumerate(names)}
     t = standardized_residuals(r, J, block, r_eff, weights)
     flagged = flag_outliers(t)
     lines = data.rows if data.rows is not None else np.arange(2, N + 2)
@@ -406,7 +423,7 @@ def diagnose(
     std_boot = None
     if bootstrap:
         b = bootstrap_std(spec, data, beta, bootstrap, boot_rng)
-        std_boot = {n: float(s) for n, s in zip(names, b.std, strict=True)}
+        std_boot = {n: math.inf if z else float(s) for n, s, z in zip(names, b.std, null, strict=True)}
         if b.failed:
             warnings.append(f"bootstrap: {b.failed} of {bootstrap} replicates failed to converge and were dropped")
     cvr = None

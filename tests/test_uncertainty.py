@@ -7,11 +7,14 @@ scenes/ar607 (cyclic transmission error, tool-mount offsets); ``amplitude_scale`
 makes the model error dominate the noise. Tolerances are derived in each docstring.
 """
 
+import json
+
 import numpy as np
 import pytest
 from conftest import perturbed_truth, random_configs, random_robot, synthesize
 from worlds import FIXED, make_world
 
+from calib.bench import bench_problem
 from calib.errors import ParameterError
 from calib.identify import CalibrationOptions, calibrate
 from calib.metrics import direction_errors, position_errors
@@ -223,3 +226,16 @@ def test_options_are_checked():
     for bad in (dict(bootstrap=-1), dict(cv=1), dict(bootstrap=1), dict(seed=-3), dict(cv=2.5), dict(bootstrap=True)):
         with pytest.raises(ParameterError):
             CalibrationOptions(**bad)
+
+
+def test_null_space_parameters_get_no_finite_sandwich_or_bootstrap_std():
+    """fix="none" on the bench robot: d1 with ct_z (and more) are exactly dependent; the
+    pseudo-inverse would report a small finite std there (and 0.0 before it). They are
+    inf (JSON null); identifiable parameters keep finite values."""
+    robot, data, _ = bench_problem(0)
+    res = calibrate(robot, data, CalibrationOptions(fix="none", bootstrap=5))
+    out = json.loads(json.dumps(res.to_json(), allow_nan=False))
+    assert out["std_sandwich"]["d1"] is None and out["std_bootstrap"]["d1"] is None
+    assert out["std_sandwich"]["ct_z"] is None
+    finite = [v for v in out["std_sandwich"].values() if v is not None]
+    assert out["std_sandwich"]["a1"] is not None and min(finite) > 0
