@@ -218,6 +218,7 @@ def calibrate(
     r_eff = robot.measurement.effective_dimension
     n_eq = data.n_poses * r_eff
     _check_equations(data, r_eff, len(free))
+    spec = Refit(robot, free_idx, options.scheme, options.jacobian, options.solver, options.loss)
     if options.scheme == "generic":
         if options.ct_guess is not None:
             beta0[model.n_kin :] = options.ct_guess
@@ -247,7 +248,6 @@ def calibrate(
             fun_jac = lambda x: model.reduced_jacobian(assemble_kin(x), kin_free)[:2]  # noqa: E731
         else:
             fun_jac = lambda x: _fd(model, fun, x)  # noqa: E731
-        spec = Refit(robot, free_idx, options.scheme, options.jacobian, options.solver, options.loss)
         reweighted = lambda w: scheme_callables(spec, data, beta_kin0, kin_free, w)  # noqa: E731
         robust = robust_solve(fun, fun_jac, beta_kin0[kin_free], options.solver, options.jacobian == "exact",
                               options.loss, data.n_poses, r_eff, reweighted)
@@ -276,7 +276,6 @@ def calibrate(
         warnings.append("unresolved dependent groups (only CT could be fixed): " + "; ".join(report.unresolved))
     if not robust.settled:
         warnings.append(f"robust loss {options.loss}: the IRLS weights did not settle")
-    spec = Refit(robot, free_idx, options.scheme, options.jacobian, options.solver, options.loss)
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed)
     warnings += diag.warnings
     residuals = {"calibration": residual_metrics(pred, data)}
