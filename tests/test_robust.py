@@ -197,3 +197,20 @@ def test_result_json_keys():
     assert set(out["rows"][0]) == {"line", "residual_norm_m", "standardized_residual", "weight"}
     assert out["std_bootstrap"] is None and out["cross_validation"] is None
     assert set(out["std_sandwich"]) == set(res.free)
+
+
+@pytest.mark.parametrize("kind,n_tools", [("PZ", 2), ("T", 1)])
+def test_standardized_residuals_of_direction_devices(kind, n_tools):
+    """PZ and T poses: E ||r_i||^2 = r_eff (5, 6), not the 6 or 12 rows of a pose block
+    (a unit axis has 2 degrees of freedom). Mean t^2 within 4 standard errors
+    sqrt(2 / (r_eff N)) of 1; nothing flagged."""
+    rng = np.random.default_rng(31)
+    robot = random_robot(rng, kinds="RRRRRR", kind=kind, n_tools=n_tools)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 150)
+    data = synthesize(robot, truth, q, rng.uniform(-40, 40, q.shape), rng.integers(0, n_tools, 150), rng, noise=True)
+    res = calibrate(robot, data)
+    t = np.array([r["standardized_residual"] for r in res.rows])
+    r_eff = robot.measurement.effective_dimension
+    assert abs(np.mean(t**2) - 1) < 4 * np.sqrt(2 / (r_eff * t.size))
+    assert res.outliers == ()
