@@ -275,11 +275,12 @@ class CrossValidation:
     """Leave-configurations-out K-fold prediction error.
 
     Attributes:
-        position_rms_m: rms over all held-out rows of |p_measured - p_model| [m].
-        direction_rms_rad: rms tool z-axis angle over held-out rows [rad] (PZ/T), else None.
+        position_rms_m: rms over the scored held-out rows of |p_measured - p_model| [m].
+        direction_rms_rad: rms tool z-axis angle over them [rad] (PZ/T), else None.
         folds: K.
-        fold_position_rms_m: Per fold, the held-out position rms [m], shape (K,).
+        fold_position_rms_m: Per scored fold, the held-out position rms [m].
         failed: Folds whose training solve failed (their rows are not scored).
+        excluded: Held-out rows not scored because they are flagged outliers.
     """
 
     position_rms_m: float
@@ -287,6 +288,7 @@ class CrossValidation:
     folds: int
     fold_position_rms_m: tuple[float, ...]
     failed: int
+    excluded: int = 0
 
     def to_json(self) -> dict:
         return {
@@ -295,15 +297,25 @@ class CrossValidation:
             "folds": self.folds,
             "fold_position_rms_m": list(self.fold_position_rms_m),
             "failed_folds": self.failed,
+            "excluded_outlier_rows": self.excluded,
         }
 
 
-def cross_validate(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng: np.random.Generator):
+def cross_validate(
+    spec: Refit,
+    data: Measurements,
+    beta: np.ndarray,
+    K: int,
+    rng: np.random.Generator,
+    exclude: np.ndarray | None = None,
+) -> CrossValidation:
     """K-fold cross-validation over configurations.
 
     Each fold is predicted with the CT and kinematics calibrated on the other K-1 folds
-    (re-solved from the full-data estimate with the same free set): no registration to
-    the held-out rows, so the number is the error a user sees at unseen poses.
+    (re-solved from the full-data estimate with the same free set and loss): no
+    registration to the held-out rows, so the number is the error a user sees at unseen
+    poses. Rows in ``exclude`` (the flagged outliers) stay in the training folds but are
+    not scored: a blunder is an error of that measurement, not of the calibration.
 
     Args:
         spec: Scheme and free set of the original solve.
@@ -311,11 +323,13 @@ def cross_validate(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rn
         beta: The estimate (full vector), the starting point of each fold's solve.
         K: Number of folds.
         rng: Seeded generator (fold assignment).
+        exclude: Boolean mask of rows not to score, shape (N,), or None.
 
     Returns:
         The :class:`CrossValidation`.
     """
     folds = fold_labels(data, K, rng)
+    scored = np.ones(data.n_poses, bool) if exclude is None else ~np.asarray(exclude, bool)
     pos, ang, per_fold, failed = [], [], [], 0
     for f in range(K):
         test = folds == f
@@ -324,7 +338,9 @@ def cross_validate(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rn
         except (CalibError, np.linalg.LinAlgError):
             failed += 1
             continue
-        held = data.subset(test)
+        held = data.subset(test & scored)
+        if held.n_poses == 0:
+            continue
         pred = CalibrationModel(spec.robot, held).predict(beta_f)
         e = position_errors(pred, held)
         pos.append(e)
@@ -332,10 +348,11 @@ def cross_validate(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rn
         if held.directions.shape[1]:
             ang.append(direction_errors(pred, held))
     if not pos:
-        raise CalibError("cross-validation: every fold's training solve failed")
+        raise CalibError("cross-validation: no fold could be scored (every training solve failed)")
     e = np.concatenate(pos)
     direction = float(np.sqrt(np.mean(np.concatenate(ang) ** 2))) if ang else None
-    return CrossValidation(float(np.sqrt(np.mean(e**2))), direction, K, tuple(per_fold), failed)
+    return CrossValidation(float(np.sqrt(np.mean(e**2))), direction, K, tuple(per_fold), failed,
+                           int((~scored).sum()))
 
 
 def json_std(std: dict[str, float] | None) -> dict[str, float | None] | None:
@@ -428,7 +445,7 @@ def diagnose(
             warnings.append(f"bootstrap: {b.failed} of {bootstrap} replicates failed to converge and were dropped")
     cvr = None
     if cv:
-        cvr = cross_validate(spec, data, beta, cv, cv_rng)
+        cvr = cross_validate(spec, data, beta, cv, cv_rng, exclude=flagged)
         if cvr.failed:
             warnings.append(f"cross-validation: {cvr.failed} of {cv} folds failed to converge and were not scored")
     return Diagnostics(std_sandwich, std_boot, cvr, rows, outliers, tuple(warnings))

@@ -214,3 +214,14 @@ def test_standardized_residuals_of_direction_devices(kind, n_tools):
     r_eff = robot.measurement.effective_dimension
     assert abs(np.mean(t**2) - 1) < 4 * np.sqrt(2 / (r_eff * t.size))
     assert res.outliers == ()
+
+
+def test_cross_validation_with_blunders_scores_only_unflagged_rows():
+    """With 1 % x 20 mm blunders and Huber, the CV rms (flagged rows not scored, still in
+    training) stays within +-25 % of the validation rms on clean fresh data; scoring the
+    blunders would put it near sqrt(0.01) x 20 mm = 2 mm."""
+    world, _, dirty, val, bad_lines = _blundered(6, 0.02)
+    res = calibrate(world.robot, dirty, CalibrationOptions(fix=FIXED, loss="huber", cv=5), validation=val)
+    cv = res.cross_validation
+    assert cv.excluded == len(bad_lines) and res.to_json()["cross_validation"]["excluded_outlier_rows"] == 5
+    assert abs(cv.position_rms_m / _val(res) - 1) < 0.25, (cv.position_rms_m, _val(res))
