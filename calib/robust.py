@@ -35,7 +35,7 @@ from calib.solvers import SolveResult, SolverOptions, solve
 
 LOSSES = ("linear", "huber", "cauchy", "soft_l1")
 THRESHOLD_QUANTILE = 0.99  # Huber/Cauchy/soft-l1 scale: this quantile of a clean pose's norm
-OUTLIER_K = 8.0  # flag t_i > median(t) + OUTLIER_K * MAD(t); docs/uncertainty-robust.md
+OUTLIER_K = 10.0  # flag t_i > median(t) + OUTLIER_K * MAD(t); docs/uncertainty-robust.md
 WEIGHT_TOL = 1e-6  # weights settled: max |w_new - w_old| below this
 MAX_REWEIGHTINGS = 100
 
@@ -244,8 +244,8 @@ def standardized_residuals(
 def flag_outliers(t: np.ndarray, k: float = OUTLIER_K) -> np.ndarray:
     """Poses whose standardized residual exceeds median + k MAD (MAD unscaled).
 
-    With k = 8 a clean pose is flagged with probability 5e-6 (P), 2e-6 (PZ, T) under
-    the noise model (docs/uncertainty-robust.md).
+    With k = 10 a clean pose is flagged with probability 3e-8 (P), 1e-8 (PZ, T) under
+    the noise model, and a pose whose norm exceeds about 6 sigma is (docs/uncertainty-robust.md).
 
     Args:
         t: Standardized residuals, shape (N,).

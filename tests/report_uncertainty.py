@@ -21,15 +21,16 @@ from calib.identify import CalibrationOptions, calibrate  # noqa: E402
 def cross_validation() -> None:
     print("## CV (5 folds, 40 configurations x 9 rows) / validation (60 fresh configurations)")
     for unmodeled in (True, False):
-        ratios = []
+        ratios, flags = [], 0
         for seed in range(10):
             world = make_world(seed, unmodeled)
             rng = np.random.default_rng(100 + seed)
             data, val = world.measure(rng, 40), world.measure(rng, 60)
             res = calibrate(world.robot, data, CalibrationOptions(fix=FIXED, cv=5, seed=seed), validation=val)
             ratios.append(res.cross_validation.position_rms_m / res.residuals["validation"]["position_rms_m"])
+            flags += len(res.outliers)
         print(f"unmodeled={'default' if unmodeled else 'none'}: " + " ".join(f"{r:.3f}" for r in ratios)
-              + f"  (range {min(ratios):.3f}-{max(ratios):.3f})")
+              + f"  (range {min(ratios):.3f}-{max(ratios):.3f}); rows flagged in these clean runs: {flags}")
 
 
 def coverage() -> None:

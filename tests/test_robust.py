@@ -167,8 +167,8 @@ def test_standardized_residuals_have_unit_mean_square_on_clean_data():
 
 
 def test_clean_runs_flag_nothing():
-    """Documented: k = 8 flags a clean pose with probability 5e-6 (P, chi2_3); over these
-    5 x 540 poses the expected count is 0.014, so none may be flagged. With unmodeled
+    """Documented: k = 10 flags a clean pose with probability 3e-8 (P, chi2_3); over these
+    5 x 540 poses the expected count is 1e-4, so none may be flagged. With unmodeled
     errors (default amplitudes) the distribution of t changes, but smoothly: still none."""
     for seed in range(5):
         world = make_world(seed, unmodeled=seed % 2 == 1)
@@ -176,13 +176,18 @@ def test_clean_runs_flag_nothing():
         res = calibrate(world.robot, data, CalibrationOptions(fix=FIXED))
         assert res.outliers == (), (seed, res.outliers)
         assert not any("outlier" in w for w in res.warnings)
+    # The clean pose k = 8 flagged (t = 2.98 against a threshold of 2.96).
+    world = make_world(9, False)
+    res = calibrate(world.robot, world.measure(np.random.default_rng(109), 40), CalibrationOptions(fix=FIXED))
+    assert res.outliers == ()
+    assert max(r["standardized_residual"] for r in res.rows) > 2.9
 
 
 def test_flag_rule_constant():
     rng = np.random.default_rng(0)
-    t = np.sqrt(rng.chisquare(3, 10000) / 3)  # expected false flags: 10000 x 5e-6 = 0.05
+    t = np.sqrt(rng.chisquare(3, 100000) / 3)  # expected false flags: 100000 x 3e-8 = 0.003
     p_false = stats.chi2.sf(3 * (np.median(t) + OUTLIER_K * np.median(np.abs(t - np.median(t)))) ** 2, 3)
-    assert p_false < 1e-5
+    assert p_false < 1e-7
     t[[5, 17]] = 20.0
     assert np.flatnonzero(flag_outliers(t)).tolist() == [5, 17]
 
