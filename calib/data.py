@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import DataError
-from calib.robot import MAX_ABS
-from calib.robot import Robot
+from calib.robot import MAX_ABS, Robot
 
 UNIT_TOLERANCE = 1e-4  # |norm - 1| allowed for a measured direction (CSV rounding)
 # |z - x cross y| allowed for a T-type row. With each norm within UNIT_TOLERANCE of 1 and

@@ -31,6 +31,7 @@ from fkcal.cli.common import (
     floats,
     positive_float,
     positive_int,
+    seed,
     write_output_json,
 )
 
@@ -61,8 +62,15 @@ def bias_option(text: str | None) -> dict[str, float] | None:
     return out
 
 
+def _sigma(kind: str, std: float | None, digits: int) -> str:
+    if std is None or not np.isfinite(std):
+        return "unidentifiable"
+    return f"{to_display(kind, std):.{digits}f}"
+
+
 def parameter_table(result: CalibrationResult, layout: ParameterLayout) -> str:
-    """Identified deviations from nominal in the thesis' units (Tables 6.1, 6.2)."""
+    """Identified deviations from nominal in the thesis' units (Tables 6.1, 6.2), with the
+    CRB-based sigma, the sandwich sigma and (when computed) the bootstrap sigma."""
     rows = []
     for name, kind in zip(layout.names, layout.kinds, strict=True):
         k = layout.index[name]
@@ -75,13 +83,16 @@ def parameter_table(result: CalibrationResult, layout: ParameterLayout) -> str:
         std = result.std.get(name)
         digits = 6 if unit == "m" else 4
         if name in result.fixed:
-            sigma = "fixed"
-        elif std is None or not np.isfinite(std):
-            sigma = "unidentifiable"
+            sigmas = ["fixed"] * (3 if result.std_bootstrap is not None else 2)
         else:
-            sigma = f"{to_display(kind, std):.{digits}f}"
-        rows.append([name, label, f"{shown:.{digits}f}", sigma, unit])
-    return format_table(["param", "", "identified", "1 sigma", "unit"], rows)
+            sigmas = [_sigma(kind, std, digits), _sigma(kind, result.std_sandwich.get(name), digits)]
+            if result.std_bootstrap is not None:
+                sigmas.append(_sigma(kind, result.std_bootstrap.get(name), digits))
+        rows.append([name, label, f"{shown:.{digits}f}", *sigmas, unit])
+    header = ["param", "", "identified", "1 sigma", "sandwich"]
+    if result.std_bootstrap is not None:
+        header.append("bootstrap")
+    return format_table([*header, "unit"], rows)
 
 
 def residual_table(result: CalibrationResult) -> str:
@@ -113,6 +124,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         jacobian=args.jacobian,
         solver=SolverOptions(method=args.solver, damping=args.damping, eps_f=args.eps_f,
                              max_iterations=args.max_iterations),
+        loss=args.loss,
+        bootstrap=args.bootstrap,
+        cv=args.cv,
+        seed=args.seed,
     )
     result = calibrate(robot, data, options, validation)
     layout = ParameterLayout.for_robot(robot)
@@ -132,6 +147,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         cond = c.get("condition_number")
         print(f"conditioning: largest scaled CRB (3.39) {c['scaled_crb_max']:.3g} ({c.get('scaled_crb_worst')}), "
               f"condition number {'singular' if cond is None else f'{cond:.3g}'}", file=out)
+    cv = result.cross_validation
+    if cv is not None:
+        line = f"cross-validation ({cv.folds} folds by configuration): position rms {cv.position_rms_m * 1e3:.4f} mm"
+        if cv.direction_rms_rad is not None:
+            line += f", direction rms {np.rad2deg(cv.direction_rms_rad):.4f} deg"
+        print(line, file=out)
     for warning in result.warnings:
         print(f"warning: {warning}", file=out)
     if args.out:
@@ -227,6 +248,13 @@ def register(sub) -> None:
     c.add_argument("--jacobian", choices=["exact", "fd"], default="exact")
     c.add_argument("--eps-f", type=positive_float, default=1e-9, help="error-change tolerance (2.26)")
     c.add_argument("--max-iterations", type=positive_int, default=200)
+    c.add_argument("--loss", choices=["linear", "huber", "cauchy", "soft_l1"], default="linear",
+                   help="robust loss on each pose's residual, scale from the stated sigma (IRLS)")
+    c.add_argument("--bootstrap", type=int, default=0, metavar="K",
+                   help="bootstrap replicates over configurations for std_bootstrap (0: none)")
+    c.add_argument("--cv", type=int, default=0, metavar="K",
+                   help="leave-configurations-out K-fold cross-validation of the prediction error (0: none)")
+    c.add_argument("--seed", type=seed, default=0, help="seed of the bootstrap and the folds")
     c.add_argument("--out", help="write result.json here (- for stdout)")
     c.set_defaults(func=cmd_calibrate)
 
