@@ -55,6 +55,7 @@ from calib.identifiability import TOL_REDUNDANT, TOL_SINGULAR, TOL_VECTOR, Ident
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
 from calib.parameters import ct_from_transform, nominal_vector
+from calib.prior import Prior
 from calib.robot import Robot
 from calib.robust import RobustSolve, check_loss, robust_solve
 from calib.solvers import SolveResult, SolverOptions, Status
@@ -122,6 +123,12 @@ class CalibrationOptions:
         bootstrap: Bootstrap replicates over configurations for ``std_bootstrap`` (0: none).
         cv: Folds of the leave-configurations-out cross-validation (0: none, else >= 2).
         seed: Seed of the bootstrap resampling and the fold assignment.
+        prior: A previous result (:func:`calib.prior.load_prior`) to start from; with
+            ``free``, the parameters not freed are held at its values, not at nominal
+            (partial calibration, 7.2), and the sigma of the freed ones includes the
+            propagated uncertainty of the held ones (docs/partial-calibration.md).
+        free: The only parameters to identify (all others held), or None. With
+            ``fix="auto"`` the identifiability analysis may still fix some of them.
     """
 
     scheme: str = "nested"
@@ -136,6 +143,8 @@ class CalibrationOptions:
     bootstrap: int = 0
     cv: int = 0
     seed: int = 0
+    prior: Prior | None = None
+    free: tuple[str, ...] | None = None
 
     def __post_init__(self):
         check_loss(self.loss)
@@ -351,6 +360,9 @@ class CalibrationResult:
     identifiability: IdentifiabilityReport | None = None
     warnings: tuple[str, ...] = ()
     std_sandwich: dict[str, float] = field(default_factory=dict)
+    prior_source: str | None = None
+    held_at_prior: tuple[str, ...] = ()
+    std_conditional: dict[str, float] = field(default_factory=dict)
     std_bootstrap: dict[str, float] | None = None
     cross_validation: CrossValidation | None = None
     rows: tuple[dict, ...] = ()
@@ -415,6 +427,9 @@ class CalibrationResult:
             "cross_validation": None if self.cross_validation is None else self.cross_validation.to_json(),
             "rows": list(self.rows),
             "outliers": list(self.outliers),
+            "prior": self.prior_source,
+            "held_at_prior": list(self.held_at_prior),
+            "std_conditional": self.std_conditional or None,
         }
         return _finite_or_none(out)
 
@@ -433,6 +448,9 @@ def select_fixed(
     """The parameters held at nominal, and the identifiability report behind ``auto``."""
     layout = model.layout
     fixed = list(layout.parameter_set_fixed(options.params) if options.params else ())
+    if options.free is not None:
+        layout.indices(options.free)  # validates names
+        fixed += [n for n in layout.names if n not in options.free and n not in fixed]
     report = None
     if isinstance(options.fix, tuple):
         layout.indices(options.fix)  # validates names
@@ -442,6 +460,18 @@ def select_fixed(
         joint_sigma = check_joint_sigma(options.joint_sigma, model.robot)
         report = analyze(model, beta0, free, joint_sigma=joint_sigma)
         fixed += [n for n in report.suggested_fixed if n not in fixed]
+        if options.free is not None:
+            # A partial calibration frees whole links; a parameter that the held ones make
+            # nearly dependent (scaled CRB above the warning level) stays at the prior too.
+            while True:
+                rest = [n for n in layout.names if n not in fixed]
+                if not rest:
+                    break
+                crb = analyze(model, beta0, rest, joint_sigma=joint_sigma).scaled_crb
+                worst = max(rest, key=lambda n: crb.get(n, 0.0))
+                if not crb.get(worst, 0.0) > SCALED_CRB_WARNING:
+                    break
+                fixed.append(worst)
     return tuple(n for n in layout.names if n in fixed), report
 
 
@@ -498,8 +528,35 @@ def _solve_once(
     return _Solved(beta, sol, int(kin_free.size), robust)
 
 
+def _with_prior_uncertainty(
+    model: CalibrationModel, beta: np.ndarray, free: tuple[str, ...], held: tuple[str, ...], prior: Prior,
+    unc: Uncertainty,
+) -> Uncertainty:
+    """Add the held parameters' prior uncertainty to the freed ones' (docs/partial-calibration.md).
+
+    beta_f minimizes S(beta_f, beta_h) with beta_h held at the prior's estimate; to first
+    order a held error d_h moves it by -A d_h, A = (J_f^T J_f)^-1 J_f^T J_h, so
+    Cov(beta_f) = Cov_conditional + A Sigma_h A^T with Sigma_h the prior's covariance of
+    the held parameters (independent of the new data's noise).
+    """
+    if not held:
+        return unc
+    layout = model.layout
+    idx = layout.indices(list(free) + list(held))
+    _, J = model.jacobian(beta, idx)
+    nf = len(free)
+    Jf, Jh = J[:, :nf], J[:, nf:]
+    A = np.linalg.lstsq(Jf, Jh, rcond=None)[0]
+    Sigma_h = prior.covariance_of(held)
+    with np.errstate(invalid="ignore"):
+        total = unc.covariance + A @ Sigma_h @ A.T
+    std = {n: float(np.sqrt(total[k, k])) if np.isfinite(total[k, k]) and math.isfinite(unc.std[n]) else math.inf
+           for k, n in enumerate(free)}
+    return replace(unc, covariance=total, std=std)
+
+
 def _local_minimum(
-    model: CalibrationModel, solved: _Solved, dof: int, scheme: str
+    model: CalibrationModel, solved: _Solved, dof: int, scheme: str, free: tuple[str, ...] = ()
 ) -> tuple[bool, float, str]:
     """The local-minimum test (module docs): (suspected, chi-square p, reason)."""
     S = solved.sol.cost
@@ -511,7 +568,8 @@ def _local_minimum(
             f"the final cost is implausible for the stated noise: variance factor {S / dof:.3g} > "
             f"{LOCAL_MINIMUM_FACTOR:g} and chi-square p = {p:.2g} < {LOCAL_MINIMUM_P:g} ({dof} dof)"
         )
-    if scheme == "generic":
+    if scheme == "generic" and all(n in free for n in model.layout.names[model.layout.ct]):
+        # Only when CT is free: a CT held at a prior's value is not meant to be optimal here.
         r = model.reduced_residual(solved.beta[: model.n_kin])
         S_reg = float(r @ r)
         if S - S_reg > max(1.0, 1e-6 * S):
@@ -636,9 +694,11 @@ def calibrate(
     pre_fixed = set(layout.parameter_set_fixed(options.params) if options.params else ())
     if isinstance(options.fix, tuple):
         pre_fixed |= set(options.fix)
+    if options.free is not None:
+        pre_fixed |= set(layout.names) - set(options.free)
     _check_equations(data, robot.measurement.effective_dimension, layout.n - len(pre_fixed))
-    beta0 = initial_parameters(model)
-    nominal = beta0.copy()
+    nominal = initial_parameters(model)
+    beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()
     fixed, report = select_fixed(model, beta0, options)
     free = tuple(n for n in layout.names if n not in fixed)
     free_idx = layout.indices(free)
@@ -663,9 +723,10 @@ def calibrate(
     if (
         options.fix == "auto"
         and options.refree
+        and options.free is None
         and report is not None
         and solved.sol.converged
-        and not _local_minimum(model, solved, dof, options.scheme)[0]  # no re-analysis at a local minimum
+        and not _local_minimum(model, solved, dof, options.scheme, free)[0]  # no re-analysis at a local minimum
     ):
         vf1 = float(solved.sol.cost / dof) if dof > 0 else float("nan")
         at_est, refreed, notes = _reanalyze(model, solved, fixed, report, options, vf1, nominal)
@@ -691,11 +752,17 @@ def calibrate(
     pred = model.predict(beta)
     _, J = model.jacobian(beta, free_idx)
     unc = uncertainty(J, free, sol.cost, n_eq)
+    held: tuple[str, ...] = ()
+    std_conditional: dict[str, float] = {}
+    if options.prior is not None and options.free is not None:
+        held = tuple(n for n in options.prior.free if n in fixed)
+        std_conditional = dict(unc.std)
+        unc = _with_prior_uncertainty(model, beta, free, held, options.prior, unc)
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed)
     warnings += diag.warnings
-    suspected, p, reason = _local_minimum(model, solved, dof, options.scheme)
+    suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free)
     if suspected and diag.outliers and options.loss == "linear":
         # A few blunders raise the cost as much as a local minimum does; say which it is.
         suspected = False
@@ -785,6 +852,9 @@ def calibrate(
         rows=diag.rows,
         outliers=diag.outliers,
         loss=options.loss,
+        prior_source=None if options.prior is None else options.prior.source,
+        held_at_prior=held,
+        std_conditional=std_conditional,
     )
 
 

@@ -19,7 +19,7 @@ from calib.identify import (
     select_fixed,
 )
 from calib.model import CalibrationModel
-from calib.parameters import PARAMETER_SETS, ParameterLayout
+from calib.parameters import CT_NAMES, PARAMETER_SETS, ParameterLayout
 from calib.robot import load_robot
 from calib.solvers import SolverOptions, Status
 from calib.units import format_table, to_display, unit_of
@@ -110,16 +110,48 @@ def residual_table(result: CalibrationResult) -> str:
     return format_table(header, rows)
 
 
+def free_option(args: argparse.Namespace, robot) -> tuple[str, ...] | None:
+    """``--free NAMES`` or ``--free-links L,...`` (every DH/EDH and C parameter of those links)."""
+    if args.free is not None and args.free_links is not None:
+        raise UsageError("--free and --free-links: give one of them")
+    if args.free is not None:
+        names = tuple(n.strip() for n in args.free.split(",") if n.strip())
+        if not names:
+            raise UsageError("--free: expected a comma-separated list of parameter names")
+        ParameterLayout.for_robot(robot).indices(names)  # names the unknown one
+        return names
+    if args.free_links is not None:
+        try:
+            links = {int(v) for v in args.free_links.split(",")}
+        except ValueError:
+            raise UsageError(f"--free-links: expected comma-separated link numbers, got {args.free_links!r}") from None
+        bad = sorted(k for k in links if not 1 <= k <= robot.n_joints)
+        if bad:
+            raise UsageError(f"--free-links: link {bad[0]} does not exist; this robot has links 1..{robot.n_joints}")
+        layout = ParameterLayout.for_robot(robot)
+        return tuple(n for n, j in zip(layout.names, layout.joint_of, strict=True) if j in links)
+    return None
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    check_outputs({"--out": args.out}, [args.robot, args.data, args.validate])
+    from calib.prior import load_prior
+
+    check_outputs({"--out": args.out}, [args.robot, args.data, args.validate, args.prior])
     out = console(args.out)
     robot = load_robot(args.robot)
     data = load_measurements(args.data, robot)
     validation = load_measurements(args.validate, robot) if args.validate else None
+    free = free_option(args, robot)
+    prior = None if args.prior is None else load_prior(args.prior, robot)
+    # A partial calibration holds CT at the prior's value: the generic scheme (7.2.3).
+    scheme = args.scheme or ("generic" if free is not None and not all(n in free for n in CT_NAMES) else "nested")
+    fix = args.fix if args.fix is not None else ("none" if args.free is not None else "auto")
     options = CalibrationOptions(
-        scheme=args.scheme,
+        scheme=scheme,
         params=args.params,
-        fix=fix_option(args.fix),
+        fix=fix_option(fix),
+        prior=prior,
+        free=free,
         ct_guess=None if args.ct_guess is None else np.array(floats(args.ct_guess, 6, "--ct-guess")),
         jacobian=args.jacobian,
         solver=SolverOptions(method=args.solver, damping=args.damping, eps_f=args.eps_f,
@@ -133,8 +165,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     layout = ParameterLayout.for_robot(robot)
     print(f"robot {robot.name}: {data.n_poses} poses, measurement {robot.measurement.kind}, "
           f"scheme {result.scheme}, {len(result.free)} free parameters", file=out)
-    if result.fixed:
-        print("fixed at nominal: " + ", ".join(result.fixed), file=out)
+    if result.held_at_prior:
+        print(f"held at the values of {result.prior_source}: " + ", ".join(result.held_at_prior), file=out)
+        print("1 sigma includes their prior uncertainty (std_conditional in result.json: without it)", file=out)
+    at_nominal = [n for n in result.fixed if n not in result.held_at_prior]
+    if at_nominal:
+        print(("held at the prior's values" if result.prior_source else "fixed at nominal") + ": "
+              + ", ".join(at_nominal), file=out)
     print(file=out)
     print(parameter_table(result, layout), file=out)
     print(file=out)
@@ -237,10 +274,17 @@ def register(sub) -> None:
     c.add_argument("--robot", required=True, help="robot.toml")
     c.add_argument("--data", required=True, help="calibration measurements (CSV)")
     c.add_argument("--validate", help="validation measurements (CSV)")
-    c.add_argument("--scheme", choices=["nested", "generic"], default="nested")
+    c.add_argument("--scheme", choices=["nested", "generic"], default=None,
+                   help="default nested; generic for a partial calibration that holds CT (--free, --free-links)")
     c.add_argument("--params", choices=list(PARAMETER_SETS), default=None,
                    help="parameter set of Table 6.3 (default: every parameter the robot file defines)")
-    c.add_argument("--fix", default="auto", help="auto | none | NAME,NAME,... held at nominal")
+    c.add_argument("--fix", default=None,
+                   help="auto | none | NAME,NAME,... held at nominal (default auto; none with --free)")
+    c.add_argument("--prior", help="a previous result.json to start from; with --free, the others are held at its "
+                                   "values (partial calibration, 7.2)")
+    c.add_argument("--free", help="identify only these parameters: NAME,NAME,...")
+    c.add_argument("--free-links", help="identify only the DH/EDH and C parameters of these links: L,L,... "
+                                        "(the unidentifiable among them are fixed, --fix auto)")
     c.add_argument("--ct-guess", help="generic scheme: initial CT X,Y,Z,R1,R2,R3 [m, rad]")
     c.add_argument("--solver", choices=["lm", "gn", "scipy"], default="lm")
     c.add_argument("--damping", choices=["marquardt", "identity"], default="marquardt",

@@ -1,0 +1,77 @@
+"""Partial calibration (thesis 7.2): start from a previous result, identify only some links,
+hold the rest at the prior's values, and say how uncertain the freed parameters really are."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from calib.identify import CalibrationOptions, calibrate
+from calib.parameters import ParameterLayout
+from calib.prior import Prior
+from conftest import random_configs, random_robot, synthesize
+
+FREE = ("theta4", "a4", "alpha4", "b4", "beta4")  # the "cartridge": the last link
+# DH parameters a PZ device cannot see (base frame 5.3.3, last link 5.3.4): the truth is
+# expressed with them at nominal, as the bench's world files do ("canonical").
+CANONICAL = ("d1", "theta1", "d4")
+
+
+def _experiment(seed: int):
+    rng = np.random.default_rng(seed)
+    robot = random_robot(rng, kinds="RRRR", compliance=False, n_tools=1, kind="PZ")
+    robot = robot.with_measurement(sigma_p=20e-6, sigma_z=5e-4)
+    layout = ParameterLayout.for_robot(robot)
+    truth = layout.nominal(robot)
+    for k, kind in enumerate(layout.kinds):
+        if kind in ("length", "angle") and layout.names[k] not in CANONICAL:
+            truth[k] += rng.normal(0, 5e-4 if kind == "length" else 2e-3)
+    truth[layout.ct] = [0.3, -0.2, 0.5, 0.4, -0.3, 0.2]
+    tool = np.zeros(40, int)
+    full = synthesize(robot, truth, random_configs(robot, rng, 40), None, tool, rng, noise=True)
+    exchanged = truth.copy()
+    for n in FREE:  # a tool exchange changes the last link only
+        exchanged[layout.index[n]] += rng.normal(0, 5e-4 if n in ("a4", "b4") else 2e-3)
+    after = synthesize(robot, exchanged, random_configs(robot, rng, 40), None, tool, rng, noise=True)
+    return robot, layout, full, after, exchanged
+
+
+def _prior(result, layout) -> Prior:
+    return Prior(result.beta, result.free, np.nan_to_num(result.covariance, nan=0.0), result.T_cmm_base, "full")
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_partial_calibration_holds_the_prior_and_recovers_the_exchanged_link(seed):
+    robot, layout, full_data, after, truth = _experiment(seed)
+    full = calibrate(robot, full_data, CalibrationOptions())
+    assert full.converged
+    prior = _prior(full, layout)
+    part = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=FREE))
+    assert part.converged, part.status
+    assert part.free == FREE
+    held = [k for k, n in enumerate(layout.names) if n not in FREE]
+    np.testing.assert_array_equal(part.beta[held], full.beta[held])  # held at the prior, not at nominal
+    assert set(part.held_at_prior) == set(full.free) - set(FREE)
+    for n in FREE:
+        # The propagated sigma includes the held parameters' prior uncertainty: never below the conditional one.
+        assert part.std[n] >= part.std_conditional[n] * (1 - 1e-12)
+        z = (part.beta[layout.index[n]] - truth[layout.index[n]]) / part.std[n]
+        assert abs(z) < 4, (n, z)
+    doc = part.to_json()
+    assert doc["prior"] == "full" and doc["std_conditional"].keys() == set(FREE)
+    json.dumps(doc)
+
+
+def test_propagation_matters_when_the_prior_is_uncertain():
+    """With a prior ten times less certain, the freed sigma grows; the conditional sigma does not."""
+    robot, layout, full_data, after, _ = _experiment(3)
+    full = calibrate(robot, full_data, CalibrationOptions())
+    prior = _prior(full, layout)
+    loose = Prior(prior.beta, prior.free, prior.covariance * 100, prior.T_cmm_base, "loose")
+    a = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=FREE))
+    b = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=loose, free=FREE))
+    for n in FREE:
+        assert b.std_conditional[n] == pytest.approx(a.std_conditional[n], rel=1e-9)
+        assert b.std[n] > a.std[n]
