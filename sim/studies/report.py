@@ -5,9 +5,6 @@ summary computed in the run; the thesis' figures come from ``thesis_reference.to
 
 from __future__ import annotations
 
-import base64
-import html
-import io
 from pathlib import Path
 
 import matplotlib
@@ -16,17 +13,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from calib.io import atomic_write_bytes, atomic_write_text, json_text  # noqa: E402
 from calib.units import to_display, unit_of  # noqa: E402
+from sim.studies.pages import png_bytes, write_pages  # noqa: E402
 
 PARAM_LABEL = {"ct": "CT", "ct+dh": "CT+DH", "ct+dh+c": "CT+DH+C"}
-
-
-def _png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight", metadata={"Software": None})
-    plt.close(fig)
-    return buf.getvalue()
 
 
 def convergence_figure(summary: dict) -> bytes:
@@ -42,7 +32,7 @@ def convergence_figure(summary: dict) -> bytes:
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("cost S = sum r^2 (whitened)")
     axes[0].legend()
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def payload_figure(summary: dict) -> bytes:
@@ -56,7 +46,7 @@ def payload_figure(summary: dict) -> bytes:
         ax.set_title(f"{PARAM_LABEL[p]}: validation points")
         ax.grid(True, axis="y", alpha=0.3)
     axes[0].set_ylabel("position error [mm]")
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def scenario_figure(summary: dict) -> bytes:
@@ -71,7 +61,7 @@ def scenario_figure(summary: dict) -> bytes:
     ax.set_yscale("log")
     ax.set_ylabel("position error [mm]")
     ax.grid(True, axis="y", which="both", alpha=0.3)
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def _mm(v) -> str:
@@ -167,55 +157,8 @@ def markdown(summary: dict, figures: dict[str, str]) -> str:
     return "\n".join(lines)
 
 
-def _html(md_text: str) -> str:
-    """A minimal Markdown-to-HTML for this report's own subset (headings, tables, lists, images)."""
-    body, in_table = [], False
-    for line in md_text.split("\n"):
-        if line.startswith("|"):
-            cells = [c.strip() for c in line.strip("|").split("|")]
-            if all(set(c) <= set("-") and c for c in cells):
-                continue
-            if not in_table:
-                body.append("<table>")
-                in_table = True
-                body.append("<tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cells) + "</tr>")
-            else:
-                body.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
-            continue
-        if in_table:
-            body.append("</table>")
-            in_table = False
-        if line.startswith("!["):
-            alt, src = line[2:].split("](")
-            body.append(f'<p><img alt="{html.escape(alt)}" src="{src[:-1]}"></p>')
-        elif line.startswith("#"):
-            level = len(line) - len(line.lstrip("#"))
-            body.append(f"<h{level}>{html.escape(line[level:].strip())}</h{level}>")
-        elif line.startswith("- "):
-            body.append(f"<li>{html.escape(line[2:])}</li>")
-        elif line.strip():
-            text = html.escape(line).replace("**", "")
-            body.append(f"<p>{text}</p>")
-    if in_table:
-        body.append("</table>")
-    style = ("body{font-family:sans-serif;max-width:70em;margin:2em auto;}table{border-collapse:collapse;}"
-             "td,th{border:1px solid #bbb;padding:2px 8px;text-align:right;}img{max-width:100%;}")
-    return ("<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>AR-607 scenario</title>"
-            f"<style>{style}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
-
-
 def write_report(summary: dict, out: str | Path) -> Path:
     """Write figures, report.md, report.html and summary.json into ``out``."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     pngs = {"convergence": convergence_figure(summary), "payload": payload_figure(summary),
             "scenarios": scenario_figure(summary)}
-    names = {}
-    for key, data in pngs.items():
-        path = atomic_write_bytes(out / f"figure_{key}.png", data)
-        names[key] = path.name
-    atomic_write_text(out / "report.md", markdown(summary, names))
-    embedded = {k: "data:image/png;base64," + base64.b64encode(v).decode() for k, v in pngs.items()}
-    atomic_write_text(out / "report.html", _html(markdown(summary, embedded)))
-    atomic_write_text(out / "summary.json", json_text("summary", summary, sort_keys=True))
-    return out / "report.html"
+    return write_pages(out, "AR-607 scenario", lambda figs: markdown(summary, figs), pngs, summary)
