@@ -7,19 +7,17 @@ measurements ``p_m``, ``u_m`` in the device frame, find the T_cmm_base minimizin
 
 which is (5.32), (5.38) or (5.27)/(5.41) divided by sigma_p^2 (w = sigma_p / sigma_z).
 The translation follows from the centroids (5.35); the rotation is the weighted
-Wahba problem max tr(R^T M) with M of (5.36), (5.40) or (5.41). We solve it with
-``scipy.spatial.transform.Rotation.align_vectors``, which reaches the same optimum as
-(5.37) but never returns a reflection; :func:`thesis_rotation` is (5.37) itself, kept
-for comparison.
+Wahba problem max tr(R^T M) with M of (5.36), (5.40) or (5.41). We solve it by the
+3x3 SVD of M (Kabsch/Umeyama): M = U S V^T, R = U diag(1, 1, det(U V^T)) V^T, which is
+(5.37) when det(M) > 0 and the best proper rotation otherwise (never a reflection);
+:func:`thesis_rotation` is (5.37) itself, kept for comparison.
 """
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from calib.errors import RegistrationError
 
@@ -87,22 +85,30 @@ def register(
 def register_moment(M: np.ndarray, p_m_mean: np.ndarray, p_b_mean: np.ndarray, n_points: int) -> Registration:
     """Registration from the weighted moment matrix M = sum_i w_i a_i b_i^T.
 
-    The Wahba cost depends on the data only through M, so the optimal rotation of the
-    vector pairs (a_i, b_i) is that of the three pairs (M e_k, e_k), whose moment is M:
-    scipy's ``align_vectors`` solves it (reflection-safe) at a fraction of the cost.
+    The Wahba cost depends on the data only through M, so the optimal rotation comes
+    from M's 3x3 SVD alone (:func:`kabsch_rotation`).
+
+    Args:
+        M: Weighted moment matrix, shape (3, 3) [m^2 / sigma^2].
+        p_m_mean: Centroid of the measured points in {m}, shape (3,) [m].
+        p_b_mean: Centroid of the model points in {b}, shape (3,) [m].
+        n_points: Number of points (for the error message).
+
+    Returns:
+        The registration.
 
     Raises:
         RegistrationError: the optimum is not unique.
     """
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # degenerate M: reported below
-        rotation, _ = Rotation.align_vectors(M.T, np.eye(3))
-    R = rotation.as_matrix()
+    R, s = kabsch_rotation(M)
     K = M @ R.T
     K = 0.5 * (K + K.T)
     H = np.trace(K) * np.eye(3) - K
-    eig_min = np.linalg.eigvalsh(H)[0]
-    if not (np.trace(K) > 0 and eig_min > DEGENERACY_TOLERANCE * np.trace(K)):
+    # K = U diag(s) U^T with s = (s1, s2, det * s3), so H's smallest eigenvalue is
+    # tr(K) - s1 = s2 + det * s3: no eigen-decomposition needed.
+    trace = s[0] + s[1] + s[2]
+    eig_min = s[1] + s[2]
+    if not (trace > 0 and eig_min > DEGENERACY_TOLERANCE * trace):
         raise RegistrationError(
             f"registration impossible: the {n_points} points are collinear (or coincide) and no directions fix "
             "the rotation about their line; measure non-collinear points or use a PZ/T device"
@@ -111,6 +117,25 @@ def register_moment(M: np.ndarray, p_m_mean: np.ndarray, p_b_mean: np.ndarray, n
     T[:3, :3] = R
     T[:3, 3] = p_m_mean - R @ p_b_mean  # (5.35)
     return Registration(T, K, H, p_b_mean, p_m_mean)
+
+
+def kabsch_rotation(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation maximizing tr(R^T M) (Kabsch/Umeyama), with the reflection guard.
+
+    Args:
+        M: Moment matrix, shape (3, 3).
+
+    Returns:
+        R, a proper rotation, shape (3, 3); the signed singular values
+        (s1, s2, d s3) with d = det(U V^T) = +-1, descending s1 >= s2 >= s3 >= 0,
+        shape (3,): the eigenvalues of K = M R^T.
+    """
+    U, s, Vt = np.linalg.svd(M)
+    if np.linalg.det(U @ Vt) < 0:
+        U = U.copy()
+        U[:, 2] = -U[:, 2]
+        s = s * np.array([1.0, 1.0, -1.0])
+    return U @ Vt, s
 
 
 def thesis_rotation(M: np.ndarray) -> np.ndarray:

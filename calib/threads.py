@@ -1,0 +1,85 @@
+"""BLAS thread count: one thread by default, the user's explicit setting wins.
+
+No fkcal matrix is large enough to gain from a second BLAS thread, and on a loaded
+machine OpenBLAS' spinning threads make small products 1.3-20x slower (issue 14,
+docs/benchmarks.md). The thread pools read their size from the environment when the
+BLAS library is loaded, i.e. when numpy is first imported, so :func:`limit_blas_threads`
+must run before that; this module therefore imports nothing heavy (no numpy).
+
+Entry points call it first thing::
+
+    from calib.threads import limit_blas_threads
+    limit_blas_threads()          # before anything imports numpy
+    import numpy as np            # noqa: E402
+
+At run time (numpy already loaded) use :func:`blas_threads`, a ``threadpoolctl`` context.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Iterator, Mapping, MutableMapping
+from contextlib import contextmanager
+
+# The variables the common BLAS / OpenMP runtimes read at load time.
+THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+DEFAULT_THREADS = "1"
+
+
+def limit_blas_threads(environ: MutableMapping[str, str] | None = None, threads: str = DEFAULT_THREADS) -> dict:
+    """Pin BLAS/OpenMP to ``threads`` threads unless the user chose a count.
+
+    If any of :data:`THREAD_VARIABLES` is set (to a non-empty value) the user has made
+    a choice and nothing is changed, so ``OMP_NUM_THREADS=2 fkcal ...`` keeps 2 threads
+    for OpenBLAS too, as OpenBLAS itself would read it. Otherwise all three are set.
+
+    Call it before numpy is imported: afterwards the environment no longer reaches the
+    loaded BLAS (a warning-free no-op apart from the environment; use
+    :func:`blas_threads` then).
+
+    Args:
+        environ: The environment to edit (default ``os.environ``).
+        threads: The thread count to set, as a string (default "1").
+
+    Returns:
+        The variables this call set, name -> value (empty when the user's choice was kept).
+    """
+    env = os.environ if environ is None else environ
+    if any(env.get(name, "").strip() for name in THREAD_VARIABLES):
+        return {}
+    changed = {name: threads for name in THREAD_VARIABLES}
+    env.update(changed)
+    return changed
+
+
+def numpy_loaded(modules: Mapping[str, object] | None = None) -> bool:
+    """Whether numpy has been imported already (then :func:`limit_blas_threads` is late)."""
+    return "numpy" in (sys.modules if modules is None else modules)
+
+
+@contextmanager
+def blas_threads(threads: int | None) -> Iterator[None]:
+    """Run a block with ``threads`` BLAS threads (``threadpoolctl.threadpool_limits``).
+
+    Args:
+        threads: Thread count for the block; None leaves the pools as they are (e.g.
+            to time "the default" next to a pinned run).
+
+    Yields:
+        Nothing; the previous limits are restored on exit.
+    """
+    if threads is None:
+        yield
+        return
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=int(threads), user_api="blas"):
+        yield
+
+
+def blas_info() -> list[dict]:
+    """The loaded BLAS pools (``threadpoolctl.threadpool_info``), for reports."""
+    from threadpoolctl import threadpool_info
+
+    return [p for p in threadpool_info() if p.get("user_api") == "blas"]
