@@ -7,6 +7,12 @@ Jacobian exceeds; an analytically zero singular value comes out near 1e-15):
 * redundant: ||J_j|| <= TOL_REDUNDANT * max_k ||J_k|| on the whitened Jacobian;
 * singular: sigma_v < TOL_SINGULAR * sigma_1 of J_s = V_e^-1/2 J D^-1 (3.34);
 * vector entries (3.43): V_uv^2 > TOL_VECTOR * max(max_i V_iv^2, max_j V_uj^2).
+
+Everything here depends on the whitened Jacobian J (m x n, m up to ~10^5 rows) only
+through inner products of its columns, so :func:`analyze` factors it once, J = Q R
+(Householder QR, R of shape (min(m, n), n)), and works on R: J[:, c] and R[:, c] have
+the same singular values and right singular vectors for every column subset c, and
+J_c^T J_c = R_c^T R_c. The ~20 SVDs of the group analysis are then n x n.
 """
 
 from __future__ import annotations
@@ -145,12 +151,21 @@ def joint_jacobian(model: CalibrationModel, beta: np.ndarray) -> np.ndarray:
     return np.stack(blocks, axis=1).reshape(model.m, -1)
 
 
-def _nullity(Js: np.ndarray, cols: list[int]) -> int:
+def _r_factor(J: np.ndarray) -> np.ndarray:
+    """R of J = Q R, shape (min(m, n), n): same column inner products as J (m, n)."""
+    if J.shape[0] <= J.shape[1] or J.shape[1] == 0:
+        return J.copy()  # already no taller than wide: nothing to gain
+    return np.linalg.qr(J, mode="r")
+
+
+def _nullity(Rs: np.ndarray, cols: list[int]) -> int:
+    """Number of zero singular values of J_s[:, cols], from its R factor Rs."""
     if not cols:
         return 0
-    A = Js[:, cols]
+    A = Rs[:, cols]
     s = np.linalg.svd(A, compute_uv=False)
-    # Fewer rows than columns: the missing singular values are zero.
+    # Fewer rows than columns: the missing singular values are zero. R has
+    # min(m, n) rows, so this is the same count as on J_s itself.
     return int(np.sum(s < TOL_SINGULAR * s[0])) + max(0, A.shape[1] - A.shape[0])
 
 
@@ -184,7 +199,8 @@ def analyze(
     redundant = {free[k]: _redundant_cause(model, beta, free[k]) for k in np.flatnonzero(redundant_mask)}
     keep = [k for k in range(len(free)) if not redundant_mask[k]]
     names = [free[k] for k in keep]
-    Js = Jw[:, keep] / norms[keep]  # (3.34), D = column norms (3.32)
+    Rw = _r_factor(Jw)  # one QR of the tall whitened Jacobian; all SVDs below are n x n
+    Js = Rw[:, keep] / norms[keep]  # R factor of J_s (3.34), D = column norms (3.32)
     if Js.shape[1] > 0:
         _, S, Vt = np.linalg.svd(Js, full_matrices=Js.shape[0] < Js.shape[1])
         S = np.concatenate([S, np.zeros(Vt.shape[0] - S.size)])  # fewer equations than parameters
@@ -243,7 +259,7 @@ def analyze(
             crb_std[names[c]] = float(np.sqrt(crb_s[k, k]) / d[k])  # (3.38)
     vb = None
     if bias_bounds:
-        vb = _variance_bias(Jw, norms, free, suggested, bias_bounds)
+        vb = _variance_bias(Rw, norms, free, suggested, bias_bounds)
     notes = ()
     if gimbal_lock:
         notes = ("a CT Euler angle is dependent on other CT angles: gimbal lock, choose another sequence (5.1.2)",)
@@ -279,7 +295,11 @@ def _components(flagged: list[int], P: np.ndarray) -> list[list[int]]:
 
 
 def _variance_bias(Jw, norms, free, suggested, bounds: dict[str, float]) -> VarianceBias:
-    """Sufficient condition (3.50): ||J2s_perp^T J2s_perp|| sum B2s^2 <= 1."""
+    """Sufficient condition (3.50): ||J2s_perp^T J2s_perp|| sum B2s^2 <= 1.
+
+    Jw may be the whitened Jacobian or its R factor: the value depends on column inner
+    products only.
+    """
     unknown = [n for n in bounds if n not in free]
     if unknown:
         raise ParameterError(f"bias bound for '{unknown[0]}', which is not a free parameter")
