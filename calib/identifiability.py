@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib.errors import ParameterError
-from calib.model import CalibrationModel
 from calib.kinematics import cross, tool_poses
+from calib.model import CalibrationModel
 from calib.parameters import transform_from_ct
 
 TOL_REDUNDANT = 1e-9
