@@ -9,8 +9,12 @@ must run before that; this module therefore imports nothing heavy (no numpy).
 Entry points call it first thing::
 
     from calib.threads import limit_blas_threads
-    limit_blas_threads()          # before anything imports numpy
-    import numpy as np            # noqa: E402
+    limit_blas_threads()
+
+Note that ``import calib.threads`` runs ``calib/__init__``, which imports numpy; the
+function then also limits the already-loaded pools through ``threadpoolctl``. To pin
+the pools before they start, load this file on its own (it needs only the standard
+library; see docs/benchmarks.md) or set the variables in the shell.
 
 At run time (numpy already loaded) use :func:`blas_threads`, a ``threadpoolctl`` context.
 """
@@ -34,13 +38,15 @@ def limit_blas_threads(environ: MutableMapping[str, str] | None = None, threads:
     a choice and nothing is changed, so ``OMP_NUM_THREADS=2 fkcal ...`` keeps 2 threads
     for OpenBLAS too, as OpenBLAS itself would read it. Otherwise all three are set.
 
-    Call it before numpy is imported: afterwards the environment no longer reaches the
-    loaded BLAS (a warning-free no-op apart from the environment; use
-    :func:`blas_threads` then).
+    Best called before numpy is imported: the pools then start with one thread. If
+    numpy (and so its BLAS) is already loaded -- ``import calib`` loads it -- the limit
+    is also applied to the running pools with ``threadpoolctl`` (for the rest of the
+    process), so calling it late is still correct, only a little slower.
 
     Args:
-        environ: The environment to edit (default ``os.environ``).
-        threads: The thread count to set, as a string (default "1").
+        environ: The environment to edit (default ``os.environ``). When given, only
+            that mapping is edited and the running pools are left alone.
+        threads: The thread count to set, as a string of a positive integer (default "1").
 
     Returns:
         The variables this call set, name -> value (empty when the user's choice was kept).
@@ -50,7 +56,15 @@ def limit_blas_threads(environ: MutableMapping[str, str] | None = None, threads:
         return {}
     changed = {name: threads for name in THREAD_VARIABLES}
     env.update(changed)
+    if environ is None and numpy_loaded():
+        global _RUNTIME_LIMIT
+        from threadpoolctl import threadpool_limits
+
+        _RUNTIME_LIMIT = threadpool_limits(limits=int(threads), user_api="blas")  # kept: lasts for the process
     return changed
+
+
+_RUNTIME_LIMIT = None
 
 
 def numpy_loaded(modules: Mapping[str, object] | None = None) -> bool:

@@ -11,8 +11,10 @@ import os
 import tempfile
 import zipfile
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -20,6 +22,12 @@ from calib.oct.errors import VolumeError
 
 KEYS = ("volume", "spacing_m", "origin_m", "axes")
 DEFAULT_AXES = (1, 0, 2)  # B-scans along y, A-lines along x, depth along z
+# Largest array a member may claim before anything is allocated [bytes]: 64x the
+# 64 MiB of a 256 x 256 x 1024 scan.
+MAX_MEMBER_BYTES = 4 * 2**30
+# zlib level of saved files: level 1 writes a typical scan ~7x faster than numpy's
+# savez_compressed (level 6) for a file a few per cent larger.
+COMPRESS_LEVEL = 1
 
 
 @dataclass(frozen=True)
@@ -101,6 +109,7 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
         raise VolumeError(f"{path}: not an npz archive (write it with numpy.savez_compressed)")
     arrays = {}
     try:
+        _check_member_sizes(path)
         with np.load(path, allow_pickle=False) as npz:
             missing = [k for k in KEYS if k not in npz.files]
             if missing:
@@ -127,10 +136,56 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
         raise VolumeError(str(err).replace("OCTVolume", str(path), 1)) from None
 
 
+def _check_member_sizes(path: Path) -> None:
+    """Refuse members whose npy header claims more data than the member or the limit holds.
+
+    ``np.load`` allocates the array a header claims before reading it, so a forged
+    header of 10^15 voxels would end in MemoryError; here only the headers are read.
+
+    Raises:
+        VolumeError: a claimed array exceeds :data:`MAX_MEMBER_BYTES` or the member's
+            uncompressed size, or a header is malformed.
+        zipfile.BadZipFile, zlib.error, EOFError, OSError: an unreadable archive.
+    """
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            key = info.filename.removesuffix(".npy")
+            if key not in KEYS or info.filename == key:
+                continue
+            with zf.open(info) as fh:
+                try:
+                    version = np.lib.format.read_magic(fh)
+                    if version == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                    elif version == (2, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+                    else:
+                        continue  # 3.0 (utf-8 field names): never a plain numeric array; np.load decides
+                except ValueError as err:
+                    raise VolumeError(f"{path}: key {key!r} is unreadable ({' '.join(str(err).split())})") from None
+                if dtype.hasobject:
+                    continue  # np.load refuses pickles with its own message
+                claimed = dtype.itemsize
+                for n in shape:
+                    claimed *= int(n)
+                stored = info.file_size - fh.tell()
+                if claimed > MAX_MEMBER_BYTES:
+                    raise VolumeError(
+                        f"{path}: key {key!r} claims shape {tuple(shape)} ({claimed:.3g} bytes), over the "
+                        f"{MAX_MEMBER_BYTES / 2**30:g} GiB limit per array"
+                    )
+                if claimed > stored:
+                    raise VolumeError(
+                        f"{path}: key {key!r} claims shape {tuple(shape)} ({claimed} bytes) but holds {stored} bytes"
+                    )
+
+
 def save_volume(path: str | os.PathLike, vol: OCTVolume) -> None:
     """Write a volume file atomically (temporary file in the same folder, then rename).
 
-    The file is written under exactly ``path`` (no ``.npz`` is appended).
+    The file is written under exactly ``path`` (no ``.npz`` is appended): a zip of one
+    ``.npy`` member per key, deflated at level :data:`COMPRESS_LEVEL` (what
+    ``numpy.savez_compressed`` writes, at a faster level), read by ``numpy.load``.
 
     Args:
         path: Target file.
@@ -148,14 +203,14 @@ def save_volume(path: str | os.PathLike, vol: OCTVolume) -> None:
         umask = os.umask(0o022)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give what open() would
+        members = {
+            "volume": vol.volume,
+            "spacing_m": vol.spacing_m.astype(np.float64),
+            "origin_m": vol.origin_m.astype(np.float64),
+            "axes": vol.axes.astype(np.int64),
+        }
         with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(
-                fh,
-                volume=vol.volume,
-                spacing_m=vol.spacing_m.astype(np.float64),
-                origin_m=vol.origin_m.astype(np.float64),
-                axes=vol.axes.astype(np.int64),
-            )
+            write_npz(fh, members)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -163,6 +218,26 @@ def save_volume(path: str | os.PathLike, vol: OCTVolume) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_npz(fh: BinaryIO, arrays: Mapping[str, np.ndarray], compresslevel: int = COMPRESS_LEVEL) -> None:
+    """Write arrays as an ``.npz`` archive (``numpy.savez_compressed``'s layout) at a chosen level.
+
+    ``numpy.savez_compressed`` always deflates at zlib's default level 6; level 1 is
+    several times faster on OCT volumes. ``numpy.load`` reads the result.
+
+    Args:
+        fh: Binary file object open for writing (not closed here).
+        arrays: Member name (without ``.npy``) -> array; no object arrays.
+        compresslevel: zlib level 0-9.
+
+    Raises:
+        ValueError: an array holds Python objects.
+    """
+    with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=compresslevel) as zf:
+        for key, arr in arrays.items():
+            with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(arr), allow_pickle=False)
 
 
 def _check_dtypes(arrays: dict, where: str) -> None:

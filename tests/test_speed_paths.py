@@ -1,0 +1,211 @@
+"""The fast paths of issue 14 agree with the slow ones they replace (no timings here:
+speed is measured in docs/benchmarks.md)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import warnings
+import zipfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
+from scipy.spatial.transform import Rotation
+
+import calib.threads as threads
+from calib.errors import RegistrationError
+from calib.identifiability import analyze, whitened_jacobian
+from calib.identify import initial_parameters
+from calib.model import CalibrationModel
+from calib.oct.errors import VolumeError
+from calib.oct.volume import MAX_MEMBER_BYTES, OCTVolume, load_volume, save_volume
+from calib.registration import kabsch_rotation, register_moment
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# --------------------------------------------------------------------------- BLAS threads
+
+
+def test_limit_sets_all_three_when_the_user_chose_none():
+    env = {"PATH": "/bin", "OMP_NUM_THREADS": " "}  # blank counts as unset
+    changed = threads.limit_blas_threads(env)
+    assert changed == {name: "1" for name in threads.THREAD_VARIABLES}
+    assert all(env[name] == "1" for name in threads.THREAD_VARIABLES) and env["PATH"] == "/bin"
+
+
+@pytest.mark.parametrize("name", threads.THREAD_VARIABLES)
+def test_an_explicit_user_value_wins(name):
+    env = {name: "3"}
+    assert threads.limit_blas_threads(env) == {}
+    assert env == {name: "3"}
+
+
+def test_threads_module_needs_no_numpy():
+    """Loaded on its own (as an entry point may, before numpy), it imports no numpy."""
+    code = (
+        "import importlib.util, sys\n"
+        f"spec = importlib.util.spec_from_file_location('t', {str(ROOT / 'calib' / 'threads.py')!r})\n"
+        "mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)\n"
+        "mod.limit_blas_threads()\n"
+        "assert 'numpy' not in sys.modules, 'numpy imported'\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in threads.THREAD_VARIABLES}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert res.returncode == 0, res.stderr
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs 2 cores to tell 1 thread from the default")
+@pytest.mark.parametrize("user, expected", [({}, 1), ({"OPENBLAS_NUM_THREADS": "2"}, 2)])
+def test_pools_follow_the_limit_even_after_numpy_loaded(user, expected):
+    code = (
+        "import numpy, calib.threads as t\n"  # numpy first: the run-time fallback must act
+        "t.limit_blas_threads()\n"
+        "print(sorted({p['num_threads'] for p in t.blas_info()}))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in threads.THREAD_VARIABLES}
+    env.update(user, PYTHONPATH=str(ROOT))
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == f"[{expected}]"
+
+
+def test_blas_threads_context_restores():
+    before = sorted(p["num_threads"] for p in threads.blas_info())
+    with threads.blas_threads(1):
+        assert {p["num_threads"] for p in threads.blas_info()} == {1}
+    assert sorted(p["num_threads"] for p in threads.blas_info()) == before
+    with threads.blas_threads(None):
+        assert sorted(p["num_threads"] for p in threads.blas_info()) == before
+
+
+# --------------------------------------------------------------------------- registration
+
+
+def _align_vectors_rotation(M):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return Rotation.align_vectors(M.T, np.eye(3))[0].as_matrix()
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_kabsch_matches_scipy_align_vectors(rng, flip):
+    """The rotation of the previous implementation, to rounding, for det(M) of both signs."""
+    for _ in range(200):
+        M = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-4, 4)
+        if flip != (np.linalg.det(M) < 0):
+            M[:, 0] = -M[:, 0]
+        R, s = kabsch_rotation(M)
+        np.testing.assert_allclose(R, _align_vectors_rotation(M), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(R.T @ R, np.eye(3), rtol=0, atol=1e-14)
+        assert np.linalg.det(R) > 0
+        # s are the eigenvalues of K = M R^T (symmetric at the optimum).
+        K = M @ R.T
+        np.testing.assert_allclose(K, K.T, rtol=0, atol=1e-12 * np.abs(M).max())
+        np.testing.assert_allclose(np.sort(np.linalg.eigvalsh(0.5 * (K + K.T))), np.sort(s),
+                                   rtol=0, atol=1e-12 * np.abs(M).max())
+
+
+def test_degeneracy_still_detected(rng):
+    """Collinear points (M of rank 1): the rotation about the line is free."""
+    line = rng.normal(size=3)
+    M = np.outer(rng.normal(size=3), line)
+    with pytest.raises(RegistrationError, match="collinear"):
+        register_moment(M, np.zeros(3), np.zeros(3), 7)
+    with pytest.raises(RegistrationError):
+        register_moment(np.zeros((3, 3)), np.zeros(3), np.zeros(3), 7)
+    # A rank-2 moment with det guard: still unique (two independent directions).
+    M2 = rng.normal(size=(3, 2)) @ rng.normal(size=(2, 3))
+    reg = register_moment(M2, np.zeros(3), np.zeros(3), 7)
+    np.testing.assert_allclose(reg.R, _align_vectors_rotation(M2), rtol=0, atol=1e-10)
+    assert np.linalg.eigvalsh(reg.H)[0] > 0
+
+
+# --------------------------------------------------------------------------- identifiability
+
+
+@pytest.mark.parametrize("kind, n", [("T", 60), ("P", 30), ("T", 2)])
+def test_analyze_singular_values_are_those_of_the_full_scaled_jacobian(rng, kind, n):
+    """The R-factor route reports the SVD of the m x n scaled Jacobian itself (n=2: m < n)."""
+    robot = random_robot(rng, kind=kind)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, n)
+    tau = rng.uniform(5, 60, (n, robot.n_joints))
+    model = CalibrationModel(robot, synthesize(robot, truth, q, tau, rng.integers(0, 3, n)))
+    beta = initial_parameters(model)
+    free = list(model.layout.names)
+    rep = analyze(model, beta, free)
+    Jw = whitened_jacobian(model, beta)[:, model.layout.indices(free)]
+    norms = np.linalg.norm(Jw, axis=0)
+    keep = [k for k, name in enumerate(free) if name not in rep.redundant]
+    s = np.linalg.svd(Jw[:, keep] / norms[keep], compute_uv=False)
+    s = np.concatenate([s, np.zeros(len(keep) - s.size)])
+    np.testing.assert_allclose(rep.singular_values, s, rtol=0, atol=1e-12 * s[0])
+    if n >= 30:
+        assert {"d1", "theta1"} <= set(rep.suggested_fixed)
+
+
+# --------------------------------------------------------------------------- OCT volume files
+
+
+def _deflated_size(raw: bytes, level: int) -> int:
+    c = zlib.compressobj(level, zlib.DEFLATED, -15)  # raw deflate, as in a zip member
+    return len(c.compress(raw) + c.flush())
+
+
+def test_saved_volume_is_deflated_at_level_one_and_numpy_loadable(tmp_path, rng):
+    # Compressible (background plus a speckled band), so levels 1 and 6 differ in size.
+    data = np.full((16, 32, 64), 30, np.uint8)
+    data[:, :, 20:24] = rng.integers(100, 200, (16, 32, 4), dtype=np.uint8)
+    vol = OCTVolume(data, np.array([1e-5, 2e-5, 3e-6]), rng.normal(size=3), (1, 0, 2))
+    path = tmp_path / "v.npz"
+    save_volume(path, vol)
+    with zipfile.ZipFile(path) as zf:
+        infos = zf.infolist()
+        assert sorted(i.filename for i in infos) == ["axes.npy", "origin_m.npy", "spacing_m.npy", "volume.npy"]
+        assert all(i.compress_type == zipfile.ZIP_DEFLATED for i in infos)
+        info = zf.getinfo("volume.npy")
+        raw = zf.read(info)
+        assert _deflated_size(raw, 1) != _deflated_size(raw, 6)
+        assert info.compress_size == _deflated_size(raw, 1)
+    with np.load(path, allow_pickle=False) as npz:
+        np.testing.assert_array_equal(npz["volume"], vol.volume)
+        assert npz["axes"].dtype == np.int64 and npz["spacing_m"].dtype == np.float64
+    assert [p.name for p in tmp_path.iterdir()] == ["v.npz"]  # no temporary left
+
+
+def _forge_volume_header(tmp_path, shape):
+    """A valid archive whose volume.npy header claims ``shape`` over a 2x3x4 payload."""
+    arrays = {"volume": np.zeros((2, 3, 4), np.uint8), "spacing_m": np.full(3, 1e-5), "origin_m": np.zeros(3),
+              "axes": np.array([1, 0, 2], np.int64)}
+    path = tmp_path / "forged.npz"
+    with zipfile.ZipFile(path, "w") as zf:
+        for key, arr in arrays.items():
+            with zf.open(f"{key}.npy", "w") as fh:
+                if key == "volume":
+                    np.lib.format.write_array_header_1_0(fh, {"descr": "|u1", "fortran_order": False, "shape": shape})
+                    fh.write(arr.tobytes())
+                else:
+                    np.lib.format.write_array(fh, arr)
+    return path
+
+
+@pytest.mark.parametrize("shape, message", [
+    ((100_000, 100_000, 100_000), "over the 4 GiB limit"),  # 10^15 voxels
+    ((20, 30, 40), "claims shape (20, 30, 40) (24000 bytes) but holds 24 bytes"),
+])
+def test_header_claiming_too_much_is_a_volume_error_not_memory_error(tmp_path, shape, message):
+    path = _forge_volume_header(tmp_path, shape)
+    with pytest.raises(VolumeError) as info:
+        load_volume(path)
+    assert message in str(info.value) and str(path) in str(info.value) and "key 'volume'" in str(info.value)
+    assert MAX_MEMBER_BYTES == 4 * 2**30
+
+
+def test_honest_header_still_loads(tmp_path):
+    path = _forge_volume_header(tmp_path, (2, 3, 4))
+    assert load_volume(path).shape == (2, 3, 4)
