@@ -445,14 +445,15 @@ def test_bench_json(tmp_path, capsys):
     code, out, err = run(["bench", "--repeats", "1", "--json", path], capsys)
     assert code == 0 and err == []
     b = json.loads(path.read_text())
-    assert list(b["cases"]) == ["nested_exact", "generic_exact", "nested_fd", "generic_fd"]
+    assert list(b["cases"]) == ["nested_exact", "generic_exact", "nested_fd", "generic_fd", "scipy_2point"]
+    assert list(b["default_threads"]["cases"]) == list(b["cases"])
     for name, c in b["cases"].items():
         assert isinstance(c["iterations"], int) and c["iterations"] >= 1, name
         for key in ("time_per_iteration_s", "total_s"):
             assert isinstance(c[key], float) and c[key] > 0, (name, key)
         assert c["total_s"] >= c["time_per_iteration_s"]
         assert c["converged"] is True, name
-    for key in ("fd_over_exact_per_iteration", "generic_over_nested_total"):
+    for key in ("fd_over_exact_per_iteration", "generic_over_nested_total", "scipy_2point_over_nested_exact_total"):
         v = b["ratios"][key]
         assert isinstance(v, float) and v > 0 and math.isfinite(v), key
     assert b["problem"]["poses"] == 243 and b["problem"]["free_parameters"] == 34

@@ -17,9 +17,10 @@ from conftest import perturbed_truth, random_configs, random_robot, synthesize
 from scipy.spatial.transform import Rotation
 
 import calib.threads as threads
+from calib.bench import BENCH_FIXED, bench_problem, scipy_2point
 from calib.errors import RegistrationError
 from calib.identifiability import analyze, whitened_jacobian
-from calib.identify import initial_parameters
+from calib.identify import CalibrationOptions, calibrate, initial_parameters
 from calib.model import CalibrationModel
 from calib.oct.errors import VolumeError
 from calib.oct.volume import MAX_MEMBER_BYTES, OCTVolume, load_volume, save_volume
@@ -209,3 +210,18 @@ def test_header_claiming_too_much_is_a_volume_error_not_memory_error(tmp_path, s
 def test_honest_header_still_loads(tmp_path):
     path = _forge_volume_header(tmp_path, (2, 3, 4))
     assert load_volume(path).shape == (2, 3, 4)
+
+
+# --------------------------------------------------------------------------- bench peer
+
+
+def test_scipy_2point_peer_reaches_the_nested_optimum():
+    """The peer baseline calibrates the same problem: same free set, same optimum."""
+    robot, data, _ = bench_problem(0)
+    case, cost, res = scipy_2point(robot, data)
+    ref = calibrate(robot, data, CalibrationOptions(scheme="nested", fix=BENCH_FIXED))
+    assert res.x.size == len(ref.free) - 6  # the kinematic free parameters; CT is registered
+    assert case.converged and case.iterations >= 1
+    assert abs(cost - ref.solve.cost) <= 1e-8 * ref.solve.cost
+    assert 0.0 < case.jacobian_share < 1.0
+    assert case.total_s > case.time_per_iteration_s > 0.0
