@@ -18,6 +18,10 @@ point by ``omega x p + v`` and a tool axis u by ``omega x u`` (see
 :mod:`calib.kinematics`). With joint torques tau the compliant model is inverted: the
 encoder values q are solved for, the joint deflection ``C tau`` is part of the model.
 
+One configuration is evaluated by :func:`single_pose`, the chain walk of
+:func:`calib.kinematics.tool_poses` on plain floats: ~10x cheaper than the batched
+version for N = 1, equal to it to rounding.
+
 The problem is solved with ``scipy.optimize.least_squares`` (method "trf", bounds = the
 joint limits) from several starts: ``q0`` if given, then uniformly random
 configurations within the limits. The first start meeting both tolerances is returned;
@@ -26,13 +30,14 @@ if none does, the start with the lowest residual is returned with ``success=Fals
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
 
 from calib.errors import DataError, ParameterError
-from calib.kinematics import cross, kinematic_parameter_count, tool_poses
+from calib.kinematics import kinematic_parameter_count
 from calib.robot import Robot
 
 TARGET_KINDS = ("P", "PZ", "T")
@@ -134,6 +139,123 @@ def _make_target(target_p, target_z, target_R, T_base_target_frame) -> _Target:
     return _Target(kind, p, z, R)
 
 
+@dataclass(frozen=True)
+class SinglePose:
+    """Tool frame of one configuration in the base frame, with joint derivatives.
+
+    Attributes:
+        p: Tool point, shape (3,) [m].
+        R: Tool rotation R_base_tool, shape (3, 3).
+        dp_q: d p / d q, shape (3, h) [m/rad or m/m]; None unless requested.
+        omega_q: Rotation part of each joint's twist (the axis of a revolute joint,
+            0 for a prismatic one), shape (3, h): a tool axis u moves with
+            du/dq_i = omega_i x u. None unless requested.
+    """
+
+    p: np.ndarray
+    R: np.ndarray
+    dp_q: np.ndarray | None = None
+    omega_q: np.ndarray | None = None
+
+
+def single_pose(
+    robot: Robot,
+    beta_kin: np.ndarray,
+    q: np.ndarray,
+    tau: np.ndarray | None,
+    tool: int,
+    jacobian: bool = False,
+) -> SinglePose:
+    """:func:`calib.kinematics.tool_poses` of one configuration, on Python floats.
+
+    The same chain walk (thesis 5.11, the same operations in the same order), without
+    the per-pose array machinery that dominates for a single configuration.
+
+    Args:
+        robot: Robot description.
+        beta_kin: Kinematic parameters in layout order, shape (n_kin,).
+        q: Joint values, shape (h,) [rad or m].
+        tau: Joint torques, shape (h,) [N m or N], or None for the rigid model.
+        tool: Tool index.
+        jacobian: Also return the joint derivatives.
+
+    Returns:
+        The tool pose.
+    """
+    b = beta_kin.tolist()
+    qs = np.asarray(q, dtype=float).tolist()
+    ts = None if tau is None else np.asarray(tau, dtype=float).tolist()
+    x0, x1, x2 = 1.0, 0.0, 0.0
+    y0, y1, y2 = 0.0, 1.0, 0.0
+    z0, z1, z2 = 0.0, 0.0, 1.0
+    o0, o1, o2 = 0.0, 0.0, 0.0
+    joint_axes = []  # per joint: (revolute, axis, point on the axis)
+    k = 0
+    c_col = sum(6 if j.extended else 4 for j in robot.joints)
+    cos, sin = math.cos, math.sin
+    for i, joint in enumerate(robot.joints):
+        d, theta, a, alpha = b[k], b[k + 1], b[k + 2], b[k + 3]
+        if joint.kind == "revolute":
+            angle = qs[i] + theta
+            if joint.compliance:
+                if ts is not None:
+                    angle = angle + b[c_col] * ts[i]
+                c_col += 1
+            o0, o1, o2 = o0 + d * z0, o1 + d * z1, o2 + d * z2
+            if jacobian:
+                joint_axes.append((True, (z0, z1, z2), (o0, o1, o2)))
+        else:
+            angle = theta
+            dq = qs[i] + d
+            o0, o1, o2 = o0 + dq * z0, o1 + dq * z1, o2 + dq * z2
+            if jacobian:
+                joint_axes.append((False, (z0, z1, z2), None))
+        c, s = cos(angle), sin(angle)
+        x0, x1, x2, y0, y1, y2 = (
+            c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2, c * y0 - s * x0, c * y1 - s * x1, c * y2 - s * x2
+        )
+        o0, o1, o2 = o0 + a * x0, o1 + a * x1, o2 + a * x2
+        ca, sa = cos(alpha), sin(alpha)
+        y0, y1, y2, z0, z1, z2 = (
+            ca * y0 + sa * z0, ca * y1 + sa * z1, ca * y2 + sa * z2,
+            ca * z0 - sa * y0, ca * z1 - sa * y1, ca * z2 - sa * y2,
+        )
+        k += 4
+        if joint.extended:
+            bb, be = b[k], b[k + 1]
+            o0, o1, o2 = o0 + bb * y0, o1 + bb * y1, o2 + bb * y2
+            cb, sb = cos(be), sin(be)
+            x0, x1, x2, z0, z1, z2 = (
+                cb * x0 - sb * z0, cb * x1 - sb * z1, cb * x2 - sb * z2, sb * x0 + cb * z0, sb * x1 + cb * z1,
+                sb * x2 + cb * z2,
+            )
+            k += 2
+    R = np.array([[x0, y0, z0], [x1, y1, z1], [x2, y2, z2]])
+    T_ft = robot.tool_transforms[tool]
+    p = np.array([o0, o1, o2]) + R @ T_ft[:3, 3]
+    R_tool = R @ T_ft[:3, :3]
+    if not jacobian:
+        return SinglePose(p, R_tool)
+    h = len(joint_axes)
+    dp = np.zeros((3, h))
+    omega = np.zeros((3, h))
+    p0, p1, p2 = p.tolist()
+    for i, (revolute, (w0, w1, w2), anchor) in enumerate(joint_axes):
+        if revolute:  # z x (p - o): omega x p + v with v = o x z
+            r0, r1, r2 = p0 - anchor[0], p1 - anchor[1], p2 - anchor[2]
+            dp[0, i], dp[1, i], dp[2, i] = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0
+            omega[0, i], omega[1, i], omega[2, i] = w0, w1, w2
+        else:
+            dp[0, i], dp[1, i], dp[2, i] = w0, w1, w2
+    return SinglePose(p, R_tool, dp, omega)
+
+
+def _cross_cols(omega: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """omega_i x u for every column i of omega (3, h); u shape (3,)."""
+    return np.stack([omega[1] * u[2] - omega[2] * u[1], omega[2] * u[0] - omega[0] * u[2],
+                     omega[0] * u[1] - omega[1] * u[0]])
+
+
 def _residuals(
     robot: Robot,
     beta_kin: np.ndarray,
@@ -144,33 +266,26 @@ def _residuals(
     angle_scale_m: float,
     jacobian: bool,
 ):
-    poses = tool_poses(
-        robot,
-        beta_kin,
-        q[None, :],
-        None if tau is None else tau[None, :],
-        np.array([tool]),
-        joint_twists=jacobian,
-    )
-    p, Rq = poses.p[0], poses.R[0]
-    parts = [p - target.p]
-    if target.kind == "PZ":
-        parts.append(angle_scale_m * (Rq[:, 2] - target.z))
-    elif target.kind == "T":
-        parts.append(angle_scale_m * (Rq - target.R).T.ravel())  # columns x, y, z
-    r = np.concatenate(parts)
+    pose = single_pose(robot, beta_kin, q, tau, tool, jacobian=jacobian)
+    p, Rq = pose.p, pose.R
+    if target.kind == "P":
+        r = p - target.p
+    elif target.kind == "PZ":
+        r = np.concatenate([p - target.p, angle_scale_m * (Rq[:, 2] - target.z)])
+    else:
+        r = np.concatenate([p - target.p, angle_scale_m * (Rq - target.R).T.ravel()])  # columns x, y, z
     if not jacobian:
-        return r, None, poses
-    blocks = [poses.point_derivative(poses.omega_q, poses.v_q)[0]]  # (3, h)
-    cols = {"P": [], "PZ": [2], "T": [0, 1, 2]}[target.kind]
-    for c in cols:
-        blocks.append(angle_scale_m * cross(poses.omega_q, poses.R[:, :, c, None])[0])
-    return r, np.vstack(blocks), poses
+        return r, None, pose
+    cols = {"P": (), "PZ": (2,), "T": (0, 1, 2)}[target.kind]
+    if not cols:
+        return r, pose.dp_q, pose
+    blocks = [pose.dp_q] + [angle_scale_m * _cross_cols(pose.omega_q, Rq[:, c]) for c in cols]
+    return r, np.concatenate(blocks), pose
 
 
-def _errors(poses, target: _Target) -> tuple[float, float]:
+def _errors(pose: SinglePose, target: _Target) -> tuple[float, float]:
     """Position error [m] and angle error [rad] of one modelled pose."""
-    p, Rq = poses.p[0], poses.R[0]
+    p, Rq = pose.p, pose.R
     pos = float(np.linalg.norm(p - target.p))
     if target.kind == "P":
         return pos, 0.0
@@ -324,8 +439,8 @@ def solve_ik(
             max_nfev=max_nfev,
         )
         q = np.clip(sol.x, lo, hi)
-        _, _, poses = _residuals(robot, beta_kin, q, target, tool, tau, L, False)
-        pos_err, ang_err = _errors(poses, target)
+        _, _, pose = _residuals(robot, beta_kin, q, target, tool, tau, L, False)
+        pos_err, ang_err = _errors(pose, target)
         ok = pos_err <= position_tol and ang_err <= angle_tol
         cost = pos_err**2 + (L * ang_err) ** 2
         if best is None or ok or cost < best[0]:
@@ -383,7 +498,8 @@ def solve_ik_many(
             return [arr] * N
         if arr.shape == (N, *shape):
             return list(arr)
-        raise DataError(f"{name}: expected shape {(N, *shape)}" + (f" or {shape}" if shape else "") + f", got {arr.shape}")
+        alternative = f" or {shape}" if shape else ""
+        raise DataError(f"{name}: expected shape {(N, *shape)}{alternative}, got {arr.shape}")
 
     zs = per_target(targets_z, (3,), "targets_z")
     Rs = per_target(targets_R, (3, 3), "targets_R")

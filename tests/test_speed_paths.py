@@ -21,6 +21,8 @@ from calib.bench import BENCH_FIXED, bench_problem, scipy_2point
 from calib.errors import RegistrationError
 from calib.identifiability import analyze, whitened_jacobian
 from calib.identify import CalibrationOptions, calibrate, initial_parameters
+from calib.ik import ik_residuals, single_pose
+from calib.kinematics import tool_poses
 from calib.model import CalibrationModel
 from calib.oct.errors import VolumeError
 from calib.oct.volume import MAX_MEMBER_BYTES, OCTVolume, load_volume, save_volume
@@ -225,3 +227,44 @@ def test_scipy_2point_peer_reaches_the_nested_optimum():
     assert abs(cost - ref.solve.cost) <= 1e-8 * ref.solve.cost
     assert 0.0 < case.jacobian_share < 1.0
     assert case.total_s > case.time_per_iteration_s > 0.0
+
+
+# --------------------------------------------------------------------------- IK fast path
+
+
+@pytest.mark.parametrize("kinds, extended, with_tau", [("RRRRRR", True, True), ("RRPRRR", False, True),
+                                                      ("RRPR", True, False), ("PRRRRR", True, True)])
+def test_single_pose_equals_batched_tool_poses(rng, kinds, extended, with_tau):
+    """The float chain walk is tool_poses for N = 1: pose and joint twists."""
+    robot = random_robot(rng, kinds=kinds, extended=extended)
+    beta = perturbed_truth(robot, rng)[:-6]
+    h = robot.n_joints
+    for _ in range(10):
+        q = random_configs(robot, rng, 1)[0]
+        tau = rng.normal(0, 30, h) if with_tau else None
+        tool = int(rng.integers(0, len(robot.tools)))
+        ref = tool_poses(robot, beta, q[None], None if tau is None else tau[None], np.array([tool]), joint_twists=True)
+        fast = single_pose(robot, beta, q, tau, tool, jacobian=True)
+        np.testing.assert_allclose(fast.p, ref.p[0], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(fast.R, ref.R[0], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(fast.dp_q, ref.point_derivative(ref.omega_q, ref.v_q)[0], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(fast.omega_q, ref.omega_q[0], rtol=0, atol=0)
+        plain = single_pose(robot, beta, q, tau, tool)
+        assert plain.dp_q is None and np.array_equal(plain.p, fast.p) and np.array_equal(plain.R, fast.R)
+
+
+def test_ik_jacobian_matches_finite_differences_of_the_fast_residual(rng):
+    robot = random_robot(rng, kinds="RRPRRR")
+    beta = perturbed_truth(robot, rng)[:-6]
+    q = random_configs(robot, rng, 1)[0]
+    tau = rng.normal(0, 30, robot.n_joints)
+    R_t = Rotation.random(random_state=rng).as_matrix()
+    p_t = rng.normal(size=3)
+    r, J = ik_residuals(robot, beta, q, p_t, target_R=R_t, tau=tau, tool=1)
+    assert r.shape == (12,) and J.shape == (12, robot.n_joints)
+    for i in range(robot.n_joints):
+        dq = np.zeros(robot.n_joints)
+        dq[i] = 1e-6
+        rp, _ = ik_residuals(robot, beta, q + dq, p_t, target_R=R_t, tau=tau, tool=1)
+        rm, _ = ik_residuals(robot, beta, q - dq, p_t, target_R=R_t, tau=tau, tool=1)
+        np.testing.assert_allclose((rp - rm) / 2e-6, J[:, i], rtol=0, atol=1e-8)
