@@ -117,8 +117,9 @@ def tool_poses(
     x[0] = y[1] = z[2] = 1.0
     o = np.zeros((3, N))
     n_kin = beta_kin.shape[0]
+    b_kin = np.asarray(beta_kin, dtype=float).tolist()  # Python floats, read once
     if parameter_twists:
-        dp = np.zeros((3, n_kin, N))
+        dp = np.empty((3, n_kin, N))  # every column is written below (C columns zeroed if tau is None)
         rot_cols, axes, anchors = [], [], []  # rotation columns, their axes, a point on each axis
     if joint_twists:
         omega_q = np.zeros((3, h, N))
@@ -127,12 +128,12 @@ def tool_poses(
     k = 0
     c_col = sum(6 if j.extended else 4 for j in robot.joints)
     for i, joint in enumerate(robot.joints):
-        d, theta, a, alpha = (float(val) for val in beta_kin[k : k + 4])
+        d, theta, a, alpha = b_kin[k : k + 4]
         if joint.kind == "revolute":
             angle = qT[i] + theta
             if joint.compliance:
                 if tauT is not None:
-                    angle = angle + float(beta_kin[c_col]) * tauT[i]
+                    angle = angle + b_kin[c_col] * tauT[i]
                 comp_cols.append((c_col, k + 1, i))
                 c_col += 1
             o = o + d * z
@@ -164,7 +165,7 @@ def tool_poses(
         y, z = ca * y + sa * z, ca * z - sa * y
         k += 4
         if joint.extended:
-            b, beta = float(beta_kin[k]), float(beta_kin[k + 1])
+            b, beta = b_kin[k], b_kin[k + 1]
             o = o + b * y
             if parameter_twists:
                 dp[:, k] = y  # b: translation along y
@@ -190,6 +191,10 @@ def tool_poses(
                 dp[:, col_c] = dp[:, col_theta] * tauT[i]
                 if axis_twists:
                     omega[:, col_c] = omega[:, col_theta] * tauT[i]
+        else:  # no torque: compliance moves nothing
+            for col_c, _, _ in comp_cols:
+                dp[:, col_c] = 0.0
+        dp[:, k + len(comp_cols) :] = 0.0  # columns no joint claims (none for a valid robot)
     return ToolPoses(
         p=p_tool,
         R=R_tool,
