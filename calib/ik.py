@@ -41,6 +41,9 @@ from calib.kinematics import kinematic_parameter_count
 from calib.robot import Robot
 
 TARGET_KINDS = ("P", "PZ", "T")
+IK_METHODS = ("trf", "lm")
+LM_MAX_EVALUATIONS = 200  # per start, for method="lm" without max_nfev
+LM_STALL_WINDOW = 10  # evaluations over which the cost must at least halve (method="lm")
 UNIT_TOL = 1e-6  # accepted deviation of |target_z| from 1 and of target_R from a rotation
 
 
@@ -298,6 +301,70 @@ def _errors(pose: SinglePose, target: _Target) -> tuple[float, float]:
     return pos, float(np.arctan2(s, c))
 
 
+def _bounded_lm(fun_jac, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_evaluations: int) -> np.ndarray:
+    """Projected Levenberg-Marquardt on a small residual within box bounds.
+
+    Steps solve (J^T J + lam D) dx = -J^T r with Marquardt's scaling D = diag(J^T J)
+    (floored at 1e-12 of its largest entry, so joints the target does not see stay
+    put) over the joints not held at a bound (a joint at a bound whose descent
+    direction points out of the box keeps its value), are clipped into [lo, hi] and
+    kept if they lower r^T r; lam shrinks by 3 on
+    success and grows by 4 otherwise. It stops when the cost reaches 1e-30 [m^2],
+    stops decreasing (relative 1e-15), lam exceeds 1e16, after max_evaluations, or
+    when it stalls above 1e-24 [m^2]: less than a halving of the cost over 10
+    evaluations (a local minimum with a residual is approached linearly; a solution,
+    quadratically), leaving the evaluations to the next start.
+
+    Args:
+        fun_jac: q -> (r, dr/dq), shapes (m,), (m, h).
+        x0: Start, shape (h,).
+        lo, hi: Bounds, shape (h,).
+        max_evaluations: Residual-and-Jacobian evaluations allowed.
+
+    Returns:
+        The last accepted point, shape (h,), within the bounds.
+    """
+    x = np.clip(np.asarray(x0, dtype=float), lo, hi)
+    r, J = fun_jac(x)
+    S = float(r @ r)
+    lam = 1e-3
+    S_check = S
+    for evaluation in range(1, max_evaluations):
+        if S <= 1e-30:
+            break
+        if evaluation % LM_STALL_WINDOW == 0:
+            if S > 1e-24 and S > 0.5 * S_check:
+                break
+            S_check = S
+        A = J.T @ J
+        g = J.T @ r
+        d = np.diag(A)
+        D = np.maximum(d, 1e-12 * max(float(d.max()), 1e-300))
+        # Joints held at a bound that the descent direction -g pushes against stay there.
+        free = ~(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)))
+        dx = np.zeros_like(x)
+        if free.any():
+            try:
+                dx[free] = np.linalg.solve(A[np.ix_(free, free)] + lam * np.diag(D[free]), -g[free])
+            except np.linalg.LinAlgError:
+                lam *= 4.0
+                continue
+        x_new = np.clip(x + dx, lo, hi)
+        r_new, J_new = fun_jac(x_new)
+        S_new = float(r_new @ r_new)
+        if S_new < S:
+            done = S - S_new <= 1e-15 * S or np.all(x_new == x)
+            x, r, J, S = x_new, r_new, J_new, S_new
+            lam = max(lam / 3.0, 1e-12)
+            if done:
+                break
+        else:
+            lam *= 4.0
+            if lam > 1e16:
+                break
+    return x
+
+
 def ik_residuals(
     robot: Robot,
     beta_kin: np.ndarray,
@@ -359,6 +426,7 @@ def solve_ik(
     angle_scale_m: float = 0.1,
     max_nfev: int | None = None,
     T_base_target_frame: np.ndarray | None = None,
+    method: str = "trf",
 ) -> IKResult:
     """Joint values that bring a tool to a target pose on the calibrated model.
 
@@ -384,6 +452,11 @@ def solve_ik(
         max_nfev: Function-evaluation limit per start; None for scipy's default.
         T_base_target_frame: Optional transform, shape (4, 4), mapping the frame the
             targets are given in to the base frame.
+        method: "trf" (default): scipy's bounded trust-region reflective solver, the
+            reference; "lm": :func:`_bounded_lm`, a projected Levenberg-Marquardt on
+            the same residual, several times faster per start (no scipy per-iteration
+            machinery). Both are deterministic; they may land on different points of a
+            redundant solution set, and their success from a given start may differ.
 
     Returns:
         The first start that meets both tolerances, else the best one
@@ -410,6 +483,8 @@ def solve_ik(
             raise ParameterError(f"{name}: expected a positive number, got {val!r}")
     if max_nfev is not None and (not isinstance(max_nfev, (int, np.integer)) or max_nfev < 1):
         raise ParameterError(f"max_nfev: expected a positive integer or None, got {max_nfev!r}")
+    if method not in IK_METHODS:
+        raise ParameterError(f"method: expected one of {', '.join(IK_METHODS)}, got {method!r}")
     rng = np.random.default_rng(0 if rng is None else rng)
     L = float(angle_scale_m)
 
@@ -426,19 +501,24 @@ def solve_ik(
     best = None
     for start in range(n_starts):
         x0 = q0 if (start == 0 and q0 is not None) else rng.uniform(lo, hi)
-        sol = least_squares(
-            lambda q: evaluate(q)["r"],
-            x0,
-            jac=lambda q: evaluate(q)["J"],
-            bounds=(lo, hi),
-            method="trf",
-            x_scale=1.0,
-            ftol=1e-15,
-            xtol=1e-15,
-            gtol=1e-15,
-            max_nfev=max_nfev,
-        )
-        q = np.clip(sol.x, lo, hi)
+        if method == "lm":
+            q = _bounded_lm(lambda q: _residuals(robot, beta_kin, q, target, tool, tau, L, True)[:2], x0, lo, hi,
+                            LM_MAX_EVALUATIONS if max_nfev is None else max_nfev)
+        else:
+            sol = least_squares(
+                lambda q: evaluate(q)["r"],
+                x0,
+                jac=lambda q: evaluate(q)["J"],
+                bounds=(lo, hi),
+                method="trf",
+                x_scale=1.0,
+                ftol=1e-15,
+                xtol=1e-15,
+                gtol=1e-15,
+                max_nfev=max_nfev,
+            )
+            q = sol.x
+        q = np.clip(q, lo, hi)
         _, _, pose = _residuals(robot, beta_kin, q, target, tool, tau, L, False)
         pos_err, ang_err = _errors(pose, target)
         ok = pos_err <= position_tol and ang_err <= angle_tol

@@ -18,10 +18,10 @@ from scipy.spatial.transform import Rotation
 
 import calib.threads as threads
 from calib.bench import BENCH_FIXED, bench_problem, scipy_2point
-from calib.errors import RegistrationError
+from calib.errors import ParameterError, RegistrationError
 from calib.identifiability import analyze, whitened_jacobian
 from calib.identify import CalibrationOptions, calibrate, initial_parameters
-from calib.ik import ik_residuals, single_pose
+from calib.ik import ik_residuals, single_pose, solve_ik
 from calib.kinematics import tool_poses
 from calib.model import CalibrationModel
 from calib.oct.errors import VolumeError
@@ -268,3 +268,40 @@ def test_ik_jacobian_matches_finite_differences_of_the_fast_residual(rng):
         rp, _ = ik_residuals(robot, beta, q + dq, p_t, target_R=R_t, tau=tau, tool=1)
         rm, _ = ik_residuals(robot, beta, q - dq, p_t, target_R=R_t, tau=tau, tool=1)
         np.testing.assert_allclose((rp - rm) / 2e-6, J[:, i], rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("kind", ["P", "PZ", "T"])
+def test_ik_lm_method_reaches_targets_deterministically(kind):
+    rng = np.random.default_rng([7, len(kind)])
+    robot = random_robot(rng, kinds="RRPRRR")
+    beta = perturbed_truth(robot, rng)[:-6]
+    lo, hi = robot.joint_limits.T
+    solved = 0
+    for _ in range(6):
+        q_true = rng.uniform(0.7 * lo, 0.7 * hi)
+        tau = rng.normal(0, 30, robot.n_joints)
+        ref = tool_poses(robot, beta, q_true[None], tau[None], np.array([1]))
+        target = {"P": {}, "PZ": {"target_z": ref.R[0, :, 2]}, "T": {"target_R": ref.R[0]}}[kind]
+        args = (robot, beta, ref.p[0])
+        res = solve_ik(*args, tool=1, tau=tau, n_starts=8, rng=5, method="lm", **target)
+        again = solve_ik(*args, tool=1, tau=tau, n_starts=8, rng=5, method="lm", **target)
+        assert np.array_equal(res.q, again.q) and res.starts_tried == again.starts_tried
+        assert np.all(res.q >= lo) and np.all(res.q <= hi)
+        if res.success:
+            solved += 1
+            got = tool_poses(robot, beta, res.q[None], tau[None], np.array([1]))
+            assert np.linalg.norm(got.p[0] - ref.p[0]) <= 1e-9
+            if kind != "P":
+                assert np.linalg.norm(got.R[0, :, 2] - ref.R[0, :, 2]) <= 1e-9
+            if kind == "T":
+                assert np.linalg.norm(got.R[0] - ref.R[0]) <= 1e-9
+        # From the true configuration as q0 the first start must succeed.
+        near = solve_ik(*args, tool=1, tau=tau, q0=q_true + 0.01, n_starts=1, method="lm", **target)
+        assert near.success and near.starts_tried == 1
+    assert solved >= 4
+
+
+def test_ik_unknown_method_is_a_parameter_error():
+    robot = random_robot(np.random.default_rng(0))
+    with pytest.raises(ParameterError, match="method: expected one of trf, lm"):
+        solve_ik(robot, perturbed_truth(robot, np.random.default_rng(1))[:-6], np.zeros(3), method="newton")
