@@ -41,7 +41,7 @@ from calib.kinematics import kinematic_parameter_count
 from calib.robot import Robot
 
 TARGET_KINDS = ("P", "PZ", "T")
-IK_METHODS = ("trf", "lm")
+IK_METHODS = ("trf", "lm", "lm+trf")
 LM_MAX_EVALUATIONS = 200  # per start, for method="lm" without max_nfev
 LM_STALL_WINDOW = 10  # evaluations over which the cost must at least halve (method="lm")
 UNIT_TOL = 1e-6  # accepted deviation of |target_z| from 1 and of target_R from a rotation
@@ -455,8 +455,10 @@ def solve_ik(
         method: "trf" (default): scipy's bounded trust-region reflective solver, the
             reference; "lm": :func:`_bounded_lm`, a projected Levenberg-Marquardt on
             the same residual, several times faster per start (no scipy per-iteration
-            machinery). Both are deterministic; they may land on different points of a
-            redundant solution set, and their success from a given start may differ.
+            machinery) but more often stuck in a local minimum; "lm+trf": LM, and trf
+            from the same start when LM fails there (about as often successful as trf,
+            nearly as fast as LM). All are deterministic; they may land on different
+            points of a redundant solution set.
 
     Returns:
         The first start that meets both tolerances, else the best one
@@ -498,13 +500,21 @@ def solve_ik(
             cache.update(key=key, r=r, J=J)
         return cache
 
+    def _meets(q):
+        _, _, pose = _residuals(robot, beta_kin, np.clip(q, lo, hi), target, tool, tau, L, False)
+        pos_err, ang_err = _errors(pose, target)
+        return pos_err <= position_tol and ang_err <= angle_tol
+
     best = None
     for start in range(n_starts):
         x0 = q0 if (start == 0 and q0 is not None) else rng.uniform(lo, hi)
-        if method == "lm":
+        q = None
+        if method in ("lm", "lm+trf"):
             q = _bounded_lm(lambda q: _residuals(robot, beta_kin, q, target, tool, tau, L, True)[:2], x0, lo, hi,
                             LM_MAX_EVALUATIONS if max_nfev is None else max_nfev)
-        else:
+            if method == "lm+trf" and not _meets(q):
+                q = None  # this start failed with LM: scipy's trf from the same start
+        if q is None:
             sol = least_squares(
                 lambda q: evaluate(q)["r"],
                 x0,

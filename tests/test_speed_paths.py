@@ -270,8 +270,9 @@ def test_ik_jacobian_matches_finite_differences_of_the_fast_residual(rng):
         np.testing.assert_allclose((rp - rm) / 2e-6, J[:, i], rtol=0, atol=1e-8)
 
 
+@pytest.mark.parametrize("method", ["lm", "lm+trf"])
 @pytest.mark.parametrize("kind", ["P", "PZ", "T"])
-def test_ik_lm_method_reaches_targets_deterministically(kind):
+def test_ik_lm_method_reaches_targets_deterministically(kind, method):
     rng = np.random.default_rng([7, len(kind)])
     robot = random_robot(rng, kinds="RRPRRR")
     beta = perturbed_truth(robot, rng)[:-6]
@@ -283,8 +284,8 @@ def test_ik_lm_method_reaches_targets_deterministically(kind):
         ref = tool_poses(robot, beta, q_true[None], tau[None], np.array([1]))
         target = {"P": {}, "PZ": {"target_z": ref.R[0, :, 2]}, "T": {"target_R": ref.R[0]}}[kind]
         args = (robot, beta, ref.p[0])
-        res = solve_ik(*args, tool=1, tau=tau, n_starts=8, rng=5, method="lm", **target)
-        again = solve_ik(*args, tool=1, tau=tau, n_starts=8, rng=5, method="lm", **target)
+        res = solve_ik(*args, tool=1, tau=tau, n_starts=8, rng=5, method=method, **target)
+        again = solve_ik(*args, tool=1, tau=tau, n_starts=8, rng=5, method=method, **target)
         assert np.array_equal(res.q, again.q) and res.starts_tried == again.starts_tried
         assert np.all(res.q >= lo) and np.all(res.q <= hi)
         if res.success:
@@ -296,12 +297,12 @@ def test_ik_lm_method_reaches_targets_deterministically(kind):
             if kind == "T":
                 assert np.linalg.norm(got.R[0] - ref.R[0]) <= 1e-9
         # From the true configuration as q0 the first start must succeed.
-        near = solve_ik(*args, tool=1, tau=tau, q0=q_true + 0.01, n_starts=1, method="lm", **target)
+        near = solve_ik(*args, tool=1, tau=tau, q0=q_true + 0.01, n_starts=1, method=method, **target)
         assert near.success and near.starts_tried == 1
     assert solved >= 4
 
 
 def test_ik_unknown_method_is_a_parameter_error():
     robot = random_robot(np.random.default_rng(0))
-    with pytest.raises(ParameterError, match="method: expected one of trf, lm"):
+    with pytest.raises(ParameterError, match=r"method: expected one of trf, lm, lm\+trf"):
         solve_ik(robot, perturbed_truth(robot, np.random.default_rng(1))[:-6], np.zeros(3), method="newton")
