@@ -102,7 +102,7 @@ def bench_problem(seed: int = 0):
             beta[k] += rng.normal(0, np.deg2rad(0.2))
         elif kind == "compliance":
             beta[k] = np.deg2rad(rng.uniform(0.5, 10.0) * 1e-3)  # Table 6.1 magnitudes
-    beta[-6:] = [2.6789, 2.0020, -0.4973, np.deg2rad(-178.41), np.deg2rad(-3.57), np.deg2rad(1.16)]  # Table 6.2
+    beta[layout.ct] = [2.6789, 2.0020, -0.4973, np.deg2rad(-178.41), np.deg2rad(-3.57), np.deg2rad(1.16)]  # Table 6.2
     lo, hi = robot.joint_limits.T
     configs = rng.uniform(0.6 * lo, 0.6 * hi, size=(27, 6))
     q = np.repeat(configs, 9, axis=0)
@@ -112,9 +112,8 @@ def bench_problem(seed: int = 0):
     lever = rng.uniform(0.1, 0.6, size=(27, 6)).repeat(9, axis=0) * np.cos(q)
     tau = (20.0 + payload[:, None]) * lever
     tau[:, 0] = 0.0  # joint 1 is vertical
-    n_kin = layout.n - 6
-    poses = tool_poses(robot, beta[:n_kin], q, tau, tool)
-    T = transform_from_ct(beta[n_kin:], robot.measurement.euler)
+    poses = tool_poses(robot, beta[layout.kinematic], q, tau, tool)
+    T = transform_from_ct(beta[layout.ct], robot.measurement.euler)
     p = poses.p @ T[:3, :3].T + T[:3, 3] + rng.normal(0, robot.measurement.sigma_p, (q.shape[0], 3))
     data = Measurements(q, tau, tool, p, np.zeros((q.shape[0], 0, 3)), source="bench")
     return robot, data, beta

@@ -37,7 +37,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from calib.errors import DataError, ParameterError
-from calib.kinematics import kinematic_parameter_count
+from calib.parameters import ParameterLayout
 from calib.robot import Robot
 
 TARGET_KINDS = ("P", "PZ", "T")
@@ -113,7 +113,7 @@ def _tool_index(robot: Robot, tool) -> int:
 
 
 def _check_beta(robot: Robot, beta_kin) -> np.ndarray:
-    n_kin = kinematic_parameter_count(robot)
+    n_kin = ParameterLayout.for_robot(robot).n_kin
     return _as_float_array(beta_kin, (n_kin,), "beta_kin", error=ParameterError)
 
 

@@ -74,11 +74,6 @@ class ToolPoses:
         return cross(omega, self.p[:, :, None]) + v
 
 
-def kinematic_parameter_count(robot: Robot) -> int:
-    """Number of DH/EDH and compliance parameters (the layout without CT)."""
-    return sum(6 if j.extended else 4 for j in robot.joints) + sum(j.compliance for j in robot.joints)
-
-
 def tool_poses(
     robot: Robot,
     beta_kin: np.ndarray,

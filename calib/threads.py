@@ -11,10 +11,9 @@ Entry points call it first thing::
     from calib.threads import limit_blas_threads
     limit_blas_threads()
 
-Note that ``import calib.threads`` runs ``calib/__init__``, which imports numpy; the
-function then also limits the already-loaded pools through ``threadpoolctl``. To pin
-the pools before they start, load this file on its own (it needs only the standard
-library; see docs/benchmarks.md) or set the variables in the shell.
+``calib/__init__`` imports nothing eagerly, so ``import calib.threads`` loads no numpy;
+if numpy is already loaded, the function also limits the running pools through
+``threadpoolctl``.
 
 At run time (numpy already loaded) use :func:`blas_threads`, a ``threadpoolctl`` context.
 """

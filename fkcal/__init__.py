@@ -10,9 +10,9 @@ from __future__ import annotations
 from importlib import metadata
 from typing import Any
 
-from fkcal._threads import limit_blas_threads
+from calib.threads import limit_blas_threads
 
-limit_blas_threads()  # before numpy is imported anywhere below
+limit_blas_threads()  # before numpy is imported anywhere below (calib's __init__ is lazy)
 
 try:
     __version__ = metadata.version("fkcal")

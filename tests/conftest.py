@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
-from scipy.spatial.transform import Rotation
+from calib.threads import limit_blas_threads
 
-from calib.data import Measurements
-from calib.kinematics import tool_poses
-from calib.parameters import ParameterLayout, nominal_vector, transform_from_ct
-from calib.robot import Joint, MeasurementSpec, Robot, Tool, transform_from_xyz_rpy
+limit_blas_threads()  # one BLAS thread, before numpy loads (a user's explicit setting wins)
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from calib.data import Measurements  # noqa: E402
+from calib.kinematics import tool_poses  # noqa: E402
+from calib.parameters import ParameterLayout, nominal_vector, transform_from_ct  # noqa: E402
+from calib.robot import Joint, MeasurementSpec, Robot, Tool, transform_from_xyz_rpy  # noqa: E402
 
 
 def random_robot(

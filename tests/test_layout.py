@@ -62,3 +62,22 @@ def test_the_layout_check_can_fail(tmp_path):
     bad = tmp_path / "m.py"
     bad.write_text("from sim.world import World\nimport fkcal.cli\n")
     assert _imports(bad) == {"sim.world", "fkcal.cli"}
+
+
+def test_the_cli_parser_imports_no_numerics():
+    """``fkcal --help`` and ``--version`` stay fast: building the parser loads neither numpy
+    nor MuJoCo, OpenCV, trimesh or matplotlib (they load in the commands that use them)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import fkcal.cli as c; c.build_parser(); "
+            "print(sorted(m for m in ('numpy', 'scipy', 'mujoco', 'cv2', 'trimesh', 'matplotlib') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    assert out.strip() == "[]"
+
+
+def test_cli_parameter_sets_match_the_library():
+    from calib.parameters import PARAMETER_SETS
+    from fkcal.cli.calibrate import PARAMETER_SETS as CLI_SETS
+
+    assert CLI_SETS == PARAMETER_SETS

@@ -8,7 +8,6 @@ index 2 is depth along the (parallel) A-lines.
 from __future__ import annotations
 
 import os
-import tempfile
 import zipfile
 import zlib
 from collections.abc import Mapping
@@ -18,6 +17,7 @@ from typing import BinaryIO
 
 import numpy as np
 
+from calib.io import atomic_write
 from calib.oct.errors import VolumeError
 
 KEYS = ("volume", "spacing_m", "origin_m", "axes")
@@ -197,27 +197,13 @@ def save_volume(path: str | os.PathLike, vol: OCTVolume) -> None:
     """
     if not isinstance(vol, OCTVolume):
         raise VolumeError(f"save_volume needs an OCTVolume, got {type(vol).__name__}")
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0o022)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give what open() would
-        members = {
-            "volume": vol.volume,
-            "spacing_m": vol.spacing_m.astype(np.float64),
-            "origin_m": vol.origin_m.astype(np.float64),
-            "axes": vol.axes.astype(np.int64),
-        }
-        with os.fdopen(fd, "wb") as fh:
-            write_npz(fh, members)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    members = {
+        "volume": vol.volume,
+        "spacing_m": vol.spacing_m.astype(np.float64),
+        "origin_m": vol.origin_m.astype(np.float64),
+        "axes": vol.axes.astype(np.int64),
+    }
+    atomic_write(path, lambda fh: write_npz(fh, members))
 
 
 def write_npz(fh: BinaryIO, arrays: Mapping[str, np.ndarray], compresslevel: int = COMPRESS_LEVEL) -> None:

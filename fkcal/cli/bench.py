@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 import resource
 
-from calib.units import format_table
 from fkcal.cli.common import check_outputs, console, positive_int, seed, write_output_json
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from calib.bench import run_bench
+    from calib.units import format_table
 
     check_outputs({"--json": args.json}, [])
     out = console(args.json)

@@ -5,24 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 import tomllib
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from calib.data import load_measurements
-from calib.identifiability import analyze
-from calib.identify import (
-    CalibrationOptions,
-    CalibrationResult,
-    calibrate,
-    check_joint_sigma,
-    initial_parameters,
-    select_fixed,
-)
-from calib.model import CalibrationModel
-from calib.parameters import CT_NAMES, PARAMETER_SETS, ParameterLayout
-from calib.robot import load_robot
-from calib.solvers import SolverOptions, Status
-from calib.units import format_table, to_display, unit_of
 from fkcal.cli.common import (
     EXIT_NOT_CONVERGED,
     UsageError,
@@ -34,6 +18,14 @@ from fkcal.cli.common import (
     seed,
     write_output_json,
 )
+
+if TYPE_CHECKING:
+    from calib.identify import CalibrationResult
+    from calib.parameters import ParameterLayout
+
+# calib.parameters.PARAMETER_SETS, written here so that --help imports no numerics (a test
+# checks they agree).
+PARAMETER_SETS = ("ct", "ct+dh", "ct+dh+c")
 
 
 def fix_option(text: str) -> str | tuple[str, ...]:
@@ -48,6 +40,8 @@ def fix_option(text: str) -> str | tuple[str, ...]:
 
 def bias_option(text: str | None) -> dict[str, float] | None:
     """``--bias NAME=BOUND,...`` [SI] for the variance-bias test (3.50)."""
+    import numpy as np
+
     if text is None:
         return None
     out = {}
@@ -63,6 +57,10 @@ def bias_option(text: str | None) -> dict[str, float] | None:
 
 
 def _sigma(kind: str, std: float | None, digits: int) -> str:
+    import numpy as np
+
+    from calib.units import to_display
+
     if std is None or not np.isfinite(std):
         return "unidentifiable"
     return f"{to_display(kind, std):.{digits}f}"
@@ -71,6 +69,8 @@ def _sigma(kind: str, std: float | None, digits: int) -> str:
 def parameter_table(result: CalibrationResult, layout: ParameterLayout) -> str:
     """Identified deviations from nominal in the thesis' units (Tables 6.1, 6.2), with the
     CRB-based sigma, the sandwich sigma and (when computed) the bootstrap sigma."""
+    from calib.units import format_table, to_display, unit_of
+
     rows = []
     for name, kind in zip(layout.names, layout.kinds, strict=True):
         k = layout.index[name]
@@ -97,6 +97,10 @@ def parameter_table(result: CalibrationResult, layout: ParameterLayout) -> str:
 
 def residual_table(result: CalibrationResult) -> str:
     """Residual errors in mm and deg (Tables 6.3, 7.3)."""
+    import numpy as np
+
+    from calib.units import format_table
+
     rows = []
     for which, m in result.residuals.items():
         row = [which, str(m["n"]), f"{m['position_rms_m'] * 1e3:.4f}", f"{m['position_max_m'] * 1e3:.4f}",
@@ -112,6 +116,8 @@ def residual_table(result: CalibrationResult) -> str:
 
 def free_option(args: argparse.Namespace, robot) -> tuple[str, ...] | None:
     """``--free NAMES`` or ``--free-links L,...`` (every DH/EDH and C parameter of those links)."""
+    from calib.parameters import ParameterLayout
+
     if args.free is not None and args.free_links is not None:
         raise UsageError("--free and --free-links: give one of them")
     if args.free is not None:
@@ -134,7 +140,14 @@ def free_option(args: argparse.Namespace, robot) -> tuple[str, ...] | None:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from calib.data import load_measurements
+    from calib.identify import CalibrationOptions, calibrate
+    from calib.parameters import CT_NAMES, ParameterLayout
     from calib.prior import load_prior
+    from calib.robot import load_robot
+    from calib.solvers import SolverOptions, Status
 
     check_outputs({"--out": args.out}, [args.robot, args.data, args.validate, args.prior])
     out = console(args.out)
@@ -207,6 +220,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_identifiability(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from calib.data import load_measurements
+    from calib.identifiability import analyze
+    from calib.identify import CalibrationOptions, check_joint_sigma, initial_parameters, select_fixed
+    from calib.model import CalibrationModel
+    from calib.robot import load_robot
+
     check_outputs({"--json": args.json}, [args.robot, args.data])
     out = console(args.json)
     robot = load_robot(args.robot)
@@ -253,7 +274,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     from calib.export import calibrated_robot_toml
     from calib.io import atomic_write_text
     from calib.prior import load_prior
-    from calib.robot import robot_from_dict
+    from calib.robot import load_robot, robot_from_dict
 
     check_outputs({"--out": args.out}, [args.result, args.robot])
     robot = load_robot(args.robot)

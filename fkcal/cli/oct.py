@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import math
 
-import numpy as np
-
 from fkcal.cli.common import UsageError, check_outputs, console, seed, write_output_json
 
 
@@ -36,6 +34,8 @@ def cmd_localize(args: argparse.Namespace) -> int:
 
 
 def cmd_oct_precision(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from calib.oct import LocalizationOptions
     from sim.devices.oct import OCTDevice
     from sim.studies.precision import precision_test

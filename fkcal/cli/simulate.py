@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from calib.units import format_table
 from fkcal.cli.common import seed
 from scenes import SCENES
 
@@ -24,6 +23,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_scenario(args: argparse.Namespace) -> int:
+    from calib.units import format_table
     from sim.studies.scenario import ScenarioOptions, scenario_study
 
     options = ScenarioOptions(seed=args.seed, quick=args.quick, unmodeled=args.unmodeled)
