@@ -1,0 +1,269 @@
+"""Top-level experiment design (thesis chapter 4, 7.1, 7.2.2): :func:`design`.
+
+docs/design.md derives every step; this module wires them:
+
+1. prior beta (nominal kinematics + CT, or a previous result) and the candidates: a
+   given pool (filtered by the constraints) or a generated feasible pool;
+2. the free parameters: ``fix="auto"`` fixes what the identifiability analysis
+   (:func:`calib.identify.select_fixed`) finds unidentifiable on the candidates;
+3. per-pose information, scaled by the candidates' column norms (3.32);
+4. the relaxed optimum on the candidates (its value and Kiefer-Wolfowitz gap are the
+   certificate), then either rounding + exchange ("pool") or the point-by-point search
+   over continuous joint values ("point");
+5. the result: criterion value, log det F, D-efficiency against N times the relaxed
+   optimum, per-point constraint check, and the CRB of every free parameter.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calib.design.constraints import Constraints
+from calib.design.criteria import Criterion, d_efficiency, log_det, reference_scale, value
+from calib.design.errors import DesignError, SingularDesignError
+from calib.design.exact import exact_design
+from calib.design.information import Candidates, InformationModel
+from calib.design.pointwise import pointwise_design
+from calib.design.relaxed import solve_relaxed
+from calib.design.sampler import sample_feasible
+from calib.identify import CalibrationOptions, select_fixed
+from calib.parameters import ParameterLayout, nominal_vector
+from calib.robot import Robot
+
+FORMAT = "fkcal.design/1"
+METHODS = ("pool", "point")
+SCREEN_SIZE = 300  # feasible poses screened per point-by-point step
+SEED_POOL = 200  # random feasible poses the point-by-point seed is drawn from
+
+
+@dataclass(frozen=True)
+class DesignResult:
+    """An N-pose design and its certificate (``to_json`` gives design.json).
+
+    Attributes:
+        poses: The chosen poses (q [rad or m], tool, tau if the pool had torques).
+        criterion: "D", "A" or "E".
+        value: Phi of the design: -log det F (D, unscaled SI), tr F_s^-1 (A) or
+            -lambda_min F_s (E) on the scaled parameters; plus the spread term if any.
+        log_det: log det F of the design, F in SI units of the free parameters.
+        relaxed_value: Phi of N times the relaxed optimum on the candidates (same scale).
+        kw_gap: Equivalence-theorem gap of the relaxed optimum: max_i s_i / sum_i w_i s_i - 1
+            (D: max_i tr(F^-1 F_i) / n - 1, Kiefer-Wolfowitz).
+        d_efficiency: (det F / det(N F_relaxed))^(1/n), against the D-relaxed optimum.
+        fixed, free: Parameter names held at nominal / designed for.
+        n: Number of poses N.
+        n_min: ceil(n_free / r) (4.10).
+        method: "pool" or "point".
+        seed: Random seed.
+        constraints_satisfied: Per pose, whether every constraint holds at the prior.
+        crb_std: 1-sigma Cramer-Rao bound of every free parameter for this design [SI].
+        scale: Parameter scaling d_j (3.32) used by A and E [1/SI unit].
+        n_candidates: Candidates considered (after the constraint filter).
+        warnings: Notes for the user.
+    """
+
+    poses: Candidates
+    criterion: str
+    value: float
+    log_det: float
+    relaxed_value: float
+    kw_gap: float
+    d_efficiency: float
+    fixed: tuple[str, ...]
+    free: tuple[str, ...]
+    n: int
+    n_min: int
+    method: str
+    seed: int
+    constraints_satisfied: tuple[bool, ...]
+    crb_std: dict[str, float]
+    scale: dict[str, float] = field(default_factory=dict)
+    n_candidates: int = 0
+    warnings: tuple[str, ...] = ()
+
+    def to_json(self) -> dict:
+        """The design.json document (format ``fkcal.design/1``)."""
+        return {
+            "format": FORMAT,
+            "criterion": self.criterion,
+            "value": self.value,
+            "log_det": self.log_det,
+            "relaxed_value": self.relaxed_value,
+            "kw_gap": self.kw_gap,
+            "d_efficiency": self.d_efficiency,
+            "fixed": list(self.fixed),
+            "free": list(self.free),
+            "n": self.n,
+            "n_min": self.n_min,
+            "method": self.method,
+            "seed": self.seed,
+            "constraints_satisfied": list(self.constraints_satisfied),
+            "crb_std": dict(self.crb_std),
+            "scale": dict(self.scale),
+            "n_candidates": self.n_candidates,
+            "q": self.poses.q.tolist(),
+            "tool": self.poses.tool.tolist(),
+            "warnings": list(self.warnings),
+        }
+
+
+def resolve_fixed(
+    robot: Robot,
+    beta: np.ndarray,
+    candidates: Candidates,
+    fix: str | tuple[str, ...],
+    joint_sigma: np.ndarray | None,
+) -> tuple[str, ...]:
+    """Names held at nominal: ``"auto"`` (identifiability analysis on the candidates),
+    ``"none"`` or explicit names."""
+    layout = ParameterLayout.for_robot(robot)
+    if isinstance(fix, str) and fix not in ("auto", "none"):
+        raise DesignError(f"fix: expected auto, none or parameter names, got {fix!r}")
+    if not isinstance(fix, str):
+        layout.indices(fix)
+        return tuple(n for n in layout.names if n in fix)
+    if fix == "none":
+        return ()
+    info = InformationModel(robot, beta, layout.names, None)
+    model = info._model(candidates)
+    fixed, _ = select_fixed(model, beta, CalibrationOptions(fix="auto", joint_sigma=joint_sigma))
+    return fixed
+
+
+def design(
+    robot: Robot,
+    n: int,
+    *,
+    method: str = "point",
+    criterion: str | Criterion = "D",
+    constraints: Constraints | None = None,
+    pool: Candidates | None = None,
+    prior: np.ndarray | None = None,
+    fix: str | tuple[str, ...] = "auto",
+    joint_sigma: np.ndarray | None = None,
+    seed: int = 0,
+    pool_size: int = 3000,
+    n_starts: int = 3,
+) -> DesignResult:
+    """Design N poses for calibrating a robot.
+
+    Args:
+        robot: Robot description.
+        n: Number of poses N.
+        method: "pool" (relaxed 4.8 + rounding + exchange) or "point" (4.9 / 7.1).
+        criterion: "D", "A" or "E".
+        constraints: Pose constraints; default: the robot's joint limits only.
+        pool: Candidate poses; default: ``pool_size`` random feasible poses.
+        prior: Full parameter vector [SI]; default nominal with CT = identity.
+        fix: "auto", "none", or names held at nominal.
+        joint_sigma: Encoder noise per joint, shape (h,) [rad or m], or None.
+        seed: Seed of every random draw (same seed, same design).
+        pool_size: Size of a generated pool.
+        n_starts: SLSQP starts per point (point-by-point).
+
+    Returns:
+        The design.
+
+    Raises:
+        DesignError: bad option; SingularDesignError: N < N_min or a singular FIM.
+    """
+    if method not in METHODS:
+        raise DesignError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    crit = Criterion.parse(criterion)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise DesignError(f"n: expected a positive number of poses, got {n!r}")
+    rng = np.random.default_rng(seed)
+    con = constraints or Constraints.for_robot(robot)
+    beta = nominal_vector(robot) if prior is None else np.asarray(prior, dtype=float)
+    layout = ParameterLayout.for_robot(robot)
+    warnings: list[str] = []
+    probe = InformationModel(robot, beta, layout.names, None)  # validates beta
+    if pool is not None:
+        ok = con.satisfied(pool.q, probe.features(pool))
+        if not ok.any():
+            raise DesignError(f"{con.source}: no pool pose satisfies the constraints at the prior model")
+        if not ok.all():
+            warnings.append(f"{int((~ok).sum())} of {pool.n} pool poses violate the constraints and were dropped")
+        candidates = pool.subset(ok)
+    else:
+        candidates = sample_feasible(probe, con, pool_size if method == "pool" else SCREEN_SIZE, rng)
+    if con.spread is not None and method == "pool":
+        warnings.append("the [spread] term applies to the point-by-point method only; ignored")
+    fixed = resolve_fixed(robot, beta, candidates, fix, joint_sigma)
+    free = tuple(nm for nm in layout.names if nm not in fixed)
+    if not free:
+        raise DesignError("fix: every parameter is fixed; nothing to design for")
+    info = InformationModel(robot, beta, free, joint_sigma)
+    n_min = math.ceil(info.n / info.effective_rank)
+    if n < n_min:
+        raise SingularDesignError(
+            f"N = {n} poses give at most {n * info.effective_rank} effective equations for {info.n} free "
+            f"parameters; N_min = ceil(n / r) = {n_min} (4.10)"
+        )
+    B = info.blocks(candidates)
+    d = reference_scale(B)
+    Bs = B / d
+    relaxed = solve_relaxed(Bs, crit)
+    relaxed_d = relaxed if crit is Criterion.D else solve_relaxed(Bs, Criterion.D)
+    if not relaxed.converged:
+        warnings.append(
+            f"relaxed solver stopped at equivalence gap {relaxed.gap:.3g} after {relaxed.iterations} iterations"
+        )
+    if method == "pool":
+        if n > candidates.n:
+            raise DesignError(f"n: {n} poses wanted from a pool of {candidates.n} feasible candidates")
+        idx = exact_design(Bs, relaxed.weights, n, crit)
+        chosen = candidates.subset(idx)
+        spread_term = 0.0
+    else:
+        if pool is not None:
+            seed_pool = candidates.subset(rng.permutation(candidates.n))
+            screen = candidates
+        else:
+            seed_pool = sample_feasible(probe, con, SEED_POOL, rng)
+            screen = candidates
+        res = pointwise_design(info, con, n, crit, d, screen, seed_pool, rng, n_starts=n_starts)
+        chosen = res.candidates
+        spread_term = 0.0 if con.spread is None else float(con.spread.term(chosen.q[:, con.spread.joint - 1]))
+    Bc = info.blocks(chosen)
+    F = np.einsum("kri,krj->ij", Bc, Bc)
+    Fs = F / np.outer(d, d)
+    ld = float(log_det(F))
+    if not math.isfinite(ld):
+        raise SingularDesignError(f"the {n} designed poses leave the Fisher information singular")
+    if crit is Criterion.D:
+        val = -ld + spread_term
+        rel_val = -(float(log_det(n * relaxed.F)) + 2 * float(np.sum(np.log(d))))
+    else:
+        val = float(value(Fs, crit)) + spread_term
+        rel_val = float(value(n * relaxed.F, crit))
+    eff = d_efficiency(Fs, n * relaxed_d.F)
+    cov = np.linalg.inv(F)
+    crb = {nm: float(math.sqrt(max(cov[k, k], 0.0))) for k, nm in enumerate(free)}
+    sat = con.satisfied(chosen.q, info.features(chosen))
+    return DesignResult(
+        poses=chosen,
+        criterion=crit.value,
+        value=float(val),
+        log_det=ld,
+        relaxed_value=rel_val,
+        kw_gap=float(relaxed.gap),
+        d_efficiency=eff,
+        fixed=fixed,
+        free=free,
+        n=int(n),
+        n_min=n_min,
+        method=method,
+        seed=int(seed),
+        constraints_satisfied=tuple(bool(s) for s in sat),
+        crb_std=crb,
+        scale={nm: float(x) for nm, x in zip(free, d, strict=True)},
+        n_candidates=candidates.n,
+        warnings=tuple(warnings),
+    )
+
+
+__all__ = ["FORMAT", "DesignResult", "design", "resolve_fixed"]

@@ -1,0 +1,108 @@
+"""Exact N-point designs from a relaxed solution: efficient rounding, then exchange.
+
+1. Efficient rounding (Pukelsheim & Rieder 1992) of the unit weights w to counts n_i
+   summing to N: n_i = ceil((N - p/2) w_i) on the p support points (the N largest if
+   p > N), then adjust one count at a time (raise argmin n_j/w_j, lower argmax (n_j-1)/w_j).
+2. A pose is measured once (4.7's rho_i in {0, 1}): surplus copies go, one at a time, to
+   the unused candidate of largest sensitivity.
+3. Fedorov exchange: swap a chosen pose for an unused one while Phi decreases; each pass
+   tries every chosen pose against the ``n_try`` unused candidates of largest
+   sensitivity and takes the best swap (batched criterion evaluation).
+
+docs/design.md.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from calib.design.criteria import Criterion, sensitivities, value
+
+
+def efficient_rounding(weights: np.ndarray, N: int, threshold: float = 1e-8) -> np.ndarray:
+    """Counts per candidate summing to N, shape (M,) int (Pukelsheim-Rieder)."""
+    w = np.asarray(weights, dtype=float)
+    support = np.flatnonzero(w > threshold * w.max())
+    if support.size > N:
+        support = support[np.argsort(-w[support], kind="stable")[:N]]
+    ws = w[support] / w[support].sum()
+    p = support.size
+    n = np.ceil((N - p / 2) * ws).astype(int)
+    n = np.maximum(n, 0)
+    while n.sum() < N:
+        n[int(np.argmin(n / ws))] += 1
+    while n.sum() > N:
+        ratio = np.where(n > 0, (n - 1) / ws, -np.inf)
+        n[int(np.argmax(ratio))] -= 1
+    counts = np.zeros(w.size, dtype=int)
+    counts[support] = n
+    return counts
+
+
+def exact_design(
+    blocks: np.ndarray,
+    weights: np.ndarray,
+    N: int,
+    criterion: Criterion = Criterion.D,
+    *,
+    n_try: int = 64,
+    max_passes: int = 200,
+) -> np.ndarray:
+    """N distinct candidate indices from relaxed weights (rounding + exchange).
+
+    Args:
+        blocks: Scaled whitened Jacobian blocks, shape (M, rows, n).
+        weights: Relaxed unit weights, shape (M,).
+        N: Number of poses (<= M).
+        criterion: D, A or E.
+        n_try: Unused candidates tried per exchange pass.
+        max_passes: Exchange passes at most.
+
+    Returns:
+        Sorted indices, shape (N,).
+    """
+    M = blocks.shape[0]
+    F_all = np.einsum("mri,mrj->mij", blocks, blocks)
+    counts = efficient_rounding(weights, N)
+    chosen = [int(i) for i in np.flatnonzero(counts)]
+    surplus = int(counts.sum() - len(chosen))
+    F = F_all[chosen].sum(axis=0)
+    used = np.zeros(M, dtype=bool)
+    used[chosen] = True
+    for _ in range(surplus):  # step 2: one pose, one measurement
+        s = _sens(F, blocks, criterion)
+        s[used] = -np.inf
+        j = int(np.argmax(s))
+        chosen.append(j)
+        used[j] = True
+        F = F + F_all[j]
+    cur = float(value(F, criterion))
+    for _ in range(max_passes):  # step 3: Fedorov exchange
+        s = _sens(F, blocks, criterion)
+        s[used] = -np.inf
+        k = min(n_try, int(np.sum(np.isfinite(s))))
+        if k == 0:
+            break
+        cand = np.argpartition(-s, k - 1)[:k]
+        idx = np.array(chosen)
+        trial = F[None, None] - F_all[idx][:, None] + F_all[cand][None, :]  # (N, k, n, n)
+        vals = value(trial, criterion)
+        a, b = np.unravel_index(int(np.argmin(vals)), vals.shape)
+        if not vals[a, b] < cur - 1e-12 * max(1.0, abs(cur)):
+            break
+        out, new = int(idx[a]), int(cand[b])
+        chosen[a] = new
+        used[out], used[new] = False, True
+        F = F - F_all[out] + F_all[new]
+        cur = float(vals[a, b])
+    return np.sort(np.array(chosen, dtype=int))
+
+
+def _sens(F: np.ndarray, blocks: np.ndarray, criterion: Criterion) -> np.ndarray:
+    """Sensitivities at F; where F is singular, the D-criterion's on a regularized F."""
+    if math.isfinite(float(value(F, criterion))):
+        return sensitivities(F, blocks, criterion)
+    eps = 1e-9 * max(float(np.trace(F)) / F.shape[0], 1e-300)
+    return sensitivities(F + eps * np.eye(F.shape[0]), blocks, Criterion.D)

@@ -1,0 +1,157 @@
+"""Fisher information of single poses (thesis 4.2-4.6, 7.2-7.3; docs/design.md).
+
+For pose i with whitened model Jacobian ``J_i = V_y^-1/2 df_i/dbeta`` over the free
+parameters and joint Jacobian ``X_i = V_y^-1/2 df_i/dq diag(joint_sigma)``, the
+whitened error covariance is ``W_i = I + X_i X_i^T`` (V_e = V_y + J_x V_x J_x^T, 2.10)
+and ``F_i = J_i^T W_i^-1 J_i = B_i^T B_i`` with ``B_i = L_i^-1 J_i``, ``L_i L_i^T = W_i``.
+Everything is batched over poses with the exact Jacobians of :class:`calib.model.CalibrationModel`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calib.data import Measurements
+from calib.design.errors import DesignError
+from calib.identifiability import joint_jacobian
+from calib.model import CalibrationModel
+from calib.parameters import ParameterLayout, transform_from_ct
+from calib.robot import Robot
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Joint configurations a design chooses from.
+
+    Attributes:
+        q: Encoder values, shape (N, h) [rad or m].
+        tool: Tool index per pose, shape (N,).
+        tau: Joint torques, shape (N, h) [N m or N], or None (rigid model, compliance
+            columns are then zero).
+    """
+
+    q: np.ndarray
+    tool: np.ndarray
+    tau: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        return int(self.q.shape[0])
+
+    def subset(self, idx: np.ndarray) -> Candidates:
+        """The candidates at the given indices (or boolean mask)."""
+        return Candidates(self.q[idx], self.tool[idx], None if self.tau is None else self.tau[idx])
+
+    @staticmethod
+    def concat(parts: list[Candidates]) -> Candidates:
+        taus = [p.tau for p in parts]
+        tau = None if any(t is None for t in taus) else np.concatenate(taus)  # type: ignore[arg-type]
+        return Candidates(np.concatenate([p.q for p in parts]), np.concatenate([p.tool for p in parts]), tau)
+
+
+@dataclass(frozen=True)
+class PoseFeatures:
+    """Modelled tool pose in the device frame {m} and the base frame {b}.
+
+    Attributes:
+        p_m, p_b: Tool point, shape (N, 3) [m].
+        z_m, z_b: Tool z axis (unit), shape (N, 3).
+    """
+
+    p_m: np.ndarray
+    z_m: np.ndarray
+    p_b: np.ndarray
+    z_b: np.ndarray
+
+
+@dataclass(frozen=True)
+class InformationModel:
+    """Per-pose Fisher information at a prior parameter vector.
+
+    Attributes:
+        robot: The robot (its measurement kind and noise set V_y).
+        beta: Prior parameter vector, full layout, shape (n_all,) [SI].
+        free: Names of the free parameters (the FIM's rows and columns, layout order).
+        joint_sigma: Encoder noise per joint, shape (h,) [rad or m], or None (V_x = 0).
+    """
+
+    robot: Robot
+    beta: np.ndarray
+    free: tuple[str, ...]
+    joint_sigma: np.ndarray | None = None
+    free_idx: np.ndarray = field(init=False, repr=False)
+    T_cmm_base: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        layout = ParameterLayout.for_robot(self.robot)
+        beta = np.asarray(self.beta, dtype=float)
+        if beta.shape != (layout.n,):
+            raise DesignError(f"prior: expected {layout.n} parameters ({', '.join(layout.names)}), got {beta.shape}")
+        if not np.all(np.isfinite(beta)):
+            raise DesignError("prior: non-finite parameter value")
+        if self.joint_sigma is not None:
+            js = np.asarray(self.joint_sigma, dtype=float)
+            if js.shape != (self.robot.n_joints,) or np.any(js < 0) or not np.all(np.isfinite(js)):
+                raise DesignError(
+                    f"joint_sigma: expected {self.robot.n_joints} non-negative numbers [rad or m], got {js.tolist()}"
+                )
+            object.__setattr__(self, "joint_sigma", js)
+        object.__setattr__(self, "beta", beta)
+        object.__setattr__(self, "free", tuple(self.free))
+        object.__setattr__(self, "free_idx", layout.indices(self.free))
+        object.__setattr__(self, "T_cmm_base", transform_from_ct(beta[-6:], self.robot.measurement.euler))
+
+    @property
+    def n(self) -> int:
+        """Number of free parameters."""
+        return len(self.free)
+
+    @property
+    def rows(self) -> int:
+        """Residual rows per pose (3 per position, 3 per measured axis)."""
+        return 3 + 3 * {"P": 0, "PZ": 1, "T": 3}[self.robot.measurement.kind]
+
+    @property
+    def effective_rank(self) -> int:
+        """Effective dimension r of one measurement (Table 5.3)."""
+        return self.robot.measurement.effective_dimension
+
+    def _model(self, cand: Candidates) -> CalibrationModel:
+        N = cand.n
+        nd = (self.rows - 3) // 3
+        dirs = np.zeros((N, nd, 3))
+        dirs[..., 2] = 1.0
+        if nd == 3:
+            dirs[:, 0] = [1.0, 0.0, 0.0]
+            dirs[:, 1] = [0.0, 1.0, 0.0]
+        data = Measurements(cand.q, cand.tau, cand.tool, np.zeros((N, 3)), dirs, source="<design candidates>")
+        return CalibrationModel(self.robot, data)
+
+    def blocks(self, cand: Candidates) -> np.ndarray:
+        """Whitened Jacobian blocks B_i = W_i^-1/2 J_i, shape (N, rows, n); F_i = B_i^T B_i."""
+        model = self._model(cand)
+        _, J = model.jacobian(self.beta, self.free_idx)
+        B = J.reshape(cand.n, self.rows, self.n)
+        if self.joint_sigma is None or not np.any(self.joint_sigma > 0):
+            return B
+        X = (joint_jacobian(model, self.beta) / model.sigma[:, None]).reshape(cand.n, self.rows, -1)
+        X = X * self.joint_sigma[None, None, :]
+        W = np.eye(self.rows)[None] + X @ np.swapaxes(X, 1, 2)
+        L = np.linalg.cholesky(W)
+        return np.linalg.solve(L, B)
+
+    def fim(self, cand: Candidates) -> np.ndarray:
+        """Per-pose Fisher information F_i, shape (N, n, n)."""
+        B = self.blocks(cand)
+        return np.einsum("nri,nrj->nij", B, B)
+
+    def features(self, cand: Candidates) -> PoseFeatures:
+        """Modelled tool point and z axis at the prior, in {m} and {b}."""
+        n_kin = self.beta.size - 6
+        model = self._model(cand)
+        poses = model.poses(self.beta[:n_kin])
+        T = self.T_cmm_base
+        z_b = poses.R[:, :, 2]
+        return PoseFeatures(poses.p @ T[:3, :3].T + T[:3, 3], z_b @ T[:3, :3].T, poses.p, z_b)

@@ -1,0 +1,179 @@
+"""Files of a design: candidate pools, ``poses.csv``, and the prior (docs/design.md).
+
+* pool CSV: header row, ``q1..qh`` [rad or m], optional ``tool`` (int, default 0),
+  optional ``tau1..tauh`` (all or none); extra columns are ignored, so a measurement
+  CSV is a valid pool.
+* ``poses.csv``: ``q1..qh,tool`` (the measurement CSV's leading columns), written
+  atomically (temporary file + rename).
+* prior: nominal kinematics with CT from ``--ct`` values, from a registration CSV
+  (registration at nominal, 5.5.2), or every parameter of a previous ``result.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from calib.data import atomic_write_text, load_measurements
+from calib.design.errors import DesignError
+from calib.design.information import Candidates
+from calib.errors import CalibError
+from calib.identify import initial_parameters
+from calib.model import CalibrationModel
+from calib.parameters import ParameterLayout, nominal_vector
+from calib.robot import Robot
+
+
+def load_pool(path: str | Path, robot: Robot) -> Candidates:
+    """Read a candidate pool CSV (see module docstring).
+
+    Raises:
+        DesignError: missing file or column, bad number, tool index or joint value outside the limits.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DesignError(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise DesignError(f"{path}: cannot read ({err})") from None
+    reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")))
+    try:
+        header = [c.strip() for c in next(reader)]
+    except StopIteration:
+        raise DesignError(f"{path}: empty file; expected a header row q1..q{robot.n_joints}[,tool]") from None
+    h = robot.n_joints
+    col = {name: k for k, name in enumerate(header)}
+    qcols = [f"q{i}" for i in range(1, h + 1)]
+    missing = [c for c in qcols if c not in col]
+    if missing:
+        raise DesignError(f"{path}: missing column '{missing[0]}'; a pool needs q1..q{h} and optionally tool")
+    tcols = [f"tau{i}" for i in range(1, h + 1)]
+    has_tau = [c in col for c in tcols]
+    if any(has_tau) and not all(has_tau):
+        raise DesignError(f"{path}: missing column '{tcols[has_tau.index(False)]}'; give all of tau1..tau{h} or none")
+    names = qcols + (tcols if all(has_tau) else [])
+    rows, tools = [], []
+    for line, row in enumerate(reader, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(header):
+            raise DesignError(f"{path}, row {line}: {len(row)} fields, header has {len(header)}")
+        vals = []
+        for name in names:
+            cell = row[col[name]].strip()
+            try:
+                v = float(cell)
+            except ValueError:
+                raise DesignError(f"{path}, row {line}, column {name}: expected a number, got {cell!r}") from None
+            if not math.isfinite(v):
+                raise DesignError(f"{path}, row {line}, column {name}: expected a finite number, got {cell!r}")
+            vals.append(v)
+        t = 0
+        if "tool" in col:
+            cell = row[col["tool"]].strip()
+            try:
+                t = int(cell)
+            except ValueError:
+                raise DesignError(f"{path}, row {line}, column tool: expected an integer index, got {cell!r}") from None
+            if not 0 <= t < len(robot.tools):
+                raise DesignError(
+                    f"{path}, row {line}, column tool: index {t} out of range 0..{len(robot.tools) - 1}"
+                )
+        lo, hi = robot.joint_limits.T
+        q = np.array(vals[:h])
+        bad = np.flatnonzero((q < lo - 1e-6) | (q > hi + 1e-6))
+        if bad.size:
+            j = int(bad[0])
+            raise DesignError(
+                f"{path}, row {line}, column q{j + 1}: value {q[j]:.6g} outside the joint limits "
+                f"[{lo[j]:.6g}, {hi[j]:.6g}] of the robot file"
+            )
+        rows.append(vals)
+        tools.append(t)
+    if not rows:
+        raise DesignError(f"{path}: no data rows")
+    arr = np.array(rows, dtype=float)
+    return Candidates(np.clip(arr[:, :h], robot.joint_limits[:, 0], robot.joint_limits[:, 1]),
+                      np.array(tools, dtype=int), arr[:, h:] if all(has_tau) else None)
+
+
+def poses_csv(cand: Candidates, robot: Robot, with_tau: bool = False) -> str:
+    """``q1..qh,tool`` (and ``tau1..tauh`` if asked and known) as CSV text, exact floats."""
+    h = robot.n_joints
+    header = [f"q{i}" for i in range(1, h + 1)] + ["tool"]
+    tau = cand.tau if with_tau else None
+    if tau is not None:
+        header += [f"tau{i}" for i in range(1, h + 1)]
+    lines = [",".join(header)]
+    for k in range(cand.n):
+        cells = [repr(float(v)) for v in cand.q[k]] + [str(int(cand.tool[k]))]
+        if tau is not None:
+            cells += [repr(float(v)) for v in tau[k]]
+        lines.append(",".join(cells))
+    return "\n".join(lines) + "\n"
+
+
+def write_poses(path: str | Path, cand: Candidates, robot: Robot, with_tau: bool = False) -> None:
+    """Write ``poses.csv`` atomically (temporary file in the same folder, then os.replace)."""
+    atomic_write_text(path, poses_csv(cand, robot, with_tau))
+
+
+def prior_from_ct(ct, robot: Robot) -> np.ndarray:
+    """Nominal kinematics with CT = (x, y, z [m], r1, r2, r3 [rad]) in the robot's Euler sequence."""
+    ct = np.asarray(ct, dtype=float)
+    if ct.shape != (6,) or not np.all(np.isfinite(ct)):
+        raise DesignError(f"--ct: expected 6 finite numbers X,Y,Z,R1,R2,R3 [m, rad], got {np.ravel(ct).tolist()}")
+    beta = nominal_vector(robot)
+    beta[-6:] = ct
+    return beta
+
+
+def prior_from_registration(path: str | Path, robot: Robot) -> np.ndarray:
+    """Nominal kinematics with CT registered (5.28-5.42) on a measured CSV at nominal."""
+    try:
+        data = load_measurements(path, robot)
+        return initial_parameters(CalibrationModel(robot, data))
+    except DesignError:
+        raise
+    except CalibError as err:
+        raise DesignError(f"--registration: {err}") from None
+
+
+def prior_from_result(path: str | Path, robot: Robot) -> np.ndarray:
+    """Every parameter from a previous ``result.json`` (``params`` by name, SI).
+
+    Raises:
+        DesignError: missing file, bad JSON, missing or unknown parameter names.
+    """
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DesignError(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DesignError(f"{path}: not a readable JSON file ({err})") from None
+    params = doc.get("params") if isinstance(doc, dict) else None
+    if not isinstance(params, dict):
+        raise DesignError(f"{path}: expected an object with key 'params' (parameter name -> value, SI)")
+    layout = ParameterLayout.for_robot(robot)
+    unknown = [k for k in params if k not in layout.index]
+    if unknown:
+        raise DesignError(f"{path}: params: unknown parameter '{unknown[0]}' for this robot")
+    missing = [k for k in layout.names if k not in params]
+    if missing:
+        raise DesignError(
+            f"{path}: params: missing parameter '{missing[0]}'; expected all of {', '.join(layout.names)}"
+        )
+    vals = []
+    for name in layout.names:
+        v = params[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise DesignError(f"{path}: params.{name}: expected a finite number, got {v!r}")
+        vals.append(float(v))
+    return np.array(vals)

@@ -1,0 +1,208 @@
+"""Point-by-point design (thesis 4.1.2, 4.9, 7.1, 7.7; docs/design.md).
+
+Seed with N_min = ceil(n / r) random feasible poses (4.10; more while F stays singular),
+then add one pose at a time: ``min_q Phi(sum_i F_i + F(q)) [+ spread term]`` subject to
+the constraints, over continuous joint values. Each step screens a fixed sample of
+random feasible poses with the batched criterion and polishes the ``n_starts`` best with
+SLSQP (constraint functions g(q) >= 0, joint limits as bounds, forward-difference
+gradients from one batched evaluation of h + 1 poses). Finally every seed pose is
+re-optimized once against the others (a coordinate exchange), which only lowers Phi.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from calib.design.constraints import Constraints
+from calib.design.criteria import Criterion, value
+from calib.design.errors import SingularDesignError
+from calib.design.information import Candidates, InformationModel
+
+MARGIN = 1e-9  # constraints are tightened by this while optimizing (m, or cosine)
+FD_RELATIVE_STEP = 1e-7  # forward-difference step per joint, relative to its range
+
+
+@dataclass(frozen=True)
+class PointwiseResult:
+    """A point-by-point design.
+
+    Attributes:
+        candidates: The N poses in the order they were chosen (seed first).
+        n_seed: Number of seed poses.
+        value: Phi of the scaled information, plus the spread term if any.
+    """
+
+    candidates: Candidates
+    n_seed: int
+    value: float
+
+
+class _Objective:
+    """Phi(F_base + F(q)) + spread(q) and g(q), with forward differences from one batch."""
+
+    def __init__(self, info, constraints, criterion, scale, F_base, q_others, tool):
+        self.info, self.con, self.crit, self.scale = info, constraints, criterion, scale
+        self.F_base, self.q_others, self.tool = F_base, q_others, tool
+        lo, hi = constraints.limits[:, 0], constraints.limits[:, 1]
+        self.lo, self.hi = lo, hi
+        self.step = FD_RELATIVE_STEP * (hi - lo)
+        self.key: bytes | None = None
+
+    def batch_values(self, q: np.ndarray, tool: np.ndarray):
+        """Objective and constraint values of K poses, shapes (K,), (K, m)."""
+        cand = Candidates(q, tool)
+        B = self.info.blocks(cand) / self.scale
+        F = self.F_base[None] + np.einsum("kri,krj->kij", B, B)
+        f = value(F, self.crit)
+        sp = self.con.spread
+        if sp is not None:
+            j = sp.joint - 1
+            others = np.broadcast_to(self.q_others[:, j], (q.shape[0], self.q_others.shape[0]))
+            f = f + sp.term(np.concatenate([others, q[:, j : j + 1]], axis=1))
+        g = self.con.evaluate(q, self.info.features(cand), margin=MARGIN)
+        return f, g
+
+    def _eval(self, x: np.ndarray) -> None:
+        key = x.tobytes()
+        if key == self.key:
+            return
+        x = np.clip(x, self.lo, self.hi)
+        h = x.size
+        step = np.where(x + self.step <= self.hi, self.step, -self.step)
+        Q = np.repeat(x[None], h + 1, axis=0)
+        Q[1:] += np.diag(step)
+        f, g = self.batch_values(Q, np.full(h + 1, self.tool))
+        self.key = key
+        self.f, self.g = float(f[0]), g[0]
+        finite = np.isfinite(f)
+        self.df = np.where(finite[1:] & finite[0], (f[1:] - f[0]) / step, 0.0)
+        self.dg = ((g[1:] - g[0]) / step[:, None]).T
+
+    def fun(self, x):
+        self._eval(x)
+        return self.f if math.isfinite(self.f) else 1e300
+
+    def jac(self, x):
+        self._eval(x)
+        return self.df
+
+    def cons(self, x):
+        self._eval(x)
+        return self.g
+
+    def cons_jac(self, x):
+        self._eval(x)
+        return self.dg
+
+
+def _best_next(info, con, crit, scale, F_base, q_others, screen: Candidates, n_starts: int, rng):
+    """The best feasible next pose: screen, then polish the best starts with SLSQP."""
+    # Screen all candidates at once (one tool each, their own).
+    obj0 = _Objective(info, con, crit, scale, F_base, q_others, 0)
+    f, g = obj0.batch_values(screen.q, screen.tool)
+    f = np.where(np.all(g >= 0, axis=1), f, np.inf)
+    order = np.argsort(f, kind="stable")
+    best_q, best_tool, best_f = screen.q[order[0]].copy(), int(screen.tool[order[0]]), float(f[order[0]])
+    for k in order[:n_starts]:
+        if not np.isfinite(f[k]):
+            continue
+        obj = _Objective(info, con, crit, scale, F_base, q_others, int(screen.tool[k]))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = minimize(
+                obj.fun,
+                screen.q[k],
+                jac=obj.jac,
+                method="SLSQP",
+                bounds=list(zip(obj.lo, obj.hi, strict=True)),
+                constraints=[{"type": "ineq", "fun": obj.cons, "jac": obj.cons_jac}],
+                options={"maxiter": 100, "ftol": 1e-10},
+            )
+        x = np.clip(res.x, obj.lo, obj.hi)
+        fx, gx = obj.batch_values(x[None], np.array([obj.tool]))
+        if np.all(gx >= -MARGIN) and fx[0] < best_f:
+            best_q, best_tool, best_f = x, obj.tool, float(fx[0])
+    return best_q, best_tool, best_f
+
+
+def pointwise_design(
+    info: InformationModel,
+    constraints: Constraints,
+    N: int,
+    criterion: Criterion,
+    scale: np.ndarray,
+    screen: Candidates,
+    seed_pool: Candidates,
+    rng: np.random.Generator,
+    *,
+    n_starts: int = 3,
+    refine_seed: bool = True,
+) -> PointwiseResult:
+    """Point-by-point design of N poses.
+
+    Args:
+        info: Prior model.
+        constraints: Pose constraints (and the optional spread term).
+        N: Number of poses.
+        criterion: D, A or E.
+        scale: Parameter scaling d (3.32), shape (n,).
+        screen: Feasible poses screened at every step (the SLSQP starts come from them).
+        seed_pool: Feasible random poses the seed is drawn from, in order.
+        rng: Random generator (reserved for future random restarts; unused draws keep
+            the output a function of the seed only).
+        n_starts: SLSQP starts per pose.
+        refine_seed: Re-optimize every seed pose once at the end.
+
+    Raises:
+        SingularDesignError: N < N_min, or no seed of at most N poses makes F regular.
+    """
+    n, r = info.n, info.effective_rank
+    n_min = math.ceil(n / r)
+    if N < n_min:
+        raise SingularDesignError(
+            f"N = {N} poses give at most {N * r} effective equations for {n} free parameters; "
+            f"N_min = ceil(n / r) = {n_min} (4.10)"
+        )
+    Bseed = info.blocks(seed_pool) / scale
+    k = n_min
+    while k <= min(N, seed_pool.n) and not np.isfinite(
+        value(np.einsum("kri,krj->ij", Bseed[:k], Bseed[:k]), Criterion.D)
+    ):
+        k += 1
+    if k > min(N, seed_pool.n):
+        raise SingularDesignError(
+            f"no seed of at most {min(N, seed_pool.n)} random feasible poses makes the Fisher information of the "
+            f"{n} free parameters regular; fix the unidentifiable parameters or widen the constraints"
+        )
+    q = [row for row in seed_pool.q[:k]]
+    tools = [int(t) for t in seed_pool.tool[:k]]
+    Fs = [b.T @ b for b in Bseed[:k]]
+    F = np.sum(Fs, axis=0)
+    for _ in range(k, N):
+        qn, tn, _ = _best_next(info, constraints, criterion, scale, F, np.array(q), screen, n_starts, rng)
+        Bn = info.blocks(Candidates(qn[None], np.array([tn])))[0] / scale
+        q.append(qn)
+        tools.append(tn)
+        Fs.append(Bn.T @ Bn)
+        F = F + Fs[-1]
+    if refine_seed:
+        for i in range(k):
+            F_rest = F - Fs[i]
+            others = np.array([q[j] for j in range(len(q)) if j != i])
+            obj = _Objective(info, constraints, criterion, scale, F_rest, others, tools[i])
+            f_old = obj.batch_values(q[i][None], np.array([tools[i]]))[0][0]
+            qn, tn, f_new = _best_next(info, constraints, criterion, scale, F_rest, others, screen, n_starts, rng)
+            if f_new < f_old:
+                Bn = info.blocks(Candidates(qn[None], np.array([tn])))[0] / scale
+                q[i], tools[i], Fs[i] = qn, tn, Bn.T @ Bn
+                F = F_rest + Fs[i]
+    cand = Candidates(np.array(q), np.array(tools, dtype=int))
+    total = float(value(F, criterion))
+    if constraints.spread is not None:
+        total += float(constraints.spread.term(cand.q[:, constraints.spread.joint - 1]))
+    return PointwiseResult(cand, k, total)

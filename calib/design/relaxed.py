@@ -1,0 +1,199 @@
+"""Relaxed pool design (thesis 4.8) with an optimality certificate (docs/design.md).
+
+Minimize Phi(sum_i w_i F_i) over unit-sum weights w >= 0 (4.8 divided by N). Each
+iteration combines three monotone moves on the convex problem:
+
+1. a multiplicative update ``w_i <- w_i (s_i / sum_j w_j s_j)^lambda`` (Titterington /
+   Silvey-Titterington-Torsney for D with lambda = 1; Fellman/Yu's lambda = 1/2 for A;
+   skipped for E, which is not differentiable);
+2. a Fedorov-Wynn vertex step toward the pose of largest sensitivity, exact line search;
+3. a pairwise (away) step moving weight from the support pose of smallest sensitivity to
+   that of largest, exact line search.
+
+The stopping rule is the equivalence theorem: ``gap = max_i s_i / sum_i w_i s_i - 1``;
+for D this is the Kiefer-Wolfowitz ``max_i tr(F^-1 F_i) / n - 1`` and bounds the D-efficiency of w
+from below by ``exp(-gap)`` (docs/design.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from calib.design.criteria import Criterion, directional, reference_sum, sensitivities, value
+from calib.design.errors import SingularDesignError
+
+PRUNE = 1e-2  # relative weight below which a multiplicative step drops a pose
+PAIRWISE_STEPS = (10, 100)  # vertex-exchange steps per iteration: large support, support <= 5 n
+_EXPONENT = {Criterion.D: 1.0, Criterion.A: 0.5, Criterion.E: 0.0}
+
+
+@dataclass(frozen=True)
+class RelaxedResult:
+    """Solution of the relaxed problem at unit total weight.
+
+    Attributes:
+        weights: Unit-sum weights per candidate, shape (M,).
+        F: Information sum_i w_i F_i (scaled), shape (n, n).
+        value: Phi(F) (scaled; D: -log det of the scaled F).
+        gap: Equivalence-theorem gap max_i s_i / sum w s - 1 (>= 0; 0 at the optimum).
+        iterations: Iterations run.
+        converged: Whether gap <= tol.
+    """
+
+    weights: np.ndarray
+    F: np.ndarray
+    value: float
+    gap: float
+    iterations: int
+    converged: bool
+
+
+def _information(weights: np.ndarray, F_all: np.ndarray) -> np.ndarray:
+    F = np.tensordot(weights, F_all, axes=(0, 0))
+    return (F + F.T) / 2
+
+
+def _line_search(F: np.ndarray, D: np.ndarray, t_max: float, slope, iters: int = 40) -> float:
+    """Largest-decrease step t in [0, t_max] along F + t D for a convex Phi: bisection on the slope.
+
+    A singular matrix counts as beyond the minimum (Phi is +inf there).
+    """
+    raw = slope
+
+    def slope(Ft: np.ndarray, t: float) -> float:
+        try:
+            np.linalg.cholesky(Ft)
+            return float(raw(Ft, t))
+        except np.linalg.LinAlgError:
+            return np.inf
+
+    if t_max <= 0 or slope(F, 0.0) >= 0:
+        return 0.0
+    if slope(F + t_max * D, t_max) <= 0:
+        return t_max
+    lo, hi = 0.0, t_max
+    for _ in range(iters):
+        mid = (lo + hi) / 2
+        if slope(F + mid * D, mid) < 0:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def _line_search_d(F: np.ndarray, D: np.ndarray, t_max: float) -> float:
+    """Maximizer of log det(F + t D) on [0, t_max]: with mu_k the generalized eigenvalues
+    of (D, F), the slope is sum_k mu_k / (1 + t mu_k), decreasing in t."""
+    mu = scipy.linalg.eigh(D, F, eigvals_only=True)
+
+    def slope(t: float) -> float:
+        den = 1.0 + t * mu
+        return np.inf if np.any(den <= 0) else -float(np.sum(mu / den))  # slope of -log det
+
+    if t_max <= 0 or slope(0.0) >= 0:
+        return 0.0
+    neg = mu[mu < 0]
+    cap = t_max if neg.size == 0 else min(t_max, -1.0 / neg.min() * (1 - 1e-12))
+    if slope(cap) <= 0:
+        return cap
+    lo, hi = 0.0, cap
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        if slope(mid) < 0:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def solve_relaxed(
+    blocks: np.ndarray,
+    criterion: Criterion = Criterion.D,
+    *,
+    tol: float = 1e-4,
+    max_iterations: int = 5000,
+    weights0: np.ndarray | None = None,
+) -> RelaxedResult:
+    """Approximate design on a candidate pool, certified by the equivalence theorem.
+
+    Args:
+        blocks: Scaled whitened Jacobian blocks of the M candidates, shape (M, rows, n).
+        criterion: D, A or E.
+        tol: Stop when the relative equivalence gap is at most this.
+        max_iterations: Iteration limit.
+        weights0: Start weights, shape (M,); uniform by default.
+
+    Returns:
+        The relaxed solution (weights sum to 1).
+
+    Raises:
+        SingularDesignError: even all candidates together leave F singular.
+    """
+    M, rows, n = blocks.shape
+    F_all = np.einsum("mri,mrj->mij", blocks, blocks)
+    w = np.full(M, 1.0 / M) if weights0 is None else np.asarray(weights0, dtype=float) / np.sum(weights0)
+    F = _information(w, F_all)
+    if not np.isfinite(value(F, criterion)):
+        raise SingularDesignError(
+            f"the {M} candidates together leave the Fisher information of the {n} free parameters singular; "
+            "fix the unidentifiable parameters (--fix auto) or widen the pool"
+        )
+    lam = _EXPONENT[criterion]
+    gap = np.inf
+
+    def step(F: np.ndarray, D: np.ndarray, t_max: float) -> float:
+        if criterion is Criterion.D:
+            return _line_search_d(F, D, t_max)
+        return _line_search(F, D, t_max, lambda Ft, _t: -directional(Ft, D, criterion))
+
+    it = 0
+    while it < max_iterations:
+        it += 1
+        s = sensitivities(F, blocks, criterion)
+        ref = reference_sum(F, criterion)
+        gap = float(np.max(s) / ref - 1.0)
+        if gap <= tol:
+            break
+        j_plus = int(np.argmax(s))
+        if lam > 0:
+            w_new = w * (np.maximum(s, 0.0) / ref) ** lam
+            w_new /= w_new.sum()
+            # Drop what the multiplicative steps have nearly removed: a vertex step below
+            # re-adds any pose that the equivalence theorem still wants.
+            keep = w_new > PRUNE * np.max(w_new)
+            if not np.all(keep):
+                w_try = np.where(keep, w_new, 0.0)
+                w_try /= w_try.sum()
+                F_try = _information(w_try, F_all)
+                if np.isfinite(value(F_try, criterion)):
+                    w_new = w_try
+            w = w_new
+            F = _information(w, F_all)
+        # Vertex (Fedorov-Wynn) step: w <- (1 - a) w + a e_j, i.e. along F + a (F_j - F).
+        a = step(F, F_all[j_plus] - F, 1.0 - 1e-12)
+        if a > 0:
+            w = (1 - a) * w
+            w[j_plus] += a
+            F = (1 - a) * F + a * F_all[j_plus]
+        # Pairwise (vertex-exchange) steps within the support: cheap, and what removes
+        # the weight of poses that the optimum does not use.
+        support = np.flatnonzero(w > 0)
+        steps = PAIRWISE_STEPS[0] if support.size > 5 * n else PAIRWISE_STEPS[1]
+        for _ in range(min(2 * support.size, steps)):
+            s_sup = sensitivities(F, blocks[support], criterion)
+            hi, lo = int(np.argmax(s_sup)), int(np.argmin(s_sup))
+            if (s_sup[hi] - s_sup[lo]) <= 0.1 * tol * reference_sum(F, criterion):
+                break
+            jp, jm = int(support[hi]), int(support[lo])
+            t = step(F, F_all[jp] - F_all[jm], float(w[jm]))
+            if t <= 0:
+                break
+            w[jp] += t
+            w[jm] = 0.0 if t >= w[jm] * (1 - 1e-12) else w[jm] - t
+            F = F + t * (F_all[jp] - F_all[jm])
+            if w[jm] == 0.0:
+                support = np.flatnonzero(w > 0)
+    return RelaxedResult(w, F, float(value(F, criterion)), gap, it, gap <= tol)

@@ -1,0 +1,91 @@
+"""Feasible-pose sampler (thesis 7.1.3): random poses that satisfy every constraint.
+
+Without a workspace box: joint values uniform within the (narrowed) limits, rejected
+unless feasible. With one: tool-point targets uniform in the box, solved by a batched
+damped-least-squares inverse kinematics on the prior model from uniform random starts
+(the start also picks the redundant joints, e.g. IRISS' tool spin), then the same
+rejection. Deterministic for a given ``numpy.random.Generator`` state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from calib.design.constraints import Constraints
+from calib.design.errors import DesignError
+from calib.design.information import Candidates, InformationModel
+from calib.kinematics import tool_poses
+
+IK_ITERATIONS = 60
+IK_TOLERANCE_M = 1e-10
+MAX_BATCHES = 200
+
+
+def _ik_batch(info: InformationModel, targets_b: np.ndarray, q0: np.ndarray, tool: np.ndarray, lo, hi) -> np.ndarray:
+    """Joint values reaching base-frame tool-point targets, batched; unconverged rows are NaN."""
+    robot = info.robot
+    beta_kin = info.beta[:-6]
+    q = q0.copy()
+    lam2 = 1e-12
+    for _ in range(IK_ITERATIONS):
+        poses = tool_poses(robot, beta_kin, q, None, tool, joint_twists=True)
+        e = targets_b - poses.p
+        Jq = poses.point_derivative(poses.omega_q, poses.v_q)  # (N, 3, h)
+        A = Jq @ np.swapaxes(Jq, 1, 2) + lam2 * np.eye(3)[None]
+        dq = (np.swapaxes(Jq, 1, 2) @ np.linalg.solve(A, e[:, :, None]))[:, :, 0]
+        q = np.clip(q + dq, lo, hi)
+    err = np.linalg.norm(targets_b - tool_poses(robot, beta_kin, q, None, tool).p, axis=1)
+    q[err > IK_TOLERANCE_M] = np.nan
+    return q
+
+
+def sample_feasible(
+    info: InformationModel,
+    constraints: Constraints,
+    n: int,
+    rng: np.random.Generator,
+    batch: int | None = None,
+) -> Candidates:
+    """n random feasible candidates (rigid model: tau = None).
+
+    Args:
+        info: Prior model (kinematics and T_cmm_base).
+        constraints: The constraints every pose must satisfy.
+        n: Number of poses wanted.
+        rng: Random generator.
+        batch: Poses tried per round (default max(4 n, 256)).
+
+    Raises:
+        DesignError: the constraints reject (nearly) every pose.
+    """
+    lo, hi = constraints.limits[:, 0], constraints.limits[:, 1]
+    h = lo.size
+    tools_allowed = np.array(constraints.tools, dtype=int)
+    batch = batch or max(4 * n, 256)
+    got: list[Candidates] = []
+    count = tried = 0
+    ws = constraints.workspace
+    for _ in range(MAX_BATCHES):
+        tool = tools_allowed[rng.integers(0, tools_allowed.size, batch)]
+        q = rng.uniform(lo, hi, size=(batch, h))
+        if ws is not None:
+            t = rng.uniform(ws.min, ws.max, size=(batch, 3))
+            if ws.frame == "cmm":
+                T = np.linalg.inv(info.T_cmm_base)
+                t = t @ T[:3, :3].T + T[:3, 3]
+            q = _ik_batch(info, t, q, tool, lo, hi)
+            ok = np.all(np.isfinite(q), axis=1)
+            q, tool = q[ok], tool[ok]
+        tried += batch
+        if q.shape[0]:
+            cand = Candidates(q, tool)
+            keep = constraints.satisfied(q, info.features(cand))
+            if keep.any():
+                got.append(cand.subset(keep))
+                count += int(keep.sum())
+        if count >= n:
+            return Candidates.concat(got).subset(np.arange(n))
+    raise DesignError(
+        f"{constraints.source}: found only {count} feasible poses of {n} wanted in {tried} random tries; "
+        "the constraints (workspace, tool angle, facing, joint limits) reject nearly every pose at the prior model"
+    )
