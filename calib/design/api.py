@@ -159,7 +159,8 @@ def design(
         pool: Candidate poses; default: ``pool_size`` random feasible poses.
         prior: Full parameter vector [SI]; default nominal with CT = identity.
         fix: "auto", "none", or names held at nominal.
-        joint_sigma: Encoder noise per joint, shape (h,) [rad or m], or None.
+        joint_sigma: Encoder noise per joint, shape (h,) [rad or m]; None uses the
+            constraints' ``[noise]`` table, else V_x = 0.
         seed: Seed of every random draw (same seed, same design).
         pool_size: Size of a generated pool.
         n_starts: SLSQP starts per point (point-by-point).
@@ -177,6 +178,8 @@ def design(
         raise DesignError(f"n: expected a positive number of poses, got {n!r}")
     rng = np.random.default_rng(seed)
     con = constraints or Constraints.for_robot(robot)
+    if joint_sigma is None and con.joint_sigma is not None:
+        joint_sigma = np.array(con.joint_sigma)
     beta = nominal_vector(robot) if prior is None else np.asarray(prior, dtype=float)
     layout = ParameterLayout.for_robot(robot)
     warnings: list[str] = []

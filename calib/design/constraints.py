@@ -16,6 +16,8 @@
     max_deg = 180.0                 # default 180
     [facing]                        # tracker acceptance: tool z axis toward the device origin
     max_deg = 30.0
+    [noise]
+    joint_sigma = [s1, ..., sh]     # encoder noise per joint [rad or m] for V_e (--joint-sigma wins)
     [spread]                        # objective term of 7.7 (point-by-point design only)
     joint = 3
     h = 0.04
@@ -40,12 +42,13 @@ from calib.design.spread import Spread
 from calib.robot import Robot
 
 FORMAT = 1
-_TOP = {"format", "tools", "joints", "workspace", "tool_angle", "facing", "spread"}
+_TOP = {"format", "tools", "joints", "workspace", "tool_angle", "facing", "noise", "spread"}
 _KEYS = {
     "joints": {"limits"},
     "workspace": {"frame", "min", "max"},
     "tool_angle": {"axis", "min_deg", "max_deg"},
     "facing": {"max_deg"},
+    "noise": {"joint_sigma"},
     "spread": {"joint", "h", "sigma_th", "r"},
 }
 FRAMES = ("cmm", "base")
@@ -85,6 +88,7 @@ class Constraints:
         tools: Tool indices candidates may use.
         workspace, tool_angle, facing: Optional constraints.
         spread: Optional spread term of the point-by-point objective (7.7).
+        joint_sigma: Optional encoder noise per joint, shape (h,) [rad or m].
         source: Where the constraints came from, for messages.
     """
 
@@ -94,6 +98,7 @@ class Constraints:
     tool_angle: ToolAngle | None = None
     facing: Facing | None = None
     spread: Spread | None = None
+    joint_sigma: tuple[float, ...] | None = None
     source: str = "<constraints>"
 
     @classmethod
@@ -254,7 +259,17 @@ def constraints_from_dict(data: dict, robot: Robot, source: str = "design.toml")
         if hh < 0 or sth <= 0 or r < 0 or r >= 2 * sth:
             raise _err(source, "spread", f"expected h >= 0, sigma_th > 0, 0 <= r < 2 sigma_th; got {hh}, {sth}, {r}")
         sp = Spread(j, hh, sth, r)
-    return Constraints(limits, tuple(int(x) for x in tools), ws, ta, fc, sp, source)
+    js = None
+    if "noise" in data:
+        v = data["noise"].get("joint_sigma")
+        ok = isinstance(v, list) and len(v) == h
+        ok = ok and all(
+            not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in v
+        )
+        if not ok:
+            raise _err(source, "noise.joint_sigma", f"expected {h} numbers >= 0 [rad or m], got {v!r}")
+        js = tuple(float(x) for x in v)
+    return Constraints(limits, tuple(int(x) for x in tools), ws, ta, fc, sp, js, source)
 
 
 def load_constraints(path: str | Path, robot: Robot) -> Constraints:

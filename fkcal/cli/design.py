@@ -1,0 +1,123 @@
+"""``fkcal design``: optimal experiment design (thesis chapter 4, 7.1, 7.2.2; docs/design.md).
+
+``register(subparsers)`` adds the sub-command; ``run(args)`` designs, writes ``poses.csv``
+(``q1..qh,tool``) and optionally ``design.json``, prints a short summary and returns 0.
+Bad input raises :class:`calib.errors.CalibError` subclasses (the caller exits with 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from calib.data import atomic_write_text
+from calib.design import (
+    Constraints,
+    DesignError,
+    design,
+    load_constraints,
+    load_pool,
+    prior_from_ct,
+    prior_from_registration,
+    prior_from_result,
+    write_poses,
+)
+from calib.robot import load_robot
+
+
+def _floats(text: str, n: int, what: str) -> np.ndarray:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise DesignError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
+    if len(values) != n or not all(np.isfinite(values)):
+        raise DesignError(f"{what}: expected {n} comma-separated finite numbers, got {text!r}")
+    return np.array(values)
+
+
+def _fix(text: str) -> str | tuple[str, ...]:
+    if text in ("auto", "none"):
+        return text
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise DesignError("--fix: expected auto, none or a comma-separated list of parameter names")
+    return names
+
+
+def register(subparsers) -> None:
+    """Add the ``design`` sub-command to an argparse sub-parser collection."""
+    p = subparsers.add_parser(
+        "design",
+        help="optimal calibration poses (D/A/E-optimal, pool or point-by-point)",
+        description="Design N calibration poses: relaxed pool design with rounding and exchange, or the thesis' "
+        "point-by-point search under design.toml constraints (docs/design.md).",
+    )
+    p.add_argument("--robot", required=True, help="robot.toml")
+    p.add_argument("--pool", help="candidate CSV: q1..qh[,tool][,tau1..tauh]; extra columns ignored")
+    p.add_argument("--constraints", help="design.toml: joint limits, workspace box, tool angle, facing, spread")
+    p.add_argument("--pool-size", type=int, default=3000, help="size of a generated pool (default 3000)")
+    p.add_argument("--n", type=int, required=True, help="number of poses N")
+    p.add_argument("--method", choices=("pool", "point"), help="default: pool with --pool, else point")
+    p.add_argument("--criterion", choices=("D", "A", "E"), default="D", help="optimality criterion (default D)")
+    prior = p.add_mutually_exclusive_group()
+    prior.add_argument("--prior", help="result.json of a previous calibration (params by name)")
+    prior.add_argument("--ct", help="X,Y,Z,R1,R2,R3: CT [m, rad] with nominal kinematics")
+    prior.add_argument("--registration", help="measurement CSV; CT by registration at nominal kinematics")
+    p.add_argument("--fix", default="auto", help="auto | none | NAME,... held at nominal (default auto)")
+    p.add_argument("--joint-sigma", help="s1,...,sh: encoder noise per joint [rad or m]")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--out", required=True, help="poses.csv to write (q1..qh,tool)")
+    p.add_argument("--json", help="design.json to write")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``fkcal design``; returns 0 (errors raise CalibError subclasses)."""
+    robot = load_robot(args.robot)
+    if args.pool is None and args.constraints is None:
+        raise DesignError("design: give --pool P.csv, --constraints design.toml, or both")
+    con = load_constraints(args.constraints, robot) if args.constraints else Constraints.for_robot(robot)
+    pool = load_pool(args.pool, robot) if args.pool else None
+    method = args.method or ("pool" if pool is not None else "point")
+    if getattr(args, "prior", None):
+        beta = prior_from_result(args.prior, robot)
+    elif getattr(args, "ct", None):
+        beta = prior_from_ct(_floats(args.ct, 6, "--ct"), robot)
+    elif getattr(args, "registration", None):
+        beta = prior_from_registration(args.registration, robot)
+    else:
+        beta = None
+    sigma_text = getattr(args, "joint_sigma", None)
+    js = None if sigma_text is None else _floats(sigma_text, robot.n_joints, "--joint-sigma")
+    pool_size = getattr(args, "pool_size", 3000)
+    if pool_size < 1:
+        raise DesignError(f"--pool-size: expected a positive integer, got {pool_size}")
+    result = design(
+        robot,
+        args.n,
+        method=method,
+        criterion=getattr(args, "criterion", "D"),
+        constraints=con,
+        pool=pool,
+        prior=beta,
+        fix=_fix(getattr(args, "fix", "auto")),
+        joint_sigma=js,
+        seed=getattr(args, "seed", 0),
+        pool_size=pool_size,
+    )
+    write_poses(args.out, result.poses, robot)
+    if getattr(args, "json", None):
+        atomic_write_text(args.json, json.dumps(result.to_json(), indent=1) + "\n")
+    print(f"{robot.name}: {result.n} poses by {result.method} design from {result.n_candidates} candidates "
+          f"(N_min {result.n_min}, {len(result.free)} free parameters)")
+    print(f"{result.criterion}-criterion {result.value:.6g} (relaxed optimum x N: {result.relaxed_value:.6g}); "
+          f"log det F {result.log_det:.6g}")
+    print(f"Kiefer-Wolfowitz gap {result.kw_gap:.3g}; D-efficiency {result.d_efficiency:.4f}; "
+          f"constraints met at {sum(result.constraints_satisfied)}/{result.n} poses")
+    print("fixed: " + (", ".join(result.fixed) or "none"))
+    for w in result.warnings:
+        print(f"warning: {w}")
+    print(f"wrote {args.out}" + (f" and {args.json}" if getattr(args, "json", None) else ""))
+    return 0
