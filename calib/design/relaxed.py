@@ -163,7 +163,8 @@ def solve_relaxed(
             w_new /= w_new.sum()
             # Drop what the multiplicative steps have nearly removed: a vertex step below
             # re-adds any pose that the equivalence theorem still wants.
-            keep = w_new > PRUNE * np.max(w_new)
+            # Only poses the update shrinks (s_i < sum w s) are dropped, never a fresh vertex.
+            keep = (w_new > PRUNE * np.max(w_new)) | (s >= ref)
             if not np.all(keep):
                 w_try = np.where(keep, w_new, 0.0)
                 w_try /= w_try.sum()

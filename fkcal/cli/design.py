@@ -78,22 +78,25 @@ def run(args: argparse.Namespace) -> int:
     robot = load_robot(args.robot)
     if args.pool is None and args.constraints is None:
         raise DesignError("design: give --pool P.csv, --constraints design.toml, or both")
+    # Command-line values first (cheap, and their errors name the option), then files.
+    ct = None if getattr(args, "ct", None) is None else _floats(args.ct, 6, "--ct")
+    sigma_text = getattr(args, "joint_sigma", None)
+    js = None if sigma_text is None else _floats(sigma_text, robot.n_joints, "--joint-sigma")
+    fix = _fix(getattr(args, "fix", "auto"))
+    pool_size = getattr(args, "pool_size", 3000)
+    if pool_size < 1:
+        raise DesignError(f"--pool-size: expected a positive integer, got {pool_size}")
     con = load_constraints(args.constraints, robot) if args.constraints else Constraints.for_robot(robot)
     pool = load_pool(args.pool, robot) if args.pool else None
     method = args.method or ("pool" if pool is not None else "point")
     if getattr(args, "prior", None):
         beta = prior_from_result(args.prior, robot)
-    elif getattr(args, "ct", None):
-        beta = prior_from_ct(_floats(args.ct, 6, "--ct"), robot)
+    elif ct is not None:
+        beta = prior_from_ct(ct, robot)
     elif getattr(args, "registration", None):
         beta = prior_from_registration(args.registration, robot)
     else:
         beta = None
-    sigma_text = getattr(args, "joint_sigma", None)
-    js = None if sigma_text is None else _floats(sigma_text, robot.n_joints, "--joint-sigma")
-    pool_size = getattr(args, "pool_size", 3000)
-    if pool_size < 1:
-        raise DesignError(f"--pool-size: expected a positive integer, got {pool_size}")
     result = design(
         robot,
         args.n,
@@ -102,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         constraints=con,
         pool=pool,
         prior=beta,
-        fix=_fix(getattr(args, "fix", "auto")),
+        fix=fix,
         joint_sigma=js,
         seed=getattr(args, "seed", 0),
         pool_size=pool_size,

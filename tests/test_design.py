@@ -1,0 +1,440 @@
+"""Optimal experiment design (calib.design, fkcal design; docs/design.md)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import random_robot
+from scipy.spatial.transform import Rotation
+
+from calib.data import Measurements
+from calib.design import (
+    Candidates,
+    Constraints,
+    Criterion,
+    DesignError,
+    InformationModel,
+    SingularDesignError,
+    Spread,
+    clip,
+    clip_slope,
+    constraints_from_dict,
+    d_efficiency,
+    design,
+    efficient_rounding,
+    exact_design,
+    load_constraints,
+    load_pool,
+    log_det,
+    reference_scale,
+    resolve_fixed,
+    sample_feasible,
+    solve_relaxed,
+)
+from calib.design.criteria import sensitivities, value
+from calib.identifiability import joint_jacobian
+from calib.model import CalibrationModel
+from calib.parameters import ParameterLayout, nominal_vector
+from calib.robot import Joint, MeasurementSpec, Robot, Tool, load_robot, robot_to_toml
+from fkcal.cli.design import register
+
+ROOT = Path(__file__).resolve().parents[1]
+IRISS_FIXED = ("d1", "theta1", "a2", "theta3", "d4", "theta4")
+IRISS_JOINT_SIGMA = np.array([np.radians(4.5e-4), np.radians(4.5e-4), 7e-8, np.radians(0.09)])
+
+
+def _iriss_prior(robot: Robot) -> np.ndarray:
+    dev = tomllib.loads((ROOT / "scenes/iriss/world.toml").read_text())["device"]
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler(robot.measurement.euler, dev["euler_angles"]).as_matrix()
+    T[:3, 3] = dev["xyz"]
+    return nominal_vector(robot, T)
+
+
+@pytest.fixture(scope="module")
+def iriss():
+    robot = load_robot(ROOT / "scenes/iriss/robot.toml")
+    beta = _iriss_prior(robot)
+    con = load_constraints(ROOT / "scenes/iriss/design.toml", robot)
+    free = [n for n in ParameterLayout.for_robot(robot).names if n not in IRISS_FIXED]
+    info = InformationModel(robot, beta, free, np.array(con.joint_sigma))
+    return robot, beta, con, info
+
+
+@pytest.fixture(scope="module")
+def iriss_pool(iriss):
+    robot, beta, con, info = iriss
+    return sample_feasible(info, con, 3000, np.random.default_rng(7))
+
+
+def _fim(info: InformationModel, cand: Candidates) -> np.ndarray:
+    B = info.blocks(cand)
+    return np.einsum("kri,krj->ij", B, B)
+
+
+# ------------------------------------------------------------------ information
+@pytest.mark.parametrize("kind", ["P", "PZ", "T"])
+def test_fim_sum_equals_stacked_problem(rng, kind):
+    robot = random_robot(rng, kind=kind)
+    layout = ParameterLayout.for_robot(robot)
+    beta = nominal_vector(robot)
+    beta[-6:] = [0.3, -0.2, 0.5, 0.4, -0.3, 0.2]
+    N = 7
+    q = rng.uniform(*robot.joint_limits.T, size=(N, robot.n_joints))
+    tau = rng.normal(0, 5, (N, robot.n_joints))
+    tool = rng.integers(0, len(robot.tools), N)
+    cand = Candidates(q, tool, tau)
+    js = rng.uniform(1e-5, 1e-4, robot.n_joints)
+    free = [n for k, n in enumerate(layout.names) if k % 3 != 1]
+    info = InformationModel(robot, beta, free, js)
+    F_sum = info.fim(cand).sum(axis=0)
+    # The stacked problem, independently: F = J^T V_e^-1 J with V_e = V_y + J_x V_x J_x^T (2.10).
+    nd = {"P": 0, "PZ": 1, "T": 3}[kind]
+    dirs = np.broadcast_to(np.eye(3)[[2] if nd == 1 else list(range(nd))], (N, nd, 3)).copy()
+    model = CalibrationModel(robot, Measurements(q, tau, tool, np.zeros((N, 3)), dirs))
+    _, Jw = model.jacobian(beta, layout.indices(free))
+    J = Jw * model.sigma[:, None]
+    Jx = joint_jacobian(model, beta)
+    Ve = np.diag(model.sigma**2)
+    rows = 3 + 3 * nd
+    for i in range(N):
+        s = slice(i * rows, (i + 1) * rows)
+        Ve[s, s] += Jx[s] @ np.diag(js**2) @ Jx[s].T
+    F_stacked = J.T @ np.linalg.solve(Ve, J)
+    assert np.max(np.abs(F_sum - F_stacked)) <= 1e-10 * np.max(np.abs(F_stacked))
+    # And without encoder noise, J^T V_y^-1 J.
+    info0 = InformationModel(robot, beta, free)
+    np.testing.assert_allclose(info0.fim(cand).sum(axis=0), Jw.T @ Jw, rtol=1e-12, atol=1e-12 * np.abs(Jw.T @ Jw).max())
+
+
+def _scaled_robot(robot: Robot, s: float) -> Robot:
+    joints = tuple(
+        dataclasses.replace(
+            j,
+            d=j.d * s,
+            a=j.a * s,
+            b=None if j.b is None else j.b * s,
+            limits=tuple(v * s for v in j.limits) if j.kind == "prismatic" else j.limits,
+        )
+        for j in robot.joints
+    )
+    tools = []
+    for t in robot.tools:
+        T = t.T_flange_tool.copy()
+        T[:3, 3] *= s
+        tools.append(Tool(t.name, T))
+    m = dataclasses.replace(robot.measurement, sigma_p=robot.measurement.sigma_p * s)
+    return Robot(robot.name, joints, tuple(tools), m)
+
+
+def test_ranking_does_not_change_with_units(rng):
+    """The same robot in m and in mm: D differences, and scaled A and E values, agree."""
+    robot_m = random_robot(rng, kinds="RRPRRR", compliance=False, kind="PZ")
+    robot_mm = _scaled_robot(robot_m, 1000.0)
+    out = {}
+    fixed = None
+    for name, robot, s in (("m", robot_m, 1.0), ("mm", robot_mm, 1000.0)):
+        beta = nominal_vector(robot)
+        beta[-6:] = [0.3 * s, -0.2 * s, 0.5 * s, 0.4, -0.3, 0.2]
+        layout = ParameterLayout.for_robot(robot)
+        r = np.random.default_rng(3)
+        lim = robot.joint_limits
+        designs = [Candidates(r.uniform(*lim.T, size=(12, 6)), np.zeros(12, dtype=int)) for _ in range(2)]
+        ref = Candidates(np.concatenate([d.q for d in designs]), np.zeros(24, dtype=int))
+        fixed = resolve_fixed(robot, beta, ref, "auto", None) if fixed is None else fixed  # the m robot's
+        info = InformationModel(robot, beta, [n for n in layout.names if n not in fixed])
+        d = reference_scale(info.blocks(ref))
+        Fs = [_fim(info, c) / np.outer(d, d) for c in designs]
+        out[name] = (
+            [float(log_det(_fim(info, c))) for c in designs],
+            [float(value(F, Criterion.A)) for F in Fs],
+            [float(value(F, Criterion.E)) for F in Fs],
+        )
+    (ld_m, a_m, e_m), (ld_mm, a_mm, e_mm) = out["m"], out["mm"]
+    assert ld_m[0] - ld_m[1] == pytest.approx(ld_mm[0] - ld_mm[1], rel=1e-7, abs=1e-7)
+    assert (ld_m[0] > ld_m[1]) == (ld_mm[0] > ld_mm[1])
+    assert ld_m[0] != pytest.approx(ld_mm[0], abs=1.0)  # raw log det does move with units
+    np.testing.assert_allclose(a_m, a_mm, rtol=1e-7)
+    np.testing.assert_allclose(e_m, e_mm, rtol=1e-7)
+
+
+def test_too_few_points_is_singular(iriss):
+    robot, beta, con, info = iriss
+    n_min = math.ceil(info.n / info.effective_rank)
+    assert n_min == 4  # 18 free parameters, r = 5 (PZ, Table 5.3)
+    for method in ("pool", "point"):
+        with pytest.raises(SingularDesignError, match="N_min"):
+            design(robot, n_min - 1, method=method, constraints=con, prior=beta, fix=IRISS_FIXED, pool_size=300)
+    # Without fixing the unidentifiable parameters the information is singular for any N.
+    with pytest.raises(SingularDesignError, match="singular"):
+        design(robot, 20, method="pool", constraints=con, prior=beta, fix="none", pool_size=300)
+
+
+# ------------------------------------------------------------------ relaxed problem
+def _polynomial_blocks(deg: int, m: int = 201) -> tuple[np.ndarray, np.ndarray]:
+    x = np.linspace(-1, 1, m)
+    return x, np.stack([x**k for k in range(deg + 1)], axis=1)[:, None, :]
+
+
+@pytest.mark.parametrize(
+    "deg, support, weights",
+    [(1, [-1.0, 1.0], [0.5, 0.5]), (2, [-1.0, 0.0, 1.0], [1 / 3, 1 / 3, 1 / 3])],
+)
+def test_relaxed_finds_known_d_optimum(deg, support, weights):
+    """y = a + b x (and + c x^2) on [-1, 1]: equal weights at -1, 1 (and 0), Kiefer-Wolfowitz."""
+    x, B = _polynomial_blocks(deg)
+    res = solve_relaxed(B, Criterion.D, tol=1e-6)
+    assert res.converged
+    on = res.weights > 1e-3
+    np.testing.assert_allclose(x[on], support, atol=1e-12)
+    np.testing.assert_allclose(res.weights[on], weights, atol=1e-3)
+    F = np.einsum("m,mri,mrj->ij", res.weights, B, B)
+    d = np.einsum("mri,ij,mrj->m", B, np.linalg.inv(F), B)
+    assert d.max() <= (deg + 1) * (1 + 1e-3)
+
+
+def test_relaxed_a_and_e_known_optima():
+    """Quadratic regression on [-1, 1]: A-optimal weights 1/4, 1/2, 1/4; E-optimal 1/5, 3/5, 1/5."""
+    x, B = _polynomial_blocks(2)
+    for crit, w in ((Criterion.A, [0.25, 0.5, 0.25]), (Criterion.E, [0.2, 0.6, 0.2])):
+        res = solve_relaxed(B, crit, tol=1e-6)
+        on = res.weights > 1e-3
+        np.testing.assert_allclose(x[on], [-1, 0, 1], atol=1e-12)
+        np.testing.assert_allclose(res.weights[on], w, atol=1e-3)
+
+
+def test_relaxed_kiefer_wolfowitz_on_iriss(iriss, iriss_pool):
+    robot, beta, con, info = iriss
+    B = info.blocks(iriss_pool)
+    d = reference_scale(B)
+    res = solve_relaxed(B / d, Criterion.D)
+    assert abs(res.weights.sum() - 1) < 1e-12 and res.weights.min() >= 0
+    F = np.einsum("m,mri,mrj->ij", res.weights, B, B)  # unscaled, unit total weight
+    sens = np.einsum("mri,ij,mrj->m", B, np.linalg.inv(F), B)
+    assert sens.max() <= info.n * (1 + 1e-3)
+    assert np.dot(res.weights, sens) == pytest.approx(info.n, rel=1e-9)
+
+
+def test_relaxed_agrees_with_interior_point(iriss, iriss_pool):
+    cp = pytest.importorskip("cvxpy")
+    pytest.importorskip("clarabel")
+    robot, beta, con, info = iriss
+    B = info.blocks(iriss_pool.subset(np.arange(300)))
+    Bs = B / reference_scale(B)
+    ours = solve_relaxed(Bs, Criterion.D, tol=1e-6)
+    F_all = np.einsum("mri,mrj->mij", Bs, Bs)
+    w = cp.Variable(F_all.shape[0], nonneg=True)
+    F = sum(w[i] * F_all[i] for i in range(F_all.shape[0]))
+    prob = cp.Problem(cp.Maximize(cp.log_det(F)), [cp.sum(w) == 1])
+    prob.solve(solver=cp.CLARABEL)
+    # Our gap 1e-6 bounds the log det shortfall by n * gap; the IPM's own tolerance is ~1e-8.
+    assert -ours.value == pytest.approx(prob.value, abs=info.n * 1e-6 + 1e-6)
+    assert -ours.value >= prob.value - 1e-6
+
+
+# ------------------------------------------------------------------ exact designs
+def test_efficient_rounding():
+    counts = efficient_rounding(np.array([0.5, 0.3, 0.2, 0.0]), 10)
+    assert counts.tolist() == [5, 3, 2, 0]
+    counts = efficient_rounding(np.array([1 / 3, 1 / 3, 1 / 3]), 7)
+    assert counts.sum() == 7 and counts.min() == 2
+
+
+def test_pool_design_keeps_98_percent_d_efficiency(iriss, iriss_pool):
+    robot, beta, con, info = iriss
+    B = info.blocks(iriss_pool)
+    Bs = B / reference_scale(B)
+    rel = solve_relaxed(Bs, Criterion.D)
+    N = 20
+    idx = exact_design(Bs, rel.weights, N)
+    assert len(set(idx.tolist())) == N
+    eff = d_efficiency(np.einsum("kri,krj->ij", Bs[idx], Bs[idx]), N * rel.F)
+    print(f"IRISS pool N=20 of 3000: D-efficiency {eff:.4f}, KW gap {rel.gap:.2e}")
+    assert 0.98 <= eff <= 1.0 + 1e-9
+
+
+# ------------------------------------------------------------------ point-by-point
+@pytest.mark.parametrize("N", [10, 20])
+def test_pointwise_iriss_feasible_and_beats_random(iriss, N):
+    robot, beta, con, info = iriss
+    res = design(robot, N, method="point", constraints=con, prior=beta, fix=IRISS_FIXED, seed=1)
+    assert res.free == info.free and len(res.constraints_satisfied) == N
+    feat = info.features(res.poses)
+    g = con.evaluate(res.poses.q, feat)
+    assert g.min() >= 0.0 and all(res.constraints_satisfied)
+    # log det against the best of 100 random feasible N-designs (7.1.3's random points).
+    rand = sample_feasible(info, con, 100 * N, np.random.default_rng(99))
+    best = max(float(log_det(_fim(info, rand.subset(np.arange(k * N, (k + 1) * N))))) for k in range(100))
+    assert res.log_det > best
+    lo, hi = np.array(con.workspace.min), np.array(con.workspace.max)
+    face = np.min(np.minimum(feat.p_m - lo, hi - feat.p_m), axis=1) <= 3e-4
+    print(f"IRISS point-by-point N={N}: log det {res.log_det:.3f} vs best random {best:.3f}; "
+          f"{face.mean():.0%} within 0.3 mm of a cube face")
+    assert face.mean() >= 0.5  # Figure 7.4: the points gather at the faces
+
+
+def test_design_is_deterministic(iriss):
+    robot, beta, con, info = iriss
+    a = design(robot, 6, method="point", constraints=con, prior=beta, fix=IRISS_FIXED, seed=4)
+    b = design(robot, 6, method="point", constraints=con, prior=beta, fix=IRISS_FIXED, seed=4)
+    assert a.to_json() == b.to_json()
+
+
+# ------------------------------------------------------------------ spread term
+def test_clip_is_c1():
+    a, r = 1.3e-3, 2e-4
+    x = np.linspace(0.5e-3, 2e-3, 20001)
+    c, dc = clip(x, a, r), clip_slope(x, a, r)
+    assert np.all(c <= a) and np.all(c <= x + 1e-18)
+    np.testing.assert_allclose(c[x <= a - r / 2], x[x <= a - r / 2])
+    np.testing.assert_allclose(c[x >= a + r / 2], a)
+    h = 1e-9
+    for k in (a - r / 2, a + r / 2):  # value and slope continuous at both knots
+        assert clip(k - h, a, r) == pytest.approx(clip(k + h, a, r), abs=3 * h)
+        assert clip_slope(k - h, a, r) == pytest.approx(clip_slope(k + h, a, r), abs=1e-4)
+    num = np.gradient(c, x)
+    assert np.max(np.abs(num[1:-1] - dc[1:-1])) < 1e-3  # the slope is the derivative
+    assert np.max(np.abs(np.diff(dc))) < 1e-3  # and it never jumps
+
+
+def test_spread_term_value():
+    sp = Spread(3, 0.04, 1.3e-3, 2e-4)
+    q = np.array([0.0, 2e-3])  # std 1e-3 < a - r/2: unclipped
+    assert float(sp.term(q)) == pytest.approx(-0.04 * math.log(1e-3))
+    assert float(sp.term(np.array([0.0, 1.0]))) == pytest.approx(-0.04 * math.log(1.3e-3))
+    assert np.isinf(sp.term(np.zeros(3)))
+
+
+# ------------------------------------------------------------------ design.toml
+def test_design_toml_rejects_unknown_and_bad_keys(iriss):
+    robot = iriss[0]
+    with pytest.raises(DesignError, match="unknown key 'cube'"):
+        constraints_from_dict({"cube": {}}, robot, "d.toml")
+    with pytest.raises(DesignError, match=r"workspace: unknown key 'centre'"):
+        constraints_from_dict({"workspace": {"centre": [0, 0, 0]}}, robot, "d.toml")
+    with pytest.raises(DesignError, match="workspace.frame"):
+        constraints_from_dict({"workspace": {"frame": "world", "min": [0, 0, 0], "max": [1, 1, 1]}}, robot)
+    with pytest.raises(DesignError, match=r"joints.limits\[2\].*exceeds"):
+        constraints_from_dict({"joints": {"limits": [[-1, 1], [-1, 1], [0.0, 0.03], [-1, 1]]}}, robot)
+    with pytest.raises(DesignError, match="format"):
+        constraints_from_dict({"format": 2}, robot)
+    with pytest.raises(DesignError, match="spread.joint"):
+        constraints_from_dict({"spread": {"joint": 9, "h": 0.04, "sigma_th": 1e-3, "r": 1e-4}}, robot)
+    c = constraints_from_dict({"format": 1, "joints": {"limits": [[-1, 1], [-1, 1], [0.006, 0.02], [-1, 1]]}}, robot)
+    assert c.limits[2].tolist() == [0.006, 0.02]
+
+
+def test_scene_design_files_match_the_worlds(iriss):
+    robot = iriss[0]
+    con = iriss[2]
+    exp = tomllib.loads((ROOT / "scenes/iriss/world.toml").read_text())["experiment"]
+    c, h = np.array(exp["cube_center_m"]), exp["cube_size_m"] / 2
+    np.testing.assert_allclose(con.workspace.min, c - h, atol=1e-15)
+    np.testing.assert_allclose(con.workspace.max, c + h, atol=1e-15)
+    assert con.tool_angle.min_deg == exp["phi_th_deg"] and con.workspace.frame == "cmm"
+    partial = load_constraints(ROOT / "scenes/iriss/design-partial.toml", robot)
+    assert partial.spread == Spread(3, 0.04, 1.3e-3, 2e-4)
+    ar = load_robot(ROOT / "scenes/ar607/robot.toml")
+    ar_con = load_constraints(ROOT / "scenes/ar607/design.toml", ar)
+    acc = tomllib.loads((ROOT / "scenes/ar607/world.toml").read_text())["device"]["acceptance_deg"]
+    assert ar_con.facing.max_deg == acc
+
+
+# ------------------------------------------------------------------ CLI, other robots
+def _parser():
+    p = argparse.ArgumentParser()
+    register(p.add_subparsers())
+    return p
+
+
+def _write_pool(path: Path, robot: Robot, rng, n: int, tau: bool) -> None:
+    h = robot.n_joints
+    q = rng.uniform(*robot.joint_limits.T, size=(n, h))
+    cols = [f"q{i}" for i in range(1, h + 1)] + ["tool"] + ([f"tau{i}" for i in range(1, h + 1)] if tau else [])
+    lines = [",".join(cols + ["note"])]
+    for k in range(n):
+        row = [repr(float(v)) for v in q[k]] + [str(int(rng.integers(0, len(robot.tools))))]
+        if tau:
+            row += [repr(float(v)) for v in rng.normal(0, 20, h)]
+        lines.append(",".join(row + ["x"]))
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("kind", ["6R-P", "PZ-prismatic"])
+def test_cli_on_unseen_robots(tmp_path, rng, kind, capsys):
+    if kind == "6R-P":
+        robot = random_robot(rng, kinds="RRRRRR", compliance=True, n_tools=3, kind="P")
+    else:
+        robot = random_robot(rng, kinds="RRPRR", compliance=False, n_tools=1, kind="PZ")
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    _write_pool(tmp_path / "pool.csv", robot, rng, 400, tau=kind == "6R-P")
+    N = 30
+    args = _parser().parse_args(
+        ["design", "--robot", str(tmp_path / "robot.toml"), "--pool", str(tmp_path / "pool.csv"), "--n", str(N),
+         "--ct", "0.5,0.2,-0.1,0.3,-0.2,0.1", "--seed", "3", "--out", str(tmp_path / "poses.csv"),
+         "--json", str(tmp_path / "design.json")]
+    )
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "Kiefer-Wolfowitz gap" in out and "D-efficiency" in out
+    doc = json.loads((tmp_path / "design.json").read_text())
+    keys = {"format", "criterion", "value", "log_det", "relaxed_value", "kw_gap", "d_efficiency", "fixed", "free", "n",
+            "n_min", "method", "seed", "constraints_satisfied", "crb_std"}
+    assert keys <= set(doc) and doc["format"] == "fkcal.design/1" and doc["method"] == "pool" and doc["n"] == N
+    assert doc["kw_gap"] <= 1e-3 and 0.5 < doc["d_efficiency"] <= 1 + 1e-9
+    assert set(doc["crb_std"]) == set(doc["free"]) and all(doc["constraints_satisfied"])
+    if kind == "6R-P":
+        assert any(n.startswith("C") for n in doc["free"])  # torques in the pool: compliance designed for
+    poses = load_pool(tmp_path / "poses.csv", robot)
+    assert poses.n == N and (tmp_path / "poses.csv").read_text().splitlines()[0].endswith(",tool")
+    pool = load_pool(tmp_path / "pool.csv", robot)
+    chosen = {tuple(r) for r in np.round(poses.q, 12)}
+    assert chosen <= {tuple(r) for r in np.round(pool.q, 12)}
+
+
+def test_cli_errors(tmp_path, iriss):
+    robot = iriss[0]
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    p = _parser()
+    base = ["design", "--robot", str(tmp_path / "robot.toml"), "--n", "5", "--out", str(tmp_path / "o.csv")]
+    with pytest.raises(DesignError, match="--pool"):
+        p.parse_args(base).func(p.parse_args(base))
+    (tmp_path / "bad.csv").write_text("q1,q2,q3\n0,0,0.01\n")
+    a = p.parse_args(base + ["--pool", str(tmp_path / "bad.csv")])
+    with pytest.raises(DesignError, match="missing column 'q4'"):
+        a.func(a)
+    a = p.parse_args(base + ["--pool", str(tmp_path / "bad.csv"), "--ct", "1,2,3"])
+    with pytest.raises(DesignError, match="--ct"):
+        a.func(a)
+    (tmp_path / "d.toml").write_text("[workspace]\nframe='cmm'\nmin=[0,0,0]\nmax=[1,1]\n")
+    a = p.parse_args(base + ["--constraints", str(tmp_path / "d.toml")])
+    with pytest.raises(DesignError, match="workspace.max"):
+        a.func(a)
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_prior_from_result(tmp_path, iriss):
+    robot, beta, con, info = iriss
+    layout = ParameterLayout.for_robot(robot)
+    from calib.design import prior_from_result
+
+    (tmp_path / "r.json").write_text(json.dumps({"params": dict(zip(layout.names, beta.tolist(), strict=True))}))
+    np.testing.assert_array_equal(prior_from_result(tmp_path / "r.json", robot), beta)
+    (tmp_path / "r.json").write_text(json.dumps({"params": {"d1": 0.0}}))
+    with pytest.raises(DesignError, match="missing parameter"):
+        prior_from_result(tmp_path / "r.json", robot)
+
+
+def test_constraints_default_is_joint_limits(iriss):
+    robot = iriss[0]
+    c = Constraints.for_robot(robot)
+    assert c.workspace is None and c.tools == (0,)
+    assert np.array_equal(c.limits, robot.joint_limits)
+    _ = Joint, MeasurementSpec, sensitivities  # public names used in docs
