@@ -312,6 +312,42 @@ def test_spread_term_value():
     assert np.isinf(sp.term(np.zeros(3)))
 
 
+PARTIAL_FIXED = tuple(
+    "d1 theta1 a1 alpha1 d2 theta2 a2 alpha2 theta3 d4 theta4 ct_x ct_y ct_z ct_r1 ct_r2 ct_r3".split()
+)
+
+
+def test_spread_term_widens_joint_3(iriss):
+    """7.2.2 / Figure 7.11: the partial-calibration D-optimum bunches q3; the spread term
+    lifts sigma(q3) to the clip's saturation band [sigma_th - r/2, sigma_th + r/2]."""
+    robot, beta, _, _ = iriss
+    con = load_constraints(ROOT / "scenes/iriss/design-partial.toml", robot)
+    plain = dataclasses.replace(con, spread=None)
+    N = 24
+    free = [n for n in ParameterLayout.for_robot(robot).names if n not in PARTIAL_FIXED]
+    info = InformationModel(robot, beta, free, np.array(con.joint_sigma))
+    rand = sample_feasible(info, plain, 100 * N, np.random.default_rng(5)).q[:, 2].reshape(100, N)
+    sigma_random = float(np.median(rand.std(axis=1)))
+    kw = dict(method="point", prior=beta, fix=PARTIAL_FIXED, seed=2)
+    without = design(robot, N, constraints=plain, **kw)
+    with_term = design(robot, N, constraints=con, **kw)
+    s0, s1 = without.poses.q[:, 2].std(), with_term.poses.q[:, 2].std()
+    sp = con.spread
+    print(
+        f"sigma(q3) N={N}: random {sigma_random * 1e3:.3f} mm, D-optimal {s0 * 1e3:.3f} mm "
+        f"({s0 / sigma_random:.2f}x), with the 7.7 term {s1 * 1e3:.3f} mm ({s1 / sigma_random:.2f}x)"
+    )
+    assert s0 < 0.5 * sigma_random
+    assert sp.sigma_th - sp.r / 2 - 1e-6 <= s1 <= sp.sigma_th + sp.r / 2 + 1e-6
+    assert all(with_term.constraints_satisfied)
+    # The price in information is small (the D-criterion is nearly flat in q3).
+    assert with_term.log_det > without.log_det - 0.5
+    # With the threshold at the random designs' spread (less the margin), the term matches it.
+    tuned = dataclasses.replace(con, spread=Spread(3, sp.h, sigma_random - sp.r / 2, sp.r))
+    s2 = design(robot, N, constraints=tuned, **kw).poses.q[:, 2].std()
+    assert 0.9 <= s2 / sigma_random <= 1.1
+
+
 # ------------------------------------------------------------------ design.toml
 def test_design_toml_rejects_unknown_and_bad_keys(iriss):
     robot = iriss[0]
