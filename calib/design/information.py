@@ -46,8 +46,8 @@ class Candidates:
 
     @staticmethod
     def concat(parts: list[Candidates]) -> Candidates:
-        taus = [p.tau for p in parts]
-        tau = None if any(t is None for t in taus) else np.concatenate(taus)  # type: ignore[arg-type]
+        taus = [p.tau for p in parts if p.tau is not None]
+        tau = np.concatenate(taus) if len(taus) == len(parts) else None
         return Candidates(np.concatenate([p.q for p in parts]), np.concatenate([p.tool for p in parts]), tau)
 
 

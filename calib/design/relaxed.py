@@ -61,23 +61,22 @@ def _line_search(F: np.ndarray, D: np.ndarray, t_max: float, slope, iters: int =
 
     A singular matrix counts as beyond the minimum (Phi is +inf there).
     """
-    raw = slope
 
-    def slope(Ft: np.ndarray, t: float) -> float:
+    def safe(Ft: np.ndarray, t: float) -> float:
         try:
             np.linalg.cholesky(Ft)
-            return float(raw(Ft, t))
+            return float(slope(Ft, t))
         except np.linalg.LinAlgError:
             return np.inf
 
-    if t_max <= 0 or slope(F, 0.0) >= 0:
+    if t_max <= 0 or safe(F, 0.0) >= 0:
         return 0.0
-    if slope(F + t_max * D, t_max) <= 0:
+    if safe(F + t_max * D, t_max) <= 0:
         return t_max
     lo, hi = 0.0, t_max
     for _ in range(iters):
         mid = (lo + hi) / 2
-        if slope(F + mid * D, mid) < 0:
+        if safe(F + mid * D, mid) < 0:
             lo = mid
         else:
             hi = mid

@@ -30,6 +30,7 @@ def _ik_batch(info: InformationModel, targets_b: np.ndarray, q0: np.ndarray, too
     for _ in range(IK_ITERATIONS):
         poses = tool_poses(robot, beta_kin, q, None, tool, joint_twists=True)
         e = targets_b - poses.p
+        assert poses.omega_q is not None and poses.v_q is not None
         Jq = poses.point_derivative(poses.omega_q, poses.v_q)  # (N, 3, h)
         A = Jq @ np.swapaxes(Jq, 1, 2) + lam2 * np.eye(3)[None]
         dq = (np.swapaxes(Jq, 1, 2) @ np.linalg.solve(A, e[:, :, None]))[:, :, 0]
