@@ -383,6 +383,28 @@ def test_scene_design_files_match_the_worlds(iriss):
     assert ar_con.facing.max_deg == acc
 
 
+def test_ar607_pool_design_faces_the_tracker():
+    """The facing cone (SMR acceptance of sim/devices.py) holds at every designed pose."""
+    robot = load_robot(ROOT / "scenes/ar607/robot.toml")
+    dev = tomllib.loads((ROOT / "scenes/ar607/world.toml").read_text())["device"]
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler(robot.measurement.euler, dev["euler_angles"]).as_matrix()
+    T[:3, 3] = dev["xyz"]
+    beta = nominal_vector(robot, T)
+    con = load_constraints(ROOT / "scenes/ar607/design.toml", robot)
+    res = design(robot, 27, method="pool", constraints=con, prior=beta, pool_size=400, seed=0)
+    assert all(res.constraints_satisfied) and res.kw_gap <= 1e-3 and res.d_efficiency > 0.9
+    info = InformationModel(robot, beta, res.free)
+    feat = info.features(res.poses)
+    # Independently: the opening (tool z) against the beam to the tracker, in the base frame.
+    tracker_b = np.linalg.inv(T)[:3, 3]
+    beam = tracker_b - feat.p_b
+    cosang = np.sum(feat.z_b * beam, axis=1) / np.linalg.norm(beam, axis=1)
+    assert np.all(cosang >= np.cos(np.radians(dev["acceptance_deg"])))
+    assert np.all((feat.p_b[:, 2] >= 0.05) & (feat.p_b[:, 2] <= 0.75))
+    assert {"C1", "C2"} <= set(res.fixed)  # generated poses carry no torques
+
+
 # ------------------------------------------------------------------ CLI, other robots
 def _parser():
     p = argparse.ArgumentParser()

@@ -1,4 +1,4 @@
-"""Pose constraints C(q) of a design (thesis 5.20-5.22, 7.4, 7.5) and ``design.toml``.
+"""Pose constraints C(q) of a design (thesis 5.20-5.22, 7.4, 7.5) and ``design.toml`` (docs/design.md, 5).
 
 ``design.toml`` (SI units; unknown keys are errors; every table optional)::
 

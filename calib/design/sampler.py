@@ -1,4 +1,4 @@
-"""Feasible-pose sampler (thesis 7.1.3): random poses that satisfy every constraint.
+"""Feasible-pose sampler (thesis 7.1.3; docs/design.md, 5): random poses that satisfy every constraint.
 
 Without a workspace box: joint values uniform within the (narrowed) limits, rejected
 unless feasible. With one: tool-point targets uniform in the box, solved by a batched
