@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
     beta = nominal_vector(robot, T)
     con = load_constraints(SCENES / "iriss/design.toml", robot)
     names = ParameterLayout.for_robot(robot).names
-    info = InformationModel(robot, beta, [n for n in names if n not in FULL_FIXED], np.array(con.joint_sigma))
+    info = InformationModel(robot, beta, tuple(n for n in names if n not in FULL_FIXED), np.array(con.joint_sigma))
     pool = sample_feasible(info, con, 3000, np.random.default_rng(0))
     t_fim, B = _timed(lambda: info.blocks(pool), a.repeats)
     print(f"FIM of 3000 candidates: {t_fim * 1e3:.1f} ms (median of {a.repeats})")
@@ -77,12 +77,14 @@ def main(argv: list[str] | None = None) -> None:
     idx20 = exact_design(Bs, rel.weights, 20)
     eff20 = d_efficiency(np.einsum("kri,krj->ij", Bs[idx20], Bs[idx20]), 20 * rel.F)
     print(f"pool design N=20 of 3000: D-efficiency {eff20:.4f}")
-    kw = dict(constraints=con, prior=beta, fix=FULL_FIXED)
-    t_api, res = _timed(lambda: design(robot, 60, method="pool", **kw), a.repeats)
+    def full(N: int, method: str):
+        return design(robot, N, method=method, constraints=con, prior=beta, fix=FULL_FIXED, seed=0)
+
+    t_api, res = _timed(lambda: full(60, "pool"), a.repeats)
     print(f"design(method='pool', N=60), pool generation and fix included: {t_api:.2f} s")
     lo, hi = np.array(con.workspace.min), np.array(con.workspace.max)  # type: ignore[union-attr]
     for N in (10, 20, 60):
-        t_pt, res = _timed(lambda N=N: design(robot, N, method="point", seed=0, **kw), 1 if N < 60 else a.repeats)
+        t_pt, res = _timed(lambda N=N: full(N, "point"), 1 if N < 60 else a.repeats)
         rand = sample_feasible(info, con, 100 * N, np.random.default_rng(99))
         best = max(
             float(log_det(np.einsum("kri,krj->ij", *(2 * [info.blocks(rand.subset(np.arange(k * N, (k + 1) * N)))]))))
@@ -94,14 +96,15 @@ def main(argv: list[str] | None = None) -> None:
               f"{face:.0%} within 0.3 mm of a face; all constraints met: {all(res.constraints_satisfied)}")
     partial = load_constraints(SCENES / "iriss/design-partial.toml", robot)
     plain = dataclasses.replace(partial, spread=None)
-    pinfo = InformationModel(robot, beta, [n for n in names if n not in PARTIAL_FIXED], np.array(con.joint_sigma))
-    rand = sample_feasible(pinfo, plain, 6000, np.random.default_rng(5)).q[:, 2].reshape(100, 60)
-    s_rand = float(np.median(rand.std(axis=1)))
-    r0, r1 = [], []
+    pinfo = InformationModel(robot, beta, tuple(n for n in names if n not in PARTIAL_FIXED), np.array(con.joint_sigma))
+    q3_rand = sample_feasible(pinfo, plain, 6000, np.random.default_rng(5)).q[:, 2].reshape(100, 60)
+    s_rand = float(np.median(q3_rand.std(axis=1)))
+    r0: list[float] = []
+    r1: list[float] = []
     for seed in range(a.quality_seeds):
-        kwp = dict(method="point", prior=beta, fix=PARTIAL_FIXED, seed=seed)
-        r0.append(design(robot, 60, constraints=plain, **kwp).poses.q[:, 2].std() / s_rand)
-        r1.append(design(robot, 60, constraints=partial, **kwp).poses.q[:, 2].std() / s_rand)
+        for c, acc in ((plain, r0), (partial, r1)):
+            r = design(robot, 60, method="point", constraints=c, prior=beta, fix=PARTIAL_FIXED, seed=seed)
+            acc.append(float(r.poses.q[:, 2].std()) / s_rand)
     print(f"partial calibration N=60, random sigma(q3) {s_rand * 1e3:.3f} mm: D-optimal / random "
           f"{', '.join(f'{x:.2f}' for x in r0)}; with the 7.7 term {', '.join(f'{x:.2f}' for x in r1)} "
           f"(seeds 0..{a.quality_seeds - 1})")
