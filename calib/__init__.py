@@ -1,83 +1,76 @@
-"""fkcal: forward-kinematics calibration of serial robots (Wu, UCLA 2023).
+"""fkcal's calibration library: forward-kinematics calibration of serial robots (Wu, UCLA 2023).
 
-The public face of the library; everything else is implementation.
+The public face of the library; everything else is implementation. Names are imported
+on first use, so ``import calib`` (and ``calib.threads``, which must run before numpy
+loads) is cheap.
 """
 
-from calib.compensate import Compensation, Targets, compensate, load_targets
-from calib.data import Measurements, load_measurements, parse_measurements
-from calib.errors import (
-    CalibError,
-    DataError,
-    InsufficientDataError,
-    ParameterError,
-    RegistrationError,
-    RobotFileError,
-)
-from calib.export import calibrated_robot
-from calib.identifiability import IdentifiabilityReport, analyze
-from calib.identify import CalibrationOptions, CalibrationResult, calibrate, initial_parameters
-from calib.ik import IKResult, solve_ik, solve_ik_many
-from calib.kinematics import flange_transforms, tool_poses
-from calib.metrics import residual_metrics
-from calib.mjcf_export import robot_to_mjcf
-from calib.model import CalibrationModel
-from calib.parameters import CT_NAMES, ParameterLayout, nominal_vector, transform_from_ct
-from calib.prior import Prior, load_prior
-from calib.registration import Registration, register
-from calib.robot import Joint, MeasurementSpec, Robot, Tool, load_robot, robot_from_dict
-from calib.solvers import SolverOptions, solve
-from calib.urdf_export import robot_to_urdf
-from calib.urdf_import import ImportedRobot, import_urdf
-from calib.validate import Validation, validate_model
+from __future__ import annotations
 
-__all__ = [
-    "CT_NAMES",
-    "CalibError",
-    "CalibrationModel",
-    "CalibrationOptions",
-    "CalibrationResult",
-    "Compensation",
-    "DataError",
-    "IKResult",
-    "IdentifiabilityReport",
-    "ImportedRobot",
-    "InsufficientDataError",
-    "Joint",
-    "MeasurementSpec",
-    "Measurements",
-    "ParameterError",
-    "ParameterLayout",
-    "Prior",
-    "Registration",
-    "RegistrationError",
-    "Robot",
-    "RobotFileError",
-    "SolverOptions",
-    "Targets",
-    "Tool",
-    "Validation",
-    "analyze",
-    "calibrate",
-    "calibrated_robot",
-    "compensate",
-    "flange_transforms",
-    "import_urdf",
-    "initial_parameters",
-    "load_measurements",
-    "load_prior",
-    "load_robot",
-    "load_targets",
-    "nominal_vector",
-    "parse_measurements",
-    "register",
-    "residual_metrics",
-    "robot_from_dict",
-    "robot_to_mjcf",
-    "robot_to_urdf",
-    "solve",
-    "solve_ik",
-    "solve_ik_many",
-    "tool_poses",
-    "transform_from_ct",
-    "validate_model",
-]
+import importlib
+from typing import Any
+
+_PUBLIC = {
+    "CT_NAMES": "calib.parameters",
+    "CalibError": "calib.errors",
+    "CalibrationModel": "calib.model",
+    "CalibrationOptions": "calib.identify",
+    "CalibrationResult": "calib.identify",
+    "Compensation": "calib.compensation",
+    "DataError": "calib.errors",
+    "IKResult": "calib.ik",
+    "IdentifiabilityReport": "calib.identifiability",
+    "ImportedRobot": "calib.urdf_import",
+    "InsufficientDataError": "calib.errors",
+    "Joint": "calib.robot",
+    "MeasurementSpec": "calib.robot",
+    "Measurements": "calib.data",
+    "ParameterError": "calib.errors",
+    "ParameterLayout": "calib.parameters",
+    "Prior": "calib.prior",
+    "Registration": "calib.registration",
+    "RegistrationError": "calib.errors",
+    "Robot": "calib.robot",
+    "RobotFileError": "calib.errors",
+    "SolverOptions": "calib.solvers",
+    "Targets": "calib.compensation",
+    "Tool": "calib.robot",
+    "Validation": "calib.validate",
+    "analyze": "calib.identifiability",
+    "calibrate": "calib.identify",
+    "calibrated_robot": "calib.export",
+    "compensate": "calib.compensation",
+    "flange_transforms": "calib.kinematics",
+    "import_urdf": "calib.urdf_import",
+    "initial_parameters": "calib.identify",
+    "load_measurements": "calib.data",
+    "load_prior": "calib.prior",
+    "load_robot": "calib.robot",
+    "load_targets": "calib.compensation",
+    "nominal_vector": "calib.parameters",
+    "parse_measurements": "calib.data",
+    "register": "calib.registration",
+    "residual_metrics": "calib.metrics",
+    "robot_from_dict": "calib.robot",
+    "robot_to_mjcf": "calib.mjcf_export",
+    "robot_to_urdf": "calib.urdf_export",
+    "solve": "calib.solvers",
+    "solve_ik": "calib.ik",
+    "solve_ik_many": "calib.ik",
+    "tool_poses": "calib.kinematics",
+    "transform_from_ct": "calib.parameters",
+    "validate_model": "calib.validate",
+}
+__all__ = sorted(_PUBLIC)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _PUBLIC:
+        value = getattr(importlib.import_module(_PUBLIC[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'calib' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*__all__, *globals()])

@@ -55,8 +55,11 @@ from calib.identifiability import TOL_REDUNDANT, TOL_SINGULAR, TOL_VECTOR, Ident
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
 from calib.parameters import ct_from_transform, nominal_vector
+from calib.prior import Prior
 from calib.robot import Robot
-from calib.solvers import SolveResult, SolverOptions, Status, solve
+from calib.robust import RobustSolve, check_loss, robust_solve
+from calib.solvers import SolveResult, SolverOptions, Status
+from calib.uncertainty import CrossValidation, Refit, diagnose, json_std, scheme_callables
 
 SCHEMES = ("nested", "generic")
 # A variance factor S / (N r - n) this far above 1 cannot come from the stated noise.
@@ -115,6 +118,17 @@ class CalibrationOptions:
             analysis, or None.
         refree: With ``fix="auto"``, re-analyse identifiability at the first estimate and
             free what only the nominal's symmetry made dependent (module docs).
+        loss: "linear" (least squares), "huber", "cauchy" or "soft_l1": a robust loss
+            on each pose's whitened residual norm, by IRLS (calib/robust.py).
+        bootstrap: Bootstrap replicates over configurations for ``std_bootstrap`` (0: none).
+        cv: Folds of the leave-configurations-out cross-validation (0: none, else >= 2).
+        seed: Seed of the bootstrap resampling and the fold assignment.
+        prior: A previous result (:func:`calib.prior.load_prior`) to start from; with
+            ``free``, the parameters not freed are held at its values, not at nominal
+            (partial calibration, 7.2), and the sigma of the freed ones includes the
+            propagated uncertainty of the held ones (docs/partial-calibration.md).
+        free: The only parameters to identify (all others held), or None. With
+            ``fix="auto"`` the identifiability analysis may still fix some of them.
     """
 
     scheme: str = "nested"
@@ -125,8 +139,21 @@ class CalibrationOptions:
     solver: SolverOptions = field(default_factory=SolverOptions)
     joint_sigma: np.ndarray | None = None
     refree: bool = True
+    loss: str = "linear"
+    bootstrap: int = 0
+    cv: int = 0
+    seed: int = 0
+    prior: Prior | None = None
+    free: tuple[str, ...] | None = None
 
     def __post_init__(self):
+        check_loss(self.loss)
+        for key in ("bootstrap", "cv", "seed"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ParameterError(f"{key}: expected a non-negative integer, got {value!r}")
+        if self.bootstrap == 1 or self.cv == 1:
+            raise ParameterError("bootstrap and cv need at least 2 (replicates, folds), or 0 for none")
         if self.scheme not in SCHEMES:
             raise ParameterError(f"unknown scheme '{self.scheme}'; expected one of {', '.join(SCHEMES)}")
         if self.jacobian not in JACOBIANS:
@@ -332,6 +359,15 @@ class CalibrationResult:
     solve: SolveResult
     identifiability: IdentifiabilityReport | None = None
     warnings: tuple[str, ...] = ()
+    std_sandwich: dict[str, float] = field(default_factory=dict)
+    prior_source: str | None = None
+    held_at_prior: tuple[str, ...] = ()
+    std_conditional: dict[str, float] = field(default_factory=dict)
+    std_bootstrap: dict[str, float] | None = None
+    cross_validation: CrossValidation | None = None
+    rows: tuple[dict, ...] = ()
+    outliers: tuple[int, ...] = ()
+    loss: str = "linear"
     conditioning: dict = field(default_factory=dict)
     identifiability_at_estimate: IdentifiabilityReport | None = None
     refreed: tuple[str, ...] = ()
@@ -385,6 +421,15 @@ class CalibrationResult:
             else self.identifiability_at_estimate.to_json(),
             "refreed": list(self.refreed),
             "warnings": list(self.warnings),
+            "loss": self.loss,
+            "std_sandwich": json_std(self.std_sandwich),
+            "std_bootstrap": json_std(self.std_bootstrap),
+            "cross_validation": None if self.cross_validation is None else self.cross_validation.to_json(),
+            "rows": list(self.rows),
+            "outliers": list(self.outliers),
+            "prior": self.prior_source,
+            "held_at_prior": list(self.held_at_prior),
+            "std_conditional": self.std_conditional or None,
         }
         return _finite_or_none(out)
 
@@ -403,6 +448,9 @@ def select_fixed(
     """The parameters held at nominal, and the identifiability report behind ``auto``."""
     layout = model.layout
     fixed = list(layout.parameter_set_fixed(options.params) if options.params else ())
+    if options.free is not None:
+        layout.indices(options.free)  # validates names
+        fixed += [n for n in layout.names if n not in options.free and n not in fixed]
     report = None
     if isinstance(options.fix, tuple):
         layout.indices(options.fix)  # validates names
@@ -412,6 +460,18 @@ def select_fixed(
         joint_sigma = check_joint_sigma(options.joint_sigma, model.robot)
         report = analyze(model, beta0, free, joint_sigma=joint_sigma)
         fixed += [n for n in report.suggested_fixed if n not in fixed]
+        if options.free is not None:
+            # A partial calibration frees whole links; a parameter that the held ones make
+            # nearly dependent (scaled CRB above the warning level) stays at the prior too.
+            while True:
+                rest = [n for n in layout.names if n not in fixed]
+                if not rest:
+                    break
+                crb = analyze(model, beta0, rest, joint_sigma=joint_sigma).scaled_crb
+                worst = max(rest, key=lambda n: crb.get(n, 0.0))
+                if not crb.get(worst, 0.0) > SCALED_CRB_WARNING:
+                    break
+                fixed.append(worst)
     return tuple(n for n in layout.names if n in fixed), report
 
 
@@ -420,12 +480,15 @@ class _Solved:
     beta: np.ndarray
     sol: SolveResult
     n_iterated: int
+    robust: RobustSolve
 
 
 def _solve_once(
-    model: CalibrationModel, start: np.ndarray, free_idx: np.ndarray, options: CalibrationOptions
+    model: CalibrationModel, start: np.ndarray, free_idx: np.ndarray, options: CalibrationOptions, spec: Refit
 ) -> _Solved:
-    """One solve of the selected scheme from the full vector ``start`` (fixed entries kept)."""
+    """One solve of the selected scheme from the full vector ``start`` (fixed entries kept),
+    with the robust loss by IRLS when one is asked for (calib/robust.py)."""
+    data, r_eff = model.data, model.robot.measurement.effective_dimension
     if options.scheme == "generic":
         x0 = start[free_idx]
         assemble = _embedding(start, free_idx)
@@ -434,8 +497,9 @@ def _solve_once(
             fun_jac = lambda x: model.jacobian(assemble(x), free_idx)  # noqa: E731
         else:
             fun_jac = lambda x: _fd(model, fun, x)  # noqa: E731
-        sol = solve(fun, fun_jac, x0, options.solver, trial_jacobian=options.jacobian == "exact")
-        return _Solved(assemble(sol.x), sol, int(free_idx.size))
+        robust = robust_solve(fun, fun_jac, x0, options.solver, options.jacobian == "exact", options.loss,
+                              data.n_poses, r_eff)
+        return _Solved(assemble(robust.solve.x), robust.solve, int(free_idx.size), robust)
     kin_free = free_idx[free_idx < model.n_kin]
     beta_kin0 = start[: model.n_kin]
     assemble_kin = _embedding(beta_kin0, kin_free)
@@ -444,7 +508,10 @@ def _solve_once(
         fun_jac = lambda x: model.reduced_jacobian(assemble_kin(x), kin_free)[:2]  # noqa: E731
     else:
         fun_jac = lambda x: _fd(model, fun, x)  # noqa: E731
-    sol = solve(fun, fun_jac, beta_kin0[kin_free], options.solver, trial_jacobian=options.jacobian == "exact")
+    reweighted = lambda w: scheme_callables(spec, data, beta_kin0, kin_free, w)  # noqa: E731
+    robust = robust_solve(fun, fun_jac, beta_kin0[kin_free], options.solver, options.jacobian == "exact",
+                          options.loss, data.n_poses, r_eff, reweighted)
+    sol = robust.solve
     if kin_free.size == 0:
         # One true statement: the CT parameters are free, but solved in closed form.
         n_ct = int(np.sum(free_idx >= model.n_kin))
@@ -455,13 +522,41 @@ def _solve_once(
         )
     beta = start.copy()
     beta[: model.n_kin] = assemble_kin(sol.x)
-    reg = model.register(beta[: model.n_kin])
+    weighted = model if robust.pose_weights is None else CalibrationModel(model.robot, data, robust.pose_weights)
+    reg = weighted.register(beta[: model.n_kin])
     beta[model.n_kin :] = ct_from_transform(reg.T_cmm_base, model.robot.measurement.euler)
-    return _Solved(beta, sol, int(kin_free.size))
+    return _Solved(beta, sol, int(kin_free.size), robust)
+
+
+def _with_prior_uncertainty(
+    model: CalibrationModel, beta: np.ndarray, free: tuple[str, ...], held: tuple[str, ...], prior: Prior,
+    unc: Uncertainty,
+) -> Uncertainty:
+    """Add the held parameters' prior uncertainty to the freed ones' (docs/partial-calibration.md).
+
+    beta_f minimizes S(beta_f, beta_h) with beta_h held at the prior's estimate; to first
+    order a held error d_h moves it by -A d_h, A = (J_f^T J_f)^-1 J_f^T J_h, so
+    Cov(beta_f) = Cov_conditional + A Sigma_h A^T with Sigma_h the prior's covariance of
+    the held parameters (independent of the new data's noise).
+    """
+    if not held:
+        return unc
+    layout = model.layout
+    idx = layout.indices(list(free) + list(held))
+    _, J = model.jacobian(beta, idx)
+    nf = len(free)
+    Jf, Jh = J[:, :nf], J[:, nf:]
+    A = np.linalg.lstsq(Jf, Jh, rcond=None)[0]
+    Sigma_h = prior.covariance_of(held)
+    with np.errstate(invalid="ignore"):
+        total = unc.covariance + A @ Sigma_h @ A.T
+    std = {n: float(np.sqrt(total[k, k])) if np.isfinite(total[k, k]) and math.isfinite(unc.std[n]) else math.inf
+           for k, n in enumerate(free)}
+    return replace(unc, covariance=total, std=std)
 
 
 def _local_minimum(
-    model: CalibrationModel, solved: _Solved, dof: int, scheme: str
+    model: CalibrationModel, solved: _Solved, dof: int, scheme: str, free: tuple[str, ...] = ()
 ) -> tuple[bool, float, str]:
     """The local-minimum test (module docs): (suspected, chi-square p, reason)."""
     S = solved.sol.cost
@@ -473,7 +568,8 @@ def _local_minimum(
             f"the final cost is implausible for the stated noise: variance factor {S / dof:.3g} > "
             f"{LOCAL_MINIMUM_FACTOR:g} and chi-square p = {p:.2g} < {LOCAL_MINIMUM_P:g} ({dof} dof)"
         )
-    if scheme == "generic":
+    if scheme == "generic" and all(n in free for n in model.layout.names[model.layout.ct]):
+        # Only when CT is free: a CT held at a prior's value is not meant to be optimal here.
         r = model.reduced_residual(solved.beta[: model.n_kin])
         S_reg = float(r @ r)
         if S - S_reg > max(1.0, 1e-6 * S):
@@ -598,15 +694,18 @@ def calibrate(
     pre_fixed = set(layout.parameter_set_fixed(options.params) if options.params else ())
     if isinstance(options.fix, tuple):
         pre_fixed |= set(options.fix)
+    if options.free is not None:
+        pre_fixed |= set(layout.names) - set(options.free)
     _check_equations(data, robot.measurement.effective_dimension, layout.n - len(pre_fixed))
-    beta0 = initial_parameters(model)
-    nominal = beta0.copy()
+    nominal = initial_parameters(model)
+    beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()
     fixed, report = select_fixed(model, beta0, options)
     free = tuple(n for n in layout.names if n not in fixed)
     free_idx = layout.indices(free)
     r_eff = robot.measurement.effective_dimension
     n_eq = data.n_poses * r_eff
     _check_equations(data, r_eff, len(free))
+    spec = Refit(robot, free_idx, options.scheme, options.jacobian, options.solver, options.loss)
     if options.scheme == "nested":
         ct_fixed = [n for n in fixed if n.startswith("ct_")]
         if ct_fixed:
@@ -617,16 +716,17 @@ def calibrate(
     start = beta0.copy()
     if options.scheme == "generic" and options.ct_guess is not None:
         start[model.n_kin :] = options.ct_guess
-    solved = _solve_once(model, start, free_idx, options)
+    solved = _solve_once(model, start, free_idx, options, spec)
     dof = n_eq - len(free)
     at_est: IdentifiabilityReport | None = None
     refreed: tuple[str, ...] = ()
     if (
         options.fix == "auto"
         and options.refree
+        and options.free is None
         and report is not None
         and solved.sol.converged
-        and not _local_minimum(model, solved, dof, options.scheme)[0]  # no re-analysis at a local minimum
+        and not _local_minimum(model, solved, dof, options.scheme, free)[0]  # no re-analysis at a local minimum
     ):
         vf1 = float(solved.sol.cost / dof) if dof > 0 else float("nan")
         at_est, refreed, notes = _reanalyze(model, solved, fixed, report, options, vf1, nominal)
@@ -636,7 +736,7 @@ def calibrate(
             free_idx = layout.indices(free)
             _check_equations(data, r_eff, len(free))
             dof = n_eq - len(free)
-            second = _solve_once(model, solved.beta, free_idx, options)
+            second = _solve_once(model, solved.beta, free_idx, options, replace(spec, free_idx=free_idx))
             first_time, first_jac = solved.sol.time_s, solved.sol.jacobian_time_s
             solved = replace(
                 second,
@@ -647,18 +747,40 @@ def calibrate(
                 ),
             )
             warnings += notes
-    beta, sol = solved.beta, solved.sol
+    beta, sol, robust = solved.beta, solved.sol, solved.robust
+    spec = replace(spec, free_idx=free_idx)
     pred = model.predict(beta)
     _, J = model.jacobian(beta, free_idx)
     unc = uncertainty(J, free, sol.cost, n_eq)
+    held: tuple[str, ...] = ()
+    std_conditional: dict[str, float] = {}
+    if options.prior is not None and options.free is not None:
+        held = tuple(n for n in options.prior.free if n in fixed)
+        std_conditional = dict(unc.std)
+        unc = _with_prior_uncertainty(model, beta, free, held, options.prior, unc)
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
-    suspected, p, reason = _local_minimum(model, solved, dof, options.scheme)
+    diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed)
+    warnings += diag.warnings
+    suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free)
+    if suspected and diag.outliers and options.loss == "linear":
+        # A few blunders raise the cost as much as a local minimum does; say which it is.
+        suspected = False
+        warnings.append(
+            f"the final cost is implausible for the stated noise ({reason}), and {len(diag.outliers)} rows are "
+            "flagged as outliers: their blunders dominate it. Check those rows, or use --loss huber"
+        )
     if suspected:
         code, status = Status.LOCAL_MINIMUM_SUSPECTED, f"local minimum suspected after {sol.status}: {reason}"
         warnings.append(
             f"local minimum suspected: {reason}. The nested scheme (CT in closed form) or the generic scheme "
             "from the registration-based CT guess (the default: no --ct-guess) avoids it"
+        )
+    elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING and diag.outliers and options.loss == "linear":
+        warnings.append(
+            f"residuals are far above the noise model (variance factor {variance_factor:.3g}) and "
+            f"{len(diag.outliers)} rows are flagged as outliers: their blunders dominate the cost. Check those rows, "
+            "or use --loss huber"
         )
     elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING:
         warnings.append(
@@ -691,6 +813,8 @@ def calibrate(
         )
     if report is not None and report.unresolved:
         warnings.append("unresolved dependent groups (only CT could be fixed): " + "; ".join(report.unresolved))
+    if not robust.settled:
+        warnings.append(f"robust loss {options.loss}: the IRLS weights did not settle")
     residuals = {"calibration": residual_metrics(pred, data)}
     if validation is not None:
         vmodel = CalibrationModel(robot, validation)
@@ -722,6 +846,15 @@ def calibrate(
         refreed=refreed,
         n_iterated=solved.n_iterated,
         chi2_p=p,
+        std_sandwich=diag.std_sandwich,
+        std_bootstrap=diag.std_bootstrap,
+        cross_validation=diag.cross_validation,
+        rows=diag.rows,
+        outliers=diag.outliers,
+        loss=options.loss,
+        prior_source=None if options.prior is None else options.prior.source,
+        held_at_prior=held,
+        std_conditional=std_conditional,
     )
 
 

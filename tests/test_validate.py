@@ -122,3 +122,11 @@ def test_validate_refuses_an_unknown_refit_and_a_missing_model(setup, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["validate", "--model", str(d / "calibrated.toml"), "--data", str(d / "other.csv"), "--refit", "dh"])
     assert exc.value.code == 2
+
+
+def test_cli_choices_match_the_library():
+    from calib.compensation import MATCH_CHOICES
+    from calib.validate import REFIT_CHOICES
+    from fkcal.cli import model
+
+    assert model.REFIT_CHOICES == REFIT_CHOICES and model.MATCH_CHOICES == MATCH_CHOICES

@@ -11,9 +11,8 @@ A volume without a tool is a reported non-detection, not an exception.
 
 from __future__ import annotations
 
-from typing import Any
-
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 

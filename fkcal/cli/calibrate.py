@@ -5,24 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 import tomllib
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from calib.data import load_measurements
-from calib.identifiability import analyze
-from calib.identify import (
-    CalibrationOptions,
-    CalibrationResult,
-    calibrate,
-    check_joint_sigma,
-    initial_parameters,
-    select_fixed,
-)
-from calib.model import CalibrationModel
-from calib.parameters import PARAMETER_SETS, ParameterLayout
-from calib.robot import load_robot
-from calib.solvers import SolverOptions, Status
-from calib.units import format_table, to_display, unit_of
 from fkcal.cli.common import (
     EXIT_NOT_CONVERGED,
     UsageError,
@@ -31,8 +15,17 @@ from fkcal.cli.common import (
     floats,
     positive_float,
     positive_int,
+    seed,
     write_output_json,
 )
+
+if TYPE_CHECKING:
+    from calib.identify import CalibrationResult
+    from calib.parameters import ParameterLayout
+
+# calib.parameters.PARAMETER_SETS, written here so that --help imports no numerics (a test
+# checks they agree).
+PARAMETER_SETS = ("ct", "ct+dh", "ct+dh+c")
 
 
 def fix_option(text: str) -> str | tuple[str, ...]:
@@ -47,6 +40,8 @@ def fix_option(text: str) -> str | tuple[str, ...]:
 
 def bias_option(text: str | None) -> dict[str, float] | None:
     """``--bias NAME=BOUND,...`` [SI] for the variance-bias test (3.50)."""
+    import numpy as np
+
     if text is None:
         return None
     out = {}
@@ -61,8 +56,21 @@ def bias_option(text: str | None) -> dict[str, float] | None:
     return out
 
 
+def _sigma(kind: str, std: float | None, digits: int) -> str:
+    import numpy as np
+
+    from calib.units import to_display
+
+    if std is None or not np.isfinite(std):
+        return "unidentifiable"
+    return f"{to_display(kind, std):.{digits}f}"
+
+
 def parameter_table(result: CalibrationResult, layout: ParameterLayout) -> str:
-    """Identified deviations from nominal in the thesis' units (Tables 6.1, 6.2)."""
+    """Identified deviations from nominal in the thesis' units (Tables 6.1, 6.2), with the
+    CRB-based sigma, the sandwich sigma and (when computed) the bootstrap sigma."""
+    from calib.units import format_table, to_display, unit_of
+
     rows = []
     for name, kind in zip(layout.names, layout.kinds, strict=True):
         k = layout.index[name]
@@ -75,17 +83,24 @@ def parameter_table(result: CalibrationResult, layout: ParameterLayout) -> str:
         std = result.std.get(name)
         digits = 6 if unit == "m" else 4
         if name in result.fixed:
-            sigma = "fixed"
-        elif std is None or not np.isfinite(std):
-            sigma = "unidentifiable"
+            sigmas = ["fixed"] * (3 if result.std_bootstrap is not None else 2)
         else:
-            sigma = f"{to_display(kind, std):.{digits}f}"
-        rows.append([name, label, f"{shown:.{digits}f}", sigma, unit])
-    return format_table(["param", "", "identified", "1 sigma", "unit"], rows)
+            sigmas = [_sigma(kind, std, digits), _sigma(kind, result.std_sandwich.get(name), digits)]
+            if result.std_bootstrap is not None:
+                sigmas.append(_sigma(kind, result.std_bootstrap.get(name), digits))
+        rows.append([name, label, f"{shown:.{digits}f}", *sigmas, unit])
+    header = ["param", "", "identified", "1 sigma", "sandwich"]
+    if result.std_bootstrap is not None:
+        header.append("bootstrap")
+    return format_table([*header, "unit"], rows)
 
 
 def residual_table(result: CalibrationResult) -> str:
     """Residual errors in mm and deg (Tables 6.3, 7.3)."""
+    import numpy as np
+
+    from calib.units import format_table
+
     rows = []
     for which, m in result.residuals.items():
         row = [which, str(m["n"]), f"{m['position_rms_m'] * 1e3:.4f}", f"{m['position_max_m'] * 1e3:.4f}",
@@ -99,27 +114,77 @@ def residual_table(result: CalibrationResult) -> str:
     return format_table(header, rows)
 
 
+def free_option(args: argparse.Namespace, robot) -> tuple[str, ...] | None:
+    """``--free NAMES`` or ``--free-links L,...`` (every DH/EDH and C parameter of those links)."""
+    from calib.parameters import ParameterLayout
+
+    if args.free is not None and args.free_links is not None:
+        raise UsageError("--free and --free-links: give one of them")
+    if args.free is not None:
+        names = tuple(n.strip() for n in args.free.split(",") if n.strip())
+        if not names:
+            raise UsageError("--free: expected a comma-separated list of parameter names")
+        ParameterLayout.for_robot(robot).indices(names)  # names the unknown one
+        return names
+    if args.free_links is not None:
+        try:
+            links = {int(v) for v in args.free_links.split(",")}
+        except ValueError:
+            raise UsageError(f"--free-links: expected comma-separated link numbers, got {args.free_links!r}") from None
+        bad = sorted(k for k in links if not 1 <= k <= robot.n_joints)
+        if bad:
+            raise UsageError(f"--free-links: link {bad[0]} does not exist; this robot has links 1..{robot.n_joints}")
+        layout = ParameterLayout.for_robot(robot)
+        return tuple(n for n, j in zip(layout.names, layout.joint_of, strict=True) if j in links)
+    return None
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    check_outputs({"--out": args.out}, [args.robot, args.data, args.validate])
+    import numpy as np
+
+    from calib.data import load_measurements
+    from calib.identify import CalibrationOptions, calibrate
+    from calib.parameters import CT_NAMES, ParameterLayout
+    from calib.prior import load_prior
+    from calib.robot import load_robot
+    from calib.solvers import SolverOptions, Status
+
+    check_outputs({"--out": args.out}, [args.robot, args.data, args.validate, args.prior])
     out = console(args.out)
     robot = load_robot(args.robot)
     data = load_measurements(args.data, robot)
     validation = load_measurements(args.validate, robot) if args.validate else None
+    free = free_option(args, robot)
+    prior = None if args.prior is None else load_prior(args.prior, robot)
+    # A partial calibration holds CT at the prior's value: the generic scheme (7.2.3).
+    scheme = args.scheme or ("generic" if free is not None and not all(n in free for n in CT_NAMES) else "nested")
+    fix = args.fix if args.fix is not None else ("none" if args.free is not None else "auto")
     options = CalibrationOptions(
-        scheme=args.scheme,
+        scheme=scheme,
         params=args.params,
-        fix=fix_option(args.fix),
+        fix=fix_option(fix),
+        prior=prior,
+        free=free,
         ct_guess=None if args.ct_guess is None else np.array(floats(args.ct_guess, 6, "--ct-guess")),
         jacobian=args.jacobian,
         solver=SolverOptions(method=args.solver, damping=args.damping, eps_f=args.eps_f,
                              max_iterations=args.max_iterations),
+        loss=args.loss,
+        bootstrap=args.bootstrap,
+        cv=args.cv,
+        seed=args.seed,
     )
     result = calibrate(robot, data, options, validation)
     layout = ParameterLayout.for_robot(robot)
     print(f"robot {robot.name}: {data.n_poses} poses, measurement {robot.measurement.kind}, "
           f"scheme {result.scheme}, {len(result.free)} free parameters", file=out)
-    if result.fixed:
-        print("fixed at nominal: " + ", ".join(result.fixed), file=out)
+    if result.held_at_prior:
+        print(f"held at the values of {result.prior_source}: " + ", ".join(result.held_at_prior), file=out)
+        print("1 sigma includes their prior uncertainty (std_conditional in result.json: without it)", file=out)
+    at_nominal = [n for n in result.fixed if n not in result.held_at_prior]
+    if at_nominal:
+        print(("held at the prior's values" if result.prior_source else "fixed at nominal") + ": "
+              + ", ".join(at_nominal), file=out)
     print(file=out)
     print(parameter_table(result, layout), file=out)
     print(file=out)
@@ -132,6 +197,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         cond = c.get("condition_number")
         print(f"conditioning: largest scaled CRB (3.39) {c['scaled_crb_max']:.3g} ({c.get('scaled_crb_worst')}), "
               f"condition number {'singular' if cond is None else f'{cond:.3g}'}", file=out)
+    cv = result.cross_validation
+    if cv is not None:
+        line = f"cross-validation ({cv.folds} folds by configuration): position rms {cv.position_rms_m * 1e3:.4f} mm"
+        if cv.direction_rms_rad is not None:
+            line += f", direction rms {np.rad2deg(cv.direction_rms_rad):.4f} deg"
+        print(line, file=out)
     for warning in result.warnings:
         print(f"warning: {warning}", file=out)
     if args.out:
@@ -149,6 +220,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_identifiability(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from calib.data import load_measurements
+    from calib.identifiability import analyze
+    from calib.identify import CalibrationOptions, check_joint_sigma, initial_parameters, select_fixed
+    from calib.model import CalibrationModel
+    from calib.robot import load_robot
+
     check_outputs({"--json": args.json}, [args.robot, args.data])
     out = console(args.json)
     robot = load_robot(args.robot)
@@ -198,7 +277,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     from calib.export import calibrated_robot_mjcf, calibrated_robot_toml, calibrated_robot_urdf
     from calib.io import atomic_write_text
     from calib.prior import load_prior
-    from calib.robot import robot_from_dict
+    from calib.robot import load_robot, robot_from_dict
 
     check_outputs({"--out": args.out}, [args.result, args.robot])
     out = console(args.out)
@@ -235,10 +314,17 @@ def register(sub) -> None:
     c.add_argument("--robot", required=True, help="robot.toml")
     c.add_argument("--data", required=True, help="calibration measurements (CSV)")
     c.add_argument("--validate", help="validation measurements (CSV)")
-    c.add_argument("--scheme", choices=["nested", "generic"], default="nested")
+    c.add_argument("--scheme", choices=["nested", "generic"], default=None,
+                   help="default nested; generic for a partial calibration that holds CT (--free, --free-links)")
     c.add_argument("--params", choices=list(PARAMETER_SETS), default=None,
                    help="parameter set of Table 6.3 (default: every parameter the robot file defines)")
-    c.add_argument("--fix", default="auto", help="auto | none | NAME,NAME,... held at nominal")
+    c.add_argument("--fix", default=None,
+                   help="auto | none | NAME,NAME,... held at nominal (default auto; none with --free)")
+    c.add_argument("--prior", help="a previous result.json to start from; with --free, the others are held at its "
+                                   "values (partial calibration, 7.2)")
+    c.add_argument("--free", help="identify only these parameters: NAME,NAME,...")
+    c.add_argument("--free-links", help="identify only the DH/EDH and C parameters of these links: L,L,... "
+                                        "(the unidentifiable among them are fixed, --fix auto)")
     c.add_argument("--ct-guess", help="generic scheme: initial CT X,Y,Z,R1,R2,R3 [m, rad]")
     c.add_argument("--solver", choices=["lm", "gn", "scipy"], default="lm")
     c.add_argument("--damping", choices=["marquardt", "identity"], default="marquardt",
@@ -246,6 +332,13 @@ def register(sub) -> None:
     c.add_argument("--jacobian", choices=["exact", "fd"], default="exact")
     c.add_argument("--eps-f", type=positive_float, default=1e-9, help="error-change tolerance (2.26)")
     c.add_argument("--max-iterations", type=positive_int, default=200)
+    c.add_argument("--loss", choices=["linear", "huber", "cauchy", "soft_l1"], default="linear",
+                   help="robust loss on each pose's residual, scale from the stated sigma (IRLS)")
+    c.add_argument("--bootstrap", type=int, default=0, metavar="K",
+                   help="bootstrap replicates over configurations for std_bootstrap (0: none)")
+    c.add_argument("--cv", type=int, default=0, metavar="K",
+                   help="leave-configurations-out K-fold cross-validation of the prediction error (0: none)")
+    c.add_argument("--seed", type=seed, default=0, help="seed of the bootstrap and the folds")
     c.add_argument("--out", help="write result.json here (- for stdout)")
     c.set_defaults(func=cmd_calibrate)
 

@@ -5,10 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-import numpy as np
-
 from calib.errors import CalibError
-from calib.robot import load_robot
 from fkcal.cli.common import (
     UsageError,
     check_outputs,
@@ -20,12 +17,19 @@ from fkcal.cli.common import (
     write_output_json,
 )
 
+# calib.validate.REFIT_CHOICES and calib.compensation.MATCH_CHOICES, written here so that --help
+# imports no numerics (tests/test_validate.py checks they agree).
+REFIT_CHOICES = ("ct", "ct+tools")
+MATCH_CHOICES = ("auto", "P", "PZ", "T")
+
 
 class UrdfCheckError(CalibError):
     """The imported robot file does not reproduce the URDF's FK (nothing is written)."""
 
 
 def _residual_line(m: dict) -> str:
+    import numpy as np
+
     text = (f"{m['n']} points: position rms {m['position_rms_m'] * 1e3:.4f} mm, "
             f"max {m['position_max_m'] * 1e3:.4f} mm, std {m['position_std_m'] * 1e3:.4f} mm")
     if "direction_rms_rad" in m:
@@ -35,8 +39,11 @@ def _residual_line(m: dict) -> str:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from calib.data import load_measurements
     from calib.parameters import ct_from_transform
+    from calib.robot import load_robot
     from calib.validate import VALIDATION_FORMAT, validate_model
 
     check_outputs({"--out": args.out}, [args.model, args.data])
@@ -89,6 +96,8 @@ def compliance_option(text: str) -> tuple[int, ...] | str:
 
 def cmd_import_urdf(args: argparse.Namespace) -> int:
     import tomllib
+
+    import numpy as np
 
     from calib.io import atomic_write_text
     from calib.kinematics import tool_poses
@@ -169,8 +178,11 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
 
 
 def cmd_compensate(args: argparse.Namespace) -> int:
-    from calib.compensate import compensate, compensation_csv, load_targets
+    import numpy as np
+
+    from calib.compensation import compensate, compensation_csv, load_targets
     from calib.io import atomic_write_text
+    from calib.robot import load_robot
 
     check_outputs({"--out": args.out}, [args.model, args.nominal, args.targets])
     out = console(args.out)
@@ -205,9 +217,6 @@ def cmd_compensate(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     """Add ``import-urdf``, ``validate`` and ``compensate`` to the sub-command parsers."""
-    from calib.compensate import MATCH_CHOICES
-    from calib.validate import REFIT_CHOICES
-
     u = sub.add_parser("import-urdf", help="a robot.toml from a URDF chain (common-normal DH construction)")
     u.add_argument("urdf", help="the URDF file (meshes are not loaded)")
     u.add_argument("--base", required=True, help="the base link (the DH chain starts at its first moving joint)")

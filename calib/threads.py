@@ -1,0 +1,98 @@
+"""BLAS thread count: one thread by default, the user's explicit setting wins.
+
+No fkcal matrix is large enough to gain from a second BLAS thread, and on a loaded
+machine OpenBLAS' spinning threads make small products 1.3-20x slower (issue 14,
+docs/benchmarks.md). The thread pools read their size from the environment when the
+BLAS library is loaded, i.e. when numpy is first imported, so :func:`limit_blas_threads`
+must run before that; this module therefore imports nothing heavy (no numpy).
+
+Entry points call it first thing::
+
+    from calib.threads import limit_blas_threads
+    limit_blas_threads()
+
+``calib/__init__`` imports nothing eagerly, so ``import calib.threads`` loads no numpy;
+if numpy is already loaded, the function also limits the running pools through
+``threadpoolctl``.
+
+At run time (numpy already loaded) use :func:`blas_threads`, a ``threadpoolctl`` context.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Iterator, Mapping, MutableMapping
+from contextlib import contextmanager
+
+# The variables the common BLAS / OpenMP runtimes read at load time.
+THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+DEFAULT_THREADS = "1"
+
+
+def limit_blas_threads(environ: MutableMapping[str, str] | None = None, threads: str = DEFAULT_THREADS) -> dict:
+    """Pin BLAS/OpenMP to ``threads`` threads unless the user chose a count.
+
+    If any of :data:`THREAD_VARIABLES` is set (to a non-empty value) the user has made
+    a choice and nothing is changed, so ``OMP_NUM_THREADS=2 fkcal ...`` keeps 2 threads
+    for OpenBLAS too, as OpenBLAS itself would read it. Otherwise all three are set.
+
+    Best called before numpy is imported: the pools then start with one thread. If
+    numpy (and so its BLAS) is already loaded -- ``import calib`` loads it -- the limit
+    is also applied to the running pools with ``threadpoolctl`` (for the rest of the
+    process), so calling it late is still correct, only a little slower.
+
+    Args:
+        environ: The environment to edit (default ``os.environ``). When given, only
+            that mapping is edited and the running pools are left alone.
+        threads: The thread count to set, as a string of a positive integer (default "1").
+
+    Returns:
+        The variables this call set, name -> value (empty when the user's choice was kept).
+    """
+    env = os.environ if environ is None else environ
+    if any(env.get(name, "").strip() for name in THREAD_VARIABLES):
+        return {}
+    changed = {name: threads for name in THREAD_VARIABLES}
+    env.update(changed)
+    if environ is None and numpy_loaded():
+        global _RUNTIME_LIMIT
+        from threadpoolctl import threadpool_limits
+
+        _RUNTIME_LIMIT = threadpool_limits(limits=int(threads), user_api="blas")  # kept: lasts for the process
+    return changed
+
+
+_RUNTIME_LIMIT = None
+
+
+def numpy_loaded(modules: Mapping[str, object] | None = None) -> bool:
+    """Whether numpy has been imported already (then :func:`limit_blas_threads` is late)."""
+    return "numpy" in (sys.modules if modules is None else modules)
+
+
+@contextmanager
+def blas_threads(threads: int | None) -> Iterator[None]:
+    """Run a block with ``threads`` BLAS threads (``threadpoolctl.threadpool_limits``).
+
+    Args:
+        threads: Thread count for the block; None leaves the pools as they are (e.g.
+            to time "the default" next to a pinned run).
+
+    Yields:
+        Nothing; the previous limits are restored on exit.
+    """
+    if threads is None:
+        yield
+        return
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=int(threads), user_api="blas"):
+        yield
+
+
+def blas_info() -> list[dict]:
+    """The loaded BLAS pools (``threadpoolctl.threadpool_info``), for reports."""
+    from threadpoolctl import threadpool_info
+
+    return [p for p in threadpool_info() if p.get("user_api") == "blas"]
