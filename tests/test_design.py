@@ -15,6 +15,7 @@ from conftest import random_robot
 from scipy.spatial.transform import Rotation
 
 from calib.data import Measurements
+from calib.errors import CalibError
 from calib.design import (
     Candidates,
     Constraints,
@@ -469,7 +470,7 @@ def test_cli_errors(tmp_path, iriss):
     with pytest.raises(DesignError, match="missing column 'q4'"):
         a.func(a)
     a = p.parse_args(base + ["--pool", str(tmp_path / "bad.csv"), "--ct", "1,2,3"])
-    with pytest.raises(DesignError, match="--ct"):
+    with pytest.raises(CalibError, match="--ct"):  # a usage error (exit 2), named by its option
         a.func(a)
     (tmp_path / "d.toml").write_text("[workspace]\nframe='cmm'\nmin=[0,0,0]\nmax=[1,1]\n")
     a = p.parse_args(base + ["--constraints", str(tmp_path / "d.toml")])
@@ -486,7 +487,7 @@ def test_prior_from_result(tmp_path, iriss):
     (tmp_path / "r.json").write_text(json.dumps({"params": dict(zip(layout.names, beta.tolist(), strict=True))}))
     np.testing.assert_array_equal(prior_from_result(tmp_path / "r.json", robot), beta)
     (tmp_path / "r.json").write_text(json.dumps({"params": {"d1": 0.0}}))
-    with pytest.raises(DesignError, match="missing parameter"):
+    with pytest.raises(DesignError, match="params has no .theta1."):
         prior_from_result(tmp_path / "r.json", robot)
 
 

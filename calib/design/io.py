@@ -13,19 +13,20 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
-from calib.data import atomic_write_text, load_measurements
+from calib.data import load_measurements
 from calib.design.errors import DesignError
 from calib.design.information import Candidates
 from calib.errors import CalibError
 from calib.identify import initial_parameters
+from calib.io import atomic_write_text
 from calib.model import CalibrationModel
-from calib.parameters import ParameterLayout, nominal_vector
+from calib.parameters import ParameterLayout
+from calib.prior import PriorError, load_prior
 from calib.robot import Robot
 
 
@@ -129,8 +130,9 @@ def prior_from_ct(ct, robot: Robot) -> np.ndarray:
     ct = np.asarray(ct, dtype=float)
     if ct.shape != (6,) or not np.all(np.isfinite(ct)):
         raise DesignError(f"--ct: expected 6 finite numbers X,Y,Z,R1,R2,R3 [m, rad], got {np.ravel(ct).tolist()}")
-    beta = nominal_vector(robot)
-    beta[-6:] = ct
+    layout = ParameterLayout.for_robot(robot)
+    beta = layout.nominal(robot)
+    beta[layout.ct] = ct
     return beta
 
 
@@ -146,34 +148,12 @@ def prior_from_registration(path: str | Path, robot: Robot) -> np.ndarray:
 
 
 def prior_from_result(path: str | Path, robot: Robot) -> np.ndarray:
-    """Every parameter from a previous ``result.json`` (``params`` by name, SI).
+    """Every parameter from a previous ``result.json`` (:func:`calib.prior.load_prior`).
 
     Raises:
-        DesignError: missing file, bad JSON, missing or unknown parameter names.
+        DesignError: missing file, bad JSON, or parameters that do not match the robot.
     """
-    path = Path(path)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DesignError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise DesignError(f"{path}: not a readable JSON file ({err})") from None
-    params = doc.get("params") if isinstance(doc, dict) else None
-    if not isinstance(params, dict):
-        raise DesignError(f"{path}: expected an object with key 'params' (parameter name -> value, SI)")
-    layout = ParameterLayout.for_robot(robot)
-    unknown = [k for k in params if k not in layout.index]
-    if unknown:
-        raise DesignError(f"{path}: params: unknown parameter '{unknown[0]}' for this robot")
-    missing = [k for k in layout.names if k not in params]
-    if missing:
-        raise DesignError(
-            f"{path}: params: missing parameter '{missing[0]}'; expected all of {', '.join(layout.names)}"
-        )
-    vals = []
-    for name in layout.names:
-        v = params[name]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise DesignError(f"{path}: params.{name}: expected a finite number, got {v!r}")
-        vals.append(float(v))
-    return np.array(vals)
+        return load_prior(path, robot).beta
+    except PriorError as err:
+        raise DesignError(str(err)) from None

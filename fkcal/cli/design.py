@@ -8,42 +8,9 @@ Bad input raises :class:`calib.errors.CalibError` subclasses (the caller exits w
 from __future__ import annotations
 
 import argparse
-import json
 
-import numpy as np
-
-from calib.data import atomic_write_text
-from calib.design import (
-    Constraints,
-    DesignError,
-    design,
-    load_constraints,
-    load_pool,
-    prior_from_ct,
-    prior_from_registration,
-    prior_from_result,
-    write_poses,
-)
-from calib.robot import load_robot
-
-
-def _floats(text: str, n: int, what: str) -> np.ndarray:
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise DesignError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
-    if len(values) != n or not all(np.isfinite(values)):
-        raise DesignError(f"{what}: expected {n} comma-separated finite numbers, got {text!r}")
-    return np.array(values)
-
-
-def _fix(text: str) -> str | tuple[str, ...]:
-    if text in ("auto", "none"):
-        return text
-    names = tuple(n.strip() for n in text.split(",") if n.strip())
-    if not names:
-        raise DesignError("--fix: expected auto, none or a comma-separated list of parameter names")
-    return names
+from fkcal.cli.calibrate import fix_option
+from fkcal.cli.common import check_outputs, floats, positive_int, seed, write_output_json
 
 
 def register(subparsers) -> None:
@@ -57,8 +24,8 @@ def register(subparsers) -> None:
     p.add_argument("--robot", required=True, help="robot.toml")
     p.add_argument("--pool", help="candidate CSV: q1..qh[,tool][,tau1..tauh]; extra columns ignored")
     p.add_argument("--constraints", help="design.toml: joint limits, workspace box, tool angle, facing, spread")
-    p.add_argument("--pool-size", type=int, default=3000, help="size of a generated pool (default 3000)")
-    p.add_argument("--n", type=int, required=True, help="number of poses N")
+    p.add_argument("--pool-size", type=positive_int, default=3000, help="size of a generated pool (default 3000)")
+    p.add_argument("--n", type=positive_int, required=True, help="number of poses N")
     p.add_argument("--method", choices=("pool", "point"), help="default: pool with --pool, else point")
     p.add_argument("--criterion", choices=("D", "A", "E"), default="D", help="optimality criterion (default D)")
     prior = p.add_mutually_exclusive_group()
@@ -67,22 +34,39 @@ def register(subparsers) -> None:
     prior.add_argument("--registration", help="measurement CSV; CT by registration at nominal kinematics")
     p.add_argument("--fix", default="auto", help="auto | none | NAME,... held at nominal (default auto)")
     p.add_argument("--joint-sigma", help="s1,...,sh: encoder noise per joint [rad or m]")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--out", required=True, help="poses.csv to write (q1..qh,tool)")
-    p.add_argument("--json", help="design.json to write")
+    p.add_argument("--json", help="design.json to write (- for stdout)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``fkcal design``; returns 0 (errors raise CalibError subclasses)."""
+    import numpy as np
+
+    from calib.design import (
+        Constraints,
+        DesignError,
+        design,
+        load_constraints,
+        load_pool,
+        prior_from_ct,
+        prior_from_registration,
+        prior_from_result,
+        write_poses,
+    )
+    from calib.robot import load_robot
+
+    inputs = [getattr(args, k, None) for k in ("robot", "pool", "constraints", "prior", "registration")]
+    check_outputs({"--out": args.out, "--json": getattr(args, "json", None)}, inputs)
     robot = load_robot(args.robot)
     if args.pool is None and args.constraints is None:
         raise DesignError("design: give --pool P.csv, --constraints design.toml, or both")
     # Command-line values first (cheap, and their errors name the option), then files.
-    ct = None if getattr(args, "ct", None) is None else _floats(args.ct, 6, "--ct")
+    ct = None if getattr(args, "ct", None) is None else np.array(floats(args.ct, 6, "--ct"))
     sigma_text = getattr(args, "joint_sigma", None)
-    js = None if sigma_text is None else _floats(sigma_text, robot.n_joints, "--joint-sigma")
-    fix = _fix(getattr(args, "fix", "auto"))
+    js = None if sigma_text is None else np.array(floats(sigma_text, robot.n_joints, "--joint-sigma"))
+    fix = fix_option(getattr(args, "fix", "auto"))
     pool_size = getattr(args, "pool_size", 3000)
     if pool_size < 1:
         raise DesignError(f"--pool-size: expected a positive integer, got {pool_size}")
@@ -112,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     )
     write_poses(args.out, result.poses, robot)
     if getattr(args, "json", None):
-        atomic_write_text(args.json, json.dumps(result.to_json(), indent=1) + "\n")
+        write_output_json(args.json, "design", result.to_json())
     print(f"{robot.name}: {result.n} poses by {result.method} design from {result.n_candidates} candidates "
           f"(N_min {result.n_min}, {len(result.free)} free parameters)")
     print(f"{result.criterion}-criterion {result.value:.6g} (relaxed optimum x N: {result.relaxed_value:.6g}); "
