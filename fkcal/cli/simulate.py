@@ -12,7 +12,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from sim.studies.simulate import SimulateOptions, simulate
 
     options = SimulateOptions(scene=args.scene, seed=args.seed, truth=args.truth, unmodeled=args.unmodeled,
-                              cmm=args.cmm, cartridge=args.cartridge, keep_volumes=args.keep_volumes)
+                              cmm=args.cmm, cartridge=args.cartridge, keep_volumes=args.keep_volumes,
+                              poses=args.poses)
     _, exp = simulate(options, args.out, force=args.force)
     counts = ", ".join(f"{getattr(exp, n).n_poses} {n}" for n in ("registration", "calibration", "validation"))
     rejected = sum(sum(v.values()) for v in exp.rejected.values())
@@ -61,6 +62,8 @@ def register(sub) -> None:
                    help="measuring device (default: the scene's: tracker for ar607, ideal-pz for iriss)")
     s.add_argument("--keep-volumes", action="store_true", help="with --cmm oct: keep every scan in OUT/volumes/")
     s.add_argument("--cartridge", help="iriss: simulate after a tool exchange to this cartridge (e.g. exchanged)")
+    s.add_argument("--poses", help="poses.csv (q1..qh[,tool], e.g. from fkcal design): measure these as the "
+                                   "calibration set, each at each of the scene's payloads")
     s.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
     s.set_defaults(func=cmd_simulate)
 

@@ -86,6 +86,24 @@ def _experiment(cal: Dataset, val: Dataset, reg: Dataset, rejected: dict, T_est:
     )
 
 
+@dataclass(frozen=True)
+class Poses:
+    """Commanded calibration poses (``fkcal simulate --poses``, a design's ``poses.csv``).
+
+    Attributes:
+        q: Encoder values, shape (N, h) [rad or m].
+        tool: Tool index per pose, shape (N,).
+    """
+
+    q: np.ndarray
+    tool: np.ndarray
+
+    def at_payloads(self, payloads_n) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every pose at every payload (as the experiment measures a configuration): q, tool, payload."""
+        w = np.asarray(payloads_n, dtype=float)
+        return (np.repeat(self.q, len(w), axis=0), np.repeat(self.tool, len(w)), np.tile(w, len(self.q)))
+
+
 MAX_REJECTIONS_PER_POSE = 50  # a world that rejects more is broken, not unlucky
 
 
@@ -108,9 +126,14 @@ def _random_q(robot: Robot, rng: np.random.Generator, shrink: float = 1.0) -> np
 
 
 def ar607_experiment(
-    robot: Robot, sim: Simulator, rng: np.random.Generator, settings: TrackerSectorExperiment
+    robot: Robot,
+    sim: Simulator,
+    rng: np.random.Generator,
+    settings: TrackerSectorExperiment,
+    poses: Poses | None = None,
 ) -> Experiment:
-    """The chapter 6 experiment (6.1)."""
+    """The chapter 6 experiment (6.1); with ``poses``, those are the calibration poses
+    (each at each payload), instead of random configurations facing the tracker."""
     payloads = sim.world.payload_weights_n
     n_tools = len(robot.tools)
     layout = ParameterLayout.for_robot(robot)
@@ -164,7 +187,10 @@ def ar607_experiment(
                 bar.update(len(rows))
         return ds
 
-    cal = phase("calibration", settings.n_calibration_configs)
+    if poses is None:
+        cal = phase("calibration", settings.n_calibration_configs)
+    else:
+        cal = measure_poses(sim, *poses.at_payloads(payloads), rejected["calibration"])
     val = phase("validation", settings.n_validation_configs)
     return _experiment(cal, val, reg, rejected, T_est)
 
@@ -292,11 +318,17 @@ def measure_poses(
     return ds
 
 
-def iriss_experiment(robot: Robot, sim: Simulator, rng: np.random.Generator, settings: CubeExperiment) -> Experiment:
-    """The chapter 7 experiment (7.1.3) with a PZ device."""
+def iriss_experiment(
+    robot: Robot, sim: Simulator, rng: np.random.Generator, settings: CubeExperiment, poses: Poses | None = None
+) -> Experiment:
+    """The chapter 7 experiment (7.1.3) with a PZ device; with ``poses``, those are the
+    calibration poses instead of random points in the cube."""
     cell = CubeCell(robot, sim, rng, settings)
     reg = cell.register()
-    cal = cell.random_points("calibration", settings.n_calibration)
+    if poses is None:
+        cal = cell.random_points("calibration", settings.n_calibration)
+    else:
+        cal = cell.measure_poses("calibration", *poses.at_payloads(sim.world.payload_weights_n))
     val = cell.random_points("validation", settings.n_validation)
     rejected = {k: cell.rejected.get(k, Counter()) for k in ("registration", "calibration", "validation")}
     assert cell.T_est is not None
@@ -314,13 +346,19 @@ def _jog_into_view(robot: Robot, sim: Simulator, center_m: np.ndarray) -> np.nda
 
 
 def run_experiment(
-    scene: str, robot: Robot, world: World, rng: np.random.Generator, settings: ExperimentSettings | dict
+    scene: str,
+    robot: Robot,
+    world: World,
+    rng: np.random.Generator,
+    settings: ExperimentSettings | dict,
+    poses: Poses | None = None,
 ) -> tuple[Simulator, Experiment]:
     """Build the simulator and run the scene's experiment; returns (Simulator, Experiment).
 
     Args:
         scene: "ar607" (tracker sector, 6.1) or "iriss" (cube, 7.1.3).
         settings: Typed settings, or an ``[experiment]`` table to parse.
+        poses: Calibration poses to measure instead of the experiment's own (a design).
 
     Raises:
         ExperimentError: settings that do not fit the scene's experiment, or a world that
@@ -330,7 +368,7 @@ def run_experiment(
         settings = parse_experiment(settings, robot.n_joints)
     sim = Simulator(robot, world, rng)
     if scene == "ar607" and isinstance(settings, TrackerSectorExperiment):
-        return sim, ar607_experiment(robot, sim, rng, settings)
+        return sim, ar607_experiment(robot, sim, rng, settings, poses)
     if scene == "iriss" and isinstance(settings, CubeExperiment):
-        return sim, iriss_experiment(robot, sim, rng, settings)
+        return sim, iriss_experiment(robot, sim, rng, settings, poses)
     raise ExperimentError(f"scene {scene} cannot run a {type(settings).__name__}")

@@ -23,7 +23,7 @@ from calib.parameters import ParameterLayout
 from calib.robot import Robot, load_robot, robot_to_toml
 from scenes import SCENES, scenes_dir
 from sim.devices import IdealPZ
-from sim.studies.experiment import Experiment, run_experiment
+from sim.studies.experiment import Experiment, Poses, run_experiment
 from sim.studies.output import check_output_folder, staged_folder
 from sim.world import CubeExperiment, Simulator, World, load_world
 from sim.world.settings import with_overrides
@@ -41,6 +41,7 @@ class SimulateOptions:
     cmm: str | None = None
     cartridge: str | None = None
     keep_volumes: bool = False
+    poses: str | None = None  # a poses.csv (q1..qh, tool): measure these as the calibration set
 
     def __post_init__(self):
         if self.scene not in SCENES:
@@ -119,7 +120,13 @@ def _simulate_into(
     if world.experiment is None:
         raise CalibError(f"scene {options.scene}: world.toml has no [experiment] table")
     settings = with_overrides(world.experiment, experiment_overrides)
-    sim, exp = run_experiment(options.scene, robot, world, rng, settings)
+    poses = None
+    if options.poses is not None:
+        from calib.design import load_pool
+
+        pool = load_pool(options.poses, robot)
+        poses = Poses(pool.q, pool.tool)
+    sim, exp = run_experiment(options.scene, robot, world, rng, settings, poses)
     atomic_write_text(out / "robot.toml", robot_to_toml(robot))
     for name in ("calibration", "validation", "registration"):
         data = getattr(exp, name)
@@ -155,7 +162,8 @@ def manifest_json(options: SimulateOptions, robot: Robot, exp: Experiment) -> di
         "scene": options.scene,
         "seed": options.seed,
         "options": {"truth": options.truth, "unmodeled": options.unmodeled, "cartridge": options.cartridge,
-                    "cmm": options.cmm or ("tracker" if robot.measurement.kind == "P" else "ideal-pz")},
+                    "cmm": options.cmm or ("tracker" if robot.measurement.kind == "P" else "ideal-pz"),
+                    "poses": None if options.poses is None else Path(options.poses).name},
         "versions": versions,
         "counts": {name: getattr(exp, name).n_poses for name in ("registration", "calibration", "validation")},
         "rejected": exp.rejected,
