@@ -12,10 +12,10 @@ import os
 import sys
 
 from fkcal import __version__
-from fkcal.cli import bench, calibrate, design, model, oct, simulate
+from fkcal.cli import bench, calibrate, design, model, oct, simulate, sweep
 from fkcal.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, Parser
 
-COMMAND_GROUPS = (calibrate, design, model, simulate, oct, bench)
+COMMAND_GROUPS = (calibrate, design, model, simulate, sweep, oct, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

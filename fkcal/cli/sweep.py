@@ -1,0 +1,70 @@
+"""``fkcal sweep``: optimal vs random design over many seeds (sim.studies.sweep)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from fkcal.cli.common import UsageError, positive_int
+
+DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d")  # sim.studies.sweep.DESIGNS (tested)
+
+
+def _ns(text: str) -> tuple[int, ...]:
+    try:
+        ns = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--n: expected comma-separated whole numbers, got {text!r}") from None
+    if any(n < 1 for n in ns):
+        raise UsageError(f"--n: expected whole numbers >= 1, got {text!r}")
+    return ns
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from sim.studies.sweep import SweepOptions, run_sweep, text_progress
+
+    options = SweepOptions(
+        scene=args.scene,
+        designs=tuple(d.strip() for d in args.design.split(",") if d.strip()),
+        ns=_ns(args.n),
+        seeds=args.seeds,
+        calibration=args.calibration,
+        cmm=args.cmm,
+        unmodeled=args.unmodeled,
+        n_validation=args.n_validation,
+        workers=args.workers,
+        scheduler=args.scheduler,
+    )
+    summary = run_sweep(options, args.out, progress=text_progress())
+    for design, per_n in summary["paired"].items():
+        for n, e in per_n.items():
+            if n != "crossover_n" and e.get("n_pairs"):
+                print(f"{design} vs random, N = {n}: median e_w ratio {e['median_ratio']:.3f}, "
+                      f"{e['wins']}/{e['n_pairs']} seeds better, Wilcoxon p {e['wilcoxon_p']:.3g}")
+    print(f"{summary['n_rows']} rows in {args.out}/results.csv; report: {args.out}/report.html")
+    if args.update_baseline:
+        from sim.studies.regression import write_baseline
+
+        print(f"wrote {write_baseline(summary, args.out)}")
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``sweep`` to the sub-command parsers."""
+    s = sub.add_parser("sweep", help="optimal vs random design over many seeds, resumable, local or on Dask")
+    s.add_argument("scene", choices=["iriss"])
+    s.add_argument("--out", required=True, help="results folder (a rerun resumes it)")
+    s.add_argument("--design", default="random,d-optimal", help=f"methods, from {', '.join(DESIGNS)}")
+    s.add_argument("--n", default="6,8,10,15,20,30,45,60", help="numbers of calibration points")
+    s.add_argument("--seeds", type=positive_int, default=20, help="seeds 0..K-1, one world each")
+    s.add_argument("--calibration", choices=["full", "partial"], default="full",
+                   help="full (7.1) or partial: links 3-4 after the tool exchange, from the seed's full calibration (7.2)")
+    s.add_argument("--cmm", choices=["ideal-pz", "oct"], default="ideal-pz",
+                   help="ideal-pz: the OCT's precision figures as Gaussian noise (default), or rendered OCT scans")
+    s.add_argument("--unmodeled", choices=["default", "none"], default="default")
+    s.add_argument("--n-validation", type=positive_int, default=60, help="validation points per seed")
+    s.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="local processes")
+    s.add_argument("--scheduler", help="a Dask distributed scheduler, tcp://HOST:8786 (extra: cluster)")
+    s.add_argument("--update-baseline", action="store_true",
+                   help="write this sweep's bands as the regression baseline (tests/regression/)")
+    s.set_defaults(func=cmd_sweep)
