@@ -194,7 +194,6 @@ def _sequence(options: SweepOptions, seed: int, design: str, cell, robot, prior_
 
 
 def _row(robot, seq, val, n: int, cal_options, seed: int, design: str) -> dict:
-    from calib.errors import InsufficientDataError
     from calib.identify import calibrate
     from calib.metrics import angle_between
     from calib.model import CalibrationModel
@@ -208,7 +207,7 @@ def _row(robot, seq, val, n: int, cal_options, seed: int, design: str) -> dict:
     t0 = time.perf_counter()
     try:
         res = calibrate(robot, data, cal_options)
-    except InsufficientDataError:
+    except CalibError:  # data that cannot be calibrated (too few, degenerate): a failed row, not a crash
         return row
     val_data = val.measurements("validation.csv")
     pred = CalibrationModel(robot, val_data).predict(res.beta)

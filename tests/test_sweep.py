@@ -1,0 +1,144 @@
+"""fkcal sweep: the regression baseline, resuming a killed sweep, and the same bytes from Dask."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import sim.studies.sweep as sweep
+from calib.io import json_text
+from sim.studies.regression import BASELINE, BASELINE_OPTIONS, regressions
+from sim.studies.sweep import SweepOptions, read_results, run_sweep, summarize
+
+
+@pytest.fixture(scope="module")
+def baseline_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("baseline")
+    summary = run_sweep(BASELINE_OPTIONS, out)
+    return out, summary
+
+
+def test_the_committed_baseline_holds(baseline_run):
+    """Rerun the committed baseline sweep; fails when a design's median leaves its band or a
+    significant paired comparison changes sign. To record an intended change, run the
+    command in the file's "update" key (fkcal sweep ... --update-baseline) and commit it."""
+    _, summary = baseline_run
+    baseline = json.loads(BASELINE.read_text())
+    assert baseline["options"] == summary["options"], "the baseline was made with other options"
+    assert regressions(summary, baseline) == []
+    # The baseline's finding itself: the D-optimal design beats random at small N.
+    assert summary["paired"]["d-optimal"]["6"]["median_ratio"] < 0.9
+
+
+def test_a_worse_design_fails_the_baseline(baseline_run, monkeypatch):
+    """Substitute a design that repeats one pose: the check must catch it."""
+    out, summary = baseline_run
+    real_sequence = sweep._sequence
+
+    def one_pose(options, seed, design, cell, robot, prior_options):
+        seq = real_sequence(options, seed, "random", cell, robot, prior_options)
+        q = np.repeat(np.array(seq.q[:1]), max(options.ns), axis=0)
+        return cell.measure_poses(design, q, np.zeros(len(q), dtype=int))
+
+    monkeypatch.setattr(sweep, "_sequence", one_pose)
+    bad_rows = []
+    for seed in range(BASELINE_OPTIONS.seeds):
+        bad_rows += sweep.run_task(BASELINE_OPTIONS, seed, "d-optimal", BASELINE_OPTIONS.ns)
+    rows = [r for r in read_results(out / "results.csv") if r["design"] == "random"] + bad_rows
+    problems = regressions(summarize(rows, BASELINE_OPTIONS), json.loads(BASELINE.read_text()))
+    assert any(p.startswith("d-optimal") for p in problems), problems
+
+
+def _without_time(text: str) -> list[list[str]]:
+    """The rows without the wall-clock time_s column (the one column no rerun can reproduce)."""
+    k = sweep.COLUMNS.index("time_s")
+    return [line.split(",")[:k] + line.split(",")[k + 1:] for line in text.splitlines()]
+
+
+SMALL = SweepOptions(designs=("random", "d-optimal"), ns=(6, 10), seeds=2, unmodeled="none", n_validation=10,
+                     workers=1)
+
+
+def test_a_killed_sweep_resumes_and_a_finished_one_computes_nothing(tmp_path, monkeypatch):
+    out = tmp_path / "sweep"
+    run_sweep(SMALL, out)
+    full = (out / "results.csv").read_text()
+    lines = full.splitlines(keepends=True)
+    assert len(lines) == 1 + 2 * 2 * 2
+    # Killed while a task's rows were being appended: the last rows lost, one line torn.
+    (out / "results.csv").write_text("".join(lines[:-3]) + lines[-3][:17])
+    run_sweep(SMALL, out)
+    resumed = (out / "results.csv").read_text()
+    assert _without_time(resumed) == _without_time(full)  # no duplicate, no missing row
+    assert resumed.splitlines()[:-3] == full.splitlines()[:-3]  # the finished rows untouched
+    monkeypatch.setattr(sweep, "run_task", lambda *a: pytest.fail("a finished sweep must not compute"))
+    run_sweep(SMALL, out)
+    assert (out / "results.csv").read_text() == resumed
+    # Other fixed settings into the same folder are refused, not mixed.
+    with pytest.raises(sweep.SweepError, match="holds a sweep with settings"):
+        run_sweep(replace(SMALL, unmodeled="default"), out)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_dask_cluster_gives_the_same_results_as_the_process_pool(tmp_path):
+    pytest.importorskip("distributed")
+    local = tmp_path / "local"
+    run_sweep(replace(SMALL, workers=2), local)
+    port = _free_port()
+    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    procs = [subprocess.Popen([*dask, "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        time.sleep(2)
+        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", f"tcp://127.0.0.1:{port}",
+                                       "--nworkers", "2", "--nthreads", "1", "--no-dashboard"], env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path))
+        remote = tmp_path / "dask"
+        run_sweep(replace(SMALL, scheduler=f"tcp://127.0.0.1:{port}"), remote)
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+    assert _without_time((remote / "results.csv").read_text()) == _without_time((local / "results.csv").read_text())
+
+
+def test_summary_and_report(baseline_run):
+    out, summary = baseline_run
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["format"] == "fkcal.sweep/1"
+    for key in ("statistics", "paired", "options", "device_note"):
+        assert key in doc
+    stats = doc["statistics"]["random"]["6"]["weighted_error_m"]
+    assert stats["q1"] <= stats["median"] <= stats["q3"] and stats["n"] == BASELINE_OPTIONS.seeds
+    assert "crossover_n" in doc["paired"]["d-optimal"]
+    html = (out / "report.html").read_text()
+    assert html.startswith("<!DOCTYPE html>") and "data:image/png;base64," in html
+    assert json_text("x", {}) and shutil.which  # imported helpers exist
+
+
+def test_bad_options_are_named():
+    with pytest.raises(sweep.SweepError, match="--design: unknown method 'best'"):
+        SweepOptions(designs=("best",))
+    with pytest.raises(sweep.SweepError, match="scene 'ar607' is not supported"):
+        SweepOptions(scene="ar607")
+    with pytest.raises(sweep.SweepError, match="--n: expected whole numbers >= 1"):
+        SweepOptions(ns=(0, 6))
+    from fkcal.cli.sweep import DESIGNS
+
+    assert DESIGNS == sweep.DESIGNS
