@@ -56,7 +56,7 @@ def register(sub) -> None:
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--seed", type=seed, default=0)
     s.add_argument("--truth", choices=["table", "random"], default="table")
-    s.add_argument("--unmodeled", choices=["default", "none"], default="default")
+    s.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default")
     s.add_argument("--cmm", choices=["tracker", "ideal-pz", "oct"], default=None,
                    help="measuring device (default: the scene's: tracker for ar607, ideal-pz for iriss)")
     s.add_argument("--keep-volumes", action="store_true", help="with --cmm oct: keep every scan in OUT/volumes/")
@@ -69,6 +69,6 @@ def register(sub) -> None:
     sc.add_argument("--out", required=True, help="output folder")
     sc.add_argument("--seed", type=seed, default=0)
     sc.add_argument("--quick", action="store_true", help="a smaller run (for tests)")
-    sc.add_argument("--unmodeled", choices=["default", "none"], default="default")
+    sc.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default")
     sc.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
     sc.set_defaults(func=cmd_scenario)

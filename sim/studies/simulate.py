@@ -30,6 +30,7 @@ from sim.world.settings import with_overrides
 
 SCENES_DIR = scenes_dir()
 CMMS = {"ar607": ("tracker", "ideal-pz"), "iriss": ("ideal-pz", "oct")}
+UNMODELED = ("default", "none", "thesis-like")  # "--unmodeled": world.toml [unmodeled], none, [unmodeled.<name>]
 
 
 @dataclass(frozen=True)
@@ -47,8 +48,8 @@ class SimulateOptions:
             raise CalibError(f"unknown scene '{self.scene}'; expected one of {', '.join(SCENES)}")
         if self.truth not in ("table", "random"):
             raise CalibError(f"--truth: expected table or random, got '{self.truth}'")
-        if self.unmodeled not in ("default", "none"):
-            raise CalibError(f"--unmodeled: expected default or none, got '{self.unmodeled}'")
+        if self.unmodeled not in UNMODELED:
+            raise CalibError(f"--unmodeled: expected {', '.join(UNMODELED)}, got '{self.unmodeled}'")
         if self.cmm is not None and self.cmm not in CMMS[self.scene]:
             raise CalibError(f"--cmm: scene {self.scene} supports {', '.join(CMMS[self.scene])}, not '{self.cmm}'")
 
@@ -65,6 +66,8 @@ def load_scene(options: SimulateOptions, scenes_dir: Path = SCENES_DIR) -> tuple
         world = world.with_cartridge(options.cartridge, robot)
     if options.unmodeled == "none":
         world = world.without_unmodeled(robot)
+    elif options.unmodeled != "default":
+        world = world.with_preset(options.unmodeled)
     if options.cmm == "oct":
         from sim.devices.oct import FIELD_M, OCTDevice
         from sim.devices.oct_render import OCTSettings

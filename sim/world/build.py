@@ -12,7 +12,7 @@ a site in the world. World frame = robot base frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -63,6 +63,9 @@ class SceneModel:
     payload_body: int
     device_site: int
     flange_body: int
+    hidden_qpos_adr: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # bending joints
+    hidden_dof_adr: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    hidden_stiffness: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [N m/rad]
 
 
 def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools: np.ndarray) -> mujoco.MjSpec:
@@ -105,8 +108,15 @@ def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools
             if np.linalg.norm(b_pt - a_pt) > 2e-3:  # skip slivers left by deviations
                 body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[*a_pt, *b_pt], size=[link.radius, 0, 0],
                               group=ROBOT_GROUP, rgba=[0.95, 0.55, 0.1, 1], contype=0, conaffinity=0)
-        parent = body
+        parent = _bending_bodies(body, i, world)
     flange = parent
+    un = world.unmodeled
+    if un.holder_mass_kg > 0:  # a heavier SMR holder: a permanent payload-like load on the wrist
+        holder = flange.add_body(name="holder_link")
+        holder.explicitinertial = True
+        holder.mass = un.holder_mass_kg
+        holder.ipos = (un.holder_com if un.holder_com is not None else np.zeros(3)).tolist()
+        holder.inertia = [1e-4, 1e-4, 1e-4]
     if world.tool_mesh is not None and world.assets_dir is not None:
         # Mesh paths stay relative ("assets/<file>") so that scene.xml is portable.
         spec.modelfiledir = str(world.assets_dir.parent)
@@ -134,6 +144,23 @@ def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools
     return spec
 
 
+def _bending_bodies(body, i: int, world: World):
+    """Hidden compliant joints inside link i (thesis-like preset): one massless body per
+    bending hinge, at the identity pose in the link frame, so the kinematics are the
+    link's own until the link bends. Returns the body that carries the rest of the chain."""
+    carrier = body
+    for k, b in enumerate(bend for bend in world.unmodeled.bending if bend.link == i):
+        child = carrier.add_body(name=f"link{i}_bend{k}_link")
+        child.explicitinertial = True
+        child.mass = 1e-6
+        child.inertia = [1e-9, 1e-9, 1e-9]
+        axis = b.axis / np.linalg.norm(b.axis)
+        child.add_joint(name=f"link{i}_bend{k}_joint", type=mujoco.mjtJoint.mjJNT_HINGE, axis=axis.tolist(),
+                        pos=b.pos.tolist(), stiffness=b.stiffness)
+        carrier = child
+    return carrier
+
+
 def compile_scene(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools: np.ndarray) -> SceneModel:
     spec = build_spec(robot, world, beta_true, T_flange_tools)
     model = spec.compile()
@@ -150,4 +177,13 @@ def compile_scene(robot: Robot, world: World, beta_true: np.ndarray, T_flange_to
         payload_body=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "payload_link"),
         device_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "device_site"),
         flange_body=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"link{h}_link"),
+        **_hidden_joints(model, joint_ids),
     )
+
+
+def _hidden_joints(model: mujoco.MjModel, joint_ids: np.ndarray) -> dict:
+    hidden = np.array([j for j in range(model.njnt) if j not in set(joint_ids.tolist())], dtype=int)
+    if hidden.size == 0:
+        return {}
+    return {"hidden_qpos_adr": model.jnt_qposadr[hidden].copy(), "hidden_dof_adr": model.jnt_dofadr[hidden].copy(),
+            "hidden_stiffness": model.jnt_stiffness[hidden].copy()}

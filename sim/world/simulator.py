@@ -15,7 +15,7 @@ import numpy as np
 from calib.robot import Robot
 from sim.devices import Reading, SiteView
 from sim.world.build import ROBOT_GROUP, SceneModel, compile_scene
-from sim.world.statics import equilibrium, set_payload
+from sim.world.statics import SpringLaw, equilibrium, set_payload
 from sim.world.world import World
 
 
@@ -55,25 +55,84 @@ class Simulator:
         self.T_cmm_world = world.T_cmm_base  # world frame = base frame
         self.gravity = float(np.linalg.norm(world.gravity))
         self.n_readings = 0
+        # Thesis-like preset only (nothing below draws from rng or changes the model otherwise).
+        h = robot.n_joints
+        self.n_accepted = 0  # readings taken so far: the acquisition order of the thermal drift
+        self.approach = np.ones(h)  # sign of the last motion per joint
+        self._q_last: np.ndarray | None = None
+        self._tool_last: int | None = None
+        self.hf_phase = (rng.uniform(0.0, 2 * np.pi, h) if un.hf_transmission_amplitude is not None
+                         else np.zeros(h))
+        self.law = _spring_law(world) if un.nonlinear_joints else None
+        m = self.scene.model
+        self._body_pos0 = m.body_pos.copy()
+        self._jnt_pos0 = m.jnt_pos.copy()
+        self._site_pos0 = m.site_pos.copy()
+        self._reseat = np.zeros((len(robot.tools), 3))
+        self.delta_t_k = 0.0
 
     def transmission_error(self, q: np.ndarray) -> np.ndarray:
-        """Cyclic encoder-to-link error e(q) = A sin(n q) per joint [rad or m]."""
+        """Encoder-to-link error per joint [rad or m]: the cyclic e(q) = A sin(n q), plus
+        (thesis-like) the high-order error A_hf sin(n_hf q + phase) at the input-shaft frequency."""
         un = self.world.unmodeled
-        return un.transmission_amplitude * np.sin(un.transmission_harmonic * q)
+        e = un.transmission_amplitude * np.sin(un.transmission_harmonic * q)
+        if un.hf_transmission_amplitude is not None:
+            e = e + un.hf_transmission_amplitude * np.sin(un.hf_transmission_harmonic * q + self.hf_phase)
+        return e
 
     def pose(self, q: np.ndarray, payload_n: float = 0.0):
         """Put the robot at rest at encoder values q with a payload; returns (q_link, tau_true)."""
         set_payload(self.scene, payload_n, self.gravity)
-        eq = equilibrium(self.scene, self.data, q + self.transmission_error(q))
+        eq = equilibrium(self.scene, self.data, q + self.transmission_error(q), self.law, self.approach)
         return eq.q_link, eq.tau
 
     def measure(self, q: np.ndarray, tool: int, payload_n: float = 0.0) -> PoseMeasurement:
         """Measure tool site ``tool`` at encoder values q with a payload [N]."""
         q = np.asarray(q, dtype=float)
+        un = self.world.unmodeled
+        if self._q_last is not None:  # the flank and the friction follow the last motion
+            dq = q - self._q_last
+            self.approach = np.where(np.abs(dq) > 1e-12, np.sign(dq), self.approach)
+        self._q_last = q.copy()
+        self._set_geometry(tool)
         q_link, tau = self.pose(q, payload_n)
         self.n_readings += 1
         reading = self.world.device.reading(self.view(tool, name=f"scan{self.n_readings:04d}"), self.rng)
-        return PoseMeasurement(q, tau * self.torque_gain, q_link, reading)
+        if un.smr_incidence_m > 0 and reading.p is not None:
+            reading = self._incidence_error(reading, tool)
+        if not reading.rejected:
+            self.n_accepted += 1
+        tau_read = tau if un.torque_friction is None else tau + un.torque_friction * np.abs(tau) * self.approach
+        return PoseMeasurement(q, tau_read * self.torque_gain, q_link, reading)
+
+    def _set_geometry(self, tool: int) -> None:
+        """Thermal growth of the links and SMR re-seating (thesis-like; a no-op otherwise)."""
+        un = self.world.unmodeled
+        if un.smr_reseat_sigma_m > 0 and tool != self._tool_last:  # the SMR moved to another nest
+            self._reseat[tool] = self.rng.normal(0.0, un.smr_reseat_sigma_m, 3)
+        self._tool_last = tool
+        if un.thermal_rise_k == 0 and un.smr_reseat_sigma_m == 0:
+            return
+        self.delta_t_k = un.thermal_rise_k * (1.0 - np.exp(-self.n_accepted / un.thermal_readings))
+        scale = 1.0 + un.thermal_alpha_per_k * self.delta_t_k
+        m, sc = self.scene.model, self.scene
+        # Every body, joint anchor and site of the arm (the tree under link 1) is aluminium;
+        # the world (floor) and the tracker's body are not.
+        robot_bodies = m.body_rootid == m.body_rootid[sc.flange_body]
+        m.body_pos[robot_bodies] = self._body_pos0[robot_bodies] * scale
+        robot_joints = robot_bodies[m.jnt_bodyid]
+        m.jnt_pos[robot_joints] = self._jnt_pos0[robot_joints] * scale
+        m.site_pos[sc.site_ids] = self._site_pos0[sc.site_ids] * scale + self._reseat
+
+    def _incidence_error(self, reading: Reading, tool: int) -> Reading:
+        """The SMR's range error grows with the square of the incidence angle (thesis-like)."""
+        un = self.world.unmodeled
+        p = reading.p
+        u = p / np.linalg.norm(p)
+        _, R = self.site_pose_in_cmm(tool)
+        incidence = float(np.arccos(np.clip(np.dot(R[:, 2], -u), -1.0, 1.0)))
+        acceptance = float(getattr(self.world.device, "acceptance_rad", np.radians(30.0)))
+        return Reading(p + un.smr_incidence_m * (incidence / acceptance) ** 2 * u, reading.z, reading.rejected)
 
     def view(self, tool: int, name: str = "") -> SiteView:
         """What a device sees of tool site ``tool`` at the current state."""
@@ -85,6 +144,20 @@ class Simulator:
         R = self.T_cmm_world[:3, :3]
         p = R @ self.data.site_xpos[site] + self.T_cmm_world[:3, 3]
         return p, R @ self.data.site_xmat[site].reshape(3, 3)
+
+
+def _spring_law(world: World) -> SpringLaw:
+    un = world.unmodeled
+    h = world.compliance.size
+    zeros = np.zeros(h)
+    return SpringLaw(
+        compliance=world.compliance,
+        lost_motion=un.lost_motion_rad if un.lost_motion_rad is not None else zeros,
+        t1=un.stiffness_t1_nm if un.stiffness_t1_nm is not None else zeros,
+        t2=un.stiffness_t2_nm if un.stiffness_t2_nm is not None else zeros,
+        ratio=un.stiffness_ratio if un.stiffness_ratio is not None else np.ones(2),
+        flank_torque=un.flank_torque_nm if un.flank_torque_nm is not None else zeros,
+    )
 
 
 def site_view(scene: SceneModel, data: mujoco.MjData, site: int, T_cmm_world: np.ndarray, name: str = "") -> SiteView:

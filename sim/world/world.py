@@ -46,8 +46,30 @@ class Link:
 
 
 @dataclass(frozen=True)
+class Bending:
+    """A hidden compliant joint inside a link: the link (or the tool holder) bends there.
+
+    Attributes:
+        link: 1-based index of the link body that bends; the rest of the chain (and, for the
+            last link, the tools, holder and payload) is carried by the part after the joint.
+        pos: Point of the bending hinge in the link's DH frame, shape (3,) [m].
+        axis: Hinge axis in the link's DH frame, shape (3,) (normalized when built).
+        stiffness: Bending stiffness E I / L (or torsion G J / L) [N m/rad].
+    """
+
+    link: int
+    pos: np.ndarray
+    axis: np.ndarray
+    stiffness: float
+
+
+@dataclass(frozen=True)
 class Unmodeled:
     """Error sources the calibration model does not contain.
+
+    The first four fields are the ``default`` preset; the rest are zero there and used by
+    the ``thesis-like`` preset (``[unmodeled.thesis-like]`` of ``world.toml``). Arrays are
+    per joint, shape (h,), unless stated.
 
     Attributes:
         transmission_amplitude: Per joint amplitude of a cyclic transmission error
@@ -55,16 +77,62 @@ class Unmodeled:
         transmission_harmonic: n_i per joint [1/rad; 1/m for a prismatic joint].
         tool_offset_sigma_m: 1-sigma machining error of each tool mount position [m].
         torque_gain_sigma: 1-sigma relative gain error of each joint's torque reading.
+        hf_transmission_amplitude: Amplitude of the high-order transmission error at the
+            reducer's input-shaft frequency, A sin(n q + phase), phase drawn per world [rad].
+        hf_transmission_harmonic: Its n per joint (twice the gear ratio: two meshing cycles
+            per wave-generator turn) [1/rad].
+        lost_motion_rad: Full width of each reducer's lost motion (backlash) [rad]; the link
+            rests on the flank its torque pushes it to, or, below ``flank_torque_nm``, on the
+            flank of the last approach direction.
+        flank_torque_nm: Torque above which the torque sign picks the flank [N m].
+        stiffness_t1_nm, stiffness_t2_nm: Three-slope stiffness thresholds T1 < T2 [N m];
+            0 keeps the joint linear.
+        stiffness_ratio: (K1, K3) relative to the middle slope K2 = 1/C_i, shape (2,).
+        torque_friction: Friction share mu of the motor-current torque reading: the reading
+            is g (tau + mu |tau| s), s the sign of the last approach motion.
+        thermal_rise_k: Final temperature rise of the links [K] (0: no drift).
+        thermal_readings: Time constant of the warm-up, in readings of the acquisition order.
+        thermal_alpha_per_k: Linear expansion coefficient of the links [1/K].
+        smr_reseat_sigma_m: 1-sigma re-seating error of the SMR at each move between mounts,
+            per axis [m].
+        smr_incidence_m: Range error of the SMR at the edge of its acceptance cone, growing
+            with the square of the incidence angle [m].
+        holder_mass_kg: Extra permanent mass of the SMR holder on the flange [kg].
+        holder_com: Its centre of mass in the flange frame, shape (3,) [m].
+        bending: Hidden compliant joints inside links (:class:`Bending`).
+        device_noise: Tracker noise settings replacing the ``[device]`` ones (same keys).
     """
 
     transmission_amplitude: np.ndarray
     transmission_harmonic: np.ndarray
     tool_offset_sigma_m: float = 0.0
     torque_gain_sigma: float = 0.0
+    hf_transmission_amplitude: np.ndarray | None = None
+    hf_transmission_harmonic: np.ndarray | None = None
+    lost_motion_rad: np.ndarray | None = None
+    flank_torque_nm: np.ndarray | None = None
+    stiffness_t1_nm: np.ndarray | None = None
+    stiffness_t2_nm: np.ndarray | None = None
+    stiffness_ratio: np.ndarray | None = None
+    torque_friction: np.ndarray | None = None
+    thermal_rise_k: float = 0.0
+    thermal_readings: float = 1.0
+    thermal_alpha_per_k: float = 0.0
+    smr_reseat_sigma_m: float = 0.0
+    smr_incidence_m: float = 0.0
+    holder_mass_kg: float = 0.0
+    holder_com: np.ndarray | None = None
+    bending: tuple[Bending, ...] = ()
+    device_noise: dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def none(cls, n_joints: int) -> Unmodeled:
         return cls(np.zeros(n_joints), np.ones(n_joints))
+
+    @property
+    def nonlinear_joints(self) -> bool:
+        """True if the statics needs the lost-motion or three-slope spring law."""
+        return self.lost_motion_rad is not None or self.stiffness_t1_nm is not None
 
 
 @dataclass(frozen=True)
@@ -82,6 +150,8 @@ class World:
         payload_xyz: Payload centre of mass in the flange frame [m].
         gravity: [m/s^2], world frame = robot base frame.
         unmodeled: Unmodeled error sources ("default"); ``Unmodeled.none`` removes them.
+        presets: Further named sets of unmodeled errors (``[unmodeled.<name>]``), e.g.
+            "thesis-like"; :meth:`with_preset` selects one.
         random_sigma: Parameter kind -> 1-sigma of deviations drawn by ``--truth random``.
         experiment: Settings of the scene's experiment (:mod:`sim.world.settings`), or None.
         tool_shaft: (length, radius) of an instrument shaft along -z of the flange, or None.
@@ -108,6 +178,7 @@ class World:
     cartridges: dict[str, dict[str, float]] = field(default_factory=dict)
     tool_mesh: str | None = None  # STL in the scene's assets/ folder, shown at the flange
     assets_dir: Path | None = None
+    presets: dict[str, Unmodeled] = field(default_factory=dict)
 
     def true_parameters(self, robot: Robot) -> np.ndarray:
         """The full true parameter vector (kinematics, C, CT) in the robot's layout."""
@@ -148,6 +219,23 @@ class World:
 
     def without_unmodeled(self, robot: Robot) -> World:
         return replace(self, unmodeled=Unmodeled.none(robot.n_joints))
+
+    def with_preset(self, name: str) -> World:
+        """The world with the named unmodeled-error preset instead of the default one.
+
+        Raises:
+            WorldFileError: the world file defines no such preset.
+        """
+        if name not in self.presets:
+            raise WorldFileError(f"unmodeled preset '{name}' is not defined in this scene's world.toml "
+                                 f"(presets: {', '.join(sorted(self.presets)) or 'none'})")
+        preset = self.presets[name]
+        device = self.device
+        if preset.device_noise:
+            if not isinstance(device, Tracker):
+                raise WorldFileError(f"unmodeled.{name}.tracker: the scene's device is not a tracker")
+            device = replace(device, **preset.device_noise)
+        return replace(self, unmodeled=preset, device=device)
 
 
 def _num(table: dict, key: str, where: str, default=None) -> float:
@@ -286,14 +374,18 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
     payload_xyz = _vec(pay, "xyz", "payload", 3, [0.0, 0.0, 0.0])
 
     un = data.get("unmodeled", {})
-    _check_keys(un, {"transmission_amplitude", "transmission_harmonic", "tool_offset_sigma_m", "torque_gain_sigma"},
-                "unmodeled")
-    unmodeled = Unmodeled(
-        transmission_amplitude=_vec(un, "transmission_amplitude", "unmodeled", h, [0.0] * h),
-        transmission_harmonic=_vec(un, "transmission_harmonic", "unmodeled", h, [1.0] * h),
-        tool_offset_sigma_m=_num(un, "tool_offset_sigma_m", "unmodeled", 0.0),
-        torque_gain_sigma=_num(un, "torque_gain_sigma", "unmodeled", 0.0),
-    )
+    if not isinstance(un, dict):
+        raise WorldFileError("unmodeled: expected a table")
+    presets_raw = {k: v for k, v in un.items() if isinstance(v, dict)}
+    unmodeled = _unmodeled({k: v for k, v in un.items() if k not in presets_raw}, h, "unmodeled", preset=False)
+    presets = {}
+    for name, table in presets_raw.items():
+        if name not in PRESETS:
+            raise WorldFileError(f"unmodeled.{name}: unknown preset; allowed presets are {list(PRESETS)}")
+        presets[name] = _unmodeled(table, h, f"unmodeled.{name}", preset=True)
+        for b in presets[name].bending:
+            if not 1 <= b.link <= h:
+                raise WorldFileError(f"unmodeled.{name}.bending.link: expected 1..{h}, got {b.link}")
     gravity = _vec(data, "gravity", "top level", 3, [0.0, 0.0, -9.81])
     if not np.any(gravity):  # payloads are given as weights, masses are weight / |g|
         raise WorldFileError("top level.gravity: expected a nonzero gravity vector [m/s^2]")
@@ -316,6 +408,84 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         tool_shaft=_shaft(data.get("tool_shaft")),
         cartridges=_cartridges(data.get("cartridge", {}), kin_names, canonical),
         tool_mesh=_mesh_name(data.get("tool_mesh")),
+        presets=presets,
+    )
+
+
+PRESETS = ("thesis-like",)  # named [unmodeled.<name>] tables a world file may define
+_DEFAULT_KEYS = {"transmission_amplitude", "transmission_harmonic", "tool_offset_sigma_m", "torque_gain_sigma"}
+_PER_JOINT = ("hf_transmission_amplitude", "hf_transmission_harmonic", "lost_motion_rad", "flank_torque_nm",
+              "stiffness_t1_nm", "stiffness_t2_nm", "torque_friction")
+_SCALARS = ("thermal_rise_k", "thermal_readings", "thermal_alpha_per_k", "smr_reseat_sigma_m", "smr_incidence_m",
+            "holder_mass_kg")
+_NOISE_KEYS = {"range_sigma_m", "range_sigma_per_m", "transverse_sigma_m", "transverse_sigma_per_m"}
+
+
+def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
+    """One set of unmodeled errors; a preset may use every field, the default table the first four."""
+    allowed = _DEFAULT_KEYS | ({*_PER_JOINT, *_SCALARS, "stiffness_ratio", "holder_com", "bending", "tracker"}
+                               if preset else set())
+    _check_keys(un, allowed, where)
+    kw: dict = {}
+    for key in _PER_JOINT:
+        if key in un:
+            kw[key] = _vec(un, key, where, h)
+            if np.any(kw[key] < 0):
+                raise WorldFileError(f"{where}.{key}: expected values >= 0, got {un[key]!r}")
+    for key in _SCALARS:
+        if key in un:
+            kw[key] = _num(un, key, where)
+            if kw[key] < 0:
+                raise WorldFileError(f"{where}.{key}: expected a value >= 0, got {kw[key]}")
+    if "thermal_readings" in kw and kw["thermal_readings"] <= 0:
+        raise WorldFileError(f"{where}.thermal_readings: expected a time constant > 0 [readings]")
+    if ("hf_transmission_amplitude" in kw) != ("hf_transmission_harmonic" in kw):
+        raise WorldFileError(f"{where}: hf_transmission_amplitude and hf_transmission_harmonic go together")
+    if "lost_motion_rad" in kw and "flank_torque_nm" not in kw:
+        raise WorldFileError(f"{where}: lost_motion_rad needs flank_torque_nm")
+    slope = {"stiffness_t1_nm", "stiffness_t2_nm", "stiffness_ratio"}
+    if slope & set(un) and not slope <= set(un):
+        raise WorldFileError(f"{where}: stiffness_t1_nm, stiffness_t2_nm and stiffness_ratio go together")
+    if "stiffness_ratio" in un:
+        kw["stiffness_ratio"] = _vec(un, "stiffness_ratio", where, 2)
+        if np.any(kw["stiffness_ratio"] <= 0):
+            raise WorldFileError(f"{where}.stiffness_ratio: expected (K1/K2, K3/K2) > 0, got {un['stiffness_ratio']!r}")
+        if np.any(kw["stiffness_t1_nm"] > kw["stiffness_t2_nm"]):
+            raise WorldFileError(f"{where}.stiffness_t1_nm: expected T1 <= T2 per joint")
+    if "holder_com" in un:
+        kw["holder_com"] = _vec(un, "holder_com", where, 3)
+    bends = un.get("bending", [])
+    if not isinstance(bends, list) or not all(isinstance(b, dict) for b in bends):
+        raise WorldFileError(f"{where}.bending: expected [[{where}.bending]] tables")
+    out = []
+    for k, b in enumerate(bends):
+        w = f"{where}.bending[{k}]"
+        _check_keys(b, {"link", "pos", "axis", "stiffness"}, w)
+        link = b.get("link")
+        if isinstance(link, bool) or not isinstance(link, int):
+            raise WorldFileError(f"{w}.link: expected a link number, got {link!r}")
+        axis = _vec(b, "axis", w, 3)
+        if np.linalg.norm(axis) == 0:
+            raise WorldFileError(f"{w}.axis: expected a nonzero axis")
+        stiffness = _num(b, "stiffness", w)
+        if stiffness <= 0:
+            raise WorldFileError(f"{w}.stiffness: expected a stiffness > 0 [N m/rad], got {stiffness}")
+        out.append(Bending(link, _vec(b, "pos", w, 3), axis, stiffness))
+    kw["bending"] = tuple(out)
+    noise = un.get("tracker", {})
+    if not isinstance(noise, dict):
+        raise WorldFileError(f"{where}.tracker: expected a table of tracker noise settings")
+    _check_keys(noise, _NOISE_KEYS, f"{where}.tracker")
+    kw["device_noise"] = {k: _num(noise, k, f"{where}.tracker") for k in noise}
+    for k, v in kw["device_noise"].items():
+        if v < 0:
+            raise WorldFileError(f"{where}.tracker.{k}: expected a value >= 0, got {v}")
+    return Unmodeled(
+        transmission_amplitude=_vec(un, "transmission_amplitude", where, h, [0.0] * h),
+        transmission_harmonic=_vec(un, "transmission_harmonic", where, h, [1.0] * h),
+        tool_offset_sigma_m=_num(un, "tool_offset_sigma_m", where, 0.0),
+        torque_gain_sigma=_num(un, "torque_gain_sigma", where, 0.0),
+        **kw,
     )
 
 
