@@ -78,6 +78,22 @@ def _mm(v) -> str:
     return "–" if v is None else f"{v * 1e3:.3f}"
 
 
+def _thesis_like_ratios(summary: dict) -> list[str]:
+    """The ratios the thesis-like error budget is judged by (issue 12), beside the thesis'."""
+    t, th = summary["table_6_3"], summary["thesis"]["table_6_3"]
+
+    def rms(table, key):
+        return table[key]["position_rms_m"] if isinstance(table.get(key), dict) else None
+
+    ours = (t["ct+dh+c"]["validation"]["position_rms_m"] / t["ct+dh+c"]["calibration"]["position_rms_m"],
+            t["ct+dh"]["validation"]["position_rms_m"] / t["ct+dh+c"]["validation"]["position_rms_m"])
+    theirs = (rms(th, "ct+dh+c.validation") / rms(th, "ct+dh+c.calibration"),
+              rms(th, "ct+dh.validation") / rms(th, "ct+dh+c.validation"))
+    return [f"Thesis-like error budget (scenes/ar607/README.md): validation / calibration rms with CT+DH+C "
+            f"{ours[0]:.2f} (thesis {theirs[0]:.2f}); CT+DH / CT+DH+C validation rms {ours[1]:.2f} "
+            f"(thesis {theirs[1]:.2f})."]
+
+
 def markdown(summary: dict, figures: dict[str, str]) -> str:
     """The report in Markdown; ``figures`` maps figure keys to image references."""
     th = summary["thesis"]
@@ -114,6 +130,8 @@ def markdown(summary: dict, figures: dict[str, str]) -> str:
                 f"{_mm(m['position_std_m'])} | {_mm(t.get('position_rms_m'))} | {_mm(t.get('position_max_m'))} | "
                 f"{_mm(t.get('position_std_m'))} |"
             )
+    if summary["unmodeled"] == "thesis-like":
+        lines += ["", *_thesis_like_ratios(summary)]
     lines += ["", f"![position errors]({figures['scenarios']})", "",
               "## Validation error by payload (6.3.2, Figure 6.5), rms in mm", "",
               "| parameters | " + " | ".join(f"{w} N" for w in summary["validation_by_payload"]["ct+dh"]) + " |",

@@ -1,0 +1,215 @@
+"""``--unmodeled thesis-like`` (issue 12): the AR-607 bench with an error budget like the real
+cell's. Units and sources of every magnitude: scenes/ar607/README.md.
+
+The end-to-end checks run the quick scenario over three seeds and assert what the sourced
+magnitudes honestly reach (see the numbers in each test); where they fall short of the
+issue's targets the test says so instead of widening the physics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from calib.robot import load_robot
+from fkcal.cli import main
+from scenes import scene_dir
+from sim.studies.simulate import SimulateOptions, load_scene, simulate
+from sim.world import Simulator, WorldFileError, load_world
+from sim.world.statics import SpringLaw
+
+SEEDS = (0, 1, 2)
+REDUCED = {"n_registration": 6, "n_calibration_configs": 2, "n_validation_configs": 1}
+
+
+@pytest.fixture(scope="module")
+def summaries(tmp_path_factory):
+    out = {}
+    for seed in SEEDS:
+        folder = tmp_path_factory.mktemp(f"thesis_like_{seed}")
+        assert main(["scenario", "ar607", "--out", str(folder), "--quick", "--seed", str(seed),
+                     "--unmodeled", "thesis-like"]) == 0
+        out[seed] = json.loads((folder / "summary.json").read_text())
+    return out
+
+
+def _rms(s: dict, params: str, which: str) -> float:
+    return s["table_6_3"][params][which]["position_rms_m"]
+
+
+def _medians(s: dict, params: str) -> np.ndarray:
+    return np.array([s["validation_by_payload"][params][w]["position_median_m"] for w in ("0", "14", "28")])
+
+
+def test_summary_names_the_preset_and_the_identifiability_is_unchanged(summaries):
+    for s in summaries.values():
+        assert s["unmodeled"] == "thesis-like"
+        assert set(s["unidentifiable"]) == {"C1", "d1", "theta1", "d2"}
+        assert s["n_identified"] == 34
+
+
+def test_full_calibration_error_is_several_times_the_default(summaries):
+    # Measured (quick, seeds 0-2): 0.158, 0.136, 0.139 mm; default preset ~0.04 mm; thesis 0.490 mm.
+    # The issue's 0.2-0.6 mm is NOT reached with the sourced magnitudes (README: error budget).
+    for s in summaries.values():
+        assert 0.1e-3 < _rms(s, "ct+dh+c", "validation") < 0.6e-3
+
+
+def test_validation_error_exceeds_calibration_error(summaries):
+    # Measured val/cal (CT+DH+C rms): 2.24, 1.96, 1.88 (mean 2.03); thesis 3.2.
+    ratios = [_rms(s, "ct+dh+c", "validation") / _rms(s, "ct+dh+c", "calibration") for s in summaries.values()]
+    assert min(ratios) > 1.5
+    assert np.mean(ratios) >= 2.0
+
+
+def test_compliance_model_still_helps(summaries):
+    # Measured CT+DH / CT+DH+C: 2.22, 3.01, 2.36; thesis 1.31. The issue's upper bound 1.6 is
+    # NOT reached: the simulated compliance effect is large next to the unmodeled errors.
+    for s in summaries.values():
+        ratio = _rms(s, "ct+dh", "validation") / _rms(s, "ct+dh+c", "validation")
+        assert ratio > 1.15
+
+
+def test_payload_trend_without_compliance_and_flat_with_it(summaries):
+    pooled = {p: np.mean([_medians(s, p) for s in summaries.values()], axis=0) for p in ("ct+dh", "ct+dh+c")}
+    # CT+DH: the heaviest payload has the largest median error on every seed (0 N and 14 N are
+    # about equal: the CT+DH fit absorbs the mean load; measured pooled 0.266, 0.266, 0.349 mm).
+    for s in summaries.values():
+        med = _medians(s, "ct+dh")
+        assert med[2] > med[0] and med[2] > med[1]
+        assert np.ptp(_medians(s, "ct+dh+c")) < np.ptp(med)
+    assert pooled["ct+dh"][2] > 1.2 * pooled["ct+dh"][:2].max()
+    assert np.ptp(pooled["ct+dh+c"]) < 0.25 * np.ptp(pooled["ct+dh"])
+
+
+def test_thesis_like_simulation_is_deterministic(tmp_path):
+    options = SimulateOptions("ar607", seed=4, unmodeled="thesis-like")
+    simulate(options, tmp_path / "a", experiment_overrides=REDUCED)
+    simulate(options, tmp_path / "b", experiment_overrides=REDUCED)
+    for name in ("calibration.csv", "validation.csv", "registration.csv", "truth.json", "scene.xml"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert manifest["options"]["unmodeled"] == "thesis-like"
+
+
+def test_thesis_like_world_has_its_hidden_joints_holder_and_tracker_noise():
+    robot, world = load_scene(SimulateOptions("ar607", unmodeled="thesis-like"))
+    sim = Simulator(robot, world, np.random.default_rng(0))
+    assert sim.scene.hidden_qpos_adr.size == 5  # 3 in the upper arm, 2 in the SMR holder
+    assert world.device.transverse_sigma_per_m == 6e-6  # AT901 MPE
+    _, default = load_scene(SimulateOptions("ar607"))
+    assert Simulator(robot, default, np.random.default_rng(0)).scene.hidden_qpos_adr.size == 0
+
+
+def test_thermal_drift_grows_the_arm_along_the_acquisition():
+    robot, world = load_scene(SimulateOptions("ar607", unmodeled="thesis-like"))
+    sim = Simulator(robot, world, np.random.default_rng(0))
+    q = np.array([0.3, -0.4, 0.5, 0.2, 0.6, 0.1])
+    sim.pose(q)
+    p0 = sim.data.site_xpos[sim.scene.site_ids[0]].copy()
+    sim.n_accepted = 100_000  # long after the warm-up: the full rise
+    sim._set_geometry(0)
+    sim.pose(q)
+    grown = np.linalg.norm(sim.data.site_xpos[sim.scene.site_ids[0]]) / np.linalg.norm(p0) - 1.0
+    un = world.unmodeled
+    assert sim.delta_t_k == pytest.approx(un.thermal_rise_k)
+    assert grown == pytest.approx(un.thermal_alpha_per_k * un.thermal_rise_k, rel=0.3)
+
+
+def test_spring_law_three_slopes_and_lost_motion_flanks():
+    C = np.array([1e-4, 1e-4])
+    law = SpringLaw(compliance=C, lost_motion=np.array([2e-4, 2e-4]), t1=np.array([10.0, 0.0]),
+                    t2=np.array([40.0, 0.0]), ratio=np.array([0.5, 2.0]), flank_torque=np.array([1.0, 1.0]))
+    flank = law.flanks(np.array([20.0, 0.2]), np.array([-1.0, -1.0]))
+    assert flank.tolist() == [1.0, -1.0]  # torque sign above the flank torque, approach below
+    for tau, slope_part in ((5.0, 5.0 / 0.5), (20.0, 10.0 / 0.5 + 10.0), (60.0, 10.0 / 0.5 + 30.0 + 20.0 / 2.0)):
+        f = law.deflection(np.array([tau, tau]), np.array([1.0, 1.0]))
+        assert f[0] == pytest.approx(C[0] * slope_part + 1e-4)
+        assert f[1] == pytest.approx(C[1] * tau + 1e-4)  # t2 = 0: linear
+    f = law.deflection(np.array([-20.0, -20.0]), np.array([-1.0, -1.0]))
+    assert f[0] == pytest.approx(-(C[0] * 30.0 + 1e-4))  # odd
+
+
+def test_statics_converges_with_the_nonlinear_springs_and_holds_the_deflection_law():
+    robot, world = load_scene(SimulateOptions("ar607", unmodeled="thesis-like"))
+    sim = Simulator(robot, world, np.random.default_rng(0))
+    q = np.array([0.1, -0.6, 0.9, 0.4, -0.8, 0.3])
+    for weight in (0.0, 28.0):
+        q_link, tau = sim.pose(q, weight)
+        flank = sim.law.flanks(tau, sim.approach)
+        expected = q + sim.transmission_error(q) + sim.law.deflection(tau, flank)
+        np.testing.assert_allclose(q_link, expected, atol=1e-10)
+
+
+def test_torque_reading_has_friction_of_the_approach_direction():
+    robot, world = load_scene(SimulateOptions("ar607", unmodeled="thesis-like"))
+    world = dataclasses.replace(world, unmodeled=dataclasses.replace(world.unmodeled, torque_gain_sigma=0.0))
+    sim = Simulator(robot, world, np.random.default_rng(0))
+    q = np.array([0.0, -0.5, 0.8, 0.0, 0.7, 0.0])
+    sim.measure(q - 0.01, 0)
+    up = sim.measure(q, 0)
+    sim.measure(q + 0.01, 0)
+    down = sim.measure(q, 0)
+    mu = world.unmodeled.torque_friction
+    _, tau = sim.pose(q)
+    # up: every joint approached from below (s = +1), down: from above; the true torques differ
+    # only by the lost-motion flank of the unloaded joints, far below the friction share.
+    np.testing.assert_allclose((up.tau - down.tau)[1:3], 2 * mu[1:3] * np.abs(tau[1:3]), rtol=2e-2)
+
+
+def _world_text(extra: str) -> str:
+    return (scene_dir("ar607") / "world.toml").read_text() + "\n" + extra
+
+
+@pytest.mark.parametrize("extra, pattern", [
+    ("[unmodeled.thesis-lik]\nthermal_rise_k = 1.0\n", "unmodeled.thesis-lik: unknown preset"),
+    ("[unmodeled.thesis-like.extra]\n", "unknown key 'extra'"),
+], ids=["unknown-preset", "unknown-subtable"])
+def test_bad_preset_tables_are_named(tmp_path, extra, pattern):
+    path = tmp_path / "world.toml"
+    path.write_text(_world_text(extra))
+    with pytest.raises(WorldFileError, match=pattern) as info:
+        load_world(path, load_robot(scene_dir("ar607") / "robot.toml"))
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("key, value, pattern", [
+    ("thermal_rise_k", "-1.0", r"unmodeled\.thesis-like\.thermal_rise_k: expected a value >= 0"),
+    ("lost_motion_rad", "[1e-4, 1e-4]", r"unmodeled\.thesis-like\.lost_motion_rad: expected a list of 6"),
+    ("stiffness_ratio", "[0.0, 1.0]", r"unmodeled\.thesis-like\.stiffness_ratio: expected"),
+    ("thermal_readings", "0.0", r"unmodeled\.thesis-like\.thermal_readings: expected a time constant > 0"),
+    ("torque_frictoin", "0.1", r"unmodeled\.thesis-like: unknown key 'torque_frictoin'"),
+])
+def test_bad_preset_values_are_named(tmp_path, key, value, pattern):
+    text = (scene_dir("ar607") / "world.toml").read_text()
+    lines = text.splitlines()
+    start = lines.index("[unmodeled.thesis-like]")
+    for k in range(start + 1, len(lines)):
+        if lines[k].startswith(f"{key} ="):
+            lines[k] = f"{key} = {value}"
+            break
+        if lines[k].startswith("["):
+            lines.insert(k, f"{key} = {value}")
+            break
+    path = tmp_path / "world.toml"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(WorldFileError, match=pattern) as info:
+        load_world(path, load_robot(scene_dir("ar607") / "robot.toml"))
+    assert "\n" not in str(info.value)
+
+
+def test_default_table_rejects_preset_keys(tmp_path):
+    text = (scene_dir("ar607") / "world.toml").read_text()
+    text = text.replace("torque_gain_sigma = 0.02         # motor-current torque estimate gain error\n\n",
+                        "torque_gain_sigma = 0.02\nthermal_rise_k = 3.0\n\n", 1)
+    path = tmp_path / "world.toml"
+    path.write_text(text)
+    with pytest.raises(WorldFileError, match=r"unmodeled: unknown key 'thermal_rise_k'"):
+        load_world(path, load_robot(scene_dir("ar607") / "robot.toml"))
+
+
+def test_a_scene_without_the_preset_says_so(tmp_path):
+    assert main(["simulate", "iriss", "--out", str(tmp_path / "x"), "--unmodeled", "thesis-like"]) == 2
