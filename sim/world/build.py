@@ -66,6 +66,7 @@ class SceneModel:
     hidden_qpos_adr: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # bending joints
     hidden_dof_adr: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     hidden_stiffness: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [N m/rad]
+    prescribed_qpos_adr: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # error motions
 
 
 def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools: np.ndarray) -> mujoco.MjSpec:
@@ -145,9 +146,10 @@ def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools
 
 
 def _bending_bodies(body, i: int, world: World):
-    """Hidden compliant joints inside link i (thesis-like preset): one massless body per
-    bending hinge, at the identity pose in the link frame, so the kinematics are the
-    link's own until the link bends. Returns the body that carries the rest of the chain."""
+    """Hidden joints inside link i (thesis-like preset): one massless body per bending hinge
+    (compliant, solved in the statics) and per error motion (prescribed), at the identity
+    pose in the link frame, so the kinematics are the link's own until the link bends or
+    the error motion moves it. Returns the body that carries the rest of the chain."""
     carrier = body
     for k, b in enumerate(bend for bend in world.unmodeled.bending if bend.link == i):
         child = carrier.add_body(name=f"link{i}_bend{k}_link")
@@ -157,6 +159,15 @@ def _bending_bodies(body, i: int, world: World):
         axis = b.axis / np.linalg.norm(b.axis)
         child.add_joint(name=f"link{i}_bend{k}_joint", type=mujoco.mjtJoint.mjJNT_HINGE, axis=axis.tolist(),
                         pos=b.pos.tolist(), stiffness=b.stiffness)
+        carrier = child
+    for k, e in enumerate(em for em in world.unmodeled.error_motions if em.link == i):
+        child = carrier.add_body(name=f"link{i}_err{k}_link")
+        child.explicitinertial = True
+        child.mass = 1e-6
+        child.inertia = [1e-9, 1e-9, 1e-9]
+        kind = mujoco.mjtJoint.mjJNT_SLIDE if e.kind == "slide" else mujoco.mjtJoint.mjJNT_HINGE
+        child.add_joint(name=f"link{i}_err{k}_joint", type=kind, axis=(e.axis / np.linalg.norm(e.axis)).tolist(),
+                        pos=e.pos.tolist())
         carrier = child
     return carrier
 
@@ -182,8 +193,13 @@ def compile_scene(robot: Robot, world: World, beta_true: np.ndarray, T_flange_to
 
 
 def _hidden_joints(model: mujoco.MjModel, joint_ids: np.ndarray) -> dict:
-    hidden = np.array([j for j in range(model.njnt) if j not in set(joint_ids.tolist())], dtype=int)
-    if hidden.size == 0:
-        return {}
-    return {"hidden_qpos_adr": model.jnt_qposadr[hidden].copy(), "hidden_dof_adr": model.jnt_dofadr[hidden].copy(),
-            "hidden_stiffness": model.jnt_stiffness[hidden].copy()}
+    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt)]
+    bend = np.array([j for j, n in enumerate(names) if "_bend" in n], dtype=int)
+    err = np.array([j for j, n in enumerate(names) if "_err" in n], dtype=int)  # in build order
+    out = {}
+    if bend.size:
+        out.update(hidden_qpos_adr=model.jnt_qposadr[bend].copy(), hidden_dof_adr=model.jnt_dofadr[bend].copy(),
+                   hidden_stiffness=model.jnt_stiffness[bend].copy())
+    if err.size:
+        out.update(prescribed_qpos_adr=model.jnt_qposadr[err].copy())
+    return out

@@ -64,6 +64,9 @@ class Simulator:
         self.hf_phase = (rng.uniform(0.0, 2 * np.pi, h) if un.hf_transmission_amplitude is not None
                          else np.zeros(h))
         self.law = _spring_law(world) if un.nonlinear_joints else None
+        self.error_motions = [e for i in range(1, h + 1) for e in un.error_motions if e.link == i]  # build order
+        self.error_phase = (rng.uniform(0.0, 2 * np.pi, len(self.error_motions)) if self.error_motions
+                            else np.zeros(0))
         m = self.scene.model
         self._body_pos0 = m.body_pos.copy()
         self._jnt_pos0 = m.jnt_pos.copy()
@@ -83,8 +86,24 @@ class Simulator:
     def pose(self, q: np.ndarray, payload_n: float = 0.0):
         """Put the robot at rest at encoder values q with a payload; returns (q_link, tau_true)."""
         set_payload(self.scene, payload_n, self.gravity)
-        eq = equilibrium(self.scene, self.data, q + self.transmission_error(q), self.law, self.approach)
+        eq = equilibrium(self.scene, self.data, q + self.transmission_error(q), self.law, self.approach,
+                         self.error_motion_values(q) if self.error_motions else None)
         return eq.q_link, eq.tau
+
+    def error_motion_values(self, q: np.ndarray) -> np.ndarray:
+        """Values of the prescribed error-motion joints at encoder values q [m or rad]."""
+        lo, hi = self.robot.joint_limits.T
+        out = np.zeros(len(self.error_motions))
+        for k, e in enumerate(self.error_motions):
+            j = e.joint - 1
+            u = (q[j] - lo[j]) / (hi[j] - lo[j])
+            if e.shape == "linear":
+                out[k] = e.amplitude * u
+            elif e.shape == "bow":
+                out[k] = e.amplitude * 4.0 * u * (1.0 - u)
+            else:
+                out[k] = e.amplitude * np.sin(e.harmonic * q[j] + self.error_phase[k])
+        return out
 
     def measure(self, q: np.ndarray, tool: int, payload_n: float = 0.0) -> PoseMeasurement:
         """Measure tool site ``tool`` at encoder values q with a payload [N]."""

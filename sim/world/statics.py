@@ -13,11 +13,12 @@ current shows the same magnitude), so that ``q - q_ref = C tau`` with ``C = 1/k 
 exactly the sign of (5.17).
 
 The thesis-like preset replaces the linear spring by a spring law ``q - q_ref = f(tau)``
-(:class:`SpringLaw`: lost motion and three-slope stiffness) and adds hidden bending joints
-inside links (reference angle 0); the same fixed point ``q = q_ref + f(-qfrc_bias(q))``
-solves it, still a contraction because every slope of f stays far below the gravity
-stiffness' inverse. The flank of the lost motion is chosen once per pose, from the torque
-at the start (see :meth:`SpringLaw.flanks`), so f is continuous during the iteration.
+(:class:`SpringLaw`: lost motion and three-slope stiffness), adds hidden bending joints
+inside links (reference angle 0) and prescribed error-motion joints (held at their
+value); the same fixed point ``q = q_ref + f(-qfrc_bias(q))`` solves it, still a
+contraction because every slope of f stays far below the gravity stiffness' inverse. The
+flank of the lost motion is chosen once per pose, from the torque at the start (see
+:meth:`SpringLaw.flanks`), so f is continuous during the iteration.
 """
 
 from __future__ import annotations
@@ -108,6 +109,7 @@ def equilibrium(
     q_ref: np.ndarray,
     law: SpringLaw | None = None,
     approach: np.ndarray | None = None,
+    prescribed: np.ndarray | None = None,
 ) -> Equilibrium:
     """Solve the static equilibrium for motor-side joint values q_ref.
 
@@ -118,6 +120,7 @@ def equilibrium(
         law: Nonlinear spring law of the joints (thesis-like), or None for the linear
             springs of the model (stiffness 1/C).
         approach: Sign of the last motion per joint, shape (h,) (flank choice of ``law``).
+        prescribed: Values of the error-motion joints (``scene.prescribed_qpos_adr``), held fixed.
 
     Raises:
         StaticsError: no convergence to TOLERANCE.
@@ -130,6 +133,8 @@ def equilibrium(
     hidden = scene.hidden_qpos_adr
     q_hidden = np.zeros(hidden.size)
     data.qvel[:] = 0.0
+    if prescribed is not None and prescribed.size:
+        data.qpos[scene.prescribed_qpos_adr] = prescribed
     flank = None
     for it in range(1, MAX_ITERATIONS + 1):
         data.qpos[scene.qpos_adr] = q

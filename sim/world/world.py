@@ -64,6 +64,33 @@ class Bending:
 
 
 @dataclass(frozen=True)
+class ErrorMotion:
+    """A prescribed error motion inside a link: a hidden joint whose value is a function of
+    one robot joint's value (guideway straightness, lead error, bearing run-out).
+
+    Attributes:
+        link: 1-based link whose body carries the hidden joint (the rest of the chain follows it).
+        kind: "slide" [m] or "hinge" [rad].
+        pos: Hinge point in the link's DH frame, shape (3,) [m] (unused for a slide).
+        axis: Axis in the link's DH frame, shape (3,) (normalized when built).
+        joint: 1-based robot joint whose (motor-side) value drives the motion.
+        shape: "linear" (A u), "bow" (A 4 u (1 - u)), u = (q - low) / (high - low) over the
+            joint limits, or "harmonic" (A sin(n q + phase), phase drawn per world).
+        amplitude: A [m or rad].
+        harmonic: n [1/rad or 1/m] ("harmonic" only).
+    """
+
+    link: int
+    kind: str
+    pos: np.ndarray
+    axis: np.ndarray
+    joint: int
+    shape: str
+    amplitude: float
+    harmonic: float = 1.0
+
+
+@dataclass(frozen=True)
 class Unmodeled:
     """Error sources the calibration model does not contain.
 
@@ -100,6 +127,7 @@ class Unmodeled:
         holder_mass_kg: Extra permanent mass of the SMR holder on the flange [kg].
         holder_com: Its centre of mass in the flange frame, shape (3,) [m].
         bending: Hidden compliant joints inside links (:class:`Bending`).
+        error_motions: Prescribed hidden joints inside links (:class:`ErrorMotion`).
         device_noise: Tracker noise settings replacing the ``[device]`` ones (same keys).
     """
 
@@ -123,6 +151,7 @@ class Unmodeled:
     holder_mass_kg: float = 0.0
     holder_com: np.ndarray | None = None
     bending: tuple[Bending, ...] = ()
+    error_motions: tuple[ErrorMotion, ...] = ()
     device_noise: dict[str, float] = field(default_factory=dict)
 
     @classmethod
@@ -386,6 +415,10 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         for b in presets[name].bending:
             if not 1 <= b.link <= h:
                 raise WorldFileError(f"unmodeled.{name}.bending.link: expected 1..{h}, got {b.link}")
+        for e in presets[name].error_motions:
+            for key in ("link", "joint"):
+                if not 1 <= getattr(e, key) <= h:
+                    raise WorldFileError(f"unmodeled.{name}.error_motion.{key}: expected 1..{h}, got {getattr(e, key)}")
     gravity = _vec(data, "gravity", "top level", 3, [0.0, 0.0, -9.81])
     if not np.any(gravity):  # payloads are given as weights, masses are weight / |g|
         raise WorldFileError("top level.gravity: expected a nonzero gravity vector [m/s^2]")
@@ -423,8 +456,8 @@ _NOISE_KEYS = {"range_sigma_m", "range_sigma_per_m", "transverse_sigma_m", "tran
 
 def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
     """One set of unmodeled errors; a preset may use every field, the default table the first four."""
-    allowed = _DEFAULT_KEYS | ({*_PER_JOINT, *_SCALARS, "stiffness_ratio", "holder_com", "bending", "tracker"}
-                               if preset else set())
+    allowed = _DEFAULT_KEYS | ({*_PER_JOINT, *_SCALARS, "stiffness_ratio", "holder_com", "bending", "error_motion",
+                                "tracker"} if preset else set())
     _check_keys(un, allowed, where)
     kw: dict = {}
     for key in _PER_JOINT:
@@ -472,6 +505,7 @@ def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
             raise WorldFileError(f"{w}.stiffness: expected a stiffness > 0 [N m/rad], got {stiffness}")
         out.append(Bending(link, _vec(b, "pos", w, 3), axis, stiffness))
     kw["bending"] = tuple(out)
+    kw["error_motions"] = _error_motions(un.get("error_motion", []), where)
     noise = un.get("tracker", {})
     if not isinstance(noise, dict):
         raise WorldFileError(f"{where}.tracker: expected a table of tracker noise settings")
@@ -487,6 +521,28 @@ def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
         torque_gain_sigma=_num(un, "torque_gain_sigma", where, 0.0),
         **kw,
     )
+
+
+def _error_motions(items, where: str) -> tuple[ErrorMotion, ...]:
+    if not isinstance(items, list) or not all(isinstance(e, dict) for e in items):
+        raise WorldFileError(f"{where}.error_motion: expected [[{where}.error_motion]] tables")
+    out = []
+    for k, e in enumerate(items):
+        w = f"{where}.error_motion[{k}]"
+        _check_keys(e, {"link", "kind", "pos", "axis", "joint", "shape", "amplitude", "harmonic"}, w)
+        for key in ("link", "joint"):
+            if isinstance(e.get(key), bool) or not isinstance(e.get(key), int):
+                raise WorldFileError(f"{w}.{key}: expected a link or joint number, got {e.get(key)!r}")
+        if e.get("kind") not in ("slide", "hinge"):
+            raise WorldFileError(f"{w}.kind: expected 'slide' or 'hinge', got {e.get('kind')!r}")
+        if e.get("shape") not in ("linear", "bow", "harmonic"):
+            raise WorldFileError(f"{w}.shape: expected 'linear', 'bow' or 'harmonic', got {e.get('shape')!r}")
+        axis = _vec(e, "axis", w, 3)
+        if np.linalg.norm(axis) == 0:
+            raise WorldFileError(f"{w}.axis: expected a nonzero axis")
+        out.append(ErrorMotion(e["link"], e["kind"], _vec(e, "pos", w, 3, [0.0, 0.0, 0.0]), axis, e["joint"],
+                               e["shape"], _num(e, "amplitude", w), _num(e, "harmonic", w, 1.0)))
+    return tuple(out)
 
 
 def _experiment(table, n_joints: int) -> ExperimentSettings | None:
