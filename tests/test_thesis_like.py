@@ -167,7 +167,13 @@ def _world_text(extra: str) -> str:
 @pytest.mark.parametrize("extra, pattern", [
     ("[unmodeled.thesis-lik]\nthermal_rise_k = 1.0\n", "unmodeled.thesis-lik: unknown preset"),
     ("[unmodeled.thesis-like.extra]\n", "unknown key 'extra'"),
-], ids=["unknown-preset", "unknown-subtable"])
+    ('[[unmodeled.thesis-like.error_motion]]\nlink = 3\nkind = "screw"\naxis = [1.0, 0.0, 0.0]\njoint = 3\n'
+     'shape = "bow"\namplitude = 1e-5\n', r"error_motion\[0\]\.kind: expected 'slide' or 'hinge', got 'screw'"),
+    ('[[unmodeled.thesis-like.error_motion]]\nlink = 9\nkind = "slide"\naxis = [1.0, 0.0, 0.0]\njoint = 3\n'
+     'shape = "bow"\namplitude = 1e-5\n', r"error_motion\.link: expected 1\.\.6, got 9"),
+    ("[[unmodeled.thesis-like.bending]]\nlink = 2\npos = [0.0, 0.0, 0.0]\naxis = [0.0, 0.0, 0.0]\nstiffness = 1e5\n",
+     r"bending\[5\]\.axis: expected a nonzero axis"),
+], ids=["unknown-preset", "unknown-subtable", "error-motion-kind", "error-motion-link", "bending-axis"])
 def test_bad_preset_tables_are_named(tmp_path, extra, pattern):
     path = tmp_path / "world.toml"
     path.write_text(_world_text(extra))
@@ -211,5 +217,33 @@ def test_default_table_rejects_preset_keys(tmp_path):
         load_world(path, load_robot(scene_dir("ar607") / "robot.toml"))
 
 
-def test_a_scene_without_the_preset_says_so(tmp_path):
-    assert main(["simulate", "iriss", "--out", str(tmp_path / "x"), "--unmodeled", "thesis-like"]) == 2
+def test_a_world_without_the_preset_says_so():
+    robot, world = load_scene(SimulateOptions("ar607"))
+    with pytest.raises(WorldFileError, match="unmodeled preset 'thesis-like' is not defined"):
+        dataclasses.replace(world, presets={}).with_preset("thesis-like")
+
+
+def test_iriss_error_motions_move_the_tool_by_their_amplitudes():
+    robot, world = load_scene(SimulateOptions("iriss", unmodeled="thesis-like"))
+    sim = Simulator(robot, world, np.random.default_rng(0))
+    rigid = Simulator(robot, dataclasses.replace(world, unmodeled=dataclasses.replace(world.unmodeled,
+                                                                                     error_motions=())),
+                      np.random.default_rng(0))
+    lo, hi = robot.joint_limits[2]
+    for q3, lead, bow in ((lo, 0.0, 0.0), ((lo + hi) / 2, 7.5e-6, 1e-5), (hi, 1.5e-5, 0.0)):
+        q = np.array([0.2, -0.3, q3, 0.0])
+        values = sim.error_motion_values(q)
+        assert values[:2] == pytest.approx([lead, bow])
+        sim.pose(q)
+        rigid.pose(q)
+        site = sim.scene.site_ids[0]
+        moved = np.linalg.norm(sim.data.site_xpos[site] - rigid.data.site_xpos[site])
+        expected = np.linalg.norm([lead, bow, bow / 2])  # lead, straightness x and y, before run-out
+        assert abs(moved - expected) < 1.2e-5  # the run-out adds at most ~10 um at the tip
+    assert sim.scene.prescribed_qpos_adr.size == 5
+
+
+def test_iriss_thesis_like_simulates(tmp_path):
+    simulate(SimulateOptions("iriss", seed=1, unmodeled="thesis-like"), tmp_path / "x",
+             experiment_overrides={"n_calibration": 5, "n_validation": 3})
+    assert json.loads((tmp_path / "x" / "manifest.json").read_text())["options"]["unmodeled"] == "thesis-like"
