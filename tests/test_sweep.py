@@ -140,5 +140,6 @@ def test_bad_options_are_named():
     with pytest.raises(sweep.SweepError, match="--n: expected whole numbers >= 1"):
         SweepOptions(ns=(0, 6))
     from fkcal.cli.sweep import DESIGNS
+    from sim.studies.simulate import UNMODELED
 
-    assert DESIGNS == sweep.DESIGNS
+    assert DESIGNS == sweep.DESIGNS and UNMODELED == sweep.UNMODELED

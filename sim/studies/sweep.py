@@ -28,6 +28,7 @@ from calib.errors import CalibError
 from calib.io import atomic_write_text, json_text
 from scenes import scene_dir
 
+UNMODELED = ("default", "none", "thesis-like")  # sim.studies.simulate.UNMODELED (a test checks)
 DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d")
 CRITERION = {"d-optimal": "D", "a-optimal": "A", "e-optimal": "E", "pool-d": "D"}
 CALIBRATIONS = ("full", "partial")
@@ -63,7 +64,7 @@ class SweepOptions:
             from the full calibration of the same seed).
         cmm: "ideal-pz" (default: the OCT's precision figures as Gaussian noise, so a
             sweep costs calibrations, not renders) or "oct".
-        unmodeled: "default" or "none".
+        unmodeled: "default", "none" or "thesis-like" (scene README: the error budgets).
         n_validation: Validation points per seed (shared by every design of the seed).
         workers: Local processes.
         scheduler: Address of a Dask distributed scheduler (``tcp://host:8786``), or None.
@@ -99,8 +100,8 @@ class SweepOptions:
             raise SweepError(f"--calibration: expected full or partial, got {self.calibration!r}")
         if self.cmm not in ("ideal-pz", "oct"):
             raise SweepError(f"--cmm: the IRISS sweep measures with ideal-pz or oct, not {self.cmm!r}")
-        if self.unmodeled not in ("default", "none"):
-            raise SweepError(f"--unmodeled: expected default or none, got {self.unmodeled!r}")
+        if self.unmodeled not in UNMODELED:
+            raise SweepError(f"--unmodeled: expected one of {', '.join(UNMODELED)}, got {self.unmodeled!r}")
 
     @property
     def fixed_settings(self) -> dict:
