@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 
-from fkcal.cli.common import seed
+from fkcal.cli.common import UsageError, positive_int, seed
 from scenes import SCENES
 
 
@@ -24,6 +25,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_scenario(args: argparse.Namespace) -> int:
+    if args.robot == "iriss":
+        return _scenario_iriss(args)
+    if args.cmm is not None:
+        raise UsageError("--cmm: scenario ar607 measures with the laser tracker; --cmm is for scenario iriss")
     from calib.units import format_table
     from sim.studies.scenario import ScenarioOptions, scenario_study
 
@@ -50,6 +55,30 @@ def cmd_scenario(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scenario_iriss(args: argparse.Namespace) -> int:
+    from calib.units import format_table
+    from sim.studies.iriss import IrissScenarioOptions, scenario_iriss
+
+    options = IrissScenarioOptions(seed=args.seed, quick=args.quick, cmm=args.cmm or "oct", unmodeled=args.unmodeled,
+                                   sweep_seeds=args.sweep_seeds, workers=args.workers)
+    summary, path = scenario_iriss(options, args.out, force=args.force)
+    rows = []
+    for table, label in (("table_7_3", "full"), ("table_7_5", "partial")):
+        for k in ("optimal", "random"):
+            v = summary[table][k]["validation"]
+            rows.append([label, k, f"{v['position_rms_m'] * 1e6:.1f}", f"{v['direction_rms_rad'] * 180 / 3.141592653589793:.3f}"])
+    print(f"IRISS scenario (seed {args.seed}{', quick' if args.quick else ''}, {options.cmm}): unidentifiable "
+          f"{', '.join(summary['unidentifiable'])}")
+    print(format_table(["calibration", "points", "val rms um", "val rms deg"], rows))
+    e = summary["sweeps"]["full"]["paired"].get("d-optimal", {})
+    first = str(options.ns[0])
+    if first in e and e[first].get("n_pairs"):
+        print(f"optimal vs random at N = {first} over {options.seeds} seeds: median weighted-error ratio "
+              f"{e[first]['median_ratio']:.3f} (Wilcoxon p {e[first]['wilcoxon_p']:.3g})")
+    print(f"report: {path}")
+    return 0
+
+
 def register(sub) -> None:
     """Add ``simulate`` and ``scenario`` to the sub-command parsers."""
     s = sub.add_parser("simulate", help="simulate a scene's calibration experiment in MuJoCo")
@@ -68,10 +97,15 @@ def register(sub) -> None:
     s.set_defaults(func=cmd_simulate)
 
     sc = sub.add_parser("scenario", help="reproduce the thesis' chapter 6 in the simulator, with a report")
-    sc.add_argument("robot", choices=["ar607"])
+    sc.add_argument("robot", choices=["ar607", "iriss"])
     sc.add_argument("--out", required=True, help="output folder")
     sc.add_argument("--seed", type=seed, default=0)
     sc.add_argument("--quick", action="store_true", help="a smaller run (for tests)")
     sc.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default")
+    sc.add_argument("--cmm", choices=["oct", "ideal-pz"], default=None,
+                    help="iriss: the measuring device (default oct: synthetic scans localized by the pipeline)")
+    sc.add_argument("--sweep-seeds", type=positive_int, default=None,
+                    help="iriss: seeds of the error-vs-N sweeps (default 20, 4 with --quick)")
+    sc.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="iriss: sweep processes")
     sc.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
     sc.set_defaults(func=cmd_scenario)

@@ -1,0 +1,77 @@
+"""fkcal scenario iriss (quick): chapter 7's findings that are stable in the simulator."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from fkcal.cli import main
+from sim.studies.iriss import PARTIAL_FREE, IrissScenarioOptions, run_iriss
+
+UNIDENTIFIABLE = {"d1", "theta1", "theta3", "theta4", "d4", "a2"}  # 7.1.2
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("iriss")
+    assert main(["scenario", "iriss", "--out", str(out), "--quick", "--cmm", "ideal-pz", "--sweep-seeds", "2",
+                 "--workers", "2"]) == 0
+    return out, json.loads((out / "summary.json").read_text())
+
+
+def test_report_files_and_contract_keys(default_run):
+    out, s = default_run
+    assert s["format"] == "fkcal.summary/1"
+    for f in ("report.md", "report.html", "figure_points_full.png", "figure_joint3.png", "figure_error_full.png",
+              "figure_error_partial.png", "data/full_optimal.csv", "data/partial_random.csv", "sweep_full/results.csv"):
+        assert (out / f).is_file(), f
+    for key in ("unidentifiable", "redundant", "table_7_3", "table_7_5", "error_vs_n", "joint3_spread",
+                "parameters_full", "parameters_partial"):
+        assert key in s
+    for table in ("table_7_3", "table_7_5"):
+        for design in ("optimal", "random"):
+            v = s[table][design]["validation"]
+            for k in ("position_rms_m", "position_max_m", "position_std_m", "direction_rms_rad", "direction_max_rad"):
+                assert k in v
+    for kind in ("full", "partial"):
+        for design in ("optimal", "random"):
+            for e in s["error_vs_n"][kind][design].values():
+                assert {"median_weighted_error_m", "median_position_rms_m", "median_direction_rms_rad"} <= set(e)
+    for name in PARTIAL_FREE:
+        e = s["parameters_partial"][name]
+        assert {"true", "identified_optimal", "identified_random", "std", "thesis"} <= set(e)
+
+
+def test_identifiability_and_accuracy_as_the_thesis(default_run):
+    _, s = default_run
+    assert set(s["unidentifiable"]) == UNIDENTIFIABLE
+    assert set(s["redundant"]) == {"theta3", "theta4"}
+    for design in ("optimal", "random"):
+        full = s["table_7_3"][design]["validation"]
+        part = s["table_7_5"][design]["validation"]
+        assert full["position_rms_m"] < 60e-6 and full["direction_rms_rad"] < math.radians(0.3)  # thesis 44 um, 0.23
+        assert part["position_rms_m"] < 80e-6 and part["direction_rms_rad"] < math.radians(0.3)  # thesis 59 um, 0.22
+    assert all(s["converged"].values())
+
+
+def test_joint3_spread_behaves_as_figure_7_11(default_run):
+    """Without the spread term the optimal points bunch joint 3 (< half the random spread);
+    with the thesis' term it is clipped at sigma_th + r/2 = 1.4 mm (c of 7.8)."""
+    _, s = default_run
+    j = s["joint3_spread"]
+    assert j["optimal_plain"]["std_m"] < 0.5 * j["random"]["std_m"]
+    assert 1.2e-3 <= j["optimal_spread"]["std_m"] <= 1.4e-3 + 1e-6
+    assert s["face_fraction"]["optimal"] > s["face_fraction"]["random"]  # Figure 7.4
+
+
+def test_every_freed_parameter_within_four_sigma_without_unmodeled_errors(tmp_path):
+    s = run_iriss(IrissScenarioOptions(quick=True, cmm="ideal-pz", unmodeled="none", sweep_seeds=0), tmp_path)
+    for which in ("parameters_full", "parameters_partial"):
+        for name, e in s[which].items():
+            for design in ("optimal", "random"):
+                if e[f"fixed_{design}"]:
+                    continue
+                z = (e[f"identified_{design}"] - e["true"]) / e[f"std_{design}"]
+                assert abs(z) < 4, (which, design, name, z)
