@@ -19,6 +19,7 @@ import platform
 import resource
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -143,7 +144,7 @@ def scipy_2point(robot, data, fixed=BENCH_FIXED, eps_f: float = 1e-9):
     beta_kin = initial_parameters(model)[: model.n_kin].copy()
     free = np.array([k for k in range(model.n_kin) if layout.names[k] not in fixed])
     x_ref = [None]
-    calls = {"f": 0, "jac": 0, "jac_s": 0.0, "f_s": 0.0, "setup_end": None}
+    calls: dict[str, Any] = {"f": 0, "jac": 0, "jac_s": 0.0, "f_s": 0.0, "setup_end": None}
 
     def fun(x):
         tc = time.perf_counter()
@@ -178,8 +179,9 @@ def scipy_2point(robot, data, fixed=BENCH_FIXED, eps_f: float = 1e-9):
 
 
 def _time_cases(robot, data, repeats: int) -> tuple[dict, dict, int]:
-    cases, costs = {}, {}
-    n_free = None
+    cases: dict[str, BenchCase] = {}
+    costs: dict[str, float] = {}
+    n_free = 0
     for name in CASES:
         scheme, jac = name.split("_")
         opts = CalibrationOptions(scheme=scheme, jacobian=jac, fix=BENCH_FIXED)

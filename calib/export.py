@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from typing import Any
 
 from calib.parameters import ParameterLayout
 from calib.prior import Prior
@@ -27,7 +28,7 @@ def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
     value = dict(zip(layout.names, prior.beta, strict=True))
     joints = []
     for i, j in enumerate(robot.joints, start=1):
-        changes = {k: float(value[f"{k}{i}"]) for k in ("d", "theta", "a", "alpha")}
+        changes: dict[str, Any] = {k: float(value[f"{k}{i}"]) for k in ("d", "theta", "a", "alpha")}
         if j.extended:
             changes |= {"b": float(value[f"b{i}"]), "beta": float(value[f"beta{i}"])}
         if j.compliance:

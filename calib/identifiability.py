@@ -141,6 +141,7 @@ def joint_jacobian(model: CalibrationModel, beta: np.ndarray) -> np.ndarray:
     d = model.data
     n_kin = model.n_kin
     poses = tool_poses(model.robot, beta[:n_kin], d.q, d.tau, d.tool, joint_twists=True)
+    assert poses.omega_q is not None and poses.v_q is not None  # joint_twists=True
     R = transform_from_ct(beta[n_kin:], model.robot.measurement.euler)[:3, :3]
     dp = np.einsum("ij,njk->nik", R, poses.point_derivative(poses.omega_q, poses.v_q))
     omega_m = np.einsum("ij,njk->nik", R, poses.omega_q)
@@ -155,7 +156,8 @@ def _r_factor(J: np.ndarray) -> np.ndarray:
     """R of J = Q R, shape (min(m, n), n): same column inner products as J (m, n)."""
     if J.shape[0] <= J.shape[1] or J.shape[1] == 0:
         return J.copy()  # already no taller than wide: nothing to gain
-    return np.linalg.qr(J, mode="r")
+    R: np.ndarray = np.linalg.qr(J, mode="r")  # type: ignore[assignment]  # mode="r" returns R alone
+    return R
 
 
 def _nullity(Rs: np.ndarray, cols: list[int]) -> int:
@@ -233,7 +235,7 @@ def analyze(
             (u for u in g if layout.kinds[idx[names[u]]][:3] != "ct_"),
             key=lambda u: (layout.is_zero_offset(names[u], model.robot), idx[names[u]]),
         )
-        chosen = []
+        chosen: list[int] = []
         for u in order:
             if len(chosen) == nullity:
                 break
@@ -260,7 +262,7 @@ def analyze(
     vb = None
     if bias_bounds:
         vb = _variance_bias(Rw, norms, free, suggested, bias_bounds)
-    notes = ()
+    notes: tuple[str, ...] = ()
     if gimbal_lock:
         notes = ("a CT Euler angle is dependent on other CT angles: gimbal lock, choose another sequence (5.1.2)",)
     return IdentifiabilityReport(

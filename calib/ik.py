@@ -192,7 +192,8 @@ def single_pose(
     y0, y1, y2 = 0.0, 1.0, 0.0
     z0, z1, z2 = 0.0, 0.0, 1.0
     o0, o1, o2 = 0.0, 0.0, 0.0
-    joint_axes = []  # per joint: (revolute, axis, point on the axis)
+    joint_axes: list[tuple[bool, tuple[float, float, float], tuple[float, float, float] | None]] = []
+    # per joint: (revolute, axis, point on the axis; None for a prismatic joint)
     k = 0
     c_col = sum(6 if j.extended else 4 for j in robot.joints)
     cos, sin = math.cos, math.sin
@@ -245,6 +246,7 @@ def single_pose(
     p0, p1, p2 = p.tolist()
     for i, (revolute, (w0, w1, w2), anchor) in enumerate(joint_axes):
         if revolute:  # z x (p - o): omega x p + v with v = o x z
+            assert anchor is not None  # a revolute joint has a point on its axis
             r0, r1, r2 = p0 - anchor[0], p1 - anchor[1], p2 - anchor[2]
             dp[0, i], dp[1, i], dp[2, i] = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0
             omega[0, i], omega[1, i], omega[2, i] = w0, w1, w2
@@ -280,6 +282,7 @@ def _residuals(
     if not jacobian:
         return r, None, pose
     cols = {"P": (), "PZ": (2,), "T": (0, 1, 2)}[target.kind]
+    assert pose.dp_q is not None and pose.omega_q is not None  # jacobian=True
     if not cols:
         return r, pose.dp_q, pose
     blocks = [pose.dp_q] + [angle_scale_m * _cross_cols(pose.omega_q, Rq[:, c]) for c in cols]
@@ -293,8 +296,10 @@ def _errors(pose: SinglePose, target: _Target) -> tuple[float, float]:
     if target.kind == "P":
         return pos, 0.0
     if target.kind == "PZ":
+        assert target.z is not None
         z = Rq[:, 2]
         return pos, float(np.arctan2(np.linalg.norm(np.cross(z, target.z)), z @ target.z))
+    assert target.R is not None
     E = target.R.T @ Rq
     s = 0.5 * np.linalg.norm([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
     c = 0.5 * (np.trace(E) - 1.0)
@@ -505,7 +510,8 @@ def solve_ik(
         pos_err, ang_err = _errors(pose, target)
         return pos_err <= position_tol and ang_err <= angle_tol
 
-    best = None
+    best: tuple[float, np.ndarray, bool, float, float] | None = None
+    start = 0
     for start in range(n_starts):
         x0 = q0 if (start == 0 and q0 is not None) else rng.uniform(lo, hi)
         q = None
@@ -537,6 +543,7 @@ def solve_ik(
             best = (cost, q, ok, pos_err, ang_err)
         if ok:
             break
+    assert best is not None  # n_starts >= 1 (checked above)
     _, q, ok, pos_err, ang_err = best
     q = q.copy()
     q.flags.writeable = False

@@ -174,7 +174,7 @@ def tool_poses(
     T_ft = robot.tool_transforms[np.asarray(tool, dtype=int)]
     p_tool = o.T + (R @ T_ft[:, :3, 3:4])[:, :, 0]
     R_tool = R @ T_ft[:, :3, :3]
-    omega = None
+    omega: np.ndarray | None = None
     if parameter_twists:
         W = np.stack(axes, axis=1)  # (3, n_rot, N)
         dp[:, rot_cols] = cross0(W, p_tool.T[:, None, :] - np.stack(anchors, axis=1))
@@ -184,7 +184,7 @@ def tool_poses(
         if tauT is not None:  # a C_i column is tau_i times theta_i's
             for col_c, col_theta, i in comp_cols:
                 dp[:, col_c] = dp[:, col_theta] * tauT[i]
-                if axis_twists:
+                if omega is not None:
                     omega[:, col_c] = omega[:, col_theta] * tauT[i]
         else:  # no torque: compliance moves nothing
             for col_c, _, _ in comp_cols:

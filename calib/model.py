@@ -44,7 +44,7 @@ def euler_axes(euler: str, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     unit = {"x": np.array([1.0, 0, 0]), "y": np.array([0, 1.0, 0]), "z": np.array([0, 0, 1.0])}
     letters = euler.lower()
-    factors = [Rotation.from_rotvec(unit[c] * ang).as_matrix() for c, ang in zip(letters, angles)]
+    factors = [Rotation.from_rotvec(unit[c] * ang).as_matrix() for c, ang in zip(letters, angles, strict=True)]
     W = np.zeros((3, 3))
     if euler.isupper():
         acc = np.eye(3)
@@ -108,7 +108,10 @@ class CalibrationModel:
         self._w = None if pose_weights is None else np.asarray(pose_weights, dtype=float)
         self._p_m_mean = data.p.mean(axis=0) if self._w is None else self._wmean(data.p)
         self._a_weighted = np.concatenate(
-            [(data.p - self._p_m_mean) / m.sigma_p**2, data.directions.reshape(data.n_poses * self.nd, 3) / m.sigma_z**2]
+            [
+                (data.p - self._p_m_mean) / m.sigma_p**2,
+                data.directions.reshape(data.n_poses * self.nd, 3) / m.sigma_z**2,
+            ]
         )
         if self._w is not None:  # rows: N points, then N * nd axes (pose-major)
             self._a_weighted *= np.concatenate([self._w, np.repeat(self._w, self.nd)])[:, None]
@@ -156,6 +159,7 @@ class CalibrationModel:
         R_mb, W = euler_axes(self.robot.measurement.euler, beta[n_kin + 3 :])
         t = beta[n_kin : n_kin + 3]
         poses = self.poses(beta[:n_kin], twists=True)
+        assert poses.dp_c is not None and (poses.omega_c is not None or not self.nd)  # twists=True
         N = poses.p.shape[0]
         u_b = self._axes(poses.R)  # (N, nd, 3)
         p_rot = poses.p @ R_mb.T  # R p_b
@@ -165,6 +169,7 @@ class CalibrationModel:
         J = np.zeros((1 + self.nd, 3, n, N))  # component-major blocks
         J[0, :, :n_kin] = (R_mb @ poses.dp_c.reshape(3, -1)).reshape(3, n_kin, N)
         if self.nd:
+            assert poses.omega_c is not None
             omega_m = (R_mb @ poses.omega_c.reshape(3, -1)).reshape(3, n_kin, N)
             for a in range(self.nd):
                 J[1 + a, :, :n_kin] = cross0(omega_m, u_m[:, a].T[:, None, :])
@@ -214,6 +219,7 @@ class CalibrationModel:
         """
         poses = self.poses(beta_kin, twists=True)
         omega, dp_b = poses.omega_c, poses.dp_c
+        assert dp_b is not None  # twists=True
         if free_kin is not None:
             dp_b = dp_b[:, free_kin]
             omega = None if omega is None else omega[:, free_kin]
@@ -228,6 +234,7 @@ class CalibrationModel:
         dp = np.transpose((R @ dp_b.reshape(3, -1)).reshape(3, k, N), (2, 0, 1))  # R* dp_b
         blocks = [dp]
         if self.nd:
+            assert omega is not None  # axis twists are computed for PZ and T
             omega_m = (R @ omega.reshape(3, -1)).reshape(3, k, N)
             for a in range(self.nd):
                 blocks.append(np.transpose(cross0(omega_m, u_m[:, a].T[:, None, :]), (2, 0, 1)))  # R* du_b
@@ -250,6 +257,7 @@ class CalibrationModel:
 
     def _wmean(self, x: np.ndarray) -> np.ndarray:
         """Pose-weighted mean over the first axis."""
+        assert self._w is not None
         return np.tensordot(self._w, x, axes=(0, 0)) / self._w.sum()
 
     # --------------------------------------------------- finite differences
@@ -267,7 +275,7 @@ class CalibrationModel:
         r0 = fun(beta)
         J = np.empty((r0.size, free.size))
         steps = self.fd_step(beta[free])
-        for col, (j, step) in enumerate(zip(free, steps)):
+        for col, (j, step) in enumerate(zip(free, steps, strict=True)):
             b = beta.copy()
             b[j] += step
             J[:, col] = (r0 - fun(b)) / step

@@ -81,6 +81,7 @@ def register(
     p_b_mean = p_b.mean(axis=0)
     M = (p_m - p_m_mean).T @ (p_b - p_b_mean) / sigma_p**2  # (5.36), scaled by 1/sigma_p^2
     if u_m is not None and u_m.shape[1] > 0:
+        assert u_b is not None  # the model's axes come with the measured ones
         M = M + u_m.reshape(-1, 3).T @ u_b.reshape(-1, 3) / sigma_z**2  # (5.40), (5.41)
     return register_moment(M, p_m_mean, p_b_mean, p_m.shape[0])
 

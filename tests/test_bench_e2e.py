@@ -90,7 +90,7 @@ def test_random_truth_is_recovered_too(tmp_path):
     sim, _ = simulate(SimulateOptions("ar607", seed=11, truth="random", unmodeled="none"), tmp_path,
                       experiment_overrides={"n_calibration_configs": 12, "n_validation_configs": 3})
     robot, cal, val, truth = _load(tmp_path)
-    used = dict(zip(ParameterLayout.for_robot(robot).names, sim.world.true_parameters(robot)))
+    used = dict(zip(ParameterLayout.for_robot(robot).names, sim.world.true_parameters(robot), strict=True))
     assert used == truth["params"]  # truth.json is what the simulator used
     assert any(v != 0 for k, v in sim.world.deviations.items())
     result = calibrate(robot, cal, CalibrationOptions(), val)

@@ -107,7 +107,7 @@ def test_nested_estimator_reaches_the_cramer_rao_bound():
         estimates.append(calibrate(robot, noisy, options).beta[idx])
     cov = np.cov(np.array(estimates).T)
     ratio = np.diag(cov) / np.diag(crb)
-    assert np.all(np.abs(ratio - 1.0) < 0.2), dict(zip(free, np.round(ratio, 3)))
+    assert np.all(np.abs(ratio - 1.0) < 0.2), dict(zip(free, np.round(ratio, 3), strict=True))
 
 
 @pytest.mark.parametrize("seed", [0, 2])

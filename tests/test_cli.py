@@ -44,7 +44,7 @@ def problem(tmp_path_factory):
         "cal": d / "cal.csv",
         "val": d / "val.csv",
         "layout": layout,
-        "truth": dict(zip(layout.names, beta)),
+        "truth": dict(zip(layout.names, beta, strict=True)),
         "robot_obj": robot,
         "data": data,
     }

@@ -15,7 +15,6 @@ from conftest import random_robot
 from scipy.spatial.transform import Rotation
 
 from calib.data import Measurements
-from calib.errors import CalibError
 from calib.design import (
     Candidates,
     Constraints,
@@ -40,6 +39,7 @@ from calib.design import (
     solve_relaxed,
 )
 from calib.design.criteria import sensitivities, value
+from calib.errors import CalibError
 from calib.identifiability import joint_jacobian
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout, nominal_vector

@@ -383,7 +383,7 @@ def _skew_y(text, line):
     x = np.array([float(r[h.index(f"x{c}")]) for c in "xyz"])
     y = np.array([float(r[h.index(f"y{c}")]) for c in "xyz"])
     y2 = np.cos(0.2) * y + np.sin(0.2) * x
-    for c, v in zip("xyz", y2):
+    for c, v in zip("xyz", y2, strict=True):
         r[h.index(f"y{c}")] = repr(float(v))
     return _join(rows)
 

@@ -7,11 +7,11 @@ import json
 
 import numpy as np
 import pytest
+from conftest import random_configs, random_robot, synthesize
 
 from calib.identify import CalibrationOptions, calibrate
 from calib.parameters import ParameterLayout
 from calib.prior import Prior
-from conftest import random_configs, random_robot, synthesize
 
 FREE = ("theta4", "a4", "alpha4", "b4", "beta4")  # the "cartridge": the last link
 # DH parameters a PZ device cannot see (base frame 5.3.3, last link 5.3.4): the truth is

@@ -26,8 +26,8 @@ from scipy.spatial.transform import Rotation
 import sim.world.build
 from calib.errors import CalibError, RobotFileError
 from calib.ik import solve_ik
-from calib.parameters import ParameterLayout
 from calib.kinematics import tool_poses
+from calib.parameters import ParameterLayout
 from calib.robot import Tool, load_robot, transform_from_xyz_rpy
 from fkcal.cli import main
 from sim.studies.simulate import SCENES_DIR, SimulateOptions, load_scene, scene_xml, simulate

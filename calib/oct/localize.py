@@ -179,7 +179,9 @@ def localize(vol: OCTVolume, options: LocalizationOptions = LocalizationOptions(
     if not cyl.success:
         problems.append("cylinder fit did not converge")
     if o.expected_radius_m is not None and abs(cyl.radius_m - o.expected_radius_m) > o.radius_tolerance_m:
-        problems.append(f"fitted radius {cyl.radius_m * 1e3:.4f} mm is not the tool's {o.expected_radius_m * 1e3:.4f} mm")
+        problems.append(
+            f"fitted radius {cyl.radius_m * 1e3:.4f} mm is not the tool's {o.expected_radius_m * 1e3:.4f} mm"
+        )
     shaft_t = (pts[split.shaft] - cyl.point_m) @ cyl.axis
     if shaft_t.size and np.ptp(shaft_t) < o.min_shaft_length_m:
         problems.append(f"short shaft: {np.ptp(shaft_t) * 1e3:.2f} mm visible (< {o.min_shaft_length_m * 1e3:g} mm)")

@@ -13,7 +13,7 @@ import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO
 
 import numpy as np
 
@@ -45,7 +45,7 @@ class OCTVolume:
     volume: np.ndarray
     spacing_m: np.ndarray
     origin_m: np.ndarray
-    axes: np.ndarray = DEFAULT_AXES
+    axes: np.ndarray = DEFAULT_AXES  # type: ignore[assignment]  # a tuple, made an array in __post_init__
 
     def __post_init__(self):
         spacing, origin, axes = _checked(self.volume, self.spacing_m, self.origin_m, self.axes, "OCTVolume")
@@ -206,7 +206,7 @@ def save_volume(path: str | os.PathLike, vol: OCTVolume) -> None:
     atomic_write(path, lambda fh: write_npz(fh, members))
 
 
-def write_npz(fh: BinaryIO, arrays: Mapping[str, np.ndarray], compresslevel: int = COMPRESS_LEVEL) -> None:
+def write_npz(fh: IO[bytes], arrays: Mapping[str, np.ndarray], compresslevel: int = COMPRESS_LEVEL) -> None:
     """Write arrays as an ``.npz`` archive (``numpy.savez_compressed``'s layout) at a chosen level.
 
     ``numpy.savez_compressed`` always deflates at zlib's default level 6; level 1 is
@@ -244,7 +244,7 @@ def _checked(volume, spacing, origin, axes, where: str):
         raise VolumeError(f"{where}: volume has dtype {got}, expected uint8")
     if volume.ndim != 3:
         raise VolumeError(f"{where}: volume has shape {volume.shape}, expected (n_b, n_a, n_z)")
-    out = []
+    out: list[np.ndarray] = []
     for key, value in (("spacing_m", spacing), ("origin_m", origin)):
         try:
             a = np.array(value, dtype=np.float64)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 
 from fkcal.cli.common import UsageError, positive_int, seed
@@ -66,7 +67,7 @@ def _scenario_iriss(args: argparse.Namespace) -> int:
     for table, label in (("table_7_3", "full"), ("table_7_5", "partial")):
         for k in ("optimal", "random"):
             v = summary[table][k]["validation"]
-            rows.append([label, k, f"{v['position_rms_m'] * 1e6:.1f}", f"{v['direction_rms_rad'] * 180 / 3.141592653589793:.3f}"])
+            rows.append([label, k, f"{v['position_rms_m'] * 1e6:.1f}", f"{math.degrees(v['direction_rms_rad']):.3f}"])
     print(f"IRISS scenario (seed {args.seed}{', quick' if args.quick else ''}, {options.cmm}): unidentifiable "
           f"{', '.join(summary['unidentifiable'])}")
     print(format_table(["calibration", "points", "val rms um", "val rms deg"], rows))

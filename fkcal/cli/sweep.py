@@ -58,7 +58,8 @@ def register(sub) -> None:
     s.add_argument("--n", default="6,8,10,15,20,30,45,60", help="numbers of calibration points")
     s.add_argument("--seeds", type=positive_int, default=20, help="seeds 0..K-1, one world each")
     s.add_argument("--calibration", choices=["full", "partial"], default="full",
-                   help="full (7.1) or partial: links 3-4 after the tool exchange, from the seed's full calibration (7.2)")
+                   help="full (7.1) or partial: links 3-4 after the tool exchange, from the seed's full "
+                        "calibration (7.2)")
     s.add_argument("--cmm", choices=["ideal-pz", "oct"], default="ideal-pz",
                    help="ideal-pz: the OCT's precision figures as Gaussian noise (default), or rendered OCT scans")
     s.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default")

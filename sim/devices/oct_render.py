@@ -347,7 +347,7 @@ def render_volume(
     # contribution)
     best = np.zeros((n_b, n_a))
     anchor = np.zeros((n_b, n_a))
-    for (di, dj), wo in zip(offs, w):
+    for (di, dj), wo in zip(offs, w, strict=True):
         sl = (slice(r_b + di, r_b + di + n_b), slice(r_a + dj, r_a + dj + n_a))
         sc = score[sl] * wo**2
         better = sc > best

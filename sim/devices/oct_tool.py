@@ -226,7 +226,7 @@ def _surface(
         z = rim_z + s * (loop_z - rim_z)
         rings.append(bld.add_vertices(np.stack([radius * np.cos(th), radius * np.sin(th), z], -1)))
     rings.append(loop)
-    for inner, outer in zip(rings[:-1], rings[1:]):
+    for inner, outer in zip(rings[:-1], rings[1:], strict=True):
         bld.add_faces(_quads(inner, outer, np.roll(outer, -1), np.roll(inner, -1)))
     return rings[0]
 
@@ -265,7 +265,7 @@ def ia_tip_mesh(tip: IATip = IA_TIP) -> trimesh.Trimesh:
     for f in np.linspace(0, 1, _N_WALL + 1)[1:-1]:
         rings.append(bld.add_vertices(np.stack([x_o + f * (x_i - x_o), rim_y, rim_z], -1)))
     rings.append(inner_rim)
-    for a, b in zip(rings[:-1], rings[1:]):
+    for a, b in zip(rings[:-1], rings[1:], strict=True):
         bld.add_faces(_quads(a, np.roll(a, -1), np.roll(b, -1), b))
 
     vertices = np.concatenate(bld.vertices)

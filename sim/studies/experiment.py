@@ -205,6 +205,17 @@ def _workspace_point(
     return np.array([r * np.cos(phi), r * np.sin(phi), rng.uniform(*settings.height_m)])
 
 
+def cube_settings(world: World) -> CubeExperiment:
+    """The world's cube experiment (7.1.3).
+
+    Raises:
+        ExperimentError: the world's [experiment] is not a cube experiment.
+    """
+    if not isinstance(world.experiment, CubeExperiment):
+        raise ExperimentError("world.toml [experiment]: this study needs a cube experiment (the IRISS cell)")
+    return world.experiment
+
+
 class CubeCell:
     """The IRISS cell of 7.1.3, step by step: registration, random points in the cube,
     and measurement of given poses (designed ones), all in one simulated world.

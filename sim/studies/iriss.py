@@ -96,7 +96,7 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
     from calib.model import CalibrationModel
     from calib.parameters import ParameterLayout, ct_from_transform
     from calib.prior import Prior
-    from sim.studies.experiment import CubeCell
+    from sim.studies.experiment import CubeCell, cube_settings
     from sim.studies.simulate import SimulateOptions, load_scene
     from sim.studies.sweep import SweepOptions, run_sweep
     from sim.world import Simulator
@@ -113,7 +113,7 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
                                               cmm=options.cmm))
     rng = np.random.default_rng([options.seed, 0])
     sim = Simulator(robot, world, rng)
-    cell = CubeCell(robot, sim, rng, world.experiment)
+    cell = CubeCell(robot, sim, rng, cube_settings(world))
     cell.register()
     assert cell.T_est is not None
     layout = ParameterLayout.for_robot(robot)
@@ -151,7 +151,7 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
                                                   cmm=options.cmm, cartridge="exchanged"))
     rng_x = np.random.default_rng([options.seed, 1])
     sim_x = Simulator(robot_x, world_x, rng_x)
-    cell_x = CubeCell(robot_x, sim_x, rng_x, world_x.experiment)
+    cell_x = CubeCell(robot_x, sim_x, rng_x, cube_settings(world_x))
     base = full["optimal"]
     cell_x.T_est = base.T_cmm_base  # CT is known from the full calibration (7.2.1)
     cov = np.where(np.isfinite(base.covariance), base.covariance, 0.0)
@@ -166,7 +166,8 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
     val_x_ds = cell_x.random_points("validation", n_val)
     opt_x = cell_x.measure_poses("optimal", spread_design.poses.q, spread_design.poses.tool)
     part_options = CalibrationOptions(scheme="generic", fix="none", prior=prior_full, free=PARTIAL_FREE)
-    cal_x = {"optimal": opt_x.measurements("partial_optimal.csv"), "random": random_x.measurements("partial_random.csv")}
+    cal_x = {"optimal": opt_x.measurements("partial_optimal.csv"),
+             "random": random_x.measurements("partial_random.csv")}
     val_x = val_x_ds.measurements("partial_validation.csv")
     partial = {k: calibrate(robot_x, d, part_options, val_x) for k, d in cal_x.items()}
     _write_data(data_dir, robot, {"partial_optimal": cal_x["optimal"], "partial_random": cal_x["random"],
@@ -220,11 +221,11 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
                                                                             for k, r in partial.items()},
         "variance_factor": {f"full_{k}": r.variance_factor for k, r in full.items()}
         | {f"partial_{k}": r.variance_factor for k, r in partial.items()},
-        "face_fraction": {"optimal": _face_fraction(opt_ds, world.experiment),
-                          "random": _face_fraction(random_ds, world.experiment)},
+        "face_fraction": {"optimal": _face_fraction(opt_ds, cube_settings(world)),
+                          "random": _face_fraction(random_ds, cube_settings(world))},
         "points_m": {"full_optimal": np.array(opt_ds.p).tolist(), "full_random": np.array(random_ds.p).tolist(),
                      "partial_optimal": np.array(opt_x.p).tolist(), "partial_random": np.array(random_x.p).tolist()},
-        "cube": {"center_m": list(world.experiment.cube_center_m), "size_m": world.experiment.cube_size_m},
+        "cube": {"center_m": list(cube_settings(world).cube_center_m), "size_m": cube_settings(world).cube_size_m},
         "thesis": {k: ref[k] for k in ("table_7_3", "table_7_5", "section_7_1", "section_7_2")},
         "time_s": time.perf_counter() - t_start,
     }
@@ -403,9 +404,15 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
              f"Measuring device: {'synthetic OCT scans localized by the pipeline' if s['cmm'] == 'oct' else 'ideal PZ'}"
              f"; unmodeled errors: {s['unmodeled']}. {s['counts']['points']} calibration points per design, "
              f"{s['counts']['validation']} validation points. Units: um, deg, mm as the thesis.", "",
+             *([("The synthetic OCT localizes the tip to about 1-2 um (fkcal oct-precision), far better than the "
+                 "real device's 15 um and 0.035 deg (7.1.1): its scans lack the real speckle, tissue background and "
+                 "refraction. The OCT-measured residuals below are therefore much smaller than the thesis'; the "
+                 "error-against-N sweeps use an ideal PZ device with the thesis' precision figures instead."), ""]
+               if s["cmm"] == "oct" else []),
              "## Identifiability at nominal (7.1.2)", "",
-             f"Unidentifiable: {', '.join(s['unidentifiable'])} (thesis: {', '.join(th['section_7_1']['unidentifiable'])});"
-             f" redundant: {', '.join(s['redundant']) or 'none'} (thesis: {', '.join(th['section_7_1']['redundant'])}).",
+             f"Unidentifiable: {', '.join(s['unidentifiable'])} "
+             f"(thesis: {', '.join(th['section_7_1']['unidentifiable'])}); redundant: "
+             f"{', '.join(s['redundant']) or 'none'} (thesis: {', '.join(th['section_7_1']['redundant'])}).",
              ""]
     for g in s["identifiability"].get("dependent", []):
         lines.append(f"- dependent {{{', '.join(g['names'])}}}: {g['cause']}")
@@ -438,7 +445,8 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
     lines += ["", "## Calibration points (Figure 7.4)", "",
               f"Fraction within 0.3 mm of a cube face: optimal {s['face_fraction']['optimal']:.2f}, random "
               f"{s['face_fraction']['random']:.2f}.", "", f"![points]({figures['points_full']})", "",
-              "## Error against N, full calibration (Figures 7.7-7.9)", "", s["sweeps"]["full"]["device_note"] + ".", "",
+              "## Error against N, full calibration (Figures 7.7-7.9)", "",
+              s["sweeps"]["full"]["device_note"] + ".", "",
               f"![error full]({figures['error_full']})", ""]
     lines += _paired_lines(s["sweeps"]["full"]["paired"])
     lines += ["## Tool exchange and partial calibration of links 3-4 (7.2)", "",
@@ -452,7 +460,8 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
                      f"{_deg(v.get('direction_rms_rad'))} | {_deg(v.get('direction_max_rad'))} | "
                      f"{_um(t['position_rms_m'])} / {_deg(t['direction_rms_rad'])} |")
     lines += ["", "Parameters (Table 7.4; the others held at the full calibration's values, sigma includes their "
-              "propagated uncertainty):", "", "| parameter | unit | true | optimal | 1 sigma | random | 1 sigma | thesis |",
+              "propagated uncertainty):", "",
+              "| parameter | unit | true | optimal | 1 sigma | random | 1 sigma | thesis |",
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, e in s["parameters_partial"].items():
         if name in PARTIAL_FREE:

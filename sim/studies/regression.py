@@ -47,7 +47,8 @@ def baseline_from(summary: dict) -> dict:
                          for n, e in per_n.items()
                          if n != "crossover_n" and e.get("n_pairs") and e["wilcoxon_p"] < SIGNIFICANT_P}
     return {"options": summary["options"], "bands": bands, "significant_signs": signs,
-            "rule": f"median weighted error within +-{BAND_SE:g} SE of the median (SE = {SE_MEDIAN} IQR/1.349/sqrt(K)); "
+            "rule": f"median weighted error within +-{BAND_SE:g} SE of the median "
+                    f"(SE = {SE_MEDIAN} IQR/1.349/sqrt(K)); "
                     f"paired sign kept where Wilcoxon p < {SIGNIFICANT_P}",
             "update": "fkcal sweep iriss --design random,d-optimal --n 6,10,20 --seeds 8 --unmodeled none "
                       "--n-validation 30 --out runs/baseline --update-baseline"}

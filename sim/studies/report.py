@@ -23,7 +23,7 @@ def convergence_figure(summary: dict) -> bytes:
     """Figures 6.6 and 6.7: cost per iteration, nested vs generic, for three CT guesses."""
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
     titles = {"good": "good CT guess (6.6a)", "bad": "r_mb,z off by 10 deg (6.6b)", "very_bad": "CT = 0 (6.7)"}
-    for ax, (name, curves) in zip(axes, summary["convergence"].items()):
+    for ax, (name, curves) in zip(axes, summary["convergence"].items(), strict=True):
         for scheme, style in (("nested", "o-"), ("generic", "s--")):
             cost = np.maximum(np.array(curves[scheme]), 1e-300)
             ax.semilogy(np.arange(cost.size), cost, style, ms=3, label=scheme)
@@ -40,7 +40,7 @@ def payload_figure(summary: dict) -> bytes:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
     payload = np.array(summary["validation_payload_n"])
     weights = sorted(set(payload.tolist()))
-    for ax, p in zip(axes, ("ct+dh", "ct+dh+c")):
+    for ax, p in zip(axes, ("ct+dh", "ct+dh+c"), strict=True):
         e = np.array(summary["errors"][p]["validation"]) * 1e3
         ax.boxplot([e[payload == w] for w in weights], tick_labels=[f"{w:g} N" for w in weights])
         ax.set_title(f"{PARAM_LABEL[p]}: validation points")

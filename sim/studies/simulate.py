@@ -147,7 +147,7 @@ def _simulate_into(
 def truth_json(robot: Robot, sim: Simulator) -> dict:
     layout = ParameterLayout.for_robot(robot)
     return {
-        "params": {n: float(v) for n, v in zip(layout.names, sim.beta_true)},
+        "params": {n: float(v) for n, v in zip(layout.names, sim.beta_true, strict=True)},
         "T_cmm_base": sim.world.T_cmm_base.tolist(),
         "T_flange_tool": {t.name: sim.T_flange_tools[k].tolist() for k, t in enumerate(robot.tools)},
         "torque_gain": sim.torque_gain.tolist(),

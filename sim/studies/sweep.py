@@ -121,7 +121,6 @@ def run_task(options: SweepOptions, seed: int, design: str, ns: tuple[int, ...])
         One row per N (:data:`COLUMNS`).
     """
     from calib.identify import CalibrationOptions
-    from sim.studies.experiment import CubeCell
 
     cell, world_robot = _world(options, seed)
     val = cell.random_points("validation", options.n_validation)
@@ -136,7 +135,7 @@ def run_task(options: SweepOptions, seed: int, design: str, ns: tuple[int, ...])
 
 def _world(options: SweepOptions, seed: int):
     """The seed's cell (registered), on the exchanged cartridge for a partial sweep."""
-    from sim.studies.experiment import CubeCell
+    from sim.studies.experiment import CubeCell, cube_settings
     from sim.studies.simulate import SimulateOptions, load_scene
     from sim.world import Simulator
 
@@ -145,7 +144,7 @@ def _world(options: SweepOptions, seed: int):
     robot, world = load_scene(sim_options)
     rng = np.random.default_rng([seed, 0])
     sim = Simulator(robot, world, rng)
-    cell = CubeCell(robot, sim, rng, world.experiment)
+    cell = CubeCell(robot, sim, rng, cube_settings(world))
     cell.register()
     return cell, robot
 
@@ -154,13 +153,13 @@ def _prior_options(options: SweepOptions, seed: int, cell):
     """The full calibration of the same seed (before the exchange), as the partial one's prior."""
     from calib.identify import CalibrationOptions, calibrate
     from calib.prior import Prior
-    from sim.studies.experiment import CubeCell
+    from sim.studies.experiment import CubeCell, cube_settings
     from sim.studies.simulate import SimulateOptions, load_scene
     from sim.world import Simulator
 
     robot, world = load_scene(SimulateOptions(options.scene, seed=seed, unmodeled=options.unmodeled, cmm=options.cmm))
     rng = np.random.default_rng([seed, 2])
-    full_cell = CubeCell(robot, Simulator(robot, world, rng), rng, world.experiment)
+    full_cell = CubeCell(robot, Simulator(robot, world, rng), rng, cube_settings(world))
     full_cell.register()
     data = full_cell.random_points("full calibration", N_FULL_PRIOR).measurements("full.csv")
     full = calibrate(robot, data, CalibrationOptions())
@@ -385,13 +384,13 @@ def _execute(options: SweepOptions, tasks: list[tuple]) -> Iterable[list[dict]]:
         for t in tasks:
             yield run_task(options, *t)
         return
+    import concurrent.futures
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     ctx = multiprocessing.get_context("spawn")  # no forked MuJoCo or BLAS state
-    with ProcessPoolExecutor(max_workers=min(options.workers, len(tasks)), mp_context=ctx) as pool:
+    with concurrent.futures.ProcessPoolExecutor(max_workers=min(options.workers, len(tasks)), mp_context=ctx) as pool:
         futures = [pool.submit(run_task, options, *t) for t in tasks]
-        for fut in as_completed(futures):
+        for fut in concurrent.futures.as_completed(futures):
             yield fut.result()
 
 

@@ -138,7 +138,8 @@ def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools
     payload.mass = 1e-6  # set per pose
     payload.inertia = [1e-9, 1e-9, 1e-9]
     T_world_cmm = np.linalg.inv(world.T_cmm_base)
-    device = spec.worldbody.add_body(name="device_link", pos=T_world_cmm[:3, 3].tolist(), quat=_quat(T_world_cmm[:3, :3]))
+    device = spec.worldbody.add_body(name="device_link", pos=T_world_cmm[:3, 3].tolist(),
+                                     quat=_quat(T_world_cmm[:3, :3]))
     device.add_site(name="device_site", size=[0.01, 0, 0])
     device.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.004, 0.004, 0], group=DEVICE_GROUP,
                     rgba=[0.2, 0.2, 0.2, 1], contype=0, conaffinity=0)
@@ -176,7 +177,8 @@ def compile_scene(robot: Robot, world: World, beta_true: np.ndarray, T_flange_to
     spec = build_spec(robot, world, beta_true, T_flange_tools)
     model = spec.compile()
     h = robot.n_joints
-    joint_ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"joint{i}_joint") for i in range(1, h + 1)])
+    joint_ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"joint{i}_joint")
+                          for i in range(1, h + 1)])
     site_ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site_name(t.name)) for t in robot.tools])
     return SceneModel(
         spec=spec,
@@ -196,7 +198,7 @@ def _hidden_joints(model: mujoco.MjModel, joint_ids: np.ndarray) -> dict:
     names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt)]
     bend = np.array([j for j, n in enumerate(names) if "_bend" in n], dtype=int)
     err = np.array([j for j, n in enumerate(names) if "_err" in n], dtype=int)  # in build order
-    out = {}
+    out: dict[str, np.ndarray] = {}
     if bend.size:
         out.update(hidden_qpos_adr=model.jnt_qposadr[bend].copy(), hidden_dof_adr=model.jnt_dofadr[bend].copy(),
                    hidden_stiffness=model.jnt_stiffness[bend].copy())

@@ -147,10 +147,11 @@ class Simulator:
         """The SMR's range error grows with the square of the incidence angle (thesis-like)."""
         un = self.world.unmodeled
         p = reading.p
+        assert p is not None  # only a reading is corrected, never a rejection
         u = p / np.linalg.norm(p)
         _, R = self.site_pose_in_cmm(tool)
         incidence = float(np.arccos(np.clip(np.dot(R[:, 2], -u), -1.0, 1.0)))
-        acceptance = float(getattr(self.world.device, "acceptance_rad", np.radians(30.0)))
+        acceptance = float(getattr(self.world.device, "acceptance_rad", None) or np.radians(30.0))
         return Reading(p + un.smr_incidence_m * (incidence / acceptance) ** 2 * u, reading.z, reading.rejected)
 
     def view(self, tool: int, name: str = "") -> SiteView:

@@ -225,7 +225,7 @@ class World:
         """Deviations drawn with the magnitudes of ``random_sigma`` (``--truth random``)."""
         layout = ParameterLayout.for_robot(robot)
         devs = {}
-        for name, kind in zip(layout.names, layout.kinds):
+        for name, kind in zip(layout.names, layout.kinds, strict=True):
             if kind in ("length", "angle") and name not in self.canonical:
                 devs[name] = float(rng.normal(0.0, self.random_sigma.get(kind, 0.0)))
         comp = self.compliance.copy()
@@ -315,7 +315,7 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
     check_file_format(data, WorldFileError)
     h = robot.n_joints
     layout = ParameterLayout.for_robot(robot)
-    kin_names = [n for n, k in zip(layout.names, layout.kinds) if k in ("length", "angle")]
+    kin_names = [n for n, k in zip(layout.names, layout.kinds, strict=True) if k in ("length", "angle")]
     truth = data.get("truth", {})
     if not isinstance(truth, dict):
         raise WorldFileError("truth: expected a table of deviations by parameter name")
