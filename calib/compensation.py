@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from calib.data import csv_numbers
 from calib.errors import DataError, RobotFileError
 from calib.ik import solve_ik_many
 from calib.kinematics import tool_poses
@@ -85,20 +85,6 @@ class Compensation:
     uncompensated_error_m: np.ndarray | None
 
 
-def _numbers(row, cols, col, source, line):
-    out = []
-    for name in cols:
-        cell = row[col[name]].strip()
-        try:
-            v = float(cell)
-        except ValueError:
-            raise DataError(f"{source}, row {line}, column {name}: expected a number, got {cell!r}") from None
-        if not math.isfinite(v):
-            raise DataError(f"{source}, row {line}, column {name}: expected a finite number, got {cell!r}")
-        out.append(v)
-    return out
-
-
 def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
     """Parse a targets CSV (module docstring) for a robot.
 
@@ -143,7 +129,7 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
             raise DataError(f"{source}, row {line}: {len(row)} fields, header has {len(header)}")
         for g, cols in groups.items():
             if present[g]:
-                values[g].append(_numbers(row, cols, col, source, line))
+                values[g].append(csv_numbers(row, cols, col, source, line))
         if "tool" in col:
             cell = row[col["tool"]].strip()
             try:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.errors import DataError
+from calib.errors import CalibError, DataError
 from calib.robot import MAX_ABS, Robot
 
 UNIT_TOLERANCE = 1e-4  # |norm - 1| allowed for a measured direction (CSV rounding)
@@ -164,6 +164,27 @@ def load_measurements(path: str | Path, robot: Robot) -> Measurements:
     return parse_measurements(text, robot, source=str(path))
 
 
+def csv_numbers(
+    row: list[str], names: list[str], col: dict[str, int], source: str, line: int, error: type[CalibError] = DataError
+) -> list[float]:
+    """The finite numbers in the named columns of one CSV row.
+
+    Raises:
+        error: one line naming the file, the row (file line) and the column.
+    """
+    out = []
+    for name in names:
+        cell = row[col[name]].strip()
+        try:
+            v = float(cell)
+        except ValueError:
+            raise error(f"{source}, row {line}, column {name}: expected a number, got {cell!r}") from None
+        if not math.isfinite(v):
+            raise error(f"{source}, row {line}, column {name}: expected a finite number, got {cell!r}")
+        out.append(v)
+    return out
+
+
 def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measurements:
     """Parse measurement CSV text (see module docstring) and validate it."""
     reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")))  # a spreadsheet's UTF-8 BOM
@@ -205,16 +226,7 @@ def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measur
             continue
         if len(row) != len(header):
             raise DataError(f"{source}, row {line_no}: {len(row)} fields, header has {len(header)}")
-        vals = []
-        for name in numeric:
-            cell = row[col[name]].strip()
-            try:
-                v = float(cell)
-            except ValueError:
-                raise DataError(f"{source}, row {line_no}, column {name}: expected a number, got {cell!r}") from None
-            if not math.isfinite(v):
-                raise DataError(f"{source}, row {line_no}, column {name}: expected a finite number, got {cell!r}")
-            vals.append(v)
+        vals = csv_numbers(row, numeric, col, source, line_no)
         if "tool" in col:
             cell = row[col["tool"]].strip()
             try:

@@ -218,7 +218,7 @@ def analyze(
                 break
     Vn = V[:, null]
     P = Vn @ Vn.T  # projector onto the null space: basis-independent coupling
-    groups = _components(flagged, P)
+    groups = coupled_groups(flagged, P)
     # Gimbal lock (5.1.2): CT Euler angles dependent among themselves. With a sequence
     # such as ZYZ at r2 = 0 the locked pair turns about the base z axis too, so it lands
     # in the base-frame group and cannot be told apart from 5.3.3 by group membership.
@@ -279,8 +279,9 @@ def analyze(
     )
 
 
-def _components(flagged: list[int], P: np.ndarray) -> list[list[int]]:
-    """Connected components of the flagged parameters under null-space coupling."""
+def coupled_groups(flagged: list[int], P: np.ndarray) -> list[list[int]]:
+    """Connected components of the flagged parameters under null-space coupling P (3.43):
+    u and v are coupled when P_uv^2 > TOL_VECTOR P_uu P_vv."""
     remaining = list(flagged)
     groups = []
     while remaining:

@@ -51,7 +51,14 @@ from scipy.stats import chi2
 
 from calib.data import Measurements
 from calib.errors import DataError, InsufficientDataError, ParameterError
-from calib.identifiability import TOL_REDUNDANT, TOL_SINGULAR, TOL_VECTOR, IdentifiabilityReport, analyze
+from calib.identifiability import (
+    TOL_REDUNDANT,
+    TOL_SINGULAR,
+    TOL_VECTOR,
+    IdentifiabilityReport,
+    analyze,
+    coupled_groups,
+)
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
 from calib.parameters import ct_from_transform, nominal_vector
@@ -265,7 +272,7 @@ def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -
                     break
         Vn = V[:, null]
         P = Vn @ Vn.T
-        for comp in _coupled(flagged, P):
+        for comp in coupled_groups(flagged, P):
             groups.append(tuple(names[keep[u]] for u in comp))
         in_null[keep[flagged]] = True
         cond = math.inf if (zero.any() or null.size) else float(S[0] / S[-1])
@@ -289,22 +296,6 @@ def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -
         std[name] = float(np.sqrt(cov[u, u]))
         scaled_crb[name] = float(scaled[np.searchsorted(keep, u)])
     return Uncertainty(cov, std, std_apriori, scaled_crb, cond, tuple(groups), rank, dof, variance_factor)
-
-
-def _coupled(flagged: list[int], P: np.ndarray) -> list[list[int]]:
-    """Connected components of the flagged columns under null-space coupling P."""
-    remaining, out = list(flagged), []
-    while remaining:
-        stack, comp = [remaining.pop(0)], []
-        while stack:
-            u = stack.pop()
-            comp.append(u)
-            for v in list(remaining):
-                if P[u, v] ** 2 > TOL_VECTOR * P[u, u] * P[v, v]:
-                    remaining.remove(v)
-                    stack.append(v)
-        out.append(sorted(comp))
-    return out
 
 
 def _finite_or_none(value):

@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 from pathlib import Path
 
 import numpy as np
 
-from calib.data import load_measurements
+from calib.data import csv_numbers, load_measurements
 from calib.design.errors import DesignError
 from calib.design.information import Candidates
 from calib.errors import CalibError
@@ -65,16 +64,7 @@ def load_pool(path: str | Path, robot: Robot) -> Candidates:
             continue
         if len(row) != len(header):
             raise DesignError(f"{path}, row {line}: {len(row)} fields, header has {len(header)}")
-        vals = []
-        for name in names:
-            cell = row[col[name]].strip()
-            try:
-                v = float(cell)
-            except ValueError:
-                raise DesignError(f"{path}, row {line}, column {name}: expected a number, got {cell!r}") from None
-            if not math.isfinite(v):
-                raise DesignError(f"{path}, row {line}, column {name}: expected a finite number, got {cell!r}")
-            vals.append(v)
+        vals = csv_numbers(row, names, col, str(path), line, DesignError)
         t = 0
         if "tool" in col:
             cell = row[col["tool"]].strip()

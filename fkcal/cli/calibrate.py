@@ -344,7 +344,7 @@ def register(sub) -> None:
 
     i = sub.add_parser("identifiability", help="find unidentifiable parameters (chapter 3)")
     i.add_argument("--robot", required=True)
-    i.add_argument("--data", required=True, help="measured or designed poses (CSV)")
+    i.add_argument("--data", required=True, help="measured poses (CSV with the measurement columns)")
     i.add_argument("--params", choices=list(PARAMETER_SETS), default=None)
     i.add_argument("--joint-sigma", help="encoder noise per joint q1..qh [rad or m], for V_e (3.3)")
     i.add_argument("--bias", help="variance-bias test (3.50): NAME=BOUND,... [SI]")

@@ -84,5 +84,6 @@ def write_pages(
     atomic_write_text(out / "report.md", markdown(names))
     embedded = {k: "data:image/png;base64," + base64.b64encode(v).decode() for k, v in pngs.items()}
     atomic_write_text(out / "report.html", markdown_to_html(markdown(embedded), title))
-    atomic_write_text(out / "summary.json", json_text(summary.get("_kind", "summary"), summary, sort_keys=True))
+    doc = {k: v for k, v in summary.items() if k != "_kind"}
+    atomic_write_text(out / "summary.json", json_text(summary.get("_kind", "summary"), doc, sort_keys=True))
     return out / "report.html"
