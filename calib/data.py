@@ -185,6 +185,24 @@ def csv_numbers(
     return out
 
 
+def _numeric_block(raw: list[list[str]], columns: list[int]) -> np.ndarray | None:
+    """The finite float block of these columns, or None if any cell is not a finite number."""
+    try:
+        arr = np.array([[row[c] for c in columns] for row in raw], dtype=str).astype(float)
+    except ValueError:
+        return None
+    return arr if np.all(np.isfinite(arr)) else None
+
+
+def _integer_column(raw: list[list[str]], column: int) -> np.ndarray | None:
+    """An integer column, or None if any cell is not an integer (as ``int()`` reads it)."""
+    cells = [row[column].strip() for row in raw]
+    try:
+        return np.array([int(c) for c in cells], dtype=int)
+    except ValueError:
+        return None
+
+
 def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measurements:
     """Parse measurement CSV text (see module docstring) and validate it."""
     reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")))  # a spreadsheet's UTF-8 BOM
@@ -220,35 +238,42 @@ def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measur
     if extra_tau:
         raise DataError(f"{source}: column '{extra_tau[0]}' but the robot file has only {h} joints")
     numeric = required + (tau_cols if all(has_tau) else [])
-    values, tools, rows = [], [], []
+    raw, rows = [], []
     for line_no, row in enumerate(reader, start=2):
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != len(header):
             raise DataError(f"{source}, row {line_no}: {len(row)} fields, header has {len(header)}")
-        vals = csv_numbers(row, numeric, col, source, line_no)
-        if "tool" in col:
-            cell = row[col["tool"]].strip()
-            try:
-                t = int(cell)
-            except ValueError:
-                raise DataError(
-                    f"{source}, row {line_no}, column tool: expected an integer index, got {cell!r}"
-                ) from None
-        else:
-            t = 0
-        values.append(vals)
-        tools.append(t)
+        raw.append(row)
         rows.append(line_no)
-    if not values:
+    if not raw:
         raise DataError(f"{source}: no data rows")
-    arr = np.array(values, dtype=float)
+    # Parse every column at once; on any bad cell, the row-by-row pass names it exactly.
+    arr = _numeric_block(raw, [col[n] for n in numeric])
+    if arr is None:
+        for row, line_no in zip(raw, rows, strict=True):
+            csv_numbers(row, numeric, col, source, line_no)
+        raise AssertionError("unreachable: a cell failed the block parse but not the row parse")
+    if "tool" in col:
+        tools = _integer_column(raw, col["tool"])
+        if tools is None:
+            for row, line_no in zip(raw, rows, strict=True):
+                cell = row[col["tool"]].strip()
+                try:
+                    int(cell)
+                except ValueError:
+                    raise DataError(
+                        f"{source}, row {line_no}, column tool: expected an integer index, got {cell!r}"
+                    ) from None
+            raise AssertionError("unreachable: a tool cell failed the block parse but not the row parse")
+    else:
+        tools = np.zeros(len(raw), dtype=int)
     nq, nd = h, len(axes)
     q = arr[:, :nq]
     p = arr[:, nq : nq + 3]
     directions = arr[:, nq + 3 : nq + 3 + 3 * nd].reshape(arr.shape[0], nd, 3)
     tau = arr[:, nq + 3 + 3 * nd :] if all(has_tau) else None
-    data = Measurements(q, tau, np.array(tools, dtype=int), p, directions, source, np.array(rows))
+    data = Measurements(q, tau, tools, p, directions, source, np.array(rows))
     validate(data, robot)
     return data
 

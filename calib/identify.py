@@ -47,7 +47,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtrc  # chi-square upper tail, without importing scipy.stats (0.4 s)
 
 from calib.data import Measurements
 from calib.errors import DataError, InsufficientDataError, ParameterError
@@ -551,7 +551,7 @@ def _local_minimum(
 ) -> tuple[bool, float, str]:
     """The local-minimum test (module docs): (suspected, chi-square p, reason)."""
     S = solved.sol.cost
-    p = float(chi2.sf(S, dof)) if dof > 0 else float("nan")
+    p = float(chdtrc(dof, S)) if dof > 0 else float("nan")
     if not solved.sol.converged:
         return False, p, ""
     if dof > 0 and p < LOCAL_MINIMUM_P and S / dof > LOCAL_MINIMUM_FACTOR:
@@ -741,7 +741,7 @@ def calibrate(
     beta, sol, robust = solved.beta, solved.sol, solved.robust
     spec = replace(spec, free_idx=free_idx)
     pred = model.predict(beta)
-    _, J = model.jacobian(beta, free_idx)
+    r_final, J = model.jacobian(beta, free_idx)
     unc = uncertainty(J, free, sol.cost, n_eq)
     held: tuple[str, ...] = ()
     std_conditional: dict[str, float] = {}
@@ -751,7 +751,8 @@ def calibrate(
         unc = _with_prior_uncertainty(model, beta, free, held, options.prior, unc)
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
-    diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed)
+    diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
+                    jacobian=(r_final, J))
     warnings += diag.warnings
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free)
     if suspected and diag.outliers and options.loss == "linear":

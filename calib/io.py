@@ -99,14 +99,23 @@ def json_document(kind: str, payload: dict[str, Any], version: int = FORMAT_VERS
     return {"format": f"fkcal.{kind}/{version}", **{k: v for k, v in payload.items() if k != "format"}}
 
 
-def json_text(kind: str, payload: dict[str, Any], sort_keys: bool = False) -> str:
-    """The JSON text of :func:`json_document` (non-finite floats become ``null``)."""
-    return json.dumps(_finite(json_document(kind, payload)), indent=1, sort_keys=sort_keys, allow_nan=False) + "\n"
+def json_text(kind: str, payload: dict[str, Any], sort_keys: bool = False, compact: bool = False) -> str:
+    """The JSON text of :func:`json_document` (non-finite floats become ``null``).
+
+    Args:
+        compact: One line, no indentation: several times faster (the C encoder) for
+            documents of many rows.
+    """
+    doc = _finite(json_document(kind, payload))
+    indent = None if compact else 1
+    return json.dumps(doc, indent=indent, sort_keys=sort_keys, allow_nan=False) + "\n"
 
 
-def write_json(path: str | os.PathLike, kind: str, payload: dict[str, Any], sort_keys: bool = False) -> Path:
+def write_json(
+    path: str | os.PathLike, kind: str, payload: dict[str, Any], sort_keys: bool = False, compact: bool = False
+) -> Path:
     """Write a JSON document of ``kind`` atomically."""
-    return atomic_write_text(path, json_text(kind, payload, sort_keys))
+    return atomic_write_text(path, json_text(kind, payload, sort_keys, compact))
 
 
 def _finite(obj: Any) -> Any:

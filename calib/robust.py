@@ -28,7 +28,7 @@ import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy import stats
+from scipy.special import chdtri  # chi-square quantiles, without importing scipy.stats
 
 from calib.errors import ParameterError
 from calib.solvers import SolveResult, SolverOptions, solve
@@ -56,7 +56,7 @@ def threshold(r_eff: int) -> float:
     Returns:
         k [whitened units, i.e. multiples of sigma].
     """
-    return float(np.sqrt(stats.chi2.ppf(THRESHOLD_QUANTILE, r_eff)))
+    return float(np.sqrt(chdtri(r_eff, 1.0 - THRESHOLD_QUANTILE)))
 
 
 def loss_weights(s: np.ndarray, loss: str, k: float) -> np.ndarray:

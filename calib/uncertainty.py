@@ -393,6 +393,7 @@ def diagnose(
     bootstrap: int = 0,
     cv: int = 0,
     seed: int = 0,
+    jacobian: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Diagnostics:
     """Everything of issue 13 items 4-5 after a solve, from the generic scheme's Jacobian.
 
@@ -405,6 +406,8 @@ def diagnose(
         bootstrap: Replicates (0: none).
         cv: Folds (0: none).
         seed: Seed; the bootstrap and CV draw from independent child streams of it.
+        jacobian: The whitened residual and generic Jacobian of the free parameters at
+            ``beta`` if the caller has them (saves one evaluation on large data sets).
 
     Returns:
         The :class:`Diagnostics`.
@@ -413,7 +416,7 @@ def diagnose(
     N = data.n_poses
     block = model.m // N
     r_eff = spec.robot.measurement.effective_dimension
-    r, J = model.jacobian(beta, spec.free_idx)
+    r, J = model.jacobian(beta, spec.free_idx) if jacobian is None else jacobian
     groups = configurations(data.q)
     cov = sandwich_covariance(r, J, groups, block, weights)
     w_rows = np.repeat(np.ones(N) if weights is None else np.asarray(weights, float), block)

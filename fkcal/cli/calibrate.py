@@ -206,7 +206,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     for warning in result.warnings:
         print(f"warning: {warning}", file=out)
     if args.out:
-        write_output_json(args.out, "result", result.to_json())
+        write_output_json(args.out, "result", result.to_json(), n_rows=data.n_poses)
         print(f"wrote {args.out}", file=out)
     if result.code is Status.LOCAL_MINIMUM_SUSPECTED:
         print(f"fkcal: local minimum suspected ({result.status}); the result is not a calibration",

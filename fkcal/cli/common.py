@@ -108,14 +108,19 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
             raise UsageError(f"{option} {path}: is the input {resolved[real]}; choose another output file")
 
 
-def write_output_json(path: str, kind: str, payload: dict[str, Any]) -> None:
-    """Write a JSON document (``"format": "fkcal.<kind>/1"``) to a file, or to stdout for ``-``."""
+COMPACT_ROWS = 5000  # above this many data rows a JSON document is written on one line (C encoder)
+
+
+def write_output_json(path: str, kind: str, payload: dict[str, Any], n_rows: int = 0) -> None:
+    """Write a JSON document (``"format": "fkcal.<kind>/1"``) to a file, or to stdout for ``-``;
+    compact (one line) when it carries more than :data:`COMPACT_ROWS` data rows."""
     from calib.io import json_text, write_json
 
+    compact = n_rows > COMPACT_ROWS
     if path == "-":
-        sys.stdout.write(json_text(kind, payload))
+        sys.stdout.write(json_text(kind, payload, compact=compact))
         return
-    write_json(path, kind, payload)
+    write_json(path, kind, payload, compact=compact)
 
 
 def console(*outputs: str | None):
