@@ -477,6 +477,7 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
               "## Error against N, partial calibration (Figures 7.14-7.16)", "",
               f"![error partial]({figures['error_partial']})", ""]
     lines += _paired_lines(s["sweeps"]["partial"]["paired"])
+    lines += _partial_finding(s)
     lines += ["## What the simulator does and does not reproduce", "",
               "Figure 7.14's crossover (optimal worse than random at large N) is attributed by the thesis to "
               "unmodeled behaviour of the real robot. The crossover N of the partial sweep above is "
@@ -485,6 +486,28 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
               "design (see --unmodeled thesis-like for a larger error budget).", "",
               f"Run time {s['time_s']:.0f} s."]
     return "\n".join(lines)
+
+
+def _partial_finding(s: dict) -> list[str]:
+    """What the partial sweep says about optimal against random design, in numbers."""
+    part = s["error_vs_n"].get("partial", {})
+    opt, rnd = part.get("optimal", {}), part.get("random", {})
+    ns = [n for n in opt if n in rnd and opt[n]["median_weighted_error_m"] and rnd[n]["median_weighted_error_m"]]
+    if not ns:
+        return []
+    ratios = {n: opt[n]["median_weighted_error_m"] / rnd[n]["median_weighted_error_m"] for n in ns}
+    if min(ratios.values()) <= 1.0:
+        return []
+    shown = ", ".join(f"N = {n}: {r:.2f}" for n, r in sorted(ratios.items(), key=lambda kv: int(kv[0])))
+    return [
+        f"In the partial calibration the optimal points are worse than random ones at every N (median e_w ratio "
+        f"{shown}); the thesis saw the same direction at large N (Figure 7.14, ~7 um). The simulator shows why "
+        "without unmodeled errors: the held parameters are the full calibration's estimates, and some of them "
+        "(alpha1, alpha2: scaled CRB ~5e4 in the full calibration) are individually poorly determined, their errors "
+        "compensated in the full model by the links 3-4 values the exchange replaces. The D-optimal design of the "
+        "freed parameters alone (7.7) concentrates the points where those held errors are not re-absorbed; spread "
+        "random points average them out. A design that also weighs the held parameters' covariance (the "
+        "propagation of docs/partial-calibration.md) is the remedy this suggests.", ""]
 
 
 def _param_row(name: str, e: dict, to_display, unit_of) -> str:
