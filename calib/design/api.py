@@ -11,7 +11,8 @@ docs/design.md derives every step; this module wires them:
    certificate), then either rounding + exchange ("pool") or the point-by-point search
    over continuous joint values ("point");
 5. the result: criterion value, log det F, D-efficiency against N times the relaxed
-   optimum, per-point constraint check, and the CRB of every free parameter.
+   optimum, per-point constraint check (with the self-collision veto of a ``[collision]``
+   table), and the CRB of every free parameter.
 """
 
 from __future__ import annotations
@@ -58,7 +59,8 @@ class DesignResult:
         n_min: ceil(n_free / r) (4.10).
         method: "pool" or "point".
         seed: Random seed.
-        constraints_satisfied: Per pose, whether every constraint holds at the prior.
+        constraints_satisfied: Per pose, whether every constraint holds at the prior (and,
+            with a ``[collision]`` check, the pose does not self-collide).
         crb_std: 1-sigma Cramer-Rao bound of every free parameter for this design [SI].
         scale: Parameter scaling d_j (3.32) used by A and E [1/SI unit].
         n_candidates: Candidates considered (after the constraint filter).
@@ -182,14 +184,20 @@ def design(
         joint_sigma = np.array(con.joint_sigma)
     beta = nominal_vector(robot) if prior is None else np.asarray(prior, dtype=float)
     layout = ParameterLayout.for_robot(robot)
-    warnings: list[str] = []
+    warnings: list[str] = [] if con.collision is None else list(con.collision.notes)
     probe = InformationModel(robot, beta, layout.names, None)  # validates beta
     if pool is not None:
         ok = con.satisfied(pool.q, probe.features(pool))
         if not ok.any():
             raise DesignError(f"{con.source}: no pool pose satisfies the constraints at the prior model")
         if not ok.all():
-            warnings.append(f"{int((~ok).sum())} of {pool.n} pool poses violate the constraints and were dropped")
+            hit = ""
+            if con.collision is not None:
+                plain = np.all(con.evaluate(pool.q, probe.features(pool)) >= 0.0, axis=1)
+                hit = f" ({int((plain & ~ok).sum())} of them self-collide)"
+            warnings.append(
+                f"{int((~ok).sum())} of {pool.n} pool poses violate the constraints{hit} and were dropped"
+            )
         candidates = pool.subset(ok)
     else:
         candidates = sample_feasible(probe, con, pool_size if method == "pool" else SCREEN_SIZE, rng)

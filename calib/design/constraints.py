@@ -23,8 +23,17 @@
     h = 0.04
     sigma_th = 1.3e-3
     r = 2e-4
+    [collision]                     # self-collision veto on an MJCF scene (calib.design.collision)
+    scene = "scene.xml"             # relative to this file's folder
+    joints = ["joint1_joint", ...]  # default joint{i}_joint, else joint{i}
+    margin_m = 0.0                  # a pair closer than this counts as a contact [m]
+    ignore = [["link1_link", "link3_link"]]   # body pairs allowed to touch
 
-Every constraint is written ``g(q) >= 0`` so an optimizer can use it directly.
+Every constraint is written ``g(q) >= 0`` so an optimizer can use it directly, except the
+self-collision veto: contact is a yes/no answer with no useful gradient, so it is not a
+column of :meth:`Constraints.evaluate`; :meth:`Constraints.satisfied` applies it on top
+(the sampler and the pool filter reject colliding poses, the point-by-point search
+rejects a colliding optimum and tries its next start).
 """
 
 from __future__ import annotations
@@ -36,13 +45,14 @@ from pathlib import Path
 
 import numpy as np
 
+from calib.design.collision import CollisionCheck
 from calib.design.errors import DesignError
 from calib.design.information import PoseFeatures
 from calib.design.spread import Spread
 from calib.robot import Robot
 
 FORMAT = 1
-_TOP = {"format", "tools", "joints", "workspace", "tool_angle", "facing", "noise", "spread"}
+_TOP = {"format", "tools", "joints", "workspace", "tool_angle", "facing", "noise", "spread", "collision"}
 _KEYS = {
     "joints": {"limits"},
     "workspace": {"frame", "min", "max"},
@@ -50,6 +60,7 @@ _KEYS = {
     "facing": {"max_deg"},
     "noise": {"joint_sigma"},
     "spread": {"joint", "h", "sigma_th", "r"},
+    "collision": {"scene", "joints", "margin_m", "ignore"},
 }
 FRAMES = ("cmm", "base")
 
@@ -90,6 +101,8 @@ class Constraints:
         spread: Optional spread term of the point-by-point objective (7.7).
         joint_sigma: Optional encoder noise per joint, shape (h,) [rad or m].
         source: Where the constraints came from, for messages.
+        collision: Optional self-collision veto (not a column of :meth:`evaluate`; part of
+            :meth:`satisfied`).
     """
 
     limits: np.ndarray
@@ -100,6 +113,7 @@ class Constraints:
     spread: Spread | None = None
     joint_sigma: tuple[float, ...] | None = None
     source: str = "<constraints>"
+    collision: CollisionCheck | None = None
 
     @classmethod
     def for_robot(cls, robot: Robot) -> Constraints:
@@ -142,9 +156,21 @@ class Constraints:
             cols.append((np.sum(feat.z_m * u, axis=1) - math.cos(math.radians(self.facing.max_deg)))[:, None])
         return np.concatenate(cols, axis=1) - margin
 
+    def collides(self, q: np.ndarray) -> np.ndarray:
+        """Per pose: the self-collision veto rejects it, shape (N,) bool (all False without one)."""
+        q = np.asarray(q, dtype=float)
+        if self.collision is None:
+            return np.zeros(q.shape[0], dtype=bool)
+        return self.collision.collides(q)
+
     def satisfied(self, q: np.ndarray, feat: PoseFeatures) -> np.ndarray:
-        """Per pose: every constraint holds, shape (N,) bool."""
-        return np.all(self.evaluate(q, feat) >= 0.0, axis=1)
+        """Per pose: every constraint holds and, with a collision check, no self-collision,
+        shape (N,) bool (the contact check runs only on poses that pass the others)."""
+        ok = np.all(self.evaluate(q, feat) >= 0.0, axis=1)
+        if self.collision is not None and ok.any():
+            idx = np.flatnonzero(ok)
+            ok[idx[self.collision.collides(np.asarray(q)[idx])]] = False
+        return ok
 
 
 def _err(source: str, where: str, what: str) -> DesignError:
@@ -175,8 +201,52 @@ def _vec3(table: dict, key: str, source: str, where: str) -> tuple[float, float,
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
-def constraints_from_dict(data: dict, robot: Robot, source: str = "design.toml") -> Constraints:
+def _collision(t: dict, robot: Robot, limits: np.ndarray, source: str, base: Path | None) -> CollisionCheck:
+    scene = t.get("scene")
+    if scene is None:
+        raise _err(source, "collision", "missing key 'scene' (an MJCF file)")
+    if not isinstance(scene, str) or not scene:
+        raise _err(source, "collision.scene", f"expected an MJCF file name, got {scene!r}")
+    path = Path(scene)
+    if not path.is_absolute() and base is not None:
+        path = base / path
+    joints = t.get("joints")
+    h = robot.n_joints
+    if joints is not None and (
+        not isinstance(joints, list) or len(joints) != h or not all(isinstance(x, str) and x for x in joints)
+    ):
+        raise _err(source, "collision.joints", f"expected {h} MJCF joint names (one per robot joint), got {joints!r}")
+    margin = _num(t, "margin_m", source, "collision", 0.0)
+    if margin < 0:
+        raise _err(source, "collision.margin_m", f"expected a distance >= 0 [m], got {margin}")
+    ignore = t.get("ignore", [])
+    ok = isinstance(ignore, list) and all(
+        isinstance(p, list) and len(p) == 2 and all(isinstance(x, str) and x for x in p) for p in ignore
+    )
+    if not ok:
+        raise _err(source, "collision.ignore", f"expected a list of [body, body] name pairs, got {ignore!r}")
+    return CollisionCheck(
+        path,
+        limits,
+        joints=None if joints is None else tuple(joints),
+        margin=margin,
+        ignore=tuple((p[0], p[1]) for p in ignore),
+        kinds=tuple(j.kind for j in robot.joints),
+        where=f"{source}: collision",
+    )
+
+
+def constraints_from_dict(
+    data: dict, robot: Robot, source: str = "design.toml", base: str | Path | None = None
+) -> Constraints:
     """Build :class:`Constraints` from parsed design.toml tables (see module docstring).
+
+    Args:
+        data: The parsed tables.
+        robot: The robot the constraints are for.
+        source: Where the tables came from, for messages.
+        base: Folder a relative ``[collision] scene`` is resolved in (the design.toml's;
+            default: the working directory).
 
     Raises:
         DesignError: one line naming the file, the key and what is expected.
@@ -269,7 +339,10 @@ def constraints_from_dict(data: dict, robot: Robot, source: str = "design.toml")
         if not ok:
             raise _err(source, "noise.joint_sigma", f"expected {h} numbers >= 0 [rad or m], got {v!r}")
         js = tuple(float(x) for x in v)
-    return Constraints(limits, tuple(int(x) for x in tools), ws, ta, fc, sp, js, source)
+    col = None
+    if "collision" in data:
+        col = _collision(data["collision"], robot, limits, source, None if base is None else Path(base))
+    return Constraints(limits, tuple(int(x) for x in tools), ws, ta, fc, sp, js, source, col)
 
 
 def load_constraints(path: str | Path, robot: Robot) -> Constraints:
@@ -288,4 +361,4 @@ def load_constraints(path: str | Path, robot: Robot) -> Constraints:
         raise DesignError(f"{path}: not valid TOML ({err})") from None
     except (OSError, UnicodeDecodeError) as err:
         raise DesignError(f"{path}: cannot read ({err})") from None
-    return constraints_from_dict(data, robot, source=str(path))
+    return constraints_from_dict(data, robot, source=str(path), base=path.parent)

@@ -7,6 +7,14 @@ random feasible poses with the batched criterion and polishes the ``n_starts`` b
 SLSQP (constraint functions g(q) >= 0, joint limits as bounds, forward-difference
 gradients from one batched evaluation of h + 1 poses). Finally every seed pose is
 re-optimized once against the others (a coordinate exchange), which only lowers Phi.
+
+Self-collision (``[collision]``, :mod:`calib.design.collision`): contact is a yes/no
+answer of the pose and not differentiable in q (the nearest pair's signed distance jumps
+from pair to pair and has kinks; meshes are convex hulls), so it is not an SLSQP
+constraint. Screen and seed poses that collide
+are dropped once; an SLSQP optimum that collides is rejected and the search polishes the
+next start instead (up to :data:`COLLISION_START_FACTOR` times ``n_starts`` starts); if
+every polished optimum collides the best screened pose, which does not, is kept.
 """
 
 from __future__ import annotations
@@ -20,11 +28,12 @@ from scipy.optimize import minimize
 
 from calib.design.constraints import Constraints
 from calib.design.criteria import Criterion, value
-from calib.design.errors import SingularDesignError
+from calib.design.errors import DesignError, SingularDesignError
 from calib.design.information import Candidates, InformationModel
 
 MARGIN = 1e-9  # constraints are tightened by this while optimizing (m, or cosine)
 FD_RELATIVE_STEP = 1e-7  # forward-difference step per joint, relative to its range
+COLLISION_START_FACTOR = 3  # with a collision veto: at most this many times n_starts starts polished
 
 
 @dataclass(frozen=True)
@@ -108,7 +117,11 @@ def _best_next(info, con, crit, scale, F_base, q_others, screen: Candidates, n_s
     f = np.where(np.all(g >= 0, axis=1), f, np.inf)
     order = np.argsort(f, kind="stable")
     best_q, best_tool, best_f = screen.q[order[0]].copy(), int(screen.tool[order[0]]), float(f[order[0]])
-    for k in order[:n_starts]:
+    veto = con.collision is not None
+    accepted = 0
+    for k in order[: n_starts * (COLLISION_START_FACTOR if veto else 1)]:
+        if accepted >= n_starts:
+            break
         if not np.isfinite(f[k]):
             continue
         obj = _Objective(info, con, crit, scale, F_base, q_others, int(screen.tool[k]))
@@ -124,6 +137,9 @@ def _best_next(info, con, crit, scale, F_base, q_others, screen: Candidates, n_s
                 options={"maxiter": 100, "ftol": 1e-10},
             )
         x = np.clip(res.x, obj.lo, obj.hi)
+        if veto and con.collides(x[None])[0]:
+            continue  # contact is not differentiable: reject this optimum, polish the next start
+        accepted += 1
         fx, gx = obj.batch_values(x[None], np.array([obj.tool]))
         if np.all(gx >= -MARGIN) and fx[0] < best_f:
             best_q, best_tool, best_f = x, obj.tool, float(fx[0])
@@ -151,8 +167,10 @@ def pointwise_design(
         N: Number of poses.
         criterion: D, A or E.
         scale: Parameter scaling d (3.32), shape (n,).
-        screen: Feasible poses screened at every step (the SLSQP starts come from them).
-        seed_pool: Feasible random poses the seed is drawn from, in order.
+        screen: Feasible poses screened at every step (the SLSQP starts come from them);
+            with a collision veto, colliding ones are dropped first.
+        seed_pool: Feasible random poses the seed is drawn from, in order (colliding ones
+            dropped likewise).
         rng: Random generator (reserved for future random restarts; unused draws keep
             the output a function of the seed only).
         n_starts: SLSQP starts per pose.
@@ -168,6 +186,11 @@ def pointwise_design(
             f"N = {N} poses give at most {N * r} effective equations for {n} free parameters; "
             f"N_min = ceil(n / r) = {n_min} (4.10)"
         )
+    if constraints.collision is not None:
+        screen = screen.subset(~constraints.collides(screen.q))
+        seed_pool = seed_pool.subset(~constraints.collides(seed_pool.q))
+        if screen.n == 0:
+            raise DesignError(f"{constraints.source}: every screened pose self-collides")
     Bseed = info.blocks(seed_pool) / scale
     k = n_min
     while k <= min(N, seed_pool.n) and not np.isfinite(

@@ -4,7 +4,9 @@ Without a workspace box: joint values uniform within the (narrowed) limits, reje
 unless feasible. With one: tool-point targets uniform in the box, solved by a batched
 damped-least-squares inverse kinematics on the prior model from uniform random starts
 (the start also picks the redundant joints, e.g. IRISS' tool spin), then the same
-rejection. Deterministic for a given ``numpy.random.Generator`` state.
+rejection. With a ``[collision]`` check, :meth:`Constraints.satisfied` also rejects
+self-colliding poses (the contact check runs on the poses that pass every other
+constraint). Deterministic for a given ``numpy.random.Generator`` state.
 """
 
 from __future__ import annotations
@@ -86,7 +88,8 @@ def sample_feasible(
                 count += int(keep.sum())
         if count >= n:
             return Candidates.concat(got).subset(np.arange(n))
+    which = "workspace, tool angle, facing, joint limits" + (", self-collision" if constraints.collision else "")
     raise DesignError(
         f"{constraints.source}: found only {count} feasible poses of {n} wanted in {tried} random tries; "
-        "the constraints (workspace, tool angle, facing, joint limits) reject nearly every pose at the prior model"
+        f"the constraints ({which}) reject nearly every pose at the prior model"
     )
