@@ -26,8 +26,8 @@ from scipy.spatial.transform import Rotation
 import sim.world.build
 from calib.errors import CalibError, RobotFileError
 from calib.ik import solve_ik
-from calib.parameters import ParameterLayout
 from calib.kinematics import tool_poses
+from calib.parameters import ParameterLayout
 from calib.robot import Tool, load_robot, transform_from_xyz_rpy
 from fkcal.cli import main
 from sim.studies.simulate import SCENES_DIR, SimulateOptions, load_scene, scene_xml, simulate
@@ -84,7 +84,8 @@ def _facing_pose(robot, sim: Simulator, away: bool = False) -> np.ndarray:
     target = np.array([0.5 * math.cos(heading), 0.5 * math.sin(heading), 0.4])
     axis = tracker - target
     axis = np.array([0.0, 0.0, -1.0]) if away else axis / np.linalg.norm(axis)
-    ik = solve_ik(robot, sim.beta_true[ParameterLayout.for_robot(robot).kinematic], target, target_z=axis, tool=0, n_starts=8, rng=0)
+    ik = solve_ik(robot, sim.beta_true[ParameterLayout.for_robot(robot).kinematic], target, target_z=axis, tool=0,
+                  n_starts=8, rng=0)
     assert ik.success
     return ik.q
 
@@ -137,7 +138,8 @@ def test_mujoco_matches_calib_kinematics_true_deviations(scene):
     true_robot = dataclasses.replace(
         robot, tools=tuple(Tool(t.name, sim.T_flange_tools[k]) for k, t in enumerate(robot.tools)))
     beta_kin = sim.beta_true[ParameterLayout.for_robot(robot).kinematic]
-    beta_nom = dataclasses.replace(world, deviations={}).true_parameters(robot)[ParameterLayout.for_robot(robot).kinematic]
+    kinematic = ParameterLayout.for_robot(robot).kinematic
+    beta_nom = dataclasses.replace(world, deviations={}).true_parameters(robot)[kinematic]
     assert np.any(beta_kin != beta_nom)
     un = world.unmodeled
     rng = np.random.default_rng(12)
@@ -789,3 +791,34 @@ def test_experiment_gives_up_instead_of_hanging_and_names_missing_settings(tmp_p
     del settings["radius_m"]
     with pytest.raises(ExperimentError, match=r"\[experiment\]: missing key 'radius_m'"):
         run_experiment("ar607", robot, world, np.random.default_rng(0), settings)
+
+
+def test_reach_is_the_four_start_trf_search_with_failing_starts_cut_short():
+    """The AR-607 experiment's target search (issue 14) decides, and lands, exactly as
+    ``solve_ik(..., n_starts=4, rng=rng)``: the same starts in the same order, the same
+    solution bit for bit, and the generator left in the same state; unreachable targets
+    are rejected with fewer residual evaluations."""
+    from sim.studies.experiment import IK_STARTS, _workspace_point, reach
+    from sim.world.settings import TrackerSectorExperiment
+
+    robot = load_robot("scenes/ar607/robot.toml")
+    settings = load_world("scenes/ar607/world.toml", robot).experiment
+    assert isinstance(settings, TrackerSectorExperiment)
+    layout = ParameterLayout.for_robot(robot)
+    beta = layout.nominal(robot)[layout.kinematic]
+    draw = np.random.default_rng(21)
+    tracker = np.array([2.0, 0.3, 0.4])
+    targets = [_workspace_point(draw, settings, tracker) for _ in range(24)] + [np.array([1.5, 0.0, 0.3])]
+    outcomes = []
+    for target in targets:
+        axis = (tracker - target) / np.linalg.norm(tracker - target)
+        seed = int(draw.integers(1 << 30))
+        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+        ref = solve_ik(robot, beta, target, target_z=axis, tool=0, n_starts=IK_STARTS, rng=a)
+        got = reach(robot, beta, target, axis, b)
+        assert got.success == ref.success
+        if ref.success:
+            assert np.array_equal(got.q, ref.q)
+        assert a.bit_generator.state == b.bit_generator.state
+        outcomes.append(ref.success)
+    assert 0 < sum(outcomes) < len(outcomes)  # reachable and unreachable targets both seen
