@@ -66,6 +66,7 @@ def test_localize_cli(tmp_path, capsys):
                  "--tip-model", "hemisphere"]) == 0
     out = capsys.readouterr().out
     assert "tip [" in out and (tmp_path / "b.png").stat().st_size > 1000
+    assert f"wrote {tmp_path / 'l.json'}" in out  # --json says where it wrote
     loc = json.loads((tmp_path / "l.json").read_text())
     assert np.linalg.norm(np.array(loc["tip_m"]) - T[:3, 3]) < 20e-6
     (tmp_path / "bad.npz").write_bytes(b"not a zip")

@@ -1,12 +1,19 @@
 """`fkcal scenario ar607 --quick` end to end: the thesis' chapter 6 findings, read from
 summary.json (issue acceptance of the scenario)."""
 
+import argparse
 import json
+from html.parser import HTMLParser
 
 import numpy as np
 import pytest
 
 from fkcal.cli import main
+from sim.studies.pages import markdown_to_html
+
+# Issue 15 item 5: residual per point, QQ of whitened residuals, workspace error map,
+# identified - true with 1-sigma bars.
+FIGURES = ("residuals", "qq", "workspace", "parameters")
 
 
 @pytest.fixture(scope="module")
@@ -26,10 +33,11 @@ def quick_clean(tmp_path_factory):
 def test_report_files_and_contract_keys(quick):
     out, s = quick
     for name in ("report.md", "report.html", "summary.json", "figure_convergence.png", "figure_payload.png",
-                 "data/calibration.csv", "data/validation.csv", "data/truth.json"):
+                 *(f"figure_{k}.png" for k in FIGURES), "data/calibration.csv", "data/validation.csv",
+                 "data/truth.json"):
         assert (out / name).is_file(), name
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 3  # self-contained
+    assert html.count("data:image/png;base64,") == 3 + len(FIGURES)  # self-contained
     assert isinstance(s["n_identified"], int)
     for p in ("ct", "ct+dh", "ct+dh+c"):
         for which in ("calibration", "validation"):
@@ -81,3 +89,94 @@ def test_every_identified_parameter_within_four_sigma_without_unmodeled_errors(q
     assert len(zs) == 28  # 34 identified minus the 6 CT parameters
     worst = max(zs, key=lambda n: abs(zs[n]))
     assert abs(zs[worst]) < 4.0, (worst, zs[worst])
+
+
+class _StrictHTML(HTMLParser):
+    """Every element closed in order, lists and table rows where HTML allows them."""
+
+    VOID = {"meta", "img", "br", "hr", "link", "input"}
+    PARENTS = {"li": {"ul", "ol"}, "tr": {"thead", "tbody", "table"}, "td": {"tr"}, "th": {"tr"},
+               "thead": {"table"}, "tbody": {"table"}}
+
+    def __init__(self):
+        super().__init__()
+        self.stack, self.problems, self.seen = [], [], set()
+
+    def handle_starttag(self, tag, attrs):
+        self.seen.add(tag)
+        names = [a for a, _ in attrs]
+        if len(names) != len(set(names)):
+            self.problems.append(f"duplicate attribute in <{tag}>")
+        if tag in self.PARENTS and (not self.stack or self.stack[-1] not in self.PARENTS[tag]):
+            self.problems.append(f"<{tag}> inside <{self.stack[-1] if self.stack else None}>")
+        if tag == "img" and "alt" not in names:
+            self.problems.append("<img> without alt")
+        if tag not in self.VOID:
+            self.stack.append(tag)
+
+    def handle_endtag(self, tag):
+        if not self.stack or self.stack[-1] != tag:
+            self.problems.append(f"</{tag}> closes <{self.stack[-1] if self.stack else None}>")
+        else:
+            self.stack.pop()
+
+
+def _html_problems(text: str) -> list[str]:
+    parser = _StrictHTML()
+    parser.feed(text)
+    parser.close()
+    problems = parser.problems + [f"<{t}> not closed" for t in parser.stack]
+    if not text.startswith("<!DOCTYPE html>\n<html lang="):
+        problems.append("no doctype / language")
+    if not {"html", "head", "title", "body", "meta"} <= parser.seen:
+        problems.append(f"missing document elements: {parser.seen}")
+    if "**" in text:
+        problems.append("unrendered ** in the HTML")
+    return problems
+
+
+def test_the_html_checker_catches_broken_markup():
+    assert _html_problems("<!DOCTYPE html>\n<html lang='en'><head><meta><title>x</title></head><body>"
+                          "<li>a</li><p><b></p></body></html>")  # a bare li, misnested b
+    md = "# T\n\n- one **two**\n- `three`\n\n| a | b |\n| --- | --- |\n| 1 | 2 |\n\n![f](x.png)\ntext"
+    assert _html_problems(markdown_to_html(md, "t")) == []
+
+
+def test_report_is_valid_html_with_the_new_figures_and_notes(quick):
+    out, s = quick
+    html = (out / "report.html").read_text()
+    assert _html_problems(html) == []
+    md = (out / "report.md").read_text()
+    for key in FIGURES:
+        assert f"(figure_{key}.png)" in md, key
+    # The report's per-point data: one whitened residual per coordinate, one tool position per point.
+    assert len(s["whitened_residuals"]["calibration"]) == 3 * s["counts"]["calibration"]
+    assert len(s["whitened_residuals"]["validation"]) == 3 * s["counts"]["validation"]
+    assert np.array(s["validation_tool_position_m"]).shape == (s["counts"]["validation"], 3)
+    # CT sigma in mm and deg with significant digits, never 0.0000 m.
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in md.splitlines() if line.startswith("| ct_")}
+    assert set(rows) == {"ct_x", "ct_y", "ct_z", "ct_r1", "ct_r2", "ct_r3"}
+    for name, (unit, _true, _ident, sigma, _z, thesis) in rows.items():
+        assert unit == ("mm" if name in ("ct_x", "ct_y", "ct_z") else "deg"), (name, unit)
+        assert float(sigma) > 0 and not sigma.startswith("0.0000"), (name, sigma)
+        assert thesis.endswith("(= true)"), (name, thesis)  # Table 6.2's CT is the simulator's tracker pose
+    assert "the simulator's truth" in md
+    # The default bench is several times cleaner than the real cell: the report says so, and why.
+    assert "This bench is more ideal than the thesis' cell" in md and "--unmodeled default" in md
+
+
+def test_help_of_the_bench_commands_lists_every_option_with_its_default():
+    from fkcal.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for command in ("simulate", "scenario", "localize", "oct-precision"):
+        p = sub.choices[command]
+        text = p.format_help()
+        for action in p._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help, (command, action.dest)
+            if action.option_strings and action.default not in (None, False):
+                assert f"(default: {action.default})" in " ".join(text.split()), (command, action.dest)

@@ -20,11 +20,46 @@ class UsageError(CalibError):
     """A command-line value that does not parse, or an output that would replace an input."""
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with every option's default: argparse's ArgumentDefaultsHelpFormatter,
+    without the noise of "(default: None)" (an option that is off unless given) and
+    "(default: False)" (a flag)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        help_text = action.help or ""
+        if action.default is None or action.default is False or isinstance(action, argparse._StoreTrueAction):
+            return help_text
+        return super()._get_help_string(action)
+
+
 class Parser(argparse.ArgumentParser):
-    """argparse with the house rule: a usage error is one line on stderr, exit code 2."""
+    """argparse with the house rules: a usage error is one line on stderr, exit code 2;
+    ``--help`` lists every option with a line of help and its default (sub-commands
+    inherit both: ``add_subparsers`` builds them with this class)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def add_argument(self, *args, **kwargs):
+        """As argparse's; an option given without help gets a line naming it, so that
+        ``--help`` shows every option with its default."""
+        if kwargs.get("help") is None and args and str(args[0]).startswith("-"):
+            kwargs["help"] = _default_help(args, kwargs)
+        return super().add_argument(*args, **kwargs)
 
     def error(self, message: str):
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _default_help(flags: tuple, kwargs: dict) -> str:
+    """A help line for an option its command left undocumented: its name in words, and
+    its choices (the default is added by :class:`HelpFormatter`)."""
+    name = max((str(f) for f in flags), key=len).lstrip("-").replace("-", " ")
+    if kwargs.get("action") in ("store_true", "store_false"):
+        return f"{name} (a flag)"
+    choices = kwargs.get("choices")
+    return f"{name}: one of {', '.join(map(str, choices))}" if choices else name
 
 
 def positive_int(text: str) -> int:

@@ -30,6 +30,8 @@ def cmd_localize(args: argparse.Namespace) -> int:
         print(f"wrote {bscan_overlay_png(vol, loc, args.png)}", file=out)
     if args.json:
         write_output_json(args.json, "localization", loc.to_dict())
+        if args.json != "-":
+            print(f"wrote {args.json}", file=out)
     return 0
 
 
@@ -59,7 +61,8 @@ def cmd_oct_precision(args: argparse.Namespace) -> int:
               file=out)
     if args.json:
         write_output_json(args.json, "oct-precision", result)
-        print(f"wrote {args.json}", file=out)
+        if args.json != "-":
+            print(f"wrote {args.json}", file=out)
     return 0
 
 
@@ -68,14 +71,16 @@ def register(sub) -> None:
     lo = sub.add_parser("localize", help="tool tip and axis from an OCT volume scan (thesis 5.4)")
     lo.add_argument("scan", help="volume .npz (docs/oct-volume-format.md)")
     lo.add_argument("--png", help="draw the B-scan through the tip with the surface and the fitted axis")
-    lo.add_argument("--tip-model", choices=["thesis", "hemisphere"], default="thesis")
+    lo.add_argument("--tip-model", choices=["thesis", "hemisphere"], default="thesis",
+                    help="tip from the thesis' step 4, or a hemisphere fit (unbiased on a rounded end)")
     lo.add_argument("--json", help="write the localization here (- for stdout)")
     lo.set_defaults(func=cmd_localize)
 
     op = sub.add_parser("oct-precision", help="the OCT precision test of 7.1.1 on synthetic scans")
-    op.add_argument("--n", type=int, default=30)
-    op.add_argument("--seed", type=seed, default=0)
-    op.add_argument("--phi-deg", type=float, default=67.0, help="tool axis angle to the lens axis")
-    op.add_argument("--tip-model", choices=["thesis", "hemisphere"], default="hemisphere")
+    op.add_argument("--n", type=int, default=30, help="number of scans")
+    op.add_argument("--seed", type=seed, default=0, help="seed of the scan noise")
+    op.add_argument("--phi-deg", type=float, default=67.0, help="tool axis angle to the lens axis [deg]")
+    op.add_argument("--tip-model", choices=["thesis", "hemisphere"], default="hemisphere",
+                    help="tip from the thesis' step 4, or a hemisphere fit (the other is reported too)")
     op.add_argument("--json", help="write the figures here (- for stdout)")
     op.set_defaults(func=cmd_oct_precision)

@@ -3,9 +3,31 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from fkcal.cli.common import seed
 from scenes import SCENES
+
+# One kept scan on disk: a 256 x 256 x 1024 OCTDevice volume written by calib.oct.save_volume
+# (zlib level 1) is 30.0 MiB (docs/benchmarks.md, issue 14); the raw volume is 64 MiB.
+SCAN_BYTES_ON_DISK = 31.5e6
+
+
+def keep_volumes_estimate(options) -> tuple[int, float]:
+    """Scans an ``--keep-volumes`` run writes at least, and their size on disk [bytes]:
+    every measured pose (registration, calibration, validation) is one scan; candidates
+    the device rejects are scanned (and kept) too, so the real count is higher."""
+    from calib.design import load_pool
+    from sim.studies.simulate import load_scene
+
+    robot, world = load_scene(options)
+    exp = world.experiment
+    n_cal = exp.n_calibration
+    if options.poses is not None:
+        n_cal = len(load_pool(options.poses, robot).q) * max(len(world.payload_weights_n), 1)
+    n = exp.n_registration + n_cal + exp.n_validation
+    scale = world.device.settings.volume_nbytes / (256 * 256 * 1024)
+    return n, n * SCAN_BYTES_ON_DISK * scale
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -14,6 +36,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     options = SimulateOptions(scene=args.scene, seed=args.seed, truth=args.truth, unmodeled=args.unmodeled,
                               cmm=args.cmm, cartridge=args.cartridge, keep_volumes=args.keep_volumes,
                               poses=args.poses)
+    if args.keep_volumes and args.cmm == "oct":
+        n, size = keep_volumes_estimate(options)
+        print(f"--keep-volumes: at least {n} scans of ~{SCAN_BYTES_ON_DISK / 1e6:.0f} MB each, ~{size / 1e9:.1f} GB "
+              f"in {args.out}/volumes/ (more for candidates the device rejects)", file=sys.stderr, flush=True)
     _, exp = simulate(options, args.out, force=args.force)
     counts = ", ".join(f"{getattr(exp, n).n_poses} {n}" for n in ("registration", "calibration", "validation"))
     rejected = sum(sum(v.values()) for v in exp.rejected.values())
@@ -53,14 +79,18 @@ def cmd_scenario(args: argparse.Namespace) -> int:
 def register(sub) -> None:
     """Add ``simulate`` and ``scenario`` to the sub-command parsers."""
     s = sub.add_parser("simulate", help="simulate a scene's calibration experiment in MuJoCo")
-    s.add_argument("scene", choices=list(SCENES))
+    s.add_argument("scene", choices=list(SCENES), help="scene folder under scenes/")
     s.add_argument("--out", required=True, help="output folder")
-    s.add_argument("--seed", type=seed, default=0)
-    s.add_argument("--truth", choices=["table", "random"], default="table")
-    s.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default")
+    s.add_argument("--seed", type=seed, default=0, help="seed of the noise, the poses and (--truth random) the truth")
+    s.add_argument("--truth", choices=["table", "random"], default="table",
+                   help="true parameters: the thesis' table, or drawn around nominal")
+    s.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default",
+                   help="error sources the model lacks: world.toml [unmodeled], none, or the sourced thesis-like set")
     s.add_argument("--cmm", choices=["tracker", "ideal-pz", "oct"], default=None,
                    help="measuring device (default: the scene's: tracker for ar607, ideal-pz for iriss)")
-    s.add_argument("--keep-volumes", action="store_true", help="with --cmm oct: keep every scan in OUT/volumes/")
+    s.add_argument("--keep-volumes", action="store_true",
+                   help=f"with --cmm oct: keep every scan in OUT/volumes/ (~{SCAN_BYTES_ON_DISK / 1e6:.0f} MB a scan; "
+                        "the total is printed before the run)")
     s.add_argument("--cartridge", help="iriss: simulate after a tool exchange to this cartridge (e.g. exchanged)")
     s.add_argument("--poses", help="poses.csv (q1..qh[,tool], e.g. from fkcal design): measure these as the "
                                    "calibration set, each at each of the scene's payloads")
@@ -68,10 +98,11 @@ def register(sub) -> None:
     s.set_defaults(func=cmd_simulate)
 
     sc = sub.add_parser("scenario", help="reproduce the thesis' chapter 6 in the simulator, with a report")
-    sc.add_argument("robot", choices=["ar607"])
+    sc.add_argument("robot", choices=["ar607"], help="the thesis' chapter 6 cell")
     sc.add_argument("--out", required=True, help="output folder")
-    sc.add_argument("--seed", type=seed, default=0)
-    sc.add_argument("--quick", action="store_true", help="a smaller run (for tests)")
-    sc.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default")
+    sc.add_argument("--seed", type=seed, default=0, help="seed of the noise and the poses")
+    sc.add_argument("--quick", action="store_true", help="a smaller run (12 + 20 configurations; for tests)")
+    sc.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default",
+                    help="error sources the model lacks: world.toml [unmodeled], none, or the sourced thesis-like set")
     sc.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
     sc.set_defaults(func=cmd_scenario)

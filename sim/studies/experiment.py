@@ -14,7 +14,6 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-from tqdm import tqdm
 
 from calib.data import Measurements
 from calib.ik import solve_ik
@@ -22,6 +21,7 @@ from calib.kinematics import tool_poses
 from calib.parameters import ParameterLayout
 from calib.registration import register
 from calib.robot import Robot
+from sim.studies.progress import progress
 from sim.world import CubeExperiment, ExperimentError, Simulator, TrackerSectorExperiment, World, parse_experiment
 from sim.world.settings import ExperimentSettings
 
@@ -130,7 +130,7 @@ def _check_budget(rejected: Counter, needed: int, phase: str) -> None:
 
 
 def _progress(total: int, desc: str):
-    return tqdm(total=total, desc=desc, unit="pose", leave=False, disable=None)
+    return progress(total, desc, "pose")
 
 
 def reach(robot: Robot, beta_kin: np.ndarray, target: np.ndarray, axis: np.ndarray, rng: np.random.Generator):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import re
 from collections.abc import Callable
 from pathlib import Path
 
@@ -25,41 +26,68 @@ def png_bytes(fig) -> bytes:
     return buf.getvalue()
 
 
+def _inline(text: str) -> str:
+    """Escape one line of text, then render the inline Markdown this project writes:
+    ``**strong**`` and ```code```."""
+    out = html.escape(text, quote=False)
+    out = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", out)
+    return re.sub(r"`([^`]+)`", r"<code>\1</code>", out)
+
+
 def markdown_to_html(md_text: str, title: str) -> str:
-    """A minimal Markdown-to-HTML for this report's own subset (headings, tables, lists, images)."""
-    body, in_table = [], False
+    """HTML5 for the Markdown subset the reports write: headings, paragraphs, ``- `` lists,
+    pipe tables (first row the header), ``![alt](src)`` images on their own line, and
+    ``**strong**`` / ```code``` inline. Written directly (no Markdown dependency) so that
+    every element is closed and nested as HTML requires (tests/test_report_polish.py
+    checks it)."""
+    body: list[str] = []
+    block = None  # "table" or "ul" while one is open
+
+    def close_block():
+        nonlocal block
+        if block == "table":
+            body.append("</tbody></table>")
+        elif block == "ul":
+            body.append("</ul>")
+        block = None
+
     for line in md_text.split("\n"):
         if line.startswith("|"):
-            cells = [c.strip() for c in line.strip("|").split("|")]
-            if all(set(c) <= set("-") and c for c in cells):
-                continue
-            if not in_table:
-                body.append("<table>")
-                in_table = True
-                body.append("<tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cells) + "</tr>")
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if all(c and set(c) <= set("-:") for c in cells):
+                continue  # the header separator
+            if block != "table":
+                close_block()
+                body.append("<table><thead><tr>" + "".join(f"<th>{_inline(c)}</th>" for c in cells)
+                            + "</tr></thead><tbody>")
+                block = "table"
             else:
-                body.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+                body.append("<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in cells) + "</tr>")
             continue
-        if in_table:
-            body.append("</table>")
-            in_table = False
-        if line.startswith("!["):
-            alt, src = line[2:].split("](")
-            body.append(f'<p><img alt="{html.escape(alt)}" src="{src[:-1]}"></p>')
+        if line.startswith("- "):
+            if block != "ul":
+                close_block()
+                body.append("<ul>")
+                block = "ul"
+            body.append(f"<li>{_inline(line[2:])}</li>")
+            continue
+        close_block()
+        image = re.fullmatch(r"!\[([^\]]*)\]\(([^)]+)\)", line.strip())
+        if image:
+            alt, src = image.groups()
+            body.append(f'<figure><img alt="{html.escape(alt)}" src="{html.escape(src)}"></figure>')
         elif line.startswith("#"):
-            level = len(line) - len(line.lstrip("#"))
-            body.append(f"<h{level}>{html.escape(line[level:].strip())}</h{level}>")
-        elif line.startswith("- "):
-            body.append(f"<li>{html.escape(line[2:])}</li>")
+            level = min(len(line) - len(line.lstrip("#")), 6)
+            body.append(f"<h{level}>{_inline(line[level:].strip())}</h{level}>")
         elif line.strip():
-            text = html.escape(line).replace("**", "")
-            body.append(f"<p>{text}</p>")
-    if in_table:
-        body.append("</table>")
+            body.append(f"<p>{_inline(line)}</p>")
+    close_block()
     style = ("body{font-family:sans-serif;max-width:70em;margin:2em auto;}table{border-collapse:collapse;}"
-             "td,th{border:1px solid #bbb;padding:2px 8px;text-align:right;}img{max-width:100%;}")
-    return ("<!DOCTYPE html>\n<html><head><meta charset='utf-8'>" f"<title>{html.escape(title)}</title>"
-            f"<style>{style}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
+             "td,th{border:1px solid #bbb;padding:2px 8px;text-align:right;}img{max-width:100%;}"
+             "figure{margin:1em 0;}")
+    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+            f"<title>{html.escape(title)}</title>\n<style>{style}</style>\n</head>\n<body>\n"
+            + "\n".join(body) + "\n</body>\n</html>\n")
 
 
 def write_pages(

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from calib.identifiability import analyze
 from calib.identify import CalibrationOptions, CalibrationResult, calibrate, initial_parameters
@@ -22,6 +21,7 @@ from calib.metrics import position_errors
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout
 from sim.studies.output import check_output_folder, staged_folder
+from sim.studies.progress import progress
 from sim.studies.simulate import SCENES_DIR, SimulateOptions, simulate
 
 REFERENCE = Path(__file__).with_name("thesis_reference.toml")
@@ -68,12 +68,12 @@ def scenario_study(
 def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | None = None) -> dict:
     """Run everything; write the data sets under ``out/data`` and return the summary."""
     out = Path(out)
-    steps = tqdm(total=6, desc="scenario ar607", unit="step", leave=False, disable=None)
+    steps = progress(6, "scenario ar607", "step", every_s=0.0)
     sim_options = SimulateOptions("ar607", seed=options.seed, unmodeled=options.unmodeled)
     sim, exp = simulate(sim_options, out / "data", scenes_dir=scenes_dir or SCENES_DIR,
                         experiment_overrides=QUICK if options.quick else None)
     robot = sim.robot
-    steps.update()
+    steps.update(what="simulated the cell")
     ref = load_reference()
     truth = sim.beta_true
     layout = ParameterLayout.for_robot(robot)
@@ -83,11 +83,11 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
     model = CalibrationModel(robot, cal)
     beta0 = initial_parameters(model)
     report = analyze(model, beta0, list(layout.names))
-    steps.update()
+    steps.update(what="identifiability at nominal")
 
     # 3-4. Table 6.3 and the identified parameters.
     results = {p: calibrate(robot, cal, CalibrationOptions(params=p), val) for p in PARAM_SETS}
-    steps.update()
+    steps.update(what="calibrated CT, CT+DH, CT+DH+C")
     full = results["ct+dh+c"]
 
     # 5. Nested versus generic on the same data, and robustness to the CT guess.
@@ -113,7 +113,7 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
             "generic_final_cost": g.solve.cost,
         }
         curves[name] = {"nested": _history(full), "generic": _history(g)}
-    steps.update()
+    steps.update(what="nested vs generic, CT guesses")
 
     # 6. Validation error by payload (Figures 6.4, 6.5).
     by_payload, errors = {}, {}
@@ -133,7 +133,12 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
             }
             for w in sim.world.payload_weights_n
         }
-    steps.update()
+    # Per point, for the report: whitened residuals (QQ plot) and where the tool was (error map).
+    val_model, cal_model = CalibrationModel(robot, val), CalibrationModel(robot, cal)
+    whitened = {"calibration": cal_model.residual(full.beta).tolist(),
+                "validation": val_model.residual(full.beta).tolist()}
+    tool_position = val_model.poses(full.beta[layout.kinematic]).p  # base frame, calibrated model [m]
+    steps.update(what="validation by payload")
 
     parameters = {}
     thesis = ref["table_6_1"]
@@ -171,7 +176,9 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
         "seed": options.seed,
         "quick": options.quick,
         "unmodeled": options.unmodeled,
-        "counts": {"registration": exp.registration.n_poses if exp.registration else 0, "calibration": cal.n_poses, "validation": val.n_poses},
+        "truth": sim_options.truth,  # "table": the world is the thesis' identified cell (Tables 6.1, 6.2)
+        "counts": {"registration": exp.registration.n_poses if exp.registration else 0, "calibration": cal.n_poses,
+                   "validation": val.n_poses},
         "rejected": exp.rejected,
         "unidentifiable": list(report.suggested_fixed),
         "identifiability": report.to_json(),
@@ -189,8 +196,10 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
         "errors": errors,
         "calibration_payload_n": cal_payload.tolist(),
         "validation_payload_n": payload.tolist(),
+        "whitened_residuals": whitened,  # CT+DH+C, (y - f) / sigma a priori, per coordinate
+        "validation_tool_position_m": tool_position.tolist(),  # base frame, CT+DH+C model
     }
-    steps.update()
+    steps.update(what="summary")
     steps.close()
     return summary
 
