@@ -12,7 +12,7 @@ from calib.identify import CalibrationOptions, calibrate, initial_parameters
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout
 from calib.robot import load_robot
-from sim.studies.simulate import SimulateOptions, simulate
+from sim.studies.simulate import SimulateOptions, load_scene, simulate
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +90,7 @@ def test_random_truth_is_recovered_too(tmp_path):
     sim, _ = simulate(SimulateOptions("ar607", seed=11, truth="random", unmodeled="none"), tmp_path,
                       experiment_overrides={"n_calibration_configs": 12, "n_validation_configs": 3})
     robot, cal, val, truth = _load(tmp_path)
-    used = dict(zip(ParameterLayout.for_robot(robot).names, sim.world.true_parameters(robot)))
+    used = dict(zip(ParameterLayout.for_robot(robot).names, sim.world.true_parameters(robot), strict=True))
     assert used == truth["params"]  # truth.json is what the simulator used
     assert any(v != 0 for k, v in sim.world.deviations.items())
     result = calibrate(robot, cal, CalibrationOptions(), val)
@@ -99,12 +99,14 @@ def test_random_truth_is_recovered_too(tmp_path):
 
 
 def test_iriss_tool_exchange_changes_only_the_last_two_links(tmp_path):
-    simulate(SimulateOptions("iriss", seed=2, unmodeled="none"), tmp_path / "a",
-                         experiment_overrides={"n_calibration": 30, "n_validation": 5})
+    # The truth before the exchange is what truth.json would hold (Simulator.beta_true is
+    # World.true_parameters, test_random_truth_is_recovered_too): no experiment needed.
+    robot_a, world_a = load_scene(SimulateOptions("iriss", seed=2, unmodeled="none"))
+    a = dict(zip(ParameterLayout.for_robot(robot_a).names, world_a.true_parameters(robot_a).tolist(), strict=True))
     simulate(SimulateOptions("iriss", seed=2, unmodeled="none", cartridge="exchanged"), tmp_path / "b",
-                        experiment_overrides={"n_calibration": 30, "n_validation": 5})
-    a = json.loads((tmp_path / "a" / "truth.json").read_text())["params"]
+             experiment_overrides={"n_calibration": 30, "n_validation": 5})
     b = json.loads((tmp_path / "b" / "truth.json").read_text())["params"]
+    assert set(a) == set(b)
     changed = {n for n in a if a[n] != b[n]}
     assert changed == {"d3", "a3", "a4", "alpha3", "alpha4", "b4", "beta4"}  # Table 7.4's entries
     robot, cal, val, truth = _load(tmp_path / "b")

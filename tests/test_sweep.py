@@ -68,9 +68,18 @@ SMALL = SweepOptions(designs=("random", "d-optimal"), ns=(6, 10), seeds=2, unmod
                      workers=1)
 
 
-def test_a_killed_sweep_resumes_and_a_finished_one_computes_nothing(tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def small_pool_run(tmp_path_factory):
+    """SMALL on the local process pool: the reference of the Dask test and the finished
+    sweep the resume test kills (one run for both)."""
+    out = tmp_path_factory.mktemp("small_pool")
+    run_sweep(replace(SMALL, workers=2), out)
+    return out
+
+
+def test_a_killed_sweep_resumes_and_a_finished_one_computes_nothing(small_pool_run, tmp_path, monkeypatch):
     out = tmp_path / "sweep"
-    run_sweep(SMALL, out)
+    shutil.copytree(small_pool_run, out)  # a finished sweep (the workers count is not a fixed setting)
     full = (out / "results.csv").read_text()
     lines = full.splitlines(keepends=True)
     assert len(lines) == 1 + 2 * 2 * 2
@@ -94,17 +103,27 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_dask_cluster_gives_the_same_results_as_the_process_pool(tmp_path):
+def _wait_for_port(port: int, timeout_s: float = 30.0) -> None:
+    """Until the scheduler listens (instead of a fixed sleep)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    pytest.fail(f"no Dask scheduler on port {port} after {timeout_s} s")
+
+
+def test_dask_cluster_gives_the_same_results_as_the_process_pool(small_pool_run, tmp_path):
     pytest.importorskip("distributed")
-    local = tmp_path / "local"
-    run_sweep(replace(SMALL, workers=2), local)
+    local = small_pool_run
     port = _free_port()
     dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     procs = [subprocess.Popen([*dask, "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
-        time.sleep(2)
+        _wait_for_port(port)
         procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", f"tcp://127.0.0.1:{port}",
                                        "--nworkers", "2", "--nthreads", "1", "--no-dashboard"], env=env,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path))
