@@ -9,7 +9,8 @@ from fkcal.cli.common import seed
 from scenes import SCENES
 
 # One kept scan on disk: a 256 x 256 x 1024 OCTDevice volume written by calib.oct.save_volume
-# (zlib level 1) is 30.0 MiB (docs/benchmarks.md, issue 14); the raw volume is 64 MiB.
+# (zlib level 1) is 31.5 MB (measured 2026-12-15 at 70 and 40 deg; docs/benchmarks.md: 30.0 MiB;
+# 27 MB at the former level 6); the raw volume is 64 MiB.
 SCAN_BYTES_ON_DISK = 31.5e6
 
 
