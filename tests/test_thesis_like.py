@@ -75,13 +75,13 @@ def test_compliance_model_still_helps(summaries):
 
 def test_payload_trend_without_compliance_and_flat_with_it(summaries):
     pooled = {p: np.mean([_medians(s, p) for s in summaries.values()], axis=0) for p in ("ct+dh", "ct+dh+c")}
-    # CT+DH: the heaviest payload has the largest median error on every seed (0 N and 14 N are
-    # about equal: the CT+DH fit absorbs the mean load; measured pooled 0.266, 0.266, 0.349 mm).
+    # What is stable: with C the payload hardly matters, without it it does, on every seed.
+    # Not asserted: a CT+DH error that *rises* with payload (Figure 6.5). Seeds 0-2 show it
+    # (pooled medians 0.266, 0.266, 0.349 mm), but seeds 3-10 do not in 5 of 8 and their
+    # pooled 28 N median is below the 0 N one: the CT+DH fit absorbs the mean load, so the
+    # trend is U-shaped or rising by chance of the draw (issue 12's note).
     for s in summaries.values():
-        med = _medians(s, "ct+dh")
-        assert med[2] > med[0] and med[2] > med[1]
-        assert np.ptp(_medians(s, "ct+dh+c")) < np.ptp(med)
-    assert pooled["ct+dh"][2] > 1.2 * pooled["ct+dh"][:2].max()
+        assert np.ptp(_medians(s, "ct+dh+c")) < np.ptp(_medians(s, "ct+dh"))
     assert np.ptp(pooled["ct+dh+c"]) < 0.25 * np.ptp(pooled["ct+dh"])
 
 
