@@ -19,6 +19,13 @@ from sim.devices.oct_tool import TIPS, load_tip
 # (the LSM04 lens scans up to 16 mm; 256 A-lines over 8 mm = 31 um, near the 25 um
 # lateral resolution).
 FIELD_M = (8e-3, 8e-3)
+# Depth of the calibration scans: the 4 mm cube plus 2 mm above and below, as laterally.
+# The robot's geometry errors (Table 7.1, ~1 mm) put measured tips up to ~0.7 mm outside
+# the cube planned at nominal, and D-optimal points gather at its faces (Figure 7.4): with
+# the renderer's default 6 mm (1 mm margin) the tool then touches the top or bottom of the
+# scanned box and the pipeline rejects the scan (measured: 56 of 60 partial-calibration
+# optimal points lost). 1024 samples over 8 mm are 7.8 um, 1.2 per axial resolution.
+DEPTH_M = 8e-3
 
 
 @dataclass(frozen=True)
@@ -34,7 +41,7 @@ class OCTDevice:
         keep_volumes: Folder to save every scan into (``--keep-volumes``), or None.
     """
 
-    settings: OCTSettings = field(default_factory=lambda: OCTSettings(field_m=FIELD_M))
+    settings: OCTSettings = field(default_factory=lambda: OCTSettings(field_m=FIELD_M, depth_m=DEPTH_M))
     tool: str = "ia_tip"
     localization: LocalizationOptions = None  # type: ignore[assignment]  # set in __post_init__
     keep_volumes: Path | None = None

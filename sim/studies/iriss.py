@@ -195,6 +195,7 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
         "counts": {"points": n, "validation": n_val, "optimal_measured": len(opt_ds.q),
                    "partial_optimal_measured": len(opt_x.q)},
         "rejected": {k: dict(v) for k, v in cell.rejected.items()},
+        "rejected_partial": {k: dict(v) for k, v in cell_x.rejected.items()},
         "unidentifiable": list(report.suggested_fixed),
         "redundant": list(report.redundant),
         "identifiability": report.to_json(),

@@ -70,13 +70,14 @@ def load_scene(options: SimulateOptions, scenes_dir: Path = SCENES_DIR) -> tuple
     elif options.unmodeled != "default":
         world = world.with_preset(options.unmodeled)
     if options.cmm == "oct":
-        from sim.devices.oct import FIELD_M, OCTDevice
+        from sim.devices.oct import DEPTH_M, FIELD_M, OCTDevice
         from sim.devices.oct_render import OCTSettings
 
         exp = world.experiment
         center = exp.cube_center_m if isinstance(exp, CubeExperiment) else OCTSettings().center_m
         tool = "ia_tip_exchanged" if options.cartridge == "exchanged" else "ia_tip"
-        world = replace(world, device=OCTDevice(settings=OCTSettings(center_m=center, field_m=FIELD_M), tool=tool))
+        settings = OCTSettings(center_m=center, field_m=FIELD_M, depth_m=DEPTH_M)
+        world = replace(world, device=OCTDevice(settings=settings, tool=tool))
     if options.cmm == "ideal-pz" and not isinstance(world.device, IdealPZ):
         world = replace(world, device=IdealPZ())
         robot = robot.with_measurement(kind="PZ", sigma_p=IdealPZ().sigma_p, sigma_z=IdealPZ().sigma_z)
