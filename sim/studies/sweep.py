@@ -19,7 +19,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -572,8 +572,3 @@ def text_progress(stream=sys.stderr, every_s: float = 5.0) -> Callable[[int, int
             print(f"sweep: {done}/{total} tasks, {now - t0:.0f} s", file=stream, flush=True)
 
     return line
-
-
-def with_designs(options: SweepOptions, designs: tuple[str, ...]) -> SweepOptions:
-    """A copy with other design methods (for the regression test's substitution)."""
-    return replace(options, designs=designs)
