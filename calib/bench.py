@@ -88,9 +88,8 @@ class BenchCase:
         }
 
 
-def bench_problem(seed: int = 0):
-    """The seeded AR-607-size problem: (robot, data, true parameter vector)."""
-    rng = np.random.default_rng(seed)
+def bench_truth(rng: np.random.Generator):
+    """The AR-607-like robot and a seeded true parameter vector (Table 6.1/6.2 magnitudes)."""
     robot = robot_from_dict(BENCH_ROBOT, source="bench")
     layout = ParameterLayout.for_robot(robot)
     beta = nominal_vector(robot)
@@ -104,6 +103,14 @@ def bench_problem(seed: int = 0):
         elif kind == "compliance":
             beta[k] = np.deg2rad(rng.uniform(0.5, 10.0) * 1e-3)  # Table 6.1 magnitudes
     beta[layout.ct] = [2.6789, 2.0020, -0.4973, np.deg2rad(-178.41), np.deg2rad(-3.57), np.deg2rad(1.16)]  # Table 6.2
+    return robot, beta
+
+
+def bench_problem(seed: int = 0):
+    """The seeded AR-607-size problem: (robot, data, true parameter vector)."""
+    rng = np.random.default_rng(seed)
+    robot, beta = bench_truth(rng)
+    layout = ParameterLayout.for_robot(robot)
     lo, hi = robot.joint_limits.T
     configs = rng.uniform(0.6 * lo, 0.6 * hi, size=(27, 6))
     q = np.repeat(configs, 9, axis=0)

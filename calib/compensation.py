@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.data import csv_numbers
+from calib.data import csv_numbers, read_text_file
 from calib.errors import DataError, RobotFileError
 from calib.ik import solve_ik_many
 from calib.kinematics import tool_poses
@@ -175,14 +175,7 @@ def load_targets(path: str | Path, robot: Robot) -> Targets:
     Raises:
         DataError: missing or malformed file.
     """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{path}: cannot read ({err})") from None
-    return parse_targets(text, robot, str(path))
+    return parse_targets(read_text_file(path), robot, str(path))
 
 
 def _beta_kin(robot: Robot) -> np.ndarray:

@@ -155,13 +155,18 @@ def load_measurements(path: str | Path, robot: Robot) -> Measurements:
         DataError: the file is missing or malformed (message names file, row, column).
     """
     path = Path(path)
+    return parse_measurements(read_text_file(path), robot, source=str(path))
+
+
+def read_text_file(path: str | Path, error: type[CalibError] = DataError) -> str:
+    """A UTF-8 text file's content; a missing or unreadable file is one line of ``error``."""
+    path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise DataError(f"{path}: file not found") from None
+        raise error(f"{path}: file not found") from None
     except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{path}: cannot read ({err})") from None
-    return parse_measurements(text, robot, source=str(path))
+        raise error(f"{path}: cannot read ({err})") from None
 
 
 def csv_numbers(

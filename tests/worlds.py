@@ -16,11 +16,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from calib.bench import BENCH_FIXED, BENCH_ROBOT
+from calib.bench import BENCH_FIXED, bench_truth
 from calib.data import Measurements
 from calib.kinematics import tool_poses
-from calib.parameters import ParameterLayout, nominal_vector, transform_from_ct
-from calib.robot import Robot, Tool, robot_from_dict
+from calib.parameters import ParameterLayout, transform_from_ct
+from calib.robot import Robot, Tool
 
 # scenes/ar607/world.toml [unmodeled]
 TRANSMISSION_AMPLITUDE = np.array([5e-5, 5e-5, 5e-5, 8e-5, 8e-5, 8e-5])  # [rad]
@@ -58,9 +58,9 @@ class World:
         tau = (20.0 + payload[:, None]) * lever
         tau[:, 0] = 0.0
         q_link = q + self.amplitude * np.sin(TRANSMISSION_HARMONIC * q + self.phase)
-        n_kin = ParameterLayout.for_robot(robot).n - 6
-        poses = tool_poses(replace(robot, tools=self.true_tools), self.truth[:n_kin], q_link, tau, tool)
-        T = transform_from_ct(self.truth[n_kin:], robot.measurement.euler)
+        layout = ParameterLayout.for_robot(robot)
+        poses = tool_poses(replace(robot, tools=self.true_tools), self.truth[layout.kinematic], q_link, tau, tool)
+        T = transform_from_ct(self.truth[layout.ct], robot.measurement.euler)
         scale = np.repeat(np.broadcast_to(np.asarray(noise_scale, float), (n_configs,)), 9)[:, None]
         p = poses.p @ T[:3, :3].T + T[:3, 3] + scale * rng.normal(0, robot.measurement.sigma_p, (n, 3))
         return Measurements(q, tau, tool, p, np.zeros((n, 0, 3)), source="world.csv", rows=np.arange(2, n + 2))
@@ -69,19 +69,7 @@ class World:
 def make_world(seed: int, unmodeled: bool, amplitude_scale: float = 1.0) -> World:
     """The bench robot with a seeded truth (as calib.bench.bench_problem) and errors."""
     rng = np.random.default_rng(seed)
-    robot = robot_from_dict(BENCH_ROBOT, source="bench")
-    layout = ParameterLayout.for_robot(robot)
-    beta = nominal_vector(robot)
-    for k, kind in enumerate(layout.kinds):
-        if layout.names[k] in FIXED:
-            continue
-        if kind == "length":
-            beta[k] += rng.normal(0, 4e-4)
-        elif kind == "angle":
-            beta[k] += rng.normal(0, np.deg2rad(0.2))
-        elif kind == "compliance":
-            beta[k] = np.deg2rad(rng.uniform(0.5, 10.0) * 1e-3)
-    beta[-6:] = [2.6789, 2.0020, -0.4973, np.deg2rad(-178.41), np.deg2rad(-3.57), np.deg2rad(1.16)]
+    robot, beta = bench_truth(rng)
     amplitude = TRANSMISSION_AMPLITUDE * amplitude_scale if unmodeled else np.zeros(6)
     phase = rng.uniform(0, 2 * np.pi, 6)
     tools = robot.tools

@@ -158,6 +158,17 @@ def write_output_json(path: str, kind: str, payload: dict[str, Any], n_rows: int
     write_json(path, kind, payload, compact=compact)
 
 
+def write_output_text(path: str, text: str, out) -> None:
+    """Write a text output (a robot file, a CSV) atomically, or to stdout for ``-``."""
+    from calib.io import atomic_write_text
+
+    if path == "-":
+        sys.stdout.write(text)
+        return
+    atomic_write_text(path, text)
+    print(f"wrote {path}", file=out)
+
+
 def console(*outputs: str | None):
     """Where the human-readable text goes: stderr when a JSON output is stdout (``-``)."""
     return sys.stderr if "-" in outputs else sys.stdout

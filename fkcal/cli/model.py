@@ -15,6 +15,7 @@ from fkcal.cli.common import (
     positive_int,
     seed,
     write_output_json,
+    write_output_text,
 )
 
 # calib.validate.REFIT_CHOICES and calib.compensation.MATCH_CHOICES, written here so that --help
@@ -99,7 +100,6 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from calib.io import atomic_write_text
     from calib.kinematics import tool_poses
     from calib.parameters import ParameterLayout, ct_from_transform
     from calib.robot import MeasurementSpec, robot_from_dict, robot_to_toml
@@ -169,11 +169,7 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
     if not (err_p <= FK_CHECK_TOL and err_r <= FK_CHECK_TOL):
         raise UrdfCheckError(f"{args.urdf}: the imported robot's FK differs from the URDF's by {err_p:.3g} m / "
                              f"{err_r:.3g} rad (> {FK_CHECK_TOL:g}); not written")
-    if args.out == "-":
-        sys.stdout.write(text)
-    else:
-        atomic_write_text(args.out, text)
-        print(f"wrote {args.out}", file=out)
+    write_output_text(args.out, text, out)
     return 0
 
 
@@ -181,7 +177,6 @@ def cmd_compensate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from calib.compensation import compensate, compensation_csv, load_targets
-    from calib.io import atomic_write_text
     from calib.robot import load_robot
 
     check_outputs({"--out": args.out}, [args.model, args.nominal, args.targets])
@@ -207,11 +202,7 @@ def cmd_compensate(args: argparse.Namespace) -> int:
         print(f"warning: IK missed its tolerance at target row(s) {', '.join(str(r + 2) for r in failed[:10])}"
               f"{' ...' if failed.size > 10 else ''} (see the success column)", file=sys.stderr)
     text = compensation_csv(comp, targets)
-    if args.out == "-":
-        sys.stdout.write(text)
-    else:
-        atomic_write_text(args.out, text)
-        print(f"wrote {args.out}", file=out)
+    write_output_text(args.out, text, out)
     return 0
 
 
