@@ -418,14 +418,7 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
     for g in s["identifiability"].get("dependent", []):
         lines.append(f"- dependent {{{', '.join(g['names'])}}}: {g['cause']}")
     lines += ["", "## Full calibration: validation residuals (Table 7.3)", "",
-              "| points | position rms um | max um | std um | orientation rms deg | max deg | thesis rms um / deg |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
-    for k in ("optimal", "random"):
-        v = s["table_7_3"][k]["validation"]
-        t = th["table_7_3"][k]
-        lines.append(f"| {k} | {_um(v['position_rms_m'])} | {_um(v['position_max_m'])} | {_um(v['position_std_m'])} | "
-                     f"{_deg(v.get('direction_rms_rad'))} | {_deg(v.get('direction_max_rad'))} | "
-                     f"{_um(t['position_rms_m'])} / {_deg(t['direction_rms_rad'])} |")
+              *_residual_table(s, th, "table_7_3")]
     lines += ["", "## Full calibration: parameters (Tables 7.1, 7.2)", "",
               "Deviation from nominal, in mm and deg; the thesis column is the thesis' identified value (optimal "
               "rows; the simulated truth is Table 7.1's optimal rows, so 'true' and 'thesis' agree by construction).",
@@ -452,14 +445,7 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
     lines += _paired_lines(s["sweeps"]["full"]["paired"])
     lines += ["## Tool exchange and partial calibration of links 3-4 (7.2)", "",
               "Validation residuals (Table 7.5):", "",
-              "| points | position rms um | max um | std um | orientation rms deg | max deg | thesis rms um / deg |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
-    for k in ("optimal", "random"):
-        v = s["table_7_5"][k]["validation"]
-        t = th["table_7_5"][k]
-        lines.append(f"| {k} | {_um(v['position_rms_m'])} | {_um(v['position_max_m'])} | {_um(v['position_std_m'])} | "
-                     f"{_deg(v.get('direction_rms_rad'))} | {_deg(v.get('direction_max_rad'))} | "
-                     f"{_um(t['position_rms_m'])} / {_deg(t['direction_rms_rad'])} |")
+              *_residual_table(s, th, "table_7_5")]
     lines += ["", "Parameters (Table 7.4; the others held at the full calibration's values, sigma includes their "
               "propagated uncertainty):", "",
               "| parameter | unit | true | optimal | 1 sigma | random | 1 sigma | thesis |",
@@ -509,6 +495,19 @@ def _partial_finding(s: dict) -> list[str]:
         "freed parameters alone (7.7) concentrates the points where those held errors are not re-absorbed; spread "
         "random points average them out. A design that also weighs the held parameters' covariance (the "
         "propagation of docs/partial-calibration.md) is the remedy this suggests.", ""]
+
+
+def _residual_table(s: dict, th: dict, table: str) -> list[str]:
+    """Validation residuals of both designs beside the thesis' (Tables 7.3, 7.5)."""
+    lines = ["| points | position rms um | max um | std um | orientation rms deg | max deg | thesis rms um / deg |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for k in ("optimal", "random"):
+        v = s[table][k]["validation"]
+        t = th[table][k]
+        lines.append(f"| {k} | {_um(v['position_rms_m'])} | {_um(v['position_max_m'])} | {_um(v['position_std_m'])} | "
+                     f"{_deg(v.get('direction_rms_rad'))} | {_deg(v.get('direction_max_rad'))} | "
+                     f"{_um(t['position_rms_m'])} / {_deg(t['direction_rms_rad'])} |")
+    return lines
 
 
 def _param_row(name: str, e: dict, to_display, unit_of) -> str:
