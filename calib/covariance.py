@@ -1,0 +1,164 @@
+"""Covariance of identified parameters: rank revealing, with conditioning, and with a
+prior's uncertainty propagated (partial calibration).
+
+Uncertainty: cov = s^2 (J^T J)^+ with the whitened Jacobian of the generic scheme at the
+optimum and the variance factor s^2 = S / (N r - rank) (r from Table 5.3); the a-priori
+covariance (J^T J)^+ is the CRB (3.2) at the estimate. The inverse is rank revealing: on
+the scaled Jacobian J_s = J D^-1 (3.32, 3.34) a singular value below
+``TOL_SINGULAR sigma_1`` (1e-9, the rule of :mod:`calib.identifiability`) spans the null
+space; a parameter with a component in it (3.43, ``TOL_VECTOR``) has an infinite CRB
+(3.40): its ``std`` and ``std_apriori`` are ``inf`` (JSON ``null``). See docs/uncertainty.md
+and, for the propagation of held parameters' uncertainty, docs/partial-calibration.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from calib.identifiability import TOL_REDUNDANT, TOL_SINGULAR, TOL_VECTOR, coupled_groups
+from calib.model import CalibrationModel
+from calib.prior import Prior
+
+SCALED_CRB_WARNING = 1e6
+"""Warn when a free parameter's scaled CRB (3.39) exceeds this.
+
+The scaled CRB is the variance inflation factor 1 / (1 - R^2) of the parameter's
+whitened Jacobian column against the others (3.39 >= 1): 1e6 means the column lies
+within asin(1e-3) = 0.06 deg of the span of the others, and the parameter's sigma is
+1000 times what the same data would give with every other parameter known. A model
+error of a given size moves such a parameter by that factor more than it moves a
+well-separated one, so its estimate is no longer trustworthy even when its sigma looks
+acceptable. Measured (fix=auto, 60 random poses, 15 random 4-6 joint robots with P,
+PZ and T devices, and the AR-607-like bench of calib.bench): the largest scaled CRB is
+41-8.7e3 (bench: 71); 60 poses jittered by 1e-4 rad around one configuration give
+2e8-2e10. 1e6 leaves a factor > 100 to each side.
+"""
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """Covariance of the free parameters and the conditioning of the scaled Jacobian.
+
+    Attributes:
+        covariance: s^2 (J^T J)^+, shape (k, k) [SI]; NaN rows/columns (inf diagonal)
+            for parameters in the null space.
+        std, std_apriori: 1-sigma a posteriori and a priori (CRB) per free name [SI],
+            ``inf`` for parameters in the null space.
+        scaled_crb: CRB of the scaled parameter (3.39) per free name, ``inf`` in the null space.
+        condition_number: sigma_1 / sigma_k of J_s (3.34), ``inf`` if rank deficient.
+        groups: Null-space groups: names coupled by the null space (3.43).
+        rank: Numerical rank of J_s; the degrees of freedom are N r - rank.
+        dof: N r - rank.
+        variance_factor: S / dof, NaN when dof <= 0.
+    """
+
+    covariance: np.ndarray
+    std: dict[str, float]
+    std_apriori: dict[str, float]
+    scaled_crb: dict[str, float]
+    condition_number: float
+    groups: tuple[tuple[str, ...], ...]
+    rank: int
+    dof: int
+    variance_factor: float
+
+    @property
+    def unidentifiable(self) -> tuple[str, ...]:
+        return tuple(n for n, s in self.std_apriori.items() if not math.isfinite(s))
+
+
+def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -> Uncertainty:
+    """Rank-revealing covariance of the free parameters (module docs).
+
+    Args:
+        J: Whitened model Jacobian of the free parameters, shape (m, k).
+        names: Their names, length k.
+        cost: Final cost S = r^T r (whitened).
+        n_eq: Number of independent equations N r (Table 5.3).
+
+    The variance factor is S / (N r - rank): a direction the data cannot see uses no
+    degree of freedom, so ``--fix none`` and an identifying ``--fix`` give the same sigma
+    to the estimable parameters. With no degrees of freedom the a-posteriori covariance
+    is the a-priori one.
+    """
+    k = J.shape[1]
+    norms = np.linalg.norm(J, axis=0)
+    zero = norms <= TOL_REDUNDANT * max(norms.max(initial=0.0), np.finfo(float).tiny)
+    keep = np.flatnonzero(~zero)
+    cov0 = np.full((k, k), np.nan)
+    in_null = zero.copy()
+    groups: list[tuple[str, ...]] = [(names[u],) for u in np.flatnonzero(zero)]
+    cond = math.inf
+    rank = 0
+    if keep.size:
+        Js = J[:, keep] / norms[keep]
+        _, S, Vt = np.linalg.svd(Js, full_matrices=False)
+        V = Vt.T
+        rank_ok = S >= TOL_SINGULAR * S[0]
+        rank = int(rank_ok.sum())
+        null = np.flatnonzero(~rank_ok)
+        Vr, Sr = V[:, rank_ok], S[rank_ok]
+        inv_s = (Vr / Sr**2) @ Vr.T  # (J_s^T J_s)^+ (3.40)
+        flagged = []
+        for u in range(keep.size):
+            for v in null:
+                if V[u, v] ** 2 > TOL_VECTOR * max(np.max(V[:, v] ** 2), np.max(V[u, :] ** 2)):  # (3.43)
+                    flagged.append(u)
+                    break
+        Vn = V[:, null]
+        P = Vn @ Vn.T
+        for comp in coupled_groups(flagged, P):
+            groups.append(tuple(names[keep[u]] for u in comp))
+        in_null[keep[flagged]] = True
+        cond = math.inf if (zero.any() or null.size) else float(S[0] / S[-1])
+        d = norms[keep]
+        cov0[np.ix_(keep, keep)] = inv_s / d[:, None] / d[None, :]
+        scaled = np.diag(inv_s)
+    bad = np.flatnonzero(in_null)
+    cov0[bad, :] = np.nan
+    cov0[:, bad] = np.nan
+    cov0[bad, bad] = np.inf
+    dof = n_eq - rank
+    variance_factor = float(cost / dof) if dof > 0 else float("nan")
+    factor = variance_factor if dof > 0 else 1.0
+    cov = cov0 * factor
+    std_apriori, std, scaled_crb = {}, {}, {}
+    for u, name in enumerate(names):
+        if in_null[u]:
+            std_apriori[name] = std[name] = scaled_crb[name] = math.inf
+            continue
+        std_apriori[name] = float(np.sqrt(cov0[u, u]))
+        std[name] = float(np.sqrt(cov[u, u]))
+        scaled_crb[name] = float(scaled[np.searchsorted(keep, u)])
+    return Uncertainty(cov, std, std_apriori, scaled_crb, cond, tuple(groups), rank, dof, variance_factor)
+
+
+def with_prior_uncertainty(
+    model: CalibrationModel, beta: np.ndarray, free: tuple[str, ...], held: tuple[str, ...], prior: Prior,
+    unc: Uncertainty,
+) -> Uncertainty:
+    """Add the held parameters' prior uncertainty to the freed ones' (docs/partial-calibration.md).
+
+    beta_f minimizes S(beta_f, beta_h) with beta_h held at the prior's estimate; to first
+    order a held error d_h moves it by -A d_h, A = (J_f^T J_f)^-1 J_f^T J_h, so
+    Cov(beta_f) = Cov_conditional + A Sigma_h A^T with Sigma_h the prior's covariance of
+    the held parameters (independent of the new data's noise).
+    """
+    if not held:
+        return unc
+    layout = model.layout
+    idx = layout.indices(list(free) + list(held))
+    _, J = model.jacobian(beta, idx)
+    nf = len(free)
+    Jf, Jh = J[:, :nf], J[:, nf:]
+    A = np.linalg.lstsq(Jf, Jh, rcond=None)[0]
+    Sigma_h = prior.covariance_of(held)
+    with np.errstate(invalid="ignore"):
+        total = unc.covariance + A @ Sigma_h @ A.T
+    std = {n: float(np.sqrt(total[k, k])) if np.isfinite(total[k, k]) and math.isfinite(unc.std[n]) else math.inf
+           for k, n in enumerate(free)}
+    return replace(unc, covariance=total, std=std)
+
+
