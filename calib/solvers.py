@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from scipy.optimize import least_squares
 
 from calib.errors import CalibError
@@ -209,9 +208,9 @@ def _solve_damped(A: np.ndarray, g: np.ndarray, lam: float, damping: str) -> np.
         As = As + lam * np.eye(A.shape[0])
     else:
         As = As + lam * np.diag(1.0 / scale**2)
-    try:
-        ys = cho_solve(cho_factor(As), gs)
-    except LinAlgError:
+    try:  # LAPACK gesv: a fraction of scipy's Cholesky wrappers' overhead at this size (issue 14)
+        ys = np.linalg.solve(As, gs)
+    except np.linalg.LinAlgError:
         ys = np.linalg.lstsq(As, gs, rcond=None)[0]
     return ys / scale
 
