@@ -5,8 +5,10 @@ import json
 import math
 
 import numpy as np
+import pytest
 
 from calib.data import load_measurements
+from calib.errors import CalibError
 from calib.identify import CalibrationOptions, calibrate
 from calib.metrics import angle_between
 from calib.oct import localize, save_volume
@@ -85,3 +87,26 @@ def test_iriss_calibrated_from_oct_scans(tmp_path):
     assert res.converged
     v = res.residuals["validation"]
     assert v["position_rms_m"] < 60e-6 and v["direction_rms_rad"] < math.radians(0.3)  # thesis Table 7.3: 45 um
+
+
+def test_simulate_with_the_thesis_tip_model(tmp_path):
+    """--tip-model thesis: the pipeline's step 4 as printed, whose estimate lands behind a
+    rounded apex (calib/oct/cap.py: 50-175 um, by the view), so a calibration absorbs a
+    pose-dependent error the hemisphere model does not have."""
+    small = {"n_registration": 8, "n_calibration": 16, "n_validation": 8}
+    errors = {}
+    for model in ("hemisphere", "thesis"):
+        out = tmp_path / model
+        simulate(SimulateOptions("iriss", seed=7, cmm="oct", unmodeled="none", tip_model=model), out,
+                 experiment_overrides=small)
+        assert json.loads((out / "manifest.json").read_text())["options"]["tip_model"] == model
+        robot = load_robot(out / "robot.toml")
+        res = calibrate(robot, load_measurements(out / "calibration.csv", robot), CalibrationOptions(),
+                        load_measurements(out / "validation.csv", robot))
+        errors[model] = res.residuals["validation"]["position_rms_m"]
+    assert errors["thesis"] > 2 * errors["hemisphere"], errors
+
+
+def test_tip_model_needs_the_oct():
+    with pytest.raises(CalibError, match="--tip-model is for --cmm oct"):
+        SimulateOptions("iriss", tip_model="thesis")

@@ -41,7 +41,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     options = SimulateOptions(scene=args.scene, seed=args.seed, truth=args.truth, unmodeled=args.unmodeled,
                               cmm=args.cmm, cartridge=args.cartridge, keep_volumes=args.keep_volumes,
-                              poses=args.poses)
+                              poses=args.poses, tip_model=args.tip_model)
     if args.keep_volumes and args.cmm == "oct":
         n, size = keep_volumes_estimate(options)
         print(f"--keep-volumes: at least {n} scans of ~{SCAN_BYTES_ON_DISK / 1e6:.0f} MB each, ~{size / 1e9:.1f} GB "
@@ -128,6 +128,9 @@ def register(sub) -> None:
     s.add_argument("--cartridge", help="iriss: simulate after a tool exchange to this cartridge (e.g. exchanged)")
     s.add_argument("--poses", help="poses.csv (q1..qh[,tool], e.g. from fkcal design): measure these as the "
                                    "calibration set, each at each of the scene's payloads")
+    s.add_argument("--tip-model", choices=["hemisphere", "thesis"], default="hemisphere",
+                   help="with --cmm oct: the tip estimate of the localization (thesis: step 4 of 5.4 as printed, "
+                        "50-175 um behind a rounded apex depending on the view; hemisphere: the apex refined)")
     s.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
     s.set_defaults(func=cmd_simulate)
 

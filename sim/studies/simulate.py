@@ -43,6 +43,7 @@ class SimulateOptions:
     cartridge: str | None = None
     keep_volumes: bool = False
     poses: str | None = None  # a poses.csv (q1..qh, tool): measure these as the calibration set
+    tip_model: str = "hemisphere"  # --cmm oct: the pipeline's step 4 ("thesis": its view-dependent bias)
 
     def __post_init__(self):
         if self.scene not in SCENES:
@@ -53,6 +54,10 @@ class SimulateOptions:
             raise CalibError(f"--unmodeled: expected {', '.join(UNMODELED)}, got '{self.unmodeled}'")
         if self.cmm is not None and self.cmm not in CMMS[self.scene]:
             raise CalibError(f"--cmm: scene {self.scene} supports {', '.join(CMMS[self.scene])}, not '{self.cmm}'")
+        if self.tip_model not in ("hemisphere", "thesis"):
+            raise CalibError(f"--tip-model: expected hemisphere or thesis, got '{self.tip_model}'")
+        if self.tip_model != "hemisphere" and self.cmm != "oct":
+            raise CalibError("--tip-model is for --cmm oct (the tool localization pipeline)")
 
 
 def load_scene(options: SimulateOptions, scenes_dir: Path = SCENES_DIR) -> tuple[Robot, World]:
@@ -77,7 +82,10 @@ def load_scene(options: SimulateOptions, scenes_dir: Path = SCENES_DIR) -> tuple
         center = exp.cube_center_m if isinstance(exp, CubeExperiment) else OCTSettings().center_m
         tool = "ia_tip_exchanged" if options.cartridge == "exchanged" else "ia_tip"
         settings = OCTSettings(center_m=center, field_m=FIELD_M, depth_m=DEPTH_M)
-        world = replace(world, device=OCTDevice(settings=settings, tool=tool))
+        device = OCTDevice(settings=settings, tool=tool)
+        if options.tip_model != device.localization.tip_model:
+            device = replace(device, localization=replace(device.localization, tip_model=options.tip_model))
+        world = replace(world, device=device)
     if options.cmm == "ideal-pz" and not isinstance(world.device, IdealPZ):
         world = replace(world, device=IdealPZ())
         robot = robot.with_measurement(kind="PZ", sigma_p=IdealPZ().sigma_p, sigma_z=IdealPZ().sigma_z)
@@ -166,6 +174,7 @@ def manifest_json(options: SimulateOptions, robot: Robot, exp: Experiment) -> di
         "scene": options.scene,
         "seed": options.seed,
         "options": {"truth": options.truth, "unmodeled": options.unmodeled, "cartridge": options.cartridge,
+                    "tip_model": options.tip_model if options.cmm == "oct" else None,
                     "cmm": options.cmm or ("tracker" if robot.measurement.kind == "P" else "ideal-pz"),
                     "poses": None if options.poses is None else Path(options.poses).name},
         "versions": versions,
