@@ -432,6 +432,15 @@ def _linear_deviation(J: np.ndarray, r: np.ndarray, cols: list[int], cand: int) 
     return delta, delta**2 * nn
 
 
+STRUCTURAL_CAUSES = ("base frame (5.3.3)", "prismatic joint", "partial measurement of the last link (5.3.4")
+
+
+def _structural(cause: str) -> bool:
+    """Whether every case named in a dependent group's cause holds for any geometry values
+    (base frame 5.3.3, prismatic joint 5.3.2, partial measurement of the last link 5.3.4)."""
+    return all(c.strip().startswith(STRUCTURAL_CAUSES) for c in cause.split(";"))
+
+
 def _reanalyze(
     model: CalibrationModel,
     first: _Solved,
@@ -443,7 +452,9 @@ def _reanalyze(
 ) -> tuple[IdentifiabilityReport | None, tuple[str, ...], list[str]]:
     """Identifiability again at the first estimate; which symmetry-fixed parameters to free."""
     layout = model.layout
-    group_fixed = [n for g in report.dependent for n in g.fixed]
+    # Only a dependency that the nominal's values create (parallel axes, a practical one) can
+    # vanish at the estimate; the structural cases hold for any geometry.
+    group_fixed = [n for g in report.dependent if not _structural(g.cause) for n in g.fixed]
     if not group_fixed:
         return None, (), []
     free = [n for n in layout.names if n not in fixed]
