@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.data import csv_numbers, read_text_file
+from calib.data import columns_csv, csv_numbers, read_text_file
 from calib.errors import DataError, RobotFileError
 from calib.ik import solve_ik_many
 from calib.kinematics import tool_poses
@@ -258,8 +258,4 @@ def compensation_csv(comp: Compensation, targets: Targets) -> str:
     if comp.uncompensated_error_m is not None:
         header.append("uncompensated_error_m")
         cols.append(comp.uncompensated_error_m)
-    lines = [",".join(header)]
-    for r in range(comp.q.shape[0]):
-        lines.append(",".join(str(int(c[r])) if np.asarray(c).dtype.kind in "iub" else repr(float(c[r]))
-                              for c in cols))
-    return "\n".join(lines) + "\n"
+    return columns_csv(header, cols)

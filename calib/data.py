@@ -300,9 +300,14 @@ def measurements_to_csv(data: Measurements, robot: Robot, extra: dict[str, np.nd
     for name, values in (extra or {}).items():
         header.append(name)
         cols.append(values)
+    return columns_csv(header, cols)
+
+
+def columns_csv(header: list[str], cols: list) -> str:
+    """CSV text of equal-length columns: integers as integers, floats as their shortest exact repr."""
     out = io.StringIO()
     out.write(",".join(header) + "\n")
-    for r in range(data.n_poses):
+    for r in range(len(cols[0]) if cols else 0):
         out.write(",".join(_fmt(c[r]) for c in cols) + "\n")
     return out.getvalue()
 

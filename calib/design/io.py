@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.data import csv_numbers, load_measurements
+from calib.data import columns_csv, csv_numbers, load_measurements
 from calib.design.errors import DesignError
 from calib.design.information import Candidates
 from calib.errors import CalibError
@@ -98,16 +98,12 @@ def poses_csv(cand: Candidates, robot: Robot, with_tau: bool = False) -> str:
     """``q1..qh,tool`` (and ``tau1..tauh`` if asked and known) as CSV text, exact floats."""
     h = robot.n_joints
     header = [f"q{i}" for i in range(1, h + 1)] + ["tool"]
+    cols = [cand.q[:, i] for i in range(h)] + [np.asarray(cand.tool, dtype=int)]
     tau = cand.tau if with_tau else None
     if tau is not None:
         header += [f"tau{i}" for i in range(1, h + 1)]
-    lines = [",".join(header)]
-    for k in range(cand.n):
-        cells = [repr(float(v)) for v in cand.q[k]] + [str(int(cand.tool[k]))]
-        if tau is not None:
-            cells += [repr(float(v)) for v in tau[k]]
-        lines.append(",".join(cells))
-    return "\n".join(lines) + "\n"
+        cols += [tau[:, i] for i in range(h)]
+    return columns_csv(header, cols)
 
 
 def write_poses(path: str | Path, cand: Candidates, robot: Robot, with_tau: bool = False) -> None:
