@@ -322,7 +322,7 @@ def _repair(path: Path) -> None:
 # ----------------------------------------------------------------------------- the sweep
 
 
-def _order(row: dict, designs: tuple[str, ...]) -> tuple:
+def _order(row: dict) -> tuple:
     return (row["seed"], DESIGNS.index(row["design"]), row["n"])
 
 
@@ -357,9 +357,8 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
         _append(results, rows)
         if progress:
             progress(k + 1, len(tasks))
-    rows = [r for r in read_results(results)
-            if r["design"] in options.designs and r["n"] in options.ns and r["seed"] < options.seeds]
-    every = sorted(read_results(results), key=lambda r: _order(r, options.designs))
+    every = sorted(read_results(results), key=_order)
+    rows = [r for r in every if r["design"] in options.designs and r["n"] in options.ns and r["seed"] < options.seeds]
     atomic_write_text(results, ",".join(COLUMNS) + "\n" + "".join(_format(r) for r in every))
     summary = summarize(rows, options)
     write_sweep_report(summary, out)
