@@ -113,7 +113,8 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
                                               cmm=options.cmm))
     rng = np.random.default_rng([options.seed, 0])
     sim = Simulator(robot, world, rng)
-    cell = CubeCell(robot, sim, rng, cube_settings(world))
+    cube = cube_settings(world)
+    cell = CubeCell(robot, sim, rng, cube)
     cell.register()
     assert cell.T_est is not None
     layout = ParameterLayout.for_robot(robot)
@@ -222,11 +223,10 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
                                                                             for k, r in partial.items()},
         "variance_factor": {f"full_{k}": r.variance_factor for k, r in full.items()}
         | {f"partial_{k}": r.variance_factor for k, r in partial.items()},
-        "face_fraction": {"optimal": _face_fraction(opt_ds, cube_settings(world)),
-                          "random": _face_fraction(random_ds, cube_settings(world))},
+        "face_fraction": {"optimal": _face_fraction(opt_ds, cube), "random": _face_fraction(random_ds, cube)},
         "points_m": {"full_optimal": np.array(opt_ds.p).tolist(), "full_random": np.array(random_ds.p).tolist(),
                      "partial_optimal": np.array(opt_x.p).tolist(), "partial_random": np.array(random_x.p).tolist()},
-        "cube": {"center_m": list(cube_settings(world).cube_center_m), "size_m": cube_settings(world).cube_size_m},
+        "cube": {"center_m": list(cube.cube_center_m), "size_m": cube.cube_size_m},
         "thesis": {k: ref[k] for k in ("table_7_3", "table_7_5", "section_7_1", "section_7_2")},
         "time_s": time.perf_counter() - t_start,
     }
