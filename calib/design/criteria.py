@@ -55,6 +55,20 @@ def log_det(F: np.ndarray) -> np.ndarray:
     return np.where(sign > 0, ld, -np.inf)
 
 
+def _singular(lam: np.ndarray) -> np.ndarray:
+    """Eigenvalues (ascending, shape (..., n)) of a matrix that is singular at rounding level."""
+    return lam[..., 0] <= 1e-12 * np.maximum(np.abs(lam[..., -1]), np.finfo(float).tiny)
+
+
+def is_singular(F: np.ndarray) -> bool:
+    """Whether a scaled information matrix (n, n) is singular to rounding (lambda_min <= 1e-12 lambda_max).
+
+    The D criterion's log det stays finite on such a matrix (its rounding-level eigenvalues
+    keep a positive sign about half the time), so singularity is decided here, not by Phi.
+    """
+    return bool(_singular(np.linalg.eigvalsh(F)))
+
+
 def value(F: np.ndarray, criterion: Criterion) -> np.ndarray:
     """Phi(F) for one or a batch of scaled information matrices; +inf where singular.
 
@@ -68,8 +82,7 @@ def value(F: np.ndarray, criterion: Criterion) -> np.ndarray:
     if criterion is Criterion.D:
         return -log_det(F)
     lam = np.linalg.eigvalsh(F)
-    tiny = 1e-12 * np.maximum(np.abs(lam[..., -1]), np.finfo(float).tiny)
-    singular = lam[..., 0] <= tiny
+    singular = _singular(lam)
     if criterion is Criterion.A:
         safe = np.where(singular[..., None], 1.0, lam)
         return np.where(singular, np.inf, np.sum(1.0 / safe, axis=-1))

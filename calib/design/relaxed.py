@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from calib.design.criteria import Criterion, directional, reference_sum, sensitivities, value
+from calib.design.criteria import Criterion, directional, is_singular, reference_sum, sensitivities, value
 from calib.design.errors import SingularDesignError
 
 PRUNE = 1e-2  # relative weight below which a multiplicative step drops a pose
@@ -135,7 +135,7 @@ def solve_relaxed(
     F_all = np.einsum("mri,mrj->mij", blocks, blocks)
     w = np.full(M, 1.0 / M) if weights0 is None else np.asarray(weights0, dtype=float) / np.sum(weights0)
     F = _information(w, F_all)
-    if not np.isfinite(value(F, criterion)):
+    if is_singular(F) or not np.isfinite(value(F, criterion)):
         raise SingularDesignError(
             f"the {M} candidates together leave the Fisher information of the {n} free parameters singular; "
             "fix the unidentifiable parameters (--fix auto) or widen the pool"
