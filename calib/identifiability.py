@@ -22,9 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib.errors import ParameterError
-from calib.kinematics import cross, tool_poses
-from calib.model import CalibrationModel
-from calib.parameters import transform_from_ct
+from calib.kinematics import ToolPoses, cross, tool_poses
+from calib.model import CalibrationModel, euler_axes
 
 TOL_REDUNDANT = 1e-9
 TOL_SINGULAR = 1e-9
@@ -136,13 +135,20 @@ def whitened_jacobian(model: CalibrationModel, beta: np.ndarray, joint_sigma: np
     return np.linalg.solve(L, Jb).reshape(model.m, -1)
 
 
-def joint_jacobian(model: CalibrationModel, beta: np.ndarray) -> np.ndarray:
-    """d f / d q of each pose's measurement (unwhitened), shape (m, h)."""
+def joint_jacobian(model: CalibrationModel, beta: np.ndarray, poses: ToolPoses | None = None) -> np.ndarray:
+    """d f / d q of each pose's measurement (unwhitened), shape (m, h).
+
+    Args:
+        model: The measurement model (its data's q, tau and tools).
+        beta: Full parameter vector, shape (n,).
+        poses: The model's tool poses at ``beta`` with ``joint_twists``, if the caller has them.
+    """
     d = model.data
     n_kin = model.n_kin
-    poses = tool_poses(model.robot, beta[:n_kin], d.q, d.tau, d.tool, joint_twists=True)
+    if poses is None:
+        poses = tool_poses(model.robot, beta[:n_kin], d.q, d.tau, d.tool, joint_twists=True)
     assert poses.omega_q is not None and poses.v_q is not None  # joint_twists=True
-    R = transform_from_ct(beta[n_kin:], model.robot.measurement.euler)[:3, :3]
+    R = euler_axes(model.robot.measurement.euler, beta[n_kin + 3 :])[0]
     dp = np.einsum("ij,njk->nik", R, poses.point_derivative(poses.omega_q, poses.v_q))
     omega_m = np.einsum("ij,njk->nik", R, poses.omega_q)
     blocks = [dp]

@@ -19,6 +19,7 @@ Two schemes:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,23 +41,28 @@ def euler_axes(euler: str, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     w_1 = e_A, w_2 = R_A e_B, w_3 = R_A R_B e_C. Extrinsic "abc" is R_c R_b R_a.
 
     Returns:
-        R, shape (3, 3); axes w_k as columns, shape (3, 3).
+        R, shape (3, 3); axes w_k as columns, shape (3, 3). Both read-only (cached: the
+        design evaluates one prior CT thousands of times).
     """
+    a = np.asarray(angles, dtype=float)
+    return _euler_axes(euler, float(a[0]), float(a[1]), float(a[2]))
+
+
+@functools.lru_cache(maxsize=64)
+def _euler_axes(euler: str, a0: float, a1: float, a2: float) -> tuple[np.ndarray, np.ndarray]:
     unit = {"x": np.array([1.0, 0, 0]), "y": np.array([0, 1.0, 0]), "z": np.array([0, 0, 1.0])}
     letters = euler.lower()
+    angles = (a0, a1, a2)
     factors = [Rotation.from_rotvec(unit[c] * ang).as_matrix() for c, ang in zip(letters, angles, strict=True)]
     W = np.zeros((3, 3))
-    if euler.isupper():
-        acc = np.eye(3)
-        for k in range(3):
-            W[:, k] = acc @ unit[letters[k]]
-            acc = acc @ factors[k]
-    else:
-        acc = np.eye(3)
-        for k in (2, 1, 0):
-            W[:, k] = acc @ unit[letters[k]]
-            acc = acc @ factors[k]
-    return Rotation.from_euler(euler, angles).as_matrix(), W
+    acc = np.eye(3)
+    for k in range(3) if euler.isupper() else (2, 1, 0):  # W[:, k] = (factors applied before k) e_k
+        W[:, k] = acc @ unit[letters[k]]
+        acc = acc @ factors[k]
+    R = Rotation.from_euler(euler, angles).as_matrix()
+    R.flags.writeable = False
+    W.flags.writeable = False
+    return R, W
 
 
 def _skew_rows(p: np.ndarray) -> np.ndarray:
@@ -87,10 +93,16 @@ class CalibrationModel:
         pose_weights: Optional weight per pose, shape (N,), for the nested scheme's
             registration (the robust loss's IRLS, calib/robust.py): CT then minimizes
             sum_i w_i ||r_i||^2. None: all 1 (the arithmetic is then unchanged).
+        check: Validate ``data`` against the robot (:func:`calib.data.validate`). Only a
+            caller that built ``data`` from values it has already checked passes False
+            (the design's inner loop, ~0.2 ms a call).
     """
 
-    def __init__(self, robot: Robot, data: Measurements, pose_weights: np.ndarray | None = None):
-        validate(data, robot)
+    def __init__(
+        self, robot: Robot, data: Measurements, pose_weights: np.ndarray | None = None, *, check: bool = True
+    ):
+        if check:
+            validate(data, robot)
         self.robot = robot
         self.data = data
         self.layout = ParameterLayout.for_robot(robot)
@@ -145,12 +157,15 @@ class CalibrationModel:
         pred = self.predict(beta)
         return self._whiten(np.concatenate([pred.p[:, None], pred.directions], axis=1))
 
-    def jacobian(self, beta: np.ndarray, free: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def jacobian(
+        self, beta: np.ndarray, free: np.ndarray | None = None, poses: ToolPoses | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Whitened residual and exact model Jacobian of the generic scheme.
 
         Args:
             beta: Full parameter vector, shape (n,).
             free: Indices of the columns wanted (default all).
+            poses: ``self.poses(beta[:n_kin], twists=True)`` if the caller has it.
 
         Returns:
             r, shape (m,); J = (df/dbeta)/sigma, shape (m, len(free)).
@@ -158,7 +173,7 @@ class CalibrationModel:
         n_kin = self.n_kin
         R_mb, W = euler_axes(self.robot.measurement.euler, beta[n_kin + 3 :])
         t = beta[n_kin : n_kin + 3]
-        poses = self.poses(beta[:n_kin], twists=True)
+        poses = self.poses(beta[:n_kin], twists=True) if poses is None else poses
         assert poses.dp_c is not None and (poses.omega_c is not None or not self.nd)  # twists=True
         N = poses.p.shape[0]
         u_b = self._axes(poses.R)  # (N, nd, 3)

@@ -16,6 +16,7 @@ import numpy as np
 from calib.data import Measurements
 from calib.design.errors import DesignError
 from calib.identifiability import joint_jacobian
+from calib.kinematics import ToolPoses, tool_poses
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout, transform_from_ct
 from calib.robot import Robot
@@ -118,7 +119,7 @@ class InformationModel:
         """Effective dimension r of one measurement (Table 5.3)."""
         return self.robot.measurement.effective_dimension
 
-    def _model(self, cand: Candidates) -> CalibrationModel:
+    def _model(self, cand: Candidates, check: bool = True) -> CalibrationModel:
         N = cand.n
         nd = (self.rows - 3) // 3
         dirs = np.zeros((N, nd, 3))
@@ -127,20 +128,36 @@ class InformationModel:
             dirs[:, 0] = [1.0, 0.0, 0.0]
             dirs[:, 1] = [0.0, 1.0, 0.0]
         data = Measurements(cand.q, cand.tau, cand.tool, np.zeros((N, 3)), dirs, source="<design candidates>")
-        return CalibrationModel(self.robot, data)
+        return CalibrationModel(self.robot, data, check=check)
 
     def blocks(self, cand: Candidates) -> np.ndarray:
         """Whitened Jacobian blocks B_i = W_i^-1/2 J_i, shape (N, rows, n); F_i = B_i^T B_i."""
-        model = self._model(cand)
-        _, J = model.jacobian(self.beta, self.free_idx)
+        return self.blocks_and_features(cand)[0]
+
+    def blocks_and_features(self, cand: Candidates, check: bool = True) -> tuple[np.ndarray, PoseFeatures]:
+        """:meth:`blocks` and :meth:`features` from one evaluation of the chain.
+
+        Args:
+            cand: The poses.
+            check: Validate them; the point-by-point search's inner loop passes False (its
+                poses are a validated start moved within the joint limits).
+        """
+        model = self._model(cand, check)
+        encoder_noise = self.joint_sigma is not None and bool(np.any(self.joint_sigma > 0))
+        d = model.data
+        poses = tool_poses(self.robot, self.beta[: model.n_kin], d.q, d.tau, d.tool, parameter_twists=True,
+                           axis_twists=model.nd > 0, joint_twists=encoder_noise)
+        _, J = model.jacobian(self.beta, self.free_idx, poses)
         B = J.reshape(cand.n, self.rows, self.n)
-        if self.joint_sigma is None or not np.any(self.joint_sigma > 0):
-            return B
-        X = (joint_jacobian(model, self.beta) / model.sigma[:, None]).reshape(cand.n, self.rows, -1)
+        features = self._features(poses)
+        if not encoder_noise:
+            return B, features
+        assert self.joint_sigma is not None
+        X = (joint_jacobian(model, self.beta, poses) / model.sigma[:, None]).reshape(cand.n, self.rows, -1)
         X = X * self.joint_sigma[None, None, :]
         W = np.eye(self.rows)[None] + X @ np.swapaxes(X, 1, 2)
         L = np.linalg.cholesky(W)
-        return np.linalg.solve(L, B)
+        return np.linalg.solve(L, B), features
 
     def fim(self, cand: Candidates) -> np.ndarray:
         """Per-pose Fisher information F_i, shape (N, n, n)."""
@@ -149,9 +166,10 @@ class InformationModel:
 
     def features(self, cand: Candidates) -> PoseFeatures:
         """Modelled tool point and z axis at the prior, in {m} and {b}."""
-        n_kin = self.beta.size - 6
         model = self._model(cand)
-        poses = model.poses(self.beta[:n_kin])
+        return self._features(model.poses(self.beta[: model.n_kin]))
+
+    def _features(self, poses: ToolPoses) -> PoseFeatures:
         T = self.T_cmm_base
         z_b = poses.R[:, :, 2]
         return PoseFeatures(poses.p @ T[:3, :3].T + T[:3, 3], z_b @ T[:3, :3].T, poses.p, z_b)

@@ -65,7 +65,8 @@ class _Objective:
     def batch_values(self, q: np.ndarray, tool: np.ndarray):
         """Objective and constraint values of K poses, shapes (K,), (K, m)."""
         cand = Candidates(q, tool)
-        B = self.info.blocks(cand) / self.scale
+        B, features = self.info.blocks_and_features(cand, check=False)
+        B = B / self.scale
         F = self.F_base[None] + np.einsum("kri,krj->kij", B, B)
         f = value(F, self.crit)
         sp = self.con.spread
@@ -73,7 +74,7 @@ class _Objective:
             j = sp.joint - 1
             others = np.broadcast_to(self.q_others[:, j], (q.shape[0], self.q_others.shape[0]))
             f = f + sp.term(np.concatenate([others, q[:, j : j + 1]], axis=1))
-        g = self.con.evaluate(q, self.info.features(cand), margin=MARGIN)
+        g = self.con.evaluate(q, features, margin=MARGIN)
         return f, g
 
     def _eval(self, x: np.ndarray) -> None:
