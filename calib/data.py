@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import operator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -192,8 +193,9 @@ def csv_numbers(
 
 def _numeric_block(raw: list[list[str]], columns: list[int]) -> np.ndarray | None:
     """The finite float block of these columns, or None if any cell is not a finite number."""
-    try:
-        arr = np.array([[row[c] for c in columns] for row in raw], dtype=str).astype(float)
+    pick = operator.itemgetter(*columns)
+    try:  # numpy parses the strings as float() does; rows of one cell come back as strings, not tuples
+        arr = np.array(list(map(pick, raw)), dtype=float).reshape(len(raw), len(columns))
     except ValueError:
         return None
     return arr if np.all(np.isfinite(arr)) else None

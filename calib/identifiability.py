@@ -341,7 +341,7 @@ def _group_cause(model: CalibrationModel, names: tuple[str, ...], gimbal_lock: b
             "each other; choose another sequence"
         )
     if _is_base_group(names):
-        causes.append("base frame (5.3.3): {b} may slide along and turn about joint axis 1; CT absorbs d1, theta1")
+        causes.append("base frame (5.3.3): {b} may slide along and turn about joint axis 1, and CT absorbs d1, theta1")
     for i in range(2, h + 1):
         if abs(np.sin(robot.joints[i - 2].alpha)) < 1e-6 and {f"d{i - 1}", f"d{i}"} <= set(names):
             causes.append(f"parallel axes (5.3.1): joints {i - 1} and {i} are parallel (alpha{i - 1} = 0)")

@@ -306,3 +306,23 @@ def test_ik_unknown_method_is_a_parameter_error():
     robot = random_robot(np.random.default_rng(0))
     with pytest.raises(ParameterError, match=r"method: expected one of trf, lm, lm\+trf"):
         solve_ik(robot, perturbed_truth(robot, np.random.default_rng(1))[:-6], np.zeros(3), method="newton")
+
+
+# --------------------------------------------------------------------------- re-analysis
+
+
+def test_no_reanalysis_when_every_dependent_group_is_structural(rng):
+    """A generic 6R robot seen by positions: only the base frame (5.3.3) groups {d1, CT} and
+    {theta1, CT} are dependent, which hold for any geometry, so the identifiability analysis
+    is not repeated at the estimate. (The base frame's cause text once held a ';', which the
+    cause splitter read as a second, non-structural case, so the analysis always ran.)"""
+    robot = random_robot(rng, kind="P")
+    beta = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 60)
+    tau = rng.normal(0, 30, q.shape)
+    data = synthesize(robot, beta, q, tau, rng.integers(0, 3, 60), rng, noise=True)
+    res = calibrate(robot, data, CalibrationOptions())
+    causes = [g.cause for g in res.identifiability.dependent]
+    assert causes and all(c.startswith("base frame (5.3.3)") for c in causes)
+    assert set(res.fixed) == {"d1", "theta1"}
+    assert res.identifiability_at_estimate is None
