@@ -18,7 +18,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from calib.identifiability import TOL_REDUNDANT, TOL_SINGULAR, TOL_VECTOR, coupled_groups
+from calib.identifiability import TOL_REDUNDANT, TOL_SINGULAR, TOL_VECTOR, coupled_groups, r_factor
 from calib.model import CalibrationModel
 from calib.prior import Prior
 
@@ -93,7 +93,9 @@ def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -
     cond = math.inf
     rank = 0
     if keep.size:
-        Js = J[:, keep] / norms[keep]
+        # The R factor of J has J's singular values and right singular vectors: one QR
+        # of the tall matrix, no (m, k) U or scaled copy (3.32, 3.40).
+        Js = r_factor(J if keep.size == k else J[:, keep]) / norms[keep]
         _, S, Vt = np.linalg.svd(Js, full_matrices=False)
         V = Vt.T
         rank_ok = S >= TOL_SINGULAR * S[0]

@@ -158,7 +158,7 @@ def joint_jacobian(model: CalibrationModel, beta: np.ndarray, poses: ToolPoses |
     return np.stack(blocks, axis=1).reshape(model.m, -1)
 
 
-def _r_factor(J: np.ndarray) -> np.ndarray:
+def r_factor(J: np.ndarray) -> np.ndarray:
     """R of J = Q R, shape (min(m, n), n): same column inner products as J (m, n)."""
     if J.shape[0] <= J.shape[1] or J.shape[1] == 0:
         return J.copy()  # already no taller than wide: nothing to gain
@@ -207,7 +207,7 @@ def analyze(
     redundant = {free[k]: _redundant_cause(model, beta, free[k]) for k in np.flatnonzero(redundant_mask)}
     keep = [k for k in range(len(free)) if not redundant_mask[k]]
     names = [free[k] for k in keep]
-    Rw = _r_factor(Jw)  # one QR of the tall whitened Jacobian; all SVDs below are n x n
+    Rw = r_factor(Jw)  # one QR of the tall whitened Jacobian; all SVDs below are n x n
     Js = Rw[:, keep] / norms[keep]  # R factor of J_s (3.34), D = column norms (3.32)
     if Js.shape[1] > 0:
         _, S, Vt = np.linalg.svd(Js, full_matrices=Js.shape[0] < Js.shape[1])

@@ -195,7 +195,8 @@ class CalibrationModel:
             J[1 + a, :, n_kin + 3 :] = cross0(W[:, :, None], u_m[:, a].T[:, None, :])
         if free is not None:
             J = J[:, :, free]
-        J = np.transpose(J, (3, 0, 1, 2)).reshape(self.m, -1) / self.sigma[:, None]
+        J = np.transpose(J, (3, 0, 1, 2)).reshape(self.m, -1)  # a copy: pose-major rows
+        J /= self.sigma[:, None]  # in place: at 10^5 poses each (m, n) copy is ~100 MB
         return r, J
 
     # ----------------------------------------------------------------- nested
@@ -262,12 +263,18 @@ class CalibrationModel:
                 G += np.tensordot(blocks[1 + a], a_dirs[:, a], axes=([0], [0]))
         g = np.stack([G[1, :, 2] - G[2, :, 1], G[2, :, 0] - G[0, :, 2], G[0, :, 1] - G[1, :, 0]])
         dphi = np.linalg.solve(reg.H, g)  # (3, k)
+        # In place from here (same arithmetic): at 10^5 poses every (m, k) temporary is ~100 MB.
+        del poses, dp_b, omega
         J = np.empty((N, 1 + self.nd, 3, k))
         dp_mean = dp.mean(axis=0) if self._w is None else self._wmean(dp)
-        J[:, 0] = dp - dp_mean - (_skew_rows(pc_m) @ dphi).reshape(N, 3, k)
+        np.subtract(dp, dp_mean, out=J[:, 0])
+        axis_blocks = blocks[1:]
+        del dp, blocks
+        J[:, 0] -= (_skew_rows(pc_m) @ dphi).reshape(N, 3, k)
         for a in range(self.nd):
-            J[:, 1 + a] = blocks[1 + a] - (_skew_rows(u_m[:, a]) @ dphi).reshape(N, 3, k)
-        J = J.reshape(self.m, k) / self.sigma[:, None]
+            np.subtract(axis_blocks[a], (_skew_rows(u_m[:, a]) @ dphi).reshape(N, 3, k), out=J[:, 1 + a])
+        J = J.reshape(self.m, k)
+        J /= self.sigma[:, None]
         return r, J, reg
 
     def _wmean(self, x: np.ndarray) -> np.ndarray:

@@ -232,13 +232,41 @@ def standardized_residuals(
         t, shape (N,) [dimensionless].
     """
     N = r.size // block
-    w = np.ones(N) if weights is None else np.asarray(weights, dtype=float)
-    sw = np.repeat(np.sqrt(w), block)
-    Jw = sw[:, None] * J
-    A_inv = scaled_inverse(Jw.T @ Jw)
-    lev = ((Jw @ A_inv) * Jw).sum(axis=1).reshape(N, block).sum(axis=1)
-    denom = np.maximum(r_eff - lev, 1e-3 * r_eff)
+    A_inv = scaled_inverse(weighted_normal_matrix(J, block, weights))
+    lev = np.empty(J.shape[0])
+    for rows in row_chunks(N, block):  # chunks bound the (rows, n) temporaries on large sets
+        Jc = weighted_rows(J, rows, block, weights)
+        lev[rows] = ((Jc @ A_inv) * Jc).sum(axis=1)
+    denom = np.maximum(r_eff - lev.reshape(N, block).sum(axis=1), 1e-3 * r_eff)
     return pose_norms(r, block) / np.sqrt(denom)
+
+
+CHUNK_ROWS = 1 << 16  # rows of J handled at once by the post-solve statistics (~20 MB at n = 40)
+
+
+def row_chunks(n_poses: int, block: int, rows: int = CHUNK_ROWS) -> list[slice]:
+    """Slices of whole poses covering the m = n_poses * block rows, each at most ~``rows``."""
+    per = max(1, rows // block)
+    return [slice(i * block, min(i + per, n_poses) * block) for i in range(0, n_poses, per)]
+
+
+def weighted_rows(J: np.ndarray, rows: slice | np.ndarray, block: int, weights: np.ndarray | None) -> np.ndarray:
+    """sqrt(w_i) times the given rows of J (rows of pose i = row // block); J's rows if unweighted."""
+    if weights is None:
+        return J[rows]
+    index = np.arange(J.shape[0])[rows]
+    return np.sqrt(np.asarray(weights, dtype=float))[index // block][..., None] * J[rows]
+
+
+def weighted_normal_matrix(J: np.ndarray, block: int, weights: np.ndarray | None) -> np.ndarray:
+    """sum_i w_i J_i^T J_i, shape (n, n); J^T J exactly when unweighted."""
+    if weights is None:
+        return J.T @ J
+    A = np.zeros((J.shape[1], J.shape[1]))
+    for rows in row_chunks(J.shape[0] // block, block):
+        Jc = weighted_rows(J, rows, block, weights)
+        A += Jc.T @ Jc
+    return A
 
 
 def flag_outliers(t: np.ndarray, k: float = OUTLIER_K) -> np.ndarray:

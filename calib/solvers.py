@@ -256,6 +256,8 @@ def solve(
     setup = time.perf_counter() - t0
     history: list[IterationLog] = []
     A, g = J.T @ J, J.T @ r
+    if options.method != "gn":
+        del J  # LM needs only A and g: on large sets J is the largest array alive during a trial
     lam = options.lambda0
     if options.damping == "identity":
         lam *= float(np.max(np.diag(A)))
@@ -283,6 +285,7 @@ def solve(
             x = x_trial
             if trial_jacobian:
                 r, J = r_trial, J_trial
+                del J_trial
             else:
                 tj = time.perf_counter()
                 r, J = fun_jac(x)
@@ -290,9 +293,13 @@ def solve(
                 n_jac += 1
             S = float(r @ r)
             A, g = J.T @ J, J.T @ r
+            if options.method != "gn":
+                del J
             lam_used = lam
             lam = lam / 2.0
         else:
+            if trial_jacobian:
+                del J_trial  # rejected: not kept alive through the next trial
             lam_used = lam
             lam = lam * 2.0
         history.append(IterationLog(S, lam_used, float(np.linalg.norm(dx)), time.perf_counter() - t0, accept))

@@ -28,12 +28,15 @@ from calib.model import CalibrationModel
 from calib.parameters import ct_from_transform
 from calib.robot import Robot
 from calib.robust import (
+    CHUNK_ROWS,
     OUTLIER_K,
     flag_outliers,
     null_parameters,
     robust_solve,
     scaled_inverse,
     standardized_residuals,
+    weighted_normal_matrix,
+    weighted_rows,
 )
 from calib.solvers import SolverOptions
 
@@ -78,27 +81,28 @@ def sandwich_covariance(
     Returns:
         Covariance of the free parameters, shape (n, n) [parameter units squared].
     """
-    N = r.size // block
-    sw = np.repeat(np.sqrt(np.ones(N) if weights is None else np.asarray(weights, float)), block)
-    rw, Jw = sw * r, sw[:, None] * J
-    A_inv = scaled_inverse(Jw.T @ Jw)
-    JA = Jw @ A_inv
+    rw = r if weights is None else np.repeat(np.sqrt(np.asarray(weights, float)), block) * r
+    A_inv = scaled_inverse(weighted_normal_matrix(J, block, weights))
     row_group = np.repeat(np.asarray(groups), block)
     order = np.argsort(row_group, kind="stable")
     sizes = np.bincount(row_group)
     sizes = sizes[sizes > 0]
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     B = np.zeros_like(A_inv)
-    # Clusters of equal size in one batch: (I - H_cc) for all of them, one eigh call.
+    # Clusters of equal size in batches: (I - H_cc) for all of them, one eigh call; at most
+    # ~CHUNK_ROWS rows at once, so large sets need no (m, n) copies of J.
     for size in np.unique(sizes):
-        rows = order[(starts[sizes == size][:, None] + np.arange(size)).ravel()].reshape(-1, size)
-        Jc, JAc, rc = Jw[rows], JA[rows], rw[rows]  # (Gs, size, n), (Gs, size)
-        lam, V = np.linalg.eigh(np.eye(size) - JAc @ np.swapaxes(Jc, 1, 2))
-        # A cluster that alone determines a direction (I - H singular) gets no correction there.
-        lam = np.where(lam > 1e-6, lam, 1.0)
-        rt = np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
-        g = np.einsum("gij,gi->gj", Jc, rt)  # (Gs, n)
-        B += g.T @ g
+        all_rows = order[(starts[sizes == size][:, None] + np.arange(size)).ravel()].reshape(-1, size)
+        per = max(1, CHUNK_ROWS // size)
+        for k in range(0, all_rows.shape[0], per):
+            rows = all_rows[k : k + per]
+            Jc, rc = weighted_rows(J, rows, block, weights), rw[rows]  # (Gs, size, n), (Gs, size)
+            lam, V = np.linalg.eigh(np.eye(size) - (Jc @ A_inv) @ np.swapaxes(Jc, 1, 2))
+            # A cluster that alone determines a direction (I - H singular) gets no correction there.
+            lam = np.where(lam > 1e-6, lam, 1.0)
+            rt = np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
+            g = np.einsum("gij,gi->gj", Jc, rt)  # (Gs, n)
+            B += g.T @ g
     return A_inv @ B @ A_inv
 
 
@@ -419,8 +423,7 @@ def diagnose(
     r, J = model.jacobian(beta, spec.free_idx) if jacobian is None else jacobian
     groups = configurations(data.q)
     cov = sandwich_covariance(r, J, groups, block, weights)
-    w_rows = np.repeat(np.ones(N) if weights is None else np.asarray(weights, float), block)
-    null = null_parameters(J.T @ (w_rows[:, None] * J))  # unbounded variance: inf (JSON null)
+    null = null_parameters(weighted_normal_matrix(J, block, weights))  # unbounded variance: inf (JSON null)
     std_sandwich = {n: math.inf if null[k] else float(np.sqrt(max(cov[k, k], 0.0))) for k, n in enumerate(names)}
     t = standardized_residuals(r, J, block, r_eff, weights)
     flagged = flag_outliers(t)
