@@ -20,10 +20,12 @@ from scipy.spatial.transform import Rotation
 
 from calib.parameters import ParameterLayout
 from calib.robot import Robot
-from sim.world.world import World
+from sim.world.world import Lens, Link, World
 
 ROBOT_GROUP = 1  # geoms that occlude the line of sight
 DEVICE_GROUP = 2
+TOOL_GEOM = "tool_geom"  # the tool's mesh (or shaft) at the flange
+LENS_GEOM, HEAD_GEOM = "lens_housing", "scan_head"  # the device's body when it has a lens
 
 
 def site_name(tool_name: str) -> str:
@@ -103,12 +105,10 @@ def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools
         body.mass = link.mass
         body.ipos = link.com.tolist()
         body.inertia = link.inertia.tolist()
-        # Link shape: along the parent's z axis by d (from the anchor), then to the origin.
-        corner = anchor + axis * float(np.dot(-anchor, axis))
-        for a_pt, b_pt in ((anchor, corner), (corner, np.zeros(3))):
-            if np.linalg.norm(b_pt - a_pt) > 2e-3:  # skip slivers left by deviations
-                body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[*a_pt, *b_pt], size=[link.radius, 0, 0],
-                              group=ROBOT_GROUP, rgba=[0.95, 0.55, 0.1, 1], contype=0, conaffinity=0)
+        if link.shapes:
+            _add_shapes(body, i, link)
+        else:
+            _add_dh_capsules(body, link, anchor, axis)
         parent = _bending_bodies(body, i, world)
     flange = parent
     un = world.unmodeled
@@ -123,12 +123,12 @@ def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools
         spec.modelfiledir = str(world.assets_dir.parent)
         spec.meshdir = "assets"
         spec.add_mesh(name="tool_mesh", file=world.tool_mesh)
-        flange.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="tool_mesh", group=ROBOT_GROUP,
+        flange.add_geom(name=TOOL_GEOM, type=mujoco.mjtGeom.mjGEOM_MESH, meshname="tool_mesh", group=ROBOT_GROUP,
                         rgba=[0.75, 0.75, 0.8, 1], contype=0, conaffinity=0)
     elif world.tool_shaft is not None:
         length, radius = world.tool_shaft
-        flange.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, -length], size=[radius, 0, 0],
-                        group=ROBOT_GROUP, rgba=[0.75, 0.75, 0.8, 1], contype=0, conaffinity=0)
+        flange.add_geom(name=TOOL_GEOM, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, -length],
+                        size=[radius, 0, 0], group=ROBOT_GROUP, rgba=[0.75, 0.75, 0.8, 1], contype=0, conaffinity=0)
     for t, tool in enumerate(robot.tools):
         T = T_flange_tools[t]
         flange.add_site(name=site_name(tool.name), pos=T[:3, 3].tolist(), quat=_quat(T[:3, :3]), size=[0.006, 0, 0],
@@ -141,9 +141,51 @@ def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools
     device = spec.worldbody.add_body(name="device_link", pos=T_world_cmm[:3, 3].tolist(),
                                      quat=_quat(T_world_cmm[:3, :3]))
     device.add_site(name="device_site", size=[0.01, 0, 0])
-    device.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.004, 0.004, 0], group=DEVICE_GROUP,
-                    rgba=[0.2, 0.2, 0.2, 1], contype=0, conaffinity=0)
+    if world.lens is None:
+        device.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.004, 0.004, 0], group=DEVICE_GROUP,
+                        rgba=[0.2, 0.2, 0.2, 1], contype=0, conaffinity=0)
+    else:
+        _add_lens(device, world.lens)
     return spec
+
+
+def _add_dh_capsules(body, link: Link, anchor: np.ndarray, axis: np.ndarray) -> None:
+    """The default link shape: along the parent's z axis by d (from the anchor), then to the origin."""
+    corner = anchor + axis * float(np.dot(-anchor, axis))
+    for a_pt, b_pt in ((anchor, corner), (corner, np.zeros(3))):
+        if np.linalg.norm(b_pt - a_pt) > 2e-3:  # skip slivers left by deviations
+            body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[*a_pt, *b_pt], size=[link.radius, 0, 0],
+                          group=ROBOT_GROUP, rgba=[0.95, 0.55, 0.1, 1], contype=0, conaffinity=0)
+
+
+_GEOM_TYPES = {"capsule": mujoco.mjtGeom.mjGEOM_CAPSULE, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+               "box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE}
+
+
+def shape_geom_name(i: int, k: int) -> str:
+    """Name of the k-th (0-based) declared shape of link i (1-based) in the scene."""
+    return f"link{i}_geom{k}"
+
+
+def _add_shapes(body, i: int, link: Link) -> None:
+    """The declared primitives of link i (``[[link.geom]]``), in its DH frame = the body frame."""
+    for k, shape in enumerate(link.shapes):
+        size = [*shape.size, 0.0, 0.0][:3]
+        place = {"fromto": shape.fromto.tolist()} if shape.fromto is not None else {"pos": shape.pos.tolist()}
+        body.add_geom(name=shape_geom_name(i, k), type=_GEOM_TYPES[shape.kind], size=size, group=ROBOT_GROUP,
+                      rgba=shape.rgba.tolist(), contype=0, conaffinity=0, **place)
+
+
+def _add_lens(device, lens: Lens) -> None:
+    """The objective's housing and the scan head behind it, in the device frame {m}."""
+    x, y = lens.focus_m[:2]
+    top = lens.face_z_m - lens.length_m
+    device.add_geom(name=LENS_GEOM, type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                    pos=[x, y, lens.face_z_m - lens.length_m / 2], size=[lens.diameter_m / 2, lens.length_m / 2, 0],
+                    group=DEVICE_GROUP, rgba=[0.15, 0.15, 0.15, 1], contype=0, conaffinity=0)
+    device.add_geom(name=HEAD_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, pos=[x, y, top - lens.head_size_m[2] / 2],
+                    size=(lens.head_size_m / 2).tolist(), group=DEVICE_GROUP, rgba=[0.85, 0.85, 0.85, 1],
+                    contype=0, conaffinity=0)
 
 
 def _bending_bodies(body, i: int, world: World):

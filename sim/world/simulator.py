@@ -3,6 +3,11 @@
 For a commanded (encoder) configuration and a payload, :meth:`Simulator.measure` sets
 the joint springs, solves the static equilibrium, reads the joint torques and lets the
 device measure the tool sites. Nothing here uses calib's forward kinematics.
+
+A world whose links declare their bodies (``[[link.geom]]``) or whose device has a lens
+(``[device.lens]``) is also checked pose by pose (:class:`Clearance`): a pose where two
+non-adjacent links, or a link and the device's body, touch is rejected as "collision",
+and one where a link stands between the tool tip and the lens as "line of sight".
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ import numpy as np
 
 from calib.robot import Robot
 from sim.devices import Reading, SiteView
-from sim.world.build import ROBOT_GROUP, SceneModel, compile_scene
+from sim.world.build import HEAD_GEOM, LENS_GEOM, ROBOT_GROUP, TOOL_GEOM, SceneModel, compile_scene, shape_geom_name
 from sim.world.statics import SpringLaw, equilibrium, set_payload
 from sim.world.world import World
 
@@ -27,6 +32,68 @@ class PoseMeasurement:
     tau: np.ndarray  # recorded joint torques (gain errors included), (h,)
     q_link: np.ndarray  # true link-side values at equilibrium, (h,)
     reading: Reading
+
+
+@dataclass(frozen=True)
+class Clearance:
+    """The geometric checks of a pose: contacts and the device's beam.
+
+    Attributes:
+        pairs: Geom pairs that must not touch, shape (P, 2) (MuJoCo geom ids): every
+            declared link shape and the tool against the device's body, and against each
+            other when on links two or more joints apart.
+        beam_geoms: Declared link shapes that can block the beam (not the tool, which the
+            device images), shape (G,).
+        face_z_m: z of the lens' front face in {m} [m], or None (no beam check).
+    """
+
+    pairs: np.ndarray
+    beam_geoms: np.ndarray
+    face_z_m: float | None
+
+    @classmethod
+    def of(cls, scene: SceneModel, world: World) -> Clearance:
+        """The checks of a compiled world (none if it declares no shapes and no lens)."""
+        m = scene.model
+
+        def geom(name: str) -> int:
+            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+
+        owned = [(i, geom(shape_geom_name(i, k))) for i, link in enumerate(world.links, start=1)
+                 for k in range(len(link.shapes))]
+        shapes = np.array([g for _, g in owned], dtype=int)
+        if geom(TOOL_GEOM) >= 0:
+            owned.append((len(world.links), geom(TOOL_GEOM)))
+        device = [geom(n) for n in (LENS_GEOM, HEAD_GEOM)] if world.lens is not None else []
+        pairs = [(g, d) for _, g in owned for d in device]
+        pairs += [(g1, g2) for x, (i1, g1) in enumerate(owned) for i2, g2 in owned[x + 1:] if abs(i1 - i2) >= 2]
+        return cls(np.array(pairs, dtype=int).reshape(-1, 2), shapes,
+                   None if world.lens is None else world.lens.face_z_m)
+
+    def reason(self, model: mujoco.MjModel, data: mujoco.MjData, tip_world_m: np.ndarray,
+               T_cmm_world: np.ndarray) -> str:
+        """Why the pose in ``data`` cannot be measured ("collision", "line of sight"), or "".
+
+        Args:
+            model, data: The compiled scene at the pose (positions computed).
+            tip_world_m: The measured tool site in the world frame, shape (3,) [m].
+            T_cmm_world: Device frame from world frame, shape (4, 4).
+        """
+        for g1, g2 in self.pairs:
+            if mujoco.mj_geomDistance(model, data, int(g1), int(g2), 0.0, None) < 0.0:
+                return "collision"
+        if self.face_z_m is None:
+            return ""
+        length = float(T_cmm_world[2, :3] @ tip_world_m + T_cmm_world[2, 3]) - self.face_z_m
+        if length <= 0.0:  # the tip is behind the lens' front face
+            return "line of sight"
+        toward_lens = -T_cmm_world[2, :3]  # -z of {m} in the world frame
+        for g in self.beam_geoms:
+            hit = mujoco.mju_rayGeom(data.geom_xpos[g], data.geom_xmat[g], model.geom_size[g], tip_world_m,
+                                     toward_lens, int(model.geom_type[g]))
+            if 0.0 <= hit < length:
+                return "line of sight"
+        return ""
 
 
 class Simulator:
@@ -51,6 +118,7 @@ class Simulator:
         self.torque_gain = 1.0 + (rng.normal(0.0, un.torque_gain_sigma, robot.n_joints) if un.torque_gain_sigma > 0
                                   else np.zeros(robot.n_joints))
         self.scene: SceneModel = compile_scene(robot, world, self.beta_true, T_tools)
+        self.clearance = Clearance.of(self.scene, world)
         self.data = mujoco.MjData(self.scene.model)
         self.T_cmm_world = world.T_cmm_base  # world frame = base frame
         self.gravity = float(np.linalg.norm(world.gravity))
@@ -116,7 +184,10 @@ class Simulator:
         self._set_geometry(tool)
         q_link, tau = self.pose(q, payload_n)
         self.n_readings += 1
-        reading = self.world.device.reading(self.view(tool, name=f"scan{self.n_readings:04d}"), self.rng)
+        blocked = self.clearance.reason(self.scene.model, self.data, self.data.site_xpos[self.scene.site_ids[tool]],
+                                        self.T_cmm_world)
+        reading = (Reading(None, None, blocked) if blocked
+                   else self.world.device.reading(self.view(tool, name=f"scan{self.n_readings:04d}"), self.rng))
         if un.smr_incidence_m > 0 and reading.p is not None:
             reading = self._incidence_error(reading, tool)
         if not reading.rejected:

@@ -28,6 +28,59 @@ class WorldFileError(CalibError):
     """``world.toml`` is malformed or inconsistent with the robot."""
 
 
+SHAPES = ("capsule", "cylinder", "box", "sphere")  # the primitives a [[link.geom]] may be
+LINK_RGBA = (0.95, 0.55, 0.1, 1.0)  # the colour of link geoms in the viewer
+
+
+@dataclass(frozen=True)
+class Shape:
+    """One primitive of a link's body (``[[link.geom]]``), in the link's DH frame.
+
+    Attributes:
+        kind: "capsule" or "cylinder" (placed by ``fromto``), "box" or "sphere" (by ``pos``).
+        size: Radius [m] (capsule, cylinder, sphere) or half sizes along x, y, z (box),
+            shape (1,) or (3,).
+        fromto: End points of a capsule's or cylinder's axis, shape (6,) [m], or None.
+        pos: Centre of a box or sphere, shape (3,) [m], or None.
+        rgba: Colour in the viewer, shape (4,).
+    """
+
+    kind: str
+    size: np.ndarray
+    fromto: np.ndarray | None = None
+    pos: np.ndarray | None = None
+    rgba: np.ndarray = field(default_factory=lambda: np.array(LINK_RGBA))
+
+
+@dataclass(frozen=True)
+class Lens:
+    """The objective lens of an OCT-like device (``[device.lens]``), in the device frame {m}.
+
+    The beam leaves the lens along +z of {m} and is focused at ``focus_m``; the housing is a
+    cylinder coaxial with the z axis of {m} whose front face lies ``working_distance_m``
+    before the focus, with the scan head (a box) on its back. A tool tip is seen only if
+    the ray from it back to the front face meets no link (:mod:`sim.world.simulator`).
+
+    Attributes:
+        focus_m: Focal point in {m}, shape (3,) [m]; the lens axis passes through it.
+        working_distance_m: Focus to front face, along z of {m} [m].
+        diameter_m: Housing diameter [m].
+        length_m: Housing length along z of {m} [m].
+        head_size_m: Full sizes of the scan head box behind the housing, shape (3,) [m].
+    """
+
+    focus_m: np.ndarray
+    working_distance_m: float
+    diameter_m: float
+    length_m: float
+    head_size_m: np.ndarray
+
+    @property
+    def face_z_m(self) -> float:
+        """z of the housing's front face in {m} [m]."""
+        return float(self.focus_m[2] - self.working_distance_m)
+
+
 @dataclass(frozen=True)
 class Link:
     """Inertia and collision shape of one link (the body after joint i).
@@ -36,13 +89,16 @@ class Link:
         mass: [kg].
         com: Centre of mass in the link's DH frame, shape (3,) [m].
         inertia: Principal moments about the centre of mass, shape (3,) [kg m^2].
-        radius: Capsule radius of the link geometry [m].
+        radius: Capsule radius of the link geometry drawn from the DH [m].
+        shapes: The link's body as primitives (``[[link.geom]]``); when given they replace
+            the DH capsules and take part in the collision and line-of-sight checks.
     """
 
     mass: float
     com: np.ndarray
     inertia: np.ndarray
     radius: float
+    shapes: tuple[Shape, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -189,6 +245,8 @@ class World:
         tool_mesh: File name of the tool's mesh in ``assets_dir`` (tool frame), drawn as
             the tool geom of the MuJoCo scene, or None.
         assets_dir: The scene's ``assets/`` folder (set by :func:`load_world`).
+        lens: The device's objective lens (``[device.lens]``), or None: the device is then
+            drawn as a small cylinder and neither collision nor its beam is checked.
     """
 
     deviations: dict[str, float]
@@ -208,6 +266,12 @@ class World:
     tool_mesh: str | None = None  # STL in the scene's assets/ folder, shown at the flange
     assets_dir: Path | None = None
     presets: dict[str, Unmodeled] = field(default_factory=dict)
+    lens: Lens | None = None
+
+    @property
+    def has_shapes(self) -> bool:
+        """True if some link declares its body (``[[link.geom]]``): collisions are checked."""
+        return any(link.shapes for link in self.links)
 
     def true_parameters(self, robot: Robot) -> np.ndarray:
         """The full true parameter vector (kinematics, C, CT) in the robot's layout."""
@@ -362,7 +426,7 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
             smr_radius_m=_num(dev, "smr_radius_m", "device", t.smr_radius_m),
         )
     elif kind == "ideal-pz":
-        _check_keys(dev, {"kind", "xyz", "euler_angles", "sigma_p", "sigma_z"}, "device")
+        _check_keys(dev, {"kind", "xyz", "euler_angles", "lens", "sigma_p", "sigma_z"}, "device")
         d = IdealPZ()
         device = IdealPZ(_num(dev, "sigma_p", "device", d.sigma_p), _num(dev, "sigma_z", "device", d.sigma_z))
     else:
@@ -381,7 +445,7 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         where = f"link[{i}]"
         if not isinstance(lt, dict):
             raise WorldFileError(f"{where}: expected a [[link]] table")
-        _check_keys(lt, {"mass", "com", "inertia", "radius"}, where)
+        _check_keys(lt, {"mass", "com", "inertia", "radius", "geom"}, where)
         mass = _num(lt, "mass", where)
         inertia = _vec(lt, "inertia", where, 3)
         if mass <= 0 or np.any(inertia <= 0):
@@ -391,7 +455,7 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         radius = _num(lt, "radius", where)
         if radius <= 0:
             raise WorldFileError(f"{where}.radius: expected a capsule radius > 0 [m], got {radius}")
-        links.append(Link(mass, _vec(lt, "com", where, 3), inertia, radius))
+        links.append(Link(mass, _vec(lt, "com", where, 3), inertia, radius, _shapes(lt.get("geom", []), where)))
 
     pay = data.get("payload", {})
     _check_keys(pay, {"weights_n", "xyz"}, "payload")
@@ -442,7 +506,51 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         cartridges=_cartridges(data.get("cartridge", {}), kin_names, canonical),
         tool_mesh=_mesh_name(data.get("tool_mesh")),
         presets=presets,
+        lens=_lens(dev.get("lens")),
     )
+
+
+def _shapes(items, where: str) -> tuple[Shape, ...]:
+    """The ``[[link.geom]]`` tables of one link."""
+    if not isinstance(items, list) or not all(isinstance(g, dict) for g in items):
+        raise WorldFileError(f"{where}.geom: expected [[link.geom]] tables")
+    return tuple(_shape(g, f"{where}.geom[{k}]") for k, g in enumerate(items))
+
+
+def _shape(g: dict, where: str) -> Shape:
+    kind = g.get("type")
+    if kind not in SHAPES:
+        raise WorldFileError(f"{where}.type: expected one of {list(SHAPES)}, got {kind!r}")
+    placed_by = "fromto" if kind in ("capsule", "cylinder") else "pos"
+    size_key = "half_size" if kind == "box" else "radius"
+    _check_keys(g, {"type", placed_by, size_key, "rgba"}, where)
+    size = _vec(g, size_key, where, 3) if kind == "box" else np.array([_num(g, size_key, where)])
+    if np.any(size <= 0):
+        raise WorldFileError(f"{where}.{size_key}: expected sizes > 0 [m], got {g[size_key]!r}")
+    rgba = _vec(g, "rgba", where, 4, LINK_RGBA)
+    if np.any((rgba < 0) | (rgba > 1)):
+        raise WorldFileError(f"{where}.rgba: expected 4 values in [0, 1], got {g['rgba']!r}")
+    if placed_by == "pos":
+        return Shape(kind, size, pos=_vec(g, "pos", where, 3), rgba=rgba)
+    fromto = _vec(g, "fromto", where, 6)
+    if np.linalg.norm(fromto[3:] - fromto[:3]) == 0:
+        raise WorldFileError(f"{where}.fromto: the two end points coincide")
+    return Shape(kind, size, fromto=fromto, rgba=rgba)
+
+
+def _lens(table) -> Lens | None:
+    if table is None:
+        return None
+    where = "device.lens"
+    if not isinstance(table, dict):
+        raise WorldFileError(f"{where}: expected a table")
+    _check_keys(table, {"focus_m", "working_distance_m", "diameter_m", "length_m", "head_size_m"}, where)
+    lens = Lens(_vec(table, "focus_m", where, 3), _num(table, "working_distance_m", where),
+                _num(table, "diameter_m", where), _num(table, "length_m", where),
+                _vec(table, "head_size_m", where, 3))
+    if min(lens.working_distance_m, lens.diameter_m, lens.length_m, *lens.head_size_m) <= 0:
+        raise WorldFileError(f"{where}: working distance and sizes must be positive [m]")
+    return lens
 
 
 PRESETS = ("thesis-like",)  # named [unmodeled.<name>] tables a world file may define
