@@ -325,7 +325,8 @@ def test_ar607_scene_loads_and_most_poses_pass():
 def test_iriss_scene_loads_and_no_pose_collides():
     robot = load_robot(ROOT / "scenes/iriss/robot.toml")
     con = constraints_from_dict({"collision": {"scene": "scene.xml"}}, robot, base=ROOT / "scenes/iriss")
-    assert con.collision.pairs == ()  # only the tool carries a geom
+    # the bodies of Figure 7.1 (world.toml [[link]] geom): arc guide, stage, cartridge, handpiece
+    assert ("link2_link", "link4_link") in con.collision.pairs
     q = np.random.default_rng(5).uniform(robot.joint_limits[:, 0], robot.joint_limits[:, 1], size=(200, 4))
     assert not con.collides(q).any()
 

@@ -171,7 +171,8 @@ def _add_shapes(body, i: int, link: Link) -> None:
     """The declared primitives of link i (``[[link.geom]]``), in its DH frame = the body frame."""
     for k, shape in enumerate(link.shapes):
         size = [*shape.size, 0.0, 0.0][:3]
-        place = {"fromto": shape.fromto.tolist()} if shape.fromto is not None else {"pos": shape.pos.tolist()}
+        placed = ("fromto", shape.fromto) if shape.fromto is not None else ("pos", shape.pos)
+        place = {placed[0]: np.asarray(placed[1]).tolist()}
         body.add_geom(name=shape_geom_name(i, k), type=_GEOM_TYPES[shape.kind], size=size, group=ROBOT_GROUP,
                       rgba=shape.rgba.tolist(), contype=0, conaffinity=0, **place)
 
