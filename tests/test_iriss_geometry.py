@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from calib.design import constraints_from_dict
+from calib.design.errors import DesignError
 from calib.ik import solve_ik
 from calib.kinematics import flange_transforms
 from calib.parameters import ParameterLayout
@@ -199,3 +200,25 @@ def test_the_design_veto_reads_the_iriss_bodies(iriss):
     assert not con.collides(q).any()
     d = con.collision.distances(q, distmax=1.0)
     assert d.min() > 0.001
+
+
+def test_the_design_veto_keeps_the_arm_out_of_the_lens(iriss):
+    robot, world = iriss
+    table = {"collision": {"scene": "scene.xml", "obstacles": ["device_link"]}}
+    con = constraints_from_dict(table, robot, base=IRISS)
+    assert ("link3_link", "device_link") in con.collision.pairs
+    sim = _sim(robot, world)
+    cell = CubeCell(robot, sim, np.random.default_rng(3), cube_settings(world))
+    cell.register()
+    q = np.array(cell.random_points("calibration", 8).q)
+    assert not con.collides(q).any()  # the experiment's poses pass ...
+    steep = _steep_pose(robot, world)
+    assert con.collides(steep)[0]  # ... the arm in the lens does not
+    assert ("link3_link", "device_link") in con.collision.contacts(steep)
+    assert not constraints_from_dict({"collision": {"scene": "scene.xml"}}, robot, base=IRISS).collides(steep)[0]
+
+
+def test_an_unknown_obstacle_is_named(iriss):
+    robot, _ = iriss
+    with pytest.raises(DesignError, match="obstacles: 'link2_link' is not a body outside the robot"):
+        constraints_from_dict({"collision": {"scene": "scene.xml", "obstacles": ["link2_link"]}}, robot, base=IRISS)

@@ -7,6 +7,7 @@
     joints = ["joint1_joint", ...]  # optional; default joint{i}_joint (bench scenes), else joint{i}
     margin_m = 0.0                  # optional: a pair closer than this counts as a contact [m]
     ignore = [["link1_link", "link3_link"]]   # optional body pairs allowed to touch
+    obstacles = ["device_link"]     # optional bodies outside the robot its bodies must not touch
 
 A pose q (shape (h,), SI: rad or m, the robot file's joint values written to ``qpos``;
 every other joint of the scene stays at ``qpos0``) *collides* when two geoms on bodies of
@@ -14,8 +15,10 @@ the robot come closer than ``margin_m`` (signed distance, negative = penetration
 
 Bodies of the robot: every body moved by one of the check's joints (the joint's body and
 its subtree: links, tool, payload) plus the parent of each joint's body (the base link)
-unless that is the world body. Geoms on other bodies (floor, device, fixtures) are never
-checked: this is a *self*-collision veto.
+unless that is the world body. Geoms on other bodies (floor, device, fixtures) are
+checked only when their body is named in ``obstacles`` (each against every robot body,
+adjacency aside: a fixture hangs from the world body as the base does); otherwise this is
+a *self*-collision veto.
 
 Pairs that never count:
 
@@ -80,10 +83,12 @@ class CollisionCheck:
         ignore: Body-name pairs allowed to touch.
         kinds: The robot's joint kinds ("revolute"/"prismatic"), checked against the MJCF
             joint types when given.
+        obstacles: Names of bodies outside the robot (a measuring device, a fixture) whose
+            geoms the robot's must not touch.
         where: Prefix of error messages (the design.toml and table).
 
     Attributes:
-        scene, joints, margin, ignore: As given (joints resolved).
+        scene, joints, margin, ignore, obstacles: As given (joints resolved).
         pairs: Body-name pairs checked.
         auto_ignored: Body-name pairs in contact at every sampled pose, not checked.
 
@@ -100,6 +105,7 @@ class CollisionCheck:
         ignore: tuple[tuple[str, str], ...] | list = (),
         kinds: tuple[str, ...] | None = None,
         where: str = "collision",
+        obstacles: tuple[str, ...] = (),
     ):
         path = Path(scene)
         if not path.is_file():
@@ -203,6 +209,22 @@ class CollisionCheck:
                 if adjacent(b1, b2) or key in ignored or (b1, b2) in excluded:
                     continue
                 by_pair.setdefault(key, []).append((g1, g2))
+        others = {bn: b for bn, b in body_names.items() if b not in robot and b != 0}
+        fixed: set[int] = set()
+        for bn in obstacles:
+            if bn not in others:
+                raise DesignError(
+                    f"{where}: obstacles: {bn!r} is not a body outside the robot in {path.name}; "
+                    f"its other bodies are {sorted(others)}"
+                )
+            fixed.add(others[bn])
+        self.obstacles = tuple(obstacles)
+        for g2 in (g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in fixed):
+            for g1 in geoms:
+                b1, b2 = int(model.geom_bodyid[g1]), int(model.geom_bodyid[g2])
+                key = (min(b1, b2), max(b1, b2))
+                if key not in ignored and (b1, b2) not in excluded:
+                    by_pair.setdefault(key, []).append((g1, g2))
         self._set_pairs(by_pair)
         mujoco.mj_kinematics(model, self._data)
         for g1, g2 in self._g:

@@ -28,6 +28,7 @@
     joints = ["joint1_joint", ...]  # default joint{i}_joint, else joint{i}
     margin_m = 0.0                  # a pair closer than this counts as a contact [m]
     ignore = [["link1_link", "link3_link"]]   # body pairs allowed to touch
+    obstacles = ["device_link"]     # bodies outside the robot it must not touch (a device)
 
 Every constraint is written ``g(q) >= 0`` so an optimizer can use it directly, except the
 self-collision veto: contact is a yes/no answer with no useful gradient, so it is not a
@@ -60,7 +61,7 @@ _KEYS = {
     "facing": {"max_deg"},
     "noise": {"joint_sigma"},
     "spread": {"joint", "h", "sigma_th", "r"},
-    "collision": {"scene", "joints", "margin_m", "ignore"},
+    "collision": {"scene", "joints", "margin_m", "ignore", "obstacles"},
 }
 FRAMES = ("cmm", "base")
 
@@ -225,6 +226,9 @@ def _collision(t: dict, robot: Robot, limits: np.ndarray, source: str, base: Pat
     )
     if not ok:
         raise _err(source, "collision.ignore", f"expected a list of [body, body] name pairs, got {ignore!r}")
+    obstacles = t.get("obstacles", [])
+    if not isinstance(obstacles, list) or not all(isinstance(x, str) and x for x in obstacles):
+        raise _err(source, "collision.obstacles", f"expected a list of MJCF body names, got {obstacles!r}")
     return CollisionCheck(
         path,
         limits,
@@ -233,6 +237,7 @@ def _collision(t: dict, robot: Robot, limits: np.ndarray, source: str, base: Pat
         ignore=tuple((p[0], p[1]) for p in ignore),
         kinds=tuple(j.kind for j in robot.joints),
         where=f"{source}: collision",
+        obstacles=tuple(obstacles),
     )
 
 
