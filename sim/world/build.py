@@ -8,6 +8,12 @@ with its own code. Compliant joints are joint springs: stiffness 1/C and ``sprin
 motor-side (encoder) angle, set per pose by :mod:`sim.world.statics`. Tools are sites on the
 flange, the payload a body welded to it whose mass is set per pose, the measuring device
 a site in the world. World frame = robot base frame.
+
+Link shapes: the primitives a world declares per link (``[[link]] geom``, in the link's DH
+frame, named ``link{i}_geom{k}``), else capsules along the link's DH offsets. The device is
+its lens housing and scan head when the world declares ``[device.lens]``, else a small
+cylinder. Robot geoms are in ``ROBOT_GROUP`` (they occlude a tracker's line of sight),
+the device's in ``DEVICE_GROUP``.
 """
 
 from __future__ import annotations
