@@ -48,7 +48,16 @@ def cmd_oct_precision(args: argparse.Namespace) -> int:
         raise UsageError(f"--phi-deg: expected an angle in [0, 90] deg, got {args.phi_deg}")
     out = console(args.json)
     device = OCTDevice(localization=LocalizationOptions(tip_model=args.tip_model))
+    if args.unmodeled != "default":  # the scanner of the IRISS scene's preset
+        from dataclasses import replace
+
+        from sim.studies.simulate import SimulateOptions, load_scene
+
+        _, world = load_scene(SimulateOptions("iriss", unmodeled=args.unmodeled))
+        if world.unmodeled.oct_scan is not None:
+            device = replace(device, settings=replace(device.settings, scan=world.unmodeled.oct_scan))
     result = precision_test(n=args.n, seed=args.seed, phi_deg=args.phi_deg, device=device)
+    result["unmodeled"] = args.unmodeled
     for res in (result, result["other_tip_model"]):
         model = res.get("tip_model", args.tip_model)
         if res["n"] == 0:
@@ -82,5 +91,7 @@ def register(sub) -> None:
     op.add_argument("--phi-deg", type=float, default=67.0, help="tool axis angle to the lens axis [deg]")
     op.add_argument("--tip-model", choices=["thesis", "hemisphere"], default="hemisphere",
                     help="tip from the thesis' step 4, or a hemisphere fit (the other is reported too)")
+    op.add_argument("--unmodeled", choices=["default", "thesis-like"], default="default",
+                    help="thesis-like: the OCT scanner imperfections of the IRISS scene's preset (world.toml)")
     op.add_argument("--json", help="write the figures here (- for stdout)")
     op.set_defaults(func=cmd_oct_precision)

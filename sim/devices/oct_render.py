@@ -47,6 +47,7 @@ import trimesh
 from calib.errors import CalibError
 from calib.oct.draw import write_png
 from calib.oct.volume import DEFAULT_AXES, OCTVolume, save_volume
+from sim.devices.oct_scan import ScanImperfections, beam_rays
 
 _FWHM_TO_SIGMA = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
 _CREASE_COS = math.cos(math.radians(30.0))  # beyond this, interpolated normals are not trusted
@@ -86,6 +87,8 @@ class OCTSettings:
             (contrast 1 / sqrt(L)); 1: fully developed speckle, Rayleigh amplitude.
         display_db: Intensity range mapped to 0..255 [dB above the mean noise]; the
             noise floor shows as dark grey speckle.
+        scan: Departures of the scanner from the ideal telecentric, linear raster
+            (:mod:`sim.devices.oct_scan`); the default is the ideal raster.
     """
 
     shape: tuple[int, int, int] = (256, 256, 1024)
@@ -102,6 +105,7 @@ class OCTSettings:
     diffuse_exponent: float = 1.0
     speckle_looks: float = 1.0
     display_db: tuple[float, float] = (0.0, 60.0)
+    scan: ScanImperfections = ScanImperfections()
 
     def __post_init__(self) -> None:
         problems = []
@@ -121,6 +125,8 @@ class OCTSettings:
             problems.append(f"diffuse_exponent = {self.diffuse_exponent} must be >= 0")
         if len(self.display_db) != 2 or not self.display_db[0] < self.display_db[1]:
             problems.append(f"display_db {self.display_db} must be (low, high) with low < high")
+        if not isinstance(self.scan, ScanImperfections):
+            problems.append(f"scan must be a ScanImperfections, got {type(self.scan).__name__}")
         if problems:
             raise OCTSimError("OCT settings: " + "; ".join(problems))
 
@@ -186,8 +192,15 @@ def tool_pose(tip_m, phi_rad: float, psi_rad: float = 0.0, roll_rad: float = 0.0
     return T
 
 
-def _first_hits(mesh: trimesh.Trimesh, T_m_mesh: np.ndarray, origins_m: np.ndarray):
-    """First hits of rays along +z of {m} from ``origins_m`` (N, 3).
+def _first_hits(mesh: trimesh.Trimesh, T_m_mesh: np.ndarray, origins_m: np.ndarray,
+                directions_m: np.ndarray | None = None):
+    """First hits of rays from ``origins_m`` (N, 3).
+
+    Args:
+        mesh: The surface in its own frame [m].
+        T_m_mesh: Its pose in {m}, shape (4, 4).
+        origins_m: Ray origins in {m}, shape (N, 3) [m].
+        directions_m: Unit ray directions in {m}, shape (N, 3); None: all along +z.
 
     Returns:
         t: (N,) distance to the hit [m], inf where the ray misses.
@@ -195,7 +208,7 @@ def _first_hits(mesh: trimesh.Trimesh, T_m_mesh: np.ndarray, origins_m: np.ndarr
     """
     R, p = T_m_mesh[:3, :3], T_m_mesh[:3, 3]
     o = (origins_m - p) @ R  # R^T (o - p), row-wise
-    d = R[2]  # R^T e_z
+    d = R[2] if directions_m is None else directions_m @ R  # R^T e_z, or R^T d row-wise
     tri = np.asarray(mesh.ray.intersects_first(o, np.broadcast_to(d, o.shape)))
     t = np.full(len(o), np.inf)
     normal_m = np.zeros((len(o), 3))
@@ -205,11 +218,13 @@ def _first_hits(mesh: trimesh.Trimesh, T_m_mesh: np.ndarray, origins_m: np.ndarr
     f = tri[hit]
     n_f = mesh.face_normals[f]
     v = mesh.vertices[mesh.faces[f]]  # (h, 3, 3)
-    denom = n_f @ d
+    d_hit = d if d.ndim == 1 else d[hit]
+    denom = n_f @ d_hit if d.ndim == 1 else np.einsum("ij,ij->i", n_f, d_hit)
     ok = np.abs(denom) > 1e-12
     hit, f, n_f, v, denom = hit[ok], f[ok], n_f[ok], v[ok], denom[ok]
+    d_hit = d_hit if d.ndim == 1 else d_hit[ok]
     th = np.einsum("ij,ij->i", n_f, v[:, 0] - o[hit]) / denom
-    loc = o[hit] + th[:, None] * d
+    loc = o[hit] + th[:, None] * d_hit
     # smooth shading: interpolate vertex normals, except across creases (port rim, back disc)
     bary = trimesh.triangles.points_to_barycentric(v, loc)
     n_s = np.einsum("ij,ijk->ik", bary, mesh.vertex_normals[mesh.faces[f]])
@@ -295,23 +310,36 @@ def render_volume(
     z_start = min(origin[2], float(verts_z.min())) - 1e-3
     if background is not None:
         z_start = min(z_start, float(background.vertices[:, 2].min()) - 1e-3)
-    origins = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, z_start)])
-    t, normal = _first_hits(mesh_tool, T_cmm_tool, origins)
+    z_f = s.center_m[2] if s.focus_depth_m is None else s.focus_depth_m
+    if s.scan.ideal:  # telecentric, linear: every A-line along +z at its raster position
+        directions = None
+        origins = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, z_start)])
+    else:  # the true beams (sim.devices.oct_scan); lateral positions relative to the lens axis
+        c_xy = np.asarray(s.center_m[:2], dtype=float)
+        half = (s.field_m[1] / 2, s.field_m[0] / 2)
+        rays = beam_rays(np.column_stack([X.ravel(), Y.ravel()]) - c_xy, half, z_f, n_b, s.scan, rng)
+        directions = rays.directions
+        origins = np.column_stack([rays.at_depth(z_start) + c_xy, np.full(X.size, z_start)])
+    t, normal = _first_hits(mesh_tool, T_cmm_tool, origins, directions)
     if background is not None:
-        t_bg, n_bg = _first_hits(background, np.eye(4), origins)
+        t_bg, n_bg = _first_hits(background, np.eye(4), origins, directions)
         closer = t_bg < t
         t[closer], normal[closer] = t_bg[closer], n_bg[closer]
-    z_hit = z_start + t
+    if directions is None:
+        z_hit = z_start + t
+    else:  # the depth the device reports: the optical path along the beam
+        with np.errstate(invalid="ignore"):
+            z_hit = rays.imaged_depth(z_start + t * directions[:, 2], s.scan)
     k_hit = (z_hit - origin[2]) / dz
     seen = np.isfinite(t) & (k_hit > -h) & (k_hit < n_z - 1 + h)
 
     # 2.-3. power and axial profile of each seen cell
     n_m = normal[seen]
-    cos_i = np.clip(-n_m[:, 2], 0.0, 1.0)
+    facing = -n_m[:, 2] if directions is None else -np.einsum("ij,ij->i", n_m, directions[seen])
+    cos_i = np.clip(facing, 0.0, 1.0)
     theta = np.arccos(cos_i)
     power = 10 ** (s.specular_db / 10) * np.exp(-0.5 * (theta / s.specular_width_rad) ** 2)
     power += 10 ** (s.diffuse_db / 10) * cos_i**s.diffuse_exponent
-    z_f = s.center_m[2] if s.focus_depth_m is None else s.focus_depth_m
     power /= 1.0 + ((z_hit[seen] - z_f) / s.rayleigh_range_m) ** 2  # confocal gate
     c = np.maximum(cos_i, 1e-6)
     var_cell = ((n_m[:, 0] / c * d_a) ** 2 + (n_m[:, 1] / c * d_b) ** 2) / 12  # depth span in a cell

@@ -82,6 +82,8 @@ def load_scene(options: SimulateOptions, scenes_dir: Path = SCENES_DIR) -> tuple
         center = exp.cube_center_m if isinstance(exp, CubeExperiment) else OCTSettings().center_m
         tool = "ia_tip_exchanged" if options.cartridge == "exchanged" else "ia_tip"
         settings = OCTSettings(center_m=center, field_m=FIELD_M, depth_m=DEPTH_M)
+        if world.unmodeled.oct_scan is not None:  # the preset's scanner imperfections
+            settings = replace(settings, scan=world.unmodeled.oct_scan)
         device = OCTDevice(settings=settings, tool=tool)
         if options.tip_model != device.localization.tip_model:
             device = replace(device, localization=replace(device.localization, tip_model=options.tip_model))

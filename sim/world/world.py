@@ -21,6 +21,7 @@ from calib.errors import CalibError
 from calib.parameters import ParameterLayout, transform_from_ct
 from calib.robot import Robot, check_file_format, read_toml
 from sim.devices import Device, IdealPZ, Tracker
+from sim.devices.oct_scan import ScanImperfections, ScanSettingsError
 from sim.world.settings import ExperimentError, ExperimentSettings, parse_experiment
 
 
@@ -129,6 +130,8 @@ class Unmodeled:
         bending: Hidden compliant joints inside links (:class:`Bending`).
         error_motions: Prescribed hidden joints inside links (:class:`ErrorMotion`).
         device_noise: Tracker noise settings replacing the ``[device]`` ones (same keys).
+        oct_scan: Scanner imperfections of a synthetic OCT (``--cmm oct``), or None for
+            the ideal raster (``[unmodeled.<name>.oct]``, :mod:`sim.devices.oct_scan`).
     """
 
     transmission_amplitude: np.ndarray
@@ -153,6 +156,7 @@ class Unmodeled:
     bending: tuple[Bending, ...] = ()
     error_motions: tuple[ErrorMotion, ...] = ()
     device_noise: dict[str, float] = field(default_factory=dict)
+    oct_scan: ScanImperfections | None = None
 
     @classmethod
     def none(cls, n_joints: int) -> Unmodeled:
@@ -457,7 +461,7 @@ _NOISE_KEYS = {"range_sigma_m", "range_sigma_per_m", "transverse_sigma_m", "tran
 def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
     """One set of unmodeled errors; a preset may use every field, the default table the first four."""
     allowed = _DEFAULT_KEYS | ({*_PER_JOINT, *_SCALARS, "stiffness_ratio", "holder_com", "bending", "error_motion",
-                                "tracker"} if preset else set())
+                                "tracker", "oct"} if preset else set())
     _check_keys(un, allowed, where)
     kw: dict = {}
     for key in _PER_JOINT:
@@ -514,6 +518,11 @@ def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
     for k, v in kw["device_noise"].items():
         if v < 0:
             raise WorldFileError(f"{where}.tracker.{k}: expected a value >= 0, got {v}")
+    if "oct" in un:
+        try:
+            kw["oct_scan"] = ScanImperfections.from_table(un["oct"], f"{where}.oct")
+        except ScanSettingsError as err:
+            raise WorldFileError(str(err)) from None
     return Unmodeled(
         transmission_amplitude=_vec(un, "transmission_amplitude", where, h, [0.0] * h),
         transmission_harmonic=_vec(un, "transmission_harmonic", where, h, [1.0] * h),
