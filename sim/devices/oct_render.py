@@ -4,7 +4,9 @@ The device is the one of thesis 7.1.1 (Thorlabs Telesto II 1060LR with the LSM04
 scan lens); the output follows docs/oct-volume-format.md: uint8 (n_b, n_a, n_z), B-scans
 along y of {m}, A-lines along x, depth along +z of {m} (the lens axis, into the sample).
 
-Image formation, per A-line (a telecentric ray along +z of {m}):
+Image formation, per A-line (a telecentric ray along +z of {m}; with
+``OCTSettings.scan`` the true beam of :mod:`sim.devices.oct_scan`, fanned, nonlinear and
+jittered, its depth the optical path the device reports):
 
 1. The first surface the ray meets (embree ray casting, all A-lines at once). Metal is
    opaque: nothing below the first hit returns light (total shadowing).
