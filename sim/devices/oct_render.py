@@ -329,9 +329,8 @@ def render_volume(
         t[closer], normal[closer] = t_bg[closer], n_bg[closer]
     if directions is None:
         z_hit = z_start + t
-    else:  # the depth the device reports: the optical path along the beam
-        with np.errstate(invalid="ignore"):
-            z_hit = rays.imaged_depth(z_start + t * directions[:, 2], s.scan)
+    else:  # the depth the device reports: the optical path along the beam (inf on a miss)
+        z_hit = rays.imaged_depth(z_start + t * directions[:, 2], s.scan)
     k_hit = (z_hit - origin[2]) / dz
     seen = np.isfinite(t) & (k_hit > -h) & (k_hit < n_z - 1 + h)
 
