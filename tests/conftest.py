@@ -105,3 +105,4 @@ def perturbed_truth(robot: Robot, rng: np.random.Generator, scale: float = 1.0) 
 @pytest.fixture
 def rng():
     return np.random.default_rng(20231213)
+
