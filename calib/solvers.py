@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from calib.errors import CalibError
 
@@ -358,6 +357,9 @@ def _solve_scipy(fun: ResidualFn, fun_jac: JacobianFn, x0: np.ndarray, options: 
     if np.size(x0) == 0:
         return SolveResult(np.asarray(x0, float), Status.NO_FREE_PARAMETERS, Status.NO_FREE_PARAMETERS.value,
                            0, S0, S0, 0.0, 0.0, 0)
+    # Imported here: scipy.optimize costs ~0.1 s, and only this backend needs it.
+    from scipy.optimize import least_squares
+
     method = "lm" if r0.size >= np.size(x0) else "trf"
     res = least_squares(
         fun,

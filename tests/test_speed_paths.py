@@ -326,3 +326,27 @@ def test_no_reanalysis_when_every_dependent_group_is_structural(rng):
     assert causes and all(c.startswith("base frame (5.3.3)") for c in causes)
     assert set(res.fixed) == {"d1", "theta1"}
     assert res.identifiability_at_estimate is None
+
+
+def test_calibrate_does_not_import_scipy_optimize(tmp_path):
+    """``fkcal calibrate`` runs fkcal's own solver: scipy.optimize (~0.1 s to import) is left
+    to the commands and the ``--solver scipy`` backend that use it."""
+    robot = random_robot(np.random.default_rng(2), kind="P")
+    from calib.robot import robot_to_toml
+
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    rng = np.random.default_rng(3)
+    q = random_configs(robot, rng, 40)
+    data = synthesize(robot, perturbed_truth(robot, rng), q, rng.normal(0, 30, q.shape), rng.integers(0, 3, 40))
+    rows = ["q1,q2,q3,q4,q5,q6,tool,tau1,tau2,tau3,tau4,tau5,tau6,px,py,pz"]
+    rows += [",".join([*(repr(float(v)) for v in data.q[i]), str(int(data.tool[i])),
+                       *(repr(float(v)) for v in [*data.tau[i], *data.p[i]])]) for i in range(40)]
+    (tmp_path / "data.csv").write_text("\n".join(rows) + "\n")
+    code = (
+        "import sys\nfrom fkcal.cli import main\n"
+        f"rc = main(['calibrate', '--robot', {str(tmp_path / 'robot.toml')!r}, '--data', "
+        f"{str(tmp_path / 'data.csv')!r}, '--out', {str(tmp_path / 'result.json')!r}])\n"
+        "assert rc == 0, rc\nassert 'scipy.optimize' not in sys.modules, 'scipy.optimize imported'\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
