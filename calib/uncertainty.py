@@ -24,7 +24,7 @@ import numpy as np
 from calib.data import Measurements
 from calib.errors import CalibError, ParameterError
 from calib.metrics import direction_errors, position_errors
-from calib.model import CalibrationModel
+from calib.model import CalibrationModel, Prediction
 from calib.parameters import ct_from_transform
 from calib.robot import Robot
 from calib.robust import (
@@ -398,6 +398,7 @@ def diagnose(
     cv: int = 0,
     seed: int = 0,
     jacobian: tuple[np.ndarray, np.ndarray] | None = None,
+    prediction: Prediction | None = None,
 ) -> Diagnostics:
     """Everything of issue 13 items 4-5 after a solve, from the generic scheme's Jacobian.
 
@@ -412,15 +413,19 @@ def diagnose(
         seed: Seed; the bootstrap and CV draw from independent child streams of it.
         jacobian: The whitened residual and generic Jacobian of the free parameters at
             ``beta`` if the caller has them (saves one evaluation on large data sets).
+        prediction: The model's prediction of ``data`` at ``beta`` if the caller has it.
 
     Returns:
         The :class:`Diagnostics`.
     """
-    model = CalibrationModel(spec.robot, data)
     N = data.n_poses
-    block = model.m // N
     r_eff = spec.robot.measurement.effective_dimension
-    r, J = model.jacobian(beta, spec.free_idx) if jacobian is None else jacobian
+    if jacobian is None or prediction is None:
+        model = CalibrationModel(spec.robot, data)
+        jacobian = model.jacobian(beta, spec.free_idx) if jacobian is None else jacobian
+        prediction = model.predict(beta) if prediction is None else prediction
+    r, J = jacobian
+    block = r.size // N
     groups = configurations(data.q)
     cov = sandwich_covariance(r, J, groups, block, weights)
     null = null_parameters(weighted_normal_matrix(J, block, weights))  # unbounded variance: inf (JSON null)
@@ -428,7 +433,7 @@ def diagnose(
     t = standardized_residuals(r, J, block, r_eff, weights)
     flagged = flag_outliers(t)
     lines = data.rows if data.rows is not None else np.arange(2, N + 2)
-    e = position_errors(model.predict(beta), data)
+    e = position_errors(prediction, data)
     w = np.ones(N) if weights is None else np.asarray(weights, float)
     rows = tuple(
         {"line": int(ln), "residual_norm_m": float(ek), "standardized_residual": float(tk), "weight": float(wk)}
