@@ -41,7 +41,7 @@ from calib.parameters import ParameterLayout
 from calib.robot import Robot
 
 TARGET_KINDS = ("P", "PZ", "T")
-IK_METHODS = ("trf", "lm", "lm+trf")
+IK_METHODS = ("trf", "lm", "lm+trf", "lm-first")
 LM_MAX_EVALUATIONS = 200  # per start, for method="lm" without max_nfev
 LM_STALL_WINDOW = 10  # evaluations over which the cost must at least halve (method="lm")
 UNIT_TOL = 1e-6  # accepted deviation of |target_z| from 1 and of target_R from a rotation
@@ -462,8 +462,10 @@ def solve_ik(
             the same residual, several times faster per start (no scipy per-iteration
             machinery) but more often stuck in a local minimum; "lm+trf": LM, and trf
             from the same start when LM fails there (about as often successful as trf,
-            nearly as fast as LM). All are deterministic; they may land on different
-            points of a redundant solution set.
+            nearly as fast as LM); "lm-first": LM from every start, and trf once, from
+            the best LM end, when none meets the tolerances (a target no start reaches
+            costs one trf run instead of one per start). All are deterministic; they may
+            land on different points of a redundant solution set.
 
     Returns:
         The first start that meets both tolerances, else the best one
@@ -510,30 +512,24 @@ def solve_ik(
         pos_err, ang_err = _errors(pose, target)
         return pos_err <= position_tol and ang_err <= angle_tol
 
+    def trf(x0: np.ndarray) -> np.ndarray:
+        return least_squares(
+            lambda q: evaluate(q)["r"],
+            x0,
+            jac=lambda q: evaluate(q)["J"],
+            bounds=(lo, hi),
+            method="trf",
+            x_scale=1.0,
+            ftol=1e-15,
+            xtol=1e-15,
+            gtol=1e-15,
+            max_nfev=max_nfev,
+        ).x
+
     best: tuple[float, np.ndarray, bool, float, float] | None = None
-    start = 0
-    for start in range(n_starts):
-        x0 = q0 if (start == 0 and q0 is not None) else rng.uniform(lo, hi)
-        q = None
-        if method in ("lm", "lm+trf"):
-            q = _bounded_lm(lambda q: _residuals(robot, beta_kin, q, target, tool, tau, L, True)[:2], x0, lo, hi,
-                            LM_MAX_EVALUATIONS if max_nfev is None else max_nfev)
-            if method == "lm+trf" and not _meets(q):
-                q = None  # this start failed with LM: scipy's trf from the same start
-        if q is None:
-            sol = least_squares(
-                lambda q: evaluate(q)["r"],
-                x0,
-                jac=lambda q: evaluate(q)["J"],
-                bounds=(lo, hi),
-                method="trf",
-                x_scale=1.0,
-                ftol=1e-15,
-                xtol=1e-15,
-                gtol=1e-15,
-                max_nfev=max_nfev,
-            )
-            q = sol.x
+
+    def score(q: np.ndarray) -> bool:
+        nonlocal best
         q = np.clip(q, lo, hi)
         _, _, pose = _residuals(robot, beta_kin, q, target, tool, tau, L, False)
         pos_err, ang_err = _errors(pose, target)
@@ -541,9 +537,22 @@ def solve_ik(
         cost = pos_err**2 + (L * ang_err) ** 2
         if best is None or ok or cost < best[0]:
             best = (cost, q, ok, pos_err, ang_err)
-        if ok:
+        return ok
+
+    start = 0
+    for start in range(n_starts):
+        x0 = q0 if (start == 0 and q0 is not None) else rng.uniform(lo, hi)
+        q = None
+        if method != "trf":
+            q = _bounded_lm(lambda q: _residuals(robot, beta_kin, q, target, tool, tau, L, True)[:2], x0, lo, hi,
+                            LM_MAX_EVALUATIONS if max_nfev is None else max_nfev)
+            if method == "lm+trf" and not _meets(q):
+                q = None  # this start failed with LM: scipy's trf from the same start
+        if score(trf(x0) if q is None else q):
             break
     assert best is not None  # n_starts >= 1 (checked above)
+    if method == "lm-first" and not best[2]:
+        score(trf(best[1]))  # no start reached it with LM: trf once, from the closest LM end
     _, q, ok, pos_err, ang_err = best
     q = q.copy()
     q.flags.writeable = False

@@ -270,7 +270,7 @@ def test_ik_jacobian_matches_finite_differences_of_the_fast_residual(rng):
         np.testing.assert_allclose((rp - rm) / 2e-6, J[:, i], rtol=0, atol=1e-8)
 
 
-@pytest.mark.parametrize("method", ["lm", "lm+trf"])
+@pytest.mark.parametrize("method", ["lm", "lm+trf", "lm-first"])
 @pytest.mark.parametrize("kind", ["P", "PZ", "T"])
 def test_ik_lm_method_reaches_targets_deterministically(kind, method):
     rng = np.random.default_rng([7, len(kind)])
@@ -300,6 +300,34 @@ def test_ik_lm_method_reaches_targets_deterministically(kind, method):
         near = solve_ik(*args, tool=1, tau=tau, q0=q_true + 0.01, n_starts=1, method=method, **target)
         assert near.success and near.starts_tried == 1
     assert solved >= 4
+
+
+def test_ik_lm_first_runs_trf_once_and_only_when_no_lm_start_succeeds(monkeypatch):
+    """method="lm-first": a target LM reaches costs no trf run; one no start reaches costs
+    exactly one, from the closest LM end, and the result is no worse than that end."""
+    import calib.ik as ik
+
+    calls = []
+    real = ik.least_squares
+
+    def counted(*args, **kwargs):
+        calls.append(np.array(args[1]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ik, "least_squares", counted)
+    rng = np.random.default_rng(11)
+    robot = random_robot(rng)
+    beta = perturbed_truth(robot, rng)[:-6]
+    q_true = rng.uniform(*(0.5 * robot.joint_limits.T))
+    p = tool_poses(robot, beta, q_true[None], None, np.array([0])).p[0]
+    res = solve_ik(robot, beta, p, q0=q_true + 0.01, n_starts=4, rng=1, method="lm-first")
+    assert res.success and calls == []
+    far = p + np.array([10.0, 0.0, 0.0])  # 10 m away: no start reaches it
+    res = solve_ik(robot, beta, far, n_starts=4, rng=1, method="lm-first")
+    assert not res.success and res.starts_tried == 4 and len(calls) == 1
+    lm_only = solve_ik(robot, beta, far, n_starts=4, rng=1, method="lm")
+    assert res.position_error_m <= lm_only.position_error_m
+    assert np.array_equal(calls[0], np.clip(lm_only.q, *robot.joint_limits.T))  # trf started at the best LM end
 
 
 def test_ik_unknown_method_is_a_parameter_error():

@@ -322,7 +322,7 @@ class CubeCell:
                 tip_b = T_base_cmm_est[:3, :3] @ tip_m + T_base_cmm_est[:3, 3]
                 q0 = _random_q(robot, rng)
                 ik = solve_ik(robot, self.beta_nom, tip_b, tool=0, q0=q0, n_starts=4, rng=rng,
-                              method="lm+trf")
+                              method="lm-first")
                 if not ik.success:
                     rejected["inverse kinematics"] += 1
                     continue
