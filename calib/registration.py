@@ -135,11 +135,19 @@ def kabsch_rotation(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         shape (3,): the eigenvalues of K = M R^T.
     """
     U, s, Vt = np.linalg.svd(M)
-    if np.linalg.det(U @ Vt) < 0:
+    R = U @ Vt
+    if _det3(R) < 0:  # an orthogonal matrix: det is +-1, the sign is never in doubt
         U = U.copy()
         U[:, 2] = -U[:, 2]
         s = s * np.array([1.0, 1.0, -1.0])
-    return _through_quaternion(U @ Vt), s
+        R = U @ Vt
+    return _through_quaternion(R), s
+
+
+def _det3(A: np.ndarray) -> float:
+    """Determinant of a 3x3 matrix on Python floats (np.linalg.det's call costs ~15 us)."""
+    (a, b, c), (d, e, f), (g, h, i) = A.tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 def _through_quaternion(R: np.ndarray) -> np.ndarray:
