@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from calib.parameters import ParameterLayout
 from calib.robot import Robot
-from sim.world.world import Lens, Link, World
+from sim.world.world import LINK_RGBA, Lens, Link, World
 
 ROBOT_GROUP = 1  # geoms that occlude the line of sight
 DEVICE_GROUP = 2
@@ -161,7 +161,7 @@ def _add_dh_capsules(body, link: Link, anchor: np.ndarray, axis: np.ndarray) -> 
     for a_pt, b_pt in ((anchor, corner), (corner, np.zeros(3))):
         if np.linalg.norm(b_pt - a_pt) > 2e-3:  # skip slivers left by deviations
             body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[*a_pt, *b_pt], size=[link.radius, 0, 0],
-                          group=ROBOT_GROUP, rgba=[0.95, 0.55, 0.1, 1], contype=0, conaffinity=0)
+                          group=ROBOT_GROUP, rgba=list(LINK_RGBA), contype=0, conaffinity=0)
 
 
 _GEOM_TYPES = {"capsule": mujoco.mjtGeom.mjGEOM_CAPSULE, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,

@@ -272,11 +272,6 @@ class World:
     presets: dict[str, Unmodeled] = field(default_factory=dict)
     lens: Lens | None = None
 
-    @property
-    def has_shapes(self) -> bool:
-        """True if some link declares its body (``[[link.geom]]``): collisions are checked."""
-        return any(link.shapes for link in self.links)
-
     def true_parameters(self, robot: Robot) -> np.ndarray:
         """The full true parameter vector (kinematics, C, CT) in the robot's layout."""
         layout = ParameterLayout.for_robot(robot)
