@@ -212,7 +212,12 @@ def robust_solve(
 
 
 def standardized_residuals(
-    r: np.ndarray, J: np.ndarray, block: int, r_eff: int, weights: np.ndarray | None = None
+    r: np.ndarray,
+    J: np.ndarray,
+    block: int,
+    r_eff: int,
+    weights: np.ndarray | None = None,
+    normal: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-pose standardized residual t_i = ||r_i|| / sqrt(r_eff - w_i tr(J_i A^-1 J_i^T)).
 
@@ -227,12 +232,13 @@ def standardized_residuals(
         block: Rows per pose.
         r_eff: Effective equations per pose.
         weights: Per-pose IRLS weights, shape (N,), or None (all 1).
+        normal: ``weighted_normal_matrix(J, block, weights)`` (A) if the caller has it.
 
     Returns:
         t, shape (N,) [dimensionless].
     """
     N = r.size // block
-    A_inv = scaled_inverse(weighted_normal_matrix(J, block, weights))
+    A_inv = scaled_inverse(weighted_normal_matrix(J, block, weights) if normal is None else normal)
     lev = np.empty(J.shape[0])
     for rows in row_chunks(N, block):  # chunks bound the (rows, n) temporaries on large sets
         Jc = weighted_rows(J, rows, block, weights)

@@ -59,7 +59,12 @@ def configurations(q: np.ndarray) -> np.ndarray:
 
 
 def sandwich_covariance(
-    r: np.ndarray, J: np.ndarray, groups: np.ndarray, block: int, weights: np.ndarray | None = None
+    r: np.ndarray,
+    J: np.ndarray,
+    groups: np.ndarray,
+    block: int,
+    weights: np.ndarray | None = None,
+    normal: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sandwich covariance (3.26) for whitened residuals, clustered by configuration.
 
@@ -77,12 +82,13 @@ def sandwich_covariance(
         groups: Configuration label per pose, shape (N,), N = m / block.
         block: Rows per pose.
         weights: Per-pose IRLS weights, shape (N,), or None.
+        normal: ``weighted_normal_matrix(J, block, weights)`` if the caller has it.
 
     Returns:
         Covariance of the free parameters, shape (n, n) [parameter units squared].
     """
     rw = r if weights is None else np.repeat(np.sqrt(np.asarray(weights, float)), block) * r
-    A_inv = scaled_inverse(weighted_normal_matrix(J, block, weights))
+    A_inv = scaled_inverse(weighted_normal_matrix(J, block, weights) if normal is None else normal)
     row_group = np.repeat(np.asarray(groups), block)
     order = np.argsort(row_group, kind="stable")
     sizes = np.bincount(row_group)
@@ -427,10 +433,11 @@ def diagnose(
     r, J = jacobian
     block = r.size // N
     groups = configurations(data.q)
-    cov = sandwich_covariance(r, J, groups, block, weights)
-    null = null_parameters(weighted_normal_matrix(J, block, weights))  # unbounded variance: inf (JSON null)
+    A = weighted_normal_matrix(J, block, weights)  # one pass over J for the three uses below
+    cov = sandwich_covariance(r, J, groups, block, weights, normal=A)
+    null = null_parameters(A)  # unbounded variance: inf (JSON null)
     std_sandwich = {n: math.inf if null[k] else float(np.sqrt(max(cov[k, k], 0.0))) for k, n in enumerate(names)}
-    t = standardized_residuals(r, J, block, r_eff, weights)
+    t = standardized_residuals(r, J, block, r_eff, weights, normal=A)
     flagged = flag_outliers(t)
     lines = data.rows if data.rows is not None else np.arange(2, N + 2)
     e = position_errors(prediction, data)
