@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.linalg
 from conftest import random_robot
 from scipy.spatial.transform import Rotation
 
@@ -39,6 +40,7 @@ from calib.design import (
     solve_relaxed,
 )
 from calib.design.criteria import sensitivities, value
+from calib.design.relaxed import _line_search_d
 from calib.errors import CalibError
 from calib.identifiability import joint_jacobian
 from calib.model import CalibrationModel
@@ -209,6 +211,33 @@ def test_relaxed_a_and_e_known_optima():
         on = res.weights > 1e-3
         np.testing.assert_allclose(x[on], [-1, 0, 1], atol=1e-12)
         np.testing.assert_allclose(res.weights[on], w, atol=1e-3)
+
+
+def test_d_line_search_maximizes_log_det_without_overshooting():
+    """The Newton line search of the vertex and pairwise steps: the step it returns is where
+    the slope of log det(F + t D) reaches zero (to float resolution), never beyond it, and
+    it takes the bound when the maximum lies past it."""
+    rng = np.random.default_rng(7)
+    n = 12
+    for _ in range(300):
+        B = rng.normal(size=(30, 3, n)) * np.logspace(0, 3, n)
+        F_all = np.einsum("mri,mrj->mij", B, B)
+        w = rng.dirichlet(np.ones(30))
+        F = np.tensordot(w, F_all, 1)
+        j, k = rng.integers(30, size=2)
+        for D, t_max in ((F_all[j] - F, 1 - 1e-12), (F_all[j] - F_all[k], float(w[k])), (1e-6 * F_all[j] - F, 0.5)):
+            t = _line_search_d(F, D, t_max)
+            mu = scipy.linalg.eigh(D, F, eigvals_only=True)
+            slope = float(np.sum(mu / (1 + t * mu)))  # d/dt log det(F + t D)
+            scale = float(np.sum(np.abs(mu / (1 + t * mu))))
+            assert 0.0 <= t <= t_max
+            if t > 0:  # log det rose up to t: not past the maximum
+                assert slope >= -1e-13 * scale
+            if t < t_max:  # log det does not rise beyond t: the maximum (t = 0: log det falls from the start)
+                assert slope <= 1e-12 * scale
+            if 0 < t < t_max:  # an interior maximum, found to float resolution
+                t_beyond = t * (1 + 1e-9)
+                assert np.sum(mu / (1 + t_beyond * mu)) < 0
 
 
 def test_relaxed_kiefer_wolfowitz_on_iriss(iriss, iriss_pool):

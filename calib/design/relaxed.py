@@ -84,28 +84,52 @@ def _line_search(F: np.ndarray, D: np.ndarray, t_max: float, slope, iters: int =
 
 
 def _line_search_d(F: np.ndarray, D: np.ndarray, t_max: float) -> float:
-    """Maximizer of log det(F + t D) on [0, t_max]: with mu_k the generalized eigenvalues
-    of (D, F), the slope is sum_k mu_k / (1 + t mu_k), decreasing in t."""
+    """Maximizer of log det(F + t D) on [0, t_max].
+
+    With mu_k the generalized eigenvalues of (D, F), the slope of -log det(F + t D) is
+    g(t) = -sum_k mu_k / (1 + t mu_k), increasing in t (g' = sum_k mu_k^2 / (1 + t mu_k)^2).
+    Its root is found by Newton's method safeguarded by a bracket [lo, hi] with g(lo) <= 0 < g(hi)
+    (a step leaving the bracket is replaced by its midpoint), to the resolution of floats in
+    ~6 evaluations where bisection needs 60. The result is lo: a step that never overshoots.
+    """
     mu = scipy.linalg.eigh(D, F, eigvals_only=True)
 
-    def slope(t: float) -> float:
+    def slope(t: float) -> tuple[float, float]:
+        """g(t) and g'(t); g = +inf where F + t D is not positive definite."""
         den = 1.0 + t * mu
-        return np.inf if np.any(den <= 0) else -float(np.sum(mu / den))  # slope of -log det
+        if np.any(den <= 0):
+            return np.inf, 0.0
+        ratio = mu / den
+        return -float(np.sum(ratio)), float(ratio @ ratio)
 
-    if t_max <= 0 or slope(0.0) >= 0:
+    if t_max <= 0 or slope(0.0)[0] >= 0:
         return 0.0
     neg = mu[mu < 0]
     cap = t_max if neg.size == 0 else min(t_max, -1.0 / neg.min() * (1 - 1e-12))
-    if slope(cap) <= 0:
+    if slope(cap)[0] <= 0:
         return cap
     lo, hi = 0.0, cap
-    for _ in range(60):
-        mid = (lo + hi) / 2
-        if slope(mid) < 0:
-            lo = mid
+    t = 0.0
+    g, dg = slope(t)
+    for _ in range(100):
+        t_new = t - g / dg if dg > 0 else (lo + hi) / 2
+        if t_new == t:  # Newton is at the resolution of floats at t
+            if g <= 0:
+                break
+            t_new = np.nextafter(t, lo)  # past the root by a rounding error: step back
+        if not lo < t_new < hi:
+            t_new = (lo + hi) / 2
+            if not lo < t_new < hi:  # lo and hi are adjacent floats
+                break
+        t = t_new
+        g, dg = slope(t)
+        if g <= 0:
+            lo = t
         else:
-            hi = mid
-    return lo
+            hi = t
+        if hi - lo <= 4 * np.finfo(float).eps * hi:
+            break
+    return float(lo)
 
 
 def solve_relaxed(
