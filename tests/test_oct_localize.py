@@ -8,6 +8,7 @@ each A-line is the surface point, as the OCT sees it (upper half of the shaft at
 
 from __future__ import annotations
 
+import importlib
 import json
 import zipfile
 
@@ -30,6 +31,7 @@ from calib.oct import (
     fit_cylinder,
     load_volume,
     localize,
+    localize_each,
     peak_bounds,
     save_volume,
     split_shaft,
@@ -617,3 +619,31 @@ def test_options_reach_the_steps(rng):
     fixed = localize(vol, LocalizationOptions(cylinder=CylinderOptions(radius_m=R)))
     assert loose.detected and fixed.detected and fixed.radius_m == R
     assert localize(vol, LocalizationOptions(max_rms_m=1e-9)).poor
+
+
+def test_localize_each_gives_what_localize_gives_with_each_tip_model(rng, monkeypatch):
+    """One pass of the shared steps for several tip models (the precision test compares
+    both): each result equals localize's with that model, field by field, and a model's
+    own failure leaves the others detected."""
+    pipeline = importlib.import_module("calib.oct.localize")  # the module: calib.oct.localize is the function
+
+    axis = unit_axis(30, 67)
+    vol = render_volume(SHAPE, SPACING, np.array([2.0e-3, 1.8e-3, 1.5e-3]), axis, "round", rng=rng)
+    models = ("thesis", "hemisphere")
+    both = localize_each(vol, LocalizationOptions(), models)
+    thesis = both["thesis"]
+    assert list(both) == list(models)
+    for model in models:
+        alone = localize(vol, LocalizationOptions(tip_model=model))
+        assert alone.detected and json.dumps(both[model].to_dict()) == json.dumps(alone.to_dict())
+    assert np.linalg.norm(both["thesis"].tip_m - both["hemisphere"].tip_m) > 1e-5  # the models differ here
+
+    def no_cap(*args, **kwargs):
+        raise LocalizationError("hemisphere tip: 3 cap points (< 20)")
+
+    monkeypatch.setattr(pipeline, "hemisphere_tip", no_cap)
+    both = localize_each(vol, LocalizationOptions(), models)
+    assert json.dumps(both["thesis"].to_dict()) == json.dumps(thesis.to_dict())
+    assert not both["hemisphere"].detected and both["hemisphere"].reason.startswith("hemisphere tip")
+    with pytest.raises(LocalizationError, match="unknown tip model 'sphere'"):
+        localize_each(vol, LocalizationOptions(), ("sphere",))

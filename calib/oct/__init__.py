@@ -9,7 +9,7 @@ from calib.oct.background import BackgroundOptions, BackgroundSplit, separate_ba
 from calib.oct.bbox import BoundingBox, BoxOptions, bounding_box, peak_bounds, principal_axes
 from calib.oct.cylinder import CylinderFit, CylinderOptions, fit_cylinder
 from calib.oct.errors import LocalizationError, VolumeError
-from calib.oct.localize import Localization, LocalizationOptions, localize
+from calib.oct.localize import Localization, LocalizationOptions, localize, localize_each
 from calib.oct.split import Split, split_shaft
 from calib.oct.surface import SurfaceCloud, SurfaceOptions, extract_surface
 from calib.oct.tip import TipEstimate, TipOptions, cumulative_percentage, estimate_tip
@@ -39,6 +39,7 @@ __all__ = [
     "fit_cylinder",
     "load_volume",
     "localize",
+    "localize_each",
     "peak_bounds",
     "principal_axes",
     "save_volume",

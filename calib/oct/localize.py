@@ -142,17 +142,45 @@ def localize(vol: OCTVolume, options: LocalizationOptions = LocalizationOptions(
         The localization; ``detected`` is False, with a reason, for an empty volume,
         a volume without a tool, or a cloud the steps cannot use.
     """
+    return localize_each(vol, options, (options.tip_model,))[options.tip_model]
+
+
+def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tuple[str, ...]) -> dict[str, Localization]:
+    """:func:`localize` with each of several tip models, from one pass of the shared steps.
+
+    Steps 1-3 and the thesis' step 4 do not depend on the tip model (``options.tip_model``
+    is ignored here), so comparing models costs one pipeline run. A model whose own step
+    fails (too few cap points for the hemisphere) is not detected; the others still are.
+
+    Args:
+        vol: The volume scan.
+        options: Settings.
+        tip_models: Names from :data:`TIP_MODELS`.
+
+    Returns:
+        One localization per tip model, as :func:`localize` gives it with that model.
+
+    Raises:
+        LocalizationError: an unknown tip model.
+    """
+    for model in tip_models:
+        if model not in TIP_MODELS:
+            raise LocalizationError(f"unknown tip model '{model}'; expected one of {', '.join(TIP_MODELS)}")
+
+    def each(loc: Localization) -> dict[str, Localization]:
+        return dict.fromkeys(tip_models, loc)
+
     o = options
     cloud = extract_surface(vol, o.surface)
     n_surface = cloud.n_points
     if n_surface == 0:
         if vol.volume.size == 0 or vol.volume.min() == vol.volume.max():
-            return Localization(False, reason="empty volume: no contrast")
+            return each(Localization(False, reason="empty volume: no contrast"))
         reason = f"no tool: nothing above the noise floor (threshold {cloud.threshold:.1f})"
-        return Localization(False, reason=reason)
+        return each(Localization(False, reason=reason))
     if n_surface < o.min_points:
         reason = f"sparse cloud: {n_surface} surface points (< {o.min_points})"
-        return Localization(False, reason=reason, n_surface=n_surface)
+        return each(Localization(False, reason=reason, n_surface=n_surface))
     counts: dict[str, Any] = dict(n_surface=n_surface)
     try:
         sep = separate_background(cloud.index, vol.spacing_m, vol.shape, o.background, o.min_points)
@@ -167,19 +195,16 @@ def localize(vol: OCTVolume, options: LocalizationOptions = LocalizationOptions(
         counts["n_shaft"] = n_shaft = int(split.shaft.sum())
         if n_shaft < o.min_shaft_points:
             reason = f"too few shaft points: {n_shaft} (< {o.min_shaft_points})"
-            return Localization(False, reason=reason, **counts)
+            return each(Localization(False, reason=reason, **counts))
         cyl = fit_cylinder(pts[split.shaft], axis, o.cylinder)
         counts.update(radius_m=cyl.radius_m, rms_m=cyl.rms_m)
         lo, hi = o.radius_range_m
         if not lo < cyl.radius_m < hi:
             reason = f"no tool: fitted radius {cyl.radius_m * 1e3:.3g} mm outside ({lo * 1e3:g}, {hi * 1e3:g}) mm"
-            return Localization(False, reason=reason, **counts)
+            return each(Localization(False, reason=reason, **counts))
         tip = estimate_tip(pts, cyl.axis, cyl.point_m, o.tip)
-        tip_m = tip.tip_m
-        if o.tip_model == "hemisphere":
-            tip_m, _ = hemisphere_tip(pts, cyl.axis, cyl.point_m, cyl.radius_m, tip.tip_m, o.cap_length_m)
     except LocalizationError as err:
-        return Localization(False, reason=str(err), **counts)
+        return each(Localization(False, reason=str(err), **counts))
 
     problems = []
     if crosses:
@@ -197,16 +222,26 @@ def localize(vol: OCTVolume, options: LocalizationOptions = LocalizationOptions(
         problems.append(f"short shaft: {np.ptp(shaft_t) * 1e3:.2f} mm visible (< {o.min_shaft_length_m * 1e3:g} mm)")
     if tip.n_fit < o.min_tip_points:
         problems.append(f"few tip points: {tip.n_fit} (< {o.min_tip_points})")
-    return Localization(
-        True,
-        tip_m=tip_m,
-        axis_m=cyl.axis,
-        poor=bool(problems),
-        reason="; ".join(problems),
-        n_tip_fit=tip.n_fit,
-        d_tip_m=tip.d_tip_m,
-        **counts,
-    )
+    out = {}
+    for model in tip_models:
+        tip_m = tip.tip_m
+        if model == "hemisphere":
+            try:
+                tip_m, _ = hemisphere_tip(pts, cyl.axis, cyl.point_m, cyl.radius_m, tip.tip_m, o.cap_length_m)
+            except LocalizationError as err:
+                out[model] = Localization(False, reason=str(err), **counts)
+                continue
+        out[model] = Localization(
+            True,
+            tip_m=tip_m,
+            axis_m=cyl.axis,
+            poor=bool(problems),
+            reason="; ".join(problems),
+            n_tip_fit=tip.n_fit,
+            d_tip_m=tip.d_tip_m,
+            **counts,
+        )
+    return out
 
 
 def _orient_by_border(

@@ -9,7 +9,7 @@ import numpy as np
 
 from calib.errors import CalibError
 from calib.metrics import angle_between
-from calib.oct import localize
+from calib.oct import localize_each
 from sim.devices.oct import OCTDevice
 from sim.devices.oct_medium import BACKGROUNDS, eye_wall
 from sim.devices.oct_render import tool_pose
@@ -46,24 +46,22 @@ def precision_test(n: int = 30, seed: int = 0, phi_deg: float = 67.0, device: OC
     if background not in BACKGROUNDS:
         raise CalibError(f"background: expected one of {', '.join(BACKGROUNDS)}, got '{background}'")
     device = device or OCTDevice()
-    other = replace(device.localization, tip_model="thesis" if device.localization.tip_model != "thesis"
-                    else "hemisphere")
+    model = device.localization.tip_model
+    other = "hemisphere" if model == "thesis" else "thesis"
     rng = np.random.default_rng(seed)
     T = tool_pose(np.array(device.settings.center_m), math.radians(phi_deg), psi_rad=math.radians(30.0))
     if background == "tissue":
         lowest = float((device.mesh.vertices @ T[2, :3] + T[2, 3]).max())
         device = replace(device, medium=eye_wall((T[0, 3], T[1, 3], lowest + TISSUE_CLEARANCE_M)))
-    results: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {device.localization.tip_model: [],
-                                                                 other.tip_model: []}
+    results: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {model: [], other: []}
     for _ in range(n):
         vol = device.scan(T, rng)
-        for options in (device.localization, other):
-            loc = localize(vol, options)
+        for name, loc in localize_each(vol, device.localization, tuple(results)).items():
             if loc.detected:
-                results[options.tip_model].append((loc.tip_m, loc.axis_m))
-    out = _scatter(results[device.localization.tip_model], T, n, phi_deg)
-    out["tip_model"] = device.localization.tip_model
-    out["other_tip_model"] = {"tip_model": other.tip_model, **_scatter(results[other.tip_model], T, n, phi_deg)}
+                results[name].append((loc.tip_m, loc.axis_m))
+    out = _scatter(results[model], T, n, phi_deg)
+    out["tip_model"] = model
+    out["other_tip_model"] = {"tip_model": other, **_scatter(results[other], T, n, phi_deg)}
     out["background"] = background
     out["medium"] = None if device.medium is None else asdict(device.medium)
     return out
