@@ -324,7 +324,7 @@ def _first_returns(mask: np.ndarray, min_area: int, bridge: int) -> tuple[np.nda
     joined = cv2.dilate(crop, np.ones((1, 2 * bridge + 1), np.uint8)) if bridge > 0 else crop
     n_labels, labels = cv2.connectedComponents(joined, connectivity=8)
     on = crop > 0
-    label_on = labels[on]
+    label_on = labels[on].astype(np.intp, copy=False)  # cv2's int32 labels, typed as an index
     area = np.bincount(label_on, minlength=n_labels)
     keep = area >= min_area
     keep[0] = False  # background

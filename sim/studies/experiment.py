@@ -144,7 +144,7 @@ def reach(robot: Robot, beta_kin: np.ndarray, target: np.ndarray, axis: np.ndarr
     Returns:
         The :class:`calib.ik.IKResult` (``success`` says whether the target is reached).
     """
-    lo, hi = robot.joint_limits.T
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
     best = None
     for _ in range(IK_STARTS):
         x0 = rng.uniform(lo, hi)

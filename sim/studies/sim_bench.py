@@ -18,7 +18,7 @@ def run_sim_bench(seed: int = 0, n_statics: int = 500) -> dict:
     robot, world = load_scene(SimulateOptions("ar607", seed=seed))
     sim = Simulator(robot, world, np.random.default_rng(seed))
     rng = np.random.default_rng(seed + 1)
-    lo, hi = robot.joint_limits.T
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
     times = []
     for _ in range(n_statics):
         q = rng.uniform(lo, hi)
