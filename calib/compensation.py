@@ -47,6 +47,8 @@ class Targets:
         z: Target tool z axes, shape (N, 3), or None.
         x: Target tool x axes, shape (N, 3), or None (with z: full pose).
         source: Where they came from.
+        rows: 1-based CSV line of each target (header is line 1), shape (N,), or None
+            (then the targets are lines 2..N+1).
     """
 
     kind: str
@@ -57,10 +59,16 @@ class Targets:
     z: np.ndarray | None = None
     x: np.ndarray | None = None
     source: str = "<memory>"
+    rows: np.ndarray | None = None
 
     @property
     def n(self) -> int:
         return self.tool.shape[0]
+
+    @property
+    def lines(self) -> np.ndarray:
+        """The file line of each target, shape (N,)."""
+        return self.rows if self.rows is not None else np.arange(2, self.n + 2)
 
 
 @dataclass(frozen=True)
@@ -121,7 +129,7 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
         raise DataError(f"{source}: a full-pose target needs zx,zy,zz with xx,xy,xz")
     values: dict[str, list] = {g: [] for g in groups}
     tools = []
-    n_rows = 0
+    lines = []
     for line, row in enumerate(reader, start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -142,8 +150,8 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
         else:
             t = 0
         tools.append(t)
-        n_rows += 1
-    if not n_rows:
+        lines.append(line)
+    if not lines:
         raise DataError(f"{source}: no data rows")
     arr = {g: np.array(v, dtype=float) if present[g] else None for g, v in values.items()}
     for g in ("z", "x"):
@@ -152,21 +160,21 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
             norm = np.linalg.norm(axis, axis=1)
             bad = np.abs(norm - 1) > 1e-6
             if bad.any():
-                raise DataError(f"{source}, row {int(np.argmax(bad)) + 2}, columns {g}x,{g}y,{g}z: norm "
+                raise DataError(f"{source}, row {lines[int(np.argmax(bad))]}, columns {g}x,{g}y,{g}z: norm "
                                 f"{norm[np.argmax(bad)]:.9g}; expected a unit vector")
     if arr["x"] is not None and arr["z"] is not None:
         dots = np.abs(np.einsum("ni,ni->n", arr["x"], arr["z"]))
         if (dots > 1e-6).any():
-            raise DataError(f"{source}, row {int(np.argmax(dots)) + 2}: tool x and z axes are not orthogonal")
+            raise DataError(f"{source}, row {lines[int(np.argmax(dots))]}: tool x and z axes are not orthogonal")
     if arr["q"] is not None:
         lo, hi = robot.joint_limits.T
         bad = (arr["q"] < lo) | (arr["q"] > hi)
         if bad.any():
             r, j = np.unravel_index(np.argmax(bad), bad.shape)
-            raise DataError(f"{source}, row {r + 2}, column q{j + 1}: {arr['q'][r, j]:.6g} outside the nominal "
+            raise DataError(f"{source}, row {lines[r]}, column q{j + 1}: {arr['q'][r, j]:.6g} outside the nominal "
                             f"joint limits [{lo[j]:.6g}, {hi[j]:.6g}]")
     return Targets("joints" if present["q"] else "poses", np.array(tools, dtype=int), arr["q"], arr["tau"],
-                   arr["p"], arr["z"], arr["x"], source)
+                   arr["p"], arr["z"], arr["x"], source, np.array(lines))
 
 
 def load_targets(path: str | Path, robot: Robot) -> Targets:

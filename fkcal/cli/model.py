@@ -199,7 +199,8 @@ def cmd_compensate(args: argparse.Namespace) -> int:
           f"{comp.position_error_m.max():.3g} m, {comp.angle_error_rad.max():.3g} rad", file=out)
     failed = np.flatnonzero(~comp.success)
     if failed.size:
-        print(f"warning: IK missed its tolerance at target row(s) {', '.join(str(r + 2) for r in failed[:10])}"
+        lines = ", ".join(str(r) for r in targets.lines[failed[:10]])
+        print(f"warning: IK missed its tolerance at target row(s) {lines}"
               f"{' ...' if failed.size > 10 else ''} (see the success column)", file=sys.stderr)
     text = compensation_csv(comp, targets)
     write_output_text(args.out, text, out)

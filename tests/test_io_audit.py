@@ -1,0 +1,48 @@
+"""Defects found by the data-in / model-out audit (calibrate, validate, compensate, identifiability, export)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import random_robot
+
+from calib.compensation import parse_targets
+from calib.errors import DataError
+from calib.robot import robot_to_toml
+from fkcal.cli import main
+
+
+@pytest.fixture
+def robot6(rng):
+    return random_robot(rng, n_tools=2)
+
+
+def _joint_rows(robot, n, seed=0):
+    lo, hi = robot.joint_limits.T
+    q = np.random.default_rng(seed).uniform(0.5 * lo, 0.5 * hi, (n, robot.n_joints))
+    return [",".join(repr(float(v)) for v in row) for row in q]
+
+
+def test_target_errors_name_the_file_line_after_blank_lines(robot6):
+    """Row numbers are file lines (README): blank lines before a bad target count."""
+    header = ",".join(f"q{i}" for i in range(1, 7))
+    rows = _joint_rows(robot6, 3)
+    bad = "3.0," + rows[2].split(",", 1)[1]  # q1 = 3 is outside [-2.5, 2.5]
+    text = "\n".join([header, rows[0], "", "", rows[1], bad]) + "\n"
+    with pytest.raises(DataError, match=r"row 6, column q1"):
+        parse_targets(text, robot6, "t.csv")
+    pose = "px,py,pz,zx,zy,zz\n0.3,0.2,0.4,0,0,1\n\n0.3,0.2,0.4,0,0,2\n"
+    with pytest.raises(DataError, match=r"row 4, columns zx,zy,zz"):
+        parse_targets(pose, robot6, "t.csv")
+
+
+def test_compensate_warns_of_missed_targets_by_file_line(robot6, tmp_path, capsys):
+    """The IK-miss warning names file lines too: a blank line shifts them."""
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot6))
+    header = ",".join(f"q{i}" for i in range(1, 7))
+    (tmp_path / "targets.csv").write_text("\n".join([header, "", *_joint_rows(robot6, 2)]) + "\n")
+    code = main(["compensate", "--model", str(tmp_path / "robot.toml"), "--nominal", str(tmp_path / "robot.toml"),
+                 "--targets", str(tmp_path / "targets.csv"), "--out", str(tmp_path / "j.csv"),
+                 "--position-tol", "1e-300", "--starts", "1"])
+    assert code == 0
+    assert "target row(s) 3, 4 " in capsys.readouterr().err
