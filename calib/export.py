@@ -13,7 +13,7 @@ from dataclasses import replace
 from typing import Any
 
 from calib.parameters import ParameterLayout
-from calib.prior import Prior
+from calib.prior import Prior, PriorError
 from calib.robot import Robot, robot_to_toml
 
 
@@ -50,9 +50,20 @@ def provenance(robot: Robot, prior: Prior) -> list[str]:
 
 
 def calibrated_robot_toml(robot: Robot, prior: Prior) -> str:
-    """The text of the calibrated ``robot.toml``, with a provenance header."""
+    """The text of the calibrated ``robot.toml``, with a provenance header.
+
+    Raises:
+        PriorError: an identified compliance is negative, which a robot file cannot hold.
+    """
+    calibrated = calibrated_robot(robot, prior)
+    for i, j in enumerate(calibrated.joints, start=1):
+        if j.compliance and j.C < 0:
+            raise PriorError(
+                f"{prior.source}: C{i} = {j.C:.3g} rad/(N m) is negative (noise about a stiff joint), and a robot "
+                f"file holds C >= 0 (5.17); recalibrate with --fix C{i} or make joint {i} compliance = false"
+            )
     header = [f"# {line}" for line in provenance(robot, prior)] + [""]
-    return "\n".join(header) + robot_to_toml(calibrated_robot(robot, prior))
+    return "\n".join(header) + robot_to_toml(calibrated)
 
 
 def calibrated_robot_urdf(robot: Robot, prior: Prior) -> str:

@@ -46,3 +46,22 @@ def test_compensate_warns_of_missed_targets_by_file_line(robot6, tmp_path, capsy
                  "--position-tol", "1e-300", "--starts", "1"])
     assert code == 0
     assert "target row(s) 3, 4 " in capsys.readouterr().err
+
+
+def test_export_of_a_negative_compliance_names_the_result_and_the_remedy(robot6, tmp_path, capsys):
+    """A stiff joint declared compliant can be identified with C slightly below 0: export says so
+    about the result (not about the file it would write) and how to get a robot file."""
+    from calib.io import write_json
+    from calib.parameters import ParameterLayout
+
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot6))
+    layout = ParameterLayout.for_robot(robot6)
+    params = dict(zip(layout.names, (float(v) for v in layout.nominal(robot6)), strict=True))
+    params["C2"] = -1.7e-7
+    write_json(tmp_path / "result.json", "result", {"params": params, "free": [], "covariance": []})
+    code = main(["export", str(tmp_path / "result.json"), "--robot", str(tmp_path / "robot.toml"),
+                 "--out", str(tmp_path / "calibrated.toml")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and "result.json: C2 = -1.7e-07" in err and "--fix C2" in err
+    assert not (tmp_path / "calibrated.toml").exists()
