@@ -60,7 +60,7 @@ def calibrated_robot_toml(robot: Robot, prior: Prior) -> str:
         if j.compliance and j.C < 0:
             raise PriorError(
                 f"{prior.source}: C{i} = {j.C:.3g} rad/(N m) is negative (noise about a stiff joint), and a robot "
-                f"file holds C >= 0 (5.17); recalibrate with --fix C{i} or make joint {i} compliance = false"
+                f"file holds C >= 0 (5.17); recalibrate with joint {i} compliance = false (or C{i} among --fix)"
             )
     header = [f"# {line}" for line in provenance(robot, prior)] + [""]
     return "\n".join(header) + robot_to_toml(calibrated)
