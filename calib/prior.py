@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import CalibError
-from calib.parameters import ParameterLayout
+from calib.parameters import ParameterLayout, transform_from_ct
 from calib.robot import Robot
 
 RESULT_FORMAT = "fkcal.result/1"
@@ -107,4 +107,26 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
     T = np.array(doc.get("T_cmm_base", np.eye(4).tolist()), dtype=float)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise PriorError(f"{path}: T_cmm_base: expected a finite 4 x 4 matrix")
+    if "T_cmm_base" in doc:
+        _check_ct(beta[layout.ct], T, robot.measurement.euler, path)
     return Prior(beta, tuple(free), cov, T, str(path))
+
+
+# The result's CT parameters against its own T_cmm_base [m, rad]: scipy's Euler angles within
+# 1e-7 of a gimbal lock give the rotation back to ~2e-8 only; another sequence misses by O(angle^2).
+CT_TOLERANCE = 1e-6
+
+
+def _check_ct(ct: np.ndarray, T: np.ndarray, euler: str, path: Path) -> None:
+    """The result's CT parameters must give its T_cmm_base in this robot's Euler sequence
+    (else they were calibrated with another ``measurement.euler`` and mean another rotation).
+
+    Raises:
+        PriorError: naming the file and the sequence.
+    """
+    T_ct = transform_from_ct(ct, euler)
+    gap = max(float(np.abs(T_ct[:3, :3] - T[:3, :3]).max()),
+              float(np.abs(T_ct[:3, 3] - T[:3, 3]).max()) / max(1.0, float(np.abs(T[:3, 3]).max())))
+    if gap > CT_TOLERANCE:
+        raise PriorError(f"{path}: its ct_r1..ct_r3 read in this robot's Euler sequence {euler!r} do not give its "
+                         f"T_cmm_base (differ by {gap:.3g}); it was calibrated with another measurement.euler")

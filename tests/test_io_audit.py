@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
-from conftest import random_robot
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
 
 from calib.compensation import parse_targets
+from calib.data import measurements_to_csv
 from calib.errors import DataError
+from calib.io import write_json
+from calib.parameters import ParameterLayout
 from calib.robot import robot_to_toml
 from fkcal.cli import main
 
@@ -51,9 +56,6 @@ def test_compensate_warns_of_missed_targets_by_file_line(robot6, tmp_path, capsy
 def test_export_of_a_negative_compliance_names_the_result_and_the_remedy(robot6, tmp_path, capsys):
     """A stiff joint declared compliant can be identified with C slightly below 0: export says so
     about the result (not about the file it would write) and how to get a robot file."""
-    from calib.io import write_json
-    from calib.parameters import ParameterLayout
-
     (tmp_path / "robot.toml").write_text(robot_to_toml(robot6))
     layout = ParameterLayout.for_robot(robot6)
     params = dict(zip(layout.names, (float(v) for v in layout.nominal(robot6)), strict=True))
@@ -65,3 +67,45 @@ def test_export_of_a_negative_compliance_names_the_result_and_the_remedy(robot6,
     assert code == 2
     assert err.count("\n") == 1 and "result.json: C2 = -1.7e-07" in err and "joint 2 compliance = false" in err
     assert not (tmp_path / "calibrated.toml").exists()
+
+
+def test_a_prior_calibrated_in_another_euler_sequence_is_refused(rng, tmp_path, capsys):
+    """--prior: CT angles of a result calibrated with measurement.euler = "XYZ" mean another rotation
+    in a "ZYX" robot; held at their values (partial calibration) they would be read wrongly."""
+    robot = random_robot(rng, n_tools=2)
+    beta = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 40)
+    data = synthesize(robot, beta, q, rng.uniform(-50, 50, q.shape), rng.integers(0, 2, 40), rng, noise=True)
+    xyz = replace(robot, measurement=replace(robot.measurement, euler="XYZ"))
+    (tmp_path / "xyz.toml").write_text(robot_to_toml(xyz))
+    (tmp_path / "zyx.toml").write_text(robot_to_toml(robot))
+    (tmp_path / "cal.csv").write_text(measurements_to_csv(data, robot))
+    assert main(["calibrate", "--robot", str(tmp_path / "xyz.toml"), "--data", str(tmp_path / "cal.csv"),
+                 "--out", str(tmp_path / "result.json")]) == 0
+    capsys.readouterr()
+    free = ",".join(n for n in ParameterLayout.for_robot(robot).names if n.endswith("5"))
+    code = main(["calibrate", "--robot", str(tmp_path / "zyx.toml"), "--data", str(tmp_path / "cal.csv"),
+                 "--prior", str(tmp_path / "result.json"), "--free", free])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert "result.json: its ct_r1..ct_r3 read in this robot's Euler sequence 'ZYX'" in err
+    # The same result with its own robot file is a valid prior.
+    assert main(["calibrate", "--robot", str(tmp_path / "xyz.toml"), "--data", str(tmp_path / "cal.csv"),
+                 "--prior", str(tmp_path / "result.json"), "--free", free]) == 0
+
+
+def test_a_prior_at_a_gimbal_lock_of_its_own_sequence_is_accepted(rng, tmp_path):
+    """The check above must not refuse a result whose CT sits within scipy's gimbal-lock band
+    (ZYZ with ct_r2 = 1e-8: a device nearly aligned with the base), where the angles give back
+    the rotation to ~2e-8 only."""
+    from calib.parameters import ct_from_transform, transform_from_ct
+    from calib.prior import load_prior
+
+    robot = random_robot(rng, n_tools=1, euler="ZYZ")
+    layout = ParameterLayout.for_robot(robot)
+    T = transform_from_ct(np.array([0.1, 0.2, 0.3, 0.7, 1e-8, -0.4]), "ZYZ")
+    beta = layout.nominal(robot)
+    beta[layout.ct] = ct_from_transform(T, "ZYZ")
+    params = dict(zip(layout.names, (float(v) for v in beta), strict=True))
+    write_json(tmp_path / "result.json", "result", {"params": params, "T_cmm_base": T.tolist()})
+    np.testing.assert_array_equal(load_prior(tmp_path / "result.json", robot).T_cmm_base, T)
