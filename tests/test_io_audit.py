@@ -1,0 +1,111 @@
+"""Defects found by the data-in / model-out audit (calibrate, validate, compensate, identifiability, export)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
+
+from calib.compensation import parse_targets
+from calib.data import measurements_to_csv
+from calib.errors import DataError
+from calib.io import write_json
+from calib.parameters import ParameterLayout
+from calib.robot import robot_to_toml
+from fkcal.cli import main
+
+
+@pytest.fixture
+def robot6(rng):
+    return random_robot(rng, n_tools=2)
+
+
+def _joint_rows(robot, n, seed=0):
+    lo, hi = robot.joint_limits.T
+    q = np.random.default_rng(seed).uniform(0.5 * lo, 0.5 * hi, (n, robot.n_joints))
+    return [",".join(repr(float(v)) for v in row) for row in q]
+
+
+def test_target_errors_name_the_file_line_after_blank_lines(robot6):
+    """Row numbers are file lines (README): blank lines before a bad target count."""
+    header = ",".join(f"q{i}" for i in range(1, 7))
+    rows = _joint_rows(robot6, 3)
+    bad = "3.0," + rows[2].split(",", 1)[1]  # q1 = 3 is outside [-2.5, 2.5]
+    text = "\n".join([header, rows[0], "", "", rows[1], bad]) + "\n"
+    with pytest.raises(DataError, match=r"row 6, column q1"):
+        parse_targets(text, robot6, "t.csv")
+    pose = "px,py,pz,zx,zy,zz\n0.3,0.2,0.4,0,0,1\n\n0.3,0.2,0.4,0,0,2\n"
+    with pytest.raises(DataError, match=r"row 4, columns zx,zy,zz"):
+        parse_targets(pose, robot6, "t.csv")
+
+
+def test_compensate_warns_of_missed_targets_by_file_line(robot6, tmp_path, capsys):
+    """The IK-miss warning names file lines too: a blank line shifts them."""
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot6))
+    header = ",".join(f"q{i}" for i in range(1, 7))
+    (tmp_path / "targets.csv").write_text("\n".join([header, "", *_joint_rows(robot6, 2)]) + "\n")
+    code = main(["compensate", "--model", str(tmp_path / "robot.toml"), "--nominal", str(tmp_path / "robot.toml"),
+                 "--targets", str(tmp_path / "targets.csv"), "--out", str(tmp_path / "j.csv"),
+                 "--position-tol", "1e-300", "--starts", "1"])
+    assert code == 0
+    assert "target row(s) 3, 4 " in capsys.readouterr().err
+
+
+def test_export_of_a_negative_compliance_names_the_result_and_the_remedy(robot6, tmp_path, capsys):
+    """A stiff joint declared compliant can be identified with C slightly below 0: export says so
+    about the result (not about the file it would write) and how to get a robot file."""
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot6))
+    layout = ParameterLayout.for_robot(robot6)
+    params = dict(zip(layout.names, (float(v) for v in layout.nominal(robot6)), strict=True))
+    params["C2"] = -1.7e-7
+    write_json(tmp_path / "result.json", "result", {"params": params, "free": [], "covariance": []})
+    code = main(["export", str(tmp_path / "result.json"), "--robot", str(tmp_path / "robot.toml"),
+                 "--out", str(tmp_path / "calibrated.toml")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and "result.json: C2 = -1.7e-07" in err and "joint 2 compliance = false" in err
+    assert not (tmp_path / "calibrated.toml").exists()
+
+
+def test_a_prior_calibrated_in_another_euler_sequence_is_refused(rng, tmp_path, capsys):
+    """--prior: CT angles of a result calibrated with measurement.euler = "XYZ" mean another rotation
+    in a "ZYX" robot; held at their values (partial calibration) they would be read wrongly."""
+    robot = random_robot(rng, n_tools=2)
+    beta = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 40)
+    data = synthesize(robot, beta, q, rng.uniform(-50, 50, q.shape), rng.integers(0, 2, 40), rng, noise=True)
+    xyz = replace(robot, measurement=replace(robot.measurement, euler="XYZ"))
+    (tmp_path / "xyz.toml").write_text(robot_to_toml(xyz))
+    (tmp_path / "zyx.toml").write_text(robot_to_toml(robot))
+    (tmp_path / "cal.csv").write_text(measurements_to_csv(data, robot))
+    assert main(["calibrate", "--robot", str(tmp_path / "xyz.toml"), "--data", str(tmp_path / "cal.csv"),
+                 "--out", str(tmp_path / "result.json")]) == 0
+    capsys.readouterr()
+    free = ",".join(n for n in ParameterLayout.for_robot(robot).names if n.endswith("5"))
+    code = main(["calibrate", "--robot", str(tmp_path / "zyx.toml"), "--data", str(tmp_path / "cal.csv"),
+                 "--prior", str(tmp_path / "result.json"), "--free", free])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert "result.json: its ct_r1..ct_r3 read in this robot's Euler sequence 'ZYX'" in err
+    # The same result with its own robot file is a valid prior.
+    assert main(["calibrate", "--robot", str(tmp_path / "xyz.toml"), "--data", str(tmp_path / "cal.csv"),
+                 "--prior", str(tmp_path / "result.json"), "--free", free]) == 0
+
+
+def test_a_prior_at_a_gimbal_lock_of_its_own_sequence_is_accepted(rng, tmp_path):
+    """The check above must not refuse a result whose CT sits within scipy's gimbal-lock band
+    (ZYZ with ct_r2 = 1e-8: a device nearly aligned with the base), where the angles give back
+    the rotation to ~2e-8 only."""
+    from calib.parameters import ct_from_transform, transform_from_ct
+    from calib.prior import load_prior
+
+    robot = random_robot(rng, n_tools=1, euler="ZYZ")
+    layout = ParameterLayout.for_robot(robot)
+    T = transform_from_ct(np.array([0.1, 0.2, 0.3, 0.7, 1e-8, -0.4]), "ZYZ")
+    beta = layout.nominal(robot)
+    beta[layout.ct] = ct_from_transform(T, "ZYZ")
+    params = dict(zip(layout.names, (float(v) for v in beta), strict=True))
+    write_json(tmp_path / "result.json", "result", {"params": params, "T_cmm_base": T.tolist()})
+    np.testing.assert_array_equal(load_prior(tmp_path / "result.json", robot).T_cmm_base, T)
