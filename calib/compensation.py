@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.data import columns_csv, csv_numbers, read_text_file
+from calib.data import columns_csv, csv_index, csv_numbers, read_text_file
 from calib.errors import DataError, RobotFileError
 from calib.ik import solve_ik_many
 from calib.kinematics import tool_poses
@@ -141,7 +141,7 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
         if "tool" in col:
             cell = row[col["tool"]].strip()
             try:
-                t = int(cell)
+                t = csv_index(cell)
             except ValueError:
                 raise DataError(f"{source}, row {line}, column tool: expected an integer index, got {cell!r}") from None
             if not 0 <= t < len(robot.tools):

@@ -170,10 +170,23 @@ def read_text_file(path: str | Path, error: type[CalibError] = DataError) -> str
         raise error(f"{path}: cannot read ({err})") from None
 
 
+def csv_index(cell: str) -> int:
+    """An integer CSV cell (a tool index) as ``int()`` reads it, but without Python's digit
+    separator: ``int("1_0")`` is 10, which no spreadsheet or CSV writer means.
+
+    Raises:
+        ValueError: not an integer.
+    """
+    if "_" in cell:
+        raise ValueError(cell)
+    return int(cell)
+
+
 def csv_numbers(
     row: list[str], names: list[str], col: dict[str, int], source: str, line: int, error: type[CalibError] = DataError
 ) -> list[float]:
-    """The finite numbers in the named columns of one CSV row.
+    """The finite numbers in the named columns of one CSV row (``float()``'s syntax without
+    its digit separator: ``float("1_0")`` is 10).
 
     Raises:
         error: one line naming the file, the row (file line) and the column.
@@ -182,6 +195,8 @@ def csv_numbers(
     for name in names:
         cell = row[col[name]].strip()
         try:
+            if "_" in cell:
+                raise ValueError(cell)
             v = float(cell)
         except ValueError:
             raise error(f"{source}, row {line}, column {name}: expected a number, got {cell!r}") from None
@@ -191,21 +206,31 @@ def csv_numbers(
     return out
 
 
-def _numeric_block(raw: list[list[str]], columns: list[int]) -> np.ndarray | None:
-    """The finite float block of these columns, or None if any cell is not a finite number."""
+def _numeric_block(raw: list[list[str]], columns: list[int], separators: bool) -> np.ndarray | None:
+    """The finite float block of these columns, or None if any cell is not a finite number.
+
+    Args:
+        raw: The data rows' cells.
+        columns: The numeric columns.
+        separators: The text holds a "_" somewhere: look for digit separators in these
+            columns (numpy, like ``float()``, reads "1_0" as 10), else skip that pass.
+    """
     pick = operator.itemgetter(*columns)
-    try:  # numpy parses the strings as float() does; rows of one cell come back as strings, not tuples
-        arr = np.array(list(map(pick, raw)), dtype=float).reshape(len(raw), len(columns))
+    picked = list(map(pick, raw))  # rows of one cell come back as strings, not tuples
+    if separators and any("_" in "".join(cells) for cells in picked):
+        return None
+    try:  # numpy parses the strings as float() does
+        arr = np.array(picked, dtype=float).reshape(len(raw), len(columns))
     except ValueError:
         return None
     return arr if np.all(np.isfinite(arr)) else None
 
 
 def _integer_column(raw: list[list[str]], column: int) -> np.ndarray | None:
-    """An integer column, or None if any cell is not an integer (as ``int()`` reads it)."""
+    """An integer column, or None if any cell is not an integer (:func:`csv_index`)."""
     cells = [row[column].strip() for row in raw]
     try:
-        return np.array([int(c) for c in cells], dtype=int)
+        return np.array([csv_index(c) for c in cells], dtype=int)
     except ValueError:
         return None
 
@@ -256,7 +281,7 @@ def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measur
     if not raw:
         raise DataError(f"{source}: no data rows")
     # Parse every column at once; on any bad cell, the row-by-row pass names it exactly.
-    arr = _numeric_block(raw, [col[n] for n in numeric])
+    arr = _numeric_block(raw, [col[n] for n in numeric], "_" in text)
     if arr is None:
         for row, line_no in zip(raw, rows, strict=True):
             csv_numbers(row, numeric, col, source, line_no)
@@ -267,7 +292,7 @@ def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measur
             for row, line_no in zip(raw, rows, strict=True):
                 cell = row[col["tool"]].strip()
                 try:
-                    int(cell)
+                    csv_index(cell)
                 except ValueError:
                     raise DataError(
                         f"{source}, row {line_no}, column tool: expected an integer index, got {cell!r}"

@@ -109,3 +109,40 @@ def test_a_prior_at_a_gimbal_lock_of_its_own_sequence_is_accepted(rng, tmp_path)
     params = dict(zip(layout.names, (float(v) for v in beta), strict=True))
     write_json(tmp_path / "result.json", "result", {"params": params, "T_cmm_base": T.tolist()})
     np.testing.assert_array_equal(load_prior(tmp_path / "result.json", robot).T_cmm_base, T)
+
+
+@pytest.mark.parametrize("column", ["q2", "px", "tool"])
+def test_a_digit_separator_is_not_a_number(rng, column):
+    """float() and numpy read "1_0" as 10 and int() does too: a CSV cell like that is refused,
+    naming the row and column; underscores elsewhere (an extra column, its header) are fine."""
+    from calib.data import parse_measurements
+
+    robot = random_robot(rng, n_tools=2)
+    beta = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 12)
+    data = synthesize(robot, beta, q, rng.uniform(-50, 50, q.shape), rng.integers(0, 2, 12), rng, noise=True)
+    text = measurements_to_csv(data, robot, extra={"pose_id": np.arange(12)})
+    lines = text.splitlines()
+    header = lines[0].split(",")
+    lines[0] = lines[0].replace("pose_id", "pose_id_2")
+    assert parse_measurements("\n".join(lines) + "\n", robot, "m.csv").n_poses == 12  # "_" in the text is fine
+    cells = lines[5].split(",")
+    cells[header.index(column)] = "1_0"
+    lines[5] = ",".join(cells)
+    with pytest.raises(DataError, match=rf"m.csv, row 6, column {column}: expected a.* got '1_0'"):
+        parse_measurements("\n".join(lines) + "\n", robot, "m.csv")
+
+
+def test_a_digit_separator_in_targets_and_pools_is_refused(robot6, tmp_path):
+    from calib.design.errors import DesignError
+    from calib.design.io import load_pool
+
+    rows = _joint_rows(robot6, 2)
+    header = ",".join(f"q{i}" for i in range(1, 7))
+    with pytest.raises(DataError, match=r"row 3, column q1: expected a number, got '1_0'"):
+        parse_targets("\n".join([header, rows[0], "1_0," + rows[1].split(",", 1)[1]]) + "\n", robot6, "t.csv")
+    with pytest.raises(DataError, match=r"row 2, column tool: expected an integer index, got '0_1'"):
+        parse_targets(f"{header},tool\n{rows[0]},0_1\n", robot6, "t.csv")
+    (tmp_path / "pool.csv").write_text(f"{header},tool\n{rows[0]},1_0\n")
+    with pytest.raises(DesignError, match=r"row 2, column tool: expected an integer index, got '1_0'"):
+        load_pool(tmp_path / "pool.csv", robot6)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.data import columns_csv, csv_numbers, load_measurements
+from calib.data import columns_csv, csv_index, csv_numbers, load_measurements
 from calib.design.errors import DesignError
 from calib.design.information import Candidates
 from calib.errors import CalibError
@@ -69,7 +69,7 @@ def load_pool(path: str | Path, robot: Robot) -> Candidates:
         if "tool" in col:
             cell = row[col["tool"]].strip()
             try:
-                t = int(cell)
+                t = csv_index(cell)
             except ValueError:
                 raise DesignError(f"{path}, row {line}, column tool: expected an integer index, got {cell!r}") from None
             if not 0 <= t < len(robot.tools):
