@@ -146,3 +146,20 @@ def test_a_digit_separator_in_targets_and_pools_is_refused(robot6, tmp_path):
     (tmp_path / "pool.csv").write_text(f"{header},tool\n{rows[0]},1_0\n")
     with pytest.raises(DesignError, match=r"row 2, column tool: expected an integer index, got '1_0'"):
         load_pool(tmp_path / "pool.csv", robot6)
+
+
+def test_an_output_that_is_a_folder_is_refused_before_the_work(rng, tmp_path, capsys, monkeypatch):
+    """--out DIR: one line naming the option, before the calibration runs (not after it)."""
+    import calib.identify
+
+    robot = random_robot(rng, n_tools=2)
+    data = synthesize(robot, perturbed_truth(robot, rng), random_configs(robot, rng, 30),
+                      rng.uniform(-50, 50, (30, 6)), rng.integers(0, 2, 30), rng, noise=True)
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    (tmp_path / "cal.csv").write_text(measurements_to_csv(data, robot))
+    (tmp_path / "out").mkdir()
+    monkeypatch.setattr(calib.identify, "calibrate", lambda *a, **k: pytest.fail("calibrated before refusing --out"))
+    code = main(["calibrate", "--robot", str(tmp_path / "robot.toml"), "--data", str(tmp_path / "cal.csv"),
+                 "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and f"--out {tmp_path / 'out'}: is a folder; expected a file name" in err

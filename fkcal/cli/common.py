@@ -122,14 +122,15 @@ def floats(text: str, n: int, what: str) -> list[float]:
 
 
 def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike | None]) -> None:
-    """Refuse an output path that is one of the command's inputs (never lose a user's data).
+    """Refuse, before any work, an output path that is one of the command's inputs (never
+    lose a user's data) or that names a folder (a missing parent folder is created on writing).
 
     Args:
-        outputs: Option name -> path (None or "-" are skipped).
+        outputs: Option name -> file path (None or "-" are skipped).
         inputs: The files the command reads.
 
     Raises:
-        UsageError: an output resolves to an input.
+        UsageError: an output resolves to an input or is a folder.
     """
     resolved = {}
     for p in inputs:
@@ -141,6 +142,8 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
         real = os.path.realpath(path)
         if real in resolved:
             raise UsageError(f"{option} {path}: is the input {resolved[real]}; choose another output file")
+        if os.path.isdir(real):
+            raise UsageError(f"{option} {path}: is a folder; expected a file name")
 
 
 COMPACT_ROWS = 5000  # above this many data rows a JSON document is written on one line (C encoder)
