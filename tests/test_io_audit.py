@@ -162,4 +162,4 @@ def test_an_output_that_is_a_folder_is_refused_before_the_work(rng, tmp_path, ca
     code = main(["calibrate", "--robot", str(tmp_path / "robot.toml"), "--data", str(tmp_path / "cal.csv"),
                  "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
-    assert code == 2 and err.count("\n") == 1 and f"--out {tmp_path / 'out'}: is a folder; expected a file name" in err
+    assert code == 2 and err.count("\n") == 1 and f"{tmp_path / 'out'}: is a folder; --out expects a file name" in err

@@ -143,7 +143,7 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
         if real in resolved:
             raise UsageError(f"{option} {path}: is the input {resolved[real]}; choose another output file")
         if os.path.isdir(real):
-            raise UsageError(f"{option} {path}: is a folder; expected a file name")
+            raise UsageError(f"{path}: is a folder; {option} expects a file name")
 
 
 COMPACT_ROWS = 5000  # above this many data rows a JSON document is written on one line (C encoder)
