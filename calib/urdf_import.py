@@ -27,6 +27,7 @@ when the device frame is the URDF base link. What lies after joint h are the too
 from __future__ import annotations
 
 import math
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,6 +90,12 @@ def _load(path):
         import yourdfpy
     except ImportError:  # pragma: no cover - yourdfpy is a dependency
         raise UrdfError("import-urdf needs yourdfpy: pip install yourdfpy") from None
+    try:  # strictly first: yourdfpy falls back to a recovering parser that drops what it cannot read
+        ET.parse(path)
+    except FileNotFoundError:
+        raise UrdfError(f"{path}: file not found") from None
+    except ET.ParseError as err:
+        raise UrdfError(f"{path}: not a readable URDF (not well-formed XML: {err})") from None
     try:
         return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
                                   build_collision_scene_graph=False, load_collision_meshes=False)
