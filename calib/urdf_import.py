@@ -105,6 +105,34 @@ def _load(path):
         raise UrdfError(f"{path}: not a readable URDF ({type(err).__name__}: {' '.join(str(err).split())})") from None
 
 
+def _parent_joints(urdf, source: str) -> dict:
+    """Every child link's joint, once the joints are checked to form a tree.
+
+    Raises:
+        UrdfError: a joint name used twice, a link that is the child of two joints, or
+            a loop of joints.
+    """
+    parent_joint: dict = {}
+    names: set[str] = set()
+    for j in urdf.robot.joints:
+        if j.name in names:
+            raise UrdfError(f"{source}: joint name {j.name!r} is used twice")
+        names.add(j.name)
+        if j.child in parent_joint:
+            raise UrdfError(f"{source}: link {j.child!r} is the child of two joints ({parent_joint[j.child].name!r}, "
+                            f"{j.name!r}); a URDF is a tree")
+        parent_joint[j.child] = j
+    for link in parent_joint:
+        cur = link
+        for _ in range(len(parent_joint)):
+            cur = parent_joint[cur].parent
+            if cur not in parent_joint:
+                break
+        else:
+            raise UrdfError(f"{source}: the joints above link {link!r} form a loop; a URDF is a tree")
+    return parent_joint
+
+
 def _path(urdf, base: str, link: str, source: str) -> list:
     """The URDF joints from ``base`` to ``link``, in order."""
     links = {lk.name for lk in urdf.robot.links}
@@ -112,7 +140,7 @@ def _path(urdf, base: str, link: str, source: str) -> list:
         if name not in links:
             raise UrdfError(f"{source}: {option} {name!r} is not a link of this URDF; "
                             f"links: {', '.join(sorted(links))}")
-    parent_joint = {j.child: j for j in urdf.robot.joints}
+    parent_joint = _parent_joints(urdf, source)
     out = []
     cur = link
     while cur != base:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 from fkcal.cli import main
 
 TOL = 1e-12  # m and rad
@@ -51,3 +54,31 @@ def test_a_malformed_urdf_is_refused_not_recovered(tmp_path, capsys):
     truncated = _urdf(ARM, ARM_LINKS)[:-40]
     assert _import(tmp_path, truncated, tip="l2") == 2
     _one_line_error(capsys, "r.urdf", "not well-formed XML")
+
+
+def test_a_loop_of_joints_is_refused(tmp_path):
+    """A loop l2 -> l3 -> l2 once sent import-urdf into an endless walk up the tree."""
+    text = _urdf([ARM[0], _joint("j2", "revolute", "l2", "l3", axis="0 1 0"),
+                  _joint("j3", "revolute", "l3", "l2", "0.3 0 0")], ARM_LINKS)
+    (tmp_path / "r.urdf").write_text(text)
+    p = subprocess.run([sys.executable, "-m", "fkcal", "import-urdf", str(tmp_path / "r.urdf"), "--base", "base",
+                        "--tip", "l3", "--out", str(tmp_path / "r.toml")], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
+    assert "loop" in p.stderr and ("'l2'" in p.stderr or "'l3'" in p.stderr), p.stderr
+
+
+def test_a_link_with_two_parents_is_refused(tmp_path, capsys):
+    """The last of two joints into l2 was once taken silently (and yourdfpy's FK check crashed)."""
+    text = _urdf([*ARM, _joint("j4", "revolute", "l1", "l2", "0 0 0.4")], ARM_LINKS)
+    assert _import(tmp_path, text) == 2
+    _one_line_error(capsys, "r.urdf", "'l2'", "'j2'", "'j4'")
+    off_chain = _urdf([*ARM, _joint("j4", "fixed", "l1", "x"), _joint("j5", "fixed", "l2", "x")], [*ARM_LINKS, "x"])
+    assert _import(tmp_path, off_chain) == 2
+    _one_line_error(capsys, "'x'", "'j4'", "'j5'")
+
+
+def test_a_joint_name_used_twice_is_refused(tmp_path, capsys):
+    """Two joints named j2 once gave a misleading "FK differs by 2.98 rad"."""
+    text = _urdf([*ARM[:2], ARM[2].replace('name="j3"', 'name="j2"')], ARM_LINKS)
+    assert _import(tmp_path, text) == 2
+    _one_line_error(capsys, "r.urdf", "joint name 'j2'", "twice")
