@@ -340,7 +340,7 @@ def import_urdf(
 
 
 def urdf_fk(path, base: str, links: list[str], joint_names: tuple[str, ...], q: np.ndarray) -> np.ndarray:
-    """T_base_link by yourdfpy's own FK at each q, shape (N, len(links), 4, 4).
+    """T_base_link by yourdfpy's own FK at each q, shape (N, len(links), 4, 4), unit joint axes.
 
     Args:
         path: The URDF file.
@@ -353,6 +353,9 @@ def urdf_fk(path, base: str, links: list[str], joint_names: tuple[str, ...], q: 
 
     urdf = yourdfpy.URDF.load(str(path), build_scene_graph=True, load_meshes=False,
                               build_collision_scene_graph=False, load_collision_meshes=False)
+    for j in urdf.robot.joints:  # an axis is a direction (urdfdom, KDL, pinocchio, MuJoCo): yourdfpy's
+        if j.name in joint_names and j.axis is not None:  # prismatic FK would move |axis| q
+            j.axis = j.axis / np.linalg.norm(j.axis)
     out = np.empty((q.shape[0], len(links), 4, 4))
     for k, qk in enumerate(q):
         urdf.update_cfg(dict(zip(joint_names, qk, strict=True)))

@@ -5,6 +5,12 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
+import pinocchio as pin
+
+from calib.kinematics import tool_poses
+from calib.parameters import ParameterLayout, transform_from_ct
+from calib.robot import load_robot
 from fkcal.cli import main
 
 TOL = 1e-12  # m and rad
@@ -82,3 +88,39 @@ def test_a_joint_name_used_twice_is_refused(tmp_path, capsys):
     text = _urdf([*ARM[:2], ARM[2].replace('name="j3"', 'name="j2"')], ARM_LINKS)
     assert _import(tmp_path, text) == 2
     _one_line_error(capsys, "r.urdf", "joint name 'j2'", "twice")
+
+
+def _imported_fk_error(tmp_path, text, tip):
+    """Largest difference of the imported robot's tool pose from pinocchio's FK of the URDF [m or rad]."""
+    robot = load_robot(tmp_path / "r.toml")
+    content = (tmp_path / "r.toml").read_text()
+    T0 = transform_from_ct(np.array([float(v) for v in content.split("--ct-guess ")[1].split("\n")[0].split(",")]),
+                           robot.measurement.euler)
+    lo, hi = robot.joint_limits.T
+    q = np.random.default_rng(0).uniform(lo, hi, (30, robot.n_joints))
+    beta = ParameterLayout.for_robot(robot).nominal(robot)[: ParameterLayout.for_robot(robot).n_kin]
+    poses = tool_poses(robot, beta, q, None, np.zeros(len(q), dtype=int))
+    model = pin.buildModelFromXML(text)
+    data = model.createData()
+    err = 0.0
+    for k, qk in enumerate(q):
+        pin.framesForwardKinematics(model, data, qk)
+        T = data.oMf[model.getFrameId(tip)].homogeneous
+        err = max(err, np.abs(T0[:3, :3] @ poses.p[k] + T0[:3, 3] - T[:3, 3]).max(),
+                  np.abs(T0[:3, :3] @ poses.R[k] - T[:3, :3]).max())
+    return err
+
+
+def test_an_unnormalized_prismatic_axis_imports_exactly(tmp_path, capsys):
+    """URDF axes are directions (urdfdom, KDL, pinocchio and MuJoCo normalize them); yourdfpy's check did not
+    for a prismatic joint, so a valid file was refused with "FK differs by 2.19 m"."""
+    text = _urdf([
+        _joint("j1", "revolute", "base", "l1", "0.1 0.2 0.3", "0.3 0.2 0.1", axis="0 0 2"),
+        _joint("j2", "prismatic", "l1", "l2", "0.1 0 0.2", "0.5 0 0", axis="0 3 4", limits=(-0.1, 0.5)),
+        _joint("j3", "revolute", "l2", "l3", "0 0.1 0.2", axis="1 1 0"),
+        _joint("j4", "prismatic", "l3", "l4", "0.2 0 0", "0 0.4 0", axis="0 0 -7", limits=(-0.1, 0.2)),
+        _joint("tip_joint", "fixed", "l4", "tip", "0.1 0 0", "0.1 0.2 0.3"),
+    ], ["base", "l1", "l2", "l3", "l4", "tip"])
+    assert _import(tmp_path, text, tip="tip") == 0
+    capsys.readouterr()
+    assert _imported_fk_error(tmp_path, text, "tip") < TOL
