@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.errors import CalibError
-from calib.robot import Joint, MeasurementSpec, Robot, Tool
+from calib.robot import MAX_ABS, Joint, MeasurementSpec, Robot, Tool
 
 PARALLEL_TOL = 1e-9  # |z_{i-1} x z_i| below this: parallel axes [-]
 DISTANCE_TOL = 1e-12  # axes closer than this intersect / coincide [m]
@@ -162,10 +162,17 @@ def _walk(joints, source: str) -> tuple[np.ndarray, list[ChainJoint]]:
         if j.type not in ("fixed", "revolute", "continuous", "prismatic"):
             raise UrdfError(f"{source}: joint {j.name!r} is {j.type!r}; expected revolute, continuous, prismatic "
                             "or fixed joints")
-        F = F @ (np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float))
+        origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float)
+        if not (np.isfinite(origin).all() and np.abs(origin[:3, 3]).max() <= MAX_ABS):
+            raise UrdfError(f"{source}: joint {j.name!r}: <origin xyz rpy> must be finite numbers "
+                            f"(|xyz| <= {MAX_ABS:g} m)")
+        F = F @ origin
         if j.type == "fixed":
             continue
         axis = np.array([1.0, 0.0, 0.0] if j.axis is None else j.axis, dtype=float)
+        if axis.shape != (3,) or not np.isfinite(axis).all():
+            raise UrdfError(f"{source}: joint {j.name!r}: <axis xyz> must be three finite numbers, "
+                            f"got {' '.join(map(str, axis.ravel()))!r}")
         if not np.linalg.norm(axis) > 0:
             raise UrdfError(f"{source}: joint {j.name!r} has a zero axis")
         axis = F[:3, :3] @ (axis / np.linalg.norm(axis))
@@ -176,6 +183,9 @@ def _walk(joints, source: str) -> tuple[np.ndarray, list[ChainJoint]]:
             if j.limit is None or j.limit.lower is None or j.limit.upper is None:
                 raise UrdfError(f"{source}: joint {j.name!r} has no <limit lower upper>")
             limits = (float(j.limit.lower), float(j.limit.upper))
+            if not all(math.isfinite(v) and abs(v) <= MAX_ABS for v in limits):
+                raise UrdfError(f"{source}: joint {j.name!r}: <limit lower upper> must be finite and plausible "
+                                f"(|x| <= {MAX_ABS:g} rad or m), got {limits[0]}, {limits[1]}")
             if not limits[0] < limits[1]:
                 raise UrdfError(f"{source}: joint {j.name!r}: lower limit {limits[0]} must be below upper {limits[1]}")
         kind = "prismatic" if j.type == "prismatic" else "revolute"

@@ -124,3 +124,21 @@ def test_an_unnormalized_prismatic_axis_imports_exactly(tmp_path, capsys):
     assert _import(tmp_path, text, tip="tip") == 0
     capsys.readouterr()
     assert _imported_fk_error(tmp_path, text, "tip") < TOL
+
+
+def test_bad_axis_origin_and_limit_values_name_the_joint(tmp_path, capsys):
+    """Once an internal error (a 2-vector axis, a NaN origin), a "zero axis" (NaN) or a message naming the
+    output file's joint[1] (infinite or implausible limits)."""
+    cases = [
+        ('<axis xyz="0 1 0"/>', '<axis xyz="0 1"/>', "axis"),
+        ('<axis xyz="0 1 0"/>', '<axis xyz="nan 1 0"/>', "axis"),
+        ('xyz="0 0 0.2"', 'xyz="0 nan 0.2"', "origin"),
+        ('lower="-3.0" upper="3.0"', 'lower="-inf" upper="3.0"', "limit"),
+        ('lower="-3.0" upper="3.0"', 'lower="-3.0" upper="1e7"', "limit"),
+    ]
+    for old, new, what in cases:
+        text = _urdf(ARM, ARM_LINKS)
+        j2 = text.index('<joint name="j2"')
+        text = text[:j2] + text[j2:].replace(old, new, 1)
+        assert _import(tmp_path, text) == 2, new
+        _one_line_error(capsys, "r.urdf", "'j2'", what)
