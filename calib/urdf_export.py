@@ -26,6 +26,11 @@ COMPLIANCE_NOTE = (
 )
 
 
+def comment(text: str) -> ET.Element:
+    """An XML comment of ``text``, padded, with every '--' (not allowed in a comment) split to '- -'."""
+    return ET.Comment(" " + re.sub(r"-(?=-)", "- ", text) + " ")
+
+
 def _origin(parent: ET.Element, T: np.ndarray) -> None:
     ET.SubElement(parent, "origin", xyz=fmt(T[:3, 3]), rpy=fmt(rpy_of(T[:3, :3])))
 
@@ -55,10 +60,10 @@ def robot_to_urdf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
     """
     root = ET.Element("robot", name=robot.name)
     for line in header:
-        root.append(ET.Comment(f" {line} "))
+        root.append(comment(line))
     compliant = [(i, j.C) for i, j in enumerate(robot.joints, start=1) if j.compliance]
     if compliant:
-        root.append(ET.Comment(f" {COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant) + " "))
+        root.append(comment(f"{COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant)))
     ET.SubElement(root, "link", name="base")
     A = link_fixed_transforms(robot)
     parent = "base"

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import pinocchio as pin
 
 from calib.kinematics import tool_poses
 from calib.parameters import ParameterLayout, transform_from_ct
-from calib.robot import load_robot
+from calib.robot import load_robot, robot_from_dict, robot_to_toml
 from fkcal.cli import main
 
 TOL = 1e-12  # m and rad
@@ -142,3 +144,40 @@ def test_bad_axis_origin_and_limit_values_name_the_joint(tmp_path, capsys):
         text = text[:j2] + text[j2:].replace(old, new, 1)
         assert _import(tmp_path, text) == 2, new
         _one_line_error(capsys, "r.urdf", "'j2'", what)
+
+
+# ---------------------------------------------------------------- export
+
+def _exported(tmp_path, robot, result_name="result.json"):
+    """Write robot.toml and a result.json with every parameter slightly off nominal; export URDF and MJCF."""
+    layout = ParameterLayout.for_robot(robot)
+    beta = layout.nominal(robot) + np.random.default_rng(0).normal(0, 1e-3, layout.n)
+    beta[[k for k, n in enumerate(layout.names) if n.startswith("C")]] = 2e-4
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    (tmp_path / result_name).write_text(json.dumps({"format": "fkcal.result/1", "params": dict(
+        zip(layout.names, beta.tolist(), strict=True)), "free": list(layout.names), "T_cmm_base": np.eye(4).tolist()}))
+    for fmt, out in (("urdf", "c.urdf"), ("mjcf", "c.xml")):
+        assert main(["export", str(tmp_path / result_name), "--robot", str(tmp_path / "robot.toml"),
+                     "--format", fmt, "--out", str(tmp_path / out)]) == 0
+    return beta[layout.kinematic]
+
+
+def _robot(name="arm", tools=("tcp",)):
+    return robot_from_dict({"name": name, "joint": [
+        {"kind": "revolute", "d": 0.3, "theta": 0.1, "a": 0.05, "alpha": -1.5, "limits": [-3, 3]},
+        {"kind": "revolute", "d": 0.0, "theta": -0.2, "a": 0.4, "alpha": 0.0, "limits": [-2, 2], "compliance": True,
+         "C": 1e-4},
+        {"kind": "prismatic", "d": 0.1, "theta": 0.3, "a": 0.0, "alpha": 1.6, "limits": [-0.1, 0.2], "b": 0.01,
+         "beta": 0.02}],
+        "tool": [{"name": t, "xyz": [0.01 * k, 0.02, 0.1], "rpy": [0.1 * k, 1.5707963267948966, 0]}
+                 for k, t in enumerate(tools)]})
+
+
+def test_exported_comments_keep_the_xml_well_formed(tmp_path, capsys):
+    """'--' is not allowed inside an XML comment: a result path or robot name with it made both files
+    malformed XML (lxml, ElementTree and yourdfpy's strict parse refused them)."""
+    _exported(tmp_path, _robot(name="arm--v2"), "result--v2.json")
+    capsys.readouterr()
+    for out in ("c.urdf", "c.xml"):
+        ET.parse(tmp_path / out)
+        assert "result--v2.json" in (tmp_path / out).read_text().replace("- -", "--")
