@@ -36,12 +36,13 @@ def _origin(parent: ET.Element, T: np.ndarray) -> None:
 
 
 def link_names(robot: Robot) -> dict[str, str]:
-    """Link name of every tool (the tool name, prefixed ``tool_`` if it collides with a chain link)."""
+    """Link name of every tool (the tool name, prefixed ``tool_`` until it collides with no chain link or
+    earlier tool)."""
     reserved = {"base", "flange"} | {f"link{i}" for i in range(1, robot.n_joints + 1)}
     out: dict[str, str] = {}
     for t in robot.tools:
         name = re.sub(r"[^A-Za-z0-9_.-]", "_", t.name) or "tool"
-        if name in reserved or name in out.values():
+        while name in reserved or name in out.values():
             name = f"tool_{name}"
         out[t.name] = name
     return out

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import xml.etree.ElementTree as ET
 
+import mujoco
 import numpy as np
 import pinocchio as pin
 
@@ -181,3 +182,29 @@ def test_exported_comments_keep_the_xml_well_formed(tmp_path, capsys):
     for out in ("c.urdf", "c.xml"):
         ET.parse(tmp_path / out)
         assert "result--v2.json" in (tmp_path / out).read_text().replace("- -", "--")
+
+
+def test_tool_links_and_sites_have_unique_names(tmp_path, capsys):
+    """A tool named 'flange' became 'tool_flange', the name of the next tool: two URDF links of one name and an
+    MJCF that did not compile (internal error)."""
+    from calib.urdf_export import link_names
+
+    robot = _robot(tools=("tool_flange", "flange", "smr a", "smr_a", "base"))
+    beta_kin = _exported(tmp_path, robot)
+    capsys.readouterr()
+    names = link_names(robot)
+    assert len(set(names.values())) == len(robot.tools)
+    links = [el.get("name") for el in ET.parse(tmp_path / "c.urdf").getroot().iter("link")]
+    assert len(links) == len(set(links))
+    m = mujoco.MjModel.from_xml_path(str(tmp_path / "c.xml"))
+    data = mujoco.MjData(m)
+    lo, hi = robot.joint_limits.T
+    q = np.random.default_rng(1).uniform(lo, hi, (20, robot.n_joints))
+    for k, tool in enumerate(robot.tools):
+        ref = tool_poses(robot, beta_kin, q, None, np.full(len(q), k))
+        sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, names[tool.name])
+        for n, qn in enumerate(q):
+            data.qpos[:] = qn
+            mujoco.mj_kinematics(m, data)
+            assert np.abs(data.site_xpos[sid] - ref.p[n]).max() < 1e-9
+            assert np.abs(data.site_xmat[sid].reshape(3, 3) - ref.R[n]).max() < 1e-9
