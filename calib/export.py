@@ -13,7 +13,7 @@ from dataclasses import replace
 from typing import Any
 
 from calib.parameters import ParameterLayout
-from calib.prior import Prior
+from calib.prior import Prior, PriorError
 from calib.robot import Robot, robot_to_toml
 
 
@@ -37,6 +37,21 @@ def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
     return replace(robot, joints=tuple(joints))
 
 
+def _exported_robot(robot: Robot, prior: Prior) -> Robot:
+    """:func:`calibrated_robot`, refused if an identified compliance is negative (no robot file, joint
+    spring or URDF comment can stand for one).
+
+    Raises:
+        PriorError: naming the result file and the parameter.
+    """
+    out = calibrated_robot(robot, prior)
+    for i, j in enumerate(out.joints, start=1):
+        if j.compliance and j.C < 0:
+            raise PriorError(f"{prior.source}: params.C{i} = {j.C!r} is negative; a compliance is >= 0 "
+                             f"[rad/(N m)] (calibrate with C{i} fixed, or joint {i} without compliance)")
+    return out
+
+
 def provenance(robot: Robot, prior: Prior) -> list[str]:
     """The lines (without comment markers) saying where a calibrated model came from."""
     layout = ParameterLayout.for_robot(robot)
@@ -52,18 +67,18 @@ def provenance(robot: Robot, prior: Prior) -> list[str]:
 def calibrated_robot_toml(robot: Robot, prior: Prior) -> str:
     """The text of the calibrated ``robot.toml``, with a provenance header."""
     header = [f"# {line}" for line in provenance(robot, prior)] + [""]
-    return "\n".join(header) + robot_to_toml(calibrated_robot(robot, prior))
+    return "\n".join(header) + robot_to_toml(_exported_robot(robot, prior))
 
 
 def calibrated_robot_urdf(robot: Robot, prior: Prior) -> str:
     """The calibrated robot as URDF (rigid: URDF has no compliance), with provenance comments."""
     from calib.urdf_export import robot_to_urdf
 
-    return robot_to_urdf(calibrated_robot(robot, prior), provenance(robot, prior))
+    return robot_to_urdf(_exported_robot(robot, prior), provenance(robot, prior))
 
 
 def calibrated_robot_mjcf(robot: Robot, prior: Prior) -> str:
     """The calibrated robot as MJCF (compliance as joint springs), with provenance comments."""
     from calib.mjcf_export import robot_to_mjcf
 
-    return robot_to_mjcf(calibrated_robot(robot, prior), provenance(robot, prior))
+    return robot_to_mjcf(_exported_robot(robot, prior), provenance(robot, prior))

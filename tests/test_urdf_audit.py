@@ -208,3 +208,19 @@ def test_tool_links_and_sites_have_unique_names(tmp_path, capsys):
             mujoco.mj_kinematics(m, data)
             assert np.abs(data.site_xpos[sid] - ref.p[n]).max() < 1e-9
             assert np.abs(data.site_xmat[sid].reshape(3, 3) - ref.R[n]).max() < 1e-9
+
+
+def test_a_negative_identified_compliance_is_refused_by_every_format(tmp_path, capsys):
+    """A result with C2 < 0 was exported to MJCF without a spring for joint 2 (a rigid joint, exit 0), while
+    toml refused it naming the output's joint[1].C."""
+    robot = _robot()
+    _exported(tmp_path, robot)
+    doc = json.loads((tmp_path / "result.json").read_text())
+    doc["params"]["C2"] = -1e-5
+    (tmp_path / "neg.json").write_text(json.dumps(doc))
+    capsys.readouterr()
+    for fmt in ("toml", "urdf", "mjcf"):
+        assert main(["export", str(tmp_path / "neg.json"), "--robot", str(tmp_path / "robot.toml"),
+                     "--format", fmt, "--out", str(tmp_path / f"neg.{fmt}")]) == 2
+        _one_line_error(capsys, "neg.json", "C2", "-1e-05")
+        assert not (tmp_path / f"neg.{fmt}").exists()
