@@ -21,7 +21,7 @@ import numpy as np
 
 from calib.frames import fmt, link_fixed_transforms, quat_wxyz_of
 from calib.robot import Robot
-from calib.urdf_export import comment, link_names
+from calib.urdf_export import add_comment, link_names
 
 PLACEHOLDER_MASS = 1.0  # kg
 PLACEHOLDER_INERTIA = 1e-3  # kg m^2
@@ -53,7 +53,7 @@ def robot_to_mjcf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
     """
     root = ET.Element("mujoco", model=robot.name)
     for line in (*header, INERTIA_NOTE, SPRING_NOTE):
-        root.append(comment(line))
+        add_comment(root, line)
     ET.SubElement(root, "compiler", angle="radian", autolimits="true")
     world = ET.SubElement(root, "worldbody")
     body = ET.SubElement(world, "body", name="base")

@@ -26,9 +26,9 @@ COMPLIANCE_NOTE = (
 )
 
 
-def comment(text: str) -> ET.Element:
-    """An XML comment of ``text``, padded, with every '--' (not allowed in a comment) split to '- -'."""
-    return ET.Comment(" " + re.sub(r"-(?=-)", "- ", text) + " ")
+def add_comment(parent: ET.Element, text: str) -> None:
+    """Append an XML comment of ``text``, padded, with every '--' (not allowed in a comment) split to '- -'."""
+    parent.append(ET.Comment(" " + re.sub(r"-(?=-)", "- ", text) + " "))
 
 
 def _origin(parent: ET.Element, T: np.ndarray) -> None:
@@ -61,10 +61,10 @@ def robot_to_urdf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
     """
     root = ET.Element("robot", name=robot.name)
     for line in header:
-        root.append(comment(line))
+        add_comment(root, line)
     compliant = [(i, j.C) for i, j in enumerate(robot.joints, start=1) if j.compliance]
     if compliant:
-        root.append(comment(f"{COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant)))
+        add_comment(root, f"{COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant))
     ET.SubElement(root, "link", name="base")
     A = link_fixed_transforms(robot)
     parent = "base"
