@@ -37,6 +37,23 @@ def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
     return replace(robot, joints=tuple(joints))
 
 
+def _exported_robot(robot: Robot, prior: Prior) -> Robot:
+    """:func:`calibrated_robot`, refused if an identified compliance is negative (no robot file, joint
+    spring or URDF comment can stand for one) in every export format.
+
+    Raises:
+        PriorError: naming the result file and the parameter.
+    """
+    out = calibrated_robot(robot, prior)
+    for i, j in enumerate(out.joints, start=1):
+        if j.compliance and j.C < 0:
+            raise PriorError(
+                f"{prior.source}: C{i} = {j.C:.3g} rad/(N m) is negative (noise about a stiff joint), and a robot "
+                f"model holds C >= 0 (5.17); recalibrate with joint {i} compliance = false (or C{i} among --fix)"
+            )
+    return out
+
+
 def provenance(robot: Robot, prior: Prior) -> list[str]:
     """The lines (without comment markers) saying where a calibrated model came from."""
     layout = ParameterLayout.for_robot(robot)
@@ -53,28 +70,21 @@ def calibrated_robot_toml(robot: Robot, prior: Prior) -> str:
     """The text of the calibrated ``robot.toml``, with a provenance header.
 
     Raises:
-        PriorError: an identified compliance is negative, which a robot file cannot hold.
+        PriorError: an identified compliance is negative (:func:`_exported_robot`).
     """
-    calibrated = calibrated_robot(robot, prior)
-    for i, j in enumerate(calibrated.joints, start=1):
-        if j.compliance and j.C < 0:
-            raise PriorError(
-                f"{prior.source}: C{i} = {j.C:.3g} rad/(N m) is negative (noise about a stiff joint), and a robot "
-                f"file holds C >= 0 (5.17); recalibrate with joint {i} compliance = false (or C{i} among --fix)"
-            )
     header = [f"# {line}" for line in provenance(robot, prior)] + [""]
-    return "\n".join(header) + robot_to_toml(calibrated)
+    return "\n".join(header) + robot_to_toml(_exported_robot(robot, prior))
 
 
 def calibrated_robot_urdf(robot: Robot, prior: Prior) -> str:
     """The calibrated robot as URDF (rigid: URDF has no compliance), with provenance comments."""
     from calib.urdf_export import robot_to_urdf
 
-    return robot_to_urdf(calibrated_robot(robot, prior), provenance(robot, prior))
+    return robot_to_urdf(_exported_robot(robot, prior), provenance(robot, prior))
 
 
 def calibrated_robot_mjcf(robot: Robot, prior: Prior) -> str:
     """The calibrated robot as MJCF (compliance as joint springs), with provenance comments."""
     from calib.mjcf_export import robot_to_mjcf
 
-    return robot_to_mjcf(calibrated_robot(robot, prior), provenance(robot, prior))
+    return robot_to_mjcf(_exported_robot(robot, prior), provenance(robot, prior))

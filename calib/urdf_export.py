@@ -26,17 +26,23 @@ COMPLIANCE_NOTE = (
 )
 
 
+def add_comment(parent: ET.Element, text: str) -> None:
+    """Append an XML comment of ``text``, padded, with every '--' (not allowed in a comment) split to '- -'."""
+    parent.append(ET.Comment(" " + re.sub(r"-(?=-)", "- ", text) + " "))
+
+
 def _origin(parent: ET.Element, T: np.ndarray) -> None:
     ET.SubElement(parent, "origin", xyz=fmt(T[:3, 3]), rpy=fmt(rpy_of(T[:3, :3])))
 
 
 def link_names(robot: Robot) -> dict[str, str]:
-    """Link name of every tool (the tool name, prefixed ``tool_`` if it collides with a chain link)."""
+    """Link name of every tool (the tool name, prefixed ``tool_`` until it collides with no chain link or
+    earlier tool)."""
     reserved = {"base", "flange"} | {f"link{i}" for i in range(1, robot.n_joints + 1)}
     out: dict[str, str] = {}
     for t in robot.tools:
         name = re.sub(r"[^A-Za-z0-9_.-]", "_", t.name) or "tool"
-        if name in reserved or name in out.values():
+        while name in reserved or name in out.values():
             name = f"tool_{name}"
         out[t.name] = name
     return out
@@ -55,10 +61,10 @@ def robot_to_urdf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
     """
     root = ET.Element("robot", name=robot.name)
     for line in header:
-        root.append(ET.Comment(f" {line} "))
+        add_comment(root, line)
     compliant = [(i, j.C) for i, j in enumerate(robot.joints, start=1) if j.compliance]
     if compliant:
-        root.append(ET.Comment(f" {COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant) + " "))
+        add_comment(root, f"{COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant))
     ET.SubElement(root, "link", name="base")
     A = link_fixed_transforms(robot)
     parent = "base"

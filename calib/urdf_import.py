@@ -27,12 +27,13 @@ when the device frame is the URDF base link. What lies after joint h are the too
 from __future__ import annotations
 
 import math
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
 import numpy as np
 
 from calib.errors import CalibError
-from calib.robot import Joint, MeasurementSpec, Robot, Tool
+from calib.robot import MAX_ABS, Joint, MeasurementSpec, Robot, Tool
 
 PARALLEL_TOL = 1e-9  # |z_{i-1} x z_i| below this: parallel axes [-]
 DISTANCE_TOL = 1e-12  # axes closer than this intersect / coincide [m]
@@ -89,6 +90,12 @@ def _load(path):
         import yourdfpy
     except ImportError:  # pragma: no cover - yourdfpy is a dependency
         raise UrdfError("import-urdf needs yourdfpy: pip install yourdfpy") from None
+    try:  # strictly first: yourdfpy falls back to a recovering parser that drops what it cannot read
+        ET.parse(path)
+    except FileNotFoundError:
+        raise UrdfError(f"{path}: file not found") from None
+    except ET.ParseError as err:
+        raise UrdfError(f"{path}: not a readable URDF (not well-formed XML: {err})") from None
     try:
         return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
                                   build_collision_scene_graph=False, load_collision_meshes=False)
@@ -98,6 +105,34 @@ def _load(path):
         raise UrdfError(f"{path}: not a readable URDF ({type(err).__name__}: {' '.join(str(err).split())})") from None
 
 
+def _parent_joints(urdf, source: str) -> dict:
+    """Every child link's joint, once the joints are checked to form a tree.
+
+    Raises:
+        UrdfError: a joint name used twice, a link that is the child of two joints, or
+            a loop of joints.
+    """
+    parent_joint: dict = {}
+    names: set[str] = set()
+    for j in urdf.robot.joints:
+        if j.name in names:
+            raise UrdfError(f"{source}: joint name {j.name!r} is used twice")
+        names.add(j.name)
+        if j.child in parent_joint:
+            raise UrdfError(f"{source}: link {j.child!r} is the child of two joints ({parent_joint[j.child].name!r}, "
+                            f"{j.name!r}); a URDF is a tree")
+        parent_joint[j.child] = j
+    for link in parent_joint:
+        cur = link
+        for _ in range(len(parent_joint)):
+            cur = parent_joint[cur].parent
+            if cur not in parent_joint:
+                break
+        else:
+            raise UrdfError(f"{source}: the joints above link {link!r} form a loop; a URDF is a tree")
+    return parent_joint
+
+
 def _path(urdf, base: str, link: str, source: str) -> list:
     """The URDF joints from ``base`` to ``link``, in order."""
     links = {lk.name for lk in urdf.robot.links}
@@ -105,7 +140,7 @@ def _path(urdf, base: str, link: str, source: str) -> list:
         if name not in links:
             raise UrdfError(f"{source}: {option} {name!r} is not a link of this URDF; "
                             f"links: {', '.join(sorted(links))}")
-    parent_joint = {j.child: j for j in urdf.robot.joints}
+    parent_joint = _parent_joints(urdf, source)
     out = []
     cur = link
     while cur != base:
@@ -127,10 +162,17 @@ def _walk(joints, source: str) -> tuple[np.ndarray, list[ChainJoint]]:
         if j.type not in ("fixed", "revolute", "continuous", "prismatic"):
             raise UrdfError(f"{source}: joint {j.name!r} is {j.type!r}; expected revolute, continuous, prismatic "
                             "or fixed joints")
-        F = F @ (np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float))
+        origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float)
+        if not (np.isfinite(origin).all() and np.abs(origin[:3, 3]).max() <= MAX_ABS):
+            raise UrdfError(f"{source}: joint {j.name!r}: <origin xyz rpy> must be finite numbers "
+                            f"(|xyz| <= {MAX_ABS:g} m)")
+        F = F @ origin
         if j.type == "fixed":
             continue
         axis = np.array([1.0, 0.0, 0.0] if j.axis is None else j.axis, dtype=float)
+        if axis.shape != (3,) or not np.isfinite(axis).all():
+            raise UrdfError(f"{source}: joint {j.name!r}: <axis xyz> must be three finite numbers, "
+                            f"got {' '.join(map(str, axis.ravel()))!r}")
         if not np.linalg.norm(axis) > 0:
             raise UrdfError(f"{source}: joint {j.name!r} has a zero axis")
         axis = F[:3, :3] @ (axis / np.linalg.norm(axis))
@@ -141,6 +183,9 @@ def _walk(joints, source: str) -> tuple[np.ndarray, list[ChainJoint]]:
             if j.limit is None or j.limit.lower is None or j.limit.upper is None:
                 raise UrdfError(f"{source}: joint {j.name!r} has no <limit lower upper>")
             limits = (float(j.limit.lower), float(j.limit.upper))
+            if not all(math.isfinite(v) and abs(v) <= MAX_ABS for v in limits):
+                raise UrdfError(f"{source}: joint {j.name!r}: <limit lower upper> must be finite and plausible "
+                                f"(|x| <= {MAX_ABS:g} rad or m), got {limits[0]}, {limits[1]}")
             if not limits[0] < limits[1]:
                 raise UrdfError(f"{source}: joint {j.name!r}: lower limit {limits[0]} must be below upper {limits[1]}")
         kind = "prismatic" if j.type == "prismatic" else "revolute"
@@ -305,7 +350,7 @@ def import_urdf(
 
 
 def urdf_fk(path, base: str, links: list[str], joint_names: tuple[str, ...], q: np.ndarray) -> np.ndarray:
-    """T_base_link by yourdfpy's own FK at each q, shape (N, len(links), 4, 4).
+    """T_base_link by yourdfpy's own FK at each q, shape (N, len(links), 4, 4), unit joint axes.
 
     Args:
         path: The URDF file.
@@ -318,6 +363,9 @@ def urdf_fk(path, base: str, links: list[str], joint_names: tuple[str, ...], q: 
 
     urdf = yourdfpy.URDF.load(str(path), build_scene_graph=True, load_meshes=False,
                               build_collision_scene_graph=False, load_collision_meshes=False)
+    for j in urdf.robot.joints:  # an axis is a direction (urdfdom, KDL, pinocchio, MuJoCo): yourdfpy's
+        if j.name in joint_names and j.axis is not None:  # prismatic FK would move |axis| q
+            j.axis = j.axis / np.linalg.norm(j.axis)
     out = np.empty((q.shape[0], len(links), 4, 4))
     for k, qk in enumerate(q):
         urdf.update_cfg(dict(zip(joint_names, qk, strict=True)))
