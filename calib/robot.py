@@ -68,6 +68,9 @@ class Joint:
         compliance: Whether the joint has a compliance coefficient C (revolute only).
         C: Nominal compliance [rad/(N m)], 0 for a rigid design.
         b, beta: Extended-DH parameters [m, rad] of the last link, or None.
+        effort: Effort limit [N m or N], or None (unknown). Calibration does not use it; a
+            URDF import carries it to the URDF export (ROS tools read it).
+        velocity: Velocity limit [rad/s or m/s], or None (unknown); as ``effort``.
     """
 
     kind: str
@@ -80,6 +83,8 @@ class Joint:
     C: float = 0.0
     b: float | None = None
     beta: float | None = None
+    effort: float | None = None
+    velocity: float | None = None
 
     @property
     def extended(self) -> bool:
@@ -273,7 +278,7 @@ def _unknown_keys(table: dict, allowed: set[str], where: str) -> None:
         raise RobotFileError(f"{where}: unknown key {extra[0]!r}; allowed keys are {sorted(allowed)}")
 
 
-_JOINT_KEYS = {"kind", "d", "theta", "a", "alpha", "limits", "compliance", "C", "b", "beta"}
+_JOINT_KEYS = {"kind", "d", "theta", "a", "alpha", "limits", "compliance", "C", "b", "beta", "effort", "velocity"}
 _TOOL_KEYS = {"name", "xyz", "rpy"}
 _MEAS_KEYS = {"kind", "sigma_p", "sigma_z", "euler"}
 _TOP_KEYS = {"format", "name", "convention", "joint", "tool", "measurement"}
@@ -305,6 +310,12 @@ def _parse_joint(table: dict, index: int, n_joints: int) -> Joint:
         raise RobotFileError(f"{where}: extended DH needs both 'b' and 'beta'")
     if has_b and index != n_joints - 1:
         raise RobotFileError(f"{where}: only the last joint may have extended-DH 'b' and 'beta' (5.12)")
+    rates = {}
+    for key in ("effort", "velocity"):
+        if key in table:
+            rates[key] = _number(table, key, where)
+            if rates[key] < 0:
+                raise RobotFileError(f"{where}.{key}: expected a limit >= 0, got {rates[key]!r}")
     return Joint(
         kind=kind,
         d=_number(table, "d", where),
@@ -316,6 +327,7 @@ def _parse_joint(table: dict, index: int, n_joints: int) -> Joint:
         C=C,
         b=_number(table, "b", where) if has_b else None,
         beta=_number(table, "beta", where) if has_b else None,
+        **rates,
     )
 
 
@@ -452,6 +464,9 @@ def robot_to_toml(robot: Robot) -> str:
         lines.append(f"compliance = {'true' if j.compliance else 'false'}")
         if j.compliance and j.C != 0.0:
             lines.append(f"C = {num(j.C)}")
+        for key in ("effort", "velocity"):
+            if getattr(j, key) is not None:
+                lines.append(f"{key} = {num(getattr(j, key))}")
         lines.append("")
     for t in robot.tools:
         T = t.T_flange_tool

@@ -31,6 +31,11 @@ def add_comment(parent: ET.Element, text: str) -> None:
     parent.append(ET.Comment(" " + re.sub(r"-(?=-)", "- ", text) + " "))
 
 
+def _rate(limit: float | None) -> str:
+    """An effort or velocity limit attribute: the robot file's value, or 0 where it has none."""
+    return "0" if limit is None else repr(float(limit))
+
+
 def _origin(parent: ET.Element, T: np.ndarray) -> None:
     ET.SubElement(parent, "origin", xyz=fmt(T[:3, 3]), rpy=fmt(rpy_of(T[:3, :3])))
 
@@ -56,8 +61,10 @@ def robot_to_urdf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
         header: Comment lines written at the top (provenance).
 
     Returns:
-        The URDF document (UTF-8 text). Joint limits are the robot file's; effort and
-        velocity limits are unknown to fkcal and written as 0.
+        The URDF document (UTF-8 text). Joint limits are the robot file's, and so are the
+        effort and velocity limits where it has them (a URDF import carries them over);
+        where it has none they are written as 0 (URDF requires both attributes; fkcal does not
+        know them, and a simulator or planner needs real values there).
     """
     root = ET.Element("robot", name=robot.name)
     for line in header:
@@ -75,7 +82,7 @@ def robot_to_urdf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
         _origin(el, np.eye(4) if i == 1 else A[i - 2])
         ET.SubElement(el, "axis", xyz="0 0 1")
         ET.SubElement(el, "limit", lower=repr(float(joint.limits[0])), upper=repr(float(joint.limits[1])),
-                      effort="0", velocity="0")
+                      effort=_rate(joint.effort), velocity=_rate(joint.velocity))
         ET.SubElement(root, "link", name=f"link{i}")
         parent = f"link{i}"
     el = ET.SubElement(root, "joint", name="flange_joint", type="fixed")

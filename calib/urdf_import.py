@@ -55,6 +55,8 @@ class ChainJoint:
         axis: The unit axis direction (positive q), shape (3,).
         limits: (lower, upper) [rad or m].
         continuous: The URDF joint was continuous (limits set to CONTINUOUS_LIMITS).
+        effort: ``<limit effort>`` [N m or N], or None if the URDF has none.
+        velocity: ``<limit velocity>`` [rad/s or m/s], or None if the URDF has none.
     """
 
     name: str
@@ -63,6 +65,8 @@ class ChainJoint:
     axis: np.ndarray
     limits: tuple[float, float]
     continuous: bool = False
+    effort: float | None = None
+    velocity: float | None = None
 
 
 @dataclass(frozen=True)
@@ -189,8 +193,27 @@ def _walk(joints, source: str) -> tuple[np.ndarray, list[ChainJoint]]:
             if not limits[0] < limits[1]:
                 raise UrdfError(f"{source}: joint {j.name!r}: lower limit {limits[0]} must be below upper {limits[1]}")
         kind = "prismatic" if j.type == "prismatic" else "revolute"
-        moving.append(ChainJoint(j.name, kind, F[:3, 3].copy(), axis / np.linalg.norm(axis), limits, continuous))
+        moving.append(ChainJoint(j.name, kind, F[:3, 3].copy(), axis / np.linalg.norm(axis), limits, continuous,
+                                 *_rate_limits(j, source)))
     return F, moving
+
+
+def _rate_limits(joint, source: str) -> tuple[float | None, float | None]:
+    """A URDF joint's ``<limit effort velocity>`` (None where absent).
+
+    Raises:
+        UrdfError: a value that is not a finite number in [0, MAX_ABS].
+    """
+    out = []
+    for key in ("effort", "velocity"):
+        value = None if joint.limit is None else getattr(joint.limit, key, None)
+        if value is not None:
+            value = float(value)
+            if not (math.isfinite(value) and 0 <= value <= MAX_ABS):
+                raise UrdfError(f"{source}: joint {joint.name!r}: <limit {key}> must be a finite number in "
+                                f"[0, {MAX_ABS:g}], got {value}")
+        out.append(value)
+    return out[0], out[1]
 
 
 def _frame(o: np.ndarray, x: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -324,7 +347,8 @@ def import_urdf(
             raise UrdfError(f"--compliance: joint {i} ({cj.name}) is prismatic; only revolute joints are compliant")
         last = i == len(chain)
         joints.append(Joint(cj.kind, d, theta, a, alpha, cj.limits, compliance=comp,
-                            b=0.0 if (extended and last) else None, beta=0.0 if (extended and last) else None))
+                            b=0.0 if (extended and last) else None, beta=0.0 if (extended and last) else None,
+                            effort=cj.effort, velocity=cj.velocity))
     bad = [i for i in compliance if not 1 <= i <= len(chain)]
     if bad:
         raise UrdfError(f"--compliance: joint {bad[0]} does not exist; the chain has {len(chain)} joints")

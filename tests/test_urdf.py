@@ -306,3 +306,43 @@ def test_calibrating_with_the_imported_ur10e_equals_the_hand_written_robot(tmp_p
     assert a.converged and b.converged
     for key in ("position_rms_m", "position_max_m", "position_std_m"):
         assert b.residuals["calibration"][key] == pytest.approx(a.residuals["calibration"][key], rel=1e-6)
+
+
+def test_effort_and_velocity_limits_go_from_the_urdf_through_robot_toml_to_the_export(tmp_path, capsys):
+    """ROS planners and simulators read <limit effort velocity>: an imported URDF's values stay in
+    robot.toml (calibration ignores them) and come back in the exported URDF, per joint; a joint
+    whose URDF has none (a continuous joint without <limit>) exports 0 as before."""
+    rates = {"shoulder_pan_joint": (330.0, 2.0944), "elbow_joint": (150.0, 3.1416), "wrist_3_joint": (54.0, 6.2832)}
+    text = UR10E
+    for name, (effort, velocity) in rates.items():
+        head, tail = text.split(f'<joint name="{name}"', 1)
+        tail = tail.replace('effort="100" velocity="1"', f'effort="{effort}" velocity="{velocity}"', 1)
+        text = f'{head}<joint name="{name}"{tail}'
+    text = text.replace('<joint name="wrist_1_joint" type="revolute"', '<joint name="wrist_1_joint" type="continuous"')
+    text = text.replace('<limit lower="-6.283185307179586" upper="6.283185307179586" effort="100" velocity="1"/>'
+                        '</joint><joint name="wrist_2_joint"', '</joint><joint name="wrist_2_joint"')
+    (tmp_path / "r.urdf").write_text(text)
+    assert main(["import-urdf", str(tmp_path / "r.urdf"), "--base", "base_link", "--tip", "tool0",
+                 "--out", str(tmp_path / "r.toml")]) == 0
+    robot = load_robot(tmp_path / "r.toml")
+    got = [(j.effort, j.velocity) for j in robot.joints]
+    assert got == [rates["shoulder_pan_joint"], (100.0, 1.0), rates["elbow_joint"], (None, None), (100.0, 1.0),
+                   rates["wrist_3_joint"]]
+    layout = ParameterLayout.for_robot(robot)
+    (tmp_path / "result.json").write_text(json.dumps({"format": "fkcal.result/1", "params": dict(zip(
+        layout.names, layout.nominal(robot).tolist(), strict=True)), "free": []}))
+    assert main(["export", str(tmp_path / "result.json"), "--robot", str(tmp_path / "r.toml"), "--format", "urdf",
+                 "--out", str(tmp_path / "c.urdf")]) == 0
+    model = pin.buildModelFromXML((tmp_path / "c.urdf").read_text())
+    np.testing.assert_array_equal(model.effortLimit, [e or 0.0 for e, _ in got])
+    np.testing.assert_array_equal(model.velocityLimit, [v or 0.0 for _, v in got])
+    capsys.readouterr()
+    for good, bad, message in (("effort = 330.0", "effort = -1.0", "joint[0].effort: expected a limit >= 0"),
+                               ("velocity = 2.0944", 'velocity = "fast"', "joint[0].velocity: expected a number")):
+        toml = (tmp_path / "r.toml").read_text()
+        assert toml.count(good) == 1
+        toml = toml.replace(good, bad)
+        (tmp_path / "bad.toml").write_text(toml)
+        assert main(["export", str(tmp_path / "result.json"), "--robot", str(tmp_path / "bad.toml"),
+                     "--out", str(tmp_path / "x.urdf"), "--format", "urdf"]) == 2
+        assert message in capsys.readouterr().err
