@@ -36,6 +36,7 @@ from calib.errors import CalibError
 from calib.robot import MAX_ABS, Joint, MeasurementSpec, Robot, Tool
 
 PARALLEL_TOL = 1e-9  # |z_{i-1} x z_i| below this: parallel axes [-]
+NEAR_PARALLEL_FACTOR = 100.0  # a common normal this many chain sizes away: axes nearly parallel
 DISTANCE_TOL = 1e-12  # axes closer than this intersect / coincide [m]
 CONTINUOUS_LIMITS = (-2 * math.pi, 2 * math.pi)  # a continuous joint's limits in the robot file [rad]
 
@@ -80,6 +81,9 @@ class ImportedRobot:
         notes: One line per choice made (parallel, coincident axes, continuous joints).
         joint_names: The URDF names of the moving joints, q1..qh.
         chain: The moving joints at q = 0.
+        approximation: Bound on how far the robot's FK may stray from the URDF's because
+            axes within ``parallel_tol`` of parallel were taken as parallel, (position [m],
+            rotation [rad]); (0, 0) when every pair was within :data:`PARALLEL_TOL`.
     """
 
     robot: Robot
@@ -87,6 +91,7 @@ class ImportedRobot:
     notes: tuple[str, ...]
     joint_names: tuple[str, ...]
     chain: tuple[ChainJoint, ...]
+    approximation: tuple[float, float] = (0.0, 0.0)
 
 
 def _load(path):
@@ -237,17 +242,35 @@ def _angle(a: np.ndarray, b: np.ndarray, about: np.ndarray) -> float:
     return math.atan2(float(np.cross(a, b) @ about), float(a @ b))
 
 
-def dh_from_axes(chain: list[ChainJoint], T_tip: np.ndarray) -> tuple[np.ndarray, list[tuple], list[str]]:
+def dh_from_axes(
+    chain: list[ChainJoint], T_tip: np.ndarray, parallel_tol: float = PARALLEL_TOL, source: str = "<urdf>"
+) -> tuple[np.ndarray, list[tuple], list[str], list[float]]:
     """The common-normal construction: frame 0 and (d, theta, a, alpha) per joint.
+
+    Near-parallel axes are DH's singularity (5.3.1): their common normal runs off to
+    ~ distance / angle. A pair within ``parallel_tol`` is taken as parallel (the tilt about
+    the common normal is kept in alpha, the tilt across it, which DH can only hold by that
+    runaway normal, is dropped); a pair outside it whose common normal lies more than
+    :data:`NEAR_PARALLEL_FACTOR` chain sizes away is refused, with the tolerance that
+    would import it.
 
     Args:
         chain: The moving joints at q = 0 in the base link's frame.
         T_tip: T_base_tip at q = 0, shape (4, 4); the flange is placed from it.
+        parallel_tol: |z_i x z_i+1| (the sine of the angle) up to which axes are parallel.
+        source: The URDF, for messages.
 
     Returns:
-        T_base_frame0 (4, 4); per joint (d, theta, a, alpha) [m, rad, m, rad]; the notes.
+        T_base_frame0 (4, 4); per joint (d, theta, a, alpha) [m, rad, m, rad]; the notes;
+        the sines of the angles of the pairs taken as parallel beyond :data:`PARALLEL_TOL`.
+
+    Raises:
+        UrdfError: a nearly parallel pair outside ``parallel_tol``.
     """
     notes = []
+    approximated = []
+    size = max([float(np.linalg.norm(j.point - chain[0].point)) for j in chain]
+               + [float(np.linalg.norm(T_tip[:3, 3] - chain[0].point)), 1e-3])
     z = chain[0].axis
     if chain[0].kind == "prismatic":
         o = np.zeros(3)  # a prismatic axis has no position: through the base origin
@@ -262,24 +285,36 @@ def dh_from_axes(chain: list[ChainJoint], T_tip: np.ndarray) -> tuple[np.ndarray
             n = np.cross(z, w)
             s = np.linalg.norm(n)
             r = p - o
-            if s > PARALLEL_TOL:
+            pair = f"joints {i + 1} and {i + 2} ({chain[i].name}, {chain[i + 1].name})"
+            if s > parallel_tol:
                 n = n / s
                 d = float(np.cross(r, w) @ n * s / s**2)  # t1 of the closest points
+                if abs(d) > NEAR_PARALLEL_FACTOR * size:
+                    suggest = 10.0 ** math.ceil(math.log10(s * 1.01))
+                    raise UrdfError(
+                        f"{source}: {pair} are {s:.3g} rad from parallel: their common normal lies {abs(d):.3g} m "
+                        f"along joint {i + 1}'s axis, a DH chain no calibration can use (5.3.1); import them as "
+                        f"parallel with --parallel-tol {suggest:g} (the model then lacks their tilt across the common "
+                        f"normal: its FK differs from the URDF's by up to about {4 * s * size:.2g} m)"
+                    )
                 x_new = n if n @ x >= 0 else -n
                 a = float((r - d * z) @ x_new)  # the offset along the normal, signed
             else:
                 d = 0.0
                 perp = r - (r @ z) * z
+                if s > PARALLEL_TOL:
+                    approximated.append(float(s))
+                    notes.append(f"{pair} are {s:.3g} rad from parallel, taken as parallel (--parallel-tol "
+                                 f"{parallel_tol:g}): their tilt across the common normal is not in the DH model")
                 if np.linalg.norm(perp) > DISTANCE_TOL:
                     u = perp / np.linalg.norm(perp)
                     x_new = u if u @ x >= 0 else -u
                     a = float(perp @ x_new)
-                    notes.append(f"joints {i + 1} and {i + 2} ({chain[i].name}, {chain[i + 1].name}) are parallel: "
+                    notes.append(f"{pair} are parallel: "
                                  f"the common normal through frame {i}'s origin was chosen (d{i + 1} = 0)")
                 else:
                     x_new, a = x, 0.0
-                    notes.append(f"joints {i + 1} and {i + 2} ({chain[i].name}, {chain[i + 1].name}) are coincident: "
-                                 f"x{i + 1} = x{i}, d{i + 1} = a{i + 1} = 0 were chosen")
+                    notes.append(f"{pair} are coincident: x{i + 1} = x{i}, d{i + 1} = a{i + 1} = 0 were chosen")
             x_new = x_new - (x_new @ z) * z
             x_new /= np.linalg.norm(x_new)
             theta = _angle(x, x_new, z)
@@ -298,7 +333,7 @@ def dh_from_axes(chain: list[ChainJoint], T_tip: np.ndarray) -> tuple[np.ndarray
         o = o + d * z + a * x_r
         ca, sa = math.cos(alpha), math.sin(alpha)
         x, z = x_r, ca * z - sa * y_r
-    return T0, params, notes
+    return T0, params, notes, approximated
 
 
 def import_urdf(
@@ -311,6 +346,7 @@ def import_urdf(
     extended: bool = False,
     compliance: tuple[int, ...] = (),
     measurement: MeasurementSpec | None = None,
+    parallel_tol: float = PARALLEL_TOL,
 ) -> ImportedRobot:
     """Convert the chain ``base`` -> ``tip`` of a URDF to a DH robot.
 
@@ -324,12 +360,15 @@ def import_urdf(
         extended: Give the last joint extended-DH b = beta = 0 (5.12), for calibration.
         compliance: 1-based indices of revolute joints to model as compliant (C = 0).
         measurement: The device; default P with the robot file's default noise.
+        parallel_tol: Axes within this (sine of the angle) are taken as parallel
+            (:func:`dh_from_axes`); the default keeps the FK exact.
 
     Returns:
         The imported robot, the fixed base transform and the construction's notes.
 
     Raises:
-        UrdfError: unreadable file, unknown links, a non-serial path, unsupported joints.
+        UrdfError: unreadable file, unknown links, a non-serial path, unsupported joints,
+            nearly parallel axes outside ``parallel_tol``.
     """
     source = str(path)
     urdf = _load(path)
@@ -337,7 +376,7 @@ def import_urdf(
     T_tip, chain = _walk(chain_path, source)
     if not chain:
         raise UrdfError(f"{source}: no moving joint between {base!r} and {tip!r}")
-    T0, params, notes = dh_from_axes(chain, T_tip)
+    T0, params, notes, approximated = dh_from_axes(chain, T_tip, parallel_tol, source)
     joints = []
     for i, (cj, (d, theta, a, alpha)) in enumerate(zip(chain, params, strict=True), start=1):
         if cj.continuous:
@@ -370,7 +409,13 @@ def import_urdf(
                             f"({names[-1]}) of the chain {base!r} -> {tip!r}")
         out_tools.append(Tool(tname, np.linalg.solve(T_base_flange, T_link)))
     robot = Robot(robot.name, robot.joints, tuple(out_tools), robot.measurement)
-    return ImportedRobot(robot, T0, tuple(notes), tuple(names), tuple(chain))
+    # Turning by q about the URDF's axis instead of the model's, s apart, differs by a rotation of
+    # 2 sin(q / 2) s <= 2 s, which moves a point at most 2 s times its distance from the axis
+    # (<= twice the chain's reach, tools included); pairs add to first order.
+    reach = max([float(np.linalg.norm(T[:3, 3] - chain[0].point)) for T in (T_tip, *[T_base_flange @ t.T_flange_tool
+                 for t in out_tools])] + [float(np.linalg.norm(j.point - chain[0].point)) for j in chain])
+    bound = (4.0 * reach * sum(approximated), 2.0 * sum(approximated))
+    return ImportedRobot(robot, T0, tuple(notes), tuple(names), tuple(chain), bound)
 
 
 def urdf_fk(path, base: str, links: list[str], joint_names: tuple[str, ...], q: np.ndarray) -> np.ndarray:

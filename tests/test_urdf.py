@@ -346,3 +346,46 @@ def test_effort_and_velocity_limits_go_from_the_urdf_through_robot_toml_to_the_e
         assert main(["export", str(tmp_path / "result.json"), "--robot", str(tmp_path / "bad.toml"),
                      "--out", str(tmp_path / "x.urdf"), "--format", "urdf"]) == 2
         assert message in capsys.readouterr().err
+
+
+# UR10e with its elbow tilted by a rounding-level angle about the upper arm's y (2.68e-8 rad, the error
+# of pi/2 written to 7 decimals, 1.5707963, as hand-written and xacro files often have it): shoulder_lift
+# and elbow, parallel in the design, are 2.68e-8 rad from parallel, DH's singular case (5.3.1).
+UR10E_7 = UR10E.replace('"-0.6127 0 0" rpy="0 0 0"', f'"-0.6127 0 0" rpy="0 {np.pi / 2 - 1.5707963!r} 0"')
+assert UR10E_7 != UR10E
+
+
+def test_nearly_parallel_axes_are_refused_with_the_tolerance_that_imports_them(tmp_path, capsys):
+    (tmp_path / "r.urdf").write_text(UR10E_7)
+    argv = ["import-urdf", str(tmp_path / "r.urdf"), "--base", "base_link", "--tip", "tool0",
+            "--out", str(tmp_path / "r.toml")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "internal error" not in err
+    assert "joints 2 and 3 (shoulder_lift_joint, elbow_joint) are 2.68e-08 rad from parallel" in err
+    assert "--parallel-tol 1e-07" in err and not (tmp_path / "r.toml").exists()
+    assert main([*argv, "--parallel-tol", "1e-7"]) == 0
+    printed = capsys.readouterr().out
+    assert "taken as parallel (--parallel-tol 1e-07)" in printed
+    robot = load_robot(tmp_path / "r.toml")
+    assert max(abs(j.d) for j in robot.joints) < 1.0 and max(abs(j.a) for j in robot.joints) < 1.0
+    # Against pinocchio's FK of the URDF: off by the dropped tilts only, within what the check allowed.
+    allowed_m = float(printed.split("(allowed ")[1].split(" m")[0])
+    text = (tmp_path / "r.toml").read_text()
+    ct = np.array([float(v) for v in text.split("--ct-guess ")[1].split("\n")[0].split(",")])
+    from calib.parameters import transform_from_ct
+
+    T0 = transform_from_ct(ct, robot.measurement.euler)
+    q = random_joints(robot, 100, 5)
+    ref = pinocchio_fk(UR10E_7, ["tool0"], q, base="base_link")[:, 0]
+    beta = ParameterLayout.for_robot(robot).nominal(robot)[: ParameterLayout.for_robot(robot).n_kin]
+    p = tool_poses(robot, beta, q, None, np.zeros(len(q), dtype=int)).p @ T0[:3, :3].T + T0[:3, 3]
+    err_m = np.abs(p - ref[:, :3, 3]).max()
+    assert 1e-10 < err_m <= allowed_m < 1e-6  # the tilt is really dropped, and by what it moves
+
+
+def test_the_cli_default_parallel_tolerance_is_the_library_s():
+    from calib.urdf_import import PARALLEL_TOL
+    from fkcal.cli.model import PARALLEL_TOL as CLI_DEFAULT
+
+    assert CLI_DEFAULT == PARALLEL_TOL

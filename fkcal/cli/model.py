@@ -70,6 +70,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 FK_CHECK_SAMPLES = 200
 FK_CHECK_TOL = 1e-9  # m and rad
+PARALLEL_TOL = 1e-9  # calib.urdf_import.PARALLEL_TOL (not imported: the parser is built without numpy)
 
 
 def tool_option(items: list[str] | None) -> dict[str, str]:
@@ -111,14 +112,15 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
     choice = compliance_option(args.compliance)
     tools = tool_option(args.tool)
     first = import_urdf(args.urdf, args.base, args.tip, tools, name=args.name, extended=args.extended,
-                        measurement=MeasurementSpec(kind=args.measurement))
+                        measurement=MeasurementSpec(kind=args.measurement), parallel_tol=args.parallel_tol)
     if choice == "all":
         comp = tuple(i for i, j in enumerate(first.robot.joints, start=1) if j.kind == "revolute")
     else:
         comp = () if isinstance(choice, str) else choice
     imp = first if not comp else import_urdf(args.urdf, args.base, args.tip, tools, name=args.name,
                                              extended=args.extended, compliance=comp,
-                                             measurement=MeasurementSpec(kind=args.measurement))
+                                             measurement=MeasurementSpec(kind=args.measurement),
+                                             parallel_tol=args.parallel_tol)
     euler = imp.robot.measurement.euler
     ct = ct_from_transform(imp.T_base_frame0, euler)
     ct_text = ",".join(repr(float(v)) for v in ct)
@@ -164,11 +166,14 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
           f"{', '.join(f'{v:.6f}' for v in ct[:3])} m, rotation ({euler}) "
           f"{', '.join(f'{np.rad2deg(v):.4f}' for v in ct[3:])} deg", file=out)
     print(f"  the CT prior when the device frame is {args.base}: --ct-guess {ct_text}", file=out)
+    tol_p, tol_r = FK_CHECK_TOL + imp.approximation[0], FK_CHECK_TOL + imp.approximation[1]
+    allowed = "" if imp.approximation == (0.0, 0.0) else (f" (allowed {tol_p:.2e} m, {tol_r:.2e} rad: axes taken "
+                                                         f"as parallel within --parallel-tol {args.parallel_tol:g})")
     print(f"FK check against the URDF (yourdfpy, {FK_CHECK_SAMPLES} random joint values): "
-          f"max position error {err_p:.2e} m, max rotation error {err_r:.2e} rad", file=out)
-    if not (err_p <= FK_CHECK_TOL and err_r <= FK_CHECK_TOL):
+          f"max position error {err_p:.2e} m, max rotation error {err_r:.2e} rad{allowed}", file=out)
+    if not (err_p <= tol_p and err_r <= tol_r):
         raise UrdfCheckError(f"{args.urdf}: the imported robot's FK differs from the URDF's by {err_p:.3g} m / "
-                             f"{err_r:.3g} rad (> {FK_CHECK_TOL:g}); not written")
+                             f"{err_r:.3g} rad (> {tol_p:.3g} m / {tol_r:.3g} rad); not written")
     write_output_text(args.out, text, out)
     return 0
 
@@ -223,6 +228,10 @@ def register(sub) -> None:
                    help="compliant revolute joints: none (default), all, or joint numbers like 2,3,4")
     u.add_argument("--measurement", choices=["P", "PZ", "T"], default="P",
                    help="measurement kind of the device (default P; noise levels at the robot file's defaults)")
+    u.add_argument("--parallel-tol", type=positive_float, default=PARALLEL_TOL, metavar="RAD",
+                   help="take joint axes within this angle of parallel as parallel (DH is singular near "
+                        "parallel axes); their tilt across the common normal is then dropped from the model, "
+                        "and the FK check allows what it moves (default: %(default)g, exact)")
     u.add_argument("--out", required=True, help="robot.toml to write (- for stdout)")
     u.set_defaults(func=cmd_import_urdf)
 
