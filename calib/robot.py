@@ -343,12 +343,23 @@ def robot_from_dict(data: dict, source: str = "robot.toml") -> Robot:
         raise RobotFileError(f"{source}: {err}") from None
 
 
+def _xml_text_ok(text: str) -> bool:
+    """Whether XML 1.0 can hold ``text``: no control characters but tab, newline and carriage
+    return, no surrogates, no U+FFFE / U+FFFF (names end up in the URDF and MJCF exports)."""
+    return all(
+        ch in "\t\n\r" or "\x20" <= ch <= "\ud7ff" or "\ue000" <= ch <= "\ufffd" or ch >= "\U00010000"
+        for ch in text
+    )
+
+
 def _robot_from_dict(data: dict) -> Robot:
     _unknown_keys(data, _TOP_KEYS, "top level")
     check_file_format(data, RobotFileError)
     name = data.get("name", "robot")
     if not isinstance(name, str):
         raise RobotFileError(f"name: expected a string, got {name!r}")
+    if not _xml_text_ok(name):
+        raise RobotFileError(f"name: expected no control characters (the name goes into URDF/MJCF), got {name!r}")
     convention = data.get("convention", "dh")
     if convention != "dh":
         raise RobotFileError(f"convention: unknown convention {convention!r}; expected 'dh'")
@@ -369,6 +380,9 @@ def _robot_from_dict(data: dict) -> Robot:
         tname = t.get("name", f"tool{i}")
         if not isinstance(tname, str):
             raise RobotFileError(f"{where}.name: expected a string")
+        if not _xml_text_ok(tname):
+            raise RobotFileError(f"{where}.name: expected no control characters (the name goes into URDF/MJCF), "
+                                 f"got {tname!r}")
         xyz = _vector(t, "xyz", where, 3)
         rpy = _vector(t, "rpy", where, 3) if "rpy" in t else [0.0, 0.0, 0.0]
         if any(t.name == tname for t in tools):

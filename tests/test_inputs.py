@@ -143,6 +143,8 @@ ROBOT_CASES = [
     ("no-joints", _set(("joint",), []), r"joint: expected at least one \[\[joint\]\] table$"),
     ("convention", _set(("convention",), "mdh"), r"convention: unknown convention 'mdh'; expected 'dh'$"),
     ("name-not-string", _set(("name",), 5), r"name: expected a string, got 5$"),
+    ("name-control-char", _set(("name",), "arm\u0001"), r"name: expected no control characters .* got 'arm\\x01'$"),
+    ("tool-name-escape", _set(("tool", 1, "name"), "smr\u001bb"), r"tool\[1\]\.name: expected no control characters"),
     ("measurement-not-table", _set(("measurement",), "P"), r"measurement: expected a table$"),
 ]
 
