@@ -24,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.data import columns_csv, csv_index, csv_numbers, read_text_file
+from calib.data import UNIT_TOLERANCE, check_header, columns_csv, csv_index, csv_numbers, read_text_file
 from calib.errors import DataError, RobotFileError
 from calib.ik import solve_ik_many
 from calib.kinematics import tool_poses
 from calib.parameters import ParameterLayout
-from calib.robot import Robot
+from calib.robot import MAX_ABS, Robot
 
 MATCH_CHOICES = ("auto", "P", "PZ", "T")
 
@@ -113,6 +113,7 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
         "z": ["zx", "zy", "zz"],
         "x": ["xx", "xy", "xz"],
     }
+    check_header(header, {c for cols in groups.values() for c in cols} | {"tool"}, h, source)
     present = {}
     for g, cols in groups.items():
         have = [c in col for c in cols]
@@ -154,18 +155,31 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
     if not lines:
         raise DataError(f"{source}: no data rows")
     arr = {g: np.array(v, dtype=float) if present[g] else None for g, v in values.items()}
+    for g, v in arr.items():
+        if v is None:
+            continue
+        big = np.abs(v) > MAX_ABS
+        if big.any():
+            r, c = np.unravel_index(np.argmax(big), big.shape)
+            raise DataError(f"{source}, row {lines[r]}, column {groups[g][c]}: {v[r, c]:.6g} is not a plausible SI "
+                            f"value (|x| <= {MAX_ABS:g})")
+    # Axes as the measurement CSV takes them (rounded to a few digits), then made exactly orthonormal.
     for g in ("z", "x"):
         axis = arr[g]
         if axis is not None:
             norm = np.linalg.norm(axis, axis=1)
-            bad = np.abs(norm - 1) > 1e-6
+            bad = np.abs(norm - 1) > UNIT_TOLERANCE
             if bad.any():
                 raise DataError(f"{source}, row {lines[int(np.argmax(bad))]}, columns {g}x,{g}y,{g}z: norm "
-                                f"{norm[np.argmax(bad)]:.9g}; expected a unit vector")
+                                f"{norm[np.argmax(bad)]:.9g}; expected a unit vector (within {UNIT_TOLERANCE:g})")
+            arr[g] = axis / norm[:, None]
     if arr["x"] is not None and arr["z"] is not None:
-        dots = np.abs(np.einsum("ni,ni->n", arr["x"], arr["z"]))
-        if (dots > 1e-6).any():
-            raise DataError(f"{source}, row {lines[int(np.argmax(dots))]}: tool x and z axes are not orthogonal")
+        dots = np.einsum("ni,ni->n", arr["x"], arr["z"])
+        if (np.abs(dots) > UNIT_TOLERANCE).any():
+            raise DataError(f"{source}, row {lines[int(np.argmax(np.abs(dots)))]}: tool x and z axes are not "
+                            f"orthogonal (|x . z| > {UNIT_TOLERANCE:g})")
+        x = arr["x"] - dots[:, None] * arr["z"]
+        arr["x"] = x / np.linalg.norm(x, axis=1, keepdims=True)
     if arr["q"] is not None:
         lo, hi = robot.joint_limits.T
         bad = (arr["q"] < lo) | (arr["q"] > hi)

@@ -235,6 +235,30 @@ def _integer_column(raw: list[list[str]], column: int) -> np.ndarray | None:
         return None
 
 
+def check_header(header: list[str], used: set[str], n_joints: int, source: str) -> None:
+    """A CSV header's columns: no used column twice, no joint column beyond the robot's.
+
+    Args:
+        header: The stripped header cells.
+        used: The columns the reader takes (besides q1..qh, tau1..tauh).
+        n_joints: h.
+        source: The file, for messages.
+
+    Raises:
+        DataError: a used column appears twice, or a ``q``/``tau`` column numbers a joint
+            the robot does not have.
+    """
+    joints = {f"{p}{i}" for p in ("q", "tau") for i in range(1, n_joints + 1)}
+    twice = [name for name in header if name in used | joints and header.count(name) > 1]
+    if twice:
+        raise DataError(f"{source}: column '{twice[0]}' appears {header.count(twice[0])} times in the header")
+    for prefix in ("q", "tau"):
+        extra = sorted(n for n in header if n.startswith(prefix) and n[len(prefix):].isdigit()
+                       and int(n[len(prefix):]) > n_joints)
+        if extra:
+            raise DataError(f"{source}: column '{extra[0]}' but the robot file has only {n_joints} joints")
+
+
 def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measurements:
     """Parse measurement CSV text (see module docstring) and validate it."""
     reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")))  # a spreadsheet's UTF-8 BOM
@@ -248,27 +272,18 @@ def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measur
     required = [f"q{i}" for i in range(1, h + 1)] + ["px", "py", "pz"]
     required += [f"{a}{c}" for a in axes for c in "xyz"]
     col = {name: k for k, name in enumerate(header)}
-    used = set(required) | {f"tau{i}" for i in range(1, h + 1)} | {"tool"}
-    twice = [name for name in col if name in used and header.count(name) > 1]
-    if twice:
-        raise DataError(f"{source}: column '{twice[0]}' appears {header.count(twice[0])} times in the header")
+    check_header(header, set(required) | {"tool"}, h, source)
     missing = [c for c in required if c not in col]
     if missing:
         raise DataError(
             f"{source}: missing column '{missing[0]}'; measurement kind {kind} with {h} joints needs {required}"
         )
-    extra_q = sorted(n for n in col if n.startswith("q") and n[1:].isdigit() and int(n[1:]) > h)
-    if extra_q:
-        raise DataError(f"{source}: column '{extra_q[0]}' but the robot file has only {h} joints")
     tau_cols = [f"tau{i}" for i in range(1, h + 1)]
     has_tau = [c in col for c in tau_cols]
     if any(has_tau) and not all(has_tau):
         raise DataError(
             f"{source}: missing column '{tau_cols[has_tau.index(False)]}'; give all of tau1..tau{h} or none"
         )
-    extra_tau = sorted(n for n in col if n.startswith("tau") and n[3:].isdigit() and int(n[3:]) > h)
-    if extra_tau:
-        raise DataError(f"{source}: column '{extra_tau[0]}' but the robot file has only {h} joints")
     numeric = required + (tau_cols if all(has_tau) else [])
     raw, rows = [], []
     for line_no, row in enumerate(reader, start=2):

@@ -163,3 +163,24 @@ def test_an_output_that_is_a_folder_is_refused_before_the_work(rng, tmp_path, ca
                  "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and f"{tmp_path / 'out'}: is a folder; --out expects a file name" in err
+
+
+def test_targets_csv_checks_its_header_and_values_as_the_measurement_csv(robot6):
+    """Duplicated or extra joint columns and implausible values are refused; axes rounded to a few
+    digits (|norm - 1| <= 1e-4, as measured directions) are accepted and made orthonormal."""
+    header = ",".join(f"q{i}" for i in range(1, 7))
+    row = _joint_rows(robot6, 1)[0]
+    with pytest.raises(DataError, match=r"t.csv: column 'q2' appears 2 times"):
+        parse_targets(f"{header},q2\n{row},0.1\n", robot6, "t.csv")
+    with pytest.raises(DataError, match=r"t.csv: column 'q7' but the robot file has only 6 joints"):
+        parse_targets(f"{header},q7\n{row},0.1\n", robot6, "t.csv")
+    with pytest.raises(DataError, match=r"t.csv, row 2, column py: 2e\+07 is not a plausible SI value"):
+        parse_targets("px,py,pz\n0.3,2e7,0.4\n", robot6, "t.csv")
+    t = parse_targets("px,py,pz,zx,zy,zz,xx,xy,xz\n0.3,0.2,0.4,0.7071,0,0.7071,0.7071,0,-0.70712\n", robot6, "t.csv")
+    assert t.z is not None and t.x is not None
+    np.testing.assert_allclose(np.linalg.norm(t.z, axis=1), 1.0, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.linalg.norm(t.x, axis=1), 1.0, rtol=0, atol=1e-15)
+    assert abs(float(t.x[0] @ t.z[0])) < 1e-15
+    np.testing.assert_allclose(t.z[0], [np.sqrt(0.5), 0, np.sqrt(0.5)], atol=1e-15)
+    with pytest.raises(DataError, match=r"row 2, columns zx,zy,zz: norm 0.9\d+; expected a unit vector"):
+        parse_targets("px,py,pz,zx,zy,zz\n0.3,0.2,0.4,0.707,0,0.707\n", robot6, "t.csv")
