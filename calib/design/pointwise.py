@@ -54,7 +54,8 @@ class PointwiseResult:
 class _Objective:
     """Phi(F_base + F(q)) + spread(q) and g(q), with forward differences from one batch."""
 
-    def __init__(self, info, constraints, criterion, scale, F_base, q_others, tool):
+    def __init__(self, info: InformationModel, constraints: Constraints, criterion: Criterion, scale: np.ndarray,
+                 F_base: np.ndarray, q_others: np.ndarray, tool: int):
         self.info, self.con, self.crit, self.scale = info, constraints, criterion, scale
         self.F_base, self.q_others, self.tool = F_base, q_others, tool
         lo, hi = constraints.limits[:, 0], constraints.limits[:, 1]
