@@ -12,12 +12,10 @@ of joint i equal to A_{i-1} (identity for joint 1) and the flange attached to li
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from calib.robot import Joint, Robot
+from calib.rotations import euler_from_matrix, quat_from_matrix
 
 
 def rot_x(angle: float) -> np.ndarray:
@@ -66,14 +64,12 @@ def link_fixed_transforms(robot: Robot) -> list[np.ndarray]:
 
 def rpy_of(R: np.ndarray) -> np.ndarray:
     """URDF roll-pitch-yaw [rad] of a rotation matrix: R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # gimbal lock: one angle set to 0, R still exact
-        return Rotation.from_matrix(R).as_euler("xyz")
+    return euler_from_matrix(R, "xyz")  # at a gimbal lock one angle is 0, R still exact
 
 
 def quat_wxyz_of(R: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z), MuJoCo's order, of a rotation matrix."""
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    x, y, z, w = quat_from_matrix(R)
     return np.array([w, x, y, z])
 
 

@@ -34,8 +34,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.special import chdtrc  # chi-square upper tail, without importing scipy.stats (0.4 s)
 
+from calib.chisquare import chi2_sf
 from calib.covariance import SCALED_CRB_WARNING, uncertainty, with_prior_uncertainty
 from calib.data import Measurements
 from calib.errors import DataError, InsufficientDataError, ParameterError
@@ -427,7 +427,7 @@ def _local_minimum(
 ) -> tuple[bool, float, str]:
     """The local-minimum test (module docs): (suspected, chi-square p, reason)."""
     S = solved.sol.cost
-    p = float(chdtrc(dof, S)) if dof > 0 else float("nan")
+    p = chi2_sf(S, dof) if dof > 0 else float("nan")
     if not solved.sol.converged:
         return False, p, ""
     if dof > 0 and p < LOCAL_MINIMUM_P and S / dof > LOCAL_MINIMUM_FACTOR:

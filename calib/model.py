@@ -23,13 +23,13 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from calib.data import Measurements, validate
 from calib.kinematics import ToolPoses, cross0, tool_poses
 from calib.parameters import ParameterLayout, transform_from_ct
 from calib.registration import Registration, register_moment
 from calib.robot import Robot
+from calib.rotations import elementary_matrix, matrix_from_euler
 
 SQRT_EPS = np.sqrt(np.finfo(float).eps)
 _LEVI_CIVITA = np.zeros((3, 3, 3))  # eps_cal: (a x b)_c = eps_cal a_a b_l
@@ -56,13 +56,13 @@ def _euler_axes(euler: str, a0: float, a1: float, a2: float) -> tuple[np.ndarray
     unit = {"x": np.array([1.0, 0, 0]), "y": np.array([0, 1.0, 0]), "z": np.array([0, 0, 1.0])}
     letters = euler.lower()
     angles = (a0, a1, a2)
-    factors = [Rotation.from_rotvec(unit[c] * ang).as_matrix() for c, ang in zip(letters, angles, strict=True)]
+    factors = [elementary_matrix("xyz".index(c), ang) for c, ang in zip(letters, angles, strict=True)]
     W = np.zeros((3, 3))
     acc = np.eye(3)
     for k in range(3) if euler.isupper() else (2, 1, 0):  # W[:, k] = (factors applied before k) e_k
         W[:, k] = acc @ unit[letters[k]]
         acc = acc @ factors[k]
-    R = Rotation.from_euler(euler, angles).as_matrix()
+    R = matrix_from_euler(euler, angles)
     R.flags.writeable = False
     W.flags.writeable = False
     return R, W

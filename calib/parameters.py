@@ -9,15 +9,14 @@ The full vector is always laid out in this order.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from calib.errors import ParameterError
 from calib.robot import Robot
+from calib.rotations import euler_from_matrix, matrix_from_euler
 
 CT_NAMES = ("ct_x", "ct_y", "ct_z", "ct_r1", "ct_r2", "ct_r3")
 PARAMETER_SETS = ("ct", "ct+dh", "ct+dh+c")  # Table 6.3
@@ -202,17 +201,14 @@ def nominal_vector(robot: Robot, T_cmm_base: np.ndarray | None = None) -> np.nda
 
 def ct_from_transform(T_cmm_base: np.ndarray, euler: str) -> np.ndarray:
     """CT parameters (translation [m], Euler angles [rad]) of a transform (5.14-5.16)."""
-    with warnings.catch_warnings():
-        # At a gimbal lock scipy sets the third angle to zero; the rotation is still
-        # exact, and identifiability analysis reports the lost angle (5.1.2).
-        warnings.simplefilter("ignore", UserWarning)
-        r = Rotation.from_matrix(T_cmm_base[:3, :3]).as_euler(euler)
-    return np.concatenate([T_cmm_base[:3, 3], r])
+    # At a gimbal lock the third angle is set to zero (scipy's convention); the rotation is
+    # still exact, and identifiability analysis reports the lost angle (5.1.2).
+    return np.concatenate([T_cmm_base[:3, 3], euler_from_matrix(T_cmm_base[:3, :3], euler)])
 
 
 def transform_from_ct(ct: np.ndarray, euler: str) -> np.ndarray:
     """H_S(t) of thesis 5.14: T_cmm_base from CT parameters, shape (4, 4)."""
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler(euler, ct[3:6]).as_matrix()
+    T[:3, :3] = matrix_from_euler(euler, ct[3:6])
     T[:3, 3] = ct[:3]
     return T

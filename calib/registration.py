@@ -17,12 +17,12 @@ its cost;
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from calib.errors import RegistrationError
+from calib.rotations import matrix_from_quat, quat_from_rotation
 
 # Smallest eigenvalue of H = tr(K) I - K, relative to tr(K), below which the optimal
 # rotation is not unique (collinear points and no usable directions).
@@ -142,47 +142,13 @@ def kabsch_rotation(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         U[:, 2] = -U[:, 2]
         s = s * np.array([1.0, 1.0, -1.0])
         R = U @ Vt
-    return _through_quaternion(R), s
+    return matrix_from_quat(quat_from_rotation(R)), s
 
 
 def _det3(A: np.ndarray) -> float:
     """Determinant of a 3x3 matrix on Python floats (np.linalg.det's call costs ~15 us)."""
     (a, b, c), (d, e, f), (g, h, i) = A.tolist()
     return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-
-
-def _through_quaternion(R: np.ndarray) -> np.ndarray:
-    """A rotation matrix passed through its unit quaternion and back, shape (3, 3).
-
-    This is what ``scipy.spatial.transform.Rotation.align_vectors(...).as_matrix()``
-    did to the same U V^T (Shepperd's branch order, then the normalized quaternion's
-    matrix), reproduced on floats: the registration stays bit-identical to the
-    previous releases, so calibrations that end at the rounding floor (eps_f = 1e-12)
-    reproduce, for ~5 us instead of scipy's ~80 us of validation.
-    """
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
-    tr = m00 + m11 + m22
-    decision = (m00, m11, m22, tr)
-    case = max(range(4), key=decision.__getitem__)
-    if case == 0:
-        q = (1 - tr + 2 * m00, m10 + m01, m20 + m02, m21 - m12)
-    elif case == 1:
-        q = (m10 + m01, 1 - tr + 2 * m11, m21 + m12, m02 - m20)
-    elif case == 2:
-        q = (m20 + m02, m21 + m12, 1 - tr + 2 * m22, m10 - m01)
-    else:
-        q = (m21 - m12, m02 - m20, m10 - m01, 1 + tr)
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    x, y, z, w = q[0] / n, q[1] / n, q[2] / n, q[3] / n
-    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
-    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
-    return np.array(
-        [
-            [x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
-            [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
-            [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2],
-        ]
-    )
 
 
 def thesis_rotation(M: np.ndarray) -> np.ndarray:

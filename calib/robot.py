@@ -8,16 +8,15 @@ from __future__ import annotations
 
 import math
 import tomllib
-import warnings
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from calib.errors import CalibError, RobotFileError
+from calib.rotations import euler_from_matrix, matrix_from_euler
 
 JOINT_KINDS = ("revolute", "prismatic")
 FILE_FORMAT = 1  # optional top-level ``format = 1``; checked when present
@@ -218,7 +217,7 @@ def transform_from_xyz_rpy(xyz, rpy) -> np.ndarray:
     R = Rz(yaw) Ry(pitch) Rx(roll), which is scipy's extrinsic "xyz" sequence.
     """
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
+    T[:3, :3] = matrix_from_euler("xyz", rpy)
     T[:3, 3] = xyz
     return T
 
@@ -484,10 +483,7 @@ def robot_to_toml(robot: Robot) -> str:
         lines.append("")
     for t in robot.tools:
         T = t.T_flange_tool
-        with warnings.catch_warnings():
-            # At a gimbal lock scipy sets one angle to zero; the rotation is still exact.
-            warnings.simplefilter("ignore", UserWarning)
-            rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz")
+        rpy = euler_from_matrix(T[:3, :3], "xyz")  # at a gimbal lock one angle is 0, the rotation exact
         lines.append("[[tool]]")
         lines.append(f"name = {_toml_string(t.name)}")
         lines.append("xyz = [" + ", ".join(num(v) for v in T[:3, 3]) + "]")

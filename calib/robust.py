@@ -28,8 +28,8 @@ import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.special import chdtri  # chi-square quantiles, without importing scipy.stats
 
+from calib.chisquare import chi2_isf
 from calib.errors import ParameterError
 from calib.solvers import SolveResult, SolverOptions, solve
 
@@ -56,7 +56,7 @@ def threshold(r_eff: int) -> float:
     Returns:
         k [whitened units, i.e. multiples of sigma].
     """
-    return float(np.sqrt(chdtri(r_eff, 1.0 - THRESHOLD_QUANTILE)))
+    return float(np.sqrt(chi2_isf(1.0 - THRESHOLD_QUANTILE, r_eff)))
 
 
 def loss_weights(s: np.ndarray, loss: str, k: float) -> np.ndarray:

@@ -362,9 +362,11 @@ def test_no_reanalysis_when_every_dependent_group_is_structural(rng):
     assert res.identifiability_at_estimate is None
 
 
-def test_calibrate_does_not_import_scipy_optimize(tmp_path):
-    """``fkcal calibrate`` runs fkcal's own solver: scipy.optimize (~0.1 s to import) is left
-    to the commands and the ``--solver scipy`` backend that use it."""
+def test_calibrate_does_not_import_scipy(tmp_path):
+    """``fkcal calibrate`` runs fkcal's own solver, rotations and chi-square tail: scipy
+    (~0.55 s to import scipy.spatial and scipy.special with scipy 1.17 and numpy 2.4, half
+    of a small calibration) is left to the commands and the ``--solver scipy`` backend that
+    use it."""
     robot = random_robot(np.random.default_rng(2), kind="P")
     from calib.robot import robot_to_toml
 
@@ -380,7 +382,7 @@ def test_calibrate_does_not_import_scipy_optimize(tmp_path):
         "import sys\nfrom fkcal.cli import main\n"
         f"rc = main(['calibrate', '--robot', {str(tmp_path / 'robot.toml')!r}, '--data', "
         f"{str(tmp_path / 'data.csv')!r}, '--out', {str(tmp_path / 'result.json')!r}])\n"
-        "assert rc == 0, rc\nassert 'scipy.optimize' not in sys.modules, 'scipy.optimize imported'\n"
+        "assert rc == 0, rc\nassert not [m for m in sys.modules if m.startswith('scipy')], 'scipy imported'\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
