@@ -141,6 +141,23 @@ def elementary_matrix(axis: int, angle: float) -> np.ndarray:
     return matrix_from_quat(_elementary(axis, float(angle)))
 
 
+def matrix_from_rotvec(rotvec) -> np.ndarray:
+    """Rotation matrix of a rotation vector [rad], as ``Rotation.from_rotvec(v).as_matrix()``, (3, 3)."""
+    v = [float(c) for c in np.asarray(rotvec, dtype=float).reshape(3)]
+    angle = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if angle <= 1e-3:  # scipy's series of sin(angle / 2) / angle
+        scale = 0.5 - angle * angle / 48 + angle**4 / 3840
+    else:
+        scale = math.sin(angle / 2) / angle
+    return matrix_from_quat((scale * v[0], scale * v[1], scale * v[2], math.cos(angle / 2)))
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle [rad] of a rotation matrix, in [0, pi], as ``Rotation.from_matrix(R).magnitude()``."""
+    x, y, z, w = quat_from_matrix(R)
+    return 2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), abs(w))
+
+
 def matrix_from_euler(seq: str, angles) -> np.ndarray:
     """Rotation matrix of Euler angles [rad], as ``Rotation.from_euler(seq, angles).as_matrix()``, (3, 3)."""
     return matrix_from_quat(quat_from_euler(seq, angles))

@@ -17,8 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from calib.data import Measurements, validate
 from calib.errors import ParameterError
@@ -29,6 +27,7 @@ from calib.model import Prediction
 from calib.parameters import CT_NAMES, ParameterLayout, ct_from_transform
 from calib.registration import register
 from calib.robot import Robot, Tool
+from calib.rotations import matrix_from_rotvec, rotation_angle
 
 REFIT_CHOICES = ("ct", "ct+tools")
 VALIDATION_FORMAT = "validation"  # JSON "format": "fkcal.validation/1"
@@ -111,7 +110,7 @@ def _apply(T: np.ndarray, x: np.ndarray) -> np.ndarray:
     if x.size > 3:
         rv = np.zeros(3)
         rv[: x.size - 3] = x[3:]
-        out[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(rv).as_matrix()
+        out[:3, :3] = T[:3, :3] @ matrix_from_rotvec(rv)
     return out
 
 
@@ -139,6 +138,8 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
     rotations: dict[str, float] = {}
     used: tuple[str, ...] = ()
     if refit == "ct+tools":
+        from scipy.optimize import least_squares  # only here: importing scipy costs ~0.5 s
+
         used_idx = sorted(set(int(t) for t in data.tool))
         used = tuple(tools[k].name for k in used_idx)
         n_per = 3 + _tool_increment(str(robot.measurement.kind))
@@ -155,7 +156,7 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
         for k in used_idx:
             a, b = tools[k].T_flange_tool, robot.tools[k].T_flange_tool
             shifts[tools[k].name] = float(np.linalg.norm(b[:3, 3] - a[:3, 3]))
-            rotations[tools[k].name] = float(Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude())
+            rotations[tools[k].name] = rotation_angle(a[:3, :3].T @ b[:3, :3])
         tools = robot.tools
     pred, _ = _predict(robot, beta_kin, data)
     errors = np.linalg.norm(data.p - pred.p, axis=1)

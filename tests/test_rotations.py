@@ -79,3 +79,15 @@ def test_reflections_and_bad_sequences_are_errors():
     for seq in ("ZZY", "xyZ", "XY", "abc", "ZYX "):
         with pytest.raises(ValueError, match="expected an Euler sequence"):
             matrix_from_euler(seq, [0.0, 0.0, 0.0])
+
+
+def test_rotation_vectors_and_angles_are_scipy_s(rng):
+    from calib.rotations import matrix_from_rotvec, rotation_angle
+
+    for scale in (1e-9, 1e-4, 1e-3, 2e-3, 0.5, 3.0):
+        for _ in range(50):
+            v = rng.normal(size=3)
+            v *= scale / np.linalg.norm(v)
+            np.testing.assert_allclose(matrix_from_rotvec(v), Rotation.from_rotvec(v).as_matrix(), rtol=0, atol=1e-15)
+            R = Rotation.from_rotvec(v).as_matrix()
+            assert rotation_angle(R) == pytest.approx(Rotation.from_matrix(R).magnitude(), rel=1e-9, abs=1e-15)
