@@ -119,7 +119,8 @@ def extract_surface(vol: OCTVolume, options: SurfaceOptions = SurfaceOptions()) 
         empty = np.zeros((0, 3))
         return SurfaceCloud(empty, empty.copy(), float("nan"), float("nan"), float("nan"), 0)
     ksize = (int(options.blur_ksize[1]), int(options.blur_ksize[0]))  # cv2: (width=depth, height=A-lines)
-    window = max(1, int(round(options.peak_window_m / vol.spacing_m[2])))
+    dz = vol.spacing_m[2]
+    window = max(1, int(round(min(options.peak_window_m, vol.shape[2] * dz) / dz)))  # at most the depth range
     median, spread = _noise_floor(vol.volume, ksize, options.noise_bscans, options.noise_quantile, 2 * window)
     spread = max(spread, options.min_spread)
     thr = options.threshold if options.threshold is not None else median + options.threshold_factor * spread
