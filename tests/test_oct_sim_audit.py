@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_cli import run
+from test_cli import assert_bad_input, run
 
-from calib.oct import OCTVolume, load_volume, localize, save_volume
+from calib.oct import OCTVolume, VolumeError, load_volume, localize, save_volume
 
 SPACING = np.array([25e-6, 25e-6, 5e-6])
 
@@ -30,3 +30,19 @@ def test_a_tiny_depth_spacing_is_a_non_detection(tmp_path, capsys, dz):
     assert not loc.detected and loc.reason
     code, out, lines = run(["localize", path], capsys)
     assert code == 0 and lines == [] and "no tool detected" in out
+
+
+@pytest.mark.parametrize(
+    "key, value",
+    [("spacing_m", [1e300, 1e300, 1e300]), ("spacing_m", [25e-6, 25e-6, 1e7]), ("origin_m", [0.0, 1e12, 0.0])],
+)
+def test_an_implausible_spacing_or_origin_is_a_volume_error(tmp_path, capsys, key, value):
+    # Spacing 1e200 m made the cloud's covariance overflow (LinAlgError, an internal
+    # error); an origin of 1e12 m left the tool below float64's resolution.
+    arrays = dict(volume=_noise_volume(), spacing_m=SPACING, origin_m=np.zeros(3), axes=np.array([1, 0, 2]))
+    arrays[key] = np.array(value)
+    path = tmp_path / "scan.npz"
+    np.savez_compressed(path, **arrays)
+    with pytest.raises(VolumeError, match=rf"{key} is not a plausible length.*\|x\| <= 1e\+06 m"):
+        load_volume(path)
+    assert_bad_input(*run(["localize", path], capsys)[::2], str(path), key)

@@ -19,6 +19,7 @@ import numpy as np
 
 from calib.io import atomic_write
 from calib.oct.errors import VolumeError
+from calib.robot import MAX_ABS
 
 KEYS = ("volume", "spacing_m", "origin_m", "axes")
 DEFAULT_AXES = (1, 0, 2)  # B-scans along y, A-lines along x, depth along z
@@ -254,6 +255,8 @@ def _checked(volume, spacing, origin, axes, where: str):
             raise VolumeError(f"{where}: {key} has shape {a.shape}, expected (3,)")
         if not np.all(np.isfinite(a)):
             raise VolumeError(f"{where}: {key} is not finite: {a.tolist()}")
+        if np.abs(a).max() > MAX_ABS:  # beyond it the cloud's covariance overflows or loses the tool
+            raise VolumeError(f"{where}: {key} is not a plausible length: {a.tolist()} (|x| <= {MAX_ABS:g} m)")
         out.append(a)
     if not np.all(out[0] > 0):
         raise VolumeError(f"{where}: spacing_m must be positive, got {out[0].tolist()}")
