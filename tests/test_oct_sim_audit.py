@@ -46,3 +46,14 @@ def test_an_implausible_spacing_or_origin_is_a_volume_error(tmp_path, capsys, ke
     with pytest.raises(VolumeError, match=rf"{key} is not a plausible length.*\|x\| <= 1e\+06 m"):
         load_volume(path)
     assert_bad_input(*run(["localize", path], capsys)[::2], str(path), key)
+
+
+@pytest.mark.parametrize("shape", [(0, 5, 5), (5, 0, 5), (5, 5, 0)])
+def test_png_of_a_volume_without_samples_is_exit_2(tmp_path, capsys, shape):
+    # localize reports "empty volume"; --png then failed in OpenCV (an internal error)
+    path = tmp_path / "scan.npz"
+    save_volume(path, OCTVolume(np.zeros(shape, np.uint8), SPACING, np.zeros(3)))
+    png = tmp_path / "b.png"
+    assert_bad_input(*run(["localize", path, "--png", png, "--json", tmp_path / "l.json"], capsys)[::2],
+                     "--png", str(path), "no samples")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scan.npz"]

@@ -14,6 +14,8 @@ def cmd_localize(args: argparse.Namespace) -> int:
     check_outputs({"--png": args.png, "--json": args.json}, [args.scan])
     out = console(args.json)
     vol = load_volume(args.scan)
+    if args.png and vol.volume.size == 0:
+        raise UsageError(f"--png: {args.scan} holds no samples (shape {vol.shape}): no B-scan to draw")
     options = LocalizationOptions(tip_model=args.tip_model)
     loc = localize(vol, options)
     if loc.detected:
