@@ -103,12 +103,13 @@ def json_text(kind: str, payload: dict[str, Any], sort_keys: bool = False, compa
     """The JSON text of :func:`json_document` (non-finite floats become ``null``).
 
     Args:
+        sort_keys: Sort the keys of every dict of ``payload``; ``"format"`` stays first.
         compact: One line, no indentation: several times faster (the C encoder) for
             documents of many rows.
     """
-    doc = _finite(json_document(kind, payload))
+    doc = _finite(json_document(kind, _sorted(payload) if sort_keys else payload))
     indent = None if compact else 1
-    return json.dumps(doc, indent=indent, sort_keys=sort_keys, allow_nan=False) + "\n"
+    return json.dumps(doc, indent=indent, allow_nan=False) + "\n"
 
 
 def write_json(
@@ -116,6 +117,16 @@ def write_json(
 ) -> Path:
     """Write a JSON document of ``kind`` atomically."""
     return atomic_write_text(path, json_text(kind, payload, sort_keys, compact))
+
+
+def _sorted(obj: Any) -> Any:
+    """Dicts at every depth with their keys sorted, as ``json.dumps(sort_keys=True)``
+    writes them; applied before :func:`json_document`, so ``"format"`` stays first."""
+    if isinstance(obj, dict):
+        return {k: _sorted(obj[k]) for k in sorted(obj)}
+    if isinstance(obj, list | tuple):
+        return [_sorted(v) for v in obj]
+    return obj
 
 
 def _finite(obj: Any) -> Any:

@@ -7,6 +7,8 @@ reported non-detection, never a traceback.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from test_cli import assert_bad_input, run
@@ -57,3 +59,15 @@ def test_png_of_a_volume_without_samples_is_exit_2(tmp_path, capsys, shape):
     assert_bad_input(*run(["localize", path, "--png", png, "--json", tmp_path / "l.json"], capsys)[::2],
                      "--png", str(path), "no samples")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scan.npz"]
+
+
+def test_simulate_json_files_start_with_their_format(tmp_path, capsys):
+    # manifest.json and truth.json are written with sorted keys: "T_cmm_base" sorted
+    # before "format", against the README's "every JSON starts with format"
+    out = tmp_path / "sim"
+    code, _, lines = run(["simulate", "iriss", "--out", out], capsys)
+    assert code == 0, lines
+    for name, kind in (("manifest.json", "manifest"), ("truth.json", "truth")):
+        doc = json.loads((out / name).read_text())
+        assert list(doc)[0] == "format" and doc["format"] == f"fkcal.{kind}/1"
+        assert list(doc)[1:] == sorted(list(doc)[1:])  # still sorted after it
