@@ -71,3 +71,15 @@ def test_simulate_json_files_start_with_their_format(tmp_path, capsys):
         doc = json.loads((out / name).read_text())
         assert list(doc)[0] == "format" and doc["format"] == f"fkcal.{kind}/1"
         assert list(doc)[1:] == sorted(list(doc)[1:])  # still sorted after it
+
+
+def test_poses_the_world_rejects_all_are_exit_2(tmp_path, capsys):
+    # A calibration set of no poses was written as a 1-D q array: IndexError in the CSV
+    # writer, an internal error after the whole run.
+    poses = tmp_path / "poses.csv"
+    poses.write_text("q1,q2,q3,q4,tool\n0.1,0.1,0.01,0,0\n")  # a pose in collision
+    out = tmp_path / "sim"
+    code, _, lines = run(["simulate", "iriss", "--poses", poses, "--out", out], capsys)
+    assert code == 2 and lines, lines
+    assert lines[-1].startswith(f"fkcal: error: --poses {poses}: none of its poses could be measured (collision: 1)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["poses.csv"]  # no folder, no .partial

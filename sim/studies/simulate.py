@@ -160,6 +160,10 @@ def _simulate_into(
         pool = load_pool(options.poses, robot)
         poses = Poses(pool.q, pool.tool)
     sim, exp = run_experiment(options.scene, robot, world, rng, settings, poses)
+    if exp.calibration.n_poses == 0:  # every pose of --poses rejected: nothing to calibrate from
+        reasons = ", ".join(f"{k}: {v}" for k, v in exp.rejected["calibration"].items())
+        raise CalibError(f"--poses {options.poses}: none of its poses could be measured ({reasons}); expected "
+                         f"poses the robot holds and the device sees (fkcal design plans them)")
     atomic_write_text(out / "robot.toml", robot_to_toml(robot))
     for name in ("calibration", "validation", "registration"):
         data = getattr(exp, name)
