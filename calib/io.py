@@ -78,6 +78,18 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], object]) 
     return given
 
 
+def file_in_the_way(path: str | os.PathLike) -> Path | None:
+    """The nearest existing parent of ``path`` if it is not a folder, else None.
+
+    Writing ``path`` (or making its parents) then fails with "Not a directory" or
+    "File exists"; commands refuse such an output before any work, naming the file.
+    """
+    for parent in Path(path).parents:
+        if parent.exists():
+            return None if parent.is_dir() else parent
+    return None
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write bytes atomically (see :func:`atomic_write`)."""
     return atomic_write(path, lambda fh: fh.write(data))

@@ -83,3 +83,22 @@ def test_poses_the_world_rejects_all_are_exit_2(tmp_path, capsys):
     assert code == 2 and lines, lines
     assert lines[-1].startswith(f"fkcal: error: --poses {poses}: none of its poses could be measured (collision: 1)")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["poses.csv"]  # no folder, no .partial
+
+
+@pytest.mark.parametrize("command", [["simulate", "iriss"], ["scenario", "ar607", "--quick"]])
+def test_out_under_a_file_names_the_file(tmp_path, capsys, command):
+    # mkdir's "File exists" (simulate, scenario): the option and the cause were unnamed
+    (tmp_path / "afile").write_text("x")
+    out = tmp_path / "afile" / "sub"
+    assert_bad_input(*run([*command, "--out", out], capsys)[::2],
+                     f"^fkcal: error: --out {out}: {tmp_path / 'afile'} is a file, not a folder$")
+
+
+@pytest.mark.parametrize("option", ["--json", "--png"])
+def test_localize_output_under_a_file_is_refused_before_any_work(tmp_path, capsys, option):
+    # It localized, printed the result, then failed on writing ("Not a directory")
+    path = tmp_path / "scan.npz"
+    save_volume(path, OCTVolume(_noise_volume(), SPACING, np.zeros(3)))
+    code, out, lines = run(["localize", path, option, path / "x"], capsys)
+    assert_bad_input(code, lines, f"^fkcal: error: {option} {path / 'x'}: {path} is a file, not a folder$")
+    assert out == ""

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from calib.errors import CalibError
+from calib.io import file_in_the_way
 
 EXIT_BAD_INPUT = 2
 EXIT_NOT_CONVERGED = 3
@@ -123,14 +124,15 @@ def floats(text: str, n: int, what: str) -> list[float]:
 
 def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike | None]) -> None:
     """Refuse, before any work, an output path that is one of the command's inputs (never
-    lose a user's data) or that names a folder (a missing parent folder is created on writing).
+    lose a user's data), that names a folder, or that lies under a file (a missing parent
+    folder is created on writing).
 
     Args:
         outputs: Option name -> file path (None or "-" are skipped).
         inputs: The files the command reads.
 
     Raises:
-        UsageError: an output resolves to an input or is a folder.
+        UsageError: an output resolves to an input, is a folder or lies under a file.
     """
     resolved = {}
     for p in inputs:
@@ -144,6 +146,8 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
             raise UsageError(f"{option} {path}: is the input {resolved[real]}; choose another output file")
         if os.path.isdir(real):
             raise UsageError(f"{path}: is a folder; {option} expects a file name")
+        if (blocker := file_in_the_way(path)) is not None:
+            raise UsageError(f"{option} {path}: {blocker} is a file, not a folder")
 
 
 COMPACT_ROWS = 5000  # above this many data rows a JSON document is written on one line (C encoder)

@@ -17,6 +17,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from calib.errors import CalibError
+from calib.io import file_in_the_way
 
 
 class OutputError(CalibError):
@@ -27,13 +28,16 @@ def check_output_folder(out: str | os.PathLike, force: bool) -> Path:
     """The output folder, refused where writing it would lose data.
 
     Raises:
-        OutputError: ``out`` is a symlink or a file, or a non-empty folder without ``force``.
+        OutputError: ``out`` is a symlink or a file, lies under a file, or is a non-empty
+            folder without ``force``.
     """
     out = Path(out)
     if out.is_symlink():
         raise OutputError(f"--out {out}: is a symbolic link; give the folder itself")
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out}: exists and is not a folder")
+    if (blocker := file_in_the_way(out)) is not None:
+        raise OutputError(f"--out {out}: {blocker} is a file, not a folder")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise OutputError(f"--out {out}: the folder is not empty; use --force to replace it as a whole")
     return out
