@@ -102,3 +102,10 @@ def test_localize_output_under_a_file_is_refused_before_any_work(tmp_path, capsy
     code, out, lines = run(["localize", path, option, path / "x"], capsys)
     assert_bad_input(code, lines, f"^fkcal: error: {option} {path / 'x'}: {path} is a file, not a folder$")
     assert out == ""
+
+
+def test_a_folder_as_the_scan_says_so(tmp_path, capsys):
+    # It said "no such file" of a folder that exists
+    folder = tmp_path / "scan.npz"
+    folder.mkdir()
+    assert_bad_input(*run(["localize", folder], capsys)[::2], f"{folder}: is a folder; expected a volume .npz file")

@@ -100,10 +100,12 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
         The volume.
 
     Raises:
-        VolumeError: the file is missing, not an npz archive, corrupt, lacks a key,
+        VolumeError: the file is missing or a folder, not an npz archive, corrupt, lacks a key,
             holds pickled objects, or a key has the wrong dtype, shape or values.
     """
     path = Path(path)
+    if path.is_dir():
+        raise VolumeError(f"{path}: is a folder; expected a volume .npz file")
     if not path.is_file():
         raise VolumeError(f"{path}: no such file")
     if not zipfile.is_zipfile(path):
