@@ -259,8 +259,10 @@ def analyze(
     left = [c for c in all_cols if c not in fixed_cols]
     crb_std, scaled_crb = {}, {}
     if left and _nullity(Js, left) == 0:
-        Jl = Js[:, left]
-        crb_s = np.linalg.inv(Jl.T @ Jl)  # (3.37)
+        # (3.37) from the SVD of J_s, not inv(J_s^T J_s): a set that passes the nullity test
+        # (condition < 1 / TOL_SINGULAR) may square to a numerically singular matrix
+        _, sv, Vt = np.linalg.svd(Js[:, left], full_matrices=False)
+        crb_s = (Vt.T / sv**2) @ Vt
         d = norms[keep][left]
         for k, c in enumerate(left):
             scaled_crb[names[c]] = float(crb_s[k, k])  # (3.39)

@@ -109,3 +109,24 @@ def test_a_folder_as_the_scan_says_so(tmp_path, capsys):
     folder = tmp_path / "scan.npz"
     folder.mkdir()
     assert_bad_input(*run(["localize", folder], capsys)[::2], f"{folder}: is a folder; expected a volume .npz file")
+
+
+def test_crb_of_a_nearly_dependent_but_identifiable_set_is_finite(rng, monkeypatch):
+    # scenario ar607 --quick --seed 1: a set whose scaled Jacobian passes the nullity test
+    # (smallest singular value 6e-9 of the largest, above TOL_SINGULAR) squared to a
+    # numerically singular J^T J: np.linalg.inv raised LinAlgError there (an internal
+    # error) and gives a negative CRB (and a sqrt warning) on this one.
+    from conftest import random_robot
+    from test_identifiability import make_model
+
+    import calib.identifiability as ident
+
+    model = make_model(random_robot(rng), rng, n=20)
+    free = list(model.layout.names)[:6]
+    J = rng.normal(size=(60, len(model.layout.names)))
+    J[:, 1] = J[:, 0] + 5e-9 * np.linalg.norm(J[:, 0]) * rng.normal(size=60) / np.sqrt(60)
+    monkeypatch.setattr(ident, "whitened_jacobian", lambda *a, **k: J)
+    report = ident.analyze(model, np.zeros(len(model.layout.names)), free)
+    assert report.dependent == () and set(report.scaled_crb) == set(free)
+    assert all(np.isfinite(v) and v > 0 for v in report.scaled_crb.values())
+    assert report.scaled_crb[free[0]] > 1e14  # the near dependency shows as a huge CRB
