@@ -8,6 +8,8 @@ reported non-detection, never a traceback.
 from __future__ import annotations
 
 import json
+import struct
+import zipfile
 
 import numpy as np
 import pytest
@@ -130,3 +132,29 @@ def test_crb_of_a_nearly_dependent_but_identifiable_set_is_finite(rng, monkeypat
     assert report.dependent == () and set(report.scaled_crb) == set(free)
     assert all(np.isfinite(v) and v > 0 for v in report.scaled_crb.values())
     assert report.scaled_crb[free[0]] > 1e14  # the near dependency shows as a huge CRB
+
+
+def _zip_with_patched_headers(path, flag: int = 0, method: int | None = None):
+    """A volume zip (stored) whose members claim general-purpose ``flag`` bits and ``method``."""
+    arrays = dict(volume=_noise_volume(), spacing_m=SPACING, origin_m=np.zeros(3), axes=np.array([1, 0, 2]))
+    with zipfile.ZipFile(path, "w") as zf:
+        for key, value in arrays.items():
+            with zf.open(f"{key}.npy", "w") as fh:
+                np.lib.format.write_array(fh, value)
+    data = bytearray(path.read_bytes())
+    for magic, at in ((b"PK\x03\x04", 6), (b"PK\x01\x02", 8)):  # local headers, central directory
+        k = data.find(magic)
+        while k >= 0:
+            data[k + at : k + at + 2] = struct.pack("<H", struct.unpack("<H", data[k + at : k + at + 2])[0] | flag)
+            if method is not None:
+                data[k + at + 2 : k + at + 4] = struct.pack("<H", method)
+            k = data.find(magic, k + 4)
+    path.write_bytes(bytes(data))
+    return path
+
+
+@pytest.mark.parametrize("flag, method, message", [(1, None, "encrypted"), (0, 9, "compression method")])
+def test_an_encrypted_or_deflate64_npz_is_exit_2(tmp_path, capsys, flag, method, message):
+    # zipfile's RuntimeError / NotImplementedError escaped as internal errors
+    path = _zip_with_patched_headers(tmp_path / "scan.npz", flag, method)
+    assert_bad_input(*run(["localize", path], capsys)[::2], f"{path}: cannot read the npz archive", message)

@@ -130,8 +130,11 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
                             f"numeric array"
                         ) from None
                     raise VolumeError(f"{path}: key {key!r} is unreadable ({' '.join(str(err).split())})") from None
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as err:
-        raise VolumeError(f"{path}: cannot read the npz archive ({' '.join(str(err).split())})") from None
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError) as err:
+        # RuntimeError: an encrypted member, or (NotImplementedError) a compression method
+        # zipfile lacks, such as Deflate64
+        raise VolumeError(f"{path}: cannot read the npz archive ({' '.join(str(err).split())}; "
+                          f"write it with numpy.savez_compressed)") from None
     _check_dtypes(arrays, str(path))
     try:
         return OCTVolume(arrays["volume"], arrays["spacing_m"], arrays["origin_m"], arrays["axes"])
@@ -148,7 +151,8 @@ def _check_member_sizes(path: Path) -> None:
     Raises:
         VolumeError: a claimed array exceeds :data:`MAX_MEMBER_BYTES` or the member's
             uncompressed size, or a header is malformed.
-        zipfile.BadZipFile, zlib.error, EOFError, OSError: an unreadable archive.
+        zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError: an unreadable,
+            encrypted or unsupported archive.
     """
     with zipfile.ZipFile(path) as zf:
         for info in zf.infolist():
