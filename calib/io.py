@@ -78,6 +78,18 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], object]) 
     return given
 
 
+def file_in_the_way(path: str | os.PathLike) -> Path | None:
+    """The nearest existing parent of ``path`` if it is not a folder, else None.
+
+    Writing ``path`` (or making its parents) then fails with "Not a directory" or
+    "File exists"; commands refuse such an output before any work, naming the file.
+    """
+    for parent in Path(path).parents:
+        if parent.exists():
+            return None if parent.is_dir() else parent
+    return None
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write bytes atomically (see :func:`atomic_write`)."""
     return atomic_write(path, lambda fh: fh.write(data))
@@ -103,12 +115,13 @@ def json_text(kind: str, payload: dict[str, Any], sort_keys: bool = False, compa
     """The JSON text of :func:`json_document` (non-finite floats become ``null``).
 
     Args:
+        sort_keys: Sort the keys of every dict of ``payload``; ``"format"`` stays first.
         compact: One line, no indentation: several times faster (the C encoder) for
             documents of many rows.
     """
-    doc = _finite(json_document(kind, payload))
+    doc = _finite(json_document(kind, _sorted(payload) if sort_keys else payload))
     indent = None if compact else 1
-    return json.dumps(doc, indent=indent, sort_keys=sort_keys, allow_nan=False) + "\n"
+    return json.dumps(doc, indent=indent, allow_nan=False) + "\n"
 
 
 def write_json(
@@ -116,6 +129,16 @@ def write_json(
 ) -> Path:
     """Write a JSON document of ``kind`` atomically."""
     return atomic_write_text(path, json_text(kind, payload, sort_keys, compact))
+
+
+def _sorted(obj: Any) -> Any:
+    """Dicts at every depth with their keys sorted, as ``json.dumps(sort_keys=True)``
+    writes them; applied before :func:`json_document`, so ``"format"`` stays first."""
+    if isinstance(obj, dict):
+        return {k: _sorted(obj[k]) for k in sorted(obj)}
+    if isinstance(obj, list | tuple):
+        return [_sorted(v) for v in obj]
+    return obj
 
 
 def _finite(obj: Any) -> Any:

@@ -19,6 +19,7 @@ import numpy as np
 
 from calib.io import atomic_write
 from calib.oct.errors import VolumeError
+from calib.robot import MAX_ABS
 
 KEYS = ("volume", "spacing_m", "origin_m", "axes")
 DEFAULT_AXES = (1, 0, 2)  # B-scans along y, A-lines along x, depth along z
@@ -99,10 +100,12 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
         The volume.
 
     Raises:
-        VolumeError: the file is missing, not an npz archive, corrupt, lacks a key,
+        VolumeError: the file is missing or a folder, not an npz archive, corrupt, lacks a key,
             holds pickled objects, or a key has the wrong dtype, shape or values.
     """
     path = Path(path)
+    if path.is_dir():
+        raise VolumeError(f"{path}: is a folder; expected a volume .npz file")
     if not path.is_file():
         raise VolumeError(f"{path}: no such file")
     if not zipfile.is_zipfile(path):
@@ -127,8 +130,11 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
                             f"numeric array"
                         ) from None
                     raise VolumeError(f"{path}: key {key!r} is unreadable ({' '.join(str(err).split())})") from None
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as err:
-        raise VolumeError(f"{path}: cannot read the npz archive ({' '.join(str(err).split())})") from None
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError) as err:
+        # RuntimeError: an encrypted member, or (NotImplementedError) a compression method
+        # zipfile lacks, such as Deflate64
+        raise VolumeError(f"{path}: cannot read the npz archive ({' '.join(str(err).split())}; "
+                          f"write it with numpy.savez_compressed)") from None
     _check_dtypes(arrays, str(path))
     try:
         return OCTVolume(arrays["volume"], arrays["spacing_m"], arrays["origin_m"], arrays["axes"])
@@ -145,7 +151,8 @@ def _check_member_sizes(path: Path) -> None:
     Raises:
         VolumeError: a claimed array exceeds :data:`MAX_MEMBER_BYTES` or the member's
             uncompressed size, or a header is malformed.
-        zipfile.BadZipFile, zlib.error, EOFError, OSError: an unreadable archive.
+        zipfile.BadZipFile, zlib.error, EOFError, OSError, RuntimeError: an unreadable,
+            encrypted or unsupported archive.
     """
     with zipfile.ZipFile(path) as zf:
         for info in zf.infolist():
@@ -254,6 +261,8 @@ def _checked(volume, spacing, origin, axes, where: str):
             raise VolumeError(f"{where}: {key} has shape {a.shape}, expected (3,)")
         if not np.all(np.isfinite(a)):
             raise VolumeError(f"{where}: {key} is not finite: {a.tolist()}")
+        if np.abs(a).max() > MAX_ABS:  # beyond it the cloud's covariance overflows or loses the tool
+            raise VolumeError(f"{where}: {key} is not a plausible length: {a.tolist()} (|x| <= {MAX_ABS:g} m)")
         out.append(a)
     if not np.all(out[0] > 0):
         raise VolumeError(f"{where}: spacing_m must be positive, got {out[0].tolist()}")
