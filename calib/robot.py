@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import CalibError, RobotFileError
-from calib.rotations import euler_from_matrix, matrix_from_euler
+from calib.rotations import check_sequence, euler_from_matrix, matrix_from_euler
 
 JOINT_KINDS = ("revolute", "prismatic")
 FILE_FORMAT = 1  # optional top-level ``format = 1``; checked when present
@@ -224,19 +224,13 @@ def transform_from_xyz_rpy(xyz, rpy) -> np.ndarray:
 
 def check_euler_sequence(seq: str, where: str) -> str:
     """Validate a scipy Euler sequence (intrinsic upper case or extrinsic lower case)."""
-    ok = (
-        isinstance(seq, str)
-        and len(seq) == 3
-        and (seq.isupper() or seq.islower())
-        and set(seq.lower()) <= set("xyz")
-        and seq[0] != seq[1]
-        and seq[1] != seq[2]
-    )
-    if not ok:
+    try:
+        check_sequence(seq)
+    except ValueError:
         raise RobotFileError(
             f"{where}: unknown Euler sequence {seq!r}; expected three axes from XYZ with no "
             "two consecutive equal, upper case for intrinsic (e.g. 'ZYX', 'ZYZ') or lower case for extrinsic"
-        )
+        ) from None
     return seq
 
 
