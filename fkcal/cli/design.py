@@ -10,7 +10,16 @@ from __future__ import annotations
 import argparse
 
 from fkcal.cli.calibrate import fix_option
-from fkcal.cli.common import check_outputs, floats, positive_int, seed, write_output_json
+from fkcal.cli.common import (
+    UsageError,
+    check_outputs,
+    console,
+    floats,
+    positive_int,
+    seed,
+    write_output_json,
+    write_output_text,
+)
 
 
 def register(subparsers) -> None:
@@ -50,15 +59,19 @@ def run(args: argparse.Namespace) -> int:
         design,
         load_constraints,
         load_pool,
+        poses_csv,
         prior_from_ct,
         prior_from_registration,
         prior_from_result,
-        write_poses,
     )
     from calib.robot import load_robot
 
     inputs = [getattr(args, k, None) for k in ("robot", "pool", "constraints", "prior", "registration")]
-    check_outputs({"--out": args.out, "--json": getattr(args, "json", None)}, inputs)
+    json_path = getattr(args, "json", None)
+    check_outputs({"--out": args.out, "--json": json_path}, inputs)
+    if args.out == "-" and json_path == "-":
+        raise UsageError("--out - and --json -: only one output can be stdout; give the other a file name")
+    out = console(args.out, json_path)
     robot = load_robot(args.robot)
     if args.pool is None and args.constraints is None:
         raise DesignError("design: give --pool P.csv, --constraints design.toml, or both")
@@ -94,17 +107,18 @@ def run(args: argparse.Namespace) -> int:
         seed=getattr(args, "seed", 0),
         pool_size=pool_size,
     )
-    write_poses(args.out, result.poses, robot)
-    if getattr(args, "json", None):
-        write_output_json(args.json, "design", result.to_json())
     print(f"{robot.name}: {result.n} poses by {result.method} design from {result.n_candidates} candidates "
-          f"(N_min {result.n_min}, {len(result.free)} free parameters)")
+          f"(N_min {result.n_min}, {len(result.free)} free parameters)", file=out)
     print(f"{result.criterion}-criterion {result.value:.6g} (relaxed optimum x N: {result.relaxed_value:.6g}); "
-          f"log det F {result.log_det:.6g}")
+          f"log det F {result.log_det:.6g}", file=out)
     print(f"Kiefer-Wolfowitz gap {result.kw_gap:.3g}; D-efficiency {result.d_efficiency:.4f}; "
-          f"constraints met at {sum(result.constraints_satisfied)}/{result.n} poses")
-    print("fixed: " + (", ".join(result.fixed) or "none"))
+          f"constraints met at {sum(result.constraints_satisfied)}/{result.n} poses", file=out)
+    print("fixed: " + (", ".join(result.fixed) or "none"), file=out)
     for w in result.warnings:
-        print(f"warning: {w}")
-    print(f"wrote {args.out}" + (f" and {args.json}" if getattr(args, "json", None) else ""))
+        print(f"warning: {w}", file=out)
+    write_output_text(args.out, poses_csv(result.poses, robot), out)
+    if json_path:
+        write_output_json(json_path, "design", result.to_json())
+        if json_path != "-":
+            print(f"wrote {json_path}", file=out)
     return 0

@@ -1,0 +1,53 @@
+"""Audit of ``fkcal design``: contracts of README's "fkcal design" on robots the suite has not seen."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from conftest import random_robot
+
+from calib.robot import Robot, robot_to_toml
+from fkcal.cli import main
+
+
+def _files(tmp_path: Path, robot: Robot, rng, n: int = 200, tau: bool = True) -> tuple[str, str]:
+    """robot.toml and a pool CSV (q, tool and optionally tau columns) in tmp_path."""
+    h = robot.n_joints
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    q = rng.uniform(*robot.joint_limits.T, size=(n, h))
+    cols = [f"q{i}" for i in range(1, h + 1)] + ["tool"] + ([f"tau{i}" for i in range(1, h + 1)] if tau else [])
+    lines = [",".join(cols)]
+    for k in range(n):
+        row = [repr(float(v)) for v in q[k]] + [str(k % len(robot.tools))]
+        if tau:
+            row += [repr(float(v)) for v in rng.normal(0, 20, h)]
+        lines.append(",".join(row))
+    (tmp_path / "pool.csv").write_text("\n".join(lines) + "\n")
+    return str(tmp_path / "robot.toml"), str(tmp_path / "pool.csv")
+
+
+@pytest.fixture
+def prismatic5(tmp_path, rng):
+    """A compliant 5-joint robot with a prismatic first joint, P measurements, 2 tools, a torque pool."""
+    robot = random_robot(rng, kinds="PRRRR", n_tools=2, kind="P")
+    return robot, *_files(tmp_path, robot, rng)
+
+
+def test_stdout_outputs_keep_the_summary_on_stderr(tmp_path, prismatic5, capsys, monkeypatch):
+    robot, robot_file, pool = prismatic5
+    monkeypatch.chdir(tmp_path)
+    base = ["design", "--robot", robot_file, "--pool", pool, "--n", "12"]
+    assert main(base + ["--out", "-"]) == 0
+    cap = capsys.readouterr()
+    assert not (tmp_path / "-").exists()
+    lines = cap.out.splitlines()
+    assert lines[0] == ",".join([f"q{i}" for i in range(1, 6)] + ["tool"]) and len(lines) == 13
+    assert "poses by pool design" in cap.err
+    assert main(base + ["--out", str(tmp_path / "p.csv"), "--json", "-"]) == 0
+    cap = capsys.readouterr()
+    assert json.loads(cap.out)["format"] == "fkcal.design/1" and "poses by pool design" in cap.err
+    assert main(base + ["--out", "-", "--json", "-"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "--out" in err and "--json" in err
