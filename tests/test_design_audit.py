@@ -51,3 +51,15 @@ def test_stdout_outputs_keep_the_summary_on_stderr(tmp_path, prismatic5, capsys,
     assert main(base + ["--out", "-", "--json", "-"]) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and "--out" in err and "--json" in err
+
+
+def test_point_design_from_a_torque_pool(tmp_path, prismatic5, capsys):
+    """The point search moves q continuously, so the pool's torques cannot follow: it designs
+    the rigid model (compliance fixed, said so) instead of failing as singular."""
+    robot, robot_file, pool = prismatic5
+    out, js = tmp_path / "p.csv", tmp_path / "d.json"
+    argv = ["design", "--robot", robot_file, "--pool", pool, "--method", "point", "--n", "12", "--out", str(out)]
+    assert main(argv + ["--json", str(js)]) == 0, capsys.readouterr().err
+    doc = json.loads(js.read_text())
+    assert {"C2", "C3", "C4", "C5"} <= set(doc["fixed"]) and doc["method"] == "point"
+    assert any("torque" in w for w in doc["warnings"])

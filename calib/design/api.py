@@ -199,6 +199,10 @@ def design(
                 f"{int((~ok).sum())} of {pool.n} pool poses violate the constraints{hit} and were dropped"
             )
         candidates = pool.subset(ok)
+        if method == "point" and candidates.tau is not None:
+            warnings.append("the point-by-point search moves the joints off the pool's poses, so their torques do "
+                            "not apply and were ignored (a compliance design needs --method pool)")
+            candidates = Candidates(candidates.q, candidates.tool)
     else:
         candidates = sample_feasible(probe, con, pool_size if method == "pool" else SCREEN_SIZE, rng)
     if con.spread is not None and method == "pool":
