@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import random_robot
 
@@ -63,3 +64,25 @@ def test_point_design_from_a_torque_pool(tmp_path, prismatic5, capsys):
     doc = json.loads(js.read_text())
     assert {"C2", "C3", "C4", "C5"} <= set(doc["fixed"]) and doc["method"] == "point"
     assert any("torque" in w for w in doc["warnings"])
+
+
+def test_infeasible_workspace_fails_fast(prismatic5, monkeypatch):
+    """A box no pose reaches is a one-line error after a few batches, not minutes of IK."""
+    import calib.design.sampler as sampler
+    from calib.design import DesignError, InformationModel, constraints_from_dict, sample_feasible
+    from calib.parameters import nominal_vector
+
+    robot = prismatic5[0]
+    calls = []
+    ik = sampler._ik_batch
+
+    def counted(*args):
+        calls.append(1)
+        assert len(calls) <= 10, "the sampler keeps trying an infeasible workspace"
+        return ik(*args)
+
+    monkeypatch.setattr(sampler, "_ik_batch", counted)
+    con = constraints_from_dict({"workspace": {"frame": "base", "min": [5, 5, 5], "max": [6, 6, 6]}}, robot)
+    info = InformationModel(robot, nominal_vector(robot), (), None)
+    with pytest.raises(DesignError, match="found only 0 feasible poses of 3000"):
+        sample_feasible(info, con, 3000, np.random.default_rng(0))

@@ -6,7 +6,10 @@ damped-least-squares inverse kinematics on the prior model from uniform random s
 (the start also picks the redundant joints, e.g. IRISS' tool spin), then the same
 rejection. With a ``[collision]`` check, :meth:`Constraints.satisfied` also rejects
 self-colliding poses (the contact check runs on the poses that pass every other
-constraint). Deterministic for a given ``numpy.random.Generator`` state.
+constraint). The search gives up early (after :data:`EARLY_STOP_TRIES` tries) when the
+acceptance rate so far would not find half the poses wanted within the whole budget of
+:data:`MAX_BATCHES` batches, so infeasible constraints fail in seconds. Deterministic for a
+given ``numpy.random.Generator`` state.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from calib.kinematics import tool_poses
 IK_ITERATIONS = 60
 IK_TOLERANCE_M = 1e-10
 MAX_BATCHES = 200
+EARLY_STOP_TRIES = 20_000  # after this many tries, stop once the acceptance rate cannot reach n in time
 
 
 def _ik_batch(info: InformationModel, targets_b: np.ndarray, q0: np.ndarray, tool: np.ndarray, lo, hi) -> np.ndarray:
@@ -40,6 +44,11 @@ def _ik_batch(info: InformationModel, targets_b: np.ndarray, q0: np.ndarray, too
     err = np.linalg.norm(targets_b - tool_poses(robot, beta_kin, q, None, tool).p, axis=1)
     q[err > IK_TOLERANCE_M] = np.nan
     return q
+
+
+def _hopeless(count: int, tried: int, n: int, budget: int) -> bool:
+    """Whether ``count`` feasible poses in ``tried`` tries project to fewer than n / 2 in ``budget`` tries."""
+    return tried >= EARLY_STOP_TRIES and 2 * count * budget < n * tried
 
 
 def sample_feasible(
@@ -88,6 +97,8 @@ def sample_feasible(
                 count += int(keep.sum())
         if count >= n:
             return Candidates.concat(got).subset(np.arange(n))
+        if _hopeless(count, tried, n, MAX_BATCHES * batch):
+            break
     which = "workspace, tool angle, facing, joint limits" + (", self-collision" if constraints.collision else "")
     raise DesignError(
         f"{constraints.source}: found only {count} feasible poses of {n} wanted in {tried} random tries; "
