@@ -86,3 +86,23 @@ def test_infeasible_workspace_fails_fast(prismatic5, monkeypatch):
     info = InformationModel(robot, nominal_vector(robot), (), None)
     with pytest.raises(DesignError, match="found only 0 feasible poses of 3000"):
         sample_feasible(info, con, 3000, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize(
+    ("toml", "option", "where"),
+    [
+        ("format = true\n", [], "format"),
+        ("[noise]\njoint_sigma = [0, 0, 0, 0, 2.0]\n", [], "noise.joint_sigma"),
+        ("", ["--joint-sigma", "0,0,0,0,2"], "--joint-sigma"),
+        ("", ["--joint-sigma", "0,0,0,0,-1e-3"], "--joint-sigma"),
+    ],
+)
+def test_bad_values_name_their_key_or_option(tmp_path, prismatic5, capsys, toml, option, where):
+    _, robot_file, pool = prismatic5
+    (tmp_path / "d.toml").write_text(toml)
+    argv = ["design", "--robot", robot_file, "--pool", pool, "--constraints", str(tmp_path / "d.toml"), "--n", "12",
+            "--out", str(tmp_path / "p.csv")]
+    assert main(argv + option) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and where in err
+    assert not (tmp_path / "p.csv").exists()

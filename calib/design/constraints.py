@@ -50,6 +50,7 @@ from calib.design.collision import CollisionCheck
 from calib.design.errors import DesignError
 from calib.design.information import PoseFeatures
 from calib.design.spread import Spread
+from calib.identify import JOINT_SIGMA_MAX
 from calib.robot import Robot
 
 FORMAT = 1
@@ -266,7 +267,7 @@ def constraints_from_dict(
             bad = sorted(set(data[name]) - allowed)
             if bad:
                 raise _err(source, name, f"unknown key {bad[0]!r}; allowed keys are {sorted(allowed)}")
-    if "format" in data and data["format"] != FORMAT:
+    if "format" in data and (isinstance(data["format"], bool) or data["format"] != FORMAT):
         raise _err(source, "format", f"expected {FORMAT}, got {data['format']!r}")
     h = robot.n_joints
     n_tools = len(robot.tools)
@@ -339,10 +340,12 @@ def constraints_from_dict(
         v = data["noise"].get("joint_sigma")
         ok = isinstance(v, list) and len(v) == h
         ok = ok and all(
-            not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in v
+            not isinstance(x, bool) and isinstance(x, (int, float)) and 0 <= x <= JOINT_SIGMA_MAX for x in v
         )
         if not ok:
-            raise _err(source, "noise.joint_sigma", f"expected {h} numbers >= 0 [rad or m], got {v!r}")
+            raise _err(
+                source, "noise.joint_sigma", f"expected {h} numbers in [0, {JOINT_SIGMA_MAX:g}] [rad or m], got {v!r}"
+            )
         js = tuple(float(x) for x in v)
     col = None
     if "collision" in data:

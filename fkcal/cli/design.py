@@ -8,6 +8,7 @@ Bad input raises :class:`calib.errors.CalibError` subclasses (the caller exits w
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from fkcal.cli.calibrate import fix_option
 from fkcal.cli.common import (
@@ -20,6 +21,11 @@ from fkcal.cli.common import (
     write_output_json,
     write_output_text,
 )
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from calib.robot import Robot
 
 
 def register(subparsers) -> None:
@@ -47,6 +53,25 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="poses.csv to write (q1..qh,tool)")
     p.add_argument("--json", help="design.json to write (- for stdout)")
     p.set_defaults(func=run)
+
+
+def joint_sigma_option(text: str, robot: Robot) -> np.ndarray:
+    """``--joint-sigma s1,...,sh``: encoder noise per joint [rad or m], each in [0, JOINT_SIGMA_MAX].
+
+    Raises:
+        UsageError: naming the option.
+    """
+    import numpy as np
+
+    from calib.errors import CalibError
+    from calib.identify import check_joint_sigma
+
+    values = np.array(floats(text, robot.n_joints, "--joint-sigma"))
+    try:
+        check_joint_sigma(values, robot)
+    except CalibError as err:
+        raise UsageError(f"--joint-sigma: {err}") from None
+    return values
 
 
 def run(args: argparse.Namespace) -> int:
@@ -78,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     # Command-line values first (cheap, and their errors name the option), then files.
     ct = None if getattr(args, "ct", None) is None else np.array(floats(args.ct, 6, "--ct"))
     sigma_text = getattr(args, "joint_sigma", None)
-    js = None if sigma_text is None else np.array(floats(sigma_text, robot.n_joints, "--joint-sigma"))
+    js = None if sigma_text is None else joint_sigma_option(sigma_text, robot)
     fix = fix_option(getattr(args, "fix", "auto"))
     pool_size = getattr(args, "pool_size", 3000)
     if pool_size < 1:
