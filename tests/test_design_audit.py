@@ -106,3 +106,19 @@ def test_bad_values_name_their_key_or_option(tmp_path, prismatic5, capsys, toml,
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and where in err
     assert not (tmp_path / "p.csv").exists()
+
+
+def test_duplicate_pool_rows_are_one_candidate(tmp_path, prismatic5, capsys):
+    """A pose is measured once (4.7): a pool that repeats its rows gives distinct poses."""
+    _, robot_file, pool = prismatic5
+    lines = Path(pool).read_text().splitlines()
+    (tmp_path / "dup.csv").write_text("\n".join([lines[0]] + lines[1:41] * 4) + "\n")
+    argv = ["design", "--robot", robot_file, "--pool", str(tmp_path / "dup.csv"), "--out", str(tmp_path / "p.csv")]
+    assert main(argv + ["--n", "38", "--json", str(tmp_path / "d.json")]) == 0
+    rows = (tmp_path / "p.csv").read_text().splitlines()[1:]
+    assert len(rows) == 38 and len(set(rows)) == 38
+    doc = json.loads((tmp_path / "d.json").read_text())
+    assert doc["n_candidates"] == 40 and any("duplicate" in w for w in doc["warnings"])
+    capsys.readouterr()
+    assert main(argv + ["--n", "41"]) == 2
+    assert "40" in capsys.readouterr().err

@@ -112,6 +112,13 @@ class DesignResult:
         }
 
 
+def _distinct(cand: Candidates) -> np.ndarray:
+    """Indices of the first row of each distinct pose (q, tool and tau if any), in pool order, shape (K,)."""
+    key = np.column_stack([cand.q, cand.tool] + ([] if cand.tau is None else [cand.tau]))
+    _, first = np.unique(key, axis=0, return_index=True)
+    return np.sort(first)
+
+
 def resolve_fixed(
     robot: Robot,
     beta: np.ndarray,
@@ -199,6 +206,10 @@ def design(
                 f"{int((~ok).sum())} of {pool.n} pool poses violate the constraints{hit} and were dropped"
             )
         candidates = pool.subset(ok)
+        first = _distinct(candidates)
+        if first.size < candidates.n:
+            warnings.append(f"{candidates.n - first.size} duplicate pool rows were dropped (a pose is measured once)")
+            candidates = candidates.subset(first)
         if method == "point" and candidates.tau is not None:
             warnings.append("the point-by-point search moves the joints off the pool's poses, so their torques do "
                             "not apply and were ignored (a compliance design needs --method pool)")
@@ -229,7 +240,7 @@ def design(
         )
     if method == "pool":
         if n > candidates.n:
-            raise DesignError(f"n: {n} poses wanted from a pool of {candidates.n} feasible candidates")
+            raise DesignError(f"n: {n} poses wanted from a pool of {candidates.n} distinct feasible candidates")
         idx = exact_design(Bs, relaxed.weights, n, crit)
         chosen = candidates.subset(idx)
         spread_term = 0.0
