@@ -122,3 +122,14 @@ def test_duplicate_pool_rows_are_one_candidate(tmp_path, prismatic5, capsys):
     capsys.readouterr()
     assert main(argv + ["--n", "41"]) == 2
     assert "40" in capsys.readouterr().err
+
+
+def test_outputs_may_not_share_a_file(tmp_path, prismatic5, capsys):
+    _, robot_file, pool = prismatic5
+    same = str(tmp_path / "o.csv")
+    assert main(["design", "--robot", robot_file, "--pool", pool, "--n", "12", "--out", same, "--json", same]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "--json" in err and "--out" in err
+    assert not Path(same).exists()
+    argv = ["design", "--robot", robot_file, "--pool", pool, "--n", "12", "--out", "/dev/null", "--json", "/dev/null"]
+    assert main(argv) == 0

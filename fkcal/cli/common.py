@@ -123,27 +123,33 @@ def floats(text: str, n: int, what: str) -> list[float]:
 
 def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike | None]) -> None:
     """Refuse, before any work, an output path that is one of the command's inputs (never
-    lose a user's data) or that names a folder (a missing parent folder is created on writing).
+    lose a user's data), that names a folder (a missing parent folder is created on writing),
+    or that another output of the command writes too (the same file, or stdout twice; an
+    existing special file such as /dev/null may take several).
 
     Args:
-        outputs: Option name -> file path (None or "-" are skipped).
+        outputs: Option name -> file path (None is skipped, "-" is stdout).
         inputs: The files the command reads.
 
     Raises:
-        UsageError: an output resolves to an input or is a folder.
+        UsageError: an output resolves to an input, is a folder, or is another output's.
     """
     resolved = {}
     for p in inputs:
         if p is not None and str(p) != "-":
             resolved[os.path.realpath(p)] = str(p)
+    written: dict[str, str] = {}
     for option, path in outputs.items():
-        if path is None or path == "-":
+        if path is None:
             continue
-        real = os.path.realpath(path)
+        real = "-" if path == "-" else os.path.realpath(path)
         if real in resolved:
             raise UsageError(f"{option} {path}: is the input {resolved[real]}; choose another output file")
         if os.path.isdir(real):
             raise UsageError(f"{path}: is a folder; {option} expects a file name")
+        if real in written and (real == "-" or os.path.isfile(real) or not os.path.exists(real)):
+            raise UsageError(f"{option} {path}: {written[real]} writes there too; give each output its own file")
+        written[real] = option
 
 
 COMPACT_ROWS = 5000  # above this many data rows a JSON document is written on one line (C encoder)

@@ -94,8 +94,6 @@ def run(args: argparse.Namespace) -> int:
     inputs = [getattr(args, k, None) for k in ("robot", "pool", "constraints", "prior", "registration")]
     json_path = getattr(args, "json", None)
     check_outputs({"--out": args.out, "--json": json_path}, inputs)
-    if args.out == "-" and json_path == "-":
-        raise UsageError("--out - and --json -: only one output can be stdout; give the other a file name")
     out = console(args.out, json_path)
     robot = load_robot(args.robot)
     if args.pool is None and args.constraints is None:
