@@ -133,3 +133,38 @@ def test_outputs_may_not_share_a_file(tmp_path, prismatic5, capsys):
     assert not Path(same).exists()
     argv = ["design", "--robot", robot_file, "--pool", pool, "--n", "12", "--out", "/dev/null", "--json", "/dev/null"]
     assert main(argv) == 0
+
+
+# ------------------------------------------------------------------ fkcal sweep options
+def test_sweep_refuses_a_repeated_n():
+    from sim.studies.sweep import SweepError, SweepOptions
+
+    with pytest.raises(SweepError, match="--n: 6 is listed twice"):
+        SweepOptions(ns=(6, 10, 6))
+
+
+@pytest.mark.parametrize("text", ["not json\n", "[1]\n"])
+def test_sweep_folder_with_a_foreign_settings_file(tmp_path, capsys, text):
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "sweep.json").write_text(text)
+    assert main(["sweep", "iriss", "--out", str(tmp_path / "s"), "--n", "6", "--seeds", "1", "--design", "random"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "sweep.json" in err
+
+
+def test_sweep_results_file_with_a_bad_row(tmp_path):
+    from sim.studies.sweep import COLUMNS, SweepError, read_results
+
+    path = tmp_path / "results.csv"
+    path.write_text(",".join(COLUMNS) + "\n" + ",".join(["x"] * len(COLUMNS)) + "\n")
+    with pytest.raises(SweepError, match="results.csv, row 2"):
+        read_results(path)
+
+
+def test_sweep_scheduler_address_is_named(tmp_path, capsys):
+    pytest.importorskip("distributed")
+    argv = ["sweep", "iriss", "--out", str(tmp_path / "s"), "--n", "6", "--seeds", "1", "--design", "random",
+            "--scheduler", "notanaddress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "--scheduler" in err

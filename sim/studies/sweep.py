@@ -92,6 +92,9 @@ class SweepOptions:
             raise SweepError("--design: a method is listed twice")
         if not self.ns or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in self.ns):
             raise SweepError(f"--n: expected whole numbers >= 1, got {list(self.ns)}")
+        twice = sorted({n for n in self.ns if self.ns.count(n) > 1})
+        if twice:
+            raise SweepError(f"--n: {twice[0]} is listed twice")
         for name in ("seeds", "n_validation", "workers"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -297,7 +300,14 @@ def read_results(path: Path) -> list[dict]:
         return []
     if tuple(reader.fieldnames) != COLUMNS:
         raise SweepError(f"{path}: not a sweep results file (columns {reader.fieldnames})")
-    return [_parse(r) for r in reader]
+    rows = []
+    for line, record in enumerate(reader, start=2):
+        try:
+            rows.append(_parse(record))
+        except (TypeError, ValueError):
+            raise SweepError(f"{path}, row {line}: not a sweep result ({list(record.values())}); "
+                             "delete the row or use another --out") from None
+    return rows
 
 
 def _append(path: Path, rows: list[dict]) -> None:
@@ -336,11 +346,9 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "sweep.json"
     if settings_path.exists():
-        import json
-
-        old = json.loads(settings_path.read_text())
-        if old.get("settings") != options.fixed_settings:
-            raise SweepError(f"{out}: holds a sweep with settings {old.get('settings')}; this one has "
+        old = _read_settings(settings_path)
+        if old != options.fixed_settings:
+            raise SweepError(f"{out}: holds a sweep with settings {old}; this one has "
                              f"{options.fixed_settings} (use another --out)")
     else:
         atomic_write_text(settings_path, json_text("sweep-settings", {"settings": options.fixed_settings}))
@@ -365,6 +373,23 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
     return summary
 
 
+def _read_settings(path: Path) -> dict | None:
+    """The fixed settings a folder's ``sweep.json`` binds it to.
+
+    Raises:
+        SweepError: the file is not a sweep's settings document.
+    """
+    import json
+
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise SweepError(f"{path}: not a sweep settings file ({err}); use another --out") from None
+    if not isinstance(doc, dict):
+        raise SweepError(f"{path}: not a sweep settings file (expected a JSON object); use another --out")
+    return doc.get("settings")
+
+
 def _execute(options: SweepOptions, tasks: list[tuple]) -> Iterable[list[dict]]:
     """Rows of each task as it finishes: in-process, a local process pool, or Dask."""
     if not tasks:
@@ -374,10 +399,15 @@ def _execute(options: SweepOptions, tasks: list[tuple]) -> Iterable[list[dict]]:
             from distributed import Client, as_completed
         except ImportError:
             raise SweepError("--scheduler needs Dask distributed: pip install 'fkcal[cluster]'") from None
-        with Client(options.scheduler, timeout="30s") as client:
-            futures = [client.submit(run_task, options, *t, pure=False) for t in tasks]
-            for fut in as_completed(futures):
-                yield fut.result()
+        try:
+            client = Client(options.scheduler, timeout="30s")
+        except (OSError, TypeError, ValueError) as err:
+            raise SweepError(f"--scheduler {options.scheduler}: cannot connect ({err}); expected tcp://HOST:8786"
+                             ) from None
+        with client:
+            jobs = [client.submit(run_task, options, *t, pure=False) for t in tasks]
+            for job in as_completed(jobs):
+                yield job.result()
         return
     if options.workers == 1 or len(tasks) == 1:
         for t in tasks:
