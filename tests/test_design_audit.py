@@ -168,3 +168,11 @@ def test_sweep_scheduler_address_is_named(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and "--scheduler" in err
+
+
+def test_sweep_too_few_points_for_a_design_names_n(tmp_path, capsys):
+    argv = ["sweep", "iriss", "--out", str(tmp_path / "s"), "--design", "d-optimal", "--n", "2,3", "--seeds", "1",
+            "--n-validation", "2", "--workers", "1"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("fkcal: error: --n:") and "N_min" in err

@@ -176,8 +176,8 @@ def _sequence(options: SweepOptions, seed: int, design: str, cell, robot, prior_
     n_max = max(options.ns)
     if design == "random":
         return cell.random_points("random", n_max)
+    from calib.design import SingularDesignError, load_constraints
     from calib.design import design as make_design
-    from calib.design import load_constraints
     from calib.parameters import ParameterLayout, ct_from_transform
 
     layout = ParameterLayout.for_robot(robot)
@@ -190,9 +190,12 @@ def _sequence(options: SweepOptions, seed: int, design: str, cell, robot, prior_
         prior = prior_options.prior.beta
         constraints = load_constraints(scene_dir(options.scene) / "design-partial.toml", robot)
         fix = tuple(n for n in layout.names if n not in PARTIAL_FREE)
-    result = make_design(robot, n_max, method="pool" if design == "pool-d" else "point",
-                         criterion=CRITERION[design], constraints=constraints, prior=prior, fix=fix,
-                         seed=seed)
+    try:
+        result = make_design(robot, n_max, method="pool" if design == "pool-d" else "point",
+                             criterion=CRITERION[design], constraints=constraints, prior=prior, fix=fix,
+                             seed=seed)
+    except SingularDesignError as err:
+        raise SweepError(f"--n: max(N) = {n_max} is too few for the {design} design: {err}") from None
     return cell.measure_poses(design, result.poses.q, result.poses.tool)
 
 
