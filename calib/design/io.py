@@ -26,7 +26,7 @@ from calib.io import atomic_write_text
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout
 from calib.prior import PriorError, load_prior
-from calib.robot import Robot
+from calib.robot import MAX_ABS, Robot
 
 
 def load_pool(path: str | Path, robot: Robot) -> Candidates:
@@ -65,6 +65,10 @@ def load_pool(path: str | Path, robot: Robot) -> Candidates:
         if len(row) != len(header):
             raise DesignError(f"{path}, row {line}: {len(row)} fields, header has {len(header)}")
         vals = csv_numbers(row, names, col, str(path), line, DesignError)
+        big = [name for name, v in zip(names, vals, strict=True) if abs(v) > MAX_ABS]
+        if big:
+            raise DesignError(f"{path}, row {line}, column {big[0]}: {vals[names.index(big[0])]:.6g} is not a "
+                              f"plausible SI value (|x| <= {MAX_ABS:g})")
         t = 0
         if "tool" in col:
             cell = row[col["tool"]].strip()
