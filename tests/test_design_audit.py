@@ -176,3 +176,23 @@ def test_sweep_too_few_points_for_a_design_names_n(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith("fkcal: error: --n:") and "N_min" in err
+
+
+def test_pool_torque_out_of_range_names_file_row_and_column(tmp_path, prismatic5, capsys):
+    _, robot_file, pool = prismatic5
+    lines = Path(pool).read_text().splitlines()
+    cells = lines[2].split(",")
+    cells[-1] = "1e9"
+    lines[2] = ",".join(cells)
+    Path(pool).write_text("\n".join(lines) + "\n")
+    assert main(["design", "--robot", robot_file, "--pool", pool, "--n", "12", "--out", str(tmp_path / "p.csv")]) == 2
+    err = capsys.readouterr().err
+    assert f"{pool}, row 3, column tau5" in err and "1e+06" in err
+
+
+def test_pool_smaller_than_n_is_named_before_the_analysis(tmp_path, prismatic5, capsys):
+    _, robot_file, pool = prismatic5
+    lines = Path(pool).read_text().splitlines()
+    Path(pool).write_text("\n".join(lines[:2]) + "\n")
+    assert main(["design", "--robot", robot_file, "--pool", pool, "--n", "12", "--out", str(tmp_path / "p.csv")]) == 2
+    assert "12 poses wanted from a pool of 1" in capsys.readouterr().err

@@ -216,6 +216,8 @@ def design(
             candidates = Candidates(candidates.q, candidates.tool)
     else:
         candidates = sample_feasible(probe, con, pool_size if method == "pool" else SCREEN_SIZE, rng)
+    if method == "pool" and n > candidates.n:
+        raise DesignError(f"n: {n} poses wanted from a pool of {candidates.n} distinct feasible candidates")
     if con.spread is not None and method == "pool":
         warnings.append("the [spread] term applies to the point-by-point method only; ignored")
     fixed = resolve_fixed(robot, beta, candidates, fix, joint_sigma)
@@ -239,8 +241,6 @@ def design(
             f"relaxed solver stopped at equivalence gap {relaxed.gap:.3g} after {relaxed.iterations} iterations"
         )
     if method == "pool":
-        if n > candidates.n:
-            raise DesignError(f"n: {n} poses wanted from a pool of {candidates.n} distinct feasible candidates")
         idx = exact_design(Bs, relaxed.weights, n, crit)
         chosen = candidates.subset(idx)
         spread_term = 0.0
