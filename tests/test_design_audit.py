@@ -196,3 +196,14 @@ def test_pool_smaller_than_n_is_named_before_the_analysis(tmp_path, prismatic5, 
     Path(pool).write_text("\n".join(lines[:2]) + "\n")
     assert main(["design", "--robot", robot_file, "--pool", pool, "--n", "12", "--out", str(tmp_path / "p.csv")]) == 2
     assert "12 poses wanted from a pool of 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["pool", "point"])
+def test_design_toml_tools_restrict_a_given_pool(tmp_path, prismatic5, method):
+    _, robot_file, pool = prismatic5
+    (tmp_path / "d.toml").write_text("tools = [1]\n")
+    js = tmp_path / "d.json"
+    assert main(["design", "--robot", robot_file, "--pool", pool, "--constraints", str(tmp_path / "d.toml"),
+                 "--method", method, "--n", "12", "--out", str(tmp_path / "p.csv"), "--json", str(js)]) == 0
+    doc = json.loads(js.read_text())
+    assert set(doc["tool"]) == {1} and doc["n_candidates"] == 100

@@ -194,13 +194,14 @@ def design(
     warnings: list[str] = [] if con.collision is None else list(con.collision.notes)
     probe = InformationModel(robot, beta, layout.names, None)  # validates beta
     if pool is not None:
-        ok = con.satisfied(pool.q, probe.features(pool))
+        ok = con.satisfied(pool.q, probe.features(pool), pool.tool)
         if not ok.any():
             raise DesignError(f"{con.source}: no pool pose satisfies the constraints at the prior model")
         if not ok.all():
             hit = ""
             if con.collision is not None:
                 plain = np.all(con.evaluate(pool.q, probe.features(pool)) >= 0.0, axis=1)
+                plain &= np.isin(pool.tool, con.tools)
                 hit = f" ({int((plain & ~ok).sum())} of them self-collide)"
             warnings.append(
                 f"{int((~ok).sum())} of {pool.n} pool poses violate the constraints{hit} and were dropped"
@@ -269,7 +270,7 @@ def design(
     eff = d_efficiency(Fs, n * relaxed_d.F)
     cov = np.linalg.inv(F)
     crb = {nm: float(math.sqrt(max(cov[k, k], 0.0))) for k, nm in enumerate(free)}
-    sat = con.satisfied(chosen.q, info.features(chosen))
+    sat = con.satisfied(chosen.q, info.features(chosen), chosen.tool)
     return DesignResult(
         poses=chosen,
         criterion=crit.value,

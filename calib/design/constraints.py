@@ -165,10 +165,13 @@ class Constraints:
             return np.zeros(q.shape[0], dtype=bool)
         return self.collision.collides(q)
 
-    def satisfied(self, q: np.ndarray, feat: PoseFeatures) -> np.ndarray:
-        """Per pose: every constraint holds and, with a collision check, no self-collision,
-        shape (N,) bool (the contact check runs only on poses that pass the others)."""
+    def satisfied(self, q: np.ndarray, feat: PoseFeatures, tool: np.ndarray | None = None) -> np.ndarray:
+        """Per pose: every constraint holds, the tool (if given) is one of :attr:`tools` and,
+        with a collision check, no self-collision, shape (N,) bool (the contact check runs
+        only on poses that pass the others)."""
         ok = np.all(self.evaluate(q, feat) >= 0.0, axis=1)
+        if tool is not None:
+            ok &= np.isin(tool, self.tools)
         if self.collision is not None and ok.any():
             idx = np.flatnonzero(ok)
             ok[idx[self.collision.collides(np.asarray(q)[idx])]] = False
