@@ -112,6 +112,13 @@ class DesignResult:
         }
 
 
+def _distinct(cand: Candidates) -> np.ndarray:
+    """Indices of the first row of each distinct pose (q, tool and tau if any), in pool order, shape (K,)."""
+    key = np.column_stack([cand.q, cand.tool] + ([] if cand.tau is None else [cand.tau]))
+    _, first = np.unique(key, axis=0, return_index=True)
+    return np.sort(first)
+
+
 def resolve_fixed(
     robot: Robot,
     beta: np.ndarray,
@@ -187,20 +194,31 @@ def design(
     warnings: list[str] = [] if con.collision is None else list(con.collision.notes)
     probe = InformationModel(robot, beta, layout.names, None)  # validates beta
     if pool is not None:
-        ok = con.satisfied(pool.q, probe.features(pool))
+        ok = con.satisfied(pool.q, probe.features(pool), pool.tool)
         if not ok.any():
             raise DesignError(f"{con.source}: no pool pose satisfies the constraints at the prior model")
         if not ok.all():
             hit = ""
             if con.collision is not None:
                 plain = np.all(con.evaluate(pool.q, probe.features(pool)) >= 0.0, axis=1)
+                plain &= np.isin(pool.tool, con.tools)
                 hit = f" ({int((plain & ~ok).sum())} of them self-collide)"
             warnings.append(
                 f"{int((~ok).sum())} of {pool.n} pool poses violate the constraints{hit} and were dropped"
             )
         candidates = pool.subset(ok)
+        first = _distinct(candidates)
+        if first.size < candidates.n:
+            warnings.append(f"{candidates.n - first.size} duplicate pool rows were dropped (a pose is measured once)")
+            candidates = candidates.subset(first)
+        if method == "point" and candidates.tau is not None:
+            warnings.append("the point-by-point search moves the joints off the pool's poses, so their torques do "
+                            "not apply and were ignored (a compliance design needs --method pool)")
+            candidates = Candidates(candidates.q, candidates.tool)
     else:
         candidates = sample_feasible(probe, con, pool_size if method == "pool" else SCREEN_SIZE, rng)
+    if method == "pool" and n > candidates.n:
+        raise DesignError(f"n: {n} poses wanted from a pool of {candidates.n} distinct feasible candidates")
     if con.spread is not None and method == "pool":
         warnings.append("the [spread] term applies to the point-by-point method only; ignored")
     fixed = resolve_fixed(robot, beta, candidates, fix, joint_sigma)
@@ -224,8 +242,6 @@ def design(
             f"relaxed solver stopped at equivalence gap {relaxed.gap:.3g} after {relaxed.iterations} iterations"
         )
     if method == "pool":
-        if n > candidates.n:
-            raise DesignError(f"n: {n} poses wanted from a pool of {candidates.n} feasible candidates")
         idx = exact_design(Bs, relaxed.weights, n, crit)
         chosen = candidates.subset(idx)
         spread_term = 0.0
@@ -254,7 +270,7 @@ def design(
     eff = d_efficiency(Fs, n * relaxed_d.F)
     cov = np.linalg.inv(F)
     crb = {nm: float(math.sqrt(max(cov[k, k], 0.0))) for k, nm in enumerate(free)}
-    sat = con.satisfied(chosen.q, info.features(chosen))
+    sat = con.satisfied(chosen.q, info.features(chosen), chosen.tool)
     return DesignResult(
         poses=chosen,
         criterion=crit.value,

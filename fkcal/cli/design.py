@@ -8,9 +8,24 @@ Bad input raises :class:`calib.errors.CalibError` subclasses (the caller exits w
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from fkcal.cli.calibrate import fix_option
-from fkcal.cli.common import check_outputs, floats, positive_int, seed, write_output_json
+from fkcal.cli.common import (
+    UsageError,
+    check_outputs,
+    console,
+    floats,
+    positive_int,
+    seed,
+    write_output_json,
+    write_output_text,
+)
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from calib.robot import Robot
 
 
 def register(subparsers) -> None:
@@ -40,6 +55,25 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def joint_sigma_option(text: str, robot: Robot) -> np.ndarray:
+    """``--joint-sigma s1,...,sh``: encoder noise per joint [rad or m], each in [0, JOINT_SIGMA_MAX].
+
+    Raises:
+        UsageError: naming the option.
+    """
+    import numpy as np
+
+    from calib.errors import CalibError
+    from calib.identify import check_joint_sigma
+
+    values = np.array(floats(text, robot.n_joints, "--joint-sigma"))
+    try:
+        check_joint_sigma(values, robot)
+    except CalibError as err:
+        raise UsageError(f"--joint-sigma: {err}") from None
+    return values
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``fkcal design``; returns 0 (errors raise CalibError subclasses)."""
     import numpy as np
@@ -50,22 +84,24 @@ def run(args: argparse.Namespace) -> int:
         design,
         load_constraints,
         load_pool,
+        poses_csv,
         prior_from_ct,
         prior_from_registration,
         prior_from_result,
-        write_poses,
     )
     from calib.robot import load_robot
 
     inputs = [getattr(args, k, None) for k in ("robot", "pool", "constraints", "prior", "registration")]
-    check_outputs({"--out": args.out, "--json": getattr(args, "json", None)}, inputs)
+    json_path = getattr(args, "json", None)
+    check_outputs({"--out": args.out, "--json": json_path}, inputs)
+    out = console(args.out, json_path)
     robot = load_robot(args.robot)
     if args.pool is None and args.constraints is None:
         raise DesignError("design: give --pool P.csv, --constraints design.toml, or both")
     # Command-line values first (cheap, and their errors name the option), then files.
     ct = None if getattr(args, "ct", None) is None else np.array(floats(args.ct, 6, "--ct"))
     sigma_text = getattr(args, "joint_sigma", None)
-    js = None if sigma_text is None else np.array(floats(sigma_text, robot.n_joints, "--joint-sigma"))
+    js = None if sigma_text is None else joint_sigma_option(sigma_text, robot)
     fix = fix_option(getattr(args, "fix", "auto"))
     pool_size = getattr(args, "pool_size", 3000)
     if pool_size < 1:
@@ -94,17 +130,18 @@ def run(args: argparse.Namespace) -> int:
         seed=getattr(args, "seed", 0),
         pool_size=pool_size,
     )
-    write_poses(args.out, result.poses, robot)
-    if getattr(args, "json", None):
-        write_output_json(args.json, "design", result.to_json())
     print(f"{robot.name}: {result.n} poses by {result.method} design from {result.n_candidates} candidates "
-          f"(N_min {result.n_min}, {len(result.free)} free parameters)")
+          f"(N_min {result.n_min}, {len(result.free)} free parameters)", file=out)
     print(f"{result.criterion}-criterion {result.value:.6g} (relaxed optimum x N: {result.relaxed_value:.6g}); "
-          f"log det F {result.log_det:.6g}")
+          f"log det F {result.log_det:.6g}", file=out)
     print(f"Kiefer-Wolfowitz gap {result.kw_gap:.3g}; D-efficiency {result.d_efficiency:.4f}; "
-          f"constraints met at {sum(result.constraints_satisfied)}/{result.n} poses")
-    print("fixed: " + (", ".join(result.fixed) or "none"))
+          f"constraints met at {sum(result.constraints_satisfied)}/{result.n} poses", file=out)
+    print("fixed: " + (", ".join(result.fixed) or "none"), file=out)
     for w in result.warnings:
-        print(f"warning: {w}")
-    print(f"wrote {args.out}" + (f" and {args.json}" if getattr(args, "json", None) else ""))
+        print(f"warning: {w}", file=out)
+    write_output_text(args.out, poses_csv(result.poses, robot), out)
+    if json_path:
+        write_output_json(json_path, "design", result.to_json())
+        if json_path != "-":
+            print(f"wrote {json_path}", file=out)
     return 0
