@@ -6,8 +6,9 @@ upper case intrinsic (R = R_A(a) R_B(b) R_C(c) for "ABC"), lower case extrinsic
 (R = R_c(c) R_b(b) R_a(a) for "abc"); quaternions are scalar-last (x, y, z, w).
 
 This module reproduces those functions on Python floats for one rotation, with scipy's
-own algorithms, so every number is what scipy gives (to rounding; tests/test_rotations.py
-compares them):
+own algorithms and operation order, so every number is what scipy 1.17 gives to the last
+bit (tests/test_rotations.py compares them; calibrations then reproduce the releases that
+called scipy):
 
 * matrix -> quaternion: Shepperd's method in scipy's branch order, then normalized;
 * Euler angles -> quaternion: the product of the elementary quaternions;
@@ -137,8 +138,11 @@ def quat_from_euler(seq: str, angles) -> Quaternion:
 
 
 def elementary_matrix(axis: int, angle: float) -> np.ndarray:
-    """Rotation by ``angle`` [rad] about coordinate axis 0, 1 or 2 (x, y, z), shape (3, 3)."""
-    return matrix_from_quat(_elementary(axis, float(angle)))
+    """Rotation by ``angle`` [rad] about coordinate axis 0, 1 or 2 (x, y, z), shape (3, 3),
+    as ``Rotation.from_rotvec(angle * e_axis).as_matrix()`` to the last bit."""
+    v = [0.0, 0.0, 0.0]
+    v[axis] = float(angle)
+    return matrix_from_rotvec(v)
 
 
 def matrix_from_rotvec(rotvec) -> np.ndarray:
@@ -183,7 +187,8 @@ def euler_from_quat(q: Quaternion, seq: str) -> np.ndarray:
         a, b, c, d = qw - q[j], q[i] + q[k] * sign, q[j] + qw, q[k] * sign - q[i]
     half_sum = math.atan2(b, a)
     half_diff = math.atan2(d, c)
-    angles = [0.0, 2 * math.atan2(math.hypot(c, d), math.hypot(a, b)), 0.0]
+    # libm's hypot, as scipy's compiled code (math.hypot is rounded differently)
+    angles = [0.0, 2 * math.atan2(float(np.hypot(c, d)), float(np.hypot(a, b))), 0.0]
     first, third = (2, 0) if intrinsic else (0, 2)
     near_zero = abs(angles[1]) <= GIMBAL_TOLERANCE
     near_pi = abs(angles[1] - math.pi) <= GIMBAL_TOLERANCE
@@ -197,7 +202,12 @@ def euler_from_quat(q: Quaternion, seq: str) -> np.ndarray:
     if not symmetric:
         angles[third] *= sign
         angles[1] -= math.pi / 2
-    return (np.array(angles) + math.pi) % (2 * math.pi) - math.pi
+    for n, v in enumerate(angles):  # into [-pi, pi] by one turn at most, as scipy (no rounding of in-range angles)
+        if v < -math.pi:
+            angles[n] = v + 2 * math.pi
+        elif v > math.pi:
+            angles[n] = v - 2 * math.pi
+    return np.array(angles)
 
 
 def euler_from_matrix(R: np.ndarray, seq: str) -> np.ndarray:

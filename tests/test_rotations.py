@@ -91,3 +91,23 @@ def test_rotation_vectors_and_angles_are_scipy_s(rng):
             np.testing.assert_allclose(matrix_from_rotvec(v), Rotation.from_rotvec(v).as_matrix(), rtol=0, atol=1e-15)
             R = Rotation.from_rotvec(v).as_matrix()
             assert rotation_angle(R) == pytest.approx(Rotation.from_matrix(R).magnitude(), rel=1e-9, abs=1e-15)
+
+
+@pytest.mark.parametrize("seq", SEQUENCES)
+def test_conversions_are_scipy_s_to_the_last_bit(seq, rng):
+    """Bit-identical, not only close: a calibration or a design that ends at the rounding
+    floor reproduces its scipy-era result only so (a wrap by modulo and Python's own hypot
+    moved the last bit of 3 in 4 Euler angles, which changed the regression sweep's D-optimal
+    designs at N = 6)."""
+    from calib.rotations import elementary_matrix, matrix_from_rotvec
+
+    for R in Rotation.random(300, random_state=rng.integers(1 << 31)).as_matrix():
+        assert np.array_equal(euler_from_matrix(R, seq), _scipy_euler(R, seq))
+        assert np.array_equal(np.array(quat_from_matrix(R)), Rotation.from_matrix(R).as_quat())
+    for _ in range(300):
+        angles = rng.uniform(-np.pi, np.pi, 3)
+        assert np.array_equal(matrix_from_euler(seq, angles), Rotation.from_euler(seq, angles).as_matrix())
+        axis, angle = int(rng.integers(3)), float(rng.uniform(-4, 4))
+        assert np.array_equal(elementary_matrix(axis, angle), Rotation.from_rotvec(angle * np.eye(3)[axis]).as_matrix())
+        v = rng.normal(size=3)
+        assert np.array_equal(matrix_from_rotvec(v), Rotation.from_rotvec(v).as_matrix())
