@@ -488,8 +488,13 @@ def test_nested_ct_is_the_registration_at_the_estimate(monkeypatch, case):
     registration at the estimate, and a converged plain solve registers only at nominal."""
     robot, data, _ = bench_problem(0)
     solver = SolverOptions()
-    if case == "last_trial_rejected":  # no stopping rule: the steps after the 4th are rejected
-        solver = SolverOptions(eps_f=0.0, eps_g=0.0, eps_beta=0.0, max_iterations=6)
+    if case == "last_trial_rejected":
+        # No stopping rule: at the optimum, whether a trial lowers the cost is decided by
+        # rounding, so take the first iteration cap whose last trial is rejected.
+        for cap in range(5, 30):
+            solver = SolverOptions(eps_f=0.0, eps_g=0.0, eps_beta=0.0, max_iterations=cap)
+            if not calibrate(robot, data, CalibrationOptions(fix=BENCH_FIXED, solver=solver)).solve.history[-1].accepted:
+                break
     if case == "huber":
         p = data.p.copy()
         p[[5, 40, 100]] += 0.02
@@ -506,7 +511,7 @@ def test_nested_ct_is_the_registration_at_the_estimate(monkeypatch, case):
     res = calibrate(robot, data, options)
     monkeypatch.undo()
     if case == "last_trial_rejected":
-        assert [h.accepted for h in res.solve.history][-2:] == [False, False]
+        assert not res.solve.history[-1].accepted
     weights = np.array([row["weight"] for row in res.rows]) if case == "huber" else None
     n_kin = ParameterLayout.for_robot(robot).n_kin
     reg = CalibrationModel(robot, data, weights).register(res.beta[:n_kin])
