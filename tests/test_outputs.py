@@ -97,3 +97,20 @@ def test_simulate_refuses_a_non_empty_folder(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty; use --force" in err[0]
     assert (out / "notes.txt").read_text() == "mine\n"
+
+
+def test_a_dash_output_is_not_announced_as_a_file(files, tmp_path, capsys):
+    """``--out -`` / ``--json -`` print the JSON on stdout and never say "wrote -" on the console."""
+    robot, data = str(files / "robot.toml"), str(files / "cal.csv")
+    model = tmp_path / "calibrated.toml"
+    result = tmp_path / "result.json"
+    assert main(["calibrate", "--robot", robot, "--data", data, "--out", str(result)]) == 0
+    assert main(["export", str(result), "--robot", robot, "--format", "toml", "--out", str(model)]) == 0
+    capsys.readouterr()
+    for argv in (["calibrate", "--robot", robot, "--data", data, "--out", "-"],
+                 ["identifiability", "--robot", robot, "--data", data, "--json", "-"],
+                 ["validate", "--model", str(model), "--data", data, "--out", "-"]):
+        assert main(argv) == 0, argv
+        captured = capsys.readouterr()
+        assert json.loads(captured.out)["format"].startswith("fkcal."), argv
+        assert "wrote" not in captured.err + captured.out.splitlines()[-1], (argv, captured.err)

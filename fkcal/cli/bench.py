@@ -39,8 +39,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         result["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f"peak memory {result['peak_memory_mb']:.0f} MB; {result['machine']}; {result['date']}", file=out)
     if args.json:
-        write_output_json(args.json, "bench", result)
-        print(f"wrote {args.json}", file=out)
+        write_output_json(args.json, "bench", result, out)
     return 0
 
 

@@ -206,8 +206,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     for warning in result.warnings:
         print(f"warning: {warning}", file=out)
     if args.out:
-        write_output_json(args.out, "result", result.to_json(), n_rows=data.n_poses)
-        print(f"wrote {args.out}", file=out)
+        write_output_json(args.out, "result", result.to_json(), out, n_rows=data.n_poses)
     if result.code is Status.LOCAL_MINIMUM_SUSPECTED:
         print(f"fkcal: local minimum suspected ({result.status}); the result is not a calibration",
               file=sys.stderr)
@@ -265,8 +264,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
         print(f"variance-bias (3.50): fixing {', '.join(vb.names)} {verdict} every MSE (value {vb.value:.3g})",
               file=out)
     if args.json:
-        write_output_json(args.json, "identifiability", report.to_json())
-        print(f"wrote {args.json}", file=out)
+        write_output_json(args.json, "identifiability", report.to_json(), out)
     return 0
 
 

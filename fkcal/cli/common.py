@@ -159,9 +159,10 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
 COMPACT_ROWS = 5000  # above this many data rows a JSON document is written on one line (C encoder)
 
 
-def write_output_json(path: str, kind: str, payload: dict[str, Any], n_rows: int = 0) -> None:
-    """Write a JSON document (``"format": "fkcal.<kind>/1"``) to a file, or to stdout for ``-``;
-    compact (one line) when it carries more than :data:`COMPACT_ROWS` data rows."""
+def write_output_json(path: str, kind: str, payload: dict[str, Any], out, n_rows: int = 0) -> None:
+    """Write a JSON document (``"format": "fkcal.<kind>/1"``) to a file and say so on ``out``,
+    or to stdout for ``-`` (then nothing is announced); compact (one line) when it carries
+    more than :data:`COMPACT_ROWS` data rows."""
     from calib.io import json_text, write_json
 
     compact = n_rows > COMPACT_ROWS
@@ -169,6 +170,7 @@ def write_output_json(path: str, kind: str, payload: dict[str, Any], n_rows: int
         sys.stdout.write(json_text(kind, payload, compact=compact))
         return
     write_json(path, kind, payload, compact=compact)
+    print(f"wrote {path}", file=out)
 
 
 def write_output_text(path: str, text: str, out) -> None:

@@ -141,7 +141,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {w}", file=out)
     write_output_text(args.out, poses_csv(result.poses, robot), out)
     if json_path:
-        write_output_json(json_path, "design", result.to_json())
-        if json_path != "-":
-            print(f"wrote {json_path}", file=out)
+        write_output_json(json_path, "design", result.to_json(), out)
     return 0

@@ -63,8 +63,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
         print(f"tool {name}: moved {v.tool_shift_m[name] * 1e3:.4f} mm, turned "
               f"{np.rad2deg(v.tool_rotation_rad[name]):.4f} deg from the model's", file=out)
     if args.out:
-        write_output_json(args.out, VALIDATION_FORMAT, v.to_json(robot, str(args.model), str(args.data)))
-        print(f"wrote {args.out}", file=out)
+        write_output_json(args.out, VALIDATION_FORMAT, v.to_json(robot, str(args.model), str(args.data)), out)
     return 0
 
 

@@ -35,9 +35,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
 
         print(f"wrote {bscan_overlay_png(vol, loc, args.png, options)}", file=out)
     if args.json:
-        write_output_json(args.json, "localization", loc.to_dict())
-        if args.json != "-":
-            print(f"wrote {args.json}", file=out)
+        write_output_json(args.json, "localization", loc.to_dict(), out)
     return 0
 
 
@@ -76,9 +74,7 @@ def cmd_oct_precision(args: argparse.Namespace) -> int:
               f"axis), axis {np.rad2deg(res['axis_bias_rad']):.4f} deg (thesis 7.1.1: 15 um, 0.035 deg scatter)",
               file=out)
     if args.json:
-        write_output_json(args.json, "oct-precision", result)
-        if args.json != "-":
-            print(f"wrote {args.json}", file=out)
+        write_output_json(args.json, "oct-precision", result, out)
     return 0
 
 
