@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run one command; return its exit code (never raises for bad input)."""
     from calib.errors import CalibError, RegistrationError
+    from fkcal import allocator
+
+    allocator.keep_freed_memory()  # freed blocks reused, not faulted in again (fkcal/allocator.py)
 
     parser = build_parser()
     args = parser.parse_args(argv)
