@@ -114,3 +114,24 @@ def test_a_dash_output_is_not_announced_as_a_file(files, tmp_path, capsys):
         captured = capsys.readouterr()
         assert json.loads(captured.out)["format"].startswith("fkcal."), argv
         assert "wrote" not in captured.err + captured.out.splitlines()[-1], (argv, captured.err)
+
+
+def _without_wall_times(doc: dict) -> dict:
+    doc = {k: v for k, v in doc.items() if k not in ("time_s", "jacobian_time_s")}
+    doc["history"] = [{k: v for k, v in h.items() if k != "time_s"} for h in doc["history"]]
+    return doc
+
+
+def test_the_same_seed_gives_the_same_result_but_for_the_wall_times(files, tmp_path, capsys):
+    """README "Reproducibility": with a bootstrap and folds drawn from --seed, two runs differ
+    only in the documented wall-time keys; another seed draws other resamples."""
+    texts = []
+    for name, s in (("a", 5), ("b", 5), ("c", 6)):
+        out = tmp_path / f"{name}.json"
+        assert main(["calibrate", "--robot", str(files / "robot.toml"), "--data", str(files / "cal.csv"),
+                     "--bootstrap", "8", "--cv", "3", "--seed", str(s), "--out", str(out)]) == 0
+        texts.append(out.read_text())
+    capsys.readouterr()
+    a, b, c = (_without_wall_times(json.loads(t)) for t in texts)
+    assert json.dumps(a) == json.dumps(b)
+    assert a["std_bootstrap"] != c["std_bootstrap"] and a["params"] == c["params"]
