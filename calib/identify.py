@@ -641,7 +641,7 @@ def calibrate(
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
-                    jacobian=(r_final, J), prediction=pred)
+                    jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable)
     warnings += diag.warnings
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free)
     if suspected and diag.outliers and options.loss == "linear":

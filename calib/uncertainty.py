@@ -412,6 +412,7 @@ def diagnose(
     seed: int = 0,
     jacobian: tuple[np.ndarray, np.ndarray] | None = None,
     prediction: Prediction | None = None,
+    unidentifiable: tuple[str, ...] = (),
 ) -> Diagnostics:
     """Everything of issue 13 items 4-5 after a solve, from the generic scheme's Jacobian.
 
@@ -427,6 +428,9 @@ def diagnose(
         jacobian: The whitened residual and generic Jacobian of the free parameters at
             ``beta`` if the caller has them (saves one evaluation on large data sets).
         prediction: The model's prediction of ``data`` at ``beta`` if the caller has it.
+        unidentifiable: Names the covariance (:func:`calib.covariance.uncertainty`, rule 3.43)
+            put in the null space: their sandwich and bootstrap std are inf as well, even
+            where this module's own null-space test would pass them.
 
     Returns:
         The :class:`Diagnostics`.
@@ -443,7 +447,8 @@ def diagnose(
     # One pass over J and one eigendecomposition for the sandwich, the null space and the leverage.
     normal = normal_inverse(weighted_normal_matrix(J, block, weights))
     cov = sandwich_covariance(r, J, groups, block, weights, inverse=normal.inverse)
-    null = normal.null  # unbounded variance: inf (JSON null)
+    # Unbounded variance: inf (JSON null); also for what the covariance's rule (3.43) finds.
+    null = normal.null | np.isin(np.asarray(names), list(unidentifiable))
     std = np.where(null, math.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
     std_sandwich = dict(zip(names, std.tolist(), strict=True))
     t = standardized_residuals(r, J, block, r_eff, weights, inverse=normal.inverse)

@@ -1,0 +1,63 @@
+"""Audit of the CLI on robots and data sets unlike the scenes' (7-DOF, prismatic, SCARA-like,
+1-2 joints, no tools, many tools, P/PZ/T, every Euler sequence): each test is a defect found
+through the documented commands, small data, well under 2 s."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
+
+from calib.data import measurements_to_csv
+from calib.robot import robot_to_toml
+from fkcal.cli import main
+
+
+def run(argv, capsys):
+    """main(argv) in-process: (exit code, stdout, stderr lines incl. warnings)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            code = main([str(a) for a in argv])
+        except SystemExit as exc:  # argparse
+            code = exc.code
+    out, err = capsys.readouterr()
+    shown = [w for w in caught if not issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning))]
+    lines = err.splitlines() + [f"{w.category.__name__}: {w.message}" for w in shown]
+    assert "Traceback" not in err and "internal error" not in err, err
+    return code, out, lines
+
+
+def write_problem(tmp_path, robot, n=40, seed=1, torques=True, zero_torques=False, name="cal"):
+    """robot.toml and a noisy CSV measured from a perturbed truth (calib's own model)."""
+    rng = np.random.default_rng(seed)
+    beta = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, n)
+    tau = None
+    if torques:
+        tau = np.zeros(q.shape) if zero_torques else rng.normal(0, 20, q.shape)
+    tool = rng.integers(0, len(robot.tools), n)
+    data = synthesize(robot, beta, q, tau, tool, rng, noise=True)
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    (tmp_path / f"{name}.csv").write_text(measurements_to_csv(data, robot))
+    return tmp_path / "robot.toml", tmp_path / f"{name}.csv"
+
+
+def test_unidentifiable_parameter_gets_no_finite_sandwich_or_bootstrap_sigma(tmp_path, capsys):
+    # 7R, --fix none, torques all zero: the C's, d1/theta1 (base) and the extended last link's
+    # group are in the null space. std was null for all of them, but std_sandwich (and
+    # std_bootstrap) used another null-space rule and gave alpha7 a finite sigma.
+    robot = random_robot(np.random.default_rng(1), "RRRRRRR", n_tools=2)
+    robot_path, csv = write_problem(tmp_path, robot, zero_torques=True)
+    out = tmp_path / "result.json"
+    code, _, _ = run(["calibrate", "--robot", robot_path, "--data", csv, "--fix", "none",
+                      "--bootstrap", "3", "--out", out], capsys)
+    assert code in (0, 3)
+    res = json.loads(out.read_text())
+    unknown = [n for n, s in res["std"].items() if s is None]
+    assert "alpha7" in unknown
+    for key in ("std_apriori", "std_sandwich", "std_bootstrap"):
+        finite = [n for n in unknown if res[key][n] is not None]
+        assert not finite, f"{key} finite for unidentifiable {finite}"
