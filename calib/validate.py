@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from calib.data import Measurements, validate
-from calib.errors import ParameterError
+from calib.errors import DataError, ParameterError
 from calib.frames import rpy_of
 from calib.kinematics import tool_poses
 from calib.metrics import residual_metrics
@@ -103,6 +103,26 @@ def _tool_increment(kind: str) -> int:
     return {"P": 0, "PZ": 2, "T": 3}[kind]
 
 
+# Smallest singular value of the column-scaled tool re-fit Jacobian, relative to the largest,
+# below which a tool parameter is taken as undetermined (CT absorbs it). Measured with the
+# central differences below: 5e-11 to 1e-10 for an exact null space (one joint, or R + P,
+# with one tool), 3e-3 for a nearly all-parallel (SCARA-like) calibrated robot, 0.86-0.99
+# for generic 6-7 joint arms.
+TOOL_REFIT_NULL = 1e-6
+
+
+def _undetermined_tools(fun, x: np.ndarray, names: tuple[str, ...], n_per: int) -> list[str]:
+    """Tools whose re-fitted parameters lie in the null space of the re-fit at ``x``."""
+    h = 1e-5  # m and rad: central differences, truncation ~h^2, far above rounding
+    J = np.stack([(fun(x + h * e) - fun(x - h * e)) / (2 * h) for e in np.eye(x.size)], axis=1)
+    norms = np.linalg.norm(J, axis=0)
+    zero = norms <= 1e-12 * max(norms.max(initial=0.0), np.finfo(float).tiny)
+    _, S, Vt = np.linalg.svd(J / np.where(zero, 1.0, norms), full_matrices=False)
+    null = (S < TOOL_REFIT_NULL * S[0]) if S.size else np.zeros(0, bool)
+    share = (Vt[null] ** 2).sum(axis=0) + zero  # a parameter's squared share in the null space
+    return [n for k, n in enumerate(names) if (share[k * n_per : (k + 1) * n_per] > 1e-3).any()]
+
+
 def _apply(T: np.ndarray, x: np.ndarray) -> np.ndarray:
     """T_flange_tool moved by x = (dx, dy, dz [m, flange frame], rotation vector [rad, tool frame])."""
     out = T.copy()
@@ -128,6 +148,7 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
     Raises:
         ParameterError: an unknown ``refit``.
         RegistrationError: the data cannot fix T_cmm_base.
+        DataError: ``ct+tools`` and the data cannot tell a re-fitted tool frame from CT.
     """
     if refit not in REFIT_CHOICES:
         raise ParameterError(f"refit: unknown choice {refit!r}; expected one of {', '.join(REFIT_CHOICES)}")
@@ -150,8 +171,18 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
                 new[k] = Tool(tools[k].name, _apply(tools[k].T_flange_tool, x[n * n_per : (n + 1) * n_per]))
             return replace(robot, tools=tuple(new))
 
-        sol = least_squares(lambda x: _predict(moved(x), beta_kin, data)[1], np.zeros(n_per * len(used_idx)),
+        def residual(x: np.ndarray) -> np.ndarray:
+            return _predict(moved(x), beta_kin, data)[1]
+
+        sol = least_squares(residual, np.zeros(n_per * len(used_idx)),
                             method="lm", x_scale="jac", ftol=1e-15, xtol=1e-15, gtol=1e-15)
+        undetermined = _undetermined_tools(residual, sol.x, used, n_per)
+        if undetermined:
+            raise DataError(
+                f"{data.source}: --refit ct+tools: these data cannot tell tool {', '.join(undetermined)} from the "
+                f"device transform (the re-fit is singular, its tool offsets arbitrary); use --refit ct, or "
+                "measure with more tools or more joints moving"
+            )
         robot = moved(sol.x)
         for k in used_idx:
             a, b = tools[k].T_flange_tool, robot.tools[k].T_flange_tool

@@ -5,9 +5,11 @@ through the documented commands, small data, well under 2 s."""
 from __future__ import annotations
 
 import json
+import re
 import warnings
 
 import numpy as np
+import pytest
 from conftest import perturbed_truth, random_configs, random_robot, synthesize
 
 from calib.data import measurements_to_csv
@@ -61,3 +63,25 @@ def test_unidentifiable_parameter_gets_no_finite_sandwich_or_bootstrap_sigma(tmp
     for key in ("std_apriori", "std_sandwich", "std_bootstrap"):
         finite = [n for n in unknown if res[key][n] is not None]
         assert not finite, f"{key} finite for unidentifiable {finite}"
+
+
+def one_line_error(code, lines, *patterns):
+    assert code == 2, lines
+    assert len(lines) == 1, "stderr must be exactly one line:\n" + "\n".join(lines)
+    for p in patterns:
+        assert re.search(p, lines[0]), f"{p!r} not in {lines[0]!r}"
+    return lines[0]
+
+
+@pytest.mark.parametrize("kinds", ["R", "RP"])
+def test_validate_refit_tools_refuses_a_tool_frame_the_data_cannot_determine(tmp_path, capsys, kinds):
+    # One joint (a circle) or a revolute + a prismatic joint with one tool: CT and the tool
+    # offset are not separable; the re-fit reported "tool t0: moved 1.97 mm" for a tool that
+    # had not moved (an arbitrary point of the null space), exit 0.
+    robot = random_robot(np.random.default_rng(1), kinds, n_tools=1, compliance=False, extended=False)
+    robot_path, csv = write_problem(tmp_path, robot, n=30, torques=False)
+    code, _, lines = run(["validate", "--model", robot_path, "--data", csv, "--refit", "ct+tools"], capsys)
+    one_line_error(code, lines, re.escape(str(csv)), "ct\\+tools", "t0", "--refit ct")
+    # --refit ct on the same data is fine
+    code, out, lines = run(["validate", "--model", robot_path, "--data", csv], capsys)
+    assert code == 0, lines
