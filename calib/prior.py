@@ -37,6 +37,8 @@ class Prior:
             NaN rows/columns for what it could not determine.
         T_cmm_base: The result's device-to-base transform, shape (4, 4).
         source: The file it came from.
+        converged: The result's ``converged`` (True when the file has none).
+        status: The result's ``status`` ("" when the file has none).
     """
 
     beta: np.ndarray
@@ -44,6 +46,15 @@ class Prior:
     covariance: np.ndarray
     T_cmm_base: np.ndarray
     source: str
+    converged: bool = True
+    status: str = ""
+
+    def not_converged_warning(self) -> str | None:
+        """A one-line warning for a result that did not converge, else None."""
+        if self.converged:
+            return None
+        return (f"warning: {self.source} did not converge ({self.status or 'converged: false'}): "
+                "its values are not a calibration")
 
     def covariance_of(self, names: list[str] | tuple[str, ...]) -> np.ndarray:
         """Covariance of ``names`` (zero for those the result held fixed), shape (k, k)."""
@@ -109,7 +120,11 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
         raise PriorError(f"{path}: T_cmm_base: expected a finite 4 x 4 matrix")
     if "T_cmm_base" in doc:
         _check_ct(beta[layout.ct], T, robot.measurement.euler, path)
-    return Prior(beta, tuple(free), cov, T, str(path))
+    converged = doc.get("converged", True)
+    if not isinstance(converged, bool):
+        raise PriorError(f"{path}: converged: expected true or false, got {converged!r}")
+    status = doc.get("status", "")
+    return Prior(beta, tuple(free), cov, T, str(path), converged, status if isinstance(status, str) else "")
 
 
 # The result's CT parameters against its own T_cmm_base [m, rad]: scipy's Euler angles within

@@ -85,3 +85,22 @@ def test_validate_refit_tools_refuses_a_tool_frame_the_data_cannot_determine(tmp
     # --refit ct on the same data is fine
     code, out, lines = run(["validate", "--model", robot_path, "--data", csv], capsys)
     assert code == 0, lines
+
+
+def test_export_and_prior_of_a_result_that_did_not_converge_say_so(tmp_path, capsys):
+    # calibrate exits 3 ("the result is not a calibration"), but export turned that result
+    # into a calibrated robot file, URDF or MJCF with exit 0 and not a word about it.
+    robot = random_robot(np.random.default_rng(2), "RRRR", n_tools=2, compliance=False)
+    robot_path, csv = write_problem(tmp_path, robot, n=30, torques=False)
+    res = tmp_path / "result.json"
+    code, _, _ = run(["calibrate", "--robot", robot_path, "--data", csv, "--max-iterations", "1",
+                      "--out", res], capsys)
+    assert code == 3 and json.loads(res.read_text())["converged"] is False
+    for fmt in ("toml", "urdf", "mjcf"):
+        code, _, lines = run(["export", res, "--robot", robot_path, "--format", fmt,
+                              "--out", tmp_path / f"cal.{fmt}"], capsys)
+        assert code == 0, lines
+        assert any(re.search(f"warning: {re.escape(str(res))}.*did not converge", ln) for ln in lines), lines
+    code, _, lines = run(["calibrate", "--robot", robot_path, "--data", csv, "--prior", res, "--free", "a2"], capsys)
+    assert code == 0, lines
+    assert any(re.search(f"warning: {re.escape(str(res))}.*did not converge", ln) for ln in lines), lines

@@ -156,6 +156,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     validation = load_measurements(args.validate, robot) if args.validate else None
     free = free_option(args, robot)
     prior = None if args.prior is None else load_prior(args.prior, robot)
+    if prior is not None and prior.not_converged_warning():
+        print(prior.not_converged_warning(), file=sys.stderr)
     # A partial calibration holds CT at the prior's value: the generic scheme (7.2.3).
     scheme = args.scheme or ("generic" if free is not None and not all(n in free for n in CT_NAMES) else "nested")
     fix = args.fix if args.fix is not None else ("none" if args.free is not None else "auto")
@@ -281,6 +283,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     out = console(args.out)
     robot = load_robot(args.robot)
     prior = load_prior(args.result, robot)
+    if prior.not_converged_warning():
+        print(prior.not_converged_warning(), file=sys.stderr)
     if args.format == "toml":
         text = calibrated_robot_toml(robot, prior)
         robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
