@@ -70,6 +70,15 @@ class Measurements:
         )
 
 
+def _column_name(array: str, index: int, robot: Robot) -> str:
+    """The CSV column of entry ``index`` of one row of a :class:`Measurements` array."""
+    if array in ("q", "tau"):
+        return f"{array}{index + 1}"
+    if array == "p":
+        return "p" + "xyz"[index]
+    return robot.measurement.kind.axes[index // 3] + "xyz"[index % 3]  # directions, (nd, 3) per row
+
+
 def validate(data: Measurements, robot: Robot) -> None:
     """Check a :class:`Measurements` against the robot.
 
@@ -94,10 +103,13 @@ def validate(data: Measurements, robot: Robot) -> None:
         bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1)
         if bad.any():
             raise DataError(f"{src}, row {rows[np.argmax(bad)]}: non-finite value in {name}")
-        big = (np.abs(arr.reshape(arr.shape[0], -1)) > MAX_ABS).any(axis=1)
+        flat = arr.reshape(arr.shape[0], -1)
+        big = (np.abs(flat) > MAX_ABS).any(axis=1)
         if big.any():
-            raise DataError(f"{src}, row {rows[np.argmax(big)]}: a value in {name} is not a plausible SI value "
-                            f"(|x| <= {MAX_ABS:g})")
+            row = int(np.argmax(big))
+            col = int(np.argmax(np.abs(flat[row]) > MAX_ABS))
+            raise DataError(f"{src}, row {rows[row]}: a value in {name} is not a plausible SI value (column "
+                            f"{_column_name(name, col, robot)}: {flat[row, col]:.6g}; expected |x| <= {MAX_ABS:g})")
     n_tools = len(robot.tools)
     bad = (data.tool < 0) | (data.tool >= n_tools)
     if bad.any():

@@ -104,3 +104,18 @@ def test_export_and_prior_of_a_result_that_did_not_converge_say_so(tmp_path, cap
     code, _, lines = run(["calibrate", "--robot", robot_path, "--data", csv, "--prior", res, "--free", "a2"], capsys)
     assert code == 0, lines
     assert any(re.search(f"warning: {re.escape(str(res))}.*did not converge", ln) for ln in lines), lines
+
+
+@pytest.mark.parametrize(("column", "value"), [("q2", "1e7"), ("tau3", "-2e6"), ("py", "1e7"), ("zz", "1e300")])
+def test_an_implausible_csv_value_names_its_column(tmp_path, capsys, column, value):
+    # "row 4: a value in q is not a plausible SI value" named the row but not the column.
+    robot = random_robot(np.random.default_rng(3), "RRPRR", n_tools=2, kind="PZ")
+    robot_path, csv = write_problem(tmp_path, robot, n=20)
+    lines = csv.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[3].split(",")
+    cells[header.index(column)] = value
+    lines[3] = ",".join(cells)
+    csv.write_text("\n".join(lines) + "\n")
+    code, _, err = run(["calibrate", "--robot", robot_path, "--data", csv], capsys)
+    one_line_error(code, err, re.escape(str(csv)), "row 4", f"column {column}\\b", "1e\\+06")
