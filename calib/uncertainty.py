@@ -64,6 +64,30 @@ def configurations(q: np.ndarray) -> np.ndarray:
     return labels
 
 
+def repeated_rows(data: Measurements) -> np.ndarray:
+    """Indices of the rows identical in every value to an earlier row (copies, not re-measurements).
+
+    Rows are bucketed by an exact integer hash of their bits (wrapping uint64 arithmetic, so
+    the same bits give the same hash in any order; ~50 ms for 200,000 rows, where a
+    lexicographic sort of ~20 columns takes 1 s), then compared in full.
+
+    Returns:
+        Row indices in data order, shape (k,).
+    """
+    parts = [data.q, data.tool[:, None].astype(float), data.p, data.directions.reshape(data.n_poses, -1)]
+    if data.tau is not None:
+        parts.append(data.tau)
+    M = np.ascontiguousarray(np.hstack(parts), dtype=np.float64)
+    bits = M.view(np.uint64)
+    mult = (np.arange(1, bits.shape[1] + 1, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)) | np.uint64(1)
+    with np.errstate(over="ignore"):
+        h = (bits * mult).sum(axis=1, dtype=np.uint64)
+    order = np.argsort(h, kind="stable")  # equal rows: data order, the first one first
+    cand = np.flatnonzero(h[order[1:]] == h[order[:-1]])
+    same = np.all(M[order[cand + 1]] == M[order[cand]], axis=1)
+    return np.sort(order[cand[same] + 1])
+
+
 def sandwich_covariance(
     r: np.ndarray,
     J: np.ndarray,
@@ -462,6 +486,14 @@ def diagnose(
     )
     outliers = tuple(int(ln) for ln in lines[flagged])
     warnings = []
+    repeated = repeated_rows(data)
+    if repeated.size:
+        shown = ", ".join(str(x) for x in lines[repeated][:20]) + (" ..." if repeated.size > 20 else "")
+        warnings.append(
+            f"{repeated.size} row(s) of {data.source} repeat an earlier row exactly (joints, torques, tool and "
+            f"reading), file line(s) {shown}: a repeated measurement has its own noise, so these look copied; "
+            "each copy counts as a new measurement and shrinks every sigma"
+        )
     if outliers:
         shown = ", ".join(str(x) for x in outliers[:20]) + (" ..." if len(outliers) > 20 else "")
         warnings.append(

@@ -119,3 +119,23 @@ def test_an_implausible_csv_value_names_its_column(tmp_path, capsys, column, val
     csv.write_text("\n".join(lines) + "\n")
     code, _, err = run(["calibrate", "--robot", robot_path, "--data", csv], capsys)
     one_line_error(code, err, re.escape(str(csv)), "row 4", f"column {column}\\b", "1e\\+06")
+
+
+def test_calibrate_warns_about_rows_that_repeat_an_earlier_row_exactly(tmp_path, capsys):
+    # A copied row (same joints, tool and reading to the last digit) counted as an independent
+    # measurement: every sigma shrank by sqrt(2) for a doubled file without a word (and a file of
+    # one row copied 30 times, T device, gave exit 0 with no warning and CT "known" to 1e-15 m).
+    robot = random_robot(np.random.default_rng(4), "RRRRR", n_tools=2, compliance=False, kind="T")
+    robot_path, csv = write_problem(tmp_path, robot, n=20, torques=False)
+    lines = csv.read_text().splitlines()
+    doubled = tmp_path / "doubled.csv"
+    doubled.write_text("\n".join(lines + lines[1:4]) + "\n")  # rows 22-24 repeat rows 2-4
+    out = tmp_path / "result.json"
+    code, stdout, err = run(["calibrate", "--robot", robot_path, "--data", doubled, "--out", out], capsys)
+    assert code == 0, err
+    warn = [w for w in json.loads(out.read_text())["warnings"] if "repeat" in w]
+    assert len(warn) == 1 and re.search(r"3 row\(s\).*22, 23, 24", warn[0]), warn
+    assert "warning: " + warn[0] in stdout
+    # the original file has no such warning
+    code, stdout, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--out", out], capsys)
+    assert code == 0 and not [w for w in json.loads(out.read_text())["warnings"] if "repeat" in w]
