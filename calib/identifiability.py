@@ -371,6 +371,8 @@ def _redundant_cause(model: CalibrationModel, beta: np.ndarray, name: str) -> st
         tau = model.data.tau
         if tau is None:
             return "no joint torques in the data: compliance cannot act (5.18)"
+        if np.all(np.abs(tau) < TAU_ZERO):
+            return "the joint torques are zero in every row of the data: compliance cannot act (5.18)"
         if np.all(np.abs(tau[:, i - 1]) < TAU_ZERO):
             return f"joint {i} carries no torque in any pose: its axis is parallel to gravity (6.2)"
         return f"joint {i}'s torque does not move any measured quantity"

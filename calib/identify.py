@@ -40,6 +40,7 @@ from calib.covariance import SCALED_CRB_WARNING, uncertainty, with_prior_uncerta
 from calib.data import Measurements
 from calib.errors import DataError, InsufficientDataError, ParameterError
 from calib.identifiability import (
+    TAU_ZERO,
     TOL_SINGULAR,
     IdentifiabilityReport,
     analyze,
@@ -558,14 +559,20 @@ def calibrate(
     check_joint_sigma(options.joint_sigma, robot)
     warnings = []
     compliant = [n for n, k in zip(layout.names, layout.kinds, strict=True) if k == "compliance"]
-    if compliant and data.tau is None:
+    # Torque columns zero in every row for every compliant joint (a logging failure) are no torques.
+    zero_tau = compliant and data.tau is not None and bool(
+        np.all(np.abs(data.tau[:, [j.compliance for j in robot.joints]]) < TAU_ZERO))
+    if compliant and (data.tau is None or zero_tau):
+        cols = f"tau1..tau{robot.n_joints}"
+        what = f"the torque columns {cols} are zero in every row" if zero_tau else f"no torque columns {cols}"
         if options.params == "ct+dh+c":
             raise DataError(
-                f"{data.source}: no torque columns tau1..tau{robot.n_joints}, but --params ct+dh+c asks for the "
+                f"{data.source}: {what}, but --params ct+dh+c asks for the "
                 f"compliance of joints {', '.join(compliant)}; add the torques or use --params ct+dh"
             )
+        has = f": the torque columns {cols} are zero in every row" if zero_tau else f" has no torque columns {cols}"
         warnings.append(
-            f"{data.source} has no torque columns tau1..tau{robot.n_joints}: the compliance parameters "
+            f"{data.source}{has}: the compliance parameters "
             f"{', '.join(compliant)} cannot act and are not identified (the robot file declares them)"
         )
     # Checked before the automatic fixes too: they resolve dependencies, not missing data.

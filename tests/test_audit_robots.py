@@ -139,3 +139,22 @@ def test_calibrate_warns_about_rows_that_repeat_an_earlier_row_exactly(tmp_path,
     # the original file has no such warning
     code, stdout, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--out", out], capsys)
     assert code == 0 and not [w for w in json.loads(out.read_text())["warnings"] if "repeat" in w]
+
+
+def test_torque_columns_all_zero_on_a_compliant_robot_are_treated_as_missing_torques(tmp_path, capsys):
+    # Without torque columns, a compliant robot warns that C cannot act, and --params ct+dh+c
+    # is exit 2 (README). Torque columns that are zero in every row (a logging failure) are
+    # the same data, but C was fixed silently and --params ct+dh+c went on with exit 0.
+    robot = random_robot(np.random.default_rng(5), "RRRR", n_tools=2)
+    robot_path, csv = write_problem(tmp_path, robot, n=30, zero_torques=True)
+    out = tmp_path / "result.json"
+    code, stdout, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--out", out], capsys)
+    assert code == 0, err
+    warn = [w for w in json.loads(out.read_text())["warnings"] if "torque" in w]
+    assert len(warn) == 1 and str(csv) in warn[0] and "C1, C2, C3, C4" in warn[0], warn
+    code, _, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--params", "ct+dh+c"], capsys)
+    one_line_error(code, err, re.escape(str(csv)), "tau1..tau4", "zero", "ct\\+dh\\+c")
+    code, _, err = run(["identifiability", "--robot", robot_path, "--data", csv, "--json", out], capsys)
+    assert code == 0, err
+    causes = json.dumps(json.loads(out.read_text())["redundant_causes"])
+    assert "parallel to gravity" not in causes and "zero in every row" in causes
