@@ -115,7 +115,10 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
         cov = np.zeros((len(free), len(free)))
     if cov.shape != (len(free), len(free)):
         raise PriorError(f"{path}: covariance has shape {cov.shape}, expected {len(free)} x {len(free)} (free)")
-    T = np.array(doc.get("T_cmm_base", np.eye(4).tolist()), dtype=float)
+    try:
+        T = np.array(doc.get("T_cmm_base", np.eye(4).tolist()), dtype=float)
+    except (TypeError, ValueError):  # strings, nulls, ragged rows
+        T = np.full(1, np.nan)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise PriorError(f"{path}: T_cmm_base: expected a finite 4 x 4 matrix")
     if "T_cmm_base" in doc:

@@ -158,3 +158,19 @@ def test_torque_columns_all_zero_on_a_compliant_robot_are_treated_as_missing_tor
     assert code == 0, err
     causes = json.dumps(json.loads(out.read_text())["redundant_causes"])
     assert "parallel to gravity" not in causes and "zero in every row" in causes
+
+
+@pytest.mark.parametrize("T", ["x", [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, "a"]], [[1, 2], [3]]])
+def test_export_of_a_result_with_a_non_numeric_T_cmm_base_is_bad_input(tmp_path, capsys, T):
+    # load_prior converted T_cmm_base with np.array(..., dtype=float) unguarded:
+    # "fkcal: internal error (ValueError: could not convert string to float: 'x')", exit 1.
+    robot = random_robot(np.random.default_rng(6), "RR", n_tools=1, compliance=False)
+    robot_path, csv = write_problem(tmp_path, robot, n=20, torques=False)
+    res = tmp_path / "result.json"
+    code, _, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--out", res], capsys)
+    assert code == 0, err
+    doc = json.loads(res.read_text())
+    doc["T_cmm_base"] = T
+    res.write_text(json.dumps(doc))
+    code, _, err = run(["export", res, "--robot", robot_path, "--out", tmp_path / "cal.toml"], capsys)
+    one_line_error(code, err, re.escape(str(res)), "T_cmm_base")
