@@ -47,9 +47,18 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], object]) 
         The path written (as given).
 
     Raises:
-        OSError: the folder is not writable; the error names ``path``.
+        OSError: the folder is not writable, the disk is full, ...; the error names ``path``.
     """
-    given = Path(path)
+    try:
+        return _atomic_write(Path(path), write)
+    except OSError as err:  # name the target, not a temporary file (or nothing: a device's write)
+        if err.filename == str(path):
+            raise
+        raise OSError(err.errno, err.strerror or str(err), str(path)) from None
+
+
+def _atomic_write(given: Path, write: Callable[[IO[bytes]], object]) -> Path:
+    """:func:`atomic_write` without the naming of its errors."""
     target = Path(os.path.realpath(given)) if given.is_symlink() else given
     try:
         st = os.stat(target)
@@ -67,10 +76,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], object]) 
             write(fh)
             fh.flush()
             os.fsync(fh.fileno())
-        try:
-            os.replace(tmp, target)
-        except OSError as err:  # name the target, not the temporary file
-            raise OSError(err.errno, err.strerror, str(given)) from None
+        os.replace(tmp, target)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import re
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -174,3 +175,13 @@ def test_export_of_a_result_with_a_non_numeric_T_cmm_base_is_bad_input(tmp_path,
     res.write_text(json.dumps(doc))
     code, _, err = run(["export", res, "--robot", robot_path, "--out", tmp_path / "cal.toml"], capsys)
     one_line_error(code, err, re.escape(str(res)), "T_cmm_base")
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_a_failed_write_names_the_output_file(tmp_path, capsys):
+    # "fkcal: error: No space left on device": which file? (a special file is written in place,
+    # and its write error carried no file name; a temporary file's error named the temporary.)
+    robot = random_robot(np.random.default_rng(6), "RR", n_tools=1, compliance=False)
+    robot_path, csv = write_problem(tmp_path, robot, n=20, torques=False)
+    code, _, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--out", "/dev/full"], capsys)
+    one_line_error(code, err, "/dev/full", "No space left")
