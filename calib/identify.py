@@ -58,6 +58,10 @@ from calib.uncertainty import CrossValidation, Refit, diagnose, json_std, scheme
 SCHEMES = ("nested", "generic")
 # A variance factor S / (N r - n) this far above 1 cannot come from the stated noise.
 VARIANCE_FACTOR_WARNING = 100.0
+# Below this, with the chi-square test's lower tail under LOCAL_MINIMUM_P, the stated noise is
+# too large for the data (sigma overstated by more than sqrt(2), e.g. a unit mistake): large data
+# sets alone (vf 0.99 is significant at 6e5 dof) do not warn.
+VARIANCE_FACTOR_LOW = 0.5
 JACOBIANS = ("exact", "fd")
 LOCAL_MINIMUM_P = 1e-6
 """Upper-tail level of the chi-square test of the final cost S against N r - n dof."""
@@ -658,6 +662,8 @@ def calibrate(
             f"the final cost is implausible for the stated noise ({reason}), and {len(diag.outliers)} rows are "
             "flagged as outliers: their blunders dominate it. Check those rows, or use --loss huber"
         )
+    low = dof > 0 and variance_factor < VARIANCE_FACTOR_LOW  # then the lower tail 1 - sf loses nothing
+    p_low = 1.0 - chi2_sf(variance_factor * dof, dof) if low else 1.0
     if suspected:
         code, status = Status.LOCAL_MINIMUM_SUSPECTED, f"local minimum suspected after {sol.status}: {reason}"
         warnings.append(
@@ -674,6 +680,13 @@ def calibrate(
         warnings.append(
             f"residuals are far above the noise model (variance factor {variance_factor:.3g}): a local minimum "
             "(try the nested scheme or a better CT guess), sigma_p/sigma_z too small, or unmodeled errors"
+        )
+    elif p_low < LOCAL_MINIMUM_P:
+        warnings.append(
+            f"residuals are far below the noise model (variance factor {variance_factor:.3g}, chi-square lower tail "
+            f"p = {p_low:.2g} < {LOCAL_MINIMUM_P:g}): sigma_p/sigma_z are larger "
+            "than the data's noise (a unit mistake? both are in m and rad), or rows are copied; std is rescaled by "
+            "the variance factor, but std_apriori and the weighting w = sigma_p / sigma_z use the stated values"
         )
     if unc.unidentifiable:
         groups = "; ".join("{" + ", ".join(g) + "}" for g in unc.groups)

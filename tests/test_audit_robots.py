@@ -185,3 +185,23 @@ def test_a_failed_write_names_the_output_file(tmp_path, capsys):
     robot_path, csv = write_problem(tmp_path, robot, n=20, torques=False)
     code, _, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--out", "/dev/full"], capsys)
     one_line_error(code, err, "/dev/full", "No space left")
+
+
+def test_calibrate_warns_when_the_residuals_are_far_below_the_stated_noise(tmp_path, capsys):
+    # sigma_p written 1000x too large (0.02: "20 um" in mm): the positions no longer count and the
+    # variance factor falls to 0.3 (PZ; 1e-6 with a P device), chi-square lower tail ~1e-13, exit 0
+    # and no warning; std_apriori is 1000x too large and the weighting w = sigma_p / sigma_z wrong.
+    # Far above the noise warned (and exit 3); far below said nothing.
+    robot = random_robot(np.random.default_rng(7), "RRRRR", n_tools=2, compliance=False, kind="PZ")
+    robot_path, csv = write_problem(tmp_path, robot, n=30, torques=False)
+    out = tmp_path / "result.json"
+    code, _, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--out", out], capsys)
+    assert code == 0, err
+    assert not [w for w in json.loads(out.read_text())["warnings"] if "far below" in w]
+    robot_path.write_text(robot_path.read_text().replace("sigma_p = 2e-05", "sigma_p = 0.02"))
+    code, stdout, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--out", out], capsys)
+    res = json.loads(out.read_text())
+    assert code == 0 and res["variance_factor"] < 0.5, err
+    warn = [w for w in res["warnings"] if "far below the noise model" in w]
+    assert len(warn) == 1 and "sigma_p" in warn[0] and "unit" in warn[0], res["warnings"]
+    assert "warning: " + warn[0] in stdout
