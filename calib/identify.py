@@ -45,6 +45,7 @@ from calib.identifiability import (
     IdentifiabilityReport,
     analyze,
 )
+from calib.kinematics import tool_poses
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
 from calib.parameters import ct_from_transform
@@ -302,6 +303,26 @@ class CalibrationResult:
             "std_conditional": self.std_conditional or None,
         }
         return _finite_or_none(out)
+
+
+UNIT_SPREAD_RATIO = 10.0
+"""Measured points spreading this many times wider (or narrower) about their centroid than the
+model puts them: no geometry error does that (a rigid CT keeps the spread); a unit mistake
+does (mm read as m: 1000)."""
+
+
+def spread_warning(robot: Robot, beta_kin: np.ndarray, data: Measurements) -> str | None:
+    """A warning when the measured points' spread is off the model's by a unit-like factor, else None."""
+    poses = tool_poses(robot, beta_kin, data.q, data.tau, data.tool)
+    model = float(np.sqrt(np.mean(np.sum((poses.p - poses.p.mean(axis=0)) ** 2, axis=1))))
+    measured = float(np.sqrt(np.mean(np.sum((data.p - data.p.mean(axis=0)) ** 2, axis=1))))
+    if not (model > 0 and measured > 0):
+        return None
+    ratio = measured / model
+    if 1 / UNIT_SPREAD_RATIO < ratio < UNIT_SPREAD_RATIO:
+        return None
+    return (f"{data.source}: the measured points spread {ratio:.3g} times as wide about their centroid as the robot "
+            "file's kinematics put them: a unit mistake? (fkcal reads m; points in mm give 1000)")
 
 
 def initial_parameters(model: CalibrationModel) -> np.ndarray:
@@ -579,6 +600,10 @@ def calibrate(
             f"{data.source}{has}: the compliance parameters "
             f"{', '.join(compliant)} cannot act and are not identified (the robot file declares them)"
         )
+    for checked in (data,) if validation is None else (data, validation):
+        unit = spread_warning(robot, layout.nominal_kinematic(robot), checked)
+        if unit:
+            warnings.append(unit)
     # Checked before the automatic fixes too: they resolve dependencies, not missing data.
     pre_fixed = set(layout.parameter_set_fixed(options.params) if options.params else ())
     if isinstance(options.fix, tuple):

@@ -205,3 +205,27 @@ def test_calibrate_warns_when_the_residuals_are_far_below_the_stated_noise(tmp_p
     warn = [w for w in res["warnings"] if "far below the noise model" in w]
     assert len(warn) == 1 and "sigma_p" in warn[0] and "unit" in warn[0], res["warnings"]
     assert "warning: " + warn[0] in stdout
+
+
+def test_calibrate_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys):
+    # Points in mm: exit 3 with "local minimum suspected ... the nested scheme avoids it" (the nested
+    # scheme was in use) and not a word about units; a validation set in mm: exit 0, no warning.
+    robot = random_robot(np.random.default_rng(8), "RRRR", n_tools=2, compliance=False)
+    robot_path, csv = write_problem(tmp_path, robot, n=30, torques=False)
+    _, val = write_problem(tmp_path, robot, n=20, seed=2, torques=False, name="val")
+    mm = tmp_path / "mm.csv"
+    rows = [ln.split(",") for ln in val.read_text().splitlines()]
+    cols = [rows[0].index(c) for c in ("px", "py", "pz")]
+    for r in rows[1:]:
+        for c in cols:
+            r[c] = repr(float(r[c]) * 1000.0)
+    mm.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    out = tmp_path / "result.json"
+    code, stdout, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--validate", mm, "--out", out], capsys)
+    assert code == 0, err
+    warn = [w for w in json.loads(out.read_text())["warnings"] if "unit" in w]
+    assert len(warn) == 1 and str(mm) in warn[0] and re.search(r"\b1e\+03 times|\b1000 times", warn[0]), warn
+    code, stdout, err = run(["calibrate", "--robot", robot_path, "--data", mm, "--out", out], capsys)
+    assert code == 3, err
+    warn = [w for w in json.loads(out.read_text())["warnings"] if "unit" in w]
+    assert len(warn) == 1 and str(mm) in warn[0], json.loads(out.read_text())["warnings"]
