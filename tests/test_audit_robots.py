@@ -229,3 +229,19 @@ def test_calibrate_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys)
     assert code == 3, err
     warn = [w for w in json.loads(out.read_text())["warnings"] if "unit" in w]
     assert len(warn) == 1 and str(mm) in warn[0], json.loads(out.read_text())["warnings"]
+
+
+def test_validate_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys):
+    # validate on points in mm: "position rms 957534 mm", exit 0, no hint at the cause.
+    robot = random_robot(np.random.default_rng(8), "RRRR", n_tools=2, compliance=False)
+    robot_path, csv = write_problem(tmp_path, robot, n=20, torques=False)
+    rows = [ln.split(",") for ln in csv.read_text().splitlines()]
+    for r in rows[1:]:
+        for c in [rows[0].index(c) for c in ("px", "py", "pz")]:
+            r[c] = repr(float(r[c]) * 1000.0)
+    mm = tmp_path / "mm.csv"
+    mm.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    code, _, err = run(["validate", "--model", robot_path, "--data", csv], capsys)
+    assert code == 0 and not err, err
+    code, _, err = run(["validate", "--model", robot_path, "--data", mm], capsys)
+    assert code == 0 and len(err) == 1 and re.search(f"^warning: {re.escape(str(mm))}: .*unit", err[0]), err
