@@ -40,10 +40,12 @@ from calib.covariance import SCALED_CRB_WARNING, uncertainty, with_prior_uncerta
 from calib.data import Measurements
 from calib.errors import DataError, InsufficientDataError, ParameterError
 from calib.identifiability import (
+    TAU_ZERO,
     TOL_SINGULAR,
     IdentifiabilityReport,
     analyze,
 )
+from calib.kinematics import tool_poses
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
 from calib.parameters import ct_from_transform
@@ -57,6 +59,10 @@ from calib.uncertainty import CrossValidation, Refit, diagnose, json_std, scheme
 SCHEMES = ("nested", "generic")
 # A variance factor S / (N r - n) this far above 1 cannot come from the stated noise.
 VARIANCE_FACTOR_WARNING = 100.0
+# Below this, with the chi-square test's lower tail under LOCAL_MINIMUM_P, the stated noise is
+# too large for the data (sigma overstated by more than sqrt(2), e.g. a unit mistake): large data
+# sets alone (vf 0.99 is significant at 6e5 dof) do not warn.
+VARIANCE_FACTOR_LOW = 0.5
 JACOBIANS = ("exact", "fd")
 LOCAL_MINIMUM_P = 1e-6
 """Upper-tail level of the chi-square test of the final cost S against N r - n dof."""
@@ -297,6 +303,26 @@ class CalibrationResult:
             "std_conditional": self.std_conditional or None,
         }
         return _finite_or_none(out)
+
+
+UNIT_SPREAD_RATIO = 10.0
+"""Measured points spreading this many times wider (or narrower) about their centroid than the
+model puts them: no geometry error does that (a rigid CT keeps the spread); a unit mistake
+does (mm read as m: 1000)."""
+
+
+def spread_warning(robot: Robot, beta_kin: np.ndarray, data: Measurements) -> str | None:
+    """A warning when the measured points' spread is off the model's by a unit-like factor, else None."""
+    poses = tool_poses(robot, beta_kin, data.q, data.tau, data.tool)
+    model = float(np.sqrt(np.mean(np.sum((poses.p - poses.p.mean(axis=0)) ** 2, axis=1))))
+    measured = float(np.sqrt(np.mean(np.sum((data.p - data.p.mean(axis=0)) ** 2, axis=1))))
+    if not (model > 0 and measured > 0):
+        return None
+    ratio = measured / model
+    if 1 / UNIT_SPREAD_RATIO < ratio < UNIT_SPREAD_RATIO:
+        return None
+    return (f"{data.source}: the measured points spread {ratio:.3g} times as wide about their centroid as the robot "
+            "file's kinematics put them: a unit mistake? (fkcal reads m; points in mm give 1000)")
 
 
 def initial_parameters(model: CalibrationModel) -> np.ndarray:
@@ -558,16 +584,26 @@ def calibrate(
     check_joint_sigma(options.joint_sigma, robot)
     warnings = []
     compliant = [n for n, k in zip(layout.names, layout.kinds, strict=True) if k == "compliance"]
-    if compliant and data.tau is None:
+    # Torque columns zero in every row for every compliant joint (a logging failure) are no torques.
+    zero_tau = compliant and data.tau is not None and bool(
+        np.all(np.abs(data.tau[:, [j.compliance for j in robot.joints]]) < TAU_ZERO))
+    if compliant and (data.tau is None or zero_tau):
+        cols = f"tau1..tau{robot.n_joints}"
+        what = f"the torque columns {cols} are zero in every row" if zero_tau else f"no torque columns {cols}"
         if options.params == "ct+dh+c":
             raise DataError(
-                f"{data.source}: no torque columns tau1..tau{robot.n_joints}, but --params ct+dh+c asks for the "
+                f"{data.source}: {what}, but --params ct+dh+c asks for the "
                 f"compliance of joints {', '.join(compliant)}; add the torques or use --params ct+dh"
             )
+        has = f": the torque columns {cols} are zero in every row" if zero_tau else f" has no torque columns {cols}"
         warnings.append(
-            f"{data.source} has no torque columns tau1..tau{robot.n_joints}: the compliance parameters "
+            f"{data.source}{has}: the compliance parameters "
             f"{', '.join(compliant)} cannot act and are not identified (the robot file declares them)"
         )
+    for checked in (data,) if validation is None else (data, validation):
+        unit = spread_warning(robot, layout.nominal_kinematic(robot), checked)
+        if unit:
+            warnings.append(unit)
     # Checked before the automatic fixes too: they resolve dependencies, not missing data.
     pre_fixed = set(layout.parameter_set_fixed(options.params) if options.params else ())
     if isinstance(options.fix, tuple):
@@ -641,7 +677,7 @@ def calibrate(
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
-                    jacobian=(r_final, J), prediction=pred)
+                    jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable)
     warnings += diag.warnings
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free)
     if suspected and diag.outliers and options.loss == "linear":
@@ -651,6 +687,8 @@ def calibrate(
             f"the final cost is implausible for the stated noise ({reason}), and {len(diag.outliers)} rows are "
             "flagged as outliers: their blunders dominate it. Check those rows, or use --loss huber"
         )
+    low = dof > 0 and variance_factor < VARIANCE_FACTOR_LOW  # then the lower tail 1 - sf loses nothing
+    p_low = 1.0 - chi2_sf(variance_factor * dof, dof) if low else 1.0
     if suspected:
         code, status = Status.LOCAL_MINIMUM_SUSPECTED, f"local minimum suspected after {sol.status}: {reason}"
         warnings.append(
@@ -667,6 +705,13 @@ def calibrate(
         warnings.append(
             f"residuals are far above the noise model (variance factor {variance_factor:.3g}): a local minimum "
             "(try the nested scheme or a better CT guess), sigma_p/sigma_z too small, or unmodeled errors"
+        )
+    elif p_low < LOCAL_MINIMUM_P:
+        warnings.append(
+            f"residuals are far below the noise model (variance factor {variance_factor:.3g}, chi-square lower tail "
+            f"p = {p_low:.2g} < {LOCAL_MINIMUM_P:g}): sigma_p/sigma_z are larger "
+            "than the data's noise (a unit mistake? both are in m and rad), or rows are copied; std is rescaled by "
+            "the variance factor, but std_apriori and the weighting w = sigma_p / sigma_z use the stated values"
         )
     if unc.unidentifiable:
         groups = "; ".join("{" + ", ".join(g) + "}" for g in unc.groups)
