@@ -311,11 +311,19 @@ model puts them: no geometry error does that (a rigid CT keeps the spread); a un
 does (mm read as m: 1000)."""
 
 
+SPREAD_ROWS = 4096
+"""Rows the spread check looks at, evenly spaced through the file: a spread is a mean, and a
+factor of 10 needs no more (the whole of 200,000 rows cost 0.55 s of forward kinematics)."""
+
+
 def spread_warning(robot: Robot, beta_kin: np.ndarray, data: Measurements) -> str | None:
     """A warning when the measured points' spread is off the model's by a unit-like factor, else None."""
-    poses = tool_poses(robot, beta_kin, data.q, data.tau, data.tool)
+    rows = np.unique(np.linspace(0, data.n_poses - 1, min(data.n_poses, SPREAD_ROWS)).astype(int))
+    tau = None if data.tau is None else data.tau[rows]
+    poses = tool_poses(robot, beta_kin, data.q[rows], tau, data.tool[rows])
+    p = data.p[rows]
     model = float(np.sqrt(np.mean(np.sum((poses.p - poses.p.mean(axis=0)) ** 2, axis=1))))
-    measured = float(np.sqrt(np.mean(np.sum((data.p - data.p.mean(axis=0)) ** 2, axis=1))))
+    measured = float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1))))
     if not (model > 0 and measured > 0):
         return None
     ratio = measured / model
