@@ -699,10 +699,13 @@ def calibrate(
     p_low = 1.0 - chi2_sf(variance_factor * dof, dof) if low else 1.0
     if suspected:
         code, status = Status.LOCAL_MINIMUM_SUSPECTED, f"local minimum suspected after {sol.status}: {reason}"
-        warnings.append(
-            f"local minimum suspected: {reason}. The nested scheme (CT in closed form) or the generic scheme "
-            "from the registration-based CT guess (the default: no --ct-guess) avoids it"
-        )
+        if options.scheme == "nested":  # CT was already in closed form: the cost has other causes
+            advice = ("the nested scheme (CT in closed form) was used, so check the robot file's nominal geometry "
+                      "(the start), the data's units, sigma_p/sigma_z, and for unmodeled errors")
+        else:
+            advice = ("the nested scheme (CT in closed form) or the generic scheme from the registration-based CT "
+                      "guess (the default: no --ct-guess) avoids it")
+        warnings.append(f"local minimum suspected: {reason}. {advice[0].upper()}{advice[1:]}")
     elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING and diag.outliers and options.loss == "linear":
         warnings.append(
             f"residuals are far above the noise model (variance factor {variance_factor:.3g}) and "

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import re
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -245,3 +246,19 @@ def test_validate_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys):
     assert code == 0 and not err, err
     code, _, err = run(["validate", "--model", robot_path, "--data", mm], capsys)
     assert code == 0 and len(err) == 1 and re.search(f"^warning: {re.escape(str(mm))}: .*unit", err[0]), err
+
+
+
+
+def test_local_minimum_advice_does_not_recommend_the_scheme_in_use(tmp_path, capsys):
+    # A cost far above the stated noise (sigma_p 1 nm for 20 um data) with the default nested
+    # scheme: the warning advised "the nested scheme (CT in closed form) ... avoids it".
+    robot = random_robot(np.random.default_rng(8), "RRRR", n_tools=2, compliance=False)
+    robot_path, csv = write_problem(tmp_path, robot, n=30, torques=False)
+    robot_path.write_text(robot_to_toml(replace(robot, measurement=replace(robot.measurement, sigma_p=1e-9))))
+    out = tmp_path / "result.json"
+    code, _, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--out", out], capsys)
+    res = json.loads(out.read_text())
+    assert code == 3 and res["scheme"] == "nested" and res["status"] == "local_minimum_suspected", err
+    warn = [w for w in res["warnings"] if w.startswith("local minimum suspected")]
+    assert len(warn) == 1 and "nested scheme (CT in closed form) was used" in warn[0] and "avoids it" not in warn[0]
