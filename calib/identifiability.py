@@ -358,6 +358,13 @@ def _group_cause(model: CalibrationModel, names: tuple[str, ...], gimbal_lock: b
             f"partial measurement of the last link (5.3.4, Table 5.2): a {robot.measurement.kind} device with "
             f"{len(set(model.data.tool.tolist()))} tool(s) cannot place the flange frame"
         )
+    q = model.data.q
+    for i, j in enumerate(robot.joints, start=1):
+        own = {f"d{i}", f"theta{i}", f"a{i}", f"alpha{i}", f"C{i}"}
+        if q.shape[0] and float(np.ptp(q[:, i - 1])) == 0.0 and own & set(names):
+            unit = "m" if j.kind == "prismatic" else "rad"
+            causes.append(f"joint {i} never moves in the data (q{i} = {q[0, i - 1]:.6g} {unit} in every row): "
+                          "its axis is not seen, its link is a fixed transform with too many parameters; move it")
     if not causes:
         causes.append("no known structural case: practical non-identifiability; spread the poses and torques (5.3)")
     return "; ".join(causes)

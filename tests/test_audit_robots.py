@@ -262,3 +262,21 @@ def test_local_minimum_advice_does_not_recommend_the_scheme_in_use(tmp_path, cap
     assert code == 3 and res["scheme"] == "nested" and res["status"] == "local_minimum_suspected", err
     warn = [w for w in res["warnings"] if w.startswith("local minimum suspected")]
     assert len(warn) == 1 and "nested scheme (CT in closed form) was used" in warn[0] and "avoids it" not in warn[0]
+
+
+def test_a_joint_that_never_moves_is_named_as_the_cause(tmp_path, capsys):
+    # The group of a joint held still in every pose read "no known structural case".
+    robot = random_robot(np.random.default_rng(3), "RRRRRR", compliance=False)
+    rng = np.random.default_rng(4)
+    beta = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 60)
+    q[:, 2] = 0.3  # joint 3 locked
+    tool = rng.integers(0, len(robot.tools), 60)
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    csv = tmp_path / "cal.csv"
+    csv.write_text(measurements_to_csv(synthesize(robot, beta, q, None, tool, rng, noise=True), robot))
+    code, stdout, err = run(["identifiability", "--robot", tmp_path / "robot.toml", "--data", csv], capsys)
+    assert code == 0, err
+    groups = [ln for ln in stdout.splitlines() if ln.startswith("dependent")]
+    assert any("joint 3 never moves in the data (q3 = 0.3 rad in every row)" in g for g in groups), stdout
+    assert not any("no known structural case" in g and "joint 3" in g for g in groups), groups
