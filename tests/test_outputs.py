@@ -135,3 +135,20 @@ def test_the_same_seed_gives_the_same_result_but_for_the_wall_times(files, tmp_p
     a, b, c = (_without_wall_times(json.loads(t)) for t in texts)
     assert json.dumps(a) == json.dumps(b)
     assert a["std_bootstrap"] != c["std_bootstrap"] and a["params"] == c["params"]
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="Linux /proc: a folder no file can be created in")
+def test_an_output_that_cannot_be_created_is_refused_before_any_work(files, tmp_path, capsys):
+    robot, data = str(files / "robot.toml"), str(files / "cal.csv")
+    assert main(["calibrate", "--robot", robot, "--data", data, "--out", "/proc/fkcal-result.json"]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("fkcal: error: --out /proc/fkcal-result.json: cannot create a file in /proc")
+    assert captured.out == ""  # refused before the calibration (it prints its table first)
+    # what can be written still is: a device in place, a new folder's file, no probe left behind
+    assert main(["calibrate", "--robot", robot, "--data", data, "--out", "/dev/null"]) == 0
+    out = tmp_path / "new" / "deeper" / "result.json"
+    assert main(["calibrate", "--robot", robot, "--data", data, "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["format"] == "fkcal.result/1"
+    assert sorted(p.name for p in out.parent.iterdir()) == ["result.json"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".fkcal-probe")]

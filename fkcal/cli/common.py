@@ -153,7 +153,29 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
             raise UsageError(f"{option} {path}: {blocker} is a file, not a folder")
         if real in written and (real == "-" or os.path.isfile(real) or not os.path.exists(real)):
             raise UsageError(f"{option} {path}: {written[real]} writes there too; give each output its own file")
+        if path != "-":
+            _check_writable(option, path, real)
         written[real] = option
+
+
+def _check_writable(option: str, path: str, real: str) -> None:
+    """Refuse an output the atomic writer could not create, before any work: it writes a
+    temporary file next to the target (in the nearest existing folder, if parents are to be
+    made), so a probe file is created and removed there; an existing special file (a device,
+    a fifo), written in place, must be writable itself."""
+    import tempfile
+
+    if os.path.exists(real) and not os.path.isfile(real):
+        if not os.access(real, os.W_OK):
+            raise UsageError(f"{option} {path}: cannot be written (permission denied)")
+        return
+    folder = next((p for p in Path(real).parents if p.exists()), Path("/"))
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".fkcal-probe-")
+    except OSError as err:
+        raise UsageError(f"{option} {path}: cannot create a file in {folder} ({err.strerror or err})") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 COMPACT_ROWS = 5000  # above this many data rows a JSON document is written on one line (C encoder)
