@@ -16,8 +16,10 @@ UNIDENTIFIABLE = {"d1", "theta1", "theta3", "theta4", "d4", "a2"}  # 7.1.2
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("iriss")
+    # One worker: under pytest -n 2 a process pool only oversubscribes the two cores (the pool
+    # itself is tested in test_sweep.py); the summary is the same (measured: 22.6 -> 18.6 s CPU).
     assert main(["scenario", "iriss", "--out", str(out), "--quick", "--cmm", "ideal-pz", "--sweep-seeds", "2",
-                 "--workers", "2"]) == 0
+                 "--workers", "1"]) == 0
     return out, json.loads((out / "summary.json").read_text())
 
 
