@@ -74,3 +74,16 @@ def test_keep_volumes_states_the_disk_it_will_use_before_it_starts(tmp_path, cap
     assert f"--keep-volumes: at least {n} scans of ~{SCAN_BYTES_ON_DISK / 1e6:.0f} MB each, " \
            f"~{size / 1e9:.1f} GB in {tmp_path / 'v'}/volumes/" in err, err
     assert err.index("--keep-volumes") < err.index("interrupted")
+
+
+def test_readme_examples_never_simulate_into_a_folder_twice():
+    """The README's examples run in order in one fresh directory: a second `simulate` or
+    `scenario` into the same --out (non-empty, no --force) is exit 2 (the partial-calibration
+    example reused runs/iriss-exchanged)."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    commands = " ".join(re.findall(r"```bash\n(.*?)```", text, re.S)).replace("\\\n", " ")
+    folders = re.findall(r"fkcal (?:simulate|scenario) \w+ --out (\S+)(?![^\n]*--force)", commands)
+    assert len(folders) >= 8, folders
+    assert len(folders) == len(set(folders)), sorted(f for f in folders if folders.count(f) > 1)
