@@ -280,3 +280,17 @@ def test_a_joint_that_never_moves_is_named_as_the_cause(tmp_path, capsys):
     groups = [ln for ln in stdout.splitlines() if ln.startswith("dependent")]
     assert any("joint 3 never moves in the data (q3 = 0.3 rad in every row)" in g for g in groups), stdout
     assert not any("no known structural case" in g and "joint 3" in g for g in groups), groups
+
+
+@pytest.mark.parametrize(("name", "what"), [("foo", "not a parameter of this robot"), ("d2", None)])
+def test_a_bias_bound_on_a_parameter_not_free_names_the_option(tmp_path, capsys, name, what):
+    # "bias bound for 'foo', which is not a free parameter": no option, no list of the free ones.
+    robot = random_robot(np.random.default_rng(8), "RRRR", n_tools=2, compliance=False)
+    robot_path, csv = write_problem(tmp_path, robot, n=30, torques=False)
+    argv = ["identifiability", "--robot", robot_path, "--data", csv, "--bias", f"{name}=1e-3"]
+    if what is None:  # a parameter held fixed
+        argv += ["--params", "ct"]
+        what = "fixed"
+    code, stdout, err = run(argv, capsys)
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith(f"fkcal: error: --bias: '{name}' is {what}; the variance-bias test bounds free"), err

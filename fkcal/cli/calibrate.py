@@ -241,7 +241,13 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     joint_sigma = None
     if args.joint_sigma is not None:
         joint_sigma = check_joint_sigma(np.array(floats(args.joint_sigma, robot.n_joints, "--joint-sigma")), robot)
-    report = analyze(model, beta0, free, joint_sigma=joint_sigma, bias_bounds=bias_option(args.bias))
+    bias = bias_option(args.bias)
+    for name in bias or {}:
+        if name not in free:
+            what = "fixed" if name in fixed else "not a parameter of this robot"
+            raise UsageError(f"--bias: '{name}' is {what}; the variance-bias test bounds free parameters "
+                             f"({', '.join(free)})")
+    report = analyze(model, beta0, free, joint_sigma=joint_sigma, bias_bounds=bias)
     print(f"robot {robot.name}: {data.n_poses} poses, measurement {robot.measurement.kind}, "
           f"{len(free)} parameters analysed", file=out)
     for name, cause in report.redundant.items():
