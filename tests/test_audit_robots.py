@@ -248,8 +248,6 @@ def test_validate_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys):
     assert code == 0 and len(err) == 1 and re.search(f"^warning: {re.escape(str(mm))}: .*unit", err[0]), err
 
 
-
-
 def test_local_minimum_advice_does_not_recommend_the_scheme_in_use(tmp_path, capsys):
     # A cost far above the stated noise (sigma_p 1 nm for 20 um data) with the default nested
     # scheme: the warning advised "the nested scheme (CT in closed form) ... avoids it".
@@ -294,3 +292,19 @@ def test_a_bias_bound_on_a_parameter_not_free_names_the_option(tmp_path, capsys,
     code, stdout, err = run(argv, capsys)
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith(f"fkcal: error: --bias: '{name}' is {what}; the variance-bias test bounds free"), err
+
+
+def test_identifiability_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys):
+    # identifiability analysed points in mm without a word (calibrate and validate warn).
+    robot = random_robot(np.random.default_rng(8), "RRRR", n_tools=2, compliance=False)
+    robot_path, csv = write_problem(tmp_path, robot, n=20, torques=False)
+    rows = [ln.split(",") for ln in csv.read_text().splitlines()]
+    for r in rows[1:]:
+        for c in [rows[0].index(c) for c in ("px", "py", "pz")]:
+            r[c] = repr(float(r[c]) * 1000.0)
+    mm = tmp_path / "mm.csv"
+    mm.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    code, _, err = run(["identifiability", "--robot", robot_path, "--data", csv], capsys)
+    assert code == 0 and not err, err
+    code, _, err = run(["identifiability", "--robot", robot_path, "--data", mm], capsys)
+    assert code == 0 and len(err) == 1 and re.search(f"^warning: {re.escape(str(mm))}: .*unit", err[0]), err

@@ -225,7 +225,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
 
     from calib.data import load_measurements
     from calib.identifiability import analyze
-    from calib.identify import CalibrationOptions, check_joint_sigma, initial_parameters, select_fixed
+    from calib.identify import CalibrationOptions, check_joint_sigma, initial_parameters, select_fixed, spread_warning
     from calib.model import CalibrationModel
     from calib.robot import load_robot
 
@@ -236,6 +236,9 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     model = CalibrationModel(robot, data)
     beta0 = initial_parameters(model)
     layout = model.layout
+    unit = spread_warning(robot, layout.nominal_kinematic(robot), data)
+    if unit:
+        print(f"warning: {unit}", file=sys.stderr)
     fixed, _ = select_fixed(model, beta0, CalibrationOptions(params=args.params, fix="none"))
     free = [n for n in layout.names if n not in fixed]
     joint_sigma = None
