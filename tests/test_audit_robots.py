@@ -6,32 +6,16 @@ from __future__ import annotations
 
 import json
 import re
-import warnings
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import perturbed_truth, random_configs, random_robot, synthesize
+from test_cli import run
 
 from calib.data import measurements_to_csv
 from calib.robot import robot_to_toml
-from fkcal.cli import main
-
-
-def run(argv, capsys):
-    """main(argv) in-process: (exit code, stdout, stderr lines incl. warnings)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            code = main([str(a) for a in argv])
-        except SystemExit as exc:  # argparse
-            code = exc.code
-    out, err = capsys.readouterr()
-    shown = [w for w in caught if not issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning))]
-    lines = err.splitlines() + [f"{w.category.__name__}: {w.message}" for w in shown]
-    assert "Traceback" not in err and "internal error" not in err, err
-    return code, out, lines
 
 
 def write_problem(tmp_path, robot, n=40, seed=1, torques=True, zero_torques=False, name="cal"):
@@ -47,6 +31,17 @@ def write_problem(tmp_path, robot, n=40, seed=1, torques=True, zero_torques=Fals
     (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
     (tmp_path / f"{name}.csv").write_text(measurements_to_csv(data, robot))
     return tmp_path / "robot.toml", tmp_path / f"{name}.csv"
+
+
+def points_in_mm(csv: Path, out: Path) -> Path:
+    """``csv`` with its px, py, pz in mm (the unit mistake), written to ``out``."""
+    rows = [ln.split(",") for ln in csv.read_text().splitlines()]
+    cols = [rows[0].index(c) for c in ("px", "py", "pz")]
+    for r in rows[1:]:
+        for c in cols:
+            r[c] = repr(float(r[c]) * 1000.0)
+    out.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    return out
 
 
 def test_unidentifiable_parameter_gets_no_finite_sandwich_or_bootstrap_sigma(tmp_path, capsys):
@@ -214,13 +209,7 @@ def test_calibrate_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys)
     robot = random_robot(np.random.default_rng(8), "RRRR", n_tools=2, compliance=False)
     robot_path, csv = write_problem(tmp_path, robot, n=30, torques=False)
     _, val = write_problem(tmp_path, robot, n=20, seed=2, torques=False, name="val")
-    mm = tmp_path / "mm.csv"
-    rows = [ln.split(",") for ln in val.read_text().splitlines()]
-    cols = [rows[0].index(c) for c in ("px", "py", "pz")]
-    for r in rows[1:]:
-        for c in cols:
-            r[c] = repr(float(r[c]) * 1000.0)
-    mm.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    mm = points_in_mm(val, tmp_path / "mm.csv")
     out = tmp_path / "result.json"
     code, stdout, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--validate", mm, "--out", out], capsys)
     assert code == 0, err
@@ -236,12 +225,7 @@ def test_validate_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys):
     # validate on points in mm: "position rms 957534 mm", exit 0, no hint at the cause.
     robot = random_robot(np.random.default_rng(8), "RRRR", n_tools=2, compliance=False)
     robot_path, csv = write_problem(tmp_path, robot, n=20, torques=False)
-    rows = [ln.split(",") for ln in csv.read_text().splitlines()]
-    for r in rows[1:]:
-        for c in [rows[0].index(c) for c in ("px", "py", "pz")]:
-            r[c] = repr(float(r[c]) * 1000.0)
-    mm = tmp_path / "mm.csv"
-    mm.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    mm = points_in_mm(csv, tmp_path / "mm.csv")
     code, _, err = run(["validate", "--model", robot_path, "--data", csv], capsys)
     assert code == 0 and not err, err
     code, _, err = run(["validate", "--model", robot_path, "--data", mm], capsys)
@@ -298,12 +282,7 @@ def test_identifiability_names_a_unit_mistake_in_the_measured_points(tmp_path, c
     # identifiability analysed points in mm without a word (calibrate and validate warn).
     robot = random_robot(np.random.default_rng(8), "RRRR", n_tools=2, compliance=False)
     robot_path, csv = write_problem(tmp_path, robot, n=20, torques=False)
-    rows = [ln.split(",") for ln in csv.read_text().splitlines()]
-    for r in rows[1:]:
-        for c in [rows[0].index(c) for c in ("px", "py", "pz")]:
-            r[c] = repr(float(r[c]) * 1000.0)
-    mm = tmp_path / "mm.csv"
-    mm.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    mm = points_in_mm(csv, tmp_path / "mm.csv")
     code, _, err = run(["identifiability", "--robot", robot_path, "--data", csv], capsys)
     assert code == 0 and not err, err
     code, _, err = run(["identifiability", "--robot", robot_path, "--data", mm], capsys)

@@ -61,7 +61,7 @@ def run(argv, capsys):
     out, err = capsys.readouterr()
     shown = [w for w in caught if not issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning))]
     lines = err.splitlines() + [f"{w.category.__name__}: {w.message} ({w.filename}:{w.lineno})" for w in shown]
-    assert "Traceback" not in err
+    assert "Traceback" not in err and "internal error" not in err, err
     return code, out, lines
 
 
