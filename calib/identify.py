@@ -48,7 +48,7 @@ from calib.identifiability import (
 from calib.kinematics import tool_poses
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
-from calib.parameters import ct_from_transform
+from calib.parameters import ParameterLayout, ct_from_transform
 from calib.prior import Prior
 from calib.registration import Registration
 from calib.robot import Robot
@@ -316,10 +316,11 @@ SPREAD_ROWS = 4096
 factor of 10 needs no more (the whole of 200,000 rows cost 0.55 s of forward kinematics)."""
 
 
-def spread_warning(robot: Robot, beta_kin: np.ndarray, data: Measurements) -> str | None:
-    """A warning when the measured points' spread is off the model's by a unit-like factor, else None."""
+def spread_warning(robot: Robot, data: Measurements) -> str | None:
+    """A warning when the measured points' spread is off the nominal model's by a unit-like factor, else None."""
     rows = np.unique(np.linspace(0, data.n_poses - 1, min(data.n_poses, SPREAD_ROWS)).astype(int))
     tau = None if data.tau is None else data.tau[rows]
+    beta_kin = ParameterLayout.for_robot(robot).nominal_kinematic(robot)
     poses = tool_poses(robot, beta_kin, data.q[rows], tau, data.tool[rows])
     p = data.p[rows]
     model = float(np.sqrt(np.mean(np.sum((poses.p - poses.p.mean(axis=0)) ** 2, axis=1))))
@@ -609,7 +610,7 @@ def calibrate(
             f"{', '.join(compliant)} cannot act and are not identified (the robot file declares them)"
         )
     for checked in (data,) if validation is None else (data, validation):
-        unit = spread_warning(robot, layout.nominal_kinematic(robot), checked)
+        unit = spread_warning(robot, checked)
         if unit:
             warnings.append(unit)
     # Checked before the automatic fixes too: they resolve dependencies, not missing data.

@@ -156,8 +156,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     validation = load_measurements(args.validate, robot) if args.validate else None
     free = free_option(args, robot)
     prior = None if args.prior is None else load_prior(args.prior, robot)
-    if prior is not None and prior.not_converged_warning():
-        print(prior.not_converged_warning(), file=sys.stderr)
+    if prior is not None and (unconverged := prior.not_converged_warning()):
+        print(unconverged, file=sys.stderr)
     # A partial calibration holds CT at the prior's value: the generic scheme (7.2.3).
     scheme = args.scheme or ("generic" if free is not None and not all(n in free for n in CT_NAMES) else "nested")
     fix = args.fix if args.fix is not None else ("none" if args.free is not None else "auto")
@@ -236,7 +236,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     model = CalibrationModel(robot, data)
     beta0 = initial_parameters(model)
     layout = model.layout
-    unit = spread_warning(robot, layout.nominal_kinematic(robot), data)
+    unit = spread_warning(robot, data)
     if unit:
         print(f"warning: {unit}", file=sys.stderr)
     fixed, _ = select_fixed(model, beta0, CalibrationOptions(params=args.params, fix="none"))
@@ -292,8 +292,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     out = console(args.out)
     robot = load_robot(args.robot)
     prior = load_prior(args.result, robot)
-    if prior.not_converged_warning():
-        print(prior.not_converged_warning(), file=sys.stderr)
+    if unconverged := prior.not_converged_warning():
+        print(unconverged, file=sys.stderr)
     if args.format == "toml":
         text = calibrated_robot_toml(robot, prior)
         robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back

@@ -44,7 +44,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
     from calib.data import load_measurements
     from calib.identify import spread_warning
-    from calib.parameters import ParameterLayout, ct_from_transform
+    from calib.parameters import ct_from_transform
     from calib.robot import load_robot
     from calib.validate import VALIDATION_FORMAT, validate_model
 
@@ -54,7 +54,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     robot = load_robot(args.model)
     data = load_measurements(args.data, robot)
     v = validate_model(robot, data, args.refit)
-    unit = spread_warning(robot, ParameterLayout.for_robot(robot).nominal_kinematic(robot), data)
+    unit = spread_warning(robot, data)
     if unit:
         print(f"warning: {unit}", file=sys.stderr)
     print(f"model {args.model} on {args.data} (measurement {robot.measurement.kind}), re-fitted: {args.refit}",
