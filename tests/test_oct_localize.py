@@ -647,3 +647,34 @@ def test_localize_each_gives_what_localize_gives_with_each_tip_model(rng, monkey
     assert not both["hemisphere"].detected and both["hemisphere"].reason.startswith("hemisphere tip")
     with pytest.raises(LocalizationError, match="unknown tip model 'sphere'"):
         localize_each(vol, LocalizationOptions(), ("sphere",))
+
+
+@pytest.mark.parametrize("polar", [67.0, 80.0, 100.0, 113.0, 135.0])
+def test_a_tip_model_that_misses_the_end_is_flagged_poor(rng, polar):
+    # A flat end and a hemispherical one, seen from behind (67, 80 deg), from the side
+    # and head-on (100-135 deg: the face towards the lens). Each tip model is unbiased on
+    # one of them and flagged poor where its error is large; never flagged on its own end.
+    axis = unit_axis(30, polar)
+    apex = np.array([1.6e-3, 1.6e-3, 1.2e-3]) + 0.5e-3 * np.array([axis[0], axis[1], 0.0])
+    models = ("thesis", "hemisphere")
+    for end in ("flat", "round"):
+        vol = render_volume(SHAPE, SPACING, apex - (R * axis if end == "round" else 0.0), axis, end, rng=rng)
+        locs = localize_each(vol, LocalizationOptions(), models)
+        for model, loc in locs.items():
+            assert loc.detected, loc.reason
+            error = np.linalg.norm(loc.tip_m - apex)
+            if loc.poor:
+                assert "beyond the outermost point" in loc.reason or "not the assumed rounded shape" in loc.reason
+            if (end, model) == ("round", "hemisphere"):
+                assert not loc.poor and error < 2e-6, loc.reason
+            elif (end, model) == ("flat", "hemisphere"):
+                # The cap fit makes a hemisphere of the last 0.1 mm of shaft (from behind,
+                # ~370 um off) or of the face (~150 um): flagged every time.
+                assert loc.poor and error > 100e-6, loc.reason
+            elif end == "flat":  # the thesis' step 4 on a blunt end: exact unless the face is seen
+                # Seen head-on, the face's points share one d and lift the percentage
+                # line: the tip lands beyond the end by ~d_tip (16-84 um here).
+                assert loc.poor == (error > 10e-6), (error, loc.reason)
+                assert abs(error - max(loc.d_tip_m, 0.0)) < 2e-6
+            else:  # the thesis' step 4 on a rounded end: behind the apex (the known view bias), not beyond
+                assert not loc.poor and loc.d_tip_m < 10e-6, loc.reason

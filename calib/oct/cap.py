@@ -12,12 +12,70 @@ the apex is the centre plus c along the axis -- whatever part of the cap the sca
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.optimize import least_squares
 
 from calib.oct.errors import LocalizationError
 
 MIN_CAP_POINTS = 10
+# The synthetic OCT (sim/devices/oct_render.py) detects the I/A tips' ends down to 8-14 deg
+# from grazing (measured on its scans at 35-85 deg from the lens axis); assumed: 20 deg.
+GRAZING_RAD = np.deg2rad(20.0)
+
+
+@dataclass(frozen=True)
+class CapFit:
+    """The apex of a rounded end and how well the end has the assumed shape.
+
+    Attributes:
+        apex_m: The apex on the fitted axis, shape (3,) [m].
+        n_points: Cap points in the final fit.
+        rms_m: RMS distance-like residual of those points from the fitted end [m]. At the
+            scan's noise for an end of the assumed shape; a flat or differently rounded
+            end leaves residuals of a sizeable fraction of the radius.
+        beyond_m: How far the apex lies beyond the farthest cap point along the axis:
+            at most :func:`hidden_length` for an end of the assumed shape; up to the end's
+            length when the fit has made a cap of a shaft that ends flat [m].
+    """
+
+    apex_m: np.ndarray
+    n_points: int
+    rms_m: float
+    beyond_m: float
+
+
+def hidden_length(axis: np.ndarray, view: np.ndarray, radius: float, cap_length: float | None = None,
+                  grazing_rad: float = GRAZING_RAD) -> float:
+    """How much of a rounded end's length a view hides in front of its visible part.
+
+    The end's points (t, rho) = (c cos th, r sin th) about its centre have normals at
+    w = atan((c / r) tan th) from the axis. Seen along ``view`` at phi from the axis, a
+    point returns light where its normal faces the lens by more than the grazing angle
+    g: w >= 90 deg + g - phi. The visible points therefore end at th* = atan((r / c) tan
+    w*), c cos th* in front of the centre; a hemisphere at g = 0 shows c sin phi of its c
+    (docs/oct-localization.md, "When a tip model does not fit the end").
+
+    Args:
+        axis: Unit tool axis (shaft -> tip), shape (3,).
+        view: Unit viewing direction (the A-lines, from the lens), shape (3,).
+        radius: Shaft radius r [m].
+        cap_length: The end's length c along the axis [m]; None: ``radius``.
+        grazing_rad: Surfaces seen closer to grazing than this return too little light.
+
+    Returns:
+        The hidden length c (1 - cos th*) along the axis: 0 when the apex faces the lens,
+        c when the view sees none of the end [m].
+    """
+    c = radius if cap_length is None else cap_length
+    phi = float(np.arccos(np.clip(np.asarray(axis) @ np.asarray(view), -1.0, 1.0)))
+    w = np.pi / 2 + grazing_rad - phi
+    if w <= 0:
+        return 0.0
+    if w >= np.pi / 2:
+        return c
+    return c * (1.0 - float(np.cos(np.arctan(radius / c * np.tan(w)))))
 
 
 def hemisphere_tip(
@@ -27,7 +85,7 @@ def hemisphere_tip(
     radius: float,
     tip_guess: np.ndarray,
     cap_length: float | None = None,
-) -> tuple[np.ndarray, int]:
+) -> CapFit:
     """Apex of a rounded end (half-ellipsoid; hemisphere by default) on the fitted axis.
 
     Args:
@@ -39,7 +97,7 @@ def hemisphere_tip(
         cap_length: Length of the end along the axis [m]; None: ``radius`` (hemisphere).
 
     Returns:
-        The apex, shape (3,) [m], and the number of cap points used.
+        The fit: apex, cap points used, their residual RMS, the apex beyond them.
 
     Raises:
         LocalizationError: too few points on the cap.
@@ -60,4 +118,5 @@ def hemisphere_tip(
 
         fit = least_squares(residual, [s0], loss="soft_l1", f_scale=10e-6)
         s0 = float(fit.x[0])
-    return axis_point + (s0 + c) * axis, int(cap.sum())
+    rms = float(np.sqrt(np.mean(residual(fit.x) ** 2)))
+    return CapFit(axis_point + (s0 + c) * axis, int(cap.sum()), rms, float(s0 + c - tc.max()))

@@ -19,7 +19,7 @@ import numpy as np
 
 from calib.oct.background import BackgroundOptions, separate_background
 from calib.oct.bbox import BoxOptions, bounding_box
-from calib.oct.cap import hemisphere_tip
+from calib.oct.cap import hemisphere_tip, hidden_length
 from calib.oct.cylinder import CylinderOptions, fit_cylinder
 from calib.oct.errors import LocalizationError
 from calib.oct.split import split_shaft
@@ -61,6 +61,14 @@ class LocalizationOptions:
         radius_tolerance_m: See ``expected_radius_m`` [m].
         min_shaft_length_m: Shaft points spanning less than this along the axis mark
             the result poor: too short a shaft to fix its direction [m].
+        max_tip_beyond_m: With "thesis": a tip further than this beyond the outermost
+            point along the axis marks the result poor. The end cannot lie beyond every
+            point of it seen; step 4 puts it there when an end face is seen nearly
+            head-on, its points sharing one d (docs/oct-localization.md) [m].
+        cap_tolerance_m: With "hemisphere": a cap fit RMS above this, or an apex further
+            than this beyond the farthest cap point than the view can hide
+            (:func:`calib.oct.cap.hidden_length`), marks the result poor: the end is not of
+            the assumed shape (a flat end's apex lands up to its radius off) [m].
     """
 
     surface: SurfaceOptions = SurfaceOptions()
@@ -80,6 +88,8 @@ class LocalizationOptions:
     expected_radius_m: float | None = None
     radius_tolerance_m: float = 25e-6
     min_shaft_length_m: float = 1.0e-3
+    max_tip_beyond_m: float = 10e-6
+    cap_tolerance_m: float = 25e-6
 
     def __post_init__(self):
         if self.tip_model not in TIP_MODELS:
@@ -104,6 +114,8 @@ class Localization:
         radius_m: Fitted shaft radius [m] (NaN if not fitted).
         rms_m: RMS residual of the cylinder fit [m] (NaN if not fitted).
         d_tip_m: Tip relative to the outermost point along the axis [m] (NaN if none).
+        cap_rms_m: With the hemisphere tip model, RMS residual of the cap fit [m] (NaN
+            otherwise).
     """
 
     detected: bool
@@ -119,6 +131,7 @@ class Localization:
     radius_m: float = float("nan")
     rms_m: float = float("nan")
     d_tip_m: float = float("nan")
+    cap_rms_m: float = float("nan")
 
     def to_dict(self) -> dict:
         """JSON-ready dict (arrays as lists, NaN as None)."""
@@ -222,23 +235,36 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
         problems.append(f"short shaft: {np.ptp(shaft_t) * 1e3:.2f} mm visible (< {o.min_shaft_length_m * 1e3:g} mm)")
     if tip.n_fit < o.min_tip_points:
         problems.append(f"few tip points: {tip.n_fit} (< {o.min_tip_points})")
+    view = np.eye(3)[vol.axes[2]]  # the A-lines, from the lens into the sample
     out = {}
     for model in tip_models:
-        tip_m = tip.tip_m
+        tip_m, cap_rms, own = tip.tip_m, float("nan"), []
         if model == "hemisphere":
             try:
-                tip_m, _ = hemisphere_tip(pts, cyl.axis, cyl.point_m, cyl.radius_m, tip.tip_m, o.cap_length_m)
+                cap = hemisphere_tip(pts, cyl.axis, cyl.point_m, cyl.radius_m, tip.tip_m, o.cap_length_m)
             except LocalizationError as err:
                 out[model] = Localization(False, reason=str(err), **counts)
                 continue
+            tip_m, cap_rms = cap.apex_m, cap.rms_m
+            hidden = hidden_length(cyl.axis, view, cyl.radius_m, o.cap_length_m)
+            if cap_rms > o.cap_tolerance_m:
+                own.append(f"the end is not the assumed rounded shape: cap fit rms {cap_rms * 1e6:.1f} um "
+                           f"(> {o.cap_tolerance_m * 1e6:g} um)")
+            elif cap.beyond_m > hidden + o.cap_tolerance_m:
+                own.append(f"the end is not the assumed rounded shape: the apex lies {cap.beyond_m * 1e6:.0f} um "
+                           f"beyond the end seen, which this view hides {hidden * 1e6:.0f} um of (a flat end?)")
+        elif tip.d_tip_m > o.max_tip_beyond_m:
+            own.append(f"tip {tip.d_tip_m * 1e6:.1f} um beyond the outermost point (> {o.max_tip_beyond_m * 1e6:g} "
+                       "um): an end face seen head-on biases step 4")
         out[model] = Localization(
             True,
             tip_m=tip_m,
             axis_m=cyl.axis,
-            poor=bool(problems),
-            reason="; ".join(problems),
+            poor=bool(problems or own),
+            reason="; ".join(problems + own),
             n_tip_fit=tip.n_fit,
             d_tip_m=tip.d_tip_m,
+            cap_rms_m=cap_rms,
             **counts,
         )
     return out
