@@ -1,5 +1,6 @@
 """The tool localization pipeline (thesis 5.4, Figure 5.12): OCT volume -> PZ measurement.
 
+0. Fixed-pattern lines of the OCT out (:mod:`calib.oct.fixed_pattern`, not in the thesis).
 1. Surface cloud (:mod:`calib.oct.surface`), the tool apart from a background surface
    (:mod:`calib.oct.background`, not in the thesis) and PCA bounding box
    (:mod:`calib.oct.bbox`): outliers out, initial axis in.
@@ -22,6 +23,7 @@ from calib.oct.bbox import BoxOptions, bounding_box
 from calib.oct.cap import hemisphere_tip, hidden_length
 from calib.oct.cylinder import CylinderOptions, fit_cylinder
 from calib.oct.errors import LocalizationError
+from calib.oct.fixed_pattern import FixedPatternOptions, remove_fixed_pattern
 from calib.oct.split import split_shaft
 from calib.oct.surface import SurfaceOptions, extract_surface
 from calib.oct.tip import TipOptions, estimate_tip
@@ -36,6 +38,7 @@ class LocalizationOptions:
     """Settings of :func:`localize`, one group per step plus the quality limits.
 
     Attributes:
+        fixed_pattern: Step 1a0, the removal of fixed-pattern lines.
         surface: Step 1a, surface extraction.
         background: Step 1a', the tool apart from a background surface.
         box: Step 1b, bounding box.
@@ -71,6 +74,7 @@ class LocalizationOptions:
             the assumed shape (a flat end's apex lands up to its radius off) [m].
     """
 
+    fixed_pattern: FixedPatternOptions = FixedPatternOptions()
     surface: SurfaceOptions = SurfaceOptions()
     background: BackgroundOptions = BackgroundOptions()
     box: BoxOptions = BoxOptions()
@@ -116,6 +120,7 @@ class Localization:
         d_tip_m: Tip relative to the outermost point along the axis [m] (NaN if none).
         cap_rms_m: With the hemisphere tip model, RMS residual of the cap fit [m] (NaN
             otherwise).
+        n_fixed_pattern_rows: Depth rows corrected as a fixed pattern (step 1a0).
     """
 
     detected: bool
@@ -132,6 +137,7 @@ class Localization:
     rms_m: float = float("nan")
     d_tip_m: float = float("nan")
     cap_rms_m: float = float("nan")
+    n_fixed_pattern_rows: int = 0
 
     def to_dict(self) -> dict:
         """JSON-ready dict (arrays as lists, NaN as None)."""
@@ -184,17 +190,19 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
         return dict.fromkeys(tip_models, loc)
 
     o = options
+    vol, pattern = remove_fixed_pattern(vol, o.fixed_pattern, o.surface.threshold_factor)
+    counts: dict[str, Any] = dict(n_fixed_pattern_rows=int(pattern.rows.size))
     cloud = extract_surface(vol, o.surface)
     n_surface = cloud.n_points
     if n_surface == 0:
         if vol.volume.size == 0 or vol.volume.min() == vol.volume.max():
-            return each(Localization(False, reason="empty volume: no contrast"))
+            return each(Localization(False, reason="empty volume: no contrast", **counts))
         reason = f"no tool: nothing above the noise floor (threshold {cloud.threshold:.1f})"
-        return each(Localization(False, reason=reason))
+        return each(Localization(False, reason=reason, **counts))
+    counts["n_surface"] = n_surface
     if n_surface < o.min_points:
         reason = f"sparse cloud: {n_surface} surface points (< {o.min_points})"
-        return each(Localization(False, reason=reason, n_surface=n_surface))
-    counts: dict[str, Any] = dict(n_surface=n_surface)
+        return each(Localization(False, reason=reason, **counts))
     try:
         sep = separate_background(cloud.index, vol.spacing_m, vol.shape, o.background, o.min_points)
         counts["n_background"] = sep.n_background

@@ -1,0 +1,117 @@
+"""Step 1a0 of the tool localization (not in the thesis): fixed-pattern lines out.
+
+A spectral-domain OCT often shows bright lines at fixed depths in every A-line: the DC
+term and the autocorrelation of reflections inside the system, left over after
+background subtraction. They are not in the sample: the same depth is bright in every
+A-line, in front of the tool and behind it alike. Left in, such a line is the brightest
+return of the A-lines that miss the tool: the noise floor of step 1a, sampled in front
+of each A-line's brightest return, then misses the noise (the threshold rose above 255 on
+a 120-gray line at the top), or the first return of every A-line is the line and the cloud
+a plane.
+
+A depth row is a fixed pattern when a return stands there in almost every A-line: its
+``coverage`` low quantile over sampled A-lines lies ``threshold_factor`` noise spreads
+(step 1a's factor) above the rows' typical median. No surface of a sample does that: a
+level surface under a tool is shadowed by it, and the band of a volume-scattering
+background is thicker than ``max_thickness_m``. Each such run of rows, grown while the
+neighbouring rows' median stays a spread above the typical one (the line's flanks), has
+its median excess subtracted from every A-line. A volume without one is returned as it
+is (the same object).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.oct.volume import OCTVolume
+
+SAMPLE_BSCANS = 16
+SAMPLE_STRIDE = 16  # every 16th A-line of the sampled B-scans
+
+
+@dataclass(frozen=True)
+class FixedPatternOptions:
+    """Settings of the fixed-pattern removal.
+
+    Attributes:
+        enabled: False leaves the volume as it is (the thesis' pipeline).
+        coverage: A row is bright in at least this share of the sampled A-lines.
+        max_thickness_m: Runs of bright rows thicker than this are a surface band, not
+            a fixed pattern [m].
+    """
+
+    enabled: bool = True
+    coverage: float = 0.99
+    max_thickness_m: float = 100e-6
+
+
+@dataclass(frozen=True)
+class FixedPattern:
+    """What :func:`remove_fixed_pattern` found.
+
+    Attributes:
+        rows: Depth indices corrected, shape (n,) [samples].
+        excess: Gray levels subtracted from each of them, shape (n,) [gray level].
+    """
+
+    rows: np.ndarray
+    excess: np.ndarray
+
+
+def remove_fixed_pattern(
+    vol: OCTVolume, options: FixedPatternOptions = FixedPatternOptions(), threshold_factor: float = 3.0
+) -> tuple[OCTVolume, FixedPattern]:
+    """The volume without its fixed-pattern lines.
+
+    Args:
+        vol: The volume scan.
+        options: Settings.
+        threshold_factor: Noise spreads (99 % quantile minus median) a row's low quantile
+            must stand above the typical row median (step 1a's threshold factor).
+
+    Returns:
+        The corrected volume (``vol`` itself when there is nothing to correct) and the
+        rows corrected.
+    """
+    none = FixedPattern(np.zeros(0, np.int64), np.zeros(0))
+    n_b, n_a, n_z = vol.shape
+    if not options.enabled or vol.volume.size == 0:
+        return vol, none
+    bscans = np.unique(np.linspace(0, n_b - 1, SAMPLE_BSCANS).round().astype(int))
+    lines = np.arange(0, n_a, SAMPLE_STRIDE)
+    sample = np.ascontiguousarray(vol.volume[bscans[:, None], lines[None, :]].reshape(-1, n_z).T)  # (n_z, m)
+    m = sample.shape[1]
+    k_low, k_mid, k_high = int((1 - options.coverage) * (m - 1)), (m - 1) // 2, int(round(0.99 * (m - 1)))
+    part = np.partition(sample, (k_low, k_mid, k_high), axis=1).astype(np.float64)
+    low, mid, high = part[:, k_low], part[:, k_mid], part[:, k_high]
+    typical = float(np.median(mid))
+    spread = max(float(np.median(high - mid)), 1.0)
+    bright = low - typical > threshold_factor * spread
+    if not bright.any():
+        return vol, none
+    flank = mid - typical > spread
+    max_rows = options.max_thickness_m / vol.spacing_m[2]
+    rows: list[int] = []
+    for start, stop in _runs(bright):
+        if stop - start > max_rows:
+            continue
+        while start > 0 and flank[start - 1]:
+            start -= 1
+        while stop < n_z and flank[stop]:
+            stop += 1
+        rows.extend(range(start, stop))
+    if not rows:
+        return vol, none
+    at = np.unique(rows)
+    excess = np.maximum(np.round(mid[at] - typical), 0.0)
+    out = vol.volume.copy()
+    out[:, :, at] = np.clip(out[:, :, at].astype(np.int16) - excess.astype(np.int16), 0, 255).astype(np.uint8)
+    return OCTVolume(out, vol.spacing_m, vol.origin_m, vol.axes), FixedPattern(at, excess)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of each run of True in a 1-D mask."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
