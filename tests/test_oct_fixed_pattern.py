@@ -4,9 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_cli import run
 from test_oct_localize import SHAPE, SPACING, angle_deg, first_hit, render_volume, unit_axis
 
-from calib.oct import FixedPatternOptions, LocalizationOptions, OCTVolume, localize, remove_fixed_pattern
+from calib.oct import (
+    FixedPatternOptions,
+    LocalizationOptions,
+    OCTVolume,
+    localize,
+    remove_fixed_pattern,
+    save_volume,
+)
 
 R = 0.45e-3
 AXIS = unit_axis(30, 67)
@@ -83,3 +91,14 @@ def test_a_thick_band_and_a_shadowed_level_surface_are_not_a_pattern(rng, clean)
     assert remove_fixed_pattern(vol)[0] is vol
     # It is the coverage that tells them apart: at 50 % the shadowed surface would go.
     assert remove_fixed_pattern(vol, FixedPatternOptions(coverage=0.5))[1].rows.size > 0
+
+
+def test_localize_says_it_corrected_a_pattern(tmp_path, capsys, clean):
+    path = tmp_path / "scan.npz"
+    save_volume(path, with_line(clean, 1.0, 120, 1.0))
+    code, out, lines = run(["localize", path, "--json", tmp_path / "l.json"], capsys)
+    assert code == 0 and lines == [], lines
+    assert "fixed pattern: 3 depth rows bright in every A-line were corrected" in out
+    assert "tip [" in out and "POOR" not in out
+    save_volume(path, clean)
+    assert "fixed pattern" not in run(["localize", path], capsys)[1]
