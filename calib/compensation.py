@@ -17,13 +17,12 @@ position + axis target) and ``xx,xy,xz`` (with z: a full-pose target); optional
 
 from __future__ import annotations
 
-import csv
-import io
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from calib.csvtable import missing_column, read_table
 from calib.data import UNIT_TOLERANCE, check_header, columns_csv, csv_index, csv_numbers, read_text_file
 from calib.errors import DataError, RobotFileError
 from calib.ik import solve_ik_many
@@ -47,7 +46,7 @@ class Targets:
         z: Target tool z axes, shape (N, 3), or None.
         x: Target tool x axes, shape (N, 3), or None (with z: full pose).
         source: Where they came from.
-        rows: 1-based CSV line of each target (header is line 1), shape (N,), or None
+        rows: file line of each target (the first line is 1), shape (N,), or None
             (then the targets are lines 2..N+1).
     """
 
@@ -99,12 +98,6 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
     Raises:
         DataError: naming the file, row and column.
     """
-    reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")))
-    try:
-        header = [c.strip() for c in next(reader)]
-    except StopIteration:
-        raise DataError(f"{source}: empty file; expected a header row") from None
-    col = {name: k for k, name in enumerate(header)}
     h = robot.n_joints
     groups = {
         "q": [f"q{i}" for i in range(1, h + 1)],
@@ -113,29 +106,33 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
         "z": ["zx", "zy", "zz"],
         "x": ["xx", "xy", "xz"],
     }
-    check_header(header, {c for cols in groups.values() for c in cols} | {"tool"}, h, source)
-    present = {}
-    for g, cols in groups.items():
-        have = [c in col for c in cols]
-        if any(have) and not all(have):
-            raise DataError(f"{source}: missing column '{cols[have.index(False)]}'; give all of {','.join(cols)} "
-                            "or none")
-        present[g] = all(have)
-    if present["q"] == present["p"]:
-        raise DataError(f"{source}: expected either joint targets q1..q{h} (of the nominal model) or Cartesian "
-                        "targets px,py,pz (base frame), and not both")
-    if present["q"] and (present["z"] or present["x"]):
-        raise DataError(f"{source}: columns zx.. / xx.. belong to Cartesian targets, not to joint targets q1..q{h}")
-    if present["x"] and not present["z"]:
-        raise DataError(f"{source}: a full-pose target needs zx,zy,zz with xx,xy,xz")
+    present: dict[str, bool] = {}
+
+    def check(header: list[str]) -> None:
+        check_header(header, {c for cols in groups.values() for c in cols} | {"tool"}, h, source)
+        for g, cols in groups.items():
+            have = [c in header for c in cols]
+            if any(have) and not all(have):
+                missing = cols[have.index(False)]
+                raise DataError(f"{source}: missing column '{missing}'{missing_column(header, missing)}; give all "
+                                f"of {','.join(cols)} or none")
+            present[g] = all(have)
+        if present["q"] == present["p"]:
+            hint = "" if present["q"] else missing_column(header, "q1") or missing_column(header, "px")
+            raise DataError(f"{source}: expected either joint targets q1..q{h} (of the nominal model) or Cartesian "
+                            f"targets px,py,pz (base frame), and not both{hint}")
+        if present["q"] and (present["z"] or present["x"]):
+            raise DataError(f"{source}: columns zx.. / xx.. belong to Cartesian targets, not to joint targets "
+                            f"q1..q{h}")
+        if present["x"] and not present["z"]:
+            raise DataError(f"{source}: a full-pose target needs zx,zy,zz with xx,xy,xz")
+
+    table = read_table(text, source, check)
+    col = table.column()
     values: dict[str, list] = {g: [] for g in groups}
     tools = []
     lines = []
-    for line, row in enumerate(reader, start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != len(header):
-            raise DataError(f"{source}, row {line}: {len(row)} fields, header has {len(header)}")
+    for line, row in zip(table.lines, table.rows, strict=True):
         for g, cols in groups.items():
             if present[g]:
                 values[g].append(csv_numbers(row, cols, col, source, line))

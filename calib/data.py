@@ -5,12 +5,11 @@ One row per measured pose (README, "Measurement CSV"): ``q1..qh``; optional
 measuring device frame {m} [m]); for PZ and T also ``zx,zy,zz`` (tool z axis in {m});
 for T also ``xx,xy,xz,yx,yy,yz`` (x, y, z must form a rotation: orthonormal within
 :data:`UNIT_TOLERANCE`, right-handed, z = x cross y within :data:`FRAME_TOLERANCE`).
-Extra columns are ignored.
+Extra columns are ignored; comments, BOM and the like as :mod:`calib.csvtable` reads them.
 """
 
 from __future__ import annotations
 
-import csv
 import io
 import math
 import operator
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calib.csvtable import missing_column, read_table
 from calib.errors import CalibError, DataError
 from calib.robot import MAX_ABS, Robot
 
@@ -42,7 +42,7 @@ class Measurements:
         directions: Measured tool axes in {m}, shape (N, nd, 3): nd = 0 (P),
             1 (PZ: z) or 3 (T: x, y, z).
         source: Where the data came from, for messages.
-        rows: 1-based CSV line of each pose (header is line 1), shape (N,).
+        rows: file line of each pose (the first line is 1), shape (N,).
     """
 
     q: np.ndarray
@@ -184,14 +184,22 @@ def read_text_file(path: str | Path, error: type[CalibError] = DataError) -> str
 
 def csv_index(cell: str) -> int:
     """An integer CSV cell (a tool index) as ``int()`` reads it, but without Python's digit
-    separator: ``int("1_0")`` is 10, which no spreadsheet or CSV writer means.
+    separator: ``int("1_0")`` is 10, which no spreadsheet or CSV writer means. A number
+    written as a float with an integer value ("1.0", "1.000e+00": numpy.savetxt, or a
+    pandas column that once held a NaN) is that integer.
 
     Raises:
         ValueError: not an integer.
     """
     if "_" in cell:
         raise ValueError(cell)
-    return int(cell)
+    try:
+        return int(cell)
+    except ValueError:
+        value = float(cell)
+        if not (math.isfinite(value) and value.is_integer() and abs(value) < 2**53):
+            raise ValueError(cell) from None
+        return int(value)
 
 
 def csv_numbers(
@@ -273,38 +281,31 @@ def check_header(header: list[str], used: set[str], n_joints: int, source: str) 
 
 def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measurements:
     """Parse measurement CSV text (see module docstring) and validate it."""
-    reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")))  # a spreadsheet's UTF-8 BOM
-    try:
-        header = [c.strip() for c in next(reader)]
-    except StopIteration:
-        raise DataError(f"{source}: empty file; expected a header row") from None
     h = robot.n_joints
     kind = robot.measurement.kind
     axes = kind.axes
     required = [f"q{i}" for i in range(1, h + 1)] + ["px", "py", "pz"]
     required += [f"{a}{c}" for a in axes for c in "xyz"]
-    col = {name: k for k, name in enumerate(header)}
-    check_header(header, set(required) | {"tool"}, h, source)
-    missing = [c for c in required if c not in col]
-    if missing:
-        raise DataError(
-            f"{source}: missing column '{missing[0]}'; measurement kind {kind} with {h} joints needs {required}"
-        )
     tau_cols = [f"tau{i}" for i in range(1, h + 1)]
+
+    def check(header: list[str]) -> None:
+        check_header(header, set(required) | {"tool"}, h, source)
+        missing = [c for c in required if c not in header]
+        if missing:
+            raise DataError(
+                f"{source}: missing column '{missing[0]}'{missing_column(header, missing[0])}; measurement kind "
+                f"{kind} with {h} joints needs {required}"
+            )
+        has_tau = [c in header for c in tau_cols]
+        if any(has_tau) and not all(has_tau):
+            raise DataError(
+                f"{source}: missing column '{tau_cols[has_tau.index(False)]}'; give all of tau1..tau{h} or none"
+            )
+
+    table = read_table(text, source, check)
+    raw, rows, col = table.rows, table.lines, table.column()
     has_tau = [c in col for c in tau_cols]
-    if any(has_tau) and not all(has_tau):
-        raise DataError(
-            f"{source}: missing column '{tau_cols[has_tau.index(False)]}'; give all of tau1..tau{h} or none"
-        )
     numeric = required + (tau_cols if all(has_tau) else [])
-    raw, rows = [], []
-    for line_no, row in enumerate(reader, start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != len(header):
-            raise DataError(f"{source}, row {line_no}: {len(row)} fields, header has {len(header)}")
-        raw.append(row)
-        rows.append(line_no)
     if not raw:
         raise DataError(f"{source}: no data rows")
     # Parse every column at once; on any bad cell, the row-by-row pass names it exactly.

@@ -9,6 +9,7 @@ formats, and atomic writing.
 from __future__ import annotations
 
 import copy
+import io
 import re
 import tomllib
 import warnings
@@ -357,6 +358,61 @@ def test_csv_extra_columns_ignored_and_bom(bench):
     data = parse_measurements("\ufeff" + add_column(text, "note", "hello"), robot)
     np.testing.assert_array_equal(data.q, ref.q)
     np.testing.assert_array_equal(data.p, ref.p)
+
+
+def test_csv_comment_lines_are_skipped_and_rows_stay_file_lines(bench):
+    # A device's export preamble and notes between rows (first non-blank character #).
+    robot, text = _csv(bench)
+    ref = parse_measurements(text, robot)
+    lines = text.splitlines()
+    commented = "\n".join(["# Leica AT901 export, 2026-12-01", "  # station 3, 21.5 C"] + lines[:3]
+                          + ["# re-seated the SMR here"] + lines[3:]) + "\n"
+    data = parse_measurements(commented, robot, source="d.csv")
+    np.testing.assert_array_equal(data.q, ref.q)
+    np.testing.assert_array_equal(data.p, ref.p)
+    assert data.rows.tolist() == [4, 5, 7, 8, 9, 10]
+    bad = commented.replace(lines[4], lines[4].replace(lines[4].split(",")[3], "oops", 1))
+    with pytest.raises(DataError, match=r"^d\.csv, row 8, column q4: expected a number, got 'oops'$"):
+        parse_measurements(bad, robot, source="d.csv")
+
+
+def test_csv_header_written_as_a_comment_by_numpy_savetxt(bench):
+    robot, text = _csv(bench)
+    ref = parse_measurements(text, robot)
+    header, *rows = text.splitlines()
+    table = np.array([[float(c) for c in row.split(",")] for row in rows])
+    out = io.StringIO()
+    np.savetxt(out, table, delimiter=",", header=header)  # "# q1,...", tool as 0.000000000000000000e+00
+    assert out.getvalue().startswith("# q1,")
+    data = parse_measurements(out.getvalue(), robot)
+    np.testing.assert_array_equal(data.q, ref.q)
+    np.testing.assert_array_equal(data.tool, ref.tool)
+    assert data.rows.tolist() == [2, 3, 4, 5, 6, 7]
+    # A comment that is not a header (it holds numbers) is not taken for one.
+    with pytest.raises(DataError, match=r"missing column 'q1'"):
+        parse_measurements("# 1,2,3\n" + "\n".join(rows) + "\n", robot)
+
+
+@pytest.mark.parametrize("cell, tool", [("1.0", 1), ("1.000e+00", 1), ("0.0", 0)])
+def test_csv_tool_written_as_an_integral_float(bench, cell, tool):
+    robot, text = _csv(bench)
+    data = parse_measurements(set_cell(text, 3, "tool", cell), robot)
+    assert data.tool[1] == tool
+
+
+@pytest.mark.parametrize("edit, hint", [
+    (lambda t: t.replace(",", ";"), r"missing column 'q1' \(the header is one field holding ';': fkcal reads "
+                                    r"comma-separated values\)"),
+    (lambda t: t.replace(",", "\t"), r"missing column 'q1' \(the header is one field holding '\\t'"),
+    (lambda t: t.replace("px", "PX", 1), r"missing column 'px' \(the header has 'PX': column names are "
+                                         r"case-sensitive\); measurement kind P"),
+    (lambda t: t.replace("q3,", "", 1), r"missing column 'q3'; measurement kind P"),  # before any row's count
+])
+def test_csv_missing_column_says_why(bench, edit, hint):
+    robot, text = _csv(bench)
+    with pytest.raises(DataError, match=hint) as err:
+        parse_measurements(edit(text), robot, source="d.csv")
+    one_line(err.value)
 
 
 def test_csv_without_tool_and_tau(bench):

@@ -184,3 +184,31 @@ def test_targets_csv_checks_its_header_and_values_as_the_measurement_csv(robot6)
     np.testing.assert_allclose(t.z[0], [np.sqrt(0.5), 0, np.sqrt(0.5)], atol=1e-15)
     with pytest.raises(DataError, match=r"row 2, columns zx,zy,zz: norm 0.9\d+; expected a unit vector"):
         parse_targets("px,py,pz,zx,zy,zz\n0.3,0.2,0.4,0.707,0,0.707\n", robot6, "t.csv")
+
+
+def test_targets_and_pools_read_comments_and_say_why_a_column_is_missing(robot6, tmp_path):
+    from calib.design.errors import DesignError
+    from calib.design.io import load_pool
+
+    rows = _joint_rows(robot6, 3)
+    header = ",".join(f"q{i}" for i in range(1, 7))
+    text = "\n".join(["# targets for run 7", header, rows[0], "# the next two from the planner", rows[1], rows[2]])
+    targets = parse_targets(text + "\n", robot6, "t.csv")
+    assert targets.rows.tolist() == [3, 5, 6]
+    bad = text.replace(rows[2], "x," + rows[2].split(",", 1)[1])
+    with pytest.raises(DataError, match=r"^t\.csv, row 6, column q1: expected a number"):
+        parse_targets(bad + "\n", robot6, "t.csv")
+    with pytest.raises(DataError, match=r"missing column 'q1' \(the header has 'Q1': column names are "
+                                        r"case-sensitive\); give all of q1,"):
+        parse_targets(text.replace("q1", "Q1") + "\n", robot6, "t.csv")
+    pose = "PX,PY,PZ\n0.3,0.2,0.4\n"
+    with pytest.raises(DataError, match=r"not both \(the header has 'PX': column names are case-sensitive\)$"):
+        parse_targets(pose, robot6, "t.csv")
+    with pytest.raises(DataError, match=r"^t\.csv: expected either .* not both$"):
+        parse_targets(f"{header},px,py,pz\n{rows[0]},0,0,0\n", robot6, "t.csv")
+    (tmp_path / "pool.csv").write_text(text + "\n")
+    pool = load_pool(tmp_path / "pool.csv", robot6)
+    assert pool.q.shape == (3, 6)
+    (tmp_path / "pool.csv").write_text(text.replace(",", ";") + "\n")
+    with pytest.raises(DesignError, match=r"missing column 'q1' \(the header is one field holding ';'"):
+        load_pool(tmp_path / "pool.csv", robot6)

@@ -11,12 +11,11 @@
 
 from __future__ import annotations
 
-import csv
-import io
 from pathlib import Path
 
 import numpy as np
 
+from calib.csvtable import missing_column, read_table
 from calib.data import columns_csv, csv_index, csv_numbers, load_measurements
 from calib.design.errors import DesignError
 from calib.design.information import Candidates
@@ -42,28 +41,26 @@ def load_pool(path: str | Path, robot: Robot) -> Candidates:
         raise DesignError(f"{path}: file not found") from None
     except (OSError, UnicodeDecodeError) as err:
         raise DesignError(f"{path}: cannot read ({err})") from None
-    reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")))
-    try:
-        header = [c.strip() for c in next(reader)]
-    except StopIteration:
-        raise DesignError(f"{path}: empty file; expected a header row q1..q{robot.n_joints}[,tool]") from None
     h = robot.n_joints
-    col = {name: k for k, name in enumerate(header)}
     qcols = [f"q{i}" for i in range(1, h + 1)]
-    missing = [c for c in qcols if c not in col]
-    if missing:
-        raise DesignError(f"{path}: missing column '{missing[0]}'; a pool needs q1..q{h} and optionally tool")
     tcols = [f"tau{i}" for i in range(1, h + 1)]
+
+    def check(header: list[str]) -> None:
+        missing = [c for c in qcols if c not in header]
+        if missing:
+            raise DesignError(f"{path}: missing column '{missing[0]}'{missing_column(header, missing[0])}; a pool "
+                              f"needs q1..q{h} and optionally tool")
+        has_tau = [c in header for c in tcols]
+        if any(has_tau) and not all(has_tau):
+            raise DesignError(f"{path}: missing column '{tcols[has_tau.index(False)]}'; give all of tau1..tau{h} "
+                              "or none")
+
+    table = read_table(text, str(path), check, f"q1..q{h}[,tool]", DesignError)
+    col = table.column()
     has_tau = [c in col for c in tcols]
-    if any(has_tau) and not all(has_tau):
-        raise DesignError(f"{path}: missing column '{tcols[has_tau.index(False)]}'; give all of tau1..tau{h} or none")
     names = qcols + (tcols if all(has_tau) else [])
     rows, tools = [], []
-    for line, row in enumerate(reader, start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != len(header):
-            raise DesignError(f"{path}, row {line}: {len(row)} fields, header has {len(header)}")
+    for line, row in zip(table.lines, table.rows, strict=True):
         vals = csv_numbers(row, names, col, str(path), line, DesignError)
         big = [name for name, v in zip(names, vals, strict=True) if abs(v) > MAX_ABS]
         if big:
