@@ -45,7 +45,7 @@ from calib.identifiability import (
     IdentifiabilityReport,
     analyze,
 )
-from calib.kinematics import tool_poses
+from calib.kinematics import ToolPoses, tool_poses
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout, ct_from_transform
@@ -316,14 +316,23 @@ SPREAD_ROWS = 4096
 factor of 10 needs no more (the whole of 200,000 rows cost 0.55 s of forward kinematics)."""
 
 
-def spread_warning(robot: Robot, data: Measurements) -> str | None:
-    """A warning when the measured points' spread is off the nominal model's by a unit-like factor, else None."""
-    rows = np.unique(np.linspace(0, data.n_poses - 1, min(data.n_poses, SPREAD_ROWS)).astype(int))
-    tau = None if data.tau is None else data.tau[rows]
-    beta_kin = ParameterLayout.for_robot(robot).nominal_kinematic(robot)
-    poses = tool_poses(robot, beta_kin, data.q[rows], tau, data.tool[rows])
-    p = data.p[rows]
-    model = float(np.sqrt(np.mean(np.sum((poses.p - poses.p.mean(axis=0)) ** 2, axis=1))))
+def spread_warning(robot: Robot, data: Measurements, nominal_poses: ToolPoses | None = None) -> str | None:
+    """A warning when the measured points' spread is off the nominal model's by a unit-like factor, else None.
+
+    Args:
+        robot: The robot file's model.
+        data: The measurements.
+        nominal_poses: The nominal model's tool poses of every row, if the caller has them
+            (then every row is used); else :data:`SPREAD_ROWS` rows are evaluated.
+    """
+    if nominal_poses is not None:
+        p_model, p = nominal_poses.p, data.p
+    else:
+        rows = np.unique(np.linspace(0, data.n_poses - 1, min(data.n_poses, SPREAD_ROWS)).astype(int))
+        tau = None if data.tau is None else data.tau[rows]
+        beta_kin = ParameterLayout.for_robot(robot).nominal_kinematic(robot)
+        p_model, p = tool_poses(robot, beta_kin, data.q[rows], tau, data.tool[rows]).p, data.p[rows]
+    model = float(np.sqrt(np.mean(np.sum((p_model - p_model.mean(axis=0)) ** 2, axis=1))))
     measured = float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1))))
     if not (model > 0 and measured > 0):
         return None
@@ -334,10 +343,15 @@ def spread_warning(robot: Robot, data: Measurements) -> str | None:
             "file's kinematics put them: a unit mistake? (fkcal reads m; points in mm give 1000)")
 
 
-def initial_parameters(model: CalibrationModel) -> np.ndarray:
-    """Nominal kinematics with CT from the registration at nominal (6.1, 6.3.1)."""
+def initial_parameters(model: CalibrationModel, nominal_poses: ToolPoses | None = None) -> np.ndarray:
+    """Nominal kinematics with CT from the registration at nominal (6.1, 6.3.1).
+
+    Args:
+        model: The calibration model.
+        nominal_poses: ``model.poses`` of the nominal kinematics, if the caller has them.
+    """
     beta_kin = model.layout.nominal_kinematic(model.robot)
-    reg = model.register(beta_kin)
+    reg = model.register(beta_kin, nominal_poses)
     return np.concatenate([beta_kin, ct_from_transform(reg.T_cmm_base, model.robot.measurement.euler)])
 
 
@@ -609,10 +623,11 @@ def calibrate(
             f"{data.source}{has}: the compliance parameters "
             f"{', '.join(compliant)} cannot act and are not identified (the robot file declares them)"
         )
-    for checked in (data,) if validation is None else (data, validation):
-        unit = spread_warning(robot, checked)
-        if unit:
-            warnings.append(unit)
+    nominal_poses = model.poses(layout.nominal_kinematic(robot))
+    units = [spread_warning(robot, data, nominal_poses)]
+    if validation is not None:
+        units.append(spread_warning(robot, validation))
+    warnings += [u for u in units if u]
     # Checked before the automatic fixes too: they resolve dependencies, not missing data.
     pre_fixed = set(layout.parameter_set_fixed(options.params) if options.params else ())
     if isinstance(options.fix, tuple):
@@ -620,7 +635,7 @@ def calibrate(
     if options.free is not None:
         pre_fixed |= set(layout.names) - set(options.free)
     _check_equations(data, robot.measurement.effective_dimension, layout.n - len(pre_fixed))
-    nominal = initial_parameters(model)
+    nominal = initial_parameters(model, nominal_poses)
     beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()
     fixed, report = select_fixed(model, beta0, options)
     free = tuple(n for n in layout.names if n not in fixed)

@@ -234,9 +234,10 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     robot = load_robot(args.robot)
     data = load_measurements(args.data, robot)
     model = CalibrationModel(robot, data)
-    beta0 = initial_parameters(model)
     layout = model.layout
-    unit = spread_warning(robot, data)
+    nominal_poses = model.poses(layout.nominal_kinematic(robot))
+    beta0 = initial_parameters(model, nominal_poses)
+    unit = spread_warning(robot, data, nominal_poses)
     if unit:
         print(f"warning: {unit}", file=sys.stderr)
     fixed, _ = select_fixed(model, beta0, CalibrationOptions(params=args.params, fix="none"))
