@@ -35,8 +35,13 @@ def test_the_committed_baseline_holds(baseline_run):
     baseline = json.loads(BASELINE.read_text())
     assert baseline["options"] == summary["options"], "the baseline was made with other options"
     assert regressions(summary, baseline) == []
-    # The baseline's finding itself: the D-optimal design beats random at small N.
-    assert summary["paired"]["d-optimal"]["6"]["median_ratio"] < 0.9
+    # The baseline's finding itself: the D-optimal design beats random at small N. Pooled over
+    # N = 6 and 10 it wins 14 of the 16 (seed, N) pairs; >= 12 is a one-sided sign test's p <
+    # 0.04. Not an 8-seed median ratio: over 8-seed subsets of a 32-seed sweep at N = 6 (median
+    # 0.80) that median is >= 0.9 in 21 % of them, so a last-bit change could flip it.
+    paired = summary["paired"]["d-optimal"]
+    assert paired["6"]["wins"] + paired["10"]["wins"] >= 12, paired
+    assert paired["6"]["n_pairs"] + paired["10"]["n_pairs"] == 16
 
 
 def test_a_worse_design_fails_the_baseline(baseline_run, monkeypatch):
