@@ -485,7 +485,8 @@ def test_nested_ct_is_the_registration_at_the_estimate(monkeypatch, case):
     """The nested scheme's CT comes from the registration of the solver's last evaluation when
     that was at the estimate; otherwise (a rejected last trial, or IRLS reweightings: another,
     weighted model) from a registration of its own. Either way it is bit-identical to a fresh
-    registration at the estimate, and a converged plain solve registers only at nominal."""
+    registration at the estimate, and a converged plain solve evaluates no poses for a
+    registration (the one at nominal shares the unit spread check's poses)."""
     robot, data, _ = bench_problem(0)
     solver = SolverOptions()
     if case == "last_trial_rejected":
@@ -516,4 +517,4 @@ def test_nested_ct_is_the_registration_at_the_estimate(monkeypatch, case):
     n_kin = ParameterLayout.for_robot(robot).n_kin
     reg = CalibrationModel(robot, data, weights).register(res.beta[:n_kin])
     assert res.beta[n_kin:].tobytes() == ct_from_transform(reg.T_cmm_base, robot.measurement.euler).tobytes()
-    assert sum(standalone) == (1 if case == "converged" else 2)
+    assert sum(standalone) == (0 if case == "converged" else 1)
