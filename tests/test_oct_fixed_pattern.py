@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from test_cli import run
@@ -56,6 +58,24 @@ def test_a_line_in_every_a_line_is_removed_and_the_tool_found_as_without_it(clea
         # a micrometre (its returns on those rows are dimmed where the line saturated them).
         assert np.linalg.norm(loc.tip_m - ref.tip_m) < 1e-6
         assert angle_deg(loc.axis_m, ref.axis_m) < 0.01
+
+
+@pytest.mark.parametrize("excess, decay_rows", [(60.0, 30.0), (80.0, 60.0)])
+def test_raised_noise_near_zero_delay_is_taken_out(rng, clean, excess, decay_rows):
+    # Noise raised by ``excess`` gray levels (and twice as wide) at the top of the depth
+    # range, decaying over ``decay_rows``: the pooled noise spread of step 1a rose until
+    # the tool's returns fell below the threshold ("sparse cloud").
+    k = np.arange(SHAPE[2])
+    profile = excess * np.exp(-k / decay_rows)
+    noisy = clean.volume + profile + rng.normal(0, 1, SHAPE) * (8.0 * profile / excess)
+    vol = OCTVolume(np.clip(noisy, 0, 255).astype(np.uint8), clean.spacing_m, clean.origin_m, clean.axes)
+    options = LocalizationOptions(tip_model="hemisphere")
+    plain = localize(vol, replace(options, fixed_pattern=FixedPatternOptions(enabled=False)))
+    assert not plain.detected, plain.reason
+    loc, ref = localize(vol, options), localize(clean, options)
+    assert loc.detected and not loc.poor, loc.reason
+    assert loc.n_fixed_pattern_rows > decay_rows  # the raised run, from the top
+    assert np.linalg.norm(loc.tip_m - ref.tip_m) < 1e-6 and angle_deg(loc.axis_m, ref.axis_m) < 0.01
 
 
 def test_a_volume_without_a_pattern_is_returned_as_it_is(clean):

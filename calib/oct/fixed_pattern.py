@@ -1,4 +1,5 @@
-"""Step 1a0 of the tool localization (not in the thesis): fixed-pattern lines out.
+"""Step 1a0 of the tool localization (not in the thesis): fixed-pattern lines and the raised
+noise near zero delay out.
 
 A spectral-domain OCT often shows bright lines at fixed depths in every A-line: the DC
 term and the autocorrelation of reflections inside the system, left over after
@@ -10,13 +11,20 @@ a 120-gray line at the top), or the first return of every A-line is the line and
 a plane.
 
 A depth row is a fixed pattern when a return stands there in almost every A-line: its
-``coverage`` low quantile over sampled A-lines lies ``threshold_factor`` noise spreads
-(step 1a's factor) above the rows' typical median. No surface of a sample does that: a
-level surface under a tool is shadowed by it, and the band of a volume-scattering
-background is thicker than ``max_thickness_m``. Each such run of rows, grown while the
-neighbouring rows' median stays a spread above the typical one (the line's flanks), has
-its median excess subtracted from every A-line. A volume without one is returned as it
-is (the same object).
+``coverage`` low quantile over sampled A-lines lies above the rows' typical median by one
+noise spread (99 % quantile minus median, the median over rows). No surface of a sample
+does that: a level surface under a tool is shadowed by it. Two kinds of run are taken:
+
+- A line inside the depth range: thinner than ``max_thickness_m`` (the band of a
+  volume-scattering background is thicker) and somewhere ``threshold_factor`` spreads
+  (step 1a's) above the typical median.
+- The run at the top of the depth range, of any height: the raised noise near zero delay
+  (the DC term's residue), which lifts step 1a's noise spread until the tool's returns fall
+  below the threshold (a 60-gray excess decaying over 150 um: no detection).
+
+Each run, grown while the neighbouring rows' median stays a spread above the typical one
+(the line's flanks), has its median excess subtracted from every A-line. A volume without
+one is returned as it is (the same object).
 """
 
 from __future__ import annotations
@@ -68,8 +76,8 @@ def remove_fixed_pattern(
     Args:
         vol: The volume scan.
         options: Settings.
-        threshold_factor: Noise spreads (99 % quantile minus median) a row's low quantile
-            must stand above the typical row median (step 1a's threshold factor).
+        threshold_factor: Noise spreads (99 % quantile minus median) a line inside the depth
+            range must stand above the typical row median (step 1a's threshold factor).
 
     Returns:
         The corrected volume (``vol`` itself when there is nothing to correct) and the
@@ -88,14 +96,15 @@ def remove_fixed_pattern(
     low, mid, high = part[:, k_low], part[:, k_mid], part[:, k_high]
     typical = float(np.median(mid))
     spread = max(float(np.median(high - mid)), 1.0)
-    bright = low - typical > threshold_factor * spread
+    bright = low - typical > spread
     if not bright.any():
         return vol, none
     flank = mid - typical > spread
     max_rows = options.max_thickness_m / vol.spacing_m[2]
     rows: list[int] = []
     for start, stop in _runs(bright):
-        if stop - start > max_rows:
+        line = stop - start <= max_rows and bool((low[start:stop] - typical > threshold_factor * spread).any())
+        if start > 0 and not line:
             continue
         while start > 0 and flank[start - 1]:
             start -= 1
