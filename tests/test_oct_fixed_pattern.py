@@ -122,3 +122,14 @@ def test_localize_says_it_corrected_a_pattern(tmp_path, capsys, clean):
     assert "tip [" in out and "POOR" not in out
     save_volume(path, clean)
     assert "fixed pattern" not in run(["localize", path], capsys)[1]
+
+
+def test_too_few_a_lines_to_judge_are_left_as_they_are(rng):
+    # 4 B-scans x 4 sampled A-lines: a tool's return on them would be "in every A-line".
+    small = np.clip(rng.normal(30, 8, (4, 64, 64)), 0, 255).astype(np.uint8)
+    small[:, :, 10] = 200
+    vol = OCTVolume(small, SPACING, np.zeros(3))
+    assert remove_fixed_pattern(vol)[0] is vol
+    wide = OCTVolume(np.repeat(small, 4, axis=0), SPACING, np.zeros(3))  # 16 x 4 = 64 sampled A-lines
+    out, pattern = remove_fixed_pattern(wide)
+    assert 10 in pattern.rows and np.median(out.volume[:, :, 10]) < 60

@@ -37,6 +37,7 @@ from calib.oct.volume import OCTVolume
 
 SAMPLE_BSCANS = 16
 SAMPLE_STRIDE = 16  # every 16th A-line of the sampled B-scans
+MIN_SAMPLE_LINES = 32  # fewer sampled A-lines cannot tell "every A-line" from "the tool's"
 
 
 @dataclass(frozen=True)
@@ -46,8 +47,8 @@ class FixedPatternOptions:
     Attributes:
         enabled: False leaves the volume as it is (the thesis' pipeline).
         coverage: A row is bright in at least this share of the sampled A-lines.
-        max_thickness_m: Runs of bright rows thicker than this are a surface band, not
-            a fixed pattern [m].
+        max_thickness_m: Runs of bright rows inside the depth range thicker than this are
+            a background band, not a fixed pattern [m].
     """
 
     enabled: bool = True
@@ -71,7 +72,7 @@ class FixedPattern:
 def remove_fixed_pattern(
     vol: OCTVolume, options: FixedPatternOptions = FixedPatternOptions(), threshold_factor: float = 3.0
 ) -> tuple[OCTVolume, FixedPattern]:
-    """The volume without its fixed-pattern lines.
+    """The volume without its fixed-pattern lines and raised noise at zero delay.
 
     Args:
         vol: The volume scan.
@@ -80,8 +81,8 @@ def remove_fixed_pattern(
             range must stand above the typical row median (step 1a's threshold factor).
 
     Returns:
-        The corrected volume (``vol`` itself when there is nothing to correct) and the
-        rows corrected.
+        The corrected volume (``vol`` itself when there is nothing to correct, or fewer
+        than :data:`MIN_SAMPLE_LINES` A-lines to judge by) and the rows corrected.
     """
     none = FixedPattern(np.zeros(0, np.int64), np.zeros(0))
     n_b, n_a, n_z = vol.shape
@@ -91,6 +92,8 @@ def remove_fixed_pattern(
     lines = np.arange(0, n_a, SAMPLE_STRIDE)
     sample = np.ascontiguousarray(vol.volume[bscans[:, None], lines[None, :]].reshape(-1, n_z).T)  # (n_z, m)
     m = sample.shape[1]
+    if m < MIN_SAMPLE_LINES:
+        return vol, none
     k_low, k_mid, k_high = int((1 - options.coverage) * (m - 1)), (m - 1) // 2, int(round(0.99 * (m - 1)))
     part = np.partition(sample, (k_low, k_mid, k_high), axis=1).astype(np.float64)
     low, mid, high = part[:, k_low], part[:, k_mid], part[:, k_high]
