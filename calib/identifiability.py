@@ -392,3 +392,41 @@ def _redundant_cause(model: CalibrationModel, beta: np.ndarray, name: str) -> st
             else "rotates the tool about its measured point, which a P device does not see"
         )
     return "changing it alone moves no measured quantity (3.3.1)"
+
+
+STRUCTURE_SEED = 4010
+"""Seed of the random poses of :func:`structural_suggested_fixed` (fixed: the structure's rank
+is the same for almost every set of poses)."""
+
+
+def structural_suggested_fixed(model: CalibrationModel, beta: np.ndarray, free: list[str]) -> tuple[str, ...]:
+    """What :func:`analyze` fixes on poses that leave nothing to chance: the robot's structure.
+
+    The thesis' N_min = ceil(n / r) (4.10) counts the n parameters any data could identify.
+    Those the kinematic structure makes redundant or dependent (5.3) are fixed whatever the
+    poses; others only by poor data (too few or too alike poses, a joint that never moves).
+    Here the free parameters are analysed on 2 n / r + 10 poses drawn uniformly within the
+    joint limits, with the data's tools and, where the data has torques, normal torques of the
+    data's spread per joint: what is fixed there is the structure's share.
+
+    Args:
+        model: The calibration model of the data (its robot, tools and torques are used).
+        beta: Full parameter vector (nominal kinematics; CT from registration).
+        free: Names of the parameters to examine.
+
+    Returns:
+        The names :func:`analyze` suggests fixing on the random poses.
+    """
+    from calib.data import Measurements
+
+    robot, data = model.robot, model.data
+    rng = np.random.default_rng(STRUCTURE_SEED)
+    r = robot.measurement.effective_dimension
+    n = 2 * -(-len(free) // r) + 10
+    lo, hi = robot.joint_limits.T
+    q = rng.uniform(lo, hi, (n, robot.n_joints))
+    tau = None if data.tau is None else rng.normal(0.0, 1.0, (n, robot.n_joints)) * data.tau.std(axis=0)
+    tools = np.unique(data.tool)
+    synthetic = Measurements(q, tau, tools[np.arange(n) % tools.size], np.zeros((n, 3)),
+                             np.zeros((n, data.directions.shape[1], 3)), source="structure")
+    return analyze(CalibrationModel(robot, synthetic, check=False), beta, free).suggested_fixed

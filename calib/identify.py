@@ -44,6 +44,7 @@ from calib.identifiability import (
     TOL_SINGULAR,
     IdentifiabilityReport,
     analyze,
+    structural_suggested_fixed,
 )
 from calib.kinematics import ToolPoses, tool_poses
 from calib.metrics import residual_metrics
@@ -303,6 +304,10 @@ class CalibrationResult:
             "std_conditional": self.std_conditional or None,
         }
         return _finite_or_none(out)
+
+
+GENERIC_CT = np.array([0.0, 0.0, 0.0, 0.3, 0.4, 0.5])
+"""CT of the structural analysis [m, rad]: a rotation far from every Euler sequence's gimbal lock."""
 
 
 UNIT_SPREAD_RATIO = 10.0
@@ -634,10 +639,22 @@ def calibrate(
         pre_fixed |= set(options.fix)
     if options.free is not None:
         pre_fixed |= set(layout.names) - set(options.free)
-    _check_equations(data, robot.measurement.effective_dimension, layout.n - len(pre_fixed))
+    pre_free = [n for n in layout.names if n not in pre_fixed]
+    structural: tuple[str, ...] = ()
+    if options.fix == "auto":  # 4.10 counts what any data could identify
+        beta_generic = np.concatenate([layout.nominal_kinematic(robot), GENERIC_CT])
+        structural = structural_suggested_fixed(model, beta_generic, pre_free)
+    _check_equations(data, robot.measurement.effective_dimension, len(pre_free) - len(structural), len(structural))
     nominal = initial_parameters(model, nominal_poses)
     beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()
     fixed, report = select_fixed(model, beta0, options)
+    if report is not None and options.free is None and len(report.suggested_fixed) > len(structural):
+        extra = [n for n in report.suggested_fixed if n not in structural]
+        warnings.append(
+            f"{data.source}: the data leave {len(report.suggested_fixed) - len(structural)} more parameter(s) "
+            f"unidentifiable than the robot's structure does; --fix auto held them at nominal ({', '.join(extra)}): "
+            "measure more, and more varied, poses"
+        )
     free = tuple(n for n in layout.names if n not in fixed)
     free_idx = layout.indices(free)
     r_eff = robot.measurement.effective_dimension
@@ -811,12 +828,13 @@ def calibrate(
     )
 
 
-def _check_equations(data: Measurements, r_eff: int, n_free: int) -> None:
-    """Raise unless N r >= n (4.10)."""
+def _check_equations(data: Measurements, r_eff: int, n_free: int, n_structural: int = 0) -> None:
+    """Raise unless N r >= n (4.10); ``n_structural`` more free parameters are unidentifiable by structure."""
     n_eq = data.n_poses * r_eff
     if n_eq < n_free:
+        more = f" (and {n_structural} unidentifiable by structure)" if n_structural else ""
         raise InsufficientDataError(
-            f"{data.source}: {data.n_poses} poses x {r_eff} equations = {n_eq} < {n_free} free parameters; "
+            f"{data.source}: {data.n_poses} poses x {r_eff} equations = {n_eq} < {n_free} free parameters{more}; "
             f"need at least N_min = {math.ceil(n_free / r_eff)} poses (4.10)"
         )
 

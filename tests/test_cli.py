@@ -392,6 +392,46 @@ def test_too_few_poses_auto_fix(problem, tmp_path, capsys):
     assert_bad_input(code, err, re.escape(str(path)), r"N_min = \d+")
 
 
+def test_n_min_counts_the_parameters_any_data_could_identify(problem, tmp_path, capsys):
+    # 4.10: N_min = ceil(n / r), n the identifiable parameters. Of the 37, d1, theta1 and d2
+    # are unidentifiable by structure (5.3: base z offset and rotation, shared with CT), so
+    # 34 / 3 -> 12 P poses suffice. The check counted all 37 and refused 12 (N_min = 13).
+    lines = [2 + 9 * k + 4 * (k % 3) for k in range(12)]  # 12 configurations, tools and payloads 0, 1, 2 in turn
+    path = _rows(problem, tmp_path, lines)
+    out = tmp_path / "r.json"
+    code, _, err = run(["calibrate", "--robot", problem["robot"], "--data", path, "--out", out], capsys)
+    assert code in (0, 3) and not any("N_min" in e for e in err), err
+    res = json.loads(out.read_text())
+    assert sorted(res["fixed"]) == ["d1", "d2", "theta1"] and res["n_free"] == 34
+    path = _rows(problem, tmp_path, lines[:11], "eleven.csv")
+    code, _, err = run(["calibrate", "--robot", problem["robot"], "--data", path], capsys)
+    assert_bad_input(code, err, re.escape(str(path)), r"11 poses x 3 equations = 33 < 34 free parameters \(and 3 "
+                     r"unidentifiable by structure\); need at least N_min = 12 poses")
+
+
+def test_data_that_fix_more_than_the_structure_say_so(problem, tmp_path, capsys):
+    # Joint 6 at one angle in every pose: the last link and the tools turn as one rigid body,
+    # so --fix auto holds 4 more parameters (d5, a5, alpha5, a6 here) at nominal, which moving
+    # joint 6 would identify; the structure alone fixes only d1, theta1, d2. This was silent.
+    text = problem["cal"].read_text().splitlines()
+    header = text[0].split(",")
+    k = header.index("q6")
+    rows = [r.split(",") for r in text[1:]]
+    for r in rows:
+        r[k] = "0.25"
+    path = tmp_path / "still.csv"
+    path.write_text("\n".join([text[0]] + [",".join(r) for r in rows]) + "\n")
+    out = tmp_path / "r.json"
+    code, _, err = run(["calibrate", "--robot", problem["robot"], "--data", path, "--out", out], capsys)
+    res = json.loads(out.read_text())
+    extra = sorted(set(res["fixed"]) - {"d1", "d2", "theta1"})
+    assert extra, res["fixed"]
+    warn = [w for w in res["warnings"] if "more parameter(s) unidentifiable than the robot's structure" in w]
+    assert len(warn) == 1 and all(n in warn[0] for n in extra) and str(path) in warn[0], res["warnings"]
+    code, _, err = run(["calibrate", "--robot", problem["robot"], "--data", problem["cal"], "--out", out], capsys)
+    assert not [w for w in json.loads(out.read_text())["warnings"] if "robot's structure" in w]
+
+
 def test_registration_impossible(problem, tmp_path, capsys):
     path = _rows(problem, tmp_path, [2] * 40, name="same.csv")  # 40 identical poses: one point
     code, _, err = run(["calibrate", "--robot", problem["robot"], "--data", path], capsys)
