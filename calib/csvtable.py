@@ -77,7 +77,7 @@ def read_table(
         if first.startswith("#"):
             comment = [first[1:], *row[1:]]
             continue
-        if not row or all(not c.strip() for c in row):
+        if not first and all(not c.strip() for c in row):  # a blank line (or a row of empty cells)
             continue
         if header is None:
             savetxt = comment is not None and _numbers(row) and not any(_numbers([c]) for c in comment if c.strip())
