@@ -35,7 +35,7 @@ from calib.errors import ParameterError
 from calib.identifiability import TOL_SINGULAR, analyze, joint_jacobian
 from calib.identify import initial_parameters
 from calib.model import CalibrationModel, euler_axes
-from calib.parameters import CT_NAMES
+from calib.parameters import CT_NAMES, ParameterLayout
 from calib.robot import Joint, MeasurementSpec, Robot, Tool, transform_from_xyz_rpy
 
 N_POSES = 40
@@ -468,3 +468,40 @@ def test_unknown_bias_bound_name(rng):
         analyze(model, beta, free, bias_bounds={"d1": 1e-3})
     with pytest.raises(ParameterError, match="d9"):
         analyze(model, beta, free + ["d9"])
+
+
+@pytest.mark.parametrize("kinds, limits", [("RRRRRR", None), ("RPRRR", (-1e6, 1e6)), ("RRRR", (-1e6, 1e6))])
+@pytest.mark.parametrize("compliance", [True, False])
+def test_the_structures_share_of_the_fixed_parameters_is_what_rich_data_fix(kinds, limits, compliance):
+    # On rich data (many varied poses, every tool, torques) the data analysis fixes exactly
+    # the structure's share, also with placeholder limits of +-1e6 (m for a prismatic joint,
+    # rad for a revolute one): random poses 1e6 m out still have the structure's rank.
+    from calib.identifiability import structural_suggested_fixed
+    from calib.identify import GENERIC_CT
+
+    rng = np.random.default_rng(3)
+    robot = random_robot(rng, kinds, n_tools=2, compliance=compliance)
+    if limits is not None:
+        robot = replace(robot, joints=tuple(replace(j, limits=limits) if j.kind == "prismatic" or kinds == "RRRR"
+                                            else j for j in robot.joints))
+    truth = perturbed_truth(robot, rng)
+    lo, hi = np.clip(robot.joint_limits.T, -1.0, 1.0)
+    q = rng.uniform(lo, hi, (80, robot.n_joints))
+    tau = rng.uniform(-40, 40, (80, robot.n_joints)) if compliance else None
+    data = synthesize(robot, truth, q, tau, rng.integers(0, 2, 80), rng, True)
+    beta_generic = np.concatenate([ParameterLayout.for_robot(robot).nominal_kinematic(robot), GENERIC_CT])
+    names = list(ParameterLayout.for_robot(robot).names)
+
+    def fixed_by_data_and_structure(data):
+        model = CalibrationModel(robot, data)
+        return (analyze(model, initial_parameters(model), names).suggested_fixed,
+                structural_suggested_fixed(model, beta_generic, names))
+
+    from_data, structure = fixed_by_data_and_structure(data)
+    assert len(structure) == len(from_data) >= 2, (structure, from_data)
+    if not compliance:
+        # Joint 1 held still in the data (a compliant joint would still move by C tau): its
+        # link merges with CT. That is the data's doing; the structure's share stays.
+        from_still, structure_still = fixed_by_data_and_structure(
+            replace(data, q=np.where(np.arange(robot.n_joints) == 0, 0.3, data.q)))
+        assert len(from_still) > len(structure_still) == len(structure), (from_still, structure_still)
