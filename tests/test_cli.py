@@ -244,6 +244,24 @@ def test_identifiability_json(problem, tmp_path, capsys):
     free = [n for n in problem["layout"].names if n not in BENCH_FIXED]
     assert set(r["crb_std"]) == set(r["scaled_crb"]) == set(free)
     assert all(v >= 1 - 1e-9 for v in r["scaled_crb"].values())  # (3.39)
+    assert sorted(r["structural_fixed"]) == sorted(BENCH_FIXED) and "beyond the robot's structure" not in stdout
+
+
+def test_identifiability_names_what_the_data_add_to_the_structure(problem, tmp_path, capsys):
+    text = problem["cal"].read_text().splitlines()
+    k = text[0].split(",").index("q6")
+    rows = [r.split(",") for r in text[1:]]
+    for r in rows:
+        r[k] = "0.25"  # joint 6 never moves
+    path = tmp_path / "still.csv"
+    path.write_text("\n".join([text[0]] + [",".join(r) for r in rows]) + "\n")
+    out = tmp_path / "ident.json"
+    code, stdout, err = run(["identifiability", "--robot", problem["robot"], "--data", path, "--json", out], capsys)
+    r = json.loads(out.read_text())
+    assert code == 0 and sorted(r["structural_fixed"]) == sorted(BENCH_FIXED)
+    extra = [n for n in r["suggested_fixed"] if n not in BENCH_FIXED]
+    assert extra and f"of them, {len(extra)} by these data beyond the robot's structure (which fixes 3: " in stdout
+    assert f"): {', '.join(extra)}; more, and more varied, poses would identify them" in stdout
 
 
 def test_identifiability_bias_and_joint_sigma(problem, tmp_path, capsys):

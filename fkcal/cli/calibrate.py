@@ -224,8 +224,15 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     import numpy as np
 
     from calib.data import load_measurements
-    from calib.identifiability import analyze
-    from calib.identify import CalibrationOptions, check_joint_sigma, initial_parameters, select_fixed, spread_warning
+    from calib.identifiability import analyze, structural_suggested_fixed
+    from calib.identify import (
+        GENERIC_CT,
+        CalibrationOptions,
+        check_joint_sigma,
+        initial_parameters,
+        select_fixed,
+        spread_warning,
+    )
     from calib.model import CalibrationModel
     from calib.robot import load_robot
 
@@ -264,6 +271,13 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     for note in report.notes:
         print(f"note: {note}", file=out)
     print("suggested fixed: " + (", ".join(report.suggested_fixed) or "none"), file=out)
+    beta_generic = np.concatenate([layout.nominal_kinematic(robot), GENERIC_CT])
+    structural = structural_suggested_fixed(model, beta_generic, free)
+    if len(report.suggested_fixed) > len(structural):
+        extra = [n for n in report.suggested_fixed if n not in structural]
+        print(f"of them, {len(report.suggested_fixed) - len(structural)} by these data beyond the robot's structure "
+              f"(which fixes {len(structural)}: {', '.join(structural) or 'none'}): {', '.join(extra)}; more, and more "
+              "varied, poses would identify them", file=out)
     s = report.singular_values
     if s.size:
         print(f"scaled-Jacobian singular values: max {s[0]:.4g}, min {s[-1]:.4g}", file=out)
@@ -276,7 +290,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
         print(f"variance-bias (3.50): fixing {', '.join(vb.names)} {verdict} every MSE (value {vb.value:.3g})",
               file=out)
     if args.json:
-        write_output_json(args.json, "identifiability", report.to_json(), out)
+        write_output_json(args.json, "identifiability", {**report.to_json(), "structural_fixed": list(structural)}, out)
     return 0
 
 
