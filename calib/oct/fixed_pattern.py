@@ -25,6 +25,14 @@ does that: a level surface under a tool is shadowed by it. Two kinds of run are 
 Each run, grown while the neighbouring rows' median stays a spread above the typical one
 (the line's flanks), has its median excess subtracted from every A-line. A volume without
 one is returned as it is (the same object).
+
+The transposed artifact, an A-line bright at every depth, is a saturated one
+(:func:`remove_saturated_lines`): a specular return at near-normal incidence (the top of a
+nearly horizontal shaft) clips the spectrometer's interferogram, and the A-line shows a
+bright vertical line over the whole depth range. Left in, the lifted A-lines (a strip of
+3.7 % of a rendered scan's field) lift the noise floor of step 1a until only the strip
+passes the threshold (a 60-gray lift: 601 of 3905 surface points, a tip 0.38 mm off),
+or nothing does (a 120-gray lift).
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ import numpy as np
 from calib.oct.volume import OCTVolume
 
 SAMPLE_BSCANS = 16
+SATURATION_ROWS = 16  # consecutive mid-depth samples of every A-line screened for saturation
 SAMPLE_STRIDE = 16  # every 16th A-line of the sampled B-scans
 MIN_SAMPLE_LINES = 32  # fewer sampled A-lines cannot tell "every A-line" from "the tool's"
 
@@ -49,11 +58,17 @@ class FixedPatternOptions:
         coverage: A row is bright in at least this share of the sampled A-lines.
         max_thickness_m: Runs of bright rows inside the depth range thicker than this are
             a background band, not a fixed pattern [m].
+        saturated_lines: Also correct A-lines bright at every depth
+            (:func:`remove_saturated_lines`).
+        line_coverage: A saturated A-line has at least this share of its samples a
+            spread above the typical level.
     """
 
     enabled: bool = True
     coverage: float = 0.99
     max_thickness_m: float = 100e-6
+    saturated_lines: bool = True
+    line_coverage: float = 0.85
 
 
 @dataclass(frozen=True)
@@ -121,6 +136,66 @@ def remove_fixed_pattern(
     out = vol.volume.copy()
     out[:, :, at] = np.clip(out[:, :, at].astype(np.int16) - excess.astype(np.int16), 0, 255).astype(np.uint8)
     return OCTVolume(out, vol.spacing_m, vol.origin_m, vol.axes), FixedPattern(at, excess)
+
+
+def remove_saturated_lines(
+    vol: OCTVolume, options: FixedPatternOptions = FixedPatternOptions()
+) -> tuple[OCTVolume, np.ndarray]:
+    """The volume without the lift of its saturated A-lines (bright at every depth).
+
+    A saturated strip may be one A-line wide, so every A-line is screened, on
+    :data:`SATURATION_ROWS` consecutive samples at mid-depth (one cache line each: a few ms
+    for a 256 x 256 x 1024 scan). The typical level is their median over every 4th
+    A-line; the spread is their 99 % quantile minus it, over the A-lines whose least
+    sample lies at or below the typical level (a lifted A-line's do not, so a strip of them
+    cannot raise the spread that finds it). An A-line whose screened samples all lie more
+    than a spread above the typical level, and ``line_coverage`` of all its samples too, is
+    saturated: no surface does that (the first return of an opaque tool, the band of a
+    volume-scattering background a few attenuation lengths deep, leave most of the depth
+    range at the noise). Each such A-line has its median excess over the typical level
+    subtracted; its return, saturated, stays far above the noise.
+
+    Args:
+        vol: The volume scan.
+        options: Settings.
+
+    Returns:
+        The corrected volume (``vol`` itself when no A-line is saturated) and the (i, j)
+        index of each corrected A-line, shape (n, 2).
+    """
+    none = np.zeros((0, 2), np.int64)
+    n_b, n_a, n_z = vol.shape
+    if not (options.enabled and options.saturated_lines) or vol.volume.size == 0:
+        return vol, none
+    k0 = max(0, n_z // 2 - SATURATION_ROWS // 2)
+    screen = np.ascontiguousarray(vol.volume[:, :, k0 : k0 + SATURATION_ROWS])  # (n_b, n_a, m)
+    least = screen[..., 0].copy()
+    for c in range(1, screen.shape[2]):  # column by column: ~4x faster than min(axis=2) on 16 samples
+        np.minimum(least, screen[..., c], out=least)
+    every4 = screen.reshape(n_b * n_a, -1)[::4]
+    typical = _level_quantile(every4, 0.5)
+    quiet = every4[least.reshape(-1)[::4] <= typical]
+    if quiet.size == 0:
+        return vol, none
+    level = typical + max(_level_quantile(quiet, 0.99) - typical, 1)
+    lines = np.argwhere(least > level)
+    if lines.size == 0:
+        return vol, none
+    a_lines = vol.volume[lines[:, 0], lines[:, 1]].astype(np.int16)  # (n, n_z)
+    keep = np.mean(a_lines > level, axis=1) >= options.line_coverage
+    lines, a_lines = lines[keep], a_lines[keep]
+    if lines.size == 0:
+        return vol, none
+    excess = np.maximum(np.round(np.median(a_lines, axis=1) - typical), 0).astype(np.int16)
+    out = vol.volume.copy()
+    out[lines[:, 0], lines[:, 1]] = np.clip(a_lines - excess[:, None], 0, 255).astype(np.uint8)
+    return OCTVolume(out, vol.spacing_m, vol.origin_m, vol.axes), lines
+
+
+def _level_quantile(values: np.ndarray, q: float) -> int:
+    """The smallest gray level at or below which a share ``q`` of ``values`` (uint8) lie."""
+    counts = np.cumsum(np.bincount(values.ravel(), minlength=256))
+    return int(np.searchsorted(counts, q * counts[-1]))
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:

@@ -1,6 +1,7 @@
 """The tool localization pipeline (thesis 5.4, Figure 5.12): OCT volume -> PZ measurement.
 
-0. Fixed-pattern lines of the OCT out (:mod:`calib.oct.fixed_pattern`, not in the thesis).
+0. Fixed-pattern lines and saturated A-lines of the OCT out (:mod:`calib.oct.fixed_pattern`, not in
+   the thesis).
 1. Surface cloud (:mod:`calib.oct.surface`), the tool apart from a background surface
    (:mod:`calib.oct.background`, not in the thesis) and PCA bounding box
    (:mod:`calib.oct.bbox`): outliers out, initial axis in.
@@ -23,7 +24,7 @@ from calib.oct.bbox import BoxOptions, bounding_box
 from calib.oct.cap import hemisphere_tip, hidden_length
 from calib.oct.cylinder import CylinderOptions, fit_cylinder
 from calib.oct.errors import LocalizationError
-from calib.oct.fixed_pattern import FixedPatternOptions, remove_fixed_pattern
+from calib.oct.fixed_pattern import FixedPatternOptions, remove_fixed_pattern, remove_saturated_lines
 from calib.oct.split import split_shaft
 from calib.oct.surface import SurfaceOptions, extract_surface
 from calib.oct.tip import TipOptions, estimate_tip
@@ -121,6 +122,7 @@ class Localization:
         cap_rms_m: With the hemisphere tip model, RMS residual of the cap fit [m] (NaN
             otherwise).
         n_fixed_pattern_rows: Depth rows corrected as a fixed pattern (step 1a0).
+        n_saturated_lines: A-lines corrected as saturated, bright at every depth (step 1a0).
     """
 
     detected: bool
@@ -138,6 +140,7 @@ class Localization:
     d_tip_m: float = float("nan")
     cap_rms_m: float = float("nan")
     n_fixed_pattern_rows: int = 0
+    n_saturated_lines: int = 0
 
     def to_dict(self) -> dict:
         """JSON-ready dict (arrays as lists, NaN as None)."""
@@ -191,7 +194,8 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
 
     o = options
     vol, pattern = remove_fixed_pattern(vol, o.fixed_pattern, o.surface.threshold_factor)
-    counts: dict[str, Any] = dict(n_fixed_pattern_rows=int(pattern.rows.size))
+    vol, saturated = remove_saturated_lines(vol, o.fixed_pattern)
+    counts: dict[str, Any] = dict(n_fixed_pattern_rows=int(pattern.rows.size), n_saturated_lines=len(saturated))
     cloud = extract_surface(vol, o.surface)
     n_surface = cloud.n_points
     if n_surface == 0:

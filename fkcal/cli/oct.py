@@ -21,6 +21,9 @@ def cmd_localize(args: argparse.Namespace) -> int:
     if loc.n_fixed_pattern_rows:
         print(f"fixed pattern: {loc.n_fixed_pattern_rows} depth rows bright in every A-line were corrected "
               "(docs/oct-localization.md, step 1a0)", file=out)
+    if loc.n_saturated_lines:
+        print(f"saturation: {loc.n_saturated_lines} A-lines bright at every depth were corrected "
+              "(docs/oct-localization.md, step 1a0)", file=out)
     if loc.detected:
         tip = ", ".join(f"{v * 1e3:.4f}" for v in loc.tip_m)
         axis = ", ".join(f"{v:.6f}" for v in loc.axis_m)
