@@ -54,6 +54,12 @@ class SurfaceOptions:
             samples along depth on each side, so the returns of neighbouring A-lines on
             a steep surface (up to 2 * bridge_depth samples apart) stay one component
             instead of falling apart into small pieces [samples].
+        bridge_min_m: ... and by at least this depth on each side [m]: the gap between
+            neighbouring returns on a steep surface is a length, not a number of samples.
+            40 um is 8 samples at 5 um, so at 5 um and coarser ``bridge_depth`` decides;
+            at 2 um, 8 samples bridged 32 um and the steep flanks and end of a tool at
+            67 deg fell apart into small components (4 % of its points dropped, the
+            thesis' tip 53 um further behind).
         peak_window_m: Depth after the threshold crossing searched for the peak of the
             first return [m]. A surface of slope s spreads its return over about s times
             the lateral pitch (more with the lateral PSF), so the crossing comes early on
@@ -71,6 +77,7 @@ class SurfaceOptions:
     min_spread: float = 1.0
     min_component_area: int = 10
     bridge_depth: int = 8
+    bridge_min_m: float = 40e-6
     peak_window_m: float = 80e-6
     noise_bscans: int = 16
 
@@ -121,6 +128,8 @@ def extract_surface(vol: OCTVolume, options: SurfaceOptions = SurfaceOptions()) 
     ksize = (int(options.blur_ksize[1]), int(options.blur_ksize[0]))  # cv2: (width=depth, height=A-lines)
     dz = vol.spacing_m[2]
     window = max(1, int(round(min(options.peak_window_m, vol.shape[2] * dz) / dz)))  # at most the depth range
+    # bridge_min_m in samples, rounded up (less 1e-9: 40 um / 4 um is 10.000000000000002)
+    bridge = max(options.bridge_depth, math.ceil(min(options.bridge_min_m, vol.shape[2] * dz) / dz - 1e-9))
     median, spread = _noise_floor(vol.volume, ksize, options.noise_bscans, options.noise_quantile, 2 * window)
     spread = max(spread, options.min_spread)
     thr = options.threshold if options.threshold is not None else median + options.threshold_factor * spread
@@ -135,7 +144,7 @@ def extract_surface(vol: OCTVolume, options: SurfaceOptions = SurfaceOptions()) 
         if not above.any():
             continue
         mask, row = _stacked(above, bscans[run], lines[run])
-        hit, k_hit, removed = _first_returns(mask, options.min_component_area, options.bridge_depth)
+        hit, k_hit, removed = _first_returns(mask, options.min_component_area, bridge)
         n_removed += removed
         t = np.searchsorted(row, hit)  # the hit A-lines among the run's
         found.append(np.column_stack([bscans[run][t], lines[run][t], _refine_peak(b, t, k_hit, window)]))
