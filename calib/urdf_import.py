@@ -269,13 +269,15 @@ def dh_from_axes(
     """
     notes = []
     approximated = []
-    size = max([float(np.linalg.norm(j.point - chain[0].point)) for j in chain]
-               + [float(np.linalg.norm(T_tip[:3, 3] - chain[0].point)), 1e-3])
     z = chain[0].axis
     if chain[0].kind == "prismatic":
         o = np.zeros(3)  # a prismatic axis has no position: through the base origin
     else:
         o = chain[0].point - (chain[0].point @ z) * z
+    # The chain's size includes frame 0's origin, where d1 is measured from: a small chain far up
+    # joint 1's axis (a pan-tilt head on a mast) has a long d1, not a runaway normal.
+    size = max([float(np.linalg.norm(v - chain[0].point)) for v in (*[j.point for j in chain], T_tip[:3, 3], o)]
+               + [1e-3])
     x = _unit_perp(np.array([1.0, 0.0, 0.0]), z, np.array([0.0, 1.0, 0.0]))
     T0 = _frame(o, x, z)
     params = []

@@ -1,0 +1,64 @@
+"""Audit of fkcal export, import-urdf and compensate with robots and files unlike the scenes':
+each test is a defect found through the documented commands or the library functions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_cli import run
+from test_urdf_audit import _joint, _urdf
+
+from calib.kinematics import tool_poses
+from calib.parameters import ParameterLayout
+from calib.robot import load_robot
+from calib.urdf_import import UrdfError, import_urdf, urdf_fk
+
+TOL = 1e-9  # m and rad: the FK agreement import-urdf and export promise (README)
+
+
+def _fk_gap(urdf, base, tools, robot, T_base_frame0, joint_names, n=100, seed=0):
+    """Largest position [m] and rotation-matrix entry gap between a robot file's tool poses
+    (mapped by the fixed base transform) and yourdfpy's FK of the URDF at random joint values."""
+    q = np.random.default_rng(seed).uniform(*robot.joint_limits.T, (n, robot.n_joints))
+    ref = urdf_fk(urdf, base, list(tools.values()), joint_names, q)
+    layout = ParameterLayout.for_robot(robot)
+    beta = layout.nominal(robot)[layout.kinematic]
+    gap_p = gap_r = 0.0
+    for k in range(len(tools)):
+        poses = tool_poses(robot, beta, q, None, np.full(n, k))
+        p = poses.p @ T_base_frame0[:3, :3].T + T_base_frame0[:3, 3]
+        gap_p = max(gap_p, float(np.abs(p - ref[:, k, :3, 3]).max()))
+        gap_r = max(gap_r, float(np.abs(T_base_frame0[:3, :3] @ poses.R - ref[:, k, :3, :3]).max()))
+    return gap_p, gap_r
+
+
+# A pan-tilt laser pointer on a 1 m mast: pan about z, tilt about y through the same pivot, the
+# beam's origin 2 mm in front of it. Perpendicular, intersecting axes, far from the base link's origin.
+PAN_TILT = _urdf([
+    _joint("pan", "revolute", "base", "yoke", "0 0 1.0"),
+    _joint("tilt", "revolute", "yoke", "head", axis="0 1 0"),
+    _joint("beam", "fixed", "head", "laser", "0.002 0 0"),
+], ["base", "yoke", "head", "laser"])
+
+
+def test_perpendicular_axes_far_from_the_base_origin_are_not_taken_for_nearly_parallel(tmp_path, capsys):
+    """The near-parallel test measured the chain from joint 1's point only, so a small chain on a mast
+    (d1 = 1 m, chain 2 mm) was refused as '1 rad from parallel', advising --parallel-tol 10."""
+    (tmp_path / "pt.urdf").write_text(PAN_TILT)
+    code, _, lines = run(["import-urdf", tmp_path / "pt.urdf", "--base", "base", "--tip", "laser",
+                          "--out", tmp_path / "pt.toml"], capsys)
+    assert code == 0, lines
+    robot = load_robot(tmp_path / "pt.toml")
+    assert robot.joints[0].d == pytest.approx(1.0, abs=1e-12)
+    imp = import_urdf(tmp_path / "pt.urdf", "base", "laser")
+    gap = _fk_gap(tmp_path / "pt.urdf", "base", {"laser": "laser"}, robot, imp.T_base_frame0, imp.joint_names)
+    assert max(gap) < TOL
+    # Axes really a rounding error from parallel on the same mast are still refused.
+    tilted = _urdf([
+        _joint("pan", "revolute", "base", "yoke", "0 0 1.0", axis="0 1 0"),
+        _joint("tilt", "revolute", "yoke", "head", "0.3 0 0", f"0 0 {3e-8!r}", axis="0 1 0"),
+        _joint("beam", "fixed", "head", "laser", "0.002 0 0"),
+    ], ["base", "yoke", "head", "laser"])
+    (tmp_path / "tilted.urdf").write_text(tilted)
+    with pytest.raises(UrdfError, match=r"3e-08 rad from parallel.*--parallel-tol 1e-07"):
+        import_urdf(tmp_path / "tilted.urdf", "base", "laser")
