@@ -100,11 +100,12 @@ def _load(path):
     except ImportError:  # pragma: no cover - yourdfpy is a dependency
         raise UrdfError("import-urdf needs yourdfpy: pip install yourdfpy") from None
     try:  # strictly first: yourdfpy falls back to a recovering parser that drops what it cannot read
-        ET.parse(path)
+        tree = ET.parse(path)
     except FileNotFoundError:
         raise UrdfError(f"{path}: file not found") from None
     except ET.ParseError as err:
         raise UrdfError(f"{path}: not a readable URDF (not well-formed XML: {err})") from None
+    _check_joint_vectors(tree.getroot(), str(path))
     try:
         return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
                                   build_collision_scene_graph=False, load_collision_meshes=False)
@@ -112,6 +113,30 @@ def _load(path):
         raise UrdfError(f"{path}: file not found") from None
     except Exception as err:  # lxml and yourdfpy raise many kinds: one line naming the file
         raise UrdfError(f"{path}: not a readable URDF ({type(err).__name__}: {' '.join(str(err).split())})") from None
+
+
+def _check_joint_vectors(root: ET.Element, source: str) -> None:
+    """Every joint's ``<origin xyz rpy>`` and ``<axis xyz>`` is three numbers (URDF's vector3).
+
+    yourdfpy reads the first three numbers of a longer vector (urdfdom refuses the file), so a
+    typo there would import another robot, which the FK check (yourdfpy's FK) cannot see.
+
+    Raises:
+        UrdfError: naming the joint and the attribute.
+    """
+    for joint in root.findall("joint"):
+        for tag, attr in (("origin", "xyz"), ("origin", "rpy"), ("axis", "xyz")):
+            el = joint.find(tag)
+            value = None if el is None else el.get(attr)
+            if value is None:
+                continue
+            try:
+                ok = len([float(v) for v in value.split()]) == 3
+            except ValueError:
+                ok = False
+            if not ok:
+                raise UrdfError(f"{source}: joint {joint.get('name')!r}: <{tag} {attr}> must be three numbers "
+                                f"separated by spaces, got {value!r}")
 
 
 def _parent_joints(urdf, source: str) -> dict:

@@ -3,9 +3,11 @@ each test is a defect found through the documented commands or the library funct
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
-from test_cli import run
+from test_cli import assert_bad_input, run
 from test_urdf_audit import _joint, _urdf
 
 from calib.kinematics import tool_poses
@@ -62,3 +64,35 @@ def test_perpendicular_axes_far_from_the_base_origin_are_not_taken_for_nearly_pa
     (tmp_path / "tilted.urdf").write_text(tilted)
     with pytest.raises(UrdfError, match=r"3e-08 rad from parallel.*--parallel-tol 1e-07"):
         import_urdf(tmp_path / "tilted.urdf", "base", "laser")
+
+
+def _two_joints(origin2, axis2='<axis xyz="0 1 0"/>'):
+    return ('<?xml version="1.0"?><robot name="v"><link name="base"/><link name="l1"/><link name="l2"/>'
+            '<joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><origin xyz="0 0 0.3"/>'
+            '<axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>'
+            f'<joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>{origin2}{axis2}'
+            '<limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>')
+
+
+@pytest.mark.parametrize(("origin", "axis", "what"), [
+    ('<origin xyz="0 0.1 0.2 0.3"/>', '<axis xyz="0 1 0"/>', "<origin xyz>"),  # was imported as 0 0.1 0.2
+    ('<origin xyz="0 0 0.1" rpy="0.1 0.2 0.3 0.4"/>', '<axis xyz="0 1 0"/>', "<origin rpy>"),  # 0.4 dropped
+    ('<origin xyz="0 0.1"/>', '<axis xyz="0 1 0"/>', "<origin xyz>"),
+    ('<origin xyz="0 0 0.1" rpy="0.5 0.2"/>', '<axis xyz="0 1 0"/>', "<origin rpy>"),
+    ('<origin xyz="0,0,0.1"/>', '<axis xyz="0 1 0"/>', "<origin xyz>"),
+    ('<origin xyz="0 0 0.1"/>', '<axis xyz="0 1 0 0"/>', "<axis xyz>"),
+])
+def test_a_joint_vector_without_three_numbers_is_refused_naming_the_joint(tmp_path, capsys, origin, axis, what):
+    """yourdfpy takes the first three numbers of a longer xyz or rpy (urdfdom refuses the file): a
+    4-number origin was imported as another robot, with exit 0 and the FK check passing (it reads the
+    URDF the same way); a short one failed with numpy's 'could not broadcast' or an IndexError."""
+    (tmp_path / "v.urdf").write_text(_two_joints(origin, axis))
+    code, _, lines = run(["import-urdf", tmp_path / "v.urdf", "--base", "base", "--tip", "l2",
+                          "--out", tmp_path / "v.toml"], capsys)
+    assert_bad_input(code, lines, r"v\.urdf: joint 'j2': " + re.escape(what) + " must be three numbers")
+    assert not (tmp_path / "v.toml").exists()
+    # The same joint written correctly imports.
+    (tmp_path / "ok.urdf").write_text(_two_joints('<origin xyz="0 0.1 0.2" rpy="0.1 0.2 0.3"/>'))
+    code, _, lines = run(["import-urdf", tmp_path / "ok.urdf", "--base", "base", "--tip", "l2",
+                          "--out", tmp_path / "ok.toml"], capsys)
+    assert code == 0, lines
