@@ -105,6 +105,8 @@ def _load(path):
         raise UrdfError(f"{path}: file not found") from None
     except ET.ParseError as err:
         raise UrdfError(f"{path}: not a readable URDF (not well-formed XML: {err})") from None
+    except OSError as err:  # a folder, no permission
+        raise UrdfError(f"{path}: cannot read ({err.strerror or err})") from None
     _check_joint_vectors(tree.getroot(), str(path))
     try:
         return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,

@@ -96,3 +96,9 @@ def test_a_joint_vector_without_three_numbers_is_refused_naming_the_joint(tmp_pa
     code, _, lines = run(["import-urdf", tmp_path / "ok.urdf", "--base", "base", "--tip", "l2",
                           "--out", tmp_path / "ok.toml"], capsys)
     assert code == 0, lines
+
+
+def test_import_urdf_of_a_folder_raises_the_documented_error(tmp_path):
+    """The library raised IsADirectoryError (not a CalibError) for a path that is a folder."""
+    with pytest.raises(UrdfError, match=r"cannot read"):
+        import_urdf(tmp_path, "base", "tip")
