@@ -35,7 +35,8 @@ class Prior:
         free: The names that result estimated.
         covariance: Their a-posteriori covariance, shape (len(free), len(free)) [SI];
             NaN rows/columns for what it could not determine.
-        T_cmm_base: The result's device-to-base transform, shape (4, 4).
+        T_cmm_base: The result's device-to-base transform, shape (4, 4) (from its CT parameters when
+            the file has none).
         source: The file it came from.
         converged: The result's ``converged`` (True when the file has none).
         status: The result's ``status`` ("" when the file has none).
@@ -115,8 +116,9 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
         cov = np.zeros((len(free), len(free)))
     if cov.shape != (len(free), len(free)):
         raise PriorError(f"{path}: covariance has shape {cov.shape}, expected {len(free)} x {len(free)} (free)")
-    try:
-        T = np.array(doc.get("T_cmm_base", np.eye(4).tolist()), dtype=float)
+    try:  # a result without one (older, hand-written) has the device pose of its CT parameters
+        T = (np.array(doc["T_cmm_base"], dtype=float) if "T_cmm_base" in doc
+             else transform_from_ct(beta[layout.ct], robot.measurement.euler))
     except (TypeError, ValueError):  # strings, nulls, ragged rows
         T = np.full(1, np.nan)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):

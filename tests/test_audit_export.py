@@ -7,6 +7,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import random_robot
 from test_cli import assert_bad_input, run
 from test_urdf_audit import _joint, _urdf
 
@@ -102,3 +103,27 @@ def test_import_urdf_of_a_folder_raises_the_documented_error(tmp_path):
     """The library raised IsADirectoryError (not a CalibError) for a path that is a folder."""
     with pytest.raises(UrdfError, match=r"cannot read"):
         import_urdf(tmp_path, "base", "tip")
+
+
+@pytest.mark.parametrize("fmt", ["toml", "urdf", "mjcf"])
+def test_export_of_a_result_without_T_cmm_base_states_the_device_pose_of_its_ct(tmp_path, capsys, fmt):
+    """A result.json without T_cmm_base (accepted: older and hand-written results) exported with the
+    comment 'T_cmm_base = identity' beside its CT parameters, which say otherwise."""
+    import json
+
+    from calib.io import write_json
+    from calib.parameters import transform_from_ct
+    from calib.robot import robot_to_toml
+
+    robot = random_robot(np.random.default_rng(4), "RPR", n_tools=1, euler="XYZ")
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    layout = ParameterLayout.for_robot(robot)
+    beta = layout.nominal(robot)
+    beta[layout.ct] = [1.2, -0.3, 0.4, 0.5, -0.2, 2.0]
+    write_json(tmp_path / "result.json", "result", {"params": dict(zip(layout.names, beta.tolist(), strict=True))})
+    code, _, lines = run(["export", tmp_path / "result.json", "--robot", tmp_path / "robot.toml", "--format", fmt,
+                          "--out", tmp_path / f"c.{fmt}"], capsys)
+    assert code == 0, lines
+    text = (tmp_path / f"c.{fmt}").read_text()
+    stated = np.array(json.loads(text.split("T_cmm_base = ")[1].split("\n")[0].removesuffix(" -->").strip()))
+    np.testing.assert_allclose(stated, transform_from_ct(beta[layout.ct], "XYZ"), atol=1e-15)
