@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from calib.robot import Joint, Robot
-from calib.rotations import euler_from_matrix, quat_from_matrix
+from calib.rotations import quat_from_matrix, rpy_from_matrix
 
 
 def rot_x(angle: float) -> np.ndarray:
@@ -64,7 +64,7 @@ def link_fixed_transforms(robot: Robot) -> list[np.ndarray]:
 
 def rpy_of(R: np.ndarray) -> np.ndarray:
     """URDF roll-pitch-yaw [rad] of a rotation matrix: R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    return euler_from_matrix(R, "xyz")  # at a gimbal lock one angle is 0, R still exact
+    return rpy_from_matrix(R)  # exact near a gimbal lock too
 
 
 def quat_wxyz_of(R: np.ndarray) -> np.ndarray:

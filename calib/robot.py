@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import CalibError, RobotFileError
-from calib.rotations import check_sequence, euler_from_matrix, matrix_from_euler
+from calib.rotations import check_sequence, matrix_from_euler, rpy_from_matrix
 
 JOINT_KINDS = ("revolute", "prismatic")
 FILE_FORMAT = 1  # optional top-level ``format = 1``; checked when present
@@ -477,7 +477,7 @@ def robot_to_toml(robot: Robot) -> str:
         lines.append("")
     for t in robot.tools:
         T = t.T_flange_tool
-        rpy = euler_from_matrix(T[:3, :3], "xyz")  # at a gimbal lock one angle is 0, the rotation exact
+        rpy = rpy_from_matrix(T[:3, :3])  # the rotation exact, near a gimbal lock too
         lines.append("[[tool]]")
         lines.append(f"name = {_toml_string(t.name)}")
         lines.append("xyz = [" + ", ".join(num(v) for v in T[:3, 3]) + "]")

@@ -30,6 +30,7 @@ import numpy as np
 
 GIMBAL_TOLERANCE = 1e-7  # second angle this close to 0 or pi (proper) / +-pi/2 (Tait-Bryan) [rad]
 ORTHOGONALITY_TOLERANCE = 1e-12  # |R R^T - I| within this: used as is, else its nearest rotation
+RPY_TOLERANCE = 1e-13  # scipy's rpy kept when they give the matrix back within this (rounding is ~1e-16)
 _AXIS = {"x": 0, "y": 1, "z": 2}
 
 Quaternion = tuple[float, float, float, float]
@@ -217,3 +218,21 @@ def euler_from_matrix(R: np.ndarray, seq: str) -> np.ndarray:
         ValueError: not a rotation matrix, or an unknown sequence.
     """
     return euler_from_quat(quat_from_matrix(R), seq)
+
+
+def rpy_from_matrix(R: np.ndarray) -> np.ndarray:
+    """URDF roll, pitch, yaw [rad] of a rotation matrix that give it back to rounding, shape (3,).
+
+    ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (scipy's extrinsic "xyz"). These are scipy's angles
+    (:func:`euler_from_matrix`) wherever those give R back, at a gimbal lock too. Within scipy's
+    gimbal band (pitch 1e-7 from +-pi/2, e.g. pi/2 written to 7 decimals) they do not: yaw set to 0
+    turns the rotation by up to twice the distance to the lock. There yaw is taken from the first
+    column and roll and pitch from ``Rz(-yaw) R = Ry(pitch) Rx(roll)``, which is exact.
+    """
+    R = np.asarray(R, dtype=float)
+    rpy = euler_from_matrix(R, "xyz")
+    if np.abs(matrix_from_euler("xyz", rpy) - R).max() <= RPY_TOLERANCE:
+        return rpy
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    M = elementary_matrix(2, -yaw) @ R  # [[cp, sp sr, sp cr], [0, cr, -sr], [-sp, cp sr, cp cr]]
+    return np.array([math.atan2(-M[1, 2], M[1, 1]), math.atan2(-M[2, 0], M[0, 0]), yaw])

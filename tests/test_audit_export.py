@@ -127,3 +127,75 @@ def test_export_of_a_result_without_T_cmm_base_states_the_device_pose_of_its_ct(
     text = (tmp_path / f"c.{fmt}").read_text()
     stated = np.array(json.loads(text.split("T_cmm_base = ")[1].split("\n")[0].removesuffix(" -->").strip()))
     np.testing.assert_allclose(stated, transform_from_ct(beta[layout.ct], "XYZ"), atol=1e-15)
+
+
+NEAR_LOCK_TOOL = """name = "arm"
+[[joint]]
+kind = "revolute"
+d = 0.3
+theta = 0.0
+a = 0.0
+alpha = 1.5707963267948966
+limits = [-3.0, 3.0]
+[[joint]]
+kind = "prismatic"
+d = 0.1
+theta = 0.2
+a = 0.4
+alpha = 0.0
+limits = [-0.2, 0.3]
+[[tool]]
+name = "probe"
+xyz = [0.0, 0.01, 0.2]
+rpy = [0.3, 1.5707964, 0.2]
+"""  # pitch: pi/2 written to 7 decimals, 7.3e-8 rad past the lock
+
+
+def test_rpy_near_a_gimbal_lock_give_the_rotation_back():
+    """scipy's Euler angles within 1e-7 of a gimbal lock set one angle to 0 and move the rotation by up to
+    2e-7 rad; robot files and URDF origins written with them were that far off."""
+    from calib.frames import rpy_of
+    from calib.robot import transform_from_xyz_rpy
+
+    rng = np.random.default_rng(0)
+    for eps in (0.0, 1e-14, 1e-10, 2.7e-8, -7.3e-8, 1e-7, 3e-7, 1e-3):
+        for sign in (1.0, -1.0):
+            for _ in range(20):
+                R = transform_from_xyz_rpy([0, 0, 0], [rng.uniform(-3, 3), sign * (np.pi / 2 - eps),
+                                                       rng.uniform(-3, 3)])[:3, :3]
+                back = transform_from_xyz_rpy([0, 0, 0], rpy_of(R))[:3, :3]
+                assert np.abs(back - R).max() < 2e-13, eps  # RPY_TOLERANCE and rounding
+    # Away from the lock, and at it, the angles are scipy's (the files' bytes stay as they were).
+    from calib.rotations import euler_from_matrix
+
+    for rpy in ([0.3, 0.2, 0.1], [0.3, np.pi / 2, 0.2], [-2.0, -np.pi / 2, 1.0]):
+        R = transform_from_xyz_rpy([0, 0, 0], rpy)[:3, :3]
+        np.testing.assert_array_equal(rpy_of(R), euler_from_matrix(R, "xyz"))
+
+
+def test_export_keeps_a_tool_rotation_near_a_gimbal_lock(tmp_path, capsys):
+    """A tool written rpy = [0.3, 1.5707964, 0.2] came out of fkcal export turned by 1.5e-7 rad, in the
+    calibrated robot.toml and in the URDF (README: 1e-9 rad)."""
+    import pinocchio as pin
+
+    from calib.io import write_json
+
+    (tmp_path / "robot.toml").write_text(NEAR_LOCK_TOOL)
+    robot = load_robot(tmp_path / "robot.toml")
+    layout = ParameterLayout.for_robot(robot)
+    write_json(tmp_path / "result.json", "result", {"params": dict(zip(layout.names, layout.nominal(robot).tolist(),
+                                                                       strict=True))})
+    for fmt in ("toml", "urdf"):
+        code, _, lines = run(["export", tmp_path / "result.json", "--robot", tmp_path / "robot.toml",
+                              "--format", fmt, "--out", tmp_path / f"c.{fmt}"], capsys)
+        assert code == 0, lines
+    exported = load_robot(tmp_path / "c.toml").tools[0].T_flange_tool
+    np.testing.assert_allclose(exported, robot.tools[0].T_flange_tool, atol=1e-15, rtol=0)
+    model = pin.buildModelFromXML((tmp_path / "c.urdf").read_text())
+    data = model.createData()
+    q = np.random.default_rng(1).uniform(*robot.joint_limits.T, (20, 2))
+    ref = tool_poses(robot, layout.nominal(robot)[layout.kinematic], q, None, np.zeros(20, dtype=int))
+    for n, qn in enumerate(q):
+        pin.framesForwardKinematics(model, data, qn)
+        T = data.oMf[model.getFrameId("probe")]
+        assert np.abs(T.rotation - ref.R[n]).max() < TOL and np.abs(T.translation - ref.p[n]).max() < TOL
