@@ -17,7 +17,7 @@ import numpy as np
 
 from calib.errors import CalibError
 from calib.parameters import ParameterLayout, transform_from_ct
-from calib.robot import Robot
+from calib.robot import MAX_ABS, Robot
 
 RESULT_FORMAT = "fkcal.result/1"
 
@@ -103,6 +103,8 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
         v = params[n]
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
             raise PriorError(f"{path}: params.{n}: expected a finite number, got {v!r}")
+        if abs(v) > MAX_ABS:  # as the robot file's bound
+            raise PriorError(f"{path}: params.{n}: {v:g} is not a plausible SI value (|x| <= {MAX_ABS:g})")
         beta[k] = v
     free = doc.get("free", [])
     if not isinstance(free, list) or any(n not in layout.index for n in free):

@@ -199,3 +199,21 @@ def test_export_keeps_a_tool_rotation_near_a_gimbal_lock(tmp_path, capsys):
         pin.framesForwardKinematics(model, data, qn)
         T = data.oMf[model.getFrameId("probe")]
         assert np.abs(T.rotation - ref.R[n]).max() < TOL and np.abs(T.translation - ref.p[n]).max() < TOL
+
+
+@pytest.mark.parametrize("fmt", ["toml", "urdf", "mjcf"])
+def test_an_implausible_result_value_is_refused_naming_the_result(tmp_path, capsys, fmt):
+    """params.d2 = 5e7 m in a result.json: the toml export blamed its own output file
+    ('c.toml: joint[1].d ...', a file that does not exist), URDF and MJCF wrote the 50,000 km link."""
+    from calib.io import write_json
+
+    (tmp_path / "robot.toml").write_text(NEAR_LOCK_TOOL)
+    robot = load_robot(tmp_path / "robot.toml")
+    layout = ParameterLayout.for_robot(robot)
+    params = dict(zip(layout.names, layout.nominal(robot).tolist(), strict=True))
+    params["d2"] = 5e7
+    write_json(tmp_path / "result.json", "result", {"params": params})
+    code, _, lines = run(["export", tmp_path / "result.json", "--robot", tmp_path / "robot.toml", "--format", fmt,
+                          "--out", tmp_path / f"c.{fmt}"], capsys)
+    assert_bad_input(code, lines, r"result\.json: params\.d2: 5e\+07 is not a plausible SI value")
+    assert not (tmp_path / f"c.{fmt}").exists()
