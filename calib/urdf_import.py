@@ -37,6 +37,9 @@ from calib.robot import MAX_ABS, Joint, MeasurementSpec, Robot, Tool
 
 PARALLEL_TOL = 1e-9  # |z_{i-1} x z_i| below this: parallel axes [-]
 NEAR_PARALLEL_FACTOR = 100.0  # a common normal this many chain sizes away: axes nearly parallel
+# Largest parallel_tol: only a pair within 1 / NEAR_PARALLEL_FACTOR of parallel is refused as
+# nearly parallel (its normal runs off), and the advice rounds that up to a power of ten.
+MAX_PARALLEL_TOL = 0.1
 DISTANCE_TOL = 1e-12  # axes closer than this intersect / coincide [m]
 CONTINUOUS_LIMITS = (-2 * math.pi, 2 * math.pi)  # a continuous joint's limits in the robot file [rad]
 
@@ -389,17 +392,20 @@ def import_urdf(
         extended: Give the last joint extended-DH b = beta = 0 (5.12), for calibration.
         compliance: 1-based indices of revolute joints to model as compliant (C = 0).
         measurement: The device; default P with the robot file's default noise.
-        parallel_tol: Axes within this (sine of the angle) are taken as parallel
-            (:func:`dh_from_axes`); the default keeps the FK exact.
+        parallel_tol: Axes within this (sine of the angle, at most :data:`MAX_PARALLEL_TOL`)
+            are taken as parallel (:func:`dh_from_axes`); the default keeps the FK exact.
 
     Returns:
         The imported robot, the fixed base transform and the construction's notes.
 
     Raises:
         UrdfError: unreadable file, unknown links, a non-serial path, unsupported joints,
-            nearly parallel axes outside ``parallel_tol``.
+            nearly parallel axes outside ``parallel_tol``, a ``parallel_tol`` outside (0, 0.1].
     """
     source = str(path)
+    if not (math.isfinite(parallel_tol) and 0 < parallel_tol <= MAX_PARALLEL_TOL):
+        raise UrdfError(f"parallel_tol: expected the sine of a small angle in (0, {MAX_PARALLEL_TOL:g}], got "
+                        f"{parallel_tol:g}: axes further from parallel are imported exactly")
     urdf = _load(path)
     chain_path = _path(urdf, base, tip, source)
     T_tip, chain = _walk(chain_path, source)

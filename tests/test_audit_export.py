@@ -217,3 +217,19 @@ def test_an_implausible_result_value_is_refused_naming_the_result(tmp_path, caps
                           "--out", tmp_path / f"c.{fmt}"], capsys)
     assert_bad_input(code, lines, r"result\.json: params\.d2: 5e\+07 is not a plausible SI value")
     assert not (tmp_path / f"c.{fmt}").exists()
+
+
+@pytest.mark.parametrize("tol", ["0.5", "10"])
+def test_a_parallel_tolerance_that_is_no_small_angle_is_refused(tmp_path, capsys, tol):
+    """--parallel-tol 10 (any positive value was taken) would import perpendicular axes as parallel,
+    and the FK check then allows what the dropped tilt moves: up to 4 s times the chain's size."""
+    (tmp_path / "pt.urdf").write_text(PAN_TILT)
+    out = tmp_path / "pt.toml"
+    code, _, lines = run(["import-urdf", tmp_path / "pt.urdf", "--base", "base", "--tip", "laser", "--out", out,
+                          "--parallel-tol", tol], capsys)
+    assert_bad_input(code, lines, r"--parallel-tol", r"at most 0\.1")
+    assert not out.exists()
+    with pytest.raises(UrdfError, match=r"parallel_tol: expected the sine of a small angle in \(0, 0\.1\]"):
+        import_urdf(tmp_path / "pt.urdf", "base", "laser", parallel_tol=float(tol))
+    assert run(["import-urdf", tmp_path / "pt.urdf", "--base", "base", "--tip", "laser", "--out", out,
+                "--parallel-tol", "0.1"], capsys)[0] == 0
