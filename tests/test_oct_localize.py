@@ -678,3 +678,19 @@ def test_a_tip_model_that_misses_the_end_is_flagged_poor(rng, polar):
                 assert abs(error - max(loc.d_tip_m, 0.0)) < 2e-6
             else:  # the thesis' step 4 on a rounded end: behind the apex (the known view bias), not beyond
                 assert not loc.poor and loc.d_tip_m < 10e-6, loc.reason
+
+
+@pytest.mark.parametrize("polar, steep", [(15.0, True), (20.0, True), (22.0, True), (25.0, False), (35.0, False)])
+def test_a_view_that_hides_the_end_is_flagged_for_the_hemisphere_model(polar, steep):
+    # Within ~22 deg of the lens axis the view shows < 5 % of the end's length (grazing 20 deg,
+    # calib.oct.cap.hidden_length): the apex is extrapolated from the shaft's last points,
+    # 7-31 um off here and unflagged before; at 25 deg it is 2 um off.
+    rng = np.random.default_rng(0)
+    axis = unit_axis(30, polar)
+    apex = np.array([1.6e-3, 1.6e-3, 3.5e-3])
+    vol = render_volume((128, 128, 1024), SPACING, apex - R * axis, axis, "round", rng=rng)
+    loc = localize_each(vol, LocalizationOptions(), ("hemisphere",))["hemisphere"]
+    assert loc.detected
+    error = np.linalg.norm(loc.tip_m - apex)
+    assert loc.poor == steep and ("steep view" in loc.reason) == steep, loc.reason
+    assert (error > 5e-6) if steep else (error < 3e-6), error

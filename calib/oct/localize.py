@@ -73,6 +73,10 @@ class LocalizationOptions:
             than this beyond the farthest cap point than the view can hide
             (:func:`calib.oct.cap.hidden_length`), marks the result poor: the end is not of
             the assumed shape (a flat end's apex lands up to its radius off) [m].
+        max_hidden_share: With "hemisphere": a view that hides more than this share of the
+            end's length (:func:`calib.oct.cap.hidden_length`: a tool within ~22 deg of the
+            lens axis) marks the result poor; the apex is then extrapolated from the shaft's
+            last points (rendered: 7-10 um off at 22 deg, 13 at 20, 31 at 15; 2 um at 25).
     """
 
     fixed_pattern: FixedPatternOptions = FixedPatternOptions()
@@ -95,6 +99,7 @@ class LocalizationOptions:
     min_shaft_length_m: float = 1.0e-3
     max_tip_beyond_m: float = 10e-6
     cap_tolerance_m: float = 25e-6
+    max_hidden_share: float = 0.95
 
     def __post_init__(self):
         if self.tip_model not in TIP_MODELS:
@@ -265,6 +270,12 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
             elif cap.beyond_m > hidden + o.cap_tolerance_m:
                 own.append(f"the end is not the assumed rounded shape: the apex lies {cap.beyond_m * 1e6:.0f} um "
                            f"beyond the end seen, which this view hides {hidden * 1e6:.0f} um of (a flat end?)")
+            length = cyl.radius_m if o.cap_length_m is None else o.cap_length_m
+            if hidden > o.max_hidden_share * length:
+                steep = np.degrees(np.arccos(np.clip(cyl.axis @ view, -1.0, 1.0)))
+                own.append(f"steep view: the tool axis {steep:.0f} deg from the lens axis shows "
+                           f"{100 * (1 - hidden / length):.0f} % of the end's length (< "
+                           f"{100 * (1 - o.max_hidden_share):g} %): the apex is extrapolated")
         elif tip.d_tip_m > o.max_tip_beyond_m:
             own.append(f"tip {tip.d_tip_m * 1e6:.1f} um beyond the outermost point (> {o.max_tip_beyond_m * 1e6:g} "
                        "um): an end face seen head-on biases step 4")
