@@ -399,7 +399,11 @@ STRUCTURE_SEED = 4010
 is the same for almost every set of poses)."""
 
 
-def structural_suggested_fixed(model: CalibrationModel, beta: np.ndarray, free: list[str]) -> tuple[str, ...]:
+GENERIC_CT = np.array([0.0, 0.0, 0.0, 0.3, 0.4, 0.5])
+"""CT of the structural analysis [m, rad]: a rotation far from every Euler sequence's gimbal lock."""
+
+
+def structural_suggested_fixed(model: CalibrationModel, free: list[str]) -> tuple[str, ...]:
     """What :func:`analyze` fixes on poses that leave nothing to chance: the robot's structure.
 
     The thesis' N_min = ceil(n / r) (4.10) counts the n parameters any data could identify.
@@ -407,11 +411,11 @@ def structural_suggested_fixed(model: CalibrationModel, beta: np.ndarray, free: 
     poses; others only by poor data (too few or too alike poses, a joint that never moves).
     Here the free parameters are analysed on 2 n / r + 10 poses drawn uniformly within the
     joint limits, with the data's tools and, where the data has torques, normal torques of the
-    data's spread per joint: what is fixed there is the structure's share.
+    data's spread per joint, at the nominal kinematics and :data:`GENERIC_CT`: what is fixed
+    there is the structure's share.
 
     Args:
         model: The calibration model of the data (its robot, tools and torques are used).
-        beta: Full parameter vector (nominal kinematics; CT from registration).
         free: Names of the parameters to examine.
 
     Returns:
@@ -429,4 +433,5 @@ def structural_suggested_fixed(model: CalibrationModel, beta: np.ndarray, free: 
     tools = np.unique(data.tool)
     synthetic = Measurements(q, tau, tools[np.arange(n) % tools.size], np.zeros((n, 3)),
                              np.zeros((n, data.directions.shape[1], 3)), source="structure")
+    beta = np.concatenate([model.layout.nominal_kinematic(robot), GENERIC_CT])
     return analyze(CalibrationModel(robot, synthetic, check=False), beta, free).suggested_fixed

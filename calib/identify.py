@@ -306,10 +306,6 @@ class CalibrationResult:
         return _finite_or_none(out)
 
 
-GENERIC_CT = np.array([0.0, 0.0, 0.0, 0.3, 0.4, 0.5])
-"""CT of the structural analysis [m, rad]: a rotation far from every Euler sequence's gimbal lock."""
-
-
 UNIT_SPREAD_RATIO = 10.0
 """Measured points spreading this many times wider (or narrower) about their centroid than the
 model puts them: no geometry error does that (a rigid CT keeps the spread); a unit mistake
@@ -642,8 +638,7 @@ def calibrate(
     pre_free = [n for n in layout.names if n not in pre_fixed]
     structural: tuple[str, ...] = ()
     if options.fix == "auto":  # 4.10 counts what any data could identify
-        beta_generic = np.concatenate([layout.nominal_kinematic(robot), GENERIC_CT])
-        structural = structural_suggested_fixed(model, beta_generic, pre_free)
+        structural = structural_suggested_fixed(model, pre_free)
     _check_equations(data, robot.measurement.effective_dimension, len(pre_free) - len(structural), len(structural))
     nominal = initial_parameters(model, nominal_poses)
     beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()

@@ -477,7 +477,6 @@ def test_the_structures_share_of_the_fixed_parameters_is_what_rich_data_fix(kind
     # the structure's share, also with placeholder limits of +-1e6 (m for a prismatic joint,
     # rad for a revolute one): random poses 1e6 m out still have the structure's rank.
     from calib.identifiability import structural_suggested_fixed
-    from calib.identify import GENERIC_CT
 
     rng = np.random.default_rng(3)
     robot = random_robot(rng, kinds, n_tools=2, compliance=compliance)
@@ -489,13 +488,12 @@ def test_the_structures_share_of_the_fixed_parameters_is_what_rich_data_fix(kind
     q = rng.uniform(lo, hi, (80, robot.n_joints))
     tau = rng.uniform(-40, 40, (80, robot.n_joints)) if compliance else None
     data = synthesize(robot, truth, q, tau, rng.integers(0, 2, 80), rng, True)
-    beta_generic = np.concatenate([ParameterLayout.for_robot(robot).nominal_kinematic(robot), GENERIC_CT])
     names = list(ParameterLayout.for_robot(robot).names)
 
     def fixed_by_data_and_structure(data):
         model = CalibrationModel(robot, data)
         return (analyze(model, initial_parameters(model), names).suggested_fixed,
-                structural_suggested_fixed(model, beta_generic, names))
+                structural_suggested_fixed(model, names))
 
     from_data, structure = fixed_by_data_and_structure(data)
     assert len(structure) == len(from_data) >= 2, (structure, from_data)

@@ -225,14 +225,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
 
     from calib.data import load_measurements
     from calib.identifiability import analyze, structural_suggested_fixed
-    from calib.identify import (
-        GENERIC_CT,
-        CalibrationOptions,
-        check_joint_sigma,
-        initial_parameters,
-        select_fixed,
-        spread_warning,
-    )
+    from calib.identify import CalibrationOptions, check_joint_sigma, initial_parameters, select_fixed, spread_warning
     from calib.model import CalibrationModel
     from calib.robot import load_robot
 
@@ -271,8 +264,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     for note in report.notes:
         print(f"note: {note}", file=out)
     print("suggested fixed: " + (", ".join(report.suggested_fixed) or "none"), file=out)
-    beta_generic = np.concatenate([layout.nominal_kinematic(robot), GENERIC_CT])
-    structural = structural_suggested_fixed(model, beta_generic, free)
+    structural = structural_suggested_fixed(model, free)
     if len(report.suggested_fixed) > len(structural):
         extra = [n for n in report.suggested_fixed if n not in structural]
         print(f"of them, {len(report.suggested_fixed) - len(structural)} by these data beyond the robot's structure "
