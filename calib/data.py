@@ -157,8 +157,18 @@ def validate(data: Measurements, robot: Robot) -> None:
         r, j = np.unravel_index(np.argmax(bad), bad.shape)
         raise DataError(
             f"{src}, row {rows[r]}, column q{j + 1}: value {data.q[r, j]:.6g} outside the joint limits "
-            f"[{lo[j]:.6g}, {hi[j]:.6g}] of the robot file"
+            f"[{lo[j]:.6g}, {hi[j]:.6g}] of the robot file{_degrees_hint(data.q[:, j], lo[j], hi[j], robot, int(j))}"
         )
+
+
+def _degrees_hint(q: np.ndarray, lo: float, hi: float, robot: Robot, j: int) -> str:
+    """A hint for the limits message when a revolute joint's whole column, read as degrees, lies within its limits."""
+    if robot.joints[j].kind != "revolute" or not np.abs(q).max() > 2 * math.pi:
+        return ""
+    rad = np.deg2rad(q)
+    if np.all((rad >= lo - 1e-6) & (rad <= hi + 1e-6)):
+        return "; the column reads as degrees (fkcal reads rad)"
+    return ""
 
 
 def load_measurements(path: str | Path, robot: Robot) -> Measurements:

@@ -415,6 +415,20 @@ def test_csv_missing_column_says_why(bench, edit, hint):
     one_line(err.value)
 
 
+def test_csv_joint_angles_in_degrees_say_so(bench):
+    # The limits message alone ("value 91.4 outside [-2.96, 2.96]") left the cause to guess.
+    robot, text = _csv(bench)
+    rows = _table(text)
+    k = rows[0].index("q2")
+    for r in rows[1:]:
+        r[k] = repr(float(np.degrees(float(r[k]))))
+    assert max(abs(float(r[k])) for r in rows[1:]) > 2 * np.pi  # the hint needs a value no radian has
+    with pytest.raises(DataError, match=r"column q2: value .* of the robot file; the column reads as degrees "
+                                        r"\(fkcal reads rad\)$") as err:
+        parse_measurements(_join(rows), robot, source="d.csv")
+    one_line(err.value)
+
+
 def test_csv_without_tool_and_tau(bench):
     robot, text = _csv(bench)
     for c in ["tool"] + [f"tau{i}" for i in range(1, 7)]:
