@@ -221,14 +221,17 @@ def test_calibrate_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys)
     assert len(warn) == 1 and str(mm) in warn[0], json.loads(out.read_text())["warnings"]
 
 
-def test_validate_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys):
-    # validate on points in mm: "position rms 957534 mm", exit 0, no hint at the cause.
+@pytest.mark.parametrize("command, robot_option", [("validate", "--model"), ("identifiability", "--robot")])
+def test_validate_and_identifiability_name_a_unit_mistake_in_the_measured_points(tmp_path, capsys, command,
+                                                                                 robot_option):
+    # Points in mm: validate said "position rms 957534 mm", exit 0, no hint at the cause;
+    # identifiability analysed them without a word (calibrate warns).
     robot = random_robot(np.random.default_rng(8), "RRRR", n_tools=2, compliance=False)
     robot_path, csv = write_problem(tmp_path, robot, n=20, torques=False)
     mm = points_in_mm(csv, tmp_path / "mm.csv")
-    code, _, err = run(["validate", "--model", robot_path, "--data", csv], capsys)
+    code, _, err = run([command, robot_option, robot_path, "--data", csv], capsys)
     assert code == 0 and not err, err
-    code, _, err = run(["validate", "--model", robot_path, "--data", mm], capsys)
+    code, _, err = run([command, robot_option, robot_path, "--data", mm], capsys)
     assert code == 0 and len(err) == 1 and re.search(f"^warning: {re.escape(str(mm))}: .*unit", err[0]), err
 
 
@@ -277,13 +280,3 @@ def test_a_bias_bound_on_a_parameter_not_free_names_the_option(tmp_path, capsys,
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith(f"fkcal: error: --bias: '{name}' is {what}; the variance-bias test bounds free"), err
 
-
-def test_identifiability_names_a_unit_mistake_in_the_measured_points(tmp_path, capsys):
-    # identifiability analysed points in mm without a word (calibrate and validate warn).
-    robot = random_robot(np.random.default_rng(8), "RRRR", n_tools=2, compliance=False)
-    robot_path, csv = write_problem(tmp_path, robot, n=20, torques=False)
-    mm = points_in_mm(csv, tmp_path / "mm.csv")
-    code, _, err = run(["identifiability", "--robot", robot_path, "--data", csv], capsys)
-    assert code == 0 and not err, err
-    code, _, err = run(["identifiability", "--robot", robot_path, "--data", mm], capsys)
-    assert code == 0 and len(err) == 1 and re.search(f"^warning: {re.escape(str(mm))}: .*unit", err[0]), err
