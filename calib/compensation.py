@@ -221,15 +221,18 @@ def compensate(model: Robot, nominal: Robot, targets: Targets, match: str = "aut
         The compensated joint values with IK's success flag and residuals per target.
 
     Raises:
-        RobotFileError: the two robot files do not have the same joints and tools.
+        RobotFileError: the two robot files do not have the same joints, or not the same tools
+            (names, in the same order).
     """
     h = model.n_joints
     if nominal.n_joints != h or [j.kind for j in nominal.joints] != [j.kind for j in model.joints]:
         raise RobotFileError(f"--nominal: {h} joints of kinds {[j.kind for j in model.joints]} expected "
                              f"(the calibrated model's), got {[j.kind for j in nominal.joints]}")
-    if len(nominal.tools) != len(model.tools):
-        raise RobotFileError(f"--nominal: {len(model.tools)} tools expected (the calibrated model's), "
-                             f"got {len(nominal.tools)}")
+    # A target's tool index means the nominal robot's tool and the IK uses the model's same index.
+    names, nominal_names = [t.name for t in model.tools], [t.name for t in nominal.tools]
+    if nominal_names != names:
+        raise RobotFileError(f"--nominal: tools {', '.join(names)} expected (the calibrated model's, in its order), "
+                             f"got {', '.join(nominal_names)}")
     if match not in MATCH_CHOICES:
         raise DataError(f"match: unknown choice {match!r}; expected one of {', '.join(MATCH_CHOICES)}")
     beta = _beta_kin(model)

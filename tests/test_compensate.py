@@ -155,3 +155,24 @@ def test_the_api_example_in_docs_runs(tmp_path, monkeypatch, capsys):
     assert "True ('d1', 'theta1', 'd2')" in out and "[ True  True]" in out
     for name in ("result.json", "calibrated.toml", "calibrated.urdf", "calibrated.xml"):
         assert (tmp_path / name).is_file()
+
+
+@pytest.mark.parametrize("change", ["order", "name"])
+def test_a_nominal_robot_whose_tools_differ_from_the_model_s_is_refused(robots, tmp_path, capsys, change):
+    """Targets index the nominal robot's tools and the IK runs on the model's same index: tools
+    in another order (or other tools) would silently compensate for the wrong tool."""
+    from dataclasses import replace
+
+    d, nominal, true = robots
+    tools = list(nominal.tools)[::-1] if change == "order" else [replace(nominal.tools[0], name="probe"),
+                                                                 *nominal.tools[1:]]
+    (tmp_path / "other.toml").write_text(robot_to_toml(replace(nominal, tools=tuple(tools))))
+    q, tau, tool = joint_targets(nominal, 3, 0)
+    write_targets(tmp_path / "t.csv", {**{f"q{i + 1}": q[:, i] for i in range(6)}, "tool": tool})
+    assert main(["compensate", "--model", str(d / "true.toml"), "--nominal", str(tmp_path / "other.toml"),
+                 "--targets", str(tmp_path / "t.csv"), "--out", str(tmp_path / "j.csv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    names = ", ".join(t.name for t in true.tools)
+    assert f"--nominal: tools {names} expected (the calibrated model's, in its order)" in err
+    assert not (tmp_path / "j.csv").exists()
