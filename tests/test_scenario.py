@@ -3,6 +3,7 @@ summary.json (issue acceptance of the scenario)."""
 
 import argparse
 import json
+import re
 from html.parser import HTMLParser
 
 import numpy as np
@@ -180,3 +181,17 @@ def test_help_of_the_bench_commands_lists_every_option_with_its_default():
             assert action.help, (command, action.dest)
             if action.option_strings and action.default not in (None, False):
                 assert f"(default: {action.default})" in " ".join(text.split()), (command, action.dest)
+
+
+def test_no_option_states_its_default_twice():
+    """The formatter adds "(default: X)"; a help text that already says "(default X)" showed both."""
+    from fkcal.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for command, p in sub.choices.items():
+        for action in p._actions:
+            if not action.option_strings or isinstance(action, argparse._HelpAction):
+                continue
+            text = " ".join(p.formatter_class(command)._expand_help(action).split()) if action.help else ""
+            assert len(re.findall(r"\(default\b", text)) <= 1, (command, action.option_strings, text)

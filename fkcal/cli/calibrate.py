@@ -373,7 +373,7 @@ def register(sub) -> None:
     e.add_argument("result", help="result.json of fkcal calibrate")
     e.add_argument("--robot", required=True, help="the robot.toml it was calibrated from")
     e.add_argument("--format", choices=EXPORT_FORMATS, default="toml",
-                   help="toml: calibrated robot.toml (default); urdf: rigid kinematics, tools as fixed links; "
+                   help="toml: calibrated robot.toml; urdf: rigid kinematics, tools as fixed links; "
                         "mjcf: MuJoCo model, compliance as joint stiffness 1/C")
     e.add_argument("--out", required=True, help="output file (- for stdout)")
     e.set_defaults(func=cmd_export)

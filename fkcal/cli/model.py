@@ -231,9 +231,9 @@ def register(sub) -> None:
     u.add_argument("--extended", action="store_true",
                    help="give the last joint extended-DH b = beta = 0 (5.12), for calibration (default: off)")
     u.add_argument("--compliance", default="none",
-                   help="compliant revolute joints: none (default), all, or joint numbers like 2,3,4")
+                   help="compliant revolute joints: none, all, or joint numbers like 2,3,4")
     u.add_argument("--measurement", choices=["P", "PZ", "T"], default="P",
-                   help="measurement kind of the device (default P; noise levels at the robot file's defaults)")
+                   help="measurement kind of the device (noise levels at the robot file's defaults)")
     u.add_argument("--parallel-tol", type=positive_float, default=PARALLEL_TOL, metavar="RAD",
                    help="take joint axes within this angle of parallel as parallel (DH is singular near "
                         "parallel axes); their tilt across the common normal is then dropped from the model, "
@@ -245,7 +245,7 @@ def register(sub) -> None:
     v.add_argument("--model", required=True, help="calibrated robot.toml (fkcal export)")
     v.add_argument("--data", required=True, help="measurements from the new set-up (CSV)")
     v.add_argument("--refit", choices=REFIT_CHOICES, default="ct",
-                   help="ct: device transform in closed form (default); ct+tools: also the tool frames the data uses "
+                   help="ct: device transform in closed form; ct+tools: also the tool frames the data uses "
                         "(position; PZ adds the z-axis tilt, T the full rotation)")
     v.add_argument("--out", help="write the validation JSON (fkcal.validation/1) here (- for stdout)")
     v.set_defaults(func=cmd_validate)
@@ -258,10 +258,10 @@ def register(sub) -> None:
                         "optional tau1..tauh, tool")
     c.add_argument("--match", choices=MATCH_CHOICES, default="auto",
                    help="joint targets: reach the nominal tool point (P), point and z axis (PZ) or full pose (T); "
-                        "auto: T with >= 6 joints, PZ with 5, else P (default auto)")
-    c.add_argument("--starts", type=positive_int, default=8, help="IK starts per target (default 8)")
-    c.add_argument("--seed", type=seed, default=0, help="seed of the random IK starts (default 0)")
-    c.add_argument("--position-tol", type=positive_float, default=1e-9, help="IK success tolerance [m] (default 1e-9)")
-    c.add_argument("--angle-tol", type=positive_float, default=1e-9, help="IK success tolerance [rad] (default 1e-9)")
+                        "auto: T with >= 6 joints, PZ with 5, else P")
+    c.add_argument("--starts", type=positive_int, default=8, help="IK starts per target")
+    c.add_argument("--seed", type=seed, default=0, help="seed of the random IK starts")
+    c.add_argument("--position-tol", type=positive_float, default=1e-9, help="IK success tolerance [m]")
+    c.add_argument("--angle-tol", type=positive_float, default=1e-9, help="IK success tolerance [rad]")
     c.add_argument("--out", required=True, help="joints CSV to write (- for stdout)")
     c.set_defaults(func=cmd_compensate)

@@ -61,7 +61,7 @@ def register(sub) -> None:
                    help="full (7.1) or partial: links 3-4 after the tool exchange, from the seed's full "
                         "calibration (7.2)")
     s.add_argument("--cmm", choices=["ideal-pz", "oct"], default="ideal-pz",
-                   help="ideal-pz: the OCT's precision figures as Gaussian noise (default), or rendered OCT scans")
+                   help="ideal-pz: the OCT's precision figures as Gaussian noise, or rendered OCT scans")
     s.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default")
     s.add_argument("--n-validation", type=positive_int, default=60, help="validation points per seed")
     s.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="local processes")
