@@ -66,6 +66,25 @@ def test_point_design_from_a_torque_pool(tmp_path, prismatic5, capsys):
     assert any("torque" in w for w in doc["warnings"])
 
 
+@pytest.mark.parametrize("source", ["generated", "pool without tau"])
+def test_compliance_held_for_want_of_torques_is_said(tmp_path, rng, capsys, source):
+    """Poses without torques carry no information on C: the auto analysis holds every C,
+    which the design must say (and why), not list among the unidentifiable parameters."""
+    robot = random_robot(rng, kinds="PRRRR", n_tools=2, kind="P")
+    robot_file, pool = _files(tmp_path, robot, rng, tau=False)
+    (tmp_path / "design.toml").write_text("format = 1\n")
+    given = ["--constraints", str(tmp_path / "design.toml")] if source == "generated" else ["--pool", pool]
+    js = tmp_path / "d.json"
+    assert main(["design", "--robot", robot_file, *given, "--n", "12", "--out", str(tmp_path / "p.csv"),
+                 "--json", str(js)]) == 0, capsys.readouterr().err
+    doc = json.loads(js.read_text())
+    held = [n for n in doc["fixed"] if n.startswith("C")]
+    assert held == [f"C{j}" for j in range(2, 6)]
+    said = [w for w in doc["warnings"] if "torque" in w]
+    assert len(said) == 1 and "C2, C3, C4, C5" in said[0] and "tau1..tau5" in said[0], doc["warnings"]
+    assert f"warning: {said[0]}" in capsys.readouterr().out
+
+
 def test_infeasible_workspace_fails_fast(prismatic5, monkeypatch):
     """A box no pose reaches is a one-line error after a few batches, not minutes of IK."""
     import calib.design.sampler as sampler

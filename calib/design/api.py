@@ -222,6 +222,12 @@ def design(
     if con.spread is not None and method == "pool":
         warnings.append("the [spread] term applies to the point-by-point method only; ignored")
     fixed = resolve_fixed(robot, beta, candidates, fix, joint_sigma)
+    held_c = [nm for nm, k in zip(layout.names, layout.kinds, strict=True) if k == "compliance" and nm in fixed]
+    if held_c and fix == "auto" and (pool is None or pool.tau is None):
+        where = "generated poses have" if pool is None else "the pool has"
+        warnings.append(f"{', '.join(held_c)} held: {where} no torques, so they carry no information on the "
+                        f"compliance (a compliance design needs a --pool with tau1..tau{robot.n_joints} columns "
+                        f"and --method pool)")
     free = tuple(nm for nm in layout.names if nm not in fixed)
     if not free:
         raise DesignError("fix: every parameter is fixed; nothing to design for")
