@@ -31,6 +31,11 @@ from calib.parameters import ParameterLayout
 from calib.robot import MAX_ABS, Robot
 
 MATCH_CHOICES = ("auto", "P", "PZ", "T")
+# A compensation moves a joint by the model error over the Jacobian: a few mrad (or tenths of
+# a mm) for a calibration's errors. Beyond these the target is near a singularity of the
+# calibrated model (the correction is amplified) or the IK took another branch.
+FAR_REVOLUTE_RAD = 0.1
+FAR_PRISMATIC_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -265,6 +270,26 @@ def compensate(model: Robot, nominal: Robot, targets: Targets, match: str = "aut
         match=kind,
         uncompensated_error_m=uncompensated,
     )
+
+
+def far_from_nominal(comp: Compensation, targets: Targets, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """Joint targets whose compensated joints move far from the nominal ones.
+
+    Args:
+        comp: The compensation of ``targets``.
+        targets: Joint targets (Cartesian ones have no nominal joints: nothing is far).
+        robot: The calibrated robot (joint kinds).
+
+    Returns:
+        (far, dq): per target whether a joint moved more than ``FAR_REVOLUTE_RAD`` /
+        ``FAR_PRISMATIC_M``, shape (N,); the compensated minus nominal joints, shape (N, h)
+        [rad or m] (zeros for Cartesian targets).
+    """
+    if targets.q is None:
+        return np.zeros(targets.n, dtype=bool), np.zeros_like(comp.q)
+    dq = comp.q - targets.q
+    limit = np.array([FAR_PRISMATIC_M if j.kind == "prismatic" else FAR_REVOLUTE_RAD for j in robot.joints])
+    return (np.abs(dq) > limit).any(axis=1), dq
 
 
 def compensation_csv(comp: Compensation, targets: Targets) -> str:

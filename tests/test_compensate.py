@@ -176,3 +176,22 @@ def test_a_nominal_robot_whose_tools_differ_from_the_model_s_is_refused(robots, 
     names = ", ".join(t.name for t in true.tools)
     assert f"--nominal: tools {names} expected (the calibrated model's, in its order)" in err
     assert not (tmp_path / "j.csv").exists()
+
+
+def test_a_compensation_far_from_the_nominal_joints_is_warned_of(robots, tmp_path, capsys):
+    """Near a singularity the exact compensation of a few mm is a large joint motion: here the
+    tool point passes 2 cm from joint 1's axis and q1 must turn 0.39 rad. The IK is right (the
+    nearest solution), but a user about to command it must be told."""
+    d, nominal, true = robots
+    q = np.array([[0.8909, -0.5719, -0.4836, 0.336, -0.707, -2.7725],   # tool near the q1 axis
+                  [0.3, -0.4, 0.5, 0.2, 0.9, 0.1]])                     # an ordinary pose
+    write_targets(tmp_path / "t.csv", {f"q{i + 1}": q[:, i] for i in range(6)})
+    assert main(["compensate", "--model", str(d / "true.toml"), "--nominal", str(d / "robot.toml"),
+                 "--targets", str(tmp_path / "t.csv"), "--out", str(tmp_path / "j.csv")]) == 0
+    err = capsys.readouterr().err
+    got = read_csv(tmp_path / "j.csv")
+    dq = np.column_stack([got[f"q{i + 1}"] for i in range(6)]) - q
+    assert abs(dq[0, 0]) > 0.3 and np.abs(dq[1]).max() < 0.05  # the premise
+    warned = [ln for ln in err.splitlines() if "far from the nominal" in ln]
+    assert len(warned) == 1, err
+    assert "row(s) 2 " in warned[0] and f"{abs(dq[0, 0]):.3g} rad on q1" in warned[0]

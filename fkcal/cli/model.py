@@ -187,7 +187,7 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
 def cmd_compensate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from calib.compensation import compensate, compensation_csv, load_targets
+    from calib.compensation import compensate, compensation_csv, far_from_nominal, load_targets
     from calib.robot import load_robot
 
     check_outputs({"--out": args.out}, [args.model, args.nominal, args.targets])
@@ -213,6 +213,16 @@ def cmd_compensate(args: argparse.Namespace) -> int:
         lines = ", ".join(str(r) for r in targets.lines[failed[:10]])
         print(f"warning: IK missed its tolerance at target row(s) {lines}"
               f"{' ...' if failed.size > 10 else ''} (see the success column)", file=sys.stderr)
+    far, dq = far_from_nominal(comp, targets, model)
+    if far.any():
+        k = int(np.argmax(np.where(far, np.abs(dq).max(axis=1), -1.0)))
+        j = int(np.argmax(np.abs(dq[k])))
+        unit = "m" if model.joints[j].kind == "prismatic" else "rad"
+        rows = ", ".join(str(r) for r in targets.lines[np.flatnonzero(far)[:10]])
+        print(f"warning: the compensated joints are far from the nominal ones at target row(s) {rows}"
+              f"{' ...' if far.sum() > 10 else ''} (up to {abs(dq[k, j]):.3g} {unit} on q{j + 1}, row "
+              f"{targets.lines[k]}): a target near a singularity of the calibrated model, or another IK "
+              f"branch; check them before commanding the robot", file=sys.stderr)
     text = compensation_csv(comp, targets)
     write_output_text(args.out, text, out)
     return 0
