@@ -550,3 +550,18 @@ def test_script_smoke(problem, tmp_path):
     assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
     assert re.match(r"^fkcal: error: " + re.escape(str(bad)) + r": measurement\.euler: unknown Euler sequence 'ABC'",
                     lines[0])
+
+
+@pytest.mark.skipif(not FKCAL.exists(), reason="fkcal script not installed in this environment")
+def test_a_reader_that_goes_away_does_not_stop_the_command(problem, tmp_path):
+    """`fkcal calibrate ... | head -1`: the summary's reader leaves early. The command still
+    writes its result and exits 0, without an error line (it printed "Broken pipe", exit 2,
+    and wrote nothing)."""
+    out = tmp_path / "result.json"
+    p = subprocess.Popen([str(FKCAL), "calibrate", "--robot", str(problem["robot"]), "--data", str(problem["cal"]),
+                          "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # before the first line (imports alone take longer than this)
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 0, err
+    assert err == ""
+    assert json.loads(out.read_text())["converged"] is True

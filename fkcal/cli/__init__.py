@@ -13,7 +13,7 @@ import sys
 
 from fkcal import __version__
 from fkcal.cli import bench, calibrate, design, model, oct, simulate, sweep
-from fkcal.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, Parser
+from fkcal.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, Parser, PipeSafeStdout
 
 COMMAND_GROUPS = (calibrate, design, model, simulate, sweep, oct, bench)
 
@@ -30,10 +30,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run one command; return its exit code (never raises for bad input)."""
-    from calib.errors import CalibError, RegistrationError
     from fkcal import allocator
 
     allocator.keep_freed_memory()  # freed blocks reused, not faulted in again (fkcal/allocator.py)
+
+    stdout = sys.stdout
+    sys.stdout = safe = PipeSafeStdout(stdout)
+    try:
+        return _run(argv)
+    finally:
+        sys.stdout = stdout
+        safe.release()
+
+
+def _run(argv: list[str] | None) -> int:
+    from calib.errors import CalibError, RegistrationError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -206,6 +206,46 @@ def write_output_text(path: str, text: str, out) -> None:
     print(f"wrote {path}", file=out)
 
 
+class PipeSafeStdout:
+    """stdout that goes quiet once its reader has gone (``fkcal calibrate ... | head -1``):
+    the command still finishes and writes its files, as if nobody read its summary."""
+
+    def __init__(self, stream):
+        self.stream = stream
+        self.reader_gone = False
+
+    def write(self, text: str) -> int:
+        if not self.reader_gone:
+            try:
+                return self.stream.write(text)
+            except BrokenPipeError:
+                self.reader_gone = True
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.reader_gone:
+            try:
+                self.stream.flush()
+            except BrokenPipeError:
+                self.reader_gone = True
+
+    def __getattr__(self, name: str):
+        return getattr(self.stream, name)
+
+    def release(self) -> None:
+        """Point the process's stdout at /dev/null if the reader went, so that the interpreter's
+        last flush of what the pipe refused does not print an error at exit."""
+        if not self.reader_gone:
+            return
+        try:
+            fd = self.stream.fileno()
+        except (AttributeError, OSError, ValueError):  # not a real file (a test's capture)
+            return
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, fd)
+        os.close(null)
+
+
 def console(*outputs: str | None):
     """Where the human-readable text goes: stderr when a JSON output is stdout (``-``)."""
     return sys.stderr if "-" in outputs else sys.stdout
