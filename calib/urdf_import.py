@@ -41,6 +41,7 @@ NEAR_PARALLEL_FACTOR = 100.0  # a common normal this many chain sizes away: axes
 # nearly parallel (its normal runs off), and the advice rounds that up to a power of ten.
 MAX_PARALLEL_TOL = 0.1
 DISTANCE_TOL = 1e-12  # axes closer than this intersect / coincide [m]
+TIDY_TOL = 1e-14  # DH values within this of a 12-digit decimal are that decimal [m or rad] (a few ulps)
 CONTINUOUS_LIMITS = (-2 * math.pi, 2 * math.pi)  # a continuous joint's limits in the robot file [rad]
 
 
@@ -272,6 +273,14 @@ def _angle(a: np.ndarray, b: np.ndarray, about: np.ndarray) -> float:
     return math.atan2(float(np.cross(a, b) @ about), float(a @ b))
 
 
+def _tidy(value: float) -> float:
+    """``value`` without the construction's rounding noise: the nearest 12-digit decimal
+    (the URDF's own 0.17415, 1.570796327 or 0.0) when it lies within :data:`TIDY_TOL`, else
+    ``value``. The frames that follow are built from the tidied value, so the FK stays exact."""
+    r = round(value, 12) + 0.0  # + 0.0: no -0.0
+    return r if abs(value - r) <= TIDY_TOL else value
+
+
 def dh_from_axes(
     chain: list[ChainJoint], T_tip: np.ndarray, parallel_tol: float = PARALLEL_TOL, source: str = "<urdf>"
 ) -> tuple[np.ndarray, list[tuple], list[str], list[float]]:
@@ -356,6 +365,7 @@ def dh_from_axes(
             d = float((T_tip[:3, 3] - o) @ z)
             x_new = _unit_perp(T_tip[:3, 0], z, x)  # x_{h-1} if the tip's x is along the axis
             theta = _angle(x, x_new, z)
+        d, theta, a, alpha = (_tidy(v) for v in (d, theta, a, alpha))
         params.append((d, theta, a, alpha))
         # Propagate exactly as the DH chain does: frame i = frame i-1 Tz(d) Rz(theta) Tx(a) Rx(alpha).
         c, sn = math.cos(theta), math.sin(theta)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import mujoco
 import numpy as np
@@ -389,3 +390,28 @@ def test_the_cli_default_parallel_tolerance_is_the_library_s():
     from fkcal.cli.model import PARALLEL_TOL as CLI_DEFAULT
 
     assert CLI_DEFAULT == PARALLEL_TOL
+
+
+def test_imported_values_carry_no_rounding_noise(tmp_path):
+    """The construction's products of cosines leave ulps: d4 = 0.17414999999999997, theta =
+    -1.2e-16, a = 3e-27 in robot.toml, printed as "-0.0000". They are the URDF's decimals and
+    zeros, with the FK still exact."""
+    from calib.urdf_import import import_urdf, urdf_fk
+
+    (tmp_path / "ur10e.urdf").write_text(UR10E)
+    imp = import_urdf(tmp_path / "ur10e.urdf", "base_link", "tool0")
+    values = [(f"{k}{i}", getattr(j, k)) for i, j in enumerate(imp.robot.joints, 1) for k in ("d", "theta", "a", "alpha")]
+    for name, v in values:
+        assert v == 0.0 and math.copysign(1.0, v) == 1.0 or abs(v) > 1e-9, (name, v)
+        assert abs(v) < 1e-9 or float(f"{v:.12g}") == v or abs(abs(v) - math.pi) < 1e-15 \
+            or abs(abs(v) - math.pi / 2) < 1e-15, (name, v)
+    got = dict(values)
+    assert (got["d1"], got["a2"], got["a3"], got["d4"], got["d5"], got["d6"]) == (0.1807, 0.6127, 0.57155, 0.17415,
+                                                                                0.11985, 0.11655)
+    assert got["alpha5"] == 1.570796327  # the URDF's own decimal (rpy="1.570796327 ...")
+    layout = ParameterLayout.for_robot(imp.robot)
+    q = np.random.default_rng(0).uniform(-3, 3, (50, 6))
+    pose = tool_poses(imp.robot, layout.nominal(imp.robot)[layout.kinematic], q, None, np.zeros(50, dtype=int))
+    ref = np.linalg.solve(imp.T_base_frame0, urdf_fk(tmp_path / "ur10e.urdf", "base_link", ["tool0"],
+                                                      imp.joint_names, q)[:, 0])
+    assert np.abs(pose.p - ref[:, :3, 3]).max() < 1e-12 and np.abs(pose.R - ref[:, :3, :3]).max() < 1e-12
