@@ -281,6 +281,15 @@ def _tidy(value: float) -> float:
     return r if abs(value - r) <= TIDY_TOL else value
 
 
+def _tidy_transform(T: np.ndarray) -> np.ndarray:
+    """A tool transform, shape (4, 4), whose robot-file xyz and rpy are tidied (:func:`_tidy`)."""
+    from calib.robot import transform_from_xyz_rpy
+    from calib.rotations import rpy_from_matrix
+
+    return transform_from_xyz_rpy([_tidy(float(v)) for v in T[:3, 3]],
+                                  [_tidy(float(v)) for v in rpy_from_matrix(T[:3, :3])])
+
+
 def dh_from_axes(
     chain: list[ChainJoint], T_tip: np.ndarray, parallel_tol: float = PARALLEL_TOL, source: str = "<urdf>"
 ) -> tuple[np.ndarray, list[tuple], list[str], list[float]]:
@@ -452,7 +461,7 @@ def import_urdf(
         if [m.name for m in moving] != names:
             raise UrdfError(f"{source}: tool link {link!r} is not rigidly attached after the last joint "
                             f"({names[-1]}) of the chain {base!r} -> {tip!r}")
-        out_tools.append(Tool(tname, np.linalg.solve(T_base_flange, T_link)))
+        out_tools.append(Tool(tname, _tidy_transform(np.linalg.solve(T_base_flange, T_link))))
     robot = Robot(robot.name, robot.joints, tuple(out_tools), robot.measurement)
     # Turning by q about the URDF's axis instead of the model's, s apart, differs by a rotation of
     # 2 sin(q / 2) s <= 2 s, which moves a point at most 2 s times its distance from the axis

@@ -401,6 +401,9 @@ def test_imported_values_carry_no_rounding_noise(tmp_path):
     (tmp_path / "ur10e.urdf").write_text(UR10E)
     imp = import_urdf(tmp_path / "ur10e.urdf", "base_link", "tool0")
     values = [(f"{k}{i}", getattr(j, k)) for i, j in enumerate(imp.robot.joints, 1) for k in ("d", "theta", "a", "alpha")]
+    tool = imp.robot.tools[0].T_flange_tool  # tool0 is the flange: the identity
+    values += [(f"tool {k}", v) for k, v in zip("xyz", tool[:3, 3], strict=True)]
+    values += [(f"tool R{k}", v) for k, v in enumerate(tool[:3, :3].ravel())]
     for name, v in values:
         assert v == 0.0 and math.copysign(1.0, v) == 1.0 or abs(v) > 1e-9, (name, v)
         assert abs(v) < 1e-9 or float(f"{v:.12g}") == v or abs(abs(v) - math.pi) < 1e-15 \
