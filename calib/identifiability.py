@@ -29,6 +29,11 @@ TOL_REDUNDANT = 1e-9
 TOL_SINGULAR = 1e-9
 TOL_VECTOR = 1e-6
 TAU_ZERO = 1e-9  # N m; a joint torque below this in every pose is "no torque"
+# A group member whose effect (whitened column norm, 1 rad counted as 1 m) is below this share
+# of the group's strongest length or angle member is fixed first: an angle with a lever under
+# ~1 cm absorbs a 1 mm error of a length only at 0.1 rad or more, far from linear, or not at all
+# (the tool's 0.2 mm offset across the last axis of a SO-101 is alpha5's only lever on d5).
+WEAK_LEVER = 1e-2
 
 
 @dataclass(frozen=True)
@@ -237,9 +242,12 @@ def analyze(
     for g in groups:
         g_names = tuple(names[u] for u in g)
         nullity = int(round(np.trace(P[np.ix_(g, g)])))
+        geometric = [u for u in g if layout.kinds[idx[names[u]]] in ("length", "angle")]
+        strongest = max((norms[keep[u]] for u in geometric), default=0.0)
+        weak = {u for u in geometric if norms[keep[u]] < WEAK_LEVER * strongest}
         order = sorted(
             (u for u in g if layout.kinds[idx[names[u]]][:3] != "ct_"),
-            key=lambda u: (layout.is_zero_offset(names[u], model.robot), idx[names[u]]),
+            key=lambda u: (u not in weak, layout.is_zero_offset(names[u], model.robot), idx[names[u]]),
         )
         chosen: list[int] = []
         for u in order:

@@ -5,7 +5,9 @@ parameters at nominal; ``fix="auto"`` then fixes, at nominal, what the identifia
 analysis finds unidentifiable (3.4, 5.3). CT parameters are never fixed automatically
 (no good initial guess exists for them, 5.3.3). Within a dependent group we keep joint
 zero offsets (theta of a revolute joint, d of a prismatic joint) free where the group
-allows, and otherwise fix the member earliest in the chain.
+allows, and otherwise fix the member earliest in the chain; a member with a tiny lever
+(:data:`calib.identifiability.WEAK_LEVER`: an angle acting through a sub-cm offset) is
+fixed before all others, since the others' errors would need huge values of it.
 
 Re-analysis at the estimate (``fix="auto"``, ``refree=True``): the first analysis runs at
 nominal, where symmetries of the design (zero wrist offsets, exactly parallel axes) can

@@ -503,3 +503,36 @@ def test_the_structures_share_of_the_fixed_parameters_is_what_rich_data_fix(kind
         from_still, structure_still = fixed_by_data_and_structure(
             replace(data, q=np.where(np.arange(robot.n_joints) == 0, 0.3, data.q)))
         assert len(from_still) > len(structure_still) == len(structure), (from_still, structure_still)
+
+
+# SO-101 (example-robot-data, base_link -> gripper_frame_link), as fkcal import-urdf writes it.
+SO101 = Robot("so101", (
+    Joint("revolute", -0.1166, -6.3268e-06, 0.030399132861686693, 1.5707963267814042, (-1.91986, 1.91986)),
+    Joint("revolute", 0.0, -1.3270131068199034, 0.1160000211206877, 0.0, (-1.74533, 1.74533)),
+    Joint("revolute", 0.0, 1.288485109977765, 0.13500018518505813, 0.0, (-1.69, 1.69)),
+    Joint("revolute", -0.00017813582933872733, -1.5322748354868303, -1.7305530006650155e-07, 1.5707999956486707,
+          (-1.65806, 1.65806)),
+    Joint("revolute", -0.15922740000016614, 3.092913153589466, 0.0, 0.0, (-2.74385, 2.84121)),
+), (Tool("gripper", transform_from_xyz_rpy([0.0079, 0.000218121, 0.0], [np.pi, 2.65e-06, 0.0])),),
+    MeasurementSpec("P", sigma_p=2e-5))
+
+
+def test_a_group_member_with_a_tiny_lever_is_the_one_fixed():
+    """{d5, alpha5} (5.3.4): alpha5 moves the tool along the axis only through the tool's
+    0.2 mm offset across it. Holding d5 left alpha5 to absorb a 1 mm d5 error: it cannot
+    (0.2 mm at most), so calibrate ended at 0.62 mm rms on 0.02 mm noise, exit 3."""
+    from calib.identify import CalibrationOptions, calibrate
+
+    rng = np.random.default_rng(1)
+    layout = ParameterLayout.for_robot(SO101)
+    truth = perturbed_truth(SO101, rng)
+    truth[layout.index["d5"]] += 1e-3
+    q = random_configs(SO101, rng, 100)
+    data = synthesize(SO101, truth, q, None, np.zeros(100, dtype=int), rng)
+    groups = groups_by_names(analyze_all(CalibrationModel(SO101, data)))
+    assert groups[frozenset({"d5", "alpha5"})].fixed == ("alpha5",)
+    result = calibrate(SO101, data, CalibrationOptions(fix="auto"))
+    assert result.converged and "alpha5" in result.fixed and "d5" not in result.fixed
+    # Whitened residuals at the noise: the rms per coordinate is sigma_p within its sampling spread.
+    rms = result.residuals["calibration"]["position_rms_m"] / np.sqrt(3)
+    assert rms < 2e-5 * 1.3, rms
