@@ -558,10 +558,10 @@ def _reanalyze(
         # Scaled CRB (3.39) with only this candidate freed.
         Js = J[:, free_cols + [idx[n]]]
         Js = Js / np.linalg.norm(Js, axis=0)
-        sv = np.linalg.svd(Js, compute_uv=False)
+        _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
         if sv[-1] < TOL_SINGULAR * sv[0]:
             continue
-        scrb = float(np.linalg.inv(Js.T @ Js)[-1, -1])
+        scrb = float(np.sum(Vt[:, -1] ** 2 / sv**2))  # from the SVD: inv(J_s^T J_s) squares the condition
         if not scrb < SCALED_CRB_WARNING:
             continue
         delta, _ = _linear_deviation(J, r, free_cols, idx[n])

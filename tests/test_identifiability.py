@@ -536,3 +536,25 @@ def test_a_group_member_with_a_tiny_lever_is_the_one_fixed():
     # Whitened residuals at the noise: the rms per coordinate is sigma_p within its sampling spread.
     rms = result.residuals["calibration"]["position_rms_m"] / np.sqrt(3)
     assert rms < 2e-5 * 1.3, rms
+
+
+def test_a_parameter_is_never_freed_again_on_a_garbage_scaled_crb(monkeypatch):
+    """The re-analysis at the estimate took the scaled CRB from inv(J_s^T J_s), whose
+    condition is the square of J_s's: at cond(J_s) ~ 1e9 it came out -2.9e17, passed the
+    "< 1e6" gate, and d2 and d3 were freed with sigmas of 3e6 mm (SO-101, extended DH,
+    data of example-robot-data's URDF perturbed by the URDF audit). The old choice of the
+    {d5, alpha5} member (WEAK_LEVER = 0) is what reaches this gate with this data."""
+    import calib.identifiability as ident
+    from calib.data import load_measurements
+    from calib.identify import SCALED_CRB_WARNING, CalibrationOptions, calibrate
+    from calib.robot import load_robot
+
+    monkeypatch.setattr(ident, "WEAK_LEVER", 0.0)
+    here = __import__("pathlib").Path(__file__).parent / "data" / "so101"
+    robot = load_robot(here / "robot.toml")
+    result = calibrate(robot, load_measurements(here / "cal.csv", robot), CalibrationOptions(fix="auto"))
+    freed = [w for w in result.warnings if "freed again" in w]
+    for w in freed:
+        scrb = float(w.split("scaled CRB ")[1].split(" ")[0])
+        assert 1.0 <= scrb < SCALED_CRB_WARNING, w  # a scaled CRB of unit columns is >= 1
+    assert {"d2", "d3"} <= set(result.fixed), (result.fixed, freed)
