@@ -111,7 +111,12 @@ def _load(path):
         raise UrdfError(f"{path}: not a readable URDF (not well-formed XML: {err})") from None
     except OSError as err:  # a folder, no permission
         raise UrdfError(f"{path}: cannot read ({err.strerror or err})") from None
-    _check_joint_vectors(tree.getroot(), str(path))
+    root = tree.getroot()
+    if root.tag != "robot":
+        raise UrdfError(f"{path}: the root element is <{root.tag}>; a URDF's is <robot name=\"...\">")
+    if not root.get("name"):
+        raise UrdfError(f"{path}: the root element <robot> has no name attribute (urdfdom and yourdfpy require it)")
+    _check_joint_vectors(root, str(path))
     try:
         return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
                                   build_collision_scene_graph=False, load_collision_meshes=False)
@@ -173,19 +178,21 @@ def _parent_joints(urdf, source: str) -> dict:
     return parent_joint
 
 
-def _path(urdf, base: str, link: str, source: str) -> list:
-    """The URDF joints from ``base`` to ``link``, in order."""
+def _path(urdf, base: str, link: str, source: str, what: str = "--tip") -> list:
+    """The URDF joints from ``base`` to ``link``, in order; ``what`` names ``link`` in
+    messages (``--tip``, or ``--tool NAME=LINK``)."""
     links = {lk.name for lk in urdf.robot.links}
-    for name, option in ((base, "--base"), (link, "link")):
+    for name, option in ((base, "--base"), (link, what)):
         if name not in links:
-            raise UrdfError(f"{source}: {option} {name!r} is not a link of this URDF; "
-                            f"links: {', '.join(sorted(links))}")
+            label = f"{option} {name!r}" if option in ("--base", "--tip") else f"{option}: {name!r}"
+            raise UrdfError(f"{source}: {label} is not a link of this URDF; links: {', '.join(sorted(links))}")
     parent_joint = _parent_joints(urdf, source)
     out = []
     cur = link
     while cur != base:
         if cur not in parent_joint:
-            raise UrdfError(f"{source}: link {link!r} is not below --base {base!r} in the URDF tree")
+            label = f"{what} {link!r}" if what == "--tip" else f"{what}: {link!r}"
+            raise UrdfError(f"{source}: {label} is not below --base {base!r} in the URDF tree")
         j = parent_joint[cur]
         out.append(j)
         cur = j.parent
@@ -197,7 +204,7 @@ def _walk(joints, source: str) -> tuple[np.ndarray, list[ChainJoint]]:
     F = np.eye(4)
     moving = []
     for j in joints:
-        if j.mimic is not None:
+        if j.mimic is not None and j.type != "fixed":  # a fixed joint follows nothing: a stray tag
             raise UrdfError(f"{source}: joint {j.name!r} mimics another; fkcal needs independent joints")
         if j.type not in ("fixed", "revolute", "continuous", "prismatic"):
             raise UrdfError(f"{source}: joint {j.name!r} is {j.type!r}; expected revolute, continuous, prismatic "
@@ -227,7 +234,8 @@ def _walk(joints, source: str) -> tuple[np.ndarray, list[ChainJoint]]:
                 raise UrdfError(f"{source}: joint {j.name!r}: <limit lower upper> must be finite and plausible "
                                 f"(|x| <= {MAX_ABS:g} rad or m), got {limits[0]}, {limits[1]}")
             if not limits[0] < limits[1]:
-                raise UrdfError(f"{source}: joint {j.name!r}: lower limit {limits[0]} must be below upper {limits[1]}")
+                raise UrdfError(f"{source}: joint {j.name!r}: lower limit {limits[0]} must be below upper {limits[1]} "
+                                "(a placeholder? give the joint's travel in the URDF's <limit>, or make it continuous)")
         kind = "prismatic" if j.type == "prismatic" else "revolute"
         moving.append(ChainJoint(j.name, kind, F[:3, 3].copy(), axis / np.linalg.norm(axis), limits, continuous,
                                  *_rate_limits(j, source)))
@@ -457,7 +465,7 @@ def import_urdf(
     names = [cj.name for cj in chain]
     out_tools = []
     for tname, link in tool_links.items():
-        T_link, moving = _walk(_path(urdf, base, link, source), source)
+        T_link, moving = _walk(_path(urdf, base, link, source, f"--tool {tname}={link}"), source)
         if [m.name for m in moving] != names:
             raise UrdfError(f"{source}: tool link {link!r} is not rigidly attached after the last joint "
                             f"({names[-1]}) of the chain {base!r} -> {tip!r}")

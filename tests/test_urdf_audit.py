@@ -225,3 +225,39 @@ def test_a_negative_identified_compliance_is_refused_by_every_format(tmp_path, c
                      "--format", fmt, "--out", str(tmp_path / f"neg.{fmt}")]) == 2
         _one_line_error(capsys, "neg.json", "C2", "-1e-05")
         assert not (tmp_path / f"neg.{fmt}").exists()
+
+
+def test_a_newline_in_a_urdf_name_keeps_the_robot_file_readable(tmp_path, capsys):
+    """Joint names go into robot.toml's header comment: a name with a newline (&#10;) broke
+    the comment and the command died with an internal TOMLDecodeError, exit 1."""
+    arm = [ARM[0].replace('name="j1"', 'name="j1&#10;name = 1"'), *ARM[1:]]
+    assert _import(tmp_path, _urdf(arm, ARM_LINKS)) == 0, capsys.readouterr().err
+    text = (tmp_path / "r.toml").read_text()
+    assert "j1\\x0aname = 1" in text
+    assert load_robot(tmp_path / "r.toml").n_joints == 3
+
+
+def test_import_messages_name_the_option_and_the_expected_input(tmp_path, capsys):
+    (tmp_path / "r.urdf").write_text(_urdf(ARM, ARM_LINKS))
+    argv = ["import-urdf", str(tmp_path / "r.urdf"), "--base", "base", "--out", str(tmp_path / "r.toml")]
+    assert main([*argv, "--tip", "nolink"]) == 2
+    _one_line_error(capsys, "--tip 'nolink' is not a link of this URDF")
+    assert main([*argv, "--tip", "l3", "--tool", "x=nolink"]) == 2
+    _one_line_error(capsys, "--tool x=nolink: 'nolink' is not a link of this URDF")
+    (tmp_path / "noname.urdf").write_text(_urdf(ARM, ARM_LINKS).replace(' name="audit"', ""))
+    assert main(["import-urdf", str(tmp_path / "noname.urdf"), "--base", "base", "--tip", "l3",
+                 "--out", str(tmp_path / "r.toml")]) == 2
+    _one_line_error(capsys, "noname.urdf: the root element <robot> has no name attribute")
+    assert main(["import-urdf", str(tmp_path), "--base", "base", "--tip", "l3", "--out", str(tmp_path / "r.toml")]) == 2
+    _one_line_error(capsys, f"urdf {tmp_path}: a folder; expected a file")
+    still = [*ARM[:2], _joint("j3", "revolute", "l2", "l3", "0.3 0 0.2", axis="0 1 0", limits=(0, 0))]
+    assert _import(tmp_path, _urdf(still, ARM_LINKS)) == 2
+    _one_line_error(capsys, "joint 'j3': lower limit 0.0 must be below upper 0.0 (a placeholder? give the joint's "
+                            "travel in the URDF's <limit>, or make it continuous)")
+
+
+def test_a_stray_mimic_on_a_fixed_joint_is_ignored(tmp_path, capsys):
+    """A fixed joint cannot follow another (talos_left_arm.urdf has one): it was refused as
+    "mimics another"."""
+    arm = [*ARM, _joint("f", "fixed", "l3", "tip", "0.1 0 0", extra='<mimic joint="j1"/>')]
+    assert _import(tmp_path, _urdf(arm, [*ARM_LINKS, "tip"]), tip="tip") == 0, capsys.readouterr().err

@@ -258,6 +258,8 @@ def existing_file(path: str | Path, option: str) -> Path:
         UsageError: naming the option.
     """
     p = Path(path)
+    if p.is_dir():
+        raise UsageError(f"{option} {path}: a folder; expected a file")
     if not p.is_file():
         raise UsageError(f"{option} {path}: no such file")
     return p

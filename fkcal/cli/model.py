@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 from calib.errors import CalibError
@@ -139,6 +140,8 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
         *[f"# {note}" for note in imp.notes],
         "",
     ]
+    # URDF names and paths may hold control characters (a newline would end the comment): escaped
+    header = [re.sub(r"[\x00-\x1f\x7f]", lambda m: f"\\x{ord(m.group()):02x}", line) for line in header]
     text = "\n".join(header) + robot_to_toml(imp.robot)
     robot = robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
     # The check: FK of the written robot file against yourdfpy's FK of the URDF.
