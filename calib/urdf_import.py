@@ -16,7 +16,8 @@ so the frames are built joint by joint:
   (``d_i = 0``); coincident axes have none: ``x_i = x_{i-1}``, ``d_i = a_i = 0``. Both are
   reported;
 * frame h (the flange): origin on joint h's axis at the foot of the perpendicular from
-  the tip link's origin, x_h the tip link's x projected (``a_h = alpha_h = 0``).
+  the tip link's origin, x_h towards that origin when it lies off the axis (so a_h is
+  its radius), else the tip link's x projected (``a_h = alpha_h = 0``).
 
 At q = 0 every DH frame equals the URDF frame it was built from and every joint moves
 about/along the same line, so the two FKs are equal at every q (product of exponentials).
@@ -41,6 +42,9 @@ NEAR_PARALLEL_FACTOR = 100.0  # a common normal this many chain sizes away: axes
 # nearly parallel (its normal runs off), and the advice rounds that up to a power of ten.
 MAX_PARALLEL_TOL = 0.1
 DISTANCE_TOL = 1e-12  # axes closer than this intersect / coincide [m]
+# A tip closer than this to the last axis is on it (the URDF's decimals leave ~1e-11 m): x_h then
+# follows the tip link's x, not the direction of a rounding error.
+TIP_ON_AXIS = 1e-6  # m
 TIDY_TOL = 1e-14  # DH values within this of a 12-digit decimal are that decimal [m or rad] (a few ulps)
 CONTINUOUS_LIMITS = (-2 * math.pi, 2 * math.pi)  # a continuous joint's limits in the robot file [rad]
 
@@ -377,10 +381,15 @@ def dh_from_axes(
             x_new /= np.linalg.norm(x_new)
             theta = _angle(x, x_new, z)
             alpha = _angle(z, w, x_new)
-        else:  # the flange: on the last axis, facing the tip link's x
+        else:  # the flange: on the last axis, x towards the tip (else along the tip link's x)
             a, alpha = 0.0, 0.0
             d = float((T_tip[:3, 3] - o) @ z)
-            x_new = _unit_perp(T_tip[:3, 0], z, x)  # x_{h-1} if the tip's x is along the axis
+            # DH leaves x_h free. Pointed at an off-axis tip, a_h is the tip's radius and theta_h its
+            # phase, so the model can move the tip radially; along the tip's x, a tip off that line
+            # has no radial parameter (a_h moves it tangentially) and its radius cannot be calibrated.
+            radial = T_tip[:3, 3] - o - d * z
+            toward_tip = np.linalg.norm(radial) > TIP_ON_AXIS
+            x_new = _unit_perp(radial if toward_tip else T_tip[:3, 0], z, x)  # x_{h-1} if along the axis
             theta = _angle(x, x_new, z)
         d, theta, a, alpha = (_tidy(v) for v in (d, theta, a, alpha))
         params.append((d, theta, a, alpha))

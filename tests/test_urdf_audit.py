@@ -261,3 +261,31 @@ def test_a_stray_mimic_on_a_fixed_joint_is_ignored(tmp_path, capsys):
     "mimics another"."""
     arm = [*ARM, _joint("f", "fixed", "l3", "tip", "0.1 0 0", extra='<mimic joint="j1"/>')]
     assert _import(tmp_path, _urdf(arm, [*ARM_LINKS, "tip"]), tip="tip") == 0, capsys.readouterr().err
+
+
+def test_the_flange_x_axis_points_at_an_off_axis_tip_so_its_radius_can_be_calibrated(tmp_path, capsys):
+    """Frame h's x axis is free in DH. Taken along the tip link's x, a tip off the last axis
+    came out along flange y (the TwoDofs URDF: xyz = [0, 0.122, 0]): a_h then moves it
+    tangentially and no parameter moves it radially, so a 1 mm radial error of the real
+    robot left ~1 mm residuals. Pointed at the tip, a_h carries the radius."""
+    from calib.data import Measurements
+    from calib.identify import CalibrationOptions, calibrate
+    from calib.urdf_import import import_urdf, urdf_fk
+
+    arm = [*ARM, _joint("ee", "fixed", "l3", "tip", "0 0 0.15")]
+    (tmp_path / "r.urdf").write_text(_urdf(arm, [*ARM_LINKS, "tip"]))
+    imp = import_urdf(tmp_path / "r.urdf", "base", "tip")
+    xyz = imp.robot.tools[0].T_flange_tool[:3, 3]
+    assert abs(xyz[0] - 0.15) < 1e-12 and abs(xyz[1]) < 1e-12, xyz
+    # The real robot: the tip 1 mm further from joint 3's axis.
+    (tmp_path / "true.urdf").write_text(_urdf([*ARM, _joint("ee", "fixed", "l3", "tip", "0 0 0.151")],
+                                              [*ARM_LINKS, "tip"]))
+    rng = np.random.default_rng(0)
+    n, sigma = 60, 2e-5
+    q = rng.uniform(-2.5, 2.5, (n, 3))
+    p = urdf_fk(tmp_path / "true.urdf", "base", ["tip"], imp.joint_names, q)[:, 0, :3, 3]
+    data = Measurements(q, None, np.zeros(n, dtype=int), p + rng.normal(0, sigma, p.shape), np.zeros((n, 0, 3)))
+    result = calibrate(imp.robot, data, CalibrationOptions(fix="auto"))
+    assert result.converged
+    rms = result.residuals["calibration"]["position_rms_m"] / np.sqrt(3)  # per coordinate
+    assert rms < 1.3 * sigma, rms
