@@ -23,7 +23,15 @@ from pathlib import Path
 import numpy as np
 
 from calib.csvtable import missing_column, read_table
-from calib.data import UNIT_TOLERANCE, check_header, columns_csv, csv_index, csv_numbers, read_text_file
+from calib.data import (
+    UNIT_TOLERANCE,
+    check_header,
+    columns_csv,
+    csv_index,
+    csv_numbers,
+    degrees_hint,
+    read_text_file,
+)
 from calib.errors import DataError, RobotFileError
 from calib.ik import solve_ik_many
 from calib.kinematics import tool_poses
@@ -188,7 +196,8 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
         if bad.any():
             r, j = np.unravel_index(np.argmax(bad), bad.shape)
             raise DataError(f"{source}, row {lines[r]}, column q{j + 1}: {arr['q'][r, j]:.6g} outside the nominal "
-                            f"joint limits [{lo[j]:.6g}, {hi[j]:.6g}]")
+                            f"joint limits [{lo[j]:.6g}, {hi[j]:.6g}]"
+                            f"{degrees_hint(arr['q'][:, j], lo[j], hi[j], robot, int(j))}")
     return Targets("joints" if present["q"] else "poses", np.array(tools, dtype=int), arr["q"], arr["tau"],
                    arr["p"], arr["z"], arr["x"], source, np.array(lines))
 

@@ -1,9 +1,15 @@
 """The CSV files fkcal reads (measurements, compensation targets, design pools): a header
 row and data rows, with the leniency of files from other tools.
 
-- A UTF-8 byte-order mark (a spreadsheet's) is dropped; CRLF line ends are read.
+- A UTF-8 byte-order mark (a spreadsheet's) is dropped; CRLF line ends are read; blanks
+  after a comma are skipped (``"q1", "q2"``); a spreadsheet's ``sep=,`` first line is read.
 - Blank lines and comment lines (first non-blank character ``#``) are skipped, so a
-  measuring device's preamble may stay in the file. Row numbers stay file lines.
+  measuring device's preamble may stay in the file. After the header, a line starting with
+  ``#`` that has as many fields as the header is a data row (a spreadsheet's ``#N/A``, a
+  point ID ``#10``), refused by its value rather than dropped. Row numbers stay file lines.
+- A quoted field left open, a quote inside an unquoted field and a field over the csv
+  module's size limit are bad input naming the row (Python's csv would read the rest of the
+  file into an open quote).
 - A header written as the last comment line before the data, as ``numpy.savetxt(...,
   header=...)`` does ("# q1,q2,..."), is taken when the first line after the comments
   holds only numbers.
@@ -20,7 +26,7 @@ from dataclasses import dataclass
 
 from calib.errors import CalibError, DataError
 
-OTHER_DELIMITERS = (";", "\t", "|")
+OTHER_DELIMITERS = (";", "\t", "|", " ")
 
 
 @dataclass(frozen=True)
@@ -66,19 +72,33 @@ def read_table(
         error: an empty file, or a row with another number of fields than the header;
             and what ``check_header`` raises.
     """
-    reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")))
+    reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")), skipinitialspace=True, strict=True)
     comment: list[str] | None = None
     header: list[str] | None = None
     rows: list[list[str]] = []
     lines: list[int] = []
-    for row in reader:
-        line = reader.line_num
+    line = 0
+    while True:
+        start = reader.line_num + 1  # a quoted field may span lines: the row's first
+        try:
+            row = next(reader)
+        except StopIteration:
+            break
+        except csv.Error as err:
+            raise error(f"{source}, row {start}: {_csv_problem(str(err))}") from None
+        line = start
         first = row[0].lstrip() if row else ""
-        if first.startswith("#"):
+        if first.startswith("#") and (header is None or len(row) != len(header)):
             comment = [first[1:], *row[1:]]
             continue
         if not first and all(not c.strip() for c in row):  # a blank line (or a row of empty cells)
             continue
+        if header is None and first.lower().startswith("sep=") and len(row) <= 2:  # a spreadsheet's separator line
+            sep = first[4:] or ("," if len(row) == 2 else "")
+            if sep == ",":
+                continue
+            raise error(f"{source}, row {line}: sep={sep} (a spreadsheet's separator line): fkcal reads "
+                        "comma-separated values; save the file as CSV with commas")
         if header is None:
             savetxt = comment is not None and _numbers(row) and not any(_numbers([c]) for c in comment if c.strip())
             header = [c.strip() for c in (comment if comment is not None and savetxt else row)]
@@ -86,7 +106,9 @@ def read_table(
             if not savetxt:
                 continue
         if len(row) != len(header):
-            raise error(f"{source}, row {line}: {len(row)} fields, header has {len(header)}")
+            # Decimal commas split (nearly) every value in two.
+            why = " (decimal commas? fkcal reads '.' as the decimal mark)" if len(row) >= 1.5 * len(header) else ""
+            raise error(f"{source}, row {line}: {len(row)} fields, header has {len(header)}{why}")
         rows.append(row)
         lines.append(line)
     if header is None:
@@ -106,6 +128,15 @@ def missing_column(header: list[str], name: str) -> str:
     if name.lower() in folded:
         return f" (the header has '{folded[name.lower()]}': column names are case-sensitive)"
     return ""
+
+
+def _csv_problem(message: str) -> str:
+    """The csv module's error, in the file's terms."""
+    if message == "unexpected end of data":
+        return 'a quoted field (") is not closed before the end of the file'
+    if "expected after" in message:
+        return f'{message}: a quote inside a field must be doubled ("") and the field quoted'
+    return message
 
 
 def _numbers(row: list[str]) -> bool:

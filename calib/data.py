@@ -157,12 +157,19 @@ def validate(data: Measurements, robot: Robot) -> None:
         r, j = np.unravel_index(np.argmax(bad), bad.shape)
         raise DataError(
             f"{src}, row {rows[r]}, column q{j + 1}: value {data.q[r, j]:.6g} outside the joint limits "
-            f"[{lo[j]:.6g}, {hi[j]:.6g}] of the robot file{_degrees_hint(data.q[:, j], lo[j], hi[j], robot, int(j))}"
+            f"[{lo[j]:.6g}, {hi[j]:.6g}] of the robot file{degrees_hint(data.q[:, j], lo[j], hi[j], robot, int(j))}"
         )
 
 
-def _degrees_hint(q: np.ndarray, lo: float, hi: float, robot: Robot, j: int) -> str:
-    """A hint for the limits message when a revolute joint's whole column, read as degrees, lies within its limits."""
+def degrees_hint(q: np.ndarray, lo: float, hi: float, robot: Robot, j: int) -> str:
+    """A hint for the limits message when a revolute joint's whole column, read as degrees, lies within its limits.
+
+    Args:
+        q: The column's values, shape (N,) [read as rad].
+        lo, hi: The joint's limits [rad].
+        robot: The robot (joint kinds).
+        j: The joint's index (0-based).
+    """
     if robot.joints[j].kind != "revolute" or not np.abs(q).max() > 2 * math.pi:
         return ""
     rad = np.deg2rad(q)
@@ -182,14 +189,25 @@ def load_measurements(path: str | Path, robot: Robot) -> Measurements:
 
 
 def read_text_file(path: str | Path, error: type[CalibError] = DataError) -> str:
-    """A UTF-8 text file's content; a missing or unreadable file is one line of ``error``."""
+    """A UTF-8 text file's content, line ends as ``\\n``; a missing or unreadable file, or one
+    in another encoding, is one line of ``error`` (naming the line of the first bad byte)."""
     path = Path(path)
     try:
-        return path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise error(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise error(f"{path}: cannot read ({err})") from None
+    except OSError as err:
+        raise error(f"{path}: cannot read ({err.strerror or err})") from None
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise error(f"{path}: cannot read (UTF-16 text, a spreadsheet's \"Unicode Text\"; save the file as UTF-8, "
+                    "\"CSV UTF-8\")")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw.count(b"\n", 0, err.start) + 1
+        raise error(f"{path}: cannot read (row {line} is not UTF-8 text: byte 0x{raw[err.start]:02x}; save the file "
+                    "as UTF-8, a spreadsheet's \"CSV UTF-8\")") from None
+    return text.replace("\r\n", "\n").replace("\r", "\n")  # as read_text's universal newlines
 
 
 def csv_index(cell: str) -> int:
@@ -265,7 +283,9 @@ def _integer_column(raw: list[list[str]], column: int) -> np.ndarray | None:
         return None
 
 
-def check_header(header: list[str], used: set[str], n_joints: int, source: str) -> None:
+def check_header(
+    header: list[str], used: set[str], n_joints: int, source: str, error: type[CalibError] = DataError
+) -> None:
     """A CSV header's columns: no used column twice, no joint column beyond the robot's.
 
     Args:
@@ -273,20 +293,29 @@ def check_header(header: list[str], used: set[str], n_joints: int, source: str) 
         used: The columns the reader takes (besides q1..qh, tau1..tauh).
         n_joints: h.
         source: The file, for messages.
+        error: The exception to raise.
 
     Raises:
-        DataError: a used column appears twice, or a ``q``/``tau`` column numbers a joint
-            the robot does not have.
+        error: a used column appears twice; a ``q``/``tau`` column numbers a joint the
+            robot does not have; a column is ``tool`` or ``tau<i>`` in another case (it would
+            be ignored: every row tool 0, or no torques).
     """
     joints = {f"{p}{i}" for p in ("q", "tau") for i in range(1, n_joints + 1)}
-    twice = [name for name in header if name in used | joints and header.count(name) > 1]
+    known = used | joints
+    twice = [name for name in header if name in known and header.count(name) > 1]
     if twice:
-        raise DataError(f"{source}: column '{twice[0]}' appears {header.count(twice[0])} times in the header")
+        raise error(f"{source}: column '{twice[0]}' appears {header.count(twice[0])} times in the header")
     for prefix in ("q", "tau"):
         extra = sorted(n for n in header if n.startswith(prefix) and n[len(prefix):].isdigit()
                        and int(n[len(prefix):]) > n_joints)
         if extra:
-            raise DataError(f"{source}: column '{extra[0]}' but the robot file has only {n_joints} joints")
+            raise error(f"{source}: column '{extra[0]}' but the robot file has only {n_joints} joints")
+    # Optional columns only: a required one's absence is reported by the reader, with this hint.
+    folded = {k.lower(): k for k in known if k == "tool" or k.startswith("tau")}
+    for name in header:
+        want = folded.get(name.lower())
+        if want is not None and want != name and want not in header:
+            raise error(f"{source}: column '{name}' is not read: column names are case-sensitive (expected '{want}')")
 
 
 def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measurements:

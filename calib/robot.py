@@ -23,6 +23,10 @@ FILE_FORMAT = 1  # optional top-level ``format = 1``; checked when present
 # Plausibility bounds: no robot dimension, angle, limit or compliance in SI units comes
 # near 1e6, and beyond it the squared weights of the residuals overflow.
 MAX_ABS = 1e6
+# Angles of a robot file: beyond these a value is not in radians (a degrees mistake). A revolute
+# joint's travel may exceed a turn (an ABB axis 6: +-400 deg), not two turns each way.
+MAX_ANGLE_RAD = 2 * math.pi * (1 + 1e-12)
+MAX_TRAVEL_RAD = 4 * math.pi * (1 + 1e-12)
 # Noise levels: below 1e-12 the weights 1/sigma^2 overflow with any real residual; above
 # 1 m or pi rad a device measures nothing.
 SIGMA_MIN = 1e-12
@@ -288,6 +292,14 @@ def _parse_joint(table: dict, index: int, n_joints: int) -> Joint:
     lo, hi = _vector(table, "limits", where, 2)
     if not lo < hi:
         raise RobotFileError(f"{where}.limits: lower limit {lo} must be below upper limit {hi}")
+    if kind == "revolute" and max(abs(lo), abs(hi)) > MAX_TRAVEL_RAD:
+        raise RobotFileError(f"{where}.limits: [{lo:g}, {hi:g}] reaches beyond +-4 pi rad (two turns each way): "
+                             f"degrees? [{math.radians(lo):.3g}, {math.radians(hi):.3g}] rad")
+    for key in ("theta", "alpha", "beta"):
+        v = table.get(key)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) > MAX_ANGLE_RAD:
+            raise RobotFileError(f"{where}.{key}: {v:g} rad is not an angle in radians (|x| <= 2 pi): degrees? "
+                                 f"{math.radians(v):.5g} rad")
     compliance = table.get("compliance", False)
     if not isinstance(compliance, bool):
         raise RobotFileError(f"{where}.compliance: expected true or false, got {compliance!r}")
@@ -378,6 +390,9 @@ def _robot_from_dict(data: dict) -> Robot:
                                  f"got {tname!r}")
         xyz = _vector(t, "xyz", where, 3)
         rpy = _vector(t, "rpy", where, 3) if "rpy" in t else [0.0, 0.0, 0.0]
+        if max(abs(v) for v in rpy) > MAX_ANGLE_RAD:
+            raise RobotFileError(f"{where}.rpy: {rpy} is not in radians (|x| <= 2 pi): degrees? "
+                                 f"{[round(math.radians(v), 5) for v in rpy]} rad")
         if any(t.name == tname for t in tools):
             raise RobotFileError(f"{where}.name: tool name {tname!r} is used twice")
         tools.append(Tool(tname, transform_from_xyz_rpy(xyz, rpy)))
@@ -426,7 +441,8 @@ def read_toml(path: Path, error: type[CalibError]) -> dict:
     """Parse a TOML file, turning every way it can fail into one line of ``error``."""
     try:
         with path.open("rb") as fh:
-            return tomllib.load(fh)
+            raw = fh.read()
+        return tomllib.loads(raw.removeprefix(b"\xef\xbb\xbf").decode("utf-8"))  # a UTF-8 BOM (an editor's) is dropped
     except FileNotFoundError:
         raise error(f"{path}: file not found") from None
     except tomllib.TOMLDecodeError as err:

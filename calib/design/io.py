@@ -16,7 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from calib.csvtable import missing_column, read_table
-from calib.data import columns_csv, csv_index, csv_numbers, load_measurements
+from calib.data import (
+    check_header,
+    columns_csv,
+    csv_index,
+    csv_numbers,
+    degrees_hint,
+    load_measurements,
+    read_text_file,
+)
 from calib.design.errors import DesignError
 from calib.design.information import Candidates
 from calib.errors import CalibError
@@ -35,17 +43,13 @@ def load_pool(path: str | Path, robot: Robot) -> Candidates:
         DesignError: missing file or column, bad number, tool index or joint value outside the limits.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DesignError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise DesignError(f"{path}: cannot read ({err})") from None
+    text = read_text_file(path, DesignError)
     h = robot.n_joints
     qcols = [f"q{i}" for i in range(1, h + 1)]
     tcols = [f"tau{i}" for i in range(1, h + 1)]
 
     def check(header: list[str]) -> None:
+        check_header(header, {"tool"}, h, str(path), DesignError)
         missing = [c for c in qcols if c not in header]
         if missing:
             raise DesignError(f"{path}: missing column '{missing[0]}'{missing_column(header, missing[0])}; a pool "
@@ -59,7 +63,7 @@ def load_pool(path: str | Path, robot: Robot) -> Candidates:
     col = table.column()
     has_tau = [c in col for c in tcols]
     names = qcols + (tcols if all(has_tau) else [])
-    rows, tools = [], []
+    rows, tools, lines = [], [], []
     for line, row in zip(table.lines, table.rows, strict=True):
         vals = csv_numbers(row, names, col, str(path), line, DesignError)
         big = [name for name, v in zip(names, vals, strict=True) if abs(v) > MAX_ABS]
@@ -77,20 +81,20 @@ def load_pool(path: str | Path, robot: Robot) -> Candidates:
                 raise DesignError(
                     f"{path}, row {line}, column tool: index {t} out of range 0..{len(robot.tools) - 1}"
                 )
-        lo, hi = robot.joint_limits.T
-        q = np.array(vals[:h])
-        bad = np.flatnonzero((q < lo - 1e-6) | (q > hi + 1e-6))
-        if bad.size:
-            j = int(bad[0])
-            raise DesignError(
-                f"{path}, row {line}, column q{j + 1}: value {q[j]:.6g} outside the joint limits "
-                f"[{lo[j]:.6g}, {hi[j]:.6g}] of the robot file"
-            )
         rows.append(vals)
         tools.append(t)
+        lines.append(line)
     if not rows:
         raise DesignError(f"{path}: no data rows")
     arr = np.array(rows, dtype=float)
+    lo, hi = robot.joint_limits.T
+    bad = (arr[:, :h] < lo - 1e-6) | (arr[:, :h] > hi + 1e-6)
+    if bad.any():
+        r, j = np.unravel_index(np.argmax(bad), bad.shape)
+        raise DesignError(
+            f"{path}, row {lines[r]}, column q{j + 1}: value {arr[r, j]:.6g} outside the joint limits "
+            f"[{lo[j]:.6g}, {hi[j]:.6g}] of the robot file{degrees_hint(arr[:, j], lo[j], hi[j], robot, int(j))}"
+        )
     return Candidates(np.clip(arr[:, :h], robot.joint_limits[:, 0], robot.joint_limits[:, 1]),
                       np.array(tools, dtype=int), arr[:, h:] if all(has_tau) else None)
 
