@@ -126,6 +126,8 @@ def sandwich_covariance(
     sizes = sizes[sizes > 0]
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     B = np.zeros_like(A_inv)
+    n = A_inv.shape[0]
+    L = None  # A^-1 = L L^T, for clusters of more rows than parameters
     # Clusters of equal size in batches: (I - H_cc) for all of them, one eigh call; at most
     # ~CHUNK_ROWS rows at once, so large sets need no (m, n) copies of J.
     for size in np.unique(sizes):
@@ -134,10 +136,22 @@ def sandwich_covariance(
         for k in range(0, all_rows.shape[0], per):
             rows = all_rows[k : k + per]
             Jc, rc = weighted_rows(J, rows, block, weights), rw[rows]  # (Gs, size, n), (Gs, size)
-            lam, V = np.linalg.eigh(np.eye(size) - (Jc @ A_inv) @ np.swapaxes(Jc, 1, 2))
-            # A cluster that alone determines a direction (I - H singular) gets no correction there.
-            lam = np.where(lam > 1e-6, lam, 1.0)
-            rt = np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
+            if size <= n:
+                lam, V = np.linalg.eigh(np.eye(size) - (Jc @ A_inv) @ np.swapaxes(Jc, 1, 2))
+                # A cluster that alone determines a direction (I - H singular) gets no correction there.
+                lam = np.where(lam > 1e-6, lam, 1.0)
+                rt = np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
+            else:
+                # Many rows of one configuration (a tracker logging each pose many times): H_cc =
+                # (J_c L)(J_c L)^T has rank <= n, so with J_c L = U S W^T (thin SVD)
+                # (I - H_cc)^-1/2 = I + U ((1 - S^2)^-1/2 - 1) U^T: O(size n^2), not the eigh's O(size^3).
+                if L is None:
+                    d, E = np.linalg.eigh(A_inv)
+                    L = E * np.sqrt(np.clip(d, 0.0, None))
+                U, S, _ = np.linalg.svd(Jc @ L, full_matrices=False)  # (Gs, size, n), (Gs, n)
+                lam = 1.0 - S**2
+                coef = np.where(lam > 1e-6, 1.0 / np.sqrt(np.where(lam > 1e-6, lam, 1.0)) - 1.0, 0.0)
+                rt = rc + np.einsum("gij,gj->gi", U, coef * np.einsum("gji,gj->gi", U, rc))
             g = np.einsum("gij,gi->gj", Jc, rt)  # (Gs, n)
             B += g.T @ g
     return A_inv @ B @ A_inv

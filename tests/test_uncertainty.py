@@ -239,3 +239,32 @@ def test_null_space_parameters_get_no_finite_sandwich_or_bootstrap_std():
     assert out["std_sandwich"]["ct_z"] is None
     finite = [v for v in out["std_sandwich"].values() if v is not None]
     assert out["std_sandwich"]["a1"] is not None and min(finite) > 0
+
+
+def test_sandwich_of_configurations_with_many_rows_is_the_cr2_formula_without_an_m_by_m_eigh(monkeypatch):
+    """A tracker logging each static pose many times makes clusters of thousands of rows: one
+    eigh of each (size x size) I - H_cc took 33 s and 1.6 GB for 20,000 rows and did not end
+    for 100,000 (the file-contract audit). H_cc has rank <= n, so the correction comes from a
+    thin SVD; it must equal the eigh formula (3.26 with CR2)."""
+    from calib.robust import normal_inverse, weighted_normal_matrix
+    from calib.uncertainty import sandwich_covariance
+
+    rng = np.random.default_rng(3)
+    n, block, G, per = 8, 3, 6, 20  # clusters of 60 rows > n
+    J = rng.normal(size=(G * per * block, n))
+    r = rng.normal(size=G * per * block)
+    groups = np.repeat(np.arange(G), per)
+    A_inv = normal_inverse(weighted_normal_matrix(J, block, None)).inverse
+    B = np.zeros((n, n))
+    for c in range(G):
+        rows = np.flatnonzero(np.repeat(groups, block) == c)
+        lam, V = np.linalg.eigh(np.eye(rows.size) - J[rows] @ A_inv @ J[rows].T)
+        g = J[rows].T @ (V @ ((V.T @ r[rows]) / np.sqrt(np.where(lam > 1e-6, lam, 1.0))))
+        B += np.outer(g, g)
+    reference = A_inv @ B @ A_inv
+    seen = []
+    eigh = np.linalg.eigh
+    monkeypatch.setattr(np.linalg, "eigh", lambda M: seen.append(M.shape[-1]) or eigh(M))
+    got = sandwich_covariance(r, J, groups, block)
+    assert np.allclose(got, reference, rtol=1e-10, atol=0)
+    assert max(seen) <= n, seen
