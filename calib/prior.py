@@ -40,6 +40,9 @@ class Prior:
         source: The file it came from.
         converged: The result's ``converged`` (True when the file has none).
         status: The result's ``status`` ("" when the file has none).
+        nominal: The result's ``nominal`` values (the robot file it was calibrated from,
+            CT from the registration at nominal), layout order, shape (n,) [SI]; None when
+            the file has none (older, hand-written).
     """
 
     beta: np.ndarray
@@ -49,6 +52,7 @@ class Prior:
     source: str
     converged: bool = True
     status: str = ""
+    nominal: np.ndarray | None = None
 
     def not_converged_warning(self) -> str | None:
         """A one-line warning for a result that did not converge, else None."""
@@ -131,7 +135,36 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
     if not isinstance(converged, bool):
         raise PriorError(f"{path}: converged: expected true or false, got {converged!r}")
     status = doc.get("status", "")
-    return Prior(beta, tuple(free), cov, T, str(path), converged, status if isinstance(status, str) else "")
+    nominal = doc.get("nominal")
+    nominal_beta = None
+    number = lambda v: isinstance(v, int | float) and not isinstance(v, bool)  # noqa: E731
+    if isinstance(nominal, dict) and all(number(nominal.get(n)) for n in layout.names):
+        nominal_beta = np.array([float(nominal[n]) for n in layout.names])
+    return Prior(beta, tuple(free), cov, T, str(path), converged, status if isinstance(status, str) else "",
+                 nominal_beta)
+
+
+# A robot file read back from its own values (repr-exact) against a result's nominal [m, rad, rad/(N m)].
+NOMINAL_TOLERANCE = 1e-9
+
+
+def check_calibrated_from(prior: Prior, robot: Robot, robot_source: str) -> None:
+    """The result was calibrated from this robot file: its nominal DH/EDH and C values are the file's.
+
+    Raises:
+        PriorError: naming the first parameter that differs (a result exported with another
+            robot file would carry that file's tools, limits and names).
+    """
+    if prior.nominal is None:
+        return
+    layout = ParameterLayout.for_robot(robot)
+    mine = layout.nominal(robot)
+    for k in range(layout.n_kin):
+        if not abs(prior.nominal[k] - mine[k]) <= NOMINAL_TOLERANCE:
+            name = layout.names[k]
+            raise PriorError(f"{prior.source}: calibrated from another robot file: nominal {name} = "
+                             f"{float(prior.nominal[k])!r} there, {float(mine[k])!r} in {robot_source}; give the "
+                             "robot.toml the result was calibrated from")
 
 
 # The result's CT parameters against its own T_cmm_base [m, rad]: scipy's Euler angles within

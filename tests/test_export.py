@@ -68,3 +68,21 @@ def test_a_result_of_another_robot_is_refused(calibrated, tmp_path, capsys):
     (tmp_path / "s.json").write_text(json.dumps({"format": "fkcal.summary/1"}))
     with pytest.raises(PriorError, match="format 'fkcal.summary/1'"):
         load_prior(tmp_path / "s.json", load_robot(calibrated / "robot.toml"))
+
+
+@pytest.mark.parametrize("fmt", ["toml", "urdf", "mjcf"])
+def test_export_with_another_robot_file_than_the_calibrated_one_is_refused(calibrated, tmp_path, capsys, fmt):
+    """The robot file gives the export its tools, limits and names, the result its values: a
+    file whose nominal geometry is not the result's (d1 in mm) was exported silently."""
+    from dataclasses import replace
+
+    robot = load_robot(calibrated / "robot.toml")
+    other = replace(robot, joints=(replace(robot.joints[0], d=robot.joints[0].d * 1000), *robot.joints[1:]))
+    (tmp_path / "other.toml").write_text(robot_to_toml(other))
+    assert main(["export", str(calibrated / "result.json"), "--robot", str(tmp_path / "other.toml"),
+                 "--format", fmt, "--out", str(tmp_path / f"x.{fmt}")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert (f"result.json: calibrated from another robot file: nominal d1 = {robot.joints[0].d!r} there, "
+            f"{other.joints[0].d!r} in {tmp_path / 'other.toml'}") in err[0]
+    assert not (tmp_path / f"x.{fmt}").exists()

@@ -292,13 +292,14 @@ EXPORT_FORMATS = ("toml", "urdf", "mjcf")
 def cmd_export(args: argparse.Namespace) -> int:
     from calib.export import calibrated_robot_mjcf, calibrated_robot_toml, calibrated_robot_urdf
     from calib.io import atomic_write_text
-    from calib.prior import load_prior
+    from calib.prior import check_calibrated_from, load_prior
     from calib.robot import load_robot, robot_from_dict
 
     check_outputs({"--out": args.out}, [args.result, args.robot])
     out = console(args.out)
     robot = load_robot(args.robot)
     prior = load_prior(args.result, robot)
+    check_calibrated_from(prior, robot, args.robot)
     if unconverged := prior.not_converged_warning():
         print(unconverged, file=sys.stderr)
     if args.format == "toml":
