@@ -626,6 +626,11 @@ def calibrate(
             f"{data.source}{has}: the compliance parameters "
             f"{', '.join(compliant)} cannot act and are not identified (the robot file declares them)"
         )
+    if len(robot.tools) > 1 and not np.any(data.tool):
+        warnings.append(
+            f"{data.source}: every row is tool 0 ({robot.tools[0].name}) of the robot file's {len(robot.tools)} tools "
+            f"({', '.join(t.name for t in robot.tools)}): is its tool column missing or misnamed?"
+        )
     nominal_poses = model.poses(layout.nominal_kinematic(robot))
     units = [spread_warning(robot, data, nominal_poses)]
     if validation is not None:

@@ -280,3 +280,20 @@ def test_a_bias_bound_on_a_parameter_not_free_names_the_option(tmp_path, capsys,
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith(f"fkcal: error: --bias: '{name}' is {what}; the variance-bias test bounds free"), err
 
+
+
+def test_data_of_one_tool_on_a_robot_of_several_say_so(tmp_path, capsys):
+    """A CSV without its tool column (or with it misnamed) reads every row as tool 0: on a
+    3-tool robot the fit then ends as "local minimum suspected" (variance factor 2e6) with
+    nothing about the tool column (the file-contract audit)."""
+    robot = random_robot(np.random.default_rng(6), "RRRRRR", n_tools=3)
+    robot_path, csv = write_problem(tmp_path, robot, n=40)
+    lines = csv.read_text().splitlines()
+    k = lines[0].split(",").index("tool")
+    csv.write_text("\n".join(",".join(c for i, c in enumerate(ln.split(",")) if i != k) for ln in lines) + "\n")
+    out = tmp_path / "result.json"
+    code, stdout, err = run(["calibrate", "--robot", robot_path, "--data", csv, "--out", out], capsys)
+    said = [w for w in json.loads(out.read_text())["warnings"] if "tool 0" in w]
+    names = ", ".join(t.name for t in robot.tools)
+    assert len(said) == 1 and f"every row is tool 0 ({robot.tools[0].name}) of the robot file's 3 tools ({names})" \
+        in said[0] and "tool column" in said[0], json.loads(out.read_text())["warnings"]
