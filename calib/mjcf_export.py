@@ -2,7 +2,9 @@
 
 Bodies: ``base`` is DH frame 0, ``link{i}`` the frame joint i moves (its body pose in
 the parent is A_{i-1} of :mod:`calib.frames`, its joint axis z), ``flange`` frame h at
-A_h, and every tool a site on the flange. With ``qpos = q`` (link angles)
+A_h, and every tool a site on the flange (on a body of its own, ``<name>_frame``, when it
+lies a hair off the flange frame, which MuJoCo's compiler would otherwise round onto it).
+With ``qpos = q`` (link angles)
 ``mj_kinematics`` gives the rigid calibrated FK exactly.
 
 Compliance is a joint spring, the bench's own convention (``sim/world/statics.py``):
@@ -38,6 +40,23 @@ SPRING_NOTE = (
 def _pose(el: ET.Element, T: np.ndarray) -> None:
     el.set("pos", fmt(T[:3, 3]))
     el.set("quat", fmt(quat_wxyz_of(T[:3, :3])))
+
+
+# MuJoCo's compiler takes a site within about 1e-6 m and 2e-5 rad of its body's frame as that
+# frame (site_sameframe) and drops the difference; below these bounds (with a margin) a tool
+# frame that is not exactly the flange's gets a body of its own.
+SAMEFRAME_POSITION_M = 1e-4
+SAMEFRAME_ANGLE_RAD = 1e-3
+
+
+def _compiler_drops(T: np.ndarray) -> bool:
+    """True when MuJoCo could take a site at ``T`` (in its body, shape (4, 4)) for the body frame
+    though it is not: a small offset or rotation that is not zero."""
+    p = float(np.linalg.norm(T[:3, 3]))
+    angle = float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    small_p, small_r = p < SAMEFRAME_POSITION_M, angle < SAMEFRAME_ANGLE_RAD
+    exact = (p == 0.0 or not small_p) and (np.array_equal(T[:3, :3], np.eye(3)) or not small_r)
+    return (small_p or small_r) and not exact
 
 
 def robot_to_mjcf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str:
@@ -79,7 +98,13 @@ def robot_to_mjcf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
     site = ET.SubElement(flange, "site", name="flange")
     _pose(site, np.eye(4))
     for tool in robot.tools:
-        site = ET.SubElement(flange, "site", name=names[tool.name])
-        _pose(site, tool.T_flange_tool)
+        T = tool.T_flange_tool
+        if _compiler_drops(T):  # its own frame body: a body's pose is kept however small
+            frame = ET.SubElement(flange, "body", name=f"{names[tool.name]}_frame")
+            _pose(frame, T)
+            ET.SubElement(frame, "site", name=names[tool.name], pos="0 0 0", quat="1 0 0 0")
+        else:
+            site = ET.SubElement(flange, "site", name=names[tool.name])
+            _pose(site, T)
     ET.indent(root, space="  ")
     return ET.tostring(root, encoding="unicode") + "\n"

@@ -289,3 +289,34 @@ def test_the_flange_x_axis_points_at_an_off_axis_tip_so_its_radius_can_be_calibr
     assert result.converged
     rms = result.residuals["calibration"]["position_rms_m"] / np.sqrt(3)  # per coordinate
     assert rms < 1.3 * sigma, rms
+
+
+def test_mjcf_tools_a_hair_off_the_flange_keep_their_pose(tmp_path):
+    """MuJoCo's compiler takes a site within ~1e-6 m / ~2e-5 rad of its body frame as the body
+    frame (site_sameframe) and drops the offset: a tool at rpy = [1e-6, 0, 0] came out 1e-6 rad
+    off, one at xyz = [5e-7, 0, 0] 5e-7 m off (the 1e-9 contract)."""
+    from dataclasses import replace
+
+    from conftest import random_robot
+
+    from calib.mjcf_export import robot_to_mjcf
+    from calib.robot import Tool, transform_from_xyz_rpy
+
+    robot = random_robot(np.random.default_rng(2), "RRRR", n_tools=1)
+    tools = (Tool("rot", transform_from_xyz_rpy([0.0, 0.0, 0.0], [1e-6, 0.0, 0.0])),
+             Tool("pos", transform_from_xyz_rpy([5e-7, 0.0, 0.0], [0.0, 0.0, 0.0])),
+             Tool("both", transform_from_xyz_rpy([0.0, 3e-7, 0.0], [0.0, 4e-6, 0.0])),
+             Tool("far", transform_from_xyz_rpy([0.05, 0.0, 0.1], [0.3, 0.0, 0.0])))
+    robot = replace(robot, tools=tools)
+    m = mujoco.MjModel.from_xml_string(robot_to_mjcf(robot))
+    data = mujoco.MjData(m)
+    layout = ParameterLayout.for_robot(robot)
+    q = np.random.default_rng(0).uniform(-1, 1, (10, 4))
+    for k, tool in enumerate(tools):
+        sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, tool.name)
+        ref = tool_poses(robot, layout.nominal(robot)[layout.kinematic], q, None, np.full(10, k))
+        for n, qn in enumerate(q):
+            data.qpos[:] = qn
+            mujoco.mj_kinematics(m, data)
+            assert np.abs(data.site_xpos[sid] - ref.p[n]).max() < TOL, tool.name
+            assert np.abs(data.site_xmat[sid].reshape(3, 3) - ref.R[n]).max() < TOL, tool.name
