@@ -57,6 +57,7 @@ from calib.registration import Registration
 from calib.robot import Robot
 from calib.robust import RobustSolve, check_loss, robust_solve
 from calib.solvers import SolveResult, SolverOptions, Status
+from calib.tilt import ParallelTilt, tilt_tests
 from calib.uncertainty import CrossValidation, Refit, diagnose, json_std, scheme_callables
 
 SCHEMES = ("nested", "generic")
@@ -210,6 +211,8 @@ class CalibrationResult:
         iterations: Solver iterations (of the last solve); 0 when the solver had nothing
             to iterate on (CT alone in the nested scheme: closed form).
         n_iterated: Number of parameters the solver iterated on (nested: the kinematic ones).
+        parallel_tilt: The score test of each parallel pair's tilt across its common normal,
+            which DH cannot represent (:mod:`calib.tilt`); a significant one is also a warning.
     """
 
     scheme: str
@@ -237,6 +240,7 @@ class CalibrationResult:
     prior_source: str | None = None
     held_at_prior: tuple[str, ...] = ()
     std_conditional: dict[str, float] = field(default_factory=dict)
+    parallel_tilt: tuple[ParallelTilt, ...] = ()
     std_bootstrap: dict[str, float] | None = None
     cross_validation: CrossValidation | None = None
     rows: tuple[dict, ...] = ()
@@ -304,6 +308,7 @@ class CalibrationResult:
             "prior": self.prior_source,
             "held_at_prior": list(self.held_at_prior),
             "std_conditional": self.std_conditional or None,
+            "parallel_tilt": [t.to_json() for t in self.parallel_tilt],
         }
         return _finite_or_none(out)
 
@@ -722,6 +727,8 @@ def calibrate(
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
                     jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable)
     warnings += diag.warnings
+    tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights))
+    warnings += [t.warning() for t in tilts if t.significant]
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free)
     if suspected and diag.outliers and options.loss == "linear":
         # A few blunders raise the cost as much as a local minimum does; say which it is.
@@ -827,6 +834,7 @@ def calibrate(
         prior_source=None if options.prior is None else options.prior.source,
         held_at_prior=held,
         std_conditional=std_conditional,
+        parallel_tilt=tilts,
     )
 
 

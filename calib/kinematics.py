@@ -61,6 +61,9 @@ class ToolPoses:
         omega_q, v_q: Joint-variable twists, shape (N, 3, h): dp = omega x p + v,
             du = omega x u. The twist of a torque tau_i is C_i times that of q_i.
             None unless requested.
+        frame_y, frame_o: y axis and origin of every DH frame i = 1..h (after joint i's
+            A_i, before an extended last link's b and beta), component-major, shape
+            (3, h, N) [-, m]. None unless requested.
     """
 
     p: np.ndarray
@@ -69,6 +72,8 @@ class ToolPoses:
     dp_c: np.ndarray | None = None
     omega_q: np.ndarray | None = None
     v_q: np.ndarray | None = None
+    frame_y: np.ndarray | None = None
+    frame_o: np.ndarray | None = None
 
     def point_derivative(self, omega: np.ndarray, v: np.ndarray) -> np.ndarray:
         """dp for each twist column: omega x p + v, shapes (N, 3, k)."""
@@ -85,6 +90,7 @@ def tool_poses(
     parameter_twists: bool = False,
     axis_twists: bool = True,
     joint_twists: bool = False,
+    frames: bool = False,
 ) -> ToolPoses:
     """Tool poses T_base_tool of N configurations (thesis 5.11 and the tool transform).
 
@@ -99,6 +105,7 @@ def tool_poses(
         axis_twists: With parameter_twists, also their rotations ``omega_c`` (what tool
             axes need; a P-type model can skip them).
         joint_twists: Also return the twists of every joint variable.
+        frames: Also return every DH frame's y axis and origin (``frame_y``, ``frame_o``).
 
     Returns:
         The tool poses in the base frame.
@@ -124,6 +131,9 @@ def tool_poses(
     if joint_twists:
         omega_q = np.zeros((3, h, N))
         v_q = np.zeros((3, h, N))
+    if frames:
+        frame_y = np.empty((3, h, N))
+        frame_o = np.empty((3, h, N))
     # Every joint's rotation about z_{i-1} at once: q_i + theta_i (+ C_i tau_i), shape (h, N).
     beta_arr = np.asarray(beta_kin, dtype=float)
     angles = (qT if structure.all_revolute else np.where(structure.revolute[:, None], qT, 0.0)) + beta_arr[
@@ -159,6 +169,9 @@ def tool_poses(
         v *= complex(math.cos(alpha), -math.sin(alpha))
         w.imag = v.real
         k += 4
+        if frames:
+            frame_y[:, i] = w.imag
+            frame_o[:, i] = o
         if joint.extended:
             b, beta = b_kin[k], b_kin[k + 1]
             o = o + b * v.real  # b: translation along y
@@ -203,6 +216,8 @@ def tool_poses(
         dp_c=dp if parameter_twists else None,
         omega_q=np.transpose(omega_q, (2, 0, 1)) if joint_twists else None,
         v_q=np.transpose(v_q, (2, 0, 1)) if joint_twists else None,
+        frame_y=frame_y if frames else None,
+        frame_o=frame_o if frames else None,
     )
 
 

@@ -1,0 +1,157 @@
+"""Parallel axes: is there a tilt in the residuals that DH cannot represent? (5.3.1)
+
+For consecutive revolute joints i and i+1 with (nearly) parallel axes, DH's common normal
+is undetermined (5.3.1): a tilt of axis i+1 *about* the normal is ``alpha_i``, but a tilt
+*across* it -- about frame i's y axis, Hayati's beta_i -- needs a common normal that runs
+off to (offset / angle). A real robot's "parallel" shoulder and elbow are never exactly
+parallel, and what DH cannot hold stays in the residuals with no parameter to blame.
+
+This is a score test of that one missing parameter at the estimate (derivation and
+figures: docs/parallel-tilt.md): with the whitened residual r, Jacobian J of the free parameters and the column g of the
+tilt beta_i (a rotation about y_i through frame i's origin of everything after it),
+g_perp = g - J (J^T J)^-1 J^T g is what the model cannot mimic, and one Gauss-Newton step
+with beta_i free lowers the cost S = r^T r by ``dS = (g_perp^T r)^2 / (g_perp^T g_perp)``
+at a tilt ``(g_perp^T r) / (g_perp^T g_perp)``. Noise alone gives dS ~ s^2 chi^2(1)
+(s^2 the variance factor); a pair is reported when dS / s^2 exceeds :data:`SCORE_LIMIT`
+and dS is at least :data:`SHARE_LIMIT` of S (the tilt explains the residuals, not just
+a sliver of another unmodeled error).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.kinematics import cross0, tool_poses
+from calib.model import CalibrationModel, euler_axes
+from calib.robot import Robot
+
+PARALLEL_SIN = 1e-3  # |sin alpha_i| below this in the robot file: axes i and i+1 parallel for DH
+SCORE_LIMIT = 25.0  # dS / s^2: chi-square(1) exceeds 25 with probability 6e-7
+SHARE_LIMIT = 0.1  # dS / S
+
+
+@dataclass(frozen=True)
+class ParallelTilt:
+    """The score test of one parallel pair's missing tilt.
+
+    Attributes:
+        joint: i (1-based): the pair is joints i and i+1.
+        tilt_rad: The tilt about y_i one Gauss-Newton step would estimate [rad].
+        cost_share: dS / S: the share of the cost it would remove.
+        score: dS / s^2 (chi-square with 1 dof under the model).
+        significant: Both limits exceeded.
+    """
+
+    joint: int
+    tilt_rad: float
+    cost_share: float
+    score: float
+    significant: bool
+
+    def to_json(self) -> dict:
+        return {"joints": [self.joint, self.joint + 1], "tilt_rad": self.tilt_rad, "cost_share": self.cost_share,
+                "score": self.score, "significant": self.significant}
+
+    def warning(self) -> str:
+        return (f"joints {self.joint} and {self.joint + 1} are parallel, where DH cannot represent a tilt of joint "
+                f"{self.joint + 1}'s axis across their common normal (5.3.1): such a tilt of "
+                f"{self.tilt_rad * 1e3:.3g} mrad would remove {self.cost_share:.0%} of the cost (score "
+                f"{self.score:.3g} against chi-square(1)); the residuals hold it, and parameters near it absorb what "
+                "they can. A model with Hayati's parameter for this pair would fit it (not in fkcal's DH)")
+
+
+def parallel_pairs(robot: Robot) -> list[int]:
+    """Joints i (1-based) whose axis and the next's are revolute and parallel in the robot
+    file (the structure DH was built on: a calibrated alpha_i of a few mrad is the tilt
+    about the normal, and the pair keeps its undetermined normal)."""
+    out = []
+    for i in range(1, robot.n_joints):
+        a, b = robot.joints[i - 1], robot.joints[i]
+        if a.kind == "revolute" and b.kind == "revolute" and abs(math.sin(a.alpha)) < PARALLEL_SIN:
+            out.append(i)
+    return out
+
+
+def tilt_columns(model: CalibrationModel, beta: np.ndarray, joints: list[int]) -> np.ndarray:
+    """Whitened Jacobian columns of the tilts about y_i (Hayati's beta_i) of DH frames i.
+
+    A tilt of frame i about its y axis through its origin turns everything after it: the
+    tool point by ``y_i x (p - o_i)``, a tool axis u by ``y_i x u`` (base frame), then
+    into the device frame by R_cmm_base; divided by sigma as the model's rows.
+
+    Args:
+        model: The calibration model.
+        beta: Full parameter vector, shape (n_all,).
+        joints: The frames i (1-based, < h).
+
+    Returns:
+        df/dbeta_i / sigma, pose-major rows as :meth:`CalibrationModel.jacobian`'s, shape (m, k).
+    """
+    n_kin = model.n_kin
+    d = model.data
+    R_mb, _ = euler_axes(model.robot.measurement.euler, beta[n_kin + 3 :])
+    poses = tool_poses(model.robot, beta[:n_kin], d.q, d.tau, d.tool, frames=True)
+    assert poses.frame_y is not None and poses.frame_o is not None
+    nd = model.nd
+    u_b = np.swapaxes(poses.R[:, :, list(model.robot.measurement.kind.axis_columns)], 1, 2)  # (N, nd, 3)
+    N = poses.p.shape[0]
+    G = np.empty((N, 1 + nd, 3, len(joints)))
+    for k, i in enumerate(joints):
+        y, o = poses.frame_y[:, i - 1], poses.frame_o[:, i - 1]  # (3, N): frame i
+        G[:, 0, :, k] = (R_mb @ cross0(y, poses.p.T - o)).T
+        for a in range(nd):
+            G[:, 1 + a, :, k] = (R_mb @ cross0(y, u_b[:, a].T)).T
+    return G.reshape(model.m, len(joints)) / model.sigma[:, None]
+
+
+def tilt_tests(
+    model: CalibrationModel,
+    beta: np.ndarray,
+    r: np.ndarray,
+    J: np.ndarray,
+    weights: np.ndarray | None = None,
+) -> list[ParallelTilt]:
+    """The score test of every parallel pair's tilt at the estimate.
+
+    Args:
+        model: The calibration model (robot and data).
+        beta: The estimate, full vector, shape (n_all,).
+        r: Whitened residual at ``beta`` (generic scheme), shape (m,).
+        J: Whitened Jacobian of the free parameters at ``beta``, shape (m, n).
+        weights: IRLS weights per pose, shape (N,), or None.
+
+    Returns:
+        One :class:`ParallelTilt` per parallel pair (none without parallel pairs or
+        without degrees of freedom).
+    """
+    pairs = parallel_pairs(model.robot)
+    m, n = J.shape
+    if not pairs or m <= n:
+        return []
+    g_all = tilt_columns(model, beta, pairs)
+    N = model.data.n_poses
+    rw, Jw = r, J
+    if weights is not None:
+        sw = np.repeat(np.sqrt(np.asarray(weights, dtype=float)), m // N)
+        rw, Jw, g_all = sw * r, sw[:, None] * J, sw[:, None] * g_all
+    S = float(rw @ rw)
+    s2 = S / (m - n)
+    try:
+        coef = np.linalg.lstsq(Jw, g_all, rcond=None)[0]
+    except np.linalg.LinAlgError:
+        return []
+    out = []
+    for k, i in enumerate(pairs):
+        g = g_all[:, k] - Jw @ coef[:, k]
+        gg = float(g @ g)
+        if not gg > 1e-12 * float(g_all[:, k] @ g_all[:, k]):  # the model mimics it: nothing is missing
+            continue
+        gr = float(g @ rw)
+        dS = gr * gr / gg
+        share = dS / S if S > 0 else 0.0
+        score = dS / s2 if s2 > 0 else 0.0
+        out.append(ParallelTilt(i, gr / gg, share, score, score > SCORE_LIMIT and share >= SHARE_LIMIT))
+    return out

@@ -1,0 +1,106 @@
+"""The score test of a tilt across the common normal of parallel axes (calib/tilt.py, 5.3.1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
+
+from calib.frames import rot_x, rot_y, rot_z, trans
+from calib.model import CalibrationModel
+from calib.parameters import ParameterLayout, transform_from_ct
+from calib.tilt import tilt_columns
+
+
+def _fk(robot, beta, q, tau, tool, tilt_at=None, tilt=0.0):
+    """The DH chain written out (5.11, 5.12, 5.17), with Ry(tilt) after A_i if asked, in the device frame."""
+    layout = ParameterLayout.for_robot(robot)
+    v = dict(zip(layout.names, beta, strict=True))
+    T = transform_from_ct(beta[layout.ct], robot.measurement.euler)
+    for i, j in enumerate(robot.joints, start=1):
+        angle = v[f"theta{i}"] + (q[i - 1] if j.kind == "revolute" else 0.0)
+        if j.compliance and tau is not None:
+            angle += v[f"C{i}"] * tau[i - 1]
+        d = v[f"d{i}"] + (q[i - 1] if j.kind == "prismatic" else 0.0)
+        T = T @ rot_z(angle) @ trans(z=d) @ trans(x=v[f"a{i}"]) @ rot_x(v[f"alpha{i}"])
+        if j.extended:
+            T = T @ trans(y=v[f"b{i}"]) @ rot_y(v[f"beta{i}"])
+        if i == tilt_at:
+            T = T @ rot_y(tilt)
+    return T @ robot.tools[tool].T_flange_tool
+
+
+@pytest.mark.parametrize("kind", ["P", "PZ", "T"])
+def test_tilt_columns_match_finite_differences(kind):
+    rng = np.random.default_rng(4)
+    robot = random_robot(rng, "RRPRRR", n_tools=2, kind=kind)
+    beta = perturbed_truth(robot, rng)
+    n = 12
+    q = random_configs(robot, rng, n)
+    tau = rng.normal(0, 20, q.shape)
+    tool = np.arange(n) % 2
+    data = synthesize(robot, beta, q, tau, tool, rng, noise=False)
+    model = CalibrationModel(robot, data)
+    axes = list(robot.measurement.kind.axis_columns)
+
+    def measured(tilt_at, tilt):
+        out = []
+        for k in range(n):
+            T = _fk(robot, beta, q[k], tau[k], tool[k], tilt_at, tilt)
+            out.append(np.concatenate([T[:3, 3], *[T[:3, c] for c in axes]]))
+        return np.concatenate(out)
+
+    f0 = measured(None, 0.0)
+    assert np.abs(f0 - model._y).max() < 1e-12  # the written-out chain is the model's
+    joints = [1, 2, 4, 5]
+    G = tilt_columns(model, beta, joints)
+    eps = 1e-6
+    for k, i in enumerate(joints):
+        fd = (measured(i, eps) - measured(i, -eps)) / (2 * eps) / model.sigma
+        scale = np.abs(fd).max()
+        assert np.abs(G[:, k] - fd).max() < 1e-6 * scale, i
+
+
+def _arm_urdf(tilt_rad: float) -> str:
+    """A 3R arm whose joints 2 and 3 are parallel (y axes), joint 3's axis tilted by ``tilt_rad``
+    across their common normal (the normal runs along x: the tilt is about z)."""
+    def joint(name, parent, child, xyz, rpy="0 0 0", axis="0 1 0"):
+        return (f'<joint name="{name}" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
+                f'<origin xyz="{xyz}" rpy="{rpy}"/><axis xyz="{axis}"/>'
+                '<limit lower="-3" upper="3" effort="1" velocity="1"/></joint>')
+    links = "".join(f'<link name="{n}"/>' for n in ("base", "l1", "l2", "l3", "tip"))
+    return (f'<?xml version="1.0"?><robot name="arm">{links}'
+            + joint("j1", "base", "l1", "0 0 0.5", axis="0 0 1")
+            + joint("j2", "l1", "l2", "0 0.1 0.2")
+            + joint("j3", "l2", "l3", "0.4 0 0", rpy=f"0 0 {tilt_rad!r}")
+            + '<joint name="ee" type="fixed"><parent link="l3"/><child link="tip"/>'
+              '<origin xyz="0.3 0.05 0.1" rpy="0 0 0"/></joint></robot>')
+
+
+@pytest.mark.parametrize("tilt", [0.0, 1e-3])
+def test_a_tilt_across_the_common_normal_of_parallel_axes_is_named(tmp_path, tilt):
+    """DH cannot represent it: the calibration converges, residuals ~5x the noise, and nothing
+    said why (the URDF audit's UR5 with a 1 mrad elbow tilt: variance factor 66, no warning).
+    Without the tilt the same robot fits to the noise and nothing is said."""
+    from calib.data import Measurements
+    from calib.identify import CalibrationOptions, calibrate
+    from calib.urdf_import import import_urdf, urdf_fk
+
+    (tmp_path / "nominal.urdf").write_text(_arm_urdf(0.0))
+    (tmp_path / "true.urdf").write_text(_arm_urdf(tilt))
+    imp = import_urdf(tmp_path / "nominal.urdf", "base", "tip")
+    rng = np.random.default_rng(0)
+    n, sigma = 80, 2e-5
+    q = rng.uniform(-2.5, 2.5, (n, 3))
+    p = urdf_fk(tmp_path / "true.urdf", "base", ["tip"], imp.joint_names, q)[:, 0, :3, 3]
+    data = Measurements(q, None, np.zeros(n, dtype=int), p + rng.normal(0, sigma, p.shape), np.zeros((n, 0, 3)))
+    result = calibrate(imp.robot, data, CalibrationOptions(fix="auto"))
+    assert result.converged
+    said = [w for w in result.warnings if "across their common normal" in w]
+    (test,) = [t for t in result.parallel_tilt if t.joint == 2]
+    if tilt == 0.0:
+        assert said == [] and not test.significant and result.variance_factor < 1.5
+    else:
+        assert len(said) == 1 and "joints 2 and 3 are parallel" in said[0], result.warnings
+        assert test.significant and test.cost_share > 0.5
+        assert abs(abs(test.tilt_rad) - tilt) < 0.3 * tilt, test  # one Gauss-Newton step from the estimate
