@@ -102,6 +102,17 @@ def perturbed_truth(robot: Robot, rng: np.random.Generator, scale: float = 1.0) 
     return beta
 
 
+def urdf_measurements(urdf, base: str, tip: str, joint_names, n: int, sigma: float, seed: int = 0) -> Measurements:
+    """P measurements of a URDF's ``tip`` link origin in the ``base`` link frame (yourdfpy's FK:
+    independent of calib's kinematics) at n uniform joint values in [-2.5, 2.5], noise sigma [m]."""
+    from calib.urdf_import import urdf_fk
+
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-2.5, 2.5, (n, len(joint_names)))
+    p = urdf_fk(urdf, base, [tip], joint_names, q)[:, 0, :3, 3]
+    return Measurements(q, None, np.zeros(n, dtype=int), p + rng.normal(0, sigma, p.shape), np.zeros((n, 0, 3)))
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(20231213)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import perturbed_truth, random_configs, random_robot, synthesize
+from conftest import perturbed_truth, random_configs, random_robot, synthesize, urdf_measurements
 
 from calib.frames import rot_x, rot_y, rot_z, trans
 from calib.model import CalibrationModel
@@ -82,18 +82,13 @@ def test_a_tilt_across_the_common_normal_of_parallel_axes_is_named(tmp_path, til
     """DH cannot represent it: the calibration converges, residuals ~5x the noise, and nothing
     said why (the URDF audit's UR5 with a 1 mrad elbow tilt: variance factor 66, no warning).
     Without the tilt the same robot fits to the noise and nothing is said."""
-    from calib.data import Measurements
     from calib.identify import CalibrationOptions, calibrate
-    from calib.urdf_import import import_urdf, urdf_fk
+    from calib.urdf_import import import_urdf
 
     (tmp_path / "nominal.urdf").write_text(_arm_urdf(0.0))
     (tmp_path / "true.urdf").write_text(_arm_urdf(tilt))
     imp = import_urdf(tmp_path / "nominal.urdf", "base", "tip")
-    rng = np.random.default_rng(0)
-    n, sigma = 80, 2e-5
-    q = rng.uniform(-2.5, 2.5, (n, 3))
-    p = urdf_fk(tmp_path / "true.urdf", "base", ["tip"], imp.joint_names, q)[:, 0, :3, 3]
-    data = Measurements(q, None, np.zeros(n, dtype=int), p + rng.normal(0, sigma, p.shape), np.zeros((n, 0, 3)))
+    data = urdf_measurements(tmp_path / "true.urdf", "base", "tip", imp.joint_names, 80, 2e-5)
     result = calibrate(imp.robot, data, CalibrationOptions(fix="auto"))
     assert result.converged
     said = [w for w in result.warnings if "across their common normal" in w]

@@ -268,9 +268,10 @@ def test_the_flange_x_axis_points_at_an_off_axis_tip_so_its_radius_can_be_calibr
     came out along flange y (the TwoDofs URDF: xyz = [0, 0.122, 0]): a_h then moves it
     tangentially and no parameter moves it radially, so a 1 mm radial error of the real
     robot left ~1 mm residuals. Pointed at the tip, a_h carries the radius."""
-    from calib.data import Measurements
+    from conftest import urdf_measurements
+
     from calib.identify import CalibrationOptions, calibrate
-    from calib.urdf_import import import_urdf, urdf_fk
+    from calib.urdf_import import import_urdf
 
     arm = [*ARM, _joint("ee", "fixed", "l3", "tip", "0 0 0.15")]
     (tmp_path / "r.urdf").write_text(_urdf(arm, [*ARM_LINKS, "tip"]))
@@ -280,11 +281,8 @@ def test_the_flange_x_axis_points_at_an_off_axis_tip_so_its_radius_can_be_calibr
     # The real robot: the tip 1 mm further from joint 3's axis.
     (tmp_path / "true.urdf").write_text(_urdf([*ARM, _joint("ee", "fixed", "l3", "tip", "0 0 0.151")],
                                               [*ARM_LINKS, "tip"]))
-    rng = np.random.default_rng(0)
-    n, sigma = 60, 2e-5
-    q = rng.uniform(-2.5, 2.5, (n, 3))
-    p = urdf_fk(tmp_path / "true.urdf", "base", ["tip"], imp.joint_names, q)[:, 0, :3, 3]
-    data = Measurements(q, None, np.zeros(n, dtype=int), p + rng.normal(0, sigma, p.shape), np.zeros((n, 0, 3)))
+    sigma = 2e-5
+    data = urdf_measurements(tmp_path / "true.urdf", "base", "tip", imp.joint_names, 60, sigma)
     result = calibrate(imp.robot, data, CalibrationOptions(fix="auto"))
     assert result.converged
     rms = result.residuals["calibration"]["position_rms_m"] / np.sqrt(3)  # per coordinate
