@@ -7,8 +7,8 @@ row and data rows, with the leniency of files from other tools.
   measuring device's preamble may stay in the file. After the header, a line starting with
   ``#`` that has as many fields as the header is a data row (a spreadsheet's ``#N/A``, a
   point ID ``#10``), refused by its value rather than dropped. Row numbers stay file lines.
-- A quoted field left open, a quote inside an unquoted field and a field over the csv
-  module's size limit are bad input naming the row (Python's csv would read the rest of the
+- A quoted field left open, text after a quoted field's closing quote and a field over the
+  csv module's size limit are bad input naming the row (Python's csv would read the rest of the
   file into an open quote).
 - A header written as the last comment line before the data, as ``numpy.savetxt(...,
   header=...)`` does ("# q1,q2,..."), is taken when the first line after the comments
@@ -77,7 +77,6 @@ def read_table(
     header: list[str] | None = None
     rows: list[list[str]] = []
     lines: list[int] = []
-    line = 0
     while True:
         start = reader.line_num + 1  # a quoted field may span lines: the row's first
         try:
@@ -135,7 +134,7 @@ def _csv_problem(message: str) -> str:
     if message == "unexpected end of data":
         return 'a quoted field (") is not closed before the end of the file'
     if "expected after" in message:
-        return f'{message}: a quote inside a field must be doubled ("") and the field quoted'
+        return f'{message}: a quote inside a quoted field must be doubled ("")'
     return message
 
 
