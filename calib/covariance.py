@@ -140,19 +140,52 @@ def _by_name(names: tuple[str, ...], values: np.ndarray, in_null: np.ndarray) ->
     return dict(zip(names, np.where(in_null, math.inf, values).tolist(), strict=True))
 
 
+@dataclass(frozen=True)
+class HeldUncertainty:
+    """What holding parameters at an uncertain prior adds (docs/partial-calibration.md).
+
+    Attributes:
+        added: A Sigma_h A^T, the freed parameters' covariance from the held ones' errors,
+            shape (n_f, n_f) [SI].
+        names: Freed then held names.
+        joint: Covariance of the freed (propagated) and held parameters together,
+            ``[[Cov_c + A Sigma_h A^T, -A Sigma_h], [-Sigma_h A^T, Sigma_h]]``, shape
+            (n_f + n_h, n_f + n_h) [SI]: what a later partial calibration holding any of
+            them needs.
+    """
+
+    added: np.ndarray
+    names: tuple[str, ...]
+    joint: np.ndarray
+
+    def std_with(self, free: tuple[str, ...], std: dict[str, float]) -> dict[str, float]:
+        """A conditional 1-sigma per freed name (sandwich, bootstrap) with the held term added;
+        inf where either is not finite."""
+        out = {}
+        for k, n in enumerate(free):
+            total = std[n] ** 2 + self.added[k, k]
+            out[n] = float(math.sqrt(total)) if math.isfinite(std[n]) and np.isfinite(total) else math.inf
+        return out
+
+
 def with_prior_uncertainty(
     model: CalibrationModel, beta: np.ndarray, free: tuple[str, ...], held: tuple[str, ...], prior: Prior,
     unc: Uncertainty,
-) -> Uncertainty:
+) -> tuple[Uncertainty, HeldUncertainty | None]:
     """Add the held parameters' prior uncertainty to the freed ones' (docs/partial-calibration.md).
 
     beta_f minimizes S(beta_f, beta_h) with beta_h held at the prior's estimate; to first
     order a held error d_h moves it by -A d_h, A = (J_f^T J_f)^-1 J_f^T J_h, so
     Cov(beta_f) = Cov_conditional + A Sigma_h A^T with Sigma_h the prior's covariance of
-    the held parameters (independent of the new data's noise).
+    the held parameters (independent of the new data's noise), and Cov(beta_f, beta_h) =
+    -A Sigma_h.
+
+    Returns:
+        The uncertainty with the propagated covariance and std; the held term (None when
+        nothing is held).
     """
     if not held:
-        return unc
+        return unc, None
     layout = model.layout
     idx = layout.indices(list(free) + list(held))
     _, J = model.jacobian(beta, idx)
@@ -161,9 +194,12 @@ def with_prior_uncertainty(
     A = np.linalg.lstsq(Jf, Jh, rcond=None)[0]
     Sigma_h = prior.covariance_of(held)
     with np.errstate(invalid="ignore"):
-        total = unc.covariance + A @ Sigma_h @ A.T
+        added = A @ Sigma_h @ A.T
+        total = unc.covariance + added
+        cross = -A @ Sigma_h
     std = {n: float(np.sqrt(total[k, k])) if np.isfinite(total[k, k]) and math.isfinite(unc.std[n]) else math.inf
            for k, n in enumerate(free)}
-    return replace(unc, covariance=total, std=std)
+    joint = np.block([[total, cross], [cross.T, Sigma_h]])
+    return replace(unc, covariance=total, std=std), HeldUncertainty(added, (*free, *held), joint)
 
 

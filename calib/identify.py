@@ -211,6 +211,9 @@ class CalibrationResult:
         iterations: Solver iterations (of the last solve); 0 when the solver had nothing
             to iterate on (CT alone in the nested scheme: closed form).
         n_iterated: Number of parameters the solver iterated on (nested: the kinematic ones).
+        covariance_with_held: With held-at-prior parameters: (freed then held names, their
+            joint covariance) (:class:`calib.covariance.HeldUncertainty`), for a later
+            partial calibration from this result.
         parallel_tilt: The score test of each parallel pair's tilt across its common normal,
             which DH cannot represent (:mod:`calib.tilt`); a significant one is also a warning.
     """
@@ -241,6 +244,7 @@ class CalibrationResult:
     held_at_prior: tuple[str, ...] = ()
     std_conditional: dict[str, float] = field(default_factory=dict)
     parallel_tilt: tuple[ParallelTilt, ...] = ()
+    covariance_with_held: tuple[tuple[str, ...], np.ndarray] | None = None
     std_bootstrap: dict[str, float] | None = None
     cross_validation: CrossValidation | None = None
     rows: tuple[dict, ...] = ()
@@ -309,6 +313,8 @@ class CalibrationResult:
             "held_at_prior": list(self.held_at_prior),
             "std_conditional": self.std_conditional or None,
             "parallel_tilt": [t.to_json() for t in self.parallel_tilt],
+            "covariance_with_held": None if self.covariance_with_held is None else {
+                "names": list(self.covariance_with_held[0]), "matrix": self.covariance_with_held[1].tolist()},
         }
         return _finite_or_none(out)
 
@@ -718,15 +724,20 @@ def calibrate(
     unc = uncertainty(J, free, sol.cost, n_eq)
     held: tuple[str, ...] = ()
     std_conditional: dict[str, float] = {}
+    held_unc = None
     if options.prior is not None and options.free is not None:
-        held = tuple(n for n in options.prior.free if n in fixed)
+        held = tuple(n for n in options.prior.uncertain if n in fixed)
         std_conditional = dict(unc.std)
-        unc = with_prior_uncertainty(model, beta, free, held, options.prior, unc)
+        unc, held_unc = with_prior_uncertainty(model, beta, free, held, options.prior, unc)
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
                     jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable)
     warnings += diag.warnings
+    std_sandwich, std_bootstrap = diag.std_sandwich, diag.std_bootstrap
+    if held_unc is not None:  # as std: the held parameters' prior uncertainty added
+        std_sandwich = held_unc.std_with(free, std_sandwich)
+        std_bootstrap = None if std_bootstrap is None else held_unc.std_with(free, std_bootstrap)
     tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights))
     warnings += [t.warning() for t in tilts if t.significant]
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free)
@@ -825,8 +836,8 @@ def calibrate(
         refreed=refreed,
         n_iterated=solved.n_iterated,
         chi2_p=p,
-        std_sandwich=diag.std_sandwich,
-        std_bootstrap=diag.std_bootstrap,
+        std_sandwich=std_sandwich,
+        std_bootstrap=std_bootstrap,
         cross_validation=diag.cross_validation,
         rows=diag.rows,
         outliers=diag.outliers,
@@ -835,6 +846,7 @@ def calibrate(
         held_at_prior=held,
         std_conditional=std_conditional,
         parallel_tilt=tilts,
+        covariance_with_held=None if held_unc is None else (held_unc.names, held_unc.joint),
     )
 
 

@@ -43,6 +43,9 @@ class Prior:
         nominal: The result's ``nominal`` values (the robot file it was calibrated from,
             CT from the registration at nominal), layout order, shape (n,) [SI]; None when
             the file has none (older, hand-written).
+        held_names, held_covariance: A partial calibration's ``covariance_with_held``: its
+            freed and its held-at-prior names and their joint covariance [SI]; () and None
+            for a result that held nothing at a prior.
     """
 
     beta: np.ndarray
@@ -53,6 +56,14 @@ class Prior:
     converged: bool = True
     status: str = ""
     nominal: np.ndarray | None = None
+    held_names: tuple[str, ...] = ()
+    held_covariance: np.ndarray | None = None
+
+    @property
+    def uncertain(self) -> tuple[str, ...]:
+        """The names the prior has a covariance for: what it estimated, and what it held at
+        an uncertain prior of its own (a partial calibration's result)."""
+        return self.held_names if self.held_covariance is not None else self.free
 
     def not_converged_warning(self) -> str | None:
         """A one-line warning for a result that did not converge, else None."""
@@ -62,13 +73,14 @@ class Prior:
                 "its values are not a calibration")
 
     def covariance_of(self, names: list[str] | tuple[str, ...]) -> np.ndarray:
-        """Covariance of ``names`` (zero for those the result held fixed), shape (k, k)."""
-        pos = {n: i for i, n in enumerate(self.free)}
+        """Covariance of ``names`` (zero for those the result held exactly), shape (k, k)."""
+        cov = self.held_covariance if self.held_covariance is not None else self.covariance
+        pos = {n: i for i, n in enumerate(self.uncertain)}
         out = np.zeros((len(names), len(names)))
         for a, na in enumerate(names):
             for b, nb in enumerate(names):
                 if na in pos and nb in pos:
-                    out[a, b] = self.covariance[pos[na], pos[nb]]
+                    out[a, b] = cov[pos[na], pos[nb]]
         return out
 
 
@@ -140,8 +152,30 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
     number = lambda v: isinstance(v, int | float) and not isinstance(v, bool)  # noqa: E731
     if isinstance(nominal, dict) and all(number(nominal.get(n)) for n in layout.names):
         nominal_beta = np.array([float(nominal[n]) for n in layout.names])
+    held_names, held_cov = _covariance_with_held(doc.get("covariance_with_held"), layout, path)
     return Prior(beta, tuple(free), cov, T, str(path), converged, status if isinstance(status, str) else "",
-                 nominal_beta)
+                 nominal_beta, held_names, held_cov)
+
+
+def _covariance_with_held(block, layout: ParameterLayout, path: Path) -> tuple[tuple[str, ...], np.ndarray | None]:
+    """A result's ``covariance_with_held`` ({"names", "matrix"}, null entries undetermined), or ((), None).
+
+    Raises:
+        PriorError: names not of this robot, or a matrix of another shape.
+    """
+    if block is None:
+        return (), None
+    names = block.get("names") if isinstance(block, dict) else None
+    if not isinstance(names, list) or any(n not in layout.index for n in names):
+        raise PriorError(f"{path}: covariance_with_held.names: expected a list of this robot's parameter names")
+    try:
+        M = np.array([[np.nan if x is None else float(x) for x in row] for row in block.get("matrix", [])], dtype=float)
+    except (TypeError, ValueError):
+        raise PriorError(f"{path}: covariance_with_held.matrix: expected a matrix of numbers") from None
+    if M.shape != (len(names), len(names)):
+        raise PriorError(f"{path}: covariance_with_held.matrix has shape {M.shape}, expected {len(names)} x "
+                         f"{len(names)} (names)")
+    return tuple(names), M
 
 
 # A robot file read back from its own values (repr-exact) against a result's nominal [m, rad, rad/(N m)].

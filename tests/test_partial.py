@@ -75,3 +75,52 @@ def test_propagation_matters_when_the_prior_is_uncertain():
     for n in FREE:
         assert b.std_conditional[n] == pytest.approx(a.std_conditional[n], rel=1e-9)
         assert b.std[n] > a.std[n]
+
+
+def test_a_second_partial_calibration_keeps_the_first_prior_s_uncertainty(tmp_path):
+    """Full -> partial (links freed) -> partial again from the partial's result.json: the second
+    partial's result held most parameters at the first prior's values, but its covariance
+    covered only what it freed, so the third run held them as exact: std == std_conditional,
+    95 % coverage 0.73 in the uncertainty audit's Monte Carlo. The partial's result now carries
+    the joint covariance of freed and held parameters (covariance_with_held)."""
+    from calib.io import write_json
+    from calib.prior import load_prior
+
+    robot, layout, full_data, after, _ = _experiment(3)
+    full = calibrate(robot, full_data, CalibrationOptions())
+    part = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=_prior(full, layout),
+                                                      free=FREE))
+    write_json(tmp_path / "part.json", "result", part.to_json())
+    chained = load_prior(tmp_path / "part.json", robot)
+    again = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=chained, free=FREE))
+    assert set(again.held_at_prior) == set(part.held_at_prior)
+    # The same data and the same held values: the same estimate, sigma and propagated sigma.
+    for n in FREE:
+        assert again.std_conditional[n] == pytest.approx(part.std_conditional[n], rel=1e-6)
+        assert again.std[n] == pytest.approx(part.std[n], rel=1e-6), n
+        assert again.std[n] > 1.5 * again.std_conditional[n] or part.std[n] < 1.5 * part.std_conditional[n]
+    # The held block of the joint covariance is the full calibration's.
+    doc = json.loads((tmp_path / "part.json").read_text())["covariance_with_held"]
+    names = doc["names"]
+    assert names[: len(FREE)] == list(FREE) and set(names[len(FREE):]) == set(part.held_at_prior)
+    M = np.array(doc["matrix"], dtype=float)
+    held = names[len(FREE):]
+    np.testing.assert_allclose(M[len(FREE):, len(FREE):], _prior(full, layout).covariance_of(held), rtol=1e-12)
+    np.testing.assert_allclose(np.sqrt(np.diag(M)[: len(FREE)]), [part.std[n] for n in FREE], rtol=1e-12)
+
+
+def test_sandwich_and_bootstrap_of_a_partial_calibration_include_the_prior(tmp_path):
+    """They were conditional on the held values (the audit: 95 % coverage 0.79 and 0.78 where the
+    propagated std had 0.95). The prior's term A Sigma_h A^T adds to them as to std."""
+    robot, layout, full_data, after, _ = _experiment(3)
+    full = calibrate(robot, full_data, CalibrationOptions())
+    prior = _prior(full, layout)
+    opts = CalibrationOptions(scheme="generic", fix="none", prior=prior, free=FREE, bootstrap=20)
+    part = calibrate(robot, after, opts)
+    alone = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", free=FREE, bootstrap=20,
+                                                       prior=Prior(prior.beta, (), np.zeros((0, 0)),
+                                                                   prior.T_cmm_base, "exact")))
+    for n in FREE:
+        added = part.std[n] ** 2 - part.std_conditional[n] ** 2
+        assert part.std_sandwich[n] ** 2 == pytest.approx(alone.std_sandwich[n] ** 2 + added, rel=1e-9)
+        assert part.std_bootstrap[n] ** 2 == pytest.approx(alone.std_bootstrap[n] ** 2 + added, rel=1e-9)
