@@ -280,7 +280,8 @@ def flag_outliers(t: np.ndarray, k: float = OUTLIER_K) -> np.ndarray:
     """Poses whose standardized residual exceeds median + k MAD (MAD unscaled).
 
     With k = 10 a clean pose is flagged with probability 3e-8 (P), 1e-8 (PZ, T) under
-    the noise model, and a pose whose norm exceeds about 6 sigma is (docs/uncertainty-robust.md).
+    the noise model; the threshold lies near a pose norm of 6 sigma (a blunder of 8 sigma is
+    flagged in 92 % of cases, of 10 sigma in 99.8 %: docs/uncertainty-robust.md).
 
     Args:
         t: Standardized residuals, shape (N,).
