@@ -55,7 +55,7 @@ from calib.parameters import ParameterLayout, ct_from_transform
 from calib.prior import Prior
 from calib.registration import Registration
 from calib.robot import Robot
-from calib.robust import RobustSolve, check_loss, robust_solve
+from calib.robust import RobustSolve, check_loss, effective_cost, robust_solve
 from calib.solvers import SolveResult, SolverOptions, Status
 from calib.tilt import ParallelTilt, tilt_tests
 from calib.uncertainty import CrossValidation, Refit, diagnose, json_std, scheme_callables
@@ -721,7 +721,10 @@ def calibrate(
     pred = model.predict(beta, poses)
     r_final, J = model.jacobian(beta, free_idx, poses)
     del poses
-    unc = uncertainty(J, free, sol.cost, n_eq)
+    # Under a robust loss the weighted cost is not the noise's: the M-estimator's (Huber 1981).
+    cost = sol.cost if options.loss == "linear" else effective_cost(r_final, r_final.size // data.n_poses, r_eff,
+                                                                     options.loss, robust.k)
+    unc = uncertainty(J, free, cost, n_eq)
     held: tuple[str, ...] = ()
     std_conditional: dict[str, float] = {}
     held_unc = None

@@ -85,6 +85,40 @@ def loss_weights(s: np.ndarray, loss: str, k: float) -> np.ndarray:
     return 1.0 / np.sqrt(1.0 + z)  # soft_l1
 
 
+def effective_cost(r: np.ndarray, block: int, r_eff: int, loss: str, k: float) -> float:
+    """The cost whose variance factor makes ``s^2 (J^T J)^-1`` an M-estimator's covariance.
+
+    For the estimating equation sum_i J_i^T psi(r_i) = 0 with psi(r) = w(s) r, s = ||r||,
+    Huber's asymptotic covariance (Robust Statistics, 1981, 7.6) is, with leverages small,
+    ``[sum psi^2 / (m - n)] / [mean psi']^2 (J^T J)^-1``: here ``sum_i w_i^2 s_i^2`` and
+    the mean over rows of the trace of d psi / d r = w I + s w'(s) u u^T (u = r / s),
+    ``sum_i (r_eff w_i + s_i w'(s_i)) / (N r_eff)``. It returns ``sum psi^2 / (mean psi')^2``
+    (the cost S itself for the linear loss). The weighted cost sum w_i s_i^2 it replaces
+    counts a Huber blunder as k s_i (3.5 times too large a sigma with five 10 mm blunders at
+    20 um), and a Cauchy fit of clean data at 0.7 of its variance (sigmas ~18 % optimistic).
+
+    Args:
+        r: Whitened residual at the estimate (unweighted), pose-major, shape (N * block,).
+        block: Rows per pose.
+        r_eff: Effective equations per pose.
+        loss: One of :data:`LOSSES`.
+        k: The loss scale [whitened units].
+    """
+    s = pose_norms(r, block)
+    w = loss_weights(s, loss, k)
+    z = (s / k) ** 2
+    if loss == "linear":
+        s_dw = np.zeros_like(s)
+    elif loss == "huber":
+        s_dw = np.where(s <= k, 0.0, -w)  # w = k / s outside
+    elif loss == "cauchy":
+        s_dw = -2.0 * z * w**2
+    else:  # soft_l1: w = (1 + z)^-1/2
+        s_dw = -z * w**3
+    dpsi = float(np.sum(r_eff * w + s_dw)) / (s.size * r_eff)
+    return float(np.sum((w * s) ** 2)) / dpsi**2
+
+
 def pose_norms(r: np.ndarray, block: int) -> np.ndarray:
     """Per-pose norm of a pose-major whitened residual, shape (N,)."""
     return np.linalg.norm(np.asarray(r).reshape(-1, block), axis=1)

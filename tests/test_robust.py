@@ -234,3 +234,19 @@ def test_cross_validation_with_blunders_scores_only_unflagged_rows():
     cv = res.cross_validation
     assert cv.excluded == len(bad_lines) and res.to_json()["cross_validation"]["excluded_outlier_rows"] == 5
     assert abs(cv.position_rms_m / _val(res) - 1) < 0.25, (cv.position_rms_m, _val(res))
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy", "soft_l1"])
+def test_a_robust_fit_s_sigma_is_the_noise_s_not_the_blunders(loss):
+    """The a-posteriori sigma scaled (J^T J)^-1 by the weighted cost: a Huber blunder of s
+    sigmas adds k s to it, so 1 % of 20 mm blunders made std ~20 times std_apriori (the
+    uncertainty audit: 3.5 times too large with five 10 mm blunders; a Cauchy fit of clean
+    data was ~18 % optimistic the other way). The M-estimator's cost (calib.robust.
+    effective_cost) brings the variance factor of clean noise plus blunders back near 1."""
+    world, clean, dirty, _, _ = _blundered(1, 0.02)
+    res = calibrate(world.robot, dirty, CalibrationOptions(fix=FIXED, loss=loss))
+    assert res.converged
+    ratio = np.array([res.std[n] / res.std_apriori[n] for n in res.free])
+    assert np.allclose(ratio, ratio[0])  # one variance factor
+    assert 0.8 < ratio[0] < 1.25, (ratio[0], res.variance_factor)
+    assert 0.64 < res.variance_factor < 1.56
