@@ -195,6 +195,8 @@ def test_sweep_too_few_points_for_a_design_names_n(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith("fkcal: error: --n:") and "N_min" in err
+    # A sweep that failed before its first row binds nothing: the corrected command may use the folder.
+    assert not (tmp_path / "s" / "sweep.json").exists()
 
 
 def test_pool_torque_out_of_range_names_file_row_and_column(tmp_path, prismatic5, capsys):

@@ -167,3 +167,45 @@ def test_bad_options_are_named():
     from sim.studies.simulate import UNMODELED
 
     assert DESIGNS == sweep.DESIGNS and UNMODELED == sweep.UNMODELED
+
+
+def test_a_sweep_folder_is_its_own_and_its_rows_count_once(small_pool_run, tmp_path, monkeypatch):
+    """The simulation-bench audit: two sweeps at once on one folder duplicated every row and
+    the statistics counted them (n_pairs 4 of 2 seeds); a folder without sweep.json (or any
+    other folder, a scenario's) was written into with the new settings; an unknown design in
+    results.csv was an internal error."""
+    import fcntl
+
+    monkeypatch.setattr(sweep, "run_task", lambda *a: pytest.fail("nothing to compute here"))
+    reference = run_sweep(SMALL, _copy(small_pool_run, tmp_path / "ref"))
+    doubled = _copy(small_pool_run, tmp_path / "doubled")
+    lines = (doubled / "results.csv").read_text().splitlines(keepends=True)
+    (doubled / "results.csv").write_text("".join(lines + lines[1:]))  # a second run appended the same rows
+    summary = run_sweep(SMALL, doubled)
+    assert summary["n_rows"] == reference["n_rows"] == 8
+    assert summary["paired"] == reference["paired"]
+    locked = _copy(small_pool_run, tmp_path / "locked")
+    with open(locked / ".lock", "a") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # another sweep runs there
+        with pytest.raises(sweep.SweepError, match="another fkcal sweep is writing this folder"):
+            run_sweep(SMALL, locked)
+    bad = _copy(small_pool_run, tmp_path / "bad")
+    with open(bad / "results.csv", "a") as fh:
+        fh.write("0,foo" + lines[1][lines[1].index(",", 2):])
+    with pytest.raises(sweep.SweepError, match=r"results\.csv, row 10: not a sweep result"):
+        run_sweep(SMALL, bad)
+    orphan = _copy(small_pool_run, tmp_path / "orphan")
+    (orphan / "sweep.json").unlink()
+    with pytest.raises(sweep.SweepError, match="not a sweep folder"):
+        run_sweep(replace(SMALL, n_validation=30), orphan)
+    other = tmp_path / "scenario"
+    other.mkdir()
+    (other / "summary.json").write_text('{"format": "fkcal.summary/1"}')
+    with pytest.raises(sweep.SweepError, match="not a sweep folder"):
+        run_sweep(SMALL, other)
+    assert sorted(p.name for p in other.iterdir()) == ["summary.json"]
+
+
+def _copy(src, dst):
+    shutil.copytree(src, dst)
+    return dst

@@ -56,6 +56,9 @@ def cmd_oct_precision(args: argparse.Namespace) -> int:
         raise UsageError("--n: expected at least 2 scans")
     if not (math.isfinite(args.phi_deg) and 0 <= args.phi_deg <= 90):
         raise UsageError(f"--phi-deg: expected an angle in [0, 90] deg, got {args.phi_deg}")
+    if args.json == "":
+        raise UsageError("--json '': expected a file name (or - for stdout)")
+    check_outputs({"--json": args.json}, [])  # before the scans: a folder, a path under a file
     out = console(args.json)
     device = OCTDevice(localization=LocalizationOptions(tip_model=args.tip_model))
     if args.unmodeled != "default":  # the scanner of the IRISS scene's preset

@@ -35,6 +35,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         workers=args.workers,
         scheduler=args.scheduler,
     )
+    if args.update_baseline:
+        _check_baseline_options(options)
     summary = run_sweep(options, args.out, progress=text_progress())
     for design, per_n in summary["paired"].items():
         for n, e in per_n.items():
@@ -47,6 +49,25 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
         print(f"wrote {write_baseline(summary, args.out)}")
     return 0
+
+
+def _check_baseline_options(options) -> None:
+    """--update-baseline records the committed baseline sweep only, in a clone of the repository.
+
+    Raises:
+        UsageError: another sweep's options, or no ``tests/regression`` folder to write to.
+    """
+    from sim.studies.regression import BASELINE, BASELINE_OPTIONS
+
+    keys = ("scene", "designs", "ns", "seeds", "calibration", "cmm", "unmodeled", "n_validation")
+    differ = [k for k in keys if getattr(options, k) != getattr(BASELINE_OPTIONS, k)]
+    if differ:
+        want = ", ".join(f"{k} {getattr(BASELINE_OPTIONS, k)!r}" for k in differ)
+        raise UsageError(f"--update-baseline: the baseline is one sweep ({want}); this one differs in "
+                         f"{', '.join(differ)}")
+    if not BASELINE.parent.is_dir():
+        raise UsageError(f"--update-baseline: {BASELINE.parent} does not exist; the baseline is updated in a clone "
+                         "of the repository")
 
 
 def register(sub) -> None:

@@ -24,13 +24,20 @@ class OutputError(CalibError):
     """The output folder cannot be written without losing data."""
 
 
-def check_output_folder(out: str | os.PathLike, force: bool) -> Path:
-    """The output folder, refused where writing it would lose data.
+# What marks a folder as one fkcal wrote: ``--force`` replaces only such a folder.
+WRITTEN_BY_FKCAL = ("manifest.json", "summary.json")
+
+
+def check_folder_path(out: str | os.PathLike) -> Path:
+    """An output folder's path, refused where no folder can be written or one would be replaced
+    that holds the caller (shared by every study, the resumable sweep too).
 
     Raises:
-        OutputError: ``out`` is a symlink or a file, lies under a file, or is a non-empty
-            folder without ``force``.
+        OutputError: an empty name or ``-`` (a folder cannot be stdout); a symlink; a file;
+            a path under a file; the current folder or one of its ancestors.
     """
+    if str(out) in ("", "-"):
+        raise OutputError(f"--out {str(out)!r}: expected a folder's name (a data set is a folder, not stdout)")
     out = Path(out)
     if out.is_symlink():
         raise OutputError(f"--out {out}: is a symbolic link; give the folder itself")
@@ -38,18 +45,50 @@ def check_output_folder(out: str | os.PathLike, force: bool) -> Path:
         raise OutputError(f"--out {out}: exists and is not a folder")
     if (blocker := file_in_the_way(out)) is not None:
         raise OutputError(f"--out {out}: {blocker} is a file, not a folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise OutputError(f"--out {out}: the folder is not empty; use --force to replace it as a whole")
+    here = Path.cwd().resolve()
+    if out.resolve() == here or out.resolve() in here.parents:
+        raise OutputError(f"--out {out}: is the current folder or holds it; give a new folder's name")
+    return out
+
+
+def check_output_folder(out: str | os.PathLike, force: bool, inputs: tuple[str | os.PathLike, ...] = ()) -> Path:
+    """The output folder, refused where writing it would lose data.
+
+    Args:
+        out: The folder.
+        force: Replace an existing non-empty folder, if fkcal wrote it.
+        inputs: The command's input files: none may lie inside a folder ``force`` replaces.
+
+    Raises:
+        OutputError: :func:`check_folder_path`'s cases; a non-empty folder without ``force``,
+            or with ``force`` one fkcal did not write (no manifest.json or summary.json) or
+            one that holds an input.
+    """
+    out = check_folder_path(out)
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise OutputError(f"--out {out}: the folder is not empty; use --force to replace it as a whole")
+        if not any((out / name).is_file() for name in WRITTEN_BY_FKCAL):
+            raise OutputError(f"--out {out}: not a folder fkcal wrote (no {' or '.join(WRITTEN_BY_FKCAL)}); --force "
+                              "replaces only those")
+        where = out.resolve()
+        for path in inputs:
+            if path is not None and where in Path(path).resolve().parents:
+                raise OutputError(f"--out {out}: holds the input {path}, which --force would delete; move it out "
+                                  "or give another --out")
     return out
 
 
 @contextmanager
-def staged_folder(out: str | os.PathLike, force: bool = False) -> Iterator[Path]:
+def staged_folder(
+    out: str | os.PathLike, force: bool = False, inputs: tuple[str | os.PathLike, ...] = ()
+) -> Iterator[Path]:
     """A temporary sibling of ``out`` to write into; renamed to ``out`` when the block ends.
 
     Args:
         out: The output folder.
-        force: Replace an existing non-empty folder (as a whole).
+        force: Replace an existing non-empty folder (as a whole), if fkcal wrote it.
+        inputs: The command's input files (see :func:`check_output_folder`).
 
     Yields:
         The staging folder.
@@ -57,7 +96,7 @@ def staged_folder(out: str | os.PathLike, force: bool = False) -> Iterator[Path]
     Raises:
         OutputError: see :func:`check_output_folder`.
     """
-    out = check_output_folder(out, force)
+    out = check_output_folder(out, force, inputs)
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     umask = os.umask(0o022)

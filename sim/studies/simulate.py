@@ -133,8 +133,9 @@ def simulate(
     Raises:
         OutputError: ``out`` is not empty and ``force`` is not set (checked before simulating).
     """
-    check_output_folder(out, force)
-    with staged_folder(out, force) as stage:
+    inputs = () if options.poses is None else (options.poses,)
+    check_output_folder(out, force, inputs)
+    with staged_folder(out, force, inputs) as stage:
         return _simulate_into(options, stage, scenes_dir, experiment_overrides)
 
 

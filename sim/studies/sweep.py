@@ -27,6 +27,7 @@ import numpy as np
 from calib.errors import CalibError
 from calib.io import atomic_write_text, json_text
 from scenes import scene_dir
+from sim.studies.output import check_folder_path
 
 UNMODELED = ("default", "none", "thesis-like")  # sim.studies.simulate.UNMODELED (a test checks)
 DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d")
@@ -279,6 +280,8 @@ def _parse(record: dict[str, str]) -> dict:
         if c in ("seed", "n", "n_measured", "iterations"):
             out[c] = int(v)
         elif c == "design":
+            if v not in DESIGNS:
+                raise ValueError(v)
             out[c] = v
         elif c == "converged":
             out[c] = v == "true"
@@ -303,13 +306,17 @@ def read_results(path: Path) -> list[dict]:
         return []
     if tuple(reader.fieldnames) != COLUMNS:
         raise SweepError(f"{path}: not a sweep results file (columns {reader.fieldnames})")
-    rows = []
+    rows, seen = [], set()
     for line, record in enumerate(reader, start=2):
         try:
-            rows.append(_parse(record))
+            row = _parse(record)
         except (TypeError, ValueError):
             raise SweepError(f"{path}, row {line}: not a sweep result ({list(record.values())}); "
                              "delete the row or use another --out") from None
+        key = (row["seed"], row["design"], row["n"])
+        if key not in seen:  # a task is deterministic: a second copy (two runs at once) is the same row
+            seen.add(key)
+            rows.append(row)
     return rows
 
 
@@ -345,16 +352,20 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
     Raises:
         SweepError: ``out`` holds a sweep with other fixed settings.
     """
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_folder_path(out)
     settings_path = out / "sweep.json"
     if settings_path.exists():
         old = _read_settings(settings_path)
         if old != options.fixed_settings:
+            differ = sorted(k for k in {*(old or {}), *options.fixed_settings}
+                            if (old or {}).get(k) != options.fixed_settings.get(k))
             raise SweepError(f"{out}: holds a sweep with settings {old}; this one has "
-                             f"{options.fixed_settings} (use another --out)")
-    else:
-        atomic_write_text(settings_path, json_text("sweep-settings", {"settings": options.fixed_settings}))
+                             f"{options.fixed_settings} (they differ in {', '.join(differ)}; use another --out)")
+    elif out.is_dir() and any(out.iterdir()):
+        raise SweepError(f"--out {out}: not a sweep folder (no sweep.json) and not empty; a sweep resumes its own "
+                         "folder only: give an empty or new --out")
+    out.mkdir(parents=True, exist_ok=True)
+    lock = _lock(out)
     results = out / "results.csv"
     _repair(results)
     done = {(r["seed"], r["design"], r["n"]) for r in read_results(results)}
@@ -365,15 +376,41 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
             if missing:
                 tasks.append((seed, design, missing))
     for k, rows in enumerate(_execute(options, tasks)):
+        if not settings_path.exists():  # bound once a row exists: a sweep that fails first binds nothing
+            atomic_write_text(settings_path, json_text("sweep-settings", {"settings": options.fixed_settings}))
         _append(results, rows)
         if progress:
             progress(k + 1, len(tasks))
+    if not settings_path.exists():
+        atomic_write_text(settings_path, json_text("sweep-settings", {"settings": options.fixed_settings}))
     every = sorted(read_results(results), key=_order)
     rows = [r for r in every if r["design"] in options.designs and r["n"] in options.ns and r["seed"] < options.seeds]
     atomic_write_text(results, ",".join(COLUMNS) + "\n" + "".join(_format(r) for r in every))
     summary = summarize(rows, options)
     write_sweep_report(summary, out)
+    lock.close()
     return summary
+
+
+def _lock(out: Path):
+    """An exclusive lock on the folder for this run (released when the process ends, however):
+    two sweeps appending to one results file would duplicate its rows.
+
+    Raises:
+        SweepError: another sweep holds it.
+    """
+    fh = open(out / ".lock", "a")  # noqa: SIM115 - held for the run
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: no lock, the reader drops duplicate rows
+        return fh
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise SweepError(f"--out {out}: another fkcal sweep is writing this folder; wait for it, or use another "
+                         "--out") from None
+    return fh
 
 
 def _read_settings(path: Path) -> dict | None:

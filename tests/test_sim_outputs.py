@@ -1,0 +1,70 @@
+"""Output folders of the bench's commands (the simulation-bench audit of 2026-12-24): what
+--force may replace, and the names that are no folder."""
+
+from __future__ import annotations
+
+import pytest
+
+from fkcal.cli import main
+
+
+def _simulate(out, *extra):
+    return main(["simulate", "iriss", "--out", str(out), "--seed", "0", *extra])
+
+
+def test_force_replaces_only_a_folder_fkcal_wrote(tmp_path, capsys):
+    """--force replaced any folder: a copy of an installed scene (its world.toml, design.toml,
+    README) was deleted, rc 0."""
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    (scene / "world.toml").write_text("format = 1\n")
+    assert _simulate(scene, "--force") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a folder fkcal wrote (no manifest.json or summary.json)" in err[0], err
+    assert (scene / "world.toml").read_text() == "format = 1\n"
+
+
+def test_force_never_deletes_an_input_inside_the_folder(tmp_path, capsys):
+    """`simulate --poses out/poses.csv --out out --force` deleted poses.csv with the folder."""
+    out = tmp_path / "out"
+    assert _simulate(out) == 0
+    poses = out / "poses.csv"
+    poses.write_text("q1,q2,q3,q4\n0,0,0.01,0\n")
+    capsys.readouterr()
+    assert _simulate(out, "--force", "--poses", str(poses)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"holds the input {poses}, which --force would delete" in err[0], err
+    assert poses.exists() and (out / "manifest.json").exists()
+
+
+@pytest.mark.parametrize("name", ["", "-", ".", "sub/.."])
+def test_a_name_that_is_no_new_folder_is_refused_before_the_work(tmp_path, monkeypatch, capsys, name):
+    """'.', '' and 'x/..' ran the whole simulation and then failed ("Device or resource busy"),
+    leaving a '..<random>.old' folder; '-' made a folder named '-'."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    assert main(["simulate", "iriss", "--out", name, "--force"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"fkcal: error: --out {name if name in ('.', 'sub/..') else repr(name)}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sub"]
+
+
+def test_oct_precision_checks_its_json_before_the_scans(tmp_path, monkeypatch, capsys):
+    """`--json /tmp` ran every scan, then failed with "/tmp: Is a directory"; `--json ''` was ignored."""
+    import sim.studies.precision as precision
+
+    monkeypatch.setattr(precision, "precision_test", lambda **kw: pytest.fail("scanned before checking --json"))
+    for bad, words in ((str(tmp_path), "is a folder; --json expects a file name"), ("", "--json '': expected")):
+        assert main(["oct-precision", "--n", "2", "--json", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0], err
+
+
+def test_update_baseline_records_only_the_baseline_sweep(tmp_path, monkeypatch, capsys):
+    """It wrote tests/regression/iriss_full.json from whatever sweep it ran."""
+    import sim.studies.sweep as sweep
+
+    monkeypatch.setattr(sweep, "run_sweep", lambda *a, **k: pytest.fail("ran before checking"))
+    assert main(["sweep", "iriss", "--out", str(tmp_path / "s"), "--seeds", "2", "--update-baseline"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--update-baseline: the baseline is one sweep" in err[0] and "differs in" in err[0]
