@@ -46,6 +46,17 @@ CASES = [
     ("ar607", "experiment", "kind", '"spiral"', r"kind must be one of tracker-sector, cube, got 'spiral'"),
     ("ar607", "device", "range_sigma_m", "-5e-6", r"device\.range_sigma_m: expected a value >= 0"),
     ("iriss", "device", "sigma_p", "-1e-6", r"device\.sigma_p: expected a value >= 0"),
+    # Absurd values the simulation-bench audit found accepted (exit 0, or exit 1 for a negative sigma).
+    ("ar607", "device", "acceptance_deg", "400.0", r"device\.acceptance_deg: expected an angle in \(0, 90\] deg, got 400"),
+    ("ar607", "device", "acceptance_deg", "-5.0", r"device\.acceptance_deg: expected an angle in \(0, 90\] deg, got -5"),
+    ("ar607", "unmodeled", "torque_gain_sigma", "50.0", r"unmodeled\.torque_gain_sigma: 50\.0 is not plausible"),
+    ("ar607", "unmodeled", "tool_offset_sigma_m", "-2e-5", r"unmodeled\.tool_offset_sigma_m: -2e-05 is not plausible"),
+    ("ar607", "unmodeled", "transmission_harmonic", "[-1e9, 2.0, 2.0, 1.0, 1.0, 1.0]",
+     r"unmodeled\.transmission_harmonic: \[-1000000000\.0, .* is not plausible; expected 0 <= x <= 10000"),
+    ("ar607", "unmodeled.thesis-like", "transmission_amplitude", "[8e3, 5e-5, 5e-5, 8e-5, 8e-5, 8e-5]",
+     r"unmodeled\.thesis-like\.transmission_amplitude: \[8000\.0, .* not plausible"),
+    ("ar607", "random_sigma", "angle", "1e9", r"random_sigma\.angle: 1000000000\.0 is not plausible"),
+    ("iriss", "random_sigma", "length", "-0.0005", r"random_sigma\.length: -0\.0005 is not plausible; expected 0 <= x"),
 ]
 
 
@@ -63,3 +74,18 @@ def test_scene_experiments_are_typed():
     for scene, cls in (("ar607", TrackerSectorExperiment), ("iriss", CubeExperiment)):
         robot = load_robot(scene_dir(scene) / "robot.toml")
         assert isinstance(load_world(scene_dir(scene) / "world.toml", robot).experiment, cls)
+
+
+@pytest.mark.parametrize("old, new, pattern", [
+    ("radius = 0.07", "radius = 70.0", r"link\[0\]\.radius: 70\.0 is not plausible; expected 0 <= x <= 1 \[m\]"),
+    ("com = [0.0, 0.12, 0.0]", "com = [0.0, 1e7, 0.0]", r"link\[0\]\.com: \[0\.0, 10000000\.0, 0\.0\] is not plausible"),
+])
+def test_absurd_link_values_are_named(tmp_path, old, new, pattern):
+    """A 70 m capsule and a centre of mass 1e7 m away were simulated (MuJoCo warned of a singular inertia)."""
+    folder = scene_dir("ar607")
+    text = (folder / "world.toml").read_text()
+    assert old in text
+    path = tmp_path / "world.toml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(WorldFileError, match=pattern):
+        load_world(path, load_robot(folder / "robot.toml"))

@@ -416,12 +416,15 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         _check_keys(dev, {"kind", "xyz", "euler_angles", "range_sigma_m", "range_sigma_per_m", "transverse_sigma_m",
                           "transverse_sigma_per_m", "acceptance_deg", "smr_radius_m"}, "device")
         t = Tracker()
+        acceptance = _num(dev, "acceptance_deg", "device", 30.0)
+        if not 0 < acceptance <= 90:
+            raise WorldFileError(f"device.acceptance_deg: expected an angle in (0, 90] deg, got {acceptance:g}")
         device = Tracker(
             range_sigma_m=_num(dev, "range_sigma_m", "device", t.range_sigma_m),
             range_sigma_per_m=_num(dev, "range_sigma_per_m", "device", t.range_sigma_per_m),
             transverse_sigma_m=_num(dev, "transverse_sigma_m", "device", t.transverse_sigma_m),
             transverse_sigma_per_m=_num(dev, "transverse_sigma_per_m", "device", t.transverse_sigma_per_m),
-            acceptance_rad=math.radians(_num(dev, "acceptance_deg", "device", 30.0)),
+            acceptance_rad=math.radians(acceptance),
             smr_radius_m=_num(dev, "smr_radius_m", "device", t.smr_radius_m),
         )
     elif kind == "ideal-pz":
@@ -454,7 +457,10 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         radius = _num(lt, "radius", where)
         if radius <= 0:
             raise WorldFileError(f"{where}.radius: expected a capsule radius > 0 [m], got {radius}")
-        links.append(Link(mass, _vec(lt, "com", where, 3), inertia, radius, _shapes(lt.get("geom", []), where)))
+        _plausible(radius, "radius", where, "link.radius")
+        com = _vec(lt, "com", where, 3)
+        _plausible(com, "com", where, "link.com")
+        links.append(Link(mass, com, inertia, radius, _shapes(lt.get("geom", []), where)))
 
     pay = data.get("payload", {})
     _check_keys(pay, {"weights_n", "xyz"}, "payload")
@@ -488,6 +494,8 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
     rs = data.get("random_sigma", {})
     _check_keys(rs, {"length", "angle", "compliance"}, "random_sigma")
     random_sigma = {k: _num(rs, k, "random_sigma") for k in rs}
+    for k, v in random_sigma.items():
+        _plausible(v, k, "random_sigma", f"random_sigma.{k}")
     return World(
         deviations=deviations,
         compliance=compliance,
@@ -626,13 +634,45 @@ def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
             kw["oct_scan"] = ScanImperfections.from_table(un["oct"], f"{where}.oct")
         except ScanSettingsError as err:
             raise WorldFileError(str(err)) from None
-    return Unmodeled(
-        transmission_amplitude=_vec(un, "transmission_amplitude", where, h, [0.0] * h),
-        transmission_harmonic=_vec(un, "transmission_harmonic", where, h, [1.0] * h),
-        tool_offset_sigma_m=_num(un, "tool_offset_sigma_m", where, 0.0),
-        torque_gain_sigma=_num(un, "torque_gain_sigma", where, 0.0),
-        **kw,
-    )
+    base: dict = {
+        "transmission_amplitude": _vec(un, "transmission_amplitude", where, h, [0.0] * h),
+        "transmission_harmonic": _vec(un, "transmission_harmonic", where, h, [1.0] * h),
+        "tool_offset_sigma_m": _num(un, "tool_offset_sigma_m", where, 0.0),
+        "torque_gain_sigma": _num(un, "torque_gain_sigma", where, 0.0),
+    }
+    for key, value in {**base, **kw}.items():
+        _plausible(value, key, where)
+    return Unmodeled(**base, **kw)
+
+
+# Bounds [lo, hi] of values no real robot or device comes near, with their unit: beyond them a
+# world file holds a typo (a unit mistake, a missing minus or decimal point), not a bench.
+PLAUSIBLE = {
+    "transmission_amplitude": (0.0, 0.05, "rad or m"),
+    "transmission_harmonic": (0.0, 1e4, "1/rad"),
+    "hf_transmission_amplitude": (0.0, 0.05, "rad or m"),
+    "hf_transmission_harmonic": (0.0, 1e5, "1/rad"),
+    "tool_offset_sigma_m": (0.0, 0.01, "m"),
+    "torque_gain_sigma": (0.0, 1.0, "relative"),
+    "random_sigma.length": (0.0, 0.1, "m"),
+    "random_sigma.angle": (0.0, 0.5, "rad"),
+    "random_sigma.compliance": (0.0, 5.0, "log-normal sigma"),
+    "link.radius": (0.0, 1.0, "m"),
+    "link.com": (-10.0, 10.0, "m"),
+    "device.acceptance_deg": (0.0, 90.0, "deg"),
+}
+
+
+def _plausible(value, key: str, where: str, bound: str | None = None) -> None:
+    """Refuse a value outside :data:`PLAUSIBLE` (keys without a bound pass)."""
+    limits = PLAUSIBLE.get(bound or key)
+    if limits is None:
+        return
+    lo, hi, unit = limits
+    v = np.atleast_1d(np.asarray(value, dtype=float))
+    if np.any((v < lo) | (v > hi)):
+        shown = value.tolist() if isinstance(value, np.ndarray) else value
+        raise WorldFileError(f"{where}.{key}: {shown} is not plausible; expected {lo:g} <= x <= {hi:g} [{unit}]")
 
 
 def _error_motions(items, where: str) -> tuple[ErrorMotion, ...]:
