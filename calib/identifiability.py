@@ -6,7 +6,13 @@ Jacobian exceeds; an analytically zero singular value comes out near 1e-15):
 
 * redundant: ||J_j|| <= TOL_REDUNDANT * max_k ||J_k|| on the whitened Jacobian;
 * singular: sigma_v < TOL_SINGULAR * sigma_1 of J_s = V_e^-1/2 J D^-1 (3.34);
-* vector entries (3.43): V_uv^2 > TOL_VECTOR * max(max_i V_iv^2, max_j V_uj^2).
+* vector entries (3.43): V_uv^2 > TOL_VECTOR * max(max_i V_iv^2, max_j V_uj^2). A null
+  vector's entries carry rounding of about eps / (spectral gap) ~ 1e-12 relative (the gap
+  is >= 1e-4 once singular values under 1e-9 sigma_1 are null), so 1e-10 (|V| > 1e-5
+  relative) keeps them out while a real member with a small entry stays in: a CT 1 mrad from
+  a ZYX gimbal lock gives theta1 an entry of 5e-4 in the base group (CT angles need
+  ~1/1e-3 of the turn), which 1e-6 (|V| > 1e-3) missed, leaving theta1 free with a finite
+  sigma though the data cannot move it.
 
 Everything here depends on the whitened Jacobian J (m x n, m up to ~10^5 rows) only
 through inner products of its columns, so :func:`analyze` factors it once, J = Q R
@@ -27,7 +33,7 @@ from calib.model import CalibrationModel, euler_axes
 
 TOL_REDUNDANT = 1e-9
 TOL_SINGULAR = 1e-9
-TOL_VECTOR = 1e-6
+TOL_VECTOR = 1e-10
 TAU_ZERO = 1e-9  # N m; a joint torque below this in every pose is "no torque"
 # A group member whose effect (whitened column norm, 1 rad counted as 1 m) is below this share
 # of the group's strongest length or angle member is fixed first: an angle with a lever under

@@ -558,3 +558,26 @@ def test_a_parameter_is_never_freed_again_on_a_garbage_scaled_crb(monkeypatch):
         scrb = float(w.split("scaled CRB ")[1].split(" ")[0])
         assert 1.0 <= scrb < SCALED_CRB_WARNING, w  # a scaled CRB of unit columns is >= 1
     assert {"d2", "d3"} <= set(result.fixed), (result.fixed, freed)
+
+
+def test_near_a_gimbal_lock_theta1_is_still_in_the_base_group():
+    """1 mrad from the lock, turning about base z is still a CT direction, but the CT angles
+    need ~1/1e-3 of it: theta1's entry of the scaled null vector was ~5e-4 of the largest and
+    fell under the entry rule at TOL_VECTOR = 1e-6 (V^2 2.5e-7), so theta1 stayed free with a
+    finite std of 4.5e-6 rad while the data cannot move it (the identifiability audit's UR5 with
+    3 SMRs, P data registered at r2 = pi/2 - 1e-3: its estimate stayed at nominal, 220 sigma
+    from a 1 mrad truth)."""
+    from pathlib import Path
+
+    from calib.data import load_measurements
+    from calib.identify import CalibrationOptions, calibrate
+    from calib.robot import load_robot
+
+    here = Path(__file__).parent / "data" / "ur5_gimbal"
+    robot = load_robot(here / "robot.toml")
+    data = load_measurements(here / "cal.csv", robot)
+    report = analyze_all(CalibrationModel(robot, data))
+    rotation = [g for g in report.dependent if "theta1" in g.names]
+    assert len(rotation) == 1 and {"ct_r1", "ct_r3"} <= set(rotation[0].names), report.dependent
+    result = calibrate(robot, data, CalibrationOptions(fix="auto"))
+    assert "theta1" in result.fixed
