@@ -13,7 +13,8 @@ Re-analysis at the estimate (``fix="auto"``, ``refree=True``): the first analysi
 nominal, where symmetries of the design (zero wrist offsets, exactly parallel axes) can
 make parameters dependent that the real robot's geometry separates. After the first
 solve the analysis is repeated at the estimate; a parameter the first analysis fixed as
-a member of a dependent group is freed again when, at the estimate, (a) it is no longer
+a member of a dependent group, or a DH/EDH parameter that moved nothing at nominal (the tool
+point on a rotation's axis), is freed again when, at the estimate, (a) it is no longer
 in a dependent group, (b) its scaled CRB (3.39) is below :data:`SCALED_CRB_WARNING`, and
 (c) the variance-bias test (3.50) says fixing it would *not* lower the MSE, with the bias
 bound B = |linearized deviation of the parameter from nominal| (one Gauss-Newton step
@@ -549,6 +550,10 @@ def _reanalyze(
     # Only a dependency that the nominal's values create (parallel axes, a practical one) can
     # vanish at the estimate; the structural cases hold for any geometry.
     group_fixed = [n for g in report.dependent if not _structural(g.cause) for n in g.fixed]
+    # A DH/EDH parameter that moves nothing at nominal because of the nominal's values (the tool
+    # point on a rotation's axis, intersecting wrist axes) may move the tool at the estimate.
+    geometric = ("length", "angle")
+    group_fixed += [n for n in report.redundant if layout.kinds[layout.index[n]] in geometric]
     if not group_fixed:
         return None, (), []
     free = [n for n in layout.names if n not in fixed]

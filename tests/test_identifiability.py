@@ -581,3 +581,25 @@ def test_near_a_gimbal_lock_theta1_is_still_in_the_base_group():
     assert len(rotation) == 1 and {"ct_r1", "ct_r3"} <= set(rotation[0].names), report.dependent
     result = calibrate(robot, data, CalibrationOptions(fix="auto"))
     assert "theta1" in result.fixed
+
+
+def test_a_parameter_redundant_only_at_nominal_is_freed_again_at_the_estimate():
+    """PR2's right arm (example-robot-data, import-urdf), P data of a truth 3 mm / 5 mrad off in
+    every DH value: at nominal the tool point lies on the intersecting wrist axes, so theta6,
+    alpha6, theta7, alpha7, theta8 move nothing and were fixed as redundant, never freed
+    again: variance factor 1.52, chi2 p 2e-14, true error 26 um against 9 um (the identifiability
+    audit). At the estimate they move the tool; the re-analysis now considers them."""
+    from pathlib import Path
+
+    from calib.data import load_measurements
+    from calib.identify import CalibrationOptions, calibrate
+    from calib.robot import load_robot
+
+    here = Path(__file__).parent / "data" / "pr2_redundant"
+    robot = load_robot(here / "robot.toml")
+    data = load_measurements(here / "cal.csv", robot)
+    nominal = analyze_all(CalibrationModel(robot, data))
+    assert {"theta6", "alpha6", "theta7"} <= set(nominal.redundant)
+    result = calibrate(robot, data, CalibrationOptions(fix="auto"))
+    assert {"theta6", "alpha6", "theta7"} <= set(result.refreed), result.refreed
+    assert result.variance_factor < 1.2 and result.chi2_p > 1e-3
