@@ -395,7 +395,8 @@ def _redundant_cause(model: CalibrationModel, beta: np.ndarray, name: str) -> st
         if np.all(np.abs(tau) < TAU_ZERO):
             return "the joint torques are zero in every row of the data: compliance cannot act (5.18)"
         if np.all(np.abs(tau[:, i - 1]) < TAU_ZERO):
-            return f"joint {i} carries no torque in any pose: its axis is parallel to gravity (6.2)"
+            return (f"joint {i} carries no torque in any pose: its axis is parallel to gravity (6.2), or the "
+                    "load after it has its centre of mass on the axis")
         return f"joint {i}'s torque does not move any measured quantity"
     if model.kind != "T" and layout.kinds[k] == "angle":
         # A rotation leaves a point unmoved only if its axis passes through it, and an

@@ -320,6 +320,11 @@ class CalibrationResult:
         return _finite_or_none(out)
 
 
+VALIDATION_MOVED_FACTOR = 20.0
+"""Validation rms this many times the calibration's (real cells: 1.3-3) points at a device
+that moved between the two data sets, not at the model."""
+
+
 UNIT_SPREAD_RATIO = 10.0
 """Measured points spreading this many times wider (or narrower) about their centroid than the
 model puts them: no geometry error does that (a rigid CT keeps the spread); a unit mistake
@@ -817,6 +822,14 @@ def calibrate(
     if validation is not None:
         vmodel = CalibrationModel(robot, validation)
         residuals["validation"] = residual_metrics(vmodel.predict(beta), validation)
+        v, c = residuals["validation"]["position_rms_m"], residuals["calibration"]["position_rms_m"]
+        unit_mistake = len(units) > 1 and units[1] is not None  # that says why already
+        if v > VALIDATION_MOVED_FACTOR * max(c, robot.measurement.sigma_p) and not unit_mistake:
+            warnings.append(
+                f"{validation.source}: validation rms {v * 1e3:.4g} mm is {v / max(c, robot.measurement.sigma_p):.0f} "
+                f"times the calibration's ({c * 1e3:.4g} mm): --validate predicts with this calibration's device "
+                "pose; if the device moved between the two sets, use fkcal validate, which re-registers it"
+            )
     return CalibrationResult(
         scheme=options.scheme,
         measurement=robot.measurement.kind,

@@ -297,3 +297,23 @@ def test_data_of_one_tool_on_a_robot_of_several_say_so(tmp_path, capsys):
     names = ", ".join(t.name for t in robot.tools)
     assert len(said) == 1 and f"every row is tool 0 ({robot.tools[0].name}) of the robot file's 3 tools ({names})" \
         in said[0] and "tool column" in said[0], json.loads(out.read_text())["warnings"]
+
+
+def test_validation_data_from_a_moved_device_get_a_pointer_to_fkcal_validate(tmp_path, capsys):
+    """`calibrate --validate` uses the calibration's CT: data measured after the tracker moved
+    gave 2.69 m rms with no word (the identifiability audit)."""
+    from calib.data import load_measurements
+    from calib.robot import load_robot
+
+    robot = random_robot(np.random.default_rng(7), "RRRRRR", n_tools=3)
+    robot_path, cal = write_problem(tmp_path, robot, n=40, seed=1)
+    data = load_measurements(cal, load_robot(robot_path))
+    moved = tmp_path / "moved.csv"
+    (moved).write_text(measurements_to_csv(replace(data, p=data.p + np.array([0.5, -0.2, 0.1])), robot))
+    out = tmp_path / "result.json"
+    code, _, err = run(["calibrate", "--robot", robot_path, "--data", cal, "--validate", moved, "--out", out], capsys)
+    assert code == 0, err
+    said = [w for w in json.loads(out.read_text())["warnings"] if "fkcal validate" in w]
+    assert len(said) == 1 and str(moved) in said[0], json.loads(out.read_text())["warnings"]
+    code, _, err = run(["calibrate", "--robot", robot_path, "--data", cal, "--validate", cal, "--out", out], capsys)
+    assert not [w for w in json.loads(out.read_text())["warnings"] if "fkcal validate" in w]
