@@ -68,3 +68,49 @@ def test_update_baseline_records_only_the_baseline_sweep(tmp_path, monkeypatch, 
     assert main(["sweep", "iriss", "--out", str(tmp_path / "s"), "--seeds", "2", "--update-baseline"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--update-baseline: the baseline is one sweep" in err[0] and "differs in" in err[0]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["sweep", "iriss", "--out", "X", "--seeds", "1000000000"], "--seeds: 1000000000 seeds is not a plausible run"),
+    (["sweep", "iriss", "--out", "X", "--n", "6,100000"], "--n: 100000 calibration points is not a plausible run"),
+    (["sweep", "iriss", "--out", "X", "--n-validation", "1000000000"], "not a plausible run; at most 10000"),
+    (["oct-precision", "--n", "100000000000"], "--n: expected 2 to 10,000 scans"),
+    (["bench", "--repeats", "100000000"], "--repeats: 100000000 repeats is not a plausible run"),
+])
+def test_absurd_run_sizes_are_refused(tmp_path, monkeypatch, capsys, argv, words):
+    """1e9 seeds took 1.4 GB and no output after 20 s; --n-validation 1e9, oct-precision --n 1e11
+    and bench --repeats 1e8 ran on (the simulation-bench audit)."""
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = main(argv)  # a value the command checks
+    except SystemExit as stop:  # an option type argparse checks
+        code = stop.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert words in err, err
+
+
+def test_the_disk_estimate_follows_the_folder_check(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mine.txt").write_text("keep")
+    assert main(["simulate", "iriss", "--cmm", "oct", "--keep-volumes", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--keep-volumes: at least" not in err and "the folder is not empty" in err
+
+
+def test_a_dead_worker_is_a_clear_error(monkeypatch):
+    """A worker killed (the OOM killer) was an internal error, BrokenProcessPool, exit 1."""
+    import concurrent.futures
+    from concurrent.futures.process import BrokenProcessPool
+
+    import sim.studies.sweep as sweep
+
+    def broken(futures):
+        raise BrokenProcessPool("a child process terminated abruptly")
+        yield  # a generator, as as_completed
+
+    monkeypatch.setattr(concurrent.futures, "as_completed", broken)
+    options = sweep.SweepOptions(designs=("random",), ns=(6,), seeds=2, n_validation=5, workers=2)
+    with pytest.raises(sweep.SweepError, match="a sweep worker process died"):
+        list(sweep._execute(options, [(0, "random", (6,)), (1, "random", (6,))]))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import resource
 
-from fkcal.cli.common import check_outputs, console, positive_int, seed, write_output_json
+from fkcal.cli.common import bounded_int, check_outputs, console, seed, write_output_json
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -47,7 +47,7 @@ def register(sub) -> None:
     """Add ``bench`` to the sub-command parsers."""
     b = sub.add_parser("bench", help="solver benchmark on an AR-607-size problem")
     b.add_argument("--json", help="write the figures here (- for stdout)")
-    b.add_argument("--repeats", type=positive_int, default=5)
+    b.add_argument("--repeats", type=bounded_int(1000, "repeats"), default=5)
     b.add_argument("--seed", type=seed, default=0)
     b.add_argument("--sim", action="store_true", help="also time the MuJoCo bench (simulate ar607, statics)")
     b.set_defaults(func=cmd_bench)

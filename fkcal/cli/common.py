@@ -74,6 +74,19 @@ def positive_int(text: str) -> int:
     return value
 
 
+def bounded_int(high: int, what: str):
+    """argparse type: an integer in [1, high]; beyond ``high`` a value is a typo (``1e9`` seeds
+    would run for years), not a run anyone wants."""
+
+    def parse(text: str) -> int:
+        value = positive_int(text)
+        if value > high:
+            raise argparse.ArgumentTypeError(f"{value} {what} is not a plausible run; at most {high}")
+        return value
+
+    return parse
+
+
 def seed(text: str) -> int:
     """argparse type: a seed, an integer >= 0 (what ``numpy.random.default_rng`` takes)."""
     try:

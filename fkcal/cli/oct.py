@@ -52,8 +52,8 @@ def cmd_oct_precision(args: argparse.Namespace) -> int:
     from sim.devices.oct import OCTDevice
     from sim.studies.precision import precision_test
 
-    if args.n < 2:
-        raise UsageError("--n: expected at least 2 scans")
+    if not 2 <= args.n <= 10_000:
+        raise UsageError(f"--n: expected 2 to 10,000 scans, got {args.n}")
     if not (math.isfinite(args.phi_deg) and 0 <= args.phi_deg <= 90):
         raise UsageError(f"--phi-deg: expected an angle in [0, 90] deg, got {args.phi_deg}")
     if args.json == "":
@@ -98,7 +98,7 @@ def register(sub) -> None:
     lo.set_defaults(func=cmd_localize)
 
     op = sub.add_parser("oct-precision", help="the OCT precision test of 7.1.1 on synthetic scans")
-    op.add_argument("--n", type=int, default=30, help="number of scans")
+    op.add_argument("--n", type=int, default=30, help="number of scans (2 to 10,000)")
     op.add_argument("--seed", type=seed, default=0, help="seed of the scan noise")
     op.add_argument("--phi-deg", type=float, default=67.0, help="tool axis angle to the lens axis [deg]")
     op.add_argument("--tip-model", choices=["thesis", "hemisphere"], default="hemisphere",

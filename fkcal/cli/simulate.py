@@ -46,6 +46,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                               cmm=args.cmm, cartridge=args.cartridge, keep_volumes=args.keep_volumes,
                               poses=args.poses, tip_model=args.tip_model, background=args.background)
     if args.keep_volumes and args.cmm == "oct":
+        from sim.studies.output import check_output_folder
+
+        check_output_folder(args.out, args.force, () if args.poses is None else (args.poses,))  # before the estimate
         n, size = keep_volumes_estimate(options)
         print(f"--keep-volumes: at least {n} scans of ~{size / n / 1e6:.0f} MB each, ~{size / 1e9:.1f} GB "
               f"in {args.out}/volumes/ (more for candidates the device rejects)", file=sys.stderr, flush=True)

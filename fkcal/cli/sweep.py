@@ -5,7 +5,10 @@ from __future__ import annotations
 import argparse
 import os
 
-from fkcal.cli.common import UsageError, positive_int
+from fkcal.cli.common import UsageError, bounded_int, positive_int
+
+MAX_SEEDS = 10_000  # seeds of one sweep
+MAX_POINTS = 10_000  # calibration or validation points per seed
 
 DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d")  # sim.studies.sweep.DESIGNS (tested)
 
@@ -17,6 +20,8 @@ def _ns(text: str) -> tuple[int, ...]:
         raise UsageError(f"--n: expected comma-separated whole numbers, got {text!r}") from None
     if any(n < 1 for n in ns):
         raise UsageError(f"--n: expected whole numbers >= 1, got {text!r}")
+    if max(ns) > MAX_POINTS:
+        raise UsageError(f"--n: {max(ns)} calibration points is not a plausible run; at most {MAX_POINTS}")
     return ns
 
 
@@ -43,7 +48,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             if n != "crossover_n" and e.get("n_pairs"):
                 print(f"{design} vs random, N = {n}: median e_w ratio {e['median_ratio']:.3f}, "
                       f"{e['wins']}/{e['n_pairs']} seeds better, Wilcoxon p {e['wilcoxon_p']:.3g}")
-    print(f"{summary['n_rows']} rows in {args.out}/results.csv; report: {args.out}/report.html")
+    print(f"{summary['n_rows']} rows of these seeds, designs and N used from {args.out}/results.csv; "
+          f"report: {args.out}/report.html")
     if args.update_baseline:
         from sim.studies.regression import write_baseline
 
@@ -77,14 +83,15 @@ def register(sub) -> None:
     s.add_argument("--out", required=True, help="results folder (a rerun resumes it)")
     s.add_argument("--design", default="random,d-optimal", help=f"methods, from {', '.join(DESIGNS)}")
     s.add_argument("--n", default="6,8,10,15,20,30,45,60", help="numbers of calibration points")
-    s.add_argument("--seeds", type=positive_int, default=20, help="seeds 0..K-1, one world each")
+    s.add_argument("--seeds", type=bounded_int(MAX_SEEDS, "seeds"), default=20, help="seeds 0..K-1, one world each")
     s.add_argument("--calibration", choices=["full", "partial"], default="full",
                    help="full (7.1) or partial: links 3-4 after the tool exchange, from the seed's full "
                         "calibration (7.2)")
     s.add_argument("--cmm", choices=["ideal-pz", "oct"], default="ideal-pz",
                    help="ideal-pz: the OCT's precision figures as Gaussian noise, or rendered OCT scans")
     s.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default")
-    s.add_argument("--n-validation", type=positive_int, default=60, help="validation points per seed")
+    s.add_argument("--n-validation", type=bounded_int(MAX_POINTS, "validation points"), default=60,
+                   help="validation points per seed")
     s.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="local processes")
     s.add_argument("--scheduler", help="a Dask distributed scheduler, tcp://HOST:8786 (extra: cluster)")
     s.add_argument("--update-baseline", action="store_true",

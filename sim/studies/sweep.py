@@ -457,10 +457,16 @@ def _execute(options: SweepOptions, tasks: list[tuple]) -> Iterable[list[dict]]:
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")  # no forked MuJoCo or BLAS state
+    from concurrent.futures.process import BrokenProcessPool
+
     with concurrent.futures.ProcessPoolExecutor(max_workers=min(options.workers, len(tasks)), mp_context=ctx) as pool:
         futures = [pool.submit(run_task, options, *t) for t in tasks]
-        for fut in concurrent.futures.as_completed(futures):
-            yield fut.result()
+        try:
+            for fut in concurrent.futures.as_completed(futures):
+                yield fut.result()
+        except BrokenProcessPool:
+            raise SweepError("a sweep worker process died (killed, or out of memory?); the finished rows are "
+                             "kept: rerun the same command to resume") from None
 
 
 # ----------------------------------------------------------------------------- statistics
