@@ -571,13 +571,17 @@ def _reanalyze(
     idx = layout.index
     r, J = model.jacobian(first.beta)  # whitened, all columns
     free_cols = [idx[n] for n in free]
-    notes, refreed = [], []
+    notes: list[str] = []
+    refreed: list[str] = []
     s2 = max(variance_factor, 1.0) if math.isfinite(variance_factor) else 1.0
     for n in candidates:
         if n in still:
             continue
-        # Scaled CRB (3.39) with only this candidate freed.
-        Js = J[:, free_cols + [idx[n]]]
+        # Scaled CRB (3.39) with this candidate freed besides those already freed again: tested one
+        # at a time against the free set alone, d2, d3, d4 of parallel axes each passed (2.9e3) and
+        # together were ill-conditioned (9e11).
+        cols = free_cols + [idx[m] for m in refreed]
+        Js = J[:, cols + [idx[n]]]
         Js = Js / np.linalg.norm(Js, axis=0)
         _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
         if sv[-1] < TOL_SINGULAR * sv[0]:
@@ -585,15 +589,17 @@ def _reanalyze(
         scrb = float(np.sum(Vt[:, -1] ** 2 / sv**2))  # from the SVD: inv(J_s^T J_s) squares the condition
         if not scrb < SCALED_CRB_WARNING:
             continue
-        delta, _ = _linear_deviation(J, r, free_cols, idx[n])
+        delta, _ = _linear_deviation(J, r, cols, idx[n])
         b = abs(float(first.beta[idx[n]] + delta - nominal[idx[n]]))
         with np.errstate(invalid="ignore"):  # analyze's CRB of a near-singular set: only (3.50) is used here
-            vb = analyze(model, first.beta, free + [n], joint_sigma=joint_sigma, bias_bounds={n: b}).variance_bias
+            vb = analyze(model, first.beta, free + refreed + [n], joint_sigma=joint_sigma,
+                         bias_bounds={n: b}).variance_bias
         vb_value = vb.value if vb is not None else 0.0
         if vb_value > s2:
             refreed.append(n)
+            how = "as redundant" if n in report.redundant else "as a member of a dependent group"
             notes.append(
-                f"{n} freed again: fixed at nominal as a member of a dependent group, but identifiable at the "
+                f"{n} freed again: fixed at nominal {how}, but identifiable at the "
                 f"estimate (scaled CRB {scrb:.3g} < {SCALED_CRB_WARNING:g}; variance-bias test (3.50) "
                 f"{vb_value:.3g} > {s2:.3g}: fixing it would not lower the MSE)"
             )

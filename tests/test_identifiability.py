@@ -603,3 +603,23 @@ def test_a_parameter_redundant_only_at_nominal_is_freed_again_at_the_estimate():
     result = calibrate(robot, data, CalibrationOptions(fix="auto"))
     assert {"theta6", "alpha6", "theta7"} <= set(result.refreed), result.refreed
     assert result.variance_factor < 1.2 and result.chi2_p > 1e-3
+
+
+def test_parameters_freed_again_are_conditioned_together():
+    """SO-101's parallel joints 2-4: d2, d3 and d4 each passed the re-analysis' conditioning
+    test against the free set alone (scaled CRB 2.9e3), were freed together, and the same
+    result then called them ill-conditioned (9e11, sigmas of 1.3 m: the identifiability audit).
+    Each candidate is now tested with the ones already freed."""
+    from pathlib import Path
+
+    from calib.data import load_measurements
+    from calib.identify import SCALED_CRB_WARNING, CalibrationOptions, calibrate
+    from calib.robot import load_robot
+
+    here = Path(__file__).parent / "data" / "so101_parallel"
+    robot = load_robot(here / "robot.toml")
+    result = calibrate(robot, load_measurements(here / "cal.csv", robot), CalibrationOptions(fix="auto"))
+    assert result.refreed, "the re-analysis frees something here"
+    for n in result.refreed:
+        assert result.conditioning["scaled_crb"][n] < SCALED_CRB_WARNING, (n, result.conditioning["scaled_crb"][n])
+    assert not [w for w in result.warnings if w.startswith("ill-conditioned")], result.warnings
