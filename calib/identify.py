@@ -58,7 +58,7 @@ from calib.registration import Registration
 from calib.robot import Robot
 from calib.robust import RobustSolve, check_loss, effective_cost, robust_solve
 from calib.solvers import SolveResult, SolverOptions, Status
-from calib.tilt import ParallelTilt, tilt_tests
+from calib.tilt import ParallelTilt, parallel_pairs, tilt_tests
 from calib.uncertainty import CrossValidation, Refit, diagnose, json_std, scheme_callables
 
 SCHEMES = ("nested", "generic")
@@ -733,10 +733,10 @@ def calibrate(
             warnings += notes
     beta, sol, robust = solved.beta, solved.sol, solved.robust
     spec = replace(spec, free_idx=free_idx)
-    poses = model.poses(beta[: model.n_kin], twists=True)  # one chain walk for the prediction and J
+    # One chain walk for the prediction, J and the parallel pairs' tilt test.
+    poses = model.poses(beta[: model.n_kin], twists=True, frames=bool(parallel_pairs(robot)))
     pred = model.predict(beta, poses)
     r_final, J = model.jacobian(beta, free_idx, poses)
-    del poses
     # Under a robust loss the weighted cost is not the noise's: the M-estimator's (Huber 1981).
     cost = sol.cost if options.loss == "linear" else effective_cost(r_final, r_final.size // data.n_poses, r_eff,
                                                                      options.loss, robust.k)
@@ -757,7 +757,8 @@ def calibrate(
     if held_unc is not None:  # as std: the held parameters' prior uncertainty added
         std_sandwich = held_unc.std_with(free, std_sandwich)
         std_bootstrap = None if std_bootstrap is None else held_unc.std_with(free, std_bootstrap)
-    tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights))
+    tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights, poses))
+    del poses
     warnings += [t.warning() for t in tilts if t.significant]
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free)
     if suspected and diag.outliers and options.loss == "linear":

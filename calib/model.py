@@ -139,9 +139,10 @@ class CalibrationModel:
         return self._y.size
 
     # ------------------------------------------------------------------ poses
-    def poses(self, beta_kin: np.ndarray, twists: bool = False) -> ToolPoses:
+    def poses(self, beta_kin: np.ndarray, twists: bool = False, frames: bool = False) -> ToolPoses:
         d = self.data
-        return tool_poses(self.robot, beta_kin, d.q, d.tau, d.tool, parameter_twists=twists, axis_twists=self.nd > 0)
+        return tool_poses(self.robot, beta_kin, d.q, d.tau, d.tool, parameter_twists=twists, axis_twists=self.nd > 0,
+                          frames=frames)
 
     def _axes(self, R: np.ndarray) -> np.ndarray:
         return np.swapaxes(R[:, :, self._axis_cols], 1, 2)  # (N, nd, 3)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calib.kinematics import cross0, tool_poses
+from calib.kinematics import ToolPoses, cross0, tool_poses
 from calib.model import CalibrationModel, euler_axes
 from calib.robot import Robot
 
@@ -75,7 +75,9 @@ def parallel_pairs(robot: Robot) -> list[int]:
     return out
 
 
-def tilt_columns(model: CalibrationModel, beta: np.ndarray, joints: list[int]) -> np.ndarray:
+def tilt_columns(
+    model: CalibrationModel, beta: np.ndarray, joints: list[int], poses: ToolPoses | None = None
+) -> np.ndarray:
     """Whitened Jacobian columns of the tilts about y_i (Hayati's beta_i) of DH frames i.
 
     A tilt of frame i about its y axis through its origin turns everything after it: the
@@ -86,6 +88,7 @@ def tilt_columns(model: CalibrationModel, beta: np.ndarray, joints: list[int]) -
         model: The calibration model.
         beta: Full parameter vector, shape (n_all,).
         joints: The frames i (1-based, < h).
+        poses: ``tool_poses(..., frames=True)`` of the data at ``beta`` if the caller has them.
 
     Returns:
         df/dbeta_i / sigma, pose-major rows as :meth:`CalibrationModel.jacobian`'s, shape (m, k).
@@ -93,7 +96,8 @@ def tilt_columns(model: CalibrationModel, beta: np.ndarray, joints: list[int]) -
     n_kin = model.n_kin
     d = model.data
     R_mb, _ = euler_axes(model.robot.measurement.euler, beta[n_kin + 3 :])
-    poses = tool_poses(model.robot, beta[:n_kin], d.q, d.tau, d.tool, frames=True)
+    if poses is None or poses.frame_y is None:
+        poses = tool_poses(model.robot, beta[:n_kin], d.q, d.tau, d.tool, frames=True)
     assert poses.frame_y is not None and poses.frame_o is not None
     nd = model.nd
     u_b = np.swapaxes(poses.R[:, :, list(model.robot.measurement.kind.axis_columns)], 1, 2)  # (N, nd, 3)
@@ -113,6 +117,7 @@ def tilt_tests(
     r: np.ndarray,
     J: np.ndarray,
     weights: np.ndarray | None = None,
+    poses: ToolPoses | None = None,
 ) -> list[ParallelTilt]:
     """The score test of every parallel pair's tilt at the estimate.
 
@@ -122,6 +127,7 @@ def tilt_tests(
         r: Whitened residual at ``beta`` (generic scheme), shape (m,).
         J: Whitened Jacobian of the free parameters at ``beta``, shape (m, n).
         weights: IRLS weights per pose, shape (N,), or None.
+        poses: The data's tool poses at ``beta`` with frames, if the caller has them.
 
     Returns:
         One :class:`ParallelTilt` per parallel pair (none without parallel pairs or
@@ -131,7 +137,7 @@ def tilt_tests(
     m, n = J.shape
     if not pairs or m <= n:
         return []
-    g_all = tilt_columns(model, beta, pairs)
+    g_all = tilt_columns(model, beta, pairs, poses)
     N = model.data.n_poses
     rw, Jw = r, J
     if weights is not None:
@@ -139,13 +145,18 @@ def tilt_tests(
         rw, Jw, g_all = sw * r, sw[:, None] * J, sw[:, None] * g_all
     S = float(rw @ rw)
     s2 = S / (m - n)
+    # The projection on J's columns, from the normal equations of the unit-norm columns (their
+    # condition is the square root of the largest scaled CRB; a tenth of lstsq's time).
+    norms = np.linalg.norm(Jw, axis=0)
+    norms[norms == 0] = 1.0
+    Js = Jw / norms
     try:
-        coef = np.linalg.lstsq(Jw, g_all, rcond=None)[0]
-    except np.linalg.LinAlgError:
-        return []
+        coef = np.linalg.solve(Js.T @ Js, Js.T @ g_all)
+    except np.linalg.LinAlgError:  # a singular free set: the minimum-norm projection
+        coef = np.linalg.lstsq(Js, g_all, rcond=None)[0]
     out = []
     for k, i in enumerate(pairs):
-        g = g_all[:, k] - Jw @ coef[:, k]
+        g = g_all[:, k] - Js @ coef[:, k]
         gg = float(g @ g)
         if not gg > 1e-12 * float(g_all[:, k] @ g_all[:, k]):  # the model mimics it: nothing is missing
             continue
