@@ -20,8 +20,7 @@ row and data rows, with the leniency of files from other tools.
 from __future__ import annotations
 
 import csv
-import io
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 from calib.errors import CalibError, DataError
@@ -72,7 +71,7 @@ def read_table(
         error: an empty file, or a row with another number of fields than the header;
             and what ``check_header`` raises.
     """
-    reader = csv.reader(io.StringIO(text.removeprefix("\ufeff")), skipinitialspace=True, strict=True)
+    reader = csv.reader(_lines(text.removeprefix("\ufeff")), skipinitialspace=True, strict=True)
     comment: list[str] | None = None
     header: list[str] | None = None
     rows: list[list[str]] = []
@@ -127,6 +126,17 @@ def missing_column(header: list[str], name: str) -> str:
     if name.lower() in folded:
         return f" (the header has '{folded[name.lower()]}': column names are case-sensitive)"
     return ""
+
+
+def _lines(text: str) -> Iterator[str]:
+    """The text's lines with their ``\\n``, one at a time: ``io.StringIO`` would hold a copy
+    of four bytes a character (230 MB for 200,000 rows) while the rows are parsed."""
+    start = 0
+    while (end := text.find("\n", start)) >= 0:
+        yield text[start : end + 1]
+        start = end + 1
+    if start < len(text):
+        yield text[start:]
 
 
 def _csv_problem(message: str) -> str:

@@ -207,7 +207,10 @@ def read_text_file(path: str | Path, error: type[CalibError] = DataError) -> str
         line = raw.count(b"\n", 0, err.start) + 1
         raise error(f"{path}: cannot read (row {line} is not UTF-8 text: byte 0x{raw[err.start]:02x}; save the file "
                     "as UTF-8, a spreadsheet's \"CSV UTF-8\")") from None
-    return text.replace("\r\n", "\n").replace("\r", "\n")  # as read_text's universal newlines
+    del raw  # a copy of the file fewer at the peak (200,000 rows: ~50 MB)
+    if "\r" in text:  # as read_text's universal newlines, without two more copies for a plain file
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    return text
 
 
 def csv_index(cell: str) -> int:

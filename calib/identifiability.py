@@ -124,16 +124,23 @@ class IdentifiabilityReport:
         }
 
 
-def whitened_jacobian(model: CalibrationModel, beta: np.ndarray, joint_sigma: np.ndarray | None = None) -> np.ndarray:
-    """V_e^-1/2 J of every parameter (3.3, 3.34), shape (m, n).
+def whitened_jacobian(
+    model: CalibrationModel,
+    beta: np.ndarray,
+    joint_sigma: np.ndarray | None = None,
+    columns: np.ndarray | None = None,
+) -> np.ndarray:
+    """V_e^-1/2 J of the parameters (3.3, 3.34), shape (m, n).
 
     Args:
         model: The calibration model.
         beta: Parameter vector at which to evaluate (nominal, or identified).
         joint_sigma: Encoder noise per joint, shape (h,) [rad or m]; V_e = V_y + J_x V_x J_x^T
             (2.10, 3.3) when given, V_y alone otherwise.
+        columns: Indices of the parameters wanted (default all): built alone, not cut from the
+            full matrix (a copy of 180 MB at 200,000 P rows).
     """
-    _, J = model.jacobian(beta)  # already V_y^-1/2 J
+    _, J = model.jacobian(beta, columns)  # already V_y^-1/2 J
     if joint_sigma is None:
         return J
     Jx = joint_jacobian(model, beta) / model.sigma[:, None]  # V_y^-1/2 J_x
@@ -169,11 +176,58 @@ def joint_jacobian(model: CalibrationModel, beta: np.ndarray, poses: ToolPoses |
     return np.stack(blocks, axis=1).reshape(model.m, -1)
 
 
+ANALYSIS_CHUNK_POSES = 16384
+"""Poses whose whitened Jacobian :func:`whitened_r_factor` builds at once: the model's
+Jacobian of 200,000 P poses with its twists is ~700 MB at its peak, a chunk's ~60 MB."""
+
+
+def whitened_r_factor(
+    model: CalibrationModel,
+    beta: np.ndarray,
+    joint_sigma: np.ndarray | None = None,
+    columns: np.ndarray | None = None,
+) -> np.ndarray:
+    """R of the whitened Jacobian (:func:`whitened_jacobian`), built a chunk of poses at a time.
+
+    J's rows are pose blocks, whitened pose by pose, so J of all poses is the stack of the
+    chunks' and its R that of their R factors stacked (:func:`r_factor`): the analysis needs
+    only inner products of J's columns, and never holds J.
+
+    Returns:
+        R, shape (min(m, n), n).
+    """
+    N = model.data.n_poses
+    if N <= ANALYSIS_CHUNK_POSES:
+        return r_factor(whitened_jacobian(model, beta, joint_sigma, columns))
+    R: np.ndarray | None = None
+    for start in range(0, N, ANALYSIS_CHUNK_POSES):
+        part = CalibrationModel(model.robot, model.data.subset(np.arange(start, min(N, start + ANALYSIS_CHUNK_POSES))),
+                                check=False)
+        Jk = whitened_jacobian(part, beta, joint_sigma, columns)
+        R = r_factor(Jk if R is None else np.vstack([R, Jk]))
+    assert R is not None
+    return R
+
+
+QR_CHUNK_ROWS = 1 << 16
+"""Rows of J factored at once by :func:`r_factor` (~20 MB at n = 40)."""
+
+
 def r_factor(J: np.ndarray) -> np.ndarray:
-    """R of J = Q R, shape (min(m, n), n): same column inner products as J (m, n)."""
-    if J.shape[0] <= J.shape[1] or J.shape[1] == 0:
+    """R of J = Q R, shape (min(m, n), n): same column inner products as J (m, n).
+
+    Tall J is factored a block of :data:`QR_CHUNK_ROWS` rows at a time, each R stacked on
+    the next block (R of [R_k; J_k+1] is R of the rows so far, up to the signs of its rows,
+    which no inner product sees): LAPACK's copy and workspace are a block's, not J's
+    (180 MB each at 200,000 P rows).
+    """
+    m, n = J.shape
+    if m <= n or n == 0:
         return J.copy()  # already no taller than wide: nothing to gain
-    R: np.ndarray = np.linalg.qr(J, mode="r")  # type: ignore[assignment]  # mode="r" returns R alone
+    step = max(QR_CHUNK_ROWS, 4 * n)
+    R: np.ndarray = np.linalg.qr(J[:step], mode="r")  # type: ignore[assignment]  # mode="r" returns R alone
+    for start in range(step, m, step):
+        R = np.linalg.qr(np.vstack([R, J[start : start + step]]), mode="r")  # type: ignore[assignment]
     return R
 
 
@@ -212,13 +266,12 @@ def analyze(
     layout = model.layout
     idx = layout.index
     free_idx = layout.indices(free)
-    Jw = whitened_jacobian(model, beta, joint_sigma)[:, free_idx]
-    norms = np.linalg.norm(Jw, axis=0)
+    Rw = whitened_r_factor(model, beta, joint_sigma, free_idx)  # R of the tall whitened Jacobian
+    norms = np.linalg.norm(Rw, axis=0)  # J's column norms
     redundant_mask = norms <= TOL_REDUNDANT * max(norms.max(), np.finfo(float).tiny)
     redundant = {free[k]: _redundant_cause(model, beta, free[k]) for k in np.flatnonzero(redundant_mask)}
     keep = [k for k in range(len(free)) if not redundant_mask[k]]
     names = [free[k] for k in keep]
-    Rw = r_factor(Jw)  # one QR of the tall whitened Jacobian; all SVDs below are n x n
     Js = Rw[:, keep] / norms[keep]  # R factor of J_s (3.34), D = column norms (3.32)
     if Js.shape[1] > 0:
         _, S, Vt = np.linalg.svd(Js, full_matrices=Js.shape[0] < Js.shape[1])

@@ -734,9 +734,11 @@ def calibrate(
     beta, sol, robust = solved.beta, solved.sol, solved.robust
     spec = replace(spec, free_idx=free_idx)
     # One chain walk for the prediction, J and the parallel pairs' tilt test.
-    poses = model.poses(beta[: model.n_kin], twists=True, frames=bool(parallel_pairs(robot)))
+    poses = model.poses(beta[: model.n_kin], twists=True, frames=tuple(parallel_pairs(robot)))
     pred = model.predict(beta, poses)
     r_final, J = model.jacobian(beta, free_idx, poses)
+    tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights, poses))
+    del poses  # the twists are (3, n_kin, N) twice: not alive through the statistics
     # Under a robust loss the weighted cost is not the noise's: the M-estimator's (Huber 1981).
     cost = sol.cost if options.loss == "linear" else effective_cost(r_final, r_final.size // data.n_poses, r_eff,
                                                                      options.loss, robust.k)
@@ -757,8 +759,6 @@ def calibrate(
     if held_unc is not None:  # as std: the held parameters' prior uncertainty added
         std_sandwich = held_unc.std_with(free, std_sandwich)
         std_bootstrap = None if std_bootstrap is None else held_unc.std_with(free, std_bootstrap)
-    tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights, poses))
-    del poses
     warnings += [t.warning() for t in tilts if t.significant]
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free)
     if suspected and diag.outliers and options.loss == "linear":

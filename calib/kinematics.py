@@ -61,9 +61,9 @@ class ToolPoses:
         omega_q, v_q: Joint-variable twists, shape (N, 3, h): dp = omega x p + v,
             du = omega x u. The twist of a torque tau_i is C_i times that of q_i.
             None unless requested.
-        frame_y, frame_o: y axis and origin of every DH frame i = 1..h (after joint i's
+        frame_y, frame_o: y axis and origin of the requested DH frames i (after joint i's
             A_i, before an extended last link's b and beta), component-major, shape
-            (3, h, N) [-, m]. None unless requested.
+            (3, k, N) [-, m] for k frames. None unless requested.
     """
 
     p: np.ndarray
@@ -90,7 +90,7 @@ def tool_poses(
     parameter_twists: bool = False,
     axis_twists: bool = True,
     joint_twists: bool = False,
-    frames: bool = False,
+    frames: tuple[int, ...] = (),
 ) -> ToolPoses:
     """Tool poses T_base_tool of N configurations (thesis 5.11 and the tool transform).
 
@@ -105,7 +105,8 @@ def tool_poses(
         axis_twists: With parameter_twists, also their rotations ``omega_c`` (what tool
             axes need; a P-type model can skip them).
         joint_twists: Also return the twists of every joint variable.
-        frames: Also return every DH frame's y axis and origin (``frame_y``, ``frame_o``).
+        frames: DH frames i (1-based) whose y axis and origin to return too (``frame_y``,
+            ``frame_o``, in this order).
 
     Returns:
         The tool poses in the base frame.
@@ -132,8 +133,9 @@ def tool_poses(
         omega_q = np.zeros((3, h, N))
         v_q = np.zeros((3, h, N))
     if frames:
-        frame_y = np.empty((3, h, N))
-        frame_o = np.empty((3, h, N))
+        slot = {f - 1: k for k, f in enumerate(frames)}  # joint index -> column of frame_y / frame_o
+        frame_y = np.empty((3, len(frames), N))
+        frame_o = np.empty((3, len(frames), N))
     # Every joint's rotation about z_{i-1} at once: q_i + theta_i (+ C_i tau_i), shape (h, N).
     beta_arr = np.asarray(beta_kin, dtype=float)
     angles = (qT if structure.all_revolute else np.where(structure.revolute[:, None], qT, 0.0)) + beta_arr[
@@ -169,9 +171,9 @@ def tool_poses(
         v *= complex(math.cos(alpha), -math.sin(alpha))
         w.imag = v.real
         k += 4
-        if frames:
-            frame_y[:, i] = w.imag
-            frame_o[:, i] = o
+        if frames and i in slot:
+            frame_y[:, slot[i]] = w.imag
+            frame_o[:, slot[i]] = o
         if joint.extended:
             b, beta = b_kin[k], b_kin[k + 1]
             o = o + b * v.real  # b: translation along y

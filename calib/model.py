@@ -139,7 +139,7 @@ class CalibrationModel:
         return self._y.size
 
     # ------------------------------------------------------------------ poses
-    def poses(self, beta_kin: np.ndarray, twists: bool = False, frames: bool = False) -> ToolPoses:
+    def poses(self, beta_kin: np.ndarray, twists: bool = False, frames: tuple[int, ...] = ()) -> ToolPoses:
         d = self.data
         return tool_poses(self.robot, beta_kin, d.q, d.tau, d.tool, parameter_twists=twists, axis_twists=self.nd > 0,
                           frames=frames)

@@ -88,7 +88,7 @@ def tilt_columns(
         model: The calibration model.
         beta: Full parameter vector, shape (n_all,).
         joints: The frames i (1-based, < h).
-        poses: ``tool_poses(..., frames=True)`` of the data at ``beta`` if the caller has them.
+        poses: ``tool_poses(..., frames=tuple(joints))`` of the data at ``beta`` if the caller has them.
 
     Returns:
         df/dbeta_i / sigma, pose-major rows as :meth:`CalibrationModel.jacobian`'s, shape (m, k).
@@ -96,15 +96,15 @@ def tilt_columns(
     n_kin = model.n_kin
     d = model.data
     R_mb, _ = euler_axes(model.robot.measurement.euler, beta[n_kin + 3 :])
-    if poses is None or poses.frame_y is None:
-        poses = tool_poses(model.robot, beta[:n_kin], d.q, d.tau, d.tool, frames=True)
+    if poses is None or poses.frame_y is None or poses.frame_y.shape[1] != len(joints):
+        poses = tool_poses(model.robot, beta[:n_kin], d.q, d.tau, d.tool, frames=tuple(joints))
     assert poses.frame_y is not None and poses.frame_o is not None
     nd = model.nd
     u_b = np.swapaxes(poses.R[:, :, list(model.robot.measurement.kind.axis_columns)], 1, 2)  # (N, nd, 3)
     N = poses.p.shape[0]
     G = np.empty((N, 1 + nd, 3, len(joints)))
-    for k, i in enumerate(joints):
-        y, o = poses.frame_y[:, i - 1], poses.frame_o[:, i - 1]  # (3, N): frame i
+    for k in range(len(joints)):
+        y, o = poses.frame_y[:, k], poses.frame_o[:, k]  # (3, N): frame joints[k]
         G[:, 0, :, k] = (R_mb @ cross0(y, poses.p.T - o)).T
         for a in range(nd):
             G[:, 1 + a, :, k] = (R_mb @ cross0(y, u_b[:, a].T)).T
@@ -146,17 +146,18 @@ def tilt_tests(
     S = float(rw @ rw)
     s2 = S / (m - n)
     # The projection on J's columns, from the normal equations of the unit-norm columns (their
-    # condition is the square root of the largest scaled CRB; a tenth of lstsq's time).
-    norms = np.linalg.norm(Jw, axis=0)
+    # condition is the square root of the largest scaled CRB; a tenth of lstsq's time), scaled
+    # in the n x n products so that no (m, n) copy of J is made (100 MB at 10^5 poses).
+    A = Jw.T @ Jw
+    norms = np.sqrt(np.diag(A))
     norms[norms == 0] = 1.0
-    Js = Jw / norms
     try:
-        coef = np.linalg.solve(Js.T @ Js, Js.T @ g_all)
+        coef = np.linalg.solve(A / np.outer(norms, norms), (Jw.T @ g_all) / norms[:, None]) / norms[:, None]
     except np.linalg.LinAlgError:  # a singular free set: the minimum-norm projection
-        coef = np.linalg.lstsq(Js, g_all, rcond=None)[0]
+        coef = np.linalg.lstsq(Jw, g_all, rcond=None)[0]
     out = []
     for k, i in enumerate(pairs):
-        g = g_all[:, k] - Js @ coef[:, k]
+        g = g_all[:, k] - Jw @ coef[:, k]
         gg = float(g @ g)
         if not gg > 1e-12 * float(g_all[:, k] @ g_all[:, k]):  # the model mimics it: nothing is missing
             continue

@@ -623,3 +623,24 @@ def test_parameters_freed_again_are_conditioned_together():
     for n in result.refreed:
         assert result.conditioning["scaled_crb"][n] < SCALED_CRB_WARNING, (n, result.conditioning["scaled_crb"][n])
     assert not [w for w in result.warnings if w.startswith("ill-conditioned")], result.warnings
+
+
+def test_the_analysis_built_a_chunk_of_poses_at_a_time_is_the_same(rng, monkeypatch):
+    """The analysis needs only J's column inner products: J is built and factored a chunk of
+    poses at a time (200,000 P rows: `fkcal identifiability` 879 -> 464 MB). Same R^T R, same report."""
+    import calib.identifiability as ident
+
+    robot = random_robot(rng, n_tools=3)
+    model = make_model(robot, rng, n=90)
+    beta = initial_parameters(model)
+    js = np.full(robot.n_joints, 1e-4)
+    whole = ident.whitened_r_factor(model, beta, js)
+    report = analyze_all(model, beta)
+    monkeypatch.setattr(ident, "ANALYSIS_CHUNK_POSES", 16)
+    monkeypatch.setattr(ident, "QR_CHUNK_ROWS", 40)
+    chunked = ident.whitened_r_factor(model, beta, js)
+    G, Gc = whole.T @ whole, chunked.T @ chunked
+    assert np.abs(Gc - G).max() <= 1e-12 * np.abs(G).max()
+    again = analyze_all(model, beta)
+    assert again.suggested_fixed == report.suggested_fixed and again.dependent == report.dependent
+    np.testing.assert_allclose(again.singular_values, report.singular_values, rtol=1e-9, atol=1e-12)
