@@ -114,3 +114,12 @@ def test_a_dead_worker_is_a_clear_error(monkeypatch):
     options = sweep.SweepOptions(designs=("random",), ns=(6,), seeds=2, n_validation=5, workers=2)
     with pytest.raises(sweep.SweepError, match="a sweep worker process died"):
         list(sweep._execute(options, [(0, "random", (6,)), (1, "random", (6,))]))
+
+
+@pytest.mark.parametrize("option", ["--sweep-seeds", "--workers"])
+def test_scenario_ar607_refuses_the_iriss_sweep_options(tmp_path, capsys, option):
+    """They were ignored silently (while --cmm was refused)."""
+    assert main(["scenario", "ar607", "--quick", "--out", str(tmp_path / "s"), option, "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{option}: scenario ar607 runs no sweep" in err[0], err
+    assert not (tmp_path / "s").exists()

@@ -31,6 +31,7 @@ def test_designed_poses_are_measured_as_the_calibration_set(tmp_path, capsys):
     np.testing.assert_array_equal(measured.tool, designed.tool)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["options"]["poses"] == "poses.csv" and manifest["counts"]["calibration"] == 10
+    assert manifest["options"]["keep_volumes"] is False  # recorded (it was not: the bench audit)
     assert main(["calibrate", "--robot", str(out / "robot.toml"), "--data", str(out / "calibration.csv"),
                  "--validate", str(out / "validation.csv")]) == 0
     assert "validation" in capsys.readouterr().out

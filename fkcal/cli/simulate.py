@@ -66,6 +66,9 @@ def cmd_scenario(args: argparse.Namespace) -> int:
         return _scenario_iriss(args)
     if args.cmm is not None:
         raise UsageError("--cmm: scenario ar607 measures with the laser tracker; --cmm is for scenario iriss")
+    for option, value in (("--sweep-seeds", args.sweep_seeds), ("--workers", args.workers)):
+        if value is not None:  # was ignored silently
+            raise UsageError(f"{option}: scenario ar607 runs no sweep; {option} is for scenario iriss")
     from calib.units import format_table
     from sim.studies.scenario import ScenarioOptions, scenario_study
 
@@ -97,7 +100,7 @@ def _scenario_iriss(args: argparse.Namespace) -> int:
     from sim.studies.iriss import IrissScenarioOptions, scenario_iriss
 
     options = IrissScenarioOptions(seed=args.seed, quick=args.quick, cmm=args.cmm or "oct", unmodeled=args.unmodeled,
-                                   sweep_seeds=args.sweep_seeds, workers=args.workers)
+                                   sweep_seeds=args.sweep_seeds, workers=args.workers or os.cpu_count() or 1)
     summary, path = scenario_iriss(options, args.out, force=args.force)
     rows = []
     for table, label in (("table_7_3", "full"), ("table_7_5", "partial")):
@@ -155,6 +158,7 @@ def register(sub) -> None:
                     help="iriss: the measuring device (default oct: synthetic scans localized by the pipeline)")
     sc.add_argument("--sweep-seeds", type=positive_int, default=None,
                     help="iriss: seeds of the error-vs-N sweeps (default 20, 4 with --quick)")
-    sc.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="iriss: sweep processes")
+    sc.add_argument("--workers", type=positive_int, default=None,
+                    help="iriss: sweep processes (default: the CPU count)")
     sc.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
     sc.set_defaults(func=cmd_scenario)
