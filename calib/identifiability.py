@@ -23,7 +23,7 @@ J_c^T J_c = R_c^T R_c. The ~20 SVDs of the group analysis are then n x n.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -433,8 +433,29 @@ def _group_cause(model: CalibrationModel, names: tuple[str, ...], gimbal_lock: b
             causes.append(f"joint {i} never moves in the data (q{i} = {q[0, i - 1]:.6g} {unit} in every row): "
                           "its axis is not seen, its link is a fixed transform with too many parameters; move it")
     if not causes:
-        causes.append("no known structural case: practical non-identifiability; spread the poses and torques (5.3)")
+        causes.append(PRACTICAL_CAUSE)
     return "; ".join(causes)
+
+
+PRACTICAL_CAUSE = "no known structural case: practical non-identifiability; spread the poses and torques (5.3)"
+SYMMETRY_CAUSE = (
+    "a symmetry of the nominal geometry, not of these poses (any poses leave it: see structural_fixed), such as "
+    "a tool point on a joint's axis or intersecting axes; more poses do not help, the re-analysis at the estimate "
+    "(calibrate --fix auto) frees what the real robot's geometry breaks (5.3)"
+)
+
+
+def with_symmetry_causes(report: IdentifiabilityReport, structural: tuple[str, ...]) -> IdentifiabilityReport:
+    """``report`` with each group of no known case whose fixed members the structural analysis
+    (:func:`structural_suggested_fixed`) fixes too named a symmetry of the nominal geometry:
+    "spread the poses" is the wrong advice for those (the URDF audit: {d5, alpha5} and {theta5,
+    a5} of a UR5 whose tool0 lies on the last axis)."""
+    groups = []
+    for g in report.dependent:
+        if g.cause == PRACTICAL_CAUSE and g.fixed and set(g.fixed) <= set(structural):
+            g = DependentGroup(g.names, g.nullity, SYMMETRY_CAUSE, g.fixed)
+        groups.append(g)
+    return replace(report, dependent=tuple(groups))
 
 
 def _redundant_cause(model: CalibrationModel, beta: np.ndarray, name: str) -> str:

@@ -48,6 +48,7 @@ from calib.identifiability import (
     IdentifiabilityReport,
     analyze,
     structural_suggested_fixed,
+    with_symmetry_causes,
 )
 from calib.kinematics import ToolPoses, tool_poses
 from calib.metrics import residual_metrics
@@ -677,6 +678,8 @@ def calibrate(
     nominal = initial_parameters(model, nominal_poses)
     beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()
     fixed, report = select_fixed(model, beta0, options)
+    if report is not None:
+        report = with_symmetry_causes(report, structural)
     if report is not None and options.free is None and len(report.suggested_fixed) > len(structural):
         extra = [n for n in report.suggested_fixed if n not in structural]
         warnings.append(

@@ -318,3 +318,29 @@ def test_mjcf_tools_a_hair_off_the_flange_keep_their_pose(tmp_path):
             mujoco.mj_kinematics(m, data)
             assert np.abs(data.site_xpos[sid] - ref.p[n]).max() < TOL, tool.name
             assert np.abs(data.site_xmat[sid].reshape(3, 3) - ref.R[n]).max() < TOL, tool.name
+
+
+def test_a_tool_on_the_last_axis_is_named_a_symmetry_not_a_lack_of_poses(tmp_path, capsys):
+    """UR tool0 lies on the last axis: {d5, alpha5}, {theta5, a5}-like groups were "practical
+    non-identifiability; spread the poses", although any poses leave them (structural_fixed)."""
+    from conftest import urdf_measurements
+    from test_urdf import UR10E
+
+    from calib.data import measurements_to_csv
+
+    (tmp_path / "ur.urdf").write_text(UR10E)
+    assert main(["import-urdf", str(tmp_path / "ur.urdf"), "--base", "base_link", "--tip", "tool0",
+                 "--out", str(tmp_path / "r.toml")]) == 0
+    robot = load_robot(tmp_path / "r.toml")
+    from calib.urdf_import import import_urdf
+
+    names = import_urdf(tmp_path / "ur.urdf", "base_link", "tool0").joint_names
+    data = urdf_measurements(tmp_path / "ur.urdf", "base_link", "tool0", names, 60, 2e-5)
+    (tmp_path / "d.csv").write_text(measurements_to_csv(data, robot))
+    capsys.readouterr()
+    assert main(["identifiability", "--robot", str(tmp_path / "r.toml"), "--data", str(tmp_path / "d.csv"),
+                 "--json", str(tmp_path / "id.json")]) == 0
+    doc = json.loads((tmp_path / "id.json").read_text())
+    causes = [g["cause"] for g in doc["dependent"] if set(g["fixed"]) <= set(doc["structural_fixed"])]
+    assert causes and not [c for c in causes if "spread the poses" in c], doc["dependent"]
+    assert any("a symmetry of the nominal geometry" in c for c in causes), causes

@@ -224,7 +224,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     import numpy as np
 
     from calib.data import load_measurements
-    from calib.identifiability import analyze, structural_suggested_fixed
+    from calib.identifiability import analyze, structural_suggested_fixed, with_symmetry_causes
     from calib.identify import CalibrationOptions, check_joint_sigma, initial_parameters, select_fixed, spread_warning
     from calib.model import CalibrationModel
     from calib.robot import load_robot
@@ -251,7 +251,8 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
             what = "fixed" if name in fixed else "not a parameter of this robot"
             raise UsageError(f"--bias: '{name}' is {what}; the variance-bias test bounds free parameters "
                              f"({', '.join(free)})")
-    report = analyze(model, beta0, free, joint_sigma=joint_sigma, bias_bounds=bias)
+    structural = structural_suggested_fixed(model, free)
+    report = with_symmetry_causes(analyze(model, beta0, free, joint_sigma=joint_sigma, bias_bounds=bias), structural)
     print(f"robot {robot.name}: {data.n_poses} poses, measurement {robot.measurement.kind}, "
           f"{len(free)} parameters analysed", file=out)
     for name, cause in report.redundant.items():
@@ -264,7 +265,6 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     for note in report.notes:
         print(f"note: {note}", file=out)
     print("suggested fixed: " + (", ".join(report.suggested_fixed) or "none"), file=out)
-    structural = structural_suggested_fixed(model, free)
     if len(report.suggested_fixed) > len(structural):
         extra = [n for n in report.suggested_fixed if n not in structural]
         print(f"of them, {len(report.suggested_fixed) - len(structural)} by these data beyond the robot's structure "
