@@ -119,6 +119,39 @@ def effective_cost(r: np.ndarray, block: int, r_eff: int, loss: str, k: float) -
     return float(np.sum((w * s) ** 2)) / dpsi**2
 
 
+def m_estimator_bread(J: np.ndarray, r: np.ndarray, block: int, loss: str, k: float) -> np.ndarray:
+    """The M-estimator's bread: sum_i J_i^T (d psi / d r_i) J_i, shape (n, n).
+
+    psi(r) = w(s) r with s = ||r||, so d psi / d r = w I + s w'(s) u u^T (u = r / s) and the
+    bread is ``sum_i w_i J_i^T J_i + sum_i (w_i' / s_i) (J_i^T r_i)(J_i^T r_i)^T``. IRLS's
+    weighted normal matrix is its first term; the second (<= 0) is what a redescending loss
+    (Cauchy) takes away where the weights fall with s.
+
+    Args:
+        J: Whitened Jacobian at the estimate, shape (m, n), pose-major rows.
+        r: Whitened residual (unweighted), shape (m,).
+        block: Rows per pose.
+        loss: One of :data:`LOSSES`.
+        k: The loss scale [whitened units].
+    """
+    s = pose_norms(r, block)
+    w = loss_weights(s, loss, k)
+    z = (s / k) ** 2
+    if loss == "linear":
+        s_dw = np.zeros_like(s)
+    elif loss == "huber":
+        s_dw = np.where(s <= k, 0.0, -w)
+    elif loss == "cauchy":
+        s_dw = -2.0 * z * w**2
+    else:  # soft_l1
+        s_dw = -z * w**3
+    N = s.size
+    Jb = J.reshape(N, block, -1)
+    g = np.einsum("ijn,ij->in", Jb, r.reshape(N, block))  # J_i^T r_i, (N, n)
+    coef = np.where(s > 0, s_dw / np.maximum(s, np.finfo(float).tiny) ** 2, 0.0)  # w' / s = s w' / s^2
+    return np.einsum("i,ijn,ijm->nm", w, Jb, Jb) + (g * coef[:, None]).T @ g
+
+
 def pose_norms(r: np.ndarray, block: int) -> np.ndarray:
     """Per-pose norm of a pose-major whitened residual, shape (N,)."""
     return np.linalg.norm(np.asarray(r).reshape(-1, block), axis=1)

@@ -31,9 +31,11 @@ from calib.robust import (
     CHUNK_ROWS,
     OUTLIER_K,
     flag_outliers,
+    m_estimator_bread,
     normal_inverse,
     robust_solve,
     standardized_residuals,
+    threshold,
     weighted_normal_matrix,
     weighted_rows,
 )
@@ -484,7 +486,15 @@ def diagnose(
     groups = configurations(data.q)
     # One pass over J and one eigendecomposition for the sandwich, the null space and the leverage.
     normal = normal_inverse(weighted_normal_matrix(J, block, weights))
-    cov = sandwich_covariance(r, J, groups, block, weights, inverse=normal.inverse)
+    bread = normal.inverse
+    if spec.loss != "linear" and weights is not None:
+        # The M-estimator sandwich's bread takes psi' (the weights fall with s), not the IRLS
+        # normal matrix alone: for Cauchy its std was ~15 % low (the uncertainty audit).
+        B = m_estimator_bread(J, r, block, spec.loss, threshold(r_eff))
+        d = np.sqrt(np.where(np.diag(B) > 0, np.diag(B), 1.0))
+        if np.linalg.eigvalsh(B / np.outer(d, d)).min() > 0:  # else (heavy redescent) the IRLS bread
+            bread = normal_inverse(B).inverse
+    cov = sandwich_covariance(r, J, groups, block, weights, inverse=bread)
     # Unbounded variance: inf (JSON null); also for what the covariance's rule (3.43) finds.
     null = normal.null | np.isin(np.asarray(names), list(unidentifiable))
     std = np.where(null, math.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))

@@ -250,3 +250,29 @@ def test_a_robust_fit_s_sigma_is_the_noise_s_not_the_blunders(loss):
     assert np.allclose(ratio, ratio[0])  # one variance factor
     assert 0.8 < ratio[0] < 1.25, (ratio[0], res.variance_factor)
     assert 0.64 < res.variance_factor < 1.56
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy", "soft_l1"])
+def test_m_estimator_bread_is_the_derivative_of_the_estimating_equation(loss):
+    """The sandwich's bread is d/dx sum_i J_i^T psi(r_i(x)) (r = y - J x): checked against central
+    differences. IRLS's weighted normal matrix alone left out psi' and made the Cauchy
+    sandwich ~15 % low (the uncertainty audit: z-rms 1.16 -> 0.99 with blunders, 1.17 -> 1.01 clean)."""
+    from calib.robust import loss_weights, m_estimator_bread, pose_norms, threshold
+
+    rng = np.random.default_rng(5)
+    N, block, n = 40, 3, 5
+    J = rng.normal(size=(N * block, n))
+    y = rng.normal(size=N * block) * 2.0
+    y[:6] += 25.0  # two poses far out: every branch of the weights
+    k = threshold(block)
+
+    def F(x):
+        r = y - J @ x
+        w = np.repeat(loss_weights(pose_norms(r, block), loss, k), block)
+        return J.T @ (w * r)
+
+    x0 = rng.normal(size=n) * 0.1
+    eps = 1e-6
+    fd = np.column_stack([(F(x0 + eps * e) - F(x0 - eps * e)) / (2 * eps) for e in np.eye(n)])
+    B = m_estimator_bread(J, y - J @ x0, block, loss, k)
+    np.testing.assert_allclose(B, -fd, rtol=1e-5, atol=1e-6 * np.abs(B).max())

@@ -450,7 +450,12 @@ def test_sandwich_and_leverage_from_the_shared_inverse_equal_their_own():
     model = CalibrationModel(robot, data)
     r, J = model.jacobian(res.beta, np.array([res.names.index(n) for n in res.free]))
     cov = sandwich_covariance(r, J, configurations(data.q), 3, w)
-    assert [res.std_sandwich[n] for n in res.free] == np.sqrt(np.diag(cov)).tolist()
+    # The result's sandwich takes the M-estimator's bread (psi' included), the function's own the IRLS one.
+    from calib.robust import m_estimator_bread, threshold
+
+    bread = normal_inverse(m_estimator_bread(J, r, 3, "huber", threshold(3))).inverse
+    m_cov = sandwich_covariance(r, J, configurations(data.q), 3, w, bread)
+    assert [res.std_sandwich[n] for n in res.free] == np.sqrt(np.diag(m_cov)).tolist()
     t = standardized_residuals(r, J, 3, 3, w)
     assert [row["standardized_residual"] for row in res.rows] == t.tolist()
     inverse = normal_inverse(weighted_normal_matrix(J, 3, w)).inverse
