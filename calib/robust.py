@@ -85,6 +85,26 @@ def loss_weights(s: np.ndarray, loss: str, k: float) -> np.ndarray:
     return 1.0 / np.sqrt(1.0 + z)  # soft_l1
 
 
+def weights_and_slopes(r: np.ndarray, block: int, loss: str, k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pose: the norm s, the IRLS weight w(s) and s w'(s), each shape (N,).
+
+    ``s w'`` is 0 for linear and inside Huber's k, ``-w`` outside it (w = k / s), ``-2 z w^2``
+    for Cauchy and ``-z w^3`` for soft_l1 (z = s^2 / k^2).
+    """
+    s = pose_norms(r, block)
+    w = loss_weights(s, loss, k)
+    z = (s / k) ** 2
+    if loss == "linear":
+        s_dw = np.zeros_like(s)
+    elif loss == "huber":
+        s_dw = np.where(s <= k, 0.0, -w)
+    elif loss == "cauchy":
+        s_dw = -2.0 * z * w**2
+    else:  # soft_l1: w = (1 + z)^-1/2
+        s_dw = -z * w**3
+    return s, w, s_dw
+
+
 def effective_cost(r: np.ndarray, block: int, r_eff: int, loss: str, k: float) -> float:
     """The cost whose variance factor makes ``s^2 (J^T J)^-1`` an M-estimator's covariance.
 
@@ -104,17 +124,7 @@ def effective_cost(r: np.ndarray, block: int, r_eff: int, loss: str, k: float) -
         loss: One of :data:`LOSSES`.
         k: The loss scale [whitened units].
     """
-    s = pose_norms(r, block)
-    w = loss_weights(s, loss, k)
-    z = (s / k) ** 2
-    if loss == "linear":
-        s_dw = np.zeros_like(s)
-    elif loss == "huber":
-        s_dw = np.where(s <= k, 0.0, -w)  # w = k / s outside
-    elif loss == "cauchy":
-        s_dw = -2.0 * z * w**2
-    else:  # soft_l1: w = (1 + z)^-1/2
-        s_dw = -z * w**3
+    s, w, s_dw = weights_and_slopes(r, block, loss, k)
     dpsi = float(np.sum(r_eff * w + s_dw)) / (s.size * r_eff)
     return float(np.sum((w * s) ** 2)) / dpsi**2
 
@@ -134,17 +144,7 @@ def m_estimator_bread(J: np.ndarray, r: np.ndarray, block: int, loss: str, k: fl
         loss: One of :data:`LOSSES`.
         k: The loss scale [whitened units].
     """
-    s = pose_norms(r, block)
-    w = loss_weights(s, loss, k)
-    z = (s / k) ** 2
-    if loss == "linear":
-        s_dw = np.zeros_like(s)
-    elif loss == "huber":
-        s_dw = np.where(s <= k, 0.0, -w)
-    elif loss == "cauchy":
-        s_dw = -2.0 * z * w**2
-    else:  # soft_l1
-        s_dw = -z * w**3
+    s, w, s_dw = weights_and_slopes(r, block, loss, k)
     N = s.size
     Jb = J.reshape(N, block, -1)
     g = np.einsum("ijn,ij->in", Jb, r.reshape(N, block))  # J_i^T r_i, (N, n)
