@@ -660,10 +660,8 @@ def calibrate(
             f"({', '.join(t.name for t in robot.tools)}): is its tool column missing or misnamed?"
         )
     nominal_poses = model.poses(layout.nominal_kinematic(robot))
-    units = [spread_warning(robot, data, nominal_poses)]
-    if validation is not None:
-        units.append(spread_warning(robot, validation))
-    warnings += [u for u in units if u]
+    validation_unit = None if validation is None else spread_warning(robot, validation)
+    warnings += [u for u in (spread_warning(robot, data, nominal_poses), validation_unit) if u]
     # Checked before the automatic fixes too: they resolve dependencies, not missing data.
     pre_fixed = set(layout.parameter_set_fixed(options.params) if options.params else ())
     if isinstance(options.fix, tuple):
@@ -833,8 +831,8 @@ def calibrate(
         vmodel = CalibrationModel(robot, validation)
         residuals["validation"] = residual_metrics(vmodel.predict(beta), validation)
         v, c = residuals["validation"]["position_rms_m"], residuals["calibration"]["position_rms_m"]
-        unit_mistake = len(units) > 1 and units[1] is not None  # that says why already
-        if v > VALIDATION_MOVED_FACTOR * max(c, robot.measurement.sigma_p) and not unit_mistake:
+        # A unit mistake in the validation data says why already.
+        if v > VALIDATION_MOVED_FACTOR * max(c, robot.measurement.sigma_p) and validation_unit is None:
             warnings.append(
                 f"{validation.source}: validation rms {v * 1e3:.4g} mm is {v / max(c, robot.measurement.sigma_p):.0f} "
                 f"times the calibration's ({c * 1e3:.4g} mm): --validate predicts with this calibration's device "

@@ -54,9 +54,9 @@ def _compiler_drops(T: np.ndarray) -> bool:
     though it is not: a small offset or rotation that is not zero."""
     p = float(np.linalg.norm(T[:3, 3]))
     angle = float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-    small_p, small_r = p < SAMEFRAME_POSITION_M, angle < SAMEFRAME_ANGLE_RAD
-    exact = (p == 0.0 or not small_p) and (np.array_equal(T[:3, :3], np.eye(3)) or not small_r)
-    return (small_p or small_r) and not exact
+    small_offset = 0.0 < p < SAMEFRAME_POSITION_M
+    small_turn = angle < SAMEFRAME_ANGLE_RAD and not np.array_equal(T[:3, :3], np.eye(3))
+    return small_offset or small_turn
 
 
 def robot_to_mjcf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str:

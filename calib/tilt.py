@@ -27,6 +27,7 @@ import numpy as np
 from calib.kinematics import ToolPoses, cross0, tool_poses
 from calib.model import CalibrationModel, euler_axes
 from calib.robot import Robot
+from calib.robust import weighted_normal_matrix
 
 PARALLEL_SIN = 1e-3  # |sin alpha_i| below this in the robot file: axes i and i+1 parallel for DH
 SCORE_LIMIT = 25.0  # dS / s^2: chi-square(1) exceeds 25 with probability 6e-7
@@ -138,28 +139,28 @@ def tilt_tests(
     if not pairs or m <= n:
         return []
     g_all = tilt_columns(model, beta, pairs, poses)
-    N = model.data.n_poses
-    rw, Jw = r, J
-    if weights is not None:
-        sw = np.repeat(np.sqrt(np.asarray(weights, dtype=float)), m // N)
-        rw, Jw, g_all = sw * r, sw[:, None] * J, sw[:, None] * g_all
+    block = m // model.data.n_poses
+    # IRLS weights scale pose i's rows by sqrt(w_i); applied to r and g, and inside the n x n
+    # products for J, so that no (m, n) copy of J is made (100 MB at 10^5 poses).
+    sw = np.ones(m) if weights is None else np.repeat(np.sqrt(np.asarray(weights, dtype=float)), block)
+    rw, g_w = sw * r, sw[:, None] * g_all
     S = float(rw @ rw)
     s2 = S / (m - n)
     # The projection on J's columns, from the normal equations of the unit-norm columns (their
-    # condition is the square root of the largest scaled CRB; a tenth of lstsq's time), scaled
-    # in the n x n products so that no (m, n) copy of J is made (100 MB at 10^5 poses).
-    A = Jw.T @ Jw
+    # condition is the square root of the largest scaled CRB; a tenth of lstsq's time).
+    A = weighted_normal_matrix(J, block, weights)
     norms = np.sqrt(np.diag(A))
     norms[norms == 0] = 1.0
     try:
-        coef = np.linalg.solve(A / np.outer(norms, norms), (Jw.T @ g_all) / norms[:, None]) / norms[:, None]
+        b = J.T @ (sw[:, None] * g_w)  # (sqrt(W) J)^T sqrt(W) g
+        coef = np.linalg.solve(A / np.outer(norms, norms), b / norms[:, None]) / norms[:, None]
     except np.linalg.LinAlgError:  # a singular free set: the minimum-norm projection
-        coef = np.linalg.lstsq(Jw, g_all, rcond=None)[0]
+        coef = np.linalg.lstsq(sw[:, None] * J, g_w, rcond=None)[0]
     out = []
     for k, i in enumerate(pairs):
-        g = g_all[:, k] - Jw @ coef[:, k]
+        g = g_w[:, k] - sw * (J @ coef[:, k])
         gg = float(g @ g)
-        if not gg > 1e-12 * float(g_all[:, k] @ g_all[:, k]):  # the model mimics it: nothing is missing
+        if not gg > 1e-12 * float(g_w[:, k] @ g_w[:, k]):  # the model mimics it: nothing is missing
             continue
         gr = float(g @ rw)
         dS = gr * gr / gg

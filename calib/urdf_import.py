@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.errors import CalibError
-from calib.robot import MAX_ABS, Joint, MeasurementSpec, Robot, Tool
+from calib.robot import MAX_ABS, Joint, MeasurementSpec, Robot, Tool, transform_from_xyz_rpy
+from calib.rotations import rpy_from_matrix
 
 PARALLEL_TOL = 1e-9  # |z_{i-1} x z_i| below this: parallel axes [-]
 NEAR_PARALLEL_FACTOR = 100.0  # a common normal this many chain sizes away: axes nearly parallel
@@ -295,9 +296,6 @@ def _tidy(value: float) -> float:
 
 def _tidy_transform(T: np.ndarray) -> np.ndarray:
     """A tool transform, shape (4, 4), whose robot-file xyz and rpy are tidied (:func:`_tidy`)."""
-    from calib.robot import transform_from_xyz_rpy
-    from calib.rotations import rpy_from_matrix
-
     return transform_from_xyz_rpy([_tidy(float(v)) for v in T[:3, 3]],
                                   [_tidy(float(v)) for v in rpy_from_matrix(T[:3, :3])])
 

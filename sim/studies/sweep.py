@@ -18,7 +18,8 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -365,52 +366,57 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
         raise SweepError(f"--out {out}: not a sweep folder (no sweep.json) and not empty; a sweep resumes its own "
                          "folder only: give an empty or new --out")
     out.mkdir(parents=True, exist_ok=True)
-    lock = _lock(out)
-    results = out / "results.csv"
-    _repair(results)
-    done = {(r["seed"], r["design"], r["n"]) for r in read_results(results)}
-    tasks = []
-    for seed in range(options.seeds):
-        for design in options.designs:
-            missing = tuple(n for n in options.ns if (seed, design, n) not in done)
-            if missing:
-                tasks.append((seed, design, missing))
-    for k, rows in enumerate(_execute(options, tasks)):
-        if not settings_path.exists():  # bound once a row exists: a sweep that fails first binds nothing
-            atomic_write_text(settings_path, json_text("sweep-settings", {"settings": options.fixed_settings}))
-        _append(results, rows)
-        if progress:
-            progress(k + 1, len(tasks))
-    if not settings_path.exists():
-        atomic_write_text(settings_path, json_text("sweep-settings", {"settings": options.fixed_settings}))
-    every = sorted(read_results(results), key=_order)
-    rows = [r for r in every if r["design"] in options.designs and r["n"] in options.ns and r["seed"] < options.seeds]
-    atomic_write_text(results, ",".join(COLUMNS) + "\n" + "".join(_format(r) for r in every))
-    summary = summarize(rows, options)
-    write_sweep_report(summary, out)
-    lock.close()
+    with _lock(out):
+        results = out / "results.csv"
+        _repair(results)
+        done = {(r["seed"], r["design"], r["n"]) for r in read_results(results)}
+        tasks = []
+        for seed in range(options.seeds):
+            for design in options.designs:
+                missing = tuple(n for n in options.ns if (seed, design, n) not in done)
+                if missing:
+                    tasks.append((seed, design, missing))
+        for k, rows in enumerate(_execute(options, tasks)):
+            _bind(settings_path, options)  # once a row exists: a sweep that fails first binds nothing
+            _append(results, rows)
+            if progress:
+                progress(k + 1, len(tasks))
+        _bind(settings_path, options)
+        every = sorted(read_results(results), key=_order)
+        rows = [r for r in every
+                if r["design"] in options.designs and r["n"] in options.ns and r["seed"] < options.seeds]
+        atomic_write_text(results, ",".join(COLUMNS) + "\n" + "".join(_format(r) for r in every))
+        summary = summarize(rows, options)
+        write_sweep_report(summary, out)
     return summary
 
 
-def _lock(out: Path):
-    """An exclusive lock on the folder for this run (released when the process ends, however):
+def _bind(settings_path: Path, options: SweepOptions) -> None:
+    """Write the folder's ``sweep.json`` (its fixed settings) unless it has one."""
+    if not settings_path.exists():
+        atomic_write_text(settings_path, json_text("sweep-settings", {"settings": options.fixed_settings}))
+
+
+@contextmanager
+def _lock(out: Path) -> Iterator[None]:
+    """An exclusive lock on the folder for the block (released when the process ends, however):
     two sweeps appending to one results file would duplicate its rows.
 
     Raises:
         SweepError: another sweep holds it.
     """
-    fh = open(out / ".lock", "a")  # noqa: SIM115 - held for the run
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX: no lock, the reader drops duplicate rows
-        return fh
-    try:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        fh.close()
-        raise SweepError(f"--out {out}: another fkcal sweep is writing this folder; wait for it, or use another "
-                         "--out") from None
-    return fh
+    with open(out / ".lock", "a") as fh:
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX: no lock, the reader drops duplicate rows
+            yield
+            return
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise SweepError(f"--out {out}: another fkcal sweep is writing this folder; wait for it, or use another "
+                             "--out") from None
+        yield
 
 
 def _read_settings(path: Path) -> dict | None:
