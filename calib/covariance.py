@@ -84,7 +84,11 @@ def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -
     is the a-priori one.
     """
     k = J.shape[1]
-    norms = np.linalg.norm(J, axis=0)
+    # The R factor of J has J's singular values and right singular vectors, and so has
+    # R[:, keep] those of J[:, keep]: one QR of the tall matrix, no (m, k) U, scaled copy
+    # or squares (3.32, 3.40).
+    R = r_factor(J)
+    norms = np.linalg.norm(R, axis=0)
     zero = norms <= TOL_REDUNDANT * max(norms.max(initial=0.0), np.finfo(float).tiny)
     keep = np.flatnonzero(~zero)
     cov0 = np.full((k, k), np.nan)
@@ -93,9 +97,7 @@ def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -
     cond = math.inf
     rank = 0
     if keep.size:
-        # The R factor of J has J's singular values and right singular vectors: one QR
-        # of the tall matrix, no (m, k) U or scaled copy (3.32, 3.40).
-        Js = r_factor(J if keep.size == k else J[:, keep]) / norms[keep]
+        Js = R[:, keep] / norms[keep]
         _, S, Vt = np.linalg.svd(Js, full_matrices=False)
         V = Vt.T
         rank_ok = S >= TOL_SINGULAR * S[0]

@@ -734,10 +734,12 @@ def calibrate(
             warnings += notes
     beta, sol, robust = solved.beta, solved.sol, solved.robust
     spec = replace(spec, free_idx=free_idx)
-    # One chain walk for the prediction, J and the parallel pairs' tilt test.
-    poses = model.poses(beta[: model.n_kin], twists=True, frames=tuple(parallel_pairs(robot)))
+    # One chain walk for the prediction, J and the parallel pairs' tilt test, unless J is
+    # built a block of poses at a time (the twists of every pose at once are 3-4 times J).
+    whole = len(model.chunks()) == 1
+    poses = model.poses(beta[: model.n_kin], twists=whole, frames=tuple(parallel_pairs(robot)))
     pred = model.predict(beta, poses)
-    r_final, J = model.jacobian(beta, free_idx, poses)
+    r_final, J = model.jacobian(beta, free_idx, poses if whole else None)
     tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights, poses))
     del poses  # the twists are (3, n_kin, N) twice: not alive through the statistics
     # Under a robust loss the weighted cost is not the noise's: the M-estimator's (Huber 1981).

@@ -32,6 +32,10 @@ from calib.robot import Robot
 from calib.rotations import elementary_matrix, matrix_from_euler
 
 SQRT_EPS = np.sqrt(np.finfo(float).eps)
+JACOBIAN_CHUNK_POSES = 16384
+"""Poses whose twists a Jacobian holds at once: the parameter twists and their products
+are (3, n_kin, N) arrays, ~10 of them alive at a time, so a Jacobian of 200,000 P rows built
+whole peaked at 3-4 times J's own 144 MB (docs/benchmarks.md, "Issue 14, seventh pass")."""
 _LEVI_CIVITA = np.zeros((3, 3, 3))  # eps_cal: (a x b)_c = eps_cal a_a b_l
 _LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
 _LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
@@ -139,10 +143,19 @@ class CalibrationModel:
         return self._y.size
 
     # ------------------------------------------------------------------ poses
-    def poses(self, beta_kin: np.ndarray, twists: bool = False, frames: tuple[int, ...] = ()) -> ToolPoses:
+    def poses(
+        self, beta_kin: np.ndarray, twists: bool = False, frames: tuple[int, ...] = (), rows: slice = slice(None)
+    ) -> ToolPoses:
+        """Tool poses of the data (or of the poses ``rows``) in the base frame, optionally with twists."""
         d = self.data
-        return tool_poses(self.robot, beta_kin, d.q, d.tau, d.tool, parameter_twists=twists, axis_twists=self.nd > 0,
-                          frames=frames)
+        tau = None if d.tau is None else d.tau[rows]
+        return tool_poses(self.robot, beta_kin, d.q[rows], tau, d.tool[rows], parameter_twists=twists,
+                          axis_twists=self.nd > 0, frames=frames)
+
+    def chunks(self) -> list[slice]:
+        """The poses in blocks of at most :data:`JACOBIAN_CHUNK_POSES`, in order."""
+        N = self.data.n_poses
+        return [slice(s, min(N, s + JACOBIAN_CHUNK_POSES)) for s in range(0, max(N, 1), JACOBIAN_CHUNK_POSES)]
 
     def _axes(self, R: np.ndarray) -> np.ndarray:
         return np.swapaxes(R[:, :, self._axis_cols], 1, 2)  # (N, nd, 3)
@@ -173,10 +186,13 @@ class CalibrationModel:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Whitened residual and exact model Jacobian of the generic scheme.
 
+        Built a block of :data:`JACOBIAN_CHUNK_POSES` poses at a time, so that only one
+        block's twists are alive beside J.
+
         Args:
             beta: Full parameter vector, shape (n,).
             free: Indices of the columns wanted (default all).
-            poses: ``self.poses(beta[:n_kin], twists=True)`` if the caller has it.
+            poses: ``self.poses(beta[:n_kin], twists=True)`` if the caller has it (then one block).
 
         Returns:
             r, shape (m,); J = (df/dbeta)/sigma, shape (m, len(free)).
@@ -184,15 +200,29 @@ class CalibrationModel:
         n_kin = self.n_kin
         R_mb, W = euler_axes(self.robot.measurement.euler, beta[n_kin + 3 :])
         t = beta[n_kin : n_kin + 3]
-        poses = self.poses(beta[:n_kin], twists=True) if poses is None else poses
+        k = self.layout.n if free is None else len(free)
+        f = np.empty((self.data.n_poses, 1 + self.nd, 3))  # the prediction, pose-major
+        J = np.empty((self.data.n_poses, 1 + self.nd, 3, k))
+        for rows in [slice(None)] if poses is not None else self.chunks():
+            part = self.poses(beta[:n_kin], twists=True, rows=rows) if poses is None else poses
+            f[rows], J[rows] = self._generic_block(part, R_mb, W, t, free)
+        r = self._whiten(f)
+        J = J.reshape(self.m, k)
+        J /= self.sigma[:, None]  # in place: at 10^5 poses each (m, n) copy is ~100 MB
+        return r, J
+
+    def _generic_block(
+        self, poses: ToolPoses, R_mb: np.ndarray, W: np.ndarray, t: np.ndarray, free: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Prediction (N, 1 + nd, 3) and unwhitened Jacobian (N, 1 + nd, 3, k) of the generic
+        scheme at these poses (with twists), for CT = (t, R_mb) with Euler axes W."""
         assert poses.dp_c is not None and (poses.omega_c is not None or not self.nd)  # twists=True
+        n_kin = self.n_kin
         N = poses.p.shape[0]
-        u_b = self._axes(poses.R)  # (N, nd, 3)
         p_rot = poses.p @ R_mb.T  # R p_b
-        u_m = u_b @ R_mb.T
-        r = self._whiten(np.concatenate([(p_rot + t)[:, None], u_m], axis=1))
-        n = self.layout.n
-        J = np.zeros((1 + self.nd, 3, n, N))  # component-major blocks
+        u_m = self._axes(poses.R) @ R_mb.T
+        f = np.concatenate([(p_rot + t)[:, None], u_m], axis=1)
+        J = np.zeros((1 + self.nd, 3, self.layout.n, N))  # component-major blocks
         J[0, :, :n_kin] = (R_mb @ poses.dp_c.reshape(3, -1)).reshape(3, n_kin, N)
         if self.nd:
             assert poses.omega_c is not None
@@ -206,9 +236,7 @@ class CalibrationModel:
             J[1 + a, :, n_kin + 3 :] = cross0(W[:, :, None], u_m[:, a].T[:, None, :])
         if free is not None:
             J = J[:, :, free]
-        J = np.transpose(J, (3, 0, 1, 2)).reshape(self.m, -1)  # a copy: pose-major rows
-        J /= self.sigma[:, None]  # in place: at 10^5 poses each (m, n) copy is ~100 MB
-        return r, J
+        return f, np.transpose(J, (3, 0, 1, 2))
 
     # ----------------------------------------------------------------- nested
     def register(self, beta_kin: np.ndarray, poses: ToolPoses | None = None) -> Registration:
@@ -244,50 +272,70 @@ class CalibrationModel:
         Returns:
             r, shape (m,); J, shape (m, len(free_kin)); the registration.
         """
-        poses = self.poses(beta_kin, twists=True)
+        chunks = self.chunks()
+        # One chain walk when one block holds every pose; else the registration's (no
+        # twists) first, then each block's twists in turn.
+        poses = self.poses(beta_kin, twists=len(chunks) == 1)
+        reg = self.register(beta_kin, poses)
+        R = reg.R
+        N = self.data.n_poses
+        k = self.n_kin if free_kin is None else len(free_kin)
+        pc_m = (poses.p - reg.p_b_mean) @ R.T  # R* p'_b, (N, 3)
+        u_m = self._axes(poses.R) @ R.T  # R* u_b, (N, nd, 3)
+        r = self._whiten(np.concatenate([(pc_m + reg.p_m_mean)[:, None], u_m], axis=1))
+        # J's rows first hold R* dp_b and R* du_b, pose-major; g = sum_i w_i c_i x a_i via
+        # G[c, j, l] = sum_i c_i,c,j w_i a_i,l, summed over the blocks as the mean of R* dp_b is.
+        J = np.empty((N, 1 + self.nd, 3, k))
+        G = np.zeros((3 * k, 3))
+        dp_mean = np.zeros(3 * k)
+        a_points = self._a_weighted[:N]  # rows of _a_weighted: pose-major points, then pose-major axes
+        a_dirs = self._a_weighted[N:].reshape(N, self.nd, 3)
+        for rows in chunks:
+            part = poses if len(chunks) == 1 else self.poses(beta_kin, twists=True, rows=rows)
+            blocks = self._reduced_blocks(part, R, u_m[rows], free_kin)
+            del part
+            n = blocks[0].shape[2]
+            G += blocks[0].reshape(3 * k, n) @ a_points[rows]
+            dp_mean += blocks[0].reshape(3 * k, n) @ self._mean_weights[rows]
+            for a, block in enumerate(blocks):
+                if a:
+                    G += block.reshape(3 * k, n) @ a_dirs[rows, a - 1]
+                J[rows, a] = np.transpose(block, (2, 0, 1))
+        del poses
+        g = np.einsum("cal,ajl->cj", _LEVI_CIVITA, G.reshape(3, k, 3))  # g_c = G[c+1, :, c+2] - G[c+2, :, c+1]
+        dphi = np.linalg.solve(reg.H, g)  # (3, k)
+        for rows in chunks:  # in place, a block at a time: at 10^5 poses every (m, k) temporary is ~100 MB
+            J[rows, 0] -= dp_mean.reshape(3, k)  # (weighted) mean over poses
+            J[rows, 0] -= (_skew_rows(pc_m[rows]) @ dphi).reshape(-1, 3, k)
+            for a in range(self.nd):
+                J[rows, 1 + a] -= (_skew_rows(u_m[rows, a]) @ dphi).reshape(-1, 3, k)
+        J = J.reshape(self.m, k)
+        J /= self.sigma[:, None]
+        return r, J, reg
+
+    def _reduced_blocks(
+        self, poses: ToolPoses, R: np.ndarray, u_m: np.ndarray, free_kin: np.ndarray | None
+    ) -> list[np.ndarray]:
+        """R* dp_b, then R* du_b per measured axis, of these poses: component-major (3, k, n).
+
+        Args:
+            poses: The block's tool poses with twists.
+            R: The registration's rotation R*.
+            u_m: The block's measured axes in {m}, R* u_b, shape (n, nd, 3).
+            free_kin: Columns wanted (into beta_kin), or None for all.
+        """
         omega, dp_b = poses.omega_c, poses.dp_c
         assert dp_b is not None  # twists=True
         if free_kin is not None:
             dp_b = dp_b[:, free_kin]
             omega = None if omega is None else omega[:, free_kin]
-        reg = self.register(beta_kin, poses)
-        R = reg.R
-        N = poses.p.shape[0]
-        k = dp_b.shape[1]
-        pc_m = (poses.p - reg.p_b_mean) @ R.T  # R* p'_b, (N, 3)
-        u_m = self._axes(poses.R) @ R.T  # R* u_b, (N, nd, 3)
-        r = self._whiten(np.concatenate([(pc_m + reg.p_m_mean)[:, None], u_m], axis=1))
-        # Component-major (3, k, N) blocks: R* dp_b, then R* du_b per measured axis.
-        blocks = [(R @ dp_b.reshape(3, -1)).reshape(3, k, N)]
+        n, k = dp_b.shape[2], dp_b.shape[1]
+        blocks = [(R @ dp_b.reshape(3, -1)).reshape(3, k, n)]
         if self.nd:
             assert omega is not None  # axis twists are computed for PZ and T
-            omega_m = (R @ omega.reshape(3, -1)).reshape(3, k, N)
+            omega_m = (R @ omega.reshape(3, -1)).reshape(3, k, n)
             blocks += [cross0(omega_m, u_m[:, a].T[:, None, :]) for a in range(self.nd)]
-        # g = sum_i w_i c_i x a_i via G[c, j, l] = sum_i c_i,c,j w_i a_i,l; rows of
-        # _a_weighted are pose-major for points, then pose-major per axis.
-        G = blocks[0].reshape(3 * k, N) @ self._a_weighted[:N]
-        if self.nd:
-            a_dirs = self._a_weighted[N:].reshape(N, self.nd, 3)
-            for a in range(self.nd):
-                G += blocks[1 + a].reshape(3 * k, N) @ a_dirs[:, a]
-        G = G.reshape(3, k, 3)
-        g = np.einsum("cal,ajl->cj", _LEVI_CIVITA, G)  # g_c = G[c+1, :, c+2] - G[c+2, :, c+1]
-        dphi = np.linalg.solve(reg.H, g)  # (3, k)
-        # In place from here (same arithmetic): at 10^5 poses every (m, k) temporary is ~100 MB.
-        del poses, dp_b, omega
-        dp, axis_blocks = blocks[0], blocks[1:]
-        del blocks
-        J = np.empty((N, 1 + self.nd, 3, k))
-        dp_mean = (dp.reshape(3 * k, N) @ self._mean_weights).reshape(3, k)  # (weighted) mean over poses
-        np.subtract(np.transpose(dp, (2, 0, 1)), dp_mean, out=J[:, 0])
-        del dp
-        J[:, 0] -= (_skew_rows(pc_m) @ dphi).reshape(N, 3, k)
-        for a, block in enumerate(axis_blocks):
-            np.subtract(np.transpose(block, (2, 0, 1)), (_skew_rows(u_m[:, a]) @ dphi).reshape(N, 3, k),
-                        out=J[:, 1 + a])
-        J = J.reshape(self.m, k)
-        J /= self.sigma[:, None]
-        return r, J, reg
+        return blocks
 
     def _wmean(self, x: np.ndarray) -> np.ndarray:
         """Pose-weighted mean over the first axis."""

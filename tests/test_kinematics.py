@@ -206,6 +206,30 @@ def test_free_column_selection(rng):
     )
 
 
+@pytest.mark.parametrize("kind,n_tools,weighted", [("P", 2, False), ("PZ", 1, True), ("T", 3, True)])
+def test_jacobians_built_by_blocks_of_poses_equal_the_whole(rng, monkeypatch, kind, n_tools, weighted):
+    """Blocks of 7 poses (a remainder of 3) give the same r and J as one block, in both schemes."""
+    import calib.model
+
+    robot = random_robot(rng, kinds="RRPRRR", kind=kind, n_tools=n_tools)
+    beta = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 45)
+    data = synthesize(robot, beta, q, rng.uniform(-30, 30, q.shape), rng.integers(0, n_tools, 45), rng, noise=True)
+    model = CalibrationModel(robot, data, pose_weights=rng.uniform(0.1, 1.0, 45) if weighted else None)
+    b0 = beta + rng.normal(0, 1e-3, beta.size)
+    free = np.array([0, 2, 3, 7, 9, model.n_kin - 1, model.n_kin + 1, model.layout.n - 1])
+    kin_free = free[free < model.n_kin]
+    whole = [model.jacobian(b0, free), model.reduced_jacobian(b0[: model.n_kin], kin_free)[:2],
+             model.reduced_jacobian(b0[: model.n_kin])[:2]]
+    monkeypatch.setattr(calib.model, "JACOBIAN_CHUNK_POSES", 7)
+    assert len(model.chunks()) == 7
+    blocks = [model.jacobian(b0, free), model.reduced_jacobian(b0[: model.n_kin], kin_free)[:2],
+              model.reduced_jacobian(b0[: model.n_kin])[:2]]
+    for (r1, J1), (r2, J2) in zip(whole, blocks, strict=True):
+        np.testing.assert_array_equal(r1, r2)
+        np.testing.assert_allclose(J2, J1, rtol=0, atol=1e-12 * np.abs(J1).max())
+
+
 @pytest.mark.parametrize("kinds", ["RRRRRR", "RRPR"])
 def test_joint_twists_match_finite_differences(rng, kinds):
     robot = random_robot(rng, kinds=kinds, kind="T")

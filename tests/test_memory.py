@@ -1,0 +1,74 @@
+"""Memory of the large-data paths, counted by tracemalloc (numpy reports its buffers to it),
+so deterministic: a Jacobian of many poses is built a block of poses at a time, and the
+covariance reads J without an (m, n) temporary (issue 14: 200,000 P rows within 1 GB)."""
+
+import tracemalloc
+
+import numpy as np
+import pytest
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
+
+import calib.covariance
+import calib.identifiability
+import calib.model
+from calib.covariance import uncertainty
+from calib.model import CalibrationModel
+
+N_POSES = 40_000
+
+
+def _peak_bytes(f):
+    """What f returned and the peak of the memory it allocated beyond what was alive before."""
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        out = f()
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    return out, peak - before
+
+
+@pytest.fixture(scope="module")
+def large_model():
+    rng = np.random.default_rng(3)
+    robot = random_robot(rng, kinds="RRRRRR", kind="P", n_tools=1)
+    beta = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, N_POSES)
+    data = synthesize(robot, beta, q, rng.uniform(-30, 30, q.shape), np.zeros(N_POSES, int), rng, noise=True)
+    return CalibrationModel(robot, data), beta
+
+
+@pytest.mark.parametrize("scheme", ["generic", "nested"])
+def test_a_jacobian_of_many_poses_holds_one_block_of_twists(large_model, monkeypatch, scheme):
+    """Built whole, the twists and their products peaked at 3.0-3.6 times J; by blocks of
+    4096 poses J and r are most of it."""
+    model, beta = large_model
+    monkeypatch.setattr(calib.model, "JACOBIAN_CHUNK_POSES", 4096)
+    if scheme == "generic":
+        (_, J), peak = _peak_bytes(lambda: model.jacobian(beta))
+    else:
+        (_, J, _), peak = _peak_bytes(lambda: model.reduced_jacobian(beta[: model.n_kin]))
+    assert J.shape == (3 * N_POSES, model.layout.n if scheme == "generic" else model.n_kin)
+    assert peak < 1.8 * J.nbytes, f"peak {peak / J.nbytes:.2f} x J"
+
+
+def test_the_covariance_reads_a_tall_jacobian_without_a_copy_of_it(large_model, monkeypatch):
+    """The column norms come from the R factor: np.linalg.norm(J, axis=0) made J**2 (1 x J)."""
+    model, beta = large_model
+    _, J = model.jacobian(beta)
+    monkeypatch.setattr(calib.identifiability, "QR_CHUNK_ROWS", 8192)
+    names = tuple(model.layout.names)
+    unc, peak = _peak_bytes(lambda: uncertainty(J, names, float(J.shape[0]), J.shape[0]))
+    assert peak < 0.5 * J.nbytes, f"peak {peak / J.nbytes:.2f} x J"
+    # The same covariance as from J's own SVD (the R factor has its singular vectors): the
+    # pseudo-inverse of the scaled J within the rank, for the parameters off the null space.
+    norms = np.linalg.norm(J, axis=0)
+    _, s, Vt = np.linalg.svd(J / norms, full_matrices=False)
+    within = s >= calib.covariance.TOL_SINGULAR * s[0]
+    assert 0 < unc.rank == within.sum() < len(names)  # the nested redundancies of CT: a null space
+    V = Vt.T[:, within]
+    expected = np.sqrt(np.diag((V / s[within] ** 2) @ V.T)) / norms
+    finite = [k for k, n in enumerate(names) if np.isfinite(unc.std_apriori[n])]
+    assert len(finite) >= 20
+    np.testing.assert_allclose([unc.std_apriori[names[k]] for k in finite], expected[finite], rtol=1e-8)
