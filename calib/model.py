@@ -32,10 +32,13 @@ from calib.robot import Robot
 from calib.rotations import elementary_matrix, matrix_from_euler
 
 SQRT_EPS = np.sqrt(np.finfo(float).eps)
-JACOBIAN_CHUNK_POSES = 16384
-"""Poses whose twists a Jacobian holds at once: the parameter twists and their products
-are (3, n_kin, N) arrays, ~10 of them alive at a time, so a Jacobian of 200,000 P rows built
-whole peaked at 3-4 times J's own 144 MB (docs/benchmarks.md, "Issue 14, seventh pass")."""
+JACOBIAN_CHUNK_POSES = 2048
+"""Poses whose twists a Jacobian holds at once. The parameter twists and their products
+are (3, n_kin, N) arrays, several alive at a time: built whole, a Jacobian peaked at 3.6-3.9
+times J's own size (200,000 P rows: J 144 MB). By blocks of 2048 poses it peaks at 1.1-1.7
+times J and is as fast or faster (in cache), but for the nested scheme's second chain walk
+when there is more than one block (docs/benchmarks.md, "Issue 14, seventh pass")."""
+
 _LEVI_CIVITA = np.zeros((3, 3, 3))  # eps_cal: (a x b)_c = eps_cal a_a b_l
 _LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
 _LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
@@ -290,8 +293,11 @@ class CalibrationModel:
         dp_mean = np.zeros(3 * k)
         a_points = self._a_weighted[:N]  # rows of _a_weighted: pose-major points, then pose-major axes
         a_dirs = self._a_weighted[N:].reshape(N, self.nd, 3)
+        whole = poses if len(chunks) == 1 else None
+        del poses  # the twists of one block at a time are alive beside J (of a single block: until its products)
         for rows in chunks:
-            part = poses if len(chunks) == 1 else self.poses(beta_kin, twists=True, rows=rows)
+            part = whole if whole is not None else self.poses(beta_kin, twists=True, rows=rows)
+            whole = None
             blocks = self._reduced_blocks(part, R, u_m[rows], free_kin)
             del part
             n = blocks[0].shape[2]
@@ -301,7 +307,6 @@ class CalibrationModel:
                 if a:
                     G += block.reshape(3 * k, n) @ a_dirs[rows, a - 1]
                 J[rows, a] = np.transpose(block, (2, 0, 1))
-        del poses
         g = np.einsum("cal,ajl->cj", _LEVI_CIVITA, G.reshape(3, k, 3))  # g_c = G[c+1, :, c+2] - G[c+2, :, c+1]
         dphi = np.linalg.solve(reg.H, g)  # (3, k)
         for rows in chunks:  # in place, a block at a time: at 10^5 poses every (m, k) temporary is ~100 MB
