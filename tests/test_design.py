@@ -213,6 +213,42 @@ def test_relaxed_a_and_e_known_optima():
         np.testing.assert_allclose(res.weights[on], w, atol=1e-3)
 
 
+def test_relaxed_e_certified_where_lambda_min_is_repeated():
+    """Trigonometric regression (1, cos x, sin x, cos 2x, sin 2x) on 360 angles: lambda_min <= 1/2
+    for every design (cos^2 + sin^2 = 1 per frequency) and a uniform design on 8 angles reaches it,
+    with lambda_min four times repeated. The single-eigenvector sensitivity certifies nothing
+    there (gap ~1 after 5000 iterations); the dual matrix does."""
+    x = np.radians(np.arange(360.0))
+    B = np.stack([np.ones_like(x), np.cos(x), np.sin(x), np.cos(2 * x), np.sin(2 * x)], axis=1)[:, None, :]
+    res = solve_relaxed(B, Criterion.E, tol=1e-6)
+    assert res.converged and res.gap <= 1e-6
+    lam = np.linalg.eigvalsh(np.einsum("m,mri,mrj->ij", res.weights, B, B))
+    assert lam[0] <= 0.5 + 1e-12  # no design beats the bound
+    assert lam[0] >= 0.5 * (1 - 1e-6)  # the optimum, to the certified gap
+    assert np.all(lam[:4] <= 0.5 * (1 + 1e-5))  # repeated
+    assert abs(res.weights.sum() - 1) < 1e-12 and res.weights.min() >= 0
+
+
+def test_e_certificate_bounds_every_design():
+    """U = max_i tr(E F_i) for a unit-trace E >= 0 bounds lambda_min of every unit-weight design."""
+    from calib.design.eoptimal import certificate
+
+    rng = np.random.default_rng(5)
+    B = rng.normal(size=(40, 3, 6))
+    F_all = np.einsum("mri,mrj->mij", B, B)
+    for _ in range(50):
+        G = rng.normal(size=(6, 6))
+        E = G @ G.T / np.trace(G @ G.T)
+        w = rng.dirichlet(np.ones(40))
+        lam, upper = certificate(np.tensordot(w, F_all, 1), E, B)
+        assert lam <= upper * (1 + 1e-12)
+    res = solve_relaxed(B, Criterion.E, tol=1e-8)
+    lam_opt = np.linalg.eigvalsh(res.F)[0]
+    for _ in range(200):  # random designs never beat the certified optimum by more than its gap
+        w = rng.dirichlet(np.ones(40) * 0.3)
+        assert np.linalg.eigvalsh(np.tensordot(w, F_all, 1))[0] <= lam_opt * (1 + res.gap) + 1e-15
+
+
 def test_d_line_search_maximizes_log_det_without_overshooting():
     """The Newton line search of the vertex and pairwise steps: the step it returns is where
     the slope of log det(F + t D) reaches zero (to float resolution), never beyond it, and

@@ -52,7 +52,8 @@ class DesignResult:
         log_det: log det F of the design, F in SI units of the free parameters.
         relaxed_value: Phi of N times the relaxed optimum on the candidates (same scale).
         kw_gap: Equivalence-theorem gap of the relaxed optimum: max_i s_i / sum_i w_i s_i - 1
-            (D: max_i tr(F^-1 F_i) / n - 1, Kiefer-Wolfowitz).
+            (D: max_i tr(F^-1 F_i) / n - 1, Kiefer-Wolfowitz; E: max_i tr(E F_i) / lambda_min - 1
+            with the dual matrix E of docs/design.md, 3a).
         d_efficiency: (det F / det(N F_relaxed))^(1/n), against the D-relaxed optimum.
         fixed, free: Parameter names held at nominal / designed for.
         n: Number of poses N.

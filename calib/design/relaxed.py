@@ -1,16 +1,18 @@
 """Relaxed pool design (thesis 4.8) with an optimality certificate (docs/design.md).
 
-Minimize Phi(sum_i w_i F_i) over unit-sum weights w >= 0 (4.8 divided by N). Each
-iteration combines three monotone moves on the convex problem:
+Minimize Phi(sum_i w_i F_i) over unit-sum weights w >= 0 (4.8 divided by N). E, which is
+not differentiable where lambda_min is repeated, is solved as a semidefinite program by
+:mod:`calib.design.eoptimal`. For D and A each iteration combines three monotone moves on
+the convex problem:
 
 1. a multiplicative update ``w_i <- w_i (s_i / sum_j w_j s_j)^lambda`` (Titterington /
-   Silvey-Titterington-Torsney for D with lambda = 1; Fellman/Yu's lambda = 1/2 for A;
-   skipped for E, which is not differentiable);
+   Silvey-Titterington-Torsney for D with lambda = 1; Fellman/Yu's lambda = 1/2 for A);
 2. a Fedorov-Wynn vertex step toward the pose of largest sensitivity, exact line search;
 3. a pairwise (away) step moving weight from the support pose of smallest sensitivity to
    that of largest, exact line search.
 
-The stopping rule is the equivalence theorem: ``gap = max_i s_i / sum_i w_i s_i - 1``;
+The stopping rule is the equivalence theorem: ``gap = max_i s_i / sum_i w_i s_i - 1``
+(for E with the dual matrix of docs/design.md, 3a);
 for D this is the Kiefer-Wolfowitz ``max_i tr(F^-1 F_i) / n - 1`` and bounds the D-efficiency of w
 from below by ``exp(-gap)`` (docs/design.md).
 """
@@ -23,11 +25,12 @@ import numpy as np
 import scipy.linalg
 
 from calib.design.criteria import Criterion, directional, is_singular, reference_sum, sensitivities, value
+from calib.design.eoptimal import solve_e
 from calib.design.errors import SingularDesignError
 
 PRUNE = 1e-2  # relative weight below which a multiplicative step drops a pose
 PAIRWISE_STEPS = (10, 100)  # vertex-exchange steps per iteration: large support, support <= 5 n
-_EXPONENT = {Criterion.D: 1.0, Criterion.A: 0.5, Criterion.E: 0.0}
+_EXPONENT = {Criterion.D: 1.0, Criterion.A: 0.5}
 
 
 @dataclass(frozen=True)
@@ -164,6 +167,11 @@ def solve_relaxed(
             f"the {M} candidates together leave the Fisher information of the {n} free parameters singular; "
             "fix the unidentifiable parameters (--fix auto) or widen the pool"
         )
+    if criterion is Criterion.E:  # not differentiable: its own method and certificate
+        start = solve_relaxed(blocks, Criterion.D, tol=1e-3).weights if weights0 is None else w
+        w, gap, steps, done = solve_e(blocks, F_all, start, tol, max_iterations)
+        F = _information(w, F_all)
+        return RelaxedResult(w, F, float(value(F, criterion)), gap, steps, done)
     lam = _EXPONENT[criterion]
     gap = np.inf
 
@@ -181,21 +189,20 @@ def solve_relaxed(
         if gap <= tol:
             break
         j_plus = int(np.argmax(s))
-        if lam > 0:
-            w_new = w * (np.maximum(s, 0.0) / ref) ** lam
-            w_new /= w_new.sum()
-            # Drop what the multiplicative steps have nearly removed: a vertex step below
-            # re-adds any pose that the equivalence theorem still wants.
-            # Only poses the update shrinks (s_i < sum w s) are dropped, never a fresh vertex.
-            keep = (w_new > PRUNE * np.max(w_new)) | (s >= ref)
-            if not np.all(keep):
-                w_try = np.where(keep, w_new, 0.0)
-                w_try /= w_try.sum()
-                F_try = _information(w_try, F_all)
-                if np.isfinite(value(F_try, criterion)):
-                    w_new = w_try
-            w = w_new
-            F = _information(w, F_all)
+        w_new = w * (np.maximum(s, 0.0) / ref) ** lam
+        w_new /= w_new.sum()
+        # Drop what the multiplicative steps have nearly removed: a vertex step below
+        # re-adds any pose that the equivalence theorem still wants.
+        # Only poses the update shrinks (s_i < sum w s) are dropped, never a fresh vertex.
+        keep = (w_new > PRUNE * np.max(w_new)) | (s >= ref)
+        if not np.all(keep):
+            w_try = np.where(keep, w_new, 0.0)
+            w_try /= w_try.sum()
+            F_try = _information(w_try, F_all)
+            if np.isfinite(value(F_try, criterion)):
+                w_new = w_try
+        w = w_new
+        F = _information(w, F_all)
         # Vertex (Fedorov-Wynn) step: w <- (1 - a) w + a e_j, i.e. along F + a (F_j - F).
         a = step(F, F_all[j_plus] - F, 1.0 - 1e-12)
         if a > 0:
