@@ -57,7 +57,7 @@ from calib.parameters import ParameterLayout, ct_from_transform
 from calib.prior import Prior
 from calib.registration import Registration
 from calib.robot import Robot
-from calib.robust import RobustSolve, check_loss, effective_cost, robust_solve
+from calib.robust import RobustSolve, check_loss, effective_cost, robust_solve, robust_variance_factor
 from calib.solvers import SolveResult, SolverOptions, Status
 from calib.tilt import ParallelTilt, parallel_pairs, tilt_tests
 from calib.uncertainty import CrossValidation, Refit, diagnose, json_std, scheme_callables
@@ -746,6 +746,18 @@ def calibrate(
     cost = sol.cost if options.loss == "linear" else effective_cost(r_final, r_final.size // data.n_poses, r_eff,
                                                                      options.loss, robust.k)
     unc = uncertainty(J, free, cost, n_eq)
+    if options.loss != "linear" and unc.dof > 0:
+        # A stated sigma far below the data's noise puts every pose past the loss's threshold:
+        # then the data's own scale, not the M-estimator's, sizes std (calib.robust.robust_variance_factor).
+        vf_data = robust_variance_factor(r_final, r_final.size // data.n_poses, r_eff)
+        if vf_data > VARIANCE_FACTOR_WARNING and vf_data > unc.variance_factor:
+            warnings.append(
+                f"the median pose residual is {math.sqrt(vf_data):.3g} times the stated noise, so nearly every "
+                f"pose lies beyond the {options.loss} loss's threshold ({robust.k:.3g} sigma) and the robust fit is "
+                "not the M-estimate the loss intends; std is scaled by the data's own noise (variance factor "
+                f"{vf_data:.3g}). Check sigma_p/sigma_z (in m and rad) or calibrate with --loss linear"
+            )
+            unc = uncertainty(J, free, vf_data * unc.dof, n_eq)
     held: tuple[str, ...] = ()
     std_conditional: dict[str, float] = {}
     held_unc = None

@@ -129,6 +129,24 @@ def effective_cost(r: np.ndarray, block: int, r_eff: int, loss: str, k: float) -
     return float(np.sum((w * s) ** 2)) / dpsi**2
 
 
+def robust_variance_factor(r: np.ndarray, block: int, r_eff: int) -> float:
+    """The data's own noise scale squared, in units of the stated one, from the median pose.
+
+    ``median_i ||r_i||^2 / median(chi^2_{r_eff})``: 1 for residuals at the stated noise (a
+    little less with the leverage), unmoved by up to half the poses being blunders. Under a
+    robust loss it is what tells a stated sigma far below the data's noise: every pose then
+    lies beyond the loss's threshold, a redescending loss fits a subset (Cauchy: 4 of the
+    variance factor with the noise at 100 x sigma, the std 100 x too small) and
+    :func:`effective_cost` cannot see it.
+
+    Args:
+        r: Whitened residual at the estimate (unweighted), pose-major, shape (N * block,).
+        block: Rows per pose.
+        r_eff: Effective equations per pose.
+    """
+    return float(np.median(pose_norms(r, block) ** 2)) / chi2_isf(0.5, r_eff)
+
+
 def m_estimator_bread(J: np.ndarray, r: np.ndarray, block: int, loss: str, k: float) -> np.ndarray:
     """The M-estimator's bread: sum_i J_i^T (d psi / d r_i) J_i, shape (n, n).
 

@@ -522,7 +522,9 @@ def diagnose(
         shown = ", ".join(str(x) for x in outliers[:20]) + (" ..." if len(outliers) > 20 else "")
         warnings.append(
             f"{len(outliers)} outlier row(s) in {data.source} (standardized residual above median + "
-            f"{OUTLIER_K:g} MAD), file line(s) {shown}: check them, or use --loss huber"
+            f"{OUTLIER_K:g} MAD), file line(s) {shown}: "
+            + ("check them, or use --loss huber" if spec.loss == "linear" else f"check them (the {spec.loss} loss "
+               "has down-weighted them)")
         )
     boot_seed, cv_seed = np.random.SeedSequence(seed).spawn(2) if bootstrap or cv else (None, None)
     std_boot = None

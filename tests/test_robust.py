@@ -74,6 +74,7 @@ def test_huber_survives_blunders_and_flags_exactly_them(magnitude, unmodeled):
     assert _val(huber) <= 1.10 * _val(ref), (_val(huber), _val(ref))
     assert sorted(huber.outliers) == bad_lines
     assert any("outlier" in w and str(bad_lines[0]) in w for w in huber.warnings)
+    assert not any("--loss huber" in w for w in huber.warnings)  # no advice to use what is in use
     assert _val(linear) > 1.10 * _val(ref)  # 20 mm: ~6x; 2 mm: ~1.15x
     assert set(bad_lines) <= set(linear.outliers)
     weights = {r["line"]: r["weight"] for r in huber.rows}
@@ -276,3 +277,23 @@ def test_m_estimator_bread_is_the_derivative_of_the_estimating_equation(loss):
     fd = np.column_stack([(F(x0 + eps * e) - F(x0 - eps * e)) / (2 * eps) for e in np.eye(n)])
     B = m_estimator_bread(J, y - J @ x0, block, loss, k)
     np.testing.assert_allclose(B, -fd, rtol=1e-5, atol=1e-6 * np.abs(B).max())
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_a_stated_sigma_far_below_the_noise_scales_std_under_a_robust_loss(loss):
+    """Noise 100 x the robot file's sigma_p: every pose lies beyond the loss's threshold and
+    Cauchy fits a subset (the audit: variance factor 4.8, z rms 98). The data's own scale
+    (median pose residual) then sizes std, with a warning; z rms over the free parameters
+    stays within a factor 3 of 1 (was ~100 for Cauchy)."""
+    rng = np.random.default_rng(21)
+    robot = random_robot(rng, kinds="RRRRRR", kind="P", n_tools=3)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 120)
+    noisy = replace(robot, measurement=replace(robot.measurement, sigma_p=100 * robot.measurement.sigma_p))
+    data = synthesize(noisy, truth, q, rng.uniform(-30, 30, q.shape), rng.integers(0, 3, 120), rng, noise=True)
+    res = calibrate(robot, data, CalibrationOptions(loss=loss))
+    assert res.variance_factor > 3e3  # ~1e4: the noise is 100 x the stated sigma
+    assert any("times the stated noise" in w or "far above the noise model" in w for w in res.warnings)
+    idx = {n: i for i, n in enumerate(res.names)}
+    z = [(res.beta[idx[n]] - truth[idx[n]]) / s for n, s in res.std.items() if np.isfinite(s)]
+    assert 0.3 < np.sqrt(np.mean(np.square(z))) < 3.0
