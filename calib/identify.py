@@ -636,7 +636,7 @@ def calibrate(
     model = CalibrationModel(robot, data)
     layout = model.layout
     check_joint_sigma(options.joint_sigma, robot)
-    warnings = []
+    warnings = [] if options.prior is None else options.prior.notes(robot, partial=options.free is not None)
     compliant = [n for n, k in zip(layout.names, layout.kinds, strict=True) if k == "compliance"]
     # Torque columns zero in every row for every compliant joint (a logging failure) are no torques.
     zero_tau = compliant and data.tau is not None and bool(

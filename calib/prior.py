@@ -46,6 +46,8 @@ class Prior:
         held_names, held_covariance: A partial calibration's ``covariance_with_held``: its
             freed and its held-at-prior names and their joint covariance [SI]; () and None
             for a result that held nothing at a prior.
+        has_covariance: Whether the file had a ``covariance`` (without one, ``covariance``
+            is zero: the prior's values count as exact).
     """
 
     beta: np.ndarray
@@ -58,6 +60,7 @@ class Prior:
     nominal: np.ndarray | None = None
     held_names: tuple[str, ...] = ()
     held_covariance: np.ndarray | None = None
+    has_covariance: bool = True
 
     @property
     def uncertain(self) -> tuple[str, ...]:
@@ -71,6 +74,32 @@ class Prior:
             return None
         return (f"warning: {self.source} did not converge ({self.status or 'converged: false'}): "
                 "its values are not a calibration")
+
+    def notes(self, robot: Robot, partial: bool) -> list[str]:
+        """What a calibration starting from this prior should say of it (for result.json's warnings).
+
+        Args:
+            robot: The robot being calibrated.
+            partial: Parameters are held at the prior's values (``--free``/``--free-links``).
+        """
+        out = []
+        if not self.converged:
+            out.append(f"the prior {self.source} did not converge ({self.status or 'converged: false'}): its values "
+                       "are not a calibration")
+        if self.nominal is not None:
+            layout = ParameterLayout.for_robot(robot)
+            mine = layout.nominal(robot)
+            for k in range(layout.n_kin):  # this robot file's nominal is the prior's, or its calibrated values
+                if not (abs(self.nominal[k] - mine[k]) <= NOMINAL_TOLERANCE
+                        or abs(self.beta[k] - mine[k]) <= NOMINAL_TOLERANCE):
+                    out.append(f"the prior {self.source} was calibrated from another robot file (nominal "
+                               f"{layout.names[k]} = {float(self.nominal[k])!r} there, {float(mine[k])!r} here): "
+                               "its values are used as they are")
+                    break
+        if partial and not self.has_covariance:
+            out.append(f"the prior {self.source} has no covariance: the parameters held at its values count as "
+                       "exact (std = std_conditional)")
+        return out
 
     def covariance_of(self, names: list[str] | tuple[str, ...]) -> np.ndarray:
         """Covariance of ``names`` (zero for those the result held exactly), shape (k, k)."""
@@ -126,6 +155,7 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
     if not isinstance(free, list) or any(n not in layout.index for n in free):
         raise PriorError(f"{path}: free: expected a list of this robot's parameter names")
     cov_raw = doc.get("covariance", [])
+    has_cov = "covariance" in doc and bool(cov_raw)
     try:
         cov = np.array([[np.nan if x is None else float(x) for x in row] for row in cov_raw], dtype=float)
     except (TypeError, ValueError):
@@ -134,6 +164,7 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
         cov = np.zeros((len(free), len(free)))
     if cov.shape != (len(free), len(free)):
         raise PriorError(f"{path}: covariance has shape {cov.shape}, expected {len(free)} x {len(free)} (free)")
+    _check_variances(cov, free, f"{path}: covariance")
     try:  # a result without one (older, hand-written) has the device pose of its CT parameters
         T = (np.array(doc["T_cmm_base"], dtype=float) if "T_cmm_base" in doc
              else transform_from_ct(beta[layout.ct], robot.measurement.euler))
@@ -154,7 +185,7 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
         nominal_beta = np.array([float(nominal[n]) for n in layout.names])
     held_names, held_cov = _covariance_with_held(doc.get("covariance_with_held"), layout, path)
     return Prior(beta, tuple(free), cov, T, str(path), converged, status if isinstance(status, str) else "",
-                 nominal_beta, held_names, held_cov)
+                 nominal_beta, held_names, held_cov, has_cov or not free)
 
 
 def _covariance_with_held(block, layout: ParameterLayout, path: Path) -> tuple[tuple[str, ...], np.ndarray | None]:
@@ -175,7 +206,16 @@ def _covariance_with_held(block, layout: ParameterLayout, path: Path) -> tuple[t
     if M.shape != (len(names), len(names)):
         raise PriorError(f"{path}: covariance_with_held.matrix has shape {M.shape}, expected {len(names)} x "
                          f"{len(names)} (names)")
+    _check_variances(M, names, f"{path}: covariance_with_held.matrix")
     return tuple(names), M
+
+
+def _check_variances(cov: np.ndarray, names, where: str) -> None:
+    """Variances (the diagonal) are >= 0 or undetermined (NaN/inf); raises PriorError naming the first."""
+    bad = np.flatnonzero(np.diag(cov) < 0)
+    if bad.size:
+        k = int(bad[0])
+        raise PriorError(f"{where}[{k}][{k}] (variance of {names[k]}) = {cov[k, k]!r}: a variance must be >= 0")
 
 
 # A robot file read back from its own values (repr-exact) against a result's nominal [m, rad, rad/(N m)].

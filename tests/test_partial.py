@@ -124,3 +124,35 @@ def test_sandwich_and_bootstrap_of_a_partial_calibration_include_the_prior(tmp_p
         added = part.std[n] ** 2 - part.std_conditional[n] ** 2
         assert part.std_sandwich[n] ** 2 == pytest.approx(alone.std_sandwich[n] ** 2 + added, rel=1e-9)
         assert part.std_bootstrap[n] ** 2 == pytest.approx(alone.std_bootstrap[n] ** 2 + added, rel=1e-9)
+
+
+def test_what_a_prior_lacks_is_said_in_the_result_and_a_negative_variance_is_refused(tmp_path):
+    """The partial audit: a non-converged prior, one without covariance and one calibrated from
+    another robot file were taken silently (a stderr line at most, nothing in result.json); a
+    negative variance was an internal error (math domain error)."""
+    from calib.io import write_json
+    from calib.prior import PriorError, load_prior
+
+    robot, layout, full_data, after, _ = _experiment(3)
+    full = calibrate(robot, full_data, CalibrationOptions())
+    doc = full.to_json()
+    opts = dict(scheme="generic", fix="none", free=FREE)
+
+    def warnings_with(name: str, edit) -> list[str]:
+        d = json.loads(json.dumps(doc))
+        edit(d)
+        write_json(tmp_path / name, "result", d)
+        prior = load_prior(tmp_path / name, robot)
+        return calibrate(robot, after, CalibrationOptions(prior=prior, **opts)).warnings
+
+    assert not any("prior" in w for w in warnings_with("ok.json", lambda d: None))
+    assert any("did not converge" in w for w in warnings_with("nc.json", lambda d: d.update(converged=False)))
+    assert any("has no covariance" in w for w in warnings_with("nocov.json", lambda d: d.pop("covariance")))
+    other = warnings_with("other.json", lambda d: d["nominal"].update(a2=d["nominal"]["a2"] + 0.1))
+    assert any("another robot file" in w and "a2" in w for w in other)
+
+    d = json.loads(json.dumps(doc))
+    d["covariance"][1][1] = -1.0
+    write_json(tmp_path / "neg.json", "result", d)
+    with pytest.raises(PriorError, match=r"covariance\[1\]\[1\] .*must be >= 0"):
+        load_prior(tmp_path / "neg.json", robot)

@@ -156,8 +156,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     validation = load_measurements(args.validate, robot) if args.validate else None
     free = free_option(args, robot)
     prior = None if args.prior is None else load_prior(args.prior, robot)
-    if prior is not None and (unconverged := prior.not_converged_warning()):
-        print(unconverged, file=sys.stderr)
     # A partial calibration holds CT at the prior's value: the generic scheme (7.2.3).
     scheme = args.scheme or ("generic" if free is not None and not all(n in free for n in CT_NAMES) else "nested")
     fix = args.fix if args.fix is not None else ("none" if args.free is not None else "auto")
