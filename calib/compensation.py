@@ -271,14 +271,44 @@ def compensate(model: Robot, nominal: Robot, targets: Targets, match: str = "aut
         raise DataError(f"{targets.source}: targets with neither joint values nor tool points")
     results = solve_ik_many(model, beta, p, z, R, tool=targets.tool, tau=targets.tau, q0=q0, rng=seed,
                             n_starts=n_starts, position_tol=position_tol, angle_tol=angle_tol)
+    q = np.array([r.q for r in results]).reshape(targets.n, h)
     return Compensation(
-        q=np.array([r.q for r in results]).reshape(targets.n, h),
+        q=q if q0 is None else nearest_turns(q, q0, model),
         success=np.array([r.success for r in results], dtype=bool),
         position_error_m=np.array([r.position_error_m for r in results]),
         angle_error_rad=np.array([r.angle_error_rad for r in results]),
         match=kind,
         uncompensated_error_m=uncompensated,
     )
+
+
+def nearest_turns(q: np.ndarray, q_ref: np.ndarray, robot: Robot) -> np.ndarray:
+    """Each revolute joint moved by whole turns to the value nearest ``q_ref`` within its limits.
+
+    A revolute joint at q and at q + 2 pi k is the same pose; an IK start near a +-2 pi limit
+    can land a turn or two away from the nominal joints (the compensation audit: q2 off by
+    12.6 rad on a UR5 whose correction was 0.02 rad), which a robot would execute as full turns.
+
+    Args:
+        q: Joint values, shape (N, h) [rad or m].
+        q_ref: The joints to stay near (the nominal ones), shape (N, h).
+        robot: Its joint kinds and limits.
+
+    Returns:
+        The joint values, shape (N, h); prismatic joints and NaN rows unchanged.
+    """
+    out = np.array(q, dtype=float)
+    lo, hi = robot.joint_limits.T
+    for j, joint in enumerate(robot.joints):
+        if joint.kind != "revolute":
+            continue
+        k = np.round((q_ref[:, j] - out[:, j]) / (2 * np.pi))
+        moved = out[:, j] + 2 * np.pi * np.stack([np.zeros_like(k), k - 1, k, k + 1])  # (4, N): as is first
+        distance = np.where((moved >= lo[j]) & (moved <= hi[j]), np.abs(moved - q_ref[:, j]), np.inf)
+        pick = np.argmin(distance, axis=0)  # ties and rows out of limits keep the value as it is
+        best = moved[pick, np.arange(k.size)]
+        out[:, j] = np.where(np.isfinite(distance.min(axis=0)), best, out[:, j])
+    return out
 
 
 def far_from_nominal(comp: Compensation, targets: Targets, robot: Robot) -> tuple[np.ndarray, np.ndarray]:

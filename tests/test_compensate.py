@@ -195,3 +195,36 @@ def test_a_compensation_far_from_the_nominal_joints_is_warned_of(robots, tmp_pat
     warned = [ln for ln in err.splitlines() if "far from the nominal" in ln]
     assert len(warned) == 1, err
     assert "row(s) 2 " in warned[0] and f"{abs(dq[0, 0]):.3g} rad on q1" in warned[0]
+
+
+def test_compensated_revolute_joints_stay_within_a_turn_of_the_nominal_ones(robots):
+    """q and q + 2 pi k are one pose: the value nearest the nominal joints within the limits is
+    returned (the audit: whole-turn jumps on a UR5 joint at its +-2 pi limit). Joint 6 turns
+    within +-6.2 rad, the others less than a turn."""
+    from calib.compensation import nearest_turns
+
+    _, nominal, _ = robots
+    q_ref = np.array([[0.1, -0.2, 0.3, 0.4, -0.5, 0.6],
+                      [0.0, 0.0, 0.0, 0.0, 0.0, 6.1]])
+    q = np.array([[0.1, -0.2, 0.3, 0.4, -0.5, 0.6 - 4 * np.pi + 0.02],  # two turns off: back to 0.62
+                  [0.0, 0.0, 0.0, 0.0, 0.0, 6.1 - 2 * np.pi]])           # 6.1 + 0 is inside: back to 6.1
+    got = nearest_turns(q, q_ref, nominal)
+    np.testing.assert_allclose(got[:, :5], q[:, :5], rtol=0, atol=0)
+    np.testing.assert_allclose(got[:, 5], [0.62, 6.1], atol=1e-12)
+    # A turn that would leave the limits is not taken: 6.1 - 2 pi stays when the nominal is -6.1.
+    edge = nearest_turns(np.array([[0, 0, 0, 0, 0, 6.1 - 2 * np.pi]]), np.array([[0, 0, 0, 0, 0, -6.1]]), nominal)
+    assert edge[0, 5] == pytest.approx(6.1 - 2 * np.pi)
+
+
+def test_targets_not_reached_are_exit_3_with_the_joints_written(robots, tmp_path, capsys):
+    """A target beyond the reach: success 0 in its row, the file still written, and exit 3 (was 0:
+    a script checking the exit code would command the failed row's joints)."""
+    d, nominal, true = robots
+    write_targets(tmp_path / "t.csv", {"px": np.array([0.3, 5.0]), "py": np.array([0.2, 0.0]),
+                                       "pz": np.array([0.4, 0.0]), "tool": np.array([0, 0])})
+    code = main(["compensate", "--model", str(d / "true.toml"), "--nominal", str(d / "robot.toml"),
+                 "--targets", str(tmp_path / "t.csv"), "--out", str(tmp_path / "j.csv")])
+    assert code == 3
+    got = read_csv(tmp_path / "j.csv")
+    assert got["success"][1] == 0
+    assert "1 of 2 targets not reached" in capsys.readouterr().err

@@ -8,6 +8,7 @@ import sys
 
 from calib.errors import CalibError
 from fkcal.cli.common import (
+    EXIT_NOT_CONVERGED,
     UsageError,
     check_outputs,
     console,
@@ -228,6 +229,9 @@ def cmd_compensate(args: argparse.Namespace) -> int:
               f"branch; check them before commanding the robot", file=sys.stderr)
     text = compensation_csv(comp, targets)
     write_output_text(args.out, text, out)
+    if failed.size:
+        print(f"fkcal: {failed.size} of {targets.n} targets not reached (success 0 in {args.out})", file=sys.stderr)
+        return EXIT_NOT_CONVERGED
     return 0
 
 
