@@ -262,6 +262,9 @@ def compensate(model: Robot, nominal: Robot, targets: Targets, match: str = "aut
     elif targets.p is not None:
         p = targets.p
         kind = "T" if targets.x is not None else "PZ" if targets.z is not None else "P"
+        if match not in ("auto", kind):
+            raise DataError(f"match {match}: applies to joint targets; {targets.source} holds Cartesian targets, "
+                            f"which are matched as they are given ({kind})")
         z = targets.z if kind == "PZ" else None
         R = None
         if kind == "T" and targets.x is not None and targets.z is not None:

@@ -228,3 +228,14 @@ def test_targets_not_reached_are_exit_3_with_the_joints_written(robots, tmp_path
     got = read_csv(tmp_path / "j.csv")
     assert got["success"][1] == 0
     assert "1 of 2 targets not reached" in capsys.readouterr().err
+
+
+def test_match_with_cartesian_targets_other_than_theirs_is_refused(robots, tmp_path, capsys):
+    d, nominal, true = robots
+    write_targets(tmp_path / "t.csv", {"px": np.array([0.3]), "py": np.array([0.2]), "pz": np.array([0.4])})
+    args = ["compensate", "--model", str(d / "true.toml"), "--nominal", str(d / "robot.toml"),
+            "--targets", str(tmp_path / "t.csv"), "--out", str(tmp_path / "j.csv")]
+    assert main([*args, "--match", "T"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "match T" in err[0] and "Cartesian" in err[0] and "(P)" in err[0]
+    assert main([*args, "--match", "P"]) == 0  # what they give: accepted
