@@ -213,6 +213,8 @@ class CalibrationResult:
         iterations: Solver iterations (of the last solve); 0 when the solver had nothing
             to iterate on (CT alone in the nested scheme: closed form).
         n_iterated: Number of parameters the solver iterated on (nested: the kinematic ones).
+        tools: The robot file's tools (name, T_flange_tool) the data were measured with,
+            for export's check that a robot file is the one calibrated from.
         covariance_with_held: With held-at-prior parameters: (freed then held names, their
             joint covariance) (:class:`calib.covariance.HeldUncertainty`), for a later
             partial calibration from this result.
@@ -256,6 +258,7 @@ class CalibrationResult:
     identifiability_at_estimate: IdentifiabilityReport | None = None
     refreed: tuple[str, ...] = ()
     n_iterated: int = 0
+    tools: tuple[tuple[str, np.ndarray], ...] = ()
     chi2_p: float = float("nan")
 
     @property
@@ -286,6 +289,7 @@ class CalibrationResult:
             "jacobian_time_s": self.jacobian_time_s,
             "params": self.params,
             "nominal": {n: float(v) for n, v in zip(self.names, self.nominal, strict=True)},
+            "tools": [{"name": name, "T_flange_tool": T.tolist()} for name, T in self.tools],
             "fixed": list(self.fixed),
             "free": list(self.free),
             "std": self.std,
@@ -853,6 +857,7 @@ def calibrate(
                 "pose; if the device moved between the two sets, use fkcal validate, which re-registers it"
             )
     return CalibrationResult(
+        tools=tuple((t.name, np.array(t.T_flange_tool, dtype=float)) for t in robot.tools),
         scheme=options.scheme,
         measurement=robot.measurement.kind,
         code=code,

@@ -48,6 +48,8 @@ class Prior:
             for a result that held nothing at a prior.
         has_covariance: Whether the file had a ``covariance`` (without one, ``covariance``
             is zero: the prior's values count as exact).
+        tools: The result's ``tools`` (name, T_flange_tool), or None when the file has none
+            (a result of an earlier fkcal).
     """
 
     beta: np.ndarray
@@ -61,6 +63,7 @@ class Prior:
     held_names: tuple[str, ...] = ()
     held_covariance: np.ndarray | None = None
     has_covariance: bool = True
+    tools: tuple[tuple[str, np.ndarray], ...] | None = None
 
     @property
     def uncertain(self) -> tuple[str, ...]:
@@ -72,7 +75,7 @@ class Prior:
         """A one-line warning for a result that did not converge, else None."""
         if self.converged:
             return None
-        return (f"warning: {self.source} did not converge ({self.status or 'converged: false'}): "
+        return (f"{self.source} did not converge ({self.status or 'converged: false'}): "
                 "its values are not a calibration")
 
     def notes(self, robot: Robot, partial: bool) -> list[str]:
@@ -82,10 +85,7 @@ class Prior:
             robot: The robot being calibrated.
             partial: Parameters are held at the prior's values (``--free``/``--free-links``).
         """
-        out = []
-        if not self.converged:
-            out.append(f"the prior {self.source} did not converge ({self.status or 'converged: false'}): its values "
-                       "are not a calibration")
+        out = [] if (unconverged := self.not_converged_warning()) is None else [unconverged]
         if self.nominal is not None:
             layout = ParameterLayout.for_robot(robot)
             mine = layout.nominal(robot)
@@ -185,7 +185,24 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
         nominal_beta = np.array([float(nominal[n]) for n in layout.names])
     held_names, held_cov = _covariance_with_held(doc.get("covariance_with_held"), layout, path)
     return Prior(beta, tuple(free), cov, T, str(path), converged, status if isinstance(status, str) else "",
-                 nominal_beta, held_names, held_cov, has_cov or not free)
+                 nominal_beta, held_names, held_cov, has_cov or not free, _tools(doc.get("tools"), path))
+
+
+def _tools(block, path: Path) -> tuple[tuple[str, np.ndarray], ...] | None:
+    """A result's ``tools`` ([{"name", "T_flange_tool"}, ...]), or None when it has none."""
+    if block is None:
+        return None
+    out = []
+    for k, tool in enumerate(block if isinstance(block, list) else [None]):
+        name = tool.get("name") if isinstance(tool, dict) else None
+        try:
+            T = np.array(tool.get("T_flange_tool"), dtype=float) if isinstance(tool, dict) else np.zeros(0)
+        except (TypeError, ValueError):
+            T = np.zeros(0)
+        if not isinstance(name, str) or T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise PriorError(f"{path}: tools[{k}]: expected a name and a finite 4 x 4 T_flange_tool")
+        out.append((name, T))
+    return tuple(out)
 
 
 def _covariance_with_held(block, layout: ParameterLayout, path: Path) -> tuple[tuple[str, ...], np.ndarray | None]:
@@ -223,12 +240,23 @@ NOMINAL_TOLERANCE = 1e-9
 
 
 def check_calibrated_from(prior: Prior, robot: Robot, robot_source: str) -> None:
-    """The result was calibrated from this robot file: its nominal DH/EDH and C values are the file's.
+    """The result was calibrated from this robot file: its nominal DH/EDH and C values and its
+    tools (names, order and T_flange_tool) are the file's.
 
     Raises:
-        PriorError: naming the first parameter that differs (a result exported with another
-            robot file would carry that file's tools, limits and names).
+        PriorError: naming the first parameter or tool that differs (a result exported with
+            another robot file would carry that file's tools, limits and names).
     """
+    if prior.tools is not None:
+        names = [t.name for t in robot.tools]
+        if [n for n, _ in prior.tools] != names:
+            raise PriorError(f"{prior.source}: calibrated with the tools {', '.join(n for n, _ in prior.tools)}; "
+                             f"{robot_source} has {', '.join(names)}; give the robot.toml the result was calibrated "
+                             "from")
+        for (name, T), tool in zip(prior.tools, robot.tools, strict=True):
+            if not np.allclose(T, tool.T_flange_tool, rtol=0.0, atol=NOMINAL_TOLERANCE):
+                raise PriorError(f"{prior.source}: tool {name!r} has another T_flange_tool in {robot_source} than "
+                                 "the result was calibrated with; give the robot.toml the result was calibrated from")
     if prior.nominal is None:
         return
     layout = ParameterLayout.for_robot(robot)

@@ -86,3 +86,34 @@ def test_export_with_another_robot_file_than_the_calibrated_one_is_refused(calib
     assert (f"result.json: calibrated from another robot file: nominal d1 = {robot.joints[0].d!r} there, "
             f"{other.joints[0].d!r} in {tmp_path / 'other.toml'}") in err[0]
     assert not (tmp_path / f"x.{fmt}").exists()
+
+
+@pytest.mark.parametrize("change", ["fewer", "moved", "renamed"])
+def test_export_with_other_tools_than_the_calibrated_ones_is_refused(calibrated, tmp_path, capsys, change):
+    """The compensation audit: a robot file with a tool removed or moved 10 cm was exported
+    with exit 0, carrying a tool that was never calibrated. result.json now records the tools."""
+    from dataclasses import replace
+
+    robot = load_robot(calibrated / "robot.toml")
+    tools = list(robot.tools)
+    if change == "fewer":
+        tools = tools[:-1]
+    elif change == "moved":
+        T = tools[0].T_flange_tool.copy()
+        T[0, 3] += 0.1
+        tools[0] = replace(tools[0], T_flange_tool=T)
+    else:
+        tools[0] = replace(tools[0], name="other")
+    (tmp_path / "other.toml").write_text(robot_to_toml(replace(robot, tools=tuple(tools))))
+    doc = json.loads((calibrated / "result.json").read_text())
+    assert [t["name"] for t in doc["tools"]] == [t.name for t in robot.tools]
+    assert main(["export", str(calibrated / "result.json"), "--robot", str(tmp_path / "other.toml"),
+                 "--out", str(tmp_path / "x.toml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "tool" in err[0] and "give the robot.toml the result was calibrated from" in err[0]
+    assert not (tmp_path / "x.toml").exists()
+    # A result without "tools" (an earlier fkcal) is not checked for them.
+    del doc["tools"]
+    (tmp_path / "old.json").write_text(json.dumps(doc))
+    assert main(["export", str(tmp_path / "old.json"), "--robot", str(tmp_path / "other.toml"),
+                 "--out", str(tmp_path / "y.toml")]) == 0

@@ -49,7 +49,7 @@ def test_compensate_warns_of_missed_targets_by_file_line(robot6, tmp_path, capsy
     code = main(["compensate", "--model", str(tmp_path / "robot.toml"), "--nominal", str(tmp_path / "robot.toml"),
                  "--targets", str(tmp_path / "targets.csv"), "--out", str(tmp_path / "j.csv"),
                  "--position-tol", "1e-300", "--starts", "1"])
-    assert code == 0
+    assert code == 3  # targets not reached (exit 0 until the compensation audit)
     assert "target row(s) 3, 4 " in capsys.readouterr().err
 
 

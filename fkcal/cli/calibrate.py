@@ -156,6 +156,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     validation = load_measurements(args.validate, robot) if args.validate else None
     free = free_option(args, robot)
     prior = None if args.prior is None else load_prior(args.prior, robot)
+    said = prior.not_converged_warning() if prior is not None else None
+    if said:  # before the run, on stderr as well (result.json's warnings carry it too)
+        print(f"warning: {said}", file=sys.stderr)
     # A partial calibration holds CT at the prior's value: the generic scheme (7.2.3).
     scheme = args.scheme or ("generic" if free is not None and not all(n in free for n in CT_NAMES) else "nested")
     fix = args.fix if args.fix is not None else ("none" if args.free is not None else "auto")
@@ -204,7 +207,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             line += f", direction rms {np.rad2deg(cv.direction_rms_rad):.4f} deg"
         print(line, file=out)
     for warning in result.warnings:
-        print(f"warning: {warning}", file=out)
+        if warning != said:
+            print(f"warning: {warning}", file=out)
     if args.out:
         write_output_json(args.out, "result", result.to_json(), out, n_rows=data.n_poses)
     if result.code is Status.LOCAL_MINIMUM_SUSPECTED:
@@ -299,7 +303,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     prior = load_prior(args.result, robot)
     check_calibrated_from(prior, robot, args.robot)
     if unconverged := prior.not_converged_warning():
-        print(unconverged, file=sys.stderr)
+        print(f"warning: {unconverged}", file=sys.stderr)
     if args.format == "toml":
         text = calibrated_robot_toml(robot, prior)
         robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
