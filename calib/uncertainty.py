@@ -23,6 +23,7 @@ import numpy as np
 
 from calib.data import Measurements
 from calib.errors import CalibError, ParameterError
+from calib.leverage import inverse_sqrt_apply
 from calib.metrics import direction_errors, position_errors
 from calib.model import CalibrationModel, Prediction
 from calib.parameters import ct_from_transform
@@ -139,10 +140,15 @@ def sandwich_covariance(
             rows = all_rows[k : k + per]
             Jc, rc = weighted_rows(J, rows, block, weights), rw[rows]  # (Gs, size, n), (Gs, size)
             if size <= n:
-                lam, V = np.linalg.eigh(np.eye(size) - (Jc @ A_inv) @ np.swapaxes(Jc, 1, 2))
-                # A cluster that alone determines a direction (I - H singular) gets no correction there.
-                lam = np.where(lam > 1e-6, lam, 1.0)
-                rt = np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
+                H = (Jc @ A_inv) @ np.swapaxes(Jc, 1, 2)
+                rt_cheb = inverse_sqrt_apply(H, rc)  # matrix-vector products (calib/leverage.py)
+                if rt_cheb is not None:
+                    rt = rt_cheb
+                else:
+                    lam, V = np.linalg.eigh(np.eye(size) - H)
+                    # A cluster that alone determines a direction (I - H singular) gets no correction there.
+                    lam = np.where(lam > 1e-6, lam, 1.0)
+                    rt = np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
             else:
                 # Many rows of one configuration (a tracker logging each pose many times): H_cc =
                 # (J_c L)(J_c L)^T has rank <= n, so with J_c L = U S W^T (thin SVD)
