@@ -539,9 +539,12 @@ def solve_ik(
             best = (cost, q, ok, pos_err, ang_err)
         return ok
 
+    # q0, then q0 with its joints at a limit a turn inward (the same pose: a correction past the
+    # limit is reachable there), then random starts.
+    given = [] if q0 is None else [q0] + ([] if (turned := _turned_inward(robot, q0, lo, hi)) is None else [turned])
     start = 0
     for start in range(n_starts):
-        x0 = q0 if (start == 0 and q0 is not None) else rng.uniform(lo, hi)
+        x0 = given[start] if start < len(given) else rng.uniform(lo, hi)
         q = None
         if method != "trf":
             q = _bounded_lm(lambda q: _residuals(robot, beta_kin, q, target, tool, tau, L, True)[:2], x0, lo, hi,
@@ -557,6 +560,24 @@ def solve_ik(
     q = q.copy()
     q.flags.writeable = False
     return IKResult(q=q, success=bool(ok), position_error_m=pos_err, angle_error_rad=ang_err, starts_tried=start + 1)
+
+
+TURN_MARGIN_RAD = 0.5
+"""A revolute joint this close to a limit is also started a turn inward (:func:`solve_ik`)."""
+
+
+def _turned_inward(robot: Robot, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+    """q with every revolute joint within :data:`TURN_MARGIN_RAD` of a limit moved 2 pi inward
+    where that stays within the limits (the same pose), or None when no joint moves."""
+    out = q.copy()
+    for j, joint in enumerate(robot.joints):
+        if joint.kind != "revolute":
+            continue
+        if q[j] - lo[j] < TURN_MARGIN_RAD and q[j] + 2 * np.pi <= hi[j]:
+            out[j] = q[j] + 2 * np.pi
+        elif hi[j] - q[j] < TURN_MARGIN_RAD and q[j] - 2 * np.pi >= lo[j]:
+            out[j] = q[j] - 2 * np.pi
+    return None if np.array_equal(out, q) else out
 
 
 def solve_ik_many(

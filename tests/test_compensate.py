@@ -239,3 +239,20 @@ def test_match_with_cartesian_targets_other_than_theirs_is_refused(robots, tmp_p
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "match T" in err[0] and "Cartesian" in err[0] and "(P)" in err[0]
     assert main([*args, "--match", "P"]) == 0  # what they give: accepted
+
+
+def test_a_correction_past_a_joint_limit_is_reached_a_turn_inward(robots, tmp_path):
+    """Joint 6 turns within +-6.2 rad; at 6.1999 the calibrated model needs q6 ~1.5 mrad beyond
+    the limit. The same pose a turn inward is within it: from the start a turn inward the IK
+    reaches it (the audit: a UR5 at its 2 pi limit went to another arm configuration or failed)."""
+    d, nominal, true = robots
+    q = np.array([[0.3, -0.4, 0.5, 0.2, 0.9, 6.1999]])
+    write_targets(tmp_path / "t.csv", {f"q{i + 1}": q[:, i] for i in range(6)})
+    assert main(["compensate", "--model", str(d / "true.toml"), "--nominal", str(d / "robot.toml"),
+                 "--targets", str(tmp_path / "t.csv"), "--out", str(tmp_path / "j.csv"), "--starts", "2"]) == 0
+    got = read_csv(tmp_path / "j.csv")
+    dq = np.column_stack([got[f"q{i + 1}"] for i in range(6)])[0] - q[0]
+    assert got["success"][0] == 1
+    assert np.abs(dq[:5]).max() < 0.02  # the same arm configuration
+    assert 6.2 - 2 * np.pi < q[0, 5] + dq[5] < 0  # q6 a turn inward, past where 6.2 would be
+    assert abs(dq[5] + 2 * np.pi) < 0.01
