@@ -37,6 +37,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from calib.errors import DataError, ParameterError
+from calib.kinematics import cross, tool_poses
 from calib.parameters import ParameterLayout
 from calib.robot import Robot
 
@@ -580,6 +581,107 @@ def _turned_inward(robot: Robot, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) 
     return None if np.array_equal(out, q) else out
 
 
+BATCH_NEWTON_STEPS = 8
+"""Damped Gauss-Newton steps of :func:`solve_ik_many`'s batched first pass from the given starts."""
+
+
+def _batch_newton(robot: Robot, beta_kin: np.ndarray, p: np.ndarray, z: np.ndarray | None, R: np.ndarray | None,
+                  tool: np.ndarray, tau: np.ndarray | None, q0: np.ndarray, options: dict) -> tuple[np.ndarray, ...]:
+    """Gauss-Newton from every target's own start at once (the same residual as :func:`solve_ik`).
+
+    Near the start (a compensation: a few mrad) it converges in 2-4 steps; a target it does
+    not bring within the tolerances, or whose step leaves the joint limits, is left to
+    :func:`solve_ik`.
+
+    Args:
+        p, z, R: Validated targets: points (N, 3), unit z axes (N, 3) or None, rotations
+            (N, 3, 3) or None (at most one of z and R).
+        tool: Tool index per target, shape (N,). tau: (N, h) or None. q0: starts within the limits, (N, h).
+        options: solve_ik's keyword options (tolerances, angle scale).
+
+    Returns:
+        q (N, h), success (N,), position error (N,) [m], angle error (N,) [rad].
+    """
+    L = float(options.get("angle_scale_m", 0.1))
+    pos_tol, ang_tol = float(options.get("position_tol", 1e-9)), float(options.get("angle_tol", 1e-9))
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+    q = q0.copy()
+    N, h = q.shape
+    inside = np.ones(N, dtype=bool)
+    for step in range(BATCH_NEWTON_STEPS + 1):
+        poses = tool_poses(robot, beta_kin, q, tau, tool, joint_twists=step < BATCH_NEWTON_STEPS)
+        Rq = poses.R
+        pos = np.linalg.norm(poses.p - p, axis=1)
+        if z is not None:
+            zq = Rq[:, :, 2]
+            ang = np.arctan2(np.linalg.norm(np.cross(zq, z), axis=1), np.sum(zq * z, axis=1))
+        elif R is not None:
+            E = np.swapaxes(R, 1, 2) @ Rq
+            vee = np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], axis=1)
+            ang = np.arctan2(0.5 * np.linalg.norm(vee, axis=1), 0.5 * (np.trace(E, axis1=1, axis2=2) - 1.0))
+        else:
+            ang = np.zeros(N)
+        ok = inside & (pos <= pos_tol) & (ang <= ang_tol)
+        if step == BATCH_NEWTON_STEPS or ok.all():
+            break
+        assert poses.omega_q is not None and poses.v_q is not None
+        r = [poses.p - p]
+        J = [poses.point_derivative(poses.omega_q, poses.v_q)]  # (N, 3, h)
+        for c in () if z is None and R is None else (2,) if R is None else (0, 1, 2):
+            target_c = z if R is None else R[:, :, c]
+            r.append(L * (Rq[:, :, c] - target_c))
+            J.append(L * cross(poses.omega_q, Rq[:, :, c][:, :, None]))
+        res, Jac = np.concatenate(r, axis=1), np.concatenate(J, axis=1)  # (N, m), (N, m, h)
+        A = np.swapaxes(Jac, 1, 2) @ Jac
+        d = np.diagonal(A, axis1=1, axis2=2)
+        A = A + 1e-9 * np.maximum(d, 1e-12 * np.max(d, axis=1, keepdims=True))[:, :, None] * np.eye(h)
+        g = np.einsum("nmh,nm->nh", Jac, res)
+        try:
+            dq = np.linalg.solve(A, -g[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:  # a singular row: every row to solve_ik
+            return q0, np.zeros(N, dtype=bool), pos, ang
+        q_new = q + dq
+        inside &= np.all((q_new >= lo) & (q_new <= hi), axis=1)
+        q = np.clip(q_new, lo, hi)
+    return q, ok, pos, ang
+
+
+def _batch_targets(
+    robot: Robot, targets_p, targets_z, targets_R, tool, tau, q0, N: int
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray, np.ndarray | None, np.ndarray] | None:
+    """The targets as arrays for :func:`_batch_newton`, or None when any would need
+    :func:`solve_ik`'s validation (its messages name the problem) or has no start."""
+    h = robot.n_joints
+    try:
+        p = np.asarray(targets_p, dtype=float)
+        q = np.broadcast_to(np.asarray(q0, dtype=float), (N, h)).copy()
+        z = None if targets_z is None else np.broadcast_to(np.asarray(targets_z, dtype=float), (N, 3))
+        R = None if targets_R is None else np.broadcast_to(np.asarray(targets_R, dtype=float), (N, 3, 3))
+        tools = np.broadcast_to(np.asarray(tool), (N,))
+        taus = None if tau is None else np.broadcast_to(np.asarray(tau, dtype=float), (N, h))
+    except (TypeError, ValueError):
+        return None
+    if (p.shape != (N, 3) or (z is not None and R is not None) or tools.dtype.kind not in "iu"
+            or not np.all((tools >= 0) & (tools < len(robot.tools)))):
+        return None
+    arrays = [p, q] + [a for a in (z, R, taus) if a is not None]
+    if not all(np.all(np.isfinite(a)) for a in arrays):
+        return None
+    if z is not None:
+        norm = np.linalg.norm(z, axis=1)
+        if np.any(np.abs(norm - 1.0) > UNIT_TOL):
+            return None
+        z = z / norm[:, None]
+    if R is not None:
+        dev = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+        if np.any(dev > UNIT_TOL) or np.any(np.linalg.det(R) <= 0):
+            return None
+        U, _, Vt = np.linalg.svd(R)
+        R = U @ Vt  # the nearest rotation, as solve_ik takes it
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+    return p, z, R, tools.astype(int), taus, np.clip(q, lo, hi)
+
+
 def solve_ik_many(
     robot: Robot,
     beta_kin: np.ndarray,
@@ -634,8 +736,19 @@ def solve_ik_many(
     taus = per_target(tau, (h,), "tau")
     q0s = per_target(q0, (h,), "q0")
     rng = np.random.default_rng(0 if rng is None else rng)
+    done: dict[int, IKResult] = {}
+    batch = None
+    if q0 is not None and "T_base_target_frame" not in options:
+        batch = _batch_targets(robot, targets_p, targets_z, targets_R, tool, tau, q0, N)
+    if batch is not None:  # every start at once first; what that does not reach goes to solve_ik
+        q, ok, pos, ang = _batch_newton(robot, _check_beta(robot, beta_kin), *batch, options)
+        for k in np.flatnonzero(ok):
+            qk = q[k].copy()
+            qk.flags.writeable = False
+            done[int(k)] = IKResult(q=qk, success=True, position_error_m=float(pos[k]), angle_error_rad=float(ang[k]),
+                                    starts_tried=1)
     return tuple(
-        solve_ik(
+        done[k] if k in done else solve_ik(
             robot,
             beta_kin,
             targets_p[k],

@@ -226,6 +226,39 @@ def test_solve_many(rng):
         solve_ik_many(robot, beta, poses.p[0])
 
 
+@pytest.mark.parametrize("kinds,kind", [("RRPRRR", "P"), ("RRRRR", "PZ"), ("RRRRRR", "T")])
+def test_solve_many_from_nearby_starts_in_one_batch(kinds, kind):
+    """With q0 per target a batched Gauss-Newton pass solves what is near its start (a
+    compensation), the rest goes to solve_ik: every result reaches its target (checked by
+    tool_poses, not by the solver's own errors), within the limits, with torques, and
+    equals solve_ik's to 1e-7 rad."""
+    rng = np.random.default_rng(4)
+    robot = random_robot(rng, kinds=kinds, kind=kind, n_tools=3)
+    beta = _beta_kin(robot, rng)
+    N = 40
+    q_true = random_configs(robot, rng, N)
+    tau = rng.uniform(-20, 20, q_true.shape)
+    tools = rng.integers(0, 3, N)
+    poses = tool_poses(robot, beta, q_true, tau, tools)
+    q0 = q_true + rng.normal(0, 3e-3, q_true.shape)  # a few mrad away: what a calibration moves
+    q0[5] = q_true[5] + 2.5  # one start far away: left to solve_ik
+    z = poses.R[:, :, 2] if kind == "PZ" else None
+    R = poses.R if kind == "T" else None
+    results = solve_ik_many(robot, beta, poses.p, z, R, tool=tools, tau=tau, q0=q0, rng=1)
+    for k, res in enumerate(results):
+        if k != 5 or res.success:
+            _assert_reaches(robot, beta, res, poses.p[k], poses.R[k], kind, int(tools[k]), tau[k])
+    near = [k for k in range(N) if k != 5]
+    assert sum(results[k].starts_tried == 1 for k in near) >= N - 3  # the batch did the work
+    # The solution near the start (the same branch), as solve_ik's from the same start.
+    assert max(np.abs(results[k].q - q0[k]).max() for k in near) < 0.03
+    one = solve_ik(robot, beta, poses.p[0], target_z=None if z is None else z[0], target_R=None if R is None else R[0],
+                   tool=int(tools[0]), tau=tau[0], q0=q0[0], rng=1)
+    assert np.abs(one.q - results[0].q).max() < (0.02 if kind == "P" else 1e-7)  # P on 6 joints: redundant
+    with pytest.raises(DataError, match="target_z: expected a unit vector"):  # solve_ik's message, batch or not
+        solve_ik_many(robot, beta, poses.p, 2 * poses.R[:, :, 2], tool=tools, q0=q0)
+
+
 @pytest.fixture
 def small():
     rng = np.random.default_rng(3)

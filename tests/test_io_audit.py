@@ -42,11 +42,15 @@ def test_target_errors_name_the_file_line_after_blank_lines(robot6):
 
 
 def test_compensate_warns_of_missed_targets_by_file_line(robot6, tmp_path, capsys):
-    """The IK-miss warning names file lines too: a blank line shifts them."""
+    """The IK-miss warning names file lines too: a blank line shifts them. (The model differs
+    from the nominal robot, so no IK reaches the tolerance of 1e-300 m; on the nominal itself
+    the start is exact.)"""
     (tmp_path / "robot.toml").write_text(robot_to_toml(robot6))
+    moved = replace(robot6, joints=(replace(robot6.joints[0], d=robot6.joints[0].d + 1e-3), *robot6.joints[1:]))
+    (tmp_path / "model.toml").write_text(robot_to_toml(moved))
     header = ",".join(f"q{i}" for i in range(1, 7))
     (tmp_path / "targets.csv").write_text("\n".join([header, "", *_joint_rows(robot6, 2)]) + "\n")
-    code = main(["compensate", "--model", str(tmp_path / "robot.toml"), "--nominal", str(tmp_path / "robot.toml"),
+    code = main(["compensate", "--model", str(tmp_path / "model.toml"), "--nominal", str(tmp_path / "robot.toml"),
                  "--targets", str(tmp_path / "targets.csv"), "--out", str(tmp_path / "j.csv"),
                  "--position-tol", "1e-300", "--starts", "1"])
     assert code == 3  # targets not reached (exit 0 until the compensation audit)
