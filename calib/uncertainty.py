@@ -259,7 +259,10 @@ def _put(base: np.ndarray, idx: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def _rows_of(groups: np.ndarray) -> list[np.ndarray]:
-    return [np.flatnonzero(groups == c) for c in range(int(groups.max()) + 1)]
+    """The poses of every label 0..max(groups), in order: one stable sort, not a scan per label
+    (200,000 configurations: quadratic, most of a 48 s bootstrap; the large-data audit)."""
+    order = np.argsort(groups, kind="stable")
+    return np.split(order, np.cumsum(np.bincount(groups, minlength=int(groups.max()) + 1))[:-1])
 
 
 @dataclass(frozen=True)

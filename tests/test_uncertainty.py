@@ -268,3 +268,17 @@ def test_sandwich_of_configurations_with_many_rows_is_the_cr2_formula_without_an
     got = sandwich_covariance(r, J, groups, block)
     assert np.allclose(got, reference, rtol=1e-10, atol=0)
     assert max(seen) <= n, seen
+
+
+def test_rows_of_each_configuration_are_found_by_one_sort():
+    """_rows_of(groups)[c] is np.flatnonzero(groups == c) for every label, empty ones included
+    (it was that scan per label: quadratic in the configurations)."""
+    from calib.uncertainty import _rows_of
+
+    rng = np.random.default_rng(0)
+    g = rng.permutation(np.repeat(np.arange(300), 3))
+    g[g == 7] = 0  # label 7 empty
+    rows = _rows_of(g)
+    assert len(rows) == 300
+    for c in range(300):
+        np.testing.assert_array_equal(rows[c], np.flatnonzero(g == c))
