@@ -13,6 +13,7 @@ import calib.identifiability
 import calib.model
 from calib.covariance import uncertainty
 from calib.model import CalibrationModel
+from calib.parameters import ParameterLayout
 
 N_POSES = 40_000
 
@@ -72,3 +73,22 @@ def test_the_covariance_reads_a_tall_jacobian_without_a_copy_of_it(large_model, 
     finite = [k for k, n in enumerate(names) if np.isfinite(unc.std_apriori[n])]
     assert len(finite) >= 20
     np.testing.assert_allclose([unc.std_apriori[names[k]] for k in finite], expected[finite], rtol=1e-8)
+
+
+def test_the_tool_re_fit_of_validate_holds_one_jacobian():
+    """validate --refit ct+tools: scipy's 2-point Jacobian with MINPACK kept ~6 (m, n) copies
+    (2.3 GB for 200,000 T rows); by the project's LM on one difference Jacobian and the SVD of
+    its R factor, about two."""
+    from calib.validate import validate_model
+
+    rng = np.random.default_rng(8)
+    robot = random_robot(rng, kinds="RRRRRR", kind="T", n_tools=3)
+    beta = perturbed_truth(robot, rng)
+    beta[: -6] = ParameterLayout.for_robot(robot).nominal(robot)[: -6]  # the model is the truth's kinematics
+    N = 6000
+    q = random_configs(robot, rng, N)
+    data = synthesize(robot, beta, q, None, rng.integers(0, 3, N), rng, noise=True)
+    J_bytes = data.n_poses * 12 * 18 * 8  # m rows x (3 tools x 6 parameters)
+    result, peak = _peak_bytes(lambda: validate_model(robot, data, "ct+tools"))
+    assert result.metrics["position_rms_m"] < 3 * robot.measurement.sigma_p
+    assert peak < 3.0 * J_bytes, f"peak {peak / J_bytes:.2f} x J"
