@@ -92,3 +92,18 @@ def test_the_tool_re_fit_of_validate_holds_one_jacobian():
     result, peak = _peak_bytes(lambda: validate_model(robot, data, "ct+tools"))
     assert result.metrics["position_rms_m"] < 3 * robot.measurement.sigma_p
     assert peak < 3.0 * J_bytes, f"peak {peak / J_bytes:.2f} x J"
+
+
+@pytest.mark.parametrize("criterion", ["D", "E"])
+def test_the_relaxed_design_holds_no_stack_of_candidate_informations(criterion):
+    """The (M, n, n) stack of every candidate's B_i^T B_i was 925 MB for a pool of 100,000 at
+    n = 34 (the large-data audit); the information is now summed from the blocks over the support."""
+    from calib.design import Criterion, solve_relaxed
+
+    rng = np.random.default_rng(2)
+    M, rows, n = 8000, 3, 24
+    blocks = rng.normal(size=(M, rows, n)) * rng.uniform(0.5, 2.0, n)
+    stack = M * n * n * 8
+    res, peak = _peak_bytes(lambda: solve_relaxed(blocks, Criterion(criterion), tol=1e-2))
+    assert res.converged
+    assert peak < 0.5 * stack, f"peak {peak / stack:.2f} x the stack"

@@ -123,7 +123,7 @@ def _scores(E: np.ndarray, blocks: np.ndarray) -> np.ndarray:
 
 
 def solve_e(
-    blocks: np.ndarray, F_all: np.ndarray, start: np.ndarray, tol: float, max_steps: int
+    blocks: np.ndarray, start: np.ndarray, tol: float, max_steps: int
 ) -> tuple[np.ndarray, float, int, bool]:
     """E-optimal unit-sum weights on the candidates.
 
@@ -133,7 +133,6 @@ def solve_e(
 
     Args:
         blocks: Scaled candidate blocks, shape (M, rows, n).
-        F_all: Their information matrices B_i^T B_i, shape (M, n, n).
         start: Weights whose support (with positive weight) gives a nonsingular information:
             the first working set, shape (M,).
         tol: Stop when the certified gap U / lambda_min - 1 is at most this.
@@ -143,7 +142,7 @@ def solve_e(
         The best weights found (M,; zero off the working set), the certified gap of exactly
         these weights, Newton steps taken, whether gap <= tol.
     """
-    M, n = F_all.shape[0], F_all.shape[1]
+    M, n = blocks.shape[0], blocks.shape[2]
     work = np.flatnonzero(start > 0)
     w_work = start[work] / start[work].sum()
     steps = 0
@@ -151,7 +150,7 @@ def solve_e(
     best_w, best_lam = np.zeros(M), -math.inf
     E = np.eye(n) / n
     for _ in range(MAX_ROUNDS):
-        F_set = F_all[work]
+        F_set = np.einsum("kri,krj->kij", blocks[work], blocks[work])  # the working set's B_i^T B_i
         lam0 = float(np.linalg.eigvalsh(np.tensordot(w_work, F_set, axes=(0, 0)))[0])
         t = 0.5 * lam0 if lam0 > 0 else lam0 - 1.0  # strictly inside: F(w) - t I > 0
         s = work.size

@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from calib.design.criteria import Criterion, sensitivities, value
+from calib.design.relaxed import information_of
 
 
 def efficient_rounding(weights: np.ndarray, N: int, threshold: float = 1e-8) -> np.ndarray:
@@ -64,11 +65,10 @@ def exact_design(
         Sorted indices, shape (N,).
     """
     M = blocks.shape[0]
-    F_all = np.einsum("mri,mrj->mij", blocks, blocks)
     counts = efficient_rounding(weights, N)
     chosen = [int(i) for i in np.flatnonzero(counts)]
     surplus = int(counts.sum() - len(chosen))
-    F = F_all[chosen].sum(axis=0)
+    F = information_of(blocks, chosen).sum(axis=0)
     used = np.zeros(M, dtype=bool)
     used[chosen] = True
     for _ in range(surplus):  # step 2: one pose, one measurement
@@ -77,7 +77,7 @@ def exact_design(
         j = int(np.argmax(s))
         chosen.append(j)
         used[j] = True
-        F = F + F_all[j]
+        F = F + information_of(blocks, j)
     cur = float(value(F, criterion))
     for _ in range(max_passes):  # step 3: Fedorov exchange
         s = _sens(F, blocks, criterion)
@@ -87,7 +87,8 @@ def exact_design(
             break
         cand = np.argpartition(-s, k - 1)[:k]
         idx = np.array(chosen)
-        trial = F[None, None] - F_all[idx][:, None] + F_all[cand][None, :]  # (N, k, n, n)
+        trial = (F[None, None] - information_of(blocks, idx)[:, None]
+                 + information_of(blocks, cand)[None, :])  # (N, k, n, n)
         vals = value(trial, criterion)
         a, b = np.unravel_index(int(np.argmin(vals)), vals.shape)
         if not vals[a, b] < cur - 1e-12 * max(1.0, abs(cur)):
@@ -95,7 +96,7 @@ def exact_design(
         out, new = int(idx[a]), int(cand[b])
         chosen[a] = new
         used[out], used[new] = False, True
-        F = F - F_all[out] + F_all[new]
+        F = F - information_of(blocks, out) + information_of(blocks, new)
         cur = float(vals[a, b])
     return np.sort(np.array(chosen, dtype=int))
 

@@ -54,9 +54,20 @@ class RelaxedResult:
     converged: bool
 
 
-def _information(weights: np.ndarray, F_all: np.ndarray) -> np.ndarray:
-    F = np.tensordot(weights, F_all, axes=(0, 0))
+def _information(weights: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """sum_i w_i B_i^T B_i over the support of w, shape (n, n): from the blocks, so that no
+    (M, n, n) stack of the candidates' information is held (925 MB for 100,000 candidates of
+    34 parameters; the large-data audit)."""
+    support = np.flatnonzero(weights)
+    X = (blocks[support] * np.sqrt(weights[support])[:, None, None]).reshape(-1, blocks.shape[2])
+    F = X.T @ X
     return (F + F.T) / 2
+
+
+def information_of(blocks: np.ndarray, idx) -> np.ndarray:
+    """B_i^T B_i of the candidates ``idx`` (an index: (n, n); an index array: (k, n, n))."""
+    B = blocks[idx]
+    return np.einsum("...ri,...rj->...ij", B, B)
 
 
 def _line_search(F: np.ndarray, D: np.ndarray, t_max: float, slope, iters: int = 40) -> float:
@@ -159,9 +170,8 @@ def solve_relaxed(
         SingularDesignError: even all candidates together leave F singular.
     """
     M, rows, n = blocks.shape
-    F_all = np.einsum("mri,mrj->mij", blocks, blocks)
     w = np.full(M, 1.0 / M) if weights0 is None else np.asarray(weights0, dtype=float) / np.sum(weights0)
-    F = _information(w, F_all)
+    F = _information(w, blocks)
     if is_singular(F) or not np.isfinite(value(F, criterion)):
         raise SingularDesignError(
             f"the {M} candidates together leave the Fisher information of the {n} free parameters singular; "
@@ -169,8 +179,8 @@ def solve_relaxed(
         )
     if criterion is Criterion.E:  # not differentiable: its own method and certificate
         start = solve_relaxed(blocks, Criterion.D, tol=1e-3).weights if weights0 is None else w
-        w, gap, steps, done = solve_e(blocks, F_all, start, tol, max_iterations)
-        F = _information(w, F_all)
+        w, gap, steps, done = solve_e(blocks, start, tol, max_iterations)
+        F = _information(w, blocks)
         return RelaxedResult(w, F, float(value(F, criterion)), gap, steps, done)
     lam = _EXPONENT[criterion]
     gap = np.inf
@@ -198,17 +208,18 @@ def solve_relaxed(
         if not np.all(keep):
             w_try = np.where(keep, w_new, 0.0)
             w_try /= w_try.sum()
-            F_try = _information(w_try, F_all)
+            F_try = _information(w_try, blocks)
             if np.isfinite(value(F_try, criterion)):
                 w_new = w_try
         w = w_new
-        F = _information(w, F_all)
+        F = _information(w, blocks)
         # Vertex (Fedorov-Wynn) step: w <- (1 - a) w + a e_j, i.e. along F + a (F_j - F).
-        a = step(F, F_all[j_plus] - F, 1.0 - 1e-12)
+        F_plus = information_of(blocks, j_plus)
+        a = step(F, F_plus - F, 1.0 - 1e-12)
         if a > 0:
             w = (1 - a) * w
             w[j_plus] += a
-            F = (1 - a) * F + a * F_all[j_plus]
+            F = (1 - a) * F + a * F_plus
         # Pairwise (vertex-exchange) steps within the support: cheap, and what removes
         # the weight of poses that the optimum does not use.
         support = np.flatnonzero(w > 0)
@@ -219,12 +230,13 @@ def solve_relaxed(
             if (s_sup[hi] - s_sup[lo]) <= 0.1 * tol * reference_sum(F, criterion):
                 break
             jp, jm = int(support[hi]), int(support[lo])
-            t = step(F, F_all[jp] - F_all[jm], float(w[jm]))
+            D = information_of(blocks, jp) - information_of(blocks, jm)
+            t = step(F, D, float(w[jm]))
             if t <= 0:
                 break
             w[jp] += t
             w[jm] = 0.0 if t >= w[jm] * (1 - 1e-12) else w[jm] - t
-            F = F + t * (F_all[jp] - F_all[jm])
+            F = F + t * D
             if w[jm] == 0.0:
                 support = np.flatnonzero(w > 0)
     return RelaxedResult(w, F, float(value(F, criterion)), gap, it, gap <= tol)
