@@ -152,3 +152,42 @@ def test_an_output_that_cannot_be_created_is_refused_before_any_work(files, tmp_
     assert json.loads(out.read_text())["format"] == "fkcal.result/1"
     assert sorted(p.name for p in out.parent.iterdir()) == ["result.json"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".fkcal-probe")]
+
+
+def test_a_hard_link_of_an_input_is_the_input(files, tmp_path, capsys):
+    """Paths were compared, not files: --out at a hard link of the data replaced the data (the
+    determinism audit), and two outputs hard-linked to each other were both written."""
+    hard = tmp_path / "hard.csv"
+    os.link(files / "cal.csv", hard)
+    before = (files / "cal.csv").read_bytes()
+    for data, out in ((files / "cal.csv", hard), (hard, files / "cal.csv")):
+        code = main(["calibrate", "--robot", str(files / "robot.toml"), "--data", str(data), "--out", str(out)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and "is the input" in err[0], err
+    assert (files / "cal.csv").read_bytes() == before and os.stat(hard).st_nlink == 2
+    from fkcal.cli.common import UsageError, check_outputs
+
+    (tmp_path / "a.json").write_text("{}")
+    os.link(tmp_path / "a.json", tmp_path / "b.json")
+    with pytest.raises(UsageError, match="--out writes there too"):
+        check_outputs({"--out": str(tmp_path / "a.json"), "--json": str(tmp_path / "b.json")}, [])
+
+
+def test_design_refuses_to_write_over_its_collision_scene_or_meshes(tmp_path, capsys):
+    """The [collision] scene and the meshes it loads are inputs of design (the determinism
+    audit: --out scene.xml replaced the scene with the poses CSV)."""
+    import shutil
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    scene = tmp_path / "iriss"
+    shutil.copytree(root / "scenes/iriss", scene)
+    (scene / "dcol.toml").write_text((scene / "design.toml").read_text() + '\n[collision]\nscene = "scene.xml"\n')
+    mesh = scene / "assets" / "ia_tip.stl"  # scene.xml: meshdir="assets", file="ia_tip.stl"
+    for target in (scene / "scene.xml", mesh):
+        before = target.read_bytes()
+        code = main(["design", "--robot", str(scene / "robot.toml"), "--constraints", str(scene / "dcol.toml"),
+                     "--ct", "0,0,0,0,0,0", "--n", "8", "--pool-size", "50", "--out", str(target)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and "is the input" in err[0], err
+        assert target.read_bytes() == before

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import stat
 import sys
 from pathlib import Path
 from typing import Any
@@ -149,26 +150,37 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
         UsageError: an output resolves to an input, is a folder, lies under a file, or is
             another output's.
     """
-    resolved = {}
+    resolved: dict[object, str] = {}
     for p in inputs:
         if p is not None and str(p) != "-":
-            resolved[os.path.realpath(p)] = str(p)
-    written: dict[str, str] = {}
+            resolved[_identity(os.path.realpath(p))] = str(p)
+    written: dict[object, str] = {}
     for option, path in outputs.items():
         if path is None:
             continue
         real = "-" if path == "-" else os.path.realpath(path)
-        if real in resolved:
-            raise UsageError(f"{option} {path}: is the input {resolved[real]}; choose another output file")
+        key = "-" if real == "-" else _identity(real)
+        if key in resolved:
+            raise UsageError(f"{option} {path}: is the input {resolved[key]}; choose another output file")
         if os.path.isdir(real):
             raise UsageError(f"{path}: is a folder; {option} expects a file name")
         if path != "-" and (blocker := file_in_the_way(path)) is not None:
             raise UsageError(f"{option} {path}: {blocker} is a file, not a folder")
-        if real in written and (real == "-" or os.path.isfile(real) or not os.path.exists(real)):
-            raise UsageError(f"{option} {path}: {written[real]} writes there too; give each output its own file")
+        if key in written and (real == "-" or os.path.isfile(real) or not os.path.exists(real)):
+            raise UsageError(f"{option} {path}: {written[key]} writes there too; give each output its own file")
         if path != "-":
             _check_writable(option, path, real)
-        written[real] = option
+        written[key] = option
+
+
+def _identity(real: str) -> object:
+    """What makes two paths one file: (device, inode) of an existing regular file, so that a
+    hard link to an input is the input; the resolved path otherwise."""
+    try:
+        st = os.stat(real)
+    except OSError:
+        return real
+    return (st.st_dev, st.st_ino) if stat.S_ISREG(st.st_mode) else real
 
 
 def _check_writable(option: str, path: str, real: str) -> None:

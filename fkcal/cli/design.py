@@ -107,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
     if pool_size < 1:
         raise DesignError(f"--pool-size: expected a positive integer, got {pool_size}")
     con = load_constraints(args.constraints, robot) if args.constraints else Constraints.for_robot(robot)
+    if con.collision is not None:  # its scene and meshes are inputs too
+        check_outputs({"--out": args.out, "--json": json_path}, [*inputs, *con.collision.files])
     pool = load_pool(args.pool, robot) if args.pool else None
     method = args.method or ("pool" if pool is not None else "point")
     if getattr(args, "prior", None):
