@@ -562,3 +562,21 @@ def test_constraints_default_is_joint_limits(iriss):
     assert c.workspace is None and c.tools == (0,)
     assert np.array_equal(c.limits, robot.joint_limits)
     _ = Joint, MeasurementSpec, sensitivities  # public names used in docs
+
+
+@pytest.mark.parametrize("criterion", [Criterion.D, Criterion.A, Criterion.E])
+def test_exchange_from_a_singular_rounding_reaches_a_nonsingular_design(criterion):
+    """Weights on four candidates that span only two of four directions: their rounding to
+    N = 4 is singular, and one swap leaves it singular. The exchange ranked singular trials
+    as equal (all +inf) and stopped there (E at N = N_min on the AR-607: 'the 12 designed
+    poses leave the Fisher information singular'); it now ranks them by a regularized D value."""
+    rng = np.random.default_rng(0)
+    flat = np.zeros((4, 1, 4))
+    flat[:, 0, :2] = rng.normal(size=(4, 2))  # rank 2 together
+    blocks = np.concatenate([flat, rng.normal(size=(26, 1, 4))])
+    weights = np.zeros(30)
+    weights[:4] = 0.25
+    idx = exact_design(blocks, weights, 4, criterion)
+    F = np.einsum("kri,krj->ij", blocks[idx], blocks[idx])
+    assert len(set(idx.tolist())) == 4
+    assert np.linalg.matrix_rank(F) == 4

@@ -78,7 +78,8 @@ def exact_design(
         chosen.append(j)
         used[j] = True
         F = F + information_of(blocks, j)
-    cur = float(value(F, criterion))
+    singular0, value0 = _objective(F, criterion)
+    cur_singular, cur = bool(singular0), float(value0)
     for _ in range(max_passes):  # step 3: Fedorov exchange
         s = _sens(F, blocks, criterion)
         s[used] = -np.inf
@@ -89,16 +90,32 @@ def exact_design(
         idx = np.array(chosen)
         trial = (F[None, None] - information_of(blocks, idx)[:, None]
                  + information_of(blocks, cand)[None, :])  # (N, k, n, n)
-        vals = value(trial, criterion)
-        a, b = np.unravel_index(int(np.argmin(vals)), vals.shape)
-        if not vals[a, b] < cur - 1e-12 * max(1.0, abs(cur)):
+        singular, vals = _objective(trial, criterion)
+        best = int(np.lexsort((vals.ravel(), singular.ravel()))[0])  # nonsingular first, then by value
+        a, b = np.unravel_index(best, vals.shape)
+        gain = vals[a, b] < cur - 1e-12 * max(1.0, abs(cur))
+        if not ((cur_singular and not singular[a, b]) or (singular[a, b] == cur_singular and gain)):
             break
         out, new = int(idx[a]), int(cand[b])
         chosen[a] = new
         used[out], used[new] = False, True
         F = F - information_of(blocks, out) + information_of(blocks, new)
-        cur = float(vals[a, b])
+        cur_singular, cur = bool(singular[a, b]), float(vals[a, b])
     return np.sort(np.array(chosen, dtype=int))
+
+
+def _objective(F: np.ndarray, criterion: Criterion) -> tuple[np.ndarray, np.ndarray]:
+    """(singular, Phi) of one or a batch of designs, compared lexicographically: a singular
+    design's Phi is its regularized D value, so that an exchange from a singular rounding
+    (E-optimal weights at N = N_min) moves towards a nonsingular F."""
+    v = np.asarray(value(F, criterion), dtype=float)
+    singular = ~np.isfinite(v)
+    if singular.any():
+        n = F.shape[-1]
+        eps = 1e-9 * np.maximum(np.trace(F, axis1=-2, axis2=-1) / n, 1e-300)
+        regularized = np.asarray(value(F + eps[..., None, None] * np.eye(n), Criterion.D), dtype=float)
+        v = np.where(singular, regularized, v)
+    return singular, v
 
 
 def _sens(F: np.ndarray, blocks: np.ndarray, criterion: Criterion) -> np.ndarray:
