@@ -580,3 +580,25 @@ def test_exchange_from_a_singular_rounding_reaches_a_nonsingular_design(criterio
     F = np.einsum("kri,krj->ij", blocks[idx], blocks[idx])
     assert len(set(idx.tolist())) == 4
     assert np.linalg.matrix_rank(F) == 4
+
+
+def test_fix_auto_at_a_calibrated_prior_holds_what_the_structure_leaves_unidentifiable():
+    """At a calibrated prior the AR-607's parallel axes 2 and 3 are a few urad apart: the
+    analysis there found d2 identifiable (singular value 1.6e-8 of the largest), and the
+    design refused the 35 free parameters as singular (the determinism audit). The
+    structure's own unidentifiable set is held too."""
+    robot = load_robot(ROOT / "scenes/ar607/robot.toml")
+    layout = ParameterLayout.for_robot(robot)
+    beta = nominal_vector(robot)
+    # A calibration's deviations (fkcal simulate ar607 --seed 0, then calibrate): axes 2-4 no
+    # longer exactly parallel.
+    for name, dev in (("alpha1", -3.48e-4), ("alpha2", -3.67e-4), ("alpha3", 7.16e-4), ("theta2", -1.14e-3),
+                      ("theta3", -2.63e-3), ("d3", -2.21e-4), ("a2", 1.89e-4), ("a3", 7.46e-5)):
+        beta[layout.index[name]] += dev
+    rng = np.random.default_rng(1)
+    q = rng.uniform(*robot.joint_limits.T, size=(200, robot.n_joints))
+    pool = Candidates(q, rng.integers(0, len(robot.tools), 200), rng.normal(0, 20, q.shape))
+    fixed = resolve_fixed(robot, beta, pool, "auto", None)
+    assert "d2" in fixed
+    res = design(robot, 40, method="pool", pool=pool, prior=beta, fix="auto", seed=0)
+    assert "d2" in res.fixed and np.isfinite(res.log_det)

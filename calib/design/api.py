@@ -5,7 +5,9 @@ docs/design.md derives every step; this module wires them:
 1. prior beta (nominal kinematics + CT, or a previous result) and the candidates: a
    given pool (filtered by the constraints) or a generated feasible pool;
 2. the free parameters: ``fix="auto"`` fixes what the identifiability analysis
-   (:func:`calib.identify.select_fixed`) finds unidentifiable on the candidates;
+   (:func:`calib.identify.select_fixed`) finds unidentifiable on the candidates, and what
+   the structure leaves unidentifiable at nominal
+   (:func:`calib.identifiability.structural_suggested_fixed`);
 3. per-pose information, scaled by the candidates' column norms (3.32);
 4. the relaxed optimum on the candidates (its value and Kiefer-Wolfowitz gap are the
    certificate), then either rounding + exchange ("pool") or the point-by-point search
@@ -30,6 +32,7 @@ from calib.design.information import Candidates, InformationModel
 from calib.design.pointwise import pointwise_design
 from calib.design.relaxed import solve_relaxed
 from calib.design.sampler import sample_feasible
+from calib.identifiability import structural_suggested_fixed
 from calib.identify import CalibrationOptions, select_fixed
 from calib.parameters import ParameterLayout, nominal_vector
 from calib.robot import Robot
@@ -140,7 +143,11 @@ def resolve_fixed(
     info = InformationModel(robot, beta, layout.names, None)
     model = info._model(candidates)
     fixed, _ = select_fixed(model, beta, CalibrationOptions(fix="auto", joint_sigma=joint_sigma))
-    return fixed
+    # And what the structure leaves unidentifiable at nominal: at a calibrated prior, axes that
+    # are parallel by design are a few urad apart, so the analysis there frees d2 of the AR-607
+    # (singular value 1.6e-8 of the largest) and the information of the free set is singular.
+    structural = set(structural_suggested_fixed(model, list(layout.names)))
+    return tuple(n for n in layout.names if n in fixed or n in structural)
 
 
 def design(
