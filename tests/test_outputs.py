@@ -191,3 +191,10 @@ def test_design_refuses_to_write_over_its_collision_scene_or_meshes(tmp_path, ca
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and "is the input" in err[0], err
         assert target.read_bytes() == before
+
+
+def test_an_empty_output_name_says_so(files, capsys):
+    """--out "" said ': is a folder' (the current folder)."""
+    code = main(["calibrate", "--robot", str(files / "robot.toml"), "--data", str(files / "cal.csv"), "--out", ""])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--out: empty; expected a file name" in err[0], err

@@ -158,6 +158,8 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
     for option, path in outputs.items():
         if path is None:
             continue
+        if not path.strip():
+            raise UsageError(f"{option}: empty; expected a file name")
         real = "-" if path == "-" else os.path.realpath(path)
         key = "-" if real == "-" else _identity(real)
         if key in resolved:
