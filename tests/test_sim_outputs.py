@@ -123,3 +123,17 @@ def test_scenario_ar607_refuses_the_iriss_sweep_options(tmp_path, capsys, option
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{option}: scenario ar607 runs no sweep" in err[0], err
     assert not (tmp_path / "s").exists()
+
+
+def test_oct_precision_json_has_every_figure_when_nothing_is_detected():
+    """--phi-deg 0 (the tool along the lens axis) detects nothing: the figures the README lists
+    were missing from the JSON (the OCT audit); they are null now, with n = 0."""
+    import numpy as np
+
+    from sim.studies.precision import _scatter
+
+    T = np.eye(4)
+    found = [(np.array([0.0, 0.0, 1e-5 * k]), np.array([0.0, 0.0, 1.0])) for k in range(3)]
+    some, none = _scatter(found, T, 3, 30.0), _scatter([], T, 3, 30.0)
+    assert set(none) == set(some)
+    assert none["n"] == 0 and all(none[k] is None for k in set(some) - {"n", "n_scans", "phi_deg"})

@@ -40,8 +40,9 @@ def precision_test(n: int = 30, seed: int = 0, phi_deg: float = 67.0, device: OC
     Returns:
         ``tip_scatter_rms_m``, ``axis_scatter_rms_rad``, ``tip_bias_m``,
         ``axis_bias_rad``, ``n`` (detected scans), ``n_scans``, ``tip_model``, the tip bias
-        split along and across the axis, ``other_tip_model`` with the same figures,
-        ``background`` and ``medium`` (its settings, or None).
+        split along and across the axis (the figures None when no scan detected the tool),
+        ``other_tip_model`` with the same figures, ``background`` and ``medium`` (its
+        settings, or None).
     """
     if background not in BACKGROUNDS:
         raise CalibError(f"background: expected one of {', '.join(BACKGROUNDS)}, got '{background}'")
@@ -67,10 +68,14 @@ def precision_test(n: int = 30, seed: int = 0, phi_deg: float = 67.0, device: OC
     return out
 
 
+SCATTER_KEYS = ("tip_scatter_rms_m", "axis_scatter_rms_rad", "tip_bias_m", "tip_bias_along_axis_m",
+                "tip_bias_across_axis_m", "axis_bias_rad")
+
+
 def _scatter(found: list, T: np.ndarray, n: int, phi_deg: float) -> dict:
     true_tip, true_axis = T[:3, 3], T[:3, 2]
-    if not found:
-        return {"n": 0, "n_scans": n, "phi_deg": phi_deg}
+    if not found:  # every figure of the contract, null: nothing to measure
+        return {"n": 0, "n_scans": n, "phi_deg": phi_deg} | dict.fromkeys(SCATTER_KEYS)
     tips = np.array([f[0] for f in found])
     axes = np.array([f[1] for f in found])
     mean_tip = tips.mean(axis=0)
