@@ -694,3 +694,19 @@ def test_a_view_that_hides_the_end_is_flagged_for_the_hemisphere_model(polar, st
     error = np.linalg.norm(loc.tip_m - apex)
     assert loc.poor == steep and ("steep view" in loc.reason) == steep, loc.reason
     assert (error > 5e-6) if steep else (error < 3e-6), error
+
+
+def test_a_volume_whose_third_index_is_not_depth_is_refused_by_localize(tmp_path, rng, capsys):
+    """Any permutation of axes is a valid file, but the steps read index 2 as the A-line along
+    the lens axis: a depth-first volume was localized ~70 um off and only flagged POOR (the
+    OCT audit). It is one line, exit 2, now."""
+    from fkcal.cli import main
+
+    path = tmp_path / "scan.npz"
+    save_volume(path, _random_volume(rng, (2, 0, 1)))
+    assert load_volume(path).axes.tolist() == [2, 0, 1]  # the file is valid
+    with pytest.raises(LocalizationError, match=r"axes\[2\] must be 2"):
+        localize(load_volume(path))
+    assert main(["localize", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "axes [2, 0, 1]" in err[0]

@@ -188,11 +188,16 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
         One localization per tip model, as :func:`localize` gives it with that model.
 
     Raises:
-        LocalizationError: an unknown tip model.
+        LocalizationError: an unknown tip model, or a volume whose third index (the A-line the
+            steps read) is not along the lens axis z (``axes[2] != 2``).
     """
     for model in tip_models:
         if model not in TIP_MODELS:
             raise LocalizationError(f"unknown tip model '{model}'; expected one of {', '.join(TIP_MODELS)}")
+    if int(vol.axes[2]) != 2:  # a depth-first volume localized 70 um off, flagged POOR only (the OCT audit)
+        raise LocalizationError(f"axes {vol.axes.tolist()}: the localization reads the third index as depth, along "
+                                "the lens axis z of the device frame (docs/oct-volume-format.md), so axes[2] must be "
+                                "2; reorder the volume's indices")
 
     def each(loc: Localization) -> dict[str, Localization]:
         return dict.fromkeys(tip_models, loc)
