@@ -710,3 +710,20 @@ def test_a_volume_whose_third_index_is_not_depth_is_refused_by_localize(tmp_path
     assert main(["localize", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "axes [2, 0, 1]" in err[0]
+
+
+def test_a_volume_of_another_dtype_is_refused_before_its_data_is_read(tmp_path):
+    """The dtype comes from the .npy header: a float64 volume took 622 MB to refuse (the OCT audit)."""
+    import tracemalloc
+
+    arrays = _good_arrays()
+    arrays["volume"] = np.zeros((64, 64, 512), np.float64)  # 16 MB
+    path = _write_npz(tmp_path / "f64.npz", **arrays)
+    tracemalloc.start()
+    try:
+        with pytest.raises(VolumeError, match="key 'volume' has dtype float64, expected uint8"):
+            load_volume(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 4e6  # far below the 16 MB array

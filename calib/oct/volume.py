@@ -113,6 +113,7 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
     arrays = {}
     try:
         _check_member_sizes(path)
+        _check_volume_dtype_first(path)
         with np.load(path, allow_pickle=False) as npz:
             missing = [k for k in KEYS if k not in npz.files]
             if missing:
@@ -140,6 +141,21 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
         return OCTVolume(arrays["volume"], arrays["spacing_m"], arrays["origin_m"], arrays["axes"])
     except VolumeError as err:
         raise VolumeError(str(err).replace("OCTVolume", str(path), 1)) from None
+
+
+def _check_volume_dtype_first(path: Path) -> None:
+    """Refuse a volume of another dtype than uint8 from its .npy header, before its data is
+    read (a float64 volume of a simulator scan's size took 622 MB to refuse; the OCT audit).
+    What the header cannot tell (no member, an unreadable header) is left to the full read."""
+    try:
+        with zipfile.ZipFile(path) as zf, zf.open("volume.npy") as fh:
+            version = np.lib.format.read_magic(fh)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            _, _, dtype = read(fh)
+    except (KeyError, ValueError, OSError, zipfile.BadZipFile, zlib.error, EOFError, RuntimeError):
+        return
+    if dtype != np.uint8 and not dtype.hasobject:  # pickled objects: refused by the read, unread
+        raise VolumeError(f"{path}: key 'volume' has dtype {dtype}, expected uint8")
 
 
 def _check_member_sizes(path: Path) -> None:
