@@ -198,3 +198,23 @@ def test_an_empty_output_name_says_so(files, capsys):
     code = main(["calibrate", "--robot", str(files / "robot.toml"), "--data", str(files / "cal.csv"), "--out", ""])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--out: empty; expected a file name" in err[0], err
+
+
+def test_an_immutable_output_is_refused_before_any_work(files, tmp_path, capsys):
+    """chattr +i: the work was done, then the write failed (the determinism audit)."""
+    import shutil
+    import subprocess
+
+    target = tmp_path / "imm.json"
+    target.write_text("{}")
+    chattr = shutil.which("chattr")
+    if chattr is None or subprocess.run([chattr, "+i", str(target)], capture_output=True).returncode != 0:
+        pytest.skip("chattr +i is not available here (needs root and a file system that supports it)")
+    try:
+        code = main(["calibrate", "--robot", str(files / "robot.toml"), "--data", str(files / "cal.csv"),
+                     "--out", str(target)])
+        captured = capsys.readouterr()
+        assert code == 2 and "cannot be replaced" in captured.err
+        assert "iterations" not in captured.out  # refused before the calibration ran
+    finally:
+        subprocess.run([chattr, "-i", str(target)], capture_output=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import math
 import os
 import stat
@@ -196,6 +197,13 @@ def _check_writable(option: str, path: str, real: str) -> None:
         if not os.access(real, os.W_OK):
             raise UsageError(f"{option} {path}: cannot be written (permission denied)")
         return
+    if os.path.isfile(real):  # an immutable or append-only file cannot be replaced, not even by root
+        try:
+            os.close(os.open(real, os.O_WRONLY | os.O_APPEND))  # opens without writing a byte
+        except OSError as err:  # EACCES (read-only mode) is left to the folder: the rename may replace it
+            if err.errno in (errno.EPERM, errno.EROFS):
+                why = "a read-only file system" if err.errno == errno.EROFS else "operation not permitted: immutable?"
+                raise UsageError(f"{option} {path}: cannot be replaced ({why})") from None
     folder = next((p for p in Path(real).parents if p.exists()), Path("/"))
     try:
         fd, probe = tempfile.mkstemp(dir=folder, prefix=".fkcal-probe-")
