@@ -354,14 +354,16 @@ class CalibrationModel:
         sign = np.where(beta < 0, -1.0, 1.0)
         return sign * np.maximum(1.0, np.abs(beta)) * SQRT_EPS
 
-    def fd_jacobian(self, fun, beta: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def fd_jacobian(fun, beta: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The thesis' forward-difference Jacobian (2.14, 2.19) of a whitened residual.
 
-        n+1 batched model evaluations. Returns r and J = -(dr/dbeta) = df/dbeta / sigma.
+        n+1 batched model evaluations, written column by column into one (m, n) array.
+        Returns r and J = -(dr/dbeta) = df/dbeta / sigma.
         """
         r0 = fun(beta)
         J = np.empty((r0.size, free.size))
-        steps = self.fd_step(beta[free])
+        steps = CalibrationModel.fd_step(beta[free])
         for col, (j, step) in enumerate(zip(free, steps, strict=True)):
             b = beta.copy()
             b[j] += step

@@ -24,7 +24,7 @@ from calib.frames import rpy_of
 from calib.identifiability import r_factor
 from calib.kinematics import tool_poses
 from calib.metrics import residual_metrics
-from calib.model import Prediction
+from calib.model import CalibrationModel, Prediction
 from calib.parameters import CT_NAMES, ParameterLayout, ct_from_transform
 from calib.registration import register
 from calib.robot import Robot, Tool
@@ -111,17 +111,15 @@ def _tool_increment(kind: str) -> int:
 # with one tool), 3e-3 for a nearly all-parallel (SCARA-like) calibrated robot, 0.86-0.99
 # for generic 6-7 joint arms.
 TOOL_REFIT_NULL = 1e-6
-REFIT_STEP = 1.5e-8  # forward-difference step of the tool re-fit [m, rad]: ~sqrt(eps) of a unit
 REFIT_SOLVER = SolverOptions(eps_f=1e-12, eps_g=0.0, eps_beta=1e-12, max_iterations=100)
 
 
-def _difference_jacobian(fun, x: np.ndarray, h: float, r0: np.ndarray | None = None) -> np.ndarray:
-    """J = d fun / d x by central differences (forward ones from ``r0`` = fun(x) when given),
-    written column by column into one (m, n) array: the tool re-fit of 200,000 T rows has
-    m = 2.4 million, and each copy of J is 350 MB (scipy's 2-point Jacobian kept ~6)."""
-    J = np.empty(((fun(x) if r0 is None else r0).size, x.size))
+def _central_jacobian(fun, x: np.ndarray, h: float) -> np.ndarray:
+    """d fun / d x by central differences, written column by column into one (m, n) array: the
+    tool re-fit of 200,000 T rows has m = 2.4 million, and each copy of J is 350 MB."""
+    J = np.empty((fun(x).size, x.size))
     for k, e in enumerate(np.eye(x.size)):
-        J[:, k] = (fun(x + h * e) - (fun(x - h * e) if r0 is None else r0)) / (h if r0 is not None else 2 * h)
+        J[:, k] = (fun(x + h * e) - fun(x - h * e)) / (2 * h)
     return J
 
 
@@ -129,7 +127,7 @@ def _undetermined_tools(fun, x: np.ndarray, names: tuple[str, ...], n_per: int) 
     """Tools whose re-fitted parameters lie in the null space of the re-fit at ``x``."""
     # Central differences (h = 1e-5 m and rad: truncation ~h^2, far above rounding); the SVD
     # of J's R factor has J's singular values and vectors, without an (m, n) U.
-    R = r_factor(_difference_jacobian(fun, x, 1e-5))
+    R = r_factor(_central_jacobian(fun, x, 1e-5))
     norms = np.linalg.norm(R, axis=0)
     zero = norms <= 1e-12 * max(norms.max(initial=0.0), np.finfo(float).tiny)
     _, S, Vt = np.linalg.svd(R / np.where(zero, 1.0, norms), full_matrices=False)
@@ -188,8 +186,7 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
             return _predict(moved(x), beta_kin, data)[1]
 
         def residual_jacobian(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            r = residual(x)
-            return r, -_difference_jacobian(residual, x, REFIT_STEP, r)  # the solver's J is -dr/dx
+            return CalibrationModel.fd_jacobian(residual, x, np.arange(x.size))  # J = -dr/dx, one array
 
         sol = solve(residual, residual_jacobian, np.zeros(n_per * len(used_idx)), REFIT_SOLVER)
         undetermined = _undetermined_tools(residual, sol.x, used, n_per)
