@@ -49,6 +49,12 @@ def reference_scale(blocks: np.ndarray) -> np.ndarray:
     return np.where(d > 0, d, 1.0)
 
 
+def information_of(blocks: np.ndarray, idx) -> np.ndarray:
+    """B_i^T B_i of the candidates ``idx`` (an index: (n, n); an index array: (k, n, n))."""
+    B = blocks[idx]
+    return np.einsum("...ri,...rj->...ij", B, B)
+
+
 def log_det(F: np.ndarray) -> np.ndarray:
     """log det of symmetric matrices, shape (..., n, n) -> (...); -inf where not positive definite."""
     sign, ld = np.linalg.slogdet(F)

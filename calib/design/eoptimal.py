@@ -22,6 +22,8 @@ import math
 
 import numpy as np
 
+from calib.design.criteria import information_of
+
 TAU_FACTOR = 10.0  # barrier parameter growth per centering
 NEWTON_TOL = 1e-9  # Newton decrement^2 / 2 that ends a centering
 MAX_ROUNDS = 40  # column-generation rounds
@@ -150,7 +152,7 @@ def solve_e(
     best_w, best_lam = np.zeros(M), -math.inf
     E = np.eye(n) / n
     for _ in range(MAX_ROUNDS):
-        F_set = np.einsum("kri,krj->kij", blocks[work], blocks[work])  # the working set's B_i^T B_i
+        F_set = information_of(blocks, work)
         lam0 = float(np.linalg.eigvalsh(np.tensordot(w_work, F_set, axes=(0, 0)))[0])
         t = 0.5 * lam0 if lam0 > 0 else lam0 - 1.0  # strictly inside: F(w) - t I > 0
         s = work.size

@@ -18,8 +18,7 @@ import math
 
 import numpy as np
 
-from calib.design.criteria import Criterion, sensitivities, value
-from calib.design.relaxed import information_of
+from calib.design.criteria import Criterion, information_of, sensitivities, value
 
 
 def efficient_rounding(weights: np.ndarray, N: int, threshold: float = 1e-8) -> np.ndarray:
@@ -111,10 +110,7 @@ def _objective(F: np.ndarray, criterion: Criterion) -> tuple[np.ndarray, np.ndar
     v = np.asarray(value(F, criterion), dtype=float)
     singular = ~np.isfinite(v)
     if singular.any():
-        n = F.shape[-1]
-        eps = 1e-9 * np.maximum(np.trace(F, axis1=-2, axis2=-1) / n, 1e-300)
-        regularized = np.asarray(value(F + eps[..., None, None] * np.eye(n), Criterion.D), dtype=float)
-        v = np.where(singular, regularized, v)
+        v = np.where(singular, np.asarray(value(_regularized(F), Criterion.D), dtype=float), v)
     return singular, v
 
 
@@ -122,5 +118,11 @@ def _sens(F: np.ndarray, blocks: np.ndarray, criterion: Criterion) -> np.ndarray
     """Sensitivities at F; where F is singular, the D-criterion's on a regularized F."""
     if math.isfinite(float(value(F, criterion))):
         return sensitivities(F, blocks, criterion)
-    eps = 1e-9 * max(float(np.trace(F)) / F.shape[0], 1e-300)
-    return sensitivities(F + eps * np.eye(F.shape[0]), blocks, Criterion.D)
+    return sensitivities(_regularized(F), blocks, Criterion.D)
+
+
+def _regularized(F: np.ndarray) -> np.ndarray:
+    """F + 1e-9 (tr F / n) I for one or a batch of (possibly singular) information matrices."""
+    n = F.shape[-1]
+    eps = 1e-9 * np.maximum(np.trace(F, axis1=-2, axis2=-1) / n, 1e-300)
+    return F + np.asarray(eps)[..., None, None] * np.eye(n)

@@ -24,7 +24,15 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from calib.design.criteria import Criterion, directional, is_singular, reference_sum, sensitivities, value
+from calib.design.criteria import (
+    Criterion,
+    directional,
+    information_of,
+    is_singular,
+    reference_sum,
+    sensitivities,
+    value,
+)
 from calib.design.eoptimal import solve_e
 from calib.design.errors import SingularDesignError
 
@@ -62,12 +70,6 @@ def _information(weights: np.ndarray, blocks: np.ndarray) -> np.ndarray:
     X = (blocks[support] * np.sqrt(weights[support])[:, None, None]).reshape(-1, blocks.shape[2])
     F = X.T @ X
     return (F + F.T) / 2
-
-
-def information_of(blocks: np.ndarray, idx) -> np.ndarray:
-    """B_i^T B_i of the candidates ``idx`` (an index: (n, n); an index array: (k, n, n))."""
-    B = blocks[idx]
-    return np.einsum("...ri,...rj->...ij", B, B)
 
 
 def _line_search(F: np.ndarray, D: np.ndarray, t_max: float, slope, iters: int = 40) -> float:
