@@ -86,20 +86,30 @@ class Prior:
             partial: Parameters are held at the prior's values (``--free``/``--free-links``).
         """
         out = [] if (unconverged := self.not_converged_warning()) is None else [unconverged]
-        if self.nominal is not None:
+        # This robot file's nominal is the prior's, or its calibrated values (an exported calibrated.toml).
+        if (k := self.other_nominal(robot, calibrated_too=True)) is not None:
+            assert self.nominal is not None  # other_nominal compares nothing without it
             layout = ParameterLayout.for_robot(robot)
-            mine = layout.nominal(robot)
-            for k in range(layout.n_kin):  # this robot file's nominal is the prior's, or its calibrated values
-                if not (abs(self.nominal[k] - mine[k]) <= NOMINAL_TOLERANCE
-                        or abs(self.beta[k] - mine[k]) <= NOMINAL_TOLERANCE):
-                    out.append(f"the prior {self.source} was calibrated from another robot file (nominal "
-                               f"{layout.names[k]} = {float(self.nominal[k])!r} there, {float(mine[k])!r} here): "
-                               "its values are used as they are")
-                    break
+            out.append(f"the prior {self.source} was calibrated from another robot file (nominal {layout.names[k]} = "
+                       f"{float(self.nominal[k])!r} there, {float(layout.nominal(robot)[k])!r} here): its values are "
+                       "used as they are")
         if partial and not self.has_covariance:
             out.append(f"the prior {self.source} has no covariance: the parameters held at its values count as "
                        "exact (std = std_conditional)")
         return out
+
+    def other_nominal(self, robot: Robot, calibrated_too: bool = False) -> int | None:
+        """The first kinematic parameter whose nominal value in ``robot`` is not the result's
+        ``nominal`` (nor, with ``calibrated_too``, its estimate), or None (also without a nominal)."""
+        if self.nominal is None:
+            return None
+        layout = ParameterLayout.for_robot(robot)
+        mine = layout.nominal(robot)
+        for k in range(layout.n_kin):
+            if not (abs(self.nominal[k] - mine[k]) <= NOMINAL_TOLERANCE
+                    or (calibrated_too and abs(self.beta[k] - mine[k]) <= NOMINAL_TOLERANCE)):
+                return k
+        return None
 
     def covariance_of(self, names: list[str] | tuple[str, ...]) -> np.ndarray:
         """Covariance of ``names`` (zero for those the result held exactly), shape (k, k)."""
@@ -257,16 +267,12 @@ def check_calibrated_from(prior: Prior, robot: Robot, robot_source: str) -> None
             if not np.allclose(T, tool.T_flange_tool, rtol=0.0, atol=NOMINAL_TOLERANCE):
                 raise PriorError(f"{prior.source}: tool {name!r} has another T_flange_tool in {robot_source} than "
                                  "the result was calibrated with; give the robot.toml the result was calibrated from")
-    if prior.nominal is None:
-        return
-    layout = ParameterLayout.for_robot(robot)
-    mine = layout.nominal(robot)
-    for k in range(layout.n_kin):
-        if not abs(prior.nominal[k] - mine[k]) <= NOMINAL_TOLERANCE:
-            name = layout.names[k]
-            raise PriorError(f"{prior.source}: calibrated from another robot file: nominal {name} = "
-                             f"{float(prior.nominal[k])!r} there, {float(mine[k])!r} in {robot_source}; give the "
-                             "robot.toml the result was calibrated from")
+    if (k := prior.other_nominal(robot)) is not None:
+        assert prior.nominal is not None  # other_nominal compares nothing without it
+        layout = ParameterLayout.for_robot(robot)
+        raise PriorError(f"{prior.source}: calibrated from another robot file: nominal {layout.names[k]} = "
+                         f"{float(prior.nominal[k])!r} there, {float(layout.nominal(robot)[k])!r} in {robot_source}; "
+                         "give the robot.toml the result was calibrated from")
 
 
 # The result's CT parameters against its own T_cmm_base [m, rad]: scipy's Euler angles within
