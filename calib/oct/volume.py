@@ -136,7 +136,7 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
         # zipfile lacks, such as Deflate64
         raise VolumeError(f"{path}: cannot read the npz archive ({' '.join(str(err).split())}; "
                           f"write it with numpy.savez_compressed)") from None
-    _check_dtypes(arrays, str(path))
+    _check_dtypes({key: arrays[key].dtype for key in KEYS}, str(path))
     try:
         return OCTVolume(arrays["volume"], arrays["spacing_m"], arrays["origin_m"], arrays["axes"])
     except VolumeError as err:
@@ -154,8 +154,8 @@ def _check_volume_dtype_first(path: Path) -> None:
             _, _, dtype = read(fh)
     except (KeyError, ValueError, OSError, zipfile.BadZipFile, zlib.error, EOFError, RuntimeError):
         return
-    if dtype != np.uint8 and not dtype.hasobject:  # pickled objects: refused by the read, unread
-        raise VolumeError(f"{path}: key 'volume' has dtype {dtype}, expected uint8")
+    if not dtype.hasobject:  # pickled objects: refused by the read, unread
+        _check_dtypes({"volume": dtype}, str(path))
 
 
 def _check_member_sizes(path: Path) -> None:
@@ -249,15 +249,16 @@ def write_npz(fh: IO[bytes], arrays: Mapping[str, np.ndarray], compresslevel: in
                 np.lib.format.write_array(member, np.asanyarray(arr), allow_pickle=False)
 
 
-def _check_dtypes(arrays: dict, where: str) -> None:
-    """The file contract's dtypes: uint8 volume, floating spacing/origin, integer axes."""
+def _check_dtypes(dtypes: dict[str, np.dtype], where: str) -> None:
+    """The file contract's dtypes (of the keys given): uint8 volume, floating spacing/origin,
+    integer axes."""
     expected = {"volume": ("uint8", "u"), "spacing_m": ("float64", "f"), "origin_m": ("float64", "f"),
                 "axes": ("int64", "iu")}
-    for key, (name, kinds) in expected.items():
-        a = arrays[key]
-        ok = a.dtype == np.uint8 if key == "volume" else a.dtype.kind in kinds
+    for key, dtype in dtypes.items():
+        name, kinds = expected[key]
+        ok = dtype == np.uint8 if key == "volume" else dtype.kind in kinds
         if not ok:
-            raise VolumeError(f"{where}: key {key!r} has dtype {a.dtype}, expected {name}")
+            raise VolumeError(f"{where}: key {key!r} has dtype {dtype}, expected {name}")
 
 
 def _checked(volume, spacing, origin, axes, where: str):
