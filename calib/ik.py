@@ -91,13 +91,19 @@ def _as_float_array(value, shape: tuple[int, ...], name: str, error=DataError) -
     return arr
 
 
+def _nearest_rotations(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest exact rotations of matrices (..., 3, 3), with max |R^T R - I| and det R of each."""
+    dev = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-2, -1))
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt, dev, np.linalg.det(R)
+
+
 def _check_rotation(R: np.ndarray, name: str) -> np.ndarray:
     """Validate a rotation matrix and return its nearest exact rotation."""
-    dev = np.abs(R.T @ R - np.eye(3)).max()
-    if dev > UNIT_TOL or np.linalg.det(R) <= 0:
-        raise DataError(f"{name}: not a rotation matrix (max |R^T R - I| = {dev:.3g}, det = {np.linalg.det(R):.3g})")
-    U, _, Vt = np.linalg.svd(R)
-    return U @ Vt
+    nearest, dev, det = _nearest_rotations(R)
+    if dev > UNIT_TOL or det <= 0:
+        raise DataError(f"{name}: not a rotation matrix (max |R^T R - I| = {dev:.3g}, det = {det:.3g})")
+    return nearest
 
 
 def _tool_index(robot: Robot, tool) -> int:
@@ -292,19 +298,25 @@ def _residuals(
 
 def _errors(pose: SinglePose, target: _Target) -> tuple[float, float]:
     """Position error [m] and angle error [rad] of one modelled pose."""
-    p, Rq = pose.p, pose.R
-    pos = float(np.linalg.norm(p - target.p))
+    pos = float(np.linalg.norm(pose.p - target.p))
     if target.kind == "P":
         return pos, 0.0
-    if target.kind == "PZ":
-        assert target.z is not None
-        z = Rq[:, 2]
-        return pos, float(np.arctan2(np.linalg.norm(np.cross(z, target.z)), z @ target.z))
-    assert target.R is not None
-    E = target.R.T @ Rq
-    s = 0.5 * np.linalg.norm([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-    c = 0.5 * (np.trace(E) - 1.0)
-    return pos, float(np.arctan2(s, c))
+    z = None if target.z is None else target.z[None]
+    R = None if target.R is None else target.R[None]
+    return pos, float(_angle_errors(pose.R[None], z, R)[0])
+
+
+def _angle_errors(Rq: np.ndarray, z: np.ndarray | None, R: np.ndarray | None) -> np.ndarray:
+    """Angle [rad] between modelled tool rotations (N, 3, 3) and targets: the z axis to ``z``
+    (N, 3), the rotation of R^T Rq for ``R`` (N, 3, 3), or zeros for a position target."""
+    if z is not None:
+        zq = Rq[:, :, 2]
+        return np.arctan2(np.linalg.norm(np.cross(zq, z), axis=1), np.sum(zq * z, axis=1))
+    if R is not None:
+        E = np.swapaxes(R, 1, 2) @ Rq
+        vee = np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], axis=1)
+        return np.arctan2(0.5 * np.linalg.norm(vee, axis=1), 0.5 * (np.trace(E, axis1=1, axis2=2) - 1.0))
+    return np.zeros(Rq.shape[0])
 
 
 def _bounded_lm(fun_jac, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_evaluations: int) -> np.ndarray:
@@ -612,15 +624,7 @@ def _batch_newton(robot: Robot, beta_kin: np.ndarray, p: np.ndarray, z: np.ndarr
         poses = tool_poses(robot, beta_kin, q, tau, tool, joint_twists=step < BATCH_NEWTON_STEPS)
         Rq = poses.R
         pos = np.linalg.norm(poses.p - p, axis=1)
-        if z is not None:
-            zq = Rq[:, :, 2]
-            ang = np.arctan2(np.linalg.norm(np.cross(zq, z), axis=1), np.sum(zq * z, axis=1))
-        elif R is not None:
-            E = np.swapaxes(R, 1, 2) @ Rq
-            vee = np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], axis=1)
-            ang = np.arctan2(0.5 * np.linalg.norm(vee, axis=1), 0.5 * (np.trace(E, axis1=1, axis2=2) - 1.0))
-        else:
-            ang = np.zeros(N)
+        ang = _angle_errors(Rq, z, R)
         ok = inside & (pos <= pos_tol) & (ang <= ang_tol)
         if step == BATCH_NEWTON_STEPS or ok.all():
             break
@@ -673,11 +677,9 @@ def _batch_targets(
             return None
         z = z / norm[:, None]
     if R is not None:
-        dev = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
-        if np.any(dev > UNIT_TOL) or np.any(np.linalg.det(R) <= 0):
+        R, dev, det = _nearest_rotations(R)  # as solve_ik takes them
+        if np.any(dev > UNIT_TOL) or np.any(det <= 0):
             return None
-        U, _, Vt = np.linalg.svd(R)
-        R = U @ Vt  # the nearest rotation, as solve_ik takes it
     lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
     return p, z, R, tools.astype(int), taus, np.clip(q, lo, hi)
 
