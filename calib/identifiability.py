@@ -177,8 +177,9 @@ def joint_jacobian(model: CalibrationModel, beta: np.ndarray, poses: ToolPoses |
 
 
 ANALYSIS_CHUNK_POSES = 16384
-"""Poses whose whitened Jacobian :func:`whitened_r_factor` builds at once: the model's
-Jacobian of 200,000 P poses with its twists is ~700 MB at its peak, a chunk's ~60 MB."""
+"""Poses whose whitened Jacobian :func:`whitened_r_factor` builds at once: J of 200,000 P
+poses is 144 MB and, with joint noise, the joint Jacobian and V_e beside it; a chunk's a
+twelfth of that (the model builds each chunk's J in its own smaller blocks)."""
 
 
 def whitened_r_factor(
