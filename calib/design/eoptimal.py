@@ -44,10 +44,11 @@ def _barrier(F_set: np.ndarray, w: np.ndarray, t: float, tau: float) -> float:
     if np.any(w <= 0):
         return math.inf
     S = np.tensordot(w, F_set, axes=(0, 0)) - t * np.eye(F_set.shape[1])
-    sign, logdet = np.linalg.slogdet((S + S.T) / 2)
-    if sign <= 0 or _chol_inverse((S + S.T) / 2) is None:
+    try:  # positive definite, and its log det, from one factorization
+        L = np.linalg.cholesky((S + S.T) / 2)
+    except np.linalg.LinAlgError:
         return math.inf
-    return -tau * t - logdet - float(np.sum(np.log(w)))
+    return -tau * t - 2.0 * float(np.sum(np.log(np.diag(L)))) - float(np.sum(np.log(w)))
 
 
 def _center(F_set: np.ndarray, w: np.ndarray, t: float, tau: float, budget: int) -> tuple[np.ndarray, float, int]:
@@ -150,7 +151,7 @@ def solve_e(
     steps = 0
     upper = math.inf  # the best dual bound on OPT so far
     best_w, best_lam = np.zeros(M), -math.inf
-    E = np.eye(n) / n
+    score = np.zeros(M)
     for _ in range(MAX_ROUNDS):
         F_set = information_of(blocks, work)
         lam0 = float(np.linalg.eigvalsh(np.tensordot(w_work, F_set, axes=(0, 0)))[0])
@@ -167,17 +168,15 @@ def solve_e(
                 best_lam = lam
                 best_w = np.zeros(M)
                 best_w[work] = w_work
-            E = _dual(F, t)
-            upper = min(upper, float(np.max(_scores(E, blocks))))
+            score = _scores(_dual(F, t), blocks)  # tr(E F_i) of every candidate
+            upper = min(upper, float(np.max(score)))
             restricted_gap = (n + s) / tau  # of the working set's problem, at exact centering
             if upper / best_lam - 1.0 <= tol or restricted_gap <= 1e-10 * max(abs(t), np.finfo(float).tiny):
                 break
             tau *= TAU_FACTOR
-        gap = upper / best_lam - 1.0 if best_lam > 0 else math.inf
-        if gap <= tol or steps >= max_steps:
+        if upper / best_lam - 1.0 <= tol or steps >= max_steps:
             break
-        # Column generation: the candidates that the dual matrix says would raise lambda_min.
-        score = _scores(E, blocks)
+        # Column generation: the candidates that the last dual matrix says would raise lambda_min.
         score[work] = -math.inf
         new = np.argsort(score)[::-1][:ADD_PER_ROUND]
         new = new[score[new] > best_lam * (1 + tol / 2)]
