@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from calib.parameters import ParameterLayout
 from calib.prior import Prior, PriorError
 from calib.robot import Robot, robot_to_toml
+
+if TYPE_CHECKING:
+    from calib.urdf_template import TemplateExport
 
 
 def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
@@ -81,6 +84,26 @@ def calibrated_robot_urdf(robot: Robot, prior: Prior) -> str:
     from calib.urdf_export import robot_to_urdf
 
     return robot_to_urdf(_exported_robot(robot, prior), provenance(robot, prior))
+
+
+def calibrated_template_urdf(robot: Robot, prior: Prior, template: str, base: str, tip: str,
+                             parallel_tol: float) -> TemplateExport:
+    """The calibrated robot written into the URDF the robot file was imported from (rigid, like
+    :func:`calibrated_robot_urdf`; C in a comment), with provenance comments.
+
+    Raises:
+        PriorError: an identified compliance is negative (:func:`_exported_robot`).
+        UrdfError: the template is not the robot file's URDF (:mod:`calib.urdf_template`).
+    """
+    from calib.urdf_export import COMPLIANCE_NOTE
+    from calib.urdf_template import calibrated_template_urdf as into_template
+
+    calibrated = _exported_robot(robot, prior)
+    header = provenance(robot, prior)
+    compliant = [(i, j.C) for i, j in enumerate(calibrated.joints, start=1) if j.compliance]
+    if compliant:
+        header.append(f"{COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant))
+    return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol)
 
 
 def calibrated_robot_mjcf(robot: Robot, prior: Prior) -> str:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import re
 import xml.etree.ElementTree as ET
+from typing import Any
 
 import numpy as np
 
@@ -26,9 +27,14 @@ COMPLIANCE_NOTE = (
 )
 
 
+def xml_comment(text: str) -> ET.Element[Any]:
+    """An XML comment of ``text``, padded, with every '--' (not allowed in a comment) split to '- -'."""
+    return ET.Comment(" " + re.sub(r"-(?=-)", "- ", text) + " ")
+
+
 def add_comment(parent: ET.Element, text: str) -> None:
-    """Append an XML comment of ``text``, padded, with every '--' (not allowed in a comment) split to '- -'."""
-    parent.append(ET.Comment(" " + re.sub(r"-(?=-)", "- ", text) + " "))
+    """Append an XML comment of ``text`` (:func:`xml_comment`)."""
+    parent.append(xml_comment(text))
 
 
 def _rate(limit: float | None) -> str:

@@ -11,7 +11,9 @@ from fkcal.cli.common import (
     EXIT_NOT_CONVERGED,
     UsageError,
     check_outputs,
+    check_parallel_tol,
     console,
+    existing_file,
     floats,
     positive_float,
     positive_int,
@@ -26,6 +28,7 @@ if TYPE_CHECKING:
 # calib.parameters.PARAMETER_SETS, written here so that --help imports no numerics (a test
 # checks they agree).
 PARAMETER_SETS = ("ct", "ct+dh", "ct+dh+c")
+PARALLEL_TOL = 1e-9  # calib.urdf_import.PARALLEL_TOL, as fkcal.cli.model's (a test checks they agree)
 
 
 def fix_option(text: str) -> str | tuple[str, ...]:
@@ -291,13 +294,34 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
 EXPORT_FORMATS = ("toml", "urdf", "mjcf")
 
 
+def _check_template_options(args: argparse.Namespace) -> None:
+    """``--template`` goes with ``--format urdf``, ``--base`` and ``--tip``, and they with it.
+
+    Raises:
+        UsageError: naming the missing or stray option.
+    """
+    given = [f"--{k.replace('_', '-')}" for k in ("base", "tip", "parallel_tol") if getattr(args, k) is not None]
+    if args.template is None:
+        if given:
+            raise UsageError(f"{given[0]}: only with --template (the URDF to write the calibration into)")
+        return
+    if args.format != "urdf":
+        raise UsageError(f"--template: a URDF template is written with --format urdf, not {args.format}")
+    if args.base is None or args.tip is None:
+        raise UsageError("--template: needs --base and --tip, the chain's links as given to fkcal import-urdf")
+    if args.parallel_tol is not None:
+        check_parallel_tol(args.parallel_tol)
+    existing_file(args.template, "--template")
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     from calib.export import calibrated_robot_mjcf, calibrated_robot_toml, calibrated_robot_urdf
     from calib.io import atomic_write_text
     from calib.prior import check_calibrated_from, load_prior
     from calib.robot import load_robot, robot_from_dict
 
-    check_outputs({"--out": args.out}, [args.result, args.robot])
+    check_outputs({"--out": args.out}, [args.result, args.robot, args.template])
+    _check_template_options(args)
     out = console(args.out)
     robot = load_robot(args.robot)
     prior = load_prior(args.result, robot)
@@ -308,6 +332,16 @@ def cmd_export(args: argparse.Namespace) -> int:
         text = calibrated_robot_toml(robot, prior)
         robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
         what = f"robot '{robot.name}' with the DH/EDH and C values of {args.result}"
+    elif args.template:
+        from calib.export import calibrated_template_urdf
+
+        exported = calibrated_template_urdf(robot, prior, args.template, args.base, args.tip,
+                                            PARALLEL_TOL if args.parallel_tol is None else args.parallel_tol)
+        for note in exported.notes:
+            print(f"note: {note}", file=sys.stderr)
+        text = exported.text
+        what = (f"{args.template} with the DH/EDH values of {args.result}: origins of "
+                f"{', '.join(exported.changed)} rewritten, FK within {max(exported.deviation):.1g} of the model")
     elif args.format == "urdf":
         text = calibrated_robot_urdf(robot, prior)
         what = f"URDF of robot '{robot.name}' with the DH/EDH values of {args.result}, tools as fixed links"
@@ -378,5 +412,12 @@ def register(sub) -> None:
     e.add_argument("--format", choices=EXPORT_FORMATS, default="toml",
                    help="toml: calibrated robot.toml; urdf: rigid kinematics, tools as fixed links; "
                         "mjcf: MuJoCo model, compliance as joint stiffness 1/C")
+    e.add_argument("--template", help="with --format urdf: the URDF the robot file was imported from; only its "
+                                      "chain's joint origins change (names, meshes and other links kept)")
+    e.add_argument("--base", help="with --template: the chain's base link (as for import-urdf)")
+    e.add_argument("--tip", help="with --template: the chain's last link (as for import-urdf)")
+    e.add_argument("--parallel-tol", type=positive_float, metavar="RAD",
+                   help=f"with --template: as import-urdf's (axes within this of parallel are parallel; default "
+                        f"{PARALLEL_TOL:g})")
     e.add_argument("--out", required=True, help="output file (- for stdout)")
     e.set_defaults(func=cmd_export)

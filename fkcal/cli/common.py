@@ -298,3 +298,16 @@ def existing_file(path: str | Path, option: str) -> Path:
     if not p.is_file():
         raise UsageError(f"{option} {path}: no such file")
     return p
+
+
+def check_parallel_tol(value: float) -> None:
+    """``--parallel-tol`` of import-urdf and export: at most :data:`calib.urdf_import.MAX_PARALLEL_TOL`.
+
+    Raises:
+        UsageError: a larger value.
+    """
+    from calib.urdf_import import MAX_PARALLEL_TOL
+
+    if value > MAX_PARALLEL_TOL:
+        raise UsageError(f"--parallel-tol: expected the sine of a small angle, at most {MAX_PARALLEL_TOL:g}, got "
+                         f"{value:g} (axes further from parallel are imported exactly)")

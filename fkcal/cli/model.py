@@ -11,6 +11,7 @@ from fkcal.cli.common import (
     EXIT_NOT_CONVERGED,
     UsageError,
     check_outputs,
+    check_parallel_tol,
     console,
     existing_file,
     positive_float,
@@ -109,12 +110,10 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
     from calib.kinematics import tool_poses
     from calib.parameters import ParameterLayout, ct_from_transform
     from calib.robot import MeasurementSpec, robot_from_dict, robot_to_toml
-    from calib.urdf_import import MAX_PARALLEL_TOL, import_urdf, urdf_fk
+    from calib.urdf_import import import_urdf, urdf_fk
 
     check_outputs({"--out": args.out}, [args.urdf])
-    if args.parallel_tol > MAX_PARALLEL_TOL:
-        raise UsageError(f"--parallel-tol: expected the sine of a small angle, at most {MAX_PARALLEL_TOL:g}, got "
-                         f"{args.parallel_tol:g} (axes further from parallel are imported exactly)")
+    check_parallel_tol(args.parallel_tol)
     out = console(args.out)
     existing_file(args.urdf, "urdf")
     choice = compliance_option(args.compliance)

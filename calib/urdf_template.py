@@ -1,0 +1,299 @@
+"""The calibrated robot written into the URDF it was imported from (``fkcal export --template``).
+
+:mod:`calib.urdf_export` writes a new URDF whose links are the DH frames (``link1`` ..,
+``flange``). A ROS system needs its own file back: its link and joint names (TF, MoveIt,
+controllers), meshes, inertials, transmissions and every link outside the chain. This
+module changes only the ``<origin>`` of the chain's joints, so that the template's links
+ride on the calibrated DH frames (docs/urdf.md, "Out, into the original URDF").
+
+Every link L_k of joint k is rigid with the frame that joint moves, F_k = frame_{k-1} Q_k:
+L_k = F_k W_k at every q, with W_k constant (both move with link k about the same line).
+The origin of joint k (k >= 2), which follows fixed joints after L_{k-1}, becomes
+
+    origin_k' = origin_k W_k^-1 A_{k-1}^-1 A'_{k-1} W_k,
+
+A the template's DH (:func:`calib.urdf_import.dh_from_axes`), A' the calibrated, and every
+joint whose parent is L_h (the flange side: tools, grippers, cameras) becomes
+``Delta_h origin`` with Delta_h = W_h^-1 A'_h A_h^-1 W_h. Joint axes stay as they are:
+W_k^-1 Q_k(q) W_k is the template's own motion about its axis.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import tempfile
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.frames import fmt, link_fixed_transform, rot_z, rpy_of, trans
+from calib.robot import Joint, Robot
+from calib.urdf_export import xml_comment
+from calib.urdf_import import PARALLEL_TOL, UrdfError, _load, _path, _walk, dh_from_axes, urdf_fk
+
+EXACT_TOL = 1e-9  # the robot file's nominal equals the template's DH within this [m or rad]
+# A nominal further from the template's DH than these is another robot, another --base/--tip or a
+# mistyped file, not an earlier calibration of this one (calibrations move mm and mrad).
+PLAUSIBLE_LENGTH = 0.05  # m
+PLAUSIBLE_ANGLE = 0.1  # rad
+CHECK_JOINT_VECTORS = 50  # random joint vectors of the exported file's FK check
+CHECK_TOL = 1e-9  # the exported FK equals the calibrated model within this [m and rad]
+
+
+@dataclass(frozen=True)
+class TemplateExport:
+    """The result of :func:`calibrated_template_urdf`.
+
+    Attributes:
+        text: The URDF document.
+        notes: One line per choice made (added tool links, a nominal from an earlier calibration).
+        changed: The names of the joints whose origin was rewritten.
+        deviation: Largest FK difference of the written file from the calibrated model over
+            random joint values (position [m], rotation [rad]).
+    """
+
+    text: str
+    notes: tuple[str, ...]
+    changed: tuple[str, ...]
+    deviation: tuple[float, float]
+
+
+def _wrap(angle: float) -> float:
+    """An angle difference in (-pi, pi] [rad]."""
+    return math.remainder(angle, 2 * math.pi)
+
+
+def _template_joints(kinds: list[str], params: list[tuple]) -> list[Joint]:
+    """The template's DH as joints (limits are not used)."""
+    return [Joint(kind, d, theta, a, alpha, (-1.0, 1.0)) for kind, (d, theta, a, alpha) in zip(kinds, params,
+                                                                                                 strict=True)]
+
+
+def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: list[str]) -> list[str]:
+    """Notes on the robot file's nominal against the template's DH.
+
+    Raises:
+        UrdfError: a joint kind, or a value beyond :data:`PLAUSIBLE_LENGTH` / :data:`PLAUSIBLE_ANGLE`.
+    """
+    largest = (0.0, "", 0.0, 0.0)
+    for i, (mine, theirs, name) in enumerate(zip(robot.joints, template, names, strict=True), start=1):
+        if mine.kind != theirs.kind:
+            raise UrdfError(f"{source}: joint {i} ({name}) is {theirs.kind}; the robot file's joint {i} is {mine.kind}")
+        pairs = [("d", mine.d, theirs.d), ("theta", mine.theta, theirs.theta), ("a", mine.a, theirs.a),
+                 ("alpha", mine.alpha, theirs.alpha), ("b", mine.b or 0.0, 0.0), ("beta", mine.beta or 0.0, 0.0)]
+        for key, value, expected in pairs:
+            angle = key in ("theta", "alpha", "beta")
+            diff = abs(_wrap(value - expected) if angle else value - expected)
+            if diff > (PLAUSIBLE_ANGLE if angle else PLAUSIBLE_LENGTH):
+                raise UrdfError(
+                    f"{source}: {key}{i} = {value!r} in the robot file, {expected!r} in the template's chain "
+                    f"(joint {name}): --template must be the URDF the robot file was imported from "
+                    "(fkcal import-urdf), with the same --base and --tip")
+            if diff > largest[0]:
+                largest = (diff, f"{key}{i}", value, expected)
+    if largest[0] <= EXACT_TOL:
+        return []
+    _, key, value, expected = largest
+    return [f"the robot file's nominal is not the template's DH (largest difference: {key} = {value!r} against "
+            f"{expected!r}): taken as an earlier calibration; the result's values are written into the template"]
+
+
+def _origin_of(joint) -> np.ndarray:
+    return np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
+
+
+def _set_origin(element: ET.Element, T: np.ndarray) -> None:
+    """Write ``<origin xyz rpy>`` of a joint element (created if the template had none)."""
+    origin = element.find("origin")
+    if origin is None:
+        origin = ET.Element("origin")
+        origin.tail = element.text
+        element.insert(0, origin)
+    origin.set("xyz", fmt(T[:3, 3]))
+    origin.set("rpy", fmt(rpy_of(T[:3, :3])))
+
+
+def _flange_side(urdf, link: str) -> dict[str, np.ndarray]:
+    """T_link_child at q = 0 of every link below ``link`` reached through fixed joints only."""
+    out = {link: np.eye(4)}
+    todo = [link]
+    while todo:
+        parent = todo.pop()
+        for j in urdf.robot.joints:
+            if j.parent == parent and j.type == "fixed":
+                out[j.child] = out[parent] @ _origin_of(j)
+                todo.append(j.child)
+    return out
+
+
+def _close(Ta: np.ndarray, Tb: np.ndarray, tol: float = EXACT_TOL) -> bool:
+    return bool(np.abs(Ta[:3, 3] - Tb[:3, 3]).max() <= tol and np.abs(Ta[:3, :3] - Tb[:3, :3]).max() <= tol)
+
+
+def _unique(name: str, taken: set[str]) -> str:
+    """``name`` made a URDF name, with ``_calibrated`` (then a number) added until no link has it."""
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", name) or "tool"
+    out, n = stem, 1
+    while out in taken:
+        out = f"{stem}_calibrated" if n == 1 else f"{stem}_calibrated_{n}"
+        n += 1
+    taken.add(out)
+    return out
+
+
+def _chain_frames(joints: list[Joint] | tuple[Joint, ...], q: np.ndarray) -> np.ndarray:
+    """frame_{k-1} Q_k (the frame joint k moves) for k = 1..h, and frame h, at each q, shape (N, h + 1, 4, 4)."""
+    N, h = q.shape
+    out = np.empty((N, h + 1, 4, 4))
+    A = [link_fixed_transform(j) for j in joints]
+    for n in range(N):
+        T = np.eye(4)
+        for k, j in enumerate(joints):
+            T = T @ (rot_z(q[n, k]) if j.kind == "revolute" else trans(z=q[n, k]))
+            out[n, k] = T
+            T = T @ A[k]
+        out[n, h] = T
+    return out
+
+
+def calibrated_template_urdf(
+    template: str | os.PathLike,
+    base: str,
+    tip: str,
+    robot: Robot,
+    calibrated: Robot,
+    header: list[str] | tuple[str, ...] = (),
+    *,
+    parallel_tol: float = PARALLEL_TOL,
+    seed: int = 0,
+) -> TemplateExport:
+    """The template URDF with the chain ``base`` -> ``tip`` moved to the calibrated DH values.
+
+    Args:
+        template: The URDF the robot file was imported from.
+        base: The chain's base link (``fkcal import-urdf --base``).
+        tip: The chain's last link (``--tip``; it places the template's flange frame).
+        robot: The robot file the result was calibrated from (its tools name the frames).
+        calibrated: ``robot`` with the result's values (:func:`calib.export.calibrated_robot`).
+        header: Comment lines written at the top (provenance).
+        parallel_tol: As ``import-urdf --parallel-tol``.
+        seed: Seed of the random joint values of the FK check.
+
+    Returns:
+        The document, notes, the rewritten joints and the FK check's largest deviation. A
+        tool that is no link of the template's flange side, or is the last joint's own link
+        (whose frame must stay on the axis), is added as a new fixed link.
+
+    Raises:
+        UrdfError: an unreadable template, a chain that is not the robot file's robot, or an
+            exported FK that does not reproduce the calibrated model.
+    """
+    source = str(template)
+    urdf = _load(template)
+    chain_path = _path(urdf, base, tip, source)
+    T_tip, chain = _walk(chain_path, source)
+    names = [cj.name for cj in chain]
+    if len(chain) != robot.n_joints:
+        raise UrdfError(f"{source}: the chain {base!r} -> {tip!r} has {len(chain)} moving joints "
+                        f"({', '.join(names) or 'none'}); the robot file has {robot.n_joints}")
+    T0, params, _, approximated = dh_from_axes(chain, T_tip, parallel_tol, source)
+    nominal = _template_joints([cj.kind for cj in chain], params)
+    notes = _compare_nominal(robot, nominal, source, names)
+    # Each moving joint's child link at q = 0 (T_base_Lk), and W_k = (T0 frame_{k-1})^-1 T_base_Lk.
+    F, child_links, T_links = np.eye(4), [], []
+    for j in chain_path:
+        F = F @ _origin_of(j)
+        if j.type != "fixed":
+            child_links.append(j.child)
+            T_links.append(F.copy())
+    frames0 = _chain_frames(nominal, np.zeros((1, len(chain))))[0]
+    W = [np.linalg.solve(T0 @ frames0[k], T_links[k]) for k in range(len(chain))]
+    A = [link_fixed_transform(j) for j in nominal]
+    A_cal = [link_fixed_transform(j) for j in calibrated.joints]
+
+    for _, (prefix, uri) in ET.iterparse(template, events=("start-ns",)):  # xmlns:xacro stays xacro, not ns0
+        ET.register_namespace(prefix, uri)
+    tree = ET.parse(template, parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True)))
+    root = tree.getroot()
+    elements = {el.get("name"): el for el in root.findall("joint")}
+    by_name = {j.name: j for j in urdf.robot.joints}
+    changed = []
+    for k in range(1, len(chain)):
+        new = _origin_of(by_name[names[k]]) @ np.linalg.solve(W[k], np.linalg.solve(A[k - 1], A_cal[k - 1]) @ W[k])
+        _set_origin(elements[names[k]], new)
+        changed.append(names[k])
+    last = child_links[-1]
+    delta = np.linalg.solve(W[-1], A_cal[-1] @ np.linalg.solve(A[-1], W[-1]))
+    for j in urdf.robot.joints:
+        if j.parent == last:
+            _set_origin(elements[j.name], delta @ _origin_of(j))
+            changed.append(j.name)
+
+    # Tools: the template's link at each robot tool, else a new link on L_h at the calibrated pose.
+    flange_side = _flange_side(urdf, last)
+    taken = {lk.name for lk in urdf.robot.links}
+    tool_links: dict[str, str] = {}
+    for tool in robot.tools:
+        wanted = np.linalg.solve(W[-1], A[-1] @ tool.T_flange_tool)  # T_Lh_tool at the template's values
+        matches = [link for link, T in flange_side.items() if _close(T, wanted)]
+        found = next((link for link in matches if link != last), None)
+        if found is not None:
+            tool_links[tool.name] = found
+            continue
+        name = _unique(last if matches else tool.name, taken)
+        why = (f"is {last!r}, the link of the last joint, whose frame stays on the joint axis" if matches
+               else "is no link of the template")
+        notes.append(f"tool {tool.name!r} {why}: added as link {name!r} (fixed on {last!r})")
+        _add_link(root, name, last, np.linalg.solve(W[-1], A_cal[-1] @ tool.T_flange_tool))
+        tool_links[tool.name] = name
+
+    for i, line in enumerate(header):
+        comment = xml_comment(line)
+        comment.tail = root.text if root.text and not root.text.strip() else "\n"
+        root.insert(i, comment)
+    text = '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+    deviation = _check(text, base, names, child_links, tool_links, calibrated, T0, W, seed)
+    bound = max(CHECK_TOL, 4.0 * sum(approximated)), max(CHECK_TOL, 2.0 * sum(approximated))
+    if deviation[0] > bound[0] or deviation[1] > bound[1]:
+        raise UrdfError(f"{source}: the exported URDF's FK differs from the calibrated model by {deviation[0]:.3g} m / "
+                        f"{deviation[1]:.3g} rad (expected below {bound[0]:.1g} m / {bound[1]:.1g} rad): not written")
+    return TemplateExport(text, tuple(notes), tuple(changed), deviation)
+
+
+def _add_link(root: ET.Element, name: str, parent: str, T: np.ndarray) -> None:
+    """Append a link ``name`` on a fixed joint ``{name}_joint`` from ``parent`` with origin ``T``."""
+    indent = root.text if root.text and not root.text.strip() else "\n"
+    end = root[-1].tail if len(root) else "\n"
+    if len(root):
+        root[-1].tail = indent
+    joint = ET.SubElement(root, "joint", name=f"{name}_joint", type="fixed")
+    ET.SubElement(joint, "parent", link=parent)
+    ET.SubElement(joint, "child", link=name)
+    _set_origin(joint, T)
+    ET.indent(joint, space="  ", level=1)
+    joint.tail = indent
+    ET.SubElement(root, "link", name=name).tail = end
+
+
+def _check(text: str, base: str, names: list[str], child_links: list[str], tool_links: dict[str, str],
+           calibrated: Robot, T0: np.ndarray, W: list[np.ndarray], seed: int) -> tuple[float, float]:
+    """Largest FK difference of the written document (yourdfpy) from the calibrated model (m, rad)."""
+    lo, hi = calibrated.joint_limits.T
+    q = np.random.default_rng(seed).uniform(np.maximum(lo, -math.pi), np.minimum(hi, math.pi),
+                                            (CHECK_JOINT_VECTORS, calibrated.n_joints))
+    tools = {t.name: t.T_flange_tool for t in calibrated.tools}
+    links = child_links + list(tool_links.values())
+    with tempfile.TemporaryDirectory() as folder:
+        path = os.path.join(folder, "exported.urdf")
+        with open(path, "w", encoding="utf-8") as f:
+            f.write(text)
+        got = urdf_fk(path, base, links, tuple(names), q)
+    frames = _chain_frames(calibrated.joints, q)
+    want = np.concatenate([T0 @ frames[:, :-1] @ np.stack(W),
+                           T0 @ frames[:, -1:] @ np.stack([tools[t] for t in tool_links])], axis=1)
+    position = float(np.abs(got[..., :3, 3] - want[..., :3, 3]).max())
+    rotation = float(np.abs(got[..., :3, :3] - want[..., :3, :3]).max())
+    return position, rotation

@@ -1,0 +1,205 @@
+"""``fkcal export --format urdf --template``: the calibration written into the URDF it was imported from.
+
+The reference is pinocchio's FK of the written file at the template's own link names, against
+fkcal's calibrated model placed by the import's fixed base transform.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+from test_urdf import ODD, TOL, UR10E, pinocchio_fk, random_joints
+
+from calib.data import Measurements, measurements_to_csv
+from calib.kinematics import tool_poses
+from calib.parameters import ParameterLayout, transform_from_ct
+from calib.robot import load_robot
+from calib.urdf_import import import_urdf
+from fkcal.cli import main
+
+# UR10e with what a ROS description has besides the chain: a namespace, a mesh, a comment, a camera on the wrist.
+UR_ROS = UR10E.replace(
+    '<robot name="ur10e">',
+    '<robot name="ur10e" xmlns:xacro="http://www.ros.org/wiki/xacro"><xacro:property name="r" value="1"/>',
+).replace(
+    '<link name="wrist_3_link"/>',
+    '<link name="wrist_3_link"><visual><geometry><mesh filename="package://ur/wrist3.dae"/></geometry></visual>'
+    '</link><!-- wrist mesh -->',
+).replace(
+    "</robot>",
+    '<link name="camera"/><joint name="cam_mount" type="fixed"><parent link="wrist_3_link"/>'
+    '<child link="camera"/><origin xyz="0.05 0 0.02" rpy="0 0.3 0"/></joint></robot>',
+)
+
+
+def homogeneous(poses):
+    """(N, 4, 4) of a ToolPoses."""
+    T = np.tile(np.eye(4), (len(poses.p), 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = poses.R, poses.p
+    return T
+
+
+def calibrate_synthetic(d, robot_file, seed=1):
+    """A result.json of P data made from a perturbed truth of ``robot_file`` (1 um noise)."""
+    robot = load_robot(robot_file)
+    layout = ParameterLayout.for_robot(robot)
+    rng = np.random.default_rng(seed)
+    beta = layout.nominal(robot)
+    for k, kind in enumerate(layout.kinds):
+        beta[k] += {"length": rng.normal(0, 1e-3), "angle": rng.normal(0, np.deg2rad(0.3))}.get(kind, 0.0)
+    n = 40 * robot.n_joints
+    q = random_joints(robot, n, seed)
+    tool = np.arange(n) % len(robot.tools)
+    T = transform_from_ct(np.array([1.5, -0.4, 0.2, 0.3, -0.2, 0.1]), "ZYX")
+    p = tool_poses(robot, beta[layout.kinematic], q, None, tool).p @ T[:3, :3].T + T[:3, 3]
+    data = Measurements(q, None, tool, p + rng.normal(0, 1e-6, (n, 3)), np.zeros((n, 0, 3)))
+    (d / "cal.csv").write_text(measurements_to_csv(data, robot))
+    assert main(["calibrate", "--robot", str(robot_file), "--data", str(d / "cal.csv"), "--params", "ct+dh",
+                 "--out", str(d / "result.json")]) == 0
+
+
+def calibrated_fk(d, robot_file, q):
+    """T_frame0_tool of every tool of the calibrated model, shape (N, n_tools, 4, 4)."""
+    robot = load_robot(robot_file)
+    layout = ParameterLayout.for_robot(robot)
+    params = json.loads((d / "result.json").read_text())["params"]
+    beta = np.array([params[n] for n in layout.names])[layout.kinematic]
+    return np.stack([homogeneous(tool_poses(robot, beta, q, None, np.full(len(q), t)))
+                     for t in range(len(robot.tools))], axis=1)
+
+
+def pinocchio_links(urdf_text, links, q, base):
+    """pinocchio's T_base_link, its continuous joints given (cos, sin)."""
+    import pinocchio as pin
+
+    model = pin.buildModelFromXML(urdf_text)
+    pairs = [k for k in range(q.shape[1]) if model.joints[k + 1].nq == 2]
+    q_pin = np.concatenate([np.column_stack([np.cos(q[:, k]), np.sin(q[:, k])]) if k in pairs else q[:, [k]]
+                            for k in range(q.shape[1])], axis=1)
+    return pinocchio_fk(urdf_text, links, q_pin, base=base)
+
+
+def assert_same_fk(got, want):
+    assert np.abs(got[..., :3, 3] - want[..., :3, 3]).max() < TOL
+    assert np.abs(got[..., :3, :3] - want[..., :3, :3]).max() < TOL
+
+
+def export(d, template, base, tip, out="cal.urdf", robot="robot.toml"):
+    return main(["export", str(d / "result.json"), "--robot", str(d / robot), "--format", "urdf",
+                 "--template", str(template), "--base", base, "--tip", tip, "--out", str(d / out)])
+
+
+@pytest.fixture(scope="module")
+def ur(tmp_path_factory):
+    d = tmp_path_factory.mktemp("template_ur")
+    (d / "ur.urdf").write_text(UR_ROS)
+    assert main(["import-urdf", str(d / "ur.urdf"), "--base", "base_link", "--tip", "tool0", "--tool", "tool0=tool0",
+                 "--tool", "cam=camera", "--extended", "--out", str(d / "robot.toml")]) == 0
+    calibrate_synthetic(d, d / "robot.toml")
+    return d
+
+
+def test_the_template_keeps_its_names_and_parts_and_its_links_follow_the_calibration(ur, capsys):
+    capsys.readouterr()
+    assert export(ur, ur / "ur.urdf", "base_link", "tool0") == 0
+    err = capsys.readouterr().err
+    text = (ur / "cal.urdf").read_text()
+    q = random_joints(load_robot(ur / "robot.toml"), 40, 7)
+    T0 = import_urdf(ur / "ur.urdf", "base_link", "tool0").T_base_frame0
+    want = T0 @ calibrated_fk(ur, ur / "robot.toml", q)
+    assert_same_fk(pinocchio_fk(text, ["tool0", "camera"], q, base="base_link"), want)
+    before = pinocchio_fk(UR_ROS, ["tool0", "camera"], q, base="base_link")
+    assert np.abs(before[..., :3, 3] - want[..., :3, 3]).max() > 1e-3  # the calibration moved the tool by mm
+    # Every link and joint of the template, by name, with its mesh and comment; axes and limits untouched.
+    old, new = ET.fromstring(UR_ROS), ET.fromstring(text)
+    assert [el.get("name") for el in old.iter("link")] == [el.get("name") for el in new.iter("link")]
+    assert [el.get("name") for el in old.iter("joint")] == [el.get("name") for el in new.iter("joint")]
+    assert 'filename="package://ur/wrist3.dae"' in text and "<!-- wrist mesh -->" in text
+    assert 'xmlns:xacro="http://www.ros.org/wiki/xacro"' in text and "ns0" not in text
+    for a, b in zip(old.iter("joint"), new.iter("joint"), strict=True):
+        for tag in ("axis", "limit", "parent", "child"):
+            assert (a.find(tag) is None) == (b.find(tag) is None)
+            if a.find(tag) is not None:
+                assert a.find(tag).attrib == b.find(tag).attrib, (a.get("name"), tag)
+    changed = {a.get("name") for a, b in zip(old.iter("joint"), new.iter("joint"), strict=True)
+               if a.find("origin").attrib != b.find("origin").attrib}
+    # Joint 1 sits on the fixed base; joints 2..6 carry A_1..A_5; the wrist's children carry A_6.
+    assert changed == {"shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint",
+                       "wrist_3-flange", "cam_mount"}
+    assert "Calibrated by fkcal from" in text and "note:" not in err
+
+
+def test_a_tool_on_the_last_joint_s_link_or_outside_the_template_is_added_as_a_link(tmp_path, capsys):
+    (tmp_path / "odd.urdf").write_text(ODD)
+    assert main(["import-urdf", str(tmp_path / "odd.urdf"), "--base", "world", "--tip", "l6", "--tool", "l6=l6",
+                 "--tool", "pen=pen", "--out", str(tmp_path / "robot.toml")]) == 0
+    robot_text = (tmp_path / "robot.toml").read_text()  # and an SMR the URDF does not have
+    (tmp_path / "robot.toml").write_text(robot_text + '\n[[tool]]\nname = "smr"\nxyz = [0.01, 0.02, 0.03]\n')
+    calibrate_synthetic(tmp_path, tmp_path / "robot.toml", seed=3)
+    capsys.readouterr()
+    assert export(tmp_path, tmp_path / "odd.urdf", "world", "l6") == 0
+    err = capsys.readouterr().err
+    assert "note: tool 'l6' is 'l6', the link of the last joint, whose frame stays on the joint axis: added as " \
+           "link 'l6_calibrated' (fixed on 'l6')" in err
+    assert "note: tool 'smr' is no link of the template: added as link 'smr' (fixed on 'l6')" in err
+    text = (tmp_path / "cal.urdf").read_text()
+    q = random_joints(load_robot(tmp_path / "robot.toml"), 40, 8)
+    T0 = import_urdf(tmp_path / "odd.urdf", "world", "l6").T_base_frame0
+    want = T0 @ calibrated_fk(tmp_path, tmp_path / "robot.toml", q)
+    assert_same_fk(pinocchio_links(text, ["l6_calibrated", "pen", "smr"], q, "world"), want)
+
+
+def test_a_nominal_from_an_earlier_calibration_is_noted_and_exported_exactly(ur, tmp_path, capsys):
+    """Calibrating again from the exported robot.toml: the template's DH is not that nominal."""
+    assert main(["export", str(ur / "result.json"), "--robot", str(ur / "robot.toml"),
+                 "--out", str(tmp_path / "robot.toml")]) == 0
+    calibrate_synthetic(tmp_path, tmp_path / "robot.toml", seed=4)
+    capsys.readouterr()
+    assert export(tmp_path, ur / "ur.urdf", "base_link", "tool0") == 0
+    assert re.search(r"note: the robot file's nominal is not the template's DH \(largest difference: \w+ = ", 
+                     capsys.readouterr().err)
+    q = random_joints(load_robot(tmp_path / "robot.toml"), 40, 9)
+    T0 = import_urdf(ur / "ur.urdf", "base_link", "tool0").T_base_frame0
+    want = T0 @ calibrated_fk(tmp_path, tmp_path / "robot.toml", q)
+    assert_same_fk(pinocchio_fk((tmp_path / "cal.urdf").read_text(), ["tool0", "camera"], q, base="base_link"), want)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--format", "toml", "--template", "{d}/ur.urdf", "--base", "base_link", "--tip", "tool0"],
+     "--template: a URDF template is written with --format urdf, not toml"),
+    (["--format", "urdf", "--base", "base_link"], "--base: only with --template (the URDF to write the calibration "
+                                                  "into)"),
+    (["--format", "urdf", "--parallel-tol", "1e-6"], "--parallel-tol: only with --template (the URDF to write the "
+                                                     "calibration into)"),
+    (["--format", "urdf", "--template", "{d}/ur.urdf", "--base", "base_link"],
+     "--template: needs --base and --tip, the chain's links as given to fkcal import-urdf"),
+    (["--format", "urdf", "--template", "{d}/missing.urdf", "--base", "base_link", "--tip", "tool0"],
+     "--template {d}/missing.urdf: no such file"),
+    (["--format", "urdf", "--template", "{d}/ur.urdf", "--base", "base_link", "--tip", "flange"],
+     "{d}/ur.urdf: theta6 = -3.141592653589793 in the robot file, 0.0 in the template's chain (joint wrist_3_joint): "
+     "--template must be the URDF the robot file was imported from (fkcal import-urdf), with the same --base and "
+     "--tip"),
+    (["--format", "urdf", "--template", "{d}/ur.urdf", "--base", "shoulder_link", "--tip", "tool0"],
+     "{d}/ur.urdf: the chain 'shoulder_link' -> 'tool0' has 5 moving joints (shoulder_lift_joint, elbow_joint, "
+     "wrist_1_joint, wrist_2_joint, wrist_3_joint); the robot file has 6"),
+    (["--format", "urdf", "--template", "{d}/ur.urdf", "--base", "base_link", "--tip", "tool0", "--parallel-tol",
+      "0.5"], "--parallel-tol: expected the sine of a small angle, at most 0.1, got 0.5"),
+])
+def test_template_mistakes_are_one_line_and_exit_2(ur, capsys, args, message):
+    capsys.readouterr()
+    argv = ["export", str(ur / "result.json"), "--robot", str(ur / "robot.toml"), "--out", str(ur / "bad.urdf")]
+    assert main(argv + [a.format(d=ur) for a in args]) == 2
+    err = capsys.readouterr().err
+    assert message.format(d=ur) in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (ur / "bad.urdf").exists()
+
+
+def test_the_template_is_an_input_and_is_never_replaced(ur, capsys):
+    before = (ur / "ur.urdf").read_text()
+    assert export(ur, ur / "ur.urdf", "base_link", "tool0", out="ur.urdf") == 2
+    assert "is the input" in capsys.readouterr().err
+    assert (ur / "ur.urdf").read_text() == before
