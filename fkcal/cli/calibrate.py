@@ -341,7 +341,8 @@ def cmd_export(args: argparse.Namespace) -> int:
             print(f"note: {note}", file=sys.stderr)
         text = exported.text
         what = (f"{args.template} with the DH/EDH values of {args.result}: origins of "
-                f"{', '.join(exported.changed)} rewritten, FK within {max(exported.deviation):.1g} of the model")
+                f"{', '.join(exported.changed)} rewritten; its FK is the model's within {exported.deviation[0]:.1g} m, "
+                f"{exported.deviation[1]:.1g} rad")
     elif args.format == "urdf":
         text = calibrated_robot_urdf(robot, prior)
         what = f"URDF of robot '{robot.name}' with the DH/EDH values of {args.result}, tools as fixed links"
