@@ -525,3 +525,55 @@ def structural_suggested_fixed(model: CalibrationModel, free: list[str]) -> tupl
                              np.zeros((n, data.directions.shape[1], 3)), source="structure")
     beta = np.concatenate([model.layout.nominal_kinematic(robot), GENERIC_CT])
     return analyze(CalibrationModel(robot, synthetic, check=False), beta, free).suggested_fixed
+
+
+NEAR_PARALLEL_SIN = 1e-3
+"""|sin alpha_i| below this (and not 0): joints i and i+1 are near parallel, as for the tilt test
+(calib.tilt.PARALLEL_SIN; a test checks they agree)."""
+
+
+def near_parallel_fixed(
+    model: CalibrationModel, beta: np.ndarray, free: list[str], *, joint_sigma: np.ndarray | None = None
+) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The d parameters that near-parallel revolute pairs leave dependent (5.3.1), and a note each.
+
+    The thesis' parallel-axis case holds for parallel "or near parallel" axes: a calibrated
+    robot file (``fkcal export``) keeps the identified alpha_i of a parallel pair, a few
+    mrad or less, and there d_i, d_i+1 are not dependent to rounding (the analysis keeps
+    them free: scaled CRB ~1e14 on the AR-607 at alpha2 = 0.02 deg) but only through that
+    tilt. The analysis is repeated with those alpha_i made exactly 0 (or pi), and the d's
+    it fixes there are returned.
+
+    Args:
+        model: The calibration model.
+        beta: Full parameter vector of the analysis (the nominal, or a prior).
+        free: Names of the parameters still free.
+        joint_sigma: As :func:`analyze`.
+
+    Returns:
+        The names to hold (layout order) and one note per name.
+    """
+    layout, robot = model.layout, model.robot
+    snapped = beta.copy()
+    pairs = []
+    for i in range(1, robot.n_joints):
+        if robot.joints[i - 1].kind != "revolute" or robot.joints[i].kind != "revolute":
+            continue
+        k = layout.index.get(f"alpha{i}")
+        if k is None or not 0 < abs(np.sin(beta[k])) < NEAR_PARALLEL_SIN:
+            continue
+        snapped[k] = np.pi * round(beta[k] / np.pi)
+        pairs.append(i)
+    members = {f"d{j}": i for i in pairs for j in (i, i + 1)}
+    if not any(n in free for n in members):
+        return (), ()
+    at_nominal = analyze(model, beta, free, joint_sigma=joint_sigma).scaled_crb
+    held = [n for n in analyze(model, snapped, free, joint_sigma=joint_sigma).suggested_fixed if n in members]
+    notes = []
+    for n in held:
+        i = members[n]
+        angle = abs(np.arcsin(np.sin(beta[layout.index[f"alpha{i}"]])))
+        crb = f"scaled CRB {at_nominal[n]:.2g} if free" if n in at_nominal else "singular if free"
+        notes.append(f"{n} held at nominal (--fix auto): joints {i} and {i + 1} are {np.degrees(angle):.2g} deg from "
+                     f"parallel, where d{i} and d{i + 1} are dependent (5.3.1; {crb})")
+    return tuple(n for n in layout.names if n in held), tuple(notes)

@@ -47,6 +47,7 @@ from calib.identifiability import (
     TOL_SINGULAR,
     IdentifiabilityReport,
     analyze,
+    near_parallel_fixed,
     structural_suggested_fixed,
     with_symmetry_causes,
 )
@@ -680,6 +681,12 @@ def calibrate(
     nominal = initial_parameters(model, nominal_poses)
     beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()
     fixed, report = select_fixed(model, beta0, options)
+    if options.fix == "auto" and options.free is None:
+        joint_sigma = check_joint_sigma(options.joint_sigma, robot)
+        near, near_notes = near_parallel_fixed(model, beta0, [n for n in layout.names if n not in fixed],
+                                               joint_sigma=joint_sigma)
+        fixed = tuple(n for n in layout.names if n in fixed or n in near)
+        warnings += near_notes
     if report is not None:
         report = with_symmetry_causes(report, structural)
     if report is not None and options.free is None and len(report.suggested_fixed) > len(structural):

@@ -644,3 +644,36 @@ def test_the_analysis_built_a_chunk_of_poses_at_a_time_is_the_same(rng, monkeypa
     again = analyze_all(model, beta)
     assert again.suggested_fixed == report.suggested_fixed and again.dependent == report.dependent
     np.testing.assert_allclose(again.singular_values, report.singular_values, rtol=1e-9, atol=1e-12)
+
+
+def test_a_calibrated_robot_file_s_near_parallel_pair_keeps_its_d_held():
+    """Calibrating again from a calibrated robot.toml (README: a robot file like any other): the
+    AR-607's parallel joints 2 and 3 are 0.02 deg apart there, so the analysis no longer finds d2
+    and d3 dependent, and --fix auto left both free: scaled CRB 3.9e14, condition number 7.4e7,
+    sigma 21 m (the export audit). Thesis 5.3.1 holds for near-parallel axes too: d2 is held, as
+    at the nominal, and the fit is the same."""
+    from dataclasses import replace
+
+    from calib.bench import bench_problem
+    from calib.identify import CalibrationOptions, calibrate
+
+    robot, data, _ = bench_problem(2)
+    tilted = replace(robot, joints=(robot.joints[0], replace(robot.joints[1], alpha=3.7e-4), *robot.joints[2:]))
+    exact = calibrate(robot, data, CalibrationOptions(fix="auto"))
+    near = calibrate(tilted, data, CalibrationOptions(fix="auto"))
+    assert "d2" in exact.fixed and "d2" in near.fixed
+    assert set(near.fixed) == set(exact.fixed)
+    assert near.conditioning["condition_number"] < 1e4
+    assert ("d2 held at nominal (--fix auto): joints 2 and 3 are 0.021 deg from parallel, where d2 and d3 are "
+            "dependent (5.3.1; scaled CRB ") in " ".join(near.warnings)
+    assert not [w for w in near.warnings if w.startswith("ill-conditioned")], near.warnings
+    rms = near.residuals["calibration"]["position_rms_m"]
+    assert rms == pytest.approx(exact.residuals["calibration"]["position_rms_m"], rel=1e-3)
+    assert not [w for w in exact.warnings if "held at nominal" in w]
+
+
+def test_the_near_parallel_tolerance_is_the_tilt_test_s():
+    from calib.identifiability import NEAR_PARALLEL_SIN
+    from calib.tilt import PARALLEL_SIN
+
+    assert NEAR_PARALLEL_SIN == PARALLEL_SIN
