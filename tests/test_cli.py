@@ -247,6 +247,25 @@ def test_identifiability_json(problem, tmp_path, capsys):
     assert sorted(r["structural_fixed"]) == sorted(BENCH_FIXED) and "beyond the robot's structure" not in stdout
 
 
+def test_identifiability_names_the_d_a_near_parallel_pair_leaves_dependent(problem, tmp_path, capsys):
+    """A calibrated robot file's parallel joints 2, 3 (alpha2 = 3.7e-4): the JSON's
+    near_parallel_fixed and a note say what --fix auto holds beyond suggested_fixed."""
+    text = problem["robot"].read_text()
+    start = text.index("[[joint]]", text.index("[[joint]]") + 1)  # joint 2
+    line = text.index("alpha = ", start)
+    end = text.index("\n", line)
+    path = tmp_path / "tilted.toml"
+    path.write_text(text[:line] + "alpha = 3.7e-4" + text[end:])
+    out = tmp_path / "ident.json"
+    code, stdout, _ = run(["identifiability", "--robot", path, "--data", problem["cal"], "--json", out], capsys)
+    r = json.loads(out.read_text())
+    assert code == 0 and "d2" not in r["suggested_fixed"] and r["near_parallel_fixed"] == ["d2"]
+    assert "note: d2 held at nominal (--fix auto): joints 2 and 3 are 0.021 deg from parallel" in stdout
+    code, stdout, _ = run(["identifiability", "--robot", problem["robot"], "--data", problem["cal"], "--json", out],
+                          capsys)
+    assert json.loads(out.read_text())["near_parallel_fixed"] == [] and "held at nominal" not in stdout
+
+
 def test_identifiability_names_what_the_data_add_to_the_structure(problem, tmp_path, capsys):
     text = problem["cal"].read_text().splitlines()
     k = text[0].split(",").index("q6")

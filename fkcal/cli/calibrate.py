@@ -229,7 +229,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     import numpy as np
 
     from calib.data import load_measurements
-    from calib.identifiability import analyze, structural_suggested_fixed, with_symmetry_causes
+    from calib.identifiability import analyze, near_parallel_fixed, structural_suggested_fixed, with_symmetry_causes
     from calib.identify import CalibrationOptions, check_joint_sigma, initial_parameters, select_fixed, spread_warning
     from calib.model import CalibrationModel
     from calib.robot import load_robot
@@ -270,6 +270,10 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
     for note in report.notes:
         print(f"note: {note}", file=out)
     print("suggested fixed: " + (", ".join(report.suggested_fixed) or "none"), file=out)
+    near, near_notes = near_parallel_fixed(model, beta0, [n for n in free if n not in report.suggested_fixed],
+                                           joint_sigma=joint_sigma)
+    for note in near_notes:
+        print(f"note: {note}", file=out)
     if len(report.suggested_fixed) > len(structural):
         extra = [n for n in report.suggested_fixed if n not in structural]
         print(f"of them, {len(report.suggested_fixed) - len(structural)} by these data beyond the robot's structure "
@@ -287,7 +291,8 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
         print(f"variance-bias (3.50): fixing {', '.join(vb.names)} {verdict} every MSE (value {vb.value:.3g})",
               file=out)
     if args.json:
-        write_output_json(args.json, "identifiability", {**report.to_json(), "structural_fixed": list(structural)}, out)
+        write_output_json(args.json, "identifiability", {**report.to_json(), "structural_fixed": list(structural),
+                                                         "near_parallel_fixed": list(near)}, out)
     return 0
 
 
