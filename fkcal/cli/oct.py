@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from fkcal.cli.common import UsageError, check_outputs, console, seed, write_output_json
+from fkcal.cli.common import UsageError, check_outputs, console, positive_float, seed, write_output_json
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
@@ -16,7 +16,10 @@ def cmd_localize(args: argparse.Namespace) -> int:
     vol = load_volume(args.scan)
     if args.png and vol.volume.size == 0:
         raise UsageError(f"--png: {args.scan} holds no samples (shape {vol.shape}): no B-scan to draw")
-    options = LocalizationOptions(tip_model=args.tip_model)
+    if args.cap_length is not None and args.tip_model != "hemisphere":
+        raise UsageError("--cap-length: only with --tip-model hemisphere (the thesis' step 4 fits no rounded end)")
+    options = LocalizationOptions(tip_model=args.tip_model, cap_length_m=args.cap_length,
+                                  expected_radius_m=args.tool_radius)
     loc = localize(vol, options)
     if loc.n_fixed_pattern_rows:
         print(f"fixed pattern: {loc.n_fixed_pattern_rows} depth rows bright in every A-line were corrected "
@@ -94,6 +97,12 @@ def register(sub) -> None:
     lo.add_argument("--png", help="draw the B-scan through the tip with the surface and the fitted axis")
     lo.add_argument("--tip-model", choices=["thesis", "hemisphere"], default="thesis",
                     help="tip from the thesis' step 4, or a hemisphere fit (unbiased on a rounded end)")
+    lo.add_argument("--cap-length", type=positive_float, metavar="M",
+                    help="with --tip-model hemisphere: the rounded end's length along the axis [m] (default: the "
+                         "fitted radius, a hemisphere)")
+    lo.add_argument("--tool-radius", type=positive_float, metavar="M",
+                    help="the tool's known shaft radius [m]: a fitted radius further than 25 um from it marks the "
+                         "scan POOR (default: not checked)")
     lo.add_argument("--json", help="write the localization here (- for stdout)")
     lo.set_defaults(func=cmd_localize)
 
