@@ -87,3 +87,15 @@ def test_readme_examples_never_simulate_into_a_folder_twice():
     folders = re.findall(r"fkcal (?:simulate|scenario) \w+ --out (\S+)(?![^\n]*--force)", commands)
     assert len(folders) >= 8, folders
     assert len(folders) == len(set(folders)), sorted(f for f in folders if folders.count(f) > 1)
+
+
+def test_ctrl_c_while_the_parser_is_built_is_the_interrupted_exit(monkeypatch, capsys):
+    """A Ctrl-C before a command runs (building the parser, importing its modules) printed a traceback."""
+    import fkcal.cli as cli
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted)
+    assert cli.main(["--help"]) == 130
+    assert capsys.readouterr().err == "fkcal: interrupted\n"

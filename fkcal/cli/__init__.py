@@ -38,6 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     sys.stdout = safe = PipeSafeStdout(stdout)
     try:
         return _run(argv)
+    except KeyboardInterrupt:  # also while the parser is built or a command's modules are imported
+        print("fkcal: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
         sys.stdout = stdout
         safe.release()
@@ -50,9 +53,6 @@ def _run(argv: list[str] | None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except KeyboardInterrupt:
-        print("fkcal: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
     except RegistrationError as err:  # the data cannot fix T_cmm_base: name the data file
         where = f"{args.data}: " if getattr(args, "data", None) else ""
         print(f"fkcal: error: {where}{err}", file=sys.stderr)
