@@ -131,6 +131,12 @@ def test_the_template_keeps_its_names_and_parts_and_its_links_follow_the_calibra
     assert changed == {"shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint",
                        "wrist_3-flange", "cam_mount"}
     assert "Calibrated by fkcal from" in text and "note:" not in err
+    # Imported again, the written file is the calibrated robot (the import's own FK check passed).
+    again = import_urdf(ur / "cal.urdf", "base_link", "tool0", {"tool0": "tool0", "cam": "camera"})
+    np.testing.assert_allclose(again.T_base_frame0, T0, atol=1e-12)
+    beta = ParameterLayout.for_robot(again.robot).nominal_kinematic(again.robot)
+    got = np.stack([homogeneous(tool_poses(again.robot, beta, q, None, np.full(len(q), t))) for t in range(2)], axis=1)
+    assert_same_fk(T0 @ got, want)
 
 
 def test_a_tool_on_the_last_joint_s_link_or_outside_the_template_is_added_as_a_link(tmp_path, capsys):
