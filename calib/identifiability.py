@@ -533,7 +533,12 @@ NEAR_PARALLEL_SIN = 1e-3
 
 
 def near_parallel_fixed(
-    model: CalibrationModel, beta: np.ndarray, free: list[str], *, joint_sigma: np.ndarray | None = None
+    model: CalibrationModel,
+    beta: np.ndarray,
+    free: list[str],
+    *,
+    joint_sigma: np.ndarray | None = None,
+    scaled_crb: dict[str, float] | None = None,
 ) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """The d parameters that near-parallel revolute pairs leave dependent (5.3.1), and a note each.
 
@@ -549,6 +554,8 @@ def near_parallel_fixed(
         beta: Full parameter vector of the analysis (the nominal, or a prior).
         free: Names of the parameters still free.
         joint_sigma: As :func:`analyze`.
+        scaled_crb: The analysis at ``beta`` of (a superset of) ``free``, for the notes'
+            figures (:attr:`IdentifiabilityReport.scaled_crb`); None: analysed here.
 
     Returns:
         The names to hold (layout order) and one note per name.
@@ -567,13 +574,14 @@ def near_parallel_fixed(
     members = {f"d{j}": i for i in pairs for j in (i, i + 1)}
     if not any(n in free for n in members):
         return (), ()
-    at_nominal = analyze(model, beta, free, joint_sigma=joint_sigma).scaled_crb
     held = [n for n in analyze(model, snapped, free, joint_sigma=joint_sigma).suggested_fixed if n in members]
+    if held and scaled_crb is None:
+        scaled_crb = analyze(model, beta, free, joint_sigma=joint_sigma).scaled_crb
     notes = []
     for n in held:
         i = members[n]
         angle = abs(np.arcsin(np.sin(beta[layout.index[f"alpha{i}"]])))
-        crb = f"scaled CRB {at_nominal[n]:.2g} if free" if n in at_nominal else "singular if free"
+        crb = f"scaled CRB {scaled_crb[n]:.2g} if free" if scaled_crb and n in scaled_crb else "singular if free"
         notes.append(f"{n} held at nominal (--fix auto): joints {i} and {i + 1} are {np.degrees(angle):.2g} deg from "
                      f"parallel, where d{i} and d{i + 1} are dependent (5.3.1; {crb})")
     return tuple(n for n in layout.names if n in held), tuple(notes)

@@ -271,7 +271,7 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
         print(f"note: {note}", file=out)
     print("suggested fixed: " + (", ".join(report.suggested_fixed) or "none"), file=out)
     near, near_notes = near_parallel_fixed(model, beta0, [n for n in free if n not in report.suggested_fixed],
-                                           joint_sigma=joint_sigma)
+                                           joint_sigma=joint_sigma, scaled_crb=report.scaled_crb)
     for note in near_notes:
         print(f"note: {note}", file=out)
     if len(report.suggested_fixed) > len(structural):
