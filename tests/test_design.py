@@ -602,3 +602,21 @@ def test_fix_auto_at_a_calibrated_prior_holds_what_the_structure_leaves_unidenti
     assert "d2" in fixed
     res = design(robot, 40, method="pool", pool=pool, prior=beta, fix="auto", seed=0)
     assert "d2" in res.fixed and np.isfinite(res.log_det)
+
+
+def test_fix_auto_on_a_calibrated_robot_file_holds_the_near_parallel_d():
+    """`fkcal design --robot calibrated.toml` (README: a calibrated robot file starts a design):
+    its nominal has the AR-607's axes 2 and 3 0.02 deg apart, so the structure at that nominal
+    no longer holds d2 either, and every design was refused as singular (the export audit)."""
+    from dataclasses import replace
+
+    robot = load_robot(ROOT / "scenes/ar607/robot.toml")
+    joints = list(robot.joints)
+    joints[1] = replace(joints[1], alpha=-3.67e-4)
+    calibrated = replace(robot, joints=tuple(joints))
+    rng = np.random.default_rng(1)
+    q = rng.uniform(*robot.joint_limits.T, size=(200, robot.n_joints))
+    pool = Candidates(q, rng.integers(0, len(robot.tools), 200), rng.normal(0, 20, q.shape))
+    assert "d2" in resolve_fixed(calibrated, nominal_vector(calibrated), pool, "auto", None)
+    res = design(calibrated, 40, method="pool", pool=pool, fix="auto", seed=0)
+    assert "d2" in res.fixed and np.isfinite(res.log_det)

@@ -32,7 +32,7 @@ from calib.design.information import Candidates, InformationModel
 from calib.design.pointwise import pointwise_design
 from calib.design.relaxed import solve_relaxed
 from calib.design.sampler import sample_feasible
-from calib.identifiability import structural_suggested_fixed
+from calib.identifiability import near_parallel_fixed, structural_suggested_fixed
 from calib.identify import CalibrationOptions, select_fixed
 from calib.parameters import ParameterLayout, nominal_vector
 from calib.robot import Robot
@@ -142,12 +142,16 @@ def resolve_fixed(
         return ()
     info = InformationModel(robot, beta, layout.names, None)
     model = info._model(candidates)
-    fixed, _ = select_fixed(model, beta, CalibrationOptions(fix="auto", joint_sigma=joint_sigma))
+    fixed, report = select_fixed(model, beta, CalibrationOptions(fix="auto", joint_sigma=joint_sigma))
     # And what the structure leaves unidentifiable at nominal: at a calibrated prior, axes that
     # are parallel by design are a few urad apart, so the analysis there frees d2 of the AR-607
     # (singular value 1.6e-8 of the largest) and the information of the free set is singular.
     structural = set(structural_suggested_fixed(model, list(layout.names)))
-    return tuple(n for n in layout.names if n in fixed or n in structural)
+    # A calibrated robot file has them 0.02 deg apart at its own nominal: held as calibrate holds them.
+    rest = [n for n in layout.names if n not in fixed and n not in structural]
+    near, _ = near_parallel_fixed(model, beta, rest, joint_sigma=joint_sigma,
+                                  scaled_crb=None if report is None else report.scaled_crb)
+    return tuple(n for n in layout.names if n in fixed or n in structural or n in near)
 
 
 def design(
