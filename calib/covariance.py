@@ -18,7 +18,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from calib.identifiability import TOL_REDUNDANT, TOL_SINGULAR, TOL_VECTOR, coupled_groups, r_factor
+from calib.identifiability import TOL_REDUNDANT, TOL_SINGULAR, TOL_VECTOR, coupled_groups, jacobian_r_factor, r_factor
 from calib.model import CalibrationModel
 from calib.prior import Prior
 
@@ -73,7 +73,8 @@ def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -
     """Rank-revealing covariance of the free parameters (module docs).
 
     Args:
-        J: Whitened model Jacobian of the free parameters, shape (m, k).
+        J: Whitened model Jacobian of the free parameters, shape (m, k), or its R factor
+            (:func:`calib.identifiability.jacobian_r_factor`: the same column inner products).
         names: Their names, length k.
         cost: Final cost S = r^T r (whitened).
         n_eq: Number of independent equations N r (Table 5.3).
@@ -190,10 +191,12 @@ def with_prior_uncertainty(
         return unc, None
     layout = model.layout
     idx = layout.indices(list(free) + list(held))
-    _, J = model.jacobian(beta, idx)
+    # A from the R factor of [J_f, J_h] (built by blocks of poses): J = Q R, so J_f a - J_h and
+    # R_f a - R_h have the same norm; lstsq's cutoff of the tall J_f kept.
+    rows = model.jacobian_rows(beta, idx)[1]
+    R = jacobian_r_factor(rows)
     nf = len(free)
-    Jf, Jh = J[:, :nf], J[:, nf:]
-    A = np.linalg.lstsq(Jf, Jh, rcond=None)[0]
+    A = np.linalg.lstsq(R[:, :nf], R[:, nf:], rcond=np.finfo(float).eps * max(rows.m, nf))[0]
     Sigma_h = prior.covariance_of(held)
     with np.errstate(invalid="ignore"):
         added = A @ Sigma_h @ A.T

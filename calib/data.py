@@ -57,8 +57,8 @@ class Measurements:
     def n_poses(self) -> int:
         return self.q.shape[0]
 
-    def subset(self, mask: np.ndarray) -> Measurements:
-        """The poses selected by a boolean mask or index array."""
+    def subset(self, mask: np.ndarray | slice) -> Measurements:
+        """The poses selected by a boolean mask, an index array or a slice."""
         return Measurements(
             q=self.q[mask],
             tau=None if self.tau is None else self.tau[mask],

@@ -29,7 +29,7 @@ import numpy as np
 
 from calib.errors import ParameterError
 from calib.kinematics import ToolPoses, cross, tool_poses
-from calib.model import CalibrationModel, euler_axes
+from calib.model import CalibrationModel, JacobianRows, euler_axes
 
 TOL_REDUNDANT = 1e-9
 TOL_SINGULAR = 1e-9
@@ -217,19 +217,74 @@ QR_CHUNK_ROWS = 1 << 16
 def r_factor(J: np.ndarray) -> np.ndarray:
     """R of J = Q R, shape (min(m, n), n): same column inner products as J (m, n).
 
-    Tall J is factored a block of :data:`QR_CHUNK_ROWS` rows at a time, each R stacked on
-    the next block (R of [R_k; J_k+1] is R of the rows so far, up to the signs of its rows,
-    which no inner product sees): LAPACK's copy and workspace are a block's, not J's
-    (180 MB each at 200,000 P rows).
+    Tall J is factored a block of :data:`QR_CHUNK_ROWS` rows at a time (:class:`StackedR`):
+    LAPACK's copy and workspace are a block's, not J's (180 MB each at 200,000 P rows).
     """
-    m, n = J.shape
-    if m <= n or n == 0:
-        return J.copy()  # already no taller than wide: nothing to gain
-    step = max(QR_CHUNK_ROWS, 4 * n)
-    R: np.ndarray = np.linalg.qr(J[:step], mode="r")  # type: ignore[assignment]  # mode="r" returns R alone
-    for start in range(step, m, step):
-        R = np.linalg.qr(np.vstack([R, J[start : start + step]]), mode="r")  # type: ignore[assignment]
-    return R
+    stack = StackedR(J.shape[1])
+    stack.add(J)
+    return stack.result()
+
+
+def jacobian_r_factor(jac: JacobianRows, extra: np.ndarray | None = None) -> np.ndarray:
+    """R of the Jacobian [J, extra] from its rows by blocks (:meth:`JacobianRows.blocks`).
+
+    Args:
+        jac: J's rows, m x n.
+        extra: Further columns beside J (the residual), shape (m, p), or None.
+
+    Returns:
+        R, shape (min(m, n + p), n + p).
+    """
+    stack = StackedR(jac.n_columns + (0 if extra is None else extra.shape[1]))
+    for poses in jac.blocks():
+        rows = jac.rows(poses)
+        stack.add(rows if extra is None else np.hstack([rows, extra[jac.row_range(poses)]]))
+    return stack.result()
+
+
+class StackedR:
+    """R of a tall matrix given its rows a block at a time, as :func:`r_factor` of the whole would be.
+
+    Rows are gathered to :data:`QR_CHUNK_ROWS` (at least 4 n); each such chunk is factored below
+    the R so far (R of [R_k; J_k+1] is R of the rows so far, up to the signs of its rows, which no
+    inner product sees), so the result is the same to the last bit however the rows are split.
+
+    Args:
+        n: Number of columns.
+    """
+
+    def __init__(self, n: int):
+        self._n = n
+        self._step = max(QR_CHUNK_ROWS, 4 * n)
+        self._R: np.ndarray | None = None
+        self._pending: list[np.ndarray] = []
+        self._count = 0  # rows pending
+        self._rows = 0  # rows given
+
+    def add(self, rows: np.ndarray) -> None:
+        """Append rows, shape (k, n)."""
+        self._rows += rows.shape[0]
+        while rows.shape[0]:
+            piece, rows = rows[: self._step - self._count], rows[self._step - self._count :]
+            self._pending.append(piece)
+            self._count += piece.shape[0]
+            if self._count == self._step and self._n:
+                self._factor()
+
+    def result(self) -> np.ndarray:
+        """R, shape (min(m, n), n); the rows themselves when there are no more than n (or n = 0)."""
+        if self._R is None and (self._rows <= self._n or self._n == 0):
+            return np.vstack(self._pending) if self._pending else np.zeros((0, self._n))
+        if self._count:
+            self._factor()
+        assert self._R is not None
+        return self._R
+
+    def _factor(self) -> None:
+        part = self._pending[0] if len(self._pending) == 1 else np.vstack(self._pending)
+        stacked = part if self._R is None else np.vstack([self._R, part])
+        self._R = np.linalg.qr(stacked, mode="r")  # type: ignore[assignment]  # mode="r" returns R alone
+        self._pending, self._count = [], 0
 
 
 def _nullity(Rs: np.ndarray, cols: list[int]) -> int:

@@ -47,6 +47,7 @@ from calib.identifiability import (
     TOL_SINGULAR,
     IdentifiabilityReport,
     analyze,
+    jacobian_r_factor,
     structural_suggested_fixed,
     with_symmetry_causes,
 )
@@ -60,7 +61,7 @@ from calib.robot import Robot
 from calib.robust import RobustSolve, check_loss, effective_cost, robust_solve, robust_variance_factor
 from calib.solvers import SolveResult, SolverOptions, Status
 from calib.tilt import ParallelTilt, parallel_pairs, tilt_tests
-from calib.uncertainty import CrossValidation, Refit, diagnose, json_std, scheme_callables
+from calib.uncertainty import CrossValidation, Refit, diagnose, jacobian_sums, json_std, scheme_callables
 
 SCHEMES = ("nested", "generic")
 # A variance factor S / (N r - n) this far above 1 cannot come from the stated noise.
@@ -524,6 +525,9 @@ def _local_minimum(
 def _linear_deviation(J: np.ndarray, r: np.ndarray, cols: list[int], cand: int) -> tuple[float, float]:
     """Gauss-Newton deviation of column ``cand`` when freed next to ``cols``, and the cost drop.
 
+    Only inner products of the columns of [J, r] enter, so J and r may be the columns of the R
+    factor of [J, r] (shapes (k, n) and (k,)) as well as the whitened Jacobian and residual.
+
     Returns (delta [SI], linearized drop of S).
     """
     j2 = J[:, cand]
@@ -574,7 +578,10 @@ def _reanalyze(
         at_est = analyze(model, first.beta, analysed, joint_sigma=joint_sigma)
     still = set(at_est.unidentifiable)
     idx = layout.index
-    r, J = model.jacobian(first.beta)  # whitened, all columns
+    # Everything below is column inner products of [J, r] (whitened, all columns): R of it, by blocks.
+    r_all, rows = model.jacobian_rows(first.beta)
+    R = jacobian_r_factor(rows, r_all[:, None])
+    J, r = R[:, : layout.n], R[:, layout.n]
     free_cols = [idx[n] for n in free]
     notes: list[str] = []
     refreed: list[str] = []
@@ -743,13 +750,15 @@ def calibrate(
     whole = len(model.chunks()) == 1
     poses = model.poses(beta[: model.n_kin], twists=whole, frames=tuple(parallel_pairs(robot)))
     pred = model.predict(beta, poses)
-    r_final, J = model.jacobian(beta, free_idx, poses if whole else None)
+    # J's rows: held whole for a small set, else built by blocks for each pass of the statistics.
+    r_final, J = model.jacobian_rows(beta, free_idx, poses if whole else None)
     tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights, poses))
     del poses  # the twists are (3, n_kin, N) twice: not alive through the statistics
+    sums = jacobian_sums(J, r_final, robust.weights, options.loss, r_eff)  # one pass: R, normal matrix, bread
     # Under a robust loss the weighted cost is not the noise's: the M-estimator's (Huber 1981).
     cost = sol.cost if options.loss == "linear" else effective_cost(r_final, r_final.size // data.n_poses, r_eff,
                                                                      options.loss, robust.k)
-    unc = uncertainty(J, free, cost, n_eq)
+    unc = uncertainty(sums.r_factor, free, cost, n_eq)
     if options.loss != "linear" and unc.dof > 0:
         # A stated sigma far below the data's noise puts every pose past the loss's threshold:
         # then the data's own scale, not the M-estimator's, sizes std (calib.robust.robust_variance_factor).
@@ -761,7 +770,7 @@ def calibrate(
                 "not the M-estimate the loss intends; std is scaled by the data's own noise (variance factor "
                 f"{vf_data:.3g}). Check sigma_p/sigma_z (in m and rad) or calibrate with --loss linear"
             )
-            unc = uncertainty(J, free, vf_data * unc.dof, n_eq)
+            unc = uncertainty(sums.r_factor, free, vf_data * unc.dof, n_eq)
     held: tuple[str, ...] = ()
     std_conditional: dict[str, float] = {}
     held_unc = None
@@ -772,7 +781,7 @@ def calibrate(
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
-                    jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable)
+                    jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable, sums=sums)
     warnings += diag.warnings
     std_sandwich, std_bootstrap = diag.std_sandwich, diag.std_bootstrap
     if held_unc is not None:  # as std: the held parameters' prior uncertainty added

@@ -20,6 +20,7 @@ Two schemes:
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,12 @@ are (3, n_kin, N) arrays, several alive at a time: built whole, a Jacobian peake
 times J's own size (200,000 P rows: J 144 MB). By blocks of 2048 poses it peaks at 1.1-1.7
 times J and is as fast or faster (in cache), but for the nested scheme's second chain walk
 when there is more than one block (docs/benchmarks.md, "Issue 14, seventh pass")."""
+
+STATISTICS_CHUNK_POSES = 16384
+"""Poses whose generic Jacobian the statistics after a solve hold at once (:class:`JacobianRows`).
+Up to this many J is built once and held whole; beyond, no (m, n) J exists: each pass of the
+statistics over it builds it again a block of poses at a time (at 200,000 T poses and 36 free
+parameters J is 691 MB, a block of 16,384 poses 57 MB)."""
 
 _LEVI_CIVITA = np.zeros((3, 3, 3))  # eps_cal: (a x b)_c = eps_cal a_a b_l
 _LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
@@ -92,6 +99,55 @@ class Prediction:
     p: np.ndarray  # (N, 3) [m]
     directions: np.ndarray  # (N, nd, 3)
     T_cmm_base: np.ndarray  # (4, 4)
+
+
+class JacobianRows:
+    """A whitened Jacobian read by the rows of whole poses: held whole, or built for the poses asked for.
+
+    Rows are pose-major, ``block`` a pose (as :meth:`CalibrationModel.jacobian`'s). Built rows
+    cost a Jacobian evaluation of those poses each time they are asked for, so a statistic makes
+    as few passes over :meth:`blocks` as it can.
+
+    Args:
+        n_poses: Number of poses N.
+        block: Rows per pose.
+        n_columns: Number of columns n.
+        build: poses (a slice or an index array into the N poses) -> their rows, shape
+            (len(poses) * block, n).
+        whole: The whole J, shape (N * block, n), when it is held (then ``build`` cuts from it).
+    """
+
+    def __init__(
+        self, n_poses: int, block: int, n_columns: int, build: Callable[[slice | np.ndarray], np.ndarray],
+        whole: np.ndarray | None = None,
+    ):
+        self.n_poses, self.block, self.n_columns = n_poses, block, n_columns
+        self._build = build
+        self.whole = whole
+
+    @classmethod
+    def of(cls, J: np.ndarray, block: int) -> JacobianRows:
+        """The rows of J held whole, shape (N * block, n)."""
+        N, n = J.shape[0] // block, J.shape[1]
+        return cls(N, block, n, lambda poses: J.reshape(N, block, n)[poses].reshape(-1, n), J)
+
+    @property
+    def m(self) -> int:
+        """Number of rows."""
+        return self.n_poses * self.block
+
+    def row_range(self, poses: slice) -> slice:
+        """The rows of a slice of poses (one of :meth:`blocks`)."""
+        return slice(poses.start * self.block, poses.stop * self.block)
+
+    def rows(self, poses: slice | np.ndarray) -> np.ndarray:
+        """J's rows of these poses, in their order, shape (len(poses) * block, n)."""
+        return self._build(poses)
+
+    def blocks(self) -> list[slice]:
+        """Poses in order: all at once when J is held, else by :data:`STATISTICS_CHUNK_POSES`."""
+        step = self.n_poses if self.whole is not None else STATISTICS_CHUNK_POSES
+        return [slice(s, min(self.n_poses, s + step)) for s in range(0, max(self.n_poses, 1), max(step, 1))]
 
 
 class CalibrationModel:
@@ -213,6 +269,34 @@ class CalibrationModel:
         J = J.reshape(self.m, k)
         J /= self.sigma[:, None]  # in place: at 10^5 poses each (m, n) copy is ~100 MB
         return r, J
+
+    def jacobian_rows(
+        self, beta: np.ndarray, free: np.ndarray | None = None, poses: ToolPoses | None = None
+    ) -> tuple[np.ndarray, JacobianRows]:
+        """Whitened residual and the rows of the generic scheme's Jacobian, for the statistics of a solve.
+
+        Up to :data:`STATISTICS_CHUNK_POSES` poses this is :meth:`jacobian`, held whole;
+        beyond, J's rows are built for the poses asked for (the same numbers: each pose's rows
+        depend on that pose alone) and only r is held.
+
+        Args:
+            beta: Full parameter vector, shape (n,).
+            free: Indices of the columns wanted (default all).
+            poses: ``self.poses(beta[:n_kin], twists=True)`` if the caller has it (used when J is held).
+
+        Returns:
+            r, shape (m,); J's rows, m x len(free).
+        """
+        N = self.data.n_poses
+        if N <= STATISTICS_CHUNK_POSES:
+            r, J = self.jacobian(beta, free, poses)
+            return r, JacobianRows.of(J, self.m // N)
+        k = self.layout.n if free is None else len(free)
+
+        def build(poses: slice | np.ndarray) -> np.ndarray:
+            return CalibrationModel(self.robot, self.data.subset(poses), check=False).jacobian(beta, free)[1]
+
+        return self.residual(beta), JacobianRows(N, self.m // N, k, build)
 
     def _generic_block(
         self, poses: ToolPoses, R_mb: np.ndarray, W: np.ndarray, t: np.ndarray, free: np.ndarray | None

@@ -298,11 +298,12 @@ def robust_solve(
 
 def standardized_residuals(
     r: np.ndarray,
-    J: np.ndarray,
+    J: np.ndarray | None,
     block: int,
     r_eff: int,
     weights: np.ndarray | None = None,
     inverse: np.ndarray | None = None,
+    leverage: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-pose standardized residual t_i = ||r_i|| / sqrt(r_eff - w_i tr(J_i A^-1 J_i^T)).
 
@@ -313,24 +314,38 @@ def standardized_residuals(
 
     Args:
         r: Whitened residual at the optimum (unweighted), shape (m,).
-        J: Whitened model Jacobian of the free parameters (generic scheme), shape (m, n).
+        J: Whitened model Jacobian of the free parameters (generic scheme), shape (m, n);
+            None when ``leverage`` is given.
         block: Rows per pose.
         r_eff: Effective equations per pose.
         weights: Per-pose IRLS weights, shape (N,), or None (all 1).
         inverse: ``normal_inverse(weighted_normal_matrix(J, block, weights)).inverse``
             (A^-1) if the caller has it.
+        leverage: Each row's leverage (:func:`row_leverages` of its weighted row), shape (m,),
+            if the caller has it (read from J's rows by blocks: calib.uncertainty.diagnose).
 
     Returns:
         t, shape (N,) [dimensionless].
     """
     N = r.size // block
-    A_inv = normal_inverse(weighted_normal_matrix(J, block, weights)).inverse if inverse is None else inverse
-    lev = np.empty(J.shape[0])
-    for rows in row_chunks(N, block):  # chunks bound the (rows, n) temporaries on large sets
-        Jc = weighted_rows(J, rows, block, weights)
-        lev[rows] = ((Jc @ A_inv) * Jc).sum(axis=1)
-    denom = np.maximum(r_eff - lev.reshape(N, block).sum(axis=1), 1e-3 * r_eff)
+    if leverage is None:
+        assert J is not None
+        A_inv = normal_inverse(weighted_normal_matrix(J, block, weights)).inverse if inverse is None else inverse
+        leverage = np.empty(J.shape[0])
+        for rows in row_chunks(N, block):  # chunks bound the (rows, n) temporaries on large sets
+            leverage[rows] = row_leverages(weighted_rows(J, rows, block, weights), A_inv)
+    denom = np.maximum(r_eff - leverage.reshape(N, block).sum(axis=1), 1e-3 * r_eff)
     return pose_norms(r, block) / np.sqrt(denom)
+
+
+def row_leverages(Jw: np.ndarray, inverse: np.ndarray) -> np.ndarray:
+    """The leverage j A^-1 j^T of each weighted row j of J, shape (rows,).
+
+    Args:
+        Jw: Rows of sqrt(W) J, shape (rows, n).
+        inverse: A^-1 (:func:`normal_inverse`), shape (n, n).
+    """
+    return ((Jw @ inverse) * Jw).sum(axis=1)
 
 
 CHUNK_ROWS = 1 << 16  # rows of J handled at once by the post-solve statistics (~20 MB at n = 40)

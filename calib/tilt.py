@@ -24,8 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.identifiability import StackedR
 from calib.kinematics import ToolPoses, cross0, tool_poses
-from calib.model import CalibrationModel, euler_axes
+from calib.model import CalibrationModel, JacobianRows, euler_axes
 from calib.robot import Robot
 from calib.robust import weighted_normal_matrix
 
@@ -116,17 +117,20 @@ def tilt_tests(
     model: CalibrationModel,
     beta: np.ndarray,
     r: np.ndarray,
-    J: np.ndarray,
+    J: JacobianRows,
     weights: np.ndarray | None = None,
     poses: ToolPoses | None = None,
 ) -> list[ParallelTilt]:
     """The score test of every parallel pair's tilt at the estimate.
 
+    J is read in two passes over its blocks (:meth:`calib.model.JacobianRows.blocks`): the
+    normal equations of the projection, then the part of each tilt column they leave.
+
     Args:
         model: The calibration model (robot and data).
         beta: The estimate, full vector, shape (n_all,).
         r: Whitened residual at ``beta`` (generic scheme), shape (m,).
-        J: Whitened Jacobian of the free parameters at ``beta``, shape (m, n).
+        J: Rows of the whitened Jacobian of the free parameters at ``beta``, m x n.
         weights: IRLS weights per pose, shape (N,), or None.
         poses: The data's tool poses at ``beta`` with frames, if the caller has them.
 
@@ -135,30 +139,26 @@ def tilt_tests(
         without degrees of freedom).
     """
     pairs = parallel_pairs(model.robot)
-    m, n = J.shape
+    m, n = J.m, J.n_columns
     if not pairs or m <= n:
         return []
     g_all = tilt_columns(model, beta, pairs, poses)
-    block = m // model.data.n_poses
+    block = J.block
     # IRLS weights scale pose i's rows by sqrt(w_i); applied to r and g, and inside the n x n
     # products for J, so that no (m, n) copy of J is made (100 MB at 10^5 poses).
     sw = np.ones(m) if weights is None else np.repeat(np.sqrt(np.asarray(weights, dtype=float)), block)
     rw, g_w = sw * r, sw[:, None] * g_all
     S = float(rw @ rw)
     s2 = S / (m - n)
-    # The projection on J's columns, from the normal equations of the unit-norm columns (their
-    # condition is the square root of the largest scaled CRB; a tenth of lstsq's time).
-    A = weighted_normal_matrix(J, block, weights)
-    norms = np.sqrt(np.diag(A))
-    norms[norms == 0] = 1.0
-    try:
-        b = J.T @ (sw[:, None] * g_w)  # (sqrt(W) J)^T sqrt(W) g
-        coef = np.linalg.solve(A / np.outer(norms, norms), b / norms[:, None]) / norms[:, None]
-    except np.linalg.LinAlgError:  # a singular free set: the minimum-norm projection
-        coef = np.linalg.lstsq(sw[:, None] * J, g_w, rcond=None)[0]
+    coef = _projection(J, weights, sw, g_w)
+    g_perp = np.empty((len(pairs), m))  # what J cannot mimic of each tilt column, contiguous for its dot products
+    for rows in J.blocks():
+        Jb, at = J.rows(rows), J.row_range(rows)
+        for k in range(len(pairs)):
+            g_perp[k, at] = g_w[at, k] - sw[at] * (Jb @ coef[:, k])
     out = []
     for k, i in enumerate(pairs):
-        g = g_w[:, k] - sw * (J @ coef[:, k])
+        g = g_perp[k]
         gg = float(g @ g)
         if not gg > 1e-12 * float(g_w[:, k] @ g_w[:, k]):  # the model mimics it: nothing is missing
             continue
@@ -168,3 +168,38 @@ def tilt_tests(
         score = dS / s2 if s2 > 0 else 0.0
         out.append(ParallelTilt(i, gr / gg, share, score, score > SCORE_LIMIT and share >= SHARE_LIMIT))
     return out
+
+
+def _projection(J: JacobianRows, weights: np.ndarray | None, sw: np.ndarray, g_w: np.ndarray) -> np.ndarray:
+    """Coefficients of the weighted least-squares projection of the tilt columns on J's, shape (n, pairs).
+
+    From the normal equations of the unit-norm columns (their condition is the square root of
+    the largest scaled CRB; a tenth of lstsq's time), summed over J's blocks; for a singular free
+    set the minimum-norm projection from the R factor of [sqrt(W) J, sqrt(W) g], which has the
+    same least-squares solutions (lstsq's cutoff of the tall matrix kept).
+
+    Args:
+        J: Rows of the whitened Jacobian, m x n.
+        weights: IRLS weights per pose, shape (N,), or None.
+        sw: sqrt(w) per row, shape (m,).
+        g_w: The weighted tilt columns, shape (m, pairs).
+    """
+    n, block = J.n_columns, J.block
+    A = np.zeros((n, n))
+    b = np.zeros((n, g_w.shape[1]))
+    for rows in J.blocks():
+        Jb, at = J.rows(rows), J.row_range(rows)
+        A += weighted_normal_matrix(Jb, block, None if weights is None else np.asarray(weights, float)[rows])
+        b += Jb.T @ (sw[at, None] * g_w[at])  # (sqrt(W) J)^T sqrt(W) g
+    norms = np.sqrt(np.diag(A))
+    norms[norms == 0] = 1.0
+    try:
+        return np.linalg.solve(A / np.outer(norms, norms), b / norms[:, None]) / norms[:, None]
+    except np.linalg.LinAlgError:  # a singular free set: the minimum-norm projection
+        stack = StackedR(n + g_w.shape[1])
+        for rows in J.blocks():
+            at = J.row_range(rows)
+            stack.add(np.hstack([sw[at, None] * J.rows(rows), g_w[at]]))
+        R = stack.result()
+        return np.linalg.lstsq(R[:, :n], R[:, n:], rcond=np.finfo(float).eps * max(J.m, n))[0]
+

@@ -17,15 +17,17 @@ they are resampled, held out and clustered together.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
 from calib.data import Measurements
 from calib.errors import CalibError, ParameterError
+from calib.identifiability import StackedR
 from calib.leverage import inverse_sqrt_apply
 from calib.metrics import direction_errors, position_errors
-from calib.model import CalibrationModel, Prediction
+from calib.model import CalibrationModel, JacobianRows, Prediction
 from calib.parameters import ct_from_transform
 from calib.robot import Robot
 from calib.robust import (
@@ -35,10 +37,10 @@ from calib.robust import (
     m_estimator_bread,
     normal_inverse,
     robust_solve,
+    row_leverages,
     standardized_residuals,
     threshold,
     weighted_normal_matrix,
-    weighted_rows,
 )
 from calib.solvers import SolverOptions
 
@@ -93,11 +95,12 @@ def repeated_rows(data: Measurements) -> np.ndarray:
 
 def sandwich_covariance(
     r: np.ndarray,
-    J: np.ndarray,
+    J: np.ndarray | JacobianRows,
     groups: np.ndarray,
     block: int,
     weights: np.ndarray | None = None,
     inverse: np.ndarray | None = None,
+    visit: Callable[[np.ndarray, np.ndarray], None] | None = None,
 ) -> np.ndarray:
     """Sandwich covariance (3.26) for whitened residuals, clustered by configuration.
 
@@ -109,60 +112,152 @@ def sandwich_covariance(
     whitened noise Cov(r_c) = (I - H)_cc, so E[B] = A and E[cov] = A^-1, the CRB.
     IRLS weights enter as sqrt(w) on the rows of r and J (the M-estimator sandwich).
 
+    Clusters of equal size are taken in batches of at most ~CHUNK_ROWS rows, whose rows of J
+    are cut (or built: :class:`calib.model.JacobianRows`) one batch at a time.
+
     Args:
         r: Whitened residual at the optimum, shape (m,).
-        J: Whitened model Jacobian of the free parameters, shape (m, n).
+        J: Whitened model Jacobian of the free parameters, shape (m, n), or its rows.
         groups: Configuration label per pose, shape (N,), N = m / block.
         block: Rows per pose.
         weights: Per-pose IRLS weights, shape (N,), or None.
         inverse: ``normal_inverse(weighted_normal_matrix(J, block, weights)).inverse``
             (A^-1) if the caller has it.
+        visit: Called with each batch's row indices, shape (G_s, s), and weighted rows of J,
+            shape (G_s, s, n): another statistic of the same rows (the leverages) without
+            building them again.
 
     Returns:
         Covariance of the free parameters, shape (n, n) [parameter units squared].
     """
+    jac = J if isinstance(J, JacobianRows) else JacobianRows.of(J, block)
     rw = r if weights is None else np.repeat(np.sqrt(np.asarray(weights, float)), block) * r
-    A_inv = normal_inverse(weighted_normal_matrix(J, block, weights)).inverse if inverse is None else inverse
-    row_group = np.repeat(np.asarray(groups), block)
-    order = np.argsort(row_group, kind="stable")
-    sizes = np.bincount(row_group)
-    sizes = sizes[sizes > 0]
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    A_inv = normal_inverse(_normal_matrix(jac, weights)).inverse if inverse is None else inverse
     B = np.zeros_like(A_inv)
-    n = A_inv.shape[0]
     L = None  # A^-1 = L L^T, for clusters of more rows than parameters
-    # Clusters of equal size in batches: (I - H_cc) for all of them, one eigh call; at most
-    # ~CHUNK_ROWS rows at once, so large sets need no (m, n) copies of J.
-    for size in np.unique(sizes):
-        all_rows = order[(starts[sizes == size][:, None] + np.arange(size)).ravel()].reshape(-1, size)
-        per = max(1, CHUNK_ROWS // size)
-        for k in range(0, all_rows.shape[0], per):
-            rows = all_rows[k : k + per]
-            Jc, rc = weighted_rows(J, rows, block, weights), rw[rows]  # (Gs, size, n), (Gs, size)
-            if size <= n:
-                H = (Jc @ A_inv) @ np.swapaxes(Jc, 1, 2)
-                rt_cheb = inverse_sqrt_apply(H, rc)  # matrix-vector products (calib/leverage.py)
-                if rt_cheb is not None:
-                    rt = rt_cheb
-                else:
-                    lam, V = np.linalg.eigh(np.eye(size) - H)
-                    # A cluster that alone determines a direction (I - H singular) gets no correction there.
-                    lam = np.where(lam > 1e-6, lam, 1.0)
-                    rt = np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
-            else:
-                # Many rows of one configuration (a tracker logging each pose many times): H_cc =
-                # (J_c L)(J_c L)^T has rank <= n, so with J_c L = U S W^T (thin SVD)
-                # (I - H_cc)^-1/2 = I + U ((1 - S^2)^-1/2 - 1) U^T: O(size n^2), not the eigh's O(size^3).
-                if L is None:
-                    d, E = np.linalg.eigh(A_inv)
-                    L = E * np.sqrt(np.clip(d, 0.0, None))
-                U, S, _ = np.linalg.svd(Jc @ L, full_matrices=False)  # (Gs, size, n), (Gs, n)
-                lam = 1.0 - S**2
-                coef = np.where(lam > 1e-6, 1.0 / np.sqrt(np.where(lam > 1e-6, lam, 1.0)) - 1.0, 0.0)
-                rt = rc + np.einsum("gij,gj->gi", U, coef * np.einsum("gji,gj->gi", U, rc))
-            g = np.einsum("gij,gi->gj", Jc, rt)  # (Gs, n)
-            B += g.T @ g
+    for rows, Jc in _cluster_batches(jac, np.asarray(groups), weights):
+        if visit is not None:
+            visit(rows, Jc)
+        many = rows.shape[1] > A_inv.shape[0]  # more rows than parameters: corrected through A^-1's root
+        if many and L is None:
+            d, E = np.linalg.eigh(A_inv)
+            L = E * np.sqrt(np.clip(d, 0.0, None))
+        rt = _cr2_residuals(Jc, rw[rows], A_inv, L if many else None)
+        g = np.einsum("gij,gi->gj", Jc, rt)  # (Gs, n)
+        B += g.T @ g
     return A_inv @ B @ A_inv
+
+
+def _normal_matrix(jac: JacobianRows, weights: np.ndarray | None) -> np.ndarray:
+    """``sum_i w_i J_i^T J_i`` over J's blocks, shape (n, n)."""
+    A = np.zeros((jac.n_columns, jac.n_columns))
+    for poses in jac.blocks():
+        A += weighted_normal_matrix(jac.rows(poses), jac.block, _pose_weights(weights, poses))
+    return A
+
+
+def _pose_weights(weights: np.ndarray | None, poses: slice) -> np.ndarray | None:
+    """The weights of a block of poses, or None."""
+    return None if weights is None else np.asarray(weights, float)[poses]
+
+
+def _cluster_batches(
+    jac: JacobianRows, groups: np.ndarray, weights: np.ndarray | None
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Configurations of equal size in batches of at most ~CHUNK_ROWS rows (one eigh call each).
+
+    Yields:
+        The batch's row indices, shape (G_s, s) (s = the size in rows), and its rows of
+        sqrt(W) J, shape (G_s, s, n).
+    """
+    block, n = jac.block, jac.n_columns
+    order = np.argsort(groups, kind="stable")  # poses by configuration, in data order within one
+    counts = np.bincount(groups)
+    counts = counts[counts > 0]
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    sw = None if weights is None else np.sqrt(np.asarray(weights, float))
+    for count in np.unique(counts):
+        members = order[(starts[counts == count][:, None] + np.arange(count)).ravel()].reshape(-1, count)
+        size = count * block
+        per = max(1, CHUNK_ROWS // size)
+        for k in range(0, members.shape[0], per):
+            poses = members[k : k + per]
+            rows = (poses[..., None] * block + np.arange(block)).reshape(-1, size)
+            Jc = jac.rows(poses.ravel()).reshape(-1, size, n)
+            yield rows, Jc if sw is None else sw[rows // block][..., None] * Jc
+
+
+def _cr2_residuals(Jc: np.ndarray, rc: np.ndarray, A_inv: np.ndarray, L: np.ndarray | None) -> np.ndarray:
+    """The leverage-corrected residuals rt_c = (I - H_cc)^(-1/2) r_c of a batch of clusters.
+
+    Args:
+        Jc: The clusters' weighted rows of J, shape (G_s, s, n).
+        rc: Their weighted residuals, shape (G_s, s).
+        A_inv: A^-1, shape (n, n).
+        L: A^-1 = L L^T, shape (n, n), for clusters of more rows than parameters (s > n).
+
+    Returns:
+        rt, shape (G_s, s).
+    """
+    size = Jc.shape[1]
+    if L is None:
+        H = (Jc @ A_inv) @ np.swapaxes(Jc, 1, 2)
+        rt_cheb = inverse_sqrt_apply(H, rc)  # matrix-vector products (calib/leverage.py)
+        if rt_cheb is not None:
+            return rt_cheb
+        lam, V = np.linalg.eigh(np.eye(size) - H)
+        # A cluster that alone determines a direction (I - H singular) gets no correction there.
+        lam = np.where(lam > 1e-6, lam, 1.0)
+        return np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
+    # Many rows of one configuration (a tracker logging each pose many times): H_cc =
+    # (J_c L)(J_c L)^T has rank <= n, so with J_c L = U S W^T (thin SVD)
+    # (I - H_cc)^-1/2 = I + U ((1 - S^2)^-1/2 - 1) U^T: O(size n^2), not the eigh's O(size^3).
+    U, S, _ = np.linalg.svd(Jc @ L, full_matrices=False)  # (Gs, size, n), (Gs, n)
+    lam = 1.0 - S**2
+    coef = np.where(lam > 1e-6, 1.0 / np.sqrt(np.where(lam > 1e-6, lam, 1.0)) - 1.0, 0.0)
+    return rc + np.einsum("gij,gj->gi", U, coef * np.einsum("gji,gj->gi", U, rc))
+
+
+@dataclass(frozen=True)
+class JacobianSums:
+    """What one pass over the rows of the generic Jacobian gives the statistics after a solve.
+
+    Attributes:
+        r_factor: R of J = Q R (unweighted), shape (min(m, n), n): J's column inner products,
+            for :func:`calib.covariance.uncertainty`.
+        normal: ``sum_i w_i J_i^T J_i`` (:func:`calib.robust.weighted_normal_matrix`), shape (n, n).
+        bread: The M-estimator's bread (:func:`calib.robust.m_estimator_bread`), shape (n, n),
+            under a robust loss with weights; else None.
+    """
+
+    r_factor: np.ndarray
+    normal: np.ndarray
+    bread: np.ndarray | None
+
+
+def jacobian_sums(
+    jac: JacobianRows, r: np.ndarray, weights: np.ndarray | None = None, loss: str = "linear", r_eff: int = 3
+) -> JacobianSums:
+    """The :class:`JacobianSums` of J's rows, in one pass over its blocks.
+
+    Args:
+        jac: Rows of the whitened Jacobian of the free parameters, m x n.
+        r: Whitened residual at the estimate (unweighted), shape (m,).
+        weights: Per-pose IRLS weights, shape (N,), or None.
+        loss: The robust loss (:data:`calib.robust.LOSSES`) the weights come from.
+        r_eff: Effective equations per pose (the loss's scale, :func:`calib.robust.threshold`).
+    """
+    n, block = jac.n_columns, jac.block
+    stack = StackedR(n)
+    normal = np.zeros((n, n))
+    bread = None if loss == "linear" or weights is None else np.zeros((n, n))
+    for poses in jac.blocks():
+        Jb = jac.rows(poses)
+        stack.add(Jb)
+        normal += weighted_normal_matrix(Jb, block, _pose_weights(weights, poses))
+        if bread is not None:
+            bread += m_estimator_bread(Jb, r[jac.row_range(poses)], block, loss, threshold(r_eff))
+    return JacobianSums(stack.result(), normal, bread)
 
 
 @dataclass(frozen=True)
@@ -459,11 +554,16 @@ def diagnose(
     bootstrap: int = 0,
     cv: int = 0,
     seed: int = 0,
-    jacobian: tuple[np.ndarray, np.ndarray] | None = None,
+    jacobian: tuple[np.ndarray, JacobianRows] | None = None,
     prediction: Prediction | None = None,
     unidentifiable: tuple[str, ...] = (),
+    sums: JacobianSums | None = None,
 ) -> Diagnostics:
     """Everything of issue 13 items 4-5 after a solve, from the generic scheme's Jacobian.
+
+    J is read in two passes over its rows (:class:`calib.model.JacobianRows`): its sums
+    (:func:`jacobian_sums`, unless given), then its configurations for the sandwich and the
+    leverages together.
 
     Args:
         spec: Scheme and free set of the solve.
@@ -474,12 +574,14 @@ def diagnose(
         bootstrap: Replicates (0: none).
         cv: Folds (0: none).
         seed: Seed; the bootstrap and CV draw from independent child streams of it.
-        jacobian: The whitened residual and generic Jacobian of the free parameters at
-            ``beta`` if the caller has them (saves one evaluation on large data sets).
+        jacobian: The whitened residual and the rows of the generic Jacobian of the free
+            parameters at ``beta`` (:meth:`calib.model.CalibrationModel.jacobian_rows`) if the
+            caller has them (saves one evaluation on large data sets).
         prediction: The model's prediction of ``data`` at ``beta`` if the caller has it.
         unidentifiable: Names the covariance (:func:`calib.covariance.uncertainty`, rule 3.43)
             put in the null space: their sandwich and bootstrap std are inf as well, even
             where this module's own null-space test would pass them.
+        sums: ``jacobian_sums(J, r, weights, spec.loss, r_eff)`` if the caller has them.
 
     Returns:
         The :class:`Diagnostics`.
@@ -488,27 +590,33 @@ def diagnose(
     r_eff = spec.robot.measurement.effective_dimension
     if jacobian is None or prediction is None:
         model = CalibrationModel(spec.robot, data)
-        jacobian = model.jacobian(beta, spec.free_idx) if jacobian is None else jacobian
+        jacobian = model.jacobian_rows(beta, spec.free_idx) if jacobian is None else jacobian
         prediction = model.predict(beta) if prediction is None else prediction
-    r, J = jacobian
+    r, jac = jacobian
     block = r.size // N
     groups = configurations(data.q)
-    # One pass over J and one eigendecomposition for the sandwich, the null space and the leverage.
-    normal = normal_inverse(weighted_normal_matrix(J, block, weights))
+    # One eigendecomposition for the sandwich, the null space and the leverage.
+    sums = jacobian_sums(jac, r, weights, spec.loss, r_eff) if sums is None else sums
+    normal = normal_inverse(sums.normal)
     bread = normal.inverse
-    if spec.loss != "linear" and weights is not None:
+    if sums.bread is not None:
         # The M-estimator sandwich's bread takes psi' (the weights fall with s), not the IRLS
         # normal matrix alone: for Cauchy its std was ~15 % low (the uncertainty audit).
-        B = m_estimator_bread(J, r, block, spec.loss, threshold(r_eff))
+        B = sums.bread
         d = np.sqrt(np.where(np.diag(B) > 0, np.diag(B), 1.0))
         if np.linalg.eigvalsh(B / np.outer(d, d)).min() > 0:  # else (heavy redescent) the IRLS bread
             bread = normal_inverse(B).inverse
-    cov = sandwich_covariance(r, J, groups, block, weights, inverse=bread)
+    leverage = np.empty(jac.m)
+
+    def leverages_of(rows: np.ndarray, Jc: np.ndarray) -> None:
+        leverage[rows.ravel()] = row_leverages(Jc.reshape(-1, jac.n_columns), normal.inverse)
+
+    cov = sandwich_covariance(r, jac, groups, block, weights, inverse=bread, visit=leverages_of)
     # Unbounded variance: inf (JSON null); also for what the covariance's rule (3.43) finds.
     null = normal.null | np.isin(np.asarray(names), list(unidentifiable))
     std = np.where(null, math.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
     std_sandwich = dict(zip(names, std.tolist(), strict=True))
-    t = standardized_residuals(r, J, block, r_eff, weights, inverse=normal.inverse)
+    t = standardized_residuals(r, None, block, r_eff, leverage=leverage)
     flagged = flag_outliers(t)
     lines = data.rows if data.rows is not None else np.arange(2, N + 2)
     e = position_errors(prediction, data)

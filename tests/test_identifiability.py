@@ -644,3 +644,20 @@ def test_the_analysis_built_a_chunk_of_poses_at_a_time_is_the_same(rng, monkeypa
     again = analyze_all(model, beta)
     assert again.suggested_fixed == report.suggested_fixed and again.dependent == report.dependent
     np.testing.assert_allclose(again.singular_values, report.singular_values, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("splits", [[1000], [3, 997], [40, 40, 1, 919], [7] * 142 + [6]])
+def test_an_r_factor_stacked_from_blocks_of_rows_is_that_of_the_whole(rng, monkeypatch, splits):
+    """StackedR gathers the rows to the QR chunks r_factor takes from the whole J, so any split
+    of the rows gives the same R to the last bit (the statistics after a solve feed it J's blocks)."""
+    import calib.identifiability as ident
+
+    monkeypatch.setattr(ident, "QR_CHUNK_ROWS", 64)
+    J = rng.normal(size=(1000, 9)) * rng.uniform(0.1, 10.0, 9)
+    stack = ident.StackedR(9)
+    for part in np.split(J, np.cumsum(splits)[:-1]):
+        stack.add(part)
+    np.testing.assert_array_equal(stack.result(), ident.r_factor(J))
+    few = ident.StackedR(9)
+    few.add(J[:5])
+    np.testing.assert_array_equal(few.result(), J[:5])  # no taller than wide: the rows themselves

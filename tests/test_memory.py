@@ -1,6 +1,7 @@
 """Memory of the large-data paths, counted by tracemalloc (numpy reports its buffers to it),
-so deterministic: a Jacobian of many poses is built a block of poses at a time, and the
-covariance reads J without an (m, n) temporary (issue 14: 200,000 P rows within 1 GB)."""
+so deterministic: a Jacobian of many poses is built a block of poses at a time, the
+covariance reads J without an (m, n) temporary (issue 14: 200,000 P rows within 1 GB), and the
+statistics after a solve read the generic Jacobian by blocks of poses, never whole."""
 
 import tracemalloc
 
@@ -94,6 +95,69 @@ def test_the_tool_re_fit_of_validate_holds_one_jacobian():
     assert peak < 3.0 * J_bytes, f"peak {peak / J_bytes:.2f} x J"
 
 
+T_POSES = 20_000
+
+
+@pytest.fixture(scope="module")
+def large_t_set():
+    rng = np.random.default_rng(3)
+    robot = random_robot(rng, kinds="RRRRRR", kind="T", n_tools=2)
+    beta = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, T_POSES)
+    data = synthesize(robot, beta, q, rng.uniform(-30, 30, q.shape), rng.integers(0, 2, T_POSES), rng, noise=True)
+    return robot, data, beta
+
+
+def _small_blocks(monkeypatch):
+    """Blocks of the statistics, the analysis and their QR small against this test's J, as 16,384
+    poses and 65,536 rows are against 200,000 T poses. ``raising=False``: the code before the
+    statistics read J by blocks has no STATISTICS_CHUNK_POSES (and must fail the bounds)."""
+    import calib.uncertainty
+
+    monkeypatch.setattr(calib.model, "STATISTICS_CHUNK_POSES", 2048, raising=False)
+    monkeypatch.setattr(calib.uncertainty, "CHUNK_ROWS", 8192)
+    monkeypatch.setattr(calib.identifiability, "ANALYSIS_CHUNK_POSES", 2048)
+    monkeypatch.setattr(calib.identifiability, "QR_CHUNK_ROWS", 8192)
+
+
+def test_the_diagnostics_of_many_poses_never_hold_the_whole_jacobian(large_t_set, monkeypatch):
+    """The sandwich, leverages and normal matrix read J by blocks of poses: the whole 240,000 x 36
+    J (69 MB) was 1.45 times its size at the peak, by blocks 0.65 (the per-pose results: rows,
+    residuals, the repeated-row hash); and the same numbers as from J held whole."""
+    from calib.solvers import SolverOptions
+    from calib.uncertainty import Refit, diagnose
+
+    robot, data, beta = large_t_set
+    model = CalibrationModel(robot, data)
+    free = np.arange(2, model.layout.n)
+    spec = Refit(robot, free, "generic", "exact", SolverOptions())
+    names = tuple(model.layout.names[k] for k in free)
+    J_bytes = model.m * free.size * 8
+    held = diagnose(spec, data, beta, names)  # 20,000 poses: within STATISTICS_CHUNK_POSES, J held
+    _small_blocks(monkeypatch)
+    blocks, peak = _peak_bytes(lambda: diagnose(spec, data, beta, names))
+    assert peak < 1.0 * J_bytes, f"peak {peak / J_bytes:.2f} x J"
+    np.testing.assert_allclose([blocks.std_sandwich[n] for n in names], [held.std_sandwich[n] for n in names],
+                               rtol=1e-11)
+    np.testing.assert_allclose([r["standardized_residual"] for r in blocks.rows],
+                               [r["standardized_residual"] for r in held.rows], rtol=1e-11)
+
+
+def test_a_calibration_of_many_t_poses_peaks_in_its_solve_not_in_its_statistics(large_t_set, monkeypatch):
+    """200,000 T rows peaked at 1.2 GB: after the solve the covariance, the tilt test and the
+    diagnostics held the whole generic Jacobian (2.4 M x 36, 691 MB) and copies of parts of it.
+    Here (20,000 poses, the nested solve's J of 30 columns 58 MB) the statistics peaked at 2.14
+    times the solve's J, by blocks the solve itself is the peak: 1.60 times."""
+    from calib.identify import CalibrationOptions, calibrate
+
+    robot, data, _ = large_t_set
+    _small_blocks(monkeypatch)
+    result, peak = _peak_bytes(lambda: calibrate(robot, data, CalibrationOptions(fix=("d1", "theta1"))))
+    assert result.converged and result.n_iterated == 30
+    J_solve = data.n_poses * 12 * result.n_iterated * 8
+    assert peak < 1.85 * J_solve, f"peak {peak / J_solve:.2f} x the solve's J"
+
+
 @pytest.mark.parametrize("criterion", ["D", "E"])
 def test_the_relaxed_design_holds_no_stack_of_candidate_informations(criterion):
     """The (M, n, n) stack of every candidate's B_i^T B_i was 925 MB for a pool of 100,000 at
@@ -107,3 +171,35 @@ def test_the_relaxed_design_holds_no_stack_of_candidate_informations(criterion):
     res, peak = _peak_bytes(lambda: solve_relaxed(blocks, Criterion(criterion), tol=1e-2))
     assert res.converged
     assert peak < 0.5 * stack, f"peak {peak / stack:.2f} x the stack"
+
+
+def _numbers(value, path=""):
+    """Every number of a result.json but the timings, by path."""
+    if isinstance(value, dict):
+        return {k: v for key, item in value.items() if "time_s" not in key for k, v in _numbers(item, f"{path}.{key}").items()}
+    if isinstance(value, list):
+        return {k: v for i, item in enumerate(value) for k, v in _numbers(item, f"{path}[{i}]").items()}
+    return {path: value}
+
+
+@pytest.mark.parametrize("loss", ["linear", "huber"])
+def test_statistics_by_blocks_of_poses_are_those_of_the_whole_jacobian(monkeypatch, loss):
+    """The AR-607-size bench (243 rows in 27 configurations of 9, a parallel pair), its statistics
+    read by blocks of 7 poses: every number of result.json as from J held whole to 1e-11 relative
+    (measured: 1.5e-13; the sums over blocks differ in their last bits, which the inverses amplify
+    by the problem's condition), every string and flag the same."""
+    from calib.bench import BENCH_FIXED, bench_problem
+    from calib.identify import CalibrationOptions, calibrate
+
+    robot, data, _ = bench_problem(0)
+    options = CalibrationOptions(fix=BENCH_FIXED, loss=loss)
+    held = _numbers(calibrate(robot, data, options).to_json())
+    monkeypatch.setattr(calib.model, "STATISTICS_CHUNK_POSES", 7)
+    blocks = _numbers(calibrate(robot, data, options).to_json())
+    assert held.keys() == blocks.keys()
+    assert any(k.startswith(".parallel_tilt[0]") for k in held)
+    for key, value in held.items():
+        if isinstance(value, float) and not isinstance(value, bool):
+            assert blocks[key] == pytest.approx(value, rel=1e-11, abs=1e-300), key
+        else:
+            assert blocks[key] == value, key
