@@ -421,13 +421,17 @@ class _Solved:
     sol: SolveResult
     n_iterated: int
     robust: RobustSolve
+    poses: ToolPoses | None = None  # model.poses(beta_kin, twists=True, frames) if the solver has them
 
 
 def _solve_once(
-    model: CalibrationModel, start: np.ndarray, free_idx: np.ndarray, options: CalibrationOptions, spec: Refit
+    model: CalibrationModel, start: np.ndarray, free_idx: np.ndarray, options: CalibrationOptions, spec: Refit,
+    frames: tuple[int, ...] = (),
 ) -> _Solved:
     """One solve of the selected scheme from the full vector ``start`` (fixed entries kept),
-    with the robust loss by IRLS when one is asked for (calib/robust.py)."""
+    with the robust loss by IRLS when one is asked for (calib/robust.py); ``frames``: the DH
+    frames the statistics want with the poses at the solution (kept from the nested solver's
+    last evaluation when it was there)."""
     data, r_eff = model.data, model.robot.measurement.effective_dimension
     if options.scheme == "generic":
         x0 = start[free_idx]
@@ -444,7 +448,7 @@ def _solve_once(
     beta_kin0 = start[: model.n_kin]
     assemble_kin = model.layout.embed(beta_kin0, kin_free)
     fun = lambda x: model.reduced_residual(assemble_kin(x))  # noqa: E731
-    reduced = _ReducedJacobian(model, assemble_kin, kin_free)
+    reduced = _ReducedJacobian(model, assemble_kin, kin_free, frames)
     fun_jac = reduced if options.jacobian == "exact" else lambda x: _fd(model, fun, x)
     reweighted = lambda w: scheme_callables(spec, data, beta_kin0, kin_free, w)  # noqa: E731
     robust = robust_solve(fun, fun_jac, beta_kin0[kin_free], options.solver, options.jacobian == "exact",
@@ -467,28 +471,34 @@ def _solve_once(
         weighted = model if robust.pose_weights is None else CalibrationModel(model.robot, data, robust.pose_weights)
         reg = weighted.register(beta[: model.n_kin])
     beta[model.n_kin :] = ct_from_transform(reg.T_cmm_base, model.robot.measurement.euler)
-    return _Solved(beta, sol, int(kin_free.size), robust)
+    return _Solved(beta, sol, int(kin_free.size), robust, reduced.poses_at(beta[: model.n_kin]))
 
 
 class _ReducedJacobian:
-    """x -> (r, J) of the nested scheme that keeps the registration of its last evaluation.
+    """x -> (r, J) of the nested scheme that keeps the registration and poses of its last evaluation.
 
     Args:
         model: The (unweighted) measurement model.
         assemble_kin: x -> the kinematic vector with x at the free positions.
         kin_free: Indices of x in the kinematic vector.
+        frames: DH frames the poses also carry (the statistics' tilt test reuses the last ones).
     """
 
     def __init__(
-        self, model: CalibrationModel, assemble_kin: Callable[[np.ndarray], np.ndarray], kin_free: np.ndarray
+        self, model: CalibrationModel, assemble_kin: Callable[[np.ndarray], np.ndarray], kin_free: np.ndarray,
+        frames: tuple[int, ...] = (),
     ):
-        self._model, self._assemble_kin, self._kin_free = model, assemble_kin, kin_free
-        self._last: tuple[bytes, Registration] | None = None
+        self._model, self._assemble_kin, self._kin_free, self._frames = model, assemble_kin, kin_free, frames
+        self._last: tuple[bytes, Registration, ToolPoses | None] | None = None
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         beta_kin = self._assemble_kin(x)
-        r, J, reg = self._model.reduced_jacobian(beta_kin, self._kin_free)
-        self._last = (beta_kin.tobytes(), reg)
+        # With one block the chain walk with twists serves J and, at the solution, the statistics.
+        poses = None
+        if len(self._model.chunks()) == 1:
+            poses = self._model.poses(beta_kin, twists=True, frames=self._frames)
+        r, J, reg = self._model.reduced_jacobian(beta_kin, self._kin_free, poses)
+        self._last = (beta_kin.tobytes(), reg, poses)
         return r, J
 
     def registration_at(self, beta_kin: np.ndarray) -> Registration | None:
@@ -496,6 +506,12 @@ class _ReducedJacobian:
         if self._last is None or self._last[0] != beta_kin.tobytes():
             return None
         return self._last[1]
+
+    def poses_at(self, beta_kin: np.ndarray) -> ToolPoses | None:
+        """The poses (with twists and the frames) of the last evaluation if it was at exactly ``beta_kin``."""
+        if self._last is None or self._last[0] != beta_kin.tobytes():
+            return None
+        return self._last[2]
 
 
 def _local_minimum(
@@ -720,7 +736,8 @@ def calibrate(
     start = beta0.copy()
     if options.scheme == "generic" and options.ct_guess is not None:
         start[model.n_kin :] = options.ct_guess
-    solved = _solve_once(model, start, free_idx, options, spec)
+    pairs = tuple(parallel_pairs(robot))
+    solved = _solve_once(model, start, free_idx, options, spec, pairs)
     dof = n_eq - len(free)
     at_est: IdentifiabilityReport | None = None
     refreed: tuple[str, ...] = ()
@@ -740,7 +757,7 @@ def calibrate(
             free_idx = layout.indices(free)
             _check_equations(data, r_eff, len(free))
             dof = n_eq - len(free)
-            second = _solve_once(model, solved.beta, free_idx, options, replace(spec, free_idx=free_idx))
+            second = _solve_once(model, solved.beta, free_idx, options, replace(spec, free_idx=free_idx), pairs)
             first_time, first_jac = solved.sol.time_s, solved.sol.jacobian_time_s
             solved = replace(
                 second,
@@ -756,7 +773,8 @@ def calibrate(
     # One chain walk for the prediction, J and the parallel pairs' tilt test, unless J is
     # built a block of poses at a time (the twists of every pose at once are 3-4 times J).
     whole = len(model.chunks()) == 1
-    poses = model.poses(beta[: model.n_kin], twists=whole, frames=tuple(parallel_pairs(robot)))
+    poses = solved.poses if whole and solved.poses is not None else model.poses(beta[: model.n_kin], twists=whole,
+                                                                                 frames=pairs)
     pred = model.predict(beta, poses)
     # J's rows: held whole for a small set, else built by blocks for each pass of the statistics.
     r_final, J = model.jacobian_rows(beta, free_idx, poses if whole else None)

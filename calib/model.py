@@ -343,7 +343,9 @@ class CalibrationModel:
         p = (poses.p - reg.p_b_mean) @ R.T + reg.p_m_mean
         return self._whiten(np.concatenate([p[:, None], self._axes(poses.R) @ R.T], axis=1))
 
-    def reduced_jacobian(self, beta_kin: np.ndarray, free_kin: np.ndarray | None = None):
+    def reduced_jacobian(
+        self, beta_kin: np.ndarray, free_kin: np.ndarray | None = None, poses: ToolPoses | None = None
+    ):
         """Whitened residual and exact Jacobian of the nested scheme.
 
         The registration is differentiated implicitly (docs/nested-jacobian.md): with
@@ -355,6 +357,8 @@ class CalibrationModel:
         Args:
             beta_kin: Kinematic parameters, shape (n_kin,).
             free_kin: Indices (into beta_kin) of the columns wanted (default all).
+            poses: ``self.poses(beta_kin, twists=True)`` if the caller has it (used when one
+                block holds every pose).
 
         Returns:
             r, shape (m,); J, shape (m, len(free_kin)); the registration.
@@ -362,7 +366,8 @@ class CalibrationModel:
         chunks = self.chunks()
         # One chain walk when one block holds every pose; else the registration's (no
         # twists) first, then each block's twists in turn.
-        poses = self.poses(beta_kin, twists=len(chunks) == 1)
+        if poses is None or len(chunks) > 1:
+            poses = self.poses(beta_kin, twists=len(chunks) == 1)
         reg = self.register(beta_kin, poses)
         R = reg.R
         N = self.data.n_poses

@@ -523,3 +523,22 @@ def test_nested_ct_is_the_registration_at_the_estimate(monkeypatch, case):
     reg = CalibrationModel(robot, data, weights).register(res.beta[:n_kin])
     assert res.beta[n_kin:].tobytes() == ct_from_transform(reg.T_cmm_base, robot.measurement.euler).tobytes()
     assert sum(standalone) == (0 if case == "converged" else 1)
+
+
+def test_the_statistics_reuse_the_nested_solver_s_last_chain_walk(monkeypatch):
+    """The statistics after a nested solve took the poses with twists at the solution again,
+    though the solver's last Jacobian evaluation had walked the chain there (one of seven
+    tool_poses calls of the AR-607-size calibration, ~0.2 of its 6 ms)."""
+    import calib.model as model_module
+
+    robot, data, _ = bench_problem(0)
+    calls = []
+    original = model_module.tool_poses
+
+    def counting(*args, **kwargs):
+        calls.append(kwargs.get("parameter_twists", False))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(model_module, "tool_poses", counting)
+    res = calibrate(robot, data, CalibrationOptions(fix=BENCH_FIXED))
+    assert sum(calls) == res.solve.n_jacobian  # no walk with twists beyond the solver's own
