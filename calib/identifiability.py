@@ -40,6 +40,11 @@ TAU_ZERO = 1e-9  # N m; a joint torque below this in every pose is "no torque"
 # ~1 cm absorbs a 1 mm error of a length only at 0.1 rad or more, far from linear, or not at all
 # (the tool's 0.2 mm offset across the last axis of a SO-101 is alpha5's only lever on d5).
 WEAK_LEVER = 1e-2
+NEAR_PARALLEL_SIN = 0.05
+"""|sin alpha_i| below this (and not 0): axes i and i+1 near parallel for :func:`near_parallel_fixed`.
+Calibrated parallel pairs land 1e-5 to 2e-3 rad apart (AR-607 3.7e-4; UR5 1.0-1.7e-3, Kinova
+1.0-1.7e-3: the recalibration audit), and the IRISS' prismatic joint 3 and joint 4 0.025 rad
+(its truth: 1.5 deg); a d is held only where it is ill-conditioned free as well."""
 
 
 @dataclass(frozen=True)
@@ -468,8 +473,11 @@ def _group_cause(model: CalibrationModel, names: tuple[str, ...], gimbal_lock: b
     if _is_base_group(names):
         causes.append("base frame (5.3.3): {b} may slide along and turn about joint axis 1, and CT absorbs d1, theta1")
     for i in range(2, h + 1):
-        if abs(np.sin(robot.joints[i - 2].alpha)) < 1e-6 and {f"d{i - 1}", f"d{i}"} <= set(names):
-            causes.append(f"parallel axes (5.3.1): joints {i - 1} and {i} are parallel (alpha{i - 1} = 0)")
+        tilt = abs(np.sin(robot.joints[i - 2].alpha))
+        if tilt < NEAR_PARALLEL_SIN and {f"d{i - 1}", f"d{i}"} <= set(names):
+            how = (f"parallel (alpha{i - 1} = 0)" if tilt < 1e-6 else
+                   f"{np.degrees(np.arcsin(tilt)):.2g} deg from parallel (alpha{i - 1}; near parallel counts too)")
+            causes.append(f"parallel axes (5.3.1): joints {i - 1} and {i} are {how}")
     for i, j in enumerate(robot.joints, start=1):
         if j.kind == "prismatic":
             members = {f"a{i}", f"a{i - 1}", f"d{i + 1}", f"d{i}", f"d{i - 1}"}
@@ -582,35 +590,37 @@ def structural_suggested_fixed(model: CalibrationModel, free: list[str]) -> tupl
     return analyze(CalibrationModel(robot, synthetic, check=False), beta, free).suggested_fixed
 
 
-NEAR_PARALLEL_SIN = 1e-3
-"""|sin alpha_i| below this (and not 0): joints i and i+1 are near parallel, as for the tilt test
-(calib.tilt.PARALLEL_SIN; a test checks they agree)."""
-
-
 def near_parallel_fixed(
     model: CalibrationModel,
     beta: np.ndarray,
     free: list[str],
     *,
+    crb_limit: float,
     joint_sigma: np.ndarray | None = None,
     scaled_crb: dict[str, float] | None = None,
+    at: str = "nominal",
 ) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """The d parameters that near-parallel revolute pairs leave dependent (5.3.1), and a note each.
+    """The d parameters that near-parallel axis pairs leave dependent (5.3.1), and a note each.
 
     The thesis' parallel-axis case holds for parallel "or near parallel" axes: a calibrated
     robot file (``fkcal export``) keeps the identified alpha_i of a parallel pair, a few
     mrad or less, and there d_i, d_i+1 are not dependent to rounding (the analysis keeps
-    them free: scaled CRB ~1e14 on the AR-607 at alpha2 = 0.02 deg) but only through that
-    tilt. The analysis is repeated with those alpha_i made exactly 0 (or pi), and the d's
-    it fixes there are returned.
+    them free: scaled CRB ~1e14 on the AR-607 at alpha2 = 0.02 deg, sigmas of metres) but
+    only through that tilt. The analysis is repeated with every alpha_i within
+    :data:`NEAR_PARALLEL_SIN` of parallel made exactly 0 (or pi); of the d's it fixes there,
+    those whose scaled CRB (3.39) at ``beta`` exceeds ``crb_limit`` are returned (a pair
+    further apart that the data do identify stays free).
 
     Args:
         model: The calibration model.
         beta: Full parameter vector of the analysis (the nominal, or a prior).
         free: Names of the parameters still free.
+        crb_limit: Scaled CRB above which a parameter is ill-conditioned
+            (:data:`calib.covariance.SCALED_CRB_WARNING`).
         joint_sigma: As :func:`analyze`.
-        scaled_crb: The analysis at ``beta`` of (a superset of) ``free``, for the notes'
-            figures (:attr:`IdentifiabilityReport.scaled_crb`); None: analysed here.
+        scaled_crb: The analysis at ``beta`` of (a superset of) ``free``
+            (:attr:`IdentifiabilityReport.scaled_crb`); None: analysed here.
+        at: Where the held values come from, for the notes ("nominal", "the prior's value").
 
     Returns:
         The names to hold (layout order) and one note per name.
@@ -619,8 +629,6 @@ def near_parallel_fixed(
     snapped = beta.copy()
     pairs = []
     for i in range(1, robot.n_joints):
-        if robot.joints[i - 1].kind != "revolute" or robot.joints[i].kind != "revolute":
-            continue
         k = layout.index.get(f"alpha{i}")
         if k is None or not 0 < abs(np.sin(beta[k])) < NEAR_PARALLEL_SIN:
             continue
@@ -629,14 +637,17 @@ def near_parallel_fixed(
     members = {f"d{j}": i for i in pairs for j in (i, i + 1)}
     if not any(n in free for n in members):
         return (), ()
-    held = [n for n in analyze(model, snapped, free, joint_sigma=joint_sigma).suggested_fixed if n in members]
-    if held and scaled_crb is None:
+    candidates = [n for n in analyze(model, snapped, free, joint_sigma=joint_sigma).suggested_fixed if n in members]
+    if not candidates:
+        return (), ()
+    if scaled_crb is None:
         scaled_crb = analyze(model, beta, free, joint_sigma=joint_sigma).scaled_crb
+    held = [n for n in candidates if not scaled_crb.get(n, np.inf) <= crb_limit]  # absent: singular
     notes = []
     for n in held:
         i = members[n]
         angle = abs(np.arcsin(np.sin(beta[layout.index[f"alpha{i}"]])))
-        crb = f"scaled CRB {scaled_crb[n]:.2g} if free" if scaled_crb and n in scaled_crb else "singular if free"
-        notes.append(f"{n} held at nominal (--fix auto): joints {i} and {i + 1} are {np.degrees(angle):.2g} deg from "
+        crb = f"scaled CRB {scaled_crb[n]:.2g} if free" if n in scaled_crb else "singular if free"
+        notes.append(f"{n} held at {at} (--fix auto): joints {i} and {i + 1} are {np.degrees(angle):.2g} deg from "
                      f"parallel, where d{i} and d{i + 1} are dependent (5.3.1; {crb})")
     return tuple(n for n in layout.names if n in held), tuple(notes)

@@ -707,8 +707,9 @@ def calibrate(
     if options.fix == "auto" and options.free is None:
         joint_sigma = check_joint_sigma(options.joint_sigma, robot)
         near, near_notes = near_parallel_fixed(model, beta0, [n for n in layout.names if n not in fixed],
-                                               joint_sigma=joint_sigma,
-                                               scaled_crb=None if report is None else report.scaled_crb)
+                                               crb_limit=SCALED_CRB_WARNING, joint_sigma=joint_sigma,
+                                               scaled_crb=None if report is None else report.scaled_crb,
+                                               at="nominal" if options.prior is None else "the prior's value")
         fixed = tuple(n for n in layout.names if n in fixed or n in near)
         warnings += near_notes
     if report is not None:

@@ -74,6 +74,8 @@ class Joint:
         effort: Effort limit [N m or N], or None (unknown). Calibration does not use it; a
             URDF import carries it to the URDF export (ROS tools read it).
         velocity: Velocity limit [rad/s or m/s], or None (unknown); as ``effort``.
+        urdf_joint: The joint's name in the URDF it was imported from (``fkcal import-urdf``),
+            or None; ``fkcal export --template`` checks the template's chain against it.
     """
 
     kind: str
@@ -88,6 +90,7 @@ class Joint:
     beta: float | None = None
     effort: float | None = None
     velocity: float | None = None
+    urdf_joint: str | None = None
 
     @property
     def extended(self) -> bool:
@@ -96,10 +99,17 @@ class Joint:
 
 @dataclass(frozen=True)
 class Tool:
-    """A flange-to-tool transform (an SMR mount, an instrument tip)."""
+    """A flange-to-tool transform (an SMR mount, an instrument tip).
+
+    Attributes:
+        name: The tool's name (the CSV column ``tool`` indexes the tools from 0).
+        T_flange_tool: Shape (4, 4) [m].
+        urdf_link: The URDF link it is (``fkcal import-urdf --tool NAME=LINK``), or None.
+    """
 
     name: str
     T_flange_tool: np.ndarray = field(repr=False)
+    urdf_link: str | None = None
 
 
 @dataclass(frozen=True)
@@ -275,10 +285,19 @@ def _unknown_keys(table: dict, allowed: set[str], where: str) -> None:
         raise RobotFileError(f"{where}: unknown key {extra[0]!r}; allowed keys are {sorted(allowed)}")
 
 
-_JOINT_KEYS = {"kind", "d", "theta", "a", "alpha", "limits", "compliance", "C", "b", "beta", "effort", "velocity"}
-_TOOL_KEYS = {"name", "xyz", "rpy"}
+_JOINT_KEYS = {"kind", "d", "theta", "a", "alpha", "limits", "compliance", "C", "b", "beta", "effort", "velocity",
+               "urdf_joint"}
+_TOOL_KEYS = {"name", "xyz", "rpy", "urdf_link"}
 _MEAS_KEYS = {"kind", "sigma_p", "sigma_z", "euler"}
 _TOP_KEYS = {"format", "name", "convention", "joint", "tool", "measurement"}
+
+
+def _urdf_name(table: dict, key: str, where: str) -> str | None:
+    """An optional URDF joint or link name (a non-empty string without control characters)."""
+    value = table.get(key)
+    if value is not None and not (isinstance(value, str) and value and _xml_text_ok(value)):
+        raise RobotFileError(f"{where}.{key}: expected the name of a URDF {key[5:]} (a string), got {value!r}")
+    return value
 
 
 def _parse_joint(table: dict, index: int, n_joints: int) -> Joint:
@@ -322,6 +341,7 @@ def _parse_joint(table: dict, index: int, n_joints: int) -> Joint:
             if rates[key] < 0:
                 raise RobotFileError(f"{where}.{key}: expected a limit >= 0, got {rates[key]!r}")
     return Joint(
+        urdf_joint=_urdf_name(table, "urdf_joint", where),
         kind=kind,
         d=_number(table, "d", where),
         theta=_number(table, "theta", where),
@@ -395,7 +415,7 @@ def _robot_from_dict(data: dict) -> Robot:
                                  f"{[round(math.radians(v), 5) for v in rpy]} rad")
         if any(t.name == tname for t in tools):
             raise RobotFileError(f"{where}.name: tool name {tname!r} is used twice")
-        tools.append(Tool(tname, transform_from_xyz_rpy(xyz, rpy)))
+        tools.append(Tool(tname, transform_from_xyz_rpy(xyz, rpy), _urdf_name(t, "urdf_link", where)))
 
     m = data.get("measurement", {})
     if not isinstance(m, dict):
@@ -490,6 +510,8 @@ def robot_to_toml(robot: Robot) -> str:
         for key in ("effort", "velocity"):
             if getattr(j, key) is not None:
                 lines.append(f"{key} = {num(getattr(j, key))}")
+        if j.urdf_joint is not None:
+            lines.append(f"urdf_joint = {_toml_string(j.urdf_joint)}")
         lines.append("")
     for t in robot.tools:
         T = t.T_flange_tool
@@ -498,6 +520,8 @@ def robot_to_toml(robot: Robot) -> str:
         lines.append(f"name = {_toml_string(t.name)}")
         lines.append("xyz = [" + ", ".join(num(v) for v in T[:3, 3]) + "]")
         lines.append("rpy = [" + ", ".join(num(v) for v in rpy) + "]")
+        if t.urdf_link is not None:
+            lines.append(f"urdf_link = {_toml_string(t.urdf_link)}")
         lines.append("")
     m = robot.measurement
     lines += [

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import re
 import xml.etree.ElementTree as ET
-from typing import Any
 
 import numpy as np
 
@@ -27,14 +26,14 @@ COMPLIANCE_NOTE = (
 )
 
 
-def xml_comment(text: str) -> ET.Element[Any]:
-    """An XML comment of ``text``, padded, with every '--' (not allowed in a comment) split to '- -'."""
-    return ET.Comment(" " + re.sub(r"-(?=-)", "- ", text) + " ")
+def comment_text(text: str) -> str:
+    """``text`` as an XML comment's content: padded, every '--' (not allowed in a comment) split to '- -'."""
+    return " " + re.sub(r"-(?=-)", "- ", text) + " "
 
 
 def add_comment(parent: ET.Element, text: str) -> None:
-    """Append an XML comment of ``text`` (:func:`xml_comment`)."""
-    parent.append(xml_comment(text))
+    """Append an XML comment of ``text`` (:func:`comment_text`)."""
+    parent.append(ET.Comment(comment_text(text)))
 
 
 def _rate(limit: float | None) -> str:

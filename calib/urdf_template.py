@@ -16,28 +16,30 @@ A the template's DH (:func:`calib.urdf_import.dh_from_axes`), A' the calibrated,
 joint whose parent is L_h (the flange side: tools, grippers, cameras) becomes
 ``Delta_h origin`` with Delta_h = W_h^-1 A'_h A_h^-1 W_h. Joint axes stay as they are:
 W_k^-1 Q_k(q) W_k is the template's own motion about its axis.
+
+The document is edited with lxml (yourdfpy's XML library), which writes back what it read:
+the prolog (licence comments), processing instructions, namespaces where they were declared,
+attribute order and empty-element spelling; only the changed attributes differ.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import re
 import tempfile
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
 import numpy as np
 
 from calib.frames import fmt, link_fixed_transform, rot_z, rpy_of, trans
-from calib.robot import Joint, Robot
-from calib.urdf_export import xml_comment
+from calib.robot import Joint, Robot, Tool
+from calib.urdf_export import comment_text
 from calib.urdf_import import PARALLEL_TOL, UrdfError, _load, _path, _walk, dh_from_axes, urdf_fk
 
 EXACT_TOL = 1e-9  # the robot file's nominal equals the template's DH within this [m or rad]
 # A nominal further from the template's DH than these is another robot, another --base/--tip or a
 # mistyped file, not an earlier calibration of this one (calibrations move mm and mrad).
-PLAUSIBLE_LENGTH = 0.05  # m
+PLAUSIBLE_LENGTH = 0.02  # m
 PLAUSIBLE_ANGLE = 0.1  # rad
 CHECK_JOINT_VECTORS = 50  # random joint vectors of the exported file's FK check
 CHECK_TOL = 1e-9  # the exported FK equals the calibrated model within this [m and rad]
@@ -70,6 +72,19 @@ def _template_joints(kinds: list[str], params: list[tuple]) -> list[Joint]:
     """The template's DH as joints (limits are not used)."""
     return [Joint(kind, d, theta, a, alpha, (-1.0, 1.0)) for kind, (d, theta, a, alpha) in zip(kinds, params,
                                                                                                  strict=True)]
+
+
+def _check_joint_names(robot: Robot, names: list[str], source: str, base: str, tip: str) -> None:
+    """The chain's joints are the ones the robot file was imported from (its ``urdf_joint``, where recorded).
+
+    Raises:
+        UrdfError: naming the first joint that differs.
+    """
+    for i, (joint, name) in enumerate(zip(robot.joints, names, strict=True), start=1):
+        if joint.urdf_joint is not None and joint.urdf_joint != name:
+            raise UrdfError(f"{source}: joint {i} of the chain {base!r} -> {tip!r} is {name!r}; the robot file's "
+                            f"joint {i} was imported from {joint.urdf_joint!r} (urdf_joint): --base and --tip must be "
+                            "the import's")
 
 
 def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: list[str]) -> list[str]:
@@ -105,11 +120,13 @@ def _origin_of(joint) -> np.ndarray:
     return np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
 
 
-def _set_origin(element: ET.Element, T: np.ndarray) -> None:
-    """Write ``<origin xyz rpy>`` of a joint element (created if the template had none)."""
+def _set_origin(element, T: np.ndarray) -> None:
+    """Write ``<origin xyz rpy>`` of a joint element (created first if the template had none)."""
+    from lxml import etree
+
     origin = element.find("origin")
     if origin is None:
-        origin = ET.Element("origin")
+        origin = etree.Element("origin")
         origin.tail = element.text
         element.insert(0, origin)
     origin.set("xyz", fmt(T[:3, 3]))
@@ -129,18 +146,23 @@ def _flange_side(urdf, link: str) -> dict[str, np.ndarray]:
     return out
 
 
-def _close(Ta: np.ndarray, Tb: np.ndarray, tol: float = EXACT_TOL) -> bool:
-    return bool(np.abs(Ta[:3, 3] - Tb[:3, 3]).max() <= tol and np.abs(Ta[:3, :3] - Tb[:3, :3]).max() <= tol)
+def _distance(Ta: np.ndarray, Tb: np.ndarray) -> tuple[float, float]:
+    """(position [m], largest rotation-matrix entry) difference of two transforms."""
+    return float(np.abs(Ta[:3, 3] - Tb[:3, 3]).max()), float(np.abs(Ta[:3, :3] - Tb[:3, :3]).max())
+
+
+def _close(Ta: np.ndarray, Tb: np.ndarray) -> bool:
+    return max(_distance(Ta, Tb)) <= EXACT_TOL
 
 
 def _unique(name: str, taken: set[str]) -> str:
-    """``name`` made a URDF name, with ``_calibrated`` (then a number) added until no link has it."""
-    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", name) or "tool"
-    out, n = stem, 1
-    while out in taken:
-        out = f"{stem}_calibrated" if n == 1 else f"{stem}_calibrated_{n}"
+    """``name``, or with ``_calibrated`` (then a number) added, that no link has and whose
+    ``<name>_joint`` no joint has; both are then taken."""
+    out, n = name, 1
+    while out in taken or f"{out}_joint" in taken:
+        out = f"{name}_calibrated" if n == 1 else f"{name}_calibrated_{n}"
         n += 1
-    taken.add(out)
+    taken |= {out, f"{out}_joint"}
     return out
 
 
@@ -157,6 +179,42 @@ def _chain_frames(joints: list[Joint] | tuple[Joint, ...], q: np.ndarray) -> np.
             T = T @ A[k]
         out[n, h] = T
     return out
+
+
+@dataclass(frozen=True)
+class _ToolPlace:
+    """Where a robot-file tool is in the template: a link of it, or a link to add on L_h."""
+
+    link: str
+    note: str | None = None
+
+
+def _place_tool(tool: Tool, wanted: np.ndarray, flange_side: dict[str, np.ndarray], last: str, source: str,
+                chain: str) -> _ToolPlace | None:
+    """The template link of a tool whose nominal T_Lh_tool is ``wanted``; None: add one (and why).
+
+    A tool the import recorded (``urdf_link``) must be that link, where the template's chain puts
+    it; otherwise the link at its pose of the same name, else any other at its pose.
+
+    Raises:
+        UrdfError: the recorded link is not on the flange side, or not at the tool's pose.
+    """
+    if tool.urdf_link is not None:
+        if tool.urdf_link not in flange_side:
+            raise UrdfError(f"{source}: tool {tool.name!r} is link {tool.urdf_link!r} (urdf_link), which is not "
+                            f"rigidly attached after the last joint of the chain {chain}: --tip must be the import's")
+        position, rotation = _distance(flange_side[tool.urdf_link], wanted)
+        if max(position, rotation) > EXACT_TOL:
+            raise UrdfError(f"{source}: tool {tool.name!r} is link {tool.urdf_link!r} (urdf_link), "
+                            f"{position * 1e3:.3g} mm / {rotation:.2g} rad from where the robot file puts it on the "
+                            f"chain {chain}: --tip must be the import's")
+        return _ToolPlace(tool.urdf_link) if tool.urdf_link != last else None
+    matches = [link for link, T in flange_side.items() if _close(T, wanted)]
+    if tool.name in matches:  # the link it is named after (the import's default tool is --tip)
+        return None if tool.name == last else _ToolPlace(tool.name)
+    found = next((link for link in matches if link != last), None)
+    return None if found is None else _ToolPlace(found, f"tool {tool.name!r} is taken as link {found!r} (the "
+                                                        "template's link at its pose)")
 
 
 def calibrated_template_urdf(
@@ -191,6 +249,8 @@ def calibrated_template_urdf(
         UrdfError: an unreadable template, a chain that is not the robot file's robot, or an
             exported FK that does not reproduce the calibrated model.
     """
+    from lxml import etree
+
     source = str(template)
     urdf = _load(template)
     chain_path = _path(urdf, base, tip, source)
@@ -199,6 +259,7 @@ def calibrated_template_urdf(
     if len(chain) != robot.n_joints:
         raise UrdfError(f"{source}: the chain {base!r} -> {tip!r} has {len(chain)} moving joints "
                         f"({', '.join(names) or 'none'}); the robot file has {robot.n_joints}")
+    _check_joint_names(robot, names, source, base, tip)
     T0, params, _, approximated = dh_from_axes(chain, T_tip, parallel_tol, source)
     nominal = _template_joints([cj.kind for cj in chain], params)
     notes = _compare_nominal(robot, nominal, source, names)
@@ -214,9 +275,10 @@ def calibrated_template_urdf(
     A = [link_fixed_transform(j) for j in nominal]
     A_cal = [link_fixed_transform(j) for j in calibrated.joints]
 
-    for _, (prefix, uri) in ET.iterparse(template, events=("start-ns",)):  # xmlns:xacro stays xacro, not ns0
-        ET.register_namespace(prefix, uri)
-    tree = ET.parse(template, parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True)))
+    try:  # resolve_entities off: a URDF has no business pulling in other files
+        tree = etree.parse(source, etree.XMLParser(resolve_entities=False))
+    except (OSError, etree.XMLSyntaxError) as err:  # _load read it: only a race gets here
+        raise UrdfError(f"{source}: cannot read ({err})") from None
     root = tree.getroot()
     elements = {el.get("name"): el for el in root.findall("joint")}
     by_name = {j.name: j for j in urdf.robot.joints}
@@ -232,50 +294,73 @@ def calibrated_template_urdf(
             _set_origin(elements[j.name], delta @ _origin_of(j))
             changed.append(j.name)
 
-    # Tools: the template's link at each robot tool, else a new link on L_h at the calibrated pose.
+    # Tools: the template's link of each robot tool, else a new link on L_h at the calibrated pose.
     flange_side = _flange_side(urdf, last)
-    taken = {lk.name for lk in urdf.robot.links}
+    taken = {lk.name for lk in urdf.robot.links} | set(by_name)
     tool_links: dict[str, str] = {}
     for tool in robot.tools:
         wanted = np.linalg.solve(W[-1], A[-1] @ tool.T_flange_tool)  # T_Lh_tool at the template's values
-        matches = [link for link, T in flange_side.items() if _close(T, wanted)]
-        found = next((link for link in matches if link != last), None)
-        if found is not None:
-            tool_links[tool.name] = found
-            continue
-        name = _unique(last if matches else tool.name, taken)
-        why = (f"is {last!r}, the link of the last joint, whose frame stays on the joint axis" if matches
-               else "is no link of the template")
-        notes.append(f"tool {tool.name!r} {why}: added as link {name!r} (fixed on {last!r})")
-        _add_link(root, name, last, np.linalg.solve(W[-1], A_cal[-1] @ tool.T_flange_tool))
-        tool_links[tool.name] = name
+        place = _place_tool(tool, wanted, flange_side, last, source, f"{base!r} -> {tip!r}")
+        if place is None:
+            at_last = tool.urdf_link == last or (tool.urdf_link is None and _close(flange_side[last], wanted))
+            name = _unique(last if at_last else tool.name, taken)
+            if at_last:
+                why = f"is {last!r}, the link of the last joint, whose frame stays on the joint axis"
+            elif tool.name in flange_side:
+                why = f"is not at the template's link {tool.name!r}"
+            else:
+                why = "is no link of the template"
+            place = _ToolPlace(name, f"tool {tool.name!r} {why}: added as link {name!r} (fixed on {last!r})")
+            _add_link(root, name, last, np.linalg.solve(W[-1], A_cal[-1] @ tool.T_flange_tool))
+        if place.note:
+            notes.append(place.note)
+        tool_links[tool.name] = place.link
 
+    indent = root.text if root.text and not root.text.strip() else "\n"
     for i, line in enumerate(header):
-        comment = xml_comment(line)
-        comment.tail = root.text if root.text and not root.text.strip() else "\n"
+        comment = etree.Comment(comment_text(line))
+        comment.tail = indent
         root.insert(i, comment)
-    text = '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+    text = _serialize(tree)
     deviation = _check(text, base, names, child_links, tool_links, calibrated, T0, W, seed)
-    bound = max(CHECK_TOL, 4.0 * sum(approximated)), max(CHECK_TOL, 2.0 * sum(approximated))
+    reach = max(float(np.linalg.norm(T[:3, 3] - chain[0].point)) for T in [*T_links, T_tip])
+    reach += max(float(np.linalg.norm(t.T_flange_tool[:3, 3])) for t in robot.tools)
+    bound = max(CHECK_TOL, 4.0 * reach * sum(approximated)), max(CHECK_TOL, 2.0 * sum(approximated))
     if deviation[0] > bound[0] or deviation[1] > bound[1]:
         raise UrdfError(f"{source}: the exported URDF's FK differs from the calibrated model by {deviation[0]:.3g} m / "
                         f"{deviation[1]:.3g} rad (expected below {bound[0]:.1g} m / {bound[1]:.1g} rad): not written")
     return TemplateExport(text, tuple(notes), tuple(changed), deviation)
 
 
-def _add_link(root: ET.Element, name: str, parent: str, T: np.ndarray) -> None:
+def _serialize(tree) -> str:
+    """The document as UTF-8 text, one line per node before and after the root (lxml keeps those
+    comments and processing instructions, not the line breaks between them)."""
+    from lxml import etree
+
+    root = tree.getroot()
+    before = [etree.tostring(n, encoding="unicode") for n in reversed(list(root.itersiblings(preceding=True)))]
+    after = [etree.tostring(n, encoding="unicode") for n in root.itersiblings()]
+    doctype = [tree.docinfo.doctype] if tree.docinfo.doctype else []
+    body = etree.tostring(root, encoding="unicode", with_tail=False)
+    return "\n".join(['<?xml version="1.0" encoding="UTF-8"?>', *doctype, *before, body, *after]) + "\n"
+
+
+def _add_link(root, name: str, parent: str, T: np.ndarray) -> None:
     """Append a link ``name`` on a fixed joint ``{name}_joint`` from ``parent`` with origin ``T``."""
+    from lxml import etree
+
     indent = root.text if root.text and not root.text.strip() else "\n"
     end = root[-1].tail if len(root) else "\n"
     if len(root):
         root[-1].tail = indent
-    joint = ET.SubElement(root, "joint", name=f"{name}_joint", type="fixed")
-    ET.SubElement(joint, "parent", link=parent)
-    ET.SubElement(joint, "child", link=name)
+    joint = etree.SubElement(root, "joint", name=f"{name}_joint", type="fixed")
+    joint.text = indent + "  "
+    etree.SubElement(joint, "parent", link=parent).tail = indent + "  "
+    etree.SubElement(joint, "child", link=name).tail = indent + "  "
     _set_origin(joint, T)
-    ET.indent(joint, space="  ", level=1)
+    joint[-1].tail = indent
     joint.tail = indent
-    ET.SubElement(root, "link", name=name).tail = end
+    etree.SubElement(root, "link", name=name).tail = end
 
 
 def _check(text: str, base: str, names: list[str], child_links: list[str], tool_links: dict[str, str],

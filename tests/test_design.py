@@ -620,3 +620,17 @@ def test_fix_auto_on_a_calibrated_robot_file_holds_the_near_parallel_d():
     assert "d2" in resolve_fixed(calibrated, nominal_vector(calibrated), pool, "auto", None)
     res = design(calibrated, 40, method="pool", pool=pool, fix="auto", seed=0)
     assert "d2" in res.fixed and np.isfinite(res.log_det)
+
+
+def test_a_singular_pool_s_message_names_its_weakest_direction():
+    """"fix the unidentifiable parameters (--fix auto)" was said to runs that had --fix auto on;
+    the message now names the parameters of the direction the pool cannot see."""
+    robot = load_robot(ROOT / "scenes/ar607/robot.toml")
+    rng = np.random.default_rng(1)
+    q = rng.uniform(*robot.joint_limits.T, size=(200, robot.n_joints))
+    pool = Candidates(q, rng.integers(0, len(robot.tools), 200), rng.normal(0, 20, q.shape))
+    with pytest.raises(SingularDesignError, match=r"^the 200 candidates together leave the Fisher information of the "
+                       r"38 free parameters singular: the direction they cannot see is [^;]*\b(d1|theta1|d2|d3)\b[^;]*; "
+                       r"hold one of them with --fix, or widen the pool$") as err:
+        design(robot, 40, method="pool", pool=pool, fix="none", seed=0)
+    assert "--fix auto held" not in str(err.value)

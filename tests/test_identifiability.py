@@ -672,11 +672,6 @@ def test_a_calibrated_robot_file_s_near_parallel_pair_keeps_its_d_held():
     assert not [w for w in exact.warnings if "held at nominal" in w]
 
 
-def test_the_near_parallel_tolerance_is_the_tilt_test_s():
-    from calib.identifiability import NEAR_PARALLEL_SIN
-    from calib.tilt import PARALLEL_SIN
-
-    assert NEAR_PARALLEL_SIN == PARALLEL_SIN
 
 
 @pytest.mark.parametrize("splits", [[1000], [3, 997], [40, 40, 1, 919], [7] * 142 + [6]])
@@ -694,3 +689,39 @@ def test_an_r_factor_stacked_from_blocks_of_rows_is_that_of_the_whole(rng, monke
     few = ident.StackedR(9)
     few.add(J[:5])
     np.testing.assert_array_equal(few.result(), J[:5])  # no taller than wide: the rows themselves
+
+
+@pytest.mark.parametrize(("alpha2", "held"), [(1.65e-3, True), (-np.pi + 1.7e-3, True), (0.06, False)])
+def test_near_parallel_reaches_what_calibrations_leave_and_stops_at_its_tolerance(alpha2, held):
+    """Calibrated parallel pairs land up to ~2e-3 rad apart (UR5 1.65e-3, Kinova pi - 1.7e-3: the
+    recalibration audit), beyond the first tolerance of 1e-3, which left d's at sigmas of metres."""
+    from dataclasses import replace
+
+    from calib.bench import bench_problem
+    from calib.identifiability import NEAR_PARALLEL_SIN
+    from calib.identify import CalibrationOptions, calibrate
+
+    assert (abs(np.sin(alpha2)) < NEAR_PARALLEL_SIN) == held
+    robot, data, _ = bench_problem(2)
+    tilted = replace(robot, joints=(robot.joints[0], replace(robot.joints[1], alpha=alpha2), *robot.joints[2:]))
+    result = calibrate(tilted, data, CalibrationOptions(fix="auto"))
+    assert ("d2" in result.fixed) == held
+    if held:
+        assert result.conditioning["condition_number"] < 1e4
+
+
+def test_a_near_parallel_d_the_data_identify_stays_free():
+    from dataclasses import replace
+
+    from calib.bench import bench_problem
+    from calib.identifiability import near_parallel_fixed
+
+    robot, data, _ = bench_problem(2)
+    tilted = replace(robot, joints=(robot.joints[0], replace(robot.joints[1], alpha=1e-2), *robot.joints[2:]))
+    model = CalibrationModel(tilted, data)
+    beta = initial_parameters(model, model.poses(model.layout.nominal_kinematic(tilted)))
+    free = [n for n in model.layout.names if n not in ("d1", "theta1")]
+    held, notes = near_parallel_fixed(model, beta, free, crb_limit=1e6)
+    assert held == ("d2",) and "d2 held at nominal (--fix auto): joints 2 and 3 are 0.57 deg from parallel" in notes[0]
+    crb = analyze(model, beta, free).scaled_crb["d2"]
+    assert near_parallel_fixed(model, beta, free, crb_limit=2 * crb) == ((), ())  # identified well enough: free

@@ -12,7 +12,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
-from test_urdf import ODD, TOL, UR10E, pinocchio_fk, random_joints
+from test_urdf import ODD, TOL, UR10E, _joint, _urdf, pinocchio_fk, random_joints
 
 from calib.data import Measurements, measurements_to_csv
 from calib.kinematics import tool_poses
@@ -209,3 +209,105 @@ def test_the_template_is_an_input_and_is_never_replaced(ur, capsys):
     assert export(ur, ur / "ur.urdf", "base_link", "tool0", out="ur.urdf") == 2
     assert "is the input" in capsys.readouterr().err
     assert (ur / "ur.urdf").read_text() == before
+
+
+def _two_arms():
+    """Two identical 3R arms on one torso, each with a tool link two fixed joints down."""
+    joints = []
+    for side, y in (("l", 0.2), ("r", -0.2)):
+        joints += [
+            _joint(f"{side}_j1", "revolute", "torso", f"{side}_1", f"0 {y} 0.5"),
+            _joint(f"{side}_j2", "revolute", f"{side}_1", f"{side}_2", "0.1 0 0.2", "1.5707963267948966 0 0"),
+            _joint(f"{side}_j3", "revolute", f"{side}_2", f"{side}_3", "0.4 0 0"),
+            _joint(f"{side}_palm_j", "fixed", f"{side}_3", f"{side}_palm", "0.1 0 0"),
+            _joint(f"{side}_tool_j", "fixed", f"{side}_palm", f"{side}_tool", "0.05 0 0.01"),  # 1 cm along the axis
+        ]
+    return _urdf("twins", joints)
+
+
+@pytest.fixture(scope="module")
+def twins(tmp_path_factory):
+    d = tmp_path_factory.mktemp("template_twins")
+    (d / "twins.urdf").write_text('<?xml version="1.0"?>\n<!-- licence: keep me -->\n<!-- line two -->\n'
+                                  + _two_arms().split("?>", 1)[1])
+    assert main(["import-urdf", str(d / "twins.urdf"), "--base", "torso", "--tip", "l_palm", "--tool",
+                 "tool=l_tool", "--out", str(d / "robot.toml")]) == 0
+    calibrate_synthetic(d, d / "robot.toml", seed=5)
+    return d
+
+
+def test_the_import_records_the_urdf_names_the_template_is_checked_against(twins, capsys):
+    """The twins' arms have the same DH: the left arm's calibration written into the right arm
+    (another --tip) was accepted, and a --tip further down the flange side moved the gripper
+    by its offset (the template audit). The import now records each joint's and tool's URDF name."""
+    text = (twins / "robot.toml").read_text()
+    assert 'urdf_joint = "l_j1"' in text and 'urdf_link = "l_tool"' in text
+    robot = load_robot(twins / "robot.toml")
+    assert [j.urdf_joint for j in robot.joints] == ["l_j1", "l_j2", "l_j3"] and robot.tools[0].urdf_link == "l_tool"
+    capsys.readouterr()
+    assert export(twins, twins / "twins.urdf", "torso", "r_palm") == 2
+    assert ("twins.urdf: joint 1 of the chain 'torso' -> 'r_palm' is 'r_j1'; the robot file's joint 1 was imported "
+            "from 'l_j1' (urdf_joint): --base and --tip must be the import's") in capsys.readouterr().err
+    # The flange placed from another tip, 1 cm along the last axis: d3 within what a calibration
+    # might move, but the tool's link is not where the robot file has it.
+    assert export(twins, twins / "twins.urdf", "torso", "l_tool") == 2
+    assert ("twins.urdf: tool 'tool' is link 'l_tool' (urdf_link), 10 mm / 0 rad from where the robot file puts it on "
+            "the chain 'torso' -> 'l_tool': --tip must be the import's") in capsys.readouterr().err
+    assert export(twins, twins / "twins.urdf", "torso", "l_palm") == 0
+    out = (twins / "cal.urdf").read_text()
+    assert out.startswith('<?xml version="1.0" encoding="UTF-8"?>\n<!-- licence: keep me -->\n<!-- line two -->\n<robot')
+
+
+def test_an_added_tool_link_takes_no_joint_name_of_the_template(tmp_path, capsys):
+    """A tool 'smr' the template lacks became link 'smr' on joint 'smr_joint', which the template
+    already had for another link: urdfdom and import-urdf refuse a joint name used twice."""
+    text = ODD.replace("</robot>", '<link name="other"/><joint name="smr_joint" type="fixed"><parent link="l6"/>'
+                                   '<child link="other"/><origin xyz="0 0 0.3"/></joint></robot>')
+    (tmp_path / "odd.urdf").write_text(text)
+    assert main(["import-urdf", str(tmp_path / "odd.urdf"), "--base", "world", "--tip", "tip", "--out",
+                 str(tmp_path / "robot.toml")]) == 0
+    (tmp_path / "robot.toml").write_text((tmp_path / "robot.toml").read_text()
+                                         + '\n[[tool]]\nname = "smr"\nxyz = [0.01, 0.02, 0.03]\n')
+    calibrate_synthetic(tmp_path, tmp_path / "robot.toml", seed=6)
+    capsys.readouterr()
+    assert export(tmp_path, tmp_path / "odd.urdf", "world", "tip") == 0
+    assert "added as link 'smr_calibrated'" in capsys.readouterr().err
+    names = [el.get("name") for el in ET.fromstring((tmp_path / "cal.urdf").read_text().split("?>", 1)[1]).iter("joint")]
+    assert len(names) == len(set(names)) and "smr_calibrated_joint" in names
+    assert main(["import-urdf", str(tmp_path / "cal.urdf"), "--base", "world", "--tip", "tip", "--out",
+                 str(tmp_path / "again.toml")]) == 0
+
+
+def test_namespaces_inside_the_template_are_written_back_where_they_were(tmp_path):
+    """An inner default namespace (<gazebo xmlns=...>) was moved to the root by ElementTree, which
+    put every joint in it: yourdfpy found none and the export failed (exit 1)."""
+    text = ODD.replace("</robot>", '<gazebo xmlns="http://gazebosim.org/schema"><plugin name="p"/></gazebo>'
+                                   '<extra xmlns:ns0="http://example.com/ns0"><ns0:thing/></extra></robot>')
+    (tmp_path / "odd.urdf").write_text(text)
+    assert main(["import-urdf", str(tmp_path / "odd.urdf"), "--base", "world", "--tip", "tip", "--out",
+                 str(tmp_path / "robot.toml")]) == 0
+    calibrate_synthetic(tmp_path, tmp_path / "robot.toml", seed=7)
+    assert export(tmp_path, tmp_path / "odd.urdf", "world", "tip") == 0
+    out = (tmp_path / "cal.urdf").read_text()
+    assert '<gazebo xmlns="http://gazebosim.org/schema"><plugin name="p"/></gazebo>' in out
+    assert '<extra xmlns:ns0="http://example.com/ns0"><ns0:thing/></extra>' in out
+
+
+def test_a_robot_file_s_urdf_names_must_be_names():
+    import tomllib
+
+    from calib.errors import CalibError
+    from calib.robot import robot_from_dict
+
+    text = (
+        '[[joint]]\nkind = "revolute"\nd = 0.1\ntheta = 0.0\na = 0.0\nalpha = 0.0\nlimits = [-1.0, 1.0]\n'
+        'urdf_joint = JOINT\n[[tool]]\nname = "t"\nxyz = [0.0, 0.0, 0.1]\nurdf_link = LINK\n'
+    )
+    ok = robot_from_dict(tomllib.loads(text.replace("JOINT", '"j1"').replace("LINK", '"tcp"')))
+    assert ok.joints[0].urdf_joint == "j1" and ok.tools[0].urdf_link == "tcp"
+    with pytest.raises(CalibError, match=r"^robot.toml: joint\[0\]\.urdf_joint: expected the name of a URDF joint \(a string\), "
+                                         r"got 3$"):
+        robot_from_dict(tomllib.loads(text.replace("JOINT", "3").replace("LINK", '"tcp"')))
+    with pytest.raises(CalibError, match=r"^robot.toml: tool\[0\]\.urdf_link: expected the name of a URDF link \(a string\), "
+                                         r"got ''$"):
+        robot_from_dict(tomllib.loads(text.replace("JOINT", '"j1"').replace("LINK", '""')))

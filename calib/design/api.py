@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calib.covariance import SCALED_CRB_WARNING
 from calib.design.constraints import Constraints
 from calib.design.criteria import Criterion, d_efficiency, log_det, reference_scale, value
 from calib.design.errors import DesignError, SingularDesignError
@@ -149,9 +150,22 @@ def resolve_fixed(
     structural = set(structural_suggested_fixed(model, list(layout.names)))
     # A calibrated robot file has them 0.02 deg apart at its own nominal: held as calibrate holds them.
     rest = [n for n in layout.names if n not in fixed and n not in structural]
-    near, _ = near_parallel_fixed(model, beta, rest, joint_sigma=joint_sigma,
+    near, _ = near_parallel_fixed(model, beta, rest, crb_limit=SCALED_CRB_WARNING, joint_sigma=joint_sigma,
                                   scaled_crb=None if report is None else report.scaled_crb)
     return tuple(n for n in layout.names if n in fixed or n in structural or n in near)
+
+
+def _singular_pool_message(Bs: np.ndarray, free: tuple[str, ...], fix: str | tuple[str, ...]) -> str:
+    """Why a pool's information is singular: the free parameters whose share of the eigenvector
+    of the smallest eigenvalue exceeds 10 %, and what to do."""
+    F = np.einsum("kri,krj->ij", Bs, Bs)
+    vec = np.linalg.eigh(F)[1][:, 0]
+    share = vec**2 / np.sum(vec**2)
+    names = [free[k] for k in np.argsort(-share) if share[k] > 0.1]
+    held = " --fix auto held what it found unidentifiable, and" if fix == "auto" else ""
+    return (f"the {Bs.shape[0]} candidates together leave the Fisher information of the {len(free)} free parameters "
+            f"singular:{held} the direction they cannot see is {', '.join(names)}; hold one of them with --fix, "
+            "or widen the pool")
 
 
 def design(
@@ -253,7 +267,10 @@ def design(
     B = info.blocks(candidates)
     d = reference_scale(B)
     Bs = B / d
-    relaxed = solve_relaxed(Bs, crit)
+    try:
+        relaxed = solve_relaxed(Bs, crit)
+    except SingularDesignError:
+        raise SingularDesignError(_singular_pool_message(Bs, free, fix)) from None
     relaxed_d = relaxed if crit is Criterion.D else solve_relaxed(Bs, Criterion.D)
     if not relaxed.converged:
         warnings.append(

@@ -177,7 +177,7 @@ def solve_relaxed(
     if is_singular(F) or not np.isfinite(value(F, criterion)):
         raise SingularDesignError(
             f"the {M} candidates together leave the Fisher information of the {n} free parameters singular; "
-            "fix the unidentifiable parameters (--fix auto) or widen the pool"
+            "widen the pool, or fix the unidentifiable parameters"
         )
     if criterion is Criterion.E:  # not differentiable: its own method and certificate
         start = solve_relaxed(blocks, Criterion.D, tol=1e-3).weights if weights0 is None else w

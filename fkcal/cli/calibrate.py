@@ -228,6 +228,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_identifiability(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from calib.covariance import SCALED_CRB_WARNING
     from calib.data import load_measurements
     from calib.identifiability import analyze, near_parallel_fixed, structural_suggested_fixed, with_symmetry_causes
     from calib.identify import CalibrationOptions, check_joint_sigma, initial_parameters, select_fixed, spread_warning
@@ -271,7 +272,8 @@ def cmd_identifiability(args: argparse.Namespace) -> int:
         print(f"note: {note}", file=out)
     print("suggested fixed: " + (", ".join(report.suggested_fixed) or "none"), file=out)
     near, near_notes = near_parallel_fixed(model, beta0, [n for n in free if n not in report.suggested_fixed],
-                                           joint_sigma=joint_sigma, scaled_crb=report.scaled_crb)
+                                           crb_limit=SCALED_CRB_WARNING, joint_sigma=joint_sigma,
+                                           scaled_crb=report.scaled_crb)
     for note in near_notes:
         print(f"note: {note}", file=out)
     if len(report.suggested_fixed) > len(structural):
