@@ -776,6 +776,7 @@ def calibrate(
     whole = len(model.chunks()) == 1
     poses = solved.poses if whole and solved.poses is not None else model.poses(beta[: model.n_kin], twists=whole,
                                                                                  frames=pairs)
+    solved = replace(solved, poses=None)
     pred = model.predict(beta, poses)
     # J's rows: held whole for a small set, else built by blocks for each pass of the statistics.
     r_final, J = model.jacobian_rows(beta, free_idx, poses if whole else None)
