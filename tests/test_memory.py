@@ -31,13 +31,20 @@ def _peak_bytes(f):
     return out, peak - before
 
 
+def _synthetic_set(kind: str, n_tools: int, n_poses: int):
+    """(robot, data, truth) of a seeded random 6R robot with torques and noise."""
+    rng = np.random.default_rng(3)
+    robot = random_robot(rng, kinds="RRRRRR", kind=kind, n_tools=n_tools)
+    beta = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, n_poses)
+    tau = rng.uniform(-30, 30, q.shape)
+    tool = np.zeros(n_poses, int) if n_tools == 1 else rng.integers(0, n_tools, n_poses)
+    return robot, synthesize(robot, beta, q, tau, tool, rng, noise=True), beta
+
+
 @pytest.fixture(scope="module")
 def large_model():
-    rng = np.random.default_rng(3)
-    robot = random_robot(rng, kinds="RRRRRR", kind="P", n_tools=1)
-    beta = perturbed_truth(robot, rng)
-    q = random_configs(robot, rng, N_POSES)
-    data = synthesize(robot, beta, q, rng.uniform(-30, 30, q.shape), np.zeros(N_POSES, int), rng, noise=True)
+    robot, data, beta = _synthetic_set("P", 1, N_POSES)
     return CalibrationModel(robot, data), beta
 
 
@@ -100,12 +107,7 @@ T_POSES = 20_000
 
 @pytest.fixture(scope="module")
 def large_t_set():
-    rng = np.random.default_rng(3)
-    robot = random_robot(rng, kinds="RRRRRR", kind="T", n_tools=2)
-    beta = perturbed_truth(robot, rng)
-    q = random_configs(robot, rng, T_POSES)
-    data = synthesize(robot, beta, q, rng.uniform(-30, 30, q.shape), rng.integers(0, 2, T_POSES), rng, noise=True)
-    return robot, data, beta
+    return _synthetic_set("T", 2, T_POSES)
 
 
 def _small_blocks(monkeypatch):
