@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 from calib.parameters import ParameterLayout
 from calib.prior import Prior, PriorError
 from calib.robot import Robot, robot_to_toml
+from calib.urdf_export import COMPLIANCE_NOTE
 
 if TYPE_CHECKING:
     from calib.urdf_template import TemplateExport
@@ -57,6 +58,12 @@ def _exported_robot(robot: Robot, prior: Prior) -> Robot:
     return out
 
 
+# How each line of :func:`provenance` (and the URDF's compliance comment) begins: a template that an
+# earlier export wrote has such comments, which the new ones replace.
+PROVENANCE_STARTS = ("Calibrated by fkcal from ", "Identified: ", "The device pose of that calibration ",
+                     "T_cmm_base = ", COMPLIANCE_NOTE)
+
+
 def provenance(robot: Robot, prior: Prior) -> list[str]:
     """The lines (without comment markers) saying where a calibrated model came from."""
     layout = ParameterLayout.for_robot(robot)
@@ -95,7 +102,6 @@ def calibrated_template_urdf(robot: Robot, prior: Prior, template: str, base: st
         PriorError: an identified compliance is negative (:func:`_exported_robot`).
         UrdfError: the template is not the robot file's URDF (:mod:`calib.urdf_template`).
     """
-    from calib.urdf_export import COMPLIANCE_NOTE
     from calib.urdf_template import calibrated_template_urdf as into_template
 
     calibrated = _exported_robot(robot, prior)
@@ -103,7 +109,8 @@ def calibrated_template_urdf(robot: Robot, prior: Prior, template: str, base: st
     compliant = [(i, j.C) for i, j in enumerate(calibrated.joints, start=1) if j.compliance]
     if compliant:
         header.append(f"{COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant))
-    return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol)
+    return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol,
+                         replaces=PROVENANCE_STARTS)
 
 
 def calibrated_robot_mjcf(robot: Robot, prior: Prior) -> str:

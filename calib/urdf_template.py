@@ -227,6 +227,7 @@ def calibrated_template_urdf(
     *,
     parallel_tol: float = PARALLEL_TOL,
     seed: int = 0,
+    replaces: tuple[str, ...] = (),
 ) -> TemplateExport:
     """The template URDF with the chain ``base`` -> ``tip`` moved to the calibrated DH values.
 
@@ -239,6 +240,8 @@ def calibrated_template_urdf(
         header: Comment lines written at the top (provenance).
         parallel_tol: As ``import-urdf --parallel-tol``.
         seed: Seed of the random joint values of the FK check.
+        replaces: How the template's own comments begin that ``header`` replaces (an earlier
+            export's provenance, stale now); comments directly in ``<robot>`` only.
 
     Returns:
         The document, notes, the rewritten joints and the FK check's largest deviation. A
@@ -316,6 +319,9 @@ def calibrated_template_urdf(
             notes.append(place.note)
         tool_links[tool.name] = place.link
 
+    if replaces:
+        for stale in [c for c in root if isinstance(c, etree._Comment) and c.text.strip().startswith(replaces)]:
+            root.remove(stale)
     indent = root.text if root.text and not root.text.strip() else "\n"
     for i, line in enumerate(header):
         comment = etree.Comment(comment_text(line))

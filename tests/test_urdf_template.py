@@ -311,3 +311,19 @@ def test_a_robot_file_s_urdf_names_must_be_names():
     with pytest.raises(CalibError, match=r"^robot.toml: tool\[0\]\.urdf_link: expected the name of a URDF link \(a string\), "
                                          r"got ''$"):
         robot_from_dict(tomllib.loads(text.replace("JOINT", '"j1"').replace("LINK", '""')))
+
+
+def test_a_template_an_earlier_export_wrote_gets_one_provenance(ur, tmp_path):
+    """README's flow: a calibrated URDF exported, imported, calibrated again and written back into
+    it. The earlier export's provenance comments (its result, CT and C) are stale there: replaced."""
+    assert main(["export", str(ur / "result.json"), "--robot", str(ur / "robot.toml"), "--format", "urdf",
+                 "--out", str(tmp_path / "plain.urdf")]) == 0
+    assert main(["import-urdf", str(tmp_path / "plain.urdf"), "--base", "base", "--tip", "flange", "--tool",
+                 "tool0=tool0", "--tool", "cam=cam", "--out", str(tmp_path / "robot.toml")]) == 0
+    calibrate_synthetic(tmp_path, tmp_path / "robot.toml", seed=8)
+    before = (tmp_path / "plain.urdf").read_text()
+    assert before.count("Calibrated by fkcal from") == 1
+    assert export(tmp_path, tmp_path / "plain.urdf", "base", "flange") == 0
+    text = (tmp_path / "cal.urdf").read_text()
+    assert text.count("Calibrated by fkcal from") == 1 and text.count("T_cmm_base = ") == 1
+    assert f"Calibrated by fkcal from {tmp_path / 'result.json'}" in text
