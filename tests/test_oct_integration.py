@@ -56,6 +56,9 @@ def test_accuracy_over_the_cube_and_worse_below_phi_th():
 
 
 def test_localize_cli(tmp_path, capsys):
+    from calib.oct import LocalizationOptions
+    from sim.devices.oct_tool import TIPS
+
     device = OCTDevice()
     T = tool_pose(np.array(device.settings.center_m), math.radians(70.0))
     vol = device.scan(T, np.random.default_rng(0))
@@ -68,6 +71,19 @@ def test_localize_cli(tmp_path, capsys):
     assert f"wrote {tmp_path / 'l.json'}" in out  # --json says where it wrote
     loc = json.loads((tmp_path / "l.json").read_text())
     assert np.linalg.norm(np.array(loc["tip_m"]) - T[:3, 3]) < 20e-6
+    # `simulate --keep-volumes` localizes each scan with its tool's cap length and radius; the CLI
+    # had no way to say them, so a kept scan landed 0.19-1.2 um off its CSV row (the OCT audit).
+    tip = TIPS[device.tool]
+    row = localize(vol, device.localization)
+    assert np.array(loc["tip_m"]).tolist() != row.tip_m.tolist()  # without them: a hemisphere of the fitted radius
+    assert main(["localize", str(path), "--tip-model", "hemisphere", "--json", str(tmp_path / "k.json"),
+                 "--cap-length", repr(tip.cap_length_m), "--tool-radius", repr(tip.radius_m)]) == 0
+    again = json.loads((tmp_path / "k.json").read_text())
+    assert again["tip_m"] == row.tip_m.tolist() and again["axis_m"] == row.axis_m.tolist()
+    capsys.readouterr()
+    assert main(["localize", str(path), "--cap-length", "0.00045"]) == 2
+    assert "--cap-length: only with --tip-model hemisphere" in capsys.readouterr().err
+    assert LocalizationOptions().radius_tolerance_m == 25e-6  # what --tool-radius's help and README say
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     assert main(["localize", str(tmp_path / "bad.npz")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -77,29 +93,3 @@ def test_localize_cli(tmp_path, capsys):
 def test_tip_model_needs_the_oct():
     with pytest.raises(CalibError, match="--tip-model is for --cmm oct"):
         SimulateOptions("iriss", tip_model="thesis")
-
-
-def test_a_kept_volume_relocalized_by_the_cli_gives_the_simulator_s_row(tmp_path, capsys):
-    """`simulate --keep-volumes` localizes each scan with its tool's cap length and radius; the CLI
-    had no way to say them, so `fkcal localize --tip-model hemisphere` of a kept scan landed
-    0.19-1.2 um off its CSV row (the OCT audit). --cap-length and --tool-radius reproduce it."""
-    from sim.devices.oct_tool import TIPS
-
-    device = OCTDevice()
-    tip = TIPS[device.tool]
-    T = tool_pose(np.array(device.settings.center_m), math.radians(70.0))
-    vol = device.scan(T, np.random.default_rng(1))
-    save_volume(tmp_path / "scan.npz", vol)
-    row = localize(vol, device.localization)
-    argv = ["localize", str(tmp_path / "scan.npz"), "--tip-model", "hemisphere", "--json", str(tmp_path / "l.json")]
-    assert main(argv + ["--cap-length", repr(tip.cap_length_m), "--tool-radius", repr(tip.radius_m)]) == 0
-    again = json.loads((tmp_path / "l.json").read_text())
-    assert again["tip_m"] == row.tip_m.tolist() and again["axis_m"] == row.axis_m.tolist()
-    assert main(argv) == 0  # without them: a hemisphere of the fitted radius, another tip
-    assert json.loads((tmp_path / "l.json").read_text())["tip_m"] != row.tip_m.tolist()
-    capsys.readouterr()
-    assert main(["localize", str(tmp_path / "scan.npz"), "--cap-length", "0.00045"]) == 2
-    assert "--cap-length: only with --tip-model hemisphere" in capsys.readouterr().err
-    from calib.oct import LocalizationOptions
-
-    assert LocalizationOptions().radius_tolerance_m == 25e-6  # what --tool-radius's help and README say
