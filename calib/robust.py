@@ -415,6 +415,29 @@ class NormalInverse:
     null: np.ndarray
 
 
+def r_factor_inverse(R: np.ndarray, tol: float) -> NormalInverse:
+    """:class:`NormalInverse` of R^T R from the SVD of R (an R factor of J, shape (k, n)).
+
+    The covariance's rank test (:func:`calib.covariance.uncertainty`): on the column-scaled R,
+    singular values below ``tol`` times the largest are dropped, where the normal matrix's
+    eigenvalues (:func:`normal_inverse`, 1e-12) drop everything under 1e-6 of it: a parameter
+    the covariance gives a (large) finite sigma then had no sandwich sigma.
+
+    Args:
+        R: R factor (or any matrix with R^T R = J^T J), shape (k, n).
+        tol: Relative singular-value threshold (:data:`calib.identifiability.TOL_SINGULAR`).
+    """
+    n = R.shape[1]
+    norms = np.linalg.norm(R, axis=0)
+    d = np.where(norms > 0, norms, 1.0)
+    _, S, Vt = np.linalg.svd(R / d, full_matrices=True)
+    S = np.concatenate([S, np.zeros(n - S.size)])  # fewer rows than columns: the rest is null
+    keep = S > tol * max(S.max(initial=0.0), np.finfo(float).tiny)
+    V = Vt.T
+    inverse = (V[:, keep] / S[keep] ** 2) @ V[:, keep].T
+    return NormalInverse(inverse / d[:, None] / d[None, :], (V[:, ~keep] ** 2).sum(axis=1) > NULL_SHARE)
+
+
 def normal_inverse(A: np.ndarray) -> NormalInverse:
     """Pseudo-inverse and null-space parameters of A, from one eigendecomposition.
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from calib.data import Measurements
 from calib.errors import CalibError, ParameterError
-from calib.identifiability import StackedR
+from calib.identifiability import TOL_SINGULAR, StackedR
 from calib.leverage import inverse_sqrt_apply
 from calib.metrics import direction_errors, position_errors
 from calib.model import CalibrationModel, JacobianRows, Prediction
@@ -36,6 +36,7 @@ from calib.robust import (
     flag_outliers,
     m_estimator_bread,
     normal_inverse,
+    r_factor_inverse,
     robust_solve,
     row_leverages,
     standardized_residuals,
@@ -597,7 +598,10 @@ def diagnose(
     groups = configurations(data.q)
     # One eigendecomposition for the sandwich, the null space and the leverage.
     sums = jacobian_sums(jac, r, weights, spec.loss, r_eff) if sums is None else sums
-    normal = normal_inverse(sums.normal)
+    # Least squares: the R factor's SVD, the covariance's rank test, so no parameter has a finite
+    # std and an unbounded sandwich std from two thresholds (the weights are ones there).
+    unweighted = spec.loss == "linear" or weights is None
+    normal = r_factor_inverse(sums.r_factor, TOL_SINGULAR) if unweighted else normal_inverse(sums.normal)
     bread = normal.inverse
     if sums.bread is not None:
         # The M-estimator sandwich's bread takes psi' (the weights fall with s), not the IRLS

@@ -282,3 +282,38 @@ def test_rows_of_each_configuration_are_found_by_one_sort():
     assert len(rows) == 300
     for c in range(300):
         np.testing.assert_array_equal(rows[c], np.flatnonzero(g == c))
+
+
+def test_an_ill_conditioned_parameter_has_a_sandwich_std_as_large_as_its_covariance_std():
+    """At condition numbers between 1e6 and 1e9 the covariance (SVD of R, 1e-9) gave d2 and d3 of
+    a calibrated AR-607 file a finite 21 m while the sandwich (eigenvalues of J^T J, 1e-12 ~ 1e-6
+    of the singular values) dropped that direction: d2, d3 "unidentifiable" there, and theta2,
+    theta3 a sandwich std of 25-42 urad against a covariance std of 28 mrad (the recalibration
+    audit). The least-squares sandwich now takes the covariance's rank test."""
+    from dataclasses import replace
+
+    from calib.bench import BENCH_FIXED, bench_truth
+    from calib.data import Measurements
+    from calib.kinematics import tool_poses
+    from calib.parameters import ParameterLayout, transform_from_ct
+
+    rng = np.random.default_rng(5)
+    robot, beta = bench_truth(rng)
+    layout = ParameterLayout.for_robot(robot)
+    beta[layout.index["alpha2"]] = 3.7e-4  # the calibrated pair: 0.02 deg from parallel
+    tilted = replace(robot, joints=(robot.joints[0], replace(robot.joints[1], alpha=3.7e-4), *robot.joints[2:]))
+    lo, hi = robot.joint_limits.T
+    q = np.repeat(rng.uniform(0.6 * lo, 0.6 * hi, size=(27, 6)), 9, axis=0)
+    tool = np.tile(np.repeat(np.arange(3), 3), 27)
+    tau = 30.0 * rng.uniform(0.1, 0.6, size=q.shape) * np.cos(q)
+    poses = tool_poses(tilted, beta[layout.kinematic], q, tau, tool)
+    T = transform_from_ct(beta[layout.ct], robot.measurement.euler)
+    p = poses.p @ T[:3, :3].T + T[:3, 3] + rng.normal(0, robot.measurement.sigma_p, (q.shape[0], 3))
+    data = Measurements(q, tau, tool, p, np.zeros((q.shape[0], 0, 3)), source="tilted")
+    res = calibrate(tilted, data, CalibrationOptions(fix=tuple(n for n in BENCH_FIXED if n != "d2")))
+    assert 1e6 < res.conditioning["condition_number"] < 1e9
+    assert np.isfinite(res.std["d2"]) and res.std["d2"] > 1.0  # metres: free, but only through the tilt
+    for name, s in res.std.items():
+        assert np.isfinite(s) == np.isfinite(res.std_sandwich[name]), name
+        if np.isfinite(s):
+            assert 0.2 < res.std_sandwich[name] / s < 5, (name, s, res.std_sandwich[name])
