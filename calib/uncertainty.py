@@ -226,13 +226,14 @@ class JacobianSums:
     Attributes:
         r_factor: R of J = Q R (unweighted), shape (min(m, n), n): J's column inner products,
             for :func:`calib.covariance.uncertainty`.
-        normal: ``sum_i w_i J_i^T J_i`` (:func:`calib.robust.weighted_normal_matrix`), shape (n, n).
+        weighted_r_factor: R of W^1/2 J (the IRLS weights per pose), whose R^T R is
+            ``sum_i w_i J_i^T J_i``, under a robust loss with weights; else None (r_factor).
         bread: The M-estimator's bread (:func:`calib.robust.m_estimator_bread`), shape (n, n),
             under a robust loss with weights; else None.
     """
 
     r_factor: np.ndarray
-    normal: np.ndarray
+    weighted_r_factor: np.ndarray | None
     bread: np.ndarray | None
 
 
@@ -249,16 +250,18 @@ def jacobian_sums(
         r_eff: Effective equations per pose (the loss's scale, :func:`calib.robust.threshold`).
     """
     n, block = jac.n_columns, jac.block
+    robust = loss != "linear" and weights is not None
     stack = StackedR(n)
-    normal = np.zeros((n, n))
-    bread = None if loss == "linear" or weights is None else np.zeros((n, n))
+    weighted = StackedR(n) if robust else None
+    bread = np.zeros((n, n)) if robust else None
     for poses in jac.blocks():
         Jb = jac.rows(poses)
         stack.add(Jb)
-        normal += weighted_normal_matrix(Jb, block, _pose_weights(weights, poses))
-        if bread is not None:
+        if weighted is not None and bread is not None:
+            w = np.repeat(np.sqrt(np.asarray(weights, float)[poses]), block)
+            weighted.add(Jb * w[:, None])
             bread += m_estimator_bread(Jb, r[jac.row_range(poses)], block, loss, threshold(r_eff))
-    return JacobianSums(stack.result(), normal, bread)
+    return JacobianSums(stack.result(), None if weighted is None else weighted.result(), bread)
 
 
 @dataclass(frozen=True)
@@ -598,10 +601,10 @@ def diagnose(
     groups = configurations(data.q)
     # One eigendecomposition for the sandwich, the null space and the leverage.
     sums = jacobian_sums(jac, r, weights, spec.loss, r_eff) if sums is None else sums
-    # Least squares: the R factor's SVD, the covariance's rank test, so no parameter has a finite
-    # std and an unbounded sandwich std from two thresholds (the weights are ones there).
-    unweighted = spec.loss == "linear" or weights is None
-    normal = r_factor_inverse(sums.r_factor, TOL_SINGULAR) if unweighted else normal_inverse(sums.normal)
+    # The (weighted) R factor's SVD: the covariance's rank test, so no parameter has a finite std
+    # and an unbounded sandwich std from two thresholds.
+    R = sums.r_factor if sums.weighted_r_factor is None else sums.weighted_r_factor
+    normal = r_factor_inverse(R, TOL_SINGULAR)
     bread = normal.inverse
     if sums.bread is not None:
         # The M-estimator sandwich's bread takes psi' (the weights fall with s), not the IRLS
