@@ -317,3 +317,16 @@ def test_an_ill_conditioned_parameter_has_a_sandwich_std_as_large_as_its_covaria
         assert np.isfinite(s) == np.isfinite(res.std_sandwich[name]), name
         if np.isfinite(s):
             assert 0.2 < res.std_sandwich[name] / s < 5, (name, s, res.std_sandwich[name])
+
+
+def test_the_r_factor_inverse_is_the_normal_matrix_s_where_both_see_full_rank(rng):
+    from calib.identifiability import TOL_SINGULAR, r_factor
+    from calib.robust import r_factor_inverse
+
+    J = rng.normal(size=(200, 7)) * rng.uniform(0.01, 100.0, 7)
+    a, b = r_factor_inverse(r_factor(J), TOL_SINGULAR), normal_inverse(J.T @ J)
+    np.testing.assert_allclose(a.inverse, b.inverse, rtol=1e-9, atol=0)
+    assert not a.null.any() and not b.null.any()
+    wide = r_factor_inverse(J[:4], TOL_SINGULAR)  # fewer rows than columns: 3 directions unseen
+    assert wide.null.sum() >= 3
+    np.testing.assert_allclose(J[:4] @ wide.inverse @ J[:4].T, np.eye(4), atol=1e-9)  # a pseudo-inverse
