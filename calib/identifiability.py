@@ -642,7 +642,8 @@ def near_parallel_fixed(
         return (), ()
     if scaled_crb is None:
         scaled_crb = analyze(model, beta, free, joint_sigma=joint_sigma).scaled_crb
-    held = [n for n in candidates if not scaled_crb.get(n, np.inf) <= crb_limit]  # absent: singular
+    # In layout order; a name absent from scaled_crb is singular free.
+    held = [n for n in layout.names if n in candidates and not scaled_crb.get(n, np.inf) <= crb_limit]
     notes = []
     for n in held:
         i = members[n]
@@ -650,4 +651,4 @@ def near_parallel_fixed(
         crb = f"scaled CRB {scaled_crb[n]:.2g} if free" if n in scaled_crb else "singular if free"
         notes.append(f"{n} held at {at} (--fix auto): joints {i} and {i + 1} are {np.degrees(angle):.2g} deg from "
                      f"parallel, where d{i} and d{i + 1} are dependent (5.3.1; {crb})")
-    return tuple(n for n in layout.names if n in held), tuple(notes)
+    return tuple(held), tuple(notes)

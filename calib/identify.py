@@ -210,6 +210,9 @@ class CalibrationResult:
             ``scaled_crb_worst`` (its parameter), ``condition_number`` of J_s (inf if
             singular), ``unidentifiable`` (names with infinite sigma), ``groups``.
         identifiability: The analysis at nominal behind ``fix="auto"``.
+        structural_fixed, near_parallel_fixed: What ``fix="auto"`` holds by the robot's
+            structure alone and for near-parallel pairs (the JSON's ``identifiability`` has
+            them, as ``fkcal identifiability`` does).
         identifiability_at_estimate: The re-analysis at the first estimate, or None.
         refreed: Parameters the re-analysis freed (solved a second time).
         iterations: Solver iterations (of the last solve); 0 when the solver had nothing
@@ -244,6 +247,8 @@ class CalibrationResult:
     residuals: dict[str, dict]
     solve: SolveResult
     identifiability: IdentifiabilityReport | None = None
+    structural_fixed: tuple[str, ...] = ()
+    near_parallel_fixed: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()
     std_sandwich: dict[str, float] = field(default_factory=dict)
     prior_source: str | None = None
@@ -305,7 +310,9 @@ class CalibrationResult:
             "initial_cost": self.solve.initial_cost,
             "final_cost": self.solve.cost,
             "history": [h.to_json() for h in self.solve.history],
-            "identifiability": None if self.identifiability is None else self.identifiability.to_json(),
+            "identifiability": None if self.identifiability is None else {
+                **self.identifiability.to_json(), "structural_fixed": list(self.structural_fixed),
+                "near_parallel_fixed": list(self.near_parallel_fixed)},
             "identifiability_at_estimate": None
             if self.identifiability_at_estimate is None
             else self.identifiability_at_estimate.to_json(),
@@ -712,6 +719,8 @@ def calibrate(
                                                at="nominal" if options.prior is None else "the prior's value")
         fixed = tuple(n for n in layout.names if n in fixed or n in near)
         warnings += near_notes
+    else:
+        near = ()
     if report is not None:
         report = with_symmetry_causes(report, structural)
     if report is not None and options.free is None and len(report.suggested_fixed) > len(structural):
@@ -915,6 +924,8 @@ def calibrate(
         residuals=residuals,
         solve=sol,
         identifiability=report,
+        structural_fixed=structural,
+        near_parallel_fixed=near,
         warnings=tuple(warnings),
         conditioning=conditioning,
         identifiability_at_estimate=at_est,

@@ -292,12 +292,20 @@ _MEAS_KEYS = {"kind", "sigma_p", "sigma_z", "euler"}
 _TOP_KEYS = {"format", "name", "convention", "joint", "tool", "measurement"}
 
 
+def is_urdf_name(value: object) -> bool:
+    """Whether ``value`` can be a robot file's ``urdf_joint`` / ``urdf_link``: a string with a
+    visible character and no control, line-break or format character (bidirectional overrides)."""
+    return isinstance(value, str) and bool(value.strip()) and value.isprintable()
+
+
 def _urdf_name(table: dict, key: str, where: str) -> str | None:
-    """An optional URDF joint or link name (a non-empty string without control characters)."""
+    """An optional URDF joint or link name (:func:`is_urdf_name`)."""
     value = table.get(key)
-    if value is not None and not (isinstance(value, str) and value and _xml_text_ok(value)):
-        raise RobotFileError(f"{where}.{key}: expected the name of a URDF {key[5:]} (a string), got {value!r}")
+    if value is not None and not is_urdf_name(value):
+        raise RobotFileError(f"{where}.{key}: expected the name of a URDF {key[5:]} (a string of printable "
+                             f"characters), got {value!r}")
     return value
+
 
 
 def _parse_joint(table: dict, index: int, n_joints: int) -> Joint:
@@ -392,6 +400,11 @@ def _robot_from_dict(data: dict) -> Robot:
     if not isinstance(joints_raw, list) or not joints_raw:
         raise RobotFileError("joint: expected at least one [[joint]] table")
     joints = tuple(_parse_joint(t, i, len(joints_raw)) for i, t in enumerate(joints_raw))
+    seen: dict[str, int] = {}
+    for i, j in enumerate(joints):
+        if j.urdf_joint is not None and seen.setdefault(j.urdf_joint, i) != i:
+            raise RobotFileError(f"joint[{i}].urdf_joint: {j.urdf_joint!r} is joint[{seen[j.urdf_joint]}]'s too; a "
+                                 "URDF joint moves one joint of the chain")
 
     tools_raw = data.get("tool", [{"name": "flange", "xyz": [0.0, 0.0, 0.0], "rpy": [0.0, 0.0, 0.0]}])
     if not isinstance(tools_raw, list) or not tools_raw:

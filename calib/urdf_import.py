@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.errors import CalibError
-from calib.robot import MAX_ABS, Joint, MeasurementSpec, Robot, Tool, transform_from_xyz_rpy
+from calib.robot import MAX_ABS, Joint, MeasurementSpec, Robot, Tool, is_urdf_name, transform_from_xyz_rpy
 from calib.rotations import rpy_from_matrix
 
 PARALLEL_TOL = 1e-9  # |z_{i-1} x z_i| below this: parallel axes [-]
@@ -456,7 +456,8 @@ def import_urdf(
         last = i == len(chain)
         joints.append(Joint(cj.kind, d, theta, a, alpha, cj.limits, compliance=comp,
                             b=0.0 if (extended and last) else None, beta=0.0 if (extended and last) else None,
-                            effort=cj.effort, velocity=cj.velocity, urdf_joint=cj.name))
+                            effort=cj.effort, velocity=cj.velocity,
+                            urdf_joint=cj.name if is_urdf_name(cj.name) else None))  # a name no tool could match
     bad = [i for i in compliance if not 1 <= i <= len(chain)]
     if bad:
         raise UrdfError(f"--compliance: joint {bad[0]} does not exist; the chain has {len(chain)} joints")
@@ -476,7 +477,8 @@ def import_urdf(
         if [m.name for m in moving] != names:
             raise UrdfError(f"{source}: tool link {link!r} is not rigidly attached after the last joint "
                             f"({names[-1]}) of the chain {base!r} -> {tip!r}")
-        out_tools.append(Tool(tname, _tidy_transform(np.linalg.solve(T_base_flange, T_link)), link))
+        out_tools.append(Tool(tname, _tidy_transform(np.linalg.solve(T_base_flange, T_link)),
+                              link if is_urdf_name(link) else None))
     robot = Robot(robot.name, robot.joints, tuple(out_tools), robot.measurement)
     # Turning by q about the URDF's axis instead of the model's, s apart, differs by a rotation of
     # 2 sin(q / 2) s <= 2 s, which moves a point at most 2 s times its distance from the axis

@@ -670,6 +670,9 @@ def test_a_calibrated_robot_file_s_near_parallel_pair_keeps_its_d_held():
     rms = near.residuals["calibration"]["position_rms_m"]
     assert rms == pytest.approx(exact.residuals["calibration"]["position_rms_m"], rel=1e-3)
     assert not [w for w in exact.warnings if "held at nominal" in w]
+    ident = near.to_json()["identifiability"]  # result.json: the keys of fkcal identifiability
+    assert ident["near_parallel_fixed"] == ["d2"] and "d2" not in ident["suggested_fixed"]
+    assert set(ident["structural_fixed"]) >= {"d1", "theta1"}
 
 
 

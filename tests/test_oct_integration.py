@@ -83,6 +83,10 @@ def test_localize_cli(tmp_path, capsys):
     capsys.readouterr()
     assert main(["localize", str(path), "--cap-length", "0.00045"]) == 2
     assert "--cap-length: only with --tip-model hemisphere" in capsys.readouterr().err
+    for option, value in (("--cap-length", "0.45"), ("--cap-length", "1e-9"), ("--tool-radius", "0.45")):
+        assert main(["localize", str(path), "--tip-model", "hemisphere", option, value]) == 2  # mm as m, a nanometre
+        err = capsys.readouterr().err
+        assert f"{option} {float(value):g}: expected a length in metres between the scan's voxel (" in err, err
     assert LocalizationOptions().radius_tolerance_m == 25e-6  # what --tool-radius's help and README say
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     assert main(["localize", str(tmp_path / "bad.npz")]) == 2

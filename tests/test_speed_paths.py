@@ -435,11 +435,12 @@ def test_normal_inverse_is_rank_revealing_on_the_unit_diagonal_scaling(rng):
 
 
 def test_sandwich_and_leverage_from_the_shared_inverse_equal_their_own():
-    """diagnose computes the weighted normal matrix and its eigendecomposition once for the
-    sandwich, the null space and the leverage; each function alone computes its own. With
-    Huber weights (1 % of the rows 20 mm off), the result's sandwich std and standardized
-    residuals are bit-identical to the functions' own (a shared inverse of the unweighted
-    normal matrix would not be)."""
+    """diagnose computes one inverse of the weighted normal matrix (from the R factor of
+    W^1/2 J) for the sandwich, the null space and the leverage; each function alone computes
+    its own (from the normal matrix). With Huber weights (1 % of the rows 20 mm off), the
+    result's sandwich std is bit-identical to the function's own and its standardized
+    residuals agree to rounding (a shared inverse of the unweighted normal matrix would
+    differ by percents)."""
     robot, data, _ = bench_problem(0)
     p = data.p.copy()
     p[[5, 40, 100]] += 0.02
@@ -457,7 +458,7 @@ def test_sandwich_and_leverage_from_the_shared_inverse_equal_their_own():
     m_cov = sandwich_covariance(r, J, configurations(data.q), 3, w, bread)
     assert [res.std_sandwich[n] for n in res.free] == np.sqrt(np.diag(m_cov)).tolist()
     t = standardized_residuals(r, J, 3, 3, w)
-    assert [row["standardized_residual"] for row in res.rows] == t.tolist()
+    np.testing.assert_allclose([row["standardized_residual"] for row in res.rows], t, rtol=1e-12, atol=0)
     inverse = normal_inverse(weighted_normal_matrix(J, 3, w)).inverse
     np.testing.assert_array_equal(sandwich_covariance(r, J, configurations(data.q), 3, w, inverse), cov)
 

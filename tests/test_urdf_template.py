@@ -305,12 +305,19 @@ def test_a_robot_file_s_urdf_names_must_be_names():
     )
     ok = robot_from_dict(tomllib.loads(text.replace("JOINT", '"j1"').replace("LINK", '"tcp"')))
     assert ok.joints[0].urdf_joint == "j1" and ok.tools[0].urdf_link == "tcp"
-    with pytest.raises(CalibError, match=r"^robot.toml: joint\[0\]\.urdf_joint: expected the name of a URDF joint \(a string\), "
-                                         r"got 3$"):
+    with pytest.raises(CalibError, match=r"^robot.toml: joint\[0\]\.urdf_joint: expected the name of a URDF joint \(a string of "
+                                         r"printable characters\), got 3$"):
         robot_from_dict(tomllib.loads(text.replace("JOINT", "3").replace("LINK", '"tcp"')))
-    with pytest.raises(CalibError, match=r"^robot.toml: tool\[0\]\.urdf_link: expected the name of a URDF link \(a string\), "
-                                         r"got ''$"):
+    with pytest.raises(CalibError, match=r"^robot.toml: tool\[0\]\.urdf_link: expected the name of a URDF link \(a string of "
+                                         r"printable characters\), got ''$"):
         robot_from_dict(tomllib.loads(text.replace("JOINT", '"j1"').replace("LINK", '""')))
+    for bad in ('"jo\\nint"', '"   "', '"a\\u202eb"', '"a\\u0085b"'):  # a line break, blanks, format, C1 control
+        with pytest.raises(CalibError, match=r"^robot.toml: joint\[0\]\.urdf_joint: expected the name"):
+            robot_from_dict(tomllib.loads(text.replace("JOINT", bad).replace("LINK", '"tcp"')))
+    twice = text.replace("JOINT", '"j1"').replace("LINK", '"tcp"').replace("[[tool]]", text.split("[[tool]]")[0]
+                                                                           .replace("JOINT", '"j1"') + "[[tool]]")
+    with pytest.raises(CalibError, match=r"^robot.toml: joint\[1\]\.urdf_joint: 'j1' is joint\[0\]'s too"):
+        robot_from_dict(tomllib.loads(twice))
 
 
 def test_a_template_an_earlier_export_wrote_gets_one_provenance(ur, tmp_path):

@@ -8,6 +8,21 @@ import math
 from fkcal.cli.common import UsageError, check_outputs, console, positive_float, seed, write_output_json
 
 
+def _check_tool_size(vol, args: argparse.Namespace) -> None:
+    """``--cap-length`` and ``--tool-radius`` [m] between a voxel and the scan's extent.
+
+    Raises:
+        UsageError: a length no tool in this scan can have (a unit mistake: mm or um given as m).
+    """
+    voxel = float(min(vol.spacing_m))
+    extent = float(max(s * n for s, n in zip(vol.spacing_m, vol.shape, strict=True)))
+    for option, value in (("--cap-length", args.cap_length), ("--tool-radius", args.tool_radius)):
+        if value is not None and not voxel <= value <= extent:
+            raise UsageError(f"{option} {value:g}: expected a length in metres between the scan's voxel "
+                             f"({voxel * 1e6:.3g} um) and its extent ({extent * 1e3:.3g} mm); millimetres or "
+                             "micrometres given as metres?")
+
+
 def cmd_localize(args: argparse.Namespace) -> int:
     from calib.oct import LocalizationOptions, load_volume, localize
 
@@ -18,6 +33,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
         raise UsageError(f"--png: {args.scan} holds no samples (shape {vol.shape}): no B-scan to draw")
     if args.cap_length is not None and args.tip_model != "hemisphere":
         raise UsageError("--cap-length: only with --tip-model hemisphere (the thesis' step 4 fits no rounded end)")
+    _check_tool_size(vol, args)
     options = LocalizationOptions(tip_model=args.tip_model, cap_length_m=args.cap_length,
                                   expected_radius_m=args.tool_radius)
     loc = localize(vol, options)
