@@ -620,6 +620,8 @@ def test_fix_auto_on_a_calibrated_robot_file_holds_the_near_parallel_d():
     assert "d2" in resolve_fixed(calibrated, nominal_vector(calibrated), pool, "auto", None)
     res = design(calibrated, 40, method="pool", pool=pool, fix="auto", seed=0)
     assert "d2" in res.fixed and np.isfinite(res.log_det)
+    assert any(w.startswith("d2 held at nominal (--fix auto): joints 2 and 3 are 0.021 deg from parallel")
+               for w in res.warnings), res.warnings
 
 
 def test_a_singular_pool_s_message_names_its_weakest_direction():

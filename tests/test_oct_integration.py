@@ -80,6 +80,9 @@ def test_localize_cli(tmp_path, capsys):
                  "--cap-length", repr(tip.cap_length_m), "--tool-radius", repr(tip.radius_m)]) == 0
     again = json.loads((tmp_path / "k.json").read_text())
     assert again["tip_m"] == row.tip_m.tolist() and again["axis_m"] == row.axis_m.tolist()
+    assert (again["tip_model"], again["cap_length_m"], again["tool_radius_m"]) == ("hemisphere", tip.cap_length_m,
+                                                                                  tip.radius_m)
+    assert (loc["tip_model"], loc["cap_length_m"], loc["tool_radius_m"]) == ("hemisphere", None, None)
     capsys.readouterr()
     assert main(["localize", str(path), "--cap-length", "0.00045"]) == 2
     assert "--cap-length: only with --tip-model hemisphere" in capsys.readouterr().err

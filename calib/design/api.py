@@ -133,14 +133,25 @@ def resolve_fixed(
 ) -> tuple[str, ...]:
     """Names held at nominal: ``"auto"`` (identifiability analysis on the candidates),
     ``"none"`` or explicit names."""
+    return _fixed_and_notes(robot, beta, candidates, fix, joint_sigma)[0]
+
+
+def _fixed_and_notes(
+    robot: Robot,
+    beta: np.ndarray,
+    candidates: Candidates,
+    fix: str | tuple[str, ...],
+    joint_sigma: np.ndarray | None,
+) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """:func:`resolve_fixed` and the notes on the near-parallel d's it holds."""
     layout = ParameterLayout.for_robot(robot)
     if isinstance(fix, str) and fix not in ("auto", "none"):
         raise DesignError(f"fix: expected auto, none or parameter names, got {fix!r}")
     if not isinstance(fix, str):
         layout.indices(fix)
-        return tuple(n for n in layout.names if n in fix)
+        return tuple(n for n in layout.names if n in fix), ()
     if fix == "none":
-        return ()
+        return (), ()
     info = InformationModel(robot, beta, layout.names, None)
     model = info._model(candidates)
     fixed, report = select_fixed(model, beta, CalibrationOptions(fix="auto", joint_sigma=joint_sigma))
@@ -150,9 +161,9 @@ def resolve_fixed(
     structural = set(structural_suggested_fixed(model, list(layout.names)))
     # A calibrated robot file has them 0.02 deg apart at its own nominal: held as calibrate holds them.
     rest = [n for n in layout.names if n not in fixed and n not in structural]
-    near, _ = near_parallel_fixed(model, beta, rest, crb_limit=SCALED_CRB_WARNING, joint_sigma=joint_sigma,
-                                  scaled_crb=None if report is None else report.scaled_crb)
-    return tuple(n for n in layout.names if n in fixed or n in structural or n in near)
+    near, notes = near_parallel_fixed(model, beta, rest, crb_limit=SCALED_CRB_WARNING, joint_sigma=joint_sigma,
+                                      scaled_crb=None if report is None else report.scaled_crb)
+    return tuple(n for n in layout.names if n in fixed or n in structural or n in near), notes
 
 
 def _singular_pool_message(Bs: np.ndarray, free: tuple[str, ...], fix: str | tuple[str, ...]) -> str:
@@ -247,7 +258,8 @@ def design(
         raise DesignError(f"n: {n} poses wanted from a pool of {candidates.n} distinct feasible candidates")
     if con.spread is not None and method == "pool":
         warnings.append("the [spread] term applies to the point-by-point method only; ignored")
-    fixed = resolve_fixed(robot, beta, candidates, fix, joint_sigma)
+    fixed, near_notes = _fixed_and_notes(robot, beta, candidates, fix, joint_sigma)
+    warnings += near_notes
     held_c = [nm for nm, k in zip(layout.names, layout.kinds, strict=True) if k == "compliance" and nm in fixed]
     if held_c and fix == "auto" and (pool is None or pool.tau is None):
         where = "generated poses have" if pool is None else "the pool has"

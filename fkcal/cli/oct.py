@@ -59,8 +59,10 @@ def cmd_localize(args: argparse.Namespace) -> int:
         from calib.oct.draw import bscan_overlay_png
 
         print(f"wrote {bscan_overlay_png(vol, loc, args.png, options)}", file=out)
-    if args.json:
-        write_output_json(args.json, "localization", loc.to_dict(), out)
+    if args.json:  # with the options it ran with, so a row can be reproduced
+        write_output_json(args.json, "localization", {**loc.to_dict(), "tip_model": args.tip_model,
+                                                      "cap_length_m": args.cap_length,
+                                                      "tool_radius_m": args.tool_radius}, out)
     return 0
 
 
