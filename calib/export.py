@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 from calib.parameters import ParameterLayout
 from calib.prior import Prior, PriorError
 from calib.robot import Robot, robot_to_toml
-from calib.urdf_export import COMPLIANCE_NOTE
+from calib.urdf_export import COMPLIANCE_NOTE, compliance_note
 
 if TYPE_CHECKING:
     from calib.urdf_template import TemplateExport
@@ -106,9 +106,8 @@ def calibrated_template_urdf(robot: Robot, prior: Prior, template: str, base: st
 
     calibrated = _exported_robot(robot, prior)
     header = provenance(robot, prior)
-    compliant = [(i, j.C) for i, j in enumerate(calibrated.joints, start=1) if j.compliance]
-    if compliant:
-        header.append(f"{COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant))
+    if (note := compliance_note(calibrated)) is not None:
+        header.append(note)
     return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol,
                          replaces=PROVENANCE_STARTS)
 

@@ -31,6 +31,14 @@ def comment_text(text: str) -> str:
     return " " + re.sub(r"-(?=-)", "- ", text) + " "
 
 
+def compliance_note(robot: Robot) -> str | None:
+    """The comment listing the identified C a URDF cannot carry, or None for a rigid robot."""
+    compliant = [(i, j.C) for i, j in enumerate(robot.joints, start=1) if j.compliance]
+    if not compliant:
+        return None
+    return f"{COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant)
+
+
 def add_comment(parent: ET.Element, text: str) -> None:
     """Append an XML comment of ``text`` (:func:`comment_text`)."""
     parent.append(ET.Comment(comment_text(text)))
@@ -74,9 +82,8 @@ def robot_to_urdf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
     root = ET.Element("robot", name=robot.name)
     for line in header:
         add_comment(root, line)
-    compliant = [(i, j.C) for i, j in enumerate(robot.joints, start=1) if j.compliance]
-    if compliant:
-        add_comment(root, f"{COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant))
+    if (note := compliance_note(robot)) is not None:
+        add_comment(root, note)
     ET.SubElement(root, "link", name="base")
     A = link_fixed_transforms(robot)
     parent = "base"
