@@ -387,11 +387,9 @@ def test_nearly_parallel_axes_are_refused_with_the_tolerance_that_imports_them(t
 
 def test_the_cli_default_parallel_tolerance_is_the_library_s():
     from calib.urdf_import import PARALLEL_TOL
-    from fkcal.cli.calibrate import PARALLEL_TOL as EXPORT_DEFAULT
     from fkcal.cli.model import PARALLEL_TOL as CLI_DEFAULT
 
     assert CLI_DEFAULT == PARALLEL_TOL
-    assert EXPORT_DEFAULT == PARALLEL_TOL
 
 
 def test_imported_values_carry_no_rounding_noise(tmp_path):

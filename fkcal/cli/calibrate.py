@@ -20,6 +20,7 @@ from fkcal.cli.common import (
     seed,
     write_output_json,
 )
+from fkcal.cli.model import PARALLEL_TOL
 
 if TYPE_CHECKING:
     from calib.identify import CalibrationResult
@@ -28,7 +29,6 @@ if TYPE_CHECKING:
 # calib.parameters.PARAMETER_SETS, written here so that --help imports no numerics (a test
 # checks they agree).
 PARAMETER_SETS = ("ct", "ct+dh", "ct+dh+c")
-PARALLEL_TOL = 1e-9  # calib.urdf_import.PARALLEL_TOL, as fkcal.cli.model's (a test checks they agree)
 
 
 def fix_option(text: str) -> str | tuple[str, ...]:
