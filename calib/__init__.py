@@ -41,6 +41,7 @@ _PUBLIC = {
     "calibrated_robot": "calib.export",
     "compensate": "calib.compensation",
     "flange_transforms": "calib.kinematics",
+    "import_mjcf": "calib.mjcf_import",
     "import_urdf": "calib.urdf_import",
     "initial_parameters": "calib.identify",
     "load_measurements": "calib.data",

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 from calib.parameters import ParameterLayout
 from calib.prior import Prior, PriorError
 from calib.robot import Robot, robot_to_toml
-from calib.urdf_export import COMPLIANCE_NOTE, compliance_note
+from calib.urdf_export import COMPLIANCE_NOTE, MJCF_TEMPLATE_COMPLIANCE_NOTE, compliance_note
 
 if TYPE_CHECKING:
     from calib.urdf_template import TemplateExport
@@ -61,7 +61,7 @@ def _exported_robot(robot: Robot, prior: Prior) -> Robot:
 # How each line of :func:`provenance` (and the URDF's compliance comment) begins: a template that an
 # earlier export wrote has such comments, which the new ones replace.
 PROVENANCE_STARTS = ("Calibrated by fkcal from ", "Identified: ", "The device pose of that calibration ",
-                     "T_cmm_base = ", COMPLIANCE_NOTE)
+                     "T_cmm_base = ", COMPLIANCE_NOTE, MJCF_TEMPLATE_COMPLIANCE_NOTE)
 
 
 def provenance(robot: Robot, prior: Prior) -> list[str]:
@@ -107,6 +107,25 @@ def calibrated_template_urdf(robot: Robot, prior: Prior, template: str, base: st
     calibrated = _exported_robot(robot, prior)
     header = provenance(robot, prior)
     if (note := compliance_note(calibrated)) is not None:
+        header.append(note)
+    return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol,
+                         replaces=PROVENANCE_STARTS)
+
+
+def calibrated_template_mjcf(robot: Robot, prior: Prior, template: str, base: str, tip: str,
+                             parallel_tol: float) -> TemplateExport:
+    """The calibrated robot written into the MJCF the robot file was imported from (rigid: the
+    template's joints unchanged, C in a comment), with provenance comments.
+
+    Raises:
+        PriorError: an identified compliance is negative (:func:`_exported_robot`).
+        MjcfError: the template is not the robot file's MJCF (:mod:`calib.mjcf_template`).
+    """
+    from calib.mjcf_template import calibrated_template_mjcf as into_template
+
+    calibrated = _exported_robot(robot, prior)
+    header = provenance(robot, prior)
+    if (note := compliance_note(calibrated, MJCF_TEMPLATE_COMPLIANCE_NOTE)) is not None:
         header.append(note)
     return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol,
                          replaces=PROVENANCE_STARTS)

@@ -31,12 +31,19 @@ def comment_text(text: str) -> str:
     return " " + re.sub(r"-(?=-)", "- ", text) + " "
 
 
-def compliance_note(robot: Robot) -> str | None:
-    """The comment listing the identified C a URDF cannot carry, or None for a rigid robot."""
+MJCF_TEMPLATE_COMPLIANCE_NOTE = (
+    "The template's joints are kept as they were (no stiffness added, it would change the model's dynamics): "
+    "this is the rigid calibrated model; the identified C [rad/(N m)] is listed here (an MJCF export without a "
+    "template writes it as joint springs, stiffness = 1/C)"
+)
+
+
+def compliance_note(robot: Robot, lead: str = COMPLIANCE_NOTE) -> str | None:
+    """The comment listing the identified C the file does not carry (``lead`` first), or None for a rigid robot."""
     compliant = [(i, j.C) for i, j in enumerate(robot.joints, start=1) if j.compliance]
     if not compliant:
         return None
-    return f"{COMPLIANCE_NOTE}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant)
+    return f"{lead}: " + ", ".join(f"C{i} = {C!r}" for i, C in compliant)
 
 
 def add_comment(parent: ET.Element, text: str) -> None:

@@ -437,14 +437,62 @@ def import_urdf(
             nearly parallel axes outside ``parallel_tol``, a ``parallel_tol`` outside (0, 0.1].
     """
     source = str(path)
-    if not (math.isfinite(parallel_tol) and 0 < parallel_tol <= MAX_PARALLEL_TOL):
-        raise UrdfError(f"parallel_tol: expected the sine of a small angle in (0, {MAX_PARALLEL_TOL:g}], got "
-                        f"{parallel_tol:g}: axes further from parallel are imported exactly")
+    check_parallel_tol(parallel_tol)
     urdf = _load(path)
     chain_path = _path(urdf, base, tip, source)
     T_tip, chain = _walk(chain_path, source)
     if not chain:
         raise UrdfError(f"{source}: no moving joint between {base!r} and {tip!r}")
+    names = [cj.name for cj in chain]
+    tool_frames = {}
+    for tname, link in (tools or {tip: tip}).items():
+        T_link, moving = _walk(_path(urdf, base, link, source, f"--tool {tname}={link}"), source)
+        if [m.name for m in moving] != names:
+            raise UrdfError(f"{source}: tool link {link!r} is not rigidly attached after the last joint "
+                            f"({names[-1]}) of the chain {base!r} -> {tip!r}")
+        tool_frames[tname] = (T_link, link)
+    return robot_from_chain(chain, T_tip, tool_frames, name or urdf.robot.name or "robot", source,
+                            extended=extended, compliance=compliance, measurement=measurement,
+                            parallel_tol=parallel_tol)
+
+
+def check_parallel_tol(parallel_tol: float) -> None:
+    """Raises UrdfError for a ``parallel_tol`` outside (0, :data:`MAX_PARALLEL_TOL`]."""
+    if not (math.isfinite(parallel_tol) and 0 < parallel_tol <= MAX_PARALLEL_TOL):
+        raise UrdfError(f"parallel_tol: expected the sine of a small angle in (0, {MAX_PARALLEL_TOL:g}], got "
+                        f"{parallel_tol:g}: axes further from parallel are imported exactly")
+
+
+def robot_from_chain(
+    chain: list[ChainJoint],
+    T_tip: np.ndarray,
+    tool_frames: dict[str, tuple[np.ndarray, str]],
+    name: str,
+    source: str,
+    *,
+    extended: bool = False,
+    compliance: tuple[int, ...] = (),
+    measurement: MeasurementSpec | None = None,
+    parallel_tol: float = PARALLEL_TOL,
+    urdf_names: bool = True,
+) -> ImportedRobot:
+    """The DH robot of a chain of joint axes at q = 0 (a URDF's, an MJCF's).
+
+    Args:
+        chain: The moving joints at q = 0 in the base frame.
+        T_tip: T_base_tip at q = 0, shape (4, 4); the flange is placed from it.
+        tool_frames: Tool name -> (T_base_tool at q = 0, shape (4, 4); the frame's name in the
+            source file), each rigid after the last joint.
+        name: Robot name.
+        source: The file, for messages.
+        extended, compliance, measurement, parallel_tol: As for :func:`import_urdf`.
+        urdf_names: Record the joint and tool frame names as ``urdf_joint`` / ``urdf_link``
+            (where they are valid names): the source is a URDF.
+
+    Raises:
+        UrdfError: nearly parallel axes outside ``parallel_tol``; a compliance index that is no
+            revolute joint of the chain.
+    """
     T0, params, notes, approximated = dh_from_axes(chain, T_tip, parallel_tol, source)
     joints = []
     for i, (cj, (d, theta, a, alpha)) in enumerate(zip(chain, params, strict=True), start=1):
@@ -457,36 +505,28 @@ def import_urdf(
         joints.append(Joint(cj.kind, d, theta, a, alpha, cj.limits, compliance=comp,
                             b=0.0 if (extended and last) else None, beta=0.0 if (extended and last) else None,
                             effort=cj.effort, velocity=cj.velocity,
-                            urdf_joint=cj.name if is_urdf_name(cj.name) else None))  # a name no tool could match
+                            urdf_joint=cj.name if urdf_names and is_urdf_name(cj.name) else None))
     bad = [i for i in compliance if not 1 <= i <= len(chain)]
     if bad:
         raise UrdfError(f"--compliance: joint {bad[0]} does not exist; the chain has {len(chain)} joints")
-    robot = Robot(name or urdf.robot.name or "robot", tuple(joints), (Tool("flange", np.eye(4)),),
-                  measurement or MeasurementSpec())
+    robot = Robot(name, tuple(joints), (Tool("flange", np.eye(4)),), measurement or MeasurementSpec())
     from calib.kinematics import flange_transforms
     from calib.parameters import ParameterLayout
 
     beta = ParameterLayout.for_robot(robot).nominal(robot)[: ParameterLayout.for_robot(robot).n_kin]
     T_frame0_flange = flange_transforms(robot, beta, np.zeros((1, len(chain))))[0]
     T_base_flange = T0 @ T_frame0_flange
-    tool_links = tools or {tip: tip}
-    names = [cj.name for cj in chain]
-    out_tools = []
-    for tname, link in tool_links.items():
-        T_link, moving = _walk(_path(urdf, base, link, source, f"--tool {tname}={link}"), source)
-        if [m.name for m in moving] != names:
-            raise UrdfError(f"{source}: tool link {link!r} is not rigidly attached after the last joint "
-                            f"({names[-1]}) of the chain {base!r} -> {tip!r}")
-        out_tools.append(Tool(tname, _tidy_transform(np.linalg.solve(T_base_flange, T_link)),
-                              link if is_urdf_name(link) else None))
-    robot = Robot(robot.name, robot.joints, tuple(out_tools), robot.measurement)
+    out_tools = tuple(Tool(tname, _tidy_transform(np.linalg.solve(T_base_flange, T_link)),
+                           link if urdf_names and is_urdf_name(link) else None)
+                      for tname, (T_link, link) in tool_frames.items())
+    robot = Robot(robot.name, robot.joints, out_tools, robot.measurement)
     # Turning by q about the URDF's axis instead of the model's, s apart, differs by a rotation of
     # 2 sin(q / 2) s <= 2 s, which moves a point at most 2 s times its distance from the axis
     # (<= twice the chain's reach, tools included); pairs add to first order.
     reach = max([float(np.linalg.norm(T[:3, 3] - chain[0].point)) for T in (T_tip, *[T_base_flange @ t.T_flange_tool
                  for t in out_tools])] + [float(np.linalg.norm(j.point - chain[0].point)) for j in chain])
     bound = (4.0 * reach * sum(approximated), 2.0 * sum(approximated))
-    return ImportedRobot(robot, T0, tuple(notes), tuple(names), tuple(chain), bound)
+    return ImportedRobot(robot, T0, tuple(notes), tuple(cj.name for cj in chain), tuple(chain), bound)
 
 
 def urdf_fk(path, base: str, links: list[str], joint_names: tuple[str, ...], q: np.ndarray) -> np.ndarray:

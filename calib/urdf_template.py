@@ -87,8 +87,9 @@ def _check_joint_names(robot: Robot, names: list[str], source: str, base: str, t
                             "the import's")
 
 
-def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: list[str]) -> list[str]:
-    """Notes on the robot file's nominal against the template's DH.
+def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: list[str],
+                     importer: str = "urdf") -> list[str]:
+    """Notes on the robot file's nominal against the template's DH (``importer``: "urdf" or "mjcf").
 
     Raises:
         UrdfError: a joint kind, or a value beyond :data:`PLAUSIBLE_LENGTH` / :data:`PLAUSIBLE_ANGLE`.
@@ -105,8 +106,8 @@ def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: li
             if diff > (PLAUSIBLE_ANGLE if angle else PLAUSIBLE_LENGTH):
                 raise UrdfError(
                     f"{source}: {key}{i} = {value!r} in the robot file, {expected!r} in the template's chain "
-                    f"(joint {name}): --template must be the URDF the robot file was imported from "
-                    "(fkcal import-urdf), with the same --base and --tip")
+                    f"(joint {name}): --template must be the {importer.upper()} the robot file was imported from "
+                    f"(fkcal import-{importer}), with the same --base and --tip")
             if diff > largest[0]:
                 largest = (diff, f"{key}{i}", value, expected)
     if largest[0] <= EXACT_TOL:

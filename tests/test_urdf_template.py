@@ -176,11 +176,11 @@ def test_a_nominal_from_an_earlier_calibration_is_noted_and_exported_exactly(ur,
 
 @pytest.mark.parametrize(("args", "message"), [
     (["--format", "toml", "--template", "{d}/ur.urdf", "--base", "base_link", "--tip", "tool0"],
-     "--template: a URDF template is written with --format urdf, not toml"),
-    (["--format", "urdf", "--base", "base_link"], "--base: only with --template (the URDF to write the calibration "
-                                                  "into)"),
-    (["--format", "urdf", "--parallel-tol", "1e-6"], "--parallel-tol: only with --template (the URDF to write the "
-                                                     "calibration into)"),
+     "--template: a template is written with --format urdf or mjcf, not toml"),
+    (["--format", "urdf", "--base", "base_link"], "--base: only with --template (the URDF or MJCF to write the "
+                                                  "calibration into)"),
+    (["--format", "urdf", "--parallel-tol", "1e-6"], "--parallel-tol: only with --template (the URDF or MJCF to "
+                                                     "write the calibration into)"),
     (["--format", "urdf", "--template", "{d}/ur.urdf", "--base", "base_link"],
      "--template: needs --base and --tip, the chain's links as given to fkcal import-urdf"),
     (["--format", "urdf", "--template", "{d}/missing.urdf", "--base", "base_link", "--tip", "tool0"],

@@ -302,7 +302,7 @@ EXPORT_FORMATS = ("toml", "urdf", "mjcf")
 
 
 def _check_template_options(args: argparse.Namespace) -> None:
-    """``--template`` goes with ``--format urdf``, ``--base`` and ``--tip``, and they with it.
+    """``--template`` goes with ``--format urdf|mjcf``, ``--base`` and ``--tip``, and they with it.
 
     Raises:
         UsageError: naming the missing or stray option.
@@ -310,12 +310,14 @@ def _check_template_options(args: argparse.Namespace) -> None:
     given = [f"--{k.replace('_', '-')}" for k in ("base", "tip", "parallel_tol") if getattr(args, k) is not None]
     if args.template is None:
         if given:
-            raise UsageError(f"{given[0]}: only with --template (the URDF to write the calibration into)")
+            raise UsageError(f"{given[0]}: only with --template (the URDF or MJCF to write the calibration into)")
         return
-    if args.format != "urdf":
-        raise UsageError(f"--template: a URDF template is written with --format urdf, not {args.format}")
+    if args.format not in ("urdf", "mjcf"):
+        raise UsageError(f"--template: a template is written with --format urdf or mjcf, not {args.format}")
     if args.base is None or args.tip is None:
-        raise UsageError("--template: needs --base and --tip, the chain's links as given to fkcal import-urdf")
+        what = "links" if args.format == "urdf" else "bodies"
+        raise UsageError(f"--template: needs --base and --tip, the chain's {what} as given to fkcal "
+                         f"import-{args.format}")
     if args.parallel_tol is not None:
         check_parallel_tol(args.parallel_tol)
     existing_file(args.template, "--template")
@@ -340,14 +342,16 @@ def cmd_export(args: argparse.Namespace) -> int:
         robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
         what = f"robot '{robot.name}' with the DH/EDH and C values of {args.result}"
     elif args.template:
-        from calib.export import calibrated_template_urdf
+        from calib.export import calibrated_template_mjcf, calibrated_template_urdf
 
-        exported = calibrated_template_urdf(robot, prior, args.template, args.base, args.tip,
-                                            PARALLEL_TOL if args.parallel_tol is None else args.parallel_tol)
+        into = calibrated_template_urdf if args.format == "urdf" else calibrated_template_mjcf
+        exported = into(robot, prior, args.template, args.base, args.tip,
+                        PARALLEL_TOL if args.parallel_tol is None else args.parallel_tol)
         for note in exported.notes:
             print(f"note: {note}", file=sys.stderr)
         text = exported.text
-        what = (f"{args.template} with the DH/EDH values of {args.result}: origins of "
+        moved = "origins of" if args.format == "urdf" else "poses of"
+        what = (f"{args.template} with the DH/EDH values of {args.result}: {moved} "
                 f"{', '.join(exported.changed)} rewritten; its FK is the model's within {exported.deviation[0]:.1g} m, "
                 f"{exported.deviation[1]:.1g} rad")
     elif args.format == "urdf":
@@ -365,9 +369,11 @@ def cmd_export(args: argparse.Namespace) -> int:
     else:
         atomic_write_text(args.out, text)
         print(f"wrote {args.out} ({what})", file=out)
-    if args.format == "urdf" and any(j.compliance for j in robot.joints):
-        print("note: URDF cannot carry joint compliance; the URDF is the rigid calibrated model "
-              "(C is in a comment; use --format mjcf or toml for the compliant model)", file=sys.stderr)
+    if any(j.compliance for j in robot.joints) and (args.format == "urdf" or args.template):
+        fmt = "URDF cannot carry joint compliance" if args.format == "urdf" else "the template's joints are kept"
+        print(f"note: {fmt}; the {args.format.upper()} is the rigid calibrated model "
+              f"(C is in a comment; use --format {'mjcf' if args.format == 'urdf' else 'mjcf without --template'} "
+              "or toml for the compliant model)", file=sys.stderr)
     return 0
 
 
@@ -420,10 +426,11 @@ def register(sub) -> None:
     e.add_argument("--format", choices=EXPORT_FORMATS, default="toml",
                    help="toml: calibrated robot.toml; urdf: rigid kinematics, tools as fixed links; "
                         "mjcf: MuJoCo model, compliance as joint stiffness 1/C")
-    e.add_argument("--template", help="with --format urdf: the URDF the robot file was imported from; only its "
-                                      "chain's joint origins change (names, meshes and other links kept)")
-    e.add_argument("--base", help="with --template: the chain's base link (as for import-urdf)")
-    e.add_argument("--tip", help="with --template: the chain's last link (as for import-urdf)")
+    e.add_argument("--template", help="with --format urdf|mjcf: the URDF or MJCF the robot file was imported from; "
+                                      "only its chain's joint origins / body poses change (names, meshes and the "
+                                      "rest kept)")
+    e.add_argument("--base", help="with --template: the chain's base link or body (as for import-urdf/-mjcf)")
+    e.add_argument("--tip", help="with --template: the chain's last link or body (as for import-urdf/-mjcf)")
     e.add_argument("--parallel-tol", type=positive_float, metavar="RAD",
                    help=f"with --template: as import-urdf's (axes within this of parallel are parallel; default "
                         f"{PARALLEL_TOL:g})")

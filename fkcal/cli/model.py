@@ -1,4 +1,4 @@
-"""``fkcal import-urdf``, ``fkcal validate`` and ``fkcal compensate``: a robot model in, checked, used."""
+"""``fkcal import-urdf``, ``import-mjcf``, ``validate`` and ``compensate``: a robot model in, checked, used."""
 
 from __future__ import annotations
 
@@ -103,6 +103,16 @@ def compliance_option(text: str) -> tuple[int, ...] | str:
 
 
 def cmd_import_urdf(args: argparse.Namespace) -> int:
+    return _import_chain(args, "urdf")
+
+
+def cmd_import_mjcf(args: argparse.Namespace) -> int:
+    return _import_chain(args, "mjcf")
+
+
+def _import_chain(args: argparse.Namespace, source_format: str) -> int:
+    """``import-urdf`` / ``import-mjcf``: the robot file, checked against the source's own FK
+    (yourdfpy, MuJoCo) before it is written."""
     import tomllib
 
     import numpy as np
@@ -110,46 +120,57 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
     from calib.kinematics import tool_poses
     from calib.parameters import ParameterLayout, ct_from_transform
     from calib.robot import MeasurementSpec, robot_from_dict, robot_to_toml
-    from calib.urdf_import import import_urdf, urdf_fk
 
-    check_outputs({"--out": args.out}, [args.urdf])
+    source = args.urdf if source_format == "urdf" else args.mjcf
+    check_outputs({"--out": args.out}, [source])
     check_parallel_tol(args.parallel_tol)
     out = console(args.out)
-    existing_file(args.urdf, "urdf")
+    existing_file(source, source_format)
     choice = compliance_option(args.compliance)
     tools = tool_option(args.tool)
-    first = import_urdf(args.urdf, args.base, args.tip, tools, name=args.name, extended=args.extended,
-                        measurement=MeasurementSpec(kind=args.measurement), parallel_tol=args.parallel_tol)
+    options = dict(name=args.name, extended=args.extended, measurement=MeasurementSpec(kind=args.measurement),
+                   parallel_tol=args.parallel_tol)
+
+    def load(compliance: tuple[int, ...]):
+        if source_format == "urdf":
+            from calib.urdf_import import import_urdf, urdf_fk
+
+            imported = import_urdf(source, args.base, args.tip, tools, compliance=compliance, **options)
+            links = list(tools.values()) or [args.tip]
+            return imported, lambda q: urdf_fk(source, args.base, links, imported.joint_names, q)
+        from calib.mjcf_import import frame_poses, import_mjcf
+
+        imported, chain, frames = import_mjcf(source, args.base, args.tip, tools, compliance=compliance, **options)
+        return imported, lambda q: frame_poses(chain, frames, q)
+
+    first, fk = load(())
     if choice == "all":
         comp = tuple(i for i, j in enumerate(first.robot.joints, start=1) if j.kind == "revolute")
     else:
         comp = () if isinstance(choice, str) else choice
-    imp = first if not comp else import_urdf(args.urdf, args.base, args.tip, tools, name=args.name,
-                                             extended=args.extended, compliance=comp,
-                                             measurement=MeasurementSpec(kind=args.measurement),
-                                             parallel_tol=args.parallel_tol)
+    imp, fk = (first, fk) if not comp else load(comp)
     euler = imp.robot.measurement.euler
     ct = ct_from_transform(imp.T_base_frame0, euler)
     ct_text = ",".join(repr(float(v)) for v in ct)
+    base_kind, joint_kind = ("link", "URDF joint") if source_format == "urdf" else ("body", "MJCF joint")
     header = [
-        f"# Imported by fkcal import-urdf from {args.urdf}: chain {args.base} -> {args.tip}, "
+        f"# Imported by fkcal import-{source_format} from {source}: chain {args.base} -> {args.tip}, "
         f"joints q1..q{len(imp.joint_names)} = {', '.join(imp.joint_names)}.",
-        f"# Fixed base transform T_{args.base}_frame0 (URDF base link -> DH frame 0) = "
+        f"# Fixed base transform T_{args.base}_frame0 ({source_format.upper()} base {base_kind} -> DH frame 0) = "
         + str([[float(v) for v in row] for row in imp.T_base_frame0]),
-        f"# If the device frame is the URDF base link, the CT prior is: --ct-guess {ct_text}",
+        f"# If the device frame is the {source_format.upper()} base {base_kind}, the CT prior is: --ct-guess {ct_text}",
         *[f"# {note}" for note in imp.notes],
         "",
     ]
-    # URDF names and paths may hold control characters (a newline would end the comment): escaped
+    # URDF/MJCF names and paths may hold control characters (a newline would end the comment): escaped
     header = [re.sub(r"[\x00-\x1f\x7f]", lambda m: f"\\x{ord(m.group()):02x}", line) for line in header]
     text = "\n".join(header) + robot_to_toml(imp.robot)
     robot = robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
-    # The check: FK of the written robot file against yourdfpy's FK of the URDF.
+    # The check: FK of the written robot file against the source's own FK (yourdfpy, MuJoCo).
     rng = np.random.default_rng(0)
     lo, hi = robot.joint_limits.T
     q = rng.uniform(lo, hi, (FK_CHECK_SAMPLES, robot.n_joints))
-    links = list(tools.values()) or [args.tip]
-    ref = urdf_fk(args.urdf, args.base, links, imp.joint_names, q)
+    ref = fk(q)
     beta = ParameterLayout.for_robot(robot).nominal(robot)[: ParameterLayout.for_robot(robot).n_kin]
     err_p = err_r = 0.0
     for k in range(len(robot.tools)):
@@ -160,17 +181,18 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
         dR = np.linalg.norm(R - ref[:, k, :3, :3], axis=(1, 2)) / np.sqrt(8)
         err_r = max(err_r, float((2 * np.arcsin(np.clip(dR, 0, 1))).max()))
     print(f"robot {robot.name}: {robot.n_joints} joints ({', '.join(j.kind for j in robot.joints)}) from "
-          f"{args.urdf}, {args.base} -> {args.tip}", file=out)
+          f"{source}, {args.base} -> {args.tip}", file=out)
     rows = [[f"{i}", name, j.kind, f"{j.d:.6f}", f"{np.rad2deg(j.theta):.4f}", f"{j.a:.6f}",
              f"{np.rad2deg(j.alpha):.4f}", f"[{j.limits[0]:.4g}, {j.limits[1]:.4g}]"]
             for i, (name, j) in enumerate(zip(imp.joint_names, robot.joints, strict=True), start=1)]
     from calib.units import format_table
 
-    print(format_table(["i", "URDF joint", "kind", "d m", "theta deg", "a m", "alpha deg", "limits"], rows),
+    print(format_table(["i", joint_kind, "kind", "d m", "theta deg", "a m", "alpha deg", "limits"], rows),
           file=out)
     for note in imp.notes:
         print(f"note: {note}", file=out)
-    print(f"tools: {', '.join(t.name for t in robot.tools)} (the links after the last joint)", file=out)
+    frames = "the links after the last joint" if source_format == "urdf" else "the sites/bodies after the last joint"
+    print(f"tools: {', '.join(t.name for t in robot.tools)} ({frames})", file=out)
     print(f"fixed base transform {args.base} -> DH frame 0: translation "
           f"{', '.join(f'{v:.6f}' for v in ct[:3])} m, rotation ({euler}) "
           f"{', '.join(f'{np.rad2deg(v):.4f}' for v in ct[3:])} deg", file=out)
@@ -178,11 +200,12 @@ def cmd_import_urdf(args: argparse.Namespace) -> int:
     tol_p, tol_r = FK_CHECK_TOL + imp.approximation[0], FK_CHECK_TOL + imp.approximation[1]
     allowed = "" if imp.approximation == (0.0, 0.0) else (f" (allowed {tol_p:.2e} m, {tol_r:.2e} rad: axes taken "
                                                          f"as parallel within --parallel-tol {args.parallel_tol:g})")
-    print(f"FK check against the URDF (yourdfpy, {FK_CHECK_SAMPLES} random joint values): "
+    checker = "yourdfpy" if source_format == "urdf" else "MuJoCo"
+    print(f"FK check against the {source_format.upper()} ({checker}, {FK_CHECK_SAMPLES} random joint values): "
           f"max position error {err_p:.2e} m, max rotation error {err_r:.2e} rad{allowed}", file=out)
     if not (err_p <= tol_p and err_r <= tol_r):
-        raise UrdfCheckError(f"{args.urdf}: the imported robot's FK differs from the URDF's by {err_p:.3g} m / "
-                             f"{err_r:.3g} rad (> {tol_p:.3g} m / {tol_r:.3g} rad); not written")
+        raise UrdfCheckError(f"{source}: the imported robot's FK differs from the {source_format.upper()}'s by "
+                             f"{err_p:.3g} m / {err_r:.3g} rad (> {tol_p:.3g} m / {tol_r:.3g} rad); not written")
     write_output_text(args.out, text, out)
     return 0
 
@@ -234,8 +257,24 @@ def cmd_compensate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _chain_options(parser, default_name: str) -> None:
+    """The options import-urdf and import-mjcf share."""
+    parser.add_argument("--name", help=f"robot name (default: {default_name})")
+    parser.add_argument("--extended", action="store_true",
+                        help="give the last joint extended-DH b = beta = 0 (5.12), for calibration (default: off)")
+    parser.add_argument("--compliance", default="none",
+                        help="compliant revolute joints: none, all, or joint numbers like 2,3,4")
+    parser.add_argument("--measurement", choices=["P", "PZ", "T"], default="P",
+                        help="measurement kind of the device (noise levels at the robot file's defaults)")
+    parser.add_argument("--parallel-tol", type=positive_float, default=PARALLEL_TOL, metavar="RAD",
+                        help="take joint axes within this angle of parallel as parallel (DH is singular near "
+                             "parallel axes); their tilt across the common normal is then dropped from the model, "
+                             "and the FK check allows what it moves (default: %(default)g, exact)")
+    parser.add_argument("--out", required=True, help="robot.toml to write (- for stdout)")
+
+
 def register(sub) -> None:
-    """Add ``import-urdf``, ``validate`` and ``compensate`` to the sub-command parsers."""
+    """Add ``import-urdf``, ``import-mjcf``, ``validate`` and ``compensate`` to the sub-command parsers."""
     u = sub.add_parser("import-urdf", help="a robot.toml from a URDF chain (common-normal DH construction)")
     u.add_argument("urdf", help="the URDF file (meshes are not loaded)")
     u.add_argument("--base", required=True, help="the base link (the DH chain starts at its first moving joint)")
@@ -243,19 +282,18 @@ def register(sub) -> None:
     u.add_argument("--tool", action="append", metavar="NAME=LINK",
                    help="a tool frame: a link rigidly attached after the last joint (repeatable; "
                         "default: one tool at --tip)")
-    u.add_argument("--name", help="robot name (default: the URDF's)")
-    u.add_argument("--extended", action="store_true",
-                   help="give the last joint extended-DH b = beta = 0 (5.12), for calibration (default: off)")
-    u.add_argument("--compliance", default="none",
-                   help="compliant revolute joints: none, all, or joint numbers like 2,3,4")
-    u.add_argument("--measurement", choices=["P", "PZ", "T"], default="P",
-                   help="measurement kind of the device (noise levels at the robot file's defaults)")
-    u.add_argument("--parallel-tol", type=positive_float, default=PARALLEL_TOL, metavar="RAD",
-                   help="take joint axes within this angle of parallel as parallel (DH is singular near "
-                        "parallel axes); their tilt across the common normal is then dropped from the model, "
-                        "and the FK check allows what it moves (default: %(default)g, exact)")
-    u.add_argument("--out", required=True, help="robot.toml to write (- for stdout)")
+    _chain_options(u, "the URDF's")
     u.set_defaults(func=cmd_import_urdf)
+
+    m = sub.add_parser("import-mjcf", help="a robot.toml from an MJCF (MuJoCo) chain (common-normal DH construction)")
+    m.add_argument("mjcf", help="the MJCF file (compiled by MuJoCo: its meshes and includes must be readable)")
+    m.add_argument("--base", required=True, help="the base body (the DH chain starts at its first moving joint)")
+    m.add_argument("--tip", required=True, help="the body at the end of the chain")
+    m.add_argument("--tool", action="append", metavar="NAME=FRAME",
+                   help="a tool frame: a site (else a body) rigidly attached after the last joint (repeatable; "
+                        "default: one tool at --tip)")
+    _chain_options(m, "the model's")
+    m.set_defaults(func=cmd_import_mjcf)
 
     v = sub.add_parser("validate", help="check a calibrated model on data from another set-up (CT re-registered)")
     v.add_argument("--model", required=True, help="calibrated robot.toml (fkcal export)")

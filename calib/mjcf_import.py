@@ -1,0 +1,312 @@
+"""A serial chain of an MJCF (MuJoCo) model as a DH robot file (``fkcal import-mjcf``).
+
+MuJoCo compiles the model; with the chain's joints at 0 (every other joint at its ``qpos0``)
+``mj_kinematics`` gives each hinge or slide joint's axis as a line in the base body's frame
+(``xanchor``, ``xaxis``: MuJoCo's own reading of ``pos``, ``axis``, ``ref``, defaults, frames
+and the compiler's angle and Euler settings), and the common-normal construction of
+:func:`calib.urdf_import.dh_from_axes` turns those lines into DH frames (docs/urdf.md, "In: URDF
+to DH", and "MJCF in and out"). A body may hold several joints: MuJoCo moves it by each in turn,
+the later ones about axes the earlier ones carry, which is a serial chain as well. The joint
+value q is MuJoCo's ``qpos``; the FK of the robot file equals MuJoCo's at every q.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calib.robot import MAX_ABS, MeasurementSpec
+from calib.urdf_import import (
+    CONTINUOUS_LIMITS,
+    PARALLEL_TOL,
+    ChainJoint,
+    ImportedRobot,
+    UrdfError,
+    check_parallel_tol,
+    robot_from_chain,
+)
+
+LISTED_NAMES = 20  # bodies named in a message about an unknown one
+
+
+class MjcfError(UrdfError):
+    """An MJCF that cannot be read, or a chain that is not a serial hinge/slide chain."""
+
+
+@dataclass(frozen=True)
+class MjcfChain:
+    """The chain ``base`` -> ``tip`` of a compiled model.
+
+    Attributes:
+        model: The compiled ``mujoco.MjModel``.
+        base: The base body's id.
+        bodies: The bodies below ``base`` down to the tip, in order (ids).
+        joints: The moving joints on them, base to tip (ids).
+    """
+
+    model: Any  # mujoco.MjModel (imported where used)
+    base: int
+    bodies: tuple[int, ...]
+    joints: tuple[int, ...]
+
+
+def load_mjcf(path: str | os.PathLike):
+    """The compiled model of an MJCF file (includes, meshes and defaults resolved by MuJoCo).
+
+    Raises:
+        MjcfError: a missing or unreadable file, or one MuJoCo does not compile (its message).
+    """
+    import mujoco
+
+    source = str(path)
+    if not os.path.exists(source):
+        raise MjcfError(f"{source}: file not found")
+    if os.path.isdir(source):
+        raise MjcfError(f"{source}: is a folder; expected an MJCF file")
+    try:
+        return mujoco.MjModel.from_xml_path(source)
+    except (ValueError, OSError) as err:
+        raise MjcfError(f"{source}: not a model MuJoCo compiles ({' '.join(str(err).split())})") from None
+
+
+def _body(model, name: str, option: str, source: str) -> int:
+    import mujoco
+
+    k = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+    if k < 0:
+        names = sorted(n for n in (model.body(i).name for i in range(model.nbody)) if n)
+        shown = ", ".join(names[:LISTED_NAMES]) + (" ..." if len(names) > LISTED_NAMES else "")
+        raise MjcfError(f"{source}: {option} {name!r} is not a body of this model; bodies: {shown or 'none named'}")
+    return k
+
+
+def _joint_name(model, j: int) -> str:
+    return model.joint(j).name or f"joint #{j}"
+
+
+def _bodies_between(model, base: int, body: int, source: str, label: str) -> list[int]:
+    """The bodies below ``base`` down to ``body``, in order."""
+    out = []
+    cur = body
+    while cur != base:
+        if cur == 0:
+            raise MjcfError(f"{source}: {label} is not below --base {model.body(base).name!r} in the body tree")
+        out.append(cur)
+        cur = int(model.body_parentid[cur])
+    return out[::-1]
+
+
+def _moving_joints(model, bodies: list[int], source: str) -> list[int]:
+    """The joints of ``bodies``, base to tip.
+
+    Raises:
+        MjcfError: a ball or free joint.
+    """
+    import mujoco
+
+    out = []
+    for b in bodies:
+        for j in range(int(model.body_jntadr[b]), int(model.body_jntadr[b]) + int(model.body_jntnum[b])):
+            kind = int(model.jnt_type[j])
+            if kind not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+                what = "free" if kind == int(mujoco.mjtJoint.mjJNT_FREE) else "ball"
+                raise MjcfError(f"{source}: joint {_joint_name(model, j)!r} (body {model.body(b).name!r}) is a {what} "
+                                "joint; expected hinge or slide joints on the chain")
+            out.append(j)
+    return out
+
+
+def _check_constraints(model, joints: list[int], bodies: list[int], source: str) -> None:
+    """No active equality constraint couples a chain joint or closes a loop on a chain body.
+
+    Raises:
+        MjcfError: naming the constraint.
+    """
+    import mujoco
+
+    eq = mujoco.mjtEq
+    for e in range(model.neq):
+        if not model.eq_active0[e]:
+            continue
+        kind = int(model.eq_type[e])
+        objects = {int(model.eq_obj1id[e]), int(model.eq_obj2id[e])}
+        label = model.equality(e).name or f"#{e}"
+        if kind == int(eq.mjEQ_JOINT) and objects & set(joints):
+            raise MjcfError(f"{source}: equality {label!r} couples joint "
+                            f"{_joint_name(model, min(objects & set(joints)))!r}; fkcal needs independent joints")
+        if kind in (int(eq.mjEQ_CONNECT), int(eq.mjEQ_WELD)) and int(model.eq_objtype[e]) == int(
+                mujoco.mjtObj.mjOBJ_BODY) and objects & set(bodies):
+            raise MjcfError(f"{source}: equality {label!r} ties body {model.body(min(objects & set(bodies))).name!r} "
+                            "of the chain to another: a closed chain, not a serial one")
+
+
+def chain_of(model, base: str, tip: str, source: str) -> MjcfChain:
+    """The chain ``base`` -> ``tip`` (body names) of a compiled model.
+
+    Raises:
+        MjcfError: unknown bodies, a tip not below the base, a ball or free joint on the
+            path, a constraint on it, or no moving joint.
+    """
+    b0, b1 = _body(model, base, "--base", source), _body(model, tip, "--tip", source)
+    bodies = _bodies_between(model, b0, b1, source, f"--tip {tip!r}")
+    joints = _moving_joints(model, bodies, source)
+    if not joints:
+        raise MjcfError(f"{source}: no moving joint between {base!r} and {tip!r}")
+    _check_constraints(model, joints, bodies, source)
+    return MjcfChain(model, b0, tuple(bodies), tuple(joints))
+
+
+def _pose(xpos: np.ndarray, xmat: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(xmat, dtype=float).reshape(3, 3)
+    T[:3, 3] = xpos
+    return T
+
+
+def frame_poses(chain: MjcfChain, frames: list[tuple[str, int]], q: np.ndarray) -> np.ndarray:
+    """T_base_frame by MuJoCo's ``mj_kinematics`` at each joint vector.
+
+    Args:
+        chain: The chain (:func:`chain_of`).
+        frames: ("body" | "site", id) of the frames wanted.
+        q: The chain's joint values, shape (N, h) [rad or m]; every other joint at ``qpos0``.
+
+    Returns:
+        Shape (N, len(frames), 4, 4).
+    """
+    import mujoco
+
+    model = chain.model
+    data = mujoco.MjData(model)
+    adr = model.jnt_qposadr[list(chain.joints)]
+    out = np.empty((q.shape[0], len(frames), 4, 4))
+    for k, qk in enumerate(q):
+        data.qpos[:] = model.qpos0
+        data.qpos[adr] = qk
+        mujoco.mj_kinematics(model, data)
+        T_base_world = np.linalg.inv(_pose(data.xpos[chain.base], data.xmat[chain.base]))
+        for n, (kind, i) in enumerate(frames):
+            T = (_pose(data.site_xpos[i], data.site_xmat[i]) if kind == "site"
+                 else _pose(data.xpos[i], data.xmat[i]))
+            out[k, n] = T_base_world @ T
+    return out
+
+
+def tool_frame(chain: MjcfChain, name: str, frame: str, source: str) -> tuple[str, int]:
+    """("site" | "body", id) of the frame ``--tool name=frame``: a site, else a body, rigid after the
+    last joint of the chain.
+
+    Raises:
+        MjcfError: no such site or body, or one that other joints move.
+    """
+    import mujoco
+
+    model = chain.model
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, frame)
+    if site >= 0:
+        kind, k, body = "site", site, int(model.site_bodyid[site])
+    else:
+        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, frame)
+        if body < 0:
+            raise MjcfError(f"{source}: --tool {name}={frame}: {frame!r} is no site or body of this model")
+        kind, k = "body", body
+    bodies = _bodies_between(model, chain.base, body, source, f"--tool {name}={frame}")
+    if tuple(_moving_joints(model, bodies, source)) != chain.joints:
+        raise MjcfError(f"{source}: tool {kind} {frame!r} is not rigidly attached after the last joint "
+                        f"({_joint_name(model, chain.joints[-1])}) of the chain")
+    return kind, k
+
+
+def _chain_joints(chain: MjcfChain, source: str) -> list[ChainJoint]:
+    """The chain's joints at q = 0 as axis lines in the base body's frame."""
+    import mujoco
+
+    model = chain.model
+    data = mujoco.MjData(model)
+    data.qpos[:] = model.qpos0
+    data.qpos[model.jnt_qposadr[list(chain.joints)]] = 0.0
+    mujoco.mj_kinematics(model, data)
+    T_base_world = np.linalg.inv(_pose(data.xpos[chain.base], data.xmat[chain.base]))
+    out = []
+    for j in chain.joints:
+        name = _joint_name(model, j)
+        point = T_base_world[:3, :3] @ data.xanchor[j] + T_base_world[:3, 3]
+        axis = T_base_world[:3, :3] @ data.xaxis[j]
+        hinge = int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)
+        if model.jnt_limited[j]:
+            limits = (float(model.jnt_range[j, 0]), float(model.jnt_range[j, 1]))
+            if not all(math.isfinite(v) and abs(v) <= MAX_ABS for v in limits) or not limits[0] < limits[1]:
+                raise MjcfError(f"{source}: joint {name!r}: range {limits[0]:g} {limits[1]:g} must be finite and "
+                                "ordered (lower < upper)")
+            continuous = False
+        elif hinge:
+            limits, continuous = CONTINUOUS_LIMITS, True
+        else:
+            raise MjcfError(f"{source}: slide joint {name!r} has no range; give its travel (range=\"lo hi\", "
+                            "limited) in the MJCF")
+        out.append(ChainJoint(name, "revolute" if hinge else "prismatic", point, axis / np.linalg.norm(axis),
+                              limits, continuous))
+    return out
+
+
+def import_mjcf(
+    path: str | os.PathLike,
+    base: str,
+    tip: str,
+    tools: dict[str, str] | None = None,
+    *,
+    name: str | None = None,
+    extended: bool = False,
+    compliance: tuple[int, ...] = (),
+    measurement: MeasurementSpec | None = None,
+    parallel_tol: float = PARALLEL_TOL,
+) -> tuple[ImportedRobot, MjcfChain, list[tuple[str, int]]]:
+    """Convert the chain ``base`` -> ``tip`` (body names) of an MJCF to a DH robot.
+
+    Args:
+        path: The MJCF file.
+        base: The body the robot base is (the DH chain starts at its first moving joint).
+        tip: The body at the end of the chain; its frame is the default tool.
+        tools: Tool name -> a site, else a body, rigidly attached after the last joint;
+            None or empty: one tool, named after ``tip``, at the tip body.
+        name: Robot name (default: the model's).
+        extended, compliance, measurement, parallel_tol: As for
+            :func:`calib.urdf_import.import_urdf`.
+
+    Returns:
+        The imported robot (``joint_names`` are MuJoCo's), the chain, and each tool's frame
+        (("site" | "body", id), for :func:`frame_poses`).
+
+    Raises:
+        MjcfError: unreadable file, unknown bodies, a non-serial path, unsupported joints,
+            nearly parallel axes outside ``parallel_tol``.
+    """
+    source = str(path)
+    check_parallel_tol(parallel_tol)
+    model = load_mjcf(path)
+    chain = chain_of(model, base, tip, source)
+    joints = _chain_joints(chain, source)
+    frames = [tool_frame(chain, t, f, source) for t, f in (tools or {tip: tip}).items()]
+    zero = np.zeros((1, len(chain.joints)))
+    T_tip = frame_poses(chain, [("body", chain.bodies[-1])], zero)[0, 0]
+    T_tools = frame_poses(chain, frames, zero)[0]
+    tool_frames = {t: (T_tools[k], f) for k, (t, f) in enumerate((tools or {tip: tip}).items())}
+    imported = robot_from_chain(joints, T_tip, tool_frames, name or _model_name(path), source, extended=extended,
+                                compliance=compliance, measurement=measurement, parallel_tol=parallel_tol,
+                                urdf_names=False)
+    return imported, chain, frames
+
+
+def _model_name(path) -> str:
+    """The ``<mujoco model="...">`` name, else the file's stem."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        value = ET.parse(path).getroot().get("model")
+    except (ET.ParseError, OSError):
+        value = None
+    return value or os.path.splitext(os.path.basename(str(path)))[0] or "robot"

@@ -1,0 +1,351 @@
+"""The calibrated robot written into the MJCF it was imported from (``fkcal export --format mjcf --template``).
+
+The MuJoCo counterpart of :mod:`calib.urdf_template` (docs/urdf.md, "MJCF in and out"). A
+MuJoCo user needs the own model back: its body, joint and actuator names, meshes, inertials,
+defaults, contacts, sensors and every body outside the chain. Only two kinds of pose change:
+
+* the body holding chain joint k (k = 2..h) gets ``pos``/``quat`` so that it rides on the
+  calibrated DH frame: with L_b = F_k W_b (F_k the frame joint k moves, W_b constant, both
+  rigid with link k and turning about the same line), its pose in its parent (a body riding
+  on joint k-1) is ``W_p^-1 A'_{k-1} Q_k(ref_k) W_b`` (``ref``: the joint value at which the
+  XML gives the body's pose), which is ``P W_b^-1 Q_k(ref_k)^-1 A_{k-1}^-1 A'_{k-1}
+  Q_k(ref_k) W_b`` for its old pose P: the URDF template's rule at ref = 0;
+* every site, camera and child body of the last joint's body (the flange side: tools, a
+  gripper, a wrist camera) becomes ``Delta_h P`` with ``Delta_h = W_h^-1 A'_h A_h^-1 W_h``.
+
+Joint ``pos``/``axis`` stay as written (they are constant in the body's frame), and so do
+geoms and inertials. The poses are read from MuJoCo's compiled model (its reading of euler,
+axisangle, xyaxes, zaxis, the compiler's angle and Euler settings) and written as ``pos`` and
+``quat`` with 17 significant digits, the other orientation attributes of an edited element
+removed. MuJoCo's own XML writer is not used: it keeps 6 significant digits (~1e-7 m).
+
+Compliance is not written into the template's joints: a stiffness would change the user's
+dynamics (it pulls towards ``springref``); the identified C is in a comment, as in a URDF.
+"""
+
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+
+import numpy as np
+
+from calib.frames import fmt, link_fixed_transform, quat_wxyz_of, rot_z, trans
+from calib.mjcf_import import MjcfError, _chain_joints, chain_of, frame_poses, load_mjcf
+from calib.robot import Robot
+from calib.urdf_export import comment_text
+from calib.urdf_import import PARALLEL_TOL, dh_from_axes
+from calib.urdf_template import (
+    CHECK_JOINT_VECTORS,
+    CHECK_TOL,
+    TemplateExport,
+    _chain_frames,
+    _close,
+    _compare_nominal,
+    _serialize,
+    _template_joints,
+)
+
+ORIENTATIONS = ("quat", "axisangle", "euler", "xyaxes", "zaxis")
+UNSUPPORTED_CHILDREN = ("frame", "replicate", "attach")  # their content's poses are not the compiled model's
+
+
+def _pose_of(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    T = np.eye(4)
+    R = np.empty(9)
+    mujoco.mju_quat2Mat(R, np.asarray(quat, dtype=float))
+    T[:3, :3] = R.reshape(3, 3)
+    T[:3, 3] = pos
+    return T
+
+
+def _set_pose(element, T: np.ndarray) -> None:
+    """``pos`` and ``quat`` of an MJCF element (other orientation attributes removed)."""
+    for key in ORIENTATIONS:
+        element.attrib.pop(key, None)
+    element.set("pos", fmt(T[:3, 3]))
+    element.set("quat", fmt(quat_wxyz_of(T[:3, :3])))
+
+
+def _elements(root, tag: str) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for el in root.iter(tag):
+        if el.get("name") is not None:
+            out.setdefault(el.get("name"), []).append(el)
+    return out
+
+
+def _element(by_name: dict[str, list], name: str, tag: str, source: str):
+    """The one ``<tag name=...>`` element of the template's own file.
+
+    Raises:
+        MjcfError: none (an included file's, or a name MuJoCo made), several, or one inside a
+            ``<frame>``/``<replicate>``.
+    """
+    found = by_name.get(name, [])
+    if len(found) != 1:
+        why = "is not in this file (in an <include>d one? give that file as --template)" if not found else \
+            "is named more than once"
+        raise MjcfError(f"{source}: <{tag} name={name!r}> {why}")
+    el = found[0]
+    parent = el.getparent()
+    if parent is not None and parent.tag in UNSUPPORTED_CHILDREN:
+        raise MjcfError(f"{source}: <{tag} name={name!r}> lies inside a <{parent.tag}>: the template export "
+                        "rewrites body poses relative to their parent body; move it out of the frame")
+    return el
+
+
+def _include_files(path: str) -> dict[str, bytes]:
+    """Every file ``<include>``d by ``path`` (and by those), keyed as written, for MjSpec.from_string."""
+    out: dict[str, bytes] = {}
+    todo = [path]
+    folder = os.path.dirname(os.path.abspath(path))
+    while todo:
+        try:
+            root = ET.parse(todo.pop()).getroot()
+        except (ET.ParseError, OSError):
+            continue
+        for inc in root.iter("include"):
+            name = inc.get("file")
+            if name and name not in out:
+                full = os.path.join(folder, name)
+                try:
+                    with open(full, "rb") as f:
+                        out[name] = f.read()
+                except OSError:
+                    continue
+                todo.append(full)
+    return out
+
+
+def _compile_text(text: str, template: str):
+    """The written document compiled as if it stood where the template does (meshes, includes)."""
+    import mujoco
+
+    try:
+        spec = mujoco.MjSpec.from_string(text, include=_include_files(template) or None)
+        spec.modelfiledir = os.path.dirname(os.path.abspath(template))
+        return spec.compile()
+    except (ValueError, OSError) as err:  # pragma: no cover - the template compiled; a bug of ours
+        raise MjcfError(f"{template}: the exported MJCF does not compile ({' '.join(str(err).split())}): "
+                        "not written") from None
+
+
+def calibrated_template_mjcf(
+    template: str | os.PathLike,
+    base: str,
+    tip: str,
+    robot: Robot,
+    calibrated: Robot,
+    header: list[str] | tuple[str, ...] = (),
+    *,
+    parallel_tol: float = PARALLEL_TOL,
+    seed: int = 0,
+    replaces: tuple[str, ...] = (),
+) -> TemplateExport:
+    """The template MJCF with the chain ``base`` -> ``tip`` (bodies) moved to the calibrated DH values.
+
+    Args:
+        template: The MJCF the robot file was imported from (``fkcal import-mjcf``).
+        base: The chain's base body (``--base``).
+        tip: The chain's last body (``--tip``).
+        robot: The robot file the result was calibrated from (its tools name the frames).
+        calibrated: ``robot`` with the result's values (:func:`calib.export.calibrated_robot`).
+        header: Comment lines written at the top (provenance).
+        parallel_tol: As ``import-mjcf --parallel-tol``.
+        seed: Seed of the random joint values of the FK check.
+        replaces: How the template's own comments begin that ``header`` replaces (an earlier
+            export's provenance); comments directly in ``<mujoco>`` only.
+
+    Returns:
+        The document, notes, the rewritten elements (``body:NAME``, ``site:NAME``, ...) and the
+        FK check's largest deviation. A tool that is no site or body of the flange side at
+        its pose, or is the last joint's body itself, is added as a site on that body.
+
+    Raises:
+        MjcfError: an unreadable template, a chain that is not the robot file's robot, a body
+            with two chain joints, poses inside ``<frame>``, or an exported FK that does not
+            reproduce the calibrated model.
+    """
+    import mujoco
+    from lxml import etree
+
+    source = str(template)
+    model = load_mjcf(template)
+    chain = chain_of(model, base, tip, source)
+    joints = _chain_joints(chain, source)
+    names = [cj.name for cj in joints]
+    if len(joints) != robot.n_joints:
+        raise MjcfError(f"{source}: the chain {base!r} -> {tip!r} has {len(joints)} moving joints "
+                        f"({', '.join(names)}); the robot file has {robot.n_joints}")
+    holder = [int(model.jnt_bodyid[j]) for j in chain.joints]
+    for b in set(holder):
+        if holder.count(b) > 1:
+            raise MjcfError(f"{source}: body {model.body(b).name!r} holds {holder.count(b)} joints of the chain: the "
+                            "template export moves one joint per body (give each joint a body of its own)")
+    zero = np.zeros((1, len(joints)))
+    T_tip = frame_poses(chain, [("body", chain.bodies[-1])], zero)[0, 0]
+    T0, params, _, approximated = dh_from_axes(joints, T_tip, parallel_tol, source)
+    nominal = _template_joints([cj.kind for cj in joints], params)
+    notes = _compare_nominal(robot, nominal, source, names, "mjcf")
+
+    # World (base-body) poses at q = 0 of the bodies holding the joints and of their parents.
+    F = T0 @ _chain_frames(nominal, zero)[0]  # F[k]: the frame joint k+1 moves; F[h]: frame h
+    F_cal = T0 @ _chain_frames(calibrated.joints, zero)[0]
+    parents = [int(model.body_parentid[b]) for b in holder]
+    L = frame_poses(chain, [("body", b) for b in holder + parents], zero)[0]
+    L_holder, L_parent = L[: len(holder)], L[len(holder):]
+    W = [np.linalg.solve(F[k], L_holder[k]) for k in range(len(holder))]
+
+    try:  # resolve_entities off: a model has no business pulling in other files that way
+        tree = etree.parse(source, etree.XMLParser(resolve_entities=False, remove_blank_text=False))
+    except (OSError, etree.XMLSyntaxError) as err:  # MuJoCo read it: only a race gets here
+        raise MjcfError(f"{source}: cannot read ({err})") from None
+    root = tree.getroot()
+    bodies = _elements(root, "body")
+    changed = []
+    for k in range(1, len(holder)):
+        # The parent rides on joint k (1-based: the previous joint), rigidly: W_p = F_{k-1}^-1 L_p.
+        W_p = np.linalg.solve(F[k - 1], L_parent[k])
+        # The XML pose is the body's at qpos = ref (MuJoCo's reference configuration), not at 0.
+        ref = float(model.qpos0[model.jnt_qposadr[chain.joints[k]]])
+        Q_ref = rot_z(ref) if joints[k].kind == "revolute" else trans(z=ref)
+        local = np.linalg.solve(F_cal[k - 1] @ W_p, F_cal[k] @ Q_ref @ W[k])
+        name = model.body(holder[k]).name
+        _set_pose(_element(bodies, name, "body", source), local)
+        changed.append(f"body:{name}")
+
+    last = holder[-1]
+    A_h, A_cal_h = link_fixed_transform(nominal[-1]), link_fixed_transform(calibrated.joints[-1])
+    delta = np.linalg.solve(W[-1], A_cal_h @ np.linalg.solve(A_h, W[-1]))
+    last_el = _element(bodies, model.body(last).name, "body", source)
+    stray = [c.tag for c in last_el if c.tag in UNSUPPORTED_CHILDREN]
+    if stray:
+        raise MjcfError(f"{source}: body {model.body(last).name!r} (the last joint's) has a <{stray[0]}> child: "
+                        "the template export moves what is mounted on it by the calibrated flange transform, "
+                        "which it cannot do inside a <frame>/<replicate>/<attach>")
+    flange_side = {}  # (kind, name) -> T_last_x at the template's values, for the tools
+    elements = {kind: _elements(root, kind) for kind in ("site", "camera", "body")}
+    for kind, count, body_of, pos, quat in (
+            ("site", model.nsite, model.site_bodyid, model.site_pos, model.site_quat),
+            ("camera", model.ncam, model.cam_bodyid, model.cam_pos, model.cam_quat),
+            ("body", model.nbody, model.body_parentid, model.body_pos, model.body_quat)):
+        obj = {"site": mujoco.mjtObj.mjOBJ_SITE, "camera": mujoco.mjtObj.mjOBJ_CAMERA,
+               "body": mujoco.mjtObj.mjOBJ_BODY}[kind]
+        for i in range(count):
+            if (kind == "body" and i == 0) or int(body_of[i]) != last:
+                continue
+            name = mujoco.mj_id2name(model, obj, i)
+            if not name:
+                raise MjcfError(f"{source}: a {kind} on body {model.body(last).name!r} (the last joint's) has no "
+                                "name: name it so that the template export can move it with the flange")
+            P = _pose_of(pos[i], quat[i])
+            _set_pose(_element(elements[kind], name, kind, source), delta @ P)
+            changed.append(f"{kind}:{name}")
+            flange_side[(kind, name)] = P
+    _flange_descendants(model, last, flange_side)
+
+    tool_frames: dict[str, tuple[str, str]] = {}
+    taken = {n for n in (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i) for i in range(model.nsite)) if n}
+    for tool in robot.tools:
+        wanted = np.linalg.solve(W[-1], A_h @ tool.T_flange_tool)  # T_last_tool at the template's values
+        matches = [key for key, T in flange_side.items() if key[0] != "camera" and _close(T, wanted)]
+        key = next((m for m in matches if m[1] == tool.name), matches[0] if matches else None)
+        if key is not None:
+            if key[1] != tool.name:
+                notes.append(f"tool {tool.name!r} is taken as {key[0]} {key[1]!r} (the template's frame at its pose)")
+            tool_frames[tool.name] = key
+            continue
+        name = tool.name if tool.name not in taken else _unique_site(tool.name, taken)
+        taken.add(name)
+        if _close(wanted, np.eye(4)):
+            why = f"is body {model.body(last).name!r}, the last joint's, whose frame stays on the joint axis"
+        else:
+            why = "is no site or body of the template's flange side at its pose"
+        notes.append(f"tool {tool.name!r} {why}: added as site {name!r} on {model.body(last).name!r}")
+        _append(last_el, etree.Element("site", name=name))
+        _set_pose(last_el[-1], np.linalg.solve(W[-1], A_cal_h @ tool.T_flange_tool))
+        changed.append(f"site:{name}")
+        tool_frames[tool.name] = ("site", name)
+
+    if replaces:
+        for stale in [c for c in root if isinstance(c, etree._Comment) and c.text.strip().startswith(replaces)]:
+            root.remove(stale)
+    indent = root.text if root.text and not root.text.strip() else "\n"
+    for i, line in enumerate(header):
+        comment = etree.Comment(comment_text(line))
+        comment.tail = indent
+        root.insert(i, comment)
+    text = _serialize(tree)
+    deviation = _check(text, source, base, tip, tool_frames, holder, calibrated, T0, W, seed)
+    reach = max(float(np.linalg.norm(T[:3, 3] - joints[0].point)) for T in [*L_holder, T_tip])
+    reach += max(float(np.linalg.norm(t.T_flange_tool[:3, 3])) for t in robot.tools)
+    bound = max(CHECK_TOL, 4.0 * reach * sum(approximated)), max(CHECK_TOL, 2.0 * sum(approximated))
+    if deviation[0] > bound[0] or deviation[1] > bound[1]:
+        raise MjcfError(f"{source}: the exported MJCF's FK differs from the calibrated model by {deviation[0]:.3g} m / "
+                        f"{deviation[1]:.3g} rad (expected below {bound[0]:.1g} m / {bound[1]:.1g} rad): not written")
+    return TemplateExport(text, tuple(notes), tuple(changed), deviation)
+
+
+def _flange_descendants(model, last: int, flange_side: dict) -> None:
+    """Add to ``flange_side`` the sites and bodies below its bodies that no joint moves (T_last_x)."""
+    import mujoco
+
+    todo = [(name, T) for (kind, name), T in list(flange_side.items()) if kind == "body"]
+    while todo:
+        name, T = todo.pop()
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if model.body_jntnum[b] > 0:
+            flange_side.pop(("body", name), None)  # it moves with its own joint: no tool
+            continue
+        for s in range(model.nsite):
+            if int(model.site_bodyid[s]) == b and (site := mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, s)):
+                flange_side[("site", site)] = T @ _pose_of(model.site_pos[s], model.site_quat[s])
+        for c in range(1, model.nbody):
+            if int(model.body_parentid[c]) == b and (child := mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, c)):
+                flange_side[("body", child)] = T @ _pose_of(model.body_pos[c], model.body_quat[c])
+                todo.append((child, flange_side[("body", child)]))
+
+
+def _append(parent, child) -> None:
+    """Append ``child`` to ``parent`` at its children's indentation."""
+    if len(parent):
+        child.tail = parent[-1].tail
+        parent[-1].tail = parent[-2].tail if len(parent) > 1 else parent.text
+    else:
+        child.tail = parent.tail
+    parent.append(child)
+
+
+def _unique_site(name: str, taken: set[str]) -> str:
+    n = 1
+    out = f"{name}_calibrated"
+    while out in taken:
+        n += 1
+        out = f"{name}_calibrated_{n}"
+    return out
+
+
+def _check(text: str, source: str, base: str, tip: str, tool_frames: dict[str, tuple[str, str]], holder: list[int],
+           calibrated: Robot, T0: np.ndarray, W: list[np.ndarray], seed: int) -> tuple[float, float]:
+    """Largest FK difference of the written document (MuJoCo) from the calibrated model (m, rad)."""
+    import mujoco
+
+    model = _compile_text(text, source)
+    chain = chain_of(model, base, tip, source)
+    lo, hi = calibrated.joint_limits.T
+    q = np.random.default_rng(seed).uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi),
+                                            (CHECK_JOINT_VECTORS, calibrated.n_joints))
+    obj = {"site": mujoco.mjtObj.mjOBJ_SITE, "body": mujoco.mjtObj.mjOBJ_BODY}
+    frames = [("body", b) for b in holder] + [(kind, mujoco.mj_name2id(model, obj[kind], name))
+                                              for kind, name in tool_frames.values()]
+    got = frame_poses(chain, frames, q)
+    tools = {t.name: t.T_flange_tool for t in calibrated.tools}
+    cal = _chain_frames(calibrated.joints, q)
+    want = np.concatenate([T0 @ cal[:, :-1] @ np.stack(W),
+                           T0 @ cal[:, -1:] @ np.stack([tools[t] for t in tool_frames])], axis=1)
+    position = float(np.abs(got[..., :3, 3] - want[..., :3, 3]).max())
+    rotation = float(np.abs(got[..., :3, :3] - want[..., :3, :3]).max())
+    return position, rotation

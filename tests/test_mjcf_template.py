@@ -1,0 +1,311 @@
+"""``fkcal import-mjcf`` and ``fkcal export --format mjcf --template``: an MJCF in, its calibration back into it.
+
+The reference is MuJoCo itself: the true world is an MJCF whose bodies are moved off the
+nominal one's, MuJoCo measures its tool sites, fkcal calibrates the imported robot from
+those readings, and the written template must then put its sites where the true model does.
+"""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+
+import mujoco
+import numpy as np
+import pytest
+
+from calib.mjcf_import import MjcfError, import_mjcf
+from fkcal.cli import main
+
+# A 6R arm (axes z, y, z, y, z, y) written the way MuJoCo Menagerie writes models: degrees, an Euler
+# sequence, defaults, a childclass, a joint's pos and ref, xyaxes/zaxis/axisangle orientations, a
+# wrist camera, a gripper finger with its own joint, an actuator and a comment.
+ARM = """<mujoco model="arm">
+  <!-- licence: a test model -->
+  <compiler angle="degree" eulerseq="XYZ"/>
+  <default>
+    <default class="arm">
+      <joint axis="0 1 0" range="-170 170" damping="1"/>
+      <geom type="capsule" size="0.04 0.05"/>
+    </default>
+  </default>
+  <worldbody>
+    <body name="pedestal" pos="0.3 -0.2 0.5" euler="0 0 30">
+      <geom type="box" size="0.1 0.1 0.1"/>
+      <body name="base" pos="0 0 0.1" quat="1 0 0 1" childclass="arm">
+        <body name="link1" pos="0 0 0.15">
+          <joint name="j1" axis="0 0 1"/>
+          <geom/>
+          <body name="link2" pos="0 0 0.2" {P2}>
+            <joint name="j2"/>
+            <geom/>
+            <body name="link3" pos="0 0.01 0.4" {P3}>
+              <joint name="j3" axis="0 0 1" ref="10"/>
+              <geom/>
+              <body name="link4" pos="0 0 0.35" xyaxes="0 1 0 -1 0 0" {P4}>
+                <joint name="j4" axis="1 0 0" pos="0 0 0.02"/>
+                <geom/>
+                <body name="link5" pos="0 0 0.3" {P5}>
+                  <joint name="j5" axis="0 0 1"/>
+                  <geom/>
+                  <body name="link6" pos="0 0 0.1" axisangle="0 0 1 20" {P6}>
+                    <joint name="j6" axis="1 0 0"/>
+                    <geom/>
+                    <site name="marker" pos="0.03 0 0"/>
+                    <body name="flange" pos="0 0 0.08" euler="0 0 -90" {PF}>
+                      <site name="smr_a" pos="0.06 0 0.02"/>
+                      <site name="smr_b" pos="0 0.07 0.05"/>
+                      <site name="smr_c" pos="-0.05 -0.04 0.09" zaxis="0 1 1"/>
+                      <camera name="wrist_cam" pos="0 0.05 0"/>
+                      <body name="finger" pos="0 0 0.1">
+                        <joint name="finger_joint" type="slide" range="0 0.04"/>
+                        <geom size="0.01 0.02"/>
+                        <site name="fingertip"/>
+                      </body>
+                    </body>
+                  </body>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="m1" joint="j1"/>
+  </actuator>
+</mujoco>
+"""
+NOMINAL = {k: "" for k in ("P2", "P3", "P4", "P5", "P6", "PF")}
+SITES = ("smr_a", "smr_b", "smr_c")
+
+
+def _compiled_truth(rng):
+    """The true model: ARM's bodies from link2 on moved and turned a little (MjSpec, full precision)."""
+    spec = mujoco.MjSpec.from_string(ARM.format(**NOMINAL))
+    model = spec.compile()  # its body_pos and body_quat: every orientation attribute resolved
+    for name in ("link2", "link3", "link4", "link5", "link6", "flange"):
+        body = spec.body(name)
+        b = model.body(name).id
+        quat = model.body_quat[b].copy()
+        turn = np.empty(4)
+        mujoco.mju_axisAngle2Quat(turn, _unit(rng), np.deg2rad(0.2))
+        new = np.empty(4)
+        mujoco.mju_mulQuat(new, quat, turn)
+        body.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+        body.quat = new
+        body.pos = model.body_pos[b] + rng.normal(0, 1e-3, 3)
+    return spec.compile()
+
+
+def _unit(rng) -> np.ndarray:
+    v = rng.normal(0, 1, 3)
+    return v / np.linalg.norm(v)
+
+
+def _site_poses(model, q: np.ndarray, sites, base: str | None = "base") -> np.ndarray:
+    """T_base_site (T_world_site with ``base`` None) by MuJoCo at each q (the six arm joints; the finger
+    at 0), shape (N, len(sites), 4, 4)."""
+    data = mujoco.MjData(model)
+    adr = [model.jnt_qposadr[model.joint(f"j{i}").id] for i in range(1, 7)]
+    b = model.body(base).id if base is not None else 0
+    out = np.empty((len(q), len(sites), 4, 4))
+    for n, qn in enumerate(q):
+        data.qpos[:] = 0.0
+        data.qpos[adr] = qn
+        mujoco.mj_kinematics(model, data)
+        Tb = np.eye(4)
+        Tb[:3, :3], Tb[:3, 3] = data.xmat[b].reshape(3, 3), data.xpos[b]
+        for k, s in enumerate(sites):
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = data.site_xmat[model.site(s).id].reshape(3, 3), data.site_xpos[model.site(s).id]
+            out[n, k] = np.linalg.solve(Tb, T)
+    return out
+
+
+def _measure(model, q: np.ndarray, path) -> None:
+    """A P-type CSV: the three SMR sites of ``model`` in the world frame (the device), no noise."""
+    data = mujoco.MjData(model)
+    adr = [model.jnt_qposadr[model.joint(f"j{i}").id] for i in range(1, 7)]
+    lines = ["q1,q2,q3,q4,q5,q6,tool,px,py,pz"]
+    for n, qn in enumerate(q):
+        data.qpos[:] = 0.0
+        data.qpos[adr] = qn
+        mujoco.mj_kinematics(model, data)
+        k = n % 3
+        p = data.site_xpos[model.site(SITES[k]).id]
+        lines.append(",".join([*(repr(float(v)) for v in qn), str(k), *(repr(float(v)) for v in p)]))
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    """The nominal template, its import, a calibration from the true model's readings and the export."""
+    d = tmp_path_factory.mktemp("mjcf")
+    (d / "arm.xml").write_text(ARM.format(**NOMINAL))
+    tools = [f"--tool={s}={s}" for s in SITES]
+    assert main(["import-mjcf", str(d / "arm.xml"), "--base", "base", "--tip", "flange", *tools, "--extended",
+                 "--out", str(d / "robot.toml")]) == 0
+    truth = _compiled_truth(np.random.default_rng(3))
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-2.5, 2.5, (180, 6))
+    _measure(truth, q, d / "cal.csv")
+    assert main(["calibrate", "--robot", str(d / "robot.toml"), "--data", str(d / "cal.csv"),
+                 "--out", str(d / "result.json")]) == 0
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(d / "arm.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(d / "calibrated.xml")]) == 0
+    return d, truth
+
+
+def test_the_import_is_mujoco_s_fk(tmp_path):
+    from calib.kinematics import tool_poses
+    from calib.parameters import ParameterLayout
+
+    (tmp_path / "arm.xml").write_text(ARM.format(**NOMINAL))
+    imp, _, _ = import_mjcf(tmp_path / "arm.xml", "base", "flange", {s: s for s in SITES})
+    robot = imp.robot
+    q = np.random.default_rng(0).uniform(-2.9, 2.9, (50, 6))
+    beta = ParameterLayout.for_robot(robot).nominal(robot)[: ParameterLayout.for_robot(robot).n_kin]
+    want = _site_poses(mujoco.MjModel.from_xml_path(str(tmp_path / "arm.xml")), q, SITES)
+    for k in range(3):
+        poses = tool_poses(robot, beta, q, None, np.full(len(q), k))
+        p = poses.p @ imp.T_base_frame0[:3, :3].T + imp.T_base_frame0[:3, 3]
+        assert np.abs(p - want[:, k, :3, 3]).max() < 1e-12
+        assert np.abs(imp.T_base_frame0[:3, :3] @ poses.R - want[:, k, :3, :3]).max() < 1e-12
+    assert imp.joint_names == ("j1", "j2", "j3", "j4", "j5", "j6")
+    assert robot.name == "arm"
+    assert [j.limits for j in robot.joints] == [pytest.approx((-np.deg2rad(170), np.deg2rad(170)))] * 6
+    assert all(j.urdf_joint is None for j in robot.joints)  # MuJoCo's names are not URDF names
+
+
+def test_the_written_template_puts_the_sites_where_the_true_model_has_them(calibrated):
+    d, truth = calibrated
+    exported = mujoco.MjModel.from_xml_path(str(d / "calibrated.xml"))
+    q = np.random.default_rng(5).uniform(-2.9, 2.9, (60, 6))
+    # In the device frame (MuJoCo's world): the result's T_cmm_base holds what the canonical d1 and
+    # theta1 leave to it (a base moved along and about joint 1's axis).
+    T_cmm_base = np.array(json.loads((d / "result.json").read_text())["T_cmm_base"])
+    got = T_cmm_base @ _site_poses(exported, q, SITES)
+    want = _site_poses(truth, q, SITES, base=None)
+    # Noise-free readings: what is left is the solver's tolerance (eps_f = 1e-9 on the cost).
+    assert np.abs(got[..., :3, 3] - want[..., :3, 3]).max() < 1e-8
+    assert np.abs(got[..., :3, :3] - want[..., :3, :3]).max() < 1e-8
+    nominal = _site_poses(mujoco.MjModel.from_xml_path(str(d / "arm.xml")), q, SITES, base=None)
+    assert np.abs(nominal[..., :3, 3] - want[..., :3, 3]).max() > 1e-3  # the truth is another arm
+
+
+def test_only_the_chain_s_poses_change(calibrated):
+    d, _ = calibrated
+    before, after = ET.parse(d / "arm.xml").getroot(), ET.parse(d / "calibrated.xml").getroot()
+    old, new = list(before.iter()), [el for el in after.iter() if el.tag is not ET.Comment]
+    assert [el.tag for el in old if el.tag is not ET.Comment] == [el.tag for el in new]
+    moved = set()
+    for a, b in zip([el for el in old if el.tag is not ET.Comment], new, strict=True):
+        if a.attrib != b.attrib:
+            assert {k for k in a.attrib.keys() | b.attrib.keys() if a.get(k) != b.get(k)} <= {
+                "pos", "quat", "euler", "xyaxes", "axisangle", "zaxis"}
+            moved.add(a.get("name"))
+    # Bodies of joints 2..6, and what is mounted on link 6 (its site, the flange body); not the
+    # camera, SMR sites and finger on the flange (they ride on it), nor link1, geoms, joints, actuators.
+    assert moved == {"link2", "link3", "link4", "link5", "link6", "marker", "flange"}
+    text = (d / "calibrated.xml").read_text()
+    assert "licence: a test model" in text and "Calibrated by fkcal from" in text
+
+
+def test_a_second_export_into_the_written_file_replaces_its_provenance(calibrated, tmp_path, capsys):
+    """The written file is no import's template: its flange side is not where the robot file's
+    tools say, so the tools are added as sites (and said so), at the calibrated poses."""
+    d, _ = calibrated
+    out = tmp_path / "again.xml"
+    capsys.readouterr()
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(d / "calibrated.xml"), "--base", "base", "--tip", "flange", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "taken as an earlier calibration" in err and "added as site 'smr_a_calibrated'" in err
+    assert out.read_text().count("Calibrated by fkcal from") == 1
+    q = np.random.default_rng(6).uniform(-2.9, 2.9, (30, 6))
+    first = _site_poses(mujoco.MjModel.from_xml_path(str(d / "calibrated.xml")), q, SITES)
+    again = _site_poses(mujoco.MjModel.from_xml_path(str(out)), q, [f"{s}_calibrated" for s in SITES])
+    assert np.abs(first - again).max() < 1e-9
+
+
+def _in_frame(text: str, parent: str, child_tag: str, child: str) -> str:
+    """``text`` with the ``child`` element of body ``parent`` wrapped in a <frame>."""
+    root = ET.fromstring(text)
+    holder = next(b for b in root.iter("body") if b.get("name") == parent)
+    el = next(c for c in holder if c.tag == child_tag and c.get("name") == child)
+    frame = ET.Element("frame", pos="0 0 0.01")
+    holder.insert(list(holder).index(el), frame)
+    holder.remove(el)
+    frame.append(el)
+    return ET.tostring(root, encoding="unicode")
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t.replace('<joint name="j6" axis="1 0 0"/>', "").replace(
+        '<joint name="j5" axis="0 0 1"/>', '<joint name="j5" axis="0 0 1"/><joint name="j6" axis="1 0 0"/>'),
+     "body 'link5' holds 2 joints of the chain"),
+    (lambda t: _in_frame(t, "link1", "body", "link2"), "<body name='link2'> lies inside a <frame>"),
+    (lambda t: _in_frame(t, "link6", "site", "marker"), "has a <frame> child"),
+    (lambda t: t.replace('<site name="marker" pos="0.03 0 0"/>', '<site pos="0.03 0 0"/>'), "has no name"),
+])
+def test_what_the_template_export_cannot_move_is_refused(calibrated, tmp_path, capsys, edit, message):
+    d, _ = calibrated
+    (tmp_path / "t.xml").write_text(edit(ARM.format(**NOMINAL)))
+    capsys.readouterr()
+    code = main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "out.xml")])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "out.xml").exists()
+
+
+def test_a_template_of_another_robot_is_refused(calibrated, tmp_path, capsys):
+    d, _ = calibrated
+    (tmp_path / "t.xml").write_text(ARM.format(**NOMINAL).replace('pos="0 0.01 0.4"', 'pos="0 0.01 0.6"'))
+    capsys.readouterr()
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "out.xml")]) == 2
+    assert "--template must be the MJCF the robot file was imported from (fkcal import-mjcf)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("edit, args, message", [
+    (lambda t: t, ["--base", "nowhere"], "--base 'nowhere' is not a body of this model"),
+    (lambda t: t, ["--tip", "pedestal"], "is not below --base"),
+    (lambda t: t.replace('<joint name="j3" axis="0 0 1" ref="10"/>', '<joint name="j3" type="ball" range="0 90"/>'), [],
+     "is a ball joint"),
+    (lambda t: t.replace("</actuator>", '</actuator><equality><joint joint1="j2" joint2="j3"/></equality>'), [],
+     "couples joint"),
+    (lambda t: t.replace('<joint name="finger_joint" type="slide" range="0 0.04"/>',
+                         '<joint name="finger_joint" type="slide" limited="false"/>'), ["--tip", "finger"],
+     "has no range"),
+    (lambda t: t.replace("<worldbody>", "<worldbody><nonsense/>"), [], "not a model MuJoCo compiles"),
+    (lambda t: t, ["--tool", "x=fingertip"], "not rigidly attached after the last joint"),
+    (lambda t: t, ["--tool", "x=nothing"], "'nothing' is no site or body of this model"),
+])
+def test_bad_imports_are_one_line_and_exit_2(tmp_path, capsys, edit, args, message):
+    (tmp_path / "a.xml").write_text(edit(ARM.format(**NOMINAL)))
+    argv = ["import-mjcf", str(tmp_path / "a.xml"), "--base", "base", "--tip", "flange", "--out",
+            str(tmp_path / "r.toml")]
+    for k in range(0, len(args), 2):  # override --base/--tip, add --tool
+        if args[k] in argv:
+            argv[argv.index(args[k]) + 1] = args[k + 1]
+        else:
+            argv += args[k: k + 2]
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "r.toml").exists()
+
+
+def test_a_missing_file_is_exit_2(tmp_path, capsys):
+    assert main(["import-mjcf", str(tmp_path / "none.xml"), "--base", "b", "--tip", "t", "--out",
+                 str(tmp_path / "r.toml")]) == 2
+    assert "none.xml" in capsys.readouterr().err
+    with pytest.raises(MjcfError, match="is a folder"):
+        import_mjcf(tmp_path, "b", "t")
