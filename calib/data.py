@@ -161,6 +161,15 @@ def validate(data: Measurements, robot: Robot) -> None:
         )
 
 
+def tool_column_warning(robot: Robot, data: Measurements) -> str | None:
+    """A warning when a robot with several tools has data that are all tool 0 (a missing or
+    misnamed ``tool`` column reads as tool 0 in every row), else None."""
+    if len(robot.tools) > 1 and not np.any(data.tool):
+        return (f"{data.source}: every row is tool 0 ({robot.tools[0].name}) of the robot file's {len(robot.tools)} "
+                f"tools ({', '.join(t.name for t in robot.tools)}): is its tool column missing or misnamed?")
+    return None
+
+
 def degrees_hint(q: np.ndarray, lo: float, hi: float, robot: Robot, j: int) -> str:
     """A hint for the limits message when a revolute joint's whole column, read as degrees, lies within its limits.
 

@@ -30,6 +30,7 @@ import numpy as np
 from calib.errors import ParameterError
 from calib.kinematics import ToolPoses, cross, tool_poses
 from calib.model import CalibrationModel, JacobianRows, euler_axes
+from calib.robot import MAX_ABS
 
 TOL_REDUNDANT = 1e-9
 TOL_SINGULAR = 1e-9
@@ -442,6 +443,10 @@ def _variance_bias(Jw, norms, free, suggested, bounds: dict[str, float]) -> Vari
     unknown = [n for n in bounds if n not in free]
     if unknown:
         raise ParameterError(f"bias bound for '{unknown[0]}', which is not a free parameter")
+    bad = [n for n, b in bounds.items() if not 0 <= b <= MAX_ABS]  # NaN too
+    if bad:
+        raise ParameterError(f"bias bound for '{bad[0]}': {bounds[bad[0]]!r} is not a plausible SI bound "
+                             f"(0 <= B <= {MAX_ABS:g})")
     two = [free.index(n) for n in bounds]
     one = [k for k in range(len(free)) if k not in two and free[k] not in suggested]
     d2 = norms[two]

@@ -40,7 +40,7 @@ import numpy as np
 
 from calib.chisquare import chi2_sf
 from calib.covariance import SCALED_CRB_WARNING, uncertainty, with_prior_uncertainty
-from calib.data import Measurements
+from calib.data import Measurements, tool_column_warning
 from calib.errors import DataError, InsufficientDataError, ParameterError
 from calib.identifiability import (
     TAU_ZERO,
@@ -58,7 +58,7 @@ from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout, ct_from_transform
 from calib.prior import Prior
 from calib.registration import Registration
-from calib.robot import Robot
+from calib.robot import MAX_ABS, MAX_ANGLE_RAD, Robot
 from calib.robust import RobustSolve, check_loss, effective_cost, robust_solve, robust_variance_factor
 from calib.solvers import SolveResult, SolverOptions, Status
 from calib.tilt import ParallelTilt, parallel_pairs, tilt_tests
@@ -153,8 +153,13 @@ class CalibrationOptions:
             raise ParameterError(f"unknown jacobian '{self.jacobian}'; expected one of {', '.join(JACOBIANS)}")
         if isinstance(self.fix, str) and self.fix not in ("auto", "none"):
             raise ParameterError(f"unknown fix mode '{self.fix}'; expected auto, none or a list of names")
-        if self.ct_guess is not None and np.shape(self.ct_guess) != (6,):
-            raise ParameterError("ct_guess: expected 6 numbers X,Y,Z,R1,R2,R3 [m, rad]")
+        if self.ct_guess is not None:
+            ct = np.asarray(self.ct_guess, dtype=float)
+            if ct.shape != (6,) or not np.isfinite(ct).all():
+                raise ParameterError("ct_guess: expected 6 finite numbers X,Y,Z,R1,R2,R3 [m, rad]")
+            if np.abs(ct[:3]).max() > MAX_ABS or np.abs(ct[3:]).max() > MAX_ANGLE_RAD:
+                raise ParameterError(f"ct_guess: {', '.join(f'{v:g}' for v in ct)} is not a plausible CT (|X,Y,Z| <= "
+                                     f"{MAX_ABS:g} m, |R1,R2,R3| <= 2 pi rad)")
 
 
 def check_joint_sigma(joint_sigma, robot: Robot) -> np.ndarray | None:
@@ -526,7 +531,7 @@ def _local_minimum(
 ) -> tuple[bool, float, str]:
     """The local-minimum test (module docs): (suspected, chi-square p, reason)."""
     S = solved.sol.cost
-    p = chi2_sf(S, dof) if dof > 0 else float("nan")
+    p = chi2_sf(S, dof) if dof > 0 and math.isfinite(S) else float("nan")  # a diverged solve has S = inf
     if not solved.sol.converged:
         return False, p, ""
     if dof > 0 and p < LOCAL_MINIMUM_P and S / dof > LOCAL_MINIMUM_FACTOR:
@@ -689,11 +694,8 @@ def calibrate(
             f"{data.source}{has}: the compliance parameters "
             f"{', '.join(compliant)} cannot act and are not identified (the robot file declares them)"
         )
-    if len(robot.tools) > 1 and not np.any(data.tool):
-        warnings.append(
-            f"{data.source}: every row is tool 0 ({robot.tools[0].name}) of the robot file's {len(robot.tools)} tools "
-            f"({', '.join(t.name for t in robot.tools)}): is its tool column missing or misnamed?"
-        )
+    if (tools := tool_column_warning(robot, data)) is not None:
+        warnings.append(tools)
     nominal_poses = model.poses(layout.nominal_kinematic(robot))
     validation_unit = None if validation is None else spread_warning(robot, validation)
     warnings += [u for u in (spread_warning(robot, data, nominal_poses), validation_unit) if u]

@@ -18,8 +18,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from calib.data import Measurements, validate
-from calib.errors import DataError, ParameterError
+from calib.data import Measurements, tool_column_warning, validate
+from calib.errors import DataError, InsufficientDataError, ParameterError
 from calib.frames import rpy_of
 from calib.identifiability import r_factor
 from calib.kinematics import tool_poses
@@ -32,6 +32,9 @@ from calib.rotations import matrix_from_rotvec, rotation_angle
 from calib.solvers import SolverOptions, solve
 
 REFIT_CHOICES = ("ct", "ct+tools")
+# The residual rms after re-fitting p parameters to m equations is about sqrt((m - p) / m) of the
+# model's error; below this share validate warns that the re-fit absorbs a part of it.
+REFIT_SHARE_WARNING = 0.9
 VALIDATION_FORMAT = "validation"  # JSON "format": "fkcal.validation/1"
 
 
@@ -48,6 +51,10 @@ class Validation:
         tool_shift_m: Per re-fitted tool, |change of the tool point| [m].
         tool_rotation_rad: Per re-fitted tool, angle of the rotation change [rad].
         errors_m: Position error per pose, shape (N,) [m].
+        n_equations: Independent equations of the data, N r (Table 5.3).
+        n_refitted: Parameters re-fitted to them (6 of CT, and the tools').
+        warnings: One line each: data that look incomplete for the model (a tool column, torques),
+            few equations left after the re-fit.
     """
 
     refit: str
@@ -58,6 +65,9 @@ class Validation:
     tool_shift_m: dict[str, float]
     tool_rotation_rad: dict[str, float]
     errors_m: np.ndarray
+    n_equations: int = 0
+    n_refitted: int = 6
+    warnings: tuple[str, ...] = ()
 
     def to_json(self, robot: Robot, model: str = "", data: str = "") -> dict:
         """The ``fkcal.validation/1`` payload (``"format"`` is stamped by calib.io)."""
@@ -83,6 +93,9 @@ class Validation:
                 for t in self.tools
             ],
             "position_errors_m": [float(e) for e in self.errors_m],
+            "n_equations": self.n_equations,
+            "n_refitted": self.n_refitted,
+            "warnings": list(self.warnings),
         }
 
 
@@ -161,11 +174,29 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
     Raises:
         ParameterError: an unknown ``refit``.
         RegistrationError: the data cannot fix T_cmm_base.
+        InsufficientDataError: no more equations than re-fitted parameters (every model fits
+            such data exactly).
         DataError: ``ct+tools`` and the data cannot tell a re-fitted tool frame from CT.
     """
     if refit not in REFIT_CHOICES:
         raise ParameterError(f"refit: unknown choice {refit!r}; expected one of {', '.join(REFIT_CHOICES)}")
     validate(data, robot)
+    n_eq = data.n_poses * robot.measurement.effective_dimension
+    n_tools = len(set(int(t) for t in data.tool)) if refit == "ct+tools" else 0
+    n_fit = 6 + n_tools * (3 + _tool_increment(str(robot.measurement.kind)))
+    what = "CT" if refit == "ct" else f"CT and {n_tools} tool frame{'s' if n_tools > 1 else ''}"
+    if n_eq <= n_fit:
+        raise InsufficientDataError(
+            f"{data.source}: {data.n_poses} {robot.measurement.kind} "
+            f"{'pose gives' if data.n_poses == 1 else 'poses give'} {n_eq} equations for the {n_fit} parameters "
+            f"re-fitted ({what}): any model fits them exactly, so they cannot validate one; measure at least "
+            f"{n_fit // robot.measurement.effective_dimension + 1} poses")
+    warnings = [w for w in (tool_column_warning(robot, data), _torque_warning(robot, data)) if w]
+    if np.sqrt((n_eq - n_fit) / n_eq) < REFIT_SHARE_WARNING:
+        warnings.append(
+            f"{data.source}: {n_eq} equations for {n_fit} re-fitted parameters ({what}): the re-fit absorbs part of "
+            f"the model's error, so the rms is about sqrt({n_eq - n_fit}/{n_eq}) = "
+            f"{np.sqrt((n_eq - n_fit) / n_eq):.2f} of it; measure more poses")
     beta_kin = ParameterLayout.for_robot(robot).nominal(robot)[: ParameterLayout.for_robot(robot).n_kin]
     tools = robot.tools
     shifts: dict[str, float] = {}
@@ -204,4 +235,19 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
         tools = robot.tools
     pred, _ = _predict(robot, beta_kin, data)
     errors = np.linalg.norm(data.p - pred.p, axis=1)
-    return Validation(refit, residual_metrics(pred, data), pred.T_cmm_base, tools, used, shifts, rotations, errors)
+    return Validation(refit, residual_metrics(pred, data), pred.T_cmm_base, tools, used, shifts, rotations, errors,
+                      n_eq, n_fit, tuple(warnings))
+
+
+def _torque_warning(robot: Robot, data: Measurements) -> str | None:
+    """A warning when the model's compliance would act but the data have no (or all-zero) torques."""
+    compliant = [f"C{i}" for i, j in enumerate(robot.joints, start=1) if j.compliance and j.C != 0]
+    if not compliant:
+        return None
+    if data.tau is not None and np.any(data.tau[:, [j.compliance and j.C != 0 for j in robot.joints]]):
+        return None
+    cols = f"tau1..tau{robot.n_joints}"
+    has = (f"the torque columns {cols} are zero in every row" if data.tau is not None
+           else f"has no torque columns {cols}")
+    return (f"{data.source}: {has}, but the model's {', '.join(compliant)} act on the joint torques: it is "
+            "validated as the rigid model (is a torque column missing or misnamed?)")

@@ -304,6 +304,32 @@ def test_identifiability_bad_options(problem, capsys):
     assert_bad_input(code, err, r"--bias: expected NAME=BOUND with a finite bound >= 0, got 'a2=-1'")
     code, _, err = run(base + ["--bias", "bogus=1"], capsys)
     assert_bad_input(code, err, r"'bogus'")
+    code, _, err = run(base + ["--bias", "a2=1e200"], capsys)  # printed numpy overflow warnings, then inf
+    assert_bad_input(code, err, r"--bias: 'a2=1e200' is not a plausible SI bound \(<= 1e\+06 m or rad\)")
+
+
+@pytest.mark.parametrize(("guess", "message"), [
+    ("1e150,2,3,0,0,0", r"--ct-guess: translation 1e\+150, 2, 3 m is not a plausible SI value \(\|x\| <= 1e\+06 m\)"),
+    ("0,0,0,1e300,0,0", r"--ct-guess: rotation 1e\+300, 0, 0 is not in radians \(\|x\| <= 2 pi\)$"),
+    ("0,0,0,90,0,0", r"--ct-guess: rotation 90, 0, 0 is not in radians \(\|x\| <= 2 pi\): degrees\? 1.5708,0,0 rad"),
+])
+def test_an_implausible_ct_guess_is_bad_input(problem, tmp_path, capsys, guess, message):
+    """A huge CT guess was an internal error (exit 1): chi-square tail of an infinite cost, sin of inf."""
+    code, _, err, _ = _calibrate(problem, tmp_path, capsys, "--scheme", "generic", "--ct-guess", guess)
+    assert_bad_input(code, err, message)
+
+
+def test_a_diverged_generic_solve_is_not_an_internal_error(problem):
+    """The local-minimum test took the chi-square tail of an infinite cost (ValueError)."""
+    from calib.identify import _local_minimum
+
+    class Sol:
+        cost, converged = float("inf"), False
+
+    class Solved:
+        sol = Sol()
+
+    assert _local_minimum(None, Solved(), 10, "generic")[0] is False  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------- bad input
@@ -584,3 +610,13 @@ def test_a_reader_that_goes_away_does_not_stop_the_command(problem, tmp_path):
     assert p.wait(timeout=120) == 0, err
     assert err == ""
     assert json.loads(out.read_text())["converged"] is True
+
+
+def test_the_library_refuses_an_implausible_ct_guess_too():
+    from calib.errors import ParameterError
+    from calib.identify import CalibrationOptions
+
+    with pytest.raises(ParameterError, match=r"ct_guess: 0, 0, 0, 1e\+300, 0, 0 is not a plausible CT"):
+        CalibrationOptions(scheme="generic", ct_guess=np.array([0, 0, 0, 1e300, 0, 0.0]))
+    with pytest.raises(ParameterError, match="6 finite numbers"):
+        CalibrationOptions(scheme="generic", ct_guess=np.array([0, 0, np.nan, 0, 0, 0.0]))

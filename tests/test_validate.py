@@ -130,3 +130,65 @@ def test_cli_choices_match_the_library():
     from fkcal.cli import model
 
     assert model.REFIT_CHOICES == REFIT_CHOICES and model.MATCH_CHOICES == MATCH_CHOICES
+
+
+def test_data_any_model_fits_exactly_cannot_validate(setup, tmp_path, capsys):
+    """A T pose (or two P poses) re-registers CT exactly: it reported 0.0000 mm for a model 50 mm off."""
+    d, robot, beta_kin, _ = setup
+    wrong = beta_kin.copy()
+    wrong[ParameterLayout.for_robot(robot).index["a2"]] += 0.05
+    tee = robot.with_measurement(kind="T")
+    data = second_setup(tee, wrong, MOVED, 7)
+    poses = tool_poses(tee, wrong, data.q, data.tau, data.tool)
+    axes = np.swapaxes(poses.R, 1, 2) @ MOVED[:3, :3].T  # rows: the tool x, y, z axes in {m}
+    data = replace(data, directions=axes)
+    (tmp_path / "model.toml").write_text(robot_to_toml(calibrated_robot(
+        tee, Prior(np.concatenate([beta_kin, np.zeros(6)]), (), np.zeros((0, 0)), np.eye(4), "truth"))))
+    for n, code in ((1, 2), (2, 0), (40, 0)):
+        (tmp_path / f"{n}.csv").write_text(measurements_to_csv(data.subset(slice(0, n)), tee))
+        capsys.readouterr()
+        assert main(["validate", "--model", str(tmp_path / "model.toml"), "--data", str(tmp_path / f"{n}.csv"),
+                     "--out", str(tmp_path / f"{n}.json")]) == code
+        captured = capsys.readouterr()
+        if n == 1:
+            assert "1 T pose gives 6 equations for the 6 parameters re-fitted (CT): any model fits them exactly" \
+                in captured.err and len(captured.err.strip().splitlines()) == 1
+            assert not (tmp_path / "1.json").exists()
+        elif n == 2:  # 12 equations for 6: said, with the share of the error the re-fit leaves
+            assert "12 equations for 6 re-fitted parameters (CT)" in captured.err and "= 0.71 of it" in captured.err
+            doc = json.loads((tmp_path / "2.json").read_text())
+            assert doc["n_equations"] == 12 and doc["n_refitted"] == 6 and len(doc["warnings"]) == 1
+        else:
+            assert "re-fitted parameters" not in captured.err
+            assert json.loads((tmp_path / "40.json").read_text())["residuals"]["validation"]["position_rms_m"] > 0.01
+
+
+def test_validate_says_when_the_data_look_incomplete_for_the_model(setup, tmp_path, capsys):
+    """A missing tool column (every row tool 0) and missing torques for a compliant model were silent."""
+    d, robot, beta_kin, data = setup
+    assert len(robot.tools) > 1 and np.any(data.tool)
+    model = load_robot_text((d / "calibrated.toml").read_text())
+    assert any(j.compliance and j.C != 0 for j in model.joints)
+    no_tool = replace(data, tool=np.zeros_like(data.tool))
+    no_tau = replace(data, tau=None)
+    for name, cut in (("no_tool", no_tool), ("no_tau", no_tau)):
+        text = measurements_to_csv(cut, robot)
+        if name == "no_tool":
+            header, *rows = text.splitlines()
+            k = header.split(",").index("tool")
+            text = "\n".join(",".join(c for i, c in enumerate(line.split(",")) if i != k)
+                             for line in [header, *rows]) + "\n"
+        (tmp_path / f"{name}.csv").write_text(text)
+        capsys.readouterr()
+        assert main(["validate", "--model", str(d / "calibrated.toml"), "--data", str(tmp_path / f"{name}.csv")]) == 0
+        err = capsys.readouterr().err
+        want = "is its tool column missing or misnamed?" if name == "no_tool" else "has no torque columns tau1..tau"
+        assert want in err, err
+
+
+def load_robot_text(text):
+    import tomllib
+
+    from calib.robot import robot_from_dict
+
+    return robot_from_dict(tomllib.loads(text))

@@ -13,6 +13,7 @@ from fkcal.cli.common import (
     check_outputs,
     check_parallel_tol,
     console,
+    ct_option,
     existing_file,
     floats,
     positive_float,
@@ -45,6 +46,8 @@ def bias_option(text: str | None) -> dict[str, float] | None:
     """``--bias NAME=BOUND,...`` [SI] for the variance-bias test (3.50)."""
     import numpy as np
 
+    from calib.robot import MAX_ABS
+
     if text is None:
         return None
     out = {}
@@ -56,6 +59,8 @@ def bias_option(text: str | None) -> dict[str, float] | None:
             raise UsageError(f"--bias: expected NAME=BOUND,... in SI units, got {item!r}") from None
         if not sep or not np.isfinite(out[name.strip()]) or out[name.strip()] < 0:
             raise UsageError(f"--bias: expected NAME=BOUND with a finite bound >= 0, got {item!r}")
+        if out[name.strip()] > MAX_ABS:
+            raise UsageError(f"--bias: {item!r} is not a plausible SI bound (<= {MAX_ABS:g} m or rad)")
     return out
 
 
@@ -171,7 +176,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         fix=fix_option(fix),
         prior=prior,
         free=free,
-        ct_guess=None if args.ct_guess is None else np.array(floats(args.ct_guess, 6, "--ct-guess")),
+        ct_guess=None if args.ct_guess is None else np.array(ct_option(args.ct_guess, "--ct-guess")),
         jacobian=args.jacobian,
         solver=SolverOptions(method=args.solver, damping=args.damping, eps_f=args.eps_f,
                              max_iterations=args.max_iterations),

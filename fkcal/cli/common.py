@@ -137,6 +137,27 @@ def floats(text: str, n: int, what: str) -> list[float]:
     return values
 
 
+def ct_option(text: str, what: str) -> list[float]:
+    """A CT given on the command line: ``X,Y,Z,R1,R2,R3`` [m, rad], plausible SI values.
+
+    Raises:
+        UsageError: naming the option, for a translation beyond 1e6 m (the robot file's bound)
+            or an angle beyond 2 pi (degrees?).
+    """
+    from calib.robot import MAX_ABS, MAX_ANGLE_RAD
+
+    values = floats(text, 6, what)
+    if max(abs(v) for v in values[:3]) > MAX_ABS:
+        raise UsageError(f"{what}: translation {', '.join(f'{v:g}' for v in values[:3])} m is not a plausible SI "
+                         f"value (|x| <= {MAX_ABS:g} m)")
+    if max(abs(v) for v in values[3:]) > MAX_ANGLE_RAD:
+        hint = (f": degrees? {','.join(f'{math.radians(v):.6g}' for v in values[3:])} rad"
+                if max(abs(v) for v in values[3:]) <= 360 else "")
+        raise UsageError(f"{what}: rotation {', '.join(f'{v:g}' for v in values[3:])} is not in radians (|x| <= "
+                         f"2 pi){hint}")
+    return values
+
+
 def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike | None]) -> None:
     """Refuse, before any work, an output path that is one of the command's inputs (never
     lose a user's data), that names a folder, that lies under a file (a missing parent

@@ -15,6 +15,7 @@ from fkcal.cli.common import (
     UsageError,
     check_outputs,
     console,
+    ct_option,
     floats,
     positive_int,
     seed,
@@ -99,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     if args.pool is None and args.constraints is None:
         raise DesignError("design: give --pool P.csv, --constraints design.toml, or both")
     # Command-line values first (cheap, and their errors name the option), then files.
-    ct = None if getattr(args, "ct", None) is None else np.array(floats(args.ct, 6, "--ct"))
+    ct = None if getattr(args, "ct", None) is None else np.array(ct_option(args.ct, "--ct"))
     sigma_text = getattr(args, "joint_sigma", None)
     js = None if sigma_text is None else joint_sigma_option(sigma_text, robot)
     fix = fix_option(getattr(args, "fix", "auto"))

@@ -57,9 +57,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
     robot = load_robot(args.model)
     data = load_measurements(args.data, robot)
     v = validate_model(robot, data, args.refit)
-    unit = spread_warning(robot, data)
-    if unit:
-        print(f"warning: {unit}", file=sys.stderr)
+    for warning in (*v.warnings, spread_warning(robot, data)):
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
     print(f"model {args.model} on {args.data} (measurement {robot.measurement.kind}), re-fitted: {args.refit}",
           file=out)
     print("validation " + _residual_line(v.metrics), file=out)
