@@ -27,6 +27,7 @@ from calib.urdf_import import (
     ImportedRobot,
     UrdfError,
     check_parallel_tol,
+    check_travel,
     robot_from_chain,
 )
 
@@ -243,6 +244,7 @@ def _chain_joints(chain: MjcfChain, source: str) -> list[ChainJoint]:
                 raise MjcfError(f"{source}: joint {name!r}: range {limits[0]:g} {limits[1]:g} must be finite and "
                                 "ordered (lower < upper)")
             continuous = False
+            check_travel("revolute" if hinge else "prismatic", limits, f"{source}: joint {name!r}: range")
         elif hinge:
             limits, continuous = CONTINUOUS_LIMITS, True
         else:

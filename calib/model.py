@@ -333,7 +333,7 @@ class CalibrationModel:
         b = poses.p - p_b_mean
         if self.nd:
             b = np.concatenate([b, self._axes(poses.R).reshape(-1, 3)])
-        return register_moment(self._a_weighted.T @ b, self._p_m_mean, p_b_mean, self.data.n_poses)
+        return register_moment(self._a_weighted.T @ b, self._p_m_mean, p_b_mean, self.data.n_poses, self.nd)
 
     def reduced_residual(self, beta_kin: np.ndarray) -> np.ndarray:
         """Whitened residual of the nested scheme (5.43), shape (m,)."""

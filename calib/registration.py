@@ -83,10 +83,11 @@ def register(
     if u_m is not None and u_m.shape[1] > 0:
         assert u_b is not None  # the model's axes come with the measured ones
         M = M + u_m.reshape(-1, 3).T @ u_b.reshape(-1, 3) / sigma_z**2  # (5.40), (5.41)
-    return register_moment(M, p_m_mean, p_b_mean, p_m.shape[0])
+    return register_moment(M, p_m_mean, p_b_mean, p_m.shape[0], 0 if u_m is None else u_m.shape[1])
 
 
-def register_moment(M: np.ndarray, p_m_mean: np.ndarray, p_b_mean: np.ndarray, n_points: int) -> Registration:
+def register_moment(M: np.ndarray, p_m_mean: np.ndarray, p_b_mean: np.ndarray, n_points: int,
+                    n_directions: int = 0) -> Registration:
     """Registration from the weighted moment matrix M = sum_i w_i a_i b_i^T.
 
     The Wahba cost depends on the data only through M, so the optimal rotation comes
@@ -97,6 +98,7 @@ def register_moment(M: np.ndarray, p_m_mean: np.ndarray, p_b_mean: np.ndarray, n
         p_m_mean: Centroid of the measured points in {m}, shape (3,) [m].
         p_b_mean: Centroid of the model points in {b}, shape (3,) [m].
         n_points: Number of points (for the error message).
+        n_directions: Directions per point (0: P data; for the error message).
 
     Returns:
         The registration.
@@ -114,9 +116,15 @@ def register_moment(M: np.ndarray, p_m_mean: np.ndarray, p_b_mean: np.ndarray, n
     trace = s[0] + s[1] + s[2]
     eig_min = s[1] + s[2]
     if not (trace > 0 and eig_min > DEGENERACY_TOLERANCE * trace):
+        if n_directions == 0:
+            raise RegistrationError(
+                f"registration impossible: the {n_points} points are collinear (or coincide) and no directions fix "
+                "the rotation about their line; measure non-collinear points or use a PZ/T device"
+            )
         raise RegistrationError(
-            f"registration impossible: the {n_points} points are collinear (or coincide) and no directions fix "
-            "the rotation about their line; measure non-collinear points or use a PZ/T device"
+            f"registration impossible: the {n_points} point{'s are' if n_points > 1 else ' is'} collinear (or "
+            "coincide) and the measured tool axes leave a rotation free (one pose with one axis, or axes along the "
+            "points' line); measure more poses, with the tool turned and the points off one line"
         )
     T = np.eye(4)
     T[:3, :3] = R

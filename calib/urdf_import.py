@@ -34,7 +34,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.errors import CalibError
-from calib.robot import MAX_ABS, Joint, MeasurementSpec, Robot, Tool, is_urdf_name, transform_from_xyz_rpy
+from calib.robot import (
+    MAX_ABS,
+    MAX_TRAVEL_RAD,
+    Joint,
+    MeasurementSpec,
+    Robot,
+    Tool,
+    is_urdf_name,
+    transform_from_xyz_rpy,
+)
 from calib.rotations import rpy_from_matrix
 
 PARALLEL_TOL = 1e-9  # |z_{i-1} x z_i| below this: parallel axes [-]
@@ -122,6 +131,7 @@ def _load(path):
     if not root.get("name"):
         raise UrdfError(f"{path}: the root element <robot> has no name attribute (urdfdom and yourdfpy require it)")
     _check_joint_vectors(root, str(path))
+    _check_declared_links(root, str(path))
     try:
         return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
                                   build_collision_scene_graph=False, load_collision_meshes=False)
@@ -141,6 +151,10 @@ def _check_joint_vectors(root: ET.Element, source: str) -> None:
         UrdfError: naming the joint and the attribute.
     """
     for joint in root.findall("joint"):
+        axis = joint.find("axis")
+        if axis is not None and axis.get("xyz") is None and joint.get("type") not in ("fixed", "floating"):
+            raise UrdfError(f"{source}: joint {joint.get('name')!r}: <axis> has no xyz; urdfdom (ROS, pinocchio) "
+                            "reads it as a zero axis, yourdfpy as 1 0 0: write the axis (xyz=\"...\")")
         for tag, attr in (("origin", "xyz"), ("origin", "rpy"), ("axis", "xyz")):
             el = joint.find(tag)
             value = None if el is None else el.get(attr)
@@ -153,6 +167,25 @@ def _check_joint_vectors(root: ET.Element, source: str) -> None:
             if not ok:
                 raise UrdfError(f"{source}: joint {joint.get('name')!r}: <{tag} {attr}> must be three numbers "
                                 f"separated by spaces, got {value!r}")
+
+
+def _check_declared_links(root: ET.Element, source: str) -> None:
+    """Every joint's parent and child is a declared ``<link>`` (urdfdom refuses the file otherwise,
+    and yourdfpy's scene graph fails on it).
+
+    Raises:
+        UrdfError: naming the joint and the link.
+    """
+    links = {link.get("name") for link in root.findall("link")}
+    for joint in root.findall("joint"):
+        for tag in ("parent", "child"):
+            el = joint.find(tag)
+            name = None if el is None else el.get("link")
+            if name is None:
+                raise UrdfError(f"{source}: joint {joint.get('name')!r} has no <{tag} link=\"...\">")
+            if name not in links:
+                raise UrdfError(f"{source}: joint {joint.get('name')!r}: its {tag} link {name!r} has no <link "
+                                f"name={name!r}> element (urdfdom refuses such a file)")
 
 
 def _parent_joints(urdf, source: str) -> dict:
@@ -242,9 +275,22 @@ def _walk(joints, source: str) -> tuple[np.ndarray, list[ChainJoint]]:
                 raise UrdfError(f"{source}: joint {j.name!r}: lower limit {limits[0]} must be below upper {limits[1]} "
                                 "(a placeholder? give the joint's travel in the URDF's <limit>, or make it continuous)")
         kind = "prismatic" if j.type == "prismatic" else "revolute"
+        check_travel(kind, limits, f"{source}: joint {j.name!r}: <limit lower upper>")
         moving.append(ChainJoint(j.name, kind, F[:3, 3].copy(), axis / np.linalg.norm(axis), limits, continuous,
                                  *_rate_limits(j, source)))
     return F, moving
+
+
+def check_travel(kind: str, limits: tuple[float, float], where: str) -> None:
+    """A revolute joint's limits within the robot file's +-4 pi rad (else a degrees mistake).
+
+    Raises:
+        UrdfError: ``where`` and the limits in degrees' reading.
+    """
+    lo, hi = limits
+    if kind == "revolute" and max(abs(lo), abs(hi)) > MAX_TRAVEL_RAD:
+        raise UrdfError(f"{where} {lo:g}, {hi:g} reaches beyond +-4 pi rad (two turns each way): degrees? "
+                        f"{math.radians(lo):.3g}, {math.radians(hi):.3g} rad")
 
 
 def _rate_limits(joint, source: str) -> tuple[float | None, float | None]:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 
@@ -341,13 +342,17 @@ def calibrated_template_urdf(
 
 def _serialize(tree) -> str:
     """The document as UTF-8 text, one line per node before and after the root (lxml keeps those
-    comments and processing instructions, not the line breaks between them)."""
+    comments and processing instructions, not the line breaks between them), with the DOCTYPE's
+    internal subset (the template's entities: the body keeps its ``&name;`` references)."""
     from lxml import etree
 
     root = tree.getroot()
     before = [etree.tostring(n, encoding="unicode") for n in reversed(list(root.itersiblings(preceding=True)))]
     after = [etree.tostring(n, encoding="unicode") for n in root.itersiblings()]
     doctype = [tree.docinfo.doctype] if tree.docinfo.doctype else []
+    if doctype and tree.docinfo.internalDTD is not None:  # entity declarations the body still refers to
+        subset = re.search(r"<!DOCTYPE[^\[>]*\[.*?\]\s*>", etree.tostring(tree, encoding="unicode"), re.S)
+        doctype = [subset.group()] if subset else doctype
     body = etree.tostring(root, encoding="unicode", with_tail=False)
     return "\n".join(['<?xml version="1.0" encoding="UTF-8"?>', *doctype, *before, body, *after]) + "\n"
 

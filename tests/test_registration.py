@@ -88,3 +88,12 @@ def test_collinear_points_with_directions_register(rng):
     u_b = Rotation.random(8, random_state=rng).as_matrix()[:, None, :, 2]
     reg = register(p_b @ T[:3, :3].T + T[:3, 3], p_b, u_b @ T[:3, :3].T, u_b, 2e-5, 5e-4)
     np.testing.assert_allclose(reg.T_cmm_base, T, atol=1e-10)
+
+
+def test_one_pose_with_one_axis_is_not_told_to_use_a_pz_device():
+    """It was: "... no directions fix the rotation ...; use a PZ/T device", to PZ data."""
+    p = np.array([[0.1, 0.2, 0.3]])
+    u = np.array([[[0.0, 0.0, 1.0]]])
+    with pytest.raises(RegistrationError, match="the measured tool axes leave a rotation free") as err:
+        register(p, p, u, u)
+    assert "PZ/T device" not in str(err.value)

@@ -344,3 +344,26 @@ def test_a_tool_on_the_last_axis_is_named_a_symmetry_not_a_lack_of_poses(tmp_pat
     causes = [g["cause"] for g in doc["dependent"] if set(g["fixed"]) <= set(doc["structural_fixed"])]
     assert causes and not [c for c in causes if "spread the poses" in c], doc["dependent"]
     assert any("a symmetry of the nominal geometry" in c for c in causes), causes
+
+
+def test_a_joint_to_an_undeclared_link_is_refused(tmp_path, capsys):
+    """A child link with no <link> element passed the import's parse and failed in yourdfpy's scene
+    graph at the FK check: an internal error (exit 1)."""
+    text = _urdf([*ARM, _joint("cam_joint", "fixed", "l1", "camera")], ARM_LINKS)
+    assert _import(tmp_path, text) == 2
+    _one_line_error(capsys, "joint 'cam_joint': its child link 'camera' has no <link name='camera'> element")
+
+
+def test_an_axis_without_xyz_is_refused(tmp_path, capsys):
+    """<axis/> was imported as yourdfpy's 1 0 0; urdfdom (ROS, pinocchio) reads a zero axis."""
+    text = _urdf(ARM, ARM_LINKS).replace('<axis xyz="0 1 0"/>', "<axis/>", 1)
+    assert _import(tmp_path, text) == 2
+    _one_line_error(capsys, "joint 'j2': <axis> has no xyz; urdfdom (ROS, pinocchio) reads it as a zero axis")
+
+
+def test_limits_in_degrees_name_the_urdf_joint(tmp_path, capsys):
+    """They were reported as the output robot.toml's joint[0].limits."""
+    text = _urdf(ARM, ARM_LINKS).replace('lower="-3.0" upper="3.0"', 'lower="-20" upper="20"', 1)
+    assert _import(tmp_path, text) == 2
+    err = _one_line_error(capsys, "r.urdf: joint 'j1': <limit lower upper> -20, 20 reaches beyond +-4 pi rad")
+    assert "r.toml" not in err

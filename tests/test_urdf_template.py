@@ -334,3 +334,23 @@ def test_a_template_an_earlier_export_wrote_gets_one_provenance(ur, tmp_path):
     text = (tmp_path / "cal.urdf").read_text()
     assert text.count("Calibrated by fkcal from") == 1 and text.count("T_cmm_base = ") == 1
     assert f"Calibrated by fkcal from {tmp_path / 'result.json'}" in text
+
+
+def test_a_template_s_entity_declarations_are_written_back(ur, capsys):
+    """The DOCTYPE's internal subset was dropped while the body kept its &name; references: the written
+    file was not well-formed and the FK check failed with an internal error (exit 1)."""
+    text = UR_ROS.replace('<?xml version="1.0"?>', "").lstrip()
+    text = ('<?xml version="1.0"?>\n<!DOCTYPE robot [\n  <!ENTITY pkg "package://ur">\n]>\n'
+            + text.replace("package://ur", "&pkg;"))
+    assert "&pkg;" in text
+    (ur / "entities.urdf").write_text(text)
+    capsys.readouterr()
+    assert export(ur, ur / "entities.urdf", "base_link", "tool0", out="entities_cal.urdf") == 0
+    written = (ur / "entities_cal.urdf").read_text()
+    assert '<!ENTITY pkg "package://ur">' in written and "&pkg;" in written
+    ET.fromstring(written.split("\n", 1)[1].encode())  # well-formed, entities declared
+    q = random_joints(load_robot(ur / "robot.toml"), 20, 8)
+    expanded = written.replace("&pkg;", "package://ur")
+    assert export(ur, ur / "ur.urdf", "base_link", "tool0", out="plain_cal.urdf") == 0
+    assert_same_fk(pinocchio_fk(expanded.split("]>", 1)[1], ["tool0", "camera"], q, base="base_link"),
+                   pinocchio_fk((ur / "plain_cal.urdf").read_text(), ["tool0", "camera"], q, base="base_link"))

@@ -165,7 +165,7 @@ def _import_chain(args: argparse.Namespace, source_format: str) -> int:
     # URDF/MJCF names and paths may hold control characters (a newline would end the comment): escaped
     header = [re.sub(r"[\x00-\x1f\x7f]", lambda m: f"\\x{ord(m.group()):02x}", line) for line in header]
     text = "\n".join(header) + robot_to_toml(imp.robot)
-    robot = robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
+    robot = robot_from_dict(tomllib.loads(text), source=f"the robot file of {source}")  # what we write reads back
     # The check: FK of the written robot file against the source's own FK (yourdfpy, MuJoCo).
     rng = np.random.default_rng(0)
     lo, hi = robot.joint_limits.T
