@@ -242,7 +242,12 @@ def calibrated_template_mjcf(
                 raise MjcfError(f"{source}: a {kind} on body {model.body(last).name!r} (the last joint's) has no "
                                 "name: name it so that the template export can move it with the flange")
             P = _pose_of(pos[i], quat[i])
-            _set_pose(_element(elements[kind], name, kind, source), delta @ P)
+            el = _element(elements[kind], name, kind, source)
+            if el.get("fromto") is not None:  # a site given by two points: both move
+                ends = np.array([float(v) for v in el.get("fromto").split()]).reshape(2, 3)
+                el.set("fromto", fmt((ends @ delta[:3, :3].T + delta[:3, 3]).ravel()))
+            else:
+                _set_pose(el, delta @ P)
             changed.append(f"{kind}:{name}")
             flange_side[(kind, name)] = P
     _flange_descendants(model, last, flange_side)

@@ -52,6 +52,7 @@ ARM = """<mujoco model="arm">
                     <joint name="j6" axis="1 0 0"/>
                     <geom/>
                     <site name="marker" pos="0.03 0 0"/>
+                    <site name="rod" type="capsule" size="0.005" fromto="0 0 0.01 0.02 0.01 0.05"/>
                     <body name="flange" pos="0 0 0.08" euler="0 0 -90" {PF}>
                       <site name="smr_a" pos="0.06 0 0.02"/>
                       <site name="smr_b" pos="0 0.07 0.05"/>
@@ -205,13 +206,20 @@ def test_only_the_chain_s_poses_change(calibrated):
     for a, b in zip([el for el in old if el.tag is not ET.Comment], new, strict=True):
         if a.attrib != b.attrib:
             assert {k for k in a.attrib.keys() | b.attrib.keys() if a.get(k) != b.get(k)} <= {
-                "pos", "quat", "euler", "xyaxes", "axisangle", "zaxis"}
+                "pos", "quat", "euler", "xyaxes", "axisangle", "zaxis", "fromto"}
             moved.add(a.get("name"))
     # Bodies of joints 2..6, and what is mounted on link 6 (its site, the flange body); not the
     # camera, SMR sites and finger on the flange (they ride on it), nor link1, geoms, joints, actuators.
-    assert moved == {"link2", "link3", "link4", "link5", "link6", "marker", "flange"}
+    assert moved == {"link2", "link3", "link4", "link5", "link6", "marker", "rod", "flange"}
     text = (d / "calibrated.xml").read_text()
     assert "licence: a test model" in text and "Calibrated by fkcal from" in text
+    # What is mounted on link 6 moved as one: the fromto site keeps its pose relative to an SMR site.
+    q = np.random.default_rng(8).uniform(-2, 2, (3, 6))
+    before, after = (_site_poses(mujoco.MjModel.from_xml_path(str(d / f)), q, ["rod", "smr_a"])
+                     for f in ("arm.xml", "calibrated.xml"))
+    # (Its point and its axis: MuJoCo picks the frame about a fromto segment itself.)
+    rod_before, rod_after = np.linalg.solve(before[:, 1], before[:, 0]), np.linalg.solve(after[:, 1], after[:, 0])
+    assert np.abs(rod_before[:, :3, 2:] - rod_after[:, :3, 2:]).max() < 1e-12
 
 
 def test_a_second_export_into_the_written_file_replaces_its_provenance(calibrated, tmp_path, capsys):
