@@ -56,7 +56,8 @@ class MjcfChain:
 
 
 def load_mjcf(path: str | os.PathLike):
-    """The compiled model of an MJCF file (includes, meshes and defaults resolved by MuJoCo).
+    """The compiled model of an MJCF file (includes, meshes and defaults resolved by MuJoCo), with
+    every body as written (the compiler's ``fusestatic`` off: fusing changes no pose).
 
     Raises:
         MjcfError: a missing or unreadable file, or one MuJoCo does not compile (its message).
@@ -69,7 +70,9 @@ def load_mjcf(path: str | os.PathLike):
     if os.path.isdir(source):
         raise MjcfError(f"{source}: is a folder; expected an MJCF file")
     try:
-        return mujoco.MjModel.from_xml_path(source)
+        spec = mujoco.MjSpec.from_file(source)
+        spec.compiler.fusestatic = False  # every body as written: a fused one would vanish or move its children
+        return spec.compile()
     except (ValueError, OSError) as err:
         raise MjcfError(f"{source}: not a model MuJoCo compiles ({' '.join(str(err).split())})") from None
 
@@ -173,7 +176,7 @@ def frame_poses(chain: MjcfChain, frames: list[tuple[str, int]], q: np.ndarray) 
 
     Args:
         chain: The chain (:func:`chain_of`).
-        frames: ("body" | "site", id) of the frames wanted.
+        frames: ("body" | "site" | "camera", id) of the frames wanted.
         q: The chain's joint values, shape (N, h) [rad or m]; every other joint at ``qpos0``.
 
     Returns:
@@ -191,8 +194,12 @@ def frame_poses(chain: MjcfChain, frames: list[tuple[str, int]], q: np.ndarray) 
         mujoco.mj_kinematics(model, data)
         T_base_world = np.linalg.inv(_pose(data.xpos[chain.base], data.xmat[chain.base]))
         for n, (kind, i) in enumerate(frames):
-            T = (_pose(data.site_xpos[i], data.site_xmat[i]) if kind == "site"
-                 else _pose(data.xpos[i], data.xmat[i]))
+            if kind == "site":
+                T = _pose(data.site_xpos[i], data.site_xmat[i])
+            elif kind == "camera":
+                T = _pose(data.cam_xpos[i], data.cam_xmat[i])
+            else:
+                T = _pose(data.xpos[i], data.xmat[i])
             out[k, n] = T_base_world @ T
     return out
 

@@ -48,6 +48,7 @@ from calib.urdf_template import (
 
 ORIENTATIONS = ("quat", "axisangle", "euler", "xyaxes", "zaxis")
 UNSUPPORTED_CHILDREN = ("frame", "replicate", "attach")  # their content's poses are not the compiled model's
+MOUNTED = ("site", "camera", "body", "frame", "replicate", "attach", "light")  # what rides on the flange side
 
 
 def _pose_of(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
@@ -127,6 +128,7 @@ def _compile_text(text: str, template: str):
     try:
         spec = mujoco.MjSpec.from_string(text, include=_include_files(template) or None)
         spec.modelfiledir = os.path.dirname(os.path.abspath(template))
+        spec.compiler.fusestatic = False  # as load_mjcf: the bodies as written
         return spec.compile()
     except (ValueError, OSError) as err:  # pragma: no cover - the template compiled; a bug of ours
         raise MjcfError(f"{template}: the exported MJCF does not compile ({' '.join(str(err).split())}): "
@@ -221,13 +223,15 @@ def calibrated_template_mjcf(
     A_h, A_cal_h = link_fixed_transform(nominal[-1]), link_fixed_transform(calibrated.joints[-1])
     delta = np.linalg.solve(W[-1], A_cal_h @ np.linalg.solve(A_h, W[-1]))
     last_el = _element(bodies, model.body(last).name, "body", source)
-    stray = [c.tag for c in last_el if c.tag in UNSUPPORTED_CHILDREN]
+    stray = [c.tag for c in last_el if c.tag in UNSUPPORTED_CHILDREN
+             and any(d.tag in MOUNTED for d in c.iter() if d is not c)]  # a frame of geoms is the link's
     if stray:
-        raise MjcfError(f"{source}: body {model.body(last).name!r} (the last joint's) has a <{stray[0]}> child: "
-                        "the template export moves what is mounted on it by the calibrated flange transform, "
-                        "which it cannot do inside a <frame>/<replicate>/<attach>")
+        raise MjcfError(f"{source}: body {model.body(last).name!r} (the last joint's) has a <{stray[0]}> child "
+                        "holding sites, cameras or bodies: the template export moves what is mounted on it by the "
+                        "calibrated flange transform, which it cannot do inside a <frame>/<replicate>/<attach>")
     flange_side = {}  # (kind, name) -> T_last_x at the template's values, for the tools
     elements = {kind: _elements(root, kind) for kind in ("site", "camera", "body")}
+    mounted: dict[tuple[str, str], np.ndarray] = {}  # what was moved with the flange: T_last_x written
     for kind, count, body_of, pos, quat in (
             ("site", model.nsite, model.site_bodyid, model.site_pos, model.site_quat),
             ("camera", model.ncam, model.cam_bodyid, model.cam_pos, model.cam_quat),
@@ -246,8 +250,9 @@ def calibrated_template_mjcf(
             if el.get("fromto") is not None:  # a site given by two points: both move
                 ends = np.array([float(v) for v in el.get("fromto").split()]).reshape(2, 3)
                 el.set("fromto", fmt((ends @ delta[:3, :3].T + delta[:3, 3]).ravel()))
-            else:
+            else:  # (MuJoCo picks a fromto site's frame about its segment: only these are checked)
                 _set_pose(el, delta @ P)
+                mounted[(kind, name)] = delta @ P
             changed.append(f"{kind}:{name}")
             flange_side[(kind, name)] = P
     _flange_descendants(model, last, flange_side)
@@ -284,7 +289,7 @@ def calibrated_template_mjcf(
         comment.tail = indent
         root.insert(i, comment)
     text = _serialize(tree)
-    deviation = _check(text, source, base, tip, tool_frames, holder, calibrated, T0, W, seed)
+    deviation = _check(text, source, base, tip, tool_frames, mounted, holder, calibrated, T0, W, seed)
     reach = max(float(np.linalg.norm(T[:3, 3] - joints[0].point)) for T in [*L_holder, T_tip])
     reach += max(float(np.linalg.norm(t.T_flange_tool[:3, 3])) for t in robot.tools)
     bound = max(CHECK_TOL, 4.0 * reach * sum(approximated)), max(CHECK_TOL, 2.0 * sum(approximated))
@@ -333,9 +338,11 @@ def _unique_site(name: str, taken: set[str]) -> str:
     return out
 
 
-def _check(text: str, source: str, base: str, tip: str, tool_frames: dict[str, tuple[str, str]], holder: list[int],
-           calibrated: Robot, T0: np.ndarray, W: list[np.ndarray], seed: int) -> tuple[float, float]:
-    """Largest FK difference of the written document (MuJoCo) from the calibrated model (m, rad)."""
+def _check(text: str, source: str, base: str, tip: str, tool_frames: dict[str, tuple[str, str]],
+           mounted: dict[tuple[str, str], np.ndarray], holder: list[int], calibrated: Robot, T0: np.ndarray,
+           W: list[np.ndarray], seed: int) -> tuple[float, float]:
+    """Largest FK difference of the written document (MuJoCo) from the calibrated model (m, rad), at the
+    bodies holding the joints, the tools and what was moved with the flange (``mounted``: T_last_x)."""
     import mujoco
 
     model = _compile_text(text, source)
@@ -343,14 +350,16 @@ def _check(text: str, source: str, base: str, tip: str, tool_frames: dict[str, t
     lo, hi = calibrated.joint_limits.T
     q = np.random.default_rng(seed).uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi),
                                             (CHECK_JOINT_VECTORS, calibrated.n_joints))
-    obj = {"site": mujoco.mjtObj.mjOBJ_SITE, "body": mujoco.mjtObj.mjOBJ_BODY}
-    frames = [("body", b) for b in holder] + [(kind, mujoco.mj_name2id(model, obj[kind], name))
-                                              for kind, name in tool_frames.values()]
+    obj = {"site": mujoco.mjtObj.mjOBJ_SITE, "body": mujoco.mjtObj.mjOBJ_BODY, "camera": mujoco.mjtObj.mjOBJ_CAMERA}
+    named = [*tool_frames.values(), *mounted]
+    frames = [("body", b) for b in holder] + [(kind, mujoco.mj_name2id(model, obj[kind], name)) for kind, name in named]
     got = frame_poses(chain, frames, q)
     tools = {t.name: t.T_flange_tool for t in calibrated.tools}
     cal = _chain_frames(calibrated.joints, q)
-    want = np.concatenate([T0 @ cal[:, :-1] @ np.stack(W),
-                           T0 @ cal[:, -1:] @ np.stack([tools[t] for t in tool_frames])], axis=1)
+    parts = [T0 @ cal[:, :-1] @ np.stack(W), T0 @ cal[:, -1:] @ np.stack([tools[t] for t in tool_frames])]
+    if mounted:
+        parts.append(T0 @ cal[:, -2:-1] @ W[-1] @ np.stack(list(mounted.values())))
+    want = np.concatenate(parts, axis=1)
     position = float(np.abs(got[..., :3, 3] - want[..., :3, 3]).max())
     rotation = float(np.abs(got[..., :3, :3] - want[..., :3, :3]).max())
     return position, rotation

@@ -317,3 +317,31 @@ def test_a_missing_file_is_exit_2(tmp_path, capsys):
     assert "none.xml" in capsys.readouterr().err
     with pytest.raises(MjcfError, match="is a folder"):
         import_mjcf(tmp_path, "b", "t")
+
+
+@pytest.mark.parametrize("edit", [
+    # MuJoCo fuses the jointless body 'mount' into link6: its site's compiled pose is link6's, not mount's.
+    lambda t: t.replace('<compiler angle="degree" eulerseq="XYZ"/>',
+                        '<compiler angle="degree" eulerseq="XYZ" fusestatic="true"/>').replace(
+        '<site name="marker" pos="0.03 0 0"/>',
+        '<site name="marker" pos="0.03 0 0"/><body name="mount" pos="0.01 0.02 0.03" euler="10 0 0">'
+        '<site name="mounted" pos="0.01 0 0.02"/></body>'),
+    # A frame of geoms on the last joint's body is the link's shape: nothing in it is mounted.
+    lambda t: t.replace('<site name="marker" pos="0.03 0 0"/>',
+                        '<site name="marker" pos="0.03 0 0"/><frame euler="0 0 20"><geom size="0.01 0.01"/></frame>'),
+])
+def test_a_fused_mount_and_a_frame_of_geoms_keep_what_rides_on_the_flange(calibrated, tmp_path, edit):
+    """fusestatic wrote a mounted site 5 cm off (its compiled parent is not its XML parent); a frame
+    holding only geoms was refused."""
+    d, _ = calibrated
+    (tmp_path / "t.xml").write_text(edit(ARM.format(**NOMINAL)))
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "out.xml")]) == 0
+    q = np.random.default_rng(9).uniform(-2, 2, (5, 6))
+    sites = ["marker", "smr_a"] + (["mounted"] if "mounted" in (tmp_path / "t.xml").read_text() else [])
+    before = _site_poses(mujoco.MjModel.from_xml_path(str(tmp_path / "t.xml")), q, sites, base=None)
+    after = _site_poses(mujoco.MjModel.from_xml_path(str(tmp_path / "out.xml")), q, sites, base=None)
+    for k in (0, 2)[: len(sites) - 1]:  # each mounted site, seen from an SMR site: rigid on the flange
+        assert np.abs(np.linalg.solve(before[:, 1], before[:, k]) - np.linalg.solve(after[:, 1], after[:, k])).max() \
+            < 1e-12
