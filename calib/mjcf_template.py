@@ -33,17 +33,17 @@ import numpy as np
 from calib.frames import fmt, link_fixed_transform, quat_wxyz_of, rot_z, trans
 from calib.mjcf_import import MjcfError, _chain_joints, chain_of, frame_poses, load_mjcf
 from calib.robot import Robot
-from calib.urdf_export import comment_text
-from calib.urdf_import import PARALLEL_TOL, dh_from_axes
+from calib.urdf_import import PARALLEL_TOL, UrdfError, dh_from_axes
 from calib.urdf_template import (
     CHECK_JOINT_VECTORS,
-    CHECK_TOL,
     TemplateExport,
     _chain_frames,
     _close,
     _compare_nominal,
     _serialize,
     _template_joints,
+    check_deviation,
+    put_header,
 )
 
 ORIENTATIONS = ("quat", "axisangle", "euler", "xyaxes", "zaxis")
@@ -280,22 +280,14 @@ def calibrated_template_mjcf(
         changed.append(f"site:{name}")
         tool_frames[tool.name] = ("site", name)
 
-    if replaces:
-        for stale in [c for c in root if isinstance(c, etree._Comment) and c.text.strip().startswith(replaces)]:
-            root.remove(stale)
-    indent = root.text if root.text and not root.text.strip() else "\n"
-    for i, line in enumerate(header):
-        comment = etree.Comment(comment_text(line))
-        comment.tail = indent
-        root.insert(i, comment)
+    put_header(root, header, replaces)
     text = _serialize(tree)
     deviation = _check(text, source, base, tip, tool_frames, mounted, holder, calibrated, T0, W, seed)
     reach = max(float(np.linalg.norm(T[:3, 3] - joints[0].point)) for T in [*L_holder, T_tip])
-    reach += max(float(np.linalg.norm(t.T_flange_tool[:3, 3])) for t in robot.tools)
-    bound = max(CHECK_TOL, 4.0 * reach * sum(approximated)), max(CHECK_TOL, 2.0 * sum(approximated))
-    if deviation[0] > bound[0] or deviation[1] > bound[1]:
-        raise MjcfError(f"{source}: the exported MJCF's FK differs from the calibrated model by {deviation[0]:.3g} m / "
-                        f"{deviation[1]:.3g} rad (expected below {bound[0]:.1g} m / {bound[1]:.1g} rad): not written")
+    try:
+        check_deviation(deviation, reach, robot, approximated, source, "MJCF")
+    except UrdfError as err:
+        raise MjcfError(str(err)) from None
     return TemplateExport(text, tuple(notes), tuple(changed), deviation)
 
 

@@ -321,6 +321,19 @@ def calibrated_template_urdf(
             notes.append(place.note)
         tool_links[tool.name] = place.link
 
+    put_header(root, header, replaces)
+    text = _serialize(tree)
+    deviation = _check(text, base, names, child_links, tool_links, calibrated, T0, W, seed)
+    reach = max(float(np.linalg.norm(T[:3, 3] - chain[0].point)) for T in [*T_links, T_tip])
+    check_deviation(deviation, reach, robot, approximated, source, "URDF")
+    return TemplateExport(text, tuple(notes), tuple(changed), deviation)
+
+
+def put_header(root, header: list[str] | tuple[str, ...], replaces: tuple[str, ...]) -> None:
+    """Comment lines at the top of the root element, an earlier export's (``replaces``: how they
+    begin) removed; comments directly in the root only."""
+    from lxml import etree
+
     if replaces:
         for stale in [c for c in root if isinstance(c, etree._Comment) and c.text.strip().startswith(replaces)]:
             root.remove(stale)
@@ -329,15 +342,28 @@ def calibrated_template_urdf(
         comment = etree.Comment(comment_text(line))
         comment.tail = indent
         root.insert(i, comment)
-    text = _serialize(tree)
-    deviation = _check(text, base, names, child_links, tool_links, calibrated, T0, W, seed)
-    reach = max(float(np.linalg.norm(T[:3, 3] - chain[0].point)) for T in [*T_links, T_tip])
+
+
+def check_deviation(deviation: tuple[float, float], reach: float, robot: Robot, approximated: list[float],
+                    source: str, kind: str) -> None:
+    """Refuse an exported FK beyond the check's tolerance (and what axes taken as parallel move).
+
+    Args:
+        deviation: The FK check's largest (position [m], rotation [rad]) difference.
+        reach: The chain's reach from joint 1's axis, without the tools [m].
+        robot: The robot file (its tools lengthen the reach).
+        approximated: The sines of the pairs taken as parallel (:func:`dh_from_axes`).
+        source: The template, for the message; kind: "URDF" or "MJCF".
+
+    Raises:
+        UrdfError: the deviation is beyond the bound.
+    """
     reach += max(float(np.linalg.norm(t.T_flange_tool[:3, 3])) for t in robot.tools)
     bound = max(CHECK_TOL, 4.0 * reach * sum(approximated)), max(CHECK_TOL, 2.0 * sum(approximated))
     if deviation[0] > bound[0] or deviation[1] > bound[1]:
-        raise UrdfError(f"{source}: the exported URDF's FK differs from the calibrated model by {deviation[0]:.3g} m / "
-                        f"{deviation[1]:.3g} rad (expected below {bound[0]:.1g} m / {bound[1]:.1g} rad): not written")
-    return TemplateExport(text, tuple(notes), tuple(changed), deviation)
+        raise UrdfError(f"{source}: the exported {kind}'s FK differs from the calibrated model by {deviation[0]:.3g} "
+                        f"m / {deviation[1]:.3g} rad (expected below {bound[0]:.1g} m / {bound[1]:.1g} rad): not "
+                        "written")
 
 
 def _serialize(tree) -> str:
