@@ -20,6 +20,7 @@ docs/design.md derives every step; this module wires them:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -179,6 +180,38 @@ def _singular_pool_message(Bs: np.ndarray, free: tuple[str, ...], fix: str | tup
             "or widen the pool")
 
 
+def _with_torques(cand: Candidates, torques: Callable[[np.ndarray], np.ndarray]) -> Candidates:
+    """The candidates with the model's torques at their joint values."""
+    return Candidates(cand.q, cand.tool, np.asarray(torques(cand.q), dtype=float))
+
+
+# A joint torque of a model this far below the largest one of the candidates carries no information
+# on its compliance: motor-current torque readings resolve ~0.1-1 % of their range, and a vertical
+# joint 1 of a model written with 6 digits has ~1e-7 of the other joints' torques, not 0.
+NEGLIGIBLE_TORQUE = 1e-4
+
+
+def _without_negligible_torques(torques: Callable[[np.ndarray], np.ndarray], candidates: Candidates,
+                                robot: Robot) -> tuple[Callable[[np.ndarray], np.ndarray], Candidates, str | None]:
+    """The torque model with the joints whose torque is negligible in every candidate set to 0 (so
+    their C is held as unidentifiable), and a note naming them."""
+    assert candidates.tau is not None
+    peak = np.abs(candidates.tau).max(axis=0)
+    small = (peak < NEGLIGIBLE_TORQUE * peak.max()) & np.array([j.compliance for j in robot.joints])
+    if not small.any():
+        return torques, candidates, None
+
+    def zeroed(q: np.ndarray) -> np.ndarray:
+        tau = np.array(torques(q), dtype=float)
+        tau[:, small] = 0.0
+        return tau
+
+    names = ", ".join(f"tau{i + 1} (at most {peak[i]:.2g} N m)" for i in np.flatnonzero(small))
+    note = (f"the torque model gives {names} below {NEGLIGIBLE_TORQUE:g} of the largest joint torque "
+            f"({peak.max():.3g} N m) at every candidate: taken as 0, so their compliance carries no information")
+    return zeroed, _with_torques(candidates, zeroed), note
+
+
 def design(
     robot: Robot,
     n: int,
@@ -193,6 +226,7 @@ def design(
     seed: int = 0,
     pool_size: int = 3000,
     n_starts: int = 3,
+    torques: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> DesignResult:
     """Design N poses for calibrating a robot.
 
@@ -210,12 +244,16 @@ def design(
         seed: Seed of every random draw (same seed, same design).
         pool_size: Size of a generated pool.
         n_starts: SLSQP starts per point (point-by-point).
+        torques: Joint torques of generated and moved poses, ``q (N, h) -> tau (N, h)``
+            [N m or N] (:func:`calib.design.torques.gravity_torques`); None: a pool's own
+            torques, else none (every C held).
 
     Returns:
         The design.
 
     Raises:
-        DesignError: bad option; SingularDesignError: N < N_min or a singular FIM.
+        DesignError: bad option (also a pool with torques and ``torques``); SingularDesignError:
+            N < N_min or a singular FIM.
     """
     if method not in METHODS:
         raise DesignError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
@@ -230,6 +268,8 @@ def design(
     layout = ParameterLayout.for_robot(robot)
     warnings: list[str] = [] if con.collision is None else list(con.collision.notes)
     probe = InformationModel(robot, beta, layout.names, None)  # validates beta
+    if pool is not None and pool.tau is not None and torques is not None:
+        raise DesignError("the pool has torque columns and a torque model is given (--gravity): give one of them")
     if pool is not None:
         ok = con.satisfied(pool.q, probe.features(pool), pool.tool)
         if not ok.any():
@@ -248,12 +288,17 @@ def design(
         if first.size < candidates.n:
             warnings.append(f"{candidates.n - first.size} duplicate pool rows were dropped (a pose is measured once)")
             candidates = candidates.subset(first)
-        if method == "point" and candidates.tau is not None:
+        if method == "point" and candidates.tau is not None and torques is None:
             warnings.append("the point-by-point search moves the joints off the pool's poses, so their torques do "
                             "not apply and were ignored (a compliance design needs --method pool)")
             candidates = Candidates(candidates.q, candidates.tool)
     else:
         candidates = sample_feasible(probe, con, pool_size if method == "pool" else SCREEN_SIZE, rng)
+    if torques is not None:
+        candidates = _with_torques(candidates, torques)
+        torques, candidates, note = _without_negligible_torques(torques, candidates, robot)
+        if note:
+            warnings.append(note)
     if method == "pool" and n > candidates.n:
         raise DesignError(f"n: {n} poses wanted from a pool of {candidates.n} distinct feasible candidates")
     if con.spread is not None and method == "pool":
@@ -261,7 +306,7 @@ def design(
     fixed, near_notes = _fixed_and_notes(robot, beta, candidates, fix, joint_sigma)
     warnings += near_notes
     held_c = [nm for nm, k in zip(layout.names, layout.kinds, strict=True) if k == "compliance" and nm in fixed]
-    if held_c and fix == "auto" and (pool is None or pool.tau is None):
+    if held_c and fix == "auto" and torques is None and (pool is None or pool.tau is None):
         where = "generated poses have" if pool is None else "the pool has"
         warnings.append(f"{', '.join(held_c)} held: {where} no torques, so they carry no information on the "
                         f"compliance (a compliance design needs a --pool with tau1..tau{robot.n_joints} columns "
@@ -269,7 +314,7 @@ def design(
     free = tuple(nm for nm in layout.names if nm not in fixed)
     if not free:
         raise DesignError("fix: every parameter is fixed; nothing to design for")
-    info = InformationModel(robot, beta, free, joint_sigma)
+    info = InformationModel(robot, beta, free, joint_sigma, torques)
     n_min = math.ceil(info.n / info.effective_rank)
     if n < n_min:
         raise SingularDesignError(
@@ -299,8 +344,10 @@ def design(
         else:
             seed_pool = sample_feasible(probe, con, SEED_POOL, rng)
             screen = candidates
+        if torques is not None:
+            seed_pool = _with_torques(seed_pool, torques)
         res = pointwise_design(info, con, n, crit, d, screen, seed_pool, rng, n_starts=n_starts)
-        chosen = res.candidates
+        chosen = res.candidates if torques is None else _with_torques(res.candidates, torques)
         spread_term = 0.0 if con.spread is None else float(con.spread.term(chosen.q[:, con.spread.joint - 1]))
     Bc = info.blocks(chosen)
     F = np.einsum("kri,krj->ij", Bc, Bc)

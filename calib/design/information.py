@@ -9,6 +9,7 @@ Everything is batched over poses with the exact Jacobians of :class:`calib.model
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -76,12 +77,15 @@ class InformationModel:
         beta: Prior parameter vector, full layout, shape (n_all,) [SI].
         free: Names of the free parameters (the FIM's rows and columns, layout order).
         joint_sigma: Encoder noise per joint, shape (h,) [rad or m], or None (V_x = 0).
+        torques: Joint torques of candidates without their own, ``q (N, h) -> tau (N, h)``
+            [N m or N] (:class:`calib.design.torques.GravityTorques`), or None (rigid).
     """
 
     robot: Robot
     beta: np.ndarray
     free: tuple[str, ...]
     joint_sigma: np.ndarray | None = None
+    torques: Callable[[np.ndarray], np.ndarray] | None = None
     free_idx: np.ndarray = field(init=False, repr=False)
     T_cmm_base: np.ndarray = field(init=False, repr=False)
     _unchecked_models: dict[int, CalibrationModel] = field(init=False, repr=False, compare=False, default_factory=dict)
@@ -161,7 +165,8 @@ class InformationModel:
         """
         model = self._model(cand, check)
         encoder_noise = self.joint_sigma is not None and bool(np.any(self.joint_sigma > 0))
-        poses = tool_poses(self.robot, self.beta[: model.n_kin], cand.q, cand.tau, cand.tool, parameter_twists=True,
+        tau = self.torques(cand.q) if cand.tau is None and self.torques is not None else cand.tau
+        poses = tool_poses(self.robot, self.beta[: model.n_kin], cand.q, tau, cand.tool, parameter_twists=True,
                            axis_twists=model.nd > 0, joint_twists=encoder_noise)
         _, J = model.jacobian(self.beta, self.free_idx, poses)
         B = J.reshape(cand.n, self.rows, self.n)

@@ -50,6 +50,11 @@ def register(subparsers) -> None:
     prior.add_argument("--registration", help="measurement CSV; CT by registration at nominal kinematics")
     p.add_argument("--fix", default="auto", help="auto | none | NAME,... held at nominal")
     p.add_argument("--joint-sigma", help="s1,...,sh: encoder noise per joint [rad or m]")
+    p.add_argument("--gravity", metavar="MODEL.xml",
+                   help="MJCF with the robot's masses and payload: the joint torques (tau = -qfrc_bias at rest) "
+                        "of generated and moved poses, so the compliance can be designed for (with --base, --tip)")
+    p.add_argument("--base", help="with --gravity: the model's base body (as for import-mjcf)")
+    p.add_argument("--tip", help="with --gravity: the model's last chain body (as for import-mjcf)")
     p.add_argument("--seed", type=seed, default=0, help="random seed")
     p.add_argument("--out", required=True, help="poses.csv to write (q1..qh,tool)")
     p.add_argument("--json", help="design.json to write (- for stdout)")
@@ -75,6 +80,25 @@ def joint_sigma_option(text: str, robot: Robot) -> np.ndarray:
     return values
 
 
+def _gravity_option(args: argparse.Namespace, robot: Robot):
+    """``--gravity MODEL.xml --base B --tip T``: the torque model, or None.
+
+    Raises:
+        UsageError: --base/--tip without --gravity, or --gravity without them.
+    """
+    gravity, base, tip = (getattr(args, k, None) for k in ("gravity", "base", "tip"))
+    if gravity is None:
+        if base is not None or tip is not None:
+            raise UsageError(f"{'--base' if base is not None else '--tip'}: only with --gravity (the MJCF whose "
+                             "chain gives the torques)")
+        return None
+    if base is None or tip is None:
+        raise UsageError("--gravity: needs --base and --tip, the model's chain bodies (as for fkcal import-mjcf)")
+    from calib.design.torques import gravity_torques
+
+    return gravity_torques(gravity, base, tip, robot)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``fkcal design``; returns 0 (errors raise CalibError subclasses)."""
     import numpy as np
@@ -92,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from calib.robot import load_robot
 
-    inputs = [getattr(args, k, None) for k in ("robot", "pool", "constraints", "prior", "registration")]
+    inputs = [getattr(args, k, None) for k in ("robot", "pool", "constraints", "prior", "registration", "gravity")]
     json_path = getattr(args, "json", None)
     check_outputs({"--out": args.out, "--json": json_path}, inputs)
     out = console(args.out, json_path)
@@ -111,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
     if con.collision is not None:  # its scene and meshes are inputs too
         check_outputs({"--out": args.out, "--json": json_path}, [*inputs, *con.collision.files])
     pool = load_pool(args.pool, robot) if args.pool else None
+    torques = _gravity_option(args, robot)
     method = args.method or ("pool" if pool is not None else "point")
     if getattr(args, "prior", None):
         beta = prior_from_result(args.prior, robot)
@@ -132,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
         joint_sigma=js,
         seed=getattr(args, "seed", 0),
         pool_size=pool_size,
+        torques=torques,
     )
     print(f"{robot.name}: {result.n} poses by {result.method} design from {result.n_candidates} candidates "
           f"(N_min {result.n_min}, {len(result.free)} free parameters)", file=out)
@@ -140,6 +166,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"Kiefer-Wolfowitz gap {result.kw_gap:.3g}; D-efficiency {result.d_efficiency:.4f}; "
           f"constraints met at {sum(result.constraints_satisfied)}/{result.n} poses", file=out)
     print("fixed: " + (", ".join(result.fixed) or "none"), file=out)
+    if torques is not None:
+        print(f"torques: gravity load of {torques.source} ({args.base} -> {args.tip})", file=out)
     for w in result.warnings:
         print(f"warning: {w}", file=out)
     write_output_text(args.out, poses_csv(result.poses, robot), out)
