@@ -304,6 +304,8 @@ def test_identifiability_bad_options(problem, capsys):
     assert_bad_input(code, err, r"--bias: expected NAME=BOUND with a finite bound >= 0, got 'a2=-1'")
     code, _, err = run(base + ["--bias", "bogus=1"], capsys)
     assert_bad_input(code, err, r"'bogus'")
+    code, _, err = run(base + ["--bias", "a2=1e-3,a2=2e-3"], capsys)  # the last one silently won
+    assert_bad_input(code, err, r"--bias: 'a2' is given twice")
     code, _, err = run(base + ["--bias", "a2=1e200"], capsys)  # printed numpy overflow warnings, then inf
     assert_bad_input(code, err, r"--bias: 'a2=1e200' is not a plausible SI bound \(<= 1e\+06 m or rad\)")
 

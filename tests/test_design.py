@@ -446,7 +446,7 @@ def test_scene_design_files_match_the_worlds(iriss):
     ar = load_robot(ROOT / "scenes/ar607/robot.toml")
     ar_con = load_constraints(ROOT / "scenes/ar607/design.toml", ar)
     acc = tomllib.loads((ROOT / "scenes/ar607/world.toml").read_text())["device"]["acceptance_deg"]
-    assert ar_con.facing.max_deg == acc
+    assert ar_con.facing.max_deg == acc - 1.0  # a degree inside: the truth turns the SMR off the prior's pose
 
 
 def test_ar607_pool_design_faces_the_tracker():

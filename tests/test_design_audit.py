@@ -114,6 +114,9 @@ def test_infeasible_workspace_fails_fast(prismatic5, monkeypatch):
         ("[noise]\njoint_sigma = [0, 0, 0, 0, 2.0]\n", [], "noise.joint_sigma"),
         ("", ["--joint-sigma", "0,0,0,0,2"], "--joint-sigma"),
         ("", ["--joint-sigma", "0,0,0,0,-1e-3"], "--joint-sigma"),
+        # The point method's objective overflowed to inf (numpy warnings, "value": null).
+        ("[spread]\njoint = 3\nh = 1e308\nsigma_th = 1e-3\nr = 1e-4\n", ["--method", "point"], "spread"),
+        ("[spread]\njoint = 3\nh = 0.04\nsigma_th = 1e-300\nr = 0.0\n", ["--method", "point"], "spread"),
     ],
 )
 def test_bad_values_name_their_key_or_option(tmp_path, prismatic5, capsys, toml, option, where):
@@ -228,3 +231,18 @@ def test_design_toml_tools_restrict_a_given_pool(tmp_path, prismatic5, method):
                  "--method", method, "--n", "12", "--out", str(tmp_path / "p.csv"), "--json", str(js)]) == 0
     doc = json.loads(js.read_text())
     assert set(doc["tool"]) == {1} and doc["n_candidates"] == 100
+
+
+def test_pool_size_sets_what_the_point_method_screens(tmp_path, prismatic5):
+    """--pool-size was ignored without --pool by the default (point) method: 50, 3000 and 20000 gave
+    the same bytes."""
+    _, robot_file, _ = prismatic5
+    (tmp_path / "d.toml").write_text("format = 1\n")
+    outs = []
+    for size in ("50", "300", None):
+        out = tmp_path / f"p{size}.csv"
+        argv = ["design", "--robot", robot_file, "--constraints", str(tmp_path / "d.toml"), "--n", "8",
+                "--out", str(out), *(["--pool-size", size] if size else [])]
+        assert main(argv) == 0
+        outs.append(out.read_bytes())
+    assert outs[0] != outs[1] and outs[1] == outs[2]  # 300: the point method's default screen

@@ -100,3 +100,12 @@ def test_localize_cli(tmp_path, capsys):
 def test_tip_model_needs_the_oct():
     with pytest.raises(CalibError, match="--tip-model is for --cmm oct"):
         SimulateOptions("iriss", tip_model="thesis")
+
+
+def test_localize_png_to_standard_output_is_refused(tmp_path, capsys, monkeypatch):
+    """--png - wrote a file named '-' in the working folder (while --png - --json - was refused as one file)."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["localize", str(tmp_path / "scan.npz"), "--png", "-"]) == 2
+    err = capsys.readouterr().err
+    assert "--png: expected a file path" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "-").exists()

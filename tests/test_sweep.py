@@ -209,3 +209,27 @@ def test_a_sweep_folder_is_its_own_and_its_rows_count_once(small_pool_run, tmp_p
 def _copy(src, dst):
     shutil.copytree(src, dst)
     return dst
+
+
+def test_a_sweep_refused_for_too_few_points_binds_nothing_and_n_is_ascending(tmp_path, monkeypatch):
+    """--n 2 (below the d-optimal design's N_min) ran the random task first, bound the folder to
+    n_max 2, then failed: the corrected --n 6 was refused. --n 20,10,6 gave another crossover_n
+    than 6,10,20 (the statistics read N ascending)."""
+    assert SweepOptions(ns=(20, 10, 6)).ns == (6, 10, 20)
+    order = []
+    real = sweep.run_task
+
+    def spy(options, seed, design, ns):
+        order.append(design)
+        return real(options, seed, design, ns)
+
+    monkeypatch.setattr(sweep, "run_task", spy)
+    out = tmp_path / "s"
+    with pytest.raises(sweep.SweepError, match="max\\(N\\) = 2 is too few for the d-optimal design"):
+        run_sweep(SweepOptions(designs=("random", "d-optimal"), ns=(2,), seeds=1, n_validation=10, workers=1), out)
+    assert order == ["d-optimal"]  # the design first: no random rows spent on a sweep that fails
+    assert sorted(p.name for p in out.iterdir()) == [".lock"]  # not bound, no rows
+    order.clear()
+    monkeypatch.setattr(sweep, "run_task", lambda options, seed, design, ns: [])  # the corrected run is accepted
+    run_sweep(SweepOptions(designs=("random", "d-optimal"), ns=(6,), seeds=1, n_validation=10, workers=1), out)
+    assert json.loads((out / "sweep.json").read_text())["settings"]["n_max"] == 6

@@ -42,6 +42,7 @@ from calib.robot import Robot
 FORMAT = "fkcal.design/1"
 METHODS = ("pool", "point")
 SCREEN_SIZE = 300  # feasible poses screened per point-by-point step
+POOL_SIZE = 3000  # feasible poses of a generated pool (pool method)
 SEED_POOL = 200  # random feasible poses the point-by-point seed is drawn from
 
 
@@ -224,7 +225,7 @@ def design(
     fix: str | tuple[str, ...] = "auto",
     joint_sigma: np.ndarray | None = None,
     seed: int = 0,
-    pool_size: int = 3000,
+    pool_size: int | None = None,
     n_starts: int = 3,
     torques: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> DesignResult:
@@ -242,7 +243,9 @@ def design(
         joint_sigma: Encoder noise per joint, shape (h,) [rad or m]; None uses the
             constraints' ``[noise]`` table, else V_x = 0.
         seed: Seed of every random draw (same seed, same design).
-        pool_size: Size of a generated pool.
+        pool_size: Candidates generated when there is no ``pool``: the pool of the pool method
+            (default :data:`POOL_SIZE`), the poses the point method screens for its starts
+            (default :data:`SCREEN_SIZE`).
         n_starts: SLSQP starts per point (point-by-point).
         torques: Joint torques of generated and moved poses, ``q (N, h) -> tau (N, h)``
             [N m or N] (:func:`calib.design.torques.gravity_torques`); None: a pool's own
@@ -293,7 +296,8 @@ def design(
                             "not apply and were ignored (a compliance design needs --method pool)")
             candidates = Candidates(candidates.q, candidates.tool)
     else:
-        candidates = sample_feasible(probe, con, pool_size if method == "pool" else SCREEN_SIZE, rng)
+        size = pool_size or (POOL_SIZE if method == "pool" else SCREEN_SIZE)
+        candidates = sample_feasible(probe, con, size, rng)
     if torques is not None:
         candidates = _with_torques(candidates, torques)
         torques, candidates, note = _without_negligible_torques(torques, candidates, robot)

@@ -51,7 +51,7 @@ from calib.design.errors import DesignError
 from calib.design.information import PoseFeatures
 from calib.design.spread import Spread
 from calib.identify import JOINT_SIGMA_MAX
-from calib.robot import Robot
+from calib.robot import MAX_ABS, Robot
 
 FORMAT = 1
 _TOP = {"format", "tools", "joints", "workspace", "tool_angle", "facing", "noise", "spread", "collision"}
@@ -180,6 +180,9 @@ class Constraints:
 
 def _err(source: str, where: str, what: str) -> DesignError:
     return DesignError(f"{source}: {where}: {what}")
+
+
+SPREAD_MIN = 1e-12  # rad or m: a spread threshold below this is below any encoder's resolution
 
 
 def _num(table: dict, key: str, source: str, where: str, default: float | None = None) -> float:
@@ -337,6 +340,9 @@ def constraints_from_dict(
         r = _num(t, "r", source, "spread")
         if hh < 0 or sth <= 0 or r < 0 or r >= 2 * sth:
             raise _err(source, "spread", f"expected h >= 0, sigma_th > 0, 0 <= r < 2 sigma_th; got {hh}, {sth}, {r}")
+        if hh > MAX_ABS or not SPREAD_MIN <= sth <= MAX_ABS:  # -h log c stays a plausible, finite number
+            raise _err(source, "spread", f"expected h <= {MAX_ABS:g} and {SPREAD_MIN:g} <= sigma_th <= {MAX_ABS:g} "
+                                         f"[rad or m]; got h = {hh:g}, sigma_th = {sth:g}")
         sp = Spread(j, hh, sth, r)
     js = None
     if "noise" in data:

@@ -53,6 +53,8 @@ def bias_option(text: str | None) -> dict[str, float] | None:
     out = {}
     for item in text.split(","):
         name, sep, value = item.partition("=")
+        if name.strip() in out:
+            raise UsageError(f"--bias: {name.strip()!r} is given twice")
         try:
             out[name.strip()] = float(value)
         except ValueError:

@@ -40,7 +40,9 @@ def register(subparsers) -> None:
     p.add_argument("--robot", required=True, help="robot.toml")
     p.add_argument("--pool", help="candidate CSV: q1..qh[,tool][,tau1..tauh]; extra columns ignored")
     p.add_argument("--constraints", help="design.toml: joint limits, workspace box, tool angle, facing, spread")
-    p.add_argument("--pool-size", type=positive_int, default=3000, help="size of a generated pool")
+    p.add_argument("--pool-size", type=positive_int,
+                   help="candidates generated without --pool: the pool method's pool (default 3000), the poses the "
+                        "point method screens for its starts (default 300)")
     p.add_argument("--n", type=positive_int, required=True, help="number of poses N")
     p.add_argument("--method", choices=("pool", "point"), help="default: pool with --pool, else point")
     p.add_argument("--criterion", choices=("D", "A", "E"), default="D", help="optimality criterion")
@@ -128,8 +130,8 @@ def run(args: argparse.Namespace) -> int:
     sigma_text = getattr(args, "joint_sigma", None)
     js = None if sigma_text is None else joint_sigma_option(sigma_text, robot)
     fix = fix_option(getattr(args, "fix", "auto"))
-    pool_size = getattr(args, "pool_size", 3000)
-    if pool_size < 1:
+    pool_size = getattr(args, "pool_size", None)
+    if pool_size is not None and pool_size < 1:
         raise DesignError(f"--pool-size: expected a positive integer, got {pool_size}")
     con = load_constraints(args.constraints, robot) if args.constraints else Constraints.for_robot(robot)
     if con.collision is not None:  # its scene and meshes are inputs too

@@ -26,6 +26,8 @@ def _check_tool_size(vol, args: argparse.Namespace) -> None:
 def cmd_localize(args: argparse.Namespace) -> int:
     from calib.oct import LocalizationOptions, load_volume, localize
 
+    if args.png == "-":
+        raise UsageError("--png: expected a file path (the picture is not written to standard output)")
     check_outputs({"--png": args.png, "--json": args.json}, [args.scan])
     out = console(args.json)
     vol = load_volume(args.scan)

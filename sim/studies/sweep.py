@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import CalibError
-from calib.io import atomic_write_text, json_text
+from calib.io import atomic_write_bytes, atomic_write_text, json_text
 from scenes import scene_dir
 from sim.studies.output import check_folder_path
 
@@ -97,6 +97,7 @@ class SweepOptions:
         twice = sorted({n for n in self.ns if self.ns.count(n) > 1})
         if twice:
             raise SweepError(f"--n: {twice[0]} is listed twice")
+        object.__setattr__(self, "ns", tuple(sorted(self.ns)))  # the statistics (crossover_n) read N ascending
         for name in ("seeds", "n_validation", "workers"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -362,7 +363,7 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
                             if (old or {}).get(k) != options.fixed_settings.get(k))
             raise SweepError(f"{out}: holds a sweep with settings {old}; this one has "
                              f"{options.fixed_settings} (they differ in {', '.join(differ)}; use another --out)")
-    elif out.is_dir() and any(out.iterdir()):
+    elif out.is_dir() and any(p.name != ".lock" for p in out.iterdir()):  # a lock is left by a refused run
         raise SweepError(f"--out {out}: not a sweep folder (no sweep.json) and not empty; a sweep resumes its own "
                          "folder only: give an empty or new --out")
     out.mkdir(parents=True, exist_ok=True)
@@ -372,15 +373,27 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
         done = {(r["seed"], r["design"], r["n"]) for r in read_results(results)}
         tasks = []
         for seed in range(options.seeds):
-            for design in options.designs:
+            # The designs first: a max(N) below a design's N_min fails before the random rows are spent.
+            for design in sorted(options.designs, key=lambda d: d == "random"):
                 missing = tuple(n for n in options.ns if (seed, design, n) not in done)
                 if missing:
                     tasks.append((seed, design, missing))
-        for k, rows in enumerate(_execute(options, tasks)):
-            _bind(settings_path, options)  # once a row exists: a sweep that fails first binds nothing
-            _append(results, rows)
-            if progress:
-                progress(k + 1, len(tasks))
+        bound = settings_path.exists()
+        before = results.read_bytes() if results.exists() else None
+        try:
+            for k, rows in enumerate(_execute(options, tasks)):
+                _bind(settings_path, options)  # once a row exists: a sweep that fails first binds nothing
+                _append(results, rows)
+                if progress:
+                    progress(k + 1, len(tasks))
+        except SweepError:
+            if not bound:  # bad input: the folder is left as it was, not bound to the settings that failed
+                settings_path.unlink(missing_ok=True)
+                if before is None:
+                    results.unlink(missing_ok=True)
+                else:
+                    atomic_write_bytes(results, before)
+            raise
         _bind(settings_path, options)
         every = sorted(read_results(results), key=_order)
         rows = [r for r in every
@@ -580,7 +593,8 @@ def _error_figure(summary: dict, metric: str, scale: float, unit: str) -> bytes:
     ax.set_ylabel(f"{metric.replace('_', ' ')} [{unit}]")
     ax.set_yscale("log")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    if ax.lines:  # every task failed (no medians): an empty figure, no legend warning
+        ax.legend()
     return png_bytes(fig)
 
 
