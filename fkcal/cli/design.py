@@ -41,8 +41,8 @@ def register(subparsers) -> None:
     p.add_argument("--pool", help="candidate CSV: q1..qh[,tool][,tau1..tauh]; extra columns ignored")
     p.add_argument("--constraints", help="design.toml: joint limits, workspace box, tool angle, facing, spread")
     p.add_argument("--pool-size", type=positive_int,
-                   help="candidates generated without --pool: the pool method's pool (default 3000), the poses the "
-                        "point method screens for its starts (default 300)")
+                   help="candidates generated without --pool: the pool method's pool, the poses the point "
+                        "method screens for its starts (default: 3000 and 300)")
     p.add_argument("--n", type=positive_int, required=True, help="number of poses N")
     p.add_argument("--method", choices=("pool", "point"), help="default: pool with --pool, else point")
     p.add_argument("--criterion", choices=("D", "A", "E"), default="D", help="optimality criterion")
