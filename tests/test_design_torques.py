@@ -128,3 +128,19 @@ def test_gravity_option_mistakes_are_one_line_and_exit_2(arm, capsys, extra, mes
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_scara_s_vertical_axes_carry_no_torque(tmp_path, capsys):
+    """Every axis along gravity: the model's torques are rounding noise (~1e-15 N m), not
+    information on C; relative to the largest of them they looked like a signal."""
+    scara = ARM.format(A2="0 0 1").replace('<joint name="j3" axis="0 1 0"', '<joint name="j3" axis="0 0 1"')
+    (tmp_path / "scara.xml").write_text(scara)
+    assert main(["import-mjcf", str(tmp_path / "scara.xml"), "--base", "base", "--tip", "flange", "--tool", "a=a",
+                 "--tool", "b=b", "--tool", "c=c", "--compliance", "all", "--out", str(tmp_path / "robot.toml")]) == 0
+    (tmp_path / "d.toml").write_text("format = 1\n")
+    capsys.readouterr()
+    assert main(["design", "--robot", str(tmp_path / "robot.toml"), "--constraints", str(tmp_path / "d.toml"),
+                 "--n", "8", "--gravity", str(tmp_path / "scara.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "p.csv"), "--json", str(tmp_path / "d.json")]) == 0
+    assert "tau1 (at most" in capsys.readouterr().out
+    assert {"C1", "C2", "C3"} <= set(json.loads((tmp_path / "d.json").read_text())["fixed"])

@@ -34,7 +34,7 @@ from calib.design.information import Candidates, InformationModel
 from calib.design.pointwise import pointwise_design
 from calib.design.relaxed import solve_relaxed
 from calib.design.sampler import sample_feasible
-from calib.identifiability import near_parallel_fixed, structural_suggested_fixed
+from calib.identifiability import TAU_ZERO, near_parallel_fixed, structural_suggested_fixed
 from calib.identify import CalibrationOptions, select_fixed
 from calib.parameters import ParameterLayout, nominal_vector
 from calib.robot import Robot
@@ -198,7 +198,8 @@ def _without_negligible_torques(torques: Callable[[np.ndarray], np.ndarray], can
     their C is held as unidentifiable), and a note naming them."""
     assert candidates.tau is not None
     peak = np.abs(candidates.tau).max(axis=0)
-    small = (peak < NEGLIGIBLE_TORQUE * peak.max()) & np.array([j.compliance for j in robot.joints])
+    floor = max(NEGLIGIBLE_TORQUE * peak.max(), TAU_ZERO)  # every axis vertical (a SCARA): no torque at all
+    small = (peak < floor) & np.array([j.compliance for j in robot.joints])
     if not small.any():
         return torques, candidates, None
 
@@ -209,7 +210,8 @@ def _without_negligible_torques(torques: Callable[[np.ndarray], np.ndarray], can
 
     names = ", ".join(f"tau{i + 1} (at most {peak[i]:.2g} N m)" for i in np.flatnonzero(small))
     note = (f"the torque model gives {names} below {NEGLIGIBLE_TORQUE:g} of the largest joint torque "
-            f"({peak.max():.3g} N m) at every candidate: taken as 0, so their compliance carries no information")
+            f"({peak.max():.3g} N m) or {TAU_ZERO:g} N m at every candidate: taken as 0, so their compliance "
+            "carries no information")
     return zeroed, _with_torques(candidates, zeroed), note
 
 
