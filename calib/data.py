@@ -207,7 +207,9 @@ def read_text_file(path: str | Path, error: type[CalibError] = DataError) -> str
         raise error(f"{path}: file not found") from None
     except OSError as err:
         raise error(f"{path}: cannot read ({err.strerror or err})") from None
-    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+    # UTF-16 with its byte-order mark, or without one: ASCII text then has a NUL byte after (or
+    # before) every character, valid UTF-8 that would read as a header without "q1".
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")) or raw[:64].count(0) * 4 >= min(len(raw), 64) > 0:
         raise error(f"{path}: cannot read (UTF-16 text, a spreadsheet's \"Unicode Text\"; save the file as UTF-8, "
                     "\"CSV UTF-8\")")
     try:

@@ -128,6 +128,10 @@ def test_a_file_not_in_utf8_names_its_line_and_the_remedy(problem, tmp_path):
     (tmp_path / "utf16.csv").write_bytes(text.encode("utf-16"))
     with pytest.raises(DataError, match=r"utf16\.csv: cannot read \(UTF-16 text.*save the file as UTF-8"):
         load_measurements(tmp_path / "utf16.csv", robot)
+    for codec in ("utf-16-le", "utf-16-be"):  # no byte-order mark: it read as a header without "q1"
+        (tmp_path / f"{codec}.csv").write_bytes(text.encode(codec))
+        with pytest.raises(DataError, match=r"cannot read \(UTF-16 text.*save the file as UTF-8"):
+            load_measurements(tmp_path / f"{codec}.csv", robot)
 
 
 def test_a_robot_file_with_a_byte_order_mark_is_read(problem, tmp_path):
