@@ -29,6 +29,7 @@ def test_report_files_and_contract_keys(default_run):
     for f in ("report.md", "report.html", "figure_points_full.png", "figure_joint3.png", "figure_error_full.png",
               "figure_error_partial.png", "data/full_optimal.csv", "data/partial_random.csv", "sweep_full/results.csv"):
         assert (out / f).is_file(), f
+    assert not list(out.glob("sweep_*/.lock"))  # a finished scenario leaves no sweep lock behind
     for key in ("unidentifiable", "redundant", "table_7_3", "table_7_5", "error_vs_n", "joint3_spread",
                 "parameters_full", "parameters_partial"):
         assert key in s

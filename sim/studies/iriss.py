@@ -182,6 +182,7 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
                           calibration=kind, cmm="ideal-pz", unmodeled=options.unmodeled,
                           n_validation=options.n_validation, workers=options.workers)
         sweeps[kind] = run_sweep(so, out / f"sweep_{kind}")
+        (out / f"sweep_{kind}" / ".lock").unlink(missing_ok=True)  # the scenario's own folder: no sweep resumes it
         steps.update()
 
     # 7. Summary.
