@@ -163,6 +163,8 @@ def test_bad_options_are_named():
         SweepOptions(scene="ar607")
     with pytest.raises(sweep.SweepError, match="--n: expected whole numbers >= 1"):
         SweepOptions(ns=(0, 6))
+    with pytest.raises(sweep.SweepError, match="d-optimal-held: only with --calibration partial"):
+        SweepOptions(designs=("random", "d-optimal-held"))
     from fkcal.cli.sweep import DESIGNS
     from sim.studies.simulate import UNMODELED
 

@@ -72,6 +72,10 @@ class DesignResult:
         scale: Parameter scaling d_j (3.32) used by A and E [1/SI unit].
         n_candidates: Candidates considered (after the constraint filter).
         warnings: Notes for the user.
+        held_prior: The held parameters whose prior covariance the criterion propagated
+            (``design(held_prior=...)``; () without).
+        total_std: With ``held_prior``, each free parameter's 1-sigma of the data's noise and
+            the held ones' prior together (docs/partial-calibration.md) [SI]; else empty.
     """
 
     poses: Candidates
@@ -92,6 +96,8 @@ class DesignResult:
     scale: dict[str, float] = field(default_factory=dict)
     n_candidates: int = 0
     warnings: tuple[str, ...] = ()
+    held_prior: tuple[str, ...] = ()
+    total_std: dict[str, float] = field(default_factory=dict)
 
     def to_json(self) -> dict:
         """The design.json document (format ``fkcal.design/1``)."""
@@ -116,7 +122,7 @@ class DesignResult:
             "q": self.poses.q.tolist(),
             "tool": self.poses.tool.tolist(),
             "warnings": list(self.warnings),
-        }
+        } | ({"held_prior": list(self.held_prior), "total_std": dict(self.total_std)} if self.held_prior else {})
 
 
 def _distinct(cand: Candidates) -> np.ndarray:
@@ -230,6 +236,7 @@ def design(
     pool_size: int | None = None,
     n_starts: int = 3,
     torques: Callable[[np.ndarray], np.ndarray] | None = None,
+    held_prior: tuple[tuple[str, ...], np.ndarray] | None = None,
 ) -> DesignResult:
     """Design N poses for calibrating a robot.
 
@@ -252,6 +259,10 @@ def design(
         torques: Joint torques of generated and moved poses, ``q (N, h) -> tau (N, h)``
             [N m or N] (:func:`calib.design.torques.gravity_torques`); None: a pool's own
             torques, else none (every C held).
+        held_prior: (names, covariance [SI]) of parameters the calibration will hold at a
+            prior's values (a partial calibration's, 7.2): the point method then scores the
+            free parameters' total covariance, their prior's errors propagated (docs/design.md,
+            10). Names with zero variance (exact) or free in this design are left out.
 
     Returns:
         The design.
@@ -321,6 +332,7 @@ def design(
     if not free:
         raise DesignError("fix: every parameter is fixed; nothing to design for")
     info = InformationModel(robot, beta, free, joint_sigma, torques)
+    held_names, held_cov = _held(held_prior, fixed, method)
     n_min = math.ceil(info.n / info.effective_rank)
     if n < n_min:
         raise SingularDesignError(
@@ -352,7 +364,13 @@ def design(
             screen = candidates
         if torques is not None:
             seed_pool = _with_torques(seed_pool, torques)
-        res = pointwise_design(info, con, n, crit, d, screen, seed_pool, rng, n_starts=n_starts)
+        if held_names:  # the trailing columns: the held parameters, scaled as the free ones are
+            full = InformationModel(robot, beta, free + held_names, joint_sigma, torques)
+            d_full = reference_scale(full.blocks(candidates))
+            res = pointwise_design(full, con, n, crit, d_full, screen, seed_pool, rng, n_starts=n_starts,
+                                   held=held_cov * np.outer(d_full[len(free):], d_full[len(free):]))
+        else:
+            res = pointwise_design(info, con, n, crit, d, screen, seed_pool, rng, n_starts=n_starts)
         chosen = res.candidates if torques is None else _with_torques(res.candidates, torques)
         spread_term = 0.0 if con.spread is None else float(con.spread.term(chosen.q[:, con.spread.joint - 1]))
     Bc = info.blocks(chosen)
@@ -370,6 +388,16 @@ def design(
     eff = d_efficiency(Fs, n * relaxed_d.F)
     cov = np.linalg.inv(F)
     crb = {nm: float(math.sqrt(max(cov[k, k], 0.0))) for k, nm in enumerate(free)}
+    total_std: dict[str, float] = {}
+    if held_names:
+        full = InformationModel(robot, beta, free + held_names, joint_sigma, torques)
+        Bf = full.blocks(chosen)
+        F_all = np.einsum("kri,krj->ij", Bf, Bf)
+        A = np.linalg.solve(F_all[: len(free), : len(free)], F_all[: len(free), len(free):])
+        total = cov + A @ held_cov @ A.T
+        total_std = {nm: float(math.sqrt(max(total[k, k], 0.0))) for k, nm in enumerate(free)}
+        if crit is Criterion.D:
+            val = float(log_det(total)) + spread_term  # what was minimized: log det of the total covariance
     sat = con.satisfied(chosen.q, info.features(chosen), chosen.tool)
     return DesignResult(
         poses=chosen,
@@ -390,7 +418,38 @@ def design(
         scale={nm: float(x) for nm, x in zip(free, d, strict=True)},
         n_candidates=candidates.n,
         warnings=tuple(warnings),
+        held_prior=held_names,
+        total_std=total_std,
     )
+
+
+def _held(held_prior: tuple[tuple[str, ...], np.ndarray] | None, fixed: tuple[str, ...],
+          method: str) -> tuple[tuple[str, ...], np.ndarray]:
+    """The held parameters with a prior variance, and their covariance [SI].
+
+    Raises:
+        DesignError: a covariance of another shape, not finite or not positive semi-definite,
+            or the pool method (its relaxation is of the information).
+    """
+    if held_prior is None:
+        return (), np.zeros((0, 0))
+    names, cov = tuple(held_prior[0]), np.asarray(held_prior[1], dtype=float)
+    if method != "point":
+        raise DesignError("held prior: the criterion on the total covariance needs --method point (the pool "
+                          "method's convex relaxation is of the information alone)")
+    if cov.shape != (len(names), len(names)):
+        raise DesignError(f"held prior: expected a {len(names)} x {len(names)} covariance, got {cov.shape}")
+    held = [k for k, nm in enumerate(names) if nm in fixed]  # the free ones are designed for
+    block = cov[np.ix_(held, held)]
+    bad = [names[held[k]] for k in range(len(held)) if not np.all(np.isfinite(block[k]))]
+    if bad:
+        raise DesignError(f"held prior: the prior's covariance of {bad[0]} is undetermined (null): a held parameter "
+                          "it could not identify has no uncertainty to propagate; free it or fix it exactly")
+    keep = [k for k in range(len(held)) if block[k, k] > 0]
+    sub = block[np.ix_(keep, keep)]
+    if np.linalg.eigvalsh(0.5 * (sub + sub.T)).min(initial=0.0) < -1e-12 * max(np.abs(sub).max(initial=0.0), 1e-300):
+        raise DesignError("held prior: the covariance of the held parameters is not positive semi-definite")
+    return tuple(names[held[k]] for k in keep), sub
 
 
 __all__ = ["FORMAT", "DesignResult", "design", "resolve_fixed"]

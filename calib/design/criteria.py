@@ -95,6 +95,35 @@ def value(F: np.ndarray, criterion: Criterion) -> np.ndarray:
     return np.where(singular, np.inf, -lam[..., 0])
 
 
+def total_information(F: np.ndarray, held: np.ndarray) -> np.ndarray:
+    """The information equivalent to the freed parameters' total covariance (docs/design.md, 10).
+
+    The trailing ``k = held.shape[0]`` rows and columns of ``F`` are parameters held at a
+    prior's values with covariance ``held``; the freed ones' covariance is then
+    ``Cov_c + A held A^T``, ``Cov_c = F_ff^-1``, ``A = F_ff^-1 F_fh`` (docs/partial-calibration.md),
+    and this returns its inverse, so that :func:`value` scores the total covariance.
+
+    Args:
+        F: Scaled information of freed then held parameters, shape (..., n_f + k, n_f + k).
+        held: Scaled prior covariance of the held ones, shape (k, k).
+
+    Returns:
+        Shape (..., n_f, n_f); zeros (singular, +inf for :func:`value`) where F_ff is singular.
+    """
+    nf = F.shape[-1] - held.shape[0]
+    Fff, Ffh = F[..., :nf, :nf], F[..., :nf, nf:]
+    flat = Fff.reshape(-1, nf, nf)
+    out = np.zeros_like(flat)
+    for k, (ff, fh) in enumerate(zip(flat, Ffh.reshape(-1, nf, held.shape[0]), strict=True)):
+        if _singular(np.linalg.eigvalsh(ff)):
+            continue
+        cov_c = np.linalg.inv(ff)
+        A = cov_c @ fh
+        total = cov_c + A @ held @ A.T
+        out[k] = np.linalg.inv(0.5 * (total + total.T))
+    return out.reshape(Fff.shape)
+
+
 def sensitivities(F: np.ndarray, blocks: np.ndarray, criterion: Criterion) -> np.ndarray:
     """s_i = -dPhi(F)/dw_i of adding weight to pose i, shape (N,).
 

@@ -27,7 +27,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from calib.design.constraints import Constraints
-from calib.design.criteria import Criterion, value
+from calib.design.criteria import Criterion, total_information, value
 from calib.design.errors import DesignError, SingularDesignError
 from calib.design.information import Candidates, InformationModel
 
@@ -51,12 +51,18 @@ class PointwiseResult:
     value: float
 
 
+def _phi(F: np.ndarray, criterion: Criterion, held: np.ndarray | None) -> np.ndarray:
+    """Phi of the freed parameters: of F, or of their total covariance with ``held`` (scaled
+    prior covariance of F's trailing held columns; :func:`calib.design.criteria.total_information`)."""
+    return value(F if held is None else total_information(F, held), criterion)
+
+
 class _Objective:
     """Phi(F_base + F(q)) + spread(q) and g(q), with forward differences from one batch."""
 
     def __init__(self, info: InformationModel, constraints: Constraints, criterion: Criterion, scale: np.ndarray,
-                 F_base: np.ndarray, q_others: np.ndarray, tool: int):
-        self.info, self.con, self.crit, self.scale = info, constraints, criterion, scale
+                 F_base: np.ndarray, q_others: np.ndarray, tool: int, held: np.ndarray | None = None):
+        self.info, self.con, self.crit, self.scale, self.held = info, constraints, criterion, scale, held
         self.F_base, self.q_others, self.tool = F_base, q_others, tool
         lo, hi = constraints.limits[:, 0], constraints.limits[:, 1]
         self.lo, self.hi = lo, hi
@@ -69,7 +75,7 @@ class _Objective:
         B, features = self.info.blocks_and_features(cand, check=False)
         B = B / self.scale
         F = self.F_base[None] + np.einsum("kri,krj->kij", B, B)
-        f = value(F, self.crit)
+        f = _phi(F, self.crit, self.held)
         sp = self.con.spread
         if sp is not None:
             j = sp.joint - 1
@@ -111,10 +117,10 @@ class _Objective:
         return self.dg
 
 
-def _best_next(info, con, crit, scale, F_base, q_others, screen: Candidates, n_starts: int, rng):
+def _best_next(info, con, crit, scale, F_base, q_others, screen: Candidates, n_starts: int, rng, held=None):
     """The best feasible next pose: screen, then polish the best starts with SLSQP."""
     # Screen all candidates at once (one tool each, their own).
-    obj0 = _Objective(info, con, crit, scale, F_base, q_others, 0)
+    obj0 = _Objective(info, con, crit, scale, F_base, q_others, 0, held)
     f, g = obj0.batch_values(screen.q, screen.tool)
     f = np.where(np.all(g >= 0, axis=1), f, np.inf)
     order = np.argsort(f, kind="stable")
@@ -126,7 +132,7 @@ def _best_next(info, con, crit, scale, F_base, q_others, screen: Candidates, n_s
             break
         if not np.isfinite(f[k]):
             continue
-        obj = _Objective(info, con, crit, scale, F_base, q_others, int(screen.tool[k]))
+        obj = _Objective(info, con, crit, scale, F_base, q_others, int(screen.tool[k]), held)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = minimize(
@@ -160,6 +166,7 @@ def pointwise_design(
     *,
     n_starts: int = 3,
     refine_seed: bool = True,
+    held: np.ndarray | None = None,
 ) -> PointwiseResult:
     """Point-by-point design of N poses.
 
@@ -177,11 +184,14 @@ def pointwise_design(
             the output a function of the seed only).
         n_starts: SLSQP starts per pose.
         refine_seed: Re-optimize every seed pose once at the end.
+        held: Scaled prior covariance of parameters held at a prior, the trailing
+            ``held.shape[0]`` columns of ``info``: Phi is then of the freed parameters' total
+            covariance (docs/design.md, 10); None: of their information.
 
     Raises:
         SingularDesignError: N < N_min, or no seed of at most N poses makes F regular.
     """
-    n, r = info.n, info.effective_rank
+    n, r = info.n - (0 if held is None else held.shape[0]), info.effective_rank
     n_min = math.ceil(n / r)
     if N < n_min:
         raise SingularDesignError(
@@ -196,7 +206,7 @@ def pointwise_design(
     Bseed = info.blocks(seed_pool) / scale
     k = n_min
     while k <= min(N, seed_pool.n) and not np.isfinite(
-        value(np.einsum("kri,krj->ij", Bseed[:k], Bseed[:k]), Criterion.D)
+        _phi(np.einsum("kri,krj->ij", Bseed[:k], Bseed[:k]), Criterion.D, held)
     ):
         k += 1
     if k > min(N, seed_pool.n):
@@ -209,7 +219,7 @@ def pointwise_design(
     Fs = [b.T @ b for b in Bseed[:k]]
     F = np.sum(Fs, axis=0)
     for _ in range(k, N):
-        qn, tn, _ = _best_next(info, constraints, criterion, scale, F, np.array(q), screen, n_starts, rng)
+        qn, tn, _ = _best_next(info, constraints, criterion, scale, F, np.array(q), screen, n_starts, rng, held)
         Bn = info.blocks(Candidates(qn[None], np.array([tn])))[0] / scale
         q.append(qn)
         tools.append(tn)
@@ -219,15 +229,16 @@ def pointwise_design(
         for i in range(k):
             F_rest = F - Fs[i]
             others = np.array([q[j] for j in range(len(q)) if j != i])
-            obj = _Objective(info, constraints, criterion, scale, F_rest, others, tools[i])
+            obj = _Objective(info, constraints, criterion, scale, F_rest, others, tools[i], held)
             f_old = obj.batch_values(q[i][None], np.array([tools[i]]))[0][0]
-            qn, tn, f_new = _best_next(info, constraints, criterion, scale, F_rest, others, screen, n_starts, rng)
+            qn, tn, f_new = _best_next(info, constraints, criterion, scale, F_rest, others, screen, n_starts, rng,
+                                       held)
             if f_new < f_old:
                 Bn = info.blocks(Candidates(qn[None], np.array([tn])))[0] / scale
                 q[i], tools[i], Fs[i] = qn, tn, Bn.T @ Bn
                 F = F_rest + Fs[i]
     cand = Candidates(np.array(q), np.array(tools, dtype=int))
-    total = float(value(F, criterion))
+    total = float(_phi(F, criterion, held))
     if constraints.spread is not None:
         total += float(constraints.spread.term(cand.q[:, constraints.spread.joint - 1]))
     return PointwiseResult(cand, k, total)

@@ -51,6 +51,10 @@ def register(subparsers) -> None:
     prior.add_argument("--ct", help="X,Y,Z,R1,R2,R3: CT [m, rad] with nominal kinematics")
     prior.add_argument("--registration", help="measurement CSV; CT by registration at nominal kinematics")
     p.add_argument("--fix", default="auto", help="auto | none | NAME,... held at nominal")
+    p.add_argument("--held-prior", action="store_true",
+                   help="with --prior and the point method: score the free parameters' total covariance, the "
+                        "prior's uncertainty of the held ones propagated (a partial calibration's design; "
+                        "docs/design.md, 10)")
     p.add_argument("--joint-sigma", help="s1,...,sh: encoder noise per joint [rad or m]")
     p.add_argument("--gravity", metavar="MODEL.xml",
                    help="MJCF with the robot's masses and payload: the joint torques (tau = -qfrc_bias at rest) "
@@ -139,6 +143,14 @@ def run(args: argparse.Namespace) -> int:
     pool = load_pool(args.pool, robot) if args.pool else None
     torques = _gravity_option(args, robot)
     method = args.method or ("pool" if pool is not None else "point")
+    held_prior = None
+    if getattr(args, "held_prior", False):
+        if not getattr(args, "prior", None):
+            raise UsageError("--held-prior: needs --prior result.json (whose covariance the held parameters take)")
+        from calib.prior import load_prior
+
+        prior = load_prior(args.prior, robot)
+        held_prior = (prior.uncertain, prior.covariance_of(prior.uncertain))
     if getattr(args, "prior", None):
         beta = prior_from_result(args.prior, robot)
     elif ct is not None:
@@ -160,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
         seed=getattr(args, "seed", 0),
         pool_size=pool_size,
         torques=torques,
+        held_prior=held_prior,
     )
     print(f"{robot.name}: {result.n} poses by {result.method} design from {result.n_candidates} candidates "
           f"(N_min {result.n_min}, {len(result.free)} free parameters)", file=out)
@@ -170,6 +183,9 @@ def run(args: argparse.Namespace) -> int:
     print("fixed: " + (", ".join(result.fixed) or "none"), file=out)
     if torques is not None:
         print(f"torques: gravity load of {torques.source} ({args.base} -> {args.tip})", file=out)
+    if result.held_prior:
+        print(f"criterion on the total covariance, the prior's uncertainty of {len(result.held_prior)} held "
+              f"parameters propagated ({', '.join(result.held_prior)})", file=out)
     for w in result.warnings:
         print(f"warning: {w}", file=out)
     write_output_text(args.out, poses_csv(result.poses, robot), out)

@@ -10,7 +10,7 @@ from fkcal.cli.common import UsageError, bounded_int, positive_int
 MAX_SEEDS = 10_000  # seeds of one sweep
 MAX_POINTS = 10_000  # calibration or validation points per seed
 
-DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d")  # sim.studies.sweep.DESIGNS (tested)
+DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d", "d-optimal-held")  # sim.studies.sweep's
 
 
 def _ns(text: str) -> tuple[int, ...]:

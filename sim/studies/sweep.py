@@ -31,8 +31,10 @@ from scenes import scene_dir
 from sim.studies.output import check_folder_path
 
 UNMODELED = ("default", "none", "thesis-like")  # sim.studies.simulate.UNMODELED (a test checks)
-DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d")
-CRITERION = {"d-optimal": "D", "a-optimal": "A", "e-optimal": "E", "pool-d": "D"}
+DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d", "d-optimal-held")
+CRITERION = {"d-optimal": "D", "a-optimal": "A", "e-optimal": "E", "pool-d": "D", "d-optimal-held": "D"}
+# d-optimal-held (partial calibration only): D on the freed parameters' total covariance, the full
+# calibration's uncertainty of the held ones propagated (calib.design, held_prior; docs/design.md, 10).
 CALIBRATIONS = ("full", "partial")
 DEFAULT_N = (6, 8, 10, 15, 20, 30, 45, 60)
 # The links a tool exchange changes (7.2, Table 7.4) and the parameters the thesis
@@ -104,6 +106,9 @@ class SweepOptions:
                 raise SweepError(f"--{name.replace('_', '-')}: expected a whole number >= 1, got {v!r}")
         if self.calibration not in CALIBRATIONS:
             raise SweepError(f"--calibration: expected full or partial, got {self.calibration!r}")
+        if "d-optimal-held" in self.designs and self.calibration != "partial":
+            raise SweepError("--design d-optimal-held: only with --calibration partial (a full calibration holds no "
+                             "parameter at a prior)")
         if self.cmm not in ("ideal-pz", "oct"):
             raise SweepError(f"--cmm: the IRISS sweep measures with ideal-pz or oct, not {self.cmm!r}")
         if self.unmodeled not in UNMODELED:
@@ -193,10 +198,14 @@ def _sequence(options: SweepOptions, seed: int, design: str, cell, robot, prior_
         prior = prior_options.prior.beta
         constraints = load_constraints(scene_dir(options.scene) / "design-partial.toml", robot)
         fix = tuple(n for n in layout.names if n not in PARTIAL_FREE)
+    held = None
+    if design == "d-optimal-held":
+        assert prior_options is not None and prior_options.prior is not None  # partial only (SweepOptions)
+        held = (prior_options.prior.uncertain, prior_options.prior.covariance_of(prior_options.prior.uncertain))
     try:
         result = make_design(robot, n_max, method="pool" if design == "pool-d" else "point",
                              criterion=CRITERION[design], constraints=constraints, prior=prior, fix=fix,
-                             seed=seed)
+                             seed=seed, held_prior=held)
     except SingularDesignError as err:
         raise SweepError(f"--n: max(N) = {n_max} is too few for the {design} design: {err}") from None
     return cell.measure_poses(design, result.poses.q, result.poses.tool)
