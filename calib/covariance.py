@@ -198,10 +198,21 @@ def with_prior_uncertainty(
     nf = len(free)
     A = np.linalg.lstsq(R[:, :nf], R[:, nf:], rcond=np.finfo(float).eps * max(rows.m, nf))[0]
     Sigma_h = prior.covariance_of(held)
+    # A held parameter the prior could not determine (NaN) makes the freed ones it moves
+    # undetermined, and only those: 0 x NaN would spread it to every freed parameter.
+    unknown = ~np.isfinite(np.diag(Sigma_h))
+    # (A NaN covariance between two determined ones, which no result writes, counts against both.)
+    unknown |= ~np.all(np.isfinite(np.where(unknown[:, None] | unknown[None, :], 0.0, Sigma_h)), axis=1)
+    touched = np.any(A[:, unknown] != 0, axis=1)
+    Sigma_known = np.where(unknown[:, None] | unknown[None, :], 0.0, Sigma_h)
+    added = A @ Sigma_known @ A.T
+    added[touched, :] = np.nan
+    added[:, touched] = np.nan
     with np.errstate(invalid="ignore"):
-        added = A @ Sigma_h @ A.T
         total = unc.covariance + added
-        cross = -A @ Sigma_h
+        cross = -A @ Sigma_known
+    cross[touched, :] = np.nan
+    cross[:, unknown] = np.nan
     std = {n: float(np.sqrt(total[k, k])) if np.isfinite(total[k, k]) and math.isfinite(unc.std[n]) else math.inf
            for k, n in enumerate(free)}
     joint = np.block([[total, cross], [cross.T, Sigma_h]])

@@ -153,6 +153,10 @@ class CalibrationOptions:
             raise ParameterError(f"unknown jacobian '{self.jacobian}'; expected one of {', '.join(JACOBIANS)}")
         if isinstance(self.fix, str) and self.fix not in ("auto", "none"):
             raise ParameterError(f"unknown fix mode '{self.fix}'; expected auto, none or a list of names")
+        if self.free is not None and not isinstance(self.fix, str):
+            both = [n for n in self.free if n in self.fix]
+            if both:
+                raise ParameterError(f"{both[0]} is both freed (--free) and fixed (--fix): give it once")
         if self.ct_guess is not None:
             ct = np.asarray(self.ct_guess, dtype=float)
             if ct.shape != (6,) or not np.isfinite(ct).all():

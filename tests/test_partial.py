@@ -156,3 +156,46 @@ def test_what_a_prior_lacks_is_said_in_the_result_and_a_negative_variance_is_ref
     write_json(tmp_path / "neg.json", "result", d)
     with pytest.raises(PriorError, match=r"covariance\[1\]\[1\] .*must be >= 0"):
         load_prior(tmp_path / "neg.json", robot)
+
+
+def test_an_undetermined_held_parameter_nulls_only_the_freed_ones_it_moves():
+    """A held C3 with a null prior sigma (no torque on joint 3 in the prior's data) nulled every
+    freed sigma, although with no torque on joint 3 in the new data either it moves none of them
+    (0 x NaN); a held parameter that moves them still nulls them."""
+    from dataclasses import replace
+
+    from calib.bench import bench_problem
+    from calib.covariance import uncertainty, with_prior_uncertainty
+    from calib.model import CalibrationModel
+
+    robot, data, beta = bench_problem(0)
+    tau = data.tau.copy()
+    tau[:, 2] = 0.0
+    model = CalibrationModel(robot, replace(data, tau=tau))
+    layout = model.layout
+    free = ("d6", "a6", "alpha6", "b6", "beta6")
+    J = model.jacobian(beta, layout.indices(free))[1]
+    n_eq = data.n_poses * robot.measurement.effective_dimension
+    unc = uncertainty(J, free, float(n_eq - len(free)), n_eq)
+
+    def total(held, variances):
+        cov = np.diag(variances)
+        cov[~np.isfinite(cov.diagonal()), :] = np.nan
+        cov[:, ~np.isfinite(cov.diagonal())] = np.nan
+        return with_prior_uncertainty(model, beta, free, held, Prior(beta, held, cov, np.eye(4), "p"), unc)[0]
+
+    alone = total(("a2",), [1e-10])
+    with_c3 = total(("C3", "a2"), [np.nan, 1e-10])
+    assert all(np.isfinite(list(with_c3.std.values())))
+    for name in free:
+        assert with_c3.std[name] == pytest.approx(alone.std[name], rel=1e-12)
+    moving = total(("a3", "a2"), [np.nan, 1e-10])  # a3 does move the flange: its null sigma is theirs
+    assert all(np.isinf(list(moving.std.values())))
+
+
+def test_a_parameter_both_freed_and_fixed_is_refused():
+    """--free d6,a6 --fix a6 held a6 without a word."""
+    from calib.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="a6 is both freed \\(--free\\) and fixed \\(--fix\\)"):
+        CalibrationOptions(scheme="generic", free=("d6", "a6"), fix=("a6",))
