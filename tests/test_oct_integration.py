@@ -109,3 +109,25 @@ def test_localize_png_to_standard_output_is_refused(tmp_path, capsys, monkeypatc
     err = capsys.readouterr().err
     assert "--png: expected a file path" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "-").exists()
+
+
+def test_the_png_draws_the_surface_the_localization_used(tmp_path):
+    """With a fixed-pattern line corrected (bright depth rows), the picture's own surface pass ran on
+    the raw volume, found nothing above its raised threshold and drew no surface point."""
+    import cv2
+
+    from calib.oct import OCTVolume
+
+    device = OCTDevice()
+    T = tool_pose(np.array(device.settings.center_m), math.radians(70.0))
+    vol = device.scan(T, np.random.default_rng(0))
+    data = vol.volume.astype(np.int16)
+    data[:, :, :3] += 120  # a fixed-pattern artefact: the same bright depth rows in every A-line
+    vol = OCTVolume(np.clip(data, 0, 255).astype(np.uint8), vol.spacing_m, vol.origin_m, vol.axes)
+    save_volume(tmp_path / "scan.npz", vol)
+    assert main(["localize", str(tmp_path / "scan.npz"), "--png", str(tmp_path / "b.png"),
+                 "--json", str(tmp_path / "l.json")]) == 0
+    loc = json.loads((tmp_path / "l.json").read_text())
+    assert loc["n_fixed_pattern_rows"] >= 3
+    img = cv2.imread(str(tmp_path / "b.png"))
+    assert np.all(img == [0, 200, 0], axis=-1).sum() > 50  # the tool's surface points, green

@@ -187,14 +187,15 @@ def test_saved_volume_is_deflated_at_level_one_and_numpy_loadable(tmp_path, rng)
     assert [p.name for p in tmp_path.iterdir()] == ["v.npz"]  # no temporary left
 
 
-def _forge_volume_header(tmp_path, shape):
-    """A valid archive whose volume.npy header claims ``shape`` over a 2x3x4 payload."""
+def _forge_volume_header(tmp_path, shape, suffix=".npy"):
+    """A valid archive whose volume.npy header claims ``shape`` over a 2x3x4 payload (members named
+    with ``suffix``: np.load reads them without .npy too)."""
     arrays = {"volume": np.zeros((2, 3, 4), np.uint8), "spacing_m": np.full(3, 1e-5), "origin_m": np.zeros(3),
               "axes": np.array([1, 0, 2], np.int64)}
     path = tmp_path / "forged.npz"
     with zipfile.ZipFile(path, "w") as zf:
         for key, arr in arrays.items():
-            with zf.open(f"{key}.npy", "w") as fh:
+            with zf.open(f"{key}{suffix}", "w") as fh:
                 if key == "volume":
                     np.lib.format.write_array_header_1_0(fh, {"descr": "|u1", "fortran_order": False, "shape": shape})
                     fh.write(arr.tobytes())
@@ -203,12 +204,13 @@ def _forge_volume_header(tmp_path, shape):
     return path
 
 
+@pytest.mark.parametrize("suffix", [".npy", ""])  # without .npy the size check was skipped: MemoryError
 @pytest.mark.parametrize("shape, message", [
     ((100_000, 100_000, 100_000), "over the 4 GiB limit"),  # 10^15 voxels
     ((20, 30, 40), "claims shape (20, 30, 40) (24000 bytes) but holds 24 bytes"),
 ])
-def test_header_claiming_too_much_is_a_volume_error_not_memory_error(tmp_path, shape, message):
-    path = _forge_volume_header(tmp_path, shape)
+def test_header_claiming_too_much_is_a_volume_error_not_memory_error(tmp_path, shape, message, suffix):
+    path = _forge_volume_header(tmp_path, shape, suffix)
     with pytest.raises(VolumeError) as info:
         load_volume(path)
     assert message in str(info.value) and str(path) in str(info.value) and "key 'volume'" in str(info.value)
@@ -543,3 +545,24 @@ def test_the_statistics_reuse_the_nested_solver_s_last_chain_walk(monkeypatch):
     monkeypatch.setattr(model_module, "tool_poses", counting)
     res = calibrate(robot, data, CalibrationOptions(fix=BENCH_FIXED))
     assert sum(calls) == res.solve.n_jacobian  # no walk with twists beyond the solver's own
+
+
+@pytest.mark.parametrize("garble", [lambda h: b"garbage" + h[7:], lambda h: h.replace(b"(2, 3, 4)", b"(2, 3, 4))")[: len(h)]])
+def test_a_garbled_npy_header_is_a_volume_error(tmp_path, garble):
+    """numpy's tokenize.TokenError on a broken header dictionary was an internal error (exit 1)."""
+    import io
+
+    def npy(a):
+        b = io.BytesIO()
+        np.save(b, a)
+        return b.getvalue()
+
+    good = npy(np.zeros((2, 3, 4), np.uint8))
+    n = int.from_bytes(good[8:10], "little")
+    path = tmp_path / "garbled.npz"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("volume.npy", good[:10] + garble(good[10:10 + n]) + good[10 + n:])
+        for key, arr in {"spacing_m": np.full(3, 1e-5), "origin_m": np.zeros(3), "axes": np.array([1, 0, 2])}.items():
+            zf.writestr(f"{key}.npy", npy(arr))
+    with pytest.raises(VolumeError, match="key 'volume' is unreadable"):
+        load_volume(path)

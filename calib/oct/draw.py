@@ -11,7 +11,7 @@ import numpy as np
 from calib.io import atomic_write_bytes
 from calib.oct.background import separate_background
 from calib.oct.errors import LocalizationError
-from calib.oct.localize import Localization, LocalizationOptions
+from calib.oct.localize import Localization, LocalizationOptions, corrected
 from calib.oct.surface import extract_surface
 from calib.oct.volume import OCTVolume
 
@@ -37,7 +37,7 @@ def bscan_overlay_png(vol: OCTVolume, loc: Localization, path: str | os.PathLike
         b = int(np.clip(np.rint(vol.to_index(loc.tip_m[None])[0, 0]), 0, vol.shape[0] - 1))
     img = cv2.cvtColor(np.ascontiguousarray(vol.volume[b].T), cv2.COLOR_GRAY2BGR)  # (n_z, n_a)
     options = options or LocalizationOptions()
-    cloud = extract_surface(vol, options.surface)
+    cloud = extract_surface(corrected(vol, options)[0], options.surface)  # the localization's own surface
     try:
         sep = separate_background(cloud.index, vol.spacing_m, vol.shape, options.background, options.min_points)
         tool = sep.tool

@@ -172,6 +172,14 @@ def localize(vol: OCTVolume, options: LocalizationOptions = LocalizationOptions(
     return localize_each(vol, options, (options.tip_model,))[options.tip_model]
 
 
+def corrected(vol: OCTVolume, options: LocalizationOptions) -> tuple[OCTVolume, int, int]:
+    """The volume the surface is extracted from: fixed-pattern depth rows and saturated A-lines
+    removed (step 0, docs/oct-localization.md); also the numbers of each removed."""
+    vol, pattern = remove_fixed_pattern(vol, options.fixed_pattern, options.surface.threshold_factor)
+    vol, saturated = remove_saturated_lines(vol, options.fixed_pattern)
+    return vol, int(pattern.rows.size), len(saturated)
+
+
 def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tuple[str, ...]) -> dict[str, Localization]:
     """:func:`localize` with each of several tip models, from one pass of the shared steps.
 
@@ -203,9 +211,8 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
         return dict.fromkeys(tip_models, loc)
 
     o = options
-    vol, pattern = remove_fixed_pattern(vol, o.fixed_pattern, o.surface.threshold_factor)
-    vol, saturated = remove_saturated_lines(vol, o.fixed_pattern)
-    counts: dict[str, Any] = dict(n_fixed_pattern_rows=int(pattern.rows.size), n_saturated_lines=len(saturated))
+    vol, n_pattern, n_saturated = corrected(vol, o)
+    counts: dict[str, Any] = dict(n_fixed_pattern_rows=n_pattern, n_saturated_lines=n_saturated)
     cloud = extract_surface(vol, o.surface)
     n_surface = cloud.n_points
     if n_surface == 0:

@@ -8,6 +8,7 @@ index 2 is depth along the (parallel) A-lines.
 from __future__ import annotations
 
 import os
+import tokenize
 import zipfile
 import zlib
 from collections.abc import Mapping
@@ -124,7 +125,7 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
             for key in KEYS:
                 try:
                     arrays[key] = npz[key]
-                except ValueError as err:
+                except HEADER_ERRORS as err:
                     if "pickle" in str(err).lower() or "object" in str(err).lower():
                         raise VolumeError(
                             f"{path}: key {key!r} holds pickled Python objects; expected a plain "
@@ -143,16 +144,23 @@ def load_volume(path: str | os.PathLike) -> OCTVolume:
         raise VolumeError(str(err).replace("OCTVolume", str(path), 1)) from None
 
 
+# What numpy raises on a malformed .npy header: its dictionary is parsed by tokenize and ast.
+HEADER_ERRORS = (ValueError, SyntaxError, TypeError, tokenize.TokenError)
+
+
 def _check_volume_dtype_first(path: Path) -> None:
     """Refuse a volume of another dtype than uint8 from its .npy header, before its data is
     read (a float64 volume of a simulator scan's size took 622 MB to refuse; the OCT audit).
     What the header cannot tell (no member, an unreadable header) is left to the full read."""
     try:
-        with zipfile.ZipFile(path) as zf, zf.open("volume.npy") as fh:
-            version = np.lib.format.read_magic(fh)
-            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            _, _, dtype = read(fh)
-    except (KeyError, ValueError, OSError, zipfile.BadZipFile, zlib.error, EOFError, RuntimeError):
+        with zipfile.ZipFile(path) as zf:
+            name = "volume.npy" if "volume.npy" in zf.namelist() else "volume"  # np.load takes either
+            with zf.open(name) as fh:
+                version = np.lib.format.read_magic(fh)
+                read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0)
+                _, _, dtype = read(fh)
+    except (KeyError, OSError, zipfile.BadZipFile, zlib.error, EOFError, RuntimeError, *HEADER_ERRORS):
         return
     if not dtype.hasobject:  # pickled objects: refused by the read, unread
         _check_dtypes({"volume": dtype}, str(path))
@@ -173,7 +181,7 @@ def _check_member_sizes(path: Path) -> None:
     with zipfile.ZipFile(path) as zf:
         for info in zf.infolist():
             key = info.filename.removesuffix(".npy")
-            if key not in KEYS or info.filename == key:
+            if key not in KEYS:  # (np.load reads a member named without .npy too)
                 continue
             with zf.open(info) as fh:
                 try:
@@ -184,7 +192,7 @@ def _check_member_sizes(path: Path) -> None:
                         shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
                     else:
                         continue  # 3.0 (utf-8 field names): never a plain numeric array; np.load decides
-                except ValueError as err:
+                except HEADER_ERRORS as err:
                     raise VolumeError(f"{path}: key {key!r} is unreadable ({' '.join(str(err).split())})") from None
                 if dtype.hasobject:
                     continue  # np.load refuses pickles with its own message
