@@ -7,18 +7,17 @@ them; ``held_prior`` scores ``F_ff^-1 + A Sigma_h A^T``.
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
+from test_design import _iriss_prior
 
 from calib.data import Measurements
 from calib.design import DesignError, design, load_constraints
 from calib.design.criteria import Criterion, total_information, value
 from calib.design.information import InformationModel
-from calib.parameters import ParameterLayout, nominal_vector
+from calib.parameters import ParameterLayout
 from calib.robot import load_robot
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,11 +45,7 @@ def test_total_information_is_the_inverse_of_the_propagated_covariance(rng):
 def partial():
     """The IRISS partial design's setting: links 3-4 free, the rest held at a prior with a covariance."""
     robot = load_robot(ROOT / "scenes/iriss/robot.toml")
-    dev = tomllib.loads((ROOT / "scenes/iriss/world.toml").read_text())["device"]
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler(robot.measurement.euler, dev["euler_angles"]).as_matrix()
-    T[:3, 3] = dev["xyz"]
-    beta = nominal_vector(robot, T)
+    beta = _iriss_prior(robot)  # nominal kinematics, the device where world.toml puts it
     layout = ParameterLayout.for_robot(robot)
     held = tuple(n for n in layout.names if n not in FREE and n not in ("d1", "theta1", "a2", "theta3", "d4",
                                                                           "theta4"))
