@@ -96,7 +96,25 @@ class Prior:
         if partial and not self.has_covariance:
             out.append(f"the prior {self.source} has no covariance: the parameters held at its values count as "
                        "exact (std = std_conditional)")
+        if partial and (differ := self.other_tools(robot)):
+            out.append(f"the prior {self.source} was calibrated with other tools ({differ}): the parameters held "
+                       "at its values were fitted to those tool frames, so a wrong one shows as a residual here")
         return out
+
+    def other_tools(self, robot: Robot) -> str:
+        """What differs between the result's tools and the robot file's ("" if nothing, or the result
+        has no tools): names, or the first moved ``T_flange_tool``."""
+        if self.tools is None:
+            return ""
+        mine = {t.name: t.T_flange_tool for t in robot.tools}
+        theirs = dict(self.tools)
+        if set(mine) != set(theirs):
+            return (f"{', '.join(theirs) or 'none'} there, {', '.join(mine) or 'none'} here")
+        for name, T in theirs.items():
+            if not np.allclose(T, mine[name], rtol=0.0, atol=NOMINAL_TOLERANCE):
+                moved = float(np.linalg.norm(T[:3, 3] - mine[name][:3, 3]))
+                return f"tool {name!r} has another T_flange_tool there ({moved * 1e3:.3g} mm apart)"
+        return ""
 
     def other_nominal(self, robot: Robot, calibrated_too: bool = False) -> int | None:
         """The first kinematic parameter whose nominal value in ``robot`` is not the result's

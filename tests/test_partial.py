@@ -199,3 +199,22 @@ def test_a_parameter_both_freed_and_fixed_is_refused():
 
     with pytest.raises(ParameterError, match="a6 is both freed \\(--free\\) and fixed \\(--fix\\)"):
         CalibrationOptions(scheme="generic", free=("d6", "a6"), fix=("a6",))
+
+
+def test_a_prior_calibrated_with_other_tools_is_said():
+    """A partial calibration from a prior fitted with another tool frame was silent (export refuses
+    the same mismatch); the held parameters carry that frame's fit."""
+    robot = random_robot(np.random.default_rng(5), kind="P")
+    layout = ParameterLayout.for_robot(robot)
+    beta = layout.nominal(robot)
+    tools = tuple((t.name, t.T_flange_tool) for t in robot.tools)
+    prior = Prior(beta, (), np.zeros((0, 0)), np.eye(4), "prior.json", tools=tools)
+    assert not [n for n in prior.notes(robot, partial=True) if "other tools" in n]
+    moved = robot.tools[0].T_flange_tool.copy()
+    moved[0, 3] += 2e-3
+    other = Prior(beta, (), np.zeros((0, 0)), np.eye(4), "prior.json",
+                  tools=((robot.tools[0].name, moved), *tools[1:]))
+    notes = [n for n in other.notes(robot, partial=True) if "other tools" in n]
+    assert len(notes) == 1 and "2 mm apart" in notes[0]
+    renamed = Prior(beta, (), np.zeros((0, 0)), np.eye(4), "prior.json", tools=(("x", moved),))
+    assert [n for n in renamed.notes(robot, partial=True) if "x there" in n]
