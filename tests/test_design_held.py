@@ -139,3 +139,17 @@ def test_the_cli_takes_the_held_prior_from_the_result(partial, tmp_path, capsys)
     assert f"the prior's uncertainty of {len(held)} held parameters propagated" in capsys.readouterr().out
     out = json.loads((tmp_path / "d.json").read_text())
     assert out["held_prior"] == list(held) and set(out["total_std"]) == set(FREE)
+
+
+def test_an_undetermined_held_parameter_is_named_and_nothing_to_propagate_is_said(partial):
+    """The first held row holding a null (of another, undetermined parameter's column) was named;
+    a prior without a variance for anything held was ignored without a word."""
+    robot, beta, con, fix, held, cov = partial
+    bad = cov.copy()
+    k = 3
+    bad[k, :] = bad[:, k] = np.nan  # only held[3] is undetermined; rows 0-2 hold a null in its column
+    with pytest.raises(DesignError, match=f"the prior's covariance of {held[k]} is undetermined"):
+        design(robot, 10, method="point", constraints=con, prior=beta, fix=fix, held_prior=(held, bad))
+    res = design(robot, 10, method="point", constraints=con, prior=beta, fix=fix,
+                 held_prior=(held, np.zeros_like(cov)))
+    assert not res.held_prior and any("no held parameter has a variance" in w for w in res.warnings)

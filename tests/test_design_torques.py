@@ -144,3 +144,64 @@ def test_a_scara_s_vertical_axes_carry_no_torque(tmp_path, capsys):
                  "--out", str(tmp_path / "p.csv"), "--json", str(tmp_path / "d.json")]) == 0
     assert "tau1 (at most" in capsys.readouterr().out
     assert {"C1", "C2", "C3"} <= set(json.loads((tmp_path / "d.json").read_text())["fixed"])
+
+
+ARM6 = """<mujoco model="arm6">
+  <compiler angle="radian"/>
+  <option gravity="0 0 -9.81"/>
+  <worldbody>
+    <body name="base" pos="0.2 -0.1 0.5" euler="0.6 -0.3 0.2">
+      <inertial pos="0 0 0.05" mass="20" diaginertia="1 1 1"/>
+      <body name="link1" pos="0 0 0.1">
+        <joint name="j1" axis="0 0 1" range="-3 3"/>
+        <inertial pos="0.02 0.01 0.1" mass="6" diaginertia="0.1 0.1 0.1"/>
+        <body name="link2" pos="0.05 0 0.25" euler="-1.5707963267948966 0 0">
+          <joint name="j2" axis="0 0 1" range="-2 2"/>
+          <inertial pos="0.2 0.01 0.03" mass="4" diaginertia="0.01 0.05 0.05"/>
+          <body name="link3" pos="0.45 0 0">
+            <joint name="j3" axis="0 0 1" range="-2.5 2.5"/>
+            <inertial pos="0.1 -0.02 0.0" mass="2.5" diaginertia="0.01 0.03 0.03"/>
+            <body name="link4" pos="0.05 0.35 0" euler="-1.5707963267948966 0 0">
+              <joint name="j4" axis="0 0 1" range="-3 3"/>
+              <inertial pos="0 0.01 -0.05" mass="1.5" diaginertia="0.01 0.01 0.01"/>
+              <body name="link5" pos="0 0 0" euler="1.5707963267948966 0 0">
+                <joint name="j5" axis="0 0 1" range="-2 2"/>
+                <inertial pos="0 0.03 0.01" mass="1.0" diaginertia="0.005 0.005 0.005"/>
+                <body name="flange" pos="0 0.1 0" euler="-1.5707963267948966 0 0">
+                  <joint name="j6" axis="0 0 1" range="-3 3"/>
+                  <inertial pos="0 0 0.01" mass="0.4" diaginertia="0.001 0.001 0.001"/>
+                  <site name="a" pos="0.05 0 0.08"/>
+                  <site name="b" pos="0 0.06 0.1"/>
+                  <site name="c" pos="-0.04 -0.05 0.07"/>
+                  <body name="payload" pos="0.03 0.02 0.12">
+                    <inertial pos="0.01 0 0" mass="2.0" diaginertia="0.01 0.01 0.01"/>
+                  </body>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_a_calibrated_robot_file_of_the_model_is_accepted(tmp_path):
+    """At some joint values axes 2 and 5 pass within a degree of parallel; there a 2 mrad change of
+    alpha3 (a calibrated robot file) moved their skew distance by 2 cm and was refused."""
+    import tomllib
+
+    from calib.robot import robot_from_dict, robot_to_toml
+
+    (tmp_path / "arm6.xml").write_text(ARM6)
+    assert main(["import-mjcf", str(tmp_path / "arm6.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "robot.toml")]) == 0
+    doc = tomllib.loads((tmp_path / "robot.toml").read_text())
+    doc["joint"][2]["alpha"] += 2e-3  # a calibration's deviation
+    (tmp_path / "calibrated.toml").write_text(robot_to_toml(robot_from_dict(doc)))
+    nominal = gravity_torques(tmp_path / "arm6.xml", "base", "flange", load_robot(tmp_path / "robot.toml"))
+    calibrated = gravity_torques(tmp_path / "arm6.xml", "base", "flange", load_robot(tmp_path / "calibrated.toml"))
+    q = np.random.default_rng(2).uniform(-2, 2, (5, 6))
+    np.testing.assert_array_equal(calibrated(q), nominal(q))  # the model's torques, whichever file named it

@@ -333,6 +333,9 @@ def design(
         raise DesignError("fix: every parameter is fixed; nothing to design for")
     info = InformationModel(robot, beta, free, joint_sigma, torques)
     held_names, held_cov = _held(held_prior, fixed, method)
+    if held_prior is not None and not held_names:
+        warnings.append("held prior: no held parameter has a variance in the prior (a result without a covariance, "
+                        "or none of its estimated parameters held here): the plain criterion was used")
     n_min = math.ceil(info.n / info.effective_rank)
     if n < n_min:
         raise SingularDesignError(
@@ -441,9 +444,11 @@ def _held(held_prior: tuple[tuple[str, ...], np.ndarray] | None, fixed: tuple[st
         raise DesignError(f"held prior: expected a {len(names)} x {len(names)} covariance, got {cov.shape}")
     held = [k for k, nm in enumerate(names) if nm in fixed]  # the free ones are designed for
     block = cov[np.ix_(held, held)]
-    bad = [names[held[k]] for k in range(len(held)) if not np.all(np.isfinite(block[k]))]
-    if bad:
-        raise DesignError(f"held prior: the prior's covariance of {bad[0]} is undetermined (null): a held parameter "
+    unknown = ~np.isfinite(np.diag(block))
+    unknown |= ~np.all(np.isfinite(np.where(unknown[:, None] | unknown[None, :], 0.0, block)), axis=1)
+    if unknown.any():
+        name = names[held[int(np.flatnonzero(unknown)[0])]]
+        raise DesignError(f"held prior: the prior's covariance of {name} is undetermined (null): a held parameter "
                           "it could not identify has no uncertainty to propagate; free it or fix it exactly")
     keep = [k for k in range(len(held)) if block[k, k] > 0]
     sub = block[np.ix_(keep, keep)]

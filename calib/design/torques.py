@@ -12,7 +12,9 @@ The model is any MJCF whose chain ``base`` -> ``tip`` (bodies) is the robot file
 joints in the same order, turning the same way from the same zeros, checked by the angles and
 distances between the joint axes at random joint values (invariant to the base and tool
 frames and to DH's sign conventions); its masses and payload are the user's statement of
-the load the robot will carry when measured. Torques are evaluated at the encoder values (the
+the load the robot will carry when measured. The check cannot see the last joint's zero (no
+axis follows it) nor joint 1's (a choice of base frame), and it does not compare distances
+between axes within ~6 deg of parallel, whose common normal a milliradian moves by centimetres. Torques are evaluated at the encoder values (the
 rigid pose): the deflection C tau (~1e-4 rad) changes them by far less than the mass model's
 own uncertainty.
 """
@@ -75,6 +77,7 @@ class GravityTorques:
 CHECK_JOINT_VECTORS = 20
 PLAUSIBLE_COSINE = 0.1  # difference of cos(angle) between two axes [-] (~6 deg)
 PLAUSIBLE_DISTANCE = 0.02  # m, as the URDF template's PLAUSIBLE_LENGTH
+NEAR_PARALLEL_SIN = 0.1  # axes closer to parallel than this (~6 deg) have no stable distance
 
 
 def _axis_lines(points: np.ndarray, axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -113,14 +116,19 @@ def _check_same_robot(robot: Robot, chain, source: str) -> None:
         axes[k] = data.xaxis[joints] @ T[:3, :3].T
     theirs = _axis_lines(points, axes)
     dcos, ddist = np.abs(mine[0] - theirs[0]), np.abs(mine[1] - theirs[1])
-    for diff, bound, what in ((dcos, PLAUSIBLE_COSINE, "angle"), (ddist, PLAUSIBLE_DISTANCE, "distance")):
+    # Two axes within a few degrees of parallel: their common normal, and with it the skew distance,
+    # swings by centimetres when one tilts by a milliradian (a calibrated robot file): not compared.
+    steep = 1.0 - np.maximum(mine[0] ** 2, theirs[0] ** 2) > NEAR_PARALLEL_SIN**2
+    ddist = np.where(steep, ddist, 0.0)
+    for diff, bound, what in ((dcos, PLAUSIBLE_COSINE, "cosine of the angle"), (ddist, PLAUSIBLE_DISTANCE,
+                                                                                   "distance")):
         if diff.max() > bound:
             n, i, j = np.unravel_index(int(np.argmax(diff)), diff.shape)
             names = [model.joint(jt).name or f"#{jt}" for jt in joints]
             raise DesignError(
                 f"{source}: its joints {names[i]} and {names[j]} (q{i + 1}, q{j + 1}) are not the robot file's: "
-                f"the {what} between their axes differs by {diff[n, i, j]:.3g}{'' if what == 'angle' else ' m'} "
-                f"(cosine) at q = {', '.join(f'{v:.3g}' for v in q[n])}; --gravity must be a model of this robot "
+                f"the {what} between their axes differs by {diff[n, i, j]:.3g}{'' if what != 'distance' else ' m'} "
+                f"at q = {', '.join(f'{v:.3g}' for v in q[n])}; --gravity must be a model of this robot "
                 "(joint order, senses and zeros as in the robot file; --base/--tip its chain)")
 
 
