@@ -14,9 +14,9 @@ distances between the joint axes at random joint values (invariant to the base a
 frames and to DH's sign conventions); its masses and payload are the user's statement of
 the load the robot will carry when measured. The check cannot see the last joint's zero (no
 axis follows it) nor joint 1's (a choice of base frame), and it does not compare distances
-between axes within ~6 deg of parallel, whose common normal a milliradian moves by centimetres. Torques are evaluated at the encoder values (the
-rigid pose): the deflection C tau (~1e-4 rad) changes them by far less than the mass model's
-own uncertainty.
+between axes within ~6 deg of parallel, whose common normal a milliradian moves by
+centimetres. Torques are evaluated at the encoder values (the rigid pose): the deflection
+C tau (~1e-4 rad) changes them by far less than the mass model's own uncertainty.
 """
 
 from __future__ import annotations
