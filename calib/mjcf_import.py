@@ -171,6 +171,26 @@ def _pose(xpos: np.ndarray, xmat: np.ndarray) -> np.ndarray:
     return T
 
 
+def place(chain: MjcfChain, data, q: np.ndarray) -> np.ndarray:
+    """Put the chain's joints at ``q`` (every other joint at ``qpos0``) and run ``mj_kinematics``.
+
+    Args:
+        chain: The chain (:func:`chain_of`).
+        data: A ``mujoco.MjData`` of the chain's model.
+        q: The chain's joint values, shape (h,) [rad or m].
+
+    Returns:
+        T_base_world, shape (4, 4).
+    """
+    import mujoco
+
+    model = chain.model
+    data.qpos[:] = model.qpos0
+    data.qpos[model.jnt_qposadr[list(chain.joints)]] = q
+    mujoco.mj_kinematics(model, data)
+    return np.linalg.inv(_pose(data.xpos[chain.base], data.xmat[chain.base]))
+
+
 def frame_poses(chain: MjcfChain, frames: list[tuple[str, int]], q: np.ndarray) -> np.ndarray:
     """T_base_frame by MuJoCo's ``mj_kinematics`` at each joint vector.
 
@@ -184,15 +204,10 @@ def frame_poses(chain: MjcfChain, frames: list[tuple[str, int]], q: np.ndarray) 
     """
     import mujoco
 
-    model = chain.model
-    data = mujoco.MjData(model)
-    adr = model.jnt_qposadr[list(chain.joints)]
+    data = mujoco.MjData(chain.model)
     out = np.empty((q.shape[0], len(frames), 4, 4))
     for k, qk in enumerate(q):
-        data.qpos[:] = model.qpos0
-        data.qpos[adr] = qk
-        mujoco.mj_kinematics(model, data)
-        T_base_world = np.linalg.inv(_pose(data.xpos[chain.base], data.xmat[chain.base]))
+        T_base_world = place(chain, data, qk)
         for n, (kind, i) in enumerate(frames):
             if kind == "site":
                 T = _pose(data.site_xpos[i], data.site_xmat[i])
@@ -202,6 +217,28 @@ def frame_poses(chain: MjcfChain, frames: list[tuple[str, int]], q: np.ndarray) 
                 T = _pose(data.xpos[i], data.xmat[i])
             out[k, n] = T_base_world @ T
     return out
+
+
+def joint_lines(chain: MjcfChain, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The chain's joint axes as lines in the base body's frame at each joint vector.
+
+    Args:
+        chain: The chain (:func:`chain_of`).
+        q: Joint values, shape (N, h) [rad or m].
+
+    Returns:
+        Points on the axes (``xanchor``) and unit directions (``xaxis``), each shape (N, h, 3).
+    """
+    import mujoco
+
+    data = mujoco.MjData(chain.model)
+    joints = list(chain.joints)
+    points, axes = np.empty((len(q), len(joints), 3)), np.empty((len(q), len(joints), 3))
+    for k, qk in enumerate(q):
+        T = place(chain, data, qk)
+        points[k] = data.xanchor[joints] @ T[:3, :3].T + T[:3, 3]
+        axes[k] = data.xaxis[joints] @ T[:3, :3].T
+    return points, axes
 
 
 def tool_frame(chain: MjcfChain, name: str, frame: str, source: str) -> tuple[str, int]:
@@ -234,16 +271,10 @@ def _chain_joints(chain: MjcfChain, source: str) -> list[ChainJoint]:
     import mujoco
 
     model = chain.model
-    data = mujoco.MjData(model)
-    data.qpos[:] = model.qpos0
-    data.qpos[model.jnt_qposadr[list(chain.joints)]] = 0.0
-    mujoco.mj_kinematics(model, data)
-    T_base_world = np.linalg.inv(_pose(data.xpos[chain.base], data.xmat[chain.base]))
+    points, axes = joint_lines(chain, np.zeros((1, len(chain.joints))))
     out = []
-    for j in chain.joints:
+    for j, point, axis in zip(chain.joints, points[0], axes[0], strict=True):
         name = _joint_name(model, j)
-        point = T_base_world[:3, :3] @ data.xanchor[j] + T_base_world[:3, 3]
-        axis = T_base_world[:3, :3] @ data.xaxis[j]
         hinge = int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)
         if model.jnt_limited[j]:
             limits = (float(model.jnt_range[j, 0]), float(model.jnt_range[j, 1]))
@@ -300,9 +331,7 @@ def import_mjcf(
     chain = chain_of(model, base, tip, source)
     joints = _chain_joints(chain, source)
     frames = [tool_frame(chain, t, f, source) for t, f in (tools or {tip: tip}).items()]
-    zero = np.zeros((1, len(chain.joints)))
-    T_tip = frame_poses(chain, [("body", chain.bodies[-1])], zero)[0, 0]
-    T_tools = frame_poses(chain, frames, zero)[0]
+    T_tip, *T_tools = frame_poses(chain, [("body", chain.bodies[-1]), *frames], np.zeros((1, len(chain.joints))))[0]
     tool_frames = {t: (T_tools[k], f) for k, (t, f) in enumerate((tools or {tip: tip}).items())}
     imported = robot_from_chain(joints, T_tip, tool_frames, name or _model_name(path), source, extended=extended,
                                 compliance=compliance, measurement=measurement, parallel_tol=parallel_tol,

@@ -54,17 +54,16 @@ class GravityTorques:
         """Joint torques at rest [N m or N], shape (N, h), of joint values q, shape (N, h) [rad or m]."""
         import mujoco
 
+        from calib.mjcf_import import place
+
         model, data = self.chain.model, self._data
-        joints = list(self.chain.joints)
-        qadr, dofadr = model.jnt_qposadr[joints], model.jnt_dofadr[joints]
+        dofadr = model.jnt_dofadr[list(self.chain.joints)]
         q = np.atleast_2d(np.asarray(q, dtype=float))
         out = np.empty_like(q)
         bias = np.empty(model.nv)
         for k, qk in enumerate(q):
-            data.qpos[:] = model.qpos0
-            data.qpos[qadr] = qk
             data.qvel[:] = 0.0
-            mujoco.mj_kinematics(model, data)
+            place(self.chain, data, qk)
             mujoco.mj_comPos(model, data)
             mujoco.mj_rne(model, data, 0, bias)  # gravity (no velocity, no acceleration): qfrc_bias
             out[k] = -bias[dofadr]
@@ -94,9 +93,7 @@ def _axis_lines(points: np.ndarray, axes: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def _check_same_robot(robot: Robot, chain, source: str) -> None:
     """Raises DesignError when the model's chain is not the robot file's (axes, senses, zeros)."""
-    import mujoco
-
-    from calib.mjcf_import import _pose
+    from calib.mjcf_import import _joint_name, joint_lines
     from calib.urdf_template import _chain_frames
 
     lo, hi = robot.joint_limits.T
@@ -104,17 +101,7 @@ def _check_same_robot(robot: Robot, chain, source: str) -> None:
                                          (CHECK_JOINT_VECTORS, robot.n_joints))
     frames = _chain_frames(robot.joints, q)[:, :-1]
     mine = _axis_lines(frames[..., :3, 3], frames[..., :3, 2])
-    model, data = chain.model, mujoco.MjData(chain.model)
-    joints = list(chain.joints)
-    points, axes = np.empty((len(q), len(joints), 3)), np.empty((len(q), len(joints), 3))
-    for k, qk in enumerate(q):
-        data.qpos[:] = model.qpos0
-        data.qpos[model.jnt_qposadr[joints]] = qk
-        mujoco.mj_kinematics(model, data)
-        T = np.linalg.inv(_pose(data.xpos[chain.base], data.xmat[chain.base]))
-        points[k] = data.xanchor[joints] @ T[:3, :3].T + T[:3, 3]
-        axes[k] = data.xaxis[joints] @ T[:3, :3].T
-    theirs = _axis_lines(points, axes)
+    theirs = _axis_lines(*joint_lines(chain, q))
     dcos, ddist = np.abs(mine[0] - theirs[0]), np.abs(mine[1] - theirs[1])
     # Two axes within a few degrees of parallel: their common normal, and with it the skew distance,
     # swings by centimetres when one tilts by a milliradian (a calibrated robot file): not compared.
@@ -124,7 +111,7 @@ def _check_same_robot(robot: Robot, chain, source: str) -> None:
                                                                                    "distance")):
         if diff.max() > bound:
             n, i, j = np.unravel_index(int(np.argmax(diff)), diff.shape)
-            names = [model.joint(jt).name or f"#{jt}" for jt in joints]
+            names = [_joint_name(chain.model, jt) for jt in chain.joints]
             raise DesignError(
                 f"{source}: its joints {names[i]} and {names[j]} (q{i + 1}, q{j + 1}) are not the robot file's: "
                 f"the {what} between their axes differs by {diff[n, i, j]:.3g}{'' if what != 'distance' else ' m'} "
