@@ -171,6 +171,14 @@ class HeldUncertainty:
         return out
 
 
+def undetermined(cov: np.ndarray) -> np.ndarray:
+    """Which parameters a covariance (shape (k, k), NaN for null) leaves undetermined, shape (k,): a
+    NaN variance, or a NaN covariance between two determined ones (which no result writes: it
+    counts against both)."""
+    unknown = ~np.isfinite(np.diag(cov))
+    return unknown | ~np.all(np.isfinite(np.where(unknown[:, None] | unknown[None, :], 0.0, cov)), axis=1)
+
+
 def with_prior_uncertainty(
     model: CalibrationModel, beta: np.ndarray, free: tuple[str, ...], held: tuple[str, ...], prior: Prior,
     unc: Uncertainty,
@@ -200,9 +208,7 @@ def with_prior_uncertainty(
     Sigma_h = prior.covariance_of(held)
     # A held parameter the prior could not determine (NaN) makes the freed ones it moves
     # undetermined, and only those: 0 x NaN would spread it to every freed parameter.
-    unknown = ~np.isfinite(np.diag(Sigma_h))
-    # (A NaN covariance between two determined ones, which no result writes, counts against both.)
-    unknown |= ~np.all(np.isfinite(np.where(unknown[:, None] | unknown[None, :], 0.0, Sigma_h)), axis=1)
+    unknown = undetermined(Sigma_h)
     touched = np.any(A[:, unknown] != 0, axis=1)
     Sigma_known = np.where(unknown[:, None] | unknown[None, :], 0.0, Sigma_h)
     added = A @ Sigma_known @ A.T

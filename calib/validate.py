@@ -182,8 +182,10 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
         raise ParameterError(f"refit: unknown choice {refit!r}; expected one of {', '.join(REFIT_CHOICES)}")
     validate(data, robot)
     n_eq = data.n_poses * robot.measurement.effective_dimension
-    n_tools = len(set(int(t) for t in data.tool)) if refit == "ct+tools" else 0
-    n_fit = 6 + n_tools * (3 + _tool_increment(str(robot.measurement.kind)))
+    used_idx = sorted(set(int(t) for t in data.tool)) if refit == "ct+tools" else []  # the tools re-fitted
+    n_per = 3 + _tool_increment(str(robot.measurement.kind))  # parameters per re-fitted tool
+    n_tools = len(used_idx)
+    n_fit = 6 + n_tools * n_per
     what = "CT" if refit == "ct" else f"CT and {n_tools} tool frame{'s' if n_tools > 1 else ''}"
     if n_eq <= n_fit:
         raise InsufficientDataError(
@@ -203,9 +205,7 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
     rotations: dict[str, float] = {}
     used: tuple[str, ...] = ()
     if refit == "ct+tools":
-        used_idx = sorted(set(int(t) for t in data.tool))
         used = tuple(tools[k].name for k in used_idx)
-        n_per = 3 + _tool_increment(str(robot.measurement.kind))
 
         def moved(x: np.ndarray) -> Robot:
             new = list(tools)

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calib.covariance import SCALED_CRB_WARNING
+from calib.covariance import SCALED_CRB_WARNING, undetermined
 from calib.design.constraints import Constraints
 from calib.design.criteria import Criterion, d_efficiency, log_det, reference_scale, value
 from calib.design.errors import DesignError, SingularDesignError
@@ -444,8 +444,7 @@ def _held(held_prior: tuple[tuple[str, ...], np.ndarray] | None, fixed: tuple[st
         raise DesignError(f"held prior: expected a {len(names)} x {len(names)} covariance, got {cov.shape}")
     held = [k for k, nm in enumerate(names) if nm in fixed]  # the free ones are designed for
     block = cov[np.ix_(held, held)]
-    unknown = ~np.isfinite(np.diag(block))
-    unknown |= ~np.all(np.isfinite(np.where(unknown[:, None] | unknown[None, :], 0.0, block)), axis=1)
+    unknown = undetermined(block)
     if unknown.any():
         name = names[held[int(np.flatnonzero(unknown)[0])]]
         raise DesignError(f"held prior: the prior's covariance of {name} is undetermined (null): a held parameter "
