@@ -112,16 +112,13 @@ def total_information(F: np.ndarray, held: np.ndarray) -> np.ndarray:
     """
     nf = F.shape[-1] - held.shape[0]
     Fff, Ffh = F[..., :nf, :nf], F[..., :nf, nf:]
-    flat = Fff.reshape(-1, nf, nf)
-    out = np.zeros_like(flat)
-    for k, (ff, fh) in enumerate(zip(flat, Ffh.reshape(-1, nf, held.shape[0]), strict=True)):
-        if _singular(np.linalg.eigvalsh(ff)):
-            continue
-        cov_c = np.linalg.inv(ff)
-        A = cov_c @ fh
-        total = cov_c + A @ held @ A.T
-        out[k] = np.linalg.inv(0.5 * (total + total.T))
-    return out.reshape(Fff.shape)
+    regular = ~_singular(np.linalg.eigvalsh(Fff))
+    out = np.zeros_like(Fff)
+    cov_c = np.linalg.inv(Fff[regular])
+    A = cov_c @ Ffh[regular]
+    total = cov_c + A @ held @ np.swapaxes(A, -1, -2)
+    out[regular] = np.linalg.inv(0.5 * (total + np.swapaxes(total, -1, -2)))
+    return out
 
 
 def sensitivities(F: np.ndarray, blocks: np.ndarray, criterion: Criterion) -> np.ndarray:
