@@ -13,7 +13,7 @@ the initial radius inside the solver.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -58,6 +58,11 @@ class CylinderFit:
         rms_m: RMS of ``distance to axis - radius`` over all points [m].
         n_points: Points used.
         success: The solver reported convergence.
+        axis_cov: Covariance of ``axis`` from the fit's rms and Jacobian (rms^2 (J^T J)^-1 of
+            the tilt parameters, mapped onto the unit vector), shape (3, 3), rank 2; NaN
+            when J^T J is singular.
+        radius_std_m: Standard error of ``radius_m`` likewise [m]; NaN when J^T J is
+            singular or the radius is held (``CylinderOptions.radius_m``).
     """
 
     axis: np.ndarray
@@ -66,6 +71,8 @@ class CylinderFit:
     rms_m: float
     n_points: int
     success: bool
+    axis_cov: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))
+    radius_std_m: float = float("nan")
 
 
 def fit_cylinder(
@@ -112,16 +119,35 @@ def fit_cylinder(
     )
     a, p, r = frame.unpack(sol.x)
     res = residuals(sol.x, X, frame) * L
+    rms_m = float(np.sqrt(np.mean(res**2)))
     point = c0 + L * p
     point = point + ((c0 - point) @ a) * a  # foot of the centroid on the axis
     return CylinderFit(
         axis=a,
         point_m=point,
         radius_m=float(r * L),
-        rms_m=float(np.sqrt(np.mean(res**2))),
+        rms_m=rms_m,
         n_points=int(points.shape[0]),
         success=bool(sol.success),
+        **_uncertainty(sol.x, X, frame, rms_m / L, L),
     )
+
+
+def _uncertainty(x: np.ndarray, X: np.ndarray, frame: CylinderFrame, rms: float, length_m: float) -> dict:
+    """``axis_cov`` and ``radius_std_m`` of :class:`CylinderFit` from rms^2 (J^T J)^-1: the tilt
+    (u, v) through d axis / d(u, v) = (I - a a^T) [e1 e2] / |n|. ``rms`` in the solver's length
+    unit ``length_m``."""
+    J = jacobian(x, X, frame)
+    try:
+        cov = rms**2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return {}
+    n = frame.a0 + x[0] * frame.e1 + x[1] * frame.e2
+    norm = float(np.linalg.norm(n))
+    a = n / norm
+    G = (np.eye(3) - np.outer(a, a)) @ np.column_stack([frame.e1, frame.e2]) / norm
+    radius_std = float("nan") if frame.fixed_radius else float(np.sqrt(cov[4, 4]) * length_m)
+    return {"axis_cov": G @ cov[:2, :2] @ G.T, "radius_std_m": radius_std}
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,9 @@
    (:mod:`calib.oct.background`, not in the thesis) and PCA bounding box
    (:mod:`calib.oct.bbox`): outliers out, initial axis in.
 2. Shaft / tip-feature split (:mod:`calib.oct.split`).
-3. Cylinder fit of the shaft: the tool axis (:mod:`calib.oct.cylinder`).
+3. Cylinder fit of the shaft: the tool axis (:mod:`calib.oct.cylinder`); each half of the
+   shaft fitted on its own checks that it is one cylinder (:mod:`calib.oct.bend`, not in the
+   thesis).
 4. Cumulative-percentage fit along the axis: the tip (:mod:`calib.oct.tip`).
 
 A volume without a tool is a reported non-detection, not an exception.
@@ -14,6 +16,7 @@ A volume without a tool is a reported non-detection, not an exception.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -21,6 +24,7 @@ import numpy as np
 
 from calib.oct.background import BackgroundOptions, separate_background
 from calib.oct.bbox import BoxOptions, bounding_box
+from calib.oct.bend import shaft_bend
 from calib.oct.cap import hemisphere_tip, hidden_length
 from calib.oct.cylinder import CylinderOptions, fit_cylinder
 from calib.oct.errors import LocalizationError
@@ -73,6 +77,13 @@ class LocalizationOptions:
             than this beyond the farthest cap point than the view can hide
             (:func:`calib.oct.cap.hidden_length`), marks the result poor: the end is not of
             the assumed shape (a flat end's apex lands up to its radius off) [m].
+        max_shaft_bend_rad: The shaft's two halves, each fitted with a cylinder of its own
+            (:mod:`calib.oct.bend`), whose axes differ by more than this and by more than
+            ``bend_sigmas`` of their standard errors mark the result poor: the shaft is not one
+            cylinder (a tapered end reaching into it, a bent tool) [rad].
+        max_shaft_taper_m: Likewise a far half wider than the near one by more than this and
+            by more than ``bend_sigmas`` standard errors: a taper fills the view [m].
+        bend_sigmas: See ``max_shaft_bend_rad``.
         max_hidden_share: With "hemisphere": a view that hides more than this share of the
             end's length (:func:`calib.oct.cap.hidden_length`: a tool within ~22 deg of the
             lens axis) marks the result poor; the apex is then extrapolated from the shaft's
@@ -100,6 +111,9 @@ class LocalizationOptions:
     max_tip_beyond_m: float = 10e-6
     cap_tolerance_m: float = 25e-6
     max_hidden_share: float = 0.95
+    max_shaft_bend_rad: float = math.radians(2.0)
+    max_shaft_taper_m: float = 25e-6
+    bend_sigmas: float = 5.0
 
     def __post_init__(self):
         if self.tip_model not in TIP_MODELS:
@@ -123,6 +137,10 @@ class Localization:
         n_tip_fit: Points kept by the tip line fit (step 4).
         radius_m: Fitted shaft radius [m] (NaN if not fitted).
         rms_m: RMS residual of the cylinder fit [m] (NaN if not fitted).
+        shaft_bend_rad: Angle between the axes of the shaft's two halves, each fitted on its
+            own (:mod:`calib.oct.bend`) [rad] (NaN if not fitted).
+        shaft_taper_m: How much wider the far half's fitted radius is than the near half's
+            [m] (NaN likewise).
         d_tip_m: Tip relative to the outermost point along the axis [m] (NaN if none).
         cap_rms_m: With the hemisphere tip model, RMS residual of the cap fit [m] (NaN
             otherwise).
@@ -142,6 +160,8 @@ class Localization:
     n_tip_fit: int = 0
     radius_m: float = float("nan")
     rms_m: float = float("nan")
+    shaft_bend_rad: float = float("nan")
+    shaft_taper_m: float = float("nan")
     d_tip_m: float = float("nan")
     cap_rms_m: float = float("nan")
     n_fixed_pattern_rows: int = 0
@@ -245,6 +265,8 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
             reason = f"no tool: fitted radius {cyl.radius_m * 1e3:.3g} mm outside ({lo * 1e3:g}, {hi * 1e3:g}) mm"
             return each(Localization(False, reason=reason, **counts))
         tip = estimate_tip(pts, cyl.axis, cyl.point_m, o.tip)
+        bend = shaft_bend(pts[split.shaft], cyl, o.cylinder)
+        counts.update(shaft_bend_rad=bend.angle_rad, shaft_taper_m=bend.taper_m)
     except LocalizationError as err:
         return each(Localization(False, reason=str(err), **counts))
 
@@ -258,6 +280,14 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
     if o.expected_radius_m is not None and abs(cyl.radius_m - o.expected_radius_m) > o.radius_tolerance_m:
         problems.append(
             f"fitted radius {cyl.radius_m * 1e3:.4f} mm is not the tool's {o.expected_radius_m * 1e3:.4f} mm"
+        )
+    bent = bend.angle_rad > o.max_shaft_bend_rad and bend.angle_sigmas > o.bend_sigmas
+    if bent or (bend.taper_m > o.max_shaft_taper_m and bend.taper_sigmas > o.bend_sigmas):
+        problems.append(
+            f"the shaft is not one cylinder: its halves' axes differ by {math.degrees(bend.angle_rad):.1f} deg "
+            f"(limit {math.degrees(o.max_shaft_bend_rad):g}), their radii are {bend.radius_near_m * 1e6:.0f} um "
+            f"near the end and {bend.radius_far_m * 1e6:.0f} um behind (limit {o.max_shaft_taper_m * 1e6:g} um "
+            "apart): a tapered end reaching into the shaft, or a bent tool"
         )
     shaft_t = (pts[split.shaft] - cyl.point_m) @ cyl.axis
     if shaft_t.size and np.ptp(shaft_t) < o.min_shaft_length_m:
