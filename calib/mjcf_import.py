@@ -206,8 +206,11 @@ def frame_poses(chain: MjcfChain, frames: list[tuple[str, int]], q: np.ndarray) 
 
     data = mujoco.MjData(chain.model)
     out = np.empty((q.shape[0], len(frames), 4, 4))
+    cameras = any(kind == "camera" for kind, _ in frames)
     for k, qk in enumerate(q):
         T_base_world = place(chain, data, qk)
+        if cameras:  # mj_kinematics leaves cam_xpos/cam_xmat alone: mj_camlight computes them
+            mujoco.mj_camlight(chain.model, data)
         for n, (kind, i) in enumerate(frames):
             if kind == "site":
                 T = _pose(data.site_xpos[i], data.site_xmat[i])

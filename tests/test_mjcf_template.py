@@ -345,3 +345,41 @@ def test_a_fused_mount_and_a_frame_of_geoms_keep_what_rides_on_the_flange(calibr
     for k in (0, 2)[: len(sites) - 1]:  # each mounted site, seen from an SMR site: rigid on the flange
         assert np.abs(np.linalg.solve(before[:, 1], before[:, k]) - np.linalg.solve(after[:, 1], after[:, k])).max() \
             < 1e-12
+
+
+def _camera_from_site(model, q: np.ndarray, camera: str, site: str) -> np.ndarray:
+    """T_site_camera at each q (the six arm joints), by mj_kinematics and mj_camlight."""
+    data = mujoco.MjData(model)
+    adr = [model.jnt_qposadr[model.joint(f"j{i}").id] for i in range(1, 7)]
+    out = np.empty((len(q), 4, 4))
+    for n, qn in enumerate(q):
+        data.qpos[:] = 0.0
+        data.qpos[adr] = qn
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_camlight(model, data)
+        Ts, Tc = np.eye(4), np.eye(4)
+        Ts[:3, :3], Ts[:3, 3] = data.site_xmat[model.site(site).id].reshape(3, 3), data.site_xpos[model.site(site).id]
+        Tc[:3, :3], Tc[:3, 3] = data.cam_xmat[model.camera(camera).id].reshape(3, 3), data.cam_xpos[model.camera(camera).id]
+        out[n] = np.linalg.solve(Ts, Tc)
+    return out
+
+
+def test_a_camera_on_the_last_joint_s_body_rides_on_the_flange(calibrated, tmp_path):
+    """The export's FK check read cameras after mj_kinematics alone, which leaves their poses at 0:
+    every template with a camera on the last joint's body was refused ("FK differs by 0.845 m")."""
+    d, _ = calibrated
+    text = ARM.format(**NOMINAL).replace(
+        '<site name="marker" pos="0.03 0 0"/>',
+        '<site name="marker" pos="0.03 0 0"/><camera name="cam6" pos="0.02 0.03 0.04" xyaxes="0 1 0 -1 0 0.2"/>')
+    (tmp_path / "t.xml").write_text(text)
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "out.xml")]) == 0
+    assert 'name="cam6"' in (tmp_path / "out.xml").read_text()
+    q = np.random.default_rng(10).uniform(-2, 2, (5, 6))
+    before, after = (_camera_from_site(mujoco.MjModel.from_xml_path(str(tmp_path / f)), q, "cam6", "smr_a")
+                     for f in ("t.xml", "out.xml"))
+    assert np.abs(before - after).max() < 1e-12  # moved with the flange, as the SMR sites
+    moved = _camera_from_site(mujoco.MjModel.from_xml_path(str(tmp_path / "out.xml")), q, "cam6", "marker")
+    still = _camera_from_site(mujoco.MjModel.from_xml_path(str(tmp_path / "t.xml")), q, "cam6", "marker")
+    assert np.abs(moved - still).max() < 1e-12  # marker is mounted on link 6 too: both moved by the same
