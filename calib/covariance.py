@@ -138,6 +138,65 @@ def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -
     return Uncertainty(cov, std, std_apriori, scaled_crb, cond, tuple(groups), rank, dof, variance_factor)
 
 
+GIMBAL_SIGMAS = 3.0
+"""A CT whose second Euler angle lies within this many of its sigmas of the sequence's gimbal
+lock (0 or pi for a proper sequence such as ZYZ, +-pi/2 for a Tait-Bryan one) leaves its first
+and third angles undetermined one by one (docs/uncertainty.md, "Gimbal lock")."""
+
+CT_ANGLES = ("ct_r1", "ct_r2", "ct_r3")
+GIMBAL_GROUP = ("ct_r1", "ct_r3")
+
+
+def gimbal_lock(unc: Uncertainty, names: tuple[str, ...], values: np.ndarray, euler: str) -> tuple[Uncertainty, str]:
+    """``unc`` with the CT's first and third Euler angles undetermined near a gimbal lock.
+
+    At the lock the two turn about one axis and only their sum (or difference) is seen; a
+    linearization at an estimate near it gives each a sigma ~ s / |sin(distance)| that holds
+    only where the distance is many of its own sigmas (a level tracker in ZYZ: r2 = 8.6e-6 +-
+    5.0e-6 rad gave r1 and r3 each 29.7 deg, though the data cannot tell them apart).
+
+    Args:
+        unc: The covariance of the free parameters ``names``.
+        names: Free parameter names, length k.
+        values: Their estimates, shape (k,) [SI].
+        euler: The CT's Euler sequence (``measurement.euler``).
+
+    Returns:
+        The covariance (unchanged unless all three CT angles are free and the second lies within
+        :data:`GIMBAL_SIGMAS` of its sigmas of the lock) and a warning ("" if no lock; also one
+        when the lock is exact and the covariance already has ``GIMBAL_GROUP`` as a group).
+    """
+    if not all(n in names for n in CT_ANGLES):
+        return unc, ""
+    i1, i2, i3 = (names.index(n) for n in CT_ANGLES)
+    axes = euler.lower()
+    r2 = float(values[i2])
+    distance = abs(math.sin(r2)) if axes[0] == axes[2] else abs(math.cos(r2))
+    lock = "0 or pi" if axes[0] == axes[2] else "+-pi/2"
+    advice = ("give measurement.euler a sequence whose lock is far from this device pose (a level tracker in ZYZ "
+              "is at its lock; ZYX is not)")
+    if GIMBAL_GROUP in unc.groups:  # exactly at the lock: the SVD found it
+        return unc, (f"gimbal lock (5.1.2): the CT's second {euler} angle ct_r2 = {r2:.3g} rad is at its lock "
+                     f"({lock}), where ct_r1 and ct_r3 turn about one axis: only their combination is determined, so "
+                     f"each has std = inf; {advice}")
+    sigma = unc.std["ct_r2"]
+    if not (math.isfinite(sigma) and distance < GIMBAL_SIGMAS * sigma) or unc.std["ct_r1"] == math.inf:
+        return unc, ""
+    cov = unc.covariance.copy()
+    for i in (i1, i3):
+        cov[i, :] = np.nan
+        cov[:, i] = np.nan
+        cov[i, i] = np.inf
+    inf = {"ct_r1": math.inf, "ct_r3": math.inf}
+    out = replace(unc, covariance=cov, std={**unc.std, **inf}, std_apriori={**unc.std_apriori, **inf},
+                  scaled_crb={**unc.scaled_crb, **inf}, condition_number=math.inf,
+                  groups=(*unc.groups, GIMBAL_GROUP))
+    warning = (f"gimbal lock (5.1.2): the CT's second {euler} angle ct_r2 = {r2:.3g} rad lies {distance / sigma:.2g} "
+               f"sigma from its lock ({lock}), where ct_r1 and ct_r3 turn about one axis: only their combination is "
+               f"determined, so each has std = inf; {advice}")
+    return out, warning
+
+
 def _by_name(names: tuple[str, ...], values: np.ndarray, in_null: np.ndarray) -> dict[str, float]:
     """Per-parameter values as a name -> float dict, ``inf`` in the null space."""
     return dict(zip(names, np.where(in_null, math.inf, values).tolist(), strict=True))

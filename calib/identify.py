@@ -39,7 +39,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from calib.chisquare import chi2_sf
-from calib.covariance import SCALED_CRB_WARNING, uncertainty, with_prior_uncertainty
+from calib.covariance import GIMBAL_GROUP, SCALED_CRB_WARNING, gimbal_lock, uncertainty, with_prior_uncertainty
 from calib.data import Measurements, tool_column_warning
 from calib.errors import DataError, InsufficientDataError, ParameterError
 from calib.identifiability import (
@@ -814,6 +814,9 @@ def calibrate(
                 f"{vf_data:.3g}). Check sigma_p/sigma_z (in m and rad) or calibrate with --loss linear"
             )
             unc = uncertainty(sums.r_factor, free, vf_data * unc.dof, n_eq)
+    unc, locked = gimbal_lock(unc, free, beta[free_idx], model.robot.measurement.euler)
+    if locked:
+        warnings.append(locked)
     held: tuple[str, ...] = ()
     std_conditional: dict[str, float] = {}
     held_unc = None
@@ -868,10 +871,12 @@ def calibrate(
             "than the data's noise (a unit mistake? both are in m and rad), or rows are copied; std is rescaled by "
             "the variance factor, but std_apriori and the weighting w = sigma_p / sigma_z use the stated values"
         )
-    if unc.unidentifiable:
-        groups = "; ".join("{" + ", ".join(g) + "}" for g in unc.groups)
+    other = [g for g in unc.groups if not (locked and g == GIMBAL_GROUP)]  # the gimbal lock has its own warning
+    undetermined = [n for n in unc.unidentifiable if any(n in g for g in other)]
+    if undetermined:
+        groups = "; ".join("{" + ", ".join(g) + "}" for g in other)
         warnings.append(
-            f"the data cannot determine {', '.join(unc.unidentifiable)} (singular covariance: std = inf); "
+            f"the data cannot determine {', '.join(undetermined)} (singular covariance: std = inf); "
             f"dependent groups {groups}; fix one member per group (--fix auto does) or measure more varied poses"
         )
     finite = {n: v for n, v in unc.scaled_crb.items() if math.isfinite(v)}
