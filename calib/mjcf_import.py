@@ -77,6 +77,59 @@ def load_mjcf(path: str | os.PathLike):
         raise MjcfError(f"{source}: not a model MuJoCo compiles ({' '.join(str(err).split())})") from None
 
 
+def include_files(path: str) -> dict[str, bytes]:
+    """Every file ``<include>``d by ``path`` (and by those), keyed as written, for MjSpec.from_string."""
+    import xml.etree.ElementTree as ET
+
+    out: dict[str, bytes] = {}
+    todo = [path]
+    folder = os.path.dirname(os.path.abspath(path))
+    while todo:
+        try:
+            root = ET.parse(todo.pop()).getroot()
+        except (ET.ParseError, OSError):
+            continue
+        for inc in root.iter("include"):
+            name = inc.get("file")
+            if name and name not in out:
+                full = os.path.join(folder, name)
+                try:
+                    with open(full, "rb") as f:
+                        out[name] = f.read()
+                except OSError:
+                    continue
+                todo.append(full)
+    return out
+
+
+def model_files(path: str | os.PathLike) -> list[str]:
+    """Every file an MJCF reads besides itself, as MuJoCo finds them: its ``<include>``d files and
+    its assets' (meshes, height fields and skins under the compiler's ``meshdir``, textures under
+    ``texturedir``): inputs a command's outputs must not replace.
+
+    Args:
+        path: The MJCF.
+
+    Returns:
+        Their paths (those MuJoCo cannot parse the model to find are left out).
+    """
+    import mujoco
+
+    folder = os.path.dirname(os.path.abspath(path))
+    files = [os.path.join(folder, name) for name in include_files(str(path))]
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+    except (ValueError, OSError):
+        return files
+    mesh_dir, texture_dir = os.path.join(folder, spec.meshdir), os.path.join(folder, spec.texturedir)
+    for items, where in ((spec.meshes, mesh_dir), (spec.hfields, mesh_dir), (spec.skins, mesh_dir),
+                         (spec.textures, texture_dir)):
+        for item in items:
+            names = [item.file, *getattr(item, "cubefiles", ())]
+            files += [os.path.join(where, name) for name in names if name]  # an absolute name stays as it is
+    return files
+
+
 def _body(model, name: str, option: str, source: str) -> int:
     import mujoco
 

@@ -26,12 +26,11 @@ dynamics (it pulls towards ``springref``); the identified C is in a comment, as 
 from __future__ import annotations
 
 import os
-import xml.etree.ElementTree as ET
 
 import numpy as np
 
 from calib.frames import fmt, link_fixed_transform, quat_wxyz_of, rot_z, trans
-from calib.mjcf_import import MjcfError, _chain_joints, chain_of, frame_poses, load_mjcf
+from calib.mjcf_import import MjcfError, _chain_joints, chain_of, frame_poses, include_files, load_mjcf
 from calib.robot import Robot
 from calib.urdf_import import PARALLEL_TOL, UrdfError, dh_from_axes
 from calib.urdf_template import (
@@ -98,35 +97,12 @@ def _element(by_name: dict[str, list], name: str, tag: str, source: str):
     return el
 
 
-def _include_files(path: str) -> dict[str, bytes]:
-    """Every file ``<include>``d by ``path`` (and by those), keyed as written, for MjSpec.from_string."""
-    out: dict[str, bytes] = {}
-    todo = [path]
-    folder = os.path.dirname(os.path.abspath(path))
-    while todo:
-        try:
-            root = ET.parse(todo.pop()).getroot()
-        except (ET.ParseError, OSError):
-            continue
-        for inc in root.iter("include"):
-            name = inc.get("file")
-            if name and name not in out:
-                full = os.path.join(folder, name)
-                try:
-                    with open(full, "rb") as f:
-                        out[name] = f.read()
-                except OSError:
-                    continue
-                todo.append(full)
-    return out
-
-
 def _compile_text(text: str, template: str):
     """The written document compiled as if it stood where the template does (meshes, includes)."""
     import mujoco
 
     try:
-        spec = mujoco.MjSpec.from_string(text, include=_include_files(template) or None)
+        spec = mujoco.MjSpec.from_string(text, include=include_files(template) or None)
         spec.modelfiledir = os.path.dirname(os.path.abspath(template))
         spec.compiler.fusestatic = False  # as load_mjcf: the bodies as written
         return spec.compile()

@@ -329,6 +329,34 @@ def calibrated_template_urdf(
     return TemplateExport(text, tuple(notes), tuple(changed), deviation)
 
 
+def template_files(path: str | os.PathLike) -> list[str]:
+    """The mesh files a URDF names by a path (relative to its folder, absolute, or ``file://``),
+    for the export to refuse writing over one; ``package://`` names are left out (their package's
+    folder is the ROS workspace's business).
+
+    Args:
+        path: The URDF.
+
+    Returns:
+        Their paths (none if the file does not parse).
+    """
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError):
+        return []
+    folder = os.path.dirname(os.path.abspath(path))
+    out = []
+    for mesh in root.iter("mesh"):
+        name = mesh.get("filename") or ""
+        if name.startswith("file://"):
+            name = name[len("file://"):]
+        if name and "://" not in name:
+            out.append(os.path.join(folder, name))
+    return out
+
+
 def put_header(root, header: list[str] | tuple[str, ...], replaces: tuple[str, ...]) -> None:
     """Comment lines at the top of the root element, an earlier export's (``replaces``: how they
     begin) removed; comments directly in the root only."""

@@ -383,3 +383,43 @@ def test_a_camera_on_the_last_joint_s_body_rides_on_the_flange(calibrated, tmp_p
     moved = _camera_from_site(mujoco.MjModel.from_xml_path(str(tmp_path / "out.xml")), q, "cam6", "marker")
     still = _camera_from_site(mujoco.MjModel.from_xml_path(str(tmp_path / "t.xml")), q, "cam6", "marker")
     assert np.abs(moved - still).max() < 1e-12  # marker is mounted on link 6 too: both moved by the same
+
+
+TETRAHEDRON = "v 0 0 0\nv 0.01 0 0\nv 0 0.01 0\nv 0 0 0.01\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+
+
+@pytest.mark.parametrize("target", ["defaults.xml", "assets/link6.obj"])
+def test_an_included_file_or_a_mesh_of_the_template_is_an_input_too(calibrated, tmp_path, capsys, target):
+    """--out onto an <include>d file replaced it with the whole model (the template then no
+    longer compiled: "already included"); onto a mesh, the mesh."""
+    d, _ = calibrated
+    (tmp_path / "assets").mkdir()
+    (tmp_path / "assets" / "link6.obj").write_text(TETRAHEDRON)
+    (tmp_path / "defaults.xml").write_text('<mujoco><default><default class="extra"/></default></mujoco>')
+    text = ARM.format(**NOMINAL).replace(
+        '<compiler angle="degree" eulerseq="XYZ"/>',
+        '<compiler angle="degree" eulerseq="XYZ" meshdir="assets"/><include file="defaults.xml"/>'
+        '<asset><mesh name="m6" file="link6.obj"/></asset>').replace(
+        '<site name="marker" pos="0.03 0 0"/>', '<site name="marker" pos="0.03 0 0"/><geom type="mesh" mesh="m6"/>')
+    (tmp_path / "t.xml").write_text(text)
+    before = {p: p.read_bytes() for p in (tmp_path / "defaults.xml", tmp_path / "assets" / "link6.obj")}
+    args = ["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+            "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange"]
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / target)]) == 2
+    assert "is the input" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in before} == before
+    assert main([*args, "--out", str(tmp_path / "out.xml")]) == 0
+
+
+def test_import_mjcf_does_not_write_over_a_mesh_of_the_model(tmp_path, capsys):
+    (tmp_path / "assets").mkdir()
+    (tmp_path / "assets" / "link6.obj").write_text(TETRAHEDRON)
+    text = ARM.format(**NOMINAL).replace(
+        '<compiler angle="degree" eulerseq="XYZ"/>',
+        '<compiler angle="degree" eulerseq="XYZ" meshdir="assets"/><asset><mesh name="m6" file="link6.obj"/></asset>')
+    (tmp_path / "t.xml").write_text(text)
+    assert main(["import-mjcf", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "assets" / "link6.obj")]) == 2
+    assert "is the input" in capsys.readouterr().err
+    assert (tmp_path / "assets" / "link6.obj").read_text() == TETRAHEDRON

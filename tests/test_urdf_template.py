@@ -211,6 +211,21 @@ def test_the_template_is_an_input_and_is_never_replaced(ur, capsys):
     assert (ur / "ur.urdf").read_text() == before
 
 
+@pytest.mark.parametrize("mesh", ["meshes/wrist3.stl", "file://{d}/meshes/wrist3.stl"])
+def test_a_mesh_the_template_names_is_an_input_too(ur, tmp_path, capsys, mesh):
+    """--out onto a mesh of the template replaced the mesh with the URDF (exit 0)."""
+    (tmp_path / "meshes").mkdir()
+    (tmp_path / "meshes" / "wrist3.stl").write_bytes(b"solid x\nendsolid x\n")
+    text = (ur / "ur.urdf").read_text().replace("package://ur/wrist3.dae", mesh.format(d=tmp_path))
+    (tmp_path / "ur.urdf").write_text(text)
+    for name in ("result.json", "robot.toml"):
+        (tmp_path / name).write_text((ur / name).read_text())
+    assert export(tmp_path, tmp_path / "ur.urdf", "base_link", "tool0", out="meshes/wrist3.stl") == 2
+    assert "is the input" in capsys.readouterr().err
+    assert (tmp_path / "meshes" / "wrist3.stl").read_bytes() == b"solid x\nendsolid x\n"
+    assert export(tmp_path, tmp_path / "ur.urdf", "base_link", "tool0", out="cal.urdf") == 0
+
+
 def _two_arms():
     """Two identical 3R arms on one torso, each with a tool link two fixed joints down."""
     joints = []

@@ -260,24 +260,9 @@ class CollisionCheck:
     def files(self) -> tuple[Path, ...]:
         """The scene and every file it names (meshes, textures, height fields, includes):
         the inputs a command's outputs must not replace."""
-        import xml.etree.ElementTree as ET
+        from calib.mjcf_import import model_files
 
-        out = [self.scene]
-        try:
-            root = ET.parse(self.scene).getroot()
-        except (ET.ParseError, OSError):  # MuJoCo loaded it: nothing more to name
-            return tuple(out)
-        compiler = root.find("compiler")
-        base = self.scene.parent
-        asset = compiler.get("assetdir", "") if compiler is not None else ""
-        folder = {"mesh": "meshdir", "skin": "meshdir", "hfield": "meshdir", "texture": "texturedir"}
-        for el in root.iter():
-            name = el.get("file")
-            if not name:
-                continue
-            sub = compiler.get(folder[el.tag], asset) if compiler is not None and el.tag in folder else ""
-            out.append(base / sub / name)
-        return tuple(out)
+        return (self.scene, *(Path(f) for f in model_files(self.scene)))
 
     def __repr__(self) -> str:
         return f"CollisionCheck({str(self.scene)!r}, {len(self.pairs)} body pairs, margin {self.margin:g} m)"

@@ -336,8 +336,15 @@ def cmd_export(args: argparse.Namespace) -> int:
     from calib.prior import check_calibrated_from, load_prior
     from calib.robot import load_robot, robot_from_dict
 
-    check_outputs({"--out": args.out}, [args.result, args.robot, args.template])
     _check_template_options(args)
+    template_inputs: list[str] = []
+    if args.template:  # its includes and meshes are inputs too: the output must not replace one
+        if args.format == "mjcf":
+            from calib.mjcf_import import model_files as files
+        else:
+            from calib.urdf_template import template_files as files
+        template_inputs = files(args.template)
+    check_outputs({"--out": args.out}, [args.result, args.robot, args.template, *template_inputs])
     out = console(args.out)
     robot = load_robot(args.robot)
     prior = load_prior(args.result, robot)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 
@@ -122,7 +123,11 @@ def _import_chain(args: argparse.Namespace, source_format: str) -> int:
     from calib.robot import MeasurementSpec, robot_from_dict, robot_to_toml
 
     source = args.urdf if source_format == "urdf" else args.mjcf
-    check_outputs({"--out": args.out}, [source])
+    if source_format == "mjcf":  # its includes and meshes are inputs too
+        from calib.mjcf_import import model_files as files
+    else:
+        from calib.urdf_template import template_files as files
+    check_outputs({"--out": args.out}, [source, *(files(source) if os.path.isfile(source) else [])])
     check_parallel_tol(args.parallel_tol)
     out = console(args.out)
     existing_file(source, source_format)
