@@ -35,10 +35,13 @@ from calib.robot import Robot
 from calib.urdf_import import PARALLEL_TOL, UrdfError, dh_from_axes
 from calib.urdf_template import (
     CHECK_JOINT_VECTORS,
+    PLAUSIBLE_ANGLE,
+    PLAUSIBLE_LENGTH,
     TemplateExport,
     _chain_frames,
     _close,
     _compare_nominal,
+    _distance,
     _serialize,
     _template_joints,
     check_deviation,
@@ -207,7 +210,7 @@ def calibrated_template_mjcf(
                         "calibrated flange transform, which it cannot do inside a <frame>/<replicate>/<attach>")
     flange_side = {}  # (kind, name) -> T_last_x at the template's values, for the tools
     elements = {kind: _elements(root, kind) for kind in ("site", "camera", "body")}
-    mounted: dict[tuple[str, str], np.ndarray] = {}  # what was moved with the flange: T_last_x written
+    entries = []  # what is mounted on the last joint's body: (kind, name, element, T_last_x)
     for kind, count, body_of, pos, quat in (
             ("site", model.nsite, model.site_bodyid, model.site_pos, model.site_quat),
             ("camera", model.ncam, model.cam_bodyid, model.cam_pos, model.cam_quat),
@@ -222,21 +225,27 @@ def calibrated_template_mjcf(
                 raise MjcfError(f"{source}: a {kind} on body {model.body(last).name!r} (the last joint's) has no "
                                 "name: name it so that the template export can move it with the flange")
             P = _pose_of(pos[i], quat[i])
-            el = _element(elements[kind], name, kind, source)
-            if el.get("fromto") is not None:  # a site given by two points: both move
-                ends = np.array([float(v) for v in el.get("fromto").split()]).reshape(2, 3)
-                el.set("fromto", fmt((ends @ delta[:3, :3].T + delta[:3, 3]).ravel()))
-            else:  # (MuJoCo picks a fromto site's frame about its segment: only these are checked)
-                _set_pose(el, delta @ P)
-                mounted[(kind, name)] = delta @ P
-            changed.append(f"{kind}:{name}")
+            entries.append((kind, name, _element(elements[kind], name, kind, source), P))
             flange_side[(kind, name)] = P
     _flange_descendants(model, last, flange_side)
+    # Where the flange side stands against where the robot file's tools put it: moved by an earlier export.
+    shift, shifted = _flange_shift(robot, flange_side, np.linalg.solve(W[-1], A_h), bool(notes), source)
+    notes += shifted
+    delta = delta @ np.linalg.inv(shift)
+    mounted: dict[tuple[str, str], np.ndarray] = {}  # what was moved with the flange: T_last_x written
+    for kind, name, el, P in entries:
+        if el.get("fromto") is not None:  # a site given by two points: both move
+            ends = np.array([float(v) for v in el.get("fromto").split()]).reshape(2, 3)
+            el.set("fromto", fmt((ends @ delta[:3, :3].T + delta[:3, 3]).ravel()))
+        else:  # (MuJoCo picks a fromto site's frame about its segment: only these are checked)
+            _set_pose(el, delta @ P)
+            mounted[(kind, name)] = delta @ P
+        changed.append(f"{kind}:{name}")
 
     tool_frames: dict[str, tuple[str, str]] = {}
     taken = {n for n in (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i) for i in range(model.nsite)) if n}
     for tool in robot.tools:
-        wanted = np.linalg.solve(W[-1], A_h @ tool.T_flange_tool)  # T_last_tool at the template's values
+        wanted = shift @ np.linalg.solve(W[-1], A_h @ tool.T_flange_tool)  # T_last_tool as the template stands
         matches = [key for key, T in flange_side.items() if key[0] != "camera" and _close(T, wanted)]
         key = next((m for m in matches if m[1] == tool.name), matches[0] if matches else None)
         if key is not None:
@@ -265,6 +274,58 @@ def calibrated_template_mjcf(
     except UrdfError as err:
         raise MjcfError(str(err)) from None
     return TemplateExport(text, tuple(notes), tuple(changed), deviation)
+
+
+def _flange_shift(robot: Robot, flange_side: dict[tuple[str, str], np.ndarray], T_last_flange: np.ndarray,
+                  earlier: bool, source: str) -> tuple[np.ndarray, list[str]]:
+    """Where the template's flange side stands against where the robot file puts its tools.
+
+    An earlier export moved every site, camera and body on the last joint's body by its flange
+    transform; a template whose DH is an earlier calibration's may carry that move (an export
+    into an export), which nothing in the chain records. The robot file's tools anchor it: a
+    tool at its pose means no move; else the sites or bodies named as the tools tell it, and must
+    agree. Without an anchor on such a template the move is unknown.
+
+    Args:
+        robot: The robot file (its tools).
+        flange_side: T_last_x of the flange side's sites and bodies, by (kind, name).
+        T_last_flange: The flange in the last joint's body at the template's DH.
+        earlier: The template's DH is not the robot file's (taken as an earlier calibration).
+        source: The template's path, for messages.
+
+    Returns:
+        T such that the flange side stands at T times where the robot file puts it (identity when
+        a tool is at its pose, or the template is the robot file's own), and a note if not the identity.
+
+    Raises:
+        MjcfError: on an earlier calibration's template, no tool at its pose and none named as a
+            site or body of the flange side within a calibration's size, or named ones that disagree.
+    """
+    wanted = {t.name: T_last_flange @ t.T_flange_tool for t in robot.tools}
+    placed = [T for key, T in flange_side.items() if key[0] != "camera"]
+    if not earlier or any(_close(T, w) for w in wanted.values() for T in placed):
+        return np.eye(4), []
+    named = [(f"{kind} {name!r}", flange_side[(kind, name)] @ np.linalg.inv(w))
+             for name, w in wanted.items() for kind in ("site", "body") if (kind, name) in flange_side]
+    named = [(what, T) for what, T in named
+             if np.abs(T[:3, 3]).max() <= PLAUSIBLE_LENGTH and np.abs(T[:3, :3] - np.eye(3)).max() <= PLAUSIBLE_ANGLE]
+    if not named:
+        if not placed:
+            return np.eye(4), []
+        raise MjcfError(f"{source}: the template's DH is an earlier calibration's and no tool of the robot file is on "
+                        "its flange side, at its pose or by its name: an earlier export may have moved that side, by "
+                        "an unknown transform. Export into the model the robot file was imported from, or name the "
+                        "tools' sites as the tools")
+    what, shift = named[0]
+    for other, T in named[1:]:
+        if not _close(T, shift):
+            raise MjcfError(f"{source}: the template's {what} and {other}, named as the robot file's tools, are not "
+                            "where one move of the flange side would put them: the flange side is not the robot "
+                            "file's; export into the model the robot file was imported from")
+    position, rotation = _distance(shift, np.eye(4))
+    return shift, [f"the template's flange side stands {position * 1e3:.3g} mm / {rotation * 1e3:.3g} mrad from where "
+                   f"the robot file puts it ({what}, named as a tool): moved by an earlier export; it is moved from "
+                   "there"]
 
 
 def _flange_descendants(model, last: int, flange_side: dict) -> None:

@@ -223,20 +223,54 @@ def test_only_the_chain_s_poses_change(calibrated):
 
 
 def test_a_second_export_into_the_written_file_replaces_its_provenance(calibrated, tmp_path, capsys):
-    """The written file is no import's template: its flange side is not where the robot file's
-    tools say, so the tools are added as sites (and said so), at the calibrated poses."""
+    """The written file is no import's template: its flange side stands where the calibration moved
+    it, which the sites named as the robot file's tools tell; the export moves it from there, so
+    exporting the same result again changes nothing (before, the flange side moved a second time,
+    3.3 mm, and the tools were added as sites at their calibrated poses beside it)."""
     d, _ = calibrated
     out = tmp_path / "again.xml"
     capsys.readouterr()
     assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
                  "--template", str(d / "calibrated.xml"), "--base", "base", "--tip", "flange", "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert "taken as an earlier calibration" in err and "added as site 'smr_a_calibrated'" in err
+    assert "taken as an earlier calibration" in err and "moved by an earlier export" in err
+    assert "added as site" not in err
     assert out.read_text().count("Calibrated by fkcal from") == 1
     q = np.random.default_rng(6).uniform(-2.9, 2.9, (30, 6))
-    first = _site_poses(mujoco.MjModel.from_xml_path(str(d / "calibrated.xml")), q, SITES)
-    again = _site_poses(mujoco.MjModel.from_xml_path(str(out)), q, [f"{s}_calibrated" for s in SITES])
-    assert np.abs(first - again).max() < 1e-9
+    sites = [*SITES, "marker", "fingertip"]
+    first = _site_poses(mujoco.MjModel.from_xml_path(str(d / "calibrated.xml")), q, sites)
+    again = _site_poses(mujoco.MjModel.from_xml_path(str(out)), q, sites)
+    assert np.abs(first - again).max() < 1e-12
+
+
+def test_an_export_into_an_export_with_the_last_joint_s_body_as_tip(tmp_path, capsys):
+    """--tip link6, the last joint's own body: its frame stays on the joint axis, so only the
+    flange side's sites carry the calibrated flange; a second export moved them again (the audit's
+    Panda: 2.4 mm)."""
+    (tmp_path / "arm.xml").write_text(ARM.format(**NOMINAL))
+    assert main(["import-mjcf", str(tmp_path / "arm.xml"), "--base", "base", "--tip", "link6",
+                 *[f"--tool={s}={s}" for s in SITES], "--extended", "--out", str(tmp_path / "robot.toml")]) == 0
+    truth = _compiled_truth(np.random.default_rng(3))
+    _measure(truth, np.random.default_rng(4).uniform(-2.5, 2.5, (180, 6)), tmp_path / "cal.csv")
+    assert main(["calibrate", "--robot", str(tmp_path / "robot.toml"), "--data", str(tmp_path / "cal.csv"),
+                 "--out", str(tmp_path / "result.json")]) == 0
+    args = ["export", str(tmp_path / "result.json"), "--robot", str(tmp_path / "robot.toml"), "--format", "mjcf",
+            "--base", "base", "--tip", "link6"]
+    assert main([*args, "--template", str(tmp_path / "arm.xml"), "--out", str(tmp_path / "c1.xml")]) == 0
+    assert main([*args, "--template", str(tmp_path / "c1.xml"), "--out", str(tmp_path / "c2.xml")]) == 0
+    q = np.random.default_rng(7).uniform(-2.9, 2.9, (20, 6))
+    T_cmm_base = np.array(json.loads((tmp_path / "result.json").read_text())["T_cmm_base"])
+    want = _site_poses(truth, q, SITES, base=None)
+    for name in ("c1.xml", "c2.xml"):
+        got = T_cmm_base @ _site_poses(mujoco.MjModel.from_xml_path(str(tmp_path / name)), q, SITES)
+        assert np.abs(got - want).max() < 1e-8
+    # Sites named otherwise than the tools: no anchor, the earlier move unknown: refused.
+    renamed = (tmp_path / "c1.xml").read_text().replace('name="smr_', 'name="ball_')
+    (tmp_path / "c1r.xml").write_text(renamed)
+    capsys.readouterr()
+    assert main([*args, "--template", str(tmp_path / "c1r.xml"), "--out", str(tmp_path / "c3.xml")]) == 2
+    assert "no tool of the robot file is on its flange side" in capsys.readouterr().err
+    assert not (tmp_path / "c3.xml").exists()
 
 
 def _in_frame(text: str, parent: str, child_tag: str, child: str) -> str:
