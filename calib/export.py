@@ -94,9 +94,10 @@ def calibrated_robot_urdf(robot: Robot, prior: Prior) -> str:
 
 
 def calibrated_template_urdf(robot: Robot, prior: Prior, template: str, base: str, tip: str,
-                             parallel_tol: float) -> TemplateExport:
+                             parallel_tol: float, folder: str | None = None) -> TemplateExport:
     """The calibrated robot written into the URDF the robot file was imported from (rigid, like
-    :func:`calibrated_robot_urdf`; C in a comment), with provenance comments.
+    :func:`calibrated_robot_urdf`; C in a comment), with provenance comments; ``folder``: where it
+    will be written (its relative mesh paths rebased there; None: beside the template).
 
     Raises:
         PriorError: an identified compliance is negative (:func:`_exported_robot`).
@@ -109,13 +110,14 @@ def calibrated_template_urdf(robot: Robot, prior: Prior, template: str, base: st
     if (note := compliance_note(calibrated)) is not None:
         header.append(note)
     return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol,
-                         replaces=PROVENANCE_STARTS)
+                         replaces=PROVENANCE_STARTS, folder=folder)
 
 
 def calibrated_template_mjcf(robot: Robot, prior: Prior, template: str, base: str, tip: str,
-                             parallel_tol: float) -> TemplateExport:
+                             parallel_tol: float, folder: str | None = None) -> TemplateExport:
     """The calibrated robot written into the MJCF the robot file was imported from (rigid: the
-    template's joints unchanged, C in a comment), with provenance comments.
+    template's joints unchanged, C in a comment), with provenance comments; ``folder``: where it
+    will be written (its relative paths rebased there; None: beside the template).
 
     Raises:
         PriorError: an identified compliance is negative (:func:`_exported_robot`).
@@ -128,7 +130,7 @@ def calibrated_template_mjcf(robot: Robot, prior: Prior, template: str, base: st
     if (note := compliance_note(calibrated, MJCF_TEMPLATE_COMPLIANCE_NOTE)) is not None:
         header.append(note)
     return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol,
-                         replaces=PROVENANCE_STARTS)
+                         replaces=PROVENANCE_STARTS, folder=folder)
 
 
 def calibrated_robot_mjcf(robot: Robot, prior: Prior) -> str:

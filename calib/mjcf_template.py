@@ -100,18 +100,63 @@ def _element(by_name: dict[str, list], name: str, tag: str, source: str):
     return el
 
 
-def _compile_text(text: str, template: str):
-    """The written document compiled as if it stood where the template does (meshes, includes)."""
+def _compile_text(text: str, template: str, folder: str, renamed: dict[str, str]):
+    """The written document compiled as if it stood in ``folder`` (meshes, includes); ``renamed``:
+    the includes' names as the template writes them -> as the document does."""
     import mujoco
 
+    include = {renamed.get(name, name): content for name, content in include_files(template).items()}
     try:
-        spec = mujoco.MjSpec.from_string(text, include=include_files(template) or None)
-        spec.modelfiledir = os.path.dirname(os.path.abspath(template))
+        spec = mujoco.MjSpec.from_string(text, include=include or None)
+        spec.modelfiledir = folder
         spec.compiler.fusestatic = False  # as load_mjcf: the bodies as written
         return spec.compile()
-    except (ValueError, OSError) as err:  # pragma: no cover - the template compiled; a bug of ours
-        raise MjcfError(f"{template}: the exported MJCF does not compile ({' '.join(str(err).split())}): "
-                        "not written") from None
+    except (ValueError, OSError) as err:
+        raise MjcfError(f"{template}: the exported MJCF does not compile where it is written, in {folder} "
+                        f"({' '.join(str(err).split())}): not written") from None
+
+
+ASSET_DIRS = ("meshdir", "texturedir", "assetdir")
+
+
+def _rebase(root, template_dir: str, folder: str) -> dict[str, str]:
+    """Make the document's relative file paths (the compiler's asset folders, ``<include>`` files)
+    name from ``folder`` the files they name from ``template_dir``; where no compiler folder is set
+    and the model has asset files, set ``meshdir`` and ``texturedir`` to the template's folder.
+
+    Returns:
+        The include names changed: as written -> as rebased.
+    """
+    if os.path.abspath(template_dir) == os.path.abspath(folder):
+        return {}
+
+    def moved(name: str) -> str:
+        return name if os.path.isabs(name) else os.path.relpath(os.path.join(template_dir, name), folder)
+
+    renamed = {}
+    for inc in root.iter("include"):
+        if (name := inc.get("file")) and not os.path.isabs(name):
+            renamed[name] = moved(name)
+            inc.set("file", renamed[name])
+    compilers = list(root.iter("compiler"))
+    set_dirs = {key for c in compilers for key in ASSET_DIRS if c.get(key) is not None}
+    for c in compilers:
+        for key in ASSET_DIRS:
+            if (value := c.get(key)) is not None:
+                c.set(key, moved(value))
+    files = any(el.get("file") for el in root.iter() if el.tag not in ("include",))
+    if files or renamed:  # an included file's assets are found from the main file's folder too
+        unset = [key for key in ("meshdir", "texturedir") if key not in set_dirs and "assetdir" not in set_dirs]
+        if unset:
+            if not compilers:
+                from lxml import etree
+
+                compilers = [etree.Element("compiler")]
+                compilers[0].tail = root.text
+                root.insert(0, compilers[0])
+            for key in unset:
+                compilers[0].set(key, moved("."))
+    return renamed
 
 
 def calibrated_template_mjcf(
@@ -125,6 +170,7 @@ def calibrated_template_mjcf(
     parallel_tol: float = PARALLEL_TOL,
     seed: int = 0,
     replaces: tuple[str, ...] = (),
+    folder: str | os.PathLike | None = None,
 ) -> TemplateExport:
     """The template MJCF with the chain ``base`` -> ``tip`` (bodies) moved to the calibrated DH values.
 
@@ -139,6 +185,8 @@ def calibrated_template_mjcf(
         seed: Seed of the random joint values of the FK check.
         replaces: How the template's own comments begin that ``header`` replaces (an earlier
             export's provenance); comments directly in ``<mujoco>`` only.
+        folder: Where the document will be written; None: beside the template. Its relative
+            paths (compiler asset folders, includes) are rebased there, and it is compiled there.
 
     Returns:
         The document, notes, the rewritten elements (``body:NAME``, ``site:NAME``, ...) and the
@@ -266,8 +314,12 @@ def calibrated_template_mjcf(
         tool_frames[tool.name] = ("site", name)
 
     put_header(root, header, replaces)
+    template_dir = os.path.dirname(os.path.abspath(source))
+    folder = template_dir if folder is None else os.path.abspath(folder)
+    renamed = _rebase(root, template_dir, folder)
     text = _serialize(tree)
-    deviation = _check(text, source, base, tip, tool_frames, mounted, holder, calibrated, T0, W, seed)
+    model = _compile_text(text, source, folder, renamed)
+    deviation = _check(model, source, base, tip, tool_frames, mounted, holder, calibrated, T0, W, seed)
     reach = max(float(np.linalg.norm(T[:3, 3] - joints[0].point)) for T in [*L_holder, T_tip])
     try:
         check_deviation(deviation, reach, robot, approximated, source, "MJCF")
@@ -367,14 +419,13 @@ def _unique_site(name: str, taken: set[str]) -> str:
     return out
 
 
-def _check(text: str, source: str, base: str, tip: str, tool_frames: dict[str, tuple[str, str]],
+def _check(model, source: str, base: str, tip: str, tool_frames: dict[str, tuple[str, str]],
            mounted: dict[tuple[str, str], np.ndarray], holder: list[int], calibrated: Robot, T0: np.ndarray,
            W: list[np.ndarray], seed: int) -> tuple[float, float]:
     """Largest FK difference of the written document (MuJoCo) from the calibrated model (m, rad), at the
     bodies holding the joints, the tools and what was moved with the flange (``mounted``: T_last_x)."""
     import mujoco
 
-    model = _compile_text(text, source)
     chain = chain_of(model, base, tip, source)
     lo, hi = calibrated.joint_limits.T
     q = np.random.default_rng(seed).uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi),

@@ -230,6 +230,7 @@ def calibrated_template_urdf(
     parallel_tol: float = PARALLEL_TOL,
     seed: int = 0,
     replaces: tuple[str, ...] = (),
+    folder: str | os.PathLike | None = None,
 ) -> TemplateExport:
     """The template URDF with the chain ``base`` -> ``tip`` moved to the calibrated DH values.
 
@@ -242,6 +243,8 @@ def calibrated_template_urdf(
         header: Comment lines written at the top (provenance).
         parallel_tol: As ``import-urdf --parallel-tol``.
         seed: Seed of the random joint values of the FK check.
+        folder: Where the document will be written; None: beside the template. Its relative
+            mesh paths are rebased there.
         replaces: How the template's own comments begin that ``header`` replaces (an earlier
             export's provenance, stale now); comments directly in ``<robot>`` only.
 
@@ -322,6 +325,8 @@ def calibrated_template_urdf(
         tool_links[tool.name] = place.link
 
     put_header(root, header, replaces)
+    if folder is not None:
+        _rebase_meshes(root, os.path.dirname(os.path.abspath(source)), os.path.abspath(folder))
     text = _serialize(tree)
     deviation = _check(text, base, names, child_links, tool_links, calibrated, T0, W, seed)
     reach = max(float(np.linalg.norm(T[:3, 3] - chain[0].point)) for T in [*T_links, T_tip])
@@ -355,6 +360,17 @@ def template_files(path: str | os.PathLike) -> list[str]:
         if name and "://" not in name:
             out.append(os.path.join(folder, name))
     return out
+
+
+def _rebase_meshes(root, template_dir: str, folder: str) -> None:
+    """Make the relative mesh paths of a URDF written to ``folder`` name the files they name from
+    ``template_dir`` (``package://`` and absolute names, ``file://`` ones included, stay)."""
+    if template_dir == folder:
+        return
+    for mesh in root.iter("mesh"):
+        name = mesh.get("filename") or ""
+        if name and "://" not in name and not os.path.isabs(name):
+            mesh.set("filename", os.path.relpath(os.path.join(template_dir, name), folder))
 
 
 def put_header(root, header: list[str] | tuple[str, ...], replaces: tuple[str, ...]) -> None:

@@ -457,3 +457,29 @@ def test_import_mjcf_does_not_write_over_a_mesh_of_the_model(tmp_path, capsys):
                  "--out", str(tmp_path / "assets" / "link6.obj")]) == 2
     assert "is the input" in capsys.readouterr().err
     assert (tmp_path / "assets" / "link6.obj").read_text() == TETRAHEDRON
+
+
+@pytest.mark.parametrize("compiler", ['meshdir="assets"', ""])
+def test_written_elsewhere_the_model_loads_from_where_it_is(calibrated, tmp_path, compiler):
+    """The template's relative mesh folder and includes were copied as written: the file written into
+    another folder did not load ("Error opening file 'assets/link6.obj'")."""
+    d, _ = calibrated
+    (tmp_path / "model" / "assets").mkdir(parents=True)
+    mesh = "link6.obj" if compiler else "assets/link6.obj"
+    (tmp_path / "model" / "assets" / "link6.obj").write_text(TETRAHEDRON)
+    (tmp_path / "model" / "defaults.xml").write_text('<mujoco><default><default class="extra"/></default></mujoco>')
+    text = ARM.format(**NOMINAL).replace(
+        '<compiler angle="degree" eulerseq="XYZ"/>',
+        f'<compiler angle="degree" eulerseq="XYZ" {compiler}/><include file="defaults.xml"/>'
+        f'<asset><mesh name="m6" file="{mesh}"/></asset>').replace(
+        '<site name="marker" pos="0.03 0 0"/>', '<site name="marker" pos="0.03 0 0"/><geom type="mesh" mesh="m6"/>')
+    (tmp_path / "model" / "t.xml").write_text(text)
+    args = ["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+            "--template", str(tmp_path / "model" / "t.xml"), "--base", "base", "--tip", "flange"]
+    assert main([*args, "--out", str(tmp_path / "model" / "beside.xml")]) == 0
+    assert main([*args, "--out", str(tmp_path / "elsewhere" / "deeper" / "cal.xml")]) == 0
+    q = np.random.default_rng(11).uniform(-2, 2, (5, 6))
+    beside = _site_poses(mujoco.MjModel.from_xml_path(str(tmp_path / "model" / "beside.xml")), q, [*SITES, "marker"])
+    moved = mujoco.MjModel.from_xml_path(str(tmp_path / "elsewhere" / "deeper" / "cal.xml"))
+    assert np.abs(_site_poses(moved, q, [*SITES, "marker"]) - beside).max() < 1e-15
+    assert moved.nmesh == 1 and moved.mesh_vertnum[0] == 4

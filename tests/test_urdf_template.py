@@ -226,6 +226,23 @@ def test_a_mesh_the_template_names_is_an_input_too(ur, tmp_path, capsys, mesh):
     assert export(tmp_path, tmp_path / "ur.urdf", "base_link", "tool0", out="cal.urdf") == 0
 
 
+def test_written_elsewhere_a_relative_mesh_path_still_names_the_mesh(ur, tmp_path):
+    (tmp_path / "model" / "meshes").mkdir(parents=True)
+    (tmp_path / "model" / "meshes" / "wrist3.stl").write_bytes(b"solid x\nendsolid x\n")
+    text = (ur / "ur.urdf").read_text().replace("package://ur/wrist3.dae", "meshes/wrist3.stl")
+    (tmp_path / "model" / "ur.urdf").write_text(text)
+    for name in ("result.json", "robot.toml"):
+        (tmp_path / name).write_text((ur / name).read_text())
+    assert export(tmp_path, tmp_path / "model" / "ur.urdf", "base_link", "tool0", out="out/cal.urdf") == 0
+    written = ET.parse(tmp_path / "out" / "cal.urdf").getroot()
+    names = [m.get("filename") for m in written.iter("mesh")]
+    assert names == ["../model/meshes/wrist3.stl"]
+    assert (tmp_path / "out" / names[0]).is_file()
+    assert export(tmp_path, tmp_path / "model" / "ur.urdf", "base_link", "tool0", out="model/beside.urdf") == 0
+    assert [m.get("filename") for m in ET.parse(tmp_path / "model" / "beside.urdf").getroot().iter("mesh")] == \
+        ["meshes/wrist3.stl"]
+
+
 def _two_arms():
     """Two identical 3R arms on one torso, each with a tool link two fixed joints down."""
     joints = []

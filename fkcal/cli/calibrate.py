@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tomllib
 from typing import TYPE_CHECKING
@@ -359,8 +360,10 @@ def cmd_export(args: argparse.Namespace) -> int:
         from calib.export import calibrated_template_mjcf, calibrated_template_urdf
 
         into = calibrated_template_urdf if args.format == "urdf" else calibrated_template_mjcf
+        # Written elsewhere than the template, its relative paths (meshes, includes) are rebased there.
+        folder = None if args.out == "-" else os.path.dirname(os.path.realpath(args.out))
         exported = into(robot, prior, args.template, args.base, args.tip,
-                        PARALLEL_TOL if args.parallel_tol is None else args.parallel_tol)
+                        PARALLEL_TOL if args.parallel_tol is None else args.parallel_tol, folder)
         for note in exported.notes:
             print(f"note: {note}", file=sys.stderr)
         text = exported.text
