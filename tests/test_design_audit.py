@@ -246,3 +246,22 @@ def test_pool_size_sets_what_the_point_method_screens(tmp_path, prismatic5):
         assert main(argv) == 0
         outs.append(out.read_bytes())
     assert outs[0] != outs[1] and outs[1] == outs[2]  # 300: the point method's default screen
+
+
+def test_a_small_screen_does_not_hold_identifiable_parameters(prismatic5):
+    """--fix auto analysed only the poses screened: with --pool-size 10 a 7-dof arm's a1 and alpha1
+    were held, though the point-by-point search reaches every feasible pose (the audit's iiwa; with
+    5 screened, 15 of 32 were left). Now the analysis sees at least the default screen's 300."""
+    from calib.design.api import design
+    from calib.design.constraints import Constraints
+
+    from calib.design.api import SingularDesignError
+
+    robot, _, _ = prismatic5
+    con = Constraints.for_robot(robot)
+    full = design(robot, 8, constraints=con, seed=0)
+    assert design(robot, 8, constraints=con, seed=0, pool_size=8).fixed == full.fixed
+    # Too few screened for the free set (before: 14 of the 32 held, a2, alpha2, d3... among them, silently).
+    with pytest.raises(SingularDesignError, match=r"screen more poses \(--pool-size, now 6\)"):
+        design(robot, 8, constraints=con, seed=0, pool_size=6)
+    assert design(robot, 8, constraints=con, seed=0, pool_size=300).poses.q.tolist() == full.poses.q.tolist()

@@ -174,9 +174,10 @@ def _fixed_and_notes(
     return tuple(n for n in layout.names if n in fixed or n in structural or n in near), notes
 
 
-def _singular_pool_message(Bs: np.ndarray, free: tuple[str, ...], fix: str | tuple[str, ...]) -> str:
+def _singular_pool_message(Bs: np.ndarray, free: tuple[str, ...], fix: str | tuple[str, ...],
+                           widen: str = "widen the pool") -> str:
     """Why a pool's information is singular: the free parameters whose share of the eigenvector
-    of the smallest eigenvalue exceeds 10 %, and what to do."""
+    of the smallest eigenvalue exceeds 10 %, and what to do (``widen``: how to give more poses)."""
     F = np.einsum("kri,krj->ij", Bs, Bs)
     vec = np.linalg.eigh(F)[1][:, 0]
     share = vec**2 / np.sum(vec**2)
@@ -184,7 +185,7 @@ def _singular_pool_message(Bs: np.ndarray, free: tuple[str, ...], fix: str | tup
     held = " --fix auto held what it found unidentifiable, and" if fix == "auto" else ""
     return (f"the {Bs.shape[0]} candidates together leave the Fisher information of the {len(free)} free parameters "
             f"singular:{held} the direction they cannot see is {', '.join(names)}; hold one of them with --fix, "
-            "or widen the pool")
+            f"or {widen}")
 
 
 def _with_torques(cand: Candidates, torques: Callable[[np.ndarray], np.ndarray]) -> Candidates:
@@ -320,7 +321,14 @@ def design(
         raise DesignError(f"n: {n} poses wanted from a pool of {candidates.n} distinct feasible candidates")
     if con.spread is not None and method == "pool":
         warnings.append("the [spread] term applies to the point-by-point method only; ignored")
-    fixed, near_notes = _fixed_and_notes(robot, beta, candidates, fix, joint_sigma)
+    analysed = candidates
+    if method == "point" and fix == "auto" and candidates.n < SCREEN_SIZE:
+        # The point-by-point search reaches every feasible pose, not only the few screened: the
+        # analysis on those alone held identifiable parameters (a1, alpha1 of a 7-dof arm with 10).
+        # Its own stream: the design's draws stay those of the same seed.
+        extra = sample_feasible(probe, con, SCREEN_SIZE, rng.spawn(1)[0])
+        analysed = Candidates.concat([candidates, extra if torques is None else _with_torques(extra, torques)])
+    fixed, near_notes = _fixed_and_notes(robot, beta, analysed, fix, joint_sigma)
     warnings += near_notes
     held_c = [nm for nm, k in zip(layout.names, layout.kinds, strict=True) if k == "compliance" and nm in fixed]
     if held_c and fix == "auto" and torques is None and (pool is None or pool.tau is None):
@@ -348,7 +356,8 @@ def design(
     try:
         relaxed = solve_relaxed(Bs, crit)
     except SingularDesignError:
-        raise SingularDesignError(_singular_pool_message(Bs, free, fix)) from None
+        widen = "widen the pool" if pool is not None else f"screen more poses (--pool-size, now {candidates.n})"
+        raise SingularDesignError(_singular_pool_message(Bs, free, fix, widen)) from None
     relaxed_d = relaxed if crit is Criterion.D else solve_relaxed(Bs, Criterion.D)
     if not relaxed.converged:
         warnings.append(
