@@ -252,10 +252,8 @@ def test_a_small_screen_does_not_hold_identifiable_parameters(prismatic5):
     """--fix auto analysed only the poses screened: with --pool-size 10 a 7-dof arm's a1 and alpha1
     were held, though the point-by-point search reaches every feasible pose (the audit's iiwa; with
     5 screened, 15 of 32 were left). Now the analysis sees at least the default screen's 300."""
-    from calib.design.api import design
+    from calib.design.api import SingularDesignError, design
     from calib.design.constraints import Constraints
-
-    from calib.design.api import SingularDesignError
 
     robot, _, _ = prismatic5
     con = Constraints.for_robot(robot)
