@@ -153,3 +153,25 @@ def test_an_undetermined_held_parameter_is_named_and_nothing_to_propagate_is_sai
     res = design(robot, 10, method="point", constraints=con, prior=beta, fix=fix,
                  held_prior=(held, np.zeros_like(cov)))
     assert not res.held_prior and any("no held parameter has a variance" in w for w in res.warnings)
+
+
+@pytest.mark.parametrize("criterion", ["A", "E"])
+def test_the_value_of_an_a_or_e_design_is_what_it_minimized(partial, criterion):
+    """With a held prior, value was Phi of the conditional F_ff for A and E (0.64468 against the total's
+    0.65778 on the audit's iiwa) while the search minimized Phi of the total covariance's information."""
+    robot, beta, con, fix, held, cov = partial
+    res = design(robot, 10, method="point", constraints=con, prior=beta, fix=fix, seed=0, held_prior=(held, cov),
+                 joint_sigma=np.zeros(robot.n_joints), criterion=criterion)
+    d = np.array([res.scale[n] for n in res.free])
+    info = InformationModel(robot, beta, res.free + held, np.zeros(robot.n_joints))
+    B = info.blocks(res.poses)
+    F = np.einsum("kri,krj->ij", B, B)
+    n_f = len(res.free)
+    Cc = np.linalg.inv(F[:n_f, :n_f])
+    A = Cc @ F[:n_f, n_f:]
+    total = (Cc + A @ cov @ A.T) * np.outer(d, d)
+    spread = float(con.spread.term(res.poses.q[:, con.spread.joint - 1]))
+    want = float(value(np.linalg.inv(total), Criterion(criterion))) + spread
+    assert res.value == pytest.approx(want, rel=1e-9)
+    assert res.value != pytest.approx(float(value(np.linalg.inv(Cc * np.outer(d, d)), Criterion(criterion))) + spread,
+                                      rel=1e-6)

@@ -408,8 +408,11 @@ def design(
         A = np.linalg.solve(F_all[: len(free), : len(free)], F_all[: len(free), len(free):])
         total = cov + A @ held_cov @ A.T
         total_std = {nm: float(math.sqrt(max(total[k, k], 0.0))) for k, nm in enumerate(free)}
+        # What was minimized: Phi of the information equivalent to the total covariance (scaled for A, E).
         if crit is Criterion.D:
-            val = float(log_det(total)) + spread_term  # what was minimized: log det of the total covariance
+            val = float(log_det(total)) + spread_term
+        else:
+            val = float(value(np.linalg.inv(total * np.outer(d, d)), crit)) + spread_term
     sat = con.satisfied(chosen.q, info.features(chosen), chosen.tool)
     return DesignResult(
         poses=chosen,
