@@ -501,6 +501,15 @@ def _group_cause(model: CalibrationModel, names: tuple[str, ...], gimbal_lock: b
             unit = "m" if j.kind == "prismatic" else "rad"
             causes.append(f"joint {i} never moves in the data (q{i} = {q[0, i - 1]:.6g} {unit} in every row): "
                           "its axis is not seen, its link is a fixed transform with too many parameters; move it")
+    tau = model.data.tau
+    for i, j in enumerate(robot.joints, start=1):
+        if tau is None or not tau.shape[0] or not j.compliance or f"C{i}" not in names:
+            continue
+        column = tau[:, i - 1]
+        if float(np.ptp(column)) < TAU_ZERO and float(np.abs(column).max()) >= TAU_ZERO:
+            causes.append(f"joint {i}'s torque is the same in every row (tau{i} = {column[0]:.6g} N m): its "
+                          f"compliance turns the link by the same C{i} tau{i} in every pose, an offset of theta{i} "
+                          "(5.17); measure it under other loads")
     if not causes:
         causes.append(PRACTICAL_CAUSE)
     return "; ".join(causes)

@@ -1,0 +1,25 @@
+"""A compliant joint whose torque is the same in every row: C tau is a fixed offset of the joint
+angle, dependent on theta. The group's cause was "a symmetry of the nominal geometry ... more poses
+do not help" (the calibration audit's tau2 = 10 N m), though poses under other loads separate them.
+"""
+
+from __future__ import annotations
+
+from conftest import perturbed_truth, random_configs, random_robot, synthesize
+
+from calib.identify import calibrate
+
+
+def test_a_constant_torque_is_named_as_the_cause_of_its_group(rng):
+    robot = random_robot(rng, n_tools=3)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 60)
+    tau = rng.uniform(-40, 40, q.shape)
+    tau[:, 1] = 10.0
+    data = synthesize(robot, truth, q, tau, rng.integers(0, 3, len(q)), rng, noise=True)
+    res = calibrate(robot, data)
+    assert "C2" in res.fixed or "theta2" in res.fixed
+    groups = [g for g in res.identifiability.dependent if "C2" in g.names]
+    assert len(groups) == 1 and "theta2" in groups[0].names
+    assert "joint 2's torque is the same in every row (tau2 = 10 N m)" in groups[0].cause
+    assert "more poses do not help" not in groups[0].cause
