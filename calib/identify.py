@@ -417,6 +417,11 @@ def select_fixed(
         report = analyze(model, beta0, free, joint_sigma=joint_sigma)
         fixed += [n for n in report.suggested_fixed if n not in fixed]
         if options.free is not None:
+            # What the structure leaves unidentifiable at nominal stays at the prior: at a calibrated
+            # prior, axes parallel by design are a little apart, and the analysis there holds another
+            # member of their group (IRISS links 3-4: theta4, the weak lever, where the structure holds
+            # d4 too; d4 free left d3 0.27 mm uncertain against 0.03 mm).
+            fixed += [n for n in structural_suggested_fixed(model, free) if n not in fixed]
             # A partial calibration frees whole links; a parameter that the held ones make
             # nearly dependent (scaled CRB above the warning level) stays at the prior too.
             while True:

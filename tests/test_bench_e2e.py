@@ -111,3 +111,26 @@ def test_iriss_tool_exchange_changes_only_the_last_two_links(tmp_path):
     assert changed == {"d3", "a3", "a4", "alpha3", "alpha4", "b4", "beta4"}  # Table 7.4's entries
     robot, cal, val, truth = _load(tmp_path / "b")
     _assert_within_four_sigma(calibrate(robot, cal, CalibrationOptions(), val), truth)
+
+
+def test_free_links_3_4_free_what_a_tool_exchange_changes(tmp_path):
+    """--free-links 3,4 on IRISS frees Table 7.4's seven. Since the weak-lever rule held theta4 in
+    their dependent group at the prior, d4 (structurally dependent on d3 at nominal, joint 3's axis
+    parallel to joint 4's) was freed with theta3: d3 was 0.27 mm uncertain against 0.03 mm, theta3 3.9 deg."""
+    from calib.prior import Prior
+
+    simulate(SimulateOptions("iriss", seed=2, unmodeled="none"), tmp_path / "a",
+             experiment_overrides={"n_calibration": 60, "n_validation": 5})
+    simulate(SimulateOptions("iriss", seed=2, unmodeled="none", cartridge="exchanged"), tmp_path / "b",
+             experiment_overrides={"n_calibration": 60, "n_validation": 5})
+    robot, cal, _, _ = _load(tmp_path / "a")
+    full = calibrate(robot, cal, CalibrationOptions())
+    prior = Prior(full.beta, full.free, np.nan_to_num(full.covariance, nan=0.0), full.T_cmm_base, "full")
+    layout = ParameterLayout.for_robot(robot)
+    links = tuple(n for n, j in zip(layout.names, layout.joint_of, strict=True) if j in (3, 4))
+    robot_b, cal_b, _, truth = _load(tmp_path / "b")
+    part = calibrate(robot_b, cal_b, CalibrationOptions(scheme="generic", prior=prior, free=links))
+    assert set(part.free) == {"d3", "a3", "alpha3", "a4", "alpha4", "b4", "beta4"}
+    assert part.std["d3"] < 1e-4
+    for n in part.free:
+        assert abs(part.params[n] - truth["params"][n]) < 4 * part.std[n], n
