@@ -73,6 +73,29 @@ class Targets:
     source: str = "<memory>"
     rows: np.ndarray | None = None
 
+    def __post_init__(self):
+        # Built in code too: a kind typo ("joint") or a tool list is named here, not deep in the IK.
+        if self.kind not in ("joints", "poses"):
+            raise DataError(f"{self.source}: target kind {self.kind!r}; expected 'joints' or 'poses'")
+        tool = np.asarray(self.tool)
+        if tool.ndim != 1 or tool.dtype.kind not in "iuf" or not np.all(np.isfinite(tool)) or \
+                not np.all(tool == np.round(tool)):
+            raise DataError(f"{self.source}: tool must be whole tool indices, one per target (shape {tool.shape})")
+        object.__setattr__(self, "tool", tool.astype(int, copy=False))
+        n = tool.shape[0]
+        for key, width in (("q", None), ("tau", None), ("p", 3), ("z", 3), ("x", 3)):
+            value = getattr(self, key)
+            if value is None:
+                continue
+            try:
+                arr = np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                raise DataError(f"{self.source}: {key} is not an array of numbers") from None
+            if arr.ndim != 2 or arr.shape[0] != n or (width is not None and arr.shape[1] != width):
+                raise DataError(f"{self.source}: {key} must have one row per target ({n}) and "
+                                f"{width or 'h'} columns, got shape {arr.shape}")
+            object.__setattr__(self, key, arr)
+
     @property
     def n(self) -> int:
         return self.tool.shape[0]
@@ -249,6 +272,16 @@ def compensate(model: Robot, nominal: Robot, targets: Targets, match: str = "aut
                              f"got {', '.join(nominal_names)}")
     if match not in MATCH_CHOICES:
         raise DataError(f"match: unknown choice {match!r}; expected one of {', '.join(MATCH_CHOICES)}")
+    bad = (targets.tool < 0) | (targets.tool >= len(model.tools))
+    if bad.any():
+        k = int(np.argmax(bad))
+        row = k + 2 if targets.rows is None else int(targets.rows[k])
+        raise DataError(f"{targets.source}, row {row}, column tool: index {targets.tool[k]} out of range; the robot "
+                        f"file defines {len(model.tools)} tool(s), indexed 0..{len(model.tools) - 1}")
+    for key in ("q", "tau"):
+        value = getattr(targets, key)
+        if value is not None and value.shape[1] != h:
+            raise DataError(f"{targets.source}: {key} must have {h} columns ({key}1..{key}{h}), got {value.shape[1]}")
     beta = _beta_kin(model)
     uncompensated = None
     q0 = None

@@ -53,6 +53,40 @@ class Measurements:
     source: str = "<memory>"
     rows: np.ndarray | None = None
 
+    def __post_init__(self):
+        # Built in code, not only by the CSV reader: the arrays' kinds and shapes are checked here, so
+        # that a (3, N) p or a list of tools is a DataError, not an IndexError deep in the model.
+        src = self.source
+        arrays = {}
+        for key in ("q", "p", "directions") + (("tau",) if self.tau is not None else ()):
+            try:
+                arrays[key] = np.asarray(getattr(self, key), dtype=float)
+            except (TypeError, ValueError):
+                raise DataError(f"{src}: {key} is not an array of numbers") from None
+        q, dirs = arrays["q"], arrays["directions"]
+        if q.size == 0:  # an empty set is built on the way (a simulation whose poses all failed): validate refuses it
+            return
+        if q.ndim != 2:
+            raise DataError(f"{src}: q must have shape (N, h), got {q.shape}")
+        n = q.shape[0]
+        expected = {"p": (n, 3), "tau": (n, q.shape[1])}
+        for key, shape in expected.items():
+            if key in arrays and arrays[key].shape != shape:
+                raise DataError(f"{src}: {key} must have shape {shape} (one row per pose of q), "
+                                f"got {arrays[key].shape}")
+        if dirs.ndim != 3 or dirs.shape[0] != n or dirs.shape[2] != 3:
+            raise DataError(f"{src}: directions must have shape ({n}, nd, 3), nd 0, 1 or 3, got {dirs.shape}")
+        tool = np.asarray(self.tool)
+        if tool.shape != (n,) or tool.dtype.kind not in "iuf" or not np.all(np.isfinite(tool)) or \
+                not np.all(tool == np.round(tool)):
+            raise DataError(f"{src}: tool must be {n} whole tool indices, one per pose (got shape {tool.shape}, "
+                            f"dtype {tool.dtype})")
+        if self.rows is not None and np.shape(self.rows) != (n,):
+            raise DataError(f"{src}: rows must have shape ({n},), got {np.shape(self.rows)}")
+        for key, value in arrays.items():
+            object.__setattr__(self, key, value)
+        object.__setattr__(self, "tool", tool.astype(int, copy=False))
+
     @property
     def n_poses(self) -> int:
         return self.q.shape[0]
@@ -87,9 +121,13 @@ def validate(data: Measurements, robot: Robot) -> None:
     """
     h = robot.n_joints
     src = data.source
+    if data.q.size == 0:
+        raise DataError(f"{src}: no poses")
     rows = data.rows if data.rows is not None else np.arange(2, data.n_poses + 2)
     if data.q.ndim != 2 or data.q.shape[1] != h:
         raise DataError(f"{src}: expected {h} joint columns q1..q{h}, got shape {data.q.shape}")
+    if data.tau is not None and data.tau.shape[1] != h:
+        raise DataError(f"{src}: expected {h} torque columns tau1..tau{h}, got shape {data.tau.shape}")
     nd = len(robot.measurement.kind.axes)
     if data.directions.shape[1:] != (nd, 3):
         raise DataError(
@@ -197,6 +235,17 @@ def load_measurements(path: str | Path, robot: Robot) -> Measurements:
     return parse_measurements(read_text_file(path), robot, source=str(path))
 
 
+def _utf16_text(head: bytes) -> bool:
+    """Whether the start of a file reads as printable UTF-16 text (either byte order, with or
+    without a byte-order mark)."""
+    for codec in ("utf-16-le", "utf-16-be"):
+        body = head[2:] if head[:2] in (b"\xff\xfe", b"\xfe\xff") else head
+        text = body[: len(body) // 2 * 2].decode(codec, errors="replace")
+        if text and all(ch.isprintable() or ch in "\t\r\n" for ch in text):
+            return True
+    return False
+
+
 def read_text_file(path: str | Path, error: type[CalibError] = DataError) -> str:
     """A UTF-8 text file's content, line ends as ``\\n``; a missing or unreadable file, or one
     in another encoding, is one line of ``error`` (naming the line of the first bad byte)."""
@@ -210,6 +259,8 @@ def read_text_file(path: str | Path, error: type[CalibError] = DataError) -> str
     # UTF-16 with its byte-order mark, or without one: ASCII text then has a NUL byte after (or
     # before) every character, valid UTF-8 that would read as a header without "q1".
     if raw.startswith((b"\xff\xfe", b"\xfe\xff")) or raw[:64].count(0) * 4 >= min(len(raw), 64) > 0:
+        if not _utf16_text(raw[:256]):  # an executable, an archive, an image: NUL bytes without text between
+            raise error(f"{path}: cannot read (a binary file, not CSV text)")
         raise error(f"{path}: cannot read (UTF-16 text, a spreadsheet's \"Unicode Text\"; save the file as UTF-8, "
                     "\"CSV UTF-8\")")
     try:

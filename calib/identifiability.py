@@ -324,10 +324,26 @@ def analyze(
 
     Returns:
         The report.
+
+    Raises:
+        ParameterError: no or unknown names in ``free``, a ``beta`` not of the layout's size or not
+            finite, a ``joint_sigma`` not one finite value >= 0 per joint.
     """
     layout = model.layout
     idx = layout.index
+    if isinstance(free, str) or not len(free):
+        raise ParameterError(f"free: expected a non-empty list of parameter names, got {free!r}")
+    free = list(free)
     free_idx = layout.indices(free)
+    beta = np.asarray(beta, dtype=float)
+    if beta.shape != (len(layout.names),) or not np.isfinite(beta).all():
+        raise ParameterError(f"beta: expected {len(layout.names)} finite values (every parameter, layout order), "
+                             f"got shape {beta.shape}")
+    if joint_sigma is not None:
+        sigma = np.asarray(joint_sigma, dtype=float)
+        if sigma.shape != (model.robot.n_joints,) or not np.isfinite(sigma).all() or (sigma < 0).any():
+            raise ParameterError(f"joint_sigma: expected {model.robot.n_joints} finite values >= 0 (one per joint), "
+                                 f"got {joint_sigma!r}")
     Rw = whitened_r_factor(model, beta, joint_sigma, free_idx)  # R of the tall whitened Jacobian
     norms = np.linalg.norm(Rw, axis=0)  # J's column norms
     redundant_mask = norms <= TOL_REDUNDANT * max(norms.max(), np.finfo(float).tiny)

@@ -40,7 +40,7 @@ import numpy as np
 
 from calib.chisquare import chi2_sf
 from calib.covariance import GIMBAL_GROUP, SCALED_CRB_WARNING, gimbal_lock, uncertainty, with_prior_uncertainty
-from calib.data import Measurements, tool_column_warning
+from calib.data import Measurements, tool_column_warning, validate
 from calib.errors import DataError, InsufficientDataError, ParameterError
 from calib.identifiability import (
     TAU_ZERO,
@@ -55,7 +55,7 @@ from calib.identifiability import (
 from calib.kinematics import ToolPoses, tool_poses
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
-from calib.parameters import ParameterLayout, ct_from_transform
+from calib.parameters import PARAMETER_SETS, ParameterLayout, ct_from_transform
 from calib.prior import Prior
 from calib.registration import Registration
 from calib.robot import MAX_ABS, MAX_ANGLE_RAD, Robot
@@ -102,7 +102,7 @@ class CalibrationOptions:
     Attributes:
         scheme: "nested" or "generic".
         params: "ct", "ct+dh", "ct+dh+c", or None for every parameter the robot defines.
-        fix: "auto", "none", or a tuple of names held at nominal.
+        fix: "auto", "none", or the names held at nominal (a list is taken as a tuple).
         ct_guess: Initial CT parameters for the generic scheme [m, rad]; None uses the
             registration at nominal (6.3.1).
         jacobian: "exact" (analytic) or "fd" (the thesis' forward differences, 2.14).
@@ -140,6 +140,25 @@ class CalibrationOptions:
     free: tuple[str, ...] | None = None
 
     def __post_init__(self):
+        # A list of names is a tuple of them: calibrate tested isinstance(fix, tuple), so fix=["a2"]
+        # was taken as "none" and a2 left free (the API audit).
+        if not isinstance(self.fix, str):
+            object.__setattr__(self, "fix", _names(self.fix, "fix", 'auto, none or a list of names'))
+        if self.free is not None:
+            free = _names(self.free, "free", "a list of parameter names, or None")
+            if not free:
+                raise ParameterError("free: an empty list frees nothing; give the names to identify, or None")
+            object.__setattr__(self, "free", free)
+        if not isinstance(self.solver, SolverOptions):
+            raise ParameterError(f"solver: expected a calib.SolverOptions, got {type(self.solver).__name__}")
+        if self.prior is not None and not isinstance(self.prior, Prior):
+            raise ParameterError(f"prior: expected a calib.Prior (calib.prior.load_prior) or None, got "
+                                 f"{type(self.prior).__name__}")
+        if not isinstance(self.refree, (bool, np.bool_)):
+            raise ParameterError(f"refree: expected True or False, got {self.refree!r}")
+        if self.params is not None and self.params not in PARAMETER_SETS:
+            raise ParameterError(f"unknown parameter set {self.params!r}; expected one of {', '.join(PARAMETER_SETS)} "
+                                 "or None")
         check_loss(self.loss)
         for key in ("bootstrap", "cv", "seed"):
             value = getattr(self, key)
@@ -158,12 +177,27 @@ class CalibrationOptions:
             if both:
                 raise ParameterError(f"{both[0]} is both freed (--free) and fixed (--fix): give it once")
         if self.ct_guess is not None:
-            ct = np.asarray(self.ct_guess, dtype=float)
+            try:
+                ct = np.asarray(self.ct_guess, dtype=float)
+            except (TypeError, ValueError):
+                raise ParameterError(f"ct_guess: expected 6 numbers X,Y,Z,R1,R2,R3 [m, rad], got {self.ct_guess!r}") \
+                    from None
             if ct.shape != (6,) or not np.isfinite(ct).all():
                 raise ParameterError("ct_guess: expected 6 finite numbers X,Y,Z,R1,R2,R3 [m, rad]")
             if np.abs(ct[:3]).max() > MAX_ABS or np.abs(ct[3:]).max() > MAX_ANGLE_RAD:
                 raise ParameterError(f"ct_guess: {', '.join(f'{v:g}' for v in ct)} is not a plausible CT (|X,Y,Z| <= "
                                      f"{MAX_ABS:g} m, |R1,R2,R3| <= 2 pi rad)")
+
+
+def _names(value, key: str, expected: str) -> tuple[str, ...]:
+    """A sequence of parameter names as a tuple (their existence is checked against the robot later).
+
+    Raises:
+        ParameterError: a bare string, or not a sequence of strings.
+    """
+    if isinstance(value, str) or not isinstance(value, (list, tuple)) or not all(isinstance(n, str) for n in value):
+        raise ParameterError(f"{key}: expected {expected}, got {value!r}")
+    return tuple(value)
 
 
 def check_joint_sigma(joint_sigma, robot: Robot) -> np.ndarray | None:
@@ -682,7 +716,12 @@ def calibrate(
         DataError: ``params="ct+dh+c"`` asked for a compliant robot with data without
             torque columns.
     """
+    if not (isinstance(robot, Robot) and isinstance(data, Measurements) and isinstance(options, CalibrationOptions)):
+        raise ParameterError("calibrate: expected (Robot, Measurements, CalibrationOptions[, Measurements]), got "
+                             f"({type(robot).__name__}, {type(data).__name__}, {type(options).__name__})")
     model = CalibrationModel(robot, data)
+    if validation is not None:
+        validate(validation, robot)  # before its spread is looked at
     layout = model.layout
     check_joint_sigma(options.joint_sigma, robot)
     warnings = [] if options.prior is None else options.prior.notes(robot, partial=options.free is not None)

@@ -92,6 +92,22 @@ class Joint:
     velocity: float | None = None
     urdf_joint: str | None = None
 
+    def __post_init__(self):
+        # Robots built in code, not only read from a file: what would otherwise compute silently
+        # wrong (kind "rev" taken as prismatic) or fail deep in the kinematics (a NaN DH value).
+        if self.kind not in JOINT_KINDS:
+            raise RobotFileError(f"joint kind {self.kind!r}: expected one of {list(JOINT_KINDS)}")
+        if (self.b is None) != (self.beta is None):
+            raise RobotFileError("joint: extended DH needs both b and beta (or neither)")
+        for key in ("d", "theta", "a", "alpha", "C") + (("b", "beta") if self.b is not None else ()):
+            if not _is_finite_number(getattr(self, key)):
+                raise RobotFileError(f"joint {key}: expected a finite number, got {getattr(self, key)!r}")
+        if len(self.limits) != 2 or not all(_is_finite_number(v) for v in self.limits) or \
+                not self.limits[0] < self.limits[1]:
+            raise RobotFileError(f"joint limits {self.limits!r}: expected (lower, upper), finite, lower below upper")
+        if self.compliance and self.kind == "prismatic":
+            raise RobotFileError("joint compliance: only revolute joints have a compliance model (5.18)")
+
     @property
     def extended(self) -> bool:
         return self.b is not None
@@ -110,6 +126,15 @@ class Tool:
     name: str
     T_flange_tool: np.ndarray = field(repr=False)
     urdf_link: str | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.name, str):
+            raise RobotFileError(f"tool name {self.name!r}: expected a string")
+        T = np.asarray(self.T_flange_tool, dtype=float)
+        if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]) or \
+                not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9) or np.linalg.det(T[:3, :3]) < 0:
+            raise RobotFileError(f"tool {self.name!r}: T_flange_tool must be a finite 4 x 4 rigid transform")
+        object.__setattr__(self, "T_flange_tool", T)
 
 
 @dataclass(frozen=True)
@@ -130,7 +155,15 @@ class MeasurementSpec:
     euler: str = "ZYX"
 
     def __post_init__(self):
-        object.__setattr__(self, "kind", MeasurementKind(self.kind))
+        try:
+            object.__setattr__(self, "kind", MeasurementKind(self.kind))
+        except ValueError:
+            raise RobotFileError(f"measurement kind {self.kind!r}: expected one of {list(MEASUREMENT_KINDS)}") \
+                from None
+        for key in ("sigma_p", "sigma_z"):
+            if not (_is_finite_number(getattr(self, key)) and getattr(self, key) > 0):
+                raise RobotFileError(f"measurement {key}: expected a positive noise level, got {getattr(self, key)!r}")
+        check_euler_sequence(self.euler, "measurement euler")
 
     @property
     def effective_dimension(self) -> int:
@@ -184,6 +217,23 @@ class Robot:
     measurement: MeasurementSpec
     convention: str = "dh"
 
+    def __post_init__(self):
+        object.__setattr__(self, "joints", tuple(self.joints))
+        object.__setattr__(self, "tools", tuple(self.tools))
+        if not self.joints or not all(isinstance(j, Joint) for j in self.joints):
+            raise RobotFileError("robot joints: expected one or more calib.Joint")
+        if not self.tools or not all(isinstance(t, Tool) for t in self.tools):
+            raise RobotFileError("robot tools: expected one or more calib.Tool")
+        if not isinstance(self.measurement, MeasurementSpec):
+            raise RobotFileError(f"robot measurement: expected a calib.MeasurementSpec, got {self.measurement!r}")
+        if self.convention != "dh":
+            raise RobotFileError(f"robot convention {self.convention!r}: only 'dh' is implemented")
+        if any(j.extended for j in self.joints[:-1]):
+            raise RobotFileError("robot: only the last joint may have extended-DH b and beta (5.12)")
+        names = [t.name for t in self.tools]
+        if len(set(names)) < len(names):
+            raise RobotFileError(f"robot tools: a tool name is used twice ({names})")
+
     @property
     def n_joints(self) -> int:
         return len(self.joints)
@@ -223,6 +273,11 @@ class Robot:
     def with_measurement(self, **changes) -> Robot:
         """A copy with some measurement settings changed."""
         return replace(self, measurement=replace(self.measurement, **changes))
+
+
+def _is_finite_number(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and \
+        math.isfinite(value)
 
 
 def transform_from_xyz_rpy(xyz, rpy) -> np.ndarray:

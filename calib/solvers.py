@@ -27,7 +27,7 @@ from enum import Enum
 
 import numpy as np
 
-from calib.errors import CalibError
+from calib.errors import ParameterError
 
 METHODS = ("lm", "gn", "scipy")
 DAMPINGS = ("marquardt", "identity")
@@ -111,9 +111,19 @@ class SolverOptions:
 
     def __post_init__(self):
         if self.method not in METHODS:
-            raise CalibError(f"unknown solver '{self.method}'; expected one of {', '.join(METHODS)}")
+            raise ParameterError(f"unknown solver '{self.method}'; expected one of {', '.join(METHODS)}")
         if self.damping not in DAMPINGS:
-            raise CalibError(f"unknown damping '{self.damping}'; expected one of {', '.join(DAMPINGS)}")
+            raise ParameterError(f"unknown damping '{self.damping}'; expected one of {', '.join(DAMPINGS)}")
+        # A negative lambda0 returned the start as converged (the API audit): every step was rejected.
+        for key, low in (("lambda0", "> 0"), ("eps_f", ">= 0"), ("eps_g", ">= 0"), ("eps_beta", ">= 0")):
+            value = getattr(self, key)
+            ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool) and \
+                math.isfinite(value) and (value > 0 if low == "> 0" else value >= 0)
+            if not ok:
+                raise ParameterError(f"solver {key}: expected a finite number {low}, got {value!r}")
+        if isinstance(self.max_iterations, bool) or not isinstance(self.max_iterations, (int, np.integer)) or \
+                self.max_iterations < 1:
+            raise ParameterError(f"solver max_iterations: expected a positive integer, got {self.max_iterations!r}")
 
 
 @dataclass(frozen=True)

@@ -134,6 +134,14 @@ def test_a_file_not_in_utf8_names_its_line_and_the_remedy(problem, tmp_path):
             load_measurements(tmp_path / f"{codec}.csv", robot)
 
 
+def test_a_binary_file_is_not_called_utf16(problem, tmp_path):
+    """An executable given as the CSV was called "UTF-16 text, a spreadsheet's Unicode Text"."""
+    robot, _ = problem
+    (tmp_path / "prog.csv").write_bytes(b"\x7fELF\x02\x01\x01" + bytes(57) + bytes(range(256)) * 4)
+    with pytest.raises(DataError, match=r"prog\.csv: cannot read \(a binary file, not CSV text\)$"):
+        load_measurements(tmp_path / "prog.csv", robot)
+
+
 def test_a_robot_file_with_a_byte_order_mark_is_read(problem, tmp_path):
     robot, _ = problem
     (tmp_path / "r.toml").write_bytes(b"\xef\xbb\xbf" + robot_to_toml(robot).encode())

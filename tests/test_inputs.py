@@ -509,7 +509,10 @@ def test_validate_in_memory(bench):
     with pytest.raises(DataError, match=r"^mem, row 4: non-finite value in p$"):
         validate(bad, robot)
     with pytest.raises(DataError, match=r"^mem: expected 6 joint columns q1\.\.q6"):
-        validate(Measurements(sub.q[:, :5], sub.tau, sub.tool, sub.p, sub.directions, source="mem"), robot)
+        validate(Measurements(sub.q[:, :5], sub.tau[:, :5], sub.tool, sub.p, sub.directions, source="mem"), robot)
+    # A tau of another width than q is the constructor's (before: an IndexError in calibrate).
+    with pytest.raises(DataError, match=r"^mem: tau must have shape \(4, 6\)"):
+        Measurements(sub.q, sub.tau[:, :5], sub.tool, sub.p, sub.directions, source="mem")
 
 
 # --------------------------------------------------------------------------- round trips

@@ -277,6 +277,15 @@ def design(
     crit = Criterion.parse(criterion)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise DesignError(f"n: expected a positive number of poses, got {n!r}")
+    for key, given, low in (("seed", seed, 0), ("n_starts", n_starts, 1), ("pool_size", pool_size, 1)):
+        if given is None and key == "pool_size":
+            continue
+        if isinstance(given, bool) or not isinstance(given, (int, np.integer)) or given < low:
+            raise DesignError(f"{key}: expected an integer >= {low}, got {given!r}")
+    if pool is not None and not (pool.tool.shape == (pool.q.shape[0],) and pool.q.ndim == 2
+                                 and pool.q.shape[1] == robot.n_joints):
+        raise DesignError(f"pool: expected q of shape (K, {robot.n_joints}) and one tool per row, got q "
+                          f"{pool.q.shape} and tool {pool.tool.shape}")
     rng = np.random.default_rng(seed)
     con = constraints or Constraints.for_robot(robot)
     if joint_sigma is None and con.joint_sigma is not None:

@@ -1,0 +1,182 @@
+"""The library's own inputs built in code (the API audit of 2026-12-24): a documented CalibError
+subclass with one line, never a silently wrong answer or an IndexError deep inside.
+
+Before: ``CalibrationOptions(fix=["a2"])`` left a2 free (only a tuple was read); a negative
+``lambda0`` returned the start as converged; a (3, N) ``p``, a tau of another width or a float
+tool index reached the kinematics; ``Joint(kind="rev")`` computed as prismatic; duplicate tool
+names wrote duplicate URDF links.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from calib.bench import bench_problem
+from calib.data import Measurements
+from calib.errors import DataError, ParameterError, RobotFileError
+from calib.identify import CalibrationOptions, calibrate
+from calib.robot import Joint, MeasurementSpec, Robot, Tool
+from calib.solvers import SolverOptions
+
+
+@pytest.fixture(scope="module")
+def bench():
+    robot, data, _ = bench_problem(0)
+    return robot, data
+
+
+def test_a_list_of_names_to_fix_is_honoured(bench):
+    robot, data = bench
+    res = calibrate(robot, data, CalibrationOptions(fix=["d1", "theta1", "d2", "a2"]))
+    assert "a2" in res.fixed and "a2" not in res.free
+    assert CalibrationOptions(fix=["a2"]).fix == ("a2",)
+    with pytest.raises(ParameterError, match="no_such"):
+        calibrate(robot, data, CalibrationOptions(fix=["no_such"]))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(fix=3), "fix: expected auto, none or a list of names"),
+    (dict(free="a2"), "free: expected a list of parameter names"),
+    (dict(free=()), "free: an empty list frees nothing"),
+    (dict(solver="lm"), "solver: expected a calib.SolverOptions"),
+    (dict(prior={"params": {}}), "prior: expected a calib.Prior"),
+    (dict(refree="no"), "refree: expected True or False"),
+    (dict(params="dh"), "unknown parameter set 'dh'"),
+    (dict(ct_guess=["a"] * 6), "ct_guess: expected 6 numbers"),
+])
+def test_calibration_options_of_the_wrong_kind_are_named(kwargs, message):
+    with pytest.raises(ParameterError, match=message):
+        CalibrationOptions(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, key", [
+    (dict(lambda0=-1.0), "lambda0"), (dict(lambda0=0.0), "lambda0"), (dict(lambda0="1e-3"), "lambda0"),
+    (dict(eps_f=math.nan), "eps_f"), (dict(eps_g=-1.0), "eps_g"), (dict(eps_beta=math.inf), "eps_beta"),
+    (dict(max_iterations=-1), "max_iterations"), (dict(max_iterations="10"), "max_iterations"),
+    (dict(max_iterations=True), "max_iterations"), (dict(method="newton"), "solver"),
+])
+def test_solver_options_out_of_range_are_refused(kwargs, key):
+    with pytest.raises(ParameterError, match=key):
+        SolverOptions(**kwargs)
+
+
+def test_measurements_of_the_wrong_shape_are_data_errors(bench):
+    _, data = bench
+    n = data.n_poses
+    good = dict(q=data.q, tau=data.tau, tool=data.tool, p=data.p, directions=data.directions, source="mem")
+    for change, message in [
+        (dict(p=data.p.T), r"p must have shape \(243, 3\)"),
+        (dict(p=data.p[:-5]), r"p must have shape \(243, 3\)"),
+        (dict(tau=data.tau[:, :5]), r"tau must have shape \(243, 6\)"),
+        (dict(tool=data.tool[:-1]), "tool must be 243 whole tool indices"),
+        (dict(tool=data.tool + 0.9), "tool must be 243 whole tool indices"),
+        (dict(q=[["a"] * 6] * n), "q is not an array of numbers"),
+    ]:
+        with pytest.raises(DataError, match=message):
+            Measurements(**(good | change))
+    empty = Measurements(np.zeros((0, 6)), None, np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 0, 3)), "mem")
+    with pytest.raises(DataError, match="^mem: no poses$"):
+        calibrate(bench[0], empty)
+    listed = Measurements(**(good | dict(q=data.q.tolist(), tool=data.tool.astype(float).tolist())))
+    assert listed.q.dtype == float and listed.tool.dtype.kind == "i"  # lists and whole floats are fine
+
+
+def test_a_validation_set_with_a_tool_out_of_range_is_named(bench):
+    robot, data = bench
+    val = data.subset(np.arange(20))
+    val = Measurements(val.q, val.tau, np.full(20, 7), val.p, val.directions, source="val")
+    with pytest.raises(DataError, match=r"^val, row 2, column tool: index 7 out of range"):
+        calibrate(robot, data, CalibrationOptions(), val)
+
+
+def _joint(**changes) -> Joint:
+    return Joint(**(dict(kind="revolute", d=0.1, theta=0.0, a=0.2, alpha=0.5, limits=(-1.0, 1.0)) | changes))
+
+
+@pytest.mark.parametrize("build, message", [
+    (lambda: _joint(kind="rev"), "joint kind 'rev'"),
+    (lambda: _joint(d=math.nan), "joint d: expected a finite number"),
+    (lambda: _joint(limits=(1.0, -1.0)), "joint limits"),
+    (lambda: _joint(kind="prismatic", compliance=True), "only revolute joints"),
+    (lambda: _joint(b=0.0), "both b and beta"),
+    (lambda: Tool("t", np.eye(3)), "4 x 4 rigid transform"),
+    (lambda: Tool("t", np.diag([2.0, 1.0, 1.0, 1.0])), "4 x 4 rigid transform"),
+    (lambda: MeasurementSpec(kind="X"), "measurement kind 'X'"),
+    (lambda: MeasurementSpec(sigma_p=0.0), "sigma_p: expected a positive noise level"),
+    (lambda: MeasurementSpec(euler="ABC"), "unknown Euler sequence 'ABC'"),
+    (lambda: Robot("r", (_joint(),), (Tool("t", np.eye(4)), Tool("t", np.eye(4))), MeasurementSpec()),
+     "a tool name is used twice"),
+    (lambda: Robot("r", (_joint(),), (Tool("t", np.eye(4)),), MeasurementSpec(), convention="mdh"),
+     "only 'dh' is implemented"),
+    (lambda: Robot("r", (), (Tool("t", np.eye(4)),), MeasurementSpec()), "one or more calib.Joint"),
+    (lambda: Robot("r", (_joint(b=0.0, beta=0.0), _joint()), (Tool("t", np.eye(4)),), MeasurementSpec()),
+     "only the last joint may have extended-DH"),
+])
+def test_a_robot_built_in_code_is_checked_as_a_file_is(build, message):
+    with pytest.raises(RobotFileError, match=message):
+        build()
+
+
+def test_compensation_targets_built_in_code_are_checked(bench):
+    from calib.compensation import Targets, compensate
+
+    robot, data = bench
+    q = data.q[:3]
+    with pytest.raises(DataError, match="target kind 'joint'"):
+        Targets("joint", np.zeros(3, int), q=q)
+    with pytest.raises(DataError, match=r"q must have one row per target \(3\)"):
+        Targets("joints", np.zeros(3, int), q=q[:2])
+    with pytest.raises(DataError, match=r"row 3, column tool: index 5 out of range"):
+        compensate(robot, robot, Targets("joints", np.array([0, 5, 0]), q=q))
+    with pytest.raises(DataError, match="q must have 6 columns"):
+        compensate(robot, robot, Targets("joints", np.zeros(3, int), q=q[:, :5]))
+
+
+def test_a_result_of_another_robot_is_no_calibrated_robot(bench):
+    from calib.export import calibrated_robot
+    from calib.prior import Prior, PriorError
+
+    robot, _ = bench
+    with pytest.raises(PriorError, match="expected a calib.Prior"):
+        calibrated_robot(robot, None)
+    with pytest.raises(PriorError, match="the result is another robot's"):
+        calibrated_robot(robot, Prior(np.zeros(5), (), np.zeros((0, 0)), np.eye(4), "other.json"))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(free=[]), "free: expected a non-empty list"),
+    (dict(free="a2"), "free: expected a non-empty list"),
+    (dict(beta=np.zeros(5)), "beta: expected 37 finite values"),
+    (dict(joint_sigma=np.zeros(3)), "joint_sigma: expected 6 finite values"),
+    (dict(joint_sigma=-np.ones(6)), "joint_sigma: expected 6 finite values"),
+])
+def test_analyze_names_its_bad_inputs(bench, kwargs, message):
+    from calib.identifiability import analyze
+    from calib.identify import initial_parameters
+    from calib.model import CalibrationModel
+    from calib.parameters import ParameterLayout
+
+    robot, data = bench
+    model = CalibrationModel(robot, data)
+    layout = ParameterLayout.for_robot(robot)
+    args = dict(beta=initial_parameters(model, model.poses(layout.nominal_kinematic(robot))), free=list(layout.names))
+    args |= kwargs
+    with pytest.raises(ParameterError, match=message):
+        analyze(model, args.pop("beta"), args.pop("free"), **args)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(seed=-1), "seed: expected an integer >= 0"),
+    (dict(seed="a"), "seed: expected an integer >= 0"),
+    (dict(n_starts=0), "n_starts: expected an integer >= 1"),
+    (dict(pool_size=0), "pool_size: expected an integer >= 1"),
+])
+def test_design_options_out_of_range_are_design_errors(bench, kwargs, message):
+    from calib.design import DesignError, design
+
+    robot, _ = bench
+    with pytest.raises(DesignError, match=message):
+        design(robot, 20, **kwargs)
