@@ -448,8 +448,8 @@ def register(sub) -> None:
                                       "rest kept)")
     e.add_argument("--base", help="with --template: the chain's base link or body (as for import-urdf/-mjcf)")
     e.add_argument("--tip", help="with --template: the chain's last link or body (as for import-urdf/-mjcf)")
-    e.add_argument("--parallel-tol", type=positive_float, metavar="RAD",
-                   help=f"with --template: as import-urdf's (axes within this of parallel are parallel; default "
-                        f"{PARALLEL_TOL:g})")
+    e.add_argument("--parallel-tol", type=positive_float, metavar="SINE",
+                   help=f"with --template: as import-urdf's (axes whose angle's sine is below this are parallel; "
+                        f"default {PARALLEL_TOL:g})")
     e.add_argument("--out", required=True, help="output file (- for stdout)")
     e.set_defaults(func=cmd_export)

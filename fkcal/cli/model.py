@@ -271,10 +271,10 @@ def _chain_options(parser, default_name: str) -> None:
                         help="compliant revolute joints: none, all, or joint numbers like 2,3,4")
     parser.add_argument("--measurement", choices=["P", "PZ", "T"], default="P",
                         help="measurement kind of the device (noise levels at the robot file's defaults)")
-    parser.add_argument("--parallel-tol", type=positive_float, default=PARALLEL_TOL, metavar="RAD",
-                        help="take joint axes within this angle of parallel as parallel (DH is singular near "
-                             "parallel axes); their tilt across the common normal is then dropped from the model, "
-                             "and the FK check allows what it moves (default: %(default)g, exact)")
+    parser.add_argument("--parallel-tol", type=positive_float, default=PARALLEL_TOL, metavar="SINE",
+                        help="take joint axes whose angle's sine is below this as parallel, at most 0.1 (DH is "
+                             "singular near parallel axes); their tilt across the common normal is then dropped "
+                             "from the model, and the FK check allows what it moves (default: %(default)g, exact)")
     parser.add_argument("--out", required=True, help="robot.toml to write (- for stdout)")
 
 
