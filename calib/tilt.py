@@ -14,7 +14,9 @@ with beta_i free lowers the cost S = r^T r by ``dS = (g_perp^T r)^2 / (g_perp^T 
 at a tilt ``(g_perp^T r) / (g_perp^T g_perp)``. Noise alone gives dS ~ s^2 chi^2(1)
 (s^2 the variance factor); a pair is reported when dS / s^2 exceeds :data:`SCORE_LIMIT`
 and dS is at least :data:`SHARE_LIMIT` of S (the tilt explains the residuals, not just
-a sliver of another unmodeled error).
+a sliver of another unmodeled error), and dS itself, against the stated noise, exceeds
+:data:`SCORE_LIMIT` too: on exact data the residuals are rounding (s^2 ~ 1e-11) and a
+tilt of 1e-10 rad took 98 % of them at a score of 319.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ class ParallelTilt:
         tilt_rad: The tilt about y_i one Gauss-Newton step would estimate [rad].
         cost_share: dS / S: the share of the cost it would remove.
         score: dS / s^2 (chi-square with 1 dof under the model).
-        significant: Both limits exceeded.
+        significant: All three limits exceeded (module docs).
     """
 
     joint: int
@@ -166,7 +168,8 @@ def tilt_tests(
         dS = gr * gr / gg
         share = dS / S if S > 0 else 0.0
         score = dS / s2 if s2 > 0 else 0.0
-        out.append(ParallelTilt(i, gr / gg, share, score, score > SCORE_LIMIT and share >= SHARE_LIMIT))
+        significant = score > SCORE_LIMIT and share >= SHARE_LIMIT and dS > SCORE_LIMIT
+        out.append(ParallelTilt(i, gr / gg, share, score, significant))
     return out
 
 

@@ -99,3 +99,29 @@ def test_a_tilt_across_the_common_normal_of_parallel_axes_is_named(tmp_path, til
         assert len(said) == 1 and "joints 2 and 3 are parallel" in said[0], result.warnings
         assert test.significant and test.cost_share > 0.5
         assert abs(abs(test.tilt_rad) - tilt) < 0.3 * tilt, test  # one Gauss-Newton step from the estimate
+
+
+def test_exact_data_raise_no_tilt_warning():
+    """Noise-free readings: the residuals are rounding (variance factor ~1e-11), and a tilt of
+    ~1e-10 rad took all of them, a score of m - n (325 here) and a warning with nothing behind it
+    (12 of 12 seeds before)."""
+    from dataclasses import replace
+
+    from conftest import perturbed_truth, random_configs, random_robot, synthesize
+
+    from calib.identify import CalibrationOptions, calibrate
+
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        robot = random_robot(rng, n_tools=3)
+        joints = list(robot.joints)
+        joints[1] = replace(joints[1], alpha=0.0)  # joints 2 and 3 parallel by design
+        robot = replace(robot, joints=tuple(joints))
+        truth = perturbed_truth(robot, rng)
+        q = random_configs(robot, rng, 120)
+        data = synthesize(robot, truth, q, rng.uniform(-40, 40, q.shape), rng.integers(0, 3, len(q)))
+        result = calibrate(robot, data, CalibrationOptions())
+        assert result.variance_factor < 1e-6
+        assert [t.joint for t in result.parallel_tilt] == [2]
+        assert not any("across their common normal" in w for w in result.warnings)
+        assert not result.parallel_tilt[0].significant
