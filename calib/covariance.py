@@ -214,11 +214,15 @@ class HeldUncertainty:
             ``[[Cov_c + A Sigma_h A^T, -A Sigma_h], [-Sigma_h A^T, Sigma_h]]``, shape
             (n_f + n_h, n_f + n_h) [SI]: what a later partial calibration holding any of
             them needs.
+        undetermined_held: Held parameters the prior could not determine (null sigma).
+        undetermined_free: Freed parameters they move, whose sigma is therefore null.
     """
 
     added: np.ndarray
     names: tuple[str, ...]
     joint: np.ndarray
+    undetermined_held: tuple[str, ...] = ()
+    undetermined_free: tuple[str, ...] = ()
 
     def std_with(self, free: tuple[str, ...], std: dict[str, float]) -> dict[str, float]:
         """A conditional 1-sigma per freed name (sandwich, bootstrap) with the held term added;
@@ -281,6 +285,8 @@ def with_prior_uncertainty(
     std = {n: float(np.sqrt(total[k, k])) if np.isfinite(total[k, k]) and math.isfinite(unc.std[n]) else math.inf
            for k, n in enumerate(free)}
     joint = np.block([[total, cross], [cross.T, Sigma_h]])
-    return replace(unc, covariance=total, std=std), HeldUncertainty(added, (*free, *held), joint)
+    lost = (tuple(n for n, u in zip(held, unknown, strict=True) if u),
+            tuple(n for n, t in zip(free, touched, strict=True) if t))
+    return replace(unc, covariance=total, std=std), HeldUncertainty(added, (*free, *held), joint, *lost)
 
 

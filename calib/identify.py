@@ -868,6 +868,13 @@ def calibrate(
         held = tuple(n for n in options.prior.uncertain if n in fixed)
         std_conditional = dict(unc.std)
         unc, held_unc = with_prior_uncertainty(model, beta, free, held, options.prior, unc)
+        if held_unc is not None and held_unc.undetermined_free:
+            warnings.append(
+                f"the prior {options.prior.source} could not determine {', '.join(held_unc.undetermined_held)} (null "
+                f"sigma there), held here, and the freed {', '.join(held_unc.undetermined_free)} depend on them: "
+                "their std is null (std_conditional is their sigma with the held ones taken as exact); give a prior "
+                "calibrated with --fix auto, or free those parameters too"
+            )
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,

@@ -218,3 +218,17 @@ def test_a_prior_calibrated_with_other_tools_is_said():
     assert len(notes) == 1 and "2 mm apart" in notes[0]
     renamed = Prior(beta, (), np.zeros((0, 0)), np.eye(4), "prior.json", tools=(("x", moved),))
     assert [n for n in renamed.notes(robot, partial=True) if "x there" in n]
+
+
+def test_freed_sigmas_a_null_prior_sigma_takes_away_are_explained():
+    """The freed sigmas printed 'unidentifiable' with no warning at all, and a scaled CRB of 1.48
+    beside them (the design audit's iiwa with a --fix none prior)."""
+    robot, layout, full_data, after, _ = _experiment(3)
+    full = calibrate(robot, full_data, CalibrationOptions(fix="none"))
+    assert not np.isfinite(full.std["d1"])  # the prior cannot determine the base frame
+    prior = Prior(full.beta, full.free, full.covariance, full.T_cmm_base, "fullnone.json")
+    part = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=FREE))
+    assert all(not np.isfinite(part.std[n]) for n in FREE)
+    assert all(np.isfinite(part.std_conditional[n]) for n in FREE)
+    (said,) = [w for w in part.warnings if w.startswith("the prior fullnone.json could not determine")]
+    assert "d1" in said and all(n in said for n in FREE)
