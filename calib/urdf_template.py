@@ -96,9 +96,31 @@ def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: li
         UrdfError: a joint kind, or a value beyond :data:`PLAUSIBLE_LENGTH` / :data:`PLAUSIBLE_ANGLE`.
     """
     largest = (0.0, "", 0.0, 0.0)
+    h = len(template)
     for i, (mine, theirs, name) in enumerate(zip(robot.joints, template, names, strict=True), start=1):
         if mine.kind != theirs.kind:
             raise UrdfError(f"{source}: joint {i} ({name}) is {theirs.kind}; the robot file's joint {i} is {mine.kind}")
+        if i == h:
+            # The last link is a transform to the flange, and DH can write one in several ways: the
+            # template's construction takes the flange's x from the common normal to the tip once the
+            # tip is off the last axis (an earlier export's), a robot file keeps its own (theta6 -3.14
+            # against -0.93 for one UR5e flange). Compared as transforms.
+            A, B = link_fixed_transform(mine), link_fixed_transform(theirs)
+            position = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+            turn = float(np.arccos(np.clip((np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2, -1.0, 1.0)))
+            if position > PLAUSIBLE_LENGTH or turn > PLAUSIBLE_ANGLE:
+                raise UrdfError(
+                    f"{source}: the last link (joint {name}) puts the flange {position:.3g} m / {turn:.3g} rad from "
+                    f"the robot file's: --template must be the {importer.upper()} the robot file was imported from "
+                    f"(fkcal import-{importer}), with the same --base and --tip. An export's own {importer.upper()} "
+                    "is no such template once its tip is off the last axis (the construction then turns the flange "
+                    f"frame towards the tip): export into the original {importer.upper()}, which takes a calibrated "
+                    "robot file too")
+            for key, diff in (("the last link's flange position [m]", position), ("the last link's flange turn "
+                                                                                 "[rad]", turn)):
+                if diff > largest[0]:
+                    largest = (diff, key, diff, 0.0)
+            continue
         pairs = [("d", mine.d, theirs.d), ("theta", mine.theta, theirs.theta), ("a", mine.a, theirs.a),
                  ("alpha", mine.alpha, theirs.alpha), ("b", mine.b or 0.0, 0.0), ("beta", mine.beta or 0.0, 0.0)]
         for key, value, expected in pairs:
@@ -113,9 +135,10 @@ def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: li
                 largest = (diff, f"{key}{i}", value, expected)
     if largest[0] <= EXACT_TOL:
         return []
-    _, key, value, expected = largest
-    return [f"the robot file's nominal is not the template's DH (largest difference: {key} = {value!r} against "
-            f"{expected!r}): taken as an earlier calibration; the result's values are written into the template"]
+    diff, key, value, expected = largest
+    what = f"{key} {diff:.3g} apart" if key.startswith("the last") else f"{key} = {value!r} against {expected!r}"
+    return [f"the robot file's nominal is not the template's DH (largest difference: {what}): taken as an earlier "
+            "calibration; the result's values are written into the template"]
 
 
 def _origin_of(joint) -> np.ndarray:

@@ -186,7 +186,7 @@ def test_a_nominal_from_an_earlier_calibration_is_noted_and_exported_exactly(ur,
     (["--format", "urdf", "--template", "{d}/missing.urdf", "--base", "base_link", "--tip", "tool0"],
      "--template {d}/missing.urdf: no such file"),
     (["--format", "urdf", "--template", "{d}/ur.urdf", "--base", "base_link", "--tip", "flange"],
-     "{d}/ur.urdf: theta6 = -3.141592653589793 in the robot file, 0.0 in the template's chain (joint wrist_3_joint): "
+     "{d}/ur.urdf: the last link (joint wrist_3_joint) puts the flange 0 m / 3.14 rad from the robot file's: "
      "--template must be the URDF the robot file was imported from (fkcal import-urdf), with the same --base and "
      "--tip"),
     (["--format", "urdf", "--template", "{d}/ur.urdf", "--base", "shoulder_link", "--tip", "tool0"],
