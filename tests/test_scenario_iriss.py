@@ -78,3 +78,27 @@ def test_every_freed_parameter_within_four_sigma_without_unmodeled_errors(tmp_pa
                     continue
                 z = (e[f"identified_{design}"] - e["true"]) / e[f"std_{design}"]
                 assert abs(z) < 4, (which, design, name, z)
+
+
+def test_the_design_obeys_the_world_s_cube_and_tool_angle():
+    """scenario iriss and sweep read the optimal design's cube and tool angle from design.toml's
+    copies: a world.toml edited to phi_th_deg = 70 left 14 of 20 optimal points below 70 deg (the
+    bench audit), while the random points obeyed it."""
+    from dataclasses import replace
+
+    from calib.design import load_constraints
+    from scenes import scene_dir
+    from sim.studies.experiment import cube_constraints, cube_settings
+    from sim.studies.simulate import SimulateOptions, load_scene
+
+    robot, world = load_scene(SimulateOptions("iriss", seed=0))
+    settings = cube_settings(world)
+    for name in ("design.toml", "design-partial.toml"):
+        plain = load_constraints(scene_dir("iriss") / name, robot)
+        same = cube_constraints(scene_dir("iriss") / name, robot, settings)  # the copies agree: unchanged
+        assert (same.workspace, same.tool_angle, same.spread) == (plain.workspace, plain.tool_angle, plain.spread)
+        edited = cube_constraints(scene_dir("iriss") / name, robot,
+                                  replace(settings, phi_th_deg=70.0, cube_center_m=(0.001, 0.0, 0.008)))
+        assert edited.tool_angle.min_deg == 70.0 and edited.tool_angle.axis == plain.tool_angle.axis
+        assert edited.workspace.min == pytest.approx((-0.001, -0.002, 0.006)) and edited.workspace.frame == "cmm"
+        assert edited.spread == plain.spread and edited.joint_sigma == plain.joint_sigma

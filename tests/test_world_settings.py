@@ -89,3 +89,16 @@ def test_absurd_link_values_are_named(tmp_path, old, new, pattern):
     path.write_text(text.replace(old, new, 1))
     with pytest.raises(WorldFileError, match=pattern):
         load_world(path, load_robot(folder / "robot.toml"))
+
+
+@pytest.mark.parametrize("scene, key", [("ar607", "payload"), ("ar607", "random_sigma"), ("iriss", "cartridge"),
+                                        ("iriss", "tool_shaft"), ("ar607", "truth")])
+def test_a_table_given_as_a_number_is_named(scene, key):
+    """"payload = 5" in place of the [payload] table was an internal error (exit 1, a TypeError)."""
+    from sim.world.world import world_from_dict
+
+    robot = load_robot(scene_dir(scene) / "robot.toml")
+    data = tomllib.loads((scene_dir(scene) / "world.toml").read_text())
+    data[key] = 5
+    with pytest.raises(WorldFileError, match=rf"^w\.toml: {key}: expected a table"):
+        world_from_dict(data, robot, source="w.toml")

@@ -256,6 +256,43 @@ def cube_settings(world: World) -> CubeExperiment:
     return world.experiment
 
 
+def cube_constraints(path, robot: Robot, settings: CubeExperiment):
+    """A scene's design constraints (``design.toml``, ``design-partial.toml``) with the cube and the
+    tool angle of its world's ``[experiment]``: the rules the random and validation points obey.
+
+    The design files carry copies of them for ``fkcal design``; a world.toml edited to another
+    ``phi_th_deg`` or cube changed the random points only, and the optimal ones were designed, and
+    measured, under the old rules (the bench audit: 14 of 20 optimal points below a 70 deg limit).
+    Where the world's values are the copies', the constraints are returned unchanged.
+
+    Args:
+        path: The design file.
+        robot: The robot it constrains.
+        settings: The world's cube experiment.
+
+    Returns:
+        The constraints (:class:`calib.design.Constraints`).
+    """
+    from dataclasses import replace
+
+    from calib.design import load_constraints
+    from calib.design.constraints import ToolAngle, Workspace
+
+    con = load_constraints(path, robot)
+    c, half = np.array(settings.cube_center_m, dtype=float), settings.cube_size_m / 2
+    box = Workspace("cmm", tuple((c - half).tolist()), tuple((c + half).tolist()))
+    ws = con.workspace
+    if ws is None or ws.frame != "cmm" or not (np.allclose(ws.min, box.min, rtol=0, atol=1e-12)
+                                                 and np.allclose(ws.max, box.max, rtol=0, atol=1e-12)):
+        con = replace(con, workspace=box)
+    angle = con.tool_angle
+    if angle is None:
+        con = replace(con, tool_angle=ToolAngle((0.0, 0.0, 1.0), float(settings.phi_th_deg)))
+    elif angle.min_deg != settings.phi_th_deg:
+        con = replace(con, tool_angle=replace(angle, min_deg=float(settings.phi_th_deg)))
+    return con
+
+
 class CubeCell:
     """The IRISS cell of 7.1.3, step by step: registration, random points in the cube,
     and measurement of given poses (designed ones), all in one simulated world.

@@ -89,14 +89,14 @@ def _steps(total: int):
 
 def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
     """Everything of the scenario; data sets under ``out/data``, sweeps under ``out/sweep_*``."""
-    from calib.design import design, load_constraints
+    from calib.design import design
     from calib.identifiability import analyze
     from calib.identify import CalibrationOptions, calibrate, initial_parameters
     from calib.io import atomic_write_text
     from calib.model import CalibrationModel
     from calib.parameters import ParameterLayout, ct_from_transform
     from calib.prior import Prior
-    from sim.studies.experiment import CubeCell, cube_settings
+    from sim.studies.experiment import CubeCell, cube_constraints, cube_settings
     from sim.studies.simulate import SimulateOptions, load_scene
     from sim.studies.sweep import SweepOptions, run_sweep
     from sim.world import Simulator
@@ -131,7 +131,7 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
     # 3. The point-by-point D-optimal design at the prior (nominal, registered CT), measured.
     prior = layout.nominal(robot)
     prior[layout.ct] = ct_from_transform(cell.T_est, robot.measurement.euler)
-    constraints = load_constraints(scene_dir("iriss") / "design.toml", robot)
+    constraints = cube_constraints(scene_dir("iriss") / "design.toml", robot, cell.settings)
     t0 = time.perf_counter()
     opt_design = design(robot, n, method="point", criterion="D", constraints=constraints, prior=prior,
                         seed=options.seed)
@@ -158,7 +158,7 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
     cov = np.where(np.isfinite(base.covariance), base.covariance, 0.0)
     prior_full = Prior(base.beta, base.free, cov, base.T_cmm_base, "full calibration (optimal points)")
     held = tuple(nm for nm in layout.names if nm not in PARTIAL_FREE)
-    partial_con = load_constraints(scene_dir("iriss") / "design-partial.toml", robot_x)
+    partial_con = cube_constraints(scene_dir("iriss") / "design-partial.toml", robot_x, cell_x.settings)
     spread_design = design(robot_x, n, method="point", criterion="D", constraints=partial_con, prior=base.beta,
                            fix=held, seed=options.seed)
     plain_design = design(robot_x, n, method="point", criterion="D", constraints=replace(partial_con, spread=None),

@@ -184,19 +184,20 @@ def _sequence(options: SweepOptions, seed: int, design: str, cell, robot, prior_
     n_max = max(options.ns)
     if design == "random":
         return cell.random_points("random", n_max)
-    from calib.design import SingularDesignError, load_constraints
+    from calib.design import SingularDesignError
     from calib.design import design as make_design
     from calib.parameters import ParameterLayout, ct_from_transform
+    from sim.studies.experiment import cube_constraints
 
     layout = ParameterLayout.for_robot(robot)
     if prior_options is None:
         prior = layout.nominal(robot)
         prior[layout.ct] = ct_from_transform(cell.T_est, robot.measurement.euler)
-        constraints = load_constraints(scene_dir(options.scene) / "design.toml", robot)
+        constraints = cube_constraints(scene_dir(options.scene) / "design.toml", robot, cell.settings)
         fix: str | tuple[str, ...] = "auto"
     else:
         prior = prior_options.prior.beta
-        constraints = load_constraints(scene_dir(options.scene) / "design-partial.toml", robot)
+        constraints = cube_constraints(scene_dir(options.scene) / "design-partial.toml", robot, cell.settings)
         fix = tuple(n for n in layout.names if n not in PARTIAL_FREE)
     held = None
     if design == "d-optimal-held":

@@ -355,6 +355,8 @@ def _vec(table: dict, key: str, where: str, n: int, default=None) -> np.ndarray:
 
 
 def _check_keys(table: dict, allowed: set[str], where: str) -> None:
+    if not isinstance(table, dict):  # "payload = 5": a TypeError in set() was an internal error
+        raise WorldFileError(f"{where}: expected a table, got {table!r}")
     extra = sorted(set(table) - allowed)
     if extra:
         raise WorldFileError(f"{where}: unknown key '{extra[0]}'; allowed keys are {sorted(allowed)}")
@@ -715,6 +717,8 @@ def _mesh_name(value) -> str | None:
 
 
 def _cartridges(table: dict, kin_names: list[str], canonical: list[str]) -> dict[str, dict[str, float]]:
+    if not isinstance(table, dict):
+        raise WorldFileError(f"cartridge: expected a table of cartridges by name, got {table!r}")
     out = {}
     for name, devs in table.items():
         where = f"cartridge.{name}"
