@@ -102,3 +102,36 @@ def test_a_table_given_as_a_number_is_named(scene, key):
     data[key] = 5
     with pytest.raises(WorldFileError, match=rf"^w\.toml: {key}: expected a table"):
         world_from_dict(data, robot, source="w.toml")
+
+
+@pytest.mark.parametrize("scene, old, new, pattern", [
+    ("ar607", "weights_n = [0.0, 14.0, 28.0]", "weights_n = [0.0, 14.0, 28000.0]", r"payload\.weights_n: .* 0 <= x <= 20000"),
+    ("ar607", "mass = 9.0", "mass = 9000.0", r"link\[0\]\.mass: 9000\.0 is not plausible"),
+    ("ar607", "thermal_rise_k = 3.0", "thermal_rise_k = 3000.0", r"thermal_rise_k: 3000\.0 is not plausible"),
+    ("ar607", "holder_mass_kg = 1.0", "holder_mass_kg = 1000.0", r"holder_mass_kg: 1000\.0 is not plausible"),
+])
+def test_values_no_robot_comes_near_are_named(tmp_path, scene, old, new, pattern):
+    """The bench audit: a 9 t link, 1000 g and 3000 K ran; a 28 kN payload failed as "static
+    equilibrium did not converge"."""
+    folder = scene_dir(scene)
+    text = (folder / "world.toml").read_text()
+    assert old in text
+    path = tmp_path / "world.toml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(WorldFileError, match=pattern):
+        load_world(path, load_robot(folder / "robot.toml"))
+
+
+@pytest.mark.parametrize("scene, key, value, pattern", [
+    ("ar607", "gravity", [0.0, 0.0, -9810.0], r"top level\.gravity: .* not plausible"),
+    ("ar607", "truth", {"a2": 2.2}, r"truth\.a2: 2\.2 is not plausible; expected -0\.1 <= x <= 0\.1 \[m\]"),
+    ("ar607", "compliance", {"C3": 0.5}, r"compliance\.C3: 0\.5 is not plausible"),
+])
+def test_top_level_values_no_robot_comes_near_are_named(scene, key, value, pattern):
+    from sim.world.world import world_from_dict
+
+    robot = load_robot(scene_dir(scene) / "robot.toml")
+    data = tomllib.loads((scene_dir(scene) / "world.toml").read_text())
+    data[key] = value if not isinstance(value, dict) else {**data.get(key, {}), **value}
+    with pytest.raises(WorldFileError, match=pattern):
+        world_from_dict(data, robot, source="w.toml")

@@ -389,6 +389,8 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         if name not in kin_names:
             raise WorldFileError(f"truth.{name}: not a DH parameter of this robot; expected one of {kin_names}")
         deviations[name] = _num(truth, name, "truth")
+        kind = layout.kinds[layout.index[name]]
+        _plausible(deviations[name], name, "truth", f"truth.{kind}")
     canonical = data.get("canonical", [])
     if not isinstance(canonical, list) or any(n not in kin_names for n in canonical):
         raise WorldFileError(f"canonical: expected a list of DH parameter names from {kin_names}")
@@ -408,6 +410,7 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         compliance[i - 1] = _num(comp_table, key, "compliance")
         if compliance[i - 1] < 0:
             raise WorldFileError(f"compliance.{key}: expected C >= 0 [rad/(N m)], got {compliance[i - 1]}")
+        _plausible(compliance[i - 1], key, "compliance", "compliance.C")
 
     dev = data.get("device")
     if not isinstance(dev, dict):
@@ -438,6 +441,8 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
     for f in dataclasses.fields(device):
         if getattr(device, f.name) < 0:
             raise WorldFileError(f"device.{f.name}: expected a value >= 0, got {getattr(device, f.name)}")
+        if f.name != "acceptance_rad":
+            _plausible(getattr(device, f.name), f.name, "device")
     ct = np.concatenate([_vec(dev, "xyz", "device", 3), _vec(dev, "euler_angles", "device", 3)])
     T_cmm_base = transform_from_ct(ct, robot.measurement.euler)
 
@@ -454,6 +459,7 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         inertia = _vec(lt, "inertia", where, 3)
         if mass <= 0 or np.any(inertia <= 0):
             raise WorldFileError(f"{where}: mass and inertia must be positive")
+        _plausible(mass, "mass", where, "link.mass")
         if 2 * inertia.max() > inertia.sum():  # what MuJoCo's compiler demands of a rigid body
             raise WorldFileError(f"{where}.inertia: principal moments must satisfy A + B >= C, got {inertia.tolist()}")
         radius = _num(lt, "radius", where)
@@ -471,7 +477,9 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         not isinstance(w, (int, float)) or isinstance(w, bool) or not math.isfinite(w) or w < 0 for w in weights
     ):
         raise WorldFileError(f"payload.weights_n: expected a list of weights >= 0 [N], got {weights!r}")
+    _plausible(np.array(weights, dtype=float), "weights_n", "payload", "payload.weights_n")
     payload_xyz = _vec(pay, "xyz", "payload", 3, [0.0, 0.0, 0.0])
+    _plausible(payload_xyz, "xyz", "payload", "payload.xyz")
 
     un = data.get("unmodeled", {})
     if not isinstance(un, dict):
@@ -493,6 +501,7 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
     gravity = _vec(data, "gravity", "top level", 3, [0.0, 0.0, -9.81])
     if not np.any(gravity):  # payloads are given as weights, masses are weight / |g|
         raise WorldFileError("top level.gravity: expected a nonzero gravity vector [m/s^2]")
+    _plausible(gravity, "gravity", "top level")
     rs = data.get("random_sigma", {})
     _check_keys(rs, {"length", "angle", "compliance"}, "random_sigma")
     random_sigma = {k: _num(rs, k, "random_sigma") for k in rs}
@@ -587,6 +596,7 @@ def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
             kw[key] = _num(un, key, where)
             if kw[key] < 0:
                 raise WorldFileError(f"{where}.{key}: expected a value >= 0, got {kw[key]}")
+            _plausible(kw[key], key, where)
     if "thermal_readings" in kw and kw["thermal_readings"] <= 0:
         raise WorldFileError(f"{where}.thermal_readings: expected a time constant > 0 [readings]")
     if ("hf_transmission_amplitude" in kw) != ("hf_transmission_harmonic" in kw):
@@ -629,6 +639,8 @@ def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
     _check_keys(noise, _NOISE_KEYS, f"{where}.tracker")
     kw["device_noise"] = {k: _num(noise, k, f"{where}.tracker") for k in noise}
     for k, v in kw["device_noise"].items():
+        _plausible(v, k, f"{where}.tracker")
+    for k, v in kw["device_noise"].items():
         if v < 0:
             raise WorldFileError(f"{where}.tracker.{k}: expected a value >= 0, got {v}")
     if "oct" in un:
@@ -661,7 +673,29 @@ PLAUSIBLE = {
     "random_sigma.compliance": (0.0, 5.0, "log-normal sigma"),
     "link.radius": (0.0, 1.0, "m"),
     "link.com": (-10.0, 10.0, "m"),
+    "link.mass": (0.0, 1000.0, "kg"),
     "device.acceptance_deg": (0.0, 90.0, "deg"),
+    # The bench audit of 2026-12-24: these ran (a 30 m payload arm, a 9 t link, 1000 g, 3000 K) or
+    # failed far from the key ("static equilibrium did not converge", "outside the field of view").
+    "payload.weights_n": (0.0, 2e4, "N"),
+    "payload.xyz": (-2.0, 2.0, "m"),
+    "gravity": (-100.0, 100.0, "m/s^2"),
+    "truth.length": (-0.1, 0.1, "m"),
+    "truth.angle": (-0.5, 0.5, "rad"),
+    "compliance.C": (0.0, 0.01, "rad/(N m)"),
+    "range_sigma_m": (0.0, 0.01, "m"),
+    "transverse_sigma_m": (0.0, 0.01, "m"),
+    "range_sigma_per_m": (0.0, 1e-3, "m/m"),
+    "transverse_sigma_per_m": (0.0, 1e-3, "m/m"),
+    "smr_radius_m": (0.0, 0.1, "m"),
+    "sigma_p": (0.0, 0.01, "m"),
+    "sigma_z": (0.0, 0.5, "rad"),
+    "thermal_rise_k": (0.0, 100.0, "K"),
+    "thermal_alpha_per_k": (0.0, 1e-3, "1/K"),
+    "holder_mass_kg": (0.0, 100.0, "kg"),
+    "smr_reseat_sigma_m": (0.0, 0.01, "m"),
+    "smr_incidence_m": (0.0, 0.01, "m"),
+    "error_motion.amplitude": (-0.05, 0.05, "m or rad"),
 }
 
 
@@ -694,8 +728,10 @@ def _error_motions(items, where: str) -> tuple[ErrorMotion, ...]:
         axis = _vec(e, "axis", w, 3)
         if np.linalg.norm(axis) == 0:
             raise WorldFileError(f"{w}.axis: expected a nonzero axis")
+        amplitude = _num(e, "amplitude", w)
+        _plausible(amplitude, "amplitude", w, "error_motion.amplitude")
         out.append(ErrorMotion(e["link"], e["kind"], _vec(e, "pos", w, 3, [0.0, 0.0, 0.0]), axis, e["joint"],
-                               e["shape"], _num(e, "amplitude", w), _num(e, "harmonic", w, 1.0)))
+                               e["shape"], amplitude, _num(e, "harmonic", w, 1.0)))
     return tuple(out)
 
 
