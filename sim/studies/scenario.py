@@ -22,7 +22,7 @@ from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout
 from sim.studies.output import check_output_folder, staged_folder
 from sim.studies.progress import progress
-from sim.studies.simulate import SCENES_DIR, SimulateOptions, simulate
+from sim.studies.simulate import SimulateOptions, simulate
 
 REFERENCE = Path(__file__).with_name("thesis_reference.toml")
 PARAM_SETS = ("ct", "ct+dh", "ct+dh+c")
@@ -70,7 +70,7 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
     out = Path(out)
     steps = progress(6, "scenario ar607", "step", every_s=0.0)
     sim_options = SimulateOptions("ar607", seed=options.seed, unmodeled=options.unmodeled)
-    sim, exp = simulate(sim_options, out / "data", scenes_dir=scenes_dir or SCENES_DIR,
+    sim, exp = simulate(sim_options, out / "data", scenes_dir=scenes_dir,
                         experiment_overrides=QUICK if options.quick else None)
     robot = sim.robot
     steps.update(what="simulated the cell")

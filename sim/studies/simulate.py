@@ -21,7 +21,8 @@ from calib.errors import CalibError
 from calib.io import atomic_write_bytes, atomic_write_text, json_text
 from calib.parameters import ParameterLayout
 from calib.robot import Robot, load_robot, robot_to_toml
-from scenes import SCENES, scenes_dir
+from scenes import SCENES
+from scenes import scenes_dir as current_scenes_dir
 from sim.devices import IdealPZ
 from sim.devices.oct_medium import BACKGROUNDS
 from sim.studies.experiment import Experiment, Poses, run_experiment
@@ -29,7 +30,7 @@ from sim.studies.output import check_output_folder, staged_folder
 from sim.world import CubeExperiment, Simulator, World, load_world
 from sim.world.settings import with_overrides
 
-SCENES_DIR = scenes_dir()
+SCENES_DIR = current_scenes_dir()  # the scenes folder when imported; the functions read scenes_dir() on each call
 CMMS = {"ar607": ("tracker", "ideal-pz"), "iriss": ("ideal-pz", "oct")}
 UNMODELED = ("default", "none", "thesis-like")  # "--unmodeled": world.toml [unmodeled], none, [unmodeled.<name>]
 # --background tissue: the eye wall's nearest point this far below the cube's bottom face, under
@@ -71,9 +72,9 @@ class SimulateOptions:
             raise CalibError("--background is for --cmm oct (the synthetic OCT's scans)")
 
 
-def load_scene(options: SimulateOptions, scenes_dir: Path = SCENES_DIR) -> tuple[Robot, World]:
+def load_scene(options: SimulateOptions, scenes_dir: Path | None = None) -> tuple[Robot, World]:
     """The nominal robot and the world the options ask for."""
-    folder = scenes_dir / options.scene
+    folder = (scenes_dir or current_scenes_dir()) / options.scene
     robot = load_robot(folder / "robot.toml")
     world = load_world(folder / "world.toml", robot)
     rng = np.random.default_rng([options.seed, 1])  # truth draws, independent of the noise stream
@@ -116,7 +117,7 @@ def load_scene(options: SimulateOptions, scenes_dir: Path = SCENES_DIR) -> tuple
 def simulate(
     options: SimulateOptions,
     out: str | Path,
-    scenes_dir: Path = SCENES_DIR,
+    scenes_dir: Path | None = None,
     experiment_overrides: dict | None = None,
     force: bool = False,
 ) -> tuple[Simulator, Experiment]:
@@ -125,7 +126,7 @@ def simulate(
     Args:
         options: Scene, seed, truth, unmodeled errors, device.
         out: Output folder: absent or empty, or replaced as a whole with ``force``.
-        scenes_dir: Where the scene folders are.
+        scenes_dir: Where the scene folders are; None: :func:`scenes.scenes_dir`.
         experiment_overrides: Settings replacing the world's ``[experiment]`` entries
             (e.g. fewer configurations for a quick run).
         force: Replace an existing non-empty ``out``.
@@ -133,14 +134,15 @@ def simulate(
     Raises:
         OutputError: ``out`` is not empty and ``force`` is not set (checked before simulating).
     """
-    inputs = () if options.poses is None else (options.poses,)
+    folder = (scenes_dir or current_scenes_dir()) / options.scene
+    inputs = (folder / "robot.toml", folder / "world.toml") + (() if options.poses is None else (options.poses,))
     check_output_folder(out, force, inputs)
     with staged_folder(out, force, inputs) as stage:
         return _simulate_into(options, stage, scenes_dir, experiment_overrides)
 
 
 def _simulate_into(
-    options: SimulateOptions, out: Path, scenes_dir: Path, experiment_overrides: dict | None
+    options: SimulateOptions, out: Path, scenes_dir: Path | None, experiment_overrides: dict | None
 ) -> tuple[Simulator, Experiment]:
     robot, world = load_scene(options, scenes_dir)
     if options.keep_volumes:
@@ -212,7 +214,7 @@ def manifest_json(options: SimulateOptions, robot: Robot, exp: Experiment) -> di
     }
 
 
-def scene_xml(scene: str, scenes_dir: Path = SCENES_DIR) -> str:
+def scene_xml(scene: str, scenes_dir: Path | None = None) -> str:
     """The committed ``scenes/<scene>/scene.xml``: the default true world, seed 0."""
     robot, world = load_scene(SimulateOptions(scene=scene), scenes_dir)
     return Simulator(robot, world, np.random.default_rng([0, 0])).scene.spec.to_xml()

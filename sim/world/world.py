@@ -389,8 +389,7 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
         if name not in kin_names:
             raise WorldFileError(f"truth.{name}: not a DH parameter of this robot; expected one of {kin_names}")
         deviations[name] = _num(truth, name, "truth")
-        kind = layout.kinds[layout.index[name]]
-        _plausible(deviations[name], name, "truth", f"truth.{kind}")
+        _plausible(deviations[name], name, "truth", f"truth.{layout.kinds[layout.index[name]]}")
     canonical = data.get("canonical", [])
     if not isinstance(canonical, list) or any(n not in kin_names for n in canonical):
         raise WorldFileError(f"canonical: expected a list of DH parameter names from {kin_names}")
