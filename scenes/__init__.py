@@ -8,15 +8,20 @@ code), ``assets/`` and a README giving the source of every number.
 
 from __future__ import annotations
 
+import os
 from importlib.resources import files
 from pathlib import Path
 
 SCENES = ("ar607", "iriss")
+SCENES_ENV = "FKCAL_SCENES"
+"""Environment variable naming another folder of scenes (``--scenes``; inherited by a sweep's workers)."""
 
 
 def scenes_dir() -> Path:
-    """The folder holding every scene (inside the installed package)."""
-    return Path(str(files(__name__)))
+    """The folder holding every scene: ``$FKCAL_SCENES`` when set (``fkcal simulate --scenes``), else
+    the installed package's."""
+    override = os.environ.get(SCENES_ENV)
+    return Path(override) if override else Path(str(files(__name__)))
 
 
 def scene_dir(name: str) -> Path:

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import math
 import os
 import stat
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -332,3 +334,37 @@ def check_parallel_tol(value: float) -> None:
     if value > MAX_PARALLEL_TOL:
         raise UsageError(f"--parallel-tol: expected the sine of a small angle, at most {MAX_PARALLEL_TOL:g}, got "
                          f"{value:g} (axes further from parallel are imported exactly)")
+
+
+SCENE_FILES = {"ar607": ("robot.toml", "world.toml"),
+               "iriss": ("robot.toml", "world.toml", "design.toml", "design-partial.toml")}
+
+
+@contextlib.contextmanager
+def scenes_option(folder: str | None, scene: str) -> Iterator[None]:
+    """``--scenes DIR``: the scene folders under DIR (a copy of ``scenes/``, edited) for the command's
+    duration, through ``$FKCAL_SCENES`` so that a sweep's local worker processes read them too.
+
+    Raises:
+        UsageError: DIR has no ``<scene>/`` with the files the scene's commands read.
+    """
+    if folder is None:
+        yield
+        return
+    from scenes import SCENES_ENV
+
+    root = Path(folder).resolve()
+    needed = SCENE_FILES.get(scene, ("robot.toml", "world.toml"))
+    missing = [name for name in needed if not (root / scene / name).is_file()]
+    if missing:
+        raise UsageError(f"--scenes {folder}: no {scene}/{missing[0]} there; expected a copy of the scenes folder "
+                         f"(its {scene}/ with {', '.join(needed)})")
+    before = os.environ.get(SCENES_ENV)
+    os.environ[SCENES_ENV] = str(root)
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(SCENES_ENV, None)
+        else:
+            os.environ[SCENES_ENV] = before

@@ -7,7 +7,7 @@ import math
 import os
 import sys
 
-from fkcal.cli.common import UsageError, positive_int, seed
+from fkcal.cli.common import UsageError, positive_int, scenes_option, seed
 from scenes import SCENES
 
 # One kept scan on disk: a 256 x 256 x 1024 OCTDevice volume written by calib.oct.save_volume
@@ -40,6 +40,11 @@ def keep_volumes_estimate(options) -> tuple[int, float]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    with scenes_option(args.scenes, args.scene):
+        return _simulate(args)
+
+
+def _simulate(args: argparse.Namespace) -> int:
     from sim.studies.simulate import SimulateOptions, simulate
 
     options = SimulateOptions(scene=args.scene, seed=args.seed, truth=args.truth, unmodeled=args.unmodeled,
@@ -62,6 +67,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_scenario(args: argparse.Namespace) -> int:
+    with scenes_option(args.scenes, args.robot):
+        return _scenario(args)
+
+
+def _scenario(args: argparse.Namespace) -> int:
     if args.robot == "iriss":
         return _scenario_iriss(args)
     if args.cmm is not None:
@@ -119,6 +129,10 @@ def _scenario_iriss(args: argparse.Namespace) -> int:
     return 0
 
 
+SCENES_HELP = ("a folder holding a copy of the scene folders (ar607/, iriss/), edited, to read instead of the "
+               "installed ones")
+
+
 def register(sub) -> None:
     """Add ``simulate`` and ``scenario`` to the sub-command parsers."""
     s = sub.add_parser("simulate", help="simulate a scene's calibration experiment in MuJoCo")
@@ -144,6 +158,7 @@ def register(sub) -> None:
                    help="with --cmm oct: tissue puts a volume-scattering eye wall 1.2 mm below the cube "
                         "(sim/devices/oct_medium.py); poses that put the tool into it give no reading")
     s.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
+    s.add_argument("--scenes", metavar="DIR", help=SCENES_HELP)
     s.set_defaults(func=cmd_simulate)
 
     sc = sub.add_parser("scenario", help="reproduce the thesis' chapter 6 in the simulator, with a report")
@@ -161,4 +176,5 @@ def register(sub) -> None:
     sc.add_argument("--workers", type=positive_int, default=None,
                     help="iriss: sweep processes (default: the CPU count)")
     sc.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
+    sc.add_argument("--scenes", metavar="DIR", help=SCENES_HELP)
     sc.set_defaults(func=cmd_scenario)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 
-from fkcal.cli.common import UsageError, bounded_int, positive_int
+from fkcal.cli.common import UsageError, bounded_int, positive_int, scenes_option
+from fkcal.cli.simulate import SCENES_HELP
 
 MAX_SEEDS = 10_000  # seeds of one sweep
 MAX_POINTS = 10_000  # calibration or validation points per seed
@@ -26,6 +27,13 @@ def _ns(text: str) -> tuple[int, ...]:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    if args.scenes is not None and args.scheduler is not None:
+        raise UsageError("--scenes: with local workers only; a Dask cluster's workers read their own installed scenes")
+    with scenes_option(args.scenes, args.scene):
+        return _sweep(args)
+
+
+def _sweep(args: argparse.Namespace) -> int:
     from sim.studies.sweep import SweepOptions, run_sweep, text_progress
 
     options = SweepOptions(
@@ -96,4 +104,5 @@ def register(sub) -> None:
     s.add_argument("--scheduler", help="a Dask distributed scheduler, tcp://HOST:8786 (extra: cluster)")
     s.add_argument("--update-baseline", action="store_true",
                    help="write this sweep's bands as the regression baseline (tests/regression/)")
+    s.add_argument("--scenes", metavar="DIR", help=SCENES_HELP)
     s.set_defaults(func=cmd_sweep)
