@@ -47,3 +47,20 @@ def test_an_output_inside_the_copied_scene_holds_an_input(tmp_path, capsys):
     root = _copy(tmp_path)
     assert main(["simulate", "ar607", "--scenes", str(root), "--out", str(root / "ar607"), "--force"]) == 2
     assert (root / "ar607" / "world.toml").is_file()
+
+
+def test_poses_of_the_user_that_cannot_be_measured_are_said(tmp_path, capsys):
+    """--poses rows the tracker could not see were folded into the candidates' rejected count, silently
+    (the bench audit: 3 of 12 poses dropped)."""
+    rows = ["q1,q2,q3,q4,q5,q6,tool",
+            "0.5409701530090488,0.42436284697241483,-0.43401302478140846,0.6686462083815558,0.15993274521318573,"
+            "1.081143670528615,0",
+            "0,0,0,0,0,0,0", "2.9,0,0,0,0,0,0", "-2.9,0.5,0.5,0,1,0,1"]
+    (tmp_path / "poses.csv").write_text("\n".join(rows) + "\n")
+    capsys.readouterr()
+    assert main(["simulate", "ar607", "--poses", str(tmp_path / "poses.csv"), "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err
+    (said,) = [line for line in err.splitlines() if line.startswith("warning: --poses")]
+    manifest = json.loads((tmp_path / "o" / "manifest.json").read_text())
+    lost = sum(manifest["rejected"]["calibration"].values())
+    assert lost > 0 and f"{lost} measurements of its poses could not be made" in said

@@ -135,3 +135,15 @@ def test_top_level_values_no_robot_comes_near_are_named(scene, key, value, patte
     data[key] = value if not isinstance(value, dict) else {**data.get(key, {}), **value}
     with pytest.raises(WorldFileError, match=pattern):
         world_from_dict(data, robot, source="w.toml")
+
+
+def test_oct_scanner_settings_in_a_tracker_scene_are_refused():
+    """[unmodeled.thesis-like.oct] in the AR-607 world was accepted and changed nothing."""
+    from sim.world.world import world_from_dict
+
+    robot = load_robot(scene_dir("ar607") / "robot.toml")
+    data = tomllib.loads((scene_dir("ar607") / "world.toml").read_text())
+    data["unmodeled"]["thesis-like"]["oct"] = {"mirror_offset_m": [0.005, -0.005]}
+    world = world_from_dict(data, robot, source="w.toml")
+    with pytest.raises(WorldFileError, match=r"unmodeled\.thesis-like\.oct: OCT scanner imperfections apply"):
+        world.with_preset("thesis-like")

@@ -323,6 +323,9 @@ class World:
                                  f"(presets: {', '.join(sorted(self.presets)) or 'none'})")
         preset = self.presets[name]
         device = self.device
+        if preset.oct_scan is not None and isinstance(device, Tracker):
+            raise WorldFileError(f"unmodeled.{name}.oct: OCT scanner imperfections apply to a scene the OCT measures "
+                                 "(iriss --cmm oct); this scene's device is a tracker")
         if preset.device_noise:
             if not isinstance(device, Tracker):
                 raise WorldFileError(f"unmodeled.{name}.tracker: the scene's device is not a tracker")
