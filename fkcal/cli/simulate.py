@@ -60,10 +60,11 @@ def _simulate(args: argparse.Namespace) -> int:
     _, exp = simulate(options, args.out, force=args.force)
     counts = ", ".join(f"{getattr(exp, n).n_poses} {n}" for n in ("registration", "calibration", "validation"))
     rejected = sum(sum(v.values()) for v in exp.rejected.values())
-    lost = exp.rejected.get("calibration", {})
-    if args.poses is not None and sum(lost.values()):  # the user's poses, not random candidates: said
+    lost = exp.rejected.get("calibration")
+    n_lost = 0 if lost is None else sum(int(v) for v in lost.values())
+    if args.poses is not None and lost and n_lost:  # the user's poses, not random candidates: said
         why = ", ".join(f"{k}: {v}" for k, v in sorted(lost.items()))
-        print(f"warning: --poses {args.poses}: {sum(lost.values())} measurements of its poses could not be made "
+        print(f"warning: --poses {args.poses}: {n_lost} measurements of its poses could not be made "
               f"({why}); calibration.csv has {exp.calibration.n_poses} rows", file=sys.stderr)
     print(f"simulated {args.scene} (seed {args.seed}, truth {args.truth}, unmodeled {args.unmodeled}): {counts} "
           f"poses; {rejected} candidate poses rejected (see manifest.json)")
