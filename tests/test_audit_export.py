@@ -233,3 +233,24 @@ def test_a_parallel_tolerance_that_is_no_small_angle_is_refused(tmp_path, capsys
         import_urdf(tmp_path / "pt.urdf", "base", "laser", parallel_tol=float(tol))
     assert run(["import-urdf", tmp_path / "pt.urdf", "--base", "base", "--tip", "laser", "--out", out,
                 "--parallel-tol", "0.1"], capsys)[0] == 0
+
+
+@pytest.mark.parametrize("fmt, kind", [("urdf", "link"), ("mjcf", "site")])
+def test_a_tool_written_under_another_name_is_said(tmp_path, capsys, fmt, kind):
+    """A tool named 'flange' became 'tool_flange' (the DH flange is 'flange') with nothing said."""
+    from dataclasses import replace
+
+    from calib.io import write_json
+    from calib.robot import robot_to_toml
+
+    robot = random_robot(np.random.default_rng(4), "RRR", n_tools=2, compliance=False)
+    robot = replace(robot, tools=(replace(robot.tools[0], name="flange"), replace(robot.tools[1], name="probe tip")))
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    layout = ParameterLayout.for_robot(robot)
+    write_json(tmp_path / "result.json", "result",
+               {"params": dict(zip(layout.names, layout.nominal(robot).tolist(), strict=True))})
+    code, _, lines = run(["export", tmp_path / "result.json", "--robot", tmp_path / "robot.toml", "--format", fmt,
+                          "--out", tmp_path / f"c.{fmt}"], capsys)
+    assert code == 0, lines
+    assert f"note: tool 'flange' is written as {kind} 'tool_flange'" in "\n".join(lines)
+    assert f"note: tool 'probe tip' is written as {kind} 'probe_tip'" in "\n".join(lines)

@@ -386,6 +386,15 @@ def cmd_export(args: argparse.Namespace) -> int:
     else:
         atomic_write_text(args.out, text)
         print(f"wrote {args.out} ({what})", file=out)
+    if args.format in ("urdf", "mjcf") and not args.template:
+        from calib.urdf_export import link_names
+
+        kind = "link" if args.format == "urdf" else "site"
+        for tool, name in link_names(robot).items():
+            if name != tool:  # a generated name (base, link<i>, flange) or a character a name cannot hold
+                print(f"note: tool {tool!r} is written as {kind} {name!r} (base, flange and link1..link"
+                      f"{robot.n_joints} name the chain; other characters than letters, digits, '_', '.' and '-' "
+                      "become '_')", file=sys.stderr)
     if any(j.compliance for j in robot.joints) and (args.format == "urdf" or args.template):
         fmt = "URDF cannot carry joint compliance" if args.format == "urdf" else "the template's joints are kept"
         print(f"note: {fmt}; the {args.format.upper()} is the rigid calibrated model "
