@@ -16,6 +16,7 @@ from calib.parameters import ParameterLayout
 from calib.prior import Prior, PriorError
 from calib.robot import Robot, robot_to_toml
 from calib.urdf_export import COMPLIANCE_NOTE, MJCF_TEMPLATE_COMPLIANCE_NOTE, compliance_note
+from calib.urdf_template import BASE_POSE_START
 
 if TYPE_CHECKING:
     from calib.urdf_template import TemplateExport
@@ -69,7 +70,7 @@ def _exported_robot(robot: Robot, prior: Prior) -> Robot:
 # How each line of :func:`provenance` (and the URDF's compliance comment) begins: a template that an
 # earlier export wrote has such comments, which the new ones replace.
 PROVENANCE_STARTS = ("Calibrated by fkcal from ", "Identified: ", "The device pose of that calibration ",
-                     "T_cmm_base = ", COMPLIANCE_NOTE, MJCF_TEMPLATE_COMPLIANCE_NOTE)
+                     "T_cmm_base = ", COMPLIANCE_NOTE, MJCF_TEMPLATE_COMPLIANCE_NOTE, BASE_POSE_START)
 
 
 def provenance(robot: Robot, prior: Prior) -> list[str]:
@@ -118,7 +119,7 @@ def calibrated_template_urdf(robot: Robot, prior: Prior, template: str, base: st
     if (note := compliance_note(calibrated)) is not None:
         header.append(note)
     return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol,
-                         replaces=PROVENANCE_STARTS, folder=folder)
+                         replaces=PROVENANCE_STARTS, folder=folder, T_cmm_frame0=prior.T_cmm_base)
 
 
 def calibrated_template_mjcf(robot: Robot, prior: Prior, template: str, base: str, tip: str,
@@ -138,7 +139,7 @@ def calibrated_template_mjcf(robot: Robot, prior: Prior, template: str, base: st
     if (note := compliance_note(calibrated, MJCF_TEMPLATE_COMPLIANCE_NOTE)) is not None:
         header.append(note)
     return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol,
-                         replaces=PROVENANCE_STARTS, folder=folder)
+                         replaces=PROVENANCE_STARTS, folder=folder, T_cmm_frame0=prior.T_cmm_base)
 
 
 def calibrated_robot_mjcf(robot: Robot, prior: Prior) -> str:

@@ -44,6 +44,7 @@ from calib.urdf_template import (
     _distance,
     _serialize,
     _template_joints,
+    base_pose_line,
     check_deviation,
     put_header,
 )
@@ -171,6 +172,7 @@ def calibrated_template_mjcf(
     seed: int = 0,
     replaces: tuple[str, ...] = (),
     folder: str | os.PathLike | None = None,
+    T_cmm_frame0: np.ndarray | None = None,
 ) -> TemplateExport:
     """The template MJCF with the chain ``base`` -> ``tip`` (bodies) moved to the calibrated DH values.
 
@@ -187,6 +189,7 @@ def calibrated_template_mjcf(
             export's provenance); comments directly in ``<mujoco>`` only.
         folder: Where the document will be written; None: beside the template. Its relative
             paths (compiler asset folders, includes) are rebased there, and it is compiled there.
+        T_cmm_frame0: The result's device pose of DH frame 0, or None (as the URDF template's).
 
     Returns:
         The document, notes, the rewritten elements (``body:NAME``, ``site:NAME``, ...) and the
@@ -313,7 +316,7 @@ def calibrated_template_mjcf(
         changed.append(f"site:{name}")
         tool_frames[tool.name] = ("site", name)
 
-    put_header(root, header, replaces)
+    put_header(root, [*header, *base_pose_line(base, "body", T0, T_cmm_frame0)], replaces)
     template_dir = os.path.dirname(os.path.abspath(source))
     folder = template_dir if folder is None else os.path.abspath(folder)
     renamed = _rebase(root, template_dir, folder)

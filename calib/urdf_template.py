@@ -254,6 +254,7 @@ def calibrated_template_urdf(
     seed: int = 0,
     replaces: tuple[str, ...] = (),
     folder: str | os.PathLike | None = None,
+    T_cmm_frame0: np.ndarray | None = None,
 ) -> TemplateExport:
     """The template URDF with the chain ``base`` -> ``tip`` moved to the calibrated DH values.
 
@@ -268,6 +269,8 @@ def calibrated_template_urdf(
         seed: Seed of the random joint values of the FK check.
         folder: Where the document will be written; None: beside the template. Its relative
             mesh paths are rebased there.
+        T_cmm_frame0: The result's device pose of DH frame 0, or None; given, a header line
+            states the device pose of the template's base link (:func:`base_pose_line`).
         replaces: How the template's own comments begin that ``header`` replaces (an earlier
             export's provenance, stale now); comments directly in ``<robot>`` only.
 
@@ -347,7 +350,7 @@ def calibrated_template_urdf(
             notes.append(place.note)
         tool_links[tool.name] = place.link
 
-    put_header(root, header, replaces)
+    put_header(root, [*header, *base_pose_line(base, "link", T0, T_cmm_frame0)], replaces)
     if folder is not None:
         _rebase_meshes(root, os.path.dirname(os.path.abspath(source)), os.path.abspath(folder))
     text = _serialize(tree)
@@ -394,6 +397,22 @@ def _rebase_meshes(root, template_dir: str, folder: str) -> None:
         name = mesh.get("filename") or ""
         if name and "://" not in name and not os.path.isabs(name):
             mesh.set("filename", os.path.relpath(os.path.join(template_dir, name), folder))
+
+
+BASE_POSE_START = "The template's base "
+
+
+def base_pose_line(base: str, kind: str, T_base_frame0: np.ndarray, T_cmm_frame0: np.ndarray | None) -> list[str]:
+    """The header line giving the device pose of the template's base link or body: the result's
+    T_cmm_base is DH frame 0's, which the import put at the base times T_base_frame0 (the audit's
+    iiwa: 0.22 m apart). Empty without a device pose."""
+    if T_cmm_frame0 is None:
+        return []
+    import json
+
+    T = np.asarray(T_cmm_frame0, dtype=float) @ np.linalg.inv(T_base_frame0)
+    return [f"{BASE_POSE_START}{kind} {base!r} in the device frame (T_cmm_base above is DH frame 0's, at {base!r} "
+            f"times the import's fixed base transform): T_cmm_{kind}[{base!r}] = " + json.dumps(T.tolist())]
 
 
 def put_header(root, header: list[str] | tuple[str, ...], replaces: tuple[str, ...]) -> None:

@@ -139,6 +139,20 @@ def test_the_template_keeps_its_names_and_parts_and_its_links_follow_the_calibra
     assert_same_fk(T0 @ got, want)
 
 
+def test_the_header_gives_the_device_pose_of_the_template_s_base_link(ur):
+    """The header's T_cmm_base is DH frame 0's; a user placing the template's base link there was off by
+    its fixed base transform (the audit's iiwa on 'world': 0.22 m). A second line gives the base link's."""
+    assert export(ur, ur / "ur.urdf", "base_link", "tool0", out="pose.urdf") == 0
+    text = (ur / "pose.urdf").read_text()
+    line = next(ln for ln in text.splitlines() if "T_cmm_link['base_link'] = " in ln)
+    T_cmm_link = np.array(json.loads(line.split("T_cmm_link['base_link'] = ")[1].removesuffix(" -->").strip()))
+    T_cmm_base = np.array(json.loads((ur / "result.json").read_text())["T_cmm_base"])
+    q = random_joints(load_robot(ur / "robot.toml"), 10, 8)
+    in_device = T_cmm_link @ pinocchio_fk(text, ["tool0"], q, base="base_link")
+    assert_same_fk(in_device, T_cmm_base @ calibrated_fk(ur, ur / "robot.toml", q)[:, :1])
+    assert text.count("T_cmm_link['base_link'] = ") == 1
+
+
 def test_a_tool_on_the_last_joint_s_link_or_outside_the_template_is_added_as_a_link(tmp_path, capsys):
     (tmp_path / "odd.urdf").write_text(ODD)
     assert main(["import-urdf", str(tmp_path / "odd.urdf"), "--base", "world", "--tip", "l6", "--tool", "l6=l6",
