@@ -23,7 +23,7 @@ import numpy as np
 
 from calib.frames import fmt, link_fixed_transforms, quat_wxyz_of
 from calib.robot import Robot
-from calib.urdf_export import add_comment, link_names
+from calib.urdf_export import add_comment, header_lines, link_names
 
 PLACEHOLDER_MASS = 1.0  # kg
 PLACEHOLDER_INERTIA = 1e-3  # kg m^2
@@ -71,7 +71,7 @@ def robot_to_mjcf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
         The MJCF document; ``mujoco.MjModel.from_xml_string`` compiles it.
     """
     root = ET.Element("mujoco", model=robot.name)
-    for line in (*header, INERTIA_NOTE, SPRING_NOTE):
+    for line in (*header_lines(header), INERTIA_NOTE, SPRING_NOTE):
         add_comment(root, line)
     ET.SubElement(root, "compiler", angle="radian", autolimits="true")
     world = ET.SubElement(root, "worldbody")

@@ -60,6 +60,12 @@ def _origin(parent: ET.Element, T: np.ndarray) -> None:
     ET.SubElement(parent, "origin", xyz=fmt(T[:3, 3]), rpy=fmt(rpy_of(T[:3, :3])))
 
 
+def header_lines(header: str | list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    """Comment lines of an export: a sequence of lines, or one string split at its line ends (a string
+    was written one comment per character)."""
+    return tuple(header.splitlines()) if isinstance(header, str) else tuple(str(line) for line in header)
+
+
 def link_names(robot: Robot) -> dict[str, str]:
     """Link name of every tool (the tool name, prefixed ``tool_`` until it collides with no chain link or
     earlier tool)."""
@@ -87,7 +93,7 @@ def robot_to_urdf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
         know them, and a simulator or planner needs real values there).
     """
     root = ET.Element("robot", name=robot.name)
-    for line in header:
+    for line in header_lines(header):
         add_comment(root, line)
     if (note := compliance_note(robot)) is not None:
         add_comment(root, note)

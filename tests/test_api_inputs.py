@@ -180,3 +180,13 @@ def test_design_options_out_of_range_are_design_errors(bench, kwargs, message):
     robot, _ = bench
     with pytest.raises(DesignError, match=message):
         design(robot, 20, **kwargs)
+
+
+def test_an_export_header_given_as_one_string_is_one_comment(bench):
+    from calib.mjcf_export import robot_to_mjcf
+    from calib.urdf_export import robot_to_urdf
+
+    robot, _ = bench
+    assert robot_to_urdf(robot, header="made by hand").count("<!--") == 1 + robot_to_urdf(robot).count("<!--")
+    assert robot_to_mjcf(robot, header="made by hand").count("made by hand") == 1
+    assert robot_to_mjcf(robot, header="one\ntwo").count("<!--") == 2 + robot_to_mjcf(robot).count("<!--")
