@@ -17,6 +17,7 @@ its cost;
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,8 +76,29 @@ def register(
 
     Raises:
         RegistrationError: the data cannot fix the rotation (e.g. collinear points and
-            no directions).
+            no directions), or arrays of other shapes than these, non-finite values or a
+            noise level that is not positive.
     """
+    try:
+        p_m, p_b = np.asarray(p_m, dtype=float), np.asarray(p_b, dtype=float)
+        u_m = None if u_m is None else np.asarray(u_m, dtype=float)
+        u_b = None if u_b is None else np.asarray(u_b, dtype=float)
+    except (TypeError, ValueError):
+        raise RegistrationError("register: the points and axes must be arrays of numbers") from None
+    if p_m.ndim != 2 or p_m.shape[1] != 3 or p_b.shape != p_m.shape:
+        raise RegistrationError(f"register: p_m and p_b must both have shape (N, 3), got {p_m.shape} and {p_b.shape}")
+    arrays = [p_m, p_b]
+    if u_m is not None or u_b is not None:
+        if u_m is None or u_b is None or u_m.ndim != 3 or u_m.shape[0] != p_m.shape[0] or u_m.shape[2] != 3 \
+                or u_b.shape != u_m.shape:
+            raise RegistrationError(f"register: u_m and u_b must both be None or have shape (N, nd, 3) with N = "
+                                    f"{p_m.shape[0]}")
+        arrays += [u_m, u_b]
+    if not all(np.isfinite(a).all() for a in arrays):
+        raise RegistrationError("register: non-finite point or axis")
+    for key, value in (("sigma_p", sigma_p), ("sigma_z", sigma_z)):
+        if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
+            raise RegistrationError(f"register: {key} must be a positive noise level, got {value!r}")
     p_m_mean = p_m.mean(axis=0)
     p_b_mean = p_b.mean(axis=0)
     M = (p_m - p_m_mean).T @ (p_b - p_b_mean) / sigma_p**2  # (5.36), scaled by 1/sigma_p^2

@@ -190,3 +190,17 @@ def test_an_export_header_given_as_one_string_is_one_comment(bench):
     assert robot_to_urdf(robot, header="made by hand").count("<!--") == 1 + robot_to_urdf(robot).count("<!--")
     assert robot_to_mjcf(robot, header="made by hand").count("made by hand") == 1
     assert robot_to_mjcf(robot, header="one\ntwo").count("<!--") == 2 + robot_to_mjcf(robot).count("<!--")
+
+
+@pytest.mark.parametrize("args, message", [
+    ((np.zeros((5, 3)), np.zeros((3, 5))), "p_m and p_b must both have shape"),
+    ((np.zeros((5, 3)), np.zeros((5, 3)), np.zeros((5, 1, 3)), None), "u_m and u_b must both be None"),
+    ((np.full((5, 3), np.nan), np.zeros((5, 3))), "non-finite"),
+    ((np.eye(3), np.eye(3), None, None, 0.0), "sigma_p must be a positive noise level"),
+])
+def test_register_names_its_bad_inputs(args, message):
+    from calib.errors import RegistrationError
+    from calib.registration import register
+
+    with pytest.raises(RegistrationError, match=message):
+        register(*args)
