@@ -64,3 +64,11 @@ def test_poses_of_the_user_that_cannot_be_measured_are_said(tmp_path, capsys):
     manifest = json.loads((tmp_path / "o" / "manifest.json").read_text())
     lost = sum(manifest["rejected"]["calibration"].values())
     assert lost > 0 and f"{lost} measurements of its poses could not be made" in said
+
+
+def test_a_failed_run_leaves_no_folders_it_made(tmp_path, capsys):
+    """--out zz/yy/out with a bad --poses: exit 2, and an empty zz/yy was left behind."""
+    (tmp_path / "poses.csv").write_text("q1,q2,q3,q4,q5,q6\nnan,0,0,0,0,0\n")
+    out = tmp_path / "zz" / "yy" / "out"
+    assert main(["simulate", "ar607", "--poses", str(tmp_path / "poses.csv"), "--out", str(out)]) == 2
+    assert not (tmp_path / "zz").exists()

@@ -97,6 +97,7 @@ def staged_folder(
         OutputError: see :func:`check_output_folder`.
     """
     out = check_output_folder(out, force, inputs)
+    made = [p for p in (out.parent, *out.parent.parents) if not p.exists()]  # removed again if the run fails
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     umask = os.umask(0o022)
@@ -113,4 +114,9 @@ def staged_folder(
             os.rename(stage, out)
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
+        for folder in made:  # innermost first; only if still empty (nothing else was written there)
+            try:
+                folder.rmdir()
+            except OSError:
+                break
         raise
