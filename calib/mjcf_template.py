@@ -222,6 +222,10 @@ def calibrated_template_mjcf(
     T0, params, _, approximated = dh_from_axes(joints, T_tip, parallel_tol, source)
     nominal = _template_joints([cj.kind for cj in joints], params)
     notes = _compare_nominal(robot, nominal, source, names, "mjcf")
+    sprung = [cj.name for cj, j in zip(joints, chain.joints, strict=True) if model.jnt_stiffness[j] != 0]
+    if sprung:  # an earlier plain export's springs (stiffness 1/C of that calibration): not this one's
+        notes.append(f"the template's joints {', '.join(sprung)} have a stiffness (an earlier export's springs?): "
+                     "kept as written; the C identified now is in the header comment, not in them")
 
     # World (base-body) poses at q = 0 of the bodies holding the joints and of their parents.
     F = T0 @ _chain_frames(nominal, zero)[0]  # F[k]: the frame joint k+1 moves; F[h]: frame h

@@ -483,3 +483,17 @@ def test_written_elsewhere_the_model_loads_from_where_it_is(calibrated, tmp_path
     moved = mujoco.MjModel.from_xml_path(str(tmp_path / "elsewhere" / "deeper" / "cal.xml"))
     assert np.abs(_site_poses(moved, q, [*SITES, "marker"]) - beside).max() < 1e-15
     assert moved.nmesh == 1 and moved.mesh_vertnum[0] == 4
+
+
+def test_springs_of_the_template_s_joints_are_said(calibrated, tmp_path, capsys):
+    """A plain export's MJCF (joint springs, stiffness = 1/C of its calibration) given as the template:
+    the header said 'no stiffness added ... the rigid calibrated model' while its joints kept springs."""
+    d, _ = calibrated
+    (tmp_path / "t.xml").write_text(ARM.format(**NOMINAL).replace('<joint name="j2"/>',
+                                                                   '<joint name="j2" stiffness="5000"/>'))
+    capsys.readouterr()
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "out.xml")]) == 0
+    assert "note: the template's joints j2 have a stiffness" in capsys.readouterr().err
+    assert 'stiffness="5000"' in (tmp_path / "out.xml").read_text()
