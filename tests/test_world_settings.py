@@ -79,9 +79,14 @@ def test_scene_experiments_are_typed():
 @pytest.mark.parametrize("old, new, pattern", [
     ("radius = 0.07", "radius = 70.0", r"link\[0\]\.radius: 70\.0 is not plausible; expected 0 <= x <= 1 \[m\]"),
     ("com = [0.0, 0.12, 0.0]", "com = [0.0, 1e7, 0.0]", r"link\[0\]\.com: \[0\.0, 10000000\.0, 0\.0\] is not plausible"),
+    ("weights_n = [0.0, 14.0, 28.0]", "weights_n = [0.0, 14.0, 28000.0]", r"payload\.weights_n: .* 0 <= x <= 20000"),
+    ("mass = 9.0", "mass = 9000.0", r"link\[0\]\.mass: 9000\.0 is not plausible"),
+    ("thermal_rise_k = 3.0", "thermal_rise_k = 3000.0", r"thermal_rise_k: 3000\.0 is not plausible"),
+    ("holder_mass_kg = 1.0", "holder_mass_kg = 1000.0", r"holder_mass_kg: 1000\.0 is not plausible"),
 ])
 def test_absurd_link_values_are_named(tmp_path, old, new, pattern):
-    """A 70 m capsule and a centre of mass 1e7 m away were simulated (MuJoCo warned of a singular inertia)."""
+    """A 70 m capsule and a centre of mass 1e7 m away were simulated (MuJoCo warned of a singular inertia);
+    so were a 9 t link and 3000 K, and a 28 kN payload failed as "static equilibrium did not converge"."""
     folder = scene_dir("ar607")
     text = (folder / "world.toml").read_text()
     assert old in text
@@ -102,24 +107,6 @@ def test_a_table_given_as_a_number_is_named(scene, key):
     data[key] = 5
     with pytest.raises(WorldFileError, match=rf"^w\.toml: {key}: expected a table"):
         world_from_dict(data, robot, source="w.toml")
-
-
-@pytest.mark.parametrize("scene, old, new, pattern", [
-    ("ar607", "weights_n = [0.0, 14.0, 28.0]", "weights_n = [0.0, 14.0, 28000.0]", r"payload\.weights_n: .* 0 <= x <= 20000"),
-    ("ar607", "mass = 9.0", "mass = 9000.0", r"link\[0\]\.mass: 9000\.0 is not plausible"),
-    ("ar607", "thermal_rise_k = 3.0", "thermal_rise_k = 3000.0", r"thermal_rise_k: 3000\.0 is not plausible"),
-    ("ar607", "holder_mass_kg = 1.0", "holder_mass_kg = 1000.0", r"holder_mass_kg: 1000\.0 is not plausible"),
-])
-def test_values_no_robot_comes_near_are_named(tmp_path, scene, old, new, pattern):
-    """The bench audit: a 9 t link, 1000 g and 3000 K ran; a 28 kN payload failed as "static
-    equilibrium did not converge"."""
-    folder = scene_dir(scene)
-    text = (folder / "world.toml").read_text()
-    assert old in text
-    path = tmp_path / "world.toml"
-    path.write_text(text.replace(old, new, 1))
-    with pytest.raises(WorldFileError, match=pattern):
-        load_world(path, load_robot(folder / "robot.toml"))
 
 
 @pytest.mark.parametrize("scene, key, value, pattern", [
