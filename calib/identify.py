@@ -569,19 +569,43 @@ class _ReducedJacobian:
         return self._last[2]
 
 
+CHI2_REASON = "the final cost is implausible for the stated noise"
+
+
 def _local_minimum(
-    model: CalibrationModel, solved: _Solved, dof: int, scheme: str, free: tuple[str, ...] = ()
+    model: CalibrationModel, solved: _Solved, dof: int, scheme: str, free: tuple[str, ...] = (),
+    loss: str = "linear",
 ) -> tuple[bool, float, str]:
-    """The local-minimum test (module docs): (suspected, chi-square p, reason)."""
+    """The local-minimum test (module docs): (suspected, chi-square p, reason).
+
+    Under a robust loss the solver's cost is the weighted one, which grows only linearly
+    (Huber) or logarithmically (Cauchy) with the residuals and almost never exceeds the
+    chi-square limit: a CT guess 2 rad off then ended "converged" 58 mm from the truth (the
+    honesty audit). There the median pose's residual decides (:func:`robust_variance_factor`,
+    unmoved by up to half the poses being outliers), and the registration test compares
+    unweighted costs.
+    """
     S = solved.sol.cost
     p = chi2_sf(S, dof) if dof > 0 and math.isfinite(S) else float("nan")  # a diverged solve has S = inf
     if not solved.sol.converged:
         return False, p, ""
-    if dof > 0 and p < LOCAL_MINIMUM_P and S / dof > LOCAL_MINIMUM_FACTOR:
-        return True, p, (
-            f"the final cost is implausible for the stated noise: variance factor {S / dof:.3g} > "
-            f"{LOCAL_MINIMUM_FACTOR:g} and chi-square p = {p:.2g} < {LOCAL_MINIMUM_P:g} ({dof} dof)"
-        )
+    if loss == "linear":
+        if dof > 0 and p < LOCAL_MINIMUM_P and S / dof > LOCAL_MINIMUM_FACTOR:
+            return True, p, (
+                f"{CHI2_REASON}: variance factor {S / dof:.3g} > {LOCAL_MINIMUM_FACTOR:g} and chi-square p = {p:.2g} "
+                f"< {LOCAL_MINIMUM_P:g} ({dof} dof)"
+            )
+    else:
+        beta = solved.beta
+        r_est = model.residual(beta) if scheme == "generic" else model.reduced_residual(beta[: model.n_kin])
+        S = float(r_est @ r_est)  # unweighted, for the registration test below
+        block = r_est.size // model.data.n_poses
+        vf = robust_variance_factor(r_est, block, model.robot.measurement.effective_dimension)
+        if vf > LOCAL_MINIMUM_FACTOR:
+            return True, p, (
+                f"the median pose's residual is {math.sqrt(vf):.3g} times the stated noise (variance factor {vf:.3g} "
+                f"> {LOCAL_MINIMUM_FACTOR:g}): not the {loss} loss's outliers, the fit itself"
+            )
     if scheme == "generic" and all(n in free for n in model.layout.names[model.layout.ct]):
         # Only when CT is free: a CT held at a prior's value is not meant to be optimal here.
         r = model.reduced_residual(solved.beta[: model.n_kin])
@@ -807,7 +831,7 @@ def calibrate(
         and options.free is None
         and report is not None
         and solved.sol.converged
-        and not _local_minimum(model, solved, dof, options.scheme, free)[0]  # no re-analysis at a local minimum
+        and not _local_minimum(model, solved, dof, options.scheme, free, options.loss)[0]  # none at a local minimum
     ):
         vf1 = float(solved.sol.cost / dof) if dof > 0 else float("nan")
         at_est, refreed, notes = _reanalyze(model, solved, fixed, report, options, vf1, nominal)
@@ -885,14 +909,18 @@ def calibrate(
         std_sandwich = held_unc.std_with(free, std_sandwich)
         std_bootstrap = None if std_bootstrap is None else held_unc.std_with(free, std_bootstrap)
     warnings += [t.warning() for t in tilts if t.significant]
-    suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free)
-    if suspected and diag.outliers and options.loss == "linear":
-        # A few blunders raise the cost as much as a local minimum does; say which it is.
-        suspected = False
-        warnings.append(
-            f"the final cost is implausible for the stated noise ({reason}), and {len(diag.outliers)} rows are "
-            "flagged as outliers: their blunders dominate it. Check those rows, or use --loss huber"
-        )
+    suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free, options.loss)
+    if suspected and diag.outliers and options.loss == "linear" and reason.startswith(CHI2_REASON):
+        # A few blunders raise the cost as much as a local minimum does; the median pose tells which it
+        # is (before, any flagged row called it blunders: a CT guess 2 rad off with 4 blunders "converged").
+        vf_median = robust_variance_factor(r_final, r_final.size // data.n_poses, r_eff)
+        if vf_median <= LOCAL_MINIMUM_FACTOR:
+            suspected = False
+            warnings.append(
+                f"{reason}, and {len(diag.outliers)} rows are flagged as outliers while the median pose fits the "
+                f"noise (its variance factor {vf_median:.3g}): their blunders dominate the cost. Check those rows, "
+                "or use --loss huber"
+            )
     low = dof > 0 and variance_factor < VARIANCE_FACTOR_LOW  # then the lower tail 1 - sf loses nothing
     p_low = 1.0 - chi2_sf(variance_factor * dof, dof) if low else 1.0
     if suspected:

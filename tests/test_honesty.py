@@ -116,6 +116,37 @@ def test_generic_from_zero_ct_is_a_suspected_local_minimum(bench):
     assert any("nested scheme" in w and "registration" in w for w in res.warnings)
 
 
+@pytest.mark.parametrize("loss", ["huber", "cauchy", "soft_l1"])
+def test_a_robust_loss_does_not_hide_a_local_minimum(bench, loss):
+    """The robust (weighted) cost grows only linearly or logarithmically with the residuals, so the
+    chi-square test on it never tripped: a CT guess 2 rad off 'converged' 58 mm from the truth (the
+    honesty audit). The median pose's residual decides."""
+    robot, data, _ = bench
+    res = calibrate(robot, data, CalibrationOptions(scheme="generic", fix=BENCH_FIXED, ct_guess=np.zeros(6), loss=loss))
+    assert res.code is Status.LOCAL_MINIMUM_SUSPECTED and not res.converged
+    assert "the median pose's residual is" in res.status
+    assert calibrate(robot, data, CalibrationOptions(fix=BENCH_FIXED, loss=loss)).converged  # from a good start
+
+
+def test_outlier_rows_do_not_hide_a_local_minimum(bench):
+    """Any flagged row took a rejected chi-square test for blunders: a CT guess 2 rad off with four
+    blunders in the data ended 'converged' (cost 2.35e9 against the optimum's 1.40e6)."""
+    from dataclasses import replace
+
+    robot, data, _ = bench
+    p = data.p.copy()
+    p[[5, 40, 90]] += np.array([0.5, -0.5, 0.5])  # three gross blunders, flagged even in the stuck fit
+    blundered = replace(data, p=p)
+    stuck = calibrate(robot, blundered, CalibrationOptions(scheme="generic", fix=BENCH_FIXED, ct_guess=np.zeros(6)))
+    assert stuck.to_json()["outliers"]  # rows flagged ...
+    assert stuck.code is Status.LOCAL_MINIMUM_SUSPECTED and not stuck.converged  # ... and still no calibration
+    p = data.p.copy()
+    p[[5, 40, 90, 150]] += np.array([0.02, -0.01, 0.005])  # 5-20 mm blunders on four rows, a good start
+    fine = calibrate(robot, replace(data, p=p), CalibrationOptions(fix=BENCH_FIXED))
+    assert fine.converged and fine.code is not Status.LOCAL_MINIMUM_SUSPECTED  # the blunders, said as such
+    assert any("their blunders dominate the cost" in w for w in fine.warnings)
+
+
 @pytest.mark.parametrize("scheme", ["nested", "generic"])
 def test_normal_runs_are_not_flagged(bench, scheme):
     robot, data, _ = bench
