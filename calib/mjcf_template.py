@@ -283,10 +283,19 @@ def calibrated_template_mjcf(
             entries.append((kind, name, _element(elements[kind], name, kind, source), P))
             flange_side[(kind, name)] = P
     _flange_descendants(model, last, flange_side)
-    # Where the flange side stands against where the robot file's tools put it: moved by an earlier export.
-    shift, shifted = _flange_shift(robot, flange_side, np.linalg.solve(W[-1], A_h), bool(notes), source)
-    notes += shifted
-    delta = delta @ np.linalg.inv(shift)
+    # Where the flange side stands: an earlier export of fkcal recorded the last link it put it at; else,
+    # against where the robot file's tools put it.
+    recorded = _recorded_flange(root, model.body(last).name, source)
+    if recorded is not None:
+        delta = np.linalg.solve(W[-1], A_cal_h @ np.linalg.solve(recorded, W[-1]))
+        shift = np.linalg.solve(W[-1], recorded @ np.linalg.solve(A_h, W[-1]))
+        if not np.allclose(recorded, A_h, rtol=0, atol=1e-12):
+            notes.append("the template's flange side stands where an earlier export put it (the last link it "
+                         "recorded): it is moved from there")
+    else:
+        shift, shifted = _flange_shift(robot, flange_side, np.linalg.solve(W[-1], A_h), bool(notes), source)
+        notes += shifted
+        delta = delta @ np.linalg.inv(shift)
     mounted: dict[tuple[str, str], np.ndarray] = {}  # what was moved with the flange: T_last_x written
     for kind, name, el, P in entries:
         if el.get("fromto") is not None:  # a site given by two points: both move
@@ -320,7 +329,8 @@ def calibrated_template_mjcf(
         changed.append(f"site:{name}")
         tool_frames[tool.name] = ("site", name)
 
-    put_header(root, [*header, *base_pose_line(base, "body", T0, T_cmm_frame0)], replaces)
+    put_header(root, [*header, *base_pose_line(base, "body", T0, T_cmm_frame0),
+                      flange_line(model.body(last).name, A_cal_h)], (*replaces, FLANGE_START))
     template_dir = os.path.dirname(os.path.abspath(source))
     folder = template_dir if folder is None else os.path.abspath(folder)
     renamed = _rebase(root, template_dir, folder)
@@ -333,6 +343,49 @@ def calibrated_template_mjcf(
     except UrdfError as err:
         raise MjcfError(str(err)) from None
     return TemplateExport(text, tuple(notes), tuple(changed), deviation)
+
+
+FLANGE_START = "Flange side of this export: "
+
+
+def flange_line(last: str, A_flange: np.ndarray) -> str:
+    """The header line recording the last link the flange side was moved to: the sites, cameras and
+    bodies on ``last`` stand where the transform ``A_flange`` (the frame joint h moves -> the flange,
+    in the robot file's DH) puts them, so a later export into this file moves them from there."""
+    import json
+
+    return (f"{FLANGE_START}what is mounted on body {last!r} stands where the last link A = "
+            f"{json.dumps(np.asarray(A_flange, dtype=float).tolist())} (joint h's frame -> flange) puts it")
+
+
+def _recorded_flange(root, last: str, source: str) -> np.ndarray | None:
+    """The last link an earlier export recorded (:func:`flange_line`), or None.
+
+    Raises:
+        MjcfError: a record for another body, or one that does not read as a rigid transform.
+    """
+    import json
+
+    from lxml import etree
+
+    for c in root:
+        text = c.text.strip() if isinstance(c, etree._Comment) and c.text else ""
+        if not text.startswith(FLANGE_START):
+            continue
+        try:
+            body = text.split("body ", 1)[1].split(" stands", 1)[0]
+            A = np.array(json.loads(text.split("last link A = ", 1)[1].split(" (joint h", 1)[0]), dtype=float)
+        except (IndexError, ValueError):
+            raise MjcfError(f"{source}: the comment '{text[:60]}...' does not read as fkcal's flange record; "
+                            "remove it or restore it") from None
+        if A.shape != (4, 4) or not np.allclose(A[:3, :3] @ A[:3, :3].T, np.eye(3), atol=1e-9):
+            raise MjcfError(f"{source}: the flange record's last link is no rigid transform; remove the comment "
+                            "or restore it")
+        if body != repr(last):
+            raise MjcfError(f"{source}: the flange record names body {body}, the chain's last joint's is {last!r}: "
+                            "the record is of another --tip; remove it or use that chain")
+        return A
+    return None
 
 
 def _flange_shift(robot: Robot, flange_side: dict[tuple[str, str], np.ndarray], T_last_flange: np.ndarray,

@@ -233,7 +233,7 @@ def test_a_second_export_into_the_written_file_replaces_its_provenance(calibrate
     assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
                  "--template", str(d / "calibrated.xml"), "--base", "base", "--tip", "flange", "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert "taken as an earlier calibration" in err and "moved by an earlier export" in err
+    assert "taken as an earlier calibration" in err and "stands where an earlier export put it" in err
     assert "added as site" not in err
     assert out.read_text().count("Calibrated by fkcal from") == 1
     q = np.random.default_rng(6).uniform(-2.9, 2.9, (30, 6))
@@ -264,13 +264,20 @@ def test_an_export_into_an_export_with_the_last_joint_s_body_as_tip(tmp_path, ca
     for name in ("c1.xml", "c2.xml"):
         got = T_cmm_base @ _site_poses(mujoco.MjModel.from_xml_path(str(tmp_path / name)), q, SITES)
         assert np.abs(got - want).max() < 1e-8
-    # Sites named otherwise than the tools: no anchor, the earlier move unknown: refused.
+    # The first export recorded where it put the flange side: sites renamed since are found by pose.
     renamed = (tmp_path / "c1.xml").read_text().replace('name="smr_', 'name="ball_')
     (tmp_path / "c1r.xml").write_text(renamed)
     capsys.readouterr()
-    assert main([*args, "--template", str(tmp_path / "c1r.xml"), "--out", str(tmp_path / "c3.xml")]) == 2
+    assert main([*args, "--template", str(tmp_path / "c1r.xml"), "--out", str(tmp_path / "c3.xml")]) == 0
+    got = T_cmm_base @ _site_poses(mujoco.MjModel.from_xml_path(str(tmp_path / "c3.xml")), q,
+                                   [s.replace("smr_", "ball_") for s in SITES])
+    assert np.abs(got - want).max() < 1e-8
+    # Without the record and without a site named as a tool, the earlier move is unknown: refused.
+    stripped = "\n".join(line for line in renamed.splitlines() if "Flange side of this export" not in line)
+    (tmp_path / "c1s.xml").write_text(stripped)
+    assert main([*args, "--template", str(tmp_path / "c1s.xml"), "--out", str(tmp_path / "c4.xml")]) == 2
     assert "no tool of the robot file is on its flange side" in capsys.readouterr().err
-    assert not (tmp_path / "c3.xml").exists()
+    assert not (tmp_path / "c4.xml").exists()
 
 
 def _in_frame(text: str, parent: str, child_tag: str, child: str) -> str:
@@ -497,3 +504,26 @@ def test_springs_of_the_template_s_joints_are_said(calibrated, tmp_path, capsys)
                  "--out", str(tmp_path / "out.xml")]) == 0
     assert "note: the template's joints j2 have a stiffness" in capsys.readouterr().err
     assert 'stiffness="5000"' in (tmp_path / "out.xml").read_text()
+
+
+def test_an_export_into_an_export_of_a_last_link_calibration(tmp_path):
+    """Links 1-5 held (a tool exchange's partial calibration): the template's DH is then the robot
+    file's, so the earlier export went unrecognized and its flange side was moved a second time (the
+    audit: 0.455 mm / 2.1 mrad). The first export's record of its flange says where it stands."""
+    (tmp_path / "arm.xml").write_text(ARM.format(**NOMINAL))
+    assert main(["import-mjcf", str(tmp_path / "arm.xml"), "--base", "base", "--tip", "link6",
+                 *[f"--tool={s}={s}" for s in SITES], "--extended", "--out", str(tmp_path / "robot.toml")]) == 0
+    truth = _compiled_truth(np.random.default_rng(3))
+    _measure(truth, np.random.default_rng(4).uniform(-2.5, 2.5, (180, 6)), tmp_path / "cal.csv")
+    held = ",".join(f"{k}{i}" for i in range(1, 6) for k in ("d", "theta", "a", "alpha"))
+    assert main(["calibrate", "--robot", str(tmp_path / "robot.toml"), "--data", str(tmp_path / "cal.csv"),
+                 "--fix", held, "--out", str(tmp_path / "result.json")]) in (0, 3)
+    args = ["export", str(tmp_path / "result.json"), "--robot", str(tmp_path / "robot.toml"), "--format", "mjcf",
+            "--base", "base", "--tip", "link6"]
+    assert main([*args, "--template", str(tmp_path / "arm.xml"), "--out", str(tmp_path / "c1.xml")]) == 0
+    assert main([*args, "--template", str(tmp_path / "c1.xml"), "--out", str(tmp_path / "c2.xml")]) == 0
+    q = np.random.default_rng(12).uniform(-2.9, 2.9, (10, 6))
+    sites = [*SITES, "marker"]
+    first, again = (_site_poses(mujoco.MjModel.from_xml_path(str(tmp_path / f)), q, sites) for f in ("c1.xml", "c2.xml"))
+    assert np.abs(first - again).max() < 1e-12
+    assert (tmp_path / "c2.xml").read_text().count("Flange side of this export") == 1
