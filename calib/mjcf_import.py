@@ -77,28 +77,40 @@ def load_mjcf(path: str | os.PathLike):
         raise MjcfError(f"{source}: not a model MuJoCo compiles ({' '.join(str(err).split())})") from None
 
 
-def include_files(path: str) -> dict[str, bytes]:
-    """Every file ``<include>``d by ``path`` (and by those), keyed as written, for MjSpec.from_string."""
+def include_files(source: str, folder: str | None = None) -> dict[str, bytes]:
+    """Every file ``<include>``d by an MJCF (and by those), keyed as written, for MjSpec.from_string.
+
+    MuJoCo reads every include path, nested ones too, from the main file's folder.
+
+    Args:
+        source: The MJCF's path; or, with ``folder``, its text.
+        folder: The folder the text would stand in; None: ``source`` is a path.
+    """
     import xml.etree.ElementTree as ET
 
+    if folder is None:
+        folder = os.path.dirname(os.path.abspath(source))
+        try:
+            with open(source, "rb") as f:
+                source = f.read().decode("utf-8", errors="replace")
+        except OSError:
+            return {}
     out: dict[str, bytes] = {}
-    todo = [path]
-    folder = os.path.dirname(os.path.abspath(path))
+    todo = [source]
     while todo:
         try:
-            root = ET.parse(todo.pop()).getroot()
-        except (ET.ParseError, OSError):
+            root = ET.fromstring(todo.pop())
+        except ET.ParseError:
             continue
         for inc in root.iter("include"):
             name = inc.get("file")
             if name and name not in out:
-                full = os.path.join(folder, name)
-                try:
-                    with open(full, "rb") as f:
+                try:  # normpath: the folder may not exist yet, and ".." must not pass through it
+                    with open(os.path.normpath(os.path.join(folder, name)), "rb") as f:
                         out[name] = f.read()
                 except OSError:
                     continue
-                todo.append(full)
+                todo.append(out[name].decode("utf-8", errors="replace"))
     return out
 
 

@@ -101,15 +101,28 @@ def _element(by_name: dict[str, list], name: str, tag: str, source: str):
     return el
 
 
-def _compile_text(text: str, template: str, folder: str, renamed: dict[str, str]):
-    """The written document compiled as if it stood in ``folder`` (meshes, includes); ``renamed``:
-    the includes' names as the template writes them -> as the document does."""
+def _compile_text(text: str, template: str, folder: str):
+    """The written document compiled as MuJoCo will read it where it is written, in ``folder``.
+
+    With the folder there, the text is put in a temporary file in it and MuJoCo reads that file:
+    its includes, nested ones too, and its assets are found as they will be (a nested include
+    that only resolved beside the template passed an in-memory check and was written broken).
+    Before the folder exists, the includes are read from where their paths lead from it.
+    """
+    import tempfile
+
     import mujoco
 
-    include = {renamed.get(name, name): content for name, content in include_files(template).items()}
     try:
-        spec = mujoco.MjSpec.from_string(text, include=include or None)
-        spec.modelfiledir = folder
+        if os.path.isdir(folder):
+            with tempfile.NamedTemporaryFile("w", suffix=".xml", prefix=".fkcal-check-", dir=folder,
+                                             encoding="utf-8") as f:
+                f.write(text)
+                f.flush()
+                spec = mujoco.MjSpec.from_file(f.name)
+        else:
+            spec = mujoco.MjSpec.from_string(text, include=include_files(text, folder) or None)
+            spec.modelfiledir = folder
         spec.compiler.fusestatic = False  # as load_mjcf: the bodies as written
         return spec.compile()
     except (ValueError, OSError) as err:
@@ -118,35 +131,35 @@ def _compile_text(text: str, template: str, folder: str, renamed: dict[str, str]
 
 
 ASSET_DIRS = ("meshdir", "texturedir", "assetdir")
+FILE_KEYS = ("file", "fileright", "fileleft", "fileup", "filedown", "filefront", "fileback")  # a cube texture's too
 
 
-def _rebase(root, template_dir: str, folder: str) -> dict[str, str]:
+def _rebase(root, template_dir: str, folder: str) -> None:
     """Make the document's relative file paths (the compiler's asset folders, ``<include>`` files)
     name from ``folder`` the files they name from ``template_dir``; where no compiler folder is set
     and the model has asset files, set ``meshdir`` and ``texturedir`` to the template's folder.
-
-    Returns:
-        The include names changed: as written -> as rebased.
+    (An included file's own includes are not rewritten: the compile check where the document is
+    written refuses a file they break.)
     """
     if os.path.abspath(template_dir) == os.path.abspath(folder):
-        return {}
+        return
 
     def moved(name: str) -> str:
         return name if os.path.isabs(name) else os.path.relpath(os.path.join(template_dir, name), folder)
 
-    renamed = {}
+    includes = False
     for inc in root.iter("include"):
         if (name := inc.get("file")) and not os.path.isabs(name):
-            renamed[name] = moved(name)
-            inc.set("file", renamed[name])
+            inc.set("file", moved(name))
+            includes = True
     compilers = list(root.iter("compiler"))
     set_dirs = {key for c in compilers for key in ASSET_DIRS if c.get(key) is not None}
     for c in compilers:
         for key in ASSET_DIRS:
             if (value := c.get(key)) is not None:
                 c.set(key, moved(value))
-    files = any(el.get("file") for el in root.iter() if el.tag not in ("include",))
-    if files or renamed:  # an included file's assets are found from the main file's folder too
+    files = any(el.get(key) for el in root.iter() if el.tag != "include" for key in FILE_KEYS)
+    if files or includes:  # an included file's assets are found from the main file's folder too
         unset = [key for key in ("meshdir", "texturedir") if key not in set_dirs and "assetdir" not in set_dirs]
         if unset:
             if not compilers:
@@ -157,7 +170,6 @@ def _rebase(root, template_dir: str, folder: str) -> dict[str, str]:
                 root.insert(0, compilers[0])
             for key in unset:
                 compilers[0].set(key, moved("."))
-    return renamed
 
 
 def calibrated_template_mjcf(
@@ -333,9 +345,9 @@ def calibrated_template_mjcf(
                       flange_line(model.body(last).name, A_cal_h)], (*replaces, FLANGE_START))
     template_dir = os.path.dirname(os.path.abspath(source))
     folder = template_dir if folder is None else os.path.abspath(folder)
-    renamed = _rebase(root, template_dir, folder)
+    _rebase(root, template_dir, folder)
     text = _serialize(tree)
-    model = _compile_text(text, source, folder, renamed)
+    model = _compile_text(text, source, folder)
     deviation = _check(model, source, base, tip, tool_frames, mounted, holder, calibrated, T0, W, seed)
     reach = max(float(np.linalg.norm(T[:3, 3] - joints[0].point)) for T in [*L_holder, T_tip])
     try:

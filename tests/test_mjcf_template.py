@@ -527,3 +527,27 @@ def test_an_export_into_an_export_of_a_last_link_calibration(tmp_path):
     first, again = (_site_poses(mujoco.MjModel.from_xml_path(str(tmp_path / f)), q, sites) for f in ("c1.xml", "c2.xml"))
     assert np.abs(first - again).max() < 1e-12
     assert (tmp_path / "c2.xml").read_text().count("Flange side of this export") == 1
+
+
+def test_a_nested_include_that_breaks_elsewhere_is_refused(calibrated, tmp_path, capsys):
+    """main.xml includes sub/wrap.xml, which includes sub/defaults.xml (MuJoCo reads every include path
+    from the main file's folder). Written into another folder, the nested path breaks: the check compiled
+    an in-memory copy and wrote the file (exit 0; MuJoCo then could not open it)."""
+    d, _ = calibrated
+    (tmp_path / "model" / "sub").mkdir(parents=True)
+    (tmp_path / "model" / "sub" / "defaults.xml").write_text('<mujoco><default><default class="x"/></default>'
+                                                             '</mujoco>')
+    (tmp_path / "model" / "sub" / "wrap.xml").write_text('<mujoco><include file="sub/defaults.xml"/></mujoco>')
+    text = ARM.format(**NOMINAL).replace('<compiler angle="degree" eulerseq="XYZ"/>',
+                                         '<compiler angle="degree" eulerseq="XYZ"/><include file="sub/wrap.xml"/>')
+    (tmp_path / "model" / "main.xml").write_text(text)
+    args = ["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+            "--template", str(tmp_path / "model" / "main.xml"), "--base", "base", "--tip", "flange"]
+    assert main([*args, "--out", str(tmp_path / "model" / "beside.xml")]) == 0
+    mujoco.MjModel.from_xml_path(str(tmp_path / "model" / "beside.xml"))
+    (tmp_path / "elsewhere").mkdir()
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "elsewhere" / "cal.xml")]) == 2
+    assert "does not compile where it is written" in capsys.readouterr().err
+    assert not (tmp_path / "elsewhere" / "cal.xml").exists()
+    assert not list((tmp_path / "elsewhere").iterdir())  # the check's temporary file is gone too
