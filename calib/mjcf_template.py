@@ -114,9 +114,13 @@ def _compile_text(text: str, template: str, folder: str):
     import mujoco
 
     try:
-        if os.path.isdir(folder):
-            with tempfile.NamedTemporaryFile("w", suffix=".xml", prefix=".fkcal-check-", dir=folder,
-                                             encoding="utf-8") as f:
+        try:
+            check = tempfile.NamedTemporaryFile("w", suffix=".xml", prefix=".fkcal-check-", dir=folder,
+                                                encoding="utf-8")
+        except OSError:  # not there yet, or not writable (--out - beside a read-only template)
+            check = None
+        if check is not None:
+            with check as f:
                 f.write(text)
                 f.flush()
                 spec = mujoco.MjSpec.from_file(f.name)
