@@ -361,7 +361,7 @@ def calibrated_template_urdf(
 
 
 def template_files(path: str | os.PathLike) -> list[str]:
-    """The mesh files a URDF names by a path (relative to its folder, absolute, or ``file://``),
+    """The mesh and texture files a URDF names by a path (relative to its folder, absolute, or ``file://``),
     for the export to refuse writing over one; ``package://`` names are left out (their package's
     folder is the ROS workspace's business).
 
@@ -379,8 +379,8 @@ def template_files(path: str | os.PathLike) -> list[str]:
         return []
     folder = os.path.dirname(os.path.abspath(path))
     out = []
-    for mesh in root.iter("mesh"):
-        name = mesh.get("filename") or ""
+    for el in (*root.iter("mesh"), *root.iter("texture")):
+        name = el.get("filename") or ""
         if name.startswith("file://"):
             name = name[len("file://"):]
         if name and "://" not in name:
@@ -389,14 +389,14 @@ def template_files(path: str | os.PathLike) -> list[str]:
 
 
 def _rebase_meshes(root, template_dir: str, folder: str) -> None:
-    """Make the relative mesh paths of a URDF written to ``folder`` name the files they name from
+    """Make the relative mesh and texture paths of a URDF written to ``folder`` name the files they name from
     ``template_dir`` (``package://`` and absolute names, ``file://`` ones included, stay)."""
     if template_dir == folder:
         return
-    for mesh in root.iter("mesh"):
-        name = mesh.get("filename") or ""
+    for el in (*root.iter("mesh"), *root.iter("texture")):
+        name = el.get("filename") or ""
         if name and "://" not in name and not os.path.isabs(name):
-            mesh.set("filename", os.path.relpath(os.path.join(template_dir, name), folder))
+            el.set("filename", os.path.relpath(os.path.join(template_dir, name), folder))
 
 
 BASE_POSE_START = "The template's base "

@@ -240,10 +240,12 @@ def test_a_mesh_the_template_names_is_an_input_too(ur, tmp_path, capsys, mesh):
     assert export(tmp_path, tmp_path / "ur.urdf", "base_link", "tool0", out="cal.urdf") == 0
 
 
-def test_written_elsewhere_a_relative_mesh_path_still_names_the_mesh(ur, tmp_path):
+def test_written_elsewhere_a_relative_mesh_path_still_names_the_mesh(ur, tmp_path, capsys):
     (tmp_path / "model" / "meshes").mkdir(parents=True)
     (tmp_path / "model" / "meshes" / "wrist3.stl").write_bytes(b"solid x\nendsolid x\n")
-    text = (ur / "ur.urdf").read_text().replace("package://ur/wrist3.dae", "meshes/wrist3.stl")
+    (tmp_path / "model" / "meshes" / "t.png").write_bytes(b"png")
+    text = (ur / "ur.urdf").read_text().replace("package://ur/wrist3.dae", "meshes/wrist3.stl").replace(
+        "</robot>", '<material name="m"><texture filename="meshes/t.png"/></material></robot>')
     (tmp_path / "model" / "ur.urdf").write_text(text)
     for name in ("result.json", "robot.toml"):
         (tmp_path / name).write_text((ur / name).read_text())
@@ -252,6 +254,10 @@ def test_written_elsewhere_a_relative_mesh_path_still_names_the_mesh(ur, tmp_pat
     names = [m.get("filename") for m in written.iter("mesh")]
     assert names == ["../model/meshes/wrist3.stl"]
     assert (tmp_path / "out" / names[0]).is_file()
+    assert [t.get("filename") for t in written.iter("texture")] == ["../model/meshes/t.png"]
+    # A texture is an input too (--out onto it replaced the PNG with the URDF).
+    assert export(tmp_path, tmp_path / "model" / "ur.urdf", "base_link", "tool0", out="model/meshes/t.png") == 2
+    assert (tmp_path / "model" / "meshes" / "t.png").read_bytes() == b"png"
     assert export(tmp_path, tmp_path / "model" / "ur.urdf", "base_link", "tool0", out="model/beside.urdf") == 0
     assert [m.get("filename") for m in ET.parse(tmp_path / "model" / "beside.urdf").getroot().iter("mesh")] == \
         ["meshes/wrist3.stl"]
