@@ -319,7 +319,11 @@ def calibrated_template_mjcf(
             el.set("fromto", fmt((ends @ delta[:3, :3].T + delta[:3, 3]).ravel()))
         else:  # (MuJoCo picks a fromto site's frame about its segment: only these are checked)
             _set_pose(el, delta @ P)
-            mounted[(kind, name)] = delta @ P
+            # A camera that tracks or targets (mode other than fixed) is posed by MuJoCo at run time:
+            # moved as written, not checked (a targetbody camera was refused as "FK differs 1.95 rad").
+            if kind != "camera" or model.cam_mode[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)] == \
+                    mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
+                mounted[(kind, name)] = delta @ P
         changed.append(f"{kind}:{name}")
 
     tool_frames: dict[str, tuple[str, str]] = {}

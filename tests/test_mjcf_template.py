@@ -551,3 +551,18 @@ def test_a_nested_include_that_breaks_elsewhere_is_refused(calibrated, tmp_path,
     assert "does not compile where it is written" in capsys.readouterr().err
     assert not (tmp_path / "elsewhere" / "cal.xml").exists()
     assert not list((tmp_path / "elsewhere").iterdir())  # the check's temporary file is gone too
+
+
+def test_a_targeting_camera_on_the_last_joint_s_body_is_moved_not_checked(calibrated, tmp_path):
+    """MuJoCo turns a targetbody camera at run time: the export's check compared its written turn and
+    refused the template ("FK differs 1.95 rad")."""
+    d, _ = calibrated
+    text = ARM.format(**NOMINAL).replace(
+        '<site name="marker" pos="0.03 0 0"/>',
+        '<site name="marker" pos="0.03 0 0"/><camera name="eye" pos="0.02 0.03 0.04" mode="targetbody" '
+        'target="link1"/>')
+    (tmp_path / "t.xml").write_text(text)
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "out.xml")]) == 0
+    assert 'mode="targetbody"' in (tmp_path / "out.xml").read_text()
