@@ -209,7 +209,8 @@ def tool_column_warning(robot: Robot, data: Measurements) -> str | None:
 
 
 def degrees_hint(q: np.ndarray, lo: float, hi: float, robot: Robot, j: int) -> str:
-    """A hint for the limits message when a revolute joint's whole column, read as degrees, lies within its limits.
+    """A hint for the limits message: a revolute joint's whole column that, read as degrees, lies within its
+    limits; or a few rows a whole turn off where most are within them.
 
     Args:
         q: The column's values, shape (N,) [read as rad].
@@ -217,7 +218,16 @@ def degrees_hint(q: np.ndarray, lo: float, hi: float, robot: Robot, j: int) -> s
         robot: The robot (joint kinds).
         j: The joint's index (0-based).
     """
-    if robot.joints[j].kind != "revolute" or not np.abs(q).max() > 2 * math.pi:
+    if robot.joints[j].kind != "revolute":
+        return ""
+    inside = (q >= lo - 1e-6) & (q <= hi + 1e-6)
+    # Mostly inside in rad: the few outside are wrapped by a turn (an encoder's q + 2 pi), not degrees
+    # (3 such rows among 147 in radians were called "the column reads as degrees", the honesty audit).
+    if inside.mean() > 0.5:
+        back = q[~inside][:, None] - 2 * math.pi * np.array([-2, -1, 1, 2])[None, :]
+        if np.all(np.any((back >= lo - 1e-6) & (back <= hi + 1e-6), axis=1)):
+            return "; a whole turn off (2 pi): the encoder's value wrapped? the other rows are within the limits"
+    if not np.abs(q).max() > 2 * math.pi:
         return ""
     rad = np.deg2rad(q)
     if np.all((rad >= lo - 1e-6) & (rad <= hi + 1e-6)):

@@ -176,3 +176,16 @@ def test_robot_file_angles_in_degrees_are_refused(problem, tmp_path, key, value,
     (tmp_path / "r.toml").write_text(head + section + "\n".join(lines))
     with pytest.raises(RobotFileError, match=match):
         load_robot(tmp_path / "r.toml")
+
+
+def test_a_value_a_whole_turn_off_is_not_called_degrees(problem):
+    """Three rows with q4 + 2 pi among 147 in radians: 'the column reads as degrees' (the honesty audit)."""
+    robot, text = problem
+    lines = text.splitlines()
+    header = lines[0].split(",")
+    k = header.index("q4")
+    row = lines[3].split(",")
+    row[k] = repr(float(row[k]) + 2 * np.pi if float(row[k]) < 0 else float(row[k]) + 2 * np.pi)
+    lines[3] = ",".join(row)
+    with pytest.raises(DataError, match=r"column q4: .* a whole turn off \(2 pi\)"):
+        parse_measurements("\n".join(lines) + "\n", robot, "t.csv")
