@@ -223,10 +223,13 @@ def degrees_hint(q: np.ndarray, lo: float, hi: float, robot: Robot, j: int) -> s
     inside = (q >= lo - 1e-6) & (q <= hi + 1e-6)
     # Mostly inside in rad: the few outside are wrapped by a turn (an encoder's q + 2 pi), not degrees
     # (3 such rows among 147 in radians were called "the column reads as degrees", the honesty audit).
-    if inside.mean() > 0.5:
-        back = q[~inside][:, None] - 2 * math.pi * np.array([-2, -1, 1, 2])[None, :]
-        if np.all(np.any((back >= lo - 1e-6) & (back <= hi + 1e-6), axis=1)):
+    if inside.mean() > 0.5:  # most rows read as radians: not degrees
+        out = q[~inside]
+        back = out[:, None] - 2 * math.pi * np.array([-2, -1, 1, 2])[None, :]
+        beyond = np.maximum(out - hi, lo - out)
+        if np.all(beyond > 1.0) and np.all(np.any((back >= lo - 1e-6) & (back <= hi + 1e-6), axis=1)):
             return "; a whole turn off (2 pi): the encoder's value wrapped? the other rows are within the limits"
+        return ""
     if not np.abs(q).max() > 2 * math.pi:
         return ""
     rad = np.deg2rad(q)

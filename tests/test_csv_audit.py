@@ -185,7 +185,11 @@ def test_a_value_a_whole_turn_off_is_not_called_degrees(problem):
     header = lines[0].split(",")
     k = header.index("q4")
     row = lines[3].split(",")
-    row[k] = repr(float(row[k]) + 2 * np.pi if float(row[k]) < 0 else float(row[k]) + 2 * np.pi)
+    row[k] = repr(float(row[k]) + 2 * np.pi)
     lines[3] = ",".join(row)
     with pytest.raises(DataError, match=r"column q4: .* a whole turn off \(2 pi\)"):
+        parse_measurements("\n".join(lines) + "\n", robot, "t.csv")
+    row[k] = repr(robot.joints[k].limits[1] + 0.3)  # just beyond a limit, the rest in radians: no hint at all
+    lines[3] = ",".join(row)
+    with pytest.raises(DataError, match=r"column q4: value .* of the robot file$"):
         parse_measurements("\n".join(lines) + "\n", robot, "t.csv")
