@@ -928,9 +928,13 @@ def calibrate(
         if options.scheme == "nested":  # CT was already in closed form: the cost has other causes
             advice = ("the nested scheme (CT in closed form) was used, so check the robot file's nominal geometry "
                       "(the start), the data's units, sigma_p/sigma_z, and for unmodeled errors")
-        else:
+        elif options.ct_guess is not None:
             advice = ("the nested scheme (CT in closed form) or the generic scheme from the registration-based CT "
                       "guess (the default: no --ct-guess) avoids it")
+        else:  # from the registration-based guess already: the start or the model, not the CT guess
+            advice = ("the CT guess was the registration at nominal, so try the nested scheme (CT in closed form), "
+                      "and check the robot file's nominal geometry (the start), the data's units, sigma_p/sigma_z, "
+                      "and for unmodeled errors")
         warnings.append(f"local minimum suspected: {reason}. {advice[0].upper()}{advice[1:]}")
     elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING and diag.outliers and options.loss == "linear":
         warnings.append(
@@ -939,9 +943,11 @@ def calibrate(
             "or use --loss huber"
         )
     elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING:
+        start = ("a wrong nominal geometry (the start)" if options.scheme == "nested"
+                 else "a local minimum (try the nested scheme or a better CT guess)")
         warnings.append(
-            f"residuals are far above the noise model (variance factor {variance_factor:.3g}): a local minimum "
-            "(try the nested scheme or a better CT guess), sigma_p/sigma_z too small, or unmodeled errors"
+            f"residuals are far above the noise model (variance factor {variance_factor:.3g}): {start}, "
+            "sigma_p/sigma_z too small, or unmodeled errors"
         )
     elif p_low < LOCAL_MINIMUM_P:
         warnings.append(

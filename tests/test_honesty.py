@@ -258,3 +258,16 @@ def test_t_rows_must_be_rotations(z, what):
     parse_measurements(_t_csv([good, good]), robot, source="t.csv")
     with pytest.raises(DataError, match=r"^t\.csv, row 3: " + what):
         parse_measurements(_t_csv([good, bad]), robot, source="t.csv")
+
+
+def test_the_advice_fits_the_scheme_that_ran(bench):
+    """A nested run was told to try the nested scheme; a generic run from the registration-based guess
+    was told that guess would avoid its local minimum."""
+    robot, data, _ = bench
+    small = robot.with_measurement(sigma_p=robot.measurement.sigma_p / 30)  # variance factor ~900
+    nested = calibrate(small, data, CalibrationOptions())
+    (far,) = [w for w in nested.warnings if w.startswith("residuals are far above")]
+    assert "try the nested scheme" not in far and "nominal geometry" in far
+    stuck = calibrate(robot, data, CalibrationOptions(scheme="generic", fix=BENCH_FIXED, ct_guess=np.zeros(6)))
+    (lm,) = [w for w in stuck.warnings if w.startswith("local minimum suspected")]
+    assert "registration-based CT guess (the default: no --ct-guess) avoids it" in lm
