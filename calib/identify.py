@@ -943,10 +943,10 @@ def calibrate(
             "or use --loss huber"
         )
     elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING:
-        start = ("a wrong nominal geometry (the start)" if options.scheme == "nested"
+        cause = ("a wrong nominal geometry (the start)" if options.scheme == "nested"
                  else "a local minimum (try the nested scheme or a better CT guess)")
         warnings.append(
-            f"residuals are far above the noise model (variance factor {variance_factor:.3g}): {start}, "
+            f"residuals are far above the noise model (variance factor {variance_factor:.3g}): {cause}, "
             "sigma_p/sigma_z too small, or unmodeled errors"
         )
     elif p_low < LOCAL_MINIMUM_P:
