@@ -569,6 +569,35 @@ class _ReducedJacobian:
         return self._last[2]
 
 
+FAR_LENGTH_M = 0.05  # a calibration moves lengths by mm: this far from nominal is a wrong nominal or another branch
+FAR_ANGLE_RAD = 0.3  # ~17 deg, likewise for angles (wrapped to +-pi)
+
+
+def _far_from_nominal(layout: ParameterLayout, beta: np.ndarray, nominal: np.ndarray, free: tuple[str, ...]) -> str:
+    """A warning naming free DH parameters estimated far from the robot file's nominal, or "".
+
+    Several DH values give the same kinematics (alpha + pi with a -> -a and theta +- pi, for one):
+    a fit can end on such a branch with a sound validation, and a2 -599.5 mm or alpha1 +180 deg is
+    then written into the calibrated robot without a word (the honesty audit)."""
+    far = []
+    for name in free:
+        k = layout.index[name]
+        kind = layout.kinds[k]
+        if kind not in ("length", "angle"):
+            continue
+        d = float(beta[k] - nominal[k])
+        if kind == "angle":
+            d = math.remainder(d, 2 * math.pi)
+        if abs(d) > (FAR_LENGTH_M if kind == "length" else FAR_ANGLE_RAD):
+            far.append(f"{name} {d * 1e3:+.1f} mm" if kind == "length" else f"{name} {math.degrees(d):+.1f} deg")
+    if not far:
+        return ""
+    return (f"estimated far from the robot file's nominal: {', '.join(far[:6])}{' ...' if len(far) > 6 else ''}; "
+            "a calibration moves DH values by millimetres and tenths of a degree, so the nominal is wrong there or "
+            "the fit took an equivalent DH branch (alpha + 180 deg with a -> -a, theta +- 180 deg): check the robot "
+            "file, or start from a better one")
+
+
 CHI2_REASON = "the final cost is implausible for the stated noise"
 
 
@@ -598,7 +627,6 @@ def _local_minimum(
     else:
         beta = solved.beta
         r_est = model.residual(beta) if scheme == "generic" else model.reduced_residual(beta[: model.n_kin])
-        S = float(r_est @ r_est)  # unweighted, for the registration test below
         block = r_est.size // model.data.n_poses
         vf = robust_variance_factor(r_est, block, model.robot.measurement.effective_dimension)
         if vf > LOCAL_MINIMUM_FACTOR:
@@ -607,8 +635,14 @@ def _local_minimum(
                 f"> {LOCAL_MINIMUM_FACTOR:g}): not the {loss} loss's outliers, the fit itself"
             )
     if scheme == "generic" and all(n in free for n in model.layout.names[model.layout.ct]):
-        # Only when CT is free: a CT held at a prior's value is not meant to be optimal here.
-        r = model.reduced_residual(solved.beta[: model.n_kin])
+        # Only when CT is free: a CT held at a prior's value is not meant to be optimal here. Under a
+        # robust loss both costs carry the final IRLS weights (the registration the solver's cost knows).
+        weighted = model if loss == "linear" else CalibrationModel(model.robot, model.data, solved.robust.weights,
+                                                                   check=False)
+        if loss != "linear":
+            r_w = weighted.residual(solved.beta)
+            S = float(r_w @ r_w)
+        r = weighted.reduced_residual(solved.beta[: model.n_kin])
         S_reg = float(r @ r)
         if S - S_reg > max(1.0, 1e-6 * S):
             return True, p, (
@@ -909,6 +943,8 @@ def calibrate(
         std_sandwich = held_unc.std_with(free, std_sandwich)
         std_bootstrap = None if std_bootstrap is None else held_unc.std_with(free, std_bootstrap)
     warnings += [t.warning() for t in tilts if t.significant]
+    if far := _far_from_nominal(layout, beta, layout.nominal(robot), free):
+        warnings.append(far)
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free, options.loss)
     if suspected and diag.outliers and options.loss == "linear" and reason.startswith(CHI2_REASON):
         # A few blunders raise the cost as much as a local minimum does; the median pose tells which it

@@ -271,3 +271,18 @@ def test_the_advice_fits_the_scheme_that_ran(bench):
     stuck = calibrate(robot, data, CalibrationOptions(scheme="generic", fix=BENCH_FIXED, ct_guess=np.zeros(6)))
     (lm,) = [w for w in stuck.warnings if w.startswith("local minimum suspected")]
     assert "registration-based CT guess (the default: no --ct-guess) avoids it" in lm
+
+
+def test_an_estimate_far_from_the_nominal_is_said(bench):
+    """A fit on an equivalent DH branch (a2 -599.5 mm, alpha1 +180 deg) or from a nominal 20 cm off
+    wrote its values into the calibrated robot without a word (the honesty audit)."""
+    from dataclasses import replace
+
+    robot, data, _ = bench
+    joints = list(robot.joints)
+    joints[1] = replace(joints[1], a=joints[1].a + 0.2)
+    off = replace(robot, joints=tuple(joints))
+    res = calibrate(off, data, CalibrationOptions(fix=BENCH_FIXED))
+    (far,) = [w for w in res.warnings if w.startswith("estimated far from the robot file's nominal")]
+    assert "a2 -200.0 mm" in far
+    assert not any(w.startswith("estimated far") for w in calibrate(robot, data, CalibrationOptions()).warnings)
