@@ -16,8 +16,12 @@ from scenes import SCENES_ENV, scenes_dir
 
 
 def _copy(tmp_path):
+    """A copy of the AR-607 scene with a small experiment (4 + 3 configurations: seconds, not minutes)."""
     root = tmp_path / "myscenes"
     shutil.copytree(scenes_dir() / "ar607", root / "ar607")
+    world = root / "ar607" / "world.toml"
+    world.write_text(world.read_text().replace("n_calibration_configs = 27", "n_calibration_configs = 4", 1)
+                     .replace("n_validation_configs = 100", "n_validation_configs = 3", 1))
     return root
 
 
@@ -58,7 +62,8 @@ def test_poses_of_the_user_that_cannot_be_measured_are_said(tmp_path, capsys):
             "0,0,0,0,0,0,0", "2.9,0,0,0,0,0,0", "-2.9,0.5,0.5,0,1,0,1"]
     (tmp_path / "poses.csv").write_text("\n".join(rows) + "\n")
     capsys.readouterr()
-    assert main(["simulate", "ar607", "--poses", str(tmp_path / "poses.csv"), "--out", str(tmp_path / "o")]) == 0
+    assert main(["simulate", "ar607", "--poses", str(tmp_path / "poses.csv"), "--scenes", str(_copy(tmp_path)),
+                 "--out", str(tmp_path / "o")]) == 0
     err = capsys.readouterr().err
     (said,) = [line for line in err.splitlines() if line.startswith("warning: --poses")]
     manifest = json.loads((tmp_path / "o" / "manifest.json").read_text())
