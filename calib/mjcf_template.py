@@ -147,9 +147,14 @@ def _rebase(root, template_dir: str, folder: str) -> None:
     """
     if os.path.abspath(template_dir) == os.path.abspath(folder):
         return
+    # Through a symlinked folder ".." leaves the link's target, not the link: absolute paths then.
+    absolute = os.path.realpath(folder) != os.path.normpath(os.path.abspath(folder))
 
     def moved(name: str) -> str:
-        return name if os.path.isabs(name) else os.path.relpath(os.path.join(template_dir, name), folder)
+        if os.path.isabs(name):
+            return name
+        full = os.path.normpath(os.path.join(os.path.abspath(template_dir), name))
+        return full if absolute else os.path.relpath(full, folder)
 
     includes = False
     for inc in root.iter("include"):

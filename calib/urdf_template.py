@@ -393,10 +393,12 @@ def _rebase_meshes(root, template_dir: str, folder: str) -> None:
     ``template_dir`` (``package://`` and absolute names, ``file://`` ones included, stay)."""
     if template_dir == folder:
         return
+    absolute = os.path.realpath(folder) != os.path.normpath(folder)  # ".." through a symlinked folder: no
     for el in (*root.iter("mesh"), *root.iter("texture")):
         name = el.get("filename") or ""
         if name and "://" not in name and not os.path.isabs(name):
-            el.set("filename", os.path.relpath(os.path.join(template_dir, name), folder))
+            full = os.path.normpath(os.path.join(template_dir, name))
+            el.set("filename", full if absolute else os.path.relpath(full, folder))
 
 
 BASE_POSE_START = "The template's base "

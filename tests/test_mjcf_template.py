@@ -566,3 +566,22 @@ def test_a_targeting_camera_on_the_last_joint_s_body_is_moved_not_checked(calibr
                  "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
                  "--out", str(tmp_path / "out.xml")]) == 0
     assert 'mode="targetbody"' in (tmp_path / "out.xml").read_text()
+
+
+def test_written_through_a_symlinked_folder_the_model_loads(calibrated, tmp_path):
+    """Through a symlinked folder '..' leaves the link's target: relative paths rebased from the link
+    named the wrong files (the model loaded from the target's path only, or not at all)."""
+    d, _ = calibrated
+    (tmp_path / "model" / "assets").mkdir(parents=True)
+    (tmp_path / "model" / "assets" / "link6.obj").write_text(TETRAHEDRON)
+    text = ARM.format(**NOMINAL).replace(
+        '<compiler angle="degree" eulerseq="XYZ"/>',
+        '<compiler angle="degree" eulerseq="XYZ" meshdir="assets"/><asset><mesh name="m6" file="link6.obj"/></asset>')
+    (tmp_path / "model" / "t.xml").write_text(text)
+    (tmp_path / "far" / "a" / "b").mkdir(parents=True)
+    (tmp_path / "ldir").symlink_to(tmp_path / "far" / "a" / "b")
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(tmp_path / "model" / "t.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "ldir" / "y.xml")]) == 0
+    for path in (tmp_path / "ldir" / "y.xml", tmp_path / "far" / "a" / "b" / "y.xml"):
+        assert mujoco.MjModel.from_xml_path(str(path)).nmesh == 1

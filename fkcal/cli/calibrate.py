@@ -361,7 +361,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
         into = calibrated_template_urdf if args.format == "urdf" else calibrated_template_mjcf
         # Written elsewhere than the template, its relative paths (meshes, includes) are rebased there.
-        folder = None if args.out == "-" else os.path.dirname(os.path.realpath(args.out))
+        folder = None if args.out == "-" else os.path.dirname(os.path.abspath(args.out))  # as the user will load it
         exported = into(robot, prior, args.template, args.base, args.tip,
                         PARALLEL_TOL if args.parallel_tol is None else args.parallel_tol, folder)
         for note in exported.notes:
