@@ -141,3 +141,23 @@ def test_the_axis_covariance_predicts_the_axis_scatter():
     w, V = np.linalg.eigh(predicted)
     seen = np.var(tilt @ V, axis=0)  # the truth is known: about the true axis
     assert np.all((seen / w > 0.55) & (seen / w < 1.6))
+
+
+def test_a_shaft_wider_towards_the_tip_is_flagged_too():
+    """The taper test was one-sided: a far half 41 um narrower than the near one (a bulb, a collar;
+    the OCT audit's dr/ds = -0.02) at 100 standard errors was not flagged. Here 3 % per mm."""
+    rng = np.random.default_rng(4)
+    axis = unit_axis(0.0, 80.0)
+    t = rng.uniform(-3e-3, -0.5e-3, 4000)  # along the axis, behind the apex at 0
+    phi = rng.uniform(-1.2, 1.2, 4000)  # the side the lens sees
+    radius = 0.45e-3 + 0.03 * (t + 3e-3)  # wider towards the tip: 0.45 mm at the back, 0.525 mm at the front
+    e1 = np.cross(axis, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    pts = t[:, None] * axis + radius[:, None] * (np.cos(phi)[:, None] * -e1 + np.sin(phi)[:, None] * e2)
+    pts += rng.normal(0, 2e-6, pts.shape)
+    fit = fit_cylinder(pts, axis)
+    bend = shaft_bend(pts, fit, CylinderOptions())
+    assert bend.taper_m < -25e-6 and bend.taper_sigmas < -5
+    options = LocalizationOptions()
+    assert bend.exceeds(options.max_shaft_bend_rad, options.max_shaft_taper_m, options.bend_sigmas)

@@ -35,7 +35,7 @@ class ShaftBend:
         radius_near_m: Fitted radius of the half nearer the tip [m].
         radius_far_m: Fitted radius of the other half [m].
         taper_sigmas: ``radius_far_m - radius_near_m`` in standard errors (the halves'
-            ``radius_std_m``).
+            ``radius_std_m``), signed.
     """
 
     angle_rad: float = NAN
@@ -48,6 +48,12 @@ class ShaftBend:
     def taper_m(self) -> float:
         """How much wider the far half is than the near one [m]."""
         return self.radius_far_m - self.radius_near_m
+
+    def exceeds(self, max_angle_rad: float, max_taper_m: float, sigmas: float) -> bool:
+        """Whether the halves' axes, or their radii either way (a taper, a bulb), differ by more than
+        the limit and by more than ``sigmas`` standard errors (NaN figures never do)."""
+        bent = self.angle_rad > max_angle_rad and self.angle_sigmas > sigmas
+        return bent or (abs(self.taper_m) > max_taper_m and abs(self.taper_sigmas) > sigmas)
 
 
 def shaft_bend(points_m: np.ndarray, fit: CylinderFit, options: CylinderOptions) -> ShaftBend:
@@ -77,5 +83,7 @@ def shaft_bend(points_m: np.ndarray, fit: CylinderFit, options: CylinderOptions)
     except np.linalg.LinAlgError:
         angle_sigmas = NAN
     taper = far.radius_m - near.radius_m
+    spread = math.hypot(near.radius_std_m, far.radius_std_m)
+    taper_sigmas = taper / spread if spread > 0 else (math.copysign(math.inf, taper) if taper else 0.0)
     return ShaftBend(angle, angle_sigmas if math.isfinite(angle_sigmas) else NAN, near.radius_m, far.radius_m,
-                     taper / math.hypot(near.radius_std_m, far.radius_std_m))
+                     taper_sigmas)

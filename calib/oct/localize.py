@@ -81,8 +81,8 @@ class LocalizationOptions:
             (:mod:`calib.oct.bend`), whose axes differ by more than this and by more than
             ``bend_sigmas`` of their standard errors mark the result poor: the shaft is not one
             cylinder (a tapered end reaching into it, a bent tool) [rad].
-        max_shaft_taper_m: Likewise a far half wider than the near one by more than this and
-            by more than ``bend_sigmas`` standard errors: a taper fills the view [m].
+        max_shaft_taper_m: Likewise halves whose radii differ by more than this and by more
+            than ``bend_sigmas`` standard errors: a taper fills the view [m].
         bend_sigmas: See ``max_shaft_bend_rad``.
         max_hidden_share: With "hemisphere": a view that hides more than this share of the
             end's length (:func:`calib.oct.cap.hidden_length`: a tool within ~22 deg of the
@@ -281,8 +281,7 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
         problems.append(
             f"fitted radius {cyl.radius_m * 1e3:.4f} mm is not the tool's {o.expected_radius_m * 1e3:.4f} mm"
         )
-    bent = bend.angle_rad > o.max_shaft_bend_rad and bend.angle_sigmas > o.bend_sigmas
-    if bent or (bend.taper_m > o.max_shaft_taper_m and bend.taper_sigmas > o.bend_sigmas):
+    if bend.exceeds(o.max_shaft_bend_rad, o.max_shaft_taper_m, o.bend_sigmas):
         problems.append(
             f"the shaft is not one cylinder: its halves' axes differ by {math.degrees(bend.angle_rad):.1f} deg "
             f"(limit {math.degrees(o.max_shaft_bend_rad):g}), their radii are {bend.radius_near_m * 1e6:.0f} um "
