@@ -625,8 +625,9 @@ def _local_minimum(
                 f"< {LOCAL_MINIMUM_P:g} ({dof} dof)"
             )
     else:
-        beta = solved.beta
-        r_est = model.residual(beta) if scheme == "generic" else model.reduced_residual(beta[: model.n_kin])
+        # At the estimate's own CT (the nested scheme's weighted registration): an unweighted one at the
+        # final kinematics is pulled by the outliers the loss set aside (20-40 % outliers flagged good fits).
+        r_est = model.residual(solved.beta)
         block = r_est.size // model.data.n_poses
         vf = robust_variance_factor(r_est, block, model.robot.measurement.effective_dimension)
         if vf > LOCAL_MINIMUM_FACTOR:
@@ -971,6 +972,8 @@ def calibrate(
             advice = ("the CT guess was the registration at nominal, so try the nested scheme (CT in closed form), "
                       "and check the robot file's nominal geometry (the start), the data's units, sigma_p/sigma_z, "
                       "and for unmodeled errors")
+        if options.loss == "linear":  # a large share of blunders pulls a least-squares fit as far
+            advice += "; if a share of the rows are blunders (a reflector off its nest, swapped tools), --loss huber"
         warnings.append(f"local minimum suspected: {reason}. {advice[0].upper()}{advice[1:]}")
     elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING and diag.outliers and options.loss == "linear":
         warnings.append(

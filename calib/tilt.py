@@ -14,9 +14,10 @@ with beta_i free lowers the cost S = r^T r by ``dS = (g_perp^T r)^2 / (g_perp^T 
 at a tilt ``(g_perp^T r) / (g_perp^T g_perp)``. Noise alone gives dS ~ s^2 chi^2(1)
 (s^2 the variance factor); a pair is reported when dS / s^2 exceeds :data:`SCORE_LIMIT`
 and dS is at least :data:`SHARE_LIMIT` of S (the tilt explains the residuals, not just
-a sliver of another unmodeled error), and dS itself, against the stated noise, exceeds
-:data:`SCORE_LIMIT` too: on exact data the residuals are rounding (s^2 ~ 1e-11) and a
-tilt of 1e-10 rad took 98 % of them at a score of 319.
+a sliver of another unmodeled error), and s^2 is above :data:`ROUNDING_VARIANCE_FACTOR`:
+on exact data the residuals are rounding (s^2 ~ 1e-11) and a tilt of 1e-10 rad took 98 % of
+them at a score of 319 (a limit on dS against the stated noise instead missed a real 0.5 mrad
+tilt with sigma stated 10 times too large).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from calib.robust import weighted_normal_matrix
 PARALLEL_SIN = 1e-3  # |sin alpha_i| below this in the robot file: axes i and i+1 parallel for DH
 SCORE_LIMIT = 25.0  # dS / s^2: chi-square(1) exceeds 25 with probability 6e-7
 SHARE_LIMIT = 0.1  # dS / S
+ROUNDING_VARIANCE_FACTOR = 1e-6  # s^2 below this: residuals at rounding level (exact data), nothing to test
 
 
 @dataclass(frozen=True)
@@ -168,7 +170,7 @@ def tilt_tests(
         dS = gr * gr / gg
         share = dS / S if S > 0 else 0.0
         score = dS / s2 if s2 > 0 else 0.0
-        significant = score > SCORE_LIMIT and share >= SHARE_LIMIT and dS > SCORE_LIMIT
+        significant = score > SCORE_LIMIT and share >= SHARE_LIMIT and s2 > ROUNDING_VARIANCE_FACTOR
         out.append(ParallelTilt(i, gr / gg, share, score, significant))
     return out
 

@@ -286,3 +286,19 @@ def test_an_estimate_far_from_the_nominal_is_said(bench):
     (far,) = [w for w in res.warnings if w.startswith("estimated far from the robot file's nominal")]
     assert "a2 -200.0 mm" in far
     assert not any(w.startswith("estimated far") for w in calibrate(robot, data, CalibrationOptions()).warnings)
+
+
+def test_a_robust_fit_with_many_one_sided_outliers_is_no_local_minimum(bench):
+    """30 % of the rows 1-50 mm off in +z (a reflector off its nest): the robust nested fit is right,
+    but the test read an unweighted registration the outliers pull away and said 'local minimum'
+    (the false-alarm audit: median 231 times the noise; the generic scheme, same estimate, passed)."""
+    from dataclasses import replace
+
+    robot, data, truth = bench
+    rng = np.random.default_rng(7)
+    rows = rng.choice(data.n_poses, int(0.3 * data.n_poses), replace=False)
+    p = data.p.copy()
+    p[rows, 2] += rng.uniform(1e-3, 50e-3, rows.size)
+    for scheme in ("nested", "generic"):
+        res = calibrate(robot, replace(data, p=p), CalibrationOptions(scheme=scheme, fix=BENCH_FIXED, loss="huber"))
+        assert res.converged and res.code is not Status.LOCAL_MINIMUM_SUSPECTED, (scheme, res.status)

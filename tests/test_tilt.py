@@ -101,6 +101,22 @@ def test_a_tilt_across_the_common_normal_of_parallel_axes_is_named(tmp_path, til
         assert abs(abs(test.tilt_rad) - tilt) < 0.3 * tilt, test  # one Gauss-Newton step from the estimate
 
 
+def test_a_real_tilt_is_reported_with_sigma_stated_ten_times_too_large(tmp_path):
+    """A cost drop limited against the stated noise missed a real tilt when sigma was overstated
+    (the false-alarm audit: score 335, 79 % of the cost, not significant)."""
+    from calib.identify import CalibrationOptions, calibrate
+    from calib.urdf_import import import_urdf
+
+    (tmp_path / "nominal.urdf").write_text(_arm_urdf(0.0))
+    (tmp_path / "true.urdf").write_text(_arm_urdf(5e-4))
+    imp = import_urdf(tmp_path / "nominal.urdf", "base", "tip")
+    data = urdf_measurements(tmp_path / "true.urdf", "base", "tip", imp.joint_names, 80, 2e-5)
+    robot = imp.robot.with_measurement(sigma_p=10 * imp.robot.measurement.sigma_p)
+    result = calibrate(robot, data, CalibrationOptions(fix="auto"))
+    (test,) = [t for t in result.parallel_tilt if t.joint == 2]
+    assert result.variance_factor < 1 and test.significant  # the stated sigma above the data's, the tilt seen
+
+
 def test_exact_data_raise_no_tilt_warning():
     """Noise-free readings: the residuals are rounding (variance factor ~1e-11), and a tilt of
     ~1e-10 rad took all of them, a score of m - n (325 here) and a warning with nothing behind it
