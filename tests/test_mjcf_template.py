@@ -405,18 +405,24 @@ def _camera_from_site(model, q: np.ndarray, camera: str, site: str) -> np.ndarra
     return out
 
 
-def test_a_camera_on_the_last_joint_s_body_rides_on_the_flange(calibrated, tmp_path):
-    """The export's FK check read cameras after mj_kinematics alone, which leaves their poses at 0:
-    every template with a camera on the last joint's body was refused ("FK differs by 0.845 m")."""
+def _export_with_camera(calibrated, tmp_path, camera: str):
+    """ARM with ``camera`` (an MJCF element) on link 6, exported into out.xml (exit 0 asserted)."""
     d, _ = calibrated
-    text = ARM.format(**NOMINAL).replace(
-        '<site name="marker" pos="0.03 0 0"/>',
-        '<site name="marker" pos="0.03 0 0"/><camera name="cam6" pos="0.02 0.03 0.04" xyaxes="0 1 0 -1 0 0.2"/>')
+    text = ARM.format(**NOMINAL).replace('<site name="marker" pos="0.03 0 0"/>',
+                                         f'<site name="marker" pos="0.03 0 0"/>{camera}')
     (tmp_path / "t.xml").write_text(text)
     assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
                  "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
                  "--out", str(tmp_path / "out.xml")]) == 0
-    assert 'name="cam6"' in (tmp_path / "out.xml").read_text()
+    return (tmp_path / "out.xml").read_text()
+
+
+def test_a_camera_on_the_last_joint_s_body_rides_on_the_flange(calibrated, tmp_path):
+    """The export's FK check read cameras after mj_kinematics alone, which leaves their poses at 0:
+    every template with a camera on the last joint's body was refused ("FK differs by 0.845 m")."""
+    written = _export_with_camera(calibrated, tmp_path, '<camera name="cam6" pos="0.02 0.03 0.04" '
+                                                        'xyaxes="0 1 0 -1 0 0.2"/>')
+    assert 'name="cam6"' in written
     q = np.random.default_rng(10).uniform(-2, 2, (5, 6))
     before, after = (_camera_from_site(mujoco.MjModel.from_xml_path(str(tmp_path / f)), q, "cam6", "smr_a")
                      for f in ("t.xml", "out.xml"))
@@ -556,16 +562,9 @@ def test_a_nested_include_that_breaks_elsewhere_is_refused(calibrated, tmp_path,
 def test_a_targeting_camera_on_the_last_joint_s_body_is_moved_not_checked(calibrated, tmp_path):
     """MuJoCo turns a targetbody camera at run time: the export's check compared its written turn and
     refused the template ("FK differs 1.95 rad")."""
-    d, _ = calibrated
-    text = ARM.format(**NOMINAL).replace(
-        '<site name="marker" pos="0.03 0 0"/>',
-        '<site name="marker" pos="0.03 0 0"/><camera name="eye" pos="0.02 0.03 0.04" mode="targetbody" '
-        'target="link1"/>')
-    (tmp_path / "t.xml").write_text(text)
-    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
-                 "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
-                 "--out", str(tmp_path / "out.xml")]) == 0
-    assert 'mode="targetbody"' in (tmp_path / "out.xml").read_text()
+    written = _export_with_camera(calibrated, tmp_path, '<camera name="eye" pos="0.02 0.03 0.04" mode="targetbody" '
+                                                        'target="link1"/>')
+    assert 'mode="targetbody"' in written
 
 
 def test_written_through_a_symlinked_folder_the_model_loads(calibrated, tmp_path):
