@@ -947,12 +947,13 @@ def calibrate(
     if far := _far_from_nominal(layout, beta, layout.nominal(robot), free):
         warnings.append(far)
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free, options.loss)
+    exempted = False  # a rejected chi-square test put down to flagged blunders (said once)
     if suspected and diag.outliers and options.loss == "linear" and reason.startswith(CHI2_REASON):
         # A few blunders raise the cost as much as a local minimum does; the median pose tells which it
         # is (before, any flagged row called it blunders: a CT guess 2 rad off with 4 blunders "converged").
         vf_median = robust_variance_factor(r_final, r_final.size // data.n_poses, r_eff)
         if vf_median <= LOCAL_MINIMUM_FACTOR:
-            suspected = False
+            suspected, exempted = False, True
             warnings.append(
                 f"{reason}, and {len(diag.outliers)} rows are flagged as outliers while the median pose fits the "
                 f"noise (its variance factor {vf_median:.3g}): their blunders dominate the cost. Check those rows, "
@@ -975,6 +976,8 @@ def calibrate(
         if options.loss == "linear":  # a large share of blunders pulls a least-squares fit as far
             advice += "; if a share of the rows are blunders (a reflector off its nest, swapped tools), --loss huber"
         warnings.append(f"local minimum suspected: {reason}. {advice[0].upper()}{advice[1:]}")
+    elif exempted:
+        pass
     elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING and diag.outliers and options.loss == "linear":
         warnings.append(
             f"residuals are far above the noise model (variance factor {variance_factor:.3g}) and "

@@ -144,7 +144,11 @@ def test_outlier_rows_do_not_hide_a_local_minimum(bench):
     p[[5, 40, 90, 150]] += np.array([0.02, -0.01, 0.005])  # 5-20 mm blunders on four rows, a good start
     fine = calibrate(robot, replace(data, p=p), CalibrationOptions(fix=BENCH_FIXED))
     assert fine.converged and fine.code is not Status.LOCAL_MINIMUM_SUSPECTED  # the blunders, said as such
-    assert any("their blunders dominate the cost" in w for w in fine.warnings)
+    assert sum("their blunders dominate the cost" in w for w in fine.warnings) == 1
+    p[[5, 40, 90, 150]] += np.array([0.03, -0.03, 0.03])  # 50 mm: past the chi-square limit, exempted, said once
+    gross = calibrate(robot, replace(data, p=p), CalibrationOptions(fix=BENCH_FIXED))
+    assert gross.converged and gross.variance_factor > LOCAL_MINIMUM_FACTOR
+    assert sum("their blunders dominate the cost" in w for w in gross.warnings) == 1
 
 
 @pytest.mark.parametrize("scheme", ["nested", "generic"])
