@@ -37,6 +37,7 @@ PARALLEL_SIN = 1e-3  # |sin alpha_i| below this in the robot file: axes i and i+
 SCORE_LIMIT = 25.0  # dS / s^2: chi-square(1) exceeds 25 with probability 6e-7
 SHARE_LIMIT = 0.1  # dS / S
 ROUNDING_VARIANCE_FACTOR = 1e-6  # s^2 below this: residuals at rounding level (exact data), nothing to test
+INLIER_WEIGHT = 0.5  # a pose the robust loss weights at least this much counts as an inlier for S and s^2
 
 
 @dataclass(frozen=True)
@@ -152,8 +153,15 @@ def tilt_tests(
     # products for J, so that no (m, n) copy of J is made (100 MB at 10^5 poses).
     sw = np.ones(m) if weights is None else np.repeat(np.sqrt(np.asarray(weights, dtype=float)), block)
     rw, g_w = sw * r, sw[:, None] * g_all
-    S = float(rw @ rw)
-    s2 = S / (m - n)
+    # Under a robust loss the cost and the noise scale are the inliers' (weight >= INLIER_WEIGHT): an
+    # outlier's k s in the weighted cost is no model error a tilt could explain (25 % outliers of 1-50 mm
+    # left a real 0.5 mrad tilt 0.3 % of the cost, unreported).
+    inlier = np.ones(m, dtype=bool) if weights is None else np.repeat(np.asarray(weights) >= INLIER_WEIGHT, block)
+    m_in = int(inlier.sum())
+    if m_in <= n:
+        return []
+    S = float(rw[inlier] @ rw[inlier])
+    s2 = S / (m_in - n)
     coef = _projection(J, weights, sw, g_w)
     g_perp = np.empty((len(pairs), m))  # what J cannot mimic of each tilt column, contiguous for its dot products
     for rows in J.blocks():
@@ -162,11 +170,11 @@ def tilt_tests(
             g_perp[k, at] = g_w[at, k] - sw[at] * (Jb @ coef[:, k])
     out = []
     for k, i in enumerate(pairs):
-        g = g_perp[k]
+        g = g_perp[k][inlier]
         gg = float(g @ g)
-        if not gg > 1e-12 * float(g_w[:, k] @ g_w[:, k]):  # the model mimics it: nothing is missing
+        if not gg > 1e-12 * float(g_w[inlier, k] @ g_w[inlier, k]):  # the model mimics it: nothing is missing
             continue
-        gr = float(g @ rw)
+        gr = float(g @ rw[inlier])
         dS = gr * gr / gg
         share = dS / S if S > 0 else 0.0
         score = dS / s2 if s2 > 0 else 0.0

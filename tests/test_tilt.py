@@ -117,6 +117,32 @@ def test_a_real_tilt_is_reported_with_sigma_stated_ten_times_too_large(tmp_path)
     assert result.variance_factor < 1 and test.significant  # the stated sigma above the data's, the tilt seen
 
 
+@pytest.mark.parametrize("loss", ["huber", "soft_l1"])
+def test_a_real_tilt_is_reported_through_a_robust_loss_s_outliers(tmp_path, loss):
+    """25 % of the rows 1-50 mm off: the weighted cost was mostly the outliers' k s, and a real 0.5 mrad
+    tilt explained 0.3 % of it, unreported (the false-alarm audit). The inliers' cost is the measure."""
+    from dataclasses import replace
+
+    from calib.identify import CalibrationOptions, calibrate
+    from calib.urdf_import import import_urdf
+
+    (tmp_path / "nominal.urdf").write_text(_arm_urdf(0.0))
+    imp = import_urdf(tmp_path / "nominal.urdf", "base", "tip")
+    rng = np.random.default_rng(1)
+    rows = rng.choice(120, 30, replace=False)
+    blunder = rng.normal(0, 1, (30, 3)) * rng.uniform(1e-3, 50e-3, (30, 1))
+    for tilt, said in ((5e-4, True), (0.0, False)):
+        (tmp_path / "true.urdf").write_text(_arm_urdf(tilt))
+        data = urdf_measurements(tmp_path / "true.urdf", "base", "tip", imp.joint_names, 120, 2e-5)
+        p = data.p.copy()
+        p[rows] += blunder
+        result = calibrate(imp.robot, replace(data, p=p), CalibrationOptions(fix="auto", loss=loss))
+        (test,) = [t for t in result.parallel_tilt if t.joint == 2]
+        assert test.significant is said, (tilt, test)
+        if said:
+            assert abs(abs(test.tilt_rad) - tilt) < 0.3 * tilt
+
+
 def test_exact_data_raise_no_tilt_warning():
     """Noise-free readings: the residuals are rounding (variance factor ~1e-11), and a tilt of
     ~1e-10 rad took all of them, a score of m - n (325 here) and a warning with nothing behind it
