@@ -610,9 +610,9 @@ def _local_minimum(
     Under a robust loss the solver's cost is the weighted one, which grows only linearly
     (Huber) or logarithmically (Cauchy) with the residuals and almost never exceeds the
     chi-square limit: a CT guess 2 rad off then ended "converged" 58 mm from the truth (the
-    honesty audit). There the median pose's residual decides (:func:`robust_variance_factor`,
-    unmoved by up to half the poses being outliers), and the registration test compares
-    unweighted costs.
+    honesty audit). There the median pose's residual at the estimate decides
+    (:func:`robust_variance_factor`, unmoved by up to half the poses being outliers), and the
+    registration test compares costs with the final IRLS weights (docs/uncertainty.md).
     """
     S = solved.sol.cost
     p = chi2_sf(S, dof) if dof > 0 and math.isfinite(S) else float("nan")  # a diverged solve has S = inf
