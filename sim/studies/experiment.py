@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -256,7 +257,7 @@ def cube_settings(world: World) -> CubeExperiment:
     return world.experiment
 
 
-def cube_constraints(path, robot: Robot, settings: CubeExperiment):
+def cube_constraints(path: str | Path, robot: Robot, settings: CubeExperiment):
     """A scene's design constraints (``design.toml``, ``design-partial.toml``) with the cube and the
     tool angle of its world's ``[experiment]``: the rules the random and validation points obey.
 
