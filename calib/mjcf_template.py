@@ -35,6 +35,7 @@ from calib.robot import Robot
 from calib.urdf_import import PARALLEL_TOL, UrdfError, dh_from_axes
 from calib.urdf_template import (
     CHECK_JOINT_VECTORS,
+    FLANGE_START,
     PLAUSIBLE_ANGLE,
     PLAUSIBLE_LENGTH,
     TemplateExport,
@@ -46,7 +47,9 @@ from calib.urdf_template import (
     _template_joints,
     base_pose_line,
     check_deviation,
+    flange_line,
     put_header,
+    recorded_flange,
 )
 
 ORIENTATIONS = ("quat", "axisangle", "euler", "xyaxes", "zaxis")
@@ -242,7 +245,15 @@ def calibrated_template_mjcf(
     T_tip = frame_poses(chain, [("body", chain.bodies[-1])], zero)[0, 0]
     T0, params, _, approximated = dh_from_axes(joints, T_tip, parallel_tol, source)
     nominal = _template_joints([cj.kind for cj in joints], params)
-    notes = _compare_nominal(robot, nominal, source, names, "mjcf")
+    try:  # resolve_entities off: a model has no business pulling in other files that way
+        tree = etree.parse(source, etree.XMLParser(resolve_entities=False, remove_blank_text=False))
+    except (OSError, etree.XMLSyntaxError) as err:  # MuJoCo read it: only a race gets here
+        raise MjcfError(f"{source}: cannot read ({err})") from None
+    root = tree.getroot()
+    # The last link an earlier export moved the flange side to stands for the template's own construction
+    # of it (as the URDF template's; docs/urdf.md).
+    recorded = recorded_flange(root, model.body(holder[-1]).name, "body", source, MjcfError)
+    notes = _compare_nominal(robot, nominal, source, names, "mjcf", last_link=recorded)
     sprung = [cj.name for cj, j in zip(joints, chain.joints, strict=True) if model.jnt_stiffness[j] != 0]
     if sprung:  # an earlier plain export's springs (stiffness 1/C of that calibration): not this one's
         notes.append(f"the template's joints {', '.join(sprung)} have a stiffness (an earlier export's springs?): "
@@ -255,12 +266,6 @@ def calibrated_template_mjcf(
     L = frame_poses(chain, [("body", b) for b in holder + parents], zero)[0]
     L_holder, L_parent = L[: len(holder)], L[len(holder):]
     W = [np.linalg.solve(F[k], L_holder[k]) for k in range(len(holder))]
-
-    try:  # resolve_entities off: a model has no business pulling in other files that way
-        tree = etree.parse(source, etree.XMLParser(resolve_entities=False, remove_blank_text=False))
-    except (OSError, etree.XMLSyntaxError) as err:  # MuJoCo read it: only a race gets here
-        raise MjcfError(f"{source}: cannot read ({err})") from None
-    root = tree.getroot()
     bodies = _elements(root, "body")
     changed = []
     for k in range(1, len(holder)):
@@ -306,7 +311,6 @@ def calibrated_template_mjcf(
     _flange_descendants(model, last, flange_side)
     # Where the flange side stands: an earlier export of fkcal recorded the last link it put it at; else,
     # against where the robot file's tools put it.
-    recorded = _recorded_flange(root, model.body(last).name, source)
     if recorded is not None:
         delta = np.linalg.solve(W[-1], A_cal_h @ np.linalg.solve(recorded, W[-1]))
         shift = np.linalg.solve(W[-1], recorded @ np.linalg.solve(A_h, W[-1]))
@@ -355,7 +359,7 @@ def calibrated_template_mjcf(
         tool_frames[tool.name] = ("site", name)
 
     put_header(root, [*header, *base_pose_line(base, "body", T0, T_cmm_frame0),
-                      flange_line(model.body(last).name, A_cal_h)], (*replaces, FLANGE_START))
+                      flange_line(model.body(last).name, "body", A_cal_h)], (*replaces, FLANGE_START))
     template_dir = os.path.dirname(os.path.abspath(source))
     folder = template_dir if folder is None else os.path.abspath(folder)
     _rebase(root, template_dir, folder)
@@ -368,49 +372,6 @@ def calibrated_template_mjcf(
     except UrdfError as err:
         raise MjcfError(str(err)) from None
     return TemplateExport(text, tuple(notes), tuple(changed), deviation)
-
-
-FLANGE_START = "Flange side of this export: "
-
-
-def flange_line(last: str, A_flange: np.ndarray) -> str:
-    """The header line recording the last link the flange side was moved to: the sites, cameras and
-    bodies on ``last`` stand where the transform ``A_flange`` (the frame joint h moves -> the flange,
-    in the robot file's DH) puts them, so a later export into this file moves them from there."""
-    import json
-
-    return (f"{FLANGE_START}what is mounted on body {last!r} stands where the last link A = "
-            f"{json.dumps(np.asarray(A_flange, dtype=float).tolist())} (joint h's frame -> flange) puts it")
-
-
-def _recorded_flange(root, last: str, source: str) -> np.ndarray | None:
-    """The last link an earlier export recorded (:func:`flange_line`), or None.
-
-    Raises:
-        MjcfError: a record for another body, or one that does not read as a rigid transform.
-    """
-    import json
-
-    from lxml import etree
-
-    for c in root:
-        text = c.text.strip() if isinstance(c, etree._Comment) and c.text else ""
-        if not text.startswith(FLANGE_START):
-            continue
-        try:
-            body = text.split("body ", 1)[1].split(" stands", 1)[0]
-            A = np.array(json.loads(text.split("last link A = ", 1)[1].split(" (joint h", 1)[0]), dtype=float)
-        except (IndexError, ValueError):
-            raise MjcfError(f"{source}: the comment '{text[:60]}...' does not read as fkcal's flange record; "
-                            "remove it or restore it") from None
-        if A.shape != (4, 4) or not np.allclose(A[:3, :3] @ A[:3, :3].T, np.eye(3), atol=1e-9):
-            raise MjcfError(f"{source}: the flange record's last link is no rigid transform; remove the comment "
-                            "or restore it")
-        if body != repr(last):
-            raise MjcfError(f"{source}: the flange record names body {body}, the chain's last joint's is {last!r}: "
-                            "the record is of another --tip; remove it or use that chain")
-        return A
-    return None
 
 
 def _flange_shift(robot: Robot, flange_side: dict[tuple[str, str], np.ndarray], T_last_flange: np.ndarray,

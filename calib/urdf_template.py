@@ -89,8 +89,10 @@ def _check_joint_names(robot: Robot, names: list[str], source: str, base: str, t
 
 
 def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: list[str],
-                     importer: str = "urdf") -> list[str]:
-    """Notes on the robot file's nominal against the template's DH (``importer``: "urdf" or "mjcf").
+                     importer: str = "urdf", last_link: np.ndarray | None = None) -> list[str]:
+    """Notes on the robot file's nominal against the template's DH (``importer``: "urdf" or "mjcf");
+    ``last_link``: the last link an earlier export recorded (:func:`recorded_flange`), compared in
+    place of the template's own construction of it.
 
     Raises:
         UrdfError: a joint kind, or a value beyond :data:`PLAUSIBLE_LENGTH` / :data:`PLAUSIBLE_ANGLE`.
@@ -105,7 +107,8 @@ def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: li
             # template's construction takes the flange's x from the common normal to the tip once the
             # tip is off the last axis (an earlier export's), a robot file keeps its own (theta6 -3.14
             # against -0.93 for one UR5e flange). Compared as transforms.
-            A, B = link_fixed_transform(mine), link_fixed_transform(theirs)
+            A = link_fixed_transform(mine)
+            B = link_fixed_transform(theirs) if last_link is None else last_link
             position = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
             turn = float(np.arccos(np.clip((np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2, -1.0, 1.0)))
             if position > PLAUSIBLE_LENGTH or turn > PLAUSIBLE_ANGLE:
@@ -296,7 +299,6 @@ def calibrated_template_urdf(
     _check_joint_names(robot, names, source, base, tip)
     T0, params, _, approximated = dh_from_axes(chain, T_tip, parallel_tol, source)
     nominal = _template_joints([cj.kind for cj in chain], params)
-    notes = _compare_nominal(robot, nominal, source, names)
     # Each moving joint's child link at q = 0 (T_base_Lk), and W_k = (T0 frame_{k-1})^-1 T_base_Lk.
     F, child_links, T_links = np.eye(4), [], []
     for j in chain_path:
@@ -304,16 +306,23 @@ def calibrated_template_urdf(
         if j.type != "fixed":
             child_links.append(j.child)
             T_links.append(F.copy())
-    frames0 = _chain_frames(nominal, np.zeros((1, len(chain))))[0]
-    W = [np.linalg.solve(T0 @ frames0[k], T_links[k]) for k in range(len(chain))]
-    A = [link_fixed_transform(j) for j in nominal]
-    A_cal = [link_fixed_transform(j) for j in calibrated.joints]
-
     try:  # resolve_entities off: a URDF has no business pulling in other files
         tree = etree.parse(source, etree.XMLParser(resolve_entities=False))
     except (OSError, etree.XMLSyntaxError) as err:  # _load read it: only a race gets here
         raise UrdfError(f"{source}: cannot read ({err})") from None
     root = tree.getroot()
+    # An earlier export recorded the last link it moved the flange side to: the template's own
+    # construction of that link turns its flange frame towards an off-axis tip (theta6 -0.93 against the
+    # robot file's -3.14 on a UR5e), so the record stands for it, in the robot file's DH.
+    recorded = recorded_flange(root, child_links[-1], "link", source, UrdfError)
+    notes = _compare_nominal(robot, nominal, source, names, last_link=recorded)
+    frames0 = _chain_frames(nominal, np.zeros((1, len(chain))))[0]
+    W = [np.linalg.solve(T0 @ frames0[k], T_links[k]) for k in range(len(chain))]
+    A = [link_fixed_transform(j) for j in nominal]
+    if recorded is not None:
+        A[-1] = recorded
+    A_cal = [link_fixed_transform(j) for j in calibrated.joints]
+
     elements = {el.get("name"): el for el in root.findall("joint")}
     by_name = {j.name: j for j in urdf.robot.joints}
     changed = []
@@ -350,7 +359,8 @@ def calibrated_template_urdf(
             notes.append(place.note)
         tool_links[tool.name] = place.link
 
-    put_header(root, [*header, *base_pose_line(base, "link", T0, T_cmm_frame0)], replaces)
+    put_header(root, [*header, *base_pose_line(base, "link", T0, T_cmm_frame0),
+                      flange_line(last, "link", A_cal[-1])], (*replaces, FLANGE_START))
     if folder is not None:
         _rebase_meshes(root, os.path.dirname(os.path.abspath(source)), os.path.abspath(folder))
     text = _serialize(tree)
@@ -399,6 +409,50 @@ def _rebase_meshes(root, template_dir: str, folder: str) -> None:
         if name and "://" not in name and not os.path.isabs(name):
             full = os.path.normpath(os.path.join(template_dir, name))
             el.set("filename", full if absolute else os.path.relpath(full, folder))
+
+
+FLANGE_START = "Flange side of this export: "
+
+
+def flange_line(last: str, kind: str, A_flange: np.ndarray) -> str:
+    """The header line recording the last link the flange side was moved to: what is mounted on the
+    last joint's ``kind`` ("link", "body") ``last`` stands where the transform ``A_flange`` (the frame
+    joint h moves -> the flange, in the robot file's DH) puts it, so a later export into this file
+    moves it from there (docs/urdf.md)."""
+    import json
+
+    return (f"{FLANGE_START}what is mounted on {kind} {last!r} stands where the last link A = "
+            f"{json.dumps(np.asarray(A_flange, dtype=float).tolist())} (joint h's frame -> flange) puts it")
+
+
+def recorded_flange(root, last: str, kind: str, source: str, error: type[Exception]) -> np.ndarray | None:
+    """The last link an earlier export recorded (:func:`flange_line`), or None.
+
+    Raises:
+        ``error``: a record for another link or body, or one that does not read as a rigid transform.
+    """
+    import json
+
+    from lxml import etree
+
+    for c in root:
+        text = c.text.strip() if isinstance(c, etree._Comment) and c.text else ""
+        if not text.startswith(FLANGE_START):
+            continue
+        try:
+            named = text.split(f"on {kind} ", 1)[1].split(" stands", 1)[0]
+            A = np.array(json.loads(text.split("last link A = ", 1)[1].split(" (joint h", 1)[0]), dtype=float)
+        except (IndexError, ValueError):
+            raise error(f"{source}: the comment '{text[:60]}...' does not read as fkcal's flange record; "
+                        "remove it or restore it") from None
+        if A.shape != (4, 4) or not np.allclose(A[:3, :3] @ A[:3, :3].T, np.eye(3), atol=1e-9):
+            raise error(f"{source}: the flange record's last link is no rigid transform; remove the comment "
+                        "or restore it")
+        if named != repr(last):
+            raise error(f"{source}: the flange record names {kind} {named}, the chain's last joint's is {last!r}: "
+                        "the record is of another --tip; remove it or use that chain")
+        return A
+    return None
 
 
 BASE_POSE_START = "The template's base "

@@ -406,3 +406,27 @@ def test_a_template_s_entity_declarations_are_written_back(ur, capsys):
     assert export(ur, ur / "ur.urdf", "base_link", "tool0", out="plain_cal.urdf") == 0
     assert_same_fk(pinocchio_fk(expanded.split("]>", 1)[1], ["tool0", "camera"], q, base="base_link"),
                    pinocchio_fk((ur / "plain_cal.urdf").read_text(), ["tool0", "camera"], q, base="base_link"))
+
+
+def test_a_calibrated_robot_file_into_its_own_export(ur, tmp_path):
+    """Recalibrating from the calibrated robot.toml and writing into the URDF that calibration exported
+    was refused ("theta6 = -3.140 ... -0.93 in the template's chain"): with the tip off the last axis the
+    template's construction turns its flange frame towards the tip. The export records the last link it
+    put the flange side at; the next export reads it."""
+    for name in ("ur.urdf", "robot.toml", "result.json"):
+        (tmp_path / name).write_text((ur / name).read_text())
+    assert export(tmp_path, tmp_path / "ur.urdf", "base_link", "tool0", out="cal1.urdf") == 0
+    assert "Flange side of this export" in (tmp_path / "cal1.urdf").read_text()
+    assert main(["export", str(tmp_path / "result.json"), "--robot", str(tmp_path / "robot.toml"),
+                 "--out", str(tmp_path / "cal1.toml")]) == 0
+    second = tmp_path / "second"
+    second.mkdir()
+    (second / "cal1.toml").write_text((tmp_path / "cal1.toml").read_text())
+    calibrate_synthetic(second, second / "cal1.toml", seed=5)
+    assert export(second, tmp_path / "cal1.urdf", "base_link", "tool0", out="cal2.urdf", robot="cal1.toml") == 0
+    text = (second / "cal2.urdf").read_text()
+    q = random_joints(load_robot(second / "cal1.toml"), 20, 9)
+    T0 = import_urdf(ur / "ur.urdf", "base_link", "tool0").T_base_frame0
+    assert_same_fk(pinocchio_fk(text, ["tool0", "camera"], q, base="base_link"),
+                   T0 @ calibrated_fk(second, second / "cal1.toml", q))
+    assert text.count("Flange side of this export") == 1
