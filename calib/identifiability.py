@@ -506,9 +506,14 @@ def _group_cause(model: CalibrationModel, names: tuple[str, ...], gimbal_lock: b
                 causes.append(f"prismatic joint {i} (5.3.2): its axis may be placed anywhere parallel to itself")
     last = {f"{k}{h}" for k in ("d", "theta", "a", "alpha", "b", "beta")}
     if robot.measurement.kind != "T" and len(set(names) & last) >= 2 and set(names) <= last | {f"C{h}"}:
+        used = sorted(set(model.data.tool.tolist()))
+        # Tools at one point are one point for a P device (three coinciding SMR mounts were called "3 tools").
+        points = np.round(robot.tool_transforms[used][:, :3, 3] / 1e-9)
+        n_points = len({tuple(p) for p in points})
+        same = f" at {n_points} distinct point(s): the tool definitions coincide" if n_points < len(used) else ""
         causes.append(
             f"partial measurement of the last link (5.3.4, Table 5.2): a {robot.measurement.kind} device with "
-            f"{len(set(model.data.tool.tolist()))} tool(s) cannot place the flange frame"
+            f"{len(used)} tool(s){same} cannot place the flange frame"
         )
     q = model.data.q
     for i, j in enumerate(robot.joints, start=1):

@@ -23,3 +23,19 @@ def test_a_constant_torque_is_named_as_the_cause_of_its_group(rng):
     assert len(groups) == 1 and "theta2" in groups[0].names
     assert "joint 2's torque is the same in every row (tau2 = 10 N m)" in groups[0].cause
     assert "more poses do not help" not in groups[0].cause
+
+
+def test_coinciding_tools_are_named_in_the_cause(rng):
+    """Three SMR mounts defined at one point: "a P device with 3 tool(s) cannot place the flange frame",
+    though three distinct tools can; the cause is that they coincide (the honesty audit)."""
+    from dataclasses import replace
+
+    robot = random_robot(rng, n_tools=3)
+    same = robot.tools[0].T_flange_tool
+    robot = replace(robot, tools=tuple(replace(t, T_flange_tool=same) for t in robot.tools))
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 60)
+    data = synthesize(robot, truth, q, rng.uniform(-40, 40, q.shape), rng.integers(0, 3, len(q)), rng, noise=True)
+    res = calibrate(robot, data)
+    causes = [g.cause for g in res.identifiability.dependent if "partial measurement of the last link" in g.cause]
+    assert causes and all("3 tool(s) at 1 distinct point(s): the tool definitions coincide" in c for c in causes)
