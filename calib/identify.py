@@ -637,13 +637,15 @@ def _local_minimum(
             )
     if scheme == "generic" and all(n in free for n in model.layout.names[model.layout.ct]):
         # Only when CT is free: a CT held at a prior's value is not meant to be optimal here. Under a
-        # robust loss both costs carry the final IRLS weights (the registration the solver's cost knows).
-        weighted = model if loss == "linear" else CalibrationModel(model.robot, model.data, solved.robust.weights,
-                                                                   check=False)
-        if loss != "linear":
-            r_w = weighted.residual(solved.beta)
-            S = float(r_w @ r_w)
-        r = weighted.reduced_residual(solved.beta[: model.n_kin])
+        # robust loss both costs are the IRLS-weighted ones, sum_i w_i ||r_i||^2, with the registration
+        # that minimizes that sum (pose weights enter a model's registration only, not its residuals).
+        if loss == "linear":
+            r = model.reduced_residual(solved.beta[: model.n_kin])
+        else:
+            sw = np.repeat(np.sqrt(solved.robust.weights), block)
+            S = float(np.sum((sw * r_est) ** 2))
+            weighted = CalibrationModel(model.robot, model.data, solved.robust.weights, check=False)
+            r = sw * weighted.reduced_residual(solved.beta[: model.n_kin])
         S_reg = float(r @ r)
         if S - S_reg > max(1.0, 1e-6 * S):
             return True, p, (
