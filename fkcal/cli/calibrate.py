@@ -17,6 +17,7 @@ from fkcal.cli.common import (
     ct_option,
     existing_file,
     floats,
+    model_inputs,
     positive_float,
     positive_int,
     seed,
@@ -338,13 +339,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     from calib.robot import load_robot, robot_from_dict
 
     _check_template_options(args)
-    template_inputs: list[str] = []
-    if args.template:  # its includes and meshes are inputs too: the output must not replace one
-        if args.format == "mjcf":
-            from calib.mjcf_import import model_files as files
-        else:
-            from calib.urdf_template import template_files as files
-        template_inputs = files(args.template)
+    # The template's includes and meshes are inputs too: the output must not replace one.
+    template_inputs = model_inputs(args.template, args.format) if args.template else []
     check_outputs({"--out": args.out}, [args.result, args.robot, args.template, *template_inputs])
     out = console(args.out)
     robot = load_robot(args.robot)

@@ -368,3 +368,17 @@ def scenes_option(folder: str | None, scene: str) -> Iterator[None]:
             os.environ.pop(SCENES_ENV, None)
         else:
             os.environ[SCENES_ENV] = before
+
+
+def model_inputs(path: str, fmt: str) -> list[str]:
+    """The files a URDF or MJCF (``fmt``) reads besides itself (included files, meshes, textures): inputs
+    a command's outputs must not replace (:func:`check_outputs`); none for a file not there."""
+    if not os.path.isfile(path):
+        return []
+    if fmt == "mjcf":
+        from calib.mjcf_import import model_files
+
+        return model_files(path)
+    from calib.urdf_template import template_files
+
+    return template_files(path)

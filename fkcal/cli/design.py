@@ -8,7 +8,6 @@ Bad input raises :class:`calib.errors.CalibError` subclasses (the caller exits w
 from __future__ import annotations
 
 import argparse
-import os
 from typing import TYPE_CHECKING
 
 from fkcal.cli.calibrate import fix_option
@@ -18,6 +17,7 @@ from fkcal.cli.common import (
     console,
     ct_option,
     floats,
+    model_inputs,
     positive_int,
     seed,
     write_output_json,
@@ -124,10 +124,8 @@ def run(args: argparse.Namespace) -> int:
     from calib.robot import load_robot
 
     inputs = [getattr(args, k, None) for k in ("robot", "pool", "constraints", "prior", "registration", "gravity")]
-    if getattr(args, "gravity", None) and os.path.isfile(args.gravity):  # its includes and meshes too
-        from calib.mjcf_import import model_files
-
-        inputs += model_files(args.gravity)
+    if getattr(args, "gravity", None):  # its includes and meshes too
+        inputs += model_inputs(args.gravity, "mjcf")
     json_path = getattr(args, "json", None)
     check_outputs({"--out": args.out, "--json": json_path}, inputs)
     out = console(args.out, json_path)

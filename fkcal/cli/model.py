@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import sys
 
@@ -15,6 +14,7 @@ from fkcal.cli.common import (
     check_parallel_tol,
     console,
     existing_file,
+    model_inputs,
     positive_float,
     positive_int,
     seed,
@@ -123,11 +123,7 @@ def _import_chain(args: argparse.Namespace, source_format: str) -> int:
     from calib.robot import MeasurementSpec, robot_from_dict, robot_to_toml
 
     source = args.urdf if source_format == "urdf" else args.mjcf
-    if source_format == "mjcf":  # its includes and meshes are inputs too
-        from calib.mjcf_import import model_files as files
-    else:
-        from calib.urdf_template import template_files as files
-    check_outputs({"--out": args.out}, [source, *(files(source) if os.path.isfile(source) else [])])
+    check_outputs({"--out": args.out}, [source, *model_inputs(source, source_format)])  # its meshes too
     check_parallel_tol(args.parallel_tol)
     out = console(args.out)
     existing_file(source, source_format)
