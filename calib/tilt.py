@@ -156,11 +156,15 @@ def tilt_tests(
     # Under a robust loss the cost and the noise scale are the inliers' (weight >= INLIER_WEIGHT): an
     # outlier's k s in the weighted cost is no model error a tilt could explain (25 % outliers of 1-50 mm
     # left a real 0.5 mrad tilt 0.3 % of the cost, unreported).
-    inlier = np.ones(m, dtype=bool) if weights is None else np.repeat(np.asarray(weights) >= INLIER_WEIGHT, block)
-    m_in = int(inlier.sum())
+    inlier: slice | np.ndarray = slice(None)  # every row, as views, without weights
+    m_in = m
+    if weights is not None:
+        mask = np.repeat(np.asarray(weights) >= INLIER_WEIGHT, block)
+        inlier, m_in = mask, int(mask.sum())
     if m_in <= n:
         return []
-    S = float(rw[inlier] @ rw[inlier])
+    rw_in = rw[inlier]
+    S = float(rw_in @ rw_in)
     s2 = S / (m_in - n)
     coef = _projection(J, weights, sw, g_w)
     g_perp = np.empty((len(pairs), m))  # what J cannot mimic of each tilt column, contiguous for its dot products
@@ -174,7 +178,7 @@ def tilt_tests(
         gg = float(g @ g)
         if not gg > 1e-12 * float(g_w[inlier, k] @ g_w[inlier, k]):  # the model mimics it: nothing is missing
             continue
-        gr = float(g @ rw[inlier])
+        gr = float(g @ rw_in)
         dS = gr * gr / gg
         share = dS / S if S > 0 else 0.0
         score = dS / s2 if s2 > 0 else 0.0
