@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from calib.errors import DataError, ParameterError
 from calib.robot import Robot, Tool
 
 
@@ -80,6 +81,28 @@ class ToolPoses:
         return cross(omega, self.p[:, :, None]) + v
 
 
+def _check_inputs(robot: Robot, beta_kin: np.ndarray, q: np.ndarray, tau: np.ndarray | None, tool: np.ndarray) -> None:
+    """Raise if the arguments of tool_poses do not fit the robot (a few array checks a call)."""
+    structure = robot.structure
+    n_kin = structure.n_dh + structure.compliance_columns.size
+    if np.shape(beta_kin) != (n_kin,):
+        raise ParameterError(f"beta_kin must hold the {n_kin} kinematic parameters of {robot.name!r} "
+                             f"(DH/EDH, then C, layout order), got shape {np.shape(beta_kin)}")
+    shape = np.shape(q)
+    if len(shape) != 2 or shape[1] != robot.n_joints:
+        raise DataError(f"q must have shape (N, {robot.n_joints}), one row of joint values per pose, got {shape}")
+    if tau is not None and np.shape(tau) != shape:
+        raise DataError(f"tau must have the shape of q {shape}, got {np.shape(tau)}")
+    tool = np.asarray(tool)
+    whole = tool.dtype.kind in "iu" or (tool.dtype.kind == "f" and bool(np.all(tool == np.round(tool))))
+    if tool.shape != (shape[0],) or not whole:
+        raise DataError(f"tool must be {shape[0]} whole tool indices, one per pose (got shape {tool.shape}, "
+                        f"dtype {tool.dtype})")
+    if tool.size and (tool.min() < 0 or tool.max() >= len(robot.tools)):
+        raise DataError(f"tool indices must lie in 0..{len(robot.tools) - 1} (the tools of {robot.name!r}), "
+                        f"got {int(tool.min())}..{int(tool.max())}")
+
+
 def tool_poses(
     robot: Robot,
     beta_kin: np.ndarray,
@@ -110,7 +133,13 @@ def tool_poses(
 
     Returns:
         The tool poses in the base frame.
+
+    Raises:
+        ParameterError: beta_kin is not one value per kinematic parameter.
+        DataError: q, tau or tool do not fit the robot or each other (shapes, tool
+            indices that are not whole numbers in range).
     """
+    _check_inputs(robot, beta_kin, q, tau, tool)
     qT = np.ascontiguousarray(np.asarray(q, dtype=float).T)  # (h, N)
     tauT = None if tau is None else np.ascontiguousarray(np.asarray(tau, dtype=float).T)
     h, N = qT.shape

@@ -204,3 +204,32 @@ def test_register_names_its_bad_inputs(args, message):
 
     with pytest.raises(RegistrationError, match=message):
         register(*args)
+
+
+@pytest.mark.parametrize("change, error, message", [
+    (dict(tool=np.array([0, 5])), DataError, r"tool indices must lie in 0\.\.2"),
+    (dict(tool=np.array([0, -1])), DataError, r"tool indices must lie in 0\.\.2"),
+    (dict(tool=np.array([0.0, 0.7])), DataError, "whole tool indices"),
+    (dict(tool=np.array([0])), DataError, "tool must be 2 whole tool indices"),
+    (dict(q=np.zeros((2, 5))), DataError, r"q must have shape \(N, 6\)"),
+    (dict(q=np.zeros(6)), DataError, r"q must have shape \(N, 6\)"),
+    (dict(tau=np.zeros((2, 5))), DataError, "tau must have the shape of q"),
+    (dict(beta_kin=np.zeros(30)), ParameterError, "beta_kin must hold the 31 kinematic parameters"),
+])
+def test_tool_poses_refuses_arguments_that_do_not_fit_the_robot(bench, change, error, message):
+    """Before: tool -1 wrapped to the last tool, a one-element tool array broadcast over
+    every pose and a beta_kin one short computed silently; tool 5 was an IndexError."""
+    from calib.kinematics import flange_transforms, tool_poses
+    from calib.parameters import ParameterLayout, nominal_vector
+
+    robot, _ = bench
+    layout = ParameterLayout.for_robot(robot)
+    args = dict(beta_kin=nominal_vector(robot)[layout.kinematic], q=np.zeros((2, 6)), tau=None,
+                tool=np.array([0, 1]))
+    assert len(robot.tools) == 3
+    args.update(change)
+    with pytest.raises(error, match=message):
+        tool_poses(robot, **args)
+    if "q" in change:
+        with pytest.raises(error, match=message):
+            flange_transforms(robot, args["beta_kin"], args["q"])
