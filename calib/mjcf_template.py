@@ -10,8 +10,8 @@ defaults, contacts, sensors and every body outside the chain. Only two kinds of 
   on joint k-1) is ``W_p^-1 A'_{k-1} Q_k(ref_k) W_b`` (``ref``: the joint value at which the
   XML gives the body's pose), which is ``P W_b^-1 Q_k(ref_k)^-1 A_{k-1}^-1 A'_{k-1}
   Q_k(ref_k) W_b`` for its old pose P: the URDF template's rule at ref = 0;
-* every site, camera and child body of the last joint's body (the flange side: tools, a
-  gripper, a wrist camera) becomes ``Delta_h P`` with ``Delta_h = W_h^-1 A'_h A_h^-1 W_h``.
+* every site, camera, light and child body of the last joint's body (the flange side: tools,
+  a gripper, a wrist camera or lamp) becomes ``Delta_h P`` with ``Delta_h = W_h^-1 A'_h A_h^-1 W_h``.
 
 Joint ``pos``/``axis`` stay as written (they are constant in the body's frame), and so do
 geoms and inertials. The poses are read from MuJoCo's compiled model (its reading of euler,
@@ -334,6 +334,7 @@ def calibrated_template_mjcf(
                     mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
                 mounted[(kind, name)] = delta @ P
         changed.append(f"{kind}:{name}")
+    _move_lights(model, last, last_el, delta, source, changed)
 
     tool_frames: dict[str, tuple[str, str]] = {}
     taken = {n for n in (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i) for i in range(model.nsite)) if n}
@@ -372,6 +373,27 @@ def calibrated_template_mjcf(
     except UrdfError as err:
         raise MjcfError(str(err)) from None
     return TemplateExport(text, tuple(notes), tuple(changed), deviation)
+
+
+def _move_lights(model, last: int, last_el, delta: np.ndarray, source: str, changed: list[str]) -> None:
+    """Move the lights of the last joint's body with the flange side: ``pos`` by delta, ``dir`` by its rotation.
+
+    MuJoCo compiles a body's lights in the order they are written, so the body's own
+    ``<light>`` children are matched to the compiled ones by order (a light needs no name).
+
+    Raises:
+        MjcfError: the compiled body has lights its element does not hold (an ``<include>``).
+    """
+    compiled = [i for i in range(model.nlight) if int(model.light_bodyid[i]) == last]
+    written = [el for el in last_el if el.tag == "light"]
+    if len(compiled) != len(written):
+        raise MjcfError(f"{source}: body {model.body(last).name!r} (the last joint's) has {len(compiled)} lights "
+                        f"but {len(written)} <light> children in this file (an <include>d one?): the template "
+                        "export moves its lights with the flange; write them in the body itself")
+    for i, el in zip(compiled, written, strict=True):
+        el.set("pos", fmt(delta[:3, :3] @ model.light_pos[i] + delta[:3, 3]))
+        el.set("dir", fmt(delta[:3, :3] @ model.light_dir[i]))
+        changed.append(f"light:{el.get('name') or i}")
 
 
 def _flange_shift(robot: Robot, flange_side: dict[tuple[str, str], np.ndarray], T_last_flange: np.ndarray,

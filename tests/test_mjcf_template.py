@@ -559,6 +559,50 @@ def test_a_nested_include_that_breaks_elsewhere_is_refused(calibrated, tmp_path,
     assert not list((tmp_path / "elsewhere").iterdir())  # the check's temporary file is gone too
 
 
+def _light_from_site(model, q: np.ndarray, light: int, site: str) -> np.ndarray:
+    """Light ``light``'s position and direction in the frame of ``site`` at each q, shape (N, 2, 3)."""
+    data = mujoco.MjData(model)
+    adr = [model.jnt_qposadr[model.joint(f"j{i}").id] for i in range(1, 7)]
+    out = np.empty((len(q), 2, 3))
+    for n, qn in enumerate(q):
+        data.qpos[:] = 0.0
+        data.qpos[adr] = qn
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_camlight(model, data)
+        R, o = data.site_xmat[model.site(site).id].reshape(3, 3), data.site_xpos[model.site(site).id]
+        out[n] = (data.light_xpos[light] - o) @ R, data.light_xdir[light] @ R
+    return out
+
+
+def test_lights_on_the_last_joint_s_body_ride_on_the_flange(calibrated, tmp_path):
+    """A wrist lamp stayed where the template wrote it while the sites and cameras beside it moved
+    with the calibrated flange (lights were not among the flange side's elements)."""
+    written = _export_with_camera(calibrated, tmp_path, '<light name="lamp" pos="0.02 0.03 0.04" dir="0 1 -1"/>'
+                                                        '<light pos="-0.01 0 0.02"/>')
+    assert written.count("<light") == 2
+    q = np.random.default_rng(11).uniform(-2, 2, (5, 6))
+    for light in (0, 1):
+        before, after = (_light_from_site(mujoco.MjModel.from_xml_path(str(tmp_path / f)), q, light, "smr_a")
+                         for f in ("t.xml", "out.xml"))
+        assert np.abs(before - after).max() < 1e-12  # moved with the flange, as the SMR sites
+    template, out = (mujoco.MjModel.from_xml_path(str(tmp_path / f)) for f in ("t.xml", "out.xml"))
+    assert np.abs(out.light_pos - template.light_pos).max() > 1e-5  # the flange side moved in its body
+
+
+def test_a_light_of_the_last_joint_s_body_in_an_included_file_is_refused(calibrated, tmp_path, capsys):
+    d, _ = calibrated
+    (tmp_path / "lamp.xml").write_text('<mujoco><light pos="0.02 0 0"/></mujoco>')
+    text = ARM.format(**NOMINAL).replace('<site name="marker" pos="0.03 0 0"/>',
+                                         '<site name="marker" pos="0.03 0 0"/><include file="lamp.xml"/>')
+    (tmp_path / "t.xml").write_text(text)
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "out.xml")]) == 2
+    err = capsys.readouterr().err
+    assert "has 1 lights but 0 <light> children in this file" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out.xml").exists()
+
+
 def test_a_targeting_camera_on_the_last_joint_s_body_is_moved_not_checked(calibrated, tmp_path):
     """MuJoCo turns a targetbody camera at run time: the export's check compared its written turn and
     refused the template ("FK differs 1.95 rad")."""
