@@ -295,17 +295,20 @@ def csv_index(cell: str) -> int:
     pandas column that once held a NaN) is that integer.
 
     Raises:
-        ValueError: not an integer.
+        ValueError: not an integer, or one of 2**53 or more in magnitude.
     """
     if "_" in cell:
         raise ValueError(cell)
     try:
-        return int(cell)
+        index = int(cell)
     except ValueError:
         value = float(cell)
         if not (math.isfinite(value) and value.is_integer() and abs(value) < 2**53):
             raise ValueError(cell) from None
         return int(value)
+    if abs(index) >= 2**53:  # no index: a serial number or point ID (and beyond int64 an OverflowError)
+        raise ValueError(cell)
+    return index
 
 
 def csv_numbers(

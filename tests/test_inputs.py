@@ -316,6 +316,8 @@ CSV_CASES = [
     ("tool-negative", lambda t: set_cell(t, 3, "tool", "-1"), r"row 3, column tool: index -1 out of range"),
     ("tool-fraction", lambda t: set_cell(t, 5, "tool", "1.5"), r"row 5, column tool: expected an integer index, got '1\.5'$"),
     ("tool-text", lambda t: set_cell(t, 2, "tool", "smr-a"), r"row 2, column tool: expected an integer index, got 'smr-a'$"),
+    ("tool-point-id", lambda t: set_cell(t, 7, "tool", "9223372036854775808"),  # was an OverflowError
+     r"row 7, column tool: expected an integer index, got '9223372036854775808'$"),
     ("q1-above-limit", lambda t: set_cell(t, 5, "q1", "3.5"),
      r"row 5, column q1: value 3\.5 outside the joint limits \[-2\.96, 2\.96\] of the robot file$"),
     ("q2-below-limit", lambda t: set_cell(t, 3, "q2", "-2.0"), r"row 3, column q2: value -2 outside the joint limits \[-1\.9, 1\.2\]"),
