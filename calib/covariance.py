@@ -52,6 +52,8 @@ class Uncertainty:
         rank: Numerical rank of J_s; the degrees of freedom are N r - rank.
         dof: N r - rank.
         variance_factor: S / dof, NaN when dof <= 0.
+        step: The Gauss-Newton step from the estimate given its gradient
+            (:func:`gauss_newton_step`), shape (k,) [SI]; None without one.
     """
 
     covariance: np.ndarray
@@ -63,13 +65,68 @@ class Uncertainty:
     rank: int
     dof: int
     variance_factor: float
+    step: np.ndarray | None = None
 
     @property
     def unidentifiable(self) -> tuple[str, ...]:
         return tuple(n for n, s in self.std_apriori.items() if not math.isfinite(s))
 
 
-def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -> Uncertainty:
+def _scaled_svd(J: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The rank decision of :func:`uncertainty` on the scaled Jacobian J_s = J D^-1 (3.32, 3.34).
+
+    The R factor of J has J's singular values and right singular vectors, and so has
+    R[:, keep] those of J[:, keep]: one QR of the tall matrix, no (m, k) U, scaled copy or
+    squares (3.32, 3.40).
+
+    Args:
+        J: Whitened Jacobian, shape (m, k), or its R factor.
+
+    Returns:
+        Column norms D (k,); the columns kept (not redundant, ``TOL_REDUNDANT``); the
+        singular values (descending) and right singular vectors (as columns) of the kept
+        scaled columns; which singular values count in the rank (``TOL_SINGULAR``).
+    """
+    R = r_factor(J)
+    norms = np.linalg.norm(R, axis=0)
+    keep = np.flatnonzero(norms > TOL_REDUNDANT * max(norms.max(initial=0.0), np.finfo(float).tiny))
+    if not keep.size:
+        return norms, keep, np.zeros(0), np.zeros((0, 0)), np.zeros(0, dtype=bool)
+    _, S, Vt = np.linalg.svd(R[:, keep] / norms[keep], full_matrices=False)
+    return norms, keep, S, Vt.T, S >= TOL_SINGULAR * S[0]
+
+
+def gauss_newton_step(J: np.ndarray, gradient: np.ndarray) -> np.ndarray:
+    """The Gauss-Newton step from the estimate, (J^T J)^+ g, over the directions
+    :func:`uncertainty` counts in the rank (none along the null space).
+
+    At a least-squares optimum it is zero up to rounding, whatever stopping rule ended the
+    solve (docs/uncertainty.md, "Stopped short").
+
+    Args:
+        J: Whitened Jacobian of the free parameters, J = -dr/dbeta (the solvers'), shape
+            (m, k), or its R factor (under a robust loss, of W^1/2 J).
+        gradient: J^T r at the estimate (under a robust loss, sum_i w_i J_i^T r_i), shape (k,).
+
+    Returns:
+        The step, shape (k,) [SI].
+    """
+    return _step(*_scaled_svd(J), np.asarray(gradient, float))
+
+
+def _step(norms: np.ndarray, keep: np.ndarray, S: np.ndarray, V: np.ndarray, rank_ok: np.ndarray,
+          gradient: np.ndarray) -> np.ndarray:
+    """:func:`gauss_newton_step` from the rank decision of :func:`_scaled_svd`."""
+    step = np.zeros(norms.size)
+    if rank_ok.any():
+        Vr = V[:, rank_ok]
+        step[keep] = (Vr @ ((Vr.T @ (gradient[keep] / norms[keep])) / S[rank_ok] ** 2)) / norms[keep]
+    return step
+
+
+def uncertainty(
+    J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int, gradient: np.ndarray | None = None
+) -> Uncertainty:
     """Rank-revealing covariance of the free parameters (module docs).
 
     Args:
@@ -78,6 +135,8 @@ def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -
         names: Their names, length k.
         cost: Final cost S = r^T r (whitened).
         n_eq: Number of independent equations N r (Table 5.3).
+        gradient: J^T r at the estimate, shape (k,), for the Gauss-Newton step from it
+            (``step``; from the same SVD), or None.
 
     The variance factor is S / (N r - rank): a direction the data cannot see uses no
     degree of freedom, so ``--fix none`` and an identifying ``--fix`` give the same sigma
@@ -85,23 +144,15 @@ def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -
     is the a-priori one.
     """
     k = J.shape[1]
-    # The R factor of J has J's singular values and right singular vectors, and so has
-    # R[:, keep] those of J[:, keep]: one QR of the tall matrix, no (m, k) U, scaled copy
-    # or squares (3.32, 3.40).
-    R = r_factor(J)
-    norms = np.linalg.norm(R, axis=0)
-    zero = norms <= TOL_REDUNDANT * max(norms.max(initial=0.0), np.finfo(float).tiny)
-    keep = np.flatnonzero(~zero)
+    norms, keep, S, V, rank_ok = svd = _scaled_svd(J)
+    zero = np.ones(k, dtype=bool)
+    zero[keep] = False
     cov0 = np.full((k, k), np.nan)
     in_null = zero.copy()
     groups: list[tuple[str, ...]] = [(names[u],) for u in np.flatnonzero(zero)]
     cond = math.inf
     rank = 0
     if keep.size:
-        Js = R[:, keep] / norms[keep]
-        _, S, Vt = np.linalg.svd(Js, full_matrices=False)
-        V = Vt.T
-        rank_ok = S >= TOL_SINGULAR * S[0]
         rank = int(rank_ok.sum())
         null = np.flatnonzero(~rank_ok)
         Vr, Sr = V[:, rank_ok], S[rank_ok]
@@ -135,7 +186,8 @@ def uncertainty(J: np.ndarray, names: tuple[str, ...], cost: float, n_eq: int) -
     std_apriori = _by_name(names, np.sqrt(np.diag(cov0)), in_null)
     std = _by_name(names, np.sqrt(np.diag(cov)), in_null)
     scaled_crb = _by_name(names, crb, in_null)
-    return Uncertainty(cov, std, std_apriori, scaled_crb, cond, tuple(groups), rank, dof, variance_factor)
+    step = None if gradient is None else _step(*svd, np.asarray(gradient, float))
+    return Uncertainty(cov, std, std_apriori, scaled_crb, cond, tuple(groups), rank, dof, variance_factor, step)
 
 
 GIMBAL_SIGMAS = 3.0

@@ -55,6 +55,7 @@ class Status(Enum):
     STALLED = "stalled: no step lowers the cost"
     FAILED = "solver failed"
     LOCAL_MINIMUM_SUSPECTED = "local_minimum_suspected"
+    STOPPED_SHORT = "stopped_short_of_optimum"
 
     @property
     def converged(self) -> bool:
@@ -82,6 +83,10 @@ _MESSAGES = {
     Status.FAILED: "solver failed",
     Status.LOCAL_MINIMUM_SUSPECTED: (
         "local minimum suspected: a stopping rule was met, but the final cost is implausible for the noise model"
+    ),
+    Status.STOPPED_SHORT: (
+        "stopped short of the optimum: a stopping rule was met, but a Gauss-Newton step from the estimate still "
+        "moves a parameter by more than a tenth of its sigma"
     ),
 }
 
@@ -115,10 +120,12 @@ class SolverOptions:
         if self.damping not in DAMPINGS:
             raise ParameterError(f"unknown damping '{self.damping}'; expected one of {', '.join(DAMPINGS)}")
         # A negative lambda0 returned the start as converged (the API audit): every step was rejected.
-        for key, low in (("lambda0", "> 0"), ("eps_f", ">= 0"), ("eps_g", ">= 0"), ("eps_beta", ">= 0")):
+        # eps_f and eps_beta are relative: 1 or more stops after the first accepted step (the CSV audit).
+        for key, low in (("lambda0", "> 0"), ("eps_f", "in [0, 1)"), ("eps_g", ">= 0"), ("eps_beta", "in [0, 1)")):
             value = getattr(self, key)
             ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool) and \
-                math.isfinite(value) and (value > 0 if low == "> 0" else value >= 0)
+                math.isfinite(value) and (value > 0 if low == "> 0" else value >= 0) and \
+                (low != "in [0, 1)" or value < 1)
             if not ok:
                 raise ParameterError(f"solver {key}: expected a finite number {low}, got {value!r}")
         if isinstance(self.max_iterations, bool) or not isinstance(self.max_iterations, (int, np.integer)) or \

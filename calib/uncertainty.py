@@ -230,11 +230,14 @@ class JacobianSums:
             ``sum_i w_i J_i^T J_i``, under a robust loss with weights; else None (r_factor).
         bread: The M-estimator's bread (:func:`calib.robust.m_estimator_bread`), shape (n, n),
             under a robust loss with weights; else None.
+        gradient: J^T r, or under a robust loss with weights sum_i w_i J_i^T r_i (zero at the
+            IRLS fixed point), shape (n,).
     """
 
     r_factor: np.ndarray
     weighted_r_factor: np.ndarray | None
     bread: np.ndarray | None
+    gradient: np.ndarray
 
 
 def jacobian_sums(
@@ -254,14 +257,19 @@ def jacobian_sums(
     stack = StackedR(n)
     weighted = StackedR(n) if robust else None
     bread = np.zeros((n, n)) if robust else None
+    gradient = np.zeros(n)
     for poses in jac.blocks():
         Jb = jac.rows(poses)
+        rb = r[jac.row_range(poses)]
         stack.add(Jb)
         if weighted is not None and bread is not None:
-            w = np.repeat(np.sqrt(np.asarray(weights, float)[poses]), block)
-            weighted.add(Jb * w[:, None])
-            bread += m_estimator_bread(Jb, r[jac.row_range(poses)], block, loss, threshold(r_eff))
-    return JacobianSums(stack.result(), None if weighted is None else weighted.result(), bread)
+            w = np.repeat(np.asarray(weights, float)[poses], block)
+            weighted.add(Jb * np.sqrt(w)[:, None])
+            bread += m_estimator_bread(Jb, rb, block, loss, threshold(r_eff))
+            gradient += Jb.T @ (w * rb)
+        else:
+            gradient += Jb.T @ rb
+    return JacobianSums(stack.result(), None if weighted is None else weighted.result(), bread, gradient)
 
 
 @dataclass(frozen=True)

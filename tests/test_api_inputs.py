@@ -55,6 +55,7 @@ def test_calibration_options_of_the_wrong_kind_are_named(kwargs, message):
 @pytest.mark.parametrize("kwargs, key", [
     (dict(lambda0=-1.0), "lambda0"), (dict(lambda0=0.0), "lambda0"), (dict(lambda0="1e-3"), "lambda0"),
     (dict(eps_f=math.nan), "eps_f"), (dict(eps_g=-1.0), "eps_g"), (dict(eps_beta=math.inf), "eps_beta"),
+    (dict(eps_f=1.0), r"eps_f: expected a finite number in \[0, 1\)"), (dict(eps_beta=10.0), "eps_beta"),
     (dict(max_iterations=-1), "max_iterations"), (dict(max_iterations="10"), "max_iterations"),
     (dict(max_iterations=True), "max_iterations"), (dict(method="newton"), "solver"),
 ])
