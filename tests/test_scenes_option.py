@@ -77,3 +77,19 @@ def test_a_failed_run_leaves_no_folders_it_made(tmp_path, capsys):
     out = tmp_path / "zz" / "yy" / "out"
     assert main(["simulate", "ar607", "--poses", str(tmp_path / "poses.csv"), "--out", str(out)]) == 2
     assert not (tmp_path / "zz").exists()
+
+
+def test_scenario_force_keeps_a_copied_scene_that_lies_in_out(tmp_path, capsys):
+    """``scenario --force --scenes OUT/myscenes`` replaced OUT as a whole and deleted the edited scene
+    with it, exit 0 (simulate refused the same: the bench audit of 2026-12-24)."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")  # a folder fkcal wrote: --force may replace it
+    root = _copy(out)
+    shutil.copytree(scenes_dir() / "iriss", root / "iriss")
+    for scene in ("ar607", "iriss"):
+        code = main(["scenario", scene, "--quick", "--scenes", str(root), "--out", str(out), "--force"])
+        err = capsys.readouterr().err
+        assert code == 2, err
+        assert f"holds the input {root / scene}, which --force would delete" in err and len(err.strip().splitlines()) == 1
+        assert (root / scene / "world.toml").is_file() and (root / scene / "robot.toml").is_file()

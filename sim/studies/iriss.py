@@ -74,8 +74,9 @@ class IrissScenarioOptions:
 
 def scenario_iriss(options: IrissScenarioOptions, out: str | Path, force: bool = False) -> tuple[dict, Path]:
     """Run the scenario into ``out`` (whole or not at all); returns (summary, report.html path)."""
-    check_output_folder(out, force)
-    with staged_folder(out, force) as stage:
+    inputs = (scene_dir("iriss"),)  # an edited copy of the scene (--scenes) may lie in out
+    check_output_folder(out, force, inputs)
+    with staged_folder(out, force, inputs) as stage:
         summary = run_iriss(options, stage)
         write_iriss_report(summary, stage)
     return summary, Path(out) / "report.html"

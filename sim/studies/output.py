@@ -57,7 +57,8 @@ def check_output_folder(out: str | os.PathLike, force: bool, inputs: tuple[str |
     Args:
         out: The folder.
         force: Replace an existing non-empty folder, if fkcal wrote it.
-        inputs: The command's input files: none may lie inside a folder ``force`` replaces.
+        inputs: The command's input files and folders (a scene's): none may be or lie inside a
+            folder ``force`` replaces.
 
     Raises:
         OutputError: :func:`check_folder_path`'s cases; a non-empty folder without ``force``,
@@ -73,7 +74,7 @@ def check_output_folder(out: str | os.PathLike, force: bool, inputs: tuple[str |
                               "replaces only those")
         where = out.resolve()
         for path in inputs:
-            if path is not None and where in Path(path).resolve().parents:
+            if path is not None and (where == Path(path).resolve() or where in Path(path).resolve().parents):
                 raise OutputError(f"--out {out}: holds the input {path}, which --force would delete; move it out "
                                   "or give another --out")
     return out

@@ -20,6 +20,7 @@ from calib.identify import CalibrationOptions, CalibrationResult, calibrate, ini
 from calib.metrics import position_errors
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout
+from scenes import scenes_dir as current_scenes_dir
 from sim.studies.output import check_output_folder, staged_folder
 from sim.studies.progress import progress
 from sim.studies.simulate import SimulateOptions, simulate
@@ -58,8 +59,9 @@ def scenario_study(
     """
     from sim.studies.report import write_report
 
-    check_output_folder(out, force)
-    with staged_folder(out, force) as stage:
+    inputs = ((scenes_dir or current_scenes_dir()) / "ar607",)  # an edited copy of the scene may lie in out
+    check_output_folder(out, force, inputs)
+    with staged_folder(out, force, inputs) as stage:
         summary = run_scenario(options, stage, scenes_dir)
         write_report(summary, stage)
     return summary, Path(out) / "report.html"
