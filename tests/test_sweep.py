@@ -235,3 +235,33 @@ def test_a_sweep_refused_for_too_few_points_binds_nothing_and_n_is_ascending(tmp
     monkeypatch.setattr(sweep, "run_task", lambda options, seed, design, ns: [])  # the corrected run is accepted
     run_sweep(SweepOptions(designs=("random", "d-optimal"), ns=(6,), seeds=1, n_validation=10, workers=1), out)
     assert json.loads((out / "sweep.json").read_text())["settings"]["n_max"] == 6
+
+
+def test_a_worker_dying_in_a_first_run_keeps_the_finished_rows(tmp_path, monkeypatch):
+    """A first run whose worker died (the OOM killer) printed "the finished rows are kept: rerun the
+    same command to resume" and deleted results.csv and sweep.json (the rollback for bad input took
+    the worker's death for one: the bench audit of 2026-12-24)."""
+    nan = float("nan")
+
+    def row(seed, design, n):
+        return {"seed": seed, "design": design, "n": n, "n_measured": n, **dict.fromkeys(sweep.COLUMNS[4:10], nan),
+                "iterations": 3, "converged": True, "time_s": 0.0}
+
+    def dies_after_one(options, tasks):
+        seed, design, ns = tasks[0]
+        yield [row(seed, design, n) for n in ns]
+        raise sweep.SweepError("a sweep worker process died (killed, or out of memory?); the finished rows are kept: "
+                               "rerun the same command to resume")
+
+    monkeypatch.setattr(sweep, "_execute", dies_after_one)
+    out = tmp_path / "s"
+    options = SweepOptions(designs=("random",), ns=(6, 10), seeds=2, n_validation=10, workers=2)
+    with pytest.raises(sweep.SweepError, match="the finished rows are kept"):
+        run_sweep(options, out)
+    kept = read_results(out / "results.csv")
+    assert [(r["seed"], r["design"], r["n"]) for r in kept] == [(0, "random", 6), (0, "random", 10)]
+    assert json.loads((out / "sweep.json").read_text())["settings"] == options.fixed_settings
+    resumed = []
+    monkeypatch.setattr(sweep, "_execute", lambda options, tasks: (resumed.extend(tasks), iter([]))[1])
+    run_sweep(options, out)
+    assert resumed == [(1, "random", (6, 10))]  # only the rows the death lost

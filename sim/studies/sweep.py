@@ -390,14 +390,18 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
                     tasks.append((seed, design, missing))
         bound = settings_path.exists()
         before = results.read_bytes() if results.exists() else None
+        appended = False
         try:
             for k, rows in enumerate(_execute(options, tasks)):
                 _bind(settings_path, options)  # once a row exists: a sweep that fails first binds nothing
                 _append(results, rows)
+                appended = True
                 if progress:
                     progress(k + 1, len(tasks))
         except SweepError:
-            if not bound:  # bad input: the folder is left as it was, not bound to the settings that failed
+            # Failed before its first row (bad input): the folder is left as it was, not bound to the settings
+            # that failed. After it (a worker died), the rows are kept, as the error says (they were deleted).
+            if not bound and not appended:
                 settings_path.unlink(missing_ok=True)
                 if before is None:
                     results.unlink(missing_ok=True)
