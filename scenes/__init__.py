@@ -21,9 +21,43 @@ def scenes_dir() -> Path:
     """The folder holding every scene: ``$FKCAL_SCENES`` when set (``fkcal simulate --scenes``), else
     the installed package's."""
     override = os.environ.get(SCENES_ENV)
-    return Path(override) if override else Path(str(files(__name__)))
+    return Path(override) if override else installed_scenes_dir()
 
 
 def scene_dir(name: str) -> Path:
     """The folder of one scene, e.g. ``scene_dir("iriss") / "robot.toml"``."""
     return scenes_dir() / name
+
+
+def scene_digest(name: str, root: Path | None = None) -> str:
+    """SHA-256 of a scene folder's contents: every file but the READMEs, with its relative path.
+
+    What a simulation reads from the folder (robot.toml, world.toml, the design files, scene.xml,
+    the meshes), so that results can tell the world they came from (an edited copy, ``--scenes``)
+    and a sweep is not resumed on another one.
+
+    Args:
+        name: The scene, e.g. "iriss".
+        root: The folder holding the scenes; None: :func:`scenes_dir`.
+    """
+    import hashlib
+
+    folder = (scenes_dir() if root is None else Path(root)) / name
+    digest = hashlib.sha256()
+    for path in sorted(p for p in folder.rglob("*") if p.is_file() and p.name != "README.md"):
+        digest.update(path.relative_to(folder).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes())
+        digest.update(b"\0")
+    return digest.hexdigest()
+
+
+def installed_scenes_dir() -> Path:
+    """The installed package's scenes folder, whatever ``$FKCAL_SCENES`` says."""
+    return Path(str(files(__name__)))
+
+
+def scene_provenance(name: str, root: Path | None = None) -> dict:
+    """``world_sha256`` (:func:`scene_digest`) and ``scene_edited``: whether it differs from the
+    installed scene's (an edited ``--scenes`` copy), for manifests and summaries."""
+    digest = scene_digest(name, root)
+    return {"world_sha256": digest, "scene_edited": digest != scene_digest(name, installed_scenes_dir())}

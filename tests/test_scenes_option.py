@@ -12,7 +12,7 @@ import os
 import shutil
 
 from fkcal.cli import main
-from scenes import SCENES_ENV, scenes_dir
+from scenes import SCENES_ENV, scene_digest, scenes_dir
 
 
 def _copy(tmp_path):
@@ -35,6 +35,20 @@ def test_simulate_reads_the_copy(tmp_path, capsys):
     payloads = {line.split(",")[-1] for line in (tmp_path / "a" / "calibration.csv").read_text().splitlines()[1:]}
     assert payloads == {"0.0", "20.0"}, manifest
     assert SCENES_ENV not in os.environ  # set for the command only
+    # The manifest says the world was an edited copy (it did not: the bench audit of 2026-12-24).
+    assert manifest["scene_edited"] is True and manifest["world_sha256"] == scene_digest("ar607", root)
+    assert main(["simulate", "ar607", "--seed", "3", "--unmodeled", "none", "--out", str(tmp_path / "b")]) == 0
+    installed = json.loads((tmp_path / "b" / "manifest.json").read_text())
+    assert installed["scene_edited"] is False and installed["world_sha256"] != manifest["world_sha256"]
+
+
+def test_the_ar607_report_says_its_world_was_edited():
+    from sim.studies.report import _thesis_column_note, edited_scene_note
+
+    summary = {"scene_edited": True, "world_sha256": "ab" * 32, "unmodeled": "default", "truth": "table"}
+    assert edited_scene_note(summary)[0].startswith("**Edited scene**")
+    assert "edited scene's" in _thesis_column_note(summary)[0]
+    assert not edited_scene_note(summary | {"scene_edited": False})
 
 
 def test_a_folder_without_the_scene_is_named(tmp_path, capsys):

@@ -265,3 +265,36 @@ def test_a_worker_dying_in_a_first_run_keeps_the_finished_rows(tmp_path, monkeyp
     monkeypatch.setattr(sweep, "_execute", lambda options, tasks: (resumed.extend(tasks), iter([]))[1])
     run_sweep(options, out)
     assert resumed == [(1, "random", (6, 10))]  # only the rows the death lost
+
+
+def test_a_sweep_is_bound_to_its_world_and_says_which_it_was(tmp_path, monkeypatch):
+    """A resume with --scenes on a copy whose device noise was doubled was accepted and pooled its rows
+    with the installed world's; sweep.json did not record the world, and the summary's device note
+    said "15 um, 0.035 deg" whatever the world's noise (the bench audit of 2026-12-24)."""
+    from scenes import SCENES_ENV, scene_digest, scenes_dir
+
+    monkeypatch.setattr(sweep, "_execute", lambda options, tasks: iter([]))
+    options = SweepOptions(designs=("random",), ns=(6,), seeds=1, n_validation=10, workers=1)
+    out = tmp_path / "s"
+    first = run_sweep(options, out)
+    assert first["scene_edited"] is False and first["world_sha256"] == scene_digest("iriss")
+    assert "15 um, 0.035 deg noise (the OCT's precision figures, thesis 7.1.1)" in first["device_note"]
+    copy = tmp_path / "noisy"
+    shutil.copytree(scenes_dir() / "iriss", copy / "iriss")
+    world = copy / "iriss" / "world.toml"
+    world.write_text(world.read_text().replace("sigma_p = 1.5e-5 ", "sigma_p = 3.0e-5 ", 1))
+    monkeypatch.setenv(SCENES_ENV, str(copy))
+    with pytest.raises(sweep.SweepError, match="they differ in world_sha256"):
+        run_sweep(replace(options, seeds=2), out)
+    edited = run_sweep(options, tmp_path / "e")
+    assert edited["scene_edited"] is True and "30 um" in edited["device_note"] and "not the thesis'" in \
+        edited["device_note"]
+    assert "**Edited scene**" in (tmp_path / "e" / "report.md").read_text()
+    # A folder bound before the world was recorded resumes on the installed scene, and only there.
+    settings = json.loads((out / "sweep.json").read_text())
+    del settings["settings"]["world_sha256"]
+    (out / "sweep.json").write_text(json.dumps(settings))
+    with pytest.raises(sweep.SweepError, match="world_sha256"):
+        run_sweep(options, out)
+    monkeypatch.delenv(SCENES_ENV)
+    run_sweep(options, out)

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from calib.errors import CalibError
-from scenes import scene_dir
+from scenes import scene_dir, scene_provenance
 from sim.studies.output import check_output_folder, staged_folder
 
 PARTIAL_FREE = ("d3", "a3", "alpha3", "a4", "alpha4", "b4", "beta4")  # 7.2.3: links 3-4 as the thesis frees them
@@ -195,6 +195,7 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
         "quick": options.quick,
         "cmm": options.cmm,
         "unmodeled": options.unmodeled,
+        **scene_provenance("iriss"),  # world_sha256, scene_edited (an edited --scenes copy)
         "counts": {"points": n, "validation": n_val, "optimal_measured": len(opt_ds.q),
                    "partial_optimal_measured": len(opt_x.q)},
         "rejected": {k: dict(v) for k, v in cell.rejected.items()},
@@ -400,6 +401,7 @@ def _deg(v) -> str:
 def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
     """The report text (Markdown)."""
     from calib.units import to_display, unit_of
+    from sim.studies.report import edited_scene_note
 
     s = summary
     th = s["thesis"]
@@ -407,6 +409,7 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
              f"Measuring device: {'synthetic OCT scans localized by the pipeline' if s['cmm'] == 'oct' else 'ideal PZ'}"
              f"; unmodeled errors: {s['unmodeled']}. {s['counts']['points']} calibration points per design, "
              f"{s['counts']['validation']} validation points. Units: um, deg, mm as the thesis.", "",
+             *edited_scene_note(s),
              *([("The synthetic OCT localizes the tip to about 1-2 um (fkcal oct-precision), far better than the "
                  "real device's 15 um and 0.035 deg (7.1.1): neither its speckle, nor its scanner's imperfections, "
                  "nor a tissue background under the tool (scenes/iriss/README.md) make its scans as noisy as the real "

@@ -197,8 +197,26 @@ def _same(a: float, b: float) -> bool:
     return abs(a - b) <= 1e-12 * max(abs(a), abs(b), 1e-300)
 
 
+def edited_scene_note(summary: dict) -> list[str]:
+    """A report's warning that its world was an edited scene folder (``--scenes``), or nothing.
+
+    The reports' descriptions of the world (its error sources and their magnitudes, the truth
+    from the thesis' tables) are the shipped scene's; an edited copy's differ.
+    """
+    if not summary.get("scene_edited"):
+        return []
+    return [f"**Edited scene**: this run read a scene folder that differs from the installed one (`--scenes`; "
+            f"world sha256 {summary['world_sha256'][:12]}...). Every number below is this run's, but where the text "
+            "describes the world (its error sources and their magnitudes, a truth from the thesis' tables) it "
+            "describes the shipped scene: see the copy's world.toml.", ""]
+
+
 def _thesis_column_note(summary: dict) -> list[str]:
     """What the thesis column is in this run."""
+    if summary.get("scene_edited"):
+        return ["The thesis column holds the thesis' identified values (Tables 6.1, 6.2). This world is an edited "
+                "scene's, so where it says (= true) the number equals this world's truth, and elsewhere the "
+                "thesis' value is not the truth here.", ""]
     if summary.get("truth", "table") != "table":
         return ["The thesis column holds the thesis' identified values (Tables 6.1, 6.2); this world's truth "
                 "was drawn at random around nominal, so they are not the true values here.", ""]
@@ -231,7 +249,7 @@ def _more_ideal_note(summary: dict) -> list[str]:
     ref = summary["thesis"]["table_6_3"].get("ct+dh+c.validation", {}).get("position_rms_m")
     if ref is None or ours >= ref / 1.5:
         return []
-    why = MORE_IDEAL_WHY.get(summary["unmodeled"], "")
+    why = "" if summary.get("scene_edited") else MORE_IDEAL_WHY.get(summary["unmodeled"], "")
     return ["", f"**This bench is more ideal than the thesis' cell**: CT+DH+C validation rms {ours * 1e3:.3f} mm "
                 f"against the thesis' {ref * 1e3:.3f} mm ({ref / ours:.1f} times lower). {why}"]
 
@@ -248,6 +266,7 @@ def markdown(summary: dict, figures: dict[str, str]) -> str:
         "(27 x 3 SMR mounts x 3 payloads and 100 x 3 x 3 in the thesis, 6.1). Every number below was computed in "
         "this run; the thesis' values come from `sim/studies/thesis_reference.toml`.",
         "",
+        *edited_scene_note(summary),
         "## Identifiability at nominal (6.2)",
         "",
         f"Unidentifiable: **{', '.join(summary['unidentifiable'])}** "

@@ -20,6 +20,7 @@ from calib.identify import CalibrationOptions, CalibrationResult, calibrate, ini
 from calib.metrics import position_errors
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout
+from scenes import scene_provenance
 from scenes import scenes_dir as current_scenes_dir
 from sim.studies.output import check_output_folder, staged_folder
 from sim.studies.progress import progress
@@ -179,6 +180,7 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
         "quick": options.quick,
         "unmodeled": options.unmodeled,
         "truth": sim_options.truth,  # "table": the world is the thesis' identified cell (Tables 6.1, 6.2)
+        **scene_provenance("ar607", scenes_dir),  # world_sha256, scene_edited (an edited --scenes copy)
         "counts": {"registration": exp.registration.n_poses if exp.registration else 0, "calibration": cal.n_poses,
                    "validation": val.n_poses},
         "rejected": exp.rejected,

@@ -21,7 +21,7 @@ from calib.errors import CalibError
 from calib.io import atomic_write_bytes, atomic_write_text, json_text
 from calib.parameters import ParameterLayout
 from calib.robot import Robot, load_robot, robot_to_toml
-from scenes import SCENES
+from scenes import SCENES, scene_provenance
 from scenes import scenes_dir as current_scenes_dir
 from sim.devices import IdealPZ
 from sim.devices.oct_medium import BACKGROUNDS
@@ -177,7 +177,8 @@ def _simulate_into(
     if world.tool_mesh is not None and world.assets_dir is not None:  # scene.xml refers to assets/<mesh>
         atomic_write_bytes(out / "assets" / world.tool_mesh, (world.assets_dir / world.tool_mesh).read_bytes())
     atomic_write_text(out / "scene.xml", sim.scene.spec.to_xml())
-    atomic_write_text(out / "manifest.json", json_text("manifest", manifest_json(options, robot, exp), sort_keys=True))
+    manifest = manifest_json(options, robot, exp) | scene_provenance(options.scene, scenes_dir)
+    atomic_write_text(out / "manifest.json", json_text("manifest", manifest, sort_keys=True))
     return sim, exp
 
 

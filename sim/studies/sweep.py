@@ -27,7 +27,7 @@ import numpy as np
 
 from calib.errors import CalibError
 from calib.io import atomic_write_bytes, atomic_write_text, json_text
-from scenes import scene_dir
+from scenes import scene_dir, scene_provenance
 from sim.studies.output import check_folder_path
 
 UNMODELED = ("default", "none", "thesis-like")  # sim.studies.simulate.UNMODELED (a test checks)
@@ -117,8 +117,10 @@ class SweepOptions:
     @property
     def fixed_settings(self) -> dict:
         """The settings a results folder is bound to."""
+        from scenes import scene_digest
+
         return {"scene": self.scene, "calibration": self.calibration, "cmm": self.cmm, "unmodeled": self.unmodeled,
-                "n_validation": self.n_validation, "n_max": max(self.ns)}
+                "n_validation": self.n_validation, "n_max": max(self.ns), "world_sha256": scene_digest(self.scene)}
 
 
 # ----------------------------------------------------------------------------- one task
@@ -368,6 +370,10 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
     settings_path = out / "sweep.json"
     if settings_path.exists():
         old = _read_settings(settings_path)
+        if old is not None and "world_sha256" not in old:  # bound before 2026-12-24: on the installed scene
+            from scenes import installed_scenes_dir, scene_digest
+
+            old = old | {"world_sha256": scene_digest(options.scene, installed_scenes_dir())}
         if old != options.fixed_settings:
             differ = sorted(k for k in {*(old or {}), *options.fixed_settings}
                             if (old or {}).get(k) != options.fixed_settings.get(k))
@@ -569,10 +575,24 @@ def summarize(rows: list[dict], options: SweepOptions) -> dict:
         "n_rows": len(rows),
         "statistics": stats,
         "paired": paired,
-        "device_note": ("ideal PZ device with the OCT's precision figures (15 um, 0.035 deg, thesis 7.1.1) as "
-                        "Gaussian noise: a sweep costs calibrations, not renders") if options.cmm == "ideal-pz"
-        else "synthetic OCT scans localized by the pipeline",
-    }
+        "device_note": _device_note(options),
+    } | scene_provenance(options.scene)
+
+
+def _device_note(options: SweepOptions) -> str:
+    """The device, in words, with the noise of the world that ran (an edited copy's too)."""
+    if options.cmm != "ideal-pz":
+        return "synthetic OCT scans localized by the pipeline"
+    from sim.devices import IdealPZ
+    from sim.studies.simulate import SimulateOptions, load_scene
+
+    device = load_scene(SimulateOptions(options.scene, unmodeled=options.unmodeled, cmm=options.cmm))[1].device
+    assert isinstance(device, IdealPZ)  # load_scene gives the ideal-pz kind for cmm ideal-pz
+    sigma_p, sigma_z = device.sigma_p, device.sigma_z
+    source = ("the OCT's precision figures, thesis 7.1.1" if math.isclose(sigma_p, 15e-6) and
+              math.isclose(sigma_z, math.radians(0.035)) else "this world's, not the thesis' 15 um, 0.035 deg")
+    return (f"ideal PZ device with {sigma_p * 1e6:.3g} um, {math.degrees(sigma_z):.3g} deg noise ({source}) as "
+            "Gaussian noise: a sweep costs calibrations, not renders")
 
 
 def _crossover(medians: list[tuple[int, float]]) -> int | None:
@@ -622,13 +642,15 @@ FIGURES = {
 
 def sweep_markdown(summary: dict, figures: dict[str, str]) -> str:
     """The sweep report in Markdown (thesis Figures 7.7-7.9 / 7.14-7.16 as distributions)."""
+    from sim.studies.report import edited_scene_note
+
     o = summary["options"]
     lines = [f"# Design sweep: {o['scene']}, {o['calibration']} calibration",
              "",
              f"{o['seeds']} seeds; designs {', '.join(o['designs'])}; N = {', '.join(map(str, o['ns']))}; "
              f"unmodeled errors {o['unmodeled']}; {summary['device_note']}. Lines are medians over seeds, bands "
              "the interquartile range. The thesis shows one run per point; here every seed is its own world.",
-             "", "## Weighted error e_w = e_p + w e_z (Figures 7.7 / 7.14)", "",
+             "", *edited_scene_note(summary), "## Weighted error e_w = e_p + w e_z (Figures 7.7 / 7.14)", "",
              f"![weighted]({figures['weighted']})", "",
              "## Validation position and direction error (Figures 7.8, 7.9 / 7.15, 7.16)", "",
              f"![position]({figures['position']})", "", f"![direction]({figures['direction']})", "",
