@@ -454,6 +454,19 @@ def initial_parameters(model: CalibrationModel, nominal_poses: ToolPoses | None 
     return np.concatenate([beta_kin, ct_from_transform(reg.T_cmm_base, model.robot.measurement.euler)])
 
 
+def _check_free_in_set(layout: ParameterLayout, options: CalibrationOptions) -> None:
+    """Raise if ``free`` names a parameter that ``params`` holds (it was dropped silently: free a2,
+    C2 with ct+dh left C2 fixed, the CSV audit)."""
+    layout.indices(options.free)  # validates names
+    held = set(layout.parameter_set_fixed(options.params)) if options.params else set()
+    outside = [n for n in options.free or () if n in held]
+    if outside:
+        wider = "ct+dh" if all(layout.kinds[layout.index[n]] != "compliance" for n in outside) else "ct+dh+c"
+        raise ParameterError(f"free: {', '.join(outside)} not in the parameter set {options.params!r}, which holds "
+                             f"{'them' if len(outside) > 1 else 'it'} at nominal: use params {wider!r} (--params), "
+                             "or do not free it")
+
+
 def select_fixed(
     model: CalibrationModel, beta0: np.ndarray, options: CalibrationOptions
 ) -> tuple[tuple[str, ...], IdentifiabilityReport | None]:
@@ -461,7 +474,7 @@ def select_fixed(
     layout = model.layout
     fixed = list(layout.parameter_set_fixed(options.params) if options.params else ())
     if options.free is not None:
-        layout.indices(options.free)  # validates names
+        _check_free_in_set(layout, options)
         fixed += [n for n in layout.names if n not in options.free and n not in fixed]
     report = None
     if isinstance(options.fix, tuple):
@@ -905,6 +918,8 @@ def calibrate(
     validation_unit = None if validation is None else spread_warning(robot, validation)
     warnings += [u for u in (spread_warning(robot, data, nominal_poses), validation_unit) if u]
     # Checked before the automatic fixes too: they resolve dependencies, not missing data.
+    if options.free is not None:
+        _check_free_in_set(layout, options)
     pre_fixed = set(layout.parameter_set_fixed(options.params) if options.params else ())
     if isinstance(options.fix, tuple):
         pre_fixed |= set(options.fix)

@@ -129,7 +129,9 @@ class JacobianRows:
     def of(cls, J: np.ndarray, block: int) -> JacobianRows:
         """The rows of J held whole, shape (N * block, n)."""
         N, n = J.shape[0] // block, J.shape[1]
-        return cls(N, block, n, lambda poses: J.reshape(N, block, n)[poses].reshape(-1, n), J)
+        by_pose = J.reshape(N, block, n)
+        # (the rows' count, not -1: with no free columns there are none to infer it from)
+        return cls(N, block, n, lambda poses: (b := by_pose[poses]).reshape(b.shape[0] * block, n), J)
 
     @property
     def m(self) -> int:

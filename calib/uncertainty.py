@@ -184,7 +184,7 @@ def _cluster_batches(
         for k in range(0, members.shape[0], per):
             poses = members[k : k + per]
             rows = (poses[..., None] * block + np.arange(block)).reshape(-1, size)
-            Jc = jac.rows(poses.ravel()).reshape(-1, size, n)
+            Jc = jac.rows(poses.ravel()).reshape(poses.shape[0], size, n)
             yield rows, Jc if sw is None else sw[rows // block][..., None] * Jc
 
 
@@ -624,7 +624,7 @@ def diagnose(
     leverage = np.empty(jac.m)
 
     def leverages_of(rows: np.ndarray, Jc: np.ndarray) -> None:
-        leverage[rows.ravel()] = row_leverages(Jc.reshape(-1, jac.n_columns), normal.inverse)
+        leverage[rows.ravel()] = row_leverages(Jc.reshape(rows.size, jac.n_columns), normal.inverse)
 
     cov = sandwich_covariance(r, jac, groups, block, weights, inverse=bread, visit=leverages_of)
     # Unbounded variance: inf (JSON null); also for what the covariance's rule (3.43) finds.

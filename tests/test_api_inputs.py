@@ -234,3 +234,27 @@ def test_tool_poses_refuses_arguments_that_do_not_fit_the_robot(bench, change, e
     if "q" in change:
         with pytest.raises(error, match=message):
             flange_transforms(robot, args["beta_kin"], args["q"])
+
+
+def test_a_freed_name_the_parameter_set_holds_is_refused(bench):
+    """free a2, C2 with params ct+dh returned free = [a2]: C2 held at nominal without a word (the CSV
+    audit of 2026-12-24)."""
+    robot, data = bench
+    with pytest.raises(ParameterError, match=r"^free: C2 not in the parameter set 'ct\+dh', which holds it at "
+                                             r"nominal: use params 'ct\+dh\+c'"):
+        calibrate(robot, data, CalibrationOptions(free=("a2", "C2"), params="ct+dh"))
+    with pytest.raises(ParameterError, match=r"^free: a2, d3 not in the parameter set 'ct'.*params 'ct\+dh'"):
+        calibrate(robot, data, CalibrationOptions(free=("a2", "d3"), params="ct"))
+
+
+def test_nothing_left_free_is_a_result_not_a_crash(bench):
+    """The generic scheme with every parameter held was an internal error in the statistics (a
+    reshape of J's zero columns: exit 1, the CSV audit)."""
+    from calib.parameters import CT_NAMES
+    from calib.solvers import Status
+
+    robot, data = bench
+    res = calibrate(robot, data, CalibrationOptions(scheme="generic", params="ct", fix=CT_NAMES, bootstrap=3, cv=3))
+    assert res.free == () and res.std == {} and res.std_sandwich == {}
+    assert res.code in (Status.NO_FREE_PARAMETERS, Status.LOCAL_MINIMUM_SUSPECTED)
+    assert res.status.endswith("(6 dof)") or "no free parameters" in res.status

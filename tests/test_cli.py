@@ -622,3 +622,12 @@ def test_the_library_refuses_an_implausible_ct_guess_too():
         CalibrationOptions(scheme="generic", ct_guess=np.array([0, 0, 0, 1e300, 0, 0.0]))
     with pytest.raises(ParameterError, match="6 finite numbers"):
         CalibrationOptions(scheme="generic", ct_guess=np.array([0, 0, np.nan, 0, 0, 0.0]))
+
+
+def test_free_links_outside_the_parameter_set(problem, tmp_path, capsys):
+    """--free-links 2 --params ct freed nothing and failed deep in the library; --free a2 --params ct
+    was an internal error (exit 1, the CSV audit of 2026-12-24)."""
+    code, _, err, _ = _calibrate(problem, tmp_path, capsys, "--free-links", "2", "--params", "ct")
+    assert code == 2 and err == ["fkcal: error: --free-links: --params ct holds every parameter of links 2 at nominal"]
+    code, _, err, _ = _calibrate(problem, tmp_path, capsys, "--free", "a2", "--params", "ct")
+    assert code == 2 and len(err) == 1 and "free: a2 not in the parameter set 'ct'" in err[0]

@@ -147,7 +147,12 @@ def free_option(args: argparse.Namespace, robot) -> tuple[str, ...] | None:
         if bad:
             raise UsageError(f"--free-links: link {bad[0]} does not exist; this robot has links 1..{robot.n_joints}")
         layout = ParameterLayout.for_robot(robot)
-        return tuple(n for n, j in zip(layout.names, layout.joint_of, strict=True) if j in links)
+        held = set(layout.parameter_set_fixed(args.params)) if getattr(args, "params", None) else set()
+        names = tuple(n for n, j in zip(layout.names, layout.joint_of, strict=True) if j in links and n not in held)
+        if not names:
+            raise UsageError(f"--free-links: --params {args.params} holds every parameter of links "
+                             f"{','.join(map(str, sorted(links)))} at nominal")
+        return names
     return None
 
 
