@@ -14,7 +14,8 @@ rotation. Tools the data never uses keep the model's values.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -50,6 +51,8 @@ class Validation:
         refitted_tools: Names of the tools re-fitted.
         tool_shift_m: Per re-fitted tool, |change of the tool point| [m].
         tool_rotation_rad: Per re-fitted tool, angle of the rotation change [rad].
+        tool_shift_std_m: Per re-fitted tool, the largest standard error of its offset
+            (x, y, z in the flange frame) [m].
         errors_m: Position error per pose, shape (N,) [m].
         n_equations: Independent equations of the data, N r (Table 5.3).
         n_refitted: Parameters re-fitted to them (6 of CT, and the tools').
@@ -68,6 +71,7 @@ class Validation:
     n_equations: int = 0
     n_refitted: int = 6
     warnings: tuple[str, ...] = ()
+    tool_shift_std_m: dict[str, float] = field(default_factory=dict)
 
     def to_json(self, robot: Robot, model: str = "", data: str = "") -> dict:
         """The ``fkcal.validation/1`` payload (``"format"`` is stamped by calib.io)."""
@@ -88,6 +92,7 @@ class Validation:
                     "rpy": [float(v) for v in rpy_of(t.T_flange_tool[:3, :3])],
                     "refitted": t.name in self.refitted_tools,
                     "shift_m": self.tool_shift_m.get(t.name, 0.0),
+                    "shift_std_m": self.tool_shift_std_m.get(t.name) if t.name in self.refitted_tools else None,
                     "rotation_rad": self.tool_rotation_rad.get(t.name, 0.0),
                 }
                 for t in self.tools
@@ -124,6 +129,9 @@ def _tool_increment(kind: str) -> int:
 # with one tool), 3e-3 for a nearly all-parallel (SCARA-like) calibrated robot, 0.86-0.99
 # for generic 6-7 joint arms.
 TOOL_REFIT_NULL = 1e-6
+WEAK_TOOL_SIGMAS = 10.0
+"""A re-fitted tool offset with a standard error above this many sigma_p is weakly seen (a
+warning); a determined one is near sigma_p / sqrt(N)."""
 REFIT_SOLVER = SolverOptions(eps_f=1e-12, eps_g=0.0, eps_beta=1e-12, max_iterations=100)
 
 
@@ -136,17 +144,37 @@ def _central_jacobian(fun, x: np.ndarray, h: float) -> np.ndarray:
     return J
 
 
-def _undetermined_tools(fun, x: np.ndarray, names: tuple[str, ...], n_per: int) -> list[str]:
-    """Tools whose re-fitted parameters lie in the null space of the re-fit at ``x``."""
+# A column of the central-difference Jacobian this far below the largest is rounding, not a
+# derivative: a tool offset the registration absorbs exactly (along parallel axes) comes out at
+# ~eps |p| / h relative to CT's columns, 1e-11 (3e-6 against 3.5e5 on a SCARA-like arm, which the
+# old cut of 1e-12 scaled up to a unit column that looked determined: the export audit of
+# 2026-12-24, a tool "moved" 369 m). A tool seen through a real lever is above 1e-6.
+ZERO_COLUMN = 1e-8
+
+
+def _tool_refit_check(
+    fun, x: np.ndarray, names: tuple[str, ...], n_per: int, dof: int
+) -> tuple[list[str], dict[str, float]]:
+    """The tools whose re-fitted parameters lie in the null space of the re-fit at ``x``, and each
+    tool's largest standard error of its offset [m] (s^2 (J^T J)^-1, s^2 = r^T r / dof)."""
     # Central differences (h = 1e-5 m and rad: truncation ~h^2, far above rounding); the SVD
     # of J's R factor has J's singular values and vectors, without an (m, n) U.
     R = r_factor(_central_jacobian(fun, x, 1e-5))
     norms = np.linalg.norm(R, axis=0)
-    zero = norms <= 1e-12 * max(norms.max(initial=0.0), np.finfo(float).tiny)
-    _, S, Vt = np.linalg.svd(R / np.where(zero, 1.0, norms), full_matrices=False)
+    zero = norms <= ZERO_COLUMN * max(norms.max(initial=0.0), np.finfo(float).tiny)
+    scaled = R / np.where(zero, 1.0, norms)
+    scaled[:, zero] = 0.0
+    _, S, Vt = np.linalg.svd(scaled, full_matrices=False)
     null = (S < TOOL_REFIT_NULL * S[0]) if S.size else np.zeros(0, bool)
     share = (Vt[null] ** 2).sum(axis=0) + zero  # a parameter's squared share in the null space
-    return [n for k, n in enumerate(names) if (share[k * n_per : (k + 1) * n_per] > 1e-3).any()]
+    undetermined = [n for k, n in enumerate(names) if (share[k * n_per : (k + 1) * n_per] > 1e-3).any()]
+    r = fun(x)
+    s2 = float(r @ r) / max(dof, 1)
+    Vr, Sr = Vt[~null].T, S[~null]
+    var = s2 * ((Vr / Sr) ** 2).sum(axis=1) / np.where(zero, 1.0, norms) ** 2
+    std = {n: math.inf if n in undetermined else float(np.sqrt(var[k * n_per : k * n_per + 3].max()))
+           for k, n in enumerate(names)}
+    return undetermined, std
 
 
 def _apply(T: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -204,6 +232,7 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
     shifts: dict[str, float] = {}
     rotations: dict[str, float] = {}
     used: tuple[str, ...] = ()
+    shift_std: dict[str, float] = {}
     if refit == "ct+tools":
         used = tuple(tools[k].name for k in used_idx)
 
@@ -220,7 +249,7 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
             return CalibrationModel.fd_jacobian(residual, x, np.arange(x.size))  # J = -dr/dx, one array
 
         sol = solve(residual, residual_jacobian, np.zeros(n_per * len(used_idx)), REFIT_SOLVER)
-        undetermined = _undetermined_tools(residual, sol.x, used, n_per)
+        undetermined, shift_std = _tool_refit_check(residual, sol.x, used, n_per, n_eq - n_fit)
         if undetermined:
             raise DataError(
                 f"{data.source}: --refit ct+tools: these data cannot tell tool {', '.join(undetermined)} from the "
@@ -232,11 +261,19 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
             a, b = tools[k].T_flange_tool, robot.tools[k].T_flange_tool
             shifts[tools[k].name] = float(np.linalg.norm(b[:3, 3] - a[:3, 3]))
             rotations[tools[k].name] = rotation_angle(a[:3, :3].T @ b[:3, :3])
+        weak = [n for n in used if shift_std[n] > WEAK_TOOL_SIGMAS * robot.measurement.sigma_p]
+        if weak:
+            warnings.append(
+                f"{data.source}: --refit ct+tools: these data see the offset of tool {', '.join(weak)} only weakly "
+                f"(standard error {', '.join(f'{shift_std[n] * 1e3:.3g} mm' for n in weak)}, more than "
+                f"{WEAK_TOOL_SIGMAS:g} times the device's sigma_p: nearly parallel axes let CT absorb it): its shift "
+                "is not a measurement of the tool; use --refit ct, or measure with more joints moving"
+            )
         tools = robot.tools
     pred, _ = _predict(robot, beta_kin, data)
     errors = np.linalg.norm(data.p - pred.p, axis=1)
     return Validation(refit, residual_metrics(pred, data), pred.T_cmm_base, tools, used, shifts, rotations, errors,
-                      n_eq, n_fit, tuple(warnings))
+                      n_eq, n_fit, tuple(warnings), shift_std if refit == "ct+tools" else {})
 
 
 def _torque_warning(robot: Robot, data: Measurements) -> str | None:

@@ -192,3 +192,73 @@ def load_robot_text(text):
     from calib.robot import robot_from_dict
 
     return robot_from_dict(tomllib.loads(text))
+
+
+SCARA_TEXT = """
+name = "scara-like"
+[measurement]
+kind = "PZ"
+sigma_p = 2e-5
+sigma_z = 6.1e-4
+euler = "ZYX"
+[[joint]]
+kind = "revolute"
+d = 0.4
+theta = 0.0
+a = 0.35
+alpha = {alpha}
+limits = [-2.5, 2.5]
+[[joint]]
+kind = "revolute"
+d = 0.0
+theta = 0.0
+a = 0.3
+alpha = 0.0
+limits = [-2.5, 2.5]
+[[joint]]
+kind = "prismatic"
+d = 0.0
+theta = 0.0
+a = 0.0
+alpha = 0.0
+limits = [-0.2, 0.0]
+[[joint]]
+kind = "revolute"
+d = 0.0
+theta = 0.0
+a = 0.0
+alpha = 0.0
+limits = [-3.0, 3.0]
+[[tool]]
+name = "tcp"
+xyz = [0.01, 0.02, 0.1]
+rpy = [0.0, 0.0, 0.0]
+"""
+
+
+@pytest.mark.parametrize("alpha, exact", [(0.0, True), (3e-4, False)])
+def test_a_tool_offset_along_parallel_axes_is_not_re_fitted_as_a_measurement(tmp_path, capsys, alpha, exact):
+    """SCARA-like: axes 1, 2 and 4 parallel, so the tool's offset along them is CT's z. Its
+    central-difference column was rounding (1e-11 of CT's), scaled up to a unit column that looked
+    determined: "moved 369,385 mm" with exit 0; at a calibrated model 0.02 deg from parallel, a
+    believable 1.3 mm (the export audit of 2026-12-24)."""
+    robot = load_robot_text(SCARA_TEXT.format(alpha=alpha))
+    layout = ParameterLayout.for_robot(robot)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("ZYX", [0.5, 0.2, -0.3]).as_matrix()
+    T[:3, 3] = [0.8, -0.4, 0.3]
+    data = second_setup(robot, layout.nominal(robot)[layout.kinematic], T, seed=7, kind="PZ")
+    (tmp_path / "r.toml").write_text(robot_to_toml(robot))
+    (tmp_path / "d.csv").write_text(measurements_to_csv(data, robot))
+    code = main(["validate", "--model", str(tmp_path / "r.toml"), "--data", str(tmp_path / "d.csv"),
+                 "--refit", "ct+tools", "--out", str(tmp_path / "v.json")])
+    err = capsys.readouterr().err
+    if exact:
+        assert code == 2 and "cannot tell tool tcp from the device transform" in err, err
+        return
+    assert code == 0, err
+    v = json.loads((tmp_path / "v.json").read_text())
+    tool = v["tools"][0]
+    assert tool["shift_std_m"] > 10 * robot.measurement.sigma_p  # the truth moved nothing: a weak re-fit
+    assert tool["shift_m"] < 4 * tool["shift_std_m"]
+    assert any("see the offset of tool tcp only weakly" in w for w in v["warnings"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import sys
 
@@ -68,7 +69,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"re-registered T_cmm_base: translation {', '.join(f'{x:.6f}' for x in ct[:3])} m, "
           f"rotation ({robot.measurement.euler}) {', '.join(f'{np.rad2deg(x):.4f}' for x in ct[3:])} deg", file=out)
     for name in v.refitted_tools:
-        print(f"tool {name}: moved {v.tool_shift_m[name] * 1e3:.4f} mm, turned "
+        std = v.tool_shift_std_m.get(name, math.nan)
+        print(f"tool {name}: moved {v.tool_shift_m[name] * 1e3:.4f} mm (offset standard error {std * 1e3:.2g} mm), "
+              "turned "
               f"{np.rad2deg(v.tool_rotation_rad[name]):.4f} deg from the model's", file=out)
     if args.out:
         write_output_json(args.out, VALIDATION_FORMAT, v.to_json(robot, str(args.model), str(args.data)), out)
