@@ -9,6 +9,7 @@ a design (``--prior``) or a validation can start from it.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
@@ -60,11 +61,32 @@ def _exported_robot(robot: Robot, prior: Prior) -> Robot:
     out = calibrated_robot(robot, prior)
     for i, j in enumerate(out.joints, start=1):
         if j.compliance and j.C < 0:
+            sigmas = _sigmas_below_zero(prior, f"C{i}", j.C)
+            if sigmas > NEGATIVE_C_SIGMAS:  # not noise: the torques' sign (calib.identify's warning)
+                raise PriorError(
+                    f"{prior.source}: C{i} = {j.C:.3g} rad/(N m) is negative by {sigmas:.3g} sigma, and a robot model "
+                    "holds C >= 0 (5.17): not noise about a stiff joint but torques of the opposite sign to fkcal's "
+                    "(tau = -qfrc_bias, the torque the joint holds against the load); negate the tau columns and "
+                    "recalibrate"
+                )
             raise PriorError(
                 f"{prior.source}: C{i} = {j.C:.3g} rad/(N m) is negative (noise about a stiff joint), and a robot "
                 f"model holds C >= 0 (5.17); recalibrate with joint {i} compliance = false (or C{i} among --fix)"
             )
     return out
+
+
+NEGATIVE_C_SIGMAS = 5.0
+"""A compliance more than this many sigma below zero is not noise about a stiff joint."""
+
+
+def _sigmas_below_zero(prior: Prior, name: str, value: float) -> float:
+    """-value / sigma of a free parameter of the prior (0 without a finite sigma)."""
+    if name not in prior.free or not prior.has_covariance:
+        return 0.0
+    k = prior.free.index(name)
+    var = float(prior.covariance[k, k])
+    return -value / math.sqrt(var) if math.isfinite(var) and var > 0 else 0.0
 
 
 # How each line of :func:`provenance` (and the URDF's compliance comment) begins: a template that an

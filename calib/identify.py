@@ -633,6 +633,30 @@ def _far_from_nominal(layout: ParameterLayout, beta: np.ndarray, nominal: np.nda
             "file, or start from a better one")
 
 
+NEGATIVE_C_SIGMAS = 5.0
+"""A compliance estimate more than this many sigma below zero is a warning (calib.export refuses it)."""
+
+
+def _negative_compliance(
+    layout: ParameterLayout, beta: np.ndarray, std: dict[str, float], free: tuple[str, ...]
+) -> str:
+    """A warning for compliances far below zero: a joint does not stiffen under load, the torques'
+    sign is the other convention's (the CSV audit: tau negated gave C2 = -2.0e-5, 2237 sigma, exit 0,
+    and the export then advised dropping a real 8 mrad deflection), or ""."""
+    bad = []
+    for name in free:
+        if layout.kinds[layout.index[name]] == "compliance":
+            value, s = float(beta[layout.index[name]]), std.get(name, math.inf)
+            if math.isfinite(s) and s > 0 and value < -NEGATIVE_C_SIGMAS * s:
+                bad.append(f"{name} = {value:.3g} rad/(N m) ({-value / s:.3g} sigma)")
+    if not bad:
+        return ""
+    return (f"negative compliance far beyond its noise: {', '.join(bad)}; a joint does not stiffen under load, so "
+            "the torques probably have the opposite sign to fkcal's (tau = -qfrc_bias: the torque the joint holds "
+            "against gravity and the payload, C > 0 for a joint that yields, 5.17; a controller's motor torque or "
+            "a gravity torque has the other sign): negate the tau columns and recalibrate")
+
+
 CHI2_REASON = "the final cost is implausible for the stated noise"
 
 
@@ -1075,6 +1099,8 @@ def calibrate(
     warnings += [t.warning() for t in tilts if t.significant]
     if far := _far_from_nominal(layout, beta, layout.nominal(robot), free):
         warnings.append(far)
+    if negative := _negative_compliance(layout, beta, unc.std, free):
+        warnings.append(negative)
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free, options.loss)
     exempted = False  # a rejected chi-square test put down to flagged blunders (said once)
     if suspected and diag.outliers and options.loss == "linear" and reason.startswith(CHI2_REASON):
