@@ -161,3 +161,19 @@ def test_a_shaft_wider_towards_the_tip_is_flagged_too():
     assert bend.taper_m < -25e-6 and bend.taper_sigmas < -5
     options = LocalizationOptions()
     assert bend.exceeds(options.max_shaft_bend_rad, options.max_shaft_taper_m, options.bend_sigmas)
+
+
+def test_a_missing_tip_mesh_is_named(tmp_path, monkeypatch):
+    """simulate iriss --cmm oct --cartridge exchanged on a scene copy without ia_tip_exchanged.stl was an
+    internal AttributeError (trimesh read the missing path as mesh data; the bench audit of 2026-12-24)."""
+    import shutil
+
+    from scenes import SCENES_ENV, scenes_dir
+    from sim.devices.oct_tool import ToolGeometryError, load_tip
+
+    shutil.copytree(scenes_dir() / "iriss", tmp_path / "iriss")
+    (tmp_path / "iriss" / "assets" / "ia_tip_exchanged.stl").unlink()
+    monkeypatch.setenv(SCENES_ENV, str(tmp_path))
+    assert len(load_tip("ia_tip").vertices) > 0  # the copy's own
+    with pytest.raises(ToolGeometryError, match=r"iriss/assets/ia_tip_exchanged\.stl: no such file"):
+        load_tip("ia_tip_exchanged")

@@ -288,11 +288,21 @@ def write_meshes(directory: Path = ASSETS_DIR) -> list[Path]:
     return paths
 
 
-def load_tip(name: str = "ia_tip", directory: Path = ASSETS_DIR) -> trimesh.Trimesh:
-    """Load a committed tip mesh (tool frame, metres)."""
+def load_tip(name: str = "ia_tip", directory: Path | None = None) -> trimesh.Trimesh:
+    """Load a committed tip mesh (tool frame, metres) from ``directory`` (default: the IRISS
+    scene's assets, an edited ``--scenes`` copy's when one is read).
+
+    Raises:
+        ToolGeometryError: an unknown tip, or its mesh file missing (trimesh took the missing
+            path for mesh data: an internal AttributeError, the bench audit of 2026-12-24).
+    """
     if name not in TIPS:
         raise ToolGeometryError(f"unknown I/A tip {name!r}; known: {', '.join(TIPS)}")
-    return trimesh.load_mesh(directory / f"{name}.stl", file_type="stl")
+    path = (scene_dir("iriss") / "assets" if directory is None else Path(directory)) / f"{name}.stl"
+    if not path.is_file():
+        raise ToolGeometryError(f"{path}: no such file: the mesh of the {name} tip the OCT images "
+                                "(sim/devices/oct_tool.py writes it)")
+    return trimesh.load_mesh(path, file_type="stl")
 
 
 if __name__ == "__main__":
