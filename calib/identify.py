@@ -62,6 +62,7 @@ from calib.kinematics import ToolPoses, tool_poses
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
 from calib.parameters import PARAMETER_SETS, ParameterLayout, ct_from_transform
+from calib.polish import POLISH_STEPS, POLISH_TO_SIGMAS, SHORT_STEP_SIGMAS, line_search, short_step
 from calib.prior import Prior
 from calib.registration import Registration
 from calib.robot import MAX_ABS, MAX_ANGLE_RAD, Robot
@@ -80,22 +81,6 @@ VARIANCE_FACTOR_LOW = 0.5
 JACOBIANS = ("exact", "fd")
 LOCAL_MINIMUM_P = 1e-6
 """Upper-tail level of the chi-square test of the final cost S against N r - n dof."""
-SHORT_STEP_SIGMAS = 0.1
-"""A converged solve whose Gauss-Newton step from the estimate moves a parameter by more than
-this many of its own sigmas (over the identifiable directions) stopped short of the optimum:
-it is polished (``POLISH_STEPS``), and if it still is, ``Status.STOPPED_SHORT``
-(docs/uncertainty.md "Stopped short").
-
-At an optimum the step is zero up to rounding; the default tolerances end 1e-4-1e-3
-sigma from it (measured on the bench problem and the test suite's robots). A tolerance set
-loose (``--eps-f 1``: one step, "converged") left estimates 2.3 sigma off (the CSV audit).
-"""
-POLISH_STEPS = 5
-"""Gauss-Newton steps at most after a converged solve that stopped short (:func:`_polished`)."""
-POLISH_TO_SIGMAS = 0.01
-"""Once polishing, it goes on until no parameter moves by more than this many sigmas."""
-ROUNDING_VARIANCE_FACTOR = 1e-6
-"""Below this variance factor the residuals are rounding (exact data), and so is the step."""
 LOCAL_MINIMUM_FACTOR = 1e4
 """The variance factor s^2 = S / (N r - n) above which a rejected chi-square test is
 called a local minimum rather than model error.
@@ -637,6 +622,18 @@ NEGATIVE_C_SIGMAS = 5.0
 """A compliance estimate more than this many sigma below zero is a warning (calib.export refuses it)."""
 
 
+def _bootstrap_of_the_barely_seen(
+    std_bootstrap: dict[str, float], scaled_crb: dict[str, float]
+) -> tuple[dict[str, float], list[str]]:
+    """std_bootstrap with the barely seen parameters' (scaled CRB above the warning level) set to
+    inf (JSON null), and their names: a nearly dependent pair (d2, d3 of axes 0.2 mrad from
+    parallel, std 101 m) had std_bootstrap 9.3e-6 m, each replicate left where it started by LM's
+    damping (the CSV audit of 2026-12-24)."""
+    barely = [n for n, s in std_bootstrap.items()
+              if math.isfinite(s) and scaled_crb.get(n, math.inf) > SCALED_CRB_WARNING]
+    return {n: math.inf if n in barely else s for n, s in std_bootstrap.items()}, barely
+
+
 def _negative_compliance(
     layout: ParameterLayout, beta: np.ndarray, std: dict[str, float], free: tuple[str, ...]
 ) -> str:
@@ -714,78 +711,19 @@ def _local_minimum(
     return False, p, ""
 
 
-def _short_step(scale, free: tuple[str, ...]) -> tuple[str, float, np.ndarray, float]:
-    """The Gauss-Newton step from the estimate, the free parameter it moves most and by how many
-    of its sigmas, and the variance factor of those sigmas.
-
-    The step is over the directions the rank counts (:func:`calib.covariance.gauss_newton_step`,
-    from the R factor the statistics have anyway), except that a kinematic parameter of a
-    null-space group stays where the solve left it; each parameter with a finite sigma has
-    its move measured in that sigma (of the IRLS-weighted fit under a robust loss). ("", 0,
-    zeros, 1) when no parameter has a finite sigma or the residuals are rounding (exact data).
-
-    Args:
-        scale: :func:`calib.covariance.uncertainty` at the estimate, with its ``step``.
-        free: The free parameters, in J's column order.
-    """
-    step = np.zeros(len(free)) if scale.step is None else scale.step.copy()
-    factor = scale.variance_factor if scale.dof > 0 else 1.0
-    std = np.array([scale.std[n] for n in free])
-    known = np.flatnonzero(np.isfinite(std) & (std > 0))
-    if not known.size or not factor > ROUNDING_VARIANCE_FACTOR:
-        return "", 0.0, np.zeros(len(free)), 1.0
-    ratio = np.abs(step[known]) / std[known]
-    worst = int(np.argmax(ratio))
-    # A kinematic parameter of a null-space group stays (its CT partner takes the move: the nested
-    # scheme registers CT anew, and the generic one's step has it); computed without the group, the
-    # step ignored CT's coupling and crept (0.22, 0.075, ... 0.014 sigma in five steps).
-    held = [u for u in range(len(free)) if not free[u].startswith("ct_") and not math.isfinite(std[u])]
-    step[held] = 0.0
-    return free[known[worst]], float(ratio[worst]), step, factor
-
-
 def _polished(
-    model: CalibrationModel, solved: _Solved, free_idx: np.ndarray, step: np.ndarray, r: np.ndarray, scheme: str,
-    least: float,
+    model: CalibrationModel, solved: _Solved, free_idx: np.ndarray, step: np.ndarray, scheme: str, least: float,
 ) -> _Solved | None:
-    """The estimate moved by a Gauss-Newton step, halved until it lowers the cost by more than
-    ``least`` (docs/uncertainty.md, "Stopped short"); None if no step down to 1/64 of it does.
-
-    Levenberg-Marquardt's damping lambda diag(J^T J) all but stops it along a direction the
-    data see only weakly (scaled singular value ~1e-7: nearly parallel axes, d2 and d3 with
-    nothing fixed), and the error change (2.26) then meets its tolerance: the bench's
-    ``--fix none`` solve stopped 0.46 sigma from its optimum after 4 iterations (31 more
-    reach it with eps_f 1e-12; a restart does not, its damping starts over). The step is
-    :func:`_short_step`'s, on the cost with the final IRLS weights; there the full one raised
-    the cost (it is curved on the way), and half of it and two full ones reached the optimum
-    (0.46, 0.25, 0.057, then 0 sigma). The nested scheme registers CT again at the new
-    kinematic parameters.
-
-    Where the cost is far from quadratic along a weakly seen direction, the step overstates
-    the distance (an AR-607 pair 0.02 deg from parallel: "0.50 sigma" from an estimate that
-    eps_f = 1e-14 does not move): a decrease below ``least`` (the cost of a 0.01-sigma move)
-    then means the estimate is at its optimum.
-    """
-    w = np.repeat(solved.robust.weights, r.size // model.data.n_poses)
-    cost = float(np.sum(w * r * r))
-    weighted = model if solved.robust.pose_weights is None or scheme != "nested" else \
-        CalibrationModel(model.robot, model.data, solved.robust.pose_weights, check=False)
-    t = 1.0
-    while t >= 1.0 / 64:
-        beta = solved.beta.copy()
-        beta[free_idx] += t * step
-        if scheme == "nested":
-            beta[model.n_kin :] = ct_from_transform(weighted.register(beta[: model.n_kin]).T_cmm_base,
-                                                    model.robot.measurement.euler)
-        r_new = model.residual(beta)
-        cost_new = float(np.sum(w * r_new * r_new))
-        if cost_new < cost - least:
-            sol = solved.sol
-            log = IterationLog(cost_new, 0.0, float(t * np.linalg.norm(step)), sol.time_s, True)
-            return replace(solved, beta=beta, poses=None, sol=replace(
-                sol, cost=cost_new, iterations=sol.iterations + 1, history=(*sol.history, log)))
-        t /= 2.0
-    return None
+    """The estimate moved by :func:`calib.polish.line_search` (one history entry), or None."""
+    moved = line_search(model, solved.beta, free_idx, step, solved.robust.weights, solved.robust.pose_weights,
+                        scheme, least)
+    if moved is None:
+        return None
+    beta, cost, t = moved
+    sol = solved.sol
+    log = IterationLog(cost, 0.0, float(t * np.linalg.norm(step)), sol.time_s, True)
+    return replace(solved, beta=beta, poses=None, sol=replace(sol, cost=cost, iterations=sol.iterations + 1,
+                                                              history=(*sol.history, log)))
 
 
 def _linear_deviation(J: np.ndarray, r: np.ndarray, cols: list[int], cand: int) -> tuple[float, float]:
@@ -1028,7 +966,7 @@ def calibrate(
     # One chain walk for the prediction, J and the parallel pairs' tilt test, unless J is
     # built a block of poses at a time (the twists of every pose at once are 3-4 times J).
     whole = len(model.chunks()) == 1
-    for polish in range(POLISH_STEPS + 1):  # a solve that stopped short is polished (_polished)
+    for polish in range(POLISH_STEPS + 1):  # a solve that stopped short is polished (calib.polish)
         beta, sol, robust = solved.beta, solved.sol, solved.robust
         poses = solved.poses if whole and solved.poses is not None else model.poses(beta[: model.n_kin],
                                                                                      twists=whole, frames=pairs)
@@ -1045,11 +983,11 @@ def calibrate(
             w = np.repeat(robust.weights, r_final.size // data.n_poses)
             R_w = sums.r_factor if sums.weighted_r_factor is None else sums.weighted_r_factor
             scale = uncertainty(R_w, free, float(np.sum(w * r_final**2)), n_eq, sums.gradient)
-        weakest, short, step, factor = _short_step(scale, free)
+        weakest, short, step, factor = short_step(scale, free)
         limit = SHORT_STEP_SIGMAS if polish == 0 else POLISH_TO_SIGMAS
         if short <= limit or not sol.code.converged or sol.code is Status.NO_FREE_PARAMETERS or polish == POLISH_STEPS:
             break
-        polished = _polished(model, solved, free_idx, step, r_final, options.scheme, POLISH_TO_SIGMAS**2 * factor)
+        polished = _polished(model, solved, free_idx, step, options.scheme, POLISH_TO_SIGMAS**2 * factor)
         if polished is None:  # no step lowers the cost by a 0.01-sigma move's: the quadratic model overstated it
             short = 0.0
             break
@@ -1093,6 +1031,14 @@ def calibrate(
                     jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable, sums=sums)
     warnings += diag.warnings
     std_sandwich, std_bootstrap = diag.std_sandwich, diag.std_bootstrap
+    if std_bootstrap is not None:
+        std_bootstrap, barely = _bootstrap_of_the_barely_seen(std_bootstrap, unc.scaled_crb)
+        if barely:
+            warnings.append(
+                f"std_bootstrap of {', '.join(barely)} is null: the data see them barely (scaled CRB above "
+                f"{SCALED_CRB_WARNING:g}), and replicates re-solved from the estimate do not move along that "
+                "direction, so their scatter understates the estimate's; std is the covariance's"
+            )
     if held_unc is not None:  # as std: the held parameters' prior uncertainty added
         std_sandwich = held_unc.std_with(free, std_sandwich)
         std_bootstrap = None if std_bootstrap is None else held_unc.std_with(free, std_bootstrap)

@@ -326,12 +326,19 @@ def refit(spec: Refit, data: Measurements, beta_start: np.ndarray) -> np.ndarray
     if not rs.solve.converged:
         raise CalibError(f"re-solve did not converge: {rs.solve.status}")
     if spec.scheme == "generic":
-        return _put(base, idx, rs.solve.x)
-    beta = beta_start.copy()
-    beta[:n_kin] = _put(base, idx, rs.solve.x)
-    reg = CalibrationModel(spec.robot, data, rs.pose_weights).register(beta[:n_kin])
-    beta[n_kin:] = ct_from_transform(reg.T_cmm_base, spec.robot.measurement.euler)
-    return beta
+        beta = _put(base, idx, rs.solve.x)
+    else:
+        beta = beta_start.copy()
+        beta[:n_kin] = _put(base, idx, rs.solve.x)
+        reg = CalibrationModel(spec.robot, data, rs.pose_weights).register(beta[:n_kin])
+        beta[n_kin:] = ct_from_transform(reg.T_cmm_base, spec.robot.measurement.euler)
+    # Where the solver stopped short (a weakly seen direction), as calibrate does: else every replicate
+    # stays where the estimate is along it (std_bootstrap 9.3e-6 m against a std of 101 m).
+    from calib.polish import polish
+
+    model = CalibrationModel(spec.robot, data)
+    return polish(model, beta, tuple(model.layout.names[i] for i in free_idx), free_idx, rs.weights,
+                  rs.pose_weights, spec.scheme, spec.loss)
 
 
 def scheme_callables(spec: Refit, data: Measurements, base: np.ndarray, idx: np.ndarray, weights=None):

@@ -42,16 +42,31 @@ def test_gauss_newton_step_is_the_least_squares_step_over_the_rank():
     assert step[0] == pytest.approx(step[5], rel=1e-9)
 
 
-def test_a_weakly_seen_direction_is_solved_to_its_optimum(bench):
+def test_a_barely_seen_direction_is_left_where_the_solver_left_it(bench, monkeypatch):
+    """With nothing fixed the bench's d2, d3 (and theta2, theta3) are barely seen (scaled CRB 7.6e11,
+    5e6: a warning says their estimates are unreliable); the solve stops 0.46 of their sigma from the
+    least-squares optimum along that direction. Polishing there walked a robot's d2 and d3 7 m along
+    it (sigma 101 m), which made a2's sigma 15 times larger: what the data barely see is not chased."""
     robot, data, _ = bench
     default = calibrate(robot, data, CalibrationOptions(fix="none"))
-    tight = calibrate(robot, data, CalibrationOptions(fix="none", solver=SolverOptions(eps_f=1e-13)))
-    assert default.converged and tight.converged, (default.status, tight.status)
-    assert _sigmas_apart(default, tight, default.free) < 0.02  # 0.46 (d3) before
-    # The null-space group's kinematic members stay where the solve left them (at nominal).
+    monkeypatch.setattr(calib.identify, "POLISH_STEPS", 0)
+    plain = calibrate(robot, data, CalibrationOptions(fix="none"))
+    assert default.converged and default.params == plain.params and default.std == plain.std
+    assert any(w.startswith("ill-conditioned") and "d2" in w and "d3" in w for w in default.warnings)
+    # The null-space group's kinematic members stay at nominal.
     for name in ("d1", "theta1"):
         assert math.isinf(default.std[name])
         assert default.params[name] == pytest.approx(default.nominal[default.names.index(name)], abs=1e-12)
+
+
+def test_their_bootstrap_is_not_a_replicate_scatter_of_zero(bench):
+    """std_bootstrap of the barely seen pair was 9.3e-6 m beside a std of 101 m (the CSV audit): the
+    replicates, re-solved from the estimate, never moved along the pair's direction."""
+    robot, data, _ = bench
+    res = calibrate(robot, data, CalibrationOptions(fix="none", bootstrap=5))
+    assert math.isinf(res.std_bootstrap["d2"]) and math.isinf(res.std_bootstrap["d3"])
+    assert math.isfinite(res.std_bootstrap["a1"]) and 0.2 < res.std_bootstrap["a1"] / res.std["a1"] < 5
+    assert any(w.startswith("std_bootstrap of d2") for w in res.warnings)
 
 
 def test_a_loose_tolerance_is_polished_or_said(bench, monkeypatch):

@@ -1,0 +1,163 @@
+"""Gauss-Newton polish of an estimate its solver stopped short of (docs/uncertainty.md, "Stopped short").
+
+A stopping rule says the solver stopped moving, not that it reached the optimum:
+Levenberg-Marquardt's damping ``lambda diag(J^T J)`` all but stops it along a direction the
+data see only weakly (scaled singular value ~1e-7: nearly parallel axes, d2 and d3 with
+nothing fixed), and the error change (2.26) then meets its tolerance. The Gauss-Newton step
+``(J^T J)^+ J^T r`` from the estimate, over the directions the rank counts, is zero at an
+optimum whatever ended the solve; measured in each parameter's sigma it says how far the
+estimate is from it, to first order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from calib.covariance import SCALED_CRB_WARNING, Uncertainty, uncertainty
+from calib.model import CalibrationModel
+from calib.parameters import ct_from_transform
+from calib.uncertainty import jacobian_sums
+
+SHORT_STEP_SIGMAS = 0.1
+"""A converged solve whose Gauss-Newton step from the estimate moves a parameter by more than
+this many of its own sigmas (over the identifiable directions) stopped short of the optimum:
+it is polished (``POLISH_STEPS``), and if it still is, ``Status.STOPPED_SHORT``.
+
+At an optimum the step is zero up to rounding; the default tolerances end 1e-4-1e-3
+sigma from it (measured on the bench problem and the test suite's robots). A tolerance set
+loose (``--eps-f 1``: one step, "converged") left estimates 2.3 sigma off (the CSV audit).
+"""
+POLISH_STEPS = 5
+"""Gauss-Newton steps at most after a converged solve that stopped short (:func:`line_search`)."""
+POLISH_TO_SIGMAS = 0.01
+"""Once polishing, it goes on until no parameter moves by more than this many sigmas."""
+ROUNDING_VARIANCE_FACTOR = 1e-6
+"""Below this variance factor the residuals are rounding (exact data), and so is the step."""
+
+
+def short_step(scale: Uncertainty, free: tuple[str, ...]) -> tuple[str, float, np.ndarray, float]:
+    """The Gauss-Newton step from the estimate, the free parameter it moves most and by how many
+    of its sigmas, and the variance factor of those sigmas.
+
+    The step is over the directions the rank counts (:func:`calib.covariance.gauss_newton_step`,
+    from the R factor the statistics have anyway), except that a kinematic parameter of a
+    null-space group, or one the data barely see (scaled CRB above
+    :data:`calib.covariance.SCALED_CRB_WARNING`, which calibrate warns about), stays where the
+    solve left it; each other parameter has its move measured in its sigma (of the
+    IRLS-weighted fit under a robust loss). ("", 0, zeros, 1) when no parameter is measured
+    or the residuals are rounding (exact data).
+
+    Args:
+        scale: :func:`calib.covariance.uncertainty` at the estimate, with its ``step``.
+        free: The free parameters, in J's column order.
+    """
+    step = np.zeros(len(free)) if scale.step is None else scale.step.copy()
+    factor = scale.variance_factor if scale.dof > 0 else 1.0
+    std = np.array([scale.std[n] for n in free], dtype=float)
+    # Only what the data see well is measured and moved: along a direction they see barely (scaled
+    # CRB above the warning level, which says so) the cost is flat to the noise, and polishing
+    # walked d2 and d3 of a pair 0.2 mrad from parallel 7 m along it (sigma 101 m) in five steps,
+    # each lowering the cost a little, which turned a2's sigma 15 times larger at the new point.
+    seen = np.array([scale.scaled_crb[n] <= SCALED_CRB_WARNING for n in free], dtype=bool)
+    trusted = np.isfinite(std) & (std > 0) & seen
+    known = np.flatnonzero(trusted)
+    if not known.size or not factor > ROUNDING_VARIANCE_FACTOR:
+        return "", 0.0, np.zeros(len(free)), 1.0
+    ratio = np.abs(step[known]) / std[known]
+    worst = int(np.argmax(ratio))
+    # A kinematic parameter of a null-space group, or one barely seen, stays (a CT partner takes the
+    # move: the nested scheme registers CT anew, and the generic one's step has it); computed without
+    # the group, the step ignored CT's coupling and crept (0.22, 0.075, ... 0.014 sigma in five steps).
+    held = [u for u in range(len(free)) if not free[u].startswith("ct_") and not trusted[u]]
+    step[held] = 0.0
+    return free[known[worst]], float(ratio[worst]), step, factor
+
+
+def line_search(
+    model: CalibrationModel, beta: np.ndarray, free_idx: np.ndarray, step: np.ndarray, weights: np.ndarray,
+    pose_weights: np.ndarray | None, scheme: str, least: float,
+) -> tuple[np.ndarray, float, float] | None:
+    """The estimate moved by the step, halved until it lowers the cost by more than ``least``.
+
+    The cost is the IRLS-weighted one with the final weights; the nested scheme registers CT
+    again at the new kinematic parameters (with the pose weights). On the bench's ``--fix
+    none`` solve the full first step raised the cost (it is curved on the way), and half of it
+    and two full ones reached the optimum (0.46, 0.25, 0.057, then 0 sigma). Where the cost is
+    far from quadratic along a weakly seen direction the step overstates the distance (an
+    AR-607 pair 0.02 deg from parallel: "0.50 sigma" from an estimate that eps_f = 1e-14 does
+    not move): a decrease below ``least`` (the cost of a 0.01-sigma move) means the estimate is
+    at its optimum.
+
+    Args:
+        model: The (unweighted) model of the data.
+        beta: The estimate, full vector, shape (n_all,).
+        free_idx: Indices of the free parameters, shape (n,).
+        step: :func:`short_step`'s step, shape (n,).
+        weights: Per-pose weights of the cost (ones for least squares), shape (N,).
+        pose_weights: The registration's pose weights (None for least squares).
+        scheme: "nested" or "generic".
+        least: The decrease a step must reach [whitened cost].
+
+    Returns:
+        (the new estimate, its cost, the fraction of the step taken), or None if no step down
+        to 1/64 of it lowers the cost by ``least``.
+    """
+    r = model.residual(beta)
+    w = np.repeat(weights, r.size // model.data.n_poses)
+    cost = float(np.sum(w * r * r))
+    weighted = model if pose_weights is None or scheme != "nested" else \
+        CalibrationModel(model.robot, model.data, pose_weights, check=False)
+    t = 1.0
+    while t >= 1.0 / 64:
+        new = beta.copy()
+        new[free_idx] += t * step
+        if scheme == "nested":
+            new[model.n_kin :] = ct_from_transform(weighted.register(new[: model.n_kin]).T_cmm_base,
+                                                   model.robot.measurement.euler)
+        r_new = model.residual(new)
+        cost_new = float(np.sum(w * r_new * r_new))
+        if cost_new < cost - least:
+            return new, cost_new, t
+        t /= 2.0
+    return None
+
+
+def polish(
+    model: CalibrationModel, beta: np.ndarray, free: tuple[str, ...], free_idx: np.ndarray, weights: np.ndarray,
+    pose_weights: np.ndarray | None, scheme: str, loss: str,
+) -> np.ndarray:
+    """The estimate polished by up to ``POLISH_STEPS`` steps (:func:`short_step`, :func:`line_search`)
+    if it stopped short of the optimum, for a re-solve (a bootstrap replicate, a fold) that has no
+    statistics pass of its own. A bootstrap of a nearly dependent pair (d2 and d3, sigma 101 m)
+    restarted every replicate from the estimate, where LM's damping held the pair: std_bootstrap
+    9.3e-6 m (the CSV audit of 2026-12-24).
+
+    Args:
+        model: The (unweighted) model of the data.
+        beta: The re-solve's estimate, full vector, shape (n_all,).
+        free: The free parameters' names, in free_idx's order.
+        free_idx: Their indices, shape (n,).
+        weights: Per-pose IRLS weights (ones for least squares), shape (N,).
+        pose_weights: The registration's pose weights (None for least squares).
+        scheme: "nested" or "generic".
+        loss: The robust loss.
+
+    Returns:
+        The polished estimate (``beta`` itself when it was at its optimum).
+    """
+    n_eq = model.data.n_poses * model.robot.measurement.effective_dimension
+    r_eff = model.robot.measurement.effective_dimension
+    for polish_step in range(POLISH_STEPS):
+        r, J = model.jacobian_rows(beta, free_idx)
+        sums = jacobian_sums(J, r, weights, loss, r_eff)
+        R = sums.r_factor if sums.weighted_r_factor is None else sums.weighted_r_factor
+        w = np.repeat(weights, r.size // model.data.n_poses)
+        _, short, step, factor = short_step(uncertainty(R, free, float(np.sum(w * r * r)), n_eq, sums.gradient),
+                                            free)
+        if short <= (SHORT_STEP_SIGMAS if polish_step == 0 else POLISH_TO_SIGMAS):
+            break
+        moved = line_search(model, beta, free_idx, step, weights, pose_weights, scheme, POLISH_TO_SIGMAS**2 * factor)
+        if moved is None:
+            break
+        beta = moved[0]
+    return beta
