@@ -134,3 +134,42 @@ def test_oct_scanner_settings_in_a_tracker_scene_are_refused():
     world = world_from_dict(data, robot, source="w.toml")
     with pytest.raises(WorldFileError, match=r"unmodeled\.thesis-like\.oct: OCT scanner imperfections apply"):
         world.with_preset("thesis-like")
+
+
+@pytest.mark.parametrize("scene, old, new, pattern", [
+    ("ar607", "xyz = [2.6789, 2.0020, -0.4973]", "xyz = [2678.9, 2002.0, -497.3]",
+     r"device\.xyz: \[2678\.9, 2002\.0, -497\.3\] is not plausible; expected -100 <= x <= 100 \[m\]"),
+    ("iriss", "euler_angles = [0.46059238960130355, -1.5538666330505517, -3.1278045524990383]",
+     "euler_angles = [26.39, -89.03, -179.21]", r"device\.euler_angles: .* is not plausible.*\[rad\]"),
+    ("ar607", "holder_com = [0.0, 0.0, 0.05]", "holder_com = [0.0, 0.0, 50.0]",
+     r"unmodeled\.thesis-like\.holder_com: \[0\.0, 0\.0, 50\.0\] is not plausible"),
+    ("ar607", "pos = [-0.275, 0.0, 0.0]", "pos = [-275.0, 0.0, 0.0]",
+     r"unmodeled\.thesis-like\.bending\[0\]\.pos: \[-275\.0, 0\.0, 0\.0\] is not plausible"),
+    ("iriss", "d3 = -0.00042", "d3 = -0.42", r"cartridge\.exchanged\.d3: -0\.42 is not plausible; expected -0\.1"),
+    ("ar607", "radius_m = [0.35, 0.62]", "radius_m = [350, 620]", r"radius_m = \[350\.0, 620\.0\] is not plausible"),
+])
+def test_a_unit_typo_in_the_world_is_named(tmp_path, scene, old, new, pattern):
+    """In mm or degrees these ran (a tracker 3.4 km away, a bending hinge 275 m out: 58 mm residuals) or
+    failed as "registration gave up", "outside the field of view", "inverse kinematics", naming no key
+    (the bench audit of 2026-12-24)."""
+    from sim.world.settings import ExperimentError
+
+    folder = scene_dir(scene)
+    text = (folder / "world.toml").read_text()
+    assert old in text
+    path = tmp_path / "world.toml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises((WorldFileError, ExperimentError), match=pattern):
+        load_world(path, load_robot(folder / "robot.toml"))
+
+
+def test_a_fine_prismatic_lead_is_plausible(tmp_path):
+    """A 0.5 mm-lead joint 3 (harmonic 12566 per m) was refused as implausible against a per-radian bound."""
+    folder = scene_dir("iriss")
+    text = (folder / "world.toml").read_text()
+    assert "6283.185307179586, 1.0]  # per" in text
+    from sim.world.world import world_from_dict
+
+    world = world_from_dict(tomllib.loads(text.replace("6283.185307179586, 1.0]  # per", "12566.37, 1.0]  # per", 1)),
+                            load_robot(folder / "robot.toml"), source="w.toml")
+    assert world.unmodeled.transmission_harmonic[2] == pytest.approx(12566.37)

@@ -75,6 +75,11 @@ class TrackerSectorExperiment:
             _count(name, getattr(self, name))
         object.__setattr__(self, "radius_m", _interval("radius_m", self.radius_m, positive=True))
         object.__setattr__(self, "height_m", _interval("height_m", self.height_m))
+        # In mm (the bench audit: radius_m = [350, 620] failed as "inverse kinematics"): no arm reaches 10 m.
+        for name in ("radius_m", "height_m"):
+            if max(abs(v) for v in getattr(self, name)) > 10.0:
+                raise ExperimentError(f"{WHERE}: {name} = {list(getattr(self, name))} is not plausible; expected "
+                                      "|x| <= 10 [m] (in mm?)")
         sector = _number("sector_deg", self.sector_deg, positive=True)
         if sector > 360:
             raise ExperimentError(f"{WHERE}: sector_deg must be in (0, 360], got {sector}")

@@ -445,7 +445,10 @@ def _world_from_dict(data: dict, robot: Robot) -> World:
             raise WorldFileError(f"device.{f.name}: expected a value >= 0, got {getattr(device, f.name)}")
         if f.name != "acceptance_rad":
             _plausible(getattr(device, f.name), f.name, "device")
-    ct = np.concatenate([_vec(dev, "xyz", "device", 3), _vec(dev, "euler_angles", "device", 3)])
+    xyz, angles = _vec(dev, "xyz", "device", 3), _vec(dev, "euler_angles", "device", 3)
+    _plausible(xyz, "xyz", "device", "device.xyz")
+    _plausible(angles, "euler_angles", "device", "device.euler_angles")
+    ct = np.concatenate([xyz, angles])
     T_cmm_base = transform_from_ct(ct, robot.measurement.euler)
 
     links_raw = data.get("link")
@@ -616,6 +619,7 @@ def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
             raise WorldFileError(f"{where}.stiffness_t1_nm: expected T1 <= T2 per joint")
     if "holder_com" in un:
         kw["holder_com"] = _vec(un, "holder_com", where, 3)
+        _plausible(kw["holder_com"], "holder_com", where)
     bends = un.get("bending", [])
     if not isinstance(bends, list) or not all(isinstance(b, dict) for b in bends):
         raise WorldFileError(f"{where}.bending: expected [[{where}.bending]] tables")
@@ -632,7 +636,9 @@ def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
         stiffness = _num(b, "stiffness", w)
         if stiffness <= 0:
             raise WorldFileError(f"{w}.stiffness: expected a stiffness > 0 [N m/rad], got {stiffness}")
-        out.append(Bending(link, _vec(b, "pos", w, 3), axis, stiffness))
+        pos = _vec(b, "pos", w, 3)
+        _plausible(pos, "pos", w, "bending.pos")
+        out.append(Bending(link, pos, axis, stiffness))
     kw["bending"] = tuple(out)
     kw["error_motions"] = _error_motions(un.get("error_motion", []), where)
     noise = un.get("tracker", {})
@@ -665,7 +671,7 @@ def _unmodeled(un: dict, h: int, where: str, preset: bool) -> Unmodeled:
 # world file holds a typo (a unit mistake, a missing minus or decimal point), not a bench.
 PLAUSIBLE = {
     "transmission_amplitude": (0.0, 0.05, "rad or m"),
-    "transmission_harmonic": (0.0, 1e4, "1/rad"),
+    "transmission_harmonic": (0.0, 1e5, "1/rad, or 1/m on a prismatic joint (a 0.5 mm lead: 12566)"),
     "hf_transmission_amplitude": (0.0, 0.05, "rad or m"),
     "hf_transmission_harmonic": (0.0, 1e5, "1/rad"),
     "tool_offset_sigma_m": (0.0, 0.01, "m"),
@@ -698,6 +704,13 @@ PLAUSIBLE = {
     "smr_reseat_sigma_m": (0.0, 0.01, "m"),
     "smr_incidence_m": (0.0, 0.01, "m"),
     "error_motion.amplitude": (-0.05, 0.05, "m or rad"),
+    # The bench audit of 2026-12-24: in mm or degrees these ran (a tracker 3.4 km away, a bending hinge
+    # 275 m out: 58 mm residuals) or failed far from the key ("registration gave up", "inverse kinematics").
+    "device.xyz": (-100.0, 100.0, "m"),
+    "device.euler_angles": (-2 * math.pi - 1e-9, 2 * math.pi + 1e-9, "rad"),
+    "holder_com": (-2.0, 2.0, "m"),
+    "bending.pos": (-5.0, 5.0, "m"),
+    "error_motion.pos": (-5.0, 5.0, "m"),
 }
 
 
@@ -732,8 +745,10 @@ def _error_motions(items, where: str) -> tuple[ErrorMotion, ...]:
             raise WorldFileError(f"{w}.axis: expected a nonzero axis")
         amplitude = _num(e, "amplitude", w)
         _plausible(amplitude, "amplitude", w, "error_motion.amplitude")
-        out.append(ErrorMotion(e["link"], e["kind"], _vec(e, "pos", w, 3, [0.0, 0.0, 0.0]), axis, e["joint"],
-                               e["shape"], amplitude, _num(e, "harmonic", w, 1.0)))
+        pos = _vec(e, "pos", w, 3, [0.0, 0.0, 0.0])
+        _plausible(pos, "pos", w, "error_motion.pos")
+        out.append(ErrorMotion(e["link"], e["kind"], pos, axis, e["joint"], e["shape"], amplitude,
+                               _num(e, "harmonic", w, 1.0)))
     return tuple(out)
 
 
@@ -768,6 +783,10 @@ def _cartridges(table: dict, kin_names: list[str], canonical: list[str]) -> dict
             if key in canonical and devs[key] != 0:
                 raise WorldFileError(f"{where}.{key}: '{key}' is canonical (held at nominal); its deviation must be 0")
         out[name] = {k: _num(devs, k, where) for k in devs}
+        for key, value in out[name].items():  # deviations, as [truth]'s (a d3 of -0.42 m: "outside the view")
+            kind = "angle" if key.rstrip("0123456789") in ("theta", "alpha", "beta") else "length"
+            if key.rstrip("0123456789") != "C":
+                _plausible(value, key, where, f"truth.{kind}")
     return out
 
 
