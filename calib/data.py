@@ -22,7 +22,11 @@ from calib.csvtable import missing_column, read_table
 from calib.errors import CalibError, DataError
 from calib.robot import MAX_ABS, Robot
 
-UNIT_TOLERANCE = 1e-4  # |norm - 1| allowed for a measured direction (CSV rounding)
+# |norm - 1| (and |x . z|) allowed for a measured direction: CSV rounding. Components rounded to
+# 4 decimals are off by up to 5e-5 each, so a norm or a dot product by up to 5e-5 (|x|_1 + |z|_1)
+# <= 5e-5 * 2 sqrt(3) = 1.7e-4 (1e-4 refused such a file at row 116, x . z = 1.01e-4: the CSV audit
+# of 2026-12-24); a wrong matrix is off by 0.1 and more.
+UNIT_TOLERANCE = 2e-4
 # |z - x cross y| allowed for a T-type row. With each norm within UNIT_TOLERANCE of 1 and
 # each dot product within UNIT_TOLERANCE of 0, x cross y differs from the unit normal by
 # at most ~2 UNIT_TOLERANCE and z from it by ~2 more: 4 UNIT_TOLERANCE admits every

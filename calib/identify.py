@@ -79,6 +79,7 @@ VARIANCE_FACTOR_WARNING = 100.0
 # sets alone (vf 0.99 is significant at 6e5 dof) do not warn.
 VARIANCE_FACTOR_LOW = 0.5
 JACOBIANS = ("exact", "fd")
+MAX_BOOTSTRAP = 10_000
 LOCAL_MINIMUM_P = 1e-6
 """Upper-tail level of the chi-square test of the final cost S against N r - n dof."""
 LOCAL_MINIMUM_FACTOR = 1e4
@@ -173,6 +174,9 @@ class CalibrationOptions:
                 raise ParameterError(f"{key}: expected a non-negative integer, got {value!r}")
         if self.bootstrap == 1 or self.cv == 1:
             raise ParameterError("bootstrap and cv need at least 2 (replicates, folds), or 0 for none")
+        if self.bootstrap > MAX_BOOTSTRAP:  # 1e8 started and would have run for days (the CSV audit)
+            raise ParameterError(f"bootstrap: {self.bootstrap} replicates; expected at most {MAX_BOOTSTRAP} (a std "
+                                 "from K replicates is 1/sqrt(2K) uncertain: 0.7 % at 10000)")
         if self.scheme not in SCHEMES:
             raise ParameterError(f"unknown scheme '{self.scheme}'; expected one of {', '.join(SCHEMES)}")
         if self.jacobian not in JACOBIANS:

@@ -258,3 +258,10 @@ def test_nothing_left_free_is_a_result_not_a_crash(bench):
     assert res.free == () and res.std == {} and res.std_sandwich == {}
     assert res.code in (Status.NO_FREE_PARAMETERS, Status.LOCAL_MINIMUM_SUSPECTED)
     assert res.status.endswith("(6 dof)") or "no free parameters" in res.status
+
+
+def test_a_bootstrap_of_days_is_refused():
+    """--bootstrap 100000000 started (5 ms a replicate: days; the CSV audit of 2026-12-24)."""
+    with pytest.raises(ParameterError, match=r"^bootstrap: 100000000 replicates; expected at most 10000"):
+        CalibrationOptions(bootstrap=100_000_000)
+    CalibrationOptions(bootstrap=10_000)

@@ -441,7 +441,7 @@ def test_csv_without_tool_and_tau(bench):
 
 PZ_CASES = [
     ("non-unit", lambda t: set_cell(t, 3, "zz", "2.0"),
-     r"row 3, columns zx,zy,zz: direction has norm [0-9.]+; expected a unit vector \(within 0\.0001\)$"),
+     r"row 3, columns zx,zy,zz: direction has norm [0-9.]+; expected a unit vector \(within 0\.0002\)$"),
     ("zero", lambda t: set_cell(set_cell(set_cell(t, 4, "zx", "0"), 4, "zy", "0"), 4, "zz", "0"),
      r"row 4, columns zx,zy,zz: direction has norm 0; expected a unit vector"),
     ("missing-zz", lambda t: drop_column(t, "zz"), r"missing column 'zz'; measurement kind PZ with 6 joints needs"),
@@ -598,3 +598,25 @@ def test_csv_round_trip(bench, kind, with_tau):
     assert np.signbit(back.q[0, 0])
 
 
+
+
+def test_rotations_rounded_to_four_decimals_are_read():
+    """T rows rounded to 4 decimals (20 times below sigma_z) were refused: x . z = 1.01e-4 > 1e-4 (the CSV
+    audit of 2026-12-24); the rounding bound is 5e-5 (|x|_1 + |z|_1) <= 1.7e-4."""
+    from scipy.spatial.transform import Rotation
+
+    from calib.data import Measurements, validate
+    from calib.robot import MeasurementSpec, load_robot
+    from scenes import scene_dir
+
+    robot = load_robot(scene_dir("ar607") / "robot.toml")
+    robot = robot.with_measurement(kind="T", sigma_z=2e-3)
+    R = Rotation.random(2000, random_state=4).as_matrix()
+    dirs = np.round(np.swapaxes(R, 1, 2), 4)  # rows x, y, z
+    n = len(R)
+    data = Measurements(np.zeros((n, 6)), None, np.zeros(n, dtype=int), np.zeros((n, 3)), dirs)
+    assert isinstance(robot.measurement, MeasurementSpec) and robot.measurement.kind == "T"
+    validate(data, robot)
+    with pytest.raises(DataError, match="expected a unit vector"):
+        validate(Measurements(np.zeros((1, 6)), None, np.zeros(1, dtype=int), np.zeros((1, 3)),
+                          np.round(dirs[:1] * 1.001, 4)), robot)

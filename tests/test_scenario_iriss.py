@@ -102,3 +102,14 @@ def test_the_design_obeys_the_world_s_cube_and_tool_angle():
         assert edited.tool_angle.min_deg == 70.0 and edited.tool_angle.axis == plain.tool_angle.axis
         assert edited.workspace.min == pytest.approx((-0.001, -0.002, 0.006)) and edited.workspace.frame == "cmm"
         assert edited.spread == plain.spread and edited.joint_sigma == plain.joint_sigma
+
+
+def test_the_partial_finding_names_its_ratio_apart_from_the_table_s():
+    """The table gives the median of per-seed ratios, the text a ratio of medians, both as "median e_w
+    ratio": 2.647 and 2.49 for the same N (the bench audit of 2026-12-24)."""
+    from sim.studies.iriss import _partial_finding
+
+    part = {d: {"10": {"median_weighted_error_m": v}} for d, v in (("optimal", 2.49e-5), ("random", 1e-5))}
+    text = _partial_finding({"error_vs_n": {"partial": part}})[0]
+    assert "ratio of the median e_w, optimal over random: N = 10: 2.49; the table's is the median of the per-seed" \
+        in text

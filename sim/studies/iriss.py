@@ -493,8 +493,9 @@ def _partial_finding(s: dict) -> list[str]:
         return []
     shown = ", ".join(f"N = {n}: {r:.2f}" for n, r in sorted(ratios.items(), key=lambda kv: int(kv[0])))
     return [
-        f"In the partial calibration the optimal points are worse than random ones at every N (median e_w ratio "
-        f"{shown}); the thesis saw the same direction at large N (Figure 7.14, ~7 um). The simulator shows why "
+        f"In the partial calibration the optimal points are worse than random ones at every N (ratio of the median "
+        f"e_w, optimal over random: {shown}; the table's is the median of the per-seed ratios); the thesis saw "
+        "the same direction at large N (Figure 7.14, ~7 um). The simulator shows why "
         "without unmodeled errors: the held parameters are the full calibration's estimates, and some of them "
         "(alpha1, alpha2: scaled CRB ~5e4 in the full calibration) are individually poorly determined, their errors "
         "compensated in the full model by the links 3-4 values the exchange replaces. The D-optimal design of the "
