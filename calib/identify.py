@@ -626,6 +626,39 @@ NEGATIVE_C_SIGMAS = 5.0
 """A compliance estimate more than this many sigma below zero is a warning (calib.export refuses it)."""
 
 
+NOISE_RATIO_WARNING = 4.0
+"""Position and direction rows' variance factors further apart than this (the stated sigma_p /
+sigma_z off by 2) are a warning; F(75, 75) exceeds 2.3 once in 10^4 by chance."""
+
+
+def _noise_ratio_warning(r: np.ndarray, n_poses: int, robot: Robot, variance_factor: float) -> str:
+    """A warning when the position rows and the direction rows fit the stated noise differently, or "".
+
+    One variance factor scales std; with sigma_z stated 3 times too large the direction-borne
+    parameters' std came out 2.2 times too large (coverage 0.83 at 2 sigma), with no word of it
+    (the uncertainty audit of 2026-12-24). Each kind's factor is its residual sum over its
+    equations (3 per pose for positions, N r - 3 N for directions; the parameters' share of the
+    degrees of freedom is not split, which the bound's margin covers).
+    """
+    m = robot.measurement
+    r_eff = m.effective_dimension
+    nd = r.size // n_poses // 3 - 1
+    if nd == 0 or n_poses * min(3, r_eff - 3) < 20:
+        return ""
+    rows = r.reshape(n_poses, 1 + nd, 3)
+    vf_p = float(np.sum(rows[:, 0] ** 2)) / (3 * n_poses)
+    vf_z = float(np.sum(rows[:, 1:] ** 2)) / ((r_eff - 3) * n_poses)
+    if not (vf_p > 0 and vf_z > 0) or max(vf_p, vf_z) / min(vf_p, vf_z) <= NOISE_RATIO_WARNING:
+        return ""
+    ratio = max(vf_p, vf_z) / min(vf_p, vf_z)
+    return (f"the position rows fit the stated noise with variance factor {vf_p:.3g}, the direction rows with "
+            f"{vf_z:.3g}: sigma_p and sigma_z (stated {m.sigma_p:.3g} m, {m.sigma_z:.3g} rad) are not in the data's "
+            "ratio, or the model's error shows in one kind; std is scaled by one factor "
+            f"({variance_factor:.3g}), so a parameter the other kind determines has a std off by up to "
+            f"sqrt({ratio:.3g}) = {math.sqrt(ratio):.3g} times (std_sandwich does not assume the ratio); the fit's "
+            "weighting w = sigma_p / sigma_z is the stated one")
+
+
 def _bootstrap_of_the_barely_seen(
     std_bootstrap: dict[str, float], scaled_crb: dict[str, float]
 ) -> tuple[dict[str, float], list[str]]:
@@ -1052,6 +1085,12 @@ def calibrate(
     if negative := _negative_compliance(layout, beta, unc.std, free):
         warnings.append(negative)
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free, options.loss)
+    if options.loss != "linear" and dof > 0:
+        # The weighted cost is no chi-square (Cauchy's p was ~0.97 on clean data and 0.02 where its own
+        # variance factor said 2.16 at 92 dof: the uncertainty audit); the M-estimator's scale is.
+        p = chi2_sf(variance_factor * dof, dof)
+    if options.loss == "linear" and (split := _noise_ratio_warning(r_final, data.n_poses, robot, variance_factor)):
+        warnings.append(split)
     exempted = False  # a rejected chi-square test put down to flagged blunders (said once)
     if suspected and diag.outliers and options.loss == "linear" and reason.startswith(CHI2_REASON):
         # A few blunders raise the cost as much as a local minimum does; the median pose tells which it

@@ -171,7 +171,7 @@ def test_an_output_that_is_a_folder_is_refused_before_the_work(rng, tmp_path, ca
 
 def test_targets_csv_checks_its_header_and_values_as_the_measurement_csv(robot6):
     """Duplicated or extra joint columns and implausible values are refused; axes rounded to a few
-    digits (|norm - 1| <= 1e-4, as measured directions) are accepted and made orthonormal."""
+    digits (|norm - 1| <= 2e-4, as measured directions) are accepted and made orthonormal."""
     header = ",".join(f"q{i}" for i in range(1, 7))
     row = _joint_rows(robot6, 1)[0]
     with pytest.raises(DataError, match=r"t.csv: column 'q2' appears 2 times"):
@@ -187,7 +187,7 @@ def test_targets_csv_checks_its_header_and_values_as_the_measurement_csv(robot6)
     assert abs(float(t.x[0] @ t.z[0])) < 1e-15
     np.testing.assert_allclose(t.z[0], [np.sqrt(0.5), 0, np.sqrt(0.5)], atol=1e-15)
     with pytest.raises(DataError, match=r"row 2, columns zx,zy,zz: norm 0.9\d+; expected a unit vector"):
-        parse_targets("px,py,pz,zx,zy,zz\n0.3,0.2,0.4,0.707,0,0.707\n", robot6, "t.csv")
+        parse_targets("px,py,pz,zx,zy,zz\n0.3,0.2,0.4,0.705,0,0.705\n", robot6, "t.csv")
 
 
 def test_targets_and_pools_read_comments_and_say_why_a_column_is_missing(robot6, tmp_path):
