@@ -298,3 +298,13 @@ def test_a_sweep_is_bound_to_its_world_and_says_which_it_was(tmp_path, monkeypat
         run_sweep(options, out)
     monkeypatch.delenv(SCENES_ENV)
     run_sweep(options, out)
+
+
+def test_a_sweep_worker_leaves_when_the_sweep_process_is_gone():
+    """After a SIGKILL of the sweep process its spawn workers waited on its queue for ever (the bench
+    audit of 2026-12-24); their initializer now watches the parent."""
+    code = ("import os, time\nfrom sim.studies.sweep import _exit_with_parent\n"
+            "_exit_with_parent(os.getppid() + 10**6)\ntime.sleep(30)\n")  # a parent that is not ours: gone
+    start = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], timeout=25, cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert done.returncode == 1 and time.monotonic() - start < 20

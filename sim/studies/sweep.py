@@ -498,7 +498,8 @@ def _execute(options: SweepOptions, tasks: list[tuple]) -> Iterable[list[dict]]:
     ctx = multiprocessing.get_context("spawn")  # no forked MuJoCo or BLAS state
     from concurrent.futures.process import BrokenProcessPool
 
-    with concurrent.futures.ProcessPoolExecutor(max_workers=min(options.workers, len(tasks)), mp_context=ctx) as pool:
+    with concurrent.futures.ProcessPoolExecutor(max_workers=min(options.workers, len(tasks)), mp_context=ctx,
+                                                initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(run_task, options, *t) for t in tasks]
         try:
             for fut in concurrent.futures.as_completed(futures):
@@ -506,6 +507,20 @@ def _execute(options: SweepOptions, tasks: list[tuple]) -> Iterable[list[dict]]:
         except BrokenProcessPool:
             raise SweepError("a sweep worker process died (killed, or out of memory?); the finished rows are "
                              "kept: rerun the same command to resume") from None
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A sweep worker's initializer: leave when the sweep process is gone (SIGKILL, the OOM killer),
+    rather than wait on its queue for ever (two workers and the resource tracker were still there
+    90 s later: the bench audit of 2026-12-24)."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
 
 
 # ----------------------------------------------------------------------------- statistics
