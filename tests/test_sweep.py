@@ -306,5 +306,5 @@ def test_a_sweep_worker_leaves_when_the_sweep_process_is_gone():
     code = ("import os, time\nfrom sim.studies.sweep import _exit_with_parent\n"
             "_exit_with_parent(os.getppid() + 10**6)\ntime.sleep(30)\n")  # a parent that is not ours: gone
     start = time.monotonic()
-    done = subprocess.run([sys.executable, "-c", code], timeout=25, cwd=os.path.dirname(os.path.dirname(__file__)))
-    assert done.returncode == 1 and time.monotonic() - start < 20
+    done = subprocess.run([sys.executable, "-c", code], timeout=25, capture_output=True, text=True)
+    assert done.returncode == 1 and done.stderr == "" and time.monotonic() - start < 20, done.stderr
