@@ -388,16 +388,22 @@ def test_a_fused_mount_and_a_frame_of_geoms_keep_what_rides_on_the_flange(calibr
             < 1e-12
 
 
-def _camera_from_site(model, q: np.ndarray, camera: str, site: str) -> np.ndarray:
-    """T_site_camera at each q (the six arm joints), by mj_kinematics and mj_camlight."""
+def _posed(model, q: np.ndarray):
+    """MjData at each q (the six arm joints), after mj_kinematics and mj_camlight."""
     data = mujoco.MjData(model)
     adr = [model.jnt_qposadr[model.joint(f"j{i}").id] for i in range(1, 7)]
-    out = np.empty((len(q), 4, 4))
-    for n, qn in enumerate(q):
+    for qn in q:
         data.qpos[:] = 0.0
         data.qpos[adr] = qn
         mujoco.mj_kinematics(model, data)
         mujoco.mj_camlight(model, data)
+        yield data
+
+
+def _camera_from_site(model, q: np.ndarray, camera: str, site: str) -> np.ndarray:
+    """T_site_camera at each q (the six arm joints), by mj_kinematics and mj_camlight."""
+    out = np.empty((len(q), 4, 4))
+    for n, data in enumerate(_posed(model, q)):
         Ts, Tc = np.eye(4), np.eye(4)
         Ts[:3, :3], Ts[:3, 3] = data.site_xmat[model.site(site).id].reshape(3, 3), data.site_xpos[model.site(site).id]
         Tc[:3, :3], Tc[:3, 3] = data.cam_xmat[model.camera(camera).id].reshape(3, 3), data.cam_xpos[model.camera(camera).id]
@@ -561,14 +567,8 @@ def test_a_nested_include_that_breaks_elsewhere_is_refused(calibrated, tmp_path,
 
 def _light_from_site(model, q: np.ndarray, light: int, site: str) -> np.ndarray:
     """Light ``light``'s position and direction in the frame of ``site`` at each q, shape (N, 2, 3)."""
-    data = mujoco.MjData(model)
-    adr = [model.jnt_qposadr[model.joint(f"j{i}").id] for i in range(1, 7)]
     out = np.empty((len(q), 2, 3))
-    for n, qn in enumerate(q):
-        data.qpos[:] = 0.0
-        data.qpos[adr] = qn
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_camlight(model, data)
+    for n, data in enumerate(_posed(model, q)):
         R, o = data.site_xmat[model.site(site).id].reshape(3, 3), data.site_xpos[model.site(site).id]
         out[n] = (data.light_xpos[light] - o) @ R, data.light_xdir[light] @ R
     return out
