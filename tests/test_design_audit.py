@@ -263,3 +263,31 @@ def test_a_small_screen_does_not_hold_identifiable_parameters(prismatic5):
     with pytest.raises(SingularDesignError, match=r"screen more poses \(--pool-size, now 6\)"):
         design(robot, 8, constraints=con, seed=0, pool_size=6)
     assert design(robot, 8, constraints=con, seed=0, pool_size=300).poses.q.tolist() == full.poses.q.tolist()
+
+
+@pytest.mark.parametrize("criterion, seed", [("D", 0), ("A", 2), ("E", 0)])
+def test_a_pool_design_of_n_min_poses_that_cannot_determine_the_parameters_is_refused(
+        tmp_path, capsys, criterion, seed):
+    """A SCARA (PZ, 15 free, r = 5): N_min = 3, but every 3 poses have rank 13. The pool method's D
+    crashed in a Cholesky (exit 1); A and E wrote the design with exit 0, "criterion inf" and finite
+    CRB stds up to 2216 rad (the design audit of 2026-12-24); 4 poses design."""
+    from pathlib import Path
+
+    folder = Path(__file__).parent / "data" / "design_scara"
+    args = ["design", "--robot", str(folder / "scara.toml"), "--constraints", str(folder / "scara_design.toml"),
+            "--ct=0.05,-0.02,0.1,0.2,0.05,-0.1", "--method", "pool", "--criterion", criterion, "--seed", str(seed)]
+    assert main([*args, "--n", "3", "--out", str(tmp_path / "p.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "the 3 designed poses leave the Fisher information singular" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "p.csv").exists()
+    if criterion == "D":
+        assert main([*args, "--n", "4", "--out", str(tmp_path / "p4.csv")]) == 0
+
+
+def test_a_pool_size_beyond_memory_is_named(tmp_path, prismatic5, capsys):
+    """--pool-size 1000000000 was an internal MemoryError (29.8 GiB, exit 1: the design audit)."""
+    _, robot_file, _ = prismatic5
+    code = main(["design", "--robot", str(robot_file), "--n", "6", "--pool-size", "1000000000",
+                 "--out", str(tmp_path / "p.csv")])
+    err = capsys.readouterr().err
+    assert code == 2 and "--pool-size: 1000000000 candidates; expected at most 1000000" in err

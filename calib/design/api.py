@@ -27,7 +27,7 @@ import numpy as np
 
 from calib.covariance import SCALED_CRB_WARNING, undetermined
 from calib.design.constraints import Constraints
-from calib.design.criteria import Criterion, d_efficiency, log_det, reference_scale, value
+from calib.design.criteria import Criterion, d_efficiency, is_singular, log_det, reference_scale, value
 from calib.design.errors import DesignError, SingularDesignError
 from calib.design.exact import exact_design
 from calib.design.information import Candidates, InformationModel
@@ -222,6 +222,10 @@ def _without_negligible_torques(torques: Callable[[np.ndarray], np.ndarray], can
     return zeroed, _with_torques(candidates, zeroed), note
 
 
+MAX_POOL_SIZE = 1_000_000
+"""Generated candidates at most (``--pool-size``): a million is ~1 GB of Jacobian blocks."""
+
+
 def design(
     robot: Robot,
     n: int,
@@ -282,6 +286,9 @@ def design(
             continue
         if isinstance(given, bool) or not isinstance(given, (int, np.integer)) or given < low:
             raise DesignError(f"{key}: expected an integer >= {low}, got {given!r}")
+    if pool_size is not None and pool_size > MAX_POOL_SIZE:  # 1e9 was a MemoryError for 29.8 GiB (exit 1)
+        raise DesignError(f"pool_size: {pool_size} candidates; expected at most {MAX_POOL_SIZE} (each holds its "
+                          "Jacobian block: memory grows with it; the default screen is a few thousand)")
     if pool is not None and not (pool.tool.shape == (pool.q.shape[0],) and pool.q.ndim == 2
                                  and pool.q.shape[1] == robot.n_joints):
         raise DesignError(f"pool: expected q of shape (K, {robot.n_joints}) and one tool per row, got q "
@@ -398,8 +405,11 @@ def design(
     F = np.einsum("kri,krj->ij", Bc, Bc)
     Fs = F / np.outer(d, d)
     ld = float(log_det(F))
-    if not math.isfinite(ld):
-        raise SingularDesignError(f"the {n} designed poses leave the Fisher information singular")
+    if not math.isfinite(ld) or is_singular(Fs):  # log det stays finite on rounding-level eigenvalues half the time
+        raise SingularDesignError(
+            f"the {n} designed poses leave the Fisher information singular: no {n} poses of this search determine "
+            f"the {len(free)} free parameters (N_min counts equations, not their rank); design with a larger --n"
+        )
     if crit is Criterion.D:
         val = -ld + spread_term
         rel_val = -(float(log_det(n * relaxed.F)) + 2 * float(np.sum(np.log(d))))

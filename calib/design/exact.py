@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from calib.design.criteria import Criterion, information_of, sensitivities, value
+from calib.design.criteria import Criterion, information_of, is_singular, sensitivities, value
 
 
 def efficient_rounding(weights: np.ndarray, N: int, threshold: float = 1e-8) -> np.ndarray:
@@ -116,7 +116,7 @@ def _objective(F: np.ndarray, criterion: Criterion) -> tuple[np.ndarray, np.ndar
 
 def _sens(F: np.ndarray, blocks: np.ndarray, criterion: Criterion) -> np.ndarray:
     """Sensitivities at F; where F is singular, the D-criterion's on a regularized F."""
-    if math.isfinite(float(value(F, criterion))):
+    if not is_singular(F) and math.isfinite(float(value(F, criterion))):  # (D's value can be finite on rounding)
         return sensitivities(F, blocks, criterion)
     return sensitivities(_regularized(F), blocks, Criterion.D)
 

@@ -140,6 +140,10 @@ def run(args: argparse.Namespace) -> int:
     pool_size = getattr(args, "pool_size", None)
     if pool_size is not None and pool_size < 1:
         raise DesignError(f"--pool-size: expected a positive integer, got {pool_size}")
+    from calib.design.api import MAX_POOL_SIZE
+
+    if pool_size is not None and pool_size > MAX_POOL_SIZE:
+        raise DesignError(f"--pool-size: {pool_size} candidates; expected at most {MAX_POOL_SIZE}")
     con = load_constraints(args.constraints, robot) if args.constraints else Constraints.for_robot(robot)
     if con.collision is not None:  # its scene and meshes are inputs too
         check_outputs({"--out": args.out, "--json": json_path}, [*inputs, *con.collision.files])
