@@ -284,10 +284,12 @@ def test_a_pool_design_of_n_min_poses_that_cannot_determine_the_parameters_is_re
         assert main([*args, "--n", "4", "--out", str(tmp_path / "p4.csv")]) == 0
 
 
-def test_a_pool_size_beyond_memory_is_named(tmp_path, prismatic5, capsys):
+def test_a_pool_size_beyond_memory_is_named(tmp_path, capsys):
     """--pool-size 1000000000 was an internal MemoryError (29.8 GiB, exit 1: the design audit)."""
-    _, robot_file, _ = prismatic5
-    code = main(["design", "--robot", str(robot_file), "--n", "6", "--pool-size", "1000000000",
-                 "--out", str(tmp_path / "p.csv")])
+    from pathlib import Path
+
+    folder = Path(__file__).parent / "data" / "design_scara"
+    code = main(["design", "--robot", str(folder / "scara.toml"), "--constraints", str(folder / "scara_design.toml"),
+                 "--n", "6", "--pool-size", "1000000000", "--out", str(tmp_path / "p.csv")])
     err = capsys.readouterr().err
     assert code == 2 and "--pool-size: 1000000000 candidates; expected at most 1000000" in err
