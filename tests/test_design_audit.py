@@ -293,3 +293,22 @@ def test_a_pool_size_beyond_memory_is_named(tmp_path, capsys):
                  "--n", "6", "--pool-size", "1000000000", "--out", str(tmp_path / "p.csv")])
     err = capsys.readouterr().err
     assert code == 2 and "--pool-size: 1000000000 candidates; expected at most 1000000" in err
+
+
+def test_a_point_design_from_poses_on_a_bound_is_not_one_pose_repeated(tmp_path, capsys):
+    """A measured pool with the prismatic q3 at its limit in every row: the screen (constraints tightened
+    by 1e-9) found no pose feasible and the first one was returned for every point (4 distinct of 12,
+    D-efficiency 0.33, exit 0: the design audit of 2026-12-24)."""
+    import json
+    from pathlib import Path
+
+    rng = np.random.default_rng(0)
+    q = rng.uniform([-2, -2, 0.0, -3], [2, 2, 0.2, 3], (400, 4))
+    q[:, 2] = 0.0
+    (tmp_path / "pool.csv").write_text("q1,q2,q3,q4\n" + "".join(",".join(repr(float(x)) for x in r) + "\n" for r in q))
+    folder = Path(__file__).parent / "data" / "design_scara"
+    assert main(["design", "--robot", str(folder / "scara.toml"), "--pool", str(tmp_path / "pool.csv"), "--method",
+                 "point", "--ct=0.05,-0.02,0.1,0.2,0.05,-0.1", "--n", "8", "--out", str(tmp_path / "d.csv"),
+                 "--json", str(tmp_path / "d.json")]) == 0
+    d = json.loads((tmp_path / "d.json").read_text())
+    assert len(np.unique(np.array(d["q"]), axis=0)) == 8 and d["d_efficiency"] > 0.9

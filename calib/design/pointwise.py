@@ -122,7 +122,11 @@ def _best_next(info, con, crit, scale, F_base, q_others, screen: Candidates, n_s
     # Screen all candidates at once (one tool each, their own).
     obj0 = _Objective(info, con, crit, scale, F_base, q_others, 0, held)
     f, g = obj0.batch_values(screen.q, screen.tool)
-    f = np.where(np.all(g >= 0, axis=1), f, np.inf)
+    # Feasible as the polish's result is judged (g is tightened by MARGIN): a screen of poses on a bound
+    # (a measured pool with q3 at its limit) was all "infeasible", and its first pose was returned for
+    # every point (4 distinct of 12, D-efficiency 0.33 against the pool method's 0.995: the design audit).
+    feasible = np.all(g >= -MARGIN, axis=1)
+    f = np.where(feasible, f, np.inf)
     order = np.argsort(f, kind="stable")
     best_q, best_tool, best_f = screen.q[order[0]].copy(), int(screen.tool[order[0]]), float(f[order[0]])
     veto = con.collision is not None
@@ -151,6 +155,9 @@ def _best_next(info, con, crit, scale, F_base, q_others, screen: Candidates, n_s
         fx, gx = obj.batch_values(x[None], np.array([obj.tool]))
         if np.all(gx >= -MARGIN) and fx[0] < best_f:
             best_q, best_tool, best_f = x, obj.tool, float(fx[0])
+    if not feasible.any():
+        raise DesignError(f"point method: none of the {len(screen.q)} screened poses meets the constraints, and no "
+                          "polish started: check the constraints (and --pool) against the robot's joint limits")
     return best_q, best_tool, best_f
 
 
