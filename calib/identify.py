@@ -1014,25 +1014,27 @@ def calibrate(
         tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights, poses))
         del poses  # the twists are (3, n_kin, N) twice: not alive through the statistics
         sums = jacobian_sums(J, r_final, robust.weights, options.loss, r_eff)  # one pass: R, normal matrix, bread
+        R_w = sums.r_factor if sums.weighted_r_factor is None else sums.weighted_r_factor
+        reported = None
         if options.loss == "linear":  # the statistics' own (below)
             scale = uncertainty(sums.r_factor, free, sol.cost, n_eq, sums.gradient)
-        else:  # of the IRLS-weighted fit, the one the step is taken on
+        else:  # of the IRLS-weighted fit, the one the step is taken on; measured in the reported sigma
             w = np.repeat(robust.weights, r_final.size // data.n_poses)
-            R_w = sums.r_factor if sums.weighted_r_factor is None else sums.weighted_r_factor
             scale = uncertainty(R_w, free, float(np.sum(w * r_final**2)), n_eq, sums.gradient)
-        weakest, short, step, factor = short_step(scale, free)
+            reported = uncertainty(sums.r_factor, free, effective_cost(r_final, r_final.size // data.n_poses, r_eff,
+                                                                       options.loss, robust.k), n_eq)
+        weakest, short, step, factor = short_step(scale, free, R_w, sums.gradient, robot.measurement.sigma_p,
+                                                  reported)
         limit = SHORT_STEP_SIGMAS if polish == 0 else POLISH_TO_SIGMAS
         if short <= limit or not sol.code.converged or sol.code is Status.NO_FREE_PARAMETERS or polish == POLISH_STEPS:
             break
+        # No step lowering the cost (a curved valley) leaves the estimate short, and said so below.
         polished = _polished(model, solved, free_idx, step, options.scheme, POLISH_TO_SIGMAS**2 * factor)
-        if polished is None:  # no step lowers the cost by a 0.01-sigma move's: the quadratic model overstated it
-            short = 0.0
+        if polished is None:
             break
         solved = polished
-    # Under a robust loss the weighted cost is not the noise's: the M-estimator's (Huber 1981).
-    cost = sol.cost if options.loss == "linear" else effective_cost(r_final, r_final.size // data.n_poses, r_eff,
-                                                                     options.loss, robust.k)
-    unc = scale if options.loss == "linear" else uncertainty(sums.r_factor, free, cost, n_eq)
+    # Under a robust loss the weighted cost is not the noise's: the M-estimator's (Huber 1981), as ``reported``.
+    unc = scale if reported is None else reported
     if options.loss != "linear" and unc.dof > 0:
         # A stated sigma far below the data's noise puts every pose past the loss's threshold:
         # then the data's own scale, not the M-estimator's, sizes std (calib.robust.robust_variance_factor).
@@ -1121,7 +1123,7 @@ def calibrate(
             advice += "; if a share of the rows are blunders (a reflector off its nest, swapped tools), --loss huber"
         warnings.append(f"local minimum suspected: {reason}. {advice[0].upper()}{advice[1:]}")
     elif code.converged and code is not Status.NO_FREE_PARAMETERS and short > SHORT_STEP_SIGMAS:
-        # (after _polished: its steps met no tolerance, so the short step itself decides)
+        # (after _polished: its steps met no tolerance, or none lowered the cost: the short step decides)
         why = f"a Gauss-Newton step from the estimate still moves {weakest} by {short:.3g} sigma (0 at an optimum)"
         code, status = Status.STOPPED_SHORT, f"stopped short of the optimum after {sol.status}: {why}"
         warnings.append(

@@ -11,11 +11,14 @@ estimate is from it, to first order.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from calib.covariance import SCALED_CRB_WARNING, Uncertainty, uncertainty
+from calib.covariance import SCALED_CRB_WARNING, Uncertainty, gauss_newton_step, uncertainty
 from calib.model import CalibrationModel
 from calib.parameters import ct_from_transform
+from calib.robust import effective_cost
 from calib.uncertainty import jacobian_sums
 
 SHORT_STEP_SIGMAS = 0.1
@@ -31,45 +34,57 @@ POLISH_STEPS = 5
 """Gauss-Newton steps at most after a converged solve that stopped short (:func:`line_search`)."""
 POLISH_TO_SIGMAS = 0.01
 """Once polishing, it goes on until no parameter moves by more than this many sigmas."""
-ROUNDING_VARIANCE_FACTOR = 1e-6
-"""Below this variance factor the residuals are rounding (exact data), and so is the step."""
+ROUNDING_RESIDUAL_M = 1e-10
+"""Below this rms position residual (sqrt(s^2) sigma_p) the residuals are rounding (exact data), and
+so is the step. Relative to the stated sigma (s^2 < 1e-6, before) it switched the test off for a
+sigma_p stated 1000 times too large (mm written as m: 0.46 sigma off, "converged"; the convergence
+audit of 2026-12-24)."""
 
 
-def short_step(scale: Uncertainty, free: tuple[str, ...]) -> tuple[str, float, np.ndarray, float]:
+def short_step(
+    scale: Uncertainty, free: tuple[str, ...], R: np.ndarray, gradient: np.ndarray, sigma_p: float,
+    reported: Uncertainty | None = None,
+) -> tuple[str, float, np.ndarray, float]:
     """The Gauss-Newton step from the estimate, the free parameter it moves most and by how many
-    of its sigmas, and the variance factor of those sigmas.
+    of its sigmas, and the variance factor of the fit the step is on.
 
     The step is over the directions the rank counts (:func:`calib.covariance.gauss_newton_step`,
-    from the R factor the statistics have anyway), except that a kinematic parameter of a
-    null-space group, or one the data barely see (scaled CRB above
-    :data:`calib.covariance.SCALED_CRB_WARNING`, which calibrate warns about), stays where the
-    solve left it; each other parameter has its move measured in its sigma (of the
-    IRLS-weighted fit under a robust loss). ("", 0, zeros, 1) when no parameter is measured
-    or the residuals are rounding (exact data).
+    from the R factor the statistics have anyway). Only what the data see well is measured and
+    moved: a kinematic parameter of a null-space group, or one the data barely see (scaled CRB
+    above :data:`calib.covariance.SCALED_CRB_WARNING`, which calibrate warns about), is held, and
+    the step is the least-squares one of the others (CT among them: the generic scheme's CT
+    takes the held one's share; holding it after the full step left CT off its optimum, the
+    convergence audit). Each other parameter's move is measured in its reported sigma. ("", 0,
+    zeros, 1) when no parameter is measured or the residuals are rounding (exact data).
 
     Args:
-        scale: :func:`calib.covariance.uncertainty` at the estimate, with its ``step``.
+        scale: :func:`calib.covariance.uncertainty` of the fit the step is on (IRLS-weighted
+            under a robust loss), with its ``step``.
         free: The free parameters, in J's column order.
+        R: That fit's R factor (of W^1/2 J under a robust loss).
+        gradient: Its J^T r (sum_i w_i J_i^T r_i), shape (n,).
+        sigma_p: The stated position noise [m].
+        reported: The uncertainty calibrate reports, if not ``scale``'s (a robust loss: the
+            M-estimator's scale; the weighted fit's sigma was 2-35 times larger, the audit).
     """
-    step = np.zeros(len(free)) if scale.step is None else scale.step.copy()
     factor = scale.variance_factor if scale.dof > 0 else 1.0
-    std = np.array([scale.std[n] for n in free], dtype=float)
-    # Only what the data see well is measured and moved: along a direction they see barely (scaled
-    # CRB above the warning level, which says so) the cost is flat to the noise, and polishing
-    # walked d2 and d3 of a pair 0.2 mrad from parallel 7 m along it (sigma 101 m) in five steps,
-    # each lowering the cost a little, which turned a2's sigma 15 times larger at the new point.
+    std = np.array([(reported or scale).std[n] for n in free], dtype=float)
+    # Along a direction the data see barely the cost is flat to the noise: polishing walked d2 and d3
+    # of a pair 0.2 mrad from parallel 7 m along it (sigma 101 m) in five steps, each lowering the cost a
+    # little, which turned a2's sigma 15 times larger at the new point.
     seen = np.array([scale.scaled_crb[n] <= SCALED_CRB_WARNING for n in free], dtype=bool)
     trusted = np.isfinite(std) & (std > 0) & seen
     known = np.flatnonzero(trusted)
-    if not known.size or not factor > ROUNDING_VARIANCE_FACTOR:
+    if not known.size or not math.sqrt(max(factor, 0.0)) * sigma_p > ROUNDING_RESIDUAL_M:
         return "", 0.0, np.zeros(len(free)), 1.0
+    held = np.array([not n.startswith("ct_") and not t for n, t in zip(free, trusted, strict=True)], dtype=bool)
+    if held.any():
+        step = np.zeros(len(free))
+        step[~held] = gauss_newton_step(R[:, ~held], np.asarray(gradient)[~held])
+    else:
+        step = np.zeros(len(free)) if scale.step is None else scale.step.copy()
     ratio = np.abs(step[known]) / std[known]
     worst = int(np.argmax(ratio))
-    # A kinematic parameter of a null-space group, or one barely seen, stays (a CT partner takes the
-    # move: the nested scheme registers CT anew, and the generic one's step has it); computed without
-    # the group, the step ignored CT's coupling and crept (0.22, 0.075, ... 0.014 sigma in five steps).
-    held = [u for u in range(len(free)) if not free[u].startswith("ct_") and not trusted[u]]
-    step[held] = 0.0
     return free[known[worst]], float(ratio[worst]), step, factor
 
 
@@ -124,7 +139,7 @@ def line_search(
 
 def polish(
     model: CalibrationModel, beta: np.ndarray, free: tuple[str, ...], free_idx: np.ndarray, weights: np.ndarray,
-    pose_weights: np.ndarray | None, scheme: str, loss: str,
+    pose_weights: np.ndarray | None, scheme: str, loss: str, k: float = 0.0,
 ) -> np.ndarray:
     """The estimate polished by up to ``POLISH_STEPS`` steps (:func:`short_step`, :func:`line_search`)
     if it stopped short of the optimum, for a re-solve (a bootstrap replicate, a fold) that has no
@@ -141,6 +156,7 @@ def polish(
         pose_weights: The registration's pose weights (None for least squares).
         scheme: "nested" or "generic".
         loss: The robust loss.
+        k: Its scale [whitened units] (:attr:`calib.robust.RobustSolve.k`).
 
     Returns:
         The polished estimate (``beta`` itself when it was at its optimum).
@@ -152,8 +168,10 @@ def polish(
         sums = jacobian_sums(J, r, weights, loss, r_eff)
         R = sums.r_factor if sums.weighted_r_factor is None else sums.weighted_r_factor
         w = np.repeat(weights, r.size // model.data.n_poses)
-        _, short, step, factor = short_step(uncertainty(R, free, float(np.sum(w * r * r)), n_eq, sums.gradient),
-                                            free)
+        scale = uncertainty(R, free, float(np.sum(w * r * r)), n_eq, sums.gradient)
+        reported = None if loss == "linear" else \
+            uncertainty(sums.r_factor, free, effective_cost(r, r.size // model.data.n_poses, r_eff, loss, k), n_eq)
+        _, short, step, factor = short_step(scale, free, R, sums.gradient, model.robot.measurement.sigma_p, reported)
         if short <= (SHORT_STEP_SIGMAS if polish_step == 0 else POLISH_TO_SIGMAS):
             break
         moved = line_search(model, beta, free_idx, step, weights, pose_weights, scheme, POLISH_TO_SIGMAS**2 * factor)

@@ -338,7 +338,7 @@ def refit(spec: Refit, data: Measurements, beta_start: np.ndarray) -> np.ndarray
 
     model = CalibrationModel(spec.robot, data)
     return polish(model, beta, tuple(model.layout.names[i] for i in free_idx), free_idx, rs.weights,
-                  rs.pose_weights, spec.scheme, spec.loss)
+                  rs.pose_weights, spec.scheme, spec.loss, rs.k)
 
 
 def scheme_callables(spec: Refit, data: Measurements, base: np.ndarray, idx: np.ndarray, weights=None):

@@ -81,3 +81,26 @@ def test_a_loose_tolerance_is_polished_or_said(bench, monkeypatch):
     assert short.status.startswith("stopped short of the optimum after error change (2.26): a Gauss-Newton step")
     assert any(w.startswith("stopped short of the optimum") and "--eps-f" in w for w in short.warnings)
     assert _sigmas_apart(short, best, best.free) > 0.1
+
+
+def test_the_generic_scheme_s_ct_takes_the_held_members_share(bench):
+    """--scheme generic --fix none: a version of the polish that held d1, theta1 after the full step,
+    with nothing to re-register CT, ended 'converged' with CT off its optimum (re-registering lowered
+    the cost by 0.059: the convergence audit of 2026-12-24). The step is the held-out least-squares one,
+    and the generic estimate's cost is the nested one's (CT in closed form)."""
+    robot, data, _ = bench
+    generic = calibrate(robot, data, CalibrationOptions(fix="none", scheme="generic"))
+    nested = calibrate(robot, data, CalibrationOptions(fix="none", scheme="nested"))
+    assert generic.converged and generic.solve.cost == pytest.approx(nested.solve.cost, rel=1e-8)
+
+
+def test_a_sigma_stated_1000_times_too_large_is_still_tested(bench, monkeypatch):
+    """The exact-data bound was relative to the stated sigma (s^2 < 1e-6): with sigma_p 1000 times too
+    large a one-step solve was not tested at all (the convergence audit)."""
+    from dataclasses import replace
+
+    robot, data, _ = bench
+    loud = replace(robot, measurement=replace(robot.measurement, sigma_p=3000 * robot.measurement.sigma_p))
+    monkeypatch.setattr(calib.identify, "POLISH_STEPS", 0)
+    res = calibrate(loud, data, CalibrationOptions(solver=SolverOptions(eps_f=0.99)))
+    assert res.code is Status.STOPPED_SHORT
