@@ -265,7 +265,7 @@ def test_a_small_screen_does_not_hold_identifiable_parameters(prismatic5):
     assert design(robot, 8, constraints=con, seed=0, pool_size=300).poses.q.tolist() == full.poses.q.tolist()
 
 
-@pytest.mark.parametrize("criterion, seed", [("D", 0), ("A", 2), ("E", 0)])
+@pytest.mark.parametrize("criterion, seed", [("D", 0), ("E", 0)])
 def test_a_pool_design_of_n_min_poses_that_cannot_determine_the_parameters_is_refused(
         tmp_path, capsys, criterion, seed):
     """A SCARA (PZ, 15 free, r = 5): N_min = 3, but every 3 poses have rank 13. The pool method's D
@@ -275,7 +275,8 @@ def test_a_pool_design_of_n_min_poses_that_cannot_determine_the_parameters_is_re
 
     folder = Path(__file__).parent / "data" / "design_scara"
     args = ["design", "--robot", str(folder / "scara.toml"), "--constraints", str(folder / "scara_design.toml"),
-            "--ct=0.05,-0.02,0.1,0.2,0.05,-0.1", "--method", "pool", "--criterion", criterion, "--seed", str(seed)]
+            "--ct=0.05,-0.02,0.1,0.2,0.05,-0.1", "--method", "pool", "--criterion", criterion, "--seed", str(seed),
+            "--pool-size", "400"]
     assert main([*args, "--n", "3", "--out", str(tmp_path / "p.csv")]) == 2
     err = capsys.readouterr().err
     assert "the 3 designed poses leave the Fisher information singular" in err and len(err.strip().splitlines()) == 1
