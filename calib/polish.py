@@ -97,11 +97,10 @@ def line_search(
     The cost is the IRLS-weighted one with the final weights; the nested scheme registers CT
     again at the new kinematic parameters (with the pose weights). On the bench's ``--fix
     none`` solve the full first step raised the cost (it is curved on the way), and half of it
-    and two full ones reached the optimum (0.46, 0.25, 0.057, then 0 sigma). Where the cost is
-    far from quadratic along a weakly seen direction the step overstates the distance (an
-    AR-607 pair 0.02 deg from parallel: "0.50 sigma" from an estimate that eps_f = 1e-14 does
-    not move): a decrease below ``least`` (the cost of a 0.01-sigma move) means the estimate is
-    at its optimum.
+    and two full ones reached the optimum (0.46, 0.25, 0.057, then 0 sigma). Where no fraction
+    of the step lowers the cost by ``least`` (the cost of a 0.01-sigma move: a valley curved
+    beyond the step's reach) the estimate stays where it is, and calibrate says so if it is
+    still short.
 
     Args:
         model: The (unweighted) model of the data.
