@@ -463,7 +463,7 @@ def select_fixed(
     layout = model.layout
     fixed = list(layout.parameter_set_fixed(options.params) if options.params else ())
     if options.free is not None:
-        _check_free_in_set(layout, options)
+        layout.indices(options.free)  # validates names
         fixed += [n for n in layout.names if n not in options.free and n not in fixed]
     report = None
     if isinstance(options.fix, tuple):
@@ -1082,7 +1082,7 @@ def calibrate(
         std_sandwich = held_unc.std_with(free, std_sandwich)
         std_bootstrap = None if std_bootstrap is None else held_unc.std_with(free, std_bootstrap)
     warnings += [t.warning() for t in tilts if t.significant]
-    if far := _far_from_nominal(layout, beta, layout.nominal(robot), free):
+    if far := _far_from_nominal(layout, beta, nominal, free):
         warnings.append(far)
     if negative := _negative_compliance(layout, beta, unc.std, free):
         warnings.append(negative)

@@ -153,10 +153,11 @@ ZERO_COLUMN = 1e-8
 
 
 def _tool_refit_check(
-    fun, x: np.ndarray, names: tuple[str, ...], n_per: int, dof: int
+    fun, x: np.ndarray, cost: float, names: tuple[str, ...], n_per: int, dof: int
 ) -> tuple[list[str], dict[str, float]]:
     """The tools whose re-fitted parameters lie in the null space of the re-fit at ``x``, and each
-    tool's largest standard error of its offset [m] (s^2 (J^T J)^-1, s^2 = r^T r / dof)."""
+    tool's largest standard error of its offset [m] (s^2 (J^T J)^-1, s^2 = cost / dof, cost the
+    re-fit's r^T r at ``x``)."""
     # Central differences (h = 1e-5 m and rad: truncation ~h^2, far above rounding); the SVD
     # of J's R factor has J's singular values and vectors, without an (m, n) U.
     R = r_factor(_central_jacobian(fun, x, 1e-5))
@@ -168,8 +169,7 @@ def _tool_refit_check(
     null = (S < TOOL_REFIT_NULL * S[0]) if S.size else np.zeros(0, bool)
     share = (Vt[null] ** 2).sum(axis=0) + zero  # a parameter's squared share in the null space
     undetermined = [n for k, n in enumerate(names) if (share[k * n_per : (k + 1) * n_per] > 1e-3).any()]
-    r = fun(x)
-    s2 = float(r @ r) / max(dof, 1)
+    s2 = cost / max(dof, 1)
     Vr, Sr = Vt[~null].T, S[~null]
     var = s2 * ((Vr / Sr) ** 2).sum(axis=1) / np.where(zero, 1.0, norms) ** 2
     std = {n: math.inf if n in undetermined else float(np.sqrt(var[k * n_per : k * n_per + 3].max()))
@@ -249,7 +249,7 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
             return CalibrationModel.fd_jacobian(residual, x, np.arange(x.size))  # J = -dr/dx, one array
 
         sol = solve(residual, residual_jacobian, np.zeros(n_per * len(used_idx)), REFIT_SOLVER)
-        undetermined, shift_std = _tool_refit_check(residual, sol.x, used, n_per, n_eq - n_fit)
+        undetermined, shift_std = _tool_refit_check(residual, sol.x, sol.cost, used, n_per, n_eq - n_fit)
         if undetermined:
             raise DataError(
                 f"{data.source}: --refit ct+tools: these data cannot tell tool {', '.join(undetermined)} from the "
