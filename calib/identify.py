@@ -62,7 +62,14 @@ from calib.kinematics import ToolPoses, tool_poses
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
 from calib.parameters import PARAMETER_SETS, ParameterLayout, ct_from_transform
-from calib.polish import POLISH_STEPS, POLISH_TO_SIGMAS, SHORT_STEP_SIGMAS, line_search, short_step
+from calib.polish import (
+    POLISH_STEPS,
+    POLISH_TO_SIGMAS,
+    SHORT_STEP_SIGMAS,
+    fit_scales,
+    line_search,
+    short_step,
+)
 from calib.prior import Prior
 from calib.registration import Registration
 from calib.robot import MAX_ABS, MAX_ANGLE_RAD, Robot
@@ -1014,15 +1021,12 @@ def calibrate(
         tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights, poses))
         del poses  # the twists are (3, n_kin, N) twice: not alive through the statistics
         sums = jacobian_sums(J, r_final, robust.weights, options.loss, r_eff)  # one pass: R, normal matrix, bread
-        R_w = sums.r_factor if sums.weighted_r_factor is None else sums.weighted_r_factor
-        reported = None
-        if options.loss == "linear":  # the statistics' own (below)
-            scale = uncertainty(sums.r_factor, free, sol.cost, n_eq, sums.gradient)
-        else:  # of the IRLS-weighted fit, the one the step is taken on; measured in the reported sigma
-            w = np.repeat(robust.weights, r_final.size // data.n_poses)
-            scale = uncertainty(R_w, free, float(np.sum(w * r_final**2)), n_eq, sums.gradient)
-            reported = uncertainty(sums.r_factor, free, effective_cost(r_final, r_final.size // data.n_poses, r_eff,
-                                                                       options.loss, robust.k), n_eq)
+        # The step is the IRLS-weighted fit's, measured in the reported sigma (the statistics' own below).
+        block = r_final.size // data.n_poses
+        R_w, scale, reported = (
+            fit_scales(sums, free, n_eq, sol.cost, None) if options.loss == "linear" else
+            fit_scales(sums, free, n_eq, float(np.sum(np.repeat(robust.weights, block) * r_final**2)),
+                       effective_cost(r_final, block, r_eff, options.loss, robust.k)))
         weakest, short, step, factor = short_step(scale, free, R_w, sums.gradient, robot.measurement.sigma_p,
                                                   reported)
         limit = SHORT_STEP_SIGMAS if polish == 0 else POLISH_TO_SIGMAS

@@ -41,6 +41,29 @@ sigma_p stated 1000 times too large (mm written as m: 0.46 sigma off, "converged
 audit of 2026-12-24)."""
 
 
+def fit_scales(
+    sums, free: tuple[str, ...], n_eq: int, weighted_cost: float, effective_cost_: float | None
+) -> tuple[np.ndarray, Uncertainty, Uncertainty | None]:
+    """The R factor the step is taken on, its fit's uncertainty (with the step) and the reported one.
+
+    Args:
+        sums: The statistics' pass over J (:func:`calib.uncertainty.jacobian_sums`).
+        free: The free parameters, in J's column order.
+        n_eq: Number of independent equations N r.
+        weighted_cost: sum_i w_i ||r_i||^2 at the estimate (S for least squares).
+        effective_cost_: Under a robust loss the M-estimator's cost
+            (:func:`calib.robust.effective_cost`), whose uncertainty calibrate reports; None
+            for least squares (the fit's is the reported one).
+
+    Returns:
+        (R, the fit's uncertainty, the reported uncertainty or None).
+    """
+    R = sums.r_factor if sums.weighted_r_factor is None else sums.weighted_r_factor
+    scale = uncertainty(R, free, weighted_cost, n_eq, sums.gradient)
+    reported = None if effective_cost_ is None else uncertainty(sums.r_factor, free, effective_cost_, n_eq)
+    return R, scale, reported
+
+
 def short_step(
     scale: Uncertainty, free: tuple[str, ...], R: np.ndarray, gradient: np.ndarray, sigma_p: float,
     reported: Uncertainty | None = None,
@@ -165,11 +188,9 @@ def polish(
     for polish_step in range(POLISH_STEPS):
         r, J = model.jacobian_rows(beta, free_idx)
         sums = jacobian_sums(J, r, weights, loss, r_eff)
-        R = sums.r_factor if sums.weighted_r_factor is None else sums.weighted_r_factor
-        w = np.repeat(weights, r.size // model.data.n_poses)
-        scale = uncertainty(R, free, float(np.sum(w * r * r)), n_eq, sums.gradient)
-        reported = None if loss == "linear" else \
-            uncertainty(sums.r_factor, free, effective_cost(r, r.size // model.data.n_poses, r_eff, loss, k), n_eq)
+        block = r.size // model.data.n_poses
+        R, scale, reported = fit_scales(sums, free, n_eq, float(np.sum(np.repeat(weights, block) * r * r)),
+                                        None if loss == "linear" else effective_cost(r, block, r_eff, loss, k))
         _, short, step, factor = short_step(scale, free, R, sums.gradient, model.robot.measurement.sigma_p, reported)
         if short <= (SHORT_STEP_SIGMAS if polish_step == 0 else POLISH_TO_SIGMAS):
             break
