@@ -35,6 +35,9 @@ LAMBDA_MAX = 1e16  # beyond this the LM step is zero to working precision
 # A Jacobian column shorter than this fraction of the longest is rounding (the
 # redundancy rule of calib.identifiability, 3.3.1).
 REDUNDANT_COLUMN = 1e-9
+# A singular value of the column-scaled Jacobian below this fraction of the largest spans
+# a null direction (the rank rule of calib.identifiability, TOL_SINGULAR, 3.34).
+NULL_SINGULAR = 1e-9
 
 
 class Status(Enum):
@@ -351,35 +354,80 @@ _SCIPY_STATUS = {
 }
 
 
+def _row_space(J: np.ndarray) -> np.ndarray | None:
+    """The directions the scipy backend may move along: the scaled row space of J.
+
+    LM's damped step has no component along the null space of the column-scaled J
+    (3.32, 3.34), and rounding-level columns get none (:func:`_solve_damped`). scipy's
+    MINPACK and trust-region steps do: at a rank-deficient J they walk along the null
+    directions (d1 by 5e6 m and theta1 by 5e7 rad with ``--fix none`` on the AR-607-like
+    bench; x1 - x2 from 0.4 to -44 where only x1 + x2 is seen), which costs digits of
+    every other parameter. The backend therefore solves over the span of the scaled
+    right singular vectors counted in the rank (the rule of :mod:`calib.identifiability`).
+
+    Args:
+        J: Jacobian at the start, shape (m, n).
+
+    Returns:
+        A basis B, shape (n, k), of the directions x0 + B z; None when J has full rank.
+    """
+    norms = np.linalg.norm(J, axis=0)
+    keep = np.flatnonzero(norms > REDUNDANT_COLUMN * max(norms.max(initial=0.0), np.finfo(float).tiny))
+    if not keep.size:
+        return np.zeros((J.shape[1], 0))
+    _, S, Vt = np.linalg.svd(J[:, keep] / norms[keep], full_matrices=False)
+    in_rank = S >= NULL_SINGULAR * S[0]
+    if keep.size == J.shape[1] and in_rank.all():
+        return None
+    basis = np.zeros((J.shape[1], int(in_rank.sum())))
+    basis[keep] = Vt[in_rank].T / norms[keep][:, None]
+    return basis
+
+
 def _solve_scipy(fun: ResidualFn, fun_jac: JacobianFn, x0: np.ndarray, options: SolverOptions) -> SolveResult:
     """scipy's least_squares with our tolerances; ``max_iterations`` bounds the residual evaluations.
 
     least_squares counts function evaluations, not iterations; every iteration evaluates
     the residual at least once, so ``max_nfev = max_iterations`` guarantees at most
     ``max_iterations`` iterations (Jacobian evaluations), and hitting it is reported as
-    :attr:`Status.MAX_ITERATIONS`, not converged.
+    :attr:`Status.MAX_ITERATIONS`, not converged. On a rank-deficient Jacobian the solve
+    keeps to its row space at the start (:func:`_row_space`), as LM does.
     """
     t0 = time.perf_counter()
-    jac_time = [0.0]
-
-    def jac(x):
-        tj = time.perf_counter()
-        _, J = fun_jac(x)
-        jac_time[0] += time.perf_counter() - tj
-        return -J
-
-    r0 = fun(np.asarray(x0, dtype=float))
+    x0 = np.asarray(x0, dtype=float)
+    if x0.size == 0:
+        r0 = fun(x0)
+        S0 = float(r0 @ r0)
+        return SolveResult(x0, Status.NO_FREE_PARAMETERS, Status.NO_FREE_PARAMETERS.value, 0, S0, S0, 0.0, 0.0, 0)
+    r0, J0 = fun_jac(x0)
+    jac_time = [time.perf_counter() - t0]
     S0 = float(r0 @ r0)
-    if np.size(x0) == 0:
-        return SolveResult(np.asarray(x0, float), Status.NO_FREE_PARAMETERS, Status.NO_FREE_PARAMETERS.value,
-                           0, S0, S0, 0.0, 0.0, 0)
+    basis = _row_space(J0)
+    del J0
+    if basis is not None and not basis.shape[1]:  # no column above rounding: the gradient is zero (2.24)
+        return SolveResult(x0, Status.GRADIENT, Status.GRADIENT.value, 0, S0, S0, time.perf_counter() - t0,
+                           jac_time[0], 1)
+    z0 = x0 if basis is None else np.zeros(basis.shape[1])
+
+    def to_x(z: np.ndarray) -> np.ndarray:
+        return z if basis is None else x0 + basis @ z
+
+    def residual(z):
+        return fun(to_x(z))
+
+    def jac(z):
+        tj = time.perf_counter()
+        _, J = fun_jac(to_x(z))
+        jac_time[0] += time.perf_counter() - tj
+        return -J if basis is None else -(J @ basis)
+
     # Imported here: scipy.optimize costs ~0.1 s, and only this backend needs it.
     from scipy.optimize import least_squares
 
-    method = "lm" if r0.size >= np.size(x0) else "trf"
+    method = "lm" if r0.size >= z0.size else "trf"
     res = least_squares(
-        fun,
-        x0,
+        residual,
+        z0,
         jac=jac,
         method=method,
         x_scale="jac",
@@ -394,7 +442,7 @@ def _solve_scipy(fun: ResidualFn, fun_jac: JacobianFn, x0: np.ndarray, options: 
         code = Status.DIVERGED
     n_jac = int(res.njev) if res.njev is not None else int(res.nfev)
     return SolveResult(
-        res.x,
+        to_x(res.x),
         code,
         f"scipy least_squares ({method}): {res.message}",
         n_jac,
@@ -402,5 +450,5 @@ def _solve_scipy(fun: ResidualFn, fun_jac: JacobianFn, x0: np.ndarray, options: 
         S,
         time.perf_counter() - t0,
         jac_time[0],
-        n_jac,
+        n_jac + 1,
     )

@@ -226,6 +226,24 @@ def test_ct_only_is_one_true_statement(bench):
     assert out["n_free"] == 6 and out["iterations"] == 0
 
 
+@pytest.mark.parametrize("scheme", ["nested", "generic"])
+def test_scipy_backend_with_fix_none_stays_off_the_null_directions(bench, scheme):
+    """``--fix none --solver scipy``: scipy's steps walked the null directions (nested:
+    d1 by -5.5e6 m, theta1 by 4.8e7 rad; generic: d2 to 0.49 m along the d2/d3 pair,
+    which is exactly dependent at the nominal's parallel axes), costing digits; the
+    backend keeps to the row space at the start, as LM does, and so meets LM's answer."""
+    robot, data, _ = bench
+    layout = ParameterLayout.for_robot(robot)
+    lm = calibrate(robot, data, CalibrationOptions(fix="none", scheme=scheme))
+    sp = calibrate(robot, data, CalibrationOptions(fix="none", scheme=scheme, solver=SolverOptions(method="scipy")))
+    assert sp.converged, sp.status
+    for name in ("d1", "theta1", "d2"):
+        i = layout.index[name]
+        assert sp.beta[i] == pytest.approx(lm.beta[i], abs=1e-6), name
+    assert sp.solve.cost == pytest.approx(lm.solve.cost, rel=1e-8)
+    assert sp.std["a2"] == pytest.approx(lm.std["a2"], rel=1e-4)
+
+
 def test_scipy_backend_honours_max_iterations(bench):
     robot, data, _ = bench
     res = calibrate(robot, data, CalibrationOptions(solver=SolverOptions(method="scipy", max_iterations=2)))

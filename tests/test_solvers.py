@@ -53,16 +53,18 @@ def test_rosenbrock_reaches_one_one(method, damping):
     assert res.cost < 1e-14
 
 
-def test_rank_deficient_lm_lowers_cost_and_stays_off_the_null_direction():
-    """x1 and x2 enter only as x1 + x2: LM reaches lstsq's cost, reports a converged
-    status, and does not walk along x1 - x2 (the null direction)."""
+@pytest.mark.parametrize("method", ["lm", "scipy"])
+def test_rank_deficient_lm_lowers_cost_and_stays_off_the_null_direction(method):
+    """x1 and x2 enter only as x1 + x2: LM and the scipy backend reach lstsq's cost,
+    report a converged status, and do not walk along x1 - x2 (the null direction;
+    scipy's MINPACK took it from 0.4 to -44)."""
     rng = np.random.default_rng(4)
     a = rng.normal(size=(30, 1))
     B = rng.normal(size=(30, 2))
     A = np.hstack([a, a, B])
     b = rng.normal(size=30)
     x0 = np.array([0.3, -0.1, 0.0, 0.0])
-    res = solve(*_linear(A, b), x0, SolverOptions(method="lm"))
+    res = solve(*_linear(A, b), x0, SolverOptions(method=method))
     S_min = float(np.sum((b - A @ np.linalg.lstsq(A, b, rcond=None)[0]) ** 2))
     S0 = float(np.sum(b**2))
     assert res.converged and res.code in (Status.ERROR_CHANGE, Status.GRADIENT, Status.STEP_SIZE), res.status
@@ -70,16 +72,25 @@ def test_rank_deficient_lm_lowers_cost_and_stays_off_the_null_direction():
     assert res.x[0] - res.x[1] == pytest.approx(x0[0] - x0[1], abs=1e-12)
 
 
-def test_rank_deficient_rounding_column_is_held():
+@pytest.mark.parametrize("method", ["lm", "scipy"])
+def test_rank_deficient_rounding_column_is_held(method):
     """A column at rounding level (1e-20 of the others) must not be normalized and
     stepped along: the parameter stays where it started."""
     rng = np.random.default_rng(5)
     A = rng.normal(size=(20, 3))
     A[:, 2] = 1e-20 * rng.normal(size=20)
     b = rng.normal(size=20)
-    res = solve(*_linear(A, b), np.array([0.0, 0.0, 0.5]), SolverOptions(method="lm"))
+    res = solve(*_linear(A, b), np.array([0.0, 0.0, 0.5]), SolverOptions(method=method))
     assert res.converged
     assert res.x[2] == 0.5
+    np.testing.assert_allclose(res.x[:2], np.linalg.lstsq(A[:, :2], b, rcond=None)[0], atol=1e-8)
+
+
+def test_scipy_backend_on_a_zero_jacobian_reports_a_zero_gradient():
+    A = np.zeros((10, 2))
+    res = solve(*_linear(A, np.ones(10)), np.array([0.5, -0.5]), SolverOptions(method="scipy"))
+    assert res.code is Status.GRADIENT and res.converged
+    np.testing.assert_array_equal(res.x, [0.5, -0.5])
 
 
 def test_gradient_rule_2_24(linear):
