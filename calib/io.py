@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import stat
 import tempfile
 from collections.abc import Callable
@@ -137,10 +138,31 @@ def write_json(
     return atomic_write_text(path, json_text(kind, payload, sort_keys, compact))
 
 
+_DH_ORDER = {"d": 0, "theta": 1, "a": 2, "alpha": 3, "b": 4, "beta": 5}
+_PARAMETER = re.compile(r"(d|theta|a|alpha|b|beta|C)([1-9][0-9]*)|ct_(x|y|z|r1|r2|r3)")
+_CT_ORDER = ("x", "y", "z", "r1", "r2", "r3")
+
+
+def _parameter_order(name: str) -> tuple[int, int, int]:
+    """README's order of parameter names ("Parameter names"): per joint d, theta, a, alpha (b, beta
+    of an extended last link), then C per joint, then ct_x ... ct_r3."""
+    m = _PARAMETER.fullmatch(name)
+    assert m is not None
+    if m.group(3):
+        return (2, 0, _CT_ORDER.index(m.group(3)))
+    if m.group(1) == "C":
+        return (1, int(m.group(2)), 0)
+    return (0, int(m.group(2)), _DH_ORDER[m.group(1)])
+
+
 def _sorted(obj: Any) -> Any:
     """Dicts at every depth with their keys sorted, as ``json.dumps(sort_keys=True)``
-    writes them; applied before :func:`json_document`, so ``"format"`` stays first."""
+    writes them; applied before :func:`json_document`, so ``"format"`` stays first. A dict
+    keyed by parameter names only keeps README's parameter order (d1 theta1 a1 alpha1 ... C1
+    ... ct_x ... ct_r3), as every output promises."""
     if isinstance(obj, dict):
+        if obj and all(isinstance(k, str) and _PARAMETER.fullmatch(k) for k in obj):
+            return {k: _sorted(obj[k]) for k in sorted(obj, key=_parameter_order)}
         return {k: _sorted(obj[k]) for k in sorted(obj)}
     if isinstance(obj, list | tuple):
         return [_sorted(v) for v in obj]

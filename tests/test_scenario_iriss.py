@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from fkcal.cli import main
@@ -113,3 +114,33 @@ def test_the_partial_finding_names_its_ratio_apart_from_the_table_s():
     text = _partial_finding({"error_vs_n": {"partial": part}})[0]
     assert "ratio of the median e_w, optimal over random: N = 10: 2.49; the table's is the median of the per-seed" \
         in text
+
+
+def test_face_fraction_counts_points_near_the_surface_not_everything_outside():
+    """Figure 7.4's fraction within 0.3 mm of a face counted every point outside the cube, however far
+    (the report audit: "optimal 1.00" where 45 % of the points were within 0.3 mm of the surface)."""
+    from types import SimpleNamespace
+
+    from sim.studies.iriss import _face_fraction
+
+    cube = SimpleNamespace(cube_center_m=(0.01, 0.0, -0.02), cube_size_m=4e-3)
+    c = np.array(cube.cube_center_m)
+    points = c + np.array([[0.0, 0.0, 0.0],            # the centre: 2 mm from every face
+                           [1.8e-3, 0.0, 0.0],         # inside, 0.2 mm from a face
+                           [2.25e-3, 0.0, 0.0],        # outside, 0.25 mm from a face
+                           [3.7e-3, 0.0, 0.0],         # outside, 1.7 mm from it
+                           [2.2e-3, 2.2e-3, 2.2e-3],   # outside a corner, sqrt(3) 0.2 = 0.35 mm from it
+                           [1.0e-3, -1.95e-3, 0.5e-3]])
+    assert _face_fraction(points, cube) == pytest.approx(3 / 6)
+    assert math.isnan(_face_fraction(np.zeros((0, 3)), cube))
+
+
+def test_the_report_says_which_designed_poses_the_device_rejected():
+    from sim.studies.iriss import _rejected_note
+
+    s = {"counts": {"points": 20, "optimal_measured": 19, "partial_optimal_measured": 20},
+         "rejected": {"optimal": {"poor scan (few tip points: 19 (< 20))": 1}}, "rejected_partial": {}}
+    assert _rejected_note(s) == (" (full optimal: 19 measured, 1 designed pose(s) rejected by the device (poor "
+                                 "scan (few tip points: 19 (< 20)): 1))")
+    s["counts"]["optimal_measured"] = 20
+    assert _rejected_note(s) == ""

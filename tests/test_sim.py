@@ -11,6 +11,7 @@ errors) and the committed ``scenes/<scene>/scene.xml``.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import shutil
@@ -822,3 +823,13 @@ def test_reach_is_the_four_start_trf_search_with_failing_starts_cut_short():
         assert a.bit_generator.state == b.bit_generator.state
         outcomes.append(ref.success)
     assert 0 < sum(outcomes) < len(outcomes)  # reachable and unreachable targets both seen
+
+
+@pytest.mark.parametrize("scene", SCENES)
+def test_truth_json_lists_parameters_in_the_readme_order(reduced, scene):
+    """README: every output uses the parameter names in their order (d1 theta1 a1 alpha1 ... C ... ct_*);
+    truth.json and the summaries sorted them alphabetically (C1 ... a1 a2 ...: the report audit)."""
+    _, runs = reduced
+    params = json.loads((runs[scene] / "truth.json").read_text())["params"]
+    robot = load_robot(runs[scene] / "robot.toml")
+    assert list(params) == list(ParameterLayout.for_robot(robot).names)

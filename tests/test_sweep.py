@@ -278,7 +278,9 @@ def test_a_sweep_is_bound_to_its_world_and_says_which_it_was(tmp_path, monkeypat
     out = tmp_path / "s"
     first = run_sweep(options, out)
     assert first["scene_edited"] is False and first["world_sha256"] == scene_digest("iriss")
-    assert "15 um, 0.035 deg noise (the OCT's precision figures, thesis 7.1.1)" in first["device_note"]
+    assert ("15 um per axis, 0.035 deg per axis component (the sigma_p, sigma_z of the thesis' noise model, 7.1.3, "
+            "which takes 7.1.1's rms precision figures as per-axis sigmas; a 3D rms of 26 um and an angular rms of "
+            "0.049 deg)") in first["device_note"]  # oct-precision's figures are rms: the report audit
     copy = tmp_path / "noisy"
     shutil.copytree(scenes_dir() / "iriss", copy / "iriss")
     world = copy / "iriss" / "world.toml"
@@ -308,3 +310,45 @@ def test_a_sweep_worker_leaves_when_the_sweep_process_is_gone():
     start = time.monotonic()
     done = subprocess.run([sys.executable, "-c", code], timeout=25, capture_output=True, text=True)
     assert done.returncode == 1 and done.stderr == "" and time.monotonic() - start < 20, done.stderr
+
+
+def _row(seed: int, design: str, e_w: float, converged: bool = True, n_measured: int = 6, iterations: int = 9):
+    row = dict.fromkeys(sweep.COLUMNS, 0.0) | {"seed": seed, "design": design, "n": 6, "n_measured": n_measured,
+                                                 "iterations": iterations, "converged": converged}
+    for m in sweep.METRICS:
+        row[m] = e_w
+    return row
+
+
+def test_calibrations_that_did_not_converge_are_left_out_of_the_statistics_and_named():
+    """A row at the iteration limit went into the medians and the paired test unsaid (the report
+    audit: seed 2 random N = 6, 200 iterations, 131 um, in "3/3 seeds better"); it is left out of
+    both, and summary.json, the report and stdout name it with why."""
+    options = SweepOptions(designs=("random", "d-optimal"), ns=(6,), seeds=4, cmm="oct")
+    rows = [_row(0, "random", 30e-6), _row(1, "random", 40e-6), _row(2, "random", 131e-6, converged=False,
+                                                                        iterations=200),
+            _row(3, "random", float("nan"), converged=False, n_measured=5, iterations=0),
+            _row(0, "d-optimal", 20e-6), _row(1, "d-optimal", 50e-6), _row(2, "d-optimal", 25e-6),
+            _row(3, "d-optimal", float("nan"), converged=False, iterations=0)]
+    s = summarize(rows, options)
+    st = s["statistics"]["random"]["6"]["weighted_error_m"]
+    assert st["n"] == 2 and st["median"] == pytest.approx(35e-6)  # 40 um with the unconverged 131 um
+    assert s["statistics"]["random"]["6"]["converged"] == 2 and s["statistics"]["random"]["6"]["seeds"] == 4
+    p = s["paired"]["d-optimal"]["6"]
+    assert p["n_pairs"] == 2 and p["wins"] == 1  # seed 2's pair is gone with its random row
+    assert s["left_out"] == [
+        {"seed": 2, "design": "random", "n": 6, "reason": "the calibration did not converge (200 iterations)"},
+        {"seed": 3, "design": "random", "n": 6, "reason": "the device measured 5 of the 6 designed poses"},
+        {"seed": 3, "design": "d-optimal", "n": 6, "reason": "the calibration failed"}]
+    text = sweep.sweep_markdown(s, dict.fromkeys(sweep.FIGURES, "f.png"))
+    assert "Left out of the medians and the paired tests: 3 of 8 calibrations (seed 2 random N = 6: the " \
+           "calibration did not converge (200 iterations);" in text
+    assert "Left out" not in sweep.sweep_markdown(summarize(rows[:2] + rows[4:6], options),
+                                                  dict.fromkeys(sweep.FIGURES, "f.png"))
+
+
+def test_the_error_figures_label_their_axes_in_the_plotted_unit():
+    """The y labels read "weighted error m [um]" and "validation direction rms rad [deg]"."""
+    assert [sweep.axis_label(m, u) for m, _, u in sweep.FIGURES.values()] == [
+        "weighted error [um]", "validation position rms [um]", "validation direction rms [deg]",
+        "true position rms [um]"]

@@ -103,7 +103,7 @@ def cmd_oct_precision(args: argparse.Namespace) -> int:
               + (", over tissue" if args.background == "tissue" else "") + ": scatter rms tip "
               f"{res['tip_scatter_rms_m'] * 1e6:.1f} um, axis {np.rad2deg(res['axis_scatter_rms_rad']):.4f} deg; "
               f"bias tip {res['tip_bias_m'] * 1e6:.1f} um ({res['tip_bias_along_axis_m'] * 1e6:+.1f} along the "
-              f"axis), axis {np.rad2deg(res['axis_bias_rad']):.4f} deg (thesis 7.1.1: 15 um, 0.035 deg scatter)",
+              f"axis), axis {np.rad2deg(res['axis_bias_rad']):.4f} deg (thesis 7.1.1: 15 um, 0.035 deg rms)",
               file=out)
     if args.json:
         write_output_json(args.json, "oct-precision", result, out)

@@ -34,7 +34,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from sim.studies.sweep import SweepOptions, run_sweep, text_progress
+    from sim.studies.sweep import SweepOptions, left_out_text, run_sweep, text_progress
 
     options = SweepOptions(
         scene=args.scene,
@@ -56,6 +56,8 @@ def _sweep(args: argparse.Namespace) -> int:
             if n != "crossover_n" and e.get("n_pairs"):
                 print(f"{design} vs random, N = {n}: median e_w ratio {e['median_ratio']:.3f}, "
                       f"{e['wins']}/{e['n_pairs']} seeds better, Wilcoxon p {e['wilcoxon_p']:.3g}")
+    if summary["left_out"]:
+        print(left_out_text(summary, limit=5))
     print(f"{summary['n_rows']} rows of these seeds, designs and N used from {args.out}/results.csv; "
           f"report: {args.out}/report.html")
     if args.update_baseline:
@@ -96,7 +98,7 @@ def register(sub) -> None:
                    help="full (7.1) or partial: links 3-4 after the tool exchange, from the seed's full "
                         "calibration (7.2)")
     s.add_argument("--cmm", choices=["ideal-pz", "oct"], default="ideal-pz",
-                   help="ideal-pz: the OCT's precision figures as Gaussian noise, or rendered OCT scans")
+                   help="ideal-pz: the thesis' noise model (7.1.3) as Gaussian noise, or rendered OCT scans")
     s.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default")
     s.add_argument("--n-validation", type=bounded_int(MAX_POINTS, "validation points"), default=60,
                    help="validation points per seed")

@@ -215,6 +215,8 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
         "parameters_partial": _parameters(layout, partial, truth_x, ref["table_7_4"], "partial"),
         "error_vs_n": {kind: _error_vs_n(sweeps[kind]) if kind in sweeps else {} for kind in ("full", "partial")},
         "sweeps": {kind: {"paired": sweeps[kind]["paired"] if kind in sweeps else {},
+                          "left_out": sweeps[kind]["left_out"] if kind in sweeps else [],
+                          "n_rows": sweeps[kind]["n_rows"] if kind in sweeps else 0,
                           "device_note": sweeps[kind]["device_note"] if kind in sweeps else "no sweep run",
                           "seeds": options.seeds} for kind in ("full", "partial")},
         "joint3_spread": {
@@ -226,7 +228,8 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
                                                                             for k, r in partial.items()},
         "variance_factor": {f"full_{k}": r.variance_factor for k, r in full.items()}
         | {f"partial_{k}": r.variance_factor for k, r in partial.items()},
-        "face_fraction": {"optimal": _face_fraction(opt_ds, cube), "random": _face_fraction(random_ds, cube)},
+        "face_fraction": {k: _face_fraction(_planned_tips(robot, cell, ds), cube)
+                          for k, ds in (("optimal", opt_ds), ("random", random_ds))},
         "points_m": {"full_optimal": np.array(opt_ds.p).tolist(), "full_random": np.array(random_ds.p).tolist(),
                      "partial_optimal": np.array(opt_x.p).tolist(), "partial_random": np.array(random_x.p).tolist()},
         "cube": {"center_m": list(cube.cube_center_m), "size_m": cube.cube_size_m},
@@ -314,13 +317,31 @@ def _error_vs_n(summary: dict) -> dict:
     return out
 
 
-def _face_fraction(ds, exp, band_m: float = 0.3e-3) -> float:
-    """Fraction of points within ``band_m`` of a cube face (Figure 7.4: optimal points gather there)."""
-    p = np.array(ds.p)
-    if p.size == 0:
+def _planned_tips(robot, cell, ds) -> np.ndarray:
+    """Where the poses were planned to put the tip: the nominal model through the registered CT,
+    in the device frame (the frame of the cube the design and the random draws keep to), shape (N, 3) [m]."""
+    from calib.kinematics import tool_poses
+
+    q = np.array(ds.q, dtype=float).reshape(-1, robot.n_joints)
+    tips_b = tool_poses(robot, cell.beta_nom, q, None, np.array(ds.tool, dtype=int)).p
+    return tips_b @ cell.T_est[:3, :3].T + cell.T_est[:3, 3]
+
+
+def _face_fraction(p_m: np.ndarray, exp, band_m: float = 0.3e-3) -> float:
+    """Fraction of points within ``band_m`` of the cube's surface, inside or outside it (Figure 7.4:
+    optimal points gather on the faces).
+
+    Args:
+        p_m: Points in the device frame, shape (N, 3) [m] (the planned tips: the measured ones lie off
+            them by the robot's errors, up to ~2 mm on IRISS).
+        exp: The cube experiment.
+        band_m: Distance to the surface [m].
+    """
+    if p_m.size == 0:
         return float("nan")
-    rel = np.abs(p - np.array(exp.cube_center_m))
-    return float(np.mean(np.any(rel >= exp.cube_size_m / 2 - band_m, axis=1)))
+    beyond = np.abs(p_m - np.array(exp.cube_center_m)) - exp.cube_size_m / 2  # per axis, > 0 outside
+    signed = np.linalg.norm(np.maximum(beyond, 0.0), axis=1) + np.minimum(beyond.max(axis=1), 0.0)
+    return float(np.mean(np.abs(signed) <= band_m))
 
 
 # ----------------------------------------------------------------------------- report
@@ -402,19 +423,21 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
     """The report text (Markdown)."""
     from calib.units import to_display, unit_of
     from sim.studies.report import edited_scene_note
+    from sim.studies.sweep import left_out_lines
 
     s = summary
     th = s["thesis"]
     lines = [f"# IRISS scenario (thesis chapter 7), seed {s['seed']}{', quick' if s['quick'] else ''}", "",
              f"Measuring device: {'synthetic OCT scans localized by the pipeline' if s['cmm'] == 'oct' else 'ideal PZ'}"
-             f"; unmodeled errors: {s['unmodeled']}. {s['counts']['points']} calibration points per design, "
-             f"{s['counts']['validation']} validation points. Units: um, deg, mm as the thesis.", "",
+             f"; unmodeled errors: {s['unmodeled']}. {s['counts']['points']} calibration points per design"
+             f"{_rejected_note(s)}, {s['counts']['validation']} validation points. Units: um, deg, mm as the thesis.",
+             "",
              *edited_scene_note(s),
              *([("The synthetic OCT localizes the tip to about 1-2 um (fkcal oct-precision), far better than the "
                  "real device's 15 um and 0.035 deg (7.1.1): neither its speckle, nor its scanner's imperfections, "
                  "nor a tissue background under the tool (scenes/iriss/README.md) make its scans as noisy as the real "
                  "ones. The OCT-measured residuals below are therefore much smaller than the thesis'; the "
-                 "error-against-N sweeps use an ideal PZ device with the thesis' precision figures instead."), ""]
+                 "error-against-N sweeps use an ideal PZ device with the thesis' noise model (7.1.3) instead."), ""]
                if s["cmm"] == "oct" else []),
              "## Identifiability at nominal (7.1.2)", "",
              f"Unidentifiable: {', '.join(s['unidentifiable'])} "
@@ -448,7 +471,7 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
               "## Error against N, full calibration (Figures 7.7-7.9)", "",
               s["sweeps"]["full"]["device_note"] + ".", "",
               f"![error full]({figures['error_full']})", ""]
-    lines += _paired_lines(s["sweeps"]["full"]["paired"])
+    lines += _paired_lines(s["sweeps"]["full"]["paired"]) + left_out_lines(s["sweeps"]["full"])
     lines += ["## Tool exchange and partial calibration of links 3-4 (7.2)", "",
               "Validation residuals (Table 7.5):", "",
               *_residual_table(s, th, "table_7_5")]
@@ -469,7 +492,7 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
               f"![points partial]({figures['points_partial']})", "",
               "## Error against N, partial calibration (Figures 7.14-7.16)", "",
               f"![error partial]({figures['error_partial']})", ""]
-    lines += _paired_lines(s["sweeps"]["partial"]["paired"])
+    lines += _paired_lines(s["sweeps"]["partial"]["paired"]) + left_out_lines(s["sweeps"]["partial"])
     lines += _partial_finding(s)
     lines += ["## What the simulator does and does not reproduce", "",
               "Figure 7.14's crossover (optimal worse than random at large N) is attributed by the thesis to "
@@ -479,6 +502,20 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
               "design (see --unmodeled thesis-like for a larger error budget).", "",
               f"Run time {s['time_s']:.0f} s."]
     return "\n".join(lines)
+
+
+def _rejected_note(s: dict) -> str:
+    """The optimal designs' poses the device could not measure (random points are drawn until n are)."""
+    c = s["counts"]
+    notes = []
+    for key, rejected, what in (("optimal_measured", "optimal", "full"),
+                                ("partial_optimal_measured", "optimal", "partial")):
+        lost = c["points"] - c[key]
+        if lost > 0:
+            table = s["rejected"] if what == "full" else s["rejected_partial"]
+            why = ", ".join(f"{k}: {v}" for k, v in sorted(table.get(rejected, {}).items()))
+            notes.append(f"{what} optimal: {c[key]} measured, {lost} designed pose(s) rejected by the device ({why})")
+    return f" ({'; '.join(notes)})" if notes else ""
 
 
 def _partial_finding(s: dict) -> list[str]:

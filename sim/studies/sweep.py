@@ -552,19 +552,21 @@ def summarize(rows: list[dict], options: SweepOptions) -> dict:
         stats[design] = {}
         for n in options.ns:
             group = by.get((design, n), [])
-            stats[design][str(n)] = {m: _quartiles([r[m] for r in group]) for m in METRICS}
+            # A calibration that did not converge is no calibration (calibrate exits 3 on it): its errors
+            # are left out of the medians and the paired tests, and listed (left_out).
+            stats[design][str(n)] = {m: _quartiles([r[m] for r in group if r["converged"]]) for m in METRICS}
             stats[design][str(n)]["converged"] = int(sum(r["converged"] for r in group))
             stats[design][str(n)]["seeds"] = len(group)
     paired: dict = {}
     if "random" in options.designs:
-        ref = {(r["seed"], r["n"]): r for r in rows if r["design"] == "random"}
+        ref = {(r["seed"], r["n"]): r for r in rows if r["design"] == "random" and r["converged"]}
         for design in (d for d in options.designs if d != "random"):
             paired[design] = {}
             medians = []
             for n in options.ns:
                 diffs, ratios = [], []
                 for r in rows:
-                    if r["design"] != design or r["n"] != n or (r["seed"], n) not in ref:
+                    if r["design"] != design or r["n"] != n or not r["converged"] or (r["seed"], n) not in ref:
                         continue
                     a, b = r["weighted_error_m"], ref[(r["seed"], n)]["weighted_error_m"]
                     if math.isfinite(a) and math.isfinite(b):
@@ -588,10 +590,49 @@ def summarize(rows: list[dict], options: SweepOptions) -> dict:
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(options).items()
                     if k not in ("workers", "scheduler")},
         "n_rows": len(rows),
+        "left_out": left_out(rows),
         "statistics": stats,
         "paired": paired,
         "device_note": _device_note(options),
     } | scene_provenance(options.scene)
+
+
+def left_out(rows: list[dict]) -> list[dict]:
+    """The rows the statistics leave out, with why: fewer poses measured than designed, a
+    calibration that failed, or one that did not converge.
+
+    Returns:
+        ``{"seed", "design", "n", "reason"}`` per row, in the rows' order.
+    """
+    out = []
+    for r in rows:
+        if r["converged"]:
+            continue
+        if r["n_measured"] < r["n"]:
+            reason = f"the device measured {r['n_measured']} of the {r['n']} designed poses"
+        elif not math.isfinite(r["weighted_error_m"]):
+            reason = "the calibration failed"
+        else:
+            reason = f"the calibration did not converge ({r['iterations']} iterations)"
+        out.append({"seed": r["seed"], "design": r["design"], "n": r["n"], "reason": reason})
+    return out
+
+
+def left_out_text(summary: dict, limit: int = 10) -> str:
+    """One sentence naming the rows left out of the statistics (summary.json ``left_out``), or ''."""
+    rows = summary.get("left_out", [])
+    if not rows:
+        return ""
+    shown = "; ".join(f"seed {r['seed']} {r['design']} N = {r['n']}: {r['reason']}" for r in rows[:limit])
+    more = f"; and {len(rows) - limit} more (summary.json left_out)" if len(rows) > limit else ""
+    return (f"Left out of the medians and the paired tests: {len(rows)} of {summary['n_rows']} calibrations "
+            f"({shown}{more}).")
+
+
+def left_out_lines(summary: dict) -> list[str]:
+    """Report lines (Markdown) for :func:`left_out_text`; none when nothing was left out."""
+    text = left_out_text(summary)
+    return [f"**{text}**", ""] if text else []
 
 
 def _device_note(options: SweepOptions) -> str:
@@ -604,10 +645,15 @@ def _device_note(options: SweepOptions) -> str:
     device = load_scene(SimulateOptions(options.scene, unmodeled=options.unmodeled, cmm=options.cmm))[1].device
     assert isinstance(device, IdealPZ)  # load_scene gives the ideal-pz kind for cmm ideal-pz
     sigma_p, sigma_z = device.sigma_p, device.sigma_z
-    source = ("the OCT's precision figures, thesis 7.1.1" if math.isclose(sigma_p, 15e-6) and
-              math.isclose(sigma_z, math.radians(0.035)) else "this world's, not the thesis' 15 um, 0.035 deg")
-    return (f"ideal PZ device with {sigma_p * 1e6:.3g} um, {math.degrees(sigma_z):.3g} deg noise ({source}) as "
-            "Gaussian noise: a sweep costs calibrations, not renders")
+    source = ("the sigma_p, sigma_z of the thesis' noise model, 7.1.3, which takes 7.1.1's rms precision figures "
+              "as per-axis sigmas" if math.isclose(sigma_p, 15e-6) and math.isclose(sigma_z, math.radians(0.035))
+              else "this world's, not the thesis' 15 um, 0.035 deg")
+    # Per axis on the tip, per component on the axis (renormalized: 2 of the 3 count): a 3D rms of
+    # sqrt(3) sigma_p and an angular rms of sqrt(2) sigma_z, the figures fkcal oct-precision measures.
+    return (f"ideal PZ device with {sigma_p * 1e6:.3g} um per axis, {math.degrees(sigma_z):.3g} deg per axis "
+            f"component ({source}; a 3D rms of {math.sqrt(3) * sigma_p * 1e6:.3g} um and an angular rms of "
+            f"{math.degrees(math.sqrt(2) * sigma_z):.2g} deg) as Gaussian noise: a sweep costs calibrations, "
+            "not renders")
 
 
 def _crossover(medians: list[tuple[int, float]]) -> int | None:
@@ -621,6 +667,11 @@ def _crossover(medians: list[tuple[int, float]]) -> int | None:
 
 
 # ----------------------------------------------------------------------------- report
+
+
+def axis_label(metric: str, unit: str) -> str:
+    """A figure's axis label: the metric's name without its SI suffix, and the plotted unit."""
+    return f"{metric.removesuffix('_m').removesuffix('_rad').replace('_', ' ')} [{unit}]"
 
 
 def _error_figure(summary: dict, metric: str, scale: float, unit: str) -> bytes:
@@ -639,7 +690,7 @@ def _error_figure(summary: dict, metric: str, scale: float, unit: str) -> bytes:
         line = ax.plot(ns, med, marker="o", label=design)[0]
         ax.fill_between(ns, q1, q3, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("N (calibration points)")
-    ax.set_ylabel(f"{metric.replace('_', ' ')} [{unit}]")
+    ax.set_ylabel(axis_label(metric, unit))
     ax.set_yscale("log")
     ax.grid(True, which="both", alpha=0.3)
     if ax.lines:  # every task failed (no medians): an empty figure, no legend warning
@@ -665,7 +716,8 @@ def sweep_markdown(summary: dict, figures: dict[str, str]) -> str:
              f"{o['seeds']} seeds; designs {', '.join(o['designs'])}; N = {', '.join(map(str, o['ns']))}; "
              f"unmodeled errors {o['unmodeled']}; {summary['device_note']}. Lines are medians over seeds, bands "
              "the interquartile range. The thesis shows one run per point; here every seed is its own world.",
-             "", *edited_scene_note(summary), "## Weighted error e_w = e_p + w e_z (Figures 7.7 / 7.14)", "",
+             "", *edited_scene_note(summary), *left_out_lines(summary),
+             "## Weighted error e_w = e_p + w e_z (Figures 7.7 / 7.14)", "",
              f"![weighted]({figures['weighted']})", "",
              "## Validation position and direction error (Figures 7.8, 7.9 / 7.15, 7.16)", "",
              f"![position]({figures['position']})", "", f"![direction]({figures['direction']})", "",
