@@ -97,6 +97,18 @@ def file_in_the_way(path: str | os.PathLike) -> Path | None:
     return None
 
 
+def dangling_link_in_the_way(path: str | os.PathLike) -> Path | None:
+    """A parent of ``path`` that is a symbolic link to nothing, else None.
+
+    Making the parents then fails with "File exists" (the link is there, its folder is not);
+    commands refuse such an output before any work, naming the link.
+    """
+    for parent in Path(path).parents:
+        if parent.is_symlink() and not parent.exists():
+            return parent
+    return None
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write bytes atomically (see :func:`atomic_write`)."""
     return atomic_write(path, lambda fh: fh.write(data))

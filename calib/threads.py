@@ -20,10 +20,15 @@ At run time (numpy already loaded) use :func:`blas_threads`, a ``threadpoolctl``
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
-from collections.abc import Iterator, Mapping, MutableMapping
+from collections.abc import Callable, Iterator, Mapping, MutableMapping
 from contextlib import contextmanager
+from typing import ParamSpec, TypeVar
+
+P = ParamSpec("P")
+R = TypeVar("R")
 
 # The variables the common BLAS / OpenMP runtimes read at load time.
 THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -89,6 +94,19 @@ def blas_threads(threads: int | None) -> Iterator[None]:
 
     with threadpool_limits(limits=int(threads), user_api="blas"):
         yield
+
+
+def one_blas_thread(fn: Callable[P, R]) -> Callable[P, R]:
+    """Decorate a function to run with one BLAS thread whatever the caller set: for results that
+    follow rounding (an SLSQP path through the design space took other poses with 2 OpenBLAS
+    threads than with 1: the output-safety audit), so the same seed gives the same bytes."""
+
+    @functools.wraps(fn)
+    def pinned(*args: P.args, **kwargs: P.kwargs) -> R:
+        with blas_threads(1):
+            return fn(*args, **kwargs)
+
+    return pinned
 
 
 def blas_info() -> list[dict]:

@@ -1,7 +1,5 @@
 """``python -m fkcal``: the command line."""
 
-import sys
+from fkcal.cli import entry
 
-from fkcal.cli import main
-
-sys.exit(main())
+entry()

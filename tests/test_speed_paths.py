@@ -566,3 +566,26 @@ def test_a_garbled_npy_header_is_a_volume_error(tmp_path, garble):
             zf.writestr(f"{key}.npy", npy(arr))
     with pytest.raises(VolumeError, match="key 'volume' is unreadable"):
         load_volume(path)
+
+
+def test_a_design_runs_with_one_blas_thread_whatever_the_caller_set(monkeypatch):
+    """The point method's SLSQP path follows rounding: with OPENBLAS_NUM_THREADS=2 the README's IRISS
+    design was other poses (D -367.547 against -367.692) and sweeps and scenario iriss other figures
+    (the output-safety audit). The design runs pinned to one thread."""
+    import calib.design.api as api
+    from calib.bench import bench_problem
+
+    seen = []
+    real = api.pointwise_design
+
+    def spy(*args, **kwargs):
+        seen.append({p["num_threads"] for p in threads.blas_info()})
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(api, "pointwise_design", spy)
+    robot = bench_problem(0)[0]
+    with threads.blas_threads(2):
+        inside = {p["num_threads"] for p in threads.blas_info()}
+        api.design(robot, 12, method="point", pool_size=50, n_starts=1)
+        assert {p["num_threads"] for p in threads.blas_info()} == inside  # the caller's setting is back
+    assert seen == [{1}]

@@ -230,7 +230,12 @@ def test_a_sweep_refused_for_too_few_points_binds_nothing_and_n_is_ascending(tmp
     with pytest.raises(sweep.SweepError, match="max\\(N\\) = 2 is too few for the d-optimal design"):
         run_sweep(SweepOptions(designs=("random", "d-optimal"), ns=(2,), seeds=1, n_validation=10, workers=1), out)
     assert order == ["d-optimal"]  # the design first: no random rows spent on a sweep that fails
-    assert sorted(p.name for p in out.iterdir()) == [".lock"]  # not bound, no rows
+    order.clear()
+    assert not out.exists()  # not bound, no rows: the folder it made is gone (its .lock was left: audit W)
+    out.mkdir()
+    with pytest.raises(sweep.SweepError, match="too few"):  # a folder that was there stays, empty
+        run_sweep(SweepOptions(designs=("d-optimal",), ns=(2,), seeds=1, n_validation=10, workers=1), out)
+    assert sorted(p.name for p in out.iterdir()) == [".lock"]
     order.clear()
     monkeypatch.setattr(sweep, "run_task", lambda options, seed, design, ns: [])  # the corrected run is accepted
     run_sweep(SweepOptions(designs=("random", "d-optimal"), ns=(6,), seeds=1, n_validation=10, workers=1), out)
@@ -305,8 +310,8 @@ def test_a_sweep_is_bound_to_its_world_and_says_which_it_was(tmp_path, monkeypat
 def test_a_sweep_worker_leaves_when_the_sweep_process_is_gone():
     """After a SIGKILL of the sweep process its spawn workers waited on its queue for ever (the bench
     audit of 2026-12-24); their initializer now watches the parent."""
-    code = ("import os, time\nfrom sim.studies.sweep import _exit_with_parent\n"
-            "_exit_with_parent(os.getppid() + 10**6)\ntime.sleep(30)\n")  # a parent that is not ours: gone
+    code = ("import os, time\nfrom sim.studies.sweep import _worker_start\n"
+            "_worker_start(os.getppid() + 10**6)\ntime.sleep(30)\n")  # a parent that is not ours: gone
     start = time.monotonic()
     done = subprocess.run([sys.executable, "-c", code], timeout=25, capture_output=True, text=True)
     assert done.returncode == 1 and done.stderr == "" and time.monotonic() - start < 20, done.stderr

@@ -38,6 +38,7 @@ from calib.identifiability import TAU_ZERO, near_parallel_fixed, structural_sugg
 from calib.identify import CalibrationOptions, select_fixed
 from calib.parameters import ParameterLayout, nominal_vector
 from calib.robot import Robot
+from calib.threads import one_blas_thread
 
 FORMAT = "fkcal.design/1"
 METHODS = ("pool", "point")
@@ -226,6 +227,7 @@ MAX_POOL_SIZE = 1_000_000
 """Generated candidates at most (``--pool-size``): a million is ~1 GB of Jacobian blocks."""
 
 
+@one_blas_thread
 def design(
     robot: Robot,
     n: int,

@@ -2,18 +2,28 @@
 
 Exit codes: 0 success; 2 bad input (one line on stderr naming the file, row or key);
 3 the solver did not converge or stopped where a local minimum is suspected (the result
-is still written, with ``converged: false``); 130 interrupted (Ctrl-C).
+is still written, with ``converged: false``); 130 interrupted (Ctrl-C); 143 terminated
+(SIGTERM).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import threading
 
 from fkcal import __version__
 from fkcal.cli import bench, calibrate, design, model, oct, simulate, sweep
-from fkcal.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, Parser, PipeSafeStdout
+from fkcal.cli.common import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    Parser,
+    PipeSafeStdout,
+    Terminated,
+)
 
 COMMAND_GROUPS = (calibrate, design, model, simulate, sweep, oct, bench)
 
@@ -36,14 +46,38 @@ def main(argv: list[str] | None = None) -> int:
 
     stdout = sys.stdout
     sys.stdout = safe = PipeSafeStdout(stdout)
+    # SIGTERM takes Ctrl-C's way out (it left truncated temporary files and .partial folders: the
+    # output-safety audit); only the main thread may set a handler (an in-process caller's other
+    # threads run without).
+    on_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if on_main else None
     try:
         return _run(argv)
+    except Terminated:
+        print("fkcal: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
     except KeyboardInterrupt:  # also while the parser is built or a command's modules are imported
         print("fkcal: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     finally:
+        if on_main:
+            signal.signal(signal.SIGTERM, previous)
         sys.stdout = stdout
         safe.release()
+
+
+def entry() -> None:
+    """The ``fkcal`` console script: :func:`main`, then exit with its code. A Ctrl-C or SIGTERM after
+    the work is done (while the interpreter shuts down) is ignored: it printed "Exception ignored in
+    threading._shutdown" with a KeyboardInterrupt traceback."""
+    code = main()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sys.exit(code)
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated()
 
 
 def _run(argv: list[str] | None) -> int:
@@ -73,4 +107,4 @@ def _run(argv: list[str] | None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

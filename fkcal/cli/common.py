@@ -14,11 +14,17 @@ from pathlib import Path
 from typing import Any
 
 from calib.errors import CalibError
-from calib.io import file_in_the_way
+from calib.io import dangling_link_in_the_way, file_in_the_way
 
 EXIT_BAD_INPUT = 2
 EXIT_NOT_CONVERGED = 3
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143  # 128 + SIGTERM, as a shell reports a process SIGTERM ended
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, ``timeout``, a batch scheduler), raised where the signal lands: the same
+    clean-up as Ctrl-C (temporary files and staging folders removed), exit 143."""
 
 
 class UsageError(CalibError):
@@ -171,8 +177,8 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
         inputs: The files the command reads.
 
     Raises:
-        UsageError: an output resolves to an input, is a folder, lies under a file, or is
-            another output's.
+        UsageError: an output resolves to an input, is a folder (or ends in /), lies under a
+            file or a symbolic link to nothing, or is another output's.
     """
     resolved: dict[object, str] = {}
     for p in inputs:
@@ -190,8 +196,13 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
             raise UsageError(f"{option} {path}: is the input {resolved[key]}; choose another output file")
         if os.path.isdir(real):
             raise UsageError(f"{path}: is a folder; {option} expects a file name")
+        if path != "-" and path.endswith(("/", os.sep)):  # it wrote a plain file named as the folder
+            raise UsageError(f"{option} {path}: names a folder (a trailing /); {option} expects a file name")
         if path != "-" and (blocker := file_in_the_way(path)) is not None:
             raise UsageError(f"{option} {path}: {blocker} is a file, not a folder")
+        if path != "-" and (link := dangling_link_in_the_way(path)) is not None:
+            raise UsageError(f"{option} {path}: {link} is a symbolic link to {os.readlink(link)}, which does not "
+                             "exist")
         if key in written and (real == "-" or os.path.isfile(real) or not os.path.exists(real)):
             raise UsageError(f"{option} {path}: {written[key]} writes there too; give each output its own file")
         if path != "-":

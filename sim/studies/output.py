@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 from calib.errors import CalibError
-from calib.io import file_in_the_way
+from calib.io import dangling_link_in_the_way, file_in_the_way
 
 
 class OutputError(CalibError):
@@ -34,7 +36,8 @@ def check_folder_path(out: str | os.PathLike) -> Path:
 
     Raises:
         OutputError: an empty name or ``-`` (a folder cannot be stdout); a symlink; a file;
-            a path under a file; the current folder or one of its ancestors.
+            a path under a file or a symbolic link to nothing; the current folder or one of its
+            ancestors.
     """
     if str(out) in ("", "-"):
         raise OutputError(f"--out {str(out)!r}: expected a folder's name (a data set is a folder, not stdout)")
@@ -45,6 +48,8 @@ def check_folder_path(out: str | os.PathLike) -> Path:
         raise OutputError(f"--out {out}: exists and is not a folder")
     if (blocker := file_in_the_way(out)) is not None:
         raise OutputError(f"--out {out}: {blocker} is a file, not a folder")
+    if (link := dangling_link_in_the_way(out)) is not None:
+        raise OutputError(f"--out {out}: {link} is a symbolic link to {os.readlink(link)}, which does not exist")
     here = Path.cwd().resolve()
     if out.resolve() == here or out.resolve() in here.parents:
         raise OutputError(f"--out {out}: is the current folder or holds it; give a new folder's name")
@@ -99,25 +104,52 @@ def staged_folder(
     """
     out = check_output_folder(out, force, inputs)
     made = [p for p in (out.parent, *out.parent.parents) if not p.exists()]  # removed again if the run fails
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    except OSError as err:  # name the output, not the staging folder (/proc, a read-only folder)
+        remove_empty_folders(made)
+        raise OutputError(f"--out {out}: cannot create a folder in {out.parent} ({err.strerror or err})") from None
     umask = os.umask(0o022)
     os.umask(umask)
     os.chmod(stage, 0o777 & ~umask)  # what mkdir would give, not mkdtemp's 0700
     try:
         yield stage
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-            os.rename(out, old / out.name)
-            os.rename(stage, out)
-            shutil.rmtree(old)
-        else:
-            os.rename(stage, out)
+        # The set is complete: putting it in place and removing the old one is not interrupted (a Ctrl-C
+        # there said "interrupted" of a run whose new folder was in place, and left the old one half
+        # deleted: the output-safety audit).
+        with _uninterrupted():
+            if out.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+                os.rename(out, old / out.name)
+                os.rename(stage, out)
+                shutil.rmtree(old)
+            else:
+                os.rename(stage, out)
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
-        for folder in made:  # innermost first; only if still empty (nothing else was written there)
-            try:
-                folder.rmdir()
-            except OSError:
-                break
+        remove_empty_folders(made)
         raise
+
+
+def remove_empty_folders(made: list[Path]) -> None:
+    """Remove the folders a failed run made (innermost first), while they are empty."""
+    for folder in made:
+        try:
+            folder.rmdir()
+        except OSError:
+            break
+
+
+@contextmanager
+def _uninterrupted() -> Iterator[None]:
+    """SIGINT and SIGTERM ignored for the block (on the main thread; elsewhere no handler can be set)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)

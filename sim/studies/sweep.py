@@ -28,7 +28,7 @@ import numpy as np
 from calib.errors import CalibError
 from calib.io import atomic_write_bytes, atomic_write_text, json_text
 from scenes import scene_dir, scene_provenance
-from sim.studies.output import check_folder_path
+from sim.studies.output import check_folder_path, remove_empty_folders
 
 UNMODELED = ("default", "none", "thesis-like")  # sim.studies.simulate.UNMODELED (a test checks)
 DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d", "d-optimal-held")
@@ -382,7 +382,20 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
     elif out.is_dir() and any(p.name != ".lock" for p in out.iterdir()):  # a lock is left by a refused run
         raise SweepError(f"--out {out}: not a sweep folder (no sweep.json) and not empty; a sweep resumes its own "
                          "folder only: give an empty or new --out")
+    made = [p for p in (out, *out.parents) if not p.exists()]
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        return _run_locked(options, out, progress)
+    except BaseException:
+        if made and not (out / "results.csv").exists():  # nothing of this run is kept: the folders it made go
+            (out / ".lock").unlink(missing_ok=True)
+            remove_empty_folders(made)
+        raise
+
+
+def _run_locked(options: SweepOptions, out: Path, progress: Callable[[int, int], None] | None) -> dict:
+    """:func:`run_sweep` in its checked folder, under the folder's lock."""
+    settings_path = out / "sweep.json"
     with _lock(out):
         results = out / "results.csv"
         _repair(results)
@@ -496,24 +509,54 @@ def _execute(options: SweepOptions, tasks: list[tuple]) -> Iterable[list[dict]]:
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")  # no forked MuJoCo or BLAS state
+    import signal
     from concurrent.futures.process import BrokenProcessPool
 
+    quiet = signal.getsignal(signal.SIGINT) is signal.SIG_IGN  # e.g. a background job: the workers too
     with concurrent.futures.ProcessPoolExecutor(max_workers=min(options.workers, len(tasks)), mp_context=ctx,
-                                                initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
-        futures = [pool.submit(run_task, options, *t) for t in tasks]
+                                                initializer=_worker_start, initargs=(os.getpid(), quiet)) as pool:
+        # The workers are spawned with SIGINT ignored, so a Ctrl-C (sent to the whole process group) does
+        # not end one mid start-up with a traceback (the output-safety audit: 26-92 lines of them); from
+        # their initializer on it ends them silently (SIG_DFL), and the sweep process says "interrupted".
+        with _sigint_ignored():
+            futures = [pool.submit(run_task, options, *t) for t in tasks]
         try:
             for fut in concurrent.futures.as_completed(futures):
                 yield fut.result()
         except BrokenProcessPool:
             raise SweepError("a sweep worker process died (killed, or out of memory?); the finished rows are "
                              "kept: rerun the same command to resume") from None
+        except BaseException:  # interrupted: the queued tasks are not started by a worker still starting up
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
 
 
-def _exit_with_parent(parent: int) -> None:
-    """A sweep worker's initializer: leave when the sweep process is gone (SIGKILL, the OOM killer),
-    rather than wait on its queue for ever (two workers and the resource tracker were still there
-    90 s later: the bench audit of 2026-12-24)."""
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored for the block on the main thread (processes started in it inherit that)."""
+    import signal
     import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, saved)
+
+
+def _worker_start(parent: int, sigint_ignored: bool = False) -> None:
+    """A sweep worker's initializer: SIGINT ends it silently (it was spawned ignoring SIGINT:
+    :func:`_execute`) unless the sweep process ignores SIGINT too, and it leaves when the sweep
+    process is gone (SIGKILL, the OOM killer) rather than wait on its queue for ever (two workers
+    and the resource tracker were still there 90 s later: the bench audit of 2026-12-24)."""
+    import signal
+    import threading
+
+    if not sigint_ignored:
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
 
     def watch() -> None:
         while os.getppid() == parent:
