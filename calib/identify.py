@@ -16,13 +16,18 @@ solve the analysis is repeated at the estimate; a parameter the first analysis f
 a member of a dependent group, or a DH/EDH parameter that moved nothing at nominal (the tool
 point on a rotation's axis), is freed again when, at the estimate, (a) it is no longer
 in a dependent group, (b) its scaled CRB (3.39) is below :data:`SCALED_CRB_WARNING`, and
-(c) the variance-bias test (3.50) says fixing it would *not* lower the MSE, with the bias
-bound B = |linearized deviation of the parameter from nominal| (one Gauss-Newton step
-from the first estimate with the parameter free). With a single parameter, (3.50)'s value
-equals the linearized drop of the cost S from freeing it, so (c) reads "freeing it lowers
-S by more than the variance factor", the drop noise alone gives on average (chi-square
-with one degree of freedom, scaled by s^2). Then the problem is solved again, from the
-first estimate.
+(c) the variance-bias test (3.50), with the bias bound B = |linearized deviation of the
+parameter from nominal| (one Gauss-Newton step from the first estimate with the parameter
+free), exceeds :data:`REFREE_CHI2` times the variance factor. With a single parameter,
+(3.50)'s value is (B / sigma)^2, the linearized drop of the cost S from freeing it. The
+thesis' B is an a-priori bound; estimated from the data it is biased, E[B^2] = b^2 +
+sigma^2 for a true deviation b, and a parameter freed because its estimate wandered has
+a larger error than its sigma says: with the threshold at the noise's mean (s^2, chi-square
+with one degree of freedom) a third of the parameters at nominal were freed on noise, and
+the freed estimates were worse than the held ones in 85-97 % of those (the identifiability
+audit: IRISS theta3 freed in 14 of 40 seeds, coverage of its 1.96 sigma interval 64 %).
+So (c) asks for a significant deviation. Then the problem is solved again, from the first
+estimate (docs/uncertainty.md, "Freed again").
 
 Uncertainty and conditioning (rank-revealing covariance, scaled CRB, a prior's
 propagated uncertainty): :mod:`calib.covariance`.
@@ -789,6 +794,13 @@ def _linear_deviation(J: np.ndarray, r: np.ndarray, cols: list[int], cand: int) 
     return delta, delta**2 * nn
 
 
+REFREE_CHI2 = 6.635
+"""A parameter fixed at nominal by a symmetry is freed again when (3.50)'s value (B / sigma)^2
+exceeds this times the variance factor: chi-square's 99 % point at one degree of freedom,
+so noise alone frees 1 % of the parameters that sit at nominal, and a true deviation b is
+freed with probability P(|N(b / sigma, 1)| > 2.58): half at 2.6 sigma, 97 % at 4.5 sigma. A
+held deviation is therefore within about three sigmas of what freeing would estimate."""
+
 STRUCTURAL_CAUSES = ("base frame (5.3.3)", "prismatic joint", "partial measurement of the last link (5.3.4")
 
 
@@ -855,13 +867,14 @@ def _reanalyze(
             vb = analyze(model, first.beta, free + refreed + [n], joint_sigma=joint_sigma,
                          bias_bounds={n: b}).variance_bias
         vb_value = vb.value if vb is not None else 0.0
-        if vb_value > s2:
+        if vb_value > REFREE_CHI2 * s2:
             refreed.append(n)
             how = "as redundant" if n in report.redundant else "as a member of a dependent group"
             notes.append(
                 f"{n} freed again: fixed at nominal {how}, but identifiable at the "
                 f"estimate (scaled CRB {scrb:.3g} < {SCALED_CRB_WARNING:g}; variance-bias test (3.50) "
-                f"{vb_value:.3g} > {s2:.3g}: fixing it would not lower the MSE)"
+                f"{vb_value:.3g} > {REFREE_CHI2 * s2:.3g}, chi-square's 99 % point times the variance factor: "
+                "its deviation from nominal is significant, and fixing it would bias the other parameters)"
             )
     return at_est, tuple(n for n in layout.names if n in refreed), notes
 
@@ -932,9 +945,10 @@ def calibrate(
     if options.free is not None:
         pre_fixed |= set(layout.names) - set(options.free)
     pre_free = [n for n in layout.names if n not in pre_fixed]
-    structural: tuple[str, ...] = ()
-    if options.fix == "auto":  # 4.10 counts what any data could identify
-        structural = structural_suggested_fixed(model, pre_free)
+    # 4.10 counts what any data could identify, whatever --fix holds: with --fix none or a list the
+    # structure's unidentifiable stay free but use no equations (the covariance's dof is N r - rank);
+    # counting them refused 6 gantry poses that --fix auto calibrates (the identifiability audit).
+    structural = structural_suggested_fixed(model, pre_free) if pre_free else ()
     _check_equations(data, robot.measurement.effective_dimension, len(pre_free) - len(structural), len(structural))
     nominal = initial_parameters(model, nominal_poses)
     beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()
@@ -962,7 +976,8 @@ def calibrate(
     free_idx = layout.indices(free)
     r_eff = robot.measurement.effective_dimension
     n_eq = data.n_poses * r_eff
-    _check_equations(data, r_eff, len(free))
+    unseen = 0 if options.fix == "auto" else len(structural)  # left free, identifiable by no data
+    _check_equations(data, r_eff, len(free) - unseen, unseen)
     spec = Refit(robot, free_idx, options.scheme, options.jacobian, options.solver, options.loss)
     if options.scheme == "nested":
         ct_fixed = [n for n in fixed if n.startswith("ct_")]
@@ -976,7 +991,7 @@ def calibrate(
         start[model.n_kin :] = options.ct_guess
     pairs = tuple(parallel_pairs(robot))
     solved = _solve_once(model, start, free_idx, options, spec, pairs)
-    dof = n_eq - len(free)
+    dof = n_eq - (len(free) - unseen)
     at_est: IdentifiabilityReport | None = None
     refreed: tuple[str, ...] = ()
     if (
@@ -1222,7 +1237,7 @@ def calibrate(
         residuals=residuals,
         solve=sol,
         identifiability=report,
-        structural_fixed=structural,
+        structural_fixed=structural if options.fix == "auto" else (),
         near_parallel_fixed=near,
         warnings=tuple(warnings),
         conditioning=conditioning,

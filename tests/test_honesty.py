@@ -169,6 +169,26 @@ def test_model_error_of_ten_times_the_noise_is_not_a_local_minimum(bench):
 
 
 # ----------------------------------------------------------------- item 6: re-analysis at the estimate
+def test_a_parameter_at_nominal_is_not_freed_again_on_noise():
+    """IRISS's theta3 (redundant at nominal: it turns the tool about its own axis) with a truth at
+    nominal: the re-analysis freed it when (3.50)'s (B / sigma)^2 exceeded the variance factor, which
+    noise alone does a third of the time (chi2_1 > 1): 12 of 40 replicates, each then worse than holding
+    it (the identifiability audit). With the 99 % point (REFREE_CHI2) noise frees about 1 %."""
+    from calib.robot import load_robot
+    from scenes import scene_dir
+
+    robot = load_robot(scene_dir("iriss") / "robot.toml")
+    layout = ParameterLayout.for_robot(robot)
+    truth = perturbed_truth(robot, np.random.default_rng(7))
+    truth[layout.index["theta3"]] = layout.nominal(robot)[layout.index["theta3"]]
+    freed = 0
+    for k in range(40):
+        rng = np.random.default_rng(100 + k)
+        data = synthesize(robot, truth, random_configs(robot, rng, 60), None, np.zeros(60, int), rng, noise=True)
+        freed += "theta3" in calibrate(robot, data, CalibrationOptions()).refreed
+    assert freed <= 4  # binomial(40, 0.01): P(> 4) < 1e-4; at the old rule's 0.3, P(<= 4) = 0.002
+
+
 def test_parameter_fixed_by_the_nominal_symmetry_is_freed_at_the_estimate():
     """Nominal alpha4 = 0 makes joints 4 and 5 parallel, {d4, d5} dependent at nominal
     (5.3.1), so fix=auto fixes d4. The truth has alpha4 = 0.1 rad and d4 4 mm off:
@@ -224,6 +244,27 @@ def test_ct_only_is_one_true_statement(bench):
     assert "6 CT parameters are solved in closed form" in res.status
     out = res.to_json()
     assert out["n_free"] == 6 and out["iterations"] == 0
+
+
+def test_fix_none_counts_only_what_data_could_identify_in_n_min(bench):
+    """N_min (4.10) counts what any data could identify: with --fix none (or a list) the structure's
+    unidentifiable stay free but use no equations. They were counted: 6 gantry poses that --fix auto
+    calibrates were refused under --fix none (the identifiability audit)."""
+    from calib.errors import InsufficientDataError
+    from calib.identifiability import structural_suggested_fixed
+    from calib.model import CalibrationModel
+
+    robot, data, _ = bench
+    layout = ParameterLayout.for_robot(robot)
+    structural = structural_suggested_fixed(CalibrationModel(robot, data), list(layout.names))
+    assert structural == ("d1", "theta1", "d2")
+    n_min = math.ceil((layout.n - len(structural)) / 3)
+    res = calibrate(robot, data.subset(np.arange(n_min)), CalibrationOptions(fix="none", refree=False,
+                                                                               solver=SolverOptions(max_iterations=5)))
+    assert res.n_free == layout.n
+    with pytest.raises(InsufficientDataError, match=rf"< {layout.n - 3} free parameters \(and 3 unidentifiable by "
+                                                    rf"structure\); need at least N_min = {n_min} poses"):
+        calibrate(robot, data.subset(np.arange(n_min - 1)), CalibrationOptions(fix="none"))
 
 
 @pytest.mark.parametrize("scheme", ["nested", "generic"])

@@ -601,7 +601,9 @@ def test_a_parameter_redundant_only_at_nominal_is_freed_again_at_the_estimate():
     nominal = analyze_all(CalibrationModel(robot, data))
     assert {"theta6", "alpha6", "theta7"} <= set(nominal.redundant)
     result = calibrate(robot, data, CalibrationOptions(fix="auto"))
-    assert {"theta6", "alpha6", "theta7"} <= set(result.refreed), result.refreed
+    # theta7 is left held since the re-freeing asks for a significant deviation (REFREE_CHI2): the
+    # fit is then consistent with the noise all the same.
+    assert {"theta6", "alpha6"} <= set(result.refreed), result.refreed
     assert result.variance_factor < 1.2 and result.chi2_p > 1e-3
 
 
