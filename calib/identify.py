@@ -78,7 +78,14 @@ from calib.polish import (
 from calib.prior import Prior
 from calib.registration import Registration
 from calib.robot import MAX_ABS, MAX_ANGLE_RAD, Robot
-from calib.robust import RobustSolve, check_loss, effective_cost, robust_solve, robust_variance_factor
+from calib.robust import (
+    MAX_REWEIGHTINGS,
+    RobustSolve,
+    check_loss,
+    effective_cost,
+    robust_solve,
+    robust_variance_factor,
+)
 from calib.solvers import IterationLog, SolveResult, SolverOptions, Status
 from calib.tilt import ParallelTilt, parallel_pairs, tilt_tests
 from calib.uncertainty import CrossValidation, Refit, diagnose, jacobian_sums, json_std, scheme_callables
@@ -638,19 +645,29 @@ NEGATIVE_C_SIGMAS = 5.0
 """A compliance estimate more than this many sigma below zero is a warning (calib.export refuses it)."""
 
 
+ROBUST_SCALE_MIN = 4.0
+"""Under a robust loss, a data scale (median pose residual) above this variance factor, the noise twice
+the stated sigma or more, and above the M-estimator's, sizes std instead (the M-estimator's understates
+a noise its threshold was not set for). At the stated noise the median scale is ~1 (its sampling error
+~12 % at 100 poses), so it does not act on data that fit the noise model, blunders or not."""
+
 NOISE_RATIO_WARNING = 4.0
 """Position and direction rows' variance factors further apart than this (the stated sigma_p /
 sigma_z off by 2) are a warning; F(75, 75) exceeds 2.3 once in 10^4 by chance."""
 
 
-def _noise_ratio_warning(r: np.ndarray, n_poses: int, robot: Robot, variance_factor: float) -> str:
+def _noise_ratio_warning(r: np.ndarray, n_poses: int, robot: Robot, variance_factor: float,
+                         weights: np.ndarray | None = None) -> str:
     """A warning when the position rows and the direction rows fit the stated noise differently, or "".
 
     One variance factor scales std; with sigma_z stated 3 times too large the direction-borne
     parameters' std came out 2.2 times too large (coverage 0.83 at 2 sigma), with no word of it
     (the uncertainty audit of 2026-12-24). Each kind's factor is its residual sum over its
     equations (3 per pose for positions, N r - 3 N for directions; the parameters' share of the
-    degrees of freedom is not split, which the bound's margin covers).
+    degrees of freedom is not split, which the bound's margin covers). Under a robust loss the
+    sums are the IRLS-weighted ones (``weights`` per pose), so down-weighted blunders do not
+    speak for the noise; it was given under the linear loss only (the robust-loss audit: Huber's
+    std 1.5 times off, unsaid).
     """
     m = robot.measurement
     r_eff = m.effective_dimension
@@ -658,8 +675,9 @@ def _noise_ratio_warning(r: np.ndarray, n_poses: int, robot: Robot, variance_fac
     if nd == 0 or n_poses * min(3, r_eff - 3) < 20:
         return ""
     rows = r.reshape(n_poses, 1 + nd, 3)
-    vf_p = float(np.sum(rows[:, 0] ** 2)) / (3 * n_poses)
-    vf_z = float(np.sum(rows[:, 1:] ** 2)) / ((r_eff - 3) * n_poses)
+    w = np.ones(n_poses) if weights is None else np.asarray(weights, dtype=float)
+    vf_p = float(np.sum(w * np.sum(rows[:, 0] ** 2, axis=1))) / (3 * float(w.sum()))
+    vf_z = float(np.sum(w * np.sum(rows[:, 1:] ** 2, axis=(1, 2)))) / ((r_eff - 3) * float(w.sum()))
     if not (vf_p > 0 and vf_z > 0) or max(vf_p, vf_z) / min(vf_p, vf_z) <= NOISE_RATIO_WARNING:
         return ""
     ratio = max(vf_p, vf_z) / min(vf_p, vf_z)
@@ -669,6 +687,32 @@ def _noise_ratio_warning(r: np.ndarray, n_poses: int, robot: Robot, variance_fac
             f"({variance_factor:.3g}), so a parameter the other kind determines has a std off by up to "
             f"sqrt({ratio:.3g}) = {math.sqrt(ratio):.3g} times (std_sandwich does not assume the ratio); the fit's "
             "weighting w = sigma_p / sigma_z is the stated one")
+
+
+def _irls_move(robust: RobustSolve, free_idx: np.ndarray, scheme: str, model: CalibrationModel,
+               unc) -> tuple[float, str]:
+    """How far weights that did not settle leave a well-seen parameter from where the reweighting
+    heads, in its reported sigma, and its name (0 and "" when there is nothing to measure).
+
+    The moves of successive reweightings shrink by a rate rho (the last over the one before, in
+    sigma): the remaining distance of a geometric tail is last rho / (1 - rho); a rate of one or
+    more (weights flipping between two sets) leaves the last move as the estimate's uncertainty.
+    """
+    if robust.last_move is None or robust.previous_move is None or not robust.last_move.size:
+        return 0.0, ""
+    solver_idx = free_idx if scheme == "generic" else free_idx[free_idx < model.n_kin]
+    names = [model.layout.names[i] for i in solver_idx]
+    sig = np.array([unc.std.get(n, math.inf) for n in names])
+    seen = np.isfinite(sig) & (sig > 0) & np.array([unc.scaled_crb.get(n, math.inf) <= SCALED_CRB_WARNING
+                                                    for n in names])
+    if not seen.any():
+        return 0.0, ""
+    last = np.abs(robust.last_move[seen]) / sig[seen]
+    before = float(np.max(np.abs(robust.previous_move[seen]) / sig[seen]))
+    rho = float(last.max()) / before if before > 0 else math.inf
+    tail = last * (rho / (1.0 - rho) if rho < 1.0 else 1.0)
+    k = int(np.argmax(tail))
+    return float(tail[k]), [n for n, s in zip(names, seen, strict=True) if s][k]
 
 
 def _bootstrap_of_the_barely_seen(
@@ -1055,15 +1099,20 @@ def calibrate(
     # Under a robust loss the weighted cost is not the noise's: the M-estimator's (Huber 1981), as ``reported``.
     unc = scale if reported is None else reported
     if options.loss != "linear" and unc.dof > 0:
-        # A stated sigma far below the data's noise puts every pose past the loss's threshold:
-        # then the data's own scale, not the M-estimator's, sizes std (calib.robust.robust_variance_factor).
+        # A stated sigma below the data's noise puts clean poses past the loss's threshold, and a
+        # redescending loss then fits a subset: the M-estimator's scale understates the noise (Cauchy
+        # with sigma stated 8 times too small: 40 against 69, coverage 0.70 at 2 sigma; 3 times: 0.92,
+        # the robust-loss audit). Where the data's own scale (the median pose,
+        # calib.robust.robust_variance_factor) says the noise is ROBUST_SCALE_MIN or more and the
+        # M-estimator's is smaller, the data's sizes std.
         vf_data = robust_variance_factor(r_final, r_final.size // data.n_poses, r_eff)
-        if vf_data > VARIANCE_FACTOR_WARNING and vf_data > unc.variance_factor:
+        if vf_data > ROBUST_SCALE_MIN and vf_data > unc.variance_factor:
             warnings.append(
-                f"the median pose residual is {math.sqrt(vf_data):.3g} times the stated noise, so nearly every "
-                f"pose lies beyond the {options.loss} loss's threshold ({robust.k:.3g} sigma) and the robust fit is "
-                "not the M-estimate the loss intends; std is scaled by the data's own noise (variance factor "
-                f"{vf_data:.3g}). Check sigma_p/sigma_z (in m and rad) or calibrate with --loss linear"
+                f"the median pose residual is {math.sqrt(vf_data):.3g} times the stated noise, so clean poses lie "
+                f"beyond the {options.loss} loss's threshold ({robust.k:.3g} sigma) and the robust fit is not the "
+                f"M-estimate the loss intends (its scale, variance factor {unc.variance_factor:.3g}, understates the "
+                f"noise); std is scaled by the data's own noise (variance factor {vf_data:.3g}). Check "
+                "sigma_p/sigma_z (in m and rad) or calibrate with --loss linear"
             )
             unc = uncertainty(sums.r_factor, free, vf_data * unc.dof, n_eq)
     unc, locked = gimbal_lock(unc, free, beta[free_idx], model.robot.measurement.euler)
@@ -1110,7 +1159,7 @@ def calibrate(
         # The weighted cost is no chi-square (Cauchy's p was ~0.97 on clean data and 0.02 where its own
         # variance factor said 2.16 at 92 dof: the uncertainty audit); the M-estimator's scale is.
         p = chi2_sf(variance_factor * dof, dof)
-    if options.loss == "linear" and (split := _noise_ratio_warning(r_final, data.n_poses, robot, variance_factor)):
+    if split := _noise_ratio_warning(r_final, data.n_poses, robot, variance_factor, robust.pose_weights):
         warnings.append(split)
     exempted = False  # a rejected chi-square test put down to flagged blunders (said once)
     if suspected and diag.outliers and options.loss == "linear" and reason.startswith(CHI2_REASON):
@@ -1202,7 +1251,17 @@ def calibrate(
     if report is not None and report.unresolved:
         warnings.append("unresolved dependent groups (only CT could be fixed): " + "; ".join(report.unresolved))
     if not robust.settled:
-        warnings.append(f"robust loss {options.loss}: the IRLS weights did not settle")
+        # Weights that go on changing move the estimate from one reweighting to the next; beyond the
+        # stopped-short bound (in the reported sigma, over the well-seen parameters) that is no estimate
+        # (the robust-loss audit: Cauchy, sigma stated 10 times too small, d6 moving 0.39-0.56 sigma
+        # with "converged", exit 0).
+        moved, name = _irls_move(robust, free_idx, options.scheme, model, unc)
+        text = (f"robust loss {options.loss}: the IRLS weights did not settle in {MAX_REWEIGHTINGS} reweightings "
+                f"(their moves leave {name} {moved:.2g} sigma from where they head)" if name else
+                f"robust loss {options.loss}: the IRLS weights did not settle")
+        warnings.append(text)
+        if moved > SHORT_STEP_SIGMAS and code.converged:
+            code, status = Status.MAX_ITERATIONS, f"{text}: not converged"
     residuals = {"calibration": residual_metrics(pred, data)}
     if validation is not None:
         vmodel = CalibrationModel(robot, validation)

@@ -211,6 +211,11 @@ class RobustSolve:
         reweightings: Number of weighted solves after the least-squares one.
         settled: Whether the weights settled (max change < WEIGHT_TOL).
         k: Loss scale [whitened units].
+        last_move: The last weighted solve's change of x, shape (n,) [SI]; zeros when no
+            reweighting happened. Where the weights did not settle it says how far the
+            estimate still moves from one reweighting to the next.
+        previous_move: The one before, shape (n,) [SI] (zeros likewise): with ``last_move``
+            the rate at which the moves shrink.
     """
 
     solve: SolveResult
@@ -218,6 +223,8 @@ class RobustSolve:
     reweightings: int
     settled: bool
     k: float
+    last_move: np.ndarray | None = None
+    previous_move: np.ndarray | None = None
 
     @property
     def pose_weights(self) -> np.ndarray | None:
@@ -258,11 +265,12 @@ def robust_solve(
     k = threshold(r_eff)
     sol = solve(fun, fun_jac, x0, options, trial_jacobian=trial_jacobian)
     if loss == "linear" or sol.x.size == 0:
-        return RobustSolve(sol, np.ones(n_poses), 0, True, k)
+        return RobustSolve(sol, np.ones(n_poses), 0, True, k, np.zeros_like(sol.x), np.zeros_like(sol.x))
     first = sol
     block = fun(sol.x).size // n_poses
     parts = [sol]
     x = sol.x
+    last_move = previous_move = np.zeros_like(x)
     w = np.ones(n_poses)
     settled = False
     count = 0
@@ -281,6 +289,7 @@ def robust_solve(
             fw, fjw = weighted(base_fun, base_jac, w, block)
             sol = solve(fw, fjw, x, options, trial_jacobian=trial_jacobian)
             parts.append(sol)
+            previous_move, last_move = last_move, sol.x - x
             x = sol.x
             count += 1
     combined = replace(
@@ -293,7 +302,7 @@ def robust_solve(
         history=tuple(h for p in parts for h in p.history),
         setup_time_s=first.setup_time_s,
     )
-    return RobustSolve(combined, w, count, settled, k)
+    return RobustSolve(combined, w, count, settled, k, last_move, previous_move)
 
 
 def standardized_residuals(

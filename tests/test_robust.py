@@ -7,6 +7,7 @@ of them (5 rows) moved by 20 mm or 2 mm in a random direction.
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ from calib.robust import (
     standardized_residuals,
     threshold,
 )
+from calib.solvers import Status
 
 
 def test_loss_weights_and_threshold():
@@ -297,3 +299,61 @@ def test_a_stated_sigma_far_below_the_noise_scales_std_under_a_robust_loss(loss)
     idx = {n: i for i, n in enumerate(res.names)}
     z = [(res.beta[idx[n]] - truth[idx[n]]) / s for n, s in res.std.items() if np.isfinite(s)]
     assert 0.3 < np.sqrt(np.mean(np.square(z))) < 3.0
+
+
+def test_the_noise_ratio_warning_is_given_under_a_robust_loss_too():
+    """sigma_z stated 3 times too large on clean T data: the linear loss warned that the position and
+    direction rows fit the noise with factors apart, Huber (every weight 1, the same std) said nothing
+    (the robust-loss audit: coverage 0.88, z rms up to 1.5, no warning)."""
+    rng = np.random.default_rng(31)
+    robot = random_robot(rng, kinds="RRRRRR", kind="T", n_tools=2, compliance=False)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 60)
+    data = synthesize(robot, truth, q, None, rng.integers(0, 2, 60), rng, noise=True)
+    wrong = replace(robot, measurement=replace(robot.measurement, sigma_z=3 * robot.measurement.sigma_z))
+    for loss in ("linear", "huber", "cauchy"):
+        res = calibrate(wrong, data, CalibrationOptions(loss=loss))
+        assert any(w.startswith("the position rows fit the stated noise") for w in res.warnings), (loss, res.warnings)
+
+
+def test_a_stated_sigma_a_few_times_below_the_noise_sizes_cauchy_std_by_the_data():
+    """Noise 8 times the stated sigma: Cauchy's M-estimator scale said a variance factor of ~40 where
+    the noise's is 64, under the 100 from which the data's own scale took over (the robust-loss audit:
+    coverage 0.70 at 2 sigma, no warning). From a data scale of 4 (twice the stated noise) up, the larger
+    one sizes std, with a warning."""
+    from calib.robust import robust_variance_factor
+
+    rng = np.random.default_rng(32)
+    robot = random_robot(rng, kinds="RRRRRR", kind="P", n_tools=3)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 120)
+    data = synthesize(robot, truth, q, rng.uniform(-30, 30, q.shape), rng.integers(0, 3, 120), rng, noise=True)
+    small = replace(robot, measurement=replace(robot.measurement, sigma_p=robot.measurement.sigma_p / 8))
+    res = calibrate(small, data, CalibrationOptions(loss="cauchy"))
+    text = next(w for w in res.warnings if w.startswith("the median pose residual is"))
+    assert "understates the noise" in text
+    r = CalibrationModel(small, data).residual(res.beta)
+    assert res.variance_factor == pytest.approx(robust_variance_factor(r, 3, 3), rel=1e-9)
+    assert 40 < res.variance_factor < 90  # the noise's 64, a little less with the leverage
+    clean = calibrate(robot, data, CalibrationOptions(loss="cauchy"))  # at the stated noise: no such warning
+    assert not any(w.startswith("the median pose residual is") for w in clean.warnings)
+
+
+def test_weights_that_do_not_settle_far_from_where_they_head_are_not_converged(tmp_path):
+    """Cauchy, sigma stated 10 times too small, 10 % blunders (the robust-loss audit's data): the IRLS
+    weights did not settle in 100 reweightings, the estimate still moving (d6 0.39-0.56 sigma more by
+    1000), and the result said "converged", exit 0. The reweightings' geometric tail is measured in
+    sigma; beyond the stopped-short bound (0.1) it is not converged, exit 3."""
+    from calib.data import load_measurements
+    from calib.robot import load_robot
+    from fkcal.cli import main
+
+    here = Path(__file__).parent / "data" / "robust_unsettled"
+    robot = load_robot(here / "robot.toml")
+    res = calibrate(robot, load_measurements(here / "cal.csv", robot), CalibrationOptions(loss="cauchy"))
+    assert not res.converged and res.code is Status.MAX_ITERATIONS
+    assert "the IRLS weights did not settle in 100 reweightings (their moves leave d6" in res.status
+    moved = float(res.status.split("leave d6 ")[1].split(" sigma")[0])
+    assert moved > 0.1
+    assert main(["calibrate", "--robot", str(here / "robot.toml"), "--data", str(here / "cal.csv"), "--loss",
+                 "cauchy", "--out", str(tmp_path / "r.json")]) == 3
