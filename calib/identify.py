@@ -992,7 +992,11 @@ def calibrate(
     # 4.10 counts what any data could identify, whatever --fix holds: with --fix none or a list the
     # structure's unidentifiable stay free but use no equations (the covariance's dof is N r - rank);
     # counting them refused 6 gantry poses that --fix auto calibrates (the identifiability audit).
-    structural = structural_suggested_fixed(model, pre_free) if pre_free else ()
+    r_eff = robot.measurement.effective_dimension
+    # (--fix auto needs the structure's share anyway; otherwise it is looked for only where the count
+    # of every free parameter would refuse the data: no cost to a calibration with enough poses.)
+    needed = options.fix == "auto" or data.n_poses * r_eff < len(pre_free)
+    structural = structural_suggested_fixed(model, pre_free) if pre_free and needed else ()
     _check_equations(data, robot.measurement.effective_dimension, len(pre_free) - len(structural), len(structural))
     nominal = initial_parameters(model, nominal_poses)
     beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()
@@ -1018,7 +1022,6 @@ def calibrate(
         )
     free = tuple(n for n in layout.names if n not in fixed)
     free_idx = layout.indices(free)
-    r_eff = robot.measurement.effective_dimension
     n_eq = data.n_poses * r_eff
     unseen = 0 if options.fix == "auto" else len(structural)  # left free, identifiable by no data
     _check_equations(data, r_eff, len(free) - unseen, unseen)

@@ -447,8 +447,10 @@ def test_too_few_poses(problem, tmp_path, capsys, scheme):
     path = _rows(problem, tmp_path, FIVE_CONFIGS)
     code, _, err = run(["calibrate", "--robot", problem["robot"], "--data", path, "--scheme", scheme,
                         "--fix", ",".join(BENCH_FIXED)], capsys)
-    assert_bad_input(code, err, re.escape(str(path)), r"5 poses x 3 equations = 15 < 34 free parameters",
-                     r"N_min = 12\b")
+    # 34 free of which the structure (on these data's tools and torques) leaves 3 unidentifiable: N_min
+    # counts what any data could identify with a --fix list too (it counted all 34: N_min = 12).
+    assert_bad_input(code, err, re.escape(str(path)), r"5 poses x 3 equations = 15 < 31 free parameters \(and 3 "
+                     r"unidentifiable by structure\)", r"N_min = 11\b")
 
 
 def test_too_few_poses_auto_fix(problem, tmp_path, capsys):
