@@ -72,9 +72,16 @@ def load_mjcf(path: str | os.PathLike):
     try:
         spec = mujoco.MjSpec.from_file(source)
         spec.compiler.fusestatic = False  # every body as written: a fused one would vanish or move its children
-        return spec.compile()
+        model = spec.compile()
     except (ValueError, OSError) as err:
         raise MjcfError(f"{source}: not a model MuJoCo compiles ({' '.join(str(err).split())})") from None
+    try:  # MuJoCo keeps a name's bytes as written and its Python names are UTF-8
+        model.names.decode("utf-8")
+    except UnicodeDecodeError as err:  # an ISO-8859-1 file: an internal error (the import audit)
+        bad = model.names[max(err.start - 20, 0):err.end].split(b"\0")[-1].decode("utf-8", errors="replace")
+        raise MjcfError(f"{source}: a name is not UTF-8 ({bad!r}...): MuJoCo reads an MJCF's names as UTF-8 "
+                        "bytes whatever its XML declaration says; save the file as UTF-8") from None
+    return model
 
 
 def include_files(source: str, folder: str | None = None) -> dict[str, bytes]:
@@ -202,15 +209,39 @@ def _check_constraints(model, joints: list[int], bodies: list[int], source: str)
         if not model.eq_active0[e]:
             continue
         kind = int(model.eq_type[e])
-        objects = {int(model.eq_obj1id[e]), int(model.eq_obj2id[e])}
+        objects = {int(model.eq_obj1id[e]), int(model.eq_obj2id[e])} - {-1}
         label = model.equality(e).name or f"#{e}"
         if kind == int(eq.mjEQ_JOINT) and objects & set(joints):
             raise MjcfError(f"{source}: equality {label!r} couples joint "
                             f"{_joint_name(model, min(objects & set(joints)))!r}; fkcal needs independent joints")
-        if kind in (int(eq.mjEQ_CONNECT), int(eq.mjEQ_WELD)) and int(model.eq_objtype[e]) == int(
-                mujoco.mjtObj.mjOBJ_BODY) and objects & set(bodies):
-            raise MjcfError(f"{source}: equality {label!r} ties body {model.body(min(objects & set(bodies))).name!r} "
-                            "of the chain to another: a closed chain, not a serial one")
+        if kind in (int(eq.mjEQ_CONNECT), int(eq.mjEQ_WELD)):
+            # Written with sites (site1/site2) the constraint ties the sites' bodies: a closed chain too
+            # (MuJoCo reports the object type site; it was imported as a serial chain: the import audit).
+            on = ({int(model.site_bodyid[o]) for o in objects}
+                  if int(model.eq_objtype[e]) == int(mujoco.mjtObj.mjOBJ_SITE) else objects)
+            if on & set(bodies):
+                raise MjcfError(f"{source}: equality {label!r} ties body {model.body(min(on & set(bodies))).name!r} "
+                                "of the chain to another: a closed chain, not a serial one")
+        if kind == int(eq.mjEQ_TENDON) and any(_tendon_touches(model, t, joints, bodies) for t in objects):
+            raise MjcfError(f"{source}: equality {label!r} constrains a tendon over joints or bodies of the chain; "
+                            "fkcal needs independent joints")
+
+
+def _tendon_touches(model, tendon: int, joints: list[int], bodies: list[int]) -> bool:
+    """Whether a tendon wraps a joint of the chain, or a site or geom on one of its bodies."""
+    import mujoco
+
+    wrap = mujoco.mjtWrap
+    start = int(model.tendon_adr[tendon])
+    for w in range(start, start + int(model.tendon_num[tendon])):
+        kind, obj = int(model.wrap_type[w]), int(model.wrap_objid[w])
+        if kind == int(wrap.mjWRAP_JOINT) and obj in joints:
+            return True
+        if kind == int(wrap.mjWRAP_SITE) and int(model.site_bodyid[obj]) in bodies:
+            return True
+        if kind in (int(wrap.mjWRAP_SPHERE), int(wrap.mjWRAP_CYLINDER)) and int(model.geom_bodyid[obj]) in bodies:
+            return True
+    return False
 
 
 def chain_of(model, base: str, tip: str, source: str) -> MjcfChain:

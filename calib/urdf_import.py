@@ -142,7 +142,7 @@ def _load(path):
 
 
 def _check_joint_vectors(root: ET.Element, source: str) -> None:
-    """Every joint's ``<origin xyz rpy>`` and ``<axis xyz>`` is three numbers (URDF's vector3).
+    """Every joint's ``<origin xyz rpy>`` and ``<axis xyz>`` is three finite numbers (URDF's vector3).
 
     yourdfpy reads the first three numbers of a longer vector (urdfdom refuses the file), so a
     typo there would import another robot, which the FK check (yourdfpy's FK) cannot see.
@@ -161,22 +161,30 @@ def _check_joint_vectors(root: ET.Element, source: str) -> None:
             if value is None:
                 continue
             try:
-                ok = len([float(v) for v in value.split()]) == 3
+                numbers = [float(v) for v in value.split()]
             except ValueError:
-                ok = False
-            if not ok:
+                numbers = []
+            if len(numbers) != 3:
                 raise UrdfError(f"{source}: joint {joint.get('name')!r}: <{tag} {attr}> must be three numbers "
                                 f"separated by spaces, got {value!r}")
+            if not all(math.isfinite(v) for v in numbers):  # before yourdfpy: its transforms warned on them
+                raise UrdfError(f"{source}: joint {joint.get('name')!r}: <{tag} {attr}> must be finite numbers, "
+                                f"got {value!r}")
 
 
 def _check_declared_links(root: ET.Element, source: str) -> None:
-    """Every joint's parent and child is a declared ``<link>`` (urdfdom refuses the file otherwise,
-    and yourdfpy's scene graph fails on it).
+    """Link names are unique, and every joint's parent and child is a declared ``<link>`` (urdfdom
+    refuses the file otherwise, and yourdfpy's scene graph fails on it).
 
     Raises:
         UrdfError: naming the joint and the link.
     """
-    links = {link.get("name") for link in root.findall("link")}
+    names = [link.get("name") for link in root.findall("link")]
+    links = set(names)
+    if len(links) < len(names):  # urdfdom and pinocchio refuse it: "link ... is not unique" (the import audit)
+        twice = next(n for n in names if names.count(n) > 1)
+        raise UrdfError(f"{source}: link {twice!r} is declared twice; link names must be unique (urdfdom refuses "
+                        "such a file)")
     for joint in root.findall("joint"):
         for tag in ("parent", "child"):
             el = joint.find(tag)
@@ -366,7 +374,8 @@ def dh_from_axes(
 
     Returns:
         T_base_frame0 (4, 4); per joint (d, theta, a, alpha) [m, rad, m, rad]; the notes;
-        the sines of the angles of the pairs taken as parallel beyond :data:`PARALLEL_TOL`.
+        the sines of the angles of the pairs taken as parallel but not exactly (their dropped
+        tilt, which the FK check allows for).
 
     Raises:
         UrdfError: a nearly parallel pair outside ``parallel_tol``.
@@ -408,8 +417,9 @@ def dh_from_axes(
             else:
                 d = 0.0
                 perp = r - (r @ z) * z
+                if s > 0.0:  # the dropped tilt bounds the FK check, below PARALLEL_TOL too (1.8e-9 rad of a
+                    approximated.append(float(s))  # 9e-10 tilt exceeded its 1e-9 with any --parallel-tol: audit)
                 if s > PARALLEL_TOL:
-                    approximated.append(float(s))
                     notes.append(f"{pair} are {s:.3g} rad from parallel, taken as parallel (--parallel-tol "
                                  f"{parallel_tol:g}): their tilt across the common normal is not in the DH model")
                 if np.linalg.norm(perp) > DISTANCE_TOL:

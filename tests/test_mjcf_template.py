@@ -329,6 +329,17 @@ def test_a_template_of_another_robot_is_refused(calibrated, tmp_path, capsys):
      "is a ball joint"),
     (lambda t: t.replace("</actuator>", '</actuator><equality><joint joint1="j2" joint2="j3"/></equality>'), [],
      "couples joint"),
+    # Written with sites or over a tendon, a constraint on the chain was imported as a serial chain (the import
+    # audit: iiwa14 with <connect site1= site2=>, <weld site1= site2=>, a tendon equality over joint2, joint4).
+    (lambda t: t.replace("<worldbody>", '<worldbody><site name="anchor" pos="0.5 0 1"/>').replace(
+        "</actuator>", '</actuator><equality><connect site1="marker" site2="anchor"/></equality>'), [],
+     "ties body 'link6' of the chain to another: a closed chain"),
+    (lambda t: t.replace("<worldbody>", '<worldbody><site name="anchor" pos="0.5 0 1"/>').replace(
+        "</actuator>", '</actuator><equality><weld site1="smr_a" site2="anchor"/></equality>'), [],
+     "ties body 'flange' of the chain to another: a closed chain"),
+    (lambda t: t.replace("</actuator>", '</actuator><tendon><fixed name="couple"><joint joint="j2" coef="1"/>'
+                         '<joint joint="j4" coef="-1"/></fixed></tendon><equality><tendon tendon1="couple"/>'
+                         '</equality>'), [], "constrains a tendon over joints or bodies of the chain"),
     (lambda t: t.replace('<joint name="finger_joint" type="slide" range="0 0.04"/>',
                          '<joint name="finger_joint" type="slide" limited="false"/>'), ["--tip", "finger"],
      "has no range"),
@@ -628,3 +639,15 @@ def test_written_through_a_symlinked_folder_the_model_loads(calibrated, tmp_path
                  "--out", str(tmp_path / "ldir" / "y.xml")]) == 0
     for path in (tmp_path / "ldir" / "y.xml", tmp_path / "far" / "a" / "b" / "y.xml"):
         assert mujoco.MjModel.from_xml_path(str(path)).nmesh == 1
+
+
+def test_an_mjcf_with_names_not_in_utf8_is_exit_2(tmp_path, capsys):
+    """A well-formed MJCF declared ISO-8859-1 with a non-ASCII name compiles in MuJoCo (the bytes as
+    written) and was an internal error (UnicodeDecodeError: the import audit); it is one line, exit 2."""
+    text = ARM.format(**NOMINAL).replace('name="link3"', 'name="Glied_\u00fc"')
+    (tmp_path / "a.xml").write_bytes(('<?xml version="1.0" encoding="ISO-8859-1"?>\n' + text).encode("latin-1"))
+    capsys.readouterr()
+    assert main(["import-mjcf", str(tmp_path / "a.xml"), "--base", "base", "--tip", "flange", "--out",
+                 str(tmp_path / "r.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "a name is not UTF-8" in err and "save the file as UTF-8" in err and len(err.strip().splitlines()) == 1

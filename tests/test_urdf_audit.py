@@ -10,6 +10,7 @@ import xml.etree.ElementTree as ET
 import mujoco
 import numpy as np
 import pinocchio as pin
+import pytest
 
 from calib.kinematics import tool_poses
 from calib.parameters import ParameterLayout, transform_from_ct
@@ -352,6 +353,29 @@ def test_a_joint_to_an_undeclared_link_is_refused(tmp_path, capsys):
     text = _urdf([*ARM, _joint("cam_joint", "fixed", "l1", "camera")], ARM_LINKS)
     assert _import(tmp_path, text) == 2
     _one_line_error(capsys, "joint 'cam_joint': its child link 'camera' has no <link name='camera'> element")
+
+
+def test_a_link_declared_twice_is_refused(tmp_path, capsys):
+    """urdfdom and pinocchio refuse a file with two <link name="l2">; the import took it (the import audit)."""
+    assert _import(tmp_path, _urdf(ARM, [*ARM_LINKS, "l2"])) == 2
+    _one_line_error(capsys, "link 'l2' is declared twice; link names must be unique")
+
+
+@pytest.mark.parametrize("attr", ['xyz="inf 0 0.2" rpy="0 0 0"', 'xyz="0 0 0.2" rpy="nan 0 0"'])
+def test_a_non_finite_origin_is_one_line(tmp_path, capsys, attr):
+    """An <origin> with inf was refused after yourdfpy had printed four numpy RuntimeWarnings (the import audit)."""
+    text = _urdf(ARM, ARM_LINKS).replace('<origin xyz="0 0 0.2" rpy="0 0 0"/>', f"<origin {attr}/>", 1)
+    assert _import(tmp_path, text) == 2
+    _one_line_error(capsys, "must be finite numbers, got")
+
+
+@pytest.mark.parametrize("tilt", ["9e-10", "5e-10"])
+def test_parallel_axes_a_fraction_of_a_nanoradian_apart_import(tmp_path, capsys, tilt):
+    """j2 and j3 (parallel y axes) with j3's origin rolled by 9e-10 rad: a pair within PARALLEL_TOL is taken
+    as parallel and its tilt dropped, but the FK check did not allow for it (1.8e-9 rad against 1e-9), so no
+    --parallel-tol imported it (the import audit, on example-robot-data's UR5)."""
+    arm = [*ARM[:2], _joint("j3", "revolute", "l2", "l3", "0.3 0 0.2", rpy=f"0 0 {tilt}", axis="0 1 0")]
+    assert _import(tmp_path, _urdf(arm, ARM_LINKS)) == 0, capsys.readouterr().err
 
 
 def test_an_axis_without_xyz_is_refused(tmp_path, capsys):
