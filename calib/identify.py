@@ -27,7 +27,7 @@ with one degree of freedom) a third of the parameters at nominal were freed on n
 the freed estimates were worse than the held ones in 85-97 % of those (the identifiability
 audit: IRISS theta3 freed in 14 of 40 seeds, coverage of its 1.96 sigma interval 64 %).
 So (c) asks for a significant deviation. Then the problem is solved again, from the first
-estimate (docs/uncertainty.md, "Freed again").
+estimate (docs/uncertainty.md, "Re-analysis at the estimate").
 
 Uncertainty and conditioning (rank-revealing covariance, scaled CRB, a prior's
 propagated uncertainty): :mod:`calib.covariance`.
@@ -47,6 +47,7 @@ from calib.chisquare import chi2_sf
 from calib.covariance import (
     GIMBAL_GROUP,
     SCALED_CRB_WARNING,
+    Uncertainty,
     gimbal_lock,
     uncertainty,
     with_prior_uncertainty,
@@ -690,7 +691,7 @@ def _noise_ratio_warning(r: np.ndarray, n_poses: int, robot: Robot, variance_fac
 
 
 def _irls_move(robust: RobustSolve, free_idx: np.ndarray, scheme: str, model: CalibrationModel,
-               unc) -> tuple[float, str]:
+               unc: Uncertainty) -> tuple[float, str]:
     """How far weights that did not settle leave a well-seen parameter from where the reweighting
     heads, in its reported sigma, and its name (0 and "" when there is nothing to measure).
 
@@ -997,7 +998,7 @@ def calibrate(
     # of every free parameter would refuse the data: no cost to a calibration with enough poses.)
     needed = options.fix == "auto" or data.n_poses * r_eff < len(pre_free)
     structural = structural_suggested_fixed(model, pre_free) if pre_free and needed else ()
-    _check_equations(data, robot.measurement.effective_dimension, len(pre_free) - len(structural), len(structural))
+    _check_equations(data, r_eff, len(pre_free) - len(structural), len(structural))
     nominal = initial_parameters(model, nominal_poses)
     beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()
     fixed, report = select_fixed(model, beta0, options)

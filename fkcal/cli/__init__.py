@@ -60,8 +60,8 @@ def main(argv: list[str] | None = None) -> int:
         print("fkcal: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     finally:
-        if on_main:
-            signal.signal(signal.SIGTERM, previous)
+        if on_main:  # None: a handler not set from Python (restored as the default)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
         sys.stdout = stdout
         safe.release()
 
