@@ -22,6 +22,15 @@ from sim.studies.output import OutputError, check_folder_path, staged_folder
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture
+def ctrl_c_raises():
+    """SIGINT as a terminal's Python has it (KeyboardInterrupt), whatever the test runner set (pytest-xdist's
+    workers ignore it); restored afterwards."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 def test_sigterm_is_the_terminated_exit_and_the_handler_is_restored(monkeypatch, capsys):
     import fkcal.cli as cli
 
@@ -53,7 +62,8 @@ def test_sigterm_during_simulate_leaves_no_staging_folder(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
-def test_a_ctrl_c_while_the_old_folder_is_removed_does_not_interrupt_a_finished_set(tmp_path, monkeypatch):
+def test_a_ctrl_c_while_the_old_folder_is_removed_does_not_interrupt_a_finished_set(tmp_path, monkeypatch,
+                                                                                       ctrl_c_raises):
     """Ctrl-C while --force removed the old folder said "interrupted" (exit 130) of a run whose new folder
     was in place, and left a half-deleted `.OUT.<rand>.old`."""
     out = tmp_path / "out"
@@ -101,7 +111,7 @@ def _child_sigint_handler(queue) -> None:
     queue.put(repr(signal.getsignal(signal.SIGINT)))
 
 
-def test_sweep_workers_start_ignoring_ctrl_c_and_then_end_on_it_silently():
+def test_sweep_workers_start_ignoring_ctrl_c_and_then_end_on_it_silently(ctrl_c_raises):
     """A Ctrl-C (to the whole process group) during the sweep workers' start-up printed 26-92 lines of
     tracebacks from multiprocessing's spawn bootstrap: they are spawned ignoring SIGINT, and their
     initializer makes SIGINT end them without a word."""
