@@ -117,11 +117,11 @@ def test_sweep_workers_start_ignoring_ctrl_c_and_then_end_on_it_silently(ctrl_c_
     initializer makes SIGINT end them without a word."""
     import multiprocessing
 
-    from sim.studies.sweep import _sigint_ignored
+    from sim.studies.output import signals_ignored
 
     ctx = multiprocessing.get_context("spawn")
     queue = ctx.Queue()
-    with _sigint_ignored():
+    with signals_ignored(signal.SIGINT):
         child = ctx.Process(target=_child_sigint_handler, args=(queue,))
         child.start()
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -118,7 +118,7 @@ def staged_folder(
         # The set is complete: putting it in place and removing the old one is not interrupted (a Ctrl-C
         # there said "interrupted" of a run whose new folder was in place, and left the old one half
         # deleted: the output-safety audit).
-        with _uninterrupted():
+        with signals_ignored(signal.SIGINT, signal.SIGTERM):
             if out.exists():
                 old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
                 os.rename(out, old / out.name)
@@ -142,12 +142,13 @@ def remove_empty_folders(made: list[Path]) -> None:
 
 
 @contextmanager
-def _uninterrupted() -> Iterator[None]:
-    """SIGINT and SIGTERM ignored for the block (on the main thread; elsewhere no handler can be set)."""
+def signals_ignored(*signums: int) -> Iterator[None]:
+    """The signals ignored for the block, on the main thread (elsewhere no handler can be set);
+    processes started in it inherit that."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in signums}
     try:
         yield
     finally:

@@ -28,7 +28,7 @@ import numpy as np
 from calib.errors import CalibError
 from calib.io import atomic_write_bytes, atomic_write_text, json_text
 from scenes import scene_dir, scene_provenance
-from sim.studies.output import check_folder_path, remove_empty_folders
+from sim.studies.output import check_folder_path, remove_empty_folders, signals_ignored
 
 UNMODELED = ("default", "none", "thesis-like")  # sim.studies.simulate.UNMODELED (a test checks)
 DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d", "d-optimal-held")
@@ -518,7 +518,7 @@ def _execute(options: SweepOptions, tasks: list[tuple]) -> Iterable[list[dict]]:
         # The workers are spawned with SIGINT ignored, so a Ctrl-C (sent to the whole process group) does
         # not end one mid start-up with a traceback (the output-safety audit: 26-92 lines of them); from
         # their initializer on it ends them silently (SIG_DFL), and the sweep process says "interrupted".
-        with _sigint_ignored():
+        with signals_ignored(signal.SIGINT):
             futures = [pool.submit(run_task, options, *t) for t in tasks]
         try:
             for fut in concurrent.futures.as_completed(futures):
@@ -529,22 +529,6 @@ def _execute(options: SweepOptions, tasks: list[tuple]) -> Iterable[list[dict]]:
         except BaseException:  # interrupted: the queued tasks are not started by a worker still starting up
             pool.shutdown(wait=False, cancel_futures=True)
             raise
-
-
-@contextmanager
-def _sigint_ignored() -> Iterator[None]:
-    """SIGINT ignored for the block on the main thread (processes started in it inherit that)."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    saved = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, saved)
 
 
 def _worker_start(parent: int, sigint_ignored: bool = False) -> None:
