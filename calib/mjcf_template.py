@@ -40,6 +40,7 @@ from calib.urdf_template import (
     PLAUSIBLE_LENGTH,
     TemplateExport,
     _chain_frames,
+    _check_joint_names,
     _close,
     _compare_nominal,
     _distance,
@@ -236,6 +237,9 @@ def calibrated_template_mjcf(
     if len(joints) != robot.n_joints:
         raise MjcfError(f"{source}: the chain {base!r} -> {tip!r} has {len(joints)} moving joints "
                         f"({', '.join(names)}); the robot file has {robot.n_joints}")
+    # The other arm of a two-armed model has the same geometry: only the names tell it (it was
+    # written with a note: the import audit).
+    _check_joint_names(robot, names, source, base, tip, key="mjcf_joint", error=MjcfError)
     holder = [int(model.jnt_bodyid[j]) for j in chain.joints]
     for b in set(holder):
         if holder.count(b) > 1:

@@ -76,6 +76,8 @@ class Joint:
         velocity: Velocity limit [rad/s or m/s], or None (unknown); as ``effort``.
         urdf_joint: The joint's name in the URDF it was imported from (``fkcal import-urdf``),
             or None; ``fkcal export --template`` checks the template's chain against it.
+        mjcf_joint: The joint's name in the MJCF it was imported from (``fkcal import-mjcf``),
+            or None; checked likewise by ``fkcal export --format mjcf --template``.
     """
 
     kind: str
@@ -91,6 +93,7 @@ class Joint:
     effort: float | None = None
     velocity: float | None = None
     urdf_joint: str | None = None
+    mjcf_joint: str | None = None
 
     def __post_init__(self):
         # Robots built in code, not only read from a file: what would otherwise compute silently
@@ -341,7 +344,7 @@ def _unknown_keys(table: dict, allowed: set[str], where: str) -> None:
 
 
 _JOINT_KEYS = {"kind", "d", "theta", "a", "alpha", "limits", "compliance", "C", "b", "beta", "effort", "velocity",
-               "urdf_joint"}
+               "urdf_joint", "mjcf_joint"}
 _TOOL_KEYS = {"name", "xyz", "rpy", "urdf_link"}
 _MEAS_KEYS = {"kind", "sigma_p", "sigma_z", "euler"}
 _TOP_KEYS = {"format", "name", "convention", "joint", "tool", "measurement"}
@@ -354,11 +357,11 @@ def is_urdf_name(value: object) -> bool:
 
 
 def _urdf_name(table: dict, key: str, where: str) -> str | None:
-    """An optional URDF joint or link name (:func:`is_urdf_name`)."""
+    """An optional URDF (or MJCF) joint or link name (:func:`is_urdf_name`)."""
     value = table.get(key)
     if value is not None and not is_urdf_name(value):
-        raise RobotFileError(f"{where}.{key}: expected the name of a URDF {key[5:]} (a string of printable "
-                             f"characters), got {value!r}")
+        raise RobotFileError(f"{where}.{key}: expected the name of a{'n MJCF' if key.startswith('mjcf') else ' URDF'} "
+                             f"{key[5:]} (a string of printable characters), got {value!r}")
     return value
 
 
@@ -405,6 +408,7 @@ def _parse_joint(table: dict, index: int, n_joints: int) -> Joint:
                 raise RobotFileError(f"{where}.{key}: expected a limit >= 0, got {rates[key]!r}")
     return Joint(
         urdf_joint=_urdf_name(table, "urdf_joint", where),
+        mjcf_joint=_urdf_name(table, "mjcf_joint", where),
         kind=kind,
         d=_number(table, "d", where),
         theta=_number(table, "theta", where),
@@ -455,11 +459,13 @@ def _robot_from_dict(data: dict) -> Robot:
     if not isinstance(joints_raw, list) or not joints_raw:
         raise RobotFileError("joint: expected at least one [[joint]] table")
     joints = tuple(_parse_joint(t, i, len(joints_raw)) for i, t in enumerate(joints_raw))
-    seen: dict[str, int] = {}
-    for i, j in enumerate(joints):
-        if j.urdf_joint is not None and seen.setdefault(j.urdf_joint, i) != i:
-            raise RobotFileError(f"joint[{i}].urdf_joint: {j.urdf_joint!r} is joint[{seen[j.urdf_joint]}]'s too; a "
-                                 "URDF joint moves one joint of the chain")
+    for key in ("urdf_joint", "mjcf_joint"):
+        seen: dict[str, int] = {}
+        for i, j in enumerate(joints):
+            value = getattr(j, key)
+            if value is not None and seen.setdefault(value, i) != i:
+                raise RobotFileError(f"joint[{i}].{key}: {value!r} is joint[{seen[value]}]'s too; a "
+                                     f"{key[:4].upper()} joint moves one joint of the chain")
 
     tools_raw = data.get("tool", [{"name": "flange", "xyz": [0.0, 0.0, 0.0], "rpy": [0.0, 0.0, 0.0]}])
     if not isinstance(tools_raw, list) or not tools_raw:
@@ -580,6 +586,8 @@ def robot_to_toml(robot: Robot) -> str:
                 lines.append(f"{key} = {num(getattr(j, key))}")
         if j.urdf_joint is not None:
             lines.append(f"urdf_joint = {_toml_string(j.urdf_joint)}")
+        if j.mjcf_joint is not None:
+            lines.append(f"mjcf_joint = {_toml_string(j.mjcf_joint)}")
         lines.append("")
     for t in robot.tools:
         T = t.T_flange_tool

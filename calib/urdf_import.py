@@ -543,7 +543,8 @@ def robot_from_chain(
         source: The file, for messages.
         extended, compliance, measurement, parallel_tol: As for :func:`import_urdf`.
         urdf_names: Record the joint and tool frame names as ``urdf_joint`` / ``urdf_link``
-            (where they are valid names): the source is a URDF.
+            (where they are valid names): the source is a URDF; False: the joint names as
+            ``mjcf_joint`` (an MJCF).
 
     Raises:
         UrdfError: nearly parallel axes outside ``parallel_tol``; a compliance index that is no
@@ -561,7 +562,8 @@ def robot_from_chain(
         joints.append(Joint(cj.kind, d, theta, a, alpha, cj.limits, compliance=comp,
                             b=0.0 if (extended and last) else None, beta=0.0 if (extended and last) else None,
                             effort=cj.effort, velocity=cj.velocity,
-                            urdf_joint=cj.name if urdf_names and is_urdf_name(cj.name) else None))
+                            urdf_joint=cj.name if urdf_names and is_urdf_name(cj.name) else None,
+                            mjcf_joint=cj.name if not urdf_names and is_urdf_name(cj.name) else None))
     bad = [i for i in compliance if not 1 <= i <= len(chain)]
     if bad:
         raise UrdfError(f"--compliance: joint {bad[0]} does not exist; the chain has {len(chain)} joints")

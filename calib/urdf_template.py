@@ -75,17 +75,19 @@ def _template_joints(kinds: list[str], params: list[tuple]) -> list[Joint]:
                                                                                                  strict=True)]
 
 
-def _check_joint_names(robot: Robot, names: list[str], source: str, base: str, tip: str) -> None:
-    """The chain's joints are the ones the robot file was imported from (its ``urdf_joint``, where recorded).
+def _check_joint_names(robot: Robot, names: list[str], source: str, base: str, tip: str,
+                       key: str = "urdf_joint", error: type[Exception] = UrdfError) -> None:
+    """The chain's joints are the ones the robot file was imported from (its ``urdf_joint``, or
+    ``mjcf_joint`` for an MJCF template, where recorded).
 
     Raises:
-        UrdfError: naming the first joint that differs.
+        UrdfError (``error``): naming the first joint that differs.
     """
     for i, (joint, name) in enumerate(zip(robot.joints, names, strict=True), start=1):
-        if joint.urdf_joint is not None and joint.urdf_joint != name:
-            raise UrdfError(f"{source}: joint {i} of the chain {base!r} -> {tip!r} is {name!r}; the robot file's "
-                            f"joint {i} was imported from {joint.urdf_joint!r} (urdf_joint): --base and --tip must be "
-                            "the import's")
+        recorded = getattr(joint, key)
+        if recorded is not None and recorded != name:
+            raise error(f"{source}: joint {i} of the chain {base!r} -> {tip!r} is {name!r}; the robot file's "
+                        f"joint {i} was imported from {recorded!r} ({key}): --base and --tip must be the import's")
 
 
 def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: list[str],

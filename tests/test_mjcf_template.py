@@ -312,6 +312,24 @@ def test_what_the_template_export_cannot_move_is_refused(calibrated, tmp_path, c
     assert not (tmp_path / "out.xml").exists()
 
 
+def test_a_template_chain_of_other_joints_is_refused(calibrated, tmp_path, capsys):
+    """The other arm of a two-armed model has the same geometry: calibrating the left panda and exporting
+    into the right one was exit 0 with a note (the import audit). import-mjcf records each joint's MuJoCo
+    name (mjcf_joint), and the template's chain must have them."""
+    d, _ = calibrated
+    assert 'mjcf_joint = "j3"' in (d / "robot.toml").read_text()
+    (tmp_path / "t.xml").write_text(ARM.format(**NOMINAL).replace('name="j3"', 'name="right_j3"')
+                                    .replace('joint="j3"', 'joint="right_j3"'))
+    capsys.readouterr()
+    assert main(["export", str(d / "result.json"), "--robot", str(d / "robot.toml"), "--format", "mjcf",
+                 "--template", str(tmp_path / "t.xml"), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "out.xml")]) == 2
+    err = capsys.readouterr().err
+    assert "joint 3 of the chain 'base' -> 'flange' is 'right_j3'; the robot file's joint 3 was imported from 'j3' " \
+           "(mjcf_joint)" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "out.xml").exists()
+
+
 def test_a_template_of_another_robot_is_refused(calibrated, tmp_path, capsys):
     d, _ = calibrated
     (tmp_path / "t.xml").write_text(ARM.format(**NOMINAL).replace('pos="0 0.01 0.4"', 'pos="0 0.01 0.6"'))
