@@ -231,12 +231,15 @@ def r_factor(J: np.ndarray) -> np.ndarray:
     return stack.result()
 
 
-def jacobian_r_factor(jac: JacobianRows, extra: np.ndarray | None = None) -> np.ndarray:
+def jacobian_r_factor(jac: JacobianRows, extra: np.ndarray | None = None,
+                      row_scale: np.ndarray | None = None) -> np.ndarray:
     """R of the Jacobian [J, extra] from its rows by blocks (:meth:`JacobianRows.blocks`).
 
     Args:
         jac: J's rows, m x n.
         extra: Further columns beside J (the residual), shape (m, p), or None.
+        row_scale: A factor per row of [J, extra], shape (m,) (the square roots of a robust
+            loss's IRLS weights), or None.
 
     Returns:
         R, shape (min(m, n + p), n + p).
@@ -244,7 +247,8 @@ def jacobian_r_factor(jac: JacobianRows, extra: np.ndarray | None = None) -> np.
     stack = StackedR(jac.n_columns + (0 if extra is None else extra.shape[1]))
     for poses in jac.blocks():
         rows = jac.rows(poses)
-        stack.add(rows if extra is None else np.hstack([rows, extra[jac.row_range(poses)]]))
+        block = rows if extra is None else np.hstack([rows, extra[jac.row_range(poses)]])
+        stack.add(block if row_scale is None else block * row_scale[jac.row_range(poses)][:, None])
     return stack.result()
 
 

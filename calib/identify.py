@@ -43,7 +43,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from calib.chisquare import chi2_sf
+from calib.chisquare import chi2_isf, chi2_sf
 from calib.covariance import (
     GIMBAL_GROUP,
     SCALED_CRB_WARNING,
@@ -665,10 +665,12 @@ def _noise_ratio_warning(r: np.ndarray, n_poses: int, robot: Robot, variance_fac
     parameters' std came out 2.2 times too large (coverage 0.83 at 2 sigma), with no word of it
     (the uncertainty audit of 2026-12-24). Each kind's factor is its residual sum over its
     equations (3 per pose for positions, N r - 3 N for directions; the parameters' share of the
-    degrees of freedom is not split, which the bound's margin covers). Under a robust loss the
-    sums are the IRLS-weighted ones (``weights`` per pose), so down-weighted blunders do not
-    speak for the noise; it was given under the linear loss only (the robust-loss audit: Huber's
-    std 1.5 times off, unsaid).
+    degrees of freedom is not split, which the bound's margin covers). Under a robust loss
+    (``weights`` given) each kind's factor is its median pose's (a pose's position rows are
+    chi-square with 3 degrees of freedom, its direction rows with r - 3), so blunders do not speak
+    for the noise: weighted sums still carried them (Huber, 5 rows 2 mm off: 16.8 against 0.80,
+    a false warning: the review audit); it was given under the linear loss only (the robust-loss
+    audit: Huber's std 1.5 times off, unsaid).
     """
     m = robot.measurement
     r_eff = m.effective_dimension
@@ -676,9 +678,12 @@ def _noise_ratio_warning(r: np.ndarray, n_poses: int, robot: Robot, variance_fac
     if nd == 0 or n_poses * min(3, r_eff - 3) < 20:
         return ""
     rows = r.reshape(n_poses, 1 + nd, 3)
-    w = np.ones(n_poses) if weights is None else np.asarray(weights, dtype=float)
-    vf_p = float(np.sum(w * np.sum(rows[:, 0] ** 2, axis=1))) / (3 * float(w.sum()))
-    vf_z = float(np.sum(w * np.sum(rows[:, 1:] ** 2, axis=(1, 2)))) / ((r_eff - 3) * float(w.sum()))
+    if weights is None:
+        vf_p = float(np.sum(rows[:, 0] ** 2)) / (3 * n_poses)
+        vf_z = float(np.sum(rows[:, 1:] ** 2)) / ((r_eff - 3) * n_poses)
+    else:  # the median pose of each kind: a Huber-weighted blunder still adds k |r| to a weighted sum
+        vf_p = float(np.median(np.sum(rows[:, 0] ** 2, axis=1))) / chi2_isf(0.5, 3)
+        vf_z = float(np.median(np.sum(rows[:, 1:] ** 2, axis=(1, 2)))) / chi2_isf(0.5, r_eff - 3)
     if not (vf_p > 0 and vf_z > 0) or max(vf_p, vf_z) / min(vf_p, vf_z) <= NOISE_RATIO_WARNING:
         return ""
     ratio = max(vf_p, vf_z) / min(vf_p, vf_z)
@@ -884,8 +889,13 @@ def _reanalyze(
     still = set(at_est.unidentifiable)
     idx = layout.index
     # Everything below is column inner products of [J, r] (whitened, all columns): R of it, by blocks.
+    # Under a robust loss, of the IRLS-weighted rows: the unweighted residual let the blunders the loss
+    # down-weights decide (5 rows 2 mm off freed IRISS theta3, true value nominal, 2.3 sigma off: the
+    # review audit).
     r_all, rows = model.jacobian_rows(first.beta)
-    R = jacobian_r_factor(rows, r_all[:, None])
+    w = first.robust.pose_weights
+    R = jacobian_r_factor(rows, r_all[:, None],
+                          None if w is None else np.repeat(np.sqrt(w), r_all.size // model.data.n_poses))
     J, r = R[:, : layout.n], R[:, layout.n]
     free_cols = [idx[n] for n in free]
     notes: list[str] = []

@@ -81,6 +81,17 @@ def load_mjcf(path: str | os.PathLike):
         bad = model.names[max(err.start - 20, 0):err.end].split(b"\0")[-1].decode("utf-8", errors="replace")
         raise MjcfError(f"{source}: a name is not UTF-8 ({bad!r}...): MuJoCo reads an MJCF's names as UTF-8 "
                         "bytes whatever its XML declaration says; save the file as UTF-8") from None
+    # A non-finite pose compiles (MuJoCo keeps inf and nan): refused here, naming the element, before the
+    # chain's transforms print numpy warnings and fail on "joint d" (the review audit).
+    for table, kind, name_of in ((("body_pos", "body_quat"), "body", model.body),
+                                 (("jnt_pos", "jnt_axis"), "joint", model.joint),
+                                 (("site_pos", "site_quat"), "site", model.site)):
+        for attr in table:
+            bad = np.flatnonzero(~np.isfinite(getattr(model, attr)).all(axis=1))
+            if bad.size:
+                label = name_of(int(bad[0])).name or f"#{int(bad[0])}"
+                raise MjcfError(f"{source}: {kind} {label!r}: its {attr.split('_')[1]} is not finite "
+                                f"({getattr(model, attr)[bad[0]].tolist()}); expected finite numbers")
     return model
 
 

@@ -355,6 +355,9 @@ def test_a_template_of_another_robot_is_refused(calibrated, tmp_path, capsys):
     (lambda t: t.replace("<worldbody>", '<worldbody><site name="anchor" pos="0.5 0 1"/>').replace(
         "</actuator>", '</actuator><equality><weld site1="smr_a" site2="anchor"/></equality>'), [],
      "ties body 'flange' of the chain to another: a closed chain"),
+    # MuJoCo compiles an inf position; the chain's transforms then printed numpy warnings (the review audit).
+    (lambda t: t.replace('<body name="link3" pos="0 0.01 0.4"', '<body name="link3" pos="inf 0.01 0.4"'), [],
+     "body 'link3': its pos is not finite"),
     (lambda t: t.replace("</actuator>", '</actuator><tendon><fixed name="couple"><joint joint="j2" coef="1"/>'
                          '<joint joint="j4" coef="-1"/></fixed></tendon><equality><tendon tendon1="couple"/>'
                          '</equality>'), [], "constrains a tendon over joints or bodies of the chain"),

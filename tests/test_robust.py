@@ -17,6 +17,7 @@ from worlds import FIXED, make_world
 
 from calib.identify import CalibrationOptions, calibrate
 from calib.model import CalibrationModel
+from calib.parameters import ParameterLayout
 from calib.robust import (
     LOSSES,
     OUTLIER_K,
@@ -357,3 +358,29 @@ def test_weights_that_do_not_settle_far_from_where_they_head_are_not_converged(t
     assert moved > 0.1
     assert main(["calibrate", "--robot", str(here / "robot.toml"), "--data", str(here / "cal.csv"), "--loss",
                  "cauchy", "--out", str(tmp_path / "r.json")]) == 3
+
+
+def test_blunders_a_robust_loss_down_weights_neither_free_a_parameter_nor_blame_the_sigmas():
+    """IRISS PZ data, theta3 true at nominal, 5 of 60 rows 2 mm off in x, Huber: the re-analysis at the
+    estimate took B from the unweighted residual, which the blunders dominate, and freed theta3 (12 of 20
+    replicates); the noise-ratio warning summed Huber-weighted rows (a blunder still adds k |r|) and blamed
+    sigma_p / sigma_z in every replicate (the review audit). Both now read the data the M-estimator uses:
+    IRLS-weighted rows for the re-analysis, the median pose of each kind for the ratio."""
+    from calib.robot import load_robot
+    from scenes import scene_dir
+
+    robot = load_robot(scene_dir("iriss") / "robot.toml")
+    layout = ParameterLayout.for_robot(robot)
+    truth = perturbed_truth(robot, np.random.default_rng(7))
+    truth[layout.index["theta3"]] = layout.nominal(robot)[layout.index["theta3"]]
+    freed = warned = 0
+    for k in range(20):
+        rng = np.random.default_rng(200 + k)
+        data = synthesize(robot, truth, random_configs(robot, rng, 60), None, np.zeros(60, int), rng, noise=True)
+        p = data.p.copy()
+        p[rng.choice(60, 5, replace=False), 0] += 2e-3
+        res = calibrate(robot, replace(data, p=p), CalibrationOptions(loss="huber"))
+        freed += "theta3" in res.refreed
+        warned += any(w.startswith("the position rows fit the stated noise") for w in res.warnings)
+        assert len(res.outliers) >= 5
+    assert freed <= 2 and warned == 0, (freed, warned)

@@ -101,8 +101,11 @@ def test_outputs_under_a_dangling_link_or_naming_a_folder_are_refused_before_any
         check_outputs({"--out": "dl/result.json"}, [])
     with pytest.raises(OutputError, match=r"^--out dl/x: dl is a symbolic link to missing_dir, which does not exist"):
         check_folder_path("dl/x")
-    with pytest.raises(UsageError, match=r"^--json rep/: names a folder \(a trailing /\); --json expects a file name"):
+    with pytest.raises(UsageError, match=r"^--json rep/: names a folder \(a trailing / or \.\); --json expects a file "
+                                         r"name"):
         check_outputs({"--json": "rep/"}, [])
+    with pytest.raises(UsageError, match=r"^--out ndA/\.: names a folder"):  # pathlib made it ndA: a plain file
+        check_outputs({"--out": "ndA/."}, [])
     check_outputs({"--out": "new/result.json", "--json": "-"}, [])  # a folder to be made is fine
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dl"]
 

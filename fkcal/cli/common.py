@@ -196,8 +196,9 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
             raise UsageError(f"{option} {path}: is the input {resolved[key]}; choose another output file")
         if os.path.isdir(real):
             raise UsageError(f"{path}: is a folder; {option} expects a file name")
-        if path != "-" and path.endswith(("/", os.sep)):  # it wrote a plain file named as the folder
-            raise UsageError(f"{option} {path}: names a folder (a trailing /); {option} expects a file name")
+        if path != "-" and (path.endswith(("/", os.sep)) or os.path.basename(path) in (".", "..")):
+            # it wrote a plain file named as the folder (DIR/. too: pathlib makes it DIR)
+            raise UsageError(f"{option} {path}: names a folder (a trailing / or .); {option} expects a file name")
         if path != "-" and (blocker := file_in_the_way(path)) is not None:
             raise UsageError(f"{option} {path}: {blocker} is a file, not a folder")
         if path != "-" and (link := dangling_link_in_the_way(path)) is not None:

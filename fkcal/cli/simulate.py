@@ -114,6 +114,7 @@ def _scenario(args: argparse.Namespace) -> int:
 def _scenario_iriss(args: argparse.Namespace) -> int:
     from calib.units import format_table
     from sim.studies.iriss import IrissScenarioOptions, scenario_iriss
+    from sim.studies.sweep import left_out_text
 
     options = IrissScenarioOptions(seed=args.seed, quick=args.quick, cmm=args.cmm or "oct", unmodeled=args.unmodeled,
                                    sweep_seeds=args.sweep_seeds, workers=args.workers or os.cpu_count() or 1)
@@ -129,8 +130,11 @@ def _scenario_iriss(args: argparse.Namespace) -> int:
     e = summary["sweeps"]["full"]["paired"].get("d-optimal", {})
     first = str(options.ns[0])
     if first in e and e[first].get("n_pairs"):
-        print(f"optimal vs random at N = {first} over {options.seeds} seeds: median weighted-error ratio "
-              f"{e[first]['median_ratio']:.3f} (Wilcoxon p {e[first]['wilcoxon_p']:.3g})")
+        print(f"optimal vs random at N = {first} over {e[first]['n_pairs']} of {options.seeds} seeds (pairs of "
+              f"converged calibrations): median weighted-error ratio {e[first]['median_ratio']:.3f} (Wilcoxon p "
+              f"{e[first]['wilcoxon_p']:.3g})")
+        if text := left_out_text(summary["sweeps"]["full"], limit=5):
+            print(text)
     print(f"report: {path}")
     return 0
 

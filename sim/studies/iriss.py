@@ -406,7 +406,7 @@ def _figure_error(summary: dict, kind: str) -> bytes:
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
-    fig.suptitle(f"{kind} calibration: median over {summary['sweeps'][kind]['seeds']} seeds "
+    fig.suptitle(f"{kind} calibration: median over {summary['sweeps'][kind]['seeds']} seeds' converged calibrations "
                  f"({'Figures 7.7-7.9' if kind == 'full' else 'Figures 7.14-7.16'})")
     return png_bytes(fig)
 
