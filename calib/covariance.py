@@ -72,7 +72,7 @@ class Uncertainty:
         return tuple(n for n, s in self.std_apriori.items() if not math.isfinite(s))
 
 
-def _scaled_svd(J: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def scaled_svd(J: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The rank decision of :func:`uncertainty` on the scaled Jacobian J_s = J D^-1 (3.32, 3.34).
 
     The R factor of J has J's singular values and right singular vectors, and so has
@@ -111,12 +111,12 @@ def gauss_newton_step(J: np.ndarray, gradient: np.ndarray) -> np.ndarray:
     Returns:
         The step, shape (k,) [SI].
     """
-    return _step(*_scaled_svd(J), np.asarray(gradient, float))
+    return _step(*scaled_svd(J), np.asarray(gradient, float))
 
 
 def _step(norms: np.ndarray, keep: np.ndarray, S: np.ndarray, V: np.ndarray, rank_ok: np.ndarray,
           gradient: np.ndarray) -> np.ndarray:
-    """:func:`gauss_newton_step` from the rank decision of :func:`_scaled_svd`."""
+    """:func:`gauss_newton_step` from the rank decision of :func:`scaled_svd`."""
     step = np.zeros(norms.size)
     if rank_ok.any():
         Vr = V[:, rank_ok]
@@ -144,7 +144,7 @@ def uncertainty(
     is the a-priori one.
     """
     k = J.shape[1]
-    norms, keep, S, V, rank_ok = svd = _scaled_svd(J)
+    norms, keep, S, V, rank_ok = svd = scaled_svd(J)
     zero = np.ones(k, dtype=bool)
     zero[keep] = False
     cov0 = np.full((k, k), np.nan)

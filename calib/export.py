@@ -13,7 +13,7 @@ import math
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
-from calib.parameters import ParameterLayout
+from calib.parameters import NEGATIVE_C_SIGMAS, ParameterLayout
 from calib.prior import Prior, PriorError
 from calib.robot import Robot, robot_to_toml
 from calib.urdf_export import COMPLIANCE_NOTE, MJCF_TEMPLATE_COMPLIANCE_NOTE, compliance_note
@@ -74,10 +74,6 @@ def _exported_robot(robot: Robot, prior: Prior) -> Robot:
                 f"model holds C >= 0 (5.17); recalibrate with joint {i} compliance = false (or C{i} among --fix)"
             )
     return out
-
-
-NEGATIVE_C_SIGMAS = 5.0
-"""A compliance more than this many sigma below zero is not noise about a stiff joint."""
 
 
 def _sigmas_below_zero(prior: Prior, name: str, value: float) -> float:

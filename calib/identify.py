@@ -67,7 +67,7 @@ from calib.identifiability import (
 from calib.kinematics import ToolPoses, tool_poses
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
-from calib.parameters import PARAMETER_SETS, ParameterLayout, ct_from_transform
+from calib.parameters import NEGATIVE_C_SIGMAS, PARAMETER_SETS, ParameterLayout, ct_from_transform
 from calib.polish import (
     POLISH_STEPS,
     POLISH_TO_SIGMAS,
@@ -75,6 +75,7 @@ from calib.polish import (
     fit_scales,
     line_search,
     short_step,
+    well_seen,
 )
 from calib.prior import Prior
 from calib.registration import Registration
@@ -642,10 +643,6 @@ def _far_from_nominal(layout: ParameterLayout, beta: np.ndarray, nominal: np.nda
             "file, or start from a better one")
 
 
-NEGATIVE_C_SIGMAS = 5.0
-"""A compliance estimate more than this many sigma below zero is a warning (calib.export refuses it)."""
-
-
 ROBUST_SCALE_MIN = 4.0
 """Under a robust loss, a data scale (median pose residual) above this variance factor, the noise twice
 the stated sigma or more, and above the M-estimator's, sizes std instead (the M-estimator's understates
@@ -709,8 +706,7 @@ def _irls_move(robust: RobustSolve, free_idx: np.ndarray, scheme: str, model: Ca
     solver_idx = free_idx if scheme == "generic" else free_idx[free_idx < model.n_kin]
     names = [model.layout.names[i] for i in solver_idx]
     sig = np.array([unc.std.get(n, math.inf) for n in names])
-    seen = np.isfinite(sig) & (sig > 0) & np.array([unc.scaled_crb.get(n, math.inf) <= SCALED_CRB_WARNING
-                                                    for n in names])
+    seen = well_seen(names, unc.std, unc.scaled_crb)
     if not seen.any():
         return 0.0, ""
     last = np.abs(robust.last_move[seen]) / sig[seen]

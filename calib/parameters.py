@@ -20,6 +20,9 @@ from calib.rotations import euler_from_matrix, matrix_from_euler
 
 CT_NAMES = ("ct_x", "ct_y", "ct_z", "ct_r1", "ct_r2", "ct_r3")
 PARAMETER_SETS = ("ct", "ct+dh", "ct+dh+c")  # Table 6.3
+NEGATIVE_C_SIGMAS = 5.0
+"""A compliance more than this many sigma below zero is not noise about a stiff joint: the torques
+have the other sign convention (calibrate warns of it, export refuses it)."""
 
 
 @dataclass(frozen=True)

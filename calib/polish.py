@@ -41,6 +41,15 @@ sigma_p stated 1000 times too large (mm written as m: 0.46 sigma off, "converged
 audit of 2026-12-24)."""
 
 
+def well_seen(free: tuple[str, ...] | list[str], std: dict[str, float], scaled_crb: dict[str, float]) -> np.ndarray:
+    """Which parameters a move is measured on, in their sigma: a finite, positive sigma and a scaled
+    CRB at most :data:`calib.covariance.SCALED_CRB_WARNING` (along a barely seen direction the cost
+    is flat to the noise), shape (len(free),), bool."""
+    sigma = np.array([std.get(n, math.inf) for n in free], dtype=float)
+    crb = np.array([scaled_crb.get(n, math.inf) for n in free], dtype=float)
+    return np.isfinite(sigma) & (sigma > 0) & (crb <= SCALED_CRB_WARNING)
+
+
 def fit_scales(
     sums, free: tuple[str, ...], n_eq: int, weighted_cost: float, effective_cost_: float | None
 ) -> tuple[np.ndarray, Uncertainty, Uncertainty | None]:
@@ -95,8 +104,7 @@ def short_step(
     # Along a direction the data see barely the cost is flat to the noise: polishing walked d2 and d3
     # of a pair 0.2 mrad from parallel 7 m along it (sigma 101 m) in five steps, each lowering the cost a
     # little, which turned a2's sigma 15 times larger at the new point.
-    seen = np.array([scale.scaled_crb[n] <= SCALED_CRB_WARNING for n in free], dtype=bool)
-    trusted = np.isfinite(std) & (std > 0) & seen
+    trusted = well_seen(free, (reported or scale).std, scale.scaled_crb)
     known = np.flatnonzero(trusted)
     if not known.size or not math.sqrt(max(factor, 0.0)) * sigma_p > ROUNDING_RESIDUAL_M:
         return "", 0.0, np.zeros(len(free)), 1.0

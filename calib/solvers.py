@@ -35,9 +35,6 @@ LAMBDA_MAX = 1e16  # beyond this the LM step is zero to working precision
 # A Jacobian column shorter than this fraction of the longest is rounding (the
 # redundancy rule of calib.identifiability, 3.3.1).
 REDUNDANT_COLUMN = 1e-9
-# A singular value of the column-scaled Jacobian below this fraction of the largest spans
-# a null direction (the rank rule of calib.identifiability, TOL_SINGULAR, 3.34).
-NULL_SINGULAR = 1e-9
 
 
 class Status(Enum):
@@ -363,7 +360,8 @@ def _row_space(J: np.ndarray) -> np.ndarray | None:
     directions (d1 by 5e6 m and theta1 by 5e7 rad with ``--fix none`` on the AR-607-like
     bench; x1 - x2 from 0.4 to -44 where only x1 + x2 is seen), which costs digits of
     every other parameter. The backend therefore solves over the span of the scaled
-    right singular vectors counted in the rank (the rule of :mod:`calib.identifiability`).
+    right singular vectors counted in the rank (:func:`calib.covariance.scaled_svd`, the
+    statistics' own decision).
 
     Args:
         J: Jacobian at the start, shape (m, n).
@@ -371,16 +369,14 @@ def _row_space(J: np.ndarray) -> np.ndarray | None:
     Returns:
         A basis B, shape (n, k), of the directions x0 + B z; None when J has full rank.
     """
-    norms = np.linalg.norm(J, axis=0)
-    keep = np.flatnonzero(norms > REDUNDANT_COLUMN * max(norms.max(initial=0.0), np.finfo(float).tiny))
-    if not keep.size:
-        return np.zeros((J.shape[1], 0))
-    _, S, Vt = np.linalg.svd(J[:, keep] / norms[keep], full_matrices=False)
-    in_rank = S >= NULL_SINGULAR * S[0]
+    # Imported here: the solvers need the statistics' rank decision only for this backend.
+    from calib.covariance import scaled_svd
+
+    norms, keep, _, V, in_rank = scaled_svd(J)
     if keep.size == J.shape[1] and in_rank.all():
         return None
     basis = np.zeros((J.shape[1], int(in_rank.sum())))
-    basis[keep] = Vt[in_rank].T / norms[keep][:, None]
+    basis[keep] = V[:, in_rank] / norms[keep][:, None]
     return basis
 
 
