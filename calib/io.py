@@ -85,27 +85,19 @@ def _atomic_write(given: Path, write: Callable[[IO[bytes]], object]) -> Path:
     return given
 
 
-def file_in_the_way(path: str | os.PathLike) -> Path | None:
-    """The nearest existing parent of ``path`` if it is not a folder, else None.
+def parent_in_the_way(path: str | os.PathLike) -> str | None:
+    """Why ``path`` cannot be written for its parents, or None: the nearest existing parent is not a
+    folder, or a parent is a symbolic link to nothing.
 
-    Writing ``path`` (or making its parents) then fails with "Not a directory" or
-    "File exists"; commands refuse such an output before any work, naming the file.
-    """
-    for parent in Path(path).parents:
-        if parent.exists():
-            return None if parent.is_dir() else parent
-    return None
-
-
-def dangling_link_in_the_way(path: str | os.PathLike) -> Path | None:
-    """A parent of ``path`` that is a symbolic link to nothing, else None.
-
-    Making the parents then fails with "File exists" (the link is there, its folder is not);
-    commands refuse such an output before any work, naming the link.
+    Writing ``path`` (or making its parents) then fails with "Not a directory" or "File exists" (a
+    dangling link is there, its folder is not); commands refuse such an output before any work,
+    naming the parent.
     """
     for parent in Path(path).parents:
         if parent.is_symlink() and not parent.exists():
-            return parent
+            return f"{parent} is a symbolic link to {os.readlink(parent)}, which does not exist"
+        if parent.exists():
+            return None if parent.is_dir() else f"{parent} is a file, not a folder"
     return None
 
 

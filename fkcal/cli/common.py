@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from calib.errors import CalibError
-from calib.io import dangling_link_in_the_way, file_in_the_way
+from calib.io import parent_in_the_way
 
 EXIT_BAD_INPUT = 2
 EXIT_NOT_CONVERGED = 3
@@ -199,11 +199,8 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str | os.PathLike
         if path != "-" and (path.endswith(("/", os.sep)) or os.path.basename(path) in (".", "..")):
             # it wrote a plain file named as the folder (DIR/. too: pathlib makes it DIR)
             raise UsageError(f"{option} {path}: names a folder (a trailing / or .); {option} expects a file name")
-        if path != "-" and (blocker := file_in_the_way(path)) is not None:
-            raise UsageError(f"{option} {path}: {blocker} is a file, not a folder")
-        if path != "-" and (link := dangling_link_in_the_way(path)) is not None:
-            raise UsageError(f"{option} {path}: {link} is a symbolic link to {os.readlink(link)}, which does not "
-                             "exist")
+        if path != "-" and (why := parent_in_the_way(path)) is not None:
+            raise UsageError(f"{option} {path}: {why}")
         if key in written and (real == "-" or os.path.isfile(real) or not os.path.exists(real)):
             raise UsageError(f"{option} {path}: {written[key]} writes there too; give each output its own file")
         if path != "-":

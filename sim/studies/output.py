@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from calib.errors import CalibError
-from calib.io import dangling_link_in_the_way, file_in_the_way
+from calib.io import parent_in_the_way
 
 
 class OutputError(CalibError):
@@ -46,10 +46,8 @@ def check_folder_path(out: str | os.PathLike) -> Path:
         raise OutputError(f"--out {out}: is a symbolic link; give the folder itself")
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out}: exists and is not a folder")
-    if (blocker := file_in_the_way(out)) is not None:
-        raise OutputError(f"--out {out}: {blocker} is a file, not a folder")
-    if (link := dangling_link_in_the_way(out)) is not None:
-        raise OutputError(f"--out {out}: {link} is a symbolic link to {os.readlink(link)}, which does not exist")
+    if (why := parent_in_the_way(out)) is not None:
+        raise OutputError(f"--out {out}: {why}")
     here = Path.cwd().resolve()
     if out.resolve() == here or out.resolve() in here.parents:
         raise OutputError(f"--out {out}: is the current folder or holds it; give a new folder's name")
