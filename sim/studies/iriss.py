@@ -508,12 +508,11 @@ def _rejected_note(s: dict) -> str:
     """The optimal designs' poses the device could not measure (random points are drawn until n are)."""
     c = s["counts"]
     notes = []
-    for key, rejected, what in (("optimal_measured", "optimal", "full"),
-                                ("partial_optimal_measured", "optimal", "partial")):
+    for key, what, table in (("optimal_measured", "full", "rejected"),
+                             ("partial_optimal_measured", "partial", "rejected_partial")):
         lost = c["points"] - c[key]
         if lost > 0:
-            table = s["rejected"] if what == "full" else s["rejected_partial"]
-            why = ", ".join(f"{k}: {v}" for k, v in sorted(table.get(rejected, {}).items()))
+            why = ", ".join(f"{k}: {v}" for k, v in sorted(s[table].get("optimal", {}).items()))
             notes.append(f"{what} optimal: {c[key]} measured, {lost} designed pose(s) rejected by the device ({why})")
     return f" ({'; '.join(notes)})" if notes else ""
 
