@@ -500,7 +500,8 @@ def _group_cause(model: CalibrationModel, names: tuple[str, ...], gimbal_lock: b
     for i in range(2, h + 1):
         tilt = abs(np.sin(robot.joints[i - 2].alpha))
         if tilt < NEAR_PARALLEL_SIN and {f"d{i - 1}", f"d{i}"} <= set(names):
-            how = (f"parallel (alpha{i - 1} = 0)" if tilt < 1e-6 else
+            opposed = np.cos(robot.joints[i - 2].alpha) < 0
+            how = (f"parallel (alpha{i - 1} = {'180 deg, axes opposed' if opposed else '0'})" if tilt < 1e-6 else
                    f"{np.degrees(np.arcsin(tilt)):.2g} deg from parallel (alpha{i - 1}; near parallel counts too)")
             causes.append(f"parallel axes (5.3.1): joints {i - 1} and {i} are {how}")
     for i, j in enumerate(robot.joints, start=1):

@@ -62,7 +62,6 @@ def load_mjcf(path: str | os.PathLike):
     Raises:
         MjcfError: a missing or unreadable file, or one MuJoCo does not compile (its message).
     """
-    import mujoco
 
     source = str(path)
     if not os.path.exists(source):
@@ -70,7 +69,7 @@ def load_mjcf(path: str | os.PathLike):
     if os.path.isdir(source):
         raise MjcfError(f"{source}: is a folder; expected an MJCF file")
     try:
-        spec = mujoco.MjSpec.from_file(source)
+        spec = spec_from_file(source)
         spec.compiler.fusestatic = False  # every body as written: a fused one would vanish or move its children
         model = spec.compile()
     except (ValueError, OSError) as err:
@@ -93,6 +92,26 @@ def load_mjcf(path: str | os.PathLike):
                 raise MjcfError(f"{source}: {kind} {label!r}: its {attr.split('_')[1]} is not finite "
                                 f"({getattr(model, attr)[bad[0]].tolist()}); expected finite numbers")
     return model
+
+
+def spec_from_file(path: str):
+    """The MjSpec of an MJCF file whatever its name ends in: MuJoCo 4 picks a file's decoder by its
+    extension and has none for ``.mjcf`` (the name ``fkcal export --format mjcf`` suggests), though
+    ``MjModel.from_xml_path`` reads it; such a file is parsed from its text, its includes and assets
+    found from its folder as MuJoCo finds them.
+
+    Raises:
+        ValueError, OSError: MuJoCo's, or the file's.
+    """
+    import mujoco
+
+    if path.lower().endswith(".xml"):
+        return mujoco.MjSpec.from_file(path)
+    with open(path, "rb") as f:  # a byte that is no UTF-8 fails to encode for MuJoCo: a ValueError
+        text = f.read().decode("utf-8", errors="surrogateescape")
+    spec = mujoco.MjSpec.from_string(text, include=include_files(path) or None)
+    spec.modelfiledir = os.path.dirname(os.path.abspath(path))
+    return spec
 
 
 def include_files(source: str, folder: str | None = None) -> dict[str, bytes]:
@@ -143,12 +162,11 @@ def model_files(path: str | os.PathLike) -> list[str]:
     Returns:
         Their paths (those MuJoCo cannot parse the model to find are left out).
     """
-    import mujoco
 
     folder = os.path.dirname(os.path.abspath(path))
     files = [os.path.join(folder, name) for name in include_files(str(path))]
     try:
-        spec = mujoco.MjSpec.from_file(str(path))
+        spec = spec_from_file(str(path))
     except (ValueError, OSError):
         return files
     mesh_dir, texture_dir = os.path.join(folder, spec.meshdir), os.path.join(folder, spec.texturedir)
@@ -399,7 +417,7 @@ def _chain_joints(chain: MjcfChain, source: str) -> list[ChainJoint]:
             raise MjcfError(f"{source}: slide joint {name!r} has no range; give its travel (range=\"lo hi\", "
                             "limited) in the MJCF")
         out.append(ChainJoint(name, "revolute" if hinge else "prismatic", point, axis / np.linalg.norm(axis),
-                              limits, continuous))
+                              limits, continuous, stiffness=float(model.jnt_stiffness[j]) if hinge else 0.0))
     return out
 
 

@@ -50,6 +50,7 @@ from calib.urdf_template import (
     check_deviation,
     flange_line,
     put_header,
+    record_in_use,
     recorded_flange,
 )
 
@@ -254,14 +255,6 @@ def calibrated_template_mjcf(
     except (OSError, etree.XMLSyntaxError) as err:  # MuJoCo read it: only a race gets here
         raise MjcfError(f"{source}: cannot read ({err})") from None
     root = tree.getroot()
-    # The last link an earlier export moved the flange side to stands for the template's own construction
-    # of it (as the URDF template's; docs/urdf.md).
-    recorded = recorded_flange(root, model.body(holder[-1]).name, "body", source, MjcfError)
-    notes = _compare_nominal(robot, nominal, source, names, "mjcf", last_link=recorded)
-    sprung = [cj.name for cj, j in zip(joints, chain.joints, strict=True) if model.jnt_stiffness[j] != 0]
-    if sprung:  # an earlier plain export's springs (stiffness 1/C of that calibration): not this one's
-        notes.append(f"the template's joints {', '.join(sprung)} have a stiffness (an earlier export's springs?): "
-                     "kept as written; the C identified now is in the header comment, not in them")
 
     # World (base-body) poses at q = 0 of the bodies holding the joints and of their parents.
     F = T0 @ _chain_frames(nominal, zero)[0]  # F[k]: the frame joint k+1 moves; F[h]: frame h
@@ -313,6 +306,16 @@ def calibrated_template_mjcf(
             entries.append((kind, name, _element(elements[kind], name, kind, source), P))
             flange_side[(kind, name)] = P
     _flange_descendants(model, last, flange_side)
+    # The last link an earlier export moved the flange side to stands for the template's own construction
+    # of it (as the URDF template's; docs/urdf.md), but for a robot file imported from that export.
+    recorded = record_in_use(robot, nominal[-1], recorded_flange(root, model.body(last).name, "body", source,
+                                                                 MjcfError),
+                             W[-1], [T for key, T in flange_side.items() if key[0] != "camera"])
+    notes = _compare_nominal(robot, nominal, source, names, "mjcf", last_link=recorded)
+    sprung = [cj.name for cj, j in zip(joints, chain.joints, strict=True) if model.jnt_stiffness[j] != 0]
+    if sprung:  # an earlier plain export's springs (stiffness 1/C of that calibration): not this one's
+        notes.append(f"the template's joints {', '.join(sprung)} have a stiffness (an earlier export's springs?): "
+                     "kept as written; the C identified now is in the header comment, not in them")
     # Where the flange side stands: an earlier export of fkcal recorded the last link it put it at; else,
     # against where the robot file's tools put it.
     if recorded is not None:

@@ -76,6 +76,8 @@ class ChainJoint:
         continuous: The URDF joint was continuous (limits set to CONTINUOUS_LIMITS).
         effort: ``<limit effort>`` [N m or N], or None if the URDF has none.
         velocity: ``<limit velocity>`` [rad/s or m/s], or None if the URDF has none.
+        stiffness: An MJCF hinge's ``stiffness`` [N m/rad] (``export --format mjcf`` writes 1/C);
+            0 for none and for a URDF's joints.
     """
 
     name: str
@@ -86,6 +88,7 @@ class ChainJoint:
     continuous: bool = False
     effort: float | None = None
     velocity: float | None = None
+    stiffness: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -558,8 +561,16 @@ def robot_from_chain(
         comp = i in compliance
         if comp and cj.kind != "revolute":
             raise UrdfError(f"--compliance: joint {i} ({cj.name}) is prismatic; only revolute joints are compliant")
+        sprung = cj.stiffness > 0 and 1.0 / cj.stiffness <= MAX_ABS  # a robot file's bound on C
+        if sprung and comp:
+            notes.append(f"joint {i} ({cj.name}): stiffness {cj.stiffness:.6g} N m/rad read as its nominal compliance "
+                         f"C{i} = 1/stiffness = {1.0 / cj.stiffness:.6g} rad/(N m)")
+        elif sprung:
+            notes.append(f"joint {i} ({cj.name}) has a stiffness ({cj.stiffness:.6g} N m/rad): not compliant in the "
+                         f"robot file unless --compliance names joint {i}")
         last = i == len(chain)
         joints.append(Joint(cj.kind, d, theta, a, alpha, cj.limits, compliance=comp,
+                            C=1.0 / cj.stiffness if comp and sprung else 0.0,
                             b=0.0 if (extended and last) else None, beta=0.0 if (extended and last) else None,
                             effort=cj.effort, velocity=cj.velocity,
                             urdf_joint=cj.name if urdf_names and is_urdf_name(cj.name) else None,

@@ -224,12 +224,14 @@ def _place_tool(tool: Tool, wanted: np.ndarray, flange_side: dict[str, np.ndarra
     """The template link of a tool whose nominal T_Lh_tool is ``wanted``; None: add one (and why).
 
     A tool the import recorded (``urdf_link``) must be that link, where the template's chain puts
-    it; otherwise the link at its pose of the same name, else any other at its pose.
+    it; otherwise the link at its pose of the same name, else any other at its pose. The last joint's
+    own link never moves with the flange (an export adds its tool beside it): a tool recorded as that
+    link is found by its pose too.
 
     Raises:
         UrdfError: the recorded link is not on the flange side, or not at the tool's pose.
     """
-    if tool.urdf_link is not None:
+    if tool.urdf_link is not None and tool.urdf_link != last:
         if tool.urdf_link not in flange_side:
             raise UrdfError(f"{source}: tool {tool.name!r} is link {tool.urdf_link!r} (urdf_link), which is not "
                             f"rigidly attached after the last joint of the chain {chain}: --tip must be the import's")
@@ -238,7 +240,7 @@ def _place_tool(tool: Tool, wanted: np.ndarray, flange_side: dict[str, np.ndarra
             raise UrdfError(f"{source}: tool {tool.name!r} is link {tool.urdf_link!r} (urdf_link), "
                             f"{position * 1e3:.3g} mm / {rotation:.2g} rad from where the robot file puts it on the "
                             f"chain {chain}: --tip must be the import's")
-        return _ToolPlace(tool.urdf_link) if tool.urdf_link != last else None
+        return _ToolPlace(tool.urdf_link)
     matches = [link for link, T in flange_side.items() if _close(T, wanted)]
     if tool.name in matches:  # the link it is named after (the import's default tool is --tip)
         return None if tool.name == last else _ToolPlace(tool.name)
@@ -316,10 +318,13 @@ def calibrated_template_urdf(
     # An earlier export recorded the last link it moved the flange side to: the template's own
     # construction of that link turns its flange frame towards an off-axis tip (theta6 -0.93 against the
     # robot file's -3.14 on a UR5e), so the record stands for it, in the robot file's DH.
-    recorded = recorded_flange(root, child_links[-1], "link", source, UrdfError)
-    notes = _compare_nominal(robot, nominal, source, names, last_link=recorded)
     frames0 = _chain_frames(nominal, np.zeros((1, len(chain))))[0]
     W = [np.linalg.solve(T0 @ frames0[k], T_links[k]) for k in range(len(chain))]
+    last = child_links[-1]
+    flange_side = _flange_side(urdf, last)
+    recorded = record_in_use(robot, nominal[-1], recorded_flange(root, last, "link", source, UrdfError), W[-1],
+                             [T for link, T in flange_side.items() if link != last])
+    notes = _compare_nominal(robot, nominal, source, names, last_link=recorded)
     A = [link_fixed_transform(j) for j in nominal]
     if recorded is not None:
         A[-1] = recorded
@@ -332,7 +337,6 @@ def calibrated_template_urdf(
         new = _origin_of(by_name[names[k]]) @ np.linalg.solve(W[k], np.linalg.solve(A[k - 1], A_cal[k - 1]) @ W[k])
         _set_origin(elements[names[k]], new)
         changed.append(names[k])
-    last = child_links[-1]
     delta = np.linalg.solve(W[-1], A_cal[-1] @ np.linalg.solve(A[-1], W[-1]))
     for j in urdf.robot.joints:
         if j.parent == last:
@@ -340,7 +344,6 @@ def calibrated_template_urdf(
             changed.append(j.name)
 
     # Tools: the template's link of each robot tool, else a new link on L_h at the calibrated pose.
-    flange_side = _flange_side(urdf, last)
     taken = {lk.name for lk in urdf.robot.links} | set(by_name)
     tool_links: dict[str, str] = {}
     for tool in robot.tools:
@@ -425,6 +428,37 @@ def flange_line(last: str, kind: str, A_flange: np.ndarray) -> str:
 
     return (f"{FLANGE_START}what is mounted on {kind} {last!r} stands where the last link A = "
             f"{json.dumps(np.asarray(A_flange, dtype=float).tolist())} (joint h's frame -> flange) puts it")
+
+
+def record_in_use(robot: Robot, construction: Joint, recorded: np.ndarray | None, W_last: np.ndarray,
+                  frames: list[np.ndarray]) -> np.ndarray | None:
+    """The flange record that stands for the template's last link, or None for the template's own
+    construction of it.
+
+    The record is the flange frame of the robot file an earlier export wrote; a robot file imported
+    from that export has the construction's flange frame instead (0.7 mrad to 1.7 rad away once the
+    tip is off the last axis), and its tools sit in it. Where the robot file's last link is the
+    construction and not the record, the tools tell which: the one that puts more of them at frames
+    of the template's flange side (the last joint's own link or body, where any flange frame can put
+    a tool, not counted). A tie keeps the record.
+
+    Args:
+        robot: The robot file.
+        construction: The template's last link by the common-normal construction.
+        recorded: The last link an earlier export recorded (:func:`recorded_flange`), or None.
+        W_last: T_frame_Lh, the last joint's link or body in the frame joint h moves.
+        frames: T_Lh_x of the flange side's links, sites and bodies but L_h itself.
+    """
+    if recorded is None:
+        return None
+    mine, A_c = link_fixed_transform(robot.joints[-1]), link_fixed_transform(construction)
+    if not _close(mine, A_c) or _close(mine, recorded):
+        return recorded
+
+    def seen(A: np.ndarray) -> int:
+        return sum(any(_close(np.linalg.solve(W_last, A @ t.T_flange_tool), T) for T in frames) for t in robot.tools)
+
+    return None if seen(A_c) > seen(recorded) else recorded
 
 
 def recorded_flange(root, last: str, kind: str, source: str, error: type[Exception]) -> np.ndarray | None:

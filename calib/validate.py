@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from calib.data import Measurements, tool_column_warning, validate
-from calib.errors import DataError, InsufficientDataError, ParameterError
+from calib.errors import CalibError, DataError, InsufficientDataError, ParameterError
 from calib.frames import rpy_of
 from calib.identifiability import r_factor
 from calib.kinematics import tool_poses
@@ -29,6 +29,7 @@ from calib.model import CalibrationModel, Prediction
 from calib.parameters import CT_NAMES, ParameterLayout, ct_from_transform
 from calib.registration import register
 from calib.robot import Robot, Tool
+from calib.robust import OUTLIER_K, flag_outliers
 from calib.rotations import matrix_from_rotvec, rotation_angle
 from calib.solvers import SolverOptions, solve
 
@@ -57,7 +58,9 @@ class Validation:
         n_equations: Independent equations of the data, N r (Table 5.3).
         n_refitted: Parameters re-fitted to them (6 of CT, and the tools').
         warnings: One line each: data that look incomplete for the model (a tool column, torques),
-            few equations left after the re-fit.
+            few equations left after the re-fit, outlier rows.
+        outliers: File lines of the rows whose standardized residual is above median + 10 MAD
+            (:func:`calib.robust.flag_outliers`, as calibrate's ``outliers``).
     """
 
     refit: str
@@ -72,6 +75,7 @@ class Validation:
     n_refitted: int = 6
     warnings: tuple[str, ...] = ()
     tool_shift_std_m: dict[str, float] = field(default_factory=dict)
+    outliers: tuple[int, ...] = ()
 
     def to_json(self, robot: Robot, model: str = "", data: str = "") -> dict:
         """The ``fkcal.validation/1`` payload (``"format"`` is stamped by calib.io)."""
@@ -100,6 +104,7 @@ class Validation:
             "position_errors_m": [float(e) for e in self.errors_m],
             "n_equations": self.n_equations,
             "n_refitted": self.n_refitted,
+            "outliers": list(self.outliers),
             "warnings": list(self.warnings),
         }
 
@@ -188,13 +193,15 @@ def _apply(T: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out
 
 
-def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Validation:
+def validate_model(robot: Robot, data: Measurements, refit: str = "ct", *, check_outliers: bool = True) -> Validation:
     """Residuals of a calibrated robot on a data set, CT (and optionally tools) re-fitted.
 
     Args:
         robot: The calibrated robot (its file's values are the model).
         data: Measurements from the new set-up.
         refit: "ct" (closed-form registration) or "ct+tools".
+        check_outliers: Flag outlier rows (``outliers``, and a warning with the rms re-fitted
+            without them).
 
     Returns:
         The validation.
@@ -272,8 +279,35 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct") -> Valid
         tools = robot.tools
     pred, _ = _predict(robot, beta_kin, data)
     errors = np.linalg.norm(data.p - pred.p, axis=1)
-    return Validation(refit, residual_metrics(pred, data), pred.T_cmm_base, tools, used, shifts, rotations, errors,
-                      n_eq, n_fit, tuple(warnings), shift_std if refit == "ct+tools" else {})
+    result = Validation(refit, residual_metrics(pred, data), pred.T_cmm_base, tools, used, shifts, rotations, errors,
+                        n_eq, n_fit, tuple(warnings), shift_std if refit == "ct+tools" else {})
+    return _with_outliers(result, robot, data, pred) if check_outliers else result
+
+
+def _with_outliers(result: Validation, robot: Robot, data: Measurements, pred: Prediction) -> Validation:
+    """``result`` with the rows flagged as calibrate flags them (standardized residual above median +
+    10 MAD; the re-fit's leverage, 6 or a few more parameters over the poses, left out) and a warning
+    giving the rms of the other rows, re-fitted without them (two 5 mm blunders among 100 clean rows
+    made the rms 0.70 mm against 0.034 mm, unsaid: the audit)."""
+    m = robot.measurement
+    s2 = (((data.p - pred.p) / m.sigma_p) ** 2).sum(axis=1)
+    s2 += (((data.directions - pred.directions) / m.sigma_z) ** 2).sum(axis=(1, 2))
+    flagged = flag_outliers(np.sqrt(s2 / m.effective_dimension))
+    if not flagged.any():
+        return result
+    lines = data.rows if data.rows is not None else np.arange(2, data.n_poses + 2)
+    outliers = tuple(int(ln) for ln in lines[flagged])
+    shown = ", ".join(str(x) for x in outliers[:20]) + (" ..." if len(outliers) > 20 else "")
+    try:
+        rest = validate_model(robot, data.subset(~flagged), result.refit, check_outliers=False)
+        without = (f"; without them ({result.refit} re-fitted to the other rows) the position rms is "
+                   f"{rest.metrics['position_rms_m'] * 1e3:.4g} mm")
+    except CalibError:  # too few rows left to re-fit
+        without = ""
+    warning = (f"{len(outliers)} outlier row(s) in {data.source} (standardized residual above median + "
+               f"{OUTLIER_K:g} MAD), file line(s) {shown}: they weigh in the rms and in the re-fit{without}; "
+               "check them")
+    return replace(result, warnings=(*result.warnings, warning), outliers=outliers)
 
 
 def _torque_warning(robot: Robot, data: Measurements) -> str | None:

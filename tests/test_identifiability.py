@@ -183,6 +183,15 @@ def test_parallel_consecutive_axes(rng):
     assert_resolved(model, beta, report)
 
 
+@pytest.mark.parametrize("alpha2, said", [(0.0, "alpha2 = 0"), (np.pi, "alpha2 = 180 deg, axes opposed"),
+                                           (-np.pi, "alpha2 = 180 deg, axes opposed")])
+def test_the_parallel_cause_gives_alpha_as_it_is(rng, alpha2, said):
+    """Anti-parallel axes (alpha2 = pi, a SCARA's) were said to be "parallel (alpha2 = 0)"."""
+    report = analyze_all(make_model(parallel_robot(alpha2=alpha2), rng))
+    cause = groups_by_names(report)[frozenset({"d2", "d3"})].cause
+    assert f"joints 2 and 3 are parallel ({said})" in cause
+
+
 def test_non_parallel_control(rng):
     """The same robot with alpha2 != 0 has only the base-frame dependency."""
     model = make_model(parallel_robot(alpha2=0.6), rng)

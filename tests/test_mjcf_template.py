@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import xml.etree.ElementTree as ET
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -672,3 +673,77 @@ def test_an_mjcf_with_names_not_in_utf8_is_exit_2(tmp_path, capsys):
                  str(tmp_path / "r.toml")]) == 2
     err = capsys.readouterr().err
     assert "a name is not UTF-8" in err and "save the file as UTF-8" in err and len(err.strip().splitlines()) == 1
+
+
+def test_an_import_of_an_export_calibrated_and_written_back_into_it(calibrated, tmp_path, capsys):
+    """import-mjcf of a template export, calibrate, and export into that export: the import's last link
+    is the file's own construction and its tools sit in that flange frame, but the export applied the
+    earlier export's flange record, a flange frame 0.7 mrad away: the file's own SMR sites were left
+    0.35 mm off the calibrated model (exit 0, "within 8e-15 m"), and the tools added as new sites."""
+    d, truth = calibrated
+    template = d / "calibrated.xml"
+    assert main(["import-mjcf", str(template), "--base", "base", "--tip", "flange",
+                 *[f"--tool={s}={s}" for s in SITES], "--extended", "--out", str(tmp_path / "robot.toml")]) == 0
+    assert main(["calibrate", "--robot", str(tmp_path / "robot.toml"), "--data", str(d / "cal.csv"),
+                 "--out", str(tmp_path / "result.json")]) == 0
+    capsys.readouterr()
+    assert main(["export", str(tmp_path / "result.json"), "--robot", str(tmp_path / "robot.toml"), "--format",
+                 "mjcf", "--template", str(template), "--base", "base", "--tip", "flange",
+                 "--out", str(tmp_path / "again.xml")]) == 0
+    assert "added as site" not in capsys.readouterr().err
+    q = np.random.default_rng(13).uniform(-2.9, 2.9, (30, 6))
+    T_cmm_base = np.array(json.loads((tmp_path / "result.json").read_text())["T_cmm_base"])
+    got = T_cmm_base @ _site_poses(mujoco.MjModel.from_xml_path(str(tmp_path / "again.xml")), q, SITES)
+    want = _site_poses(truth, q, SITES, base=None)
+    assert np.abs(got[..., :3, 3] - want[..., :3, 3]).max() < 1e-8
+    assert np.abs(got[..., :3, :3] - want[..., :3, :3]).max() < 1e-8
+
+
+def test_an_mjcf_named_mjcf_is_read(tmp_path):
+    """MuJoCo 4's MjSpec.from_file picks its decoder by the file's extension and has none for .mjcf, the
+    name the export suggests: import-mjcf of such a file was "not a model MuJoCo compiles (could not find
+    decoder for resource ...)", exit 2, though MuJoCo's own from_xml_path reads it. Its includes are
+    found from its folder."""
+    (tmp_path / "parts").mkdir()
+    (tmp_path / "parts" / "defaults.xml").write_text('<mujoco><default><default class="x"/></default></mujoco>')
+    text = ARM.format(**NOMINAL).replace('<compiler angle="degree" eulerseq="XYZ"/>',
+                                         '<compiler angle="degree" eulerseq="XYZ"/><include file="parts/defaults.xml"/>')
+    (tmp_path / "arm.xml").write_text(text)
+    (tmp_path / "arm.MJCF").write_text(text)
+    for name in ("arm.xml", "arm.MJCF"):
+        assert main(["import-mjcf", str(tmp_path / name), "--base", "base", "--tip", "flange",
+                     *[f"--tool={s}={s}" for s in SITES], "--out", str(tmp_path / f"{name}.toml")]) == 0
+    assert (tmp_path / "arm.xml.toml").read_text().replace("arm.xml", "") == \
+        (tmp_path / "arm.MJCF.toml").read_text().replace("arm.MJCF", "")
+
+
+def test_an_exported_mjcf_s_springs_come_back_as_compliance(tmp_path):
+    """export --format mjcf writes each compliant joint as a spring of stiffness 1/C; import-mjcf read
+    none of it back: the round trip's compliant FK was 0.88 mm / 2.9 mrad off at 30 N m (the audit)."""
+    from calib.bench import bench_problem
+    from calib.kinematics import tool_poses
+    from calib.mjcf_export import robot_to_mjcf
+    from calib.parameters import ParameterLayout
+
+    robot, _, _ = bench_problem(3)
+    joints = tuple(replace(j, C=2e-5 * i) if j.compliance else j for i, j in enumerate(robot.joints, start=1))
+    robot = replace(robot, joints=joints)
+    compliant = [i for i, j in enumerate(robot.joints, start=1) if j.compliance]
+    assert compliant
+    (tmp_path / "arm.xml").write_text(robot_to_mjcf(robot))
+    tools = {t.name: t.name for t in robot.tools}
+    back, _, _ = import_mjcf(tmp_path / "arm.xml", "base", "flange", tools, compliance=tuple(compliant))
+    assert [j.C for j in back.robot.joints] == pytest.approx([j.C for j in robot.joints], rel=1e-12, abs=0)
+    assert any("read as its nominal compliance C2" in n for n in back.notes)
+    rng = np.random.default_rng(2)
+    q = rng.uniform(-1.5, 1.5, (20, robot.n_joints))
+    tau = rng.normal(0, 30, q.shape)
+    tool = np.arange(20) % len(robot.tools)
+    want, got = (tool_poses(r, ParameterLayout.for_robot(r).nominal(r)[: ParameterLayout.for_robot(r).n_kin], q, tau,
+                            tool) for r in (robot, back.robot))
+    T0 = back.T_base_frame0
+    assert np.abs(got.p @ T0[:3, :3].T + T0[:3, 3] - want.p).max() < 1e-12
+    # Not named by --compliance: rigid, with a note.
+    rigid, _, _ = import_mjcf(tmp_path / "arm.xml", "base", "flange", tools)
+    assert all(j.C == 0 and not j.compliance for j in rigid.robot.joints)
+    assert any("not compliant in the robot file unless --compliance names joint 2" in n for n in rigid.notes)

@@ -430,3 +430,46 @@ def test_a_calibrated_robot_file_into_its_own_export(ur, tmp_path):
     assert_same_fk(pinocchio_fk(text, ["tool0", "camera"], q, base="base_link"),
                    T0 @ calibrated_fk(second, second / "cal1.toml", q))
     assert text.count("Flange side of this export") == 1
+
+
+def test_an_import_of_an_export_calibrated_and_written_back_into_it(ur, tmp_path):
+    """README's flow with the export as the new start: import-urdf of a template export, calibrate, and
+    write into that export. The import's last link is that file's own construction, its tools sit in
+    that flange frame; the export applied the earlier export's flange record instead, a flange frame
+    0.3 mm / 0.6 mrad away, and refused the file's own tool0 (exit 2, the audit)."""
+    assert export(ur, ur / "ur.urdf", "base_link", "tool0", out="rec.urdf") == 0
+    template = ur / "rec.urdf"
+    assert "Flange side of this export" in template.read_text()
+    assert main(["import-urdf", str(template), "--base", "base_link", "--tip", "tool0", "--tool", "tool0=tool0",
+                 "--tool", "cam=camera", "--extended", "--out", str(tmp_path / "robot.toml")]) == 0
+    calibrate_synthetic(tmp_path, tmp_path / "robot.toml", seed=3)
+    assert export(tmp_path, template, "base_link", "tool0") == 0
+    text = (tmp_path / "cal.urdf").read_text()
+    assert "tool0_calibrated" not in text and "cam_calibrated" not in text  # the file's own links are the tools
+    q = random_joints(load_robot(tmp_path / "robot.toml"), 30, 4)
+    T0 = import_urdf(template, "base_link", "tool0").T_base_frame0
+    assert_same_fk(pinocchio_fk(text, ["tool0", "camera"], q, base="base_link"),
+                   T0 @ calibrated_fk(tmp_path, tmp_path / "robot.toml", q))
+    assert text.count("Flange side of this export") == 1
+
+
+def test_a_tool_at_the_last_joint_s_link_into_its_own_export(ur, tmp_path):
+    """--tip the last joint's own link (import-urdf's default tool is it): the first export adds the tool
+    as a link beside it; a second export into that file was refused ("tool 'wrist_3_link' is link
+    'wrist_3_link' (urdf_link), 0.9 mm ... from where the robot file puts it": that link never moves
+    with the flange). The added link is where the tool is."""
+    (tmp_path / "ur.urdf").write_text(UR_ROS)
+    assert main(["import-urdf", str(tmp_path / "ur.urdf"), "--base", "base_link", "--tip", "wrist_3_link",
+                 "--extended", "--out", str(tmp_path / "robot.toml")]) == 0
+    calibrate_synthetic(tmp_path, tmp_path / "robot.toml", seed=2)
+    assert export(tmp_path, tmp_path / "ur.urdf", "base_link", "wrist_3_link", out="c1.urdf") == 0
+    assert "wrist_3_link_calibrated" in (tmp_path / "c1.urdf").read_text()
+    assert export(tmp_path, tmp_path / "c1.urdf", "base_link", "wrist_3_link", out="c2.urdf") == 0
+    text = (tmp_path / "c2.urdf").read_text()
+    assert text.count('<link name="wrist_3_link_calibrated') == 1  # found, not added again
+    q = random_joints(load_robot(tmp_path / "robot.toml"), 30, 5)
+    first, again = (pinocchio_fk((tmp_path / f).read_text(), ["wrist_3_link_calibrated", "camera"], q,
+                                 base="base_link") for f in ("c1.urdf", "c2.urdf"))
+    assert_same_fk(again, first)
+    T0 = import_urdf(tmp_path / "ur.urdf", "base_link", "wrist_3_link").T_base_frame0
+    assert_same_fk(again[:, :1], T0 @ calibrated_fk(tmp_path, tmp_path / "robot.toml", q))

@@ -89,6 +89,28 @@ def test_validate_refit_ct_equals_an_independent_registration(setup, capsys):
     assert got["position_rms_m"] < 3 * np.sqrt(3) * robot.measurement.sigma_p
 
 
+def test_validate_names_rows_a_blunder_dominates(setup, tmp_path, capsys):
+    """Two 5 mm blunders among 60 rows: the rms rose 20-fold, unsaid (the audit: 0.70 against 0.034 mm,
+    no warning). They are flagged as calibrate flags them (median + 10 MAD), by file line."""
+    d, robot, _, data = setup
+    p = data.p.copy()
+    p[[7, 31], 0] += 5e-3
+    (tmp_path / "blunders.csv").write_text(measurements_to_csv(replace(data, p=p), robot))
+    for name, lines in (("other.csv", []), ("blunders.csv", [9, 33])):  # file lines: the header is line 1
+        folder = d if name == "other.csv" else tmp_path
+        assert main(["validate", "--model", str(d / "calibrated.toml"), "--data", str(folder / name),
+                     "--out", str(tmp_path / "v.json")]) == 0
+        err = capsys.readouterr().err
+        doc = json.loads((tmp_path / "v.json").read_text())
+        assert doc["outliers"] == lines
+        assert ("outlier row(s)" in err) == bool(lines)
+    assert "2 outlier row(s)" in err and "file line(s) 9, 33" in err
+    rest = float(err.split("position rms is ", 1)[1].split(" mm", 1)[0]) * 1e-3
+    assert "without them (ct re-fitted to the other rows)" in err
+    assert rest < 3 * np.sqrt(3) * robot.measurement.sigma_p  # the rows left fit the noise
+    assert doc["residuals"]["validation"]["position_rms_m"] > 10 * rest
+
+
 def test_validate_refits_moved_tools(setup, tmp_path):
     d, robot, beta_kin, _ = setup
     rng = np.random.default_rng(5)
