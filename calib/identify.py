@@ -91,6 +91,7 @@ from calib.robust import (
 from calib.solvers import IterationLog, SolveResult, SolverOptions, Status
 from calib.tilt import ParallelTilt, parallel_pairs, tilt_tests
 from calib.uncertainty import CrossValidation, Refit, diagnose, jacobian_sums, json_std, scheme_callables
+from calib.validate import torque_warning
 
 SCHEMES = ("nested", "generic")
 # A variance factor S / (N r - n) this far above 1 cannot come from the stated noise.
@@ -964,7 +965,9 @@ def calibrate(
         validate(validation, robot)  # before its spread is looked at
     layout = model.layout
     check_joint_sigma(options.joint_sigma, robot)
-    warnings = [] if options.prior is None else options.prior.notes(robot, partial=options.free is not None)
+    held_by_set = options.params is not None and bool(layout.parameter_set_fixed(options.params))
+    warnings = [] if options.prior is None else options.prior.notes(robot, partial=options.free is not None or
+                                                                    held_by_set)
     compliant = [n for n, k in zip(layout.names, layout.kinds, strict=True) if k == "compliance"]
     # Torque columns zero in every row for every compliant joint (a logging failure) are no torques.
     zero_tau = compliant and data.tau is not None and bool(
@@ -1131,9 +1134,13 @@ def calibrate(
     held: tuple[str, ...] = ()
     std_conditional: dict[str, float] = {}
     held_unc = None
-    if options.prior is not None and options.free is not None:
+    if options.prior is not None:
+        # Whatever holds them (--free, --params, --fix), the parameters held start and stay at the
+        # prior's values, so its uncertainty of them enters the freed ones' (--params ct held the
+        # prior's DH and C as exact: std 11 times smaller than the same fit by --free, the audit).
         held = tuple(n for n in options.prior.uncertain if n in fixed)
-        std_conditional = dict(unc.std)
+        if held or options.free is not None:
+            std_conditional = dict(unc.std)
         unc, held_unc = with_prior_uncertainty(model, beta, free, held, options.prior, unc)
         if held_unc is not None and held_unc.undetermined_free:
             warnings.append(
@@ -1276,6 +1283,9 @@ def calibrate(
     if validation is not None:
         vmodel = CalibrationModel(robot, validation)
         residuals["validation"] = residual_metrics(vmodel.predict(beta), validation)
+        acting = [n for n in compliant if beta[layout.index[n]] != 0]
+        if (rigid := torque_warning(robot, validation, acting)) is not None:
+            warnings.append(rigid)
         v, c = residuals["validation"]["position_rms_m"], residuals["calibration"]["position_rms_m"]
         # A unit mistake in the validation data says why already.
         if v > VALIDATION_MOVED_FACTOR * max(c, robot.measurement.sigma_p) and validation_unit is None:

@@ -488,7 +488,7 @@ def cross_validate(
     K: int,
     rng: np.random.Generator,
     exclude: np.ndarray | None = None,
-) -> CrossValidation:
+) -> CrossValidation | None:
     """K-fold cross-validation over configurations.
 
     Each fold is predicted with the CT and kinematics calibrated on the other K-1 folds
@@ -506,7 +506,8 @@ def cross_validate(
         exclude: Boolean mask of rows not to score, shape (N,), or None.
 
     Returns:
-        The :class:`CrossValidation`.
+        The :class:`CrossValidation`, or None when no fold could be scored (every training
+        solve failed).
     """
     folds = fold_labels(data, K, rng)
     scored = np.ones(data.n_poses, bool) if exclude is None else ~np.asarray(exclude, bool)
@@ -527,8 +528,8 @@ def cross_validate(
         per_fold.append(float(np.sqrt(np.mean(e**2))))
         if held.directions.shape[1]:
             ang.append(direction_errors(pred, held))
-    if not pos:
-        raise CalibError("cross-validation: no fold could be scored (every training solve failed)")
+    if not pos:  # the calibration stands; only its cross-validated error is unknown (diagnose warns)
+        return None
     e = np.concatenate(pos)
     direction = float(np.sqrt(np.mean(np.concatenate(ang) ** 2))) if ang else None
     return CrossValidation(float(np.sqrt(np.mean(e**2))), direction, K, tuple(per_fold), failed,
@@ -675,6 +676,9 @@ def diagnose(
     cvr = None
     if cv:
         cvr = cross_validate(spec, data, beta, cv, np.random.default_rng(cv_seed), exclude=flagged)
-        if cvr.failed:
+        if cvr is None:
+            warnings.append(f"cross-validation: the training solve of every one of the {cv} folds failed (too few "
+                            "configurations left out of each?): no cross-validated error (cross_validation null)")
+        elif cvr.failed:
             warnings.append(f"cross-validation: {cvr.failed} of {cv} folds failed to converge and were not scored")
     return Diagnostics(std_sandwich, std_boot, cvr, rows, outliers, tuple(warnings))

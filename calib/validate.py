@@ -228,7 +228,7 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct", *, check
             f"{'pose gives' if data.n_poses == 1 else 'poses give'} {n_eq} equations for the {n_fit} parameters "
             f"re-fitted ({what}): any model fits them exactly, so they cannot validate one; measure at least "
             f"{n_fit // robot.measurement.effective_dimension + 1} poses")
-    warnings = [w for w in (tool_column_warning(robot, data), _torque_warning(robot, data)) if w]
+    warnings = [w for w in (tool_column_warning(robot, data), torque_warning(robot, data)) if w]
     if np.sqrt((n_eq - n_fit) / n_eq) < REFIT_SHARE_WARNING:
         warnings.append(
             f"{data.source}: {n_eq} equations for {n_fit} re-fitted parameters ({what}): the re-fit absorbs part of "
@@ -310,12 +310,21 @@ def _with_outliers(result: Validation, robot: Robot, data: Measurements, pred: P
     return replace(result, warnings=(*result.warnings, warning), outliers=outliers)
 
 
-def _torque_warning(robot: Robot, data: Measurements) -> str | None:
-    """A warning when the model's compliance would act but the data have no (or all-zero) torques."""
-    compliant = [f"C{i}" for i, j in enumerate(robot.joints, start=1) if j.compliance and j.C != 0]
+def torque_warning(robot: Robot, data: Measurements, compliant: list[str] | None = None) -> str | None:
+    """A warning when the model's compliance would act but the data have no (or all-zero) torques.
+
+    Args:
+        robot: The model.
+        data: The data it is validated on.
+        compliant: The compliance parameters (``C<i>``) that act; None: those of the robot
+            file's compliant joints with C != 0.
+    """
+    if compliant is None:
+        compliant = [f"C{i}" for i, j in enumerate(robot.joints, start=1) if j.compliance and j.C != 0]
     if not compliant:
         return None
-    if data.tau is not None and np.any(data.tau[:, [j.compliance and j.C != 0 for j in robot.joints]]):
+    acting = [f"C{i}" in compliant for i in range(1, robot.n_joints + 1)]
+    if data.tau is not None and np.any(data.tau[:, acting]):
         return None
     cols = f"tau1..tau{robot.n_joints}"
     has = (f"the torque columns {cols} are zero in every row" if data.tau is not None

@@ -232,3 +232,21 @@ def test_freed_sigmas_a_null_prior_sigma_takes_away_are_explained():
     assert all(np.isfinite(part.std_conditional[n]) for n in FREE)
     (said,) = [w for w in part.warnings if w.startswith("the prior fullnone.json could not determine")]
     assert "d1" in said and all(n in said for n in FREE)
+
+
+def test_a_parameter_set_held_at_the_prior_carries_its_uncertainty():
+    """--prior with --params ct holds the DH at the prior's values, as --free ct_* does, but counted them
+    as exact: std ct_x 11 times smaller than the --free fit's, held_at_prior empty (the audit)."""
+    robot, layout, full_data, after, _ = _experiment(3)
+    full = calibrate(robot, full_data, CalibrationOptions())
+    prior = _prior(full, layout)
+    prior = Prior(prior.beta, prior.free, prior.covariance * 100, prior.T_cmm_base, "loose")
+    ct = tuple(n for n in layout.names if n.startswith("ct_"))
+    by_set = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=prior, params="ct"))
+    by_free = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=ct))
+    np.testing.assert_array_equal(by_set.beta, by_free.beta)
+    assert set(by_set.held_at_prior) == set(by_free.held_at_prior) == set(full.free) - set(ct)
+    for n in ct:
+        assert by_set.std[n] == pytest.approx(by_free.std[n], rel=1e-12)
+        assert by_set.std_conditional[n] == pytest.approx(by_free.std_conditional[n], rel=1e-12)
+    assert max(by_set.std[n] / by_set.std_conditional[n] for n in ct) > 1.2  # the prior's sigma matters here

@@ -284,3 +284,43 @@ def test_a_tool_offset_along_parallel_axes_is_not_re_fitted_as_a_measurement(tmp
     assert tool["shift_std_m"] > 10 * robot.measurement.sigma_p  # the truth moved nothing: a weak re-fit
     assert tool["shift_m"] < 4 * tool["shift_std_m"]
     assert any("see the offset of tool tcp only weakly" in w for w in v["warnings"])
+
+
+def test_calibrate_validate_says_when_the_validation_set_has_no_torques(tmp_path, capsys):
+    """calibrate --validate with a compliant result and a torque-less validation CSV predicted it as the
+    rigid model, unsaid (the audit: rms 0.47 against 0.035 mm); fkcal validate warns in that case."""
+    nominal, data, _ = bench_problem(3)
+    (tmp_path / "robot.toml").write_text(robot_to_toml(nominal))
+    (tmp_path / "cal.csv").write_text(measurements_to_csv(data, nominal))
+    (tmp_path / "val.csv").write_text(measurements_to_csv(replace(data, tau=None), nominal))
+    for name, said in (("cal.csv", False), ("val.csv", True)):
+        assert main(["calibrate", "--robot", str(tmp_path / "robot.toml"), "--data", str(tmp_path / "cal.csv"),
+                     "--validate", str(tmp_path / name), "--out", str(tmp_path / "r.json")]) in (0, 3)
+        warnings = json.loads((tmp_path / "r.json").read_text())["warnings"]
+        assert any("has no torque columns" in w and "validated as the rigid model" in w for w in warnings) == said
+    capsys.readouterr()
+
+
+def test_a_calibration_whose_every_cv_fold_fails_is_kept(tmp_path, capsys, monkeypatch):
+    """Every fold's training solve failing (the audit: 15 rows of the AR-607 scene, --cv 2) made calibrate
+    exit 2 ("no fold could be scored") with no result.json, though the calibration itself stood
+    (--bootstrap with every replicate failing warns and writes)."""
+    import calib.uncertainty
+    from calib.errors import CalibError
+
+    nominal, data, _ = bench_problem(3)
+    (tmp_path / "robot.toml").write_text(robot_to_toml(nominal))
+    (tmp_path / "cal.csv").write_text(measurements_to_csv(data, nominal))
+    args = ["calibrate", "--robot", str(tmp_path / "robot.toml"), "--data", str(tmp_path / "cal.csv")]
+    plain = main([*args, "--out", str(tmp_path / "plain.json")])
+
+    def fails(*_args, **_kwargs):
+        raise CalibError("re-solve did not converge")
+
+    monkeypatch.setattr(calib.uncertainty, "refit", fails)
+    capsys.readouterr()
+    assert main([*args, "--cv", "2", "--out", str(tmp_path / "cv.json")]) == plain
+    said = capsys.readouterr()
+    assert "every one of the 2 folds failed" in said.out + said.err
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("plain.json", "cv.json"))
+    assert b["cross_validation"] is None and a["params"] == b["params"] and a["std"] == b["std"]
