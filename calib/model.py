@@ -33,6 +33,11 @@ from calib.robot import Robot
 from calib.rotations import elementary_matrix, matrix_from_euler
 
 SQRT_EPS = np.sqrt(np.finfo(float).eps)
+# A forward-difference column below this share of the largest is rounding over the step, not a
+# derivative: an entry's error is about eps |f| / (sigma h), 1e-8 of a live entry lever / sigma for
+# h = sqrt(eps); the bound leaves two orders above it (the AR-607 scene's null column: 2e-9, its
+# weakest live one 5e-3).
+FD_NOISE_COLUMN = 1e-6
 JACOBIAN_CHUNK_POSES = 2048
 """Poses whose twists a Jacobian holds at once. The parameter twists and their products
 are (3, n_kin, N) arrays, several alive at a time: built whole, a Jacobian peaked at 3.6-3.9
@@ -450,7 +455,13 @@ class CalibrationModel:
         """The thesis' forward-difference Jacobian (2.14, 2.19) of a whitened residual.
 
         n+1 batched model evaluations, written column by column into one (m, n) array.
-        Returns r and J = -(dr/dbeta) = df/dbeta / sigma.
+        Returns r and J = -(dr/dbeta) = df/dbeta / sigma. A column below
+        :data:`FD_NOISE_COLUMN` of the largest is set to zero: forward differences of a
+        residual the parameter does not move are rounding divided by the step (theta1 in the
+        nested scheme, whose effect the registration absorbs: 2e-9 of the largest column on
+        the AR-607 scene, against 1e-15 exact), which LM would scale to unit length and walk
+        along (theta1 by 55-103 rad with ``--fix none``); a zero column it holds
+        (:func:`calib.solvers._solve_damped`).
         """
         r0 = fun(beta)
         J = np.empty((r0.size, free.size))
@@ -459,4 +470,6 @@ class CalibrationModel:
             b = beta.copy()
             b[j] += step
             J[:, col] = (r0 - fun(b)) / step
+        norms = np.linalg.norm(J, axis=0)
+        J[:, norms <= FD_NOISE_COLUMN * norms.max(initial=0.0)] = 0.0
         return r0, J

@@ -126,3 +126,20 @@ def test_nested_is_robust_to_a_zero_ct_guess(seed):
     assert zero.iterations >= 5 * nested.iterations or not at_optimum
     if not at_optimum:
         assert any("variance factor" in w for w in zero.warnings)
+
+
+@pytest.mark.parametrize("scheme", ["nested", "generic"])
+def test_forward_differences_hold_what_the_data_cannot_see(scheme):
+    """--jacobian fd --fix none: the nested scheme's theta1 column, absorbed by the registration, is
+    rounding over the step (2e-9 of the largest), which LM scaled to unit length and walked along:
+    theta1 moved 103 rad, "converged". It stays where the exact Jacobian keeps it."""
+    robot, data, _ = bench_problem(3)
+    layout = ParameterLayout.for_robot(robot)
+    exact, fd = (calibrate(robot, data, CalibrationOptions(jacobian=j, fix="none", scheme=scheme))
+                 for j in ("exact", "fd"))
+    assert fd.converged and exact.converged
+    k = layout.index["theta1"]
+    assert abs(fd.beta[k] - exact.beta[k]) < 1e-6
+    kin = [i for i, kind in enumerate(layout.kinds) if kind in ("length", "angle")]
+    finite = [i for i in kin if np.isfinite(exact.std[layout.names[i]])]
+    assert np.abs(fd.beta[finite] - exact.beta[finite]).max() < 1e-6
