@@ -84,10 +84,15 @@ class LocalizationOptions:
         max_shaft_taper_m: Likewise halves whose radii differ by more than this and by more
             than ``bend_sigmas`` standard errors: a taper fills the view [m].
         bend_sigmas: See ``max_shaft_bend_rad``.
-        max_hidden_share: With "hemisphere": a view that hides more than this share of the
-            end's length (:func:`calib.oct.cap.hidden_length`: a tool within ~22 deg of the
-            lens axis) marks the result poor; the apex is then extrapolated from the shaft's
-            last points (rendered: 7-10 um off at 22 deg, 13 at 20, 31 at 15; 2 um at 25).
+        max_hidden_share: A view that hides more than this share of the end's length
+            (:func:`calib.oct.cap.hidden_length`: a tool within ~22 deg of the lens axis)
+            marks the result poor, with either tip model: the hemisphere's apex is then
+            extrapolated from the shaft's last points (rendered: 7-10 um off at 22 deg, 13 at
+            20, 31 at 15), and the thesis' step 4 lands 380 um behind it at 20 deg.
+        min_box_share: The bounding box keeping less than this share of the tool's points
+            (those not set aside as background) marks the result poor: a second object in
+            view, which the box cuts away (two tools: 47-49 % kept, and one of them returned;
+            a single tool: 97.8-99.7 %).
     """
 
     fixed_pattern: FixedPatternOptions = FixedPatternOptions()
@@ -111,6 +116,7 @@ class LocalizationOptions:
     max_tip_beyond_m: float = 10e-6
     cap_tolerance_m: float = 25e-6
     max_hidden_share: float = 0.95
+    min_box_share: float = 0.8
     max_shaft_bend_rad: float = math.radians(2.0)
     max_shaft_taper_m: float = 25e-6
     bend_sigmas: float = 5.0
@@ -273,6 +279,9 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
     problems = []
     if crosses:
         problems.append("tip at the scan border: the tool crosses the scan")
+    if counts["n_inliers"] < o.min_box_share * len(tool_m):
+        problems.append(f"the bounding box kept {counts['n_inliers']} of {len(tool_m)} tool points "
+                        f"(< {100 * o.min_box_share:g} %): another object in view (a second instrument?)")
     if cyl.rms_m > o.max_rms_m:
         problems.append(f"high fit rms: {cyl.rms_m * 1e6:.1f} um (> {o.max_rms_m * 1e6:g} um)")
     if not cyl.success:
@@ -294,6 +303,9 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
     if tip.n_fit < o.min_tip_points:
         problems.append(f"few tip points: {tip.n_fit} (< {o.min_tip_points})")
     view = np.eye(3)[vol.axes[2]]  # the A-lines, from the lens into the sample
+    hidden = hidden_length(cyl.axis, view, cyl.radius_m, o.cap_length_m)
+    length = cyl.radius_m if o.cap_length_m is None else o.cap_length_m
+    steep = np.degrees(np.arccos(np.clip(cyl.axis @ view, -1.0, 1.0)))
     out = {}
     for model in tip_models:
         tip_m, cap_rms, own = tip.tip_m, float("nan"), []
@@ -304,22 +316,19 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
                 out[model] = Localization(False, reason=str(err), **counts)
                 continue
             tip_m, cap_rms = cap.apex_m, cap.rms_m
-            hidden = hidden_length(cyl.axis, view, cyl.radius_m, o.cap_length_m)
             if cap_rms > o.cap_tolerance_m:
                 own.append(f"the end is not the assumed rounded shape: cap fit rms {cap_rms * 1e6:.1f} um "
                            f"(> {o.cap_tolerance_m * 1e6:g} um)")
             elif cap.beyond_m > hidden + o.cap_tolerance_m:
                 own.append(f"the end is not the assumed rounded shape: the apex lies {cap.beyond_m * 1e6:.0f} um "
                            f"beyond the end seen, which this view hides {hidden * 1e6:.0f} um of (a flat end?)")
-            length = cyl.radius_m if o.cap_length_m is None else o.cap_length_m
-            if hidden > o.max_hidden_share * length:
-                steep = np.degrees(np.arccos(np.clip(cyl.axis @ view, -1.0, 1.0)))
-                own.append(f"steep view: the tool axis {steep:.0f} deg from the lens axis shows "
-                           f"{100 * (1 - hidden / length):.0f} % of the end's length (< "
-                           f"{100 * (1 - o.max_hidden_share):g} %): the apex is extrapolated")
         elif tip.d_tip_m > o.max_tip_beyond_m:
             own.append(f"tip {tip.d_tip_m * 1e6:.1f} um beyond the outermost point (> {o.max_tip_beyond_m * 1e6:g} "
                        "um): an end face seen head-on biases step 4")
+        if hidden > o.max_hidden_share * length:
+            own.append(f"steep view: the tool axis {steep:.0f} deg from the lens axis shows "
+                       f"{100 * (1 - hidden / length):.0f} % of the end's length (< "
+                       f"{100 * (1 - o.max_hidden_share):g} %): the apex is extrapolated")
         out[model] = Localization(
             True,
             tip_m=tip_m,

@@ -69,9 +69,10 @@ def cmd_localize(args: argparse.Namespace) -> int:
 
 
 def cmd_oct_precision(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     import numpy as np
 
-    from calib.oct import LocalizationOptions
     from sim.devices.oct import OCTDevice
     from sim.studies.precision import precision_test
 
@@ -83,10 +84,9 @@ def cmd_oct_precision(args: argparse.Namespace) -> int:
         raise UsageError("--json '': expected a file name (or - for stdout)")
     check_outputs({"--json": args.json}, [])  # before the scans: a folder, a path under a file
     out = console(args.json)
-    device = OCTDevice(localization=LocalizationOptions(tip_model=args.tip_model))
+    device = OCTDevice()  # its localization's tool values (cap length, radius) with the tip model asked for
+    device = replace(device, localization=replace(device.localization, tip_model=args.tip_model))
     if args.unmodeled != "default":  # the scanner of the IRISS scene's preset
-        from dataclasses import replace
-
         from sim.studies.simulate import SimulateOptions, load_scene
 
         _, world = load_scene(SimulateOptions("iriss", unmodeled=args.unmodeled))
@@ -97,9 +97,11 @@ def cmd_oct_precision(args: argparse.Namespace) -> int:
     for res in (result, result["other_tip_model"]):
         model = res.get("tip_model", args.tip_model)
         if res["n"] == 0:
-            print(f"{model}: no detection in {res['n_scans']} scans", file=out)
+            print(f"{model}: no detection in {res['n_scans']} scans"
+                  + (f" that is not POOR ({res['n_poor']} POOR)" if res["n_poor"] else ""), file=out)
             continue
-        print(f"{model} tip model, {res['n']}/{res['n_scans']} scans at {args.phi_deg:g} deg"
+        left = f" ({res['n_poor']} POOR, left out)" if res["n_poor"] else ""
+        print(f"{model} tip model, {res['n']}/{res['n_scans']} scans{left} at {args.phi_deg:g} deg"
               + (", over tissue" if args.background == "tissue" else "") + ": scatter rms tip "
               f"{res['tip_scatter_rms_m'] * 1e6:.1f} um, axis {np.rad2deg(res['axis_scatter_rms_rad']):.4f} deg; "
               f"bias tip {res['tip_bias_m'] * 1e6:.1f} um ({res['tip_bias_along_axis_m'] * 1e6:+.1f} along the "

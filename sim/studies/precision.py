@@ -39,7 +39,8 @@ def precision_test(n: int = 30, seed: int = 0, phi_deg: float = 67.0, device: OC
 
     Returns:
         ``tip_scatter_rms_m``, ``axis_scatter_rms_rad``, ``tip_bias_m``,
-        ``axis_bias_rad``, ``n`` (detected scans), ``n_scans``, ``tip_model``, the tip bias
+        ``axis_bias_rad``, ``n`` (scans that detected the tool and are not POOR: the readings
+        the device keeps), ``n_poor`` (detected but POOR, left out), ``n_scans``, ``tip_model``, the tip bias
         split along and across the axis (the figures None when no scan detected the tool),
         ``other_tip_model`` with the same figures, ``background`` and ``medium`` (its
         settings, or None).
@@ -55,14 +56,17 @@ def precision_test(n: int = 30, seed: int = 0, phi_deg: float = 67.0, device: OC
         lowest = float((device.mesh.vertices @ T[2, :3] + T[2, 3]).max())
         device = replace(device, medium=eye_wall((T[0, 3], T[1, 3], lowest + TISSUE_CLEARANCE_M)))
     results: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {model: [], other: []}
+    poor = dict.fromkeys(results, 0)
     for _ in range(n):
         vol = device.scan(T, rng)
         for name, loc in localize_each(vol, device.localization, tuple(results)).items():
-            if loc.detected:
+            if loc.detected and loc.poor:  # a reading the device drops (OCTDevice.reading)
+                poor[name] += 1
+            elif loc.detected:
                 results[name].append((loc.tip_m, loc.axis_m))
-    out = _scatter(results[model], T, n, phi_deg)
+    out = _scatter(results[model], T, n, phi_deg) | {"n_poor": poor[model]}
     out["tip_model"] = model
-    out["other_tip_model"] = {"tip_model": other, **_scatter(results[other], T, n, phi_deg)}
+    out["other_tip_model"] = {"tip_model": other, **_scatter(results[other], T, n, phi_deg), "n_poor": poor[other]}
     out["background"] = background
     out["medium"] = None if device.medium is None else asdict(device.medium)
     return out
