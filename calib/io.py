@@ -87,12 +87,16 @@ def _atomic_write(given: Path, write: Callable[[IO[bytes]], object]) -> Path:
 
 def parent_in_the_way(path: str | os.PathLike) -> str | None:
     """Why ``path`` cannot be written for its parents, or None: the nearest existing parent is not a
-    folder, or a parent is a symbolic link to nothing.
+    folder, a parent is a symbolic link to nothing, or a ``..`` follows a folder that does not exist
+    (``ny/../r.json``: making the parents would leave ``ny`` behind).
 
     Writing ``path`` (or making its parents) then fails with "Not a directory" or "File exists" (a
     dangling link is there, its folder is not); commands refuse such an output before any work,
     naming the parent.
     """
+    for parent in Path(path).parents:
+        if parent.name == ".." and not parent.parent.is_dir():  # making it would leave that folder behind
+            return f"{parent} is no folder: {parent.parent} does not exist"
     for parent in Path(path).parents:
         if parent.is_symlink() and not parent.exists():
             return f"{parent} is a symbolic link to {os.readlink(parent)}, which does not exist"

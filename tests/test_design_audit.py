@@ -117,6 +117,8 @@ def test_infeasible_workspace_fails_fast(prismatic5, monkeypatch):
         # The point method's objective overflowed to inf (numpy warnings, "value": null).
         ("[spread]\njoint = 3\nh = 1e308\nsigma_th = 1e-3\nr = 1e-4\n", ["--method", "point"], "spread"),
         ("[spread]\njoint = 3\nh = 0.04\nsigma_th = 1e-300\nr = 0.0\n", ["--method", "point"], "spread"),
+        # "found only 0 feasible poses" (the safety audit): an unbounded axis written as 1e300.
+        ("[workspace]\nmin = [-1e300, -1, -1]\nmax = [1e300, 1, 1]\n", [], "workspace.min"),
     ],
 )
 def test_bad_values_name_their_key_or_option(tmp_path, prismatic5, capsys, toml, option, where):

@@ -218,3 +218,15 @@ def test_an_immutable_output_is_refused_before_any_work(files, tmp_path, capsys)
         assert "iterations" not in captured.out  # refused before the calibration ran
     finally:
         subprocess.run([chattr, "-i", str(target)], capture_output=True)
+
+
+def test_a_dotdot_after_a_missing_folder_is_refused(files, tmp_path, capsys, monkeypatch):
+    """--out ny/../r.json wrote r.json and left an empty folder ny behind (mkdir of the parents made it)."""
+    monkeypatch.chdir(tmp_path)
+    robot, data = files / "robot.toml", files / "cal.csv"
+    assert main(["calibrate", "--robot", str(robot), "--data", str(data), "--out", "ny/../r.json"]) == 2
+    assert "ny/.. is no folder: ny does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "ny").exists() and not (tmp_path / "r.json").exists()
+    (tmp_path / "ny").mkdir()
+    assert main(["calibrate", "--robot", str(robot), "--data", str(data), "--out", "ny/../r.json"]) == 0
+    assert (tmp_path / "r.json").is_file()

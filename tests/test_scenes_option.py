@@ -107,3 +107,20 @@ def test_scenario_force_keeps_a_copied_scene_that_lies_in_out(tmp_path, capsys):
         assert code == 2, err
         assert f"holds the input {root / scene}, which --force would delete" in err and len(err.strip().splitlines()) == 1
         assert (root / scene / "world.toml").is_file() and (root / scene / "robot.toml").is_file()
+
+
+def test_an_output_inside_the_scenes_folder_is_refused(tmp_path, capsys):
+    """simulate --scenes S --out S/ar607/run ran, and its manifest said "scene_edited": true of an unedited
+    copy (the digest took in the run's own staging folder); a sweep there could never resume (its rows
+    changed world_sha256). An output in the scenes folder in use, or the installed one, is exit 2."""
+    root = tmp_path / "copy"
+    shutil.copytree(scenes_dir() / "ar607", root / "ar607")
+    before = scene_digest("ar607", root)
+    for out in (root / "ar607" / "run", root / "runs", scenes_dir() / "ar607" / "run"):
+        assert main(["simulate", "ar607", "--scenes", str(root), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "lies in the scenes folder" in err and len(err.strip().splitlines()) == 1
+        assert not out.exists()
+    assert scene_digest("ar607", root) == before
+    assert main(["sweep", "iriss", "--out", str(scenes_dir() / "sw"), "--seeds", "1"]) == 2
+    assert "lies in the scenes folder" in capsys.readouterr().err

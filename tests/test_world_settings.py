@@ -37,6 +37,9 @@ CASES = [
     ("iriss", "experiment", "n_calibration", "0", r"n_calibration must be a whole number >= 1, got 0"),
     ("iriss", "experiment", "n_validation", "-3", r"n_validation must be a whole number >= 1, got -3"),
     ("iriss", "experiment", "n_calibration", "60.5", r"n_calibration must be a whole number >= 1, got 60\.5"),
+    # 1e11 ran silently for minutes (the safety audit of 2026-12-25).
+    ("iriss", "experiment", "n_calibration", "100000000000", r"n_calibration = 100000000000 is not plausible"),
+    ("ar607", "experiment", "n_validation_configs", "20000", r"n_validation_configs = 20000 is not plausible"),
     ("iriss", "experiment", "cube_size_m", "-0.004", r"cube_size_m must be > 0"),
     ("iriss", "experiment", "phi_th_deg", "95.0", r"phi_th_deg must be in \[0, 90\)"),
     ("iriss", "experiment", "jog_sigma", "[0.1, 0.1]", r"jog_sigma must have one entry per joint \(4\)"),

@@ -54,6 +54,8 @@ from calib.identify import JOINT_SIGMA_MAX
 from calib.robot import MAX_ABS, Robot
 
 FORMAT = 1
+MAX_WORKSPACE_M = 100.0  # a workspace box's coordinates [m]: no robot's tool point reaches further
+
 _TOP = {"format", "tools", "joints", "workspace", "tool_angle", "facing", "noise", "spread", "collision"}
 _KEYS = {
     "joints": {"limits"},
@@ -307,6 +309,10 @@ def constraints_from_dict(
         if frame not in FRAMES:
             raise _err(source, "workspace.frame", f"expected one of {list(FRAMES)}, got {frame!r}")
         lo3, hi3 = _vec3(t, "min", source, "workspace"), _vec3(t, "max", source, "workspace")
+        for key, v in (("min", lo3), ("max", hi3)):  # in mm, or 1e300 for "no bound": found 0 feasible poses
+            if max(abs(x) for x in v) > MAX_WORKSPACE_M:
+                raise _err(source, f"workspace.{key}", f"{list(v)} is not plausible; expected |x| <= "
+                           f"{MAX_WORKSPACE_M:g} m (in mm?); leave an axis unbounded with a wide box")
         if not all(a < b for a, b in zip(lo3, hi3, strict=True)):
             raise _err(source, "workspace", f"min {list(lo3)} must be below max {list(hi3)} on every axis")
         ws = Workspace(frame, lo3, hi3)

@@ -23,9 +23,14 @@ class ExperimentError(CalibError):
 WHERE = "world.toml [experiment]"
 
 
+MAX_COUNT = 10_000  # poses or configurations per phase: a bench measures tens to thousands
+
+
 def _count(name: str, value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ExperimentError(f"{WHERE}: {name} must be a whole number >= 1, got {value!r}")
+    if value > MAX_COUNT:  # 1e11 ran silently for minutes (the safety audit)
+        raise ExperimentError(f"{WHERE}: {name} = {value} is not plausible; expected 1 to {MAX_COUNT:,}")
     return value
 
 
