@@ -40,7 +40,7 @@ from calib.design import (
     solve_relaxed,
 )
 from calib.design.criteria import sensitivities, value
-from calib.design.relaxed import _line_search_d
+from calib.design.relaxed import _line_search_a, _line_search_d
 from calib.errors import CalibError
 from calib.identifiability import joint_jacobian
 from calib.model import CalibrationModel
@@ -274,6 +274,39 @@ def test_d_line_search_maximizes_log_det_without_overshooting():
             if 0 < t < t_max:  # an interior maximum, found to float resolution
                 t_beyond = t * (1 + 1e-9)
                 assert np.sum(mu / (1 + t_beyond * mu)) < 0
+
+
+def test_a_line_search_minimizes_the_trace_without_overshooting():
+    """The A criterion's exact line search (one generalized eigendecomposition; bisection on the slope
+    took ~40 factorizations a search, and a 100-candidate IRISS design 7 minutes): the step is where
+    d/dt tr (F + t D)^-1, computed directly, reaches zero, never beyond, and no grid point does better."""
+    rng = np.random.default_rng(8)
+    n = 12
+    for _ in range(200):
+        B = rng.normal(size=(30, 3, n)) * np.logspace(0, 3, n)
+        F_all = np.einsum("mri,mrj->mij", B, B)
+        w = rng.dirichlet(np.ones(30))
+        F = np.tensordot(w, F_all, 1)
+        j, k = rng.integers(30, size=2)
+        for D, t_max in ((F_all[j] - F, 1 - 1e-12), (F_all[j] - F_all[k], float(w[k])), (1e-6 * F_all[j] - F, 0.5)):
+            t = _line_search_a(F, D, t_max)
+            assert 0.0 <= t <= t_max
+
+            def trace(s):
+                return float(np.trace(np.linalg.inv(F + s * D)))
+
+            def slope(s):
+                Fi = np.linalg.inv(F + s * D)
+                return -float(np.sum((Fi @ Fi) * D))  # d/dt tr (F + t D)^-1
+
+            scale = float(np.sum(np.abs(np.linalg.inv(F + t * D) @ D)) * trace(t))
+            if t > 0:
+                assert slope(t) <= 1e-9 * scale
+            if t < t_max:
+                assert slope(t) >= -1e-9 * scale
+            grid = np.linspace(0, t_max, 41)
+            ok = [s for s in grid if np.linalg.eigvalsh(F + s * D)[0] > 0]
+            assert trace(t) <= min(trace(s) for s in ok) * (1 + 1e-9)
 
 
 def test_relaxed_kiefer_wolfowitz_on_iriss(iriss, iriss_pool):

@@ -26,7 +26,6 @@ import scipy.linalg
 
 from calib.design.criteria import (
     Criterion,
-    directional,
     information_of,
     is_singular,
     reference_sum,
@@ -72,41 +71,11 @@ def _information(weights: np.ndarray, blocks: np.ndarray) -> np.ndarray:
     return (F + F.T) / 2
 
 
-def _line_search(F: np.ndarray, D: np.ndarray, t_max: float, slope, iters: int = 40) -> float:
-    """Largest-decrease step t in [0, t_max] along F + t D for a convex Phi: bisection on the slope.
-
-    A singular matrix counts as beyond the minimum (Phi is +inf there).
-    """
-
-    def safe(Ft: np.ndarray, t: float) -> float:
-        try:
-            np.linalg.cholesky(Ft)
-            return float(slope(Ft, t))
-        except np.linalg.LinAlgError:
-            return np.inf
-
-    if t_max <= 0 or safe(F, 0.0) >= 0:
-        return 0.0
-    if safe(F + t_max * D, t_max) <= 0:
-        return t_max
-    lo, hi = 0.0, t_max
-    for _ in range(iters):
-        mid = (lo + hi) / 2
-        if safe(F + mid * D, mid) < 0:
-            lo = mid
-        else:
-            hi = mid
-    return lo
-
-
 def _line_search_d(F: np.ndarray, D: np.ndarray, t_max: float) -> float:
     """Maximizer of log det(F + t D) on [0, t_max].
 
     With mu_k the generalized eigenvalues of (D, F), the slope of -log det(F + t D) is
     g(t) = -sum_k mu_k / (1 + t mu_k), increasing in t (g' = sum_k mu_k^2 / (1 + t mu_k)^2).
-    Its root is found by Newton's method safeguarded by a bracket [lo, hi] with g(lo) <= 0 < g(hi)
-    (a step leaving the bracket is replaced by its midpoint), to the resolution of floats in
-    ~6 evaluations where bisection needs 60. The result is lo: a step that never overshoots.
     """
     mu = scipy.linalg.eigh(D, F, eigvals_only=True)
 
@@ -118,6 +87,39 @@ def _line_search_d(F: np.ndarray, D: np.ndarray, t_max: float) -> float:
         ratio = mu / den
         return -float(np.sum(ratio)), float(ratio @ ratio)
 
+    return _root_of_slope(slope, mu, t_max)
+
+
+def _line_search_a(F: np.ndarray, D: np.ndarray, t_max: float) -> float:
+    """Minimizer of tr (F + t D)^-1 on [0, t_max], exactly.
+
+    With F V = D V diag(1/mu) normalized as V^T F V = I (scipy's generalized eigh), V^T D V =
+    diag(mu), so (F + t D)^-1 = V diag(1 / (1 + t mu)) V^T and tr (F + t D)^-1 =
+    sum_k c_k / (1 + t mu_k), c_k = |v_k|^2: its slope g(t) = -sum_k c_k mu_k / (1 + t mu_k)^2
+    increases in t (g' = 2 sum_k c_k mu_k^2 / (1 + t mu_k)^3). One decomposition per search,
+    where bisection on the slope took ~40 Cholesky factors and inverses (a `--criterion A`
+    design of 100 IRISS candidates: 7 minutes; the safety audit).
+    """
+    mu, V = scipy.linalg.eigh(D, F)
+    c = np.sum(V * V, axis=0)
+
+    def slope(t: float) -> tuple[float, float]:
+        den = 1.0 + t * mu
+        if np.any(den <= 0):
+            return np.inf, 0.0
+        ratio = mu / den
+        w = c * ratio / den
+        return -float(np.sum(w)), 2.0 * float(w @ ratio)
+
+    return _root_of_slope(slope, mu, t_max)
+
+
+def _root_of_slope(slope, mu: np.ndarray, t_max: float) -> float:
+    """The step t in [0, t_max] where an increasing slope g(t) (with g' > 0; g = +inf where
+    1 + t mu_k <= 0 for some k) changes sign: Newton's method safeguarded by a bracket [lo, hi]
+    with g(lo) <= 0 < g(hi) (a step leaving the bracket is replaced by its midpoint), to the
+    resolution of floats in ~6 evaluations where bisection needs 60. The result is lo: a step
+    that never overshoots."""
     if t_max <= 0 or slope(0.0)[0] >= 0:
         return 0.0
     neg = mu[mu < 0]
@@ -188,9 +190,7 @@ def solve_relaxed(
     gap = np.inf
 
     def step(F: np.ndarray, D: np.ndarray, t_max: float) -> float:
-        if criterion is Criterion.D:
-            return _line_search_d(F, D, t_max)
-        return _line_search(F, D, t_max, lambda Ft, _t: -directional(Ft, D, criterion))
+        return (_line_search_d if criterion is Criterion.D else _line_search_a)(F, D, t_max)
 
     it = 0
     while it < max_iterations:
