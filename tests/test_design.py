@@ -291,22 +291,23 @@ def test_a_line_search_minimizes_the_trace_without_overshooting():
         for D, t_max in ((F_all[j] - F, 1 - 1e-12), (F_all[j] - F_all[k], float(w[k])), (1e-6 * F_all[j] - F, 0.5)):
             t = _line_search_a(F, D, t_max)
             assert 0.0 <= t <= t_max
-
-            def trace(s):
-                return float(np.trace(np.linalg.inv(F + s * D)))
-
-            def slope(s):
-                Fi = np.linalg.inv(F + s * D)
-                return -float(np.sum((Fi @ Fi) * D))  # d/dt tr (F + t D)^-1
-
-            scale = float(np.sum(np.abs(np.linalg.inv(F + t * D) @ D)) * trace(t))
+            scale = float(np.sum(np.abs(np.linalg.inv(F + t * D) @ D)) * _trace_along(F, D, t))
             if t > 0:
-                assert slope(t) <= 1e-9 * scale
+                assert _trace_slope(F, D, t) <= 1e-9 * scale
             if t < t_max:
-                assert slope(t) >= -1e-9 * scale
-            grid = np.linspace(0, t_max, 41)
-            ok = [s for s in grid if np.linalg.eigvalsh(F + s * D)[0] > 0]
-            assert trace(t) <= min(trace(s) for s in ok) * (1 + 1e-9)
+                assert _trace_slope(F, D, t) >= -1e-9 * scale
+            grid = [s for s in np.linspace(0, t_max, 41) if np.linalg.eigvalsh(F + s * D)[0] > 0]
+            assert _trace_along(F, D, t) <= min(_trace_along(F, D, s) for s in grid) * (1 + 1e-9)
+
+
+def _trace_along(F, D, t):
+    return float(np.trace(np.linalg.inv(F + t * D)))
+
+
+def _trace_slope(F, D, t):
+    """d/dt tr (F + t D)^-1 = -tr((F + t D)^-2 D)."""
+    Fi = np.linalg.inv(F + t * D)
+    return -float(np.sum((Fi @ Fi) * D))
 
 
 def test_relaxed_kiefer_wolfowitz_on_iriss(iriss, iriss_pool):
