@@ -62,7 +62,6 @@ def load_mjcf(path: str | os.PathLike):
     Raises:
         MjcfError: a missing or unreadable file, or one MuJoCo does not compile (its message).
     """
-
     source = str(path)
     if not os.path.exists(source):
         raise MjcfError(f"{source}: file not found")
@@ -105,7 +104,7 @@ def spec_from_file(path: str):
     """
     import mujoco
 
-    if path.lower().endswith(".xml"):
+    if path.endswith(".xml"):  # (".XML" has no decoder either)
         return mujoco.MjSpec.from_file(path)
     with open(path, "rb") as f:  # a byte that is no UTF-8 fails to encode for MuJoCo: a ValueError
         text = f.read().decode("utf-8", errors="surrogateescape")
@@ -162,7 +161,6 @@ def model_files(path: str | os.PathLike) -> list[str]:
     Returns:
         Their paths (those MuJoCo cannot parse the model to find are left out).
     """
-
     folder = os.path.dirname(os.path.abspath(path))
     files = [os.path.join(folder, name) for name in include_files(str(path))]
     try:

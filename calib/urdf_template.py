@@ -317,7 +317,8 @@ def calibrated_template_urdf(
     root = tree.getroot()
     # An earlier export recorded the last link it moved the flange side to: the template's own
     # construction of that link turns its flange frame towards an off-axis tip (theta6 -0.93 against the
-    # robot file's -3.14 on a UR5e), so the record stands for it, in the robot file's DH.
+    # robot file's -3.14 on a UR5e), so the record stands for it, in the robot file's DH (but for a robot
+    # file imported from that export, whose tools sit in the construction's frame: record_in_use).
     frames0 = _chain_frames(nominal, np.zeros((1, len(chain))))[0]
     W = [np.linalg.solve(T0 @ frames0[k], T_links[k]) for k in range(len(chain))]
     last = child_links[-1]
