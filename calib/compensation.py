@@ -32,7 +32,7 @@ from calib.data import (
     degrees_hint,
     read_text_file,
 )
-from calib.errors import DataError, RobotFileError
+from calib.errors import DataError, ParameterError, RobotFileError
 from calib.ik import solve_ik_many
 from calib.kinematics import tool_poses
 from calib.parameters import ParameterLayout
@@ -260,7 +260,11 @@ def compensate(model: Robot, nominal: Robot, targets: Targets, match: str = "aut
     Raises:
         RobotFileError: the two robot files do not have the same joints, or not the same tools
             (names, in the same order).
+        ParameterError: arguments of other types.
     """
+    if not (isinstance(model, Robot) and isinstance(nominal, Robot) and isinstance(targets, Targets)):
+        raise ParameterError(f"compensate: expected (Robot, Robot, Targets), got ({type(model).__name__}, "
+                             f"{type(nominal).__name__}, {type(targets).__name__})")  # an AttributeError (API audit)
     h = model.n_joints
     if nominal.n_joints != h or [j.kind for j in nominal.joints] != [j.kind for j in model.joints]:
         raise RobotFileError(f"--nominal: {h} joints of kinds {[j.kind for j in model.joints]} expected "

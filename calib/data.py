@@ -13,13 +13,14 @@ from __future__ import annotations
 import io
 import math
 import operator
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from calib.csvtable import missing_column, read_table
-from calib.errors import CalibError, DataError
+from calib.errors import CalibError, DataError, ParameterError
 from calib.robot import MAX_ABS, Robot
 
 # |norm - 1| (and |x . z|) allowed for a measured direction: CSV rounding. Components rounded to
@@ -247,7 +248,11 @@ def load_measurements(path: str | Path, robot: Robot) -> Measurements:
 
     Raises:
         DataError: the file is missing or malformed (message names file, row, column).
+        ParameterError: ``path`` is no path or ``robot`` no Robot.
     """
+    if not isinstance(path, str | os.PathLike) or not isinstance(robot, Robot):  # a TypeError or AttributeError
+        raise ParameterError(f"load_measurements: expected (path, Robot), got ({type(path).__name__}, "
+                             f"{type(robot).__name__})")
     path = Path(path)
     return parse_measurements(read_text_file(path), robot, source=str(path))
 

@@ -249,7 +249,10 @@ def check_joint_sigma(joint_sigma, robot: Robot) -> np.ndarray | None:
     """
     if joint_sigma is None:
         return None
-    values = np.asarray(joint_sigma, dtype=float).reshape(-1)
+    try:
+        values = np.asarray(joint_sigma, dtype=float).reshape(-1)
+    except (TypeError, ValueError):  # "abc": numpy's ValueError escaped the documented errors (the API audit)
+        raise ParameterError(f"joint sigma: expected numbers, one per joint [rad or m], got {joint_sigma!r}") from None
     h = robot.n_joints
     if values.size != h:
         raise ParameterError(f"joint sigma: expected {h} values (one per joint), got {values.size}")
@@ -960,6 +963,8 @@ def calibrate(
     if not (isinstance(robot, Robot) and isinstance(data, Measurements) and isinstance(options, CalibrationOptions)):
         raise ParameterError("calibrate: expected (Robot, Measurements, CalibrationOptions[, Measurements]), got "
                              f"({type(robot).__name__}, {type(data).__name__}, {type(options).__name__})")
+    if validation is not None and not isinstance(validation, Measurements):  # an AttributeError (the API audit)
+        raise ParameterError(f"calibrate: validation: expected Measurements, got {type(validation).__name__}")
     model = CalibrationModel(robot, data)
     if validation is not None:
         validate(validation, robot)  # before its spread is looked at

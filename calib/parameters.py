@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.errors import ParameterError
-from calib.robot import Robot
+from calib.robot import Robot, check_euler_sequence
 from calib.rotations import euler_from_matrix, matrix_from_euler
 
 CT_NAMES = ("ct_x", "ct_y", "ct_z", "ct_r1", "ct_r2", "ct_r3")
@@ -210,8 +210,25 @@ def ct_from_transform(T_cmm_base: np.ndarray, euler: str) -> np.ndarray:
 
 
 def transform_from_ct(ct: np.ndarray, euler: str) -> np.ndarray:
-    """H_S(t) of thesis 5.14: T_cmm_base from CT parameters, shape (4, 4)."""
+    """H_S(t) of thesis 5.14: T_cmm_base from CT parameters, shape (4, 4).
+
+    Args:
+        ct: x, y, z [m] and the three angles of ``euler`` [rad], shape (6,).
+        euler: The CT's rotation parameterization (robot.toml's ``measurement.euler``).
+
+    Raises:
+        ParameterError: ``ct`` is not 6 numbers (a non-finite one gives a non-finite transform: a
+            diverging solve's trial step says so by its cost).
+        RobotFileError: ``euler`` is no Euler sequence.
+    """
+    ct = np.asarray(ct, dtype=float)
+    if ct.shape != (6,):  # 5 numbers: numpy's IndexError deep inside (the API audit)
+        raise ParameterError(f"ct: expected 6 numbers (x, y, z [m], three {euler} angles [rad]), got shape {ct.shape}")
     T = np.eye(4)
-    T[:3, :3] = matrix_from_euler(euler, ct[3:6])
+    try:  # (no check ahead of it: the generic scheme's residual calls this at every evaluation)
+        T[:3, :3] = matrix_from_euler(euler, ct[3:6])
+    except ValueError:
+        check_euler_sequence(euler, "ct euler")  # names the sequence
+        raise
     T[:3, 3] = ct[:3]
     return T

@@ -207,12 +207,15 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct", *, check
         The validation.
 
     Raises:
-        ParameterError: an unknown ``refit``.
+        ParameterError: an unknown ``refit``, or arguments of other types.
         RegistrationError: the data cannot fix T_cmm_base.
         InsufficientDataError: no more equations than re-fitted parameters (every model fits
             such data exactly).
         DataError: ``ct+tools`` and the data cannot tell a re-fitted tool frame from CT.
     """
+    if not (isinstance(robot, Robot) and isinstance(data, Measurements)):  # an AttributeError (the API audit)
+        raise ParameterError(f"validate_model: expected (Robot, Measurements), got ({type(robot).__name__}, "
+                             f"{type(data).__name__})")
     if refit not in REFIT_CHOICES:
         raise ParameterError(f"refit: unknown choice {refit!r}; expected one of {', '.join(REFIT_CHOICES)}")
     validate(data, robot)

@@ -15,11 +15,15 @@ import numpy as np
 import pytest
 
 from calib.bench import bench_problem
-from calib.data import Measurements
+from calib.compensation import compensate
+from calib.data import Measurements, load_measurements
+from calib.design import DesignError, design
 from calib.errors import DataError, ParameterError, RobotFileError
 from calib.identify import CalibrationOptions, calibrate
+from calib.parameters import transform_from_ct
 from calib.robot import Joint, MeasurementSpec, Robot, Tool
 from calib.solvers import SolverOptions
+from calib.validate import validate_model
 
 
 @pytest.fixture(scope="module")
@@ -265,3 +269,23 @@ def test_a_bootstrap_of_days_is_refused():
     with pytest.raises(ParameterError, match=r"^bootstrap: 100000000 replicates; expected at most 10000"):
         CalibrationOptions(bootstrap=100_000_000)
     CalibrationOptions(bootstrap=10_000)
+
+
+@pytest.mark.parametrize("call, error, message", [
+    (lambda r, d: calibrate(r, d, CalibrationOptions(joint_sigma="abc")), ParameterError, "joint sigma: expected numbers"),
+    (lambda r, d: calibrate(r, d, CalibrationOptions(), validation="x.csv"), ParameterError,
+     "validation: expected Measurements, got str"),
+    (lambda r, d: load_measurements("x.csv", None), ParameterError, "expected (path, Robot), got (str, NoneType)"),
+    (lambda r, d: validate_model(None, d), ParameterError, "expected (Robot, Measurements), got (NoneType, Measurements)"),
+    (lambda r, d: compensate(r, r, None), ParameterError, "expected (Robot, Robot, Targets)"),
+    (lambda r, d: design(r, 40, constraints="design.toml"), DesignError, "constraints: expected a Constraints"),
+    (lambda r, d: design(r, 40, pool=np.zeros((3, 6))), DesignError, "pool: expected a Candidates"),
+    (lambda r, d: transform_from_ct(np.zeros(5), "ZYX"), ParameterError, "ct: expected 6 numbers"),
+    (lambda r, d: transform_from_ct(np.zeros(6), "ABC"), RobotFileError, "unknown Euler sequence 'ABC'"),
+])
+def test_library_inputs_of_the_wrong_kind_raise_documented_errors(bench, call, error, message):
+    """The API audit: these raised ValueError, AttributeError or IndexError from deep inside."""
+    robot, data = bench
+    with pytest.raises(error) as info:
+        call(robot, data)
+    assert message in str(info.value)

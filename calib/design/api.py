@@ -291,6 +291,12 @@ def design(
     if pool_size is not None and pool_size > MAX_POOL_SIZE:  # 1e9 was a MemoryError for 29.8 GiB (exit 1)
         raise DesignError(f"pool_size: {pool_size} candidates; expected at most {MAX_POOL_SIZE} (each holds its "
                           "Jacobian block: memory grows with it; the default screen is a few thousand)")
+    # A path given: an AttributeError deep inside (the API audit).
+    if constraints is not None and not isinstance(constraints, Constraints):
+        raise DesignError(f"constraints: expected a Constraints (load_constraints(path)), got "
+                          f"{type(constraints).__name__}")
+    if pool is not None and not isinstance(pool, Candidates):
+        raise DesignError(f"pool: expected a Candidates (load_pool(path, robot)), got {type(pool).__name__}")
     if pool is not None and not (pool.tool.shape == (pool.q.shape[0],) and pool.q.ndim == 2
                                  and pool.q.shape[1] == robot.n_joints):
         raise DesignError(f"pool: expected q of shape (K, {robot.n_joints}) and one tool per row, got q "
