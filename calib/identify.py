@@ -970,9 +970,10 @@ def calibrate(
         validate(validation, robot)  # before its spread is looked at
     layout = model.layout
     check_joint_sigma(options.joint_sigma, robot)
-    held_by_set = options.params is not None and bool(layout.parameter_set_fixed(options.params))
-    warnings = [] if options.prior is None else options.prior.notes(robot, partial=options.free is not None or
-                                                                    held_by_set)
+    # Parameters held at the prior's values: by --free, a --params set or a --fix list.
+    held_at_values = (options.free is not None or isinstance(options.fix, tuple)
+                      or (options.params is not None and bool(layout.parameter_set_fixed(options.params))))
+    warnings = [] if options.prior is None else options.prior.notes(robot, partial=held_at_values)
     compliant = [n for n, k in zip(layout.names, layout.kinds, strict=True) if k == "compliance"]
     # Torque columns zero in every row for every compliant joint (a logging failure) are no torques.
     zero_tau = compliant and data.tau is not None and bool(

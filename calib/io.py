@@ -94,14 +94,19 @@ def parent_in_the_way(path: str | os.PathLike) -> str | None:
     dangling link is there, its folder is not); commands refuse such an output before any work,
     naming the parent.
     """
-    for parent in Path(path).parents:
-        if parent.name == ".." and not parent.parent.is_dir():  # making it would leave that folder behind
-            return f"{parent} is no folder: {parent.parent} does not exist"
-    for parent in Path(path).parents:
+    parents = list(Path(path).parents)
+    for parent in parents:
         if parent.is_symlink() and not parent.exists():
             return f"{parent} is a symbolic link to {os.readlink(parent)}, which does not exist"
         if parent.exists():
-            return None if parent.is_dir() else f"{parent} is a file, not a folder"
+            if not parent.is_dir():
+                return f"{parent} is a file, not a folder"
+            break
+    # Making the parents of ny/../r.json would leave ny behind.
+    dotdot = [parent for parent in parents if parent.name == ".." and not parent.parent.is_dir()]
+    if dotdot:
+        missing = next(parent for parent in reversed(parents) if not parent.exists())  # the outermost
+        return f"{dotdot[-1]} is no folder: {missing} does not exist"
     return None
 
 

@@ -221,7 +221,10 @@ def transform_from_ct(ct: np.ndarray, euler: str) -> np.ndarray:
             diverging solve's trial step says so by its cost).
         RobotFileError: ``euler`` is no Euler sequence.
     """
-    ct = np.asarray(ct, dtype=float)
+    try:
+        ct = np.asarray(ct, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"ct: expected 6 numbers (x, y, z [m], three {euler} angles [rad]), got {ct!r}") from None
     if ct.shape != (6,):  # 5 numbers: numpy's IndexError deep inside (the API audit)
         raise ParameterError(f"ct: expected 6 numbers (x, y, z [m], three {euler} angles [rad]), got shape {ct.shape}")
     T = np.eye(4)

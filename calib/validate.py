@@ -37,6 +37,7 @@ REFIT_CHOICES = ("ct", "ct+tools")
 # The residual rms after re-fitting p parameters to m equations is about sqrt((m - p) / m) of the
 # model's error; below this share validate warns that the re-fit absorbs a part of it.
 REFIT_SHARE_WARNING = 0.9
+OUTLIER_FLOOR = 3.0  # a flagged row's standardized residual is at least this (3 sigma per axis) too
 VALIDATION_FORMAT = "validation"  # JSON "format": "fkcal.validation/1"
 
 
@@ -60,7 +61,8 @@ class Validation:
         warnings: One line each: data that look incomplete for the model (a tool column, torques),
             few equations left after the re-fit, outlier rows.
         outliers: File lines of the rows whose standardized residual is above median + 10 MAD
-            (:func:`calib.robust.flag_outliers`, as calibrate's ``outliers``).
+            (:func:`calib.robust.flag_outliers`, as calibrate's ``outliers``) and above
+            :data:`OUTLIER_FLOOR`.
     """
 
     refit: str
@@ -295,7 +297,9 @@ def _with_outliers(result: Validation, robot: Robot, data: Measurements, pred: P
     m = robot.measurement
     s2 = (((data.p - pred.p) / m.sigma_p) ** 2).sum(axis=1)
     s2 += (((data.directions - pred.directions) / m.sigma_z) ** 2).sum(axis=(1, 2))
-    flagged = flag_outliers(np.sqrt(s2 / m.effective_dimension))
+    t = np.sqrt(s2 / m.effective_dimension)
+    # A floor: exact data's residuals are rounding, whose median + 10 MAD flagged a quarter of the rows.
+    flagged = flag_outliers(t) & (t > OUTLIER_FLOOR)
     if not flagged.any():
         return result
     lines = data.rows if data.rows is not None else np.arange(2, data.n_poses + 2)

@@ -230,3 +230,10 @@ def test_a_dotdot_after_a_missing_folder_is_refused(files, tmp_path, capsys, mon
     (tmp_path / "ny").mkdir()
     assert main(["calibrate", "--robot", str(robot), "--data", str(data), "--out", "ny/../r.json"]) == 0
     assert (tmp_path / "r.json").is_file()
+    from calib.io import parent_in_the_way
+
+    (tmp_path / "afile").write_text("")
+    os.symlink(tmp_path / "nothing", tmp_path / "dangling")
+    assert parent_in_the_way("afile/../r.json") == "afile is a file, not a folder"
+    assert "dangling is a symbolic link to" in parent_in_the_way("dangling/../r.json")
+    assert parent_in_the_way("nx/sub/../../r.json") == "nx/sub/.. is no folder: nx does not exist"

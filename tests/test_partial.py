@@ -250,3 +250,13 @@ def test_a_parameter_set_held_at_the_prior_carries_its_uncertainty():
         assert by_set.std[n] == pytest.approx(by_free.std[n], rel=1e-12)
         assert by_set.std_conditional[n] == pytest.approx(by_free.std_conditional[n], rel=1e-12)
     assert max(by_set.std[n] / by_set.std_conditional[n] for n in ct) > 1.2  # the prior's sigma matters here
+
+
+def test_a_fix_list_held_at_a_prior_without_covariance_is_said():
+    """--fix NAME,... holds those at the prior's values too: the note that a prior without a covariance
+    counts them as exact was given for --free and --params only (the review)."""
+    robot, layout, full_data, after, _ = _experiment(3)
+    full = calibrate(robot, full_data, CalibrationOptions())
+    bare = Prior(full.beta, full.free, np.zeros((len(full.free),) * 2), full.T_cmm_base, "bare", has_covariance=False)
+    res = calibrate(robot, after, CalibrationOptions(prior=bare, fix=("d2", "a2", "theta2")))
+    assert any("has no covariance" in w for w in res.warnings), res.warnings

@@ -116,11 +116,15 @@ def test_an_output_inside_the_scenes_folder_is_refused(tmp_path, capsys):
     root = tmp_path / "copy"
     shutil.copytree(scenes_dir() / "ar607", root / "ar607")
     before = scene_digest("ar607", root)
-    for out in (root / "ar607" / "run", root / "runs", scenes_dir() / "ar607" / "run"):
+    for out in (root / "ar607" / "run", scenes_dir() / "ar607" / "run"):
         assert main(["simulate", "ar607", "--scenes", str(root), "--out", str(out)]) == 2
         err = capsys.readouterr().err
-        assert "lies in the scenes folder" in err and len(err.strip().splitlines()) == 1
+        assert "lies in the scene folder" in err and len(err.strip().splitlines()) == 1
         assert not out.exists()
     assert scene_digest("ar607", root) == before
-    assert main(["sweep", "iriss", "--out", str(scenes_dir() / "sw"), "--seeds", "1"]) == 2
-    assert "lies in the scenes folder" in capsys.readouterr().err
+    assert main(["sweep", "iriss", "--out", str(scenes_dir() / "iriss" / "sw"), "--seeds", "1"]) == 2
+    assert "lies in the scene folder" in capsys.readouterr().err
+    # Beside the scene folders (a project folder holding a scene copy and its runs): not fingerprinted.
+    from sim.studies.output import check_folder_path
+
+    assert check_folder_path(root / "runs" / "sim1") == root / "runs" / "sim1"

@@ -111,6 +111,20 @@ def test_validate_names_rows_a_blunder_dominates(setup, tmp_path, capsys):
     assert doc["residuals"]["validation"]["position_rms_m"] > 10 * rest
 
 
+def test_exact_data_have_no_outliers(setup):
+    """Residuals of noise-free data are rounding: median + 10 MAD of them flagged 16 of 60 rows (the review)."""
+    from calib.robot import load_robot
+    from calib.validate import validate_model
+
+    d, robot, beta_kin, data = setup
+    poses = tool_poses(robot, beta_kin, data.q, data.tau, data.tool)
+    R, t = MOVED[:3, :3], MOVED[:3, 3]
+    dirs = (poses.R[:, :, 2] @ R.T)[:, None, :] if data.directions.shape[1] else data.directions
+    exact = replace(data, p=poses.p @ R.T + t, directions=dirs)
+    result = validate_model(load_robot(d / "calibrated.toml"), exact)
+    assert result.metrics["position_rms_m"] < 1e-12 and result.outliers == ()
+
+
 def test_validate_refits_moved_tools(setup, tmp_path):
     d, robot, beta_kin, _ = setup
     rng = np.random.default_rng(5)

@@ -37,7 +37,7 @@ def check_folder_path(out: str | os.PathLike) -> Path:
     Raises:
         OutputError: an empty name or ``-`` (a folder cannot be stdout); a symlink; a file;
             a path under a file or a symbolic link to nothing; the current folder or one of its
-            ancestors; a folder inside the scenes folder in use (``--scenes``) or the installed one.
+            ancestors; a folder inside a scene folder of the scenes in use (``--scenes``) or the installed ones.
     """
     if str(out) in ("", "-"):
         raise OutputError(f"--out {str(out)!r}: expected a folder's name (a data set is a folder, not stdout)")
@@ -51,13 +51,14 @@ def check_folder_path(out: str | os.PathLike) -> Path:
     here = Path.cwd().resolve()
     if out.resolve() == here or out.resolve() in here.parents:
         raise OutputError(f"--out {out}: is the current folder or holds it; give a new folder's name")
-    from scenes import installed_scenes_dir, scenes_dir
+    from scenes import SCENES, installed_scenes_dir, scenes_dir
 
     for root in {scenes_dir().resolve(), installed_scenes_dir().resolve()}:
-        if root == out.resolve() or root in out.resolve().parents:
-            raise OutputError(f"--out {out}: lies in the scenes folder {root}, which a run's world is read and "
-                              "fingerprinted from (world_sha256: the run would make its scene look edited, and a "
-                              "sweep could not resume); write it elsewhere")
+        for folder in (root / name for name in SCENES):
+            if folder == out.resolve() or folder in out.resolve().parents:
+                raise OutputError(f"--out {out}: lies in the scene folder {folder}, which a run's world is read and "
+                                  "fingerprinted from (world_sha256: the run would make its scene look edited, and "
+                                  "a sweep could not resume); write it elsewhere")
     return out
 
 
