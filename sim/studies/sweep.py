@@ -772,8 +772,10 @@ def write_sweep_report(summary: dict, out: Path) -> Path:
     return write_pages(out, "Design sweep", lambda figs: sweep_markdown(summary, figs), pngs, summary)
 
 
-def text_progress(stream=sys.stderr, every_s: float = 5.0) -> Callable[[int, int], None]:
-    """A progress callback: tqdm on a terminal, else a plain line every few seconds."""
+def text_progress(stream=None, every_s: float = 5.0) -> Callable[[int, int], None]:
+    """A progress callback: tqdm on a terminal, else a plain line every few seconds (on ``stream``; None:
+    ``sys.stderr`` as it is at the call, not as it was when this module was imported)."""
+    stream = sys.stderr if stream is None else stream
     if stream.isatty():
         from tqdm import tqdm
 
