@@ -253,51 +253,46 @@ def test_d_line_search_maximizes_log_det_without_overshooting():
     """The Newton line search of the vertex and pairwise steps: the step it returns is where
     the slope of log det(F + t D) reaches zero (to float resolution), never beyond it, and
     it takes the bound when the maximum lies past it."""
-    rng = np.random.default_rng(7)
-    n = 12
-    for _ in range(300):
+    for F, D, t_max in _line_search_cases(np.random.default_rng(7), 300):
+        t = _line_search_d(F, D, t_max)
+        mu = scipy.linalg.eigh(D, F, eigvals_only=True)
+        slope = float(np.sum(mu / (1 + t * mu)))  # d/dt log det(F + t D)
+        scale = float(np.sum(np.abs(mu / (1 + t * mu))))
+        assert 0.0 <= t <= t_max
+        if t > 0:  # log det rose up to t: not past the maximum
+            assert slope >= -1e-13 * scale
+        if t < t_max:  # log det does not rise beyond t: the maximum (t = 0: log det falls from the start)
+            assert slope <= 1e-12 * scale
+        if 0 < t < t_max:  # an interior maximum, found to float resolution
+            t_beyond = t * (1 + 1e-9)
+            assert np.sum(mu / (1 + t_beyond * mu)) < 0
+
+
+def _line_search_cases(rng, count: int, n: int = 12):
+    """(F, D, t_max) of the relaxed solver's steps: towards a vertex, a pairwise exchange, a near-singular end."""
+    for _ in range(count):
         B = rng.normal(size=(30, 3, n)) * np.logspace(0, 3, n)
         F_all = np.einsum("mri,mrj->mij", B, B)
         w = rng.dirichlet(np.ones(30))
         F = np.tensordot(w, F_all, 1)
         j, k = rng.integers(30, size=2)
-        for D, t_max in ((F_all[j] - F, 1 - 1e-12), (F_all[j] - F_all[k], float(w[k])), (1e-6 * F_all[j] - F, 0.5)):
-            t = _line_search_d(F, D, t_max)
-            mu = scipy.linalg.eigh(D, F, eigvals_only=True)
-            slope = float(np.sum(mu / (1 + t * mu)))  # d/dt log det(F + t D)
-            scale = float(np.sum(np.abs(mu / (1 + t * mu))))
-            assert 0.0 <= t <= t_max
-            if t > 0:  # log det rose up to t: not past the maximum
-                assert slope >= -1e-13 * scale
-            if t < t_max:  # log det does not rise beyond t: the maximum (t = 0: log det falls from the start)
-                assert slope <= 1e-12 * scale
-            if 0 < t < t_max:  # an interior maximum, found to float resolution
-                t_beyond = t * (1 + 1e-9)
-                assert np.sum(mu / (1 + t_beyond * mu)) < 0
+        yield from ((F, F_all[j] - F, 1 - 1e-12), (F, F_all[j] - F_all[k], float(w[k])), (F, 1e-6 * F_all[j] - F, 0.5))
 
 
 def test_a_line_search_minimizes_the_trace_without_overshooting():
     """The A criterion's exact line search (one generalized eigendecomposition; bisection on the slope
     took ~40 factorizations a search, and a 100-candidate IRISS design 7 minutes): the step is where
     d/dt tr (F + t D)^-1, computed directly, reaches zero, never beyond, and no grid point does better."""
-    rng = np.random.default_rng(8)
-    n = 12
-    for _ in range(200):
-        B = rng.normal(size=(30, 3, n)) * np.logspace(0, 3, n)
-        F_all = np.einsum("mri,mrj->mij", B, B)
-        w = rng.dirichlet(np.ones(30))
-        F = np.tensordot(w, F_all, 1)
-        j, k = rng.integers(30, size=2)
-        for D, t_max in ((F_all[j] - F, 1 - 1e-12), (F_all[j] - F_all[k], float(w[k])), (1e-6 * F_all[j] - F, 0.5)):
-            t = _line_search_a(F, D, t_max)
-            assert 0.0 <= t <= t_max
-            scale = float(np.sum(np.abs(np.linalg.inv(F + t * D) @ D)) * _trace_along(F, D, t))
-            if t > 0:
-                assert _trace_slope(F, D, t) <= 1e-9 * scale
-            if t < t_max:
-                assert _trace_slope(F, D, t) >= -1e-9 * scale
-            grid = [s for s in np.linspace(0, t_max, 41) if np.linalg.eigvalsh(F + s * D)[0] > 0]
-            assert _trace_along(F, D, t) <= min(_trace_along(F, D, s) for s in grid) * (1 + 1e-9)
+    for F, D, t_max in _line_search_cases(np.random.default_rng(8), 200):
+        t = _line_search_a(F, D, t_max)
+        assert 0.0 <= t <= t_max
+        scale = float(np.sum(np.abs(np.linalg.inv(F + t * D) @ D)) * _trace_along(F, D, t))
+        if t > 0:
+            assert _trace_slope(F, D, t) <= 1e-9 * scale
+        if t < t_max:
+            assert _trace_slope(F, D, t) >= -1e-9 * scale
+        grid = [s for s in np.linspace(0, t_max, 41) if np.linalg.eigvalsh(F + s * D)[0] > 0]
+        assert _trace_along(F, D, t) <= min(_trace_along(F, D, s) for s in grid) * (1 + 1e-9)
 
 
 def _trace_along(F, D, t):
