@@ -48,14 +48,14 @@ def check_folder_path(out: str | os.PathLike) -> Path:
         raise OutputError(f"--out {out}: exists and is not a folder")
     if (why := parent_in_the_way(out)) is not None:
         raise OutputError(f"--out {out}: {why}")
-    here = Path.cwd().resolve()
-    if out.resolve() == here or out.resolve() in here.parents:
+    here, real = Path.cwd().resolve(), out.resolve()
+    if real == here or real in here.parents:
         raise OutputError(f"--out {out}: is the current folder or holds it; give a new folder's name")
     from scenes import SCENES, installed_scenes_dir, scenes_dir
 
     for root in {scenes_dir().resolve(), installed_scenes_dir().resolve()}:
         for folder in (root / name for name in SCENES):
-            if folder == out.resolve() or folder in out.resolve().parents:
+            if folder == real or folder in real.parents:
                 raise OutputError(f"--out {out}: lies in the scene folder {folder}, which a run's world is read and "
                                   "fingerprinted from (world_sha256: the run would make its scene look edited, and "
                                   "a sweep could not resume); write it elsewhere")
@@ -109,7 +109,7 @@ def staged_folder(
         OutputError: see :func:`check_output_folder`.
     """
     out = check_output_folder(out, force, inputs)
-    made = [p for p in (out.parent, *out.parent.parents) if not p.exists()]  # removed again if the run fails
+    made = missing_folders(out.parent)  # removed again if the run fails
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
@@ -136,6 +136,12 @@ def staged_folder(
         shutil.rmtree(stage, ignore_errors=True)
         remove_empty_folders(made)
         raise
+
+
+def missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and its parents that do not exist (innermost first): what making it creates, for
+    :func:`remove_empty_folders` to take away again."""
+    return [p for p in (folder, *folder.parents) if not p.exists()]
 
 
 def remove_empty_folders(made: list[Path]) -> None:

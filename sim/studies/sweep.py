@@ -28,7 +28,7 @@ import numpy as np
 from calib.errors import CalibError
 from calib.io import atomic_write_bytes, atomic_write_text, json_text
 from scenes import scene_dir, scene_provenance
-from sim.studies.output import check_folder_path, remove_empty_folders, signals_ignored
+from sim.studies.output import check_folder_path, missing_folders, remove_empty_folders, signals_ignored
 
 UNMODELED = ("default", "none", "thesis-like")  # sim.studies.simulate.UNMODELED (a test checks)
 DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d", "d-optimal-held")
@@ -382,7 +382,7 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
     elif out.is_dir() and any(p.name != ".lock" for p in out.iterdir()):  # a lock is left by a refused run
         raise SweepError(f"--out {out}: not a sweep folder (no sweep.json) and not empty; a sweep resumes its own "
                          "folder only: give an empty or new --out")
-    made = [p for p in (out, *out.parents) if not p.exists()]
+    made = missing_folders(out)
     out.mkdir(parents=True, exist_ok=True)
     try:
         return _run_locked(options, out, progress)
