@@ -382,6 +382,53 @@ def test_design_is_deterministic(iriss):
     assert a.to_json() == b.to_json()
 
 
+def test_exchange_passes_only_lower_the_criterion(iriss):
+    """--exchange-passes re-optimizes every pose after the search; it starts from the plain
+    design (the same seed's) and replaces a pose only by a better one."""
+    robot, beta, con, info = iriss
+    kw = dict(method="point", constraints=con, prior=beta, fix=IRISS_FIXED, seed=0, pool_size=30)
+    plain = design(robot, 6, **kw)
+    ex = design(robot, 6, exchange_passes=2, **kw)
+    assert plain.exchange_passes == 0 and plain.exchange_gain == 0.0
+    assert 1 <= ex.exchange_passes <= 2 and ex.exchange_gain > 0.05  # 6 poses from a 30-pose screen: a poor start
+    assert ex.value == pytest.approx(plain.value - ex.exchange_gain, abs=1e-9)
+    ld = float(log_det(_fim(info, ex.poses)))
+    assert ld == pytest.approx(ex.log_det, abs=1e-9) and ld > plain.log_det
+    assert con.evaluate(ex.poses.q, info.features(ex.poses)).min() >= 0.0 and all(ex.constraints_satisfied)
+    doc = ex.to_json()
+    assert doc["exchange_passes"] == ex.exchange_passes and doc["exchange_gain"] == ex.exchange_gain
+    assert design(robot, 6, exchange_passes=2, **kw).to_json() == doc  # deterministic
+
+
+@pytest.mark.parametrize("passes", [-1, True, 1.5, 101])
+def test_exchange_passes_bad_values(iriss, passes):
+    robot, beta, con, info = iriss
+    with pytest.raises(DesignError, match="exchange_passes"):
+        design(robot, 6, method="point", constraints=con, prior=beta, fix=IRISS_FIXED, exchange_passes=passes)
+
+
+def test_exchange_passes_are_the_point_method_s(tmp_path, iriss, iriss_pool):
+    robot, beta, con, info = iriss
+    with pytest.raises(DesignError, match="point method only"):
+        design(robot, 6, method="pool", pool=iriss_pool, prior=beta, fix=IRISS_FIXED, exchange_passes=1)
+    assert "exchange_passes" not in design(robot, 6, method="pool", pool=iriss_pool.subset(np.arange(200)),
+                                           prior=beta, fix=IRISS_FIXED).to_json()
+    (tmp_path / "robot.toml").write_text(robot_to_toml(robot))
+    (tmp_path / "pool.csv").write_text("q1,q2,q3,q4\n0,0,0.01,0\n")
+    p = _parser()
+    base = ["design", "--robot", str(tmp_path / "robot.toml"), "--n", "5", "--out", str(tmp_path / "o.csv"),
+            "--pool", str(tmp_path / "pool.csv")]
+    a = p.parse_args(base + ["--exchange-passes", "2"])  # --pool: the pool method by default
+    with pytest.raises(CalibError, match="--exchange-passes: applies to --method point only"):
+        a.func(a)
+    a = p.parse_args(base + ["--exchange-passes", "101", "--method", "point"])
+    with pytest.raises(DesignError, match="--exchange-passes: 101; expected at most 100"):
+        a.func(a)
+    with pytest.raises(SystemExit):
+        p.parse_args(base + ["--exchange-passes", "-1"])
+    assert not (tmp_path / "o.csv").exists()
+
+
 # ------------------------------------------------------------------ spread term
 def test_clip_is_c1():
     a, r = 1.3e-3, 2e-4

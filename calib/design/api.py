@@ -77,6 +77,9 @@ class DesignResult:
             (``design(held_prior=...)``; () without).
         total_std: With ``held_prior``, each free parameter's 1-sigma of the data's noise and
             the held ones' prior together (docs/partial-calibration.md) [SI]; else empty.
+        exchange_passes: Point method: whole coordinate-exchange passes run after the search
+            (``design(exchange_passes=...)`` at most; fewer when a pass moved no pose).
+        exchange_gain: Point method: how much those passes lowered ``value`` (>= 0).
     """
 
     poses: Candidates
@@ -99,6 +102,8 @@ class DesignResult:
     warnings: tuple[str, ...] = ()
     held_prior: tuple[str, ...] = ()
     total_std: dict[str, float] = field(default_factory=dict)
+    exchange_passes: int = 0
+    exchange_gain: float = 0.0
 
     def to_json(self) -> dict:
         """The design.json document (format ``fkcal.design/1``)."""
@@ -123,7 +128,9 @@ class DesignResult:
             "q": self.poses.q.tolist(),
             "tool": self.poses.tool.tolist(),
             "warnings": list(self.warnings),
-        } | ({"held_prior": list(self.held_prior), "total_std": dict(self.total_std)} if self.held_prior else {})
+        } | ({"held_prior": list(self.held_prior), "total_std": dict(self.total_std)} if self.held_prior else {}) | (
+            {"exchange_passes": self.exchange_passes, "exchange_gain": self.exchange_gain}
+            if self.method == "point" else {})
 
 
 def _distinct(cand: Candidates) -> np.ndarray:
@@ -226,6 +233,9 @@ def _without_negligible_torques(torques: Callable[[np.ndarray], np.ndarray], can
 MAX_POOL_SIZE = 1_000_000
 """Generated candidates at most (``--pool-size``): a million is ~1 GB of Jacobian blocks."""
 
+MAX_EXCHANGE_PASSES = 100
+"""Coordinate-exchange passes at most (``--exchange-passes``); each costs about one search."""
+
 
 @one_blas_thread
 def design(
@@ -244,6 +254,7 @@ def design(
     n_starts: int = 3,
     torques: Callable[[np.ndarray], np.ndarray] | None = None,
     held_prior: tuple[tuple[str, ...], np.ndarray] | None = None,
+    exchange_passes: int = 0,
 ) -> DesignResult:
     """Design N poses for calibrating a robot.
 
@@ -270,6 +281,10 @@ def design(
             prior's values (a partial calibration's, 7.2): the point method then scores the
             free parameters' total covariance, their prior's errors propagated (docs/design.md,
             10). Names with zero variance (exact) or free in this design are left out.
+        exchange_passes: Point method: after the search, at most this many passes that
+            re-optimize every pose against the others (a coordinate exchange; each pass costs
+            about what the search did; docs/design.md, 5), stopping at a pass that moves none.
+            At most :data:`MAX_EXCHANGE_PASSES`.
 
     Returns:
         The design.
@@ -283,11 +298,18 @@ def design(
     crit = Criterion.parse(criterion)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise DesignError(f"n: expected a positive number of poses, got {n!r}")
-    for key, given, low in (("seed", seed, 0), ("n_starts", n_starts, 1), ("pool_size", pool_size, 1)):
+    for key, given, low in (("seed", seed, 0), ("n_starts", n_starts, 1), ("pool_size", pool_size, 1),
+                            ("exchange_passes", exchange_passes, 0)):
         if given is None and key == "pool_size":
             continue
         if isinstance(given, bool) or not isinstance(given, (int, np.integer)) or given < low:
             raise DesignError(f"{key}: expected an integer >= {low}, got {given!r}")
+    if exchange_passes > MAX_EXCHANGE_PASSES:
+        raise DesignError(f"exchange_passes: {exchange_passes}; expected at most {MAX_EXCHANGE_PASSES} (each pass "
+                          "re-optimizes every pose; passes stop by themselves once one moves no pose)")
+    if exchange_passes and method == "pool":
+        raise DesignError("exchange_passes: applies to the point method only (method 'point'); the pool method "
+                          "always ends with its own (Fedorov) exchange (docs/design.md, 4)")
     if pool_size is not None and pool_size > MAX_POOL_SIZE:  # 1e9 was a MemoryError for 29.8 GiB (exit 1)
         raise DesignError(f"pool_size: {pool_size} candidates; expected at most {MAX_POOL_SIZE} (each holds its "
                           "Jacobian block: memory grows with it; the default screen is a few thousand)")
@@ -391,6 +413,7 @@ def design(
         idx = exact_design(Bs, relaxed.weights, n, crit)
         chosen = candidates.subset(idx)
         spread_term = 0.0
+        passes, gain = 0, 0.0
     else:
         if pool is not None:
             seed_pool = candidates.subset(rng.permutation(candidates.n))
@@ -404,9 +427,12 @@ def design(
             full = InformationModel(robot, beta, free + held_names, joint_sigma, torques)
             d_full = reference_scale(full.blocks(candidates))
             res = pointwise_design(full, con, n, crit, d_full, screen, seed_pool, rng, n_starts=n_starts,
-                                   held=held_cov * np.outer(d_full[len(free):], d_full[len(free):]))
+                                   held=held_cov * np.outer(d_full[len(free):], d_full[len(free):]),
+                                   exchange_passes=exchange_passes)
         else:
-            res = pointwise_design(info, con, n, crit, d, screen, seed_pool, rng, n_starts=n_starts)
+            res = pointwise_design(info, con, n, crit, d, screen, seed_pool, rng, n_starts=n_starts,
+                                   exchange_passes=exchange_passes)
+        passes, gain = res.exchange_passes, res.exchange_gain
         chosen = res.candidates if torques is None else _with_torques(res.candidates, torques)
         spread_term = 0.0 if con.spread is None else float(con.spread.term(chosen.q[:, con.spread.joint - 1]))
     Bc = info.blocks(chosen)
@@ -462,6 +488,8 @@ def design(
         warnings=tuple(warnings),
         held_prior=held_names,
         total_std=total_std,
+        exchange_passes=passes,
+        exchange_gain=float(gain),
     )
 
 

@@ -7,6 +7,8 @@ random feasible poses with the batched criterion and polishes the ``n_starts`` b
 SLSQP (constraint functions g(q) >= 0, joint limits as bounds, forward-difference
 gradients from one batched evaluation of h + 1 poses). Finally every seed pose is
 re-optimized once against the others (a coordinate exchange), which only lowers Phi.
+Optionally (``exchange_passes``), whole passes of that exchange over every pose follow,
+until a pass moves none (docs/design.md, 5).
 
 Self-collision (``[collision]``, :mod:`calib.design.collision`): contact is a yes/no
 answer of the pose and not differentiable in q (the nearest pair's signed distance jumps
@@ -44,11 +46,15 @@ class PointwiseResult:
         candidates: The N poses in the order they were chosen (seed first).
         n_seed: Number of seed poses.
         value: Phi of the scaled information, plus the spread term if any.
+        exchange_passes: Whole exchange passes run (at most the ``exchange_passes`` asked).
+        exchange_gain: How much those passes lowered Phi (>= 0; 0 without them).
     """
 
     candidates: Candidates
     n_seed: int
     value: float
+    exchange_passes: int = 0
+    exchange_gain: float = 0.0
 
 
 def _phi(F: np.ndarray, criterion: Criterion, held: np.ndarray | None) -> np.ndarray:
@@ -161,6 +167,35 @@ def _best_next(info, con, crit, scale, F_base, q_others, screen: Candidates, n_s
     return best_q, best_tool, best_f
 
 
+def _exchange(info, constraints, criterion, scale, q: list, tools: list, Fs: list, F: np.ndarray,
+              indices, screen: Candidates, n_starts: int, rng, held) -> tuple[np.ndarray, bool]:
+    """Re-optimize each pose of ``indices`` against the others, in place; (F, whether any moved).
+
+    A pose is replaced only by a better one (Phi strictly lower), so Phi never rises.
+    """
+    moved = False
+    for i in indices:
+        F_rest = F - Fs[i]
+        others = np.array([q[j] for j in range(len(q)) if j != i])
+        obj = _Objective(info, constraints, criterion, scale, F_rest, others, tools[i], held)
+        f_old = obj.batch_values(q[i][None], np.array([tools[i]]))[0][0]
+        qn, tn, f_new = _best_next(info, constraints, criterion, scale, F_rest, others, screen, n_starts, rng, held)
+        if f_new < f_old:
+            Bn = info.blocks(Candidates(qn[None], np.array([tn])))[0] / scale
+            q[i], tools[i], Fs[i] = qn, tn, Bn.T @ Bn
+            F = F_rest + Fs[i]
+            moved = True
+    return F, moved
+
+
+def _total(F: np.ndarray, q: list, criterion: Criterion, constraints: Constraints, held) -> float:
+    """Phi of F plus the spread term of the poses q."""
+    total = float(_phi(F, criterion, held))
+    if constraints.spread is not None:
+        total += float(constraints.spread.term(np.array(q)[:, constraints.spread.joint - 1]))
+    return total
+
+
 def pointwise_design(
     info: InformationModel,
     constraints: Constraints,
@@ -174,6 +209,7 @@ def pointwise_design(
     n_starts: int = 3,
     refine_seed: bool = True,
     held: np.ndarray | None = None,
+    exchange_passes: int = 0,
 ) -> PointwiseResult:
     """Point-by-point design of N poses.
 
@@ -194,6 +230,9 @@ def pointwise_design(
         held: Scaled prior covariance of parameters held at a prior, the trailing
             ``held.shape[0]`` columns of ``info``: Phi is then of the freed parameters' total
             covariance (docs/design.md, 10); None: of their information.
+        exchange_passes: After the search (and the seed's re-optimization), at most this many
+            passes re-optimizing every pose against the others in turn; they stop at the first
+            pass that moves no pose.
 
     Raises:
         SingularDesignError: N < N_min, or no seed of at most N poses makes F regular.
@@ -233,19 +272,14 @@ def pointwise_design(
         Fs.append(Bn.T @ Bn)
         F = F + Fs[-1]
     if refine_seed:
-        for i in range(k):
-            F_rest = F - Fs[i]
-            others = np.array([q[j] for j in range(len(q)) if j != i])
-            obj = _Objective(info, constraints, criterion, scale, F_rest, others, tools[i], held)
-            f_old = obj.batch_values(q[i][None], np.array([tools[i]]))[0][0]
-            qn, tn, f_new = _best_next(info, constraints, criterion, scale, F_rest, others, screen, n_starts, rng,
-                                       held)
-            if f_new < f_old:
-                Bn = info.blocks(Candidates(qn[None], np.array([tn])))[0] / scale
-                q[i], tools[i], Fs[i] = qn, tn, Bn.T @ Bn
-                F = F_rest + Fs[i]
-    cand = Candidates(np.array(q), np.array(tools, dtype=int))
-    total = float(_phi(F, criterion, held))
-    if constraints.spread is not None:
-        total += float(constraints.spread.term(cand.q[:, constraints.spread.joint - 1]))
-    return PointwiseResult(cand, k, total)
+        F, _ = _exchange(info, constraints, criterion, scale, q, tools, Fs, F, range(k), screen, n_starts, rng, held)
+    before = _total(F, q, criterion, constraints, held)
+    passes = 0
+    while passes < exchange_passes:
+        passes += 1
+        F, moved = _exchange(info, constraints, criterion, scale, q, tools, Fs, F, range(N), screen, n_starts, rng,
+                             held)
+        if not moved:
+            break
+    total = _total(F, q, criterion, constraints, held)
+    return PointwiseResult(Candidates(np.array(q), np.array(tools, dtype=int)), k, total, passes, before - total)

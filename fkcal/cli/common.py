@@ -97,8 +97,8 @@ def bounded_int(high: int, what: str):
     return parse
 
 
-def seed(text: str) -> int:
-    """argparse type: a seed, an integer >= 0 (what ``numpy.random.default_rng`` takes)."""
+def nonnegative_int(text: str) -> int:
+    """argparse type: an integer >= 0."""
     try:
         value = int(text)
     except ValueError:
@@ -106,6 +106,11 @@ def seed(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
     return value
+
+
+def seed(text: str) -> int:
+    """argparse type: a seed, an integer >= 0 (what ``numpy.random.default_rng`` takes)."""
+    return nonnegative_int(text)
 
 
 def positive_float(text: str) -> float:

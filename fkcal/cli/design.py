@@ -18,6 +18,7 @@ from fkcal.cli.common import (
     ct_option,
     floats,
     model_inputs,
+    nonnegative_int,
     positive_int,
     seed,
     write_output_json,
@@ -62,6 +63,10 @@ def register(subparsers) -> None:
                         "of generated and moved poses, so the compliance can be designed for (with --base, --tip)")
     p.add_argument("--base", help="with --gravity: the model's base body (as for import-mjcf)")
     p.add_argument("--tip", help="with --gravity: the model's last chain body (as for import-mjcf)")
+    p.add_argument("--exchange-passes", type=nonnegative_int, default=0, metavar="K",
+                   help="point method: after the search, up to K passes re-optimizing every pose against the "
+                        "others (coordinate exchange; each pass costs about one search; stops when a pass moves "
+                        "no pose; default 0: the thesis' search, its seed re-optimized once)")
     p.add_argument("--seed", type=seed, default=0, help="random seed")
     p.add_argument("--out", required=True, help="poses.csv to write (q1..qh,tool)")
     p.add_argument("--json", help="design.json to write (- for stdout)")
@@ -140,16 +145,23 @@ def run(args: argparse.Namespace) -> int:
     pool_size = getattr(args, "pool_size", None)
     if pool_size is not None and pool_size < 1:
         raise DesignError(f"--pool-size: expected a positive integer, got {pool_size}")
-    from calib.design.api import MAX_POOL_SIZE
+    from calib.design.api import MAX_EXCHANGE_PASSES, MAX_POOL_SIZE
 
     if pool_size is not None and pool_size > MAX_POOL_SIZE:
         raise DesignError(f"--pool-size: {pool_size} candidates; expected at most {MAX_POOL_SIZE}")
+    passes = getattr(args, "exchange_passes", 0)
+    if passes > MAX_EXCHANGE_PASSES:
+        raise DesignError(f"--exchange-passes: {passes}; expected at most {MAX_EXCHANGE_PASSES} (passes stop by "
+                          "themselves once one moves no pose)")
     con = load_constraints(args.constraints, robot) if args.constraints else Constraints.for_robot(robot)
     if con.collision is not None:  # its scene and meshes are inputs too
         check_outputs({"--out": args.out, "--json": json_path}, [*inputs, *con.collision.files])
     pool = load_pool(args.pool, robot) if args.pool else None
     torques = _gravity_option(args, robot)
     method = args.method or ("pool" if pool is not None else "point")
+    if passes and method == "pool":
+        raise UsageError("--exchange-passes: applies to --method point only (the pool method always ends with its "
+                         "own Fedorov exchange)")
     held_prior = None
     if getattr(args, "held_prior", False):
         if not getattr(args, "prior", None):
@@ -180,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
         pool_size=pool_size,
         torques=torques,
         held_prior=held_prior,
+        exchange_passes=passes,
     )
     print(f"{robot.name}: {result.n} poses by {result.method} design from {result.n_candidates} candidates "
           f"(N_min {result.n_min}, {len(result.free)} free parameters)", file=out)
@@ -187,6 +200,9 @@ def run(args: argparse.Namespace) -> int:
           f"log det F {result.log_det:.6g}", file=out)
     print(f"Kiefer-Wolfowitz gap {result.kw_gap:.3g}; D-efficiency {result.d_efficiency:.4f}; "
           f"constraints met at {sum(result.constraints_satisfied)}/{result.n} poses", file=out)
+    if result.exchange_passes:
+        print(f"coordinate exchange: {result.exchange_passes} pass(es) over every pose lowered the criterion by "
+              f"{result.exchange_gain:.6g}", file=out)
     print("fixed: " + (", ".join(result.fixed) or "none"), file=out)
     if torques is not None:
         print(f"torques: gravity load of {torques.source} ({args.base} -> {args.tip})", file=out)
