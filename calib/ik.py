@@ -445,6 +445,7 @@ def solve_ik(
     max_nfev: int | None = None,
     T_base_target_frame: np.ndarray | None = None,
     method: str = "trf",
+    starts: np.ndarray | None = None,
 ) -> IKResult:
     """Joint values that bring a tool to a target pose on the calibrated model.
 
@@ -479,6 +480,8 @@ def solve_ik(
             the best LM end, when none meets the tolerances (a target no start reaches
             costs one trf run instead of one per start). All are deterministic; they may
             land on different points of a redundant solution set.
+        starts: Further starts, shape (K, h), tried after q0 (and q0 a turn inward)
+            and before random ones, within the ``n_starts`` budget; clipped into the limits.
 
     Returns:
         The first start that meets both tolerances, else the best one
@@ -500,6 +503,10 @@ def solve_ik(
         q0 = np.clip(_as_float_array(q0, (h,), "q0"), lo, hi)
     if isinstance(n_starts, (bool, np.bool_)) or not isinstance(n_starts, (int, np.integer)) or n_starts < 1:
         raise ParameterError(f"n_starts: expected a positive integer, got {n_starts!r}")
+    more = []
+    if starts is not None:
+        arr = _as_float_array(starts, (len(starts) if hasattr(starts, "__len__") else 0, h), "starts")
+        more = list(np.clip(arr, lo, hi))
     for name, val in (("position_tol", position_tol), ("angle_tol", angle_tol), ("angle_scale_m", angle_scale_m)):
         if not (np.isfinite(val) and val > 0):
             raise ParameterError(f"{name}: expected a positive number, got {val!r}")
@@ -553,8 +560,9 @@ def solve_ik(
         return ok
 
     # q0, then q0 with its joints at a limit a turn inward (the same pose: a correction past the
-    # limit is reachable there), then random starts.
+    # limit is reachable there), then the further starts, then random starts.
     given = [] if q0 is None else [q0] + ([] if (turned := _turned_inward(robot, q0, lo, hi)) is None else [turned])
+    given += more
     start = 0
     for start in range(n_starts):
         x0 = given[start] if start < len(given) else rng.uniform(lo, hi)
@@ -638,7 +646,10 @@ def _batch_newton(robot: Robot, beta_kin: np.ndarray, p: np.ndarray, z: np.ndarr
         res, Jac = np.concatenate(r, axis=1), np.concatenate(J, axis=1)  # (N, m), (N, m, h)
         A = np.swapaxes(Jac, 1, 2) @ Jac
         d = np.diagonal(A, axis1=1, axis2=2)
-        A = A + 1e-9 * np.maximum(d, 1e-12 * np.max(d, axis=1, keepdims=True))[:, :, None] * np.eye(h)
+        # Damping proportional to the identity: a redundant target (P on 4 joints) takes the
+        # minimum-norm step. Proportional to diag(J^T J) it made a joint with a short lever cheap
+        # to move (a SCARA's q4 by 0.085 rad where 0.019 rad reach the point: audit F).
+        A = A + 1e-9 * np.max(d, axis=1)[:, None, None] * np.eye(h)
         g = np.einsum("nmh,nm->nh", Jac, res)
         try:
             dq = np.linalg.solve(A, -g[:, :, None])[:, :, 0]
@@ -684,6 +695,40 @@ def _batch_targets(
     return p, z, R, tools.astype(int), taus, np.clip(q, lo, hi)
 
 
+SEED_SAMPLES = 2048
+"""Random joint vectors whose poses seed targets given without a start (:func:`_sampled_starts`)."""
+
+
+def _sampled_starts(robot: Robot, beta_kin: np.ndarray, p: np.ndarray, z: np.ndarray | None, R: np.ndarray | None,
+                    tool: np.ndarray, L: float, rng: np.random.Generator, k: int) -> np.ndarray:
+    """For every target, the k nearest of :data:`SEED_SAMPLES` random joint vectors, nearest
+    first, shape (N, k, h).
+
+    Nearest in the residual :func:`solve_ik` minimizes, ``|p - p_t|^2 + L^2 sum_c |R_c - R_t,c|^2``
+    over the columns the target gives (none, z, or all three), with the rigid model: a start
+    in the target's basin instead of a uniform draw (Cartesian targets with 8 uniform starts
+    missed one of ten full poses of a 6-joint arm that 32 reached).
+    """
+    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+    samples = rng.uniform(lo, hi, (SEED_SAMPLES, robot.n_joints))
+    best = np.zeros((p.shape[0], k), dtype=int)
+    for t in np.unique(tool):
+        rows = np.flatnonzero(tool == t)
+        poses = tool_poses(robot, beta_kin, samples, None, np.full(SEED_SAMPLES, t), joint_twists=False)
+        # Squared distances by expansion, |a - b|^2 = |a|^2 + |b|^2 - 2 a.b: (targets, samples) at once.
+        cols = [(p[rows], poses.p, 1.0)]
+        if z is not None:
+            cols.append((z[rows], poses.R[:, :, 2], L))
+        elif R is not None:
+            cols += [(R[rows][:, :, c], poses.R[:, :, c], L) for c in range(3)]
+        cost = sum(w**2 * (np.sum(a**2, axis=1)[:, None] + np.sum(b**2, axis=1)[None] - 2.0 * a @ b.T)
+                   for a, b, w in cols)
+        nearest = np.argpartition(cost, k - 1, axis=1)[:, :k]
+        best[rows] = np.take_along_axis(nearest, np.argsort(np.take_along_axis(cost, nearest, axis=1), axis=1,
+                                                            kind="stable"), axis=1)
+    return samples[best]
+
+
 def solve_ik_many(
     robot: Robot,
     beta_kin: np.ndarray,
@@ -702,6 +747,9 @@ def solve_ik_many(
     With a start ``q0`` for the targets (a compensation's nominal joints), one batched
     Gauss-Newton pass from the starts (:func:`_batch_newton`) comes first, and only the
     targets it does not reach go to :func:`solve_ik` in turn: 2,000 targets 4.4 -> 1.2 s.
+    Without ``q0`` (Cartesian targets), each target's first start is the nearest of
+    :data:`SEED_SAMPLES` random joint vectors (:func:`_sampled_starts`), and the same pass
+    runs from those.
 
     Args:
         robot, beta_kin: As for :func:`solve_ik`.
@@ -710,7 +758,7 @@ def solve_ik_many(
         targets_R: Target tool rotations, shape (N, 3, 3) or (3, 3) for all; or None.
         tool: One tool index / name for all targets, or indices of shape (N,).
         tau: Joint torques, shape (h,) for all targets or (N, h); or None.
-        q0: First start, shape (h,) for all targets or (N, h); or None.
+        q0: First start, shape (h,) for all targets or (N, h); or None: sampled starts.
         rng: Generator (or seed) for all random starts; None means seed 0.
         **options: Further keyword arguments of :func:`solve_ik`.
 
@@ -744,8 +792,17 @@ def solve_ik_many(
     rng = np.random.default_rng(0 if rng is None else rng)
     done: dict[int, IKResult] = {}
     batch = None
-    if q0 is not None and "T_base_target_frame" not in options:
-        batch = _batch_targets(robot, targets_p, targets_z, targets_R, tool, tau, q0, N)
+    if "T_base_target_frame" not in options:
+        batch = _batch_targets(robot, targets_p, targets_z, targets_R, tool, tau,
+                               np.zeros(h) if q0 is None else q0, N)
+    more: list[np.ndarray | None] = [None] * N  # further starts per target (Cartesian targets)
+    if batch is not None and q0 is None:  # Cartesian targets: each its nearest sampled starts
+        n_starts = options.get("n_starts", 8)
+        n_near = int(min(n_starts, SEED_SAMPLES)) if isinstance(n_starts, (int, np.integer)) and n_starts >= 1 else 1
+        starts = _sampled_starts(robot, _check_beta(robot, beta_kin), batch[0], batch[1], batch[2], batch[3],
+                                 float(options.get("angle_scale_m", 0.1)), rng, n_near)
+        batch = (*batch[:5], starts[:, 0])
+        q0s, more = list(starts[:, 0]), list(starts[:, 1:])
     if batch is not None:  # every start at once first; what that does not reach goes to solve_ik
         q, ok, pos, ang = _batch_newton(robot, _check_beta(robot, beta_kin), *batch, options)
         for k in np.flatnonzero(ok):
@@ -764,6 +821,7 @@ def solve_ik_many(
             tau=taus[k],
             q0=q0s[k],
             rng=rng,
+            starts=more[k],
             **options,
         )
         for k in range(N)

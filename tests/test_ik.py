@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -257,6 +258,65 @@ def test_solve_many_from_nearby_starts_in_one_batch(kinds, kind):
     assert np.abs(one.q - results[0].q).max() < (0.02 if kind == "P" else 1e-7)  # P on 6 joints: redundant
     with pytest.raises(DataError, match="target_z: expected a unit vector"):  # solve_ik's message, batch or not
         solve_ik_many(robot, beta, poses.p, 2 * poses.R[:, :, 2], tool=tools, q0=q0)
+
+
+def test_cartesian_targets_start_from_the_nearest_sampled_poses():
+    """Without q0 (Cartesian targets: a compensation of tool poses), each target starts from
+    the sampled joint vectors nearest it: AR-607's full-pose targets from random joint values
+    within the limits are all reached with the default 8 starts (uniform starts missed 4 of
+    100), checked by tool_poses."""
+    from calib.robot import load_robot
+
+    robot = load_robot(Path(__file__).resolve().parents[1] / "scenes/ar607/robot.toml")
+    beta = nominal_vector(robot)[ParameterLayout.for_robot(robot).kinematic]
+    rng = np.random.default_rng(5)
+    lim = robot.joint_limits
+    q = rng.uniform(lim[:, 0], lim[:, 1], (100, robot.n_joints))
+    tools = rng.integers(0, len(robot.tools), 100)
+    poses = tool_poses(robot, beta, q, None, tools)
+    results = solve_ik_many(robot, beta, poses.p, None, poses.R, tool=tools, rng=0)
+    for k, res in enumerate(results):
+        _assert_reaches(robot, beta, res, poses.p[k], poses.R[k], "T", int(tools[k]))
+    again = solve_ik_many(robot, beta, poses.p[:10], None, poses.R[:10], tool=tools[:10], rng=0)
+    assert all(np.array_equal(a.q, b.q) for a, b in zip(again, results[:10], strict=True))  # same seed, same q
+
+
+def test_further_starts_are_tried_and_checked(small):
+    robot, beta = small
+    q_true = np.array([0.3, -0.4, 0.05, 0.2])
+    p, _ = _fk(robot, beta, q_true, 0)
+    far = np.array(robot.joint_limits[:, 0])
+    res = solve_ik(robot, beta, p, q0=far, starts=np.array([q_true + 1e-4]), n_starts=2, rng=0)
+    assert res.success and res.starts_tried <= 2
+    with pytest.raises(DataError, match=r"^starts: expected shape \(1, 4\), got \(1, 3\)$"):
+        solve_ik(robot, beta, p, starts=np.zeros((1, 3)))
+
+
+def test_a_redundant_batch_solution_is_the_smallest_joint_change():
+    """P targets on 4 joints leave one joint direction free: the batched pass takes minimum-norm
+    steps (damping proportional to the identity, not to J^T J's diagonal, which made a joint
+    with a short lever cheap to move: a SCARA's q4 moved 0.085 rad and its tool yaw 4.6 deg
+    where 0.019 rad and 0.85 deg reach the point: audit F), checked against SLSQP's smallest
+    |dq| on the same FK."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(8)
+    robot = random_robot(rng, kinds="RRPR", n_tools=1)
+    beta = _beta_kin(robot, rng)
+    q0 = 0.5 * random_configs(robot, rng, 12)  # inside: a step to a limit leaves the row to solve_ik's trf
+    nominal = nominal_vector(robot)[ParameterLayout.for_robot(robot).kinematic]
+    p = tool_poses(robot, nominal, q0, None, np.zeros(12, int)).p  # the nominal's points, reached on beta
+    results = solve_ik_many(robot, beta, p, q0=q0, rng=0)
+    for k, res in enumerate(results):
+        assert res.success and res.starts_tried == 1
+
+        def miss(q, k=k):
+            return _fk(robot, beta, q, 0)[0] - p[k]
+
+        best = minimize(lambda q, k=k: np.sum((q - q0[k]) ** 2), q0[k], constraints=[{"type": "eq", "fun": miss}],
+                        method="SLSQP", options={"ftol": 1e-16, "maxiter": 200})
+        assert np.linalg.norm(miss(best.x)) < 1e-9
+        assert np.linalg.norm(res.q - q0[k]) <= np.linalg.norm(best.x - q0[k]) * (1 + 1e-3) + 1e-9
 
 
 @pytest.fixture
