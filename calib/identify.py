@@ -104,6 +104,9 @@ JACOBIANS = ("exact", "fd")
 MAX_BOOTSTRAP = 10_000
 LOCAL_MINIMUM_P = 1e-6
 """Upper-tail level of the chi-square test of the final cost S against N r - n dof."""
+EXACT_FIT_FACTOR = 1.0
+"""At 0 dof, the cost per equation S / (N r) above which the fit is called a local minimum: a
+regular estimate fits as many equations as free parameters exactly, so S is then rounding."""
 LOCAL_MINIMUM_FACTOR = 1e4
 """The variance factor s^2 = S / (N r - n) above which a rejected chi-square test is
 called a local minimum rather than model error.
@@ -774,6 +777,15 @@ def _local_minimum(
     if not solved.sol.converged:
         return False, p, ""
     if loss == "linear":
+        m = model.data.n_poses * model.robot.measurement.effective_dimension
+        if dof == 0 and math.isfinite(S) and S / m > EXACT_FIT_FACTOR:
+            # As many equations as free parameters: a regular estimate fits them exactly (the noise
+            # too), so a cost above the noise is a point the solver could not leave (audit H: 1.24 mm
+            # rms on a 0.02 mm tracker from a wrong nominal, "converged").
+            return True, p, (
+                f"0 degrees of freedom, where a regular estimate fits the data exactly, yet the residual is "
+                f"{math.sqrt(S / m):.3g} times the stated noise (cost {S:.3g} over {m} equations)"
+            )
         if dof > 0 and p < LOCAL_MINIMUM_P and S / dof > LOCAL_MINIMUM_FACTOR:
             return True, p, (
                 f"{CHI2_REASON}: variance factor {S / dof:.3g} > {LOCAL_MINIMUM_FACTOR:g} and chi-square p = {p:.2g} "
@@ -1158,9 +1170,16 @@ def calibrate(
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
-                    jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable, sums=sums)
+                    jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable, sums=sums,
+                    exact_fit=dof == 0)
     warnings += diag.warnings
     std_sandwich, std_bootstrap = diag.std_sandwich, diag.std_bootstrap
+    if dof == 0:
+        warnings.append(
+            f"0 degrees of freedom: {n_eq} equations for as many free parameters, so the data fit any such model "
+            "exactly and cannot test it: variance_factor and chi2_p are null, std is the CRB at the stated "
+            "sigma_p/sigma_z (not rescaled), std_sandwich is null. Measure more poses"
+        )
     if std_bootstrap is not None:
         std_bootstrap, barely = _bootstrap_of_the_barely_seen(std_bootstrap, unc.scaled_crb)
         if barely:
@@ -1191,10 +1210,14 @@ def calibrate(
         vf_median = robust_variance_factor(r_final, r_final.size // data.n_poses, r_eff)
         if vf_median <= LOCAL_MINIMUM_FACTOR:
             suspected, exempted = False, True
+            # "Fits the noise" was said of a median pose at 48 sigma (vf 2.73e3; audit H): say it only where so.
+            median = (f"the median pose fits the noise (its variance factor {vf_median:.3g})"
+                      if vf_median <= VARIANCE_FACTOR_WARNING else
+                      f"the median pose is {math.sqrt(vf_median):.3g} times the noise, so they pull the whole fit "
+                      f"(its variance factor {vf_median:.3g}, below the local-minimum limit {LOCAL_MINIMUM_FACTOR:g})")
             warnings.append(
-                f"{reason}, and {len(diag.outliers)} rows are flagged as outliers while the median pose fits the "
-                f"noise (its variance factor {vf_median:.3g}): their blunders dominate the cost. Check those rows, "
-                "or use --loss huber"
+                f"{reason}, and {len(diag.outliers)} rows are flagged as outliers while {median}: their blunders "
+                "dominate the cost. Check those rows, or use --loss huber"
             )
     low = dof > 0 and variance_factor < VARIANCE_FACTOR_LOW  # then the lower tail 1 - sf loses nothing
     p_low = 1.0 - chi2_sf(variance_factor * dof, dof) if low else 1.0

@@ -36,6 +36,7 @@ from calib.solvers import SolveResult, SolverOptions, solve
 LOSSES = ("linear", "huber", "cauchy", "soft_l1")
 THRESHOLD_QUANTILE = 0.99  # Huber/Cauchy/soft-l1 scale: this quantile of a clean pose's norm
 OUTLIER_K = 10.0  # flag t_i > median(t) + OUTLIER_K * MAD(t); docs/uncertainty-robust.md
+OUTLIER_FLOOR = 3.0  # and t_i above this (3 sigma per axis): exact data's MAD is rounding
 WEIGHT_TOL = 1e-6  # weights settled: max |w_new - w_old| below this
 MAX_REWEIGHTINGS = 100
 
@@ -386,11 +387,14 @@ def weighted_normal_matrix(J: np.ndarray, block: int, weights: np.ndarray | None
 
 
 def flag_outliers(t: np.ndarray, k: float = OUTLIER_K) -> np.ndarray:
-    """Poses whose standardized residual exceeds median + k MAD (MAD unscaled).
+    """Poses whose standardized residual exceeds median + k MAD (MAD unscaled) and
+    :data:`OUTLIER_FLOOR`.
 
     With k = 10 a clean pose is flagged with probability 3e-8 (P), 1e-8 (PZ, T) under
     the noise model; the threshold lies near a pose norm of 6 sigma (a blunder of 8 sigma is
-    flagged in 92 % of cases, of 10 sigma in 99.8 %: docs/uncertainty-robust.md).
+    flagged in 92 % of cases, of 10 sigma in 99.8 %: docs/uncertainty-robust.md). The floor
+    matters only where the MAD is tiny: on exact data, whose residuals are rounding, median
+    + 10 MAD flagged 126 of 900 rows of 1e-15 m.
 
     Args:
         t: Standardized residuals, shape (N,).
@@ -402,7 +406,7 @@ def flag_outliers(t: np.ndarray, k: float = OUTLIER_K) -> np.ndarray:
     t = np.asarray(t, dtype=float)
     med = float(np.median(t))
     mad = float(np.median(np.abs(t - med)))
-    return t > med + k * mad
+    return (t > med + k * mad) & (t > OUTLIER_FLOOR)
 
 
 NULL_EIGENVALUE = 1e-12  # eigenvalue of the unit-diagonal normal matrix treated as zero

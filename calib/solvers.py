@@ -427,7 +427,7 @@ def _solve_scipy(fun: ResidualFn, fun_jac: JacobianFn, x0: np.ndarray, options: 
         jac=jac,
         method=method,
         x_scale="jac",
-        ftol=options.eps_f,
+        ftol=max(options.eps_f, np.finfo(float).eps),  # below it (0 too) scipy's lm raised: an internal error
         xtol=max(options.eps_beta, np.finfo(float).eps),
         gtol=max(options.eps_g, np.finfo(float).eps),
         max_nfev=options.max_iterations,

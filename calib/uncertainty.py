@@ -379,6 +379,28 @@ def _rows_of(groups: np.ndarray) -> list[np.ndarray]:
     return np.split(order, np.cumsum(np.bincount(groups, minlength=int(groups.max()) + 1))[:-1])
 
 
+SANDWICH_MIN_CONFIGS = 3
+"""Configurations below which ``std_sandwich`` is null (its middle term then rests on one score)."""
+SANDWICH_FEW_CONFIGS = 15
+"""Configurations below which a warning calls ``std_sandwich`` rough (docs/uncertainty-robust.md)."""
+
+
+def undetermined(spec: Refit, data: Measurements, beta: np.ndarray) -> np.ndarray:
+    """Mask of the free parameters (``spec.free_idx`` order) that ``data`` cannot determine at
+    ``beta``: the covariance's rank test (:func:`calib.robust.r_factor_inverse`) on their
+    generic Jacobian, from its R factor.
+
+    A resample or a training fold with such a parameter that the whole data set determines
+    is re-solved from the estimate, and the solver does not move along the direction the
+    subset cannot see: the estimate fitted with every row then stays in it, and the rows
+    left out leak into their own prediction (a 2-fold CV of 12 AR-607 poses, 18 equations
+    per fold for 34 parameters, said 0.011 mm where unseen poses gave 0.114 mm: audit H).
+    """
+    _, J = CalibrationModel(spec.robot, data).jacobian(beta, spec.free_idx)
+    R = np.asarray(np.linalg.qr(J, mode="r")) if J.shape[0] > J.shape[1] else J
+    return r_factor_inverse(R, TOL_SINGULAR).null
+
+
 @dataclass(frozen=True)
 class Bootstrap:
     """Bootstrap over configurations.
@@ -387,18 +409,23 @@ class Bootstrap:
         std: Per free parameter, std of the K replicates (ddof = 1), shape (n,).
         replicates: Re-estimates of the free parameters, shape (K_ok, n).
         failed: Replicates whose re-solve failed (not in ``replicates``).
+        undetermined: Replicates that could not determine a parameter the data determine
+            (:func:`undetermined`; not re-solved, not in ``replicates``).
     """
 
     std: np.ndarray
     replicates: np.ndarray
     failed: int
+    undetermined: int = 0
 
 
 def bootstrap_std(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng: np.random.Generator) -> Bootstrap:
     """Std of the estimate by resampling whole configurations with replacement.
 
     Each replicate draws G configurations (G = number in the data) with replacement,
-    keeps all rows of each drawn configuration, and re-solves from the estimate.
+    keeps all rows of each drawn configuration, and re-solves from the estimate. A replicate
+    that cannot determine a parameter the data determine (:func:`undetermined`: few distinct
+    configurations drawn) is left out, and counted.
 
     Args:
         spec: Scheme and free set of the original solve.
@@ -414,17 +441,22 @@ def bootstrap_std(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng
         raise ParameterError(f"bootstrap: need at least 2 replicates, got {K}")
     rows = _rows_of(configurations(data.q))
     G = len(rows)
-    reps, failed = [], 0
+    seen = undetermined(spec, data, beta)
+    reps, failed, blind = [], 0, 0
     for _ in range(K):
         pick = rng.integers(0, G, G)
         idx = np.concatenate([rows[c] for c in pick])
+        sample = data.subset(idx)
+        if (undetermined(spec, sample, beta) & ~seen).any():
+            blind += 1
+            continue
         try:
-            reps.append(refit(spec, data.subset(idx), beta)[spec.free_idx])
+            reps.append(refit(spec, sample, beta)[spec.free_idx])
         except (CalibError, np.linalg.LinAlgError):
             failed += 1
     reps_arr = np.array(reps).reshape(len(reps), spec.free_idx.size)
     std = reps_arr.std(axis=0, ddof=1) if len(reps) >= 2 else np.full(spec.free_idx.size, np.nan)
-    return Bootstrap(std, reps_arr, failed)
+    return Bootstrap(std, reps_arr, failed, blind)
 
 
 def fold_labels(data: Measurements, K: int, rng: np.random.Generator) -> np.ndarray:
@@ -461,6 +493,8 @@ class CrossValidation:
         fold_position_rms_m: Per scored fold, the held-out position rms [m].
         failed: Folds whose training solve failed (their rows are not scored).
         excluded: Held-out rows not scored because they are flagged outliers.
+        undetermined: Folds whose training rows cannot determine a parameter the whole data
+            set determines (:func:`undetermined`): not solved, their rows not scored.
     """
 
     position_rms_m: float
@@ -469,6 +503,7 @@ class CrossValidation:
     fold_position_rms_m: tuple[float, ...]
     failed: int
     excluded: int = 0
+    undetermined: int = 0
 
     def to_json(self) -> dict:
         return {
@@ -478,6 +513,7 @@ class CrossValidation:
             "fold_position_rms_m": list(self.fold_position_rms_m),
             "failed_folds": self.failed,
             "excluded_outlier_rows": self.excluded,
+            "undetermined_folds": self.undetermined,
         }
 
 
@@ -495,7 +531,9 @@ def cross_validate(
     (re-solved from the full-data estimate with the same free set and loss): no
     registration to the held-out rows, so the number is the error a user sees at unseen
     poses. Rows in ``exclude`` (the flagged outliers) stay in the training folds but are
-    not scored: a blunder is an error of that measurement, not of the calibration.
+    not scored: a blunder is an error of that measurement, not of the calibration. A fold
+    whose training rows cannot determine a parameter the data determine (:func:`undetermined`)
+    is not scored either: its prediction would be the full estimate's along that direction.
 
     Args:
         spec: Scheme and free set of the original solve.
@@ -507,15 +545,20 @@ def cross_validate(
 
     Returns:
         The :class:`CrossValidation`, or None when no fold could be scored (every training
-        solve failed).
+        solve failed or was undetermined).
     """
     folds = fold_labels(data, K, rng)
     scored = np.ones(data.n_poses, bool) if exclude is None else ~np.asarray(exclude, bool)
-    pos, ang, per_fold, failed = [], [], [], 0
+    seen = undetermined(spec, data, beta)
+    pos, ang, per_fold, failed, blind = [], [], [], 0, 0
     for f in range(K):
         test = folds == f
+        train = data.subset(~test)
+        if (undetermined(spec, train, beta) & ~seen).any():
+            blind += 1
+            continue
         try:
-            beta_f = refit(spec, data.subset(~test), beta)
+            beta_f = refit(spec, train, beta)
         except (CalibError, np.linalg.LinAlgError):
             failed += 1
             continue
@@ -533,7 +576,7 @@ def cross_validate(
     e = np.concatenate(pos)
     direction = float(np.sqrt(np.mean(np.concatenate(ang) ** 2))) if ang else None
     return CrossValidation(float(np.sqrt(np.mean(e**2))), direction, K, tuple(per_fold), failed,
-                           int((~scored).sum()))
+                           int((~scored).sum()), blind)
 
 
 def json_std(std: dict[str, float] | None) -> dict[str, float | None] | None:
@@ -578,6 +621,7 @@ def diagnose(
     prediction: Prediction | None = None,
     unidentifiable: tuple[str, ...] = (),
     sums: JacobianSums | None = None,
+    exact_fit: bool = False,
 ) -> Diagnostics:
     """Everything of issue 13 items 4-5 after a solve, from the generic scheme's Jacobian.
 
@@ -602,6 +646,8 @@ def diagnose(
             put in the null space: their sandwich and bootstrap std are inf as well, even
             where this module's own null-space test would pass them.
         sums: ``jacobian_sums(J, r, weights, spec.loss, r_eff)`` if the caller has them.
+        exact_fit: The fit has 0 degrees of freedom (as many equations as free parameters):
+            every residual is rounding, so ``std_sandwich`` is null (the caller says why).
 
     Returns:
         The :class:`Diagnostics`.
@@ -650,6 +696,26 @@ def diagnose(
     )
     outliers = tuple(int(ln) for ln in lines[flagged])
     warnings = []
+    n_configs = int(groups.max()) + 1
+    if exact_fit:  # its residuals are rounding (std_sandwich 9e-17 m where std was 1.5e-5 m: audits F, H)
+        std_sandwich = dict.fromkeys(names, math.inf)
+    elif n_configs < SANDWICH_MIN_CONFIGS:
+        # The middle term sums one score per configuration, and the scores add up to J^T r = 0 at
+        # the optimum: one configuration gives 0 (std_sandwich 1.75e-7 m where std was 304 m), two
+        # give one score twice (audit H).
+        std_sandwich = dict.fromkeys(names, math.inf)
+        warnings.append(
+            f"std_sandwich is null: its middle term sums one score per configuration (distinct joint values), "
+            f"{n_configs} here, and they add up to zero at the optimum, so it rests on at most {n_configs - 1} "
+            f"independent one(s); it needs {SANDWICH_MIN_CONFIGS} or more configurations"
+        )
+    elif n_configs < SANDWICH_FEW_CONFIGS:
+        warnings.append(
+            f"std_sandwich rests on {n_configs} configurations (distinct joint values): each of its sigmas has a "
+            f"relative sampling error of about 1/sqrt(2 ({n_configs} - 1)) = {1 / math.sqrt(2 * (n_configs - 1)):.0%}"
+            f" or more, and under model error it runs low (0.8 of the true scatter at 15 configurations: "
+            "docs/uncertainty-robust.md); read it as a rough figure"
+        )
     repeated = repeated_rows(data)
     if repeated.size:
         shown = ", ".join(str(x) for x in lines[repeated][:20]) + (" ..." if repeated.size > 20 else "")
@@ -670,15 +736,35 @@ def diagnose(
     std_boot = None
     if bootstrap:
         b = bootstrap_std(spec, data, beta, bootstrap, np.random.default_rng(boot_seed))
-        std_boot = {n: math.inf if z else float(s) for n, s, z in zip(names, b.std, null, strict=True)}
+        if len(b.replicates) >= max(2, bootstrap / 2):
+            std_boot = {n: math.inf if z else float(s) for n, s, z in zip(names, b.std, null, strict=True)}
+        if b.undetermined:
+            warnings.append(
+                f"bootstrap: {b.undetermined} of {bootstrap} replicates could not determine every parameter the data "
+                f"determine (a resample of the {len(_rows_of(groups))} configurations repeats some and misses others) "
+                "and were left out"
+                + ("" if std_boot is not None else f"; with {len(b.replicates)} replicates left, std_bootstrap is null "
+                   "(re-solved from the estimate, an undetermined resample keeps it along what it cannot see, so their "
+                   "scatter understated the estimate's 3-6 times). Measure more configurations")
+            )
         if b.failed:
             warnings.append(f"bootstrap: {b.failed} of {bootstrap} replicates failed to converge and were dropped")
+        if std_boot is None and not b.undetermined:
+            warnings.append(f"bootstrap: only {len(b.replicates)} of {bootstrap} replicates converged: std_bootstrap "
+                            "is null")
     cvr = None
     if cv:
         cvr = cross_validate(spec, data, beta, cv, np.random.default_rng(cv_seed), exclude=flagged)
         if cvr is None:
-            warnings.append(f"cross-validation: the training solve of every one of the {cv} folds failed (too few "
-                            "configurations left out of each?): no cross-validated error (cross_validation null)")
-        elif cvr.failed:
-            warnings.append(f"cross-validation: {cvr.failed} of {cv} folds failed to converge and were not scored")
+            warnings.append(f"cross-validation: none of the {cv} folds' training sets could be solved, or each "
+                            "could not determine every parameter the data determine (too few configurations in "
+                            "each): no cross-validated error (cross_validation null)")
+        else:
+            if cvr.undetermined:
+                warnings.append(f"cross-validation: {cvr.undetermined} of {cv} folds' training sets cannot determine "
+                                "every parameter the data determine and were not scored (their prediction would be "
+                                "the full estimate's along what they cannot see): use fewer, larger folds")
+            if cvr.failed:
+                warnings.append(f"cross-validation: {cvr.failed} of {cv} folds failed to converge and were not "
+                                "scored")
     return Diagnostics(std_sandwich, std_boot, cvr, rows, outliers, tuple(warnings))

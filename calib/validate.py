@@ -27,7 +27,7 @@ from calib.kinematics import tool_poses
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel, Prediction
 from calib.parameters import CT_NAMES, ParameterLayout, ct_from_transform
-from calib.registration import register
+from calib.registration import Registration, register
 from calib.robot import Robot, Tool
 from calib.robust import OUTLIER_K, flag_outliers
 from calib.rotations import matrix_from_rotvec, rotation_angle
@@ -37,7 +37,7 @@ REFIT_CHOICES = ("ct", "ct+tools")
 # The residual rms after re-fitting p parameters to m equations is about sqrt((m - p) / m) of the
 # model's error; below this share validate warns that the re-fit absorbs a part of it.
 REFIT_SHARE_WARNING = 0.9
-OUTLIER_FLOOR = 3.0  # a flagged row's standardized residual is at least this (3 sigma per axis) too
+REGISTRATION_SIGMA_WARNING = 0.01  # rad: 1-sigma of the re-registration's weakest rotation above which it warns
 VALIDATION_FORMAT = "validation"  # JSON "format": "fkcal.validation/1"
 
 
@@ -62,7 +62,7 @@ class Validation:
             few equations left after the re-fit, outlier rows.
         outliers: File lines of the rows whose standardized residual is above median + 10 MAD
             (:func:`calib.robust.flag_outliers`, as calibrate's ``outliers``) and above
-            :data:`OUTLIER_FLOOR`.
+            :data:`calib.robust.OUTLIER_FLOOR`.
     """
 
     refit: str
@@ -111,8 +111,8 @@ class Validation:
         }
 
 
-def _predict(robot: Robot, beta_kin: np.ndarray, data: Measurements) -> tuple[Prediction, np.ndarray]:
-    """Closed-form registration and the prediction in {m}; also the whitened residual."""
+def _predict(robot: Robot, beta_kin: np.ndarray, data: Measurements) -> tuple[Prediction, np.ndarray, Registration]:
+    """Closed-form registration and the prediction in {m}; also the whitened residual and the registration."""
     m = robot.measurement
     cols = list(m.kind.axis_columns)
     poses = tool_poses(robot, beta_kin, data.q, data.tau, data.tool)
@@ -122,7 +122,7 @@ def _predict(robot: Robot, beta_kin: np.ndarray, data: Measurements) -> tuple[Pr
     pred = Prediction(poses.p @ R.T + t, u_b @ R.T, reg.T_cmm_base)
     r = np.concatenate([((data.p - pred.p) / m.sigma_p).ravel(),
                         ((data.directions - pred.directions) / m.sigma_z).ravel()])
-    return pred, r
+    return pred, r, reg
 
 
 def _tool_increment(kind: str) -> int:
@@ -282,7 +282,18 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct", *, check
                 "is not a measurement of the tool; use --refit ct, or measure with more joints moving"
             )
         tools = robot.tools
-    pred, _ = _predict(robot, beta_kin, data)
+    pred, _, reg = _predict(robot, beta_kin, data)
+    # The weakest rotation's 1-sigma is 1/sqrt(lambda_min(H)) (H: the whitened cost's Hessian in the
+    # rotation; Monte Carlo agrees to 3 %). One pose under three payloads gave nearly collinear points
+    # and a T_cmm_base 1 m and 130 deg off the truth, with only the re-fit-share warning (audit H).
+    weakest = 1.0 / math.sqrt(max(float(np.linalg.eigvalsh(reg.H)[0]), 1e-300))
+    if weakest > REGISTRATION_SIGMA_WARNING:
+        warnings.append(
+            f"{data.source}: the points leave the re-registered device transform nearly free (nearly collinear or "
+            f"clustered): its weakest rotation has a 1-sigma of "
+            f"{f'{math.degrees(weakest):.3g} deg' if weakest < math.pi else 'more than 180 deg'} at the stated noise, "
+            "so T_cmm_base is no measurement of the set-up and the re-fit absorbs much of the model's error; "
+            "measure poses spread in all three directions")
     errors = np.linalg.norm(data.p - pred.p, axis=1)
     result = Validation(refit, residual_metrics(pred, data), pred.T_cmm_base, tools, used, shifts, rotations, errors,
                         n_eq, n_fit, tuple(warnings), shift_std if refit == "ct+tools" else {})
@@ -298,8 +309,7 @@ def _with_outliers(result: Validation, robot: Robot, data: Measurements, pred: P
     s2 = (((data.p - pred.p) / m.sigma_p) ** 2).sum(axis=1)
     s2 += (((data.directions - pred.directions) / m.sigma_z) ** 2).sum(axis=(1, 2))
     t = np.sqrt(s2 / m.effective_dimension)
-    # A floor: exact data's residuals are rounding, whose median + 10 MAD flagged a quarter of the rows.
-    flagged = flag_outliers(t) & (t > OUTLIER_FLOOR)
+    flagged = flag_outliers(t)  # with its floor: exact data's rounding had a quarter of the rows flagged
     if not flagged.any():
         return result
     lines = data.rows if data.rows is not None else np.arange(2, data.n_poses + 2)

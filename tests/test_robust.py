@@ -200,6 +200,26 @@ def test_flag_rule_constant():
     assert np.flatnonzero(flag_outliers(t)).tolist() == [5, 17]
 
 
+def test_exact_data_have_no_outliers():
+    """Residuals of noise-free data are rounding: median + 10 MAD of them flagged 126 of 900
+    rows of calibrate's (audit H); the floor of 3 standardized units, as validate has."""
+    world = make_world(0, False)
+    data = world.measure(np.random.default_rng(2), 30, noise_scale=0.0)  # without the floor: 16 of 270 flagged
+    res = calibrate(world.robot, data, CalibrationOptions(fix=FIXED))
+    assert res.residuals["calibration"]["position_rms_m"] < 1e-12
+    assert res.outliers == () and not any("outlier" in w for w in res.warnings)
+
+
+def test_blunders_that_pull_the_whole_fit_are_not_said_to_leave_the_median_pose_at_the_noise():
+    """5 blunders of 50 mm among 540 rows: the median pose is 19 times the noise; the warning had
+    said it "fits the noise (its variance factor 2.73e+03)" (audit H)."""
+    world, _, dirty, _, _ = _blundered(5, 0.05)
+    res = calibrate(world.robot, dirty, CalibrationOptions(fix=FIXED))
+    (warned,) = [w for w in res.warnings if "rows are flagged as outliers while" in w]
+    assert "the median pose is 18.8 times the noise, so they pull the whole fit" in warned
+    assert "fits the noise" not in warned
+
+
 def test_result_json_keys():
     world, _, dirty, _, bad_lines = _blundered(5, 0.02)
     res = calibrate(world.robot, dirty, CalibrationOptions(fix=FIXED, loss="huber"))

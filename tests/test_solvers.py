@@ -184,6 +184,15 @@ def test_scipy_backend_converges_and_honours_the_iteration_limit():
     assert limited.iterations <= 3
 
 
+@pytest.mark.parametrize("eps_f", [0.0, 1e-17])
+def test_scipy_backend_takes_an_error_tolerance_below_machine_epsilon(eps_f):
+    """SolverOptions allows eps_f in [0, 1); scipy's lm raised ValueError below machine epsilon
+    (``--solver scipy --eps-f 1e-17``: an internal error): it runs at epsilon instead."""
+    res = solve(*_rosenbrock(), np.array([-1.2, 1.0]), SolverOptions(method="scipy", eps_f=eps_f))
+    assert res.converged, res.status
+    np.testing.assert_allclose(res.x, [1.0, 1.0], atol=1e-7)
+
+
 def test_status_values_are_the_json_contract():
     values = [s.value for s in Status]
     assert len(set(values)) == len(values)

@@ -8,6 +8,7 @@ makes the model error dominate the noise. Tolerances are derived in each docstri
 """
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -330,3 +331,59 @@ def test_the_r_factor_inverse_is_the_normal_matrix_s_where_both_see_full_rank(rn
     wide = r_factor_inverse(J[:4], TOL_SINGULAR)  # fewer rows than columns: 3 directions unseen
     assert wide.null.sum() >= 3
     np.testing.assert_allclose(J[:4] @ wide.inverse @ J[:4].T, np.eye(4), atol=1e-9)  # a pseudo-inverse
+
+
+def _six_joint_p(seed: int, n: int, scale: float = 1.0):
+    """A 6R P robot, one row per configuration: 27 free parameters (N_min 9), no torques."""
+    rng = np.random.default_rng(seed)
+    robot = random_robot(rng, kinds="RRRRRR", kind="P", n_tools=1)
+    truth = perturbed_truth(robot, rng, scale)
+    q = random_configs(robot, rng, n)
+    return robot, synthesize(robot, truth, q, None, np.zeros(n, int), rng, noise=True)
+
+
+def test_folds_and_resamples_that_cannot_determine_the_model_are_not_scored():
+    """10 poses, 30 equations for 27 parameters: a 2-fold training set has 15 and a resample
+    about 20 (repeats). Re-solved from the estimate they kept what they cannot see, so the CV
+    was the estimate fitted to the held-out rows (1e-15 m on exact-fit data, audit F) and the
+    bootstrap 3-6 times too small (audit H): now the folds are not scored and the bootstrap
+    is null, each with a warning; 60 poses are unaffected."""
+    robot, data = _six_joint_p(31, 60)
+    small = calibrate(robot, data.subset(np.arange(10)), CalibrationOptions(cv=2, bootstrap=20, seed=1))
+    assert small.cross_validation is None and small.std_bootstrap is None
+    assert any("none of the 2 folds" in w for w in small.warnings)
+    assert any("20 of 20 replicates could not determine" in w and "std_bootstrap is null" in w
+               for w in small.warnings)
+    large = calibrate(robot, data, CalibrationOptions(cv=3, bootstrap=10, seed=1))
+    assert large.cross_validation.undetermined == 0 and large.cross_validation.failed == 0
+    assert large.to_json()["cross_validation"]["undetermined_folds"] == 0
+    assert all(math.isfinite(v) for v in large.std_bootstrap.values())
+    assert not any("could not determine" in w for w in large.warnings)
+
+
+def test_an_exact_fit_has_no_sandwich_and_says_so():
+    """0 dof (9 poses, 27 equations, 27 parameters): the residuals are rounding, so std_sandwich
+    was 1e-16 m (audits F, H); now null with a warning. A cost above the noise there is a point
+    the solver could not leave: a nominal 300 times Table 6.1's errors off ended "converged" at
+    a cost of 1.9e3 over 27 equations; it is a suspected local minimum now."""
+    robot, data = _six_joint_p(31, 9)
+    res = calibrate(robot, data)
+    assert res.converged and res.to_json()["final_cost"] < 1e-12
+    assert all(v is None for v in res.to_json()["std_sandwich"].values())
+    assert any(w.startswith("0 degrees of freedom: 27 equations") for w in res.warnings)
+    robot, far = _six_joint_p(31, 9, scale=300)
+    res = calibrate(robot, far)
+    assert res.status.startswith("local minimum suspected") and not res.converged
+    assert "0 degrees of freedom, where a regular estimate fits the data exactly" in res.status
+
+
+def test_a_sandwich_of_one_or_two_configurations_is_null_and_of_few_rough():
+    """The scores of the configurations add up to zero at the optimum: one configuration's is
+    zero (std_sandwich 1.75e-7 m where std was 304 m, audit H), two are one score twice."""
+    world = make_world(0, False)
+    for G, null, rough in ((1, True, False), (2, True, False), (4, False, True), (20, False, False)):
+        res = calibrate(world.robot, world.measure(np.random.default_rng(3), G), CalibrationOptions(params="ct"))
+        assert all(math.isinf(v) for v in res.std_sandwich.values()) == null
+        assert all(math.isfinite(v) for v in res.std_sandwich.values()) == (not null)
+        assert any(w.startswith("std_sandwich is null") for w in res.warnings) == null
+        assert any(w.startswith(f"std_sandwich rests on {G} configurations") for w in res.warnings) == rough

@@ -335,6 +335,28 @@ def test_a_calibration_whose_every_cv_fold_fails_is_kept(tmp_path, capsys, monke
     capsys.readouterr()
     assert main([*args, "--cv", "2", "--out", str(tmp_path / "cv.json")]) == plain
     said = capsys.readouterr()
-    assert "every one of the 2 folds failed" in said.out + said.err
+    assert "none of the 2 folds' training sets could be solved" in said.out + said.err
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("plain.json", "cv.json"))
     assert b["cross_validation"] is None and a["params"] == b["params"] and a["std"] == b["std"]
+
+
+def test_points_that_leave_the_registration_free_are_said_to(setup):
+    """One pose under three payloads: three nearly collinear points, whose re-registration
+    turns freely about their line (audit H: T_cmm_base 1 m and 130 deg off, only the re-fit
+    share said). The warning gives the weakest rotation's 1-sigma, 1/sqrt(lambda_min H); the
+    data set of many poses has none."""
+    from calib.robot import load_robot
+    from calib.validate import validate_model
+
+    d, robot, beta_kin, data = setup
+    if data.directions.shape[1]:
+        pytest.skip("tool axes fix the rotation about the points' line")
+    model = load_robot(d / "calibrated.toml")
+    k = np.zeros(3, dtype=int)
+    tau = data.tau[[0, 0, 0]] * np.array([0.0, 1.0, 2.0])[:, None]
+    one = replace(data.subset(k), tau=tau, rows=None)
+    poses = tool_poses(robot, beta_kin, one.q, one.tau, one.tool)
+    one = replace(one, p=poses.p @ MOVED[:3, :3].T + MOVED[:3, 3])
+    warned = [w for w in validate_model(model, one).warnings if "leave the re-registered device transform" in w]
+    assert len(warned) == 1 and "weakest rotation has a 1-sigma of" in warned[0]
+    assert not any("leave the re-registered" in w for w in validate_model(model, data).warnings)
