@@ -247,6 +247,24 @@ def test_a_sweep_refused_for_too_few_points_binds_nothing_and_n_is_ascending(tmp
     assert json.loads((out / "sweep.json").read_text())["settings"]["n_max"] == 6
 
 
+def test_a_sweep_refused_for_too_few_points_binds_nothing_whichever_task_finishes_first(tmp_path, monkeypatch):
+    """With two workers the random task finished before the design's, its row bound the folder to
+    n_max 3, and the corrected --n 6 was refused ("designs first" orders the submission only:
+    audit G). The tasks are run here in the order a pool may finish them, random first."""
+    def random_first(options, tasks):
+        for t in sorted(tasks, key=lambda t: t[1] != "random"):
+            yield sweep.run_task(options, *t)
+
+    monkeypatch.setattr(sweep, "_execute", random_first)
+    out = tmp_path / "s"
+    with pytest.raises(sweep.SweepError, match="max\\(N\\) = 3 is too few for the d-optimal design"):
+        run_sweep(SweepOptions(designs=("random", "d-optimal"), ns=(3,), seeds=1, n_validation=10, workers=2), out)
+    assert not (out / "sweep.json").exists() and not (out / "results.csv").exists()
+    monkeypatch.setattr(sweep, "_execute", lambda options, tasks: iter([]))  # the corrected run is accepted
+    run_sweep(SweepOptions(designs=("random", "d-optimal"), ns=(6,), seeds=1, n_validation=10, workers=2), out)
+    assert json.loads((out / "sweep.json").read_text())["settings"]["n_max"] == 6
+
+
 def test_a_worker_dying_in_a_first_run_keeps_the_finished_rows(tmp_path, monkeypatch):
     """A first run whose worker died (the OOM killer) printed "the finished rows are kept: rerun the
     same command to resume" and deleted results.csv and sweep.json (the rollback for bad input took

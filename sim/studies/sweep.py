@@ -54,6 +54,10 @@ class SweepError(CalibError):
     """Sweep options or an output folder that cannot be used."""
 
 
+class SweepInputError(SweepError):
+    """Bad input a task finds (max(N) below a design's N_min): the run's rows are undone."""
+
+
 @dataclass(frozen=True)
 class SweepOptions:
     """What a sweep runs (everything but ``designs``, ``ns``, ``seeds`` and ``workers`` is
@@ -210,7 +214,7 @@ def _sequence(options: SweepOptions, seed: int, design: str, cell, robot, prior_
                              criterion=CRITERION[design], constraints=constraints, prior=prior, fix=fix,
                              seed=seed, held_prior=held)
     except SingularDesignError as err:
-        raise SweepError(f"--n: max(N) = {n_max} is too few for the {design} design: {err}") from None
+        raise SweepInputError(f"--n: max(N) = {n_max} is too few for the {design} design: {err}") from None
     return cell.measure_poses(design, result.poses.q, result.poses.tool)
 
 
@@ -417,6 +421,17 @@ def _run_locked(options: SweepOptions, out: Path, progress: Callable[[int, int],
                 appended = True
                 if progress:
                     progress(k + 1, len(tasks))
+        except SweepInputError:
+            # Bad input a task found (max(N) below a design's N_min): the run is undone whatever finished
+            # first. "Designs first" orders the submission only; with two workers the random task's row came
+            # first, bound the folder to the failed settings, and the corrected rerun was refused (audit G).
+            if not bound:
+                settings_path.unlink(missing_ok=True)
+            if before is None:
+                results.unlink(missing_ok=True)
+            else:
+                atomic_write_bytes(results, before)
+            raise
         except SweepError:
             # Failed before its first row (bad input): the folder is left as it was, not bound to the settings
             # that failed. After it (a worker died), the rows are kept, as the error says (they were deleted).
