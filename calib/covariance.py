@@ -232,7 +232,11 @@ def gimbal_lock(unc: Uncertainty, names: tuple[str, ...], values: np.ndarray, eu
                      f"({lock}), where ct_r1 and ct_r3 turn about one axis: only their combination is determined, so "
                      f"each has std = inf; {advice}")
     sigma = unc.std["ct_r2"]
-    if not (math.isfinite(sigma) and distance < GIMBAL_SIGMAS * sigma) or unc.std["ct_r1"] == math.inf:
+    # Where GIMBAL_SIGMAS sigma reach 1 every r2 is "near the lock": the data do not fix the rotation at
+    # all (three nearly collinear points gave ct_r2 = -0.255 +- 90 rad, called a lock 1.3 rad from it:
+    # audit H); the ill-conditioning warning names that.
+    if (not (math.isfinite(sigma) and distance < GIMBAL_SIGMAS * sigma < 1.0)
+            or unc.std["ct_r1"] == math.inf):
         return unc, ""
     cov = unc.covariance.copy()
     for i in (i1, i3):

@@ -54,3 +54,22 @@ def test_a_zyz_ct_well_away_from_the_lock_keeps_its_sigmas():
     res = _level(np.random.default_rng(5), "ZYZ", 0.3, True)
     assert all(math.isfinite(res.std[n]) for n in ("ct_r1", "ct_r2", "ct_r3"))
     assert not any(w.startswith("gimbal lock") for w in res.warnings)
+
+
+def test_a_rotation_the_data_do_not_fix_is_no_gimbal_lock():
+    """Three nearly collinear points (one pose, three payloads; --params ct): ct_r2 = -0.255 rad
+    had a sigma of 90 rad, so it lay "0.011 sigma from its lock" 1.3 rad away and the warning
+    blamed a gimbal lock (audit H). Where GIMBAL_SIGMAS sigma reach 1 the angle is simply not
+    determined: the ill-conditioning warning says so."""
+    from calib.identify import CalibrationOptions
+
+    rng = np.random.default_rng(3)
+    robot = random_robot(rng, n_tools=1, euler="ZYX")
+    truth = perturbed_truth(robot, rng)
+    q = np.repeat(random_configs(robot, rng, 1), 3, axis=0)
+    tau = np.outer([0.0, 1.0, 2.0], rng.uniform(-40, 40, robot.n_joints))
+    data = synthesize(robot, truth, q, tau, np.zeros(3, int), rng, noise=True)
+    res = calibrate(robot, data, CalibrationOptions(params="ct"))
+    assert GIMBAL_SIGMAS * res.std["ct_r2"] >= 1.0  # the rotation is not fixed at all
+    assert not any(w.startswith("gimbal lock") for w in res.warnings)
+    assert any(w.startswith("ill-conditioned") for w in res.warnings)
