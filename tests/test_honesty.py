@@ -365,3 +365,21 @@ def test_a_robust_fit_with_many_one_sided_outliers_is_no_local_minimum(bench):
     for scheme in ("nested", "generic"):
         res = calibrate(robot, replace(data, p=p), CalibrationOptions(scheme=scheme, fix=BENCH_FIXED, loss="huber"))
         assert res.converged and res.code is not Status.LOCAL_MINIMUM_SUSPECTED, (scheme, res.status)
+
+
+def test_tool_axes_reported_the_other_way_are_named():
+    """A device reporting the tool axis negated cannot be absorbed by the CT (no rotation negates
+    every axis): IRISS's data so ended "converged" at variance factor 508, the warnings blaming the
+    nominal and the sigmas (audit H). The registration at nominal of both readings tells them
+    apart; the right reading has no such warning."""
+    rng = np.random.default_rng(12)
+    robot = random_robot(rng, kinds="RRRRR", kind="PZ", n_tools=2)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 60)
+    data = synthesize(robot, truth, q, rng.uniform(-30, 30, q.shape), rng.integers(0, 2, 60), rng, noise=True)
+    flipped = dataclasses.replace(data, directions=-data.directions)
+    res = calibrate(robot, flipped)
+    assert res.variance_factor > 100  # what the CT cannot absorb
+    (said,) = [w for w in res.warnings if "better negated" in w]
+    assert "Negate the zx, zy, zz columns" in said
+    assert not any("better negated" in w for w in calibrate(robot, data).warnings)
