@@ -265,6 +265,17 @@ def test_a_sweep_refused_for_too_few_points_binds_nothing_whichever_task_finishe
     assert json.loads((out / "sweep.json").read_text())["settings"]["n_max"] == 6
 
 
+def test_an_in_process_sweep_refused_says_one_line(tmp_path, capsys):
+    """--workers 1: the task's world printed its phase lines ("registration: 8/8 poses", ...) before
+    the one-line error (audit G); a sweep's workers were already quiet."""
+    from fkcal.cli import main
+
+    assert main(["sweep", "iriss", "--out", str(tmp_path / "s"), "--n", "3", "--seeds", "1", "--workers", "1",
+                 "--n-validation", "10"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "max(N) = 3 is too few" in err[0]
+
+
 def test_a_worker_dying_in_a_first_run_keeps_the_finished_rows(tmp_path, monkeypatch):
     """A first run whose worker died (the OOM killer) printed "the finished rows are kept: rerun the
     same command to resume" and deleted results.csv and sweep.json (the rollback for bad input took

@@ -6,7 +6,8 @@ each bar writes plain lines to stderr instead: one per step for coarse steps
 (``every_s=0``), and for fine ones (poses) one when ``every_s`` seconds have passed
 since the last line, and always one when the bar completes, each with the elapsed time.
 In a worker process (a sweep's process pool) nothing is written: the sweep reports its
-tasks itself, and hundreds of workers' phase lines would bury that.
+tasks itself, and hundreds of workers' phase lines would bury that. Nor inside
+:func:`silenced` (a sweep's tasks run in its own process).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from __future__ import annotations
 import multiprocessing
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from tqdm import tqdm
 
@@ -37,7 +40,7 @@ class LineProgress:
         self._done = False
 
     def _write(self, what: str | None) -> None:
-        if multiprocessing.parent_process() is not None:
+        if multiprocessing.parent_process() is not None or _silenced:
             return
         elapsed = time.perf_counter() - self.start
         detail = f": {what}" if what else ""
@@ -87,10 +90,25 @@ class _Bar:
         self.close()
 
 
+_silenced = 0  # depth of silenced() blocks
+
+
+@contextmanager
+def silenced() -> Iterator[None]:
+    """Bars opened inside write nothing, as in a sweep's workers: its in-process tasks printed
+    their worlds' phase lines, three of them before a one-line error (audit G)."""
+    global _silenced
+    _silenced += 1
+    try:
+        yield
+    finally:
+        _silenced -= 1
+
+
 def progress(total: int, desc: str, unit: str = "pose", every_s: float = 10.0, file=None):
     """A progress bar on a terminal, :class:`LineProgress` otherwise (see the module)."""
     stream = file or sys.stderr
     isatty = getattr(stream, "isatty", None)
-    if isatty is not None and isatty():
+    if isatty is not None and isatty() and not _silenced:
         return _Bar(tqdm(total=total, desc=desc, unit=unit, leave=False, file=stream))
     return LineProgress(total, desc, unit, every_s, file)

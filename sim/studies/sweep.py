@@ -517,8 +517,12 @@ def _execute(options: SweepOptions, tasks: list[tuple]) -> Iterable[list[dict]]:
                 yield job.result()
         return
     if options.workers == 1 or len(tasks) == 1:
+        from sim.studies.progress import silenced
+
         for t in tasks:
-            yield run_task(options, *t)
+            with silenced():  # as in a worker: the sweep reports its tasks itself
+                rows = run_task(options, *t)
+            yield rows
         return
     import concurrent.futures
     import multiprocessing
