@@ -697,6 +697,8 @@ def _batch_targets(
 
 SEED_SAMPLES = 2048
 """Random joint vectors whose poses seed targets given without a start (:func:`_sampled_starts`)."""
+SEED_CHUNK = 4096
+"""Targets whose distances to the samples are computed at once (4096 x 2048 doubles: 67 MB)."""
 
 
 def _sampled_starts(robot: Robot, beta_kin: np.ndarray, p: np.ndarray, z: np.ndarray | None, R: np.ndarray | None,
@@ -713,19 +715,20 @@ def _sampled_starts(robot: Robot, beta_kin: np.ndarray, p: np.ndarray, z: np.nda
     samples = rng.uniform(lo, hi, (SEED_SAMPLES, robot.n_joints))
     best = np.zeros((p.shape[0], k), dtype=int)
     for t in np.unique(tool):
-        rows = np.flatnonzero(tool == t)
         poses = tool_poses(robot, beta_kin, samples, None, np.full(SEED_SAMPLES, t), joint_twists=False)
-        # Squared distances by expansion, |a - b|^2 = |a|^2 + |b|^2 - 2 a.b: (targets, samples) at once.
-        cols = [(p[rows], poses.p, 1.0)]
-        if z is not None:
-            cols.append((z[rows], poses.R[:, :, 2], L))
-        elif R is not None:
-            cols += [(R[rows][:, :, c], poses.R[:, :, c], L) for c in range(3)]
-        cost = sum(w**2 * (np.sum(a**2, axis=1)[:, None] + np.sum(b**2, axis=1)[None] - 2.0 * a @ b.T)
-                   for a, b, w in cols)
-        nearest = np.argpartition(cost, k - 1, axis=1)[:, :k]
-        best[rows] = np.take_along_axis(nearest, np.argsort(np.take_along_axis(cost, nearest, axis=1), axis=1,
-                                                            kind="stable"), axis=1)
+        of_tool = np.flatnonzero(tool == t)
+        for rows in np.array_split(of_tool, -(-of_tool.size // SEED_CHUNK)):  # (chunk, samples) costs at a time
+            # Squared distances by expansion, |a - b|^2 = |a|^2 + |b|^2 - 2 a.b.
+            cols = [(p[rows], poses.p, 1.0)]
+            if z is not None:
+                cols.append((z[rows], poses.R[:, :, 2], L))
+            elif R is not None:
+                cols += [(R[rows][:, :, c], poses.R[:, :, c], L) for c in range(3)]
+            cost = sum(w**2 * (np.sum(a**2, axis=1)[:, None] + np.sum(b**2, axis=1)[None] - 2.0 * a @ b.T)
+                       for a, b, w in cols)
+            nearest = np.argpartition(cost, k - 1, axis=1)[:, :k]
+            order = np.argsort(np.take_along_axis(cost, nearest, axis=1), axis=1, kind="stable")
+            best[rows] = np.take_along_axis(nearest, order, axis=1)
     return samples[best]
 
 

@@ -281,6 +281,23 @@ def test_cartesian_targets_start_from_the_nearest_sampled_poses():
     assert all(np.array_equal(a.q, b.q) for a, b in zip(again, results[:10], strict=True))  # same seed, same q
 
 
+def test_sampled_starts_do_not_depend_on_the_chunking(monkeypatch):
+    """The target-by-sample distances are computed a chunk of targets at a time (200,000 targets
+    at once would be 3.3 GB): chunks of 3 give the starts of one chunk."""
+    import calib.ik as ik
+
+    rng = np.random.default_rng(2)
+    robot = random_robot(rng, kinds="RRRRRR", n_tools=2)
+    beta = _beta_kin(robot, rng)
+    q = random_configs(robot, rng, 10)
+    tools = rng.integers(0, 2, 10)
+    poses = tool_poses(robot, beta, q, None, tools)
+    one = ik._sampled_starts(robot, beta, poses.p, poses.R[:, :, 2], None, tools, 0.1, np.random.default_rng(0), 4)
+    monkeypatch.setattr(ik, "SEED_CHUNK", 3)
+    chunked = ik._sampled_starts(robot, beta, poses.p, poses.R[:, :, 2], None, tools, 0.1, np.random.default_rng(0), 4)
+    assert one.shape == (10, 4, 6) and np.array_equal(one, chunked)
+
+
 def test_further_starts_are_tried_and_checked(small):
     robot, beta = small
     q_true = np.array([0.3, -0.4, 0.05, 0.2])
