@@ -1060,7 +1060,14 @@ def calibrate(
     needed = options.fix == "auto" or data.n_poses * r_eff < len(pre_free)
     structural = structural_suggested_fixed(model, pre_free) if pre_free and needed else ()
     _check_equations(data, r_eff, len(pre_free) - len(structural), len(structural))
-    nominal = initial_parameters(model, nominal_poses)
+    try:
+        nominal = initial_parameters(model, nominal_poses)
+    except RegistrationError:
+        if options.prior is None:
+            raise
+        # A calibration from a prior starts at the prior, not at this registration: two points of a
+        # partial calibration (CT held at the prior's) were refused as collinear (audit L).
+        nominal = np.concatenate([layout.nominal_kinematic(robot), options.prior.beta[layout.ct]])
     beta0 = nominal.copy() if options.prior is None else options.prior.beta.copy()
     fixed, report = select_fixed(model, beta0, options)
     if options.fix == "auto" and options.free is None:
@@ -1205,7 +1212,8 @@ def calibrate(
     code, status = sol.code, sol.status
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
                     jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable, sums=sums,
-                    exact_fit=dof == 0)
+                    exact_fit=dof == 0,
+                    barely=tuple(n for n, v in unc.scaled_crb.items() if v > SCALED_CRB_WARNING))
     warnings += diag.warnings
     std_sandwich, std_bootstrap = diag.std_sandwich, diag.std_bootstrap
     if dof == 0:

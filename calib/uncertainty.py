@@ -401,6 +401,15 @@ def undetermined(spec: Refit, data: Measurements, beta: np.ndarray) -> np.ndarra
     return r_factor_inverse(R, TOL_SINGULAR).null
 
 
+def _lost_anyway(spec: Refit, data: Measurements, beta: np.ndarray, barely: np.ndarray | None) -> np.ndarray:
+    """What a subset may lose and still be solved: the parameters the whole data set cannot
+    determine, and those it sees only barely. With --fix none the parallel axes' d2, d3 (scaled
+    CRB 1e16, relative singular value 1.8e-9) fell under the rank test in 2 of 3 folds whose
+    held-out errors equalled, to 7 digits, those of the folds --fix auto keeps (audit L)."""
+    lost = undetermined(spec, data, beta)
+    return lost if barely is None else lost | np.asarray(barely, bool)
+
+
 @dataclass(frozen=True)
 class Bootstrap:
     """Bootstrap over configurations.
@@ -419,7 +428,8 @@ class Bootstrap:
     undetermined: int = 0
 
 
-def bootstrap_std(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng: np.random.Generator) -> Bootstrap:
+def bootstrap_std(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng: np.random.Generator,
+                  barely: np.ndarray | None = None) -> Bootstrap:
     """Std of the estimate by resampling whole configurations with replacement.
 
     Each replicate draws G configurations (G = number in the data) with replacement,
@@ -433,6 +443,8 @@ def bootstrap_std(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng
         beta: The estimate (full vector), shape (n_all,).
         K: Number of replicates (>= 2).
         rng: Seeded generator.
+        barely: Mask of the free parameters the data see only barely (their std_bootstrap is
+            null anyway), shape (n,): a replicate that loses only them is kept.
 
     Returns:
         The :class:`Bootstrap`.
@@ -441,7 +453,7 @@ def bootstrap_std(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng
         raise ParameterError(f"bootstrap: need at least 2 replicates, got {K}")
     rows = _rows_of(configurations(data.q))
     G = len(rows)
-    seen = undetermined(spec, data, beta)
+    seen = _lost_anyway(spec, data, beta, barely)
     reps, failed, blind = [], 0, 0
     for _ in range(K):
         pick = rng.integers(0, G, G)
@@ -524,6 +536,7 @@ def cross_validate(
     K: int,
     rng: np.random.Generator,
     exclude: np.ndarray | None = None,
+    barely: np.ndarray | None = None,
 ) -> CrossValidation | None:
     """K-fold cross-validation over configurations.
 
@@ -542,6 +555,7 @@ def cross_validate(
         K: Number of folds.
         rng: Seeded generator (fold assignment).
         exclude: Boolean mask of rows not to score, shape (N,), or None.
+        barely: As for :func:`bootstrap_std`: a fold that loses only these is scored.
 
     Returns:
         The :class:`CrossValidation`, or None when no fold could be scored (every training
@@ -549,7 +563,7 @@ def cross_validate(
     """
     folds = fold_labels(data, K, rng)
     scored = np.ones(data.n_poses, bool) if exclude is None else ~np.asarray(exclude, bool)
-    seen = undetermined(spec, data, beta)
+    seen = _lost_anyway(spec, data, beta, barely)
     pos, ang, per_fold, failed, blind = [], [], [], 0, 0
     for f in range(K):
         test = folds == f
@@ -622,6 +636,7 @@ def diagnose(
     unidentifiable: tuple[str, ...] = (),
     sums: JacobianSums | None = None,
     exact_fit: bool = False,
+    barely: tuple[str, ...] = (),
 ) -> Diagnostics:
     """Everything of issue 13 items 4-5 after a solve, from the generic scheme's Jacobian.
 
@@ -648,6 +663,8 @@ def diagnose(
         sums: ``jacobian_sums(J, r, weights, spec.loss, r_eff)`` if the caller has them.
         exact_fit: The fit has 0 degrees of freedom (as many equations as free parameters):
             every residual is rounding, so ``std_sandwich`` is null (the caller says why).
+        barely: Names the data see only barely (scaled CRB above the warning level): a fold or
+            replicate that loses only them is still solved (:func:`bootstrap_std`).
 
     Returns:
         The :class:`Diagnostics`.
@@ -733,9 +750,10 @@ def diagnose(
                "has down-weighted them)")
         )
     boot_seed, cv_seed = np.random.SeedSequence(seed).spawn(2) if bootstrap or cv else (None, None)
+    weak = np.isin(np.asarray(names), list(barely))
     std_boot = None
     if bootstrap:
-        b = bootstrap_std(spec, data, beta, bootstrap, np.random.default_rng(boot_seed))
+        b = bootstrap_std(spec, data, beta, bootstrap, np.random.default_rng(boot_seed), weak)
         if len(b.replicates) >= max(2, bootstrap / 2):
             std_boot = {n: math.inf if z else float(s) for n, s, z in zip(names, b.std, null, strict=True)}
         if b.undetermined:
@@ -749,12 +767,19 @@ def diagnose(
             )
         if b.failed:
             warnings.append(f"bootstrap: {b.failed} of {bootstrap} replicates failed to converge and were dropped")
+        if std_boot is not None and n_configs < SANDWICH_FEW_CONFIGS:
+            warnings.append(
+                f"std_bootstrap rests on {n_configs} configurations (distinct joint values): a resample holds about "
+                f"{1 - (1 - 1 / n_configs) ** n_configs:.0%} of them, and the few nearly degenerate ones dominate "
+                "its scatter (at 10 configurations it ran 12-80 times the true scatter; 1.5 at 15: "
+                "docs/uncertainty-robust.md); read it as a rough, high figure"
+            )
         if std_boot is None and not b.undetermined:
             warnings.append(f"bootstrap: only {len(b.replicates)} of {bootstrap} replicates converged: std_bootstrap "
                             "is null")
     cvr = None
     if cv:
-        cvr = cross_validate(spec, data, beta, cv, np.random.default_rng(cv_seed), exclude=flagged)
+        cvr = cross_validate(spec, data, beta, cv, np.random.default_rng(cv_seed), exclude=flagged, barely=weak)
         if cvr is None:
             warnings.append(f"cross-validation: none of the {cv} folds' training sets could be solved, or each "
                             "could not determine every parameter the data determine (too few configurations in "

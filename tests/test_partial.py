@@ -260,3 +260,15 @@ def test_a_fix_list_held_at_a_prior_without_covariance_is_said():
     bare = Prior(full.beta, full.free, np.zeros((len(full.free),) * 2), full.T_cmm_base, "bare", has_covariance=False)
     res = calibrate(robot, after, CalibrationOptions(prior=bare, fix=("d2", "a2", "theta2")))
     assert any("has no covariance" in w for w in res.warnings), res.warnings
+
+
+def test_a_partial_calibration_needs_no_registration_at_nominal():
+    """CT held at the prior's value: one PZ pose (5 equations for the 5 freed parameters) was
+    refused as "registration impossible" by a registration at nominal the calibration does not
+    use (audit L); it is an exact fit now, said to be one."""
+    robot, layout, full_data, after, truth = _experiment(3)
+    prior = _prior(calibrate(robot, full_data, CalibrationOptions()), layout)
+    part = calibrate(robot, after.subset(np.array([0])),
+                     CalibrationOptions(scheme="generic", fix="none", prior=prior, free=FREE))
+    assert part.converged and part.to_json()["final_cost"] < 1e-12
+    assert any(w.startswith("0 degrees of freedom: 5 equations") for w in part.warnings)

@@ -387,3 +387,18 @@ def test_a_sandwich_of_one_or_two_configurations_is_null_and_of_few_rough():
         assert all(math.isfinite(v) for v in res.std_sandwich.values()) == (not null)
         assert any(w.startswith("std_sandwich is null") for w in res.warnings) == null
         assert any(w.startswith(f"std_sandwich rests on {G} configurations") for w in res.warnings) == rough
+
+
+def test_a_subset_that_loses_only_what_the_data_barely_see_is_still_solved():
+    """--fix none on the AR-607-like bench, 10 configurations: the parallel axes' d2, d3 (scaled
+    CRB ~1e16) fell under the rank test in most folds and replicates, so the CV rested on one fold
+    and std_bootstrap was null, though those folds' held-out errors equal --fix auto's (audit L)."""
+    world = make_world(0, False)
+    data = world.measure(np.random.default_rng(4), 10)
+    res = calibrate(world.robot, data, CalibrationOptions(fix="none", cv=3, bootstrap=20, seed=0))
+    assert res.cross_validation.undetermined == 0 and len(res.cross_validation.fold_position_rms_m) == 3
+    assert res.std_bootstrap is not None and not any("could not determine" in w for w in res.warnings)
+    assert any(w.startswith("std_bootstrap rests on 10 configurations") for w in res.warnings)
+    auto = calibrate(world.robot, data, CalibrationOptions(fix=FIXED, cv=3, bootstrap=20, seed=0))
+    np.testing.assert_allclose(res.cross_validation.fold_position_rms_m, auto.cross_validation.fold_position_rms_m,
+                               rtol=1e-4)
