@@ -128,3 +128,32 @@ def test_an_output_inside_the_scenes_folder_is_refused(tmp_path, capsys):
     from sim.studies.output import check_folder_path
 
     assert check_folder_path(root / "runs" / "sim1") == root / "runs" / "sim1"
+
+
+def test_a_robot_file_asking_more_than_the_device_reads_is_refused_first(tmp_path, capsys):
+    """kind = "T" in the tracker scene's robot.toml: every pose was simulated, then the CSV writer
+    ended in an internal error (exit 1; audit I). A P file with a PZ device stays fine."""
+    root = _copy(tmp_path)
+    robot = root / "ar607" / "robot.toml"
+    robot.write_text(robot.read_text().replace('kind = "P"', 'kind = "T"', 1))
+    assert main(["simulate", "ar607", "--scenes", str(root), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "robot.toml: measurement.kind 'T'" in err[0] and "reads P only" in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_workspace_out_of_reach_fails_fast_and_names_the_keys(tmp_path, capsys):
+    """height_m = [5, 6] for an arm reaching 0.7 m: 1,451 inverse-kinematics failures (3-4 minutes)
+    before a message that named no key (audit I). Now the first 100 candidates with none accepted
+    give up, naming the [experiment] workspace."""
+    import re
+
+    root = _copy(tmp_path)
+    world = root / "ar607" / "world.toml"
+    text, n = re.subn(r"height_m = \[[^\]]*\]", "height_m = [5.0, 6.0]", world.read_text(), count=1)
+    assert n == 1
+    world.write_text(text)
+    assert main(["simulate", "ar607", "--scenes", str(root), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "gave up after 100 rejected candidate poses (0 accepted; inverse kinematics: 100)" in err[-1]
+    assert "[experiment] workspace (radius_m, height_m, sector_deg" in err[-1]

@@ -106,6 +106,7 @@ class Poses:
 
 
 MAX_REJECTIONS_PER_POSE = 50  # a world that rejects more is broken, not unlucky
+NONE_ACCEPTED_LIMIT = 100  # candidates in a row rejected before the first accepted one: give up
 
 # Reaching a candidate target (AR-607) costs most of the simulation, and most of that is
 # spent on starts that fail: scipy's trf runs them to its 1e-15 tolerances. Every start
@@ -122,11 +123,20 @@ IK_NEAR_M = 1e-2  # [m]
 IK_NEAR_RAD = 0.1  # [rad]
 
 
-def _check_budget(rejected: Counter, needed: int, phase: str) -> None:
-    if sum(rejected.values()) > MAX_REJECTIONS_PER_POSE * needed + 100:
+def _check_budget(rejected: Counter, needed: int, phase: str, accepted: int) -> None:
+    """Give up when the world rejects nearly every pose: past the budget, or at the first
+    :data:`NONE_ACCEPTED_LIMIT` candidates with none accepted (a workspace out of reach took
+    3-4 minutes of inverse kinematics to fail: audit I)."""
+    total = sum(rejected.values())
+    if total > MAX_REJECTIONS_PER_POSE * needed + 100 or (accepted == 0 and total >= NONE_ACCEPTED_LIMIT):
+        hint = ""
+        if rejected.get("inverse kinematics", 0) > total / 2:
+            hint = (": its targets are out of the robot's reach; check world.toml's [experiment] workspace "
+                    "(radius_m, height_m, sector_deg; or cube_center_m, cube_size_m) against the robot")
         raise ExperimentError(
-            f"{phase}: gave up after {sum(rejected.values())} rejected candidate poses "
-            f"({', '.join(f'{k}: {v}' for k, v in sorted(rejected.items()))}); the world rejects nearly every pose"
+            f"{phase}: gave up after {total} rejected candidate poses ({accepted} accepted; "
+            f"{', '.join(f'{k}: {v}' for k, v in sorted(rejected.items()))}); the world rejects nearly every pose"
+            + hint
         )
 
 
@@ -184,7 +194,7 @@ def ar607_experiment(
     reg = Dataset()
     with _progress(settings.n_registration, "registration") as bar:
         while len(reg.q) < settings.n_registration:
-            _check_budget(rejected["registration"], settings.n_registration, "registration")
+            _check_budget(rejected["registration"], settings.n_registration, "registration", len(reg.q))
             q = _random_q(robot, rng, 0.6)
             meas = sim.measure(q, 0, 0.0)
             if meas.reading.rejected:
@@ -201,7 +211,7 @@ def ar607_experiment(
         ds = Dataset()
         with _progress(n_configs * n_tools * len(payloads), name) as bar:
             while len(set(ds.config)) < n_configs:
-                _check_budget(rejected[name], n_configs, name)
+                _check_budget(rejected[name], n_configs, name, len(set(ds.config)))
                 target = _workspace_point(rng, settings, tracker_in_base)
                 axis = tracker_in_base - target
                 axis /= np.linalg.norm(axis)
@@ -325,7 +335,7 @@ class CubeCell:
         q_view = _jog_into_view(robot, sim, self.center)
         with _progress(settings.n_registration, "registration") as bar:
             while len(reg.q) < settings.n_registration:
-                _check_budget(rejected, settings.n_registration, "registration")
+                _check_budget(rejected, settings.n_registration, "registration", len(reg.q))
                 q = q_view + rng.normal(0.0, settings.jog_sigma, robot.n_joints)
                 meas = sim.measure(q, 0)
                 if meas.reading.rejected:
@@ -355,7 +365,7 @@ class CubeCell:
         ds = Dataset()
         with _progress(n, name) as bar:
             while len(ds.q) < n:
-                _check_budget(rejected, n, name)
+                _check_budget(rejected, n, name, len(ds.q))
                 tip_m = self.center + rng.uniform(-half, half, 3)
                 tip_b = T_base_cmm_est[:3, :3] @ tip_m + T_base_cmm_est[:3, 3]
                 q0 = _random_q(robot, rng)

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from calib.data import measurements_to_csv
-from calib.errors import CalibError
+from calib.errors import CalibError, RobotFileError
 from calib.io import atomic_write_bytes, atomic_write_text, json_text
 from calib.parameters import ParameterLayout
 from calib.robot import Robot, load_robot, robot_to_toml
@@ -111,6 +111,12 @@ def load_scene(options: SimulateOptions, scenes_dir: Path | None = None) -> tupl
     if options.cmm == "ideal-pz" and not isinstance(world.device, IdealPZ):
         world = replace(world, device=IdealPZ())
         robot = robot.with_measurement(kind="PZ", sigma_p=IdealPZ().sigma_p, sigma_z=IdealPZ().sigma_z)
+    kind, reads = str(robot.measurement.kind), world.device.kind
+    if kind != reads and not (kind == "P" and reads == "PZ"):  # a PZ device's points serve a P file
+        # A T (or PZ) robot file in a --scenes copy of the tracker's scene simulated every pose, then
+        # ended in an internal error writing the CSV (audit I).
+        raise RobotFileError(f"{folder / 'robot.toml'}: measurement.kind {kind!r}: the scene's device "
+                             f"({type(world.device).__name__}) reads {reads} only; use kind = {reads!r}")
     return robot, world
 
 

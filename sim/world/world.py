@@ -299,7 +299,10 @@ class World:
         return replace(self, deviations=devs, compliance=comp)
 
     def with_cartridge(self, name: str, robot: Robot) -> World:
-        """The world after a tool exchange: the cartridge's links replace the current ones."""
+        """The world after a tool exchange: the cartridge's links replace the current ones, and
+        its tool's mesh ``<tool_mesh stem>_<name>.stl`` in ``assets_dir``, where there is one,
+        the current tool's (scene.xml and the collision checks kept the 20 G tip for the 23 G
+        tool the OCT images: audit I)."""
         if name not in self.cartridges:
             raise WorldFileError(f"unknown cartridge '{name}'; the world defines {sorted(self.cartridges) or 'none'}")
         cart = self.cartridges[name]
@@ -307,7 +310,11 @@ class World:
         joint = dict(zip(layout.names, layout.joint_of, strict=True))
         joints = {joint[n] for n in cart}
         kept = {n: v for n, v in self.deviations.items() if joint[n] not in joints}
-        return replace(self, deviations={**kept, **cart})
+        mesh = self.tool_mesh
+        exchanged = None if mesh is None else f"{Path(mesh).stem}_{name}.stl"
+        if exchanged is not None and self.assets_dir is not None and (self.assets_dir / exchanged).is_file():
+            mesh = exchanged
+        return replace(self, deviations={**kept, **cart}, tool_mesh=mesh)
 
     def without_unmodeled(self, robot: Robot) -> World:
         return replace(self, unmodeled=Unmodeled.none(robot.n_joints))
