@@ -31,6 +31,7 @@ if none does, the start with the lowest residual is returned with ``success=Fals
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -762,7 +763,9 @@ def solve_ik_many(
         tool: One tool index / name for all targets, or indices of shape (N,).
         tau: Joint torques, shape (h,) for all targets or (N, h); or None.
         q0: First start, shape (h,) for all targets or (N, h); or None: sampled starts.
-        rng: Generator (or seed) for all random starts; None means seed 0.
+        rng: Generator (or seed) for all random starts; None means seed 0. Each target draws
+            its starts from its own stream (seeded by one draw of ``rng`` and the target's own
+            values), so its result does not depend on the other targets or its place among them.
         **options: Further keyword arguments of :func:`solve_ik`.
 
     Returns:
@@ -793,6 +796,19 @@ def solve_ik_many(
     taus = per_target(tau, (h,), "tau")
     q0s = per_target(q0, (h,), "q0")
     rng = np.random.default_rng(0 if rng is None else rng)
+
+    def own_stream(k: int) -> np.random.Generator:
+        """Target k's random starts, keyed by the target itself: a row's result was a function of
+        how much of one shared stream the rows before it used (row 607 of 3,000 failed, alone it
+        was reached: audit K)."""
+        parts = [targets_p[k], zs[k], Rs[k], taus[k], q0s[k]]
+        try:
+            key = zlib.crc32(np.concatenate([np.ravel(np.asarray(x, dtype=float)) for x in parts if x is not None])
+                             .tobytes())
+        except (TypeError, ValueError):  # not numbers: solve_ik's validation names the problem
+            key = 0
+        return np.random.default_rng([root, key, zlib.crc32(repr(tools[k]).encode())])
+
     done: dict[int, IKResult] = {}
     batch = None
     if "T_base_target_frame" not in options:
@@ -806,6 +822,7 @@ def solve_ik_many(
                                  float(options.get("angle_scale_m", 0.1)), rng, n_near)
         batch = (*batch[:5], starts[:, 0])
         q0s, more = list(starts[:, 0]), list(starts[:, 1:])
+    root = int(rng.integers(2**63))  # after the samples (what the sampled starts were measured with)
     if batch is not None:  # every start at once first; what that does not reach goes to solve_ik
         q, ok, pos, ang = _batch_newton(robot, _check_beta(robot, beta_kin), *batch, options)
         for k in np.flatnonzero(ok):
@@ -823,7 +840,7 @@ def solve_ik_many(
             tool=tools[k],
             tau=taus[k],
             q0=q0s[k],
-            rng=rng,
+            rng=own_stream(k),
             starts=more[k],
             **options,
         )

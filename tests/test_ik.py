@@ -298,6 +298,25 @@ def test_sampled_starts_do_not_depend_on_the_chunking(monkeypatch):
     assert one.shape == (10, 4, 6) and np.array_equal(one, chunked)
 
 
+def test_a_target_s_result_does_not_depend_on_the_other_targets():
+    """Joint targets whose start fails draw random starts: from one shared stream, row 607 of 3,000
+    failed where alone it was reached (audit K). Each target's stream is keyed by the target."""
+    rng = np.random.default_rng(6)
+    robot = random_robot(rng, kinds="RRRRRR", n_tools=1)
+    beta = _beta_kin(robot, rng)
+    q = random_configs(robot, rng, 8)
+    poses = tool_poses(robot, beta, q, None, np.zeros(8, int))
+    far = q + 2.0  # starts far off: the batch leaves them to solve_ik's random starts
+    lim = robot.joint_limits
+    far = np.clip(far, lim[:, 0], lim[:, 1])
+    every = solve_ik_many(robot, beta, poses.p, None, poses.R, q0=far, rng=3, n_starts=3)
+    for k in (0, 5, 7):
+        alone = solve_ik_many(robot, beta, poses.p[k : k + 1], None, poses.R[k : k + 1], q0=far[k : k + 1], rng=3,
+                              n_starts=3)[0]
+        assert np.array_equal(alone.q, every[k].q) and alone.success == every[k].success
+    assert any(r.starts_tried > 1 for r in every)  # the random starts were used
+
+
 def test_further_starts_are_tried_and_checked(small):
     robot, beta = small
     q_true = np.array([0.3, -0.4, 0.05, 0.2])
