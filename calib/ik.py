@@ -38,7 +38,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from calib.errors import DataError, ParameterError
-from calib.kinematics import cross, tool_poses
+from calib.kinematics import ToolPoses, cross, tool_poses
 from calib.parameters import ParameterLayout
 from calib.robot import Robot
 
@@ -506,7 +506,14 @@ def solve_ik(
         raise ParameterError(f"n_starts: expected a positive integer, got {n_starts!r}")
     more = []
     if starts is not None:
-        arr = _as_float_array(starts, (len(starts) if hasattr(starts, "__len__") else 0, h), "starts")
+        try:
+            arr = np.asarray(starts, dtype=float)
+        except (TypeError, ValueError):
+            raise DataError(f"starts: expected numbers of shape (K, {h}), got {starts!r}") from None
+        if arr.ndim != 2 or arr.shape[1] != h:
+            raise DataError(f"starts: expected shape (K, {h}), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise DataError("starts: expected finite values")
         more = list(np.clip(arr, lo, hi))
     for name, val in (("position_tol", position_tol), ("angle_tol", angle_tol), ("angle_scale_m", angle_scale_m)):
         if not (np.isfinite(val) and val > 0):
@@ -656,9 +663,12 @@ def _batch_newton(robot: Robot, beta_kin: np.ndarray, p: np.ndarray, z: np.ndarr
             dq = np.linalg.solve(A, -g[:, :, None])[:, :, 0]
         except np.linalg.LinAlgError:  # a singular row: every row to solve_ik
             return q0, np.zeros(N, dtype=bool), pos, ang
+        # A row that has converged stays where it is: moving it on while others converge made a
+        # target's result depend on the targets beside it (the review).
         q_new = q + dq
-        inside &= np.all((q_new >= lo) & (q_new <= hi), axis=1)
-        q = np.clip(q_new, lo, hi)
+        active = ~ok
+        inside &= ~active | np.all((q_new >= lo) & (q_new <= hi), axis=1)
+        q = np.where(active[:, None], np.clip(q_new, lo, hi), q)
     return q, ok, pos, ang
 
 
@@ -702,35 +712,49 @@ SEED_CHUNK = 4096
 """Targets whose distances to the samples are computed at once (4096 x 2048 doubles: 67 MB)."""
 
 
-def _sampled_starts(robot: Robot, beta_kin: np.ndarray, p: np.ndarray, z: np.ndarray | None, R: np.ndarray | None,
-                    tool: np.ndarray, L: float, rng: np.random.Generator, k: int) -> np.ndarray:
-    """For every target, the k nearest of :data:`SEED_SAMPLES` random joint vectors, nearest
-    first, shape (N, k, h).
+class _SampledStarts:
+    """Starts for targets without one: the nearest of :data:`SEED_SAMPLES` random joint vectors.
 
     Nearest in the residual :func:`solve_ik` minimizes, ``|p - p_t|^2 + L^2 sum_c |R_c - R_t,c|^2``
     over the columns the target gives (none, z, or all three), with the rigid model: a start
     in the target's basin instead of a uniform draw (Cartesian targets with 8 uniform starts
-    missed one of ten full poses of a 6-joint arm that 32 reached).
+    missed one of ten full poses of a 6-joint arm that 32 reached). The samples' poses are
+    computed once per tool; :meth:`nearest` takes any rows (the first start of every target for
+    the batched pass, the further ones only for the targets it misses).
     """
-    lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
-    samples = rng.uniform(lo, hi, (SEED_SAMPLES, robot.n_joints))
-    best = np.zeros((p.shape[0], k), dtype=int)
-    for t in np.unique(tool):
-        poses = tool_poses(robot, beta_kin, samples, None, np.full(SEED_SAMPLES, t), joint_twists=False)
-        of_tool = np.flatnonzero(tool == t)
-        for rows in np.array_split(of_tool, -(-of_tool.size // SEED_CHUNK)):  # (chunk, samples) costs at a time
-            # Squared distances by expansion, |a - b|^2 = |a|^2 + |b|^2 - 2 a.b.
-            cols = [(p[rows], poses.p, 1.0)]
-            if z is not None:
-                cols.append((z[rows], poses.R[:, :, 2], L))
-            elif R is not None:
-                cols += [(R[rows][:, :, c], poses.R[:, :, c], L) for c in range(3)]
-            cost = sum(w**2 * (np.sum(a**2, axis=1)[:, None] + np.sum(b**2, axis=1)[None] - 2.0 * a @ b.T)
-                       for a, b, w in cols)
-            nearest = np.argpartition(cost, k - 1, axis=1)[:, :k]
-            order = np.argsort(np.take_along_axis(cost, nearest, axis=1), axis=1, kind="stable")
-            best[rows] = np.take_along_axis(nearest, order, axis=1)
-    return samples[best]
+
+    def __init__(self, robot: Robot, beta_kin: np.ndarray, rng: np.random.Generator, L: float):
+        lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+        self.robot, self.beta_kin, self.L = robot, beta_kin, L
+        self.samples = rng.uniform(lo, hi, (SEED_SAMPLES, robot.n_joints))
+        self._poses: dict[int, ToolPoses] = {}
+
+    def _poses_of(self, tool: int) -> ToolPoses:
+        if tool not in self._poses:
+            self._poses[tool] = tool_poses(self.robot, self.beta_kin, self.samples, None,
+                                           np.full(SEED_SAMPLES, tool), joint_twists=False)
+        return self._poses[tool]
+
+    def nearest(self, p: np.ndarray, z: np.ndarray | None, R: np.ndarray | None, tool: np.ndarray,
+                k: int) -> np.ndarray:
+        """The k nearest samples of each target, nearest first, shape (n, k, h)."""
+        best = np.zeros((p.shape[0], k), dtype=int)
+        for t in np.unique(tool):
+            poses = self._poses_of(int(t))
+            of_tool = np.flatnonzero(tool == t)
+            for rows in np.array_split(of_tool, -(-of_tool.size // SEED_CHUNK)):  # (chunk, samples) at a time
+                # Squared distances by expansion, |a - b|^2 = |a|^2 + |b|^2 - 2 a.b.
+                cols = [(p[rows], poses.p, 1.0)]
+                if z is not None:
+                    cols.append((z[rows], poses.R[:, :, 2], self.L))
+                elif R is not None:
+                    cols += [(R[rows][:, :, c], poses.R[:, :, c], self.L) for c in range(3)]
+                cost = sum(w**2 * (np.sum(a**2, axis=1)[:, None] + np.sum(b**2, axis=1)[None] - 2.0 * a @ b.T)
+                           for a, b, w in cols)
+                nearest = np.argpartition(cost, k - 1, axis=1)[:, :k]
+                order = np.argsort(np.take_along_axis(cost, nearest, axis=1), axis=1, kind="stable")
+                best[rows] = np.take_along_axis(nearest, order, axis=1)
+        return self.samples[best]
 
 
 def solve_ik_many(
@@ -793,8 +817,12 @@ def solve_ik_many(
     zs = per_target(targets_z, (3,), "targets_z")
     Rs = per_target(targets_R, (3, 3), "targets_R")
     tools = [tool] * N if np.ndim(tool) == 0 else per_target(tool, (), "tool")
+    # Names resolved once: a tool given by name had no batched pass and no sampled starts (the review).
+    tools = [_tool_index(robot, t.item() if isinstance(t, np.ndarray) else t) for t in tools]
     taus = per_target(tau, (h,), "tau")
     q0s = per_target(q0, (h,), "q0")
+    if "starts" in options:
+        raise ParameterError("starts: solve_ik's option; solve_ik_many chooses each target's further starts")
     rng = np.random.default_rng(0 if rng is None else rng)
 
     def own_stream(k: int) -> np.random.Generator:
@@ -807,21 +835,20 @@ def solve_ik_many(
                              .tobytes())
         except (TypeError, ValueError):  # not numbers: solve_ik's validation names the problem
             key = 0
-        return np.random.default_rng([root, key, zlib.crc32(repr(tools[k]).encode())])
+        return np.random.default_rng([root, key, tools[k]])
 
     done: dict[int, IKResult] = {}
     batch = None
     if "T_base_target_frame" not in options:
-        batch = _batch_targets(robot, targets_p, targets_z, targets_R, tool, tau,
+        batch = _batch_targets(robot, targets_p, targets_z, targets_R, np.array(tools), tau,
                                np.zeros(h) if q0 is None else q0, N)
     more: list[np.ndarray | None] = [None] * N  # further starts per target (Cartesian targets)
-    if batch is not None and q0 is None:  # Cartesian targets: each its nearest sampled starts
-        n_starts = options.get("n_starts", 8)
-        n_near = int(min(n_starts, SEED_SAMPLES)) if isinstance(n_starts, (int, np.integer)) and n_starts >= 1 else 1
-        starts = _sampled_starts(robot, _check_beta(robot, beta_kin), batch[0], batch[1], batch[2], batch[3],
-                                 float(options.get("angle_scale_m", 0.1)), rng, n_near)
-        batch = (*batch[:5], starts[:, 0])
-        q0s, more = list(starts[:, 0]), list(starts[:, 1:])
+    seeds = None
+    if batch is not None and q0 is None:  # Cartesian targets: each its nearest sampled start first
+        seeds = _SampledStarts(robot, _check_beta(robot, beta_kin), rng, float(options.get("angle_scale_m", 0.1)))
+        first = seeds.nearest(batch[0], batch[1], batch[2], batch[3], 1)[:, 0]
+        batch = (*batch[:5], first)
+        q0s = list(first)
     root = int(rng.integers(2**63))  # after the samples (what the sampled starts were measured with)
     if batch is not None:  # every start at once first; what that does not reach goes to solve_ik
         q, ok, pos, ang = _batch_newton(robot, _check_beta(robot, beta_kin), *batch, options)
@@ -830,6 +857,16 @@ def solve_ik_many(
             qk.flags.writeable = False
             done[int(k)] = IKResult(q=qk, success=True, position_error_m=float(pos[k]), angle_error_rad=float(ang[k]),
                                     starts_tried=1)
+        missed = np.flatnonzero(~ok)
+        if seeds is not None and missed.size:  # their further starts: the next nearest samples
+            n_starts = options.get("n_starts", 8)
+            ok_count = isinstance(n_starts, (int, np.integer)) and n_starts >= 1
+            n_near = int(min(n_starts, SEED_SAMPLES)) if ok_count else 1
+            p, z, R, tool_of = batch[0], batch[1], batch[2], batch[3]
+            near = seeds.nearest(p[missed], None if z is None else z[missed], None if R is None else R[missed],
+                                 tool_of[missed], n_near)
+            for i, k in enumerate(missed):
+                more[k] = near[i, 1:]
     return tuple(
         done[k] if k in done else solve_ik(
             robot,

@@ -401,15 +401,6 @@ def undetermined(spec: Refit, data: Measurements, beta: np.ndarray) -> np.ndarra
     return r_factor_inverse(R, TOL_SINGULAR).null
 
 
-def _lost_anyway(spec: Refit, data: Measurements, beta: np.ndarray, barely: np.ndarray | None) -> np.ndarray:
-    """What a subset may lose and still be solved: the parameters the whole data set cannot
-    determine, and those it sees only barely. With --fix none the parallel axes' d2, d3 (scaled
-    CRB 1e16, relative singular value 1.8e-9) fell under the rank test in 2 of 3 folds whose
-    held-out errors equalled, to 7 digits, those of the folds --fix auto keeps (audit L)."""
-    lost = undetermined(spec, data, beta)
-    return lost if barely is None else lost | np.asarray(barely, bool)
-
-
 @dataclass(frozen=True)
 class Bootstrap:
     """Bootstrap over configurations.
@@ -429,7 +420,7 @@ class Bootstrap:
 
 
 def bootstrap_std(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng: np.random.Generator,
-                  barely: np.ndarray | None = None) -> Bootstrap:
+                  lost: np.ndarray | None = None) -> Bootstrap:
     """Std of the estimate by resampling whole configurations with replacement.
 
     Each replicate draws G configurations (G = number in the data) with replacement,
@@ -443,8 +434,11 @@ def bootstrap_std(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng
         beta: The estimate (full vector), shape (n_all,).
         K: Number of replicates (>= 2).
         rng: Seeded generator.
-        barely: Mask of the free parameters the data see only barely (their std_bootstrap is
-            null anyway), shape (n,): a replicate that loses only them is kept.
+        lost: Mask of the free parameters a replicate may lose and still be solved, shape (n,):
+            those the whole data set cannot determine (None: :func:`undetermined` of ``data``)
+            and, from :func:`diagnose`, those it sees only barely (their std_bootstrap is null
+            anyway: with --fix none the parallel axes' d2, d3, scaled CRB 1e16, fell under the
+            rank test in 2 of 3 folds whose held-out errors equalled --fix auto's, audit L).
 
     Returns:
         The :class:`Bootstrap`.
@@ -453,7 +447,7 @@ def bootstrap_std(spec: Refit, data: Measurements, beta: np.ndarray, K: int, rng
         raise ParameterError(f"bootstrap: need at least 2 replicates, got {K}")
     rows = _rows_of(configurations(data.q))
     G = len(rows)
-    seen = _lost_anyway(spec, data, beta, barely)
+    seen = undetermined(spec, data, beta) if lost is None else np.asarray(lost, bool)
     reps, failed, blind = [], 0, 0
     for _ in range(K):
         pick = rng.integers(0, G, G)
@@ -536,7 +530,7 @@ def cross_validate(
     K: int,
     rng: np.random.Generator,
     exclude: np.ndarray | None = None,
-    barely: np.ndarray | None = None,
+    lost: np.ndarray | None = None,
 ) -> CrossValidation | None:
     """K-fold cross-validation over configurations.
 
@@ -555,7 +549,7 @@ def cross_validate(
         K: Number of folds.
         rng: Seeded generator (fold assignment).
         exclude: Boolean mask of rows not to score, shape (N,), or None.
-        barely: As for :func:`bootstrap_std`: a fold that loses only these is scored.
+        lost: As for :func:`bootstrap_std`: a fold that loses only these is scored.
 
     Returns:
         The :class:`CrossValidation`, or None when no fold could be scored (every training
@@ -563,7 +557,7 @@ def cross_validate(
     """
     folds = fold_labels(data, K, rng)
     scored = np.ones(data.n_poses, bool) if exclude is None else ~np.asarray(exclude, bool)
-    seen = _lost_anyway(spec, data, beta, barely)
+    seen = undetermined(spec, data, beta) if lost is None else np.asarray(lost, bool)
     pos, ang, per_fold, failed, blind = [], [], [], 0, 0
     for f in range(K):
         test = folds == f
@@ -750,10 +744,12 @@ def diagnose(
                "has down-weighted them)")
         )
     boot_seed, cv_seed = np.random.SeedSequence(seed).spawn(2) if bootstrap or cv else (None, None)
-    weak = np.isin(np.asarray(names), list(barely))
+    # What a fold or replicate may lose: the full data's null space (the covariance's rank test
+    # above) and what they see only barely; computed once, not by each of bootstrap and CV.
+    lost = null | np.isin(np.asarray(names), list(barely))
     std_boot = None
     if bootstrap:
-        b = bootstrap_std(spec, data, beta, bootstrap, np.random.default_rng(boot_seed), weak)
+        b = bootstrap_std(spec, data, beta, bootstrap, np.random.default_rng(boot_seed), lost)
         if len(b.replicates) >= max(2, bootstrap / 2):
             std_boot = {n: math.inf if z else float(s) for n, s, z in zip(names, b.std, null, strict=True)}
         if b.undetermined:
@@ -779,7 +775,7 @@ def diagnose(
                             "is null")
     cvr = None
     if cv:
-        cvr = cross_validate(spec, data, beta, cv, np.random.default_rng(cv_seed), exclude=flagged, barely=weak)
+        cvr = cross_validate(spec, data, beta, cv, np.random.default_rng(cv_seed), exclude=flagged, lost=lost)
         if cvr is None:
             warnings.append(f"cross-validation: none of the {cv} folds' training sets could be solved, or each "
                             "could not determine every parameter the data determine (too few configurations in "

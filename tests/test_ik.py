@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 from pathlib import Path
 
 import numpy as np
@@ -292,10 +293,12 @@ def test_sampled_starts_do_not_depend_on_the_chunking(monkeypatch):
     q = random_configs(robot, rng, 10)
     tools = rng.integers(0, 2, 10)
     poses = tool_poses(robot, beta, q, None, tools)
-    one = ik._sampled_starts(robot, beta, poses.p, poses.R[:, :, 2], None, tools, 0.1, np.random.default_rng(0), 4)
+    seeds = ik._SampledStarts(robot, beta, np.random.default_rng(0), 0.1)
+    one = seeds.nearest(poses.p, poses.R[:, :, 2], None, tools, 4)
     monkeypatch.setattr(ik, "SEED_CHUNK", 3)
-    chunked = ik._sampled_starts(robot, beta, poses.p, poses.R[:, :, 2], None, tools, 0.1, np.random.default_rng(0), 4)
+    chunked = seeds.nearest(poses.p, poses.R[:, :, 2], None, tools, 4)
     assert one.shape == (10, 4, 6) and np.array_equal(one, chunked)
+    assert np.array_equal(seeds.nearest(poses.p[3:5], poses.R[3:5, :, 2], None, tools[3:5], 4), one[3:5])  # any rows
 
 
 def test_a_target_s_result_does_not_depend_on_the_other_targets():
@@ -317,6 +320,31 @@ def test_a_target_s_result_does_not_depend_on_the_other_targets():
     assert any(r.starts_tried > 1 for r in every)  # the random starts were used
 
 
+def test_a_batch_row_and_a_tool_name_give_what_the_row_alone_and_its_index_give():
+    """The batched pass moved converged rows on while others converged (11 of 30 AR-607 full poses
+    differed alone and in the batch, by up to 5e-9 rad), a tool given by name had no batched pass
+    or sampled starts (26 of 30 reached against 30), and the stream's key took the tool's repr
+    (tool=1 and an int32 array of ones differed): the review."""
+    from calib.robot import load_robot
+
+    robot = load_robot(Path(__file__).resolve().parents[1] / "scenes/ar607/robot.toml")
+    beta = nominal_vector(robot)[ParameterLayout.for_robot(robot).kinematic]
+    rng = np.random.default_rng(1)
+    lim = robot.joint_limits
+    q = rng.uniform(lim[:, 0], lim[:, 1], (30, robot.n_joints))
+    poses = tool_poses(robot, beta, q, None, np.zeros(30, int))
+    every = solve_ik_many(robot, beta, poses.p, None, poses.R, tool=0, rng=0)
+    for k in (0, 11, 19, 29):
+        alone = solve_ik_many(robot, beta, poses.p[k : k + 1], None, poses.R[k : k + 1], tool=0, rng=0)[0]
+        assert np.array_equal(alone.q, every[k].q)
+    by_name = solve_ik_many(robot, beta, poses.p, None, poses.R, tool=robot.tools[0].name, rng=0)
+    as_int32 = solve_ik_many(robot, beta, poses.p, None, poses.R, tool=np.zeros(30, np.int32), rng=0)
+    assert all(np.array_equal(a.q, b.q) and np.array_equal(a.q, c.q) for a, b, c in zip(every, by_name, as_int32,
+                                                                                     strict=True))
+    with pytest.raises(ParameterError, match="^starts: solve_ik's option"):
+        solve_ik_many(robot, beta, poses.p, None, poses.R, starts=q[:2])
+
+
 def test_further_starts_are_tried_and_checked(small):
     robot, beta = small
     q_true = np.array([0.3, -0.4, 0.05, 0.2])
@@ -324,8 +352,9 @@ def test_further_starts_are_tried_and_checked(small):
     far = np.array(robot.joint_limits[:, 0])
     res = solve_ik(robot, beta, p, q0=far, starts=np.array([q_true + 1e-4]), n_starts=2, rng=0)
     assert res.success and res.starts_tried <= 2
-    with pytest.raises(DataError, match=r"^starts: expected shape \(1, 4\), got \(1, 3\)$"):
-        solve_ik(robot, beta, p, starts=np.zeros((1, 3)))
+    for bad, shape in ((np.zeros((1, 3)), "(1, 3)"), (np.zeros(4), "(4,)"), (np.array(1.0), "()")):
+        with pytest.raises(DataError, match="^" + re.escape(f"starts: expected shape (K, 4), got {shape}") + "$"):
+            solve_ik(robot, beta, p, starts=bad)
 
 
 def test_a_redundant_batch_solution_is_the_smallest_joint_change():
