@@ -421,22 +421,15 @@ def _run_locked(options: SweepOptions, out: Path, progress: Callable[[int, int],
                 appended = True
                 if progress:
                     progress(k + 1, len(tasks))
-        except SweepInputError:
-            # Bad input a task found (max(N) below a design's N_min): the run is undone whatever finished
-            # first. "Designs first" orders the submission only; with two workers the random task's row came
-            # first, bound the folder to the failed settings, and the corrected rerun was refused (audit G).
-            if not bound:
-                settings_path.unlink(missing_ok=True)
-            if before is None:
-                results.unlink(missing_ok=True)
-            else:
-                atomic_write_bytes(results, before)
-            raise
-        except SweepError:
-            # Failed before its first row (bad input): the folder is left as it was, not bound to the settings
-            # that failed. After it (a worker died), the rows are kept, as the error says (they were deleted).
-            if not bound and not appended:
-                settings_path.unlink(missing_ok=True)
+        except SweepError as err:
+            # Bad input a task found (SweepInputError: max(N) below a design's N_min) undoes the run, whatever
+            # finished first: "designs first" orders the submission only, and with two workers the random
+            # task's row bound the folder to the failed settings, so the corrected rerun was refused (audit G).
+            # Any other failure before the first row leaves the folder as it was; after it (a worker died),
+            # the rows are kept, as the error says (they were deleted).
+            if isinstance(err, SweepInputError) or not appended:
+                if not bound:
+                    settings_path.unlink(missing_ok=True)
                 if before is None:
                     results.unlink(missing_ok=True)
                 else:
