@@ -707,7 +707,7 @@ def _batch_targets(
 
 
 SEED_SAMPLES = 2048
-"""Random joint vectors whose poses seed targets given without a start (:func:`_sampled_starts`)."""
+"""Random joint vectors whose poses seed the targets (:class:`_SampledStarts`)."""
 SEED_CHUNK = 4096
 """Targets whose distances to the samples are computed at once (4096 x 2048 doubles: 67 MB)."""
 
@@ -776,8 +776,9 @@ def solve_ik_many(
     Gauss-Newton pass from the starts (:func:`_batch_newton`) comes first, and only the
     targets it does not reach go to :func:`solve_ik` in turn: 2,000 targets 4.4 -> 1.2 s.
     Without ``q0`` (Cartesian targets), each target's first start is the nearest of
-    :data:`SEED_SAMPLES` random joint vectors (:func:`_sampled_starts`), and the same pass
-    runs from those.
+    :data:`SEED_SAMPLES` random joint vectors (:class:`_SampledStarts`), and the same pass
+    runs from those. A target the pass misses goes on, after its own start, from the next
+    nearest samples (joint targets too: a correction past a joint limit lies on another branch).
 
     Args:
         robot, beta_kin: As for :func:`solve_ik`.
@@ -858,7 +859,11 @@ def solve_ik_many(
             done[int(k)] = IKResult(q=qk, success=True, position_error_m=float(pos[k]), angle_error_rad=float(ang[k]),
                                     starts_tried=1)
         missed = np.flatnonzero(~ok)
-        if seeds is not None and missed.size:  # their further starts: the next nearest samples
+        if missed.size:  # their further starts: the nearest samples (after a joint target's own start)
+            if seeds is None:  # joint targets: a correction past a joint limit has a solution on another
+                # branch, which uniform starts missed (3 of 200 rows of a 6-joint arm: audit K)
+                seeds = _SampledStarts(robot, _check_beta(robot, beta_kin), rng,
+                                       float(options.get("angle_scale_m", 0.1)))
             n_starts = options.get("n_starts", 8)
             ok_count = isinstance(n_starts, (int, np.integer)) and n_starts >= 1
             n_near = int(min(n_starts, SEED_SAMPLES)) if ok_count else 1
@@ -866,7 +871,7 @@ def solve_ik_many(
             near = seeds.nearest(p[missed], None if z is None else z[missed], None if R is None else R[missed],
                                  tool_of[missed], n_near)
             for i, k in enumerate(missed):
-                more[k] = near[i, 1:]
+                more[k] = near[i, 1:] if q0 is None else near[i]
     return tuple(
         done[k] if k in done else solve_ik(
             robot,

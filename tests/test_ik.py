@@ -345,6 +345,26 @@ def test_a_batch_row_and_a_tool_name_give_what_the_row_alone_and_its_index_give(
         solve_ik_many(robot, beta, poses.p, None, poses.R, starts=q[:2])
 
 
+def test_joint_targets_the_batch_misses_get_sampled_starts_too():
+    """A joint target whose own start fails (its correction past a joint limit lies on another
+    branch) went on from uniform random starts: 3 of 200 rows of a 6-joint arm were missed that a
+    search reaches (audit K). Its further starts are now the sampled ones nearest its pose: from
+    starts 2.5 rad off, with 4 starts 15 of 20 such targets are reached where uniform ones reached
+    11 (every success checked by tool_poses)."""
+    rng = np.random.default_rng(6)
+    robot = random_robot(rng, kinds="RRRRRR", n_tools=1)
+    beta = _beta_kin(robot, rng)
+    q = random_configs(robot, rng, 20)
+    poses = tool_poses(robot, beta, q, None, np.zeros(20, int))
+    lim = robot.joint_limits
+    far = np.clip(q + 2.5, lim[:, 0], lim[:, 1])
+    results = solve_ik_many(robot, beta, poses.p, None, poses.R, q0=far, rng=3, n_starts=4)
+    assert sum(r.success for r in results) >= 15
+    for k, res in enumerate(results):
+        if res.success:
+            _assert_reaches(robot, beta, res, poses.p[k], poses.R[k], "T", 0)
+
+
 def test_further_starts_are_tried_and_checked(small):
     robot, beta = small
     q_true = np.array([0.3, -0.4, 0.05, 0.2])
