@@ -222,3 +222,13 @@ def test_an_unknown_obstacle_is_named(iriss):
     robot, _ = iriss
     with pytest.raises(DesignError, match="obstacles: 'link2_link' is not a body outside the robot"):
         constraints_from_dict({"collision": {"scene": "scene.xml", "obstacles": ["link2_link"]}}, robot, base=IRISS)
+
+
+def test_the_exchanged_cartridge_shows_and_checks_its_own_tool():
+    """--cartridge exchanged: scene.xml and the collision checks kept the 20 G tip for the 23 G
+    tool the OCT images (audit I); the world now takes <tool_mesh stem>_<cartridge>.stl."""
+    robot, world = load_scene(SimulateOptions("iriss", cartridge="exchanged"))
+    assert world.tool_mesh == "ia_tip_exchanged.stl"
+    xml = Simulator(robot, world, np.random.default_rng([0, 0])).scene.spec.to_xml()
+    assert 'file="ia_tip_exchanged.stl"' in xml and 'file="ia_tip.stl"' not in xml
+    assert load_scene(SimulateOptions("iriss"))[1].tool_mesh == "ia_tip.stl"
