@@ -78,7 +78,7 @@ from calib.polish import (
     well_seen,
 )
 from calib.prior import Prior
-from calib.registration import Registration, register
+from calib.registration import Registration
 from calib.robot import MAX_ABS, MAX_ANGLE_RAD, Robot
 from calib.robust import (
     MAX_REWEIGHTINGS,
@@ -760,29 +760,23 @@ AXES_REVERSED_FACTOR = 10.0
 """PZ data whose tool axes fit the nominal model this many times better negated are warned of."""
 
 
-def _reversed_axes(robot: Robot, data: Measurements, beta_kin: np.ndarray) -> str:
+def _reversed_axes(model: CalibrationModel, beta_kin: np.ndarray) -> str:
     """A warning when PZ tool axes fit the nominal model far better negated, or "".
 
     A device that reports the tool axis the other way (out of the tool, not into it) cannot be
     absorbed by the CT (negating every axis is no rotation): IRISS's data with every axis negated
     ended "converged" at a variance factor of 508, while a fit at 1.1 exists (audit H). At nominal
-    the closed-form registration of both readings tells them apart (the true one fitted 40 times
-    better).
+    the nested scheme's residual (closed-form registration) of both readings tells them apart
+    (the true one fitted 40 times better).
     """
+    data = model.data
     if data.directions.shape[1] != 1:
         return ""
-    m = robot.measurement
-    poses = tool_poses(robot, beta_kin, data.q, data.tau, data.tool)
-    u_b = poses.R[:, :, list(m.kind.axis_columns)].swapaxes(1, 2)
-    costs = []
-    for sign in (1.0, -1.0):
-        try:
-            reg = register(data.p, poses.p, sign * data.directions, u_b, m.sigma_p, m.sigma_z)
-        except RegistrationError:
-            return ""
-        e_p = (data.p - poses.p @ reg.R.T - reg.T_cmm_base[:3, 3]) / m.sigma_p
-        e_z = (sign * data.directions - u_b @ reg.R.T) / m.sigma_z
-        costs.append(float(np.sum(e_p**2) + np.sum(e_z**2)))
+    negated = CalibrationModel(model.robot, replace(data, directions=-data.directions), check=False)
+    try:
+        costs = [float(r @ r) for r in (m.reduced_residual(beta_kin) for m in (model, negated))]
+    except RegistrationError:
+        return ""
     if costs[1] * AXES_REVERSED_FACTOR >= costs[0]:
         return ""
     return (f"the measured tool axes (zx, zy, zz) fit the nominal model {costs[0] / costs[1]:.3g} times better "
@@ -1240,7 +1234,7 @@ def calibrate(
         warnings.append(negative)
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free, options.loss)
     if ((suspected or (dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING))
-            and (reversed_axes := _reversed_axes(robot, data, nominal[: model.n_kin]))):
+            and (reversed_axes := _reversed_axes(model, nominal[: model.n_kin]))):
         warnings.append(reversed_axes)
     if options.loss != "linear" and dof > 0:
         # The weighted cost is no chi-square (Cauchy's p was ~0.97 on clean data and 0.02 where its own
