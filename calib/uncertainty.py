@@ -381,8 +381,9 @@ def _rows_of(groups: np.ndarray) -> list[np.ndarray]:
 
 SANDWICH_MIN_CONFIGS = 3
 """Configurations below which ``std_sandwich`` is null (its middle term then rests on one score)."""
-SANDWICH_FEW_CONFIGS = 15
-"""Configurations below which a warning calls ``std_sandwich`` rough (docs/uncertainty-robust.md)."""
+FEW_CONFIGS = 15
+"""Configurations below which a warning calls ``std_sandwich`` and ``std_bootstrap`` rough
+(docs/uncertainty-robust.md)."""
 
 
 def undetermined(spec: Refit, data: Measurements, beta: np.ndarray) -> np.ndarray:
@@ -720,7 +721,7 @@ def diagnose(
             f"{n_configs} here, and they add up to zero at the optimum, so it rests on at most {n_configs - 1} "
             f"independent one(s); it needs {SANDWICH_MIN_CONFIGS} or more configurations"
         )
-    elif n_configs < SANDWICH_FEW_CONFIGS:
+    elif n_configs < FEW_CONFIGS:
         warnings.append(
             f"std_sandwich rests on {n_configs} configurations (distinct joint values): each of its sigmas has a "
             f"relative sampling error of about 1/sqrt(2 ({n_configs} - 1)) = {1 / math.sqrt(2 * (n_configs - 1)):.0%}"
@@ -755,7 +756,7 @@ def diagnose(
         if b.undetermined:
             warnings.append(
                 f"bootstrap: {b.undetermined} of {bootstrap} replicates could not determine every parameter the data "
-                f"determine (a resample of the {len(_rows_of(groups))} configurations repeats some and misses others) "
+                f"determine (a resample of the {n_configs} configurations repeats some and misses others) "
                 "and were left out"
                 + ("" if std_boot is not None else f"; with {len(b.replicates)} replicates left, std_bootstrap is null "
                    "(re-solved from the estimate, an undetermined resample keeps it along what it cannot see, so their "
@@ -763,7 +764,7 @@ def diagnose(
             )
         if b.failed:
             warnings.append(f"bootstrap: {b.failed} of {bootstrap} replicates failed to converge and were dropped")
-        if std_boot is not None and n_configs < SANDWICH_FEW_CONFIGS:
+        if std_boot is not None and n_configs < FEW_CONFIGS:
             warnings.append(
                 f"std_bootstrap rests on {n_configs} configurations (distinct joint values): a resample holds about "
                 f"{1 - (1 - 1 / n_configs) ** n_configs:.0%} of them, and the few nearly degenerate ones dominate "
