@@ -845,14 +845,15 @@ def solve_ik_many(
                                np.zeros(h) if q0 is None else q0, N)
     more: list[np.ndarray | None] = [None] * N  # further starts per target (Cartesian targets)
     seeds = None
+    checked = _check_beta(robot, beta_kin)
     if batch is not None and q0 is None:  # Cartesian targets: each its nearest sampled start first
-        seeds = _SampledStarts(robot, _check_beta(robot, beta_kin), rng, float(options.get("angle_scale_m", 0.1)))
+        seeds = _SampledStarts(robot, checked, rng, float(options.get("angle_scale_m", 0.1)))
         first = seeds.nearest(batch[0], batch[1], batch[2], batch[3], 1)[:, 0]
         batch = (*batch[:5], first)
         q0s = list(first)
     root = int(rng.integers(2**63))  # after the samples (what the sampled starts were measured with)
     if batch is not None:  # every start at once first; what that does not reach goes to solve_ik
-        q, ok, pos, ang = _batch_newton(robot, _check_beta(robot, beta_kin), *batch, options)
+        q, ok, pos, ang = _batch_newton(robot, checked, *batch, options)
         for k in np.flatnonzero(ok):
             qk = q[k].copy()
             qk.flags.writeable = False
@@ -862,8 +863,7 @@ def solve_ik_many(
         if missed.size:  # their further starts: the nearest samples (after a joint target's own start)
             if seeds is None:  # joint targets: a correction past a joint limit has a solution on another
                 # branch, which uniform starts missed (3 of 200 rows of a 6-joint arm: audit K)
-                seeds = _SampledStarts(robot, _check_beta(robot, beta_kin), rng,
-                                       float(options.get("angle_scale_m", 0.1)))
+                seeds = _SampledStarts(robot, checked, rng, float(options.get("angle_scale_m", 0.1)))
             n_starts = options.get("n_starts", 8)
             ok_count = isinstance(n_starts, (int, np.integer)) and n_starts >= 1
             n_near = int(min(n_starts, SEED_SAMPLES)) if ok_count else 1

@@ -167,6 +167,12 @@ def _best_next(info, con, crit, scale, F_base, q_others, screen: Candidates, n_s
     return best_q, best_tool, best_f
 
 
+def _pose_information(info: InformationModel, q: np.ndarray, tool: int, scale: np.ndarray) -> np.ndarray:
+    """The scaled information B^T B of one pose, shape (n, n)."""
+    B = info.blocks(Candidates(q[None], np.array([tool])))[0] / scale
+    return B.T @ B
+
+
 def _exchange(info, constraints, criterion, scale, q: list, tools: list, Fs: list, F: np.ndarray,
               indices, screen: Candidates, n_starts: int, rng, held) -> tuple[np.ndarray, bool]:
     """Re-optimize each pose of ``indices`` against the others, in place; (F, whether any moved).
@@ -181,8 +187,7 @@ def _exchange(info, constraints, criterion, scale, q: list, tools: list, Fs: lis
         f_old = obj.batch_values(q[i][None], np.array([tools[i]]))[0][0]
         qn, tn, f_new = _best_next(info, constraints, criterion, scale, F_rest, others, screen, n_starts, rng, held)
         if f_new < f_old:
-            Bn = info.blocks(Candidates(qn[None], np.array([tn])))[0] / scale
-            q[i], tools[i], Fs[i] = qn, tn, Bn.T @ Bn
+            q[i], tools[i], Fs[i] = qn, tn, _pose_information(info, qn, tn, scale)
             F = F_rest + Fs[i]
             moved = True
     return F, moved
@@ -266,10 +271,9 @@ def pointwise_design(
     F = np.sum(Fs, axis=0)
     for _ in range(k, N):
         qn, tn, _ = _best_next(info, constraints, criterion, scale, F, np.array(q), screen, n_starts, rng, held)
-        Bn = info.blocks(Candidates(qn[None], np.array([tn])))[0] / scale
         q.append(qn)
         tools.append(tn)
-        Fs.append(Bn.T @ Bn)
+        Fs.append(_pose_information(info, qn, tn, scale))
         F = F + Fs[-1]
     if refine_seed:
         F, _ = _exchange(info, constraints, criterion, scale, q, tools, Fs, F, range(k), screen, n_starts, rng, held)
