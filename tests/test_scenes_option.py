@@ -144,16 +144,41 @@ def test_a_robot_file_asking_more_than_the_device_reads_is_refused_first(tmp_pat
 
 def test_a_workspace_out_of_reach_fails_fast_and_names_the_keys(tmp_path, capsys):
     """height_m = [5, 6] for an arm reaching 0.7 m: 1,451 inverse-kinematics failures (3-4 minutes)
-    before a message that named no key (audit I). Now the first 100 candidates with none accepted
-    give up, naming the [experiment] workspace."""
+    before a message that named no key (audit I), then 100 failures (14 s). Now the workspace is
+    refused before any pose: its nearest point is beyond the nominal chain's reach bound."""
     import re
+    import time
 
     root = _copy(tmp_path)
     world = root / "ar607" / "world.toml"
     text, n = re.subn(r"height_m = \[[^\]]*\]", "height_m = [5.0, 6.0]", world.read_text(), count=1)
     assert n == 1
     world.write_text(text)
+    start = time.perf_counter()
     assert main(["simulate", "ar607", "--scenes", str(root), "--out", str(tmp_path / "o")]) == 2
+    assert time.perf_counter() - start < 30  # no inverse kinematics at all (100 failures took 14 s)
     err = capsys.readouterr().err.strip().splitlines()
-    assert "gave up after 100 rejected candidate poses (0 accepted; inverse kinematics: 100)" in err[-1]
-    assert "[experiment] workspace (radius_m, height_m, sector_deg" in err[-1]
+    assert len(err) == 1, err
+    assert "world.toml [experiment]: the workspace (radius_m = [0.35, 0.62], height_m = [5.0, 6.0]) is at least " \
+           "5.012 m from the robot's base, out of the reach of its tool" in err[0]
+    assert "(at most 1.105 m on the nominal model)" in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_cube_out_of_reach_is_refused_before_the_jog(tmp_path, capsys):
+    """The IRISS cube 0.5 m from a robot reaching 22 mm: the jog into view silently kept a failed
+    solution and the registration gave up on 100 "collision" rejections, naming no key."""
+    import re
+
+    root = tmp_path / "myscenes"
+    shutil.copytree(scenes_dir() / "iriss", root / "iriss")
+    world = root / "iriss" / "world.toml"
+    text, n = re.subn(r"cube_center_m = \[[^\]]*\]", "cube_center_m = [0.0, 0.0, 0.5]", world.read_text(), count=1)
+    assert n == 1
+    world.write_text(text)
+    assert main(["simulate", "iriss", "--scenes", str(root), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "the workspace (cube_center_m = [0.0, 0.0, 0.5], cube_size_m = 0.004) is at least 0.4" in err[0]
+    assert "(at most 0.022 m on the nominal model)" in err[0]
+    assert not (tmp_path / "o").exists()

@@ -794,6 +794,61 @@ def test_experiment_gives_up_instead_of_hanging_and_names_missing_settings(tmp_p
         run_experiment("ar607", robot, world, np.random.default_rng(0), settings)
 
 
+def test_the_experiment_gives_up_at_the_first_100_candidates_none_accepted():
+    """The early give-up (audit I) for workspaces the reach bound cannot refuse: 100 rejections
+    with none accepted stop the phase, naming the workspace keys when IK failed most."""
+    from collections import Counter
+
+    from sim.studies.experiment import NONE_ACCEPTED_LIMIT, ExperimentError, _check_budget
+
+    _check_budget(Counter({"inverse kinematics": NONE_ACCEPTED_LIMIT - 1}), 27, "calibration", 0)
+    _check_budget(Counter({"inverse kinematics": NONE_ACCEPTED_LIMIT}), 27, "calibration", 1)
+    with pytest.raises(ExperimentError, match=r"calibration: gave up after 100 rejected candidate poses \(0 "
+                       r"accepted; inverse kinematics: 100\).*\[experiment\] workspace \(radius_m"):
+        _check_budget(Counter({"inverse kinematics": NONE_ACCEPTED_LIMIT}), 27, "calibration", 0)
+
+
+def test_the_jog_into_view_refuses_a_cube_centre_it_cannot_reach():
+    """It returned the failed solution, and every registration reading was then rejected
+    (as collisions) with no word of the cube."""
+    from calib.robot import load_robot
+    from sim.studies.experiment import ExperimentError, _jog_into_view
+    from sim.world import Simulator, load_world
+
+    robot = load_robot("scenes/iriss/robot.toml")
+    sim = Simulator(robot, load_world("scenes/iriss/world.toml", robot), np.random.default_rng(0))
+    assert np.all(np.isfinite(_jog_into_view(robot, sim, np.array([0.0, 0.0, 0.008]))))
+    with pytest.raises(ExperimentError, match=r"cube_center_m = \[0.0, 0.0, 0.03\] is out of the reach of tool"):
+        _jog_into_view(robot, sim, np.array([0.0, 0.0, 0.03]))
+
+
+def test_reach_bound_holds_over_random_poses_and_is_tight_for_a_straight_chain():
+    """reach_bound_m >= |p| of tool 0 at any joint values (the triangle inequality over the links),
+    with equality for a chain whose links line up (a planar arm stretched out)."""
+    from calib.kinematics import tool_poses
+    from calib.parameters import ParameterLayout
+    from calib.robot import Joint, Robot, Tool, load_robot
+    from sim.studies.experiment import reach_bound_m
+
+    rng = np.random.default_rng(0)
+    for name in ("ar607", "iriss"):
+        robot = load_robot(f"scenes/{name}/robot.toml")
+        layout = ParameterLayout.for_robot(robot)
+        lo, hi = robot.joint_limits.T
+        q = rng.uniform(lo, hi, (5000, robot.n_joints))
+        p = tool_poses(robot, layout.nominal(robot)[layout.kinematic], q, None, np.zeros(len(q), int)).p
+        assert np.linalg.norm(p, axis=1).max() <= reach_bound_m(robot)
+    T = np.eye(4)
+    T[0, 3] = 0.1
+    planar = Robot("planar", (Joint("revolute", 0.0, 0.0, 0.4, 0.0, (-3.0, 3.0)),
+                              Joint("revolute", 0.0, 0.0, 0.3, 0.0, (-3.0, 3.0))),
+                   (Tool("tip", T),), load_robot("scenes/ar607/robot.toml").measurement)
+    assert reach_bound_m(planar) == pytest.approx(0.8, abs=1e-15)
+    layout = ParameterLayout.for_robot(planar)
+    p = tool_poses(planar, layout.nominal(planar)[layout.kinematic], np.zeros((1, 2)), None, np.zeros(1, int)).p
+    assert np.linalg.norm(p) == pytest.approx(0.8, abs=1e-15)
+
+
 def test_reach_is_the_four_start_trf_search_with_failing_starts_cut_short():
     """The AR-607 experiment's target search (issue 14) decides, and lands, exactly as
     ``solve_ik(..., n_starts=4, rng=rng)``: the same starts in the same order, the same

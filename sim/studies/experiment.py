@@ -140,6 +140,38 @@ def _check_budget(rejected: Counter, needed: int, phase: str, accepted: int) -> 
         )
 
 
+def reach_bound_m(robot: Robot) -> float:
+    """An upper bound on the distance of tool 0's point from the base origin [m], nominal model.
+
+    Each link moves the origin by d along z_{i-1} and a along x_i (orthogonal: sqrt(d^2 + a^2)),
+    a prismatic joint by |q + d| at most at one of its limits, an extended last link by |b| more,
+    and the tool by its offset; the triangle inequality sums them. Compliance only turns joints.
+    """
+    total = float(np.linalg.norm(robot.tools[0].T_flange_tool[:3, 3]))
+    for joint in robot.joints:
+        d = joint.d if joint.kind == "revolute" else max(abs(lim + joint.d) for lim in joint.limits)
+        total += float(np.hypot(d, joint.a)) + abs(joint.b or 0.0)
+    return total
+
+
+def _check_reach(distance_m: float, robot: Robot, workspace: str) -> None:
+    """Refuse a workspace whose nearest point lies beyond every pose's reach: each of its
+    candidates would fail inverse kinematics (audit I's height_m = [5, 6] took 100 failures)."""
+    bound = reach_bound_m(robot)
+    if distance_m > bound:
+        raise ExperimentError(
+            f"world.toml [experiment]: the workspace ({workspace}) is at least {distance_m:.3f} m from the robot's "
+            f"base, out of the reach of its tool {robot.tools[0].name!r} (at most {bound:.3f} m on the nominal "
+            "model); check the workspace keys against the robot"
+        )
+
+
+def _sector_distance_m(settings: TrackerSectorExperiment) -> float:
+    """Distance from the base origin to the nearest point of the tracker sector's cylinder shell [m]."""
+    lo, hi = settings.height_m
+    return float(np.hypot(settings.radius_m[0], 0.0 if lo <= 0.0 <= hi else min(abs(lo), abs(hi))))
+
+
 def _progress(total: int, desc: str):
     return progress(total, desc, "pose")
 
@@ -190,6 +222,8 @@ def ar607_experiment(
     layout = ParameterLayout.for_robot(robot)
     beta_nom = layout.nominal(robot)[layout.kinematic]
     rejected: dict[str, Counter[str]] = {"registration": Counter(), "calibration": Counter(), "validation": Counter()}
+    _check_reach(_sector_distance_m(settings), robot,
+                 f"radius_m = {list(settings.radius_m)}, height_m = {list(settings.height_m)}")
     # 1. Registration: jog to random poses until 8 are seen; register with nominal DH, C = 0.
     reg = Dataset()
     with _progress(settings.n_registration, "registration") as bar:
@@ -332,6 +366,11 @@ class CubeCell:
         rejected = self._counter("registration")
         view = np.array(settings.view_half_m)
         reg = Dataset()
+        # The cube's nearest point to the base origin (T_cmm_base's translation in {m}): the world's
+        # own, as the jog below, since the estimate comes after it.
+        gap = np.maximum(np.abs(sim.world.T_cmm_base[:3, 3] - self.center) - settings.cube_size_m / 2, 0.0)
+        _check_reach(float(np.linalg.norm(gap)), robot, f"cube_center_m = {list(settings.cube_center_m)}, "
+                     f"cube_size_m = {settings.cube_size_m}")
         q_view = _jog_into_view(robot, sim, self.center)
         with _progress(settings.n_registration, "registration") as bar:
             while len(reg.q) < settings.n_registration:
@@ -442,6 +481,11 @@ def _jog_into_view(robot: Robot, sim: Simulator, center_m: np.ndarray) -> np.nda
     target = T_base_cmm[:3, :3] @ center_m + T_base_cmm[:3, 3]
     beta_kin = sim.beta_true[ParameterLayout.for_robot(robot).kinematic]
     ik = solve_ik(robot, beta_kin, target, tool=0, n_starts=16, rng=np.random.default_rng(0))
+    if not ik.success:  # was kept: every reading then failed as a "collision" or off the view
+        raise ExperimentError(
+            f"world.toml [experiment]: the cube centre cube_center_m = {center_m.tolist()} is out of the reach of "
+            f"tool {robot.tools[0].name!r} ({ik.position_error_m:.3g} m off after 16 starts); move the cube"
+        )
     return ik.q
 
 
