@@ -182,3 +182,35 @@ def test_a_cube_out_of_reach_is_refused_before_the_jog(tmp_path, capsys):
     assert "the workspace (cube_center_m = [0.0, 0.0, 0.5], cube_size_m = 0.004) is at least 0.4" in err[0]
     assert "(at most 0.022 m on the nominal model)" in err[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_a_robot_without_the_cartridge_parameters_is_refused_by_the_partial_studies(tmp_path, capsys):
+    """An IRISS copy whose joint 4 has no extended DH (no b4, beta4): `sweep --calibration partial`
+    wrote rows of nan, "the calibration failed", and exited 0; `scenario iriss` failed after its
+    full half with a line naming no file (audit O). Both are now exit 2 before any pose."""
+    import re
+
+    root = tmp_path / "myscenes"
+    shutil.copytree(scenes_dir() / "iriss", root / "iriss")
+    robot = root / "iriss" / "robot.toml"
+    text, n = re.subn(r"^b = 0\.0\s*\nbeta = 0\.0\s*\n", "", robot.read_text(), count=1, flags=re.M)
+    assert n == 1
+    robot.write_text(text)
+    world = root / "iriss" / "world.toml"
+    text, n = re.subn(r"^(b4|beta4) = .*\n", "", world.read_text(), flags=re.M)
+    assert n == 4
+    world.write_text(text)
+    expected = "robot.toml: the partial calibration (7.2.3) frees d3, a3, alpha3, a4, alpha4, b4, beta4"
+    assert main(["sweep", "iriss", "--scenes", str(root), "--out", str(tmp_path / "sw"), "--calibration", "partial",
+                 "--design", "random", "--n", "6", "--seeds", "1", "--workers", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expected in err[0] and "has no b4, beta4" in err[0], err
+    assert not (tmp_path / "sw").exists()
+    assert main(["scenario", "iriss", "--scenes", str(root), "--out", str(tmp_path / "sc"), "--quick",
+                 "--cmm", "ideal-pz", "--workers", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert expected in err[-1] and "has no b4, beta4" in err[-1], err
+    assert not (tmp_path / "sc").exists()
+    # The full sweep does not need them.
+    assert main(["sweep", "iriss", "--scenes", str(root), "--out", str(tmp_path / "full"), "--design", "random",
+                 "--n", "6", "--seeds", "1", "--workers", "1", "--n-validation", "5"]) == 0

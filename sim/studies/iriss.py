@@ -24,6 +24,26 @@ from scenes import scene_dir, scene_provenance
 from sim.studies.output import check_output_folder, staged_folder
 
 PARTIAL_FREE = ("d3", "a3", "alpha3", "a4", "alpha4", "b4", "beta4")  # 7.2.3: links 3-4 as the thesis frees them
+
+
+def check_partial_robot(robot) -> None:
+    """Refuse a robot the partial calibration (7.2.3) cannot free: it frees :data:`PARTIAL_FREE`,
+    IRISS's cartridge links 3-4. A ``--scenes`` robot of another shape failed every sweep row
+    silently (exit 0, rows of nan) and the scenario after its full half (audit O).
+
+    Raises:
+        ExperimentError: the robot lacks some of those parameters.
+    """
+    from calib.parameters import ParameterLayout
+    from sim.world import ExperimentError
+
+    names = set(ParameterLayout.for_robot(robot).names)
+    missing = [n for n in PARTIAL_FREE if n not in names]
+    if missing:
+        raise ExperimentError(
+            f"robot.toml: the partial calibration (7.2.3) frees {', '.join(PARTIAL_FREE)} (IRISS's cartridge, "
+            f"links 3-4, extended DH on joint 4); robot {robot.name!r} has no {', '.join(missing)}"
+        )
 FULL_NS = (6, 8, 10, 15, 20, 30, 45, 60)
 QUICK_NS = (6, 10, 20)
 
@@ -112,6 +132,7 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
     # 1. The full-calibration world: registration, 60 random, 60 validation, 60 optimal points (7.1.3).
     robot, world = load_scene(SimulateOptions("iriss", seed=options.seed, unmodeled=options.unmodeled,
                                               cmm=options.cmm))
+    check_partial_robot(robot)
     rng = np.random.default_rng([options.seed, 0])
     sim = Simulator(robot, world, rng)
     cube = cube_settings(world)

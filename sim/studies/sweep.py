@@ -28,6 +28,7 @@ import numpy as np
 from calib.errors import CalibError
 from calib.io import atomic_write_bytes, atomic_write_text, json_text
 from scenes import scene_dir, scene_provenance
+from sim.studies.iriss import PARTIAL_FREE, check_partial_robot
 from sim.studies.output import check_folder_path, missing_folders, remove_empty_folders, signals_ignored
 
 UNMODELED = ("default", "none", "thesis-like")  # sim.studies.simulate.UNMODELED (a test checks)
@@ -37,9 +38,6 @@ CRITERION = {"d-optimal": "D", "a-optimal": "A", "e-optimal": "E", "pool-d": "D"
 # calibration's uncertainty of the held ones propagated (calib.design, held_prior; docs/design.md, 10).
 CALIBRATIONS = ("full", "partial")
 DEFAULT_N = (6, 8, 10, 15, 20, 30, 45, 60)
-# The links a tool exchange changes (7.2, Table 7.4) and the parameters the thesis
-# re-identifies in situ (7.2.3): CT and links 1-2 are held at the full calibration's values.
-PARTIAL_FREE = ("d3", "a3", "alpha3", "a4", "alpha4", "b4", "beta4")
 N_FULL_PRIOR = 60  # random points of the full calibration a partial one starts from
 COLUMNS = (
     "seed", "design", "n", "n_measured", "validation_position_rms_m", "validation_direction_rms_rad",
@@ -371,6 +369,11 @@ def run_sweep(options: SweepOptions, out: str | Path, progress: Callable[[int, i
         SweepError: ``out`` holds a sweep with other fixed settings.
     """
     out = check_folder_path(out)
+    if options.calibration == "partial":
+        from sim.studies.simulate import SimulateOptions, load_scene
+
+        check_partial_robot(load_scene(SimulateOptions(options.scene, unmodeled=options.unmodeled,
+                                                       cmm=options.cmm))[0])
     settings_path = out / "sweep.json"
     if settings_path.exists():
         old = _read_settings(settings_path)
