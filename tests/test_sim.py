@@ -822,6 +822,27 @@ def test_the_jog_into_view_refuses_a_cube_centre_it_cannot_reach():
         _jog_into_view(robot, sim, np.array([0.0, 0.0, 0.03]))
 
 
+def test_the_registration_jog_stays_within_the_joint_limits():
+    """q_view + normal(0, jog_sigma) was measured as drawn: with joint 4's 1 rad, seed 2 wrote
+    q4 = -4.19 rad against limits of +-pi, and fkcal's own design --registration refused the file
+    (audit O). A draw past a limit is now rejected and counted."""
+    import dataclasses
+
+    from calib.robot import load_robot
+    from sim.studies.experiment import CubeCell
+    from sim.world import Simulator, load_world
+
+    robot = load_robot("scenes/iriss/robot.toml")
+    world = load_world("scenes/iriss/world.toml", robot)
+    wide = dataclasses.replace(world.experiment, jog_sigma=tuple(3.0 * s for s in world.experiment.jog_sigma))
+    cell = CubeCell(robot, Simulator(robot, world, np.random.default_rng(0)), np.random.default_rng(0), wide)
+    reg = cell.register().measurements("registration.csv")
+    lo, hi = robot.joint_limits.T
+    assert len(reg.q) == wide.n_registration
+    assert np.all(reg.q >= lo) and np.all(reg.q <= hi)
+    assert cell.rejected["registration"]["outside the joint limits"] > 0
+
+
 def test_reach_bound_holds_over_random_poses_and_is_tight_for_a_straight_chain():
     """reach_bound_m >= |p| of tool 0 at any joint values (the triangle inequality over the links),
     with equality for a chain whose links line up (a planar arm stretched out)."""

@@ -376,6 +376,9 @@ class CubeCell:
             while len(reg.q) < settings.n_registration:
                 _check_budget(rejected, settings.n_registration, "registration", len(reg.q))
                 q = q_view + rng.normal(0.0, settings.jog_sigma, robot.n_joints)
+                if np.any(q < robot.joint_limits[:, 0]) or np.any(q > robot.joint_limits[:, 1]):
+                    rejected["outside the joint limits"] += 1  # no robot jogs there (seed 2: q4 = -4.19 rad)
+                    continue
                 meas = sim.measure(q, 0)
                 if meas.reading.rejected:
                     rejected[meas.reading.rejected] += 1
