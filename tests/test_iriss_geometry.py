@@ -23,8 +23,10 @@ from sim.world import Simulator, WorldFileError, load_world, world_from_dict
 from sim.world.build import LENS_GEOM, link_transform, shape_geom_name
 
 IRISS = SCENES_DIR / "iriss"
-# scenes/ar607/scene.xml as committed before the IRISS shapes: the AR-607 declares none.
-AR607_SCENE_SHA256 = "702a0f86313c414a9f650d58a77b711b58fe4d194b795cfd40b65745484ca4b9"
+# scenes/ar607/scene.xml as committed before the IRISS shapes (the AR-607 declares none), but for
+# the payload body's inertial position, written as its origin since 2026-12-25 (the mass had
+# compiled to twice world.toml's offset; tests/test_sim.py checks the torque).
+AR607_SCENE_SHA256 = "bb2680c3187ee3f30c50f5a755b167c8aa2112108201e77c786ea9722c636855"
 
 
 @pytest.fixture(scope="module")

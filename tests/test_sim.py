@@ -208,6 +208,36 @@ def test_payload_mass_follows_weight():
     np.testing.assert_array_equal(sim.scene.model.body_mass[bodies], [link.mass for link in world.links])
 
 
+def test_payload_hangs_at_the_world_files_offset_from_the_flange():
+    """world.toml [payload] xyz is the payload's centre of mass in the flange frame. The body had
+    pos = xyz and an unset inertial position, which MuJoCo compiles to pos again: the mass hung at
+    2 xyz (audit O: wrist torques 1.85 N m off a hand computation). The payload's torque on every
+    joint is checked against the lever arm computed here from the flange pose and xyz."""
+    robot, world = _scene("ar607")
+    rigid = dataclasses.replace(world, compliance=np.zeros(robot.n_joints), unmodeled=Unmodeled.none(robot.n_joints))
+    sim = Simulator(robot, rigid, np.random.default_rng(0))
+    model, data = sim.scene.model, sim.data
+    flange = sim.scene.flange_body
+    xyz = np.asarray(world.payload_xyz, dtype=float)
+    assert np.linalg.norm(xyz) > 0.01
+    weight = 28.0
+    g = np.asarray(model.opt.gravity) / np.linalg.norm(model.opt.gravity)
+    for q in _random_q(robot, np.random.default_rng(5), 4):
+        _, tau0 = sim.pose(q, 0.0)
+        _, tau1 = sim.pose(q, weight)
+        com = data.xpos[flange] + data.xmat[flange].reshape(3, 3) @ xyz  # world frame
+        np.testing.assert_allclose(data.xipos[sim.scene.payload_body], com, rtol=0, atol=1e-12)
+        expected = np.empty(robot.n_joints)
+        for i, jid in enumerate(sim.scene.joint_ids):
+            body = model.jnt_bodyid[jid]
+            axis = data.xmat[body].reshape(3, 3) @ model.jnt_axis[jid]
+            anchor = data.xpos[body] + data.xmat[body].reshape(3, 3) @ model.jnt_pos[jid]
+            # tau = -qfrc_bias: the load's torque about the joint axis, (r x F) . axis with F = weight g
+            # less the 1e-6 kg the payload body keeps at 0 N (statics.set_payload)
+            expected[i] = np.cross(com - anchor, (weight - 1e-6 * np.linalg.norm(model.opt.gravity)) * g) @ axis
+        np.testing.assert_allclose(tau1 - tau0, expected, rtol=0, atol=1e-6)
+
+
 # -------------------------------------------------------- 3. torques are gravity's
 
 # Central differences with step 1e-5 rad: truncation ~ h^2/6 * |V'''| ~ 1e-9 N m,

@@ -31,7 +31,9 @@
                 <site name="smr_a_site" size="0.006" pos="0.0500025 -2.6421e-06 0.0800128" rgba="0.2 0.4 1 1"/>
                 <site name="smr_b_site" size="0.006" pos="-0.0249979 0.0429893 0.0600072" rgba="0.2 0.4 1 1"/>
                 <site name="smr_c_site" size="0.006" pos="-0.0249739 -0.0429811 0.0399859" rgba="0.2 0.4 1 1"/>
-                <body name="payload_link" pos="0.03 0 0.06"/>
+                <body name="payload_link" pos="0.03 0 0.06">
+                  <inertial pos="0 0 0" mass="1e-06" diaginertia="1e-09 1e-09 1e-09"/>
+                </body>
               </body>
             </body>
           </body>

@@ -36,7 +36,9 @@
             <geom name="link4_geom1" size="0.004 0.0235" pos="0 0 -0.0515" type="cylinder" contype="0" conaffinity="0" group="1" rgba="0.55 0.6 0.7 1"/>
             <geom name="tool_geom" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" group="1" rgba="0.75 0.75 0.8 1" mesh="tool_mesh"/>
             <site name="tool_tip_site" size="0.006" rgba="0.2 0.4 1 1"/>
-            <body name="payload_link"/>
+            <body name="payload_link">
+              <inertial pos="0 0 0" mass="1e-06" diaginertia="1e-09 1e-09 1e-09"/>
+            </body>
           </body>
         </body>
       </body>

@@ -141,6 +141,7 @@ def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools
                         rgba=[0.2, 0.4, 1.0, 1])
     payload = flange.add_body(name="payload_link", pos=world.payload_xyz.tolist())
     payload.explicitinertial = True
+    payload.ipos = [0.0, 0.0, 0.0]  # the mass at the body origin: unset, MuJoCo puts it at pos again (2 xyz)
     payload.mass = 1e-6  # set per pose
     payload.inertia = [1e-9, 1e-9, 1e-9]
     T_world_cmm = np.linalg.inv(world.T_cmm_base)
@@ -204,6 +205,7 @@ def _bending_bodies(body, i: int, world: World):
     for k, b in enumerate(bend for bend in world.unmodeled.bending if bend.link == i):
         child = carrier.add_body(name=f"link{i}_bend{k}_link")
         child.explicitinertial = True
+        child.ipos = [0.0, 0.0, 0.0]
         child.mass = 1e-6
         child.inertia = [1e-9, 1e-9, 1e-9]
         axis = b.axis / np.linalg.norm(b.axis)
@@ -213,6 +215,7 @@ def _bending_bodies(body, i: int, world: World):
     for k, e in enumerate(em for em in world.unmodeled.error_motions if em.link == i):
         child = carrier.add_body(name=f"link{i}_err{k}_link")
         child.explicitinertial = True
+        child.ipos = [0.0, 0.0, 0.0]
         child.mass = 1e-6
         child.inertia = [1e-9, 1e-9, 1e-9]
         kind = mujoco.mjtJoint.mjJNT_SLIDE if e.kind == "slide" else mujoco.mjtJoint.mjJNT_HINGE
