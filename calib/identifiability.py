@@ -23,6 +23,8 @@ J_c^T J_c = R_c^T R_c. The ~20 SVDs of the group analysis are then n x n.
 
 from __future__ import annotations
 
+import itertools
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -41,6 +43,14 @@ TAU_ZERO = 1e-9  # N m; a joint torque below this in every pose is "no torque"
 # ~1 cm absorbs a 1 mm error of a length only at 0.1 rad or more, far from linear, or not at all
 # (the tool's 0.2 mm offset across the last axis of a SO-101 is alpha5's only lever on d5).
 WEAK_LEVER = 1e-2
+CONDITIONING_GAIN = 10.0
+"""The greedy members of a dependent group are replaced by another choice that resolves the group
+when that leaves the group's free members' largest scaled CRB (3.39) more than this factor
+smaller: first-order identifiable is not enough where the free members reach the truth only
+through a far, curved path (a 6R arm's extended last link, one SMR: d6, a6, alpha6 held left
+theta6 and b6 at scaled CRB 157 and 149 against 1.7 and 1.6 holding theta6, a6, b6, and the fit
+ended 17 times above the noise; docs/identifiability-choice.md)."""
+MAX_CHOICES = 512  # combinations of a group's members tried; a larger group keeps the greedy choice
 NEAR_PARALLEL_SIN = 0.05
 """|sin alpha_i| below this (and not 0): axes i and i+1 near parallel for :func:`near_parallel_fixed`.
 Calibrated parallel pairs land 1e-5 to 2e-3 rad apart (AR-607 3.7e-4; UR5 1.0-1.7e-3, Kinova
@@ -378,10 +388,10 @@ def analyze(
     gimbal_lock = _nullity(Js, ct_angle_cols) > 0
     # Greedy choice of members to fix, group by group (see module docs of calib.identify).
     fixed_cols: list[int] = []
-    dependent, unresolved = [], []
+    unresolved = []
     all_cols = list(range(len(names)))
+    nullities, orders, picks = [], [], []
     for g in groups:
-        g_names = tuple(names[u] for u in g)
         nullity = int(round(np.trace(P[np.ix_(g, g)])))
         geometric = [u for u in g if layout.kinds[idx[names[u]]] in ("length", "angle")]
         strongest = max((norms[keep[u]] for u in geometric), default=0.0)
@@ -400,7 +410,17 @@ def analyze(
                 fixed_cols.append(u)
                 chosen.append(u)
         if len(chosen) < nullity:
-            unresolved.append(", ".join(g_names))
+            unresolved.append(", ".join(names[u] for u in g))
+        nullities.append(nullity)
+        orders.append(order)
+        picks.append(chosen)
+    if not unresolved:
+        picks = [_better_conditioned(Js, g, order, chosen, [c for c in fixed_cols if c not in chosen])
+                 for g, order, chosen in zip(groups, orders, picks, strict=True)]
+        fixed_cols = [u for chosen in picks for u in chosen]
+    dependent = []
+    for g, nullity, chosen in zip(groups, nullities, picks, strict=True):
+        g_names = tuple(names[u] for u in g)
         locked = gimbal_lock and _nullity(Js, [u for u in g if u in ct_angle_cols]) > 0
         cause = _group_cause(model, g_names, gimbal_lock=locked)
         dependent.append(DependentGroup(g_names, nullity, cause, tuple(names[u] for u in chosen)))
@@ -434,6 +454,37 @@ def analyze(
         variance_bias=vb,
         notes=notes,
     )
+
+
+def _worst_scaled_crb(Js: np.ndarray, left: list[int], members: list[int]) -> float:
+    """The largest scaled CRB (3.39) among ``members`` with the columns ``left`` free; inf where
+    those columns are dependent."""
+    if _nullity(Js, left) > 0:
+        return float("inf")
+    _, sv, Vt = np.linalg.svd(Js[:, left], full_matrices=False)
+    crb = np.sum((Vt / sv[:, None]) ** 2, axis=0)  # diag(V S^-2 V^T)
+    pos = {c: k for k, c in enumerate(left)}
+    return float(max((crb[pos[u]] for u in members if u in pos), default=0.0))
+
+
+def _better_conditioned(Js: np.ndarray, group: list[int], order: list[int], chosen: list[int],
+                        fixed_other: list[int]) -> list[int]:
+    """The members of ``group`` to fix: the greedy ``chosen`` unless another choice of as many
+    members of ``order`` resolves the group too and leaves its free members better conditioned
+    by more than :data:`CONDITIONING_GAIN` (largest scaled CRB). ``docs/identifiability-choice.md``.
+    """
+    if not chosen or math.comb(len(order), len(chosen)) > MAX_CHOICES:
+        return chosen
+    def left_of(combo) -> list[int]:
+        return [c for c in range(Js.shape[1]) if c not in fixed_other and c not in combo]
+
+    greedy = _worst_scaled_crb(Js, left_of(chosen), group)
+    best, best_score = chosen, greedy
+    for combo in itertools.combinations(order, len(chosen)):
+        score = _worst_scaled_crb(Js, left_of(combo), group)
+        if score < best_score:
+            best, best_score = list(combo), score
+    return best if best_score * CONDITIONING_GAIN < greedy else chosen
 
 
 def coupled_groups(flagged: list[int], P: np.ndarray) -> list[list[int]]:
