@@ -258,6 +258,32 @@ def _by_name(names: tuple[str, ...], values: np.ndarray, in_null: np.ndarray) ->
     return dict(zip(names, np.where(in_null, math.inf, values).tolist(), strict=True))
 
 
+def held_cost(R_hh: np.ndarray, c_h: np.ndarray, Sigma_h: np.ndarray, cost: float) -> float:
+    """The cost r^T (P V P)^+ r of a partial calibration's residual r, V = I + J_h Sigma_h J_h^T
+    the covariance of the whitened residuals with held errors d_h ~ N(0, Sigma_h), P the
+    projector off J_f: chi-square with the fit's dof where the model and Sigma_h are right.
+
+    With J = Q R for [J_f, J_h, r] (R_hh, c_h the held rows of R's J_h and r columns; r is
+    orthogonal to J_f at the estimate), P J_h = Q_h R_hh and J_h^T r = R_hh^T c_h, so by
+    Woodbury with L = Sigma_h^(1/2): r^T r - g^T (I + L R_hh^T R_hh L)^-1 g, g = L R_hh^T c_h.
+
+    Args:
+        R_hh: Shape (n_h, n_h).
+        c_h: Shape (n_h,).
+        Sigma_h: The held parameters' covariance, shape (n_h, n_h) [SI] (0 where unknown).
+        cost: r^T r, the least-squares cost.
+
+    Returns:
+        The cost (>= 0).
+    """
+    w, U = np.linalg.eigh((Sigma_h + Sigma_h.T) / 2)
+    L = (U * np.sqrt(np.clip(w, 0.0, None))) @ U.T
+    B = R_hh @ L
+    g = B.T @ c_h
+    M = np.eye(len(g)) + B.T @ B
+    return float(max(cost - g @ np.linalg.solve(M, g), 0.0))
+
+
 @dataclass(frozen=True)
 class HeldUncertainty:
     """What holding parameters at an uncertain prior adds (docs/partial-calibration.md).
@@ -279,6 +305,7 @@ class HeldUncertainty:
     joint: np.ndarray
     undetermined_held: tuple[str, ...] = ()
     undetermined_free: tuple[str, ...] = ()
+    noise_scale: float = 1.0  # held_cost / S: what the conditional covariance was scaled by
 
     def std_with(self, free: tuple[str, ...], std: dict[str, float]) -> dict[str, float]:
         """A conditional 1-sigma per freed name (sandwich, bootstrap) with the held term added;
@@ -300,7 +327,7 @@ def undetermined(cov: np.ndarray) -> np.ndarray:
 
 def with_prior_uncertainty(
     model: CalibrationModel, beta: np.ndarray, free: tuple[str, ...], held: tuple[str, ...], prior: Prior,
-    unc: Uncertainty,
+    unc: Uncertainty, residual: np.ndarray | None = None,
 ) -> tuple[Uncertainty, HeldUncertainty | None]:
     """Add the held parameters' prior uncertainty to the freed ones' (docs/partial-calibration.md).
 
@@ -309,6 +336,20 @@ def with_prior_uncertainty(
     Cov(beta_f) = Cov_conditional + A Sigma_h A^T with Sigma_h the prior's covariance of
     the held parameters (independent of the new data's noise), and Cov(beta_f, beta_h) =
     -A Sigma_h.
+
+    With ``residual`` (least squares), the held errors' misfit is also taken out of the noise:
+    the variance factor becomes :func:`held_cost` / dof, the residuals tested against their
+    covariance I + J_h Sigma_h J_h^T, and the conditional covariance is rescaled by it (S / dof
+    had counted that misfit as noise, and A Sigma_h A^T counted it again: audit N, vf 4.5 and
+    std twice the scatter with a prior from 8 configurations).
+
+    Args:
+        model: The model of the data.
+        beta: The estimate, full vector [SI].
+        free, held: The freed and the held (uncertain at the prior) names.
+        prior: The prior.
+        unc: The conditional uncertainty of the freed parameters.
+        residual: The whitened residual at the estimate, shape (m,) (least squares only), or None.
 
     Returns:
         The uncertainty with the propagated covariance and std; the held term (None when
@@ -321,15 +362,22 @@ def with_prior_uncertainty(
     # A from the R factor of [J_f, J_h] (built by blocks of poses): J = Q R, so J_f a - J_h and
     # R_f a - R_h have the same norm; lstsq's cutoff of the tall J_f kept.
     rows = model.jacobian_rows(beta, idx)[1]
-    R = jacobian_r_factor(rows)
-    nf = len(free)
-    A = np.linalg.lstsq(R[:, :nf], R[:, nf:], rcond=np.finfo(float).eps * max(rows.m, nf))[0]
+    nf, nh = len(free), len(held)
+    R = jacobian_r_factor(rows, None if residual is None else residual[:, None])
+    A = np.linalg.lstsq(R[:, :nf], R[:, nf : nf + nh], rcond=np.finfo(float).eps * max(rows.m, nf))[0]
     Sigma_h = prior.covariance_of(held)
     # A held parameter the prior could not determine (NaN) makes the freed ones it moves
     # undetermined, and only those: 0 x NaN would spread it to every freed parameter.
     unknown = undetermined(Sigma_h)
     touched = np.any(A[:, unknown] != 0, axis=1)
     Sigma_known = np.where(unknown[:, None] | unknown[None, :], 0.0, Sigma_h)
+    scale = 1.0
+    if residual is not None and unc.dof > 0 and R.shape[0] > nf + nh and math.isfinite(unc.variance_factor):
+        cost = unc.variance_factor * unc.dof
+        cost_held = held_cost(R[nf : nf + nh, nf : nf + nh], R[nf : nf + nh, nf + nh], Sigma_known, cost)
+        scale = cost_held / cost if cost > 0 else 1.0
+        unc = replace(unc, covariance=unc.covariance * scale, variance_factor=cost_held / unc.dof,
+                      std={n: v * math.sqrt(scale) for n, v in unc.std.items()})
     added = A @ Sigma_known @ A.T
     added[touched, :] = np.nan
     added[:, touched] = np.nan
@@ -343,6 +391,6 @@ def with_prior_uncertainty(
     joint = np.block([[total, cross], [cross.T, Sigma_h]])
     lost = (tuple(n for n, u in zip(held, unknown, strict=True) if u),
             tuple(n for n, t in zip(free, touched, strict=True) if t))
-    return replace(unc, covariance=total, std=std), HeldUncertainty(added, (*free, *held), joint, *lost)
+    return replace(unc, covariance=total, std=std), HeldUncertainty(added, (*free, *held), joint, *lost, scale)
 
 

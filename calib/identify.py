@@ -789,9 +789,11 @@ CHI2_REASON = "the final cost is implausible for the stated noise"
 
 def _local_minimum(
     model: CalibrationModel, solved: _Solved, dof: int, scheme: str, free: tuple[str, ...] = (),
-    loss: str = "linear",
+    loss: str = "linear", cost: float | None = None,
 ) -> tuple[bool, float, str]:
-    """The local-minimum test (module docs): (suspected, chi-square p, reason).
+    """The local-minimum test (module docs): (suspected, chi-square p, reason). ``cost`` replaces
+    the solver's where the residuals' covariance is not the noise's alone (parameters held at an
+    uncertain prior: :func:`calib.covariance.held_cost`).
 
     Under a robust loss the solver's cost is the weighted one, which grows only linearly
     (Huber) or logarithmically (Cauchy) with the residuals and almost never exceeds the
@@ -800,7 +802,7 @@ def _local_minimum(
     (:func:`robust_variance_factor`, unmoved by up to half the poses being outliers), and the
     registration test compares costs with the final IRLS weights (docs/uncertainty.md).
     """
-    S = solved.sol.cost
+    S = solved.sol.cost if cost is None or not math.isfinite(cost) else cost
     p = chi2_sf(S, dof) if dof > 0 and math.isfinite(S) else float("nan")  # a diverged solve has S = inf
     if not solved.sol.converged:
         return False, p, ""
@@ -1194,7 +1196,10 @@ def calibrate(
         held = tuple(n for n in options.prior.uncertain if n in fixed)
         if held or options.free is not None:
             std_conditional = dict(unc.std)
-        unc, held_unc = with_prior_uncertainty(model, beta, free, held, options.prior, unc)
+        unc, held_unc = with_prior_uncertainty(model, beta, free, held, options.prior, unc,
+                                               r_final if options.loss == "linear" else None)
+        if held_unc is not None:  # the noise the data show net of the held errors' misfit
+            std_conditional = {n: v * math.sqrt(held_unc.noise_scale) for n, v in std_conditional.items()}
         if held_unc is not None and held_unc.undetermined_free:
             warnings.append(
                 f"the prior {options.prior.source} could not determine {', '.join(held_unc.undetermined_held)} (null "
@@ -1232,7 +1237,9 @@ def calibrate(
         warnings.append(far)
     if negative := _negative_compliance(layout, beta, unc.std, free):
         warnings.append(negative)
-    suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free, options.loss)
+    suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free, options.loss,
+                                          variance_factor * dof if held_unc is not None and options.loss == "linear"
+                                          else None)
     if ((suspected or (dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING))
             and (reversed_axes := _reversed_axes(model, nominal[: model.n_kin]))):
         warnings.append(reversed_axes)

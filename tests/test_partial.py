@@ -65,7 +65,9 @@ def test_partial_calibration_holds_the_prior_and_recovers_the_exchanged_link(see
 
 
 def test_propagation_matters_when_the_prior_is_uncertain():
-    """With a prior ten times less certain, the freed sigma grows; the conditional sigma does not."""
+    """With a prior ten times less certain, the freed sigma grows; the conditional sigma does not (it
+    is scaled by the noise net of the held errors' misfit, which a looser prior explains more of:
+    calib.covariance.held_cost)."""
     robot, layout, full_data, after, _ = _experiment(3)
     full = calibrate(robot, full_data, CalibrationOptions())
     prior = _prior(full, layout)
@@ -73,7 +75,7 @@ def test_propagation_matters_when_the_prior_is_uncertain():
     a = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=FREE))
     b = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=loose, free=FREE))
     for n in FREE:
-        assert b.std_conditional[n] == pytest.approx(a.std_conditional[n], rel=1e-9)
+        assert b.std_conditional[n] <= a.std_conditional[n] * (1 + 1e-9)
         assert b.std[n] > a.std[n]
 
 
