@@ -712,3 +712,21 @@ def test_a_singular_pool_s_message_names_its_weakest_direction():
                        r"hold one of them with --fix, or widen the pool$") as err:
         design(robot, 40, method="pool", pool=pool, fix="none", seed=0)
     assert "--fix auto held" not in str(err.value)
+
+
+def test_a_small_pool_says_which_identifiable_parameters_it_leaves_held():
+    """A 5-pose pool held 11 DH parameters that spread poses identify, with no word (audit O:
+    "N_min 5, D-efficiency 1"); the calibration of the designed poses then warned of those 11.
+    A 200-pose pool holds only the structure's."""
+    robot = load_robot(ROOT / "scenes/ar607/robot.toml")
+    rng = np.random.default_rng(2)
+    q = rng.uniform(*robot.joint_limits.T, size=(200, robot.n_joints))
+    pool = Candidates(q, rng.integers(0, len(robot.tools), 200), rng.normal(0, 20, q.shape))
+    res = design(robot, 5, method="pool", pool=pool.subset(np.arange(5)), fix="auto", seed=0)
+    (note,) = [w for w in res.warnings if "that the robot's structure does not" in w]
+    assert note.startswith("the 5 candidates leave ")
+    named = note.split("does not (")[1].split(")")[0].split(", ")
+    assert named and set(named) <= set(res.fixed)
+    full = design(robot, 40, method="pool", pool=pool, fix="auto", seed=0)
+    assert not any("that the robot's structure does not" in w for w in full.warnings), full.warnings
+    assert set(named).isdisjoint(full.fixed)
