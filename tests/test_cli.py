@@ -633,3 +633,17 @@ def test_free_links_outside_the_parameter_set(problem, tmp_path, capsys):
     assert code == 2 and err == ["fkcal: error: --free-links: --params ct holds every parameter of links 2 at nominal"]
     code, _, err, _ = _calibrate(problem, tmp_path, capsys, "--free", "a2", "--params", "ct")
     assert code == 2 and len(err) == 1 and "free: a2 not in the parameter set 'ct'" in err[0]
+
+
+def test_free_links_with_a_fix_list_holds_the_listed_names(problem, tmp_path, capsys):
+    """--free-links 2 --fix a2 was refused as "a2 is both freed (--free) and fixed (--fix)", naming
+    an option not given (audit M): the list now holds a2 and frees the rest of link 2."""
+    code, _, err, out = _calibrate(problem, tmp_path, capsys, "--free-links", "2", "--fix", "a2")
+    assert code == 0, err
+    doc = json.loads(out.read_text())
+    assert "a2" not in doc["free"] and {"d2", "theta2", "alpha2"} <= set(doc["free"])
+    assert all(n.endswith("2") for n in doc["free"])
+    code, _, err, _ = _calibrate(problem, tmp_path, capsys, "--free-links", "2", "--fix",
+                                 ",".join(n for n in ("d2", "theta2", "a2", "alpha2", "C2")), name="r2.json")
+    assert code == 2 and err == ["fkcal: error: --free-links: --fix d2,theta2,a2,alpha2,C2 holds every parameter "
+                                 "of links 2"], err

@@ -148,10 +148,16 @@ def free_option(args: argparse.Namespace, robot) -> tuple[str, ...] | None:
             raise UsageError(f"--free-links: link {bad[0]} does not exist; this robot has links 1..{robot.n_joints}")
         layout = ParameterLayout.for_robot(robot)
         held = set(layout.parameter_set_fixed(args.params)) if getattr(args, "params", None) else set()
+        # A --fix list holds its names among the links' (it was refused as "both freed (--free) and
+        # fixed", naming an option not given: audit M).
+        listed = getattr(args, "fix", None) not in (None, "auto", "none")
+        if listed:
+            held |= {n.strip() for n in args.fix.split(",") if n.strip()}
         names = tuple(n for n, j in zip(layout.names, layout.joint_of, strict=True) if j in links and n not in held)
         if not names:
-            raise UsageError(f"--free-links: --params {args.params} holds every parameter of links "
-                             f"{','.join(map(str, sorted(links)))} at nominal")
+            by = f"--fix {args.fix}" if listed else f"--params {args.params}"
+            raise UsageError(f"--free-links: {by} holds every parameter of links "
+                             f"{','.join(map(str, sorted(links)))}{'' if listed else ' at nominal'}")
         return names
     return None
 
