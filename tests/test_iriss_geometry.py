@@ -25,8 +25,9 @@ from sim.world.build import LENS_GEOM, link_transform, shape_geom_name
 IRISS = SCENES_DIR / "iriss"
 # scenes/ar607/scene.xml as committed before the IRISS shapes (the AR-607 declares none), but for
 # the payload body's inertial position, written as its origin since 2026-12-25 (the mass had
-# compiled to twice world.toml's offset; tests/test_sim.py checks the torque).
-AR607_SCENE_SHA256 = "bb2680c3187ee3f30c50f5a755b167c8aa2112108201e77c786ea9722c636855"
+# compiled to twice world.toml's offset; tests/test_sim.py checks the torque) and the joints' ranges
+# (the robot file's limits, which design --gravity reads for a slide joint).
+AR607_SCENE_SHA256 = "8b8b250da9f99e727fe921367cba8ccd28a2fb105a99552ce307bb842988605d"
 
 
 @pytest.fixture(scope="module")

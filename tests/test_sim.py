@@ -804,6 +804,20 @@ def test_committed_scene_xml_is_current_and_loads(scene, capfd):
         assert np.max(np.abs(data.site_xpos - sim.data.site_xpos)) < 2e-5
 
 
+@pytest.mark.parametrize("scene", SCENES)
+def test_the_scene_states_the_robot_files_joint_limits(scene):
+    """A slide joint had no range: `fkcal design --gravity scene.xml` refused IRISS' (and any
+    bench robot's) prismatic joint, "slide joint 'joint3_joint' has no range" (audit O)."""
+    from calib.design.torques import gravity_torques
+
+    robot, _ = _scene(scene)
+    model = mujoco.MjModel.from_xml_path(str(SCENES_DIR / scene / "scene.xml"))
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"joint{i}_joint") for i in range(1, robot.n_joints + 1)]
+    assert all(model.jnt_limited[ids])
+    np.testing.assert_allclose(model.jnt_range[ids], robot.joint_limits, rtol=1e-6)
+    gravity_torques(SCENES_DIR / scene / "scene.xml", "world", f"link{robot.n_joints}_link", robot)
+
+
 def test_experiment_gives_up_instead_of_hanging_and_names_missing_settings(tmp_path):
     """A world that rejects every pose ends with a clear error; so does a missing setting."""
     import dataclasses

@@ -100,7 +100,11 @@ def build_spec(robot: Robot, world: World, beta_true: np.ndarray, T_flange_tools
         body = parent.add_body(name=f"link{i}_link", pos=tA.tolist(), quat=_quat(RA))
         axis = RA.T @ np.array([0, 0, 1.0])
         anchor = -RA.T @ tA  # the parent's origin, on the joint axis
-        kwargs = dict(name=f"joint{i}_joint", axis=axis.tolist(), pos=anchor.tolist())
+        # The robot file's limits, as a model of the robot states them: design --gravity and
+        # import-mjcf read a slide joint's travel from here (audit O). Limits add no force to the
+        # statics (tau is -qfrc_bias).
+        kwargs = dict(name=f"joint{i}_joint", axis=axis.tolist(), pos=anchor.tolist(), range=list(joint.limits),
+                      limited=mujoco.mjtLimited.mjLIMITED_TRUE)
         if joint.kind == "revolute":
             C = world.compliance[i - 1]
             body.add_joint(type=mujoco.mjtJoint.mjJNT_HINGE, stiffness=1.0 / C if C > 0 else 0.0, **kwargs)
