@@ -655,7 +655,7 @@ def structural_suggested_fixed(model: CalibrationModel, free: list[str]) -> tupl
     poses; others only by poor data (too few or too alike poses, a joint that never moves).
     Here the free parameters are analysed on 2 n / r + 10 poses drawn uniformly within the
     joint limits, with the data's tools and, where the data has torques, normal torques of the
-    data's spread per joint, at the nominal kinematics and :data:`GENERIC_CT`: what is fixed
+    data's mean and spread per joint, at the nominal kinematics and :data:`GENERIC_CT`: what is fixed
     there is the structure's share.
 
     Args:
@@ -673,7 +673,11 @@ def structural_suggested_fixed(model: CalibrationModel, free: list[str]) -> tupl
     n = 2 * -(-len(free) // r) + 10
     lo, hi = robot.joint_limits.T
     q = rng.uniform(lo, hi, (n, robot.n_joints))
-    tau = None if data.tau is None else rng.normal(0.0, 1.0, (n, robot.n_joints)) * data.tau.std(axis=0)
+    # The data's mean too: a torque the same in every row (std 0) still turns its joint by C tau, which
+    # a held theta leaves identifiable; with the spread alone it was no torque, and --free C4 held C4
+    # as "structural" (audit N).
+    tau = None if data.tau is None else (data.tau.mean(axis=0)
+                                         + rng.normal(0.0, 1.0, (n, robot.n_joints)) * data.tau.std(axis=0))
     tools = np.unique(data.tool)
     synthetic = Measurements(q, tau, tools[np.arange(n) % tools.size], np.zeros((n, 3)),
                              np.zeros((n, data.directions.shape[1], 3)), source="structure")

@@ -39,3 +39,30 @@ def test_coinciding_tools_are_named_in_the_cause(rng):
     res = calibrate(robot, data)
     causes = [g.cause for g in res.identifiability.dependent if "partial measurement of the last link" in g.cause]
     assert causes and all("3 tool(s) at 1 distinct point(s): the tool definitions coincide" in c for c in causes)
+
+
+def test_a_freed_compliance_under_a_constant_torque_is_estimated_with_its_theta_held(rng):
+    """--prior --free C4 on data whose tau4 is 3 N m in every row: theta4 is held at the prior, so
+    C4 tau4 is no longer theta4's offset and C4 is identifiable (--fix none estimates it within its
+    sigma). The structural analysis drew torques of the data's spread only, zero here, and held C4
+    as the structure's: 0 free parameters, exit 0, no word (audit N)."""
+    import numpy as np
+
+    from calib.identify import CalibrationOptions
+    from calib.prior import Prior
+
+    robot = random_robot(rng, kinds="RRRRR", n_tools=2)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 40)
+    full = synthesize(robot, truth, q, rng.uniform(-30, 30, q.shape), rng.integers(0, 2, 40), rng, noise=True)
+    first = calibrate(robot, full)
+    prior = Prior(first.beta, first.free, np.nan_to_num(first.covariance, nan=0.0), first.T_cmm_base, "full")
+    q = random_configs(robot, rng, 12)
+    tau = rng.uniform(-30, 30, q.shape)
+    tau[:, 3] = 3.0
+    part = synthesize(robot, truth, q, tau, rng.integers(0, 2, 12), rng, noise=True)
+    auto = calibrate(robot, part, CalibrationOptions(scheme="generic", fix="auto", prior=prior, free=("C4",)))
+    none = calibrate(robot, part, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=("C4",)))
+    assert auto.free == ("C4",) and "C4" not in auto.structural_fixed
+    assert auto.beta[list(auto.names).index("C4")] == none.beta[list(none.names).index("C4")]
+    assert np.isfinite(auto.std["C4"])
