@@ -258,29 +258,37 @@ def _by_name(names: tuple[str, ...], values: np.ndarray, in_null: np.ndarray) ->
     return dict(zip(names, np.where(in_null, math.inf, values).tolist(), strict=True))
 
 
-def held_cost(R_hh: np.ndarray, c_h: np.ndarray, Sigma_h: np.ndarray, cost: float) -> float:
+def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray, cost: float) -> float:
     """The cost r^T (P V P)^+ r of a partial calibration's residual r, V = I + J_h Sigma_h J_h^T
     the covariance of the whitened residuals with held errors d_h ~ N(0, Sigma_h), P the
     projector off J_f: chi-square with the fit's dof where the model and Sigma_h are right.
 
-    With J = Q R for [J_f, J_h, r] (R_hh, c_h the held rows of R's J_h and r columns; r is
-    orthogonal to J_f at the estimate), P J_h = Q_h R_hh and J_h^T r = R_hh^T c_h, so by
-    Woodbury with L = Sigma_h^(1/2): r^T r - g^T (I + L R_hh^T R_hh L)^-1 g, g = L R_hh^T c_h.
+    With J = Q R for [J_f, J_h, r], P acts on R's columns as the projector off the range of
+    R_f's ``rank`` leading left singular vectors (of the column-scaled R_f, as the rank of the
+    fit was found; a QR's first nf directions span more than a rank-deficient J_f's range, audit
+    R), giving B = P R_h and rho = P R_r. By Woodbury with L = Sigma_h^(1/2):
+    cost - g^T (I + L B^T B L)^-1 g, g = L B^T rho.
 
     Args:
-        R_hh: Shape (n_h, n_h).
-        c_h: Shape (n_h,).
+        R: R factor of [J_f, J_h, r], shape (p, nf + n_h + 1).
+        nf: Number of freed columns.
+        rank: Numerical rank of the freed columns (the fit's).
         Sigma_h: The held parameters' covariance, shape (n_h, n_h) [SI] (0 where unknown).
         cost: r^T r, the least-squares cost.
 
     Returns:
         The cost (>= 0).
     """
-    w, U = np.linalg.eigh((Sigma_h + Sigma_h.T) / 2)
-    L = (U * np.sqrt(np.clip(w, 0.0, None))) @ U.T
-    B = R_hh @ L
-    g = B.T @ c_h
-    M = np.eye(len(g)) + B.T @ B
+    Rf, Rh, rr = R[:, :nf], R[:, nf:-1], R[:, -1]
+    norms = np.linalg.norm(Rf, axis=0)
+    U = np.linalg.svd(Rf / np.where(norms > 0, norms, 1.0), full_matrices=False)[0][:, :rank]
+    B = Rh - U @ (U.T @ Rh)
+    rho = rr - U @ (U.T @ rr)
+    w, E = np.linalg.eigh((Sigma_h + Sigma_h.T) / 2)
+    L = (E * np.sqrt(np.clip(w, 0.0, None))) @ E.T
+    BL = B @ L
+    g = BL.T @ rho
+    M = np.eye(len(g)) + BL.T @ BL
     return float(max(cost - g @ np.linalg.solve(M, g), 0.0))
 
 
@@ -372,9 +380,9 @@ def with_prior_uncertainty(
     touched = np.any(A[:, unknown] != 0, axis=1)
     Sigma_known = np.where(unknown[:, None] | unknown[None, :], 0.0, Sigma_h)
     scale = 1.0
-    if residual is not None and unc.dof > 0 and R.shape[0] > nf + nh and math.isfinite(unc.variance_factor):
+    if residual is not None and unc.dof > 0 and math.isfinite(unc.variance_factor):
         cost = unc.variance_factor * unc.dof
-        cost_held = held_cost(R[nf : nf + nh, nf : nf + nh], R[nf : nf + nh, nf + nh], Sigma_known, cost)
+        cost_held = held_cost(R, nf, unc.rank, Sigma_known, cost)
         scale = cost_held / cost if cost > 0 else 1.0
         unc = replace(unc, covariance=unc.covariance * scale, variance_factor=cost_held / unc.dof,
                       std={n: v * math.sqrt(scale) for n, v in unc.std.items()})

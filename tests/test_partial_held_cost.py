@@ -34,9 +34,26 @@ def test_held_cost_is_the_residual_tested_against_its_covariance():
         V = np.eye(m) + Jh @ Sigma @ Jh.T
         expected = r @ np.linalg.pinv(P @ V @ P, rcond=1e-10) @ r
         R = r_factor(np.column_stack([Jf, Jh, r]))
-        got = held_cost(R[nf : nf + nh, nf : nf + nh], R[nf : nf + nh, nf + nh], Sigma, float(r @ r))
-        assert got == np.float64(got) and abs(got - expected) < 1e-9 * expected
+        got = held_cost(R, nf, nf, Sigma, float(r @ r))
+        assert abs(got - expected) < 1e-9 * expected
         assert got < r @ r
+
+
+def test_held_cost_with_freed_parameters_the_data_cannot_all_determine():
+    """J_f of rank 3 in 5 columns (two dependent): a QR's first 5 directions spanned more than
+    J_f's range, and the cost came out 1.05-1.5 times the statistic's (audit R)."""
+    rng = np.random.default_rng(1)
+    m, nh = 40, 4
+    base = rng.normal(size=(m, 3))
+    Jf = np.column_stack([base, base[:, 0] + base[:, 1], 2.0 * base[:, 2]])
+    Jh = rng.normal(size=(m, nh))
+    Sigma = np.cov(rng.normal(size=(nh, 10)))
+    u = rng.normal(size=m) + Jh @ rng.multivariate_normal(np.zeros(nh), Sigma)
+    P = np.eye(m) - Jf @ np.linalg.pinv(Jf, rcond=1e-10)
+    r = P @ u
+    expected = r @ np.linalg.pinv(P @ (np.eye(m) + Jh @ Sigma @ Jh.T) @ P, rcond=1e-10) @ r
+    R = r_factor(np.column_stack([Jf, Jh, r]))
+    assert abs(held_cost(R, 5, 3, Sigma, float(r @ r)) - expected) < 1e-9 * expected
 
 
 def test_a_partial_calibration_on_an_uncertain_prior_fits_the_noise_and_its_sigma_the_scatter():
