@@ -400,6 +400,35 @@ def test_cylinder_fit_recovers_a_noisy_upper_half_shaft(rng):
     assert fit.success and fit.n_points == len(P)
 
 
+def test_cylinder_fit_leaves_out_points_inside_the_shaft_off_to_one_side(rng):
+    """The recess of a side port seen obliquely (the audit of 2026-12-25): ~30 points 20-100 um
+    inside the surface, off the top line by 40 deg, near the tip end. Under the robust loss alone
+    each still pulled with ~f_scale and tilted the axis (8-16 mdeg rendered); rejected, they do not."""
+    P, axis, end = _upper_shaft(rng)
+    w = P - end
+    t = w @ axis
+    radial = w - np.outer(t, axis)
+    side = np.cross(axis, -EZ)
+    side /= np.linalg.norm(side)
+    up = -EZ + axis[2] * axis
+    up /= np.linalg.norm(up)
+    ang = np.degrees(np.arctan2(radial @ side, radial @ up))
+    near = np.flatnonzero((t > t.max() - 0.6e-3) & (np.abs(ang - 40) < 12))[:30]
+    assert len(near) >= 20
+    clean = fit_cylinder(P, axis)  # the same noise without the recess: what the fit should give
+    assert clean.n_rejected < 5  # 5 um gaussian noise: next to nothing rejected
+    P = P.copy()
+    P[near] -= radial[near] / np.linalg.norm(radial[near], axis=1)[:, None] * rng.uniform(20e-6, 100e-6, (len(near), 1))
+    biased = fit_cylinder(P, axis, CylinderOptions(reject_sigmas=None))
+    fit = fit_cylinder(P, axis)
+    # 8 seeds: 6.3-7.8 mdeg from the clean fit under the robust loss alone, 0.03-0.8 mdeg rejected
+    # (30 fewer noisy points); 29-32 points rejected
+    assert angle_deg(biased.axis, clean.axis) > 0.004
+    assert angle_deg(fit.axis, clean.axis) < 0.002
+    assert len(near) - 3 <= fit.n_rejected < len(near) + 10
+    assert fit.rms_m > biased.rms_m * 0.9  # the rms still counts every point
+
+
 def test_cylinder_fit_on_a_narrow_arc_and_with_known_radius(rng):
     P, axis, end = _upper_shaft(rng, arc_deg=45)
     fit = fit_cylinder(P, P[-1] - P[0])  # a crude guess: a chord of the cloud

@@ -5,6 +5,14 @@ The OCT sees at most the upper half of the shaft, an arc on which radius and axi
 offset are correlated, so the fit starts from the PCA axis and an algebraic circle fit
 of the points projected on the plane perpendicular to it, and uses a robust loss.
 
+The robust loss bounds, but does not remove, the pull of points off the cylinder: each point
+of the aspiration port's recess (the port wall and the lumen behind it, 20-100 um inside the
+shaft's surface, 0.65-0.95 mm behind the apex, so behind step 2's 0.5 mm split) still pulls
+with about ``f_scale_m``, and some 20 of them seen obliquely tilted the axis by 8-16 mdeg (the
+port azimuth off the lens by 30-60 deg; docs/oct-localization.md). So the fit is repeated without
+the points further from the fitted surface than ``reject_sigmas`` robust standard deviations of
+the residuals (and than ``reject_floor_m``), until the set kept no longer changes.
+
 Parameters (5, no gauge freedom): the axis is ``normalize(a0 + u e1 + v e2)`` and
 passes through ``c0 + x e1 + y e2``, with (e1, e2) orthonormal and perpendicular to the
 initial axis ``a0`` and ``c0`` the centroid; plus the radius. Lengths are scaled by
@@ -38,6 +46,12 @@ class CylinderOptions:
         max_nfev: Bound on solver evaluations; a tool converges in about ten, a cloud
             that is no cylinder (a flat sample surface) can wander much longer, and
             then comes back with ``success`` False.
+        reject_sigmas: Points whose residual exceeds this many robust standard deviations
+            (1.4826 MAD) of the residuals, and ``reject_floor_m``, are left out and the fit
+            repeated (see the module docstring); None: one fit of all points.
+        reject_floor_m: The smallest residual rejected [m]: a few times the surface noise, so
+            a cloud of near-exact points keeps its slightly curved or blurred ones.
+        max_reject_rounds: Bound on the reject-and-refit rounds.
     """
 
     loss: str = "soft_l1"
@@ -45,6 +59,9 @@ class CylinderOptions:
     radius_m: float | None = None
     max_points: int = 10000
     max_nfev: int = 50
+    reject_sigmas: float | None = 5.0
+    reject_floor_m: float = 10e-6
+    max_reject_rounds: int = 5
 
 
 @dataclass(frozen=True)
@@ -55,8 +72,10 @@ class CylinderFit:
         axis: Unit axis direction, on the side of the initial guess, shape (3,).
         point_m: Point of the axis closest to the centroid of the points, shape (3,) [m].
         radius_m: Radius [m].
-        rms_m: RMS of ``distance to axis - radius`` over all points [m].
-        n_points: Points used.
+        rms_m: RMS of ``distance to axis - radius`` over all points, the rejected ones too
+            (a cloud that is no cylinder shows in it) [m].
+        n_points: Points used (after thinning, before rejection).
+        n_rejected: Of them, points left out as off the cylinder (``reject_sigmas``).
         success: The solver reported convergence.
         axis_cov: Covariance of ``axis`` from the fit's rms and Jacobian (rms^2 (J^T J)^-1 of
             the tilt parameters, mapped onto the unit vector), shape (3, 3), rank 2; NaN
@@ -73,6 +92,7 @@ class CylinderFit:
     success: bool
     axis_cov: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))
     radius_std_m: float = float("nan")
+    n_rejected: int = 0
 
 
 def fit_cylinder(
@@ -113,13 +133,26 @@ def fit_cylinder(
     L = r0  # length scale of the solver
     X = rel / L
     x0 = np.array([0.0, 0.0, cx / L, cy / L] + ([] if frame.fixed_radius else [1.0]))
-    sol = least_squares(
-        residuals, x0, jac=jacobian, args=(X, frame), loss=options.loss, f_scale=options.f_scale_m / L,
-        method="trf", max_nfev=options.max_nfev,
-    )
+    keep = np.ones(len(X), dtype=bool)
+    rounds = 0 if options.reject_sigmas is None else max(int(options.max_reject_rounds), 0)
+    k_reject = 0.0 if options.reject_sigmas is None else float(options.reject_sigmas)
+    for round_ in range(rounds + 1):
+        sol = least_squares(
+            residuals, x0, jac=jacobian, args=(X[keep], frame), loss=options.loss,
+            f_scale=options.f_scale_m / L, method="trf", max_nfev=options.max_nfev,
+        )
+        res = residuals(sol.x, X, frame) * L
+        if round_ == rounds or not sol.success:
+            break
+        kept = res[keep]
+        sigma = 1.4826 * float(np.median(np.abs(kept - np.median(kept))))
+        new = np.abs(res) <= max(k_reject * sigma, options.reject_floor_m)
+        if np.array_equal(new, keep) or new.sum() < max(MIN_POINTS, len(X) // 2):
+            break  # converged, or the "outliers" are the cloud: keep the last fit
+        keep, x0 = new, sol.x
     a, p, r = frame.unpack(sol.x)
-    res = residuals(sol.x, X, frame) * L
     rms_m = float(np.sqrt(np.mean(res**2)))
+    rms_kept = float(np.sqrt(np.mean(res[keep] ** 2)))
     point = c0 + L * p
     point = point + ((c0 - point) @ a) * a  # foot of the centroid on the axis
     return CylinderFit(
@@ -129,7 +162,8 @@ def fit_cylinder(
         rms_m=rms_m,
         n_points=int(points.shape[0]),
         success=bool(sol.success),
-        **_uncertainty(sol.x, X, frame, rms_m / L, L),
+        n_rejected=int((~keep).sum()),
+        **_uncertainty(sol.x, X[keep], frame, rms_kept / L, L),
     )
 
 
