@@ -19,8 +19,7 @@ FREE = ("theta4", "a4", "alpha4", "b4", "beta4")  # the "cartridge": the last li
 CANONICAL = ("d1", "theta1", "d4")
 
 
-def _experiment(seed: int):
-    rng = np.random.default_rng(seed)
+def _robot_and_truth(rng: np.random.Generator):
     robot = random_robot(rng, kinds="RRRR", compliance=False, n_tools=1, kind="PZ")
     robot = robot.with_measurement(sigma_p=20e-6, sigma_z=5e-4)
     layout = ParameterLayout.for_robot(robot)
@@ -29,6 +28,12 @@ def _experiment(seed: int):
         if kind in ("length", "angle") and layout.names[k] not in CANONICAL:
             truth[k] += rng.normal(0, 5e-4 if kind == "length" else 2e-3)
     truth[layout.ct] = [0.3, -0.2, 0.5, 0.4, -0.3, 0.2]
+    return robot, layout, truth
+
+
+def _experiment(seed: int):
+    rng = np.random.default_rng(seed)
+    robot, layout, truth = _robot_and_truth(rng)
     tool = np.zeros(40, int)
     full = synthesize(robot, truth, random_configs(robot, rng, 40), None, tool, rng, noise=True)
     exchanged = truth.copy()
@@ -274,3 +279,29 @@ def test_a_partial_calibration_needs_no_registration_at_nominal():
                      CalibrationOptions(scheme="generic", fix="none", prior=prior, free=FREE))
     assert part.converged and part.to_json()["final_cost"] < 1e-12
     assert any(w.startswith("0 degrees of freedom: 5 equations") for w in part.warnings)
+
+
+def test_a_partial_calibration_on_an_uncertain_prior_fits_the_noise_and_its_sigma_the_scatter():
+    """The variance factor with the held prior's errors in the residuals' covariance
+    (calib.covariance.held_cost; audit N: a prior from 8 poses gave 4.5 and std 1.6-2 times the
+    scatter). 20 replicates, prior from 8 poses (uncertain), partial on 40: the variance factor's mean is
+    1 within 0.1 (its sd is sqrt(2 / 115) = 0.13 per fit, 0.03 for the mean; before 3-5), and
+    the freed parameters' z-scores have an rms within 0.65-1.45 (20 draws: 1 +- 0.16 per
+    parameter; before 0.5-0.8 where the prior dominates)."""
+    rng = np.random.default_rng(11)
+    robot, layout, truth = _robot_and_truth(rng)
+    vf, z, p = [], [], []
+    for _ in range(20):
+        full_data = synthesize(robot, truth, random_configs(robot, rng, 8), None, np.zeros(8, int), rng, noise=True)
+        full = calibrate(robot, full_data, CalibrationOptions())
+        prior = Prior(full.beta, full.free, np.nan_to_num(full.covariance, nan=0.0), full.T_cmm_base, "full")
+        after = synthesize(robot, truth, random_configs(robot, rng, 40), None, np.zeros(40, int), rng, noise=True)
+        part = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=FREE))
+        assert part.converged, part.status
+        vf.append(part.variance_factor)
+        p.append(part.chi2_p)
+        z.append([(part.beta[layout.index[n]] - truth[layout.index[n]]) / part.std[n] for n in FREE])
+    assert abs(np.mean(vf) - 1.0) < 0.1, vf
+    assert np.mean(np.asarray(p) < 0.01) <= 0.15, p
+    rms = np.sqrt(np.mean(np.square(z), axis=0))
+    assert np.all((rms > 0.65) & (rms < 1.45)), dict(zip(FREE, rms, strict=True))
