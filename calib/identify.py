@@ -802,7 +802,8 @@ def _local_minimum(
     (:func:`robust_variance_factor`, unmoved by up to half the poses being outliers), and the
     registration test compares costs with the final IRLS weights (docs/uncertainty.md).
     """
-    S = solved.sol.cost if cost is None or not math.isfinite(cost) else cost
+    S_fit = solved.sol.cost  # the registration test below compares r^T r with r^T r
+    S = S_fit if cost is None or not math.isfinite(cost) else cost
     p = chi2_sf(S, dof) if dof > 0 and math.isfinite(S) else float("nan")  # a diverged solve has S = inf
     if not solved.sol.converged:
         return False, p, ""
@@ -836,6 +837,7 @@ def _local_minimum(
         # Only when CT is free: a CT held at a prior's value is not meant to be optimal here. Under a
         # robust loss both costs are the IRLS-weighted ones, sum_i w_i ||r_i||^2, with the registration
         # that minimizes that sum (pose weights enter a model's registration only, not its residuals).
+        S = S_fit
         if loss == "linear":
             r = model.reduced_residual(solved.beta[: model.n_kin])
         else:

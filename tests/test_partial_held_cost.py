@@ -4,7 +4,7 @@ uncertainty in the residuals' covariance (calib.covariance.held_cost; docs/parti
 Audit N (2026-12-25): a prior from 8 configurations, a correct model and noise, and the partial
 fit's variance factor averaged 4.5 with chi2_p < 0.01 in every replicate: S / dof counted the held
 errors' misfit as noise, and std (that scale times the CRB plus the propagated prior term) counted
-it twice, 1.6-2 times the Monte-Carlo scatter. The Monte Carlo of the calibration itself is in
+it twice, 1.2-2 times the Monte-Carlo scatter. The Monte Carlo of the calibration itself is in
 tests/test_partial.py.
 """
 
@@ -48,3 +48,32 @@ def test_held_cost_with_freed_parameters_the_data_cannot_all_determine():
     expected = r @ np.linalg.pinv(P @ (np.eye(m) + Jh @ Sigma @ Jh.T) @ P, rcond=1e-10) @ r
     R = r_factor(np.column_stack([Jf, Jh, r]))
     assert abs(held_cost(R, 5, 3, Sigma, float(r @ r)) - expected) < 1e-9 * expected
+
+
+def test_the_registration_test_compares_the_fits_own_cost():
+    """With a held prior the chi-square takes held_cost, which may lie below the registration's
+    r^T r; the registration test (generic scheme, CT free) compared that with r^T r and missed
+    a CT off its optimum (review V)."""
+    from types import SimpleNamespace
+
+    from conftest import perturbed_truth, random_configs, random_robot, synthesize
+
+    from calib.identify import _local_minimum
+    from calib.model import CalibrationModel
+
+    rng = np.random.default_rng(4)
+    robot = random_robot(rng, compliance=False, n_tools=3)
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 30)
+    model = CalibrationModel(robot, synthesize(robot, truth, q, None, rng.integers(0, 3, 30), rng, noise=True))
+    beta = truth.copy()
+    beta[model.layout.ct.start + 3] += 1e-3  # a CT angle 1 mrad off its optimum
+    S_fit = float(np.sum(model.residual(beta) ** 2))
+    r_reg = model.reduced_residual(beta[: model.n_kin])
+    S_reg = float(r_reg @ r_reg)
+    assert S_fit > 2 * S_reg
+    solved = SimpleNamespace(beta=beta, sol=SimpleNamespace(cost=S_fit, converged=True))
+    dof = 30 * 3 - len(model.layout.names)
+    suspected, _, reason = _local_minimum(model, solved, dof, "generic", tuple(model.layout.names), "linear",
+                                          cost=0.5 * S_reg)  # type: ignore[arg-type]
+    assert suspected and "CT is not at its optimum" in reason and f"{S_fit:.6g}" in reason
