@@ -403,7 +403,7 @@ def test_cylinder_fit_recovers_a_noisy_upper_half_shaft(rng):
 def test_cylinder_fit_leaves_out_points_inside_the_shaft_off_to_one_side(rng):
     """The recess of a side port seen obliquely (the audit of 2026-12-25): ~30 points 20-100 um
     inside the surface, off the top line by 40 deg, near the tip end. Under the robust loss alone
-    each still pulled with ~f_scale and tilted the axis (8-16 mdeg rendered); rejected, they do not."""
+    each still pulled with ~f_scale and tilted the axis (6-14 mdeg rendered); rejected, they do not."""
     P, axis, end = _upper_shaft(rng)
     w = P - end
     t = w @ axis

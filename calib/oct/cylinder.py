@@ -6,9 +6,9 @@ offset are correlated, so the fit starts from the PCA axis and an algebraic circ
 of the points projected on the plane perpendicular to it, and uses a robust loss.
 
 The robust loss bounds, but does not remove, the pull of points off the cylinder: each point
-of the aspiration port's recess (the port wall and the lumen behind it, 20-100 um inside the
+of the aspiration port's recess (the port wall and the lumen behind it, 20-105 um inside the
 shaft's surface, 0.65-0.95 mm behind the apex, so behind step 2's 0.5 mm split) still pulls
-with about ``f_scale_m``, and some 20 of them seen obliquely tilted the axis by 8-16 mdeg (the
+with about ``f_scale_m``, and some 20 of them seen obliquely tilted the axis by 6-14 mdeg (the
 port azimuth off the lens by 30-60 deg; docs/oct-localization.md). So the fit is repeated without
 the points further from the fitted surface than ``reject_sigmas`` robust standard deviations of
 the residuals (and than ``reject_floor_m``), until the set kept no longer changes.
@@ -136,14 +136,19 @@ def fit_cylinder(
     keep = np.ones(len(X), dtype=bool)
     rounds = 0 if options.reject_sigmas is None else max(int(options.max_reject_rounds), 0)
     k_reject = 0.0 if options.reject_sigmas is None else float(options.reject_sigmas)
+    last = None  # the previous round's (sol, keep, res): kept if a refit fails
     for round_ in range(rounds + 1):
         sol = least_squares(
             residuals, x0, jac=jacobian, args=(X[keep], frame), loss=options.loss,
             f_scale=options.f_scale_m / L, method="trf", max_nfev=options.max_nfev,
         )
         res = residuals(sol.x, X, frame) * L
+        if not sol.success and last is not None:
+            sol, keep, res = last
+            break
         if round_ == rounds or not sol.success:
             break
+        last = (sol, keep, res)
         kept = res[keep]
         sigma = 1.4826 * float(np.median(np.abs(kept - np.median(kept))))
         new = np.abs(res) <= max(k_reject * sigma, options.reject_floor_m)
