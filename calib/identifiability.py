@@ -48,8 +48,9 @@ CONDITIONING_GAIN = 10.0
 when that leaves the group's free members' largest scaled CRB (3.39) more than this factor
 smaller: first-order identifiable is not enough where the free members reach the truth only
 through a far, curved path (a 6R arm's extended last link, one SMR: d6, a6, alpha6 held left
-theta6 and b6 at scaled CRB 157 and 149 against 1.7 and 1.6 holding theta6, a6, b6, and the fit
-ended 17 times above the noise; docs/identifiability-choice.md)."""
+theta6 and b6 at scaled CRB 157 and 149, and the fit ended 17 times above the noise; the
+lowest-scoring set, theta6, alpha6, beta6, leaves d6, a6, b6 at 1.9, 1.5, 1.6 and fits the
+noise; docs/identifiability-choice.md)."""
 MAX_CHOICES = 512  # combinations of a group's members tried; a larger group keeps the greedy choice
 NEAR_PARALLEL_SIN = 0.05
 """|sin alpha_i| below this (and not 0): axes i and i+1 near parallel for :func:`near_parallel_fixed`.
@@ -415,9 +416,13 @@ def analyze(
         orders.append(order)
         picks.append(chosen)
     if not unresolved:
-        picks = [_better_conditioned(Js, g, order, chosen, [c for c in fixed_cols if c not in chosen])
-                 for g, order, chosen in zip(groups, orders, picks, strict=True)]
-        fixed_cols = [u for chosen in picks for u in chosen]
+        better = [_better_conditioned(Js, g, order, chosen, [c for c in fixed_cols if c not in chosen])
+                  for g, order, chosen in zip(groups, orders, picks, strict=True)]
+        # Each group's choice was scored with the others' greedy ones: keep them only if together
+        # they still resolve every group.
+        together = [u for chosen in better for u in chosen]
+        if _nullity(Js, [c for c in all_cols if c not in together]) == 0:
+            picks, fixed_cols = better, together
     dependent = []
     for g, nullity, chosen in zip(groups, nullities, picks, strict=True):
         g_names = tuple(names[u] for u in g)
@@ -475,6 +480,7 @@ def _better_conditioned(Js: np.ndarray, group: list[int], order: list[int], chos
     """
     if not chosen or math.comb(len(order), len(chosen)) > MAX_CHOICES:
         return chosen
+
     def left_of(combo) -> list[int]:
         return [c for c in range(Js.shape[1]) if c not in fixed_other and c not in combo]
 

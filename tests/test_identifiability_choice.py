@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from conftest import synthesize
 
-from calib.identifiability import CONDITIONING_GAIN, analyze
+from calib.identifiability import analyze
 from calib.identify import CalibrationOptions, calibrate, initial_parameters
 from calib.model import CalibrationModel
 from calib.parameters import ParameterLayout, nominal_vector
@@ -71,19 +71,20 @@ def test_the_held_members_leave_the_group_well_conditioned():
 
 @pytest.mark.parametrize("seed", [6, 7])
 def test_fix_auto_fits_the_noise_where_the_greedy_choice_ended_far_above_it(seed):
-    """vf 106 (seed 6) and 1865 (seed 7) before; the noise is the stated noise, so the variance
-    factor is chi-square / dof with dof = 75 - 27 = 48: 1 +- 0.2; 2 is 5 sd away."""
+    """vf 106 (seed 6) and 1865 (seed 7) before. The noise is the stated noise, so the variance
+    factor is chi-square / dof with dof = 75 - 26 = 49 (d1, theta1, d2 and the group's three
+    held): 1 +- 0.2, and 2 is 5 sd away. Holding what the data cannot see costs no fit: the cost
+    exceeds --fix none's (rank 27) by a chi-square with 1 dof, below 15.1 but for 1e-4."""
     robot = _robot()
     result = calibrate(robot, _data(robot, seed), CalibrationOptions())
     assert result.converged
     assert result.variance_factor < 2.0, (result.variance_factor, result.fixed)
-    assert result.variance_factor == pytest.approx(
-        calibrate(robot, _data(robot, seed), CalibrationOptions(fix="none")).variance_factor * 48 / 45, rel=0.1)
+    free = calibrate(robot, _data(robot, seed), CalibrationOptions(fix="none"))
+    assert result.solve.cost - free.solve.cost < 15.1, (result.solve.cost, free.solve.cost)
 
 
 def test_a_group_whose_choices_are_alike_keeps_the_greedy_members():
     """The base frame's group (5.3.3) and IRISS' d4/theta4 have no better choice: the thesis' fixes stand."""
-    assert CONDITIONING_GAIN >= 10.0
     from calib.robot import load_robot
 
     for name, expected in (("ar607", {"d1", "theta1"}), ("iriss", {"d4", "theta4"})):
