@@ -306,6 +306,8 @@ class HeldUncertainty:
             them needs.
         undetermined_held: Held parameters the prior could not determine (null sigma).
         undetermined_free: Freed parameters they move, whose sigma is therefore null.
+        noise_scale: :func:`held_cost` / S, the factor the conditional covariance was scaled
+            by (1 where the cost was not corrected: a robust loss, 0 dof).
     """
 
     added: np.ndarray
@@ -313,7 +315,7 @@ class HeldUncertainty:
     joint: np.ndarray
     undetermined_held: tuple[str, ...] = ()
     undetermined_free: tuple[str, ...] = ()
-    noise_scale: float = 1.0  # held_cost / S: what the conditional covariance was scaled by
+    noise_scale: float = 1.0
 
     def std_with(self, free: tuple[str, ...], std: dict[str, float]) -> dict[str, float]:
         """A conditional 1-sigma per freed name (sandwich, bootstrap) with the held term added;
@@ -354,7 +356,8 @@ def with_prior_uncertainty(
     Args:
         model: The model of the data.
         beta: The estimate, full vector [SI].
-        free, held: The freed and the held (uncertain at the prior) names.
+        free: The freed names.
+        held: The held names (uncertain at the prior).
         prior: The prior.
         unc: The conditional uncertainty of the freed parameters.
         residual: The whitened residual at the estimate, shape (m,) (least squares only), or None.

@@ -43,8 +43,8 @@ def test_coinciding_tools_are_named_in_the_cause(rng):
 
 def test_a_freed_compliance_under_a_constant_torque_is_estimated_with_its_theta_held(rng):
     """--prior --free C4 on data whose tau4 is 3 N m in every row: theta4 is held at the prior, so
-    C4 tau4 is no longer theta4's offset and C4 is identifiable (--fix none estimates it within its
-    sigma). The structural analysis drew torques of the data's spread only, zero here, and held C4
+    C4 tau4 is no longer theta4's offset and C4 is identifiable (--fix none estimates it, within 4
+    sigma of the truth). The structural analysis drew torques of the data's spread only, zero here, and held C4
     as the structure's: 0 free parameters, exit 0, no word (audit N)."""
     import numpy as np
 
@@ -64,5 +64,8 @@ def test_a_freed_compliance_under_a_constant_torque_is_estimated_with_its_theta_
     auto = calibrate(robot, part, CalibrationOptions(scheme="generic", fix="auto", prior=prior, free=("C4",)))
     none = calibrate(robot, part, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=("C4",)))
     assert auto.free == ("C4",) and "C4" not in auto.structural_fixed
-    assert auto.beta[list(auto.names).index("C4")] == none.beta[list(none.names).index("C4")]
+    k = list(auto.names).index("C4")
+    assert auto.beta[k] == none.beta[k]
     assert np.isfinite(auto.std["C4"])
+    # Held parameters off by the prior's errors bias it a little: within 4 sigma of the truth.
+    assert abs(auto.beta[k] - truth[k]) < 4 * auto.std["C4"], (auto.beta[k], truth[k], auto.std["C4"])

@@ -715,7 +715,7 @@ def test_a_singular_pool_s_message_names_its_weakest_direction():
 
 
 def test_a_small_pool_says_which_identifiable_parameters_it_leaves_held():
-    """A 5-pose pool held 11 DH parameters that spread poses identify, with no word (audit O:
+    """A 5-pose pool held 20 parameters that spread poses identify, with no word (audit O:
     "N_min 5, D-efficiency 1"); the calibration of the designed poses then warned of those 11.
     A 200-pose pool holds only the structure's."""
     robot = load_robot(ROOT / "scenes/ar607/robot.toml")

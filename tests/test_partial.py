@@ -283,9 +283,9 @@ def test_a_partial_calibration_needs_no_registration_at_nominal():
 
 def test_a_partial_calibration_on_an_uncertain_prior_fits_the_noise_and_its_sigma_the_scatter():
     """The variance factor with the held prior's errors in the residuals' covariance
-    (calib.covariance.held_cost; audit N: a prior from 8 poses gave 4.5 and std 1.6-2 times the
+    (calib.covariance.held_cost; audit N: a prior from 8 poses gave 4.5 and std 1.2-2 times the
     scatter). 20 replicates, prior from 8 poses (uncertain), partial on 40: the variance factor's mean is
-    1 within 0.1 (its sd is sqrt(2 / 115) = 0.13 per fit, 0.03 for the mean; before 3-5), and
+    1 within 0.1 (PZ, dof 195: its sd is sqrt(2 / 195) = 0.10 per fit, 0.023 for the mean; before 3-5), and
     the freed parameters' z-scores have an rms within 0.65-1.45 (20 draws: 1 +- 0.16 per
     parameter; before 0.5-0.8 where the prior dominates)."""
     rng = np.random.default_rng(11)

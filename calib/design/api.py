@@ -180,8 +180,8 @@ def _fixed_and_notes(
     near, notes = near_parallel_fixed(model, beta, rest, crb_limit=SCALED_CRB_WARNING, joint_sigma=joint_sigma,
                                       scaled_crb=None if report is None else report.scaled_crb)
     if extra := [n for n in layout.names if n in fixed and n not in structural]:
-        # A 5-pose pool held 11 DH parameters any spread poses identify, silently (audit O): the
-        # calibration of the designed poses then warned of exactly those 11.
+        # A 5-pose pool held 20 parameters any spread poses identify, silently (audit O): the
+        # calibration of the designed poses then warned of those.
         notes = (*notes, f"the {candidates.n} candidates leave {len(extra)} parameter(s) unidentifiable that the "
                  f"robot's structure does not ({', '.join(extra)}): --fix auto holds them, so the design neither "
                  "identifies them nor counts them; give a larger or more varied pool, or --method point")

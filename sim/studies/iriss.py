@@ -44,6 +44,8 @@ def check_partial_robot(robot) -> None:
             f"robot.toml: the partial calibration (7.2.3) frees {', '.join(PARTIAL_FREE)} (IRISS's cartridge, "
             f"links 3-4, extended DH on joint 4); robot {robot.name!r} has no {', '.join(missing)}"
         )
+
+
 FULL_NS = (6, 8, 10, 15, 20, 30, 45, 60)
 QUICK_NS = (6, 10, 20)
 
