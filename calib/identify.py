@@ -1214,7 +1214,8 @@ def calibrate(
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
                     jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable, sums=sums,
                     exact_fit=dof == 0,
-                    barely=tuple(n for n, v in unc.scaled_crb.items() if v > SCALED_CRB_WARNING))
+                    barely=tuple(n for n, v in unc.scaled_crb.items() if v > SCALED_CRB_WARNING),
+                    sandwich_residual=None if held_unc is None else held_unc.residual_net)
     warnings += diag.warnings
     std_sandwich, std_bootstrap = diag.std_sandwich, diag.std_bootstrap
     if dof == 0:

@@ -632,6 +632,7 @@ def diagnose(
     sums: JacobianSums | None = None,
     exact_fit: bool = False,
     barely: tuple[str, ...] = (),
+    sandwich_residual: np.ndarray | None = None,
 ) -> Diagnostics:
     """Everything of issue 13 items 4-5 after a solve, from the generic scheme's Jacobian.
 
@@ -660,6 +661,10 @@ def diagnose(
             every residual is rounding, so ``std_sandwich`` is null (the caller says why).
         barely: Names the data see only barely (scaled CRB above the warning level): a fold or
             replicate that loses only them is still solved (:func:`bootstrap_std`).
+        sandwich_residual: The residual for the sandwich's middle term instead of ``jacobian``'s,
+            shape (m,): with parameters held at an uncertain prior, the residual less what the
+            estimated held errors put in it (:class:`calib.covariance.HeldUncertainty`), whose
+            share the caller adds as A Sigma_h A^T.
 
     Returns:
         The :class:`Diagnostics`.
@@ -692,7 +697,8 @@ def diagnose(
     def leverages_of(rows: np.ndarray, Jc: np.ndarray) -> None:
         leverage[rows.ravel()] = row_leverages(Jc.reshape(rows.size, jac.n_columns), normal.inverse)
 
-    cov = sandwich_covariance(r, jac, groups, block, weights, inverse=bread, visit=leverages_of)
+    cov = sandwich_covariance(r if sandwich_residual is None else sandwich_residual, jac, groups, block, weights,
+                              inverse=bread, visit=leverages_of)
     # Unbounded variance: inf (JSON null); also for what the covariance's rule (3.43) finds.
     null = normal.null | np.isin(np.asarray(names), list(unidentifiable))
     std = np.where(null, math.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))

@@ -118,7 +118,10 @@ def test_a_second_partial_calibration_keeps_the_first_prior_s_uncertainty(tmp_pa
 
 def test_sandwich_and_bootstrap_of_a_partial_calibration_include_the_prior(tmp_path):
     """They were conditional on the held values (the audit: 95 % coverage 0.79 and 0.78 where the
-    propagated std had 0.95). The prior's term A Sigma_h A^T adds to them as to std."""
+    propagated std had 0.95). The prior's term A Sigma_h A^T adds to them as to std. The
+    sandwich's middle term takes the residual less what the estimated held errors put in it
+    (the misfit A Sigma_h A^T covers: counted twice, sd(z) 0.59-0.86, audit N), so its
+    conditional part is close to, not equal to, the exact prior's."""
     robot, layout, full_data, after, _ = _experiment(3)
     full = calibrate(robot, full_data, CalibrationOptions())
     prior = _prior(full, layout)
@@ -129,7 +132,8 @@ def test_sandwich_and_bootstrap_of_a_partial_calibration_include_the_prior(tmp_p
                                                                    prior.T_cmm_base, "exact")))
     for n in FREE:
         added = part.std[n] ** 2 - part.std_conditional[n] ** 2
-        assert part.std_sandwich[n] ** 2 == pytest.approx(alone.std_sandwich[n] ** 2 + added, rel=1e-9)
+        assert part.std_sandwich[n] ** 2 == pytest.approx(alone.std_sandwich[n] ** 2 + added, rel=0.1)
+        assert part.std_sandwich[n] ** 2 > added
         assert part.std_bootstrap[n] ** 2 == pytest.approx(alone.std_bootstrap[n] ** 2 + added, rel=1e-9)
 
 
@@ -290,7 +294,7 @@ def test_a_partial_calibration_on_an_uncertain_prior_fits_the_noise_and_its_sigm
     parameter; before 0.5-0.8 where the prior dominates)."""
     rng = np.random.default_rng(11)
     robot, layout, truth = _robot_and_truth(rng)
-    vf, z, p = [], [], []
+    vf, z, z_sandwich, p = [], [], [], []
     for _ in range(20):
         full_data = synthesize(robot, truth, random_configs(robot, rng, 8), None, np.zeros(8, int), rng, noise=True)
         full = calibrate(robot, full_data, CalibrationOptions())
@@ -301,7 +305,30 @@ def test_a_partial_calibration_on_an_uncertain_prior_fits_the_noise_and_its_sigm
         vf.append(part.variance_factor)
         p.append(part.chi2_p)
         z.append([(part.beta[layout.index[n]] - truth[layout.index[n]]) / part.std[n] for n in FREE])
+        z_sandwich.append([(part.beta[layout.index[n]] - truth[layout.index[n]]) / part.std_sandwich[n]
+                           for n in FREE])
     assert abs(np.mean(vf) - 1.0) < 0.1, vf
     assert np.mean(np.asarray(p) < 0.01) <= 0.15, p
     rms = np.sqrt(np.mean(np.square(z), axis=0))
     assert np.all((rms > 0.65) & (rms < 1.45)), dict(zip(FREE, rms, strict=True))
+    rms = np.sqrt(np.mean(np.square(z_sandwich), axis=0))  # before: 0.5-0.8 too (the misfit twice)
+    assert np.all((rms > 0.65) & (rms < 1.45)), dict(zip(FREE, rms, strict=True))
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_the_sandwich_of_a_partial_calibration_counts_the_held_misfit_once(seed):
+    """The sandwich's middle term took the residuals with the held errors' misfit in them, and
+    std_with then added A Sigma_h A^T for the same misfit: sd(z) 0.59-0.86 (audit N). It takes the
+    residual less P J_h E[d_h | r] now, so its conditional part is the noise's: on 300
+    configurations its variance is std_conditional^2 within its sampling error (sqrt(2 / 300) =
+    8 %; 0.75-1.3 is 3 sigma). Before: 1.02-2.68 on these seeds."""
+    rng = np.random.default_rng(seed)
+    robot, layout, truth = _robot_and_truth(rng)
+    full_data = synthesize(robot, truth, random_configs(robot, rng, 8), None, np.zeros(8, int), rng, noise=True)
+    full = calibrate(robot, full_data, CalibrationOptions())
+    after = synthesize(robot, truth, random_configs(robot, rng, 300), None, np.zeros(300, int), rng, noise=True)
+    part = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=_prior(full, layout),
+                                                      free=FREE))
+    for n in FREE:
+        added = part.std[n] ** 2 - part.std_conditional[n] ** 2
+        assert 0.75 < (part.std_sandwich[n] ** 2 - added) / part.std_conditional[n] ** 2 < 1.3, n

@@ -28,7 +28,7 @@ def test_held_cost_is_the_residual_tested_against_its_covariance():
         V = np.eye(m) + Jh @ Sigma @ Jh.T
         expected = r @ np.linalg.pinv(P @ V @ P, rcond=1e-10) @ r
         R = r_factor(np.column_stack([Jf, Jh, r]))
-        got = held_cost(R, nf, nf, Sigma, float(r @ r))
+        got = held_cost(R, nf, nf, Sigma, float(r @ r))[0]
         assert abs(got - expected) < 1e-9 * expected
         assert got < r @ r
 
@@ -47,7 +47,7 @@ def test_held_cost_with_freed_parameters_the_data_cannot_all_determine():
     r = P @ u
     expected = r @ np.linalg.pinv(P @ (np.eye(m) + Jh @ Sigma @ Jh.T) @ P, rcond=1e-10) @ r
     R = r_factor(np.column_stack([Jf, Jh, r]))
-    assert abs(held_cost(R, 5, 3, Sigma, float(r @ r)) - expected) < 1e-9 * expected
+    assert abs(held_cost(R, 5, 3, Sigma, float(r @ r))[0] - expected) < 1e-9 * expected
 
 
 def test_the_registration_test_compares_the_fits_own_cost():
