@@ -2,8 +2,10 @@
 
 import numpy as np
 import pytest
+from test_oct_localize import SHAPE, SPACING, R, render_volume, unit_axis
 
-from calib.oct.cap import hemisphere_tip, hidden_length
+from calib.oct import LocalizationOptions, localize
+from calib.oct.cap import hemisphere_tip, hidden_length, length_jacobian, length_residual
 from calib.oct.errors import LocalizationError
 
 
@@ -55,6 +57,52 @@ def test_recovers_the_apex_of_a_bullet_end():
     assert wrong.rms_m > 5 * tip.rms_m  # the shape misfit shows in the residuals
 
 
+def test_length_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(4)
+    t, rho = rng.uniform(-0.2, 1.3, 50), rng.uniform(0.0, 1.0, 50)
+    x = np.array([0.1, 1.2])
+    J = length_jacobian(x, t, rho)
+    for k in range(2):
+        dx = np.zeros(2)
+        dx[k] = 1e-6
+        fd = (length_residual(x + dx, t, rho) - length_residual(x - dx, t, rho)) / 2e-6
+        np.testing.assert_allclose(J[:, k], fd, atol=1e-8)
+
+
+@pytest.mark.parametrize("c", [0.2e-3, 0.4e-3])
+def test_the_fitted_length_tells_how_far_a_wrong_length_moves_the_apex(c):
+    """An end 0.4 (or 0.2) mm long on a 0.3 mm shaft, fitted as a hemisphere: the apex lands
+    off by tens of micrometres while the residuals stay near the noise; fitting the length
+    too recovers it and the apex, and says by how much the assumption moved the apex."""
+    rng = np.random.default_rng(5)
+    apex, u, r = np.array([0.0, 1e-3, 8e-3]), np.array([0.6, 0.0, 0.8]), 0.3e-3
+    pts = _cap_cloud(rng, apex, u, r, c=c)
+    wrong = hemisphere_tip(pts, u, apex - 2e-3 * u, r, apex - 60e-6 * u)
+    off = (apex - wrong.apex_m) @ u
+    assert abs(off) > 20e-6
+    # ~1000 cap points with 2 um noise: the length and the shift to within a micrometre or two.
+    assert wrong.length_fit_m == pytest.approx(c, abs=2e-6)
+    assert wrong.apex_shift_m == pytest.approx(off, abs=2e-6)
+    assert wrong.apex_shift_std_m < 1e-6
+    right = hemisphere_tip(pts, u, apex - 2e-3 * u, r, apex - 60e-6 * u, cap_length=c)
+    assert abs(right.apex_shift_m) < 3 * right.apex_shift_std_m + 0.2e-6
+
+
+def test_the_apex_shift_standard_error_matches_its_scatter():
+    """40 clouds of an end of the assumed shape, seen over 60 % of its polar angles: the shifts,
+    zero in truth, have the scatter their standard errors claim (sd of shift / se within the
+    chi-square bounds of 40 draws, 0.70-1.30 at 99.8 %)."""
+    rng = np.random.default_rng(6)
+    apex, u, r = np.array([0.0, 1e-3, 8e-3]), np.array([0.0, 0.6, 0.8]), 0.3e-3
+    z = []
+    for _ in range(40):
+        pts = _cap_cloud(rng, apex, u, r, n=300, noise=5e-6, visible=(0.0, 0.6 * np.pi))
+        cap = hemisphere_tip(pts, u, apex - 2e-3 * u, r, apex - 60e-6 * u)
+        z.append(cap.apex_shift_m / cap.apex_shift_std_m)
+    assert 0.70 < np.std(z) < 1.30
+    assert abs(np.mean(z)) < 3 / np.sqrt(40)
+
+
 def test_too_few_cap_points_is_an_error():
     u = np.array([0, 0, 1.0])
     shaft_only = np.column_stack([np.full(50, 0.45e-3), np.zeros(50), np.linspace(-3e-3, -1e-3, 50)])
@@ -92,3 +140,21 @@ def test_hidden_length_is_what_the_view_does_not_show(polar_deg, r, c, grazing_d
         assert abs(hidden - (c - extent)) < 1e-3 * c
     if grazing_deg == 0 and r == c and polar_deg <= 90:
         assert hidden == pytest.approx(c * (1 - np.sin(pol)), abs=1e-12)
+
+
+@pytest.mark.parametrize("polar_deg", [67.0, 80.0])
+def test_localize_marks_an_end_longer_than_assumed_poor(polar_deg):
+    """A 0.9 mm tool ending in a 0.6 mm long half-ellipsoid, localized as a hemisphere: the cap
+    fit's rms stays under its 25 um limit and no point lies past the apex, yet the apex lands
+    53-62 um short; the fitted length gives it away. Told the right length, the result is good."""
+    axis, centre, c = unit_axis(30, polar_deg), np.array([2.0e-3, 1.8e-3, 1.2e-3]), 0.6e-3
+    vol = render_volume(SHAPE, SPACING, centre, axis, "round", rng=np.random.default_rng(7), cap_length=c)
+    apex = centre + c * axis
+    assumed = localize(vol, LocalizationOptions(tip_model="hemisphere", expected_radius_m=R))
+    assert assumed.detected and assumed.cap_rms_m < 25e-6
+    assert (apex - assumed.tip_m) @ axis > 50e-6
+    assert assumed.poor and "mm long fits it" in assumed.reason, assumed.reason
+    assert assumed.cap_length_fit_m == pytest.approx(c, abs=20e-6)
+    told = localize(vol, LocalizationOptions(tip_model="hemisphere", expected_radius_m=R, cap_length_m=c))
+    assert told.detected and not told.poor, told.reason
+    assert np.linalg.norm(told.tip_m - apex) < 10e-6

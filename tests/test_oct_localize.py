@@ -47,12 +47,13 @@ def unit_axis(azimuth_deg: float, polar_deg: float) -> np.ndarray:
     return np.array([np.cos(az) * np.sin(pol), np.sin(az) * np.sin(pol), np.cos(pol)])
 
 
-def first_hit(x, y, end_m, axis, radius, end="flat", length=20e-3):
+def first_hit(x, y, end_m, axis, radius, end="flat", length=20e-3, cap_length=None):
     """Depth z of the first hit of the rays (x, y, -inf) -> +z on the tool, NaN if none.
 
     The tool is the cylinder of ``radius`` around the line through ``end_m`` along the
     unit ``axis`` (towards the tip), from ``end_m - length * axis`` to ``end_m``,
-    closed at ``end_m`` by a flat face or a hemisphere centred there.
+    closed at ``end_m`` by a flat face or a rounded end centred there: a half-ellipsoid
+    reaching ``cap_length`` along the axis (default ``radius``: a hemisphere).
     """
     a = np.asarray(axis, float) / np.linalg.norm(axis)
     w0 = np.stack([x - end_m[0], y - end_m[1], np.full_like(x, -end_m[2])], axis=-1)
@@ -72,11 +73,14 @@ def first_hit(x, y, end_m, axis, radius, end="flat", length=20e-3):
                 t = -wa / a[2]
             wt = w0 + t[..., None] * EZ
             hits.append(np.where(np.einsum("...i,...i", wt, wt) <= radius**2, t, np.inf))
-    else:
-        b = w0[..., 2]
-        d2 = b * b - (ww - radius**2)
+    else:  # |w_perp|^2 / r^2 + (w . a)^2 / c^2 = 1 along w = w0 + t e_z
+        c = radius if cap_length is None else cap_length
+        qa = (1 - a[2] ** 2) / radius**2 + a[2] ** 2 / c**2
+        qb = 2 * (w0[..., 2] - wa * a[2]) / radius**2 + 2 * wa * a[2] / c**2
+        qc = (ww - wa**2) / radius**2 + wa**2 / c**2 - 1
+        d2 = qb * qb - 4 * qa * qc
         with np.errstate(invalid="ignore"):
-            t = -b - np.sqrt(d2)
+            t = (-qb - np.sqrt(d2)) / (2 * qa)
         hits.append(np.where((d2 >= 0) & (wa + t * a[2] >= 0), t, np.inf))
     z = np.minimum(*hits)
     return np.where(np.isfinite(z), z, np.nan)
@@ -93,16 +97,17 @@ def surface_cloud(end_m, axis, grid_m, x_range, y_range, end="flat", noise_m=0.0
     return P
 
 
-def render_volume(shape, spacing, end_m, axis, end="flat", noise=8.0, bg=30.0, peak=170.0, rng=None):
+def render_volume(shape, spacing, end_m, axis, end="flat", noise=8.0, bg=30.0, peak=170.0, rng=None,
+                  cap_length=None):
     """A V-scan (default axes: B-scans along y, A-lines along x, depth along z).
 
-    Each A-line that meets the tool gets a return of height ``peak`` with a Gaussian
-    axial profile (sigma one depth sample) at its first hit; all samples get the
-    background ``bg`` plus normal noise; origin (0, 0, 0).
+    Each A-line that meets the tool (:func:`first_hit`) gets a return of height ``peak``
+    with a Gaussian axial profile (sigma one depth sample) at its first hit; all samples
+    get the background ``bg`` plus normal noise; origin (0, 0, 0).
     """
     n_b, n_a, n_z = shape
     i, j = np.meshgrid(np.arange(n_b), np.arange(n_a), indexing="ij")
-    z = first_hit(j * spacing[1], i * spacing[0], np.asarray(end_m, float), axis, R, end)
+    z = first_hit(j * spacing[1], i * spacing[0], np.asarray(end_m, float), axis, R, end, cap_length=cap_length)
     kz = z / spacing[2]
     vol = (rng.normal(bg, noise, shape) if noise else np.full(shape, bg)).astype(np.float32)
     hit = np.isfinite(kz) & (kz >= 0) & (kz < n_z)

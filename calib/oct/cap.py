@@ -8,6 +8,12 @@ c along the axis (c = r: a hemisphere), its visible points satisfy
 ``(t - s)^2 / c^2 + rho^2 / r^2 = 1`` about the fitted axis (t along it, rho from it);
 one unknown, the centre's position s along the axis, follows from a robust 1-D fit, and
 the apex is the centre plus c along the axis -- whatever part of the cap the scan sees.
+
+An end rounded otherwise than assumed can fit well and still move the apex: a 0.4 mm long
+end on a 0.3 mm shaft, fitted as a hemisphere, leaves 9-11 um rms, close to the scan's
+noise, with the apex 33-48 um short. The same points fitted with the length free as well
+(s, c) tell how far the assumption moves the apex, and with what standard error
+(docs/oct-localization.md, "An end of another length").
 """
 
 from __future__ import annotations
@@ -23,6 +29,11 @@ MIN_CAP_POINTS = 10
 # The synthetic OCT (sim/devices/oct_render.py) detects the I/A tips' ends down to 8-14 deg
 # from grazing (measured on its scans at 35-85 deg from the lens axis); assumed: 20 deg.
 GRAZING_RAD = np.deg2rad(20.0)
+# The free-length fit's bounds, as shares of the assumed length: beyond them the end is no
+# half-ellipsoid of the shaft's radius worth the name (and the fit could run off to 0 or infinity).
+MIN_LENGTH_SHARE, MAX_LENGTH_SHARE = 0.2, 5.0
+# Residuals beyond this count linearly in the cap fits (soft L1): a few speckle outliers [m].
+ROBUST_SCALE_M = 10e-6
 
 
 @dataclass(frozen=True)
@@ -38,12 +49,20 @@ class CapFit:
         beyond_m: How far the apex lies beyond the farthest cap point along the axis:
             at most :func:`hidden_length` for an end of the assumed shape; up to the end's
             length when the fit has made a cap of a shaft that ends flat [m].
+        length_fit_m: The end's length along the axis fitted with the centre, the radius
+            held [m]; NaN when the points do not determine it (a singular fit).
+        apex_shift_m: The apex of that fit less the assumed shape's, along the axis [m].
+        apex_shift_std_m: Standard error of ``apex_shift_m`` from the fit's residuals,
+            rms^2 (J^T J)^-1 [m]; infinite when the points do not determine the length.
     """
 
     apex_m: np.ndarray
     n_points: int
     rms_m: float
     beyond_m: float
+    length_fit_m: float = float("nan")
+    apex_shift_m: float = float("nan")
+    apex_shift_std_m: float = float("inf")
 
 
 def hidden_length(axis: np.ndarray, view: np.ndarray, radius: float, cap_length: float | None = None,
@@ -116,7 +135,75 @@ def hemisphere_tip(
         def residual(s, tc=tc, rc=rc):
             return (np.hypot((tc - s[0]) / c, rc / radius) - 1.0) * radius
 
-        fit = least_squares(residual, [s0], loss="soft_l1", f_scale=10e-6)
+        fit = least_squares(residual, [s0], loss="soft_l1", f_scale=ROBUST_SCALE_M)
         s0 = float(fit.x[0])
     rms = float(np.sqrt(np.mean(residual(fit.x) ** 2)))
-    return CapFit(axis_point + (s0 + c) * axis, int(cap.sum()), rms, float(s0 + c - tc.max()))
+    length, shift, shift_std = _free_length(t / radius, radial / radius, s0 / radius, c / radius,
+                                           ROBUST_SCALE_M / radius)
+    return CapFit(axis_point + (s0 + c) * axis, int(cap.sum()), rms, float(s0 + c - tc.max()),
+                  length * radius, shift * radius, shift_std * radius)
+
+
+def length_residual(x: np.ndarray, t: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """Distance-like residuals of points from a half-ellipsoidal end, in shaft radii.
+
+    Args:
+        x: The end's centre s along the axis and its length c, shape (2,) [radii].
+        t: The points' positions along the axis, shape (n,) [radii].
+        rho: Their distances from the axis, shape (n,) [radii].
+
+    Returns:
+        sqrt(((t - s) / c)^2 + rho^2) - 1, shape (n,).
+    """
+    return np.hypot((t - x[0]) / x[1], rho) - 1.0
+
+
+def length_jacobian(x: np.ndarray, t: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """Jacobian of :func:`length_residual` with respect to (s, c), shape (n, 2)."""
+    u = (t - x[0]) / x[1]
+    h = np.maximum(np.hypot(u, rho), 1e-12)
+    return np.column_stack([-u / (x[1] * h), -u * u / (x[1] * h)])
+
+
+def _free_length(t: np.ndarray, rho: np.ndarray, s0: float, c0: float, f_scale: float) -> tuple[float, float, float]:
+    """Fit the centre s and the length c of a half-ellipsoidal end together.
+
+    All lengths are in units of the shaft radius (which the residuals are in too, so the
+    solver's tolerances see numbers of order one).
+
+    The cap's points are chosen as in :func:`hemisphere_tip`, in front of the centre, and
+    chosen again as the centre moves: a shorter end than assumed has its centre further
+    forward, and the shaft's points between the two would pull it back.
+
+    Args:
+        t: The points' positions along the axis, shape (n,).
+        rho: Their distances from the axis, shape (n,).
+        s0: The centre fitted with the assumed length.
+        c0: The assumed length.
+        f_scale: The robust loss's scale (the residual where it turns linear).
+
+    Returns:
+        The fitted length, its apex (s + c) less s0 + c0, and that difference's standard
+        error (NaN, NaN, inf when the fit is singular: too few points, or a view that
+        shows none of the end's curvature).
+    """
+    x = np.array([s0, c0])
+    for _ in range(3):
+        cap = (t > x[0] - 0.05 * x[1]) & (rho < 1.2)
+        if cap.sum() < MIN_CAP_POINTS:
+            return float("nan"), float("nan"), float("inf")
+        tc, rc = t[cap], rho[cap]
+        x = least_squares(length_residual, x, jac=length_jacobian, args=(tc, rc), loss="soft_l1", f_scale=f_scale,
+                          bounds=([-np.inf, MIN_LENGTH_SHARE * c0], [np.inf, MAX_LENGTH_SHARE * c0]),
+                          xtol=1e-12, ftol=1e-12, gtol=1e-12).x
+    r = length_residual(x, tc, rc)
+    J = length_jacobian(x, tc, rc)
+    dof = r.size - 2
+    g = np.array([1.0, 1.0])  # d(s + c) / d(s, c)
+    try:
+        cov = np.linalg.inv(J.T @ J) * (r @ r / dof) if dof > 0 else None
+    except np.linalg.LinAlgError:
+        cov = None
+    if cov is None or not np.all(np.isfinite(cov)) or g @ cov @ g <= 0:
+        return float("nan"), float("nan"), float("inf")
+    return float(x[1]), float(x[0] + x[1] - s0 - c0), float(np.sqrt(g @ cov @ g))

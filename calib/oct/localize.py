@@ -76,7 +76,14 @@ class LocalizationOptions:
         cap_tolerance_m: With "hemisphere": a cap fit RMS above this, or an apex further
             than this beyond the farthest cap point than the view can hide
             (:func:`calib.oct.cap.hidden_length`), marks the result poor: the end is not of
-            the assumed shape (a flat end's apex lands up to its radius off) [m].
+            the assumed shape (a flat end's apex lands up to its radius off) [m]. So does
+            an apex that a fit of the end's length moves by more than this plus
+            ``cap_shape_sigmas`` of its standard error: an end rounded longer or shorter
+            than assumed (a 0.4 mm end on a 0.3 mm shaft fits as a hemisphere with 9-11 um
+            rms and its apex 33-48 um short).
+        cap_shape_sigmas: See ``cap_tolerance_m``: the apex shift must exceed the tolerance
+            by this many standard errors, so a view that hardly shows the end's curvature
+            (a steep one, a few cap points) does not mark a true end poor.
         max_shaft_bend_rad: The shaft's two halves, each fitted with a cylinder of its own
             (:mod:`calib.oct.bend`), whose axes differ by more than this and by more than
             ``bend_sigmas`` of their standard errors mark the result poor: the shaft is not one
@@ -115,6 +122,7 @@ class LocalizationOptions:
     min_shaft_length_m: float = 1.0e-3
     max_tip_beyond_m: float = 10e-6
     cap_tolerance_m: float = 25e-6
+    cap_shape_sigmas: float = 2.0
     max_hidden_share: float = 0.95
     min_box_share: float = 0.8
     max_shaft_bend_rad: float = math.radians(2.0)
@@ -150,6 +158,9 @@ class Localization:
         d_tip_m: Tip relative to the outermost point along the axis [m] (NaN if none).
         cap_rms_m: With the hemisphere tip model, RMS residual of the cap fit [m] (NaN
             otherwise).
+        cap_length_fit_m: With the hemisphere tip model, the end's length along the axis
+            that fits its points best (:class:`calib.oct.cap.CapFit`) [m] (NaN otherwise,
+            or when the view does not determine it).
         n_fixed_pattern_rows: Depth rows corrected as a fixed pattern (step 1a0).
         n_saturated_lines: A-lines corrected as saturated, bright at every depth (step 1a0).
     """
@@ -170,6 +181,7 @@ class Localization:
     shaft_taper_m: float = float("nan")
     d_tip_m: float = float("nan")
     cap_rms_m: float = float("nan")
+    cap_length_fit_m: float = float("nan")
     n_fixed_pattern_rows: int = 0
     n_saturated_lines: int = 0
 
@@ -308,20 +320,24 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
     steep = np.degrees(np.arccos(np.clip(cyl.axis @ view, -1.0, 1.0)))
     out = {}
     for model in tip_models:
-        tip_m, cap_rms, own = tip.tip_m, float("nan"), []
+        tip_m, cap_rms, cap_length, own = tip.tip_m, float("nan"), float("nan"), []
         if model == "hemisphere":
             try:
                 cap = hemisphere_tip(pts, cyl.axis, cyl.point_m, cyl.radius_m, tip.tip_m, o.cap_length_m)
             except LocalizationError as err:
                 out[model] = Localization(False, reason=str(err), **counts)
                 continue
-            tip_m, cap_rms = cap.apex_m, cap.rms_m
+            tip_m, cap_rms, cap_length = cap.apex_m, cap.rms_m, cap.length_fit_m
             if cap_rms > o.cap_tolerance_m:
                 own.append(f"the end is not the assumed rounded shape: cap fit rms {cap_rms * 1e6:.1f} um "
                            f"(> {o.cap_tolerance_m * 1e6:g} um)")
             elif cap.beyond_m > hidden + o.cap_tolerance_m:
                 own.append(f"the end is not the assumed rounded shape: the apex lies {cap.beyond_m * 1e6:.0f} um "
                            f"beyond the end seen, which this view hides {hidden * 1e6:.0f} um of (a flat end?)")
+            elif abs(cap.apex_shift_m) > o.cap_tolerance_m + o.cap_shape_sigmas * cap.apex_shift_std_m:
+                own.append(f"the end is not the assumed rounded shape: {cap.length_fit_m * 1e3:.3f} mm long "
+                           f"fits it, not {length * 1e3:.3f} mm, and puts the apex {cap.apex_shift_m * 1e6:+.0f} "
+                           f"+/- {cap.apex_shift_std_m * 1e6:.1f} um along the axis (> {o.cap_tolerance_m * 1e6:g} um)")
         elif tip.d_tip_m > o.max_tip_beyond_m:
             own.append(f"tip {tip.d_tip_m * 1e6:.1f} um beyond the outermost point (> {o.max_tip_beyond_m * 1e6:g} "
                        "um): an end face seen head-on biases step 4")
@@ -338,6 +354,7 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
             n_tip_fit=tip.n_fit,
             d_tip_m=tip.d_tip_m,
             cap_rms_m=cap_rms,
+            cap_length_fit_m=cap_length,
             **counts,
         )
     return out
