@@ -258,7 +258,8 @@ def _by_name(names: tuple[str, ...], values: np.ndarray, in_null: np.ndarray) ->
     return dict(zip(names, np.where(in_null, math.inf, values).tolist(), strict=True))
 
 
-def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray, cost: float) -> tuple[float, np.ndarray]:
+def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray,
+              cost: float) -> tuple[float, np.ndarray, np.ndarray]:
     """The cost r^T (P V P)^+ r of a partial calibration's residual r, V = I + J_h Sigma_h J_h^T
     the covariance of the whitened residuals with held errors d_h ~ N(0, Sigma_h), P the
     projector off J_f: chi-square with the fit's dof where the model and Sigma_h are right.
@@ -268,7 +269,10 @@ def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray, cost: floa
     fit was found; a QR's first nf directions span more than a rank-deficient J_f's range, audit
     R), giving B = P R_h and rho = P R_r. By Woodbury with L = Sigma_h^(1/2):
     cost - g^T (I + L B^T B L)^-1 g, g = L B^T rho; and E[d_h | rho] = L (I + L B^T B L)^-1 g,
-    the held errors' estimate (what the residual shows of them).
+    the held errors' estimate (what the residual shows of them). With G = L (I + L B^T B L)^-1 L,
+    the residual net of that estimate, (I - B G B^T) rho, has the covariance P - B G B^T
+    (docs/partial-calibration.md): b_i G b_i^T is what estimating the held errors takes from row
+    i's expected square, as the freed parameters' leverage does.
 
     Args:
         R: R factor of [J_f, J_h, r], shape (p, nf + n_h + 1).
@@ -278,7 +282,7 @@ def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray, cost: floa
         cost: r^T r, the least-squares cost.
 
     Returns:
-        The cost (>= 0), and the held errors' estimate, shape (n_h,) [SI].
+        The cost (>= 0), the held errors' estimate, shape (n_h,) [SI], and G, shape (n_h, n_h).
     """
     Rf, Rh, rr = R[:, :nf], R[:, nf:-1], R[:, -1]
     norms = np.linalg.norm(Rf, axis=0)
@@ -291,7 +295,7 @@ def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray, cost: floa
     g = BL.T @ rho
     M = np.eye(len(g)) + BL.T @ BL
     y = np.linalg.solve(M, g)
-    return float(max(cost - g @ y, 0.0)), L @ y
+    return float(max(cost - g @ y, 0.0)), L @ y, L @ np.linalg.solve(M, L)
 
 
 @dataclass(frozen=True)
@@ -311,8 +315,11 @@ class HeldUncertainty:
         noise_scale: :func:`held_cost` / S, the factor the conditional covariance was scaled
             by (1 where the cost was not corrected: a robust loss, 0 dof).
         residual_net: The whitened residual less what the estimated held errors put in it
-            (P J_h E[d_h | r]), shape (m,), for the sandwich's middle term; None where the
-            cost was not corrected.
+            (P J_h E[d_h | r]), shape (m,), for the sandwich's middle term and the outlier test;
+            None where the cost was not corrected.
+        leverage_net: What estimating the held errors takes from each row's expected square
+            in ``residual_net``, b_i G b_i^T with b_i row i of P J_h (:func:`held_cost`), shape
+            (m,); None with ``residual_net``.
     """
 
     added: np.ndarray
@@ -322,6 +329,7 @@ class HeldUncertainty:
     undetermined_free: tuple[str, ...] = ()
     noise_scale: float = 1.0
     residual_net: np.ndarray | None = None
+    leverage_net: np.ndarray | None = None
 
     def std_with(self, free: tuple[str, ...], std: dict[str, float]) -> dict[str, float]:
         """A conditional 1-sigma per freed name (sandwich, bootstrap) with the held term added;
@@ -388,16 +396,18 @@ def with_prior_uncertainty(
     unknown = undetermined(Sigma_h)
     touched = np.any(A[:, unknown] != 0, axis=1)
     Sigma_known = np.where(unknown[:, None] | unknown[None, :], 0.0, Sigma_h)
-    scale, net = 1.0, None
+    scale, net, lev = 1.0, None, None
     if residual is not None and unc.dof > 0 and math.isfinite(unc.variance_factor):
         cost = unc.variance_factor * unc.dof
-        cost_held, d_h = held_cost(R, nf, unc.rank, Sigma_known, cost)
+        cost_held, d_h, G = held_cost(R, nf, unc.rank, Sigma_known, cost)
         scale = cost_held / cost if cost > 0 else 1.0
-        # P J_h d_h = [J_f, J_h] [-A d_h; d_h], by blocks of poses as J is built.
-        x = np.concatenate([-A @ d_h, d_h])
-        net = residual.copy()
+        # P J_h = [J_f, J_h] [-A; I], by blocks of poses as J is built.
+        X = np.vstack([-A, np.eye(nh)])
+        net, lev = residual.copy(), np.empty(residual.size)
         for poses in rows.blocks():
-            net[rows.row_range(poses)] -= rows.rows(poses) @ x
+            B = rows.rows(poses) @ X
+            net[rows.row_range(poses)] -= B @ d_h
+            lev[rows.row_range(poses)] = ((B @ G) * B).sum(axis=1)
         unc = replace(unc, covariance=unc.covariance * scale, variance_factor=cost_held / unc.dof,
                       std={n: v * math.sqrt(scale) for n, v in unc.std.items()})
     added = A @ Sigma_known @ A.T
@@ -413,6 +423,7 @@ def with_prior_uncertainty(
     joint = np.block([[total, cross], [cross.T, Sigma_h]])
     lost = (tuple(n for n, u in zip(held, unknown, strict=True) if u),
             tuple(n for n, t in zip(free, touched, strict=True) if t))
-    return replace(unc, covariance=total, std=std), HeldUncertainty(added, (*free, *held), joint, *lost, scale, net)
+    held_unc = HeldUncertainty(added, (*free, *held), joint, *lost, scale, net, lev)
+    return replace(unc, covariance=total, std=std), held_unc
 
 

@@ -214,7 +214,7 @@ class CalibrationOptions:
                 raise ParameterError(f"{both[0]} is both freed (--free) and fixed (--fix): give it once")
         if self.ct_guess is not None:
             try:
-                ct = np.asarray(self.ct_guess, dtype=float)
+                ct = np.array(self.ct_guess, dtype=float)  # a copy: checked here, then used as checked
             except (TypeError, ValueError):
                 raise ParameterError(f"ct_guess: expected 6 numbers X,Y,Z,R1,R2,R3 [m, rad], got {self.ct_guess!r}") \
                     from None
@@ -223,6 +223,8 @@ class CalibrationOptions:
             if np.abs(ct[:3]).max() > MAX_ABS or np.abs(ct[3:]).max() > MAX_ANGLE_RAD:
                 raise ParameterError(f"ct_guess: {', '.join(f'{v:g}' for v in ct)} is not a plausible CT (|X,Y,Z| <= "
                                      f"{MAX_ABS:g} m, |R1,R2,R3| <= 2 pi rad)")
+            ct.setflags(write=False)
+            object.__setattr__(self, "ct_guess", ct)
 
 
 def _names(value, key: str, expected: str) -> tuple[str, ...]:
@@ -1211,11 +1213,15 @@ def calibrate(
             )
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
+    # What the noise tests read (outliers, the kinds' ratio, the median pose): with parameters held at an
+    # uncertain prior, the residual net of the held errors' estimate. A correct pose unlike the prior's
+    # (IRISS on its other IK branch) had been flagged an outlier at 36 sigma, its t 1.7 net of them.
+    r_net = r_final if held_unc is None or held_unc.residual_net is None else held_unc.residual_net
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
                     jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable, sums=sums,
                     exact_fit=dof == 0,
                     barely=tuple(n for n, v in unc.scaled_crb.items() if v > SCALED_CRB_WARNING),
-                    sandwich_residual=None if held_unc is None else held_unc.residual_net)
+                    net_residual=r_net, net_leverage=None if held_unc is None else held_unc.leverage_net)
     warnings += diag.warnings
     std_sandwich, std_bootstrap = diag.std_sandwich, diag.std_bootstrap
     if dof == 0:
@@ -1250,13 +1256,13 @@ def calibrate(
         # The weighted cost is no chi-square (Cauchy's p was ~0.97 on clean data and 0.02 where its own
         # variance factor said 2.16 at 92 dof: the uncertainty audit); the M-estimator's scale is.
         p = chi2_sf(variance_factor * dof, dof)
-    if split := _noise_ratio_warning(r_final, data.n_poses, robot, variance_factor, robust.pose_weights):
+    if split := _noise_ratio_warning(r_net, data.n_poses, robot, variance_factor, robust.pose_weights):
         warnings.append(split)
     exempted = False  # a rejected chi-square test put down to flagged blunders (said once)
     if suspected and diag.outliers and options.loss == "linear" and reason.startswith(CHI2_REASON):
         # A few blunders raise the cost as much as a local minimum does; the median pose tells which it
         # is (before, any flagged row called it blunders: a CT guess 2 rad off with 4 blunders "converged").
-        vf_median = robust_variance_factor(r_final, r_final.size // data.n_poses, r_eff)
+        vf_median = robust_variance_factor(r_net, r_net.size // data.n_poses, r_eff)
         if vf_median <= LOCAL_MINIMUM_FACTOR:
             suspected, exempted = False, True
             # "Fits the noise" was said of a median pose at 48 sigma (vf 2.73e3; audit H): say it only where so.

@@ -133,10 +133,13 @@ class Tool:
     def __post_init__(self):
         if not isinstance(self.name, str):
             raise RobotFileError(f"tool name {self.name!r}: expected a string")
-        T = np.asarray(self.T_flange_tool, dtype=float)
+        # A copy, read-only: the robot caches its tools' transforms, so a caller's array changed
+        # later had moved the tool in an exported file but not in the kinematics (the API audit).
+        T = np.array(self.T_flange_tool, dtype=float)
         if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]) or \
                 not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9) or np.linalg.det(T[:3, :3]) < 0:
             raise RobotFileError(f"tool {self.name!r}: T_flange_tool must be a finite 4 x 4 rigid transform")
+        T.setflags(write=False)
         object.__setattr__(self, "T_flange_tool", T)
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import functools
 import os
 import sys
+import threading
 from collections.abc import Callable, Iterator, Mapping, MutableMapping
 from contextlib import contextmanager
 from typing import ParamSpec, TypeVar
@@ -99,14 +100,67 @@ def blas_threads(threads: int | None) -> Iterator[None]:
 def one_blas_thread(fn: Callable[P, R]) -> Callable[P, R]:
     """Decorate a function to run with one BLAS thread whatever the caller set: for results that
     follow rounding (an SLSQP path through the design space took other poses with 2 OpenBLAS
-    threads than with 1: the output-safety audit), so the same seed gives the same bytes."""
+    threads than with 1: the output-safety audit), so the same seed gives the same bytes.
+
+    The pools' size is the process's, so calls overlapping in threads share one limit: the first
+    to enter sets it, the last to leave restores the caller's. Each restoring its own had left the
+    pools at the caller's count under a call still running, and at one thread after both (the
+    library audit).
+    """
 
     @functools.wraps(fn)
     def pinned(*args: P.args, **kwargs: P.kwargs) -> R:
-        with blas_threads(1):
+        _pin_one_thread()
+        try:
             return fn(*args, **kwargs)
+        finally:
+            _unpin_one_thread()
 
     return pinned
+
+
+_PIN_LOCK = threading.Lock()
+_pins = 0  # pinned calls running, in any thread
+_pin_limit = None  # their shared threadpoolctl limit while any runs
+
+
+def _pin_one_thread() -> None:
+    global _pins, _pin_limit
+    with _PIN_LOCK:
+        if _pins == 0:
+            from threadpoolctl import threadpool_limits
+
+            _release_blas_control()
+            _pin_limit = threadpool_limits(limits=1, user_api="blas")
+            _release_blas_control()
+        _pins += 1
+
+
+def _unpin_one_thread() -> None:
+    global _pins, _pin_limit
+    with _PIN_LOCK:
+        _pins -= 1
+        if _pins == 0 and _pin_limit is not None:
+            _release_blas_control()
+            _pin_limit.restore_original_limits()
+            _release_blas_control()
+            _pin_limit = None
+
+
+def _release_blas_control() -> None:
+    """Let any thread set the pools' size next.
+
+    threadpoolctl (3.6 and later) lets only one thread change a process-wide OpenBLAS pool: the
+    first to try, until it lets go, which ``threadpool_limits`` outside a ``with`` block never
+    does; other threads' calls are silently ignored. A pinned call in the main thread thus left
+    one in a worker at the caller's count, and the last of overlapping calls to leave could not
+    restore it. The pinned calls above change the pools under their own lock, so none contends.
+    """
+    from threadpoolctl import OpenBLASController
+
+    clear = getattr(OpenBLASController, "clear_controlling_thread", None)
+    if clear is not None:
+        clear(force=True)
 
 
 def blas_info() -> list[dict]:

@@ -632,7 +632,8 @@ def diagnose(
     sums: JacobianSums | None = None,
     exact_fit: bool = False,
     barely: tuple[str, ...] = (),
-    sandwich_residual: np.ndarray | None = None,
+    net_residual: np.ndarray | None = None,
+    net_leverage: np.ndarray | None = None,
 ) -> Diagnostics:
     """Everything of issue 13 items 4-5 after a solve, from the generic scheme's Jacobian.
 
@@ -661,10 +662,15 @@ def diagnose(
             every residual is rounding, so ``std_sandwich`` is null (the caller says why).
         barely: Names the data see only barely (scaled CRB above the warning level): a fold or
             replicate that loses only them is still solved (:func:`bootstrap_std`).
-        sandwich_residual: The residual for the sandwich's middle term instead of ``jacobian``'s,
-            shape (m,): with parameters held at an uncertain prior, the residual less what the
-            estimated held errors put in it (:class:`calib.covariance.HeldUncertainty`), whose
-            share the caller adds as A Sigma_h A^T.
+        net_residual: The residual for the sandwich's middle term and the standardized
+            residuals (the outlier test) instead of ``jacobian``'s, shape (m,): with parameters
+            held at an uncertain prior, the residual less what the estimated held errors put in
+            it (:class:`calib.covariance.HeldUncertainty`). The sandwich's share of those errors
+            the caller adds as A Sigma_h A^T; a pose the held errors move far (a pose unlike the
+            prior's) is no outlier for the misfit they explain.
+        net_leverage: With ``net_residual``, what estimating the held errors takes from each
+            row's expected square (:attr:`calib.covariance.HeldUncertainty.leverage_net`), shape
+            (m,): added to the freed parameters' leverage in the standardized residuals.
 
     Returns:
         The :class:`Diagnostics`.
@@ -697,13 +703,15 @@ def diagnose(
     def leverages_of(rows: np.ndarray, Jc: np.ndarray) -> None:
         leverage[rows.ravel()] = row_leverages(Jc.reshape(rows.size, jac.n_columns), normal.inverse)
 
-    cov = sandwich_covariance(r if sandwich_residual is None else sandwich_residual, jac, groups, block, weights,
+    r_net = r if net_residual is None else net_residual
+    cov = sandwich_covariance(r_net, jac, groups, block, weights,
                               inverse=bread, visit=leverages_of)
     # Unbounded variance: inf (JSON null); also for what the covariance's rule (3.43) finds.
     null = normal.null | np.isin(np.asarray(names), list(unidentifiable))
     std = np.where(null, math.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
     std_sandwich = dict(zip(names, std.tolist(), strict=True))
-    t = standardized_residuals(r, None, block, r_eff, leverage=leverage)
+    t = standardized_residuals(r_net, None, block, r_eff,
+                               leverage=leverage if net_leverage is None else leverage + net_leverage)
     flagged = flag_outliers(t)
     lines = data.rows if data.rows is not None else np.arange(2, N + 2)
     e = position_errors(prediction, data)

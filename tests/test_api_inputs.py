@@ -289,3 +289,36 @@ def test_library_inputs_of_the_wrong_kind_raise_documented_errors(bench, call, e
     with pytest.raises(error) as info:
         call(robot, data)
     assert message in str(info.value)
+
+
+def test_a_tool_keeps_its_own_transform():
+    """Tool kept the caller's array: changed afterwards, it moved the tool in robot_to_toml's file
+    but not in the cached kinematics (0.45 m apart), and a non-rigid matrix went unchecked (the
+    library audit). The tool keeps a read-only copy."""
+    from calib.bench import bench_problem
+    from calib.robot import Robot, Tool, robot_to_toml
+
+    robot = bench_problem(0)[0]
+    T = np.eye(4)
+    T[:3, 3] = [0.05, 0.0, 0.08]
+    tool = Tool("smr", T)
+    r = Robot("x", robot.joints, (tool,), robot.measurement)
+    T[:3, 3] = [0.50, 0.0, 0.08]
+    T[0, 0] = 3.0
+    np.testing.assert_array_equal(tool.T_flange_tool[:3, 3], [0.05, 0.0, 0.08])
+    assert "xyz = [0.05, 0.0, 0.08]" in robot_to_toml(r).replace("0.050", "0.05")
+    with pytest.raises(ValueError, match="read-only"):
+        tool.T_flange_tool[0, 3] = 1.0
+
+
+def test_calibration_options_keep_their_own_ct_guess():
+    """ct_guess was checked, then kept by reference: set to inf afterwards, the run diverged with
+    numpy warnings instead of the ParameterError (the library audit)."""
+    from calib.identify import CalibrationOptions
+
+    guess = np.zeros(6)
+    options = CalibrationOptions(scheme="generic", ct_guess=guess)
+    guess[0] = np.inf
+    assert np.isfinite(options.ct_guess).all()
+    with pytest.raises(ValueError, match="read-only"):
+        options.ct_guess[0] = 1.0

@@ -4,6 +4,7 @@ hold the rest at the prior's values, and say how uncertain the freed parameters 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -332,3 +333,46 @@ def test_the_sandwich_of_a_partial_calibration_counts_the_held_misfit_once(seed)
     for n in FREE:
         added = part.std[n] ** 2 - part.std_conditional[n] ** 2
         assert 0.75 < (part.std_sandwich[n] ** 2 - added) / part.std_conditional[n] ** 2 < 1.3, n
+
+
+def _pose_unlike_the_prior_s(seed: int, blunder_m: float = 0.0):
+    """A prior from 12 poses within +-0.4 rad of zero, and a partial calibration on 39 such poses and
+    one far from them (joints near +-2.3 rad), where the held errors the prior leaves weigh much
+    more; ``blunder_m`` added to one ordinary row's x."""
+    rng = np.random.default_rng(seed)
+    robot, layout, truth = _robot_and_truth(rng)
+    near = lambda n: rng.uniform(-0.4, 0.4, (n, robot.n_joints))  # noqa: E731
+    full = calibrate(robot, synthesize(robot, truth, near(12), None, np.zeros(12, int), rng, noise=True),
+                     CalibrationOptions())
+    q = np.vstack([near(39), [[2.3, -2.3, 2.3, 1.0]]])
+    after = synthesize(robot, truth, q, None, np.zeros(40, int), rng, noise=True)
+    p = after.p.copy()
+    p[5, 0] += blunder_m
+    after = replace(after, p=p)
+    return calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=_prior(full, layout),
+                                                      free=FREE))
+
+
+def test_a_pose_unlike_the_prior_s_is_no_outlier_for_the_held_errors_misfit():
+    """The standardized residuals of a partial calibration are those net of the held errors' estimate,
+    over sqrt(r_eff - leverage - b_i G b_i^T) (calib.covariance.held_cost): the far pose, which the
+    prior's errors move most, had been flagged an outlier in 4 of 5 seeds (t 3.6-15.8; the IRISS
+    bench's poses on the other IK branch, at 36), with a false "position and direction rows" warning
+    in 3. Over 20 seeds now no row is flagged, and its t^2 averages 1 (its r_eff - leverage is ~1.9:
+    chi-square over 20 draws, 3 sigma 0.3-1.7); the other rows' too (0.9-1.1)."""
+    far, other = [], []
+    for seed in range(20):
+        part = _pose_unlike_the_prior_s(seed)
+        assert part.converged and not part.outliers, (seed, part.outliers)
+        assert not any("position rows fit" in w for w in part.warnings), part.warnings
+        t = np.array([row["standardized_residual"] for row in part.to_json()["rows"]])
+        far.append(t[-1] ** 2)
+        other.append(np.mean(t[:-1] ** 2))
+    assert 0.3 < np.mean(far) < 1.7, far
+    assert 0.9 < np.mean(other) < 1.1, other
+
+
+def test_a_blunder_is_still_an_outlier_of_a_partial_calibration():
+    """Net of the held errors, a 0.5 mm blunder (25 sigma_p) on an ordinary row is still flagged."""
+    part = _pose_unlike_the_prior_s(0, blunder_m=0.5e-3)
+    assert part.outliers == (7,), part.outliers  # file line 7: row 5, the header is line 1

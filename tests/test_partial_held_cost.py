@@ -33,6 +33,23 @@ def test_held_cost_is_the_residual_tested_against_its_covariance():
         assert got < r @ r
 
 
+def test_the_net_residual_has_the_covariance_p_less_b_g_bt():
+    """n = rho - B E[d_h | rho] with E[d_h | rho] = G B^T rho (held_cost's estimate and G): its
+    covariance, from rho's P + B Sigma_h B^T, is P - B G B^T (docs/partial-calibration.md), whose
+    diagonal the standardized residuals divide by; and the estimate held_cost returns is G B^T rho."""
+    rng = np.random.default_rng(2)
+    m, nf, nh = 30, 4, 3
+    Jf, Jh = rng.normal(size=(m, nf)), rng.normal(size=(m, nh))
+    Sigma = np.cov(rng.normal(size=(nh, 8)))
+    P = np.eye(m) - Jf @ np.linalg.pinv(Jf)
+    B = P @ Jh
+    r = P @ (rng.normal(size=m) + Jh @ rng.multivariate_normal(np.zeros(nh), Sigma))
+    _, d_h, G = held_cost(r_factor(np.column_stack([Jf, Jh, r])), nf, nf, Sigma, float(r @ r))
+    np.testing.assert_allclose(d_h, G @ B.T @ r, rtol=1e-9, atol=1e-12)
+    N = np.eye(m) - B @ G @ B.T
+    np.testing.assert_allclose(N @ (P + B @ Sigma @ B.T) @ N.T, P - B @ G @ B.T, atol=1e-10)
+
+
 def test_held_cost_with_freed_parameters_the_data_cannot_all_determine():
     """J_f of rank 3 in 5 columns (two dependent): a QR's first 5 directions spanned more than
     J_f's range, and the cost came out 1.05-1.5 times the statistic's (audit R)."""

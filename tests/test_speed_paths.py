@@ -3,6 +3,7 @@ speed is measured in docs/benchmarks.md)."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -81,6 +82,48 @@ def test_pools_follow_the_limit_even_after_numpy_loaded(user, expected):
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == f"[{expected}]"
+
+
+PINNED_IN_THREADS = """
+import json, threading, time
+import numpy
+import calib.threads as t
+
+def now():
+    return sorted({p["num_threads"] for p in t.blas_info()})
+
+@t.one_blas_thread
+def work(seconds, seen):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        seen.append(now())
+        time.sleep(0.01)
+
+before = now()
+work(0.05, [])  # in the main thread first: threadpoolctl then let no other thread set the pools
+short, long = [], []
+a = threading.Thread(target=work, args=(0.3, short))
+b = threading.Thread(target=work, args=(0.9, long))
+a.start(); time.sleep(0.1); b.start(); a.join()
+after_short = now()
+b.join()
+print(json.dumps([before, sorted({str(x) for x in short + long}), after_short, now()]))
+"""
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs 2 cores to tell 1 thread from the default")
+def test_pinned_calls_overlapping_in_threads_share_one_limit():
+    """calib.design.design (one_blas_thread) in two overlapping threads: the first to leave had
+    restored the caller's count under the other, and the last left the process at one thread for
+    good; after a pinned call in the main thread, one in a worker ran at the caller's count (the
+    library audit). Now every pinned moment sees one thread, and the caller's count comes back."""
+    env = {k: v for k, v in os.environ.items() if k not in threads.THREAD_VARIABLES}
+    env.update(PYTHONPATH=str(ROOT))
+    res = subprocess.run([sys.executable, "-c", PINNED_IN_THREADS], capture_output=True, text=True, env=env,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    before, seen, after_short, after = json.loads(res.stdout)
+    assert before != [1] and seen == ["[1]"] and after_short == [1] and after == before, res.stdout
 
 
 def test_blas_threads_context_restores():
