@@ -94,6 +94,9 @@ class Targets:
             if arr.ndim != 2 or arr.shape[0] != n or (width is not None and arr.shape[1] != width):
                 raise DataError(f"{self.source}: {key} must have one row per target ({n}) and "
                                 f"{width or 'h'} columns, got shape {arr.shape}")
+            if not np.isfinite(arr).all():  # else named as the computed target_p (the library audit)
+                r = int(np.argmax(~np.isfinite(arr).all(axis=1)))
+                raise DataError(f"{self.source}, row {self.lines[r]}: {key}: expected finite numbers")
             object.__setattr__(self, key, arr)
 
     @property
@@ -214,15 +217,23 @@ def parse_targets(text: str, robot: Robot, source: str = "<csv>") -> Targets:
         x = arr["x"] - dots[:, None] * arr["z"]
         arr["x"] = x / np.linalg.norm(x, axis=1, keepdims=True)
     if arr["q"] is not None:
-        lo, hi = robot.joint_limits.T
-        bad = (arr["q"] < lo) | (arr["q"] > hi)
-        if bad.any():
-            r, j = np.unravel_index(np.argmax(bad), bad.shape)
-            raise DataError(f"{source}, row {lines[r]}, column q{j + 1}: {arr['q'][r, j]:.6g} outside the nominal "
-                            f"joint limits [{lo[j]:.6g}, {hi[j]:.6g}]"
-                            f"{degrees_hint(arr['q'][:, j], lo[j], hi[j], robot, int(j))}")
+        _check_limits(arr["q"], robot, source, np.asarray(lines))
     return Targets("joints" if present["q"] else "poses", np.array(tools, dtype=int), arr["q"], arr["tau"],
                    arr["p"], arr["z"], arr["x"], source, np.array(lines))
+
+
+def _check_limits(q: np.ndarray, robot: Robot, source: str, lines: np.ndarray) -> None:
+    """Refuse joint targets outside the robot's joint limits, naming the row and column.
+
+    Raises:
+        DataError: a value outside its joint's limits.
+    """
+    lo, hi = robot.joint_limits.T
+    bad = (q < lo) | (q > hi)
+    if bad.any():
+        r, j = np.unravel_index(np.argmax(bad), bad.shape)
+        raise DataError(f"{source}, row {lines[r]}, column q{j + 1}: {q[r, j]:.6g} outside the nominal "
+                        f"joint limits [{lo[j]:.6g}, {hi[j]:.6g}]{degrees_hint(q[:, j], lo[j], hi[j], robot, int(j))}")
 
 
 def load_targets(path: str | Path, robot: Robot) -> Targets:
@@ -286,6 +297,8 @@ def compensate(model: Robot, nominal: Robot, targets: Targets, match: str = "aut
         value = getattr(targets, key)
         if value is not None and value.shape[1] != h:
             raise DataError(f"{targets.source}: {key} must have {h} columns ({key}1..{key}{h}), got {value.shape[1]}")
+    if targets.q is not None:  # as load_targets: beyond them the IK had only failed (the library audit)
+        _check_limits(targets.q, nominal, targets.source, targets.lines)
     beta = _beta_kin(model)
     uncompensated = None
     q0 = None

@@ -35,10 +35,8 @@ def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
     """
     if not isinstance(prior, Prior):
         raise PriorError(f"expected a calib.Prior (calib.prior.load_prior), got {type(prior).__name__}")
+    prior.check_robot(robot)
     layout = ParameterLayout.for_robot(robot)
-    if len(prior.beta) != len(layout.names):
-        raise PriorError(f"{prior.source}: {len(prior.beta)} parameters, but robot '{robot.name}' has "
-                         f"{len(layout.names)}: the result is another robot's")
     value = dict(zip(layout.names, prior.beta, strict=True))
     joints = []
     for i, j in enumerate(robot.joints, start=1):

@@ -100,6 +100,12 @@ VARIANCE_FACTOR_WARNING = 100.0
 # too large for the data (sigma overstated by more than sqrt(2), e.g. a unit mistake): large data
 # sets alone (vf 0.99 is significant at 6e5 dof) do not warn.
 VARIANCE_FACTOR_LOW = 0.5
+# Above this, with the chi-square test's upper tail under LOCAL_MINIMUM_P, the data do not fit the
+# model at the stated noise (sigma understated by more than sqrt(2), a parameter held off its value,
+# an unmodeled error); std's rescaling by the variance factor covers the first only. Between 2 and
+# VARIANCE_FACTOR_WARNING nothing had been said: a compliance held at 0 by --fix left vf 35.7,
+# chi2_p 0, exit 0 and no warning (the tracker-data audit).
+VARIANCE_FACTOR_HIGH = 2.0
 JACOBIANS = ("exact", "fd")
 MAX_BOOTSTRAP = 10_000
 LOCAL_MINIMUM_P = 1e-6
@@ -1016,6 +1022,8 @@ def calibrate(
         validate(validation, robot)  # before its spread is looked at
     layout = model.layout
     check_joint_sigma(options.joint_sigma, robot)
+    if options.prior is not None:
+        options.prior.check_robot(robot)
     # Parameters held at the prior's values: by --free, a --params set or a --fix list.
     held_at_values = (options.free is not None or isinstance(options.fix, tuple)
                       or (options.params is not None and bool(layout.parameter_set_fixed(options.params))))
@@ -1276,6 +1284,7 @@ def calibrate(
             )
     low = dof > 0 and variance_factor < VARIANCE_FACTOR_LOW  # then the lower tail 1 - sf loses nothing
     p_low = 1.0 - chi2_sf(variance_factor * dof, dof) if low else 1.0
+    p_high = chi2_sf(variance_factor * dof, dof) if dof > 0 and variance_factor > VARIANCE_FACTOR_HIGH else 1.0
     if suspected:
         code, status = Status.LOCAL_MINIMUM_SUSPECTED, f"local minimum suspected after {sol.status}: {reason}"
         if options.scheme == "nested":  # CT was already in closed form: the cost has other causes
@@ -1315,6 +1324,14 @@ def calibrate(
         warnings.append(
             f"residuals are far above the noise model (variance factor {variance_factor:.3g}): {cause}, "
             "sigma_p/sigma_z too small, or unmodeled errors"
+        )
+    elif p_high < LOCAL_MINIMUM_P:
+        warnings.append(
+            f"residuals are above the noise model (variance factor {variance_factor:.3g}, chi-square upper tail "
+            f"p = {p_high:.2g} < {LOCAL_MINIMUM_P:g}): sigma_p/sigma_z are smaller than the data's noise, a held "
+            "parameter is off its value (--fix, --free), or the model misses an error (compliance, a payload, "
+            "thermal drift); std is rescaled by the variance factor, which covers an understated noise only, so "
+            "check the prediction error with --cv"
         )
     elif p_low < LOCAL_MINIMUM_P:
         warnings.append(

@@ -65,6 +65,49 @@ class Prior:
     has_covariance: bool = True
     tools: tuple[tuple[str, np.ndarray], ...] | None = None
 
+    def __post_init__(self):
+        # Built in code too, not only by load_prior: a short or NaN beta, or a covariance of another
+        # shape, had reached calibrate as an IndexError or LAPACK's "SVD did not converge" (the API audit).
+        where = self.source
+        beta = _matrix(self.beta, f"{where}: beta", 1)
+        if not np.isfinite(beta).all():
+            raise PriorError(f"{where}: beta: expected finite values [SI]")
+        if isinstance(self.free, str) or not all(isinstance(n, str) for n in self.free):
+            raise PriorError(f"{where}: free: expected a sequence of parameter names, got {self.free!r}")
+        k = len(self.free)
+        cov = _matrix(self.covariance, f"{where}: covariance", 2)
+        if cov.shape != (k, k):
+            raise PriorError(f"{where}: covariance: expected a {k} x {k} matrix (free), got shape {cov.shape}")
+        T = _matrix(self.T_cmm_base, f"{where}: T_cmm_base", 2)
+        if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
+            raise PriorError(f"{where}: T_cmm_base: expected a finite 4 x 4 transform")
+        nominal = None if self.nominal is None else _matrix(self.nominal, f"{where}: nominal", 1)
+        if nominal is not None and (nominal.shape != beta.shape or not np.isfinite(nominal).all()):
+            raise PriorError(f"{where}: nominal: expected {beta.size} finite values (as beta)")
+        held = None if self.held_covariance is None else _matrix(self.held_covariance, f"{where}: held_covariance", 2)
+        if held is not None and held.shape != (len(self.held_names),) * 2:
+            raise PriorError(f"{where}: held_covariance: expected {len(self.held_names)} x {len(self.held_names)} "
+                             f"(held_names), got shape {held.shape}")
+        object.__setattr__(self, "free", tuple(self.free))
+        object.__setattr__(self, "held_names", tuple(self.held_names))
+        for key, value in (("beta", beta), ("covariance", cov), ("T_cmm_base", T), ("nominal", nominal),
+                           ("held_covariance", held)):
+            object.__setattr__(self, key, value)
+
+    def check_robot(self, robot: Robot) -> None:
+        """Refuse a prior of another robot's parameters.
+
+        Raises:
+            PriorError: another number of parameters, or a name the robot does not have.
+        """
+        layout = ParameterLayout.for_robot(robot)
+        if len(self.beta) != len(layout.names):
+            raise PriorError(f"{self.source}: {len(self.beta)} parameters, but robot '{robot.name}' has "
+                             f"{len(layout.names)}: the result is another robot's")
+        if unknown := [n for n in (*self.free, *self.held_names) if n not in layout.index]:
+            raise PriorError(f"{self.source}: no parameter {unknown[0]!r} in robot '{robot.name}' "
+                             f"(expected names such as {', '.join(layout.names[:3])})")
+
     @property
     def uncertain(self) -> tuple[str, ...]:
         """The names the prior has a covariance for: what it estimated, and what it held at
@@ -139,6 +182,17 @@ class Prior:
                 if na in pos and nb in pos:
                     out[a, b] = cov[pos[na], pos[nb]]
         return out
+
+
+def _matrix(value, where: str, ndim: int) -> np.ndarray:
+    """``value`` as a float array of ``ndim`` dimensions (a copy), or a PriorError naming ``where``."""
+    try:
+        out = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise PriorError(f"{where}: expected numbers, got {type(value).__name__}") from None
+    if out.ndim != ndim:
+        raise PriorError(f"{where}: expected {'a vector' if ndim == 1 else 'a matrix'}, got shape {out.shape}")
+    return out
 
 
 def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:

@@ -105,9 +105,24 @@ class Joint:
         for key in ("d", "theta", "a", "alpha", "C") + (("b", "beta") if self.b is not None else ()):
             if not _is_finite_number(getattr(self, key)):
                 raise RobotFileError(f"joint {key}: expected a finite number, got {getattr(self, key)!r}")
-        if len(self.limits) != 2 or not all(_is_finite_number(v) for v in self.limits) or \
-                not self.limits[0] < self.limits[1]:
+        # The robot file's plausibility checks too (_parse_joint): alpha = -90 (degrees) or d = 1e9 built
+        # in code wrote a robot file that load_robot then refused (the library audit).
+        for key in ("d", "a", "b"):
+            if getattr(self, key) is not None and abs(getattr(self, key)) > MAX_ABS:
+                raise RobotFileError(f"joint {key}: {getattr(self, key)!r} is not a plausible SI value (|x| <= "
+                                     f"{MAX_ABS:g} m)")
+        for key in ("theta", "alpha", "beta"):
+            if getattr(self, key) is not None and abs(getattr(self, key)) > MAX_ANGLE_RAD:
+                raise RobotFileError(f"joint {key}: {getattr(self, key):g} rad is not an angle in radians "
+                                     "(|x| <= 2 pi): degrees?")
+        if isinstance(self.limits, (str, bytes)) or not hasattr(self.limits, "__len__") or len(self.limits) != 2 or \
+                not all(_is_finite_number(v) for v in self.limits) or not self.limits[0] < self.limits[1]:
             raise RobotFileError(f"joint limits {self.limits!r}: expected (lower, upper), finite, lower below upper")
+        if self.kind == "revolute" and max(abs(v) for v in self.limits) > MAX_TRAVEL_RAD:
+            raise RobotFileError(f"joint limits {tuple(self.limits)!r} reach beyond +-4 pi rad (two turns each way): "
+                                 "degrees?")
+        if not isinstance(self.compliance, (bool, np.bool_)):
+            raise RobotFileError(f"joint compliance: expected True or False, got {self.compliance!r}")
         if self.compliance and self.kind == "prismatic":
             raise RobotFileError("joint compliance: only revolute joints have a compliance model (5.18)")
 
@@ -166,9 +181,10 @@ class MeasurementSpec:
         except ValueError:
             raise RobotFileError(f"measurement kind {self.kind!r}: expected one of {list(MEASUREMENT_KINDS)}") \
                 from None
-        for key in ("sigma_p", "sigma_z"):
-            if not (_is_finite_number(getattr(self, key)) and getattr(self, key) > 0):
-                raise RobotFileError(f"measurement {key}: expected a positive noise level, got {getattr(self, key)!r}")
+        for key, hi in (("sigma_p", SIGMA_P_MAX), ("sigma_z", SIGMA_Z_MAX)):
+            if not (_is_finite_number(getattr(self, key)) and SIGMA_MIN <= getattr(self, key) <= hi):
+                raise RobotFileError(f"measurement {key}: expected a noise level in [{SIGMA_MIN:g}, {hi:g}], "
+                                     f"got {getattr(self, key)!r}")
         check_euler_sequence(self.euler, "measurement euler")
 
     @property

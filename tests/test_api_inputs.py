@@ -110,7 +110,17 @@ def _joint(**changes) -> Joint:
     (lambda: Tool("t", np.eye(3)), "4 x 4 rigid transform"),
     (lambda: Tool("t", np.diag([2.0, 1.0, 1.0, 1.0])), "4 x 4 rigid transform"),
     (lambda: MeasurementSpec(kind="X"), "measurement kind 'X'"),
-    (lambda: MeasurementSpec(sigma_p=0.0), "sigma_p: expected a positive noise level"),
+    (lambda: MeasurementSpec(sigma_p=0.0), "sigma_p: expected a noise level in"),
+    # The robot file's plausibility checks, which a robot built in code had skipped: alpha = -90
+    # (degrees) was taken and robot_to_toml wrote a file load_robot refused; compliance="no" made
+    # the joint compliant; limits=1.0 was a bare TypeError (the library audit).
+    (lambda: _joint(alpha=-90.0), "alpha: -90 rad is not an angle in radians"),
+    (lambda: _joint(d=1e9), "d: 1000000000.0 is not a plausible SI value"),
+    (lambda: _joint(limits=(-170.0, 170.0)), "reach beyond"),
+    (lambda: _joint(limits=1.0), "expected \\(lower, upper\\)"),
+    (lambda: _joint(compliance="no"), "compliance: expected True or False"),
+    (lambda: MeasurementSpec(sigma_p=5.0), "sigma_p: expected a noise level in"),
+    (lambda: MeasurementSpec(sigma_z=4.0), "sigma_z: expected a noise level in"),
     (lambda: MeasurementSpec(euler="ABC"), "unknown Euler sequence 'ABC'"),
     (lambda: Robot("r", (_joint(),), (Tool("t", np.eye(4)), Tool("t", np.eye(4))), MeasurementSpec()),
      "a tool name is used twice"),
@@ -322,3 +332,27 @@ def test_calibration_options_keep_their_own_ct_guess():
     assert np.isfinite(options.ct_guess).all()
     with pytest.raises(ValueError, match="read-only"):
         options.ct_guess[0] = 1.0
+
+
+def test_a_prior_built_in_code_is_checked():
+    """calib.Prior had no checks of its own: a short or NaN beta, a covariance of another shape
+    reached calibrate as IndexError or LAPACK's "SVD did not converge"; an unknown free name and
+    a 3 x 3 T_cmm_base passed silently (the library audit)."""
+    from calib.prior import Prior, PriorError
+
+    robot, data, _ = bench_problem(0)
+    good = calibrate(robot, data, CalibrationOptions())
+    base = dict(beta=good.beta, free=good.free, covariance=np.nan_to_num(good.covariance), T_cmm_base=good.T_cmm_base,
+                source="code")
+    for change, message in (({"beta": np.full_like(good.beta, np.nan)}, "beta: expected finite"),
+                            ({"covariance": np.eye(3)}, "covariance: expected a 34 x 34 matrix \\(free\\)"),
+                            ({"T_cmm_base": np.eye(3)}, "T_cmm_base: expected a finite 4 x 4"),
+                            ({"beta": "abc"}, "beta: expected")):
+        with pytest.raises(PriorError, match=message):
+            Prior(**(base | change))
+    for change, message in (({"beta": good.beta[:10]}, "10 parameters, but robot"),
+                            ({"free": ("zz9", *good.free[1:])}, "no parameter 'zz9'")):
+        prior = Prior(**(base | change))
+        with pytest.raises(PriorError, match=message):
+            calibrate(robot, data, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=("a2",)))
+

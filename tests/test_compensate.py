@@ -256,3 +256,17 @@ def test_a_correction_past_a_joint_limit_is_reached_a_turn_inward(robots, tmp_pa
     assert np.abs(dq[:5]).max() < 0.02  # the same arm configuration
     assert 6.2 - 2 * np.pi < q[0, 5] + dq[5] < 0  # q6 a turn inward, past where 6.2 would be
     assert abs(dq[5] + 2 * np.pi) < 0.01
+
+
+def test_joint_targets_built_in_code_are_checked_as_a_file_s():
+    """Targets built in code: a NaN joint value was named as the computed target_p, and values
+    beyond the joint limits came back success=False where load_targets refuses them (the library
+    audit). Both are a DataError naming the row and column."""
+    from calib.compensation import Targets, compensate
+    from calib.errors import DataError
+
+    robot = bench_problem(0)[0]
+    with pytest.raises(DataError, match=r"row 2: q: expected finite numbers"):
+        Targets("joints", tool=np.array([0]), q=np.full((1, 6), np.nan))
+    with pytest.raises(DataError, match=r"row 2, column q1: 10 outside the nominal joint limits"):
+        compensate(robot, robot, Targets("joints", tool=np.array([0]), q=np.full((1, 6), 10.0)))

@@ -168,6 +168,19 @@ def test_model_error_of_ten_times_the_noise_is_not_a_local_minimum(bench):
     assert res.converged and res.code is not Status.LOCAL_MINIMUM_SUSPECTED
 
 
+@pytest.mark.parametrize("factor, warned", [(1.0, False), (1.2, False), (3.0, True)])
+def test_residuals_above_the_noise_model_are_said(bench, factor, warned):
+    """Stated sigma_p 3x too small: variance factor ~9, chi2_p ~0. Between 2 and 100 nothing had been
+    said (the tracker-data audit: a compliance held at 0 by --fix left vf 35.7 with no warning). The
+    stated noise, or 1.2x too small (vf ~1.4, under the factor 2), says nothing."""
+    robot, data, _ = bench
+    res = calibrate(robot.with_measurement(sigma_p=robot.measurement.sigma_p / factor), data, CalibrationOptions())
+    said = [w for w in res.warnings if w.startswith("residuals are above the noise model")]
+    assert bool(said) == warned, (res.variance_factor, res.warnings)
+    if warned:
+        assert 5 < res.variance_factor < 15 and res.chi2_p < 1e-6 and res.converged
+
+
 # ----------------------------------------------------------------- item 6: re-analysis at the estimate
 def test_a_parameter_at_nominal_is_not_freed_again_on_noise():
     """IRISS's theta3 (redundant at nominal: it turns the tool about its own axis) with a truth at
