@@ -83,6 +83,9 @@ class Targets:
             raise DataError(f"{self.source}: tool must be whole tool indices, one per target (shape {tool.shape})")
         object.__setattr__(self, "tool", tool.astype(int, copy=False))
         n = tool.shape[0]
+        if self.rows is not None and np.shape(self.rows) != (n,):
+            raise DataError(f"{self.source}: rows must give one file line per target ({n}), got shape "
+                            f"{np.shape(self.rows)}")
         for key, width in (("q", None), ("tau", None), ("p", 3), ("z", 3), ("x", 3)):
             value = getattr(self, key)
             if value is None:

@@ -13,9 +13,10 @@ import math
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
+from calib.errors import RobotFileError
 from calib.parameters import NEGATIVE_C_SIGMAS, ParameterLayout
 from calib.prior import Prior, PriorError
-from calib.robot import Robot, robot_to_toml
+from calib.robot import MAX_ANGLE_RAD, Robot, robot_to_toml
 from calib.urdf_export import COMPLIANCE_NOTE, MJCF_TEMPLATE_COMPLIANCE_NOTE, compliance_note
 from calib.urdf_template import BASE_POSE_START
 
@@ -45,7 +46,15 @@ def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
             changes |= {"b": float(value[f"b{i}"]), "beta": float(value[f"beta{i}"])}
         if j.compliance:
             changes["C"] = float(value[f"C{i}"])
-        joints.append(replace(j, **changes))
+        for key in ("theta", "alpha", "beta"):
+            # The same rotation a turn nearer zero: a nominal theta of -6.283 (a robot file's |x| <= 2 pi)
+            # calibrated to -6.287 had made a robot no file or export could hold (the review audit).
+            if key in changes and abs(changes[key]) > MAX_ANGLE_RAD:
+                changes[key] = math.remainder(changes[key], 2 * math.pi)
+        try:
+            joints.append(replace(j, **changes))
+        except RobotFileError as err:
+            raise PriorError(f"{prior.source}: joint {i}: {err}") from None
     return replace(robot, joints=tuple(joints))
 
 

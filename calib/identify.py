@@ -1264,7 +1264,11 @@ def calibrate(
         # The weighted cost is no chi-square (Cauchy's p was ~0.97 on clean data and 0.02 where its own
         # variance factor said 2.16 at 92 dof: the uncertainty audit); the M-estimator's scale is.
         p = chi2_sf(variance_factor * dof, dof)
-    if split := _noise_ratio_warning(r_net, data.n_poses, robot, variance_factor, robust.pose_weights):
+    # A robust fit's residuals with parameters held at an uncertain prior still hold the held errors' misfit
+    # (held_cost is least squares'): what it shows of the noise is said once, below, not as a kinds' split.
+    held_misfit_in_noise = held_unc is not None and held_unc.residual_net is None
+    if not held_misfit_in_noise and (
+            split := _noise_ratio_warning(r_net, data.n_poses, robot, variance_factor, robust.pose_weights)):
         warnings.append(split)
     exempted = False  # a rejected chi-square test put down to flagged blunders (said once)
     if suspected and diag.outliers and options.loss == "linear" and reason.startswith(CHI2_REASON):
@@ -1312,6 +1316,17 @@ def calibrate(
         )
     elif exempted:
         pass
+    elif held_misfit_in_noise and dof > 0 and variance_factor > VARIANCE_FACTOR_HIGH:
+        # A robust loss's scale is not corrected for the held errors' misfit (held_cost is least squares'):
+        # "above the noise model ... a held parameter is off its value" fired on 6-7 of 8 correct partial
+        # fits, "a local minimum" at vf 970 on one (the review audit).
+        warnings.append(
+            f"the variance factor ({variance_factor:.3g}) of this {options.loss} fit with parameters held at an "
+            "uncertain prior includes the held errors' misfit, which only the linear loss takes out of the noise "
+            "(docs/partial-calibration.md): std and std_sandwich count that misfit twice (in the scale and in the "
+            "prior's term) and overstate the freed parameters' sigma; use --loss linear for this calibration's "
+            "statistics, or check its prediction error with --cv"
+        )
     elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING and diag.outliers and options.loss == "linear":
         warnings.append(
             f"residuals are far above the noise model (variance factor {variance_factor:.3g}) and "
@@ -1329,9 +1344,11 @@ def calibrate(
         warnings.append(
             f"residuals are above the noise model (variance factor {variance_factor:.3g}, chi-square upper tail "
             f"p = {p_high:.2g} < {LOCAL_MINIMUM_P:g}): sigma_p/sigma_z are smaller than the data's noise, a held "
-            "parameter is off its value (--fix, --free), or the model misses an error (compliance, a payload, "
-            "thermal drift); std is rescaled by the variance factor, which covers an understated noise only, so "
-            "check the prediction error with --cv"
+            "parameter is off its value (--fix, --free; with --prior, further than the prior's covariance says), "
+            "or the model misses an error (compliance, a payload, thermal drift); std is rescaled by the variance "
+            "factor, which covers an understated noise only, so check the prediction error with --cv"
+            + (f"; {len(diag.outliers)} rows are flagged as outliers, whose blunders raise it too (check them, or "
+               "use --loss huber)" if diag.outliers and options.loss == "linear" else "")
         )
     elif p_low < LOCAL_MINIMUM_P:
         warnings.append(

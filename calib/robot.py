@@ -157,6 +157,17 @@ class Tool:
         T.setflags(write=False)
         object.__setattr__(self, "T_flange_tool", T)
 
+    # By value, the transform compared element by element: the generated ones compared arrays as
+    # truth values, so robot == robot raised, and hash(robot) too (the library audit).
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Tool):
+            return NotImplemented
+        return (self.name, self.urdf_link) == (other.name, other.urdf_link) and \
+            bool(np.array_equal(self.T_flange_tool, other.T_flange_tool))
+
+    def __hash__(self) -> int:
+        return hash((self.name, self.urdf_link, self.T_flange_tool.tobytes()))
+
 
 @dataclass(frozen=True)
 class MeasurementSpec:

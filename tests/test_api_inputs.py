@@ -356,3 +356,42 @@ def test_a_prior_built_in_code_is_checked():
         with pytest.raises(PriorError, match=message):
             calibrate(robot, data, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=("a2",)))
 
+
+
+def test_robots_compare_and_hash_by_value():
+    """Robot == Robot raised "the truth value of an array is ambiguous" (a Tool's transform), and
+    hash(robot) a TypeError (the library audit); a calibrated robot read back equals the one made."""
+    from dataclasses import replace
+
+    robot = bench_problem(0)[0]
+    same = replace(robot, tools=tuple(Tool(t.name, t.T_flange_tool.copy()) for t in robot.tools))
+    assert robot == same and hash(robot) == hash(same)
+    moved = robot.tools[0].T_flange_tool.copy()
+    moved[0, 3] += 1e-6
+    assert robot != replace(robot, tools=(Tool(robot.tools[0].name, moved), *robot.tools[1:]))
+    assert robot != robot.with_measurement(sigma_p=1e-5)
+
+
+def test_a_calibrated_angle_a_turn_beyond_the_file_s_range_is_wrapped():
+    """A nominal theta of -6.283 (within a robot file's 2 pi) calibrated to -6.287 made a robot no
+    file could hold: export stopped at "not an angle in radians: degrees?", naming neither file nor
+    joint (the review audit). The calibrated robot takes the same rotation a turn nearer zero."""
+    from dataclasses import replace
+
+    from calib.export import calibrated_robot
+    from calib.kinematics import tool_poses
+    from calib.parameters import ParameterLayout
+    from calib.prior import Prior
+
+    robot = bench_problem(0)[0]
+    robot = replace(robot, joints=(robot.joints[0], replace(robot.joints[1], theta=-6.283), *robot.joints[2:]))
+    layout = ParameterLayout.for_robot(robot)
+    beta = layout.nominal(robot)
+    beta[layout.index["theta2"]] = -6.287
+    cal = calibrated_robot(robot, Prior(beta, (), np.zeros((0, 0)), np.eye(4), "result.json"))
+    assert cal.joints[1].theta == pytest.approx(-6.287 + 2 * math.pi, abs=1e-12)
+    q = np.random.default_rng(0).uniform(-1, 1, (5, robot.n_joints))
+    tool = np.zeros(5, int)
+    want = tool_poses(robot, beta[layout.kinematic], q, None, tool)
+    got = tool_poses(cal, ParameterLayout.for_robot(cal).nominal(cal)[layout.kinematic], q, None, tool)
+    np.testing.assert_allclose(got.p, want.p, atol=1e-12)

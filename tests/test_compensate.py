@@ -270,3 +270,11 @@ def test_joint_targets_built_in_code_are_checked_as_a_file_s():
         Targets("joints", tool=np.array([0]), q=np.full((1, 6), np.nan))
     with pytest.raises(DataError, match=r"row 2, column q1: 10 outside the nominal joint limits"):
         compensate(robot, robot, Targets("joints", tool=np.array([0]), q=np.full((1, 6), 10.0)))
+
+
+def test_targets_rows_of_another_length_are_refused():
+    from calib.compensation import Targets
+    from calib.errors import DataError
+
+    with pytest.raises(DataError, match=r"rows must give one file line per target \(3\)"):
+        Targets("joints", np.zeros(3, int), q=np.zeros((3, 6)), rows=np.array([5]))

@@ -730,3 +730,24 @@ def test_a_small_pool_says_which_identifiable_parameters_it_leaves_held():
     full = design(robot, 40, method="pool", pool=pool, fix="auto", seed=0)
     assert not any("that the robot's structure does not" in w for w in full.warnings), full.warnings
     assert set(named).isdisjoint(full.fixed)
+
+
+@pytest.mark.parametrize("seed", [5, 21])
+def test_the_exchange_ends_where_no_single_swap_improves(seed):
+    """At N near N_min (5 poses, 12 parameters, 3 rows each) the 64-candidate shortlist, ranked by
+    the sensitivity of adding a pose, missed improving swaps (the design audit: a 5R robot's A value
+    14 % lower after one, its candidates ranked 124th-226th of 400; here random blocks, seeds found
+    where the old exchange stopped 0.12-0.15 short in A). When the shortlist has none, every unused
+    candidate is tried: no single swap of the result improves it (brute force)."""
+    from calib.design.criteria import information_of
+
+    rng = np.random.default_rng(seed)
+    blocks = rng.normal(size=(300, 3, 12)) * rng.uniform(0.2, 2, size=(1, 1, 12))
+    weights = rng.dirichlet(np.full(300, 0.3))
+    idx = [int(i) for i in exact_design(blocks, weights, 5, Criterion.A)]
+    F = information_of(blocks, idx).sum(axis=0)
+    cur = value(F, Criterion.A)
+    for a in range(5):
+        rest = F - information_of(blocks, idx[a])
+        for j in set(range(300)) - set(idx):
+            assert not value(rest + information_of(blocks, j), Criterion.A) < cur - 1e-9 * cur, (a, j)

@@ -479,12 +479,13 @@ def test_unknown_bias_bound_name(rng):
         analyze(model, beta, free + ["d9"])
 
 
-@pytest.mark.parametrize("kinds, limits", [("RRRRRR", None), ("RPRRR", (-1e6, 1e6)), ("RRRR", (-1e6, 1e6))])
+@pytest.mark.parametrize("kinds, limits", [("RRRRRR", None), ("RPRRR", (-1e6, 1e6)), ("RRRR", (-12.5, 12.5))])
 @pytest.mark.parametrize("compliance", [True, False])
 def test_the_structures_share_of_the_fixed_parameters_is_what_rich_data_fix(kinds, limits, compliance):
     # On rich data (many varied poses, every tool, torques) the data analysis fixes exactly
-    # the structure's share, also with placeholder limits of +-1e6 (m for a prismatic joint,
-    # rad for a revolute one): random poses 1e6 m out still have the structure's rank.
+    # the structure's share, also with placeholder limits of +-1e6 m for a prismatic joint (random
+    # poses 1e6 m out still have the structure's rank) and two turns each way for a revolute one
+    # (the most a robot file, or a Joint built in code, holds).
     from calib.identifiability import structural_suggested_fixed
 
     rng = np.random.default_rng(3)

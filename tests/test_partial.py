@@ -376,3 +376,21 @@ def test_a_blunder_is_still_an_outlier_of_a_partial_calibration():
     """Net of the held errors, a 0.5 mm blunder (25 sigma_p) on an ordinary row is still flagged."""
     part = _pose_unlike_the_prior_s(0, blunder_m=0.5e-3)
     assert part.outliers == (7,), part.outliers  # file line 7: row 5, the header is line 1
+
+
+def test_a_robust_partial_fit_says_its_scale_holds_the_held_misfit():
+    """Under a robust loss the held errors' misfit is not taken out of the scale (held_cost is least
+    squares'): a correct partial fit had been told "residuals are above the noise model ... a held
+    parameter is off its value" in 6-7 of 8 seeds, and "a local minimum" at vf 970 (the review audit),
+    and here a false position/direction split. It is said once, as what it is."""
+    rng = np.random.default_rng(3)
+    robot, layout, truth = _robot_and_truth(rng)
+    full = calibrate(robot, synthesize(robot, truth, random_configs(robot, rng, 8), None, np.zeros(8, int), rng,
+                                       noise=True), CalibrationOptions())
+    after = synthesize(robot, truth, random_configs(robot, rng, 40), None, np.zeros(40, int), rng, noise=True)
+    options = dict(scheme="generic", fix="none", prior=_prior(full, layout), free=FREE)
+    linear = calibrate(robot, after, CalibrationOptions(**options))
+    assert linear.variance_factor < 2 and not linear.warnings, linear.warnings
+    huber = calibrate(robot, after, CalibrationOptions(**options, loss="huber"))
+    assert huber.variance_factor > 2 and huber.converged
+    assert len(huber.warnings) == 1 and "includes the held errors' misfit" in huber.warnings[0], huber.warnings

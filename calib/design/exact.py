@@ -7,7 +7,8 @@
    the unused candidate of largest sensitivity.
 3. Fedorov exchange: swap a chosen pose for an unused one while Phi decreases; each pass
    tries every chosen pose against the ``n_try`` unused candidates of largest
-   sensitivity and takes the best swap (batched criterion evaluation).
+   sensitivity and takes the best swap (batched criterion evaluation); when none of
+   them improves, against every unused candidate (within :data:`FULL_PASS_BUDGET`).
 
 docs/design.md.
 """
@@ -85,22 +86,49 @@ def exact_design(
         k = min(n_try, int(np.sum(np.isfinite(s))))
         if k == 0:
             break
-        cand = np.argpartition(-s, k - 1)[:k]
-        idx = np.array(chosen)
-        trial = (F[None, None] - information_of(blocks, idx)[:, None]
-                 + information_of(blocks, cand)[None, :])  # (N, k, n, n)
-        singular, vals = _objective(trial, criterion)
-        best = int(np.lexsort((vals.ravel(), singular.ravel()))[0])  # nonsingular first, then by value
-        a, b = np.unravel_index(best, vals.shape)
-        gain = vals[a, b] < cur - 1e-12 * max(1.0, abs(cur))
-        if not ((cur_singular and not singular[a, b]) or (singular[a, b] == cur_singular and gain)):
+        order = np.argsort(-s, kind="stable")[: int(np.sum(np.isfinite(s)))]
+        swap = _best_swap(F, blocks, chosen, order[:k], criterion, cur_singular, cur)
+        if swap is None and order.size > k and len(chosen) * order.size <= FULL_PASS_BUDGET:
+            # The shortlist ranks by the sensitivity of adding a pose, not of swapping one: at N near
+            # N_min an improving swap ranked 124th-226th of 400 (the design audit: A 14 % lower after it).
+            swap = min((sw for start in range(k, order.size, n_try)
+                        if (sw := _best_swap(F, blocks, chosen, order[start : start + n_try], criterion,
+                                             cur_singular, cur)) is not None),
+                       key=lambda sw: (sw[3], sw[2]), default=None)
+        if swap is None:
             break
-        out, new = int(idx[a]), int(cand[b])
+        a, new, value_new, singular_new = swap
+        out = chosen[a]
         chosen[a] = new
         used[out], used[new] = False, True
         F = F - information_of(blocks, out) + information_of(blocks, new)
-        cur_singular, cur = bool(singular[a, b]), float(vals[a, b])
+        cur_singular, cur = singular_new, value_new
     return np.sort(np.array(chosen, dtype=int))
+
+
+FULL_PASS_BUDGET = 200_000
+"""Swaps (chosen poses x unused candidates) at most for the exchange's pass over every unused
+candidate once the shortlist finds none that improves: about a second of criterion evaluations at
+n = 40, so large pools keep the shortlist's result."""
+
+
+def _best_swap(F: np.ndarray, blocks: np.ndarray, chosen: list[int], cand: np.ndarray, criterion: Criterion,
+               cur_singular: bool, cur: float) -> tuple[int, int, float, bool] | None:
+    """The best swap of a chosen pose for one of ``cand`` if it improves the design, else None.
+
+    Returns:
+        (position in ``chosen``, candidate index, Phi after, singular after), or None.
+    """
+    idx = np.array(chosen)
+    trial = (F[None, None] - information_of(blocks, idx)[:, None]
+             + information_of(blocks, cand)[None, :])  # (N, k, n, n)
+    singular, vals = _objective(trial, criterion)
+    best = int(np.lexsort((vals.ravel(), singular.ravel()))[0])  # nonsingular first, then by value
+    a, b = np.unravel_index(best, vals.shape)
+    gain = vals[a, b] < cur - 1e-12 * max(1.0, abs(cur))
+    if not ((cur_singular and not singular[a, b]) or (singular[a, b] == cur_singular and gain)):
+        return None
+    return int(a), int(cand[b]), float(vals[a, b]), bool(singular[a, b])
 
 
 def _objective(F: np.ndarray, criterion: Criterion) -> tuple[np.ndarray, np.ndarray]:
