@@ -599,25 +599,61 @@ def robot_from_chain(
 
 
 def urdf_fk(path, base: str, links: list[str], joint_names: tuple[str, ...], q: np.ndarray) -> np.ndarray:
-    """T_base_link by yourdfpy's own FK at each q, shape (N, len(links), 4, 4), unit joint axes.
+    """T_base_link at each q from the URDF's own joints (as yourdfpy parses them), shape (N, len(links), 4, 4).
+
+    Each link's joints from ``base`` down, each its ``<origin>`` then its motion: a turn about
+    its unit axis (revolute, continuous) or a move along it (prismatic) by its value in ``q``
+    (a mimic joint's by its master's; 0 for others), fixed ones their origin alone. Not
+    yourdfpy's scene graph: trimesh drops an edge within 1e-8 of identity, so a tool 5e-9 m from
+    its link, or a calibrated offset of 3e-9 m, read as 0 and failed the 1e-9 m check that an
+    import and a template export are held to (the robots audit).
 
     Args:
         path: The URDF file.
         base: The base link.
-        links: The links wanted.
+        links: The links wanted (each below ``base``).
         joint_names: The URDF names of q's columns.
         q: Joint values, shape (N, h) [rad or m].
+
+    Raises:
+        UrdfError: a link not below ``base``.
     """
     import yourdfpy
+    from scipy.spatial.transform import Rotation
 
-    urdf = yourdfpy.URDF.load(str(path), build_scene_graph=True, load_meshes=False,
+    urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
                               build_collision_scene_graph=False, load_collision_meshes=False)
-    for j in urdf.robot.joints:  # an axis is a direction (urdfdom, KDL, pinocchio, MuJoCo): yourdfpy's
-        if j.name in joint_names and j.axis is not None:  # prismatic FK would move |axis| q
-            j.axis = j.axis / np.linalg.norm(j.axis)
+    parent_joint = {j.child: j for j in urdf.robot.joints}
+    column = {name: k for k, name in enumerate(joint_names)}
+    q = np.asarray(q, dtype=float)
+
+    def value(joint) -> np.ndarray:
+        if joint.name in column:
+            return q[:, column[joint.name]]
+        m = joint.mimic
+        if m is not None and m.joint in column:
+            return (1.0 if m.multiplier is None else m.multiplier) * q[:, column[m.joint]] + (m.offset or 0.0)
+        return np.zeros(q.shape[0])
+
     out = np.empty((q.shape[0], len(links), 4, 4))
-    for k, qk in enumerate(q):
-        urdf.update_cfg(dict(zip(joint_names, qk, strict=True)))
-        for n, link in enumerate(links):
-            out[k, n] = urdf.get_transform(frame_to=link, frame_from=base)
+    for n, link in enumerate(links):
+        path_joints, here = [], link
+        while here != base:
+            if here not in parent_joint:
+                raise UrdfError(f"{path}: link {link!r} is not below {base!r}")
+            path_joints.append(parent_joint[here])
+            here = parent_joint[here].parent
+        T = np.broadcast_to(np.eye(4), (q.shape[0], 4, 4)).copy()
+        for joint in reversed(path_joints):
+            T = T @ (np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float))
+            if joint.type in ("revolute", "continuous", "prismatic"):
+                axis = np.asarray(joint.axis if joint.axis is not None else [1.0, 0.0, 0.0], dtype=float)
+                axis = axis / np.linalg.norm(axis)  # a direction (urdfdom, KDL, pinocchio, MuJoCo)
+                M = np.broadcast_to(np.eye(4), T.shape).copy()
+                if joint.type == "prismatic":
+                    M[:, :3, 3] = value(joint)[:, None] * axis
+                else:
+                    M[:, :3, :3] = Rotation.from_rotvec(value(joint)[:, None] * axis).as_matrix()
+                T = T @ M
+        out[:, n] = T
     return out

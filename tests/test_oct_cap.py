@@ -158,3 +158,20 @@ def test_localize_marks_an_end_longer_than_assumed_poor(polar_deg):
     told = localize(vol, LocalizationOptions(tip_model="hemisphere", expected_radius_m=R, cap_length_m=c))
     assert told.detected and not told.poor, told.reason
     assert np.linalg.norm(told.tip_m - apex) < 10e-6
+
+
+def test_an_end_half_as_long_as_assumed_seen_steeply_is_poor():
+    """A 0.225 mm end on the 0.9 mm tool at 35 deg, localized as a hemisphere: the apex lands 178 um
+    beyond it. Fitting the end alone to the points in front of the hemisphere's centre (behind the
+    true one) took the shaft between them for the end and stayed at a long end (the OCT length audit:
+    2 of 20 scans flagged); the whole profile finds the length and flags it. Told the length, good."""
+    axis, centre, c = unit_axis(30, 35.0), np.array([2.3e-3, 2.1e-3, 2.1e-3]), 0.225e-3
+    vol = render_volume(SHAPE, SPACING, centre, axis, "round", rng=np.random.default_rng(1), cap_length=c)
+    apex = centre + c * axis
+    assumed = localize(vol, LocalizationOptions(tip_model="hemisphere", expected_radius_m=R))
+    assert (assumed.tip_m - apex) @ axis > 150e-6
+    assert assumed.poor and "mm long fits it" in assumed.reason, assumed.reason
+    assert assumed.cap_length_fit_m == pytest.approx(c, abs=5e-6)
+    told = localize(vol, LocalizationOptions(tip_model="hemisphere", expected_radius_m=R, cap_length_m=c))
+    assert told.detected and not told.poor, told.reason
+    assert np.linalg.norm(told.tip_m - apex) < 10e-6

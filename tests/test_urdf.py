@@ -418,3 +418,23 @@ def test_imported_values_carry_no_rounding_noise(tmp_path):
     ref = np.linalg.solve(imp.T_base_frame0, urdf_fk(tmp_path / "ur10e.urdf", "base_link", ["tool0"],
                                                       imp.joint_names, q)[:, 0])
     assert np.abs(pose.p - ref[:, :3, 3]).max() < 1e-12 and np.abs(pose.R - ref[:, :3, :3]).max() < 1e-12
+
+
+def test_a_tool_nanometres_from_its_link_imports(tmp_path):
+    """yourdfpy's scene graph (trimesh) drops a fixed transform within 1e-8 of identity, so the import's
+    FK check, at 1e-9 m, refused a tcp 5e-9 m from the last link ("FK differs ... by 5e-09 m"; the robots
+    audit). The check walks the URDF's joints itself now; pinocchio agrees with the imported model."""
+    from calib.urdf_import import urdf_fk
+
+    text = _urdf("nano", [
+        _joint("j1", "revolute", "base", "l1", "0 0 0.3", limits=(-2.0, 2.0)),
+        _joint("j2", "revolute", "l1", "l2", "0.4 0 0", "1.0 0 0", limits=(-2.0, 2.0)),
+        _joint("tcp_joint", "fixed", "l2", "tcp", "0 0 5e-9"),
+    ])
+    path = tmp_path / "nano.urdf"
+    path.write_text(text)
+    assert main(["import-urdf", str(path), "--base", "base", "--tip", "tcp", "--out",
+                 str(path.with_suffix(".toml"))]) == 0
+    q = random_joints(load_robot(path.with_suffix(".toml")), 20, 1)
+    np.testing.assert_allclose(urdf_fk(path, "base", ["tcp"], ("j1", "j2"), q)[:, 0],
+                               pinocchio_fk(text, ["tcp"], q, base="base")[:, 0], atol=1e-15)

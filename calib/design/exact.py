@@ -83,16 +83,18 @@ def exact_design(
     for _ in range(max_passes):  # step 3: Fedorov exchange
         s = _sens(F, blocks, criterion)
         s[used] = -np.inf
-        k = min(n_try, int(np.sum(np.isfinite(s))))
+        n_open = int(np.sum(np.isfinite(s)))
+        k = min(n_try, n_open)
         if k == 0:
             break
-        order = np.argsort(-s, kind="stable")[: int(np.sum(np.isfinite(s)))]
-        swap = _best_swap(F, blocks, chosen, order[:k], criterion, cur_singular, cur)
-        if swap is None and order.size > k and len(chosen) * order.size <= FULL_PASS_BUDGET:
+        cand = np.argpartition(-s, k - 1)[:k]
+        swap = _best_swap(F, blocks, chosen, cand, criterion, cur_singular, cur)
+        if swap is None and k < n_open and len(chosen) * n_open <= FULL_PASS_BUDGET:
             # The shortlist ranks by the sensitivity of adding a pose, not of swapping one: at N near
             # N_min an improving swap ranked 124th-226th of 400 (the design audit: A 14 % lower after it).
-            swap = min((sw for start in range(k, order.size, n_try)
-                        if (sw := _best_swap(F, blocks, chosen, order[start : start + n_try], criterion,
+            rest = np.setdiff1d(np.flatnonzero(np.isfinite(s)), cand)
+            swap = min((sw for start in range(0, rest.size, n_try)
+                        if (sw := _best_swap(F, blocks, chosen, rest[start : start + n_try], criterion,
                                              cur_singular, cur)) is not None),
                        key=lambda sw: (sw[3], sw[2]), default=None)
         if swap is None:

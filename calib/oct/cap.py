@@ -145,7 +145,13 @@ def hemisphere_tip(
 
 
 def length_residual(x: np.ndarray, t: np.ndarray, rho: np.ndarray) -> np.ndarray:
-    """Distance-like residuals of points from a half-ellipsoidal end, in shaft radii.
+    """Distance-like residuals of points from a shaft ending in a half-ellipsoid, in shaft radii.
+
+    The whole profile, shaft and end: a point behind the end's centre lies on the shaft
+    (rho = 1), one in front of it on the end. Fitting the end alone to the points in front
+    of a guessed centre let the shaft's points between a guess behind the true centre and
+    the centre pass for the end's, and a fit started there stayed there (an end half as long
+    as assumed, seen at 35 deg: its length fitted 0.41 mm for 0.225, the OCT length audit).
 
     Args:
         x: The end's centre s along the axis and its length c, shape (2,) [radii].
@@ -153,14 +159,14 @@ def length_residual(x: np.ndarray, t: np.ndarray, rho: np.ndarray) -> np.ndarray
         rho: Their distances from the axis, shape (n,) [radii].
 
     Returns:
-        sqrt(((t - s) / c)^2 + rho^2) - 1, shape (n,).
+        sqrt(max((t - s) / c, 0)^2 + rho^2) - 1, shape (n,).
     """
-    return np.hypot((t - x[0]) / x[1], rho) - 1.0
+    return np.hypot(np.maximum((t - x[0]) / x[1], 0.0), rho) - 1.0
 
 
 def length_jacobian(x: np.ndarray, t: np.ndarray, rho: np.ndarray) -> np.ndarray:
-    """Jacobian of :func:`length_residual` with respect to (s, c), shape (n, 2)."""
-    u = (t - x[0]) / x[1]
+    """Jacobian of :func:`length_residual` with respect to (s, c), shape (n, 2) (0 on the shaft)."""
+    u = np.maximum((t - x[0]) / x[1], 0.0)
     h = np.maximum(np.hypot(u, rho), 1e-12)
     return np.column_stack([-u / (x[1] * h), -u * u / (x[1] * h)])
 
@@ -171,9 +177,9 @@ def _free_length(t: np.ndarray, rho: np.ndarray, s0: float, c0: float, f_scale: 
     All lengths are in units of the shaft radius (which the residuals are in too, so the
     solver's tolerances see numbers of order one).
 
-    The cap's points are chosen as in :func:`hemisphere_tip`, in front of the centre, and
-    chosen again as the centre moves: a shorter end than assumed has its centre further
-    forward, and the shaft's points between the two would pull it back.
+    The points within 1.2 radii of the axis from one assumed length behind the centre on are
+    fitted with the whole profile (:func:`length_residual`: the shaft behind the centre, the
+    end in front of it), and chosen again as the centre moves.
 
     Args:
         t: The points' positions along the axis, shape (n,).
@@ -189,7 +195,7 @@ def _free_length(t: np.ndarray, rho: np.ndarray, s0: float, c0: float, f_scale: 
     """
     x = np.array([s0, c0])
     for _ in range(3):
-        cap = (t > x[0] - 0.05 * x[1]) & (rho < 1.2)
+        cap = (t > x[0] - c0) & (rho < 1.2)
         if cap.sum() < MIN_CAP_POINTS:
             return float("nan"), float("nan"), float("inf")
         tc, rc = t[cap], rho[cap]
