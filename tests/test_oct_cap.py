@@ -175,3 +175,18 @@ def test_an_end_half_as_long_as_assumed_seen_steeply_is_poor():
     told = localize(vol, LocalizationOptions(tip_model="hemisphere", expected_radius_m=R, cap_length_m=c))
     assert told.detected and not told.poor, told.reason
     assert np.linalg.norm(told.tip_m - apex) < 10e-6
+
+
+@pytest.mark.parametrize("polar_deg", [80.0, 90.0])
+@pytest.mark.parametrize("told", [False, True])
+def test_a_wide_rounded_tool_keeps_its_end_out_of_the_shaft_fit(polar_deg, told):
+    """A 2 mm tool (hemisphere of 1 mm): step 2's 0.5 mm split left half the end in the cylinder fit,
+    rms 23-35 um, and at 90 deg a false "high fit rms" and "not one cylinder" (the OCT length audit:
+    1.2 mm at 80-90 deg). The split is at least the end's length: as told, else the fitted radius."""
+    r = 1.0e-3
+    axis, centre = unit_axis(30, polar_deg), np.array([1.6e-3, 1.6e-3, 1.4e-3])
+    vol = render_volume((160, 160, 512), SPACING, centre, axis, "round", rng=np.random.default_rng(2), radius=r)
+    loc = localize(vol, LocalizationOptions(tip_model="hemisphere", expected_radius_m=r if told else None))
+    assert loc.detected and not loc.poor, loc.reason
+    assert loc.rms_m < 3e-6  # the renderer's depth rounding, not the end
+    assert np.linalg.norm(loc.tip_m - (centre + r * axis)) < 3e-6

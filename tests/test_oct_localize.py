@@ -98,7 +98,7 @@ def surface_cloud(end_m, axis, grid_m, x_range, y_range, end="flat", noise_m=0.0
 
 
 def render_volume(shape, spacing, end_m, axis, end="flat", noise=8.0, bg=30.0, peak=170.0, rng=None,
-                  cap_length=None):
+                  cap_length=None, radius=R):
     """A V-scan (default axes: B-scans along y, A-lines along x, depth along z).
 
     Each A-line that meets the tool (:func:`first_hit`) gets a return of height ``peak``
@@ -107,7 +107,7 @@ def render_volume(shape, spacing, end_m, axis, end="flat", noise=8.0, bg=30.0, p
     """
     n_b, n_a, n_z = shape
     i, j = np.meshgrid(np.arange(n_b), np.arange(n_a), indexing="ij")
-    z = first_hit(j * spacing[1], i * spacing[0], np.asarray(end_m, float), axis, R, end, cap_length=cap_length)
+    z = first_hit(j * spacing[1], i * spacing[0], np.asarray(end_m, float), axis, radius, end, cap_length=cap_length)
     kz = z / spacing[2]
     vol = (rng.normal(bg, noise, shape) if noise else np.full(shape, bg)).astype(np.float32)
     hit = np.isfinite(kz) & (kz >= 0) & (kz < n_z)

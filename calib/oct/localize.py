@@ -47,7 +47,9 @@ class LocalizationOptions:
         surface: Step 1a, surface extraction.
         background: Step 1a', the tool apart from a background surface.
         box: Step 1b, bounding box.
-        split_m: Step 2, distance of the dividing plane from the outermost point [m].
+        split_m: Step 2, distance of the dividing plane from the outermost point [m]; at least
+            the end's length (``cap_length_m``, else ``expected_radius_m``, else the fitted
+            radius), so that a rounded end stays out of the cylinder fit.
         cylinder: Step 3, cylinder fit.
         tip: Step 4, tip estimate.
         min_points: Fewer surface points than this is a "sparse cloud" (no detection);
@@ -271,12 +273,22 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
         counts["n_inliers"] = box.n_inliers
         margin = o.border_margin_m / vol.spacing_m
         axis, crosses = _orient_by_border(idx, pts, box.axis_guess, vol.shape, o.box.end_length_m, margin)
-        split = split_shaft(pts, axis, o.split_m)
+        # A rounded end reaches its length behind the apex: a split nearer the tip leaves part of it
+        # in the cylinder fit (a 1.2 mm hemisphere at 80-90 deg: rms 33-46 um, poor, at the 0.5 mm
+        # split; 2.5 um at 1.3 mm: the OCT length audit). The end's length as known, else the radius.
+        known = o.cap_length_m if o.cap_length_m is not None else o.expected_radius_m
+        split = split_shaft(pts, axis, max(o.split_m, known or 0.0))
         counts["n_shaft"] = n_shaft = int(split.shaft.sum())
         if n_shaft < o.min_shaft_points:
             reason = f"too few shaft points: {n_shaft} (< {o.min_shaft_points})"
             return each(Localization(False, reason=reason, **counts))
         cyl = fit_cylinder(pts[split.shaft], axis, o.cylinder)
+        if known is None and cyl.radius_m > o.split_m:  # the same, from the fitted radius
+            wider = split_shaft(pts, axis, cyl.radius_m)
+            if int(wider.shaft.sum()) >= o.min_shaft_points:
+                split = wider
+                counts["n_shaft"] = int(split.shaft.sum())
+                cyl = fit_cylinder(pts[split.shaft], axis, o.cylinder)
         counts.update(radius_m=cyl.radius_m, rms_m=cyl.rms_m)
         lo, hi = o.radius_range_m
         if not lo < cyl.radius_m < hi:
