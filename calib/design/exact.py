@@ -110,8 +110,9 @@ def exact_design(
 
 FULL_PASS_BUDGET = 200_000
 """Swaps (chosen poses x unused candidates) at most for the exchange's pass over every unused
-candidate once the shortlist finds none that improves: about a second of criterion evaluations at
-n = 40, so large pools keep the shortlist's result."""
+candidate once the shortlist finds none that improves: about 3 s of criterion evaluations at n = 34
+(the AR-607 bench problem, N = 30 of a 2,000-pose pool: 60,000 swaps, 1.0 s, on a loaded host), so
+large pools keep the shortlist's result."""
 
 
 def _best_swap(F: np.ndarray, blocks: np.ndarray, chosen: list[int], cand: np.ndarray, criterion: Criterion,
