@@ -72,8 +72,10 @@ class Prior:
         beta = _matrix(self.beta, f"{where}: beta", 1)
         if not np.isfinite(beta).all():
             raise PriorError(f"{where}: beta: expected finite values [SI]")
-        if isinstance(self.free, str) or not all(isinstance(n, str) for n in self.free):
-            raise PriorError(f"{where}: free: expected a sequence of parameter names, got {self.free!r}")
+        for key in ("free", "held_names"):
+            names = getattr(self, key)
+            if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+                raise PriorError(f"{where}: {key}: expected a sequence of parameter names, got {names!r}")
         k = len(self.free)
         cov = _matrix(self.covariance, f"{where}: covariance", 2)
         if cov.shape != (k, k):

@@ -91,7 +91,7 @@ def test_the_fitted_length_tells_how_far_a_wrong_length_moves_the_apex(c):
 def test_the_apex_shift_standard_error_matches_its_scatter():
     """40 clouds of an end of the assumed shape, seen over 60 % of its polar angles: the shifts,
     zero in truth, have the scatter their standard errors claim (sd of shift / se within the
-    chi-square bounds of 40 draws, 0.70-1.30 at 99.8 %)."""
+    chi-square bounds of 40 draws, 0.70-1.30 at about 99 %)."""
     rng = np.random.default_rng(6)
     apex, u, r = np.array([0.0, 1e-3, 8e-3]), np.array([0.0, 0.6, 0.8]), 0.3e-3
     z = []
@@ -190,3 +190,6 @@ def test_a_wide_rounded_tool_keeps_its_end_out_of_the_shaft_fit(polar_deg, told)
     assert loc.detected and not loc.poor, loc.reason
     assert loc.rms_m < 3e-6  # the renderer's depth rounding, not the end
     assert np.linalg.norm(loc.tip_m - (centre + r * axis)) < 3e-6
+    # The thesis' step 4 assumes no rounded end: its split stays at 0.5 mm, more shaft points.
+    thesis = localize(vol, LocalizationOptions(tip_model="thesis", expected_radius_m=r if told else None))
+    assert thesis.n_shaft > loc.n_shaft

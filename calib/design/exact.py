@@ -8,7 +8,7 @@
 3. Fedorov exchange: swap a chosen pose for an unused one while Phi decreases; each pass
    tries every chosen pose against the ``n_try`` unused candidates of largest
    sensitivity and takes the best swap (batched criterion evaluation); when none of
-   them improves, against every unused candidate (within :data:`FULL_PASS_BUDGET`).
+   them improves, against every unused candidate (within :data:`FULL_PASS_BUDGET` swaps in all).
 
 docs/design.md.
 """
@@ -80,6 +80,7 @@ def exact_design(
         F = F + information_of(blocks, j)
     singular0, value0 = _objective(F, criterion)
     cur_singular, cur = bool(singular0), float(value0)
+    budget = FULL_PASS_BUDGET  # swaps left for full passes, over the whole exchange
     for _ in range(max_passes):  # step 3: Fedorov exchange
         s = _sens(F, blocks, criterion)
         s[used] = -np.inf
@@ -89,7 +90,8 @@ def exact_design(
             break
         cand = np.argpartition(-s, k - 1)[:k]
         swap = _best_swap(F, blocks, chosen, cand, criterion, cur_singular, cur)
-        if swap is None and k < n_open and len(chosen) * n_open <= FULL_PASS_BUDGET:
+        if swap is None and k < n_open and len(chosen) * n_open <= budget:
+            budget -= len(chosen) * n_open
             # The shortlist ranks by the sensitivity of adding a pose, not of swapping one: at N near
             # N_min an improving swap ranked 124th-226th of 400 (the design audit: A 14 % lower after it).
             rest = np.setdiff1d(np.flatnonzero(np.isfinite(s)), cand)
@@ -109,8 +111,8 @@ def exact_design(
 
 
 FULL_PASS_BUDGET = 200_000
-"""Swaps (chosen poses x unused candidates) at most for the exchange's pass over every unused
-candidate once the shortlist finds none that improves: about 3 s of criterion evaluations at n = 34
+"""Swaps (chosen poses x unused candidates) at most, over the whole exchange, for its passes over every
+unused candidate where the shortlist finds none that improves: about 3 s of criterion evaluations at n = 34
 (the AR-607 bench problem, N = 30 of a 2,000-pose pool: 60,000 swaps, 1.0 s, on a loaded host), so
 large pools keep the shortlist's result."""
 

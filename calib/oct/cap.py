@@ -116,7 +116,8 @@ def hemisphere_tip(
         cap_length: Length of the end along the axis [m]; None: ``radius`` (hemisphere).
 
     Returns:
-        The fit: apex, cap points used, their residual RMS, the apex beyond them.
+        The fit: apex, cap points used, their residual RMS, the apex beyond them, and the fit of
+        the end's length with its apex shift and that shift's standard error (:func:`_free_length`).
 
     Raises:
         LocalizationError: too few points on the cap.

@@ -47,9 +47,10 @@ class LocalizationOptions:
         surface: Step 1a, surface extraction.
         background: Step 1a', the tool apart from a background surface.
         box: Step 1b, bounding box.
-        split_m: Step 2, distance of the dividing plane from the outermost point [m]; at least
-            the end's length (``cap_length_m``, else ``expected_radius_m``, else the fitted
-            radius), so that a rounded end stays out of the cylinder fit.
+        split_m: Step 2, distance of the dividing plane from the outermost point [m]; with the
+            hemisphere model at least the end's length (``cap_length_m``, else
+            ``expected_radius_m``, else the fitted radius), so that the rounded end stays out of
+            the cylinder fit.
         cylinder: Step 3, cylinder fit.
         tip: Step 4, tip estimate.
         min_points: Fewer surface points than this is a "sparse cloud" (no detection);
@@ -275,15 +276,17 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
         axis, crosses = _orient_by_border(idx, pts, box.axis_guess, vol.shape, o.box.end_length_m, margin)
         # A rounded end reaches its length behind the apex: a split nearer the tip leaves part of it
         # in the cylinder fit (a 1.2 mm hemisphere at 80-90 deg: rms 33-46 um, poor, at the 0.5 mm
-        # split; 2.5 um at 1.3 mm: the OCT length audit). The end's length as known, else the radius.
-        known = o.cap_length_m if o.cap_length_m is not None else o.expected_radius_m
+        # split; 2.5 um at 1.3 mm: the OCT length audit). With the hemisphere model (a rounded end)
+        # the end's length as known, else the radius; the thesis' step 4 keeps its fixed split.
+        rounded = "hemisphere" in tip_models
+        known = (o.cap_length_m if o.cap_length_m is not None else o.expected_radius_m) if rounded else None
         split = split_shaft(pts, axis, max(o.split_m, known or 0.0))
         counts["n_shaft"] = n_shaft = int(split.shaft.sum())
         if n_shaft < o.min_shaft_points:
             reason = f"too few shaft points: {n_shaft} (< {o.min_shaft_points})"
             return each(Localization(False, reason=reason, **counts))
         cyl = fit_cylinder(pts[split.shaft], axis, o.cylinder)
-        if known is None and cyl.radius_m > o.split_m:  # the same, from the fitted radius
+        if rounded and known is None and cyl.radius_m > o.split_m:  # the same, from the fitted radius
             wider = split_shaft(pts, axis, cyl.radius_m)
             if int(wider.shaft.sum()) >= o.min_shaft_points:
                 split = wider
@@ -349,7 +352,9 @@ def localize_each(vol: OCTVolume, options: LocalizationOptions, tip_models: tupl
             elif abs(cap.apex_shift_m) > o.cap_tolerance_m + o.cap_shape_sigmas * cap.apex_shift_std_m:
                 own.append(f"the end is not the assumed rounded shape: {cap.length_fit_m * 1e3:.3f} mm long "
                            f"fits it, not {length * 1e3:.3f} mm, and puts the apex {cap.apex_shift_m * 1e6:+.0f} "
-                           f"+/- {cap.apex_shift_std_m * 1e6:.1f} um along the axis (> {o.cap_tolerance_m * 1e6:g} um)")
+                           f"+/- {cap.apex_shift_std_m * 1e6:.1f} um along the axis (> "
+                           f"{o.cap_tolerance_m * 1e6:g} um + {o.cap_shape_sigmas:g} x "
+                           f"{cap.apex_shift_std_m * 1e6:.1f} um)")
         elif tip.d_tip_m > o.max_tip_beyond_m:
             own.append(f"tip {tip.d_tip_m * 1e6:.1f} um beyond the outermost point (> {o.max_tip_beyond_m * 1e6:g} "
                        "um): an end face seen head-on biases step 4")
