@@ -409,7 +409,13 @@ def check_header(
 
 
 def parse_measurements(text: str, robot: Robot, source: str = "<csv>") -> Measurements:
-    """Parse measurement CSV text (see module docstring) and validate it."""
+    """Parse measurement CSV text (see module docstring) and validate it.
+
+    Raises:
+        DataError: not text (bytes: decode them first), or a malformed table.
+    """
+    if not isinstance(text, str):  # bytes had been a TypeError from the csv module (the library audit)
+        raise DataError(f"{source}: expected the CSV as text (str), got {type(text).__name__}; decode bytes first")
     h = robot.n_joints
     kind = robot.measurement.kind
     axes = kind.axes

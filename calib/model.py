@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.data import Measurements, validate
+from calib.errors import ParameterError
 from calib.kinematics import ToolPoses, cross0, tool_poses
 from calib.parameters import ParameterLayout, transform_from_ct
 from calib.registration import Registration, register_moment
@@ -191,6 +192,11 @@ class CalibrationModel:
         # weighted, centered measured points followed by weighted measured axes.
         m = robot.measurement
         self._w = None if pose_weights is None else np.asarray(pose_weights, dtype=float)
+        if self._w is not None and (self._w.shape != (data.n_poses,) or not np.isfinite(self._w).all()
+                                    or (self._w < 0).any() or not self._w.sum() > 0):
+            # else numpy's "shape-mismatch for sum", or negative weights taken (the library audit)
+            raise ParameterError(f"pose_weights: expected {data.n_poses} finite weights >= 0 (one per pose, not all "
+                                 f"0), got shape {self._w.shape}")
         # Weights of the (weighted) mean over poses, shape (N,): 1/N, or w / sum(w).
         self._mean_weights = np.full(data.n_poses, 1.0 / data.n_poses) if self._w is None else self._w / self._w.sum()
         self._p_m_mean = data.p.mean(axis=0) if self._w is None else self._wmean(data.p)

@@ -114,10 +114,19 @@ class ParameterLayout:
 
         Returns:
             Parameter vector, shape (n,), SI units.
+
+        Raises:
+            ParameterError: ``T_cmm_base`` is not a finite 4 x 4 rigid transform.
         """
+        T = np.eye(4) if T_cmm_base is None else np.asarray(T_cmm_base, dtype=float)
+        if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]) or \
+                not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) or np.linalg.det(T[:3, :3]) < 0:
+            # a 3 x 3 matrix had been an IndexError, a non-rigid one encoded silently (the library audit);
+            # 1e-6: a rotation written to six decimals is one
+            raise ParameterError(f"T_cmm_base: expected a finite 4 x 4 rigid transform, got shape {T.shape}")
         beta = np.empty(self.n)
         beta[self.kinematic] = self.nominal_kinematic(robot)
-        beta[self.ct] = ct_from_transform(np.eye(4) if T_cmm_base is None else T_cmm_base, robot.measurement.euler)
+        beta[self.ct] = ct_from_transform(T, robot.measurement.euler)
         return beta
 
     def nominal_kinematic(self, robot: Robot) -> np.ndarray:

@@ -395,3 +395,22 @@ def test_a_calibrated_angle_a_turn_beyond_the_file_s_range_is_wrapped():
     want = tool_poses(robot, beta[layout.kinematic], q, None, tool)
     got = tool_poses(cal, ParameterLayout.for_robot(cal).nominal(cal)[layout.kinematic], q, None, tool)
     np.testing.assert_allclose(got.p, want.p, atol=1e-12)
+
+
+def test_small_library_entry_points_name_their_bad_input():
+    """Bare numpy or csv errors from public entry points (the library audit): a 3 x 3 T_cmm_base was an
+    IndexError, pose weights of another length numpy's "shape-mismatch", negative ones taken, bytes
+    given to parse_measurements a TypeError."""
+    from calib.data import parse_measurements
+    from calib.model import CalibrationModel
+    from calib.parameters import nominal_vector
+
+    robot, data, _ = bench_problem(0)
+    for T in (np.eye(3), np.diag([2.0, 1.0, 1.0, 1.0])):
+        with pytest.raises(ParameterError, match="T_cmm_base: expected a finite 4 x 4 rigid transform"):
+            nominal_vector(robot, T)
+    for w in (np.ones(3), -np.ones(data.n_poses)):
+        with pytest.raises(ParameterError, match="pose_weights: expected"):
+            CalibrationModel(robot, data, pose_weights=w)
+    with pytest.raises(DataError, match="expected the CSV as text"):
+        parse_measurements(b"q1,q2\n", robot)
