@@ -1223,7 +1223,7 @@ def calibrate(
     code, status = sol.code, sol.status
     # What the noise tests read (outliers, the kinds' ratio, the median pose): with parameters held at an
     # uncertain prior, the residual net of the held errors' estimate. A correct pose unlike the prior's
-    # (IRISS on its other IK branch) had been flagged an outlier at 36 sigma, its t 1.7 net of them.
+    # (IRISS on its other IK branch) had been flagged an outlier at t = 36; net of them its t is 2.06.
     r_net = r_final if held_unc is None or held_unc.residual_net is None else held_unc.residual_net
     diag = diagnose(spec, data, beta, free, robust.weights, options.bootstrap, options.cv, options.seed,
                     jacobian=(r_final, J), prediction=pred, unidentifiable=unc.unidentifiable, sums=sums,
