@@ -294,8 +294,9 @@ def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray,
     BL = B @ L
     g = BL.T @ rho
     M = np.eye(len(g)) + BL.T @ BL
-    y = np.linalg.solve(M, g)
-    return float(max(cost - g @ y, 0.0)), L @ y, L @ np.linalg.solve(M, L)
+    Y = np.linalg.solve(M, np.column_stack([g, L]))  # M^-1 g and M^-1 L from one factorization
+    y = Y[:, 0]
+    return float(max(cost - g @ y, 0.0)), L @ y, L @ Y[:, 1:]
 
 
 @dataclass(frozen=True)

@@ -1266,7 +1266,7 @@ def calibrate(
         p = chi2_sf(variance_factor * dof, dof)
     # A robust fit's residuals with parameters held at an uncertain prior still hold the held errors' misfit
     # (held_cost is least squares'): what it shows of the noise is said once, below, not as a kinds' split.
-    held_misfit_in_noise = held_unc is not None and held_unc.residual_net is None and options.loss != "linear"
+    held_misfit_in_noise = held_unc is not None and options.loss != "linear"
     if not held_misfit_in_noise and (
             split := _noise_ratio_warning(r_net, data.n_poses, robot, variance_factor, robust.pose_weights)):
         warnings.append(split)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.errors import ParameterError
-from calib.robot import Robot, check_euler_sequence
+from calib.robot import Robot, check_euler_sequence, is_rigid_transform
 from calib.rotations import euler_from_matrix, matrix_from_euler
 
 CT_NAMES = ("ct_x", "ct_y", "ct_z", "ct_r1", "ct_r2", "ct_r3")
@@ -119,8 +119,7 @@ class ParameterLayout:
             ParameterError: ``T_cmm_base`` is not a finite 4 x 4 rigid transform.
         """
         T = np.eye(4) if T_cmm_base is None else np.asarray(T_cmm_base, dtype=float)
-        if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]) or \
-                not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) or np.linalg.det(T[:3, :3]) < 0:
+        if not is_rigid_transform(T, atol=1e-6):
             # a 3 x 3 matrix had been an IndexError, a non-rigid one encoded silently (the library audit);
             # 1e-6: a rotation written to six decimals is one
             raise ParameterError(f"T_cmm_base: expected a finite 4 x 4 rigid transform, got shape {T.shape}")

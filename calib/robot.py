@@ -151,8 +151,7 @@ class Tool:
         # A copy, read-only: the robot caches its tools' transforms, so a caller's array changed
         # later had moved the tool in an exported file but not in the kinematics (the API audit).
         T = np.array(self.T_flange_tool, dtype=float)
-        if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]) or \
-                not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9) or np.linalg.det(T[:3, :3]) < 0:
+        if not is_rigid_transform(T, atol=1e-9):
             raise RobotFileError(f"tool {self.name!r}: T_flange_tool must be a finite 4 x 4 rigid transform")
         T.setflags(write=False)
         object.__setattr__(self, "T_flange_tool", T)
@@ -306,6 +305,13 @@ class Robot:
     def with_measurement(self, **changes) -> Robot:
         """A copy with some measurement settings changed."""
         return replace(self, measurement=replace(self.measurement, **changes))
+
+
+def is_rigid_transform(T: np.ndarray, atol: float) -> bool:
+    """Whether ``T`` is a finite 4 x 4 rigid transform: bottom row [0, 0, 0, 1], its rotation block
+    orthonormal within ``atol`` and not a reflection."""
+    return (T.shape == (4, 4) and bool(np.isfinite(T).all()) and np.allclose(T[3], [0, 0, 0, 1])
+            and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=atol) and np.linalg.det(T[:3, :3]) >= 0)
 
 
 def _is_finite_number(value) -> bool:

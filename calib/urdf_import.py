@@ -616,14 +616,13 @@ def urdf_fk(path, base: str, links: list[str], joint_names: tuple[str, ...], q: 
         q: Joint values, shape (N, h) [rad or m].
 
     Raises:
-        UrdfError: a link not below ``base``.
+        UrdfError: a link not below ``base`` (:func:`_path`).
     """
     import yourdfpy
     from scipy.spatial.transform import Rotation
 
     urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
                               build_collision_scene_graph=False, load_collision_meshes=False)
-    parent_joint = {j.child: j for j in urdf.robot.joints}
     column = {name: k for k, name in enumerate(joint_names)}
     q = np.asarray(q, dtype=float)
 
@@ -637,14 +636,8 @@ def urdf_fk(path, base: str, links: list[str], joint_names: tuple[str, ...], q: 
 
     out = np.empty((q.shape[0], len(links), 4, 4))
     for n, link in enumerate(links):
-        path_joints, here = [], link
-        while here != base:
-            if here not in parent_joint:
-                raise UrdfError(f"{path}: link {link!r} is not below {base!r}")
-            path_joints.append(parent_joint[here])
-            here = parent_joint[here].parent
         T = np.broadcast_to(np.eye(4), (q.shape[0], 4, 4)).copy()
-        for joint in reversed(path_joints):
+        for joint in _path(urdf, base, link, str(path), what="link"):
             T = T @ (np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float))
             if joint.type in ("revolute", "continuous", "prismatic"):
                 axis = np.asarray(joint.axis if joint.axis is not None else [1.0, 0.0, 0.0], dtype=float)
