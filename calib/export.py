@@ -43,7 +43,9 @@ def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
     for i, j in enumerate(robot.joints, start=1):
         changes: dict[str, Any] = {k: float(value[f"{k}{i}"]) for k in ("d", "theta", "a", "alpha")}
         if j.extended:
-            changes |= {"b": float(value[f"b{i}"]), "beta": float(value[f"beta{i}"])}
+            changes["b"] = float(value[f"b{i}"])
+        if j.beta is not None:
+            changes["beta"] = float(value[f"beta{i}"])
         if j.compliance:
             changes["C"] = float(value[f"C{i}"])
         for key in ("theta", "alpha", "beta"):

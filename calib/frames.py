@@ -50,10 +50,14 @@ def trans(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> np.ndarray:
 
 
 def link_fixed_transform(joint: Joint) -> np.ndarray:
-    """A_i = Tz(d) Rz(theta) Tx(a) Rx(alpha) [Ty(b) Ry(beta)] of one joint, shape (4, 4)."""
+    """A_i = Tz(d) Rz(theta) Tx(a) Rx(alpha) [Ty(b)] [Ry(beta)] of one joint, shape (4, 4).
+
+    Ty(b) Ry(beta) for an extended last link (5.12), Ry(beta) alone for Hayati's tilt."""
     A = trans(z=joint.d) @ rot_z(joint.theta) @ trans(x=joint.a) @ rot_x(joint.alpha)
-    if joint.b is not None and joint.beta is not None:  # extended last link
-        A = A @ trans(y=joint.b) @ rot_y(joint.beta)
+    if joint.b is not None:  # extended last link
+        A = A @ trans(y=joint.b)
+    if joint.beta is not None:
+        A = A @ rot_y(joint.beta)
     return A
 
 

@@ -59,6 +59,20 @@ Calibrated parallel pairs land 1e-5 to 2e-3 rad apart (AR-607 3.7e-4; UR5 1.0-1.
 (its truth: 1.5 deg); a d is held only where it is ill-conditioned free as well."""
 
 
+def axis_tilt_sin(alpha: float, beta: float | None) -> float:
+    """|z_{i-1} x z_i|: the sine of the angle between joint axes i and i+1 [-].
+
+    z_i = Rz(.) Rx(alpha) Ry(beta) e_z = (sin beta, -sin alpha cos beta, cos alpha cos beta) in a
+    frame with z_{i-1} = e_z; beta is Hayati's tilt (None or 0 without it).
+    """
+    b = 0.0 if beta is None else beta
+    return math.hypot(math.sin(b), math.sin(alpha) * math.cos(b))
+
+
+def _axes_opposed(alpha: float, beta: float | None) -> bool:
+    return math.cos(alpha) * math.cos(0.0 if beta is None else beta) < 0
+
+
 @dataclass(frozen=True)
 class DependentGroup:
     """Parameters whose scaled-Jacobian columns are linearly dependent.
@@ -555,11 +569,13 @@ def _group_cause(model: CalibrationModel, names: tuple[str, ...], gimbal_lock: b
     if _is_base_group(names):
         causes.append("base frame (5.3.3): {b} may slide along and turn about joint axis 1, and CT absorbs d1, theta1")
     for i in range(2, h + 1):
-        tilt = abs(np.sin(robot.joints[i - 2].alpha))
+        prev = robot.joints[i - 2]
+        tilt = axis_tilt_sin(prev.alpha, prev.beta if prev.hayati else None)
         if tilt < NEAR_PARALLEL_SIN and {f"d{i - 1}", f"d{i}"} <= set(names):
-            opposed = np.cos(robot.joints[i - 2].alpha) < 0
-            how = (f"parallel (alpha{i - 1} = {'180 deg, axes opposed' if opposed else '0'})" if tilt < 1e-6 else
-                   f"{np.degrees(np.arcsin(tilt)):.2g} deg from parallel (alpha{i - 1}; near parallel counts too)")
+            opposed = _axes_opposed(prev.alpha, prev.beta if prev.hayati else None)
+            angles = f"alpha{i - 1}" + (f", beta{i - 1}" if prev.hayati else "")
+            how = (f"parallel ({angles} = {'180 deg, axes opposed' if opposed else '0'})" if tilt < 1e-6 else
+                   f"{np.degrees(np.arcsin(tilt)):.2g} deg from parallel ({angles}; near parallel counts too)")
             causes.append(f"parallel axes (5.3.1): joints {i - 1} and {i} are {how}")
     for i, j in enumerate(robot.joints, start=1):
         if j.kind == "prismatic":
@@ -731,9 +747,12 @@ def near_parallel_fixed(
     pairs = []
     for i in range(1, robot.n_joints):
         k = layout.index.get(f"alpha{i}")
-        if k is None or not 0 < abs(np.sin(beta[k])) < NEAR_PARALLEL_SIN:
+        kb = layout.index.get(f"beta{i}") if robot.joints[i - 1].hayati else None
+        if k is None or not 0 < axis_tilt_sin(beta[k], None if kb is None else beta[kb]) < NEAR_PARALLEL_SIN:
             continue
         snapped[k] = np.pi * round(beta[k] / np.pi)
+        if kb is not None:  # Hayati's tilt of a near-parallel pair: parallel without it
+            snapped[kb] = np.pi * round(beta[kb] / np.pi)
         pairs.append(i)
     members = {f"d{j}": i for i in pairs for j in (i, i + 1)}
     if not any(n in free for n in members):
@@ -748,7 +767,8 @@ def near_parallel_fixed(
     notes = []
     for n in held:
         i = members[n]
-        angle = abs(np.arcsin(np.sin(beta[layout.index[f"alpha{i}"]])))
+        kb = layout.index.get(f"beta{i}") if robot.joints[i - 1].hayati else None
+        angle = math.asin(min(1.0, axis_tilt_sin(beta[layout.index[f"alpha{i}"]], None if kb is None else beta[kb])))
         crb = f"scaled CRB {scaled_crb[n]:.2g} if free" if n in scaled_crb else "singular if free"
         notes.append(f"{n} held at {at} (--fix auto): joints {i} and {i + 1} are {np.degrees(angle):.2g} deg from "
                      f"parallel, where d{i} and d{i + 1} are dependent (5.3.1; {crb})")

@@ -203,7 +203,7 @@ def single_pose(
     joint_axes: list[tuple[bool, tuple[float, float, float], tuple[float, float, float] | None]] = []
     # per joint: (revolute, axis, point on the axis; None for a prismatic joint)
     k = 0
-    c_col = sum(6 if j.extended else 4 for j in robot.joints)
+    c_col = robot.structure.n_dh
     cos, sin = math.cos, math.sin
     for i, joint in enumerate(robot.joints):
         d, theta, a, alpha = b[k], b[k + 1], b[k + 2], b[k + 3]
@@ -233,15 +233,17 @@ def single_pose(
             ca * z0 - sa * y0, ca * z1 - sa * y1, ca * z2 - sa * y2,
         )
         k += 4
-        if joint.extended:
-            bb, be = b[k], b[k + 1]
-            o0, o1, o2 = o0 + bb * y0, o1 + bb * y1, o2 + bb * y2
-            cb, sb = cos(be), sin(be)
+        if joint.beta is not None:  # extended last link (b, beta) or Hayati's beta alone
+            if joint.extended:
+                bb = b[k]
+                o0, o1, o2 = o0 + bb * y0, o1 + bb * y1, o2 + bb * y2
+                k += 1
+            cb, sb = cos(b[k]), sin(b[k])
             x0, x1, x2, z0, z1, z2 = (
                 cb * x0 - sb * z0, cb * x1 - sb * z1, cb * x2 - sb * z2, sb * x0 + cb * z0, sb * x1 + cb * z1,
                 sb * x2 + cb * z2,
             )
-            k += 2
+            k += 1
     R = np.array([[x0, y0, z0], [x1, y1, z1], [x2, y2, z2]])
     T_ft = robot.tool_transforms[tool]
     p = np.array([o0, o1, o2]) + R @ T_ft[:3, 3]

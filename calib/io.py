@@ -158,7 +158,7 @@ _CT_ORDER = ("x", "y", "z", "r1", "r2", "r3")
 
 def _parameter_order(name: str) -> tuple[int, int, int]:
     """README's order of parameter names ("Parameter names"): per joint d, theta, a, alpha (b, beta
-    of an extended last link), then C per joint, then ct_x ... ct_r3."""
+    of an extended last link, beta alone of Hayati's tilt), then C per joint, then ct_x ... ct_r3."""
     m = _PARAMETER.fullmatch(name)
     assert m is not None
     if m.group(3):

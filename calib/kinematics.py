@@ -5,6 +5,9 @@ Link transform (thesis 5.7, 5.10, 5.12, 5.18)::
     T_{i-1,i} = Q_i(q_i, tau_i) Tz(d_i) Rz(theta_i) Tx(a_i) Rx(alpha_i) [Ty(b_h) Ry(beta_h)]
     Q_i = Rz(q_i + C_i tau_i)  (revolute)   or   Tz(q_i)  (prismatic)
 
+A joint before the last may have Hayati's ``Ry(beta_i)`` after ``Rx(alpha_i)``, without the
+translation (docs/parallel-tilt.md).
+
 Every parameter and joint variable enters through one elementary screw motion, so its
 exact derivative is a twist in the base frame: a unit rotation about an axis through a
 point, or a unit translation along an axis. We return twists ``(omega, v)`` such that a
@@ -203,18 +206,19 @@ def tool_poses(
         if frames and i in slot:
             frame_y[:, slot[i]] = w.imag
             frame_o[:, slot[i]] = o
-        if joint.extended:
-            b, beta = b_kin[k], b_kin[k + 1]
-            o = o + b * v.real  # b: translation along y
+        if joint.beta is not None:  # extended last link (b, beta) or Hayati's beta alone
+            if joint.extended:
+                o = o + b_kin[k] * v.real  # b: translation along y
+                k += 1
             if parameter_twists:
-                W[:, j] = v.real  # beta: rotation about y through the flange origin
+                W[:, j] = v.real  # beta: rotation about y through the (shifted) frame origin
                 anchor[:, j] = o
             j += 1
-            cb, sb = math.cos(beta), math.sin(beta)
+            cb, sb = math.cos(b_kin[k]), math.sin(b_kin[k])
             x_new = cb * x - sb * z
             z[...] = sb * x + cb * z
             x[...] = x_new
-            k += 2
+            k += 1
     R = np.stack([x.T, w.imag.T, z.T], axis=2)  # (N, 3, 3)
     if structure.single_tool:  # its offset as Python floats
         t0, t1, t2 = structure.tool_offsets[0].tolist()
@@ -228,7 +232,11 @@ def tool_poses(
         rot_cols = structure.rotation_columns
         dp = np.empty((3, n_kin, N))  # every column is written below (C columns zeroed if tau is None)
         dp[:, rot_cols] = cross0(W, p_c[:, None, :] - anchor)
-        dp[:, rot_cols - 1] = W  # d, a, b: a unit translation along the axis of the rotation after it
+        # d, a, b: a unit translation along the axis of the rotation after it (a Hayati beta has none)
+        if structure.translated.all():
+            dp[:, rot_cols - 1] = W
+        else:
+            dp[:, rot_cols[structure.translated] - 1] = W[:, structure.translated]
         if axis_twists:
             omega = np.zeros((3, n_kin, N))
             omega[:, rot_cols] = W

@@ -430,6 +430,7 @@ def import_mjcf(
     compliance: tuple[int, ...] = (),
     measurement: MeasurementSpec | None = None,
     parallel_tol: float = PARALLEL_TOL,
+    hayati: bool = False,
 ) -> tuple[ImportedRobot, MjcfChain, list[tuple[str, int]]]:
     """Convert the chain ``base`` -> ``tip`` (body names) of an MJCF to a DH robot.
 
@@ -440,7 +441,7 @@ def import_mjcf(
         tools: Tool name -> a site, else a body, rigidly attached after the last joint;
             None or empty: one tool, named after ``tip``, at the tip body.
         name: Robot name (default: the model's).
-        extended, compliance, measurement, parallel_tol: As for
+        extended, compliance, measurement, parallel_tol, hayati: As for
             :func:`calib.urdf_import.import_urdf`.
 
     Returns:
@@ -461,7 +462,7 @@ def import_mjcf(
     tool_frames = {t: (T_tools[k], f) for k, (t, f) in enumerate((tools or {tip: tip}).items())}
     imported = robot_from_chain(joints, T_tip, tool_frames, name or _model_name(path), source, extended=extended,
                                 compliance=compliance, measurement=measurement, parallel_tol=parallel_tol,
-                                urdf_names=False)
+                                urdf_names=False, hayati=hayati)
     return imported, chain, frames
 
 

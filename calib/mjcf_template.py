@@ -49,6 +49,7 @@ from calib.urdf_template import (
     base_pose_line,
     check_deviation,
     flange_line,
+    hayati_of,
     put_header,
     record_in_use,
     recorded_flange,
@@ -248,7 +249,7 @@ def calibrated_template_mjcf(
                             "template export moves one joint per body (give each joint a body of its own)")
     zero = np.zeros((1, len(joints)))
     T_tip = frame_poses(chain, [("body", chain.bodies[-1])], zero)[0, 0]
-    T0, params, _, approximated = dh_from_axes(joints, T_tip, parallel_tol, source)
+    T0, params, _, approximated = dh_from_axes(joints, T_tip, parallel_tol, source, hayati_of(robot))
     nominal = _template_joints([cj.kind for cj in joints], params)
     try:  # resolve_entities off: a model has no business pulling in other files that way
         tree = etree.parse(source, etree.XMLParser(resolve_entities=False, remove_blank_text=False))

@@ -1,7 +1,8 @@
 """Named model parameters <-> flat vector, in one place.
 
 Parameter names are a contract (README, "Parameter names"): per joint i (1-based)
-``d{i} theta{i} a{i} alpha{i}``, ``b{h} beta{h}`` for an extended last link, ``C{i}`` for
+``d{i} theta{i} a{i} alpha{i}``, ``b{h} beta{h}`` for an extended last link (``beta{i}`` alone
+for a joint with Hayati's tilt), ``C{i}`` for
 each compliant joint, then the CT parameters ``ct_x ct_y ct_z ct_r1 ct_r2 ct_r3``
 (translation of T_cmm_base [m], then Euler angles [rad] in the robot file's sequence).
 The full vector is always laid out in this order.
@@ -47,6 +48,8 @@ class ParameterLayout:
             entries = [("d", "length"), ("theta", "angle"), ("a", "length"), ("alpha", "angle")]
             if j.extended:
                 entries += [("b", "length"), ("beta", "angle")]
+            elif j.hayati:
+                entries += [("beta", "angle")]
             for key, kind in entries:
                 names.append(f"{key}{i}")
                 kinds.append(kind)
@@ -137,8 +140,10 @@ class ParameterLayout:
         values: list[float] = []
         for j in robot.joints:
             values += [j.d, j.theta, j.a, j.alpha]
-            if j.b is not None and j.beta is not None:  # extended last link
-                values += [j.b, j.beta]
+            if j.b is not None:  # extended last link
+                values.append(j.b)
+            if j.beta is not None:  # extended, or Hayati's beta alone
+                values.append(j.beta)
         values += [j.C for j in robot.joints if j.compliance]
         return np.array(values, dtype=float)
 

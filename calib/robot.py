@@ -70,7 +70,10 @@ class Joint:
         limits: (lower, upper) joint limits [rad or m].
         compliance: Whether the joint has a compliance coefficient C (revolute only).
         C: Nominal compliance [rad/(N m)], 0 for a rigid design.
-        b, beta: Extended-DH parameters [m, rad] of the last link, or None.
+        b, beta: Extended-DH parameters [m, rad] of the last link (5.12), or None. A joint before
+            the last may have ``beta`` alone: Hayati's tilt of the next joint's axis about y_i,
+            A_i ... Rx(alpha) Ry(beta), for a pair of (near-)parallel axes (5.3.1,
+            docs/parallel-tilt.md).
         effort: Effort limit [N m or N], or None (unknown). Calibration does not use it; a
             URDF import carries it to the URDF export (ROS tools read it).
         velocity: Velocity limit [rad/s or m/s], or None (unknown); as ``effort``.
@@ -100,10 +103,11 @@ class Joint:
         # wrong (kind "rev" taken as prismatic) or fail deep in the kinematics (a NaN DH value).
         if self.kind not in JOINT_KINDS:
             raise RobotFileError(f"joint kind {self.kind!r}: expected one of {list(JOINT_KINDS)}")
-        if (self.b is None) != (self.beta is None):
+        if self.b is not None and self.beta is None:
             raise RobotFileError("joint: extended DH needs both b and beta (or neither)")
-        for key in ("d", "theta", "a", "alpha", "C") + (("b", "beta") if self.b is not None else ()):
-            if not _is_finite_number(getattr(self, key)):
+        for key in ("d", "theta", "a", "alpha", "C", "b", "beta"):
+            if (key not in ("b", "beta") or getattr(self, key) is not None) and \
+                    not _is_finite_number(getattr(self, key)):
                 raise RobotFileError(f"joint {key}: expected a finite number, got {getattr(self, key)!r}")
         # The robot file's plausibility checks too (_parse_joint): alpha = -90 (degrees) or d = 1e9 built
         # in code wrote a robot file that load_robot then refused (the library audit).
@@ -128,7 +132,13 @@ class Joint:
 
     @property
     def extended(self) -> bool:
+        """Whether the link is extended DH (b and beta, 5.12: the last link only)."""
         return self.b is not None
+
+    @property
+    def hayati(self) -> bool:
+        """Whether the link has Hayati's beta alone (a joint before the last, docs/parallel-tilt.md)."""
+        return self.beta is not None and self.b is None
 
 
 @dataclass(frozen=True)
@@ -207,10 +217,13 @@ class ChainStructure:
     """The structure of a robot that the forward kinematics reads on every call.
 
     Attributes:
-        n_dh: Number of DH/EDH parameters (4 per joint, 6 for an extended one); the
-            compliance parameters follow them in the layout.
+        n_dh: Number of DH/EDH parameters (4 per joint, 6 for an extended one, 5 for one with
+            Hayati's beta); the compliance parameters follow them in the layout.
         rotation_columns: Layout columns of the parameters that rotate (theta, alpha and
             beta), in chain order, shape (n_rot,).
+        translated: Per rotation column, whether the column before it is a translation along
+            the same axis (d before theta, a before alpha, b before beta; not a Hayati beta,
+            which follows alpha), shape (n_rot,).
         theta_columns: Layout column of every joint's theta, shape (h,).
         revolute: Whether each joint is revolute, shape (h,).
         compliant_joints: Indices of the revolute joints with compliance, shape (n_c,).
@@ -222,6 +235,7 @@ class ChainStructure:
 
     n_dh: int
     rotation_columns: np.ndarray
+    translated: np.ndarray
     theta_columns: np.ndarray
     revolute: np.ndarray
     compliant_joints: np.ndarray
@@ -262,6 +276,9 @@ class Robot:
             raise RobotFileError(f"robot convention {self.convention!r}: only 'dh' is implemented")
         if any(j.extended for j in self.joints[:-1]):
             raise RobotFileError("robot: only the last joint may have extended-DH b and beta (5.12)")
+        if self.joints[-1].hayati:
+            raise RobotFileError("robot: the last joint's extended DH needs both b and beta (5.12); beta alone "
+                                 "(Hayati's tilt of the next axis) is for a joint before the last")
         names = [t.name for t in self.tools]
         if len(set(names)) < len(names):
             raise RobotFileError(f"robot tools: a tool name is used twice ({names})")
@@ -290,9 +307,11 @@ class Robot:
         kinematic = layout.names[layout.kinematic]
         compliant = np.flatnonzero([j.compliance for j in self.joints])
         T = self.tool_transforms
+        rotations = [k for k, n in enumerate(kinematic) if n.startswith(("theta", "alpha", "beta"))]
         return ChainStructure(
             n_dh=layout.dh.stop,
-            rotation_columns=np.array([k for k, n in enumerate(kinematic) if n.startswith(("theta", "alpha", "beta"))]),
+            rotation_columns=np.array(rotations),
+            translated=np.array([not kinematic[k - 1].startswith("alpha") for k in rotations]),
             theta_columns=np.array([index[f"theta{i}"] for i in range(1, self.n_joints + 1)]),
             revolute=np.array([j.kind == "revolute" for j in self.joints]),
             compliant_joints=compliant,
@@ -432,10 +451,13 @@ def _parse_joint(table: dict, index: int, n_joints: int) -> Joint:
     if "C" in table and not compliance:
         raise RobotFileError(f"{where}.C: given but compliance is not true")
     has_b, has_beta = "b" in table, "beta" in table
-    if has_b != has_beta:
-        raise RobotFileError(f"{where}: extended DH needs both 'b' and 'beta'")
-    if has_b and index != n_joints - 1:
-        raise RobotFileError(f"{where}: only the last joint may have extended-DH 'b' and 'beta' (5.12)")
+    last = index == n_joints - 1
+    if has_b != has_beta and (last or has_b):
+        raise RobotFileError(f"{where}: extended DH needs both 'b' and 'beta'" + (
+            "" if last else " (5.12, the last joint only; a joint before it may have 'beta' alone, Hayati's tilt)"))
+    if has_b and not last:
+        raise RobotFileError(f"{where}: only the last joint may have extended-DH 'b' and 'beta' (5.12); a joint "
+                             "before it may have 'beta' alone (Hayati's tilt of the next axis)")
     rates = {}
     for key in ("effort", "velocity"):
         if key in table:
@@ -454,7 +476,7 @@ def _parse_joint(table: dict, index: int, n_joints: int) -> Joint:
         compliance=compliance,
         C=C,
         b=_number(table, "b", where) if has_b else None,
-        beta=_number(table, "beta", where) if has_b else None,
+        beta=_number(table, "beta", where) if has_beta else None,
         **rates,
     )
 
@@ -612,6 +634,7 @@ def robot_to_toml(robot: Robot) -> str:
             lines.append(f"{key} = {num(getattr(j, key))}")
         if j.extended:
             lines.append(f"b = {num(j.b)}")
+        if j.beta is not None:
             lines.append(f"beta = {num(j.beta)}")
         lines.append(f"limits = [{num(j.limits[0])}, {num(j.limits[1])}]")
         lines.append(f"compliance = {'true' if j.compliance else 'false'}")

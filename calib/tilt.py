@@ -67,7 +67,8 @@ class ParallelTilt:
                 f"{self.joint + 1}'s axis across their common normal (5.3.1): such a tilt of "
                 f"{self.tilt_rad * 1e3:.3g} mrad would remove {self.cost_share:.0%} of the cost (score "
                 f"{self.score:.3g} against chi-square(1)); the residuals hold it, and parameters near it absorb what "
-                "they can. A model with Hayati's parameter for this pair would fit it (not in fkcal's DH)")
+                f"they can. Hayati's parameter beta{self.joint}, free, fits it: add 'beta = 0.0' to joint "
+                f"{self.joint}'s [[joint]] table of the robot file (docs/parallel-tilt.md)")
 
 
 def parallel_pairs(robot: Robot) -> list[int]:

@@ -57,6 +57,9 @@ DISTANCE_TOL = 1e-12  # axes closer than this intersect / coincide [m]
 TIP_ON_AXIS = 1e-6  # m
 TIDY_TOL = 1e-14  # DH values within this of a 12-digit decimal are that decimal [m or rad] (a few ulps)
 CONTINUOUS_LIMITS = (-2 * math.pi, 2 * math.pi)  # a continuous joint's limits in the robot file [rad]
+# --hayati: consecutive axes whose angle's sine is below this get Hayati's beta (the identifiability
+# analysis' near-parallel bound, calib.identifiability.NEAR_PARALLEL_SIN)
+HAYATI_SIN = 0.05
 
 
 class UrdfError(CalibError):
@@ -357,31 +360,42 @@ def _tidy_transform(T: np.ndarray) -> np.ndarray:
                                   [_tidy(float(v)) for v in rpy_from_matrix(T[:3, :3])])
 
 
+def hayati_joints(chain: list[ChainJoint]) -> frozenset[int]:
+    """The joints i (1-based) whose axis and the next's are within :data:`HAYATI_SIN` of parallel."""
+    return frozenset(i for i in range(1, len(chain))
+                     if np.linalg.norm(np.cross(chain[i - 1].axis, chain[i].axis)) < HAYATI_SIN)
+
+
 def dh_from_axes(
-    chain: list[ChainJoint], T_tip: np.ndarray, parallel_tol: float = PARALLEL_TOL, source: str = "<urdf>"
+    chain: list[ChainJoint], T_tip: np.ndarray, parallel_tol: float = PARALLEL_TOL, source: str = "<urdf>",
+    hayati: frozenset[int] = frozenset(),
 ) -> tuple[np.ndarray, list[tuple], list[str], list[float]]:
-    """The common-normal construction: frame 0 and (d, theta, a, alpha) per joint.
+    """The common-normal construction: frame 0 and (d, theta, a, alpha, beta) per joint.
 
     Near-parallel axes are DH's singularity (5.3.1): their common normal runs off to
     ~ distance / angle. A pair within ``parallel_tol`` is taken as parallel (the tilt about
     the common normal is kept in alpha, the tilt across it, which DH can only hold by that
     runaway normal, is dropped); a pair outside it whose common normal lies more than
     :data:`NEAR_PARALLEL_FACTOR` chain sizes away is refused, with the tolerance that
-    would import it.
+    would import it. A joint i in ``hayati`` gets Hayati's construction instead, exact:
+    d_i = 0, x_i towards the point where axis i+1 meets the plane through frame i-1's
+    origin normal to axis i, and the tilt across that line in beta_i (docs/urdf.md).
 
     Args:
         chain: The moving joints at q = 0 in the base link's frame.
         T_tip: T_base_tip at q = 0, shape (4, 4); the flange is placed from it.
         parallel_tol: |z_i x z_i+1| (the sine of the angle) up to which axes are parallel.
         source: The URDF, for messages.
+        hayati: 1-based joints (before the last) given Hayati's beta.
 
     Returns:
-        T_base_frame0 (4, 4); per joint (d, theta, a, alpha) [m, rad, m, rad]; the notes;
-        the sines of the angles of the pairs taken as parallel but not exactly (their dropped
-        tilt, which the FK check allows for).
+        T_base_frame0 (4, 4); per joint (d, theta, a, alpha, beta) [m, rad, m, rad, rad],
+        beta None but for the ``hayati`` joints; the notes; the sines of the angles of the pairs
+        taken as parallel but not exactly (their dropped tilt, which the FK check allows for).
 
     Raises:
-        UrdfError: a nearly parallel pair outside ``parallel_tol``.
+        UrdfError: a nearly parallel pair outside ``parallel_tol``; a ``hayati`` joint whose
+            axis and the next's are 60 deg or more apart (Hayati's plane holds no point of it).
     """
     notes = []
     approximated = []
@@ -398,13 +412,18 @@ def dh_from_axes(
     T0 = _frame(o, x, z)
     params = []
     for i in range(len(chain)):
+        beta = None
         if i + 1 < len(chain):
             w, p = chain[i + 1].axis, chain[i + 1].point
             n = np.cross(z, w)
             s = np.linalg.norm(n)
             r = p - o
             pair = f"joints {i + 1} and {i + 2} ({chain[i].name}, {chain[i + 1].name})"
-            if s > parallel_tol:
+            if i + 1 in hayati:
+                x_new, a, beta, note = _hayati_frame(z, x, w, r, pair, i + 1, source)
+                d = 0.0
+                notes.append(note)
+            elif s > parallel_tol:
                 n = n / s
                 d = float(np.cross(r, w) @ n * s / s**2)  # t1 of the closest points
                 if abs(d) > NEAR_PARALLEL_FACTOR * size:
@@ -437,7 +456,10 @@ def dh_from_axes(
             x_new = x_new - (x_new @ z) * z
             x_new /= np.linalg.norm(x_new)
             theta = _angle(x, x_new, z)
-            alpha = _angle(z, w, x_new)
+            if beta is None:
+                alpha = _angle(z, w, x_new)
+            else:  # w = (sin beta, -sin alpha cos beta, cos alpha cos beta) in (x_i, y_i, z_{i-1}), cos beta > 0
+                alpha = math.atan2(-float(w @ np.cross(z, x_new)), float(w @ z))
         else:  # the flange: on the last axis, x towards the tip (else along the tip link's x)
             a, alpha = 0.0, 0.0
             d = float((T_tip[:3, 3] - o) @ z)
@@ -449,8 +471,9 @@ def dh_from_axes(
             x_new = _unit_perp(radial if toward_tip else T_tip[:3, 0], z, x)  # x_{h-1} if along the axis
             theta = _angle(x, x_new, z)
         d, theta, a, alpha = (_tidy(v) for v in (d, theta, a, alpha))
-        params.append((d, theta, a, alpha))
-        # Propagate exactly as the DH chain does: frame i = frame i-1 Tz(d) Rz(theta) Tx(a) Rx(alpha).
+        beta = None if beta is None else _tidy(beta)
+        params.append((d, theta, a, alpha, beta))
+        # Propagate exactly as the DH chain does: frame i = frame i-1 Tz(d) Rz(theta) Tx(a) Rx(alpha) [Ry(beta)].
         c, sn = math.cos(theta), math.sin(theta)
         y = np.cross(z, x)
         x_r = c * x + sn * y
@@ -458,7 +481,36 @@ def dh_from_axes(
         o = o + d * z + a * x_r
         ca, sa = math.cos(alpha), math.sin(alpha)
         x, z = x_r, ca * z - sa * y_r
+        if beta is not None:
+            cb, sb = math.cos(beta), math.sin(beta)
+            x, z = cb * x - sb * z, sb * x + cb * z
     return T0, params, notes, approximated
+
+
+def _hayati_frame(z: np.ndarray, x: np.ndarray, w: np.ndarray, r: np.ndarray, pair: str, i: int,
+                  source: str) -> tuple[np.ndarray, float, float, str]:
+    """Hayati's frame i of axes z (joint i, through frame i-1's origin o) and w (joint i+1, through o + r).
+
+    Returns x_i (before its projection normal to z), a_i [m], beta_i [rad] and a note.
+    """
+    cos = float(z @ w)
+    if abs(cos) < 0.5:
+        raise UrdfError(f"{source}: {pair} are {math.degrees(math.acos(min(1.0, abs(cos)))):.3g} deg apart: "
+                        f"Hayati's beta{i} is for (near-)parallel axes (DH holds this pair)")
+    foot = r - (r @ z) / cos * w  # where axis i+1 meets the plane through o normal to z, from o
+    if np.linalg.norm(foot) > DISTANCE_TOL:
+        u = foot / np.linalg.norm(foot)
+        x_new = u if u @ x >= 0 else -u
+        a = float(foot @ x_new)
+    else:
+        x_new, a = x, 0.0
+    x_new = x_new - (x_new @ z) * z
+    x_new = x_new / np.linalg.norm(x_new)
+    beta = math.asin(max(-1.0, min(1.0, float(w @ x_new))))
+    tilt = float(np.linalg.norm(np.cross(z, w)))
+    how = "parallel" if tilt < PARALLEL_TOL else f"{tilt:.3g} rad from parallel"
+    return x_new, a, beta, (f"{pair} are {how}: Hayati's beta{i} = {beta:.6g} rad holds their tilt across the "
+                            f"normal, which runs through frame {i - 1}'s origin (d{i} = 0)")
 
 
 def import_urdf(
@@ -472,6 +524,7 @@ def import_urdf(
     compliance: tuple[int, ...] = (),
     measurement: MeasurementSpec | None = None,
     parallel_tol: float = PARALLEL_TOL,
+    hayati: bool = False,
 ) -> ImportedRobot:
     """Convert the chain ``base`` -> ``tip`` of a URDF to a DH robot.
 
@@ -487,6 +540,9 @@ def import_urdf(
         measurement: The device; default P with the robot file's default noise.
         parallel_tol: Axes within this (sine of the angle, at most :data:`MAX_PARALLEL_TOL`)
             are taken as parallel (:func:`dh_from_axes`); the default keeps the FK exact.
+        hayati: Give every joint whose axis and the next's are within :data:`HAYATI_SIN` of
+            parallel Hayati's beta (d = 0 there), exact (docs/parallel-tilt.md): a tilt of such a
+            pair can then be calibrated, and a nearly parallel pair is imported as it is.
 
     Returns:
         The imported robot, the fixed base transform and the construction's notes.
@@ -512,7 +568,7 @@ def import_urdf(
         tool_frames[tname] = (T_link, link)
     return robot_from_chain(chain, T_tip, tool_frames, name or urdf.robot.name or "robot", source,
                             extended=extended, compliance=compliance, measurement=measurement,
-                            parallel_tol=parallel_tol)
+                            parallel_tol=parallel_tol, hayati=hayati)
 
 
 def check_parallel_tol(parallel_tol: float) -> None:
@@ -534,6 +590,7 @@ def robot_from_chain(
     measurement: MeasurementSpec | None = None,
     parallel_tol: float = PARALLEL_TOL,
     urdf_names: bool = True,
+    hayati: bool = False,
 ) -> ImportedRobot:
     """The DH robot of a chain of joint axes at q = 0 (a URDF's, an MJCF's).
 
@@ -544,7 +601,7 @@ def robot_from_chain(
             source file), each rigid after the last joint.
         name: Robot name.
         source: The file, for messages.
-        extended, compliance, measurement, parallel_tol: As for :func:`import_urdf`.
+        extended, compliance, measurement, parallel_tol, hayati: As for :func:`import_urdf`.
         urdf_names: Record the joint and tool frame names as ``urdf_joint`` / ``urdf_link``
             (where they are valid names): the source is a URDF; False: the joint names as
             ``mjcf_joint`` (an MJCF).
@@ -553,9 +610,10 @@ def robot_from_chain(
         UrdfError: nearly parallel axes outside ``parallel_tol``; a compliance index that is no
             revolute joint of the chain.
     """
-    T0, params, notes, approximated = dh_from_axes(chain, T_tip, parallel_tol, source)
+    T0, params, notes, approximated = dh_from_axes(chain, T_tip, parallel_tol, source,
+                                                   hayati_joints(chain) if hayati else frozenset())
     joints = []
-    for i, (cj, (d, theta, a, alpha)) in enumerate(zip(chain, params, strict=True), start=1):
+    for i, (cj, (d, theta, a, alpha, tilt)) in enumerate(zip(chain, params, strict=True), start=1):
         if cj.continuous:
             notes.append(f"joint {i} ({cj.name}) is continuous: limits set to [-2 pi, 2 pi]")
         comp = i in compliance
@@ -571,7 +629,7 @@ def robot_from_chain(
         last = i == len(chain)
         joints.append(Joint(cj.kind, d, theta, a, alpha, cj.limits, compliance=comp,
                             C=1.0 / cj.stiffness if comp and sprung else 0.0,
-                            b=0.0 if (extended and last) else None, beta=0.0 if (extended and last) else None,
+                            b=0.0 if (extended and last) else None, beta=0.0 if (extended and last) else tilt,
                             effort=cj.effort, velocity=cj.velocity,
                             urdf_joint=cj.name if urdf_names and is_urdf_name(cj.name) else None,
                             mjcf_joint=cj.name if not urdf_names and is_urdf_name(cj.name) else None))

@@ -70,9 +70,14 @@ def _wrap(angle: float) -> float:
 
 
 def _template_joints(kinds: list[str], params: list[tuple]) -> list[Joint]:
-    """The template's DH as joints (limits are not used)."""
-    return [Joint(kind, d, theta, a, alpha, (-1.0, 1.0)) for kind, (d, theta, a, alpha) in zip(kinds, params,
-                                                                                                 strict=True)]
+    """The template's DH (with Hayati's beta where the construction gave one) as joints (limits are not used)."""
+    return [Joint(kind, d, theta, a, alpha, (-1.0, 1.0), beta=beta)
+            for kind, (d, theta, a, alpha, beta) in zip(kinds, params, strict=True)]
+
+
+def hayati_of(robot: Robot) -> frozenset[int]:
+    """The joints (1-based) of the robot file with Hayati's beta: the template's construction gives them one too."""
+    return frozenset(i for i, j in enumerate(robot.joints, start=1) if j.hayati)
 
 
 def _check_joint_names(robot: Robot, names: list[str], source: str, base: str, tip: str,
@@ -127,7 +132,8 @@ def _compare_nominal(robot: Robot, template: list[Joint], source: str, names: li
                     largest = (diff, key, diff, 0.0)
             continue
         pairs = [("d", mine.d, theirs.d), ("theta", mine.theta, theirs.theta), ("a", mine.a, theirs.a),
-                 ("alpha", mine.alpha, theirs.alpha), ("b", mine.b or 0.0, 0.0), ("beta", mine.beta or 0.0, 0.0)]
+                 ("alpha", mine.alpha, theirs.alpha), ("b", mine.b or 0.0, 0.0),
+                 ("beta", mine.beta or 0.0, theirs.beta or 0.0)]
         for key, value, expected in pairs:
             angle = key in ("theta", "alpha", "beta")
             diff = abs(_wrap(value - expected) if angle else value - expected)
@@ -301,7 +307,7 @@ def calibrated_template_urdf(
         raise UrdfError(f"{source}: the chain {base!r} -> {tip!r} has {len(chain)} moving joints "
                         f"({', '.join(names) or 'none'}); the robot file has {robot.n_joints}")
     _check_joint_names(robot, names, source, base, tip)
-    T0, params, _, approximated = dh_from_axes(chain, T_tip, parallel_tol, source)
+    T0, params, _, approximated = dh_from_axes(chain, T_tip, parallel_tol, source, hayati_of(robot))
     nominal = _template_joints([cj.kind for cj in chain], params)
     # Each moving joint's child link at q = 0 (T_base_Lk), and W_k = (T0 frame_{k-1})^-1 T_base_Lk.
     F, child_links, T_links = np.eye(4), [], []

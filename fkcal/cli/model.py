@@ -133,7 +133,7 @@ def _import_chain(args: argparse.Namespace, source_format: str) -> int:
     choice = compliance_option(args.compliance)
     tools = tool_option(args.tool)
     options = dict(name=args.name, extended=args.extended, measurement=MeasurementSpec(kind=args.measurement),
-                   parallel_tol=args.parallel_tol)
+                   parallel_tol=args.parallel_tol, hayati=args.hayati)
 
     def load(compliance: tuple[int, ...]):
         if source_format == "urdf":
@@ -186,13 +186,16 @@ def _import_chain(args: argparse.Namespace, source_format: str) -> int:
         err_r = max(err_r, float((2 * np.arcsin(np.clip(dR, 0, 1))).max()))
     print(f"robot {robot.name}: {robot.n_joints} joints ({', '.join(j.kind for j in robot.joints)}) from "
           f"{source}, {args.base} -> {args.tip}", file=out)
+    tilted = any(j.hayati for j in robot.joints)  # a beta column for Hayati's tilts (--hayati)
     rows = [[f"{i}", name, j.kind, f"{j.d:.6f}", f"{np.rad2deg(j.theta):.4f}", f"{j.a:.6f}",
-             f"{np.rad2deg(j.alpha):.4f}", f"[{j.limits[0]:.4g}, {j.limits[1]:.4g}]"]
+             f"{np.rad2deg(j.alpha):.4f}",
+             *([f"{np.rad2deg(j.beta):.4f}" if j.beta is not None and j.hayati else ""] if tilted else []),
+             f"[{j.limits[0]:.4g}, {j.limits[1]:.4g}]"]
             for i, (name, j) in enumerate(zip(imp.joint_names, robot.joints, strict=True), start=1)]
     from calib.units import format_table
 
-    print(format_table(["i", joint_kind, "kind", "d m", "theta deg", "a m", "alpha deg", "limits"], rows),
-          file=out)
+    print(format_table(["i", joint_kind, "kind", "d m", "theta deg", "a m", "alpha deg",
+                        *(["beta deg"] if tilted else []), "limits"], rows), file=out)
     for note in imp.notes:
         print(f"note: {note}", file=out)
     frames = "the links after the last joint" if source_format == "urdf" else "the sites/bodies after the last joint"
@@ -274,6 +277,9 @@ def _chain_options(parser, default_name: str) -> None:
                         help="take joint axes whose angle's sine is below this as parallel, at most 0.1 (DH is "
                              "singular near parallel axes); their tilt across the common normal is then dropped "
                              "from the model, and the FK check allows what it moves (default: %(default)g, exact)")
+    parser.add_argument("--hayati", action="store_true",
+                        help="give every joint whose axis and the next's are within 0.05 (sine) of parallel "
+                             "Hayati's beta (d = 0 there), exact: their tilt can then be calibrated (default: off)")
     parser.add_argument("--out", required=True, help="robot.toml to write (- for stdout)")
 
 

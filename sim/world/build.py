@@ -49,11 +49,10 @@ def link_transform(beta_kin: np.ndarray, robot: Robot, i: int) -> np.ndarray:
     d, theta, a, alpha = (beta_kin[idx[f"{k}{i}"]] for k in ("d", "theta", "a", "alpha"))
     ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
     A = np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d], [0, 0, 0, 1.0]])
-    if robot.joints[i - 1].extended:
-        b, beta = beta_kin[idx[f"b{i}"]], beta_kin[idx[f"beta{i}"]]
+    if robot.joints[i - 1].beta is not None:  # extended last link (Ty(b) Ry(beta)) or Hayati's Ry(beta)
         E = np.eye(4)
-        E[:3, :3] = Rotation.from_euler("y", beta).as_matrix()
-        E[1, 3] = b
+        E[:3, :3] = Rotation.from_euler("y", beta_kin[idx[f"beta{i}"]]).as_matrix()
+        E[1, 3] = beta_kin[idx[f"b{i}"]] if robot.joints[i - 1].extended else 0.0
         A = A @ E
     return A
 
