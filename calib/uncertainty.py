@@ -94,6 +94,26 @@ def repeated_rows(data: Measurements) -> np.ndarray:
     return np.sort(order[cand[same] + 1])
 
 
+@dataclass(frozen=True)
+class Sandwich:
+    """The clustered sandwich and what its residuals cannot show.
+
+    Attributes:
+        covariance: ``A^-1 B A^-1`` (:func:`sandwich_covariance`), shape (n, n).
+        unseen: ``A^-1 U A^-1`` with ``U = sum_c J_c^T P_c J_c``, P_c the projector on the
+            directions a configuration alone determines (eigenvalue of I - H_cc at most
+            :data:`SINGULAR_LEVERAGE_GAP`: its residuals are zero there whatever the noise), shape
+            (n, n): at unit variance, the part of the covariance's expectation that the residuals
+            cannot estimate.
+    """
+
+    covariance: np.ndarray
+    unseen: np.ndarray
+
+
+SINGULAR_LEVERAGE_GAP = 1e-6  # an eigenvalue of I - H_cc at most this: the configuration alone determines it
+
+
 def sandwich_covariance(
     r: np.ndarray,
     J: np.ndarray | JacobianRows,
@@ -103,6 +123,20 @@ def sandwich_covariance(
     inverse: np.ndarray | None = None,
     visit: Callable[[np.ndarray, np.ndarray], None] | None = None,
 ) -> np.ndarray:
+    """Sandwich covariance (3.26) for whitened residuals, clustered by configuration:
+    :func:`sandwich` 's ``covariance``, with the same arguments."""
+    return sandwich(r, J, groups, block, weights, inverse, visit).covariance
+
+
+def sandwich(
+    r: np.ndarray,
+    J: np.ndarray | JacobianRows,
+    groups: np.ndarray,
+    block: int,
+    weights: np.ndarray | None = None,
+    inverse: np.ndarray | None = None,
+    visit: Callable[[np.ndarray, np.ndarray], None] | None = None,
+) -> Sandwich:
     """Sandwich covariance (3.26) for whitened residuals, clustered by configuration.
 
     With W = I in whitened units, (3.26) is ``A^-1 B A^-1`` with ``A = J^T J`` and
@@ -128,13 +162,21 @@ def sandwich_covariance(
             shape (G_s, s, n): another statistic of the same rows (the leverages) without
             building them again.
 
+    A configuration that alone determines a direction of the fit (fewer rows than the fit
+    has freedom near it: 6 rows of 2 tools against 29 parameters) has I - H_cc singular
+    there, and its residuals are zero in that direction whatever its noise: CR2 cannot
+    correct them, and B misses that variance (std_sandwich 3000 times below the CRB at 6
+    configurations: the uncertainty audit). ``unseen`` is that part at unit variance.
+
     Returns:
-        Covariance of the free parameters, shape (n, n) [parameter units squared].
+        Covariance of the free parameters, shape (n, n) [parameter units squared], and its
+        unseen part.
     """
     jac = J if isinstance(J, JacobianRows) else JacobianRows.of(J, block)
     rw = r if weights is None else np.repeat(np.sqrt(np.asarray(weights, float)), block) * r
     A_inv = normal_inverse(_normal_matrix(jac, weights)).inverse if inverse is None else inverse
     B = np.zeros_like(A_inv)
+    U = np.zeros_like(A_inv)
     L = None  # A^-1 = L L^T, for clusters of more rows than parameters
     for rows, Jc in _cluster_batches(jac, np.asarray(groups), weights):
         if visit is not None:
@@ -143,10 +185,12 @@ def sandwich_covariance(
         if many and L is None:
             d, E = np.linalg.eigh(A_inv)
             L = E * np.sqrt(np.clip(d, 0.0, None))
-        rt = _cr2_residuals(Jc, rw[rows], A_inv, L if many else None)
+        rt, unseen = _cr2_residuals(Jc, rw[rows], A_inv, L if many else None)
         g = np.einsum("gij,gi->gj", Jc, rt)  # (Gs, n)
         B += g.T @ g
-    return A_inv @ B @ A_inv
+        if unseen is not None:
+            U += unseen
+    return Sandwich(A_inv @ B @ A_inv, A_inv @ U @ A_inv)
 
 
 def _normal_matrix(jac: JacobianRows, weights: np.ndarray | None) -> np.ndarray:
@@ -188,7 +232,9 @@ def _cluster_batches(
             yield rows, Jc if sw is None else sw[rows // block][..., None] * Jc
 
 
-def _cr2_residuals(Jc: np.ndarray, rc: np.ndarray, A_inv: np.ndarray, L: np.ndarray | None) -> np.ndarray:
+def _cr2_residuals(
+    Jc: np.ndarray, rc: np.ndarray, A_inv: np.ndarray, L: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray | None]:
     """The leverage-corrected residuals rt_c = (I - H_cc)^(-1/2) r_c of a batch of clusters.
 
     Args:
@@ -198,25 +244,37 @@ def _cr2_residuals(Jc: np.ndarray, rc: np.ndarray, A_inv: np.ndarray, L: np.ndar
         L: A^-1 = L L^T, shape (n, n), for clusters of more rows than parameters (s > n).
 
     Returns:
-        rt, shape (G_s, s).
+        rt, shape (G_s, s); and ``sum_c J_c^T P_c J_c`` over the directions P_c that a cluster
+        alone determines (I - H_cc singular: no correction there), shape (n, n), or None if none does.
     """
     size = Jc.shape[1]
     if L is None:
         H = (Jc @ A_inv) @ np.swapaxes(Jc, 1, 2)
-        rt_cheb = inverse_sqrt_apply(H, rc)  # matrix-vector products (calib/leverage.py)
+        rt_cheb = inverse_sqrt_apply(H, rc)  # matrix-vector products (calib/leverage.py): I - H regular
         if rt_cheb is not None:
-            return rt_cheb
+            return rt_cheb, None
         lam, V = np.linalg.eigh(np.eye(size) - H)
-        # A cluster that alone determines a direction (I - H singular) gets no correction there.
-        lam = np.where(lam > 1e-6, lam, 1.0)
-        return np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
+        singular = lam <= SINGULAR_LEVERAGE_GAP
+        lam = np.where(singular, 1.0, lam)
+        rt = np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
+        return rt, _unseen(Jc, V, singular)
     # Many rows of one configuration (a tracker logging each pose many times): H_cc =
     # (J_c L)(J_c L)^T has rank <= n, so with J_c L = U S W^T (thin SVD)
     # (I - H_cc)^-1/2 = I + U ((1 - S^2)^-1/2 - 1) U^T: O(size n^2), not the eigh's O(size^3).
     U, S, _ = np.linalg.svd(Jc @ L, full_matrices=False)  # (Gs, size, n), (Gs, n)
     lam = 1.0 - S**2
-    coef = np.where(lam > 1e-6, 1.0 / np.sqrt(np.where(lam > 1e-6, lam, 1.0)) - 1.0, 0.0)
-    return rc + np.einsum("gij,gj->gi", U, coef * np.einsum("gji,gj->gi", U, rc))
+    singular = lam <= SINGULAR_LEVERAGE_GAP
+    coef = np.where(singular, 0.0, 1.0 / np.sqrt(np.where(singular, 1.0, lam)) - 1.0)
+    return rc + np.einsum("gij,gj->gi", U, coef * np.einsum("gji,gj->gi", U, rc)), _unseen(Jc, U, singular)
+
+
+def _unseen(Jc: np.ndarray, V: np.ndarray, singular: np.ndarray) -> np.ndarray | None:
+    """``sum_c J_c^T V_c S_c V_c^T J_c`` for the columns S_c of V_c marked ``singular``, or None."""
+    if not singular.any():
+        return None
+    g = np.einsum("gsn,gsk->gkn", Jc, V) * singular[..., None]  # (G_s, k, n): J_c^T v for each direction
+    flat = g.reshape(-1, g.shape[-1])
+    return flat.T @ flat
 
 
 @dataclass(frozen=True)
@@ -381,6 +439,9 @@ def _rows_of(groups: np.ndarray) -> list[np.ndarray]:
 
 SANDWICH_MIN_CONFIGS = 3
 """Configurations below which ``std_sandwich`` is null (its middle term then rests on one score)."""
+UNSEEN_SHARE = 0.1
+"""A parameter's ``std_sandwich`` is null when more than this share of its expected sandwich variance
+lies in directions single configurations determine (:attr:`Sandwich.unseen`): its residuals cannot show it."""
 FEW_CONFIGS = 15
 """Configurations below which a warning calls ``std_sandwich`` and ``std_bootstrap`` rough
 (docs/uncertainty-robust.md)."""
@@ -704,11 +765,17 @@ def diagnose(
         leverage[rows.ravel()] = row_leverages(Jc.reshape(rows.size, jac.n_columns), normal.inverse)
 
     r_net = r if net_residual is None else net_residual
-    cov = sandwich_covariance(r_net, jac, groups, block, weights,
-                              inverse=bread, visit=leverages_of)
+    parts = sandwich(r_net, jac, groups, block, weights, inverse=bread, visit=leverages_of)
+    cov = parts.covariance
     # Unbounded variance: inf (JSON null); also for what the covariance's rule (3.43) finds.
     null = normal.null | np.isin(np.asarray(names), list(unidentifiable))
     std = np.where(null, math.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
+    # Inestimable: more than UNSEEN_SHARE of the variance the sandwich expects at unit noise (bread A
+    # bread) lies where a configuration alone determines the fit, and its residuals show none of it.
+    expected = np.diag(bread @ (R.T @ R) @ bread)
+    unseen_share = np.diag(parts.unseen) / np.where(expected > 0, expected, 1.0)
+    unseen = ~null & (unseen_share > UNSEEN_SHARE)
+    std = np.where(unseen, math.inf, std)
     std_sandwich = dict(zip(names, std.tolist(), strict=True))
     t = standardized_residuals(r_net, None, block, r_eff,
                                leverage=leverage if net_leverage is None else leverage + net_leverage)
@@ -735,7 +802,18 @@ def diagnose(
             f"{n_configs} here, and they add up to zero at the optimum, so it rests on at most {n_configs - 1} "
             f"independent one(s); it needs {SANDWICH_MIN_CONFIGS} or more configurations"
         )
-    elif n_configs < FEW_CONFIGS:
+    elif unseen.any():
+        inestimable = [n for n, u in zip(names, unseen, strict=True) if u]
+        worst = float(unseen_share[unseen].max())
+        warnings.append(
+            f"std_sandwich is null for {', '.join(inestimable[:12])}{' ...' if len(inestimable) > 12 else ''}: "
+            "configurations "
+            f"that alone determine a direction of the fit (their rows have a leverage of 1 there, so their residuals "
+            f"are zero whatever the noise) hold up to {worst:.0%} of its expected variance (more than "
+            f"{UNSEEN_SHARE:.0%}), which no residual shows; {n_configs} configurations for {len(names)} free "
+            "parameters: measure more configurations"
+        )
+    if n_configs >= SANDWICH_MIN_CONFIGS and not exact_fit and n_configs < FEW_CONFIGS:
         warnings.append(
             f"std_sandwich rests on {n_configs} configurations (distinct joint values): each of its sigmas has a "
             f"relative sampling error of about 1/sqrt(2 ({n_configs} - 1)) = {1 / math.sqrt(2 * (n_configs - 1)):.0%}"

@@ -396,3 +396,30 @@ def test_tool_axes_reported_the_other_way_are_named():
     (said,) = [w for w in res.warnings if "better negated" in w]
     assert "Negate the zx, zy, zz columns" in said
     assert not any("better negated" in w for w in calibrate(robot, data).warnings)
+
+
+def test_std_sandwich_is_null_where_single_configurations_determine_the_fit():
+    """6 configurations x 2 tools of P data (6 rows each) against 30 free parameters: each
+    configuration alone determines directions of the fit, where its residuals are zero whatever the
+    noise. CR2 could not correct them and std_sandwich came out up to ~3000 times below std (the
+    uncertainty audit: theta3 2.9e-7 rad against std 8.7e-4, error 4.5e-4): now null there, and said.
+    At 30 configurations nothing is nulled."""
+    from calib.identify import CalibrationOptions, calibrate
+
+    rng = np.random.default_rng(1047)
+    robot = random_robot(rng, "RRRRRR", n_tools=2, kind="P")
+    truth = perturbed_truth(robot, rng)
+    for n_configs, expect_null in ((6, True), (30, False)):
+        q = np.repeat(random_configs(robot, rng, n_configs), 2, axis=0)
+        tau = np.repeat(rng.uniform(-30, 30, (n_configs, robot.n_joints)), 2, axis=0)
+        tool = np.tile([0, 1], n_configs)
+        data = synthesize(robot, truth, q, tau, tool, rng, noise=True)
+        result = calibrate(robot, data, CalibrationOptions(fix="auto"))
+        finite = {n: s for n, s in result.std_sandwich.items() if math.isfinite(s)}
+        said = [w for w in result.warnings if "std_sandwich is null for" in w]
+        if expect_null:
+            assert len(finite) < len(result.free) and said, (finite, result.warnings)
+            # what is left finite is no longer far below the model's std
+            assert all(finite[n] > 0.1 * result.std_apriori[n] for n in finite), finite
+        else:
+            assert len(finite) == len(result.free) and not said
