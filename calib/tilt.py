@@ -1,6 +1,6 @@
 """Parallel axes: is there a tilt in the residuals that DH cannot represent? (5.3.1)
 
-For consecutive revolute joints i and i+1 with (nearly) parallel axes, DH's common normal
+For consecutive joints i and i+1 with (nearly) parallel axes, DH's common normal
 is undetermined (5.3.1): a tilt of axis i+1 *about* the normal is ``alpha_i``, but a tilt
 *across* it -- about frame i's y axis, Hayati's beta_i -- needs a common normal that runs
 off to (offset / angle). A real robot's "parallel" shoulder and elbow are never exactly
@@ -72,15 +72,12 @@ class ParallelTilt:
 
 
 def parallel_pairs(robot: Robot) -> list[int]:
-    """Joints i (1-based) whose axis and the next's are revolute and parallel in the robot
-    file (the structure DH was built on: a calibrated alpha_i of a few mrad is the tilt
-    about the normal, and the pair keeps its undetermined normal)."""
-    out = []
-    for i in range(1, robot.n_joints):
-        a, b = robot.joints[i - 1], robot.joints[i]
-        if a.kind == "revolute" and b.kind == "revolute" and abs(math.sin(a.alpha)) < PARALLEL_SIN:
-            out.append(i)
-    return out
+    """Joints i (1-based) whose axis and the next's are parallel in the robot file (the
+    structure DH was built on: a calibrated alpha_i of a few mrad is the tilt about the
+    normal, and the pair keeps its undetermined normal), revolute or prismatic: a prismatic
+    joint's normal runs off the same way (d_i is then its offset), as a Tiago's torso lift
+    and shoulder showed (variance factor 73.7, nothing said: the robots audit)."""
+    return [i for i in range(1, robot.n_joints) if abs(math.sin(robot.joints[i - 1].alpha)) < PARALLEL_SIN]
 
 
 def tilt_columns(

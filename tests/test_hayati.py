@@ -378,3 +378,43 @@ def test_hayati_import_calibrate_and_export_into_the_template(tmp_path, capsys):
         p = T_cmm_base[:3, :3] @ d.site_xpos[sid] + T_cmm_base[:3, 3]
         worst = max(worst, float(np.linalg.norm(p - truth[n])))
     assert worst < 6 * sigma, worst
+
+
+def _lift_urdf(tilt_rad: float) -> str:
+    """A Tiago-like chain: a prismatic lift along z, then a shoulder about z (parallel to it) whose
+    axis is tilted by ``tilt_rad`` about y, across the x-going normal; then two joints about y."""
+    def joint(name, kind, parent, child, xyz, rpy="0 0 0", axis="0 0 1"):
+        return (f'<joint name="{name}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>'
+                f'<origin xyz="{xyz}" rpy="{rpy}"/><axis xyz="{axis}"/>'
+                '<limit lower="-3" upper="3" effort="1" velocity="1"/></joint>')
+    links = "".join(f'<link name="{n}"/>' for n in ("base", "l1", "l2", "l3", "l4", "tip"))
+    return (f'<?xml version="1.0"?><robot name="lift">{links}'
+            + joint("lift", "prismatic", "base", "l1", "0 0 0.3")
+            + joint("shoulder", "revolute", "l1", "l2", "0.1 0 0.2", rpy=f"0 {tilt_rad!r} 0")
+            + joint("elbow", "revolute", "l2", "l3", "0.3 0 0", axis="0 1 0")
+            + joint("wrist", "revolute", "l3", "l4", "0.25 0 0", axis="1 0 0")
+            + '<joint name="ee" type="fixed"><parent link="l4"/><child link="tip"/>'
+              '<origin xyz="0.1 0.03 0.05" rpy="0 0 0"/></joint></robot>')
+
+
+def test_a_tilt_between_a_prismatic_joint_and_a_parallel_revolute_one(tmp_path):
+    """The robots audit's Tiago: a torso lift parallel to the shoulder, tilted in the truth, ended at
+    variance factor 73.7 with nothing naming the pair (the test took revolute pairs only). Now the
+    tilt test names it, and --hayati's beta1 fits it to the noise (yourdfpy's FK of the true URDF)."""
+    from calib.identify import CalibrationOptions, calibrate
+    from calib.urdf_import import import_urdf
+
+    (tmp_path / "nominal.urdf").write_text(_lift_urdf(0.0))
+    (tmp_path / "true.urdf").write_text(_lift_urdf(2e-3))
+    plain = import_urdf(tmp_path / "nominal.urdf", "base", "tip")
+    tilted = import_urdf(tmp_path / "nominal.urdf", "base", "tip", hayati=True)
+    assert [j.hayati for j in tilted.robot.joints] == [True, False, False, False]
+    data = urdf_measurements(tmp_path / "true.urdf", "base", "tip", plain.joint_names, 80, 2e-5)
+    dh = calibrate(plain.robot, data, CalibrationOptions(fix="auto"))
+    (test,) = [t for t in dh.parallel_tilt if t.joint == 1]
+    assert dh.variance_factor > 10 and test.significant and abs(abs(test.tilt_rad) - 2e-3) < 2e-4, test
+    assert any("joints 1 and 2 are parallel" in w and "beta1" in w for w in dh.warnings), dh.warnings
+    fit = calibrate(tilted.robot, data, CalibrationOptions(fix="auto"))
+    assert fit.variance_factor < 1.6 and "beta1" in fit.free
+    assert abs(abs(fit.params["beta1"]) - 2e-3) < 4 * fit.std["beta1"], (fit.params["beta1"], fit.std["beta1"])
+    assert not any(t.significant for t in fit.parallel_tilt)
