@@ -58,6 +58,12 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], object]) 
         raise OSError(err.errno, err.strerror or str(err), str(path)) from None
 
 
+def temporary_affixes(target: Path) -> tuple[str, str]:
+    """Prefix and suffix of the temporary file :func:`atomic_write` writes next to ``target``
+    (``.<name>.XXXXXXXX.tmp``): a name the file system takes may still be too long for it."""
+    return f".{target.name}.", ".tmp"
+
+
 def _atomic_write(given: Path, write: Callable[[IO[bytes]], object]) -> Path:
     """:func:`atomic_write` without the naming of its errors."""
     target = Path(os.path.realpath(given)) if given.is_symlink() else given
@@ -70,7 +76,8 @@ def _atomic_write(given: Path, write: Callable[[IO[bytes]], object]) -> Path:
             write(fh)
         return given
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    prefix, suffix = temporary_affixes(target)
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=target.parent)
     try:
         os.chmod(tmp, _mode_for(target))
         with os.fdopen(fd, "wb") as fh:

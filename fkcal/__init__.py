@@ -7,20 +7,29 @@ The library is imported on first use, so ``fkcal --version`` and ``--help`` stay
 
 from __future__ import annotations
 
-from importlib import metadata
 from typing import Any
 
 from calib.threads import limit_blas_threads
 
 limit_blas_threads()  # before numpy is imported anywhere below (calib's __init__ is lazy)
 
-try:
-    __version__ = metadata.version("fkcal")
-except metadata.PackageNotFoundError:  # running from a source tree that was not installed
-    __version__ = "0+unknown"
+
+def _version() -> str:
+    # importlib.metadata pulls in email and socket (0.1 s): read on first use, inside the command
+    # line's Ctrl-C handler (an interrupt here was a traceback: the file-contracts audit).
+    from importlib import metadata
+
+    try:
+        return metadata.version("fkcal")
+    except metadata.PackageNotFoundError:  # running from a source tree that was not installed
+        return "0+unknown"
 
 
 def __getattr__(name: str) -> Any:
+    if name == "__version__":
+        version = _version()
+        globals()["__version__"] = version
+        return version
     import calib
 
     if name in calib.__all__:

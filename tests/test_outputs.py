@@ -237,3 +237,32 @@ def test_a_dotdot_after_a_missing_folder_is_refused(files, tmp_path, capsys, mon
     assert parent_in_the_way("afile/../r.json") == "afile is a file, not a folder"
     assert "dangling is a symbolic link to" in parent_in_the_way("dangling/../r.json")
     assert parent_in_the_way("nx/sub/../../r.json") == "nx/sub/.. is no folder: nx does not exist"
+
+
+def test_a_name_too_long_for_the_writer_s_temporary_file_is_refused_before_the_work(files, tmp_path, capsys):
+    """A 250-byte name the file system takes: the atomic writer's temporary name is 14 bytes longer,
+    and the calibration ran to its end before "File name too long" (the file-contracts audit)."""
+    name = str(tmp_path / ("a" * 245 + ".json"))
+    (tmp_path / ("a" * 245 + ".json")).touch()  # a legal name
+    (tmp_path / ("a" * 245 + ".json")).unlink()
+    code = main(["calibrate", "--robot", str(files / "robot.toml"), "--data", str(files / "cal.csv"), "--out", name])
+    out, err = capsys.readouterr()
+    assert code == 2 and out == "", out  # refused before any work: nothing printed of a calibration
+    assert err.count("\n") == 1 and "the name is too long to be written" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_ctrl_c_that_an_extension_turned_into_an_import_error_is_an_interrupt(monkeypatch, capsys):
+    """mujoco's pybind11 modules turn a Ctrl-C during their import into ImportError("initialization
+    failed") from KeyboardInterrupt: that was "internal error", exit 1 (the file-contracts audit)."""
+    import fkcal.cli.bench as bench
+
+    def interrupted_import(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as err:
+            raise ImportError("initialization failed") from err
+
+    monkeypatch.setattr(bench, "cmd_bench", interrupted_import)
+    assert main(["bench", "--repeats", "1"]) == 130
+    assert capsys.readouterr().err.strip() == "fkcal: interrupted"

@@ -76,6 +76,14 @@ def test_update_baseline_records_only_the_baseline_sweep(tmp_path, monkeypatch, 
     (["sweep", "iriss", "--out", "X", "--n-validation", "1000000000"], "not a plausible run; at most 10000"),
     (["oct-precision", "--n", "100000000000"], "--n: expected 2 to 10,000 scans"),
     (["bench", "--repeats", "100000000"], "--repeats: 100000000 repeats is not a plausible run"),
+    # the file-contracts audit: these ran on (design --n 1e20 and compensate --starts 1e20 still at 60 s)
+    (["design", "--robot", "r.toml", "--constraints", "d.toml", "--out", "p.csv", "--n", "99999999999999999999"],
+     "--n: 99999999999999999999 poses is not a plausible run; at most 10000"),
+    (["compensate", "--model", "m.toml", "--nominal", "n.toml", "--targets", "t.csv", "--out", "j.csv",
+      "--starts", "99999999999999999999"], "--starts: 99999999999999999999 starts is not a plausible run"),
+    (["scenario", "iriss", "--out", "X", "--sweep-seeds", "99999999999999999999"], "seeds is not a plausible run"),
+    (["scenario", "iriss", "--out", "X", "--workers", "99999999999999999999"], "workers is not a plausible run"),
+    (["sweep", "iriss", "--out", "X", "--workers", "99999999999999999999"], "workers is not a plausible run"),
 ])
 def test_absurd_run_sizes_are_refused(tmp_path, monkeypatch, capsys, argv, words):
     """1e9 seeds took 1.4 GB and no output after 20 s; --n-validation 1e9, oct-precision --n 1e11

@@ -14,8 +14,7 @@ import signal
 import sys
 import threading
 
-from fkcal import __version__
-from fkcal.cli import bench, calibrate, design, model, oct, simulate, sweep
+import fkcal
 from fkcal.cli.common import (
     EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
@@ -25,15 +24,17 @@ from fkcal.cli.common import (
     Terminated,
 )
 
-COMMAND_GROUPS = (calibrate, design, model, simulate, sweep, oct, bench)
-
 
 def build_parser() -> argparse.ArgumentParser:
-    """The parser of every sub-command."""
+    """The parser of every sub-command. The command modules are imported here, inside :func:`main`'s
+    handlers: a Ctrl-C while ``python -m fkcal`` imported them at module level was a traceback (the
+    file-contracts audit)."""
+    from fkcal.cli import bench, calibrate, design, model, oct, simulate, sweep
+
     parser = Parser(prog="fkcal", description="Forward-kinematics calibration of serial robots.")
-    parser.add_argument("--version", action="version", version=f"fkcal {__version__}")
+    parser.add_argument("--version", action="version", version=f"fkcal {fkcal.__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    for group in COMMAND_GROUPS:
+    for group in (calibrate, design, model, simulate, sweep, oct, bench):
         group.register(sub)
     return parser
 
@@ -99,11 +100,26 @@ def _run(argv: list[str] | None) -> int:
         print(f"fkcal: error: {where}{err.strerror or err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except Exception as err:  # a bug: one line, unless debugging
+        interrupt = _interrupt_in(err)
+        if interrupt is not None:  # a Ctrl-C inside an extension's import (mujoco's pybind11: an ImportError)
+            raise type(interrupt)() from err
         if os.environ.get("FKCAL_DEBUG"):
             raise
         print(f"fkcal: internal error ({type(err).__name__}: {err}); rerun with FKCAL_DEBUG=1 for a traceback",
               file=sys.stderr)
         return 1
+
+
+def _interrupt_in(err: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C (or :class:`Terminated`) in ``err``'s chain of causes and contexts, or None."""
+    seen: set[int] = set()
+    link: BaseException | None = err
+    while link is not None and id(link) not in seen:
+        if isinstance(link, KeyboardInterrupt):
+            return link
+        seen.add(id(link))
+        link = link.__cause__ or link.__context__
+    return None
 
 
 if __name__ == "__main__":

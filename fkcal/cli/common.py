@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from calib.errors import CalibError
-from calib.io import parent_in_the_way
+from calib.io import parent_in_the_way, temporary_affixes
 
 EXIT_BAD_INPUT = 2
 EXIT_NOT_CONVERGED = 3
@@ -82,6 +82,12 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return value
+
+
+MAX_SEEDS = 10_000  # seeds of one sweep
+MAX_POINTS = 10_000  # calibration or validation points per seed, poses of a design
+MAX_WORKERS = 1024  # local processes
+MAX_STARTS = 1000  # IK starts per target
 
 
 def bounded_int(high: int, what: str):
@@ -242,9 +248,15 @@ def _check_writable(option: str, path: str, real: str) -> None:
                 why = "a read-only file system" if err.errno == errno.EROFS else "operation not permitted: immutable?"
                 raise UsageError(f"{option} {path}: cannot be replaced ({why})") from None
     folder = next((p for p in Path(real).parents if p.exists()), Path("/"))
+    # The writer's own temporary name: 14 bytes longer than the target's, so a 245-byte name the file
+    # system takes failed only after the work (the file-contracts audit).
+    prefix, suffix = temporary_affixes(Path(real))
     try:
-        fd, probe = tempfile.mkstemp(dir=folder, prefix=".fkcal-probe-")
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=prefix, suffix=suffix)
     except OSError as err:
+        if err.errno == errno.ENAMETOOLONG:
+            raise UsageError(f"{option} {path}: the name is too long to be written (the atomic writer's temporary "
+                             f"file {prefix}XXXXXXXX{suffix} beside it exceeds the file system's limit)") from None
         raise UsageError(f"{option} {path}: cannot create a file in {folder} ({err.strerror or err})") from None
     os.close(fd)
     os.unlink(probe)

@@ -12,7 +12,9 @@ from typing import TYPE_CHECKING
 
 from fkcal.cli.calibrate import fix_option
 from fkcal.cli.common import (
+    MAX_POINTS,
     UsageError,
+    bounded_int,
     check_outputs,
     console,
     ct_option,
@@ -45,7 +47,7 @@ def register(subparsers) -> None:
     p.add_argument("--pool-size", type=positive_int,
                    help="candidates generated without --pool: the pool method's pool, the poses the point "
                         "method screens for its starts (default: 3000 and 300)")
-    p.add_argument("--n", type=positive_int, required=True, help="number of poses N")
+    p.add_argument("--n", type=bounded_int(MAX_POINTS, "poses"), required=True, help="number of poses N")
     p.add_argument("--method", choices=("pool", "point"), help="default: pool with --pool, else point")
     p.add_argument("--criterion", choices=("D", "A", "E"), default="D", help="optimality criterion")
     prior = p.add_mutually_exclusive_group()

@@ -10,14 +10,15 @@ import sys
 from calib.errors import CalibError
 from fkcal.cli.common import (
     EXIT_NOT_CONVERGED,
+    MAX_STARTS,
     UsageError,
+    bounded_int,
     check_outputs,
     check_parallel_tol,
     console,
     existing_file,
     model_inputs,
     positive_float,
-    positive_int,
     seed,
     write_output_json,
     write_output_text,
@@ -323,7 +324,7 @@ def register(sub) -> None:
     c.add_argument("--match", choices=MATCH_CHOICES, default="auto",
                    help="joint targets: reach the nominal tool point (P), point and z axis (PZ) or full pose (T); "
                         "auto: T with >= 6 joints, PZ with 5, else P")
-    c.add_argument("--starts", type=positive_int, default=8, help="IK starts per target")
+    c.add_argument("--starts", type=bounded_int(MAX_STARTS, "starts"), default=8, help="IK starts per target")
     c.add_argument("--seed", type=seed, default=0, help="seed of the random IK starts")
     c.add_argument("--position-tol", type=positive_float, default=1e-9, help="IK success tolerance [m]")
     c.add_argument("--angle-tol", type=positive_float, default=1e-9, help="IK success tolerance [rad]")

@@ -7,7 +7,7 @@ import math
 import os
 import sys
 
-from fkcal.cli.common import UsageError, positive_int, scenes_option, seed
+from fkcal.cli.common import MAX_SEEDS, MAX_WORKERS, UsageError, bounded_int, scenes_option, seed
 from scenes import SCENES
 
 # One kept scan on disk: a 256 x 256 x 1024 OCTDevice volume written by calib.oct.save_volume
@@ -181,9 +181,9 @@ def register(sub) -> None:
                     help="error sources the model lacks: world.toml [unmodeled], none, or the sourced thesis-like set")
     sc.add_argument("--cmm", choices=["oct", "ideal-pz"], default=None,
                     help="iriss: the measuring device (default oct: synthetic scans localized by the pipeline)")
-    sc.add_argument("--sweep-seeds", type=positive_int, default=None,
+    sc.add_argument("--sweep-seeds", type=bounded_int(MAX_SEEDS, "seeds"), default=None,
                     help="iriss: seeds of the error-vs-N sweeps (default 20, 4 with --quick)")
-    sc.add_argument("--workers", type=positive_int, default=None,
+    sc.add_argument("--workers", type=bounded_int(MAX_WORKERS, "workers"), default=None,
                     help="iriss: sweep processes (default: the CPU count)")
     sc.add_argument("--force", action="store_true", help="replace an existing non-empty --out folder as a whole")
     sc.add_argument("--scenes", metavar="DIR", help=SCENES_HELP)

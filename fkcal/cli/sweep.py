@@ -5,11 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 
-from fkcal.cli.common import UsageError, bounded_int, positive_int, scenes_option
+from fkcal.cli.common import MAX_POINTS, MAX_SEEDS, MAX_WORKERS, UsageError, bounded_int, scenes_option
 from fkcal.cli.simulate import SCENES_HELP
-
-MAX_SEEDS = 10_000  # seeds of one sweep
-MAX_POINTS = 10_000  # calibration or validation points per seed
 
 DESIGNS = ("random", "d-optimal", "a-optimal", "e-optimal", "pool-d", "d-optimal-held")  # sim.studies.sweep's
 
@@ -102,7 +99,8 @@ def register(sub) -> None:
     s.add_argument("--unmodeled", choices=["default", "none", "thesis-like"], default="default")
     s.add_argument("--n-validation", type=bounded_int(MAX_POINTS, "validation points"), default=60,
                    help="validation points per seed")
-    s.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="local processes")
+    s.add_argument("--workers", type=bounded_int(MAX_WORKERS, "workers"), default=os.cpu_count() or 1,
+                   help="local processes")
     s.add_argument("--scheduler", help="a Dask distributed scheduler, tcp://HOST:8786 (extra: cluster)")
     s.add_argument("--update-baseline", action="store_true",
                    help="write this sweep's bands as the regression baseline (tests/regression/)")
