@@ -573,10 +573,19 @@ def _group_cause(model: CalibrationModel, names: tuple[str, ...], gimbal_lock: b
         tilt = axis_tilt_sin(prev.alpha, prev.beta if prev.hayati else None)
         if tilt < NEAR_PARALLEL_SIN and {f"d{i - 1}", f"d{i}"} <= set(names):
             opposed = _axes_opposed(prev.alpha, prev.beta if prev.hayati else None)
-            angles = f"alpha{i - 1}" + (f", beta{i - 1}" if prev.hayati else "")
-            how = (f"parallel ({angles} = {'180 deg, axes opposed' if opposed else '0'})" if tilt < 1e-6 else
+            angles = f"alpha{i - 1} = 180 deg" if opposed else f"alpha{i - 1} = 0"
+            if prev.hayati:
+                angles += f", beta{i - 1} = 0"
+            how = (f"parallel ({angles}{', axes opposed' if opposed else ''})" if tilt < 1e-6 else
                    f"{np.degrees(np.arcsin(tilt)):.2g} deg from parallel ({angles}; near parallel counts too)")
             causes.append(f"parallel axes (5.3.1): joints {i - 1} and {i} are {how}")
+    for i, j in enumerate(robot.joints[:-1], start=1):
+        tilt = axis_tilt_sin(j.alpha, j.beta) if j.hayati else 0.0
+        if j.hayati and f"beta{i}" in names and tilt >= NEAR_PARALLEL_SIN:
+            causes.append(f"Hayati's beta{i} on joints {i} and {i + 1}, {np.degrees(np.arcsin(min(1.0, tilt))):.3g} "
+                          "deg from parallel: two axes' relative placement has four degrees of freedom, DH's four, so "
+                          f"beta{i} is one too many at any poses (it is for near-parallel axes, "
+                          "docs/parallel-tilt.md); remove it from the robot file")
     for i, j in enumerate(robot.joints, start=1):
         if j.kind == "prismatic":
             members = {f"a{i}", f"a{i - 1}", f"d{i + 1}", f"d{i}", f"d{i - 1}"}

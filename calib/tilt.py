@@ -23,7 +23,7 @@ tilt with sigma stated 10 times too large).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -38,6 +38,10 @@ SCORE_LIMIT = 25.0  # dS / s^2: chi-square(1) exceeds 25 with probability 6e-7
 SHARE_LIMIT = 0.1  # dS / S
 ROUNDING_VARIANCE_FACTOR = 1e-6  # s^2 below this: residuals at rounding level (exact data), nothing to test
 INLIER_WEIGHT = 0.5  # a pose the robust loss weights at least this much counts as an inlier for S and s^2
+# |g_perp|^2 / |g|^2 below this: the model mimics the tilt (a SCARA's second parallel pair at 5e-8 gave a
+# "tilt" of -3.2 rad from what rounding left: the statistics audit)
+MIMICKED = 1e-6
+MAX_TILT_RAD = 0.05  # a one-step estimate beyond this is no small tilt (Hayati's pairs are within 0.05 of parallel)
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,8 @@ class ParallelTilt:
         cost_share: dS / S: the share of the cost it would remove.
         score: dS / s^2 (chi-square with 1 dof under the model).
         significant: All three limits exceeded (module docs).
+        beta_held: The robot file has Hayati's beta for the pair, held (``--fix``, ``--free``, a
+            prior): the advice is to free it. Not in the JSON (the robot file says it).
     """
 
     joint: int
@@ -57,12 +63,19 @@ class ParallelTilt:
     cost_share: float
     score: float
     significant: bool
+    beta_held: bool = False
 
     def to_json(self) -> dict:
         return {"joints": [self.joint, self.joint + 1], "tilt_rad": self.tilt_rad, "cost_share": self.cost_share,
                 "score": self.score, "significant": self.significant}
 
     def warning(self) -> str:
+        if self.beta_held:
+            return (f"joints {self.joint} and {self.joint + 1} are parallel and Hayati's beta{self.joint}, which "
+                    f"holds a tilt of joint {self.joint + 1}'s axis across their common normal, is held: such a tilt "
+                    f"of {self.tilt_rad * 1e3:.3g} mrad would remove {self.cost_share:.0%} of the cost (score "
+                    f"{self.score:.3g} against chi-square(1)); free beta{self.joint} (drop it from --fix or --free, "
+                    "or from what a prior holds)")
         return (f"joints {self.joint} and {self.joint + 1} are parallel, where DH cannot represent a tilt of joint "
                 f"{self.joint + 1}'s axis across their common normal (5.3.1): such a tilt of "
                 f"{self.tilt_rad * 1e3:.3g} mrad would remove {self.cost_share:.0%} of the cost (score "
@@ -170,19 +183,51 @@ def tilt_tests(
         Jb, at = J.rows(rows), J.row_range(rows)
         for k in range(len(pairs)):
             g_perp[k, at] = g_w[at, k] - sw[at] * (Jb @ coef[:, k])
-    out = []
+    tests = []
     for k, i in enumerate(pairs):
         g = g_perp[k][inlier]
         gg = float(g @ g)
-        if not gg > 1e-12 * float(g_w[inlier, k] @ g_w[inlier, k]):  # the model mimics it: nothing is missing
+        if not gg > MIMICKED * float(g_w[inlier, k] @ g_w[inlier, k]):  # the model mimics it: nothing is missing
             continue
         gr = float(g @ rw_in)
         dS = gr * gr / gg
         share = dS / S if S > 0 else 0.0
         score = dS / s2 if s2 > 0 else 0.0
-        significant = score > SCORE_LIMIT and share >= SHARE_LIMIT and s2 > ROUNDING_VARIANCE_FACTOR
-        out.append(ParallelTilt(i, gr / gg, share, score, significant))
-    return out
+        significant = (score > SCORE_LIMIT and share >= SHARE_LIMIT and s2 > ROUNDING_VARIANCE_FACTOR
+                       and abs(gr / gg) <= MAX_TILT_RAD)
+        tests.append((ParallelTilt(i, gr / gg, share, score, significant, model.robot.joints[i - 1].hayati), g))
+    return _given_the_stronger(tests, rw_in, S, s2)
+
+
+def _given_the_stronger(tests: list[tuple[ParallelTilt, np.ndarray]], r: np.ndarray, S: float,
+                        s2: float) -> list[ParallelTilt]:
+    """The tests in pair order, a significant one kept so only if it stays significant given the tilts of
+    the pairs more significant than it (forward selection by cost drop): neighbouring pairs share much of
+    their columns, and one real tilt had made both "significant" (a SCARA: the statistics audit).
+
+    Args:
+        tests: Each pair's marginal test and its column net of J on the inlier rows, shape (m_in,).
+        r: The inlier rows of the weighted residual, shape (m_in,).
+        S, s2: Their cost and variance factor.
+    """
+    basis: list[np.ndarray] = []  # orthonormal, the selected pairs' columns
+    r = r.copy()
+    kept = {}
+    for test, g in sorted(tests, key=lambda t: -t[0].score):
+        if not test.significant:
+            continue
+        alone = float(g @ g)
+        for b in basis:
+            g = g - (b @ g) * b
+        gg = float(g @ g)
+        dS = float(g @ r) ** 2 / gg if gg > MIMICKED * alone else 0.0  # else the stronger tilts mimic it
+        if dS / s2 > SCORE_LIMIT and dS >= SHARE_LIMIT * S:
+            b = g / math.sqrt(gg)
+            basis.append(b)
+            r = r - (b @ r) * b  # the Gauss-Newton step with this tilt free
+        else:
+            kept[test.joint] = False
+    return [replace(t, significant=t.significant and kept.get(t.joint, True)) for t, _ in tests]
 
 
 def _projection(J: JacobianRows, weights: np.ndarray | None, sw: np.ndarray, g_w: np.ndarray) -> np.ndarray:

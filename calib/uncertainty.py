@@ -136,6 +136,7 @@ def sandwich(
     weights: np.ndarray | None = None,
     inverse: np.ndarray | None = None,
     visit: Callable[[np.ndarray, np.ndarray], None] | None = None,
+    hat_inverse: np.ndarray | None = None,
 ) -> Sandwich:
     """Sandwich covariance (3.26) for whitened residuals, clustered by configuration.
 
@@ -161,6 +162,10 @@ def sandwich(
         visit: Called with each batch's row indices, shape (G_s, s), and weighted rows of J,
             shape (G_s, s, n): another statistic of the same rows (the leverages) without
             building them again.
+        hat_inverse: ``(sum_i w_i J_i^T J_i)^-1`` when ``inverse`` is another bread (the
+            M-estimator's, from psi'): the hat matrix whose eigenvalue 1 says a configuration alone
+            determines a direction. That bread's H_cc has eigenvalues above 1 (Cauchy's psi' < w),
+            which are no such direction (the statistics audit: 31 of 36 std_sandwich nulled).
 
     A configuration that alone determines a direction of the fit (fewer rows than the fit
     has freedom near it: 6 rows of 2 tools against 29 parameters) has I - H_cc singular
@@ -178,6 +183,7 @@ def sandwich(
     B = np.zeros_like(A_inv)
     U = np.zeros_like(A_inv)
     L = None  # A^-1 = L L^T, for clusters of more rows than parameters
+    L_hat = None  # hat_inverse's root likewise
     for rows, Jc in _cluster_batches(jac, np.asarray(groups), weights):
         if visit is not None:
             visit(rows, Jc)
@@ -186,6 +192,11 @@ def sandwich(
             d, E = np.linalg.eigh(A_inv)
             L = E * np.sqrt(np.clip(d, 0.0, None))
         rt, unseen = _cr2_residuals(Jc, rw[rows], A_inv, L if many else None)
+        if hat_inverse is not None:  # the test on the true hat matrix, not on the bread's
+            if L_hat is None:
+                d, E = np.linalg.eigh(hat_inverse)
+                L_hat = E * np.sqrt(np.clip(d, 0.0, None))
+            unseen = _determined(Jc, L_hat)
         g = np.einsum("gij,gi->gj", Jc, rt)  # (Gs, n)
         B += g.T @ g
         if unseen is not None:
@@ -266,6 +277,13 @@ def _cr2_residuals(
     singular = lam <= SINGULAR_LEVERAGE_GAP
     coef = np.where(singular, 0.0, 1.0 / np.sqrt(np.where(singular, 1.0, lam)) - 1.0)
     return rc + np.einsum("gij,gj->gi", U, coef * np.einsum("gji,gj->gi", U, rc)), _unseen(Jc, U, singular)
+
+
+def _determined(Jc: np.ndarray, L: np.ndarray) -> np.ndarray | None:
+    """:func:`_unseen` of the directions a cluster alone determines under the hat matrix
+    ``J_c L L^T J_c^T`` (singular values of J_c L at 1), shape (n, n), or None."""
+    U, S, _ = np.linalg.svd(Jc @ L, full_matrices=False)
+    return _unseen(Jc, U, 1.0 - S**2 <= SINGULAR_LEVERAGE_GAP)
 
 
 def _unseen(Jc: np.ndarray, V: np.ndarray, singular: np.ndarray) -> np.ndarray | None:
@@ -765,13 +783,15 @@ def diagnose(
         leverage[rows.ravel()] = row_leverages(Jc.reshape(rows.size, jac.n_columns), normal.inverse)
 
     r_net = r if net_residual is None else net_residual
-    parts = sandwich(r_net, jac, groups, block, weights, inverse=bread, visit=leverages_of)
+    parts = sandwich(r_net, jac, groups, block, weights, inverse=bread, visit=leverages_of,
+                     hat_inverse=None if bread is normal.inverse else normal.inverse)
     cov = parts.covariance
     # Unbounded variance: inf (JSON null); also for what the covariance's rule (3.43) finds.
     null = normal.null | np.isin(np.asarray(names), list(unidentifiable))
     std = np.where(null, math.inf, np.sqrt(np.maximum(np.diag(cov), 0.0)))
     # Inestimable: more than UNSEEN_SHARE of the variance the sandwich expects at unit noise (bread A
-    # bread) lies where a configuration alone determines the fit, and its residuals show none of it.
+    # bread, A_w^-1 in least squares) lies where a configuration alone determines the fit, and its
+    # residuals show none of it.
     expected = np.diag(bread @ (R.T @ R) @ bread)
     unseen_share = np.diag(parts.unseen) / np.where(expected > 0, expected, 1.0)
     unseen = ~null & (unseen_share > UNSEEN_SHARE)

@@ -506,7 +506,7 @@ def _hayati_frame(z: np.ndarray, x: np.ndarray, w: np.ndarray, r: np.ndarray, pa
         x_new, a = x, 0.0
     x_new = x_new - (x_new @ z) * z
     x_new = x_new / np.linalg.norm(x_new)
-    beta = math.asin(max(-1.0, min(1.0, float(w @ x_new))))
+    beta = _tidy(math.asin(max(-1.0, min(1.0, float(w @ x_new)))))  # as the robot file will hold it
     tilt = float(np.linalg.norm(np.cross(z, w)))
     how = "parallel" if tilt < PARALLEL_TOL else f"{tilt:.3g} rad from parallel"
     return x_new, a, beta, (f"{pair} are {how}: Hayati's beta{i} = {beta:.6g} rad holds their tilt across the "

@@ -169,6 +169,10 @@ def test_beta_of_a_pair_that_is_not_parallel_is_redundant(rng):
     plain = analyze(CalibrationModel(robot, synthesize(robot, beta, q, tau, tool)), beta, list(names))
     more = analyze(CalibrationModel(tilted, data), b_t, list(layout.names))
     assert len(more.suggested_fixed) == len(plain.suggested_fixed) + 1
+    # named as what it is, not "practical non-identifiability; spread the poses" (the Hayati audit)
+    (group,) = [g for g in more.dependent if "beta3" in g.names]
+    assert "Hayati's beta3 on joints 3 and 4" in group.cause and "one too many" in group.cause, group.cause
+    assert "spread the poses" not in group.cause
 
 
 def _arm_urdf(tilt_rad: float) -> str:
@@ -211,6 +215,10 @@ def test_a_tilt_of_parallel_axes_is_calibrated_with_hayatis_beta(tmp_path, tilt)
     assert not any("across their common normal" in w for w in result.warnings), result.warnings
     if tilt:
         assert plain.variance_factor > 10 * result.variance_factor  # DH alone could not hold it
+        # beta2 in the file but held: the advice is to free it, not to add it (the Hayati audit)
+        held = calibrate(robot, data, CalibrationOptions(fix=(*result.fixed, "beta2")))
+        (said,) = [w for w in held.warnings if "joints 2 and 3 are parallel" in w]
+        assert "beta2" in said and "is held" in said and "free beta2" in said and "add 'beta" not in said, said
     # Fresh poses: the calibrated model predicts the true robot to the noise's level.
     rng = np.random.default_rng(5)
     q = rng.uniform(-2.5, 2.5, (50, 3))
@@ -418,3 +426,44 @@ def test_a_tilt_between_a_prismatic_joint_and_a_parallel_revolute_one(tmp_path):
     assert fit.variance_factor < 1.6 and "beta1" in fit.free
     assert abs(abs(fit.params["beta1"]) - 2e-3) < 4 * fit.std["beta1"], (fit.params["beta1"], fit.std["beta1"])
     assert not any(t.significant for t in fit.parallel_tilt)
+
+
+
+def _scara(rng):
+    """A SCARA (R, R, P, R, all axes parallel, the roll on the quill's line), extended last link, two
+    tools (the statistics audit's)."""
+    from calib.robot import Joint, MeasurementSpec, Robot, Tool, transform_from_xyz_rpy
+
+    rows = [(0.4, 0.0, 0.35, 0.0), (0.0, 0.2, 0.3, 0.0), (0.05, 0.0, 0.0, 0.0), (0.1, 0.0, 0.0, 0.0)]
+    joints = tuple(Joint("prismatic" if i == 2 else "revolute", d, th, a, al,
+                         (-0.15, 0.15) if i == 2 else (-2.5, 2.5), b=0.0 if i == 3 else None,
+                         beta=0.0 if i == 3 else None) for i, (d, th, a, al) in enumerate(rows))
+    tools = tuple(Tool(f"t{t}", transform_from_xyz_rpy(rng.uniform(-0.08, 0.08, 3), rng.uniform(-0.5, 0.5, 3)))
+                  for t in range(2))
+    return Robot("scara", joints, tools, MeasurementSpec(kind="P", sigma_p=2e-5))
+
+
+@pytest.mark.parametrize("tilt_at", [2, 3])
+@pytest.mark.parametrize("seed", [0, 2])  # (seed 1's tools let the extended last link take frame 3's tilt: vf 0.86)
+def test_one_tilt_of_a_scara_names_one_pair_and_no_absurd_tilt(tilt_at, seed):
+    """With prismatic pairs tested, a SCARA's 1 mrad tilt at frame 3 also made pair 2 "significant"
+    (score 35-45), and at frame 2 the pair 3, whose column the model mimics to 5e-8, reported a tilt
+    of -3.2 rad with pair 2's score and share (the statistics audit). Now the tilted pair alone is
+    named, its tilt within 30 %. The truth: this chain with Hayati's Ry(tilt) after A_i (checked
+    against the written-out chain above)."""
+    from calib.identify import CalibrationOptions, calibrate
+
+    rng = np.random.default_rng(seed)
+    robot = _scara(rng)
+    truth = perturbed_truth(robot, rng)
+    tilted = _with_hayati(robot, (tilt_at,))
+    layout = ParameterLayout.for_robot(tilted)
+    truth_tilted = np.insert(truth, layout.index[f"beta{tilt_at}"], 1e-3)
+    q = np.repeat(random_configs(robot, rng, 30), 2, axis=0)
+    tool = np.tile([0, 1], 30)
+    data = synthesize(tilted, truth_tilted, q, None, tool, rng, noise=True)
+    result = calibrate(robot, data, CalibrationOptions(fix="auto"))
+    named = [t for t in result.parallel_tilt if t.significant]
+    assert [t.joint for t in named] == [tilt_at], result.parallel_tilt
+    assert abs(abs(named[0].tilt_rad) - 1e-3) < 3e-4, named
+    assert all(abs(t.tilt_rad) < 0.05 for t in result.parallel_tilt), result.parallel_tilt

@@ -423,3 +423,25 @@ def test_std_sandwich_is_null_where_single_configurations_determine_the_fit():
             assert all(finite[n] > 0.1 * result.std_apriori[n] for n in finite), finite
         else:
             assert len(finite) == len(result.free) and not said
+
+
+@pytest.mark.parametrize("repeats", [1, 10])
+def test_a_robust_loss_s_bread_is_no_configuration_determining_the_fit(repeats):
+    """Cauchy's bread (from psi') gives H_cc eigenvalues above 1, which the rule above read as
+    directions single configurations determine: 31 of 36 std_sandwich nulled on clean data at 10
+    configurations, 33 of 33 on a log of 12 poses x 10 rows (the statistics audit). The test reads the
+    IRLS hat matrix: none nulled, as under least squares."""
+    from calib.identify import CalibrationOptions, calibrate
+
+    rng = np.random.default_rng(2)
+    robot = random_robot(rng, "RRRRRR", n_tools=3, kind="P")
+    truth = perturbed_truth(robot, rng)
+    n_configs = 10 if repeats == 1 else 12
+    q = np.repeat(random_configs(robot, rng, n_configs), 3 * repeats, axis=0)
+    tau = np.repeat(rng.uniform(-30, 30, (n_configs, robot.n_joints)), 3 * repeats, axis=0)
+    tool = np.tile(np.arange(3), n_configs * repeats)
+    data = synthesize(robot, truth, q, tau, tool, rng, noise=True)
+    for loss in ("linear", "cauchy"):
+        result = calibrate(robot, data, CalibrationOptions(fix="auto", loss=loss))
+        nulled = [n for n, s in result.std_sandwich.items() if not math.isfinite(s) and math.isfinite(result.std[n])]
+        assert nulled == [], (loss, nulled)
