@@ -1157,7 +1157,8 @@ def calibrate(
         pred = model.predict(beta, poses)
         # J's rows: held whole for a small set, else built by blocks for each pass of the statistics.
         r_final, J = model.jacobian_rows(beta, free_idx, poses if whole else None)
-        tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights, poses))
+        tilts = tuple(tilt_tests(model, beta, r_final, J, robust.pose_weights, poses,
+                                 free=tuple(model.layout.names[k] for k in free_idx)))
         del poses  # the twists are (3, n_kin, N) twice: not alive through the statistics
         sums = jacobian_sums(J, r_final, robust.weights, options.loss, r_eff)  # one pass: R, normal matrix, bread
         # The step is the IRLS-weighted fit's, measured in the reported sigma (the statistics' own below).
@@ -1249,7 +1250,7 @@ def calibrate(
     if held_unc is not None:  # as std: the held parameters' prior uncertainty added
         std_sandwich = held_unc.std_with(free, std_sandwich)
         std_bootstrap = None if std_bootstrap is None else held_unc.std_with(free, std_bootstrap)
-    warnings += [t.warning() for t in tilts if t.significant]
+    warnings += [t.warning() for t in tilts if t.significant or t.not_small]
     if far := _far_from_nominal(layout, beta, nominal, free):
         warnings.append(far)
     if negative := _negative_compliance(layout, beta, unc.std, free):

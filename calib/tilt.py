@@ -41,7 +41,9 @@ INLIER_WEIGHT = 0.5  # a pose the robust loss weights at least this much counts 
 # |g_perp|^2 / |g|^2 below this: the model mimics the tilt (a SCARA's second parallel pair at 5e-8 gave a
 # "tilt" of -3.2 rad from what rounding left: the statistics audit)
 MIMICKED = 1e-6
-MAX_TILT_RAD = 0.05  # a one-step estimate beyond this is no small tilt (Hayati's pairs are within 0.05 of parallel)
+# A one-step estimate beyond this is no small tilt: a geometry the robot file has wrong (the estimate matched
+# the truth within 1 % at 0.08 and 0.2 rad on tests/test_hayati.py's SCARA; Hayati's beta fits any such tilt)
+MAX_TILT_RAD = 0.3
 
 
 @dataclass(frozen=True)
@@ -53,9 +55,14 @@ class ParallelTilt:
         tilt_rad: The tilt about y_i one Gauss-Newton step would estimate [rad].
         cost_share: dS / S: the share of the cost it would remove.
         score: dS / s^2 (chi-square with 1 dof under the model).
-        significant: All three limits exceeded (module docs).
+        significant: The three limits exceeded (module docs), a small tilt (at most
+            :data:`MAX_TILT_RAD`), and still so given the tilts of the more significant pairs.
         beta_held: The robot file has Hayati's beta for the pair, held (``--fix``, ``--free``, a
             prior): the advice is to free it. Not in the JSON (the robot file says it).
+        explained_by: The pair (its i) whose tilt explains this one's score: the limits are
+            exceeded, but not given that tilt (JSON ``explained_by``, only when set).
+        not_small: The limits are exceeded by a tilt beyond :data:`MAX_TILT_RAD`: no small tilt,
+            a geometry the robot file has wrong near the pair (JSON ``not_small``, only when set).
     """
 
     joint: int
@@ -64,12 +71,24 @@ class ParallelTilt:
     score: float
     significant: bool
     beta_held: bool = False
+    explained_by: int | None = None
+    not_small: bool = False
 
     def to_json(self) -> dict:
-        return {"joints": [self.joint, self.joint + 1], "tilt_rad": self.tilt_rad, "cost_share": self.cost_share,
-                "score": self.score, "significant": self.significant}
+        out = {"joints": [self.joint, self.joint + 1], "tilt_rad": self.tilt_rad, "cost_share": self.cost_share,
+               "score": self.score, "significant": self.significant}
+        if self.explained_by is not None:
+            out["explained_by"] = [self.explained_by, self.explained_by + 1]
+        if self.not_small:
+            out["not_small"] = True
+        return out
 
     def warning(self) -> str:
+        if self.not_small:
+            return (f"joints {self.joint} and {self.joint + 1} are parallel, and the residuals hold an error along "
+                    f"their tilt across the common normal that one step puts at {self.tilt_rad:.3g} rad, removing "
+                    f"{self.cost_share:.0%} of the cost (score {self.score:.3g}): no small tilt (above "
+                    f"{MAX_TILT_RAD:g} rad); check the robot file's geometry near these joints")
         if self.beta_held:
             return (f"joints {self.joint} and {self.joint + 1} are parallel and Hayati's beta{self.joint}, which "
                     f"holds a tilt of joint {self.joint + 1}'s axis across their common normal, is held: such a tilt "
@@ -136,6 +155,7 @@ def tilt_tests(
     J: JacobianRows,
     weights: np.ndarray | None = None,
     poses: ToolPoses | None = None,
+    free: tuple[str, ...] | None = None,
 ) -> list[ParallelTilt]:
     """The score test of every parallel pair's tilt at the estimate.
 
@@ -149,6 +169,8 @@ def tilt_tests(
         J: Rows of the whitened Jacobian of the free parameters at ``beta``, m x n.
         weights: IRLS weights per pose, shape (N,), or None.
         poses: The data's tool poses at ``beta`` with frames, if the caller has them.
+        free: The free parameters' names (for the advice on a held beta), or None: every beta
+            of the robot file held.
 
     Returns:
         One :class:`ParallelTilt` per parallel pair (none without parallel pairs or
@@ -193,9 +215,11 @@ def tilt_tests(
         dS = gr * gr / gg
         share = dS / S if S > 0 else 0.0
         score = dS / s2 if s2 > 0 else 0.0
-        significant = (score > SCORE_LIMIT and share >= SHARE_LIMIT and s2 > ROUNDING_VARIANCE_FACTOR
-                       and abs(gr / gg) <= MAX_TILT_RAD)
-        tests.append((ParallelTilt(i, gr / gg, share, score, significant, model.robot.joints[i - 1].hayati), g))
+        exceeded = score > SCORE_LIMIT and share >= SHARE_LIMIT and s2 > ROUNDING_VARIANCE_FACTOR
+        small = abs(gr / gg) <= MAX_TILT_RAD
+        held = model.robot.joints[i - 1].hayati and (free is None or f"beta{i}" not in free)
+        test = ParallelTilt(i, gr / gg, share, score, exceeded and small, held, not_small=exceeded and not small)
+        tests.append((test, g))
     return _given_the_stronger(tests, rw_in, S, s2)
 
 
@@ -210,24 +234,27 @@ def _given_the_stronger(tests: list[tuple[ParallelTilt, np.ndarray]], r: np.ndar
         r: The inlier rows of the weighted residual, shape (m_in,).
         S, s2: Their cost and variance factor.
     """
-    basis: list[np.ndarray] = []  # orthonormal, the selected pairs' columns
+    basis: list[tuple[int, np.ndarray]] = []  # the selected pairs and their columns, orthonormal
     r = r.copy()
-    kept = {}
+    explained: dict[int, int] = {}
     for test, g in sorted(tests, key=lambda t: -t[0].score):
-        if not test.significant:
+        if not (test.significant or test.not_small):
             continue
         alone = float(g @ g)
-        for b in basis:
+        shares = []
+        for joint, b in basis:
+            shares.append((float(b @ g) ** 2, joint))
             g = g - (b @ g) * b
         gg = float(g @ g)
         dS = float(g @ r) ** 2 / gg if gg > MIMICKED * alone else 0.0  # else the stronger tilts mimic it
         if dS / s2 > SCORE_LIMIT and dS >= SHARE_LIMIT * S:
             b = g / math.sqrt(gg)
-            basis.append(b)
+            basis.append((test.joint, b))
             r = r - (b @ r) * b  # the Gauss-Newton step with this tilt free
         else:
-            kept[test.joint] = False
-    return [replace(t, significant=t.significant and kept.get(t.joint, True)) for t, _ in tests]
+            explained[test.joint] = max(shares)[1]  # the selected pair its column shares most with
+    return [replace(t, significant=False, not_small=False, explained_by=explained[t.joint]) if t.joint in explained
+            else t for t, _ in tests]
 
 
 def _projection(J: JacobianRows, weights: np.ndarray | None, sw: np.ndarray, g_w: np.ndarray) -> np.ndarray:

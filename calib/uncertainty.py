@@ -167,11 +167,11 @@ def sandwich(
             determines a direction. That bread's H_cc has eigenvalues above 1 (Cauchy's psi' < w),
             which are no such direction (the statistics audit: 31 of 36 std_sandwich nulled).
 
-    A configuration that alone determines a direction of the fit (fewer rows than the fit
-    has freedom near it: 6 rows of 2 tools against 29 parameters) has I - H_cc singular
-    there, and its residuals are zero in that direction whatever its noise: CR2 cannot
-    correct them, and B misses that variance (std_sandwich 3000 times below the CRB at 6
-    configurations: the uncertainty audit). ``unseen`` is that part at unit variance.
+    A configuration that alone determines a direction of the fit (6 configurations of 2
+    tools, 6 rows each, against 29 parameters) has I - H_cc singular there, and its
+    residuals are zero in that direction whatever its noise: CR2 cannot correct them, and B
+    misses that variance (std_sandwich up to 3000 times below the CRB: the uncertainty
+    audit). ``unseen`` is that part at unit variance.
 
     Returns:
         Covariance of the free parameters, shape (n, n) [parameter units squared], and its

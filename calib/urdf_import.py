@@ -432,7 +432,8 @@ def dh_from_axes(
                         f"{source}: {pair} are {s:.3g} rad from parallel: their common normal lies {abs(d):.3g} m "
                         f"along joint {i + 1}'s axis, a DH chain no calibration can use (5.3.1); import them as "
                         f"parallel with --parallel-tol {suggest:g} (the model then lacks their tilt across the common "
-                        f"normal: its FK differs from the URDF's by up to about {4 * s * size:.2g} m)"
+                        f"normal: its FK differs from the URDF's by up to about {4 * s * size:.2g} m), or exactly "
+                        "with --hayati (Hayati's beta holds that tilt)"
                     )
                 x_new = n if n @ x >= 0 else -n
                 a = float((r - d * z) @ x_new)  # the offset along the normal, signed

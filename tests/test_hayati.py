@@ -467,3 +467,33 @@ def test_one_tilt_of_a_scara_names_one_pair_and_no_absurd_tilt(tilt_at, seed):
     assert [t.joint for t in named] == [tilt_at], result.parallel_tilt
     assert abs(abs(named[0].tilt_rad) - 1e-3) < 3e-4, named
     assert all(abs(t.tilt_rad) < 0.05 for t in result.parallel_tilt), result.parallel_tilt
+    # a neighbour past the limits on its own says which pair explains it (JSON explained_by)
+    for t in result.parallel_tilt:
+        if t.joint != tilt_at and t.score > 25 and t.cost_share >= 0.1:
+            assert t.explained_by == tilt_at and t.to_json()["explained_by"] == [tilt_at, tilt_at + 1], t
+        else:
+            assert t.explained_by is None and "explained_by" not in t.to_json()
+
+
+def test_a_large_tilt_is_named_as_no_small_tilt():
+    """A one-step estimate of 0.48 rad (a 0.5 rad tilt in the truth) is no small tilt: a warning says
+    to check the geometry, not to add beta; 0.2 rad is still named a tilt, its estimate within 1 %."""
+    from calib.identify import CalibrationOptions, calibrate
+
+    for tilt, small in ((0.2, True), (0.5, False)):
+        rng = np.random.default_rng(0)
+        robot = _scara(rng)
+        truth = perturbed_truth(robot, rng)
+        tilted = _with_hayati(robot, (2,))
+        truth_tilted = np.insert(truth, ParameterLayout.for_robot(tilted).index["beta2"], tilt)
+        q = np.repeat(random_configs(robot, rng, 30), 2, axis=0)
+        data = synthesize(tilted, truth_tilted, q, None, np.tile([0, 1], 30), rng, noise=True)
+        result = calibrate(robot, data, CalibrationOptions(fix="auto"))
+        (pair,) = [t for t in result.parallel_tilt if t.joint == 2]
+        said = [w for w in result.warnings if "joints 2 and 3 are parallel" in w]
+        if small:
+            assert pair.significant and not pair.not_small and abs(pair.tilt_rad - tilt) < 0.01 * tilt, pair
+            assert len(said) == 1 and "add 'beta = 0.0'" in said[0]
+        else:
+            assert pair.not_small and not pair.significant and pair.to_json()["not_small"] is True, pair
+            assert len(said) == 1 and "no small tilt" in said[0] and "check the robot file's geometry" in said[0]

@@ -401,8 +401,8 @@ def test_tool_axes_reported_the_other_way_are_named():
 def test_std_sandwich_is_null_where_single_configurations_determine_the_fit():
     """6 configurations x 2 tools of P data (6 rows each) against 30 free parameters: each
     configuration alone determines directions of the fit, where its residuals are zero whatever the
-    noise. CR2 could not correct them and std_sandwich came out up to ~3000 times below std (the
-    uncertainty audit: theta3 2.9e-7 rad against std 8.7e-4, error 4.5e-4): now null there, and said.
+    noise. CR2 could not correct them, and on this data every std_sandwich was 4e-8 to 1.5e-7 of
+    std_apriori (the uncertainty audit's arm: up to 3000 times below the CRB): now all null, and said.
     At 30 configurations nothing is nulled."""
     from calib.identify import CalibrationOptions, calibrate
 
@@ -418,9 +418,7 @@ def test_std_sandwich_is_null_where_single_configurations_determine_the_fit():
         finite = {n: s for n, s in result.std_sandwich.items() if math.isfinite(s)}
         said = [w for w in result.warnings if "std_sandwich is null for" in w]
         if expect_null:
-            assert len(finite) < len(result.free) and said, (finite, result.warnings)
-            # what is left finite is no longer far below the model's std
-            assert all(finite[n] > 0.1 * result.std_apriori[n] for n in finite), finite
+            assert finite == {} and said, (finite, result.warnings)
         else:
             assert len(finite) == len(result.free) and not said
 
@@ -429,7 +427,7 @@ def test_std_sandwich_is_null_where_single_configurations_determine_the_fit():
 def test_a_robust_loss_s_bread_is_no_configuration_determining_the_fit(repeats):
     """Cauchy's bread (from psi') gives H_cc eigenvalues above 1, which the rule above read as
     directions single configurations determine: 31 of 36 std_sandwich nulled on clean data at 10
-    configurations, 33 of 33 on a log of 12 poses x 10 rows (the statistics audit). The test reads the
+    configurations (the statistics audit), and 22 of 36 on a log of 12 poses x 10 rows here. The test reads the
     IRLS hat matrix: none nulled, as under least squares."""
     from calib.identify import CalibrationOptions, calibrate
 

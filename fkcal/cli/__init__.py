@@ -84,9 +84,8 @@ def _terminate(signum, frame) -> None:
 def _run(argv: list[str] | None) -> int:
     from calib.errors import CalibError, RegistrationError
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        args = build_parser().parse_args(argv)  # inside: the command modules' imports (an extension's too)
         return args.func(args)
     except RegistrationError as err:  # the data cannot fix T_cmm_base: name the data file
         where = f"{args.data}: " if getattr(args, "data", None) else ""

@@ -248,7 +248,7 @@ def _check_writable(option: str, path: str, real: str) -> None:
                 why = "a read-only file system" if err.errno == errno.EROFS else "operation not permitted: immutable?"
                 raise UsageError(f"{option} {path}: cannot be replaced ({why})") from None
     folder = next((p for p in Path(real).parents if p.exists()), Path("/"))
-    # The writer's own temporary name: 14 bytes longer than the target's, so a 245-byte name the file
+    # The writer's own temporary name: 14 bytes longer than the target's, so a 250-byte name the file
     # system takes failed only after the work (the file-contracts audit).
     prefix, suffix = temporary_affixes(Path(real))
     try:
