@@ -233,7 +233,7 @@ def tool_poses(
         dp = np.empty((3, n_kin, N))  # every column is written below (C columns zeroed if tau is None)
         dp[:, rot_cols] = cross0(W, p_c[:, None, :] - anchor)
         # d, a, b: a unit translation along the axis of the rotation after it (a Hayati beta has none)
-        if structure.translated.all():
+        if structure.all_translated:
             dp[:, rot_cols - 1] = W
         else:
             dp[:, rot_cols[structure.translated] - 1] = W[:, structure.translated]

@@ -224,6 +224,7 @@ class ChainStructure:
         translated: Per rotation column, whether the column before it is a translation along
             the same axis (d before theta, a before alpha, b before beta; not a Hayati beta,
             which follows alpha), shape (n_rot,).
+        all_translated: ``translated.all()``, read once (no robot without Hayati's beta pays for it).
         theta_columns: Layout column of every joint's theta, shape (h,).
         revolute: Whether each joint is revolute, shape (h,).
         compliant_joints: Indices of the revolute joints with compliance, shape (n_c,).
@@ -236,6 +237,7 @@ class ChainStructure:
     n_dh: int
     rotation_columns: np.ndarray
     translated: np.ndarray
+    all_translated: bool
     theta_columns: np.ndarray
     revolute: np.ndarray
     compliant_joints: np.ndarray
@@ -308,10 +310,12 @@ class Robot:
         compliant = np.flatnonzero([j.compliance for j in self.joints])
         T = self.tool_transforms
         rotations = [k for k, n in enumerate(kinematic) if n.startswith(("theta", "alpha", "beta"))]
+        translated = np.array([not kinematic[k - 1].startswith("alpha") for k in rotations])
         return ChainStructure(
             n_dh=layout.dh.stop,
             rotation_columns=np.array(rotations),
-            translated=np.array([not kinematic[k - 1].startswith("alpha") for k in rotations]),
+            translated=translated,
+            all_translated=bool(translated.all()),
             theta_columns=np.array([index[f"theta{i}"] for i in range(1, self.n_joints + 1)]),
             revolute=np.array([j.kind == "revolute" for j in self.joints]),
             compliant_joints=compliant,
