@@ -60,14 +60,24 @@ def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
     return replace(robot, joints=tuple(joints))
 
 
-def _exported_robot(robot: Robot, prior: Prior) -> Robot:
-    """:func:`calibrated_robot`, refused if an identified compliance is negative (no robot file, joint
-    spring or URDF comment can stand for one) in every export format.
+def _exported_robot(robot: Robot, prior: Prior) -> tuple[Robot, list[str]]:
+    """:func:`calibrated_robot`, with an identified compliance below zero within the noise exported as 0,
+    and a note saying so; refused in every export format if it is below zero beyond the noise (no robot
+    file, joint spring or URDF comment can stand for a negative C).
+
+    A stiff joint's C is 0 within its sigma, and half the time below: README's own AR-607 example
+    (seed 0) identified C6 = -1.8e-6 +- 6.7e-5 rad/(N m), and every export of it was refused, which
+    broke README's chain at its export step (the README walk-through audit).
+
+    Returns:
+        The robot and one note per compliance set to 0.
 
     Raises:
         PriorError: naming the result file and the parameter.
     """
     out = calibrated_robot(robot, prior)
+    notes = []
+    joints = list(out.joints)
     for i, j in enumerate(out.joints, start=1):
         if j.compliance and j.C < 0:
             sigmas = _sigmas_below_zero(prior, f"C{i}", j.C)
@@ -78,11 +88,25 @@ def _exported_robot(robot: Robot, prior: Prior) -> Robot:
                     "(tau = -qfrc_bias, the torque the joint holds against the load); negate the tau columns and "
                     "recalibrate"
                 )
-            raise PriorError(
-                f"{prior.source}: C{i} = {j.C:.3g} rad/(N m) is negative (noise about a stiff joint), and a robot "
-                f"model holds C >= 0 (5.17); recalibrate with joint {i} compliance = false (or C{i} among --fix)"
-            )
-    return out
+            if sigmas == 0.0:  # no finite sigma: nothing says it is noise
+                raise PriorError(
+                    f"{prior.source}: C{i} = {j.C:.3g} rad/(N m) is negative and the result has no sigma for it, and "
+                    f"a robot model holds C >= 0 (5.17); recalibrate with joint {i} compliance = false (or C{i} "
+                    "among --fix)"
+                )
+            notes.append(f"C{i} = {j.C:.3g} rad/(N m) was identified, {sigmas:.2g} sigma below 0: noise about a "
+                         f"stiff joint, exported as C{i} = 0 (a robot model holds C >= 0, 5.17)")
+            joints[i - 1] = replace(j, C=0.0)
+    return replace(out, joints=tuple(joints)), notes
+
+
+def export_notes(robot: Robot, prior: Prior) -> list[str]:
+    """What every export of ``prior`` notes in its file: the compliances it sets to 0 (:func:`_exported_robot`).
+
+    Raises:
+        PriorError: as the exports.
+    """
+    return _exported_robot(robot, prior)[1]
 
 
 def _sigmas_below_zero(prior: Prior, name: str, value: float) -> float:
@@ -116,17 +140,19 @@ def calibrated_robot_toml(robot: Robot, prior: Prior) -> str:
     """The text of the calibrated ``robot.toml``, with a provenance header.
 
     Raises:
-        PriorError: an identified compliance is negative (:func:`_exported_robot`).
+        PriorError: an identified compliance is negative beyond the noise (:func:`_exported_robot`).
     """
-    header = [f"# {line}" for line in provenance(robot, prior)] + [""]
-    return "\n".join(header) + robot_to_toml(_exported_robot(robot, prior))
+    exported, notes = _exported_robot(robot, prior)
+    header = [f"# {line}" for line in provenance(robot, prior) + notes] + [""]
+    return "\n".join(header) + robot_to_toml(exported)
 
 
 def calibrated_robot_urdf(robot: Robot, prior: Prior) -> str:
     """The calibrated robot as URDF (rigid: URDF has no compliance), with provenance comments."""
     from calib.urdf_export import robot_to_urdf
 
-    return robot_to_urdf(_exported_robot(robot, prior), provenance(robot, prior))
+    exported, notes = _exported_robot(robot, prior)
+    return robot_to_urdf(exported, provenance(robot, prior) + notes)
 
 
 def calibrated_template_urdf(robot: Robot, prior: Prior, template: str, base: str, tip: str,
@@ -136,13 +162,13 @@ def calibrated_template_urdf(robot: Robot, prior: Prior, template: str, base: st
     will be written (its relative mesh paths rebased there; None: beside the template).
 
     Raises:
-        PriorError: an identified compliance is negative (:func:`_exported_robot`).
+        PriorError: an identified compliance is negative beyond the noise (:func:`_exported_robot`).
         UrdfError: the template is not the robot file's URDF (:mod:`calib.urdf_template`).
     """
     from calib.urdf_template import calibrated_template_urdf as into_template
 
-    calibrated = _exported_robot(robot, prior)
-    header = provenance(robot, prior)
+    calibrated, notes = _exported_robot(robot, prior)
+    header = provenance(robot, prior) + notes
     if (note := compliance_note(calibrated)) is not None:
         header.append(note)
     return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol,
@@ -156,13 +182,13 @@ def calibrated_template_mjcf(robot: Robot, prior: Prior, template: str, base: st
     will be written (its relative paths rebased there; None: beside the template).
 
     Raises:
-        PriorError: an identified compliance is negative (:func:`_exported_robot`).
+        PriorError: an identified compliance is negative beyond the noise (:func:`_exported_robot`).
         MjcfError: the template is not the robot file's MJCF (:mod:`calib.mjcf_template`).
     """
     from calib.mjcf_template import calibrated_template_mjcf as into_template
 
-    calibrated = _exported_robot(robot, prior)
-    header = provenance(robot, prior)
+    calibrated, notes = _exported_robot(robot, prior)
+    header = provenance(robot, prior) + notes
     if (note := compliance_note(calibrated, MJCF_TEMPLATE_COMPLIANCE_NOTE)) is not None:
         header.append(note)
     return into_template(template, base, tip, robot, calibrated, header, parallel_tol=parallel_tol,
@@ -173,4 +199,5 @@ def calibrated_robot_mjcf(robot: Robot, prior: Prior) -> str:
     """The calibrated robot as MJCF (compliance as joint springs), with provenance comments."""
     from calib.mjcf_export import robot_to_mjcf
 
-    return robot_to_mjcf(_exported_robot(robot, prior), provenance(robot, prior))
+    exported, notes = _exported_robot(robot, prior)
+    return robot_to_mjcf(exported, provenance(robot, prior) + notes)

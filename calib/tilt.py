@@ -23,7 +23,7 @@ tilt with sigma stated 10 times too large).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -178,10 +178,11 @@ def tilt_tests(
     """
     pairs = parallel_pairs(model.robot)
     m, n = J.m, J.n_columns
-    if not pairs or m <= n:
+    block = J.block
+    r_eff = model.robot.measurement.effective_dimension  # a measured unit axis has 2 dof of its 3 rows
+    if not pairs or (m // block) * r_eff <= n:
         return []
     g_all = tilt_columns(model, beta, pairs, poses)
-    block = J.block
     # IRLS weights scale pose i's rows by sqrt(w_i); applied to r and g, and inside the n x n
     # products for J, so that no (m, n) copy of J is made (100 MB at 10^5 poses).
     sw = np.ones(m) if weights is None else np.repeat(np.sqrt(np.asarray(weights, dtype=float)), block)
@@ -190,71 +191,95 @@ def tilt_tests(
     # outlier's k s in the weighted cost is no model error a tilt could explain (25 % outliers of 1-50 mm
     # left a real 0.5 mrad tilt 0.3 % of the cost, unreported).
     inlier: slice | np.ndarray = slice(None)  # every row, as views, without weights
-    m_in = m
+    n_in = m // block
     if weights is not None:
-        mask = np.repeat(np.asarray(weights) >= INLIER_WEIGHT, block)
-        inlier, m_in = mask, int(mask.sum())
-    if m_in <= n:
+        keep = np.asarray(weights) >= INLIER_WEIGHT
+        inlier, n_in = np.repeat(keep, block), int(keep.sum())
+    # The variance factor's degrees of freedom, as the result's: r_eff per pose, not its rows (a T pose
+    # has 12 rows and 6 dof; rows - n had doubled every T score: the tilt-statistics audit).
+    dof = n_in * r_eff - n
+    if dof <= 0:
         return []
     rw_in = rw[inlier]
-    S = float(rw_in @ rw_in)
-    s2 = S / (m_in - n)
     coef = _projection(J, weights, sw, g_w)
     g_perp = np.empty((len(pairs), m))  # what J cannot mimic of each tilt column, contiguous for its dot products
     for rows in J.blocks():
         Jb, at = J.rows(rows), J.row_range(rows)
         for k in range(len(pairs)):
             g_perp[k, at] = g_w[at, k] - sw[at] * (Jb @ coef[:, k])
-    tests = []
+    columns = {}
     for k, i in enumerate(pairs):
         g = g_perp[k][inlier]
-        gg = float(g @ g)
-        if not gg > MIMICKED * float(g_w[inlier, k] @ g_w[inlier, k]):  # the model mimics it: nothing is missing
-            continue
-        gr = float(g @ rw_in)
-        dS = gr * gr / gg
-        share = dS / S if S > 0 else 0.0
-        score = dS / s2 if s2 > 0 else 0.0
-        exceeded = score > SCORE_LIMIT and share >= SHARE_LIMIT and s2 > ROUNDING_VARIANCE_FACTOR
-        small = abs(gr / gg) <= MAX_TILT_RAD
-        held = model.robot.joints[i - 1].hayati and (free is None or f"beta{i}" not in free)
-        test = ParallelTilt(i, gr / gg, share, score, exceeded and small, held, not_small=exceeded and not small)
-        tests.append((test, g))
-    return _given_the_stronger(tests, rw_in, S, s2)
+        if float(g @ g) > MIMICKED * float(g_w[inlier, k] @ g_w[inlier, k]):  # else the model mimics it
+            columns[i] = g
+    held = {i: model.robot.joints[i - 1].hayati and (free is None or f"beta{i}" not in free) for i in columns}
+    return _forward_selection(columns, rw_in, dof, held)
 
 
-def _given_the_stronger(tests: list[tuple[ParallelTilt, np.ndarray]], r: np.ndarray, S: float,
-                        s2: float) -> list[ParallelTilt]:
-    """The tests in pair order, a significant one kept so only if it stays significant given the tilts of
-    the pairs more significant than it (forward selection by cost drop): neighbouring pairs share much of
-    their columns, and one real tilt had made both "significant" (a SCARA: the statistics audit).
+def _test(g: np.ndarray, r: np.ndarray, S: float, s2: float) -> tuple[float, float, float, bool, bool]:
+    """One column's score test against residual r of cost S and variance factor s2: tilt [rad], cost share,
+    score, whether the limits are exceeded, and whether the tilt is small."""
+    gg = float(g @ g)
+    gr = float(g @ r)
+    dS = gr * gr / gg
+    share = dS / S if S > 0 else 0.0
+    score = dS / s2 if s2 > 0 else 0.0
+    exceeded = score > SCORE_LIMIT and share >= SHARE_LIMIT and s2 > ROUNDING_VARIANCE_FACTOR
+    return gr / gg, share, score, exceeded, abs(gr / gg) <= MAX_TILT_RAD
+
+
+def _forward_selection(columns: dict[int, np.ndarray], r: np.ndarray, dof: int,
+                       held: dict[int, bool]) -> list[ParallelTilt]:
+    """Every pair's test, by forward selection: the pair of the largest cost drop, if past the limits, is
+    taken (its tilt fitted: one Gauss-Newton step, its column and the residual made orthogonal), and the
+    others are tested again given it, against the cost and variance factor left, until none passes.
+
+    Neighbouring pairs share much of their columns: one real tilt had made both "significant" (a SCARA),
+    and a strong tilt's residue in S and s^2 had hidden a weaker real one (a UR with 1 and 0.2 mrad: the
+    statistics audits). A taken pair reports its test given the pairs taken before it; one never taken
+    reports its test given all taken pairs, and ``explained_by`` the taken pair it shares most with if it
+    was past the limits on its own.
 
     Args:
-        tests: Each pair's marginal test and its column net of J on the inlier rows, shape (m_in,).
+        columns: Pair i -> its column net of J on the inlier rows, shape (m_in,) (pairs J mimics left out).
         r: The inlier rows of the weighted residual, shape (m_in,).
-        S, s2: Their cost and variance factor.
+        dof: Degrees of freedom of the fit (inlier poses x r_eff - n).
+        held: Pair i -> whether the robot file's beta_i is held.
     """
-    basis: list[tuple[int, np.ndarray]] = []  # the selected pairs and their columns, orthonormal
-    r = r.copy()
-    explained: dict[int, int] = {}
-    for test, g in sorted(tests, key=lambda t: -t[0].score):
-        if not (test.significant or test.not_small):
-            continue
-        alone = float(g @ g)
-        shares = []
-        for joint, b in basis:
-            shares.append((float(b @ g) ** 2, joint))
-            g = g - (b @ g) * b
-        gg = float(g @ g)
-        dS = float(g @ r) ** 2 / gg if gg > MIMICKED * alone else 0.0  # else the stronger tilts mimic it
-        if dS / s2 > SCORE_LIMIT and dS >= SHARE_LIMIT * S:
-            b = g / math.sqrt(gg)
-            basis.append((test.joint, b))
-            r = r - (b @ r) * b  # the Gauss-Newton step with this tilt free
-        else:
-            explained[test.joint] = max(shares)[1]  # the selected pair its column shares most with
-    return [replace(t, significant=False, not_small=False, explained_by=explained[t.joint]) if t.joint in explained
-            else t for t, _ in tests]
+    S0 = float(r @ r)
+    alone = {i: _test(g, r, S0, S0 / dof) for i, g in columns.items()}
+    left = dict(columns)
+    basis: list[tuple[int, np.ndarray]] = []  # taken pairs and their columns, orthonormal
+    out: dict[int, ParallelTilt] = {}
+    while left:
+        S = float(r @ r)
+        s2 = S / (dof - len(basis)) if dof > len(basis) else 0.0
+        tests = {i: _test(g, r, S, s2) for i, g in left.items()
+                 if float(g @ g) > MIMICKED * float(columns[i] @ columns[i])}  # else the taken tilts mimic it
+        if not tests:
+            break
+        best = max(tests, key=lambda i: tests[i][2])
+        tilt, share, score, exceeded, small = tests[best]
+        if not exceeded:
+            break
+        out[best] = ParallelTilt(best, tilt, share, score, small, held[best], not_small=not small)
+        b = left.pop(best)
+        b = b / math.sqrt(float(b @ b))
+        basis.append((best, b))
+        r = r - (b @ r) * b  # the Gauss-Newton step with this tilt free
+        left = {i: g - (b @ g) * b for i, g in left.items()}
+    S = float(r @ r)
+    s2 = S / (dof - len(basis)) if dof > len(basis) else 0.0
+    for i, g in left.items():
+        if float(g @ g) > MIMICKED * float(columns[i] @ columns[i]):
+            tilt, share, score, _, _ = _test(g, r, S, s2)
+        else:  # the taken pairs' tilts mimic it
+            tilt, share, score = 0.0, 0.0, 0.0
+        explained = None
+        if alone[i][3] and basis:
+            explained = max(basis, key=lambda jb: float(jb[1] @ columns[i]) ** 2)[0]
+        out[i] = ParallelTilt(i, tilt, share, score, False, held[i], explained_by=explained)
+    return [out[i] for i in sorted(out)]
 
 
 def _projection(J: JacobianRows, weights: np.ndarray | None, sw: np.ndarray, g_w: np.ndarray) -> np.ndarray:

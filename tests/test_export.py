@@ -117,3 +117,30 @@ def test_export_with_other_tools_than_the_calibrated_ones_is_refused(calibrated,
     (tmp_path / "old.json").write_text(json.dumps(doc))
     assert main(["export", str(tmp_path / "old.json"), "--robot", str(tmp_path / "other.toml"),
                  "--out", str(tmp_path / "y.toml")]) == 0
+
+
+@pytest.mark.parametrize("fmt", ["toml", "urdf", "mjcf"])
+def test_a_compliance_below_zero_within_the_noise_is_exported_as_zero(calibrated, tmp_path, capsys, fmt):
+    """A stiff joint's C is 0 within its sigma and half the time below: README's AR-607 example (seed 0)
+    identified C6 = -1.8e-6 +- 6.7e-5 rad/(N m), and every export of it was exit 2, which broke README's
+    chain (the README walk-through audit). Within 5 sigma it is exported as 0, and the file and stderr
+    say so; beyond, it is still refused (tests/test_torque_sign.py)."""
+    result = json.loads((calibrated / "result.json").read_text())
+    name = next(n for n in result["free"] if n.startswith("C") and result["std"][n])
+    result["params"][name] = -0.2 * result["std"][name]
+    (tmp_path / "result.json").write_text(json.dumps(result))
+    out = tmp_path / f"calibrated.{fmt}"
+    assert main(["export", str(tmp_path / "result.json"), "--robot", str(calibrated / "robot.toml"),
+                 "--format", fmt, "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"note: {name} = " in err and "exported as" in err and f"{name} = 0" in err, err
+    text = out.read_text()
+    assert "noise about a stiff joint" in text
+    if fmt == "toml":
+        j = load_robot(out).joints[int(name[1:]) - 1]
+        assert j.compliance and j.C == 0.0
+    result["params"][name] = -6 * result["std"][name]
+    (tmp_path / "result.json").write_text(json.dumps(result))
+    assert main(["export", str(tmp_path / "result.json"), "--robot", str(calibrated / "robot.toml"),
+                 "--format", fmt, "--out", str(tmp_path / f"again.{fmt}")]) == 2
+    assert "is negative by 6 sigma" in capsys.readouterr().err

@@ -467,12 +467,14 @@ def test_one_tilt_of_a_scara_names_one_pair_and_no_absurd_tilt(tilt_at, seed):
     assert [t.joint for t in named] == [tilt_at], result.parallel_tilt
     assert abs(abs(named[0].tilt_rad) - 1e-3) < 3e-4, named
     assert all(abs(t.tilt_rad) < 0.05 for t in result.parallel_tilt), result.parallel_tilt
-    # a neighbour past the limits on its own says which pair explains it (JSON explained_by)
-    for t in result.parallel_tilt:
-        if t.joint != tilt_at and t.score > 25 and t.cost_share >= 0.1:
-            assert t.explained_by == tilt_at and t.to_json()["explained_by"] == [tilt_at, tilt_at + 1], t
-        else:
-            assert t.explained_by is None and "explained_by" not in t.to_json()
+    # the others report their test given the named tilt (far below the limits); one past them on its own
+    # says which pair explains it (JSON explained_by): frame 3's tilt scores 29-41 at pair 2 alone, frame
+    # 2's 51 at pair 3
+    others = [t for t in result.parallel_tilt if t.joint != tilt_at]
+    assert all(t.score < 25 and t.explained_by in (None, tilt_at) for t in others), others
+    explained = [t for t in others if t.explained_by is not None]
+    assert [t.joint for t in explained] == [5 - tilt_at], others
+    assert all(t.to_json()["explained_by"] == [tilt_at, tilt_at + 1] for t in explained)
 
 
 def test_a_large_tilt_is_named_as_no_small_tilt():
@@ -497,3 +499,57 @@ def test_a_large_tilt_is_named_as_no_small_tilt():
         else:
             assert pair.not_small and not pair.significant and pair.to_json()["not_small"] is True, pair
             assert len(said) == 1 and "no small tilt" in said[0] and "check the robot file's geometry" in said[0]
+
+
+def test_the_tilt_score_is_chi_square_1_for_t_data_too():
+    """A T pose has 12 rows and 6 degrees of freedom: the test's variance factor divided by rows - n, and
+    every T score came out ~2 times chi-square(1)'s (mean 2.07, 22 % above 3.84: the tilt-statistics
+    audit). With no tilt in the truth the mean score over 60 noise draws is now 1 (sd of the mean 0.18)."""
+    from calib.identify import CalibrationOptions, calibrate
+
+    rng = np.random.default_rng(21)
+    base = random_robot(rng, "RRRRR", kind="T", n_tools=1, compliance=False)
+    robot = replace(base, joints=tuple(replace(j, alpha=0.0) if i == 1 else j for i, j in enumerate(base.joints)))
+    truth = perturbed_truth(robot, rng)
+    q = random_configs(robot, rng, 40)
+    scores = []
+    for _ in range(60):
+        data = synthesize(robot, truth, q, None, np.zeros(40, dtype=int), rng, noise=True)
+        result = calibrate(robot, data, CalibrationOptions(fix="auto"))
+        (pair,) = [t for t in result.parallel_tilt if t.joint == 2]
+        scores.append(pair.score)
+        assert not pair.significant
+    assert 0.55 < np.mean(scores) < 1.45, np.mean(scores)
+
+
+def test_a_weaker_tilt_behind_a_stronger_one_is_named_too():
+    """A UR-like arm tilted 1 mrad at its shoulder-elbow pair and 0.2 mrad at the elbow-wrist pair: the
+    strong tilt's residue in the cost and the variance factor hid the weak one (named in 0 of 100 draws:
+    the tilt-statistics audit), and only a second calibration, after adding beta2, found it. Now the
+    forward selection tests every pair again given the taken ones: both named, each tilt within 20 %."""
+    import tempfile
+    from pathlib import Path
+
+    from test_urdf import UR10E
+
+    from calib.identify import CalibrationOptions, calibrate
+    from calib.urdf_import import import_urdf
+
+    with tempfile.TemporaryDirectory() as d:
+        (Path(d) / "ur.urdf").write_text(UR10E)
+        robot = import_urdf(Path(d) / "ur.urdf", "base_link", "tool0", extended=True).robot
+    robot = replace(robot, tools=(robot.tools[0].__class__("smr", np.array([[1, 0, 0, 0.05], [0, 1, 0, 0.03],
+                                                                             [0, 0, 1, 0.1], [0, 0, 0, 1.0]])),))
+    rng = np.random.default_rng(4)
+    truth = perturbed_truth(robot, rng)
+    tilted = _with_hayati(robot, (2, 3))
+    layout = ParameterLayout.for_robot(tilted)
+    b = np.insert(truth, ParameterLayout.for_robot(robot).index["d3"], 1e-3)  # beta2 sits before d3
+    b = np.insert(b, layout.index["beta3"], 2e-4)
+    assert b.size == layout.n
+    q = random_configs(robot, rng, 80)
+    data = synthesize(tilted, b, q, None, np.zeros(80, dtype=int), rng, noise=True)
+    result = calibrate(robot, data, CalibrationOptions(fix="auto"))
+    named = {t.joint: t for t in result.parallel_tilt if t.significant}
+    assert set(named) == {2, 3}, result.parallel_tilt
+    assert abs(abs(named[2].tilt_rad) - 1e-3) < 2e-4 and abs(abs(named[3].tilt_rad) - 2e-4) < 4e-5, named
