@@ -60,6 +60,9 @@ def calibrated_robot(robot: Robot, prior: Prior) -> Robot:
     return replace(robot, joints=tuple(joints))
 
 
+EXPORTED_AS_ZERO = "Compliance exported as 0: "  # how each such note begins (PROVENANCE_STARTS)
+
+
 def _exported_robot(robot: Robot, prior: Prior) -> tuple[Robot, list[str]]:
     """:func:`calibrated_robot`, with an identified compliance below zero within the noise exported as 0,
     and a note saying so; refused in every export format if it is below zero beyond the noise (no robot
@@ -94,8 +97,8 @@ def _exported_robot(robot: Robot, prior: Prior) -> tuple[Robot, list[str]]:
                     f"a robot model holds C >= 0 (5.17); recalibrate with joint {i} compliance = false (or C{i} "
                     "among --fix)"
                 )
-            notes.append(f"C{i} = {j.C:.3g} rad/(N m) was identified, {sigmas:.2g} sigma below 0: noise about a "
-                         f"stiff joint, exported as C{i} = 0 (a robot model holds C >= 0, 5.17)")
+            notes.append(f"{EXPORTED_AS_ZERO}C{i} = {j.C:.3g} rad/(N m) was identified, {sigmas:.2g} sigma below 0 "
+                         f"(within the noise), exported as C{i} = 0 (a robot model holds C >= 0, 5.17)")
             joints[i - 1] = replace(j, C=0.0)
     return replace(out, joints=tuple(joints)), notes
 
@@ -121,7 +124,8 @@ def _sigmas_below_zero(prior: Prior, name: str, value: float) -> float:
 # How each line of :func:`provenance` (and the URDF's compliance comment) begins: a template that an
 # earlier export wrote has such comments, which the new ones replace.
 PROVENANCE_STARTS = ("Calibrated by fkcal from ", "Identified: ", "The device pose of that calibration ",
-                     "T_cmm_base = ", COMPLIANCE_NOTE, MJCF_TEMPLATE_COMPLIANCE_NOTE, BASE_POSE_START)
+                     "T_cmm_base = ", COMPLIANCE_NOTE, MJCF_TEMPLATE_COMPLIANCE_NOTE, BASE_POSE_START,
+                     EXPORTED_AS_ZERO)
 
 
 def provenance(robot: Robot, prior: Prior) -> list[str]:

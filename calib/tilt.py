@@ -23,7 +23,7 @@ tilt with sigma stated 10 times too large).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -63,6 +63,8 @@ class ParallelTilt:
             exceeded, but not given that tilt (JSON ``explained_by``, only when set).
         not_small: The limits are exceeded by a tilt beyond :data:`MAX_TILT_RAD`: no small tilt,
             a geometry the robot file has wrong near the pair (JSON ``not_small``, only when set).
+        given: The pairs (their i) whose tilts the test was given (taken before it by the forward
+            selection): ``cost_share`` is of the cost they leave (JSON ``given``, only when set).
     """
 
     joint: int
@@ -73,6 +75,7 @@ class ParallelTilt:
     beta_held: bool = False
     explained_by: int | None = None
     not_small: bool = False
+    given: tuple[int, ...] = ()
 
     def to_json(self) -> dict:
         out = {"joints": [self.joint, self.joint + 1], "tilt_rad": self.tilt_rad, "cost_share": self.cost_share,
@@ -81,23 +84,31 @@ class ParallelTilt:
             out["explained_by"] = [self.explained_by, self.explained_by + 1]
         if self.not_small:
             out["not_small"] = True
+        if self.given:
+            out["given"] = [[i, i + 1] for i in self.given]
         return out
+
+    def _of_the_cost(self) -> str:
+        if not self.given:
+            return "of the cost"
+        pairs = ", ".join(f"{i}-{i + 1}" for i in self.given)
+        return f"of the cost left by the tilt{'s' if len(self.given) > 1 else ''} of joints {pairs}"
 
     def warning(self) -> str:
         if self.not_small:
             return (f"joints {self.joint} and {self.joint + 1} are parallel, and the residuals hold an error along "
                     f"their tilt across the common normal that one step puts at {self.tilt_rad:.3g} rad, removing "
-                    f"{self.cost_share:.0%} of the cost (score {self.score:.3g}): no small tilt (above "
+                    f"{self.cost_share:.0%} {self._of_the_cost()} (score {self.score:.3g}): no small tilt (above "
                     f"{MAX_TILT_RAD:g} rad); check the robot file's geometry near these joints")
         if self.beta_held:
             return (f"joints {self.joint} and {self.joint + 1} are parallel and Hayati's beta{self.joint}, which "
                     f"holds a tilt of joint {self.joint + 1}'s axis across their common normal, is held: such a tilt "
-                    f"of {self.tilt_rad * 1e3:.3g} mrad would remove {self.cost_share:.0%} of the cost (score "
-                    f"{self.score:.3g} against chi-square(1)); free beta{self.joint} (drop it from --fix or --free, "
-                    "or from what a prior holds)")
+                    f"of {self.tilt_rad * 1e3:.3g} mrad would remove {self.cost_share:.0%} {self._of_the_cost()} "
+                    f"(score {self.score:.3g} against chi-square(1)); free beta{self.joint} (drop it from --fix or "
+                    "--free, or from what a prior holds)")
         return (f"joints {self.joint} and {self.joint + 1} are parallel, where DH cannot represent a tilt of joint "
                 f"{self.joint + 1}'s axis across their common normal (5.3.1): such a tilt of "
-                f"{self.tilt_rad * 1e3:.3g} mrad would remove {self.cost_share:.0%} of the cost (score "
+                f"{self.tilt_rad * 1e3:.3g} mrad would remove {self.cost_share:.0%} {self._of_the_cost()} (score "
                 f"{self.score:.3g} against chi-square(1)); the residuals hold it, and parameters near it absorb what "
                 f"they can. Hayati's parameter beta{self.joint}, free, fits it: add 'beta = 0.0' to joint "
                 f"{self.joint}'s [[joint]] table of the robot file (docs/parallel-tilt.md)")
@@ -246,6 +257,7 @@ def _forward_selection(columns: dict[int, np.ndarray], r: np.ndarray, dof: int,
         dof: Degrees of freedom of the fit (inlier poses x r_eff - n).
         held: Pair i -> whether the robot file's beta_i is held.
     """
+    r0 = r
     S0 = float(r @ r)
     alone = {i: _test(g, r, S0, S0 / dof) for i, g in columns.items()}
     left = dict(columns)
@@ -262,12 +274,18 @@ def _forward_selection(columns: dict[int, np.ndarray], r: np.ndarray, dof: int,
         tilt, share, score, exceeded, small = tests[best]
         if not exceeded:
             break
-        out[best] = ParallelTilt(best, tilt, share, score, small, held[best], not_small=not small)
+        out[best] = ParallelTilt(best, tilt, share, score, small, held[best], not_small=not small,
+                                 given=tuple(j for j, _ in basis))
         b = left.pop(best)
         b = b / math.sqrt(float(b @ b))
         basis.append((best, b))
         r = r - (b @ r) * b  # the Gauss-Newton step with this tilt free
         left = {i: g - (b @ g) * b for i, g in left.items()}
+    if len(basis) > 1:  # the taken tilts fitted together (each step's was given only those before it)
+        taken = [j for j, _ in basis]
+        joint = np.linalg.lstsq(np.stack([columns[j] for j in taken], axis=1), r0, rcond=None)[0]
+        for j, t in zip(taken, joint.tolist(), strict=True):
+            out[j] = replace(out[j], tilt_rad=t)
     S = float(r @ r)
     s2 = S / (dof - len(basis)) if dof > len(basis) else 0.0
     for i, g in left.items():
@@ -278,7 +296,8 @@ def _forward_selection(columns: dict[int, np.ndarray], r: np.ndarray, dof: int,
         explained = None
         if alone[i][3] and basis:
             explained = max(basis, key=lambda jb: float(jb[1] @ columns[i]) ** 2)[0]
-        out[i] = ParallelTilt(i, tilt, share, score, False, held[i], explained_by=explained)
+        out[i] = ParallelTilt(i, tilt, share, score, False, held[i], explained_by=explained,
+                              given=tuple(j for j, _ in basis))
     return [out[i] for i in sorted(out)]
 
 

@@ -133,9 +133,9 @@ def test_a_compliance_below_zero_within_the_noise_is_exported_as_zero(calibrated
     assert main(["export", str(tmp_path / "result.json"), "--robot", str(calibrated / "robot.toml"),
                  "--format", fmt, "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert f"note: {name} = " in err and "exported as" in err and f"{name} = 0" in err, err
+    assert f"note: {tmp_path / 'result.json'}: Compliance exported as 0: {name} = " in err and f"{name} = 0" in err, err
     text = out.read_text()
-    assert "noise about a stiff joint" in text
+    assert "Compliance exported as 0" in text and "(within the noise)" in text
     if fmt == "toml":
         j = load_robot(out).joints[int(name[1:]) - 1]
         assert j.compliance and j.C == 0.0
@@ -144,3 +144,25 @@ def test_a_compliance_below_zero_within_the_noise_is_exported_as_zero(calibrated
     assert main(["export", str(tmp_path / "result.json"), "--robot", str(calibrated / "robot.toml"),
                  "--format", fmt, "--out", str(tmp_path / f"again.{fmt}")]) == 2
     assert "is negative by 6 sigma" in capsys.readouterr().err
+
+
+
+def test_a_negative_compliance_without_a_sigma_is_refused(calibrated, tmp_path, capsys):
+    """Without a covariance nothing says a negative C is noise: still exit 2, naming the result."""
+    result = json.loads((calibrated / "result.json").read_text())
+    name = next(n for n in result["free"] if n.startswith("C"))
+    result["params"][name] = -1e-6
+    del result["covariance"]
+    (tmp_path / "result.json").write_text(json.dumps(result))
+    assert main(["export", str(tmp_path / "result.json"), "--robot", str(calibrated / "robot.toml"),
+                 "--out", str(tmp_path / "c.toml")]) == 2
+    err = capsys.readouterr().err
+    assert f"{name} = -1e-06 rad/(N m) is negative and the result has no sigma for it" in err, err
+
+
+def test_the_exported_as_zero_note_is_replaced_by_a_later_export_into_a_template():
+    """A template export replaces the comment lines an earlier export wrote (PROVENANCE_STARTS): the
+    new note had no such start, so a stale one stayed (the diff review)."""
+    from calib.export import EXPORTED_AS_ZERO, PROVENANCE_STARTS
+
+    assert EXPORTED_AS_ZERO in PROVENANCE_STARTS

@@ -553,3 +553,7 @@ def test_a_weaker_tilt_behind_a_stronger_one_is_named_too():
     named = {t.joint: t for t in result.parallel_tilt if t.significant}
     assert set(named) == {2, 3}, result.parallel_tilt
     assert abs(abs(named[2].tilt_rad) - 1e-3) < 2e-4 and abs(abs(named[3].tilt_rad) - 2e-4) < 4e-5, named
+    # the second was tested on the cost the first leaves, and its warning says so
+    assert named[3].given == (2,) and named[3].to_json()["given"] == [[2, 3]] and named[2].given == ()
+    (said,) = [w for w in result.warnings if "joints 3 and 4 are parallel" in w]
+    assert "of the cost left by the tilt of joints 2-3" in said, said

@@ -362,7 +362,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     from calib.export import export_notes
 
     for note in export_notes(robot, prior):  # a compliance below zero within the noise, exported as 0
-        print(f"note: {note}", file=sys.stderr)
+        print(f"note: {args.result}: {note}", file=sys.stderr)
     if args.format == "toml":
         text = calibrated_robot_toml(robot, prior)
         robot_from_dict(tomllib.loads(text), source=args.out)  # what we write reads back
