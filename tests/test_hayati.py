@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from conftest import perturbed_truth, random_configs, random_robot, synthesize, urdf_measurements
+from test_tilt import _arm_urdf  # test_tilt's 3R arm: joints 2 and 3 parallel, joint 3's axis tilted
 
 from calib.data import Measurements
 from calib.errors import RobotFileError
@@ -173,22 +174,6 @@ def test_beta_of_a_pair_that_is_not_parallel_is_redundant(rng):
     (group,) = [g for g in more.dependent if "beta3" in g.names]
     assert "Hayati's beta3 on joints 3 and 4" in group.cause and "one too many" in group.cause, group.cause
     assert "spread the poses" not in group.cause
-
-
-def _arm_urdf(tilt_rad: float) -> str:
-    """test_tilt's 3R arm: joints 2 and 3 parallel (y axes), joint 3's axis tilted by ``tilt_rad``
-    across their common normal."""
-    def joint(name, parent, child, xyz, rpy="0 0 0", axis="0 1 0"):
-        return (f'<joint name="{name}" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
-                f'<origin xyz="{xyz}" rpy="{rpy}"/><axis xyz="{axis}"/>'
-                '<limit lower="-3" upper="3" effort="1" velocity="1"/></joint>')
-    links = "".join(f'<link name="{n}"/>' for n in ("base", "l1", "l2", "l3", "tip"))
-    return (f'<?xml version="1.0"?><robot name="arm">{links}'
-            + joint("j1", "base", "l1", "0 0 0.5", axis="0 0 1")
-            + joint("j2", "l1", "l2", "0 0.1 0.2")
-            + joint("j3", "l2", "l3", "0.4 0 0", rpy=f"0 0 {tilt_rad!r}")
-            + '<joint name="ee" type="fixed"><parent link="l3"/><child link="tip"/>'
-              '<origin xyz="0.3 0.05 0.1" rpy="0 0 0"/></joint></robot>')
 
 
 @pytest.mark.parametrize("tilt", [0.0, 1e-3])
