@@ -52,11 +52,12 @@ class ParallelTilt:
 
     Attributes:
         joint: i (1-based): the pair is joints i and i+1.
-        tilt_rad: The tilt about y_i one Gauss-Newton step would estimate [rad].
-        cost_share: dS / S: the share of the cost it would remove.
+        tilt_rad: The tilt about y_i one Gauss-Newton step would estimate [rad] (the taken pairs'
+            fitted together).
+        cost_share: dS / S: the share of the cost (left by the ``given`` tilts) it would remove.
         score: dS / s^2 (chi-square with 1 dof under the model).
-        significant: The three limits exceeded (module docs), a small tilt (at most
-            :data:`MAX_TILT_RAD`), and still so given the tilts of the more significant pairs.
+        significant: Taken by the forward selection (past the three limits of the module docs given
+            the tilts taken before it) with a small tilt (at most :data:`MAX_TILT_RAD`).
         beta_held: The robot file has Hayati's beta for the pair, held (``--fix``, ``--free``, a
             prior): the advice is to free it. Not in the JSON (the robot file says it).
         explained_by: The pair (its i) whose tilt explains this one's score: the limits are
