@@ -573,10 +573,9 @@ def _group_cause(model: CalibrationModel, names: tuple[str, ...], gimbal_lock: b
         tilt = axis_tilt_sin(prev.alpha, prev.beta if prev.hayati else None)
         if tilt < NEAR_PARALLEL_SIN and {f"d{i - 1}", f"d{i}"} <= set(names):
             opposed = _axes_opposed(prev.alpha, prev.beta if prev.hayati else None)
-            angles = f"alpha{i - 1} = 180 deg" if opposed else f"alpha{i - 1} = 0"
-            if prev.hayati:
-                angles += f", beta{i - 1} = 0"
-            how = (f"parallel ({angles}{', axes opposed' if opposed else ''})" if tilt < 1e-6 else
+            angles = f"alpha{i - 1}" + (f", beta{i - 1}" if prev.hayati else "")
+            exact = f"alpha{i - 1} = {'180 deg' if opposed else '0'}" + (f", beta{i - 1} = 0" if prev.hayati else "")
+            how = (f"parallel ({exact}{', axes opposed' if opposed else ''})" if tilt < 1e-6 else
                    f"{np.degrees(np.arcsin(tilt)):.2g} deg from parallel ({angles}; near parallel counts too)")
             causes.append(f"parallel axes (5.3.1): joints {i - 1} and {i} are {how}")
     for i, j in enumerate(robot.joints[:-1], start=1):

@@ -104,7 +104,8 @@ class Joint:
         if self.kind not in JOINT_KINDS:
             raise RobotFileError(f"joint kind {self.kind!r}: expected one of {list(JOINT_KINDS)}")
         if self.b is not None and self.beta is None:
-            raise RobotFileError("joint: extended DH needs both b and beta (or neither)")
+            raise RobotFileError("joint: extended DH needs both b and beta (b given without beta; beta alone is "
+                                 "Hayati's tilt, for a joint before the last)")
         for key in ("d", "theta", "a", "alpha", "C", "b", "beta"):
             if (key not in ("b", "beta") or getattr(self, key) is not None) and \
                     not _is_finite_number(getattr(self, key)):

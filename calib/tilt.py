@@ -27,13 +27,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from calib.identifiability import StackedR
+from calib.identifiability import StackedR, axis_tilt_sin
 from calib.kinematics import ToolPoses, cross0, tool_poses
 from calib.model import CalibrationModel, JacobianRows, euler_axes
 from calib.robot import Robot
 from calib.robust import weighted_normal_matrix
 
-PARALLEL_SIN = 1e-3  # |sin alpha_i| below this in the robot file: axes i and i+1 parallel for DH
+PARALLEL_SIN = 1e-3  # |z_{i-1} x z_i| (alpha_i, Hayati's beta_i) below this in the robot file: axes i, i+1 parallel
 SCORE_LIMIT = 25.0  # dS / s^2: chi-square(1) exceeds 25 with probability 6e-7
 SHARE_LIMIT = 0.1  # dS / S
 ROUNDING_VARIANCE_FACTOR = 1e-6  # s^2 below this: residuals at rounding level (exact data), nothing to test
@@ -121,7 +121,9 @@ def parallel_pairs(robot: Robot) -> list[int]:
     normal, and the pair keeps its undetermined normal), revolute or prismatic: a prismatic
     joint's normal runs off the same way (d_i is then its offset), as a Tiago's torso lift
     and shoulder showed (variance factor 73.7, nothing said: the robots audit)."""
-    return [i for i in range(1, robot.n_joints) if abs(math.sin(robot.joints[i - 1].alpha)) < PARALLEL_SIN]
+    joints = robot.joints
+    return [i for i, j in enumerate(joints[:-1], start=1)
+            if axis_tilt_sin(j.alpha, j.beta if j.hayati else None) < PARALLEL_SIN]
 
 
 def tilt_columns(
@@ -285,8 +287,9 @@ def _forward_selection(columns: dict[int, np.ndarray], r: np.ndarray, dof: int,
     if len(basis) > 1:  # the taken tilts fitted together (each step's was given only those before it)
         taken = [j for j, _ in basis]
         joint = np.linalg.lstsq(np.stack([columns[j] for j in taken], axis=1), r0, rcond=None)[0]
-        for j, t in zip(taken, joint.tolist(), strict=True):
-            out[j] = replace(out[j], tilt_rad=t)
+        for j, t in zip(taken, joint.tolist(), strict=True):  # and whether it is small, on that fit
+            small = abs(t) <= MAX_TILT_RAD
+            out[j] = replace(out[j], tilt_rad=t, significant=small, not_small=not small)
     S = float(r @ r)
     s2 = S / (dof - len(basis)) if dof > len(basis) else 0.0
     for i, g in left.items():

@@ -542,3 +542,18 @@ def test_a_weaker_tilt_behind_a_stronger_one_is_named_too():
     assert named[3].given == (2,) and named[3].to_json()["given"] == [[2, 3]] and named[2].given == ()
     (said,) = [w for w in result.warnings if "joints 3 and 4 are parallel" in w]
     assert "of the cost left by the tilt of joints 2-3" in said, said
+
+
+def test_the_parallel_pairs_read_hayatis_beta_too(rng):
+    """A pair tilted 0.02 rad by its beta is no parallel pair of the tilt test (it read alpha alone), and
+    the analysis names a near-parallel one by both angles, without a value (the whole-diff review)."""
+    from calib.identifiability import axis_tilt_sin
+    from calib.tilt import parallel_pairs
+
+    robot = random_robot(rng, "RRRR")
+    flat = replace(robot, joints=tuple(replace(j, alpha=0.0) if i == 1 else j for i, j in enumerate(robot.joints)))
+    assert 2 in parallel_pairs(flat)
+    assert 2 in parallel_pairs(_with_hayati(flat, (2,), beta=0.0))
+    assert 2 not in parallel_pairs(_with_hayati(flat, (2,), beta=0.02))
+    assert axis_tilt_sin(0.0, 0.02) == pytest.approx(np.sin(0.02))
+    assert axis_tilt_sin(np.pi, None) == pytest.approx(0.0, abs=1e-15)
