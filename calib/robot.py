@@ -106,10 +106,11 @@ class Joint:
         if self.b is not None and self.beta is None:
             raise RobotFileError("joint: extended DH needs both b and beta (b given without beta; beta alone is "
                                  "Hayati's tilt, for a joint before the last)")
-        for key in ("d", "theta", "a", "alpha", "C", "b", "beta"):
-            if (key not in ("b", "beta") or getattr(self, key) is not None) and \
-                    not _is_finite_number(getattr(self, key)):
-                raise RobotFileError(f"joint {key}: expected a finite number, got {getattr(self, key)!r}")
+        optional = ("b", "beta")  # None: not in the link
+        for key in ("d", "theta", "a", "alpha", "C", *optional):
+            value = getattr(self, key)
+            if not (_is_finite_number(value) or (key in optional and value is None)):
+                raise RobotFileError(f"joint {key}: expected a finite number, got {value!r}")
         # The robot file's plausibility checks too (_parse_joint): alpha = -90 (degrees) or d = 1e9 built
         # in code wrote a robot file that load_robot then refused (the library audit).
         for key in ("d", "a", "b"):

@@ -266,11 +266,14 @@ def _forward_selection(columns: dict[int, np.ndarray], r: np.ndarray, dof: int,
     left = dict(columns)
     basis: list[tuple[int, np.ndarray]] = []  # taken pairs and their columns, orthonormal
     out: dict[int, ParallelTilt] = {}
+
+    def seen(i: int, g: np.ndarray) -> bool:  # else the taken tilts mimic pair i's column
+        return float(g @ g) > MIMICKED * float(columns[i] @ columns[i])
+
     while left:
         S = float(r @ r)
         s2 = S / (dof - len(basis)) if dof > len(basis) else 0.0
-        tests = {i: _test(g, r, S, s2) for i, g in left.items()
-                 if float(g @ g) > MIMICKED * float(columns[i] @ columns[i])}  # else the taken tilts mimic it
+        tests = {i: _test(g, r, S, s2) for i, g in left.items() if seen(i, g)}
         if not tests:
             break
         best = max(tests, key=lambda i: tests[i][2])
@@ -293,10 +296,7 @@ def _forward_selection(columns: dict[int, np.ndarray], r: np.ndarray, dof: int,
     S = float(r @ r)
     s2 = S / (dof - len(basis)) if dof > len(basis) else 0.0
     for i, g in left.items():
-        if float(g @ g) > MIMICKED * float(columns[i] @ columns[i]):
-            tilt, share, score, _, _ = _test(g, r, S, s2)
-        else:  # the taken pairs' tilts mimic it
-            tilt, share, score = 0.0, 0.0, 0.0
+        tilt, share, score = _test(g, r, S, s2)[:3] if seen(i, g) else (0.0, 0.0, 0.0)
         explained = None
         if alone[i][3] and basis:
             explained = max(basis, key=lambda jb: float(jb[1] @ columns[i]) ** 2)[0]

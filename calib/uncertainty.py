@@ -3,7 +3,7 @@
 See docs/uncertainty-robust.md for the formulas, the groupings and what none of these
 can cover (the bias an unmodeled error puts into a parameter).
 
-* :func:`sandwich_covariance` -- (3.26) with whitened residuals, the "meat"
+* :func:`sandwich` -- (3.26) with whitened residuals, the "meat"
   ``J^T W V_e W J`` estimated from the residuals themselves, clustered by configuration;
 * :func:`bootstrap_std` -- resample whole configurations with replacement, re-solve;
 * :func:`cross_validate` -- leave-configurations-out K-fold prediction error with the
@@ -99,7 +99,7 @@ class Sandwich:
     """The clustered sandwich and what its residuals cannot show.
 
     Attributes:
-        covariance: ``A^-1 B A^-1`` (:func:`sandwich_covariance`), shape (n, n).
+        covariance: ``A^-1 B A^-1`` (3.26), shape (n, n).
         unseen: ``A^-1 U A^-1`` with ``U = sum_c J_c^T P_c J_c``, P_c the projector on the
             directions a configuration alone determines (eigenvalue of I - H_cc at most
             :data:`SINGULAR_LEVERAGE_GAP`: its residuals are zero there whatever the noise), shape
@@ -112,20 +112,6 @@ class Sandwich:
 
 
 SINGULAR_LEVERAGE_GAP = 1e-6  # an eigenvalue of I - H_cc at most this: the configuration alone determines it
-
-
-def sandwich_covariance(
-    r: np.ndarray,
-    J: np.ndarray | JacobianRows,
-    groups: np.ndarray,
-    block: int,
-    weights: np.ndarray | None = None,
-    inverse: np.ndarray | None = None,
-    visit: Callable[[np.ndarray, np.ndarray], None] | None = None,
-) -> np.ndarray:
-    """Sandwich covariance (3.26) for whitened residuals, clustered by configuration:
-    :func:`sandwich` 's ``covariance``, with the same arguments."""
-    return sandwich(r, J, groups, block, weights, inverse, visit).covariance
 
 
 def sandwich(
@@ -183,20 +169,17 @@ def sandwich(
     B = np.zeros_like(A_inv)
     U = np.zeros_like(A_inv)
     L = None  # A^-1 = L L^T, for clusters of more rows than parameters
-    L_hat = None  # hat_inverse's root likewise
+    L_hat = None if hat_inverse is None else _root(hat_inverse)
     for rows, Jc in _cluster_batches(jac, np.asarray(groups), weights):
         if visit is not None:
             visit(rows, Jc)
         many = rows.shape[1] > A_inv.shape[0]  # more rows than parameters: corrected through A^-1's root
         if many and L is None:
-            d, E = np.linalg.eigh(A_inv)
-            L = E * np.sqrt(np.clip(d, 0.0, None))
-        rt, unseen = _cr2_residuals(Jc, rw[rows], A_inv, L if many else None)
-        if hat_inverse is not None:  # the test on the true hat matrix, not on the bread's
-            if L_hat is None:
-                d, E = np.linalg.eigh(hat_inverse)
-                L_hat = E * np.sqrt(np.clip(d, 0.0, None))
-            unseen = _determined(Jc, L_hat)
+            L = _root(A_inv)
+        rt, unseen = _cr2_residuals(Jc, rw[rows], A_inv, L if many else None, unseen=L_hat is None)
+        if L_hat is not None:  # the test on the true hat matrix, not on the bread's
+            U_hat, _, singular = _hat_spectrum(Jc, L_hat)
+            unseen = _unseen(Jc, U_hat, singular)
         g = np.einsum("gij,gi->gj", Jc, rt)  # (Gs, n)
         B += g.T @ g
         if unseen is not None:
@@ -243,8 +226,23 @@ def _cluster_batches(
             yield rows, Jc if sw is None else sw[rows // block][..., None] * Jc
 
 
+def _root(A: np.ndarray) -> np.ndarray:
+    """L with A = L L^T for a symmetric positive semi-definite A (negative rounding clipped), shape (n, n)."""
+    d, E = np.linalg.eigh(A)
+    return E * np.sqrt(np.clip(d, 0.0, None))
+
+
+def _hat_spectrum(Jc: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The hat matrix H_cc = (J_c L)(J_c L)^T of a batch of clusters by its thin SVD J_c L = U S W^T:
+    U, shape (G_s, s, min(s, n)); the eigenvalues 1 - S^2 of I - H_cc on U's columns; and which of them
+    are singular (at most :data:`SINGULAR_LEVERAGE_GAP`: the cluster alone determines that direction)."""
+    U, S, _ = np.linalg.svd(Jc @ L, full_matrices=False)
+    lam = 1.0 - S**2
+    return U, lam, lam <= SINGULAR_LEVERAGE_GAP
+
+
 def _cr2_residuals(
-    Jc: np.ndarray, rc: np.ndarray, A_inv: np.ndarray, L: np.ndarray | None
+    Jc: np.ndarray, rc: np.ndarray, A_inv: np.ndarray, L: np.ndarray | None, unseen: bool = True
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """The leverage-corrected residuals rt_c = (I - H_cc)^(-1/2) r_c of a batch of clusters.
 
@@ -253,10 +251,12 @@ def _cr2_residuals(
         rc: Their weighted residuals, shape (G_s, s).
         A_inv: A^-1, shape (n, n).
         L: A^-1 = L L^T, shape (n, n), for clusters of more rows than parameters (s > n).
+        unseen: Also sum what the clusters alone determine (False: the caller tests another hat matrix).
 
     Returns:
         rt, shape (G_s, s); and ``sum_c J_c^T P_c J_c`` over the directions P_c that a cluster
-        alone determines (I - H_cc singular: no correction there), shape (n, n), or None if none does.
+        alone determines (I - H_cc singular: no correction there), shape (n, n), or None if none
+        does (or not asked).
     """
     size = Jc.shape[1]
     if L is None:
@@ -268,22 +268,14 @@ def _cr2_residuals(
         singular = lam <= SINGULAR_LEVERAGE_GAP
         lam = np.where(singular, 1.0, lam)
         rt = np.einsum("gij,gj->gi", V, np.einsum("gji,gj->gi", V, rc) / np.sqrt(lam))
-        return rt, _unseen(Jc, V, singular)
+        return rt, _unseen(Jc, V, singular) if unseen else None
     # Many rows of one configuration (a tracker logging each pose many times): H_cc =
     # (J_c L)(J_c L)^T has rank <= n, so with J_c L = U S W^T (thin SVD)
     # (I - H_cc)^-1/2 = I + U ((1 - S^2)^-1/2 - 1) U^T: O(size n^2), not the eigh's O(size^3).
-    U, S, _ = np.linalg.svd(Jc @ L, full_matrices=False)  # (Gs, size, n), (Gs, n)
-    lam = 1.0 - S**2
-    singular = lam <= SINGULAR_LEVERAGE_GAP
+    U, lam, singular = _hat_spectrum(Jc, L)
     coef = np.where(singular, 0.0, 1.0 / np.sqrt(np.where(singular, 1.0, lam)) - 1.0)
-    return rc + np.einsum("gij,gj->gi", U, coef * np.einsum("gji,gj->gi", U, rc)), _unseen(Jc, U, singular)
-
-
-def _determined(Jc: np.ndarray, L: np.ndarray) -> np.ndarray | None:
-    """:func:`_unseen` of the directions a cluster alone determines under the hat matrix
-    ``J_c L L^T J_c^T`` (singular values of J_c L at 1), shape (n, n), or None."""
-    U, S, _ = np.linalg.svd(Jc @ L, full_matrices=False)
-    return _unseen(Jc, U, 1.0 - S**2 <= SINGULAR_LEVERAGE_GAP)
+    rt = rc + np.einsum("gij,gj->gi", U, coef * np.einsum("gji,gj->gi", U, rc))
+    return rt, _unseen(Jc, U, singular) if unseen else None
 
 
 def _unseen(Jc: np.ndarray, V: np.ndarray, singular: np.ndarray) -> np.ndarray | None:
@@ -822,24 +814,25 @@ def diagnose(
             f"{n_configs} here, and they add up to zero at the optimum, so it rests on at most {n_configs - 1} "
             f"independent one(s); it needs {SANDWICH_MIN_CONFIGS} or more configurations"
         )
-    elif unseen.any():
-        inestimable = [n for n, u in zip(names, unseen, strict=True) if u]
-        worst = float(unseen_share[unseen].max())
-        warnings.append(
-            f"std_sandwich is null for {', '.join(inestimable[:12])}{' ...' if len(inestimable) > 12 else ''}: "
-            "configurations "
-            f"that alone determine a direction of the fit (their rows have a leverage of 1 there, so their residuals "
-            f"are zero whatever the noise) hold up to {worst:.0%} of its expected variance (more than "
-            f"{UNSEEN_SHARE:.0%}), which no residual shows; {n_configs} configurations for {len(names)} free "
-            "parameters: measure more configurations"
-        )
-    if n_configs >= SANDWICH_MIN_CONFIGS and not exact_fit and n_configs < FEW_CONFIGS:
-        warnings.append(
-            f"std_sandwich rests on {n_configs} configurations (distinct joint values): each of its sigmas has a "
-            f"relative sampling error of about 1/sqrt(2 ({n_configs} - 1)) = {1 / math.sqrt(2 * (n_configs - 1)):.0%}"
-            f" or more, and under model error it runs low (0.8 of the true scatter at 15 configurations: "
-            "docs/uncertainty-robust.md); read it as a rough figure"
-        )
+    else:
+        if unseen.any():
+            inestimable = [n for n, u in zip(names, unseen, strict=True) if u]
+            worst = float(unseen_share[unseen].max())
+            warnings.append(
+                f"std_sandwich is null for {', '.join(inestimable[:12])}{' ...' if len(inestimable) > 12 else ''}: "
+                "configurations that alone determine a direction of the fit (their rows have a leverage of 1 "
+                f"there, so their residuals are zero whatever the noise) hold up to {worst:.0%} of its expected "
+                f"variance (more than {UNSEEN_SHARE:.0%}), which no residual shows; {n_configs} configurations "
+                f"for {len(names)} free parameters: measure more configurations"
+            )
+        if n_configs < FEW_CONFIGS:
+            rough = 1 / math.sqrt(2 * (n_configs - 1))
+            warnings.append(
+                f"std_sandwich rests on {n_configs} configurations (distinct joint values): each of its sigmas has "
+                f"a relative sampling error of about 1/sqrt(2 ({n_configs} - 1)) = {rough:.0%} or more, and under "
+                "model error it runs low (0.8 of the true scatter at 15 configurations: docs/uncertainty-robust.md); "
+                "read it as a rough figure"
+            )
     repeated = repeated_rows(data)
     if repeated.size:
         shown = ", ".join(str(x) for x in lines[repeated][:20]) + (" ..." if repeated.size > 20 else "")

@@ -53,13 +53,13 @@ def test_the_sandwich_is_the_same_by_either_route(monkeypatch):
     from calib.bench import BENCH_FIXED, bench_problem
     from calib.identify import CalibrationOptions, calibrate
     from calib.model import CalibrationModel
-    from calib.uncertainty import configurations, sandwich_covariance
+    from calib.uncertainty import configurations, sandwich
 
     robot, data, _ = bench_problem(0)
     res = calibrate(robot, data, CalibrationOptions(scheme="nested", jacobian="exact", fix=BENCH_FIXED))
     r, J = CalibrationModel(robot, data).jacobian(res.beta, np.array([res.names.index(n) for n in res.free]))
     groups = configurations(data.q)
-    fast = sandwich_covariance(r, J, groups, 3)
+    fast = sandwich(r, J, groups, 3).covariance
     monkeypatch.setattr(calib.uncertainty, "inverse_sqrt_apply", lambda H, r: None)
-    exact = sandwich_covariance(r, J, groups, 3)
+    exact = sandwich(r, J, groups, 3).covariance
     np.testing.assert_allclose(np.sqrt(np.diag(fast)), np.sqrt(np.diag(exact)), rtol=1e-10)

@@ -33,7 +33,7 @@ from calib.parameters import ParameterLayout, ct_from_transform, nominal_vector
 from calib.registration import kabsch_rotation, register_moment
 from calib.robust import normal_inverse, standardized_residuals, weighted_normal_matrix
 from calib.solvers import SolverOptions
-from calib.uncertainty import configurations, sandwich_covariance
+from calib.uncertainty import configurations, sandwich
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -495,17 +495,17 @@ def test_sandwich_and_leverage_from_the_shared_inverse_equal_their_own():
     assert w.min() < 0.1  # the blunders are weighted down
     model = CalibrationModel(robot, data)
     r, J = model.jacobian(res.beta, np.array([res.names.index(n) for n in res.free]))
-    cov = sandwich_covariance(r, J, configurations(data.q), 3, w)
+    cov = sandwich(r, J, configurations(data.q), 3, w).covariance
     # The result's sandwich takes the M-estimator's bread (psi' included), the function's own the IRLS one.
     from calib.robust import m_estimator_bread, threshold
 
     bread = normal_inverse(m_estimator_bread(J, r, 3, "huber", threshold(3))).inverse
-    m_cov = sandwich_covariance(r, J, configurations(data.q), 3, w, bread)
+    m_cov = sandwich(r, J, configurations(data.q), 3, w, bread).covariance
     assert [res.std_sandwich[n] for n in res.free] == np.sqrt(np.diag(m_cov)).tolist()
     t = standardized_residuals(r, J, 3, 3, w)
     np.testing.assert_allclose([row["standardized_residual"] for row in res.rows], t, rtol=1e-12, atol=0)
     inverse = normal_inverse(weighted_normal_matrix(J, 3, w)).inverse
-    np.testing.assert_array_equal(sandwich_covariance(r, J, configurations(data.q), 3, w, inverse), cov)
+    np.testing.assert_array_equal(sandwich(r, J, configurations(data.q), 3, w, inverse).covariance, cov)
 
 
 def test_null_space_std_is_inf_even_at_zero_cost():

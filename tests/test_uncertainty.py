@@ -248,7 +248,7 @@ def test_sandwich_of_configurations_with_many_rows_is_the_cr2_formula_without_an
     for 100,000 (the file-contract audit). H_cc has rank <= n, so the correction comes from a
     thin SVD; it must equal the eigh formula (3.26 with CR2)."""
     from calib.robust import normal_inverse, weighted_normal_matrix
-    from calib.uncertainty import sandwich_covariance
+    from calib.uncertainty import sandwich
 
     rng = np.random.default_rng(3)
     n, block, G, per = 8, 3, 6, 20  # clusters of 60 rows > n
@@ -266,7 +266,7 @@ def test_sandwich_of_configurations_with_many_rows_is_the_cr2_formula_without_an
     seen = []
     eigh = np.linalg.eigh
     monkeypatch.setattr(np.linalg, "eigh", lambda M: seen.append(M.shape[-1]) or eigh(M))
-    got = sandwich_covariance(r, J, groups, block)
+    got = sandwich(r, J, groups, block).covariance
     assert np.allclose(got, reference, rtol=1e-10, atol=0)
     assert max(seen) <= n, seen
 

@@ -344,7 +344,7 @@ def _check_template_options(args: argparse.Namespace) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from calib.export import calibrated_robot_mjcf, calibrated_robot_toml, calibrated_robot_urdf
+    from calib.export import calibrated_robot_mjcf, calibrated_robot_toml, calibrated_robot_urdf, export_notes
     from calib.io import atomic_write_text
     from calib.prior import check_calibrated_from, load_prior
     from calib.robot import load_robot, robot_from_dict
@@ -359,8 +359,6 @@ def cmd_export(args: argparse.Namespace) -> int:
     check_calibrated_from(prior, robot, args.robot)
     if unconverged := prior.not_converged_warning():
         print(f"warning: {unconverged}", file=sys.stderr)
-    from calib.export import export_notes
-
     for note in export_notes(robot, prior):  # a compliance below zero within the noise, exported as 0
         print(f"note: {args.result}: {note}", file=sys.stderr)
     if args.format == "toml":
