@@ -14,7 +14,9 @@ and, for the propagation of held parameters' uncertainty, docs/partial-calibrati
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -258,8 +260,24 @@ def _by_name(names: tuple[str, ...], values: np.ndarray, in_null: np.ndarray) ->
     return dict(zip(names, np.where(in_null, math.inf, values).tolist(), strict=True))
 
 
-def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray,
-              cost: float) -> tuple[float, np.ndarray, np.ndarray]:
+class HeldFit(NamedTuple):
+    """What a partial calibration's residual shows of the held errors (:func:`held_cost`).
+
+    Attributes:
+        cost: r^T (P V P)^+ r (>= 0), the residual tested against its covariance.
+        errors: E[d_h | r], the held errors' estimate, shape (n_h,) [SI].
+        gain: G = L (I + L B^T B L)^-1 L, shape (n_h, n_h) [SI^2].
+        penalty: d_h^T Sigma_h^+ d_h of that estimate (>= 0): ``cost`` is |rho - B d_h|^2 +
+            ``penalty``, the form a robust loss's cost of the net residual takes too.
+    """
+
+    cost: float
+    errors: np.ndarray
+    gain: np.ndarray
+    penalty: float
+
+
+def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray, cost: float) -> HeldFit:
     """The cost r^T (P V P)^+ r of a partial calibration's residual r, V = I + J_h Sigma_h J_h^T
     the covariance of the whitened residuals with held errors d_h ~ N(0, Sigma_h), P the
     projector off J_f: chi-square with the fit's dof where the model and Sigma_h are right.
@@ -272,7 +290,9 @@ def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray,
     the held errors' estimate (what the residual shows of them). With G = L (I + L B^T B L)^-1 L,
     the residual net of that estimate, (I - B G B^T) rho, has the covariance P - B G B^T
     (docs/partial-calibration.md): b_i G b_i^T is what estimating the held errors takes from row
-    i's expected square, as the freed parameters' leverage does.
+    i's expected square, as the freed parameters' leverage does. The cost is also
+    min_d |rho - B d|^2 + d^T Sigma_h^+ d, reached at d_h, whose penalty d_h^T Sigma_h^+ d_h is
+    y^T y for y = (I + L B^T B L)^-1 g (y lies in the range of L).
 
     Args:
         R: R factor of [J_f, J_h, r], shape (p, nf + n_h + 1).
@@ -282,7 +302,7 @@ def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray,
         cost: r^T r, the least-squares cost.
 
     Returns:
-        The cost (>= 0), the held errors' estimate, shape (n_h,) [SI], and G, shape (n_h, n_h).
+        The cost, the held errors' estimate, G and the estimate's penalty (:class:`HeldFit`).
     """
     Rf, Rh, rr = R[:, :nf], R[:, nf:-1], R[:, -1]
     norms = np.linalg.norm(Rf, axis=0)
@@ -296,7 +316,7 @@ def held_cost(R: np.ndarray, nf: int, rank: int, Sigma_h: np.ndarray,
     M = np.eye(len(g)) + BL.T @ BL
     Y = np.linalg.solve(M, np.column_stack([g, L]))  # M^-1 g and M^-1 L from one factorization
     y = Y[:, 0]
-    return float(max(cost - g @ y, 0.0)), L @ y, L @ Y[:, 1:]
+    return HeldFit(float(max(cost - g @ y, 0.0)), L @ y, L @ Y[:, 1:], float(y @ y))
 
 
 @dataclass(frozen=True)
@@ -313,13 +333,15 @@ class HeldUncertainty:
             them needs.
         undetermined_held: Held parameters the prior could not determine (null sigma).
         undetermined_free: Freed parameters they move, whose sigma is therefore null.
-        noise_scale: :func:`held_cost` / S, the factor the conditional covariance was scaled
-            by (1 where the cost was not corrected: a robust loss, 0 dof).
+        noise_scale: :func:`held_cost` / S (under a robust loss of the IRLS-weighted costs),
+            the factor the conditional covariance was scaled by (1 where the cost was not
+            corrected: 0 dof).
         residual_net: The whitened residual less what the estimated held errors put in it
             (P J_h E[d_h | r]), shape (m,), for the sandwich's middle term and the outlier test;
             None where the cost was not corrected.
         leverage_net: What estimating the held errors takes from each row's expected square
-            in ``residual_net``, b_i G b_i^T with b_i row i of P J_h (:func:`held_cost`), shape
+            in ``residual_net``, b_i G b_i^T with b_i row i of P J_h (:func:`held_cost`; times
+            the row's IRLS weight under a robust loss, as the freed parameters' leverage), shape
             (m,); None with ``residual_net``.
     """
 
@@ -352,7 +374,8 @@ def undetermined(cov: np.ndarray) -> np.ndarray:
 
 def with_prior_uncertainty(
     model: CalibrationModel, beta: np.ndarray, free: tuple[str, ...], held: tuple[str, ...], prior: Prior,
-    unc: Uncertainty, residual: np.ndarray | None = None,
+    unc: Uncertainty, residual: np.ndarray | None = None, weights: np.ndarray | None = None,
+    noise_cost: Callable[[np.ndarray], float] | None = None,
 ) -> tuple[Uncertainty, HeldUncertainty | None]:
     """Add the held parameters' prior uncertainty to the freed ones' (docs/partial-calibration.md).
 
@@ -362,11 +385,14 @@ def with_prior_uncertainty(
     the held parameters (independent of the new data's noise), and Cov(beta_f, beta_h) =
     -A Sigma_h.
 
-    With ``residual`` (least squares), the held errors' misfit is also taken out of the noise:
-    the variance factor becomes :func:`held_cost` / dof, the residuals tested against their
-    covariance I + J_h Sigma_h J_h^T, and the conditional covariance is rescaled by it (S / dof
-    had counted that misfit as noise, and A Sigma_h A^T counted it again: audit N, vf 4.5 and
-    std twice the scatter with a prior from 8 configurations).
+    With ``residual``, the held errors' misfit is also taken out of the noise: the variance
+    factor becomes :func:`held_cost` / dof, the residuals tested against their covariance
+    I + J_h Sigma_h J_h^T, and the conditional covariance is rescaled by it (S / dof had counted
+    that misfit as noise, and A Sigma_h A^T counted it again: audit N, vf 4.5 and std twice the
+    scatter with a prior from 8 configurations). Under a robust loss (``weights``) A and the held
+    errors' estimate are the IRLS-weighted fit's, and the variance factor is the loss's cost of
+    the net residual plus the estimate's penalty, over dof, as held_cost is |net|^2 + penalty
+    (docs/partial-calibration.md, "Under a robust loss").
 
     Args:
         model: The model of the data.
@@ -375,7 +401,12 @@ def with_prior_uncertainty(
         held: The held names (uncertain at the prior).
         prior: The prior.
         unc: The conditional uncertainty of the freed parameters.
-        residual: The whitened residual at the estimate, shape (m,) (least squares only), or None.
+        residual: The whitened residual at the estimate (unweighted), shape (m,), or None: no
+            correction of the noise scale.
+        weights: A robust fit's IRLS weight of each row, shape (m,), or None (least squares).
+        noise_cost: With ``weights``, the cost whose / dof is the loss's variance factor, of a
+            residual shape (m,) (:func:`calib.robust.effective_cost`); ``unc``'s variance factor
+            is that of ``residual``.
 
     Returns:
         The uncertainty with the propagated covariance and std; the held term (None when
@@ -389,7 +420,8 @@ def with_prior_uncertainty(
     # R_f a - R_h have the same norm; lstsq's cutoff of the tall J_f kept.
     rows = model.jacobian_rows(beta, idx)[1]
     nf, nh = len(free), len(held)
-    R = jacobian_r_factor(rows, None if residual is None else residual[:, None])
+    R = jacobian_r_factor(rows, None if residual is None else residual[:, None],
+                          None if weights is None else np.sqrt(weights))
     A = np.linalg.lstsq(R[:, :nf], R[:, nf : nf + nh], rcond=np.finfo(float).eps * max(rows.m, nf))[0]
     Sigma_h = prior.covariance_of(held)
     # A held parameter the prior could not determine (NaN) makes the freed ones it moves
@@ -400,15 +432,18 @@ def with_prior_uncertainty(
     scale, net, lev = 1.0, None, None
     if residual is not None and unc.dof > 0 and math.isfinite(unc.variance_factor):
         cost = unc.variance_factor * unc.dof
-        cost_held, d_h, G = held_cost(R, nf, unc.rank, Sigma_known, cost)
-        scale = cost_held / cost if cost > 0 else 1.0
+        fit = held_cost(R, nf, unc.rank, Sigma_known, cost if weights is None else float(weights @ residual**2))
+        d_h, G = fit.errors, fit.gain
         # P J_h = [J_f, J_h] [-A; I], by blocks of poses as J is built.
         X = np.vstack([-A, np.eye(nh)])
         net, lev = residual.copy(), np.empty(residual.size)
         for poses in rows.blocks():
             B = rows.rows(poses) @ X
             net[rows.row_range(poses)] -= B @ d_h
-            lev[rows.row_range(poses)] = ((B @ G) * B).sum(axis=1)
+            lev[rows.row_range(poses)] = ((B @ G) * B).sum(axis=1) * (1.0 if weights is None
+                                                                      else weights[rows.row_range(poses)])
+        cost_held = fit.cost if weights is None or noise_cost is None else noise_cost(net) + fit.penalty
+        scale = cost_held / cost if cost > 0 else 1.0
         unc = replace(unc, covariance=unc.covariance * scale, variance_factor=cost_held / unc.dof,
                       std={n: v * math.sqrt(scale) for n, v in unc.std.items()})
     added = A @ Sigma_known @ A.T

@@ -797,11 +797,12 @@ CHI2_REASON = "the final cost is implausible for the stated noise"
 
 def _local_minimum(
     model: CalibrationModel, solved: _Solved, dof: int, scheme: str, free: tuple[str, ...] = (),
-    loss: str = "linear", cost: float | None = None,
+    loss: str = "linear", cost: float | None = None, net_residual: np.ndarray | None = None,
 ) -> tuple[bool, float, str]:
     """The local-minimum test (module docs): (suspected, chi-square p, reason). ``cost`` replaces
-    the solver's where the residuals' covariance is not the noise's alone (parameters held at an
-    uncertain prior: :func:`calib.covariance.held_cost`).
+    the solver's, and ``net_residual`` (shape (m,)) the residual at the estimate under a robust loss,
+    where the residuals' covariance is not the noise's alone (parameters held at an uncertain prior:
+    :func:`calib.covariance.held_cost`).
 
     Under a robust loss the solver's cost is the weighted one, which grows only linearly
     (Huber) or logarithmically (Cauchy) with the residuals and almost never exceeds the
@@ -833,7 +834,7 @@ def _local_minimum(
     else:
         # At the estimate's own CT (the nested scheme's weighted registration): an unweighted one at the
         # final kinematics is pulled by the outliers the loss set aside (20-40 % outliers flagged good fits).
-        r_est = model.residual(solved.beta)
+        r_est = model.residual(solved.beta) if net_residual is None else net_residual
         block = r_est.size // model.data.n_poses
         vf = robust_variance_factor(r_est, block, model.robot.measurement.effective_dimension)
         if vf > LOCAL_MINIMUM_FACTOR:
@@ -1178,15 +1179,33 @@ def calibrate(
             break
         solved = polished
     # Under a robust loss the weighted cost is not the noise's: the M-estimator's (Huber 1981), as ``reported``.
-    unc = scale if reported is None else reported
+    conditional = scale if reported is None else reported
+    # Whatever holds them (--free, --params, --fix), the parameters held start and stay at the prior's
+    # values, so its uncertainty of them enters the freed ones' (--params ct held the prior's DH and C as
+    # exact: std 11 times smaller than the same fit by --free, the audit).
+    held = () if options.prior is None else tuple(n for n in options.prior.uncertain if n in fixed)
+    row_weights = None if options.loss == "linear" else np.repeat(robust.weights, block)
+
+    def propagated(cond: Uncertainty, residual: np.ndarray | None):
+        """The gimbal-locked conditional uncertainty, with the held prior's added, and the held term."""
+        cond, lock = gimbal_lock(cond, free, beta[free_idx], model.robot.measurement.euler)
+        if options.prior is None:
+            return cond, cond, None, lock
+        total, term = with_prior_uncertainty(
+            model, beta, free, held, options.prior, cond, residual, row_weights,
+            None if row_weights is None else lambda r: effective_cost(r, block, r_eff, options.loss, robust.k))
+        return cond, total, term, lock
+
+    conditional, unc, held_unc, locked = propagated(conditional, r_final)
     if options.loss != "linear" and unc.dof > 0:
         # A stated sigma below the data's noise puts clean poses past the loss's threshold, and a
         # redescending loss then fits a subset: the M-estimator's scale understates the noise (Cauchy
         # with sigma stated 8 times too small: 40 against 69, coverage 0.70 at 2 sigma; 3 times: 0.92,
         # the robust-loss audit). Where the data's own scale (the median pose,
-        # calib.robust.robust_variance_factor) says the noise is ROBUST_SCALE_MIN or more and the
-        # M-estimator's is smaller, the data's sizes std.
-        vf_data = robust_variance_factor(r_final, r_final.size // data.n_poses, r_eff)
+        # calib.robust.robust_variance_factor; net of the held errors' misfit) says the noise is
+        # ROBUST_SCALE_MIN or more and the M-estimator's is smaller, the data's sizes std.
+        vf_data = robust_variance_factor(
+            r_final if held_unc is None or held_unc.residual_net is None else held_unc.residual_net, block, r_eff)
         if vf_data > ROBUST_SCALE_MIN and vf_data > unc.variance_factor:
             warnings.append(
                 f"the median pose residual is {math.sqrt(vf_data):.3g} times the stated noise, so clean poses lie "
@@ -1195,31 +1214,25 @@ def calibrate(
                 f"noise); std is scaled by the data's own noise (variance factor {vf_data:.3g}). Check "
                 "sigma_p/sigma_z (in m and rad) or calibrate with --loss linear"
             )
-            unc = uncertainty(sums.r_factor, free, vf_data * unc.dof, n_eq)
-    unc, locked = gimbal_lock(unc, free, beta[free_idx], model.robot.measurement.euler)
+            net = held_unc  # vf_data is already net of the held errors' misfit: no second correction
+            conditional, unc, held_unc, locked = propagated(uncertainty(sums.r_factor, free, vf_data * unc.dof, n_eq),
+                                                            None)
+            if net is not None and held_unc is not None:
+                held_unc = replace(held_unc, residual_net=net.residual_net, leverage_net=net.leverage_net)
     if locked:
         warnings.append(locked)
-    held: tuple[str, ...] = ()
     std_conditional: dict[str, float] = {}
-    held_unc = None
-    if options.prior is not None:
-        # Whatever holds them (--free, --params, --fix), the parameters held start and stay at the
-        # prior's values, so its uncertainty of them enters the freed ones' (--params ct held the
-        # prior's DH and C as exact: std 11 times smaller than the same fit by --free, the audit).
-        held = tuple(n for n in options.prior.uncertain if n in fixed)
-        if held or options.free is not None:
-            std_conditional = dict(unc.std)
-        unc, held_unc = with_prior_uncertainty(model, beta, free, held, options.prior, unc,
-                                               r_final if options.loss == "linear" else None)
-        if held_unc is not None:  # the noise the data show net of the held errors' misfit
-            std_conditional = {n: v * math.sqrt(held_unc.noise_scale) for n, v in std_conditional.items()}
-        if held_unc is not None and held_unc.undetermined_free:
-            warnings.append(
-                f"the prior {options.prior.source} could not determine {', '.join(held_unc.undetermined_held)} (null "
-                f"sigma there), held here, and the freed {', '.join(held_unc.undetermined_free)} depend on them: "
-                "their std is null (std_conditional is their sigma with the held ones taken as exact); give a prior "
-                "calibrated with --fix auto, or free those parameters too"
-            )
+    if options.prior is not None and (held or options.free is not None):
+        # at the noise the data show net of the held errors' misfit
+        std_conditional = {n: v * math.sqrt(1.0 if held_unc is None else held_unc.noise_scale)
+                           for n, v in conditional.std.items()}
+    if options.prior is not None and held_unc is not None and held_unc.undetermined_free:
+        warnings.append(
+            f"the prior {options.prior.source} could not determine {', '.join(held_unc.undetermined_held)} (null "
+            f"sigma there), held here, and the freed {', '.join(held_unc.undetermined_free)} depend on them: "
+            "their std is null (std_conditional is their sigma with the held ones taken as exact); give a prior "
+            "calibrated with --fix auto, or free those parameters too"
+        )
     dof, variance_factor = unc.dof, unc.variance_factor
     code, status = sol.code, sol.status
     # What the noise tests read (outliers, the kinds' ratio, the median pose): with parameters held at an
@@ -1256,8 +1269,8 @@ def calibrate(
     if negative := _negative_compliance(layout, beta, unc.std, free):
         warnings.append(negative)
     suspected, p, reason = _local_minimum(model, solved, dof, options.scheme, free, options.loss,
-                                          variance_factor * dof if held_unc is not None and options.loss == "linear"
-                                          else None)
+                                          variance_factor * dof if held_unc is not None else None,
+                                          None if held_unc is None else held_unc.residual_net)
     if ((suspected or (dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING))
             and (reversed_axes := _reversed_axes(model, nominal[: model.n_kin]))):
         warnings.append(reversed_axes)
@@ -1265,11 +1278,7 @@ def calibrate(
         # The weighted cost is no chi-square (Cauchy's p was ~0.97 on clean data and 0.02 where its own
         # variance factor said 2.16 at 92 dof: the uncertainty audit); the M-estimator's scale is.
         p = chi2_sf(variance_factor * dof, dof)
-    # A robust fit's residuals with parameters held at an uncertain prior still hold the held errors' misfit
-    # (held_cost is least squares'): what it shows of the noise is said once, below, not as a kinds' split.
-    held_misfit_in_noise = held_unc is not None and options.loss != "linear"
-    if not held_misfit_in_noise and (
-            split := _noise_ratio_warning(r_net, data.n_poses, robot, variance_factor, robust.pose_weights)):
+    if split := _noise_ratio_warning(r_net, data.n_poses, robot, variance_factor, robust.pose_weights):
         warnings.append(split)
     exempted = False  # a rejected chi-square test put down to flagged blunders (said once)
     if suspected and diag.outliers and options.loss == "linear" and reason.startswith(CHI2_REASON):
@@ -1317,17 +1326,6 @@ def calibrate(
         )
     elif exempted:
         pass
-    elif held_misfit_in_noise and dof > 0 and variance_factor > VARIANCE_FACTOR_HIGH:
-        # A robust loss's scale is not corrected for the held errors' misfit (held_cost is least squares'):
-        # "above the noise model ... a held parameter is off its value" fired on 6-7 of 8 correct partial
-        # fits, "a local minimum" at vf 970 on one (the review audit).
-        warnings.append(
-            f"the variance factor ({variance_factor:.3g}) of this {options.loss} fit with parameters held at an "
-            "uncertain prior includes the held errors' misfit, which only the linear loss takes out of the noise "
-            "(docs/partial-calibration.md): std and std_sandwich count that misfit twice (in the scale and in the "
-            "prior's term) and overstate the freed parameters' sigma; use --loss linear for this calibration's "
-            "statistics, or check its prediction error with --cv"
-        )
     elif dof > 0 and variance_factor > VARIANCE_FACTOR_WARNING and diag.outliers and options.loss == "linear":
         warnings.append(
             f"residuals are far above the noise model (variance factor {variance_factor:.3g}) and "

@@ -51,6 +51,18 @@ def add_comment(parent: ET.Element, text: str) -> None:
     parent.append(ET.Comment(comment_text(text)))
 
 
+def unknown_rates_note(robot: Robot) -> str | None:
+    """The note that joints without an effort or velocity limit in the robot file are written with 0
+    there (URDF requires both), or None where every joint has both."""
+    missing = [f"joint{i}" for i, j in enumerate(robot.joints, start=1) if j.effort is None or j.velocity is None]
+    if not missing:
+        return None
+    return (f"{', '.join(missing)}: no effort/velocity limit in the robot file, written as effort=\"0\" "
+            "velocity=\"0\" (URDF requires both; ROS planners and controllers read a velocity limit of 0 as a "
+            "joint that may not move): give each joint's effort [N m or N] and velocity [rad/s or m/s] in "
+            "robot.toml, or edit these limits")
+
+
 def _rate(limit: float | None) -> str:
     """An effort or velocity limit attribute: the robot file's value, or 0 where it has none."""
     return "0" if limit is None else repr(float(limit))
@@ -90,13 +102,15 @@ def robot_to_urdf(robot: Robot, header: list[str] | tuple[str, ...] = ()) -> str
         The URDF document (UTF-8 text). Joint limits are the robot file's, and so are the
         effort and velocity limits where it has them (a URDF import carries them over);
         where it has none they are written as 0 (URDF requires both attributes; fkcal does not
-        know them, and a simulator or planner needs real values there).
+        know them, and a simulator or planner needs real values there), and a comment says so
+        (:func:`unknown_rates_note`).
     """
     root = ET.Element("robot", name=robot.name)
     for line in header_lines(header):
         add_comment(root, line)
-    if (note := compliance_note(robot)) is not None:
-        add_comment(root, note)
+    for note in (compliance_note(robot), unknown_rates_note(robot)):
+        if note is not None:
+            add_comment(root, note)
     ET.SubElement(root, "link", name="base")
     A = link_fixed_transforms(robot)
     parent = "base"

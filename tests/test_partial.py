@@ -378,19 +378,35 @@ def test_a_blunder_is_still_an_outlier_of_a_partial_calibration():
     assert part.outliers == (7,), part.outliers  # file line 7: row 5, the header is line 1
 
 
-def test_a_robust_partial_fit_says_its_scale_holds_the_held_misfit():
-    """Under a robust loss the held errors' misfit is not taken out of the scale (held_cost is least
-    squares'): a correct partial fit had been told "residuals are above the noise model ... a held
-    parameter is off its value" in 6-7 of 8 seeds, and "a local minimum" at vf 970 (the review audit),
-    and here a false position/direction split. It is said once, as what it is."""
-    rng = np.random.default_rng(3)
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_a_robust_partial_fit_takes_the_held_misfit_out_of_its_scale(loss):
+    """Under a robust loss the held errors' misfit had stayed in the scale (held_cost was least squares'),
+    with a warning that std counted it twice: over 20 replicates as the least-squares test's (prior from 8
+    configurations, partial on 40) the variance factor averaged 2.99 (Huber) and 2.94 (Cauchy) and the
+    z-score rms was 0.62-0.94. Now the held errors' estimate is the IRLS-weighted fit's and the scale the
+    loss's cost of the net residual plus the estimate's penalty (calib.covariance.with_prior_uncertainty):
+    the mean is 1 within 0.15 (sd 0.023 of the mean, and Cauchy's M-scale reads a little high on clean
+    data) and the rms within 0.65-1.45 (20 draws), with no warning; with three 2 mm blunders (100
+    sigma_p) on each partial set, they are the rows flagged, and the variance factor is no more than the
+    loss's own on such data (a full fit's: Huber 1.39-1.65, Cauchy 0.99-1.33; before, 3.56 for Huber)."""
+    rng = np.random.default_rng(11)
     robot, layout, truth = _robot_and_truth(rng)
-    full = calibrate(robot, synthesize(robot, truth, random_configs(robot, rng, 8), None, np.zeros(8, int), rng,
-                                       noise=True), CalibrationOptions())
-    after = synthesize(robot, truth, random_configs(robot, rng, 40), None, np.zeros(40, int), rng, noise=True)
-    options = dict(scheme="generic", fix="none", prior=_prior(full, layout), free=FREE)
-    linear = calibrate(robot, after, CalibrationOptions(**options))
-    assert linear.variance_factor < 2 and not linear.warnings, linear.warnings
-    huber = calibrate(robot, after, CalibrationOptions(**options, loss="huber"))
-    assert huber.variance_factor > 2 and huber.converged
-    assert len(huber.warnings) == 1 and "includes the held errors' misfit" in huber.warnings[0], huber.warnings
+    vf, z, vf_blunders = [], [], []
+    for _ in range(20):
+        full_data = synthesize(robot, truth, random_configs(robot, rng, 8), None, np.zeros(8, int), rng, noise=True)
+        full = calibrate(robot, full_data, CalibrationOptions())
+        after = synthesize(robot, truth, random_configs(robot, rng, 40), None, np.zeros(40, int), rng, noise=True)
+        options = CalibrationOptions(scheme="generic", fix="none", prior=_prior(full, layout), free=FREE, loss=loss)
+        part = calibrate(robot, after, options)
+        assert part.converged and not part.warnings, (part.status, part.warnings)
+        vf.append(part.variance_factor)
+        z.append([(part.beta[layout.index[n]] - truth[layout.index[n]]) / part.std[n] for n in FREE])
+        p = after.p.copy()
+        p[:3, 0] += 2e-3
+        blundered = calibrate(robot, replace(after, p=p), options)
+        assert blundered.converged and blundered.outliers == (2, 3, 4), blundered.outliers
+        vf_blunders.append(blundered.variance_factor)
+    assert abs(np.mean(vf) - 1.0) < 0.15, vf
+    rms = np.sqrt(np.mean(np.square(z), axis=0))
+    assert np.all((rms > 0.65) & (rms < 1.45)), dict(zip(FREE, rms, strict=True))
+    assert np.mean(vf_blunders) < (1.8 if loss == "huber" else 1.4), vf_blunders

@@ -44,7 +44,8 @@ def test_the_net_residual_has_the_covariance_p_less_b_g_bt():
     P = np.eye(m) - Jf @ np.linalg.pinv(Jf)
     B = P @ Jh
     r = P @ (rng.normal(size=m) + Jh @ rng.multivariate_normal(np.zeros(nh), Sigma))
-    _, d_h, G = held_cost(r_factor(np.column_stack([Jf, Jh, r])), nf, nf, Sigma, float(r @ r))
+    fit = held_cost(r_factor(np.column_stack([Jf, Jh, r])), nf, nf, Sigma, float(r @ r))
+    d_h, G = fit.errors, fit.gain
     np.testing.assert_allclose(d_h, G @ B.T @ r, rtol=1e-9, atol=1e-12)
     N = np.eye(m) - B @ G @ B.T
     np.testing.assert_allclose(N @ (P + B @ Sigma @ B.T) @ N.T, P - B @ G @ B.T, atol=1e-10)
@@ -94,3 +95,20 @@ def test_the_registration_test_compares_the_fits_own_cost():
     suspected, _, reason = _local_minimum(model, solved, dof, "generic", tuple(model.layout.names), "linear",
                                           cost=0.5 * S_reg)  # type: ignore[arg-type]
     assert suspected and "CT is not at its optimum" in reason and f"{S_fit:.6g}" in reason
+
+
+def test_held_cost_is_the_net_residual_s_square_plus_the_estimate_s_penalty():
+    """cost = |rho - B d_h|^2 + d_h^T Sigma_h^+ d_h (the minimum of the penalized fit, at d_h), the form a
+    robust loss's cost of the net residual takes (calib.covariance.with_prior_uncertainty); for a singular
+    Sigma_h too, whose penalty is on its range."""
+    rng = np.random.default_rng(4)
+    m, nf, nh = 30, 4, 3
+    Jf, Jh = rng.normal(size=(m, nf)), rng.normal(size=(m, nh))
+    P = np.eye(m) - Jf @ np.linalg.pinv(Jf)
+    for Sigma in (np.cov(rng.normal(size=(nh, 8))), np.diag([0.5, 0.0, 2.0])):
+        r = P @ (rng.normal(size=m) + Jh @ rng.multivariate_normal(np.zeros(nh), Sigma))
+        fit = held_cost(r_factor(np.column_stack([Jf, Jh, r])), nf, nf, Sigma, float(r @ r))
+        net = r - P @ Jh @ fit.errors
+        penalty = fit.errors @ np.linalg.pinv(Sigma) @ fit.errors
+        assert abs(fit.penalty - penalty) < 1e-9 * max(penalty, 1.0)
+        assert abs(fit.cost - (net @ net + fit.penalty)) < 1e-9 * fit.cost

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -15,6 +16,7 @@ from calib.data import measurements_to_csv
 from calib.kinematics import tool_poses
 from calib.parameters import ParameterLayout
 from calib.robot import load_robot, robot_to_toml
+from calib.urdf_export import unknown_rates_note
 from fkcal.cli import main
 
 TOL = 1e-9  # m and rad: the acceptance
@@ -337,7 +339,12 @@ def test_effort_and_velocity_limits_go_from_the_urdf_through_robot_toml_to_the_e
     model = pin.buildModelFromXML((tmp_path / "c.urdf").read_text())
     np.testing.assert_array_equal(model.effortLimit, [e or 0.0 for e, _ in got])
     np.testing.assert_array_equal(model.velocityLimit, [v or 0.0 for _, v in got])
-    capsys.readouterr()
+    # The 0 a ROS planner reads as "may not move" is said, on stderr and in the file (it had been silent).
+    said = "joint4: no effort/velocity limit in the robot file, written as effort=\"0\" velocity=\"0\""
+    assert said in capsys.readouterr().err
+    assert said in (tmp_path / "c.urdf").read_text()
+    assert unknown_rates_note(replace(robot, joints=tuple(replace(j, effort=1.0, velocity=1.0)
+                                                          for j in robot.joints))) is None
     for good, bad, message in (("effort = 330.0", "effort = -1.0", "joint[0].effort: expected a limit >= 0"),
                                ("velocity = 2.0944", 'velocity = "fast"', "joint[0].velocity: expected a number")):
         toml = (tmp_path / "r.toml").read_text()

@@ -381,7 +381,11 @@ def cmd_export(args: argparse.Namespace) -> int:
                 f"{', '.join(exported.changed)} rewritten; its FK is the model's within {exported.deviation[0]:.1g} m, "
                 f"{exported.deviation[1]:.1g} rad")
     elif args.format == "urdf":
+        from calib.urdf_export import unknown_rates_note
+
         text = calibrated_robot_urdf(robot, prior)
+        if (rates := unknown_rates_note(robot)) is not None:
+            print(f"note: {args.robot}: {rates}", file=sys.stderr)
         what = f"URDF of robot '{robot.name}' with the DH/EDH values of {args.result}, tools as fixed links"
     else:
         import mujoco
