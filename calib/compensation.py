@@ -338,6 +338,34 @@ def compensate(model: Robot, nominal: Robot, targets: Targets, match: str = "aut
     )
 
 
+RANK_TOL = 1e-9
+"""Relative singular value below which a pose Jacobian's direction counts as lost (:func:`pose_rank`)."""
+
+
+def pose_rank(robot: Robot, n_configurations: int = 5, seed: int = 0) -> int:
+    """The largest rank of the flange pose's Jacobian (position and rotation, 6 x h, at most 6) over
+    random joint values within the limits: below 6 the chain reaches no full pose anywhere (dependent
+    axes), whatever its joint count; a singular configuration of a regular chain does not lower it.
+
+    Args:
+        robot: The robot (its file's values; a nominal one shows the structure exactly, where a
+            calibrated one's deviations lift an exact rank 5 to ~1e-5 of the norm).
+        n_configurations: Random configurations tried.
+        seed: Their seed.
+    """
+    from calib.ik import ik_residuals
+
+    lo, hi = robot.joint_limits.T
+    rng = np.random.default_rng(seed)
+    rank = 0
+    for _ in range(n_configurations):
+        _, J = ik_residuals(robot, _beta_kin(robot), np.asarray(rng.uniform(lo, hi)), np.zeros(3), target_R=np.eye(3),
+                            angle_scale_m=1.0)
+        s = np.linalg.svd(J, compute_uv=False)
+        rank = max(rank, int(np.sum(s > RANK_TOL * s[0])) if s.size and s[0] > 0 else 0)
+    return rank
+
+
 def nearest_turns(q: np.ndarray, q_ref: np.ndarray, robot: Robot) -> np.ndarray:
     """Each revolute joint moved by whole turns to the value nearest ``q_ref`` within its limits.
 

@@ -278,3 +278,32 @@ def test_targets_rows_of_another_length_are_refused():
 
     with pytest.raises(DataError, match=r"rows must give one file line per target \(3\)"):
         Targets("joints", np.zeros(3, int), q=np.zeros((3, 6)), rows=np.array([5]))
+
+
+def test_a_chain_that_reaches_no_full_pose_is_said_to_when_auto_chose_t(robots, tmp_path, capsys):
+    """Six joints, the last two axes collinear (alpha5 = 0, a5 = 0): the pose Jacobian has rank 5 at
+    every configuration, so --match auto's T (by the joint count) misses nearly every target. The
+    warning said only "IK missed its tolerance" (audit B); it now names the rank and --match PZ or P. A
+    regular 6R chain has rank 6 away from its singularities."""
+    from dataclasses import replace
+
+    from calib.compensation import pose_rank
+
+    d, nominal, true = robots
+    assert pose_rank(nominal) == 6 and pose_rank(true) == 6
+    joints = list(nominal.joints)
+    joints[4] = replace(joints[4], alpha=0.0, a=0.0)
+    flat = replace(nominal, joints=tuple(joints))
+    assert pose_rank(flat) == 5
+    joints[1] = replace(joints[1], a=joints[1].a + 1e-3, alpha=2e-3)
+    (tmp_path / "robot.toml").write_text(robot_to_toml(flat))
+    (tmp_path / "model.toml").write_text(robot_to_toml(replace(flat, joints=tuple(joints))))
+    q, _, tool = joint_targets(flat, 6, 3)
+    write_targets(tmp_path / "t.csv", {**{f"q{i + 1}": q[:, i] for i in range(6)}, "tool": tool})
+    args = ["compensate", "--model", str(tmp_path / "model.toml"), "--nominal", str(tmp_path / "robot.toml"),
+            "--targets", str(tmp_path / "t.csv"), "--out", str(tmp_path / "j.csv")]
+    assert main(args) == 3
+    err = capsys.readouterr().err
+    assert "pose Jacobian has rank 5 at random joint values" in err and "--match PZ or P" in err, err
+    assert main([*args[:-1], str(tmp_path / "p.csv"), "--match", "P"]) == 0
+    assert "rank" not in capsys.readouterr().err

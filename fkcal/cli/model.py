@@ -245,8 +245,17 @@ def cmd_compensate(args: argparse.Namespace) -> int:
     failed = np.flatnonzero(~comp.success)
     if failed.size:
         lines = ", ".join(str(r) for r in targets.lines[failed[:10]])
+        rank = 6
+        if comp.match == "T" and args.match == "auto" and targets.q is not None:
+            from calib.compensation import pose_rank
+
+            rank = pose_rank(nominal)
+        hint = ("" if rank == 6 else
+                f"; the nominal chain's pose Jacobian has rank {rank} at random joint values, below 6 (dependent "
+                f"axes), so it reaches no full pose: --match auto chose T for its {model.n_joints} joints; --match PZ "
+                "or P matches what it can")
         print(f"warning: IK missed its tolerance at target row(s) {lines}"
-              f"{' ...' if failed.size > 10 else ''} (see the success column)", file=sys.stderr)
+              f"{' ...' if failed.size > 10 else ''} (see the success column){hint}", file=sys.stderr)
     far, dq = far_from_nominal(comp, targets, model)
     if far.any():
         k = int(np.argmax(np.where(far, np.abs(dq).max(axis=1), -1.0)))
