@@ -82,6 +82,7 @@ from calib.registration import Registration
 from calib.robot import MAX_ABS, MAX_ANGLE_RAD, Robot
 from calib.robust import (
     MAX_REWEIGHTINGS,
+    OUTLIER_K,
     RobustSolve,
     check_loss,
     effective_cost,
@@ -91,7 +92,7 @@ from calib.robust import (
 from calib.solvers import IterationLog, SolveResult, SolverOptions, Status
 from calib.tilt import ParallelTilt, parallel_pairs, tilt_tests
 from calib.uncertainty import CrossValidation, Refit, diagnose, jacobian_sums, json_std, scheme_callables
-from calib.validate import torque_warning
+from calib.validate import file_lines, prediction_outliers, torque_warning
 
 SCHEMES = ("nested", "generic")
 # A variance factor S / (N r - n) this far above 1 cannot come from the stated noise.
@@ -315,6 +316,8 @@ class CalibrationResult:
             partial calibration from this result.
         parallel_tilt: The score test of each parallel pair's tilt across its common normal,
             which DH cannot represent (:mod:`calib.tilt`); a significant one is also a warning.
+        validation_outliers: File lines of the validation rows that stand out from the
+            prediction (:func:`calib.validate.prediction_outliers`); also a warning.
     """
 
     scheme: str
@@ -350,6 +353,7 @@ class CalibrationResult:
     cross_validation: CrossValidation | None = None
     rows: tuple[dict, ...] = ()
     outliers: tuple[int, ...] = ()
+    validation_outliers: tuple[int, ...] = ()
     loss: str = "linear"
     conditioning: dict = field(default_factory=dict)
     identifiability_at_estimate: IdentifiabilityReport | None = None
@@ -414,6 +418,7 @@ class CalibrationResult:
             "cross_validation": None if self.cross_validation is None else self.cross_validation.to_json(),
             "rows": list(self.rows),
             "outliers": list(self.outliers),
+            "validation_outliers": list(self.validation_outliers),
             "prior": self.prior_source,
             "held_at_prior": list(self.held_at_prior),
             "std_conditional": self.std_conditional or None,
@@ -539,7 +544,37 @@ class _Solved:
     poses: ToolPoses | None = None  # model.poses(beta_kin, twists=True, frames) if the solver has them
 
 
+def _within_half_a_turn(layout: ParameterLayout, beta: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """``beta`` with each DH, EDH or Hayati angle that ended more than half a turn from
+    ``reference``'s, and each CT angle beyond +-pi, moved back by whole turns: the same kinematics,
+    where a fit that ended a turn away had printed "theta5 deviation 359.9291 deg" and exported
+    theta = 6.28 (the robust-loss audit). The others are returned bit for bit.
+
+    Args:
+        layout: The parameter layout.
+        beta: The estimate, full vector [SI].
+        reference: The start, full vector [SI].
+    """
+    kinds = np.array(layout.kinds)
+    away = np.where(kinds == "angle", beta - reference, np.where(kinds == "ct_angle", beta, 0.0))
+    turns = np.round(away / (2 * math.pi))
+    return beta - 2 * math.pi * turns if np.any(turns) else beta
+
+
 def _solve_once(
+    model: CalibrationModel, start: np.ndarray, free_idx: np.ndarray, options: CalibrationOptions, spec: Refit,
+    frames: tuple[int, ...] = (),
+) -> _Solved:
+    """One solve (:func:`_solve_in_turn`), its angles within half a turn of the start's
+    (:func:`_within_half_a_turn`)."""
+    solved = _solve_in_turn(model, start, free_idx, options, spec, frames)
+    beta = _within_half_a_turn(model.layout, solved.beta, start)
+    if beta is solved.beta:
+        return solved
+    return replace(solved, beta=beta, poses=None)  # the poses are recomputed at the turned angles
+
+
+def _solve_in_turn(
     model: CalibrationModel, start: np.ndarray, free_idx: np.ndarray, options: CalibrationOptions, spec: Refit,
     frames: tuple[int, ...] = (),
 ) -> _Solved:
@@ -1397,9 +1432,25 @@ def calibrate(
         if moved > SHORT_STEP_SIGMAS and code.converged:
             code, status = Status.MAX_ITERATIONS, f"{text}: not converged"
     residuals = {"calibration": residual_metrics(pred, data)}
+    validation_outliers: tuple[int, ...] = ()
     if validation is not None:
         vmodel = CalibrationModel(robot, validation)
-        residuals["validation"] = residual_metrics(vmodel.predict(beta), validation)
+        vpred = vmodel.predict(beta)
+        residuals["validation"] = residual_metrics(vpred, validation)
+        flagged = prediction_outliers(robot, validation, vpred)
+        if flagged.any():
+            # Four blunders among 90 validation rows had made the rms 0.53 mm against 0.035 mm, unsaid
+            # (the robust-loss audit; fkcal validate flagged them).
+            validation_outliers, shown = file_lines(validation, flagged)
+            kept = validation.subset(~flagged)
+            rest = residual_metrics(CalibrationModel(robot, kept).predict(beta), kept) if kept.n_poses else None
+            without = ("" if rest is None else
+                       f"; without them the position rms is {rest['position_rms_m'] * 1e3:.4g} mm")
+            warnings.append(
+                f"{len(validation_outliers)} outlier row(s) in the validation data {validation.source} "
+                f"(standardized residual above median + {OUTLIER_K:g} MAD), file line(s) {shown}: they weigh in the "
+                f"validation rms{without}; check them"
+            )
         acting = [n for n in compliant if beta[layout.index[n]] != 0]
         if (rigid := torque_warning(robot, validation, acting)) is not None:
             warnings.append(rigid)
@@ -1446,6 +1497,7 @@ def calibrate(
         cross_validation=diag.cross_validation,
         rows=diag.rows,
         outliers=diag.outliers,
+        validation_outliers=validation_outliers,
         loss=options.loss,
         prior_source=None if options.prior is None else options.prior.source,
         held_at_prior=held,

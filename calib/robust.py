@@ -25,6 +25,7 @@ Huber (efficiency near least squares), while a 2 mm blunder at sigma_p = 20 um
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -233,6 +234,43 @@ class RobustSolve:
         return None if self.reweightings == 0 else self.weights
 
 
+START_PASSES = 3
+"""Passes of :func:`_start_weights` (each re-solves a nested scheme's closed-form registration)."""
+
+
+def _start_weights(r0: np.ndarray, block: int, r_eff: int, k: float, x0: np.ndarray, reweighted) -> np.ndarray:
+    """The first solve's weights: Huber's at the start's own scale (docs/uncertainty-robust.md, "The start").
+
+    A least-squares first solve is dragged by a gross blunder (one pose 30-1000 m off among 200: metres,
+    after which every clean pose lay beyond k and IRLS never came back, the robust-loss audit). At the
+    start the residuals are the nominal's errors, far above the noise, so the threshold is k times the
+    start's scale c (the median pose's, ``robust_variance_factor`` as a standard deviation, at least 1):
+    a blunder then pulls the first solve no more than a pose at k c, and poses within k c keep weight 1.
+
+    Args:
+        r0: Whitened residual at the start, pose-major, shape (N * block,).
+        block: Rows per pose.
+        r_eff: Effective equations per pose.
+        k: The loss scale [whitened units].
+        x0: The start, shape (n,).
+        reweighted: As for :func:`robust_solve`: a nested scheme's registration weighted too.
+
+    Returns:
+        Weights, shape (N,): all 1 where no pose lies beyond k c.
+    """
+    w = np.ones(r0.size // block)
+    for _ in range(START_PASSES):
+        c = max(1.0, math.sqrt(robust_variance_factor(r0, block, r_eff)))
+        w_new = loss_weights(pose_norms(r0, block) / c, "huber", k)
+        if np.max(np.abs(w_new - w)) < WEIGHT_TOL:
+            break
+        w = w_new
+        if reweighted is None:
+            break
+        r0 = reweighted(w)[0](x0)
+    return w
+
+
 def robust_solve(
     fun,
     fun_jac,
@@ -264,19 +302,22 @@ def robust_solve(
     """
     check_loss(loss)
     k = threshold(r_eff)
-    sol = solve(fun, fun_jac, x0, options, trial_jacobian=trial_jacobian)
-    if loss == "linear" or sol.x.size == 0:
+    if loss == "linear" or x0.size == 0:
+        sol = solve(fun, fun_jac, x0, options, trial_jacobian=trial_jacobian)
         return RobustSolve(sol, np.ones(n_poses), 0, True, k, np.zeros_like(sol.x), np.zeros_like(sol.x))
-    first = sol
-    block = fun(sol.x).size // n_poses
+    r0 = fun(x0)
+    block = r0.size // n_poses
+    w = _start_weights(r0, block, r_eff, k, x0, reweighted)
+    base_fun, base_jac = (fun, fun_jac) if reweighted is None or np.all(w == 1.0) else reweighted(w)
+    fw, fjw = weighted(base_fun, base_jac, w, block)
+    sol = solve(fw, fjw, x0, options, trial_jacobian=trial_jacobian)
+    first = replace(sol, initial_cost=float(r0 @ r0))  # the cost before: least squares' at the start
     parts = [sol]
     x = sol.x
     last_move = previous_move = np.zeros_like(x)
-    w = np.ones(n_poses)
     settled = False
     count = 0
     stages = ("huber", loss) if loss == "cauchy" else (loss,)
-    base_fun, base_jac = fun, fun_jac
     for stage in stages:
         settled = False
         for _ in range(MAX_REWEIGHTINGS):

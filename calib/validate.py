@@ -300,21 +300,41 @@ def validate_model(robot: Robot, data: Measurements, refit: str = "ct", *, check
     return _with_outliers(result, robot, data, pred) if check_outliers else result
 
 
-def _with_outliers(result: Validation, robot: Robot, data: Measurements, pred: Prediction) -> Validation:
-    """``result`` with the rows flagged as calibrate flags them (standardized residual above median +
-    10 MAD; the re-fit's leverage, 6 or a few more parameters over the poses, left out) and a warning
-    giving the rms of the other rows, re-fitted without them (two 5 mm blunders among 100 clean rows
-    made the rms 0.70 mm against 0.034 mm, unsaid: the audit)."""
+def prediction_outliers(robot: Robot, data: Measurements, pred: Prediction) -> np.ndarray:
+    """Which rows of ``data`` stand out from a prediction of them as calibrate flags its own rows:
+    standardized residual above median + 10 MAD (:func:`calib.robust.flag_outliers`, with its floor),
+    the residual whitened by sigma_p / sigma_z over sqrt(r_eff) (a re-fit's or the calibration's
+    leverage, a few parameters over the poses, left out).
+
+    Args:
+        robot: The robot (its measurement's sigmas and kind).
+        data: The measured rows.
+        pred: Their prediction (device frame).
+
+    Returns:
+        Flags, shape (N,).
+    """
     m = robot.measurement
     s2 = (((data.p - pred.p) / m.sigma_p) ** 2).sum(axis=1)
     s2 += (((data.directions - pred.directions) / m.sigma_z) ** 2).sum(axis=(1, 2))
-    t = np.sqrt(s2 / m.effective_dimension)
-    flagged = flag_outliers(t)  # with its floor: exact data's rounding had a quarter of the rows flagged
+    return flag_outliers(np.sqrt(s2 / m.effective_dimension))
+
+
+def file_lines(data: Measurements, flagged: np.ndarray) -> tuple[tuple[int, ...], str]:
+    """The file lines of the flagged rows, and them as text (the first 20, then ...)."""
+    lines = data.rows if data.rows is not None else np.arange(2, data.n_poses + 2)
+    out = tuple(int(ln) for ln in lines[flagged])
+    return out, ", ".join(str(x) for x in out[:20]) + (" ..." if len(out) > 20 else "")
+
+
+def _with_outliers(result: Validation, robot: Robot, data: Measurements, pred: Prediction) -> Validation:
+    """``result`` with the rows flagged as calibrate flags them (:func:`prediction_outliers`) and a
+    warning giving the rms of the other rows, re-fitted without them (two 5 mm blunders among 100
+    clean rows made the rms 0.70 mm against 0.034 mm, unsaid: the audit)."""
+    flagged = prediction_outliers(robot, data, pred)
     if not flagged.any():
         return result
-    lines = data.rows if data.rows is not None else np.arange(2, data.n_poses + 2)
-    outliers = tuple(int(ln) for ln in lines[flagged])
-    shown = ", ".join(str(x) for x in outliers[:20]) + (" ..." if len(outliers) > 20 else "")
+    outliers, shown = file_lines(data, flagged)
     try:
         rest = validate_model(robot, data.subset(~flagged), result.refit, check_outliers=False)
         without = (f"; without them ({result.refit} re-fitted to the other rows) the position rms is "

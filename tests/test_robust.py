@@ -105,6 +105,55 @@ def test_other_losses_and_both_schemes_reach_the_same_robust_optimum(loss, schem
     assert np.max(np.abs(res.beta[idx] - other.beta[idx]) / std) < 1e-3
 
 
+@pytest.mark.parametrize("loss", ["huber", "cauchy", "soft_l1"])
+@pytest.mark.parametrize("scheme", ["nested", "generic"])
+def test_one_gross_blunder_does_not_drag_the_robust_fit_away(loss, scheme):
+    """One pose 1,000 m off among 60 (a missing-value sentinel): the first solve had been plain least
+    squares, dragged metres away, after which every clean pose lay beyond k and IRLS never came back
+    (local minimum suspected, variance factor 1e8, a2 -951 mm: the robust-loss audit). It starts at
+    Huber's weights at the start's own scale now (calib.robust._start_weights): the fit is the clean
+    least-squares one's within its sigma (0.5 at most here), and the blunder alone is flagged."""
+    world, clean, dirty, val, bad_lines = _blundered(1, 1e3)
+    ref = calibrate(world.robot, clean, CalibrationOptions(scheme=scheme, fix=FIXED))
+    res = calibrate(world.robot, dirty, CalibrationOptions(scheme=scheme, fix=FIXED, loss=loss))
+    assert res.converged, res.status
+    assert list(res.outliers) == bad_lines
+    idx = [res.names.index(n) for n in res.free]
+    z = (res.beta[idx] - ref.beta[idx]) / np.array([ref.std[n] for n in res.free])
+    # The blunder still pulls as a pose at k would (Huber's bounded influence): a fraction of a sigma; no angle
+    # a turn off (calib.identify._within_half_a_turn)
+    assert np.max(np.abs(z)) < 1.0, dict(zip(res.free, z.round(3), strict=True))
+    assert res.variance_factor < 1.5, res.variance_factor
+    assert res.to_json()["initial_cost"] > 1e12  # the cost before is least squares' at the start, blunder and all
+
+
+def test_angles_a_turn_away_are_turned_back_and_the_others_kept_bit_for_bit():
+    """A fit that ended a turn away (a 30 m blunder under Huber, the robust-loss audit) printed "theta5
+    deviation 359.9291 deg" and exported theta = 6.28: each DH angle more than half a turn from the start
+    and each CT angle beyond +-pi is moved back by whole turns; lengths, and angles within, are untouched."""
+    from calib.identify import _within_half_a_turn
+
+    robot = random_robot(np.random.default_rng(0))
+    layout = ParameterLayout.for_robot(robot)
+    start = layout.nominal(robot)
+    start[layout.ct] = [0.1, 0.2, 0.3, 3.0, -0.2, 0.1]
+    beta = start + np.random.default_rng(1).normal(0, 1e-3, start.size)
+    assert _within_half_a_turn(layout, beta, start) is beta
+    turned = beta.copy()
+    turned[layout.index["theta5"]] += 2 * np.pi
+    turned[layout.index["alpha2"]] -= 4 * np.pi
+    turned[layout.index["d3"]] += 7.0  # a length: never turned
+    turned[layout.index["ct_r1"]] = 3.5  # beyond pi: -2.78
+    got = _within_half_a_turn(layout, turned, start)
+    expected = turned.copy()
+    expected[layout.index["theta5"]] -= 2 * np.pi
+    expected[layout.index["alpha2"]] += 4 * np.pi
+    expected[layout.index["ct_r1"]] = 3.5 - 2 * np.pi
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
+    others = [k for k, n in enumerate(layout.names) if n not in ("theta5", "alpha2", "ct_r1")]
+    assert np.array_equal(got[others], turned[others])
+
+
 def test_irls_solution_is_stationary_for_the_robust_objective():
     """At the IRLS fixed point sum_i w(s_i) J_i^T r_i = 0 (the M-estimator's equation),
     in the generic scheme's full Jacobian, for the nested scheme's solution too."""
@@ -218,6 +267,26 @@ def test_blunders_that_pull_the_whole_fit_are_not_said_to_leave_the_median_pose_
     (warned,) = [w for w in res.warnings if "rows are flagged as outliers while" in w]
     assert "the median pose is 18.8 times the noise, so they pull the whole fit" in warned
     assert "fits the noise" not in warned
+
+
+def test_blunders_in_the_validation_data_are_named_and_the_rms_without_them_given():
+    """Four blunders among 90 validation rows had made calibrate's validation rms 0.53 mm against 0.035 mm
+    without a word, where fkcal validate flagged them (the robust-loss audit). They are flagged now as validate
+    flags them (calib.validate.prediction_outliers): result.json's validation_outliers gives their file lines
+    and a warning the rms without them, which fits the noise; clean validation data flag nothing."""
+    world, clean, _, val, _ = _blundered(3, 0.02)
+    val = replace(val, rows=np.arange(5, val.n_poses + 5))  # a preamble: file lines are not row + 2
+    plain = calibrate(world.robot, clean, CalibrationOptions(fix=FIXED), validation=val)
+    assert plain.validation_outliers == () and not any("validation data" in w for w in plain.warnings)
+    p = val.p.copy()
+    p[[4, 17, 18, 40], 1] += [3e-3, -2e-3, 5e-3, 1e-3]
+    res = calibrate(world.robot, clean, CalibrationOptions(fix=FIXED), validation=replace(val, p=p))
+    assert res.to_json()["validation_outliers"] == [9, 22, 23, 45]
+    said = [w for w in res.warnings if "outlier row(s) in the validation data" in w]
+    assert len(said) == 1 and "file line(s) 9, 22, 23, 45" in said[0], res.warnings
+    rest = float(said[0].split("position rms is ", 1)[1].split(" mm", 1)[0]) * 1e-3
+    assert rest == pytest.approx(plain.residuals["validation"]["position_rms_m"], rel=0.05)
+    assert res.residuals["validation"]["position_rms_m"] > 5 * rest
 
 
 def test_result_json_keys():
