@@ -67,7 +67,7 @@ from calib.identifiability import (
 from calib.kinematics import ToolPoses, tool_poses
 from calib.metrics import residual_metrics
 from calib.model import CalibrationModel
-from calib.parameters import NEGATIVE_C_SIGMAS, PARAMETER_SETS, ParameterLayout, ct_from_transform
+from calib.parameters import CT_NAMES, NEGATIVE_C_SIGMAS, PARAMETER_SETS, ParameterLayout, ct_from_transform
 from calib.polish import (
     POLISH_STEPS,
     POLISH_TO_SIGMAS,
@@ -318,6 +318,8 @@ class CalibrationResult:
             which DH cannot represent (:mod:`calib.tilt`); a significant one is also a warning.
         validation_outliers: File lines of the validation rows that stand out from the
             prediction (:func:`calib.validate.prediction_outliers`); also a warning.
+        joint_kinds: The robot file's joint kinds, joint by joint, for a later ``--prior`` or
+            export's check that a robot file is the one calibrated from.
     """
 
     scheme: str
@@ -360,6 +362,7 @@ class CalibrationResult:
     refreed: tuple[str, ...] = ()
     n_iterated: int = 0
     tools: tuple[tuple[str, np.ndarray], ...] = ()
+    joint_kinds: tuple[str, ...] = ()
     chi2_p: float = float("nan")
 
     @property
@@ -391,6 +394,7 @@ class CalibrationResult:
             "params": self.params,
             "nominal": {n: float(v) for n, v in zip(self.names, self.nominal, strict=True)},
             "tools": [{"name": name, "T_flange_tool": T.tolist()} for name, T in self.tools],
+            "joint_kinds": list(self.joint_kinds) or None,
             "fixed": list(self.fixed),
             "free": list(self.free),
             "std": self.std,
@@ -1076,6 +1080,13 @@ def calibrate(
                 f"{data.source}: {what}, but --params ct+dh+c asks for the "
                 f"compliance of joints {', '.join(compliant)}; add the torques or use --params ct+dh"
             )
+        if options.free is not None and (asked := [n for n in options.free if n in compliant]):
+            # As --params ct+dh+c: an explicit request for what cannot act (it had been exit 0 with a null
+            # sigma, the partial-calibration audit).
+            raise DataError(
+                f"{data.source}: {what}, but --free asks for {', '.join(asked)}; add the torques or free "
+                "other parameters"
+            )
         has = f": the torque columns {cols} are zero in every row" if zero_tau else f" has no torque columns {cols}"
         warnings.append(
             f"{data.source}{has}: the compliance parameters "
@@ -1148,6 +1159,14 @@ def calibrate(
             )
     start = beta0.copy()
     if options.scheme == "generic" and options.ct_guess is not None:
+        if held_ct := [n for n in CT_NAMES if n in fixed]:
+            # It had replaced them silently, while the result said CT was held at the prior's values (the
+            # partial-calibration audit: ct_x 3.5 prior sigma off, d3 moved 1.3 sigma).
+            at = "the prior's values" if options.prior is not None else "the registration at nominal"
+            raise ParameterError(
+                f"ct_guess (--ct-guess): {', '.join(held_ct)} are held at {at} in this calibration, and a CT guess "
+                "would replace them; give a CT guess only where all six ct_ parameters are free"
+            )
         start[model.n_kin :] = options.ct_guess
     pairs = tuple(parallel_pairs(robot))
     solved = _solve_once(model, start, free_idx, options, spec, pairs)
@@ -1464,6 +1483,7 @@ def calibrate(
             )
     return CalibrationResult(
         tools=tuple((t.name, np.array(t.T_flange_tool, dtype=float)) for t in robot.tools),
+        joint_kinds=tuple(j.kind for j in robot.joints),
         scheme=options.scheme,
         measurement=robot.measurement.kind,
         code=code,

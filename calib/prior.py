@@ -17,7 +17,7 @@ import numpy as np
 
 from calib.errors import CalibError
 from calib.parameters import ParameterLayout, transform_from_ct
-from calib.robot import MAX_ABS, Robot
+from calib.robot import JOINT_KINDS, MAX_ABS, Robot
 
 RESULT_FORMAT = "fkcal.result/1"
 
@@ -50,6 +50,8 @@ class Prior:
             is zero: the prior's values count as exact).
         tools: The result's ``tools`` (name, T_flange_tool), or None when the file has none
             (a result of an earlier fkcal).
+        joint_kinds: The result's ``joint_kinds`` (the robot file's, joint by joint), or None
+            when the file has none (a result of an earlier fkcal).
     """
 
     beta: np.ndarray
@@ -64,6 +66,7 @@ class Prior:
     held_covariance: np.ndarray | None = None
     has_covariance: bool = True
     tools: tuple[tuple[str, np.ndarray], ...] | None = None
+    joint_kinds: tuple[str, ...] | None = None
 
     def __post_init__(self):
         # Built in code too, not only by load_prior: a short or NaN beta, or a covariance of another
@@ -100,8 +103,13 @@ class Prior:
         """Refuse a prior of another robot's parameters.
 
         Raises:
-            PriorError: another number of parameters, or a name the robot does not have.
+            PriorError: another number of parameters, a name the robot does not have, or joints
+                of other kinds (a prismatic joint made revolute keeps every name).
         """
+        kinds = tuple(j.kind for j in robot.joints)
+        if self.joint_kinds is not None and self.joint_kinds != kinds:
+            raise PriorError(f"{self.source}: calibrated for joints of kinds {', '.join(self.joint_kinds)}, but robot "
+                             f"'{robot.name}' has {', '.join(kinds)}: the result is another robot's")
         layout = ParameterLayout.for_robot(robot)
         if len(self.beta) != len(layout.names):
             raise PriorError(f"{self.source}: {len(self.beta)} parameters, but robot '{robot.name}' has "
@@ -268,8 +276,12 @@ def load_prior(path: str | os.PathLike, robot: Robot) -> Prior:
     if isinstance(nominal, dict) and all(number(nominal.get(n)) for n in layout.names):
         nominal_beta = np.array([float(nominal[n]) for n in layout.names])
     held_names, held_cov = _covariance_with_held(doc.get("covariance_with_held"), layout, path)
+    kinds = doc.get("joint_kinds")
+    if kinds is not None and not (isinstance(kinds, list) and all(k in JOINT_KINDS for k in kinds)):
+        raise PriorError(f"{path}: joint_kinds: expected a list of {' or '.join(JOINT_KINDS)}, got {kinds!r}")
     return Prior(beta, tuple(free), cov, T, str(path), converged, status if isinstance(status, str) else "",
-                 nominal_beta, held_names, held_cov, has_cov or not free, _tools(doc.get("tools"), path))
+                 nominal_beta, held_names, held_cov, has_cov or not free, _tools(doc.get("tools"), path),
+                 tuple(kinds) if kinds else None)
 
 
 def _tools(block, path: Path) -> tuple[tuple[str, np.ndarray], ...] | None:

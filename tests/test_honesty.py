@@ -247,6 +247,9 @@ def test_compliant_robot_without_torques_warns_naming_the_file(bench):
     assert any(w.startswith("cal.csv has no torque columns") and "C2" in w for w in res.warnings)
     with pytest.raises(DataError, match=r"^cal\.csv: no torque columns tau1\.\.tau6, but --params ct\+dh\+c"):
         calibrate(robot, _without_tau(data), CalibrationOptions(params="ct+dh+c"))
+    # --free naming a C is the same request (it had been exit 0 with a null sigma: the partial-calibration audit)
+    with pytest.raises(DataError, match=r"^cal\.csv: no torque columns tau1\.\.tau6, but --free asks for C2; add"):
+        calibrate(robot, _without_tau(data), CalibrationOptions(scheme="generic", fix="none", free=("a2", "C2")))
 
 
 def test_ct_only_is_one_true_statement(bench):

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from conftest import random_configs, random_robot, synthesize
 
+from calib.errors import ParameterError
 from calib.identify import CalibrationOptions, calibrate
 from calib.parameters import ParameterLayout
-from calib.prior import Prior
+from calib.prior import Prior, PriorError, load_prior
 
 FREE = ("theta4", "a4", "alpha4", "b4", "beta4")  # the "cartridge": the last link
 # DH parameters a PZ device cannot see (base frame 5.3.3, last link 5.3.4): the truth is
@@ -92,7 +93,6 @@ def test_a_second_partial_calibration_keeps_the_first_prior_s_uncertainty(tmp_pa
     95 % coverage 0.73 in the uncertainty audit's Monte Carlo. The partial's result now carries
     the joint covariance of freed and held parameters (covariance_with_held)."""
     from calib.io import write_json
-    from calib.prior import load_prior
 
     robot, layout, full_data, after, _ = _experiment(3)
     full = calibrate(robot, full_data, CalibrationOptions())
@@ -143,7 +143,6 @@ def test_what_a_prior_lacks_is_said_in_the_result_and_a_negative_variance_is_ref
     another robot file were taken silently (a stderr line at most, nothing in result.json); a
     negative variance was an internal error (math domain error)."""
     from calib.io import write_json
-    from calib.prior import PriorError, load_prior
 
     robot, layout, full_data, after, _ = _experiment(3)
     full = calibrate(robot, full_data, CalibrationOptions())
@@ -284,6 +283,49 @@ def test_a_partial_calibration_needs_no_registration_at_nominal():
                      CalibrationOptions(scheme="generic", fix="none", prior=prior, free=FREE))
     assert part.converged and part.to_json()["final_cost"] < 1e-12
     assert any(w.startswith("0 degrees of freedom: 5 equations") for w in part.warnings)
+
+
+def test_a_ct_guess_that_would_replace_a_held_ct_is_refused():
+    """--ct-guess replaced the CT held at the prior's values without a word, while the result said it was
+    held (the partial-calibration audit: ct_x 3.5 prior sigma off, d3 moved 1.3 sigma); with only some
+    ct_ names free too. It is refused, naming them; with all six free it is the start, as before."""
+    robot, layout, full_data, after, truth = _experiment(3)
+    full = calibrate(robot, full_data, CalibrationOptions())
+    guess = full.beta[layout.ct] + [1e-4, 0, 0, 0, 0, 0]
+    for free in (FREE, (*FREE, "ct_x", "ct_y")):
+        with pytest.raises(ParameterError, match=r"ct_guess \(--ct-guess\): ct_(x|z), .* are held at the prior's "
+                                                 r"values in this calibration"):
+            calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=_prior(full, layout),
+                                                       free=free, ct_guess=guess))
+    with pytest.raises(ParameterError, match="held at the registration at nominal"):
+        calibrate(robot, after, CalibrationOptions(scheme="generic", fix=("ct_r3",), ct_guess=guess))
+    ok = calibrate(robot, after, CalibrationOptions(scheme="generic", fix="none", prior=_prior(full, layout),
+                                                    free=(*FREE, *layout.names[layout.ct]), ct_guess=guess))
+    assert ok.converged, ok.status
+
+
+def test_a_prior_of_a_robot_whose_joint_kinds_differ_is_refused(tmp_path):
+    """A prismatic joint made revolute keeps every parameter name, and its result was taken as a prior and
+    exported without a word (the partial-calibration audit): result.json says its joint kinds now, and a
+    robot with others is refused (by calibrate and by export); a result without the key (an earlier fkcal's)
+    is not."""
+    from calib.export import calibrated_robot_toml
+
+    robot, layout, full_data, after, truth = _experiment(3)
+    doc = calibrate(robot, full_data, CalibrationOptions()).to_json()
+    assert doc["joint_kinds"] == ["revolute"] * 4
+    (tmp_path / "result.json").write_text(json.dumps(doc))
+    other = replace(robot, joints=(*robot.joints[:2], replace(robot.joints[2], kind="prismatic"), robot.joints[3]))
+    prior = load_prior(tmp_path / "result.json", other)
+    message = r"calibrated for joints of kinds revolute, revolute, revolute, revolute, but robot .* has revolute, " \
+              r"revolute, prismatic, revolute: the result is another robot's"
+    with pytest.raises(PriorError, match=message):
+        calibrate(other, after, CalibrationOptions(scheme="generic", fix="none", prior=prior, free=FREE))
+    with pytest.raises(PriorError, match=message):
+        calibrated_robot_toml(other, prior)
+    del doc["joint_kinds"]
+    (tmp_path / "old.json").write_text(json.dumps(doc))
+    assert load_prior(tmp_path / "old.json", other).joint_kinds is None
 
 
 def test_a_partial_calibration_on_an_uncertain_prior_fits_the_noise_and_its_sigma_the_scatter():

@@ -156,8 +156,9 @@ def free_option(args: argparse.Namespace, robot) -> tuple[str, ...] | None:
         names = tuple(n for n, j in zip(layout.names, layout.joint_of, strict=True) if j in links and n not in held)
         if not names:
             by = f"--fix {args.fix}" if listed else f"--params {args.params}"
+            at = " at the prior's values" if getattr(args, "prior", None) else " at nominal"
             raise UsageError(f"--free-links: {by} holds every parameter of links "
-                             f"{','.join(map(str, sorted(links)))}{'' if listed else ' at nominal'}")
+                             f"{','.join(map(str, sorted(links)))}{'' if listed else at}")
         return names
     return None
 

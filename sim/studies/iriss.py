@@ -179,7 +179,9 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
     cell_x = CubeCell(robot_x, sim_x, rng_x, cube_settings(world_x))
     base = full["optimal"]
     cell_x.T_est = base.T_cmm_base  # CT is known from the full calibration (7.2.1)
-    cov = np.where(np.isfinite(base.covariance), base.covariance, 0.0)
+    # NaN where the full calibration could not determine a parameter, as load_prior reads a result.json's null:
+    # 0 had held such a parameter as exact, with finite sigmas for the freed ones it moves (audit C).
+    cov = np.where(np.isfinite(base.covariance), base.covariance, np.nan)
     prior_full = Prior(base.beta, base.free, cov, base.T_cmm_base, "full calibration (optimal points)")
     held = tuple(nm for nm in layout.names if nm not in PARTIAL_FREE)
     partial_con = cube_constraints(scene_dir("iriss") / "design-partial.toml", robot_x, cell_x.settings)
@@ -560,7 +562,8 @@ def _partial_finding(s: dict) -> list[str]:
         "compensated in the full model by the links 3-4 values the exchange replaces. The D-optimal design of the "
         "freed parameters alone (7.7) concentrates the points where those held errors are not re-absorbed; spread "
         "random points average them out. A design that also weighs the held parameters' covariance (the "
-        "propagation of docs/partial-calibration.md) is the remedy this suggests.", ""]
+        "propagation of docs/partial-calibration.md) is the remedy this suggests: `fkcal sweep --calibration "
+        "partial --design random,d-optimal,d-optimal-held` compares it (docs/design.md, 10).", ""]
 
 
 def _residual_table(s: dict, th: dict, table: str) -> list[str]:

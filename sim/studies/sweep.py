@@ -178,7 +178,9 @@ def _prior_options(options: SweepOptions, seed: int, cell):
     full_cell.register()
     data = full_cell.random_points("full calibration", N_FULL_PRIOR).measurements("full.csv")
     full = calibrate(robot, data, CalibrationOptions())
-    cov = np.where(np.isfinite(full.covariance), full.covariance, 0.0)
+    # NaN where the full calibration could not determine a parameter, as load_prior reads a result.json's null:
+    # 0 had held such a parameter as exact, with finite sigmas for the freed ones it moves (audit C).
+    cov = np.where(np.isfinite(full.covariance), full.covariance, np.nan)
     prior = Prior(full.beta, full.free, cov, full.T_cmm_base, f"full calibration, seed {seed}")
     return CalibrationOptions(scheme="generic", fix="none", prior=prior, free=PARTIAL_FREE)
 
