@@ -195,3 +195,22 @@ def test_no_option_states_its_default_twice():
                 continue
             text = " ".join(p.formatter_class(command)._expand_help(action).split()) if action.help else ""
             assert len(re.findall(r"\(default\b", text)) <= 1, (command, action.option_strings, text)
+
+
+def test_a_calibration_that_did_not_converge_is_said_and_exit_3(quick, monkeypatch, capsys, tmp_path):
+    """With the tracker at 3 mm every calibration of the study ended 'local minimum suspected', yet the report
+    showed Table 6.3 as results, said 'same optimum', and the scenario exited 0 (the scenario audit). The
+    report now says which did not converge, and the command warns and exits 3."""
+    import sim.studies.scenario as study
+    from sim.studies.report import markdown
+
+    _, s = quick
+    figures = dict.fromkeys(("convergence", "payload", "scenarios", "residuals", "qq", "workspace", "parameters"),
+                            "x.png")
+    assert "Not converged" not in markdown(s, figures)
+    bad = {**s, "converged": {**s["converged"], "ct+dh": False}}
+    text = markdown(bad, figures)
+    assert "**Not converged**: The calibration(s) ct+dh of this study did not converge" in text
+    monkeypatch.setattr(study, "scenario_study", lambda options, out, force=False: (bad, tmp_path / "report.html"))
+    assert main(["scenario", "ar607", "--out", str(tmp_path / "x"), "--quick"]) == 3
+    assert "warning: the calibration(s) ct+dh of this study did not converge" in capsys.readouterr().err

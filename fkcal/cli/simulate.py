@@ -108,6 +108,16 @@ def _scenario(args: argparse.Namespace) -> int:
           f"{rob['very_bad']['generic_reached_optimum']}); max parameter difference "
           f"{nvg['max_abs_param_difference']:.1e}")
     print(f"report: {path}")
+    return _converged_or_3(summary)
+
+
+def _converged_or_3(summary: dict) -> int:
+    """0, or 3 with a warning naming the study's calibrations that did not converge (sim.studies.report)."""
+    from sim.studies.report import not_converged_text
+
+    if text := not_converged_text(summary):
+        print(f"warning: {text}", file=sys.stderr)
+        return 3
     return 0
 
 
@@ -136,7 +146,7 @@ def _scenario_iriss(args: argparse.Namespace) -> int:
         if text := left_out_text(summary["sweeps"]["full"], limit=5):
             print(text)
     print(f"report: {path}")
-    return 0
+    return _converged_or_3(summary)
 
 
 SCENES_HELP = ("a folder holding a copy of the scene folders (ar607/, iriss/), edited, to read instead of the "

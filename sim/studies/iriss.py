@@ -447,7 +447,7 @@ def _deg(v) -> str:
 def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
     """The report text (Markdown)."""
     from calib.units import to_display, unit_of
-    from sim.studies.report import edited_scene_note
+    from sim.studies.report import edited_scene_note, not_converged_note
     from sim.studies.sweep import left_out_lines
 
     s = summary
@@ -458,6 +458,7 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
              f"{_rejected_note(s)}, {s['counts']['validation']} validation points. Units: um, deg, mm as the thesis.",
              "",
              *edited_scene_note(s),
+             *not_converged_note(s),
              *([("The synthetic OCT localizes the tip to about 1-2 um (fkcal oct-precision), far better than the "
                  "real device's 15 um and 0.035 deg (7.1.1): neither its speckle, nor its scanner's imperfections, "
                  "nor a tissue background under the tool (scenes/iriss/README.md) make its scans as noisy as the real "

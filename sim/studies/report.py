@@ -211,6 +211,26 @@ def edited_scene_note(summary: dict) -> list[str]:
             "describes the shipped scene: see the copy's world.toml.", ""]
 
 
+def not_converged(summary: dict) -> list[str]:
+    """The study's calibrations (``summary["converged"]`` keys) that did not converge, in order."""
+    return [name for name, ok in summary.get("converged", {}).items() if not ok]
+
+
+def not_converged_text(summary: dict) -> str:
+    """One sentence naming the calibrations that did not converge, or "" (a study had shown their
+    tables as results, with exit 0: the scenario audit, a tracker at 3 mm)."""
+    if not (names := not_converged(summary)):
+        return ""
+    return (f"the calibration(s) {', '.join(names)} of this study did not converge (their status in summary.json; "
+            "fkcal calibrate on the same data exits 3): the tables and figures that rest on them are not calibrations")
+
+
+def not_converged_note(summary: dict) -> list[str]:
+    """A report's warning that some of its calibrations did not converge, or nothing."""
+    text = not_converged_text(summary)
+    return [f"**Not converged**: {text[0].upper()}{text[1:]}.", ""] if text else []
+
+
 def _thesis_column_note(summary: dict) -> list[str]:
     """What the thesis column is in this run."""
     if summary.get("scene_edited"):
@@ -267,6 +287,7 @@ def markdown(summary: dict, figures: dict[str, str]) -> str:
         "this run; the thesis' values come from `sim/studies/thesis_reference.toml`.",
         "",
         *edited_scene_note(summary),
+        *not_converged_note(summary),
         "## Identifiability at nominal (6.2)",
         "",
         f"Unidentifiable: **{', '.join(summary['unidentifiable'])}** "
