@@ -523,9 +523,14 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
     lines += ["## What the simulator does and does not reproduce", "",
               "Figure 7.14's crossover (optimal worse than random at large N) is attributed by the thesis to "
               "unmodeled behaviour of the real robot. The crossover N of the partial sweep above is "
-              f"{s['sweeps']['partial']['paired'].get('d-optimal', {}).get('crossover_n') or 'not reached'}; with the "
-              "bench's smaller unmodeled errors a crossover is not expected, and its absence is not a failure of the "
-              "design (see --unmodeled thesis-like for a larger error budget).", "",
+              f"{s['sweeps']['partial']['paired'].get('d-optimal', {}).get('crossover_n') or 'not reached'}; "
+              + {"none": "with no unmodeled errors in this run a crossover is not expected, and its absence is not a "
+                         "failure of the design (see --unmodeled thesis-like for a larger error budget).",
+                 "thesis-like": "this run has the thesis-like error budget, whose sources and magnitudes "
+                                "scenes/iriss/README.md names (not tuned to reach a crossover)."}.get(
+                  s["unmodeled"], "with the bench's smaller unmodeled errors a crossover is not expected, and its "
+                  "absence is not a failure of the design (see --unmodeled thesis-like for a larger error budget)."),
+              "",
               f"Run time {s['time_s']:.0f} s."]
     return "\n".join(lines)
 
@@ -559,7 +564,8 @@ def _partial_finding(s: dict) -> list[str]:
         f"e_w, optimal over random: {shown}; the table's is the median of the per-seed ratios); the thesis saw "
         "the same direction at large N (Figure 7.14, ~7 um). The simulator shows why "
         "without unmodeled errors: the held parameters are the full calibration's estimates, and some of them "
-        "(alpha1, alpha2: scaled CRB ~5e4 in the full calibration) are individually poorly determined, their errors "
+        "(alpha1, alpha2: their sigma in the full calibration's parameter table) are individually less well "
+        "determined, their errors "
         "compensated in the full model by the links 3-4 values the exchange replaces. The D-optimal design of the "
         "freed parameters alone (7.7) concentrates the points where those held errors are not re-absorbed; spread "
         "random points average them out. A design that also weighs the held parameters' covariance (the "
