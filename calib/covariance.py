@@ -333,9 +333,9 @@ class HeldUncertainty:
             them needs.
         undetermined_held: Held parameters the prior could not determine (null sigma).
         undetermined_free: Freed parameters they move, whose sigma is therefore null.
-        noise_scale: :func:`held_cost` / S (under a robust loss of the IRLS-weighted costs),
-            the factor the conditional covariance was scaled by (1 where the cost was not
-            corrected: 0 dof).
+        noise_scale: :func:`held_cost` / S (under a robust loss the loss's cost of the net
+            residual plus the held estimate's penalty, over its cost of the residual), the factor
+            the conditional covariance was scaled by (1 where the cost was not corrected: 0 dof).
         residual_net: The whitened residual less what the estimated held errors put in it
             (P J_h E[d_h | r]), shape (m,), for the sandwich's middle term and the outlier test;
             None where the cost was not corrected.
@@ -442,7 +442,11 @@ def with_prior_uncertainty(
             net[rows.row_range(poses)] -= B @ d_h
             lev[rows.row_range(poses)] = ((B @ G) * B).sum(axis=1) * (1.0 if weights is None
                                                                       else weights[rows.row_range(poses)])
-        cost_held = fit.cost if weights is None or noise_cost is None else noise_cost(net) + fit.penalty
+        if weights is None:
+            cost_held = fit.cost
+        else:  # the loss's cost: fit.cost is of the weighted rows, in other units than unc's (a mixed ratio)
+            assert noise_cost is not None, "with_prior_uncertainty: weights (a robust loss) need noise_cost"
+            cost_held = noise_cost(net) + fit.penalty
         scale = cost_held / cost if cost > 0 else 1.0
         unc = replace(unc, covariance=unc.covariance * scale, variance_factor=cost_held / unc.dof,
                       std={n: v * math.sqrt(scale) for n, v in unc.std.items()})

@@ -550,7 +550,8 @@ class _Solved:
 
 def _within_half_a_turn(layout: ParameterLayout, beta: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """``beta`` with each DH, EDH or Hayati angle that ended more than half a turn from
-    ``reference``'s, and each CT angle beyond +-pi, moved back by whole turns: the same kinematics,
+    ``reference``'s, and each CT angle the solve moved that ended beyond +-pi, moved back by whole
+    turns: the same kinematics,
     where a fit that ended a turn away had printed "theta5 deviation 359.9291 deg" and exported
     theta = 6.28 (the robust-loss audit). The others are returned bit for bit.
 
@@ -560,7 +561,9 @@ def _within_half_a_turn(layout: ParameterLayout, beta: np.ndarray, reference: np
         reference: The start, full vector [SI].
     """
     kinds = np.array(layout.kinds)
-    away = np.where(kinds == "angle", beta - reference, np.where(kinds == "ct_angle", beta, 0.0))
+    # A CT angle held at its start (a prior's, past pi) stays as held.
+    moved_ct = (kinds == "ct_angle") & (beta != reference)
+    away = np.where(kinds == "angle", beta - reference, np.where(moved_ct, beta, 0.0))
     turns = np.round(away / (2 * math.pi))
     return beta - 2 * math.pi * turns if np.any(turns) else beta
 
@@ -839,9 +842,9 @@ def _local_minimum(
     loss: str = "linear", cost: float | None = None, net_residual: np.ndarray | None = None,
 ) -> tuple[bool, float, str]:
     """The local-minimum test (module docs): (suspected, chi-square p, reason). ``cost`` replaces
-    the solver's, and ``net_residual`` (shape (m,)) the residual at the estimate under a robust loss,
-    where the residuals' covariance is not the noise's alone (parameters held at an uncertain prior:
-    :func:`calib.covariance.held_cost`).
+    the solver's, and ``net_residual`` (shape (m,)) the residual at the estimate in the median-pose test
+    under a robust loss, where the residuals' covariance is not the noise's alone (parameters held at an
+    uncertain prior: :func:`calib.covariance.held_cost`).
 
     Under a robust loss the solver's cost is the weighted one, which grows only linearly
     (Huber) or logarithmically (Cauchy) with the residuals and almost never exceeds the
@@ -873,9 +876,12 @@ def _local_minimum(
     else:
         # At the estimate's own CT (the nested scheme's weighted registration): an unweighted one at the
         # final kinematics is pulled by the outliers the loss set aside (20-40 % outliers flagged good fits).
-        r_est = model.residual(solved.beta) if net_residual is None else net_residual
+        r_est = model.residual(solved.beta)
         block = r_est.size // model.data.n_poses
-        vf = robust_variance_factor(r_est, block, model.robot.measurement.effective_dimension)
+        # The median pose net of the held errors' misfit; the registration test below compares the fit's own
+        # residual with a registration's, both with that misfit (the net one had hidden a CT off its optimum).
+        vf = robust_variance_factor(r_est if net_residual is None else net_residual, block,
+                                    model.robot.measurement.effective_dimension)
         if vf > LOCAL_MINIMUM_FACTOR:
             return True, p, (
                 f"the median pose's residual is {math.sqrt(vf):.3g} times the stated noise (variance factor {vf:.3g} "

@@ -95,6 +95,14 @@ def test_the_registration_test_compares_the_fits_own_cost():
     suspected, _, reason = _local_minimum(model, solved, dof, "generic", tuple(model.layout.names), "linear",
                                           cost=0.5 * S_reg)  # type: ignore[arg-type]
     assert suspected and "CT is not at its optimum" in reason and f"{S_fit:.6g}" in reason
+    # Under a robust loss the residual net of the held errors' misfit is for the median pose only: it had
+    # replaced the fit's own in the registration test too, and a net residual below the registration's hid
+    # the CT off its optimum (the review of the session's diff).
+    solved = SimpleNamespace(beta=beta, sol=solved.sol, robust=SimpleNamespace(weights=np.ones(30)))
+    net = 0.1 * model.residual(beta)
+    suspected, _, reason = _local_minimum(model, solved, dof, "generic", tuple(model.layout.names), "huber",
+                                          net_residual=net)  # type: ignore[arg-type]
+    assert suspected and "CT is not at its optimum" in reason and f"{S_fit:.6g}" in reason
 
 
 def test_held_cost_is_the_net_residual_s_square_plus_the_estimate_s_penalty():

@@ -152,6 +152,9 @@ def test_angles_a_turn_away_are_turned_back_and_the_others_kept_bit_for_bit():
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
     others = [k for k, n in enumerate(layout.names) if n not in ("theta5", "alpha2", "ct_r1")]
     assert np.array_equal(got[others], turned[others])
+    # A CT angle past pi that the solve did not move (held at a prior's value) stays as held (the review).
+    start[layout.index["ct_r3"]] = turned[layout.index["ct_r3"]] = 3.3
+    assert _within_half_a_turn(layout, turned, start)[layout.index["ct_r3"]] == 3.3
 
 
 def test_irls_solution_is_stationary_for_the_robust_objective():

@@ -87,7 +87,7 @@ def test_nested_and_generic_agree_and_nested_is_robust(quick):
 
 def test_every_identified_parameter_within_four_sigma_without_unmodeled_errors(quick_clean):
     zs = {n: e["z"] for n, e in quick_clean["parameters"].items() if "z" in e}
-    assert len(zs) == 28  # 34 identified minus the 6 CT parameters
+    assert len(zs) == 34  # the CT parameters too (their z had been left out: the scenario audit)
     worst = max(zs, key=lambda n: abs(zs[n]))
     assert abs(zs[worst]) < 4.0, (worst, zs[worst])
 

@@ -248,6 +248,9 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
             "random": {"std_m": float(np.std(np.array(random_x.q)[:, 2]))},
             "optimal_plain": {"std_m": float(np.std(plain_design.poses.q[:, 2]))},
             "optimal_spread": {"std_m": float(np.std(spread_design.poses.q[:, 2]))},
+            # where the spread term (7.7) stops rewarding spread: sigma_th + r/2 of design-partial.toml [m]
+            "term_limit_m": (None if partial_con.spread is None
+                             else partial_con.spread.sigma_th + partial_con.spread.r / 2),
         },
         "converged": {f"full_{k}": r.converged for k, r in full.items()} | {f"partial_{k}": r.converged
                                                                             for k, r in partial.items()},
@@ -512,9 +515,7 @@ def iriss_markdown(summary: dict, figures: dict[str, str]) -> str:
     lines += ["", "## Joint-3 spread (Figure 7.11)", "",
               f"std of joint 3: random {j['random']['std_m'] * 1e3:.3f} mm, optimal without the spread term "
               f"{j['optimal_plain']['std_m'] * 1e3:.3f} mm, with it {j['optimal_spread']['std_m'] * 1e3:.3f} mm. "
-              "The term stops rewarding spread at sigma_th + r/2 = 1.4 mm, above the ~1.15 mm of uniform random "
-              "points in a 4 mm cube (L / sqrt(12)): with the thesis' constants the optimal points end a little "
-              "more spread than random ones.", "", f"![joint 3]({figures['joint3']})", "",
+              + _spread_limit_text(j), "", f"![joint 3]({figures['joint3']})", "",
               f"![points partial]({figures['points_partial']})", "",
               "## Error against N, partial calibration (Figures 7.14-7.16)", "",
               f"![error partial]({figures['error_partial']})", ""]
@@ -546,6 +547,17 @@ def _rejected_note(s: dict) -> str:
             why = ", ".join(f"{k}: {v}" for k, v in sorted(s[table].get("optimal", {}).items()))
             notes.append(f"{what} optimal: {c[key]} measured, {lost} designed pose(s) rejected by the device ({why})")
     return f" ({'; '.join(notes)})" if notes else ""
+
+
+def _spread_limit_text(j: dict) -> str:
+    """Where the spread term stops rewarding spread, against the random points' spread (this run's design file)."""
+    limit = j.get("term_limit_m")
+    if limit is None:
+        return ""
+    side = "above" if limit > j["random"]["std_m"] else "below"
+    return (f"The term stops rewarding spread at sigma_th + r/2 = {limit * 1e3:.3g} mm (design-partial.toml), {side} "
+            f"the random points' {j['random']['std_m'] * 1e3:.3g} mm (uniform in the cube: L / sqrt(12)): with these "
+            f"constants the term pushes the optimal points toward a spread {side} the random ones'.")
 
 
 def _partial_finding(s: dict) -> list[str]:

@@ -340,7 +340,11 @@ def markdown(summary: dict, figures: dict[str, str]) -> str:
               "## Identified parameters (CT+DH+C, Tables 6.1 and 6.2)", "",
               "DH and compliance values are deviations from nominal; CT values are absolute (position of the "
               "base in the tracker frame in mm, ZYX angles in deg); 1 sigma in the same unit; "
-              "z = (identified - true) / sigma.", ""]
+              "z = (identified - true) / sigma."
+              + ("" if summary["unmodeled"] == "none" else
+                 f" With unmodeled errors (this run's preset: {summary['unmodeled']}) the estimates absorb part of "
+                 "them, so z holds that bias as well as the noise: only --unmodeled none is a recovery test "
+                 "(every z within 4)."), ""]
     lines += _thesis_column_note(summary)
     lines += ["| parameter | unit | true | identified | 1 sigma | z | thesis |",
               "| --- | --- | --- | --- | --- | --- | --- |"]

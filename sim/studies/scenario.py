@@ -8,6 +8,7 @@ every number in one summary (``summary.json``) that the report is rendered from.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,8 +162,10 @@ def run_scenario(options: ScenarioOptions, out: str | Path, scenes_dir: Path | N
             entry["thesis"] = ref["table_6_2"]["calibrated"][layout.ct_indices.tolist().index(k)]
         elif name in full.fixed:
             entry["thesis"] = float(nominal[k])
-        if entry["std"] is not None and not name.startswith("ct_"):
-            entry["z"] = (entry["identified"] - entry["true"]) / entry["std"]
+        if entry["std"] is not None:  # CT too: the truth's base parameters are canonical, so its CT is comparable
+            error = entry["identified"] - entry["true"]
+            entry["z"] = (math.remainder(error, 2 * math.pi) if layout.kinds[k] in ("angle", "ct_angle")
+                          else error) / entry["std"]
         parameters[name] = entry
 
     nvg = {
