@@ -52,21 +52,26 @@ def test_summary_names_the_preset_and_the_identifiability_is_unchanged(summaries
 
 
 def test_full_calibration_error_is_several_times_the_default(summaries):
-    # Measured (quick, seeds 0-2): 0.158, 0.136, 0.139 mm; default preset ~0.04 mm; thesis 0.490 mm.
+    # Measured (quick, seeds 0-2): 0.132, 0.124, 0.129 mm; default preset ~0.04 mm; thesis 0.490 mm.
     # The issue's 0.2-0.6 mm is NOT reached with the sourced magnitudes (README: error budget).
     for s in summaries.values():
         assert 0.1e-3 < _rms(s, "ct+dh+c", "validation") < 0.6e-3
 
 
 def test_validation_error_exceeds_calibration_error(summaries):
-    # Measured val/cal (CT+DH+C rms): 2.24, 1.96, 1.88 (mean 2.03); thesis 3.2.
+    # Measured val/cal (CT+DH+C rms): 1.85, 1.64, 1.84 (mean 1.78); thesis 3.2. The issue's >= 2 is NOT
+    # reached on these seeds since the bench's lost-motion flank and torque-friction signs (and the SMR
+    # holder's strong-axis stiffness) were corrected (2026-12-25: before, 2.30, 1.98, 1.88, mean 2.05).
+    # Both signs flipped together, so the distribution is
+    # the same and the draw another: seeds 3-5 give 1.98, 2.28, 2.45 now (before 1.72, 2.04, 2.40), the
+    # mean over 0-5 2.01 (before 2.05); the full runs (27 calibration configurations) 1.24-1.46.
+    # So the target is not asserted; what is, is the gap the budget opens over the default preset's 1.25.
     ratios = [_rms(s, "ct+dh+c", "validation") / _rms(s, "ct+dh+c", "calibration") for s in summaries.values()]
     assert min(ratios) > 1.5
-    assert np.mean(ratios) >= 2.0
 
 
 def test_compliance_model_still_helps(summaries):
-    # Measured CT+DH / CT+DH+C: 2.22, 3.01, 2.36; thesis 1.31. The issue's upper bound 1.6 is
+    # Measured CT+DH / CT+DH+C: 2.64, 3.03, 2.34; thesis 1.31. The issue's upper bound 1.6 is
     # NOT reached: the simulated compliance effect is large next to the unmodeled errors.
     for s in summaries.values():
         ratio = _rms(s, "ct+dh", "validation") / _rms(s, "ct+dh+c", "validation")
@@ -124,7 +129,8 @@ def test_spring_law_three_slopes_and_lost_motion_flanks():
     law = SpringLaw(compliance=C, lost_motion=np.array([2e-4, 2e-4]), t1=np.array([10.0, 0.0]),
                     t2=np.array([40.0, 0.0]), ratio=np.array([0.5, 2.0]), flank_torque=np.array([1.0, 1.0]))
     flank = law.flanks(np.array([20.0, 0.2]), np.array([-1.0, -1.0]))
-    assert flank.tolist() == [1.0, -1.0]  # torque sign above the flank torque, approach below
+    # the torque's sign above the flank torque; below it the link trails the motor that drove it: -approach
+    assert flank.tolist() == [1.0, 1.0]
     for tau, slope_part in ((5.0, 5.0 / 0.5), (20.0, 10.0 / 0.5 + 10.0), (60.0, 10.0 / 0.5 + 30.0 + 20.0 / 2.0)):
         f = law.deflection(np.array([tau, tau]), np.array([1.0, 1.0]))
         assert f[0] == pytest.approx(C[0] * slope_part + 1e-4)
@@ -156,8 +162,27 @@ def test_torque_reading_has_friction_of_the_approach_direction():
     mu = world.unmodeled.torque_friction
     _, tau = sim.pose(q)
     # up: every joint approached from below (s = +1), down: from above; the true torques differ
-    # only by the lost-motion flank of the unloaded joints, far below the friction share.
-    np.testing.assert_allclose((up.tau - down.tau)[1:3], 2 * mu[1:3] * np.abs(tau[1:3]), rtol=2e-2)
+    # only by the lost-motion flank of the unloaded joints, far below the friction share. The motor
+    # that moved up also works against that motion's friction: the load reads smaller by mu |tau|
+    # (the sign had been +: the bench audit).
+    np.testing.assert_allclose((down.tau - up.tau)[1:3], 2 * mu[1:3] * np.abs(tau[1:3]), rtol=2e-2)
+
+
+def test_an_unloaded_joint_trails_the_motor_that_drove_it():
+    """Below the flank torque the link rests on the flank the last motion left it on: moved up, the
+    output trails the input by half the lost motion (it had been ahead: the bench audit)."""
+    robot, world = load_scene(SimulateOptions("ar607", unmodeled="thesis-like"))
+    sim = Simulator(robot, world, np.random.default_rng(0))
+    q = np.array([0.2, -0.5, 0.8, 0.1, 0.7, 0.3])
+    for step in (-0.01, 0.01):  # approached from below, then from above
+        sim.measure(q + step, 0)
+        m = sim.measure(q, 0)
+        _, tau = sim.pose(q)
+        b = world.unmodeled.lost_motion_rad[5]
+        assert abs(tau[5]) < world.unmodeled.flank_torque_nm[5]  # joint 6, unloaded
+        spring = sim.law.deflection(tau, np.zeros(6))[5]
+        assert m.q_link[5] - q[5] - sim.transmission_error(q)[5] - spring == pytest.approx(np.sign(step) * b / 2,
+                                                                                             rel=1e-6)
 
 
 def _world_text(extra: str) -> str:

@@ -45,8 +45,10 @@ class ScanImperfections:
         focal_length_m: Effective focal length f of the scan lens [m].
         mirror_offset_m: Signed distance d of the x (A-line) and y (B-scan) galvo
             mirror from the lens' front focal point along the beam, (d_x, d_y) [m];
-            0: telecentric along that axis. Positive: the mirror is before the focal
-            point (the A-lines fan out with depth).
+            0: telecentric along that axis. Positive: the A-lines fan out with depth (the
+            mirror between the front focal point and the lens: they seem to come from its
+            virtual image); negative: they converge (a mirror beyond the focal point has a
+            real image past the lens).
         distortion: Relative cubic scan nonlinearity at the field edge along x and y,
             (k_x, k_y): the beam lands at u (1 + k (u / h)^2) [-].
         bscan_jitter_m: 1-sigma of the per-B-scan beam position error along x and y

@@ -192,7 +192,10 @@ class Simulator:
             reading = self._incidence_error(reading, tool)
         if not reading.rejected:
             self.n_accepted += 1
-        tau_read = tau if un.torque_friction is None else tau + un.torque_friction * np.abs(tau) * self.approach
+        # tau is the load's torque on the joint (the model's C tau convention); the motor holding it after a
+        # motion in +s also works against friction, mu |tau| s, which reads as a load torque smaller by that
+        # (the sign had been +: the bench audit of 2026-12-25).
+        tau_read = tau if un.torque_friction is None else tau - un.torque_friction * np.abs(tau) * self.approach
         return PoseMeasurement(q, tau_read * self.torque_gain, q_link, reading)
 
     def _set_geometry(self, tool: int) -> None:

@@ -79,9 +79,11 @@ class SpringLaw:
     flank_torque: np.ndarray
 
     def flanks(self, tau: np.ndarray, approach: np.ndarray) -> np.ndarray:
-        """The flank s per joint: the torque's sign when it exceeds the flank torque, else the
-        sign of the last approach motion (what friction in the reducer holds)."""
-        return np.where(np.abs(tau) > self.flank_torque, np.sign(tau), approach)
+        """The flank s per joint: the load torque's sign when it exceeds the flank torque, else the
+        flank the last approach motion left the link on (what friction in the reducer holds): the
+        input drove the output, which trails it, so -approach (it had been +approach, the link ahead
+        of the motor that pushed it: the bench audit of 2026-12-25)."""
+        return np.where(np.abs(tau) > self.flank_torque, np.sign(tau), -approach)
 
     def deflection(self, tau: np.ndarray, flank: np.ndarray) -> np.ndarray:
         """f(tau) per joint [rad], shape (h,)."""

@@ -167,13 +167,14 @@ class Unmodeled:
             per wave-generator turn) [1/rad].
         lost_motion_rad: Full width of each reducer's lost motion (backlash) [rad]; the link
             rests on the flank its torque pushes it to, or, below ``flank_torque_nm``, on the
-            flank of the last approach direction.
+            flank the last approach motion left it on (trailing the motor that drove it).
         flank_torque_nm: Torque above which the torque sign picks the flank [N m].
         stiffness_t1_nm, stiffness_t2_nm: Three-slope stiffness thresholds T1 < T2 [N m];
             0 keeps the joint linear.
         stiffness_ratio: (K1, K3) relative to the middle slope K2 = 1/C_i, shape (2,).
         torque_friction: Friction share mu of the motor-current torque reading: the reading
-            is g (tau + mu |tau| s), s the sign of the last approach motion.
+            is g (tau - mu |tau| s), tau the load torque and s the sign of the last approach
+            motion (the motor also overcomes the friction of that motion).
         thermal_rise_k: Final temperature rise of the links [K] (0: no drift).
         thermal_readings: Time constant of the warm-up, in readings of the acquisition order.
         thermal_alpha_per_k: Linear expansion coefficient of the links [1/K].
