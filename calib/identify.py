@@ -88,6 +88,8 @@ from calib.robust import (
     effective_cost,
     robust_solve,
     robust_variance_factor,
+    start_weights,
+    threshold,
 )
 from calib.solvers import IterationLog, SolveResult, SolverOptions, Status
 from calib.tilt import ParallelTilt, parallel_pairs, tilt_tests
@@ -486,6 +488,36 @@ def initial_parameters(model: CalibrationModel, nominal_poses: ToolPoses | None 
     beta_kin = model.layout.nominal_kinematic(model.robot)
     reg = model.register(beta_kin, nominal_poses)
     return np.concatenate([beta_kin, ct_from_transform(reg.T_cmm_base, model.robot.measurement.euler)])
+
+
+def _robust_start(model: CalibrationModel, start: np.ndarray) -> np.ndarray:
+    """The generic scheme's start under a robust loss: CT from the registration at the start's
+    kinematics with the weights of :func:`calib.robust.start_weights`. The unweighted registration
+    at nominal is dragged metres by a 1 km blunder, and the first solve's weights, at that start's
+    own scale, then hardly set the blunder aside (exit 3 on the AR-607 bench with one such row, and a
+    wrong branch with exit 0 on a random PZ arm: the regression hunt of 2026-12-25).
+
+    Args:
+        model: The calibration model.
+        start: The start, full vector [SI]: kinematics and the registration at nominal.
+
+    Returns:
+        The start with the weighted registration's CT, or ``start`` itself where every pose lies
+        within the start's threshold (least squares' registration, as before).
+    """
+    n_kin, euler = model.n_kin, model.robot.measurement.euler
+
+    def registered(w: np.ndarray) -> np.ndarray:
+        out = start.copy()
+        reg = CalibrationModel(model.robot, model.data, w, check=False).register(start[:n_kin])
+        out[n_kin:] = ct_from_transform(reg.T_cmm_base, euler)
+        return out
+
+    r0 = model.residual(start)
+    r_eff = model.robot.measurement.effective_dimension
+    w = start_weights(r0, r0.size // model.data.n_poses, r_eff, threshold(r_eff),
+                      lambda w: model.residual(registered(w)))
+    return start if np.all(w == 1.0) else registered(w)
 
 
 def _check_free_in_set(layout: ParameterLayout, options: CalibrationOptions) -> None:
@@ -1174,6 +1206,9 @@ def calibrate(
                 "would replace them; give a CT guess only where all six ct_ parameters are free"
             )
         start[model.n_kin :] = options.ct_guess
+    elif (options.scheme == "generic" and options.loss != "linear" and options.prior is None
+          and not any(n in fixed for n in CT_NAMES)):
+        start = _robust_start(model, start)
     pairs = tuple(parallel_pairs(robot))
     solved = _solve_once(model, start, free_idx, options, spec, pairs)
     dof = n_eq - (len(free) - unseen)

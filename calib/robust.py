@@ -235,10 +235,10 @@ class RobustSolve:
 
 
 START_PASSES = 3
-"""Passes of :func:`_start_weights` (each re-solves a nested scheme's closed-form registration)."""
+"""Passes of :func:`start_weights` (each re-solves the start's registration with the weights)."""
 
 
-def _start_weights(r0: np.ndarray, block: int, r_eff: int, k: float, x0: np.ndarray, reweighted) -> np.ndarray:
+def start_weights(r0: np.ndarray, block: int, r_eff: int, k: float, residual_with=None) -> np.ndarray:
     """The first solve's weights: Huber's at the start's own scale (docs/uncertainty-robust.md, "The start").
 
     A least-squares first solve is dragged by a gross blunder (one pose 30-1000 m off among 200: metres,
@@ -246,14 +246,16 @@ def _start_weights(r0: np.ndarray, block: int, r_eff: int, k: float, x0: np.ndar
     start the residuals are the nominal's errors, far above the noise, so the threshold is k times the
     start's scale c (the median pose's, ``robust_variance_factor`` as a standard deviation, at least 1):
     a blunder then pulls the first solve no more than a pose at k c, and poses within k c keep weight 1.
+    A registration at the start (the nested scheme's closed form, the generic scheme's start CT) is
+    pulled by the blunder too, so it is weighted in turn (``residual_with``), :data:`START_PASSES` times.
 
     Args:
         r0: Whitened residual at the start, pose-major, shape (N * block,).
         block: Rows per pose.
         r_eff: Effective equations per pose.
         k: The loss scale [whitened units].
-        x0: The start, shape (n,).
-        reweighted: As for :func:`robust_solve`: a nested scheme's registration weighted too.
+        residual_with: ``w -> r``, the start's residual with its registration weighted by the
+            per-pose weights w, shape (N,); None: the start has no registration to weight.
 
     Returns:
         Weights, shape (N,): all 1 where no pose lies beyond k c.
@@ -265,9 +267,9 @@ def _start_weights(r0: np.ndarray, block: int, r_eff: int, k: float, x0: np.ndar
         if np.max(np.abs(w_new - w)) < WEIGHT_TOL:
             break
         w = w_new
-        if reweighted is None:
+        if residual_with is None:
             break
-        r0 = reweighted(w)[0](x0)
+        r0 = residual_with(w)
     return w
 
 
@@ -307,7 +309,7 @@ def robust_solve(
         return RobustSolve(sol, np.ones(n_poses), 0, True, k, np.zeros_like(sol.x), np.zeros_like(sol.x))
     r0 = fun(x0)
     block = r0.size // n_poses
-    w = _start_weights(r0, block, r_eff, k, x0, reweighted)
+    w = start_weights(r0, block, r_eff, k, None if reweighted is None else lambda w: reweighted(w)[0](x0))
     base_fun, base_jac = (fun, fun_jac) if reweighted is None or np.all(w == 1.0) else reweighted(w)
     fw, fjw = weighted(base_fun, base_jac, w, block)
     sol = solve(fw, fjw, x0, options, trial_jacobian=trial_jacobian)

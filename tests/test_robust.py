@@ -111,7 +111,7 @@ def test_one_gross_blunder_does_not_drag_the_robust_fit_away(loss, scheme):
     """One pose 1,000 m off among 60 (a missing-value sentinel): the first solve had been plain least
     squares, dragged metres away, after which every clean pose lay beyond k and IRLS never came back
     (local minimum suspected, variance factor 1e8, a2 -951 mm: the robust-loss audit). It starts at
-    Huber's weights at the start's own scale now (calib.robust._start_weights): the fit is the clean
+    Huber's weights at the start's own scale now (calib.robust.start_weights): the fit is the clean
     least-squares one's within its sigma (0.5 at most here), and the blunder alone is flagged."""
     world, clean, dirty, val, bad_lines = _blundered(1, 1e3)
     ref = calibrate(world.robot, clean, CalibrationOptions(scheme=scheme, fix=FIXED))
@@ -125,6 +125,21 @@ def test_one_gross_blunder_does_not_drag_the_robust_fit_away(loss, scheme):
     assert np.max(np.abs(z)) < 1.0, dict(zip(res.free, z.round(3), strict=True))
     assert res.variance_factor < 1.5, res.variance_factor
     assert res.to_json()["initial_cost"] > 1e12  # the cost before is least squares' at the start, blunder and all
+
+
+@pytest.mark.parametrize("seed, magnitude", [(0, 1e3), (3, 3e4)])
+def test_the_generic_scheme_s_start_is_not_dragged_by_a_gross_blunder(seed, magnitude):
+    """The generic scheme starts from the registration at nominal, which a 1 km row dragged metres away
+    (the regression hunt: every generic run of the AR-607 bench with one such row ended exit 3, and 9 of
+    these 16 cases, seeds 0-7 at 1 and 30 km); the first solve's weights, at that start's own scale, then
+    hardly set the row aside. Under a robust loss that registration is weighted as the first solve is
+    (calib.identify._robust_start): the fit is the clean data's, at its validation rms."""
+    world, clean, dirty, val, bad_lines = _blundered(seed, magnitude)
+    ref = calibrate(world.robot, clean, CalibrationOptions(scheme="generic", fix=FIXED), validation=val)
+    res = calibrate(world.robot, dirty, CalibrationOptions(scheme="generic", fix=FIXED, loss="huber"), validation=val)
+    assert res.converged, res.status
+    assert list(res.outliers) == bad_lines
+    assert _val(res) < 1.1 * _val(ref), (_val(res), _val(ref))
 
 
 def test_angles_a_turn_away_are_turned_back_and_the_others_kept_bit_for_bit():
