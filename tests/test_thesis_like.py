@@ -62,12 +62,14 @@ def test_validation_error_exceeds_calibration_error(summaries):
     # Measured val/cal (CT+DH+C rms): 1.85, 1.64, 1.84 (mean 1.78); thesis 3.2. The issue's >= 2 is NOT
     # reached on these seeds since the bench's lost-motion flank and torque-friction signs (and the SMR
     # holder's strong-axis stiffness) were corrected (2026-12-25: before, 2.30, 1.98, 1.88, mean 2.05).
-    # Both signs flipped together, so the distribution is
-    # the same and the draw another: seeds 3-5 give 1.98, 2.28, 2.45 now (before 1.72, 2.04, 2.40), the
-    # mean over 0-5 2.01 (before 2.05); the full runs (27 calibration configurations) 1.24-1.46.
-    # So the target is not asserted; what is, is the gap the budget opens over the default preset's 1.25.
+    # Both signs flipped together, so the distribution is similar (not the same: the flank follows the
+    # acquisition order) and the draw another: seeds 3-5 give 1.98, 2.28, 2.45 now (before 1.72, 2.04,
+    # 2.40), the mean over 0-5 2.01 (before 2.05); the full runs (27 calibration configurations) 1.24-1.46.
+    # So the target is not asserted; what is, is the gap the budget opens over the default preset, whose
+    # quick runs give 1.65, 1.19, 1.31 on these seeds (mean 1.38; the review of 2026-12-25).
     ratios = [_rms(s, "ct+dh+c", "validation") / _rms(s, "ct+dh+c", "calibration") for s in summaries.values()]
     assert min(ratios) > 1.5
+    assert np.mean(ratios) > 1.6  # between the default's 1.38 and this preset's 1.78
 
 
 def test_compliance_model_still_helps(summaries):

@@ -7,9 +7,11 @@ that ideal in three ways, each a setting of :class:`ScanImperfections`:
 * Non-telecentricity (fan distortion). A telecentric scan lens needs the scan pivot at
   its front focal point; a two-mirror galvo scanner can put only one point there, so each
   mirror's pivot lies a distance d (half the mirror spacing, signed) from it. By
-  Newton's lens equation the lens images that pivot at L = f^2 / d beyond its back focal
-  point: the A-lines of that axis fan out (L > 0) or converge (L < 0) about a point L
-  from the focal plane. The lateral scale then changes with depth by 1 / L per metre,
+  Newton's lens equation the lens images that pivot a distance L = f^2 / d from its back
+  focal plane: with the mirror between the front focal point and the lens (d > 0) the
+  image is virtual and the A-lines of that axis fan out from it (L > 0); with the mirror
+  beyond the focal point (d < 0) they converge toward a real image (L < 0). The
+  lateral scale then changes with depth by 1 / L per metre,
   and the surfaces of equal optical path are spheres about the pivot images, so a flat
   target at the focal plane appears bent by u^2 / (2 L) (Westphal et al. 2002, Ortiz et
   al. 2010: the fan distortion of scanning OCT).

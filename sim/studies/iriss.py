@@ -557,7 +557,7 @@ def _spread_limit_text(j: dict) -> str:
     side = "above" if limit > j["random"]["std_m"] else "below"
     return (f"The term stops rewarding spread at sigma_th + r/2 = {limit * 1e3:.3g} mm (design-partial.toml), {side} "
             f"the random points' {j['random']['std_m'] * 1e3:.3g} mm (uniform in the cube: L / sqrt(12)): with these "
-            f"constants the term pushes the optimal points toward a spread {side} the random ones'.")
+            f"constants the term rewards spread only up to a value {side} the random points'.")
 
 
 def _partial_finding(s: dict) -> list[str]:
