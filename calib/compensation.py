@@ -356,10 +356,11 @@ def pose_rank(robot: Robot, n_configurations: int = 5, seed: int = 0) -> int:
     from calib.ik import ik_residuals
 
     lo, hi = robot.joint_limits.T
+    beta = _beta_kin(robot)
     rng = np.random.default_rng(seed)
     rank = 0
     for _ in range(n_configurations):
-        _, J = ik_residuals(robot, _beta_kin(robot), np.asarray(rng.uniform(lo, hi)), np.zeros(3), target_R=np.eye(3),
+        _, J = ik_residuals(robot, beta, np.asarray(rng.uniform(lo, hi)), np.zeros(3), target_R=np.eye(3),
                             angle_scale_m=1.0)
         s = np.linalg.svd(J, compute_uv=False)
         rank = max(rank, int(np.sum(s > RANK_TOL * s[0])) if s.size and s[0] > 0 else 0)

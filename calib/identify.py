@@ -66,7 +66,7 @@ from calib.identifiability import (
 )
 from calib.kinematics import ToolPoses, tool_poses
 from calib.metrics import residual_metrics
-from calib.model import CalibrationModel
+from calib.model import CalibrationModel, Prediction
 from calib.parameters import CT_NAMES, NEGATIVE_C_SIGMAS, PARAMETER_SETS, ParameterLayout, ct_from_transform
 from calib.polish import (
     POLISH_STEPS,
@@ -1502,8 +1502,9 @@ def calibrate(
             # Four blunders among 90 validation rows had made the rms 0.53 mm against 0.035 mm, unsaid
             # (the robust-loss audit; fkcal validate flagged them).
             validation_outliers, shown = file_lines(validation, flagged)
-            kept = validation.subset(~flagged)
-            rest = residual_metrics(CalibrationModel(robot, kept).predict(beta), kept) if kept.n_poses else None
+            keep = ~flagged
+            rest = (residual_metrics(Prediction(vpred.p[keep], vpred.directions[keep], vpred.T_cmm_base),
+                                     validation.subset(keep)) if keep.any() else None)
             without = ("" if rest is None else
                        f"; without them the position rms is {rest['position_rms_m'] * 1e3:.4g} mm")
             warnings.append(

@@ -118,10 +118,9 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
     from calib.io import atomic_write_text
     from calib.model import CalibrationModel
     from calib.parameters import ParameterLayout, ct_from_transform
-    from calib.prior import Prior
     from sim.studies.experiment import CubeCell, cube_constraints, cube_settings
     from sim.studies.simulate import SimulateOptions, load_scene
-    from sim.studies.sweep import SweepOptions, run_sweep
+    from sim.studies.sweep import SweepOptions, result_prior, run_sweep
     from sim.world import Simulator
 
     t_start = time.perf_counter()
@@ -179,10 +178,7 @@ def run_iriss(options: IrissScenarioOptions, out: Path) -> dict:
     cell_x = CubeCell(robot_x, sim_x, rng_x, cube_settings(world_x))
     base = full["optimal"]
     cell_x.T_est = base.T_cmm_base  # CT is known from the full calibration (7.2.1)
-    # NaN where the full calibration could not determine a parameter, as load_prior reads a result.json's null:
-    # 0 had held such a parameter as exact, with finite sigmas for the freed ones it moves (audit C).
-    cov = np.where(np.isfinite(base.covariance), base.covariance, np.nan)
-    prior_full = Prior(base.beta, base.free, cov, base.T_cmm_base, "full calibration (optimal points)")
+    prior_full = result_prior(base, "full calibration (optimal points)")
     held = tuple(nm for nm in layout.names if nm not in PARTIAL_FREE)
     partial_con = cube_constraints(scene_dir("iriss") / "design-partial.toml", robot_x, cell_x.settings)
     spread_design = design(robot_x, n, method="point", criterion="D", constraints=partial_con, prior=base.beta,

@@ -211,15 +211,10 @@ def edited_scene_note(summary: dict) -> list[str]:
             "describes the shipped scene: see the copy's world.toml.", ""]
 
 
-def not_converged(summary: dict) -> list[str]:
-    """The study's calibrations (``summary["converged"]`` keys) that did not converge, in order."""
-    return [name for name, ok in summary.get("converged", {}).items() if not ok]
-
-
 def not_converged_text(summary: dict) -> str:
-    """One sentence naming the calibrations that did not converge, or "" (a study had shown their
-    tables as results, with exit 0: the scenario audit, a tracker at 3 mm)."""
-    if not (names := not_converged(summary)):
+    """One sentence naming the calibrations (``summary["converged"]`` keys) that did not converge, or ""
+    (a study had shown their tables as results, with exit 0: the scenario audit, a tracker at 3 mm)."""
+    if not (names := [name for name, ok in summary.get("converged", {}).items() if not ok]):
         return ""
     return (f"the calibration(s) {', '.join(names)} of this study did not converge (their status in summary.json; "
             "fkcal calibrate on the same data exits 3): the tables and figures that rest on them are not calibrations")

@@ -164,10 +164,19 @@ def _world(options: SweepOptions, seed: int):
     return cell, robot
 
 
+def result_prior(result, source: str):
+    """A calibration result as a partial calibration's prior (:class:`calib.prior.Prior`), NaN where it
+    could not determine a parameter, as load_prior reads a result.json's null: 0 had held such a
+    parameter as exact, with finite sigmas for the freed ones it moves (audit C)."""
+    from calib.prior import Prior
+
+    cov = np.where(np.isfinite(result.covariance), result.covariance, np.nan)
+    return Prior(result.beta, result.free, cov, result.T_cmm_base, source)
+
+
 def _prior_options(options: SweepOptions, seed: int, cell):
     """The full calibration of the same seed (before the exchange), as the partial one's prior."""
     from calib.identify import CalibrationOptions, calibrate
-    from calib.prior import Prior
     from sim.studies.experiment import CubeCell, cube_settings
     from sim.studies.simulate import SimulateOptions, load_scene
     from sim.world import Simulator
@@ -178,10 +187,7 @@ def _prior_options(options: SweepOptions, seed: int, cell):
     full_cell.register()
     data = full_cell.random_points("full calibration", N_FULL_PRIOR).measurements("full.csv")
     full = calibrate(robot, data, CalibrationOptions())
-    # NaN where the full calibration could not determine a parameter, as load_prior reads a result.json's null:
-    # 0 had held such a parameter as exact, with finite sigmas for the freed ones it moves (audit C).
-    cov = np.where(np.isfinite(full.covariance), full.covariance, np.nan)
-    prior = Prior(full.beta, full.free, cov, full.T_cmm_base, f"full calibration, seed {seed}")
+    prior = result_prior(full, f"full calibration, seed {seed}")
     return CalibrationOptions(scheme="generic", fix="none", prior=prior, free=PARTIAL_FREE)
 
 
